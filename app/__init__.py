@@ -1,0 +1,1 @@
+"""breastnav's running system: CLI, viser app, threads, session orchestration."""
