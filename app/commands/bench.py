@@ -29,7 +29,14 @@ def run(args: argparse.Namespace) -> int:
         "stages_ms": {},
     }
     for name in names:
-        module = importlib.import_module(f"app.bench.{name}")
+        try:
+            module = importlib.import_module(f"app.bench.{name}")
+        except ModuleNotFoundError as exc:
+            if exc.name != f"app.bench.{name}":
+                raise
+            report.setdefault("not_built", []).append(name)
+            info(f"bench: {name}: not built yet, skipped")
+            continue
         info(f"bench: {name} ...")
         fragment = module.run(repeats=args.repeats, seed=args.seed)
         for key, value in fragment.items():
