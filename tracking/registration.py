@@ -1,0 +1,351 @@
+"""Rigid (Arun/Kabsch) and elastic (3-D thin-plate spline) registration, and the expected lesion error.
+
+The TPS is the one scipy's `RBFInterpolator(kernel="linear", degree=1, smoothing=lambda)` builds (kernel
+phi(r) = -r plus an affine part), solved here directly so that the per-frame work is one small dense solve and
+mapping a 30k-vertex surface is one distance matrix and a matrix product. `tests/tracking/test_registration.py`
+checks it against scipy.
+
+The TPS estimate at any point x is linear in the tracked marker positions Y (n, 3): f(x) = b(x)^T Y, with
+b(x) (n,) the interpolation weights of x (they depend only on the MRI marker positions and lambda). With
+isotropic marker localisation noise of RMS magnitude FLE, the lesion estimate error therefore has RMS
+|b(lesion)| * FLE exactly; `expected_lesion_error` uses that (and Fitzpatrick's TRE formula for rigid).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+from scipy.spatial.distance import cdist
+
+MIN_TPS_MARKERS = 5
+MIN_RIGID_MARKERS = 3
+
+
+def _points(value: np.ndarray, name: str, *, min_rows: int = 1, allow_nan: bool = False) -> np.ndarray:
+    try:
+        p = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}: expected an (N, 3) array of numbers, got {type(value).__name__}") from None
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise ValueError(f"{name}: expected shape (N, 3), got {p.shape}")
+    if len(p) < min_rows:
+        raise ValueError(f"{name}: expected at least {min_rows} points, got {len(p)}")
+    bad = ~np.isfinite(p)
+    if bad.any() and not allow_nan:
+        raise ValueError(f"{name}: contains NaN or inf (rows {sorted(set(np.nonzero(bad)[0].tolist()))[:5]})")
+    return p
+
+
+# ------------------------------------------------------------------------------------------------------- rigid
+
+
+@dataclass(frozen=True)
+class RigidFit:
+    """A rigid fit. T_fixed_moving: (4, 4) maps moving points onto fixed; fre_mm: RMS residual (mm);
+    residuals_mm: (N,) per-point residual distance (mm)."""
+
+    T_fixed_moving: np.ndarray
+    fre_mm: float
+    residuals_mm: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+
+def _kabsch(fixed: np.ndarray, moving: np.ndarray) -> np.ndarray:
+    cf = fixed.mean(axis=0)
+    cm = moving.mean(axis=0)
+    h = (moving - cm).T @ (fixed - cf)
+    u, _, vt = np.linalg.svd(h)
+    d = np.eye(3)
+    # Reflection guard (Arun's degenerate case): force det(R) = +1.
+    if np.linalg.det(vt.T @ u.T) < 0:
+        d[2, 2] = -1.0
+    r = vt.T @ d @ u.T
+    T = np.eye(4)
+    T[:3, :3] = r
+    T[:3, 3] = cf - r @ cm
+    return T
+
+
+def fit_rigid(fixed: np.ndarray, moving: np.ndarray) -> RigidFit:
+    """Least-squares rotation and translation mapping `moving` onto `fixed` (Arun/Kabsch, no reflection).
+
+    Args:
+        fixed: (N, 3) float, mm, N >= 3, not collinear.
+        moving: (N, 3) float, mm, same order as `fixed`.
+    Returns:
+        RigidFit with T_fixed_moving (4, 4), fre_mm (RMS residual) and residuals_mm (N,).
+    Raises:
+        ValueError if the shapes differ, N < 3, values are not finite or the points are collinear.
+    """
+    f = _points(fixed, "fixed", min_rows=MIN_RIGID_MARKERS)
+    m = _points(moving, "moving", min_rows=MIN_RIGID_MARKERS)
+    if f.shape != m.shape:
+        raise ValueError(f"fixed and moving must have the same shape, got {f.shape} and {m.shape}")
+    s = np.linalg.svd(m - m.mean(axis=0), compute_uv=False)
+    if s[1] < 1e-6 * max(s[0], 1e-12) or s[0] == 0:
+        raise ValueError(
+            f"moving: points are collinear or coincident (singular values {s.round(6).tolist()})"
+        )
+    T = _kabsch(f, m)
+    res = np.linalg.norm(m @ T[:3, :3].T + T[:3, 3] - f, axis=1)
+    return RigidFit(T_fixed_moving=T, fre_mm=float(np.sqrt(np.mean(res**2))), residuals_mm=res)
+
+
+def invert_transform(T: np.ndarray) -> np.ndarray:
+    """Inverse of a rigid 4x4 transform (R^T, -R^T t)."""
+    T = np.asarray(T, dtype=np.float64)
+    out = np.eye(4)
+    out[:3, :3] = T[:3, :3].T
+    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
+    return out
+
+
+def apply_transform(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(K, 3) points mapped by a 4x4 transform."""
+    p = np.asarray(points, dtype=np.float64)
+    return p @ T[:3, :3].T + T[:3, 3]
+
+
+# ------------------------------------------------------------------------------------------------------- TPS
+
+
+def _tps_system(centres: np.ndarray, smoothing: float) -> np.ndarray:
+    """Inverse of the TPS system matrix [[K + lambda I, P], [P^T, 0]] (n+4, n+4); K_ij = -|c_i - c_j|."""
+    n = len(centres)
+    L = np.zeros((n + 4, n + 4))
+    L[:n, :n] = -cdist(centres, centres) + smoothing * np.eye(n)
+    L[:n, n] = 1.0
+    L[:n, n + 1 :] = centres
+    L[n, :n] = 1.0
+    L[n + 1 :, :n] = centres.T
+    return np.linalg.inv(L)
+
+
+def _design(points: np.ndarray, centres: np.ndarray) -> np.ndarray:
+    """(K, n+4) rows [phi(|x - c_j|) ..., 1, x, y, z] for evaluating a TPS at `points`."""
+    out = np.empty((len(points), len(centres) + 4))
+    out[:, : len(centres)] = -cdist(points, centres)
+    out[:, len(centres)] = 1.0
+    out[:, len(centres) + 1 :] = points
+    return out
+
+
+def tps_weights(centres: np.ndarray, points: np.ndarray, *, smoothing: float = 0.0) -> np.ndarray:
+    """Interpolation weights b(x) (K, n): the TPS estimate at points x is b(x) @ targets (n, 3).
+
+    Args:
+        centres: (n, 3) source (MRI) marker positions, mm, n >= 5, not coplanar.
+        points: (K, 3) query points in the source frame, mm.
+        smoothing: lambda >= 0 (0 = interpolating).
+    """
+    n = len(centres)
+    Linv = _tps_system(centres, smoothing)
+    return _design(np.asarray(points, dtype=np.float64), centres) @ Linv[:, :n]
+
+
+@dataclass(frozen=True)
+class BreastRegistration:
+    """MRI -> camera map of the breast, fitted to the tracked skin markers.
+
+    Attributes:
+        mode: what was actually used, "tps" or "rigid".
+        fell_back: True when "tps" was asked but rigid was used (too few markers or degenerate layout).
+        message: why it fell back ("" otherwise).
+        fre_mm: RMS residual at the markers used (0 for an interpolating TPS: not an accuracy measure).
+        n_markers: markers used.
+        used: (N,) bool, which model markers were used.
+        T_camera_mri: (4, 4) the rigid fit (always computed; the rigid map in "rigid" mode).
+        rigid_fre_mm: RMS residual of the rigid fit (how much the breast deformed, plus noise).
+        smoothing: the TPS lambda.
+        centres_mm: (n, 3) MRI marker positions used as TPS centres (TPS mode).
+        coeffs: (n + 4, 3) TPS kernel weights then affine part [1, x, y, z] (TPS mode).
+    """
+
+    mode: Literal["tps", "rigid"]
+    fell_back: bool
+    message: str
+    fre_mm: float
+    n_markers: int
+    used: np.ndarray
+    T_camera_mri: np.ndarray
+    rigid_fre_mm: float
+    smoothing: float = 0.0
+    centres_mm: np.ndarray | None = None
+    coeffs: np.ndarray | None = None
+
+    def apply(self, points_mri: np.ndarray) -> np.ndarray:
+        """Map points from the MRI frame to the camera frame.
+
+        Args:
+            points_mri: (K, 3) or (3,) mm, MRI (RAS) frame.
+        Returns:
+            (K, 3) (or (3,)) mm, camera frame.
+        """
+        p = np.asarray(points_mri, dtype=np.float64)
+        single = p.ndim == 1
+        p2 = p.reshape(1, 3) if single else p
+        if p2.ndim != 2 or p2.shape[1] != 3:
+            raise ValueError(f"points_mri: expected shape (K, 3) or (3,), got {p.shape}")
+        if self.mode == "rigid" or self.coeffs is None or self.centres_mm is None:
+            out = p2 @ self.T_camera_mri[:3, :3].T + self.T_camera_mri[:3, 3]
+        else:
+            n = len(self.centres_mm)
+            c = self.coeffs
+            out = p2 @ c[n + 1 :] + c[n]
+            out -= cdist(p2, self.centres_mm) @ c[:n]
+        return out[0] if single else out
+
+
+def fit_breast(
+    model_markers_mri: np.ndarray,
+    markers_camera: np.ndarray,
+    *,
+    mode: Literal["tps", "rigid"] = "tps",
+    smoothing: float = 0.0,
+) -> BreastRegistration:
+    """Fit the MRI -> camera map of the breast from the tracked markers.
+
+    Args:
+        model_markers_mri: (N, 3) marker centroids from MODEL.json, mm, MRI frame.
+        markers_camera: (N, 3) the same markers tracked in the camera frame, mm; NaN rows = not found.
+        mode: "tps" (thin-plate spline with affine part; needs >= 5 markers, else rigid with a message) or
+            "rigid".
+        smoothing: TPS lambda >= 0 (0 interpolates the markers exactly; > 0 approximates noisy markers).
+    Returns:
+        BreastRegistration.
+    Raises:
+        ValueError for bad shapes/values or fewer than 3 markers found.
+    """
+    src = _points(model_markers_mri, "model_markers_mri")
+    dst = _points(markers_camera, "markers_camera", allow_nan=True)
+    if src.shape != dst.shape:
+        raise ValueError(
+            f"markers_camera: expected shape {src.shape} like model_markers_mri, got {dst.shape}"
+        )
+    if mode not in ("tps", "rigid"):
+        raise ValueError(f"mode: expected 'tps' or 'rigid', got {mode!r}")
+    if not np.isfinite(smoothing) or smoothing < 0:
+        raise ValueError(f"smoothing: expected a number >= 0, got {smoothing!r}")
+    used = np.all(np.isfinite(dst), axis=1)
+    n = int(used.sum())
+    if n < MIN_RIGID_MARKERS:
+        raise ValueError(f"markers_camera: need at least {MIN_RIGID_MARKERS} markers found, got {n}")
+    s, d = src[used], dst[used]
+    rigid = fit_rigid(d, s)
+    message = ""
+    if mode == "tps":
+        sv = np.linalg.svd(s - s.mean(axis=0), compute_uv=False)
+        if n < MIN_TPS_MARKERS:
+            message = f"TPS needs >= {MIN_TPS_MARKERS} markers, {n} found: rigid registration used"
+        elif sv[2] < 1e-3 * sv[0]:
+            message = "the markers found are coplanar: TPS undetermined, rigid registration used"
+        else:
+            coeffs = _tps_system(s, float(smoothing))[:, :n] @ d
+            fitted = (_design(s, s) @ coeffs) - d
+            fre = float(np.sqrt(np.mean(np.sum(fitted**2, axis=1))))
+            return BreastRegistration(
+                mode="tps",
+                fell_back=False,
+                message="",
+                fre_mm=fre,
+                n_markers=n,
+                used=used,
+                T_camera_mri=rigid.T_fixed_moving,
+                rigid_fre_mm=rigid.fre_mm,
+                smoothing=float(smoothing),
+                centres_mm=s,
+                coeffs=coeffs,
+            )
+    return BreastRegistration(
+        mode="rigid",
+        fell_back=bool(mode == "tps"),
+        message=message,
+        fre_mm=rigid.fre_mm,
+        n_markers=n,
+        used=used,
+        T_camera_mri=rigid.T_fixed_moving,
+        rigid_fre_mm=rigid.fre_mm,
+        smoothing=float(smoothing),
+    )
+
+
+# ----------------------------------------------------------------------------------------- expected error
+
+
+def rigid_tre_rms(markers_mri: np.ndarray, target_mri: np.ndarray, *, fle_mm: float) -> float:
+    """Fitzpatrick's expected RMS target registration error of a rigid point fit.
+
+    TRE^2 = FLE^2 / N * (1 + 1/3 * sum_k d_k^2 / f_k^2), d_k the target's distance from principal axis k of the
+    markers, f_k the markers' RMS distance from that axis.
+
+    Args:
+        markers_mri: (N, 3) markers used, mm. target_mri: (3,) mm. fle_mm: RMS 3-D marker localisation error.
+    """
+    m = np.asarray(markers_mri, dtype=np.float64)
+    c = m.mean(axis=0)
+    _, _, vt = np.linalg.svd(m - c)
+    a = (m - c) @ vt.T  # marker coordinates in the principal axes
+    t = (np.asarray(target_mri, dtype=np.float64) - c) @ vt.T
+    ratio = 0.0
+    for k in range(3):
+        others = [j for j in range(3) if j != k]
+        f2 = np.mean(np.sum(a[:, others] ** 2, axis=1))
+        d2 = np.sum(t[others] ** 2)
+        ratio += d2 / max(f2, 1e-12)
+    return float(fle_mm * np.sqrt((1.0 + ratio / 3.0) / len(m)))
+
+
+def expected_lesion_error(
+    model_markers_mri: np.ndarray,
+    markers_camera: np.ndarray,
+    lesion_mri: np.ndarray,
+    *,
+    fle_mm: float,
+    mode: Literal["tps", "rigid"] = "tps",
+    smoothing: float = 0.0,
+    n_samples: int = 32,
+    seed: int = 0,
+    method: Literal["analytic", "montecarlo"] = "analytic",
+) -> float:
+    """Expected RMS error of the lesion estimate caused by marker localisation noise (not FRE).
+
+    Args:
+        model_markers_mri: (N, 3) MODEL.json markers, mm.
+        markers_camera: (N, 3) tracked markers, NaN rows = missing (they are left out, as in fit_breast).
+        lesion_mri: (3,) lesion centroid, MRI frame, mm.
+        fle_mm: RMS 3-D marker localisation error, mm (isotropic).
+        mode: registration asked for; falls back to rigid like `fit_breast`.
+        smoothing: TPS lambda.
+        n_samples, seed: Monte-Carlo perturbations (method="montecarlo").
+        method: "analytic" (exact for TPS, which is linear in the markers; Fitzpatrick's formula for rigid)
+            or "montecarlo" (perturb the markers by FLE, refit, RMS of the lesion displacement).
+    Returns:
+        RMS lesion displacement, mm.
+    """
+    if not np.isfinite(fle_mm) or fle_mm < 0:
+        raise ValueError(f"fle_mm: expected a number >= 0, got {fle_mm!r}")
+    lesion = np.asarray(lesion_mri, dtype=np.float64)
+    if lesion.shape != (3,) or not np.all(np.isfinite(lesion)):
+        raise ValueError(f"lesion_mri: expected 3 finite numbers, got {lesion_mri!r}")
+    reg = fit_breast(model_markers_mri, markers_camera, mode=mode, smoothing=smoothing)
+    src = np.asarray(model_markers_mri, dtype=np.float64)[reg.used]
+    if method == "analytic":
+        if reg.mode == "tps":
+            b = tps_weights(src, lesion[None, :], smoothing=reg.smoothing)[0]
+            return float(np.linalg.norm(b) * fle_mm)
+        return rigid_tre_rms(src, lesion, fle_mm=fle_mm)
+    if method != "montecarlo":
+        raise ValueError(f"method: expected 'analytic' or 'montecarlo', got {method!r}")
+    if n_samples < 1:
+        raise ValueError(f"n_samples: expected >= 1, got {n_samples}")
+    rng = np.random.default_rng(seed)
+    dst = np.asarray(markers_camera, dtype=np.float64)[reg.used]
+    base = reg.apply(lesion)
+    sigma = fle_mm / np.sqrt(3.0)  # per-axis sigma for an RMS 3-D error of fle_mm
+    errs = np.empty(n_samples)
+    for i in range(n_samples):
+        noisy = dst + rng.normal(0.0, sigma, dst.shape)
+        r = fit_breast(src, noisy, mode=reg.mode, smoothing=reg.smoothing)
+        errs[i] = np.sum((r.apply(lesion) - base) ** 2)
+    return float(np.sqrt(np.mean(errs)))
