@@ -1,0 +1,848 @@
+"""Which reconstructed 3-D point is which marker: tool identification and breast-marker labelling.
+
+Two problems, both solved on pairwise distances (rotation- and translation-free):
+
+* `find_tool`: the 4 tool markers among M points, by their table of 6 distinct segment lengths, verified by a
+  proper (reflection-free) rigid fit.
+* `label_markers`: the N breast (model) markers among the remaining points. Three methods:
+
+  - ``"production"``: frame-to-frame tracking. Predict each marker (last position, optional constant velocity,
+    missing markers carried along by the rigid motion of the visible ones), gated assignment
+    (`scipy.optimize.linear_sum_assignment`, a "missing" dummy column per marker at the gate cost), then a check
+    of the assigned set against the *previous frame's* distances under a small strain tolerance, so slow
+    deformation is absorbed. Start-up, loss of track or too few markers trigger re-acquisition from scratch:
+    an interpretation tree (maximum consistent set) against the *model* distance matrix under a strain
+    tolerance (absolute + relative, the breast deforms), with forward checking and branch-and-bound, and a
+    proper rigid fit that rejects mirror-image interpretations. After re-acquisition the reference distances
+    follow the measured (deformed) configuration.
+  - ``"paper-distance"``: the paper's first method: per model marker, the reconstructed point whose distances to
+    the other points best match that marker's row of the model distance matrix (row matching); points claimed
+    by several markers (discordant results) go to the claimant closest to it in the previous frame.
+  - ``"paper-permutation"``: the paper's second method: the labelling minimising the mean squared
+    distance-matrix error, with "missing" labels at a penalty, found by exact branch-and-bound (not enumeration);
+    markers where it disagrees with the first method are resolved by the previous frame's closest point.
+
+Units mm throughout. Pure: no I/O, no threads.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+Method = Literal["production", "paper-distance", "paper-permutation"]
+METHODS: tuple[str, ...] = ("production", "paper-distance", "paper-permutation")
+_BIG = 1e9
+
+
+# ------------------------------------------------------------------------------------------------ helpers
+
+
+def _pairwise(p: np.ndarray) -> np.ndarray:
+    """(K, K) Euclidean distances between the rows of p (K, 3)."""
+    d = p[:, None, :] - p[None, :, :]
+    return np.sqrt(np.einsum("ijk,ijk->ij", d, d))
+
+
+def _kabsch(fixed: np.ndarray, moving: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """Proper rotation R, translation t with fixed ~ R @ moving + t, and the RMS residual (mm)."""
+    cf = fixed.mean(axis=0)
+    cm = moving.mean(axis=0)
+    h = (moving - cm).T @ (fixed - cf)
+    u, _, vt = np.linalg.svd(h)
+    d = 1.0 if np.linalg.det(vt.T @ u.T) >= 0 else -1.0
+    r = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
+    t = cf - r @ cm
+    res = fixed - (moving @ r.T + t)
+    return r, t, float(np.sqrt(np.mean(np.einsum("ij,ij->i", res, res))))
+
+
+def _affine_predict(src: np.ndarray, dst: np.ndarray, query: np.ndarray) -> np.ndarray:
+    """Map query (Q, 3) by the least-squares affine src -> dst (>= 5 points), else by the rigid fit."""
+    if len(src) >= 5:
+        a = np.hstack([src, np.ones((len(src), 1))])
+        coef, *_ = np.linalg.lstsq(a, dst, rcond=None)
+        # a badly conditioned affine (near-coplanar markers) extrapolates wildly: check its fit first
+        if np.linalg.cond(a) < 1e4:
+            return np.hstack([query, np.ones((len(query), 1))]) @ coef
+    r, t, _ = _kabsch(dst, src)
+    return query @ r.T + t
+
+
+def _as_points(name: str, value: np.ndarray, *, min_rows: int = 0) -> np.ndarray:
+    arr = np.asarray(value, dtype=np.float64)
+    if arr.ndim != 2 or arr.shape[1] != 3 or arr.shape[0] < min_rows:
+        raise ValueError(f"{name}: expected an (N, 3) array with N >= {min_rows}, got shape {arr.shape}")
+    return arr
+
+
+# ------------------------------------------------------------------------------------------------ the tool
+
+
+@dataclass(frozen=True)
+class ToolMatch:
+    """The tool's markers among the reconstructed points.
+
+    indices: (4,) int into the points passed to `find_tool`, in tool-marker order.
+    rms_mm: RMS residual of the proper rigid fit tool -> points (mm).
+    distance_rms_mm: RMS of the 6 segment-length residuals (mm).
+    """
+
+    indices: np.ndarray
+    rms_mm: float
+    distance_rms_mm: float = 0.0
+
+
+def find_tool(points_mm: np.ndarray, tool_markers_mm: np.ndarray, *, tolerance_mm: float) -> ToolMatch | None:
+    """Find the 4 tool markers among M points by the tool's table of 6 segment lengths.
+
+    Candidate point pairs for the longest segment come from the points' distance matrix; each candidate is
+    extended to the other two markers through the four remaining segment lengths (vectorised masks), every
+    complete hypothesis is verified on all 6 lengths and by a proper rigid fit (a mirror image is rejected), and
+    the one with the smallest RMS wins.
+
+    Args:
+        points_mm: (M, 3) reconstructed points, mm; NaN rows are ignored.
+        tool_markers_mm: (4, 3) tool markers in the tool frame, mm.
+        tolerance_mm: > 0, maximum |measured - nominal| segment length and maximum rigid-fit RMS, mm.
+    Returns:
+        ToolMatch, or None when no 4 points match (e.g. a tool marker is occluded).
+    """
+    pts = _as_points("points_mm", points_mm)
+    tool = _as_points("tool_markers_mm", tool_markers_mm)
+    if tool.shape != (4, 3) or not np.all(np.isfinite(tool)):
+        raise ValueError(f"tool_markers_mm: expected 4 finite rows (4, 3), got shape {tool.shape}")
+    if not (isinstance(tolerance_mm, int | float) and math.isfinite(tolerance_mm) and tolerance_mm > 0):
+        raise ValueError(f"tolerance_mm: expected a finite number > 0, got {tolerance_mm!r}")
+    ok = np.isfinite(pts).all(axis=1)
+    idx = np.flatnonzero(ok)
+    if len(idx) < 4:
+        return None
+    p = pts[idx]
+    dp = _pairwise(p)
+    np.fill_diagonal(dp, -1e6)
+    dt = _pairwise(tool)
+    # the longest segment is the rarest among scene distances: use it as the root pair (markers a, b)
+    iu = np.triu_indices(4, 1)
+    k = int(np.argmax(dt[iu]))
+    a, b = int(iu[0][k]), int(iu[1][k])
+    c, d = [m for m in range(4) if m not in (a, b)]
+    tol = float(tolerance_mm)
+    near = {}
+    for m, n in ((a, c), (a, d), (b, c), (b, d), (c, d)):
+        near[(m, n)] = np.abs(dp - dt[m, n]) <= tol
+    js, ks = np.nonzero(np.abs(dp - dt[a, b]) <= tol)  # both orders: (j as a, k as b) and reversed
+    best: tuple[float, np.ndarray, float] | None = None
+    for j, kk in zip(js.tolist(), ks.tolist(), strict=True):
+        cand_c = np.flatnonzero(near[(a, c)][j] & near[(b, c)][kk])
+        if cand_c.size == 0:
+            continue
+        cand_d = np.flatnonzero(near[(a, d)][j] & near[(b, d)][kk])
+        if cand_d.size == 0:
+            continue
+        for lc in cand_c.tolist():
+            for ld in cand_d[near[(c, d)][lc, cand_d]].tolist():
+                if ld == lc:
+                    continue
+                order = np.empty(4, dtype=np.int64)
+                order[a], order[b], order[c], order[d] = j, kk, lc, ld
+                res = dp[order[:, None], order[None, :]][iu] - dt[iu]
+                drms = float(np.sqrt(np.mean(res**2)))
+                if best is not None and drms >= best[0]:
+                    continue
+                _, _, rms = _kabsch(p[order], tool)
+                if rms > tol:  # e.g. the mirror image: same lengths, no proper rotation fits
+                    continue
+                best = (drms, order, rms)
+    if best is None:
+        return None
+    return ToolMatch(indices=idx[best[1]], rms_mm=best[2], distance_rms_mm=best[0])
+
+
+# ------------------------------------------------------------------------------------------------ config
+
+
+@dataclass(frozen=True)
+class LabelConfig:
+    """Tuning of breast-marker labelling. Distances mm; per-frame quantities per call of `label_markers`.
+
+    gate_mm: tracking gate around a marker seen in the previous frame.
+    gate_max_mm: largest gate, for markers predicted without a recent measurement.
+    strain_abs_mm, strain_rel: frame-to-frame distance check, |d - d_prev| <= abs + rel * d_prev.
+    drift_mm_per_frame: growth of that tolerance (and of the gate) per frame a pair/marker goes unmeasured.
+    predicted_tol_mm: extra tolerance of distances to markers predicted from the model at re-acquisition.
+    model_abs_mm, model_rel: re-acquisition against the model distance matrix, |d - d_model| <= abs + rel * d_model
+        (covers the breast's deformation since the MRI).
+    max_rigid_rms_mm: a re-acquired set whose proper rigid fit to the model is worse than this is rejected
+        (mirror images, wrong interpretations).
+    min_markers: fewest markers that make a labelling (>= 3).
+    min_confidence: below it the track is declared lost and the next frame re-acquires.
+    max_model_violation: fraction of tracked pairs allowed outside the model tolerance before re-acquiring.
+    constant_velocity: predict with the last frame-to-frame velocity.
+    missing_penalty_mm: paper-permutation: a pair involving a missing marker costs this, squared.
+    distance_accept_mm: paper-distance: a marker whose best mean row residual exceeds this is missing.
+    max_search_nodes: cap on search-tree nodes per frame (re-acquisition, permutation search).
+    """
+
+    gate_mm: float = 6.0
+    gate_max_mm: float = 15.0
+    strain_abs_mm: float = 2.0
+    strain_rel: float = 0.02
+    drift_mm_per_frame: float = 0.05
+    predicted_tol_mm: float = 6.0
+    model_abs_mm: float = 4.0
+    model_rel: float = 0.12
+    max_rigid_rms_mm: float = 8.0
+    min_markers: int = 4
+    min_confidence: float = 0.3
+    max_model_violation: float = 0.25
+    constant_velocity: bool = False
+    missing_penalty_mm: float = 10.0
+    distance_accept_mm: float = 6.0
+    max_search_nodes: int = 200_000
+
+    def __post_init__(self) -> None:
+        positive = (
+            "gate_mm",
+            "gate_max_mm",
+            "strain_abs_mm",
+            "predicted_tol_mm",
+            "model_abs_mm",
+            "max_rigid_rms_mm",
+            "missing_penalty_mm",
+            "distance_accept_mm",
+        )
+        for name in positive:
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                raise ValueError(f"LabelConfig.{name}: expected a finite number > 0, got {v!r}")
+        for name in ("strain_rel", "drift_mm_per_frame", "model_rel"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"LabelConfig.{name}: expected a finite number >= 0, got {v!r}")
+        if self.gate_max_mm < self.gate_mm:
+            raise ValueError(
+                f"LabelConfig.gate_max_mm: expected >= gate_mm ({self.gate_mm}), got {self.gate_max_mm!r}"
+            )
+        for name in ("min_confidence", "max_model_violation"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and 0 <= v <= 1):
+                raise ValueError(f"LabelConfig.{name}: expected a number in [0, 1], got {v!r}")
+        if (
+            not isinstance(self.min_markers, int)
+            or isinstance(self.min_markers, bool)
+            or self.min_markers < 3
+        ):
+            raise ValueError(f"LabelConfig.min_markers: expected an int >= 3, got {self.min_markers!r}")
+        if not isinstance(self.max_search_nodes, int) or self.max_search_nodes < 1:
+            raise ValueError(
+                f"LabelConfig.max_search_nodes: expected an int >= 1, got {self.max_search_nodes!r}"
+            )
+        if not isinstance(self.constant_velocity, bool):
+            raise ValueError(
+                f"LabelConfig.constant_velocity: expected a bool, got {self.constant_velocity!r}"
+            )
+
+
+# ------------------------------------------------------------------------------------------------ results
+
+
+@dataclass(frozen=True)
+class LabelResult:
+    """Labels of the N model markers for one frame.
+
+    labels: (N,) int, per MODEL marker: index into the points passed in, or -1 = missing.
+    confidence: 0..1 (fraction of markers found x consistency of their distances).
+    reacquired: labelling started from scratch this frame.
+    method: the method used.
+    missing: model-marker indices labelled -1.
+    search_nodes: nodes visited by a tree search this frame (0 when none ran).
+    """
+
+    labels: np.ndarray
+    confidence: float
+    reacquired: bool
+    method: str
+    missing: tuple[int, ...] = ()
+    search_nodes: int = 0
+
+
+@dataclass(frozen=True)
+class LabelState:
+    """Carried from frame to frame (treat as opaque). Arrays are per model marker.
+
+    positions_mm: (N, 3) last measured or predicted positions; velocity_mm: (N, 3) per frame;
+    uncertainty_mm: (N,) growth of the gate since last measured; ref_distances_mm: (N, N) reference distances
+    (follow the deformation); ref_tol_mm: (N, N) extra tolerance of those references; labels: (N,) last labels;
+    seen: (N,) bool measured last frame; lost: the next frame must re-acquire; frames: frames processed.
+    """
+
+    positions_mm: np.ndarray
+    velocity_mm: np.ndarray
+    uncertainty_mm: np.ndarray
+    ref_distances_mm: np.ndarray
+    ref_tol_mm: np.ndarray
+    labels: np.ndarray
+    seen: np.ndarray
+    lost: bool
+    method: str
+    frames: int = 0
+    model_distances_mm: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
+
+
+# ------------------------------------------------------------------------------------------------ re-acquisition
+
+
+def _bits_of(mask: int):
+    while mask:
+        low = mask & -mask
+        yield low.bit_length() - 1
+        mask ^= low
+
+
+def _reacquire(
+    p: np.ndarray, model: np.ndarray, dm: np.ndarray, config: LabelConfig
+) -> tuple[np.ndarray, float, float, int]:
+    """Maximum consistent set of model markers among candidate points p (K, 3) under the model strain tolerance.
+
+    Interpretation tree over the markers (each either a point or missing) with pairwise-constraint forward
+    checking on bitsets; maximises the number of markers found, then minimises the normalised squared distance
+    residual; leaves must pass a proper rigid fit (<= max_rigid_rms_mm). Returns (labels (N,) into p or -1,
+    consistency 0..1, rigid rms mm, nodes).
+    """
+    n = len(model)
+    k = len(p)
+    labels = -np.ones(n, dtype=np.int64)
+    if k < config.min_markers:
+        return labels, 0.0, math.inf, 0
+    dp = _pairwise(p)
+    tm = config.model_abs_mm + config.model_rel * dm
+    resid = dp[None, None, :, :] - dm[:, :, None, None]  # (N, N, K, K)
+    comp = np.abs(resid) <= tm[:, :, None, None]
+    comp[:, :, np.arange(k), np.arange(k)] = False
+    nres2 = (resid / tm[:, :, None, None]) ** 2
+    # unary filter: point j may be marker a only if it is compatible with some point for enough other markers
+    support = comp.any(axis=3).sum(axis=1)  # (N, K): over b
+    unary = support >= config.min_markers - 1
+    if k <= 62:
+        w = (np.int64(1) << np.arange(k, dtype=np.int64)).astype(np.int64)
+        packed = (comp.astype(np.int64) * w).sum(axis=3)  # (N, N, K)
+        bits = [[[int(x) for x in packed[a, b]] for b in range(n)] for a in range(n)]
+        unary_bits = [int(x) for x in (unary.astype(np.int64) * w).sum(axis=1)]
+    else:
+        wobj = np.array([1 << i for i in range(k)], dtype=object)
+        bits = [
+            [[int(np.dot(comp[a, b, j].astype(object), wobj)) for j in range(k)] for b in range(n)]
+            for a in range(n)
+        ]
+        unary_bits = [int(np.dot(unary[a].astype(object), wobj)) for a in range(n)]
+    # most constrained first: markers with the fewest candidate points
+    order = sorted(range(n), key=lambda a: bin(unary_bits[a]).count("1"))
+    best = {"count": config.min_markers - 1, "cost": math.inf, "labels": None, "rms": math.inf}
+    fallback = {"count": -1, "cost": math.inf, "labels": None, "rms": math.inf}
+    nodes = 0
+    nres2_l = nres2  # local alias
+    assigned: list[tuple[int, int]] = []
+
+    def leaf(count: int, cost: float) -> None:
+        lab = -np.ones(n, dtype=np.int64)
+        for a, j in assigned:
+            lab[a] = j
+        sel = lab >= 0
+        _, _, rms = _kabsch(p[lab[sel]], model[sel])
+        if rms <= config.max_rigid_rms_mm:
+            best.update(count=count, cost=cost, labels=lab, rms=rms)
+        elif count > fallback["count"] or (count == fallback["count"] and cost < fallback["cost"]):
+            fallback.update(count=count, cost=cost, labels=lab, rms=rms)
+
+    def dfs(depth: int, count: int, cost: float, doms: dict[int, int], used: int) -> None:
+        nonlocal nodes
+        nodes += 1
+        if nodes > config.max_search_nodes:
+            return
+        remaining = n - depth
+        if count + remaining < best["count"]:
+            return
+        if count + remaining == best["count"] and cost >= best["cost"]:
+            return
+        if depth == n:
+            leaf(count, cost)
+            return
+        u = order[depth]
+        rest = order[depth + 1 :]
+        cand = doms[u] & ~used
+        # try the candidates, then "missing"
+        for j in _bits_of(cand):
+            bu = bits[u]
+            new = {v: doms[v] & bu[v][j] for v in rest}
+            nonempty = sum(1 for v in rest if new[v] & ~(used | (1 << j)))
+            if count + 1 + nonempty < best["count"]:
+                continue
+            add = 0.0
+            for a, ja in assigned:
+                add += nres2_l[a, u, ja, j]
+            assigned.append((u, j))
+            dfs(depth + 1, count + 1, cost + add, new, used | (1 << j))
+            assigned.pop()
+            if nodes > config.max_search_nodes:
+                return
+        nonempty = sum(1 for v in rest if doms[v] & ~used)
+        if count + nonempty >= best["count"]:
+            dfs(depth + 1, count, cost, doms, used)
+
+    dfs(0, 0, 0.0, {a: unary_bits[a] for a in range(n)}, 0)
+    chosen = best if best["labels"] is not None else fallback
+    if chosen["labels"] is None:
+        return labels, 0.0, math.inf, nodes
+    lab = chosen["labels"]
+    npairs = max(1, chosen["count"] * (chosen["count"] - 1) // 2)
+    consistency = math.exp(-0.5 * chosen["cost"] / npairs)
+    if chosen["rms"] > config.max_rigid_rms_mm:
+        consistency *= (config.max_rigid_rms_mm / chosen["rms"]) ** 2
+    return lab, consistency, chosen["rms"], nodes
+
+
+# ------------------------------------------------------------------------------------------------ production
+
+
+def _state_after_reacquire(
+    p: np.ndarray, lab: np.ndarray, model: np.ndarray, dm: np.ndarray, config: LabelConfig, frames: int
+) -> LabelState:
+    n = len(model)
+    found = lab >= 0
+    pos = np.empty((n, 3))
+    pos[found] = p[lab[found]]
+    unc = np.zeros(n)
+    if (~found).any():
+        pos[~found] = _affine_predict(model[found], pos[found], model[~found])
+        unc[~found] = config.predicted_tol_mm
+    ref = _pairwise(pos)
+    tol = np.zeros((n, n))
+    tol[~found, :] = config.predicted_tol_mm
+    tol[:, ~found] = config.predicted_tol_mm
+    return LabelState(
+        positions_mm=pos,
+        velocity_mm=np.zeros((n, 3)),
+        uncertainty_mm=unc,
+        ref_distances_mm=ref,
+        ref_tol_mm=tol,
+        labels=lab.copy(),
+        seen=found.copy(),
+        lost=False,
+        method="production",
+        frames=frames,
+        model_distances_mm=dm,
+    )
+
+
+def _track(
+    p: np.ndarray, state: LabelState, dm: np.ndarray, config: LabelConfig
+) -> tuple[np.ndarray, float, LabelState] | None:
+    """One tracking step on candidate points p (K, 3). None when the track is lost."""
+    n = len(state.positions_mm)
+    k = len(p)
+    if k == 0:
+        return None
+    pred = state.positions_mm + state.velocity_mm if config.constant_velocity else state.positions_mm
+    gate = np.minimum(config.gate_mm + state.uncertainty_mm, config.gate_max_mm)
+    diff = pred[:, None, :] - p[None, :, :]
+    cost = np.sqrt(np.einsum("ijk,ijk->ij", diff, diff))
+    cost[cost > gate[:, None]] = _BIG
+    full = np.full((n, k + n), _BIG)
+    full[:, :k] = cost
+    full[np.arange(n), k + np.arange(n)] = gate
+    rows, cols = linear_sum_assignment(full)
+    lab = -np.ones(n, dtype=np.int64)
+    ok = (cols < k) & (full[rows, cols] < _BIG)
+    lab[rows[ok]] = cols[ok]
+    # check the assigned set against the reference distances (previous frame, deformation absorbed)
+    resid2 = None
+    while True:
+        sel = np.flatnonzero(lab >= 0)
+        if len(sel) < 2:
+            break
+        q = p[lab[sel]]
+        dobs = _pairwise(q)
+        dref = state.ref_distances_mm[np.ix_(sel, sel)]
+        tol = config.strain_abs_mm + config.strain_rel * dref + state.ref_tol_mm[np.ix_(sel, sel)]
+        r = np.abs(dobs - dref) / tol
+        viol = r > 1.0
+        nv = viol.sum(axis=1)
+        if not nv.any():
+            resid2 = r
+            break
+        # drop the marker with most violations; ties: the least trusted (largest uncertainty), then worst residual
+        worst = max(range(len(sel)), key=lambda i: (nv[i], state.uncertainty_mm[sel[i]], r[i].sum()))
+        lab[sel[worst]] = -1
+    found = lab >= 0
+    nf = int(found.sum())
+    if nf < config.min_markers or nf < 0.5 * int(state.seen.sum()):
+        return None
+    sel = np.flatnonzero(found)
+    q = p[lab[sel]]
+    # a wrong lock drifts away from the model: check tracked distances against it, loosely
+    dobs = _pairwise(q)
+    dmod = dm[np.ix_(sel, sel)]
+    iu = np.triu_indices(nf, 1)
+    mviol = np.mean(np.abs(dobs - dmod)[iu] > (config.model_abs_mm + config.model_rel * dmod)[iu])
+    if mviol > config.max_model_violation:
+        return None
+    consistency = math.exp(-0.5 * float(np.mean(resid2[iu] ** 2))) if resid2 is not None else 1.0
+    confidence = nf / n * consistency
+    # update: measured markers take their positions; the others follow the visible markers' rigid motion
+    pos = state.positions_mm.copy()
+    vel = state.velocity_mm.copy()
+    unc = state.uncertainty_mm + config.drift_mm_per_frame
+    prev_seen = found & state.seen
+    vel[prev_seen] = q[state.seen[sel]] - state.positions_mm[prev_seen]
+    vel[~prev_seen] = 0.0
+    if (~found).any():
+        r_, t_, _ = _kabsch(q, state.positions_mm[sel])
+        pos[~found] = state.positions_mm[~found] @ r_.T + t_
+    pos[sel] = q
+    unc[sel] = 0.0
+    ref = state.ref_distances_mm.copy()
+    ref[np.ix_(sel, sel)] = dobs
+    tolx = np.minimum(state.ref_tol_mm + config.drift_mm_per_frame, config.gate_max_mm)
+    tolx[np.ix_(sel, sel)] = 0.0
+    new_state = LabelState(
+        positions_mm=pos,
+        velocity_mm=vel,
+        uncertainty_mm=unc,
+        ref_distances_mm=ref,
+        ref_tol_mm=tolx,
+        labels=lab.copy(),
+        seen=found.copy(),
+        lost=confidence < config.min_confidence,
+        method="production",
+        frames=state.frames + 1,
+        model_distances_mm=dm,
+    )
+    return lab, confidence, new_state
+
+
+# ------------------------------------------------------------------------------------------------ paper methods
+
+
+def _row_match_cost(dp: np.ndarray, dm: np.ndarray, cap: float) -> np.ndarray:
+    """(N, K) mean over the other model markers of the best-matching distance from point j (row matching)."""
+    n = len(dm)
+    k = len(dp)
+    dpo = dp.copy()
+    np.fill_diagonal(dpo, np.inf)
+    # for each point j, its distances to the other points sorted: a nearest-value lookup per model distance
+    srt = np.sort(dpo, axis=1)[:, : max(k - 1, 0)]  # (K, K-1)
+    if k < 2:
+        return np.full((n, k), cap)
+    cost = np.empty((n, k))
+    for j in range(k):
+        row = srt[j]
+        pos = np.searchsorted(row, dm)  # (N, N)
+        lo = np.clip(pos - 1, 0, k - 2)
+        hi = np.clip(pos, 0, k - 2)
+        e = np.minimum(np.abs(row[lo] - dm), np.abs(row[hi] - dm))
+        e = np.minimum(e, cap)
+        np.fill_diagonal(e, 0.0)
+        cost[:, j] = e.sum(axis=1) / max(n - 1, 1)
+    return cost
+
+
+def _resolve_by_previous(
+    candidates: dict[int, list[int]], p: np.ndarray, prev: np.ndarray | None, gate: float
+) -> dict[int, int]:
+    """For discordant markers (several candidate points), the candidate nearest the marker's previous position."""
+    out: dict[int, int] = {}
+    for a, cands in candidates.items():
+        cands = [c for c in cands if c >= 0]
+        if prev is None or not np.all(np.isfinite(prev[a])) or not cands:
+            continue
+        d = np.linalg.norm(p[cands] - prev[a], axis=1)
+        i = int(np.argmin(d))
+        if d[i] <= gate:
+            out[a] = cands[i]
+    return out
+
+
+def _paper_distance(
+    p: np.ndarray, dm: np.ndarray, prev: np.ndarray | None, config: LabelConfig
+) -> tuple[np.ndarray, np.ndarray]:
+    """Method (1): per model marker the best row-matching point; duplicates resolved by the previous frame."""
+    n = len(dm)
+    lab = -np.ones(n, dtype=np.int64)
+    if len(p) == 0:
+        return lab, np.full(n, np.inf)
+    cost = _row_match_cost(_pairwise(p), dm, cap=2.0 * config.distance_accept_mm)
+    best = np.argmin(cost, axis=1)
+    bcost = cost[np.arange(n), best]
+    lab[:] = np.where(bcost <= config.distance_accept_mm, best, -1)
+    # discordant: a point claimed by several markers
+    for j in np.unique(lab[lab >= 0]):
+        claim = np.flatnonzero(lab == j)
+        if len(claim) < 2:
+            continue
+        winner = int(claim[np.argmin(bcost[claim])])
+        if prev is not None:
+            d = np.linalg.norm(prev[claim] - p[j], axis=1)
+            d[~np.isfinite(d)] = np.inf
+            if np.isfinite(d).any():
+                winner = int(claim[np.argmin(d)])
+        for a in claim:
+            if a != winner:
+                lab[a] = -1
+        # a loser takes the unclaimed point nearest its previous position, if within the gate
+        losers = {
+            int(a): [c for c in range(len(p)) if c not in set(lab.tolist())] for a in claim if a != winner
+        }
+        for a, c in _resolve_by_previous(losers, p, prev, config.gate_mm).items():
+            if c not in lab:
+                lab[a] = c
+    return lab, bcost
+
+
+def _paper_permutation(
+    p: np.ndarray, dm: np.ndarray, init: np.ndarray, config: LabelConfig
+) -> tuple[np.ndarray, float, int]:
+    """Method (2): labelling (each marker a distinct point or missing) minimising the mean squared EDM error.
+
+    Exact depth-first branch-and-bound: cost of a pair = (d_points - d_model)^2, or missing_penalty^2 when
+    either marker is missing; lower bound = cost so far + per unassigned marker its cheapest option against the
+    markers assigned so far. The incumbent starts from `init` (method 1's labelling). Returns (labels,
+    mean squared error mm^2, nodes).
+    """
+    n = len(dm)
+    k = len(p)
+    lam2 = config.missing_penalty_mm**2
+    npairs = n * (n - 1) // 2
+    dp = _pairwise(p)
+    # C[a, u, ja, j] over point indices 0..K (K = missing)
+    c = np.full((n, n, k + 1, k + 1), lam2)
+    c[:, :, :k, :k] = (dp[None, None] - dm[:, :, None, None]) ** 2
+    c[:, :, np.arange(k), np.arange(k)] = np.inf  # one point cannot be two markers
+
+    def total(lab: np.ndarray) -> float:
+        idx = np.where(lab >= 0, lab, k)
+        m = c[np.arange(n)[:, None], np.arange(n)[None, :], idx[:, None], idx[None, :]]
+        return float(np.triu(m, 1).sum())
+
+    init = np.asarray(init, dtype=np.int64).copy()
+    best = {"cost": total(init), "labels": init}
+    if not np.isfinite(best["cost"]):
+        best = {"cost": total(-np.ones(n, dtype=np.int64)), "labels": -np.ones(n, dtype=np.int64)}
+    nodes = 0
+    assign = -np.ones(n, dtype=np.int64)
+
+    def dfs(depth: int, cost: float, acc: np.ndarray, rem: list[int], used: np.ndarray) -> None:
+        # acc: (len(rem), K+1) cost of each option of each unassigned marker against the assigned ones
+        nonlocal nodes
+        nodes += 1
+        if nodes > config.max_search_nodes:
+            return
+        if not rem:
+            if cost < best["cost"]:
+                best["cost"] = cost
+                best["labels"] = assign.copy()
+            return
+        masked = np.where(used[None, :], np.inf, acc)
+        mins = masked.min(axis=1)
+        if cost + mins.sum() >= best["cost"]:
+            return
+        # branch on the marker with the largest minimum (most constrained), cheapest options first
+        i = int(np.argmax(mins))
+        u = rem[i]
+        rest = rem[:i] + rem[i + 1 :]
+        base = cost + mins.sum() - mins[i]
+        row = masked[i]
+        opts = np.argsort(row)
+        acc_rest = np.delete(acc, i, axis=0)
+        cu = c[u, rest]  # (R, K+1, K+1)
+        for j in opts.tolist():
+            if base + row[j] >= best["cost"] or not np.isfinite(row[j]):
+                break
+            assign[u] = j if j < k else -1
+            if j < k:
+                used[j] = True
+            dfs(depth + 1, cost + row[j], acc_rest + cu[:, j, :], rest, used)
+            if j < k:
+                used[j] = False
+            assign[u] = -1
+            if nodes > config.max_search_nodes:
+                return
+
+    used = np.zeros(k + 1, dtype=bool)
+    dfs(0, 0.0, np.zeros((n, k + 1)), list(range(n)), used)
+    return best["labels"], best["cost"] / max(npairs, 1), nodes
+
+
+# ------------------------------------------------------------------------------------------------ entry point
+
+
+def _empty_state(n: int, method: str, dm: np.ndarray) -> LabelState:
+    return LabelState(
+        positions_mm=np.full((n, 3), np.nan),
+        velocity_mm=np.zeros((n, 3)),
+        uncertainty_mm=np.zeros(n),
+        ref_distances_mm=dm.copy(),
+        ref_tol_mm=np.zeros((n, n)),
+        labels=-np.ones(n, dtype=np.int64),
+        seen=np.zeros(n, dtype=bool),
+        lost=True,
+        method=method,
+        frames=0,
+        model_distances_mm=dm,
+    )
+
+
+def label_markers(
+    points_mm: np.ndarray,
+    model_markers_mm: np.ndarray,
+    state: LabelState | None,
+    config: LabelConfig,
+    *,
+    method: Method = "production",
+    exclude: np.ndarray | None = None,
+) -> tuple[LabelResult, LabelState]:
+    """Label the N model (breast) markers among M reconstructed points.
+
+    Args:
+        points_mm: (M, 3) reconstructed points, camera frame, mm; NaN rows are ignored.
+        model_markers_mm: (N, 3) model markers (MRI frame, mm), N >= 3; only their distances and shape are used.
+        state: the previous frame's state, or None at start-up.
+        config: LabelConfig.
+        method: "production" | "paper-distance" | "paper-permutation".
+        exclude: (M,) bool, points already claimed (e.g. the tool's); never labelled as breast markers.
+    Returns:
+        (LabelResult with labels (N,) into points_mm or -1, the new LabelState).
+    Raises:
+        ValueError: on malformed inputs or a state from a different model.
+    """
+    if method not in METHODS:
+        raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
+    if not isinstance(config, LabelConfig):
+        raise ValueError(f"config: expected a LabelConfig, got {type(config).__name__}")
+    pts = _as_points("points_mm", points_mm)
+    model = _as_points("model_markers_mm", model_markers_mm, min_rows=3)
+    if not np.all(np.isfinite(model)):
+        raise ValueError("model_markers_mm: expected finite values, got NaN or inf")
+    m, n = len(pts), len(model)
+    usable = np.isfinite(pts).all(axis=1)
+    if exclude is not None:
+        ex = np.asarray(exclude)
+        if ex.shape != (m,) or ex.dtype != bool:
+            raise ValueError(f"exclude: expected a ({m},) bool array, got shape {ex.shape} dtype {ex.dtype}")
+        usable &= ~ex
+    if state is not None:
+        if not isinstance(state, LabelState):
+            raise ValueError(f"state: expected a LabelState or None, got {type(state).__name__}")
+        if state.positions_mm.shape != (n, 3):
+            raise ValueError(
+                f"state: expected a state for {n} model markers, got one for {len(state.positions_mm)}"
+            )
+    dm = (
+        state.model_distances_mm
+        if state is not None and state.model_distances_mm.shape == (n, n)
+        else _pairwise(model)
+    )
+    cand = np.flatnonzero(usable)
+    p = pts[cand]
+
+    if method == "production":
+        reacq = state is None or state.lost or state.method != "production"
+        out = None if reacq else _track(p, state, dm, config)
+        nodes = 0
+        if out is None:
+            reacq = True
+            lab, consistency, _, nodes = _reacquire(p, model, dm, config)
+            nf = int((lab >= 0).sum())
+            frames = 0 if state is None else state.frames + 1
+            if nf < config.min_markers:
+                lab = -np.ones(n, dtype=np.int64)
+                conf = 0.0
+                new_state = _empty_state(n, "production", dm)
+            else:
+                conf = nf / n * consistency
+                new_state = _state_after_reacquire(p, lab, model, dm, config, frames)
+                if conf < config.min_confidence:
+                    new_state = _replace_lost(new_state)
+        else:
+            lab, conf, new_state = out
+        labels = np.where(lab >= 0, cand[np.maximum(lab, 0)], -1)
+        missing = tuple(int(i) for i in np.flatnonzero(labels < 0))
+        return (
+            LabelResult(
+                labels=labels,
+                confidence=float(conf),
+                reacquired=reacq,
+                method=method,
+                missing=missing,
+                search_nodes=nodes,
+            ),
+            new_state,
+        )
+
+    # paper baselines: previous positions (camera frame) resolve discordant results
+    prev = None
+    if state is not None and state.method == method and np.isfinite(state.positions_mm).any():
+        prev = state.positions_mm
+    lab1, cost1 = _paper_distance(p, dm, prev, config)
+    nodes = 0
+    if method == "paper-distance":
+        lab = lab1
+        found = lab >= 0
+        conf = found.mean() * (
+            math.exp(-0.5 * float(np.mean((cost1[found] / config.distance_accept_mm) ** 2)))
+            if found.any()
+            else 0.0
+        )
+    else:
+        lab2, mse, nodes = _paper_permutation(p, dm, lab1, config)
+        lab = lab2.copy()
+        disc = {int(a): [int(lab1[a]), int(lab2[a])] for a in np.flatnonzero(lab1 != lab2)}
+        for a, j in _resolve_by_previous(disc, p, prev, config.gate_mm).items():
+            if j == lab[a]:
+                continue
+            if j in lab:
+                continue  # keep the permutation's injective labelling where resolving would duplicate
+            lab[a] = j
+        found = lab >= 0
+        conf = float(found.mean() * math.exp(-0.5 * mse / config.missing_penalty_mm**2))
+    labels = np.where(lab >= 0, cand[np.maximum(lab, 0)], -1)
+    pos = np.full((n, 3), np.nan)
+    pos[lab >= 0] = p[lab[lab >= 0]]
+    if prev is not None:  # keep the last known position of markers not found this frame
+        keep = lab < 0
+        pos[keep] = prev[keep]
+    new_state = LabelState(
+        positions_mm=pos,
+        velocity_mm=np.zeros((n, 3)),
+        uncertainty_mm=np.zeros(n),
+        ref_distances_mm=dm,
+        ref_tol_mm=np.zeros((n, n)),
+        labels=labels.copy(),
+        seen=lab >= 0,
+        lost=False,
+        method=method,
+        frames=0 if state is None else state.frames + 1,
+        model_distances_mm=dm,
+    )
+    missing = tuple(int(i) for i in np.flatnonzero(labels < 0))
+    return (
+        LabelResult(
+            labels=labels,
+            confidence=float(conf),
+            reacquired=prev is None,
+            method=method,
+            missing=missing,
+            search_nodes=nodes,
+        ),
+        new_state,
+    )
+
+
+def _replace_lost(state: LabelState) -> LabelState:
+    from dataclasses import replace
+
+    return replace(state, lost=True)
