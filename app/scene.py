@@ -1,0 +1,423 @@
+"""The 3-D scene one viser server shows: the MRI-space model beside (or over) the live camera-space view.
+
+The scene world is the left-camera frame (OpenCV: x right, y down, z forward) in metres (viser's camera,
+grid and line defaults are metre-sized); `-y` is up. Everything arrives in mm and is scaled by `MM`. The
+MRI model (scanner RAS) hangs under its own node `/mri` whose pose is a rigid fit of the model markers onto
+the labelled camera markers, shifted sideways ("beside") or not ("overlay").
+
+`SceneView` owns every scene handle and only ever updates existing handles (the publisher calls it inside
+`server.atomic()`); nodes are re-created only when the model itself is replaced (re-segmentation).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+import viser
+import viser.transforms as vtf
+
+from app import colors
+
+MM = 1e-3  # scene units per millimetre
+UP = (0.0, -1.0, 0.0)  # camera -y is "up" on screen
+DEFAULT_CENTRE_MM = np.array([0.0, 0.0, 400.0])
+# RAS -> camera for display before any registration: superior -> up (-y), anterior -> towards the camera (-z),
+# patient's right -> camera left (-x). Proper rotation (det +1).
+R_CAMERA_RAS_DEFAULT = np.array([[-1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, -1.0, 0.0]])
+
+_NO_POINT = np.zeros((1, 3), dtype=np.float32)
+_NO_COLOR = np.zeros((1, 3), dtype=np.uint8)
+
+PresetName = Literal["camera", "needle", "side"]
+
+
+@dataclass(frozen=True)
+class View:
+    """A viewport pose in scene units (m): where the eye is, what it looks at, its up vector, and fov (rad)."""
+
+    position: np.ndarray
+    look_at: np.ndarray
+    up: np.ndarray
+    fov_rad: float | None = None
+
+
+def kabsch(fixed: np.ndarray, moving: np.ndarray) -> np.ndarray:
+    """(4, 4) rigid T_fixed_moving minimising sum |fixed - T moving|^2 (no reflection).
+
+    Args:
+        fixed: (N, 3) points, N >= 3.
+        moving: (N, 3) points in the same order.
+    """
+    cf, cm = fixed.mean(axis=0), moving.mean(axis=0)
+    h = (moving - cm).T @ (fixed - cf)
+    u, _, vt = np.linalg.svd(h)
+    d = np.sign(np.linalg.det(vt.T @ u.T)) or 1.0
+    r = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
+    t = np.eye(4)
+    t[:3, :3] = r
+    t[:3, 3] = cf - r @ cm
+    return t
+
+
+def live_centre_mm(result: Any) -> np.ndarray | None:
+    """Centre of the live breast in camera mm: mean of the found markers, else of the warped surface."""
+    if result is None:
+        return None
+    m = np.asarray(result.markers_camera_mm, dtype=float)
+    ok = np.all(np.isfinite(m), axis=1) if m.size else np.zeros(0, bool)
+    if ok.any():
+        return m[ok].mean(axis=0)
+    s = result.surface_camera_mm
+    if s is not None and len(s):
+        return np.asarray(s, dtype=float).mean(axis=0)
+    return None
+
+
+def selected_lesion(result: Any, name: str) -> Any | None:
+    """The LesionEstimate named `name` (or the first one if `name` is "" or not present), or None."""
+    if result is None or not result.lesions:
+        return None
+    for les in result.lesions:
+        if les.name == name:
+            return les
+    return result.lesions[0]
+
+
+def needle_segment_mm(result: Any, tool: Any) -> tuple[np.ndarray, np.ndarray] | None:
+    """(hub, tip) of the needle in camera mm, or None when the tool is not visible."""
+    if result is None or result.tool is None:
+        return None
+    tip = np.asarray(result.tool.tip_mm, dtype=float)
+    axis = np.asarray(result.tool.axis, dtype=float)
+    axis = axis / (np.linalg.norm(axis) or 1.0)
+    return tip - axis * float(tool.needle_length_mm), tip
+
+
+def vertical_fov_rad(calib: Any) -> float:
+    """Vertical field of view of the left camera (rad) from its intrinsics."""
+    _, h = calib.image_size
+    return 2.0 * math.atan(0.5 * h / float(np.asarray(calib.K_left)[1, 1]))
+
+
+def preset_view(name: PresetName, result: Any, calib: Any, tool: Any) -> View:
+    """Viewport for a named preset, from the latest FrameResult (None -> around the default centre).
+
+    Args:
+        name: "camera" (from the left camera's optical centre, its fov), "needle" (from behind the needle hub
+            looking down the needle to its tip) or "side" (from the camera's +x side, 350 mm off the breast).
+    Raises:
+        ValueError: unknown name, or "needle" when the tool is not visible.
+    """
+    centre = live_centre_mm(result)
+    centre = DEFAULT_CENTRE_MM if centre is None else centre
+    up = np.array(UP)
+    if name == "camera":
+        return View(np.zeros(3), centre * MM, up, vertical_fov_rad(calib))
+    if name == "side":
+        return View((centre + np.array([350.0, 0.0, 0.0])) * MM, centre * MM, up)
+    if name == "needle":
+        seg = needle_segment_mm(result, tool)
+        if seg is None:
+            raise ValueError("needle view: the needle tool is not visible")
+        hub, tip = seg
+        axis = (tip - hub) / (np.linalg.norm(tip - hub) or 1.0)
+        eye = hub - axis * 60.0
+        # Up: camera -y made orthogonal to the needle (fall back to -z when the needle points along y).
+        u = up - axis * float(up @ axis)
+        if np.linalg.norm(u) < 1e-6:
+            u = np.array([0.0, 0.0, -1.0]) - axis * float(-axis[2])
+        return View(eye * MM, tip * MM, u / np.linalg.norm(u))
+    raise ValueError(f"view: expected 'camera', 'needle' or 'side', got {name!r}")
+
+
+def _pose(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(wxyz, position in m) of a 4x4 transform in mm."""
+    return vtf.SO3.from_matrix(t[:3, :3]).wxyz, t[:3, 3] * MM
+
+
+def _lesion_radius_mm(volume_mm3: float) -> float:
+    return max(1.0, (3.0 * volume_mm3 / (4.0 * math.pi)) ** (1.0 / 3.0))
+
+
+class SceneView:
+    """All scene handles of one viser server and how a snapshot maps onto them."""
+
+    def __init__(self, scene: viser.SceneApi, *, calib: Any, tool: Any) -> None:
+        self.scene = scene
+        self.calib = calib
+        self.tool = tool
+        self.model: Any = None
+        self.mri_mode: Literal["beside", "overlay"] = "beside"
+        self.T_camera_mri_display: np.ndarray | None = None  # display pose of the /mri node (mm)
+        scene.set_up_direction(UP)
+        self._add_cameras(calib)
+        self.grid = scene.add_grid(
+            "/grid", 0.6, 0.6, plane="xz", cell_size=0.02, section_size=0.1, position=(0.0, 0.15, 0.4)
+        )
+        self.surface: viser.MeshHandle | None = None
+        self.labelled = self._points("/live/markers/labelled", colors.LABELLED, 5.0)
+        self.missing = self._points("/live/markers/missing", colors.MISSING, 5.0, shape="diamond")
+        self.spurious = self._points("/live/markers/spurious", colors.SPURIOUS, 4.0)
+        self.tool_points = self._points("/live/tool/markers", colors.TOOL_MARKER, 5.0)
+        self.tool_frame = scene.add_frame(
+            "/live/tool/frame", axes_length=0.025, axes_radius=0.0012, visible=False
+        )
+        self.needle = scene.add_line_segments(
+            "/live/tool/needle",
+            np.zeros((1, 2, 3), np.float32),
+            colors.NEEDLE,
+            thickness=2.0,
+            thickness_units="screen",
+            visible=False,
+        )
+        self.tip_to_lesion = scene.add_line_segments(
+            "/live/tip_to_lesion",
+            np.zeros((1, 2, 3), np.float32),
+            colors.TIP_TO_LESION,
+            thickness=2.0,
+            thickness_units="screen",
+            visible=False,
+        )
+        self.distance_label = scene.add_label(
+            "/live/distance", "", anchor="bottom-center", font_screen_scale=1.2, visible=False
+        )
+        self.lesions: dict[str, tuple[viser.IcosphereHandle, viser.IcosphereHandle]] = {}
+        self.mri_root = scene.add_frame("/mri", show_axes=False)
+        self.mri_nodes: list[Any] = []
+
+    # ------------------------------------------------------------------------------------------- building
+
+    def _points(self, name: str, rgb: colors.RGB, size_mm: float, shape: str = "circle") -> Any:
+        return self.scene.add_point_cloud(
+            name,
+            _NO_POINT,
+            _NO_COLOR,
+            point_size=size_mm * MM,
+            point_shape=shape,  # type: ignore[arg-type]
+            precision="float32",
+            visible=False,
+        )
+
+    def _add_cameras(self, calib: Any) -> None:
+        w, h = calib.image_size
+        fov = vertical_fov_rad(calib)
+        self.frustum_left = self.scene.add_camera_frustum(
+            "/cameras/left",
+            fov,
+            w / h,
+            scale=0.04,
+            thickness=1.5,
+            thickness_units="screen",
+            color=colors.CAMERA,
+        )
+        r = np.asarray(calib.R, dtype=float)
+        t = np.asarray(calib.T, dtype=float).reshape(3)
+        # p_right = R p_left + T  =>  T_left_right = [R^T, -R^T T]
+        self.frustum_right = self.scene.add_camera_frustum(
+            "/cameras/right",
+            fov,
+            w / h,
+            scale=0.04,
+            thickness=1.5,
+            thickness_units="screen",
+            color=colors.CAMERA,
+            wxyz=vtf.SO3.from_matrix(r.T).wxyz,
+            position=(-r.T @ t) * MM,
+        )
+
+    def set_model(self, model: Any) -> None:
+        """(Re)build the model-dependent nodes: the /mri children and the live surface's faces."""
+        for node in self.mri_nodes:
+            node.remove()
+        self.mri_nodes = []
+        for a, b in self.lesions.values():
+            a.remove()
+            b.remove()
+        self.lesions = {}
+        if self.surface is not None:
+            self.surface.remove()
+            self.surface = None
+        self.model = model
+        self.T_camera_mri_display = None
+        if model.surface is not None and len(model.surface.faces):
+            v = model.surface.vertices_mm * MM
+            f = model.surface.faces.astype(np.uint32)
+            self.mri_nodes.append(
+                self.scene.add_mesh_simple(
+                    "/mri/surface", v, f, color=colors.MRI_SURFACE, opacity=0.45, side="double"
+                )
+            )
+            self.surface = self.scene.add_mesh_simple(
+                "/live/surface",
+                v.astype(np.float32),
+                f,
+                color=colors.SURFACE,
+                opacity=0.6,
+                side="double",
+                visible=False,
+            )
+        if len(model.markers_mm):
+            self.mri_nodes.append(
+                self.scene.add_point_cloud(
+                    "/mri/markers",
+                    model.markers_mm * MM,
+                    np.tile(np.array(colors.MRI_MARKER, np.uint8), (len(model.markers_mm), 1)),
+                    point_size=5.0 * MM,
+                    point_shape="circle",
+                    precision="float32",
+                )
+            )
+        for i, les in enumerate(model.lesions):
+            self.mri_nodes.append(
+                self.scene.add_icosphere(
+                    f"/mri/lesions/{i}",
+                    radius=_lesion_radius_mm(les.volume_mm3) * MM,
+                    color=colors.MRI_LESION,
+                    position=les.centroid_mm * MM,
+                    subdivisions=2,
+                )
+            )
+        top = model.markers_mm.max(axis=0) if len(model.markers_mm) else np.zeros(3)
+        self.mri_nodes.append(
+            self.scene.add_label(
+                "/mri/title", "MRI model (pre-op)", position=top * MM, anchor="bottom-center"
+            )
+        )
+        self._place_mri(None)
+
+    def _lesion_handles(self, name: str) -> tuple[viser.IcosphereHandle, viser.IcosphereHandle]:
+        if name not in self.lesions:
+            key = "".join(c if c.isalnum() else "_" for c in name) or "lesion"
+            core = self.scene.add_icosphere(
+                f"/live/lesions/{key}/core", radius=2.5 * MM, color=colors.LESION, subdivisions=2
+            )
+            err = self.scene.add_icosphere(
+                f"/live/lesions/{key}/error",
+                radius=1.0 * MM,
+                color=colors.LESION,
+                opacity=0.25,
+                subdivisions=3,
+                cast_shadow=False,
+                receive_shadow=False,
+            )
+            self.lesions[name] = (core, err)
+        return self.lesions[name]
+
+    # ------------------------------------------------------------------------------------------- updating
+
+    @staticmethod
+    def _set_points(handle: Any, pts_mm: np.ndarray, rgb: colors.RGB) -> None:
+        pts_mm = np.asarray(pts_mm, dtype=float).reshape(-1, 3)
+        pts_mm = pts_mm[np.all(np.isfinite(pts_mm), axis=1)]
+        if len(pts_mm) == 0:
+            handle.visible = False
+            return
+        handle.points = (pts_mm * MM).astype(np.float32)
+        handle.colors = np.tile(np.array(rgb, np.uint8), (len(pts_mm), 1))
+        handle.visible = True
+
+    def update_light(self, result: Any, lesion_name: str) -> None:
+        """Per-frame updates (<= 30 Hz): points, tool, needle, lesions, tip-to-lesion line and label."""
+        if result is None:
+            for h in (self.labelled, self.missing, self.spurious, self.tool_points, self.tool_frame):
+                h.visible = False
+            self.needle.visible = self.tip_to_lesion.visible = self.distance_label.visible = False
+            return
+        pts = np.asarray(result.points.points_mm, dtype=float).reshape(-1, 3)
+        labels = np.asarray(result.labels, dtype=int)
+        self._set_points(self.labelled, pts[labels[labels >= 0]], colors.LABELLED)
+        missing = np.asarray(result.missing, dtype=int)
+        predicted = np.zeros((0, 3))
+        if missing.size and result.registration is not None and self.model is not None:
+            try:
+                predicted = result.registration.apply(self.model.markers_mm[missing])
+            except (ValueError, IndexError):
+                predicted = np.zeros((0, 3))
+        self._set_points(self.missing, predicted, colors.MISSING)
+        self._set_points(self.spurious, pts[np.asarray(result.spurious, dtype=int)], colors.SPURIOUS)
+        seg = needle_segment_mm(result, self.tool)
+        if seg is None:
+            self.tool_points.visible = self.tool_frame.visible = self.needle.visible = False
+        else:
+            self._set_points(
+                self.tool_points, pts[np.asarray(result.tool.point_indices, dtype=int)], colors.TOOL_MARKER
+            )
+            wxyz, pos = _pose(np.asarray(result.tool.T_camera_tool, dtype=float))
+            self.tool_frame.wxyz, self.tool_frame.position = wxyz, pos
+            self.tool_frame.visible = True
+            self.needle.points = (np.stack(seg)[None] * MM).astype(np.float32)
+            self.needle.visible = True
+        target = selected_lesion(result, lesion_name)
+        seen = set()
+        for les in result.lesions:
+            core, err = self._lesion_handles(les.name)
+            seen.add(les.name)
+            pos = np.asarray(les.estimate_mm, dtype=float) * MM
+            is_target = target is not None and les.name == target.name
+            core.position = err.position = pos
+            core.color = colors.LESION if is_target else colors.LESION_OTHER
+            e = float(les.expected_error_mm)
+            err.radius = max(0.5, e if math.isfinite(e) else 0.5) * MM
+            err.visible = is_target
+            core.visible = True
+        for name, (core, err) in self.lesions.items():
+            if name not in seen:
+                core.visible = err.visible = False
+        if seg is not None and target is not None:
+            tip = seg[1]
+            les_mm = np.asarray(target.estimate_mm, dtype=float)
+            self.tip_to_lesion.points = (np.stack([tip, les_mm])[None] * MM).astype(np.float32)
+            self.distance_label.position = 0.5 * (tip + les_mm) * MM
+            self.distance_label.text = f"{np.linalg.norm(les_mm - tip):.1f} mm"
+            self.tip_to_lesion.visible = self.distance_label.visible = True
+        else:
+            self.tip_to_lesion.visible = self.distance_label.visible = False
+
+    def update_heavy(self, result: Any) -> None:
+        """Low-rate updates (~5 Hz): the warped surface vertices, the /mri node pose, the grid height."""
+        if self.surface is not None:
+            s = None if result is None else result.surface_camera_mm
+            if s is not None and len(s) == len(self.model.surface.vertices_mm):
+                self.surface.vertices = (np.asarray(s, dtype=float) * MM).astype(np.float32)
+                self.surface.visible = True
+            else:
+                self.surface.visible = False
+        self._place_mri(result)
+
+    def set_mri_mode(self, mode: Literal["beside", "overlay"], result: Any = None) -> None:
+        if mode not in ("beside", "overlay"):
+            raise ValueError(f"mri placement: expected 'beside' or 'overlay', got {mode!r}")
+        self.mri_mode = mode
+        self._place_mri(result)
+
+    def _place_mri(self, result: Any) -> None:
+        if self.model is None:
+            return
+        markers = self.model.markers_mm
+        t = None
+        if result is not None:
+            m = np.asarray(result.markers_camera_mm, dtype=float)
+            ok = np.all(np.isfinite(m), axis=1) if m.shape == markers.shape else np.zeros(0, bool)
+            if ok.sum() >= 3:
+                t = kabsch(m[ok], markers[ok])
+        if t is None:
+            t = self.T_camera_mri_display
+        if t is None:
+            c = markers.mean(axis=0) if len(markers) else np.zeros(3)
+            t = np.eye(4)
+            t[:3, :3] = R_CAMERA_RAS_DEFAULT
+            t[:3, 3] = DEFAULT_CENTRE_MM - R_CAMERA_RAS_DEFAULT @ c
+        self.T_camera_mri_display = t
+        shown = t.copy()
+        if self.mri_mode == "beside":
+            pts = self.model.surface.vertices_mm if self.model.surface is not None else markers
+            extent = float(np.ptp((t[:3, :3] @ pts.T)[0])) if len(pts) else 100.0
+            shown[0, 3] += -(extent + 30.0)  # camera-left of the live breast
+        wxyz, pos = _pose(shown)
+        self.mri_root.wxyz, self.mri_root.position = wxyz, pos
+        centre = live_centre_mm(result)
+        if centre is not None:
+            self.grid.position = (centre[0] * MM, (centre[1] + 120.0) * MM, centre[2] * MM)
