@@ -1,0 +1,618 @@
+"""A navigation session: the threads of the running system, wired together, with a Python API.
+
+    session = build_demo(seed=0, headless=True)
+    session.start()
+    session.run_for(20.0)          # or session.step() in a loop, or wait for session.done
+    print(session.summary())
+    session.stop()
+
+Threads (see ../shared/DESIGN.md):
+- tracking: reads the newest camera frame (the source drops stale ones), runs `tracking.pipeline`, steps the
+  steering law and the cue logic, writes the device commands, and publishes an immutable snapshot;
+- device I/O: inside `device.link.HostLink` (reader + heartbeat);
+- viser: the bedside viewer and optional observer viewer, each with one publisher thread (`app.viewer`);
+- demo only: the device simulator (behind a real pty) and the scripted operator.
+One stop event ends them all; `stop()` tells the device to hold, closes the port and joins within ~1 s.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from app.guidance import GuidanceConfig, GuidanceInput, GuidanceState
+from app.guidance import step as guidance_step
+from app.state import Params, SharedState, default_params
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class SessionOptions:
+    """Everything about a session that is not hardware: rates, guidance, server, recording."""
+
+    host: str = "127.0.0.1"
+    port: int = 8080
+    observe_port: int | None = None
+    observe_host: str = "127.0.0.1"
+    headless: bool = False
+    distance_rate_hz: float = 5.0
+    record: Path | None = None
+    record_frames: bool = False
+    igtl_port: int | None = None
+    igtl_host: str = "127.0.0.1"
+
+
+class Session:
+    """The running system. Construct with `build_demo` (simulated room) or `app.commands.run` (hardware).
+
+    Args:
+        state: the shared state (model, calibration, tool, params).
+        source: the camera frame source (`app.sources`).
+        link: the device link (`device.link.HostLink`), or None to run without a device.
+        options: server/recording options.
+        steering_config: `device.steering.SteeringConfig`.
+        guidance_config: cue mapping.
+        world, device_sim, operator: the simulated room (demo only).
+    """
+
+    def __init__(
+        self,
+        *,
+        state: SharedState,
+        source: Any,
+        link: Any | None,
+        options: SessionOptions = SessionOptions(),
+        steering_config: Any = None,
+        guidance_config: GuidanceConfig | None = None,
+        pipeline_config: Any = None,
+        world: Any = None,
+        device_sim: Any = None,
+        operator: Any = None,
+        volume: Any = None,
+    ) -> None:
+        from device.steering import SteeringConfig
+        from tracking.pipeline import PipelineConfig, PipelineContext
+        from tracking.stereo import StereoRig
+
+        self.state = state
+        self.source = source
+        self.link = link
+        self.options = options
+        self.steering_config = steering_config or SteeringConfig()
+        self.guidance_config = guidance_config or GuidanceConfig()
+        self._pipeline_base = pipeline_config or PipelineConfig(
+            blobs=state.params().blobs, stereo=state.params().stereo
+        )
+        self.rig = StereoRig.from_calibration(state.calib)
+        self._context = PipelineContext(rig=self.rig, model=state.model, tool=state.tool)
+        self._PipelineContext = PipelineContext
+        self.world = world
+        self.device_sim = device_sim
+        self.operator = operator
+        self.volume = volume
+        self.failed = threading.Event()
+        self.done = threading.Event()
+        self.error: str | None = None
+        self._threads: list[threading.Thread] = []
+        self._t0: float | None = None
+        self._stopped = False
+        self.viewers: list[Any] = []
+        self.servers: list[Any] = []
+        self.recorder = None
+        self.igtl = None
+        # Metrics (tracking thread writes; summary reads under the lock).
+        self._mlock = threading.Lock()
+        self._frame_times: deque[float] = deque(maxlen=90)
+        self._latencies_ms: list[float] = []
+        self._frames = 0
+        self._label_checked = 0
+        self._label_correct = 0
+        self._tool_seen = 0
+        self._phases: list[str] = []
+        self._lesion_errors: list[float] = []
+        self._final_error: dict | None = None
+        self._final_truth = None
+        self._final_pending = False
+        self._last_truth = None
+        self._operator_phases: list[str] = []
+        self._sent_set = 0
+        self._decisions_refused: dict[str, int] = {}
+
+    # -- lifecycle ----------------------------------------------------------------------------------------
+    @property
+    def url(self) -> str | None:
+        if not self.servers:
+            return None
+        return f"http://{_display_host(self.options.host)}:{self.servers[0].get_port()}"
+
+    @property
+    def observer_url(self) -> str | None:
+        if len(self.servers) < 2:
+            return None
+        return f"http://{_display_host(self.options.observe_host)}:{self.servers[1].get_port()}"
+
+    def elapsed(self) -> float:
+        return 0.0 if self._t0 is None else time.monotonic() - self._t0
+
+    def start(self) -> Session:
+        self._t0 = time.monotonic()
+        if self.options.record is not None:
+            from app.recording import Recorder
+
+            self.recorder = Recorder(self.options.record, metadata={"kind": "session", "model": "phantom"})
+            self.state.sinks.append(self._record_sink)
+        if self.options.igtl_port is not None:
+            from app.igtl import IgtlStreamer
+
+            self.igtl = IgtlStreamer(self.options.igtl_port, host=self.options.igtl_host)
+        if self.link is not None:
+            self.link.start()
+        if not self.options.headless:
+            self._start_viewers()
+        self._spawn(self._tracking_loop, "tracking")
+        if self.operator is not None:
+            self._spawn(self._operator_loop, "operator")
+        return self
+
+    def _spawn(self, fn, name: str) -> None:
+        def guarded() -> None:
+            try:
+                fn()
+            except Exception as exc:  # a dying worker must end the session visibly, not silently
+                log.exception("%s thread failed", name)
+                self.error = f"{name} thread failed: {exc}"
+                self.failed.set()
+                self.state.stop_event.set()
+
+        th = threading.Thread(target=guarded, name=f"breastnav-{name}", daemon=True)
+        th.start()
+        self._threads.append(th)
+
+    def _start_viewers(self) -> None:
+        import viser
+
+        from app.viewer import Viewer
+
+        if self.options.host not in ("127.0.0.1", "localhost", "::1"):
+            log.warning("the control UI binds to %s: anyone who can reach it can steer", self.options.host)
+        server = viser.ViserServer(
+            host=self.options.host, port=self.options.port, label="breastnav", verbose=False
+        )
+        self.servers.append(server)
+        viewer = Viewer(server, self.state, controls=True)
+        viewer.start()
+        self.viewers.append(viewer)
+        if self.options.observe_port is not None:
+            obs = viser.ViserServer(
+                host=self.options.observe_host,
+                port=self.options.observe_port,
+                label="breastnav observer",
+                verbose=False,
+            )
+            self.servers.append(obs)
+            oview = Viewer(obs, self.state, controls=False, title="breastnav (observer)")
+            oview.start()
+            self.viewers.append(oview)
+
+    def run_for(self, seconds: float) -> None:
+        """Block for `seconds` (or until the session fails or the scripted procedure is done)."""
+        end = time.monotonic() + seconds
+        while not self.state.stop_event.is_set():
+            left = end - time.monotonic()
+            if left <= 0:
+                break
+            if self.done.wait(min(left, 0.1)):
+                break
+
+    def stop(self, timeout: float = 1.0) -> None:
+        """Stop every thread: device told to hold, port closed, threads joined (within ~timeout)."""
+        if self._stopped:
+            return
+        self._stopped = True
+        self.state.stop_event.set()
+        deadline = time.monotonic() + timeout
+        for th in self._threads:
+            th.join(max(0.05, deadline - time.monotonic()))
+        if self.link is not None:
+            try:
+                self.link.stop(timeout=max(0.2, deadline - time.monotonic()))
+            except Exception:
+                log.exception("device link did not stop cleanly")
+        for v in self.viewers:
+            v.stop()
+        for s in self.servers:
+            s.stop()
+        if self.device_sim is not None:
+            self.device_sim.stop()
+        try:
+            self.source.close()
+        except Exception:
+            log.exception("frame source did not close cleanly")
+        if self.igtl is not None:
+            self.igtl.stop()
+        if self.recorder is not None:
+            self.recorder.close()
+
+    # -- buttons (demo / scripted sessions) ---------------------------------------------------------------
+    def press(self) -> None:
+        if self.device_sim is None:
+            raise ValueError("press: no simulated device in this session (the real button is on the device)")
+        self.device_sim.press()
+
+    def release(self) -> None:
+        if self.device_sim is None:
+            raise ValueError("release: no simulated device in this session")
+        self.device_sim.release()
+
+    # -- the tracking thread ------------------------------------------------------------------------------
+    def _pipeline_config(self, params: Params) -> Any:
+        return dataclasses.replace(
+            self._pipeline_base,
+            blobs=params.blobs,
+            stereo=params.stereo,
+            registration=params.registration,
+            tps_smoothing=params.tps_smoothing,
+        )
+
+    def _tracking_loop(self) -> None:
+        from device.steering import SteeringInput, SteeringState
+        from device.steering import step as steering_step
+        from tracking.pipeline import process_frame
+
+        stop = self.state.stop_event
+        pstate = None
+        sstate = SteeringState()
+        gstate = GuidanceState()
+        last_params: Params | None = None
+        config = None
+        last_mode = None
+        last_dst_t = -math.inf
+        faces = self.state.model.surface.faces if self.state.model.surface is not None else None
+        while not stop.is_set():
+            for action, kw in self.state.pop_requests():
+                self._handle_request(action, kw)
+            frame = self.source.read(timeout=0.5)
+            if frame is None:
+                if getattr(self.source, "finished", False):
+                    self.done.set()
+                    break
+                continue
+            params = self.state.params()
+            if params is not last_params:
+                config = self._pipeline_config(params)
+                last_params = params
+            result, pstate = process_frame(
+                frame.left,
+                frame.right,
+                context=self._context,
+                config=config,
+                state=pstate,
+                index=frame.index,
+                t_capture=frame.t_capture,
+            )
+            lesion_name = self.state.selected_lesion()
+            lesion = next((les for les in result.lesions if les.name == lesion_name), None)
+            status = self.link.status() if self.link is not None else None
+            link_state = self.link.link_state if self.link is not None else "down"
+            now = time.monotonic()
+            surf = result.surface_camera_mm
+            inp = SteeringInput(
+                t_now=now,
+                result_t_capture=frame.t_capture,
+                T_camera_tool=result.tool.T_camera_tool if result.tool is not None else None,
+                tool=self.state.tool,
+                lesion_mm=lesion.estimate_mm if lesion is not None else None,
+                confidence=result.confidence,
+                device_az_deg=status.az_deg if status is not None else None,
+                device_el_deg=status.el_deg if status is not None else None,
+                button=bool(status.button) if status is not None else False,
+                link_up=link_state == "up",
+                enabled=params.steering_enabled,
+                surface_vertices_mm=surf if (surf is not None and faces is not None) else None,
+                surface_faces_or_normals=faces if surf is not None else None,
+            )
+            sstate, decision = steering_step(sstate, inp, self.steering_config)
+            latency_ms = None
+            if self.link is not None:
+                if decision.send:
+                    if self.link.send_target(decision.az_deg, decision.el_deg):
+                        latency_ms = (time.monotonic() - frame.t_capture) * 1e3
+                        self._sent_set += 1
+                        self._record(
+                            "/device/command",
+                            time.monotonic(),
+                            {"kind": "SET", "az_deg": decision.az_deg, "el_deg": decision.el_deg},
+                        )
+                else:
+                    self._decisions_refused[decision.reason] = (
+                        self._decisions_refused.get(decision.reason, 0) + 1
+                    )
+                if (
+                    math.isfinite(decision.distance_mm)
+                    and now - last_dst_t >= 1.0 / self.options.distance_rate_hz
+                ):
+                    self.link.send_distance(decision.distance_mm)
+                    last_dst_t = now
+                mode = decision.phase if (status is not None and status.button) else "idle"
+                if mode != last_mode:
+                    self.link.send_mode(mode)
+                    last_mode = mode
+            # Cues.
+            breast_ok = (
+                result.registration is not None and result.confidence >= self.steering_config.min_confidence
+            )
+            ginp = GuidanceInput(
+                t=now,
+                button=inp.button,
+                phase=decision.phase,
+                aligned=decision.aligned,
+                distance_mm=decision.distance_mm if math.isfinite(decision.distance_mm) else None,
+                tool_visible=result.tool is not None,
+                breast_tracked=breast_ok,
+                link_up=inp.link_up or self.link is None,
+            )
+            gstate, cues = guidance_step(gstate, ginp, self.guidance_config)
+            for cue in cues:
+                self.state.add_cue(cue.kind, cue.text, cue.pitch_hz)
+            self._account(frame, result, decision, latency_ms, lesion)
+            with self._mlock:
+                times = list(self._frame_times)
+            rate = (
+                (len(times) - 1) / (times[-1] - times[0]) if len(times) > 2 and times[-1] > times[0] else 0.0
+            )
+            self.state.update(
+                result=result,
+                decision=decision,
+                device=status,
+                link_state=link_state,
+                link_stats=self.link.stats() if self.link is not None else None,
+                tracking_rate_hz=rate,
+                latency_ms=latency_ms if latency_ms is not None else (now - frame.t_capture) * 1e3,
+                frames=self._frames,
+                dropped=int(getattr(self.source, "dropped", 0)),
+                images=(frame.left, frame.right),
+                extra={"lesion": lesion_name, "operator": self.operator.phase if self.operator else None},
+            )
+            self._record_frame(frame, result, decision, status)
+            if self.igtl is not None:
+                self.igtl.publish(result, t=frame.t_capture)
+
+    def _account(self, frame, result, decision, latency_ms, lesion) -> None:
+        with self._mlock:
+            self._frames += 1
+            self._frame_times.append(frame.t_capture)
+            if latency_ms is not None:
+                self._latencies_ms.append(latency_ms)
+            if result.tool is not None:
+                self._tool_seen += 1
+            if not self._phases or self._phases[-1] != decision.phase:
+                self._phases.append(decision.phase)
+            truth = (frame.truth or {}).get("world")
+            if truth is None:
+                return
+            self._label_checked += 1
+            if labelling_correct(result, truth):
+                self._label_correct += 1
+            if lesion is not None:
+                self._lesion_errors.append(float(np.linalg.norm(lesion.estimate_mm - truth.lesion_mm)))
+            self._last_truth = truth
+            if self._final_pending and self._final_error is None:
+                from app.world import final_error
+
+                self._final_error = final_error(truth)
+                self._final_truth = truth
+
+    def _handle_request(self, action: str, kw: dict) -> None:
+        if action == "resegment":
+            self._spawn(lambda: self._resegment(kw.get("threshold")), "resegment")
+        else:
+            log.warning("unknown request %r ignored", action)
+
+    def _resegment(self, threshold: float | None) -> None:
+        if self.volume is None:
+            self.state.add_cue(
+                "info", "Re-segmentation needs the MRI volume, which this session does not have"
+            )
+            return
+        from mri.segment import SegmentationConfig, segment_volume
+
+        config = SegmentationConfig() if threshold is None else SegmentationConfig(marker_threshold=threshold)
+        model, report = segment_volume(self.volume, config)
+        if len(model.markers_mm) != len(self.state.model.markers_mm):
+            self.state.add_cue(
+                "warning",
+                f"Re-segmentation found {len(model.markers_mm)} markers, expected "
+                f"{len(self.state.model.markers_mm)}; model kept",
+            )
+            return
+        self.state.replace_model(model)
+        self._context = self._PipelineContext(rig=self.rig, model=model, tool=self.state.tool)
+        self.state.log_event("session", "resegmented", markers=len(model.markers_mm), threshold=threshold)
+
+    # -- the scripted operator (demo) ---------------------------------------------------------------------
+    def _operator_loop(self) -> None:
+        stop = self.state.stop_event
+        pressed = False
+        while not stop.wait(1 / 30):
+            t = self.elapsed()
+            action = self.operator.act(t, self.state.snapshot(), time.monotonic())
+            if action.button != pressed:
+                (self.device_sim.press if action.button else self.device_sim.release)()
+                pressed = action.button
+                self.state.log_event("operator", "button", held=pressed)
+            self.world.set_insertion_speed(action.speed_mm_s)
+            if not self._operator_phases or self._operator_phases[-1] != action.phase:
+                self._operator_phases.append(action.phase)
+                self.state.log_event("operator", "phase", phase=action.phase)
+            if action.phase in ("holding", "done"):
+                self._final_pending = True  # the next frame's ground truth gives the final error
+            if action.phase == "done":
+                self.done.set()
+                break
+
+    # -- recording --------------------------------------------------------------------------------------
+    def _record(self, topic: str, t: float, payload: dict) -> None:
+        if self.recorder is not None:
+            self.recorder.write(topic, t, payload)
+
+    def _record_sink(self, kind: str, item: Any) -> None:
+        from app.recording import dataclass_payload
+
+        self._record("/cues" if kind == "cue" else "/gui/events", item.t, dataclass_payload(item))
+
+    def _record_frame(self, frame, result, decision, status) -> None:
+        if self.recorder is None:
+            return
+        from app.recording import dataclass_payload, frame_result_payload
+
+        if self.options.record_frames:
+            self.recorder.write_image("/frames/left", frame.t_capture, frame.left)
+            self.recorder.write_image("/frames/right", frame.t_capture, frame.right)
+        self.recorder.write("/tracking/result", frame.t_capture, frame_result_payload(result))
+        self.recorder.write("/steering/decision", frame.t_capture, dataclass_payload(decision))
+        if status is not None:
+            self.recorder.write("/device/status", status.t_rx, dataclass_payload(status))
+        truth = (frame.truth or {}).get("world")
+        if truth is not None:
+            self.recorder.write("/truth", frame.t_capture, truth.to_json())
+
+    # -- summary ----------------------------------------------------------------------------------------
+    def summary(self) -> dict:
+        """The headless-run summary (see the README): rates, latency, labelling, device, cues, phases, errors."""
+        with self._mlock:
+            frames = self._frames
+            lat = np.array(self._latencies_ms)
+            label_frac = self._label_correct / self._label_checked if self._label_checked else None
+            lesion_err = np.array(self._lesion_errors)
+            phases = list(self._phases)
+        elapsed = self.elapsed()
+        stats = self.link.stats() if self.link is not None else None
+        device = None
+        if stats is not None:
+            device = dataclasses.asdict(stats) if dataclasses.is_dataclass(stats) else dict(stats)
+            device["link_state"] = self.link.link_state
+            device["set_sent"] = self._sent_set
+            device["refused"] = dict(self._decisions_refused)
+        final = self._final_error
+        if final is None and self._last_truth is not None:
+            from app.world import final_error
+
+            final = final_error(self._last_truth)
+        out = {
+            "duration_s": elapsed,
+            "frames": frames,
+            "dropped_frames": int(getattr(self.source, "dropped", 0)),
+            "tracking_rate_hz": frames / elapsed if elapsed > 0 else 0.0,
+            "latency_ms": _stats(lat),
+            "labelling_correct_fraction": label_frac,
+            "tool_visible_fraction": self._tool_seen / frames if frames else None,
+            "lesion_estimate_error_mm": _stats(lesion_err),
+            "device": device,
+            "cues": [
+                {"t": c.t - (self._t0 or 0.0), "kind": c.kind, "text": c.text} for c in self.state.all_cues()
+            ],
+            "phases": phases,
+            "operator_phases": list(self._operator_phases),
+            "final_error_mm": final,
+            "final_error_at": "operator stopped" if self._final_error is not None else "end of run",
+            "error": self.error,
+        }
+        if self._final_truth is not None:
+            out["lesion_displacement_mm"] = self._final_truth.lesion_displacement_mm
+        return out
+
+
+def labelling_correct(result: Any, truth: Any, *, tolerance_mm: float = 3.0) -> bool:
+    """Every visible marker labelled with the point at its true position and no hidden marker labelled."""
+    points = result.points.points_mm
+    for i, label in enumerate(np.asarray(result.labels)):
+        if truth.visible[i]:
+            if label < 0 or np.linalg.norm(points[label] - truth.markers_mm[i]) > tolerance_mm:
+                return False
+        elif label >= 0:
+            return False
+    return True
+
+
+def _stats(values: np.ndarray) -> dict | None:
+    values = np.asarray(values, float)
+    if values.size == 0:
+        return None
+    return {
+        "median": float(np.median(values)),
+        "p99": float(np.percentile(values, 99)),
+        "mean": float(np.mean(values)),
+        "max": float(np.max(values)),
+        "n": int(values.size),
+    }
+
+
+def _display_host(host: str) -> str:
+    return "127.0.0.1" if host in ("0.0.0.0", "") else ("[::1]" if host == "::" else host)
+
+
+# -- the simulated room -------------------------------------------------------------------------------------
+def build_demo(
+    *,
+    seed: int = 0,
+    options: SessionOptions = SessionOptions(),
+    world_config: Any = None,
+    fps: float = 30.0,
+    width: int = 1280,
+    height: int = 720,
+    operator: bool = True,
+    link_path: str | None = None,
+) -> Session:
+    """The whole system on the built-in phantom: simulated camera, tissue, operator and device (real pty)."""
+    from app.operator import ScriptedOperator
+    from app.sources import SimulatedSource
+    from app.world import SimWorld, WorldConfig
+    from device.link import HostLink
+    from device.sim import DeviceSimulator
+    from mri.phantom import phantom_model
+    from tracking.calibration import simulated_calibration
+    from tracking.tool import load_tool
+
+    model, truth, volume = _phantom(seed, phantom_model)
+    calib = simulated_calibration(width=width, height=height)
+    tool = load_tool()
+    sim = DeviceSimulator(link_path=link_path, button="released", seed=seed)
+    port = sim.start()
+    try:
+        world = SimWorld(
+            model, truth, tool, config=world_config or WorldConfig(seed=seed), angles_fn=sim.true_angles
+        )
+        source = SimulatedSource(calib, world.scene, fps=fps, seed=seed, realtime=True)
+        link = HostLink(port)
+        state = SharedState(model=model, calib=calib, tool=tool, params=default_params())
+    except BaseException:
+        sim.stop()
+        raise
+    return Session(
+        state=state,
+        source=source,
+        link=link,
+        options=options,
+        world=world,
+        device_sim=sim,
+        operator=ScriptedOperator() if operator else None,
+        volume=volume,
+    )
+
+
+def _phantom(seed: int, phantom_model) -> tuple[Any, dict, Any]:
+    out = phantom_model(seed)
+    if len(out) == 3:
+        return out
+    model, truth = out
+    return model, truth, None

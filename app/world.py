@@ -1,0 +1,397 @@
+"""The simulated operating room: the world outside the computer, for the demo, tests and the study.
+
+It stands in for what a real session has in the room: the phantom breast (with its skin markers and lesion)
+lying in front of the stereo camera, deforming under gravity, breathing and the needle's push; the hand-held
+needle guide whose needle angles come from the device simulator's motors; a few stray reflections; markers
+hidden now and then by the operator's hand. Its ground truth (true lesion and tip positions) plays the role of
+the EM sensors in the paper's phantom study.
+
+Everything the navigation system computes comes from the rendered camera images, never from this truth.
+
+Frames: `mri` (scanner RAS mm), `camera` (left camera, OpenCV), `device` (the guide's hand-held base; the
+needle rotates in it by the reported azimuth/elevation about the gear centre), `tool` (the tool's markers).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from mri.model import PatientModel
+from tracking.tool import T_tool_needle0, ToolDefinition
+
+
+def rotation_az_el(az_deg: float, el_deg: float) -> np.ndarray:
+    """R(az, el) = Ry(az) @ Rx(el): the needle's rotation in the device frame (R @ z = needle direction)."""
+    a, e = math.radians(az_deg), math.radians(el_deg)
+    ry = np.array([[math.cos(a), 0, math.sin(a)], [0, 1, 0], [-math.sin(a), 0, math.cos(a)]])
+    rx = np.array([[1, 0, 0], [0, math.cos(e), -math.sin(e)], [0, math.sin(e), math.cos(e)]])
+    return ry @ rx
+
+
+def _h(R: np.ndarray | None = None, t: np.ndarray | None = None) -> np.ndarray:  # noqa: N803
+    T = np.eye(4)
+    if R is not None:
+        T[:3, :3] = R
+    if t is not None:
+        T[:3, 3] = t
+    return T
+
+
+def _apply(T: np.ndarray, p: np.ndarray) -> np.ndarray:  # noqa: N803
+    p = np.asarray(p, float)
+    return p @ T[:3, :3].T + T[:3, 3]
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    n = float(np.linalg.norm(v))
+    if n == 0:
+        raise ValueError("zero-length direction")
+    return np.asarray(v, float) / n
+
+
+def _rotate_towards(d: np.ndarray, angle_deg: float, azimuth_rad: float) -> np.ndarray:
+    """Tilt unit vector `d` by `angle_deg` in the direction given by `azimuth_rad` around it."""
+    helper = np.array([1.0, 0, 0]) if abs(d[0]) < 0.9 else np.array([0, 1.0, 0])
+    u = _unit(np.cross(d, helper))
+    v = np.cross(d, u)
+    a = math.radians(angle_deg)
+    return _unit(math.cos(a) * d + math.sin(a) * (math.cos(azimuth_rad) * u + math.sin(azimuth_rad) * v))
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    """How the simulated procedure looks. Lengths mm, angles degrees, times s, rates Hz."""
+
+    seed: int = 0
+    camera_distance_mm: float = 420.0
+    camera_tilt_deg: float = 15.0
+    approach_tilt_deg: float = 12.0
+    initial_misalignment_deg: float = 9.0
+    standoff_mm: float = 8.0
+    approach_s: float = 2.0
+    approach_from_mm: float = 60.0
+    tremor_mm: float = 0.25
+    tremor_hz: float = 8.0
+    drift_mm: float = 0.6
+    breathing_mm: float = 0.6
+    breathing_hz: float = 0.25
+    max_push_mm: float = 6.0
+    deformation_scale: float = 1.0
+    n_distractors: int = 2
+    occlusions_per_s: float = 0.15
+    occlusion_s: float = 1.2
+    hand_occlusion_mm: float = 22.0
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, float) and not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"world.{f.name}: expected a finite value >= 0, got {v!r}")
+        if self.camera_distance_mm < 150:
+            raise ValueError(f"world.camera_distance_mm: expected >= 150 mm, got {self.camera_distance_mm}")
+
+
+@dataclass(frozen=True)
+class WorldTruth:
+    """Ground truth at one instant (camera frame, mm): the EM sensors of the paper's study."""
+
+    t: float
+    lesion_mm: np.ndarray  # (3,) true lesion centre (the selected lesion)
+    lesions_mm: np.ndarray  # (K, 3) all lesions, model order
+    tip_mm: np.ndarray
+    axis: np.ndarray
+    T_camera_tool: np.ndarray
+    markers_mm: np.ndarray  # (N, 3) true skin-marker centres, MODEL order
+    visible: np.ndarray  # (N,) bool, MODEL order
+    depth_mm: float  # tip depth beyond the skin entry point along the needle (< 0: outside)
+    az_deg: float
+    el_deg: float
+    lesion_displacement_mm: float  # from where the MRI (+ placement) would put it
+
+    def to_json(self) -> dict:
+        return {
+            "t": self.t,
+            "lesion_mm": self.lesion_mm.tolist(),
+            "tip_mm": self.tip_mm.tolist(),
+            "axis": self.axis.tolist(),
+            "markers_mm": self.markers_mm.tolist(),
+            "visible": self.visible.tolist(),
+            "depth_mm": self.depth_mm,
+            "az_deg": self.az_deg,
+            "el_deg": self.el_deg,
+            "lesion_displacement_mm": self.lesion_displacement_mm,
+        }
+
+
+class SimWorld:
+    """The phantom, the camera placement, the hand-held guide and the tissue, evolving in time.
+
+    Thread-safe: the camera source calls `scene(t, index)` from its thread while the scripted operator changes
+    the insertion speed from another.
+
+    Args:
+        model: the segmented patient model (MRI RAS mm) the navigation uses (marker order of MODEL.json).
+        truth: the phantom's ground truth (`mri.phantom` truth dict: markers_mm, marker_radii_mm, lesions).
+        tool: the needle tool definition.
+        config: the scenario.
+        angles_fn: returns the needle's true (azimuth, elevation) in degrees (the device simulator's motors).
+        lesion: name of the target lesion (the model's first when empty).
+    """
+
+    def __init__(
+        self,
+        model: PatientModel,
+        truth: dict,
+        tool: ToolDefinition,
+        *,
+        config: WorldConfig = WorldConfig(),
+        angles_fn: Callable[[], tuple[float, float]] = lambda: (0.0, 0.0),
+        lesion: str = "",
+    ) -> None:
+        self.config = config
+        self.tool = tool
+        self.angles_fn = angles_fn
+        self._lock = threading.Lock()
+        rng = np.random.default_rng(config.seed)
+        self._rng_seed = int(rng.integers(2**31))
+
+        true_markers = np.asarray(truth["markers_mm"], float)
+        radii = np.asarray(truth.get("marker_radii_mm", [model.marker_radii_mm] * len(true_markers)), float)
+        # Model marker i <-> truth marker order[i] (segmentation may number them differently).
+        d = np.linalg.norm(model.markers_mm[:, None, :] - true_markers[None, :, :], axis=2)
+        order = np.argmin(d, axis=1)
+        if len(set(order.tolist())) != len(order):
+            raise ValueError("world: model markers do not match the phantom's markers one to one")
+        self.markers_mri = true_markers[order]
+        self.marker_radii = radii[order]
+        self.lesions_mri = np.array([les["centroid_mm"] for les in truth["lesions"]], float)
+        names = [les.name for les in model.lesions]
+        # Model lesion k <-> nearest true lesion.
+        if len(names):
+            dl = np.linalg.norm(model.lesions[0].centroid_mm[None] - self.lesions_mri, axis=1)
+            self.lesion_index = int(np.argmin(dl))
+            if lesion:
+                k = names.index(lesion)
+                self.lesion_index = int(
+                    np.argmin(np.linalg.norm(model.lesions[k].centroid_mm[None] - self.lesions_mri, axis=1))
+                )
+        else:
+            self.lesion_index = 0
+        self.surface = model.surface
+
+        # Where the breast faces: from the lesion out through the markers (the markers sit on the skin).
+        lesion = self.lesions_mri[self.lesion_index]
+        outward = _unit(self.markers_mri.mean(axis=0) - lesion)
+        self.outward_mri = outward
+
+        # Camera placement: T_camera_mri (rigid), looking at the marker centroid from `camera_distance_mm`.
+        target = self.markers_mri.mean(axis=0)
+        view_dir = _rotate_towards(outward, config.camera_tilt_deg, rng.uniform(0, 2 * math.pi))
+        centre = target + config.camera_distance_mm * view_dir
+        z = _unit(target - centre)
+        up = np.array([0.0, 0.0, 1.0]) if abs(z[2]) < 0.9 else np.array([0.0, 1.0, 0.0])
+        y = _unit(np.cross(z, np.cross(up, z)) * -1.0)  # image "down" is away from `up`
+        x = np.cross(y, z)
+        R_mri_camera = np.stack([x, y, z], axis=1)  # noqa: N806
+        T_mri_camera = _h(R_mri_camera, centre)  # noqa: N806
+        self.T_camera_mri0 = np.linalg.inv(T_mri_camera)
+
+        # Entry point and approach: through the skin on a line tilted from `outward` through the lesion.
+        approach = _rotate_towards(outward, config.approach_tilt_deg, rng.uniform(0, 2 * math.pi))
+        self.entry_mri = self._skin_point(lesion, approach)
+        self.approach_mri = _unit(lesion - self.entry_mri)  # needle direction (skin -> lesion)
+        self.lesion_depth_mm = float(np.linalg.norm(lesion - self.entry_mri))
+
+        # Static deformation between the MRI and the room (gravity sag, positioning), then the needle's push.
+        from tracking.sim import tissue
+
+        self._tissue = tissue
+        base = tissue.random_loads(np.random.default_rng(self._rng_seed + 1), scale=config.deformation_scale)
+        self._base_loads = base
+
+        # The hand: T_camera_device at rest (needle pointing at the entry with a small misalignment).
+        T_tool_needle = T_tool_needle0(tool)  # noqa: N806
+        pivot_to_tip = float(np.linalg.norm(tool.tip_mm - tool.pivot_mm))
+        self._T_needle_tool = np.linalg.inv(T_tool_needle)
+        d_cam = self.T_camera_mri0[:3, :3] @ self.approach_mri
+        entry_cam = _apply(self.T_camera_mri0, self.entry_mri)
+        d0 = _rotate_towards(d_cam, config.initial_misalignment_deg, rng.uniform(0, 2 * math.pi))
+        # Device base z = d0; x chosen so the tool markers face the camera (markers are on the tool's -y side).
+        zc = d0
+        to_cam = _unit(-entry_cam)
+        yc = _unit(np.cross(zc, np.cross(-to_cam, zc)))  # tool -y towards the camera
+        if not np.all(np.isfinite(yc)):
+            yc = _unit(np.cross(zc, [1.0, 0, 0]))
+        xc = np.cross(yc, zc)
+        pivot_cam = entry_cam - (config.standoff_mm + pivot_to_tip) * d0
+        self._T_camera_device_rest = _h(np.stack([xc, yc, zc], axis=1), pivot_cam)
+        self._rest_dir = d0
+
+        # Distractors: stray reflections fixed in the room near the breast.
+        drng = np.random.default_rng(self._rng_seed + 2)
+        centre_cam = _apply(self.T_camera_mri0, target)
+        self._distractors = centre_cam + drng.uniform(-90, 90, size=(config.n_distractors, 3)) * [1, 1, 0.3]
+        # Occlusion episodes per marker: (start, end) times.
+        orng = np.random.default_rng(self._rng_seed + 3)
+        self._occlusions: list[tuple[int, float, float]] = []
+        t = 0.0
+        while t < 3600 and config.occlusions_per_s > 0:
+            t += orng.exponential(1.0 / config.occlusions_per_s)
+            self._occlusions.append((int(orng.integers(len(self.markers_mri))), t, t + config.occlusion_s))
+            if len(self._occlusions) > 5000:
+                break
+        # Tremor phases.
+        trng = np.random.default_rng(self._rng_seed + 4)
+        self._tremor_phase = trng.uniform(0, 2 * math.pi, size=(3, 3))
+        self._tremor_freq = config.tremor_hz * trng.uniform(0.8, 1.25, size=(3, 3))
+
+        # Operator-driven state.
+        self._advance_mm = 0.0  # how far the hand has moved along the needle
+        self._speed_mm_s = 0.0
+        self._last_t: float | None = None
+        self._last_dir = d0
+
+    # -- geometry helpers -----------------------------------------------------------------------------------
+    def _skin_point(self, lesion: np.ndarray, direction: np.ndarray) -> np.ndarray:
+        """Where the line from the lesion along `direction` leaves the skin (the model mesh, else markers)."""
+        if self.surface is not None and len(self.surface.vertices_mm):
+            v = self.surface.vertices_mm
+            rel = v - lesion
+            s = rel @ direction
+            perp = np.linalg.norm(rel - s[:, None] * direction, axis=1)
+            near = (perp < 4.0) & (s > 0)
+            if near.any():
+                return lesion + direction * float(np.max(s[near]))
+        # Fallback: the markers' mean distance from the lesion.
+        r = float(np.mean(np.linalg.norm(self.markers_mri - lesion, axis=1)))
+        return lesion + direction * r
+
+    def _hand_offset(self, t: float) -> np.ndarray:
+        c = self.config
+        tremor = np.zeros(3)
+        for k in range(3):
+            tremor += (c.tremor_mm / 3) * np.sin(
+                2 * math.pi * self._tremor_freq[:, k] * t + self._tremor_phase[:, k]
+            )
+        drift = c.drift_mm * np.array(
+            [math.sin(0.31 * t + 1.0), math.sin(0.23 * t + 2.0), math.sin(0.17 * t + 3.0)]
+        )
+        return tremor + drift
+
+    # -- operator controls ----------------------------------------------------------------------------------
+    def set_insertion_speed(self, mm_per_s: float) -> None:
+        """The operator pushes the guide along the needle at this speed (0 holds still; < 0 withdraws)."""
+        if not math.isfinite(mm_per_s):
+            raise ValueError(f"insertion speed: expected a finite value, got {mm_per_s!r}")
+        with self._lock:
+            self._speed_mm_s = float(mm_per_s)
+
+    @property
+    def advanced_mm(self) -> float:
+        with self._lock:
+            return self._advance_mm
+
+    # -- the state at time t ------------------------------------------------------------------------------
+    def _state(self, t: float) -> tuple[WorldTruth, np.ndarray, np.ndarray]:
+        """Truth at t, plus the true tool marker centres (4, 3) and distractors, camera frame."""
+        c = self.config
+        az, el = self.angles_fn()
+        with self._lock:
+            if self._last_t is not None and t > self._last_t:
+                self._advance_mm += self._speed_mm_s * (t - self._last_t)
+            self._last_t = t if self._last_t is None else max(t, self._last_t)
+            advance = self._advance_mm
+        # Approach: the hand comes in over approach_s from approach_from_mm back.
+        a = min(max(t / c.approach_s, 0.0), 1.0) if c.approach_s > 0 else 1.0
+        ease = 0.5 - 0.5 * math.cos(math.pi * a)
+        back = (1.0 - ease) * c.approach_from_mm
+        T_camera_device = self._T_camera_device_rest.copy()  # noqa: N806
+        R_dev = T_camera_device[:3, :3]  # noqa: N806
+        needle_dir = R_dev @ rotation_az_el(az, el) @ np.array([0, 0, 1.0])
+        # The hand moves along the needle's current direction when inserting (integrated), back when approaching.
+        T_camera_device[:3, 3] += -back * self._rest_dir + advance * needle_dir + self._hand_offset(t)
+        T_device_needle = _h(rotation_az_el(az, el))  # noqa: N806
+        T_camera_tool = T_camera_device @ T_device_needle @ self._T_needle_tool  # noqa: N806
+        tip = _apply(T_camera_tool, self.tool.tip_mm)
+        axis = T_camera_tool[:3, :3] @ self.tool.axis
+
+        # Breathing: a small rigid motion of the whole breast.
+        breath = c.breathing_mm * math.sin(2 * math.pi * c.breathing_hz * t)
+        T_camera_mri = self.T_camera_mri0.copy()  # noqa: N806
+        T_camera_mri[:3, 3] += breath * np.array([0.0, -0.6, 0.8])
+        T_mri_camera = np.linalg.inv(T_camera_mri)  # noqa: N806
+        entry_cam = _apply(T_camera_mri, self.entry_mri)
+        depth = float((tip - entry_cam) @ _unit(T_camera_mri[:3, :3] @ self.approach_mri))
+        # The needle's push grows as it enters, along the needle (in the MRI frame for the tissue model).
+        push_frac = min(max(depth, 0.0) / max(self.lesion_depth_mm, 1.0), 1.0)
+        push_mri = (T_mri_camera[:3, :3] @ axis) * (c.max_push_mm * c.deformation_scale * push_frac)
+        loads = dataclasses.replace(self._base_loads, contact_mm=self.entry_mri, push_mm=push_mri)
+        pts = np.vstack([self.markers_mri, self.lesions_mri])
+        deformed = self._tissue.deform(pts, loads)
+        undeformed_lesion = _apply(T_camera_mri, self.lesions_mri[self.lesion_index])
+        cam = _apply(T_camera_mri, deformed)
+        n = len(self.markers_mri)
+        markers, lesions = cam[:n], cam[n:]
+
+        tool_markers = _apply(T_camera_tool, self.tool.markers_mm)
+        visible = np.ones(n, bool)
+        for i, t0, t1 in self._occlusions:
+            if t0 > t:
+                break
+            if t <= t1:
+                visible[i] = False
+        # The hand and device body hide markers behind them (line of sight from the left camera).
+        body = T_camera_device[:3, 3]
+        for i, m in enumerate(markers):
+            s = float(np.dot(body, m) / max(np.dot(m, m), 1e-9))  # where the body sits along the sight line
+            if 0 < s < 1 and np.linalg.norm(body - s * m) < c.hand_occlusion_mm:
+                visible[i] = False
+        truth = WorldTruth(
+            t=t,
+            lesion_mm=lesions[self.lesion_index],
+            lesions_mm=lesions,
+            tip_mm=tip,
+            axis=axis,
+            T_camera_tool=T_camera_tool,
+            markers_mm=markers,
+            visible=visible,
+            depth_mm=depth,
+            az_deg=float(az),
+            el_deg=float(el),
+            lesion_displacement_mm=float(np.linalg.norm(lesions[self.lesion_index] - undeformed_lesion)),
+        )
+        return truth, tool_markers, self._distractors
+
+    def truth(self, t: float) -> WorldTruth:
+        return self._state(t)[0]
+
+    def scene(self, t: float, index: int):
+        """The SimScene the simulated stereo camera renders at time t (camera frame)."""
+        from app.sources import SimScene
+
+        truth, tool_markers, distractors = self._state(t)
+        centres = np.vstack([truth.markers_mm, tool_markers, distractors])
+        radii = np.concatenate(
+            [
+                self.marker_radii,
+                np.full(len(tool_markers), self.tool.marker_radius_mm),
+                np.full(len(distractors), 3.0),
+            ]
+        )
+        visible = np.concatenate([truth.visible, np.ones(len(tool_markers) + len(distractors), bool)])
+        return SimScene(centres_mm=centres, radii_mm=radii, visible=visible, truth={"world": truth})
+
+
+def final_error(truth: WorldTruth) -> dict:
+    """Tip-to-lesion error against ground truth: norm, normal to the needle and along it (paper Table II)."""
+    v = truth.lesion_mm - truth.tip_mm
+    axis = _unit(truth.axis)
+    along = float(v @ axis)
+    normal = float(np.linalg.norm(v - along * axis))
+    return {"norm": float(np.linalg.norm(v)), "normal": normal, "along": along}
