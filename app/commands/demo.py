@@ -1,0 +1,151 @@
+"""`breastnav demo`: the whole system on the built-in phantom, in the browser or headless.
+
+Simulated: the stereo camera's optics, the breast tissue, the operator's hand and the device's motors. Real:
+everything of ours: segmentation of the phantom MRI, blob detection, stereo, labelling, registration, the
+steering law, the serial protocol over a pseudo-terminal to the device firmware, the viser UI.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import threading
+from pathlib import Path
+
+from app.commands._args import info, non_negative_int, port_number, positive_float, positive_int
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--headless", action="store_true", help="no browser UI (scripted runs, tests, CI)")
+    parser.add_argument(
+        "--duration",
+        type=positive_float,
+        default=None,
+        metavar="S",
+        help="stop after S seconds (default: headless 40 s or when the scripted procedure ends; UI: until Ctrl-C)",
+    )
+    parser.add_argument(
+        "--summary", type=Path, default=None, metavar="FILE.json", help="write the run summary here"
+    )
+    parser.add_argument("--seed", type=non_negative_int, default=0, help="phantom and scenario seed")
+    parser.add_argument("--host", default="127.0.0.1", help="control UI bind address (default loopback only)")
+    parser.add_argument(
+        "--allow-remote-control",
+        action="store_true",
+        help="needed to bind the control UI to a non-loopback --host (anyone reaching it can steer)",
+    )
+    parser.add_argument(
+        "--port", type=port_number, default=8080, help="control UI port (next free one if taken)"
+    )
+    parser.add_argument(
+        "--observe-port", type=port_number, default=None, help="serve a view-only observer UI here"
+    )
+    parser.add_argument("--observe-host", default="127.0.0.1", help="observer UI bind address (e.g. 0.0.0.0)")
+    parser.add_argument("--fps", type=positive_float, default=30.0, help="simulated camera frame rate (Hz)")
+    parser.add_argument("--width", type=positive_int, default=1280, help="simulated camera width (px)")
+    parser.add_argument("--height", type=positive_int, default=720, help="simulated camera height (px)")
+    parser.add_argument(
+        "--no-operator", action="store_true", help="no scripted operator: press the button yourself"
+    )
+    parser.add_argument(
+        "--record", type=Path, default=None, metavar="FILE.mcap", help="record the session (MCAP)"
+    )
+    parser.add_argument("--record-frames", action="store_true", help="also record the raw stereo images")
+    parser.add_argument(
+        "--igtl-port", type=port_number, default=None, help="stream to 3D Slicer over OpenIGTLink"
+    )
+    parser.add_argument(
+        "--link", default=None, metavar="PATH", help="stable symlink to the simulated device's pty"
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    from app.session import SessionOptions, build_demo
+
+    if args.host not in ("127.0.0.1", "localhost", "::1") and not args.allow_remote_control:
+        raise ValueError(
+            f"--host {args.host}: the control UI would be reachable from other computers; add "
+            "--allow-remote-control to do so on purpose (observers: --observe-host)"
+        )
+    if args.summary is not None and not args.summary.parent.exists():
+        raise FileNotFoundError(f"--summary: folder {args.summary.parent} does not exist")
+    options = SessionOptions(
+        host=args.host,
+        port=args.port,
+        observe_port=args.observe_port,
+        observe_host=args.observe_host,
+        headless=args.headless,
+        record=args.record,
+        record_frames=args.record_frames,
+        igtl_port=args.igtl_port,
+    )
+    info(f"demo: building the phantom (seed {args.seed}) and segmenting it ...")
+    session = build_demo(
+        seed=args.seed,
+        options=options,
+        fps=args.fps,
+        width=args.width,
+        height=args.height,
+        operator=not args.no_operator,
+        link_path=args.link,
+    )
+    stop = threading.Event()
+
+    def on_signal(signum, _frame) -> None:
+        stop.set()
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        session.start()
+        if session.url:
+            info(f"demo: open {session.url} in a browser (click the page once to enable sound)")
+            print(json.dumps({"url": session.url, "observer_url": session.observer_url}), flush=True)
+        if session.observer_url:
+            info(f"demo: observers: {session.observer_url}")
+        duration = args.duration if args.duration is not None else (40.0 if args.headless else None)
+        while not stop.is_set() and not session.failed.is_set():
+            if duration is not None and session.elapsed() >= duration:
+                break
+            if args.headless and session.done.is_set():
+                break
+            if session.done.is_set() and not getattr(session, "_announced", False):
+                session._announced = True
+                info("demo: the scripted procedure is complete; the scene stays live until Ctrl-C")
+            stop.wait(0.1)
+    finally:
+        session.stop()
+        for s, h in old.items():
+            signal.signal(s, h)
+    summary = session.summary()
+    if args.summary is not None:
+        args.summary.write_text(json.dumps(summary, indent=2, default=_default) + "\n", encoding="utf-8")
+        info(f"demo: summary written to {args.summary}")
+    _print_summary(summary)
+    if session.failed.is_set():
+        print(f"breastnav: error: demo: {session.error}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _default(o):
+    import numpy as np
+
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, np.generic):
+        return o.item()
+    return str(o)
+
+
+def _print_summary(s: dict) -> None:
+    lat = s.get("latency_ms") or {}
+    fe = s.get("final_error_mm") or {}
+    info(
+        f"demo: {s['frames']} frames at {s['tracking_rate_hz']:.1f} Hz, latency median "
+        f"{lat.get('median', float('nan')):.1f} ms p99 {lat.get('p99', float('nan')):.1f} ms, labelling correct "
+        f"{(s.get('labelling_correct_fraction') or 0) * 100:.1f}%, final error {fe.get('norm', float('nan')):.2f} mm "
+        f"(normal {fe.get('normal', float('nan')):.2f}, along {fe.get('along', float('nan')):.2f}), "
+        f"{len(s.get('cues', []))} cues"
+    )
