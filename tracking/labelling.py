@@ -27,6 +27,7 @@ Units mm throughout. Pure: no I/O, no threads.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 from typing import Literal
@@ -50,15 +51,18 @@ def _pairwise(p: np.ndarray) -> np.ndarray:
 
 def _kabsch(fixed: np.ndarray, moving: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
     """Proper rotation R, translation t with fixed ~ R @ moving + t, and the RMS residual (mm)."""
-    cf = fixed.mean(axis=0)
-    cm = moving.mean(axis=0)
+    n = len(fixed)
+    cf = fixed.sum(axis=0) / n
+    cm = moving.sum(axis=0) / n
     h = (moving - cm).T @ (fixed - cf)
     u, _, vt = np.linalg.svd(h)
-    d = 1.0 if np.linalg.det(vt.T @ u.T) >= 0 else -1.0
-    r = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
+    r = vt.T @ u.T
+    if np.linalg.det(r) < 0:  # reflection guard
+        vt[2] *= -1.0
+        r = vt.T @ u.T
     t = cf - r @ cm
     res = fixed - (moving @ r.T + t)
-    return r, t, float(np.sqrt(np.mean(np.einsum("ij,ij->i", res, res))))
+    return r, t, math.sqrt(float(np.einsum("ij,ij->", res, res)) / n)
 
 
 def _affine_predict(src: np.ndarray, dst: np.ndarray, query: np.ndarray) -> np.ndarray:
@@ -97,6 +101,28 @@ class ToolMatch:
     distance_rms_mm: float = 0.0
 
 
+_IU4 = np.triu_indices(4, 1)
+
+
+_SEG = np.zeros((4, 4), dtype=np.int64)
+_SEG[_IU4] = np.arange(6)
+_SEG[(_IU4[1], _IU4[0])] = np.arange(6)
+
+
+@functools.lru_cache(maxsize=16)
+def _tool_table(tool_bytes: bytes) -> tuple[np.ndarray, tuple[int, int, int, int], float, np.ndarray, float]:
+    """Per tool geometry: the 6 segment lengths (in _IU4 order), marker order (root pair = the longest
+    segment), handedness (sign of the signed volume of markers 1-3 about marker 0), centred markers and their
+    sum of squares."""
+    tool = np.frombuffer(tool_bytes, dtype=np.float64).reshape(4, 3)
+    lengths = _pairwise(tool)[_IU4]
+    k = int(np.argmax(lengths))
+    a, b = int(_IU4[0][k]), int(_IU4[1][k])
+    c, d = (m for m in range(4) if m not in (a, b))
+    tc = tool - tool.mean(axis=0)
+    return lengths, (a, b, c, d), float(np.sign(np.linalg.det(tool[1:] - tool[0]))), tc, float((tc**2).sum())
+
+
 def find_tool(points_mm: np.ndarray, tool_markers_mm: np.ndarray, *, tolerance_mm: float) -> ToolMatch | None:
     """Find the 4 tool markers among M points by the tool's table of 6 segment lengths.
 
@@ -113,54 +139,69 @@ def find_tool(points_mm: np.ndarray, tool_markers_mm: np.ndarray, *, tolerance_m
         ToolMatch, or None when no 4 points match (e.g. a tool marker is occluded).
     """
     pts = _as_points("points_mm", points_mm)
-    tool = _as_points("tool_markers_mm", tool_markers_mm)
+    tool = np.asarray(tool_markers_mm, dtype=np.float64)
     if tool.shape != (4, 3) or not np.all(np.isfinite(tool)):
         raise ValueError(f"tool_markers_mm: expected 4 finite rows (4, 3), got shape {tool.shape}")
     if not (isinstance(tolerance_mm, int | float) and math.isfinite(tolerance_mm) and tolerance_mm > 0):
         raise ValueError(f"tolerance_mm: expected a finite number > 0, got {tolerance_mm!r}")
     ok = np.isfinite(pts).all(axis=1)
-    idx = np.flatnonzero(ok)
-    if len(idx) < 4:
+    if ok.all():
+        idx = None
+        p = pts
+    else:
+        idx = np.flatnonzero(ok)
+        p = pts[idx]
+    if len(p) < 4:
         return None
-    p = pts[idx]
     dp = _pairwise(p)
     np.fill_diagonal(dp, -1e6)
-    dt = _pairwise(tool)
-    # the longest segment is the rarest among scene distances: use it as the root pair (markers a, b)
-    iu = np.triu_indices(4, 1)
-    k = int(np.argmax(dt[iu]))
-    a, b = int(iu[0][k]), int(iu[1][k])
-    c, d = [m for m in range(4) if m not in (a, b)]
     tol = float(tolerance_mm)
-    near = {}
-    for m, n in ((a, c), (a, d), (b, c), (b, d), (c, d)):
-        near[(m, n)] = np.abs(dp - dt[m, n]) <= tol
-    js, ks = np.nonzero(np.abs(dp - dt[a, b]) <= tol)  # both orders: (j as a, k as b) and reversed
-    best: tuple[float, np.ndarray, float] | None = None
-    for j, kk in zip(js.tolist(), ks.tolist(), strict=True):
-        cand_c = np.flatnonzero(near[(a, c)][j] & near[(b, c)][kk])
-        if cand_c.size == 0:
-            continue
-        cand_d = np.flatnonzero(near[(a, d)][j] & near[(b, d)][kk])
-        if cand_d.size == 0:
-            continue
-        for lc in cand_c.tolist():
-            for ld in cand_d[near[(c, d)][lc, cand_d]].tolist():
-                if ld == lc:
-                    continue
-                order = np.empty(4, dtype=np.int64)
-                order[a], order[b], order[c], order[d] = j, kk, lc, ld
-                res = dp[order[:, None], order[None, :]][iu] - dt[iu]
-                drms = float(np.sqrt(np.mean(res**2)))
-                if best is not None and drms >= best[0]:
-                    continue
-                _, _, rms = _kabsch(p[order], tool)
-                if rms > tol:  # e.g. the mirror image: same lengths, no proper rotation fits
-                    continue
-                best = (drms, order, rms)
-    if best is None:
+    lengths, (a, b, c, d), sign_tool, tool_c, tool_ss = _tool_table(tool.tobytes())
+    # near[s] = points pairs whose distance matches segment s (pairs in _IU4 order), all six at once
+    near = np.abs(dp[None] - lengths[:, None, None]) <= tol  # (6, M, M)
+    s = _SEG
+    ja, jb = np.nonzero(near[s[a, b]])  # root = the longest segment, the rarest among scene distances
+    if ja.size == 0:
         return None
-    return ToolMatch(indices=idx[best[1]], rms_mm=best[2], distance_rms_mm=best[0])
+    # extend every root to markers c and d through the other segment lengths, all hypotheses at once
+    mc = near[s[a, c]][ja] & near[s[b, c]][jb]  # (P, M)
+    md = near[s[a, d]][ja] & near[s[b, d]][jb]
+    hyp = mc[:, :, None] & md[:, None, :] & near[s[c, d]][None]
+    hp, jc, jd = np.nonzero(hyp)
+    if hp.size == 0:
+        return None
+    order = np.empty((hp.size, 4), dtype=np.int64)
+    order[:, a], order[:, b], order[:, c], order[:, d] = ja[hp], jb[hp], jc, jd
+    if hp.size > 1:
+        distinct = (order[:, :, None] != order[:, None, :]).sum(axis=(1, 2)) == 12
+        order = order[distinct]
+        if len(order) == 0:
+            return None
+    res = dp[order[:, _IU4[0]], order[:, _IU4[1]]] - lengths
+    drms = np.sqrt(np.einsum("ij,ij->i", res, res) / 6.0)
+    # a mirror image has the same lengths: require the tool's handedness (sign of the tetrahedron volume)
+    q = p[order]
+    vol = np.linalg.det(q[:, 1:] - q[:, :1])
+    for h in np.argsort(drms).tolist() if len(order) > 1 else [0]:
+        if np.sign(vol[h]) != sign_tool:
+            continue
+        rms = _rigid_rms(q[h], tool_c, tool_ss)
+        if rms <= tol:
+            found = order[h] if idx is None else idx[order[h]]
+            return ToolMatch(indices=found, rms_mm=rms, distance_rms_mm=float(drms[h]))
+    return None
+
+
+def _rigid_rms(x: np.ndarray, y_centred: np.ndarray, y_ss: float) -> float:
+    """RMS residual of the best proper rigid fit of y onto x (Kabsch via singular values, no rotation built)."""
+    n = len(x)
+    xc = x - x.sum(axis=0) / n
+    h = y_centred.T @ xc
+    sv = np.linalg.svd(h, compute_uv=False)
+    if np.linalg.det(h) < 0:  # the best proper rotation gives up the smallest singular value
+        sv[2] = -sv[2]
+    ss = float(np.einsum("ij,ij->", xc, xc)) + y_ss - 2.0 * float(sv.sum())
+    return math.sqrt(max(ss, 0.0) / n)
 
 
 # ------------------------------------------------------------------------------------------------ config

@@ -1,0 +1,67 @@
+"""Labelling bench: accuracy and per-frame time of the production labelling and the paper's two baselines.
+
+Scenario (issue 4): 10 breast markers on a hemi-ellipsoid, 2 occluded (the set changes every 40 frames),
+6 distractors, a 4-marker tool, 0.3 mm noise, a smooth deformation changing pairwise marker distances by 5 mm
+(first frame) to 10 mm (last frame) against the MRI model, small rigid motion. The tool is found first and
+its points excluded, as the pipeline does; its search is timed separately (`find_tool`).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from app.bench import summary
+from tracking.labelling import LabelConfig, label_markers
+from tracking.labelling_eval import Scenario, evaluate, simulate_sequence
+
+N_SEQUENCES = 5
+
+
+def run(*, repeats: int, seed: int) -> dict:
+    """Per method: fraction of frames labelled fully correct and ms per frame over simulated sequences.
+
+    `repeats` sets the frames per sequence for production and paper-distance (at least 300); the
+    paper-permutation baseline (a tree search per frame) runs on the first 60 frames of each sequence.
+    """
+    n_frames = max(int(repeats), 300)
+    config = LabelConfig()
+    times: dict[str, list[np.ndarray]] = {
+        m: [] for m in ("production", "paper-distance", "paper-permutation")
+    }
+    correct: dict[str, list[float]] = {m: [] for m in times}
+    nframes: dict[str, int] = dict.fromkeys(times, 0)
+    tool_times: list[np.ndarray] = []
+    reacq_times: list[float] = []
+    reacquisitions = 0
+    for s in range(N_SEQUENCES):
+        model, frames = simulate_sequence(Scenario(n_frames=n_frames), seed=seed * 1000 + s)
+        for method in times:
+            fr = frames if method != "paper-permutation" else frames[:60]
+            res = evaluate(model, fr, method=method, config=config)
+            times[method].append(res.times_ms)
+            correct[method].append(res.correct_fraction * len(fr))
+            nframes[method] += len(fr)
+            if method == "production":
+                tool_times.append(res.tool_times_ms)
+                reacquisitions += res.reacquisitions
+        # re-acquisition from scratch (start-up / lost track) on a few frames of the sequence
+        for fr in frames[:: max(1, n_frames // 20)]:
+            t0 = time.perf_counter()
+            label_markers(fr.points_mm, model, None, config)
+            reacq_times.append((time.perf_counter() - t0) * 1e3)
+    stage = {
+        "production": "labelling_production",
+        "paper-distance": "labelling_paper_distance",
+        "paper-permutation": "labelling_paper_permutation",
+    }
+    stages = {stage[m]: summary(np.concatenate(times[m])) for m in times}
+    stages["labelling_reacquire"] = summary(np.asarray(reacq_times))
+    stages["find_tool"] = summary(np.concatenate(tool_times))
+    return {
+        "stages_ms": stages,
+        "labelling_correct_fraction": {m: round(sum(correct[m]) / nframes[m], 4) for m in times},
+        "labelling_frames": dict(nframes),
+        "labelling_production_reacquisitions": reacquisitions,
+    }
