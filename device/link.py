@@ -1,0 +1,556 @@
+"""Host side of the serial link to the needle guide: owns the port, a reader thread and a heartbeat thread.
+
+Transport apart from protocol (like ``serial.threaded.ReaderThread`` + ``Packetizer``): the port is anything
+``serial.serial_for_url`` opens (a device path, the simulator's pty or its symlink, ``loop://``); the bytes go
+into `device.protocol.HostParser`, which frames and decodes them and counts what it drops.
+
+Threads:
+- reader: opens the port (reconnecting with exponential back-off when it fails or disappears), reads, parses,
+  keeps the latest `DeviceStatus`/`Hello` snapshots, matches ACKs to sent sequence numbers (RTT).
+- heartbeat: sends ``$HBT`` at `heartbeat_hz` (>= 5 Hz; the device holds after 500 ms of silence), works out
+  the link state and calls `on_event` on changes (so callbacks always come from one thread, never under a lock).
+
+Writes from any thread (heartbeat, the app's steering loop, `stop`) go through one lock. The final safety gate is
+in `send_target`: no SET unless the link is up and the latest STA is fresh (< 200 ms) and says the button is held.
+The link knows nothing of tracking.
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+import os
+import queue
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Literal
+
+import serial
+
+from device.protocol import (
+    MODES,
+    Ack,
+    DeviceError,
+    DeviceStatus,
+    Hello,
+    HostParser,
+    encode_distance,
+    encode_heartbeat,
+    encode_hold,
+    encode_mode,
+    encode_set,
+)
+
+if TYPE_CHECKING:
+    from device.steering import SteeringDecision
+
+__all__ = ["DeviceStatus", "Hello", "DeviceError", "HostLink", "LinkEvent", "LinkStats", "LinkState"]
+
+LinkState = Literal["connecting", "up", "down"]
+_SEQ_MOD = 65536
+
+
+@dataclass(frozen=True)
+class LinkStats:
+    """Counters of one HostLink since `start()` (immutable snapshot).
+
+    Attributes:
+        sent: sentences written.
+        received: device sentences decoded.
+        checksum_errors, parse_errors, unknown, overlong, garbage: what the parser dropped (see ParserCounters).
+        reconnects: times the port was reopened after a loss.
+        rtt_ms: median round-trip time sentence -> ACK over the last 200 ACKs, ms (NaN before the first ACK).
+        last_set_write_t: time.monotonic() when the last SET was written to the port (None before the first).
+        heartbeats: HBT sentences written.
+        acks: ACKs matched to a sent sentence.
+        device_errors: ERR sentences received.
+        write_errors: writes that failed (the port is then reopened).
+        refused: send_target calls refused by the safety gate.
+        last_error: text of the last port error or device ERR ("" if none).
+    """
+
+    sent: int = 0
+    received: int = 0
+    checksum_errors: int = 0
+    parse_errors: int = 0
+    unknown: int = 0
+    overlong: int = 0
+    garbage: int = 0
+    reconnects: int = 0
+    rtt_ms: float = math.nan
+    last_set_write_t: float | None = None
+    heartbeats: int = 0
+    acks: int = 0
+    device_errors: int = 0
+    write_errors: int = 0
+    refused: int = 0
+    last_error: str = ""
+
+
+@dataclass(frozen=True)
+class LinkEvent:
+    """Something the user should hear about.
+
+    Attributes:
+        kind: "up", "down", "hello" or "device-error".
+        t: time.monotonic() when it happened.
+        message: one line for the GUI / speech.
+        code: the device's ERR code for "device-error" (e.g. "2" clamped, "3" button released), else "".
+    """
+
+    kind: Literal["up", "down", "hello", "device-error"]
+    t: float
+    message: str
+    code: str = ""
+
+
+def _is_url(port: str) -> bool:
+    return "://" in port
+
+
+class HostLink:
+    """The PC end of the needle-guide link.
+
+    Args:
+        port: serial device path, pty path or symlink, or a pyserial URL (``loop://``, ``socket://...``).
+        baud: baud rate (ignored by ptys and Bluetooth SPP, kept for real UARTs).
+        heartbeat_hz: heartbeat rate, >= 5 Hz.
+        on_event: called with a `LinkEvent` on link up/down, HEL and ERR (from the heartbeat thread).
+        up_timeout_s: the link is "up" while an STA arrived within this time.
+        status_max_age_s: send_target needs an STA younger than this.
+        read_timeout_s: reader poll interval (bounds the stop and drop-detection latency).
+        backoff_initial_s, backoff_max_s: reconnect back-off, doubled after each failed open.
+    Raises:
+        ValueError: on a bad rate or timeout.
+    """
+
+    def __init__(
+        self,
+        port: str,
+        *,
+        baud: int = 115200,
+        heartbeat_hz: float = 10.0,
+        on_event: Callable[[LinkEvent], None] | None = None,
+        up_timeout_s: float = 0.3,
+        status_max_age_s: float = 0.2,
+        read_timeout_s: float = 0.02,
+        backoff_initial_s: float = 0.05,
+        backoff_max_s: float = 0.5,
+    ) -> None:
+        if not isinstance(port, str) or not port:
+            raise ValueError(f"port: expected a device path or pyserial URL, got {port!r}")
+        if not (
+            isinstance(heartbeat_hz, int | float) and math.isfinite(heartbeat_hz) and heartbeat_hz >= 5.0
+        ):
+            raise ValueError(
+                f"heartbeat_hz: expected >= 5 Hz (the device holds after 500 ms), got {heartbeat_hz!r}"
+            )
+        for name, value in (
+            ("up_timeout_s", up_timeout_s),
+            ("status_max_age_s", status_max_age_s),
+            ("read_timeout_s", read_timeout_s),
+            ("backoff_initial_s", backoff_initial_s),
+            ("backoff_max_s", backoff_max_s),
+        ):
+            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+                raise ValueError(f"{name}: expected a number > 0 s, got {value!r}")
+        self.port = port
+        self.baud = int(baud)
+        self.heartbeat_hz = float(heartbeat_hz)
+        self.on_event = on_event
+        self.up_timeout_s = float(up_timeout_s)
+        self.status_max_age_s = float(status_max_age_s)
+        self.read_timeout_s = float(read_timeout_s)
+        self.backoff_initial_s = float(backoff_initial_s)
+        self.backoff_max_s = float(backoff_max_s)
+
+        self._lock = threading.Lock()  # shared state below
+        self._changed = threading.Condition(self._lock)  # notified on every received message / port change
+        self._wlock = threading.Lock()  # port writes and the port handle itself
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._events: queue.SimpleQueue[LinkEvent] = queue.SimpleQueue()
+        self._parser = HostParser()
+
+        self._serial: serial.SerialBase | None = None
+        self._opened_path: str | None = None
+        self._port_failed: BaseException | None = None
+        self._seq = 0
+        self._pending: collections.OrderedDict[int, float] = collections.OrderedDict()
+        self._rtts: collections.deque[float] = collections.deque(maxlen=200)
+        self._status: DeviceStatus | None = None
+        self._hello: Hello | None = None
+        self._last_device_error: DeviceError | None = None
+        self._ever_up = False
+        self._reported_state: LinkState = "connecting"
+        self._mode_sent: str | None = None
+        self._last_dst_t = -math.inf
+        self._n = {k: 0 for k in ("sent", "received", "reconnects", "heartbeats", "acks", "device_errors")}
+        self._n.update(write_errors=0, refused=0)
+        self._last_error = ""
+        self._drop_reason = ""
+        self._last_set_write_t: float | None = None
+        self._opens = 0
+
+    # ------------------------------------------------------------------------------------------ lifecycle
+    def start(self) -> HostLink:
+        """Start the reader and heartbeat threads (the port is opened by the reader). Returns self."""
+        if self._threads:
+            raise RuntimeError("HostLink.start: already started")
+        self._stop.clear()
+        self._threads = [
+            threading.Thread(target=self._reader_loop, name="breastnav-link-reader", daemon=True),
+            threading.Thread(target=self._heartbeat_loop, name="breastnav-link-heartbeat", daemon=True),
+        ]
+        for t in self._threads:
+            t.start()
+        return self
+
+    @property
+    def alive(self) -> bool:
+        """The threads are running (start() called, stop() not yet)."""
+        return bool(self._threads) and not self._stop.is_set()
+
+    def stop(self, timeout: float = 1.0) -> None:
+        """Tell the device to hold (HLD + MOD idle), stop the threads, close the port; returns within ~timeout."""
+        if self._port_open():
+            self.hold()
+            self.send_mode("idle")
+        self._stop.set()
+        deadline = time.monotonic() + timeout
+        for t in self._threads:
+            t.join(max(0.0, deadline - time.monotonic()))
+        with self._wlock:
+            self._close_locked()
+        self._threads = []
+        with self._changed:
+            self._changed.notify_all()
+
+    def __enter__(self) -> HostLink:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    # ------------------------------------------------------------------------------------------ state
+    @property
+    def link_state(self) -> LinkState:
+        """ "up" while the port is open and an STA arrived within up_timeout_s; "connecting" before the first
+        "up"; "down" after it."""
+        with self._lock:
+            return self._state_locked(time.monotonic())
+
+    def _state_locked(self, now: float) -> LinkState:
+        st = self._status
+        if self._serial is not None and st is not None and now - st.t_rx <= self.up_timeout_s:
+            return "up"
+        return "down" if self._ever_up else "connecting"
+
+    def status(self) -> DeviceStatus | None:
+        """Latest STA (immutable, with its receive time), or None before the first."""
+        with self._lock:
+            return self._status
+
+    @property
+    def hello(self) -> Hello | None:
+        """Latest HEL (firmware and protocol versions), or None."""
+        with self._lock:
+            return self._hello
+
+    @property
+    def last_device_error(self) -> DeviceError | None:
+        with self._lock:
+            return self._last_device_error
+
+    def stats(self) -> LinkStats:
+        """Counters snapshot."""
+        c = self._parser.counters()
+        with self._lock:
+            rtt = float(sorted(self._rtts)[len(self._rtts) // 2]) if self._rtts else math.nan
+            return LinkStats(
+                checksum_errors=c.checksum_errors,
+                parse_errors=c.parse_errors,
+                unknown=c.unknown,
+                overlong=c.overlong,
+                garbage=c.garbage,
+                rtt_ms=rtt,
+                last_set_write_t=self._last_set_write_t,
+                last_error=self._last_error,
+                **self._n,
+            )
+
+    def wait_for(self, predicate: Callable[[HostLink], bool], timeout: float) -> bool:
+        """Block until `predicate(self)` is true (re-checked on every received message and every 50 ms).
+
+        Returns:
+            True if it became true within `timeout` seconds.
+        """
+        deadline = time.monotonic() + timeout
+        while True:
+            if predicate(self):
+                return True
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return False
+            with self._changed:
+                self._changed.wait(min(remaining, 0.05))
+
+    # ------------------------------------------------------------------------------------------ sending
+    def _next_seq_locked(self) -> int:
+        self._seq = (self._seq + 1) % _SEQ_MOD
+        return self._seq
+
+    def _port_open(self) -> bool:
+        return self._serial is not None
+
+    def _write(
+        self, make: Callable[[int], bytes], *, is_set: bool = False, is_heartbeat: bool = False
+    ) -> bool:
+        """Encode with the next seq and write under the write lock. False when the port is closed or fails."""
+        with self._wlock:
+            ser = self._serial
+            if ser is None:
+                return False
+            seq = self._next_seq_locked()
+            data = make(seq)
+            try:
+                ser.write(data)
+            except (serial.SerialException, OSError) as exc:
+                self._port_failed = exc
+                with self._lock:
+                    self._n["write_errors"] += 1
+                    self._last_error = f"write failed: {exc}"
+                return False
+            t = time.monotonic()
+            with self._lock:
+                self._n["sent"] += 1
+                if is_heartbeat:
+                    self._n["heartbeats"] += 1
+                if is_set:
+                    self._last_set_write_t = t
+                self._pending[seq] = t
+                while len(self._pending) > 256:
+                    self._pending.popitem(last=False)
+            return True
+
+    def send_target(self, az_deg: float, el_deg: float) -> bool:
+        """Send SET if the safety gate allows: link up, STA < status_max_age_s old, button held.
+
+        Args:
+            az_deg, el_deg: target angles, degrees (the device clamps them to its ranges and flags it).
+        Returns:
+            True if the SET was written.
+        Raises:
+            ValueError: non-finite angle.
+        """
+        for name, value in (("az_deg", az_deg), ("el_deg", el_deg)):
+            if not math.isfinite(float(value)):
+                raise ValueError(f"{name}: expected a finite angle in degrees, got {value!r}")
+        now = time.monotonic()
+        with self._lock:
+            st = self._status
+            ok = (
+                self._state_locked(now) == "up"
+                and st is not None
+                and now - st.t_rx < self.status_max_age_s
+                and st.button
+            )
+            if not ok:
+                self._n["refused"] += 1
+                return False
+        return self._write(lambda seq: encode_set(seq, az_deg, el_deg), is_set=True)
+
+    def send_distance(self, distance_mm: float) -> bool:
+        """Send DST (distance to target for the device display). True if written."""
+        return self._write(lambda seq: encode_distance(seq, distance_mm))
+
+    def send_mode(self, mode: str) -> bool:
+        """Send MOD (positioning | insertion | idle). True if written."""
+        if mode not in MODES:
+            raise ValueError(f"mode: expected one of {MODES}, got {mode!r}")
+        ok = self._write(lambda seq: encode_mode(seq, mode))
+        if ok:
+            with self._lock:
+                self._mode_sent = mode
+        return ok
+
+    def hold(self) -> bool:
+        """Send HLD (hold position now). True if written."""
+        return self._write(encode_hold)
+
+    def apply(self, decision: SteeringDecision, *, distance_hz: float = 5.0) -> bool:
+        """Forward one steering decision: MOD when the phase changed (or after a reconnect), DST at most at
+        `distance_hz`, SET when `decision.send` (still through the safety gate).
+
+        Returns:
+            True if a SET was written.
+        """
+        with self._lock:
+            mode_sent = self._mode_sent
+        if decision.phase != mode_sent:
+            self.send_mode(decision.phase)
+        now = time.monotonic()
+        if math.isfinite(decision.distance_mm) and now - self._last_dst_t >= 1.0 / distance_hz:
+            if self.send_distance(decision.distance_mm):
+                self._last_dst_t = now
+        if decision.send:
+            return self.send_target(decision.az_deg, decision.el_deg)
+        return False
+
+    # ------------------------------------------------------------------------------------------ threads
+    def _emit(self, kind: str, message: str, code: str = "") -> None:
+        self._events.put(LinkEvent(kind=kind, t=time.monotonic(), message=message, code=code))  # type: ignore[arg-type]
+
+    def _close_locked(self) -> None:
+        ser, self._serial = self._serial, None
+        self._opened_path = None
+        if ser is not None:
+            try:
+                ser.close()
+            except (serial.SerialException, OSError):
+                pass
+
+    def _drop(self, why: str) -> None:
+        with self._wlock:
+            self._close_locked()
+            self._port_failed = None
+        with self._changed:
+            self._last_error = self._drop_reason = why
+            self._mode_sent = None
+            self._changed.notify_all()
+
+    def _open(self) -> bool:
+        try:
+            ser = serial.serial_for_url(
+                self.port, baudrate=self.baud, timeout=self.read_timeout_s, write_timeout=0.5
+            )
+        except (serial.SerialException, OSError, ValueError) as exc:
+            with self._lock:
+                self._last_error = f"open {self.port} failed: {exc}"
+            return False
+        path = None if _is_url(self.port) else os.path.realpath(self.port)
+        self._parser.reset()
+        with self._wlock:
+            self._serial = ser
+            self._opened_path = path
+            self._port_failed = None
+        with self._changed:
+            if self._opens > 0:
+                self._n["reconnects"] += 1
+            self._opens += 1
+            self._mode_sent = None
+            self._changed.notify_all()
+        return True
+
+    def _path_gone(self) -> bool:
+        """The device path vanished or now points elsewhere (the simulator's symlink to a new pty)."""
+        if self._opened_path is None:
+            return False
+        try:
+            return os.path.realpath(self.port) != self._opened_path or not os.path.exists(self._opened_path)
+        except OSError:
+            return True
+
+    def _reader_loop(self) -> None:
+        backoff = self.backoff_initial_s
+        next_path_check = 0.0
+        while not self._stop.is_set():
+            ser = self._serial
+            if ser is None:
+                if self._open():
+                    backoff = self.backoff_initial_s
+                else:
+                    self._stop.wait(backoff)
+                    backoff = min(backoff * 2.0, self.backoff_max_s)
+                continue
+            if self._port_failed is not None:
+                self._drop(f"port failed: {self._port_failed}")
+                continue
+            now = time.monotonic()
+            if now >= next_path_check:
+                next_path_check = now + 0.1
+                if self._path_gone():
+                    self._drop(f"{self.port} disappeared")
+                    continue
+            try:
+                data = ser.read(max(1, ser.in_waiting))
+            except (serial.SerialException, OSError, TypeError, AttributeError) as exc:
+                # TypeError/AttributeError: pyserial on a port closed under it by stop()
+                if not self._stop.is_set():
+                    self._drop(f"read failed: {exc}")
+                continue
+            if data:
+                self._handle(data, time.monotonic())
+
+    def _handle(self, data: bytes, t_rx: float) -> None:
+        messages = self._parser.feed(data, t_rx)
+        if not messages:
+            return
+        with self._changed:
+            for msg in messages:
+                self._n["received"] += 1
+                if isinstance(msg, DeviceStatus):
+                    self._status = msg
+                elif isinstance(msg, Ack):
+                    t_sent = self._pending.pop(msg.seq, None)
+                    if t_sent is not None:
+                        self._n["acks"] += 1
+                        self._rtts.append((t_rx - t_sent) * 1e3)
+                elif isinstance(msg, Hello):
+                    self._hello = msg
+                    self._mode_sent = None  # the device (re)started: tell it the mode again
+                    self._emit("hello", f"device firmware {msg.firmware}, protocol {msg.protocol}")
+                elif isinstance(msg, DeviceError):
+                    self._last_device_error = msg
+                    self._n["device_errors"] += 1
+                    self._last_error = f"device error {msg.code}: {msg.text}"
+                    self._emit("device-error", f"device error {msg.code}: {msg.text}", msg.code)
+            if self._state_locked(t_rx) == "up":
+                self._ever_up = True
+            self._changed.notify_all()
+
+    def _heartbeat_loop(self) -> None:
+        period = 1.0 / self.heartbeat_hz
+        next_t = time.monotonic()
+        while True:
+            if self._serial is not None:
+                self._write(encode_heartbeat, is_heartbeat=True)
+            self._report_state()
+            next_t += period
+            now = time.monotonic()
+            if next_t < now:  # late (machine busy): no burst of catch-up heartbeats
+                next_t = now + period
+            if self._stop.wait(next_t - now):
+                break
+        self._drain_events()
+
+    def _report_state(self) -> None:
+        with self._lock:
+            state = self._state_locked(time.monotonic())
+            if state == "up":
+                self._ever_up = True
+            previous, self._reported_state = self._reported_state, state
+            why = self._drop_reason if self._serial is None else ""
+        if state != previous:
+            if state == "up":
+                self._emit("up", f"device link up on {self.port}")
+            elif previous == "up":
+                self._emit(
+                    "down", f"device link lost ({why or 'no status for %.0f ms' % (self.up_timeout_s * 1e3)})"
+                )
+        self._drain_events()
+
+    def _drain_events(self) -> None:
+        while True:
+            try:
+                event = self._events.get_nowait()
+            except queue.Empty:
+                return
+            if self.on_event is not None:
+                try:
+                    self.on_event(event)
+                except Exception as exc:  # noqa: BLE001 - a broken callback must not stop the heartbeat
+                    with self._lock:
+                        self._last_error = f"on_event raised {exc!r}"
