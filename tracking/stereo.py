@@ -1,0 +1,313 @@
+"""Stereo matching and triangulation of blob centroids (not images).
+
+1. Undistort and rectify the centroids of both images (`cv2.undistortPoints` with R1/P1, R2/P2 of
+   `cv2.stereoRectify`): corresponding points then lie on the same row, disparity d = x_left - x_right > 0.
+2. Candidate pairs: |y_left - y_right| <= max_epipolar_px and min_disparity_px <= d <= max_disparity_px.
+3. Global one-to-one assignment (`scipy.optimize.linear_sum_assignment`) minimising the squared epipolar
+   error, infeasible pairs gated out; then ties on the same epipolar band are resolved by the ordering constraint
+   (points on a smooth surface keep their left-right order in both images), which the epipolar cost alone
+   cannot see.
+4. Triangulation in the rectified frame (Z = -P2[0,3] / d, rows averaged), rotated back into the left-camera
+   frame; each point is reprojected into both original (distorted) images and dropped if its RMS reprojection
+   error exceeds max_reprojection_px.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+import cv2
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from tracking.blobs import Blobs
+from tracking.calibration import StereoCalibration
+
+_UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-8)
+_INFEASIBLE = 1e9
+
+
+@dataclass(frozen=True)
+class StereoRig:
+    """A calibration plus its rectification (built once, used every frame).
+
+    Attributes:
+        calib: the StereoCalibration.
+        R1, R2: (3, 3) rectifying rotations of the left/right camera (original -> rectified camera frame).
+        P1, P2: (3, 4) projection matrices of the rectified cameras, px.
+        Q: (4, 4) disparity-to-depth matrix.
+        focal_px: rectified focal length, px.
+        baseline_mm: rectified baseline (|T|), mm.
+        rvec_right: (3,) Rodrigues vector of calib.R (for reprojection).
+    """
+
+    calib: StereoCalibration
+    R1: np.ndarray
+    R2: np.ndarray
+    P1: np.ndarray
+    P2: np.ndarray
+    Q: np.ndarray
+    focal_px: float
+    baseline_mm: float
+    rvec_right: np.ndarray
+
+    @classmethod
+    def from_calibration(cls, calib: StereoCalibration) -> StereoRig:
+        """Rectify a horizontal stereo pair (right camera roughly along +x of the left).
+
+        Raises:
+            ValueError: the pair is vertical (rectified baseline along y), which this matcher does not handle.
+        """
+        R1, R2, P1, P2, Q, _, _ = cv2.stereoRectify(
+            calib.K_left,
+            calib.dist_left,
+            calib.K_right,
+            calib.dist_right,
+            tuple(calib.image_size),
+            calib.R,
+            calib.T.reshape(3, 1),
+            flags=cv2.CALIB_ZERO_DISPARITY,
+            alpha=-1,
+        )
+        if abs(P2[1, 3]) > abs(P2[0, 3]):
+            raise ValueError(
+                f"calibration T: expected a horizontal stereo pair (baseline along x), got T={calib.T}"
+            )
+        return cls(
+            calib=calib,
+            R1=R1,
+            R2=R2,
+            P1=P1,
+            P2=P2,
+            Q=Q,
+            focal_px=float(P1[0, 0]),
+            baseline_mm=float(abs(P2[0, 3]) / P2[0, 0]),
+            rvec_right=cv2.Rodrigues(calib.R)[0].ravel(),
+        )
+
+    def rectify(self, uv_px: np.ndarray, *, camera: str) -> np.ndarray:
+        """(N, 2) original-image pixels -> (N, 2) rectified pixels of `camera` ("left" or "right")."""
+        uv = np.asarray(uv_px, dtype=np.float64).reshape(-1, 1, 2)
+        if len(uv) == 0:
+            return np.zeros((0, 2))
+        if camera == "left":
+            K, d, R, P = self.calib.K_left, self.calib.dist_left, self.R1, self.P1
+        elif camera == "right":
+            K, d, R, P = self.calib.K_right, self.calib.dist_right, self.R2, self.P2
+        else:
+            raise ValueError(f"camera: expected 'left' or 'right', got {camera!r}")
+        return cv2.undistortPoints(uv, K, d, R=R, P=P, criteria=_UNDISTORT_CRITERIA).reshape(-1, 2)
+
+    def project(self, points_mm: np.ndarray, *, camera: str) -> np.ndarray:
+        """(N, 3) left-camera-frame points, mm -> (N, 2) original (distorted) pixels of `camera`."""
+        pts = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3)
+        if len(pts) == 0:
+            return np.zeros((0, 2))
+        if camera == "left":
+            uv, _ = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), self.calib.K_left, self.calib.dist_left)
+        elif camera == "right":
+            uv, _ = cv2.projectPoints(
+                pts, self.rvec_right, self.calib.T, self.calib.K_right, self.calib.dist_right
+            )
+        else:
+            raise ValueError(f"camera: expected 'left' or 'right', got {camera!r}")
+        return uv.reshape(-1, 2)
+
+    def disparity_for_depth(self, z_mm: float) -> float:
+        """Rectified disparity (px) of a point at depth z_mm (rectified frame ~ left-camera frame)."""
+        return float(-self.P2[0, 3] / z_mm + (self.P1[0, 2] - self.P2[0, 2]))
+
+
+@dataclass(frozen=True)
+class StereoConfig:
+    """Matching gates.
+
+    Attributes:
+        min_disparity_px: smallest rectified disparity accepted, px (far limit: Z_max = f B / d_min).
+        max_disparity_px: largest rectified disparity accepted, px (near limit).
+        max_epipolar_px: largest |y_left - y_right| in the rectified images, px.
+        max_reprojection_px: largest RMS reprojection error over the two original images, px.
+        ordering: resolve same-row ambiguities with the ordering constraint.
+    """
+
+    min_disparity_px: float = 10.0
+    max_disparity_px: float = 600.0
+    max_epipolar_px: float = 2.0
+    max_reprojection_px: float = 1.5
+    ordering: bool = True
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            if f.name == "ordering":
+                continue
+            value = getattr(self, f.name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ValueError(f"StereoConfig.{f.name}: expected a finite number, got {value!r}")
+        if self.min_disparity_px < 0:
+            raise ValueError(f"StereoConfig.min_disparity_px: expected >= 0, got {self.min_disparity_px!r}")
+        if self.max_disparity_px <= self.min_disparity_px:
+            raise ValueError(
+                f"StereoConfig.max_disparity_px: expected > min_disparity_px ({self.min_disparity_px}), "
+                f"got {self.max_disparity_px!r}"
+            )
+        if self.max_epipolar_px <= 0:
+            raise ValueError(f"StereoConfig.max_epipolar_px: expected > 0, got {self.max_epipolar_px!r}")
+        if self.max_reprojection_px <= 0:
+            raise ValueError(
+                f"StereoConfig.max_reprojection_px: expected > 0, got {self.max_reprojection_px!r}"
+            )
+
+    @classmethod
+    def for_depth_range(cls, rig: StereoRig, near_mm: float, far_mm: float, **kwargs) -> StereoConfig:
+        """Disparity gates from a working depth range [near_mm, far_mm] (left-camera z, mm)."""
+        if not 0 < near_mm < far_mm:
+            raise ValueError(f"depth range: expected 0 < near_mm < far_mm, got {(near_mm, far_mm)!r}")
+        return cls(
+            min_disparity_px=rig.disparity_for_depth(far_mm),
+            max_disparity_px=rig.disparity_for_depth(near_mm),
+            **kwargs,
+        )
+
+    @classmethod
+    def from_dict(cls, values: dict) -> StereoConfig:
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ValueError(f"StereoConfig: unknown key(s) {unknown}; expected some of {sorted(known)}")
+        return cls(**values)
+
+
+@dataclass(frozen=True)
+class StereoPoints:
+    """Triangulated matches.
+
+    Attributes:
+        points_mm: (M, 3) left-camera frame, mm.
+        reprojection_px: (M,) RMS reprojection error over the two original images, px.
+        uv_left, uv_right: (M, 2) the matched original-image centroids, px.
+        left_index, right_index: (M,) int indices into the left/right Blobs.
+        disparity_px: (M,) rectified disparity, px.
+        epipolar_px: (M,) rectified y_left - y_right, px.
+    """
+
+    points_mm: np.ndarray
+    reprojection_px: np.ndarray
+    uv_left: np.ndarray
+    uv_right: np.ndarray
+    left_index: np.ndarray
+    right_index: np.ndarray
+    disparity_px: np.ndarray | None = None
+    epipolar_px: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        pts = np.asarray(self.points_mm, dtype=np.float64).reshape(-1, 3)
+        m = len(pts)
+        object.__setattr__(self, "points_mm", pts)
+        object.__setattr__(self, "uv_left", np.asarray(self.uv_left, dtype=np.float64).reshape(m, 2))
+        object.__setattr__(self, "uv_right", np.asarray(self.uv_right, dtype=np.float64).reshape(m, 2))
+        object.__setattr__(self, "left_index", np.asarray(self.left_index, dtype=np.int64).reshape(m))
+        object.__setattr__(self, "right_index", np.asarray(self.right_index, dtype=np.int64).reshape(m))
+        for name in ("reprojection_px", "disparity_px", "epipolar_px"):
+            value = getattr(self, name)
+            arr = np.full(m, np.nan) if value is None else np.asarray(value, dtype=np.float64).reshape(m)
+            object.__setattr__(self, name, arr)
+
+    def __len__(self) -> int:
+        return len(self.points_mm)
+
+    @classmethod
+    def empty(cls) -> StereoPoints:
+        z = np.zeros(0)
+        return cls(
+            np.zeros((0, 3)), z, np.zeros((0, 2)), np.zeros((0, 2)), z.astype(int), z.astype(int), z, z
+        )
+
+
+def _resolve_ordering(
+    li: np.ndarray, ri: np.ndarray, xl: np.ndarray, xr: np.ndarray, feasible: np.ndarray
+) -> None:
+    """Swap partners of matched pairs that cross (violate left-right order) when the swap is also feasible."""
+    for _ in range(len(li)):
+        a_xl, a_xr = xl[li], xr[ri]
+        cross = (a_xl[:, None] - a_xl[None, :]) * (a_xr[:, None] - a_xr[None, :]) < 0
+        swap_ok = feasible[li[:, None], ri[None, :]] & feasible[li[None, :], ri[:, None]]
+        cand = np.argwhere(np.triu(cross & swap_ok, 1))
+        if len(cand) == 0:
+            return
+        a, b = cand[0]
+        ri[a], ri[b] = ri[b], ri[a]
+
+
+def match_and_triangulate(
+    rig: StereoRig, left: Blobs, right: Blobs, config: StereoConfig = StereoConfig()
+) -> StereoPoints:
+    """Match left/right blobs and triangulate them into left-camera 3-D points.
+
+    Args:
+        rig: rectified stereo rig.
+        left, right: blobs of the left and right original images.
+        config: gates.
+    Returns:
+        StereoPoints (M <= min(len(left), len(right))), in left-blob order.
+    """
+    uv_l = np.asarray(left.centroids_px, dtype=np.float64).reshape(-1, 2)
+    uv_r = np.asarray(right.centroids_px, dtype=np.float64).reshape(-1, 2)
+    if len(uv_l) == 0 or len(uv_r) == 0:
+        return StereoPoints.empty()
+    rl = rig.rectify(uv_l, camera="left")
+    rr = rig.rectify(uv_r, camera="right")
+    dy = rl[:, 1:2] - rr[None, :, 1]
+    disp = rl[:, 0:1] - rr[None, :, 0]
+    feasible = (
+        (np.abs(dy) <= config.max_epipolar_px)
+        & (disp >= config.min_disparity_px)
+        & (disp <= config.max_disparity_px)
+    )
+    rows = np.flatnonzero(feasible.any(axis=1))
+    if len(rows) == 0:
+        return StereoPoints.empty()
+    cols = np.flatnonzero(feasible.any(axis=0))
+    sub = feasible[np.ix_(rows, cols)]
+    cost = np.where(sub, (dy[np.ix_(rows, cols)] / config.max_epipolar_px) ** 2, _INFEASIBLE)
+    r_idx, c_idx = linear_sum_assignment(cost)
+    ok = sub[r_idx, c_idx]
+    li, ri = rows[r_idx[ok]], cols[c_idx[ok]]
+    if len(li) == 0:
+        return StereoPoints.empty()
+    if config.ordering and len(li) > 1:
+        _resolve_ordering(li, ri, rl[:, 0], rr[:, 0], feasible)
+    order = np.argsort(li)
+    li, ri = li[order], ri[order]
+
+    d = disp[li, ri]
+    z = -rig.P2[0, 3] / (d - (rig.P1[0, 2] - rig.P2[0, 2]))
+    f, cx, cy = rig.P1[0, 0], rig.P1[0, 2], rig.P1[1, 2]
+    y_mean = 0.5 * (rl[li, 1] + rr[ri, 1])
+    p_rect = np.stack([(rl[li, 0] - cx) * z / f, (y_mean - cy) * z / rig.P1[1, 1], z], axis=1)
+    points = p_rect @ rig.R1  # R1 maps original -> rectified; its transpose maps back (row vectors: @ R1)
+    e_l = np.linalg.norm(rig.project(points, camera="left") - uv_l[li], axis=1)
+    e_r = np.linalg.norm(rig.project(points, camera="right") - uv_r[ri], axis=1)
+    reproj = np.sqrt(0.5 * (e_l**2 + e_r**2))
+    keep = reproj <= config.max_reprojection_px
+    return StereoPoints(
+        points_mm=points[keep],
+        reprojection_px=reproj[keep],
+        uv_left=uv_l[li[keep]],
+        uv_right=uv_r[ri[keep]],
+        left_index=li[keep],
+        right_index=ri[keep],
+        disparity_px=d[keep],
+        epipolar_px=dy[li, ri][keep],
+    )
+
+
+def triangulate_pairs(rig: StereoRig, uv_left: np.ndarray, uv_right: np.ndarray) -> np.ndarray:
+    """Triangulate known correspondences: (N, 2) + (N, 2) original pixels -> (N, 3) left-camera mm (DLT)."""
+    rl = rig.rectify(uv_left, camera="left")
+    rr = rig.rectify(uv_right, camera="right")
+    if len(rl) == 0:
+        return np.zeros((0, 3))
+    X = cv2.triangulatePoints(rig.P1, rig.P2, rl.T, rr.T)
+    p_rect = (X[:3] / X[3]).T
+    return p_rect @ rig.R1
