@@ -579,11 +579,13 @@ def build_demo(
     from app.world import SimWorld, WorldConfig
     from device.link import HostLink
     from device.sim import DeviceSimulator
-    from mri.phantom import phantom_model
+    from mri.phantom import make_phantom
+    from mri.segment import SegmentationConfig, segment_volume
     from tracking.calibration import simulated_calibration
     from tracking.tool import load_tool
 
-    model, truth, volume = _phantom(seed, phantom_model)
+    volume, truth = make_phantom(seed)
+    model, _report = segment_volume(volume, SegmentationConfig())
     calib = simulated_calibration(width=width, height=height)
     tool = load_tool()
     sim = DeviceSimulator(link_path=link_path, button="released", seed=seed)
@@ -608,11 +610,3 @@ def build_demo(
         operator=ScriptedOperator() if operator else None,
         volume=volume,
     )
-
-
-def _phantom(seed: int, phantom_model) -> tuple[Any, dict, Any]:
-    out = phantom_model(seed)
-    if len(out) == 3:
-        return out
-    model, truth = out
-    return model, truth, None

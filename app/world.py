@@ -81,7 +81,6 @@ class WorldConfig:
     drift_mm: float = 0.6
     breathing_mm: float = 0.6
     breathing_hz: float = 0.25
-    max_push_mm: float = 6.0
     deformation_scale: float = 1.0
     n_distractors: int = 2
     occlusions_per_s: float = 0.15
@@ -187,7 +186,11 @@ class SimWorld:
 
         # Where the breast faces: from the lesion out through the markers (the markers sit on the skin).
         lesion = self.lesions_mri[self.lesion_index]
-        outward = _unit(self.markers_mri.mean(axis=0) - lesion)
+        from tracking.sim import tissue
+
+        self._tissue = tissue
+        self.body = tissue.BreastBody.from_phantom(truth["body"]) if "body" in truth else tissue.DEFAULT_BODY
+        outward = self.body.anterior if "body" in truth else _unit(self.markers_mri.mean(axis=0) - lesion)
         self.outward_mri = outward
 
         # Camera placement: T_camera_mri (rigid), looking at the marker centroid from `camera_distance_mm`.
@@ -209,11 +212,14 @@ class SimWorld:
         self.lesion_depth_mm = float(np.linalg.norm(lesion - self.entry_mri))
 
         # Static deformation between the MRI and the room (gravity sag, positioning), then the needle's push.
-        from tracking.sim import tissue
-
-        self._tissue = tissue
-        base = tissue.random_loads(np.random.default_rng(self._rng_seed + 1), scale=config.deformation_scale)
+        base = tissue.random_loads(
+            np.random.default_rng(self._rng_seed + 1),
+            scale=config.deformation_scale,
+            body=self.body,
+            target_mm=lesion,
+        )
         self._base_loads = base
+        self._push_magnitude = float(np.linalg.norm(base.push_mm))
 
         # The hand: T_camera_device at rest (needle pointing at the entry with a small misalignment).
         T_tool_needle = T_tool_needle0(tool)  # noqa: N806
@@ -330,7 +336,7 @@ class SimWorld:
         depth = float((tip - entry_cam) @ _unit(T_camera_mri[:3, :3] @ self.approach_mri))
         # The needle's push grows as it enters, along the needle (in the MRI frame for the tissue model).
         push_frac = min(max(depth, 0.0) / max(self.lesion_depth_mm, 1.0), 1.0)
-        push_mri = (T_mri_camera[:3, :3] @ axis) * (c.max_push_mm * c.deformation_scale * push_frac)
+        push_mri = (T_mri_camera[:3, :3] @ axis) * (self._push_magnitude * push_frac)
         loads = dataclasses.replace(self._base_loads, contact_mm=self.entry_mri, push_mm=push_mri)
         pts = np.vstack([self.markers_mri, self.lesions_mri])
         deformed = self._tissue.deform(pts, loads)
@@ -373,7 +379,7 @@ class SimWorld:
 
     def scene(self, t: float, index: int):
         """The SimScene the simulated stereo camera renders at time t (camera frame)."""
-        from app.sources import SimScene
+        from tracking.sim.camera import SimScene
 
         truth, tool_markers, distractors = self._state(t)
         centres = np.vstack([truth.markers_mm, tool_markers, distractors])

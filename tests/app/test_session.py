@@ -1,0 +1,193 @@
+"""Headless sessions: the whole closed loop on the phantom (real pipeline, real pty to the device firmware).
+
+One scripted procedure is run once per module and several tests read its summary; the safety tests run
+their own short sessions.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from app.session import SessionOptions, build_demo
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def procedure():
+    """A full scripted procedure: approach, press, align, insert, stop, release."""
+    session = build_demo(seed=1, options=SessionOptions(headless=True))
+    session.start()
+    try:
+        session.run_for(45.0)
+    finally:
+        t0 = time.monotonic()
+        session.stop()
+        stop_s = time.monotonic() - t0
+    return session, session.summary(), stop_s
+
+
+def test_procedure_completes_with_all_phases(procedure):
+    session, s, _ = procedure
+    assert s["error"] is None
+    assert session.done.is_set(), s["operator_phases"]
+    assert s["operator_phases"][:4] == ["approach", "aiming", "inserting", "holding"]
+    assert "positioning" in s["phases"] and "insertion" in s["phases"]
+
+
+def test_tracking_keeps_up_and_labels_correctly(procedure):
+    _, s, _ = procedure
+    assert s["frames"] > 200
+    assert s["tracking_rate_hz"] > 20.0
+    assert s["labelling_correct_fraction"] >= 0.95
+    assert s["tool_visible_fraction"] >= 0.95
+
+
+def test_final_targeting_error_against_ground_truth(procedure):
+    _, s, _ = procedure
+    fe = s["final_error_mm"]
+    assert s["final_error_at"] == "operator stopped"
+    assert math.isfinite(fe["norm"]) and fe["norm"] < 5.0, fe
+    assert fe["normal"] <= fe["norm"] + 1e-9
+
+
+def test_cues_follow_the_procedure(procedure):
+    _, s, _ = procedure
+    kinds = [c["kind"] for c in s["cues"]]
+    assert "aligned" in kinds and "beep" in kinds and "target_reached" in kinds
+    assert kinds.index("aligned") < kinds.index("beep") < kinds.index("target_reached")
+    beeps = [c["t"] for c in s["cues"] if c["kind"] == "beep"]
+    gaps = [b - a for a, b in zip(beeps, beeps[1:], strict=False)]
+    assert gaps and gaps[-1] < gaps[0]  # beeps quicken towards the lesion
+
+
+def test_commands_only_while_the_button_is_held(procedure):
+    session, s, _ = procedure
+    dev = s["device"]
+    assert dev["set_sent"] > 20
+    # Before the operator pressed the button, every decision was refused for that reason.
+    assert any("button" in reason for reason in dev["refused"]), dev["refused"]
+    assert dev["checksum_errors"] == 0
+
+
+def test_latency_is_measured(procedure):
+    _, s, _ = procedure
+    lat = s["latency_ms"]
+    assert lat["n"] > 20 and 0 < lat["median"] <= lat["p99"]
+
+
+def test_stop_is_clean_and_quick(procedure):
+    session, _, stop_s = procedure
+    assert stop_s < 1.5
+    assert not any(th.is_alive() for th in session._threads)
+
+
+class _FreezableCamera:
+    """The camera cable pulled: the wrapped source stops delivering frames while `frozen` is set."""
+
+    def __init__(self, source) -> None:
+        self.source = source
+        self.frozen = threading.Event()
+
+    def read(self, timeout: float = 1.0):
+        frame = self.source.read(timeout)
+        if self.frozen.is_set():
+            time.sleep(min(timeout, 0.05))
+            return None
+        return frame
+
+    def close(self) -> None:
+        self.source.close()
+
+
+def test_stale_tracking_never_moves_the_motors():
+    """Freeze the camera while the button is held: no SET goes out and the needle stays where it is."""
+    session = build_demo(seed=2, options=SessionOptions(headless=True), operator=False)
+    session.source = camera = _FreezableCamera(session.source)
+    session.start()
+    try:
+        session.run_for(2.0)
+        session.press()
+        session.run_for(2.0)
+        sent_before = session._sent_set
+        assert sent_before > 0  # steering was live
+        camera.frozen.set()
+        time.sleep(0.3)
+        angles = session.device_sim.true_angles()
+        sent = session._sent_set
+        time.sleep(1.0)
+        assert session._sent_set == sent
+        after = session.device_sim.true_angles()
+        assert abs(after[0] - angles[0]) < 0.5 and abs(after[1] - angles[1]) < 0.5
+    finally:
+        session.stop()
+
+
+def test_headless_demo_cli_writes_the_summary(tmp_path: Path):
+    out = tmp_path / "summary.json"
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "app",
+            "demo",
+            "--headless",
+            "--duration",
+            "6",
+            "--summary",
+            str(out),
+            "--seed",
+            "3",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr
+    s = json.loads(out.read_text())
+    for key in (
+        "frames",
+        "tracking_rate_hz",
+        "latency_ms",
+        "labelling_correct_fraction",
+        "device",
+        "cues",
+        "phases",
+        "final_error_mm",
+    ):
+        assert key in s
+    assert s["frames"] > 50
+
+
+def test_sigterm_shuts_down_within_a_second(tmp_path: Path):
+    out = tmp_path / "summary.json"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "app", "demo", "--headless", "--duration", "120", "--summary", str(out)],
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    started = threading.Event()
+
+    def watch():
+        for line in proc.stderr:
+            if "building the phantom" in line:
+                started.set()
+
+    threading.Thread(target=watch, daemon=True).start()
+    assert started.wait(60)
+    time.sleep(5.0)  # segmentation done and the loop running
+    t0 = time.monotonic()
+    proc.terminate()
+    proc.wait(timeout=10)
+    elapsed = time.monotonic() - t0
+    assert proc.returncode == 0
+    assert elapsed < 2.0  # 1 s budget for our shutdown + interpreter exit
+    assert json.loads(out.read_text())["frames"] > 0
