@@ -87,6 +87,7 @@ class Config:
         ("counts_per_deg", 10.0),  # encoder counts per motor degree (3600 counts/rev)
         ("max_speed_dps", 360.0),  # motor speed limit of the trapezoidal profile
         ("max_accel_dps2", 3000.0),  # motor acceleration limit
+        ("stop_accel_dps2", 12000.0),  # deceleration of a safety stop (hold): short, but no jerk
         ("kp", 0.05),  # duty per motor degree of following error
         ("kff", 1.0 / 600.0),  # duty per motor deg/s of profile speed (1 / no-load speed)
         ("moving_tolerance_deg", 1.0),  # motor deg: following error above this counts as moving
@@ -137,26 +138,37 @@ class Axis:
     the target (v = sqrt(2 a d) near the end).
     """
 
-    def __init__(self, vmax, amax) -> None:
+    def __init__(self, vmax, amax, stop_accel=None) -> None:
         self.vmax = vmax
         self.amax = amax
+        self.stop_accel = stop_accel if stop_accel else 4.0 * amax
         self.pos = 0.0
         self.vel = 0.0
         self.target = 0.0
+        self.stopping = False
 
-    def stop(self, pos) -> None:
-        """Hold at `pos` now: target = reference = pos, speed 0."""
-        self.pos = pos
-        self.vel = 0.0
-        self.target = pos
+    def halt(self) -> None:
+        """Safety stop: brake at `stop_accel` to the nearest point the reference can stop at, then hold."""
+        v = self.vel
+        if v == 0.0:
+            self.target = self.pos
+            self.stopping = False
+            return
+        self.target = self.pos + v * abs(v) / (2.0 * self.stop_accel)
+        self.stopping = True
 
     def step(self, dt) -> None:
         """Advance the reference by `dt` seconds."""
         d = self.target - self.pos
         if d == 0.0 and self.vel == 0.0:
             return
-        a = self.amax
-        v_stop = (2.0 * a * abs(d)) ** 0.5
+        a = self.stop_accel if self.stopping else self.amax
+        dist = abs(d)
+        # fastest speed v such that after this step (d - v dt left) braking by a*dt per step still stops
+        # on the target: v^2 + 3 a dt v - 2 a d = 0 (the discrete-time form of sqrt(2 a d)); with it the
+        # profile never needs more than `a`, even on short triangular moves
+        adt = a * dt
+        v_stop = 0.5 * ((9.0 * adt * adt + 8.0 * a * dist) ** 0.5 - 3.0 * adt)
         v_des = v_stop if v_stop < self.vmax else self.vmax
         if d < 0:
             v_des = -v_des
@@ -167,14 +179,13 @@ class Axis:
             self.vel -= dv
         else:
             self.vel = v_des
-        new_pos = self.pos + self.vel * dt
-        # arrive exactly instead of oscillating about the target
-        if (d >= 0 and new_pos >= self.target) or (d <= 0 and new_pos <= self.target):
-            if abs(self.vel) <= a * dt * 2.0 or abs(d) < 1e-9:
-                self.pos = self.target
-                self.vel = 0.0
-                return
-        self.pos = new_pos
+        step = self.vel * dt
+        if (d > 0 and step >= d) or (d < 0 and step <= d) or dist <= adt * dt:
+            self.pos = self.target  # arrives within this step
+            self.vel = 0.0
+            self.stopping = False
+            return
+        self.pos += step
 
     def active(self) -> bool:
         return self.vel != 0.0 or self.pos != self.target
@@ -193,7 +204,10 @@ class Firmware:
         self.config = config if config is not None else Config()
         c = self.config
         self.parser = nmea.Parser(nmea.HOST_TAGS)
-        self.axes = [Axis(c.max_speed_dps, c.max_accel_dps2), Axis(c.max_speed_dps, c.max_accel_dps2)]
+        self.axes = [
+            Axis(c.max_speed_dps, c.max_accel_dps2, c.stop_accel_dps2),
+            Axis(c.max_speed_dps, c.max_accel_dps2, c.stop_accel_dps2),
+        ]
         self.mode = "idle"
         self.distance_mm = None
         self.cone_center = (0.0, 0.0)
@@ -280,9 +294,9 @@ class Firmware:
         return False
 
     def _hold(self) -> None:
-        # freeze the reference where it is: the position loop keeps the needle there
+        # brake the reference hard (no jerk into the hand), then the position loop keeps the needle there
         for ax in self.axes:
-            ax.stop(ax.pos)
+            ax.halt()
 
     # ----------------------------------------------------------------- input
     def feed(self, data) -> None:
@@ -378,8 +392,9 @@ class Firmware:
             return
         self.hold_requested = False
         m1, m2 = motors_from_angles(az, el, c.ratio_el, c.ratio_az)
-        self.axes[0].target = m1
-        self.axes[1].target = m2
+        for ax, m in ((self.axes[0], m1), (self.axes[1], m2)):
+            ax.target = m
+            ax.stopping = False
 
     def _on_dst(self, seq, fields) -> None:
         if len(fields) == 2 and fields[1] in ("", "-", "nan", "NaN"):
@@ -446,8 +461,8 @@ class Firmware:
         if self.enabled and not enabled:
             self._hold()  # drop the target: a stale SET must never resume by itself
         self.enabled = enabled
-        if enabled and not self.hold_requested:
-            for ax in self.axes:
+        for ax in self.axes:
+            if ax.stopping or (enabled and not self.hold_requested):
                 ax.step(dt)
 
         # position loop: profile reference + speed feed-forward, saturated duty

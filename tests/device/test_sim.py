@@ -1,0 +1,333 @@
+"""device/sim.py over a real pseudo-terminal with pyserial, exactly as the host talks to the real device.
+
+Two clocks: `realtime=False` simulators are stepped by the test (`advance`), so the timing rules are checked
+exactly and fast; `realtime=True` ones run their own 500 Hz thread and are watched through a reader thread
+and a queue with timeouts (never sleep-and-hope).
+"""
+
+from __future__ import annotations
+
+import os
+import queue
+import threading
+import time
+
+import pytest
+import serial
+
+from device.firmware import nmea
+from device.firmware.controller import (
+    ERR_NOT_ENABLED,
+    FIRMWARE_VERSION,
+    FLAG_BUTTON,
+    FLAG_HEARTBEAT_HOLD,
+)
+from device.sim import DeviceSimulator
+
+
+def _open(port: str) -> serial.Serial:
+    s = serial.Serial(port, 115200, timeout=0.05, write_timeout=1.0)
+    s.reset_input_buffer()
+    return s
+
+
+class SteppedHost:
+    """Host side for a realtime=False simulator: write, advance the device, read what it answered."""
+
+    def __init__(self, sim: DeviceSimulator) -> None:
+        self.sim = sim
+        self.port = _open(sim.port)
+        self.parser = nmea.Parser(nmea.DEVICE_TAGS)
+        self.seq = 0
+        self.got: list[tuple[str, list[str]]] = []
+
+    def send(self, tag: str, *fields) -> int:
+        self.seq += 1
+        self.port.write(nmea.encode(tag, [self.seq, *fields]))
+        self.port.flush()
+        return self.seq
+
+    def advance(self, seconds: float, *, hbt_every: float | None = 0.1) -> list[tuple[str, list[str]]]:
+        """Advance the device `seconds`, sending a heartbeat every `hbt_every` s; returns the new sentences."""
+        new = []
+        step = hbt_every if hbt_every else seconds
+        t = 0.0
+        while t < seconds - 1e-9:
+            if hbt_every:
+                self.send("HBT")
+            self.sim.advance(min(step, seconds - t))
+            t += step
+            new += self._read()
+        return new
+
+    def _read(self) -> list[tuple[str, list[str]]]:
+        out = []
+        while True:
+            data = self.port.read(self.port.in_waiting or 1)
+            if not data:
+                break
+            out += self.parser.feed(data)
+        self.got += out
+        return out
+
+    def close(self) -> None:
+        self.port.close()
+
+
+@pytest.fixture
+def stepped():
+    sim = DeviceSimulator(realtime=False, seed=1)
+    sim.start()
+    host = SteppedHost(sim)
+    yield sim, host
+    host.close()
+    sim.stop()
+
+
+def test_hello_when_host_speaks_after_silence(stepped):
+    sim, host = stepped
+    sim.advance(1.5)  # the device booted, said HEL to nobody
+    host.port.reset_input_buffer()
+    host.send("HBT")
+    got = host.advance(0.05, hbt_every=None)
+    assert ("HEL", [FIRMWARE_VERSION, nmea.PROTOCOL_VERSION]) in got
+
+
+def test_status_rate_is_25_hz_of_device_time(stepped):
+    sim, host = stepped
+    host.advance(0.2)
+    host.got.clear()
+    got = host.advance(2.0)
+    sta = [f for tag, f in got if tag == "STA"]
+    assert len(sta) == 50, len(sta)  # 25 Hz; the host needs >= 20 Hz
+    seqs = [int(f[0]) for f in sta]
+    assert seqs == list(range(seqs[0], seqs[0] + 50))
+    assert host.parser.errors() == 0
+
+
+def test_set_moves_simulated_motors_only_while_pressed(stepped):
+    sim, host = stepped
+    host.advance(0.2)
+    seq = host.send("SET", 30.0, 15.0)
+    got = host.advance(1.0)
+    assert ("ERR", [str(seq), str(ERR_NOT_ENABLED), "button released"]) in got
+    assert sim.true_angles() == (0.0, 0.0)
+
+    sim.press()
+    got = host.advance(0.1)
+    assert int([f for tag, f in got if tag == "STA"][-1][5], 16) & FLAG_BUTTON
+    seq = host.send("SET", 30.0, 15.0)
+    got = host.advance(1.5)
+    assert ("ACK", [str(seq)]) in got
+    az, el = sim.true_angles()
+    assert az == pytest.approx(30.0, abs=0.2) and el == pytest.approx(15.0, abs=0.2)
+    sta = [f for tag, f in got if tag == "STA"][-1]
+    assert float(sta[3]) == pytest.approx(30.0, abs=0.2) and float(sta[4]) == pytest.approx(15.0, abs=0.2)
+
+    # release mid-move: the mechanism stops where it is
+    host.send("SET", -60.0, -30.0)
+    host.advance(0.15)
+    sim.release()
+    host.advance(0.3)
+    az_held, el_held = sim.true_angles()
+    assert -59.0 < az_held < 29.0
+    host.advance(1.0)
+    az, el = sim.true_angles()
+    assert az == pytest.approx(az_held, abs=0.1) and el == pytest.approx(el_held, abs=0.1)
+
+
+def test_heartbeat_loss_holds_within_500_ms_of_device_time(stepped):
+    sim, host = stepped
+    sim.press()
+    host.advance(0.2)
+    host.send("SET", 80.0, 40.0)
+    host.advance(0.1)
+    az_moving = sim.true_angles()[0]
+    host.send("HBT")  # the last heartbeat
+    got = host.advance(0.49, hbt_every=None)  # silent for 490 ms: still moving, no hold flag
+    assert not any(int(f[5], 16) & FLAG_HEARTBEAT_HOLD for tag, f in got if tag == "STA")
+    assert sim.true_angles()[0] > az_moving + 5.0
+    got = host.advance(0.06, hbt_every=None)  # 550 ms: held and reported
+    assert any(int(f[5], 16) & FLAG_HEARTBEAT_HOLD for tag, f in got if tag == "STA")
+    host.advance(0.2, hbt_every=None)  # the safety stop brakes and settles
+    az_held = sim.true_angles()[0]
+    assert az_held < 79.0
+    host.advance(1.0, hbt_every=None)
+    assert sim.true_angles()[0] == pytest.approx(az_held, abs=0.2)
+
+
+def test_out_of_range_set_is_clamped_over_the_wire(stepped):
+    sim, host = stepped
+    sim.press()
+    host.advance(0.2)
+    seq = host.send("SET", -150.0, 80.0)
+    got = host.advance(2.5)
+    errs = [f for tag, f in got if tag == "ERR" and f[0] == str(seq)]
+    assert errs and errs[0][1] == "2" and errs[0][2].startswith("clamped to -90.00 45.00")
+    az, el = sim.true_angles()
+    assert az == pytest.approx(-90.0, abs=0.2) and el == pytest.approx(45.0, abs=0.2)
+    assert int([f for tag, f in got if tag == "STA"][-1][5], 16) & 1
+
+
+def test_garbage_from_host_is_survived_and_reported(stepped):
+    sim, host = stepped
+    host.port.write(os.urandom(2000) + b"$SET,1,2*00\r\n" + b"$" + b"9" * 300 + b"\r\n")
+    got = host.advance(0.3)
+    assert any(tag == "ERR" and f[1] == "5" for tag, f in got)
+    assert any(tag == "STA" for tag, f in got)
+    assert sim.firmware.parser.errors() > 0
+    assert sim.failed is None
+
+
+class ThreadedHost:
+    """Host side for a realtime simulator: a reader thread queues (t_rx, tag, fields); heartbeats optional."""
+
+    def __init__(self, port: str) -> None:
+        self.path = port
+        self.port = _open(port)
+        self.parser = nmea.Parser(nmea.DEVICE_TAGS)
+        self.q: queue.Queue = queue.Queue()
+        self.alive = True
+        self.heartbeat = threading.Event()
+        self.last_hbt_t = 0.0
+        self.seq = 0
+        self.errors: queue.Queue = queue.Queue()
+        self._lock = threading.Lock()
+        self._reader = threading.Thread(target=self._read_loop, daemon=True)
+        self._beater = threading.Thread(target=self._beat_loop, daemon=True)
+        self._reader.start()
+        self._beater.start()
+
+    def send(self, tag: str, *fields) -> None:
+        with self._lock:
+            self.seq += 1
+            self.port.write(nmea.encode(tag, [self.seq, *fields]))
+            if tag == "HBT":
+                self.last_hbt_t = time.monotonic()
+
+    def _beat_loop(self) -> None:
+        while self.alive:
+            if self.heartbeat.is_set():
+                try:
+                    self.send("HBT")
+                except (serial.SerialException, OSError):
+                    pass
+            time.sleep(0.1)
+
+    def _read_loop(self) -> None:
+        while self.alive:
+            try:
+                data = self.port.read(256)
+            except (serial.SerialException, OSError, TypeError) as exc:
+                self.errors.put(exc)
+                self.alive = False
+                return
+            t = time.monotonic()
+            for tag, fields in self.parser.feed(data):
+                self.q.put((t, tag, fields))
+
+    def expect(self, predicate, timeout: float):
+        deadline = time.monotonic() + timeout
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise AssertionError(f"expected sentence did not arrive within {timeout:.1f} s")
+            try:
+                item = self.q.get(timeout=left)
+            except queue.Empty:
+                continue
+            if predicate(item[1], item[2]):
+                return item
+
+    def close(self) -> None:
+        self.alive = False
+        self._reader.join(1.0)
+        self._beater.join(1.0)
+        self.port.close()
+
+
+def test_realtime_status_stream_and_heartbeat_hold(tmp_path, capsys):
+    link = tmp_path / "guide"
+    with DeviceSimulator(link_path=link, button="held", seed=2) as sim:
+        assert os.path.islink(link) and os.readlink(link) == sim.pty_path
+        host = ThreadedHost(str(link))
+        try:
+            host.heartbeat.set()
+            first = host.expect(lambda tag, f: tag == "STA", 2.0)
+            n = 0
+            while True:
+                t, tag, f = host.expect(lambda tag, f: tag == "STA", 2.0)
+                n += 1
+                if n == 50:
+                    break
+            rate = n / (t - first[0])
+            host.send("SET", 80.0, 40.0)
+            host.expect(lambda tag, f: tag == "ACK", 2.0)
+            host.expect(lambda tag, f: tag == "STA" and int(f[5], 16) & 4, 2.0)  # moving
+            host.heartbeat.clear()
+            t_hold, _, f = host.expect(
+                lambda tag, f: tag == "STA" and int(f[5], 16) & FLAG_HEARTBEAT_HOLD, 3.0
+            )
+            latency = t_hold - host.last_hbt_t
+            assert (
+                latency >= 0.5
+            )  # the device cannot hold before 500 ms of silence (its clock is the wall clock)
+            for _ in range(5):  # the safety stop brakes and settles
+                host.expect(lambda tag, f: tag == "STA", 2.0)
+            az_held = sim.true_angles()[0]
+            assert az_held < 79.0
+            for _ in range(5):
+                host.expect(lambda tag, f: tag == "STA", 2.0)
+            assert sim.true_angles()[0] == pytest.approx(az_held, abs=0.2)
+            print(
+                f"\nrealtime STA rate {rate:.1f} Hz; hold seen by host {latency * 1000:.0f} ms after last HBT"
+            )
+        finally:
+            host.close()
+        assert sim.failed is None
+
+
+def test_drop_and_reconnect_through_the_symlink(tmp_path):
+    link = tmp_path / "guide"
+    with DeviceSimulator(link_path=link, button="held", seed=3) as sim:
+        host = ThreadedHost(str(link))
+        host.heartbeat.set()
+        host.expect(lambda tag, f: tag == "STA", 2.0)
+        sim.drop(1.2)
+        err = host.errors.get(timeout=2.0)  # the host's port fails, as when Bluetooth drops
+        assert isinstance(err, (serial.SerialException, OSError, TypeError))
+        host.close()
+        assert not os.path.exists(link)
+        assert sim.wait_up(5.0)
+        assert (
+            os.path.islink(link) and os.readlink(link) == sim.pty_path
+        )  # (the kernel may reuse old_pty's number)
+        host = ThreadedHost(str(link))  # reconnect through the same path
+        try:
+            host.send("HBT")  # > 1 s of silence: the device greets again
+            host.expect(lambda tag, f: tag == "HEL" and f[0] == FIRMWARE_VERSION, 2.0)
+            t, tag, f = host.expect(lambda tag, f: tag == "STA", 2.0)
+            host.heartbeat.set()
+            host.send("SET", 10.0, 5.0)
+            host.expect(lambda tag, f: tag == "ACK", 2.0)
+            host.expect(
+                lambda tag, f: (
+                    tag == "STA" and abs(float(f[3]) - 10.0) < 0.2 and abs(float(f[4]) - 5.0) < 0.2
+                ),
+                5.0,
+            )
+        finally:
+            host.close()
+        assert sim.drops == 1 and sim.failed is None
+
+
+def test_bad_arguments_rejected():
+    with pytest.raises(ValueError, match="button: expected 'held' or 'released', got 'down'"):
+        DeviceSimulator(button="down")
+    with pytest.raises(ValueError, match="tick_hz: expected > 0"):
+        DeviceSimulator(tick_hz=0)
+    sim = DeviceSimulator()
+    with pytest.raises(ValueError, match="seconds: expected >= 0"):
+        sim.drop(-1.0)
+    with pytest.raises(RuntimeError, match="advance"):
+        sim.advance(1.0)
