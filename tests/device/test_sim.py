@@ -7,10 +7,15 @@ and a queue with timeouts (never sleep-and-hope).
 
 from __future__ import annotations
 
+import json
 import os
 import queue
+import signal
+import subprocess
+import sys
 import threading
 import time
+from pathlib import Path
 
 import pytest
 import serial
@@ -331,3 +336,47 @@ def test_bad_arguments_rejected():
         sim.drop(-1.0)
     with pytest.raises(RuntimeError, match="advance"):
         sim.advance(1.0)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_device_sim_command_prints_port_and_exits_cleanly(tmp_path, sig):
+    link = tmp_path / "guide"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "app", "device-sim", "--link", str(link), "--button", "held", "--seed", "4"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=Path(__file__).resolve().parents[2],
+    )
+    try:
+        line = json.loads(proc.stdout.readline())
+        assert line["port"] == str(link) and line["button"] == "held" and line["firmware"] == FIRMWARE_VERSION
+        assert os.readlink(link) == line["pty"]
+        host = ThreadedHost(line["port"])
+        try:
+            host.heartbeat.set()
+            host.expect(lambda tag, f: tag == "STA" and f[1] == "1", 5.0)  # the button is held
+        finally:
+            host.close()
+        proc.send_signal(sig)
+        out, err = proc.communicate(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, err
+    assert out == ""  # the JSON line was the only stdout
+    assert "device simulator stopped" in err
+    assert not os.path.lexists(link)
+
+
+def test_device_sim_command_rejects_bad_button():
+    out = subprocess.run(
+        [sys.executable, "-m", "app", "device-sim", "--button", "down"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=Path(__file__).resolve().parents[2],
+    )
+    assert out.returncode == 2
+    assert out.stderr.startswith("breastnav: error: device-sim: argument --button")

@@ -1,0 +1,96 @@
+"""`breastnav device-sim`: the needle-guide firmware on a simulated device behind a pseudo-terminal.
+
+Prints one JSON line on stdout as soon as the port is open, e.g.
+`{"port": "/tmp/breastnav-device", "pty": "/dev/pts/3", "button": "held", "firmware": "0.1.0", "protocol": "1"}`,
+then runs until Ctrl-C / SIGTERM (exit 0) or `--duration` seconds. Connect with pyserial, `HostLink(port)`,
+or a serial monitor (`picocom -b 115200 PORT`) and type sentences by hand (see docs/protocol.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import threading
+import time
+
+from app.commands._args import info, non_negative_float, positive_float
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--link",
+        metavar="PATH",
+        default=None,
+        help="make PATH a stable symlink to the pty (re-pointed after simulated Bluetooth drops); "
+        "default: no symlink, print the /dev/pts path",
+    )
+    parser.add_argument(
+        "--button",
+        choices=("held", "released"),
+        default="released",
+        help="state of the simulated steering-enable button (motors move only while held)",
+    )
+    parser.add_argument("--seed", type=int, default=0, help="seed for button bounce and battery noise")
+    parser.add_argument(
+        "--duration",
+        type=non_negative_float,
+        default=0.0,
+        help="stop after this many seconds (0 = run until Ctrl-C / SIGTERM)",
+    )
+    parser.add_argument(
+        "--tick-hz", type=positive_float, default=500.0, help="firmware control-loop rate, Hz"
+    )
+    parser.add_argument(
+        "--battery-volts",
+        type=positive_float,
+        default=4.12,
+        help="initial battery voltage of the simulated 1S LiPo, volts (3.3 V = empty, 4.2 V = full)",
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    from device.firmware import nmea
+    from device.firmware.controller import FIRMWARE_VERSION
+    from device.sim import DeviceSimulator
+
+    stop = threading.Event()
+    sim = DeviceSimulator(
+        link_path=args.link,
+        button=args.button,
+        seed=args.seed,
+        tick_hz=args.tick_hz,
+        battery_volts=args.battery_volts,
+    )
+    previous = signal.signal(signal.SIGTERM, lambda signum, frame: stop.set())
+    try:
+        port = sim.start()
+        line = {
+            "port": port,
+            "pty": sim.pty_path,
+            "button": args.button,
+            "firmware": FIRMWARE_VERSION,
+            "protocol": nmea.PROTOCOL_VERSION,
+        }
+        sys.stdout.write(json.dumps(line) + "\n")
+        sys.stdout.flush()
+        info(f"device simulator on {port} (button {args.button}); Ctrl-C to stop")
+        deadline = time.monotonic() + args.duration if args.duration else None
+        while not stop.wait(0.2):
+            if sim.failed is not None:
+                info(f"device simulator failed: {sim.failed!r}")
+                return 1
+            if deadline is not None and time.monotonic() >= deadline:
+                break
+    except KeyboardInterrupt:
+        pass
+    finally:
+        sim.stop()
+        signal.signal(signal.SIGTERM, previous)
+    fw = sim.firmware
+    info(
+        f"device simulator stopped: received {sum(fw.received.values())} sentences, "
+        f"sent {sum(fw.sent.values())}, dropped {fw.parser.errors()} malformed"
+    )
+    return 0
