@@ -4,9 +4,9 @@
    `cv2.stereoRectify`): corresponding points then lie on the same row, disparity d = x_left - x_right > 0.
 2. Candidate pairs: |y_left - y_right| <= max_epipolar_px and min_disparity_px <= d <= max_disparity_px.
 3. Global one-to-one assignment (`scipy.optimize.linear_sum_assignment`) minimising the squared epipolar
-   error, infeasible pairs gated out; then ties on the same epipolar band are resolved by the ordering constraint
-   (points on a smooth surface keep their left-right order in both images), which the epipolar cost alone
-   cannot see.
+   error, infeasible pairs gated out; then ties on the same epipolar band (crossing pairs whose swap fits the rows
+   as well, within `ordering_tie_px`) are resolved by the ordering constraint (points on a smooth surface keep
+   their left-right order in both images), which the epipolar cost alone cannot see.
 4. Triangulation in the rectified frame (Z = -P2[0,3] / d, rows averaged), rotated back into the left-camera
    frame; each point is reprojected into both original (distorted) images and dropped if its RMS reprojection
    error exceeds max_reprojection_px.
@@ -129,6 +129,8 @@ class StereoConfig:
         max_epipolar_px: largest |y_left - y_right| in the rectified images, px.
         max_reprojection_px: largest RMS reprojection error over the two original images, px.
         ordering: resolve same-row ambiguities with the ordering constraint.
+        ordering_tie_px: two crossing matches are swapped to restore the order only when the swapped pairs'
+            total epipolar error is within this many px of the original's (a tie at the detector's noise level).
     """
 
     min_disparity_px: float = 10.0
@@ -136,6 +138,7 @@ class StereoConfig:
     max_epipolar_px: float = 2.0
     max_reprojection_px: float = 1.5
     ordering: bool = True
+    ordering_tie_px: float = 0.1
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -153,6 +156,8 @@ class StereoConfig:
             )
         if self.max_epipolar_px <= 0:
             raise ValueError(f"StereoConfig.max_epipolar_px: expected > 0, got {self.max_epipolar_px!r}")
+        if self.ordering_tie_px < 0:
+            raise ValueError(f"StereoConfig.ordering_tie_px: expected >= 0, got {self.ordering_tie_px!r}")
         if self.max_reprojection_px <= 0:
             raise ValueError(
                 f"StereoConfig.max_reprojection_px: expected > 0, got {self.max_reprojection_px!r}"
@@ -225,14 +230,24 @@ class StereoPoints:
 
 
 def _resolve_ordering(
-    li: np.ndarray, ri: np.ndarray, xl: np.ndarray, xr: np.ndarray, feasible: np.ndarray
+    li: np.ndarray,
+    ri: np.ndarray,
+    xl: np.ndarray,
+    xr: np.ndarray,
+    dy: np.ndarray,
+    feasible: np.ndarray,
+    tie_px: float,
 ) -> None:
-    """Swap partners of matched pairs that cross (violate left-right order) when the swap is also feasible."""
+    """Swap partners of matched pairs that cross (violate left-right order) when the swap is feasible and
+    explains the rows as well (total |dy| within tie_px): a genuine tie the epipolar cost cannot break."""
     for _ in range(len(li)):
         a_xl, a_xr = xl[li], xr[ri]
         cross = (a_xl[:, None] - a_xl[None, :]) * (a_xr[:, None] - a_xr[None, :]) < 0
         swap_ok = feasible[li[:, None], ri[None, :]] & feasible[li[None, :], ri[:, None]]
-        cand = np.argwhere(np.triu(cross & swap_ok, 1))
+        e_now = np.abs(dy[li, ri])
+        e_swap = np.abs(dy[li[:, None], ri[None, :]]) + np.abs(dy[li[None, :], ri[:, None]])
+        tie = e_swap <= e_now[:, None] + e_now[None, :] + tie_px
+        cand = np.argwhere(np.triu(cross & swap_ok & tie, 1))
         if len(cand) == 0:
             return
         a, b = cand[0]
@@ -276,7 +291,7 @@ def match_and_triangulate(
     if len(li) == 0:
         return StereoPoints.empty()
     if config.ordering and len(li) > 1:
-        _resolve_ordering(li, ri, rl[:, 0], rr[:, 0], feasible)
+        _resolve_ordering(li, ri, rl[:, 0], rr[:, 0], dy, feasible, config.ordering_tie_px)
     order = np.argsort(li)
     li, ri = li[order], ri[order]
 

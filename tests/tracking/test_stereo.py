@@ -1,0 +1,205 @@
+"""tracking/stereo.py: rectification, exact triangulation, depth noise vs prediction, matching with distractors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from tracking.blobs import BlobConfig, Blobs, detect_blobs
+from tracking.calibration import simulated_calibration
+from tracking.sim.camera import STANDARD_NUISANCES, RenderConfig, marker_scene, project_points, render_stereo
+from tracking.stereo import StereoConfig, StereoPoints, StereoRig, match_and_triangulate, triangulate_pairs
+
+CALIB = simulated_calibration()
+RIG = StereoRig.from_calibration(CALIB)
+
+
+def _blobs_of(points_mm: np.ndarray, camera: str) -> Blobs:
+    return Blobs.from_points(project_points(CALIB, points_mm, camera=camera))
+
+
+def _nearest(points: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    d = np.linalg.norm(points[:, None, :] - truth[None, :, :], axis=2)
+    return d.min(axis=1), d.argmin(axis=1)
+
+
+def test_rig_geometry():
+    assert RIG.baseline_mm == pytest.approx(65.0, rel=1e-6)
+    assert 880 < RIG.focal_px < 940
+    # a point at 400 mm: disparity f B / Z
+    assert RIG.disparity_for_depth(400.0) == pytest.approx(RIG.focal_px * 65.0 / 400.0, rel=1e-6)
+
+
+def test_rectified_rows_agree_for_true_projections():
+    rng = np.random.default_rng(0)
+    pts = np.column_stack([rng.uniform(-150, 150, 50), rng.uniform(-100, 100, 50), rng.uniform(250, 800, 50)])
+    yl = RIG.rectify(project_points(CALIB, pts, camera="left"), camera="left")[:, 1]
+    yr = RIG.rectify(project_points(CALIB, pts, camera="right"), camera="right")[:, 1]
+    assert np.abs(yl - yr).max() < 1e-3
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    x=st.floats(-120, 120),
+    y=st.floats(-90, 90),
+    z=st.floats(250, 900),
+    n=st.integers(1, 6),
+    seed=st.integers(0, 99),
+)
+def test_exact_projections_triangulate_exactly(x, y, z, n, seed):
+    rng = np.random.default_rng(seed)
+    pts = np.array([x, y, z]) + rng.uniform(-40, 40, (n, 3)) * [1, 1, 0.5]
+    res = match_and_triangulate(RIG, _blobs_of(pts, "left"), _blobs_of(pts, "right"), StereoConfig())
+    if len(res) == n:
+        np.testing.assert_allclose(res.points_mm, pts[res.left_index], atol=1e-4)
+        assert res.reprojection_px.max() < 1e-4
+        np.testing.assert_array_equal(res.left_index, res.right_index)  # same order in both blob lists
+    else:
+        # only points sharing an epipolar band (ambiguous) or outside the image may be lost; never wrong ones
+        np.testing.assert_allclose(res.points_mm, pts[res.left_index], atol=1e-4)
+
+
+def test_triangulate_pairs_dlt_agrees():
+    pts = np.array([[10.0, -20.0, 380.0], [-40.0, 30.0, 520.0]])
+    out = triangulate_pairs(
+        RIG, project_points(CALIB, pts, camera="left"), project_points(CALIB, pts, camera="right")
+    )
+    np.testing.assert_allclose(out, pts, atol=1e-6)
+
+
+def test_same_row_ambiguity_resolved_by_ordering():
+    # two markers on the same epipolar line, same depth: the epipolar cost alone is a tie
+    pts = np.array([[-15.0, 0.0, 400.0], [25.0, 0.0, 400.0], [0.0, 40.0, 420.0]])
+    left = _blobs_of(pts, "left")
+    right = _blobs_of(pts[::-1], "right")  # reversed order in the right list
+    res = match_and_triangulate(RIG, left, right, StereoConfig())
+    assert len(res) == 3
+    np.testing.assert_array_equal(res.right_index, 2 - res.left_index)
+    np.testing.assert_allclose(res.points_mm, pts[res.left_index], atol=1e-3)
+
+
+def test_depth_error_at_400mm_within_2x_of_disparity_noise_prediction():
+    """dZ = Z^2 / (f B) * sigma_d, with sigma_d the measured disparity noise of the detector on noisy frames."""
+    render = RenderConfig(noise_sigma=6.0)
+    rng = np.random.default_rng(11)
+    centres, radii = marker_scene(12, rng=rng, depth_mm=400.0, spread_mm=50.0, radius_mm=3.0)
+    rl_true = RIG.rectify(project_points(CALIB, centres, camera="left"), camera="left")
+    rr_true = RIG.rectify(project_points(CALIB, centres, camera="right"), camera="right")
+    d_true = rl_true[:, 0] - rr_true[:, 0]
+    d_err, z_err, err3 = [], [], []
+    for k in range(30):
+        left, right = render_stereo(CALIB, centres, radii, rng=np.random.default_rng(k), config=render)
+        res = match_and_triangulate(RIG, detect_blobs(left), detect_blobs(right), StereoConfig())
+        dist, idx = _nearest(res.points_mm, centres)
+        assert len(res) == len(centres) and dist.max() < 2.0
+        d_err.append(res.disparity_px - d_true[idx])
+        # depth along the rectified axis (the direction the disparity measures)
+        z_meas = (res.points_mm @ RIG.R1.T)[:, 2]
+        z_true = (centres[idx] @ RIG.R1.T)[:, 2]
+        z_err.append(z_meas - z_true)
+        err3.append(dist)
+    d_err, z_err, err3 = np.concatenate(d_err), np.concatenate(z_err), np.concatenate(err3)
+    sigma_d = d_err.std()
+    z = (centres @ RIG.R1.T)[:, 2]
+    predicted = np.mean(z**2) / (RIG.focal_px * RIG.baseline_mm) * sigma_d
+    measured = np.sqrt(np.mean(z_err**2))
+    assert sigma_d > 0.005  # the noise is real, so the comparison means something
+    assert predicted / 2 < measured < 2 * predicted, (measured, predicted, sigma_d)
+    # depth dominates the 3-D error (lateral error is ~ Z/f * centroid noise, far smaller)
+    assert np.sqrt(np.mean(err3**2)) < 1.5 * measured + 0.02
+
+
+def test_twenty_markers_and_five_distractors_matched_correctly():
+    render = RenderConfig(distractor_blobs=5, hot_pixels=10)
+    for seed in range(8):
+        rng = np.random.default_rng(100 + seed)
+        centres, radii = marker_scene(20, rng=rng)
+        left, right = render_stereo(CALIB, centres, radii, rng=rng, config=render)
+        bl, br = detect_blobs(left), detect_blobs(right)
+        assert len(bl) == len(br) == 25, (
+            seed
+        )  # the distractors pass the blob filters: stereo must reject them
+        truth_l = project_points(CALIB, centres, camera="left")
+        truth_r = project_points(CALIB, centres, camera="right")
+        # which blob is which marker (or -1 = distractor), per image
+        lab_l = np.where(
+            _nearest(bl.centroids_px, truth_l)[0] < 0.5, _nearest(bl.centroids_px, truth_l)[1], -1
+        )
+        lab_r = np.where(
+            _nearest(br.centroids_px, truth_r)[0] < 0.5, _nearest(br.centroids_px, truth_r)[1], -1
+        )
+        res = match_and_triangulate(RIG, bl, br, StereoConfig.for_depth_range(RIG, 250.0, 800.0))
+        ml, mr = lab_l[res.left_index], lab_r[res.right_index]
+        marker_pairs = (ml >= 0) & (mr >= 0)
+        assert np.all(ml[marker_pairs] == mr[marker_pairs]), seed  # no marker matched to another marker
+        assert sorted(ml[marker_pairs]) == list(range(20)), seed  # every marker found once
+        assert not np.any((ml >= 0) != (mr >= 0)), seed  # no marker paired with a distractor
+        dist, _ = _nearest(res.points_mm[marker_pairs], centres)
+        assert dist.max() < 1.0
+
+
+def test_no_spurious_point_in_the_standard_scene():
+    for seed in range(6):
+        rng = np.random.default_rng(200 + seed)
+        centres, radii = marker_scene(20, rng=rng)
+        left, right = render_stereo(CALIB, centres, radii, rng=rng, config=STANDARD_NUISANCES)
+        res = match_and_triangulate(RIG, detect_blobs(left, BlobConfig()), detect_blobs(right, BlobConfig()))
+        dist, idx = _nearest(res.points_mm, centres)
+        assert len(res) == 20, seed
+        assert dist.max() < 0.5, seed
+        assert len(set(idx)) == 20
+
+
+def test_reprojection_gate_rejects_an_inconsistent_pair():
+    pts = np.array([[0.0, 0.0, 400.0]])
+    uv_r = project_points(CALIB, pts, camera="right") + [0.0, 1.6]  # off the epipolar line by ~1.6 px
+    left, right = _blobs_of(pts, "left"), Blobs.from_points(uv_r)
+    assert len(match_and_triangulate(RIG, left, right, StereoConfig(max_epipolar_px=2.0))) == 1
+    res = match_and_triangulate(RIG, left, right, StereoConfig(max_epipolar_px=2.0, max_reprojection_px=0.5))
+    assert len(res) == 0
+    assert len(match_and_triangulate(RIG, left, right, StereoConfig(max_epipolar_px=1.0))) == 0
+
+
+def test_disparity_range_gates_depth():
+    pts = np.array([[0.0, 0.0, 300.0], [0.0, 30.0, 1500.0]])
+    cfg = StereoConfig.for_depth_range(RIG, 200.0, 1000.0)
+    res = match_and_triangulate(RIG, _blobs_of(pts, "left"), _blobs_of(pts, "right"), cfg)
+    assert len(res) == 1 and res.points_mm[0, 2] == pytest.approx(300.0, abs=1e-3)
+
+
+def test_empty_inputs():
+    pts = np.array([[0.0, 0.0, 400.0]])
+    assert len(match_and_triangulate(RIG, Blobs.empty(), _blobs_of(pts, "right"))) == 0
+    assert len(match_and_triangulate(RIG, _blobs_of(pts, "left"), Blobs.empty())) == 0
+    e = StereoPoints.empty()
+    assert e.points_mm.shape == (0, 3) and e.left_index.dtype == np.int64
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"min_disparity_px": -1.0}, "min_disparity_px: expected >= 0"),
+        (
+            {"min_disparity_px": 100.0, "max_disparity_px": 50.0},
+            "max_disparity_px: expected > min_disparity_px",
+        ),
+        ({"max_epipolar_px": 0.0}, "max_epipolar_px: expected > 0"),
+        ({"max_reprojection_px": -2.0}, "max_reprojection_px: expected > 0"),
+        ({"max_epipolar_px": float("inf")}, "max_epipolar_px: expected a finite number"),
+        ({"ordering_tie_px": -0.1}, "ordering_tie_px: expected >= 0"),
+    ],
+)
+def test_config_rules(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        StereoConfig(**kwargs)
+
+
+def test_vertical_rig_rejected():
+    calib = simulated_calibration()
+    from dataclasses import replace
+
+    vertical = replace(calib, R=np.eye(3), T=np.array([0.0, -65.0, 0.0]))
+    with pytest.raises(ValueError, match="horizontal stereo pair"):
+        StereoRig.from_calibration(vertical)
