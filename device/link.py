@@ -281,6 +281,11 @@ class HostLink:
                 **self._n,
             )
 
+    def rtt_samples_ms(self) -> tuple[float, ...]:
+        """The last (up to 200) round-trip times sentence -> ACK, ms, oldest first."""
+        with self._lock:
+            return tuple(self._rtts)
+
     def wait_for(self, predicate: Callable[[HostLink], bool], timeout: float) -> bool:
         """Block until `predicate(self)` is true (re-checked on every received message and every 50 ms).
 

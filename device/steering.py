@@ -106,6 +106,44 @@ def aim_angles(
     return az, el, float(np.linalg.norm(lesion - tip))
 
 
+def _face_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """(F, 3) face normals with length = 2 x face area (right-hand winding)."""
+    a = v[f[:, 1]] - v[f[:, 0]]
+    b = v[f[:, 2]] - v[f[:, 0]]
+    # explicit components: several times faster than np.cross on (F, 3)
+    return np.column_stack(
+        [
+            a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1],
+            a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
+            a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0],
+        ]
+    )
+
+
+_ORIENTATION_FACES = (
+    4000  # faces sampled to decide the orientation (an average: a subsample decides it as well)
+)
+
+
+def _outward_sign(v: np.ndarray, f: np.ndarray, fn: np.ndarray, viewpoint_mm: np.ndarray) -> float:
+    """+1 if the winding's normals point outwards, else -1 (see `vertex_normals`)."""
+    centres = (v[f[:, 0]] + v[f[:, 1]] + v[f[:, 2]]) / 3.0
+    area = np.linalg.norm(fn, axis=1)
+    total = float(area.sum())
+    if total == 0.0:
+        return 1.0
+
+    def mean_cos(towards: np.ndarray) -> float:
+        d = np.linalg.norm(towards, axis=1)
+        ok = d > 0
+        return float(np.sum(np.einsum("ij,ij->i", fn[ok], towards[ok]) / d[ok]) / total)
+
+    score = mean_cos(centres - v.mean(axis=0))
+    if abs(score) < 0.2:  # nearly flat patch: away from the centroid is undecided
+        score = mean_cos(np.asarray(viewpoint_mm, dtype=float) - centres)
+    return -1.0 if score < 0 else 1.0
+
+
 def vertex_normals(
     vertices_mm: np.ndarray, faces: np.ndarray, *, viewpoint_mm: np.ndarray | tuple = (0.0, 0.0, 0.0)
 ) -> np.ndarray:
@@ -117,38 +155,38 @@ def vertex_normals(
     """
     v = np.asarray(vertices_mm, dtype=float)
     f = np.asarray(faces, dtype=np.int64)
-    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])  # length = 2 x area
-    n = np.zeros_like(v)
-    for k in range(3):
-        np.add.at(n, f[:, k], fn)
+    fn = _face_normals(v, f)
+    n = np.empty_like(v)
+    for c in range(3):
+        n[:, c] = sum(np.bincount(f[:, k], weights=fn[:, c], minlength=len(v)) for k in range(3))
     length = np.linalg.norm(n, axis=1, keepdims=True)
     n = np.divide(n, length, out=np.zeros_like(n), where=length > 0)
-
-    def mean_cos(towards: np.ndarray) -> float:
-        d = np.linalg.norm(towards, axis=1)
-        ok = d > 0
-        return float(np.mean(np.einsum("ij,ij->i", n[ok], towards[ok]) / d[ok])) if ok.any() else 0.0
-
-    score = mean_cos(v - v.mean(axis=0))
-    if abs(score) < 0.2:
-        score = mean_cos(np.asarray(viewpoint_mm, dtype=float) - v)
-    return -n if score < 0 else n
+    return n * _outward_sign(v, f, fn, np.asarray(viewpoint_mm, dtype=float))
 
 
 def tip_depth_mm(
-    tip_mm: np.ndarray, vertices_mm: np.ndarray, faces_or_normals: np.ndarray, *, tree: cKDTree | None = None
+    tip_mm: np.ndarray,
+    vertices_mm: np.ndarray,
+    faces_or_normals: np.ndarray,
+    *,
+    tree: cKDTree | None = None,
+    viewpoint_mm: np.ndarray | tuple = (0.0, 0.0, 0.0),
 ) -> float:
     """Signed depth of the needle tip below the skin: > 0 inside the body, < 0 outside, mm.
 
-    Nearest surface vertex (cKDTree) and its outward normal: depth = (vertex - tip) . normal. Good to about the
-    mesh spacing times the local curvature; exact on a plane.
+    Nearest surface vertex and its outward normal: depth = (vertex - tip) . normal. Good to about the mesh
+    spacing times the local curvature; exact on a plane. The nearest vertex comes from `tree` (a cKDTree of the
+    vertices) when given; without one a brute-force search is used, because the warped mesh changes every frame
+    and one query does not pay for building a tree (10k vertices: ~0.1 ms against ~3 ms). With faces, only the
+    faces around that vertex are used for its normal; the orientation comes from the whole mesh.
 
     Args:
         tip_mm: (3,) tip, same frame as the vertices.
         vertices_mm: (V, 3) skin surface (the warped mesh, camera frame).
-        faces_or_normals: (F, 3) int faces (normals computed, oriented outwards) or (V, 3) float outward
-            unit normals.
+        faces_or_normals: (F, 3) int faces (normal oriented outwards, see `vertex_normals`) or (V, 3) float
+            outward unit normals.
         tree: optional prebuilt cKDTree of `vertices_mm`.
+        viewpoint_mm: a point outside the body (the camera), used to orient a nearly flat mesh.
     Raises:
         ValueError: on wrong shapes.
     """
@@ -158,15 +196,33 @@ def tip_depth_mm(
     fon = np.asarray(faces_or_normals)
     if fon.ndim != 2 or fon.shape[1] != 3:
         raise ValueError(f"faces_or_normals: expected (F, 3) int faces or (V, 3) normals, got {fon.shape}")
-    if np.issubdtype(fon.dtype, np.integer):
-        normals = vertex_normals(v, fon)
-    elif fon.shape == v.shape:
-        normals = fon.astype(float)
-    else:
+    is_faces = np.issubdtype(fon.dtype, np.integer)
+    if not is_faces and fon.shape != v.shape:
         raise ValueError(f"faces_or_normals: float normals must be {v.shape}, got {fon.shape}")
     tip = np.asarray(tip_mm, dtype=float).reshape(3)
-    _, i = (tree if tree is not None else cKDTree(v)).query(tip)
-    return float((v[i] - tip) @ normals[i])
+    if tree is not None:
+        _, i = tree.query(tip)
+    else:
+        i = int(np.argmin(np.einsum("ij,ij->i", v - tip, v - tip)))
+    if is_faces:
+        f = fon.astype(np.int64, copy=False)
+        if f.size and (f.min() < 0 or f.max() >= len(v)):
+            raise ValueError(
+                f"faces_or_normals: face indices must be in [0, {len(v)}), got {f.min()}..{f.max()}"
+            )
+        n = _face_normals(v, f[(f[:, 0] == i) | (f[:, 1] == i) | (f[:, 2] == i)]).sum(axis=0)
+        norm = float(np.linalg.norm(n))
+        if norm == 0.0:
+            return math.nan
+        sample = f[:: max(1, len(f) // _ORIENTATION_FACES)]
+        n = (
+            n
+            / norm
+            * _outward_sign(v, sample, _face_normals(v, sample), np.asarray(viewpoint_mm, dtype=float))
+        )
+    else:
+        n = fon[i].astype(float)
+    return float((v[i] - tip) @ n)
 
 
 def position_noise_from_camera(

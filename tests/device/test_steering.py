@@ -547,7 +547,7 @@ def test_cone_property_insertion_commands_always_inside(dev, lesions, cone, smoo
 def test_project_into_cone_property(caz, cel, az, el, cone):
     p_az, p_el, moved = project_into_cone(az, el, (caz, cel), cone)
     assert in_cone(p_az, p_el, (caz, cel), cone + 1e-9)
-    if in_cone(az, el, (caz, cel), cone):
+    if in_cone(az, el, (caz, cel), cone - 1e-6):  # strictly inside (on the boundary, rounding decides)
         assert not moved and (p_az, p_el) == (az, el)
 
 
@@ -562,3 +562,19 @@ def test_off_pivot_tool_geometry_in_step():
     )
     assert (d.az_deg, d.el_deg) == pytest.approx((25.0, 15.0), abs=1e-7)
     assert isinstance(tool, ToolDefinition)
+
+
+def test_tip_depth_tree_and_brute_force_agree():
+    from scipy.spatial import cKDTree
+
+    v, f = _sphere(50.0)
+    rng = np.random.default_rng(0)
+    tree = cKDTree(v)
+    for tip in rng.uniform(-60, 60, (20, 3)):
+        assert tip_depth_mm(tip, v, f, tree=tree) == pytest.approx(tip_depth_mm(tip, v, f))
+
+
+def test_tip_depth_rejects_face_index_out_of_range():
+    v, f = _plane(250.0, n=3)
+    with pytest.raises(ValueError, match=r"faces_or_normals: face indices must be in \[0, 9\)"):
+        tip_depth_mm(np.zeros(3), v, f + 5)
