@@ -1,7 +1,7 @@
 """device/firmware/controller.py on a fake-time HAL: every safety and timing rule, exactly.
 
 The checks themselves live in tests/device/mpy/firmware_checks.py so that the very same code also runs under
-real MicroPython (tests/device/test_firmware_mpy.py); here they run under CPython with pytest.
+real MicroPython (tests/device/mpy/test_firmware_mpy.py); here they run under CPython with pytest.
 """
 
 from __future__ import annotations

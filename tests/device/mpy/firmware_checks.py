@@ -25,6 +25,7 @@ from device.firmware.controller import (
     battery_percent,
 )
 from device.firmware.hal import RecordingHAL
+from device.firmware.kinematics import angles_from_motors, motors_from_angles
 
 
 class Bench:
@@ -324,7 +325,7 @@ def check_framing_errors_reported_rate_limited():
     framing = [e for e in b.errors(0) if e[0] == ERR_FRAMING]
     assert len(framing) == 1 and framing[0][1] == "bad checksum", framing
     b.run(300)
-    b.send_raw(b"$ZZZ,1*" + (b"%02X" % nmea.checksum("ZZZ,1")) + b"\r\n")
+    b.send_raw(b"$ZZZ,1*" + ("%02X" % nmea.checksum("ZZZ,1")).encode() + b"\r\n")
     framing = [e for e in b.errors(0) if e[0] == ERR_FRAMING]
     assert len(framing) == 2 and framing[1][1] == "unknown tag ZZZ", framing
     assert b.fw.parser.bad_checksum == 50 and b.fw.parser.unknown == 1
@@ -418,6 +419,50 @@ def check_config_rejects_unknown_names():
         assert "unknown parameter" in str(exc)
     else:
         raise AssertionError("Config accepted an unknown name")
+
+
+def check_nmea_exact_bytes():
+    assert nmea.checksum("HBT,1") == 0x43
+    assert nmea.encode("HBT", [1]) == b"$HBT,1*43\r\n"
+    assert nmea.encode("SET", [12, 10.5, -3.0]) == b"$SET,12,10.50,-3.00*77\r\n"
+    assert (
+        nmea.encode("SET", [1, -0.001, 0.004])
+        == b"$SET,1,0.00,0.00*" + ("%02X" % nmea.checksum("SET,1,0.00,0.00")).encode() + b"\r\n"
+    )
+
+
+def check_nmea_parser_survives_damage():
+    good = nmea.encode("STA", [1, 1, 88, 12.5, -3.25, "14"])
+    stream = (
+        b"noise\x00\xff"
+        + good[:10]  # partial, cut by the next '$'
+        + b"$HBT,1*44\r\n"  # bad checksum
+        + b"$HBT,1\r\n"  # malformed
+        + b"$"
+        + b"9" * 200
+        + b"\r\n"  # overlong
+        + nmea.encode("ZZZ", [1])  # unknown
+        + good
+    )
+    for chunk in (1, 3, 7, 64, len(stream)):
+        p = nmea.Parser(nmea.DEVICE_TAGS)
+        got = []
+        for i in range(0, len(stream), chunk):
+            got += p.feed(stream[i : i + chunk])
+        assert got == [("STA", ["1", "1", "88", "12.50", "-3.25", "14"])], got
+        c = p.counters()
+        assert c["garbage"] == 7 and c["partial"] == 1 and c["bad_checksum"] == 1, c
+        assert c["malformed"] == 1 and c["overlong"] == 1 and c["unknown"] == 1 and c["valid"] == 1, c
+
+
+def check_kinematics_round_trip():
+    for az in (-90.0, -12.5, 0.0, 33.3, 90.0):
+        for el in (-40.0, -1.0, 0.0, 20.25, 45.0):
+            m1, m2 = motors_from_angles(az, el, 2.0, 3.0)
+            az2, el2 = angles_from_motors(m1, m2, 2.0, 3.0)
+            assert _close(az2, az, 1e-9) and _close(el2, el, 1e-9)
+    assert motors_from_angles(0.0, 10.0, 2.0, 3.0) == (20.0, 20.0)  # equal rotation = elevation
+    assert motors_from_angles(10.0, 0.0, 2.0, 3.0) == (30.0, -30.0)  # opposite rotation = azimuth
 
 
 def all_checks():

@@ -1,0 +1,86 @@
+// Runs the firmware checks (tests/device/mpy/firmware_checks.py) under real MicroPython: the WebAssembly port
+// from npm, @micropython/micropython-webassembly-pyscript. The firmware sources are copied unchanged into
+// MicroPython's in-memory file system as package `device.firmware`, exactly as they would be copied to a board.
+//
+//   npm ci --prefix tests/device/mpy          # once: installs the pinned MicroPython into tests/device/mpy/node_modules
+//   node tests/device/mpy/run_firmware_tests.mjs [path/to/micropython.mjs]
+//
+// Prints one line per check ("PASS name" / "FAIL name: error") and a last line
+// `RESULT {"implementation": ..., "passed": N, "failed": M, "names": [...]}`; exit code 0 only if all passed.
+// Exit code 3: the MicroPython package was not found (the pytest wrapper turns that into a skip with the reason).
+
+import fs from "node:fs";
+import path from "node:path";
+import { fileURLToPath, pathToFileURL } from "node:url";
+
+const here = path.dirname(fileURLToPath(import.meta.url));
+const repo = path.resolve(here, "..", "..", "..");
+const PKG = path.join("@micropython", "micropython-webassembly-pyscript", "micropython.mjs");
+
+function findMicroPython() {
+  const candidates = [];
+  if (process.argv[2]) candidates.push(path.resolve(process.argv[2]));
+  if (process.env.BREASTNAV_MICROPYTHON_MJS) candidates.push(path.resolve(process.env.BREASTNAV_MICROPYTHON_MJS));
+  candidates.push(path.join(here, "node_modules", PKG));
+  candidates.push(path.join(repo, "node_modules", PKG));
+  return candidates.find((p) => fs.existsSync(p));
+}
+
+const mjs = findMicroPython();
+if (!mjs) {
+  console.error(`MicroPython not found: run \`npm ci --prefix ${path.relative(process.cwd(), here) || "."}\` (looked for ${PKG})`);
+  process.exit(3);
+}
+
+const { loadMicroPython } = await import(pathToFileURL(mjs).href);
+const lines = [];
+const mp = await loadMicroPython({
+  heapsize: 8 * 1024 * 1024,
+  stdout: (line) => {
+    lines.push(line);
+    console.log(line);
+  },
+  stderr: (line) => console.error(line),
+});
+
+// the sources, unchanged, under /bn
+mp.FS.mkdir("/bn");
+mp.FS.mkdir("/bn/device");
+mp.FS.mkdir("/bn/device/firmware");
+mp.FS.writeFile("/bn/device/__init__.py", fs.readFileSync(path.join(repo, "device", "__init__.py")));
+for (const name of fs.readdirSync(path.join(repo, "device", "firmware")).sort()) {
+  if (name.endsWith(".py")) {
+    mp.FS.writeFile(`/bn/device/firmware/${name}`, fs.readFileSync(path.join(repo, "device", "firmware", name)));
+  }
+}
+mp.FS.writeFile("/bn/firmware_checks.py", fs.readFileSync(path.join(here, "firmware_checks.py")));
+
+const driver = `
+import sys
+sys.path.insert(0, "/bn")
+import json
+import firmware_checks
+passed = []
+failed = []
+for name, check in firmware_checks.all_checks():
+    try:
+        check()
+    except Exception as exc:
+        failed.append(name)
+        print("FAIL %s: %s %s" % (name, type(exc).__name__, exc))
+    else:
+        passed.append(name)
+        print("PASS %s" % name)
+impl = "%s %s" % (sys.implementation.name, ".".join(str(v) for v in sys.implementation.version[:3]))
+print("RESULT " + json.dumps({"implementation": impl, "passed": len(passed), "failed": len(failed), "names": passed + failed}))
+`;
+
+try {
+  mp.runPython(driver);
+} catch (err) {
+  console.error(`MicroPython raised: ${err.type || ""} ${err.message || err}`);
+  process.exit(1);
+}
+const result = lines.filter((l) => l.startsWith("RESULT ")).pop();
+if (!result) process.exit(1);
+process.exit(JSON.parse(result.slice(7)).failed === 0 ? 0 : 1);
