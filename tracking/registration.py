@@ -174,11 +174,13 @@ class BreastRegistration:
     centres_mm: np.ndarray | None = None
     coeffs: np.ndarray | None = None
 
-    def apply(self, points_mri: np.ndarray) -> np.ndarray:
+    def apply(self, points_mri: np.ndarray, *, distances_mm: np.ndarray | None = None) -> np.ndarray:
         """Map points from the MRI frame to the camera frame.
 
         Args:
             points_mri: (K, 3) or (3,) mm, MRI (RAS) frame.
+            distances_mm: optional (K, N) precomputed distances from the points to ALL N model markers (e.g.
+                for a surface mesh that is warped every frame); the columns of the markers used are taken.
         Returns:
             (K, 3) (or (3,)) mm, camera frame.
         """
@@ -193,8 +195,32 @@ class BreastRegistration:
             n = len(self.centres_mm)
             c = self.coeffs
             out = p2 @ c[n + 1 :] + c[n]
-            out -= cdist(p2, self.centres_mm) @ c[:n]
+            if distances_mm is not None:
+                d = np.asarray(distances_mm)
+                if d.shape != (len(p2), len(self.used)):
+                    raise ValueError(
+                        f"distances_mm: expected shape {(len(p2), len(self.used))}, got {d.shape}"
+                    )
+                out -= d[:, self.used] @ c[:n]
+            else:
+                out -= cdist(p2, self.centres_mm) @ c[:n]
         return out[0] if single else out
+
+    def lesion_error(self, model_markers_mri: np.ndarray, lesion_mri: np.ndarray, *, fle_mm: float) -> float:
+        """Expected RMS error (mm) of `apply(lesion_mri)` from isotropic marker noise of RMS `fle_mm`.
+
+        Exact for the TPS (linear in the markers), Fitzpatrick's formula for rigid; see expected_lesion_error.
+
+        Args:
+            model_markers_mri: (N, 3) the model markers this registration was fitted with.
+            lesion_mri: (3,) mm. fle_mm: RMS 3-D marker localisation error, mm.
+        """
+        src = np.asarray(model_markers_mri, dtype=np.float64)[self.used]
+        lesion = np.asarray(lesion_mri, dtype=np.float64)
+        if self.mode == "tps":
+            b = tps_weights(src, lesion.reshape(1, 3), smoothing=self.smoothing)[0]
+            return float(np.linalg.norm(b) * fle_mm)
+        return rigid_tre_rms(src, lesion, fle_mm=fle_mm)
 
 
 def fit_breast(
@@ -331,10 +357,7 @@ def expected_lesion_error(
     reg = fit_breast(model_markers_mri, markers_camera, mode=mode, smoothing=smoothing)
     src = np.asarray(model_markers_mri, dtype=np.float64)[reg.used]
     if method == "analytic":
-        if reg.mode == "tps":
-            b = tps_weights(src, lesion[None, :], smoothing=reg.smoothing)[0]
-            return float(np.linalg.norm(b) * fle_mm)
-        return rigid_tre_rms(src, lesion, fle_mm=fle_mm)
+        return reg.lesion_error(model_markers_mri, lesion, fle_mm=fle_mm)
     if method != "montecarlo":
         raise ValueError(f"method: expected 'analytic' or 'montecarlo', got {method!r}")
     if n_samples < 1:

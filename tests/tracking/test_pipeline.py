@@ -1,0 +1,146 @@
+"""tracking/pipeline.py on simulated stereo pairs (tissue-deformed breast + needle tool, rendered IR images)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from app.bench.pipeline import simulated_frame, simulated_model
+from tracking.pipeline import PipelineConfig, PipelineContext, PipelineState, process_frame, result_to_json
+from tracking.stereo import StereoRig
+
+
+@pytest.fixture(scope="module")
+def frame():
+    return simulated_frame(1)
+
+
+@pytest.fixture(scope="module")
+def context(frame):
+    return PipelineContext(rig=StereoRig.from_calibration(frame.calib), model=frame.model, tool=frame.tool)
+
+
+def test_full_frame(frame, context):
+    result, state = process_frame(
+        frame.left, frame.right, context=context, config=PipelineConfig(), state=None, index=7
+    )
+    assert result.index == 7 and isinstance(state, PipelineState) and state.frames == 1
+    assert len(result.points.points_mm) == 14 and result.missing == () and result.spurious == ()
+    assert result.reacquired
+    # every marker labelled, at its true position
+    assert np.linalg.norm(result.markers_camera_mm - frame.markers_cam, axis=1).max() < 0.5
+    # tool pose from Kabsch on its 4 markers
+    assert result.tool is not None
+    assert np.linalg.norm(result.tool.tip_mm - frame.tip_cam) < 0.5
+    assert (
+        np.degrees(
+            np.arccos(np.clip(result.tool.axis @ (frame.T_camera_tool[:3, :3] @ frame.tool.axis), -1, 1))
+        )
+        < 0.5
+    )
+    assert set(result.tool.point_indices.tolist()).isdisjoint(result.labels.tolist())
+    # TPS lesion estimate beats the undeformed (rigid-truth) position and comes with its expected error
+    reg = result.registration
+    assert reg is not None and reg.mode == "tps" and reg.n_markers == 10 and not reg.fell_back
+    est = result.lesions[0]
+    err = np.linalg.norm(est.estimate_mm - frame.lesion_cam)
+    assert err < 2.0 < np.linalg.norm(frame.lesion_rigid_cam - frame.lesion_cam)
+    assert 0.05 < est.expected_error_mm < 1.0
+    # the surface is warped and passes close to the markers (7 mm off the skin)
+    assert result.surface_camera_mm.shape == frame.model.surface.vertices_mm.shape
+    d = np.linalg.norm(result.surface_camera_mm[:, None] - frame.markers_cam[None], axis=-1).min(axis=0)
+    assert np.all(d < 15.0)
+    assert {"blobs", "stereo", "tool", "labelling", "registration", "lesions", "surface", "total"} <= set(
+        result.stage_ms
+    )
+    assert all(v >= 0 for v in result.stage_ms.values())
+
+
+def test_second_frame_tracks_without_reacquiring(frame, context):
+    config = PipelineConfig()
+    r1, s1 = process_frame(frame.left, frame.right, context=context, config=config, state=None)
+    r2, s2 = process_frame(frame.left, frame.right, context=context, config=config, state=s1, index=1)
+    assert r1.reacquired and not r2.reacquired and s2.frames == 2
+    assert np.array_equal(r1.labels, r2.labels)
+
+
+def test_hidden_markers_are_missing_and_rigid_mode(frame, context):
+    hidden = simulated_frame(1, hidden=(2, 5))
+    config = PipelineConfig(registration="rigid")
+    result, _ = process_frame(hidden.left, hidden.right, context=context, config=config, state=None)
+    assert result.missing == (2, 5)
+    assert np.all(np.isnan(result.markers_camera_mm[[2, 5]]))
+    assert result.registration.mode == "rigid" and not result.registration.fell_back
+    doc = result_to_json(result)
+    assert doc["markers"][2] is None and doc["markers"][5] is None and doc["missing"] == [2, 5]
+    assert doc["registration"]["mode"] == "rigid"
+
+
+def test_too_few_markers_fall_back_to_rigid_with_message(frame, context):
+    hidden = simulated_frame(1, hidden=(0, 2, 4, 6, 8, 9))
+    config = PipelineConfig(labelling=PipelineConfig().labelling)
+    result, _ = process_frame(hidden.left, hidden.right, context=context, config=config, state=None)
+    assert int(np.sum(result.labels >= 0)) == 4
+    assert result.registration.mode == "rigid" and result.registration.fell_back
+    assert "TPS needs >= 5 markers, 4 found" in result.registration.message
+
+
+def test_no_tool_in_view(frame, context):
+    notool = simulated_frame(1, with_tool=False)
+    result, _ = process_frame(notool.left, notool.right, context=context, config=PipelineConfig(), state=None)
+    assert result.tool is None and result.tool_message == "tool not found"
+    assert result.missing == () and result_to_json(result)["tool"] is None
+
+
+def test_points_only_context(frame):
+    ctx = PipelineContext(rig=StereoRig.from_calibration(frame.calib), model=None, tool=None)
+    result, _ = process_frame(frame.left, frame.right, context=ctx, config=PipelineConfig(), state=None)
+    assert len(result.points.points_mm) == 14 and result.registration is None and result.tool is None
+    doc = result_to_json(result)
+    assert len(doc["points_mm"]) == 14 and doc["lesions"] == []
+
+
+def test_json_is_plain_and_complete(frame, context):
+    import json
+
+    result, _ = process_frame(frame.left, frame.right, context=context, config=PipelineConfig(), state=None)
+    doc = result_to_json(result)
+    text = json.dumps(doc)  # plain types only
+    assert "NaN" not in text
+    assert set(doc) >= {
+        "points_mm",
+        "markers",
+        "missing",
+        "tool",
+        "lesions",
+        "confidence",
+        "reacquired",
+        "stage_ms",
+    }
+    assert set(doc["tool"]) >= {"T_camera_tool", "tip_mm", "axis", "fre_mm"}
+    assert doc["lesions"][0]["name"] == "lesion-1" and len(doc["lesions"][0]["estimate_mm"]) == 3
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="labelling_method: expected one of"):
+        PipelineConfig(labelling_method="guess")
+    with pytest.raises(ValueError, match="registration: expected one of"):
+        PipelineConfig(registration="affine")
+    with pytest.raises(ValueError, match="fle_mm: expected a number >= 0"):
+        PipelineConfig(fle_mm=-1.0)
+
+
+def test_surface_precomputation_matches_direct_warp():
+    from tracking.registration import fit_breast
+
+    model = simulated_model(3, n_vertices=500)
+    frame = simulated_frame(1)
+    ctx = PipelineContext(rig=StereoRig.from_calibration(frame.calib), model=model, tool=None)
+    assert ctx.surface_distances_mm.shape == (len(model.surface.vertices_mm), len(model.markers_mm))
+    cam = frame.markers_cam.copy()
+    cam[4] = np.nan
+    reg = fit_breast(model.markers_mm, cam)
+    v = model.surface.vertices_mm
+    assert np.allclose(reg.apply(v, distances_mm=ctx.surface_distances_mm), reg.apply(v), atol=1e-9)
+    with pytest.raises(ValueError, match="distances_mm: expected shape"):
+        reg.apply(v, distances_mm=ctx.surface_distances_mm[:, :5])

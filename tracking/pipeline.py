@@ -1,0 +1,362 @@
+"""The per-frame pipeline: stereo IR pair -> blobs -> 3-D points -> tool pose + breast labels -> registration ->
+lesion estimate(s) and warped surface, as one immutable FrameResult.
+
+Order inside a frame: the tool is found first (by its segment-length table) and its points are excluded, then
+the breast markers are labelled (frame-to-frame tracking with re-acquisition), then Kabsch gives the tool pose
+and the TPS (or rigid) registration maps the lesions and the surface from MRI to camera. Each stage's wall
+time goes into `FrameResult.stage_ms`.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+from scipy.spatial.distance import cdist
+
+from mri.model import PatientModel
+from tracking.blobs import BlobConfig, Blobs, detect_blobs
+from tracking.labelling import LabelConfig, LabelState, find_tool, label_markers
+from tracking.registration import BreastRegistration, fit_breast, fit_rigid
+from tracking.stereo import StereoConfig, StereoPoints, StereoRig, match_and_triangulate
+from tracking.tool import ToolDefinition
+
+LABELLING_METHODS = ("production", "paper-distance", "paper-permutation")
+REGISTRATION_MODES = ("tps", "rigid")
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """Per-frame pipeline settings (every field may change between frames).
+
+    Attributes:
+        blobs, stereo, labelling: the stage configurations.
+        labelling_method: "production" | "paper-distance" | "paper-permutation".
+        registration: "tps" | "rigid".
+        tps_smoothing: TPS lambda >= 0.
+        fle_mm: RMS 3-D marker localisation error used for the expected lesion error, mm.
+        warp_surface: map the model's surface mesh into the camera frame every frame.
+    """
+
+    blobs: BlobConfig = field(default_factory=BlobConfig)
+    stereo: StereoConfig = field(default_factory=StereoConfig)
+    labelling: LabelConfig = field(default_factory=LabelConfig)
+    labelling_method: Literal["production", "paper-distance", "paper-permutation"] = "production"
+    registration: Literal["tps", "rigid"] = "tps"
+    tps_smoothing: float = 0.0
+    fle_mm: float = 0.3
+    warp_surface: bool = True
+
+    def __post_init__(self) -> None:
+        if self.labelling_method not in LABELLING_METHODS:
+            raise ValueError(
+                f"labelling_method: expected one of {LABELLING_METHODS}, got {self.labelling_method!r}"
+            )
+        if self.registration not in REGISTRATION_MODES:
+            raise ValueError(f"registration: expected one of {REGISTRATION_MODES}, got {self.registration!r}")
+        if not np.isfinite(self.tps_smoothing) or self.tps_smoothing < 0:
+            raise ValueError(f"tps_smoothing: expected a number >= 0, got {self.tps_smoothing!r}")
+        if not np.isfinite(self.fle_mm) or self.fle_mm < 0:
+            raise ValueError(f"fle_mm: expected a number >= 0, got {self.fle_mm!r}")
+
+
+@dataclass(frozen=True)
+class PipelineContext:
+    """What stays fixed during a session: the stereo rig, the patient model (None: points and tool only) and
+    the tool. Distances from the surface vertices to the model markers are precomputed here."""
+
+    rig: StereoRig
+    model: PatientModel | None
+    tool: ToolDefinition | None
+    surface_distances_mm: np.ndarray | None = field(default=None, init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        if self.model is not None and self.model.surface is not None:
+            d = cdist(self.model.surface.vertices_mm, self.model.markers_mm)
+            object.__setattr__(self, "surface_distances_mm", d)
+
+
+@dataclass(frozen=True)
+class ToolPose:
+    """The tracked needle tool. T_camera_tool (4, 4); tip_mm (3,) and axis (3,) unit in the camera frame;
+    fre_mm: RMS residual of the 4-marker fit; point_indices (4,) into FrameResult.points, tool-marker order."""
+
+    T_camera_tool: np.ndarray
+    tip_mm: np.ndarray
+    axis: np.ndarray
+    fre_mm: float
+    point_indices: np.ndarray
+
+
+@dataclass(frozen=True)
+class LesionEstimate:
+    """name; estimate_mm (3,) camera frame; expected_error_mm: RMS error expected from marker noise (FLE)."""
+
+    name: str
+    estimate_mm: np.ndarray
+    expected_error_mm: float
+
+
+@dataclass(frozen=True)
+class FrameResult:
+    """Everything one frame produced (immutable; safe to hand to other threads).
+
+    Attributes:
+        index, t_capture: the frame's index and capture time (s, monotonic).
+        blobs_left, blobs_right: detected blobs.
+        points: triangulated stereo points (camera frame).
+        labels: (N,) per model marker: index into points, -1 missing.
+        markers_camera_mm: (N, 3) labelled marker positions, NaN where missing.
+        missing: model-marker indices not found.
+        spurious: point indices that are neither tool nor breast marker.
+        confidence: labelling confidence 0..1; reacquired: labelling restarted from scratch this frame.
+        tool: the tool pose or None (not seen, or its fit worse than tool.max_fre_mm).
+        registration: the breast registration or None (no model, or < 3 markers).
+        lesions: per model lesion, the estimate in the camera frame.
+        surface_camera_mm: (V, 3) warped surface or None.
+        stage_ms: wall time per stage (blobs, stereo, tool, labelling, registration, lesions, surface, total).
+        tool_message: why no tool pose (empty when there is one).
+    """
+
+    index: int
+    t_capture: float
+    blobs_left: Blobs
+    blobs_right: Blobs
+    points: StereoPoints
+    labels: np.ndarray
+    markers_camera_mm: np.ndarray
+    missing: tuple[int, ...]
+    spurious: tuple[int, ...]
+    confidence: float
+    reacquired: bool
+    tool: ToolPose | None
+    registration: BreastRegistration | None
+    lesions: tuple[LesionEstimate, ...]
+    surface_camera_mm: np.ndarray | None
+    stage_ms: dict[str, float]
+    tool_message: str = ""
+
+
+@dataclass(frozen=True)
+class PipelineState:
+    """Carried from frame to frame: the labelling state and the number of frames processed."""
+
+    label_state: LabelState | None = None
+    frames: int = 0
+    method: str = ""
+
+
+def _ms(t0: float) -> float:
+    return (time.perf_counter() - t0) * 1e3
+
+
+def process_frame(
+    left: np.ndarray,
+    right: np.ndarray,
+    *,
+    context: PipelineContext,
+    config: PipelineConfig,
+    state: PipelineState | None,
+    index: int = 0,
+    t_capture: float = 0.0,
+) -> tuple[FrameResult, PipelineState]:
+    """Run the whole per-frame pipeline on one stereo pair.
+
+    Args:
+        left, right: (H, W) uint8 IR images.
+        context: rig, model, tool.
+        config: pipeline settings.
+        state: the previous frame's PipelineState, or None at start-up.
+        index, t_capture: frame index and capture time (s), copied into the result.
+    Returns:
+        (FrameResult, new PipelineState).
+    """
+    stage: dict[str, float] = {}
+    t_start = time.perf_counter()
+    if state is None or state.method != config.labelling_method:
+        state = PipelineState(method=config.labelling_method)
+
+    t0 = time.perf_counter()
+    blobs_left = detect_blobs(left, config.blobs)
+    blobs_right = detect_blobs(right, config.blobs)
+    stage["blobs"] = _ms(t0)
+
+    t0 = time.perf_counter()
+    points = match_and_triangulate(context.rig, blobs_left, blobs_right, config.stereo)
+    stage["stereo"] = _ms(t0)
+    pts = points.points_mm
+    m = len(pts)
+
+    t0 = time.perf_counter()
+    tool_pose: ToolPose | None = None
+    tool_message = ""
+    exclude = np.zeros(m, dtype=bool)
+    tool = context.tool
+    if tool is not None:
+        match = find_tool(pts, tool.markers_mm, tolerance_mm=tool.match_tolerance_mm) if m >= 4 else None
+        if match is None:
+            tool_message = "tool not found"
+        else:
+            idx = np.asarray(match.indices, dtype=np.int64)
+            fit = fit_rigid(pts[idx], tool.markers_mm)
+            exclude[idx] = True  # claimed even when rejected: never breast markers
+            if fit.fre_mm > tool.max_fre_mm:
+                tool_message = f"tool fit FRE {fit.fre_mm:.2f} mm > max_fre_mm {tool.max_fre_mm:g}"
+            else:
+                T = fit.T_fixed_moving
+                tool_pose = ToolPose(
+                    T_camera_tool=T,
+                    tip_mm=T[:3, :3] @ tool.tip_mm + T[:3, 3],
+                    axis=T[:3, :3] @ tool.axis,
+                    fre_mm=fit.fre_mm,
+                    point_indices=idx,
+                )
+    stage["tool"] = _ms(t0)
+
+    model = context.model
+    registration: BreastRegistration | None = None
+    lesions: list[LesionEstimate] = []
+    surface = None
+    if model is None:
+        labels = np.zeros(0, dtype=np.int64)
+        markers_cam = np.zeros((0, 3))
+        confidence, reacquired = 0.0, False
+        label_state = None
+        stage["labelling"] = 0.0
+    else:
+        t0 = time.perf_counter()
+        lab, label_state = label_markers(
+            pts,
+            model.markers_mm,
+            state.label_state,
+            config.labelling,
+            method=config.labelling_method,
+            exclude=exclude,
+        )
+        stage["labelling"] = _ms(t0)
+        labels = np.asarray(lab.labels, dtype=np.int64)
+        confidence, reacquired = float(lab.confidence), bool(lab.reacquired)
+        markers_cam = np.full((len(labels), 3), np.nan)
+        found = labels >= 0
+        markers_cam[found] = pts[labels[found]]
+
+        t0 = time.perf_counter()
+        if int(found.sum()) >= 3:
+            try:
+                registration = fit_breast(
+                    model.markers_mm, markers_cam, mode=config.registration, smoothing=config.tps_smoothing
+                )
+            except ValueError:  # degenerate layout (e.g. collinear markers found): no registration this frame
+                registration = None
+        stage["registration"] = _ms(t0)
+
+        t0 = time.perf_counter()
+        if registration is not None:
+            for les in model.lesions:
+                lesions.append(
+                    LesionEstimate(
+                        name=les.name,
+                        estimate_mm=registration.apply(les.centroid_mm),
+                        expected_error_mm=registration.lesion_error(
+                            model.markers_mm, les.centroid_mm, fle_mm=config.fle_mm
+                        ),
+                    )
+                )
+        stage["lesions"] = _ms(t0)
+
+        t0 = time.perf_counter()
+        if registration is not None and config.warp_surface and model.surface is not None:
+            surface = registration.apply(model.surface.vertices_mm, distances_mm=context.surface_distances_mm)
+        stage["surface"] = _ms(t0)
+
+    claimed = exclude.copy()
+    claimed[labels[labels >= 0]] = True
+    spurious = tuple(int(i) for i in np.nonzero(~claimed)[0])
+    stage["total"] = _ms(t_start)
+    result = FrameResult(
+        index=int(index),
+        t_capture=float(t_capture),
+        blobs_left=blobs_left,
+        blobs_right=blobs_right,
+        points=points,
+        labels=labels,
+        markers_camera_mm=markers_cam,
+        missing=tuple(int(i) for i in np.nonzero(labels < 0)[0]),
+        spurious=spurious,
+        confidence=confidence,
+        reacquired=reacquired,
+        tool=tool_pose,
+        registration=registration,
+        lesions=tuple(lesions),
+        surface_camera_mm=surface,
+        stage_ms=stage,
+        tool_message=tool_message,
+    )
+    return result, PipelineState(
+        label_state=label_state, frames=state.frames + 1, method=config.labelling_method
+    )
+
+
+def _num(x: float, decimals: int) -> float | None:
+    x = float(x)
+    return round(x, decimals) if np.isfinite(x) else None
+
+
+def _arr(a: np.ndarray, decimals: int) -> Any:
+    return np.round(np.asarray(a, dtype=np.float64), decimals).tolist()
+
+
+def result_to_json(result: FrameResult, *, decimals: int = 3) -> dict[str, Any]:
+    """The `breastnav locate` JSON fields of a frame (mm, camera frame; null where not found).
+
+    Keys: points_mm, n_blobs [left, right], markers (per model marker [x, y, z] or null), missing, spurious,
+    confidence, reacquired, tool ({T_camera_tool, tip_mm, axis, fre_mm, point_indices} or null), registration
+    ({mode, fell_back, message, fre_mm, rigid_fre_mm, n_markers} or null), lesions ([{name, estimate_mm,
+    expected_error_mm}]), stage_ms.
+    """
+    tool = None
+    if result.tool is not None:
+        tool = {
+            "T_camera_tool": _arr(result.tool.T_camera_tool, 6),
+            "tip_mm": _arr(result.tool.tip_mm, decimals),
+            "axis": _arr(result.tool.axis, 6),
+            "fre_mm": _num(result.tool.fre_mm, decimals),
+            "point_indices": [int(i) for i in result.tool.point_indices],
+        }
+    reg = None
+    if result.registration is not None:
+        r = result.registration
+        reg = {
+            "mode": r.mode,
+            "fell_back": bool(r.fell_back),
+            "message": r.message,
+            "fre_mm": _num(r.fre_mm, decimals),
+            "rigid_fre_mm": _num(r.rigid_fre_mm, decimals),
+            "n_markers": int(r.n_markers),
+        }
+    markers = [
+        None if not np.all(np.isfinite(row)) else _arr(row, decimals) for row in result.markers_camera_mm
+    ]
+    return {
+        "points_mm": _arr(result.points.points_mm, decimals),
+        "n_blobs": [len(result.blobs_left.centroids_px), len(result.blobs_right.centroids_px)],
+        "markers": markers,
+        "missing": list(result.missing),
+        "spurious": list(result.spurious),
+        "confidence": _num(result.confidence, 4),
+        "reacquired": bool(result.reacquired),
+        "tool": tool,
+        "tool_message": result.tool_message,
+        "registration": reg,
+        "lesions": [
+            {
+                "name": les.name,
+                "estimate_mm": _arr(les.estimate_mm, decimals),
+                "expected_error_mm": _num(les.expected_error_mm, decimals),
+            }
+            for les in result.lesions
+        ],
+        "stage_ms": {k: round(v, 3) for k, v in result.stage_ms.items()},
+    }
