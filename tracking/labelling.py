@@ -215,7 +215,9 @@ class LabelConfig:
     gate_max_mm: largest gate, for markers predicted without a recent measurement.
     strain_abs_mm, strain_rel: frame-to-frame distance check, |d - d_prev| <= abs + rel * d_prev.
     drift_mm_per_frame: growth of that tolerance (and of the gate) per frame a pair/marker goes unmeasured.
-    predicted_tol_mm: extra tolerance of distances to markers predicted from the model at re-acquisition.
+    predicted_tol_mm: initial gate growth of markers predicted from the model at re-acquisition.
+    gate_model_mm: gate around a missing marker's prediction from the model (affine fit to the markers seen).
+    gate_reappear_mm: gate around a missing marker's last position carried along with the others' motion.
     model_abs_mm, model_rel: re-acquisition against the model distance matrix, |d - d_model| <= abs + rel * d_model
         (covers the breast's deformation since the MRI).
     max_rigid_rms_mm: a re-acquired set whose proper rigid fit to the model is worse than this is rejected
@@ -233,8 +235,10 @@ class LabelConfig:
     gate_max_mm: float = 15.0
     strain_abs_mm: float = 2.0
     strain_rel: float = 0.02
-    drift_mm_per_frame: float = 0.05
-    predicted_tol_mm: float = 6.0
+    drift_mm_per_frame: float = 0.03
+    predicted_tol_mm: float = 0.0
+    gate_model_mm: float = 8.0
+    gate_reappear_mm: float = 3.0
     model_abs_mm: float = 4.0
     model_rel: float = 0.12
     max_rigid_rms_mm: float = 8.0
@@ -251,7 +255,8 @@ class LabelConfig:
             "gate_mm",
             "gate_max_mm",
             "strain_abs_mm",
-            "predicted_tol_mm",
+            "gate_model_mm",
+            "gate_reappear_mm",
             "model_abs_mm",
             "max_rigid_rms_mm",
             "missing_penalty_mm",
@@ -261,7 +266,7 @@ class LabelConfig:
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise ValueError(f"LabelConfig.{name}: expected a finite number > 0, got {v!r}")
-        for name in ("strain_rel", "drift_mm_per_frame", "model_rel"):
+        for name in ("strain_rel", "drift_mm_per_frame", "model_rel", "predicted_tol_mm"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"LabelConfig.{name}: expected a finite number >= 0, got {v!r}")
@@ -316,23 +321,28 @@ class LabelResult:
 class LabelState:
     """Carried from frame to frame (treat as opaque). Arrays are per model marker.
 
-    positions_mm: (N, 3) last measured or predicted positions; velocity_mm: (N, 3) per frame;
-    uncertainty_mm: (N,) growth of the gate since last measured; ref_distances_mm: (N, N) reference distances
-    (follow the deformation); ref_tol_mm: (N, N) extra tolerance of those references; labels: (N,) last labels;
-    seen: (N,) bool measured last frame; lost: the next frame must re-acquire; frames: frames processed.
+    positions_mm: (N, 3) last measured positions, or for missing markers their last position carried along
+        with the rigid motion of the markers seen (camera frame); velocity_mm: (N, 3) per frame;
+    uncertainty_mm: (N,) gate growth since last measured; ref_distances_mm: (N, N) reference distances (the
+        last measured configuration: they follow the deformation); labels: (N,) last labels (into that frame's
+        points); seen: (N,) measured last frame; measured: (N,) measured since the last re-acquisition;
+    backup_mm: (N, 3) for markers re-found last frame (tentative), the position they had been carried to
+        before (NaN otherwise): restored if the re-found point does not persist;
+    lost: the next frame must re-acquire; method: the method that made the state; frames: frames processed.
     """
 
     positions_mm: np.ndarray
     velocity_mm: np.ndarray
     uncertainty_mm: np.ndarray
     ref_distances_mm: np.ndarray
-    ref_tol_mm: np.ndarray
     labels: np.ndarray
     seen: np.ndarray
     lost: bool
     method: str
     frames: int = 0
     model_distances_mm: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
+    measured: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    backup_mm: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
 
 
 # ------------------------------------------------------------------------------------------------ re-acquisition
@@ -461,107 +471,155 @@ def _state_after_reacquire(
     if (~found).any():
         pos[~found] = _affine_predict(model[found], pos[found], model[~found])
         unc[~found] = config.predicted_tol_mm
-    ref = _pairwise(pos)
-    tol = np.zeros((n, n))
-    tol[~found, :] = config.predicted_tol_mm
-    tol[:, ~found] = config.predicted_tol_mm
     return LabelState(
         positions_mm=pos,
         velocity_mm=np.zeros((n, 3)),
         uncertainty_mm=unc,
-        ref_distances_mm=ref,
-        ref_tol_mm=tol,
+        ref_distances_mm=_pairwise(pos),
         labels=lab.copy(),
         seen=found.copy(),
         lost=False,
         method="production",
         frames=frames,
         model_distances_mm=dm,
+        measured=found.copy(),
+        backup_mm=np.full((n, 3), np.nan),
     )
 
 
+def _gated_assignment(cost: np.ndarray) -> np.ndarray:
+    """Rows -> columns of a cost matrix in units of the gate (> 1 = outside); each row may stay unassigned
+    at cost 1 (a dummy "missing" column per row). Returns (R,) column index or -1."""
+    r, k = cost.shape
+    full = np.full((r, k + r), _BIG)
+    full[:, :k] = np.where(cost > 1.0, _BIG, cost)
+    full[np.arange(r), k + np.arange(r)] = 1.0
+    rows, cols = linear_sum_assignment(full)
+    out = -np.ones(r, dtype=np.int64)
+    ok = (cols < k) & (full[rows, cols] < _BIG)
+    out[rows[ok]] = cols[ok]
+    return out
+
+
+def _dist(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    d = a[:, None, :] - b[None, :, :]
+    return np.sqrt(np.einsum("ijk,ijk->ij", d, d))
+
+
 def _track(
-    p: np.ndarray, state: LabelState, dm: np.ndarray, config: LabelConfig
+    p: np.ndarray, state: LabelState, model: np.ndarray, dm: np.ndarray, config: LabelConfig
 ) -> tuple[np.ndarray, float, LabelState] | None:
-    """One tracking step on candidate points p (K, 3). None when the track is lost."""
+    """One tracking step on candidate points p (K, 3). None when the track is lost.
+
+    Stage 1, the markers seen in the previous frame: gated assignment around their predicted positions, then
+    (a) their distances checked against the previous frame's (strain tolerance: slow deformation passes) and
+    (b) their positions checked against the rigid motion of the others this frame (a marker that jumps by more
+    than `gate_reappear_mm` relative to the rest has been replaced by a nearby spurious point).
+    Stage 2, the missing markers: gated around their last position carried along with that rigid motion
+    (gate growing while unseen) or, for markers never measured since re-acquisition, around their prediction
+    by an affine fit of the model to the stage-1 markers. Markers re-found in stage 2 are tentative for one
+    frame: if their point does not persist, their carried position is restored.
+    """
     n = len(state.positions_mm)
     k = len(p)
     if k == 0:
         return None
-    pred = state.positions_mm + state.velocity_mm if config.constant_velocity else state.positions_mm
-    gate = np.minimum(config.gate_mm + state.uncertainty_mm, config.gate_max_mm)
-    diff = pred[:, None, :] - p[None, :, :]
-    cost = np.sqrt(np.einsum("ijk,ijk->ij", diff, diff))
-    cost[cost > gate[:, None]] = _BIG
-    full = np.full((n, k + n), _BIG)
-    full[:, :k] = cost
-    full[np.arange(n), k + np.arange(n)] = gate
-    rows, cols = linear_sum_assignment(full)
     lab = -np.ones(n, dtype=np.int64)
-    ok = (cols < k) & (full[rows, cols] < _BIG)
-    lab[rows[ok]] = cols[ok]
-    # check the assigned set against the reference distances (previous frame, deformation absorbed)
+    tracked = np.flatnonzero(state.seen)
+    pred = state.positions_mm[tracked]
+    if config.constant_velocity:
+        pred = pred + state.velocity_mm[tracked]
+    lab[tracked] = _gated_assignment(_dist(pred, p) / config.gate_mm)
     resid2 = None
-    while True:
+    while True:  # (a) distances against the previous frame
         sel = np.flatnonzero(lab >= 0)
         if len(sel) < 2:
             break
-        q = p[lab[sel]]
-        dobs = _pairwise(q)
         dref = state.ref_distances_mm[np.ix_(sel, sel)]
-        tol = config.strain_abs_mm + config.strain_rel * dref + state.ref_tol_mm[np.ix_(sel, sel)]
-        r = np.abs(dobs - dref) / tol
-        viol = r > 1.0
-        nv = viol.sum(axis=1)
+        r = np.abs(_pairwise(p[lab[sel]]) - dref) / (config.strain_abs_mm + config.strain_rel * dref)
+        nv = (r > 1.0).sum(axis=1)
         if not nv.any():
-            resid2 = r
+            resid2 = r[np.triu_indices(len(sel), 1)]
             break
-        # drop the marker with most violations; ties: the least trusted (largest uncertainty), then worst residual
-        worst = max(range(len(sel)), key=lambda i: (nv[i], state.uncertainty_mm[sel[i]], r[i].sum()))
+        worst = max(
+            range(len(sel)), key=lambda i: (nv[i], r[i].sum())
+        )  # most violations, then worst residual
         lab[sel[worst]] = -1
+    while True:  # (b) positions against the others' rigid motion
+        sel = np.flatnonzero(lab >= 0)
+        if len(sel) < 3:
+            return None
+        q = p[lab[sel]]
+        r_, t_, _ = _kabsch(q, state.positions_mm[sel])
+        res = np.linalg.norm(q - (state.positions_mm[sel] @ r_.T + t_), axis=1)
+        w = int(np.argmax(res))
+        if res[w] <= config.gate_reappear_mm or len(sel) <= 3:
+            break
+        lab[sel[w]] = -1
+    sel1 = sel
+    q1 = q
+    stage1 = lab >= 0  # confirmed: tracked from the previous frame and consistent
+    missing = np.flatnonzero(lab < 0)
+    # last positions carried along with this frame's rigid motion; tentative re-finds revert to their backup
+    base = state.positions_mm.copy()
+    tent = np.isfinite(state.backup_mm[:, 0]) & (lab < 0)
+    base[tent] = state.backup_mm[tent]
+    carried = base.copy()
+    refound = np.zeros(n, dtype=bool)
+    if missing.size:
+        carried[missing] = base[missing] @ r_.T + t_
+        free = np.setdiff1d(np.arange(k), lab[sel1], assume_unique=True)
+        if free.size:
+            pf = p[free]
+            gate = np.minimum(config.gate_reappear_mm + state.uncertainty_mm[missing], config.gate_max_mm)
+            cost = _dist(carried[missing], pf) / gate[:, None]
+            never = ~state.measured[missing]
+            if never.any() and len(sel1) >= 5:
+                mp = _affine_predict(model[sel1], q1, model[missing[never]])
+                cost[never] = np.minimum(cost[never], _dist(mp, pf) / config.gate_model_mm)
+            got = _gated_assignment(cost)
+            lab[missing[got >= 0]] = free[got[got >= 0]]
+            refound[missing[got >= 0]] = True
     found = lab >= 0
     nf = int(found.sum())
     if nf < config.min_markers or nf < 0.5 * int(state.seen.sum()):
         return None
     sel = np.flatnonzero(found)
     q = p[lab[sel]]
-    # a wrong lock drifts away from the model: check tracked distances against it, loosely
+    # a wrong lock drifts away from the model: check the tracked distances against it, loosely
     dobs = _pairwise(q)
     dmod = dm[np.ix_(sel, sel)]
     iu = np.triu_indices(nf, 1)
     mviol = np.mean(np.abs(dobs - dmod)[iu] > (config.model_abs_mm + config.model_rel * dmod)[iu])
     if mviol > config.max_model_violation:
         return None
-    consistency = math.exp(-0.5 * float(np.mean(resid2[iu] ** 2))) if resid2 is not None else 1.0
+    consistency = math.exp(-0.5 * float(np.mean(resid2**2))) if resid2 is not None and resid2.size else 1.0
     confidence = nf / n * consistency
-    # update: measured markers take their positions; the others follow the visible markers' rigid motion
-    pos = state.positions_mm.copy()
-    vel = state.velocity_mm.copy()
-    unc = state.uncertainty_mm + config.drift_mm_per_frame
+    vel = np.zeros((n, 3))
     prev_seen = found & state.seen
-    vel[prev_seen] = q[state.seen[sel]] - state.positions_mm[prev_seen]
-    vel[~prev_seen] = 0.0
-    if (~found).any():
-        r_, t_, _ = _kabsch(q, state.positions_mm[sel])
-        pos[~found] = state.positions_mm[~found] @ r_.T + t_
+    vel[prev_seen] = p[lab[prev_seen]] - state.positions_mm[prev_seen]
+    backup = np.full((n, 3), np.nan)
+    backup[refound] = carried[refound]
+    pos = carried
     pos[sel] = q
+    unc = state.uncertainty_mm + config.drift_mm_per_frame
     unc[sel] = 0.0
+    unc[tent & ~found] = state.uncertainty_mm[tent & ~found]  # a failed re-find resets nothing
     ref = state.ref_distances_mm.copy()
     ref[np.ix_(sel, sel)] = dobs
-    tolx = np.minimum(state.ref_tol_mm + config.drift_mm_per_frame, config.gate_max_mm)
-    tolx[np.ix_(sel, sel)] = 0.0
     new_state = LabelState(
         positions_mm=pos,
         velocity_mm=vel,
         uncertainty_mm=unc,
         ref_distances_mm=ref,
-        ref_tol_mm=tolx,
         labels=lab.copy(),
         seen=found.copy(),
         lost=confidence < config.min_confidence,
         method="production",
         frames=state.frames + 1,
         model_distances_mm=dm,
+        measured=state.measured | stage1,
+        backup_mm=backup,
     )
     return lab, confidence, new_state
 
@@ -727,13 +785,14 @@ def _empty_state(n: int, method: str, dm: np.ndarray) -> LabelState:
         velocity_mm=np.zeros((n, 3)),
         uncertainty_mm=np.zeros(n),
         ref_distances_mm=dm.copy(),
-        ref_tol_mm=np.zeros((n, n)),
         labels=-np.ones(n, dtype=np.int64),
         seen=np.zeros(n, dtype=bool),
         lost=True,
         method=method,
         frames=0,
         model_distances_mm=dm,
+        measured=np.zeros(n, dtype=bool),
+        backup_mm=np.full((n, 3), np.nan),
     )
 
 
@@ -792,7 +851,7 @@ def label_markers(
 
     if method == "production":
         reacq = state is None or state.lost or state.method != "production"
-        out = None if reacq else _track(p, state, dm, config)
+        out = None if reacq else _track(p, state, model, dm, config)
         nodes = 0
         if out is None:
             reacq = True
@@ -810,7 +869,7 @@ def label_markers(
                     new_state = _replace_lost(new_state)
         else:
             lab, conf, new_state = out
-        labels = np.where(lab >= 0, cand[np.maximum(lab, 0)], -1)
+        labels = _to_point_indices(lab, cand)
         missing = tuple(int(i) for i in np.flatnonzero(labels < 0))
         return (
             LabelResult(
@@ -850,7 +909,7 @@ def label_markers(
             lab[a] = j
         found = lab >= 0
         conf = float(found.mean() * math.exp(-0.5 * mse / config.missing_penalty_mm**2))
-    labels = np.where(lab >= 0, cand[np.maximum(lab, 0)], -1)
+    labels = _to_point_indices(lab, cand)
     pos = np.full((n, 3), np.nan)
     pos[lab >= 0] = p[lab[lab >= 0]]
     if prev is not None:  # keep the last known position of markers not found this frame
@@ -861,7 +920,6 @@ def label_markers(
         velocity_mm=np.zeros((n, 3)),
         uncertainty_mm=np.zeros(n),
         ref_distances_mm=dm,
-        ref_tol_mm=np.zeros((n, n)),
         labels=labels.copy(),
         seen=lab >= 0,
         lost=False,
@@ -881,6 +939,14 @@ def label_markers(
         ),
         new_state,
     )
+
+
+def _to_point_indices(lab: np.ndarray, cand: np.ndarray) -> np.ndarray:
+    """Labels into the candidate subset -> labels into the points passed in (-1 stays)."""
+    out = -np.ones(len(lab), dtype=np.int64)
+    ok = lab >= 0
+    out[ok] = cand[lab[ok]]
+    return out
 
 
 def _replace_lost(state: LabelState) -> LabelState:

@@ -40,6 +40,8 @@ class Frame:
     points_mm: np.ndarray  # (M, 3) camera frame, shuffled
     truth: np.ndarray  # (N,) index into points_mm per model marker, -1 occluded
     tool_truth: np.ndarray | None  # (4,) indices of the tool markers, or None
+    markers_mm: np.ndarray | None = None  # (N, 3) true marker positions (occluded ones too), camera frame
+    kinds: np.ndarray | None = None  # (M,) per point: marker index, 100 + tool marker, -1 static, -2 flicker
 
 
 def hemi_ellipsoid_markers(
@@ -116,7 +118,8 @@ def simulate_sequence(scenario: Scenario, *, seed: int = 0) -> tuple[np.ndarray,
         n_flicker = s.n_distractors - len(static_distractors)
         flicker = rng.uniform([-110, -100, 330], [110, 120, 480], size=(n_flicker, 3))
         pts += [static_distractors, flicker]
-        kinds.append(-np.ones(s.n_distractors, dtype=np.int64))
+        kinds.append(-np.ones(len(static_distractors), dtype=np.int64))
+        kinds.append(-2 * np.ones(n_flicker, dtype=np.int64))
         allp = np.vstack(pts)
         allk = np.concatenate(kinds)
         allp = allp + rng.normal(scale=s.noise_mm, size=allp.shape)
@@ -129,7 +132,7 @@ def simulate_sequence(scenario: Scenario, *, seed: int = 0) -> tuple[np.ndarray,
         tool_truth = None
         if s.tool:
             tool_truth = np.array([int(np.flatnonzero(allk == 100 + t)[0]) for t in range(4)])
-        frames.append(Frame(points_mm=allp, truth=truth, tool_truth=tool_truth))
+        frames.append(Frame(points_mm=allp, truth=truth, tool_truth=tool_truth, markers_mm=cam, kinds=allk))
     return model, frames
 
 

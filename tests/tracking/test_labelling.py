@@ -1,0 +1,272 @@
+"""tracking/labelling.py: tool identification, production labelling (tracking + re-acquisition), paper baselines."""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from tracking.labelling import (
+    LabelConfig,
+    LabelResult,
+    LabelState,
+    ToolMatch,
+    _paper_permutation,
+    find_tool,
+    label_markers,
+)
+from tracking.labelling_eval import (
+    EVAL_TOOL_MM,
+    Scenario,
+    _rot,
+    evaluate,
+    hemi_ellipsoid_markers,
+    simulate_sequence,
+)
+
+CFG = LabelConfig()
+
+
+def _scene(seed: int, *, n_distractors: int = 6, occluded: int = 2, noise: float = 0.3):
+    """A static frame: model markers, their camera points (rigidly moved, noisy), distractors; shuffled."""
+    rng = np.random.default_rng(seed)
+    model = hemi_ellipsoid_markers(10, rng)
+    r = _rot(rng.normal(size=3) * 0.5)
+    cam = model @ r.T + np.array([10.0, -20.0, 400.0])
+    vis = np.ones(10, dtype=bool)
+    vis[rng.choice(10, size=occluded, replace=False)] = False
+    distract = rng.uniform([-110, -100, 330], [110, 100, 480], size=(n_distractors, 3))
+    pts = np.vstack([cam[vis], distract])
+    pts = pts + rng.normal(scale=noise, size=pts.shape)
+    perm = rng.permutation(len(pts))
+    inv = np.argsort(perm)
+    truth = -np.ones(10, dtype=np.int64)
+    truth[np.flatnonzero(vis)] = inv[: vis.sum()]
+    return model, pts[perm], truth
+
+
+# ---------------------------------------------------------------------------------------------- find_tool
+
+
+def _tool_scene(seed: int, n_distractors: int = 16):
+    rng = np.random.default_rng(seed)
+    r = _rot(rng.normal(size=3))
+    tool = EVAL_TOOL_MM @ r.T + rng.uniform(-50, 50, size=3) + [0, 0, 400]
+    distract = rng.uniform([-150, -150, 300], [150, 150, 500], size=(n_distractors, 3))
+    pts = np.vstack([distract, tool]) + rng.normal(scale=0.3, size=(n_distractors + 4, 3))
+    perm = rng.permutation(len(pts))
+    inv = np.argsort(perm)
+    return pts[perm], inv[n_distractors:]
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_find_tool_among_distractors_returns_indices_in_tool_order(seed: int) -> None:
+    pts, truth = _tool_scene(seed)
+    match = find_tool(pts, EVAL_TOOL_MM, tolerance_mm=2.0)
+    assert isinstance(match, ToolMatch)
+    np.testing.assert_array_equal(match.indices, truth)
+    assert match.rms_mm < 1.0
+
+
+def test_find_tool_with_a_tool_marker_missing_returns_none() -> None:
+    pts, truth = _tool_scene(1)
+    assert find_tool(np.delete(pts, truth[2], axis=0), EVAL_TOOL_MM, tolerance_mm=2.0) is None
+
+
+def test_find_tool_ignores_nan_rows_and_indexes_the_original_points() -> None:
+    pts, truth = _tool_scene(2)
+    pts = np.vstack([np.full((2, 3), np.nan), pts])
+    match = find_tool(pts, EVAL_TOOL_MM, tolerance_mm=2.0)
+    np.testing.assert_array_equal(match.indices, truth + 2)
+
+
+def test_find_tool_rejects_the_mirror_image() -> None:
+    pts, truth = _tool_scene(3, n_distractors=0)
+    mirrored = pts * np.array([-1.0, 1.0, 1.0])  # same segment lengths, opposite handedness
+    assert find_tool(mirrored, EVAL_TOOL_MM, tolerance_mm=2.0) is None
+    assert find_tool(pts, EVAL_TOOL_MM, tolerance_mm=2.0) is not None
+
+
+def test_find_tool_validates_inputs() -> None:
+    with pytest.raises(ValueError, match=r"points_mm: expected an \(N, 3\) array"):
+        find_tool(np.zeros((5, 2)), EVAL_TOOL_MM, tolerance_mm=2.0)
+    with pytest.raises(ValueError, match=r"tool_markers_mm: expected 4 finite rows"):
+        find_tool(np.zeros((5, 3)), EVAL_TOOL_MM[:3], tolerance_mm=2.0)
+    with pytest.raises(ValueError, match=r"tolerance_mm: expected a finite number > 0, got -1"):
+        find_tool(np.zeros((5, 3)), EVAL_TOOL_MM, tolerance_mm=-1.0)
+
+
+# ---------------------------------------------------------------------------------------------- production
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_startup_labels_noisy_occluded_scene_with_distractors(seed: int) -> None:
+    model, pts, truth = _scene(seed)
+    res, state = label_markers(pts, model, None, CFG)
+    assert isinstance(res, LabelResult) and isinstance(state, LabelState)
+    np.testing.assert_array_equal(res.labels, truth)
+    assert res.reacquired and res.method == "production"
+    assert res.missing == tuple(np.flatnonzero(truth < 0))
+    assert 0.5 < res.confidence <= 0.8 + 1e-9  # 8 of 10 found
+
+
+def test_production_sequence_with_deformation_is_at_least_99_percent_correct() -> None:
+    model, frames = simulate_sequence(Scenario(n_frames=200), seed=7)
+    res = evaluate(model, frames, method="production")
+    assert res.correct_fraction >= 0.99
+    assert res.reacquisitions <= 3  # start-up, then tracking
+
+
+def test_tracking_absorbs_deformation_beyond_the_model_tolerance_after_startup() -> None:
+    # deformation growing to 18 mm: the model tolerance alone would no longer accept the set
+    model, frames = simulate_sequence(Scenario(n_frames=200, deform_start_mm=4.0, deform_end_mm=18.0), seed=3)
+    cfg = replace(CFG, max_model_violation=1.0)
+    res = evaluate(model, frames, method="production", config=cfg)
+    assert res.correct_fraction >= 0.98
+    assert res.reacquisitions == 1
+
+
+def test_reacquires_after_a_jump() -> None:
+    model, frames = simulate_sequence(Scenario(n_frames=60, tool=False), seed=4)
+    state = None
+    for fr in frames[:30]:
+        res, state = label_markers(fr.points_mm, model, state, CFG)
+    assert not res.reacquired
+    # the patient (or the camera) moves abruptly: 60 mm and 25 degrees between two frames
+    r = _rot(np.array([0.0, np.deg2rad(25.0), 0.0]))
+    outcomes = []
+    for fr in frames[30:40]:
+        c = fr.points_mm.mean(axis=0)
+        pts = (fr.points_mm - c) @ r.T + c + np.array([60.0, 0.0, 0.0])
+        res, state = label_markers(pts, model, state, CFG)
+        outcomes.append((res.reacquired, bool(np.array_equal(res.labels, fr.truth))))
+    assert any(reacq for reacq, _ in outcomes[:2])
+    assert all(ok for _, ok in outcomes[1:])
+
+
+def test_exclude_is_honoured() -> None:
+    model, pts, truth = _scene(5)
+    ex = np.zeros(len(pts), dtype=bool)
+    ex[truth[truth >= 0][0]] = True
+    marker = int(np.flatnonzero(truth >= 0)[0])
+    res, _ = label_markers(pts, model, None, CFG, exclude=ex)
+    assert not np.any(np.isin(res.labels, np.flatnonzero(ex)))
+    assert res.labels[marker] == -1
+    expect = truth.copy()
+    expect[marker] = -1
+    np.testing.assert_array_equal(res.labels, expect)
+    for method in ("paper-distance", "paper-permutation"):
+        res, _ = label_markers(pts, model, None, CFG, method=method, exclude=ex)
+        assert not np.any(np.isin(res.labels, np.flatnonzero(ex)))
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_mirror_image_is_not_labelled_with_high_confidence(seed: int) -> None:
+    model, pts, truth = _scene(seed, n_distractors=0, occluded=0)
+    res, _ = label_markers(pts, model, None, CFG)
+    assert res.confidence > 0.9 and np.array_equal(res.labels, truth)
+    # identical distance matrix, opposite handedness: distances alone would accept all 10 markers; the proper
+    # rigid fit leaves at most the subset that a near-symmetric (ellipsoidal) layout happens to reproduce
+    mirrored = pts * np.array([-1.0, 1.0, 1.0])
+    res, _ = label_markers(mirrored, model, None, CFG)
+    assert (res.labels >= 0).sum() <= 7
+    assert res.confidence < 0.75
+
+
+def test_too_few_points_gives_all_missing_and_zero_confidence() -> None:
+    model, pts, truth = _scene(7, n_distractors=0)
+    res, state = label_markers(pts[:3], model, None, CFG)
+    assert np.all(res.labels == -1) and res.confidence == 0.0
+    assert res.missing == tuple(range(10))
+    res, _ = label_markers(np.zeros((0, 3)), model, state, CFG)
+    assert np.all(res.labels == -1)
+
+
+# ---------------------------------------------------------------------------------------------- paper baselines
+
+
+def test_paper_distance_labels_a_rigid_scene() -> None:
+    model, pts, truth = _scene(8, n_distractors=2, occluded=0, noise=0.2)
+    res, _ = label_markers(pts, model, None, CFG, method="paper-distance")
+    np.testing.assert_array_equal(res.labels, truth)
+    assert res.method == "paper-distance"
+
+
+def test_paper_permutation_labels_an_occluded_scene_with_distractors() -> None:
+    for seed in range(3):
+        model, pts, truth = _scene(seed)
+        res, _ = label_markers(pts, model, None, CFG, method="paper-permutation")
+        np.testing.assert_array_equal(res.labels, truth)
+        assert res.search_nodes > 0
+
+
+def test_paper_baselines_on_a_short_deforming_sequence() -> None:
+    model, frames = simulate_sequence(Scenario(n_frames=25, n_markers=8), seed=11)
+    perm = evaluate(model, frames, method="paper-permutation")
+    dist = evaluate(model, frames, method="paper-distance")
+    assert perm.correct_fraction >= 0.8
+    assert 0.0 <= dist.correct_fraction <= 1.0 and dist.times_ms.size == 25
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_permutation_branch_and_bound_equals_exhaustive_search(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    n, k = 4, 5
+    model = rng.uniform(-50, 50, size=(n, 3))
+    pts = np.vstack([model[:3] + rng.normal(scale=3.0, size=(3, 3)), rng.uniform(-50, 50, size=(2, 3))])
+    dm = np.linalg.norm(model[:, None] - model[None], axis=-1)
+    dp = np.linalg.norm(pts[:, None] - pts[None], axis=-1)
+    lam2 = CFG.missing_penalty_mm**2
+
+    def cost(lab) -> float:
+        s = 0.0
+        for a, b in itertools.combinations(range(n), 2):
+            s += lam2 if lab[a] < 0 or lab[b] < 0 else (dp[lab[a], lab[b]] - dm[a, b]) ** 2
+        return s
+
+    best = min(
+        cost(lab)
+        for lab in itertools.product(range(-1, k), repeat=n)
+        if len([j for j in lab if j >= 0]) == len({j for j in lab if j >= 0})
+    )
+    lab, mse, nodes = _paper_permutation(pts, dm, -np.ones(n, dtype=np.int64), CFG)
+    assert mse * (n * (n - 1) // 2) == pytest.approx(best)
+    assert cost(lab) == pytest.approx(best)
+
+
+# ---------------------------------------------------------------------------------------------- validation
+
+
+def test_label_markers_validates_inputs() -> None:
+    model, pts, _ = _scene(9)
+    with pytest.raises(ValueError, match=r"method: expected one of"):
+        label_markers(pts, model, None, CFG, method="magic")
+    with pytest.raises(ValueError, match=r"points_mm: expected an \(N, 3\) array"):
+        label_markers(pts[:, :2], model, None, CFG)
+    with pytest.raises(ValueError, match=r"model_markers_mm: expected an \(N, 3\) array with N >= 3"):
+        label_markers(pts, model[:2], None, CFG)
+    with pytest.raises(ValueError, match=r"exclude: expected a \(14,\) bool array"):
+        label_markers(pts, model, None, CFG, exclude=np.zeros(3, dtype=bool))
+    with pytest.raises(ValueError, match=r"config: expected a LabelConfig"):
+        label_markers(pts, model, None, {"gate_mm": 3})
+    _, state = label_markers(pts, model, None, CFG)
+    with pytest.raises(ValueError, match=r"state: expected a state for 9 model markers, got one for 10"):
+        label_markers(pts, model[:9], state, CFG)
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "message"),
+    [
+        ("gate_mm", 0.0, r"LabelConfig.gate_mm: expected a finite number > 0"),
+        ("strain_rel", -0.1, r"LabelConfig.strain_rel: expected a finite number >= 0"),
+        ("gate_max_mm", 1.0, r"LabelConfig.gate_max_mm: expected >= gate_mm"),
+        ("min_markers", 2, r"LabelConfig.min_markers: expected an int >= 3"),
+        ("min_confidence", 1.5, r"LabelConfig.min_confidence: expected a number in \[0, 1\]"),
+        ("max_search_nodes", 0, r"LabelConfig.max_search_nodes: expected an int >= 1"),
+    ],
+)
+def test_label_config_validation(field: str, value: object, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        LabelConfig(**{field: value})
