@@ -261,7 +261,7 @@ def find_corners(gray: np.ndarray, board: tuple[int, int]) -> np.ndarray | None:
     if not found:
         return None
     criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 30, 0.01)
-    return cv2.cornerSubPix(gray, corners, (11, 11), (-1, -1), criteria)
+    return cv2.cornerSubPix(gray, corners, (11, 11), (-1, -1), criteria).reshape(-1, 1, 2)
 
 
 def parse_board(text: str) -> tuple[int, int]:
