@@ -181,6 +181,7 @@ class HostLink:
         self._pending: collections.OrderedDict[int, float] = collections.OrderedDict()
         self._rtts: collections.deque[float] = collections.deque(maxlen=200)
         self._status: DeviceStatus | None = None
+        self._history: collections.deque[DeviceStatus] = collections.deque(maxlen=128)  # ~5 s at 25 Hz
         self._hello: Hello | None = None
         self._last_device_error: DeviceError | None = None
         self._ever_up = False
@@ -252,6 +253,34 @@ class HostLink:
         """Latest STA (immutable, with its receive time), or None before the first."""
         with self._lock:
             return self._status
+
+    def status_at(self, t: float) -> DeviceStatus | None:
+        """The device status at time `t` (monotonic s), angles interpolated between the two STA around it.
+
+        Use it with a camera frame's capture time: the tracked needle pose and the device angles that define the
+        base frame (`T_camera_device`) then belong to the same instant even while the motors move. Before the
+        oldest kept STA: None; after the newest: the newest.
+        """
+        with self._lock:
+            history = list(self._history)
+        if not history or t < history[0].t_rx:
+            return None
+        if t >= history[-1].t_rx:
+            return history[-1]
+        for a, b in zip(reversed(history[:-1]), reversed(history[1:]), strict=True):
+            if a.t_rx <= t:
+                span = b.t_rx - a.t_rx
+                w = (t - a.t_rx) / span if span > 0 else 1.0
+                return DeviceStatus(
+                    t_rx=t,
+                    seq=a.seq,
+                    button=a.button,
+                    battery_pct=a.battery_pct,
+                    az_deg=a.az_deg + w * (b.az_deg - a.az_deg),
+                    el_deg=a.el_deg + w * (b.el_deg - a.el_deg),
+                    flags=a.flags,
+                )
+        return history[0]
 
     @property
     def hello(self) -> Hello | None:
@@ -459,6 +488,16 @@ class HostLink:
             return True
 
     def _reader_loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                self._read_until_stopped()
+            except Exception as exc:  # noqa: BLE001 - a bug must not silently end the link: report, reopen
+                with self._lock:
+                    self._last_error = f"reader failed: {exc!r}"
+                self._drop(f"reader failed: {exc!r}")
+                self._stop.wait(self.backoff_max_s)
+
+    def _read_until_stopped(self) -> None:
         backoff = self.backoff_initial_s
         next_path_check = 0.0
         while not self._stop.is_set():
@@ -498,6 +537,7 @@ class HostLink:
                 self._n["received"] += 1
                 if isinstance(msg, DeviceStatus):
                     self._status = msg
+                    self._history.append(msg)
                 elif isinstance(msg, Ack):
                     t_sent = self._pending.pop(msg.seq, None)
                     if t_sent is not None:

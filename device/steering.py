@@ -623,6 +623,7 @@ def step(
         depth = tip_depth_mm(tip, inp.surface_vertices_mm, inp.surface_faces_or_normals)
     phase: Phase = state.phase
     entry_point, entry_axis, cone_center = state.entry_point, state.entry_axis, state.cone_center
+    entering = False
     if depth is not None and math.isfinite(depth):
         if phase == "insertion":
             if depth < -config.exit_margin_mm:
@@ -632,7 +633,7 @@ def step(
                 entry_point, entry_axis = tuple(tip), tuple(axis)
             travel = float((tip - np.asarray(entry_point)) @ np.asarray(entry_axis))
             if travel >= config.insertion_travel_mm:
-                phase = "insertion"
+                phase, entering = "insertion", True
                 # the firmware centres its cone on its motion target when MOD insertion arrives, i.e. on the
                 # last SET; without one, on where the device is
                 centre = state.last_cmd if state.last_cmd is not None else (dev_az, dev_el)
@@ -647,6 +648,10 @@ def step(
     if phase == "insertion" and cone_center is not None:
         t_az, t_el, coned = project_into_cone(t_az, t_el, cone_center, cone)
         clamped = clamped or coned
+    if entering:
+        # hold on the step that enters insertion: whether the app sends this SET before or after MOD insertion,
+        # the firmware's cone (centred on its motion target) is then centred where ours is
+        t_az, t_el = cone_center
     target = (t_az, t_el)
 
     send = reason == ""

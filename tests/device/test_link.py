@@ -616,3 +616,34 @@ def test_sim_closed_loop_steering_aligns_needle(sim):
         )
     finally:
         link.stop()
+
+
+def test_status_at_interpolates_between_statuses():
+    link = HostLink("loop://")  # not started: statuses fed straight into the parse path
+    link._handle(_sentence("STA,1,1,80,10.00,-4.00,10"), 100.0)
+    link._handle(_sentence("STA,2,1,80,20.00,-2.00,10"), 100.04)
+    assert link.status_at(99.9) is None
+    mid = link.status_at(100.01)
+    assert (mid.az_deg, mid.el_deg) == pytest.approx((12.5, -3.5))
+    assert link.status_at(100.5).seq == 2
+    assert link.status_at(100.0).az_deg == pytest.approx(10.0)
+
+
+def test_reader_survives_an_internal_error(scripted):
+    link = HostLink(str(scripted.link)).start()
+    try:
+        assert _up(link)
+        real_feed = link._parser.feed
+        calls = {"n": 0}
+
+        def feed_once_broken(data, t_rx):
+            calls["n"] += 1
+            if calls["n"] == 1:
+                raise RuntimeError("parser bug")
+            return real_feed(data, t_rx)
+
+        link._parser.feed = feed_once_broken
+        assert link.wait_for(lambda lk: "parser bug" in lk.stats().last_error, WAIT)
+        assert link.wait_for(lambda lk: lk.stats().reconnects >= 1 and lk.link_state == "up", WAIT)
+    finally:
+        link.stop()

@@ -578,3 +578,16 @@ def test_tip_depth_rejects_face_index_out_of_range():
     v, f = _plane(250.0, n=3)
     with pytest.raises(ValueError, match=r"faces_or_normals: face indices must be in \[0, 9\)"):
         tip_depth_mm(np.zeros(3), v, f + 5)
+
+
+def test_entering_insertion_holds_on_the_cone_centre():
+    """The step that enters insertion commands the cone centre itself (so the firmware's cone, centred on its
+    target when MOD insertion arrives, matches ours whatever the SET/MOD order)."""
+    cfg = dataclasses.replace(FAST, cone_deg=5.0)
+    lesion = _lesion_at(3.0, 2.0, pose=_T(t=(0.0, 0.0, 151.0)))
+    state, d0 = _advance(SteeringState(last_t=9.9), 1.0, cfg, lesion=lesion)
+    assert d0.phase == "positioning" and d0.send
+    state, d = _advance(state, 5.0, cfg, t=10.1, lesion=lesion)
+    assert d.phase == "insertion"
+    assert d.cone_center == pytest.approx((d0.az_deg, d0.el_deg))
+    assert (d.az_deg, d.el_deg) == pytest.approx(d.cone_center)
