@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import random
+import re
+from pathlib import Path
 
 import pytest
 from hypothesis import given, settings
@@ -272,3 +274,12 @@ def test_fuzz_counts_report():
     # an undamaged sentence can only be lost when the damaged one before it swallowed its '$' (a burst)
     assert c["valid"] >= 0.9 * untouched, (c, untouched)
     print(f"\nfuzz: random 200 kB -> {c_random}; 20000 sentences ({untouched} undamaged) -> {c}")
+
+
+def test_every_example_in_the_protocol_doc_has_a_correct_checksum():
+    doc = (Path(__file__).resolve().parents[2] / "docs" / "protocol.md").read_text()
+    examples = re.findall(r"\$[^$*\n`]*\*[0-9A-F]{2}", doc)
+    assert len(examples) >= 15, examples
+    p = nmea.Parser()
+    got = p.feed(b"".join(e.encode() + b"\r\n" for e in examples))
+    assert len(got) == len(examples) and p.errors() == 0, p.counters()
