@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 
 from app.cli import main
 
@@ -35,8 +36,6 @@ def test_pivot_bad_file_is_one_line_error(tmp_path, capsys):
 
 
 def test_pivot_bad_threshold_rejected(test_data):
-    import pytest
-
     with pytest.raises(SystemExit) as exc:
         main(["pivot", str(test_data / "registration" / "ndi-pivot-50.txt"), "--threshold-mm", "-1"])
     assert exc.value.code == 2
