@@ -474,7 +474,7 @@ class Firmware:
 
         # battery
         if self._diff(now_ms, self.next_battery_ms) >= 0:
-            self.next_battery_ms = now_ms + c.battery_period_ms
+            self.next_battery_ms = hal.ticks_add(now_ms, c.battery_period_ms)
             v = hal.battery_volts()
             if self.volts is None:
                 self.volts = v
@@ -484,13 +484,13 @@ class Firmware:
 
         # status at a fixed rate; after a stall skip missed slots instead of bursting
         if self._diff(now_ms, self.next_status_ms) >= 0:
-            self.next_status_ms += c.status_period_ms
+            self.next_status_ms = hal.ticks_add(self.next_status_ms, c.status_period_ms)
             if self._diff(now_ms, self.next_status_ms) >= 0:
-                self.next_status_ms = now_ms + c.status_period_ms
+                self.next_status_ms = hal.ticks_add(now_ms, c.status_period_ms)
             self._send_status()
 
         if self._diff(now_ms, self.next_display_ms) >= 0:
-            self.next_display_ms = now_ms + c.display_period_ms
+            self.next_display_ms = hal.ticks_add(now_ms, c.display_period_ms)
             lines = self.display_text()
             if lines != self.display_lines:
                 self.display_lines = lines

@@ -22,6 +22,10 @@ class HAL:
         """a - b in milliseconds (MicroPython: time.ticks_diff)."""
         return a - b
 
+    def ticks_add(self, a, delta) -> int:
+        """a + delta milliseconds (MicroPython: time.ticks_add)."""
+        return a + delta
+
     def motor(self, index, duty) -> None:
         """Drive motor `index` (0 or 1) with `duty` in [-1, 1] (sign = direction, 0 = brake/off)."""
 

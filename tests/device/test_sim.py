@@ -326,11 +326,15 @@ def test_drop_and_reconnect_through_the_symlink(tmp_path):
         assert sim.drops == 1 and sim.failed is None
 
 
-def test_bad_arguments_rejected():
+def test_bad_arguments_rejected(tmp_path):
     with pytest.raises(ValueError, match="button: expected 'held' or 'released', got 'down'"):
         DeviceSimulator(button="down")
     with pytest.raises(ValueError, match="tick_hz: expected > 0"):
         DeviceSimulator(tick_hz=0)
+    (tmp_path / "file").write_text("precious")
+    with pytest.raises(ValueError, match="link_path: expected a free path or an old symlink"):
+        DeviceSimulator(link_path=tmp_path / "file")
+    assert (tmp_path / "file").read_text() == "precious"
     sim = DeviceSimulator()
     with pytest.raises(ValueError, match="seconds: expected >= 0"):
         sim.drop(-1.0)

@@ -27,12 +27,31 @@ from device.firmware.controller import (
 from device.firmware.hal import RecordingHAL
 from device.firmware.kinematics import angles_from_motors, motors_from_angles
 
+_TICKS_PERIOD = 1 << 30  # MicroPython's time.ticks_ms wraps here
+_TICKS_HALF = _TICKS_PERIOD // 2
+
+
+class WrappingHAL(RecordingHAL):
+    """RecordingHAL whose clock arithmetic wraps like MicroPython's ticks_ms/ticks_diff/ticks_add."""
+
+    def ticks_diff(self, a, b):
+        return ((a - b + _TICKS_HALF) % _TICKS_PERIOD) - _TICKS_HALF
+
+    def ticks_add(self, a, delta):
+        return (a + delta) % _TICKS_PERIOD
+
 
 class Bench:
-    """Firmware + RecordingHAL on a fake millisecond clock; collects what the device sends."""
+    """Firmware + RecordingHAL on a fake millisecond clock; collects what the device sends.
 
-    def __init__(self, button=False, **config):
-        self.hal = RecordingHAL(counts_per_deg=config.get("counts_per_deg", 10.0))
+    `ticks_offset` starts the HAL clock there (with wrapping MicroPython tick arithmetic when given)."""
+
+    def __init__(self, button=False, ticks_offset=None, **config):
+        cpd = config.get("counts_per_deg", 10.0)
+        self.hal = (
+            RecordingHAL(counts_per_deg=cpd) if ticks_offset is None else WrappingHAL(counts_per_deg=cpd)
+        )
+        self.offset = ticks_offset or 0
         self.fw = Firmware(self.hal, Config(**config))
         self.parser = nmea.Parser(nmea.DEVICE_TAGS)
         self.t = 0
@@ -61,7 +80,7 @@ class Bench:
         for _ in range(ms):
             if hbt_every and (self.last_host is None or self.t - self.last_host >= hbt_every):
                 self.send("HBT")
-            self.fw.tick(self.t)
+            self.fw.tick((self.t + self.offset) % _TICKS_PERIOD)
             self.hal.step(0.001)
             self._collect()
             self.t += 1
@@ -463,6 +482,18 @@ def check_kinematics_round_trip():
             assert _close(az2, az, 1e-9) and _close(el2, el, 1e-9)
     assert motors_from_angles(0.0, 10.0, 2.0, 3.0) == (20.0, 20.0)  # equal rotation = elevation
     assert motors_from_angles(10.0, 0.0, 2.0, 3.0) == (30.0, -30.0)  # opposite rotation = azimuth
+
+
+def check_clock_wrap_keeps_rates_and_timeouts():
+    b = Bench(button=True, ticks_offset=_TICKS_PERIOD - 1000)  # the HAL clock wraps 1 s after boot
+    b.run(2000, hbt_every=100)
+    sta = b.tagged("STA")
+    assert len(sta) == 50, len(sta)
+    assert b.fw.link_alive() and not b.fw.heartbeat_hold
+    b.send("SET", 10.0, 5.0)
+    assert b.run_until(lambda: _close(b.angles()[0], 10.0, 0.1), 2000, hbt_every=100)
+    b.run(600)  # silence across the clock value where a naive subtraction would break
+    assert b.fw.heartbeat_hold
 
 
 def all_checks():
