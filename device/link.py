@@ -122,6 +122,7 @@ class HostLink:
         status_max_age_s: send_target needs an STA younger than this.
         read_timeout_s: reader poll interval (bounds the stop and drop-detection latency).
         backoff_initial_s, backoff_max_s: reconnect back-off, doubled after each failed open.
+        write_timeout_s: a write blocked this long (stalled Bluetooth link) counts as a port failure: reopen.
     Raises:
         ValueError: on a bad rate or timeout.
     """
@@ -138,6 +139,7 @@ class HostLink:
         read_timeout_s: float = 0.02,
         backoff_initial_s: float = 0.05,
         backoff_max_s: float = 0.5,
+        write_timeout_s: float = 0.2,
     ) -> None:
         if not isinstance(port, str) or not port:
             raise ValueError(f"port: expected a device path or pyserial URL, got {port!r}")
@@ -153,6 +155,7 @@ class HostLink:
             ("read_timeout_s", read_timeout_s),
             ("backoff_initial_s", backoff_initial_s),
             ("backoff_max_s", backoff_max_s),
+            ("write_timeout_s", write_timeout_s),
         ):
             if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
                 raise ValueError(f"{name}: expected a number > 0 s, got {value!r}")
@@ -165,6 +168,7 @@ class HostLink:
         self.read_timeout_s = float(read_timeout_s)
         self.backoff_initial_s = float(backoff_initial_s)
         self.backoff_max_s = float(backoff_max_s)
+        self.write_timeout_s = float(write_timeout_s)
 
         self._lock = threading.Lock()  # shared state below
         self._changed = threading.Condition(self._lock)  # notified on every received message / port change
@@ -194,6 +198,7 @@ class HostLink:
         self._drop_reason = ""
         self._last_set_write_t: float | None = None
         self._opens = 0
+        self._opened_t = math.inf  # time.monotonic() when the current port was opened
 
     # ------------------------------------------------------------------------------------------ lifecycle
     def start(self) -> HostLink:
@@ -245,7 +250,12 @@ class HostLink:
 
     def _state_locked(self, now: float) -> LinkState:
         st = self._status
-        if self._serial is not None and st is not None and now - st.t_rx <= self.up_timeout_s:
+        if (
+            self._serial is not None
+            and st is not None
+            and st.t_rx >= self._opened_t  # a status from before a reconnect does not count
+            and now - st.t_rx <= self.up_timeout_s
+        ):
             return "up"
         return "down" if self._ever_up else "connecting"
 
@@ -456,25 +466,31 @@ class HostLink:
             self._changed.notify_all()
 
     def _open(self) -> bool:
+        # open the symlink's target itself, so the path we watch is the one we opened
+        path = None if _is_url(self.port) else os.path.realpath(self.port)
         try:
             ser = serial.serial_for_url(
-                self.port, baudrate=self.baud, timeout=self.read_timeout_s, write_timeout=0.5
+                path or self.port,
+                baudrate=self.baud,
+                timeout=self.read_timeout_s,
+                write_timeout=self.write_timeout_s,
             )
         except (serial.SerialException, OSError, ValueError) as exc:
             with self._lock:
                 self._last_error = f"open {self.port} failed: {exc}"
             return False
-        path = None if _is_url(self.port) else os.path.realpath(self.port)
         self._parser.reset()
+        with self._changed:
+            self._opened_t = time.monotonic()  # before the port is visible: older statuses never count
+            if self._opens > 0:
+                self._n["reconnects"] += 1
+            self._opens += 1
+            self._mode_sent = None
         with self._wlock:
             self._serial = ser
             self._opened_path = path
             self._port_failed = None
         with self._changed:
-            if self._opens > 0:
-                self._n["reconnects"] += 1
-            self._opens += 1
-            self._mode_sent = None
             self._changed.notify_all()
         return True
 

@@ -647,3 +647,22 @@ def test_reader_survives_an_internal_error(scripted):
         assert link.wait_for(lambda lk: lk.stats().reconnects >= 1 and lk.link_state == "up", WAIT)
     finally:
         link.stop()
+
+
+def test_status_from_before_a_reconnect_does_not_count(scripted):
+    # long timeouts: only the reconnect, not the clock, can make the old status invalid
+    link = HostLink(str(scripted.link), up_timeout_s=10.0, status_max_age_s=10.0).start()
+    try:
+        assert _up(link)
+        scripted.streaming.clear()
+        scripted.drop()
+        assert link.wait_for(lambda lk: lk.link_state == "down", WAIT)
+        scripted.restore()
+        assert link.wait_for(lambda lk: lk.stats().reconnects == 1, WAIT)
+        assert link.link_state == "down"
+        assert link.send_target(1.0, 1.0) is False
+        scripted.streaming.set()
+        assert _up(link)
+        assert link.send_target(1.0, 1.0) is True
+    finally:
+        link.stop()
