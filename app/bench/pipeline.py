@@ -194,7 +194,7 @@ def simulated_frame(
     tool = tool or load_tool()
     lesion = model.lesions[0].centroid_mm
     if loads is None:
-        loads = random_loads(rng, target_mm=lesion)
+        loads = random_loads(rng, target_mm=lesion, avoid_mm=model.markers_mm)
     needle_dir = _unit(lesion - loads.contact_mm)
     # aim the camera between the breast's middle and the tool (which sits ~100 mm out along the needle line)
     middle = DEFAULT_BODY.centre_mm + 0.5 * DEFAULT_BODY.depth_mm * DEFAULT_BODY.anterior

@@ -42,7 +42,7 @@ def lesion_accuracy_trials(
         rng = np.random.default_rng(seed * 1000 + k)
         markers = skin_markers(rng, n_markers)
         lesion = inner_lesion(rng)
-        loads = random_loads(rng, target_mm=lesion)
+        loads = random_loads(rng, target_mm=lesion, avoid_mm=markers)
         m_def = deform(markers, loads)
         l_def = deform(lesion, loads)
         disp.append(float(np.linalg.norm(l_def - lesion)))
@@ -84,7 +84,7 @@ def run(*, repeats: int, seed: int) -> dict[str, Any]:
     """Per-frame registration timings (10 markers, 2 missing) and the accuracy trials."""
     model = simulated_model(seed, n_vertices=20000)
     rng = np.random.default_rng(seed)
-    loads = random_loads(rng, target_mm=model.lesions[0].centroid_mm)
+    loads = random_loads(rng, target_mm=model.lesions[0].centroid_mm, avoid_mm=model.markers_mm)
     cam = deform(model.markers_mm, loads) + rng.normal(0, 0.3, model.markers_mm.shape)
     cam[[2, 6]] = np.nan
     lesion = model.lesions[0].centroid_mm

@@ -13,11 +13,14 @@ from app.cli import main
 from mri.model import save_model
 from tracking.calibration import save_calibration
 
+# A simulated scene in which every marker and the tool are seen (checked by test_full_frame / test_locate_full).
+SEED = 5
+
 
 @pytest.fixture(scope="module")
 def session(tmp_path_factory):
     root = tmp_path_factory.mktemp("session")
-    frame = simulated_frame(1)
+    frame = simulated_frame(SEED)
     save_calibration(frame.calib, root / "CALIB.json")
     save_model(frame.model, root / "MODEL.json")
     cv2.imwrite(str(root / "left.png"), frame.left)
@@ -26,7 +29,7 @@ def session(tmp_path_factory):
     frames.mkdir()
     # 4 frames; markers 3 and 7 occluded in frame 02, image noise differs per frame
     for i in range(4):
-        f = simulated_frame(1, hidden=(3, 7) if i == 2 else (), frame_seed=100 + i)
+        f = simulated_frame(SEED, hidden=(3, 7) if i == 2 else (), frame_seed=100 + i)
         cv2.imwrite(str(frames / f"left{i:02d}.png"), f.left)
         cv2.imwrite(str(frames / f"right{i:02d}.png"), f.right)
     return root, frame

@@ -9,10 +9,13 @@ from app.bench.pipeline import simulated_frame, simulated_model
 from tracking.pipeline import PipelineConfig, PipelineContext, PipelineState, process_frame, result_to_json
 from tracking.stereo import StereoRig
 
+# A simulated scene in which every marker and the tool are seen (checked by test_full_frame / test_locate_full).
+SEED = 5
+
 
 @pytest.fixture(scope="module")
 def frame():
-    return simulated_frame(1)
+    return simulated_frame(SEED)
 
 
 @pytest.fixture(scope="module")
@@ -65,7 +68,7 @@ def test_second_frame_tracks_without_reacquiring(frame, context):
 
 
 def test_hidden_markers_are_missing_and_rigid_mode(frame, context):
-    hidden = simulated_frame(1, hidden=(2, 5))
+    hidden = simulated_frame(SEED, hidden=(2, 5))
     config = PipelineConfig(registration="rigid")
     result, _ = process_frame(hidden.left, hidden.right, context=context, config=config, state=None)
     assert result.missing == (2, 5)
@@ -77,7 +80,7 @@ def test_hidden_markers_are_missing_and_rigid_mode(frame, context):
 
 
 def test_too_few_markers_fall_back_to_rigid_with_message(frame, context):
-    hidden = simulated_frame(1, hidden=(0, 2, 4, 6, 8, 9))
+    hidden = simulated_frame(SEED, hidden=(0, 2, 4, 6, 8, 9))
     config = PipelineConfig(labelling=PipelineConfig().labelling)
     result, _ = process_frame(hidden.left, hidden.right, context=context, config=config, state=None)
     assert int(np.sum(result.labels >= 0)) == 4
@@ -86,7 +89,7 @@ def test_too_few_markers_fall_back_to_rigid_with_message(frame, context):
 
 
 def test_no_tool_in_view(frame, context):
-    notool = simulated_frame(1, with_tool=False)
+    notool = simulated_frame(SEED, with_tool=False)
     result, _ = process_frame(notool.left, notool.right, context=context, config=PipelineConfig(), state=None)
     assert result.tool is None and result.tool_message == "tool not found"
     assert result.missing == () and result_to_json(result)["tool"] is None
@@ -134,7 +137,7 @@ def test_surface_precomputation_matches_direct_warp():
     from tracking.registration import fit_breast
 
     model = simulated_model(3, n_vertices=500)
-    frame = simulated_frame(1)
+    frame = simulated_frame(SEED)
     ctx = PipelineContext(rig=StereoRig.from_calibration(frame.calib), model=model, tool=None)
     assert ctx.surface_distances_mm.shape == (len(model.surface.vertices_mm), len(model.markers_mm))
     cam = frame.markers_cam.copy()

@@ -209,6 +209,8 @@ def random_loads(
     body: BreastBody = DEFAULT_BODY,
     target_mm: np.ndarray | None = None,
     rigid: bool = True,
+    avoid_mm: np.ndarray | None = None,
+    clearance_mm: float = 20.0,
 ) -> TissueLoads:
     """Random but plausible loads: lesion displacements of 2-6 mm typical (the paper's phantom: mean 4.3 mm).
 
@@ -219,6 +221,9 @@ def random_loads(
         target_mm: (3,) the lesion the needle aims at; the entry point is then on the skin in front of it
             (within ~25 deg of the line from the breast centre through it). Default: a random anterior point.
         rigid: include a small rigid motion (<= 2 deg, <= 3 mm).
+        avoid_mm: (K, 3) points the entry must keep `clearance_mm` away from (the skin markers: a clinician
+            does not push the needle in through a marker).
+        clearance_mm: see avoid_mm.
     Returns:
         TissueLoads.
     """
@@ -230,10 +235,20 @@ def random_loads(
         )
     else:
         axis = body.anterior
-    tilt = np.radians(rng.uniform(0.0, 25.0 if target_mm is not None else 50.0))
-    perp = _unit(np.cross(axis, rng.normal(size=3)))
-    direction = np.cos(tilt) * axis + np.sin(tilt) * perp
-    contact, outward = body.skin_point(direction)
+    avoid = None if avoid_mm is None else np.asarray(avoid_mm, dtype=np.float64).reshape(-1, 3)
+    max_tilt = 25.0 if target_mm is not None else 50.0
+    for attempt in range(200):
+        # widen the cone slowly if the markers crowd the preferred entry region
+        tilt = np.radians(rng.uniform(0.0, max_tilt + 0.25 * attempt))
+        perp = _unit(np.cross(axis, rng.normal(size=3)))
+        direction = np.cos(tilt) * axis + np.sin(tilt) * perp
+        contact, outward = body.skin_point(direction)
+        if (
+            avoid is None
+            or len(avoid) == 0
+            or np.min(np.linalg.norm(avoid - contact, axis=1)) >= clearance_mm
+        ):
+            break
     tangent = _unit(np.cross(outward, rng.normal(size=3)))
     push = scale * (-rng.uniform(8.0, 17.0) * outward + rng.uniform(0.0, 5.5) * tangent)
     g = rng.normal(size=3)
