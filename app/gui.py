@@ -48,6 +48,7 @@ class GuiElements:
     volume: viser.GuiSliderHandle | None = None
     muted: viser.GuiCheckboxHandle | None = None
     mri_placement: viser.GuiDropdownHandle | None = None
+    view_overview: viser.GuiButtonHandle | None = None
     view_camera: viser.GuiButtonHandle | None = None
     view_needle: viser.GuiButtonHandle | None = None
     view_side: viser.GuiButtonHandle | None = None
@@ -99,12 +100,14 @@ def build_controls(
     p = state.params()
     b = p.blobs
     with gui.add_folder("Views"):
+        view_overview = gui.add_button("Overview", hint="the live breast and the MRI model side by side")
         view_camera = gui.add_button("Camera view", hint="look from the left camera")
         view_needle = gui.add_button("Needle's-eye view", hint="look down the needle to its tip")
         view_side = gui.add_button("Side view")
         mri_placement = gui.add_dropdown("MRI model", ("beside", "overlay"), initial_value="beside")
     els = build_status(gui)
-    els.view_camera, els.view_needle, els.view_side, els.mri_placement = (
+    els.view_overview, els.view_camera, els.view_needle, els.view_side, els.mri_placement = (
+        view_overview,
         view_camera,
         view_needle,
         view_side,
@@ -246,7 +249,12 @@ def _wire(
     def _(event: Any) -> None:
         on_mri_placement(els.mri_placement.value)
 
-    for handle, name in ((els.view_camera, "camera"), (els.view_needle, "needle"), (els.view_side, "side")):
+    for handle, name in (
+        (els.view_overview, "overview"),
+        (els.view_camera, "camera"),
+        (els.view_needle, "needle"),
+        (els.view_side, "side"),
+    ):
 
         def click(event: Any, name: str = name) -> None:
             try:
@@ -377,5 +385,5 @@ def blob_image(
     for k, (c, a) in enumerate(zip(cents, areas, strict=False)):
         rad = int(round(math.sqrt(max(a, 1.0) / math.pi) * scale)) + 3
         col = colors.LABELLED if k in used else colors.UNMATCHED_BLOB
-        cv2.circle(rgb, (int(round(c[0] * scale)), int(round(c[1] * scale))), rad, col, 1, cv2.LINE_AA)
+        cv2.circle(rgb, (int(round(c[0] * scale)), int(round(c[1] * scale))), rad, col, 1, cv2.LINE_8)
     return rgb

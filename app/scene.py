@@ -31,7 +31,7 @@ R_CAMERA_RAS_DEFAULT = np.array([[-1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, -1.0,
 _NO_POINT = np.zeros((1, 3), dtype=np.float32)
 _NO_COLOR = np.zeros((1, 3), dtype=np.uint8)
 
-PresetName = Literal["camera", "needle", "side"]
+PresetName = Literal["overview", "camera", "needle", "side"]
 
 
 @dataclass(frozen=True)
@@ -102,18 +102,25 @@ def vertical_fov_rad(calib: Any) -> float:
     return 2.0 * math.atan(0.5 * h / float(np.asarray(calib.K_left)[1, 1]))
 
 
-def preset_view(name: PresetName, result: Any, calib: Any, tool: Any) -> View:
+def preset_view(
+    name: PresetName, result: Any, calib: Any, tool: Any, *, mri_centre_mm: np.ndarray | None = None
+) -> View:
     """Viewport for a named preset, from the latest FrameResult (None -> around the default centre).
 
     Args:
-        name: "camera" (from the left camera's optical centre, its fov), "needle" (from behind the needle hub
-            looking down the needle to its tip) or "side" (from the camera's +x side, 350 mm off the breast).
+        name: "overview" (from above and behind the cameras, onto the midpoint of the live breast and the
+            MRI model shown at `mri_centre_mm`), "camera" (from the left camera's optical centre, its fov),
+            "needle" (from behind the needle hub looking down the needle to its tip) or "side" (from the
+            camera's +x side, 350 mm off the breast).
     Raises:
         ValueError: unknown name, or "needle" when the tool is not visible.
     """
     centre = live_centre_mm(result)
     centre = DEFAULT_CENTRE_MM if centre is None else centre
     up = np.array(UP)
+    if name == "overview":
+        mid = centre if mri_centre_mm is None else 0.5 * (centre + np.asarray(mri_centre_mm, dtype=float))
+        return View((mid + np.array([0.0, -110.0, -240.0])) * MM, mid * MM, up)
     if name == "camera":
         return View(np.zeros(3), centre * MM, up, vertical_fov_rad(calib))
     if name == "side":
@@ -130,7 +137,7 @@ def preset_view(name: PresetName, result: Any, calib: Any, tool: Any) -> View:
         if np.linalg.norm(u) < 1e-6:
             u = np.array([0.0, 0.0, -1.0]) - axis * float(-axis[2])
         return View(eye * MM, tip * MM, u / np.linalg.norm(u))
-    raise ValueError(f"view: expected 'camera', 'needle' or 'side', got {name!r}")
+    raise ValueError(f"view: expected 'overview', 'camera', 'needle' or 'side', got {name!r}")
 
 
 def _pose(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -151,7 +158,8 @@ class SceneView:
         self.tool = tool
         self.model: Any = None
         self.mri_mode: Literal["beside", "overlay"] = "beside"
-        self.T_camera_mri_display: np.ndarray | None = None  # display pose of the /mri node (mm)
+        self.T_camera_mri_display: np.ndarray | None = None  # rigid fit of the model onto the camera (mm)
+        self.shown_T: np.ndarray | None = None  # pose of the /mri node as shown (fit + sideways offset), mm
         scene.set_up_direction(UP)
         self._add_cameras(calib)
         self.grid = scene.add_grid(
@@ -387,6 +395,14 @@ class SceneView:
                 self.surface.visible = False
         self._place_mri(result)
 
+    def mri_centre_mm(self) -> np.ndarray | None:
+        """Where the MRI model's centre is shown (camera-frame mm), or None before a model is set."""
+        if self.model is None or self.shown_T is None:
+            return None
+        pts = self.model.surface.vertices_mm if self.model.surface is not None else self.model.markers_mm
+        c = pts.mean(axis=0) if len(pts) else np.zeros(3)
+        return self.shown_T[:3, :3] @ c + self.shown_T[:3, 3]
+
     def set_mri_mode(self, mode: Literal["beside", "overlay"], result: Any = None) -> None:
         if mode not in ("beside", "overlay"):
             raise ValueError(f"mri placement: expected 'beside' or 'overlay', got {mode!r}")
@@ -416,6 +432,7 @@ class SceneView:
             pts = self.model.surface.vertices_mm if self.model.surface is not None else markers
             extent = float(np.ptp((t[:3, :3] @ pts.T)[0])) if len(pts) else 100.0
             shown[0, 3] += -(extent + 30.0)  # camera-left of the live breast
+        self.shown_T = shown
         wxyz, pos = _pose(shown)
         self.mri_root.wxyz, self.mri_root.position = wxyz, pos
         centre = live_centre_mm(result)

@@ -65,6 +65,7 @@ class Viewer:
         self._last_images: Any = None
         self._last_status = ""
         self._publish_lock = threading.Lock()
+        self._initial_camera_set = False
         existing = state.cues_since(-1)
         self._last_cue_seq = existing[-1].seq if existing else 0  # a new viewer does not replay old cues
 
@@ -99,8 +100,14 @@ class Viewer:
             return list(self._clients.values())
 
     def set_view(self, name: str, client: viser.ClientHandle | None) -> None:
-        """Move one client's viewport to a preset ("camera", "needle", "side"). Raises ValueError."""
-        view = scene.preset_view(name, self.state.snapshot().result, self.state.calib, self.state.tool)  # type: ignore[arg-type]
+        """Move one client's viewport to a preset ("overview", "camera", "needle", "side"). Raises ValueError."""
+        view = scene.preset_view(
+            name,  # type: ignore[arg-type]
+            self.state.snapshot().result,
+            self.state.calib,
+            self.state.tool,
+            mri_centre_mm=self.scene.mri_centre_mm(),
+        )
         if client is None:
             return
         with client.atomic():
@@ -109,6 +116,17 @@ class Viewer:
             client.camera.look_at = view.look_at
             if view.fov_rad is not None:
                 client.camera.fov = view.fov_rad
+
+    def _set_initial_camera(self, result: Any) -> None:
+        """New clients (and "Reset View") start from the overview of the live breast and the MRI model."""
+        view = scene.preset_view(
+            "overview", result, self.state.calib, self.state.tool, mri_centre_mm=self.scene.mri_centre_mm()
+        )
+        ic = self.server.initial_camera
+        ic.up = view.up
+        ic.position = view.position
+        ic.look_at = view.look_at
+        self._initial_camera_set = True
 
     def _on_mri_placement(self, mode: str) -> None:
         with self._publish_lock, self.server.atomic():
@@ -134,6 +152,8 @@ class Viewer:
             if heavy:
                 self._last_heavy = now
                 self.scene.update_heavy(snap.result)
+                if not self._initial_camera_set and snap.result is not None:
+                    self._set_initial_camera(snap.result)
                 text = gui.status_markdown(snap, params, n_model_markers=len(model.markers_mm))
                 if text != self._last_status:
                     self.gui.status.content = text
