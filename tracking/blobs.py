@@ -7,7 +7,8 @@ Per image: one global intensity threshold, `cv2.findContours` on the binary imag
   retro-reflective disc, small for streaks and irregular glare);
 and for the survivors a sub-pixel centroid from the intensity-weighted moments of the region's bounding box
 (grown by `margin_px` so the soft edge below the threshold counts too), weighted by the intensity above the
-frame's background level (median of a sparse pixel grid) plus `weight_floor`.
+frame's background level (median of a sparse pixel grid) plus `weight_floor`. When another bright region
+reaches into that window, only the region itself (dilated by `margin_px`) is weighted.
 
 The work is dominated by one threshold and one contour pass over the frame (~0.5 ms at 1280x720); the
 per-region cost is a handful of small OpenCV calls.
@@ -20,6 +21,8 @@ from dataclasses import dataclass, fields
 
 import cv2
 import numpy as np
+
+_KERNELS = {m: cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * m + 1, 2 * m + 1)) for m in range(1, 51)}
 
 
 @dataclass(frozen=True)
@@ -205,6 +208,13 @@ def detect_blobs(image: np.ndarray, config: BlobConfig = BlobConfig()) -> Blobs:
             # for the weights and costs ~20 us once instead of per blob.
             base = min(float(np.median(image[::32, ::32])) + floor, float(config.threshold) - 1.0)
         weights = cv2.subtract(image[y0:y1, x0:x1], base)  # saturating: intensity above background, >= 0
+        if cv2.countNonZero(binary[y0:y1, x0:x1]) > area + 0.5:
+            # Another bright region reaches into this window: weight only this region (grown by the margin).
+            mask = np.zeros(weights.shape, np.uint8)
+            cv2.drawContours(mask, [contour], -1, 255, thickness=-1, offset=(-x0, -y0))
+            if margin:
+                mask = cv2.dilate(mask, _KERNELS[margin])
+            weights = cv2.bitwise_and(weights, mask)
         m = cv2.moments(weights)
         if m["m00"] <= 0:
             continue

@@ -176,3 +176,13 @@ def test_blobs_length_checked():
     with pytest.raises(ValueError, match="Blobs.area_px: expected 2 values"):
         Blobs(np.zeros((2, 2)), np.zeros(3), np.zeros(2), np.zeros(2))
     assert len(Blobs.from_points(np.zeros((3, 2)))) == 3
+
+
+def test_diagonal_neighbour_inside_the_window_does_not_bias_the_centroid():
+    # the discs' bounding boxes (plus margin) overlap at the corners: without masking each pulls ~0.4 px
+    c1 = np.array([40.3, 40.6])
+    c2 = c1 + [13.0, 13.0]
+    img = _disc_image([c1, c2], [8.0, 8.0], noise=2.0, size=(100, 140))
+    b = detect_blobs(img)
+    assert len(b) == 2
+    assert _match(b.centroids_px, np.array([c1, c2])).max() < 0.05
