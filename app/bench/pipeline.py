@@ -253,6 +253,61 @@ def simulated_frame(
     )
 
 
+def image_accuracy_trials(n_trials: int = 30, *, seed: int = 0, max_attempts: int = 60) -> dict[str, Any]:
+    """Lesion error of TPS vs rigid through the whole image pipeline (rendered pairs, blobs, stereo, labelling).
+
+    A trial whose labelling is wrong (a labelled marker > 1 mm from its true position) or finds < 5 markers is
+    counted in "skipped" and not scored (that is the labelling's failure, reported by its own bench section).
+
+    Returns:
+        {"tps", "rigid": {"mean_mm", "median_mm", "max_mm"}, "lesion_displacement_mm": {"mean", "min", "max"},
+        "marker_error_rms_mm", "expected_error_mm_mean", "n_trials", "skipped"}.
+    """
+    err: dict[str, list[float]] = {"tps": [], "rigid": []}
+    disp, marker_err, expected = [], [], []
+    skipped = 0
+    for k in range(max_attempts):
+        if len(disp) == n_trials:
+            break
+        frame = simulated_frame(seed * 1000 + k)
+        ctx = PipelineContext(rig=StereoRig.from_calibration(frame.calib), model=frame.model, tool=frame.tool)
+        res = {
+            mode: process_frame(
+                frame.left, frame.right, context=ctx, config=PipelineConfig(registration=mode), state=None
+            )[0]
+            for mode in err
+        }
+        r = res["tps"]
+        ok = r.labels >= 0
+        e = np.linalg.norm(r.markers_camera_mm[ok] - frame.markers_cam[ok], axis=1)
+        if ok.sum() < 5 or e.max() > 1.0 or not r.lesions:
+            skipped += 1
+            continue
+        marker_err.extend(e.tolist())
+        for mode in err:
+            err[mode].append(float(np.linalg.norm(res[mode].lesions[0].estimate_mm - frame.lesion_cam)))
+        expected.append(r.lesions[0].expected_error_mm)
+        disp.append(float(np.linalg.norm(frame.lesion_cam - frame.lesion_rigid_cam)))
+
+    def stats(v: list[float]) -> dict[str, float]:
+        a = np.asarray(v) if v else np.array([np.nan])
+        return {"mean_mm": float(a.mean()), "median_mm": float(np.median(a)), "max_mm": float(a.max())}
+
+    return {
+        "n_trials": len(disp),
+        "skipped": skipped,
+        "tps": stats(err["tps"]),
+        "rigid": stats(err["rigid"]),
+        "lesion_displacement_mm": {
+            "mean": float(np.mean(disp)) if disp else float("nan"),
+            "min": float(np.min(disp)) if disp else float("nan"),
+            "max": float(np.max(disp)) if disp else float("nan"),
+        },
+        "marker_error_rms_mm": float(np.sqrt(np.mean(np.square(marker_err)))) if marker_err else float("nan"),
+        "expected_error_mm_mean": float(np.mean(expected)) if expected else float("nan"),
+    }
+
+
 def run(*, repeats: int, seed: int) -> dict[str, Any]:
     """Time process_frame on a simulated 1280x720 pair (10 markers, tool, 20k-vertex surface)."""
     model = simulated_model(seed, n_vertices=20000)
@@ -286,5 +341,6 @@ def run(*, repeats: int, seed: int) -> dict[str, Any]:
             "tool_found": result.tool is not None,
             "lesion_error_mm": err,
             "total_ms_median": float(np.median(stages["total"])),
+            "accuracy": image_accuracy_trials(30, seed=seed),
         },
     }

@@ -147,3 +147,22 @@ def test_surface_precomputation_matches_direct_warp():
     assert np.allclose(reg.apply(v, distances_mm=ctx.surface_distances_mm), reg.apply(v), atol=1e-9)
     with pytest.raises(ValueError, match="distances_mm: expected shape"):
         reg.apply(v, distances_mm=ctx.surface_distances_mm[:, :5])
+
+
+def test_bench_sections_report_their_figures():
+    """The bench sections run end to end and report what the closing note quotes (no timing assertions)."""
+    from app.bench import pipeline as bench_pipeline
+    from app.bench import registration as bench_registration
+
+    reg = bench_registration.run(repeats=2, seed=0)
+    assert {
+        "registration_kabsch",
+        "registration_tps_fit",
+        "registration_tps_mesh",
+        "registration_expected_error",
+    } <= set(reg["stages_ms"])
+    acc = reg["registration"]["accuracy"]
+    assert acc["n_trials"] == 30 and acc["tps"]["mean_mm"] < acc["rigid"]["mean_mm"]
+    assert 2.0 < acc["lesion_displacement_mm"]["mean"] < 6.0
+    trials = bench_pipeline.image_accuracy_trials(3, seed=0)
+    assert trials["n_trials"] == 3 and trials["marker_error_rms_mm"] < 0.5

@@ -123,3 +123,11 @@ def test_body_from_phantom_truth_and_validation():
         deform(np.zeros((3, 2)), TissueLoads(contact_mm=np.zeros(3), push_mm=np.zeros(3)))
     with pytest.raises(ValueError, match="scale: expected a number >= 0"):
         random_loads(np.random.default_rng(0), scale=-1.0)
+
+
+def test_entry_keeps_clear_of_markers():
+    rng = np.random.default_rng(5)
+    markers = skin_markers(rng, 10)
+    for seed in range(20):
+        loads = random_loads(np.random.default_rng(seed), target_mm=inner_lesion(rng), avoid_mm=markers)
+        assert np.min(np.linalg.norm(markers - loads.contact_mm, axis=1)) >= 20.0
