@@ -29,6 +29,7 @@ from typing import TYPE_CHECKING, Literal
 
 import serial
 
+from device.firmware import nmea
 from device.protocol import (
     MODES,
     Ack,
@@ -406,8 +407,8 @@ class HostLink:
                 return False
         return self._write(lambda seq: encode_set(seq, az_deg, el_deg), is_set=True)
 
-    def send_distance(self, distance_mm: float) -> bool:
-        """Send DST (distance to target for the device display). True if written."""
+    def send_distance(self, distance_mm: float | None) -> bool:
+        """Send DST (distance to target for the device display; None/NaN = unknown). True if written."""
         return self._write(lambda seq: encode_distance(seq, distance_mm))
 
     def send_mode(self, mode: str) -> bool:
@@ -436,7 +437,7 @@ class HostLink:
         if decision.phase != mode_sent:
             self.send_mode(decision.phase)
         now = time.monotonic()
-        if math.isfinite(decision.distance_mm) and now - self._last_dst_t >= 1.0 / distance_hz:
+        if now - self._last_dst_t >= 1.0 / distance_hz:  # NaN (no lesion/tool) shows as unknown
             if self.send_distance(decision.distance_mm):
                 self._last_dst_t = now
         if decision.send:
@@ -562,7 +563,10 @@ class HostLink:
                 elif isinstance(msg, Hello):
                     self._hello = msg
                     self._mode_sent = None  # the device (re)started: tell it the mode again
-                    self._emit("hello", f"device firmware {msg.firmware}, protocol {msg.protocol}")
+                    text = f"device firmware {msg.firmware}, protocol {msg.protocol}"
+                    if msg.protocol != nmea.PROTOCOL_VERSION:
+                        text += f" (host speaks protocol {nmea.PROTOCOL_VERSION}: mismatch)"
+                    self._emit("hello", text)
                 elif isinstance(msg, DeviceError):
                     self._last_device_error = msg
                     self._n["device_errors"] += 1

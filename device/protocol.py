@@ -51,8 +51,11 @@ def encode_set(seq: int, az_deg: float, el_deg: float) -> bytes:
     return encode("SET", (_seq(seq), az, el))
 
 
-def encode_distance(seq: int, distance_mm: float) -> bytes:
-    """``$DST,<seq>,<mm>`` distance to the target for the device display, 1 decimal."""
+def encode_distance(seq: int, distance_mm: float | None) -> bytes:
+    """``$DST,<seq>,<mm>`` distance to the target for the device display, 1 decimal; None or NaN -> ``-``
+    (unknown: the display shows dashes)."""
+    if distance_mm is None or (isinstance(distance_mm, float) and math.isnan(distance_mm)):
+        return encode("DST", (_seq(seq), "-"))
     return encode("DST", (_seq(seq), nmea.format_float(_finite("distance_mm", distance_mm), 1)))
 
 

@@ -53,6 +53,7 @@ def test_encode_exact_bytes():
     assert encode_set(7, 12.345, -3.0) == _sentence("SET,7,12.35,-3.00")
     assert encode_set(8, -0.001, 0.0) == _sentence("SET,8,0.00,0.00")  # never "-0.00"
     assert encode_distance(9, 42.26) == _sentence("DST,9,42.3")
+    assert encode_distance(9, math.nan) == encode_distance(9, None) == _sentence("DST,9,-")
     assert encode_heartbeat(10) == _sentence("HBT,10")
     assert encode_mode(11, "insertion") == _sentence("MOD,11,insertion")
     assert encode_hold(12) == _sentence("HLD,12")
@@ -65,7 +66,7 @@ def test_encode_exact_bytes():
         (lambda: encode_set(1, 0.0, math.inf), "el_deg: expected a finite number"),
         (lambda: encode_set(-1, 0.0, 0.0), "seq: expected a non-negative int"),
         (lambda: encode_mode(1, "fast"), "mode: expected one of"),
-        (lambda: encode_distance(1, math.nan), "distance_mm: expected a finite number"),
+        (lambda: encode_distance(1, math.inf), "distance_mm: expected a finite number"),
     ],
 )
 def test_encode_rejects(call, match):
@@ -399,10 +400,14 @@ def test_err_and_hel_reach_snapshots_and_events(scripted, events):
     try:
         assert _up(link)
         scripted.extra.put(_sentence("HEL,9.9.9,1") + _sentence("ERR,3,2,clamped to 90.00 0.00 (range)"))
+        hello = _next_event(events, "hello")
+        assert "9.9.9" in hello.message and "mismatch" not in hello.message
         err = _next_event(events, "device-error")
         assert err.code == "2" and "clamped" in err.message
+        scripted.extra.put(_sentence("HEL,9.9.9,2"))
+        assert "mismatch" in _next_event(events, "hello").message
         assert link.wait_for(lambda lk: lk.hello is not None, WAIT)
-        assert (link.hello.firmware, link.hello.protocol) == ("9.9.9", "1")
+        assert link.hello.firmware == "9.9.9"
         assert link.last_device_error.seq == 3
         assert link.stats().device_errors == 1
     finally:
