@@ -212,12 +212,14 @@ class LabelConfig:
     """Tuning of breast-marker labelling. Distances mm; per-frame quantities per call of `label_markers`.
 
     gate_mm: tracking gate around a marker seen in the previous frame.
-    gate_max_mm: largest gate, for markers predicted without a recent measurement.
+    gate_max_mm: largest re-find gate (the re-find gate grows while a marker is unseen).
     strain_abs_mm, strain_rel: frame-to-frame distance check, |d - d_prev| <= abs + rel * d_prev.
     drift_mm_per_frame: growth of that tolerance (and of the gate) per frame a pair/marker goes unmeasured.
     predicted_tol_mm: initial gate growth of markers predicted from the model at re-acquisition.
     gate_model_mm: gate around a missing marker's prediction from the model (affine fit to the markers seen).
     gate_reappear_mm: gate around a missing marker's last position carried along with the others' motion.
+    noise_mm: initial point-noise estimate (per axis); tracking re-estimates it from the rigid-fit residuals
+        and widens strain_abs_mm (to 8 sigma) and gate_reappear_mm (to 7 sigma) when it is larger.
     model_abs_mm, model_rel: re-acquisition against the model distance matrix, |d - d_model| <= abs + rel * d_model
         (covers the breast's deformation since the MRI).
     max_rigid_rms_mm: a re-acquired set whose proper rigid fit to the model is worse than this is rejected
@@ -232,19 +234,20 @@ class LabelConfig:
     """
 
     gate_mm: float = 6.0
-    gate_max_mm: float = 15.0
+    gate_max_mm: float = 8.0
     strain_abs_mm: float = 2.0
     strain_rel: float = 0.02
     drift_mm_per_frame: float = 0.03
     predicted_tol_mm: float = 0.0
     gate_model_mm: float = 8.0
     gate_reappear_mm: float = 3.0
+    noise_mm: float = 0.3
     model_abs_mm: float = 4.0
     model_rel: float = 0.12
     max_rigid_rms_mm: float = 8.0
     min_markers: int = 4
     min_confidence: float = 0.3
-    max_model_violation: float = 0.25
+    max_model_violation: float = 0.5
     constant_velocity: bool = False
     missing_penalty_mm: float = 10.0
     distance_accept_mm: float = 6.0
@@ -257,6 +260,7 @@ class LabelConfig:
             "strain_abs_mm",
             "gate_model_mm",
             "gate_reappear_mm",
+            "noise_mm",
             "model_abs_mm",
             "max_rigid_rms_mm",
             "missing_penalty_mm",
@@ -270,9 +274,9 @@ class LabelConfig:
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"LabelConfig.{name}: expected a finite number >= 0, got {v!r}")
-        if self.gate_max_mm < self.gate_mm:
+        if self.gate_max_mm < self.gate_reappear_mm:
             raise ValueError(
-                f"LabelConfig.gate_max_mm: expected >= gate_mm ({self.gate_mm}), got {self.gate_max_mm!r}"
+                f"LabelConfig.gate_max_mm: expected >= gate_reappear_mm ({self.gate_reappear_mm}), got {self.gate_max_mm!r}"
             )
         for name in ("min_confidence", "max_model_violation"):
             v = getattr(self, name)
@@ -343,6 +347,7 @@ class LabelState:
     model_distances_mm: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
     measured: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
     backup_mm: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    noise_mm: float = 0.3
 
 
 # ------------------------------------------------------------------------------------------------ re-acquisition
@@ -471,6 +476,9 @@ def _state_after_reacquire(
     if (~found).any():
         pos[~found] = _affine_predict(model[found], pos[found], model[~found])
         unc[~found] = config.predicted_tol_mm
+    # every marker found is tentative: should its point not persist, it falls back to the model's prediction
+    backup = np.full((n, 3), np.nan)
+    backup[found] = _affine_predict(model[found], pos[found], model[found])
     return LabelState(
         positions_mm=pos,
         velocity_mm=np.zeros((n, 3)),
@@ -482,9 +490,15 @@ def _state_after_reacquire(
         method="production",
         frames=frames,
         model_distances_mm=dm,
-        measured=found.copy(),
-        backup_mm=np.full((n, 3), np.nan),
+        measured=np.zeros(n, dtype=bool),  # confirmed by the next frame's tracking
+        backup_mm=backup,
+        noise_mm=config.noise_mm,
     )
+
+
+@functools.lru_cache(maxsize=64)
+def _triu(n: int) -> tuple[np.ndarray, np.ndarray]:
+    return np.triu_indices(n, 1)
 
 
 def _gated_assignment(cost: np.ndarray) -> np.ndarray:
@@ -525,6 +539,8 @@ def _track(
     if k == 0:
         return None
     lab = -np.ones(n, dtype=np.int64)
+    strain_abs = max(config.strain_abs_mm, 8.0 * state.noise_mm)
+    reappear = max(config.gate_reappear_mm, 7.0 * state.noise_mm)
     tracked = np.flatnonzero(state.seen)
     pred = state.positions_mm[tracked]
     if config.constant_velocity:
@@ -535,11 +551,11 @@ def _track(
         sel = np.flatnonzero(lab >= 0)
         if len(sel) < 2:
             break
-        dref = state.ref_distances_mm[np.ix_(sel, sel)]
-        r = np.abs(_pairwise(p[lab[sel]]) - dref) / (config.strain_abs_mm + config.strain_rel * dref)
+        dref = state.ref_distances_mm[(sel[:, None], sel[None, :])]
+        r = np.abs(_pairwise(p[lab[sel]]) - dref) / (strain_abs + config.strain_rel * dref)
         nv = (r > 1.0).sum(axis=1)
         if not nv.any():
-            resid2 = r[np.triu_indices(len(sel), 1)]
+            resid2 = r[_triu(len(sel))]
             break
         worst = max(
             range(len(sel)), key=lambda i: (nv[i], r[i].sum())
@@ -553,11 +569,19 @@ def _track(
         r_, t_, _ = _kabsch(q, state.positions_mm[sel])
         res = np.linalg.norm(q - (state.positions_mm[sel] @ r_.T + t_), axis=1)
         w = int(np.argmax(res))
-        if res[w] <= config.gate_reappear_mm or len(sel) <= 3:
+        if res[w] <= reappear or len(sel) <= 3:
             break
         lab[sel[w]] = -1
     sel1 = sel
     q1 = q
+    # point noise per axis from the residuals (median of a chi-3 norm of a two-frame difference ~ 2.18 sigma)
+    noise = float(
+        np.clip(
+            0.9 * state.noise_mm + 0.1 * float(np.partition(res, len(res) // 2)[len(res) // 2]) / 2.18,
+            0.05,
+            3.0,
+        )
+    )
     stage1 = lab >= 0  # confirmed: tracked from the previous frame and consistent
     missing = np.flatnonzero(lab < 0)
     # last positions carried along with this frame's rigid motion; tentative re-finds revert to their backup
@@ -568,10 +592,12 @@ def _track(
     refound = np.zeros(n, dtype=bool)
     if missing.size:
         carried[missing] = base[missing] @ r_.T + t_
-        free = np.setdiff1d(np.arange(k), lab[sel1], assume_unique=True)
+        taken = np.zeros(k, dtype=bool)
+        taken[lab[sel1]] = True
+        free = np.flatnonzero(~taken)
         if free.size:
             pf = p[free]
-            gate = np.minimum(config.gate_reappear_mm + state.uncertainty_mm[missing], config.gate_max_mm)
+            gate = np.minimum(reappear + state.uncertainty_mm[missing], max(config.gate_max_mm, reappear))
             cost = _dist(carried[missing], pf) / gate[:, None]
             never = ~state.measured[missing]
             if never.any() and len(sel1) >= 5:
@@ -588,8 +614,8 @@ def _track(
     q = p[lab[sel]]
     # a wrong lock drifts away from the model: check the tracked distances against it, loosely
     dobs = _pairwise(q)
-    dmod = dm[np.ix_(sel, sel)]
-    iu = np.triu_indices(nf, 1)
+    dmod = dm[(sel[:, None], sel[None, :])]
+    iu = _triu(nf)
     mviol = np.mean(np.abs(dobs - dmod)[iu] > (config.model_abs_mm + config.model_rel * dmod)[iu])
     if mviol > config.max_model_violation:
         return None
@@ -606,7 +632,7 @@ def _track(
     unc[sel] = 0.0
     unc[tent & ~found] = state.uncertainty_mm[tent & ~found]  # a failed re-find resets nothing
     ref = state.ref_distances_mm.copy()
-    ref[np.ix_(sel, sel)] = dobs
+    ref[(sel[:, None], sel[None, :])] = dobs
     new_state = LabelState(
         positions_mm=pos,
         velocity_mm=vel,
@@ -620,6 +646,7 @@ def _track(
         model_distances_mm=dm,
         measured=state.measured | stage1,
         backup_mm=backup,
+        noise_mm=noise,
     )
     return lab, confidence, new_state
 

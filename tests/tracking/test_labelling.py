@@ -261,7 +261,7 @@ def test_label_markers_validates_inputs() -> None:
     [
         ("gate_mm", 0.0, r"LabelConfig.gate_mm: expected a finite number > 0"),
         ("strain_rel", -0.1, r"LabelConfig.strain_rel: expected a finite number >= 0"),
-        ("gate_max_mm", 1.0, r"LabelConfig.gate_max_mm: expected >= gate_mm"),
+        ("gate_max_mm", 1.0, r"LabelConfig.gate_max_mm: expected >= gate_reappear_mm"),
         ("min_markers", 2, r"LabelConfig.min_markers: expected an int >= 3"),
         ("min_confidence", 1.5, r"LabelConfig.min_confidence: expected a number in \[0, 1\]"),
         ("max_search_nodes", 0, r"LabelConfig.max_search_nodes: expected an int >= 1"),
