@@ -165,10 +165,12 @@ def _patch(img: np.ndarray, cx: float, cy: float, half: float):
 
 
 def _composite(img: np.ndarray, box, signal: np.ndarray, background: float) -> None:
-    # signal: intensity above background; the noisy background stays underneath, saturating at 255.
+    # signal: float32 intensity above background; the noisy background stays underneath, saturating at 255.
     x0, x1, y0, y1 = box
     patch = img[y0:y1, x0:x1]
-    np.maximum(patch, np.clip(patch + signal, 0, 255).astype(np.uint8), out=patch)
+    signal += patch
+    np.minimum(signal, 255.0, out=signal)
+    np.maximum(patch, signal.astype(np.uint8), out=patch)
 
 
 def _draw_disc(
@@ -188,10 +190,19 @@ def _draw_disc(
     x0, x1, y0, y1 = box
     xs = np.arange(x0, x1, dtype=np.float32) - np.float32(cx)
     ys = np.arange(y0, y1, dtype=np.float32) - np.float32(cy)
-    rho = np.sqrt(xs[None, :] ** 2 + ys[:, None] ** 2)
-    coverage = np.clip((radius - rho) / edge + 0.5, 0.0, 1.0)
-    shade = 1.0 - config.rim_falloff * np.minimum(rho / max(radius, 1e-6), 1.0) ** 2
-    _composite(img, box, (peak - config.background) * coverage * shade, config.background)
+    rho2 = xs[None, :] ** 2 + ys[:, None] ** 2
+    # coverage = clip((radius - rho) / edge + 0.5, 0, 1), shade = 1 - falloff * min(rho / radius, 1)^2,
+    # signal = (peak - background) * coverage * shade; in place on float32 to keep per-disc overhead low.
+    signal = np.sqrt(rho2)
+    signal *= np.float32(-1.0 / edge)
+    signal += np.float32(radius / edge + 0.5)
+    np.clip(signal, 0.0, 1.0, out=signal)
+    r2 = np.float32(max(radius, 1e-6) ** 2)
+    np.minimum(rho2, r2, out=rho2)
+    rho2 *= np.float32(-config.rim_falloff * (peak - config.background) / r2)
+    rho2 += np.float32(peak - config.background)
+    signal *= rho2
+    _composite(img, box, signal, config.background)
 
 
 def _position(
