@@ -671,3 +671,55 @@ def test_status_from_before_a_reconnect_does_not_count(scripted):
         assert link.send_target(1.0, 1.0) is True
     finally:
         link.stop()
+
+
+def test_apply_sends_mode_on_change_distance_and_gated_set(scripted):
+    from device.steering import SteeringDecision
+
+    def decision(phase, send, dist=50.0):
+        return SteeringDecision(
+            send=send, az_deg=4.0, el_deg=-2.0, distance_mm=dist, phase=phase, aligned=False,
+            reason="" if send else "button-released", clamped=False,
+        )  # fmt: skip
+
+    link = HostLink(str(scripted.link)).start()
+    try:
+        assert _up(link)
+        scripted.drain()
+        assert link.apply(decision("positioning", True), distance_hz=1e-3) is True
+        assert link.apply(decision("positioning", False), distance_hz=1e-3) is False
+        assert link.apply(decision("insertion", True, dist=math.nan), distance_hz=1e-3) is True
+        link.hold()  # marker: everything before it has been written
+        got = []
+        while not got or got[-1][1] != "HLD":
+            item = scripted.next()
+            if item[1] != "HBT":
+                got.append(item)
+        tags = [(g[1], g[2][1:]) for g in got]
+        assert tags == [
+            ("MOD", ["positioning"]),
+            ("DST", ["50.0"]),
+            ("SET", ["4.00", "-2.00"]),
+            ("MOD", ["insertion"]),  # no second DST: at most distance_hz
+            ("SET", ["4.00", "-2.00"]),
+            ("HLD", []),
+        ]
+    finally:
+        link.stop()
+
+
+@settings(max_examples=5, deadline=None)
+@given(st.lists(st.binary(min_size=1, max_size=300), min_size=1, max_size=5))
+def test_fuzz_random_bytes_over_the_pty(tmp_path_factory, chunks):
+    dev = ScriptedDevice(tmp_path_factory.mktemp("fuzz"))
+    link = HostLink(str(dev.link)).start()
+    try:
+        assert _up(link)
+        for c in chunks:
+            dev.extra.put(c)
+        n = link.stats().received
+        assert link.wait_for(lambda lk: lk.stats().received > n + 5, WAIT)  # STAs keep coming through
+        assert link.alive and link.link_state == "up"
+    finally:
+        link.stop()
+        dev.close()
