@@ -24,9 +24,9 @@ class OperatorConfig:
     press_at_s: float = 2.5
     aligned_hold_s: float = 0.6
     align_timeout_s: float = 10.0
-    insertion_speed_mm_s: float = 4.0
+    insertion_speed_mm_s: float = 6.0
     slow_within_mm: float = 8.0
-    slow_speed_mm_s: float = 1.5
+    slow_speed_mm_s: float = 2.0
     stop_along_mm: float = 0.2
     stale_s: float = 0.25
     release_after_s: float = 1.0

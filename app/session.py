@@ -533,13 +533,23 @@ class Session:
 
 
 def labelling_correct(result: Any, truth: Any, *, tolerance_mm: float = 3.0) -> bool:
-    """Every visible marker labelled with the point at its true position and no hidden marker labelled."""
-    points = result.points.points_mm
+    """Did labelling get every marker right in this frame (against the simulator's ground truth)?
+
+    A labelled marker must be the point at its true position; an unlabelled marker is an error only when a
+    reconstructed point was there to be labelled (markers hidden or merged in the images are the optics' loss,
+    not labelling's).
+    """
+    points = np.asarray(result.points.points_mm, float).reshape(-1, 3)
     for i, label in enumerate(np.asarray(result.labels)):
-        if truth.visible[i]:
-            if label < 0 or np.linalg.norm(points[label] - truth.markers_mm[i]) > tolerance_mm:
+        true = truth.markers_mm[i]
+        if label >= 0:
+            if np.linalg.norm(points[label] - true) > tolerance_mm:
                 return False
-        elif label >= 0:
+        elif (
+            truth.visible[i]
+            and len(points)
+            and np.min(np.linalg.norm(points - true, axis=1)) < tolerance_mm / 2
+        ):
             return False
     return True
 

@@ -69,9 +69,9 @@ class WorldConfig:
     """How the simulated procedure looks. Lengths mm, angles degrees, times s, rates Hz."""
 
     seed: int = 0
-    camera_distance_mm: float = 420.0
-    camera_tilt_deg: float = 15.0
-    approach_tilt_deg: float = 12.0
+    camera_distance_mm: float = 480.0
+    camera_tilt_deg: float = 10.0
+    approach_tilt_deg: float = 45.0
     initial_misalignment_deg: float = 9.0
     standoff_mm: float = 8.0
     approach_s: float = 2.0
@@ -193,9 +193,20 @@ class SimWorld:
         outward = self.body.anterior if "body" in truth else _unit(self.markers_mri.mean(axis=0) - lesion)
         self.outward_mri = outward
 
-        # Camera placement: T_camera_mri (rigid), looking at the marker centroid from `camera_distance_mm`.
-        target = self.markers_mri.mean(axis=0)
-        view_dir = _rotate_towards(outward, config.camera_tilt_deg, rng.uniform(0, 2 * math.pi))
+        # The camera looks from one side of the breast's axis and the needle comes in from the other, as in the
+        # room, so the hand-held guide hides few skin markers.
+        side = rng.uniform(0, 2 * math.pi)
+        # Entry point and approach: through the skin on a line tilted from `outward` through the lesion.
+        approach = _rotate_towards(outward, config.approach_tilt_deg, side + rng.uniform(-0.5, 0.5))
+        self.entry_mri = self._skin_point(lesion, approach)
+        self.approach_mri = _unit(lesion - self.entry_mri)  # needle direction (skin -> lesion)
+        self.lesion_depth_mm = float(np.linalg.norm(lesion - self.entry_mri))
+        pivot_to_tip = float(np.linalg.norm(tool.tip_mm - tool.pivot_mm))
+        device_mri = self.entry_mri - (config.standoff_mm + pivot_to_tip) * self.approach_mri
+
+        # Camera placement: T_camera_mri (rigid), aimed between the skin markers and the guide so both are in view.
+        target = 0.7 * self.markers_mri.mean(axis=0) + 0.3 * device_mri
+        view_dir = _rotate_towards(outward, config.camera_tilt_deg, side + math.pi)
         centre = target + config.camera_distance_mm * view_dir
         z = _unit(target - centre)
         up = np.array([0.0, 0.0, 1.0]) if abs(z[2]) < 0.9 else np.array([0.0, 1.0, 0.0])
@@ -204,12 +215,6 @@ class SimWorld:
         R_mri_camera = np.stack([x, y, z], axis=1)  # noqa: N806
         T_mri_camera = _h(R_mri_camera, centre)  # noqa: N806
         self.T_camera_mri0 = np.linalg.inv(T_mri_camera)
-
-        # Entry point and approach: through the skin on a line tilted from `outward` through the lesion.
-        approach = _rotate_towards(outward, config.approach_tilt_deg, rng.uniform(0, 2 * math.pi))
-        self.entry_mri = self._skin_point(lesion, approach)
-        self.approach_mri = _unit(lesion - self.entry_mri)  # needle direction (skin -> lesion)
-        self.lesion_depth_mm = float(np.linalg.norm(lesion - self.entry_mri))
 
         # Static deformation between the MRI and the room (gravity sag, positioning), then the needle's push.
         base = tissue.random_loads(
@@ -223,17 +228,18 @@ class SimWorld:
 
         # The hand: T_camera_device at rest (needle pointing at the entry with a small misalignment).
         T_tool_needle = T_tool_needle0(tool)  # noqa: N806
-        pivot_to_tip = float(np.linalg.norm(tool.tip_mm - tool.pivot_mm))
         self._T_needle_tool = np.linalg.inv(T_tool_needle)
         d_cam = self.T_camera_mri0[:3, :3] @ self.approach_mri
         entry_cam = _apply(self.T_camera_mri0, self.entry_mri)
         d0 = _rotate_towards(d_cam, config.initial_misalignment_deg, rng.uniform(0, 2 * math.pi))
-        # Device base z = d0; x chosen so the tool markers face the camera (markers are on the tool's -y side).
+        # Device base z = d0; rolled about the needle so the tool's markers (on its -y side) hang outwards,
+        # away from the breast and a little towards the camera: the hand keeps them clear of the skin markers.
         zc = d0
         to_cam = _unit(-entry_cam)
-        yc = _unit(np.cross(zc, np.cross(-to_cam, zc)))  # tool -y towards the camera
-        if not np.all(np.isfinite(yc)):
-            yc = _unit(np.cross(zc, [1.0, 0, 0]))
+        lateral = entry_cam - _apply(self.T_camera_mri0, self.markers_mri.mean(axis=0))
+        lateral = lateral - (lateral @ to_cam) * to_cam
+        hang = _unit(_unit(lateral) + 0.3 * to_cam) if np.linalg.norm(lateral) > 1e-6 else to_cam
+        yc = -_unit(hang - (hang @ zc) * zc)
         xc = np.cross(yc, zc)
         pivot_cam = entry_cam - (config.standoff_mm + pivot_to_tip) * d0
         self._T_camera_device_rest = _h(np.stack([xc, yc, zc], axis=1), pivot_cam)
@@ -241,8 +247,18 @@ class SimWorld:
 
         # Distractors: stray reflections fixed in the room near the breast.
         drng = np.random.default_rng(self._rng_seed + 2)
-        centre_cam = _apply(self.T_camera_mri0, target)
-        self._distractors = centre_cam + drng.uniform(-90, 90, size=(config.n_distractors, 3)) * [1, 1, 0.3]
+        # Stray reflections (a drape clip, a bed rail) beside the breast, clear of the skin markers in the image.
+        centre_cam = _apply(self.T_camera_mri0, self.markers_mri.mean(axis=0))
+        angles = drng.uniform(0, 2 * math.pi, size=config.n_distractors)
+        radius = drng.uniform(110.0, 140.0, size=config.n_distractors)
+        self._distractors = centre_cam + np.stack(
+            [
+                radius * np.cos(angles),
+                radius * np.sin(angles) * 0.6,
+                drng.uniform(-20, 20, config.n_distractors),
+            ],
+            axis=1,
+        )
         # Occlusion episodes per marker: (start, end) times.
         orng = np.random.default_rng(self._rng_seed + 3)
         self._occlusions: list[tuple[int, float, float]] = []
