@@ -9,8 +9,8 @@ base frame is `T_camera_device = T_camera_tool @ T_tool_needle0(tool) @ inv(R4(a
 device reports. The aim is the direction from the gear centre (device origin) to the lesion in that frame.
 
 Per step: aim -> noise-adaptive exponential smoothing (on the unit direction) -> clamp to the ranges -> in
-insertion, projection into the cone around the insertion direction -> rate limit -> cone and ranges again ->
-gates (each gate refuses with its own reason). The smoothing follows the tracking noise: the angular noise of the
+insertion, projection into the cone around the insertion direction (captured when insertion starts; that step
+holds on it) -> rate limit -> cone and ranges again -> gates (each gate refuses with its own reason). The smoothing follows the tracking noise: the angular noise of the
 aim is the position noise over the lever arm (gear centre -> lesion) combined with the tool's rotation noise, and
 the smoothing factor is the largest one that brings the residual jitter down to `jitter_target_deg`.
 """
@@ -535,7 +535,7 @@ def _gate(inp: SteeringInput, config: SteeringConfig, *, have_tool: bool, have_l
         return "no-tool"
     if not have_lesion:
         return "no-lesion"
-    if not math.isfinite(age_ms) or age_ms > config.max_age_ms:
+    if not math.isfinite(age_ms) or abs(age_ms) > config.max_age_ms:  # from the future: a clock mix-up
         return "stale"
     if not (inp.confidence >= config.min_confidence):
         return "low-confidence"

@@ -280,6 +280,7 @@ def test_all_gates_open_sends():
         ({"lesion_mm": None}, "no-lesion"),
         ({"lesion_mm": np.array([np.nan, 0.0, 1.0])}, "no-lesion"),
         ({"t_now": 10.201}, "stale"),
+        ({"t_now": 9.7}, "stale"),  # result from the future: clocks mixed up
         ({"confidence": 0.49}, "low-confidence"),
         ({"confidence": math.nan}, "low-confidence"),
         ({"button": False}, "button-released"),
