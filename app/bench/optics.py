@@ -42,6 +42,7 @@ def run(*, repeats: int, seed: int) -> dict:
         "stages_ms": {
             "detection": summary(detection),
             "matching_triangulation": summary(matching),
+            "reference_simpleblobdetector": summary(reference),
             "sim_render_pair": summary(render),
         },
         "total_ms": summary(ours),
