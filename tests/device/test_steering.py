@@ -362,6 +362,7 @@ def test_rate_limit_property(targets, rate):
         state, d = step(state, _inp(t_now=t, result_t_capture=t, lesion_mm=_lesion_at(az, el)), cfg)
         if prev is not None:
             assert math.hypot(d.az_deg - prev[0], d.el_deg - prev[1]) <= rate * dt + 1e-6
+        assert -90 <= d.az_deg <= 90 and -40 <= d.el_deg <= 45
         prev = (d.az_deg, d.el_deg)
 
 
