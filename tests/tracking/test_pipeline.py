@@ -166,3 +166,25 @@ def test_bench_sections_report_their_figures():
     assert 2.0 < acc["lesion_displacement_mm"]["mean"] < 6.0
     trials = bench_pipeline.image_accuracy_trials(3, seed=0)
     assert trials["n_trials"] == 3 and trials["marker_error_rms_mm"] < 0.5
+
+
+def test_empty_frame_then_recovery(frame, context):
+    blank = np.full_like(frame.left, 12)
+    r0, s0 = process_frame(blank, blank, context=context, config=PipelineConfig(), state=None)
+    assert len(r0.points.points_mm) == 0 and r0.registration is None and r0.lesions == () and r0.tool is None
+    assert r0.missing == tuple(range(10)) and r0.confidence == 0.0
+    r1, _ = process_frame(frame.left, frame.right, context=context, config=PipelineConfig(), state=s0)
+    assert r1.missing == () and r1.reacquired and r1.lesions
+
+
+def test_changing_labelling_method_restarts_labelling(frame, context):
+    _, s1 = process_frame(frame.left, frame.right, context=context, config=PipelineConfig(), state=None)
+    r2, s2 = process_frame(
+        frame.left,
+        frame.right,
+        context=context,
+        config=PipelineConfig(labelling_method="paper-permutation"),
+        state=s1,
+    )
+    assert s2.method == "paper-permutation" and s2.frames == 1
+    assert np.linalg.norm(r2.markers_camera_mm - frame.markers_cam, axis=1).max() < 0.5
