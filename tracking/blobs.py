@@ -56,8 +56,15 @@ class BlobConfig:
     max_blobs: int = 500
 
     def __post_init__(self) -> None:
-        if isinstance(self.threshold, bool) or not isinstance(self.threshold, (int, np.integer)):
-            raise ValueError(f"BlobConfig.threshold: expected an integer 0..255, got {self.threshold!r}")
+        # Integer fields accept integral floats (GUI sliders deliver 200.0) and are stored as int.
+        for name in ("threshold", "margin_px", "max_blobs"):
+            value = getattr(self, name)
+            if isinstance(value, (float, np.floating)) and math.isfinite(value) and float(value).is_integer():
+                object.__setattr__(self, name, int(value))
+            elif isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+                raise ValueError(f"BlobConfig.{name}: expected an integer, got {value!r}")
+            else:
+                object.__setattr__(self, name, int(value))
         if not 0 <= int(self.threshold) <= 255:
             raise ValueError(f"BlobConfig.threshold: expected 0..255, got {self.threshold!r}")
         for name in (
@@ -86,10 +93,12 @@ class BlobConfig:
             )
         if self.min_fill > 1:
             raise ValueError(f"BlobConfig.min_fill: expected 0..1, got {self.min_fill!r}")
-        if not isinstance(self.margin_px, (int, np.integer)) or not 0 <= self.margin_px <= 50:
+        if not 0 <= self.margin_px <= 50:
             raise ValueError(f"BlobConfig.margin_px: expected an integer 0..50, got {self.margin_px!r}")
-        if not isinstance(self.max_blobs, (int, np.integer)) or self.max_blobs < 1:
+        if self.max_blobs < 1:
             raise ValueError(f"BlobConfig.max_blobs: expected an integer >= 1, got {self.max_blobs!r}")
+        if not isinstance(self.reject_border, (bool, np.bool_)):
+            raise ValueError(f"BlobConfig.reject_border: expected true or false, got {self.reject_border!r}")
 
     @classmethod
     def from_dict(cls, values: dict) -> BlobConfig:

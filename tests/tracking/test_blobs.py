@@ -152,6 +152,8 @@ def test_image_must_be_2d_uint8(image, match):
         ({"threshold": 256}, r"threshold: expected 0\.\.255"),
         ({"threshold": -1}, r"threshold: expected 0\.\.255"),
         ({"threshold": 12.5}, "threshold: expected an integer"),
+        ({"threshold": "200"}, "threshold: expected an integer"),
+        ({"reject_border": "yes"}, "reject_border: expected true or false"),
         ({"min_area_px": -1.0}, "min_area_px: expected a finite number >= 0"),
         ({"max_area_px": float("nan")}, "max_area_px: expected a finite number"),
         ({"min_area_px": 50.0, "max_area_px": 10.0}, "max_area_px: expected >= min_area_px"),
@@ -164,6 +166,11 @@ def test_image_must_be_2d_uint8(image, match):
 def test_config_rules(kwargs, match):
     with pytest.raises(ValueError, match=match):
         BlobConfig(**kwargs)
+
+
+def test_integral_floats_from_a_gui_slider_become_ints():
+    cfg = BlobConfig(threshold=180.0, margin_px=3.0)
+    assert cfg.threshold == 180 and isinstance(cfg.threshold, int) and cfg.margin_px == 3
 
 
 def test_config_from_dict_rejects_unknown_keys():
