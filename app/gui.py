@@ -52,10 +52,11 @@ class GuiElements:
     view_camera: viser.GuiButtonHandle | None = None
     view_needle: viser.GuiButtonHandle | None = None
     view_side: viser.GuiButtonHandle | None = None
+    syncing: bool = False  # True while sync_from_params assigns values: callbacks then store nothing
 
     def inputs(self) -> list[Any]:
         """Every input handle (empty on an observer)."""
-        skip = {"status", "legend", "message", "image_left", "image_right"}
+        skip = {"status", "legend", "message", "image_left", "image_right", "syncing"}
         return [
             getattr(self, f.name)
             for f in dataclasses.fields(self)
@@ -171,6 +172,8 @@ def _wire(
             els.message.content = text
 
     def apply(event: Any, **changes: Any) -> None:
+        if els.syncing:
+            return
         try:
             state.set_params(_source(event), **changes)
         except ValueError as exc:
@@ -179,6 +182,8 @@ def _wire(
             report("")
 
     def on_blobs(event: Any) -> None:
+        if els.syncing:
+            return
         lo_a, hi_a = els.area.value
         lo_c, hi_c = els.circularity.value
         try:
@@ -265,6 +270,47 @@ def _wire(
         handle.on_click(click)
 
 
+def sync_from_params(els: GuiElements, params: Any) -> None:
+    """Show parameters changed elsewhere (the session, a script) in the controls.
+
+    Assigning `.value` fires the callbacks; `els.syncing` makes them store nothing (the blob callback would
+    otherwise store a half-updated config between two assignments).
+    """
+    if els.threshold is None:
+        return
+    els.syncing = True
+    try:
+        _sync(els, params)
+    finally:
+        els.syncing = False
+
+
+def _sync(els: GuiElements, params: Any) -> None:
+    b = params.blobs
+    pairs = (
+        (els.threshold, int(b.threshold)),
+        (els.area, (float(b.min_area_px), float(b.max_area_px))),
+        (els.circularity, (float(b.min_circularity), float(b.max_circularity))),
+        (els.fill, float(b.min_fill)),
+        (els.registration, params.registration),
+        (els.tps_smoothing, float(params.tps_smoothing)),
+        (els.steering, bool(params.steering_enabled)),
+        (els.volume, float(params.volume)),
+        (els.muted, bool(params.muted)),
+        (els.mri_auto, params.marker_threshold is None),
+    )
+    for handle, value in pairs:
+        if handle.value != value:
+            try:
+                handle.value = value
+            except (ValueError, TypeError):  # outside the slider's range: leave the control as it is
+                pass
+    if params.marker_threshold is not None and els.mri_threshold.value != float(params.marker_threshold):
+        els.mri_threshold.value = float(params.marker_threshold)
+    if params.lesion and params.lesion in els.lesion.options and els.lesion.value != params.lesion:
+        els.lesion.value = params.lesion
+
+
 def refresh_model(els: GuiElements, model: Any) -> None:
     """Update the lesion choices after the model was replaced (re-segmentation)."""
     if els.lesion is None:
@@ -337,6 +383,13 @@ def status_markdown(snapshot: Any, params: Any, *, n_model_markers: int) -> str:
             lines.append(f"tip to lesion {_fmt(d, '.1f', ' mm')}")
     dev = snapshot.device
     lines.append(f"**Device** link {snapshot.link_state}")
+    st = snapshot.link_stats
+    if st is not None:
+        errors = sum(int(getattr(st, k, 0)) for k in ("checksum_errors", "parse_errors", "overlong"))
+        lines.append(
+            f"sent {st.sent} · received {st.received} · errors {errors} · reconnects {st.reconnects} · "
+            f"RTT {_fmt(getattr(st, 'rtt_ms', None), '.0f', ' ms')}"
+        )
     if dev is not None:
         lines.append(
             f"button {'held' if dev.button else 'released'} · battery {_fmt(dev.battery_pct, '.0f', ' %')} · "

@@ -64,7 +64,10 @@ class Viewer:
         self._last_heavy = -np.inf
         self._last_images: Any = None
         self._last_status = ""
-        self._publish_lock = threading.Lock()
+        self._publish_lock = threading.RLock()
+        self._last_result: Any = None
+        self._last_lesion: str | None = None
+        self._last_event_seq = 0
         self._initial_camera_set = False
         existing = state.cues_since(-1)
         self._last_cue_seq = existing[-1].seq if existing else 0  # a new viewer does not replay old cues
@@ -148,7 +151,9 @@ class Viewer:
                 self.scene.set_model(model)
                 gui.refresh_model(self.gui, model)
                 heavy = True
-            self.scene.update_light(snap.result, params.lesion)
+            if snap.result is not self._last_result or params.lesion != self._last_lesion or heavy:
+                self.scene.update_light(snap.result, params.lesion)
+                self._last_result, self._last_lesion = snap.result, params.lesion
             if heavy:
                 self._last_heavy = now
                 self.scene.update_heavy(snap.result)
@@ -173,7 +178,19 @@ class Viewer:
                     self.gui.image_left.image = gui.blob_image(left, bl, ml)
                     self.gui.image_right.image = gui.blob_image(right, br, mr)
         self._send_cues(params)
+        if self.controls and heavy:
+            self._sync_controls()
         self.publishes += 1
+
+    def _sync_controls(self) -> None:
+        """Reflect parameter changes made by anything but this panel (session, scripts) in its controls."""
+        events = self.state.events_since(self._last_event_seq)
+        if events:
+            self._last_event_seq = events[-1].seq
+        if any(
+            e.kind == "params" and e.source != "gui" and not e.source.startswith("client") for e in events
+        ):
+            gui.sync_from_params(self.gui, self.state.params())
 
     def _send_cues(self, params: Any) -> None:
         cues = self.state.cues_since(self._last_cue_seq)

@@ -251,6 +251,22 @@ def test_resegment_button_requests_with_threshold(control, app_state):
     assert app_state.params().marker_threshold is None
 
 
+def test_controls_follow_changes_made_elsewhere(control, app_state):
+    b = dataclasses.replace(app_state.params().blobs, threshold=120, min_fill=0.3)
+    app_state.set_params("session", blobs=b, registration="rigid", lesion="L2", marker_threshold=0.25)
+    control.publish_once(heavy=True)
+    g = control.gui
+    assert (g.threshold.value, g.fill.value, g.registration.value, g.lesion.value) == (
+        120,
+        0.3,
+        "rigid",
+        "L2",
+    )
+    assert g.mri_auto.value is False and g.mri_threshold.value == 0.25
+    # Re-applying the same values through the callbacks logs nothing new.
+    assert [e.source for e in app_state.events_since(0) if e.kind == "params"] == ["session"]
+
+
 def test_camera_images_show_blobs(control, app_parts):
     control.publish_once(heavy=True)
     img = control.gui.image_left.image
@@ -349,7 +365,14 @@ def test_status_reports_device_and_decision(app_state, app_parts):
     )
     dec = SteeringDecision(**{k: v for k, v in values.items() if k in fields})
     status = type("S", (), dict(button=True, battery_pct=87.0, az_deg=11.0, el_deg=-4.5))()
-    app_state.update(decision=dec, device=status, link_state="up")
+    from device.link import LinkStats
+
+    app_state.update(
+        decision=dec,
+        device=status,
+        link_state="up",
+        link_stats=LinkStats(sent=10, received=20, reconnects=1, rtt_ms=4.0),
+    )
     text = gui.status_markdown(
         app_state.snapshot(), app_state.params(), n_model_markers=len(app_parts.model.markers_mm)
     )
