@@ -77,6 +77,16 @@ def _affine_predict(src: np.ndarray, dst: np.ndarray, query: np.ndarray) -> np.n
     return query @ r.T + t
 
 
+def _affine_loo_residuals(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """(n,) leave-one-out residual norms (mm) of the least-squares affine map src -> dst (n >= 5), from the hat
+    matrix (e_i / (1 - h_ii)); inf where a point is needed to determine the map (h_ii ~ 1)."""
+    a = np.hstack([src, np.ones((len(src), 1))])
+    h = a @ np.linalg.pinv(a)
+    e = np.linalg.norm(dst - h @ dst, axis=1)
+    lev = 1.0 - np.diag(h)
+    return np.where(lev > 1e-6, e / np.maximum(lev, 1e-6), np.inf)
+
+
 def _as_points(name: str, value: np.ndarray, *, min_rows: int = 0) -> np.ndarray:
     arr = np.asarray(value, dtype=np.float64)
     if arr.ndim != 2 or arr.shape[1] != 3 or arr.shape[0] < min_rows:
@@ -224,6 +234,8 @@ class LabelConfig:
         (covers the breast's deformation since the MRI).
     max_rigid_rms_mm: a re-acquired set whose proper rigid fit to the model is worse than this is rejected
         (mirror images, wrong interpretations).
+    max_affine_loo_mm: re-acquisition drops a marker farther than this from its prediction by an affine fit of
+        the model to the other markers (leave-one-out).
     min_markers: fewest markers that make a labelling (>= 3).
     min_confidence: below it the track is declared lost and the next frame re-acquires.
     max_model_violation: fraction of tracked pairs allowed outside the model tolerance before re-acquiring.
@@ -245,6 +257,7 @@ class LabelConfig:
     model_abs_mm: float = 4.0
     model_rel: float = 0.12
     max_rigid_rms_mm: float = 8.0
+    max_affine_loo_mm: float = 12.0
     min_markers: int = 4
     min_confidence: float = 0.3
     max_model_violation: float = 0.5
@@ -263,6 +276,7 @@ class LabelConfig:
             "noise_mm",
             "model_abs_mm",
             "max_rigid_rms_mm",
+            "max_affine_loo_mm",
             "missing_penalty_mm",
             "distance_accept_mm",
         )
@@ -409,7 +423,9 @@ def _reacquire(
         for a, j in assigned:
             lab[a] = j
         sel = lab >= 0
-        _, _, rms = _kabsch(p[lab[sel]], model[sel])
+        ms = model[sel]
+        mc = ms - ms.sum(axis=0) / len(ms)
+        rms = _rigid_rms(p[lab[sel]], mc, float(np.einsum("ij,ij->", mc, mc)))
         if rms <= config.max_rigid_rms_mm:
             best.update(count=count, cost=cost, labels=lab, rms=rms)
         elif count > fallback["count"] or (count == fallback["count"] and cost < fallback["cost"]):
@@ -454,7 +470,22 @@ def _reacquire(
     chosen = best if best["labels"] is not None else fallback
     if chosen["labels"] is None:
         return labels, 0.0, math.inf, nodes
-    lab = chosen["labels"]
+    lab = chosen["labels"].copy()
+    # distances alone can accept a spurious point near a hidden marker's place; the 3-D arrangement rejects
+    # the grossest: a marker far from where an affine fit of the model to the others puts it is dropped
+    while (lab >= 0).sum() > max(6, config.min_markers):
+        sel = np.flatnonzero(lab >= 0)
+        loo = _affine_loo_residuals(model[sel], p[lab[sel]])
+        w = int(np.argmax(loo))
+        if loo[w] <= config.max_affine_loo_mm:
+            break
+        lab[sel[w]] = -1
+    found = lab >= 0
+    if found.sum() != chosen["count"]:
+        iu = _triu(int(found.sum()))
+        sel = np.flatnonzero(found)
+        chosen["cost"] = float(nres2[sel[iu[0]], sel[iu[1]], lab[sel[iu[0]]], lab[sel[iu[1]]]].sum())
+        chosen["count"] = int(found.sum())
     npairs = max(1, chosen["count"] * (chosen["count"] - 1) // 2)
     consistency = math.exp(-0.5 * chosen["cost"] / npairs)
     if chosen["rms"] > config.max_rigid_rms_mm:
