@@ -269,3 +269,33 @@ def test_calibration_is_frozen():
     with pytest.raises(AttributeError):
         c.rms_px = 1.0  # type: ignore[misc]
     assert isinstance(c, StereoCalibration)
+
+
+def test_recovers_a_known_rig_from_projected_board_corners():
+    """Board poses in front of a simulated rig, corners projected through both cameras (+0.1 px noise)."""
+    from tracking.calibration import calibrate_stereo
+
+    truth = simulated_calibration(width=1280, height=720, seed=5)
+    rng = np.random.default_rng(0)
+    board = board_points((9, 6), 25.0).astype(np.float64)
+    board -= board.mean(axis=0)
+    rvec_r = cv2.Rodrigues(truth.R)[0]
+    lefts, rights = [], []
+    while len(lefts) < 15:
+        R_board = cv2.Rodrigues(rng.uniform(-0.5, 0.5, 3))[0]
+        p = board @ R_board.T + [rng.uniform(-60, 100), rng.uniform(-50, 50), rng.uniform(400, 700)]
+        uv_l = cv2.projectPoints(p, np.zeros(3), np.zeros(3), truth.K_left, truth.dist_left)[0]
+        uv_r = cv2.projectPoints(p, rvec_r, truth.T, truth.K_right, truth.dist_right)[0]
+        inside = all(np.all((uv >= 5) & (uv <= [1275, 715])) for uv in (uv_l, uv_r))
+        if inside:
+            lefts.append((uv_l + rng.normal(0, 0.1, uv_l.shape)).astype(np.float32))
+            rights.append((uv_r + rng.normal(0, 0.1, uv_r.shape)).astype(np.float32))
+    calib, single = calibrate_stereo(lefts, rights, image_size=(1280, 720), board=(9, 6), square_mm=25.0)
+    assert calib.rms_px == pytest.approx(0.1 * np.sqrt(2), rel=0.25)  # residual = the injected corner noise
+    assert single["left"] < 0.2 and single["right"] < 0.2
+    np.testing.assert_allclose(calib.T, truth.T, atol=0.5)  # mm, p_right = R @ p_left + T
+    assert _rot_angle_deg(calib.R, truth.R) < 0.2
+    np.testing.assert_allclose(calib.K_left, truth.K_left, atol=2.0)
+    np.testing.assert_allclose(calib.K_right, truth.K_right, atol=2.0)
+    np.testing.assert_allclose(calib.dist_left[:2], truth.dist_left[:2], atol=0.02)
+    assert calib.per_view_px.shape == (15, 2) and np.all(calib.per_view_px < 0.3)
