@@ -80,7 +80,7 @@ class Session:
         operator: Any = None,
         volume: Any = None,
     ) -> None:
-        from device.steering import SteeringConfig
+        from device.steering import SteeringConfig, position_noise_from_camera
         from tracking.pipeline import PipelineConfig, PipelineContext
         from tracking.stereo import StereoRig
 
@@ -88,7 +88,14 @@ class Session:
         self.source = source
         self.link = link
         self.options = options
-        self.steering_config = steering_config or SteeringConfig()
+        if steering_config is None:
+            # Smoothing follows the tracking noise, which the camera's resolution and baseline set (the paper).
+            calib = state.calib
+            noise = position_noise_from_camera(
+                focal_px=float(calib.K_left[0, 0]), baseline_mm=float(np.linalg.norm(calib.T)), depth_mm=450.0
+            )
+            steering_config = SteeringConfig(position_noise_mm=noise)
+        self.steering_config = steering_config
         self.guidance_config = guidance_config or GuidanceConfig()
         self._pipeline_base = pipeline_config or PipelineConfig(
             blobs=state.params().blobs, stereo=state.params().stereo
@@ -303,6 +310,9 @@ class Session:
             lesion_name = self.state.selected_lesion()
             lesion = next((les for les in result.lesions if les.name == lesion_name), None)
             status = self.link.status() if self.link is not None else None
+            # The needle pose is from the frame's capture instant: take the device angles from the same instant.
+            at_capture = self.link.status_at(frame.t_capture) if self.link is not None else None
+            angles = at_capture if at_capture is not None else status
             link_state = self.link.link_state if self.link is not None else "down"
             now = time.monotonic()
             surf = result.surface_camera_mm
@@ -313,8 +323,8 @@ class Session:
                 tool=self.state.tool,
                 lesion_mm=lesion.estimate_mm if lesion is not None else None,
                 confidence=result.confidence,
-                device_az_deg=status.az_deg if status is not None else None,
-                device_el_deg=status.el_deg if status is not None else None,
+                device_az_deg=angles.az_deg if angles is not None else None,
+                device_el_deg=angles.el_deg if angles is not None else None,
                 button=bool(status.button) if status is not None else False,
                 link_up=link_state == "up",
                 enabled=params.steering_enabled,
@@ -598,6 +608,11 @@ def build_demo(
     model, _report = segment_volume(volume, SegmentationConfig())
     calib = simulated_calibration(width=width, height=height)
     tool = load_tool()
+    if link_path is None:
+        # A stable symlink to the pty, so the host link finds the device again after a (simulated) drop.
+        import tempfile
+
+        link_path = str(Path(tempfile.mkdtemp(prefix="breastnav-")) / "device")
     sim = DeviceSimulator(link_path=link_path, button="released", seed=seed)
     port = sim.start()
     try:
