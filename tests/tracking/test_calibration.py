@@ -297,5 +297,12 @@ def test_recovers_a_known_rig_from_projected_board_corners():
     assert _rot_angle_deg(calib.R, truth.R) < 0.2
     np.testing.assert_allclose(calib.K_left, truth.K_left, atol=2.0)
     np.testing.assert_allclose(calib.K_right, truth.K_right, atol=2.0)
-    np.testing.assert_allclose(calib.dist_left[:2], truth.dist_left[:2], atol=0.02)
+    # k2/k3 trade off against each other; compare the lens model itself where the boards were seen (centre)
+    rays = np.stack(np.meshgrid(np.linspace(-0.4, 0.4, 9), np.linspace(-0.25, 0.25, 7), [1.0]), -1).reshape(
+        -1, 3
+    )
+    for K, d, K0, d0 in ((calib.K_left, calib.dist_left, truth.K_left, truth.dist_left),):
+        est = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), K, d)[0]
+        ref = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), K0, d0)[0]
+        assert np.abs(est - ref).max() < 1.0
     assert calib.per_view_px.shape == (15, 2) and np.all(calib.per_view_px < 0.3)
