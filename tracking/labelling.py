@@ -727,47 +727,49 @@ def _resolve_by_previous(
 def _paper_distance(
     p: np.ndarray, dm: np.ndarray, prev: np.ndarray | None, config: LabelConfig
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Method (1): per model marker the best row-matching point; duplicates resolved by the previous frame."""
+    """Method (1): per model marker the best row-matching point (mean residual <= distance_accept_mm, else
+    missing). Discordant results, a point claimed by several markers, go to the claimant whose previous-frame
+    position is closest to it (lowest cost without a previous frame); the others take their next best point.
+    Returns (labels into p or -1, per-marker cost mm)."""
     n = len(dm)
     lab = -np.ones(n, dtype=np.int64)
     if len(p) == 0:
         return lab, np.full(n, np.inf)
     cost = _row_match_cost(_pairwise(p), dm, cap=2.0 * config.distance_accept_mm)
-    best = np.argmin(cost, axis=1)
-    bcost = cost[np.arange(n), best]
-    lab[:] = np.where(bcost <= config.distance_accept_mm, best, -1)
-    # discordant: a point claimed by several markers
-    for j in np.unique(lab[lab >= 0]):
-        claim = np.flatnonzero(lab == j)
-        if len(claim) < 2:
-            continue
-        winner = int(claim[np.argmin(bcost[claim])])
-        if prev is not None:
-            d = np.linalg.norm(prev[claim] - p[j], axis=1)
-            d[~np.isfinite(d)] = np.inf
-            if np.isfinite(d).any():
-                winner = int(claim[np.argmin(d)])
-        for a in claim:
-            if a != winner:
-                lab[a] = -1
-        # a loser takes the unclaimed point nearest its previous position, if within the gate
-        losers = {
-            int(a): [c for c in range(len(p)) if c not in set(lab.tolist())] for a in claim if a != winner
-        }
-        for a, c in _resolve_by_previous(losers, p, prev, config.gate_mm).items():
-            if c not in lab:
-                lab[a] = c
-    return lab, bcost
+    cost[cost > config.distance_accept_mm] = np.inf
+    prev_d = None
+    if prev is not None:
+        prev_d = _dist(np.where(np.isfinite(prev), prev, 1e9), p)  # (N, K); unknown previous = far away
+    for _ in range(n):
+        best = np.argmin(cost, axis=1)
+        bcost = cost[np.arange(n), best]
+        lab = np.where(np.isfinite(bcost), best, -1)
+        clash = False
+        for j in np.unique(lab[lab >= 0]):
+            claim = np.flatnonzero(lab == j)
+            if len(claim) < 2:
+                continue
+            clash = True
+            if prev_d is not None and np.min(prev_d[claim, j]) <= config.gate_mm:
+                winner = claim[np.argmin(prev_d[claim, j])]
+            else:
+                winner = claim[np.argmin(bcost[claim])]
+            cost[claim[claim != winner], j] = np.inf
+        if not clash:
+            break
+    out_cost = np.where(lab >= 0, cost[np.arange(n), np.maximum(lab, 0)], np.inf)
+    return lab, out_cost
 
 
 def _paper_permutation(
-    p: np.ndarray, dm: np.ndarray, init: np.ndarray, config: LabelConfig
+    p: np.ndarray, dm: np.ndarray, init: np.ndarray | list[np.ndarray], config: LabelConfig
 ) -> tuple[np.ndarray, float, int]:
     """Method (2): labelling (each marker a distinct point or missing) minimising the mean squared EDM error.
 
     Exact depth-first branch-and-bound: cost of a pair = (d_points - d_model)^2, or missing_penalty^2 when
     either marker is missing; lower bound = cost so far + per unassigned marker its cheapest option against the
-    markers assigned so far. The incumbent starts from `init` (method 1's labelling). Returns (labels,
+    markers assigned so far. The incumbent starts from the best of `init` (labellings: method 1's, the previous
+    frame's); it only speeds up the search, the optimum is the same. Returns (labels,
     mean squared error mm^2, nodes).
     """
     n = len(dm)
@@ -785,10 +787,13 @@ def _paper_permutation(
         m = c[np.arange(n)[:, None], np.arange(n)[None, :], idx[:, None], idx[None, :]]
         return float(np.triu(m, 1).sum())
 
-    init = np.asarray(init, dtype=np.int64).copy()
-    best = {"cost": total(init), "labels": init}
-    if not np.isfinite(best["cost"]):
-        best = {"cost": total(-np.ones(n, dtype=np.int64)), "labels": -np.ones(n, dtype=np.int64)}
+    inits = [init] if isinstance(init, np.ndarray) else list(init)
+    best = {"cost": total(-np.ones(n, dtype=np.int64)), "labels": -np.ones(n, dtype=np.int64)}
+    for lab0 in inits:
+        lab0 = np.asarray(lab0, dtype=np.int64).copy()
+        c0 = total(lab0)
+        if c0 < best["cost"]:
+            best = {"cost": c0, "labels": lab0}
     nodes = 0
     assign = -np.ones(n, dtype=np.int64)
 
@@ -956,7 +961,14 @@ def label_markers(
             else 0.0
         )
     else:
-        lab2, mse, nodes = _paper_permutation(p, dm, lab1, config)
+        inits = [lab1]
+        if prev is not None:  # the previous frame's markers' nearest points: a good incumbent, found fast
+            ok = np.isfinite(prev[:, 0])
+            guess = -np.ones(n, dtype=np.int64)
+            if ok.any() and len(p):
+                guess[ok] = _gated_assignment(_dist(prev[ok], p) / config.gate_mm)
+            inits.append(guess)
+        lab2, mse, nodes = _paper_permutation(p, dm, inits, config)
         lab = lab2.copy()
         disc = {int(a): [int(lab1[a]), int(lab2[a])] for a in np.flatnonzero(lab1 != lab2)}
         for a, j in _resolve_by_previous(disc, p, prev, config.gate_mm).items():
