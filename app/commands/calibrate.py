@@ -28,7 +28,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--board",
         type=_board,
-        default=(9, 6),
+        default="9x6",
         metavar="COLSxROWS",
         help="inner corners of the chessboard (squares minus one per side), e.g. 9x6",
     )
