@@ -31,9 +31,11 @@ def run(*, repeats: int, seed: int) -> dict:
         m: [] for m in ("production", "paper-distance", "paper-permutation")
     }
     correct: dict[str, list[float]] = {m: [] for m in times}
+    wrong: dict[str, list[float]] = {m: [] for m in times}
     nframes: dict[str, int] = dict.fromkeys(times, 0)
     tool_times: list[np.ndarray] = []
     reacq_times: list[float] = []
+    reacq_ok: list[bool] = []
     reacquisitions = 0
     for s in range(N_SEQUENCES):
         model, frames = simulate_sequence(Scenario(n_frames=n_frames), seed=seed * 1000 + s)
@@ -42,15 +44,19 @@ def run(*, repeats: int, seed: int) -> dict:
             res = evaluate(model, fr, method=method, config=config)
             times[method].append(res.times_ms)
             correct[method].append(res.correct_fraction * len(fr))
+            wrong[method].append(res.marker_error_fraction * len(fr))
             nframes[method] += len(fr)
             if method == "production":
                 tool_times.append(res.tool_times_ms)
                 reacquisitions += res.reacquisitions
         # re-acquisition from scratch (start-up / lost track) on a few frames of the sequence
         for fr in frames[:: max(1, n_frames // 20)]:
+            ex = np.zeros(len(fr.points_mm), dtype=bool)
+            ex[fr.tool_truth] = True
             t0 = time.perf_counter()
-            label_markers(fr.points_mm, model, None, config)
+            res, _ = label_markers(fr.points_mm, model, None, config, exclude=ex)
             reacq_times.append((time.perf_counter() - t0) * 1e3)
+            reacq_ok.append(bool(np.array_equal(res.labels, fr.truth)))
     stage = {
         "production": "labelling_production",
         "paper-distance": "labelling_paper_distance",
@@ -62,6 +68,28 @@ def run(*, repeats: int, seed: int) -> dict:
     return {
         "stages_ms": stages,
         "labelling_correct_fraction": {m: round(sum(correct[m]) / nframes[m], 4) for m in times},
+        "labelling_marker_error_fraction": {m: round(sum(wrong[m]) / nframes[m], 4) for m in times},
         "labelling_frames": dict(nframes),
         "labelling_production_reacquisitions": reacquisitions,
+        "labelling_reacquire_correct_fraction": round(float(np.mean(reacq_ok)), 4),
+        "labelling_production_stress_correct_fraction": _stress(config, seed),
     }
+
+
+def _stress(config: LabelConfig, seed: int) -> dict[str, float]:
+    """Production accuracy beyond the issue's scenario (3 sequences x 300 frames each)."""
+    cases = {
+        "occluded_4": Scenario(n_occluded=4),
+        "distractors_12": Scenario(n_distractors=12),
+        "noise_0.6mm": Scenario(noise_mm=0.6),
+        "deformation_20mm": Scenario(deform_end_mm=20.0),
+        "occlusion_every_5_frames": Scenario(occlusion_period=5),
+    }
+    out = {}
+    for name, scenario in cases.items():
+        fractions = []
+        for s in range(3):
+            model, frames = simulate_sequence(scenario, seed=seed * 1000 + 500 + s)
+            fractions.append(evaluate(model, frames, method="production", config=config).correct_fraction)
+        out[name] = round(float(np.mean(fractions)), 4)
+    return out
