@@ -1,0 +1,68 @@
+"""`breastnav phantom OUT_DIR`: write a synthetic breast-phantom MRI (scan.nii.gz) and its ground truth."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from app.commands._args import info, non_negative_int, positive_float, positive_int, print_json
+from app.progress import progress_bar
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "out_dir", type=Path, metavar="OUT_DIR", help="folder to write scan.nii.gz and truth.json"
+    )
+    parser.add_argument(
+        "--seed", type=non_negative_int, default=0, help="random seed (same seed, same phantom)"
+    )
+    parser.add_argument("--markers", type=positive_int, default=10, help="number of skin markers (3-12)")
+    parser.add_argument(
+        "--lesions", type=non_negative_int, default=1, help="number of internal lesions (0-4)"
+    )
+    parser.add_argument(
+        "--shape",
+        type=positive_int,
+        nargs=3,
+        default=(256, 256, 160),
+        metavar=("I", "J", "K"),
+        help="volume size in voxels along x (R), y (A), z (S)",
+    )
+    parser.add_argument("--spacing-mm", type=positive_float, default=1.0, help="isotropic voxel size, mm")
+    parser.add_argument("--json", action="store_true", help="print the truth as JSON on stdout")
+
+
+def run(args: argparse.Namespace) -> int:
+    import nibabel as nib
+
+    from mri.phantom import make_phantom
+
+    out = Path(args.out_dir)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"{out}: OUT_DIR exists and is not a folder")
+    with progress_bar("phantom", enabled=not args.json) as cb:
+        volume, truth = make_phantom(
+            args.seed,
+            n_markers=args.markers,
+            n_lesions=args.lesions,
+            shape=tuple(args.shape),
+            spacing_mm=args.spacing_mm,
+        )
+        cb(0.7)
+        out.mkdir(parents=True, exist_ok=True)
+        img = nib.Nifti1Image(np.round(volume.data).astype(np.int16), volume.affine)
+        img.header.set_xyzt_units("mm")
+        img.set_qform(volume.affine, code=1)  # scanner RAS
+        img.set_sform(volume.affine, code=1)
+        nib.save(img, str(out / "scan.nii.gz"))
+    (out / "truth.json").write_text(json.dumps(truth, indent=2) + "\n")
+    info(
+        f"phantom: seed {args.seed}, {len(truth['markers_mm'])} markers, {len(truth['lesions'])} lesion(s), "
+        f"shape {tuple(volume.shape)} -> {out / 'scan.nii.gz'}, {out / 'truth.json'}"
+    )
+    if args.json:
+        print_json(truth)
+    return 0

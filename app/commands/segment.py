@@ -1,0 +1,141 @@
+"""`breastnav segment SCAN --out MODEL.json`: markers, lesions and skin surface from an MRI.
+
+SCAN is a NIfTI file (.nii/.nii.gz), a folder holding one DICOM series, or one DICOM slice.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from app.commands._args import existing_path, finite_float, info, positive_float, positive_int, print_json
+from app.progress import progress_bar
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "scan", type=existing_path, metavar="SCAN", help="NIfTI file, DICOM series folder or DICOM file"
+    )
+    parser.add_argument(
+        "--out",
+        type=Path,
+        required=True,
+        metavar="MODEL.json",
+        help="model file to write (the surface mesh goes beside it as <stem>.surface.ply)",
+    )
+    parser.add_argument(
+        "--marker-threshold",
+        type=finite_float,
+        default=None,
+        metavar="X",
+        help="marker intensity threshold, scan units (default: upper 3-class Otsu threshold)",
+    )
+    parser.add_argument(
+        "--body-threshold",
+        type=finite_float,
+        default=None,
+        metavar="X",
+        help="air/tissue intensity threshold, scan units (default: lower 3-class Otsu threshold)",
+    )
+    parser.add_argument(
+        "--marker-diameter-mm",
+        type=positive_float,
+        nargs=2,
+        default=(3.0, 15.0),
+        metavar=("MIN", "MAX"),
+        help="accepted marker diameters, mm",
+    )
+    parser.add_argument(
+        "--lesion-threshold",
+        type=finite_float,
+        default=None,
+        metavar="X",
+        help="lesion intensity threshold, scan units (default: halfway tissue -> marker threshold)",
+    )
+    parser.add_argument(
+        "--lesion-diameter-mm",
+        type=positive_float,
+        nargs=2,
+        default=(4.0, 40.0),
+        metavar=("MIN", "MAX"),
+        help="diameters of automatically found lesions, mm",
+    )
+    parser.add_argument(
+        "--lesion-seed-mm",
+        type=finite_float,
+        nargs=3,
+        action="append",
+        default=None,
+        metavar=("X", "Y", "Z"),
+        help="seed point of a lesion, scanner RAS mm (repeatable; replaces automatic detection)",
+    )
+    parser.add_argument("--max-faces", type=positive_int, default=50_000, help="face budget of the skin mesh")
+    parser.add_argument(
+        "--surface-voxel-mm", type=positive_float, default=2.0, help="grid size used to mesh the skin, mm"
+    )
+    parser.add_argument("--no-surface", action="store_true", help="skip the skin mesh")
+    parser.add_argument("--frame", type=int, default=0, help="volume index of a 4-D NIfTI (0-based)")
+    parser.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
+
+
+def run(args: argparse.Namespace) -> int:
+    from mri.model import save_model
+    from mri.segment import SegmentationConfig, segment_volume
+    from mri.volume import load_volume
+
+    verbose = bool(getattr(args, "verbose", False))
+    config = SegmentationConfig(
+        body_threshold=args.body_threshold,
+        marker_threshold=args.marker_threshold,
+        marker_diameter_mm=tuple(args.marker_diameter_mm),
+        lesion_threshold=args.lesion_threshold,
+        lesion_diameter_mm=tuple(args.lesion_diameter_mm),
+        lesion_seeds_mm=tuple(tuple(s) for s in (args.lesion_seed_mm or ())),
+        surface=not args.no_surface,
+        surface_voxel_mm=args.surface_voxel_mm,
+        max_faces=args.max_faces,
+    )
+    out = Path(args.out)
+    if out.exists() and out.is_dir():
+        raise ValueError(f"{out}: --out must be a file path (MODEL.json), got a folder")
+    with progress_bar("loading") as cb:
+        volume = load_volume(args.scan, cb, frame=args.frame)
+    with progress_bar("segmenting") as cb:
+        model, report = segment_volume(volume, config, cb)
+    path = save_model(model, out)
+    info(f"segment: {args.scan} {tuple(volume.shape)} voxels of {np.round(volume.spacing_mm, 3).tolist()} mm")
+    for line in report.summary_lines(verbose=verbose):
+        info(f"segment: {line}")
+    info(
+        f"segment: wrote {path}"
+        + (f" and {path.with_name(path.stem + '.surface.ply')}" if model.surface else "")
+    )
+    if len(model.markers_mm) == 0:
+        info("segment: warning: no markers found; adjust --marker-threshold / --marker-diameter-mm (see -v)")
+    if args.json:
+        print_json(
+            {
+                "model": str(path),
+                "markers_mm": model.markers_mm,
+                "marker_radii_mm": model.marker_radii_mm,
+                "lesions": [
+                    {"name": les.name, "centroid_mm": les.centroid_mm, "volume_mm3": les.volume_mm3}
+                    for les in model.lesions
+                ],
+                "rejected": [
+                    {
+                        "kind": r.kind,
+                        "centroid_mm": r.centroid_mm,
+                        "volume_mm3": r.volume_mm3,
+                        "reason": r.reason,
+                    }
+                    for r in report.rejected
+                ],
+                "thresholds": report.thresholds,
+                "surface_faces": report.surface_faces,
+                "stage_ms": report.stage_ms,
+            }
+        )
+    return 0
