@@ -7,7 +7,8 @@ Per image: one global intensity threshold, `cv2.findContours` on the binary imag
   retro-reflective disc, small for streaks and irregular glare);
 and for the survivors a sub-pixel centroid from the intensity-weighted moments of the region's bounding box
 (grown by `margin_px` so the soft edge below the threshold counts too), weighted by the intensity above the
-frame's background level (median of a sparse pixel grid) plus `weight_floor`. When another bright region
+background plus `weight_floor`: the frame's level (median of a sparse pixel grid), or the window's darkest
+pixel where that is brighter (a non-uniform background). When another bright region
 reaches into that window, only the region itself (dilated by `margin_px`) is weighted.
 
 The work is dominated by one threshold and one contour pass over the frame (~0.5 ms at 1280x720); the
@@ -180,6 +181,7 @@ def detect_blobs(image: np.ndarray, config: BlobConfig = BlobConfig()) -> Blobs:
     min_circ, max_circ, min_fill = config.min_circularity, config.max_circularity, config.min_fill
     margin, floor = int(config.margin_px), float(config.weight_floor)
     reject_border = bool(config.reject_border)
+    top = float(config.threshold) - 1.0
     out_c: list[tuple[float, float]] = []
     out_a: list[float] = []
     out_circ: list[float] = []
@@ -213,10 +215,12 @@ def detect_blobs(image: np.ndarray, config: BlobConfig = BlobConfig()) -> Blobs:
         x0, y0 = max(x - margin, 0), max(y - margin, 0)
         x1, y1 = min(x + bw + margin, w), min(y + bh + margin, h)
         if base is None:
-            # One background level per frame (median of a sparse grid) is as good as a per-blob border median
-            # for the weights and costs ~20 us once instead of per blob.
-            base = min(float(np.median(image[::32, ::32])) + floor, float(config.threshold) - 1.0)
-        weights = cv2.subtract(image[y0:y1, x0:x1], base)  # saturating: intensity above background, >= 0
+            # The frame's background level (median of a sparse grid, ~10 us once per frame) ...
+            base = float(np.median(image[::32, ::32])) + floor
+        roi = image[y0:y1, x0:x1]
+        # ... raised locally where the window's darkest pixel says the background is brighter (glowing skin).
+        level = min(max(base, cv2.minMaxLoc(roi)[0] + floor), top)
+        weights = cv2.subtract(roi, level)  # saturating: intensity above background, >= 0
         if cv2.countNonZero(binary[y0:y1, x0:x1]) > area + 0.5:
             # Another bright region reaches into this window: weight only this region (grown by the margin).
             mask = np.zeros(weights.shape, np.uint8)

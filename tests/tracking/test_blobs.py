@@ -193,3 +193,18 @@ def test_diagonal_neighbour_inside_the_window_does_not_bias_the_centroid():
     b = detect_blobs(img)
     assert len(b) == 2
     assert _match(b.centroids_px, np.array([c1, c2])).max() < 0.05
+
+
+def test_centroids_on_a_sloping_background():
+    # skin glowing under IR: background rising from 20 to 150 across the frame
+    rng = np.random.default_rng(0)
+    h, w = 400, 800
+    background = np.linspace(20, 150, w)[None, :] * np.ones((h, 1))
+    img = np.clip(background + 2 * rng.standard_normal((h, w)), 0, 255).astype(np.uint8)
+    centres = np.array([[60 + 90 * i + rng.uniform(), 100 + 200 * (i % 2) + rng.uniform()] for i in range(8)])
+    flat = RenderConfig(background=0.0)
+    for c in centres:
+        _draw_disc(img, c[0], c[1], 6.0, 240.0, flat)
+    b = detect_blobs(img)
+    assert len(b) == 8
+    assert _match(b.centroids_px, centres).max() < 0.06
