@@ -78,7 +78,7 @@ def build_status(gui: viser.GuiApi) -> GuiElements:
     """The read-only part shared by control and observer panels: status markdown and the colour legend."""
     with gui.add_folder("Status"):
         status = gui.add_markdown("waiting for the first frame ...")
-    with gui.add_folder("Legend", expand_by_default=False):
+    with gui.add_folder("Legend", expand_by_default=False, order=1e6):  # always last
         legend = gui.add_html(colors.legend_html())
     return GuiElements(status=status, legend=legend)
 
@@ -100,21 +100,14 @@ def build_controls(
     """
     p = state.params()
     b = p.blobs
-    with gui.add_folder("Views"):
-        view_overview = gui.add_button("Overview", hint="the live breast and the MRI model side by side")
-        view_camera = gui.add_button("Camera view", hint="look from the left camera")
-        view_needle = gui.add_button("Needle's-eye view", hint="look down the needle to its tip")
-        view_side = gui.add_button("Side view")
-        mri_placement = gui.add_dropdown("MRI model", ("beside", "overlay"), initial_value="beside")
     els = build_status(gui)
-    els.view_overview, els.view_camera, els.view_needle, els.view_side, els.mri_placement = (
-        view_overview,
-        view_camera,
-        view_needle,
-        view_side,
-        mri_placement,
-    )
     els.message = gui.add_markdown("")
+    with gui.add_folder("Views"):
+        els.view_overview = gui.add_button("Overview", hint="the live breast and the MRI model side by side")
+        els.view_camera = gui.add_button("Camera view", hint="look from the left camera")
+        els.view_needle = gui.add_button("Needle's-eye view", hint="look down the needle to its tip")
+        els.view_side = gui.add_button("Side view")
+        els.mri_placement = gui.add_dropdown("MRI model", ("beside", "overlay"), initial_value="beside")
     with gui.add_folder("Guidance"):
         els.lesion = gui.add_dropdown(
             "Target lesion",

@@ -110,7 +110,7 @@ def preset_view(
     Args:
         name: "overview" (from above and behind the cameras, onto the midpoint of the live breast and the
             MRI model shown at `mri_centre_mm`), "camera" (from the left camera's optical centre, its fov),
-            "needle" (from behind the needle hub looking down the needle to its tip) or "side" (from the
+            "needle" (over the shoulder: behind the needle hub and above the shaft, looking at the tip) or "side" (from the
             camera's +x side, 350 mm off the breast).
     Raises:
         ValueError: unknown name, or "needle" when the tool is not visible.
@@ -131,12 +131,15 @@ def preset_view(
             raise ValueError("needle view: the needle tool is not visible")
         hub, tip = seg
         axis = (tip - hub) / (np.linalg.norm(tip - hub) or 1.0)
-        eye = hub - axis * 60.0
         # Up: camera -y made orthogonal to the needle (fall back to -z when the needle points along y).
         u = up - axis * float(up @ axis)
         if np.linalg.norm(u) < 1e-6:
             u = np.array([0.0, 0.0, -1.0]) - axis * float(-axis[2])
-        return View(eye * MM, tip * MM, u / np.linalg.norm(u))
+        u = u / np.linalg.norm(u)
+        # Over the shoulder: behind the hub and 40 mm above the shaft, so the tool's frame and markers (at the
+        # hub) do not block the view of the tip and the lesion.
+        eye = hub - axis * 40.0 + u * 40.0
+        return View(eye * MM, tip * MM, u)
     raise ValueError(f"view: expected 'overview', 'camera', 'needle' or 'side', got {name!r}")
 
 

@@ -170,9 +170,9 @@ def test_preset_views(app_parts):
     needle = scene.preset_view("needle", r, c, tool)
     look = needle.look_at - needle.position
     axis = r.tool.axis / np.linalg.norm(r.tool.axis)
-    assert np.dot(look / np.linalg.norm(look), axis) == pytest.approx(1.0, abs=1e-9)
+    assert np.degrees(np.arccos(np.dot(look / np.linalg.norm(look), axis))) < 20.0  # down the needle
     np.testing.assert_allclose(needle.look_at, r.tool.tip_mm * MM)
-    assert abs(np.dot(needle.up, axis)) < 1e-9
+    assert abs(np.dot(needle.up, axis)) < 1e-9 and needle.up[1] < 0  # screen-up is camera -y
     over = scene.preset_view("overview", r, c, tool, mri_centre_mm=np.array([-150.0, 0.0, 400.0]))
     mid = 0.5 * (scene.live_centre_mm(r) + np.array([-150.0, 0.0, 400.0]))
     np.testing.assert_allclose(over.look_at, mid * MM)
