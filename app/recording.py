@@ -613,3 +613,160 @@ def truth_payload(truth: dict[str, Any]) -> dict[str, Any]:
     if not isinstance(truth, dict):
         raise ValueError(f"truth: expected a dict, got {type(truth).__name__}")
     return jsonable(truth)
+
+
+# -- session context (what a replay needs to rebuild the pipeline) -------------------------------------------
+def model_to_json(model: Any, *, include_surface: bool = True) -> dict[str, Any]:
+    """A PatientModel as one JSON object (markers, radii, lesions, provenance, surface vertices/faces)."""
+    out: dict[str, Any] = {
+        "markers_mm": jsonable(np.asarray(model.markers_mm)),
+        "marker_radii_mm": None
+        if model.marker_radii_mm is None
+        else jsonable(np.asarray(model.marker_radii_mm)),
+        "lesions": [
+            {
+                "name": les.name,
+                "centroid_mm": jsonable(np.asarray(les.centroid_mm)),
+                "volume_mm3": les.volume_mm3,
+            }
+            for les in model.lesions
+        ],
+        "provenance": jsonable(dict(model.provenance)),
+        "surface": None,
+    }
+    if include_surface and model.surface is not None:
+        out["surface"] = {
+            "vertices_mm": np.round(np.asarray(model.surface.vertices_mm, float), 3).tolist(),
+            "faces": np.asarray(model.surface.faces, int).tolist(),
+        }
+    return out
+
+
+def model_from_json(doc: dict[str, Any]) -> Any:
+    """Inverse of `model_to_json`."""
+    from mri.model import Lesion, Mesh, PatientModel
+
+    if not isinstance(doc, dict) or "markers_mm" not in doc:
+        raise ValueError(f"model: expected an object with markers_mm, got {type(doc).__name__}")
+    surface = None
+    if doc.get("surface"):
+        surface = Mesh(
+            vertices_mm=np.asarray(doc["surface"]["vertices_mm"], float),
+            faces=np.asarray(doc["surface"]["faces"], np.int64),
+        )
+    radii = doc.get("marker_radii_mm")
+    return PatientModel(
+        markers_mm=np.asarray(doc["markers_mm"], float),
+        lesions=tuple(
+            Lesion(
+                name=les["name"],
+                centroid_mm=np.asarray(les["centroid_mm"], float),
+                volume_mm3=les["volume_mm3"],
+            )
+            for les in doc.get("lesions", [])
+        ),
+        surface=surface,
+        marker_radii_mm=None if radii is None else np.asarray(radii, float),
+        provenance=dict(doc.get("provenance") or {}),
+    )
+
+
+def session_metadata(*, calib: Any, model: Any, tool: Any, **extra: Any) -> dict[str, Any]:
+    """Recorder metadata that makes a recording self-contained for `breastnav replay`.
+
+    Keys: "calibration" (CALIB.json object), "tool" (tool-file object), "model" (`model_to_json`), plus `extra`
+    (e.g. kind="session", params=..., config path). Pass it as `Recorder(path, metadata=session_metadata(...))`.
+    """
+    from tracking.calibration import calibration_to_json
+    from tracking.tool import tool_to_dict
+
+    return {
+        "calibration": calibration_to_json(calib),
+        "tool": tool_to_dict(tool),
+        "model": model_to_json(model),
+        **extra,
+    }
+
+
+class RecordingSource:
+    """A FrameSource (app.sources protocol) over a recording's `/frames/left` + `/frames/right` pairs.
+
+    Pairs are matched by capture time; a `/truth` message with the same time is attached as
+    `frame.truth = {"recorded_truth": payload}`.
+
+    Args:
+        path: the `.mcap` recording (must have been recorded with frames).
+        realtime: pace frames at their recorded intervals (scaled by `speed`); False = as fast as read.
+        speed: playback speed factor when realtime (> 0).
+        restamp: give frames the current monotonic time as `t_capture` (needed when live code checks the age
+            of a result, e.g. the steering gate); the recorded time is then in `frame.truth["recorded_t"]`.
+    """
+
+    def __init__(
+        self, path: str | Path, *, realtime: bool = False, speed: float = 1.0, restamp: bool = False
+    ) -> None:
+        if not (speed > 0 and math.isfinite(speed)):
+            raise ValueError(f"speed: expected a number > 0, got {speed!r}")
+        self.path = Path(path)
+        self.realtime = realtime
+        self.speed = float(speed)
+        self.restamp = restamp
+        self.frames_read = 0
+        self._iter = self._pairs()
+        self._t0_rec: float | None = None
+        self._t0_wall = 0.0
+        self._closed = False
+
+    def _pairs(self) -> Iterator[tuple[float, np.ndarray, np.ndarray, dict[str, Any] | None]]:
+        pending: dict[str, Any] = {}
+        ready: tuple[float, np.ndarray, np.ndarray] | None = None
+        truth: dict[str, Any] | None = None
+        for msg in iter_records(self.path, topics={"/frames/left", "/frames/right", "/truth"}):
+            key = round(msg.t, 6)
+            if msg.topic == "/truth":
+                if ready is not None and round(ready[0], 6) == key:
+                    truth = msg.payload
+                continue
+            side = "left" if msg.topic == "/frames/left" else "right"
+            if ready is not None and round(ready[0], 6) != key:
+                yield (*ready, truth)
+                ready, truth = None, None
+            pending = {k: v for k, v in pending.items() if k[1] == key}  # drop unpaired images
+            pending[(side, key)] = msg.payload["image"]
+            if ("left", key) in pending and ("right", key) in pending:
+                ready = (msg.t, pending.pop(("left", key)), pending.pop(("right", key)))
+        if ready is not None:
+            yield (*ready, truth)
+
+    def read(self, timeout: float = 1.0) -> Any:
+        """The next recorded pair as an app.sources.StereoFrame, None at the end."""
+        from app.sources import StereoFrame
+
+        if self._closed:
+            return None
+        try:
+            t, left, right, truth = next(self._iter)
+        except StopIteration:
+            return None
+        now = time.monotonic()
+        if self._t0_rec is None:
+            self._t0_rec, self._t0_wall = t, now
+        if self.realtime:
+            due = self._t0_wall + (t - self._t0_rec) / self.speed
+            if due > now:
+                time.sleep(due - now)
+        extra: dict[str, Any] = {"recorded_t": t}
+        if truth is not None:
+            extra["recorded_truth"] = truth
+        index = self.frames_read
+        self.frames_read += 1
+        return StereoFrame(
+            left=left,
+            right=right,
+            t_capture=time.monotonic() if self.restamp else t,
+            index=index,
+            truth=extra,
+        )
+
+    def close(self) -> None:
+        self._closed = True

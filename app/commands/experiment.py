@@ -1,0 +1,101 @@
+"""`breastnav experiment`: the paper's phantom evaluation (Tables I and II) rerun in simulation.
+
+Writes DIR/results.json (every per-trial figure and the statistics), DIR/report.md (the tables in the paper's
+layout) and PNG figures; prints the statistics as JSON on stdout and a short summary on stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from app.commands._args import (
+    existing_file,
+    info,
+    non_negative_float,
+    non_negative_int,
+    positive_float,
+    positive_int,
+    print_json,
+)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--trials", type=positive_int, default=15, help="number of simulated biopsies")
+    parser.add_argument("--out", required=True, help="output folder (created; files in it are replaced)")
+    parser.add_argument("--seed", type=non_negative_int, default=0, help="phantom, camera and trial seed")
+    parser.add_argument(
+        "--noise-px",
+        type=non_negative_float,
+        default=0.1,
+        help="blob-centroid noise per camera image, px (1 sigma)",
+    )
+    parser.add_argument("--width", type=positive_int, default=1280, help="image width, px (>= 160)")
+    parser.add_argument("--height", type=positive_int, default=720, help="image height, px (>= 120)")
+    parser.add_argument("--baseline-mm", type=positive_float, default=65.0, help="stereo baseline, mm")
+    parser.add_argument(
+        "--markers",
+        type=positive_int,
+        default=None,
+        help="skin markers used (>= 3; default: all of the phantom's)",
+    )
+    parser.add_argument(
+        "--deformation-scale",
+        type=non_negative_float,
+        default=1.0,
+        help="scale of the tissue loads (gravity sag, needle push); 0 = rigid phantom",
+    )
+    parser.add_argument(
+        "--camera-distance-mm",
+        type=positive_float,
+        default=420.0,
+        help="camera to breast-marker centroid, mm",
+    )
+    parser.add_argument(
+        "--phantom-truth",
+        type=existing_file,
+        default=None,
+        help="a `breastnav phantom` truth.json to use (default: generate the phantom from --seed)",
+    )
+    parser.add_argument(
+        "--model",
+        type=existing_file,
+        default=None,
+        help="segmented MODEL.json of that phantom (with --phantom-truth)",
+    )
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+
+
+def run(args: argparse.Namespace) -> int:
+    from app.progress import progress_bar
+    from app.study import StudyConfig, run_study, write_outputs
+
+    config = StudyConfig(
+        trials=args.trials,
+        seed=args.seed,
+        noise_px=args.noise_px,
+        width=args.width,
+        height=args.height,
+        baseline_mm=args.baseline_mm,
+        markers=args.markers,
+        deformation_scale=args.deformation_scale,
+        camera_distance_mm=args.camera_distance_mm,
+        phantom_truth=str(args.phantom_truth) if args.phantom_truth else None,
+        model=str(args.model) if args.model else None,
+    )
+    if args.model and not args.phantom_truth:
+        raise ValueError(
+            "--model: needs --phantom-truth (the ground truth of the phantom the model was made from)"
+        )
+    with progress_bar("trials", enabled=not args.no_progress) as cb:
+        results = run_study(config, progress=cb)
+    paths = write_outputs(results, args.out)
+    s = results["statistics"]
+    t1, t2 = s["table1"], s["table2"]
+    info(
+        f"{s['n_ok']}/{s['n_trials']} trials: lesion error TPS {t1['tps']['norm']['mean']:.2f} "
+        f"(max {t1['tps']['norm']['max']:.2f}) mm, rigid {t1['rigid']['norm']['mean']:.2f} "
+        f"(max {t1['rigid']['norm']['max']:.2f}) mm; tip-to-lesion {t2['needle']['norm']['mean']:.2f} "
+        f"(max {t2['needle']['norm']['max']:.2f}) mm; report {paths['report']}"
+    )
+    print_json({"out": str(args.out), "files": {k: str(v) for k, v in paths.items()}, "statistics": s})
+    return 0 if s["n_ok"] > 0 else 1

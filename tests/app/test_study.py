@@ -1,0 +1,154 @@
+"""app.study + `breastnav experiment`: the simulated phantom study writes its tables, figures and statistics."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app.cli import main
+from app.study import StudyConfig, farthest_point_subset, run_study, statistics
+
+# A phantom's ground truth as `breastnav phantom` writes it (generating one takes ~30 s on the shared machine).
+TRUTH = Path(__file__).resolve().parents[1] / "data" / "study" / "phantom_seed3.truth.json"
+
+
+@pytest.fixture(scope="module")
+def three_trials(tmp_path_factory):
+    out = tmp_path_factory.mktemp("study")
+    code = main(
+        [
+            "experiment",
+            "--trials",
+            "3",
+            "--out",
+            str(out),
+            "--seed",
+            "1",
+            "--phantom-truth",
+            str(TRUTH),
+            "--no-progress",
+        ]
+    )
+    return code, out
+
+
+def test_three_trial_run_writes_every_file(three_trials, capsys):
+    code, out = three_trials
+    assert code == 0
+    for name in ("results.json", "report.md", "targets_needle_frame.png", "error_vs_displacement.png"):
+        assert (out / name).is_file() and (out / name).stat().st_size > 0, name
+    assert (out / "targets_needle_frame.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    report = (out / "report.md").read_text()
+    assert "Table I" in report and "Table II" in report and "Wilcoxon" in report and "Spearman" in report
+
+
+def test_numbers_are_finite_and_plausible(three_trials):
+    _, out = three_trials
+    results = json.loads((out / "results.json").read_text())
+    s = results["statistics"]
+    assert s["n_trials"] == 3 and s["n_ok"] == 3, s["failures"]
+    assert len(results["trials"]) == 3
+    t1, t2 = s["table1"], s["table2"]
+    for table in (t1["tps"], t1["rigid"], t1["displacement"], t2["needle"], t2["camera"]):
+        for cell in table.values():
+            assert (
+                math.isfinite(cell["mean"])
+                and math.isfinite(cell["max"])
+                and cell["max"] >= cell["mean"] >= 0
+            )
+    # The navigation finds the lesion to a few mm, and the deformation moved it (the study is not trivial).
+    assert t1["tps"]["norm"]["mean"] < 4.0
+    assert t1["rigid"]["norm"]["mean"] < 8.0
+    assert 0.5 < t1["displacement"]["norm"]["mean"] < 15.0
+    assert t2["needle"]["norm"]["mean"] < 8.0
+    for tr in results["trials"]:
+        # Table II in the two frames is the same vector, rotated.
+        assert np.linalg.norm(tr["d_needle_mm"]) == pytest.approx(np.linalg.norm(tr["d_camera_mm"]), abs=1e-6)
+        err = np.array(tr["tps"]["estimate_mm"]) - np.array(tr["lesion_true_mm"])
+        assert np.allclose(err, tr["tps"]["error_mm"], atol=1e-6)
+    w = s["wilcoxon_tps_vs_rigid"]
+    assert w["n"] == 3 and (w["p"] is None or 0 < w["p"] <= 1)
+
+
+def test_statistics_match_scipy_on_known_numbers():
+    from scipy import stats
+
+    rng = np.random.default_rng(0)
+    trials = []
+    for k in range(15):
+        e_t, e_r = rng.normal(0, 1.0, 3), rng.normal(0, 1.5, 3)
+        trials.append(
+            {
+                "trial": k,
+                "ok": True,
+                "tps": {"error_mm": e_t},
+                "rigid": {"error_mm": e_r},
+                "displacement_mm": rng.normal(0, 3.0, 3),
+                "d_needle_mm": rng.normal(0, 1, 3),
+                "d_camera_mm": rng.normal(0, 1, 3),
+            }
+        )
+    trials.append({"trial": 15, "ok": False, "reason": "lost tool"})
+    s = statistics(trials)
+    assert s["n_ok"] == 15 and s["failures"] == [{"trial": 15, "reason": "lost tool"}]
+    tps = np.linalg.norm([t["tps"]["error_mm"] for t in trials[:15]], axis=1)
+    rigid = np.linalg.norm([t["rigid"]["error_mm"] for t in trials[:15]], axis=1)
+    ref = stats.wilcoxon(tps, rigid)
+    assert s["wilcoxon_tps_vs_rigid"]["p"] == pytest.approx(ref.pvalue)
+    assert s["wilcoxon_tps_vs_rigid"]["statistic"] == pytest.approx(ref.statistic)
+    ex = np.abs([t["tps"]["error_mm"][0] for t in trials[:15]])
+    assert s["table1"]["tps"]["x"]["mean"] == pytest.approx(ex.mean())
+    assert s["table1"]["tps"]["x"]["max"] == pytest.approx(ex.max())
+
+
+def test_what_if_options_change_the_table():
+    """No deformation and no centroid noise: both registrations are near exact; fewer markers: TPS needs >= 5."""
+    still = run_study(
+        StudyConfig(trials=2, seed=2, noise_px=0.0, deformation_scale=0.0, phantom_truth=str(TRUTH))
+    )
+    s = still["statistics"]
+    assert s["n_ok"] == 2
+    assert s["table1"]["displacement"]["norm"]["max"] < 1e-6
+    assert s["table1"]["rigid"]["norm"]["max"] < 0.5
+    few = run_study(StudyConfig(trials=1, seed=2, markers=4, phantom_truth=str(TRUTH)))
+    assert few["setup"]["n_markers"] == 4
+    assert all(tr["tps"]["mode"] == "rigid" for tr in few["trials"] if tr["ok"])  # TPS fell back: < 5 markers
+
+
+def test_farthest_point_subset_spreads():
+    pts = np.array([[0, 0, 0], [1, 0, 0], [10, 0, 0], [0, 10, 0], [0.5, 0.5, 0]], float)
+    idx = farthest_point_subset(pts, 3)
+    assert len(set(idx.tolist())) == 3 and 2 in idx and 3 in idx
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--trials", "0"], "--trials"),
+        (["--noise-px", "-1"], "--noise-px"),
+        (["--baseline-mm", "nan"], "--baseline-mm"),
+        (["--width", "100"], "width"),
+        (["--markers", "2"], "markers"),
+        (["--markers", "40"], "markers"),
+        (["--deformation-scale", "x"], "--deformation-scale"),
+    ],
+)
+def test_bad_options_exit_2(args, message, tmp_path, capsys):
+    try:
+        code = main(["experiment", "--out", str(tmp_path / "o"), "--no-progress", *args])
+    except SystemExit as exc:  # argparse type errors
+        code = exc.code
+    assert code == 2
+    err = capsys.readouterr().err
+    assert err.startswith("breastnav: error:") and message in err, err
+
+
+def test_config_validation_messages():
+    with pytest.raises(ValueError, match="noise_px"):
+        StudyConfig(noise_px=float("inf"))
+    with pytest.raises(ValueError, match="trials"):
+        StudyConfig(trials=0)
