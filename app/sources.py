@@ -9,7 +9,7 @@ the stream or when no frame arrives within `timeout`.
   depends only on the seed and its index. In real time it paces itself to `fps` and, like a camera whose
   consumer is slow, skips the frames it is late for (counted in `dropped`); `frame_drop_probability` simulates
   frames the camera itself loses.
-- `FolderSource`: `left*`/`right*` image pairs matched by suffix, in name order.
+- `FolderSource`: `left*`/`right*` image pairs matched by suffix, in name order (or a left/right video pair).
 - `VideoCaptureSource`: `cv2.VideoCapture` (a device index or a video file): one side-by-side stream (the
   StereoPi layout, left half = left camera) or two streams.
 """
@@ -191,42 +191,79 @@ class SimulatedSource:
         self._closed.set()
 
 
+VIDEO_SUFFIXES = (".avi", ".mp4", ".mkv", ".mov", ".m4v", ".webm")
+
+
 class FolderSource:
-    """Image pairs `left<S>.*` / `right<S>.*` of a folder, in suffix order, as grayscale frames.
+    """Image pairs `left<S>.*` / `right<S>.*` of a folder, in suffix order, as grayscale frames; or, in a
+    folder without image pairs, the video pair `left.<ext>` / `right.<ext>` (e.g. left.avi, right.avi).
 
     Args:
         folder: the folder.
         fps: pace reads to this rate (Hz); None = as fast as read.
-        loop: start again after the last pair.
+        loop: start again after the last pair (image pairs only).
+    Raises:
+        ValueError: neither image pairs nor a video pair in the folder.
     """
 
     def __init__(self, folder: str | Path, *, fps: float | None = None, loop: bool = False) -> None:
         if fps is not None and not (math.isfinite(fps) and fps > 0):
             raise ValueError(f"fps: expected a number > 0 or None, got {fps!r}")
         self.folder = Path(folder)
-        self.pairs = find_image_pairs(self.folder)
+        self._video: VideoCaptureSource | None = None
+        try:
+            self.pairs = find_image_pairs(self.folder)
+        except ValueError:
+            videos = self._video_pair(self.folder)
+            if videos is None:
+                raise
+            self.pairs = []
+            self._video = VideoCaptureSource(str(videos[0]), layout="two", device_right=str(videos[1]))
         self.fps = fps
         self.loop = loop
         self._i = 0
+        self._n = 0
         self._t_last: float | None = None
         self._closed = threading.Event()
+
+    @staticmethod
+    def _video_pair(folder: Path) -> tuple[Path, Path] | None:
+        if not folder.is_dir():
+            return None
+        for ext in VIDEO_SUFFIXES:
+            left, right = folder / f"left{ext}", folder / f"right{ext}"
+            if left.is_file() and right.is_file():
+                return left, right
+        return None
 
     def __len__(self) -> int:
         return len(self.pairs)
 
+    def _pace(self, timeout: float) -> bool:
+        if self.fps is not None and self._t_last is not None:
+            wait = self._t_last + 1.0 / self.fps - time.monotonic()
+            if wait > timeout:
+                return False
+            if wait > 0 and self._closed.wait(wait):
+                return False
+        return True
+
     def read(self, timeout: float = 1.0) -> StereoFrame | None:
         if self._closed.is_set():
             return None
+        if self._video is not None:
+            if not self._pace(timeout):
+                return None
+            frame = self._video.read(timeout)
+            if frame is not None:
+                self._t_last = frame.t_capture
+            return frame
         if self._i >= len(self.pairs):
             if not self.loop:
                 return None
             self._i = 0
-        if self.fps is not None and self._t_last is not None:
-            wait = self._t_last + 1.0 / self.fps - time.monotonic()
-            if wait > timeout:
-                return None
-            if wait > 0 and self._closed.wait(wait):
-                return None
+        if not self._pace(timeout):
+            return None
         suffix, lp, rp = self.pairs[self._i]
         t = time.monotonic()
         left = cv2.imread(str(lp), cv2.IMREAD_GRAYSCALE)
@@ -237,8 +274,9 @@ class FolderSource:
             raise ValueError(
                 f"{rp}: expected the size of {lp.name} {left.shape[::-1]}, got {right.shape[::-1]}"
             )
-        index = self._i
+        index = self._n
         self._i += 1
+        self._n += 1
         self._t_last = t
         return StereoFrame(
             left=left, right=right, t_capture=t, index=index, truth={"suffix": suffix, "left": str(lp)}
@@ -246,6 +284,8 @@ class FolderSource:
 
     def close(self) -> None:
         self._closed.set()
+        if self._video is not None:
+            self._video.close()
 
 
 class VideoCaptureSource:

@@ -50,8 +50,9 @@ def test_folder_source_loops_and_closes(tmp_path):
         cv2.imwrite(str(tmp_path / f"left{k}.png"), np.full((8, 8), k, np.uint8))
         cv2.imwrite(str(tmp_path / f"right{k}.png"), np.full((8, 8), k, np.uint8))
     src = FolderSource(tmp_path, loop=True)
-    values = [int(src.read().left[0, 0]) for _ in range(5)]
-    assert values == [0, 1, 0, 1, 0]
+    frames = [src.read() for _ in range(5)]
+    assert [int(f.left[0, 0]) for f in frames] == [0, 1, 0, 1, 0]
+    assert [f.index for f in frames] == [0, 1, 2, 3, 4]  # the stream index keeps counting
     src.close()
     assert src.read() is None
 
@@ -211,6 +212,20 @@ def test_video_capture_two_streams(tmp_path):
     assert np.abs(f.right.astype(int) - cv2.cvtColor(rights[0], cv2.COLOR_BGR2GRAY)).max() <= 1
     assert sum(1 for _ in iter(src.read, None)) == 2
     src.close()
+
+
+def test_folder_with_a_video_pair(tmp_path):
+    frames, _ = _sbs_frames(3)
+    _write_video(tmp_path / "left.avi", [f[:, :640].copy() for f in frames])
+    _write_video(tmp_path / "right.avi", [f[:, 640:].copy() for f in frames])
+    src = FolderSource(tmp_path)
+    got = list(iter(src.read, None))
+    assert [f.index for f in got] == [0, 1, 2] and got[0].left.shape == (360, 640)
+    assert np.abs(got[2].right.astype(int) - cv2.cvtColor(frames[2][:, 640:], cv2.COLOR_BGR2GRAY)).max() <= 1
+    src.close()
+    (tmp_path / "right.avi").unlink()
+    with pytest.raises(ValueError, match="expected image pairs named left"):
+        FolderSource(tmp_path)
 
 
 def test_video_capture_errors(tmp_path):
