@@ -197,8 +197,16 @@ class SimWorld:
         # room, so the hand-held guide hides few skin markers.
         side = rng.uniform(0, 2 * math.pi)
         # Entry point and approach: through the skin on a line tilted from `outward` through the lesion.
-        approach = _rotate_towards(outward, config.approach_tilt_deg, side + rng.uniform(-0.5, 0.5))
-        self.entry_mri = self._skin_point(lesion, approach)
+        # A radiologist does not puncture next to a skin marker: of a few candidate approaches, take the one
+        # whose entry point is farthest from every marker (the needle's push would move it most).
+        best = None
+        for offset in rng.uniform(-0.8, 0.8, size=12):
+            cand = _rotate_towards(outward, config.approach_tilt_deg, side + offset)
+            entry = self._skin_point(lesion, cand)
+            clearance = float(np.min(np.linalg.norm(self.markers_mri - entry, axis=1)))
+            if best is None or clearance > best[0]:
+                best = (clearance, entry)
+        self.entry_clearance_mm, self.entry_mri = best
         self.approach_mri = _unit(lesion - self.entry_mri)  # needle direction (skin -> lesion)
         self.lesion_depth_mm = float(np.linalg.norm(lesion - self.entry_mri))
         pivot_to_tip = float(np.linalg.norm(tool.tip_mm - tool.pivot_mm))
@@ -232,14 +240,32 @@ class SimWorld:
         d_cam = self.T_camera_mri0[:3, :3] @ self.approach_mri
         entry_cam = _apply(self.T_camera_mri0, self.entry_mri)
         d0 = _rotate_towards(d_cam, config.initial_misalignment_deg, rng.uniform(0, 2 * math.pi))
-        # Device base z = d0; rolled about the needle so the tool's markers (on its -y side) hang outwards,
-        # away from the breast and a little towards the camera: the hand keeps them clear of the skin markers.
+        # Device base z = d0, rolled about the needle the way a careful operator holds it: the tool's markers
+        # (on its -y side) kept clear of the skin markers as seen from the camera along the whole insertion.
         zc = d0
-        to_cam = _unit(-entry_cam)
-        lateral = entry_cam - _apply(self.T_camera_mri0, self.markers_mri.mean(axis=0))
-        lateral = lateral - (lateral @ to_cam) * to_cam
-        hang = _unit(_unit(lateral) + 0.3 * to_cam) if np.linalg.norm(lateral) > 1e-6 else to_cam
-        yc = -_unit(hang - (hang @ zc) * zc)
+        markers_cam = _apply(self.T_camera_mri0, self.markers_mri)
+        helper = np.array([1.0, 0, 0]) if abs(zc[0]) < 0.9 else np.array([0, 1.0, 0])
+        e1 = _unit(np.cross(zc, helper))
+        e2 = np.cross(zc, e1)
+        best_roll = None
+        for roll in np.linspace(0, 2 * math.pi, 36, endpoint=False):
+            y_try = math.cos(roll) * e1 + math.sin(roll) * e2
+            x_try = np.cross(y_try, zc)
+            R_try = np.stack([x_try, y_try, zc], axis=1)  # noqa: N806
+            sep = math.inf
+            for advance in (0.0, 0.5 * self.lesion_depth_mm, self.lesion_depth_mm):
+                pivot = entry_cam - (config.standoff_mm + pivot_to_tip - advance) * d0
+                tm = (R_try @ (self._T_needle_tool[:3, :3] @ tool.markers_mm.T + self._T_needle_tool[:3, 3:4])).T
+                rays_t = tm + pivot
+                rays_t = rays_t / np.linalg.norm(rays_t, axis=1, keepdims=True)
+                rays_m = markers_cam / np.linalg.norm(markers_cam, axis=1, keepdims=True)
+                cosang = np.clip(rays_t @ rays_m.T, -1, 1)
+                sep = min(sep, float(np.degrees(np.arccos(cosang.max()))))
+                if rays_t[:, 2].min() < 0.3:  # out of any sane field of view
+                    sep = -math.inf
+            if best_roll is None or sep > best_roll[0]:
+                best_roll = (sep, y_try)
+        self.tool_clearance_deg, yc = best_roll
         xc = np.cross(yc, zc)
         pivot_cam = entry_cam - (config.standoff_mm + pivot_to_tip) * d0
         self._T_camera_device_rest = _h(np.stack([xc, yc, zc], axis=1), pivot_cam)

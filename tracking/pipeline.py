@@ -9,6 +9,7 @@ time goes into `FrameResult.stage_ms`.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -48,6 +49,8 @@ class PipelineConfig:
     tps_smoothing: float = 0.0
     fle_mm: float = 0.3
     warp_surface: bool = True
+    tool_track_s: float = 0.5  # follow the tool from 3 markers for this long after it was last seen with 4
+    tool_gate_mm: float = 8.0  # a marker's point must lie this close to where the last pose puts it
 
     def __post_init__(self) -> None:
         if self.labelling_method not in LABELLING_METHODS:
@@ -81,13 +84,15 @@ class PipelineContext:
 @dataclass(frozen=True)
 class ToolPose:
     """The tracked needle tool. T_camera_tool (4, 4); tip_mm (3,) and axis (3,) unit in the camera frame;
-    fre_mm: RMS residual of the 4-marker fit; point_indices (4,) into FrameResult.points, tool-marker order."""
+    fre_mm: RMS residual of the marker fit; point_indices (4,) into FrameResult.points, tool-marker order, -1 for
+    a marker not seen (n_markers = 3: the pose was tracked from three markers near the last pose)."""
 
     T_camera_tool: np.ndarray
     tip_mm: np.ndarray
     axis: np.ndarray
     fre_mm: float
     point_indices: np.ndarray
+    n_markers: int = 4  # 3 when one marker was hidden and the pose was tracked from the other three
 
 
 @dataclass(frozen=True)
@@ -146,6 +151,8 @@ class PipelineState:
     label_state: LabelState | None = None
     frames: int = 0
     method: str = ""
+    last_tool: ToolPose | None = None  # the last tool pose and when it was seen (for 3-marker tracking)
+    last_tool_t: float = -math.inf
 
 
 def _ms(t0: float) -> float:
@@ -196,12 +203,19 @@ def process_frame(
     tool = context.tool
     if tool is not None:
         match = find_tool(pts, tool.markers_mm, tolerance_mm=tool.match_tolerance_mm) if m >= 4 else None
-        if match is None:
+        idx = None
+        if match is not None:
+            idx = np.asarray(match.indices, dtype=np.int64)
+        elif state.last_tool is not None and float(t_capture) - state.last_tool_t <= config.tool_track_s:
+            # One tool marker hidden or merged with a skin marker in an image: three markers still fix the pose,
+            # but only near where the tool just was (three lengths alone could match a skin-marker triangle).
+            idx = _track_tool_three(pts, tool, state.last_tool, gate_mm=config.tool_gate_mm)
+        if idx is None:
             tool_message = "tool not found"
         else:
-            idx = np.asarray(match.indices, dtype=np.int64)
-            fit = fit_rigid(pts[idx], tool.markers_mm)
-            exclude[idx] = True  # claimed even when rejected: never breast markers
+            seen = idx >= 0  # all four, or three when tracked with one marker missing
+            fit = fit_rigid(pts[idx[seen]], tool.markers_mm[seen])
+            exclude[idx[seen]] = True  # claimed even when rejected: never breast markers
             if fit.fre_mm > tool.max_fre_mm:
                 tool_message = f"tool fit FRE {fit.fre_mm:.2f} mm > max_fre_mm {tool.max_fre_mm:g}"
             else:
@@ -212,6 +226,7 @@ def process_frame(
                     axis=T[:3, :3] @ tool.axis,
                     fre_mm=fit.fre_mm,
                     point_indices=idx,
+                    n_markers=int(seen.sum()),
                 )
     stage["tool"] = _ms(t0)
 
@@ -294,9 +309,45 @@ def process_frame(
         stage_ms=stage,
         tool_message=tool_message,
     )
+    seen = tool_pose is not None
     return result, PipelineState(
-        label_state=label_state, frames=state.frames + 1, method=config.labelling_method
+        label_state=label_state,
+        frames=state.frames + 1,
+        method=config.labelling_method,
+        last_tool=tool_pose if seen else state.last_tool,
+        last_tool_t=float(t_capture) if seen else state.last_tool_t,
     )
+
+
+def _track_tool_three(
+    pts: np.ndarray, tool: ToolDefinition, last: ToolPose, *, gate_mm: float
+) -> np.ndarray | None:
+    """Tool markers near their positions in the last pose: (4,) point indices with -1 for the missing one.
+
+    Returns None unless at least three markers each have exactly one point within `gate_mm` of where the
+    last pose puts them, and those points keep the tool's segment lengths (within its match tolerance).
+    """
+    if len(pts) < 3:
+        return None
+    T = last.T_camera_tool  # noqa: N806
+    predicted = tool.markers_mm @ T[:3, :3].T + T[:3, 3]
+    d = np.linalg.norm(predicted[:, None, :] - pts[None, :, :], axis=2)
+    idx = np.full(4, -1, dtype=np.int64)
+    for k in range(4):
+        near = np.flatnonzero(d[k] <= gate_mm)
+        if len(near) == 1:
+            idx[k] = near[0]
+    found = np.flatnonzero(idx >= 0)
+    if len(found) < 3 or len(set(idx[found].tolist())) != len(found):
+        return None
+    for a in range(len(found)):
+        for b in range(a + 1, len(found)):
+            i, j = found[a], found[b]
+            measured = np.linalg.norm(pts[idx[i]] - pts[idx[j]])
+            nominal = np.linalg.norm(tool.markers_mm[i] - tool.markers_mm[j])
+            if abs(measured - nominal) > tool.match_tolerance_mm:
+                return None
+    return idx
 
 
 def _num(x: float, decimals: int) -> float | None:

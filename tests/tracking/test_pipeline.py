@@ -188,3 +188,41 @@ def test_changing_labelling_method_restarts_labelling(frame, context):
     )
     assert s2.method == "paper-permutation" and s2.frames == 1
     assert np.linalg.norm(r2.markers_camera_mm - frame.markers_cam, axis=1).max() < 0.5
+
+
+def _render_with_tool_marker_hidden(frame, hidden: int):
+    from tracking.sim.camera import render_stereo
+
+    tool_cam = frame.tool.markers_mm @ frame.T_camera_tool[:3, :3].T + frame.T_camera_tool[:3, 3]
+    keep = [k for k in range(4) if k != hidden]
+    centres = np.vstack([frame.markers_cam[frame.visible], tool_cam[keep]])
+    radii = np.concatenate(
+        [np.asarray(frame.model.marker_radii_mm)[frame.visible], np.full(3, frame.tool.marker_radius_mm)]
+    )
+    return render_stereo(frame.calib, centres, radii, rng=np.random.default_rng(1))
+
+
+def test_tool_tracked_from_three_markers_only_after_a_four_marker_pose(frame, context):
+    """A tool marker hidden (or merged with a skin marker): the pose follows from the other three, near the
+    last 4-marker pose only; from scratch three markers are not trusted."""
+    left3, right3 = _render_with_tool_marker_hidden(frame, hidden=2)
+    cold, _ = process_frame(
+        left3, right3, context=context, config=PipelineConfig(), state=None, t_capture=0.0
+    )
+    assert cold.tool is None and cold.tool_message == "tool not found"
+
+    first, state = process_frame(
+        frame.left, frame.right, context=context, config=PipelineConfig(), state=None, t_capture=1.0
+    )
+    assert first.tool is not None and first.tool.n_markers == 4
+    tracked, state = process_frame(
+        left3, right3, context=context, config=PipelineConfig(), state=state, t_capture=1.1
+    )
+    assert tracked.tool is not None and tracked.tool.n_markers == 3
+    assert tracked.tool.point_indices[2] == -1
+    assert np.linalg.norm(tracked.tool.tip_mm - frame.tip_cam) < 1.0
+    # Too long since the tool was last seen with four markers: not trusted any more.
+    late, _ = process_frame(
+        left3, right3, context=context, config=PipelineConfig(), state=state, t_capture=5.0
+    )
+    assert late.tool is None
