@@ -243,6 +243,7 @@ class LabelConfig:
     missing_penalty_mm: paper-permutation: a pair involving a missing marker costs this, squared.
     distance_accept_mm: paper-distance: a marker whose best mean row residual exceeds this is missing.
     max_search_nodes: cap on search-tree nodes per frame (re-acquisition, permutation search).
+    confirm_frames: frames a (re-)found marker stays on probation (must keep its place relative to the others).
     """
 
     gate_mm: float = 6.0
@@ -265,6 +266,7 @@ class LabelConfig:
     missing_penalty_mm: float = 10.0
     distance_accept_mm: float = 6.0
     max_search_nodes: int = 200_000
+    confirm_frames: int = 60
 
     def __post_init__(self) -> None:
         positive = (
@@ -302,6 +304,8 @@ class LabelConfig:
             or self.min_markers < 3
         ):
             raise ValueError(f"LabelConfig.min_markers: expected an int >= 3, got {self.min_markers!r}")
+        if not isinstance(self.confirm_frames, int) or self.confirm_frames < 0:
+            raise ValueError(f"LabelConfig.confirm_frames: expected an int >= 0, got {self.confirm_frames!r}")
         if not isinstance(self.max_search_nodes, int) or self.max_search_nodes < 1:
             raise ValueError(
                 f"LabelConfig.max_search_nodes: expected an int >= 1, got {self.max_search_nodes!r}"
@@ -344,8 +348,10 @@ class LabelState:
     uncertainty_mm: (N,) gate growth since last measured; ref_distances_mm: (N, N) reference distances (the
         last measured configuration: they follow the deformation); labels: (N,) last labels (into that frame's
         points); seen: (N,) measured last frame; measured: (N,) measured since the last re-acquisition;
-    backup_mm: (N, 3) for markers re-found last frame (tentative), the position they had been carried to
-        before (NaN otherwise): restored if the re-found point does not persist;
+    anchor_mm: (N, 3) for markers (re-)found within the last `confirm_frames` frames, where they were found,
+        carried along with the others (NaN otherwise); backup_mm, backup_unc_mm: the position (and gate
+        growth) they had before, restored if the found point does not persist or drifts from its anchor;
+    anchor_frames: (N,) frames since (re-)found; noise_mm: running estimate of the point noise per axis;
     lost: the next frame must re-acquire; method: the method that made the state; frames: frames processed.
     """
 
@@ -360,7 +366,10 @@ class LabelState:
     frames: int = 0
     model_distances_mm: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
     measured: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    anchor_mm: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     backup_mm: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    backup_unc_mm: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    anchor_frames: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     noise_mm: float = 0.3
 
 
@@ -522,7 +531,10 @@ def _state_after_reacquire(
         frames=frames,
         model_distances_mm=dm,
         measured=np.zeros(n, dtype=bool),  # confirmed by the next frame's tracking
+        anchor_mm=np.where(found[:, None], pos, np.nan),
         backup_mm=backup,
+        backup_unc_mm=np.zeros(n),
+        anchor_frames=np.zeros(n, dtype=np.int64),
         noise_mm=config.noise_mm,
     )
 
@@ -562,8 +574,10 @@ def _track(
     than `gate_reappear_mm` relative to the rest has been replaced by a nearby spurious point).
     Stage 2, the missing markers: gated around their last position carried along with that rigid motion
     (gate growing while unseen) or, for markers never measured since re-acquisition, around their prediction
-    by an affine fit of the model to the stage-1 markers. Markers re-found in stage 2 are tentative for one
-    frame: if their point does not persist, their carried position is restored.
+    by an affine fit of the model to the stage-1 markers. Markers (re-)found are on probation for
+    `confirm_frames` frames: a marker whose point vanishes the next frame or drifts from where it was found
+    (relative to the others) more than the re-find gate reverts to its previous position: this undoes a
+    flicker or a static reflection that stood in for a hidden marker.
     """
     n = len(state.positions_mm)
     k = len(p)
@@ -603,6 +617,28 @@ def _track(
         if res[w] <= reappear or len(sel) <= 3:
             break
         lab[sel[w]] = -1
+    # (c) markers (re-)found within the last confirm_frames: still where they were found, relative to the
+    # others? A spurious point (e.g. a static reflection) that stood in for a hidden marker drifts away from it
+    anchor = np.where(np.isfinite(state.anchor_mm), state.anchor_mm @ r_.T + t_, np.nan)
+    backup = np.where(np.isfinite(state.backup_mm), state.backup_mm @ r_.T + t_, np.nan)
+    age = state.anchor_frames + 1
+    has_anchor = np.isfinite(anchor[:, 0])
+    revert = np.zeros(n, dtype=bool)
+    banned = None
+    chk = sel[has_anchor[sel]]
+    if chk.size:
+        dev = np.linalg.norm(p[lab[chk]] - anchor[chk], axis=1)
+        bad = chk[dev > reappear + config.drift_mm_per_frame * age[chk]]
+        if bad.size and len(sel) - bad.size >= 3:
+            banned = (bad, lab[bad].copy())
+            lab[bad] = -1
+            revert[bad] = True
+            sel = np.flatnonzero(lab >= 0)
+            q = p[lab[sel]]
+            r_, t_, _ = _kabsch(q, state.positions_mm[sel])
+            res = np.linalg.norm(q - (state.positions_mm[sel] @ r_.T + t_), axis=1)
+    # an anchored marker lost right after being (re-)found was probably a flicker: back to its old position
+    revert |= has_anchor & (lab < 0) & (age <= 1)
     sel1 = sel
     q1 = q
     # point noise per axis from the residuals (median of a chi-3 norm of a two-frame difference ~ 2.18 sigma)
@@ -615,21 +651,27 @@ def _track(
     )
     stage1 = lab >= 0  # confirmed: tracked from the previous frame and consistent
     missing = np.flatnonzero(lab < 0)
-    # last positions carried along with this frame's rigid motion; tentative re-finds revert to their backup
-    base = state.positions_mm.copy()
-    tent = np.isfinite(state.backup_mm[:, 0]) & (lab < 0)
-    base[tent] = state.backup_mm[tent]
-    carried = base.copy()
+    # last positions carried along with this frame's rigid motion; reverted markers take their backup
+    carried = state.positions_mm.copy()
+    unc0 = state.uncertainty_mm.copy()
     refound = np.zeros(n, dtype=bool)
     if missing.size:
-        carried[missing] = base[missing] @ r_.T + t_
+        carried[missing] = state.positions_mm[missing] @ r_.T + t_
+        rv = revert & np.isfinite(backup[:, 0])
+        carried[rv] = backup[rv]
+        unc0[rv] = state.backup_unc_mm[rv] + config.drift_mm_per_frame * age[rv]
         taken = np.zeros(k, dtype=bool)
         taken[lab[sel1]] = True
         free = np.flatnonzero(~taken)
         if free.size:
             pf = p[free]
-            gate = np.minimum(reappear + state.uncertainty_mm[missing], max(config.gate_max_mm, reappear))
+            gate = np.minimum(reappear + unc0[missing], max(config.gate_max_mm, reappear))
             cost = _dist(carried[missing], pf) / gate[:, None]
+            if banned is not None:  # a point that just failed its anchor check is not re-found as that marker
+                row = np.searchsorted(missing, banned[0])
+                col = np.searchsorted(free, banned[1])
+                ok = (col < len(free)) & (free[np.minimum(col, len(free) - 1)] == banned[1])
+                cost[row[ok], col[ok]] = _BIG
             never = ~state.measured[missing]
             if never.any() and len(sel1) >= 5:
                 mp = _affine_predict(model[sel1], q1, model[missing[never]])
@@ -655,13 +697,23 @@ def _track(
     vel = np.zeros((n, 3))
     prev_seen = found & state.seen
     vel[prev_seen] = p[lab[prev_seen]] - state.positions_mm[prev_seen]
-    backup = np.full((n, 3), np.nan)
-    backup[refound] = carried[refound]
+    # anchors: kept while found and young; new ones for re-found markers (their backup: where they had been)
+    keep = has_anchor & found & ~revert & (age <= config.confirm_frames)
+    new_anchor = np.full((n, 3), np.nan)
+    new_backup = np.full((n, 3), np.nan)
+    new_bunc = np.zeros(n)
+    new_age = np.zeros(n, dtype=np.int64)
+    new_anchor[keep] = anchor[keep]
+    new_backup[keep] = backup[keep]
+    new_bunc[keep] = state.backup_unc_mm[keep]
+    new_age[keep] = age[keep]
+    new_anchor[refound] = p[lab[refound]]
+    new_backup[refound] = carried[refound]
+    new_bunc[refound] = unc0[refound]
     pos = carried
     pos[sel] = q
-    unc = state.uncertainty_mm + config.drift_mm_per_frame
+    unc = unc0 + config.drift_mm_per_frame
     unc[sel] = 0.0
-    unc[tent & ~found] = state.uncertainty_mm[tent & ~found]  # a failed re-find resets nothing
     ref = state.ref_distances_mm.copy()
     ref[(sel[:, None], sel[None, :])] = dobs
     new_state = LabelState(
@@ -676,7 +728,10 @@ def _track(
         frames=state.frames + 1,
         model_distances_mm=dm,
         measured=state.measured | stage1,
-        backup_mm=backup,
+        anchor_mm=new_anchor,
+        backup_mm=new_backup,
+        backup_unc_mm=new_bunc,
+        anchor_frames=new_age,
         noise_mm=noise,
     )
     return lab, confidence, new_state
@@ -855,7 +910,10 @@ def _empty_state(n: int, method: str, dm: np.ndarray) -> LabelState:
         frames=0,
         model_distances_mm=dm,
         measured=np.zeros(n, dtype=bool),
+        anchor_mm=np.full((n, 3), np.nan),
         backup_mm=np.full((n, 3), np.nan),
+        backup_unc_mm=np.zeros(n),
+        anchor_frames=np.zeros(n, dtype=np.int64),
     )
 
 
