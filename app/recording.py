@@ -716,6 +716,7 @@ class RecordingSource:
         self._t0_rec: float | None = None
         self._t0_wall = 0.0
         self._closed = False
+        self.ended = False  # True once the recording has no more pairs
 
     def _pairs(self) -> Iterator[tuple[float, np.ndarray, np.ndarray, dict[str, Any] | None]]:
         pending: dict[str, Any] = {}
@@ -747,6 +748,7 @@ class RecordingSource:
         try:
             t, left, right, truth = next(self._iter)
         except StopIteration:
+            self.ended = True
             return None
         now = time.monotonic()
         if self._t0_rec is None:

@@ -1,0 +1,128 @@
+"""`breastnav replay`: a recorded session's raw frames reprocessed through the real pipeline with new parameters."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app.cli import main
+from app.recording import (
+    Recorder,
+    RecordingSource,
+    frame_result_payload,
+    read_session,
+    read_session_info,
+    session_metadata,
+)
+from app.study import StudyConfig, StudyRoom, _setup, render_pair
+
+TRUTH = Path(__file__).resolve().parents[1] / "data" / "study" / "phantom_seed3.truth.json"
+N_FRAMES = 6
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory) -> tuple[Path, list[np.ndarray]]:
+    """A session recorded like the app does: raw frames, the live results and the simulator's truth."""
+    from tracking.pipeline import process_frame
+
+    env = _setup(StudyConfig(trials=1, seed=3, phantom_truth=str(TRUTH)))
+    room = StudyRoom(env, 3001)
+    path = tmp_path_factory.mktemp("rec") / "session.mcap"
+    rng = np.random.default_rng(0)
+    lesions = []
+    with Recorder(
+        path, metadata=session_metadata(calib=env.calib, model=env.model, tool=env.tool, kind="test")
+    ) as rec:
+        state = None
+        for i in range(N_FRAMES):
+            t = 100.0 + i / 30.0
+            scene, truth = room.scene()
+            left, right = render_pair(env.calib, scene, rng=rng, noise_px=0.1)
+            result, state = process_frame(
+                left, right, context=env.context, config=env.pipeline_tps, state=state, index=i, t_capture=t
+            )
+            rec.write_image("/frames/left", t, left)
+            rec.write_image("/frames/right", t, right)
+            rec.write("/tracking/result", t, frame_result_payload(result))
+            rec.write("/truth", t, {"lesion_mm": truth["lesion_mm"], "tip_mm": truth["tip_mm"]})
+            lesions.append(truth["lesion_mm"])
+            room.advance(2.0)
+    return path, lesions
+
+
+def test_recording_source_pairs_frames_with_truth(recording):
+    path, lesions = recording
+    src = RecordingSource(path)
+    frames = []
+    while (f := src.read()) is not None:
+        frames.append(f)
+    assert src.ended and len(frames) == N_FRAMES
+    assert [f.index for f in frames] == list(range(N_FRAMES))
+    assert frames[2].t_capture == pytest.approx(100.0 + 2 / 30.0, abs=1e-6)
+    np.testing.assert_allclose(frames[3].truth["recorded_truth"]["lesion_mm"], lesions[3])
+    first_left = next(p["image"] for topic, _, p in read_session(path) if topic == "/frames/left")
+    np.testing.assert_array_equal(frames[0].left, first_left)
+
+
+def test_headless_replay_with_new_parameters(recording, tmp_path, capsys):
+    path, _ = recording
+    summary_path = tmp_path / "summary.json"
+    out = tmp_path / "replayed.mcap"
+    code = main(
+        [
+            "replay",
+            str(path),
+            "--headless",
+            "--as-fast-as-possible",
+            "--registration",
+            "rigid",
+            "--summary",
+            str(summary_path),
+            "--record",
+            str(out),
+        ]
+    )
+    assert code == 0
+    printed = json.loads(capsys.readouterr().out)
+    summary = json.loads(summary_path.read_text())
+    assert printed["frames"] == summary["frames"] == N_FRAMES
+    assert summary["params"]["registration"] == "rigid"
+    assert summary["registration_modes"] == {"rigid": N_FRAMES}
+    assert summary["tool_visible_fraction"] == 1.0
+    err = summary["lesion_error_vs_truth_mm"]
+    assert err["n"] == N_FRAMES and err["mean"] < 5.0  # rigid, deformed breast: a few mm
+    # The recorded live results were TPS: rigid moves the estimate (by something, not by a lot).
+    change = summary["lesion_change_vs_recorded_mm"]
+    assert change["n"] == N_FRAMES and 0.0 < change["mean"] < 5.0
+    replayed = read_session_info(out)
+    assert replayed.complete and replayed.message_counts["/tracking/result"] == N_FRAMES
+    assert replayed.metadata["kind"] == "replay"
+
+
+def test_replay_same_parameters_reproduces_the_recording(recording, capsys):
+    path, _ = recording
+    assert main(["replay", str(path), "--headless", "--as-fast-as-possible"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["lesion_change_vs_recorded_mm"]["max"] < 1e-6  # deterministic pipeline, same frames
+
+
+def test_replay_without_frames_or_context_is_a_one_line_error(tmp_path, capsys):
+    bare = tmp_path / "bare.mcap"
+    with Recorder(bare, metadata={"kind": "test"}) as rec:
+        rec.write("/device/status", 1.0, {"az_deg": 0.0})
+    assert main(["replay", str(bare), "--headless"]) == 2
+    assert "no raw frames" in capsys.readouterr().err
+    nometa = tmp_path / "nometa.mcap"
+    with Recorder(nometa, metadata={"kind": "test"}) as rec:
+        img = np.zeros((120, 160), np.uint8)
+        rec.write_image("/frames/left", 1.0, img)
+        rec.write_image("/frames/right", 1.0, img)
+    assert main(["replay", str(nometa), "--headless"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("breastnav: error:") and "--calib" in err
+    with pytest.raises(SystemExit) as exc:  # argparse's existing_file
+        main(["replay", str(tmp_path / "missing.mcap"), "--headless"])
+    assert exc.value.code == 2 and "no such file" in capsys.readouterr().err
