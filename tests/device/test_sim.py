@@ -41,9 +41,12 @@ class SteppedHost:
 
     def __init__(self, sim: DeviceSimulator) -> None:
         self.sim = sim
-        self.port = _open(sim.port)
+        self.port = serial.Serial(sim.port, 115200, timeout=0.05, write_timeout=1.0)
         self.parser = nmea.Parser(nmea.DEVICE_TAGS)
         self.seq = 0
+        self.rx_bytes = (
+            sim.bytes_out
+        )  # pyserial's open() flushed the start-up HEL (the device is stepped: no race)
         self.got: list[tuple[str, list[str]]] = []
 
     def send(self, tag: str, *fields) -> int:
@@ -66,14 +69,22 @@ class SteppedHost:
         return new
 
     def _read(self) -> list[tuple[str, list[str]]]:
+        # Read exactly what the device has written so far (the pty hands bytes over asynchronously, so an
+        # empty in_waiting does not mean "nothing more is coming").
         out = []
-        while True:
-            data = self.port.read(self.port.in_waiting or 1)
-            if not data:
-                break
+        deadline = time.monotonic() + 5.0
+        while self.rx_bytes < self.sim.bytes_out and time.monotonic() < deadline:
+            data = self.port.read(max(1, self.port.in_waiting))
+            self.rx_bytes += len(data)
             out += self.parser.feed(data)
+        assert self.rx_bytes == self.sim.bytes_out, (self.rx_bytes, self.sim.bytes_out)
         self.got += out
         return out
+
+    def discard(self) -> None:
+        """Read and drop everything the device has said so far."""
+        self._read()
+        self.got.clear()
 
     def close(self) -> None:
         self.port.close()
@@ -91,8 +102,9 @@ def stepped():
 
 def test_hello_when_host_speaks_after_silence(stepped):
     sim, host = stepped
-    sim.advance(1.5)  # the device booted, said HEL to nobody
-    host.port.reset_input_buffer()
+    for _ in range(15):  # the device booted, said HEL and 1.5 s of STA that the host ignores
+        sim.advance(0.1)
+        host.discard()
     host.send("HBT")
     got = host.advance(0.05, hbt_every=None)
     assert ("HEL", [FIRMWARE_VERSION, nmea.PROTOCOL_VERSION]) in got
@@ -101,7 +113,6 @@ def test_hello_when_host_speaks_after_silence(stepped):
 def test_status_rate_is_25_hz_of_device_time(stepped):
     sim, host = stepped
     host.advance(0.2)
-    host.got.clear()
     got = host.advance(2.0)
     sta = [f for tag, f in got if tag == "STA"]
     assert len(sta) == 50, len(sta)  # 25 Hz; the host needs >= 20 Hz
@@ -182,6 +193,21 @@ def test_garbage_from_host_is_survived_and_reported(stepped):
     assert any(tag == "STA" for tag, f in got)
     assert sim.firmware.parser.errors() > 0
     assert sim.failed is None
+
+
+def test_unread_output_is_not_replayed_seconds_later(stepped):
+    """Like a Bluetooth link nobody listens to: a host that reads late gets recent status, not a stale backlog."""
+    sim, host = stepped
+    sim.advance(3.0)  # 75 STA, ~2.6 kB, nobody reading
+    data = b""
+    while True:
+        chunk = host.port.read(4096)  # 50 ms timeout: stop when the pty is drained
+        if not chunk:
+            break
+        data += chunk
+    assert 0 < len(data) < 1500 and sim.bytes_discarded > 1000
+    sta = [f for tag, f in nmea.Parser(nmea.DEVICE_TAGS).feed(data) if tag == "STA"]
+    assert int(sta[-1][0]) == sim.firmware.status_seq  # the newest status is there
 
 
 class ThreadedHost:
