@@ -144,6 +144,7 @@ def make_phantom(
     n_lesions: int = 1,
     shape: tuple[int, int, int] = (256, 256, 160),
     spacing_mm: float | tuple[float, float, float] = 1.0,
+    distractors: bool = True,
 ) -> tuple[Volume, dict[str, Any]]:
     """Build the phantom scan and its ground truth.
 
@@ -153,6 +154,8 @@ def make_phantom(
         n_lesions: internal lesions, 0..4, diameters 5-15 mm.
         shape: (I, J, K) voxels along x (R), y (A), z (S).
         spacing_mm: voxel size in mm (one number or three).
+        distractors: add bright non-marker objects in the air in front of the breast that segmentation must
+            reject: a 1 mm bead (too small), a tube (not spherical) and a flat pad (too large), where they fit.
     Returns:
         (Volume, truth) where truth = {"seed", "markers_mm" (N, 3) list, "marker_radii_mm", "lesions":
         [{"name", "centroid_mm", "radius_mm"}], "body": {...parameters to rebuild the skin surface...},
@@ -265,6 +268,10 @@ def make_phantom(
     for c, r in zip(markers, radii, strict=True):
         paint(c, float(r), MARKER, vox)
 
+    placed = []
+    if distractors:
+        placed = _paint_distractors(img, xs, ys, zs, markers, centre[1] + b_y, half, vox)
+
     # smooth multiplicative bias field: random low-order polynomial over the normalised field of view
     u, v, w = (X / float(half[0])), (Y / float(half[1])), (Z / float(half[2]))
     coef = rng.uniform(-1, 1, size=6).astype(np.float32)
@@ -297,6 +304,7 @@ def make_phantom(
         "marker_gap_mm": gap,
         "min_distance_gap_mm": distance_gap,  # smallest gap between any two pairwise marker distances
         "lesions": lesions,
+        "distractors": placed,
         "body": body,
         "intensities": {
             "tissue": TISSUE * 1000,
@@ -307,6 +315,47 @@ def make_phantom(
         },
     }
     return volume, truth
+
+
+def _paint_distractors(
+    img: np.ndarray,
+    xs: np.ndarray,
+    ys: np.ndarray,
+    zs: np.ndarray,
+    markers: np.ndarray,
+    apex_y: float,
+    half: np.ndarray,
+    vox: float,
+) -> list[dict[str, Any]]:
+    """Bright objects in the air anterior of the breast, >= 12 mm from every marker (where the FOV allows)."""
+    y = apex_y + 14.0
+    if y + 4.0 > half[1] - 2.0:
+        return []
+    X, Y, Z = xs[:, None, None], ys[None, :, None], zs[None, None, :]
+    specs = [
+        ("bead", "too small", np.array([-0.45 * half[0], y, 0.4 * half[2]]), None),
+        ("tube", "not spherical", np.array([0.0, y, -0.35 * half[2]]), None),
+        ("pad", "too large / flat", np.array([0.35 * half[0], y, 0.35 * half[2]]), None),
+    ]
+    placed = []
+    for name, why, c, _ in specs:
+        if np.min(np.linalg.norm(markers - c, axis=1)) < 25.0:
+            continue
+        lo = [int(np.searchsorted(g, c[i] - 25.0)) for i, g in enumerate((xs, ys, zs))]
+        hi = [int(np.searchsorted(g, c[i] + 25.0)) for i, g in enumerate((xs, ys, zs))]
+        sl = tuple(slice(a, b) for a, b in zip(lo, hi, strict=True))
+        gx, gy, gz = X[sl[0]] - c[0], Y[:, sl[1]] - c[1], Z[:, :, sl[2]] - c[2]
+        if name == "bead":
+            sd = np.sqrt(gx**2 + gy**2 + gz**2) - 1.0
+        elif name == "tube":  # 3 mm wide, 40 mm long along x
+            sd = np.maximum(np.sqrt(gy**2 + gz**2) - 1.5, np.abs(gx) - 20.0)
+        else:  # 30 x 4 x 30 mm pad
+            sd = np.maximum(np.maximum(np.abs(gx) - 15.0, np.abs(gy) - 2.0), np.abs(gz) - 15.0)
+        frac = _pv(sd.astype(np.float32), vox)
+        roi = img[sl]
+        roi[...] = np.maximum(roi, MARKER * frac)
+        placed.append({"kind": name, "centre_mm": c.tolist(), "expected_rejection": why})
+    return placed
 
 
 def skin_signed_distance(points_mm: np.ndarray, body: dict[str, Any]) -> np.ndarray:
