@@ -32,6 +32,7 @@ class GuiElements:
     status: viser.GuiMarkdownHandle
     legend: viser.GuiHtmlHandle
     message: viser.GuiMarkdownHandle | None = None
+    mri_slice: viser.GuiImageHandle | None = None
     image_left: viser.GuiImageHandle | None = None
     image_right: viser.GuiImageHandle | None = None
     threshold: viser.GuiSliderHandle | None = None
@@ -56,7 +57,7 @@ class GuiElements:
 
     def inputs(self) -> list[Any]:
         """Every input handle (empty on an observer)."""
-        skip = {"status", "legend", "message", "image_left", "image_right", "syncing"}
+        skip = {"status", "legend", "message", "mri_slice", "image_left", "image_right", "syncing"}
         return [
             getattr(self, f.name)
             for f in dataclasses.fields(self)
@@ -74,13 +75,21 @@ def _lesion_options(model: Any) -> tuple[str, ...]:
     return names if names else ("(none)",)
 
 
-def build_status(gui: viser.GuiApi) -> GuiElements:
-    """The read-only part shared by control and observer panels: status markdown and the colour legend."""
+def build_status(gui: viser.GuiApi, *, mri_slice: bool = False) -> GuiElements:
+    """The read-only part shared by control and observer panels: status markdown, the colour legend and
+    (when the session has the MRI volume) the MRI slice at the needle tip."""
     with gui.add_folder("Status"):
         status = gui.add_markdown("waiting for the first frame ...")
     with gui.add_folder("Legend", expand_by_default=False, order=1e6):  # always last
         legend = gui.add_html(colors.legend_html())
-    return GuiElements(status=status, legend=legend)
+    els = GuiElements(status=status, legend=legend)
+    if mri_slice:
+        with gui.add_folder("MRI at the needle tip", order=5e5):
+            blank = np.zeros((SLICE_SIZE_PX, SLICE_SIZE_PX, 3), np.uint8)
+            els.mri_slice = gui.add_image(
+                blank, label="axial slice through the tip", format="jpeg", jpeg_quality=80
+            )
+    return els
 
 
 def build_controls(
@@ -89,6 +98,7 @@ def build_controls(
     *,
     on_view: Callable[[str, Any], None],
     on_mri_placement: Callable[[str], None],
+    mri_slice: bool = False,
 ) -> GuiElements:
     """Build the full control panel wired to `state` (app.state.SharedState).
 
@@ -97,10 +107,11 @@ def build_controls(
         state: SharedState; callbacks call `state.set_params(source, ...)` and `state.request(...)`.
         on_view: called with (preset name, clicking ClientHandle or None) by the view buttons.
         on_mri_placement: called with "beside" | "overlay".
+        mri_slice: add the MRI-slice-at-the-tip image (the session has the volume).
     """
     p = state.params()
     b = p.blobs
-    els = build_status(gui)
+    els = build_status(gui, mri_slice=mri_slice)
     els.message = gui.add_markdown("")
     with gui.add_folder("Views"):
         els.view_overview = gui.add_button("Overview", hint="the live breast and the MRI model side by side")
@@ -401,6 +412,90 @@ def status_markdown(snapshot: Any, params: Any, *, n_model_markers: int) -> str:
 
 
 # ------------------------------------------------------------------------------------------------- images
+
+SLICE_SIZE_PX = 240
+
+
+def intensity_window(volume: Any) -> tuple[float, float]:
+    """(low, high) display window of a volume: its 1st and 99.5th intensity percentiles (subsampled)."""
+    d = np.asarray(volume.data)
+    step = max(1, int(round((d.size / 200_000) ** (1 / 3))))
+    lo, hi = np.percentile(d[::step, ::step, ::step], [1.0, 99.5])
+    return float(lo), float(hi) if hi > lo else float(lo) + 1.0
+
+
+def mri_slice_image(
+    volume: Any,
+    tip_mri: np.ndarray | None,
+    lesions_mri: list[tuple[np.ndarray, float]],
+    *,
+    window: tuple[float, float],
+    size: int = SLICE_SIZE_PX,
+) -> np.ndarray:
+    """The axial MRI slice through the needle tip, with the tip (cross) and lesions (circles) drawn.
+
+    Args:
+        volume: mri.volume.Volume (data (I, J, K), affine voxel -> RAS mm).
+        tip_mri: (3,) tip in MRI mm, or None (no tool): the middle slice is shown.
+        lesions_mri: (centroid (3,) mm, radius mm) of lesions; drawn where they cut the slice.
+        window: (low, high) intensities mapped to black..white.
+        size: output width and height, px.
+    Returns:
+        (size, size, 3) uint8 RGB.
+    """
+    a = np.asarray(volume.affine, dtype=float)[:3, :3]
+    axis = int(np.argmax(np.abs(a[2])))  # the voxel axis closest to RAS superior: axial slices across it
+    n = volume.data.shape[axis]
+    ijk = None if tip_mri is None else volume.mm_to_voxel(np.asarray(tip_mri, dtype=float))
+    k = n // 2 if ijk is None else int(round(float(ijk[axis])))
+    inside = 0 <= k < n
+    k = min(max(k, 0), n - 1)
+    rest = [i for i in range(3) if i != axis]
+    # Radiological display: columns along the in-plane axis closest to RAS x with the patient's right on the
+    # left, rows along the other with anterior up.
+    col_axis = max(rest, key=lambda i: abs(a[0, i]))
+    row_axis = rest[0] if col_axis == rest[1] else rest[1]
+    flip_c, flip_r = a[0, col_axis] > 0, a[1, row_axis] > 0
+    sl = np.take(volume.data, k, axis=axis)  # axes: rest[0], rest[1]
+    if rest.index(col_axis) == 0:
+        sl = sl.T  # -> (row_axis, col_axis)
+    if flip_r:
+        sl = sl[::-1]
+    if flip_c:
+        sl = sl[:, ::-1]
+    lo, hi = window
+    g = np.clip((sl - lo) / (hi - lo) * 255.0, 0, 255).astype(np.uint8)
+    h0, w0 = g.shape
+    scale = size / float(max(h0, w0))
+    g = cv2.resize(g, (max(1, round(w0 * scale)), max(1, round(h0 * scale))), interpolation=cv2.INTER_LINEAR)
+    canvas = np.zeros((size, size), np.uint8)
+    oy, ox = (size - g.shape[0]) // 2, (size - g.shape[1]) // 2
+    canvas[oy : oy + g.shape[0], ox : ox + g.shape[1]] = g
+    rgb = cv2.cvtColor(canvas, cv2.COLOR_GRAY2RGB)
+    n_r, n_c = h0, w0
+
+    def px(v: np.ndarray) -> tuple[int, int]:
+        c, r = float(v[col_axis]), float(v[row_axis])
+        c = n_c - 1 - c if flip_c else c
+        r = n_r - 1 - r if flip_r else r
+        return int(round(ox + (c + 0.5) * scale - 0.5)), int(round(oy + (r + 0.5) * scale - 0.5))
+
+    spacing = float(np.linalg.norm(a[:, axis]))
+    for c, radius in lesions_mri:
+        v = volume.mm_to_voxel(np.asarray(c, dtype=float))
+        dz = abs(float(v[axis]) - k) * spacing
+        if dz < radius:
+            r_px = max(2, int(round(math.sqrt(radius**2 - dz**2) / spacing * scale)))
+            cv2.circle(rgb, px(v), r_px, colors.LESION, 1, cv2.LINE_8)
+    if ijk is not None:
+        x, y = px(ijk)
+        col = colors.MISSING if inside else colors.SPURIOUS
+        cv2.drawMarker(rgb, (x, y), col, cv2.MARKER_CROSS, 14, 1, cv2.LINE_8)
+        if not inside:
+            cv2.putText(
+                rgb, "tip outside the scan", (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, col, 1, cv2.LINE_AA
+            )
+    return rgb
 
 
 def blob_image(

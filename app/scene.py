@@ -96,6 +96,21 @@ def needle_segment_mm(result: Any, tool: Any) -> tuple[np.ndarray, np.ndarray] |
     return tip - axis * float(tool.needle_length_mm), tip
 
 
+def camera_to_mri(registration: Any, points_camera: np.ndarray, *, iterations: int = 4) -> np.ndarray:
+    """Invert the MRI -> camera map of a BreastRegistration at some points (fixed-point on its rigid part).
+
+    The TPS is a small deformation on top of the rigid fit, so x <- x + R^T (p - f(x)) converges in a few
+    steps. Args: points_camera (K, 3) mm. Returns (K, 3) MRI mm.
+    """
+    p = np.asarray(points_camera, dtype=float).reshape(-1, 3)
+    t = np.asarray(registration.T_camera_mri, dtype=float)
+    r = t[:3, :3]
+    x = (p - t[:3, 3]) @ r  # rigid inverse: R^T (p - t)
+    for _ in range(iterations):
+        x = x + (p - registration.apply(x)) @ r
+    return x
+
+
 def vertical_fov_rad(calib: Any) -> float:
     """Vertical field of view of the left camera (rad) from its intrinsics."""
     _, h = calib.image_size
@@ -148,7 +163,7 @@ def _pose(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return vtf.SO3.from_matrix(t[:3, :3]).wxyz, t[:3, 3] * MM
 
 
-def _lesion_radius_mm(volume_mm3: float) -> float:
+def lesion_radius_mm(volume_mm3: float) -> float:
     return max(1.0, (3.0 * volume_mm3 / (4.0 * math.pi)) ** (1.0 / 3.0))
 
 
@@ -285,7 +300,7 @@ class SceneView:
             self.mri_nodes.append(
                 self.scene.add_icosphere(
                     f"/mri/lesions/{i}",
-                    radius=_lesion_radius_mm(les.volume_mm3) * MM,
+                    radius=lesion_radius_mm(les.volume_mm3) * MM,
                     color=colors.MRI_LESION,
                     position=les.centroid_mm * MM,
                     subdivisions=2,

@@ -21,6 +21,7 @@ import viser
 from app import audio, gui, scene
 
 log = logging.getLogger(__name__)
+_UNSET = object()
 
 
 class Viewer:
@@ -33,6 +34,7 @@ class Viewer:
         title: panel label.
         rate_hz: scene update rate (<= 30 Hz).
         heavy_hz: rate of mesh, image and status updates.
+        volume: the pre-op MRI (mri.volume.Volume) to show the slice through the needle tip; None = no slice.
     """
 
     def __init__(
@@ -44,6 +46,7 @@ class Viewer:
         title: str = "breastnav",
         rate_hz: float = 30.0,
         heavy_hz: float = 5.0,
+        volume: Any = None,
     ) -> None:
         if not (0 < rate_hz <= 30.0):
             raise ValueError(f"rate_hz: expected 0 < rate_hz <= 30, got {rate_hz!r}")
@@ -54,6 +57,9 @@ class Viewer:
         self.controls = controls
         self.rate_hz = rate_hz
         self.heavy_hz = heavy_hz
+        self.volume = volume
+        self._window = gui.intensity_window(volume) if volume is not None else None
+        self._slice_key: Any = _UNSET
         self.failed = threading.Event()
         self.error: BaseException | None = None
         self.publishes = 0
@@ -79,10 +85,14 @@ class Viewer:
             self.scene.set_model(state.model)
             if controls:
                 self.gui = gui.build_controls(
-                    server.gui, state, on_view=self.set_view, on_mri_placement=self._on_mri_placement
+                    server.gui,
+                    state,
+                    on_view=self.set_view,
+                    on_mri_placement=self._on_mri_placement,
+                    mri_slice=volume is not None,
                 )
             else:
-                self.gui = gui.build_status(server.gui)
+                self.gui = gui.build_status(server.gui, mri_slice=volume is not None)
         server.on_client_connect(self._on_connect)
         server.on_client_disconnect(self._on_disconnect)
 
@@ -177,10 +187,23 @@ class Viewer:
                     mr = None if r is None else r.points.right_index
                     self.gui.image_left.image = gui.blob_image(left, bl, ml)
                     self.gui.image_right.image = gui.blob_image(right, br, mr)
+            if heavy and self.gui.mri_slice is not None:
+                self._update_slice(snap.result, model)
         self._send_cues(params)
         if self.controls and heavy:
             self._sync_controls()
         self.publishes += 1
+
+    def _update_slice(self, result: Any, model: Any) -> None:
+        tip_mri = None
+        if result is not None and result.tool is not None and result.registration is not None:
+            tip_mri = scene.camera_to_mri(result.registration, result.tool.tip_mm)[0]
+        key = None if tip_mri is None else tuple(np.round(tip_mri, 0))  # redraw when the tip moved >= ~1 mm
+        if key == self._slice_key:
+            return
+        self._slice_key = key
+        lesions = [(les.centroid_mm, scene.lesion_radius_mm(les.volume_mm3)) for les in model.lesions]
+        self.gui.mri_slice.image = gui.mri_slice_image(self.volume, tip_mri, lesions, window=self._window)
 
     def _sync_controls(self) -> None:
         """Reflect parameter changes made by anything but this panel (session, scripts) in its controls."""

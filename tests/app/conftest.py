@@ -75,6 +75,23 @@ def tool_pose(tool, target_camera_mm: np.ndarray, *, standoff_mm: float = 15.0) 
     return t
 
 
+def dome_volume(model: PatientModel, *, voxel_mm: float = 2.0):
+    """A synthetic MRI of the dome phantom: tissue 100 inside the hemisphere, lesions 300, air 0."""
+    from mri.volume import Volume
+
+    lo, hi = np.array([-70.0, -6.0, -70.0]), np.array([70.0, 70.0, 70.0])
+    shape = tuple(int(n) for n in np.ceil((hi - lo) / voxel_mm))
+    affine = np.diag([voxel_mm, voxel_mm, voxel_mm, 1.0])
+    affine[:3, 3] = lo
+    ijk = np.stack(np.meshgrid(*(np.arange(n) for n in shape), indexing="ij"), axis=-1).reshape(-1, 3)
+    xyz = ijk * voxel_mm + lo
+    data = np.where((np.linalg.norm(xyz, axis=1) < 60.0) & (xyz[:, 1] >= 0), 100.0, 0.0)
+    for les in model.lesions:
+        r = (3 * les.volume_mm3 / (4 * math.pi)) ** (1 / 3)
+        data[np.linalg.norm(xyz - les.centroid_mm, axis=1) < r] = 300.0
+    return Volume.from_array(data.reshape(shape).astype(np.float32), affine)
+
+
 @dataclass(frozen=True)
 class AppParts:
     model: PatientModel
@@ -124,6 +141,12 @@ def make_app_parts():
 @pytest.fixture(scope="session")
 def app_parts() -> AppParts:
     return make_parts()
+
+
+@pytest.fixture(scope="session")
+def app_volume(app_parts: AppParts):
+    """The synthetic MRI volume of the dome phantom (mri.volume.Volume)."""
+    return dome_volume(app_parts.model)
 
 
 @pytest.fixture()

@@ -58,7 +58,7 @@ def browser():
 
 
 @pytest.fixture(scope="module")
-def servers(app_parts):
+def servers(app_parts, app_volume):
     import viser
 
     from app.state import SharedState, default_params
@@ -77,7 +77,7 @@ def servers(app_parts):
     bare.gui.set_panel_label("breastnav (observer)")
     bare.gui.configure_theme(control_width="medium", show_share_button=False)
     bare.gui.add_markdown("bare viser page")
-    cv = Viewer(control, state, controls=True).start()
+    cv = Viewer(control, state, controls=True, volume=app_volume).start()
     ov = Viewer(observer, state, controls=False).start()
     yield {"state": state, "control": control, "observer": observer, "bare": bare, "cv": cv, "ov": ov}
     for v in (cv, ov):
@@ -86,7 +86,7 @@ def servers(app_parts):
         s.stop()
 
 
-def _open(browser, server, viewer=None, *, size=(1280, 800)):
+def _open(browser, server, viewer=None, *, size=(1100, 700)):
     page = browser.new_page(viewport={"width": size[0], "height": size[1]})
     page.goto(f"http://127.0.0.1:{server.get_port()}/")
     page.wait_for_selector("canvas", timeout=20_000)
@@ -135,7 +135,7 @@ def test_page_loads_and_draws_the_scene(control_page, servers):
     import cv2
 
     img = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
-    scene_part = img[:, : int(img.shape[1] * 0.7)]  # the panel sits on the right
+    scene_part = img[:, : int(img.shape[1] * 0.65)]  # the panel sits on the right
     assert scene_part.std() > 10.0, "the 3-D view is blank"
     # The live skin colour (TPS-warped surface) is on screen: count pixels near its shaded hue.
     b, g, r = (scene_part[..., i].astype(int) for i in range(3))

@@ -162,6 +162,36 @@ def test_model_replaced_rebuilds_nodes(control, app_state, app_parts):
     assert tuple(control.gui.lesion.options) == ("L1",)
 
 
+def test_camera_to_mri_inverts_the_registration(app_parts):
+    reg = app_parts.result.registration
+    p_mri = np.array([[10.0, 25.0, 5.0], [0.0, 60.0, 0.0], [-30.0, 20.0, 30.0]])
+    back = scene.camera_to_mri(reg, reg.apply(p_mri))
+    np.testing.assert_allclose(back, p_mri, atol=1e-3)
+
+
+def test_mri_slice_at_the_tip(viser_server, app_state, app_parts, app_volume):
+    vol = app_volume
+    v = Viewer(viser_server, app_state, controls=False, volume=vol)
+    assert v.gui.inputs() == [] and v.gui.mri_slice is not None
+    v.publish_once(heavy=True)
+    img = v.gui.mri_slice.image
+    assert img.shape == (gui.SLICE_SIZE_PX, gui.SLICE_SIZE_PX, 3)
+    assert np.any(np.all(img == np.array(gui.colors.MISSING, np.uint8), axis=-1)), (
+        "tip cross (inside the scan)"
+    )
+    # The tip is 15 mm short of L1 along the needle: slicing at L1 itself shows the lesion's outline.
+    les = app_parts.model.lesions[0]
+    at_lesion = gui.mri_slice_image(vol, les.centroid_mm, [(les.centroid_mm, 4.0)], window=(0.0, 300.0))
+    assert np.any(np.all(at_lesion == np.array(gui.colors.LESION, np.uint8), axis=-1))
+    # Radiological orientation: anterior (the dome's bulge, +y RAS) at the top, the chest wall side dark below.
+    mid = gui.SLICE_SIZE_PX // 2
+    assert at_lesion[int(0.4 * gui.SLICE_SIZE_PX), mid].mean() > 50 and at_lesion[-8, mid].mean() < 20
+    outside = gui.mri_slice_image(vol, np.array([0.0, 0.0, 500.0]), [], window=(0.0, 300.0))
+    assert np.any(np.all(outside == np.array(gui.colors.SPURIOUS, np.uint8), axis=-1)), (
+        "tip outside: red cross"
+    )
+
+
 def test_preset_views(app_parts):
     r, c, tool = app_parts.result, app_parts.calib, app_parts.tool
     cam = scene.preset_view("camera", r, c, tool)
