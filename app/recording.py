@@ -147,7 +147,9 @@ class Recorder:
         path: output `.mcap` file (parent folders are created; an existing file is replaced).
         metadata: free-form session description (config, model/calibration paths, versions...); stored as
             the `breastnav` metadata record, values JSON-encoded.
-        image_format: "png" (lossless, default) or "jpeg" for `write_image`.
+        image_format: "jpeg" (default: ~90 KB and ~4 ms per 1280x720 IR frame at quality 90, blob centroids
+            moved by < 0.02 px) or "png" (lossless, bit-exact replay, but ~460 KB and ~50 ms per frame: too slow
+            for every frame of a 30 Hz session on a small machine).
         jpeg_quality: 1..100 when `image_format` is "jpeg".
         flush_interval_s: maximum time written data may sit in the process's buffer, s (> 0, <= 1).
 
@@ -160,7 +162,7 @@ class Recorder:
         path: str | Path,
         *,
         metadata: dict[str, Any],
-        image_format: str = "png",
+        image_format: str = "jpeg",
         jpeg_quality: int = 90,
         flush_interval_s: float = 0.25,
     ) -> None:

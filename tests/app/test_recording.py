@@ -39,7 +39,7 @@ def test_roundtrip_json_and_images(tmp_path):
     path = tmp_path / "s" / "session.mcap"
     t0 = time.monotonic()
     left, right = _image(1), _image(2)
-    with Recorder(path, metadata={"calib": "CALIB.json", "fps": 30.0}) as rec:
+    with Recorder(path, metadata={"calib": "CALIB.json", "fps": 30.0}, image_format="png") as rec:
         rec.write("/tracking/result", t0, {"index": 0, "points_mm": np.array([[1.0, 2.0, np.nan]])})
         rec.write_image("/frames/left", t0, left)
         rec.write_image("/frames/right", t0, right)

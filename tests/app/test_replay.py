@@ -33,9 +33,8 @@ def recording(tmp_path_factory) -> tuple[Path, list[np.ndarray]]:
     path = tmp_path_factory.mktemp("rec") / "session.mcap"
     rng = np.random.default_rng(0)
     lesions = []
-    with Recorder(
-        path, metadata=session_metadata(calib=env.calib, model=env.model, tool=env.tool, kind="test")
-    ) as rec:
+    meta = session_metadata(calib=env.calib, model=env.model, tool=env.tool, kind="test")
+    with Recorder(path, metadata=meta, image_format="png") as rec:  # lossless, so a replay is bit-exact
         state = None
         for i in range(N_FRAMES):
             t = 100.0 + i / 30.0
@@ -107,6 +106,21 @@ def test_replay_same_parameters_reproduces_the_recording(recording, capsys):
     assert main(["replay", str(path), "--headless", "--as-fast-as-possible"]) == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["lesion_change_vs_recorded_mm"]["max"] < 1e-6  # deterministic pipeline, same frames
+
+
+def test_jpeg_recording_replays_within_a_hair(tmp_path, recording, capsys):
+    """The default JPEG frames: the replayed estimates stay within 0.1 mm of the live (uncompressed) ones."""
+    path, _ = recording
+    jpeg = tmp_path / "jpeg.mcap"
+    with Recorder(jpeg, metadata=read_session_info(path).metadata) as rec:
+        for topic, t, payload in read_session(path):
+            if topic.startswith("/frames/"):
+                rec.write_image(topic, t, payload["image"])
+            else:
+                rec.write(topic, t, payload)
+    assert main(["replay", str(jpeg), "--headless", "--as-fast-as-possible"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["frames"] == N_FRAMES and summary["lesion_change_vs_recorded_mm"]["max"] < 0.1
 
 
 def test_replay_without_frames_or_context_is_a_one_line_error(tmp_path, capsys):
