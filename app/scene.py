@@ -134,7 +134,11 @@ def preset_view(
     centre = DEFAULT_CENTRE_MM if centre is None else centre
     up = np.array(UP)
     if name == "overview":
-        mid = centre if mri_centre_mm is None else 0.5 * (centre + np.asarray(mri_centre_mm, dtype=float))
+        mid = centre.copy()
+        if mri_centre_mm is not None:
+            mri_c = np.asarray(mri_centre_mm, dtype=float)
+            # A little right of the midpoint: the GUI panel covers the right of the canvas.
+            mid = 0.5 * (centre + mri_c) + np.array([0.2 * abs(centre[0] - mri_c[0]), 0.0, 0.0])
         return View((mid + np.array([0.0, -110.0, -240.0])) * MM, mid * MM, up)
     if name == "camera":
         return View(np.zeros(3), centre * MM, up, vertical_fov_rad(calib))

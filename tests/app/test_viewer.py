@@ -204,7 +204,8 @@ def test_preset_views(app_parts):
     np.testing.assert_allclose(needle.look_at, r.tool.tip_mm * MM)
     assert abs(np.dot(needle.up, axis)) < 1e-9 and needle.up[1] < 0  # screen-up is camera -y
     over = scene.preset_view("overview", r, c, tool, mri_centre_mm=np.array([-150.0, 0.0, 400.0]))
-    mid = 0.5 * (scene.live_centre_mm(r) + np.array([-150.0, 0.0, 400.0]))
+    c = scene.live_centre_mm(r)
+    mid = 0.5 * (c + np.array([-150.0, 0.0, 400.0])) + [0.2 * abs(c[0] + 150.0), 0.0, 0.0]
     np.testing.assert_allclose(over.look_at, mid * MM)
     assert over.position[1] < over.look_at[1] and over.position[2] < over.look_at[2]  # above, camera side
     side = scene.preset_view("side", r, c, tool)
