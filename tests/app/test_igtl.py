@@ -112,3 +112,28 @@ def test_works_from_a_worker_thread_and_rejects_bad_port():
     assert not errors
     with pytest.raises(ValueError, match="igtl port"):
         IgtlStreamer(70000)
+
+
+def test_real_pipeline_result_streams_its_pose_and_estimates(pair):
+    """A FrameResult from the real pipeline on a rendered phantom frame, received by a real client."""
+    from pathlib import Path
+
+    from app.study import StudyConfig, StudyRoom, _setup, render_pair
+    from tracking.pipeline import process_frame
+
+    truth = Path(__file__).resolve().parents[1] / "data" / "study" / "phantom_seed3.truth.json"
+    env = _setup(StudyConfig(trials=1, seed=3, phantom_truth=str(truth)))
+    scene, _ = StudyRoom(env, 3001).scene()
+    left, right = render_pair(env.calib, scene, rng=np.random.default_rng(0), noise_px=0.1)
+    result, _ = process_frame(
+        left, right, context=env.context, config=env.pipeline_tps, state=None, t_capture=time.monotonic()
+    )
+    assert result.tool is not None and result.lesions
+    streamer, client = pair
+    got = _receive(streamer, client, result, ["NeedleToCamera", "NeedleTipToCamera", "Lesion", "Markers"])
+    np.testing.assert_allclose(got["NeedleToCamera"].matrix, result.tool.T_camera_tool, atol=1e-3)
+    np.testing.assert_allclose(got["NeedleTipToCamera"].matrix[:3, 3], result.tool.tip_mm, atol=1e-3)
+    np.testing.assert_allclose(got["Lesion"].positions[0], result.lesions[0].estimate_mm, atol=1e-3)
+    assert got["Lesion"].names == [result.lesions[0].name]
+    seen = np.flatnonzero(np.all(np.isfinite(result.markers_camera_mm), axis=1))
+    assert got["Markers"].names == [f"M{i}" for i in seen]
