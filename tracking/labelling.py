@@ -244,6 +244,8 @@ class LabelConfig:
     distance_accept_mm: paper-distance: a marker whose best mean row residual exceeds this is missing.
     max_search_nodes: cap on search-tree nodes per frame (re-acquisition, permutation search).
     confirm_frames: frames a (re-)found marker stays on probation (must keep its place relative to the others).
+    extend_every: every this many frames, markers never measured since re-acquisition are also searched by
+        their model distances to the markers found (0 = never).
     """
 
     gate_mm: float = 6.0
@@ -258,7 +260,7 @@ class LabelConfig:
     model_abs_mm: float = 4.0
     model_rel: float = 0.12
     max_rigid_rms_mm: float = 8.0
-    max_affine_loo_mm: float = 12.0
+    max_affine_loo_mm: float = 16.0
     min_markers: int = 4
     min_confidence: float = 0.3
     max_model_violation: float = 0.5
@@ -267,6 +269,7 @@ class LabelConfig:
     distance_accept_mm: float = 6.0
     max_search_nodes: int = 200_000
     confirm_frames: int = 60
+    extend_every: int = 10
 
     def __post_init__(self) -> None:
         positive = (
@@ -306,6 +309,8 @@ class LabelConfig:
             raise ValueError(f"LabelConfig.min_markers: expected an int >= 3, got {self.min_markers!r}")
         if not isinstance(self.confirm_frames, int) or self.confirm_frames < 0:
             raise ValueError(f"LabelConfig.confirm_frames: expected an int >= 0, got {self.confirm_frames!r}")
+        if not isinstance(self.extend_every, int) or self.extend_every < 0:
+            raise ValueError(f"LabelConfig.extend_every: expected an int >= 0, got {self.extend_every!r}")
         if not isinstance(self.max_search_nodes, int) or self.max_search_nodes < 1:
             raise ValueError(
                 f"LabelConfig.max_search_nodes: expected an int >= 1, got {self.max_search_nodes!r}"
@@ -563,6 +568,45 @@ def _dist(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.sqrt(np.einsum("ijk,ijk->ij", d, d))
 
 
+def _extend(
+    p: np.ndarray,
+    lab: np.ndarray,
+    markers: np.ndarray,
+    model: np.ndarray,
+    dm: np.ndarray,
+    config: LabelConfig,
+) -> dict[int, int]:
+    """Free points uniquely consistent (model distance tolerance, affine leave-one-out) with the found markers,
+    for the given missing markers. Returns {marker: point index}."""
+    sel = np.flatnonzero(lab >= 0)
+    if len(sel) < 5:
+        return {}
+    taken = np.zeros(len(p), dtype=bool)
+    taken[lab[sel]] = True
+    free = np.flatnonzero(~taken)
+    if free.size == 0:
+        return {}
+    q = p[lab[sel]]
+    d = _dist(p[free], q)  # (F, nf)
+    out: dict[int, int] = {}
+    used: set[int] = set()
+    for a in markers.tolist():
+        ref = dm[a, sel]
+        ok = np.all(np.abs(d - ref) <= config.model_abs_mm + config.model_rel * ref, axis=1)
+        if ok.sum() != 1:
+            continue  # none, or ambiguous: wait for a later frame
+        j = int(free[np.flatnonzero(ok)[0]])
+        if j in used:
+            continue
+        src = np.vstack([model[sel], model[a]])
+        dst = np.vstack([q, p[j]])
+        if _affine_loo_residuals(src, dst)[-1] > config.max_affine_loo_mm:
+            continue
+        out[a] = j
+        used.add(j)
+    return out
+
+
 def _track(
     p: np.ndarray, state: LabelState, model: np.ndarray, dm: np.ndarray, config: LabelConfig
 ) -> tuple[np.ndarray, float, LabelState] | None:
@@ -679,6 +723,14 @@ def _track(
             got = _gated_assignment(cost)
             lab[missing[got >= 0]] = free[got[got >= 0]]
             refound[missing[got >= 0]] = True
+        # markers never measured since re-acquisition whose model prediction is poor (strong deformation):
+        # every extend_every frames, look for a free point that is the only one matching their model
+        # distances to the markers found (the re-acquisition's criteria, with the found markers fixed)
+        never = (lab < 0) & ~state.measured
+        if never.any() and config.extend_every > 0 and state.frames % config.extend_every == 0:
+            for a, j in _extend(p, lab, np.flatnonzero(never), model, dm, config).items():
+                lab[a] = j
+                refound[a] = True
     found = lab >= 0
     nf = int(found.sum())
     if nf < config.min_markers or nf < 0.5 * int(state.seen.sum()):
