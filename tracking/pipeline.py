@@ -322,32 +322,46 @@ def process_frame(
 def _track_tool_three(
     pts: np.ndarray, tool: ToolDefinition, last: ToolPose, *, gate_mm: float
 ) -> np.ndarray | None:
-    """Tool markers near their positions in the last pose: (4,) point indices with -1 for the missing one.
+    """Tool markers near their positions in the last pose: (4,) point indices with -1 for a missing one.
 
-    Returns None unless at least three markers each have exactly one point within `gate_mm` of where the
-    last pose puts them, and those points keep the tool's segment lengths (within its match tolerance).
+    Each marker takes the nearest point within `gate_mm` of where the last pose puts it. The set is kept if its
+    segment lengths match the tool's (within its match tolerance); otherwise (e.g. one point is a blob merged
+    with a skin marker) the best consistent three of them. None when fewer than three markers are consistent.
     """
     if len(pts) < 3:
         return None
     T = last.T_camera_tool  # noqa: N806
     predicted = tool.markers_mm @ T[:3, :3].T + T[:3, 3]
     d = np.linalg.norm(predicted[:, None, :] - pts[None, :, :], axis=2)
-    idx = np.full(4, -1, dtype=np.int64)
-    for k in range(4):
-        near = np.flatnonzero(d[k] <= gate_mm)
-        if len(near) == 1:
-            idx[k] = near[0]
-    found = np.flatnonzero(idx >= 0)
-    if len(found) < 3 or len(set(idx[found].tolist())) != len(found):
+    idx = np.where(d.min(axis=1) <= gate_mm, d.argmin(axis=1), -1).astype(np.int64)
+
+    def consistent(ks: list[int]) -> bool:
+        if len(set(idx[ks].tolist())) != len(ks):
+            return False
+        for a in range(len(ks)):
+            for b in range(a + 1, len(ks)):
+                i, j = ks[a], ks[b]
+                measured = np.linalg.norm(pts[idx[i]] - pts[idx[j]])
+                nominal = np.linalg.norm(tool.markers_mm[i] - tool.markers_mm[j])
+                if abs(measured - nominal) > tool.match_tolerance_mm:
+                    return False
+        return True
+
+    found = [k for k in range(4) if idx[k] >= 0]
+    if len(found) == 4 and consistent(found):
+        return idx
+    best: tuple[float, list[int]] | None = None
+    for drop in range(4):
+        ks = [k for k in found if k != drop]
+        if len(ks) == 3 and consistent(ks):
+            fit = fit_rigid(pts[idx[ks]], tool.markers_mm[ks])
+            if best is None or fit.fre_mm < best[0]:
+                best = (fit.fre_mm, ks)
+    if best is None:
         return None
-    for a in range(len(found)):
-        for b in range(a + 1, len(found)):
-            i, j = found[a], found[b]
-            measured = np.linalg.norm(pts[idx[i]] - pts[idx[j]])
-            nominal = np.linalg.norm(tool.markers_mm[i] - tool.markers_mm[j])
-            if abs(measured - nominal) > tool.match_tolerance_mm:
-                return None
-    return idx
+    out = np.full(4, -1, dtype=np.int64)
+    out[best[1]] = idx[best[1]]
+    return out
 
 
 def _num(x: float, decimals: int) -> float | None:
