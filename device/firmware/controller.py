@@ -204,9 +204,16 @@ class Firmware:
         self.config = config if config is not None else Config()
         c = self.config
         self.parser = nmea.Parser(nmea.HOST_TAGS)
+        # Profiles run per NEEDLE axis (az, el), not per motor: each angle then moves monotonically between
+        # in-range targets (a re-targeted profile never passes its previous stopping point), so the reference
+        # never leaves the range box even mid-move, which independent motor profiles cannot promise (the
+        # differential mixes both motors into each angle). Each axis gets half of every motor limit, so a
+        # motor (m = ratio_el * el +- ratio_az * az) never exceeds its speed or acceleration limit.
+        ra = abs(c.ratio_az)
+        re = abs(c.ratio_el)
         self.axes = [
-            Axis(c.max_speed_dps, c.max_accel_dps2, c.stop_accel_dps2),
-            Axis(c.max_speed_dps, c.max_accel_dps2, c.stop_accel_dps2),
+            Axis(c.max_speed_dps / (2 * ra), c.max_accel_dps2 / (2 * ra), c.stop_accel_dps2 / (2 * ra)),
+            Axis(c.max_speed_dps / (2 * re), c.max_accel_dps2 / (2 * re), c.stop_accel_dps2 / (2 * re)),
         ]
         self.mode = "idle"
         self.distance_mm = None
@@ -261,8 +268,20 @@ class Firmware:
 
     def target_angles(self) -> tuple:
         """(az, el) degrees of the current motion target."""
+        return (self.axes[0].target, self.axes[1].target)
+
+    def reference_angles(self) -> tuple:
+        """(az, el) degrees of the motion profile's current reference."""
+        return (self.axes[0].pos, self.axes[1].pos)
+
+    def motor_references(self) -> tuple:
+        """((m1, m2) motor reference angles in degrees, (v1, v2) motor reference speeds in deg/s)."""
         c = self.config
-        return angles_from_motors(self.axes[0].target, self.axes[1].target, c.ratio_el, c.ratio_az)
+        az, el = self.axes[0], self.axes[1]
+        return (
+            motors_from_angles(az.pos, el.pos, c.ratio_el, c.ratio_az),
+            motors_from_angles(az.vel, el.vel, c.ratio_el, c.ratio_az),
+        )
 
     def link_alive(self) -> bool:
         """A host sentence arrived within the heartbeat timeout."""
@@ -286,10 +305,13 @@ class Firmware:
         return f
 
     def moving(self) -> bool:
+        """The profile is active or a motor is more than moving_tolerance_deg from its reference."""
+        if self.axes[0].active() or self.axes[1].active():
+            return True
         tol = self.config.moving_tolerance_deg
+        refs = self.motor_references()[0]
         for i in range(2):
-            ax = self.axes[i]
-            if ax.active() or abs(ax.pos - self._motor_deg(i)) > tol:
+            if abs(refs[i] - self._motor_deg(i)) > tol:
                 return True
         return False
 
@@ -391,9 +413,8 @@ class Firmware:
             self._error(seq, ERR_NOT_ENABLED, "button released")
             return
         self.hold_requested = False
-        m1, m2 = motors_from_angles(az, el, c.ratio_el, c.ratio_az)
-        for ax, m in ((self.axes[0], m1), (self.axes[1], m2)):
-            ax.target = m
+        for ax, value in ((self.axes[0], az), (self.axes[1], el)):
+            ax.target = value
             ax.stopping = False
 
     def _on_dst(self, seq, fields) -> None:
@@ -465,11 +486,11 @@ class Firmware:
             if ax.stopping or (enabled and not self.hold_requested):
                 ax.step(dt)
 
-        # position loop: profile reference + speed feed-forward, saturated duty
+        # position loop per motor: profile reference + speed feed-forward, saturated duty
+        refs, speeds = self.motor_references()
         for i in range(2):
-            ax = self.axes[i]
-            err = ax.pos - self._motor_deg(i)
-            duty = c.kp * err + c.kff * ax.vel
+            err = refs[i] - self._motor_deg(i)
+            duty = c.kp * err + c.kff * speeds[i]
             hal.motor(i, _clamp(duty, -1.0, 1.0))
 
         # battery
@@ -525,4 +546,4 @@ class Firmware:
             dist = "DST ---"
         else:
             dist = "DST %5.1f mm" % self.distance_mm
-        return (bat, link, dist)
+        return (bat[:16], link[:16], dist[:16])

@@ -72,3 +72,49 @@ def test_fuzz_host_bytes_never_raise_and_never_move_without_button(items):
     out = nmea.Parser(nmea.DEVICE_TAGS)
     out.feed(hal.take_output())
     assert out.errors() == 0  # whatever came in, everything the device said is well-formed
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    st.lists(
+        st.tuples(st.floats(-1000, 1000), st.floats(-1000, 1000), st.integers(1, 400)),
+        min_size=1,
+        max_size=8,
+    ),
+    st.booleans(),
+)
+def test_fuzz_targets_never_leave_the_range(moves, insertion):
+    """Button held, link alive, arbitrary SETs (and insertion mode): targets stay in range, so do the angles."""
+    hal = RecordingHAL(counts_per_deg=10.0)
+    c = Config()
+    fw = Firmware(hal, c)
+    hal.button_raw = True
+    t = 0
+    seq = 0
+
+    def run(ms):
+        nonlocal t, seq
+        for _ in range(ms):
+            if t % 100 == 0:
+                seq += 1
+                fw.feed(nmea.encode("HBT", [seq]))
+            fw.tick(t)
+            hal.step(0.001)
+            t += 1
+            az, el = fw.measured_angles()
+            assert c.az_min - 0.5 <= az <= c.az_max + 0.5 and c.el_min - 0.5 <= el <= c.el_max + 0.5, (az, el)
+
+    run(50)
+    if insertion:
+        seq += 1
+        fw.feed(nmea.encode("MOD", [seq, "insertion"]))
+    for az, el, ms in moves:
+        az, el = float(nmea.format_float(az)), float(nmea.format_float(el))  # what goes over the wire
+        seq += 1
+        fw.feed(nmea.encode("SET", [seq, az, el]))
+        taz, tel = fw.target_angles()
+        assert c.az_min - 1e-9 <= taz <= c.az_max + 1e-9 and c.el_min - 1e-9 <= tel <= c.el_max + 1e-9
+        if insertion:
+            assert abs(taz) <= c.insertion_cone_deg + 1e-9 and abs(tel) <= c.insertion_cone_deg + 1e-9
+        assert fw.clamped == (abs(taz - az) > 1e-9 or abs(tel - el) > 1e-9)
+        run(ms)

@@ -189,6 +189,7 @@ def check_set_moves_with_button_and_link():
     assert _close(az, 20.0, 0.1) and _close(el, -10.0, 0.1), (az, el)
     assert seq in b.acks()
     assert b.errors(seq) == []
+    b.run(100, hbt_every=100)  # the next STA reports the end position
     f = b.last_sta()
     assert _close(float(f[3]), 20.0, 0.1) and _close(float(f[4]), -10.0, 0.1)
 
@@ -376,31 +377,58 @@ def check_mode_idle_holds():
     assert _close(b.angles()[0], az, 0.05) and az > -70.0
 
 
+def _motor_series(b, ms):
+    """Run `ms` ticks; the two motors' reference angles after each tick."""
+    series = ([], [])
+    for _ in range(ms):
+        b.run(1, hbt_every=100)
+        refs = b.fw.motor_references()[0]
+        series[0].append(refs[0])
+        series[1].append(refs[1])
+    return series
+
+
+def _max_speed_accel(pos):
+    v = [(pos[i + 1] - pos[i]) / 0.001 for i in range(len(pos) - 1)]
+    a = [(v[i + 1] - v[i]) / 0.001 for i in range(len(v) - 1)]
+    return max(abs(x) for x in v), max(abs(x) for x in a)
+
+
 def check_profile_respects_speed_and_acceleration_limits():
-    b = Bench(button=True, max_speed_dps=200.0, max_accel_dps2=2000.0)
+    vmax, amax = 200.0, 2000.0
+    b = Bench(button=True, max_speed_dps=vmax, max_accel_dps2=amax)
     b.run(50, hbt_every=100)
     b.send("SET", 60.0, 20.0)
-    ax = b.fw.axes[0]
-    pos = []
-    for _ in range(2500):
-        b.run(1, hbt_every=100)
-        pos.append(ax.pos)
-    v = [(pos[i + 1] - pos[i]) / 0.001 for i in range(len(pos) - 1)]
-    a = [(v[i + 1] - v[i]) / 0.001 for i in range(len(v) - 1)]
-    assert max(abs(x) for x in v) <= 200.0 + 1e-6
-    assert max(abs(x) for x in v) > 199.0  # it does reach the speed limit on a long move
-    assert max(abs(x) for x in a) <= 2000.0 * 1.0001, max(abs(x) for x in a)
-    assert _close(pos[-1], ax.target, 1e-9)
-    # a short (triangular) move too
+    m = _motor_series(b, 2500)
+    for pos in m:
+        v, a = _max_speed_accel(pos)
+        assert v <= vmax * 1.0001 and a <= amax * 1.0001, (v, a)
+    assert _max_speed_accel(m[0])[0] > 0.99 * vmax  # a long move does reach the motor speed limit
+    assert _close(b.fw.reference_angles()[0], 60.0, 1e-9) and _close(b.fw.reference_angles()[1], 20.0, 1e-9)
+    # a short (triangular) move, then a re-target mid-move in the opposite direction
     b.send("SET", 60.5, 20.2)
-    pos = []
-    for _ in range(300):
-        b.run(1, hbt_every=100)
-        pos.append(ax.pos)
-    v = [(pos[i + 1] - pos[i]) / 0.001 for i in range(len(pos) - 1)]
-    a = [(v[i + 1] - v[i]) / 0.001 for i in range(len(v) - 1)]
-    assert max(abs(x) for x in a) <= 2000.0 * 1.0001, max(abs(x) for x in a)
-    assert _close(pos[-1], ax.target, 1e-9) and _close(ax.target, 2.0 * 20.2 + 3.0 * 60.5, 1e-9)
+    m1 = _motor_series(b, 300)
+    b.send("SET", 80.0, -30.0)
+    m2 = _motor_series(b, 200)
+    b.send("SET", -20.0, 40.0)
+    m3 = _motor_series(b, 4000)
+    for k in range(2):
+        v, a = _max_speed_accel(m1[k] + m2[k] + m3[k])
+        assert v <= vmax * 1.0001 and a <= amax * 1.0001, (v, a)
+    assert b.fw.reference_angles() == (-20.0, 40.0)
+
+
+def check_reference_never_leaves_the_range_even_when_retargeted():
+    b = Bench(button=True)
+    b.run(50, hbt_every=100)
+    c = b.fw.config
+    # corner to corner with abrupt re-targets mid-move: the path in (az, el) stays inside the box
+    for az, el, ms in ((85.0, -38.0, 300), (-85.0, 44.0, 200), (90.0, 45.0, 150), (-90.0, -40.0, 400)):
+        b.send("SET", az, el)
+        for _ in range(ms):
+            b.run(1, hbt_every=100)
+            raz, rel = b.fw.reference_angles()
+            assert c.az_min <= raz <= c.az_max and c.el_min <= rel <= c.el_max, (raz, rel)
 
 
 def check_battery_estimate_and_low_flag():
