@@ -148,6 +148,7 @@ class SegmentationReport:
     lesions: tuple[Candidate, ...]
     stage_ms: dict[str, float] = field(default_factory=dict)
     surface_faces: int = 0
+    surface_error: str = ""  # why there is no surface although one was asked for
 
     def summary_lines(self, *, verbose: bool = False) -> list[str]:
         """Human-readable summary (one item per line)."""
@@ -170,7 +171,10 @@ class SegmentationReport:
             lines.append(f"lesion: {c} mm, {les.volume_mm3:.0f} mm^3 (diameter {les.diameter_mm:.1f} mm)")
         if not self.lesions:
             lines.append("lesion: none found")
-        lines.append(f"surface: {self.surface_faces} faces")
+        if self.surface_error:
+            lines.append(f"surface: none ({self.surface_error})")
+        else:
+            lines.append(f"surface: {self.surface_faces} faces")
         return lines
 
 
@@ -402,17 +406,21 @@ def segment_volume(
     report_progress(0.6)
 
     surface = None
+    surface_error = ""
     if config.surface:
         from mri.surface import surface_mesh
 
-        surface = surface_mesh(
-            volume,
-            th["body"],
-            voxel_mm=config.surface_voxel_mm,
-            smoothing_iterations=config.surface_smoothing_iterations,
-            max_faces=config.max_faces,
-            progress=(lambda f: report_progress(0.6 + 0.4 * f)) if progress else None,
-        )
+        try:
+            surface = surface_mesh(
+                volume,
+                th["body"],
+                voxel_mm=config.surface_voxel_mm,
+                smoothing_iterations=config.surface_smoothing_iterations,
+                max_faces=config.max_faces,
+                progress=(lambda f: report_progress(0.6 + 0.4 * f)) if progress else None,
+            )
+        except ValueError as exc:  # e.g. a single slice: markers and lesions still count
+            surface_error = str(exc)
     lap("surface")
     stage_ms["total"] = (time.perf_counter() - t_start) * 1e3
 
@@ -439,6 +447,7 @@ def segment_volume(
         lesions=tuple(lesions),
         stage_ms=stage_ms,
         surface_faces=0 if surface is None else len(surface.faces),
+        surface_error=surface_error,
     )
     report_progress(1.0)
     return model, report

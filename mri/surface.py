@@ -119,7 +119,15 @@ def surface_mesh(
     mask, step = body_mask(volume, threshold, voxel_mm=voxel_mm)
     if progress:
         progress(0.25)
+    if min(mask.shape) < 3:
+        raise ValueError(
+            f"{volume.source or 'volume'}: too thin to mesh the skin (coarse grid {mask.shape} at {voxel_mm:g} mm)"
+        )
     field = ndimage.gaussian_filter(mask.astype(np.float32), sigma=1.0, mode="constant")
+    if field.max() <= 0.5:
+        raise ValueError(
+            f"{volume.source or 'volume'}: body mask too small to mesh ({int(mask.sum())} voxels)"
+        )
     field = np.pad(field, 1)  # zero border: the mesh closes where the body meets the field of view
     verts, faces, _normals, _values = marching_cubes(field, level=0.5, allow_degenerate=False)
     if progress:

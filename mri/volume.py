@@ -195,7 +195,9 @@ def _load_dicom_files(where: Path, files: list[Path], progress: ProgressFn | Non
     for f, ds in slices:
         image_type = [str(v).upper() for v in (ds.get("ImageType") or [])]
         if "MOSAIC" in image_type:
-            raise ValueError(f"{f}: Siemens MOSAIC slice (several slices tiled in one image) is not supported")
+            raise ValueError(
+                f"{f}: Siemens MOSAIC slice (several slices tiled in one image) is not supported"
+            )
         frames = int(ds.get("NumberOfFrames", 1) or 1)
         if frames > 1:
             raise ValueError(

@@ -104,16 +104,22 @@ def run(args: argparse.Namespace) -> int:
         volume = load_volume(args.scan, cb, frame=args.frame)
     with progress_bar("segmenting") as cb:
         model, report = segment_volume(volume, config, cb)
-    path = save_model(model, out)
     info(f"segment: {args.scan} {tuple(volume.shape)} voxels of {np.round(volume.spacing_mm, 3).tolist()} mm")
     for line in report.summary_lines(verbose=verbose):
         info(f"segment: {line}")
+    if len(model.markers_mm) == 0:
+        raise ValueError(
+            f"{args.scan}: no skin markers found (marker threshold {report.thresholds['marker']:.4g}, "
+            f"diameters {config.marker_diameter_mm[0]:g}-{config.marker_diameter_mm[1]:g} mm, "
+            f"{len(report.rejected)} candidates rejected); adjust --marker-threshold / --marker-diameter-mm (see -v)"
+        )
+    if len(model.markers_mm) < 3:
+        info(f"segment: warning: only {len(model.markers_mm)} marker(s); registration needs at least 3")
+    path = save_model(model, out)
     info(
         f"segment: wrote {path}"
         + (f" and {path.with_name(path.stem + '.surface.ply')}" if model.surface else "")
     )
-    if len(model.markers_mm) == 0:
-        info("segment: warning: no markers found; adjust --marker-threshold / --marker-diameter-mm (see -v)")
     if args.json:
         print_json(
             {
