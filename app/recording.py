@@ -690,6 +690,49 @@ def session_metadata(*, calib: Any, model: Any, tool: Any, **extra: Any) -> dict
     }
 
 
+def session_context(
+    metadata: dict[str, Any],
+    *,
+    source: str = "recording",
+    calib_path: str | Path | None = None,
+    model_path: str | Path | None = None,
+    tool_path: str | Path | None = None,
+) -> tuple[Any, Any, Any]:
+    """(StereoCalibration, PatientModel, ToolDefinition) of a recording: from the files given, else from its
+    `session_metadata` (the default tool file when the recording names none).
+
+    Raises:
+        ValueError: neither a file nor the metadata provides the calibration or the model.
+    """
+    from mri.model import load_model
+    from tracking.calibration import calibration_from_json, load_calibration
+    from tracking.tool import DEFAULT_TOOL_PATH, load_tool, tool_from_dict
+
+    if calib_path is not None:
+        calib = load_calibration(calib_path)
+    elif isinstance(metadata.get("calibration"), dict):
+        calib = calibration_from_json(metadata["calibration"], source=f"{source}: calibration")
+    else:
+        raise ValueError(
+            f"{source}: the recording has no calibration in its metadata; pass --calib CALIB.json"
+        )
+    if model_path is not None:
+        model = load_model(model_path)
+    elif isinstance(metadata.get("model"), dict):
+        model = model_from_json(metadata["model"])
+    else:
+        raise ValueError(
+            f"{source}: the recording has no patient model in its metadata; pass --model MODEL.json"
+        )
+    if tool_path is not None:
+        tool = load_tool(tool_path)
+    elif isinstance(metadata.get("tool"), dict):
+        tool = tool_from_dict(metadata["tool"], source=f"{source}: tool")
+    else:
+        tool = load_tool(DEFAULT_TOOL_PATH)
+    return calib, model, tool
+
+
 class RecordingSource:
     """A FrameSource (app.sources protocol) over a recording's `/frames/left` + `/frames/right` pairs.
 

@@ -745,6 +745,137 @@ def run_study(config: StudyConfig, *, progress: ProgressFn | None = None) -> dic
     }
 
 
+# ------------------------------------------------------------------------------------------------ recorded sessions
+def session_trial(path: str | Path, k: int, *, warmup_frames: int = 30) -> dict[str, Any]:
+    """One recorded session as one trial, its `/truth` stream (simulator or external tracker) as ground truth.
+
+    The last `warmup_frames` recorded stereo pairs are reprocessed with TPS (building the labelling state);
+    the last pair is processed with TPS and with rigid registration (Table I against the last `/truth`
+    lesion_mm). Table II: last `/truth` lesion_mm - tip_mm, in the needle frame whose z is the truth's `axis`
+    (else the tracked one) and whose x is the tracked needle frame's x made orthogonal to it. Displacement:
+    the true lesion's motion over the session (first to last `/truth`). The session's metadata must carry the
+    calibration, model and tool (`app.recording.session_metadata`).
+    """
+    from collections import deque
+
+    from app.recording import RecordingSource, read_session, read_session_info, session_context
+    from tracking import pipeline
+    from tracking.stereo import StereoRig
+    from tracking.tool import T_tool_needle0
+
+    path = Path(path)
+    info = read_session_info(path)
+    calib, model, tool = session_context(info.metadata, source=str(path))
+    context = pipeline.PipelineContext(rig=StereoRig.from_calibration(calib), model=model, tool=tool)
+    truths = [(t, p) for _, t, p in read_session(path, topics={"/truth"}) if p.get("lesion_mm") is not None]
+    if not truths:
+        raise ValueError(f"{path}: no /truth messages with lesion_mm: nothing to compare against")
+    src = RecordingSource(path)
+    last: deque[Any] = deque(maxlen=warmup_frames + 1)
+    while (frame := src.read()) is not None:
+        last.append(frame)
+    if not last:
+        raise ValueError(f"{path}: no raw frames (/frames/left + /frames/right) to process")
+    base = pipeline.PipelineConfig()
+    tps_cfg = dataclasses.replace(base, registration="tps")
+    rigid_cfg = dataclasses.replace(base, registration="rigid")
+    state = None
+    frames = list(last)
+    for f in frames[:-1]:
+        _, state = pipeline.process_frame(
+            f.left,
+            f.right,
+            context=context,
+            config=tps_cfg,
+            state=state,
+            index=f.index,
+            t_capture=f.t_capture,
+        )
+    final = frames[-1]
+    res_tps, _ = pipeline.process_frame(
+        final.left,
+        final.right,
+        context=context,
+        config=tps_cfg,
+        state=state,
+        index=final.index,
+        t_capture=final.t_capture,
+    )
+    res_rigid, _ = pipeline.process_frame(
+        final.left,
+        final.right,
+        context=context,
+        config=rigid_cfg,
+        state=state,
+        index=final.index,
+        t_capture=final.t_capture,
+    )
+    name = model.lesions[0].name if model.lesions else ""
+    est_tps, est_rigid = _lesion_estimate(res_tps, name), _lesion_estimate(res_rigid, name)
+    if est_tps is None or est_rigid is None:
+        return {
+            "trial": k,
+            "session": str(path),
+            "ok": False,
+            "reason": "no lesion estimate in the last frame",
+        }
+    # The truth nearest the final frame (same time when recorded together).
+    t_truth, truth = min(truths, key=lambda tp: abs(tp[0] - final.t_capture))
+    lesion = np.asarray(truth["lesion_mm"], float)
+    first = np.asarray(truths[0][1]["lesion_mm"], float)
+    out: dict[str, Any] = {
+        "trial": k,
+        "session": str(path),
+        "ok": True,
+        "t_final": final.t_capture,
+        "truth_dt_s": float(t_truth - final.t_capture),
+        "lesion_true_mm": lesion,
+        "displacement_mm": lesion - first,
+        "displacement_norm_mm": float(np.linalg.norm(lesion - first)),
+        "tps": {
+            "estimate_mm": est_tps,
+            "error_mm": est_tps - lesion,
+            "error_norm_mm": float(np.linalg.norm(est_tps - lesion)),
+            "mode": res_tps.registration.mode if res_tps.registration else None,
+        },
+        "rigid": {
+            "estimate_mm": est_rigid,
+            "error_mm": est_rigid - lesion,
+            "error_norm_mm": float(np.linalg.norm(est_rigid - lesion)),
+        },
+    }
+    tip = truth.get("tip_mm")
+    if tip is None or None in tip or res_tps.tool is None:
+        return {**out, "ok": False, "reason": "no true tip in /truth or no tracked tool in the last frame"}
+    T_needle = np.asarray(res_tps.tool.T_camera_tool, float) @ T_tool_needle0(tool)
+    z = _unit(truth["axis"]) if truth.get("axis") is not None else _unit(T_needle[:3, 2])
+    x = _unit(T_needle[:3, 0] - (T_needle[:3, 0] @ z) * z)
+    R = np.stack([x, np.cross(z, x), z], axis=1)  # noqa: N806
+    d_camera = lesion - np.asarray(tip, float)
+    out.update(d_camera_mm=d_camera, d_needle_mm=R.T @ d_camera, d_norm_mm=float(np.linalg.norm(d_camera)))
+    return out
+
+
+def run_sessions(paths: list[str | Path], *, progress: ProgressFn | None = None) -> dict[str, Any]:
+    """The study's tables from recorded sessions (one trial each) instead of the simulator."""
+    t0 = time.perf_counter()
+    trials = []
+    for k, p in enumerate(paths):
+        trials.append(session_trial(p, k))
+        if progress is not None:
+            progress((k + 1) / len(paths))
+    return {
+        "config": {"sessions": [str(p) for p in paths]},
+        "setup": {
+            "n_markers": None,
+            "ground_truth": "the sessions' /truth streams (external tracker or simulator)",
+        },
+        "statistics": statistics(trials),
+        "trials": trials,
+        "runtime_s": time.perf_counter() - t0,
+    }
+
+
 # ------------------------------------------------------------------------------------------------ outputs
 def _mm(cell: dict[str, float]) -> str:
     if cell is None or not math.isfinite(cell.get("mean", math.nan)):
@@ -757,14 +888,26 @@ def report_markdown(results: dict[str, Any]) -> str:
     s = results["statistics"]
     c = results["config"]
     t1, t2 = s["table1"], s["table2"]
+    if "sessions" in c:
+        head = [
+            "# breastnav study from recorded sessions",
+            "",
+            f"{s['n_ok']} of {s['n_trials']} sessions usable (one trial each: the last frame of each session). "
+            f"Ground truth: {results['setup']['ground_truth']}. Displacement: the true lesion's motion over the "
+            "session.",
+        ]
+    else:
+        head = [
+            "# breastnav simulated phantom study",
+            "",
+            f"{s['n_ok']} of {s['n_trials']} trials completed; seed {c['seed']}; "
+            f"{results['setup']['n_markers']} markers; image {c['width']}x{c['height']} px "
+            f"(f = {results['setup']['focal_px']:.0f} px); baseline {c['baseline_mm']:g} mm; "
+            f"centroid noise {c['noise_px']:g} px; deformation scale {c['deformation_scale']:g}. "
+            f"Ground truth: {results['setup']['ground_truth']}.",
+        ]
     lines = [
-        "# breastnav simulated phantom study",
-        "",
-        f"{s['n_ok']} of {s['n_trials']} trials completed; seed {c['seed']}; "
-        f"{results['setup']['n_markers']} markers; image {c['width']}x{c['height']} px "
-        f"(f = {results['setup']['focal_px']:.0f} px); baseline {c['baseline_mm']:g} mm; "
-        f"centroid noise {c['noise_px']:g} px; deformation scale {c['deformation_scale']:g}. "
-        f"Ground truth: {results['setup']['ground_truth']}.",
+        *head,
         "",
         "## Table I: lesion estimate error (camera frame) and target displacement",
         "",

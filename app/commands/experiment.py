@@ -62,12 +62,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="segmented MODEL.json of that phantom (with --phantom-truth)",
     )
+    parser.add_argument(
+        "--sessions",
+        nargs="+",
+        type=existing_file,
+        default=None,
+        metavar="MCAP",
+        help="instead of simulating: one trial per recorded session (.mcap with raw frames and a /truth stream)",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
 
 
 def run(args: argparse.Namespace) -> int:
     from app.progress import progress_bar
-    from app.study import StudyConfig, run_study, write_outputs
+    from app.study import StudyConfig, run_sessions, run_study, write_outputs
+
+    if args.sessions:
+        with progress_bar("sessions", enabled=not args.no_progress) as cb:
+            results = run_sessions(list(args.sessions), progress=cb)
+        return _finish(args, results, write_outputs)
 
     config = StudyConfig(
         trials=args.trials,
@@ -88,6 +101,10 @@ def run(args: argparse.Namespace) -> int:
         )
     with progress_bar("trials", enabled=not args.no_progress) as cb:
         results = run_study(config, progress=cb)
+    return _finish(args, results, write_outputs)
+
+
+def _finish(args: argparse.Namespace, results: dict, write_outputs) -> int:
     paths = write_outputs(results, args.out)
     s = results["statistics"]
     t1, t2 = s["table1"], s["table2"]

@@ -70,33 +70,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _context_parts(args: argparse.Namespace, metadata: dict[str, Any]) -> tuple[Any, Any, Any]:
-    from app.recording import model_from_json
-    from mri.model import load_model
-    from tracking.calibration import calibration_from_json, load_calibration
-    from tracking.tool import DEFAULT_TOOL_PATH, load_tool, tool_from_dict
+    from app.recording import session_context
 
-    name = args.session
-    if args.calib is not None:
-        calib = load_calibration(args.calib)
-    elif isinstance(metadata.get("calibration"), dict):
-        calib = calibration_from_json(metadata["calibration"], source=f"{name}: calibration")
-    else:
-        raise ValueError(f"{name}: the recording has no calibration in its metadata; pass --calib CALIB.json")
-    if args.model is not None:
-        model = load_model(args.model)
-    elif isinstance(metadata.get("model"), dict):
-        model = model_from_json(metadata["model"])
-    else:
-        raise ValueError(
-            f"{name}: the recording has no patient model in its metadata; pass --model MODEL.json"
-        )
-    if args.tool is not None:
-        tool = load_tool(args.tool)
-    elif isinstance(metadata.get("tool"), dict):
-        tool = tool_from_dict(metadata["tool"], source=f"{name}: tool")
-    else:
-        tool = load_tool(DEFAULT_TOOL_PATH)
-    return calib, model, tool
+    return session_context(
+        metadata, source=str(args.session), calib_path=args.calib, model_path=args.model, tool_path=args.tool
+    )
 
 
 def pipeline_config(args: argparse.Namespace, metadata: dict[str, Any]) -> Any:

@@ -152,3 +152,54 @@ def test_config_validation_messages():
         StudyConfig(noise_px=float("inf"))
     with pytest.raises(ValueError, match="trials"):
         StudyConfig(trials=0)
+
+
+def _record_session(path: Path, seed: int, n: int = 4) -> dict:
+    """A short recorded session with raw frames and a /truth stream (what an EM tracker would log)."""
+    from app.recording import Recorder, session_metadata
+    from app.study import StudyRoom, _setup, render_pair
+
+    env = _setup(StudyConfig(trials=1, seed=3, phantom_truth=str(TRUTH)))
+    room = StudyRoom(env, seed)
+    rng = np.random.default_rng(seed)
+    meta = session_metadata(calib=env.calib, model=env.model, tool=env.tool, kind="test")
+    with Recorder(path, metadata=meta) as rec:
+        for i in range(n):
+            t = 10.0 + i / 30.0
+            scene, truth = room.scene()
+            left, right = render_pair(env.calib, scene, rng=rng, noise_px=0.1)
+            rec.write_image("/frames/left", t, left)
+            rec.write_image("/frames/right", t, right)
+            rec.write(
+                "/truth",
+                t,
+                {"lesion_mm": truth["lesion_mm"], "tip_mm": truth["tip_mm"], "axis": truth["axis"]},
+            )
+            room.advance(3.0)
+    return truth
+
+
+def test_experiment_on_recorded_sessions(tmp_path, capsys):
+    truths = [_record_session(tmp_path / f"s{k}.mcap", 3001 + k) for k in range(2)]
+    out = tmp_path / "out"
+    code = main(
+        [
+            "experiment",
+            "--sessions",
+            str(tmp_path / "s0.mcap"),
+            str(tmp_path / "s1.mcap"),
+            "--out",
+            str(out),
+            "--no-progress",
+        ]
+    )
+    assert code == 0
+    results = json.loads((out / "results.json").read_text())
+    assert results["statistics"]["n_ok"] == 2
+    for tr, truth in zip(results["trials"], truths, strict=True):
+        np.testing.assert_allclose(tr["d_camera_mm"], truth["lesion_mm"] - truth["tip_mm"], atol=1e-6)
+        assert tr["d_needle_mm"][2] == pytest.approx(
+            float((truth["lesion_mm"] - truth["tip_mm"]) @ truth["axis"])
+        )
+        assert tr["tps"]["error_norm_mm"] < 4.0
+    assert "recorded sessions" in (out / "report.md").read_text()
