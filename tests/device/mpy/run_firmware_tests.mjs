@@ -6,7 +6,9 @@
 //   node tests/device/mpy/run_firmware_tests.mjs [path/to/micropython.mjs]
 //
 // Prints one line per check ("PASS name" / "FAIL name: error") and a last line
-// `RESULT {"implementation": ..., "passed": N, "failed": M, "names": [...]}`; exit code 0 only if all passed.
+// `RESULT {"implementation": ..., "passed": N, "failed": M, "names": [...]}`, then
+// `HEAP {"import": bytes, "ticks_1000": bytes, "ticks_3000": bytes, ...}` (the firmware's live heap);
+// exit code 0 only if all checks passed.
 // Exit code 3: the MicroPython package was not found (the pytest wrapper turns that into a skip with the reason).
 
 import fs from "node:fs";
@@ -83,4 +85,49 @@ try {
 }
 const result = lines.filter((l) => l.startsWith("RESULT ")).pop();
 if (!result) process.exit(1);
+
+// Heap use of the firmware on a fresh interpreter: after import, and live after 1000 and 3000 control ticks
+// (this port only frees garbage between runPython calls, so the loop runs in chunks of 100 ticks).
+async function heapUse() {
+  const m = await loadMicroPython({ heapsize: 256 * 1024, stdout: (l) => lines.push(l), stderr: (l) => console.error(l) });
+  m.FS.mkdir("/bn");
+  m.FS.mkdir("/bn/device");
+  m.FS.mkdir("/bn/device/firmware");
+  m.FS.writeFile("/bn/device/__init__.py", fs.readFileSync(path.join(repo, "device", "__init__.py")));
+  for (const name of fs.readdirSync(path.join(repo, "device", "firmware")).sort()) {
+    if (name.endsWith(".py")) {
+      m.FS.writeFile(`/bn/device/firmware/${name}`, fs.readFileSync(path.join(repo, "device", "firmware", name)));
+    }
+  }
+  m.runPython('import sys, gc\nsys.path.insert(0, "/bn")\ngc.collect()\nBASE = gc.mem_alloc()');
+  m.runPython("from device.firmware.controller import Config, Firmware\nfrom device.firmware.hal import RecordingHAL\nfrom device.firmware import nmea");
+  m.runPython(`
+gc.collect()
+HEAP = {"import": gc.mem_alloc() - BASE}
+hal = RecordingHAL()
+hal.button_raw = True
+fw = Firmware(hal, Config())
+T = [0]
+def run(n):
+    t = T[0]
+    for _ in range(n):
+        if t % 100 == 0:
+            fw.feed(nmea.encode("HBT", [t]))
+        if t == 200:
+            fw.feed(nmea.encode("SET", [1, 30.0, 10.0]))
+        fw.tick(t)
+        hal.step(0.001)
+        hal.output = bytearray()
+        t += 1
+    T[0] = t
+`);
+  for (let k = 1; k <= 30; k++) {
+    m.runPython("run(100)");
+    if (k === 10 || k === 30) m.runPython(`gc.collect()\nHEAP["ticks_%d" % T[0]] = gc.mem_alloc() - BASE`);
+  }
+  m.runPython('import json\naz, el = fw.measured_angles()\nHEAP["az"] = az\nHEAP["el"] = el\nprint("HEAP " + json.dumps(HEAP))');
+}
+await heapUse();
+const heap = lines.filter((l) => l.startsWith("HEAP ")).pop();
+if (heap) console.log(heap);
 process.exit(JSON.parse(result.slice(7)).failed === 0 ? 0 : 1);

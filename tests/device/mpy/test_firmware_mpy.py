@@ -43,3 +43,10 @@ def test_firmware_checks_pass_under_micropython():
     assert out.returncode == 0 and result["failed"] == 0, "\n".join(failures) + out.stderr
     assert result["implementation"].startswith("micropython ")
     assert sorted(result["names"]) == sorted(_check_names())  # every check ran there, none was lost
+    heaps = [line for line in out.stdout.splitlines() if line.startswith("HEAP ")]
+    assert heaps, out.stdout + out.stderr
+    heap = json.loads(heaps[-1][len("HEAP ") :])
+    # the control loop allocates nothing that stays alive: no growth between 1000 and 3000 ticks
+    assert heap["ticks_3000"] <= heap["ticks_1000"] + 256, heap
+    assert abs(heap["az"] - 30.0) < 0.2 and abs(heap["el"] - 10.0) < 0.2, heap
+    print(f"\nMicroPython heap: {heap}")
