@@ -139,7 +139,11 @@ def preset_view(
             mri_c = np.asarray(mri_centre_mm, dtype=float)
             # A little right of the midpoint: the GUI panel covers the right of the canvas.
             mid = 0.5 * (centre + mri_c) + np.array([0.2 * abs(centre[0] - mri_c[0]), 0.0, 0.0])
-        return View((mid + np.array([0.0, -110.0, -240.0])) * MM, mid * MM, up)
+        # Far enough back to see both (span ~ centre distance + one breast), at least 265 mm.
+        span = 0.0 if mri_centre_mm is None else float(np.linalg.norm(centre - np.asarray(mri_centre_mm)))
+        back = np.array([0.0, -110.0, -240.0])
+        back *= max(1.0, 1.5 * span / float(np.linalg.norm(back)))
+        return View((mid + back) * MM, mid * MM, up)
     if name == "camera":
         return View(np.zeros(3), centre * MM, up, vertical_fov_rad(calib))
     if name == "side":
