@@ -351,6 +351,7 @@ class SessionInfo:
     anchor_wall_ns: int
     anchor_monotonic_s: float
     complete: bool  # True when the file ends with a footer (closed cleanly)
+    truncated: str | None  # why reading stopped early (the partial last record of a crashed session), else None
     message_counts: dict[str, int]
     t_first: float | None  # monotonic s (publish time) of the first/last message
     t_last: float | None
@@ -506,6 +507,7 @@ def read_session_info(path: str | Path) -> SessionInfo:
         anchor_wall_ns=wall,
         anchor_monotonic_s=mono,
         complete=bool(state.get("complete")),
+        truncated=state.get("truncated"),
         message_counts=counts,
         t_first=t_first,
         t_last=t_last,

@@ -53,7 +53,8 @@ def test_roundtrip_json_and_images(tmp_path):
     np.testing.assert_array_equal(msgs[2][2]["image"], right)
     assert msgs[1][2]["format"] == "png" and msgs[1][2]["frame_id"] == "left"
     info = read_session_info(path)
-    assert info.complete and info.metadata["calib"] == "CALIB.json" and info.metadata["fps"] == 30.0
+    assert info.complete and info.truncated is None
+    assert info.metadata["calib"] == "CALIB.json" and info.metadata["fps"] == 30.0
     assert info.message_counts == {
         "/tracking/result": 1,
         "/frames/left": 1,
@@ -165,7 +166,8 @@ def test_sigkill_loses_at_most_about_a_second(tmp_path):
             proc.kill()
             proc.wait(timeout=10)
     records = list(read_session(path))
-    assert not read_session_info(path).complete
+    info = read_session_info(path)
+    assert not info.complete and info.message_counts["/tracking/result"] == len(records)
     ids = [p["i"] for _, _, p in records]
     assert ids == list(range(len(ids))) and len(ids) > 0
     lost_s = last_t - records[-1][1]
