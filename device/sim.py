@@ -165,7 +165,9 @@ class DeviceSimulator:
         self.link_path = Path(link_path) if link_path is not None else None
         if self.link_path is not None and self.link_path.exists() and not self.link_path.is_symlink():
             # never replace a real file or folder with the pty symlink
-            raise ValueError(f"link_path: expected a free path or an old symlink, got existing file {str(link_path)!r}")
+            raise ValueError(
+                f"link_path: expected a free path or an old symlink, got existing file {str(link_path)!r}"
+            )
         self.realtime = realtime
         self.tick_ms = max(1, int(round(1000.0 / tick_hz)))
         self.config = config if config is not None else Config()

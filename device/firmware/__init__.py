@@ -4,4 +4,3 @@ Written to run unchanged under MicroPython (copy this folder to the board as pac
 under CPython (the simulator in device/sim.py runs the very same code). No numpy, dataclasses, typing or
 `__future__` imports here. The firmware version is controller.FIRMWARE_VERSION.
 """
-
