@@ -595,8 +595,10 @@ def _extend(
         ok = np.all(np.abs(d - ref) <= config.model_abs_mm + config.model_rel * ref, axis=1)
         if ok.sum() != 1:
             continue  # none, or ambiguous: wait for a later frame
-        j = int(free[np.flatnonzero(ok)[0]])
-        if j in used:
+        f = int(np.flatnonzero(ok)[0])
+        j = int(free[f])
+        r = (d[f] - ref) / (config.model_abs_mm + config.model_rel * ref)
+        if j in used or float(np.sqrt(np.mean(r**2))) > 0.5:  # only well inside the tolerance on average
             continue
         src = np.vstack([model[sel], model[a]])
         dst = np.vstack([q, p[j]])

@@ -146,6 +146,53 @@ def test_reacquires_after_a_jump() -> None:
     assert all(ok for _, ok in outcomes[1:])
 
 
+def test_a_static_reflection_standing_in_for_a_hidden_marker_is_dropped_as_the_breast_moves() -> None:
+    rng = np.random.default_rng(12)
+    model = hemi_ellipsoid_markers(10, rng)
+    base = model @ _rot(np.array([np.pi, 0.0, 0.0])).T + np.array([0.0, 0.0, 400.0])
+    state = None
+    labels = []
+    reflection = None
+    for f in range(120):
+        cam = base + np.array([0.25 * f, 0.0, 0.0])  # slow drift of the patient
+        vis = np.ones(10, dtype=bool)
+        if 20 <= f < 80:
+            vis[0] = False  # marker 0 hidden; a reflection fixed in the camera frame right beside it
+        if f == 20:
+            reflection = cam[0] + np.array([0.0, 1.5, 0.0])
+        pts = cam[vis]
+        if reflection is not None:
+            pts = np.vstack([pts, reflection])
+        pts = pts + rng.normal(scale=0.3, size=pts.shape)
+        res, state = label_markers(pts, model, state, CFG)
+        labels.append(res.labels[0])
+        if vis[0]:
+            assert res.labels[0] == 0, f"frame {f}"
+    # the reflection is taken while it sits on the marker's place, then dropped once it has drifted away
+    assert labels[60:80] == [-1] * 20
+
+
+def test_marker_hidden_at_startup_is_found_although_its_model_prediction_is_poor() -> None:
+    # 4 of 10 markers hidden at start-up: markers never measured are predicted from the model only, poorly
+    # where the deformation is strong; the periodic search by model distances finds them when they appear
+    model, frames = simulate_sequence(Scenario(n_frames=100, n_occluded=4), seed=38)
+    res = evaluate(model, frames, method="production")
+    assert res.correct_fraction >= 0.97
+    late = evaluate(model, frames, method="production", config=replace(CFG, extend_every=0))
+    assert late.correct_fraction < res.correct_fraction
+
+
+def test_constant_velocity_prediction_tracks_a_steadily_moving_breast() -> None:
+    model, pts0, truth = _scene(10, n_distractors=3, occluded=1)
+    cfg = replace(CFG, constant_velocity=True)
+    state = None
+    for f in range(40):
+        pts = pts0 + np.array([4.0 * f, 0.0, 0.0])  # 4 mm per frame
+        res, state = label_markers(pts, model, state, cfg)
+        np.testing.assert_array_equal(res.labels, truth)
+        assert res.reacquired == (f == 0)
+
+
 def test_exclude_is_honoured() -> None:
     model, pts, truth = _scene(5)
     ex = np.zeros(len(pts), dtype=bool)
