@@ -351,7 +351,7 @@ class SessionInfo:
     anchor_wall_ns: int
     anchor_monotonic_s: float
     complete: bool  # True when the file ends with a footer (closed cleanly)
-    truncated: str | None  # why reading stopped early (the partial last record of a crashed session), else None
+    truncated: str | None  # why reading stopped early (a crashed file's partial last record), else None
     message_counts: dict[str, int]
     t_first: float | None  # monotonic s (publish time) of the first/last message
     t_last: float | None
