@@ -166,3 +166,13 @@ def test_cue_reaches_the_page_log_after_a_click(control_page, servers):
     entry = page.evaluate(f"window.breastnav.log.find(c => c.seq === {cue.seq})")
     assert entry["kind"] == "aligned" and entry["text"] == "Needle aligned" and entry["unlocked"] is True
     assert page.locator("#breastnav-cue").inner_text() == "Needle aligned"
+
+
+def test_camera_view_button_moves_the_clicking_client(control_page, servers):
+    page = control_page
+    client = servers["cv"].clients()[0]
+    servers["cv"].set_view("side", client)
+    _wait(lambda: np.linalg.norm(client.camera.position) > 0.1, 10.0, "the side view to reach the client")
+    page.get_by_role("button", name="Camera view").click()
+    # The browser reports its camera back: it now sits at the left camera's optical centre.
+    _wait(lambda: np.linalg.norm(client.camera.position) < 1e-3, 10.0, "the camera view to reach the client")
