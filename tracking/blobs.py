@@ -36,7 +36,9 @@ class BlobConfig:
         max_area_px: largest region area kept, px^2 (glare discs are larger).
         min_circularity: smallest 4*pi*A/P^2 kept (A, P of the region contour through its boundary pixels).
         max_circularity: largest circularity kept (digital discs reach ~1.0-1.1).
-        min_fill: smallest fraction of the region's minimum enclosing circle that is bright, 0..1.
+        min_fill: smallest fraction of the region's minimum enclosing circle that is bright, 0..1 (single
+            simulated marker discs measured >= 0.82, two overlapping markers <= 0.78, so merged pairs are dropped
+            rather than triangulated at a point between the two).
         margin_px: the centroid window is the region's bounding box grown by this many pixels.
         weight_floor: gray levels subtracted from every pixel above the local background before weighting, so
             background noise carries (almost) no weight.
@@ -48,9 +50,9 @@ class BlobConfig:
     threshold: int = 200
     min_area_px: float = 6.0
     max_area_px: float = 4000.0
-    min_circularity: float = 0.7
+    min_circularity: float = 0.75
     max_circularity: float = 1.3
-    min_fill: float = 0.6
+    min_fill: float = 0.78
     margin_px: int = 2
     weight_floor: float = 6.0
     reject_border: bool = True
