@@ -562,6 +562,7 @@ def frame_result_payload(result: Any, *, include_surface: bool = False) -> dict[
         tool=None
         if tool is None
         else {
+            **(base.get("tool") or {}),
             "T_camera_tool": jsonable(np.asarray(tool.T_camera_tool)),
             "tip_mm": jsonable(np.asarray(tool.tip_mm)),
             "axis": jsonable(np.asarray(tool.axis)),
@@ -571,6 +572,7 @@ def frame_result_payload(result: Any, *, include_surface: bool = False) -> dict[
         registration=None
         if reg is None
         else {
+            **(base.get("registration") or {}),
             "mode": reg.mode,
             "fell_back": bool(reg.fell_back),
             "message": reg.message,
