@@ -6,15 +6,20 @@ Two problems, both solved on pairwise distances (rotation- and translation-free)
   proper (reflection-free) rigid fit.
 * `label_markers`: the N breast (model) markers among the remaining points. Three methods:
 
-  - ``"production"``: frame-to-frame tracking. Predict each marker (last position, optional constant velocity,
-    missing markers carried along by the rigid motion of the visible ones), gated assignment
-    (`scipy.optimize.linear_sum_assignment`, a "missing" dummy column per marker at the gate cost), then a check
-    of the assigned set against the *previous frame's* distances under a small strain tolerance, so slow
-    deformation is absorbed. Start-up, loss of track or too few markers trigger re-acquisition from scratch:
-    an interpretation tree (maximum consistent set) against the *model* distance matrix under a strain
-    tolerance (absolute + relative, the breast deforms), with forward checking and branch-and-bound, and a
-    proper rigid fit that rejects mirror-image interpretations. After re-acquisition the reference distances
-    follow the measured (deformed) configuration.
+  - ``"production"``: frame-to-frame tracking (the tool's points are removed first by the caller, `exclude`).
+    Stage 1: the markers seen in the previous frame are predicted (last position, optional constant velocity)
+    and assigned by gated assignment (`scipy.optimize.linear_sum_assignment`, a "missing" dummy column per
+    marker at the gate cost); the assigned set is checked against the *previous frame's* distances (strain
+    tolerance, so slow deformation is absorbed) and against the rigid motion of the others. Stage 2: missing
+    markers are carried along with that rigid motion and re-found in a tight gate (growing while unseen);
+    markers never measured are predicted by an affine fit of the model. (Re-)found markers are on probation
+    for a while: a stand-in (flicker, static reflection) that vanishes or drifts from where it was found is
+    undone. Start-up, loss of track or too few markers trigger re-acquisition from scratch: an interpretation
+    tree (maximum consistent set) against the *model* distance matrix under a strain tolerance (absolute +
+    relative: the breast deforms by ~10 mm), with bitset forward checking and branch-and-bound, a proper rigid
+    fit that rejects mirror-image interpretations and an affine leave-one-out check. After re-acquisition the
+    reference distances are the measured (deformed) configuration and follow it frame by frame.
+    Tolerances widen with the point noise, estimated on line from the rigid-fit residuals.
   - ``"paper-distance"``: the paper's first method: per model marker, the reconstructed point whose distances to
     the other points best match that marker's row of the model distance matrix (row matching); points claimed
     by several markers (discordant results) go to the claimant closest to it in the previous frame.
@@ -224,7 +229,8 @@ class LabelConfig:
     gate_mm: tracking gate around a marker seen in the previous frame.
     gate_max_mm: largest re-find gate (the re-find gate grows while a marker is unseen).
     strain_abs_mm, strain_rel: frame-to-frame distance check, |d - d_prev| <= abs + rel * d_prev.
-    drift_mm_per_frame: growth of that tolerance (and of the gate) per frame a pair/marker goes unmeasured.
+    drift_mm_per_frame: growth per unseen frame of a missing marker's re-find gate (deformation meanwhile), and
+        per frame of the probation tolerance.
     predicted_tol_mm: initial gate growth of markers predicted from the model at re-acquisition.
     gate_model_mm: gate around a missing marker's prediction from the model (affine fit to the markers seen).
     gate_reappear_mm: gate around a missing marker's last position carried along with the others' motion.
@@ -238,7 +244,8 @@ class LabelConfig:
         the model to the other markers (leave-one-out).
     min_markers: fewest markers that make a labelling (>= 3).
     min_confidence: below it the track is declared lost and the next frame re-acquires.
-    max_model_violation: fraction of tracked pairs allowed outside the model tolerance before re-acquiring.
+    max_model_violation: fraction of the found markers' pairs allowed outside the model tolerance before the
+        track is declared wrong and re-acquired.
     constant_velocity: predict with the last frame-to-frame velocity.
     missing_penalty_mm: paper-permutation: a pair involving a missing marker costs this, squared.
     distance_accept_mm: paper-distance: a marker whose best mean row residual exceeds this is missing.
