@@ -337,7 +337,8 @@ class LabelResult:
 
     labels: (N,) int, per MODEL marker: index into the points passed in, or -1 = missing.
     confidence: 0..1 (fraction of markers found x consistency of their distances).
-    reacquired: labelling started from scratch this frame.
+    reacquired: labelling started from scratch this frame (production: re-acquisition ran; the paper methods
+        label every frame from scratch and report True when no previous frame resolved discordant results).
     method: the method used.
     missing: model-marker indices labelled -1.
     search_nodes: nodes visited by a tree search this frame (0 when none ran).

@@ -16,16 +16,36 @@ from app.bench import summary
 from tracking.labelling import LabelConfig, label_markers
 from tracking.labelling_eval import Scenario, evaluate, simulate_sequence
 
-N_SEQUENCES = 5
+N_SEQUENCES = 10
+N_PERMUTATION_SEQUENCES = 5  # a tree search per frame: the first 60 frames of 5 sequences
 
 
 def run(*, repeats: int, seed: int) -> dict:
     """Per method: fraction of frames labelled fully correct and ms per frame over simulated sequences.
 
     `repeats` sets the frames per sequence for production and paper-distance (at least 300); the
-    paper-permutation baseline (a tree search per frame) runs on the first 60 frames of each sequence.
+    paper-permutation baseline (a tree search per frame) runs on the first 60 frames of 5 of them.
     """
-    n_frames = max(int(repeats), 300)
+    return measure(
+        n_sequences=N_SEQUENCES,
+        n_frames=max(int(repeats), 300),
+        n_permutation_sequences=N_PERMUTATION_SEQUENCES,
+        permutation_frames=60,
+        stress_sequences=3,
+        seed=seed,
+    )
+
+
+def measure(
+    *,
+    n_sequences: int,
+    n_frames: int,
+    n_permutation_sequences: int,
+    permutation_frames: int,
+    stress_sequences: int,
+    seed: int,
+) -> dict:
+    """The bench fragment for a given amount of simulated data (see `run`)."""
     config = LabelConfig()
     times: dict[str, list[np.ndarray]] = {
         m: [] for m in ("production", "paper-distance", "paper-permutation")
@@ -37,10 +57,12 @@ def run(*, repeats: int, seed: int) -> dict:
     reacq_times: list[float] = []
     reacq_ok: list[bool] = []
     reacquisitions = 0
-    for s in range(N_SEQUENCES):
+    for s in range(n_sequences):
         model, frames = simulate_sequence(Scenario(n_frames=n_frames), seed=seed * 1000 + s)
         for method in times:
-            fr = frames if method != "paper-permutation" else frames[:60]
+            if method == "paper-permutation" and s >= n_permutation_sequences:
+                continue
+            fr = frames if method != "paper-permutation" else frames[:permutation_frames]
             res = evaluate(model, fr, method=method, config=config)
             times[method].append(res.times_ms)
             correct[method].append(res.correct_fraction * len(fr))
@@ -72,23 +94,25 @@ def run(*, repeats: int, seed: int) -> dict:
         "labelling_frames": dict(nframes),
         "labelling_production_reacquisitions": reacquisitions,
         "labelling_reacquire_correct_fraction": round(float(np.mean(reacq_ok)), 4),
-        "labelling_production_stress_correct_fraction": _stress(config, seed),
+        "labelling_production_stress_correct_fraction": _stress(
+            config, seed, n_sequences=stress_sequences, n_frames=n_frames
+        ),
     }
 
 
-def _stress(config: LabelConfig, seed: int) -> dict[str, float]:
-    """Production accuracy beyond the issue's scenario (3 sequences x 300 frames each)."""
+def _stress(config: LabelConfig, seed: int, *, n_sequences: int, n_frames: int) -> dict[str, float]:
+    """Production accuracy beyond the issue's scenario (n_sequences x n_frames each)."""
     cases = {
-        "occluded_4": Scenario(n_occluded=4),
-        "distractors_12": Scenario(n_distractors=12),
-        "noise_0.6mm": Scenario(noise_mm=0.6),
-        "deformation_20mm": Scenario(deform_end_mm=20.0),
-        "occlusion_every_5_frames": Scenario(occlusion_period=5),
+        "occluded_4": Scenario(n_frames=n_frames, n_occluded=4),
+        "distractors_12": Scenario(n_frames=n_frames, n_distractors=12),
+        "noise_0.6mm": Scenario(n_frames=n_frames, noise_mm=0.6),
+        "deformation_20mm": Scenario(n_frames=n_frames, deform_end_mm=20.0),
+        "occlusion_every_5_frames": Scenario(n_frames=n_frames, occlusion_period=5),
     }
     out = {}
     for name, scenario in cases.items():
         fractions = []
-        for s in range(3):
+        for s in range(n_sequences):
             model, frames = simulate_sequence(scenario, seed=seed * 1000 + 500 + s)
             fractions.append(evaluate(model, frames, method="production", config=config).correct_fraction)
         out[name] = round(float(np.mean(fractions)), 4)

@@ -283,6 +283,31 @@ def test_permutation_branch_and_bound_equals_exhaustive_search(seed: int) -> Non
     assert cost(lab) == pytest.approx(best)
 
 
+def test_bench_section_reports_accuracy_and_stage_times_for_all_methods() -> None:
+    from app.bench import labelling as bench
+
+    out = bench.measure(
+        n_sequences=1,
+        n_frames=30,
+        n_permutation_sequences=1,
+        permutation_frames=5,
+        stress_sequences=1,
+        seed=0,
+    )
+    for stage in (
+        "labelling_production",
+        "labelling_paper_distance",
+        "labelling_paper_permutation",
+        "find_tool",
+    ):
+        assert out["stages_ms"][stage]["n"] > 0
+    fractions = out["labelling_correct_fraction"]
+    assert set(fractions) == {"production", "paper-distance", "paper-permutation"}
+    assert fractions["production"] == 1.0
+    assert out["labelling_frames"] == {"production": 30, "paper-distance": 30, "paper-permutation": 5}
+    assert set(out["labelling_production_stress_correct_fraction"]) >= {"occluded_4", "distractors_12"}
+
+
 # ---------------------------------------------------------------------------------------------- validation
 
 
