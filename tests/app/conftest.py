@@ -38,19 +38,18 @@ def dome_model(*, radius_mm: float = 60.0, rings: int = 10, sectors: int = 24) -
             a, b = 1 + i * sectors + j, 1 + i * sectors + (j + 1) % sectors
             faces += [[a, b, a + sectors], [b, b + sectors, a + sectors]]
     mesh = Mesh(np.array(verts), np.array(faces))
-    # Markers: apex plus rings at 35 and 65 degrees from the apex, well separated and non-coplanar.
-    markers = [[0.0, radius_mm, 0.0]]
-    for th_deg, n, off in ((35.0, 4, 0.0), (65.0, 4, 45.0)):
-        th = math.radians(th_deg)
-        for k in range(n):
-            ph = math.radians(off + 90.0 * k + 10.0 * th_deg / 35.0)
-            markers.append(
-                [
-                    radius_mm * math.sin(th) * math.cos(ph),
-                    radius_mm * math.cos(th),
-                    radius_mm * math.sin(th) * math.sin(ph),
-                ]
-            )
+    # Markers: an irregular layout (a symmetric one is ambiguous to label); (polar, azimuth) degrees.
+    angles = ((4, 0), (28, 15), (36, 118), (31, 205), (40, 290), (58, 60), (66, 160), (62, 245), (70, 330))
+    markers = []
+    for t_deg, p_deg in angles:
+        t, p = math.radians(t_deg), math.radians(p_deg)
+        markers.append(
+            [
+                radius_mm * math.sin(t) * math.cos(p),
+                radius_mm * math.cos(t),
+                radius_mm * math.sin(t) * math.sin(p),
+            ]
+        )
     lesions = (
         Lesion("L1", np.array([10.0, 25.0, 5.0]), 400.0),
         Lesion("L2", np.array([-15.0, 15.0, -10.0]), 200.0),
@@ -114,13 +113,14 @@ def make_parts(*, hide_marker: int | None = None, seed: int = 0) -> AppParts:
     from tracking.tool import load_tool
 
     model = dome_model()
-    calib = simulated_calibration(width=640, height=360)
+    calib = simulated_calibration()  # 1280 x 720, as in the demo
     tool = load_tool()
     breast = _apply(T_CAMERA_MRI, model.markers_mm)
     t_ct = tool_pose(tool, _apply(T_CAMERA_MRI, model.lesions[0].centroid_mm))
     tool_markers = _apply(t_ct, tool.markers_mm)
-    centres = np.vstack([breast, tool_markers])
-    radii = np.r_[model.marker_radii_mm, np.full(4, tool.marker_radius_mm)]
+    stray = np.array([[-45.0, 55.0, 395.0]])  # a reflection that is neither breast marker nor tool
+    centres = np.vstack([breast, tool_markers, stray])
+    radii = np.r_[model.marker_radii_mm, np.full(4, tool.marker_radius_mm), 3.0]
     visible = np.ones(len(centres), bool)
     if hide_marker is not None:
         visible[hide_marker] = False

@@ -69,6 +69,9 @@ def test_scene_shows_the_frame_result(control, app_state, app_parts):
     assert s.labelled.visible
     np.testing.assert_allclose(s.labelled.points, labelled * MM, atol=1e-6)
     assert (s.labelled.colors == np.array(gui.colors.LABELLED, np.uint8)).all()
+    assert len(r.spurious) == 1, "fixture precondition: the stray reflection is spurious"
+    np.testing.assert_allclose(s.spurious.points, r.points.points_mm[list(r.spurious)] * MM, atol=1e-6)
+    assert s.spurious.visible and not s.missing.visible
     np.testing.assert_allclose(s.tool_frame.position, r.tool.T_camera_tool[:3, 3] * MM, atol=1e-9)
     np.testing.assert_allclose(s.needle.points[0, 1], r.tool.tip_mm * MM, atol=1e-6)
     hub = r.tool.tip_mm - r.tool.axis / np.linalg.norm(r.tool.axis) * app_parts.tool.needle_length_mm
