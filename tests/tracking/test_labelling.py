@@ -70,6 +70,23 @@ def test_find_tool_among_distractors_returns_indices_in_tool_order(seed: int) ->
     assert match.rms_mm < 1.0
 
 
+def test_find_tool_finds_the_shipped_tool_beside_breast_markers() -> None:
+    from tracking.tool import load_tool
+
+    tool = load_tool()
+    model, pts, truth = _scene(13)
+    rng = np.random.default_rng(13)
+    placed = tool.markers_mm @ _rot(rng.normal(size=3)).T + np.array([30.0, -60.0, 380.0])
+    allp = np.vstack([pts, placed + rng.normal(scale=0.3, size=(4, 3))])
+    match = find_tool(allp, tool.markers_mm, tolerance_mm=tool.match_tolerance_mm)
+    np.testing.assert_array_equal(match.indices, len(pts) + np.arange(4))
+    assert match.rms_mm < 1.0
+    ex = np.zeros(len(allp), dtype=bool)
+    ex[match.indices] = True
+    res, _ = label_markers(allp, model, None, CFG, exclude=ex)
+    np.testing.assert_array_equal(res.labels, truth)
+
+
 def test_find_tool_with_a_tool_marker_missing_returns_none() -> None:
     pts, truth = _tool_scene(1)
     assert find_tool(np.delete(pts, truth[2], axis=0), EVAL_TOOL_MM, tolerance_mm=2.0) is None
