@@ -449,15 +449,16 @@ class StudyRoom:
         """The view direction (target -> camera) from which the skin markers are best separated in the image.
 
         Like an operator placing the camera so that every marker is seen apart: candidate directions tilted up
-        to `camera_tilt_deg` from anterior; score = the smallest angular gap between two markers' discs among
-        the markers facing the camera; one of the three best, chosen at random (trial-to-trial variety).
+        to `camera_tilt_deg` from anterior; score = how many of the markers facing the camera have their disc at
+        least ~4 px clear of every other marker's, then the smallest gap; ties broken at random.
         """
         anterior = self.body.anterior
         cands = [anterior]
-        for tilt in np.linspace(cfg.camera_tilt_deg / 3, cfg.camera_tilt_deg, 3):
-            for az in np.arange(0.0, 2 * math.pi, math.pi / 6):
+        for tilt in np.linspace(cfg.camera_tilt_deg / 6, cfg.camera_tilt_deg, 6):
+            for az in np.arange(0.0, 2 * math.pi, math.pi / 12):
                 cands.append(_tilt(anterior, float(tilt), float(az)))
         normals = np.array([self.body.outward_normal(p) for p in self.markers_mri])
+        margin = 4.0 / 900.0  # ~4 px between disc edges at the simulated camera's focal length
         scores = []
         for v in cands:
             cam = target + cfg.camera_distance_mm * v
@@ -471,8 +472,12 @@ class StudyRoom:
             gap[~seen, :] = np.inf
             gap[:, ~seen] = np.inf
             np.fill_diagonal(gap, np.inf)
-            scores.append(float(gap.min()) + 0.02 * int(seen.sum()))
-        best = np.argsort(scores)[::-1][:3]
+            nearest = gap.min(axis=1)
+            clear = seen & (nearest > margin)
+            # Most markers clear of each other first; then the widest remaining gap (radians, << 1).
+            scores.append(int(clear.sum()) + float(np.clip(nearest[seen].min(), -0.5, 0.5)))
+        scores_a = np.array(scores)
+        best = np.flatnonzero(scores_a >= scores_a.max() - 1e-3)
         return cands[int(rng.choice(best))]
 
     def _cam(self, p_mri: np.ndarray) -> np.ndarray:
