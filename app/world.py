@@ -240,40 +240,8 @@ class SimWorld:
         d_cam = self.T_camera_mri0[:3, :3] @ self.approach_mri
         entry_cam = _apply(self.T_camera_mri0, self.entry_mri)
         d0 = _rotate_towards(d_cam, config.initial_misalignment_deg, rng.uniform(0, 2 * math.pi))
-        # Device base z = d0, rolled about the needle the way a careful operator holds it: the tool's markers
-        # (on its -y side) kept clear of the skin markers as seen from the camera along the whole insertion.
-        zc = d0
-        markers_cam = _apply(self.T_camera_mri0, self.markers_mri)
-        helper = np.array([1.0, 0, 0]) if abs(zc[0]) < 0.9 else np.array([0, 1.0, 0])
-        e1 = _unit(np.cross(zc, helper))
-        e2 = np.cross(zc, e1)
-        best_roll = None
-        for roll in np.linspace(0, 2 * math.pi, 36, endpoint=False):
-            y_try = math.cos(roll) * e1 + math.sin(roll) * e2
-            x_try = np.cross(y_try, zc)
-            R_try = np.stack([x_try, y_try, zc], axis=1)  # noqa: N806
-            sep = math.inf
-            for advance in (0.0, 0.5 * self.lesion_depth_mm, self.lesion_depth_mm):
-                pivot = entry_cam - (config.standoff_mm + pivot_to_tip - advance) * d0
-                tm = (R_try @ (self._T_needle_tool[:3, :3] @ tool.markers_mm.T + self._T_needle_tool[:3, 3:4])).T
-                rays_t = tm + pivot
-                rays_t = rays_t / np.linalg.norm(rays_t, axis=1, keepdims=True)
-                rays_m = markers_cam / np.linalg.norm(markers_cam, axis=1, keepdims=True)
-                cosang = np.clip(rays_t @ rays_m.T, -1, 1)
-                sep = min(sep, float(np.degrees(np.arccos(cosang.max()))))
-                if rays_t[:, 2].min() < 0.3:  # out of any sane field of view
-                    sep = -math.inf
-            if best_roll is None or sep > best_roll[0]:
-                best_roll = (sep, y_try)
-        self.tool_clearance_deg, yc = best_roll
-        xc = np.cross(yc, zc)
-        pivot_cam = entry_cam - (config.standoff_mm + pivot_to_tip) * d0
-        self._T_camera_device_rest = _h(np.stack([xc, yc, zc], axis=1), pivot_cam)
-        self._rest_dir = d0
-
-        # Distractors: stray reflections fixed in the room near the breast.
-        drng = np.random.default_rng(self._rng_seed + 2)
         # Stray reflections (a drape clip, a bed rail) beside the breast, clear of the skin markers in the image.
+        drng = np.random.default_rng(self._rng_seed + 2)
         centre_cam = _apply(self.T_camera_mri0, self.markers_mri.mean(axis=0))
         angles = drng.uniform(0, 2 * math.pi, size=config.n_distractors)
         radius = drng.uniform(110.0, 140.0, size=config.n_distractors)
@@ -285,6 +253,43 @@ class SimWorld:
             ],
             axis=1,
         )
+
+        # The guide is rolled about the needle the way a careful operator holds it: its markers (on the tool's
+        # -y side) kept apart from each other, the skin markers and the stray reflections as the camera sees
+        # them, all along the insertion with the needle aligned.
+        others = np.vstack([_apply(self.T_camera_mri0, self.markers_mri), self._distractors])
+        rays_o = others / np.linalg.norm(others, axis=1, keepdims=True)
+        helper = np.array([1.0, 0, 0]) if abs(d_cam[0]) < 0.9 else np.array([0, 1.0, 0])
+        e1 = _unit(np.cross(d_cam, helper))
+        e2 = np.cross(d_cam, e1)
+        tool_needle = (self._T_needle_tool[:3, :3] @ tool.markers_mm.T + self._T_needle_tool[:3, 3:4]).T
+        iu = np.triu_indices(4, 1)
+        best_roll = None
+        for roll in np.linspace(0, 2 * math.pi, 48, endpoint=False):
+            y_try = math.cos(roll) * e1 + math.sin(roll) * e2
+            R_try = np.stack([np.cross(y_try, d_cam), y_try, d_cam], axis=1)  # noqa: N806
+            sep = math.inf
+            for frac in (0.0, 0.25, 0.5, 0.75, 1.0):
+                pivot = entry_cam - (config.standoff_mm + pivot_to_tip - frac * self.lesion_depth_mm) * d_cam
+                rays_t = tool_needle @ R_try.T + pivot
+                if rays_t[:, 2].min() < 100.0:
+                    sep = -math.inf
+                    break
+                rays_t = rays_t / np.linalg.norm(rays_t, axis=1, keepdims=True)
+                to_others = np.degrees(np.arccos(np.clip(rays_t @ rays_o.T, -1, 1))).min()
+                to_self = np.degrees(np.arccos(np.clip((rays_t @ rays_t.T)[iu], -1, 1))).min()
+                # Fit in the image too: stay within ~25 degrees of the camera axis.
+                off_axis = np.degrees(np.arccos(np.clip(rays_t[:, 2], -1, 1))).max()
+                sep = min(sep, to_others, to_self, 25.0 - off_axis + 3.0)
+            if best_roll is None or sep > best_roll[0]:
+                best_roll = (sep, y_try)
+        self.tool_clearance_deg, y_aligned = best_roll
+        zc = d0
+        yc = _unit(y_aligned - (y_aligned @ zc) * zc)
+        xc = np.cross(yc, zc)
+        pivot_cam = entry_cam - (config.standoff_mm + pivot_to_tip) * d0
+        self._T_camera_device_rest = _h(np.stack([xc, yc, zc], axis=1), pivot_cam)
+        self._rest_dir = d0
         # Occlusion episodes per marker: (start, end) times.
         orng = np.random.default_rng(self._rng_seed + 3)
         self._occlusions: list[tuple[int, float, float]] = []
