@@ -134,15 +134,19 @@ def preset_view(
     centre = DEFAULT_CENTRE_MM if centre is None else centre
     up = np.array(UP)
     if name == "overview":
-        mid = centre.copy()
+        # Frame the live breast, the MRI model beside it and the needle (hub and tip).
+        pts = [centre]
         if mri_centre_mm is not None:
-            mri_c = np.asarray(mri_centre_mm, dtype=float)
-            # A little right of the midpoint: the GUI panel covers the right of the canvas.
-            mid = 0.5 * (centre + mri_c) + np.array([0.2 * abs(centre[0] - mri_c[0]), 0.0, 0.0])
-        # Far enough back to see both (span ~ centre distance + one breast), at least 265 mm.
-        span = 0.0 if mri_centre_mm is None else float(np.linalg.norm(centre - np.asarray(mri_centre_mm)))
+            pts.append(np.asarray(mri_centre_mm, dtype=float))
+        seg = needle_segment_mm(result, tool)
+        if seg is not None:
+            pts.extend(seg)
+        lo, hi = np.min(pts, axis=0), np.max(pts, axis=0)
+        # A little right of the middle: the GUI panel covers the right of the canvas.
+        mid = 0.5 * (lo + hi) + np.array([0.2 * (hi[0] - lo[0]), 0.0, 0.0])
+        span = float(np.max(hi - lo))
         back = np.array([0.0, -110.0, -240.0])
-        back *= max(1.0, 1.5 * span / float(np.linalg.norm(back)))
+        back *= max(1.0, 1.5 * span / float(np.linalg.norm(back)))  # at least ~265 mm away
         return View((mid + back) * MM, mid * MM, up)
     if name == "camera":
         return View(np.zeros(3), centre * MM, up, vertical_fov_rad(calib))

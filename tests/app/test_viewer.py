@@ -206,10 +206,12 @@ def test_preset_views(app_parts):
     assert np.degrees(np.arccos(np.dot(look / np.linalg.norm(look), axis))) < 20.0  # down the needle
     np.testing.assert_allclose(needle.look_at, r.tool.tip_mm * MM)
     assert abs(np.dot(needle.up, axis)) < 1e-9 and needle.up[1] < 0  # screen-up is camera -y
-    over = scene.preset_view("overview", r, c, tool, mri_centre_mm=np.array([-150.0, 0.0, 400.0]))
-    c = scene.live_centre_mm(r)
-    mid = 0.5 * (c + np.array([-150.0, 0.0, 400.0])) + [0.2 * abs(c[0] + 150.0), 0.0, 0.0]
-    np.testing.assert_allclose(over.look_at, mid * MM)
+    mri_c = np.array([-150.0, 0.0, 400.0])
+    over = scene.preset_view("overview", r, c, tool, mri_centre_mm=mri_c)
+    hub, tip = scene.needle_segment_mm(r, tool)
+    pts = np.array([scene.live_centre_mm(r), mri_c, hub, tip])
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    np.testing.assert_allclose(over.look_at, (0.5 * (lo + hi) + [0.2 * (hi[0] - lo[0]), 0, 0]) * MM)
     assert over.position[1] < over.look_at[1] and over.position[2] < over.look_at[2]  # above, camera side
     side = scene.preset_view("side", r, c, tool)
     assert side.position[0] - side.look_at[0] == pytest.approx(0.35)
