@@ -937,20 +937,22 @@ def _paper_permutation(
         row = masked[i]
         opts = np.argsort(row)
         acc_rest = np.delete(acc, i, axis=0)
-        cu = c[u, rest]  # (R, K+1, K+1)
+        rest_arr = np.asarray(rest, dtype=np.int64)
+        cu = ct[u]  # (K+1, N, K+1): option j of u -> cost of every option of every marker
         for j in opts.tolist():
             if base + row[j] >= best["cost"] or not np.isfinite(row[j]):
                 break
             assign[u] = j if j < k else -1
             if j < k:
                 used[j] = True
-            dfs(depth + 1, cost + row[j], acc_rest + cu[:, j, :], rest, used)
+            dfs(depth + 1, cost + row[j], acc_rest + cu[j][rest_arr], rest, used)
             if j < k:
                 used[j] = False
             assign[u] = -1
             if nodes > config.max_search_nodes:
                 return
 
+    ct = np.ascontiguousarray(c.transpose(0, 2, 1, 3))  # (N, K+1, N, K+1)
     used = np.zeros(k + 1, dtype=bool)
     dfs(0, 0.0, np.zeros((n, k + 1)), list(range(n)), used)
     return best["labels"], best["cost"] / max(npairs, 1), nodes
@@ -1088,6 +1090,8 @@ def label_markers(
             if ok.any() and len(p):
                 guess[ok] = _gated_assignment(_dist(prev[ok], p) / config.gate_mm)
             inits.append(guess)
+        else:  # no previous frame: the interpretation tree's labelling (only the search's starting bound)
+            inits.append(_reacquire(p, model, dm, config)[0])
         lab2, mse, nodes = _paper_permutation(p, dm, inits, config)
         lab = lab2.copy()
         disc = {int(a): [int(lab1[a]), int(lab2[a])] for a in np.flatnonzero(lab1 != lab2)}

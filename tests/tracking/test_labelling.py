@@ -298,6 +298,10 @@ def test_permutation_branch_and_bound_equals_exhaustive_search(seed: int) -> Non
     lab, mse, nodes = _paper_permutation(pts, dm, -np.ones(n, dtype=np.int64), CFG)
     assert mse * (n * (n - 1) // 2) == pytest.approx(best)
     assert cost(lab) == pytest.approx(best)
+    # the starting labellings only bound the search: the optimum does not depend on them
+    starts = [np.array([4, 3, 2, 1]), np.array([0, -1, 1, -1])]
+    _, mse2, _ = _paper_permutation(pts, dm, starts, CFG)
+    assert mse2 == pytest.approx(mse)
 
 
 def test_bench_section_reports_accuracy_and_stage_times_for_all_methods() -> None:
