@@ -24,6 +24,7 @@ import base64
 import dataclasses
 import json
 import math
+import queue
 import threading
 import time
 from collections.abc import Iterator
@@ -152,6 +153,11 @@ class Recorder:
             for every frame of a 30 Hz session on a small machine).
         jpeg_quality: 1..100 when `image_format` is "jpeg".
         flush_interval_s: maximum time written data may sit in the process's buffer, s (> 0, <= 1).
+        async_images: compress and write images on a worker thread, so `write_image` costs the caller only a
+            copy (the tracking thread stays at frame rate); the images then land in the file a little after the
+            JSON messages written at the same time (readers match by time, not by order).
+        max_pending_images: images waiting for the worker beyond this are dropped and counted in
+            `images_dropped` (a recorder must never stall the tracking loop); 60 = 1 s of stereo at 30 Hz.
 
     Raises:
         ValueError: bad options.
@@ -165,11 +171,15 @@ class Recorder:
         image_format: str = "jpeg",
         jpeg_quality: int = 90,
         flush_interval_s: float = 0.25,
+        async_images: bool = True,
+        max_pending_images: int = 60,
     ) -> None:
         if image_format not in ("png", "jpeg"):
             raise ValueError(f"image_format: expected 'png' or 'jpeg', got {image_format!r}")
         if not 1 <= int(jpeg_quality) <= 100:
             raise ValueError(f"jpeg_quality: expected 1..100, got {jpeg_quality!r}")
+        if int(max_pending_images) < 1:
+            raise ValueError(f"max_pending_images: expected >= 1, got {max_pending_images!r}")
         if not (0 < flush_interval_s <= 1.0):
             raise ValueError(f"flush_interval_s: expected 0 < s <= 1, got {flush_interval_s!r}")
         if not isinstance(metadata, dict):
@@ -208,6 +218,15 @@ class Recorder:
         self._stop = threading.Event()
         self._flusher = threading.Thread(target=self._flush_loop, name="recorder-flush", daemon=True)
         self._flusher.start()
+        self.images_dropped = 0
+        self._images: queue.Queue[tuple[str, float, np.ndarray, str] | None] | None = None
+        self._image_worker: threading.Thread | None = None
+        if async_images:
+            self._images = queue.Queue(maxsize=int(max_pending_images))
+            self._image_worker = threading.Thread(
+                target=self._image_loop, name="recorder-images", daemon=True
+            )
+            self._image_worker.start()
 
     # -- time ---------------------------------------------------------------------------------------------
     def to_ns(self, t: float) -> int:
@@ -291,13 +310,25 @@ class Recorder:
             raise ValueError(
                 f"{topic}: image must be (H,W) or (H,W,3) uint8, got {image.dtype} {image.shape}"
             )
+        if self._images is None:
+            self._encode_and_add(topic, float(t), image, frame_id)
+            return
+        if self._closed:
+            raise ValueError(f"{self.path}: recorder is closed")
+        try:
+            self._images.put_nowait((topic, float(t), image.copy(), frame_id))
+        except queue.Full:
+            with self._lock:
+                self.images_dropped += 1
+
+    def _encode_and_add(self, topic: str, t: float, image: np.ndarray, frame_id: str) -> None:
         if self.image_format == "png":
             ok, buf = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, 1])
         else:
             ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
         if not ok:
             raise ValueError(f"{topic}: cv2.imencode failed for image {image.shape}")
-        ns = self.to_ns(float(t))
+        ns = self.to_ns(t)
         msg = {
             "timestamp": {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000},
             "frame_id": frame_id or topic.rstrip("/").rsplit("/", 1)[-1],
@@ -305,6 +336,18 @@ class Recorder:
             "format": self.image_format,
         }
         self._add(topic, t, json.dumps(msg, separators=(",", ":")).encode(), image=True)
+
+    def _image_loop(self) -> None:
+        assert self._images is not None  # noqa: S101 - internal invariant, set before the thread starts
+        while True:
+            item = self._images.get()
+            if item is None:
+                return
+            try:
+                self._encode_and_add(*item)
+            except ValueError:  # closed underneath us, or an undecodable image: count it, keep going
+                with self._lock:
+                    self.images_dropped += 1
 
     def flush(self) -> None:
         """Push everything written so far to the OS (survives a process crash, not a power cut)."""
@@ -321,7 +364,10 @@ class Recorder:
                 return
 
     def close(self) -> None:
-        """Write the summary (channels, statistics) and footer; idempotent."""
+        """Write the pending images, then the summary (channels, statistics) and footer; idempotent."""
+        if self._images is not None and self._image_worker is not None and self._image_worker.is_alive():
+            self._images.put(None)  # after every queued image
+            self._image_worker.join(timeout=30.0)
         self._stop.set()
         if self._flusher.is_alive() and self._flusher is not threading.current_thread():
             self._flusher.join(timeout=2.0)
@@ -740,8 +786,8 @@ def session_context(
 class RecordingSource:
     """A FrameSource (app.sources protocol) over a recording's `/frames/left` + `/frames/right` pairs.
 
-    Pairs are matched by capture time; a `/truth` message with the same time is attached as
-    `frame.truth = {"recorded_truth": payload}`.
+    Pairs are matched by capture time (in any file order) and delivered in the order their pair completes; a
+    `/truth` message with the same time is attached as `frame.truth = {"recorded_truth": payload}`.
 
     Args:
         path: the `.mcap` recording (must have been recorded with frames).
@@ -768,25 +814,19 @@ class RecordingSource:
         self.ended = False  # True once the recording has no more pairs
 
     def _pairs(self) -> Iterator[tuple[float, np.ndarray, np.ndarray, dict[str, Any] | None]]:
-        pending: dict[str, Any] = {}
-        ready: tuple[float, np.ndarray, np.ndarray] | None = None
-        truth: dict[str, Any] | None = None
-        for msg in iter_records(self.path, topics={"/frames/left", "/frames/right", "/truth"}):
+        # Pass 1 (JSON only): ground truth by capture time. Pass 2: images paired by capture time, in any order
+        # (an async recorder writes images after the JSON of the same frame).
+        truths = {round(m.t, 6): m.payload for m in iter_records(self.path, topics={"/truth"})}
+        pending: dict[float, dict[str, np.ndarray]] = {}
+        for msg in iter_records(self.path, topics={"/frames/left", "/frames/right"}):
             key = round(msg.t, 6)
-            if msg.topic == "/truth":
-                if ready is not None and round(ready[0], 6) == key:
-                    truth = msg.payload
-                continue
-            side = "left" if msg.topic == "/frames/left" else "right"
-            if ready is not None and round(ready[0], 6) != key:
-                yield (*ready, truth)
-                ready, truth = None, None
-            pending = {k: v for k, v in pending.items() if k[1] == key}  # drop unpaired images
-            pending[(side, key)] = msg.payload["image"]
-            if ("left", key) in pending and ("right", key) in pending:
-                ready = (msg.t, pending.pop(("left", key)), pending.pop(("right", key)))
-        if ready is not None:
-            yield (*ready, truth)
+            sides = pending.setdefault(key, {})
+            sides["left" if msg.topic == "/frames/left" else "right"] = msg.payload["image"]
+            if len(sides) == 2:
+                del pending[key]
+                yield msg.t, sides["left"], sides["right"], truths.get(key)
+            elif len(pending) > 64:  # a camera's frames went missing: forget the oldest unpaired image
+                del pending[min(pending)]
 
     def read(self, timeout: float = 1.0) -> Any:
         """The next recorded pair as an app.sources.StereoFrame, None at the end."""

@@ -40,7 +40,9 @@ def test_roundtrip_json_and_images(tmp_path):
     path = tmp_path / "s" / "session.mcap"
     t0 = time.monotonic()
     left, right = _image(1), _image(2)
-    with Recorder(path, metadata={"calib": "CALIB.json", "fps": 30.0}, image_format="png") as rec:
+    with Recorder(
+        path, metadata={"calib": "CALIB.json", "fps": 30.0}, image_format="png", async_images=False
+    ) as rec:  # synchronous: the file order is the call order
         rec.write("/tracking/result", t0, {"index": 0, "points_mm": np.array([[1.0, 2.0, np.nan]])})
         rec.write_image("/frames/left", t0, left)
         rec.write_image("/frames/right", t0, right)
@@ -83,6 +85,33 @@ def test_closed_file_is_standard_mcap_with_json_schemas(tmp_path):
         assert summary.schemas[topics["/frames/left"].schema_id].name == IMAGE_SCHEMA_NAME
         decoded = [json.loads(m.data) for _, c, m in reader.iter_messages(topics=["/steering/decision"])]
     assert [d["az_deg"] for d in decoded] == [0.0, 1.0, 2.0, 3.0, 4.0]
+
+
+def test_async_images_all_arrive_in_time_order_per_camera(tmp_path):
+    path = tmp_path / "async.mcap"
+    t0 = time.monotonic()
+    images = [_image(k) for k in range(10)]
+    with Recorder(path, metadata={}, image_format="png") as rec:
+        for k, img in enumerate(images):
+            rec.write_image("/frames/left", t0 + k / 30, img)
+            rec.write("/tracking/result", t0 + k / 30, {"k": k})
+            img[:] = 0  # the caller may reuse its buffer: the recorder copied it
+    assert rec.images_dropped == 0
+    left = [(t, p["image"]) for topic, t, p in read_session(path) if topic == "/frames/left"]
+    assert [round(t - t0, 6) for t, _ in left] == [round(k / 30, 6) for k in range(10)]
+    for (_, got), k in zip(left, range(10), strict=True):
+        np.testing.assert_array_equal(got, _image(k))
+
+
+def test_async_images_beyond_the_queue_are_dropped_not_blocking(tmp_path):
+    """A recorder must never stall the tracking loop: images the worker cannot keep up with are counted."""
+    rng = np.random.default_rng(0)
+    noise = rng.integers(0, 255, (480, 640), dtype=np.uint8)  # incompressible: slow PNG
+    with Recorder(tmp_path / "drop.mcap", metadata={}, image_format="png", max_pending_images=2) as rec:
+        for k in range(40):
+            rec.write_image("/frames/left", float(k), noise)
+    written = sum(1 for _ in read_session(tmp_path / "drop.mcap"))
+    assert rec.images_dropped > 0 and written + rec.images_dropped == 40
 
 
 def test_jpeg_images_are_close(tmp_path):
