@@ -146,7 +146,7 @@ def preset_view(
         mid = 0.5 * (lo + hi) + np.array([0.2 * (hi[0] - lo[0]), 0.0, 0.0])
         span = float(np.max(hi - lo))
         back = np.array([0.0, -110.0, -240.0])
-        back *= max(1.0, 1.5 * span / float(np.linalg.norm(back)))  # at least ~265 mm away
+        back *= max(1.0, 1.25 * span / float(np.linalg.norm(back)))  # at least ~265 mm away
         return View((mid + back) * MM, mid * MM, up)
     if name == "camera":
         return View(np.zeros(3), centre * MM, up, vertical_fov_rad(calib))

@@ -166,6 +166,13 @@ def test_cue_reaches_the_page_log_after_a_click(control_page, servers):
     entry = page.evaluate(f"window.breastnav.log.find(c => c.seq === {cue.seq})")
     assert entry["kind"] == "aligned" and entry["text"] == "Needle aligned" and entry["unlocked"] is True
     assert page.locator("#breastnav-cue").inner_text() == "Needle aligned"
+    # Muted: still logged and shown, no sound.
+    servers["state"].set_params("test", muted=True)
+    beep = servers["state"].add_cue("beep", "12.0 mm", pitch_hz=900.0)
+    page.wait_for_function(f"window.breastnav.log.some(c => c.seq === {beep.seq})", timeout=10_000)
+    entry = page.evaluate(f"window.breastnav.log.find(c => c.seq === {beep.seq})")
+    assert entry["muted"] is True and entry["played"] is False and entry["pitch_hz"] == 900.0
+    servers["state"].set_params("test", muted=False)
 
 
 def test_camera_view_button_moves_the_clicking_client(control_page, servers):
