@@ -130,6 +130,7 @@ class Session:
         self._final_error: dict | None = None
         self._final_truth = None
         self._final_pending = False
+        self._reset_pipeline = False
         self._last_truth = None
         self._operator_phases: list[str] = []
         self._sent_set = 0
@@ -294,6 +295,8 @@ class Session:
                     self.done.set()
                     break
                 continue
+            if self._reset_pipeline:
+                pstate, self._reset_pipeline = None, False
             params = self.state.params()
             if params is not last_params:
                 config = self._pipeline_config(params)
@@ -445,6 +448,16 @@ class Session:
                 f"{len(self.state.model.markers_mm)}; model kept",
             )
             return
+        # Keep marker identities: number the new markers like the old ones (nearest neighbour, one to one), so
+        # labels, recordings and the display stay comparable across a re-segmentation.
+        old = self.state.model.markers_mm
+        d = np.linalg.norm(old[:, None, :] - model.markers_mm[None, :, :], axis=2)
+        order = np.argmin(d, axis=1)
+        if len(set(order.tolist())) == len(order) and float(d[np.arange(len(order)), order].max()) < 5.0:
+            radii = None if model.marker_radii_mm is None else np.asarray(model.marker_radii_mm)[order]
+            model = dataclasses.replace(model, markers_mm=model.markers_mm[order], marker_radii_mm=radii)
+        else:
+            self._reset_pipeline = True  # different markers: labelling starts from scratch
         self.state.replace_model(model)
         self._context = self._PipelineContext(rig=self.rig, model=model, tool=self.state.tool)
         self.state.log_event("session", "resegmented", markers=len(model.markers_mm), threshold=threshold)
@@ -530,6 +543,10 @@ class Session:
             "device": device,
             "cues": [
                 {"t": c.t - (self._t0 or 0.0), "kind": c.kind, "text": c.text} for c in self.state.all_cues()
+            ],
+            "events": [
+                {"t": e.t - (self._t0 or 0.0), "source": e.source, "kind": e.kind, "detail": e.detail}
+                for e in self.state.events_since(0)
             ],
             "phases": phases,
             "operator_phases": list(self._operator_phases),
@@ -617,7 +634,12 @@ def build_demo(
     port = sim.start()
     try:
         world = SimWorld(
-            model, truth, tool, config=world_config or WorldConfig(seed=seed), angles_fn=sim.true_angles
+            model,
+            truth,
+            tool,
+            config=world_config or WorldConfig(seed=seed),
+            angles_fn=sim.true_angles,
+            right_camera_mm=-calib.R.T @ calib.T,
         )
         source = SimulatedSource(calib, world.scene, fps=fps, seed=seed, realtime=True)
         link = HostLink(port)

@@ -141,6 +141,8 @@ class SimWorld:
         config: the scenario.
         angles_fn: returns the needle's true (azimuth, elevation) in degrees (the device simulator's motors).
         lesion: name of the target lesion (the model's first when empty).
+        right_camera_mm: the right camera's centre in the left camera's frame (the operator keeps the guide's
+            markers visible to both cameras): -R.T @ T of the calibration.
     """
 
     def __init__(
@@ -152,6 +154,7 @@ class SimWorld:
         config: WorldConfig = WorldConfig(),
         angles_fn: Callable[[], tuple[float, float]] = lambda: (0.0, 0.0),
         lesion: str = "",
+        right_camera_mm: np.ndarray | tuple[float, float, float] = (65.0, 0.0, 0.0),
     ) -> None:
         self.config = config
         self.tool = tool
@@ -258,29 +261,43 @@ class SimWorld:
         # -y side) kept apart from each other, the skin markers and the stray reflections as the camera sees
         # them, all along the insertion with the needle aligned.
         others = np.vstack([_apply(self.T_camera_mri0, self.markers_mri), self._distractors])
-        rays_o = others / np.linalg.norm(others, axis=1, keepdims=True)
+        others_r = np.concatenate([self.marker_radii, np.full(len(self._distractors), 3.0)])
+        cameras = [np.zeros(3), np.asarray(right_camera_mm, float)]
         helper = np.array([1.0, 0, 0]) if abs(d_cam[0]) < 0.9 else np.array([0, 1.0, 0])
         e1 = _unit(np.cross(d_cam, helper))
         e2 = np.cross(d_cam, e1)
         tool_needle = (self._T_needle_tool[:3, :3] @ tool.markers_mm.T + self._T_needle_tool[:3, 3:4]).T
         iu = np.triu_indices(4, 1)
+
+        def gaps_deg(centres: np.ndarray, radii: np.ndarray, cam: np.ndarray, o: np.ndarray, o_r: np.ndarray):
+            """Angular gaps between the discs of the tool markers and of everything else (and each other)."""
+            rel_t, rel_o = centres - cam, o - cam
+            dt, do = np.linalg.norm(rel_t, axis=1), np.linalg.norm(rel_o, axis=1)
+            ut, uo = rel_t / dt[:, None], rel_o / do[:, None]
+            rt, ro = np.arcsin(np.minimum(radii / dt, 1.0)), np.arcsin(np.minimum(o_r / do, 1.0))
+            g_o = np.arccos(np.clip(ut @ uo.T, -1, 1)) - rt[:, None] - ro[None, :]
+            g_t = (np.arccos(np.clip(ut @ ut.T, -1, 1)) - rt[:, None] - rt[None, :])[iu]
+            return float(np.degrees(min(g_o.min(), g_t.min())))
+
         best_roll = None
+        tool_r = np.full(4, tool.marker_radius_mm)
         for roll in np.linspace(0, 2 * math.pi, 48, endpoint=False):
             y_try = math.cos(roll) * e1 + math.sin(roll) * e2
             R_try = np.stack([np.cross(y_try, d_cam), y_try, d_cam], axis=1)  # noqa: N806
             sep = math.inf
             for frac in (0.0, 0.25, 0.5, 0.75, 1.0):
                 pivot = entry_cam - (config.standoff_mm + pivot_to_tip - frac * self.lesion_depth_mm) * d_cam
-                rays_t = tool_needle @ R_try.T + pivot
-                if rays_t[:, 2].min() < 100.0:
+                centres = tool_needle @ R_try.T + pivot
+                if centres[:, 2].min() < 100.0:
                     sep = -math.inf
                     break
-                rays_t = rays_t / np.linalg.norm(rays_t, axis=1, keepdims=True)
-                to_others = np.degrees(np.arccos(np.clip(rays_t @ rays_o.T, -1, 1))).min()
-                to_self = np.degrees(np.arccos(np.clip((rays_t @ rays_t.T)[iu], -1, 1))).min()
+                for cam in cameras:
+                    sep = min(sep, gaps_deg(centres, tool_r, cam, others, others_r))
                 # Fit in the image too: stay within ~25 degrees of the camera axis.
-                off_axis = np.degrees(np.arccos(np.clip(rays_t[:, 2], -1, 1))).max()
-                sep = min(sep, to_others, to_self, 25.0 - off_axis + 3.0)
+                off_axis = np.degrees(
+                    np.arccos(np.clip(centres[:, 2] / np.linalg.norm(centres, axis=1), -1, 1))
+                )
+                sep = min(sep, 25.0 - float(off_axis.max()) + 3.0)
             if best_roll is None or sep > best_roll[0]:
                 best_roll = (sep, y_try)
         self.tool_clearance_deg, y_aligned = best_roll
