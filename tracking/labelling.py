@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
@@ -365,6 +365,7 @@ class LabelState:
         carried along with the others (NaN otherwise); backup_mm, backup_unc_mm: the position (and gate
         growth) they had before, restored if the found point does not persist or drifts from its anchor;
     anchor_frames: (N,) frames since (re-)found; noise_mm: running estimate of the point noise per axis;
+    model_mm: (N, 3) the model markers the state belongs to (another model restarts the labelling);
     lost: the next frame must re-acquire; method: the method that made the state; frames: frames processed.
     """
 
@@ -384,6 +385,7 @@ class LabelState:
     backup_unc_mm: np.ndarray = field(default_factory=lambda: np.zeros(0))
     anchor_frames: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     noise_mm: float = 0.3
+    model_mm: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
 
 
 # ------------------------------------------------------------------------------------------------ re-acquisition
@@ -543,6 +545,7 @@ def _state_after_reacquire(
         method="production",
         frames=frames,
         model_distances_mm=dm,
+        model_mm=model,
         measured=np.zeros(n, dtype=bool),  # confirmed by the next frame's tracking
         anchor_mm=np.where(found[:, None], pos, np.nan),
         backup_mm=backup,
@@ -789,6 +792,7 @@ def _track(
         method="production",
         frames=state.frames + 1,
         model_distances_mm=dm,
+        model_mm=model,
         measured=state.measured | stage1,
         anchor_mm=new_anchor,
         backup_mm=new_backup,
@@ -961,7 +965,7 @@ def _paper_permutation(
 # ------------------------------------------------------------------------------------------------ entry point
 
 
-def _empty_state(n: int, method: str, dm: np.ndarray) -> LabelState:
+def _empty_state(n: int, method: str, dm: np.ndarray, model: np.ndarray) -> LabelState:
     return LabelState(
         positions_mm=np.full((n, 3), np.nan),
         velocity_mm=np.zeros((n, 3)),
@@ -973,6 +977,7 @@ def _empty_state(n: int, method: str, dm: np.ndarray) -> LabelState:
         method=method,
         frames=0,
         model_distances_mm=dm,
+        model_mm=model,
         measured=np.zeros(n, dtype=bool),
         anchor_mm=np.full((n, 3), np.nan),
         backup_mm=np.full((n, 3), np.nan),
@@ -1026,11 +1031,9 @@ def label_markers(
             raise ValueError(
                 f"state: expected a state for {n} model markers, got one for {len(state.positions_mm)}"
             )
-    dm = (
-        state.model_distances_mm
-        if state is not None and state.model_distances_mm.shape == (n, n)
-        else _pairwise(model)
-    )
+        if not np.array_equal(state.model_mm, model):
+            state = None  # another model (e.g. reloaded): its labels mean nothing here, start again
+    dm = state.model_distances_mm if state is not None else _pairwise(model)
     cand = np.flatnonzero(usable)
     p = pts[cand]
 
@@ -1046,7 +1049,7 @@ def label_markers(
             if nf < config.min_markers:
                 lab = -np.ones(n, dtype=np.int64)
                 conf = 0.0
-                new_state = _empty_state(n, "production", dm)
+                new_state = _empty_state(n, "production", dm, model)
             else:
                 conf = nf / n * consistency
                 new_state = _state_after_reacquire(p, lab, model, dm, config, frames)
@@ -1120,6 +1123,7 @@ def label_markers(
         method=method,
         frames=0 if state is None else state.frames + 1,
         model_distances_mm=dm,
+        model_mm=model,
     )
     missing = tuple(int(i) for i in np.flatnonzero(labels < 0))
     return (
@@ -1144,6 +1148,4 @@ def _to_point_indices(lab: np.ndarray, cand: np.ndarray) -> np.ndarray:
 
 
 def _replace_lost(state: LabelState) -> LabelState:
-    from dataclasses import replace
-
     return replace(state, lost=True)

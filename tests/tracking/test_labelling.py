@@ -239,6 +239,17 @@ def test_mirror_image_is_not_labelled_with_high_confidence(seed: int) -> None:
     assert res.confidence < 0.75
 
 
+def test_a_state_from_another_model_restarts_the_labelling() -> None:
+    model, pts, truth = _scene(14)
+    _, state = label_markers(pts, model, None, CFG)
+    res, _ = label_markers(pts, model, state, CFG)
+    assert not res.reacquired
+    other = model[::-1].copy()  # same size, different marker order: a different model
+    res, _ = label_markers(pts, other, state, CFG)
+    assert res.reacquired
+    np.testing.assert_array_equal(res.labels, truth[::-1])
+
+
 def test_too_few_points_gives_all_missing_and_zero_confidence() -> None:
     model, pts, truth = _scene(7, n_distractors=0)
     res, state = label_markers(pts[:3], model, None, CFG)
