@@ -248,7 +248,7 @@ def _wire(
             return
         try:
             state.set_params(_source(event), marker_threshold=threshold)
-            state.request("resegment", threshold=threshold)
+            state.request("resegment", source=_source(event), threshold=threshold)
         except ValueError as exc:
             report(f"**Not applied:** {exc}")
         else:
@@ -256,6 +256,9 @@ def _wire(
 
     @els.mri_placement.on_update
     def _(event: Any) -> None:
+        if els.syncing:
+            return
+        state.log_event(_source(event), "mri_placement", mode=els.mri_placement.value)
         on_mri_placement(els.mri_placement.value)
 
     for handle, name in (
@@ -266,6 +269,7 @@ def _wire(
     ):
 
         def click(event: Any, name: str = name) -> None:
+            state.log_event(_source(event), "view", preset=name)
             try:
                 on_view(name, event.client)
             except ValueError as exc:

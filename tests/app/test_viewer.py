@@ -142,7 +142,7 @@ def test_camera_frusta_from_the_calibration(control, app_parts):
     assert control.scene.frustum_left.aspect == pytest.approx(c.image_size[0] / c.image_size[1])
 
 
-def test_mri_model_beside_then_overlaid(control, app_parts):
+def test_mri_model_beside_then_overlaid(control, app_state, app_parts):
     control.publish_once(heavy=True)
     beside = np.array(control.scene.mri_root.position)
     control.gui.mri_placement.value = "overlay"
@@ -154,6 +154,8 @@ def test_mri_model_beside_then_overlaid(control, app_parts):
     fitted = app_parts.model.markers_mm[ok] @ t[:3, :3].T + t[:3, 3]
     assert np.max(np.linalg.norm(fitted - m[ok], axis=1)) < 2.0
     np.testing.assert_allclose(over, t[:3, 3] * MM, atol=1e-9)
+    ev = [e for e in app_state.events_since(0) if e.kind == "mri_placement"]
+    assert [e.detail for e in ev] == [{"mode": "overlay"}]
     assert beside[0] < over[0] - 0.05  # beside = at least 5 cm to the camera's left
 
 
@@ -281,6 +283,7 @@ def test_resegment_button_requests_with_threshold(control, app_state):
     control.gui.resegment.value = True  # a click
     assert app_state.params().marker_threshold == pytest.approx(0.42)
     assert app_state.pop_requests() == [("resegment", {"threshold": pytest.approx(0.42)})]
+    assert [e.source for e in app_state.events_since(0) if e.kind == "request"] == ["gui"]
     control.gui.mri_auto.value = True
     control.gui.resegment.value = True
     assert app_state.pop_requests() == [("resegment", {"threshold": None})]
