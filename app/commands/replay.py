@@ -87,6 +87,15 @@ def pipeline_config(args: argparse.Namespace, metadata: dict[str, Any]) -> Any:
     for key in ("registration", "tps_smoothing", "labelling_method"):
         if key in params:
             changes[key] = params[key]
+    # The live session's detector settings (app.state.Params in the metadata), when recorded.
+    if isinstance(params.get("blobs"), dict):
+        from tracking.blobs import BlobConfig
+
+        changes["blobs"] = BlobConfig(**params["blobs"])
+    if isinstance(params.get("stereo"), dict):
+        from tracking.stereo import StereoConfig
+
+        changes["stereo"] = StereoConfig(**params["stereo"])
     if args.registration is not None:
         changes["registration"] = args.registration
     if args.tps_smoothing is not None:
@@ -96,7 +105,9 @@ def pipeline_config(args: argparse.Namespace, metadata: dict[str, Any]) -> Any:
     if args.threshold is not None:
         if not 0 <= args.threshold <= 255:
             raise ValueError(f"--threshold: expected 0..255, got {args.threshold}")
-        changes["blobs"] = dataclasses.replace(config.blobs, threshold=int(args.threshold))
+        changes["blobs"] = dataclasses.replace(
+            changes.get("blobs", config.blobs), threshold=int(args.threshold)
+        )
     return dataclasses.replace(config, **changes)
 
 
