@@ -125,6 +125,7 @@ class StudyConfig:
             ("needle_tilt_deg", 0.0, True),
             ("initial_misalignment_deg", 0.0, True),
             ("standoff_mm", 0.0, True),
+            ("guide_roll_deg", -360.0, True),
         ):
             v = getattr(self, name)
             ok = isinstance(v, (int, float)) and math.isfinite(v) and (v >= lo if inclusive else v > lo)
