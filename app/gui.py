@@ -353,9 +353,17 @@ def status_markdown(snapshot: Any, params: Any, *, n_model_markers: int) -> str:
         n_model_markers: markers in the patient model (for "seen / total").
     """
     r = snapshot.result
-    lines = [
+    lines = []
+    dec, dev = snapshot.decision, snapshot.device
+    if dec is not None and dev is not None and dev.button and dec.phase != "idle":
+        # The button is held: the target angles and distance are what the operator needs, so they go first, big.
+        lines.append(
+            f"### {dec.phase}: az {_fmt(dec.az_deg)}° · el {_fmt(dec.el_deg)}° · {_fmt(dec.distance_mm, '.1f', ' mm')}"
+            + (" ✔" if dec.aligned else "")
+        )
+    lines.append(
         f"**Tracking** {_fmt(snapshot.tracking_rate_hz)} Hz · latency {_fmt(snapshot.latency_ms, '.0f', ' ms')}"
-    ]
+    )
     lines.append(f"frames {snapshot.frames} · dropped {snapshot.dropped}")
     if r is None:
         lines.append("no tracking result yet")
@@ -389,7 +397,6 @@ def status_markdown(snapshot: Any, params: Any, *, n_model_markers: int) -> str:
         if r.tool is not None and target is not None:
             d = float(np.linalg.norm(np.asarray(target.estimate_mm) - np.asarray(r.tool.tip_mm)))
             lines.append(f"tip to lesion {_fmt(d, '.1f', ' mm')}")
-    dev = snapshot.device
     lines.append(f"**Device** link {snapshot.link_state}")
     st = snapshot.link_stats
     if st is not None:
@@ -403,7 +410,6 @@ def status_markdown(snapshot: Any, params: Any, *, n_model_markers: int) -> str:
             f"button {'held' if dev.button else 'released'} · battery {_fmt(dev.battery_pct, '.0f', ' %')} · "
             f"az/el {_fmt(dev.az_deg)}° / {_fmt(dev.el_deg)}°"
         )
-    dec = snapshot.decision
     if dec is not None:
         lines.append(
             f"**Phase** {dec.phase} · target az/el {_fmt(dec.az_deg)}° / {_fmt(dec.el_deg)}° · "

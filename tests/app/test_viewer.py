@@ -428,6 +428,10 @@ def test_status_reports_device_and_decision(app_state, app_parts):
         "14 ms",
     ):
         assert part in text, part
+    assert text.startswith("### positioning: az 12.3° · el -5.0° · 23.4 mm ✔")  # button held: big, first
+    app_state.update(device=type("S", (), dict(button=False, battery_pct=87.0, az_deg=11.0, el_deg=-4.5))())
+    text = gui.status_markdown(app_state.snapshot(), app_state.params(), n_model_markers=9)
+    assert not text.startswith("###") and "button released" in text
 
 
 def test_publisher_thread_runs_and_stops(control, app_state):
