@@ -54,7 +54,7 @@ def test_markers_sit_on_the_skin_spread_and_not_coplanar(small):
 
 
 def test_pairwise_distances_differ_by_2_mm_with_8_markers():
-    _, truth = make_phantom(0, n_markers=8, n_lesions=0)
+    _, truth = make_phantom(0, n_markers=8, n_lesions=0, **SMALL)
     m = np.asarray(truth["markers_mm"])
     d = np.sort(distance_matrix(m)[np.triu_indices(8, 1)])
     assert np.diff(d).min() >= 2.0
