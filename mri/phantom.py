@@ -229,13 +229,20 @@ def make_phantom(
     zs = affine[2, 3] + sp[2] * np.arange(shape[2], dtype=np.float32)
     vox = float(np.mean(sp))
     X, Y, Z = xs[:, None, None], ys[None, :, None], zs[None, None, :]
-    sd_breast = _ellipsoid_sd(X - float(centre[0]), Y - float(centre[1]), Z - float(centre[2]), axes)
-    breast = _pv(
-        np.maximum(sd_breast, np.float32(chest_wall - 1.0) - Y), vox
-    )  # cut the ellipsoid's posterior half
-    slab = _pv(np.maximum(chest_back - Y, Y - chest_wall), vox) * np.ones((shape[0], 1, shape[2]), np.float32)
-    tissue = np.maximum(breast, slab)
-    del sd_breast, breast, slab
+    # chest-wall slab: a function of y only, broadcast over x and z
+    slab_y = _pv(np.maximum(np.float32(chest_back) - ys, ys - np.float32(chest_wall)), vox)
+    tissue = np.empty(shape, dtype=np.float32)
+    tissue[...] = slab_y[None, :, None]
+    # breast: the signed distance is only needed inside the ellipsoid's bounding box (+ 2 voxels)
+    lo = [int(np.searchsorted(g, centre[i] - axes[i] - 2 * vox)) for i, g in enumerate((xs, ys, zs))]
+    lo[1] = int(np.searchsorted(ys, chest_wall - 2 * vox))
+    hi = [int(np.searchsorted(g, centre[i] + axes[i] + 2 * vox)) for i, g in enumerate((xs, ys, zs))]
+    box = tuple(slice(a, b) for a, b in zip(lo, hi, strict=True))
+    bx, by, bz = X[box[0]], Y[:, box[1]], Z[:, :, box[2]]
+    sd_breast = _ellipsoid_sd(bx - float(centre[0]), by - float(centre[1]), bz - float(centre[2]), axes)
+    breast = _pv(np.maximum(sd_breast, np.float32(chest_wall - 1.0) - by), vox)  # posterior half cut off
+    np.maximum(tissue[box], breast, out=tissue[box])
+    del sd_breast, breast
 
     # faint smooth texture (fibroglandular pattern): a few separable random low-frequency waves (cheap)
     texture = np.zeros(shape, dtype=np.float32)
@@ -244,11 +251,12 @@ def make_phantom(
         for ax_coords, h in ((xs, half[0]), (ys, half[1]), (zs, half[2])):
             k = rng.uniform(1.5, 5.0) * math.pi / h
             waves.append(np.cos(k * ax_coords + rng.uniform(0, 2 * math.pi)).astype(np.float32))
-        texture += waves[0][:, None, None] * waves[1][None, :, None] * waves[2][None, None, :]
+        texture += (waves[0][:, None] * waves[1][None, :])[:, :, None] * waves[2][None, None, :]
     texture *= TEXTURE_AMPLITUDE / 2.0
     texture += TISSUE
-    img = tissue * texture
-    del texture, tissue
+    img = tissue
+    img *= texture
+    del texture
 
     def paint(c: np.ndarray, r: float, value: float, blur_mm: float) -> None:
         lo = np.maximum(np.floor((c - r - 3 * blur_mm - 3 - affine[:3, 3]) / sp).astype(int), 0)
@@ -273,12 +281,14 @@ def make_phantom(
         placed = _paint_distractors(img, xs, ys, zs, markers, centre[1] + b_y, half, vox)
 
     # smooth multiplicative bias field: random low-order polynomial over the normalised field of view
-    u, v, w = (X / float(half[0])), (Y / float(half[1])), (Z / float(half[2]))
+    u, v, w = xs / float(half[0]), ys / float(half[1]), zs / float(half[2])
     coef = rng.uniform(-1, 1, size=6).astype(np.float32)
-    field = (
-        coef[0] * u + coef[1] * v + coef[2] * w + coef[3] * u * v + coef[4] * (u * u - 0.33) + coef[5] * w * w
-    )
-    field *= BIAS_AMPLITUDE / max(float(np.max(np.abs(field))), 1e-6)
+    field_xy = coef[0] * u[:, None] + coef[1] * v[None, :] + coef[3] * u[:, None] * v[None, :]
+    field_xy += coef[4] * (u[:, None] ** 2 - 0.33)
+    field_z = coef[2] * w + coef[5] * w * w
+    peak = float(np.max(np.abs(field_xy)) + np.max(np.abs(field_z)))  # bound of |field|
+    field = field_xy[:, :, None] + field_z[None, None, :]
+    field *= BIAS_AMPLITUDE / max(peak, 1e-6)
     field += 1.0
     img *= field
     del field
