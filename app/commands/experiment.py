@@ -70,6 +70,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="MCAP",
         help="instead of simulating: one trial per recorded session (.mcap with raw frames and a /truth stream)",
     )
+    parser.add_argument(
+        "--sweep",
+        default=None,
+        metavar="NAME=V1,V2,...",
+        help="one study per value of one setting (noise-px, width, baseline-mm, markers, deformation-scale, "
+        "camera-distance-mm): DIR/sweep.md compares them",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
 
 
@@ -99,6 +106,15 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(
             "--model: needs --phantom-truth (the ground truth of the phantom the model was made from)"
         )
+    if args.sweep:
+        from app.study import parse_sweep, run_sweep
+
+        name, values = parse_sweep(args.sweep)
+        with progress_bar(f"sweep {name}", enabled=not args.no_progress) as cb:
+            sweep = run_sweep(config, name, values, args.out, progress=cb)
+        info(f"sweep of {name} over {values}: {args.out}/sweep.md")
+        print_json(sweep)
+        return 0
     with progress_bar("trials", enabled=not args.no_progress) as cb:
         results = run_study(config, progress=cb)
     return _finish(args, results, write_outputs)

@@ -203,3 +203,21 @@ def test_experiment_on_recorded_sessions(tmp_path, capsys):
         )
         assert tr["tps"]["error_norm_mm"] < 4.0
     assert "recorded sessions" in (out / "report.md").read_text()
+
+
+def test_sweep_writes_one_study_per_value_and_a_comparison(tmp_path, capsys):
+    out = tmp_path / "sweep"
+    args = ["experiment", "--trials", "2", "--seed", "2", "--phantom-truth", str(TRUTH), "--out", str(out)]
+    assert main([*args, "--sweep", "deformation-scale=0,2", "--no-progress"]) == 0
+    sweep = json.loads((out / "sweep.json").read_text())
+    assert [r["deformation_scale"] for r in sweep["rows"]] == [0.0, 2.0]
+    still, pushed = sweep["rows"]
+    assert still["displacement_mm"]["max"] < 1e-6 < pushed["displacement_mm"]["mean"]
+    assert (out / "deformation_scale=2.0" / "report.md").is_file()
+    table = (out / "sweep.md").read_text()
+    assert "| 0.0 | 2/2 |" in table and "| 2.0 | 2/2 |" in table
+    capsys.readouterr()
+    assert main([*args, "--sweep", "colour=1,2", "--no-progress"]) == 2
+    assert "--sweep" in capsys.readouterr().err
+    assert main([*args, "--sweep", "markers=2,4", "--no-progress"]) == 2  # every value checked before running
+    assert "markers" in capsys.readouterr().err
