@@ -36,7 +36,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--markers",
         type=positive_int,
         default=None,
-        help="skin markers used (>= 3; default: all of the phantom's)",
+        help="skin markers used, >= 3 (a well-spread subset); none = all of the phantom's",
     )
     parser.add_argument(
         "--deformation-scale",
@@ -48,13 +48,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--camera-distance-mm",
         type=positive_float,
         default=420.0,
-        help="camera to breast-marker centroid, mm",
+        help="camera to the scene centre (between the skin markers and the guide), mm",
     )
     parser.add_argument(
         "--phantom-truth",
         type=existing_file,
         default=None,
-        help="a `breastnav phantom` truth.json to use (default: generate the phantom from --seed)",
+        help="a `breastnav phantom` truth.json to use; none = generate the phantom from --seed",
     )
     parser.add_argument(
         "--model",
