@@ -242,6 +242,9 @@ class LabelConfig:
         (mirror images, wrong interpretations).
     max_affine_loo_mm: re-acquisition drops a marker farther than this from its prediction by an affine fit of
         the model to the other markers (leave-one-out).
+    outlier_factor, outlier_floor_mm: re-acquisition also drops a marker whose rms distance residual against
+        the model exceeds outlier_factor x the median of the others' and outlier_floor_mm (0 = off): with
+        little deformation present, a stand-in for a hidden marker fits visibly worse than the real ones.
     min_markers: fewest markers that make a labelling (>= 3).
     min_confidence: below it the track is declared lost and the next frame re-acquires.
     max_model_violation: fraction of the found markers' pairs allowed outside the model tolerance before the
@@ -268,6 +271,8 @@ class LabelConfig:
     model_rel: float = 0.12
     max_rigid_rms_mm: float = 8.0
     max_affine_loo_mm: float = 16.0
+    outlier_factor: float = 3.0
+    outlier_floor_mm: float = 1.5
     min_markers: int = 4
     min_confidence: float = 0.3
     max_model_violation: float = 0.5
@@ -289,6 +294,7 @@ class LabelConfig:
             "model_abs_mm",
             "max_rigid_rms_mm",
             "max_affine_loo_mm",
+            "outlier_floor_mm",
             "missing_penalty_mm",
             "distance_accept_mm",
         )
@@ -296,7 +302,7 @@ class LabelConfig:
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise ValueError(f"LabelConfig.{name}: expected a finite number > 0, got {v!r}")
-        for name in ("strain_rel", "drift_mm_per_frame", "model_rel", "predicted_tol_mm"):
+        for name in ("strain_rel", "drift_mm_per_frame", "model_rel", "predicted_tol_mm", "outlier_factor"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"LabelConfig.{name}: expected a finite number >= 0, got {v!r}")
@@ -502,6 +508,16 @@ def _reacquire(
         loo = _affine_loo_residuals(model[sel], p[lab[sel]])
         w = int(np.argmax(loo))
         if loo[w] <= config.max_affine_loo_mm:
+            break
+        lab[sel[w]] = -1
+    # a marker whose distances fit much worse than the others' (the deformation actually present) is a stand-in
+    while config.outlier_factor > 0 and (lab >= 0).sum() > config.min_markers:
+        sel = np.flatnonzero(lab >= 0)
+        dr = _pairwise(p[lab[sel]]) - dm[(sel[:, None], sel[None, :])]
+        per = np.sqrt((dr**2).sum(axis=1) / (len(sel) - 1))  # rms distance residual per marker, mm
+        w = int(np.argmax(per))
+        others = np.median(np.delete(per, w))
+        if per[w] <= max(config.outlier_factor * others, config.outlier_floor_mm):
             break
         lab[sel[w]] = -1
     found = lab >= 0

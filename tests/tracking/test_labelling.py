@@ -7,6 +7,8 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from tracking.labelling import (
     LabelConfig,
@@ -237,6 +239,25 @@ def test_mirror_image_is_not_labelled_with_high_confidence(seed: int) -> None:
     res, _ = label_markers(mirrored, model, None, CFG)
     assert (res.labels >= 0).sum() <= 7
     assert res.confidence < 0.75
+
+
+@settings(max_examples=15, deadline=None)
+@given(
+    seed=st.integers(0, 10_000),
+    angles=st.lists(st.floats(-3.1, 3.1), min_size=3, max_size=3),
+    shift=st.lists(st.floats(-200.0, 200.0), min_size=3, max_size=3),
+)
+def test_startup_labelling_is_invariant_to_pose_and_point_order(seed, angles, shift) -> None:
+    model, pts, _ = _scene(seed % 50)
+    res, _ = label_markers(pts, model, None, CFG)
+    rng = np.random.default_rng(seed)
+    perm = rng.permutation(len(pts))
+    moved = pts[perm] @ _rot(np.asarray(angles)).T + np.asarray(shift)
+    res2, _ = label_markers(moved, model, None, CFG)
+    inv = np.argsort(perm)
+    expect = np.where(res.labels >= 0, inv[np.maximum(res.labels, 0)], -1)
+    np.testing.assert_array_equal(res2.labels, expect)
+    assert res2.confidence == pytest.approx(res.confidence)
 
 
 def test_a_state_from_another_model_restarts_the_labelling() -> None:
