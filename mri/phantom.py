@@ -145,6 +145,7 @@ def make_phantom(
     shape: tuple[int, int, int] = (256, 256, 160),
     spacing_mm: float | tuple[float, float, float] = 1.0,
     distractors: bool = True,
+    marker_gap_mm: float = 2.0,
 ) -> tuple[Volume, dict[str, Any]]:
     """Build the phantom scan and its ground truth.
 
@@ -156,6 +157,7 @@ def make_phantom(
         spacing_mm: voxel size in mm (one number or three).
         distractors: add bright non-marker objects in the air in front of the breast that segmentation must
             reject: a 1 mm bead (too small), a tube (not spherical) and a flat pad (too large), where they fit.
+        marker_gap_mm: MRI-invisible capsule wall between a marker's bright core and the skin, mm (>= 0).
     Returns:
         (Volume, truth) where truth = {"seed", "markers_mm" (N, 3) list, "marker_radii_mm", "lesions":
         [{"name", "centroid_mm", "radius_mm"}], "body": {...parameters to rebuild the skin surface...},
@@ -163,6 +165,8 @@ def make_phantom(
     """
     if not 3 <= n_markers <= 12:
         raise ValueError(f"n_markers: expected 3..12, got {n_markers!r}")
+    if not 0.0 <= marker_gap_mm <= 10.0:
+        raise ValueError(f"marker_gap_mm: expected 0..10 mm, got {marker_gap_mm!r}")
     if not 0 <= n_lesions <= 4:
         raise ValueError(f"n_lesions: expected 0..4, got {n_lesions!r}")
     shape = tuple(int(s) for s in shape)  # type: ignore[assignment]
@@ -198,7 +202,7 @@ def make_phantom(
     }
 
     radii = rng.uniform(4.0, 6.0, size=n_markers)
-    gap = 2.0
+    gap = float(marker_gap_mm)
     markers, distance_gap = _pick_markers(rng, n_markers, axes, centre, radii, gap)
 
     lesions = []

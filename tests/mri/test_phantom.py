@@ -120,3 +120,8 @@ def test_phantom_model_runs_the_real_segmentation():
     assert d.min(axis=1).max() < 0.2
     assert model.surface is not None and len(model.surface.faces) <= 50_000
     assert [les.name for les in model.lesions] == ["lesion-1"]
+
+
+def test_marker_gap_is_validated():
+    with pytest.raises(ValueError, match=r"marker_gap_mm: expected 0\.\.10 mm, got -1\.0"):
+        make_phantom(0, marker_gap_mm=-1.0)

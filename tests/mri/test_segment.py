@@ -218,3 +218,11 @@ def test_progress_is_monotonic_and_complete(phantoms):
     seen: list[float] = []
     segment_volume(vol, SegmentationConfig(), seen.append)
     assert seen == sorted(seen) and seen[-1] == 1.0 and len(seen) >= 5
+
+
+def test_markers_touching_the_skin_still_found_and_accurate():
+    """No capsule wall (bright core directly on the skin): the air shell test and the weighted centroid hold."""
+    vol, truth = make_phantom(1, marker_gap_mm=0.0, **SMALL)
+    model, _ = segment_volume(vol, SegmentationConfig(surface=False))
+    err = match_markers(np.asarray(truth["markers_mm"]), model.markers_mm)
+    assert len(model.markers_mm) == 10 and err.max() <= 0.2
