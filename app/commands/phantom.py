@@ -8,7 +8,14 @@ from pathlib import Path
 
 import numpy as np
 
-from app.commands._args import info, non_negative_int, positive_float, positive_int, print_json
+from app.commands._args import (
+    info,
+    non_negative_float,
+    non_negative_int,
+    positive_float,
+    positive_int,
+    print_json,
+)
 from app.progress import progress_bar
 
 
@@ -32,7 +39,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="volume size in voxels along x (R), y (A), z (S)",
     )
     parser.add_argument("--spacing-mm", type=positive_float, default=1.0, help="isotropic voxel size, mm")
-    parser.add_argument("--json", action="store_true", help="print the truth as JSON on stdout")
+    parser.add_argument(
+        "--marker-gap-mm",
+        type=non_negative_float,
+        default=2.0,
+        help="MRI-invisible capsule wall between each marker's bright core and the skin, mm",
+    )
+    parser.add_argument(
+        "--no-distractors",
+        action="store_true",
+        help="leave out the bright non-marker objects (bead, tube, pad) that segmentation must reject%(default).0s",
+    )
+    parser.add_argument("--json", action="store_true", help="print the truth as JSON on stdout%(default).0s")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -50,6 +68,8 @@ def run(args: argparse.Namespace) -> int:
             n_lesions=args.lesions,
             shape=tuple(args.shape),
             spacing_mm=args.spacing_mm,
+            distractors=not args.no_distractors,
+            marker_gap_mm=args.marker_gap_mm,
         )
         cb(0.7)
         out.mkdir(parents=True, exist_ok=True)

@@ -10,7 +10,15 @@ from pathlib import Path
 
 import numpy as np
 
-from app.commands._args import existing_path, finite_float, info, positive_float, positive_int, print_json
+from app.commands._args import (
+    existing_path,
+    finite_float,
+    info,
+    non_negative_int,
+    positive_float,
+    positive_int,
+    print_json,
+)
 from app.progress import progress_bar
 
 
@@ -23,21 +31,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=Path,
         required=True,
         metavar="MODEL.json",
-        help="model file to write (the surface mesh goes beside it as <stem>.surface.ply)",
+        help="model file to write (the surface mesh goes beside it as <stem>.surface.ply)%(default).0s",
     )
     parser.add_argument(
         "--marker-threshold",
         type=finite_float,
         default=None,
         metavar="X",
-        help="marker intensity threshold, scan units (default: upper 3-class Otsu threshold)",
+        help="marker intensity threshold, scan units (default: upper 3-class Otsu threshold)%(default).0s",
     )
     parser.add_argument(
         "--body-threshold",
         type=finite_float,
         default=None,
         metavar="X",
-        help="air/tissue intensity threshold, scan units (default: lower 3-class Otsu threshold)",
+        help="air/tissue intensity threshold, scan units (default: lower 3-class Otsu threshold)%(default).0s",
     )
     parser.add_argument(
         "--marker-diameter-mm",
@@ -52,7 +60,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=finite_float,
         default=None,
         metavar="X",
-        help="lesion intensity threshold, scan units (default: halfway tissue -> marker threshold)",
+        help="lesion intensity threshold, scan units (default: halfway tissue -> marker threshold)%(default).0s",
     )
     parser.add_argument(
         "--lesion-diameter-mm",
@@ -69,15 +77,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="append",
         default=None,
         metavar=("X", "Y", "Z"),
-        help="seed point of a lesion, scanner RAS mm (repeatable; replaces automatic detection)",
+        help="seed point of a lesion, scanner RAS mm (repeatable; replaces automatic detection)%(default).0s",
     )
     parser.add_argument("--max-faces", type=positive_int, default=50_000, help="face budget of the skin mesh")
     parser.add_argument(
         "--surface-voxel-mm", type=positive_float, default=2.0, help="grid size used to mesh the skin, mm"
     )
-    parser.add_argument("--no-surface", action="store_true", help="skip the skin mesh")
-    parser.add_argument("--frame", type=int, default=0, help="volume index of a 4-D NIfTI (0-based)")
-    parser.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
+    parser.add_argument("--no-surface", action="store_true", help="skip the skin mesh%(default).0s")
+    parser.add_argument(
+        "--frame", type=non_negative_int, default=0, help="volume index of a 4-D NIfTI (0-based)"
+    )
+    parser.add_argument("--json", action="store_true", help="print a JSON summary on stdout%(default).0s")
 
 
 def run(args: argparse.Namespace) -> int:
