@@ -86,7 +86,7 @@ def servers(app_parts, app_volume):
         s.stop()
 
 
-def _open(browser, server, viewer=None, *, size=(1100, 700)):
+def _open(browser, server, viewer=None, *, size=(960, 640)):
     page = browser.new_page(viewport={"width": size[0], "height": size[1]})
     page.goto(f"http://127.0.0.1:{server.get_port()}/")
     page.wait_for_selector("canvas", timeout=20_000)
@@ -98,14 +98,14 @@ def _open(browser, server, viewer=None, *, size=(1100, 700)):
 
 def test_observer_page_has_no_controls(browser, servers):
     # Runs first and closes its pages: every open page renders WebGL in software and slows the others.
-    page = _open(browser, servers["observer"], servers["ov"], size=(800, 600))
+    page = _open(browser, servers["observer"], servers["ov"], size=(640, 480))
     try:
         page.wait_for_function("document.body.innerText.includes('Tracking')", timeout=20_000)
         seen = page.evaluate(CONTROLS_JS)
         body = page.inner_text("body")
     finally:
         page.close()
-    bare = _open(browser, servers["bare"], size=(800, 600))
+    bare = _open(browser, servers["bare"], size=(640, 480))
     try:
         chrome = bare.evaluate(CONTROLS_JS)
     finally:
@@ -135,7 +135,7 @@ def test_page_loads_and_draws_the_scene(control_page, servers):
     import cv2
 
     img = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
-    scene_part = img[:, : int(img.shape[1] * 0.65)]  # the panel sits on the right
+    scene_part = img[:, : img.shape[1] - 340]  # the panel (~320 px) sits on the right
     assert scene_part.std() > 10.0, "the 3-D view is blank"
     # The live skin colour (TPS-warped surface) is on screen: count pixels near its shaded hue.
     b, g, r = (scene_part[..., i].astype(int) for i in range(3))
