@@ -656,40 +656,46 @@ def _track(
     k = len(p)
     if k == 0:
         return None
-    lab = -np.ones(n, dtype=np.int64)
     strain_abs = max(config.strain_abs_mm, 8.0 * state.noise_mm)
     reappear = max(config.gate_reappear_mm, 7.0 * state.noise_mm)
-    tracked = np.flatnonzero(state.seen)
-    pred = state.positions_mm[tracked]
-    if config.constant_velocity:
-        pred = pred + state.velocity_mm[tracked]
-    lab[tracked] = _gated_assignment(_dist(pred, p) / config.gate_mm)
-    resid2 = None
-    while True:  # (a) distances against the previous frame
-        sel = np.flatnonzero(lab >= 0)
-        if len(sel) < 2:
+    # attempt 1: the markers seen last frame; attempt 2 (fewer than 3 of them left, e.g. the occluded set
+    # changed): every marker at its carried position, checked by the rigid motion alone
+    for attempt in (1, 2):
+        lab = -np.ones(n, dtype=np.int64)
+        tracked = np.flatnonzero(state.seen) if attempt == 1 else np.arange(n)
+        pred = state.positions_mm[tracked]
+        if config.constant_velocity:
+            pred = pred + state.velocity_mm[tracked]
+        lab[tracked] = _gated_assignment(_dist(pred, p) / config.gate_mm)
+        resid2 = None
+        while attempt == 1:  # (a) distances against the previous frame
+            sel = np.flatnonzero(lab >= 0)
+            if len(sel) < 2:
+                break
+            dref = state.ref_distances_mm[(sel[:, None], sel[None, :])]
+            r = np.abs(_pairwise(p[lab[sel]]) - dref) / (strain_abs + config.strain_rel * dref)
+            nv = (r > 1.0).sum(axis=1)
+            if not nv.any():
+                resid2 = r[_triu(len(sel))]
+                break
+            # most violations, then worst residual
+            worst = max(range(len(sel)), key=lambda i: (nv[i], r[i].sum()))
+            lab[sel[worst]] = -1
+        while True:  # (b) positions against the others' rigid motion
+            sel = np.flatnonzero(lab >= 0)
+            if len(sel) < 3:
+                break
+            q = p[lab[sel]]
+            r_, t_, _ = _kabsch(q, state.positions_mm[sel])
+            res = np.linalg.norm(q - (state.positions_mm[sel] @ r_.T + t_), axis=1)
+            w = int(np.argmax(res))
+            if res[w] <= reappear or len(sel) <= 3:
+                break
+            lab[sel[w]] = -1
+        if len(sel) >= 3:
             break
-        dref = state.ref_distances_mm[(sel[:, None], sel[None, :])]
-        r = np.abs(_pairwise(p[lab[sel]]) - dref) / (strain_abs + config.strain_rel * dref)
-        nv = (r > 1.0).sum(axis=1)
-        if not nv.any():
-            resid2 = r[_triu(len(sel))]
-            break
-        worst = max(
-            range(len(sel)), key=lambda i: (nv[i], r[i].sum())
-        )  # most violations, then worst residual
-        lab[sel[worst]] = -1
-    while True:  # (b) positions against the others' rigid motion
-        sel = np.flatnonzero(lab >= 0)
-        if len(sel) < 3:
-            return None
-        q = p[lab[sel]]
-        r_, t_, _ = _kabsch(q, state.positions_mm[sel])
-        res = np.linalg.norm(q - (state.positions_mm[sel] @ r_.T + t_), axis=1)
-        w = int(np.argmax(res))
-        if res[w] <= reappear or len(sel) <= 3:
-            break
-        lab[sel[w]] = -1
+    else:
+        return None
     # (c) markers (re-)found within the last confirm_frames: still where they were found, relative to the
     # others? A spurious point (e.g. a static reflection) that stood in for a hidden marker drifts away from it
     anchor = np.where(np.isfinite(state.anchor_mm), state.anchor_mm @ r_.T + t_, np.nan)
