@@ -78,7 +78,8 @@ class Viewer:
         existing = state.cues_since(-1)
         self._last_cue_seq = existing[-1].seq if existing else 0  # a new viewer does not replay old cues
 
-        server.gui.set_panel_label(title + ("" if controls else " (observer)"))
+        observer_tag = "" if controls or "observer" in title else " (observer)"
+        server.gui.set_panel_label(title + observer_tag)
         server.gui.configure_theme(control_width="medium", show_share_button=False)
         with server.atomic():
             self.scene = scene.SceneView(server.scene, calib=state.calib, tool=state.tool)
