@@ -198,7 +198,14 @@ def auto_thresholds(volume: Volume, config: SegmentationConfig) -> dict[str, flo
     body = config.body_threshold
     marker = config.marker_threshold
     if body is None or marker is None:
-        t = threshold_multiotsu(sample, classes=3, nbins=256)
+        try:
+            t = threshold_multiotsu(sample, classes=3, nbins=256)
+        except ValueError:
+            n_values = int(np.unique(sample[:1_000_000]).size)
+            raise ValueError(
+                f"{volume.source or 'volume'}: cannot split the intensities into 3 classes (air, tissue, bright) "
+                f"for automatic thresholds ({n_values} distinct values); set body and marker thresholds"
+            ) from None
         body = float(t[0]) if body is None else body
         marker = float(t[1]) if marker is None else marker
     mid = sample[(sample > body) & (sample < marker)]
@@ -310,8 +317,17 @@ def segment_volume(
     rejected: list[Candidate] = []
     lesion_cands: list[tuple[Candidate, int]] = []
     margin = 5
+    counts = np.bincount(labels.ravel(), minlength=n_labels + 1)
+    tiny = min(vmin, lvmin) / voxel_mm3  # below both size limits: rejected without looking closer (fast)
     for lab, sl in enumerate(objects, start=1):
         if sl is None:
+            continue
+        if counts[lab] < tiny:
+            vol = float(counts[lab]) * voxel_mm3
+            centre = volume.voxel_to_mm(np.array([(s.start + s.stop - 1) / 2 for s in sl]))
+            diam = (6 * vol / math.pi) ** (1 / 3)
+            reason = f"too small: {vol:.1f} mm^3 < {min(vmin, lvmin):.1f} mm^3 (diameter {diam:.1f} mm)"
+            rejected.append(Candidate(centre, vol, diam, 0.0, 0.0, 0.0, "marker", reason))
             continue
         roi = _roi(sl, shape, margin)
         comp = labels[roi] == lab

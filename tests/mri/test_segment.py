@@ -226,3 +226,32 @@ def test_markers_touching_the_skin_still_found_and_accurate():
     model, _ = segment_volume(vol, SegmentationConfig(surface=False))
     err = match_markers(np.asarray(truth["markers_mm"]), model.markers_mm)
     assert len(model.markers_mm) == 10 and err.max() <= 0.2
+
+
+def test_two_level_real_nifti_needs_manual_thresholds():
+    """nibabel's standard.nii.gz holds too few grey levels for the 3-class Otsu: a named, actionable error."""
+    import os
+
+    from nibabel.testing import data_path
+
+    from mri.volume import load_volume
+
+    vol = load_volume(os.path.join(data_path, "standard.nii.gz"))
+    with pytest.raises(
+        ValueError, match=r"standard\.nii\.gz: cannot split the intensities into 3 classes .* set body"
+    ):
+        segment_volume(vol)
+
+
+def test_real_head_scan_runs_and_finds_no_markers():
+    """nibabel's anatomical.nii (a real head MRI, no skin markers): no false markers, a mesh, no crash."""
+    import os
+
+    from nibabel.testing import data_path
+
+    from mri.volume import load_volume
+
+    model, report = segment_volume(load_volume(os.path.join(data_path, "anatomical.nii")))
+    assert len(model.markers_mm) == 0 and len(report.rejected) > 0
+    assert all(r.reason for r in report.rejected)
+    assert model.surface is not None and signed_volume_mm3(model.surface) > 0
