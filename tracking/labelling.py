@@ -187,11 +187,7 @@ def find_tool(points_mm: np.ndarray, tool_markers_mm: np.ndarray, *, tolerance_m
         return None
     order = np.empty((hp.size, 4), dtype=np.int64)
     order[:, a], order[:, b], order[:, c], order[:, d] = ja[hp], jb[hp], jc, jd
-    if hp.size > 1:
-        distinct = (order[:, :, None] != order[:, None, :]).sum(axis=(1, 2)) == 12
-        order = order[distinct]
-        if len(order) == 0:
-            return None
+    # the four indices are distinct: every pair matched a segment length, never the (masked) diagonal
     res = dp[order[:, _IU4[0]], order[:, _IU4[1]]] - lengths
     drms = np.sqrt(np.einsum("ij,ij->i", res, res) / 6.0)
     # a mirror image has the same lengths: require the tool's handedness (sign of the tetrahedron volume)
