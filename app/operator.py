@@ -30,6 +30,9 @@ class OperatorConfig:
     stop_along_mm: float = 0.2
     stale_s: float = 0.25
     release_after_s: float = 1.0
+    lost_wait_s: float = 1.0
+    back_off_speed_mm_s: float = 2.0
+    max_back_off_mm: float = 6.0
     max_insert_mm: float = 150.0
 
 
@@ -50,6 +53,9 @@ class ScriptedOperator:
         self._aiming_since: float | None = None
         self._stopped_at: float | None = None
         self._inserted_mm = 0.0
+        self._lost_since: float | None = None
+        self._backed_mm = 0.0
+        self._last_along = math.inf
         self._last_t: float | None = None
         self.done_t: float | None = None
 
@@ -79,7 +85,16 @@ class ScriptedOperator:
         if self.phase == "inserting":
             along = self._remaining_along(snapshot)
             if not fresh or along is None:
-                return OperatorAction(True, 0.0, self.phase)  # tracking lost: hold still and wait
+                # Tracking lost: hold still; if it does not come back, ease the needle back a little (the
+                # guide's markers may be hidden in this position), as an operator watching the screen would.
+                self._lost_since = t if self._lost_since is None else self._lost_since
+                backing = t - self._lost_since > c.lost_wait_s and self._backed_mm < c.max_back_off_mm
+                speed = -c.back_off_speed_mm_s if backing else 0.0
+                self._backed_mm += -speed * dt
+                return OperatorAction(True, speed, self.phase)
+            self._lost_since = None
+            self._backed_mm = 0.0 if along < self._last_along - 1.0 else self._backed_mm
+            self._last_along = min(self._last_along, along)
             if along <= c.stop_along_mm or self._inserted_mm >= c.max_insert_mm:
                 self.phase = "holding"
                 self._stopped_at = t

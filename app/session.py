@@ -197,7 +197,7 @@ class Session:
             host=self.options.host, port=self.options.port, label="breastnav", verbose=False
         )
         self.servers.append(server)
-        viewer = Viewer(server, self.state, controls=True)
+        viewer = Viewer(server, self.state, controls=True, volume=self.volume)
         viewer.start()
         self.viewers.append(viewer)
         if self.options.observe_port is not None:
@@ -208,9 +208,17 @@ class Session:
                 verbose=False,
             )
             self.servers.append(obs)
-            oview = Viewer(obs, self.state, controls=False, title="breastnav (observer)")
+            oview = Viewer(obs, self.state, controls=False, title="breastnav (observer)", volume=self.volume)
             oview.start()
             self.viewers.append(oview)
+
+    def check_viewers(self) -> None:
+        """A viewer whose publisher died makes the session fail visibly (the UI would silently freeze)."""
+        for v in self.viewers:
+            if getattr(v, "failed", None) is not None and v.failed.is_set() and not self.failed.is_set():
+                self.error = f"viewer failed: {getattr(v, 'error', '')}"
+                self.failed.set()
+                self.state.stop_event.set()
 
     def run_for(self, seconds: float) -> None:
         """Block for `seconds` (or until the session fails or the scripted procedure is done)."""
@@ -221,6 +229,7 @@ class Session:
                 break
             if self.done.wait(min(left, 0.1)):
                 break
+            self.check_viewers()
 
     def stop(self, timeout: float = 1.0) -> None:
         """Stop every thread: device told to hold, port closed, threads joined (within ~timeout)."""

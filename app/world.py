@@ -199,24 +199,12 @@ class SimWorld:
         # The camera looks from one side of the breast's axis and the needle comes in from the other, as in the
         # room, so the hand-held guide hides few skin markers.
         side = rng.uniform(0, 2 * math.pi)
-        # Entry point and approach: through the skin on a line tilted from `outward` through the lesion.
-        # A radiologist does not puncture next to a skin marker: of a few candidate approaches, take the one
-        # whose entry point is farthest from every marker (the needle's push would move it most).
-        best = None
-        for offset in rng.uniform(-0.8, 0.8, size=12):
-            cand = _rotate_towards(outward, config.approach_tilt_deg, side + offset)
-            entry = self._skin_point(lesion, cand)
-            clearance = float(np.min(np.linalg.norm(self.markers_mri - entry, axis=1)))
-            if best is None or clearance > best[0]:
-                best = (clearance, entry)
-        self.entry_clearance_mm, self.entry_mri = best
-        self.approach_mri = _unit(lesion - self.entry_mri)  # needle direction (skin -> lesion)
-        self.lesion_depth_mm = float(np.linalg.norm(lesion - self.entry_mri))
         pivot_to_tip = float(np.linalg.norm(tool.tip_mm - tool.pivot_mm))
-        device_mri = self.entry_mri - (config.standoff_mm + pivot_to_tip) * self.approach_mri
+        nominal_entry = self._skin_point(lesion, _rotate_towards(outward, config.approach_tilt_deg, side))
+        nominal_device = nominal_entry - (config.standoff_mm + pivot_to_tip) * _unit(lesion - nominal_entry)
 
         # Camera placement: T_camera_mri (rigid), aimed between the skin markers and the guide so both are in view.
-        target = 0.7 * self.markers_mri.mean(axis=0) + 0.3 * device_mri
+        target = 0.7 * self.markers_mri.mean(axis=0) + 0.3 * nominal_device
         view_dir = _rotate_towards(outward, config.camera_tilt_deg, side + math.pi)
         centre = target + config.camera_distance_mm * view_dir
         z = _unit(target - centre)
@@ -227,22 +215,6 @@ class SimWorld:
         T_mri_camera = _h(R_mri_camera, centre)  # noqa: N806
         self.T_camera_mri0 = np.linalg.inv(T_mri_camera)
 
-        # Static deformation between the MRI and the room (gravity sag, positioning), then the needle's push.
-        base = tissue.random_loads(
-            np.random.default_rng(self._rng_seed + 1),
-            scale=config.deformation_scale,
-            body=self.body,
-            target_mm=lesion,
-        )
-        self._base_loads = base
-        self._push_magnitude = float(np.linalg.norm(base.push_mm))
-
-        # The hand: T_camera_device at rest (needle pointing at the entry with a small misalignment).
-        T_tool_needle = T_tool_needle0(tool)  # noqa: N806
-        self._T_needle_tool = np.linalg.inv(T_tool_needle)
-        d_cam = self.T_camera_mri0[:3, :3] @ self.approach_mri
-        entry_cam = _apply(self.T_camera_mri0, self.entry_mri)
-        d0 = _rotate_towards(d_cam, config.initial_misalignment_deg, rng.uniform(0, 2 * math.pi))
         # Stray reflections (a drape clip, a bed rail) beside the breast, clear of the skin markers in the image.
         drng = np.random.default_rng(self._rng_seed + 2)
         centre_cam = _apply(self.T_camera_mri0, self.markers_mri.mean(axis=0))
@@ -257,50 +229,84 @@ class SimWorld:
             axis=1,
         )
 
-        # The guide is rolled about the needle the way a careful operator holds it: its markers (on the tool's
-        # -y side) kept apart from each other, the skin markers and the stray reflections as the camera sees
-        # them, all along the insertion with the needle aligned.
+        # The operator's plan: of a few entry points on the camera's far side, one at least 15 mm from every skin
+        # marker (the needle's push would move a marker next to it most), and a roll of the guide about the
+        # needle that keeps its markers' discs apart from each other, the skin markers and the stray reflections
+        # as both cameras see them all along the aligned insertion.
+        T_tool_needle = T_tool_needle0(tool)  # noqa: N806
+        self._T_needle_tool = np.linalg.inv(T_tool_needle)
+        tool_needle = (self._T_needle_tool[:3, :3] @ tool.markers_mm.T + self._T_needle_tool[:3, 3:4]).T
         others = np.vstack([_apply(self.T_camera_mri0, self.markers_mri), self._distractors])
         others_r = np.concatenate([self.marker_radii, np.full(len(self._distractors), 3.0)])
         cameras = [np.zeros(3), np.asarray(right_camera_mm, float)]
-        helper = np.array([1.0, 0, 0]) if abs(d_cam[0]) < 0.9 else np.array([0, 1.0, 0])
-        e1 = _unit(np.cross(d_cam, helper))
-        e2 = np.cross(d_cam, e1)
-        tool_needle = (self._T_needle_tool[:3, :3] @ tool.markers_mm.T + self._T_needle_tool[:3, 3:4]).T
         iu = np.triu_indices(4, 1)
+        tool_r = np.full(4, tool.marker_radius_mm)
 
-        def gaps_deg(centres: np.ndarray, radii: np.ndarray, cam: np.ndarray, o: np.ndarray, o_r: np.ndarray):
-            """Angular gaps between the discs of the tool markers and of everything else (and each other)."""
-            rel_t, rel_o = centres - cam, o - cam
+        def gaps_deg(centres: np.ndarray, cam: np.ndarray) -> float:
+            """Smallest angular gap between the tool's marker discs and any other disc (or each other)."""
+            rel_t, rel_o = centres - cam, others - cam
             dt, do = np.linalg.norm(rel_t, axis=1), np.linalg.norm(rel_o, axis=1)
             ut, uo = rel_t / dt[:, None], rel_o / do[:, None]
-            rt, ro = np.arcsin(np.minimum(radii / dt, 1.0)), np.arcsin(np.minimum(o_r / do, 1.0))
+            rt, ro = np.arcsin(np.minimum(tool_r / dt, 1.0)), np.arcsin(np.minimum(others_r / do, 1.0))
             g_o = np.arccos(np.clip(ut @ uo.T, -1, 1)) - rt[:, None] - ro[None, :]
             g_t = (np.arccos(np.clip(ut @ ut.T, -1, 1)) - rt[:, None] - rt[None, :])[iu]
             return float(np.degrees(min(g_o.min(), g_t.min())))
 
-        best_roll = None
-        tool_r = np.full(4, tool.marker_radius_mm)
-        for roll in np.linspace(0, 2 * math.pi, 48, endpoint=False):
-            y_try = math.cos(roll) * e1 + math.sin(roll) * e2
-            R_try = np.stack([np.cross(y_try, d_cam), y_try, d_cam], axis=1)  # noqa: N806
-            sep = math.inf
-            for frac in (0.0, 0.25, 0.5, 0.75, 1.0):
-                pivot = entry_cam - (config.standoff_mm + pivot_to_tip - frac * self.lesion_depth_mm) * d_cam
-                centres = tool_needle @ R_try.T + pivot
-                if centres[:, 2].min() < 100.0:
-                    sep = -math.inf
-                    break
-                for cam in cameras:
-                    sep = min(sep, gaps_deg(centres, tool_r, cam, others, others_r))
-                # Fit in the image too: stay within ~25 degrees of the camera axis.
-                off_axis = np.degrees(
-                    np.arccos(np.clip(centres[:, 2] / np.linalg.norm(centres, axis=1), -1, 1))
-                )
-                sep = min(sep, 25.0 - float(off_axis.max()) + 3.0)
-            if best_roll is None or sep > best_roll[0]:
-                best_roll = (sep, y_try)
-        self.tool_clearance_deg, y_aligned = best_roll
+        def best_roll(entry_cam: np.ndarray, d_cam: np.ndarray, depth: float) -> tuple[float, np.ndarray]:
+            helper = np.array([1.0, 0, 0]) if abs(d_cam[0]) < 0.9 else np.array([0, 1.0, 0])
+            e1 = _unit(np.cross(d_cam, helper))
+            e2 = np.cross(d_cam, e1)
+            best: tuple[float, np.ndarray] | None = None
+            for roll in np.linspace(0, 2 * math.pi, 36, endpoint=False):
+                y_try = math.cos(roll) * e1 + math.sin(roll) * e2
+                R_try = np.stack([np.cross(y_try, d_cam), y_try, d_cam], axis=1)  # noqa: N806
+                sep = math.inf
+                for frac in (0.0, 0.25, 0.5, 0.75, 1.0):
+                    pivot = entry_cam - (config.standoff_mm + pivot_to_tip - frac * depth) * d_cam
+                    centres = tool_needle @ R_try.T + pivot
+                    if centres[:, 2].min() < 100.0:
+                        sep = -math.inf
+                        break
+                    for cam in cameras:
+                        sep = min(sep, gaps_deg(centres, cam))
+                    # Stay in the picture: within ~25 degrees of the camera axis.
+                    cosines = centres[:, 2] / np.linalg.norm(centres, axis=1)
+                    sep = min(sep, 28.0 - float(np.degrees(np.arccos(np.clip(cosines, -1, 1))).max()))
+                if best is None or sep > best[0]:
+                    best = (sep, y_try)
+            return best
+
+        plans = []
+        for offset in np.concatenate([[0.0], rng.uniform(-1.0, 1.0, size=11)]):
+            entry = self._skin_point(
+                lesion, _rotate_towards(outward, config.approach_tilt_deg, side + offset)
+            )
+            entry_clearance = float(np.min(np.linalg.norm(self.markers_mri - entry, axis=1)))
+            approach = _unit(lesion - entry)
+            depth = float(np.linalg.norm(lesion - entry))
+            d_cam = self.T_camera_mri0[:3, :3] @ approach
+            sep, y_aligned = best_roll(_apply(self.T_camera_mri0, entry), d_cam, depth)
+            plans.append((entry_clearance >= 15.0, sep, entry_clearance, entry, y_aligned))
+        ok, self.tool_clearance_deg, self.entry_clearance_mm, self.entry_mri, y_aligned = max(
+            plans, key=lambda p: (p[0], p[1])
+        )
+        self.approach_mri = _unit(lesion - self.entry_mri)  # needle direction (skin -> lesion)
+        self.lesion_depth_mm = float(np.linalg.norm(lesion - self.entry_mri))
+
+        # Static deformation between the MRI and the room (gravity sag, positioning), then the needle's push.
+        base = tissue.random_loads(
+            np.random.default_rng(self._rng_seed + 1),
+            scale=config.deformation_scale,
+            body=self.body,
+            target_mm=lesion,
+        )
+        self._base_loads = base
+        self._push_magnitude = float(np.linalg.norm(base.push_mm))
+
+        # The hand at rest: the needle points at the entry with a small misalignment, the guide rolled as planned.
+        d_cam = self.T_camera_mri0[:3, :3] @ self.approach_mri
+        entry_cam = _apply(self.T_camera_mri0, self.entry_mri)
+        d0 = _rotate_towards(d_cam, config.initial_misalignment_deg, rng.uniform(0, 2 * math.pi))
         zc = d0
         yc = _unit(y_aligned - (y_aligned @ zc) * zc)
         xc = np.cross(yc, zc)

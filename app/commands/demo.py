@@ -106,6 +106,7 @@ def run(args: argparse.Namespace) -> int:
             info(f"demo: observers: {session.observer_url}")
         duration = args.duration if args.duration is not None else (40.0 if args.headless else None)
         while not stop.is_set() and not session.failed.is_set():
+            session.check_viewers()
             if duration is not None and session.elapsed() >= duration:
                 break
             if args.headless and session.done.is_set():

@@ -120,6 +120,7 @@ def run(args: argparse.Namespace) -> int:
             info(f"run: open {session.url} in a browser (click once to enable sound)")
             print(json.dumps({"url": session.url, "observer_url": session.observer_url}), flush=True)
         while not stop.is_set() and not session.failed.is_set() and not session.done.is_set():
+            session.check_viewers()
             if args.duration is not None and session.elapsed() >= args.duration:
                 break
             stop.wait(0.1)

@@ -1,0 +1,79 @@
+"""The real demo in the browser: the scripted procedure runs while a bedside page and two observer pages watch.
+
+Headless Chromium through Playwright (Debian's chromium; `.ci/run` installs it). This is the whole system:
+phantom segmentation, simulated camera, the pipeline, the device firmware behind a pty, viser, audio cues.
+"""
+
+from __future__ import annotations
+
+import shutil
+import time
+
+import numpy as np
+import pytest
+
+from app.session import SessionOptions, build_demo
+
+pytestmark = [pytest.mark.browser, pytest.mark.slow, pytest.mark.timeout(240)]
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--use-angle=swiftshader",
+    "--enable-unsafe-swiftshader",
+]
+CONTROLS_JS = "() => document.querySelectorAll('[role=slider], input[type=range], select').length"
+
+
+def _wait(predicate, timeout: float, what: str) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return
+        time.sleep(0.1)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+def test_demo_procedure_seen_from_the_bedside_and_by_observers(tmp_path):
+    if CHROMIUM is None:
+        pytest.skip("chromium is not installed (apt-get install chromium; CI installs it)")
+    from playwright.sync_api import sync_playwright
+
+    session = build_demo(seed=0, options=SessionOptions(port=0, observe_port=0))
+    session.start()
+    try:
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+            bedside = browser.new_page(viewport={"width": 1100, "height": 700})
+            bedside.goto(session.url)
+            bedside.wait_for_selector("canvas", timeout=30_000)
+            bedside.wait_for_function("window.breastnav !== undefined", timeout=30_000)
+            bedside.mouse.click(550, 350)  # the user's first click unlocks audio
+            observers = []
+            for _ in range(2):
+                page = browser.new_page(viewport={"width": 800, "height": 600})
+                page.goto(session.observer_url)
+                page.wait_for_selector("canvas", timeout=30_000)
+                observers.append(page)
+            # The scripted operator aligns and inserts; the bedside page hears the cues.
+            _wait(session.done.is_set, 120, "the scripted procedure to finish")
+            log = bedside.evaluate("() => window.breastnav.log.map(c => c.kind)")
+            shot = np.frombuffer(bedside.screenshot(type="png"), dtype=np.uint8)
+            obs_controls = [o.evaluate(CONTROLS_JS) for o in observers]
+            bed_controls = bedside.evaluate(CONTROLS_JS)
+            (tmp_path / "bedside.png").write_bytes(shot.tobytes())
+            browser.close()
+    finally:
+        session.stop()
+    s = session.summary()
+    assert s["error"] is None
+    assert "aligned" in log and "beep" in log and "target_reached" in log, log
+    assert bed_controls > 0 and obs_controls == [0, 0]
+    assert s["final_error_mm"]["norm"] < 5.0
+    assert s["frames"] > 150
