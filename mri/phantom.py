@@ -76,8 +76,10 @@ def _pick_markers(
     The penalty is the summed shortfall of the gaps between sorted pairwise distances below
     `min_distance_gap_mm` (plus a large term for markers closer than `min_separation_mm`). Each step moves one
     marker of the worst-violating pair of distances to the best of `candidates` nearby skin points.
-    For 10 or more markers on a small breast the 2 mm rule is not always reachable in the time budget: then
-    the best configuration found is returned with its achieved smallest gap.
+    Up to 9 markers the 2 mm rule is met (checked for many seeds). With 10-12 markers spread >= 15 mm apart
+    on a breast of this size it is practically infeasible (45-66 distances would have to tile the ~165 mm
+    range of possible distances at 2 mm spacing; a beam search also fails at the 10th marker): then the best
+    configuration found is returned with its achieved smallest gap (about 1.5 mm for 10, 0.6 mm for 12).
 
     Returns:
         (markers (n, 3) RAS mm, smallest gap between any two pairwise distances in mm).
@@ -151,7 +153,8 @@ def make_phantom(
 
     Args:
         seed: random seed; the same seed gives the same volume and truth.
-        n_markers: skin markers, 3..12 (the paper uses 8-12).
+        n_markers: skin markers, 3..12 (the paper uses 8-12). All pairwise distances differ by >= 2 mm for up
+            to 9 markers; beyond that truth["min_distance_gap_mm"] says how far apart they are (see _pick_markers).
         n_lesions: internal lesions, 0..4, diameters 5-15 mm.
         shape: (I, J, K) voxels along x (R), y (A), z (S).
         spacing_mm: voxel size in mm (one number or three).
