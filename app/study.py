@@ -422,8 +422,12 @@ class StudyRoom:
         z = _unit(target - centre)
         x = _unit(outward - (outward @ z) * z)
         y = np.cross(z, x)
-        self.T_camera_mri = np.linalg.inv(_h(np.stack([x, y, z], axis=1), centre))
-        self.camera_mri = centre
+        R_mri_camera = np.stack([x, y, z], axis=1)  # noqa: N806
+        # The rig's midpoint faces the target: the left camera sits half the baseline to the left of it.
+        right_in_left = -np.asarray(env.calib.R).T @ np.asarray(env.calib.T, float).reshape(3)
+        left_centre = centre - 0.5 * (R_mri_camera @ right_in_left)
+        self.T_camera_mri = np.linalg.inv(_h(R_mri_camera, left_centre))
+        self.camera_mri = left_centre
         # Static room deformation (positioning, gravity), then the needle's push during insertion.
         self.base_loads = tissue.random_loads(
             rng, scale=cfg.deformation_scale, body=self.body, target_mm=self.lesion_mri
