@@ -53,10 +53,11 @@ def test_markers_sit_on_the_skin_spread_and_not_coplanar(small):
     assert sv[-1] / np.sqrt(len(m)) > 5.0  # RMS distance from the best-fit plane
 
 
-def test_pairwise_distances_differ_by_2_mm_with_8_markers():
-    _, truth = make_phantom(0, n_markers=8, n_lesions=0, **SMALL)
+@pytest.mark.parametrize("n, kwargs", [(8, SMALL), (9, {})])
+def test_pairwise_distances_differ_by_2_mm(n, kwargs):
+    _, truth = make_phantom(0, n_markers=n, n_lesions=0, **kwargs)
     m = np.asarray(truth["markers_mm"])
-    d = np.sort(distance_matrix(m)[np.triu_indices(8, 1)])
+    d = np.sort(distance_matrix(m)[np.triu_indices(n, 1)])
     assert np.diff(d).min() >= 2.0
     assert truth["min_distance_gap_mm"] == pytest.approx(np.diff(d).min())
     assert truth["lesions"] == []
