@@ -138,7 +138,9 @@ def _load_nifti(path: Path, progress: ProgressFn | None, frame: int) -> Volume:
 def _load_dicom_series(folder: Path, progress: ProgressFn | None) -> Volume:
     files = sorted(p for p in folder.iterdir() if p.is_file() and not p.name.startswith("."))
     if not files:
-        raise ValueError(f"{folder}: folder is empty, expected DICOM slices of one series")
+        subdirs = [p.name for p in folder.iterdir() if p.is_dir()]
+        hint = f" (subfolders are not searched: give one of {subdirs[:3]})" if subdirs else ""
+        raise ValueError(f"{folder}: folder is empty, expected DICOM slices of one series{hint}")
     return _load_dicom_files(folder, files, progress)
 
 

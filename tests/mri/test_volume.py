@@ -249,6 +249,12 @@ def test_empty_and_non_dicom_folders(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(ValueError, match="empty: folder is empty"):
         load_volume(tmp_path / "empty")
+    (tmp_path / "nested" / "series1").mkdir(parents=True)
+    with pytest.raises(
+        ValueError,
+        match=r"nested: folder is empty, .* subfolders are not searched: give one of \['series1'\]",
+    ):
+        load_volume(tmp_path / "nested")
     (tmp_path / "junk").mkdir()
     (tmp_path / "junk" / "a.txt").write_text("x")
     with pytest.raises(ValueError, match=r"junk: no DICOM image files found \(looked at 1 files\)"):
