@@ -252,7 +252,7 @@ def test_empty_and_non_dicom_folders(tmp_path):
     (tmp_path / "nested" / "series1").mkdir(parents=True)
     with pytest.raises(
         ValueError,
-        match=r"nested: folder is empty, .* subfolders are not searched: give one of \['series1'\]",
+        match=r"nested: folder is empty, .* \(subfolders are not searched: give one of \['series1'\]",
     ):
         load_volume(tmp_path / "nested")
     (tmp_path / "junk").mkdir()
