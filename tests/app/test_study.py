@@ -221,3 +221,12 @@ def test_sweep_writes_one_study_per_value_and_a_comparison(tmp_path, capsys):
     assert "--sweep" in capsys.readouterr().err
     assert main([*args, "--sweep", "markers=2,4", "--no-progress"]) == 2  # every value checked before running
     assert "markers" in capsys.readouterr().err
+
+
+def test_default_phantom_path_segments_the_generated_scan(tmp_path, capsys):
+    """Without --phantom-truth: mri.phantom makes the scan and mri.segment the model the navigation uses."""
+    assert main(["experiment", "--trials", "1", "--out", str(tmp_path), "--no-progress"]) == 0
+    results = json.loads((tmp_path / "results.json").read_text())
+    assert results["statistics"]["n_ok"] == 1
+    assert "perfect segmentation" not in results["setup"]["model_source"]
+    assert results["trials"][0]["tps"]["error_norm_mm"] < 4.0
