@@ -278,7 +278,14 @@ def _replay_in_app(args: argparse.Namespace) -> int:
             time.sleep(0.1)
     finally:
         session.stop()
-    return 1 if session.failed.is_set() else 0
+    if args.summary is not None:
+        from app.recording import jsonable
+
+        args.summary.write_text(json.dumps(jsonable(session.summary()), indent=2) + "\n", encoding="utf-8")
+    if session.failed.is_set():
+        info(f"replay: the session failed: {session.error}")
+        return 1
+    return 0
 
 
 def run(args: argparse.Namespace) -> int:

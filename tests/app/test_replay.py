@@ -140,3 +140,16 @@ def test_replay_without_frames_or_context_is_a_one_line_error(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:  # argparse's existing_file
         main(["replay", str(tmp_path / "missing.mcap"), "--headless"])
     assert exc.value.code == 2 and "no such file" in capsys.readouterr().err
+
+
+def test_replay_through_the_app_with_viewer(recording, tmp_path, capsys):
+    """Without --headless the recorded frames drive the live app (viewer on a free port, no device)."""
+    path, _ = recording
+    summary = tmp_path / "app_summary.json"
+    assert main(["replay", str(path), "--port", "0", "--summary", str(summary)]) == 0
+    out = capsys.readouterr().out
+    url_line = next(
+        line for line in out.splitlines() if line.startswith('{"url"')
+    )  # viser prints a banner too
+    assert json.loads(url_line)["url"].startswith("http://127.0.0.1:")
+    assert json.loads(summary.read_text())["frames"] == N_FRAMES
