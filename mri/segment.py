@@ -317,13 +317,13 @@ def segment_volume(
     rejected: list[Candidate] = []
     lesion_cands: list[tuple[Candidate, int]] = []
     margin = 5
-    counts = np.bincount(labels.ravel(), minlength=n_labels + 1)
     tiny = min(vmin, lvmin) / voxel_mm3  # below both size limits: rejected without looking closer (fast)
     for lab, sl in enumerate(objects, start=1):
         if sl is None:
             continue
-        if counts[lab] < tiny:
-            vol = float(counts[lab]) * voxel_mm3
+        if math.prod(s.stop - s.start for s in sl) < tiny:  # even its bounding box is too small
+            count = int(np.count_nonzero(labels[sl] == lab))
+            vol = float(count) * voxel_mm3
             centre = volume.voxel_to_mm(np.array([(s.start + s.stop - 1) / 2 for s in sl]))
             diam = (6 * vol / math.pi) ** (1 / 3)
             reason = f"too small: {vol:.1f} mm^3 < {min(vmin, lvmin):.1f} mm^3 (diameter {diam:.1f} mm)"

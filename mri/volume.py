@@ -42,7 +42,8 @@ class Volume:
     source: str = ""
 
     def __post_init__(self) -> None:
-        data = np.asarray(self.data, dtype=np.float32)
+        # C order: NIfTI arrays come Fortran-ordered, which makes labelling and strided sampling ~3x slower
+        data = np.ascontiguousarray(self.data, dtype=np.float32)
         if data.ndim != 3 or min(data.shape) < 1:
             raise ValueError(f"volume data must be a non-empty (I, J, K) array, got shape {data.shape}")
         affine = np.asarray(self.affine, dtype=np.float64)
