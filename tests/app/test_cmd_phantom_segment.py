@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import nibabel as nib
 import numpy as np
@@ -64,8 +65,10 @@ def test_verbose_lists_rejected_candidates(phantom_dir, tmp_path, capsys):
     err = capsys.readouterr().err
     assert "rejected marker candidate" in err and "too large" in err and "> 9 mm" in err
     truth = json.loads((phantom_dir / "truth.json").read_text())
-    n_big = int(np.sum(2 * np.asarray(truth["marker_radii_mm"]) > 9.3))
-    assert f"markers: {10 - n_big} found" in err or n_big == 0
+    found = int(re.search(r"markers: (\d+) found", err).group(1))
+    diameters = 2 * np.asarray(truth["marker_radii_mm"])
+    # the thresholded diameter is within ~0.5 mm of the true one: markers clearly below 9 mm stay
+    assert int(np.sum(diameters < 8.5)) <= found <= int(np.sum(diameters < 9.5)) < 10
     assert load_model(tmp_path / "m.json").surface is None
 
 
