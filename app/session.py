@@ -17,9 +17,11 @@ One stop event ends them all; `stop()` tells the device to hold, closes the port
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import math
+import sys
 import threading
 import time
 from collections import deque
@@ -155,9 +157,19 @@ class Session:
     def start(self) -> Session:
         self._t0 = time.monotonic()
         if self.options.record is not None:
-            from app.recording import Recorder
+            from app.recording import Recorder, session_metadata
 
-            self.recorder = Recorder(self.options.record, metadata={"kind": "session", "model": "phantom"})
+            # Self-contained: calibration, model and tool go into the file, so `breastnav replay` needs nothing else.
+            self.recorder = Recorder(
+                self.options.record,
+                metadata=session_metadata(
+                    calib=self.state.calib,
+                    model=self.state.model,
+                    tool=self.state.tool,
+                    kind="demo" if self.world is not None else "session",
+                    params=self.state.params(),
+                ),
+            )
             self.state.sinks.append(self._record_sink)
         if self.options.igtl_port is not None:
             from app.igtl import IgtlStreamer
@@ -193,20 +205,23 @@ class Session:
 
         if self.options.host not in ("127.0.0.1", "localhost", "::1"):
             log.warning("the control UI binds to %s: anyone who can reach it can steer", self.options.host)
-        server = viser.ViserServer(
-            host=self.options.host, port=self.options.port, label="breastnav", verbose=False
-        )
+        # viser prints its banner to stdout whatever `verbose` says; stdout is for JSON results: send it to stderr.
+        with contextlib.redirect_stdout(sys.stderr):
+            server = viser.ViserServer(
+                host=self.options.host, port=self.options.port, label="breastnav", verbose=False
+            )
         self.servers.append(server)
         viewer = Viewer(server, self.state, controls=True, volume=self.volume)
         viewer.start()
         self.viewers.append(viewer)
         if self.options.observe_port is not None:
-            obs = viser.ViserServer(
-                host=self.options.observe_host,
-                port=self.options.observe_port,
-                label="breastnav observer",
-                verbose=False,
-            )
+            with contextlib.redirect_stdout(sys.stderr):
+                obs = viser.ViserServer(
+                    host=self.options.observe_host,
+                    port=self.options.observe_port,
+                    label="breastnav observer",
+                    verbose=False,
+                )
             self.servers.append(obs)
             oview = Viewer(obs, self.state, controls=False, title="breastnav (observer)", volume=self.volume)
             oview.start()
@@ -248,7 +263,8 @@ class Session:
         for v in self.viewers:
             v.stop()
         for s in self.servers:
-            s.stop()
+            with contextlib.redirect_stdout(sys.stderr):  # viser's "Server stopped" is not a result
+                s.stop()
         if self.device_sim is not None:
             self.device_sim.stop()
         try:
