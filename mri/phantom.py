@@ -142,7 +142,7 @@ def _pick_markers(
 def make_phantom(
     seed: int = 0,
     *,
-    n_markers: int = 10,
+    n_markers: int = 9,
     n_lesions: int = 1,
     shape: tuple[int, int, int] = (256, 256, 160),
     spacing_mm: float | tuple[float, float, float] = 1.0,

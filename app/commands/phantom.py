@@ -26,7 +26,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--seed", type=non_negative_int, default=0, help="random seed (same seed, same phantom)"
     )
-    parser.add_argument("--markers", type=positive_int, default=10, help="number of skin markers (3-12)")
+    parser.add_argument("--markers", type=positive_int, default=9, help="number of skin markers (3-12)")
     parser.add_argument(
         "--lesions", type=non_negative_int, default=1, help="number of internal lesions (0-4)"
     )

@@ -30,7 +30,7 @@ def test_phantom_writes_scan_and_truth(phantom_dir):
     assert img.shape == (160, 160, 112)
     np.testing.assert_allclose(img.header.get_zooms(), [1.25] * 3)
     truth = json.loads((phantom_dir / "truth.json").read_text())
-    assert truth["seed"] == 3 and len(truth["markers_mm"]) == 10 and len(truth["lesions"]) == 2
+    assert truth["seed"] == 3 and len(truth["markers_mm"]) == 9 and len(truth["lesions"]) == 2
     np.testing.assert_allclose(img.affine, truth["affine"])
     assert {"markers_mm", "marker_radii_mm", "lesions", "body", "seed"} <= set(truth)
 
@@ -40,13 +40,13 @@ def test_segment_round_trip(phantom_dir, tmp_path, capsys):
     assert main(["segment", str(phantom_dir / "scan.nii.gz"), "--out", str(model_path), "--json"]) == 0
     captured = capsys.readouterr()
     summary = json.loads(captured.out)
-    assert "segment: markers: 10 found" in captured.err
+    assert "segment: markers: 9 found" in captured.err
     assert "segment: lesion:" in captured.err
     model = load_model(model_path)
     truth = json.loads((phantom_dir / "truth.json").read_text())
     t = np.asarray(truth["markers_mm"])
     d = np.linalg.norm(t[:, None] - model.markers_mm[None], axis=2)
-    assert len(model.markers_mm) == 10 and d.min(axis=1).max() <= 0.2
+    assert len(model.markers_mm) == 9 and d.min(axis=1).max() <= 0.2
     for les in truth["lesions"]:
         assert min(np.linalg.norm(m.centroid_mm - les["centroid_mm"]) for m in model.lesions) <= 0.5
     assert model.surface is not None and 0 < len(model.surface.faces) <= 50_000

@@ -28,7 +28,7 @@ def test_same_seed_same_phantom_other_seed_differs(small):
 def test_truth_fields_and_ranges(small):
     vol, truth = small
     m = np.asarray(truth["markers_mm"])
-    assert m.shape == (10, 3) and truth["seed"] == 3
+    assert m.shape == (9, 3) and truth["seed"] == 3  # the default: 9 keeps all distances >= 2 mm apart
     r = np.asarray(truth["marker_radii_mm"])
     assert np.all((r >= 4.0) & (r <= 6.0)) and np.ptp(r) > 0.5
     (les,) = truth["lesions"]

@@ -66,7 +66,7 @@ def test_distractors_rejected_with_reasons(phantoms):
     for kind, reason in reasons.items():
         assert reason.startswith(expected[kind]), (kind, reason)
     text = "\n".join(report.summary_lines(verbose=True))
-    assert f"markers: 10 found, {len(report.rejected)} candidate(s) rejected" in text
+    assert f"markers: {len(truth['markers_mm'])} found, {len(report.rejected)} candidate(s) rejected" in text
     assert "rejected marker candidate" in text and "too small" in text
 
 
@@ -75,7 +75,7 @@ def test_full_size_phantom_at_1mm():
     vol, truth = make_phantom(7)
     model, report = segment_volume(vol)
     err = match_markers(np.asarray(truth["markers_mm"]), model.markers_mm)
-    assert len(model.markers_mm) == 10 and err.max() <= 0.2
+    assert len(model.markers_mm) == len(truth["markers_mm"]) and err.max() <= 0.2
     assert np.linalg.norm(model.lesions[0].centroid_mm - truth["lesions"][0]["centroid_mm"]) <= 0.5
     assert 0 < report.surface_faces <= 50_000
     assert set(report.stage_ms) >= {"thresholds", "components", "markers", "lesions", "surface", "total"}
@@ -124,7 +124,7 @@ def test_marker_filters_are_overridable(phantoms):
     # a diameter range that excludes these 8-12 mm markers rejects every one, with the reason
     model, rep = segment_volume(vol, SegmentationConfig(marker_diameter_mm=(3.0, 6.0), surface=False))
     assert len(model.markers_mm) == 0
-    assert sum(r.reason.startswith("too large") for r in rep.rejected) >= 10
+    assert sum(r.reason.startswith("too large") for r in rep.rejected) >= len(_truth["markers_mm"])
     # the fill rule
     model, rep = segment_volume(vol, SegmentationConfig(marker_min_fill=0.99, surface=False))
     assert len(model.markers_mm) == 0 and any(r.reason.startswith("fills") for r in rep.rejected)
@@ -138,7 +138,7 @@ def test_marker_filters_are_overridable(phantoms):
     model, _ = segment_volume(
         vol, SegmentationConfig(marker_threshold=report.thresholds["marker"] + 50, surface=False)
     )
-    assert len(model.markers_mm) == 10
+    assert len(model.markers_mm) == len(_truth["markers_mm"])
 
 
 def test_surface_mesh_is_the_skin(phantoms):
@@ -225,7 +225,7 @@ def test_markers_touching_the_skin_still_found_and_accurate():
     vol, truth = make_phantom(1, marker_gap_mm=0.0, **SMALL)
     model, _ = segment_volume(vol, SegmentationConfig(surface=False))
     err = match_markers(np.asarray(truth["markers_mm"]), model.markers_mm)
-    assert len(model.markers_mm) == 10 and err.max() <= 0.2
+    assert len(model.markers_mm) == len(truth["markers_mm"]) and err.max() <= 0.2
 
 
 def test_two_level_real_nifti_needs_manual_thresholds():
