@@ -1,4 +1,4 @@
-"""The real demo in the browser: the scripted procedure runs while a bedside page and two observer pages watch.
+"""The real demo in the browser: the scripted procedure runs while a bedside page and an observer page watch.
 
 Headless Chromium through Playwright (Debian's chromium; `.ci/run` installs it). This is the whole system:
 phantom segmentation, simulated camera, the pipeline, the device firmware behind a pty, viser, audio cues.
@@ -52,17 +52,16 @@ def test_demo_procedure_seen_from_the_bedside_and_by_observers(tmp_path):
             browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
             bedside = browser.new_page(viewport={"width": 1100, "height": 700})
             bedside.goto(session.url)
-            bedside.wait_for_selector("canvas", timeout=30_000)
-            bedside.wait_for_function("window.breastnav !== undefined", timeout=30_000)
+            bedside.wait_for_selector("canvas", state="attached", timeout=90_000)
+            bedside.wait_for_function("window.breastnav !== undefined", timeout=90_000)
             bedside.mouse.click(550, 350)  # the user's first click unlocks audio
-            observers = []
-            for _ in range(2):
-                page = browser.new_page(viewport={"width": 800, "height": 600})
-                page.goto(session.observer_url)
-                page.wait_for_selector("canvas", timeout=30_000)
-                observers.append(page)
+            # Every page renders in software here, so one observer (the unit tests check several clients).
+            observer = browser.new_page(viewport={"width": 640, "height": 480})
+            observer.goto(session.observer_url)
+            observer.wait_for_selector("canvas", state="attached", timeout=90_000)
+            observers = [observer]
             # The scripted operator aligns and inserts; the bedside page hears the cues.
-            _wait(session.done.is_set, 120, "the scripted procedure to finish")
+            _wait(session.done.is_set, 150, "the scripted procedure to finish")
             log = bedside.evaluate("() => window.breastnav.log.map(c => c.kind)")
             shot = np.frombuffer(bedside.screenshot(type="png"), dtype=np.uint8)
             obs_controls = [o.evaluate(CONTROLS_JS) for o in observers]
@@ -74,6 +73,6 @@ def test_demo_procedure_seen_from_the_bedside_and_by_observers(tmp_path):
     s = session.summary()
     assert s["error"] is None
     assert "aligned" in log and "beep" in log and "target_reached" in log, log
-    assert bed_controls > 0 and obs_controls == [0, 0]
+    assert bed_controls > 0 and obs_controls == [0]
     assert s["final_error_mm"]["norm"] < 5.0
     assert s["frames"] > 150
