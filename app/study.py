@@ -141,11 +141,13 @@ class StudyConfig:
 def _phantom(seed: int, n_markers: int | None = None) -> tuple[Any, dict[str, Any]]:
     """(PatientModel, truth dict with markers_mm, marker_radii_mm, lesions[{centroid_mm}]) of the phantom.
 
-    The default phantom (10 markers) unless more markers are asked for (`mri.phantom` makes up to 12).
+    Ten markers, as on the paper's phantom, unless more are asked for (`mri.phantom` makes up to 12; with ten
+    or more, some pairwise distances differ by less than 2 mm: truth["min_distance_gap_mm"]). Fewer markers
+    are a well-spread subset of these ten (see `--markers`), so a marker-count sweep keeps the same breast.
     """
     from mri import phantom
 
-    kwargs = {"n_markers": n_markers} if n_markers is not None and n_markers > 10 else {}
+    kwargs = {"n_markers": max(10, n_markers or 10)}
     try:
         import mri.segment  # noqa: F401 - the real segmentation, when built
     except ImportError:
