@@ -386,13 +386,15 @@ def status_markdown(snapshot: Any, params: Any, *, n_model_markers: int) -> str:
         else:
             extra = " (fell back)" if reg.fell_back else ""
             lines.append(
-                f"**Registration** {reg.mode}{extra} · FRE {_fmt(reg.fre_mm, '.2f', ' mm')} · {reg.n_markers} markers"
+                f"**Registration** {reg.mode}{extra} · {reg.n_markers} markers · rigid-fit residual "
+                f"{_fmt(reg.rigid_fre_mm, '.1f', ' mm')} (breast deformation + noise; not an accuracy)"
             )
         target = None
         if r.lesions:
             target = next((les for les in r.lesions if les.name == params.lesion), r.lesions[0])
             lines.append(
-                f"**Lesion** {target.name} · expected error {_fmt(target.expected_error_mm, '.1f', ' mm')}"
+                f"**Lesion** {target.name} · expected error from marker noise "
+                f"{_fmt(target.expected_error_mm, '.1f', ' mm')} (tissue-model error not included)"
             )
         if r.tool is not None and target is not None:
             d = float(np.linalg.norm(np.asarray(target.estimate_mm) - np.asarray(r.tool.tip_mm)))
