@@ -112,9 +112,15 @@ def test_observer_page_has_no_controls(browser, servers):
         bare.close()
     assert seen["sliders"] == 0
     assert sorted(seen["inputs"]) == sorted(chrome["inputs"]), "observer shows inputs beyond viser's chrome"
-    assert sorted(seen["buttons"]) == sorted(chrome["buttons"]), (
-        "observer shows buttons beyond viser's chrome"
-    )
+    # Buttons with a text are actions: only viser's own (as on a bare page) may appear. Text-less ones are
+    # panel chrome (a page with a panel gets a "Minimize panel" handle a bare page lacks).
+    texts = lambda items: sorted(
+        b.split(":", 1)[1].split("|")[0] for b in items if b.split(":", 1)[1].split("|")[0]
+    )  # noqa: E731
+    assert texts(seen["buttons"]) == texts(chrome["buttons"]), "observer shows buttons beyond viser's chrome"
+    chrome_labels = {b.split("|", 1)[1] for b in chrome["buttons"]} | {"Minimize panel", "Expand panel"}
+    extra = [b for b in seen["buttons"] if b.split("|", 1)[1] not in chrome_labels]
+    assert extra == [], f"observer shows buttons beyond viser's chrome: {extra}"
     assert "Tool" in body  # the observer still sees the live status
 
 

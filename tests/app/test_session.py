@@ -14,6 +14,7 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from app.session import SessionOptions, build_demo
@@ -191,3 +192,33 @@ def test_sigterm_shuts_down_within_a_second(tmp_path: Path):
     assert proc.returncode == 0
     assert elapsed < 2.0  # 1 s budget for our shutdown + interpreter exit
     assert json.loads(out.read_text())["frames"] > 0
+
+
+def test_resegment_from_the_ui_replaces_the_model_and_keeps_marker_numbers():
+    """The GUI's Re-segment button: the session re-runs the MRI segmentation with the new threshold on its
+    own thread; the new model keeps the old marker numbering, so tracking carries on."""
+    session = build_demo(seed=4, options=SessionOptions(headless=True), operator=False)
+    old = session.state.model.markers_mm.copy()
+    session.start()
+    try:
+        session.run_for(1.0)
+        from mri.segment import SegmentationConfig, segment_volume
+
+        assert session.volume is not None  # the phantom MRI the demo segmented
+        _, report = segment_volume(session.volume, SegmentationConfig(surface=False))
+        threshold = float(report.thresholds["marker"]) + 50.0  # a user nudging the Otsu threshold up
+        session.state.request("resegment", source="test", threshold=threshold)
+        deadline = time.monotonic() + 30
+        done = []
+        while time.monotonic() < deadline and not done:
+            done = [e for e in session.state.events_since(0) if e.kind == "resegmented"]
+            time.sleep(0.1)
+        assert done, [e.kind for e in session.state.events_since(0)]
+        assert done[0].detail["threshold"] == threshold
+        new = session.state.model.markers_mm
+        assert new.shape == old.shape and np.linalg.norm(new - old, axis=1).max() < 0.5
+        frames = session.state.snapshot().frames
+        session.run_for(1.0)
+        assert session.state.snapshot().frames > frames and session.error is None
+    finally:
+        session.stop()
