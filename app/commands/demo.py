@@ -8,13 +8,10 @@ steering law, the serial protocol over a pseudo-terminal to the device firmware,
 from __future__ import annotations
 
 import argparse
-import json
-import signal
-import sys
-import threading
 from pathlib import Path
 
 from app.commands._args import info, non_negative_int, port_number, positive_float, positive_int
+from app.commands._serve import serve
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -91,53 +88,17 @@ def run(args: argparse.Namespace) -> int:
         operator=not args.no_operator,
         link_path=args.link,
     )
-    stop = threading.Event()
-
-    def on_signal(signum, _frame) -> None:
-        stop.set()
-
-    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        session.start()
-        if session.url:
-            info(f"demo: open {session.url} in a browser (click the page once to enable sound)")
-            print(json.dumps({"url": session.url, "observer_url": session.observer_url}), flush=True)
-        if session.observer_url:
-            info(f"demo: observers: {session.observer_url}")
-        duration = args.duration if args.duration is not None else (40.0 if args.headless else None)
-        while not stop.is_set() and not session.failed.is_set():
-            session.check_viewers()
-            if duration is not None and session.elapsed() >= duration:
-                break
-            if args.headless and session.done.is_set():
-                break
-            if session.done.is_set() and not getattr(session, "_announced", False):
-                session._announced = True
-                info("demo: the scripted procedure is complete; the scene stays live until Ctrl-C")
-            stop.wait(0.1)
-    finally:
-        session.stop()
-        for s, h in old.items():
-            signal.signal(s, h)
-    summary = session.summary()
-    if args.summary is not None:
-        args.summary.write_text(json.dumps(summary, indent=2, default=_default) + "\n", encoding="utf-8")
-        info(f"demo: summary written to {args.summary}")
+    duration = args.duration if args.duration is not None else (40.0 if args.headless else None)
+    code, summary = serve(
+        session,
+        name="demo",
+        duration=duration,
+        stop_when_done=args.headless,
+        summary_path=args.summary,
+        on_done=lambda: info("demo: the scripted procedure is complete; the scene stays live until Ctrl-C"),
+    )
     _print_summary(summary)
-    if session.failed.is_set():
-        print(f"breastnav: error: demo: {session.error}", file=sys.stderr)
-        return 1
-    return 0
-
-
-def _default(o):
-    import numpy as np
-
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, np.generic):
-        return o.item()
-    return str(o)
+    return code
 
 
 def _print_summary(s: dict) -> None:

@@ -7,13 +7,10 @@ on purpose (`server.allow_remote_control = true`); observers get their own view-
 from __future__ import annotations
 
 import argparse
-import json
-import signal
-import sys
-import threading
 from pathlib import Path
 
 from app.commands._args import existing_file, info, port_number, positive_float
+from app.commands._serve import serve
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -112,26 +109,7 @@ def run(args: argparse.Namespace) -> int:
         info(f"run: {args.config} is valid")
         return 0
     session = build_session(config, headless=args.headless, igtl_port=args.igtl_port)
-    stop = threading.Event()
-    old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        session.start()
-        if session.url:
-            info(f"run: open {session.url} in a browser (click once to enable sound)")
-            print(json.dumps({"url": session.url, "observer_url": session.observer_url}), flush=True)
-        while not stop.is_set() and not session.failed.is_set() and not session.done.is_set():
-            session.check_viewers()
-            if args.duration is not None and session.elapsed() >= args.duration:
-                break
-            stop.wait(0.1)
-    finally:
-        session.stop()
-        for s, h in old.items():
-            signal.signal(s, h)
-    summary = session.summary()
-    if args.summary is not None:
-        args.summary.write_text(json.dumps(summary, indent=2, default=str) + "\n", encoding="utf-8")
-    if session.failed.is_set():
-        print(f"breastnav: error: run: {session.error}", file=sys.stderr)
-        return 1
-    return 0
+    code, _summary = serve(
+        session, name="run", duration=args.duration, stop_when_done=True, summary_path=args.summary
+    )
+    return code

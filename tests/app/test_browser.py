@@ -4,7 +4,6 @@ page's log after a click. One browser and one control + one observer server for 
 
 from __future__ import annotations
 
-import shutil
 import time
 from pathlib import Path
 
@@ -13,18 +12,6 @@ import pytest
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(120)]
 
-CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
-ARGS = [
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--use-angle=swiftshader",
-    "--enable-unsafe-swiftshader",
-]
 SCREENSHOT = Path("/tmp/breastnav_viewer.png")
 # What the page exposes as controls: the viser chrome's own ones are compared against a bare server.
 CONTROLS_JS = """() => ({
@@ -46,13 +33,11 @@ def _wait(predicate, timeout: float, what: str) -> None:
 
 
 @pytest.fixture(scope="module")
-def browser():
-    if CHROMIUM is None:
-        pytest.skip("chromium is not installed (apt-get install chromium; CI installs it)")
+def browser(chromium_launch):
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as p:
-        b = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        b = p.chromium.launch(**chromium_launch)
         yield b
         b.close()
 
@@ -112,11 +97,12 @@ def test_observer_page_has_no_controls(browser, servers):
         bare.close()
     assert seen["sliders"] == 0
     assert sorted(seen["inputs"]) == sorted(chrome["inputs"]), "observer shows inputs beyond viser's chrome"
+
     # Buttons with a text are actions: only viser's own (as on a bare page) may appear. Text-less ones are
     # panel chrome (a page with a panel gets a "Minimize panel" handle a bare page lacks).
-    texts = lambda items: sorted(
-        b.split(":", 1)[1].split("|")[0] for b in items if b.split(":", 1)[1].split("|")[0]
-    )  # noqa: E731
+    def texts(items: list[str]) -> list[str]:
+        return sorted(b.split(":", 1)[1].split("|")[0] for b in items if b.split(":", 1)[1].split("|")[0])
+
     assert texts(seen["buttons"]) == texts(chrome["buttons"]), "observer shows buttons beyond viser's chrome"
     chrome_labels = {b.split("|", 1)[1] for b in chrome["buttons"]} | {"Minimize panel", "Expand panel"}
     extra = [b for b in seen["buttons"] if b.split("|", 1)[1] not in chrome_labels]

@@ -6,7 +6,6 @@ phantom segmentation, simulated camera, the pipeline, the device firmware behind
 
 from __future__ import annotations
 
-import shutil
 import time
 
 import numpy as np
@@ -16,18 +15,6 @@ from app.session import SessionOptions, build_demo
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow, pytest.mark.timeout(240)]
 
-CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
-ARGS = [
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--use-angle=swiftshader",
-    "--enable-unsafe-swiftshader",
-]
 CONTROLS_JS = "() => document.querySelectorAll('[role=slider], input[type=range], select').length"
 
 
@@ -40,16 +27,14 @@ def _wait(predicate, timeout: float, what: str) -> None:
     raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
-def test_demo_procedure_seen_from_the_bedside_and_by_observers(tmp_path):
-    if CHROMIUM is None:
-        pytest.skip("chromium is not installed (apt-get install chromium; CI installs it)")
+def test_demo_procedure_seen_from_the_bedside_and_by_observers(tmp_path, chromium_launch):
     from playwright.sync_api import sync_playwright
 
     session = build_demo(seed=0, options=SessionOptions(port=0, observe_port=0))
     session.start()
     try:
         with sync_playwright() as p:
-            browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+            browser = p.chromium.launch(**chromium_launch)
             bedside = browser.new_page(viewport={"width": 1100, "height": 700})
             bedside.goto(session.url)
             bedside.wait_for_selector("canvas", state="attached", timeout=90_000)
