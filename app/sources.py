@@ -282,6 +282,13 @@ class FolderSource:
             left=left, right=right, t_capture=t, index=index, truth={"suffix": suffix, "left": str(lp)}
         )
 
+    @property
+    def finished(self) -> bool:
+        """True once every pair has been read (never with loop=True)."""
+        if self._video is not None:
+            return bool(getattr(self._video, "finished", False))
+        return not self.loop and self._i >= len(self.pairs)
+
     def close(self) -> None:
         self._closed.set()
         if self._video is not None:
@@ -320,6 +327,7 @@ class VideoCaptureSource:
         if layout == "two":
             self._caps.append(self._open(device_right, width, height))
         self._index = 0
+        self.finished = False
         self._lock = threading.Lock()
 
     @staticmethod
@@ -345,11 +353,13 @@ class VideoCaptureSource:
             # Grab every stream first (as close together as possible), then decode.
             t = time.monotonic()
             if not all(cap.grab() for cap in self._caps):
+                self.finished = True  # end of a video file, or the camera went away
                 return None
             frames = []
             for cap in self._caps:
                 ok, img = cap.retrieve()
                 if not ok or img is None:
+                    self.finished = True
                     return None
                 frames.append(_gray(img))
             if self.layout == "side-by-side":
@@ -367,3 +377,59 @@ class VideoCaptureSource:
             for cap in self._caps:
                 cap.release()
             self._caps = []
+
+
+class LatestFrameSource:
+    """Wraps a live source: a capture thread reads it continuously and keeps only the newest frame.
+
+    A camera driver queues frames while the consumer is busy; reading them in order would make tracking lag
+    further and further behind. Here the consumer always gets the newest frame and the older ones are dropped
+    (counted in `dropped`), so tracking stays as fresh as the processing time allows. For recorded folders, where
+    every frame matters, use the source directly.
+
+    Args:
+        source: any FrameSource (e.g. VideoCaptureSource).
+    """
+
+    def __init__(self, source: FrameSource) -> None:
+        self.source = source
+        self.dropped = 0
+        self.finished = False
+        self._cond = threading.Condition()
+        self._latest: StereoFrame | None = None
+        self._alive = True
+        self._thread = threading.Thread(target=self._capture, name="breastnav-capture", daemon=True)
+        self._thread.start()
+
+    def _capture(self) -> None:
+        while self._alive:
+            try:
+                frame = self.source.read(timeout=0.5)
+            except Exception:  # a camera that fails ends the stream visibly (read returns None, finished)
+                frame = None
+                self._alive = False
+            if frame is None:
+                if getattr(self.source, "finished", True) or not self._alive:
+                    with self._cond:
+                        self.finished = True
+                        self._cond.notify_all()
+                    return
+                continue
+            with self._cond:
+                if self._latest is not None:
+                    self.dropped += 1  # never consumed: a newer frame replaces it
+                self._latest = frame
+                self._cond.notify_all()
+
+    def read(self, timeout: float = 1.0) -> StereoFrame | None:
+        """The newest frame not yet returned (waits up to `timeout` s for one); None at the end or on timeout."""
+        with self._cond:
+            if self._latest is None and not self.finished:
+                self._cond.wait(timeout)
+            frame, self._latest = self._latest, None
+            return frame
+
+    def close(self) -> None:
+        self._alive = False
+        self._thread.join(1.0)
+        self.source.close()

@@ -33,7 +33,7 @@ def build_session(config, *, headless: bool = False, igtl_port: int | None = Non
     import dataclasses
 
     from app.session import Session, SessionOptions
-    from app.sources import FolderSource, VideoCaptureSource
+    from app.sources import FolderSource, LatestFrameSource, VideoCaptureSource
     from app.state import SharedState, default_params
     from device.link import HostLink
     from mri.model import load_model
@@ -58,8 +58,15 @@ def build_session(config, *, headless: bool = False, igtl_port: int | None = Non
     if cam.source == "folder":
         source = FolderSource(cam.folder, fps=cam.fps)
     else:
-        source = VideoCaptureSource(
-            cam.device, layout=cam.layout, device_right=cam.device_right, width=cam.width, height=cam.height
+        # A live camera: always track the newest frame, never a queue of old ones.
+        source = LatestFrameSource(
+            VideoCaptureSource(
+                cam.device,
+                layout=cam.layout,
+                device_right=cam.device_right,
+                width=cam.width,
+                height=cam.height,
+            )
         )
     link = HostLink(config.serial.port, baud=config.serial.baud) if config.serial.port else None
     volume = None

@@ -9,7 +9,14 @@ import cv2
 import numpy as np
 import pytest
 
-from app.sources import FolderSource, FrameSource, SimulatedSource, StereoFrame, VideoCaptureSource
+from app.sources import (
+    FolderSource,
+    FrameSource,
+    LatestFrameSource,
+    SimulatedSource,
+    StereoFrame,
+    VideoCaptureSource,
+)
 from tracking.blobs import detect_blobs
 from tracking.calibration import simulated_calibration
 from tracking.sim.camera import RenderConfig, SimScene, marker_scene
@@ -235,3 +242,49 @@ def test_video_capture_errors(tmp_path):
         VideoCaptureSource(0, layout="two")
     with pytest.raises(ValueError, match="layout: expected 'side-by-side' or 'two'"):
         VideoCaptureSource(0, layout="stacked")  # type: ignore[arg-type]
+
+
+class _PacedCamera:
+    """A camera delivering frames at `fps` from a video file (VideoCapture reads a file as fast as asked)."""
+
+    def __init__(self, source, fps: float) -> None:
+        self.source, self.period, self.next_t = source, 1.0 / fps, time.monotonic()
+
+    @property
+    def finished(self) -> bool:
+        return self.source.finished
+
+    def read(self, timeout: float = 1.0):
+        self.next_t += self.period
+        time.sleep(max(0.0, self.next_t - time.monotonic()))
+        return self.source.read(timeout)
+
+    def close(self) -> None:
+        self.source.close()
+
+
+def test_latest_frame_source_drops_stale_frames_for_a_slow_consumer(tmp_path):
+    frames, _ = _sbs_frames(24)
+    path = tmp_path / "stereo_sbs.avi"
+    _write_video(path, frames)
+    camera = _PacedCamera(VideoCaptureSource(str(path), layout="side-by-side"), fps=100.0)
+    src = LatestFrameSource(camera)
+    got = []
+    while (f := src.read(timeout=2.0)) is not None:
+        got.append(f.index)
+        time.sleep(0.05)  # tracking takes 5 camera periods
+    src.close()
+    assert src.finished and camera.finished
+    assert got == sorted(got) and len(set(got)) == len(got)  # in order, never twice
+    assert len(got) < 24 and src.dropped == 24 - len(got)  # the stale ones were dropped, and counted
+    assert max(b - a for a, b in zip(got, got[1:], strict=False)) > 1
+
+
+def test_folder_source_says_when_it_is_finished(tmp_path):
+    for k in range(2):
+        cv2.imwrite(str(tmp_path / f"left{k}.png"), np.zeros((8, 8), np.uint8))
+        cv2.imwrite(str(tmp_path / f"right{k}.png"), np.zeros((8, 8), np.uint8))
+    src = FolderSource(tmp_path)
+    assert not src.finished
+    assert src.read() is not None and src.read() is not None
+    assert src.finished and src.read() is None
