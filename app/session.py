@@ -184,6 +184,17 @@ class Session:
             self._spawn(self._operator_loop, "operator")
         return self
 
+    def start_operator(self, operator: Any = None) -> None:
+        """Start the scripted operator now (e.g. once a browser is watching); demo sessions only."""
+        if self.world is None or self.device_sim is None:
+            raise ValueError("start_operator: the scripted operator needs the simulated room (build_demo)")
+        if self.operator is not None and any(th.name == "breastnav-operator" for th in self._threads):
+            raise ValueError("start_operator: the operator is already running")
+        from app.operator import ScriptedOperator
+
+        self.operator = operator or ScriptedOperator()
+        self._spawn(self._operator_loop, "operator")
+
     def _spawn(self, fn, name: str) -> None:
         def guarded() -> None:
             try:

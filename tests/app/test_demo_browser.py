@@ -30,7 +30,7 @@ def _wait(predicate, timeout: float, what: str) -> None:
 def test_demo_procedure_seen_from_the_bedside_and_by_observers(tmp_path, chromium_launch):
     from playwright.sync_api import sync_playwright
 
-    session = build_demo(seed=0, options=SessionOptions(port=0, observe_port=0))
+    session = build_demo(seed=0, options=SessionOptions(port=0, observe_port=0), operator=False)
     session.start()
     try:
         with sync_playwright() as p:
@@ -45,7 +45,8 @@ def test_demo_procedure_seen_from_the_bedside_and_by_observers(tmp_path, chromiu
             observer.goto(session.observer_url)
             observer.wait_for_selector("canvas", state="attached", timeout=90_000)
             observers = [observer]
-            # The scripted operator aligns and inserts; the bedside page hears the cues.
+            # Now the scripted operator aligns and inserts while both pages watch; the bedside page hears the cues.
+            session.start_operator()
             _wait(session.done.is_set, 150, "the scripted procedure to finish")
             log = bedside.evaluate("() => window.breastnav.log.map(c => c.kind)")
             shot = np.frombuffer(bedside.screenshot(type="png"), dtype=np.uint8)
