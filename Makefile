@@ -18,15 +18,15 @@ demo: $(STAMP)
 	$(BIN)/breastnav demo $(ARGS)
 
 test: $(STAMP)
-	$(BIN)/python -m ruff check app mri tracking device tests
+	$(BIN)/python -m ruff check app mri tracking device tests examples
 	$(BIN)/python -m pytest $(ARGS)
 
 bench: $(STAMP)
 	$(BIN)/breastnav bench $(ARGS)
 
 lint: $(STAMP)
-	$(BIN)/python -m ruff check app mri tracking device tests
-	$(BIN)/python -m ruff format --check app mri tracking device tests
+	$(BIN)/python -m ruff check app mri tracking device tests examples
+	$(BIN)/python -m ruff format --check app mri tracking device tests examples
 
 clean:
 	rm -rf $(VENV) build *.egg-info
