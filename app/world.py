@@ -22,16 +22,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from device.steering import rotation
 from mri.model import PatientModel
+from tracking.registration import apply_transform
+from tracking.sim import tissue
 from tracking.tool import T_tool_needle0, ToolDefinition
-
-
-def rotation_az_el(az_deg: float, el_deg: float) -> np.ndarray:
-    """R(az, el) = Ry(az) @ Rx(el): the needle's rotation in the device frame (R @ z = needle direction)."""
-    a, e = math.radians(az_deg), math.radians(el_deg)
-    ry = np.array([[math.cos(a), 0, math.sin(a)], [0, 1, 0], [-math.sin(a), 0, math.cos(a)]])
-    rx = np.array([[1, 0, 0], [0, math.cos(e), -math.sin(e)], [0, math.sin(e), math.cos(e)]])
-    return ry @ rx
 
 
 def _h(R: np.ndarray | None = None, t: np.ndarray | None = None) -> np.ndarray:  # noqa: N803
@@ -41,11 +36,6 @@ def _h(R: np.ndarray | None = None, t: np.ndarray | None = None) -> np.ndarray: 
     if t is not None:
         T[:3, 3] = t
     return T
-
-
-def _apply(T: np.ndarray, p: np.ndarray) -> np.ndarray:  # noqa: N803
-    p = np.asarray(p, float)
-    return p @ T[:3, :3].T + T[:3, 3]
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -173,25 +163,15 @@ class SimWorld:
         self.markers_mri = true_markers[order]
         self.marker_radii = radii[order]
         self.lesions_mri = np.array([les["centroid_mm"] for les in truth["lesions"]], float)
-        names = [les.name for les in model.lesions]
-        # Model lesion k <-> nearest true lesion.
-        if len(names):
-            dl = np.linalg.norm(model.lesions[0].centroid_mm[None] - self.lesions_mri, axis=1)
-            self.lesion_index = int(np.argmin(dl))
-            if lesion:
-                k = names.index(lesion)
-                self.lesion_index = int(
-                    np.argmin(np.linalg.norm(model.lesions[k].centroid_mm[None] - self.lesions_mri, axis=1))
-                )
-        else:
-            self.lesion_index = 0
+        # The target: the true lesion nearest to the model's selected lesion (its first when none is named).
+        self.lesion_index = 0
+        if model.lesions:
+            target = model.lesion(lesion) if lesion else model.lesions[0]
+            self.lesion_index = int(np.argmin(np.linalg.norm(target.centroid_mm - self.lesions_mri, axis=1)))
         self.surface = model.surface
 
         # Where the breast faces: from the lesion out through the markers (the markers sit on the skin).
         lesion = self.lesions_mri[self.lesion_index]
-        from tracking.sim import tissue
-
-        self._tissue = tissue
         self.body = tissue.BreastBody.from_phantom(truth["body"]) if "body" in truth else tissue.DEFAULT_BODY
         outward = self.body.anterior if "body" in truth else _unit(self.markers_mri.mean(axis=0) - lesion)
         self.outward_mri = outward
@@ -217,7 +197,7 @@ class SimWorld:
 
         # Stray reflections (a drape clip, a bed rail) beside the breast, clear of the skin markers in the image.
         drng = np.random.default_rng(self._rng_seed + 2)
-        centre_cam = _apply(self.T_camera_mri0, self.markers_mri.mean(axis=0))
+        centre_cam = apply_transform(self.T_camera_mri0, self.markers_mri.mean(axis=0))
         angles = drng.uniform(0, 2 * math.pi, size=config.n_distractors)
         radius = drng.uniform(110.0, 140.0, size=config.n_distractors)
         self._distractors = centre_cam + np.stack(
@@ -236,7 +216,7 @@ class SimWorld:
         T_tool_needle = T_tool_needle0(tool)  # noqa: N806
         self._T_needle_tool = np.linalg.inv(T_tool_needle)
         tool_needle = (self._T_needle_tool[:3, :3] @ tool.markers_mm.T + self._T_needle_tool[:3, 3:4]).T
-        others = np.vstack([_apply(self.T_camera_mri0, self.markers_mri), self._distractors])
+        others = np.vstack([apply_transform(self.T_camera_mri0, self.markers_mri), self._distractors])
         others_r = np.concatenate([self.marker_radii, np.full(len(self._distractors), 3.0)])
         cameras = [np.zeros(3), np.asarray(right_camera_mm, float)]
         iu = np.triu_indices(4, 1)
@@ -285,7 +265,7 @@ class SimWorld:
             approach = _unit(lesion - entry)
             depth = float(np.linalg.norm(lesion - entry))
             d_cam = self.T_camera_mri0[:3, :3] @ approach
-            sep, y_aligned = best_roll(_apply(self.T_camera_mri0, entry), d_cam, depth)
+            sep, y_aligned = best_roll(apply_transform(self.T_camera_mri0, entry), d_cam, depth)
             plans.append((entry_clearance >= 15.0, sep, entry_clearance, entry, y_aligned))
         ok, self.tool_clearance_deg, self.entry_clearance_mm, self.entry_mri, y_aligned = max(
             plans, key=lambda p: (p[0], p[1])
@@ -305,7 +285,7 @@ class SimWorld:
 
         # The hand at rest: the needle points at the entry with a small misalignment, the guide rolled as planned.
         d_cam = self.T_camera_mri0[:3, :3] @ self.approach_mri
-        entry_cam = _apply(self.T_camera_mri0, self.entry_mri)
+        entry_cam = apply_transform(self.T_camera_mri0, self.entry_mri)
         d0 = _rotate_towards(d_cam, config.initial_misalignment_deg, rng.uniform(0, 2 * math.pi))
         zc = d0
         yc = _unit(y_aligned - (y_aligned @ zc) * zc)
@@ -331,7 +311,6 @@ class SimWorld:
         self._advance_mm = 0.0  # how far the hand has moved along the needle
         self._speed_mm_s = 0.0
         self._last_t: float | None = None
-        self._last_dir = d0
 
     # -- geometry helpers -----------------------------------------------------------------------------------
     def _skin_point(self, lesion: np.ndarray, direction: np.ndarray) -> np.ndarray:
@@ -368,11 +347,6 @@ class SimWorld:
         with self._lock:
             self._speed_mm_s = float(mm_per_s)
 
-    @property
-    def advanced_mm(self) -> float:
-        with self._lock:
-            return self._advance_mm
-
     # -- the state at time t ------------------------------------------------------------------------------
     def _state(self, t: float) -> tuple[WorldTruth, np.ndarray, np.ndarray]:
         """Truth at t, plus the true tool marker centres (4, 3) and distractors, camera frame."""
@@ -388,13 +362,12 @@ class SimWorld:
         ease = 0.5 - 0.5 * math.cos(math.pi * a)
         back = (1.0 - ease) * c.approach_from_mm
         T_camera_device = self._T_camera_device_rest.copy()  # noqa: N806
-        R_dev = T_camera_device[:3, :3]  # noqa: N806
-        needle_dir = R_dev @ rotation_az_el(az, el) @ np.array([0, 0, 1.0])
+        T_device_needle = _h(rotation(az, el))  # noqa: N806
+        needle_dir = T_camera_device[:3, :3] @ T_device_needle[:3, 2]
         # The hand moves along the needle's current direction when inserting (integrated), back when approaching.
         T_camera_device[:3, 3] += -back * self._rest_dir + advance * needle_dir + self._hand_offset(t)
-        T_device_needle = _h(rotation_az_el(az, el))  # noqa: N806
         T_camera_tool = T_camera_device @ T_device_needle @ self._T_needle_tool  # noqa: N806
-        tip = _apply(T_camera_tool, self.tool.tip_mm)
+        tip = apply_transform(T_camera_tool, self.tool.tip_mm)
         axis = T_camera_tool[:3, :3] @ self.tool.axis
 
         # Breathing: a small rigid motion of the whole breast.
@@ -402,20 +375,20 @@ class SimWorld:
         T_camera_mri = self.T_camera_mri0.copy()  # noqa: N806
         T_camera_mri[:3, 3] += breath * np.array([0.0, -0.6, 0.8])
         T_mri_camera = np.linalg.inv(T_camera_mri)  # noqa: N806
-        entry_cam = _apply(T_camera_mri, self.entry_mri)
+        entry_cam = apply_transform(T_camera_mri, self.entry_mri)
         depth = float((tip - entry_cam) @ _unit(T_camera_mri[:3, :3] @ self.approach_mri))
         # The needle's push grows as it enters, along the needle (in the MRI frame for the tissue model).
         push_frac = min(max(depth, 0.0) / max(self.lesion_depth_mm, 1.0), 1.0)
         push_mri = (T_mri_camera[:3, :3] @ axis) * (self._push_magnitude * push_frac)
         loads = dataclasses.replace(self._base_loads, contact_mm=self.entry_mri, push_mm=push_mri)
         pts = np.vstack([self.markers_mri, self.lesions_mri])
-        deformed = self._tissue.deform(pts, loads)
-        undeformed_lesion = _apply(T_camera_mri, self.lesions_mri[self.lesion_index])
-        cam = _apply(T_camera_mri, deformed)
+        deformed = tissue.deform(pts, loads)
+        undeformed_lesion = apply_transform(T_camera_mri, self.lesions_mri[self.lesion_index])
+        cam = apply_transform(T_camera_mri, deformed)
         n = len(self.markers_mri)
         markers, lesions = cam[:n], cam[n:]
 
-        tool_markers = _apply(T_camera_tool, self.tool.markers_mm)
+        tool_markers = apply_transform(T_camera_tool, self.tool.markers_mm)
         visible = np.ones(n, bool)
         for i, t0, t1 in self._occlusions:
             if t0 > t:

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from app.world import SimWorld, WorldConfig, final_error, rotation_az_el
+from app.world import SimWorld, WorldConfig, final_error
+from device.steering import rotation
 from mri.model import Lesion, PatientModel
 from mri.phantom import make_phantom
 from tracking.tool import load_tool
@@ -64,7 +65,7 @@ def test_needle_turns_about_the_gear_centre(phantom):
     pivot_b = b.T_camera_tool[:3, :3] @ tool.pivot_mm + b.T_camera_tool[:3, 3]
     np.testing.assert_allclose(pivot_a, pivot_b, atol=1e-9)
     # The axis turned by R(az, el) in the device frame: 20 deg and 10 deg compose to this angle.
-    expected = np.degrees(np.arccos(rotation_az_el(20.0, -10.0)[2, 2]))
+    expected = np.degrees(np.arccos(rotation(20.0, -10.0)[2, 2]))
     assert np.degrees(np.arccos(np.clip(a.axis @ b.axis, -1, 1))) == pytest.approx(expected, abs=1e-6)
     assert np.linalg.norm(a.tip_mm - b.tip_mm) > 10.0  # the tip swings (it is ~100 mm from the pivot)
 
