@@ -104,7 +104,6 @@ class Session:
         )
         self.rig = StereoRig.from_calibration(state.calib)
         self._context = PipelineContext(rig=self.rig, model=state.model, tool=state.tool)
-        self._PipelineContext = PipelineContext
         self.world = world
         self.device_sim = device_sim
         self.operator = operator
@@ -129,8 +128,7 @@ class Session:
         self._tool_seen = 0
         self._phases: list[str] = []
         self._lesion_errors: list[float] = []
-        self._final_error: dict | None = None
-        self._final_truth = None
+        self._final_truth = None  # ground truth when the operator stopped: the final error
         self._final_pending = False
         self._reset_pipeline = False
         self._last_truth = None
@@ -319,9 +317,6 @@ class Session:
         gstate = GuidanceState()
         last_params: Params | None = None
         config = None
-        last_mode = None
-        last_dst_t = -math.inf
-        faces = self.state.model.surface.faces if self.state.model.surface is not None else None
         while not stop.is_set():
             for action, kw in self.state.pop_requests():
                 self._handle_request(action, kw)
@@ -337,10 +332,13 @@ class Session:
             if params is not last_params:
                 config = self._pipeline_config(params)
                 last_params = params
+            context = (
+                self._context
+            )  # one model for the whole frame, even if a re-segmentation lands meanwhile
             result, pstate = process_frame(
                 frame.left,
                 frame.right,
-                context=self._context,
+                context=context,
                 config=config,
                 state=pstate,
                 index=frame.index,
@@ -355,6 +353,9 @@ class Session:
             link_state = self.link.link_state if self.link is not None else "down"
             now = time.monotonic()
             surf = result.surface_camera_mm
+            # Faces of the model this frame was warped with (a re-segmentation replaces the mesh).
+            mesh = context.model.surface
+            faces = mesh.faces if mesh is not None else None
             inp = SteeringInput(
                 t_now=now,
                 result_t_capture=frame.t_capture,
@@ -373,29 +374,22 @@ class Session:
             sstate, decision = steering_step(sstate, inp, self.steering_config)
             latency_ms = None
             if self.link is not None:
-                if decision.send:
-                    if self.link.send_target(decision.az_deg, decision.el_deg):
-                        latency_ms = (time.monotonic() - frame.t_capture) * 1e3
-                        self._sent_set += 1
-                        self._record(
-                            "/device/command",
-                            time.monotonic(),
-                            {"kind": "SET", "az_deg": decision.az_deg, "el_deg": decision.el_deg},
-                        )
-                else:
+                # The link forwards the decision (MOD on change and after a reconnect, DST at its rate, SET
+                # through its own safety gate); the device shows "idle" while its button is released.
+                held = status is not None and status.button
+                forwarded = decision if held else dataclasses.replace(decision, phase="idle")
+                if self.link.apply(forwarded, distance_hz=self.options.distance_rate_hz):
+                    latency_ms = (time.monotonic() - frame.t_capture) * 1e3
+                    self._sent_set += 1
+                    self._record(
+                        "/device/command",
+                        time.monotonic(),
+                        {"kind": "SET", "az_deg": decision.az_deg, "el_deg": decision.el_deg},
+                    )
+                elif not decision.send:
                     self._decisions_refused[decision.reason] = (
                         self._decisions_refused.get(decision.reason, 0) + 1
                     )
-                if (
-                    math.isfinite(decision.distance_mm)
-                    and now - last_dst_t >= 1.0 / self.options.distance_rate_hz
-                ):
-                    self.link.send_distance(decision.distance_mm)
-                    last_dst_t = now
-                mode = decision.phase if (status is not None and status.button) else "idle"
-                if mode != last_mode:
-                    self.link.send_mode(mode)
-                    last_mode = mode
             # Cues.
             breast_ok = (
                 result.registration is not None and result.confidence >= self.steering_config.min_confidence
@@ -455,10 +449,7 @@ class Session:
             if lesion is not None:
                 self._lesion_errors.append(float(np.linalg.norm(lesion.estimate_mm - truth.lesion_mm)))
             self._last_truth = truth
-            if self._final_pending and self._final_error is None:
-                from app.world import final_error
-
-                self._final_error = final_error(truth)
+            if self._final_pending and self._final_truth is None:
                 self._final_truth = truth
 
     def _handle_request(self, action: str, kw: dict) -> None:
@@ -495,7 +486,7 @@ class Session:
         else:
             self._reset_pipeline = True  # different markers: labelling starts from scratch
         self.state.replace_model(model)
-        self._context = self._PipelineContext(rig=self.rig, model=model, tool=self.state.tool)
+        self._context = dataclasses.replace(self._context, model=model)
         self.state.log_event("session", "resegmented", markers=len(model.markers_mm), threshold=threshold)
 
     # -- the scripted operator (demo) ---------------------------------------------------------------------
@@ -562,11 +553,12 @@ class Session:
             device["link_state"] = self.link.link_state
             device["set_sent"] = self._sent_set
             device["refused"] = dict(self._decisions_refused)
-        final = self._final_error
-        if final is None and self._last_truth is not None:
+        truth = self._final_truth if self._final_truth is not None else self._last_truth
+        final = None
+        if truth is not None:  # only the simulated room has ground truth
             from app.world import final_error
 
-            final = final_error(self._last_truth)
+            final = final_error(truth)
         out = {
             "duration_s": elapsed,
             "frames": frames,
@@ -587,7 +579,7 @@ class Session:
             "phases": phases,
             "operator_phases": list(self._operator_phases),
             "final_error_mm": final,
-            "final_error_at": "operator stopped" if self._final_error is not None else "end of run",
+            "final_error_at": "operator stopped" if self._final_truth is not None else "end of run",
             "error": self.error,
         }
         if self._final_truth is not None:
