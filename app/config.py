@@ -10,9 +10,10 @@ from __future__ import annotations
 import dataclasses
 import math
 import tomllib
+import types
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, get_args, get_origin, get_type_hints
+from typing import Any, Literal, Union, get_args, get_origin, get_type_hints
 
 
 @dataclass(frozen=True)
@@ -94,6 +95,17 @@ class IgtlConfig:
 
 
 @dataclass(frozen=True)
+class TrackingConfig:
+    registration: Literal["tps", "rigid"] = "tps"
+    tps_smoothing: float = 0.0  # approximating TPS lambda, >= 0
+    labelling_method: Literal["production", "paper-distance", "paper-permutation"] = "production"
+
+    def __post_init__(self) -> None:
+        if self.tps_smoothing < 0:
+            raise ValueError(f"tracking.tps_smoothing: expected a number >= 0, got {self.tps_smoothing!r}")
+
+
+@dataclass(frozen=True)
 class RunConfig:
     path: Path
     camera: CameraConfig
@@ -106,10 +118,7 @@ class RunConfig:
     guidance: Any = None  # app.guidance.GuidanceConfig
     blobs: Any = None  # tracking.blobs.BlobConfig
     stereo: Any = None  # tracking.stereo.StereoConfig
-    tracking: dict = field(default_factory=dict)  # registration, tps_smoothing, labelling_method
-
-
-_TRACKING_KEYS = {"registration": ("tps", "rigid"), "tps_smoothing": None, "labelling_method": None}
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
 
 
 def _section_types() -> dict[str, type]:
@@ -129,6 +138,7 @@ def _section_types() -> dict[str, type]:
         "guidance": GuidanceConfig,
         "blobs": BlobConfig,
         "stereo": StereoConfig,
+        "tracking": TrackingConfig,
     }
 
 
@@ -142,7 +152,7 @@ def _check_type(where: str, value: Any, hint: Any) -> Any:
         if value not in args:
             raise ValueError(f"{where}: expected one of {list(args)}, got {value!r}")
         return value
-    if origin in (type(int | None),) or (origin is not None and str(origin) == "typing.Union"):
+    if origin in (types.UnionType, Union):
         if value is None and type(None) in args:
             return None
         errors = []
@@ -214,9 +224,9 @@ def load_config(path: str | Path) -> RunConfig:
     except tomllib.TOMLDecodeError as exc:
         raise ValueError(f"{path}: not valid TOML: {exc}") from None
     types = _section_types()
-    unknown = sorted(set(raw) - set(types) - {"tracking"})
+    unknown = sorted(set(raw) - set(types))
     if unknown:
-        raise ValueError(f"{path}: unknown section(s) {unknown}; known: {sorted([*types, 'tracking'])}")
+        raise ValueError(f"{path}: unknown section(s) {unknown}; known: {sorted(types)}")
     for required in ("camera", "files"):
         if required not in raw:
             raise ValueError(f"{path}: missing section [{required}]")
@@ -228,25 +238,6 @@ def load_config(path: str | Path) -> RunConfig:
                 sections[name] = build_section(cls, raw[name], where=name)
             except ValueError as exc:
                 raise ValueError(f"{path}: {exc}") from None
-    tracking = raw.get("tracking", {})
-    if not isinstance(tracking, dict):
-        raise ValueError(f"{path}: tracking: expected a table, got {tracking!r}")
-    for key, value in tracking.items():
-        if key not in _TRACKING_KEYS:
-            raise ValueError(f"{path}: tracking: unknown key {key!r}; known: {sorted(_TRACKING_KEYS)}")
-        choices = _TRACKING_KEYS[key]
-        if choices is not None and value not in choices:
-            raise ValueError(f"{path}: tracking.{key}: expected one of {list(choices)}, got {value!r}")
-    if "labelling_method" in tracking and tracking["labelling_method"] not in (
-        "production",
-        "paper-distance",
-        "paper-permutation",
-    ):
-        raise ValueError(f"{path}: tracking.labelling_method: got {tracking['labelling_method']!r}")
-    if "tps_smoothing" in tracking:
-        v = tracking["tps_smoothing"]
-        if isinstance(v, bool) or not isinstance(v, int | float) or not (math.isfinite(v) and v >= 0):
-            raise ValueError(f"{path}: tracking.tps_smoothing: expected a number >= 0, got {v!r}")
 
     def resolve(p: Path | None, where: str, *, must_exist: bool = True, is_dir: bool = False) -> Path | None:
         if p is None:
@@ -284,5 +275,5 @@ def load_config(path: str | Path) -> RunConfig:
         guidance=sections.get("guidance"),
         blobs=sections.get("blobs"),
         stereo=sections.get("stereo"),
-        tracking=dict(tracking),
+        tracking=sections.get("tracking", TrackingConfig()),
     )

@@ -49,10 +49,8 @@ def build_session(config, *, headless: bool = False, igtl_port: int | None = Non
         changes["blobs"] = config.blobs
     if config.stereo is not None:
         changes["stereo"] = config.stereo
-    if "registration" in config.tracking:
-        changes["registration"] = config.tracking["registration"]
-    if "tps_smoothing" in config.tracking:
-        changes["tps_smoothing"] = float(config.tracking["tps_smoothing"])
+    changes["registration"] = config.tracking.registration
+    changes["tps_smoothing"] = config.tracking.tps_smoothing
     params = default_params(**changes)
     cam = config.camera
     if cam.source == "folder":
@@ -75,8 +73,7 @@ def build_session(config, *, headless: bool = False, igtl_port: int | None = Non
 
         volume = load_volume(config.files.scan)
     pipeline = PipelineConfig(blobs=params.blobs, stereo=params.stereo)
-    if "labelling_method" in config.tracking:
-        pipeline = dataclasses.replace(pipeline, labelling_method=config.tracking["labelling_method"])
+    pipeline = dataclasses.replace(pipeline, labelling_method=config.tracking.labelling_method)
     options = SessionOptions(
         host=config.server.host,
         port=config.server.port,

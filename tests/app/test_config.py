@@ -35,7 +35,7 @@ def test_example_config_loads_with_paths_relative_to_it(cfg_dir: Path):
     assert cfg.server.host == "127.0.0.1"
     assert cfg.blobs.threshold == 200
     assert cfg.steering.max_age_ms == 200.0 and cfg.steering.cone_deg == 5.0
-    assert cfg.tracking["registration"] == "tps"
+    assert cfg.tracking.registration == "tps"
 
 
 @pytest.mark.parametrize(
