@@ -20,6 +20,8 @@ from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
+from app.recording import jsonable
+
 if TYPE_CHECKING:
     from device.link import DeviceStatus, LinkStats
     from device.steering import SteeringDecision
@@ -170,7 +172,7 @@ class SharedState:
                 if changes["lesion"] not in names:
                     raise ValueError(f"lesion: expected one of {names}, got {changes['lesion']!r}")
             self._params = new
-        detail = {k: _plain(v) for k, v in changes.items() if getattr(old, k) != v}
+        detail = {k: jsonable(v) for k, v in changes.items() if getattr(old, k) != v}
         if detail:
             self._add_event(source, "params", detail)
             self.params_changed.set()
@@ -215,7 +217,7 @@ class SharedState:
             return [e for e in self._events if e.seq > seq]
 
     def log_event(self, source: str, kind: str, **detail: Any) -> Event:
-        return self._add_event(source, kind, {k: _plain(v) for k, v in detail.items()})
+        return self._add_event(source, kind, {k: jsonable(v) for k, v in detail.items()})
 
     def _add_event(self, source: str, kind: str, detail: dict) -> Event:
         with self._lock:
@@ -237,7 +239,7 @@ class SharedState:
     def request(self, action: str, source: str = "gui", **kw: Any) -> None:
         with self._lock:
             self._requests.append((action, kw))
-        self._add_event(source, "request", {"action": action, **{k: _plain(v) for k, v in kw.items()}})
+        self._add_event(source, "request", {"action": action, **{k: jsonable(v) for k, v in kw.items()}})
 
     def pop_requests(self) -> list[tuple[str, dict]]:
         with self._lock:
@@ -248,16 +250,3 @@ class SharedState:
     def replace_model(self, model: PatientModel) -> None:
         with self._lock:
             self.model = model
-
-
-def _plain(value: Any) -> Any:
-    """A JSON-friendly copy of a parameter value (dataclasses become dicts)."""
-    if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        return {k: _plain(v) for k, v in dataclasses.asdict(value).items()}
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, tuple | list):
-        return [_plain(v) for v in value]
-    return value

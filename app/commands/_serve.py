@@ -15,16 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from app.commands._args import info
-
-
-def _jsonable(o: Any) -> Any:
-    import numpy as np
-
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, np.generic):
-        return o.item()
-    return str(o)
+from app.recording import jsonable
 
 
 def serve(
@@ -64,7 +55,8 @@ def serve(
             signal.signal(s, h)
     summary = session.summary()
     if summary_path is not None:
-        summary_path.write_text(json.dumps(summary, indent=2, default=_jsonable) + "\n", encoding="utf-8")
+        # Strict JSON: numpy values become plain numbers and NaN becomes null (the CLI convention).
+        summary_path.write_text(json.dumps(jsonable(summary), indent=2) + "\n", encoding="utf-8")
         info(f"{name}: summary written to {summary_path}")
     if session.failed.is_set():
         print(f"breastnav: error: {name}: {session.error}", file=sys.stderr)
