@@ -380,9 +380,9 @@ class SceneView:
         if seg is None:
             self.tool_points.visible = self.tool_frame.visible = self.needle.visible = False
         else:
-            self._set_points(
-                self.tool_points, pts[np.asarray(result.tool.point_indices, dtype=int)], colors.TOOL_MARKER
-            )
+            idx = np.asarray(result.tool.point_indices, dtype=int)
+            # -1: a tool marker not seen (the pose was tracked from the other three); not pts[-1].
+            self._set_points(self.tool_points, pts[idx[idx >= 0]], colors.TOOL_MARKER)
             wxyz, pos = _pose(np.asarray(result.tool.T_camera_tool, dtype=float))
             self.tool_frame.wxyz, self.tool_frame.position = wxyz, pos
             self.tool_frame.visible = True

@@ -450,3 +450,22 @@ def test_publisher_thread_runs_and_stops(control, app_state):
 def test_rate_validation(viser_server, app_state):
     with pytest.raises(ValueError, match="rate_hz: expected 0 < rate_hz <= 30"):
         Viewer(viser_server, app_state, controls=False, rate_hz=60.0)
+
+
+def test_tool_tracked_from_three_markers_draws_three(viser_server, app_parts):
+    """point_indices holds -1 for a tool marker not seen: it must not draw the last point in its place."""
+    import dataclasses
+
+    from app.state import SharedState, default_params
+
+    r = app_parts.result
+    idx = np.asarray(r.tool.point_indices).copy()
+    idx[1] = -1
+    r3 = dataclasses.replace(r, tool=dataclasses.replace(r.tool, point_indices=idx, n_markers=3))
+    state = SharedState(
+        model=app_parts.model, calib=app_parts.calib, tool=app_parts.tool, params=default_params()
+    )
+    state.update(result=r3)
+    v = Viewer(viser_server, state, controls=False)
+    v.publish_once(heavy=True)
+    np.testing.assert_allclose(v.scene.tool_points.points, r.points.points_mm[idx[idx >= 0]] * MM, atol=1e-6)
