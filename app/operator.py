@@ -57,7 +57,6 @@ class ScriptedOperator:
         self._backed_mm = 0.0
         self._last_along = math.inf
         self._last_t: float | None = None
-        self.done_t: float | None = None
 
     def act(self, t: float, snapshot: Snapshot, now: float) -> OperatorAction:
         """t: seconds since the session started; now: time.monotonic() (to judge the snapshot's age)."""
@@ -106,7 +105,6 @@ class ScriptedOperator:
         if self.phase == "holding":
             if self._stopped_at is not None and t - self._stopped_at >= c.release_after_s:
                 self.phase = "done"
-                self.done_t = t
             return OperatorAction(self.phase == "holding", 0.0, self.phase)
         return OperatorAction(False, 0.0, "done")
 
