@@ -6,8 +6,6 @@ phantom segmentation, simulated camera, the pipeline, the device firmware behind
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 
@@ -16,15 +14,6 @@ from app.session import SessionOptions, build_demo
 pytestmark = [pytest.mark.browser, pytest.mark.slow, pytest.mark.timeout(240)]
 
 CONTROLS_JS = "() => document.querySelectorAll('[role=slider], input[type=range], select').length"
-
-
-def _wait(predicate, timeout: float, what: str) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return
-        time.sleep(0.1)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
 def test_demo_procedure_seen_from_the_bedside_and_by_observers(tmp_path, chromium_launch):
@@ -47,7 +36,9 @@ def test_demo_procedure_seen_from_the_bedside_and_by_observers(tmp_path, chromiu
             observers = [observer]
             # Now the scripted operator aligns and inserts while both pages watch; the bedside page hears the cues.
             session.start_operator()
-            _wait(session.done.is_set, 150, "the scripted procedure to finish")
+            assert session.done.wait(150), (
+                "timed out after 150 s waiting for the scripted procedure to finish"
+            )
             log = bedside.evaluate("() => window.breastnav.log.map(c => c.kind)")
             shot = np.frombuffer(bedside.screenshot(type="png"), dtype=np.uint8)
             obs_controls = [o.evaluate(CONTROLS_JS) for o in observers]
@@ -57,8 +48,8 @@ def test_demo_procedure_seen_from_the_bedside_and_by_observers(tmp_path, chromiu
     finally:
         session.stop()
     s = session.summary()
-    assert s["error"] is None
+    assert s["error"] is None, s["error"]
     assert "aligned" in log and "beep" in log and "target_reached" in log, log
-    assert bed_controls > 0 and obs_controls == [0]
-    assert s["final_error_mm"]["norm"] < 5.0
-    assert s["frames"] > 150
+    assert bed_controls > 0 and obs_controls == [0], (bed_controls, obs_controls)
+    assert s["final_error_mm"]["norm"] < 5.0, (s["final_error_mm"], s["operator_phases"])
+    assert s["frames"] > 150, s["frames"]
