@@ -20,6 +20,7 @@ import viser
 import viser.transforms as vtf
 
 from app import colors
+from tracking.geometry import homogeneous, kabsch
 
 MM = 1e-3  # scene units per millimetre
 UP = (0.0, -1.0, 0.0)  # camera -y is "up" on screen
@@ -42,24 +43,6 @@ class View:
     look_at: np.ndarray
     up: np.ndarray
     fov_rad: float | None = None
-
-
-def kabsch(fixed: np.ndarray, moving: np.ndarray) -> np.ndarray:
-    """(4, 4) rigid T_fixed_moving minimising sum |fixed - T moving|^2 (no reflection).
-
-    Args:
-        fixed: (N, 3) points, N >= 3.
-        moving: (N, 3) points in the same order.
-    """
-    cf, cm = fixed.mean(axis=0), moving.mean(axis=0)
-    h = (moving - cm).T @ (fixed - cf)
-    u, _, vt = np.linalg.svd(h)
-    d = np.sign(np.linalg.det(vt.T @ u.T)) or 1.0
-    r = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
-    t = np.eye(4)
-    t[:3, :3] = r
-    t[:3, 3] = cf - r @ cm
-    return t
 
 
 def live_centre_mm(result: Any) -> np.ndarray | None:
@@ -448,7 +431,7 @@ class SceneView:
             m = np.asarray(result.markers_camera_mm, dtype=float)
             ok = np.all(np.isfinite(m), axis=1) if m.shape == markers.shape else np.zeros(0, bool)
             if ok.sum() >= 3:
-                t = kabsch(m[ok], markers[ok])
+                t = homogeneous(*kabsch(m[ok], markers[ok])[:2])
         if t is None:
             t = self.T_camera_mri_display
         if t is None:

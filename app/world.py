@@ -24,7 +24,7 @@ import numpy as np
 
 from device.steering import rotation
 from mri.model import PatientModel
-from tracking.registration import apply_transform
+from tracking.geometry import apply_transform
 from tracking.sim import tissue
 from tracking.tool import T_tool_needle0, ToolDefinition
 

@@ -11,7 +11,7 @@ MODEL.json layout (all coordinates scanner RAS mm):
   "provenance": {...}                                   # where it came from: scan, parameters, versions, time
 }
 ```
-Pairwise marker distances (the model's distance matrix) are derived, never stored: `distance_matrix(markers)`.
+Pairwise marker distances (the model's distance matrix) are derived, never stored: `tracking.geometry.pairwise_distances(markers)`.
 """
 
 from __future__ import annotations
@@ -98,12 +98,6 @@ class PatientModel:
             if les.name == name:
                 return les
         raise ValueError(f"no lesion named {name!r}; the model has {[les.name for les in self.lesions]}")
-
-
-def distance_matrix(points: np.ndarray) -> np.ndarray:
-    """(N, N) Euclidean distances between the rows of `points` (N, 3)."""
-    p = np.asarray(points, dtype=np.float64)
-    return np.linalg.norm(p[:, None, :] - p[None, :, :], axis=-1)
 
 
 # ---------------------------------------------------------------------------------------------------- PLY I/O

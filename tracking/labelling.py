@@ -40,34 +40,14 @@ from typing import Literal
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from tracking.geometry import kabsch, pairwise_distances
+
 Method = Literal["production", "paper-distance", "paper-permutation"]
 METHODS: tuple[str, ...] = ("production", "paper-distance", "paper-permutation")
 _BIG = 1e9
 
 
 # ------------------------------------------------------------------------------------------------ helpers
-
-
-def _pairwise(p: np.ndarray) -> np.ndarray:
-    """(K, K) Euclidean distances between the rows of p (K, 3)."""
-    d = p[:, None, :] - p[None, :, :]
-    return np.sqrt(np.einsum("ijk,ijk->ij", d, d))
-
-
-def _kabsch(fixed: np.ndarray, moving: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-    """Proper rotation R, translation t with fixed ~ R @ moving + t, and the RMS residual (mm)."""
-    n = len(fixed)
-    cf = fixed.sum(axis=0) / n
-    cm = moving.sum(axis=0) / n
-    h = (moving - cm).T @ (fixed - cf)
-    u, _, vt = np.linalg.svd(h)
-    r = vt.T @ u.T
-    if np.linalg.det(r) < 0:  # reflection guard
-        vt[2] *= -1.0
-        r = vt.T @ u.T
-    t = cf - r @ cm
-    res = fixed - (moving @ r.T + t)
-    return r, t, math.sqrt(float(np.einsum("ij,ij->", res, res)) / n)
 
 
 def _affine_predict(src: np.ndarray, dst: np.ndarray, query: np.ndarray) -> np.ndarray:
@@ -78,7 +58,7 @@ def _affine_predict(src: np.ndarray, dst: np.ndarray, query: np.ndarray) -> np.n
         # a badly conditioned affine (near-coplanar markers) extrapolates wildly: check its fit first
         if np.linalg.cond(a) < 1e4:
             return np.hstack([query, np.ones((len(query), 1))]) @ coef
-    r, t, _ = _kabsch(dst, src)
+    r, t, _ = kabsch(dst, src)
     return query @ r.T + t
 
 
@@ -130,7 +110,7 @@ def _tool_table(tool_bytes: bytes) -> tuple[np.ndarray, tuple[int, int, int, int
     segment), handedness (sign of the signed volume of markers 1-3 about marker 0), centred markers and their
     sum of squares."""
     tool = np.frombuffer(tool_bytes, dtype=np.float64).reshape(4, 3)
-    lengths = _pairwise(tool)[_IU4]
+    lengths = pairwise_distances(tool)[_IU4]
     k = int(np.argmax(lengths))
     a, b = int(_IU4[0][k]), int(_IU4[1][k])
     c, d = (m for m in range(4) if m not in (a, b))
@@ -168,7 +148,7 @@ def find_tool(points_mm: np.ndarray, tool_markers_mm: np.ndarray, *, tolerance_m
         p = pts[idx]
     if len(p) < 4:
         return None
-    dp = _pairwise(p)
+    dp = pairwise_distances(p)
     np.fill_diagonal(dp, -1e6)
     tol = float(tolerance_mm)
     lengths, (a, b, c, d), sign_tool, tool_c, tool_ss = _tool_table(tool.tobytes())
@@ -415,7 +395,7 @@ def _reacquire(
     labels = -np.ones(n, dtype=np.int64)
     if k < config.min_markers:
         return labels, 0.0, math.inf, 0
-    dp = _pairwise(p)
+    dp = pairwise_distances(p)
     tm = config.model_abs_mm + config.model_rel * dm
     resid = dp[None, None, :, :] - dm[:, :, None, None]  # (N, N, K, K)
     comp = np.abs(resid) <= tm[:, :, None, None]
@@ -509,7 +489,7 @@ def _reacquire(
     # a marker whose distances fit much worse than the others' (the deformation actually present) is a stand-in
     while config.outlier_factor > 0 and (lab >= 0).sum() > config.min_markers:
         sel = np.flatnonzero(lab >= 0)
-        dr = _pairwise(p[lab[sel]]) - dm[(sel[:, None], sel[None, :])]
+        dr = pairwise_distances(p[lab[sel]]) - dm[(sel[:, None], sel[None, :])]
         per = np.sqrt((dr**2).sum(axis=1) / (len(sel) - 1))  # rms distance residual per marker, mm
         w = int(np.argmax(per))
         others = np.median(np.delete(per, w))
@@ -550,7 +530,7 @@ def _state_after_reacquire(
         positions_mm=pos,
         velocity_mm=np.zeros((n, 3)),
         uncertainty_mm=unc,
-        ref_distances_mm=_pairwise(pos),
+        ref_distances_mm=pairwise_distances(pos),
         labels=lab.copy(),
         seen=found.copy(),
         lost=False,
@@ -669,7 +649,7 @@ def _track(
             if len(sel) < 2:
                 break
             dref = state.ref_distances_mm[(sel[:, None], sel[None, :])]
-            r = np.abs(_pairwise(p[lab[sel]]) - dref) / (strain_abs + config.strain_rel * dref)
+            r = np.abs(pairwise_distances(p[lab[sel]]) - dref) / (strain_abs + config.strain_rel * dref)
             nv = (r > 1.0).sum(axis=1)
             if not nv.any():
                 resid2 = r[_triu(len(sel))]
@@ -682,7 +662,7 @@ def _track(
             if len(sel) < 3:
                 break
             q = p[lab[sel]]
-            r_, t_, _ = _kabsch(q, state.positions_mm[sel])
+            r_, t_, _ = kabsch(q, state.positions_mm[sel])
             res = np.linalg.norm(q - (state.positions_mm[sel] @ r_.T + t_), axis=1)
             w = int(np.argmax(res))
             if res[w] <= reappear or len(sel) <= 3:
@@ -710,7 +690,7 @@ def _track(
             revert[bad] = True
             sel = np.flatnonzero(lab >= 0)
             q = p[lab[sel]]
-            r_, t_, _ = _kabsch(q, state.positions_mm[sel])
+            r_, t_, _ = kabsch(q, state.positions_mm[sel])
             res = np.linalg.norm(q - (state.positions_mm[sel] @ r_.T + t_), axis=1)
     # an anchored marker lost right after being (re-)found was probably a flicker: back to its old position
     revert |= has_anchor & (lab < 0) & (age <= 1)
@@ -769,7 +749,7 @@ def _track(
     sel = np.flatnonzero(found)
     q = p[lab[sel]]
     # a wrong lock drifts away from the model: check the tracked distances against it, loosely
-    dobs = _pairwise(q)
+    dobs = pairwise_distances(q)
     dmod = dm[(sel[:, None], sel[None, :])]
     iu = _triu(nf)
     mviol = np.mean(np.abs(dobs - dmod)[iu] > (config.model_abs_mm + config.model_rel * dmod)[iu])
@@ -874,7 +854,7 @@ def _paper_distance(
     lab = -np.ones(n, dtype=np.int64)
     if len(p) == 0:
         return lab, np.full(n, np.inf)
-    cost = _row_match_cost(_pairwise(p), dm, cap=2.0 * config.distance_accept_mm)
+    cost = _row_match_cost(pairwise_distances(p), dm, cap=2.0 * config.distance_accept_mm)
     cost[cost > config.distance_accept_mm] = np.inf
     prev_d = None
     if prev is not None:
@@ -915,7 +895,7 @@ def _paper_permutation(
     k = len(p)
     lam2 = config.missing_penalty_mm**2
     npairs = n * (n - 1) // 2
-    dp = _pairwise(p)
+    dp = pairwise_distances(p)
     # C[a, u, ja, j] over point indices 0..K (K = missing)
     c = np.full((n, n, k + 1, k + 1), lam2)
     c[:, :, :k, :k] = (dp[None, None] - dm[:, :, None, None]) ** 2
@@ -1051,7 +1031,7 @@ def label_markers(
             )
         if not np.array_equal(state.model_mm, model):
             state = None  # another model (e.g. reloaded): its labels mean nothing here, start again
-    dm = state.model_distances_mm if state is not None else _pairwise(model)
+    dm = state.model_distances_mm if state is not None else pairwise_distances(model)
     cand = np.flatnonzero(usable)
     p = pts[cand]
 

@@ -19,6 +19,8 @@ from typing import Literal
 import numpy as np
 from scipy.spatial.distance import cdist
 
+from tracking.geometry import homogeneous, kabsch
+
 MIN_TPS_MARKERS = 5
 MIN_RIGID_MARKERS = 3
 
@@ -51,22 +53,6 @@ class RigidFit:
     residuals_mm: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
-def _kabsch(fixed: np.ndarray, moving: np.ndarray) -> np.ndarray:
-    cf = fixed.mean(axis=0)
-    cm = moving.mean(axis=0)
-    h = (moving - cm).T @ (fixed - cf)
-    u, _, vt = np.linalg.svd(h)
-    d = np.eye(3)
-    # Reflection guard (Arun's degenerate case): force det(R) = +1.
-    if np.linalg.det(vt.T @ u.T) < 0:
-        d[2, 2] = -1.0
-    r = vt.T @ d @ u.T
-    T = np.eye(4)
-    T[:3, :3] = r
-    T[:3, 3] = cf - r @ cm
-    return T
-
-
 def fit_rigid(fixed: np.ndarray, moving: np.ndarray) -> RigidFit:
     """Least-squares rotation and translation mapping `moving` onto `fixed` (Arun/Kabsch, no reflection).
 
@@ -87,24 +73,9 @@ def fit_rigid(fixed: np.ndarray, moving: np.ndarray) -> RigidFit:
         raise ValueError(
             f"moving: points are collinear or coincident (singular values {s.round(6).tolist()})"
         )
-    T = _kabsch(f, m)
+    T = homogeneous(*kabsch(f, m)[:2])
     res = np.linalg.norm(m @ T[:3, :3].T + T[:3, 3] - f, axis=1)
     return RigidFit(T_fixed_moving=T, fre_mm=float(np.sqrt(np.mean(res**2))), residuals_mm=res)
-
-
-def invert_transform(T: np.ndarray) -> np.ndarray:
-    """Inverse of a rigid 4x4 transform (R^T, -R^T t)."""
-    T = np.asarray(T, dtype=np.float64)
-    out = np.eye(4)
-    out[:3, :3] = T[:3, :3].T
-    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
-    return out
-
-
-def apply_transform(T: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """(K, 3) points mapped by a 4x4 transform."""
-    p = np.asarray(points, dtype=np.float64)
-    return p @ T[:3, :3].T + T[:3, 3]
 
 
 # ------------------------------------------------------------------------------------------------------- TPS

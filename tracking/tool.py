@@ -30,6 +30,8 @@ from typing import Any
 
 import numpy as np
 
+from tracking.geometry import kabsch
+
 FORMAT = "breastnav-tool"
 VERSION = 1
 DEFAULT_TOOL_PATH = Path(__file__).resolve().parent / "data" / "needle_guide.tool.json"
@@ -69,20 +71,6 @@ def _positive(value: Any, field: str) -> float:
     return v
 
 
-def _best_fit_rms(fixed: np.ndarray, moving: np.ndarray, *, mirrored: bool) -> float:
-    """RMS residual of the best fit of `moving` onto `fixed` by a rotation (det +1) or, with `mirrored`, by a
-    reflection (det -1), after removing the centroids."""
-    a = moving - moving.mean(axis=0)
-    b = fixed - fixed.mean(axis=0)
-    u, _, vt = np.linalg.svd(a.T @ b)
-    d = np.eye(3)
-    want = -1.0 if mirrored else 1.0
-    if np.sign(np.linalg.det(vt.T @ u.T)) != want:
-        d[2, 2] = -1.0
-    r = vt.T @ d @ u.T
-    return float(np.sqrt(np.mean(np.sum((a @ r.T - b) ** 2, axis=1))))
-
-
 def segment_lengths(markers_mm: np.ndarray) -> np.ndarray:
     """(6,) distances between the 4 markers, in the order of pairs (0,1) (0,2) (0,3) (1,2) (1,3) (2,3)."""
     m = np.asarray(markers_mm, dtype=np.float64)
@@ -112,12 +100,12 @@ def check_geometry(
             )
     for perm in itertools.permutations(range(4)):
         moved = m[list(perm)]
-        if perm != (0, 1, 2, 3) and _best_fit_rms(m, moved, mirrored=False) < symmetry_tolerance_mm:
+        if perm != (0, 1, 2, 3) and kabsch(m, moved)[2] < symmetry_tolerance_mm:
             raise ValueError(
                 f"markers_mm: relabelling {perm} fits the markers onto themselves by a rotation, "
                 "so the labelling is ambiguous"
             )
-        if _best_fit_rms(m, moved, mirrored=True) < symmetry_tolerance_mm:
+        if kabsch(m, moved, mirrored=True)[2] < symmetry_tolerance_mm:
             what = "the markers are (nearly) coplanar" if perm == (0, 1, 2, 3) else f"relabelling {perm}"
             raise ValueError(
                 f"markers_mm: geometry is mirror-symmetric ({what}: the mirror image fits within "

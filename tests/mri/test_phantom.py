@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mri.model import distance_matrix
 from mri.phantom import make_phantom, phantom_model, skin_signed_distance
+from tracking.geometry import pairwise_distances as distance_matrix
 
 SMALL = {"shape": (160, 160, 112), "spacing_mm": 1.25}
 

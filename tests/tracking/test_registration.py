@@ -9,12 +9,11 @@ from hypothesis import strategies as st
 from scipy.interpolate import RBFInterpolator
 from scipy.spatial.transform import Rotation
 
+from tracking.geometry import apply_transform
 from tracking.registration import (
-    apply_transform,
     expected_lesion_error,
     fit_breast,
     fit_rigid,
-    invert_transform,
     rigid_tre_rms,
     tps_weights,
 )
@@ -46,14 +45,6 @@ def test_kabsch_recovers_a_known_pose(seed):
     fit = fit_rigid(apply_transform(T, moving), moving)
     assert np.allclose(fit.T_fixed_moving, T, atol=1e-8)
     assert fit.fre_mm < 1e-8
-
-
-@settings(max_examples=40, deadline=None)
-@given(seeds)
-def test_transform_times_inverse_is_identity(seed):
-    T = _pose(np.random.default_rng(seed))
-    assert np.allclose(T @ invert_transform(T), np.eye(4), atol=1e-10)
-    assert np.allclose(invert_transform(T) @ T, np.eye(4), atol=1e-10)
 
 
 @settings(max_examples=40, deadline=None)

@@ -24,12 +24,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-
-def _unit(v: np.ndarray) -> np.ndarray:
-    n = float(np.linalg.norm(v))
-    if n == 0 or not np.isfinite(n):
-        raise ValueError(f"expected a non-zero finite vector, got {np.asarray(v).tolist()}")
-    return np.asarray(v, dtype=np.float64) / n
+from tracking.geometry import unit
 
 
 @dataclass(frozen=True)
@@ -63,7 +58,7 @@ class BreastBody:
             raise ValueError(f"contact_radius_mm: expected a positive number, got {self.contact_radius_mm!r}")
         object.__setattr__(self, "centre_mm", c)
         object.__setattr__(self, "semi_axes_mm", a)
-        object.__setattr__(self, "anterior", _unit(np.asarray(self.anterior, dtype=np.float64)))
+        object.__setattr__(self, "anterior", unit(np.asarray(self.anterior, dtype=np.float64)))
 
     @classmethod
     def from_phantom(cls, body: dict[str, Any], **kwargs: Any) -> BreastBody:
@@ -82,10 +77,10 @@ class BreastBody:
 
     def skin_point(self, direction: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Skin point of the ellipsoid along `direction` from the centre, and its outward unit normal."""
-        d = _unit(direction)
+        d = unit(direction)
         s = 1.0 / np.sqrt(np.sum((d / self.semi_axes_mm) ** 2))
         p = self.centre_mm + s * d
-        n = _unit((p - self.centre_mm) / self.semi_axes_mm**2)
+        n = unit((p - self.centre_mm) / self.semi_axes_mm**2)
         return p, n
 
     def outward_normal(self, point_mm: np.ndarray) -> np.ndarray:
@@ -93,7 +88,7 @@ class BreastBody:
         q = (np.asarray(point_mm, dtype=np.float64) - self.centre_mm) / self.semi_axes_mm**2
         if not np.any(q):
             return self.anterior.copy()
-        return _unit(q)
+        return unit(q)
 
 
 DEFAULT_BODY = BreastBody()
@@ -129,7 +124,7 @@ class TissueLoads:
             object.__setattr__(self, name, v)
         if not np.isfinite(self.sag_mm):
             raise ValueError(f"sag_mm: expected a finite number, got {self.sag_mm!r}")
-        object.__setattr__(self, "gravity", _unit(np.asarray(self.gravity, dtype=np.float64)))
+        object.__setattr__(self, "gravity", unit(np.asarray(self.gravity, dtype=np.float64)))
 
 
 def _half_space(d: np.ndarray, normal_in: np.ndarray, push: np.ndarray, body: BreastBody) -> np.ndarray:
@@ -143,7 +138,7 @@ def _half_space(d: np.ndarray, normal_in: np.ndarray, push: np.ndarray, body: Br
     e1 = (
         pt / qt
         if qt > 1e-12
-        else _unit(np.cross(n, [1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.cross(n, [0, 1.0, 0]))
+        else unit(np.cross(n, [1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.cross(n, [0, 1.0, 0]))
     )
     e2 = np.cross(n, e1)
     x = d @ e1
@@ -230,7 +225,7 @@ def random_loads(
     if not np.isfinite(scale) or scale < 0:
         raise ValueError(f"scale: expected a number >= 0, got {scale!r}")
     if target_mm is not None:
-        axis = _unit(
+        axis = unit(
             np.asarray(target_mm, dtype=np.float64) - body.centre_mm + 0.3 * body.depth_mm * body.anterior
         )
     else:
@@ -240,7 +235,7 @@ def random_loads(
     for attempt in range(200):
         # widen the cone slowly if the markers crowd the preferred entry region
         tilt = np.radians(rng.uniform(0.0, max_tilt + 0.25 * attempt))
-        perp = _unit(np.cross(axis, rng.normal(size=3)))
+        perp = unit(np.cross(axis, rng.normal(size=3)))
         direction = np.cos(tilt) * axis + np.sin(tilt) * perp
         contact, outward = body.skin_point(direction)
         if (
@@ -249,13 +244,13 @@ def random_loads(
             or np.min(np.linalg.norm(avoid - contact, axis=1)) >= clearance_mm
         ):
             break
-    tangent = _unit(np.cross(outward, rng.normal(size=3)))
+    tangent = unit(np.cross(outward, rng.normal(size=3)))
     push = scale * (-rng.uniform(8.0, 17.0) * outward + rng.uniform(0.0, 5.5) * tangent)
     g = rng.normal(size=3)
-    g = _unit(g - 0.6 * (g @ body.anterior) * body.anterior - 0.8 * body.anterior)  # mostly posterior/lateral
+    g = unit(g - 0.6 * (g @ body.anterior) * body.anterior - 0.8 * body.anterior)  # mostly posterior/lateral
     rot = rng.normal(size=3)
-    rot = scale * rng.uniform(0.0, 2.0) * _unit(rot) if rigid else np.zeros(3)
-    trans = scale * rng.uniform(0.0, 3.0) * _unit(rng.normal(size=3)) if rigid else np.zeros(3)
+    rot = scale * rng.uniform(0.0, 2.0) * unit(rot) if rigid else np.zeros(3)
+    trans = scale * rng.uniform(0.0, 3.0) * unit(rng.normal(size=3)) if rigid else np.zeros(3)
     return TissueLoads(
         contact_mm=contact,
         push_mm=push,

@@ -1,0 +1,90 @@
+"""tracking/geometry.py: Kabsch (proper and mirrored), 4x4 transforms, unit vectors, tilts."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
+from tracking.geometry import (
+    apply_transform,
+    homogeneous,
+    invert_transform,
+    kabsch,
+    pairwise_distances,
+    perpendicular_basis,
+    tilt,
+    unit,
+)
+
+seeds = st.integers(min_value=0, max_value=2**31 - 1)
+
+
+def _pose(rng: np.random.Generator) -> np.ndarray:
+    return homogeneous(Rotation.random(random_state=rng).as_matrix(), rng.uniform(-300, 300, 3))
+
+
+@settings(max_examples=40, deadline=None)
+@given(seeds)
+def test_transform_times_inverse_is_identity(seed):
+    T = _pose(np.random.default_rng(seed))
+    assert np.allclose(T @ invert_transform(T), np.eye(4), atol=1e-10)
+    assert np.allclose(invert_transform(T) @ T, np.eye(4), atol=1e-10)
+
+
+@settings(max_examples=40, deadline=None)
+@given(seeds)
+def test_kabsch_recovers_a_known_pose_without_reflection(seed):
+    rng = np.random.default_rng(seed)
+    moving = rng.uniform(-50, 50, (5, 3))
+    T = _pose(rng)
+    r, t, rms = kabsch(apply_transform(T, moving), moving)
+    assert np.allclose(homogeneous(r, t), T, atol=1e-8)
+    assert np.linalg.det(r) == pytest.approx(1.0)
+    assert rms < 1e-8
+
+
+def test_kabsch_never_returns_a_reflection_but_mirrored_fits_one():
+    rng = np.random.default_rng(3)
+    moving = rng.uniform(-50, 50, (6, 3))
+    mirror = moving * np.array([1.0, 1.0, -1.0])
+    r, _, rms = kabsch(mirror, moving)
+    assert np.linalg.det(r) == pytest.approx(1.0)
+    assert rms > 1.0  # a rotation cannot fit a mirror image of a non-planar set
+    r_m, _, rms_m = kabsch(mirror, moving, mirrored=True)
+    assert np.linalg.det(r_m) == pytest.approx(-1.0)
+    assert rms_m < 1e-8
+
+
+def test_apply_transform_keeps_the_shape_of_one_point():
+    T = homogeneous(np.eye(3), [1.0, 2.0, 3.0])
+    assert apply_transform(T, np.zeros(3)).shape == (3,)
+    assert np.allclose(apply_transform(T, np.zeros((2, 3))), [[1, 2, 3], [1, 2, 3]])
+
+
+def test_unit_rejects_zero_length():
+    with pytest.raises(ValueError, match="non-zero finite vector"):
+        unit(np.zeros(3))
+
+
+@settings(max_examples=30, deadline=None)
+@given(seeds, st.floats(0.0, 90.0), st.floats(0.0, 2 * math.pi))
+def test_tilt_turns_by_the_asked_angle(seed, angle, azimuth):
+    d = unit(np.random.default_rng(seed).normal(size=3))
+    out = tilt(d, angle, azimuth)
+    assert np.linalg.norm(out) == pytest.approx(1.0)
+    assert math.degrees(math.acos(np.clip(out @ d, -1, 1))) == pytest.approx(angle, abs=1e-6)
+    u, v = perpendicular_basis(d)
+    assert np.allclose(np.cross(u, v), d, atol=1e-12)
+
+
+def test_pairwise_distances_are_symmetric_with_zero_diagonal():
+    p = np.array([[0.0, 0, 0], [3, 4, 0], [0, 0, 12]])
+    d = pairwise_distances(p)
+    assert np.allclose(d, d.T)
+    assert np.allclose(np.diag(d), 0)
+    assert d[0, 1] == pytest.approx(5.0)

@@ -1,0 +1,100 @@
+"""Rigid geometry shared by every layer: Kabsch, 4x4 transforms, unit vectors, tilts.
+
+The one home of these: `tracking.registration.fit_rigid` (validated, for callers' data), the labeller's and the
+tool finder's inner loops, the viewer and the simulated world all call `kabsch` here.
+
+Transforms are 4x4 and named `T_target_source` (maps points from `source` into `target`). Units mm, degrees.
+Pure: functions on numpy arrays, no state.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+def unit(v: np.ndarray) -> np.ndarray:
+    """`v` scaled to length 1.
+
+    Raises:
+        ValueError if `v` has zero or non-finite length.
+    """
+    a = np.asarray(v, dtype=np.float64)
+    n = float(np.linalg.norm(a))
+    if n == 0 or not math.isfinite(n):
+        raise ValueError(f"expected a non-zero finite vector, got {a.tolist()}")
+    return a / n
+
+
+def homogeneous(R: np.ndarray | None = None, t: np.ndarray | None = None) -> np.ndarray:  # noqa: N803
+    """(4, 4) transform from a rotation (3, 3) and a translation (3,) (identity where omitted)."""
+    T = np.eye(4)
+    if R is not None:
+        T[:3, :3] = R
+    if t is not None:
+        T[:3, 3] = np.asarray(t, dtype=np.float64).reshape(3)
+    return T
+
+
+def apply_transform(T: np.ndarray, points: np.ndarray) -> np.ndarray:  # noqa: N803
+    """Points (K, 3) or one point (3,) mapped by a 4x4 transform (same shape back)."""
+    p = np.asarray(points, dtype=np.float64)
+    return p @ T[:3, :3].T + T[:3, 3]
+
+
+def invert_transform(T: np.ndarray) -> np.ndarray:  # noqa: N803
+    """Inverse of a rigid 4x4 transform (R^T, -R^T t)."""
+    T = np.asarray(T, dtype=np.float64)
+    out = np.eye(4)
+    out[:3, :3] = T[:3, :3].T
+    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
+    return out
+
+
+def kabsch(
+    fixed: np.ndarray, moving: np.ndarray, *, mirrored: bool = False
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """Least-squares R, t with fixed ~ R @ moving + t (Arun/Kabsch with the reflection guard), and the RMS
+    residual. Not validated (hot loops call it); `tracking.registration.fit_rigid` is the checked entry point.
+
+    Args:
+        fixed: (N, 3) mm, N >= 3.
+        moving: (N, 3) mm, same order.
+        mirrored: fit the best *reflection* (det R = -1) instead of a rotation: how well a mirror image fits.
+    Returns:
+        (R (3, 3), t (3,), rms_mm).
+    """
+    n = len(fixed)
+    cf = fixed.sum(axis=0) / n
+    cm = moving.sum(axis=0) / n
+    h = (moving - cm).T @ (fixed - cf)
+    u, _, vt = np.linalg.svd(h)
+    d = np.ones(3)
+    if (np.linalg.det(vt.T @ u.T) < 0) != mirrored:
+        d[2] = -1.0
+    r = (vt.T * d) @ u.T
+    t = cf - r @ cm
+    res = fixed - (moving @ r.T + t)
+    return r, t, math.sqrt(float(np.einsum("ij,ij->", res, res)) / n)
+
+
+def pairwise_distances(points: np.ndarray) -> np.ndarray:
+    """(K, K) Euclidean distances between the rows of `points` (K, 3)."""
+    p = np.asarray(points, dtype=np.float64)
+    d = p[:, None, :] - p[None, :, :]
+    return np.sqrt(np.einsum("ijk,ijk->ij", d, d))
+
+
+def perpendicular_basis(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit vectors (u, v) with (u, v, d) right-handed and orthonormal, for a unit vector `d`."""
+    helper = np.array([1.0, 0.0, 0.0]) if abs(d[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    u = unit(np.cross(d, helper))
+    return u, np.cross(d, u)
+
+
+def tilt(d: np.ndarray, angle_deg: float, azimuth_rad: float) -> np.ndarray:
+    """Unit vector `d` tilted by `angle_deg` towards the direction `azimuth_rad` around it."""
+    u, v = perpendicular_basis(d)
+    a = math.radians(angle_deg)
+    return unit(math.cos(a) * d + math.sin(a) * (math.cos(azimuth_rad) * u + math.sin(azimuth_rad) * v))
