@@ -123,6 +123,8 @@ class Blobs:
         circularity: (K,) float64 4*pi*A/P^2 of each region contour.
         fill: (K,) float64 bright fraction of each region's minimum enclosing circle.
         radius_px: (K,) float64 radius of the minimum enclosing circle, px (to pixel edges).
+        touching: (K,) bool: the region touches or overlaps another bright region, or is cut by something in
+            front of it, so its centroid may be biased (downstream fits must not trust it at full weight).
     """
 
     centroids_px: np.ndarray
@@ -130,6 +132,7 @@ class Blobs:
     circularity: np.ndarray
     fill: np.ndarray
     radius_px: np.ndarray | None = None
+    touching: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         c = np.asarray(self.centroids_px, dtype=np.float64).reshape(-1, 2)
@@ -142,6 +145,10 @@ class Blobs:
             if len(arr) != len(c):
                 raise ValueError(f"Blobs.{name}: expected {len(c)} values (one per centroid), got {len(arr)}")
             object.__setattr__(self, name, arr)
+        t = np.zeros(len(c), dtype=bool) if self.touching is None else np.asarray(self.touching, dtype=bool)
+        if t.shape != (len(c),):
+            raise ValueError(f"Blobs.touching: expected {len(c)} flags (one per centroid), got {t.shape}")
+        object.__setattr__(self, "touching", t)
 
     def __len__(self) -> int:
         return len(self.centroids_px)

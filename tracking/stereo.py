@@ -194,6 +194,8 @@ class StereoPoints:
         left_index, right_index: (M,) int indices into the left/right Blobs.
         disparity_px: (M,) rectified disparity, px.
         epipolar_px: (M,) rectified y_left - y_right, px.
+        flagged: (M,) bool: the point's blob touches another blob (or is partly hidden) in either image
+            (`Blobs.touching`), so its position may be biased.
     """
 
     points_mm: np.ndarray
@@ -204,6 +206,7 @@ class StereoPoints:
     right_index: np.ndarray
     disparity_px: np.ndarray | None = None
     epipolar_px: np.ndarray | None = None
+    flagged: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         pts = np.asarray(self.points_mm, dtype=np.float64).reshape(-1, 3)
@@ -217,6 +220,8 @@ class StereoPoints:
             value = getattr(self, name)
             arr = np.full(m, np.nan) if value is None else np.asarray(value, dtype=np.float64).reshape(m)
             object.__setattr__(self, name, arr)
+        flagged = np.zeros(m, dtype=bool) if self.flagged is None else np.asarray(self.flagged, dtype=bool)
+        object.__setattr__(self, "flagged", flagged.reshape(m))
 
     def __len__(self) -> int:
         return len(self.points_mm)
@@ -314,6 +319,7 @@ def match_and_triangulate(
         right_index=ri[keep],
         disparity_px=d[keep],
         epipolar_px=dy[li, ri][keep],
+        flagged=(left.touching[li] | right.touching[ri])[keep],
     )
 
 

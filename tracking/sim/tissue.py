@@ -18,8 +18,8 @@ reads it from the phantom truth. The default body matches the default 256 x 256 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import dataclass, field, replace
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -264,6 +264,65 @@ def random_loads(
 
 def nonrigid_part(loads: TissueLoads) -> TissueLoads:
     """The same loads without the rigid motion (for measuring how far tissue moved relative to the breast)."""
-    from dataclasses import replace
-
     return replace(loads, rotation_deg=np.zeros(3), translation_mm=np.zeros(3))
+
+
+# ------------------------------------------------------------------------------------------------ tissue models
+@runtime_checkable
+class TissueModel(Protocol):
+    """A model of how the breast deforms between the MRI and the room, for the simulated world (MRI frame, mm).
+
+    One of several (the analytic elastic half-space below, a large-deformation hyperelastic FE model, ...): the
+    simulated world takes any of them, and no estimator default may be tuned to one. An instance holds one room
+    set-up (the static loads between the MRI and the procedure, drawn per seed); the needle's push at the entry
+    point is the only load that changes during a procedure.
+
+    Attributes:
+        name: short identifier shown in results ("analytic", "hyperelastic", ...).
+        body: the breast the loads act on.
+    """
+
+    name: str
+    body: BreastBody
+
+    def deform(
+        self,
+        points_mri: np.ndarray,
+        *,
+        contact_mm: np.ndarray | None = None,
+        push_mm: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """Deformed positions (K, 3) of tissue points (K, 3) under the room loads plus the needle's push
+        `push_mm` (3,) at the skin point `contact_mm` (3,), both MRI frame; no push when either is None."""
+        ...
+
+
+@dataclass(frozen=True)
+class AnalyticTissue:
+    """The analytic model: Boussinesq/Cerruti push + gravity sag + chest-wall anchoring + rigid motion (`deform`).
+
+    The needle's push replaces the loads' own indentation (`loads.push_mm` is its largest magnitude, reached at
+    full depth; see `push_magnitude_mm`).
+    """
+
+    loads: TissueLoads
+    name: str = "analytic"
+
+    @property
+    def body(self) -> BreastBody:
+        return self.loads.body
+
+    @property
+    def push_magnitude_mm(self) -> float:
+        return float(np.linalg.norm(self.loads.push_mm))
+
+    def deform(
+        self,
+        points_mri: np.ndarray,
+        *,
+        contact_mm: np.ndarray | None = None,
+        push_mm: np.ndarray | None = None,
+    ) -> np.ndarray:
+        if contact_mm is None or push_mm is None:
+            return deform(points_mri, replace(self.loads, push_mm=np.zeros(3)))
+        return deform(points_mri, replace(self.loads, contact_mm=contact_mm, push_mm=push_mm))
