@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from app.session import SessionOptions, build_demo
+from app.runtime.session import SessionOptions, build_demo
 
 
 def main(argv: list[str] | None = None) -> dict:

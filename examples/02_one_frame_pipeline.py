@@ -12,7 +12,7 @@ import argparse
 
 import numpy as np
 
-from app.world import SimWorld, WorldConfig
+from app.sim.world import SimWorld, WorldConfig
 from mri.phantom import make_phantom
 from mri.segment import SegmentationConfig, segment_volume
 from tracking.calibration import simulated_calibration

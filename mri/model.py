@@ -187,27 +187,94 @@ def read_ply(path: str | Path) -> Mesh:
 # ---------------------------------------------------------------------------------------------- MODEL.json I/O
 
 
+def model_to_dict(model: PatientModel, *, surface: str | None = "inline", decimals: int | None = None) -> dict[str, Any]:
+    """The patient model as one JSON object: MODEL.json's fields.
+
+    Args:
+        model: the model.
+        surface: "inline" puts the mesh in the object ({"vertices_mm", "faces"}: a recording's self-contained
+            copy); any other string is stored as the mesh file's path (MODEL.json); None leaves it out.
+        decimals: round coordinates to this many decimals (None: full precision).
+    """
+
+    def num(a: Any) -> Any:
+        a = np.asarray(a, dtype=np.float64)
+        return (a if decimals is None else np.round(a, decimals)).tolist()
+
+    doc: dict[str, Any] = {
+        "format": FORMAT,
+        "version": VERSION,
+        "markers_mm": num(model.markers_mm),
+        "marker_radii_mm": None if model.marker_radii_mm is None else num(model.marker_radii_mm),
+        "lesions": [
+            {"name": les.name, "centroid_mm": num(les.centroid_mm), "volume_mm3": float(num(les.volume_mm3))}
+            for les in model.lesions
+        ],
+        "surface": None,
+        "provenance": dict(model.provenance),
+    }
+    if surface == "inline" and model.surface is not None:
+        doc["surface"] = {
+            "vertices_mm": np.round(model.surface.vertices_mm, 3).tolist(),
+            "faces": np.asarray(model.surface.faces, np.int64).tolist(),
+        }
+    elif surface is not None and surface != "inline":
+        doc["surface"] = surface
+    return doc
+
+
+def model_from_dict(doc: Any, *, source: str = "model", surface: Mesh | None = None) -> PatientModel:
+    """Inverse of `model_to_dict`. An inline surface is read from the object; `surface` (a mesh loaded from the
+    file MODEL.json names) is used otherwise. Errors name `source` and the bad field."""
+    if not isinstance(doc, dict):
+        raise ValueError(f"{source}: expected a JSON object, got {type(doc).__name__}")
+    if doc.get("format", FORMAT) != FORMAT:
+        raise ValueError(f"{source}: format must be {FORMAT!r}, got {doc.get('format')!r}")
+    if "markers_mm" not in doc:
+        raise ValueError(f"{source}: missing field 'markers_mm'")
+    try:
+        markers = np.asarray(doc["markers_mm"], dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{source}: markers_mm must be a list of [x, y, z] numbers") from None
+    if markers.ndim != 2 or markers.shape[1] != 3 or len(markers) < 1:
+        raise ValueError(f"{source}: markers_mm must be N x 3 with N >= 1, got shape {markers.shape}")
+    lesions = []
+    for i, les in enumerate(doc.get("lesions") or []):
+        try:
+            lesions.append(Lesion(str(les["name"]), np.asarray(les["centroid_mm"], float), float(les["volume_mm3"])))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"{source}: lesions[{i}] is invalid ({exc})") from None
+    inline = doc.get("surface")
+    if isinstance(inline, dict):
+        try:
+            surface = Mesh(np.asarray(inline["vertices_mm"], float), np.asarray(inline["faces"], np.int64))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"{source}: surface is invalid ({exc})") from None
+    radii = doc.get("marker_radii_mm")
+    try:
+        return PatientModel(
+            markers_mm=markers,
+            lesions=tuple(lesions),
+            surface=surface,
+            marker_radii_mm=None if radii is None else np.asarray(radii, dtype=np.float64),
+            provenance=dict(doc.get("provenance") or {}),
+        )
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{source}: {exc}") from None
+
+
 def save_model(model: PatientModel, path: str | Path) -> Path:
     """Write MODEL.json and its mesh (`<stem>.surface.ply`) beside it. Returns the JSON path."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    doc: dict[str, Any] = {
-        "format": FORMAT,
-        "version": VERSION,
-        "markers_mm": np.round(model.markers_mm, 4).tolist(),
-        "lesions": [
-            {"name": les.name, "centroid_mm": np.round(les.centroid_mm, 4).tolist(), "volume_mm3": round(les.volume_mm3, 3)}
-            for les in model.lesions
-        ],
-        "surface": None,
-        "provenance": model.provenance,
-    }
-    if model.marker_radii_mm is not None:
-        doc["marker_radii_mm"] = np.round(model.marker_radii_mm, 4).tolist()
+    mesh_name = None
     if model.surface is not None:
         mesh_path = path.with_name(path.stem + ".surface.ply")
         write_ply(model.surface, mesh_path)
-        doc["surface"] = mesh_path.name
+        mesh_name = mesh_path.name
+    doc = model_to_dict(model, surface=mesh_name, decimals=4)
+    if doc["marker_radii_mm"] is None:
+        del doc["marker_radii_mm"]
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(doc, indent=2) + "\n")
     tmp.replace(path)
@@ -221,38 +288,12 @@ def load_model(path: str | Path, *, load_surface: bool = True) -> PatientModel:
         doc = json.loads(path.read_text())
     except json.JSONDecodeError as exc:
         raise ValueError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
-    if not isinstance(doc, dict):
-        raise ValueError(f"{path}: expected a JSON object, got {type(doc).__name__}")
-    if doc.get("format", FORMAT) != FORMAT:
-        raise ValueError(f"{path}: format must be {FORMAT!r}, got {doc.get('format')!r}")
-    if "markers_mm" not in doc:
-        raise ValueError(f"{path}: missing field 'markers_mm'")
-    try:
-        markers = np.asarray(doc["markers_mm"], dtype=np.float64)
-    except (TypeError, ValueError):
-        raise ValueError(f"{path}: markers_mm must be a list of [x, y, z] numbers") from None
-    if markers.ndim != 2 or markers.shape[1] != 3 or len(markers) < 1:
-        raise ValueError(f"{path}: markers_mm must be N x 3 with N >= 1, got shape {markers.shape}")
-    lesions = []
-    for i, les in enumerate(doc.get("lesions", [])):
-        try:
-            lesions.append(Lesion(str(les["name"]), np.asarray(les["centroid_mm"], float), float(les["volume_mm3"])))
-        except (KeyError, TypeError, ValueError) as exc:
-            raise ValueError(f"{path}: lesions[{i}] is invalid ({exc})") from None
     surface = None
-    if load_surface and doc.get("surface"):
+    if load_surface and isinstance(doc, dict) and isinstance(doc.get("surface"), str) and doc["surface"]:
         mesh_path = path.parent / doc["surface"]
         if not mesh_path.is_file():
             raise ValueError(f"{path}: surface mesh {doc['surface']!r} not found beside it")
         surface = read_ply(mesh_path)
-    radii = doc.get("marker_radii_mm")
-    try:
-        return PatientModel(
-            markers_mm=markers,
-            lesions=tuple(lesions),
-            surface=surface,
-            marker_radii_mm=None if radii is None else np.asarray(radii, dtype=np.float64),
-            provenance=doc.get("provenance", {}),
-        )
-    except ValueError as exc:
-        raise ValueError(f"{path}: {exc}") from None
+    if not load_surface and isinstance(doc, dict):
+        doc = {**doc, "surface": None}
+    return model_from_dict(doc, source=str(path), surface=surface)

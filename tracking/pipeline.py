@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Literal
 
 import numpy as np
 from scipy.spatial.distance import cdist
@@ -362,66 +362,3 @@ def _track_tool_three(
     out = np.full(4, -1, dtype=np.int64)
     out[best[1]] = idx[best[1]]
     return out
-
-
-def _num(x: float, decimals: int) -> float | None:
-    x = float(x)
-    return round(x, decimals) if np.isfinite(x) else None
-
-
-def _arr(a: np.ndarray, decimals: int) -> Any:
-    return np.round(np.asarray(a, dtype=np.float64), decimals).tolist()
-
-
-def result_to_json(result: FrameResult, *, decimals: int = 3) -> dict[str, Any]:
-    """The `breastnav locate` JSON fields of a frame (mm, camera frame; null where not found).
-
-    Keys: points_mm, n_blobs [left, right], markers (per model marker [x, y, z] or null), missing, spurious,
-    confidence, reacquired, tool ({T_camera_tool, tip_mm, axis, fre_mm, point_indices} or null), registration
-    ({mode, fell_back, message, fre_mm, rigid_fre_mm, n_markers} or null), lesions ([{name, estimate_mm,
-    expected_error_mm}]), stage_ms.
-    """
-    tool = None
-    if result.tool is not None:
-        tool = {
-            "T_camera_tool": _arr(result.tool.T_camera_tool, 6),
-            "tip_mm": _arr(result.tool.tip_mm, decimals),
-            "axis": _arr(result.tool.axis, 6),
-            "fre_mm": _num(result.tool.fre_mm, decimals),
-            "point_indices": [int(i) for i in result.tool.point_indices],
-        }
-    reg = None
-    if result.registration is not None:
-        r = result.registration
-        reg = {
-            "mode": r.mode,
-            "fell_back": bool(r.fell_back),
-            "message": r.message,
-            "fre_mm": _num(r.fre_mm, decimals),
-            "rigid_fre_mm": _num(r.rigid_fre_mm, decimals),
-            "n_markers": int(r.n_markers),
-        }
-    markers = [
-        None if not np.all(np.isfinite(row)) else _arr(row, decimals) for row in result.markers_camera_mm
-    ]
-    return {
-        "points_mm": _arr(result.points.points_mm, decimals),
-        "n_blobs": [len(result.blobs_left.centroids_px), len(result.blobs_right.centroids_px)],
-        "markers": markers,
-        "missing": list(result.missing),
-        "spurious": list(result.spurious),
-        "confidence": _num(result.confidence, 4),
-        "reacquired": bool(result.reacquired),
-        "tool": tool,
-        "tool_message": result.tool_message,
-        "registration": reg,
-        "lesions": [
-            {
-                "name": les.name,
-                "estimate_mm": _arr(les.estimate_mm, decimals),
-                "expected_error_mm": _num(les.expected_error_mm, decimals),
-            }
-            for les in result.lesions
-        ],
-        "stage_ms": {k: round(v, 3) for k, v in result.stage_ms.items()},
-    }

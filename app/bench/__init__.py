@@ -13,6 +13,8 @@ from typing import Any
 
 import numpy as np
 
+from app.report import summary_stats
+
 # Section modules in report order; a section whose module is not built yet is skipped and reported.
 SECTIONS: list[str] = ["segment", "optics", "labelling", "registration", "steering", "pipeline", "e2e", "observers"]
 
@@ -32,12 +34,8 @@ def time_ms(fn: Callable[[], Any], *, repeats: int, warmup: int = 3) -> np.ndarr
 
 
 def summary(samples_ms: np.ndarray) -> dict[str, float]:
-    """{"median", "p99"} of a sample of milliseconds (and its size)."""
-    samples_ms = np.asarray(samples_ms, dtype=float)
-    if samples_ms.size == 0:
+    """`app.report.summary_stats` of a timing sample (ms); an empty sample is a bug in the section."""
+    stats = summary_stats(samples_ms)
+    if stats is None:
         raise ValueError("no samples to summarise")
-    return {
-        "median": float(np.median(samples_ms)),
-        "p99": float(np.percentile(samples_ms, 99)),
-        "n": int(samples_ms.size),
-    }
+    return stats

@@ -7,7 +7,7 @@ steering command was written to the port, plus the tracking rate actually achiev
 
 from __future__ import annotations
 
-from app.session import SessionOptions, build_demo
+from app.runtime.session import SessionOptions, build_demo
 
 
 def run(*, repeats: int, seed: int, seconds: float = 20.0) -> dict:

@@ -13,7 +13,7 @@ import time
 
 import viser
 
-from app.session import SessionOptions, build_demo
+from app.runtime.session import SessionOptions, build_demo
 
 
 def _observer(url: str, stop: threading.Event, counts: list[int], k: int) -> None:

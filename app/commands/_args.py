@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-import numpy as np
+from app.report import jsonable
 
 
 def existing_file(text: str) -> Path:
@@ -92,31 +92,9 @@ def port_number(text: str) -> int:
     return value
 
 
-def to_jsonable(obj: Any, *, decimals: int | None = 4) -> Any:
-    """numpy arrays/scalars, tuples, Paths and NaN -> plain JSON values (NaN -> null)."""
-    if isinstance(obj, np.ndarray):
-        return to_jsonable(obj.tolist(), decimals=decimals)
-    if isinstance(obj, (np.floating, float)):
-        value = float(obj)
-        if not math.isfinite(value):
-            return None
-        return round(value, decimals) if decimals is not None else value
-    if isinstance(obj, (np.integer,)):
-        return int(obj)
-    if isinstance(obj, (np.bool_,)):
-        return bool(obj)
-    if isinstance(obj, dict):
-        return {str(k): to_jsonable(v, decimals=decimals) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [to_jsonable(v, decimals=decimals) for v in obj]
-    if isinstance(obj, Path):
-        return str(obj)
-    return obj
-
-
 def print_json(obj: Any, *, decimals: int | None = 4) -> None:
     """The command's result, on stdout, one JSON document."""
-    json.dump(to_jsonable(obj, decimals=decimals), sys.stdout, indent=2)
+    json.dump(jsonable(obj, decimals=decimals), sys.stdout, indent=2)
     sys.stdout.write("\n")
     sys.stdout.flush()
 

@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from app.commands._args import info
-from app.recording import jsonable
+from app.report import jsonable
 
 
 def serve(

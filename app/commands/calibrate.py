@@ -7,7 +7,7 @@ import math
 from pathlib import Path
 
 from app.commands._args import existing_dir, info, positive_float, print_json
-from app.progress import progress_bar
+from app.commands.progress import progress_bar
 from tracking.calibration import calibrate_folder, parse_board, save_calibration
 
 

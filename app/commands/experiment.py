@@ -81,8 +81,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from app.progress import progress_bar
-    from app.study import StudyConfig, run_sessions, run_study, write_outputs
+    from app.commands.progress import progress_bar
+    from app.study.study import StudyConfig, run_sessions, run_study, write_outputs
 
     if args.sessions:
         with progress_bar("sessions", enabled=not args.no_progress) as cb:
@@ -107,7 +107,7 @@ def run(args: argparse.Namespace) -> int:
             "--model: needs --phantom-truth (the ground truth of the phantom the model was made from)"
         )
     if args.sweep:
-        from app.study import parse_sweep, run_sweep
+        from app.study.study import parse_sweep, run_sweep
 
         name, values = parse_sweep(args.sweep)
         with progress_bar(f"sweep {name}", enabled=not args.no_progress) as cb:

@@ -98,14 +98,15 @@ def check_size(img: np.ndarray, context, path: Path) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from tracking.pipeline import process_frame, result_to_json
+    from app.recording.payloads import frame_result_payload
+    from tracking.pipeline import process_frame
 
     context, config = build_pipeline(args)
     left, right = read_gray(args.left), read_gray(args.right)
     check_size(left, context, args.left)
     check_size(right, context, args.right)
     result, _ = process_frame(left, right, context=context, config=config, state=None)
-    doc = result_to_json(result)
+    doc = frame_result_payload(result, decimals=4)
     if context.model is None:
         for key in ("markers", "missing", "spurious", "confidence", "reacquired", "registration", "lesions"):
             doc.pop(key, None)

@@ -16,7 +16,7 @@ from app.commands._args import (
     positive_int,
     print_json,
 )
-from app.progress import progress_bar
+from app.commands.progress import progress_bar
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

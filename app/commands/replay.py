@@ -8,7 +8,7 @@ and a summary (JSON) is printed / written: tool visibility, labelling, registrat
 where the recording has them, the change against the recorded lesion estimates and the error against the
 recorded ground truth (`/truth`: the simulator, or an external tracker logged on that topic). `--record OUT`
 writes the reprocessed results to a new recording. Without --headless the replayed frames feed the app (viewer,
-guidance; no device) through `app.session.Session`.
+guidance; no device) through `app.runtime.session.Session`.
 """
 
 from __future__ import annotations
@@ -31,6 +31,7 @@ from app.commands._args import (
     positive_int,
     print_json,
 )
+from app.report import summary_stats
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -87,7 +88,7 @@ def pipeline_config(args: argparse.Namespace, metadata: dict[str, Any]) -> Any:
     for key in ("registration", "tps_smoothing", "labelling_method"):
         if key in params:
             changes[key] = params[key]
-    # The live session's detector settings (app.state.Params in the metadata), when recorded.
+    # The live session's detector settings (app.runtime.state.Params in the metadata), when recorded.
     if isinstance(params.get("blobs"), dict):
         from tracking.blobs import BlobConfig
 
@@ -109,19 +110,6 @@ def pipeline_config(args: argparse.Namespace, metadata: dict[str, Any]) -> Any:
             changes.get("blobs", config.blobs), threshold=int(args.threshold)
         )
     return dataclasses.replace(config, **changes)
-
-
-def _stats(values: list[float]) -> dict[str, float] | None:
-    if not values:
-        return None
-    a = np.asarray(values, float)
-    return {
-        "n": int(a.size),
-        "mean": float(a.mean()),
-        "median": float(np.median(a)),
-        "p95": float(np.percentile(a, 95)),
-        "max": float(a.max()),
-    }
 
 
 def _recorded_lesions(path: Path) -> dict[float, dict[str, np.ndarray]]:
@@ -235,10 +223,10 @@ def replay_headless(args: argparse.Namespace) -> dict[str, Any]:
         "tool_visible_fraction": tool_seen / frames if frames else None,
         "registered_fraction": registered / frames if frames else None,
         "registration_modes": modes,
-        "labelling_confidence": _stats(confidences),
-        "lesion_change_vs_recorded_mm": _stats(change_mm),
-        "lesion_error_vs_truth_mm": _stats(truth_err),
-        "stage_ms": {name: _stats(v) for name, v in stage_ms.items()},
+        "labelling_confidence": summary_stats(confidences),
+        "lesion_change_vs_recorded_mm": summary_stats(change_mm),
+        "lesion_error_vs_truth_mm": summary_stats(truth_err),
+        "stage_ms": {name: summary_stats(v) for name, v in stage_ms.items()},
         "recorded_to": str(args.record) if args.record is not None else None,
     }
 
@@ -246,8 +234,8 @@ def replay_headless(args: argparse.Namespace) -> dict[str, Any]:
 def _replay_in_app(args: argparse.Namespace) -> int:
     """The replayed frames through the live app (viewer + guidance, no device) until the recording ends."""
     from app.recording import RecordingSource, read_session_info
-    from app.session import Session, SessionOptions
-    from app.state import SharedState, default_params
+    from app.runtime.session import Session, SessionOptions
+    from app.runtime.state import SharedState, default_params
 
     info_ = read_session_info(args.session)
     calib, model, tool = _context_parts(args, info_.metadata)
@@ -279,7 +267,7 @@ def _replay_in_app(args: argparse.Namespace) -> int:
     finally:
         session.stop()
     if args.summary is not None:
-        from app.recording import jsonable
+        from app.report import jsonable
 
         args.summary.write_text(json.dumps(jsonable(session.summary()), indent=2) + "\n", encoding="utf-8")
     if session.failed.is_set():
@@ -295,7 +283,7 @@ def run(args: argparse.Namespace) -> int:
         return _replay_in_app(args)
     summary = replay_headless(args)
     if args.summary is not None:
-        from app.recording import jsonable
+        from app.report import jsonable
 
         args.summary.write_text(json.dumps(jsonable(summary), indent=2) + "\n", encoding="utf-8")
     err = summary["lesion_error_vs_truth_mm"]

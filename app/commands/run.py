@@ -32,9 +32,9 @@ def build_session(config, *, headless: bool = False, igtl_port: int | None = Non
     """A Session on the hardware the config names (camera source, device link), not yet started."""
     import dataclasses
 
-    from app.session import Session, SessionOptions
-    from app.sources import FolderSource, LatestFrameSource, VideoCaptureSource
-    from app.state import SharedState, default_params
+    from app.runtime.session import Session, SessionOptions
+    from app.runtime.sources import FolderSource, LatestFrameSource, VideoCaptureSource
+    from app.runtime.state import SharedState, default_params
     from device.link import HostLink
     from mri.model import load_model
     from tracking.calibration import load_calibration
@@ -99,7 +99,7 @@ def build_session(config, *, headless: bool = False, igtl_port: int | None = Non
 
 
 def run(args: argparse.Namespace) -> int:
-    from app.config import load_config
+    from app.runtime.config import load_config
 
     config = load_config(args.config)
     if args.check:

@@ -6,7 +6,7 @@ import argparse
 import json
 import sys
 
-from app.commands._args import existing_dir, info, to_jsonable
+from app.commands._args import existing_dir, info
 from app.commands.locate import add_pipeline_arguments, build_pipeline, check_size, read_gray
 
 
@@ -22,8 +22,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from app.recording.payloads import frame_result_payload
     from tracking.calibration import find_image_pairs
-    from tracking.pipeline import process_frame, result_to_json
+    from tracking.pipeline import process_frame
 
     context, config = build_pipeline(args)
     if context.model is None:
@@ -38,9 +39,9 @@ def run(args: argparse.Namespace) -> int:
             check_size(left, context, lpath)
             check_size(right, context, rpath)
             result, state = process_frame(left, right, context=context, config=config, state=state, index=i)
-            doc = {"frame": suffix, **result_to_json(result)}
+            doc = {"frame": suffix, **frame_result_payload(result)}
             n_full += not result.missing
-            out.write(json.dumps(to_jsonable(doc, decimals=None)) + "\n")
+            out.write(json.dumps(doc, allow_nan=False) + "\n")
     finally:
         if out is not sys.stdout:
             out.close()

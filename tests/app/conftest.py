@@ -152,7 +152,7 @@ def app_volume(app_parts: AppParts):
 @pytest.fixture()
 def app_state(app_parts: AppParts):
     """A fresh SharedState holding the real frame result and its camera images."""
-    from app.state import SharedState, default_params
+    from app.runtime.state import SharedState, default_params
 
     state = SharedState(
         model=app_parts.model, calib=app_parts.calib, tool=app_parts.tool, params=default_params()

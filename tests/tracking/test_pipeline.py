@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from app.bench.pipeline import simulated_frame, simulated_model
-from tracking.pipeline import PipelineConfig, PipelineContext, PipelineState, process_frame, result_to_json
+from app.recording.payloads import frame_result_payload as result_to_json
+from tracking.pipeline import PipelineConfig, PipelineContext, PipelineState, process_frame
 from tracking.stereo import StereoRig
 
 # A simulated scene in which every marker and the tool are seen (checked by test_full_frame / test_locate_full).

@@ -84,7 +84,7 @@ STANDARD_NUISANCES = RenderConfig(hot_pixels=30, specular_blobs=2, glare_discs=2
 
 @dataclass(frozen=True)
 class SimScene:
-    """What a simulated stereo camera sees at one instant (see app.sources.SimulatedSource).
+    """What a simulated stereo camera sees at one instant (see app.runtime.sources.SimulatedSource).
 
     Attributes:
         centres_mm: (N, 3) sphere centres, left-camera frame, mm.

@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 import viser
 
-from app import colors
+from app.ui import colors
 
 IMAGE_WIDTH_PX = 320  # camera images are downscaled to this width for the panel
 AREA_SLIDER_MAX_PX = 5000.0
@@ -100,7 +100,7 @@ def build_controls(
     on_mri_placement: Callable[[str], None],
     mri_slice: bool = False,
 ) -> GuiElements:
-    """Build the full control panel wired to `state` (app.state.SharedState).
+    """Build the full control panel wired to `state` (app.runtime.state.SharedState).
 
     Args:
         gui: the control server's `server.gui` (shared by its clients).
@@ -348,8 +348,8 @@ def status_markdown(snapshot: Any, params: Any, *, n_model_markers: int) -> str:
     """The status panel text for one Snapshot (pure; also what observers see).
 
     Args:
-        snapshot: app.state.Snapshot.
-        params: app.state.Params (selected lesion).
+        snapshot: app.runtime.state.Snapshot.
+        params: app.runtime.state.Params (selected lesion).
         n_model_markers: markers in the patient model (for "seen / total").
     """
     r = snapshot.result

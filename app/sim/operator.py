@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from app.state import Snapshot
+from app.runtime.state import Snapshot
 
 
 @dataclass(frozen=True)

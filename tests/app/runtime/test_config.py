@@ -1,4 +1,4 @@
-"""app.config: CONFIG.toml is validated section by section; errors name the file, the key and the value."""
+"""app.runtime.config: CONFIG.toml is validated section by section; errors name the file, the key and the value."""
 
 from __future__ import annotations
 
@@ -8,9 +8,9 @@ from pathlib import Path
 import pytest
 
 from app.cli import main
-from app.config import load_config
+from app.runtime.config import load_config
 
-EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "config.toml"
+EXAMPLE = Path(__file__).resolve().parents[3] / "examples" / "config.toml"
 
 
 @pytest.fixture()

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app.session import SessionOptions, build_demo
+from app.runtime.session import SessionOptions, build_demo
 
 pytestmark = pytest.mark.slow
 

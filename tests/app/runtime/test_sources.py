@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from app.sources import (
+from app.runtime.sources import (
     FolderSource,
     FrameSource,
     LatestFrameSource,

@@ -1,4 +1,4 @@
-"""app.viewer / app.gui / app.scene / app.audio without a browser: a real viser server, a real SharedState
+"""app.ui.viewer / app.ui.gui / app.ui.scene / app.ui.audio without a browser: a real viser server, a real SharedState
 holding a real FrameResult; handle values set from Python fire the same callbacks as the browser does."""
 
 from __future__ import annotations
@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 from viser import _messages
 
-from app import audio, gui, scene
-from app.viewer import Viewer
+from app.ui import audio, gui, scene
+from app.ui.viewer import Viewer
 
 MM = scene.MM
 
@@ -105,7 +105,7 @@ def test_tip_line_follows_the_selected_lesion(control, app_state, app_parts):
 
 
 def test_missing_marker_drawn_at_its_predicted_position(viser_server, make_app_parts):
-    from app.state import SharedState, default_params
+    from app.runtime.state import SharedState, default_params
 
     parts = make_app_parts(hide_marker=2)
     r = parts.result
@@ -121,7 +121,7 @@ def test_missing_marker_drawn_at_its_predicted_position(viser_server, make_app_p
 
 
 def test_no_result_hides_the_live_view(viser_server, app_parts):
-    from app.state import SharedState, default_params
+    from app.runtime.state import SharedState, default_params
 
     state = SharedState(
         model=app_parts.model, calib=app_parts.calib, tool=app_parts.tool, params=default_params()
@@ -369,7 +369,7 @@ def test_cues_go_to_each_client_with_volume_and_mute(control, app_state):
 
 
 def test_cue_payload_validates_volume():
-    from app.state import Cue
+    from app.runtime.state import Cue
 
     cue = Cue(1, 0.0, 0.0, "info", "x")
     with pytest.raises(ValueError, match="volume: expected 0..1"):
@@ -456,7 +456,7 @@ def test_tool_tracked_from_three_markers_draws_three(viser_server, app_parts):
     """point_indices holds -1 for a tool marker not seen: it must not draw the last point in its place."""
     import dataclasses
 
-    from app.state import SharedState, default_params
+    from app.runtime.state import SharedState, default_params
 
     r = app_parts.result
     idx = np.asarray(r.tool.point_indices).copy()

@@ -1,11 +1,11 @@
-"""app.world: the simulated room is self-consistent (tool pose, gear-centre rotation, insertion, tissue)."""
+"""app.sim.world: the simulated room is self-consistent (tool pose, gear-centre rotation, insertion, tissue)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from app.world import SimWorld, WorldConfig, final_error
+from app.sim.world import SimWorld, WorldConfig, final_error
 from device.steering import rotation
 from mri.model import Lesion, PatientModel
 from mri.phantom import make_phantom

@@ -10,7 +10,7 @@ Threads (see ../shared/DESIGN.md):
 - tracking: reads the newest camera frame (the source drops stale ones), runs `tracking.pipeline`, steps the
   steering law and the cue logic, writes the device commands, and publishes an immutable snapshot;
 - device I/O: inside `device.link.HostLink` (reader + heartbeat);
-- viser: the bedside viewer and optional observer viewer, each with one publisher thread (`app.viewer`);
+- viser: the bedside viewer and optional observer viewer, each with one publisher thread (`app.ui.viewer`);
 - demo only: the device simulator (behind a real pty) and the scripted operator.
 One stop event ends them all; `stop()` tells the device to hold, closes the port and joins within ~1 s.
 """
@@ -31,9 +31,10 @@ from typing import Any
 
 import numpy as np
 
-from app.guidance import GuidanceConfig, GuidanceInput, GuidanceState
-from app.guidance import step as guidance_step
-from app.state import Params, SharedState, default_params
+from app.report import summary_stats
+from app.runtime.state import Params, SharedState, default_params
+from app.ui.guidance import GuidanceConfig, GuidanceInput, GuidanceState
+from app.ui.guidance import step as guidance_step
 
 log = logging.getLogger(__name__)
 
@@ -59,7 +60,7 @@ class Session:
 
     Args:
         state: the shared state (model, calibration, tool, params).
-        source: the camera frame source (`app.sources`).
+        source: the camera frame source (`app.runtime.sources`).
         link: the device link (`device.link.HostLink`), or None to run without a device.
         options: server/recording options.
         steering_config: `device.steering.SteeringConfig`.
@@ -170,7 +171,7 @@ class Session:
             )
             self.state.sinks.append(self._record_sink)
         if self.options.igtl_port is not None:
-            from app.igtl import IgtlStreamer
+            from app.runtime.igtl import IgtlStreamer
 
             self.igtl = IgtlStreamer(self.options.igtl_port, host=self.options.igtl_host)
         if self.link is not None:
@@ -188,7 +189,7 @@ class Session:
             raise ValueError("start_operator: the scripted operator needs the simulated room (build_demo)")
         if self.operator is not None and any(th.name == "breastnav-operator" for th in self._threads):
             raise ValueError("start_operator: the operator is already running")
-        from app.operator import ScriptedOperator
+        from app.sim.operator import ScriptedOperator
 
         self.operator = operator or ScriptedOperator()
         self._spawn(self._operator_loop, "operator")
@@ -210,7 +211,7 @@ class Session:
     def _start_viewers(self) -> None:
         import viser
 
-        from app.viewer import Viewer
+        from app.ui.viewer import Viewer
 
         if self.options.host not in ("127.0.0.1", "localhost", "::1"):
             log.warning("the control UI binds to %s: anyone who can reach it can steer", self.options.host)
@@ -516,14 +517,14 @@ class Session:
             self.recorder.write(topic, t, payload)
 
     def _record_sink(self, kind: str, item: Any) -> None:
-        from app.recording import dataclass_payload
+        from app.recording.payloads import dataclass_payload
 
         self._record("/cues" if kind == "cue" else "/gui/events", item.t, dataclass_payload(item))
 
     def _record_frame(self, frame, result, decision, status) -> None:
         if self.recorder is None:
             return
-        from app.recording import dataclass_payload, frame_result_payload
+        from app.recording.payloads import dataclass_payload, frame_result_payload
 
         if self.options.record_frames:
             self.recorder.write_image("/frames/left", frame.t_capture, frame.left)
@@ -556,7 +557,7 @@ class Session:
         truth = self._final_truth if self._final_truth is not None else self._last_truth
         final = None
         if truth is not None:  # only the simulated room has ground truth
-            from app.world import final_error
+            from app.sim.world import final_error
 
             final = final_error(truth)
         out = {
@@ -564,10 +565,10 @@ class Session:
             "frames": frames,
             "dropped_frames": int(getattr(self.source, "dropped", 0)),
             "tracking_rate_hz": frames / elapsed if elapsed > 0 else 0.0,
-            "latency_ms": _stats(lat),
+            "latency_ms": summary_stats(lat),
             "labelling_correct_fraction": label_frac,
             "tool_visible_fraction": self._tool_seen / frames if frames else None,
-            "lesion_estimate_error_mm": _stats(lesion_err),
+            "lesion_estimate_error_mm": summary_stats(lesion_err),
             "device": device,
             "cues": [
                 {"t": c.t - (self._t0 or 0.0), "kind": c.kind, "text": c.text} for c in self.state.all_cues()
@@ -609,19 +610,6 @@ def labelling_correct(result: Any, truth: Any, *, tolerance_mm: float = 3.0) -> 
     return True
 
 
-def _stats(values: np.ndarray) -> dict | None:
-    values = np.asarray(values, float)
-    if values.size == 0:
-        return None
-    return {
-        "median": float(np.median(values)),
-        "p99": float(np.percentile(values, 99)),
-        "mean": float(np.mean(values)),
-        "max": float(np.max(values)),
-        "n": int(values.size),
-    }
-
-
 def _display_host(host: str) -> str:
     return "127.0.0.1" if host in ("0.0.0.0", "") else ("[::1]" if host == "::" else host)
 
@@ -639,9 +627,9 @@ def build_demo(
     link_path: str | None = None,
 ) -> Session:
     """The whole system on the built-in phantom: simulated camera, tissue, operator and device (real pty)."""
-    from app.operator import ScriptedOperator
-    from app.sources import SimulatedSource
-    from app.world import SimWorld, WorldConfig
+    from app.runtime.sources import SimulatedSource
+    from app.sim.operator import ScriptedOperator
+    from app.sim.world import SimWorld, WorldConfig
     from device.link import HostLink
     from device.sim import DeviceSimulator
     from mri.phantom import make_phantom

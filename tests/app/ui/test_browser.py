@@ -46,8 +46,8 @@ def browser(chromium_launch):
 def servers(app_parts, app_volume):
     import viser
 
-    from app.state import SharedState, default_params
-    from app.viewer import Viewer
+    from app.runtime.state import SharedState, default_params
+    from app.ui.viewer import Viewer
 
     state = SharedState(
         model=app_parts.model, calib=app_parts.calib, tool=app_parts.tool, params=default_params()

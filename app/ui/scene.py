@@ -19,7 +19,7 @@ import numpy as np
 import viser
 import viser.transforms as vtf
 
-from app import colors
+from app.ui import colors
 from tracking.geometry import homogeneous, kabsch
 
 MM = 1e-3  # scene units per millimetre

@@ -15,18 +15,11 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from app.recording import (
-    IMAGE_SCHEMA_NAME,
-    Recorder,
-    command_payload,
-    dataclass_payload,
-    frame_result_payload,
-    iter_records,
-    read_session,
-    read_session_info,
-)
+from app.recording import Recorder, frame_result_payload, iter_records, read_session, read_session_info
+from app.recording.payloads import dataclass_payload
+from app.recording.writer import IMAGE_SCHEMA_NAME
 
-REPO = Path(__file__).resolve().parents[2]
+REPO = Path(__file__).resolve().parents[3]
 
 
 def _image(seed: int = 0) -> np.ndarray:
@@ -241,16 +234,13 @@ def test_converters():
         "flags": 4,
         "arr": [None, 2.0],
     }
-    assert command_payload("SET", az_deg=np.float64(3.0)) == {"kind": "SET", "az_deg": 3.0}
-    with pytest.raises(ValueError, match="command kind"):
-        command_payload("FOO")
     with pytest.raises(ValueError, match="dataclass"):
         dataclass_payload({"a": 1})
 
 
 def test_frame_result_payload_of_a_real_result():
     """The /tracking/result payload of a real pipeline result: locate fields + full-precision details, JSON-safe."""
-    from app.study import StudyConfig, StudyRoom, _setup, render_pair
+    from app.study.study import StudyConfig, StudyRoom, _setup, render_pair
     from tracking.pipeline import process_frame
 
     truth = REPO / "tests" / "data" / "study" / "phantom_seed3.truth.json"

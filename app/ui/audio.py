@@ -105,7 +105,7 @@ def cue_payload(cue: Any, *, volume: float, muted: bool) -> dict[str, Any]:
     """The JSON object the browser's `breastnav.cue` receives for a state Cue.
 
     Args:
-        cue: app.state.Cue (seq, kind, text, pitch_hz).
+        cue: app.runtime.state.Cue (seq, kind, text, pitch_hz).
         volume: 0..1 guidance volume.
         muted: no sound (the text is still shown and logged).
     """

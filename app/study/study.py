@@ -7,7 +7,7 @@ The simulator's true lesion and needle-tip positions play the role of the paper'
 navigation computes comes from the rendered camera images through `tracking.pipeline.process_frame` (blob
 detection, stereo, labelling with its frame-to-frame state, registration), as in the live app.
 
-Why a room of its own rather than the app's `app.world.SimWorld`: the study needs a deterministic, stepped
+Why a room of its own rather than the app's `app.sim.world.SimWorld`: the study needs a deterministic, stepped
 (not clocked) procedure and a set-up like the paper's (camera in front of the phantom placed so that the skin
 markers are seen apart, the guide coming in from the side so its markers do not hide the breast's). The tissue
 model, the device angle convention and the pipeline are the same ones the app uses.
@@ -749,7 +749,7 @@ def run_study(config: StudyConfig, *, progress: ProgressFn | None = None) -> dic
             "baseline_mm": float(np.linalg.norm(env.calib.T)),
             "tool": env.tool.name,
             "model_source": str(env.model.provenance.get("source", "mri.segment of the phantom scan")),
-            "ground_truth": "simulator (app.study.StudyRoom) true lesion and tip: stand-in for the EM sensors",
+            "ground_truth": "simulator (app.study.study.StudyRoom) true lesion and tip: stand-in for the EM sensors",
         },
         "statistics": statistics(trials),
         "trials": trials,
@@ -1048,7 +1048,7 @@ def write_figures(results: dict[str, Any], out: Path) -> list[Path]:
 
 def write_outputs(results: dict[str, Any], out: str | Path) -> dict[str, Path]:
     """DIR/results.json, DIR/report.md and the PNG figures."""
-    from app.recording import jsonable
+    from app.report import jsonable
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -1100,7 +1100,7 @@ def run_sweep(
     base: StudyConfig, name: str, values: list[Any], out: str | Path, *, progress: ProgressFn | None = None
 ) -> dict[str, Any]:
     """One study per value of one knob: DIR/<name>=<value>/ (full outputs each) + DIR/sweep.json, DIR/sweep.md."""
-    from app.recording import jsonable
+    from app.report import jsonable
 
     out = Path(out)
     configs = [sweep_config(base, name, v) for v in values]  # validate every value before running any

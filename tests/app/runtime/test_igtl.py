@@ -1,4 +1,4 @@
-"""app.igtl: a real pyigtl client receives the needle transforms and the lesion/marker points."""
+"""app.runtime.igtl: a real pyigtl client receives the needle transforms and the lesion/marker points."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import numpy as np
 import pyigtl
 import pytest
 
-from app.igtl import IgtlStreamer, monotonic_to_unix
+from app.runtime.igtl import IgtlStreamer, monotonic_to_unix
 
 
 def _rot(az_deg: float, el_deg: float) -> np.ndarray:
@@ -118,10 +118,10 @@ def test_real_pipeline_result_streams_its_pose_and_estimates(pair):
     """A FrameResult from the real pipeline on a rendered phantom frame, received by a real client."""
     from pathlib import Path
 
-    from app.study import StudyConfig, StudyRoom, _setup, render_pair
+    from app.study.study import StudyConfig, StudyRoom, _setup, render_pair
     from tracking.pipeline import process_frame
 
-    truth = Path(__file__).resolve().parents[1] / "data" / "study" / "phantom_seed3.truth.json"
+    truth = Path(__file__).resolve().parents[2] / "data" / "study" / "phantom_seed3.truth.json"
     env = _setup(StudyConfig(trials=1, seed=3, phantom_truth=str(truth)))
     scene, _ = StudyRoom(env, 3001).scene()
     left, right = render_pair(env.calib, scene, rng=np.random.default_rng(0), noise_px=0.1)

@@ -1,4 +1,4 @@
-"""app.guidance: the distance -> beep mapping and the cue state machine."""
+"""app.ui.guidance: the distance -> beep mapping and the cue state machine."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from app.guidance import (
+from app.ui.guidance import (
     GuidanceConfig,
     GuidanceInput,
     GuidanceState,

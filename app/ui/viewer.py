@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 import viser
 
-from app import audio, gui, scene
+from app.ui import audio, gui, scene
 
 log = logging.getLogger(__name__)
 _UNSET = object()
@@ -29,7 +29,7 @@ class Viewer:
 
     Args:
         server: the viser server (its owner binds host/port and stops it).
-        state: app.state.SharedState.
+        state: app.runtime.state.SharedState.
         controls: True for the control UI, False for a view-only observer.
         title: panel label.
         rate_hz: scene update rate (<= 30 Hz).

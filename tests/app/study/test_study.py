@@ -1,4 +1,4 @@
-"""app.study + `breastnav experiment`: the simulated phantom study writes its tables, figures and statistics."""
+"""app.study.study + `breastnav experiment`: the simulated phantom study writes its tables, figures and statistics."""
 
 from __future__ import annotations
 
@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 
 from app.cli import main
-from app.study import StudyConfig, farthest_point_subset, run_study, statistics
+from app.study.study import StudyConfig, farthest_point_subset, run_study, statistics
 
 # A phantom's ground truth as `breastnav phantom` writes it (generating one takes ~30 s on the shared machine).
-TRUTH = Path(__file__).resolve().parents[1] / "data" / "study" / "phantom_seed3.truth.json"
+TRUTH = Path(__file__).resolve().parents[2] / "data" / "study" / "phantom_seed3.truth.json"
 
 
 @pytest.fixture(scope="module")
@@ -157,7 +157,7 @@ def test_config_validation_messages():
 def _record_session(path: Path, seed: int, n: int = 4) -> dict:
     """A short recorded session with raw frames and a /truth stream (what an EM tracker would log)."""
     from app.recording import Recorder, session_metadata
-    from app.study import StudyRoom, _setup, render_pair
+    from app.study.study import StudyRoom, _setup, render_pair
 
     env = _setup(StudyConfig(trials=1, seed=3, phantom_truth=str(TRUTH)))
     room = StudyRoom(env, seed)

@@ -115,14 +115,14 @@ class RunConfig:
     recording: RecordingConfig = field(default_factory=RecordingConfig)
     igtl: IgtlConfig = field(default_factory=IgtlConfig)
     steering: Any = None  # device.steering.SteeringConfig
-    guidance: Any = None  # app.guidance.GuidanceConfig
+    guidance: Any = None  # app.ui.guidance.GuidanceConfig
     blobs: Any = None  # tracking.blobs.BlobConfig
     stereo: Any = None  # tracking.stereo.StereoConfig
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
 
 
 def _section_types() -> dict[str, type]:
-    from app.guidance import GuidanceConfig
+    from app.ui.guidance import GuidanceConfig
     from device.steering import SteeringConfig
     from tracking.blobs import BlobConfig
     from tracking.stereo import StereoConfig

@@ -17,9 +17,9 @@ from app.recording import (
     read_session_info,
     session_metadata,
 )
-from app.study import StudyConfig, StudyRoom, _setup, render_pair
+from app.study.study import StudyConfig, StudyRoom, _setup, render_pair
 
-TRUTH = Path(__file__).resolve().parents[1] / "data" / "study" / "phantom_seed3.truth.json"
+TRUTH = Path(__file__).resolve().parents[2] / "data" / "study" / "phantom_seed3.truth.json"
 N_FRAMES = 6
 
 

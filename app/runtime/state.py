@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
-from app.recording import jsonable
+from app.report import jsonable
 
 if TYPE_CHECKING:
     from device.link import DeviceStatus, LinkStats

@@ -1,0 +1,1 @@
+"""The running system: session threads, shared state, frame sources, CONFIG.toml, builders, OpenIGTLink."""

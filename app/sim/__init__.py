@@ -1,0 +1,1 @@
+"""The one simulated world (room, patient, camera, tissue, operator) and its ground truth."""

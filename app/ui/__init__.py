@@ -1,0 +1,1 @@
+"""The browser: viser viewer (scene, GUI panels), cue logic (guidance) and Web Audio/speech."""
