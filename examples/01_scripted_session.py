@@ -10,7 +10,8 @@ from __future__ import annotations
 import argparse
 import json
 
-from app.runtime.session import SessionOptions, build_demo
+from app.runtime.build import build_demo
+from app.runtime.session import SessionOptions
 
 
 def main(argv: list[str] | None = None) -> dict:

@@ -12,12 +12,10 @@ import argparse
 
 import numpy as np
 
+from app.sim.patient import phantom_patient
 from app.sim.world import SimWorld, WorldConfig
-from mri.phantom import make_phantom
-from mri.segment import SegmentationConfig, segment_volume
 from tracking.calibration import simulated_calibration
 from tracking.pipeline import PipelineConfig, PipelineContext, process_frame
-from tracking.sim.camera import render_stereo
 from tracking.stereo import StereoRig
 from tracking.tool import load_tool
 
@@ -27,24 +25,18 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--seed", type=int, default=0, help="phantom and scene seed")
     args = parser.parse_args(argv)
 
-    volume, truth = make_phantom(args.seed)
-    model, report = segment_volume(volume, SegmentationConfig())
-    print("\n".join(report.summary_lines()))
+    patient = phantom_patient(args.seed)  # the phantom's MRI, segmented for real
+    model = patient.model
     calib, tool = simulated_calibration(), load_tool()
-    world = SimWorld(
-        model, truth, tool, config=WorldConfig(seed=args.seed), right_camera_mm=-calib.R.T @ calib.T
-    )
-    scene = world.scene(3.0, 0)  # the guide at the skin, 3 s into the procedure
-    left, right = render_stereo(
-        calib, scene.centres_mm, scene.radii_mm, rng=np.random.default_rng(0), visible=scene.visible
-    )
+    world = SimWorld(patient, tool, calib, config=WorldConfig(seed=args.seed))
+    (left, right), truth = world.render(3.0, np.random.default_rng(0))  # the guide at the skin, 3 s in
     context = PipelineContext(rig=StereoRig.from_calibration(calib), model=model, tool=tool)
     out = {}
     for mode in ("tps", "rigid"):
         result, _ = process_frame(
             left, right, context=context, config=PipelineConfig(registration=mode), state=None
         )
-        true_lesion = scene.truth["world"].lesion_mm
+        true_lesion = truth.lesion_mm
         err = float(np.linalg.norm(result.lesions[0].estimate_mm - true_lesion))
         out[mode] = err
         print(

@@ -148,7 +148,8 @@ def make_phantom(
     spacing_mm: float | tuple[float, float, float] = 1.0,
     distractors: bool = True,
     marker_gap_mm: float = 2.0,
-) -> tuple[Volume, dict[str, Any]]:
+    render: bool = True,
+) -> tuple[Volume | None, dict[str, Any]]:
     """Build the phantom scan and its ground truth.
 
     Args:
@@ -161,8 +162,10 @@ def make_phantom(
         distractors: add bright non-marker objects in the air in front of the breast that segmentation must
             reject: a 1 mm bead (too small), a tube (not spherical) and a flat pad (too large), where they fit.
         marker_gap_mm: MRI-invisible capsule wall between a marker's bright core and the skin, mm (>= 0).
+        render: synthesise the image; False returns (None, truth) with the same truth, ~20x faster (for the
+            simulated world and tests that need the geometry only: `phantom_truth`).
     Returns:
-        (Volume, truth) where truth = {"seed", "markers_mm" (N, 3) list, "marker_radii_mm", "lesions":
+        (Volume or None, truth) where truth = {"seed", "markers_mm" (N, 3) list, "marker_radii_mm", "lesions":
         [{"name", "centroid_mm", "radius_mm"}], "body": {...parameters to rebuild the skin surface...},
         "intensities": {...}, "shape", "spacing_mm"}. All coordinates scanner RAS mm.
     """
@@ -229,6 +232,10 @@ def make_phantom(
             break
         else:
             raise ValueError(f"n_lesions: could not place {n_lesions} lesions inside this breast")
+
+    if not render:
+        placed = _place_distractors(markers, centre[1] + b_y, half) if distractors else []
+        return None, _truth(seed, shape, sp, affine, markers, radii, gap, distance_gap, lesions, placed, body)
 
     # ---- render
     xs = affine[0, 3] + sp[0] * np.arange(shape[0], dtype=np.float32)
@@ -310,7 +317,11 @@ def make_phantom(
     np.sqrt(img, out=img)
     img *= 1000.0  # scanner-like integer range
     volume = Volume(img, affine, sp, f"phantom(seed={seed})")
-    truth = {
+    return volume, _truth(seed, shape, sp, affine, markers, radii, gap, distance_gap, lesions, placed, body)
+
+
+def _truth(seed, shape, sp, affine, markers, radii, gap, distance_gap, lesions, placed, body) -> dict[str, Any]:
+    return {
         "format": "breastnav-phantom-truth",
         "seed": int(seed),
         "shape": list(shape),
@@ -331,7 +342,34 @@ def make_phantom(
             "bias_amplitude": BIAS_AMPLITUDE,
         },
     }
-    return volume, truth
+
+
+def phantom_truth(seed: int = 0, **phantom_kwargs: Any) -> dict[str, Any]:
+    """The phantom's ground truth without synthesising its image: `make_phantom(seed, render=False)[1]`, the
+    same truth `make_phantom(seed)` returns."""
+    return make_phantom(seed, render=False, **phantom_kwargs)[1]
+
+
+_DISTRACTOR_SPECS = (
+    ("bead", "too small", (-0.45, 0.4)),
+    ("tube", "not spherical", (0.0, -0.35)),
+    ("pad", "too large / flat", (0.35, 0.35)),
+)
+
+
+def _place_distractors(markers: np.ndarray, apex_y: float, half: np.ndarray) -> list[dict[str, Any]]:
+    """Where the bright non-marker objects go: in the air anterior of the breast, >= 25 mm from every marker
+    (where the field of view allows)."""
+    y = apex_y + 14.0
+    if y + 4.0 > half[1] - 2.0:
+        return []
+    placed = []
+    for name, why, (fx, fz) in _DISTRACTOR_SPECS:
+        c = np.array([fx * half[0], y, fz * half[2]])
+        if np.min(np.linalg.norm(markers - c, axis=1)) < 25.0:
+            continue
+        placed.append({"kind": name, "centre_mm": c.tolist(), "expected_rejection": why})
+    return placed
 
 
 def _paint_distractors(
@@ -344,20 +382,11 @@ def _paint_distractors(
     half: np.ndarray,
     vox: float,
 ) -> list[dict[str, Any]]:
-    """Bright objects in the air anterior of the breast, >= 12 mm from every marker (where the FOV allows)."""
-    y = apex_y + 14.0
-    if y + 4.0 > half[1] - 2.0:
-        return []
+    """Paint the objects `_place_distractors` places (a 1 mm bead, a 3 x 40 mm tube, a 30 x 4 x 30 mm pad)."""
     X, Y, Z = xs[:, None, None], ys[None, :, None], zs[None, None, :]
-    specs = [
-        ("bead", "too small", np.array([-0.45 * half[0], y, 0.4 * half[2]]), None),
-        ("tube", "not spherical", np.array([0.0, y, -0.35 * half[2]]), None),
-        ("pad", "too large / flat", np.array([0.35 * half[0], y, 0.35 * half[2]]), None),
-    ]
-    placed = []
-    for name, why, c, _ in specs:
-        if np.min(np.linalg.norm(markers - c, axis=1)) < 25.0:
-            continue
+    placed = _place_distractors(markers, apex_y, half)
+    for item in placed:
+        name, c = item["kind"], np.asarray(item["centre_mm"])
         lo = [int(np.searchsorted(g, c[i] - 25.0)) for i, g in enumerate((xs, ys, zs))]
         hi = [int(np.searchsorted(g, c[i] + 25.0)) for i, g in enumerate((xs, ys, zs))]
         sl = tuple(slice(a, b) for a, b in zip(lo, hi, strict=True))
@@ -371,7 +400,6 @@ def _paint_distractors(
         frac = _pv(sd.astype(np.float32), vox)
         roi = img[sl]
         roi[...] = np.maximum(roi, MARKER * frac)
-        placed.append({"kind": name, "centre_mm": c.tolist(), "expected_rejection": why})
     return placed
 
 

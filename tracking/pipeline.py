@@ -143,6 +143,14 @@ class FrameResult:
     stage_ms: dict[str, float]
     tool_message: str = ""
 
+    def lesion(self, name: str = "") -> LesionEstimate | None:
+        """The estimate of the lesion called `name` (the first lesion when `name` is empty); None when the frame
+        has no such estimate (breast not registered, or no lesion of that name)."""
+        for les in self.lesions:
+            if les.name == name or not name:
+                return les
+        return None
+
 
 @dataclass(frozen=True)
 class PipelineState:

@@ -7,7 +7,8 @@ steering command was written to the port, plus the tracking rate actually achiev
 
 from __future__ import annotations
 
-from app.runtime.session import SessionOptions, build_demo
+from app.runtime.build import build_demo
+from app.runtime.session import SessionOptions
 
 
 def run(*, repeats: int, seed: int, seconds: float = 20.0) -> dict:

@@ -13,7 +13,8 @@ import time
 
 import viser
 
-from app.runtime.session import SessionOptions, build_demo
+from app.runtime.build import build_demo
+from app.runtime.session import SessionOptions
 
 
 def _observer(url: str, stop: threading.Event, counts: list[int], k: int) -> None:

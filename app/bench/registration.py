@@ -1,8 +1,8 @@
 """Bench section `registration`: Kabsch, TPS fit, TPS lesion map, TPS surface warp (~20k vertices), expected
 lesion error; plus the lesion-accuracy figures of TPS vs rigid on simulated tissue deformation.
 
-Accuracy trials (`lesion_accuracy_trials`): per trial a breast model (10 skin markers, one inner lesion) is
-deformed by `tracking.sim.tissue` (Boussinesq/Cerruti needle push + gravity sag + small rigid motion, not a
+Accuracy trials (`lesion_accuracy_trials`): per trial the simulated phantom (`app.sim.patient`: 10 skin
+markers, one inner lesion) is deformed by `tracking.sim.tissue` (Boussinesq/Cerruti needle push + gravity sag + small rigid motion, not a
 TPS), the deformed markers get isotropic Gaussian noise, and both registrations map the MRI lesion into the
 deformed frame; the error is the distance to the true deformed lesion.
 """
@@ -15,7 +15,8 @@ import numpy as np
 from scipy.spatial.distance import cdist
 
 from app.bench import summary, time_ms
-from app.bench.pipeline import inner_lesion, simulated_model, skin_markers
+from app.report import summary_stats
+from app.sim.patient import phantom_patient
 from tracking.registration import expected_lesion_error, fit_breast, fit_rigid
 from tracking.sim.tissue import deform, nonrigid_part, random_loads
 
@@ -32,7 +33,7 @@ def lesion_accuracy_trials(
         seed: base seed.
         smoothing: TPS lambda.
     Returns:
-        {"tps": {"mean_mm", "max_mm", "median_mm"}, "rigid": {...}, "lesion_displacement_mm": {"mean", "max",
+        {"tps": summary_stats of the error norms (mm), "rigid": {...}, "lesion_displacement_mm": {"mean", "max",
         "min"} (total, as the paper's EM sensor sees it), "nonrigid_displacement_mm": {...} (after removing the
         rigid motion), "tps_better_fraction", "expected_error_mm_mean" (TPS, analytic), "n_trials", "noise_mm"}.
     """
@@ -40,9 +41,10 @@ def lesion_accuracy_trials(
     disp, nonrigid, expected = [], [], []
     for k in range(n_trials):
         rng = np.random.default_rng(seed * 1000 + k)
-        markers = skin_markers(rng, n_markers)
-        lesion = inner_lesion(rng)
-        loads = random_loads(rng, target_mm=lesion, avoid_mm=markers)
+        patient = phantom_patient(seed * 1000 + k, n_markers=n_markers, segment=False, surface_vertices=None)
+        markers = patient.model.markers_mm
+        lesion = patient.model.lesions[0].centroid_mm
+        loads = random_loads(rng, body=patient.body, target_mm=lesion, avoid_mm=markers)
         m_def = deform(markers, loads)
         l_def = deform(lesion, loads)
         disp.append(float(np.linalg.norm(l_def - lesion)))
@@ -55,16 +57,12 @@ def lesion_accuracy_trials(
             expected_lesion_error(markers, noisy, lesion, fle_mm=noise_mm * np.sqrt(3), smoothing=smoothing)
         )
 
-    def stats(v: list[float]) -> dict[str, float]:
-        a = np.asarray(v)
-        return {"mean_mm": float(a.mean()), "median_mm": float(np.median(a)), "max_mm": float(a.max())}
-
     return {
         "n_trials": n_trials,
         "noise_mm": noise_mm,
         "n_markers": n_markers,
-        "tps": stats(err["tps"]),
-        "rigid": stats(err["rigid"]),
+        "tps": summary_stats(err["tps"]),
+        "rigid": summary_stats(err["rigid"]),
         "tps_better_fraction": float(np.mean(np.array(err["tps"]) < np.array(err["rigid"]))),
         "lesion_displacement_mm": {
             "mean": float(np.mean(disp)),
@@ -82,9 +80,10 @@ def lesion_accuracy_trials(
 
 def run(*, repeats: int, seed: int) -> dict[str, Any]:
     """Per-frame registration timings (10 markers, 2 missing) and the accuracy trials."""
-    model = simulated_model(seed, n_vertices=20000)
+    patient = phantom_patient(seed, n_markers=10, segment=False, surface_vertices=20000)
+    model = patient.model
     rng = np.random.default_rng(seed)
-    loads = random_loads(rng, target_mm=model.lesions[0].centroid_mm, avoid_mm=model.markers_mm)
+    loads = random_loads(rng, body=patient.body, target_mm=model.lesions[0].centroid_mm, avoid_mm=model.markers_mm)
     cam = deform(model.markers_mm, loads) + rng.normal(0, 0.3, model.markers_mm.shape)
     cam[[2, 6]] = np.nan
     lesion = model.lesions[0].centroid_mm

@@ -59,7 +59,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from app.runtime.session import SessionOptions, build_demo
+    from app.runtime.build import build_demo
+    from app.runtime.session import SessionOptions
 
     if args.host not in ("127.0.0.1", "localhost", "::1") and not args.allow_remote_control:
         raise ValueError(

@@ -20,6 +20,8 @@ from app.commands._args import (
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from app.sim.world import WorldConfig
+
     parser.add_argument("--trials", type=positive_int, default=15, help="number of simulated biopsies")
     parser.add_argument("--out", required=True, help="output folder (created; files in it are replaced)")
     parser.add_argument("--seed", type=non_negative_int, default=0, help="phantom, camera and trial seed")
@@ -47,7 +49,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--camera-distance-mm",
         type=positive_float,
-        default=420.0,
+        default=WorldConfig.camera_distance_mm,
         help="camera to the scene centre (between the skin markers and the guide), mm",
     )
     parser.add_argument(
@@ -82,7 +84,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from app.commands.progress import progress_bar
-    from app.study.study import StudyConfig, run_sessions, run_study, write_outputs
+    from app.study import StudyConfig, run_study, write_outputs
+    from app.study.sessions import run_sessions
 
     if args.sessions:
         with progress_bar("sessions", enabled=not args.no_progress) as cb:
@@ -107,7 +110,7 @@ def run(args: argparse.Namespace) -> int:
             "--model: needs --phantom-truth (the ground truth of the phantom the model was made from)"
         )
     if args.sweep:
-        from app.study.study import parse_sweep, run_sweep
+        from app.study.sweep import parse_sweep, run_sweep
 
         name, values = parse_sweep(args.sweep)
         with progress_bar(f"sweep {name}", enabled=not args.no_progress) as cb:

@@ -108,7 +108,7 @@ def run(args: argparse.Namespace) -> int:
     result, _ = process_frame(left, right, context=context, config=config, state=None)
     doc = frame_result_payload(result, decimals=4)
     if context.model is None:
-        for key in ("markers", "missing", "spurious", "confidence", "reacquired", "registration", "lesions"):
+        for key in ("labels", "markers", "missing", "spurious", "confidence", "reacquired", "registration", "lesions"):
             doc.pop(key, None)
     info(
         f"locate: {len(result.points.points_mm)} points, tool {'found' if result.tool else 'not found'}"

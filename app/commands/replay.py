@@ -188,20 +188,20 @@ def replay_headless(args: argparse.Namespace) -> dict[str, Any]:
                 modes[result.registration.mode] = modes.get(result.registration.mode, 0) + 1
             for name, ms in result.stage_ms.items():
                 stage_ms.setdefault(name, []).append(float(ms))
-            est = next((les.estimate_mm for les in result.lesions if les.name == lesion_name), None)
+            les = result.lesion(lesion_name)
+            est = None if les is None else les.estimate_mm
             if est is not None and np.all(np.isfinite(est)):
                 old = recorded.get(round(frame.t_capture, 6), {}).get(lesion_name)
                 if old is not None:
                     change_mm.append(float(np.linalg.norm(np.asarray(est) - old)))
-                truth = (frame.truth or {}).get("recorded_truth") or {}
-                true_lesion = truth.get("lesion_mm")
-                if true_lesion is not None and None not in true_lesion:
-                    truth_err.append(float(np.linalg.norm(np.asarray(est) - np.asarray(true_lesion, float))))
+                truth = (frame.truth or {}).get("world")
+                if truth is not None:
+                    truth_err.append(float(np.linalg.norm(np.asarray(est) - truth.lesion_mm)))
             if recorder is not None:
                 recorder.write("/tracking/result", frame.t_capture, frame_result_payload(result))
-                truth = (frame.truth or {}).get("recorded_truth")
+                truth = (frame.truth or {}).get("world")
                 if truth is not None:
-                    recorder.write("/truth", frame.t_capture, truth)
+                    recorder.write("/truth", frame.t_capture, truth.to_json())
     finally:
         source.close()
         if recorder is not None:

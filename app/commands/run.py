@@ -28,76 +28,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--check", action="store_true", help="validate the config and its files, then exit")
 
 
-def build_session(config, *, headless: bool = False, igtl_port: int | None = None):
-    """A Session on the hardware the config names (camera source, device link), not yet started."""
-    import dataclasses
-
-    from app.runtime.session import Session, SessionOptions
-    from app.runtime.sources import FolderSource, LatestFrameSource, VideoCaptureSource
-    from app.runtime.state import SharedState, default_params
-    from device.link import HostLink
-    from mri.model import load_model
-    from tracking.calibration import load_calibration
-    from tracking.pipeline import PipelineConfig
-    from tracking.tool import DEFAULT_TOOL_PATH, load_tool
-
-    calib = load_calibration(config.files.calib)
-    model = load_model(config.files.model)
-    tool = load_tool(config.files.tool or DEFAULT_TOOL_PATH)
-    changes = {}
-    if config.blobs is not None:
-        changes["blobs"] = config.blobs
-    if config.stereo is not None:
-        changes["stereo"] = config.stereo
-    changes["registration"] = config.tracking.registration
-    changes["tps_smoothing"] = config.tracking.tps_smoothing
-    params = default_params(**changes)
-    cam = config.camera
-    if cam.source == "folder":
-        source = FolderSource(cam.folder, fps=cam.fps)
-    else:
-        # A live camera: always track the newest frame, never a queue of old ones.
-        source = LatestFrameSource(
-            VideoCaptureSource(
-                cam.device,
-                layout=cam.layout,
-                device_right=cam.device_right,
-                width=cam.width,
-                height=cam.height,
-            )
-        )
-    link = HostLink(config.serial.port, baud=config.serial.baud) if config.serial.port else None
-    volume = None
-    if config.files.scan is not None:
-        from mri.volume import load_volume
-
-        volume = load_volume(config.files.scan)
-    pipeline = PipelineConfig(blobs=params.blobs, stereo=params.stereo)
-    pipeline = dataclasses.replace(pipeline, labelling_method=config.tracking.labelling_method)
-    options = SessionOptions(
-        host=config.server.host,
-        port=config.server.port,
-        observe_port=config.server.observe_port,
-        observe_host=config.server.observe_host,
-        headless=headless,
-        record=config.recording.path,
-        record_frames=config.recording.frames,
-        igtl_port=igtl_port if igtl_port is not None else config.igtl.port,
-        igtl_host=config.igtl.host,
-    )
-    state = SharedState(model=model, calib=calib, tool=tool, params=params)
-    return Session(
-        state=state,
-        source=source,
-        link=link,
-        options=options,
-        steering_config=config.steering,
-        guidance_config=config.guidance,
-        pipeline_config=pipeline,
-        volume=volume,
-    )
-
-
 def run(args: argparse.Namespace) -> int:
     from app.runtime.config import load_config
 
@@ -112,6 +42,8 @@ def run(args: argparse.Namespace) -> int:
         load_tool(config.files.tool or DEFAULT_TOOL_PATH)
         info(f"run: {args.config} is valid")
         return 0
+    from app.runtime.build import build_session
+
     session = build_session(config, headless=args.headless, igtl_port=args.igtl_port)
     code, _summary = serve(
         session, name="run", duration=args.duration, stop_when_done=True, summary_path=args.summary

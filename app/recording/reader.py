@@ -6,6 +6,7 @@ from __future__ import annotations
 import base64
 import dataclasses
 import json
+import logging
 import math
 import time
 from collections.abc import Iterator
@@ -18,6 +19,8 @@ from mcap.records import Channel, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 
 from app.recording.writer import IMAGE_SCHEMA_NAME, METADATA_NAME
+
+log = logging.getLogger(__name__)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -239,7 +242,9 @@ class RecordingSource:
     """A FrameSource (app.runtime.sources protocol) over a recording's `/frames/left` + `/frames/right` pairs.
 
     Pairs are matched by capture time (in any file order) and delivered in the order their pair completes; a
-    `/truth` message with the same time is attached as `frame.truth = {"recorded_truth": payload}`.
+    `/truth` message with the same time is attached as `frame.truth["world"]` (an `app.sim.truth.WorldTruth`),
+    the recorded time as `frame.truth["recorded_t"]`. Recordings of format 1 (before the one truth type) have
+    their `/truth` ignored, with a warning.
 
     Args:
         path: the `.mcap` recording (must have been recorded with frames).
@@ -268,7 +273,16 @@ class RecordingSource:
     def _pairs(self) -> Iterator[tuple[float, np.ndarray, np.ndarray, dict[str, Any] | None]]:
         # Pass 1 (JSON only): ground truth by capture time. Pass 2: images paired by capture time, in any order
         # (an async recorder writes images after the JSON of the same frame).
-        truths = {round(m.t, 6): m.payload for m in iter_records(self.path, topics={"/truth"})}
+        from app.sim.truth import WorldTruth
+
+        info = read_session_info(self.path)
+        fmt = int(info.metadata.get("format_version", 1))
+        truths: dict[float, Any] = {}
+        if fmt >= 2:
+            for m in iter_records(self.path, topics={"/truth"}):
+                truths[round(m.t, 6)] = WorldTruth.from_json(m.payload, source=f"{self.path}: /truth")
+        elif info.message_counts.get("/truth"):
+            log.warning("%s: format %d recording: its /truth stream is not read (format 2 is)", self.path, fmt)
         pending: dict[float, dict[str, np.ndarray]] = {}
         for msg in iter_records(self.path, topics={"/frames/left", "/frames/right"}):
             key = round(msg.t, 6)
@@ -300,7 +314,7 @@ class RecordingSource:
                 time.sleep(due - now)
         extra: dict[str, Any] = {"recorded_t": t}
         if truth is not None:
-            extra["recorded_truth"] = truth
+            extra["world"] = truth
         index = self.frames_read
         self.frames_read += 1
         return StereoFrame(

@@ -1,12 +1,13 @@
 """A navigation session: the threads of the running system, wired together, with a Python API.
 
-    session = build_demo(seed=0, headless=True)
+    from app.runtime.build import build_demo
+    session = build_demo(seed=0, options=SessionOptions(headless=True))
     session.start()
     session.run_for(20.0)          # or session.step() in a loop, or wait for session.done
     print(session.summary())
     session.stop()
 
-Threads (see ../shared/DESIGN.md):
+Threads (see docs/architecture.md):
 - tracking: reads the newest camera frame (the source drops stale ones), runs `tracking.pipeline`, steps the
   steering law and the cue logic, writes the device commands, and publishes an immutable snapshot;
 - device I/O: inside `device.link.HostLink` (reader + heartbeat);
@@ -32,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from app.report import summary_stats
-from app.runtime.state import Params, SharedState, default_params
+from app.runtime.state import Params, SharedState
 from app.ui.guidance import GuidanceConfig, GuidanceInput, GuidanceState
 from app.ui.guidance import step as guidance_step
 
@@ -56,16 +57,21 @@ class SessionOptions:
 
 
 class Session:
-    """The running system. Construct with `build_demo` (simulated room) or `app.commands.run` (hardware).
+    """The running system. Built by `app.runtime.build`: `build_demo` (simulated room) or `build_session`
+    (the hardware a CONFIG.toml names).
 
     Args:
         state: the shared state (model, calibration, tool, params).
         source: the camera frame source (`app.runtime.sources`).
         link: the device link (`device.link.HostLink`), or None to run without a device.
         options: server/recording options.
-        steering_config: `device.steering.SteeringConfig`.
+        steering_config: `device.steering.SteeringConfig` (`app.runtime.build.steering_for_camera` matches its
+            smoothing to the camera's noise).
         guidance_config: cue mapping.
         world, device_sim, operator: the simulated room (demo only).
+        volume: the MRI, for live re-segmentation.
+        evaluation: scores the navigation against the world's ground truth (`app.sim.evaluation.TruthScore`;
+            demo only).
     """
 
     def __init__(
@@ -82,8 +88,10 @@ class Session:
         device_sim: Any = None,
         operator: Any = None,
         volume: Any = None,
+        evaluation: Any = None,
     ) -> None:
-        from device.steering import SteeringConfig, position_noise_from_camera
+        from app.runtime.tracker import Tracker
+        from device.steering import SteeringConfig
         from tracking.pipeline import PipelineConfig, PipelineContext
         from tracking.stereo import StereoRig
 
@@ -91,24 +99,18 @@ class Session:
         self.source = source
         self.link = link
         self.options = options
-        if steering_config is None:
-            # Smoothing follows the tracking noise, which the camera's resolution and baseline set (the paper).
-            calib = state.calib
-            noise = position_noise_from_camera(
-                focal_px=float(calib.K_left[0, 0]), baseline_mm=float(np.linalg.norm(calib.T)), depth_mm=450.0
-            )
-            steering_config = SteeringConfig(position_noise_mm=noise)
-        self.steering_config = steering_config
+        self.steering_config = steering_config if steering_config is not None else SteeringConfig()
         self.guidance_config = guidance_config or GuidanceConfig()
         self._pipeline_base = pipeline_config or PipelineConfig(
             blobs=state.params().blobs, stereo=state.params().stereo
         )
         self.rig = StereoRig.from_calibration(state.calib)
-        self._context = PipelineContext(rig=self.rig, model=state.model, tool=state.tool)
+        self.tracker = Tracker(PipelineContext(rig=self.rig, model=state.model, tool=state.tool))
         self.world = world
         self.device_sim = device_sim
         self.operator = operator
         self.volume = volume
+        self.evaluation = evaluation
         self.failed = threading.Event()
         self.done = threading.Event()
         self.error: str | None = None
@@ -124,15 +126,8 @@ class Session:
         self._frame_times: deque[float] = deque(maxlen=90)
         self._latencies_ms: list[float] = []
         self._frames = 0
-        self._label_checked = 0
-        self._label_correct = 0
         self._tool_seen = 0
         self._phases: list[str] = []
-        self._lesion_errors: list[float] = []
-        self._final_truth = None  # ground truth when the operator stopped: the final error
-        self._final_pending = False
-        self._reset_pipeline = False
-        self._last_truth = None
         self._operator_phases: list[str] = []
         self._sent_set = 0
         self._decisions_refused: dict[str, int] = {}
@@ -310,14 +305,11 @@ class Session:
     def _tracking_loop(self) -> None:
         from device.steering import SteeringInput, SteeringState
         from device.steering import step as steering_step
-        from tracking.pipeline import process_frame
 
         stop = self.state.stop_event
-        pstate = None
         sstate = SteeringState()
         gstate = GuidanceState()
         last_params: Params | None = None
-        config = None
         while not stop.is_set():
             for action, kw in self.state.pop_requests():
                 self._handle_request(action, kw)
@@ -327,26 +319,14 @@ class Session:
                     self.done.set()
                     break
                 continue
-            if self._reset_pipeline:
-                pstate, self._reset_pipeline = None, False
             params = self.state.params()
             if params is not last_params:
-                config = self._pipeline_config(params)
+                self.tracker.config = self._pipeline_config(params)
                 last_params = params
-            context = (
-                self._context
-            )  # one model for the whole frame, even if a re-segmentation lands meanwhile
-            result, pstate = process_frame(
-                frame.left,
-                frame.right,
-                context=context,
-                config=config,
-                state=pstate,
-                index=frame.index,
-                t_capture=frame.t_capture,
-            )
+            context = self.tracker.context  # one model for the whole frame, even if a re-segmentation lands
+            result = self.tracker.process_frame(frame)
             lesion_name = self.state.selected_lesion()
-            lesion = next((les for les in result.lesions if les.name == lesion_name), None)
+            lesion = result.lesion(lesion_name)
             status = self.link.status() if self.link is not None else None
             # The needle pose is from the frame's capture instant: take the device angles from the same instant.
             at_capture = self.link.status_at(frame.t_capture) if self.link is not None else None
@@ -441,17 +421,9 @@ class Session:
                 self._tool_seen += 1
             if not self._phases or self._phases[-1] != decision.phase:
                 self._phases.append(decision.phase)
-            truth = (frame.truth or {}).get("world")
-            if truth is None:
-                return
-            self._label_checked += 1
-            if labelling_correct(result, truth):
-                self._label_correct += 1
-            if lesion is not None:
-                self._lesion_errors.append(float(np.linalg.norm(lesion.estimate_mm - truth.lesion_mm)))
-            self._last_truth = truth
-            if self._final_pending and self._final_truth is None:
-                self._final_truth = truth
+        truth = (frame.truth or {}).get("world")
+        if truth is not None and self.evaluation is not None:
+            self.evaluation.observe(result, truth, lesion)
 
     def _handle_request(self, action: str, kw: dict) -> None:
         if action == "resegment":
@@ -481,13 +453,14 @@ class Session:
         old = self.state.model.markers_mm
         d = np.linalg.norm(old[:, None, :] - model.markers_mm[None, :, :], axis=2)
         order = np.argmin(d, axis=1)
+        reset = False
         if len(set(order.tolist())) == len(order) and float(d[np.arange(len(order)), order].max()) < 5.0:
             radii = None if model.marker_radii_mm is None else np.asarray(model.marker_radii_mm)[order]
             model = dataclasses.replace(model, markers_mm=model.markers_mm[order], marker_radii_mm=radii)
         else:
-            self._reset_pipeline = True  # different markers: labelling starts from scratch
+            reset = True  # different markers: labelling starts from scratch
         self.state.replace_model(model)
-        self._context = dataclasses.replace(self._context, model=model)
+        self.tracker.replace_context(dataclasses.replace(self.tracker.context, model=model), reset=reset)
         self.state.log_event("session", "resegmented", markers=len(model.markers_mm), threshold=threshold)
 
     # -- the scripted operator (demo) ---------------------------------------------------------------------
@@ -506,7 +479,8 @@ class Session:
                 self._operator_phases.append(action.phase)
                 self.state.log_event("operator", "phase", phase=action.phase)
             if action.phase in ("holding", "done"):
-                self._final_pending = True  # the next frame's ground truth gives the final error
+                if self.evaluation is not None:
+                    self.evaluation.mark_final()  # the next frame's ground truth gives the final error
             if action.phase == "done":
                 self.done.set()
                 break
@@ -543,8 +517,6 @@ class Session:
         with self._mlock:
             frames = self._frames
             lat = np.array(self._latencies_ms)
-            label_frac = self._label_correct / self._label_checked if self._label_checked else None
-            lesion_err = np.array(self._lesion_errors)
             phases = list(self._phases)
         elapsed = self.elapsed()
         stats = self.link.stats() if self.link is not None else None
@@ -554,21 +526,13 @@ class Session:
             device["link_state"] = self.link.link_state
             device["set_sent"] = self._sent_set
             device["refused"] = dict(self._decisions_refused)
-        truth = self._final_truth if self._final_truth is not None else self._last_truth
-        final = None
-        if truth is not None:  # only the simulated room has ground truth
-            from app.sim.world import final_error
-
-            final = final_error(truth)
         out = {
             "duration_s": elapsed,
             "frames": frames,
             "dropped_frames": int(getattr(self.source, "dropped", 0)),
             "tracking_rate_hz": frames / elapsed if elapsed > 0 else 0.0,
             "latency_ms": summary_stats(lat),
-            "labelling_correct_fraction": label_frac,
             "tool_visible_fraction": self._tool_seen / frames if frames else None,
-            "lesion_estimate_error_mm": summary_stats(lesion_err),
             "device": device,
             "cues": [
                 {"t": c.t - (self._t0 or 0.0), "kind": c.kind, "text": c.text} for c in self.state.all_cues()
@@ -579,97 +543,16 @@ class Session:
             ],
             "phases": phases,
             "operator_phases": list(self._operator_phases),
-            "final_error_mm": final,
-            "final_error_at": "operator stopped" if self._final_truth is not None else "end of run",
             "error": self.error,
         }
-        if self._final_truth is not None:
-            out["lesion_displacement_mm"] = self._final_truth.lesion_displacement_mm
+        # Only a simulated room has ground truth (the paper's EM sensors): these stay None elsewhere.
+        out.update(
+            self.evaluation.summary()
+            if self.evaluation is not None
+            else {"labelling_correct_fraction": None, "lesion_estimate_error_mm": None, "final_error_mm": None}
+        )
         return out
-
-
-def labelling_correct(result: Any, truth: Any, *, tolerance_mm: float = 3.0) -> bool:
-    """Did labelling get every marker right in this frame (against the simulator's ground truth)?
-
-    A labelled marker must be the point at its true position; an unlabelled marker is an error only when a
-    reconstructed point was there to be labelled (markers hidden or merged in the images are the optics' loss,
-    not labelling's).
-    """
-    points = np.asarray(result.points.points_mm, float).reshape(-1, 3)
-    for i, label in enumerate(np.asarray(result.labels)):
-        true = truth.markers_mm[i]
-        if label >= 0:
-            if np.linalg.norm(points[label] - true) > tolerance_mm:
-                return False
-        elif (
-            truth.visible[i]
-            and len(points)
-            and np.min(np.linalg.norm(points - true, axis=1)) < tolerance_mm / 2
-        ):
-            return False
-    return True
 
 
 def _display_host(host: str) -> str:
     return "127.0.0.1" if host in ("0.0.0.0", "") else ("[::1]" if host == "::" else host)
-
-
-# -- the simulated room -------------------------------------------------------------------------------------
-def build_demo(
-    *,
-    seed: int = 0,
-    options: SessionOptions = SessionOptions(),
-    world_config: Any = None,
-    fps: float = 30.0,
-    width: int = 1280,
-    height: int = 720,
-    operator: bool = True,
-    link_path: str | None = None,
-) -> Session:
-    """The whole system on the built-in phantom: simulated camera, tissue, operator and device (real pty)."""
-    from app.runtime.sources import SimulatedSource
-    from app.sim.operator import ScriptedOperator
-    from app.sim.world import SimWorld, WorldConfig
-    from device.link import HostLink
-    from device.sim import DeviceSimulator
-    from mri.phantom import make_phantom
-    from mri.segment import SegmentationConfig, segment_volume
-    from tracking.calibration import simulated_calibration
-    from tracking.tool import load_tool
-
-    volume, truth = make_phantom(seed)
-    model, _report = segment_volume(volume, SegmentationConfig())
-    calib = simulated_calibration(width=width, height=height)
-    tool = load_tool()
-    if link_path is None:
-        # A stable symlink to the pty, so the host link finds the device again after a (simulated) drop.
-        import tempfile
-
-        link_path = str(Path(tempfile.mkdtemp(prefix="breastnav-")) / "device")
-    sim = DeviceSimulator(link_path=link_path, button="released", seed=seed)
-    port = sim.start()
-    try:
-        world = SimWorld(
-            model,
-            truth,
-            tool,
-            config=world_config or WorldConfig(seed=seed),
-            angles_fn=sim.true_angles,
-            right_camera_mm=-calib.R.T @ calib.T,
-        )
-        source = SimulatedSource(calib, world.scene, fps=fps, seed=seed, realtime=True)
-        link = HostLink(port)
-        state = SharedState(model=model, calib=calib, tool=tool, params=default_params())
-    except BaseException:
-        sim.stop()
-        raise
-    return Session(
-        state=state,
-        source=source,
-        link=link,
-        options=options,
-        world=world,
-        device_sim=sim,
-        operator=ScriptedOperator() if operator else None,
-        volume=volume,
-    )

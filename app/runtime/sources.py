@@ -86,7 +86,9 @@ class SimulatedSource:
         scene_fn: (t seconds since start, frame index) -> SimScene.
         fps: frame rate, Hz.
         seed: seed of the per-frame noise and nuisances.
-        render: appearance and nuisances.
+        render: appearance and nuisances (ignored when `renderer` is given).
+        renderer: (scene, rng) -> (left, right): who takes the pictures, e.g. `SimWorld.render_scene` (the
+            world's appearance model and centroid jitter); default `render_stereo` with `render`.
         realtime: pace to fps and skip frames the consumer is late for; False = one frame per read, no waiting.
         frame_drop_probability: chance that the camera loses a frame (the index skips it), 0..1.
         max_frames: stop (read returns None) after this many frame indices; None = endless.
@@ -100,6 +102,7 @@ class SimulatedSource:
         fps: float = 30.0,
         seed: int = 0,
         render: RenderConfig = _DEFAULT_RENDER,
+        renderer: Callable[[SimScene, np.random.Generator], tuple[np.ndarray, np.ndarray]] | None = None,
         realtime: bool = True,
         frame_drop_probability: float = 0.0,
         max_frames: int | None = None,
@@ -115,6 +118,7 @@ class SimulatedSource:
         self.fps = float(fps)
         self.seed = int(seed)
         self.render = render
+        self.renderer = renderer
         self.realtime = bool(realtime)
         self.frame_drop_probability = float(frame_drop_probability)
         self.max_frames = max_frames
@@ -139,9 +143,12 @@ class SimulatedSource:
         if not isinstance(scene, SimScene):
             raise ValueError(f"scene_fn: expected a SimScene, got {type(scene).__name__}")
         rng = np.random.default_rng([self.seed, index])
-        left, right = render_stereo(
-            self.calib, scene.centres_mm, scene.radii_mm, rng=rng, config=self.render, visible=scene.visible
-        )
+        if self.renderer is not None:
+            left, right = self.renderer(scene, rng)
+        else:
+            left, right = render_stereo(
+                self.calib, scene.centres_mm, scene.radii_mm, rng=rng, config=self.render, visible=scene.visible
+            )
         truth = {
             "t_s": t_s,
             "centres_mm": scene.centres_mm,

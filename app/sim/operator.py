@@ -114,10 +114,8 @@ class ScriptedOperator:
         result = snapshot.result
         if result is None or result.tool is None or not result.lesions:
             return None
-        lesion = np.asarray(result.lesions[0].estimate_mm, float)
-        for les in result.lesions:
-            if les.name == snapshot.extra.get("lesion"):
-                lesion = np.asarray(les.estimate_mm, float)
+        les = result.lesion(snapshot.extra.get("lesion") or "") or result.lesion()
+        lesion = np.asarray(les.estimate_mm, float)
         tip = np.asarray(result.tool.tip_mm, float)
         axis = np.asarray(result.tool.axis, float)
         value = float((lesion - tip) @ axis)

@@ -1,4 +1,5 @@
-"""The simulated operating room: the world outside the computer, for the demo, tests and the study.
+"""The simulated operating room: the one world outside the computer, for the demo, the study, the bench and
+the tests.
 
 It stands in for what a real session has in the room: the phantom breast (with its skin markers and lesion)
 lying in front of the stereo camera, deforming under gravity, breathing and the needle's push; the hand-held
@@ -7,6 +8,16 @@ hidden now and then by the operator's hand. Its ground truth (true lesion and ti
 the EM sensors in the paper's phantom study.
 
 Everything the navigation system computes comes from the rendered camera images, never from this truth.
+
+Pluggable models (each one of several; no default of ours may be tuned to one of them): the tissue
+(`tracking.sim.tissue.TissueModel`, by name in `TISSUE_MODELS`), the marker appearance and image nuisances
+(`tracking.sim.camera.RenderConfig`), the camera (any `StereoCalibration`), the operator (the demo's scripted
+operator in `app.sim.operator`, the study's stepped protocol in `app.study.trial`), the device (the firmware
+simulator behind a pty, or angles set directly when stepped).
+
+Two ways to drive it: by the clock (the demo: a `SimulatedSource` renders `scene(t)` in real time, the
+device simulator's motors give the needle angles, the scripted operator sets the insertion speed) or stepped
+(the study, the bench, the tests: `set_angles`, `advance`, then `render(t)` / `frame(t)`).
 
 Frames: `mri` (scanner RAS mm), `camera` (left camera, OpenCV), `device` (the guide's hand-held base; the
 needle rotates in it by the reported azimuth/elevation about the gear centre), `tool` (the tool's markers).
@@ -22,41 +33,53 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from app.sim.patient import Patient
+from app.sim.truth import WorldTruth
 from device.steering import rotation
-from mri.model import PatientModel
-from tracking.geometry import apply_transform
+from tracking.calibration import StereoCalibration
+from tracking.geometry import apply_transform, homogeneous, tilt, unit
 from tracking.sim import tissue
+from tracking.sim.camera import RenderConfig, SimScene, render_stereo
 from tracking.tool import T_tool_needle0, ToolDefinition
 
 
-def _h(R: np.ndarray | None = None, t: np.ndarray | None = None) -> np.ndarray:  # noqa: N803
-    T = np.eye(4)
-    if R is not None:
-        T[:3, :3] = R
-    if t is not None:
-        T[:3, 3] = t
-    return T
+def analytic_tissue(body: tissue.BreastBody, rng: np.random.Generator, *, scale: float, target_mm: np.ndarray):
+    """The analytic tissue model with random room loads (gravity sag, rigid motion, the needle's push)."""
+    return tissue.AnalyticTissue(tissue.random_loads(rng, scale=scale, body=body, target_mm=target_mm))
 
 
-def _unit(v: np.ndarray) -> np.ndarray:
-    n = float(np.linalg.norm(v))
-    if n == 0:
-        raise ValueError("zero-length direction")
-    return np.asarray(v, float) / n
-
-
-def _rotate_towards(d: np.ndarray, angle_deg: float, azimuth_rad: float) -> np.ndarray:
-    """Tilt unit vector `d` by `angle_deg` in the direction given by `azimuth_rad` around it."""
-    helper = np.array([1.0, 0, 0]) if abs(d[0]) < 0.9 else np.array([0, 1.0, 0])
-    u = _unit(np.cross(d, helper))
-    v = np.cross(d, u)
-    a = math.radians(angle_deg)
-    return _unit(math.cos(a) * d + math.sin(a) * (math.cos(azimuth_rad) * u + math.sin(azimuth_rad) * v))
+TISSUE_MODELS: dict[str, Callable[..., tissue.TissueModel]] = {"analytic": analytic_tissue}
+"""Tissue models by name: factory(body, rng, *, scale, target_mm) -> TissueModel."""
 
 
 @dataclass(frozen=True)
 class WorldConfig:
-    """How the simulated procedure looks. Lengths mm, angles degrees, times s, rates Hz."""
+    """How the simulated procedure looks. Lengths mm, angles degrees, times s, rates Hz.
+
+    Attributes:
+        seed: scenario seed (placement, loads, occlusions, tremor phases).
+        camera_distance_mm, camera_tilt_deg: the camera's distance from the scene and its tilt from the
+            breast's outward axis (on the side away from the needle).
+        approach_tilt_deg: the needle's tilt from the outward axis through the lesion.
+        initial_misalignment_deg: how far off the needle points before the guide steers it.
+        standoff_mm: tip distance outside the skin when the hand has arrived.
+        approach_s, approach_from_mm: the hand comes in over approach_s from approach_from_mm back.
+        tremor_mm, tremor_hz, drift_mm: the hand's tremor (three sines per axis) and slow drift.
+        breathing_mm, breathing_hz: a small rigid motion of the whole breast.
+        deformation_scale: scales the tissue loads (0 = a rigid breast).
+        tissue: the tissue model's name in `TISSUE_MODELS` (a TissueModel passed to SimWorld overrides it).
+        n_distractors: stray reflections (drape clips, a bed rail) beside the breast.
+        occlusions_per_s, occlusion_s: random episodes of a marker hidden (the operator's other hand).
+        hand_occlusion_mm: the guide and hand hide markers within this distance of the line of sight.
+        self_occlusion_deg: markers whose skin normal turns more than this from the camera are hidden by the
+            breast itself.
+        camera_placement: "random" (the camera on a random side of the breast) or "separated" (of 24 sides,
+            and tilts up to camera_tilt_deg, the view where most skin markers are seen apart, as a technician
+            would place it).
+        centroid_jitter_px: extra blob-centroid noise, 1 sigma per image axis, independent per camera (each
+            camera sees the sphere centres jittered perpendicular to its line of sight), on top of the
+            renderer's sensor noise.
+    """
 
     seed: int = 0
     camera_distance_mm: float = 480.0
@@ -72,10 +95,14 @@ class WorldConfig:
     breathing_mm: float = 0.6
     breathing_hz: float = 0.25
     deformation_scale: float = 1.0
+    tissue: str = "analytic"
     n_distractors: int = 2
     occlusions_per_s: float = 0.15
     occlusion_s: float = 1.2
     hand_occlusion_mm: float = 22.0
+    self_occlusion_deg: float = 95.0
+    camera_placement: str = "random"
+    centroid_jitter_px: float = 0.0
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -84,38 +111,12 @@ class WorldConfig:
                 raise ValueError(f"world.{f.name}: expected a finite value >= 0, got {v!r}")
         if self.camera_distance_mm < 150:
             raise ValueError(f"world.camera_distance_mm: expected >= 150 mm, got {self.camera_distance_mm}")
-
-
-@dataclass(frozen=True)
-class WorldTruth:
-    """Ground truth at one instant (camera frame, mm): the EM sensors of the paper's study."""
-
-    t: float
-    lesion_mm: np.ndarray  # (3,) true lesion centre (the selected lesion)
-    lesions_mm: np.ndarray  # (K, 3) all lesions, model order
-    tip_mm: np.ndarray
-    axis: np.ndarray
-    T_camera_tool: np.ndarray
-    markers_mm: np.ndarray  # (N, 3) true skin-marker centres, MODEL order
-    visible: np.ndarray  # (N,) bool, MODEL order
-    depth_mm: float  # tip depth beyond the skin entry point along the needle (< 0: outside)
-    az_deg: float
-    el_deg: float
-    lesion_displacement_mm: float  # from where the MRI (+ placement) would put it
-
-    def to_json(self) -> dict:
-        return {
-            "t": self.t,
-            "lesion_mm": self.lesion_mm.tolist(),
-            "tip_mm": self.tip_mm.tolist(),
-            "axis": self.axis.tolist(),
-            "markers_mm": self.markers_mm.tolist(),
-            "visible": self.visible.tolist(),
-            "depth_mm": self.depth_mm,
-            "az_deg": self.az_deg,
-            "el_deg": self.el_deg,
-            "lesion_displacement_mm": self.lesion_displacement_mm,
-        }
+        if self.camera_placement not in ("random", "separated"):
+            raise ValueError(f"world.camera_placement: expected 'random' or 'separated', got {self.camera_placement!r}")
+        if self.tissue not in TISSUE_MODELS:
+            raise ValueError(f"world.tissue: expected one of {sorted(TISSUE_MODELS)}, got {self.tissue!r}")
+        if isinstance(self.n_distractors, bool) or not isinstance(self.n_distractors, int) or self.n_distractors < 0:
+            raise ValueError(f"world.n_distractors: expected an integer >= 0, got {self.n_distractors!r}")
 
 
 class SimWorld:
@@ -125,30 +126,39 @@ class SimWorld:
     the insertion speed from another.
 
     Args:
-        model: the segmented patient model (MRI RAS mm) the navigation uses (marker order of MODEL.json).
-        truth: the phantom's ground truth (`mri.phantom` truth dict: markers_mm, marker_radii_mm, lesions).
+        patient: the simulated patient (`app.sim.patient`): the model the navigation uses (marker order of
+            MODEL.json) and the phantom's ground truth.
         tool: the needle tool definition.
+        calib: the stereo camera (its right camera's centre, for planning a guide pose both cameras see).
         config: the scenario.
-        angles_fn: returns the needle's true (azimuth, elevation) in degrees (the device simulator's motors).
+        angles_fn: returns the needle's true (azimuth, elevation) in degrees (the device simulator's motors);
+            None: the angles are set by `set_angles` (stepped use: the motors reach commanded angles exactly).
         lesion: name of the target lesion (the model's first when empty).
-        right_camera_mm: the right camera's centre in the left camera's frame (the operator keeps the guide's
-            markers visible to both cameras): -R.T @ T of the calibration.
+        tissue_model: a TissueModel to use instead of `config.tissue`'s (its loads are then its own).
+        render: the marker appearance and image nuisances of the camera's images.
     """
 
     def __init__(
         self,
-        model: PatientModel,
-        truth: dict,
+        patient: Patient,
         tool: ToolDefinition,
+        calib: StereoCalibration,
         *,
         config: WorldConfig = WorldConfig(),
-        angles_fn: Callable[[], tuple[float, float]] = lambda: (0.0, 0.0),
+        angles_fn: Callable[[], tuple[float, float]] | None = None,
         lesion: str = "",
-        right_camera_mm: np.ndarray | tuple[float, float, float] = (65.0, 0.0, 0.0),
+        tissue_model: tissue.TissueModel | None = None,
+        render: RenderConfig | None = None,
     ) -> None:
+        model, truth = patient.model, patient.truth
+        self.calib = calib
+        self.render_config = render if render is not None else RenderConfig()
+        self._angles = (0.0, 0.0)
+        self._angles_from_device = angles_fn is not None
+        self.angles_fn = angles_fn if angles_fn is not None else (lambda: self._angles)
+        self._tissue_override = tissue_model
         self.config = config
         self.tool = tool
-        self.angles_fn = angles_fn
         self._lock = threading.Lock()
         rng = np.random.default_rng(config.seed)
         self._rng_seed = int(rng.integers(2**31))
@@ -172,28 +182,30 @@ class SimWorld:
 
         # Where the breast faces: from the lesion out through the markers (the markers sit on the skin).
         lesion = self.lesions_mri[self.lesion_index]
-        self.body = tissue.BreastBody.from_phantom(truth["body"]) if "body" in truth else tissue.DEFAULT_BODY
-        outward = self.body.anterior if "body" in truth else _unit(self.markers_mri.mean(axis=0) - lesion)
+        self.body = patient.body
+        self._marker_normals_mri = np.array([self.body.outward_normal(m) for m in self.markers_mri])
+        outward = self.body.anterior if "body" in truth else unit(self.markers_mri.mean(axis=0) - lesion)
         self.outward_mri = outward
 
         # The camera looks from one side of the breast's axis and the needle comes in from the other, as in the
         # room, so the hand-held guide hides few skin markers.
         side = rng.uniform(0, 2 * math.pi)
         pivot_to_tip = float(np.linalg.norm(tool.tip_mm - tool.pivot_mm))
-        nominal_entry = self._skin_point(lesion, _rotate_towards(outward, config.approach_tilt_deg, side))
-        nominal_device = nominal_entry - (config.standoff_mm + pivot_to_tip) * _unit(lesion - nominal_entry)
-
-        # Camera placement: T_camera_mri (rigid), aimed between the skin markers and the guide so both are in view.
-        target = 0.7 * self.markers_mri.mean(axis=0) + 0.3 * nominal_device
-        view_dir = _rotate_towards(outward, config.camera_tilt_deg, side + math.pi)
-        centre = target + config.camera_distance_mm * view_dir
-        z = _unit(target - centre)
-        up = np.array([0.0, 0.0, 1.0]) if abs(z[2]) < 0.9 else np.array([0.0, 1.0, 0.0])
-        y = _unit(np.cross(z, np.cross(up, z)) * -1.0)  # image "down" is away from `up`
-        x = np.cross(y, z)
-        R_mri_camera = np.stack([x, y, z], axis=1)  # noqa: N806
-        T_mri_camera = _h(R_mri_camera, centre)  # noqa: N806
-        self.T_camera_mri0 = np.linalg.inv(T_mri_camera)
+        camera_tilt = config.camera_tilt_deg
+        if config.camera_placement == "separated":
+            # Like a technician placing the camera so that every marker is seen apart: of 24 sides around the
+            # breast (the random one first) and tilts up to camera_tilt_deg, the view where most markers' discs
+            # are clear of each other.
+            views = [
+                (float(a), float(tl))
+                for tl in np.linspace(camera_tilt, 0.0, 4)
+                for a in side + np.linspace(0.0, 2 * math.pi, 24, endpoint=False)
+            ]
+            scores = [self._separation_score(self._placement(lesion, outward, a, pivot_to_tip, tl)) for a, tl in views]
+            side, camera_tilt = views[int(np.argmax(scores))]
+        self.T_camera_mri0 = self._placement(lesion, outward, side, pivot_to_tip, camera_tilt)
+        # How far the camera is from the target: what sets the tracking noise the steering smooths.
+        self.working_distance_mm = float(np.linalg.norm(apply_transform(self.T_camera_mri0, lesion)))
 
         # Stray reflections (a drape clip, a bed rail) beside the breast, clear of the skin markers in the image.
         drng = np.random.default_rng(self._rng_seed + 2)
@@ -218,7 +230,7 @@ class SimWorld:
         tool_needle = (self._T_needle_tool[:3, :3] @ tool.markers_mm.T + self._T_needle_tool[:3, 3:4]).T
         others = np.vstack([apply_transform(self.T_camera_mri0, self.markers_mri), self._distractors])
         others_r = np.concatenate([self.marker_radii, np.full(len(self._distractors), 3.0)])
-        cameras = [np.zeros(3), np.asarray(right_camera_mm, float)]
+        cameras = [np.zeros(3), calib.right_centre_mm]
         iu = np.triu_indices(4, 1)
         tool_r = np.full(4, tool.marker_radius_mm)
 
@@ -234,7 +246,7 @@ class SimWorld:
 
         def best_roll(entry_cam: np.ndarray, d_cam: np.ndarray, depth: float) -> tuple[float, np.ndarray]:
             helper = np.array([1.0, 0, 0]) if abs(d_cam[0]) < 0.9 else np.array([0, 1.0, 0])
-            e1 = _unit(np.cross(d_cam, helper))
+            e1 = unit(np.cross(d_cam, helper))
             e2 = np.cross(d_cam, e1)
             best: tuple[float, np.ndarray] | None = None
             for roll in np.linspace(0, 2 * math.pi, 36, endpoint=False):
@@ -259,10 +271,10 @@ class SimWorld:
         plans = []
         for offset in np.concatenate([[0.0], rng.uniform(-1.0, 1.0, size=11)]):
             entry = self._skin_point(
-                lesion, _rotate_towards(outward, config.approach_tilt_deg, side + offset)
+                lesion, tilt(outward, config.approach_tilt_deg, side + offset)
             )
             entry_clearance = float(np.min(np.linalg.norm(self.markers_mri - entry, axis=1)))
-            approach = _unit(lesion - entry)
+            approach = unit(lesion - entry)
             depth = float(np.linalg.norm(lesion - entry))
             d_cam = self.T_camera_mri0[:3, :3] @ approach
             sep, y_aligned = best_roll(apply_transform(self.T_camera_mri0, entry), d_cam, depth)
@@ -270,28 +282,28 @@ class SimWorld:
         ok, self.tool_clearance_deg, self.entry_clearance_mm, self.entry_mri, y_aligned = max(
             plans, key=lambda p: (p[0], p[1])
         )
-        self.approach_mri = _unit(lesion - self.entry_mri)  # needle direction (skin -> lesion)
+        self.approach_mri = unit(lesion - self.entry_mri)  # needle direction (skin -> lesion)
         self.lesion_depth_mm = float(np.linalg.norm(lesion - self.entry_mri))
 
         # Static deformation between the MRI and the room (gravity sag, positioning), then the needle's push.
-        base = tissue.random_loads(
-            np.random.default_rng(self._rng_seed + 1),
-            scale=config.deformation_scale,
-            body=self.body,
-            target_mm=lesion,
-        )
-        self._base_loads = base
-        self._push_magnitude = float(np.linalg.norm(base.push_mm))
+        if tissue_model is None:
+            tissue_model = TISSUE_MODELS[config.tissue](
+                self.body,
+                np.random.default_rng(self._rng_seed + 1),
+                scale=config.deformation_scale,
+                target_mm=lesion,
+            )
+        self.tissue = tissue_model
 
         # The hand at rest: the needle points at the entry with a small misalignment, the guide rolled as planned.
         d_cam = self.T_camera_mri0[:3, :3] @ self.approach_mri
         entry_cam = apply_transform(self.T_camera_mri0, self.entry_mri)
-        d0 = _rotate_towards(d_cam, config.initial_misalignment_deg, rng.uniform(0, 2 * math.pi))
+        d0 = tilt(d_cam, config.initial_misalignment_deg, rng.uniform(0, 2 * math.pi))
         zc = d0
-        yc = _unit(y_aligned - (y_aligned @ zc) * zc)
+        yc = unit(y_aligned - (y_aligned @ zc) * zc)
         xc = np.cross(yc, zc)
         pivot_cam = entry_cam - (config.standoff_mm + pivot_to_tip) * d0
-        self._T_camera_device_rest = _h(np.stack([xc, yc, zc], axis=1), pivot_cam)
+        self._T_camera_device_rest = homogeneous(np.stack([xc, yc, zc], axis=1), pivot_cam)
         self._rest_dir = d0
         # Occlusion episodes per marker: (start, end) times.
         orng = np.random.default_rng(self._rng_seed + 3)
@@ -311,6 +323,44 @@ class SimWorld:
         self._advance_mm = 0.0  # how far the hand has moved along the needle
         self._speed_mm_s = 0.0
         self._last_t: float | None = None
+
+    def _placement(
+        self, lesion: np.ndarray, outward: np.ndarray, side: float, pivot_to_tip: float, camera_tilt_deg: float
+    ) -> np.ndarray:
+        """T_camera_mri of the camera looking from `side` (the needle comes from the opposite side), aimed
+        between the skin markers and the guide so both are in view."""
+        c = self.config
+        nominal_entry = self._skin_point(lesion, tilt(outward, c.approach_tilt_deg, side))
+        nominal_device = nominal_entry - (c.standoff_mm + pivot_to_tip) * unit(lesion - nominal_entry)
+        target = 0.7 * self.markers_mri.mean(axis=0) + 0.3 * nominal_device
+        view_dir = tilt(outward, camera_tilt_deg, side + math.pi)
+        centre = target + c.camera_distance_mm * view_dir
+        z = unit(target - centre)
+        up = np.array([0.0, 0.0, 1.0]) if abs(z[2]) < 0.9 else np.array([0.0, 1.0, 0.0])
+        y = unit(np.cross(z, np.cross(up, z)) * -1.0)  # image "down" is away from `up`
+        x = np.cross(y, z)
+        return np.linalg.inv(homogeneous(np.stack([x, y, z], axis=1), centre))
+
+    def _separation_score(self, T_camera_mri: np.ndarray) -> float:  # noqa: N803
+        """How well the camera sees the skin markers apart: the count of markers facing it whose disc is at
+        least 4 px clear of every other marker's in the left image, plus the smallest gap (< 1) as a tie-break."""
+        cam = apply_transform(T_camera_mri, self.markers_mri)
+        f = float(self.calib.K_left[0, 0])
+        dist = np.linalg.norm(cam, axis=1)
+        u = cam / dist[:, None]
+        to_camera = np.linalg.inv(T_camera_mri)[:3, 3] - self.markers_mri
+        facing = np.einsum("ij,ij->i", self._marker_normals_mri, to_camera) / np.linalg.norm(to_camera, axis=1)
+        seen = facing > math.cos(math.radians(self.config.self_occlusion_deg))
+        gap = np.arccos(np.clip(u @ u.T, -1.0, 1.0)) * f
+        half = f * np.arcsin(np.clip(self.marker_radii / dist, 0.0, 1.0))
+        gap = gap - half[:, None] - half[None, :]
+        gap[~seen, :] = np.inf
+        gap[:, ~seen] = np.inf
+        np.fill_diagonal(gap, np.inf)
+        nearest = gap.min(axis=1)
+        clear = seen & (nearest > 4.0)
+        smallest = float(np.min(nearest[seen])) if seen.any() else -1.0
+        return int(clear.sum()) + float(np.clip(smallest, -100.0, 100.0)) / 1000.0
 
     # -- geometry helpers -----------------------------------------------------------------------------------
     def _skin_point(self, lesion: np.ndarray, direction: np.ndarray) -> np.ndarray:
@@ -339,13 +389,29 @@ class SimWorld:
         )
         return tremor + drift
 
-    # -- operator controls ----------------------------------------------------------------------------------
+    # -- operator and device controls -----------------------------------------------------------------------
     def set_insertion_speed(self, mm_per_s: float) -> None:
         """The operator pushes the guide along the needle at this speed (0 holds still; < 0 withdraws)."""
         if not math.isfinite(mm_per_s):
             raise ValueError(f"insertion speed: expected a finite value, got {mm_per_s!r}")
         with self._lock:
             self._speed_mm_s = float(mm_per_s)
+
+    def advance(self, mm: float) -> None:
+        """Stepped use: the operator pushes the guide `mm` further along the needle (< 0 withdraws)."""
+        if not math.isfinite(mm):
+            raise ValueError(f"advance: expected a finite distance, got {mm!r}")
+        with self._lock:
+            self._advance_mm += float(mm)
+
+    def set_angles(self, az_deg: float, el_deg: float) -> None:
+        """Stepped use (no device simulator): the guide's motors are at these angles, degrees."""
+        if self._angles_from_device:
+            raise ValueError("set_angles: the needle angles come from the device simulator in this world")
+        if not (math.isfinite(az_deg) and math.isfinite(el_deg)):
+            raise ValueError(f"set_angles: expected finite angles, got {(az_deg, el_deg)!r}")
+        with self._lock:
+            self._angles = (float(az_deg), float(el_deg))
 
     # -- the state at time t ------------------------------------------------------------------------------
     def _state(self, t: float) -> tuple[WorldTruth, np.ndarray, np.ndarray]:
@@ -362,7 +428,7 @@ class SimWorld:
         ease = 0.5 - 0.5 * math.cos(math.pi * a)
         back = (1.0 - ease) * c.approach_from_mm
         T_camera_device = self._T_camera_device_rest.copy()  # noqa: N806
-        T_device_needle = _h(rotation(az, el))  # noqa: N806
+        T_device_needle = homogeneous(rotation(az, el))  # noqa: N806
         needle_dir = T_camera_device[:3, :3] @ T_device_needle[:3, 2]
         # The hand moves along the needle's current direction when inserting (integrated), back when approaching.
         T_camera_device[:3, 3] += -back * self._rest_dir + advance * needle_dir + self._hand_offset(t)
@@ -376,13 +442,12 @@ class SimWorld:
         T_camera_mri[:3, 3] += breath * np.array([0.0, -0.6, 0.8])
         T_mri_camera = np.linalg.inv(T_camera_mri)  # noqa: N806
         entry_cam = apply_transform(T_camera_mri, self.entry_mri)
-        depth = float((tip - entry_cam) @ _unit(T_camera_mri[:3, :3] @ self.approach_mri))
+        depth = float((tip - entry_cam) @ unit(T_camera_mri[:3, :3] @ self.approach_mri))
         # The needle's push grows as it enters, along the needle (in the MRI frame for the tissue model).
         push_frac = min(max(depth, 0.0) / max(self.lesion_depth_mm, 1.0), 1.0)
-        push_mri = (T_mri_camera[:3, :3] @ axis) * (self._push_magnitude * push_frac)
-        loads = dataclasses.replace(self._base_loads, contact_mm=self.entry_mri, push_mm=push_mri)
+        push_mri = (T_mri_camera[:3, :3] @ axis) * (self.tissue.push_magnitude_mm * push_frac)
         pts = np.vstack([self.markers_mri, self.lesions_mri])
-        deformed = tissue.deform(pts, loads)
+        deformed = self.tissue.deform(pts, contact_mm=self.entry_mri, push_mm=push_mri)
         undeformed_lesion = apply_transform(T_camera_mri, self.lesions_mri[self.lesion_index])
         cam = apply_transform(T_camera_mri, deformed)
         n = len(self.markers_mri)
@@ -401,29 +466,33 @@ class SimWorld:
             s = float(np.dot(body, m) / max(np.dot(m, m), 1e-9))  # where the body sits along the sight line
             if 0 < s < 1 and np.linalg.norm(body - s * m) < c.hand_occlusion_mm:
                 visible[i] = False
+        # The breast hides markers on its far side (their skin normal turned away from the camera).
+        to_camera = T_mri_camera[:3, 3] - self.markers_mri
+        cosang = np.einsum("ij,ij->i", self._marker_normals_mri, to_camera) / np.linalg.norm(to_camera, axis=1)
+        visible &= cosang > math.cos(math.radians(c.self_occlusion_deg))
         truth = WorldTruth(
             t=t,
             lesion_mm=lesions[self.lesion_index],
             lesions_mm=lesions,
+            lesion_undeformed_mm=undeformed_lesion,
             tip_mm=tip,
             axis=axis,
             T_camera_tool=T_camera_tool,
+            T_camera_mri=T_camera_mri,
             markers_mm=markers,
             visible=visible,
             depth_mm=depth,
             az_deg=float(az),
             el_deg=float(el),
-            lesion_displacement_mm=float(np.linalg.norm(lesions[self.lesion_index] - undeformed_lesion)),
         )
         return truth, tool_markers, self._distractors
 
     def truth(self, t: float) -> WorldTruth:
+        """The ground truth at world time `t` (s)."""
         return self._state(t)[0]
 
-    def scene(self, t: float, index: int):
-        """The SimScene the simulated stereo camera renders at time t (camera frame)."""
-        from tracking.sim.camera import SimScene
-
+    def scene(self, t: float, index: int = 0) -> SimScene:
+        """The SimScene the simulated stereo camera renders at time t (camera frame); truth under "world"."""
         truth, tool_markers, distractors = self._state(t)
         centres = np.vstack([truth.markers_mm, tool_markers, distractors])
         radii = np.concatenate(
@@ -436,11 +505,40 @@ class SimWorld:
         visible = np.concatenate([truth.visible, np.ones(len(tool_markers) + len(distractors), bool)])
         return SimScene(centres_mm=centres, radii_mm=radii, visible=visible, truth={"world": truth})
 
+    def render_scene(self, scene: SimScene, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """The stereo pair the camera takes of `scene`: the world's appearance model, plus the per-camera
+        centroid jitter of `config.centroid_jitter_px` (each camera's image rendered with the sphere centres
+        jittered perpendicular to that camera's line of sight: a 1-sigma shift of each blob centroid in that
+        image only)."""
+        jitter = self.config.centroid_jitter_px
+        centres = np.asarray(scene.centres_mm, float)
+        if jitter <= 0:
+            return render_stereo(
+                self.calib, centres, scene.radii_mm, rng=rng, config=self.render_config, visible=scene.visible
+            )
+        calib = self.calib
+        f_left = 0.5 * (calib.K_left[0, 0] + calib.K_left[1, 1])
+        f_right = 0.5 * (calib.K_right[0, 0] + calib.K_right[1, 1])
+        c_left = centres + _perpendicular_jitter(centres, np.zeros(3), jitter / f_left, rng)
+        c_right = centres + _perpendicular_jitter(centres, calib.right_centre_mm, jitter / f_right, rng)
+        cfg, vis = self.render_config, scene.visible
+        left, _ = render_stereo(calib, c_left, scene.radii_mm, rng=rng, config=cfg, visible=vis)
+        _, right = render_stereo(calib, c_right, scene.radii_mm, rng=rng, config=cfg, visible=vis)
+        return left, right
 
-def final_error(truth: WorldTruth) -> dict:
-    """Tip-to-lesion error against ground truth: norm, normal to the needle and along it (paper Table II)."""
-    v = truth.lesion_mm - truth.tip_mm
-    axis = _unit(truth.axis)
-    along = float(v @ axis)
-    normal = float(np.linalg.norm(v - along * axis))
-    return {"norm": float(np.linalg.norm(v)), "normal": normal, "along": along}
+    def render(self, t: float, rng: np.random.Generator) -> tuple[tuple[np.ndarray, np.ndarray], WorldTruth]:
+        """Stepped use: the stereo pair at world time `t` and the truth it shows."""
+        scene = self.scene(t)
+        return self.render_scene(scene, rng), scene.truth["world"]
+
+
+def _perpendicular_jitter(
+    centres: np.ndarray, origin: np.ndarray, sigma_mm_per_mm: float, rng: np.random.Generator
+) -> np.ndarray:
+    """Offsets perpendicular to each ray origin->centre with 1-sigma `sigma_mm_per_mm * range` per axis."""
+    ray = centres - origin
+    rng_mm = np.linalg.norm(ray, axis=1, keepdims=True)
+    u = ray / np.maximum(rng_mm, 1e-9)
+    noise = rng.normal(0.0, 1.0, size=centres.shape)
+    noise -= np.sum(noise * u, axis=1, keepdims=True) * u
+    return noise * sigma_mm_per_mm * rng_mm

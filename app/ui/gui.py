@@ -391,7 +391,7 @@ def status_markdown(snapshot: Any, params: Any, *, n_model_markers: int) -> str:
             )
         target = None
         if r.lesions:
-            target = next((les for les in r.lesions if les.name == params.lesion), r.lesions[0])
+            target = r.lesion(params.lesion) or r.lesion()
             lines.append(
                 f"**Lesion** {target.name} · expected error from marker noise "
                 f"{_fmt(target.expected_error_mm, '.1f', ' mm')} (tissue-model error not included)"

@@ -59,16 +59,6 @@ def live_centre_mm(result: Any) -> np.ndarray | None:
     return None
 
 
-def selected_lesion(result: Any, name: str) -> Any | None:
-    """The LesionEstimate named `name` (or the first one if `name` is "" or not present), or None."""
-    if result is None or not result.lesions:
-        return None
-    for les in result.lesions:
-        if les.name == name:
-            return les
-    return result.lesions[0]
-
-
 def needle_segment_mm(result: Any, tool: Any) -> tuple[np.ndarray, np.ndarray] | None:
     """(hub, tip) of the needle in camera mm, or None when the tool is not visible."""
     if result is None or result.tool is None:
@@ -371,7 +361,7 @@ class SceneView:
             self.tool_frame.visible = True
             self.needle.points = (np.stack(seg)[None] * MM).astype(np.float32)
             self.needle.visible = True
-        target = selected_lesion(result, lesion_name)
+        target = None if result is None else (result.lesion(lesion_name) or result.lesion())
         seen = set()
         for les in result.lesions:
             core, err = self._lesion_handles(les.name)

@@ -1,27 +1,35 @@
-"""tracking/pipeline.py on simulated stereo pairs (tissue-deformed breast + needle tool, rendered IR images)."""
+"""tracking/pipeline.py on stereo pairs of the simulated world (tissue-deformed phantom, needle tool, IR images)."""
 
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 import pytest
 
-from app.bench.pipeline import simulated_frame, simulated_model
 from app.recording.payloads import frame_result_payload as result_to_json
+from app.sim.snapshot import STILL, snapshot
 from tracking.pipeline import PipelineConfig, PipelineContext, PipelineState, process_frame
 from tracking.stereo import StereoRig
 
-# A simulated scene in which every marker and the tool are seen (checked by test_full_frame / test_locate_full).
+# A frame of the world in which every marker and the tool are seen (checked by test_full_frame), the needle 20 mm
+# in (its push deforms the tissue), no stray reflections.
 SEED = 5
+WORLD = dataclasses.replace(STILL, n_distractors=0)
+
+
+def _frame(**kw):
+    return snapshot(SEED, config=WORLD, inserted_mm=20.0, **kw)
 
 
 @pytest.fixture(scope="module")
 def frame():
-    return simulated_frame(SEED)
+    return _frame()
 
 
 @pytest.fixture(scope="module")
 def context(frame):
-    return PipelineContext(rig=StereoRig.from_calibration(frame.calib), model=frame.model, tool=frame.tool)
+    return frame.context()
 
 
 def test_full_frame(frame, context):
@@ -32,13 +40,13 @@ def test_full_frame(frame, context):
     assert len(result.points.points_mm) == 14 and result.missing == () and result.spurious == ()
     assert result.reacquired
     # every marker labelled, at its true position
-    assert np.linalg.norm(result.markers_camera_mm - frame.markers_cam, axis=1).max() < 0.5
+    assert np.linalg.norm(result.markers_camera_mm - frame.truth.markers_mm, axis=1).max() < 0.5
     # tool pose from Kabsch on its 4 markers
     assert result.tool is not None
-    assert np.linalg.norm(result.tool.tip_mm - frame.tip_cam) < 0.5
+    assert np.linalg.norm(result.tool.tip_mm - frame.truth.tip_mm) < 0.5
     assert (
         np.degrees(
-            np.arccos(np.clip(result.tool.axis @ (frame.T_camera_tool[:3, :3] @ frame.tool.axis), -1, 1))
+            np.arccos(np.clip(result.tool.axis @ (frame.truth.T_camera_tool[:3, :3] @ frame.tool.axis), -1, 1))
         )
         < 0.5
     )
@@ -47,12 +55,12 @@ def test_full_frame(frame, context):
     reg = result.registration
     assert reg is not None and reg.mode == "tps" and reg.n_markers == 10 and not reg.fell_back
     est = result.lesions[0]
-    err = np.linalg.norm(est.estimate_mm - frame.lesion_cam)
-    assert err < 2.0 < np.linalg.norm(frame.lesion_rigid_cam - frame.lesion_cam)
+    err = np.linalg.norm(est.estimate_mm - frame.truth.lesion_mm)
+    assert err < 2.0 < np.linalg.norm(frame.truth.lesion_undeformed_mm - frame.truth.lesion_mm)
     assert 0.05 < est.expected_error_mm < 1.0
     # the surface is warped and passes close to the markers (7 mm off the skin)
     assert result.surface_camera_mm.shape == frame.model.surface.vertices_mm.shape
-    d = np.linalg.norm(result.surface_camera_mm[:, None] - frame.markers_cam[None], axis=-1).min(axis=0)
+    d = np.linalg.norm(result.surface_camera_mm[:, None] - frame.truth.markers_mm[None], axis=-1).min(axis=0)
     assert np.all(d < 15.0)
     assert {"blobs", "stereo", "tool", "labelling", "registration", "lesions", "surface", "total"} <= set(
         result.stage_ms
@@ -69,7 +77,7 @@ def test_second_frame_tracks_without_reacquiring(frame, context):
 
 
 def test_hidden_markers_are_missing_and_rigid_mode(frame, context):
-    hidden = simulated_frame(SEED, hidden=(2, 5))
+    hidden = _frame(hidden=(2, 5))
     config = PipelineConfig(registration="rigid")
     result, _ = process_frame(hidden.left, hidden.right, context=context, config=config, state=None)
     assert result.missing == (2, 5)
@@ -81,7 +89,7 @@ def test_hidden_markers_are_missing_and_rigid_mode(frame, context):
 
 
 def test_too_few_markers_fall_back_to_rigid_with_message(frame, context):
-    hidden = simulated_frame(SEED, hidden=(0, 2, 4, 6, 8, 9))
+    hidden = _frame(hidden=(0, 2, 4, 6, 8, 9))
     config = PipelineConfig(labelling=PipelineConfig().labelling)
     result, _ = process_frame(hidden.left, hidden.right, context=context, config=config, state=None)
     assert int(np.sum(result.labels >= 0)) == 4
@@ -90,7 +98,7 @@ def test_too_few_markers_fall_back_to_rigid_with_message(frame, context):
 
 
 def test_no_tool_in_view(frame, context):
-    notool = simulated_frame(SEED, with_tool=False)
+    notool = _frame(with_tool=False)
     result, _ = process_frame(notool.left, notool.right, context=context, config=PipelineConfig(), state=None)
     assert result.tool is None and result.tool_message == "tool not found"
     assert result.missing == () and result_to_json(result)["tool"] is None
@@ -137,11 +145,11 @@ def test_config_validation():
 def test_surface_precomputation_matches_direct_warp():
     from tracking.registration import fit_breast
 
-    model = simulated_model(3, n_vertices=500)
-    frame = simulated_frame(SEED)
+    model = snapshot(3, surface_vertices=500).model
+    frame = _frame()
     ctx = PipelineContext(rig=StereoRig.from_calibration(frame.calib), model=model, tool=None)
     assert ctx.surface_distances_mm.shape == (len(model.surface.vertices_mm), len(model.markers_mm))
-    cam = frame.markers_cam.copy()
+    cam = frame.truth.markers_mm.copy()
     cam[4] = np.nan
     reg = fit_breast(model.markers_mm, cam)
     v = model.surface.vertices_mm
@@ -163,7 +171,7 @@ def test_bench_sections_report_their_figures():
         "registration_expected_error",
     } <= set(reg["stages_ms"])
     acc = reg["registration"]["accuracy"]
-    assert acc["n_trials"] == 30 and acc["tps"]["mean_mm"] < acc["rigid"]["mean_mm"]
+    assert acc["n_trials"] == 30 and acc["tps"]["mean"] < acc["rigid"]["mean"]
     assert 2.0 < acc["lesion_displacement_mm"]["mean"] < 6.0
     trials = bench_pipeline.image_accuracy_trials(3, seed=0)
     assert trials["n_trials"] == 3 and trials["marker_error_rms_mm"] < 0.5
@@ -188,17 +196,19 @@ def test_changing_labelling_method_restarts_labelling(frame, context):
         state=s1,
     )
     assert s2.method == "paper-permutation" and s2.frames == 1
-    assert np.linalg.norm(r2.markers_camera_mm - frame.markers_cam, axis=1).max() < 0.5
+    assert np.linalg.norm(r2.markers_camera_mm - frame.truth.markers_mm, axis=1).max() < 0.5
 
 
 def _render_with_tool_marker_hidden(frame, hidden: int):
     from tracking.sim.camera import render_stereo
 
-    tool_cam = frame.tool.markers_mm @ frame.T_camera_tool[:3, :3].T + frame.T_camera_tool[:3, 3]
+    T = frame.truth.T_camera_tool  # noqa: N806
+    tool_cam = frame.tool.markers_mm @ T[:3, :3].T + T[:3, 3]
     keep = [k for k in range(4) if k != hidden]
-    centres = np.vstack([frame.markers_cam[frame.visible], tool_cam[keep]])
+    visible = frame.truth.visible
+    centres = np.vstack([frame.truth.markers_mm[visible], tool_cam[keep]])
     radii = np.concatenate(
-        [np.asarray(frame.model.marker_radii_mm)[frame.visible], np.full(3, frame.tool.marker_radius_mm)]
+        [np.asarray(frame.model.marker_radii_mm)[visible], np.full(3, frame.tool.marker_radius_mm)]
     )
     return render_stereo(frame.calib, centres, radii, rng=np.random.default_rng(1))
 
@@ -221,7 +231,7 @@ def test_tool_tracked_from_three_markers_only_after_a_four_marker_pose(frame, co
     )
     assert tracked.tool is not None and tracked.tool.n_markers == 3
     assert tracked.tool.point_indices[2] == -1
-    assert np.linalg.norm(tracked.tool.tip_mm - frame.tip_cam) < 1.0
+    assert np.linalg.norm(tracked.tool.tip_mm - frame.truth.tip_mm) < 1.0
     # Too long since the tool was last seen with four markers: not trusted any more.
     late, _ = process_frame(
         left3, right3, context=context, config=PipelineConfig(), state=state, t_capture=5.0

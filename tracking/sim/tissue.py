@@ -280,10 +280,13 @@ class TissueModel(Protocol):
     Attributes:
         name: short identifier shown in results ("analytic", "hyperelastic", ...).
         body: the breast the loads act on.
+        push_magnitude_mm: how far the needle's push moves the skin at the entry point at full depth (the
+            world scales it with the tip's depth; 0 = the needle does not push).
     """
 
     name: str
     body: BreastBody
+    push_magnitude_mm: float
 
     def deform(
         self,

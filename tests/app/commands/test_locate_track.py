@@ -8,19 +8,20 @@ import cv2
 import numpy as np
 import pytest
 
-from app.bench.pipeline import simulated_frame
 from app.cli import main
+from app.sim.snapshot import STILL, snapshot
 from mri.model import save_model
 from tracking.calibration import save_calibration
 
-# A simulated scene in which every marker and the tool are seen (checked by test_full_frame / test_locate_full).
+# A frame of the simulated world in which every marker and the tool are seen (checked by test_locate_full).
 SEED = 5
+N_POINTS = 10 + 4 + STILL.n_distractors  # skin markers, tool markers, stray reflections
 
 
 @pytest.fixture(scope="module")
 def session(tmp_path_factory):
     root = tmp_path_factory.mktemp("session")
-    frame = simulated_frame(SEED)
+    frame = snapshot(SEED)
     save_calibration(frame.calib, root / "CALIB.json")
     save_model(frame.model, root / "MODEL.json")
     cv2.imwrite(str(root / "left.png"), frame.left)
@@ -29,7 +30,7 @@ def session(tmp_path_factory):
     frames.mkdir()
     # 4 frames; markers 3 and 7 occluded in frame 02, image noise differs per frame
     for i in range(4):
-        f = simulated_frame(SEED, hidden=(3, 7) if i == 2 else (), frame_seed=100 + i)
+        f = snapshot(SEED, hidden=(3, 7) if i == 2 else (), frame_seed=100 + i)
         cv2.imwrite(str(frames / f"left{i:02d}.png"), f.left)
         cv2.imwrite(str(frames / f"right{i:02d}.png"), f.right)
     return root, frame
@@ -40,15 +41,15 @@ def test_locate_full(session, capsys):
     args = ["locate", "--calib", str(root / "CALIB.json"), str(root / "left.png"), str(root / "right.png")]
     assert main([*args, "--model", str(root / "MODEL.json")]) == 0
     out = json.loads(capsys.readouterr().out)
-    assert len(out["points_mm"]) == 14 and out["missing"] == []
+    assert len(out["points_mm"]) == N_POINTS and out["missing"] == []
     markers = np.array(out["markers"], dtype=float)
-    assert np.linalg.norm(markers - frame.markers_cam, axis=1).max() < 0.5
-    assert np.linalg.norm(np.array(out["tool"]["tip_mm"]) - frame.tip_cam) < 0.5
+    assert np.linalg.norm(markers - frame.truth.markers_mm, axis=1).max() < 0.5
+    assert np.linalg.norm(np.array(out["tool"]["tip_mm"]) - frame.truth.tip_mm) < 0.5
     assert np.array(out["tool"]["T_camera_tool"]).shape == (4, 4)
     lesion = out["lesions"][0]
     assert (
         lesion["name"] == "lesion-1"
-        and np.linalg.norm(np.array(lesion["estimate_mm"]) - frame.lesion_cam) < 2.0
+        and np.linalg.norm(np.array(lesion["estimate_mm"]) - frame.truth.lesion_mm) < 2.0
     )
     assert out["registration"]["mode"] == "tps"
 
@@ -74,7 +75,7 @@ def test_locate_rigid_and_paper_labelling(session, capsys):
     assert out["registration"]["mode"] == "rigid"
     markers = np.array([m if m is not None else [np.nan] * 3 for m in out["markers"]], dtype=float)
     ok = np.all(np.isfinite(markers), axis=1)
-    assert ok.sum() >= 8 and np.linalg.norm(markers[ok] - frame.markers_cam[ok], axis=1).max() < 0.5
+    assert ok.sum() >= 8 and np.linalg.norm(markers[ok] - frame.truth.markers_mm[ok], axis=1).max() < 0.5
 
 
 def test_locate_points_only(session, capsys):
@@ -84,7 +85,7 @@ def test_locate_points_only(session, capsys):
         == 0
     )
     out = json.loads(capsys.readouterr().out)
-    assert len(out["points_mm"]) == 14 and "markers" not in out and out["tool"] is not None
+    assert len(out["points_mm"]) == N_POINTS and "markers" not in out and out["tool"] is not None
 
 
 def test_locate_wrong_image_size_is_one_line_error(session, tmp_path, capsys):
@@ -119,7 +120,7 @@ def test_track_writes_one_line_per_frame(session, tmp_path, capsys):
     assert lines[3]["missing"] == []  # re-found after the occlusion
     for d in lines:
         assert 0.0 <= d["confidence"] <= 1.0 and d["tool"] is not None
-        assert np.linalg.norm(np.array(d["lesions"][0]["estimate_mm"]) - frame.lesion_cam) < 2.5
+        assert np.linalg.norm(np.array(d["lesions"][0]["estimate_mm"]) - frame.truth.lesion_mm) < 2.5
     assert "4 frames" in capsys.readouterr().err
 
 

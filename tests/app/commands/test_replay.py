@@ -17,7 +17,10 @@ from app.recording import (
     read_session_info,
     session_metadata,
 )
-from app.study.study import StudyConfig, StudyRoom, _setup, render_pair
+from app.sim.snapshot import STILL
+from app.sim.world import SimWorld
+from app.study import StudyConfig
+from app.study.trial import setup
 
 TRUTH = Path(__file__).resolve().parents[2] / "data" / "study" / "phantom_seed3.truth.json"
 N_FRAMES = 6
@@ -26,29 +29,26 @@ N_FRAMES = 6
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory) -> tuple[Path, list[np.ndarray]]:
     """A session recorded like the app does: raw frames, the live results and the simulator's truth."""
-    from tracking.pipeline import process_frame
+    from app.runtime.tracker import Tracker
 
-    env = _setup(StudyConfig(trials=1, seed=3, phantom_truth=str(TRUTH)))
-    room = StudyRoom(env, 3001)
+    env = setup(StudyConfig(trials=1, seed=3, phantom_truth=str(TRUTH)))
+    world = SimWorld(env.patient, env.tool, env.calib, config=STILL)
+    tracker = Tracker(env.context, env.pipeline_tps)
     path = tmp_path_factory.mktemp("rec") / "session.mcap"
     rng = np.random.default_rng(0)
     lesions = []
-    meta = session_metadata(calib=env.calib, model=env.model, tool=env.tool, kind="test")
+    meta = session_metadata(calib=env.calib, model=env.patient.model, tool=env.tool, kind="test")
     with Recorder(path, metadata=meta, image_format="png") as rec:  # lossless, so a replay is bit-exact
-        state = None
         for i in range(N_FRAMES):
             t = 100.0 + i / 30.0
-            scene, truth = room.scene()
-            left, right = render_pair(env.calib, scene, rng=rng, noise_px=0.1)
-            result, state = process_frame(
-                left, right, context=env.context, config=env.pipeline_tps, state=state, index=i, t_capture=t
-            )
+            (left, right), truth = world.render(t, rng)
+            result = tracker.process(left, right, index=i, t_capture=t)
             rec.write_image("/frames/left", t, left)
             rec.write_image("/frames/right", t, right)
             rec.write("/tracking/result", t, frame_result_payload(result))
-            rec.write("/truth", t, {"lesion_mm": truth["lesion_mm"], "tip_mm": truth["tip_mm"]})
-            lesions.append(truth["lesion_mm"])
-            room.advance(2.0)
+            rec.write("/truth", t, truth.to_json())
+            lesions.append(truth.lesion_mm)
+            world.advance(2.0)
     return path, lesions
 
 
@@ -61,7 +61,7 @@ def test_recording_source_pairs_frames_with_truth(recording):
     assert src.ended and len(frames) == N_FRAMES
     assert [f.index for f in frames] == list(range(N_FRAMES))
     assert frames[2].t_capture == pytest.approx(100.0 + 2 / 30.0, abs=1e-6)
-    np.testing.assert_allclose(frames[3].truth["recorded_truth"]["lesion_mm"], lesions[3])
+    np.testing.assert_allclose(frames[3].truth["world"].lesion_mm, lesions[3])
     first_left = next(p["image"] for topic, _, p in read_session(path) if topic == "/frames/left")
     np.testing.assert_array_equal(frames[0].left, first_left)
 

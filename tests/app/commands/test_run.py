@@ -8,8 +8,8 @@ from pathlib import Path
 import cv2
 import pytest
 
-from app.bench.pipeline import simulated_frame, simulated_model
 from app.cli import main
+from app.sim.snapshot import snapshot
 from device.sim import DeviceSimulator
 from mri.model import save_model
 from tracking.calibration import save_calibration
@@ -19,13 +19,12 @@ pytestmark = pytest.mark.slow
 
 @pytest.fixture()
 def recorded(tmp_path: Path) -> Path:
-    model = simulated_model(5)
     for k in range(12):
-        f = simulated_frame(5, model=model, frame_seed=k)
+        f = snapshot(5, frame_seed=k)
         cv2.imwrite(str(tmp_path / f"left{k:03d}.png"), f.left)
         cv2.imwrite(str(tmp_path / f"right{k:03d}.png"), f.right)
     save_calibration(f.calib, tmp_path / "CALIB.json")
-    save_model(model, tmp_path / "MODEL.json")
+    save_model(f.model, tmp_path / "MODEL.json")
     return tmp_path
 
 

@@ -239,21 +239,26 @@ def test_converters():
 
 
 def test_frame_result_payload_of_a_real_result():
-    """The /tracking/result payload of a real pipeline result: locate fields + full-precision details, JSON-safe."""
-    from app.study.study import StudyConfig, StudyRoom, _setup, render_pair
-    from tracking.pipeline import process_frame
+    """The /tracking/result payload of a real pipeline result (also what locate/track print): JSON-safe, full
+    precision unless rounded."""
+    from app.sim.snapshot import snapshot
+    from tracking.pipeline import PipelineConfig, process_frame
 
-    truth = REPO / "tests" / "data" / "study" / "phantom_seed3.truth.json"
-    env = _setup(StudyConfig(trials=1, seed=3, phantom_truth=str(truth)))
-    scene, _ = StudyRoom(env, 3001).scene()
-    left, right = render_pair(env.calib, scene, rng=np.random.default_rng(0), noise_px=0.1)
-    result, _ = process_frame(left, right, context=env.context, config=env.pipeline_tps, state=None, index=7)
+    frame = snapshot(3)
+    result, _ = process_frame(
+        frame.left, frame.right, context=frame.context(), config=PipelineConfig(), state=None, index=7
+    )
     payload = frame_result_payload(result)
     text = json.dumps(payload, allow_nan=False)  # NaN-free
     back = json.loads(text)
-    assert back["index"] == 7 and len(back["labels"]) == len(env.model.markers_mm)
+    assert back["index"] == 7 and len(back["labels"]) == len(frame.model.markers_mm)
+    assert back["n_blobs"] == [len(result.blobs_left), len(result.blobs_right)]
+    for i, row in enumerate(back["markers"]):
+        assert (row is None) == (i in result.missing)
     assert np.allclose(back["tool"]["T_camera_tool"], result.tool.T_camera_tool, atol=1e-12)
     assert back["registration"]["mode"] == result.registration.mode and "rigid_fre_mm" in back["registration"]
     assert np.allclose(back["lesions"][0]["estimate_mm"], result.lesions[0].estimate_mm, atol=1e-12)
     assert len(back["blobs_left"]["centroids_px"]) == len(result.blobs_left.centroids_px)
     assert "surface_camera_mm" not in back
+    rounded = frame_result_payload(result, decimals=2)
+    assert rounded["tool"]["tip_mm"] == [round(float(v), 2) for v in result.tool.tip_mm]

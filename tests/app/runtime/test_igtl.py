@@ -116,17 +116,12 @@ def test_works_from_a_worker_thread_and_rejects_bad_port():
 
 def test_real_pipeline_result_streams_its_pose_and_estimates(pair):
     """A FrameResult from the real pipeline on a rendered phantom frame, received by a real client."""
-    from pathlib import Path
+    from app.sim.snapshot import snapshot
+    from tracking.pipeline import PipelineConfig, process_frame
 
-    from app.study.study import StudyConfig, StudyRoom, _setup, render_pair
-    from tracking.pipeline import process_frame
-
-    truth = Path(__file__).resolve().parents[2] / "data" / "study" / "phantom_seed3.truth.json"
-    env = _setup(StudyConfig(trials=1, seed=3, phantom_truth=str(truth)))
-    scene, _ = StudyRoom(env, 3001).scene()
-    left, right = render_pair(env.calib, scene, rng=np.random.default_rng(0), noise_px=0.1)
+    frame = snapshot(3)
     result, _ = process_frame(
-        left, right, context=env.context, config=env.pipeline_tps, state=None, t_capture=time.monotonic()
+        frame.left, frame.right, context=frame.context(), config=PipelineConfig(), state=None, t_capture=time.monotonic()
     )
     assert result.tool is not None and result.lesions
     streamer, client = pair

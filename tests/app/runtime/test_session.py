@@ -17,7 +17,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app.runtime.session import SessionOptions, build_demo
+from app.runtime.build import build_demo
+from app.runtime.session import SessionOptions
 
 pytestmark = pytest.mark.slow
 

@@ -1,4 +1,4 @@
-"""app.study.study + `breastnav experiment`: the simulated phantom study writes its tables, figures and statistics."""
+"""app.study + `breastnav experiment`: the simulated phantom study writes its tables, figures and statistics."""
 
 from __future__ import annotations
 
@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from app.cli import main
-from app.study.study import StudyConfig, farthest_point_subset, run_study, statistics
+from app.sim.patient import farthest_point_subset
+from app.study import StudyConfig, run_study, statistics
 
 # A phantom's ground truth as `breastnav phantom` writes it (generating one takes ~30 s on the shared machine).
 TRUTH = Path(__file__).resolve().parents[2] / "data" / "study" / "phantom_seed3.truth.json"
@@ -154,28 +155,24 @@ def test_config_validation_messages():
         StudyConfig(trials=0)
 
 
-def _record_session(path: Path, seed: int, n: int = 4) -> dict:
-    """A short recorded session with raw frames and a /truth stream (what an EM tracker would log)."""
+def _record_session(path: Path, seed: int, n: int = 4):
+    """A short recorded session of the simulated world: raw frames and its /truth stream."""
     from app.recording import Recorder, session_metadata
-    from app.study.study import StudyRoom, _setup, render_pair
+    from app.sim.world import SimWorld
+    from app.study.trial import setup
 
-    env = _setup(StudyConfig(trials=1, seed=3, phantom_truth=str(TRUTH)))
-    room = StudyRoom(env, seed)
+    env = setup(StudyConfig(trials=1, seed=3, phantom_truth=str(TRUTH)))
+    world = SimWorld(env.patient, env.tool, env.calib, config=env.config.world_config(seed))
     rng = np.random.default_rng(seed)
-    meta = session_metadata(calib=env.calib, model=env.model, tool=env.tool, kind="test")
+    meta = session_metadata(calib=env.calib, model=env.patient.model, tool=env.tool, kind="test")
     with Recorder(path, metadata=meta) as rec:
         for i in range(n):
             t = 10.0 + i / 30.0
-            scene, truth = room.scene()
-            left, right = render_pair(env.calib, scene, rng=rng, noise_px=0.1)
+            (left, right), truth = world.render(t, rng)
             rec.write_image("/frames/left", t, left)
             rec.write_image("/frames/right", t, right)
-            rec.write(
-                "/truth",
-                t,
-                {"lesion_mm": truth["lesion_mm"], "tip_mm": truth["tip_mm"], "axis": truth["axis"]},
-            )
-            room.advance(3.0)
+            rec.write("/truth", t, truth.to_json())
+            world.advance(3.0)
     return truth
 
 
@@ -197,10 +194,8 @@ def test_experiment_on_recorded_sessions(tmp_path, capsys):
     results = json.loads((out / "results.json").read_text())
     assert results["statistics"]["n_ok"] == 2
     for tr, truth in zip(results["trials"], truths, strict=True):
-        np.testing.assert_allclose(tr["d_camera_mm"], truth["lesion_mm"] - truth["tip_mm"], atol=1e-6)
-        assert tr["d_needle_mm"][2] == pytest.approx(
-            float((truth["lesion_mm"] - truth["tip_mm"]) @ truth["axis"])
-        )
+        np.testing.assert_allclose(tr["d_camera_mm"], truth.lesion_mm - truth.tip_mm, atol=1e-6)
+        assert tr["d_needle_mm"][2] == pytest.approx(float((truth.lesion_mm - truth.tip_mm) @ truth.axis))
         assert tr["tps"]["error_norm_mm"] < 4.0
     assert "recorded sessions" in (out / "report.md").read_text()
 

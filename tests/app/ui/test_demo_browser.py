@@ -9,7 +9,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from app.runtime.session import SessionOptions, build_demo
+from app.runtime.build import build_demo
+from app.runtime.session import SessionOptions
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow, pytest.mark.timeout(240)]
 

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from viser import _messages
 
+from app.sim.snapshot import STILL
 from app.ui import audio, gui, scene
 from app.ui.viewer import Viewer
 
@@ -69,7 +70,7 @@ def test_scene_shows_the_frame_result(control, app_state, app_parts):
     assert s.labelled.visible
     np.testing.assert_allclose(s.labelled.points, labelled * MM, atol=1e-6)
     assert (s.labelled.colors == np.array(gui.colors.LABELLED, np.uint8)).all()
-    assert len(r.spurious) == 1, "fixture precondition: the stray reflection is spurious"
+    assert len(r.spurious) == STILL.n_distractors, "fixture precondition: the stray reflections are spurious"
     np.testing.assert_allclose(s.spurious.points, r.points.points_mm[list(r.spurious)] * MM, atol=1e-6)
     assert s.spurious.visible and not s.missing.visible
     np.testing.assert_allclose(s.tool_frame.position, r.tool.T_camera_tool[:3, 3] * MM, atol=1e-9)
@@ -147,12 +148,16 @@ def test_mri_model_beside_then_overlaid(control, app_state, app_parts):
     beside = np.array(control.scene.mri_root.position)
     control.gui.mri_placement.value = "overlay"
     over = np.array(control.scene.mri_root.position)
-    # Overlaid: the rigid fit puts the model markers onto the tracked ones (< 2 mm on an undeformed phantom).
+    # Overlaid: the rigid fit puts the model markers onto the tracked ones, as close as the tissue's
+    # deformation allows (the best rigid fit onto the TRUE marker positions, plus tracking noise).
+    from tracking.registration import fit_rigid
+
     t = control.scene.T_camera_mri_display
     m = app_parts.result.markers_camera_mm
     ok = np.all(np.isfinite(m), axis=1)
     fitted = app_parts.model.markers_mm[ok] @ t[:3, :3].T + t[:3, 3]
-    assert np.max(np.linalg.norm(fitted - m[ok], axis=1)) < 2.0
+    best = fit_rigid(app_parts.truth.markers_mm[ok], app_parts.model.markers_mm[ok]).residuals_mm.max()
+    assert np.max(np.linalg.norm(fitted - m[ok], axis=1)) < best + 0.5
     np.testing.assert_allclose(over, t[:3, 3] * MM, atol=1e-9)
     ev = [e for e in app_state.events_since(0) if e.kind == "mri_placement"]
     assert [e.detail for e in ev] == [{"mode": "overlay"}]
@@ -164,7 +169,7 @@ def test_model_replaced_rebuilds_nodes(control, app_state, app_parts):
     app_state.replace_model(model2)
     control.publish_once()
     assert control.scene.model is model2
-    assert tuple(control.gui.lesion.options) == ("L1",)
+    assert tuple(control.gui.lesion.options) == (app_parts.model.lesions[0].name,)
 
 
 def test_camera_to_mri_inverts_the_registration(app_parts):
@@ -184,13 +189,14 @@ def test_mri_slice_at_the_tip(viser_server, app_state, app_parts, app_volume):
     assert np.any(np.all(img == np.array(gui.colors.MISSING, np.uint8), axis=-1)), (
         "tip cross (inside the scan)"
     )
-    # The tip is 15 mm short of L1 along the needle: slicing at L1 itself shows the lesion's outline.
+    # The tip is outside the skin, aimed at the first lesion: slicing at the lesion itself shows its outline.
     les = app_parts.model.lesions[0]
     at_lesion = gui.mri_slice_image(vol, les.centroid_mm, [(les.centroid_mm, 4.0)], window=(0.0, 300.0))
     assert np.any(np.all(at_lesion == np.array(gui.colors.LESION, np.uint8), axis=-1))
-    # Radiological orientation: anterior (the dome's bulge, +y RAS) at the top, the chest wall side dark below.
+    # Radiological orientation: anterior (+y RAS: the air in front of the breast) at the top, the chest-wall
+    # slab (tissue; the phantom's y -97..-61 mm of -128..128) bright near the bottom.
     mid = gui.SLICE_SIZE_PX // 2
-    assert at_lesion[int(0.4 * gui.SLICE_SIZE_PX), mid].mean() > 50 and at_lesion[-8, mid].mean() < 20
+    assert at_lesion[8, mid].mean() < 20 and at_lesion[int(0.8 * gui.SLICE_SIZE_PX), mid].mean() > 50
     outside = gui.mri_slice_image(vol, np.array([0.0, 0.0, 500.0]), [], window=(0.0, 300.0))
     assert np.any(np.all(outside == np.array(gui.colors.SPURIOUS, np.uint8), axis=-1)), (
         "tip outside: red cross"
@@ -290,16 +296,17 @@ def test_resegment_button_requests_with_threshold(control, app_state):
     assert app_state.params().marker_threshold is None
 
 
-def test_controls_follow_changes_made_elsewhere(control, app_state):
+def test_controls_follow_changes_made_elsewhere(control, app_state, app_parts):
+    second = app_parts.model.lesions[1].name
     b = dataclasses.replace(app_state.params().blobs, threshold=120, min_fill=0.3)
-    app_state.set_params("session", blobs=b, registration="rigid", lesion="L2", marker_threshold=0.25)
+    app_state.set_params("session", blobs=b, registration="rigid", lesion=second, marker_threshold=0.25)
     control.publish_once(heavy=True)
     g = control.gui
     assert (g.threshold.value, g.fill.value, g.registration.value, g.lesion.value) == (
         120,
         0.3,
         "rigid",
-        "L2",
+        second,
     )
     assert g.mri_auto.value is False and g.mri_threshold.value == 0.25
     # Re-applying the same values through the callbacks logs nothing new.

@@ -1,0 +1,161 @@
+"""Building a session: on the simulated room (`build_demo`) or on the hardware a CONFIG.toml names
+(`build_session`). Both return a `Session` that is not started yet.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tempfile
+from pathlib import Path
+from typing import Any
+
+from app.runtime.session import Session, SessionOptions
+from app.runtime.state import SharedState, default_params
+
+
+def steering_for_camera(calib: Any, *, working_distance_mm: float) -> Any:
+    """The steering settings whose smoothing follows the tracking noise at this camera's resolution, baseline and
+    working distance (the paper: smoothing matched to the camera's noise)."""
+    from device.steering import SteeringConfig, position_noise_from_camera
+
+    noise = position_noise_from_camera(
+        focal_px=float(calib.K_left[0, 0]), baseline_mm=calib.baseline_mm, depth_mm=working_distance_mm
+    )
+    return SteeringConfig(position_noise_mm=noise)
+
+
+def build_demo(
+    *,
+    seed: int = 0,
+    options: SessionOptions | None = None,
+    world_config: Any = None,
+    fps: float = 30.0,
+    width: int = 1280,
+    height: int = 720,
+    operator: bool = True,
+    link_path: str | None = None,
+    patient: Any = None,
+    render: Any = None,
+) -> Session:
+    """The whole system on the built-in phantom: the simulated world (camera, tissue, operator) and the
+    device's firmware on a simulated device behind a real pty.
+
+    Args:
+        seed: phantom and scenario seed.
+        options: server/recording options.
+        world_config: `app.sim.world.WorldConfig` (default: the demo's, with `seed`).
+        fps, width, height: the simulated camera.
+        operator: run the scripted operator (False: press the button yourself, or `session.press()`).
+        link_path: a stable symlink to the device's pty (default: a fresh temporary folder).
+        patient: an `app.sim.patient.Patient` (default: the phantom of `seed`, segmented for real).
+        render: `tracking.sim.camera.RenderConfig`, the marker appearance (default: the renderer's).
+    """
+    from app.runtime.sources import SimulatedSource
+    from app.sim.evaluation import TruthScore
+    from app.sim.operator import ScriptedOperator
+    from app.sim.patient import phantom_patient
+    from app.sim.world import SimWorld, WorldConfig
+    from device.link import HostLink
+    from device.sim import DeviceSimulator
+    from tracking.calibration import simulated_calibration
+    from tracking.tool import load_tool
+
+    patient = patient if patient is not None else phantom_patient(seed)
+    calib = simulated_calibration(width=width, height=height)
+    tool = load_tool()
+    if link_path is None:
+        # A stable symlink to the pty, so the host link finds the device again after a (simulated) drop.
+        link_path = str(Path(tempfile.mkdtemp(prefix="breastnav-")) / "device")
+    sim = DeviceSimulator(link_path=link_path, button="released", seed=seed)
+    port = sim.start()
+    try:
+        config = world_config or WorldConfig(seed=seed)
+        world = SimWorld(patient, tool, calib, config=config, angles_fn=sim.true_angles, render=render)
+        source = SimulatedSource(
+            calib, world.scene, fps=fps, seed=seed, realtime=True, renderer=world.render_scene
+        )
+        link = HostLink(port)
+        state = SharedState(model=patient.model, calib=calib, tool=tool, params=default_params())
+    except BaseException:
+        sim.stop()
+        raise
+    return Session(
+        state=state,
+        source=source,
+        link=link,
+        options=options if options is not None else SessionOptions(),
+        steering_config=steering_for_camera(calib, working_distance_mm=world.working_distance_mm),
+        world=world,
+        device_sim=sim,
+        operator=ScriptedOperator() if operator else None,
+        volume=patient.volume,
+        evaluation=TruthScore(),
+    )
+
+
+def build_session(config: Any, *, headless: bool = False, igtl_port: int | None = None) -> Session:
+    """A Session on the hardware a CONFIG.toml names (`app.runtime.config.RunConfig`): camera source, device
+    link, files; not yet started."""
+    from app.runtime.sources import FolderSource, LatestFrameSource, VideoCaptureSource
+    from device.link import HostLink
+    from mri.model import load_model
+    from tracking.calibration import load_calibration
+    from tracking.pipeline import PipelineConfig
+    from tracking.tool import DEFAULT_TOOL_PATH, load_tool
+
+    calib = load_calibration(config.files.calib)
+    model = load_model(config.files.model)
+    tool = load_tool(config.files.tool or DEFAULT_TOOL_PATH)
+    changes: dict[str, Any] = {}
+    if config.blobs is not None:
+        changes["blobs"] = config.blobs
+    if config.stereo is not None:
+        changes["stereo"] = config.stereo
+    changes["registration"] = config.tracking.registration
+    changes["tps_smoothing"] = config.tracking.tps_smoothing
+    params = default_params(**changes)
+    cam = config.camera
+    if cam.source == "folder":
+        source: Any = FolderSource(cam.folder, fps=cam.fps)
+    else:
+        # A live camera: always track the newest frame, never a queue of old ones.
+        source = LatestFrameSource(
+            VideoCaptureSource(
+                cam.device,
+                layout=cam.layout,
+                device_right=cam.device_right,
+                width=cam.width,
+                height=cam.height,
+            )
+        )
+    link = HostLink(config.serial.port, baud=config.serial.baud) if config.serial.port else None
+    volume = None
+    if config.files.scan is not None:
+        from mri.volume import load_volume
+
+        volume = load_volume(config.files.scan)
+    pipeline = PipelineConfig(blobs=params.blobs, stereo=params.stereo)
+    pipeline = dataclasses.replace(pipeline, labelling_method=config.tracking.labelling_method)
+    options = SessionOptions(
+        host=config.server.host,
+        port=config.server.port,
+        observe_port=config.server.observe_port,
+        observe_host=config.server.observe_host,
+        headless=headless,
+        record=config.recording.path,
+        record_frames=config.recording.frames,
+        igtl_port=igtl_port if igtl_port is not None else config.igtl.port,
+        igtl_host=config.igtl.host,
+    )
+    state = SharedState(model=model, calib=calib, tool=tool, params=params)
+    steering = config.steering or steering_for_camera(calib, working_distance_mm=cam.working_distance_mm)
+    return Session(
+        state=state,
+        source=source,
+        link=link,
+        options=options,
+        steering_config=steering,
+        guidance_config=config.guidance,
+        pipeline_config=pipeline,
+        volume=volume,
+    )
