@@ -82,13 +82,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
             formatter_class=argparse.ArgumentDefaultsHelpFormatter,
         )
         if command is None or name == command:
-            try:
-                module = importlib.import_module(module_name)
-            except ModuleNotFoundError as exc:
-                if exc.name != module_name:
-                    raise
-                p.set_defaults(_unavailable=True)
-                continue
+            module = importlib.import_module(module_name)
             module.add_arguments(p)
             p.set_defaults(_run=module.run)
     return parser
@@ -106,9 +100,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     if args.command is None:
         parser.print_help(sys.stderr)
-        return 2
-    if getattr(args, "_unavailable", False):
-        print(f"breastnav: error: command {args.command!r} is not built yet", file=sys.stderr)
         return 2
     try:
         return int(args._run(args) or 0)

@@ -15,7 +15,7 @@ import numpy as np
 
 from app.report import summary_stats
 
-# Section modules in report order; a section whose module is not built yet is skipped and reported.
+# Section modules in report order.
 SECTIONS: list[str] = ["segment", "optics", "labelling", "registration", "steering", "pipeline", "e2e", "observers"]
 
 

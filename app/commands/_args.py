@@ -16,29 +16,27 @@ from typing import Any
 from app.report import jsonable
 
 
-def existing_file(text: str) -> Path:
+def _existing(text: str, kind: str) -> Path:
     path = Path(text)
     if not path.exists():
-        raise argparse.ArgumentTypeError(f"{text}: no such file")
-    if not path.is_file():
+        raise argparse.ArgumentTypeError(f"{text}: no such {kind}")
+    if kind == "file" and not path.is_file():
         raise argparse.ArgumentTypeError(f"{text}: is not a file")
-    return path
-
-
-def existing_dir(text: str) -> Path:
-    path = Path(text)
-    if not path.exists():
-        raise argparse.ArgumentTypeError(f"{text}: no such directory")
-    if not path.is_dir():
+    if kind == "directory" and not path.is_dir():
         raise argparse.ArgumentTypeError(f"{text}: is not a directory")
     return path
 
 
+def existing_file(text: str) -> Path:
+    return _existing(text, "file")
+
+
+def existing_dir(text: str) -> Path:
+    return _existing(text, "directory")
+
+
 def existing_path(text: str) -> Path:
-    path = Path(text)
-    if not path.exists():
-        raise argparse.ArgumentTypeError(f"{text}: no such file or directory")
-    return path
+    return _existing(text, "file or directory")
 
 
 def finite_float(text: str) -> float:

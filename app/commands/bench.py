@@ -29,14 +29,7 @@ def run(args: argparse.Namespace) -> int:
         "stages_ms": {},
     }
     for name in names:
-        try:
-            module = importlib.import_module(f"app.bench.{name}")
-        except ModuleNotFoundError as exc:
-            if exc.name != f"app.bench.{name}":
-                raise
-            report.setdefault("not_built", []).append(name)
-            info(f"bench: {name}: not built yet, skipped")
-            continue
+        module = importlib.import_module(f"app.bench.{name}")
         info(f"bench: {name} ...")
         fragment = module.run(repeats=args.repeats, seed=args.seed)
         for key, value in fragment.items():

@@ -213,28 +213,18 @@ def session_context(
     from tracking.calibration import calibration_from_json, load_calibration
     from tracking.tool import DEFAULT_TOOL_PATH, load_tool, tool_from_dict
 
-    if calib_path is not None:
-        calib = load_calibration(calib_path)
-    elif isinstance(metadata.get("calibration"), dict):
-        calib = calibration_from_json(metadata["calibration"], source=f"{source}: calibration")
-    else:
-        raise ValueError(
-            f"{source}: the recording has no calibration in its metadata; pass --calib CALIB.json"
-        )
-    if model_path is not None:
-        model = load_model(model_path)
-    elif isinstance(metadata.get("model"), dict):
-        model = model_from_dict(metadata["model"], source=f"{source}: model")
-    else:
-        raise ValueError(
-            f"{source}: the recording has no patient model in its metadata; pass --model MODEL.json"
-        )
-    if tool_path is not None:
-        tool = load_tool(tool_path)
-    elif isinstance(metadata.get("tool"), dict):
-        tool = tool_from_dict(metadata["tool"], source=f"{source}: tool")
-    else:
-        tool = load_tool(DEFAULT_TOOL_PATH)
+    def part(name: str, path: Any, load: Any, from_doc: Any, flag: str) -> Any:
+        if path is not None:
+            return load(path)
+        if isinstance(metadata.get(name), dict):
+            return from_doc(metadata[name], source=f"{source}: {name}")
+        if name == "tool":
+            return load_tool(DEFAULT_TOOL_PATH)
+        raise ValueError(f"{source}: the recording has no {name} in its metadata; pass {flag}")
+
+    calib = part("calibration", calib_path, load_calibration, calibration_from_json, "--calib CALIB.json")
+    model = part("model", model_path, load_model, model_from_dict, "--model MODEL.json")
+    tool = part("tool", tool_path, load_tool, tool_from_dict, "--tool TOOL.json")
     return calib, model, tool
 
 

@@ -126,3 +126,14 @@ def test_phantom_model_runs_the_real_segmentation():
 def test_marker_gap_is_validated():
     with pytest.raises(ValueError, match=r"marker_gap_mm: expected 0\.\.10 mm, got -1\.0"):
         make_phantom(0, marker_gap_mm=-1.0)
+
+
+def test_phantom_truth_is_make_phantoms_truth_without_the_image():
+    import json
+
+    from mri.phantom import phantom_truth
+
+    _volume, truth = make_phantom(2, **SMALL)
+    assert json.dumps(phantom_truth(2, **SMALL), sort_keys=True) == json.dumps(truth, sort_keys=True)
+    none, again = make_phantom(2, render=False, **SMALL)
+    assert none is None and again["markers_mm"] == truth["markers_mm"]
