@@ -6,18 +6,37 @@ pydicom. DICOM patient coordinates are LPS; they are converted to RAS on load (x
 
 DICOM array layout follows nibabel's convention: i = row index, j = column index, k = slice index ordered
 along the slice normal (column cosine x row cosine, so that (i, j, k) is right-handed, as in nibabel), so `data[i, j, k]` is `pixel_array[i, j]` of slice k.
+
+What real files do to a loader, and what this one does about it:
+- Clinical scanners write values pydicom finds non-conformant (e.g. UIDs with a leading-zero component,
+  "1.2.840.0123.4"); pydicom warns and logs once per value, i.e. hundreds of lines per series. The loader
+  collects them and logs ONE warning per kind on the `mri.volume` logger at the end of the load:
+  `<folder>: 256 files: UID not conformant (leading zero), ignored (first: IM0001.dcm '1.2.840.0123.4')`.
+  Files skipped because they are not DICOM images (README, DICOMDIR) are logged the same way, at INFO. The
+  collection swaps the process-wide warning filters while a DICOM load runs (`warnings.catch_warnings`), so
+  load from one thread at a time.
+- A damaged file is bad input, not a crash: an empty file, a truncated gzip stream, a gzip whose CRC fails, a
+  `.nii.gz` that is not gzip (or holds no NIfTI header), a NIfTI whose data block is shorter than its header
+  says, a DICOM slice cut short: each is a one-line ValueError naming the file and what is wrong.
 """
 
 from __future__ import annotations
 
+import logging
 import math
-from collections.abc import Callable
+import re
+import struct
+import warnings
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 ProgressFn = Callable[[float], None]
+
+log = logging.getLogger(__name__)
 
 # Tolerances for a DICOM series: slice-spacing consistency (mm, and relative), orientation cosines.
 _SPACING_ABS_TOL_MM = 0.01
@@ -92,9 +111,12 @@ def load_volume(path: str | Path, progress: ProgressFn | None = None, *, frame: 
     Returns:
         Volume with data (I, J, K) float32 and affine voxel -> RAS mm.
     Raises:
-        ValueError: unreadable file, unsupported layout, mixed series, missing slices, inconsistent spacing
-            (one line naming the file or folder and the offending value).
+        ValueError: unreadable, empty or truncated file, unsupported layout, mixed series, missing slices,
+            inconsistent spacing (one line naming the file or folder and the offending value).
         FileNotFoundError: `path` does not exist.
+
+    Warnings pydicom raises about the files (non-conformant values) are logged once per kind, with a file
+    count, on this module's logger (see the module docstring).
     """
     path = Path(path)
     if not path.exists():
@@ -107,33 +129,123 @@ def load_volume(path: str | Path, progress: ProgressFn | None = None, *, frame: 
     return _load_dicom_files(path, [path], progress)
 
 
+_NIFTI1_HEADER_BYTES = 348
+_NIFTI2_HEADER_BYTES = 540
+
+
+def _unreadable(path: Path, reason: str) -> ValueError:
+    """The one-line error for a file that cannot be read as NIfTI: `<file>: not a readable NIfTI file: <why>`."""
+    return ValueError(f"{path}: not a readable NIfTI file: {reason}")
+
+
+def _nifti_class(head: bytes, path: Path, what: str):
+    """nibabel's image class for a single-file NIfTI-1/-2 header at the start of `head`, else ValueError.
+
+    `what` names the bytes for the message ("the file", "the decompressed data")."""
+    import nibabel as nib
+
+    for order in "<>":
+        size = struct.unpack(order + "i", head[:4])[0] if len(head) >= 4 else 0
+        if size == _NIFTI1_HEADER_BYTES and head[344:348] == b"ni1\x00":
+            raise _unreadable(path, "the header of a NIfTI pair (.hdr + .img); give a single-file .nii")
+        if size == _NIFTI1_HEADER_BYTES and head[344:348] == b"n+1\x00":
+            return nib.Nifti1Image
+        if size == _NIFTI2_HEADER_BYTES and head[4:8] == b"n+2\x00":
+            return nib.Nifti2Image
+        if size in (_NIFTI1_HEADER_BYTES, _NIFTI2_HEADER_BYTES) and len(head) < size:
+            raise _unreadable(
+                path, f"cut short: {what} is {len(head)} bytes, less than a NIfTI header ({size} bytes)"
+            )
+    raise _unreadable(path, f"{what} does not start with a NIfTI-1 or NIfTI-2 header")
+
+
+def _gunzip(path: Path, size: int) -> bytes:
+    """The whole decompressed content of a .nii.gz, its gzip CRC and length checked (else ValueError)."""
+    import gzip
+    import zlib
+
+    with open(path, "rb") as f:
+        magic = f.read(2)
+    if magic != b"\x1f\x8b":
+        with open(path, "rb") as f:
+            head = f.read(_NIFTI2_HEADER_BYTES)
+        try:
+            _nifti_class(head, path, "the file")
+        except ValueError:
+            raise _unreadable(
+                path, f"not gzip-compressed, as a .nii.gz must be (the file starts with {head[:8]!r})"
+            ) from None
+        raise _unreadable(path, "it is an uncompressed NIfTI image named .gz: rename it to .nii")
+    try:
+        with gzip.open(path, "rb") as f:
+            return f.read()  # reading to the end makes gzip check the CRC and length in the trailer
+    except EOFError:
+        raise _unreadable(
+            path,
+            f"cut short: the gzip stream ends before its end marker ({size} bytes on disk; "
+            "an incomplete copy or download?)",
+        ) from None
+    except (gzip.BadGzipFile, zlib.error) as exc:  # CRC or length mismatch, invalid deflate data
+        raise _unreadable(path, f"corrupt gzip data ({exc})") from None
+
+
 def _load_nifti(path: Path, progress: ProgressFn | None, frame: int) -> Volume:
     import nibabel as nib
 
+    size = path.stat().st_size
+    if size == 0:
+        raise _unreadable(path, "empty file (0 bytes)")
+    compressed = path.name.lower().endswith(".gz")
+    if compressed:
+        content = _gunzip(path, size)
+        what, have = "the decompressed data", len(content)
+        klass = _nifti_class(content[:_NIFTI2_HEADER_BYTES], path, what)
+    else:
+        with open(path, "rb") as f:
+            head = f.read(_NIFTI2_HEADER_BYTES)
+        what, have = "the file", size
+        klass = _nifti_class(head, path, what)
     try:
-        img = nib.load(str(path))
+        img = klass.from_bytes(content) if compressed else nib.load(str(path))
     except Exception as exc:  # nibabel raises several types for corrupt headers
-        raise ValueError(f"{path}: not a readable NIfTI file ({exc})") from None
+        raise _unreadable(path, " ".join(str(exc).split())) from None
     shape = img.shape
+    # The data block as the header places it (the proxy's offset: img.header is a copy with vox_offset reset).
+    proxy = img.dataobj
+    dtype = np.dtype(getattr(proxy, "dtype", img.get_data_dtype()))
+    need = int(getattr(proxy, "offset", 0)) + int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+    if have < need:
+        raise _unreadable(
+            path,
+            f"cut short: the header's {'x'.join(str(n) for n in shape)} {dtype} image "
+            f"needs {need} bytes, {what} has {have} ({need - have} missing)",
+        )
     if progress:
         progress(0.1)
-    if len(shape) == 3:
-        data = np.asarray(img.dataobj, dtype=np.float32)
-    elif len(shape) == 4:
-        if not 0 <= frame < shape[3]:
-            raise ValueError(
-                f"{path}: frame must be 0..{shape[3] - 1} for a 4-D image of shape {shape}, got {frame}"
-            )
-        data = np.asarray(img.dataobj[..., frame], dtype=np.float32)
-    elif len(shape) > 4 and all(n == 1 for n in shape[3:]):
-        data = np.asarray(img.dataobj, dtype=np.float32).reshape(shape[:3])
-    else:
-        raise ValueError(f"{path}: expected a 3-D (or 4-D) image, got shape {shape}")
+    try:
+        if len(shape) == 3:
+            data = np.asarray(img.dataobj, dtype=np.float32)
+        elif len(shape) == 4:
+            if not 0 <= frame < shape[3]:
+                raise ValueError(
+                    f"{path}: frame must be 0..{shape[3] - 1} for a 4-D image of shape {shape}, got {frame}"
+                )
+            data = np.asarray(img.dataobj[..., frame], dtype=np.float32)
+        elif len(shape) > 4 and all(n == 1 for n in shape[3:]):
+            data = np.asarray(img.dataobj, dtype=np.float32).reshape(shape[:3])
+        else:
+            raise ValueError(f"{path}: expected a 3-D (or 4-D) image, got shape {shape}")
+    except (OSError, EOFError) as exc:  # the size check leaves none of these; name the file anyway
+        text = " ".join(str(exc).split())
+        raise _unreadable(path, f"cannot read the image data ({exc.__class__.__name__}: {text})") from None
     if not np.all(np.isfinite(data)):
         data = np.nan_to_num(data, nan=0.0, posinf=0.0, neginf=0.0)
     if progress:
         progress(1.0)
-    return Volume.from_array(data, img.affine, source=str(path))
+    try:
+        return Volume.from_array(data, img.affine, source=str(path))
+    except ValueError as exc:  # e.g. zero voxel sizes: a singular affine
+        raise ValueError(f"{path}: {exc}") from None
 
 
 def _load_dicom_series(folder: Path, progress: ProgressFn | None) -> Volume:
@@ -158,22 +270,147 @@ def _float_list(ds, keyword: str, n: int, path: Path) -> list[float]:
     return values
 
 
+# pydicom's value-validation messages, and the VR names a user reads in the summary line.
+_INVALID_VALUE = re.compile(r"Invalid value for VR (\w\w): (.*?)\.? Please see", re.S)
+_TOO_LONG = re.compile(
+    r"The value length \((\d+)\) exceeds the maximum length of (\d+) allowed for VR (\w\w)"
+)
+_VR_NAMES = {
+    "UI": "UID",
+    "DS": "decimal string",
+    "IS": "integer string",
+    "DA": "date",
+    "TM": "time",
+    "DT": "date-time",
+    "PN": "person name",
+    "CS": "code string",
+    "AS": "age string",
+}
+
+
+def _warning_kind(message: str) -> tuple[str, str]:
+    """(kind, detail) of one warning: files with the same kind are counted on one line; detail is an example."""
+    text = " ".join(message.split())
+    m = _INVALID_VALUE.search(text)
+    if m:
+        vr, value = m.group(1), m.group(2)
+        name = _VR_NAMES.get(vr, f"VR {vr} value")
+        why = ""
+        if vr == "UI":
+            parts = value.strip("'\"").split(".")
+            if any(len(c) > 1 and c.startswith("0") for c in parts):
+                why = " (leading zero)"
+            elif any(not c.isdigit() for c in parts):
+                why = " (not digits and dots)"
+        return f"{name} not conformant{why}, ignored", value
+    m = _TOO_LONG.search(text)
+    if m:
+        name = _VR_NAMES.get(m.group(3), f"VR {m.group(3)} value")
+        return f"{name} longer than the {m.group(2)} characters allowed, ignored", f"{m.group(1)} characters"
+    # anything else: group by the message with its quoted values and numbers blanked out
+    kind = re.sub(r"\d+", "N", re.sub(r"'[^']*'", "'...'", text))
+    return f"pydicom warning: {kind[:160]}", text[:160]
+
+
+class _LoadNotes:
+    """What a DICOM load noticed but did not fail on, counted by kind and by file, logged once at the end.
+
+    pydicom sends each non-conformant value both to `warnings.warn` and to the "pydicom" logger; both are
+    caught here (the logger's records are dropped by a filter), attributed to the file being read (`at`), and
+    de-duplicated per file."""
+
+    def __init__(self, caught: list) -> None:
+        self.caught = caught
+        self.current = ""
+        self.kinds: dict[str, tuple[int, set[str], str]] = {}  # kind -> (log level, files, first example)
+
+    def at(self, name: str) -> None:
+        """Warnings from now on belong to file `name`."""
+        self.drain()
+        self.current = name
+
+    def drain(self) -> None:
+        for w in self.caught:
+            kind, detail = _warning_kind(str(w.message))
+            self.add(kind, detail)
+        self.caught.clear()
+
+    def add(self, kind: str, detail: str = "", level: int = logging.WARNING) -> None:
+        _, files, example = self.kinds.setdefault(kind, (level, set(), f"{self.current} {detail}".strip()))
+        files.add(self.current)
+
+    def filter(self, record: logging.LogRecord) -> bool:  # a logging filter on the "pydicom" logger
+        if record.levelno < logging.WARNING:
+            return True
+        self.add(*_warning_kind(record.getMessage()))
+        return False
+
+    def emit(self, where: Path) -> None:
+        self.drain()
+        for kind, (level, files, example) in self.kinds.items():
+            n = len(files)
+            log.log(level, "%s: %d file%s: %s (first: %s)", where, n, "" if n == 1 else "s", kind, example)
+
+
+@contextmanager
+def _collecting_dicom_warnings(where: Path) -> Iterator[_LoadNotes]:
+    pydicom_log = logging.getLogger("pydicom")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        notes = _LoadNotes(caught)
+        pydicom_log.addFilter(notes.filter)
+        try:
+            yield notes
+        finally:
+            pydicom_log.removeFilter(notes.filter)
+            notes.drain()
+    notes.emit(where)  # also when the load fails: the summary comes before the error
+
+
+def _is_image_storage(ds) -> bool:
+    """True if the file meta says the file holds an image (MR Image Storage, ...), not a DICOMDIR or report."""
+    uid = getattr(getattr(ds, "file_meta", None), "MediaStorageSOPClassUID", None)
+    return uid is not None and str(getattr(uid, "name", uid)).endswith("Image Storage")
+
+
 def _load_dicom_files(where: Path, files: list[Path], progress: ProgressFn | None) -> Volume:
+    with _collecting_dicom_warnings(where) as notes:
+        return _read_dicom_files(where, files, progress, notes)
+
+
+def _read_dicom_files(
+    where: Path, files: list[Path], progress: ProgressFn | None, notes: _LoadNotes
+) -> Volume:
     import pydicom
     from pydicom.errors import InvalidDicomError
 
+    in_series = "" if where.is_file() else " (in a DICOM series folder: remove it or export the series again)"
     slices = []
-    skipped = []
     for n, f in enumerate(files):
+        notes.at(f.name)
         try:
-            ds = pydicom.dcmread(str(f))
-        except (InvalidDicomError, EOFError, OSError):
-            skipped.append(f.name)
+            size = f.stat().st_size
+            ds = None if size == 0 else pydicom.dcmread(str(f))
+        except InvalidDicomError:  # no DICM prefix: a README, a thumbnail, ...
+            notes.add("not DICOM, skipped", level=logging.INFO)
             continue
+        except EOFError:
+            raise ValueError(f"{f}: DICOM file cut short ({size} bytes){in_series}") from None
+        except OSError as exc:
+            raise ValueError(f"{f}: cannot read ({exc.strerror or exc})") from None
         except Exception as exc:  # truncated / malformed elements
-            raise ValueError(f"{f}: unreadable DICOM file ({exc.__class__.__name__}: {exc})") from None
+            text = " ".join(str(exc).split())
+            raise ValueError(
+                f"{f}: unreadable DICOM file ({exc.__class__.__name__}: {text}){in_series}"
+            ) from None
+        if ds is None:
+            raise ValueError(f"{f}: empty file (0 bytes){in_series}")
         if "PixelData" not in ds:
-            skipped.append(f.name)  # DICOMDIR, structured reports, ...
+            if len(ds) == 0 or _is_image_storage(ds) or "Rows" in ds:
+                raise ValueError(
+                    f"{f}: DICOM image file without pixel data: cut short? ({size} bytes){in_series}"
+                )
+            notes.add("DICOM without an image (DICOMDIR, report, ...), skipped", level=logging.INFO)
             continue
         slices.append((f, ds))
         if progress:
@@ -185,6 +422,7 @@ def _load_dicom_files(where: Path, files: list[Path], progress: ProgressFn | Non
 
     uids = {}
     for f, ds in slices:
+        notes.at(f.name)
         uids.setdefault(str(ds.get("SeriesInstanceUID", "")), []).append(f.name)
     if len(uids) > 1:
         parts = ", ".join(
@@ -196,6 +434,7 @@ def _load_dicom_files(where: Path, files: list[Path], progress: ProgressFn | Non
 
     geometry = []
     for f, ds in slices:
+        notes.at(f.name)
         image_type = [str(v).upper() for v in (ds.get("ImageType") or [])]
         if "MOSAIC" in image_type:
             raise ValueError(
@@ -289,6 +528,7 @@ def _load_dicom_files(where: Path, files: list[Path], progress: ProgressFn | Non
 
     data = np.empty((shape0[0], shape0[1], len(geometry)), dtype=np.float32)
     for k, (f, ds, *_rest) in enumerate(geometry):
+        notes.at(f.name)
         try:
             pixels = ds.pixel_array
         except Exception as exc:  # missing decoder for compressed transfer syntaxes, truncated pixel data

@@ -2,8 +2,13 @@
 
 from __future__ import annotations
 
+import gzip
+import logging
 import os
+import re
 import shutil
+import subprocess
+import sys
 import warnings
 from pathlib import Path
 
@@ -21,6 +26,7 @@ from pydicom.uid import generate_uid
 
 from mri.volume import Volume, load_volume
 
+REPO = Path(__file__).resolve().parents[2]
 LPS_TO_RAS = np.diag([-1.0, -1.0, 1.0, 1.0])
 MR_SMALL = get_testdata_file("MR_small.dcm")
 
@@ -67,7 +73,7 @@ def test_nifti2_and_progress_callback():
 def test_corrupt_nifti_is_a_one_line_error(tmp_path):
     bad = tmp_path / "broken.nii.gz"
     bad.write_bytes(b"not gzip at all")
-    with pytest.raises(ValueError, match=r"broken\.nii\.gz: not a readable NIfTI file"):
+    with pytest.raises(ValueError, match=r"broken\.nii\.gz: not a readable NIfTI file: not gzip-compressed"):
         load_volume(bad)
 
 
@@ -268,3 +274,142 @@ def test_volume_validates_its_fields():
         Volume(np.zeros((2, 2, 2)), np.zeros((4, 4)), np.ones(3))
     with pytest.raises(ValueError, match="spacing_mm must be 3 positive"):
         Volume(np.zeros((2, 2, 2)), np.eye(4), [1, 0, 1])
+
+
+# ------------------------------------------------------------------------- what real files do to a loader
+
+
+def write_3t_series(folder: Path, n: int) -> None:
+    """A series as a clinical 3T scanner writes it: every UID has a leading-zero component ("0123"), which
+    pydicom calls non-conformant (and warns about twice per value: a warning and a log record)."""
+    folder.mkdir(parents=True)
+    base = pydicom.dcmread(MR_SMALL)
+    z0 = float(base.ImagePositionPatient[2])
+    for k in range(n):
+        ds = pydicom.dcmread(MR_SMALL)
+        ds.SeriesInstanceUID = "1.2.840.0123.4"
+        ds.SOPInstanceUID = f"1.2.840.0123.4.{k + 1}"
+        ds.ImagePositionPatient = [base.ImagePositionPatient[0], base.ImagePositionPatient[1], z0 + k]
+        ds.save_as(folder / f"IM{k:04d}.dcm", enforce_file_format=True)
+
+
+def test_non_conformant_uids_are_one_summary_line_per_load(tmp_path, caplog, capfd):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # writing the files warns too; only the load is under test
+        write_3t_series(tmp_path / "s", 12)
+    (tmp_path / "s" / "README").write_text("not DICOM")
+    caplog.clear()  # pydicom logged while the files were written
+    with warnings.catch_warnings(record=True) as leaked:
+        warnings.simplefilter("always")
+        with caplog.at_level(logging.INFO):
+            vol = load_volume(tmp_path / "s")
+    assert vol.shape == (64, 64, 12)
+    assert [str(w.message) for w in leaked] == []  # no warning escapes the load
+    assert capfd.readouterr().err == ""
+    lines = [r.getMessage() for r in caplog.records]
+    assert not [m for m in lines if "Invalid value" in m], lines  # pydicom's own records are not passed on
+    uid_lines = [r for r in caplog.records if "UID" in r.getMessage()]
+    assert len(uid_lines) == 1, lines
+    assert uid_lines[0].levelno == logging.WARNING and uid_lines[0].name == "mri.volume"
+    assert re.fullmatch(
+        r".*s: 12 files: UID not conformant \(leading zero\), ignored \(first: IM0000\.dcm '1\.2\.840\.0123\.4'\)",
+        uid_lines[0].getMessage(),
+    ), uid_lines[0].getMessage()
+    skipped = [m for m in lines if "skipped" in m]
+    assert skipped == [f"{tmp_path / 's'}: 1 file: not DICOM, skipped (first: README)"], lines
+
+
+def test_cli_log_of_a_3t_series_has_one_warning_line(tmp_path):
+    """Through `breastnav segment`, whose logging is set up as for a user: one line for the whole series."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        write_3t_series(tmp_path / "s", 8)
+    proc = subprocess.run(
+        [sys.executable, "-m", "app", "segment", str(tmp_path / "s"), "--out", str(tmp_path / "m.json")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=REPO,
+    )
+    uid = [line for line in proc.stderr.splitlines() if "UID" in line]
+    assert len(uid) == 1 and "8 files: UID not conformant (leading zero), ignored" in uid[0], proc.stderr
+    assert "Invalid value for VR" not in proc.stderr and "UserWarning" not in proc.stderr, proc.stderr
+
+
+BAD_NIFTI = {
+    "truncated.nii.gz": (
+        lambda raw, gz: gz[: len(gz) // 2],
+        r"cut short: the gzip stream ends before its end",
+    ),
+    "truncated.nii": (
+        lambda raw, gz: raw[: len(raw) // 2],
+        r"cut short: the header's 40x30x20 int16 image needs",
+    ),
+    "header_only.nii": (
+        lambda raw, gz: raw[:200],
+        r"cut short: the file is 200 bytes, less than a NIfTI header",
+    ),
+    "garbage.nii.gz": (lambda raw, gz: b"not gzip at all", r"not gzip-compressed, as a \.nii\.gz must be"),
+    "garbage.nii": (
+        lambda raw, gz: b"not NIfTI " * 100,
+        r"the file does not start with a NIfTI-1 or NIfTI-2 header",
+    ),
+    "empty.nii.gz": (lambda raw, gz: b"", r"empty file \(0 bytes\)"),
+    "empty.nii": (lambda raw, gz: b"", r"empty file \(0 bytes\)"),
+    "text.nii.gz": (
+        lambda raw, gz: gzip.compress(b"hello " * 100),
+        r"the decompressed data does not start with a NIfTI-1",
+    ),
+    "short_data.nii.gz": (
+        lambda raw, gz: gzip.compress(raw[:-1000]),
+        r"cut short: .* needs 48352 bytes, the decompressed data has 47352 \(1000 missing\)",
+    ),
+    "bad_crc.nii.gz": (lambda raw, gz: gz[:-8] + bytes(8), r"corrupt gzip data \(CRC check failed"),
+    "plain.nii.gz": (
+        lambda raw, gz: raw,
+        r"it is an uncompressed NIfTI image named \.gz: rename it to \.nii",
+    ),
+}
+
+
+def _nifti_bytes(tmp_path: Path) -> tuple[bytes, bytes]:
+    img = nib.Nifti1Image(np.arange(40 * 30 * 20, dtype=np.int16).reshape(40, 30, 20), np.eye(4))
+    nib.save(img, tmp_path / "ok.nii")
+    nib.save(img, tmp_path / "ok.nii.gz")
+    return (tmp_path / "ok.nii").read_bytes(), (tmp_path / "ok.nii.gz").read_bytes()
+
+
+@pytest.mark.parametrize("name", sorted(BAD_NIFTI))
+def test_damaged_nifti_is_a_one_line_value_error_naming_the_file(tmp_path, name):
+    raw, gz = _nifti_bytes(tmp_path)
+    make, pattern = BAD_NIFTI[name]
+    bad = tmp_path / name
+    bad.write_bytes(make(raw, gz))
+    with pytest.raises(
+        ValueError, match=re.escape(str(bad)) + ": not a readable NIfTI file: " + pattern
+    ) as info:
+        load_volume(bad)
+    assert "\n" not in str(info.value)
+    assert load_volume(tmp_path / "ok.nii.gz").shape == (40, 30, 20)  # the intact file still loads
+
+
+BAD_DICOM = {
+    "empty": (lambda raw: b"", r"empty file \(0 bytes\)"),
+    "header_cut": (
+        lambda raw: raw[:1000],
+        r"DICOM image file without pixel data: cut short\? \(1000 bytes\)",
+    ),
+    "pixels_cut": (lambda raw: raw[:5000], r"cannot decode pixel data \(ValueError: The number of bytes"),
+}
+
+
+@pytest.mark.parametrize("name", sorted(BAD_DICOM))
+def test_damaged_dicom_slice_in_a_series_is_named(tmp_path, name):
+    """A slice cut short (an interrupted copy) is an error, not a silently thinner volume."""
+    bad = write_series(tmp_path / "s", 4)[1]
+    make, pattern = BAD_DICOM[name]
+    bad.write_bytes(make(bad.read_bytes()))
+    with pytest.raises(ValueError, match=re.escape(str(bad)) + ": " + pattern):
+        load_volume(tmp_path / "s")
+    with pytest.raises(ValueError, match=re.escape(str(bad)) + ": " + pattern):
+        load_volume(bad)
