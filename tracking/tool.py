@@ -11,10 +11,15 @@ carrier in the tool frame, the needle tip and axis, and the tracking tolerances:
   "tip_mm": [x, y, z],                # needle tip, tool frame
   "axis": [x, y, z],                  # unit needle direction, hub -> tip
   "needle_length_mm": 100.0,
-  "pivot_mm": [x, y, z],              # gear centre the needle rotates about, tool frame
+  "pivot_mm": [x, y, z],              # optional: gear centre the needle rotates about, tool frame
   "match_tolerance_mm": 2.0, "max_fre_mm": 1.5, "min_segment_gap_mm": 3.0
 }
 ```
+Required: `name`, `markers_mm`, `tip_mm`, `axis`, `needle_length_mm`. Optional, with their defaults:
+`marker_radius_mm` 6.5, `pivot_mm` the needle's hub `tip_mm - needle_length_mm * axis` (the guide turns the
+needle about its hub), `match_tolerance_mm` 2.0, `max_fre_mm` 1.5, `min_segment_gap_mm` 3.0; `format` and
+`version` may be left out. So a file of the original format (name, markers_mm, marker_radius_mm, tip_mm, axis,
+needle_length_mm) loads; `save_tool` always writes every field, `pivot_mm` included.
 The geometry is validated when a `ToolDefinition` is built: the six segment lengths must differ pairwise by at
 least `min_segment_gap_mm` (so the tool can be found by its segment-length table) and the marker set must not be
 congruent to its mirror image (or to itself under a relabelling), otherwise its pose or labelling is ambiguous.
@@ -124,7 +129,8 @@ class ToolDefinition:
         tip_mm: (3,) needle tip.
         axis: (3,) unit needle direction, hub -> tip.
         needle_length_mm: needle length (hub to tip).
-        pivot_mm: (3,) gear centre the needle rotates about (the device origin).
+        pivot_mm: (3,) gear centre the needle rotates about (the device origin); None (the default) puts it
+            at the needle's hub, `tip_mm - needle_length_mm * axis`.
         match_tolerance_mm: segment-length tolerance when finding the tool among reconstructed points.
         max_fre_mm: largest fiducial registration error accepted for a tool pose.
         min_segment_gap_mm: smallest allowed difference between two segment lengths.
@@ -135,7 +141,7 @@ class ToolDefinition:
     tip_mm: np.ndarray
     axis: np.ndarray
     needle_length_mm: float
-    pivot_mm: np.ndarray
+    pivot_mm: np.ndarray | None = None
     marker_radius_mm: float = 6.5
     match_tolerance_mm: float = 2.0
     max_fre_mm: float = 1.5
@@ -157,9 +163,12 @@ class ToolDefinition:
                 f"axis: expected a unit vector, got {axis.tolist()} (norm {np.linalg.norm(axis):.4f})"
             )
         axis = axis / np.linalg.norm(axis)
-        pivot = _vec3(self.pivot_mm, "pivot_mm")
         for name in ("needle_length_mm", "marker_radius_mm", "match_tolerance_mm", "max_fre_mm"):
             object.__setattr__(self, name, _positive(getattr(self, name), name))
+        if self.pivot_mm is None:  # the needle's hub
+            pivot = tip - self.needle_length_mm * axis
+        else:
+            pivot = _vec3(self.pivot_mm, "pivot_mm")
         gap = float(self.min_segment_gap_mm)
         if not np.isfinite(gap) or gap < 0:
             raise ValueError(f"min_segment_gap_mm: expected a number >= 0, got {self.min_segment_gap_mm!r}")
@@ -205,9 +214,7 @@ def tool_from_dict(data: Any, *, source: str = "tool") -> ToolDefinition:
     unknown = sorted(set(data) - set(_FIELDS) - {"format", "version"})
     if unknown:
         raise ValueError(f"{source}: unknown field(s) {unknown}; expected some of {list(_FIELDS)}")
-    missing = [
-        k for k in ("name", "markers_mm", "tip_mm", "axis", "needle_length_mm", "pivot_mm") if k not in data
-    ]
+    missing = [k for k in ("name", "markers_mm", "tip_mm", "axis", "needle_length_mm") if k not in data]
     if missing:
         raise ValueError(f"{source}: missing field(s) {missing}")
     kwargs = {k: data[k] for k in _FIELDS if k in data}

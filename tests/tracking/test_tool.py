@@ -143,3 +143,38 @@ def test_needle_frame_when_axis_along_tool_x(tool):
     )
     R = T_tool_needle0(t)[:3, :3]
     assert np.allclose(R[:, 2], [1, 0, 0]) and np.allclose(R.T @ R, np.eye(3))
+
+
+def test_tool_file_without_pivot_loads_with_the_pivot_at_the_needle_hub(tmp_path):
+    """Issue 4's format (no pivot_mm, no format/version): pivot_mm = tip_mm - needle_length_mm * axis."""
+    shipped = load_tool()
+    axis = np.array([0.0, 0.6, 0.8])
+    data = {
+        "name": "guide-v1",
+        "markers_mm": shipped.markers_mm.tolist(),
+        "marker_radius_mm": 6.5,
+        "tip_mm": [5.0, 10.0, 90.0],
+        "axis": axis.tolist(),
+        "needle_length_mm": 80.0,
+    }
+    path = tmp_path / "v1.tool.json"
+    path.write_text(json.dumps(data))
+    tool = load_tool(path)
+    np.testing.assert_allclose(tool.pivot_mm, [5.0, 10.0 - 48.0, 90.0 - 64.0])
+    np.testing.assert_allclose(T_tool_needle0(tool)[:3, 3], tool.pivot_mm)
+    # saving writes the resolved pivot, so the file says where the device origin is
+    save_tool(tool, tmp_path / "again.tool.json")
+    written = json.loads((tmp_path / "again.tool.json").read_text())
+    np.testing.assert_allclose(written["pivot_mm"], tool.pivot_mm)
+    # the shipped file's explicit pivot is the same default: its gear centre is the hub of its needle
+    np.testing.assert_allclose(shipped.pivot_mm, shipped.tip_mm - shipped.needle_length_mm * shipped.axis)
+
+
+def test_explicit_pivot_is_kept_and_validated(tool, tmp_path):
+    t = ToolDefinition(
+        name="p", markers_mm=tool.markers_mm, tip_mm=[0, 0, 100], axis=[0, 0, 1], needle_length_mm=100
+    )
+    np.testing.assert_allclose(t.pivot_mm, [0, 0, 0])
+    assert np.allclose(load_tool(_write(tmp_path, pivot_mm=[1, 2, 3])).pivot_mm, [1, 2, 3])
+    with pytest.raises(ValueError, match=r"bad\.tool\.json: pivot_mm: expected 3 finite numbers"):
+        load_tool(_write(tmp_path, pivot_mm=[1, 2]))
