@@ -6,6 +6,8 @@ phantom segmentation, simulated camera, the pipeline, the device firmware behind
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 
@@ -39,7 +41,14 @@ def test_demo_procedure_seen_from_the_bedside_and_by_observers(tmp_path, chromiu
             assert session.done.wait(150), (
                 "timed out after 150 s waiting for the scripted procedure to finish"
             )
-            log = bedside.evaluate("() => window.breastnav.log.map(c => c.kind)")
+            # A cue travels session -> viewer thread -> websocket -> page: give the last one time to arrive.
+            sent = {c.kind for c in session.state.all_cues()}
+            deadline = time.monotonic() + 30.0
+            while True:
+                log = bedside.evaluate("() => window.breastnav.log.map(c => c.kind)")
+                if sent <= set(log) or time.monotonic() > deadline:
+                    break
+                time.sleep(0.2)
             shot = np.frombuffer(bedside.screenshot(type="png"), dtype=np.uint8)
             obs_controls = [o.evaluate(CONTROLS_JS) for o in observers]
             bed_controls = bedside.evaluate(CONTROLS_JS)
@@ -49,7 +58,9 @@ def test_demo_procedure_seen_from_the_bedside_and_by_observers(tmp_path, chromiu
         session.stop()
     s = session.summary()
     assert s["error"] is None, s["error"]
-    assert "aligned" in log and "beep" in log and "target_reached" in log, log
+    assert "aligned" in log and "beep" in log and "target_reached" in log, (
+        f"page heard {sorted(set(log))}, session sent {sorted(sent)}"
+    )
     assert bed_controls > 0 and obs_controls == [0], (bed_controls, obs_controls)
     assert s["final_error_mm"]["norm"] < 5.0, (s["final_error_mm"], s["operator_phases"])
     assert s["frames"] > 150, s["frames"]

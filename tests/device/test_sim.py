@@ -377,6 +377,9 @@ def test_device_sim_command_prints_port_and_exits_cleanly(tmp_path, sig):
         stderr=subprocess.PIPE,
         text=True,
         cwd=Path(__file__).resolve().parents[2],
+        # A suite started in the background (`make test &`, CI) inherits SIGINT ignored, as a shell's background
+        # job does; the child must start as from a terminal, where Ctrl-C interrupts.
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     try:
         line = json.loads(proc.stdout.readline())
