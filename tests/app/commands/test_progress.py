@@ -1,4 +1,4 @@
-"""app/progress.py: a bar on a terminal, nothing at all in a pipe or a log (checked in-process and through the CLI)."""
+"""app/commands/progress.py: a bar on a terminal, nothing at all in a pipe or a log (checked in-process and through the CLI)."""
 
 from __future__ import annotations
 
@@ -18,9 +18,9 @@ from pathlib import Path
 
 import pytest
 
-from app.progress import progress_bar
+from app.commands.progress import progress_bar
 
-REPO = Path(__file__).resolve().parents[2]
+REPO = Path(__file__).resolve().parents[3]
 SMALL = ["--shape", "160", "160", "112", "--spacing-mm", "1.25"]  # as in test_cmd_phantom_segment
 
 

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from pydicom.data import get_testdata_file
 
-REPO = Path(__file__).resolve().parents[2]
+REPO = Path(__file__).resolve().parents[3]
 
 
 def _nifti(tmp_path: Path) -> tuple[bytes, bytes]:
