@@ -136,7 +136,8 @@ def replay_headless(args: argparse.Namespace) -> dict[str, Any]:
         read_session_info,
         session_metadata,
     )
-    from tracking.pipeline import PipelineContext, process_frame
+    from app.runtime.tracker import Tracker
+    from tracking.pipeline import PipelineContext
     from tracking.stereo import StereoRig
 
     info_ = read_session_info(args.session)
@@ -157,7 +158,7 @@ def replay_headless(args: argparse.Namespace) -> dict[str, Any]:
             ),
         )
     source = RecordingSource(args.session, realtime=not args.as_fast_as_possible, speed=args.speed)
-    state = None
+    tracker = Tracker(context, config)
     frames = tool_seen = registered = 0
     modes: dict[str, int] = {}
     confidences: list[float] = []
@@ -171,15 +172,7 @@ def replay_headless(args: argparse.Namespace) -> dict[str, Any]:
             frame = source.read()
             if frame is None:
                 break
-            result, state = process_frame(
-                frame.left,
-                frame.right,
-                context=context,
-                config=config,
-                state=state,
-                index=frame.index,
-                t_capture=frame.t_capture,
-            )
+            result = tracker.process_frame(frame)
             frames += 1
             tool_seen += result.tool is not None
             confidences.append(float(result.confidence))

@@ -23,22 +23,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from app.recording.payloads import frame_result_payload
+    from app.runtime.tracker import Tracker
     from tracking.calibration import find_image_pairs
-    from tracking.pipeline import process_frame
 
     context, config = build_pipeline(args)
     if context.model is None:
         raise ValueError("--model: track needs the patient model MODEL.json")
     pairs = find_image_pairs(args.frames)
     out = open(args.out, "w") if args.out else sys.stdout  # noqa: SIM115 - closed below
-    state = None
+    tracker = Tracker(context, config)
     n_full = 0
     try:
         for i, (suffix, lpath, rpath) in enumerate(pairs):
             left, right = read_gray(lpath), read_gray(rpath)
             check_size(left, context, lpath)
             check_size(right, context, rpath)
-            result, state = process_frame(left, right, context=context, config=config, state=state, index=i)
+            result = tracker.process(left, right, index=i)
             doc = {"frame": suffix, **frame_result_payload(result)}
             n_full += not result.missing
             out.write(json.dumps(doc, allow_nan=False) + "\n")
