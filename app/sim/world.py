@@ -156,7 +156,6 @@ class SimWorld:
         self._angles = (0.0, 0.0)
         self._angles_from_device = angles_fn is not None
         self.angles_fn = angles_fn if angles_fn is not None else (lambda: self._angles)
-        self._tissue_override = tissue_model
         self.config = config
         self.tool = tool
         self._lock = threading.Lock()
