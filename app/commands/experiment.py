@@ -20,7 +20,8 @@ from app.commands._args import (
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from app.sim.world import WorldConfig
+    from app.sim.world import TISSUE_MODELS, WorldConfig
+    from tracking.pipeline import REGISTRATION_MODES
 
     parser.add_argument("--trials", type=positive_int, default=15, help="number of simulated biopsies")
     parser.add_argument("--out", required=True, help="output folder (created; files in it are replaced)")
@@ -51,6 +52,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=positive_float,
         default=WorldConfig.camera_distance_mm,
         help="camera to the scene centre (between the skin markers and the guide), mm",
+    )
+    parser.add_argument(
+        "--registrations",
+        default="tps,rigid",
+        metavar="R1,R2,...",
+        help=f"breast registrations scored in Table I, the first one navigates; of {', '.join(REGISTRATION_MODES)}",
+    )
+    parser.add_argument(
+        "--tissue",
+        choices=sorted(TISSUE_MODELS),
+        default="analytic",
+        help="the simulated tissue model (the deformation regime)",
     )
     parser.add_argument(
         "--phantom-truth",
@@ -89,7 +102,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.sessions:
         with progress_bar("sessions", enabled=not args.no_progress) as cb:
-            results = run_sessions(list(args.sessions), progress=cb)
+            registrations = tuple(r.strip() for r in args.registrations.split(",") if r.strip())
+            results = run_sessions(list(args.sessions), registrations=registrations, progress=cb)
         return _finish(args, results, write_outputs)
 
     config = StudyConfig(
@@ -102,6 +116,8 @@ def run(args: argparse.Namespace) -> int:
         markers=args.markers,
         deformation_scale=args.deformation_scale,
         camera_distance_mm=args.camera_distance_mm,
+        registrations=tuple(r.strip() for r in args.registrations.split(",") if r.strip()),
+        tissue=args.tissue,
         phantom_truth=str(args.phantom_truth) if args.phantom_truth else None,
         model=str(args.model) if args.model else None,
     )
@@ -124,14 +140,17 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _finish(args: argparse.Namespace, results: dict, write_outputs) -> int:
+    from app.study.tables import LABELS
+
     paths = write_outputs(results, args.out)
     s = results["statistics"]
     t1, t2 = s["table1"], s["table2"]
+    errors = ", ".join(
+        f"{LABELS.get(m, m)} {t1[m]['norm']['mean']:.2f} (max {t1[m]['norm']['max']:.2f})" for m in s["registrations"]
+    )
     info(
-        f"{s['n_ok']}/{s['n_trials']} trials: lesion error TPS {t1['tps']['norm']['mean']:.2f} "
-        f"(max {t1['tps']['norm']['max']:.2f}) mm, rigid {t1['rigid']['norm']['mean']:.2f} "
-        f"(max {t1['rigid']['norm']['max']:.2f}) mm; tip-to-lesion {t2['needle']['norm']['mean']:.2f} "
-        f"(max {t2['needle']['norm']['max']:.2f}) mm; report {paths['report']}"
+        f"{s['n_ok']}/{s['n_trials']} trials: lesion error {errors} mm; tip-to-lesion "
+        f"{t2['needle']['norm']['mean']:.2f} (max {t2['needle']['norm']['max']:.2f}) mm; report {paths['report']}"
     )
     print_json({"out": str(args.out), "files": {k: str(v) for k, v in paths.items()}, "statistics": s})
     return 0 if s["n_ok"] > 0 else 1

@@ -13,12 +13,14 @@ from app.study.tables import statistics
 from app.study.trial import ProgressFn
 
 
-def session_trial(path: str | Path, k: int, *, warmup_frames: int = 30) -> dict[str, Any]:
+def session_trial(
+    path: str | Path, k: int, *, warmup_frames: int = 30, registrations: tuple[str, ...] = ("tps", "rigid")
+) -> dict[str, Any]:
     """One recorded session as one trial, its `/truth` stream (`app.sim.truth.WorldTruth`) as ground truth.
 
-    The last `warmup_frames` recorded stereo pairs are reprocessed with TPS (building the labelling state);
-    the last pair is processed with TPS and with rigid registration (Table I against the `/truth` nearest that
-    pair). Table II: that truth's lesion - tip in the true needle frame. Displacement: the true lesion's offset
+    The last `warmup_frames` recorded stereo pairs are reprocessed with the first of `registrations` (building
+    the labelling state); the last pair is processed with each of them (Table I against the `/truth` nearest
+    that pair). Table II: that truth's lesion - tip in the true needle frame. Displacement: the true lesion's offset
     from where the MRI and the rigid placement put it. The session's metadata must carry the calibration, model
     and tool (`app.recording.session_metadata`).
     """
@@ -48,22 +50,31 @@ def session_trial(path: str | Path, k: int, *, warmup_frames: int = 30) -> dict[
     if not last:
         raise ValueError(f"{path}: no raw frames (/frames/left + /frames/right) to process")
     base = pipeline.PipelineConfig()
-    tracker = Tracker(context, dataclasses.replace(base, registration="tps"))
+    configs = {r: dataclasses.replace(base, registration=r) for r in registrations}
+    tracker = Tracker(context, configs[registrations[0]])
     frames = list(last)
     for f in frames[:-1]:
         tracker.process_frame(f)
     final = frames[-1]
-    res_rigid = tracker.process_frame(final, config=dataclasses.replace(base, registration="rigid"), keep=False)
-    res_tps = tracker.process_frame(final)
+    results = {r: tracker.process_frame(final, config=configs[r], keep=False) for r in registrations}
     name = model.lesions[0].name if model.lesions else ""
-    les_tps, les_rigid = res_tps.lesion(name), res_rigid.lesion(name)
-    if les_tps is None or les_rigid is None:
+    lesions = {r: res.lesion(name) for r, res in results.items()}
+    if any(les is None for les in lesions.values()):
         return {"trial": k, "session": str(path), "ok": False, "reason": "no lesion estimate in the last frame"}
-    est_tps, est_rigid = np.asarray(les_tps.estimate_mm, float), np.asarray(les_rigid.estimate_mm, float)
     # The truth nearest the final frame (same time when recorded together).
     t_truth, truth = min(truths, key=lambda tp: abs(tp[0] - final.t_capture))
     lesion = truth.lesion_mm
     d_camera = lesion - truth.tip_mm
+    per_registration = {}
+    for r, les in lesions.items():
+        est = np.asarray(les.estimate_mm, float)
+        reg = results[r].registration
+        per_registration[r] = {
+            "estimate_mm": est,
+            "error_mm": est - lesion,
+            "error_norm_mm": float(np.linalg.norm(est - lesion)),
+            "mode": reg.mode if reg else None,
+        }
     return {
         "trial": k,
         "session": str(path),
@@ -73,29 +84,25 @@ def session_trial(path: str | Path, k: int, *, warmup_frames: int = 30) -> dict[
         "lesion_true_mm": lesion,
         "displacement_mm": lesion - truth.lesion_undeformed_mm,
         "displacement_norm_mm": truth.lesion_displacement_mm,
-        "tps": {
-            "estimate_mm": est_tps,
-            "error_mm": est_tps - lesion,
-            "error_norm_mm": float(np.linalg.norm(est_tps - lesion)),
-            "mode": res_tps.registration.mode if res_tps.registration else None,
-        },
-        "rigid": {
-            "estimate_mm": est_rigid,
-            "error_mm": est_rigid - lesion,
-            "error_norm_mm": float(np.linalg.norm(est_rigid - lesion)),
-        },
+        "registrations": list(registrations),
+        **per_registration,
         "d_camera_mm": d_camera,
         "d_needle_mm": needle_frame_error(lesion, truth.tip_mm, truth.T_camera_tool @ T_tool_needle0(tool)),
         "d_norm_mm": float(np.linalg.norm(d_camera)),
     }
 
 
-def run_sessions(paths: list[str | Path], *, progress: ProgressFn | None = None) -> dict[str, Any]:
+def run_sessions(
+    paths: list[str | Path],
+    *,
+    registrations: tuple[str, ...] = ("tps", "rigid"),
+    progress: ProgressFn | None = None,
+) -> dict[str, Any]:
     """The study's tables from recorded sessions (one trial each) instead of the simulator."""
     t0 = time.perf_counter()
     trials = []
     for k, p in enumerate(paths):
-        trials.append(session_trial(p, k))
+        trials.append(session_trial(p, k, registrations=registrations))
         if progress is not None:
             progress((k + 1) / len(paths))
     return {

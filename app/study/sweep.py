@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from app.report import write_json
-from app.study.tables import _mm, write_outputs
+from app.study.tables import LABELS, _mm, write_outputs
 from app.study.trial import ProgressFn, StudyConfig
 
 SWEEPABLE: dict[str, type] = {
@@ -63,15 +63,16 @@ def run_sweep(
         results = run_study(cfg, progress=sub)
         write_outputs(results, out / f"{name}={value}")
         s = results["statistics"]
+        first_pair = next(iter(s["wilcoxon"].values()), {})
         rows.append(
             {
                 name: value,
                 "n_ok": s["n_ok"],
                 "n_trials": s["n_trials"],
-                "tps_mm": s["table1"]["tps"]["norm"],
-                "rigid_mm": s["table1"]["rigid"]["norm"],
+                "registrations": s["registrations"],
+                "lesion_error_mm": {m: s["table1"][m]["norm"] for m in s["registrations"]},
                 "displacement_mm": s["table1"]["displacement"]["norm"],
-                "wilcoxon_p": s["wilcoxon_tps_vs_rigid"]["p"],
+                "wilcoxon": {"pair": [first_pair.get("a"), first_pair.get("b")], "p": first_pair.get("p")},
                 "tip_to_lesion_mm": s["table2"]["needle"]["norm"],
                 "tip_normal_x_mm": s["table2"]["needle"]["x"],
                 "tip_normal_y_mm": s["table2"]["needle"]["y"],
@@ -84,25 +85,30 @@ def run_sweep(
 
 
 def sweep_markdown(sweep: dict[str, Any]) -> str:
-    """One row per value: lesion error TPS / rigid, Wilcoxon p, displacement, tip-to-lesion (mean (max), mm)."""
+    """One row per value: each registration's lesion error, the first pair's Wilcoxon p, displacement,
+    tip-to-lesion (mean (max), mm)."""
     name = sweep["name"]
     b = sweep["base"]
+    modes = list(b["registrations"])
+    pair = " vs ".join(LABELS.get(m, m) for m in modes[:2])
     lines = [
         f"# breastnav simulated study: sweep of {name}",
         "",
         f"{b['trials']} trials per value, seed {b['seed']}; other settings: noise {b['noise_px']:g} px, image "
-        f"{b['width']}x{b['height']} px, baseline {b['baseline_mm']:g} mm, deformation scale "
-        f"{b['deformation_scale']:g}. Mean (max), mm; full tables in each `{name}=<value>/report.md`.",
+        f"{b['width']}x{b['height']} px, baseline {b['baseline_mm']:g} mm, tissue {b['tissue']}, deformation "
+        f"scale {b['deformation_scale']:g}. Mean (max), mm; full tables in each `{name}=<value>/report.md`.",
         "",
-        f"| {name} | trials ok | lesion error TPS | lesion error rigid | Wilcoxon p | displacement "
-        "| tip-to-lesion | tip d_x | tip d_y |",
-        "|---|---|---|---|---|---|---|---|---|",
+        f"| {name} | trials ok | "
+        + " | ".join(f"lesion error {LABELS.get(m, m)}" for m in modes)
+        + f" | Wilcoxon p ({pair}) | displacement | tip-to-lesion | tip d_x | tip d_y |",
+        "|" + "---|" * (len(modes) + 7),
     ]
     for r in sweep["rows"]:
-        p = r["wilcoxon_p"]
+        p = r["wilcoxon"]["p"]
         lines.append(
-            f"| {r[name]} | {r['n_ok']}/{r['n_trials']} | {_mm(r['tps_mm'])} | {_mm(r['rigid_mm'])} "
-            f"| {'n/a' if p is None else f'{p:.3g}'} | {_mm(r['displacement_mm'])} | {_mm(r['tip_to_lesion_mm'])} "
+            f"| {r[name]} | {r['n_ok']}/{r['n_trials']} | "
+            + " | ".join(_mm(r["lesion_error_mm"][m]) for m in modes)
+            + f" | {'n/a' if p is None else f'{p:.3g}'} | {_mm(r['displacement_mm'])} | {_mm(r['tip_to_lesion_mm'])} "
             f"| {_mm(r['tip_normal_x_mm'])} | {_mm(r['tip_normal_y_mm'])} |"
         )
     return "\n".join(lines) + "\n"

@@ -1,8 +1,9 @@
 """The study's statistics and outputs: Tables I and II in the paper's layout, the tests, the figures.
 
-The paper reports mean (max) of the absolute components; so do we. Statistics: Wilcoxon signed-rank test of
-the TPS vs rigid error norms (paired per trial) and Spearman's rank correlation between the TPS error and the
-lesion displacement (scipy.stats).
+The paper reports mean (max) of the absolute components; so do we. Statistics: Wilcoxon signed-rank tests of
+the error norms of every pair of registrations (paired per trial) and Spearman's rank correlation between each
+registration's error and the lesion displacement (scipy.stats). Registrations are whatever the trials carry
+(`trial["registrations"]`, e.g. tps, rigid, ebs, fem), in that order.
 """
 
 from __future__ import annotations
@@ -32,46 +33,64 @@ def _abs_mean_max(rows: np.ndarray) -> dict[str, dict[str, float]]:
 
 
 
+LABELS = {"tps": "TPS", "rigid": "Rigid", "ebs": "EBS", "fem": "FE"}
+
+
+def registrations_of(trials: list[dict[str, Any]]) -> list[str]:
+    """The registrations the trials were scored with (the first successful trial's list)."""
+    for tr in trials:
+        if tr.get("ok"):
+            return list(tr.get("registrations", ("tps", "rigid")))
+    return ["tps", "rigid"]
+
+
 def statistics(trials: list[dict[str, Any]]) -> dict[str, Any]:
     """Tables I and II and the tests from the successful trials."""
     from scipy import stats
 
     ok = [tr for tr in trials if tr.get("ok")]
-    tps = np.array([tr["tps"]["error_mm"] for tr in ok], float).reshape(-1, 3)
-    rigid = np.array([tr["rigid"]["error_mm"] for tr in ok], float).reshape(-1, 3)
+    modes = registrations_of(trials)
+    errors = {m: np.array([tr[m]["error_mm"] for tr in ok], float).reshape(-1, 3) for m in modes}
+    norms = {m: np.linalg.norm(e, axis=1) for m, e in errors.items()}
     disp = np.array([tr["displacement_mm"] for tr in ok], float).reshape(-1, 3)
     d_needle = np.array([tr["d_needle_mm"] for tr in ok], float).reshape(-1, 3)
     d_camera = np.array([tr["d_camera_mm"] for tr in ok], float).reshape(-1, 3)
-    tps_n, rigid_n = np.linalg.norm(tps, axis=1), np.linalg.norm(rigid, axis=1)
     disp_n = np.linalg.norm(disp, axis=1)
     out: dict[str, Any] = {
         "n_trials": len(trials),
         "n_ok": len(ok),
+        "registrations": modes,
         "failures": [
             {"trial": tr["trial"], "reason": tr.get("reason", "")} for tr in trials if not tr.get("ok")
         ],
-        "table1": {
-            "tps": _abs_mean_max(tps),
-            "rigid": _abs_mean_max(rigid),
-            "displacement": _abs_mean_max(disp),
-        },
+        "table1": {**{m: _abs_mean_max(e) for m, e in errors.items()}, "displacement": _abs_mean_max(disp)},
         "table2": {"needle": _abs_mean_max(d_needle), "camera": _abs_mean_max(d_camera)},
     }
-    wil: dict[str, Any] = {"n": len(ok), "statistic": None, "p": None, "note": ""}
-    if len(ok) >= 2 and np.any(tps_n != rigid_n):
-        res = stats.wilcoxon(tps_n, rigid_n)
-        wil.update(statistic=float(res.statistic), p=float(res.pvalue))
-        wil["median_tps_mm"] = float(np.median(tps_n))
-        wil["median_rigid_mm"] = float(np.median(rigid_n))
-        wil["tps_better_in"] = int(np.sum(tps_n < rigid_n))
-    else:
-        wil["note"] = "needs >= 2 trials with differing errors"
-    out["wilcoxon_tps_vs_rigid"] = wil
-    sp: dict[str, Any] = {"n": len(ok), "rho": None, "p": None}
-    if len(ok) >= 3 and np.ptp(tps_n) > 0 and np.ptp(disp_n) > 0:
-        res = stats.spearmanr(tps_n, disp_n)
-        sp.update(rho=float(res.statistic), p=float(res.pvalue))
-    out["spearman_tps_error_vs_displacement"] = sp
+    wilcoxon: dict[str, Any] = {}
+    for i, a in enumerate(modes):
+        for b in modes[i + 1 :]:
+            w: dict[str, Any] = {"a": a, "b": b, "n": len(ok), "statistic": None, "p": None, "note": ""}
+            if len(ok) >= 2 and np.any(norms[a] != norms[b]):
+                res = stats.wilcoxon(norms[a], norms[b])
+                w.update(
+                    statistic=float(res.statistic),
+                    p=float(res.pvalue),
+                    median_a_mm=float(np.median(norms[a])),
+                    median_b_mm=float(np.median(norms[b])),
+                    a_better_in=int(np.sum(norms[a] < norms[b])),
+                )
+            else:
+                w["note"] = "needs >= 2 trials with differing errors"
+            wilcoxon[f"{a}_vs_{b}"] = w
+    out["wilcoxon"] = wilcoxon
+    spearman: dict[str, Any] = {}
+    for m in modes:
+        sp: dict[str, Any] = {"n": len(ok), "rho": None, "p": None}
+        if len(ok) >= 3 and np.ptp(norms[m]) > 0 and np.ptp(disp_n) > 0:
+            res = stats.spearmanr(norms[m], disp_n)
+            sp.update(rho=float(res.statistic), p=float(res.pvalue))
+        spearman[m] = sp
+    out["spearman_error_vs_displacement"] = spearman
     return out
 
 
@@ -101,7 +120,8 @@ def report_markdown(results: dict[str, Any]) -> str:
             f"{s['n_ok']} of {s['n_trials']} trials completed; seed {c['seed']}; "
             f"{results['setup']['n_markers']} markers; image {c['width']}x{c['height']} px "
             f"(f = {results['setup']['focal_px']:.0f} px); baseline {c['baseline_mm']:g} mm; "
-            f"centroid noise {c['noise_px']:g} px; deformation scale {c['deformation_scale']:g}. "
+            f"centroid noise {c['noise_px']:g} px; tissue model {c['world']['tissue']}, deformation scale "
+            f"{c['deformation_scale']:g}; navigation with {LABELS.get(s['registrations'][0], s['registrations'][0])}. "
             f"Ground truth: {results['setup']['ground_truth']}.",
         ]
     lines = [
@@ -114,34 +134,36 @@ def report_markdown(results: dict[str, Any]) -> str:
         "| | | e_x [mm] | e_y [mm] | e_z [mm] | Norm [mm] |",
         "|---|---|---|---|---|---|",
     ]
-    for label, key in (("Estimate", "tps"), ("", "rigid")):
+    modes = s["registrations"]
+    for k, key in enumerate(modes):
         r = t1[key]
         lines.append(
-            f"| {label} | {'TPS' if key == 'tps' else 'Rigid'} | {_mm(r['x'])} | {_mm(r['y'])} | {_mm(r['z'])} "
-            f"| {_mm(r['norm'])} |"
+            f"| {'Estimate' if k == 0 else ''} | {LABELS.get(key, key)} | {_mm(r['x'])} | {_mm(r['y'])} "
+            f"| {_mm(r['z'])} | {_mm(r['norm'])} |"
         )
     d = t1["displacement"]
     lines.append(
         f"| Target displacement | | {_mm(d['x'])} | {_mm(d['y'])} | {_mm(d['z'])} | {_mm(d['norm'])} |"
     )
-    w = s["wilcoxon_tps_vs_rigid"]
-    sp = s["spearman_tps_error_vs_displacement"]
     lines += [""]
-    if w.get("p") is not None:
-        lines.append(
-            f"Wilcoxon signed-rank test, TPS vs rigid error norm: n = {w['n']}, statistic = {w['statistic']:.1f}, "
-            f"p = {w['p']:.3g} (median TPS {w['median_tps_mm']:.2f} mm, rigid {w['median_rigid_mm']:.2f} mm; "
-            f"TPS better in {w['tps_better_in']} of {w['n']})."
-        )
-    else:
-        lines.append(f"Wilcoxon signed-rank test: not computed ({w.get('note', '')}).")
-    if sp.get("rho") is not None:
-        lines.append(
-            f"Spearman rank correlation, TPS error vs lesion displacement: r_s = {sp['rho']:.3f} "
-            f"(p = {sp['p']:.3g}, n = {sp['n']})."
-        )
-    else:
-        lines.append("Spearman rank correlation: not computed (too few trials or no spread).")
+    for w in s["wilcoxon"].values():
+        a, b = LABELS.get(w["a"], w["a"]), LABELS.get(w["b"], w["b"])
+        if w.get("p") is not None:
+            lines.append(
+                f"Wilcoxon signed-rank test, {a} vs {b} error norm: n = {w['n']}, statistic = "
+                f"{w['statistic']:.1f}, p = {w['p']:.3g} (median {a} {w['median_a_mm']:.2f} mm, {b} "
+                f"{w['median_b_mm']:.2f} mm; {a} better in {w['a_better_in']} of {w['n']})."
+            )
+        else:
+            lines.append(f"Wilcoxon signed-rank test, {a} vs {b}: not computed ({w.get('note', '')}).")
+    for m, sp in s["spearman_error_vs_displacement"].items():
+        if sp.get("rho") is not None:
+            lines.append(
+                f"Spearman rank correlation, {LABELS.get(m, m)} error vs lesion displacement: r_s = "
+                f"{sp['rho']:.3f} (p = {sp['p']:.3g}, n = {sp['n']})."
+            )
+        else:
+            lines.append(f"Spearman rank correlation, {LABELS.get(m, m)}: not computed (too few trials or no spread).")
     n2, c2 = t2["needle"], t2["camera"]
     lines += [
         "",
@@ -174,7 +196,7 @@ def report_markdown(results: dict[str, Any]) -> str:
 
 def write_figures(results: dict[str, Any], out: Path) -> list[Path]:
     """targets_needle_frame.png (targets in the plane normal to the needle, coloured by the along-needle
-    error) and error_vs_displacement.png (TPS and rigid error norm vs lesion displacement)."""
+    error) and error_vs_displacement.png (each registration's error norm vs lesion displacement)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -210,15 +232,13 @@ def write_figures(results: dict[str, Any], out: Path) -> list[Path]:
 
     fig, ax = plt.subplots(figsize=(6, 4))
     disp = [tr["displacement_norm_mm"] for tr in ok]
-    ax.scatter(disp, [tr["tps"]["error_norm_mm"] for tr in ok], label="TPS", marker="o")
-    ax.scatter(
-        disp,
-        [tr["rigid"]["error_norm_mm"] for tr in ok],
-        label="rigid",
-        marker="s",
-        facecolors="none",
-        edgecolors="C1",
-    )
+    for k, m in enumerate(registrations_of(results["trials"])):
+        marker = "osD^v"[k % 5]
+        face = f"C{k}" if k == 0 else "none"
+        ax.scatter(
+            disp, [tr[m]["error_norm_mm"] for tr in ok], label=LABELS.get(m, m), marker=marker,
+            facecolors=face, edgecolors=f"C{k}",
+        )
     ax.set_xlabel("lesion displacement [mm]")
     ax.set_ylabel("lesion estimate error [mm]")
     ax.set_title("Lesion estimate error vs displacement")

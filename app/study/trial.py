@@ -15,9 +15,10 @@ A trial:
    (the paper's "slight adjustments"). The push deforms the tissue further, so the lesion moves during
    insertion and the loop has to follow it. A frame that loses the tool or the lesion is counted
    (`frames_lost`) and the operator keeps to the last plan.
-3. End: the last frame (needle at the estimated lesion depth) is processed with TPS and with rigid registration
-   (same images, same labelling state): Table I (lesion estimate - true lesion, camera frame) and Table II
-   (true lesion - true tip in the true needle frame: x, y normal to the needle, z along it).
+3. End: the last frame (needle at the estimated lesion depth) is processed with every registration of
+   `registrations` (same images, same labelling state): Table I (lesion estimate - true lesion, camera frame)
+   and Table II (true lesion - true tip in the true needle frame: x, y normal to the needle, z along it). The
+   navigation itself (aiming, insertion depth) uses the first of them.
 
 Knobs ("what if"): centroid noise (px, independent per camera), image size (the focal length scales with it),
 stereo baseline, marker count (a well-spread subset of the phantom's markers), deformation scale, camera
@@ -60,6 +61,9 @@ class StudyConfig:
         positioning_steps: frames of aiming before insertion (>= 1).
         insertion_steps: frames during insertion (>= 1).
         cone_deg: insertion cone half-angle for re-aiming during insertion.
+        registrations: the breast registrations scored in Table I (`tracking.pipeline.REGISTRATION_MODES`); the
+            first one navigates.
+        tissue: the world's tissue model (`app.sim.world.TISSUE_MODELS`): the deformation regime.
         camera_distance_mm: the camera's distance from the scene, mm.
         world: the rest of the world's scenario (tremor, breathing, tissue model, placement...); its seed,
             deformation scale, camera distance and centroid jitter are set from the fields above.
@@ -78,6 +82,8 @@ class StudyConfig:
     positioning_steps: int = 3
     insertion_steps: int = 4
     cone_deg: float = 5.0
+    registrations: tuple[str, ...] = ("tps", "rigid")
+    tissue: str = "analytic"
     camera_distance_mm: float = WorldConfig.camera_distance_mm
     world: WorldConfig = STUDY_WORLD
     phantom_truth: str | None = None
@@ -113,6 +119,18 @@ class StudyConfig:
                 )
         if not isinstance(self.seed, (int, np.integer)) or isinstance(self.seed, bool):
             raise ValueError(f"seed: expected an integer, got {self.seed!r}")
+        from app.sim.world import TISSUE_MODELS
+        from tracking.pipeline import REGISTRATION_MODES
+
+        regs = tuple(self.registrations)
+        bad = [r for r in regs if r not in REGISTRATION_MODES]
+        if not regs or bad or len(set(regs)) != len(regs):
+            raise ValueError(
+                f"registrations: expected distinct names from {list(REGISTRATION_MODES)}, got {list(regs)}"
+            )
+        object.__setattr__(self, "registrations", regs)
+        if self.tissue not in TISSUE_MODELS:
+            raise ValueError(f"tissue: expected one of {sorted(TISSUE_MODELS)}, got {self.tissue!r}")
 
     def world_config(self, k: int) -> WorldConfig:
         """The world of trial `k`."""
@@ -122,6 +140,7 @@ class StudyConfig:
             deformation_scale=float(self.deformation_scale),
             camera_distance_mm=float(self.camera_distance_mm),
             centroid_jitter_px=float(self.noise_px),
+            tissue=self.tissue,
         )
 
 
@@ -134,8 +153,7 @@ class StudySetup:
     calib: Any
     tool: Any
     context: Any
-    pipeline_tps: Any
-    pipeline_rigid: Any
+    pipelines: dict[str, Any]  # registration name -> its PipelineConfig, the navigating one first
 
 
 def setup(config: StudyConfig) -> StudySetup:
@@ -164,8 +182,7 @@ def setup(config: StudyConfig) -> StudySetup:
         calib=calib,
         tool=tool,
         context=context,
-        pipeline_tps=dataclasses.replace(base, registration="tps"),
-        pipeline_rigid=dataclasses.replace(base, registration="rigid"),
+        pipelines={r: dataclasses.replace(base, registration=r) for r in config.registrations},
     )
 
 
@@ -195,7 +212,8 @@ def run_trial(env: StudySetup, k: int) -> dict[str, Any]:
     lesion_name = env.patient.model.lesions[0].name if env.patient.model.lesions else ""
     ranges = SteeringConfig()
     (az_lo, az_hi), (el_lo, el_hi) = ranges.az_range_deg, ranges.el_range_deg
-    tracker = Tracker(env.context, env.pipeline_tps)
+    navigate = config.registrations[0]
+    tracker = Tracker(env.context, env.pipelines[navigate])
     t0 = world_config.approach_s + 0.5  # the hand has arrived at the skin
     index = 0
     az = el = 0.0
@@ -257,12 +275,14 @@ def run_trial(env: StudySetup, k: int) -> dict[str, Any]:
     if remaining is None:
         raise TrialFailed("no insertion frame tracked tool and lesion")
 
-    # 3. the final frame (up to 3 tries): Table I with TPS and rigid on the same images, Table II from the truth.
+    # 3. the final frame (up to 3 tries): Table I with every registration on the same images and labelling state
+    # (the navigating one last, so that it carries the state on), Table II from the truth.
     for _ in range(3):
-        res_rigid, images, truth = frame(env.pipeline_rigid, keep=False)
-        res_tps, _, _ = frame(images=images)
-        est_tps, est_rigid = _estimate(res_tps, lesion_name), _estimate(res_rigid, lesion_name)
-        if est_tps is not None and est_rigid is not None:
+        _, images, truth = frame(env.pipelines[navigate], keep=False)
+        results = {r: frame(env.pipelines[r], keep=False, images=images)[0] for r in config.registrations[1:]}
+        results[navigate] = frame(images=images)[0]
+        estimates = {r: _estimate(res, lesion_name) for r, res in results.items()}
+        if all(e is not None for e in estimates.values()):
             break
         lost["final"] += 1
     else:
@@ -270,7 +290,20 @@ def run_trial(env: StudySetup, k: int) -> dict[str, Any]:
     lesion = truth.lesion_mm
     d_camera = lesion - truth.tip_mm
     d_needle = needle_frame_error(lesion, truth.tip_mm, truth.T_camera_tool @ T_tool_needle0(env.tool))
-    reg_tps, reg_rigid = res_tps.registration, res_rigid.registration
+    res_nav = results[navigate]
+    per_registration = {}
+    for r in config.registrations:
+        est, reg = estimates[r], results[r].registration
+        les = results[r].lesion(lesion_name)
+        per_registration[r] = {
+            "estimate_mm": est,
+            "error_mm": est - lesion,
+            "error_norm_mm": float(np.linalg.norm(est - lesion)),
+            "expected_error_mm": None if les is None else float(les.expected_error_mm),
+            "mode": reg.mode if reg else None,
+            "fre_mm": reg.fre_mm if reg else None,
+            "n_markers": reg.n_markers if reg else None,
+        }
     return {
         "trial": k,
         "seed": world_config.seed,
@@ -281,22 +314,10 @@ def run_trial(env: StudySetup, k: int) -> dict[str, Any]:
         "displacement_norm_mm": truth.lesion_displacement_mm,
         "lesion_depth_mm": world.lesion_depth_mm,
         "markers_visible": int(np.sum(truth.visible)),
-        "tps": {
-            "estimate_mm": est_tps,
-            "error_mm": est_tps - lesion,
-            "error_norm_mm": float(np.linalg.norm(est_tps - lesion)),
-            "mode": reg_tps.mode if reg_tps else None,
-            "fre_mm": reg_tps.fre_mm if reg_tps else None,
-            "n_markers": reg_tps.n_markers if reg_tps else None,
-        },
-        "rigid": {
-            "estimate_mm": est_rigid,
-            "error_mm": est_rigid - lesion,
-            "error_norm_mm": float(np.linalg.norm(est_rigid - lesion)),
-            "fre_mm": reg_rigid.fre_mm if reg_rigid else None,
-        },
+        "registrations": list(config.registrations),
+        **per_registration,
         "tip_true_mm": truth.tip_mm,
-        "tip_estimate_mm": None if res_tps.tool is None else np.asarray(res_tps.tool.tip_mm, float),
+        "tip_estimate_mm": None if res_nav.tool is None else np.asarray(res_nav.tool.tip_mm, float),
         "frames_lost": lost,
         "tip_depth_mm": truth.depth_mm,
         "d_needle_mm": d_needle,

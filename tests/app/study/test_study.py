@@ -71,7 +71,7 @@ def test_numbers_are_finite_and_plausible(three_trials):
         assert np.linalg.norm(tr["d_needle_mm"]) == pytest.approx(np.linalg.norm(tr["d_camera_mm"]), abs=1e-6)
         err = np.array(tr["tps"]["estimate_mm"]) - np.array(tr["lesion_true_mm"])
         assert np.allclose(err, tr["tps"]["error_mm"], atol=1e-6)
-    w = s["wilcoxon_tps_vs_rigid"]
+    w = s["wilcoxon"]["tps_vs_rigid"]
     assert w["n"] == 3 and (w["p"] is None or 0 < w["p"] <= 1)
 
 
@@ -99,8 +99,8 @@ def test_statistics_match_scipy_on_known_numbers():
     tps = np.linalg.norm([t["tps"]["error_mm"] for t in trials[:15]], axis=1)
     rigid = np.linalg.norm([t["rigid"]["error_mm"] for t in trials[:15]], axis=1)
     ref = stats.wilcoxon(tps, rigid)
-    assert s["wilcoxon_tps_vs_rigid"]["p"] == pytest.approx(ref.pvalue)
-    assert s["wilcoxon_tps_vs_rigid"]["statistic"] == pytest.approx(ref.statistic)
+    assert s["wilcoxon"]["tps_vs_rigid"]["p"] == pytest.approx(ref.pvalue)
+    assert s["wilcoxon"]["tps_vs_rigid"]["statistic"] == pytest.approx(ref.statistic)
     ex = np.abs([t["tps"]["error_mm"][0] for t in trials[:15]])
     assert s["table1"]["tps"]["x"]["mean"] == pytest.approx(ex.mean())
     assert s["table1"]["tps"]["x"]["max"] == pytest.approx(ex.max())
@@ -136,6 +136,8 @@ def test_farthest_point_subset_spreads():
         (["--markers", "2"], "markers"),
         (["--markers", "40"], "markers"),
         (["--deformation-scale", "x"], "--deformation-scale"),
+        (["--registrations", "tps,affine"], "registrations"),
+        (["--tissue", "jelly"], "--tissue"),
     ],
 )
 def test_bad_options_exit_2(args, message, tmp_path, capsys):
@@ -207,6 +209,7 @@ def test_sweep_writes_one_study_per_value_and_a_comparison(tmp_path, capsys):
     sweep = json.loads((out / "sweep.json").read_text())
     assert [r["deformation_scale"] for r in sweep["rows"]] == [0.0, 2.0]
     still, pushed = sweep["rows"]
+    assert set(still["lesion_error_mm"]) == {"tps", "rigid"}
     assert still["displacement_mm"]["max"] < 1e-6 < pushed["displacement_mm"]["mean"]
     assert (out / "deformation_scale=2.0" / "report.md").is_file()
     table = (out / "sweep.md").read_text()
@@ -225,3 +228,38 @@ def test_default_phantom_path_segments_the_generated_scan(tmp_path, capsys):
     assert results["statistics"]["n_ok"] == 1
     assert "perfect segmentation" not in results["setup"]["model_source"]
     assert results["trials"][0]["tps"]["error_norm_mm"] < 4.0
+
+
+def test_every_pair_of_registrations_is_tested_and_each_against_displacement():
+    """Three registrations: three Wilcoxon pairs, one Spearman each, each in the report, in the given order."""
+    from app.study.tables import report_markdown
+
+    rng = np.random.default_rng(1)
+    modes = ["rigid", "tps", "tps2"]
+    trials = [
+        {
+            "trial": k,
+            "ok": True,
+            "registrations": modes,
+            **{m: {"error_mm": rng.normal(0, 1.0 + i, 3), "error_norm_mm": 0.0} for i, m in enumerate(modes)},
+            "displacement_mm": rng.normal(0, 3.0, 3),
+            "d_needle_mm": rng.normal(0, 1, 3),
+            "d_camera_mm": rng.normal(0, 1, 3),
+        }
+        for k in range(8)
+    ]
+    s = statistics(trials)
+    assert s["registrations"] == modes
+    assert list(s["wilcoxon"]) == ["rigid_vs_tps", "rigid_vs_tps2", "tps_vs_tps2"]
+    assert set(s["spearman_error_vs_displacement"]) == set(modes)
+    text = report_markdown({"statistics": s, "config": {"sessions": []}, "setup": {"ground_truth": "x"}, "runtime_s": 0})
+    assert "Rigid vs TPS error norm" in text and "TPS vs tps2" in text and "| tps2 |" in text
+
+
+def test_registrations_and_tissue_are_checked():
+    with pytest.raises(ValueError, match="registrations: expected distinct names"):
+        StudyConfig(registrations=("tps", "affine"))
+    with pytest.raises(ValueError, match="registrations: expected distinct names"):
+        StudyConfig(registrations=("tps", "tps"))
+    with pytest.raises(ValueError, match="tissue: expected one of"):
+        StudyConfig(tissue="jelly")
