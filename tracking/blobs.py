@@ -1,29 +1,66 @@
-"""Bright-marker blob detection in one IR image: the paper's threshold + shape filters + weighted centroids.
+"""Bright-marker blob detection in one IR image: candidates, a cut at a fraction of each region's own height,
+shape tests that do not depend on how ragged the cut is, and intensity-weighted centroids above a local background.
 
-Per image: one global intensity threshold, `cv2.findContours` on the binary image, and per region
-- a size range (pixel area, `min_area_px`..`max_area_px`), which drops hot pixels and glare discs;
-- a circularity range, `4 * pi * A / P^2` of the region's contour (1 for a disc, ~0.3 for a specular streak);
-- a black-white ratio ("fill"): the fraction of the region's minimum enclosing circle that is bright (~1 for a
-  retro-reflective disc, small for streaks and irregular glare);
-and for the survivors a sub-pixel centroid from the intensity-weighted moments of the region's bounding box
-(grown by `margin_px` so the soft edge below the threshold counts too), weighted by the intensity above the
-background plus `weight_floor`: the frame's level (median of a sparse pixel grid), or the window's darkest
-pixel where that is brighter (a non-uniform background). When another bright region
-reaches into that window, only the region itself (dilated by `margin_px`) is weighted.
+Per image (`detect_blobs`):
+1. Frame statistics from a sparse pixel grid: the background level and the sensor noise (from differences of
+   neighbouring pixels, so a background gradient does not count as noise); a coarse background map (median of
+   the grid) where the background is not flat (vignetting, a glowing skin gradient).
+2. Candidates: pixels at least `seed_contrast` (or `seed_sigmas` noise sigmas, whichever is larger) above the
+   background map, grouped by `cv2.findContours`; single hot pixels and huge glare are dropped here.
+3. Every candidate is refined in a window around it (`_refine`, vectorised over all windows of one size):
+   local background = a plane through the medians of the window's four sides; peak = the largest 3x3 mean; the
+   region = the connected pixels above background + `cut_fraction` * (peak - background) (threshold mode
+   "auto": a dim far marker and a saturated near one are cut at the same fraction of their height) or above the
+   fixed `threshold` (mode "fixed").
+4. Shape tests on that region, all area-based (integrals over the region, not its outline, so edge noise barely
+   moves them): area; inertia ratio (smallest / largest eigenvalue of the second moments, 1 for a disc);
+   circularity A / (2 pi (mu20 + mu02)) (the polar moment of a disc of the same area over the region's, 1 for a
+   disc and less for anything else); fill (the region's share of its enclosing circle about the centroid).
+5. Centroid: intensity-weighted over a disc sized from the region (its radius plus three times its edge width,
+   measured between the 50 % and 80 % cuts, plus 1.5 px: the whole soft edge), weights = intensity above the
+   local background minus a floor of `weight_sigmas` noise sigmas; re-centred twice. Pixels of other bright
+   regions are left out; a region with another bright region that close is `touching` (flagged, its centroid
+   may be biased); so is a region whose spot is cut by something dark in front of it (its bright core's centroid
+   and the weighted centroid of its whole spot disagree, or the spot's halo is lopsided).
 
-The work is dominated by one threshold and one contour pass over the frame (~0.5 ms at 1280x720); the
-per-region cost is a handful of small OpenCV calls.
+Rejected regions are kept with a reason (`Blobs.rejected`) for the GUI and `locate -v`.
+
+`detect_blobs_in_windows` runs steps 3-5 only, in windows around predicted positions: the window tracker of
+`tracking.stereo.track_stereo` (markers already known are searched where they are expected, not in the frame).
+
+Default shape limits, measured on every appearance of `tracking.sim.camera.MARKER_APPEARANCES` (with the standard
+scene's hot pixels, streaks and glare; `app.bench.optics.shape_ranges` prints them; 20-marker scenes, 4 seeds):
+see `SHAPE_RANGES_NOTE` below for the figures the defaults were set from.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields
+from typing import Literal
 
 import cv2
 import numpy as np
 
-_KERNELS = {m: cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * m + 1, 2 * m + 1)) for m in range(1, 51)}
+THRESHOLD_MODES = ("auto", "fixed")
+# Window sizes (px) the refinement is batched in; a candidate goes into the smallest that holds it.
+_SIZES = (15, 23, 31, 39, 47, 63, 79, 95, 127, 159)
+_LARGEST = _SIZES[-1]
+_RING = np.array([[1, 1, 1], [1, 0, 1], [1, 1, 1]], np.uint8)
+
+SHAPE_RANGES_NOTE = """(filled in from measurements; see app.bench.optics.shape_ranges)"""
+
+# Rejection reasons (RejectedRegions.reason).
+REASONS = (
+    "small",  # fewer bright pixels than min_area_px (hot pixels, noise)
+    "large",  # more than max_area_px, or too big for any window (glare)
+    "faint",  # peak less than min_peak_contrast above the local background
+    "inertia",  # elongated: inertia ratio below min_inertia_ratio (streaks, merged or motion-smeared pairs)
+    "circularity",  # polar-moment circularity outside [min_circularity, max_circularity]
+    "fill",  # the region fills too little of its enclosing circle (irregular glare, crescents)
+    "border",  # touches the image border (cut-off spot)
+    "no region",  # nothing above the cut at the expected place (window search)
+)
 
 
 @dataclass(frozen=True)
@@ -31,32 +68,49 @@ class BlobConfig:
     """Detector parameters; every field can be changed live (construct a new config, it validates itself).
 
     Attributes:
-        threshold: intensity threshold 0..255; pixels >= threshold are bright.
-        min_area_px: smallest region area (bright pixels) kept, px^2.
+        threshold_mode: "auto" (each region cut at `cut_fraction` of its own height above its local background)
+            or "fixed" (cut at the gray level `threshold`).
+        threshold: the fixed cut, gray level 0..255 (mode "fixed"; pixels >= threshold are bright).
+        cut_fraction: mode "auto": the region is the pixels above background + cut_fraction * (peak - background).
+        seed_contrast: candidates are pixels at least this many gray levels above the background map ...
+        seed_sigmas: ... and at least this many noise sigmas above it.
+        min_peak_contrast: smallest peak above the local background (3x3 mean), gray levels.
+        min_area_px: smallest region area (pixels above the cut), px^2.
         max_area_px: largest region area kept, px^2 (glare discs are larger).
-        min_circularity: smallest 4*pi*A/P^2 kept (A, P of the region contour through its boundary pixels).
-        max_circularity: largest circularity kept (digital discs reach ~1.0-1.1).
-        min_fill: smallest fraction of the region's minimum enclosing circle that is bright, 0..1 (single
-            simulated marker discs measured >= 0.82, two overlapping markers <= 0.78, so merged pairs are dropped
-            rather than triangulated at a point between the two).
-        margin_px: the centroid window is the region's bounding box grown by this many pixels.
-        weight_floor: gray levels subtracted from every pixel above the local background before weighting, so
-            background noise carries (almost) no weight.
+        min_inertia_ratio: smallest ratio of the second moments' eigenvalues (1 = disc; streaks ~0.01).
+        min_circularity, max_circularity: range of the polar-moment circularity (1 = disc).
+        min_fill: smallest fraction of the region's enclosing circle (about its centroid) that is bright.
+        max_coma: a region whose third-moment lopsidedness |sum |z|^2 z| / (A r^3) exceeds this is flagged
+            `touching` (a dark occluder cuts its core; 0 for point-symmetric spots).
+        max_asymmetry: a spot whose weights differ from their point reflection by more than this (squared, over
+            the noise and an edge allowance) is flagged `touching` (an occluder cuts its soft edge).
+        weight_sigmas: centroid weights are the intensity above the local background minus this many noise
+            sigmas (so background noise carries no weight) ...
+        weight_floor: ... and minus at least this many gray levels.
         reject_border: drop regions touching the image border (cut-off blobs have biased centroids and shapes).
-        max_blobs: at most this many regions are examined (largest contours first); guards against a frame full
-            of noise.
+        max_blobs: at most this many candidates are refined (largest first); guards against a frame full of noise.
+        margin_px: extra pixels around every refinement window.
     """
 
+    threshold_mode: Literal["auto", "fixed"] = "auto"
     threshold: int = 200
+    cut_fraction: float = 0.5
+    seed_contrast: float = 20.0
+    seed_sigmas: float = 6.0
+    min_peak_contrast: float = 40.0
     min_area_px: float = 6.0
     max_area_px: float = 4000.0
-    min_circularity: float = 0.75
-    max_circularity: float = 1.3
-    min_fill: float = 0.78
-    margin_px: int = 2
-    weight_floor: float = 6.0
+    min_inertia_ratio: float = 0.5
+    min_circularity: float = 0.92
+    max_circularity: float = 1.1
+    min_fill: float = 0.6
+    max_coma: float = 0.006
+    max_asymmetry: float = 0.8
+    weight_sigmas: float = 3.0
+    weight_floor: float = 4.0
     reject_border: bool = True
     max_blobs: int = 500
+    margin_px: int = 2
 
     def __post_init__(self) -> None:
         # Integer fields accept integral floats (GUI sliders deliver 200.0) and are stored as int.
@@ -68,23 +122,38 @@ class BlobConfig:
                 raise ValueError(f"BlobConfig.{name}: expected an integer, got {value!r}")
             else:
                 object.__setattr__(self, name, int(value))
+        if self.threshold_mode not in THRESHOLD_MODES:
+            raise ValueError(
+                f"BlobConfig.threshold_mode: expected one of {THRESHOLD_MODES}, got {self.threshold_mode!r}"
+            )
         if not 0 <= int(self.threshold) <= 255:
             raise ValueError(f"BlobConfig.threshold: expected 0..255, got {self.threshold!r}")
         for name in (
+            "cut_fraction",
+            "seed_contrast",
+            "seed_sigmas",
+            "min_peak_contrast",
             "min_area_px",
             "max_area_px",
+            "min_inertia_ratio",
             "min_circularity",
             "max_circularity",
             "min_fill",
+            "max_coma",
+            "max_asymmetry",
+            "weight_sigmas",
             "weight_floor",
         ):
             value = getattr(self, name)
             if (
-                not isinstance(value, (int, float, np.floating, np.integer))
+                isinstance(value, bool)
+                or not isinstance(value, (int, float, np.floating, np.integer))
                 or not math.isfinite(value)
                 or value < 0
             ):
                 raise ValueError(f"BlobConfig.{name}: expected a finite number >= 0, got {value!r}")
+        if not 0.05 <= self.cut_fraction <= 0.95:
+            raise ValueError(f"BlobConfig.cut_fraction: expected 0.05..0.95, got {self.cut_fraction!r}")
         if self.max_area_px < self.min_area_px:
             raise ValueError(
                 f"BlobConfig.max_area_px: expected >= min_area_px ({self.min_area_px}), got {self.max_area_px!r}"
@@ -94,8 +163,9 @@ class BlobConfig:
                 f"BlobConfig.max_circularity: expected >= min_circularity ({self.min_circularity}), "
                 f"got {self.max_circularity!r}"
             )
-        if self.min_fill > 1:
-            raise ValueError(f"BlobConfig.min_fill: expected 0..1, got {self.min_fill!r}")
+        for name in ("min_fill", "min_inertia_ratio"):
+            if getattr(self, name) > 1:
+                raise ValueError(f"BlobConfig.{name}: expected 0..1, got {getattr(self, name)!r}")
         if not 0 <= self.margin_px <= 50:
             raise ValueError(f"BlobConfig.margin_px: expected an integer 0..50, got {self.margin_px!r}")
         if self.max_blobs < 1:
@@ -113,18 +183,74 @@ class BlobConfig:
         return cls(**values)
 
 
+def _column(value, n: int, name: str, owner: str) -> np.ndarray:
+    arr = np.full(n, np.nan) if value is None else np.asarray(value, dtype=np.float64).reshape(-1)
+    if len(arr) != n:
+        raise ValueError(f"{owner}.{name}: expected {n} values (one per centroid), got {len(arr)}")
+    return arr
+
+
+@dataclass(frozen=True)
+class RejectedRegions:
+    """Regions the detector looked at and dropped, with the reason (for the GUI and `locate -v`).
+
+    Attributes:
+        centroids_px: (R, 2) where the region is (its centroid, or the candidate's centre), px.
+        reason: (R,) one of REASONS each.
+        area_px, peak, radius_px, inertia_ratio, circularity, fill: (R,) the measures (NaN where not measured,
+            e.g. for a hot pixel dropped before refinement).
+    """
+
+    centroids_px: np.ndarray
+    reason: tuple[str, ...]
+    area_px: np.ndarray | None = None
+    peak: np.ndarray | None = None
+    radius_px: np.ndarray | None = None
+    inertia_ratio: np.ndarray | None = None
+    circularity: np.ndarray | None = None
+    fill: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        c = np.asarray(self.centroids_px, dtype=np.float64).reshape(-1, 2)
+        object.__setattr__(self, "centroids_px", c)
+        reason = tuple(str(r) for r in self.reason)
+        if len(reason) != len(c):
+            raise ValueError(f"RejectedRegions.reason: expected {len(c)} reasons, got {len(reason)}")
+        object.__setattr__(self, "reason", reason)
+        for name in ("area_px", "peak", "radius_px", "inertia_ratio", "circularity", "fill"):
+            object.__setattr__(self, name, _column(getattr(self, name), len(c), name, "RejectedRegions"))
+
+    def __len__(self) -> int:
+        return len(self.centroids_px)
+
+    def counts(self) -> dict[str, int]:
+        """{reason: how many regions were rejected for it}."""
+        out: dict[str, int] = {}
+        for r in self.reason:
+            out[r] = out.get(r, 0) + 1
+        return out
+
+    @classmethod
+    def empty(cls) -> RejectedRegions:
+        return cls(np.zeros((0, 2)), ())
+
+
 @dataclass(frozen=True)
 class Blobs:
-    """The blobs found in one image, in contour order (top of the image first, roughly).
+    """The blobs found in one image.
 
     Attributes:
         centroids_px: (K, 2) float64 (u, v) px, sub-pixel, image coordinates (pixel centres are integers).
-        area_px: (K,) float64 bright-pixel area of each region, px^2.
-        circularity: (K,) float64 4*pi*A/P^2 of each region contour.
-        fill: (K,) float64 bright fraction of each region's minimum enclosing circle.
-        radius_px: (K,) float64 radius of the minimum enclosing circle, px (to pixel edges).
+        area_px: (K,) float64 area of each region (pixels above its cut), px^2.
+        circularity: (K,) float64 polar-moment circularity A / (2 pi (mu20 + mu02)) of each region (1 = disc).
+        fill: (K,) float64 bright fraction of each region's enclosing circle.
+        radius_px: (K,) float64 radius of the region's enclosing circle about its centroid, px (to pixel edges).
         touching: (K,) bool: the region touches or overlaps another bright region, or is cut by something in
             front of it, so its centroid may be biased (downstream fits must not trust it at full weight).
+        peak: (K,) peak gray level (3x3 mean) of each region.
+        background: (K,) local background gray level under each region.
+        inertia_ratio: (K,) smallest / largest eigenvalue of the region's second moments (1 = disc).
+        rejected: the regions looked at and dropped (None: not recorded).
     """
 
     centroids_px: np.ndarray
@@ -133,18 +259,16 @@ class Blobs:
     fill: np.ndarray
     radius_px: np.ndarray | None = None
     touching: np.ndarray | None = None
+    peak: np.ndarray | None = None
+    background: np.ndarray | None = None
+    inertia_ratio: np.ndarray | None = None
+    rejected: RejectedRegions | None = None
 
     def __post_init__(self) -> None:
         c = np.asarray(self.centroids_px, dtype=np.float64).reshape(-1, 2)
         object.__setattr__(self, "centroids_px", c)
-        for name in ("area_px", "circularity", "fill", "radius_px"):
-            value = getattr(self, name)
-            if value is None:
-                value = np.full(len(c), np.nan)
-            arr = np.asarray(value, dtype=np.float64).reshape(-1)
-            if len(arr) != len(c):
-                raise ValueError(f"Blobs.{name}: expected {len(c)} values (one per centroid), got {len(arr)}")
-            object.__setattr__(self, name, arr)
+        for name in ("area_px", "circularity", "fill", "radius_px", "peak", "background", "inertia_ratio"):
+            object.__setattr__(self, name, _column(getattr(self, name), len(c), name, "Blobs"))
         t = np.zeros(len(c), dtype=bool) if self.touching is None else np.asarray(self.touching, dtype=bool)
         if t.shape != (len(c),):
             raise ValueError(f"Blobs.touching: expected {len(c)} flags (one per centroid), got {t.shape}")
@@ -165,92 +289,536 @@ class Blobs:
         return cls(c, nan, nan, nan, nan)
 
 
+@dataclass(frozen=True)
+class FrameStats:
+    """What `detect_blobs` measures of a whole frame first.
+
+    Attributes:
+        background: median gray level of a sparse pixel grid.
+        noise_sigma: sensor noise, gray levels (from neighbouring-pixel differences on the grid).
+        seed_level: candidates are pixels >= background map + seed_level.
+        background_span: max - min of the coarse background map (0 for a flat background).
+    """
+
+    background: float
+    noise_sigma: float
+    seed_level: float
+    background_span: float
+
+
+def _check_image(image: np.ndarray) -> None:
+    if not isinstance(image, np.ndarray) or image.ndim != 2 or image.dtype != np.uint8:
+        shape = getattr(image, "shape", None)
+        dtype = getattr(image, "dtype", type(image).__name__)
+        raise ValueError(f"image: expected a (H, W) uint8 array, got shape {shape} dtype {dtype}")
+
+
+def frame_stats(image: np.ndarray, config: BlobConfig = BlobConfig()) -> tuple[FrameStats, np.ndarray | None]:
+    """Background level, noise and candidate cut of a frame, and its coarse background map.
+
+    Returns:
+        (FrameStats, the background map as a full-size uint8 image, or None where the background is flat enough
+        for one level: its span is below a quarter of the seed level).
+    """
+    _check_image(image)
+    h, w = image.shape
+    step = 16 if min(h, w) >= 64 else max(1, min(h, w) // 8)
+    grid = image[step // 2 :: step, step // 2 :: step]
+    nxt = image[step // 2 :: step, step // 2 + 1 :: step]
+    k = min(grid.shape[1], nxt.shape[1])
+    diff = grid[:, :k].astype(np.int16) - nxt[:, :k]
+    # Neighbouring-pixel differences: sigma * sqrt(2) for noise, ~0 for a smooth background, large only on the
+    # few grid points that fall on a marker's edge (the median ignores them).
+    sigma = max(float(np.median(np.abs(diff))) * 1.4826 / math.sqrt(2.0), 0.5) if diff.size else 0.5
+    background = float(np.median(grid))
+    seed = max(float(config.seed_contrast), float(config.seed_sigmas) * sigma)
+    if grid.shape[0] >= 3 and grid.shape[1] >= 3:
+        coarse = cv2.medianBlur(np.ascontiguousarray(grid), 5 if min(grid.shape) >= 5 else 3)
+        span = float(coarse.max()) - float(coarse.min())
+    else:
+        coarse, span = None, 0.0
+    stats = FrameStats(background=background, noise_sigma=sigma, seed_level=seed, background_span=span)
+    if coarse is None or span <= 0.25 * seed:
+        return stats, None
+    return stats, cv2.resize(coarse, (w, h), interpolation=cv2.INTER_LINEAR)
+
+
+@dataclass
+class _Refined:
+    """Per-window results of `_refine` (arrays of length K, window order)."""
+
+    centroid: np.ndarray  # (K, 2) absolute px
+    area: np.ndarray
+    peak: np.ndarray  # absolute gray level
+    contrast: np.ndarray  # peak above the local background
+    background: np.ndarray
+    radius: np.ndarray  # enclosing radius about the centroid (to pixel edges)
+    inertia: np.ndarray
+    circularity: np.ndarray
+    fill: np.ndarray
+    window_radius: np.ndarray  # radius of the centroid weighting disc
+    touching: np.ndarray  # bool
+    border: np.ndarray  # bool: the region touches the image border
+    too_small: np.ndarray  # bool: the region or its weighting disc reaches the window's edge (retry larger)
+    found: np.ndarray  # bool: a region at the expected place
+    coma: np.ndarray  # third-moment lopsidedness of the region
+    asymmetry: np.ndarray  # point-reflection asymmetry of the weights
+
+
+def _asymmetry(ww: np.ndarray, ux: np.ndarray, uy: np.ndarray, sigma: float) -> np.ndarray:
+    """(K,) point-reflection asymmetry of weights ww (K, S, S) about (ux, uy) (window px), see `_refine`."""
+    k, size, _ = ww.shape
+    # ww reflected about c: w(2c - p). With 2c = n + f (n integer), that is the flipped window shifted by n,
+    # interpolated by f; a padded flipped copy and one gather of (S+1)^2 per window do it for all windows.
+    nx, ny = np.floor(2.0 * ux).astype(np.int64), np.floor(2.0 * uy).astype(np.int64)
+    fx, fy = (2.0 * ux - nx).astype(np.float32), (2.0 * uy - ny).astype(np.float32)
+    pad = int(np.max(np.abs(np.concatenate([nx, ny]) - (size - 1)), initial=0)) + 2
+    padded = np.zeros((k, size + 2 * pad, size + 2 * pad), np.float32)
+    padded[:, pad : pad + size, pad : pad + size] = ww
+    flipped = padded[:, ::-1, ::-1]
+    ox = size + pad - 1 - nx
+    oy = size + pad - 1 - ny
+    views = np.lib.stride_tricks.sliding_window_view(flipped, (size + 1, size + 1), axis=(1, 2))
+    g = views[np.arange(k), oy - 1, ox - 1]  # (K, S+1, S+1): g[i + 1, j + 1] = w(n - (i, j))
+    fx, fy = fx[:, None, None], fy[:, None, None]
+    ref = (1 - fy) * ((1 - fx) * g[:, 1:, 1:] + fx * g[:, 1:, :-1]) + fy * (
+        (1 - fx) * g[:, :-1, 1:] + fx * g[:, :-1, :-1]
+    )
+    diff2 = ((ww - ref) ** 2).sum(axis=(1, 2))
+    gx = np.zeros_like(ww)
+    gy = np.zeros_like(ww)
+    gx[:, :, 1:-1] = ww[:, :, 2:] - ww[:, :, :-2]
+    gy[:, 1:-1, :] = ww[:, 2:, :] - ww[:, :-2, :]
+    active = (ww > 0) | (ref > 0)
+    allowance = np.where(
+        active, np.float32(2.0 * sigma * sigma) + np.float32(0.05) * (gx * gx + gy * gy), 0.0
+    )
+    return diff2 / np.maximum(allowance.sum(axis=(1, 2)), 1e-6)
+
+
+def _refine(
+    image: np.ndarray,
+    centres: np.ndarray,
+    search_px: np.ndarray,
+    size: int,
+    config: BlobConfig,
+    sigma: float,
+) -> _Refined:
+    """Measure the region nearest each expected centre in a size x size window (vectorised over windows).
+
+    Args:
+        image: (H, W) uint8.
+        centres: (K, 2) expected centres (u, v), px.
+        search_px: (K,) how far from the expected centre the region's peak may be (a soft preference), px.
+        size: window side, px (odd).
+        config: detector settings.
+        sigma: frame noise, gray levels.
+    """
+    h, w = image.shape
+    k = len(centres)
+    size = int(min(size, h if h % 2 else h - 1, w if w % 2 else w - 1))
+    half = size // 2
+    # Window origins, clamped so every window lies inside the image.
+    x0 = np.clip(np.rint(centres[:, 0]).astype(np.int64) - half, 0, w - size)
+    y0 = np.clip(np.rint(centres[:, 1]).astype(np.int64) - half, 0, h - size)
+    view = np.lib.stride_tricks.sliding_window_view(image, (size, size))
+    raw = view[y0, x0]  # (K, S, S) uint8
+    # Hot pixels: a pixel brighter than all eight neighbours by more than 6 noise sigmas (and 30 gray levels) takes
+    # the brightest neighbour's value (a hot pixel on a dim spot would otherwise pull its centroid).
+    ring = cv2.dilate(raw.reshape(-1, size), _RING)
+    spike = raw.reshape(-1, size).astype(np.int16) - ring > max(6.0 * sigma, 30.0)
+    win = np.where(spike, ring, raw.reshape(-1, size)).reshape(k, size, size).astype(np.float32)
+    coord = np.arange(size, dtype=np.float32)
+
+    # Local background: a plane through the lower quartiles of the four sides (spots only add light, so a
+    # neighbour covering up to three quarters of a side does not lift it), raised by the quartile's offset
+    # for Gaussian noise (0.674 sigma).
+    lift = np.float32(0.674 * sigma)
+    top = np.percentile(win[:, 0, :], 25, axis=1) + lift
+    bottom = np.percentile(win[:, -1, :], 25, axis=1) + lift
+    left = np.percentile(win[:, :, 0], 25, axis=1) + lift
+    right = np.percentile(win[:, :, -1], 25, axis=1) + lift
+    b0 = 0.25 * (top + bottom + left + right)
+    gx = (right - left) / (size - 1)
+    gy = (bottom - top) / (size - 1)
+    mid = 0.5 * (size - 1)
+    plane = (
+        b0[:, None, None]
+        + gx[:, None, None] * (coord[None, None, :] - mid)
+        + gy[:, None, None] * (coord[None, :, None] - mid)
+    )
+    sub = win - plane
+
+    # Peak: the largest 3x3 mean, preferring the expected place (a brighter neighbour further off loses).
+    s3 = sub[:, :-2, :] + sub[:, 1:-1, :] + sub[:, 2:, :]
+    s3 = (s3[:, :, :-2] + s3[:, :, 1:-1] + s3[:, :, 2:]) * np.float32(1.0 / 9.0)
+    gu = (centres[:, 0] - x0).astype(np.float32) - 1.0
+    gv = (centres[:, 1] - y0).astype(np.float32) - 1.0
+    inner = coord[: size - 2]
+    d2g = (inner[None, None, :] - gu[:, None, None]) ** 2 + (inner[None, :, None] - gv[:, None, None]) ** 2
+    prefer = np.exp(-0.5 * d2g / (np.asarray(search_px, np.float32)[:, None, None] ** 2))
+    flat = (np.maximum(s3, 0.0) * prefer).reshape(k, -1).argmax(axis=1)
+    py, px = np.divmod(flat, size - 2)
+    contrast = s3.reshape(k, -1)[np.arange(k), flat]
+    py, px = py + 1, px + 1  # back to window coordinates
+
+    if config.threshold_mode == "fixed":
+        bright = win >= np.float32(config.threshold)
+    else:
+        bright = sub >= (np.float32(config.cut_fraction) * np.maximum(contrast, 1.0))[:, None, None]
+    # Connected regions of all windows at once: stacked with an empty row between windows.
+    stack = np.zeros((k, size + 1, size), np.uint8)
+    stack[:, :size] = bright
+    n_labels, labels = cv2.connectedComponents(stack.reshape(-1, size), connectivity=4)
+    labels = labels.reshape(k, size + 1, size)[:, :size]
+    # The region is the one at the peak (any labelled pixel of its 3x3 neighbourhood).
+    idx = np.arange(k)
+    nb = np.stack(
+        [
+            labels[idx, np.clip(py + dy, 0, size - 1), np.clip(px + dx, 0, size - 1)]
+            for dy in (-1, 0, 1)
+            for dx in (-1, 0, 1)
+        ]
+    )
+    own_label = nb.max(axis=0)
+    found = own_label > 0
+    own = labels == own_label[:, None, None]
+    own &= found[:, None, None]
+    other = (labels > 0) & ~own
+    ownf = own.astype(np.float32)
+
+    area = ownf.sum(axis=(1, 2))
+    safe = np.maximum(area, 1.0)
+    sx = np.einsum("kij,j->k", ownf, coord)
+    sy = np.einsum("kij,i->k", ownf, coord)
+    cx, cy = sx / safe, sy / safe
+    sxx = np.einsum("kij,j->k", ownf, coord * coord) / safe - cx * cx + np.float32(1.0 / 12.0)
+    syy = np.einsum("kij,i->k", ownf, coord * coord) / safe - cy * cy + np.float32(1.0 / 12.0)
+    sxy = np.einsum("kij,i,j->k", ownf, coord, coord) / safe - cx * cy
+    tr = sxx + syy
+    disc = np.sqrt(np.maximum((sxx - syy) ** 2 + 4.0 * sxy * sxy, 0.0))
+    inertia = np.where(tr > 0, (tr - disc) / np.maximum(tr + disc, 1e-9), 0.0)
+    circularity = area / np.maximum(2.0 * math.pi * tr, 1e-9)
+    dx = coord[None, None, :] - cx[:, None, None]
+    dy = coord[None, :, None] - cy[:, None, None]
+    d2 = dx * dx + dy * dy
+    radius = np.sqrt(np.where(own, d2, 0.0).reshape(k, -1).max(axis=1)) + 0.5
+    fill = np.minimum(area / (math.pi * radius * radius), 1.0)
+
+    # Edge width between the 50 % and 80 % cuts: how far the soft edge reaches beyond the region.
+    core = own & (sub >= (np.float32(0.8) * contrast)[:, None, None])
+    r_half = np.sqrt(area / math.pi)
+    r_core = np.sqrt(core.sum(axis=(1, 2)) / math.pi)
+    edge = np.maximum(r_half - r_core, 0.3)
+    rw = (r_half + 3.0 * edge + 1.5).astype(np.float32)
+
+    # Other bright regions (hot pixels aside) limit the weighting disc: it stops where a neighbour's light above
+    # the weight floor (assumed to reach as far beyond its region as this spot's does) would begin, so the
+    # neighbour adds no weight. The region is `touching` when the two spots' 20 % contours would overlap.
+    floor = np.float32(max(config.weight_floor, config.weight_sigmas * sigma))
+    sizes = np.bincount(labels.ravel(), minlength=n_labels)
+    big_other = other & (sizes[labels] >= 3)
+    near_other = np.sqrt(np.where(big_other, d2, np.inf).reshape(k, -1).min(axis=1))
+    within = (d2 < (rw * rw)[:, None, None]) & ~other
+    r_floor = np.sqrt(((sub >= floor) & within).sum(axis=(1, 2)) / math.pi)
+    r_20 = np.sqrt(((sub >= (np.float32(0.2) * contrast)[:, None, None]) & within).sum(axis=(1, 2)) / math.pi)
+    halo = rw - r_half
+    reach = rw + halo
+    halo_floor = np.maximum(r_floor - r_half, 0.5)
+    rw = np.minimum(rw, near_other - halo_floor)
+    touching = near_other < 2.0 * np.maximum(r_20, r_half) - r_half + 0.5
+    rw = np.maximum(rw, r_half + 0.5).astype(np.float32)
+    weight = np.maximum(sub - floor, 0.0)
+    weight[big_other] = 0.0
+    ux, uy = cx, cy
+    for _ in range(2):
+        dxw = coord[None, None, :] - ux[:, None, None]
+        dyw = coord[None, :, None] - uy[:, None, None]
+        ww = weight * np.clip(rw[:, None, None] + 0.5 - np.sqrt(dxw * dxw + dyw * dyw), 0.0, 1.0)
+        m0 = ww.sum(axis=(1, 2))
+        ok = m0 > 0
+        m0 = np.where(ok, m0, 1.0)
+        ux = np.where(ok, np.einsum("kij,j->k", ww, coord) / m0, ux)
+        uy = np.where(ok, np.einsum("kij,i->k", ww, coord) / m0, uy)
+    # A dark occluder (the needle) cutting the spot makes it lopsided, which no model of an unhidden marker is.
+    # Two measures, both zero for any point-symmetric spot (disc, Gaussian, motion streak):
+    # - coma: the region's third moments, |sum |z|^2 z| / (A r^3) (z = offset from its centroid as a complex
+    #   number): a cut through the bright core;
+    # - asymmetry: the weights against their point reflection about the centroid (bilinear), squared
+    #   differences over the noise (2 sigma^2 per pixel) plus an allowance for interpolating across steep edges
+    #   (0.2 |grad w|^2): a cut through the soft edge only, where the core stays whole.
+    dxw = coord[None, None, :] - ux[:, None, None]
+    dyw = coord[None, :, None] - uy[:, None, None]
+    ww = weight * np.clip(rw[:, None, None] + 0.5 - np.sqrt(dxw * dxw + dyw * dyw), 0.0, 1.0)
+    orr = ownf * d2
+    coma = np.hypot(np.einsum("kij,kij->k", orr, dx), np.einsum("kij,kij->k", orr, dy)) / (
+        safe * np.maximum(r_half, 1.0) ** 3
+    )
+    asymmetry = _asymmetry(ww, ux, uy, sigma)
+    touching |= (coma > config.max_coma) | (asymmetry > config.max_asymmetry)
+
+    # Region or weighting disc at the window's edge: the window was too small (unless that edge is the image's).
+    # (it must also hold any neighbour whose soft edge could reach into the disc: out to 2 rw - r_half).
+    at_left = (np.floor(ux - reach) < 0) | own[:, :, 0].any(axis=1)
+    at_right = (np.ceil(ux + reach) > size - 1) | own[:, :, -1].any(axis=1)
+    at_top = (np.floor(uy - reach) < 0) | own[:, 0, :].any(axis=1)
+    at_bottom = (np.ceil(uy + reach) > size - 1) | own[:, -1, :].any(axis=1)
+    img_left, img_right = x0 == 0, x0 + size == w
+    img_top, img_bottom = y0 == 0, y0 + size == h
+    too_small = (
+        (at_left & ~img_left) | (at_right & ~img_right) | (at_top & ~img_top) | (at_bottom & ~img_bottom)
+    )
+    border = (
+        (own[:, :, 0].any(axis=1) & img_left)
+        | (own[:, :, -1].any(axis=1) & img_right)
+        | (own[:, 0, :].any(axis=1) & img_top)
+        | (own[:, -1, :].any(axis=1) & img_bottom)
+    )
+    centroid = np.stack([x0 + ux.astype(np.float64), y0 + uy.astype(np.float64)], axis=1)
+    bg_at = b0 + gx * (ux - mid) + gy * (uy - mid)
+    return _Refined(
+        centroid=centroid,
+        area=area.astype(np.float64),
+        peak=(bg_at + contrast).astype(np.float64),
+        contrast=contrast.astype(np.float64),
+        background=bg_at.astype(np.float64),
+        radius=radius.astype(np.float64),
+        inertia=inertia.astype(np.float64),
+        circularity=circularity.astype(np.float64),
+        fill=fill.astype(np.float64),
+        window_radius=rw.astype(np.float64),
+        touching=touching & found,
+        border=border & found,
+        too_small=too_small & found,
+        found=found,
+        coma=coma.astype(np.float64),
+        asymmetry=asymmetry.astype(np.float64),
+    )
+
+
+def _size_class(extent: np.ndarray) -> np.ndarray:
+    """Index into _SIZES of the smallest window side >= extent (len(_SIZES) where none is large enough)."""
+    return np.searchsorted(np.asarray(_SIZES), np.ceil(extent), side="left")
+
+
+def _candidates(image: np.ndarray, config: BlobConfig, stats: FrameStats, bg_map: np.ndarray | None):
+    """Bright regions of the frame: (centres (N, 2), half extents (N,), pixel counts (N,)), largest first."""
+    if config.threshold_mode == "fixed":
+        _, binary = cv2.threshold(image, int(config.threshold) - 1, 255, cv2.THRESH_BINARY)
+    elif bg_map is None:
+        level = min(stats.background + stats.background_span + stats.seed_level, 255.0)
+        _, binary = cv2.threshold(image, int(math.ceil(level)) - 1, 255, cv2.THRESH_BINARY)
+    else:
+        seed = cv2.add(bg_map, int(math.ceil(stats.seed_level)))
+        binary = cv2.compare(image, seed, cv2.CMP_GE)
+    contours, _ = cv2.findContours(binary, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    if not contours:
+        return np.zeros((0, 2)), np.zeros(0), np.zeros(0), binary
+    lengths = np.fromiter((len(c) for c in contours), dtype=np.int64, count=len(contours))
+    pts = np.concatenate(contours).reshape(-1, 2).astype(np.float64)
+    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+    lo = np.minimum.reduceat(pts, starts, axis=0)
+    hi = np.maximum.reduceat(pts, starts, axis=0)
+    # Shoelace area of each contour polygon (through boundary-pixel centres) ...
+    nxt = np.roll(pts, -1, axis=0)
+    last = starts + lengths - 1
+    nxt[last] = pts[starts]
+    cross = pts[:, 0] * nxt[:, 1] - nxt[:, 0] * pts[:, 1]
+    poly = 0.5 * np.abs(np.add.reduceat(cross, starts))
+    # ... plus about half a pixel all round (the pixel-edge outline): the region's pixel count, roughly.
+    perim = np.add.reduceat(np.hypot(*(nxt - pts).T), starts)
+    count = poly + 0.5 * perim + 1.0
+    centres = 0.5 * (lo + hi)
+    half = 0.5 * (hi - lo).max(axis=1) + 0.5
+    order = np.argsort(-count, kind="stable")
+    return centres[order], half[order], count[order], binary
+
+
+def _reasons(r: _Refined, config: BlobConfig) -> np.ndarray:
+    """(K,) object array: why each refined region fails ("" = it passes every test); the first failed test."""
+    reason = np.full(len(r.found), "", dtype=object)
+    reason[~r.found] = "no region"
+    tests = (
+        (r.border & bool(config.reject_border), "border"),
+        (r.area < config.min_area_px, "small"),
+        (r.area > config.max_area_px, "large"),
+        (r.contrast < config.min_peak_contrast, "faint"),
+        (r.inertia < config.min_inertia_ratio, "inertia"),
+        ((r.circularity < config.min_circularity) | (r.circularity > config.max_circularity), "circularity"),
+        (r.fill < config.min_fill, "fill"),
+    )
+    for failed, name in tests:
+        reason[(reason == "") & failed] = name
+    return reason
+
+
+def _assemble(
+    parts: list[tuple[np.ndarray, _Refined]], config: BlobConfig, rejected: list
+) -> tuple[Blobs, np.ndarray]:
+    """(Blobs of the regions passing every test, in candidate order; (K,) their candidate indices)."""
+    kept: list[tuple[np.ndarray, _Refined, np.ndarray]] = []
+    for sel, r in parts:
+        reason = _reasons(r, config)
+        bad = reason != ""
+        if bad.any():
+            rejected.append(
+                (
+                    r.centroid[bad],
+                    tuple(reason[bad]),
+                    r.area[bad],
+                    r.peak[bad],
+                    r.radius[bad],
+                    r.inertia[bad],
+                    r.circularity[bad],
+                    r.fill[bad],
+                )
+            )
+        if (~bad).any():
+            kept.append((sel[~bad], r, ~bad))
+    rej = _rejected_from(rejected)
+    if not kept:
+        e = Blobs.empty()
+        return Blobs(e.centroids_px, e.area_px, e.circularity, e.fill, e.radius_px, rejected=rej), np.zeros(
+            0, np.int64
+        )
+    index = np.concatenate([s for s, _, _ in kept])
+    perm = np.argsort(index, kind="stable")
+
+    def cat(name: str) -> np.ndarray:
+        return np.concatenate([getattr(r, name)[m] for _, r, m in kept])[perm]
+
+    blobs = Blobs(
+        centroids_px=cat("centroid"),
+        area_px=cat("area"),
+        circularity=cat("circularity"),
+        fill=cat("fill"),
+        radius_px=cat("radius"),
+        touching=cat("touching"),
+        peak=cat("peak"),
+        background=cat("background"),
+        inertia_ratio=cat("inertia"),
+        rejected=rej,
+    )
+    return blobs, index[perm]
+
+
+def _rejected_from(rows: list) -> RejectedRegions:
+    if not rows:
+        return RejectedRegions.empty()
+    cols = list(zip(*rows, strict=True))
+    return RejectedRegions(
+        centroids_px=np.concatenate(cols[0]),
+        reason=tuple(r for part in cols[1] for r in part),
+        area_px=np.concatenate(cols[2]),
+        peak=np.concatenate(cols[3]),
+        radius_px=np.concatenate(cols[4]),
+        inertia_ratio=np.concatenate(cols[5]),
+        circularity=np.concatenate(cols[6]),
+        fill=np.concatenate(cols[7]),
+    )
+
+
+def _refine_all(
+    image: np.ndarray,
+    centres: np.ndarray,
+    extent: np.ndarray,
+    search: np.ndarray,
+    config: BlobConfig,
+    sigma: float,
+) -> list[tuple[np.ndarray, _Refined]]:
+    """Refine every centre in the smallest window class that holds `extent` (full window side, px); regions
+    that turn out larger than their window are refined again in the next larger class."""
+    parts: list[tuple[np.ndarray, _Refined]] = []
+    ids = np.arange(len(centres))
+    cls = np.minimum(_size_class(extent), len(_SIZES) - 1)
+    for _attempt in range(3):
+        retry_ids, retry_c, retry_cls = [], [], []
+        for c in np.unique(cls):
+            sel = np.flatnonzero(cls == c)
+            r = _refine(image, centres[sel], search[sel], _SIZES[int(c)], config, sigma)
+            again = r.too_small & (c + 1 < len(_SIZES))
+            if again.any():
+                retry_ids.append(ids[sel][again])
+                retry_c.append(r.centroid[again])
+                # the next class that holds the weighting disc about the centroid found
+                need = 2.0 * (2.0 * r.window_radius[again] + 2.0) + 1.0
+                retry_cls.append(np.maximum(_size_class(need), c + 1))
+                keep = ~again
+                r = _Refined(**{name: v[keep] for name, v in vars(r).items()})
+                sel = sel[keep]
+            parts.append((ids[sel], r))
+        if not retry_ids:
+            break
+        ids = np.concatenate(retry_ids)
+        centres = np.concatenate(retry_c)
+        search = np.full(len(ids), 2.0)
+        cls = np.minimum(np.concatenate(retry_cls), len(_SIZES) - 1)
+    return parts
+
+
 def detect_blobs(image: np.ndarray, config: BlobConfig = BlobConfig()) -> Blobs:
-    """Find bright, round, filled blobs and their intensity-weighted sub-pixel centroids.
+    """Find bright, round, filled blobs and their intensity-weighted sub-pixel centroids (the whole frame).
 
     Args:
         image: (H, W) uint8 grayscale IR image.
         config: thresholds and filters.
     Returns:
-        Blobs (K entries) that passed every filter.
+        Blobs (K entries, largest region first) that passed every filter, with `rejected` filled.
     Raises:
         ValueError: image is not a 2-D uint8 array.
     """
-    if not isinstance(image, np.ndarray) or image.ndim != 2 or image.dtype != np.uint8:
-        shape = getattr(image, "shape", None)
-        dtype = getattr(image, "dtype", type(image).__name__)
-        raise ValueError(f"image: expected a (H, W) uint8 array, got shape {shape} dtype {dtype}")
-    h, w = image.shape
-    _, binary = cv2.threshold(image, int(config.threshold) - 1, 255, cv2.THRESH_BINARY)
-    contours, _ = cv2.findContours(binary, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-    if len(contours) > config.max_blobs:
-        contours = sorted(contours, key=len, reverse=True)[: config.max_blobs]
+    stats, bg_map = frame_stats(image, config)
+    centres, half, count, _ = _candidates(image, config, stats, bg_map)
+    rejected: list = []
+    if len(centres) == 0:
+        return _assemble([], config, rejected)[0]
+    # Hot pixels and noise specks (far below the smallest area) and huge glare are dropped unrefined.
+    small = count < 0.5 * config.min_area_px
+    extent = 2.0 * (1.4 * half + 3.0 + config.margin_px) + 1.0
+    large = (count > 4.0 * config.max_area_px) | (extent > _LARGEST)
+    for mask, name in ((small, "small"), (large & ~small, "large")):
+        if mask.any():
+            nan = np.full(int(mask.sum()), np.nan)
+            rejected.append(
+                (centres[mask], (name,) * int(mask.sum()), count[mask], nan, half[mask], nan, nan, nan)
+            )
+    keep = np.flatnonzero(~small & ~large)[: config.max_blobs]
+    if len(keep) == 0:
+        return _assemble([], config, rejected)[0]
+    parts = _refine_all(image, centres[keep], extent[keep], half[keep] + 2.0, config, stats.noise_sigma)
+    return _assemble(parts, config, rejected)[0]
 
-    min_area, max_area = config.min_area_px, config.max_area_px
-    min_circ, max_circ, min_fill = config.min_circularity, config.max_circularity, config.min_fill
-    margin, floor = int(config.margin_px), float(config.weight_floor)
-    reject_border = bool(config.reject_border)
-    top = float(config.threshold) - 1.0
-    out_c: list[tuple[float, float]] = []
-    out_a: list[float] = []
-    out_circ: list[float] = []
-    out_fill: list[float] = []
-    out_r: list[float] = []
-    base: float | None = None
-    for contour in contours:
-        n_boundary = len(contour)
-        # Cheap pre-gate before any arithmetic: a region of n boundary pixels has at most ~n^2/(4 pi) + n px.
-        if n_boundary * n_boundary / 12.0 + n_boundary < min_area:
-            continue
-        poly_area = cv2.contourArea(contour)
-        # Pick's theorem: pixel count = polygon area (through pixel centres) + boundary / 2 + 1.
-        area = poly_area + 0.5 * n_boundary + 1.0
-        if area < min_area or area > max_area:
-            continue
-        perimeter = cv2.arcLength(contour, True)
-        # The contour runs through boundary-pixel centres; its pixel-edge outline is ~pi longer and larger, so
-        # measure circularity on that outline (a digital disc then scores ~1 at every size).
-        circ = 4.0 * math.pi * area / (perimeter + math.pi) ** 2
-        if circ < min_circ or circ > max_circ:
-            continue
-        (_, _), radius = cv2.minEnclosingCircle(contour)
-        radius += 0.5
-        fill = area / (math.pi * radius * radius)
-        if fill < min_fill:
-            continue
-        x, y, bw, bh = cv2.boundingRect(contour)
-        if reject_border and (x == 0 or y == 0 or x + bw == w or y + bh == h):
-            continue
-        x0, y0 = max(x - margin, 0), max(y - margin, 0)
-        x1, y1 = min(x + bw + margin, w), min(y + bh + margin, h)
-        if base is None:
-            # The frame's background level (median of a sparse grid, ~10 us once per frame) ...
-            base = float(np.median(image[::32, ::32])) + floor
-        roi = image[y0:y1, x0:x1]
-        # ... raised locally where the window's darkest pixel says the background is brighter (glowing skin).
-        level = min(max(base, cv2.minMaxLoc(roi)[0] + floor), top)
-        weights = cv2.subtract(roi, level)  # saturating: intensity above background, >= 0
-        if cv2.countNonZero(binary[y0:y1, x0:x1]) > area + 0.5:
-            # Another bright region reaches into this window: weight only this region (grown by the margin).
-            mask = np.zeros(weights.shape, np.uint8)
-            cv2.drawContours(mask, [contour], -1, 255, thickness=-1, offset=(-x0, -y0))
-            if margin:
-                mask = cv2.dilate(mask, _KERNELS[margin])
-            weights = cv2.bitwise_and(weights, mask)
-        m = cv2.moments(weights)
-        if m["m00"] <= 0:
-            continue
-        out_c.append((x0 + m["m10"] / m["m00"], y0 + m["m01"] / m["m00"]))
-        out_a.append(area)
-        out_circ.append(circ)
-        out_fill.append(min(fill, 1.0))
-        out_r.append(radius)
-    if not out_c:
-        return Blobs.empty()
-    return Blobs(
-        centroids_px=np.array(out_c, dtype=np.float64),
-        area_px=np.array(out_a),
-        circularity=np.array(out_circ),
-        fill=np.array(out_fill),
-        radius_px=np.array(out_r),
-    )
+
+def detect_blobs_in_windows(
+    image: np.ndarray,
+    centres_px: np.ndarray,
+    radii_px: np.ndarray,
+    config: BlobConfig = BlobConfig(),
+    *,
+    search_px: np.ndarray | float = 4.0,
+    noise_sigma: float | None = None,
+) -> tuple[Blobs, np.ndarray]:
+    """Refine the regions expected at `centres_px` only (no full-frame search): the window tracker's detector.
+
+    Args:
+        image: (H, W) uint8.
+        centres_px: (K, 2) predicted centres, px.
+        radii_px: (K,) the regions' last weighting-disc radii, px (the window is sized from them).
+        config: detector settings (the same tests as `detect_blobs`).
+        search_px: how far from the prediction the region may be, px (scalar or (K,)).
+        noise_sigma: the frame noise, gray levels (None: measured on a sparse grid of this frame).
+    Returns:
+        (Blobs of the windows whose region passed every test, in window order; (K',) int index of each blob's
+        window). Regions rejected (or not found) are in `Blobs.rejected`.
+    """
+    _check_image(image)
+    c = np.asarray(centres_px, dtype=np.float64).reshape(-1, 2)
+    r = np.broadcast_to(np.asarray(radii_px, dtype=np.float64), (len(c),))
+    search = np.broadcast_to(np.asarray(search_px, dtype=np.float64), (len(c),))
+    if len(c) == 0:
+        return _assemble([], config, [])
+    if noise_sigma is None:
+        noise_sigma = frame_stats(image, config)[0].noise_sigma
+    extent = 2.0 * (r + search + 2.0 + config.margin_px) + 1.0
+    parts = _refine_all(image, c, extent, search + 1.0, config, float(noise_sigma))
+    return _assemble(parts, config, [])

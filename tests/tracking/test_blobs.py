@@ -53,11 +53,16 @@ def test_area_circularity_fill_of_a_disc():
     img = _disc_image([(200.3, 150.7)], [10.0], noise=0.0)
     b = detect_blobs(img, BlobConfig())
     assert len(b) == 1
-    # pixels above threshold 200 of a 235 disc on 12 with a 1-px ramp: radius ~ 10 - 0.31
-    assert b.area_px[0] == pytest.approx(np.pi * 9.69**2, rel=0.05)
-    assert 0.85 < b.circularity[0] < 1.1
+    # auto: cut at half the disc's height above the background, the middle of its 1-px edge ramp: radius ~10
+    assert b.area_px[0] == pytest.approx(np.pi * 10.0**2, rel=0.03)
+    assert 0.97 < b.circularity[0] <= 1.0 and b.inertia_ratio[0] > 0.97
     assert 0.85 < b.fill[0] <= 1.0
-    assert b.radius_px[0] == pytest.approx(9.7, abs=0.7)
+    assert b.radius_px[0] == pytest.approx(10.0, abs=0.7)
+    assert b.peak[0] == pytest.approx(235.0, abs=3.0) and b.background[0] == pytest.approx(12.0, abs=0.5)
+    # fixed: pixels >= 200 of a 235 disc on 12 with a 1-px ramp: radius ~ 10 - 0.31
+    f = detect_blobs(img, BlobConfig(threshold_mode="fixed", threshold=200))
+    assert f.area_px[0] == pytest.approx(np.pi * 9.69**2, rel=0.05)
+    np.testing.assert_allclose(f.centroids_px, b.centroids_px, atol=0.02)  # the same weighted centroid
 
 
 def test_hot_pixels_alone_give_no_blob():
@@ -82,8 +87,14 @@ def test_specular_streak_rejected_by_circularity_and_fill():
         img = np.full((720, 1280), 12, np.uint8)
         _draw_streak(img, np.random.default_rng(seed), cfg, None)
         assert len(detect_blobs(img, BlobConfig())) == 0, seed
-        loose = detect_blobs(img, BlobConfig(min_circularity=0, min_fill=0, reject_border=False))
+        rejected = detect_blobs(img, BlobConfig(reject_border=False)).rejected
+        assert set(rejected.reason) <= {"inertia", "circularity", "fill", "small"}, rejected.reason
+        assert {"inertia", "circularity", "fill"} & set(rejected.reason), rejected.reason
+        loose = detect_blobs(
+            img, BlobConfig(min_circularity=0, min_fill=0, min_inertia_ratio=0, reject_border=False)
+        )
         assert len(loose) >= 1 and loose.circularity.max() < 0.7 and loose.fill.max() < 0.6
+        assert loose.inertia_ratio.max() < 0.1
 
 
 def test_glare_discs_rejected():
@@ -125,7 +136,7 @@ def test_centroids_shift_exactly_with_the_image(dx, dy, u, v):
     ]
     a, b = detect_blobs(base), detect_blobs(shifted)
     assert len(a) == len(b) == 1
-    np.testing.assert_allclose(b.centroids_px[0] - a.centroids_px[0], [dx, dy], atol=1e-9)
+    np.testing.assert_allclose(b.centroids_px[0] - a.centroids_px[0], [dx, dy], atol=1e-5)  # float32 sums
 
 
 def test_empty_image_gives_empty_blobs():

@@ -123,8 +123,10 @@ def test_hot_pixels_streaks_glare_and_distractors_are_drawn():
     streak = render_stereo(
         CALIB, np.zeros((0, 3)), [], rng=rng(2), config=RenderConfig(noise_sigma=0, specular_blobs=1)
     )
-    s = detect_blobs(streak[0], BlobConfig(min_circularity=0, min_fill=0, reject_border=False))
-    assert len(s) == 1 and s.circularity[0] < 0.5
+    s = detect_blobs(
+        streak[0], BlobConfig(min_circularity=0, min_fill=0, min_inertia_ratio=0, reject_border=False)
+    )
+    assert len(s) == 1 and s.circularity[0] < 0.5 and s.inertia_ratio[0] < 0.1
     glare = render_stereo(
         CALIB, np.zeros((0, 3)), [], rng=rng(3), config=RenderConfig(noise_sigma=0, glare_discs=4)
     )
