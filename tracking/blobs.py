@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields
+from functools import lru_cache
 from typing import Literal
 
 import cv2
@@ -44,9 +45,11 @@ import numpy as np
 
 THRESHOLD_MODES = ("auto", "fixed")
 # Window sizes (px) the refinement is batched in; a candidate goes into the smallest that holds it.
-_SIZES = (15, 23, 31, 39, 47, 63, 79, 95, 127, 159)
+_SIZES = (15, 19, 23, 27, 31, 35, 39, 43, 47, 55, 63, 79, 95, 127)
 _LARGEST = _SIZES[-1]
 _RING = np.array([[1, 1, 1], [1, 0, 1], [1, 1, 1]], np.uint8)
+_SQUARE2 = np.ones((2, 2), np.uint8)
+_NB = np.array([(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1)], np.int64)
 
 SHAPE_RANGES_NOTE = """(filled in from measurements; see app.bench.optics.shape_ranges)"""
 
@@ -250,6 +253,8 @@ class Blobs:
         peak: (K,) peak gray level (3x3 mean) of each region.
         background: (K,) local background gray level under each region.
         inertia_ratio: (K,) smallest / largest eigenvalue of the region's second moments (1 = disc).
+        weight_radius_px: (K,) radius of the disc the centroid was weighted over, px.
+        asymmetry: (K,) point-reflection asymmetry of the spot's weights (large: cut by an occluder).
         rejected: the regions looked at and dropped (None: not recorded).
     """
 
@@ -262,12 +267,24 @@ class Blobs:
     peak: np.ndarray | None = None
     background: np.ndarray | None = None
     inertia_ratio: np.ndarray | None = None
+    weight_radius_px: np.ndarray | None = None
+    asymmetry: np.ndarray | None = None
     rejected: RejectedRegions | None = None
 
     def __post_init__(self) -> None:
         c = np.asarray(self.centroids_px, dtype=np.float64).reshape(-1, 2)
         object.__setattr__(self, "centroids_px", c)
-        for name in ("area_px", "circularity", "fill", "radius_px", "peak", "background", "inertia_ratio"):
+        for name in (
+            "area_px",
+            "circularity",
+            "fill",
+            "radius_px",
+            "peak",
+            "background",
+            "inertia_ratio",
+            "weight_radius_px",
+            "asymmetry",
+        ):
             object.__setattr__(self, name, _column(getattr(self, name), len(c), name, "Blobs"))
         t = np.zeros(len(c), dtype=bool) if self.touching is None else np.asarray(self.touching, dtype=bool)
         if t.shape != (len(c),):
@@ -313,8 +330,25 @@ def _check_image(image: np.ndarray) -> None:
         raise ValueError(f"image: expected a (H, W) uint8 array, got shape {shape} dtype {dtype}")
 
 
+@lru_cache(maxsize=8)
+def _grid_design(gh: int, gw: int) -> np.ndarray:
+    # Quadratic surface a + b x + c y + d x^2 + e y^2 + f x y on the grid (x, y scaled to -1..1): a linear
+    # gradient and a radial vignetting are both exactly of this form.
+    y, x = np.mgrid[0:gh, 0:gw].astype(np.float64)
+    x = 2.0 * x / max(gw - 1, 1) - 1.0
+    y = 2.0 * y / max(gh - 1, 1) - 1.0
+    x, y = x.ravel(), y.ravel()
+    out = np.stack([np.ones_like(x), x, y, x * x, y * y, x * y], axis=1)
+    out.setflags(write=False)
+    return out
+
+
 def frame_stats(image: np.ndarray, config: BlobConfig = BlobConfig()) -> tuple[FrameStats, np.ndarray | None]:
     """Background level, noise and candidate cut of a frame, and its coarse background map.
+
+    The background is a quadratic surface fitted to a sparse pixel grid, twice, the second time without the grid
+    points well above the first fit (markers, glare): so gradients and vignetting are followed and bright things
+    are not taken for background.
 
     Returns:
         (FrameStats, the background map as a full-size uint8 image, or None where the background is flat enough
@@ -330,24 +364,38 @@ def frame_stats(image: np.ndarray, config: BlobConfig = BlobConfig()) -> tuple[F
     # Neighbouring-pixel differences: sigma * sqrt(2) for noise, ~0 for a smooth background, large only on the
     # few grid points that fall on a marker's edge (the median ignores them).
     sigma = max(float(np.median(np.abs(diff))) * 1.4826 / math.sqrt(2.0), 0.5) if diff.size else 0.5
-    background = float(np.median(grid))
     seed = max(float(config.seed_contrast), float(config.seed_sigmas) * sigma)
-    if grid.shape[0] >= 3 and grid.shape[1] >= 3:
-        coarse = cv2.medianBlur(np.ascontiguousarray(grid), 5 if min(grid.shape) >= 5 else 3)
-        span = float(coarse.max()) - float(coarse.min())
+    g = grid.astype(np.float64).ravel()
+    gh, gw = grid.shape
+    if gh >= 4 and gw >= 4:
+        design = _grid_design(gh, gw)
+        keep = g <= np.median(g) + 3.0 * sigma + 0.5 * seed
+        for _ in range(2):
+            sub_design = design[keep]
+            coef = np.linalg.solve(sub_design.T @ sub_design + 1e-9 * np.eye(6), sub_design.T @ g[keep])
+            fit = design @ coef
+            keep = g <= fit + 3.0 * sigma + 0.25 * seed
+        coarse = fit.reshape(gh, gw)
+        background = float(np.median(fit))
+        span = float(coarse.max() - coarse.min())
     else:
-        coarse, span = None, 0.0
+        coarse, background, span = None, float(np.median(g)), 0.0
     stats = FrameStats(background=background, noise_sigma=sigma, seed_level=seed, background_span=span)
     if coarse is None or span <= 0.25 * seed:
+        if coarse is not None:
+            stats = FrameStats(
+                background=float(coarse.min()), noise_sigma=sigma, seed_level=seed, background_span=span
+            )
         return stats, None
-    return stats, cv2.resize(coarse, (w, h), interpolation=cv2.INTER_LINEAR)
+    small = np.clip(np.rint(coarse), 0, 255).astype(np.uint8)
+    return stats, cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
 
 
 @dataclass
 class _Refined:
     """Per-window results of `_refine` (arrays of length K, window order)."""
 
-    centroid: np.ndarray  # (K, 2) absolute px
+    centroid: np.ndarray  # (K, 2) absolute px (the weighted centroid; the region's centroid where rejected)
     area: np.ndarray
     peak: np.ndarray  # absolute gray level
     contrast: np.ndarray  # peak above the local background
@@ -364,8 +412,37 @@ class _Refined:
     coma: np.ndarray  # third-moment lopsidedness of the region
     asymmetry: np.ndarray  # point-reflection asymmetry of the weights
 
+    def take(self, keep: np.ndarray) -> _Refined:
+        return _Refined(**{name: v[keep] for name, v in vars(self).items()})
 
-def _asymmetry(ww: np.ndarray, ux: np.ndarray, uy: np.ndarray, sigma: float) -> np.ndarray:
+
+def _gather(image: np.ndarray, centres: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(K, S, S) uint8 windows of `image` centred (as near as the image allows) on `centres`, and their origins."""
+    h, w = image.shape
+    half = size // 2
+    x0 = np.clip(np.rint(centres[:, 0]).astype(np.int64) - half, 0, w - size)
+    y0 = np.clip(np.rint(centres[:, 1]).astype(np.int64) - half, 0, h - size)
+    view = np.lib.stride_tricks.sliding_window_view(image, (size, size))
+    return view[y0, x0], x0, y0
+
+
+def _wide(stack: np.ndarray, pad: int = 0) -> np.ndarray:
+    """(K, S, S) -> (S, K * (S + pad)) mosaic, the windows side by side (pad zero columns after each): OpenCV's
+    filters run several times faster on one wide image than on K small or one tall one."""
+    k, s, _ = stack.shape
+    if pad == 0:
+        return np.ascontiguousarray(stack.transpose(1, 0, 2)).reshape(s, k * s)
+    out = np.zeros((s, k, s + pad), stack.dtype)
+    out[:, :, :s] = stack.transpose(1, 0, 2)
+    return out.reshape(s, k * (s + pad))
+
+
+def _unwide(mosaic: np.ndarray, k: int, pad: int = 0) -> np.ndarray:
+    s = mosaic.shape[0]
+    return np.ascontiguousarray(mosaic.reshape(s, k, s + pad)[:, :, :s].transpose(1, 0, 2))
+
+
+def _asymmetry(ww: np.ndarray, ux: np.ndarray, uy: np.ndarray, sigma: np.ndarray) -> np.ndarray:
     """(K,) point-reflection asymmetry of weights ww (K, S, S) about (ux, uy) (window px), see `_refine`."""
     k, size, _ = ww.shape
     # ww reflected about c: w(2c - p). With 2c = n + f (n integer), that is the flipped window shifted by n,
@@ -374,172 +451,250 @@ def _asymmetry(ww: np.ndarray, ux: np.ndarray, uy: np.ndarray, sigma: float) -> 
     fx, fy = (2.0 * ux - nx).astype(np.float32), (2.0 * uy - ny).astype(np.float32)
     pad = int(np.max(np.abs(np.concatenate([nx, ny]) - (size - 1)), initial=0)) + 2
     padded = np.zeros((k, size + 2 * pad, size + 2 * pad), np.float32)
-    padded[:, pad : pad + size, pad : pad + size] = ww
-    flipped = padded[:, ::-1, ::-1]
-    ox = size + pad - 1 - nx
-    oy = size + pad - 1 - ny
-    views = np.lib.stride_tricks.sliding_window_view(flipped, (size + 1, size + 1), axis=(1, 2))
-    g = views[np.arange(k), oy - 1, ox - 1]  # (K, S+1, S+1): g[i + 1, j + 1] = w(n - (i, j))
+    padded[:, pad : pad + size, pad : pad + size] = ww[:, ::-1, ::-1]
+    views = np.lib.stride_tricks.sliding_window_view(padded, (size + 1, size + 1), axis=(1, 2))
+    g = views[np.arange(k), size + pad - 2 - ny, size + pad - 2 - nx]  # g[i + 1, j + 1] = w(n - (i, j))
     fx, fy = fx[:, None, None], fy[:, None, None]
-    ref = (1 - fy) * ((1 - fx) * g[:, 1:, 1:] + fx * g[:, 1:, :-1]) + fy * (
-        (1 - fx) * g[:, :-1, 1:] + fx * g[:, :-1, :-1]
-    )
-    diff2 = ((ww - ref) ** 2).sum(axis=(1, 2))
-    gx = np.zeros_like(ww)
-    gy = np.zeros_like(ww)
-    gx[:, :, 1:-1] = ww[:, :, 2:] - ww[:, :, :-2]
-    gy[:, 1:-1, :] = ww[:, 2:, :] - ww[:, :-2, :]
-    active = (ww > 0) | (ref > 0)
-    allowance = np.where(
-        active, np.float32(2.0 * sigma * sigma) + np.float32(0.05) * (gx * gx + gy * gy), 0.0
-    )
-    return diff2 / np.maximum(allowance.sum(axis=(1, 2)), 1e-6)
+    top = g[:, 1:, 1:] + fx * (g[:, 1:, :-1] - g[:, 1:, 1:])
+    bottom = g[:, :-1, 1:] + fx * (g[:, :-1, :-1] - g[:, :-1, 1:])
+    ref = top + fy * (bottom - top)
+    ref -= ww
+    diff2 = np.einsum("kij,kij->k", ref, ref)
+    ref += ww
+    gx = ww[:, :, 2:] - ww[:, :, :-2]
+    gy = ww[:, 2:, :] - ww[:, :-2, :]
+    grad2 = np.einsum("kij,kij->k", gx, gx) + np.einsum("kij,kij->k", gy, gy)
+    active = np.count_nonzero((ww + ref).reshape(k, -1), axis=1)
+    allowance = (2.0 * sigma * sigma) * active + np.float32(0.05) * grad2
+    return diff2 / np.maximum(allowance, 1e-6)
 
 
 def _refine(
-    image: np.ndarray,
-    centres: np.ndarray,
+    raw: np.ndarray,
+    x0: np.ndarray,
+    y0: np.ndarray,
+    image_hw: tuple[int, int],
+    guess: np.ndarray,
     search_px: np.ndarray,
-    size: int,
     config: BlobConfig,
-    sigma: float,
+    sigma: np.ndarray,
 ) -> _Refined:
-    """Measure the region nearest each expected centre in a size x size window (vectorised over windows).
+    """Measure the region nearest each expected centre in its window (vectorised over windows of one size).
 
     Args:
-        image: (H, W) uint8.
-        centres: (K, 2) expected centres (u, v), px.
+        raw: (K, S, S) uint8 windows; x0, y0: (K,) their origins in the image; image_hw: the image's (H, W).
+        guess: (K, 2) expected centres (u, v), image px.
         search_px: (K,) how far from the expected centre the region's peak may be (a soft preference), px.
-        size: window side, px (odd).
         config: detector settings.
-        sigma: frame noise, gray levels.
+        sigma: (K,) the image noise, gray levels.
     """
-    h, w = image.shape
-    k = len(centres)
-    size = int(min(size, h if h % 2 else h - 1, w if w % 2 else w - 1))
-    half = size // 2
-    # Window origins, clamped so every window lies inside the image.
-    x0 = np.clip(np.rint(centres[:, 0]).astype(np.int64) - half, 0, w - size)
-    y0 = np.clip(np.rint(centres[:, 1]).astype(np.int64) - half, 0, h - size)
-    view = np.lib.stride_tricks.sliding_window_view(image, (size, size))
-    raw = view[y0, x0]  # (K, S, S) uint8
-    # Hot pixels: a pixel brighter than all eight neighbours by more than 6 noise sigmas (and 30 gray levels) takes
-    # the brightest neighbour's value (a hot pixel on a dim spot would otherwise pull its centroid).
-    ring = cv2.dilate(raw.reshape(-1, size), _RING)
-    spike = raw.reshape(-1, size).astype(np.int16) - ring > max(6.0 * sigma, 30.0)
-    win = np.where(spike, ring, raw.reshape(-1, size)).reshape(k, size, size).astype(np.float32)
+    k, size, _ = raw.shape
+    h, w = image_hw
     coord = np.arange(size, dtype=np.float32)
+    ones = np.ones(size, np.float32)
+    mid = np.float32(0.5 * (size - 1))
+    sigma = np.asarray(sigma, np.float32)
+    idx = np.arange(k)
+
+    # Hot pixels: a pixel brighter than all eight neighbours by more than 6 noise sigmas (and 30 gray levels)
+    # takes the brightest neighbour's value (a hot pixel on a dim spot would otherwise pull its centroid).
+    mosaic = _wide(raw)
+    ring = cv2.dilate(mosaic, _RING)
+    spike_level = np.minimum(np.maximum(6.0 * sigma, 30.0), 255.0).astype(np.uint8)
+    spike = cv2.subtract(mosaic, ring).reshape(size, k, size) > spike_level[None, :, None]
+    cv2.copyTo(ring, spike.reshape(size, -1).view(np.uint8), mosaic)
+    smooth = cv2.blur(mosaic, (3, 3), borderType=cv2.BORDER_REPLICATE)  # 3x3 means (rounded to gray levels)
+    win = _unwide(mosaic, k)
+    s3 = _unwide(smooth, k)
 
     # Local background: a plane through the lower quartiles of the four sides (spots only add light, so a
-    # neighbour covering up to three quarters of a side does not lift it), raised by the quartile's offset
-    # for Gaussian noise (0.674 sigma).
-    lift = np.float32(0.674 * sigma)
-    top = np.percentile(win[:, 0, :], 25, axis=1) + lift
-    bottom = np.percentile(win[:, -1, :], 25, axis=1) + lift
-    left = np.percentile(win[:, :, 0], 25, axis=1) + lift
-    right = np.percentile(win[:, :, -1], 25, axis=1) + lift
+    # neighbour covering up to three quarters of a side does not lift it), raised by the quartile's offset for
+    # Gaussian noise (0.674 sigma).
+    sides = np.sort(np.stack([win[:, 0, :], win[:, -1, :], win[:, :, 0], win[:, :, -1]], axis=1), axis=2)
+    q = sides[:, :, size // 4].astype(np.float32) + (np.float32(0.674) * sigma)[:, None]
+    top, bottom, left, right = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
     b0 = 0.25 * (top + bottom + left + right)
-    gx = (right - left) / (size - 1)
-    gy = (bottom - top) / (size - 1)
-    mid = 0.5 * (size - 1)
+    gx = (right - left) / np.float32(size - 1)
+    gy = (bottom - top) / np.float32(size - 1)
     plane = (
-        b0[:, None, None]
-        + gx[:, None, None] * (coord[None, None, :] - mid)
-        + gy[:, None, None] * (coord[None, :, None] - mid)
+        (b0 - gx * mid - gy * mid)[:, None, None]
+        + (gx[:, None] * coord[None, :])[:, None, :]
+        + (gy[:, None] * coord[None, :])[:, :, None]
     )
-    sub = win - plane
+    sub = win - plane  # float32: intensity above the local background
 
     # Peak: the largest 3x3 mean, preferring the expected place (a brighter neighbour further off loses).
-    s3 = sub[:, :-2, :] + sub[:, 1:-1, :] + sub[:, 2:, :]
-    s3 = (s3[:, :, :-2] + s3[:, :, 1:-1] + s3[:, :, 2:]) * np.float32(1.0 / 9.0)
-    gu = (centres[:, 0] - x0).astype(np.float32) - 1.0
-    gv = (centres[:, 1] - y0).astype(np.float32) - 1.0
-    inner = coord[: size - 2]
-    d2g = (inner[None, None, :] - gu[:, None, None]) ** 2 + (inner[None, :, None] - gv[:, None, None]) ** 2
-    prefer = np.exp(-0.5 * d2g / (np.asarray(search_px, np.float32)[:, None, None] ** 2))
-    flat = (np.maximum(s3, 0.0) * prefer).reshape(k, -1).argmax(axis=1)
-    py, px = np.divmod(flat, size - 2)
-    contrast = s3.reshape(k, -1)[np.arange(k), flat]
-    py, px = py + 1, px + 1  # back to window coordinates
+    gu = (guess[:, 0] - x0).astype(np.float32)
+    gv = (guess[:, 1] - y0).astype(np.float32)
+    inv = np.float32(-0.5) / np.asarray(search_px, np.float32) ** 2
+    pref_x = np.exp(inv[:, None] * (coord[None, :] - gu[:, None]) ** 2)
+    pref_y = np.exp(inv[:, None] * (coord[None, :] - gv[:, None]) ** 2)
+    s3 = s3 - plane
+    score = np.maximum(s3, 0.0)
+    score *= pref_y[:, :, None] * pref_x[:, None, :]
+    flat = score.reshape(k, -1).argmax(axis=1)
+    py, px = np.divmod(flat, size)
+    contrast = s3.reshape(k, -1)[idx, flat]
 
     if config.threshold_mode == "fixed":
         bright = win >= np.float32(config.threshold)
     else:
         bright = sub >= (np.float32(config.cut_fraction) * np.maximum(contrast, 1.0))[:, None, None]
-    # Connected regions of all windows at once: stacked with an empty row between windows.
-    stack = np.zeros((k, size + 1, size), np.uint8)
-    stack[:, :size] = bright
-    n_labels, labels = cv2.connectedComponents(stack.reshape(-1, size), connectivity=4)
-    labels = labels.reshape(k, size + 1, size)[:, :size]
+    # Connected regions of all windows at once, side by side with an empty column between windows
+    # (4-connected, so a thin dark bar across a spot splits it).
+    _, labels = cv2.connectedComponents(_wide(bright.view(np.uint8), pad=1), connectivity=4)
+    labels = _unwide(labels, k, pad=1)
     # The region is the one at the peak (any labelled pixel of its 3x3 neighbourhood).
-    idx = np.arange(k)
-    nb = np.stack(
-        [
-            labels[idx, np.clip(py + dy, 0, size - 1), np.clip(px + dx, 0, size - 1)]
-            for dy in (-1, 0, 1)
-            for dx in (-1, 0, 1)
-        ]
-    )
-    own_label = nb.max(axis=0)
+    nby = np.clip(py[:, None] + _NB[None, :, 0], 0, size - 1)
+    nbx = np.clip(px[:, None] + _NB[None, :, 1], 0, size - 1)
+    own_label = labels[idx[:, None], nby, nbx].max(axis=1)
     found = own_label > 0
     own = labels == own_label[:, None, None]
     own &= found[:, None, None]
-    other = (labels > 0) & ~own
     ownf = own.astype(np.float32)
 
-    area = ownf.sum(axis=(1, 2))
+    # Shape of the region: area, second moments (+1/12 per pixel: pixels are squares), enclosing radius.
+    col = ones @ ownf  # (K, S): sum over rows, per column
+    row = ownf @ ones  # (K, S): sum over columns, per row
+    area = row.sum(axis=1)
     safe = np.maximum(area, 1.0)
-    sx = np.einsum("kij,j->k", ownf, coord)
-    sy = np.einsum("kij,i->k", ownf, coord)
-    cx, cy = sx / safe, sy / safe
-    sxx = np.einsum("kij,j->k", ownf, coord * coord) / safe - cx * cx + np.float32(1.0 / 12.0)
-    syy = np.einsum("kij,i->k", ownf, coord * coord) / safe - cy * cy + np.float32(1.0 / 12.0)
-    sxy = np.einsum("kij,i,j->k", ownf, coord, coord) / safe - cx * cy
+    cx = col @ coord / safe
+    cy = row @ coord / safe
+    sxx = col @ (coord * coord) / safe - cx * cx + np.float32(1.0 / 12.0)
+    syy = row @ (coord * coord) / safe - cy * cy + np.float32(1.0 / 12.0)
+    sxy = np.einsum("ki,i->k", ownf @ coord, coord) / safe - cx * cy
     tr = sxx + syy
     disc = np.sqrt(np.maximum((sxx - syy) ** 2 + 4.0 * sxy * sxy, 0.0))
     inertia = np.where(tr > 0, (tr - disc) / np.maximum(tr + disc, 1e-9), 0.0)
-    circularity = area / np.maximum(2.0 * math.pi * tr, 1e-9)
-    dx = coord[None, None, :] - cx[:, None, None]
-    dy = coord[None, :, None] - cy[:, None, None]
-    d2 = dx * dx + dy * dy
-    radius = np.sqrt(np.where(own, d2, 0.0).reshape(k, -1).max(axis=1)) + 0.5
-    fill = np.minimum(area / (math.pi * radius * radius), 1.0)
-
+    circularity = area / np.maximum(np.float32(2.0 * math.pi) * tr, 1e-9)
+    ex = coord[None, :] - cx[:, None]  # (K, S) column offsets from the centroid
+    ey = coord[None, :] - cy[:, None]
+    d2 = (ex * ex)[:, None, :] + (ey * ey)[:, :, None]
+    radius = np.sqrt((d2 * ownf).reshape(k, -1).max(axis=1)) + 0.5
+    fill = np.minimum(area / (np.float32(math.pi) * radius * radius), 1.0)
+    img_left, img_right = x0 == 0, x0 + size == w
+    img_top, img_bottom = y0 == 0, y0 + size == h
+    e_left, e_right = col[:, 0] > 0, col[:, -1] > 0
+    e_top, e_bottom = row[:, 0] > 0, row[:, -1] > 0
+    border = found & (
+        (e_left & img_left) | (e_right & img_right) | (e_top & img_top) | (e_bottom & img_bottom)
+    )
+    cut_by_window = found & (
+        (e_left & ~img_left) | (e_right & ~img_right) | (e_top & ~img_top) | (e_bottom & ~img_bottom)
+    )
+    bg_c = b0 + gx * (cx - mid) + gy * (cy - mid)
+    nan = np.full(k, np.nan)
+    out = _Refined(
+        centroid=np.stack([x0 + cx.astype(np.float64), y0 + cy.astype(np.float64)], axis=1),
+        area=area.astype(np.float64),
+        peak=(bg_c + contrast).astype(np.float64),
+        contrast=contrast.astype(np.float64),
+        background=bg_c.astype(np.float64),
+        radius=radius.astype(np.float64),
+        inertia=inertia.astype(np.float64),
+        circularity=circularity.astype(np.float64),
+        fill=fill.astype(np.float64),
+        window_radius=np.sqrt(area / math.pi).astype(np.float64) + 2.0,
+        touching=np.zeros(k, bool),
+        border=border,
+        too_small=cut_by_window,
+        found=found,
+        coma=nan.copy(),
+        asymmetry=nan,
+    )
+    # The centroid stage only for regions that pass the shape tests (and are whole in their window).
+    go = np.flatnonzero((_reasons(out, config) == "") & ~cut_by_window)
+    if len(go) == 0:
+        return out
+    if len(go) < k:
+        sub, own, ownf, labels, d2 = sub[go], own[go], ownf[go], labels[go], d2[go]
+        ex, ey, cx, cy, col, row = ex[go], ey[go], cx[go], cy[go], col[go], row[go]
+        contrast, area, sigma = contrast[go], area[go], sigma[go]
+        b0, gx, gy = b0[go], gx[go], gy[go]
+    kk = len(go)
+    safe = np.maximum(area, 1.0)
+    r_half = np.sqrt(area / np.float32(math.pi))
     # Edge width between the 50 % and 80 % cuts: how far the soft edge reaches beyond the region.
-    core = own & (sub >= (np.float32(0.8) * contrast)[:, None, None])
-    r_half = np.sqrt(area / math.pi)
-    r_core = np.sqrt(core.sum(axis=(1, 2)) / math.pi)
+    core = (sub >= (np.float32(0.8) * contrast)[:, None, None]) & own
+    r_core = np.sqrt(np.count_nonzero(core.reshape(kk, -1), axis=1) / np.float32(math.pi))
     edge = np.maximum(r_half - r_core, 0.3)
-    rw = (r_half + 3.0 * edge + 1.5).astype(np.float32)
-
-    # Other bright regions (hot pixels aside) limit the weighting disc: it stops where a neighbour's light above
-    # the weight floor (assumed to reach as far beyond its region as this spot's does) would begin, so the
-    # neighbour adds no weight. The region is `touching` when the two spots' 20 % contours would overlap.
-    floor = np.float32(max(config.weight_floor, config.weight_sigmas * sigma))
-    sizes = np.bincount(labels.ravel(), minlength=n_labels)
-    big_other = other & (sizes[labels] >= 3)
-    near_other = np.sqrt(np.where(big_other, d2, np.inf).reshape(k, -1).min(axis=1))
-    within = (d2 < (rw * rw)[:, None, None]) & ~other
-    r_floor = np.sqrt(((sub >= floor) & within).sum(axis=(1, 2)) / math.pi)
-    r_20 = np.sqrt(((sub >= (np.float32(0.2) * contrast)[:, None, None]) & within).sum(axis=(1, 2)) / math.pi)
+    rw = r_half + 3.0 * edge + 1.5
     halo = rw - r_half
     reach = rw + halo
-    halo_floor = np.maximum(r_floor - r_half, 0.5)
-    rw = np.minimum(rw, near_other - halo_floor)
-    touching = near_other < 2.0 * np.maximum(r_20, r_half) - r_half + 0.5
+    floor = np.maximum(np.float32(config.weight_floor), np.float32(config.weight_sigmas) * sigma)
+
+    # Other bright regions, specks of noise aside (a 2x2 opening removes them), and how near the nearest is
+    # (only windows that hold another region at all pay for this).
+    other = labels > 0
+    other ^= own
+    near_other = np.full(kk, np.inf, np.float32)
+    other_big = np.zeros_like(own)
+    crowded = np.flatnonzero(other.reshape(kk, -1).any(axis=1))
+    if len(crowded):
+        ob = _unwide(
+            cv2.morphologyEx(_wide(other[crowded].view(np.uint8)), cv2.MORPH_OPEN, _SQUARE2), len(crowded)
+        )
+        other_big[crowded] = ob.view(bool)
+        near_other[crowded] = np.sqrt(
+            (d2[crowded] + (~other_big[crowded]) * np.float32(1e9)).reshape(len(crowded), -1).min(axis=1)
+        )
+
+    # The rest works on a crop around the region that holds its weighting disc.
+    crop = int(min(size, 2 * math.ceil(float(rw.max()) + 1.0) + 1))
+    if crop < size:
+        ox = np.clip(np.rint(cx).astype(np.int64) - crop // 2, 0, size - crop)
+        oy = np.clip(np.rint(cy).astype(np.int64) - crop // 2, 0, size - crop)
+        ii = np.arange(kk)
+
+        def cut(a: np.ndarray) -> np.ndarray:
+            return np.lib.stride_tricks.sliding_window_view(a, (crop, crop), axis=(1, 2))[ii, oy, ox]
+
+        sub_c, other_c, other_big_c = cut(sub), cut(other), cut(other_big)
+    else:
+        ox = oy = np.zeros(kk, np.int64)
+        sub_c, other_c, other_big_c = sub, other, other_big
+    cc = np.arange(crop, dtype=np.float32)
+    ones_c = np.ones(crop, np.float32)
+    lx, ly = cx - ox, cy - oy  # the region's centroid in crop coordinates
+    d2c = ((cc[None, :] - lx[:, None]) ** 2)[:, None, :] + ((cc[None, :] - ly[:, None]) ** 2)[:, :, None]
+
+    # The weighting disc stops where a neighbour's light above the weight floor (assumed to reach as far beyond
+    # its region as this spot's does) would begin, so the neighbour adds no weight. The region is `touching`
+    # when the two spots' 20 % contours would overlap.
+    touching = np.zeros(kk, bool)
+    near = np.flatnonzero(near_other < reach + 1.0)
+    if len(near):
+        within = (d2c[near] < (rw[near] * rw[near])[:, None, None]) & ~other_c[near]
+        s_n = sub_c[near]
+        r_floor = np.sqrt(
+            np.count_nonzero((within & (s_n >= floor[near][:, None, None])).reshape(len(near), -1), axis=1)
+            / np.float32(math.pi)
+        )
+        lvl20 = (np.float32(0.2) * contrast[near])[:, None, None]
+        r_20 = np.sqrt(
+            np.count_nonzero((within & (s_n >= lvl20)).reshape(len(near), -1), axis=1) / np.float32(math.pi)
+        )
+        rw[near] = np.minimum(rw[near], near_other[near] - np.maximum(r_floor - r_half[near], 0.5))
+        touching[near] = near_other[near] < 2.0 * np.maximum(r_20, r_half[near]) - r_half[near] + 0.5
     rw = np.maximum(rw, r_half + 0.5).astype(np.float32)
-    weight = np.maximum(sub - floor, 0.0)
-    weight[big_other] = 0.0
-    ux, uy = cx, cy
-    for _ in range(2):
-        dxw = coord[None, None, :] - ux[:, None, None]
-        dyw = coord[None, :, None] - uy[:, None, None]
-        ww = weight * np.clip(rw[:, None, None] + 0.5 - np.sqrt(dxw * dxw + dyw * dyw), 0.0, 1.0)
-        m0 = ww.sum(axis=(1, 2))
-        ok = m0 > 0
-        m0 = np.where(ok, m0, 1.0)
-        ux = np.where(ok, np.einsum("kij,j->k", ww, coord) / m0, ux)
-        uy = np.where(ok, np.einsum("kij,i->k", ww, coord) / m0, uy)
+
+    # Weighted centroid: intensity above the background minus the floor (other regions' pixels left out), over
+    # a soft-edged disc about the region's centroid.
+    weight = sub_c - floor[:, None, None]
+    np.maximum(weight, 0.0, out=weight)
+    if len(crowded):
+        weight *= ~other_big_c
+    rho = np.sqrt(d2c)
+    np.subtract((rw + np.float32(0.5))[:, None, None], rho, out=rho)
+    np.clip(rho, 0.0, 1.0, out=rho)
+    ww = weight * rho
+    m0 = ww.reshape(kk, -1).sum(axis=1)
+    ok = m0 > 0
+    m0 = np.where(ok, m0, 1.0)
+    lux = np.where(ok, (ones_c @ ww) @ cc / m0, lx)
+    luy = np.where(ok, (ww @ ones_c) @ cc / m0, ly)
+    ux, uy = lux + ox, luy + oy
+
     # A dark occluder (the needle) cutting the spot makes it lopsided, which no model of an unhidden marker is.
     # Two measures, both zero for any point-symmetric spot (disc, Gaussian, motion streak):
     # - coma: the region's third moments, |sum |z|^2 z| / (A r^3) (z = offset from its centroid as a complex
@@ -547,53 +702,34 @@ def _refine(
     # - asymmetry: the weights against their point reflection about the centroid (bilinear), squared
     #   differences over the noise (2 sigma^2 per pixel) plus an allowance for interpolating across steep edges
     #   (0.2 |grad w|^2): a cut through the soft edge only, where the core stays whole.
-    dxw = coord[None, None, :] - ux[:, None, None]
-    dyw = coord[None, :, None] - uy[:, None, None]
-    ww = weight * np.clip(rw[:, None, None] + 0.5 - np.sqrt(dxw * dxw + dyw * dyw), 0.0, 1.0)
-    orr = ownf * d2
-    coma = np.hypot(np.einsum("kij,kij->k", orr, dx), np.einsum("kij,kij->k", orr, dy)) / (
-        safe * np.maximum(r_half, 1.0) ** 3
-    )
-    asymmetry = _asymmetry(ww, ux, uy, sigma)
+    # sum own (ex^2 + ey^2) ex = sum_j col_j ex_j^3 + sum_i ey_i^2 (sum_j own_ij ex_j), and alike for y
+    own_ex = np.einsum("kij,kj->ki", ownf, ex)  # (K, S): per row, sum of ex over the region
+    own_ey = np.einsum("kij,ki->kj", ownf, ey)  # (K, S): per column, sum of ey over the region
+    mx = np.einsum("kj,kj->k", col, ex**3) + np.einsum("ki,ki->k", ey * ey, own_ex)
+    my = np.einsum("ki,ki->k", row, ey**3) + np.einsum("kj,kj->k", ex * ex, own_ey)
+    coma = np.hypot(mx, my) / (safe * np.maximum(r_half, 1.0) ** 3)
+    asymmetry = _asymmetry(ww, lux, luy, sigma)
     touching |= (coma > config.max_coma) | (asymmetry > config.max_asymmetry)
 
-    # Region or weighting disc at the window's edge: the window was too small (unless that edge is the image's).
-    # (it must also hold any neighbour whose soft edge could reach into the disc: out to 2 rw - r_half).
-    at_left = (np.floor(ux - reach) < 0) | own[:, :, 0].any(axis=1)
-    at_right = (np.ceil(ux + reach) > size - 1) | own[:, :, -1].any(axis=1)
-    at_top = (np.floor(uy - reach) < 0) | own[:, 0, :].any(axis=1)
-    at_bottom = (np.ceil(uy + reach) > size - 1) | own[:, -1, :].any(axis=1)
-    img_left, img_right = x0 == 0, x0 + size == w
-    img_top, img_bottom = y0 == 0, y0 + size == h
+    # The weighting disc, and any neighbour whose soft edge could reach into it (out to rw + halo), must lie in
+    # the window (unless the window's edge is the image's): else refine again in a larger window.
+    xg, yg = x0[go], y0[go]
     too_small = (
-        (at_left & ~img_left) | (at_right & ~img_right) | (at_top & ~img_top) | (at_bottom & ~img_bottom)
+        ((np.floor(ux - reach) < 0) & (xg > 0))
+        | ((np.ceil(ux + reach) > size - 1) & (xg + size < w))
+        | ((np.floor(uy - reach) < 0) & (yg > 0))
+        | ((np.ceil(uy + reach) > size - 1) & (yg + size < h))
     )
-    border = (
-        (own[:, :, 0].any(axis=1) & img_left)
-        | (own[:, :, -1].any(axis=1) & img_right)
-        | (own[:, 0, :].any(axis=1) & img_top)
-        | (own[:, -1, :].any(axis=1) & img_bottom)
-    )
-    centroid = np.stack([x0 + ux.astype(np.float64), y0 + uy.astype(np.float64)], axis=1)
-    bg_at = b0 + gx * (ux - mid) + gy * (uy - mid)
-    return _Refined(
-        centroid=centroid,
-        area=area.astype(np.float64),
-        peak=(bg_at + contrast).astype(np.float64),
-        contrast=contrast.astype(np.float64),
-        background=bg_at.astype(np.float64),
-        radius=radius.astype(np.float64),
-        inertia=inertia.astype(np.float64),
-        circularity=circularity.astype(np.float64),
-        fill=fill.astype(np.float64),
-        window_radius=rw.astype(np.float64),
-        touching=touching & found,
-        border=border & found,
-        too_small=too_small & found,
-        found=found,
-        coma=coma.astype(np.float64),
-        asymmetry=asymmetry.astype(np.float64),
-    )
+    bg_u = b0 + gx * (ux - mid) + gy * (uy - mid)
+    out.centroid[go] = np.stack([xg + ux.astype(np.float64), yg + uy.astype(np.float64)], axis=1)
+    out.background[go] = bg_u
+    out.peak[go] = bg_u + contrast
+    out.window_radius[go] = rw
+    out.touching[go] = touching
+    out.too_small[go] = too_small
+    out.coma[go] = coma
+    out.asymmetry[go] = asymmetry
+    return out
 
 
 def _size_class(extent: np.ndarray) -> np.ndarray:
@@ -697,6 +833,8 @@ def _assemble(
         peak=cat("peak"),
         background=cat("background"),
         inertia_ratio=cat("inertia"),
+        weight_radius_px=cat("window_radius"),
+        asymmetry=cat("asymmetry"),
         rejected=rej,
     )
     return blobs, index[perm]
@@ -719,40 +857,56 @@ def _rejected_from(rows: list) -> RejectedRegions:
 
 
 def _refine_all(
-    image: np.ndarray,
+    images: tuple[np.ndarray, ...],
+    which: np.ndarray,
     centres: np.ndarray,
     extent: np.ndarray,
     search: np.ndarray,
     config: BlobConfig,
-    sigma: float,
+    sigmas: tuple[float, ...],
 ) -> list[tuple[np.ndarray, _Refined]]:
-    """Refine every centre in the smallest window class that holds `extent` (full window side, px); regions
-    that turn out larger than their window are refined again in the next larger class."""
+    """Refine every centre (in image `which`, all images the same size) in the smallest window class that holds
+    `extent` (full window side, px), all windows of a class in one batch whatever their image; regions that turn
+    out larger than their window are refined again in a larger class. Returns [(candidate indices, _Refined)]."""
     parts: list[tuple[np.ndarray, _Refined]] = []
+    hw = images[0].shape
+    largest = int(min(hw)) if min(hw) % 2 else int(min(hw)) - 1
     ids = np.arange(len(centres))
     cls = np.minimum(_size_class(extent), len(_SIZES) - 1)
+    sig = np.asarray(sigmas, np.float32)
     for _attempt in range(3):
-        retry_ids, retry_c, retry_cls = [], [], []
+        retry: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
         for c in np.unique(cls):
             sel = np.flatnonzero(cls == c)
-            r = _refine(image, centres[sel], search[sel], _SIZES[int(c)], config, sigma)
-            again = r.too_small & (c + 1 < len(_SIZES))
+            size = min(_SIZES[int(c)], largest)
+            order, raws, xs, ys = [], [], [], []
+            for i, img in enumerate(images):
+                mine = sel[which[ids[sel]] == i]
+                if len(mine):
+                    raw, x0, y0 = _gather(img, centres[mine], size)
+                    order.append(mine)
+                    raws.append(raw)
+                    xs.append(x0)
+                    ys.append(y0)
+            sel = np.concatenate(order)
+            raw = np.concatenate(raws) if len(raws) > 1 else raws[0]
+            x0 = np.concatenate(xs) if len(xs) > 1 else xs[0]
+            y0 = np.concatenate(ys) if len(ys) > 1 else ys[0]
+            r = _refine(raw, x0, y0, hw, centres[sel], search[sel], config, sig[which[ids[sel]]])
+            again = r.too_small & (c + 1 < len(_SIZES)) & (size < largest)
             if again.any():
-                retry_ids.append(ids[sel][again])
-                retry_c.append(r.centroid[again])
-                # the next class that holds the weighting disc about the centroid found
+                # the next class that holds the weighting disc and its neighbours' reach about the centroid found
                 need = 2.0 * (2.0 * r.window_radius[again] + 2.0) + 1.0
-                retry_cls.append(np.maximum(_size_class(need), c + 1))
-                keep = ~again
-                r = _Refined(**{name: v[keep] for name, v in vars(r).items()})
-                sel = sel[keep]
+                retry.append((ids[sel][again], r.centroid[again], np.maximum(_size_class(need), c + 1)))
+                r = r.take(~again)
+                sel = sel[~again]
             parts.append((ids[sel], r))
-        if not retry_ids:
+        if not retry:
             break
-        ids = np.concatenate(retry_ids)
-        centres = np.concatenate(retry_c)
+        ids = np.concatenate([t[0] for t in retry])
+        centres = np.concatenate([t[1] for t in retry])
         search = np.full(len(ids), 2.0)
-        cls = np.minimum(np.concatenate(retry_cls), len(_SIZES) - 1)
+        cls = np.minimum(np.concatenate([t[2] for t in retry]), len(_SIZES) - 1)
     return parts
 
 
@@ -785,40 +939,83 @@ def detect_blobs(image: np.ndarray, config: BlobConfig = BlobConfig()) -> Blobs:
     keep = np.flatnonzero(~small & ~large)[: config.max_blobs]
     if len(keep) == 0:
         return _assemble([], config, rejected)[0]
-    parts = _refine_all(image, centres[keep], extent[keep], half[keep] + 2.0, config, stats.noise_sigma)
+    parts = _refine_all(
+        (image,),
+        np.zeros(len(keep), np.int64),
+        centres[keep],
+        extent[keep],
+        half[keep] + 2.0,
+        config,
+        (stats.noise_sigma,),
+    )
     return _assemble(parts, config, rejected)[0]
+
+
+def detect_in_windows(
+    images: tuple[np.ndarray, ...],
+    which: np.ndarray,
+    centres_px: np.ndarray,
+    reach_px: np.ndarray,
+    config: BlobConfig = BlobConfig(),
+    *,
+    search_px: np.ndarray | float = 4.0,
+    noise_sigmas: tuple[float, ...] | None = None,
+) -> tuple[tuple[Blobs, np.ndarray], ...]:
+    """Refine the regions expected at `centres_px` only (no full-frame search), all images' windows in one
+    batch: the window tracker's detector (`tracking.stereo.track_stereo`).
+
+    Args:
+        images: (H, W) uint8 images, all the same size (e.g. the left and right image of a pair).
+        which: (K,) int: the image each window is in.
+        centres_px: (K, 2) predicted centres, px.
+        reach_px: (K,) how far from its centre a region's weighting disc and its neighbours' reach went last
+            time, px (the window is sized from it).
+        config: detector settings (the same tests as `detect_blobs`).
+        search_px: how far from the prediction the region may be, px (scalar or (K,)).
+        noise_sigmas: each image's noise, gray levels (None: measured on a sparse grid of each image).
+    Returns:
+        Per image: (Blobs of its windows whose region passed every test, in window order; (K_i,) int index into
+        the K windows of each blob). Regions rejected (or not found) are in each `Blobs.rejected`.
+    """
+    for img in images:
+        _check_image(img)
+    if len({img.shape for img in images}) > 1:
+        raise ValueError(f"images: expected the same size, got {[img.shape for img in images]}")
+    c = np.asarray(centres_px, dtype=np.float64).reshape(-1, 2)
+    n = len(c)
+    which = np.broadcast_to(np.asarray(which, dtype=np.int64), (n,))
+    reach = np.broadcast_to(np.asarray(reach_px, dtype=np.float64), (n,))
+    search = np.broadcast_to(np.asarray(search_px, dtype=np.float64), (n,))
+    if noise_sigmas is None:
+        noise_sigmas = tuple(frame_stats(img, config)[0].noise_sigma for img in images)
+    if n == 0:
+        return tuple(_assemble([], config, []) for _ in images)
+    extent = 2.0 * (reach + search + 1.0 + config.margin_px) + 1.0
+    parts = _refine_all(tuple(images), which, c, extent, search + 1.0, config, tuple(noise_sigmas))
+    out = []
+    for i in range(len(images)):
+        mine = [(sel[which[sel] == i], r.take(which[sel] == i)) for sel, r in parts]
+        out.append(_assemble([(sel, r) for sel, r in mine if len(sel)], config, []))
+    return tuple(out)
 
 
 def detect_blobs_in_windows(
     image: np.ndarray,
     centres_px: np.ndarray,
-    radii_px: np.ndarray,
+    reach_px: np.ndarray,
     config: BlobConfig = BlobConfig(),
     *,
     search_px: np.ndarray | float = 4.0,
     noise_sigma: float | None = None,
 ) -> tuple[Blobs, np.ndarray]:
-    """Refine the regions expected at `centres_px` only (no full-frame search): the window tracker's detector.
-
-    Args:
-        image: (H, W) uint8.
-        centres_px: (K, 2) predicted centres, px.
-        radii_px: (K,) the regions' last weighting-disc radii, px (the window is sized from them).
-        config: detector settings (the same tests as `detect_blobs`).
-        search_px: how far from the prediction the region may be, px (scalar or (K,)).
-        noise_sigma: the frame noise, gray levels (None: measured on a sparse grid of this frame).
-    Returns:
-        (Blobs of the windows whose region passed every test, in window order; (K',) int index of each blob's
-        window). Regions rejected (or not found) are in `Blobs.rejected`.
-    """
-    _check_image(image)
+    """`detect_in_windows` on one image: (Blobs in window order, (K',) window index of each blob)."""
     c = np.asarray(centres_px, dtype=np.float64).reshape(-1, 2)
-    r = np.broadcast_to(np.asarray(radii_px, dtype=np.float64), (len(c),))
-    search = np.broadcast_to(np.asarray(search_px, dtype=np.float64), (len(c),))
-    if len(c) == 0:
-        return _assemble([], config, [])
-    if noise_sigma is None:
-        noise_sigma = frame_stats(image, config)[0].noise_sigma
-    extent = 2.0 * (r + search + 2.0 + config.margin_px) + 1.0
-    parts = _refine_all(image, c, extent, search + 1.0, config, float(noise_sigma))
-    return _assemble(parts, config, [])
+    return detect_in_windows(
+        (image,),
+        np.zeros(len(c), np.int64),
+        c,
+        reach_px,
+        config,
+        search_px=search_px,
+        noise_sigmas=None if noise_sigma is None else (float(noise_sigma),),
+    )[0]

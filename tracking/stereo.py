@@ -2,7 +2,9 @@
 
 1. Undistort and rectify the centroids of both images (`cv2.undistortPoints` with R1/P1, R2/P2 of
    `cv2.stereoRectify`): corresponding points then lie on the same row, disparity d = x_left - x_right > 0.
-2. Candidate pairs: |y_left - y_right| <= max_epipolar_px and min_disparity_px <= d <= max_disparity_px.
+2. Candidate pairs: |y_left - y_right| <= max_epipolar_px and min_disparity_px <= d <= max_disparity_px, and
+   (where both blobs have an area) areas within a factor max_area_ratio (both images of one sphere are about the
+   same size; a reflection on the same epipolar line usually is not).
 3. Global one-to-one assignment (`scipy.optimize.linear_sum_assignment`) minimising the squared epipolar
    error, infeasible pairs gated out; then ties on the same epipolar band (crossing pairs whose swap fits the rows
    as well, within `ordering_tie_px`) are resolved by the ordering constraint (points on a smooth surface keep
@@ -131,6 +133,7 @@ class StereoConfig:
         ordering: resolve same-row ambiguities with the ordering constraint.
         ordering_tie_px: two crossing matches are swapped to restore the order only when the swapped pairs'
             total epipolar error is within this many px of the original's (a tie at the detector's noise level).
+        max_area_ratio: largest ratio of the two blobs' areas for a pair (ignored where an area is unknown).
     """
 
     min_disparity_px: float = 10.0
@@ -139,6 +142,7 @@ class StereoConfig:
     max_reprojection_px: float = 1.5
     ordering: bool = True
     ordering_tie_px: float = 0.1
+    max_area_ratio: float = 1.6
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -156,6 +160,8 @@ class StereoConfig:
             )
         if self.max_epipolar_px <= 0:
             raise ValueError(f"StereoConfig.max_epipolar_px: expected > 0, got {self.max_epipolar_px!r}")
+        if self.max_area_ratio < 1:
+            raise ValueError(f"StereoConfig.max_area_ratio: expected >= 1, got {self.max_area_ratio!r}")
         if self.ordering_tie_px < 0:
             raise ValueError(f"StereoConfig.ordering_tie_px: expected >= 0, got {self.ordering_tie_px!r}")
         if self.max_reprojection_px <= 0:
@@ -284,6 +290,8 @@ def match_and_triangulate(
         & (disp >= config.min_disparity_px)
         & (disp <= config.max_disparity_px)
     )
+    ratio = np.abs(np.log(left.area_px[:, None] / right.area_px[None, :]))
+    feasible &= ~(ratio > math.log(config.max_area_ratio))  # NaN (area unknown) passes
     rows = np.flatnonzero(feasible.any(axis=1))
     if len(rows) == 0:
         return StereoPoints.empty()
