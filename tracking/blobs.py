@@ -36,7 +36,7 @@ see `SHAPE_RANGES_NOTE` below for the figures the defaults were set from.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from functools import lru_cache
 from typing import Literal
 
@@ -256,6 +256,7 @@ class Blobs:
         weight_radius_px: (K,) radius of the disc the centroid was weighted over, px.
         asymmetry: (K,) point-reflection asymmetry of the spot's weights (large: cut by an occluder).
         rejected: the regions looked at and dropped (None: not recorded).
+        noise_sigma: the image's noise estimate, gray levels (NaN: not measured).
     """
 
     centroids_px: np.ndarray
@@ -270,10 +271,12 @@ class Blobs:
     weight_radius_px: np.ndarray | None = None
     asymmetry: np.ndarray | None = None
     rejected: RejectedRegions | None = None
+    noise_sigma: float = math.nan
 
     def __post_init__(self) -> None:
         c = np.asarray(self.centroids_px, dtype=np.float64).reshape(-1, 2)
         object.__setattr__(self, "centroids_px", c)
+        object.__setattr__(self, "noise_sigma", float(self.noise_sigma))
         for name in (
             "area_px",
             "circularity",
@@ -925,7 +928,7 @@ def detect_blobs(image: np.ndarray, config: BlobConfig = BlobConfig()) -> Blobs:
     centres, half, count, _ = _candidates(image, config, stats, bg_map)
     rejected: list = []
     if len(centres) == 0:
-        return _assemble([], config, rejected)[0]
+        return replace(_assemble([], config, rejected)[0], noise_sigma=stats.noise_sigma)
     # Hot pixels and noise specks (far below the smallest area) and huge glare are dropped unrefined.
     small = count < 0.5 * config.min_area_px
     extent = 2.0 * (1.4 * half + 3.0 + config.margin_px) + 1.0
@@ -938,7 +941,7 @@ def detect_blobs(image: np.ndarray, config: BlobConfig = BlobConfig()) -> Blobs:
             )
     keep = np.flatnonzero(~small & ~large)[: config.max_blobs]
     if len(keep) == 0:
-        return _assemble([], config, rejected)[0]
+        return replace(_assemble([], config, rejected)[0], noise_sigma=stats.noise_sigma)
     parts = _refine_all(
         (image,),
         np.zeros(len(keep), np.int64),
@@ -948,7 +951,7 @@ def detect_blobs(image: np.ndarray, config: BlobConfig = BlobConfig()) -> Blobs:
         config,
         (stats.noise_sigma,),
     )
-    return _assemble(parts, config, rejected)[0]
+    return replace(_assemble(parts, config, rejected)[0], noise_sigma=stats.noise_sigma)
 
 
 def detect_in_windows(
@@ -995,7 +998,8 @@ def detect_in_windows(
     out = []
     for i in range(len(images)):
         mine = [(sel[which[sel] == i], r.take(which[sel] == i)) for sel, r in parts]
-        out.append(_assemble([(sel, r) for sel, r in mine if len(sel)], config, []))
+        blobs, index = _assemble([(sel, r) for sel, r in mine if len(sel)], config, [])
+        out.append((replace(blobs, noise_sigma=float(noise_sigmas[i])), index))
     return tuple(out)
 
 

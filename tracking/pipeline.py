@@ -18,10 +18,17 @@ import numpy as np
 from scipy.spatial.distance import cdist
 
 from mri.model import PatientModel
-from tracking.blobs import BlobConfig, Blobs, detect_blobs
+from tracking.blobs import BlobConfig, Blobs
 from tracking.labelling import LabelConfig, LabelState, find_tool, label_markers
 from tracking.registration import BreastRegistration, fit_breast, fit_rigid
-from tracking.stereo import StereoConfig, StereoPoints, StereoRig, match_and_triangulate
+from tracking.stereo import (
+    StereoConfig,
+    StereoPoints,
+    StereoRig,
+    StereoTrackState,
+    WindowConfig,
+    track_stereo,
+)
 from tracking.tool import ToolDefinition
 
 LABELLING_METHODS = ("production", "paper-distance", "paper-permutation")
@@ -34,6 +41,7 @@ class PipelineConfig:
 
     Attributes:
         blobs, stereo, labelling: the stage configurations.
+        windows: window tracking of known markers in the blob stage (`tracking.stereo.track_stereo`).
         labelling_method: "production" | "paper-distance" | "paper-permutation".
         registration: "tps" | "rigid".
         tps_smoothing: TPS lambda >= 0.
@@ -43,6 +51,7 @@ class PipelineConfig:
 
     blobs: BlobConfig = field(default_factory=BlobConfig)
     stereo: StereoConfig = field(default_factory=StereoConfig)
+    windows: WindowConfig = field(default_factory=WindowConfig)
     labelling: LabelConfig = field(default_factory=LabelConfig)
     labelling_method: Literal["production", "paper-distance", "paper-permutation"] = "production"
     registration: Literal["tps", "rigid"] = "tps"
@@ -146,9 +155,11 @@ class FrameResult:
 
 @dataclass(frozen=True)
 class PipelineState:
-    """Carried from frame to frame: the labelling state and the number of frames processed."""
+    """Carried from frame to frame: the labelling state, the blob stage's window-tracking state and the number of
+    frames processed."""
 
     label_state: LabelState | None = None
+    optics: StereoTrackState | None = None  # blob/stereo stage: the markers tracked in windows
     frames: int = 0
     method: str = ""
     last_tool: ToolPose | None = None  # the last tool pose and when it was seen (for 3-marker tracking)
@@ -185,14 +196,23 @@ def process_frame(
     if state is None or state.method != config.labelling_method:
         state = PipelineState(method=config.labelling_method)
 
-    t0 = time.perf_counter()
-    blobs_left = detect_blobs(left, config.blobs)
-    blobs_right = detect_blobs(right, config.blobs)
-    stage["blobs"] = _ms(t0)
-
-    t0 = time.perf_counter()
-    points = match_and_triangulate(context.rig, blobs_left, blobs_right, config.stereo)
-    stage["stereo"] = _ms(t0)
+    # Blob and stereo stages: windows around the markers already known, a full-frame search when due.
+    expected = None
+    if context.model is not None:
+        expected = len(context.model.markers_mm) + (4 if context.tool is not None else 0)
+    tracked = track_stereo(
+        context.rig,
+        left,
+        right,
+        state.optics,
+        blobs=config.blobs,
+        stereo=config.stereo,
+        windows=config.windows,
+        expected_points=expected,
+    )
+    blobs_left, blobs_right, points = tracked.blobs_left, tracked.blobs_right, tracked.points
+    stage["blobs"] = tracked.detect_ms
+    stage["stereo"] = tracked.match_ms
     pts = points.points_mm
     m = len(pts)
 
@@ -312,6 +332,7 @@ def process_frame(
     seen = tool_pose is not None
     return result, PipelineState(
         label_state=label_state,
+        optics=tracked.state,
         frames=state.frames + 1,
         method=config.labelling_method,
         last_tool=tool_pose if seen else state.last_tool,

@@ -17,13 +17,14 @@
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, fields
 
 import cv2
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from tracking.blobs import Blobs
+from tracking.blobs import BlobConfig, Blobs, detect_blobs, detect_in_windows
 from tracking.calibration import StereoCalibration
 
 _UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-8)
@@ -308,7 +309,24 @@ def match_and_triangulate(
     order = np.argsort(li)
     li, ri = li[order], ri[order]
 
-    d = disp[li, ri]
+    return _triangulate_assigned(rig, left, right, li, ri, rl, rr, config)
+
+
+def _triangulate_assigned(
+    rig: StereoRig,
+    left: Blobs,
+    right: Blobs,
+    li: np.ndarray,
+    ri: np.ndarray,
+    rl: np.ndarray,
+    rr: np.ndarray,
+    config: StereoConfig,
+) -> StereoPoints:
+    """Triangulate the assigned pairs (left blob li[m] with right blob ri[m]; rl, rr: all rectified centroids)
+    in the rectified frame and keep those that reproject within max_reprojection_px."""
+    uv_l, uv_r = left.centroids_px, right.centroids_px
+    d = rl[li, 0] - rr[ri, 0]
+    dy = rl[li, 1] - rr[ri, 1]
     z = -rig.P2[0, 3] / (d - (rig.P1[0, 2] - rig.P2[0, 2]))
     f, cx, cy = rig.P1[0, 0], rig.P1[0, 2], rig.P1[1, 2]
     y_mean = 0.5 * (rl[li, 1] + rr[ri, 1])
@@ -326,7 +344,7 @@ def match_and_triangulate(
         left_index=li[keep],
         right_index=ri[keep],
         disparity_px=d[keep],
-        epipolar_px=dy[li, ri][keep],
+        epipolar_px=dy[keep],
         flagged=(left.touching[li] | right.touching[ri])[keep],
     )
 
@@ -340,3 +358,274 @@ def triangulate_pairs(rig: StereoRig, uv_left: np.ndarray, uv_right: np.ndarray)
     X = cv2.triangulatePoints(rig.P1, rig.P2, rl.T, rr.T)
     p_rect = (X[:3] / X[3]).T
     return p_rect @ rig.R1
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# window tracking: known markers are searched where they are expected, not in the whole frame
+
+
+@dataclass(frozen=True)
+class WindowConfig:
+    """When and how `track_stereo` searches windows instead of whole frames.
+
+    Attributes:
+        enabled: False = every frame is a full-frame search (detect_blobs + match_and_triangulate).
+        full_every: a full-frame search at least every this many frames (new and returning markers are found
+            within this many frames).
+        full_every_missing: ... or every this many frames while fewer points are tracked than expected (a
+            caller that knows how many markers there should be passes `expected_points`).
+        search_px: how far from its predicted position (last position plus velocity) a marker may be found, px,
+            plus half its speed (px/frame).
+        max_speed_px: a marker predicted to move more than this (px/frame) forces a full-frame search.
+    """
+
+    enabled: bool = True
+    full_every: int = 10
+    full_every_missing: int = 3
+    search_px: float = 3.0
+    max_speed_px: float = 40.0
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.enabled, (bool, np.bool_)):
+            raise ValueError(f"WindowConfig.enabled: expected true or false, got {self.enabled!r}")
+        for name in ("full_every", "full_every_missing"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+                raise ValueError(f"WindowConfig.{name}: expected an integer >= 1, got {value!r}")
+        for name in ("search_px", "max_speed_px"):
+            value = getattr(self, name)
+            if (
+                isinstance(value, bool)
+                or not isinstance(value, (int, float))
+                or not math.isfinite(value)
+                or value <= 0
+            ):
+                raise ValueError(f"WindowConfig.{name}: expected a number > 0, got {value!r}")
+
+    @classmethod
+    def from_dict(cls, values: dict) -> WindowConfig:
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ValueError(f"WindowConfig: unknown key(s) {unknown}; expected some of {sorted(known)}")
+        return cls(**values)
+
+
+@dataclass(frozen=True)
+class StereoTrackState:
+    """What `track_stereo` carries from one frame to the next (immutable; the caller passes it back).
+
+    Attributes:
+        uv_left, uv_right: (M, 2) the tracked points' centroids in the last frame, px.
+        velocity_left, velocity_right: (M, 2) their image velocities, px/frame.
+        reach_left, reach_right: (M,) how far their weighting discs and neighbours' reach went, px.
+        noise_left, noise_right: the images' noise at the last full-frame search, gray levels.
+        since_full: frames since the last full-frame search (0: this state comes from one).
+        configs: the (BlobConfig, StereoConfig, WindowConfig) it was made with (a change forces a full search).
+    """
+
+    uv_left: np.ndarray
+    uv_right: np.ndarray
+    velocity_left: np.ndarray
+    velocity_right: np.ndarray
+    reach_left: np.ndarray
+    reach_right: np.ndarray
+    noise_left: float
+    noise_right: float
+    since_full: int
+    configs: tuple = ()
+
+    def __len__(self) -> int:
+        return len(self.uv_left)
+
+
+@dataclass(frozen=True)
+class TrackedFrame:
+    """One frame of `track_stereo`.
+
+    Attributes:
+        blobs_left, blobs_right: the blobs found (window frames: only the tracked markers' windows).
+        points: the triangulated points.
+        state: the state to pass with the next frame.
+        full_frame: this frame was a full-frame search.
+        reason: why it was ("" for a window frame): "start", "config", "schedule", "missing", "lost", ...
+        detect_ms, match_ms: wall time of detection and of matching + triangulation.
+    """
+
+    blobs_left: Blobs
+    blobs_right: Blobs
+    points: StereoPoints
+    state: StereoTrackState
+    full_frame: bool
+    reason: str
+    detect_ms: float
+    match_ms: float
+
+
+def _reach(blobs: Blobs, index: np.ndarray) -> np.ndarray:
+    rw = blobs.weight_radius_px[index]
+    r_half = np.sqrt(np.maximum(blobs.area_px[index], 1.0) / math.pi)
+    reach = 2.0 * rw - r_half
+    return np.where(np.isfinite(reach), reach, 8.0)
+
+
+def _state_from(
+    points: StereoPoints,
+    left: Blobs,
+    right: Blobs,
+    previous: StereoTrackState | None,
+    configs: tuple,
+    since_full: int,
+    noise: tuple[float, float],
+) -> StereoTrackState:
+    uv_l, uv_r = points.uv_left, points.uv_right
+    vel_l = np.zeros_like(uv_l)
+    vel_r = np.zeros_like(uv_r)
+    if previous is not None and len(previous) and len(uv_l):
+        # Keep the velocity of a point that was tracked before (nearest prediction within a few px).
+        pred = previous.uv_left + previous.velocity_left
+        d = np.linalg.norm(uv_l[:, None] - pred[None], axis=2)
+        j = d.argmin(axis=1)
+        near = d[np.arange(len(uv_l)), j] < 6.0
+        vel_l[near] = uv_l[near] - previous.uv_left[j[near]]
+        vel_r[near] = uv_r[near] - previous.uv_right[j[near]]
+    return StereoTrackState(
+        uv_left=uv_l,
+        uv_right=uv_r,
+        velocity_left=vel_l,
+        velocity_right=vel_r,
+        reach_left=_reach(left, points.left_index),
+        reach_right=_reach(right, points.right_index),
+        noise_left=float(noise[0]),
+        noise_right=float(noise[1]),
+        since_full=since_full,
+        configs=configs,
+    )
+
+
+def track_stereo(
+    rig: StereoRig,
+    left: np.ndarray,
+    right: np.ndarray,
+    state: StereoTrackState | None,
+    *,
+    blobs: BlobConfig | None = None,
+    stereo: StereoConfig = StereoConfig(),
+    windows: WindowConfig = WindowConfig(),
+    expected_points: int | None = None,
+) -> TrackedFrame:
+    """Blobs and 3-D points of one stereo pair, searching only windows around the known markers where possible.
+
+    A window frame predicts each tracked point (last centroid plus velocity, in both images), refines the region
+    found in a window around each prediction (`detect_in_windows`: the same tests as the full detector) and
+    triangulates the pairs it already knows (epipolar, disparity, area and reprojection gates). Any point not
+    found, rejected, found twice, too fast or failing a gate makes it a full-frame frame (`detect_blobs` +
+    `match_and_triangulate`) instead, as do the schedule (`windows.full_every`, or `full_every_missing` while
+    fewer than `expected_points` are tracked), a new config and the first frame.
+
+    Args:
+        rig: the stereo rig.
+        left, right: (H, W) uint8 images.
+        state: the previous frame's `TrackedFrame.state`, or None.
+        blobs, stereo, windows: detector (None: BlobConfig()), matcher and tracking settings.
+        expected_points: how many points the caller expects (None: unknown).
+    Returns:
+        TrackedFrame.
+    """
+    blobs = BlobConfig() if blobs is None else blobs
+    configs = (blobs, stereo, windows)
+    reason = ""
+    if state is None:
+        reason = "start"
+    elif state.configs != configs:
+        reason = "config"
+    elif not windows.enabled:
+        reason = "disabled"
+    elif len(state) == 0:
+        reason = "nothing tracked"
+    else:
+        missing = expected_points is not None and len(state) < expected_points
+        every = windows.full_every_missing if missing else windows.full_every
+        if state.since_full + 1 >= every:
+            reason = "missing" if missing else "schedule"
+        elif (
+            max(
+                float(np.abs(state.velocity_left).max(initial=0.0)),
+                float(np.abs(state.velocity_right).max(initial=0.0)),
+            )
+            > windows.max_speed_px
+        ):
+            reason = "fast"
+    t0 = time.perf_counter()
+    if not reason:
+        m = len(state)
+        pred = np.vstack([state.uv_left + state.velocity_left, state.uv_right + state.velocity_right])
+        speed = np.concatenate(
+            [np.linalg.norm(state.velocity_left, axis=1), np.linalg.norm(state.velocity_right, axis=1)]
+        )
+        search = windows.search_px + 0.5 * speed
+        which = np.repeat([0, 1], m)
+        (bl, il), (br, ir) = detect_in_windows(
+            (left, right),
+            which,
+            pred,
+            np.concatenate([state.reach_left, state.reach_right]),
+            blobs,
+            search_px=search,
+            noise_sigmas=(state.noise_left, state.noise_right),
+        )
+        t1 = time.perf_counter()
+        ir = ir - m
+        ok = len(il) == m and len(ir) == m
+        if ok:
+            # Each window's region must lie near its prediction and be no other window's region.
+            off_l = np.linalg.norm(bl.centroids_px - pred[:m], axis=1)
+            off_r = np.linalg.norm(br.centroids_px - pred[m:], axis=1)
+            ok = bool(np.all(off_l <= search[:m] + 2.0) and np.all(off_r <= search[m:] + 2.0))
+            ok = ok and _distinct(bl.centroids_px) and _distinct(br.centroids_px)
+        if ok:
+            li = ri = np.arange(m)
+            rl = rig.rectify(bl.centroids_px, camera="left")
+            rr = rig.rectify(br.centroids_px, camera="right")
+            dy = rl[:, 1] - rr[:, 1]
+            disp = rl[:, 0] - rr[:, 0]
+            ratio = np.abs(np.log(bl.area_px / br.area_px))
+            gates = (
+                (np.abs(dy) <= stereo.max_epipolar_px)
+                & (disp >= stereo.min_disparity_px)
+                & (disp <= stereo.max_disparity_px)
+                & ~(ratio > math.log(stereo.max_area_ratio))
+            )
+            if gates.all():
+                points = _triangulate_assigned(rig, bl, br, li, ri, rl, rr, stereo)
+                if len(points) == m:
+                    new = StereoTrackState(
+                        uv_left=points.uv_left,
+                        uv_right=points.uv_right,
+                        velocity_left=points.uv_left - state.uv_left,
+                        velocity_right=points.uv_right - state.uv_right,
+                        reach_left=_reach(bl, points.left_index),
+                        reach_right=_reach(br, points.right_index),
+                        noise_left=state.noise_left,
+                        noise_right=state.noise_right,
+                        since_full=state.since_full + 1,
+                        configs=configs,
+                    )
+                    t2 = time.perf_counter()
+                    return TrackedFrame(bl, br, points, new, False, "", (t1 - t0) * 1e3, (t2 - t1) * 1e3)
+        reason = "lost"
+    t0 = time.perf_counter()
+    bl, br = detect_blobs(left, blobs), detect_blobs(right, blobs)
+    t1 = time.perf_counter()
+    points = match_and_triangulate(rig, bl, br, stereo)
+    new = _state_from(points, bl, br, state, configs, 0, (bl.noise_sigma, br.noise_sigma))
+    t2 = time.perf_counter()
+    return TrackedFrame(bl, br, points, new, True, reason, (t1 - t0) * 1e3, (t2 - t1) * 1e3)
+
+
+def _distinct(uv: np.ndarray, min_px: float = 1.0) -> bool:
+    if len(uv) < 2:
+        return True
+    d = np.linalg.norm(uv[:, None] - uv[None], axis=2)
+    d[np.diag_indices(len(uv))] = np.inf
+    return bool(d.min() > min_px)
