@@ -160,6 +160,7 @@ class PipelineState:
 
     label_state: LabelState | None = None
     optics: StereoTrackState | None = None  # blob/stereo stage: the markers tracked in windows
+    optics_hints: np.ndarray | None = None  # (H, 3) camera mm: where markers missing last frame are expected
     frames: int = 0
     method: str = ""
     last_tool: ToolPose | None = None  # the last tool pose and when it was seen (for 3-marker tracking)
@@ -209,6 +210,7 @@ def process_frame(
         stereo=config.stereo,
         windows=config.windows,
         expected_points=expected,
+        hints_mm=state.optics_hints,
     )
     blobs_left, blobs_right, points = tracked.blobs_left, tracked.blobs_right, tracked.points
     stage["blobs"] = tracked.detect_ms
@@ -333,11 +335,29 @@ def process_frame(
     return result, PipelineState(
         label_state=label_state,
         optics=tracked.state,
+        optics_hints=_missing_marker_hints(result, context),
         frames=state.frames + 1,
         method=config.labelling_method,
         last_tool=tool_pose if seen else state.last_tool,
         last_tool_t=float(t_capture) if seen else state.last_tool_t,
     )
+
+
+def _missing_marker_hints(result: FrameResult, context: PipelineContext) -> np.ndarray | None:
+    """Where this frame's missing markers should be (camera mm), for the next frame's window search: missing
+    breast markers mapped by the registration, tool markers not seen placed by the tool pose. None: no model, or
+    missing markers with nothing to place them by (the blob stage then searches whole frames more often)."""
+    if context.model is None or (result.missing and result.registration is None):
+        return None
+    hints = []
+    if result.missing:
+        hints.append(result.registration.apply(context.model.markers_mm[list(result.missing)]))
+    if result.tool is not None and context.tool is not None:
+        unseen = np.asarray(result.tool.point_indices) < 0
+        if unseen.any():
+            T = result.tool.T_camera_tool  # noqa: N806
+            hints.append(context.tool.markers_mm[unseen] @ T[:3, :3].T + T[:3, 3])
+    return np.vstack(hints).reshape(-1, 3) if hints else np.zeros((0, 3))
 
 
 def _track_tool_three(

@@ -513,6 +513,7 @@ def track_stereo(
     stereo: StereoConfig = StereoConfig(),
     windows: WindowConfig = WindowConfig(),
     expected_points: int | None = None,
+    hints_mm: np.ndarray | None = None,
 ) -> TrackedFrame:
     """Blobs and 3-D points of one stereo pair, searching only windows around the known markers where possible.
 
@@ -528,7 +529,11 @@ def track_stereo(
         left, right: (H, W) uint8 images.
         state: the previous frame's `TrackedFrame.state`, or None.
         blobs, stereo, windows: detector (None: BlobConfig()), matcher and tracking settings.
-        expected_points: how many points the caller expects (None: unknown).
+        expected_points: how many points the caller expects (None: unknown); while fewer are tracked and no
+            hints are given, full-frame searches come every `windows.full_every_missing` frames.
+        hints_mm: (H, 3) where markers not tracked now are expected (left-camera frame, mm; e.g. missing breast
+            markers mapped by the last registration): window frames also search windows at their projections
+            and add those found in both images; a hint not found does not force a full-frame search.
     Returns:
         TrackedFrame.
     """
@@ -544,7 +549,7 @@ def track_stereo(
     elif len(state) == 0:
         reason = "nothing tracked"
     else:
-        missing = expected_points is not None and len(state) < expected_points
+        missing = expected_points is not None and len(state) < expected_points and hints_mm is None
         every = windows.full_every_missing if missing else windows.full_every
         if state.since_full + 1 >= every:
             reason = "missing" if missing else "schedule"
@@ -558,62 +563,10 @@ def track_stereo(
             reason = "fast"
     t0 = time.perf_counter()
     if not reason:
-        m = len(state)
-        pred = np.vstack([state.uv_left + state.velocity_left, state.uv_right + state.velocity_right])
-        speed = np.concatenate(
-            [np.linalg.norm(state.velocity_left, axis=1), np.linalg.norm(state.velocity_right, axis=1)]
-        )
-        search = windows.search_px + 0.5 * speed
-        which = np.repeat([0, 1], m)
-        (bl, il), (br, ir) = detect_in_windows(
-            (left, right),
-            which,
-            pred,
-            np.concatenate([state.reach_left, state.reach_right]),
-            blobs,
-            search_px=search,
-            noise_sigmas=(state.noise_left, state.noise_right),
-        )
-        t1 = time.perf_counter()
-        ir = ir - m
-        ok = len(il) == m and len(ir) == m
-        if ok:
-            # Each window's region must lie near its prediction and be no other window's region.
-            off_l = np.linalg.norm(bl.centroids_px - pred[:m], axis=1)
-            off_r = np.linalg.norm(br.centroids_px - pred[m:], axis=1)
-            ok = bool(np.all(off_l <= search[:m] + 2.0) and np.all(off_r <= search[m:] + 2.0))
-            ok = ok and _distinct(bl.centroids_px) and _distinct(br.centroids_px)
-        if ok:
-            li = ri = np.arange(m)
-            rl = rig.rectify(bl.centroids_px, camera="left")
-            rr = rig.rectify(br.centroids_px, camera="right")
-            dy = rl[:, 1] - rr[:, 1]
-            disp = rl[:, 0] - rr[:, 0]
-            ratio = np.abs(np.log(bl.area_px / br.area_px))
-            gates = (
-                (np.abs(dy) <= stereo.max_epipolar_px)
-                & (disp >= stereo.min_disparity_px)
-                & (disp <= stereo.max_disparity_px)
-                & ~(ratio > math.log(stereo.max_area_ratio))
-            )
-            if gates.all():
-                points = _triangulate_assigned(rig, bl, br, li, ri, rl, rr, stereo)
-                if len(points) == m:
-                    new = StereoTrackState(
-                        uv_left=points.uv_left,
-                        uv_right=points.uv_right,
-                        velocity_left=points.uv_left - state.uv_left,
-                        velocity_right=points.uv_right - state.uv_right,
-                        reach_left=_reach(bl, points.left_index),
-                        reach_right=_reach(br, points.right_index),
-                        noise_left=state.noise_left,
-                        noise_right=state.noise_right,
-                        since_full=state.since_full + 1,
-                        configs=configs,
-                    )
-                    t2 = time.perf_counter()
-                    return TrackedFrame(bl, br, points, new, False, "", (t1 - t0) * 1e3, (t2 - t1) * 1e3)
-        reason = "lost"
+        frame = _window_frame(rig, left, right, state, blobs, stereo, windows, configs, hints_mm, t0)
+        if frame is not None:
+            return frame
+    reason = reason or "lost"
     t0 = time.perf_counter()
     bl, br = detect_blobs(left, blobs), detect_blobs(right, blobs)
     t1 = time.perf_counter()
@@ -621,6 +574,118 @@ def track_stereo(
     new = _state_from(points, bl, br, state, configs, 0, (bl.noise_sigma, br.noise_sigma))
     t2 = time.perf_counter()
     return TrackedFrame(bl, br, points, new, True, reason, (t1 - t0) * 1e3, (t2 - t1) * 1e3)
+
+
+def _window_frame(
+    rig: StereoRig,
+    left: np.ndarray,
+    right: np.ndarray,
+    state: StereoTrackState,
+    blobs: BlobConfig,
+    stereo: StereoConfig,
+    windows: WindowConfig,
+    configs: tuple,
+    hints_mm: np.ndarray | None,
+    t0: float,
+) -> TrackedFrame | None:
+    """The window frame of `track_stereo`, or None when a tracked point is lost (a full-frame search follows)."""
+    m = len(state)
+    pred_l = state.uv_left + state.velocity_left
+    pred_r = state.uv_right + state.velocity_right
+    speed_l = np.linalg.norm(state.velocity_left, axis=1)
+    speed_r = np.linalg.norm(state.velocity_right, axis=1)
+    reach_l, reach_r = state.reach_left, state.reach_right
+    search_l = windows.search_px + 0.5 * speed_l
+    search_r = windows.search_px + 0.5 * speed_r
+    n_hint = 0
+    if hints_mm is not None and len(hints_mm):
+        # Hinted markers: windows at their projections, clear of the tracked ones, inside both images.
+        hl = rig.project(np.asarray(hints_mm, dtype=np.float64).reshape(-1, 3), camera="left")
+        hr = rig.project(np.asarray(hints_mm, dtype=np.float64).reshape(-1, 3), camera="right")
+        w, h = (float(v) for v in rig.calib.image_size)
+        inside = np.all((hl >= 0) & (hl < (w, h)) & (hr >= 0) & (hr < (w, h)), axis=1)
+        typical = float(np.median(np.concatenate([reach_l, reach_r]))) if m else 12.0
+        if m:
+            clear_l = np.linalg.norm(hl[:, None] - pred_l[None], axis=2).min(axis=1) > typical
+            clear_r = np.linalg.norm(hr[:, None] - pred_r[None], axis=2).min(axis=1) > typical
+            inside &= clear_l & clear_r
+        hl, hr = hl[inside], hr[inside]
+        n_hint = len(hl)
+        if n_hint:
+            pred_l, pred_r = np.vstack([pred_l, hl]), np.vstack([pred_r, hr])
+            reach_l = np.concatenate([reach_l, np.full(n_hint, typical)])
+            reach_r = np.concatenate([reach_r, np.full(n_hint, typical)])
+            search_l = np.concatenate([search_l, np.full(n_hint, 2.0 * windows.search_px)])
+            search_r = np.concatenate([search_r, np.full(n_hint, 2.0 * windows.search_px)])
+    n = m + n_hint
+    (bl, il), (br, ir) = detect_in_windows(
+        (left, right),
+        np.repeat([0, 1], n),
+        np.vstack([pred_l, pred_r]),
+        np.concatenate([reach_l, reach_r]),
+        blobs,
+        search_px=np.concatenate([search_l, search_r]),
+        noise_sigmas=(state.noise_left, state.noise_right),
+    )
+    t1 = time.perf_counter()
+    ir = ir - n
+    # window -> blob (-1: nothing that passed); each region near its prediction and no other window's
+    at_l = np.full(n, -1)
+    at_l[il] = np.arange(len(il))
+    at_r = np.full(n, -1)
+    at_r[ir] = np.arange(len(ir))
+    if np.any(at_l[:m] < 0) or np.any(at_r[:m] < 0):
+        return None
+    found = (at_l >= 0) & (at_r >= 0)
+    win = np.flatnonzero(found)
+    li, ri = at_l[win], at_r[win]
+    near_l = np.linalg.norm(bl.centroids_px[li] - pred_l[win], axis=1) <= search_l[win] + 2.0
+    near_r = np.linalg.norm(br.centroids_px[ri] - pred_r[win], axis=1) <= search_r[win] + 2.0
+    if not (np.all(near_l[:m]) and np.all(near_r[:m])):
+        return None
+    keep = near_l & near_r
+    win, li, ri = win[keep], li[keep], ri[keep]
+    if not (_distinct(bl.centroids_px[li]) and _distinct(br.centroids_px[ri])):
+        return None
+    rl = rig.rectify(bl.centroids_px, camera="left")
+    rr = rig.rectify(br.centroids_px, camera="right")
+    dy = rl[li, 1] - rr[ri, 1]
+    disp = rl[li, 0] - rr[ri, 0]
+    ratio = np.abs(np.log(bl.area_px[li] / br.area_px[ri]))
+    gates = (
+        (np.abs(dy) <= stereo.max_epipolar_px)
+        & (disp >= stereo.min_disparity_px)
+        & (disp <= stereo.max_disparity_px)
+        & ~(ratio > math.log(stereo.max_area_ratio))
+    )
+    if not np.all(gates[win < m]):
+        return None
+    win, li, ri = win[gates], li[gates], ri[gates]
+    points = _triangulate_assigned(rig, bl, br, li, ri, rl, rr, stereo)
+    tracked_kept = np.isin(np.arange(m), win[np.isin(li, points.left_index)])
+    if not tracked_kept.all():
+        return None
+    # Velocities: the tracked points' moves; hinted newcomers start at rest.
+    prev_l = np.vstack([state.uv_left, pred_l[m:]])
+    prev_r = np.vstack([state.uv_right, pred_r[m:]])
+    source = win[np.searchsorted(li, points.left_index)] if len(points) else np.zeros(0, np.int64)
+    is_old = source < m
+    vel_l = np.where(is_old[:, None], points.uv_left - prev_l[source], 0.0)
+    vel_r = np.where(is_old[:, None], points.uv_right - prev_r[source], 0.0)
+    new = StereoTrackState(
+        uv_left=points.uv_left,
+        uv_right=points.uv_right,
+        velocity_left=vel_l,
+        velocity_right=vel_r,
+        reach_left=_reach(bl, points.left_index),
+        reach_right=_reach(br, points.right_index),
+        noise_left=state.noise_left,
+        noise_right=state.noise_right,
+        since_full=state.since_full + 1,
+        configs=configs,
+    )
+    t2 = time.perf_counter()
+    return TrackedFrame(bl, br, points, new, False, "", (t1 - t0) * 1e3, (t2 - t1) * 1e3)
 
 
 def _distinct(uv: np.ndarray, min_px: float = 1.0) -> bool:
