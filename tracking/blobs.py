@@ -28,9 +28,21 @@ Rejected regions are kept with a reason (`Blobs.rejected`) for the GUI and `loca
 `detect_blobs_in_windows` runs steps 3-5 only, in windows around predicted positions: the window tracker of
 `tracking.stereo.track_stereo` (markers already known are searched where they are expected, not in the frame).
 
-Default shape limits, measured on every appearance of `tracking.sim.camera.MARKER_APPEARANCES` (with the standard
-scene's hot pixels, streaks and glare; `app.bench.optics.shape_ranges` prints them; 20-marker scenes, 4 seeds):
-see `SHAPE_RANGES_NOTE` below for the figures the defaults were set from.
+Default shape limits, measured on every appearance of `tracking.sim.camera.MARKER_APPEARANCES` with the standard
+scene's hot pixels, streaks and glare (`python -m app.bench.optics shapes`: 4 scenes of 20 markers per appearance,
+sphere radii 3-5 mm at 400-440 mm, i.e. 7-11 px; both images):
+
+| measure | markers, all appearances | nuisances (area 6..4000 px, contrast >= 40) | default |
+|---|---|---|---|
+| inertia ratio | 0.80 (defocus) .. 1.00 | 0.002 .. 0.88 | min_inertia_ratio 0.5 |
+| circularity | 0.968 (defocus) .. 0.998 | 0.07 .. 0.69 | min_circularity 0.92, max 1.1 |
+| fill | 0.68 (soft-noisy) .. 0.95 | 0.05 .. 0.42 | min_fill 0.6 |
+| asymmetry (flag) | 0.005 .. 0.59 (soft-noisy) | - | max_asymmetry 0.8 |
+| coma (flag) | 0 .. 0.005 (defocus) | - | max_coma 0.006 |
+
+Every nuisance fails circularity and fill by a margin; inertia (0.5) rejects streaks and two merged markers whose
+centres are more than a radius apart. A dark bar cutting a marker (appearance "occluded", and occlusions=4 on
+every appearance): ~94 % of the cut regions flagged or rejected; the rest lie within 0.38 px of the truth.
 """
 
 from __future__ import annotations
@@ -50,8 +62,6 @@ _LARGEST = _SIZES[-1]
 _RING = np.array([[1, 1, 1], [1, 0, 1], [1, 1, 1]], np.uint8)
 _SQUARE2 = np.ones((2, 2), np.uint8)
 _NB = np.array([(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1)], np.int64)
-
-SHAPE_RANGES_NOTE = """(filled in from measurements; see app.bench.optics.shape_ranges)"""
 
 # Rejection reasons (RejectedRegions.reason).
 REASONS = (
