@@ -491,6 +491,7 @@ def _refine(
     search_px: np.ndarray,
     config: BlobConfig,
     sigma: np.ndarray,
+    spawn: list | None = None,
 ) -> _Refined:
     """Measure the region nearest each expected centre in its window (vectorised over windows of one size).
 
@@ -500,6 +501,9 @@ def _refine(
         search_px: (K,) how far from the expected centre the region's peak may be (a soft preference), px.
         config: detector settings.
         sigma: (K,) the image noise, gray levels.
+        spawn: if a list, the other regions in the windows (at their own window's cut, at least min_area_px)
+            are appended to it as (u, v, half-extent) rows in image px: candidates of their own (two markers whose
+            soft edges merged into one candidate region).
     """
     k, size, _ = raw.shape
     h, w = image_hw
@@ -555,7 +559,7 @@ def _refine(
         bright = sub >= (np.float32(config.cut_fraction) * np.maximum(contrast, 1.0))[:, None, None]
     # Connected regions of all windows at once, side by side with an empty column between windows
     # (4-connected, so a thin dark bar across a spot splits it).
-    _, labels = cv2.connectedComponents(_wide(bright.view(np.uint8), pad=1), connectivity=4)
+    n_labels, labels = cv2.connectedComponents(_wide(bright.view(np.uint8), pad=1), connectivity=4)
     labels = _unwide(labels, k, pad=1)
     # The region is the one at the peak (any labelled pixel of its 3x3 neighbourhood).
     nby = np.clip(py[:, None] + _NB[None, :, 0], 0, size - 1)
@@ -616,6 +620,24 @@ def _refine(
         asymmetry=nan,
     )
     # The centroid stage only for regions that pass the shape tests (and are whole in their window).
+    if spawn is not None and n_labels > k + 1:
+        # Every region's size and centroid (labels are unique over the batch), those that are no window's own.
+        flat_lab = labels.ravel()
+        size_of = np.bincount(flat_lab, minlength=n_labels).astype(np.float64)
+        win_of = np.repeat(np.arange(k), size * size)
+        xs = np.tile(np.tile(coord, size), k) + np.repeat(x0, size * size)
+        ys = np.tile(np.repeat(coord, size), k) + np.repeat(y0, size * size)
+        sx = np.bincount(flat_lab, weights=xs, minlength=n_labels)
+        sy = np.bincount(flat_lab, weights=ys, minlength=n_labels)
+        first = np.full(n_labels, -1)
+        first[flat_lab[::-1]] = win_of[::-1]
+        cand = np.zeros(n_labels, bool)
+        cand[1:] = size_of[1:] >= config.min_area_px
+        cand[own_label[found]] = False
+        for lab in np.flatnonzero(cand):
+            spawn.append(
+                (sx[lab] / size_of[lab], sy[lab] / size_of[lab], math.sqrt(size_of[lab] / math.pi) + 2.0)
+            )
     go = np.flatnonzero((_reasons(out, config) == "") & ~cut_by_window)
     if len(go) == 0:
         return out
@@ -877,10 +899,12 @@ def _refine_all(
     search: np.ndarray,
     config: BlobConfig,
     sigmas: tuple[float, ...],
+    spawn: list | None = None,
 ) -> list[tuple[np.ndarray, _Refined]]:
     """Refine every centre (in image `which`, all images the same size) in the smallest window class that holds
     `extent` (full window side, px), all windows of a class in one batch whatever their image; regions that turn
-    out larger than their window are refined again in a larger class. Returns [(candidate indices, _Refined)]."""
+    out larger than their window are refined again in a larger class. Returns [(candidate indices, _Refined)].
+    With `spawn` (one image only), other regions seen in the windows are appended to it (see `_refine`)."""
     parts: list[tuple[np.ndarray, _Refined]] = []
     hw = images[0].shape
     largest = int(min(hw)) if min(hw) % 2 else int(min(hw)) - 1
@@ -905,7 +929,7 @@ def _refine_all(
             raw = np.concatenate(raws) if len(raws) > 1 else raws[0]
             x0 = np.concatenate(xs) if len(xs) > 1 else xs[0]
             y0 = np.concatenate(ys) if len(ys) > 1 else ys[0]
-            r = _refine(raw, x0, y0, hw, centres[sel], search[sel], config, sig[which[ids[sel]]])
+            r = _refine(raw, x0, y0, hw, centres[sel], search[sel], config, sig[which[ids[sel]]], spawn)
             again = r.too_small & (c + 1 < len(_SIZES)) & (size < largest)
             if again.any():
                 # the next class that holds the weighting disc and its neighbours' reach about the centroid found
@@ -952,6 +976,7 @@ def detect_blobs(image: np.ndarray, config: BlobConfig = BlobConfig()) -> Blobs:
     keep = np.flatnonzero(~small & ~large)[: config.max_blobs]
     if len(keep) == 0:
         return replace(_assemble([], config, rejected)[0], noise_sigma=stats.noise_sigma)
+    spawn: list = []
     parts = _refine_all(
         (image,),
         np.zeros(len(keep), np.int64),
@@ -960,7 +985,38 @@ def detect_blobs(image: np.ndarray, config: BlobConfig = BlobConfig()) -> Blobs:
         half[keep] + 2.0,
         config,
         (stats.noise_sigma,),
+        spawn,
     )
+    # Regions a candidate's window showed beside its own (e.g. two markers merged at the candidate cut) that no
+    # candidate has found: candidates of their own, refined once more.
+    if spawn:
+        found = np.concatenate([r.centroid[r.found] for _, r in parts]) if parts else np.zeros((0, 2))
+        found_r = np.concatenate([np.sqrt(r.area[r.found] / math.pi) for _, r in parts]) if parts else np.zeros(0)
+        extra = np.array(spawn, dtype=np.float64)
+        if len(found):
+            d = np.linalg.norm(extra[:, None, :2] - found[None], axis=2) - found_r[None]
+            extra = extra[d.min(axis=1) > 0.0]  # not inside a region already found
+        if len(extra):
+            # one candidate per region seen from several windows
+            order = np.lexsort((extra[:, 1], extra[:, 0]))
+            extra = extra[order]
+            keep_e = np.ones(len(extra), bool)
+            for i in range(len(extra)):
+                if keep_e[i]:
+                    close = np.linalg.norm(extra[i + 1 :, :2] - extra[i, :2], axis=1) < 2.0
+                    keep_e[i + 1 :][close] = False
+            extra = extra[keep_e]
+            n0 = len(keep)
+            more = _refine_all(
+                (image,),
+                np.zeros(len(extra), np.int64),
+                extra[:, :2],
+                2.0 * (1.4 * extra[:, 2] + 3.0 + config.margin_px) + 1.0,
+                extra[:, 2],
+                config,
+                (stats.noise_sigma,),
+            )
+            parts += [(sel + n0, r) for sel, r in more]
     return replace(_assemble(parts, config, rejected)[0], noise_sigma=stats.noise_sigma)
 
 

@@ -2,14 +2,18 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from tracking.blobs import BlobConfig, Blobs, detect_blobs
+from app.bench.optics import evaluate_appearance
+from tracking.blobs import REASONS, BlobConfig, Blobs, detect_blobs, detect_blobs_in_windows, frame_stats
 from tracking.calibration import simulated_calibration
 from tracking.sim.camera import (
+    MARKER_APPEARANCES,
     STANDARD_NUISANCES,
     RenderConfig,
     _draw_disc,
@@ -18,6 +22,8 @@ from tracking.sim.camera import (
     marker_scene,
     project_points,
     render_stereo,
+    render_stereo_info,
+    with_nuisances,
 )
 
 
@@ -219,3 +225,187 @@ def test_centroids_on_a_sloping_background():
     b = detect_blobs(img)
     assert len(b) == 8
     assert _match(b.centroids_px, centres).max() < 0.06
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# the appearance family: defaults only (THE RULE: the defaults hold on every model, not the one they were tuned on)
+
+AIMED = [n for n in MARKER_APPEARANCES if n != "soft-noisy"]  # soft-noisy: beyond the information limit
+
+
+@pytest.mark.parametrize("name", AIMED)
+def test_defaults_find_every_unhidden_marker_accurately_and_nothing_else(name):
+    calib = simulated_calibration()
+    errors, found, total = [], 0, 0
+    for seed in range(3):
+        rng = np.random.default_rng(seed)
+        centres, radii = marker_scene(20, rng=rng, radius_mm=(3.0, 4.0, 5.0)[seed])
+        pair = render_stereo_info(
+            calib, centres, radii, rng=rng, config=with_nuisances(MARKER_APPEARANCES[name])
+        )
+        for img, truth in ((pair.left, pair.truth_left), (pair.right, pair.truth_right)):
+            b = detect_blobs(img)
+            ok = truth.drawn & ~truth.cut
+            d = _match(b.centroids_px, truth.uv_px[ok])
+            total += int(ok.sum())
+            found += int(np.sum(d < 0.5))
+            errors.extend(d[d < 0.5])
+            # every blob is a marker (hot pixels, streaks and glare are all rejected, with a reason)
+            near = _match(truth.uv_px[truth.drawn], b.centroids_px)
+            assert near.max() < 3.0, (name, seed)
+            assert not np.any(b.touching[near < 0.5]) or name == "occluded"
+            assert len(b.rejected) > 0 and set(b.rejected.reason) <= set(REASONS)
+    assert found / total >= 0.995, (name, found, total)
+    assert np.sqrt(np.mean(np.square(errors))) <= 0.05, name
+
+
+def test_soft_noisy_is_at_the_information_limit():
+    # dim soft spots (peaks 100-250) under noise sigma 8: centroid RMS ~0.05 px (Cramer-Rao ~0.04-0.06 for the
+    # dimmest); every marker is still found and nothing else
+    row = evaluate_appearance("soft-noisy", seeds=3)
+    assert row.found == row.markers and row.spurious == 0
+    assert 0.03 < row.centroid_rms_px < 0.07
+
+
+def test_auto_cut_at_the_same_fraction_of_a_dim_and_a_saturated_marker():
+    img = np.full((200, 400), 12, np.uint8)
+    dim, bright = RenderConfig(appearance="soft", rim_falloff=0.0), MARKER_APPEARANCES["saturated"]
+    _draw_disc_like(img, dim, 100.3, 100.6, 10.0, 95.0)
+    _draw_disc_like(img, bright, 300.7, 100.2, 10.0, 255.0)
+    b = detect_blobs(img)
+    assert len(b) == 2
+    order = np.argsort(b.centroids_px[:, 0])
+    # both regions are ~ the disc (half height is at the radius for both profiles), whatever the peak
+    np.testing.assert_allclose(b.area_px[order], np.pi * 10.0**2, rtol=0.08)
+    assert b.peak[order][0] < 110 and b.peak[order][1] > 250
+    # a fixed cut tuned to the bright one misses the dim one; one tuned to the dim one is off on the bright one
+    assert len(detect_blobs(img, BlobConfig(threshold_mode="fixed", threshold=200))) == 1
+    f = detect_blobs(img, BlobConfig(threshold_mode="fixed", threshold=40))
+    assert len(f) == 2 and f.area_px.max() > 1.15 * np.pi * 10.0**2
+
+
+def _draw_disc_like(img, cfg, u, v, r, peak):
+    from tracking.sim.camera import _draw_marker
+
+    _draw_marker(img, u, v, r, peak, replace(cfg, background=12.0, noise_sigma=0.0))
+
+
+def test_rejected_regions_say_why():
+    img = np.full((300, 600), 12, np.uint8)
+    cfg = RenderConfig(noise_sigma=0)
+    _draw_streak(img, np.random.default_rng(1), cfg, np.array([[450.0, 150.0, 40.0]]))
+    img[20, 20] = 255  # hot pixel
+    _draw_disc(img, 450.0, 150.0, 8.0, 235.0, cfg)  # a marker
+    _draw_disc(img, 520.0, 250.0, 45.0, 240.0, cfg)  # glare too big to be a marker
+    b = detect_blobs(img, BlobConfig(reject_border=False))
+    assert len(b) == 1 and np.allclose(b.centroids_px[0], [450.0, 150.0], atol=0.05)
+    reasons = b.rejected.counts()
+    assert reasons.get("small", 0) >= 1  # the hot pixel
+    assert reasons.get("large", 0) >= 1  # the glare
+    assert {"inertia", "circularity", "fill"} & set(reasons)  # the streak
+    assert len(b.rejected.centroids_px) == len(b.rejected.reason) == len(b.rejected.area_px)
+
+
+def test_touching_markers_are_flagged_and_isolated_ones_are_not():
+    # a pair whose soft edges meet (gap 1 px), a pair 6 px apart, and a lone marker
+    img = _disc_image([(80.0, 60.0), (99.0, 60.0), (180.0, 60.0), (205.0, 60.0), (300.0, 60.0)], [9.0] * 5)
+    b = detect_blobs(img)
+    order = np.argsort(b.centroids_px[:, 0])
+    flags = b.touching[order].tolist()
+    assert len(b) == 5
+    assert flags == [True, True, False, False, False], flags
+    # the close pair's centroids stay near their truth (their light is kept apart) ...
+    assert _match(b.centroids_px, np.array([[180.0, 60.0], [205.0, 60.0]])).max() < 0.05
+
+
+def test_discs_merged_into_one_region_are_rejected_not_centred_between():
+    img = _disc_image([(100.0, 60.0), (112.0, 60.0)], [8.0, 8.0], noise=1.0)
+    b = detect_blobs(img)
+    assert len(b) == 0 and b.rejected.reason[0] in ("inertia", "circularity", "fill")
+
+
+@pytest.mark.parametrize("name", ["default", "saturated", "soft", "defocus", "blur", "harsh"])
+def test_markers_cut_by_the_needle_are_flagged_rejected_or_still_accurate(name):
+    calib = simulated_calibration()
+    cfg = replace(with_nuisances(MARKER_APPEARANCES[name]), occlusions=4)
+    cut, flagged, worst = 0, 0, 0.0
+    for seed in range(3):
+        rng = np.random.default_rng(seed)
+        centres, radii = marker_scene(20, rng=rng, radius_mm=(3.0, 4.0, 5.0)[seed])
+        pair = render_stereo_info(calib, centres, radii, rng=rng, config=cfg)
+        for img, truth in ((pair.left, pair.truth_left), (pair.right, pair.truth_right)):
+            b = detect_blobs(img)
+            for i in np.flatnonzero(truth.cut):
+                cut += 1
+                d = np.linalg.norm(b.centroids_px - truth.uv_px[i], axis=1) if len(b) else np.array([np.inf])
+                j = int(np.argmin(d))
+                if d[j] > 3.0 or b.touching[j]:
+                    flagged += 1  # rejected (nothing reported there) or flagged
+                else:
+                    worst = max(worst, float(d[j]))
+    assert cut == 24
+    assert flagged >= 0.75 * cut, (flagged, cut)
+    assert worst < 0.5, worst  # reported unflagged only when (still nearly) right
+
+
+def test_a_hot_pixel_on_a_dim_marker_does_not_pull_its_centroid():
+    img = np.full((100, 100), 12, np.uint8)
+    cfg = RenderConfig(appearance="soft", rim_falloff=0.35, noise_sigma=0)
+    _draw_disc_like(img, cfg, 50.3, 49.6, 7.0, 110.0)
+    clean = detect_blobs(img).centroids_px[0]
+    img[49, 55] = 255  # 5 px off centre, on the spot
+    hot = detect_blobs(img)
+    assert len(hot) == 1
+    assert np.linalg.norm(hot.centroids_px[0] - clean) < 0.01  # 0.11 px without the despeckle
+
+
+@pytest.mark.parametrize("name", ["default", "soft", "defocus", "vignette"])
+def test_window_refinement_agrees_with_the_full_frame(name):
+    calib = simulated_calibration()
+    rng = np.random.default_rng(7)
+    centres, radii = marker_scene(15, rng=rng)
+    img, _ = render_stereo(calib, centres, radii, rng=rng, config=with_nuisances(MARKER_APPEARANCES[name]))
+    full = detect_blobs(img)
+    reach = 2 * full.weight_radius_px - np.sqrt(full.area_px / np.pi)
+    shifted = full.centroids_px + [1.3, -0.8]  # a prediction off by a move
+    win, index = detect_blobs_in_windows(img, shifted, reach, noise_sigma=full.noise_sigma)
+    np.testing.assert_array_equal(index, np.arange(len(full)))
+    # the same regions; the windows' backgrounds come from other pixels, so within the noise (aim 0.05 px)
+    np.testing.assert_allclose(win.centroids_px, full.centroids_px, atol=0.03)
+    # a window with nothing in it reports "no region", not a blob
+    empty, idx = detect_blobs_in_windows(img, np.array([[30.0, 30.0]]), np.array([12.0]))
+    assert (
+        len(empty) == 0
+        and len(idx) == 0
+        and empty.rejected.reason in (("no region",), ("faint",), ("small",))
+    )
+
+
+def test_noise_and_background_measured_from_the_frame():
+    for sigma, grad in ((1.0, 0.0), (5.0, 60.0), (8.0, 0.0)):
+        img, _ = render_stereo(
+            simulated_calibration(),
+            np.zeros((0, 3)),
+            [],
+            rng=np.random.default_rng(0),
+            config=RenderConfig(noise_sigma=sigma, background_gradient=grad),
+        )
+        stats, bg_map = frame_stats(img)
+        assert stats.noise_sigma == pytest.approx(sigma, rel=0.15)  # the gradient is not taken for noise
+        assert (bg_map is None) == (grad == 0.0)
+        if bg_map is not None:
+            assert np.abs(bg_map.astype(float) - img.astype(float)).mean() < sigma
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"threshold_mode": "otsu"}, "threshold_mode: expected one of"),
+        ({"cut_fraction": 0.99}, r"cut_fraction: expected 0.05..0.95"),
+        ({"min_inertia_ratio": 1.5}, r"min_inertia_ratio: expected 0..1"),
+        ({"max_asymmetry": -1.0}, "max_asymmetry: expected a finite number >= 0"),
+    ],
+)
+def test_new_config_rules(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        BlobConfig(**kwargs)

@@ -3,18 +3,26 @@ deterministic per rng, with occlusion and nuisances."""
 
 from __future__ import annotations
 
+import math
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
 from tracking.blobs import BlobConfig, detect_blobs
 from tracking.calibration import simulated_calibration
 from tracking.sim.camera import (
+    MARKER_APPEARANCES,
     STANDARD_NUISANCES,
     RenderConfig,
     SimScene,
+    appearance_config,
+    marker_peak,
     marker_scene,
     project_points,
     render_stereo,
+    render_stereo_info,
+    with_nuisances,
 )
 
 CALIB = simulated_calibration()
@@ -195,3 +203,166 @@ def test_render_config_rules(kwargs, match):
 def test_project_points_camera_name_checked():
     with pytest.raises(ValueError, match="camera: expected 'left' or 'right'"):
         project_points(CALIB, np.zeros((1, 3)) + [0, 0, 400], camera="middle")
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# marker appearances
+
+
+def _spot(
+    config: RenderConfig, *, radius: float = 9.0, peak: float = 200.0, u: float = 40.3, v: float = 39.6
+):
+    """One marker drawn on an empty background of `config` (no noise), and its truth."""
+    from tracking.sim.camera import _draw_marker
+
+    img = np.full((80, 80), int(config.background), np.uint8)
+    a = math.radians(config.motion_blur_deg or 0.0)
+    blur = (math.cos(a), math.sin(a)) if config.motion_blur_px else None
+    _draw_marker(img, u, v, radius, peak, replace(config, noise_sigma=0.0), blur_dir=blur)
+    return img
+
+
+def _moments(img: np.ndarray, background: float):
+    w = np.maximum(img.astype(float) - background, 0.0)
+    ys, xs = np.mgrid[: img.shape[0], : img.shape[1]]
+    m = w.sum()
+    cx, cy = (w * xs).sum() / m, (w * ys).sum() / m
+    cov = (
+        np.array(
+            [
+                [(w * (xs - cx) ** 2).sum(), (w * (xs - cx) * (ys - cy)).sum()],
+                [(w * (xs - cx) * (ys - cy)).sum(), (w * (ys - cy) ** 2).sum()],
+            ]
+        )
+        / m
+    )
+    return cx, cy, cov
+
+
+def test_default_appearance_is_todays_render():
+    assert MARKER_APPEARANCES["default"] == RenderConfig()
+    assert appearance_config("default") is MARKER_APPEARANCES["default"]
+    assert appearance_config("soft", noise_sigma=5.0).noise_sigma == 5.0
+    with pytest.raises(ValueError, match="marker appearance: expected one of"):
+        appearance_config("glossy")
+
+
+@pytest.mark.parametrize("appearance", ["flat", "saturated", "soft", "defocus"])
+@pytest.mark.parametrize("blur", [0.0, 2.0, 6.0])
+def test_every_spot_is_centred_on_its_truth(appearance, blur):
+    # the intensity centroid of a noise-free spot is the projected centre (the blur streak's midpoint)
+    base = {"flat": RenderConfig(), "saturated": MARKER_APPEARANCES["saturated"]}.get(
+        appearance, RenderConfig(appearance=appearance, rim_falloff=0.35)
+    )
+    for deg in (0.0, 35.0, 120.0):
+        cfg = replace(base, motion_blur_px=blur, motion_blur_deg=deg)
+        cx, cy, cov = _moments(_spot(cfg), cfg.background)
+        assert abs(cx - 40.3) < 0.02 and abs(cy - 39.6) < 0.02, (appearance, blur, deg, cx, cy)
+
+
+def test_motion_blur_stretches_the_spot_along_its_direction():
+    still = _moments(_spot(RenderConfig(appearance="defocus")), 12.0)[2]
+    for deg in (0.0, 60.0):
+        cov = _moments(
+            _spot(RenderConfig(appearance="defocus", motion_blur_px=6.0, motion_blur_deg=deg)), 12.0
+        )[2]
+        d = np.array([math.cos(math.radians(deg)), math.sin(math.radians(deg))])
+        along, across = d @ cov @ d, np.array([-d[1], d[0]]) @ cov @ np.array([-d[1], d[0]])
+        # a uniform streak of length L adds L^2 / 12 along it (sampled: (n+1)/(n-1) of that), nothing across
+        assert along - d @ still @ d == pytest.approx(36.0 / 12.0, rel=0.15)
+        assert across == pytest.approx(np.trace(still) / 2, rel=0.05)
+
+
+def test_defocused_spot_is_gaussian_of_the_configured_width():
+    cfg = RenderConfig(appearance="defocus", defocus_frac=0.5)
+    cov = _moments(_spot(cfg, radius=8.0, peak=240.0), cfg.background)[2]
+    assert np.sqrt(np.diag(cov)) == pytest.approx([4.0, 4.0], rel=0.05)  # sigma = 0.5 * radius
+
+
+def test_soft_spot_peaks_below_saturation_and_dims_with_distance():
+    cfg = MARKER_APPEARANCES["soft"]
+    pts = np.array([[0.0, -40.0, 300.0], [0.0, 0.0, 400.0], [0.0, 40.0, 600.0]])
+    pair = render_stereo_info(
+        CALIB, pts, 5.0, rng=np.random.default_rng(0), config=replace(cfg, noise_sigma=0)
+    )
+    for truth, img in ((pair.truth_left, pair.left), (pair.truth_right, pair.right)):
+        assert np.all((truth.peak >= cfg.min_intensity) & (truth.peak <= cfg.marker_intensity))
+        # the same marker (same film) seen nearer is brighter: peaks fall as 1/Z^2 until clipped
+        same_film = [marker_peak(cfg, z, 0) for z in (300.0, 400.0, 600.0)]
+        assert same_film[0] >= same_film[1] > same_film[2]
+        assert img.max() < 255
+        u, v = truth.uv_px[1]
+        assert img[int(round(v)), int(round(u))] == pytest.approx(truth.peak[1], abs=3)
+    # peaks spread over 100-250 across markers (film differs per marker)
+    peaks = [marker_peak(cfg, 400.0, i) for i in range(20)]
+    assert min(peaks) < 130 and max(peaks) > 220
+
+
+def test_background_gradient_and_vignetting_levels():
+    flat = RenderConfig(noise_sigma=0.0)
+    grad = render_stereo(
+        CALIB,
+        np.zeros((0, 3)),
+        [],
+        rng=np.random.default_rng(0),
+        config=replace(flat, background_gradient=60.0),
+    )[0].astype(float)
+    assert grad[:, -10:].mean() - grad[:, :10].mean() == pytest.approx(60.0 * 0.985, abs=2.0)  # along +u
+    vig = render_stereo(
+        CALIB, np.zeros((0, 3)), [], rng=np.random.default_rng(0), config=replace(flat, vignetting=60.0)
+    )[0].astype(float)
+    assert vig[355:365, 635:645].mean() - vig[:5, :5].mean() == pytest.approx(60.0, abs=2.0)
+
+
+def test_occluder_bars_cut_the_markers_the_truth_names():
+    c, r = marker_scene(12, rng=np.random.default_rng(4))
+    cfg = RenderConfig(noise_sigma=0.0, occlusions=3)
+    pair = render_stereo_info(CALIB, c, r, rng=np.random.default_rng(1), config=cfg)
+    clean = render_stereo_info(CALIB, c, r, rng=np.random.default_rng(1), config=replace(cfg, occlusions=0))
+    for truth, img, ref in (
+        (pair.truth_left, pair.left, clean.left),
+        (pair.truth_right, pair.right, clean.right),
+    ):
+        assert truth.cut.sum() == 3
+        for i in range(len(c)):
+            u, v = truth.uv_px[i]
+            box = (slice(int(v) - 12, int(v) + 13), slice(int(u) - 12, int(u) + 13))
+            darker = np.count_nonzero(img[box].astype(int) < ref[box].astype(int) - 50)
+            assert (darker > 3) == bool(truth.cut[i]), (i, darker)
+
+
+def test_every_named_appearance_renders_and_detects():
+    c, r = marker_scene(10, rng=np.random.default_rng(3))
+    for name, cfg in MARKER_APPEARANCES.items():
+        pair = render_stereo_info(CALIB, c, r, rng=np.random.default_rng(0), config=with_nuisances(cfg))
+        for img, truth in ((pair.left, pair.truth_left), (pair.right, pair.truth_right)):
+            assert img.dtype == np.uint8 and truth.drawn.all()
+            b = detect_blobs(img)
+            ok = ~truth.cut
+            assert _nearest(truth.uv_px[ok], b.centroids_px).max() < 0.3, name
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"appearance": "glossy"}, "appearance: expected one of"),
+        ({"min_intensity": 250.0}, "min_intensity: expected None or a number 0..marker_intensity"),
+        ({"shoulder_frac": 0.0}, r"shoulder_frac: expected a number 0.05..2"),
+        ({"motion_blur_px": -1.0}, r"motion_blur_px: expected 0..50 px"),
+        ({"motion_blur_deg": float("nan")}, "motion_blur_deg: expected a finite number"),
+        ({"vignetting": 300.0}, r"vignetting: expected a number 0..255"),
+        ({"occlusions": -1}, "occlusions: expected an integer >= 0"),
+    ],
+)
+def test_appearance_config_rules(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        RenderConfig(**kwargs)
+
+
+def test_with_nuisances_adds_the_standard_scene():
+    cfg = with_nuisances(replace(MARKER_APPEARANCES["soft"], hot_pixels=5))
+    assert cfg.hot_pixels == 5 + STANDARD_NUISANCES.hot_pixels and cfg.appearance == "soft"
+    assert (
+        cfg.specular_blobs == STANDARD_NUISANCES.specular_blobs
+        and cfg.glare_discs == STANDARD_NUISANCES.glare_discs
+    )
