@@ -854,6 +854,12 @@ def _assemble(
         )
     index = np.concatenate([s for s, _, _ in kept])
     perm = np.argsort(index, kind="stable")
+    # One region reached from two candidates (a noisy spot's seed split in two) is one blob: keep the first.
+    cents = np.concatenate([r.centroid[m] for _, r, m in kept])[perm]
+    if len(cents) > 1:
+        d = np.linalg.norm(cents[:, None] - cents[None], axis=2)
+        dup = np.any(np.triu(d < 1.0, 1), axis=0)
+        perm = perm[~dup]
 
     def cat(name: str) -> np.ndarray:
         return np.concatenate([getattr(r, name)[m] for _, r, m in kept])[perm]
@@ -991,7 +997,9 @@ def detect_blobs(image: np.ndarray, config: BlobConfig = BlobConfig()) -> Blobs:
     # candidate has found: candidates of their own, refined once more.
     if spawn:
         found = np.concatenate([r.centroid[r.found] for _, r in parts]) if parts else np.zeros((0, 2))
-        found_r = np.concatenate([np.sqrt(r.area[r.found] / math.pi) for _, r in parts]) if parts else np.zeros(0)
+        found_r = (
+            np.concatenate([np.sqrt(r.area[r.found] / math.pi) for _, r in parts]) if parts else np.zeros(0)
+        )
         extra = np.array(spawn, dtype=np.float64)
         if len(found):
             d = np.linalg.norm(extra[:, None, :2] - found[None], axis=2) - found_r[None]

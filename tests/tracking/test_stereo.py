@@ -7,10 +7,27 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from app.bench.optics import evaluate_appearance
 from tracking.blobs import BlobConfig, Blobs, detect_blobs
 from tracking.calibration import simulated_calibration
-from tracking.sim.camera import STANDARD_NUISANCES, RenderConfig, marker_scene, project_points, render_stereo
-from tracking.stereo import StereoConfig, StereoPoints, StereoRig, match_and_triangulate, triangulate_pairs
+from tracking.sim.camera import (
+    MARKER_APPEARANCES,
+    STANDARD_NUISANCES,
+    RenderConfig,
+    marker_scene,
+    project_points,
+    render_stereo,
+    with_nuisances,
+)
+from tracking.stereo import (
+    StereoConfig,
+    StereoPoints,
+    StereoRig,
+    WindowConfig,
+    match_and_triangulate,
+    track_stereo,
+    triangulate_pairs,
+)
 
 CALIB = simulated_calibration()
 RIG = StereoRig.from_calibration(CALIB)
@@ -203,3 +220,132 @@ def test_vertical_rig_rejected():
     vertical = replace(calib, R=np.eye(3), T=np.array([0.0, -65.0, 0.0]))
     with pytest.raises(ValueError, match="horizontal stereo pair"):
         StereoRig.from_calibration(vertical)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# the appearance family: 3-D error against the depth-noise prediction, defaults only
+
+
+@pytest.mark.parametrize("name", ["default", "soft", "defocus", "blur", "vignette", "noisy", "harsh"])
+def test_3d_error_at_400mm_within_1p5x_the_prediction_from_centroid_noise(name):
+    row = evaluate_appearance(name, seeds=3)
+    assert row.spurious == 0 and row.found == row.markers
+    # dZ = Z^2 / (f B) * sigma_d, sigma_d from the measured centroid noise (sqrt(2) x per axis)
+    assert row.error_3d_rms_mm <= 1.5 * row.depth_predicted_mm, row
+    assert row.depth_predicted_mm > 0.01  # the noise is real, so the comparison means something
+
+
+def test_pairs_of_very_different_size_are_not_matched():
+    pts = np.array([[0.0, 0.0, 400.0]])
+    uv_l, uv_r = project_points(CALIB, pts, camera="left"), project_points(CALIB, pts, camera="right")
+    left = Blobs(uv_l, [200.0], [1.0], [0.9])
+    for area, n in ((230.0, 1), (500.0, 0)):
+        right = Blobs(uv_r, [area], [1.0], [0.9])
+        assert len(match_and_triangulate(RIG, left, right)) == n
+    assert len(match_and_triangulate(RIG, left, right, StereoConfig(max_area_ratio=3.0))) == 1
+    with pytest.raises(ValueError, match="max_area_ratio: expected >= 1"):
+        StereoConfig(max_area_ratio=0.5)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# window tracking
+
+
+def _moving_frames(name: str, n_frames: int, *, seed: int = 0, hide=None, n_markers: int = 14):
+    """Rendered pairs of markers swaying a few mm; hide(k) -> (N,) visibility for frame k."""
+    rng = np.random.default_rng(seed)
+    centres, radii = marker_scene(n_markers, rng=rng, radius_mm=4.5)
+    cfg = with_nuisances(MARKER_APPEARANCES[name])
+    frames = []
+    for k in range(n_frames):
+        c = centres + [1.5 * np.sin(k / 6.0), 1.0 * np.cos(k / 9.0), 0.6 * np.sin(k / 4.0)]
+        vis = None if hide is None else hide(k)
+        left, right = render_stereo(
+            CALIB, c, radii, rng=np.random.default_rng([seed, k]), config=cfg, visible=vis
+        )
+        frames.append((left, right, c, vis))
+    return frames
+
+
+@pytest.mark.parametrize("name", ["default", "soft", "defocus", "soft-blur"])
+def test_window_frames_give_the_full_frame_points(name):
+    state = None
+    kinds = []
+    for left, right, c, _ in _moving_frames(name, 24):
+        tf = track_stereo(RIG, left, right, state)
+        state = tf.state
+        kinds.append(tf.reason or "window")
+        full = match_and_triangulate(RIG, detect_blobs(left), detect_blobs(right))
+        assert len(tf.points) == len(full) == 14
+        dist, _ = _nearest(tf.points.points_mm, c)
+        assert dist.max() < 0.3
+        d_full, _ = _nearest(tf.points.points_mm, full.points_mm)
+        assert d_full.max() < 0.25  # the same 3-D points as a full-frame search (within the noise)
+    # a full-frame search at the start and every 10th frame, windows in between
+    assert kinds[0] == "start" and kinds[10] == kinds[20] == "schedule"
+    assert kinds.count("window") == 21
+
+
+def test_a_lost_marker_forces_a_full_frame_search_and_a_new_one_is_found_on_schedule():
+    def hide(k):
+        v = np.ones(14, bool)
+        if 5 <= k < 8:
+            v[3] = False  # hidden for three frames
+        if k < 12:
+            v[9] = False  # appears at frame 12
+        return v
+
+    state, reasons, counts = None, [], []
+    for left, right, _, _ in _moving_frames("default", 22, hide=hide):
+        tf = track_stereo(RIG, left, right, state)
+        state = tf.state
+        reasons.append(tf.reason)
+        counts.append(len(tf.points))
+    assert reasons[5] == "lost" and counts[5] == 12  # lost at once: searched in the whole frame
+    # marker 3 is back at frame 8 and marker 9 appears at 12: not searched for by windows, both found by the
+    # next scheduled search, 10 frames after the last one
+    assert counts[8:15] == [12] * 7 and reasons[6:15] == [""] * 9
+    assert reasons[15] == "schedule" and counts[15:] == [14] * 7
+    # with the number of expected points given, searches come every 3rd frame while one is missing
+    state, reasons = None, []
+    for left, right, _, _ in _moving_frames("default", 8, hide=lambda k: np.arange(14) != 9):
+        tf = track_stereo(RIG, left, right, state, expected_points=14)
+        state = tf.state
+        reasons.append(tf.reason)
+    assert reasons == ["start", "", "", "missing", "", "", "missing", ""]
+
+
+def test_hinted_markers_are_found_in_windows_when_they_return():
+    def hide(k):
+        v = np.ones(14, bool)
+        v[3] = not (2 <= k < 5)
+        return v
+
+    frames = _moving_frames("soft", 8, hide=hide)
+    state = None
+    for k, (left, right, c, _) in enumerate(frames):
+        hints = c[[3]] if k >= 2 else None  # e.g. where the registration puts the missing marker
+        tf = track_stereo(RIG, left, right, state, hints_mm=hints, expected_points=14)
+        state = tf.state
+        if k == 5:  # marker 3 is back: found in its hint window, no full-frame search
+            assert not tf.full_frame and len(tf.points) == 14
+            assert _nearest(c[[3]], tf.points.points_mm)[0][0] < 0.3
+        if k in (3, 4):
+            assert (
+                not tf.full_frame and len(tf.points) == 13
+            )  # a hint not found is no reason for a full search
+
+
+def test_window_tracking_can_be_switched_off_and_restarts_on_a_new_config():
+    frames = _moving_frames("default", 3)
+    state = None
+    for left, right, _, _ in frames:
+        tf = track_stereo(RIG, left, right, state, windows=WindowConfig(enabled=False))
+        state = tf.state
+        assert tf.full_frame
+    tf = track_stereo(RIG, frames[0][0], frames[0][1], state, blobs=BlobConfig(min_fill=0.55))
+    assert tf.reason == "config"
+    with pytest.raises(ValueError, match="full_every: expected an integer >= 1"):
+        WindowConfig(full_every=0)
+    with pytest.raises(ValueError, match="search_px: expected a number > 0"):
+        WindowConfig(search_px=0.0)
