@@ -58,6 +58,8 @@ import numpy as np
 THRESHOLD_MODES = ("auto", "fixed")
 # Window sizes (px) the refinement is batched in; a candidate goes into the smallest that holds it.
 _SIZES = (15, 19, 23, 27, 31, 35, 39, 43, 47, 55, 63, 79, 95, 127)
+# Full-frame candidates are batched in fewer, coarser classes (fewer batches; most candidates are markers).
+_FULL_SIZES = (23, 31, 47, 63, 95, 127)
 _LARGEST = _SIZES[-1]
 _RING = np.array([[1, 1, 1], [1, 0, 1], [1, 1, 1]], np.uint8)
 _SQUARE2 = np.ones((2, 2), np.uint8)
@@ -265,6 +267,8 @@ class Blobs:
         inertia_ratio: (K,) smallest / largest eigenvalue of the region's second moments (1 = disc).
         weight_radius_px: (K,) radius of the disc the centroid was weighted over, px.
         asymmetry: (K,) point-reflection asymmetry of the spot's weights (large: cut by an occluder).
+        weight_sum: (K,) sum of the centroid weights: the spot's light above the weight floor, gray levels x px.
+        background_slope: (K, 2) gradient of the local background plane, gray levels per px (u, v).
         rejected: the regions looked at and dropped (None: not recorded).
         noise_sigma: the image's noise estimate, gray levels (NaN: not measured).
     """
@@ -280,6 +284,8 @@ class Blobs:
     inertia_ratio: np.ndarray | None = None
     weight_radius_px: np.ndarray | None = None
     asymmetry: np.ndarray | None = None
+    weight_sum: np.ndarray | None = None
+    background_slope: np.ndarray | None = None
     rejected: RejectedRegions | None = None
     noise_sigma: float = math.nan
 
@@ -297,12 +303,19 @@ class Blobs:
             "inertia_ratio",
             "weight_radius_px",
             "asymmetry",
+            "weight_sum",
         ):
             object.__setattr__(self, name, _column(getattr(self, name), len(c), name, "Blobs"))
         t = np.zeros(len(c), dtype=bool) if self.touching is None else np.asarray(self.touching, dtype=bool)
         if t.shape != (len(c),):
             raise ValueError(f"Blobs.touching: expected {len(c)} flags (one per centroid), got {t.shape}")
         object.__setattr__(self, "touching", t)
+        g = (
+            np.zeros((len(c), 2))
+            if self.background_slope is None
+            else np.asarray(self.background_slope, float)
+        )
+        object.__setattr__(self, "background_slope", g.reshape(len(c), 2))
 
     def __len__(self) -> int:
         return len(self.centroids_px)
@@ -424,6 +437,8 @@ class _Refined:
     found: np.ndarray  # bool: a region at the expected place
     coma: np.ndarray  # third-moment lopsidedness of the region
     asymmetry: np.ndarray  # point-reflection asymmetry of the weights
+    weight_sum: np.ndarray  # sum of the centroid weights (the spot's light above the floor)
+    slope: np.ndarray  # (K, 2) the local background's gradient, gray levels per px
 
     def take(self, keep: np.ndarray) -> _Refined:
         return _Refined(**{name: v[keep] for name, v in vars(self).items()})
@@ -617,28 +632,40 @@ def _refine(
         too_small=cut_by_window,
         found=found,
         coma=nan.copy(),
-        asymmetry=nan,
+        asymmetry=nan.copy(),
+        weight_sum=nan,
+        slope=np.stack([gx, gy], axis=1).astype(np.float64),
     )
     # The centroid stage only for regions that pass the shape tests (and are whole in their window).
-    if spawn is not None and n_labels > k + 1:
-        # Every region's size and centroid (labels are unique over the batch), those that are no window's own.
-        flat_lab = labels.ravel()
+    passing = (_reasons(out, config) == "") & ~cut_by_window
+    if spawn is not None and n_labels > k + 1 and passing.any():
+        # Other regions in the windows of regions that pass (two markers merged into one candidate; glare's
+        # lobes are not candidates of their own): their sizes and centroids.
+        pw = np.flatnonzero(passing)
+        lab = labels[pw]
+        others = lab * ~own[pw]
+        flat_lab = others.ravel()
         size_of = np.bincount(flat_lab, minlength=n_labels).astype(np.float64)
-        win_of = np.repeat(np.arange(k), size * size)
-        xs = np.tile(np.tile(coord, size), k) + np.repeat(x0, size * size)
-        ys = np.tile(np.repeat(coord, size), k) + np.repeat(y0, size * size)
-        sx = np.bincount(flat_lab, weights=xs, minlength=n_labels)
-        sy = np.bincount(flat_lab, weights=ys, minlength=n_labels)
-        first = np.full(n_labels, -1)
-        first[flat_lab[::-1]] = win_of[::-1]
-        cand = np.zeros(n_labels, bool)
-        cand[1:] = size_of[1:] >= config.min_area_px
-        cand[own_label[found]] = False
-        for lab in np.flatnonzero(cand):
-            spawn.append(
-                (sx[lab] / size_of[lab], sy[lab] / size_of[lab], math.sqrt(size_of[lab] / math.pi) + 2.0)
-            )
-    go = np.flatnonzero((_reasons(out, config) == "") & ~cut_by_window)
+        size_of[0] = 0
+        big = np.flatnonzero(size_of >= config.min_area_px)
+        if len(big):
+            xs = np.broadcast_to(
+                coord[None, None, :] + x0[pw, None, None].astype(np.float32), lab.shape
+            ).ravel()
+            ys = np.broadcast_to(
+                coord[None, :, None] + y0[pw, None, None].astype(np.float32), lab.shape
+            ).ravel()
+            sx = np.bincount(flat_lab, weights=xs, minlength=n_labels)
+            sy = np.bincount(flat_lab, weights=ys, minlength=n_labels)
+            win_of = np.repeat(pw, size * size)
+            first = np.full(n_labels, -1)
+            first[flat_lab[::-1]] = win_of[::-1]
+            for lb in big:
+                u, v, r = sx[lb] / size_of[lb], sy[lb] / size_of[lb], math.sqrt(size_of[lb] / math.pi)
+                wx, wy = u - x0[first[lb]], v - y0[first[lb]]
+                if r + 1.0 <= min(wx, wy, size - 1 - wx, size - 1 - wy):  # whole in its window, not a slice
+                    spawn.append((u, v, r + 2.0))
+    go = np.flatnonzero(passing)
     if len(go) == 0:
         return out
     if len(go) < k:
@@ -764,6 +791,7 @@ def _refine(
     out.too_small[go] = too_small
     out.coma[go] = coma
     out.asymmetry[go] = asymmetry
+    out.weight_sum[go] = np.where(ok, m0, 0.0)
     return out
 
 
@@ -875,6 +903,8 @@ def _assemble(
         background=cat("background"),
         inertia_ratio=cat("inertia"),
         weight_radius_px=cat("window_radius"),
+        weight_sum=cat("weight_sum"),
+        background_slope=cat("slope"),
         asymmetry=cat("asymmetry"),
         rejected=rej,
     )
@@ -906,6 +936,7 @@ def _refine_all(
     config: BlobConfig,
     sigmas: tuple[float, ...],
     spawn: list | None = None,
+    coarse: bool = False,
 ) -> list[tuple[np.ndarray, _Refined]]:
     """Refine every centre (in image `which`, all images the same size) in the smallest window class that holds
     `extent` (full window side, px), all windows of a class in one batch whatever their image; regions that turn
@@ -915,7 +946,12 @@ def _refine_all(
     hw = images[0].shape
     largest = int(min(hw)) if min(hw) % 2 else int(min(hw)) - 1
     ids = np.arange(len(centres))
-    cls = np.minimum(_size_class(extent), len(_SIZES) - 1)
+    if coarse:
+        full = np.asarray(_FULL_SIZES)
+        pick = full[np.minimum(np.searchsorted(full, np.ceil(extent), side="left"), len(full) - 1)]
+        cls = np.searchsorted(np.asarray(_SIZES), pick)
+    else:
+        cls = np.minimum(_size_class(extent), len(_SIZES) - 1)
     sig = np.asarray(sigmas, np.float32)
     for _attempt in range(3):
         retry: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
@@ -992,6 +1028,7 @@ def detect_blobs(image: np.ndarray, config: BlobConfig = BlobConfig()) -> Blobs:
         config,
         (stats.noise_sigma,),
         spawn,
+        coarse=True,
     )
     # Regions a candidate's window showed beside its own (e.g. two markers merged at the candidate cut) that no
     # candidate has found: candidates of their own, refined once more.
@@ -1026,6 +1063,242 @@ def detect_blobs(image: np.ndarray, config: BlobConfig = BlobConfig()) -> Blobs:
             )
             parts += [(sel + n0, r) for sel, r in more]
     return replace(_assemble(parts, config, rejected)[0], noise_sigma=stats.noise_sigma)
+
+
+@dataclass(frozen=True)
+class WindowCheck:
+    """A quick re-measurement of known markers in windows (`check_windows`), for the window tracker.
+
+    Attributes:
+        centroids_px: (K, 2) weighted centroids, px.
+        area_px, peak, background, inertia_ratio, circularity, fill, radius_px: (K,) as in Blobs, the region
+            being the pixels above half the peak inside the weighting disc.
+        weight_sum: (K,) sum of the centroid weights.
+        coma: (K,) the region's third-moment lopsidedness (see BlobConfig.max_coma).
+        ok: (K,) bool: a region whose peak, shape and coma pass the detector's tests, whole in its window.
+    """
+
+    centroids_px: np.ndarray
+    area_px: np.ndarray
+    peak: np.ndarray
+    background: np.ndarray
+    inertia_ratio: np.ndarray
+    circularity: np.ndarray
+    fill: np.ndarray
+    radius_px: np.ndarray
+    weight_sum: np.ndarray
+    coma: np.ndarray
+    ok: np.ndarray
+
+
+def _fast_refine(
+    raw: np.ndarray,
+    x0: np.ndarray,
+    y0: np.ndarray,
+    image_hw: tuple[int, int],
+    guess: np.ndarray,
+    rw: np.ndarray,
+    background: np.ndarray,
+    config: BlobConfig,
+    sigma: np.ndarray,
+) -> dict[str, np.ndarray]:
+    """The cheap half of `_refine` for a region known from the last frame: weighted centroid over its last
+    weighting disc (about the prediction, then about the result) above its last background plane (background:
+    (K, 5) level at (u, v) and slope (gu, gv) as (level, u, v, gu, gv)), and the region at half its peak inside
+    that disc (no connected components, no neighbour search, no asymmetry)."""
+    k, size, _ = raw.shape
+    h, w = image_hw
+    coord = np.arange(size, dtype=np.float32)
+    ones = np.ones(size, np.float32)
+    mid = np.float32(0.5 * (size - 1))
+    sigma = np.asarray(sigma, np.float32)
+    rw = np.asarray(rw, np.float32)
+    mosaic = _wide(raw)
+    ring = cv2.dilate(mosaic, _RING)
+    spike_level = np.minimum(np.maximum(6.0 * sigma, 30.0), 255.0).astype(np.uint8)
+    spike = cv2.subtract(mosaic, ring).reshape(size, k, size) > spike_level[None, :, None]
+    cv2.copyTo(ring, spike.reshape(size, -1).view(np.uint8), mosaic)
+    smooth = cv2.blur(mosaic, (3, 3), borderType=cv2.BORDER_REPLICATE)
+    win = _unwide(mosaic, k)
+    s3 = _unwide(smooth, k)
+    bgl = np.asarray(background, np.float32)
+    gx, gy = bgl[:, 3], bgl[:, 4]
+    b0 = (
+        bgl[:, 0] + gx * (mid + x0 - bgl[:, 1]) + gy * (mid + y0 - bgl[:, 2])
+    )  # the plane at the window's middle
+    plane = (
+        (b0 - gx * mid - gy * mid)[:, None, None]
+        + (gx[:, None] * coord[None, :])[:, None, :]
+        + (gy[:, None] * coord[None, :])[:, :, None]
+    )
+    sub = win - plane
+    floor = np.maximum(np.float32(config.weight_floor), np.float32(config.weight_sigmas) * sigma)
+    weight = sub - floor[:, None, None]
+    np.maximum(weight, 0.0, out=weight)
+    ux = (guess[:, 0] - x0).astype(np.float32)
+    uy = (guess[:, 1] - y0).astype(np.float32)
+    # soft-edged disc without a square root: (rw^2 - d^2) / (2 rw) is rw - d to first order at the edge
+    inv2rw = (np.float32(0.5) / rw)[:, None, None]
+    top = (rw * rw * np.float32(0.5) / rw + np.float32(0.5))[:, None, None]
+    for _ in range(2):
+        ex = coord[None, :] - ux[:, None]
+        ey = coord[None, :] - uy[:, None]
+        disc = (ex * ex)[:, None, :] + (ey * ey)[:, :, None]
+        disc *= -inv2rw
+        disc += top
+        np.clip(disc, 0.0, 1.0, out=disc)
+        ww = weight * disc
+        m0 = ww.reshape(k, -1).sum(axis=1)
+        good = m0 > 0
+        m0 = np.where(good, m0, 1.0)
+        ux = np.where(good, (ones @ ww) @ coord / m0, ux)
+        uy = np.where(good, (ww @ ones) @ coord / m0, uy)
+    inside = disc > 0.5
+    contrast = ((s3 - plane) * inside).reshape(k, -1).max(axis=1)
+    if config.threshold_mode == "fixed":
+        bright = win >= np.float32(config.threshold)
+    else:
+        bright = sub >= (np.float32(config.cut_fraction) * np.maximum(contrast, 1.0))[:, None, None]
+    bright &= inside
+    bf = bright.astype(np.float32)
+    col = ones @ bf
+    row = bf @ ones
+    area = row.sum(axis=1)
+    safe = np.maximum(area, 1.0)
+    cx = col @ coord / safe
+    cy = row @ coord / safe
+    sxx = col @ (coord * coord) / safe - cx * cx + np.float32(1.0 / 12.0)
+    syy = row @ (coord * coord) / safe - cy * cy + np.float32(1.0 / 12.0)
+    sxy = np.einsum("ki,i->k", bf @ coord, coord) / safe - cx * cy
+    tr = sxx + syy
+    dd = np.sqrt(np.maximum((sxx - syy) ** 2 + 4.0 * sxy * sxy, 0.0))
+    inertia = np.where(tr > 0, (tr - dd) / np.maximum(tr + dd, 1e-9), 0.0)
+    circularity = area / np.maximum(np.float32(2.0 * math.pi) * tr, 1e-9)
+    ex = coord[None, :] - cx[:, None]
+    ey = coord[None, :] - cy[:, None]
+    d2 = (ex * ex)[:, None, :] + (ey * ey)[:, :, None]
+    radius = np.sqrt((d2 * bf).reshape(k, -1).max(axis=1)) + 0.5
+    fill = np.minimum(area / (np.float32(math.pi) * radius * radius), 1.0)
+    r_half = np.sqrt(area / np.float32(math.pi))
+    own_ex = np.einsum("kij,kj->ki", bf, ex)
+    own_ey = np.einsum("kij,ki->kj", bf, ey)
+    mx = np.einsum("kj,kj->k", col, ex**3) + np.einsum("ki,ki->k", ey * ey, own_ex)
+    my = np.einsum("ki,ki->k", row, ey**3) + np.einsum("kj,kj->k", ex * ex, own_ey)
+    coma = np.hypot(mx, my) / (safe * np.maximum(r_half, 1.0) ** 3)
+    # the disc whole in the window, or the window's edge is the image's
+    whole = ~(
+        ((np.floor(ux - rw) < 0) & (x0 > 0))
+        | ((np.ceil(ux + rw) > size - 1) & (x0 + size < w))
+        | ((np.floor(uy - rw) < 0) & (y0 > 0))
+        | ((np.ceil(uy + rw) > size - 1) & (y0 + size < h))
+    )
+    at_border = (
+        ((col[:, 0] > 0) & (x0 == 0))
+        | ((col[:, -1] > 0) & (x0 + size == w))
+        | ((row[:, 0] > 0) & (y0 == 0))
+        | ((row[:, -1] > 0) & (y0 + size == h))
+    )
+    bg = b0 + gx * (ux - mid) + gy * (uy - mid)
+    return {
+        "centroid": np.stack([x0 + ux.astype(np.float64), y0 + uy.astype(np.float64)], axis=1),
+        "area": area.astype(np.float64),
+        "peak": (bg + contrast).astype(np.float64),
+        "contrast": contrast.astype(np.float64),
+        "background": bg.astype(np.float64),
+        "inertia": inertia.astype(np.float64),
+        "circularity": circularity.astype(np.float64),
+        "fill": fill.astype(np.float64),
+        "radius": radius.astype(np.float64),
+        "weight_sum": np.where(good, m0, 0.0).astype(np.float64),
+        "coma": coma.astype(np.float64),
+        "whole": whole & good & ~(at_border & bool(config.reject_border)),
+    }
+
+
+def check_windows(
+    images: tuple[np.ndarray, ...],
+    which: np.ndarray,
+    centres_px: np.ndarray,
+    weight_radius_px: np.ndarray,
+    background: np.ndarray,
+    config: BlobConfig,
+    *,
+    search_px: np.ndarray | float,
+    noise_sigmas: tuple[float, ...],
+) -> WindowCheck:
+    """Re-measure known markers quickly, all images' windows in one batch (see `_fast_refine`): the window
+    tracker accepts a marker from this when its light and area also match its last full measurement, and
+    refines it in full (`detect_in_windows`) otherwise.
+
+    Args:
+        images: (H, W) uint8 images of one size; which: (K,) the image of each window.
+        centres_px: (K, 2) predicted centres; weight_radius_px: (K,) the markers' last weighting-disc radii.
+        background: (K, 5) their last local background: level at (u, v), slope (gu, gv) gray levels per px.
+        config: detector settings; search_px: how far the marker may be from its prediction, px.
+        noise_sigmas: each image's noise, gray levels.
+    """
+    c = np.asarray(centres_px, dtype=np.float64).reshape(-1, 2)
+    n = len(c)
+    which = np.broadcast_to(np.asarray(which, dtype=np.int64), (n,))
+    rw = np.broadcast_to(np.asarray(weight_radius_px, dtype=np.float64), (n,))
+    search = np.broadcast_to(np.asarray(search_px, dtype=np.float64), (n,))
+    hw = images[0].shape
+    largest = int(min(hw)) if min(hw) % 2 else int(min(hw)) - 1
+    size = int(min(2 * math.ceil(float(np.max(rw + search, initial=1.0))) + 3, largest))
+    raws, xs, ys, order = [], [], [], []
+    for i, img in enumerate(images):
+        mine = np.flatnonzero(which == i)
+        if len(mine):
+            raw, x0, y0 = _gather(img, c[mine], size)
+            raws.append(raw)
+            xs.append(x0)
+            ys.append(y0)
+            order.append(mine)
+    if n == 0:
+        z = np.zeros(0)
+        return WindowCheck(np.zeros((0, 2)), z, z, z, z, z, z, z, z, z, np.zeros(0, bool))
+    order_i = np.concatenate(order)
+    sig = np.asarray(noise_sigmas, np.float32)[which[order_i]]
+    bg = np.asarray(background, dtype=np.float64).reshape(n, 5)
+    m = _fast_refine(
+        np.concatenate(raws),
+        np.concatenate(xs),
+        np.concatenate(ys),
+        hw,
+        c[order_i],
+        rw[order_i],
+        bg[order_i],
+        config,
+        sig,
+    )
+    back = np.empty(n, np.int64)
+    back[order_i] = np.arange(n)
+    m = {key: v[back] for key, v in m.items()}
+    ok = (
+        m["whole"]
+        & (m["contrast"] >= config.min_peak_contrast)
+        & (m["area"] >= config.min_area_px)
+        & (m["area"] <= config.max_area_px)
+        & (m["inertia"] >= config.min_inertia_ratio)
+        & (m["circularity"] >= config.min_circularity)
+        & (m["circularity"] <= config.max_circularity)
+        & (m["fill"] >= config.min_fill)
+        & (m["coma"] <= config.max_coma)
+        & (np.linalg.norm(m["centroid"] - c, axis=1) <= search + 1.0)
+    )
+    return WindowCheck(
+        centroids_px=m["centroid"],
+        area_px=m["area"],
+        peak=m["peak"],
+        background=m["background"],
+        inertia_ratio=m["inertia"],
+        circularity=m["circularity"],
+        fill=m["fill"],
+        radius_px=m["radius"],
+        weight_sum=m["weight_sum"],
+        coma=m["coma"],
+        ok=ok,
+    )
 
 
 def detect_in_windows(

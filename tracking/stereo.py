@@ -18,13 +18,13 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 
 import cv2
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from tracking.blobs import BlobConfig, Blobs, detect_blobs, detect_in_windows
+from tracking.blobs import BlobConfig, Blobs, check_windows, detect_blobs, detect_in_windows
 from tracking.calibration import StereoCalibration
 
 _UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-8)
@@ -412,31 +412,59 @@ class WindowConfig:
 
 
 @dataclass(frozen=True)
+class CameraTrack:
+    """The tracked points as one camera sees them (arrays over the M points, in point order).
+
+    Attributes:
+        uv_px: (M, 2) centroids in the last frame, px.
+        velocity_px: (M, 2) image velocities, px/frame.
+        reach_px: (M,) how far their weighting discs and their neighbours' reach went, px (window size).
+        weight_radius_px: (M,) their weighting-disc radii at the last full measurement, px.
+        ref_weight: (M,) their light (sum of centroid weights) at the last full measurement.
+        ref_area_px: (M,) their region's area at the last full measurement, px^2.
+        background: (M, 5) their local background at the last full measurement: level at (u, v), slope (gu, gv).
+        quick: (M,) bool: may be accepted from a quick re-measurement (not touching anything when last measured
+            in full).
+    """
+
+    uv_px: np.ndarray
+    velocity_px: np.ndarray
+    reach_px: np.ndarray
+    weight_radius_px: np.ndarray
+    ref_weight: np.ndarray
+    ref_area_px: np.ndarray
+    background: np.ndarray
+    quick: np.ndarray
+
+
+@dataclass(frozen=True)
 class StereoTrackState:
     """What `track_stereo` carries from one frame to the next (immutable; the caller passes it back).
 
     Attributes:
-        uv_left, uv_right: (M, 2) the tracked points' centroids in the last frame, px.
-        velocity_left, velocity_right: (M, 2) their image velocities, px/frame.
-        reach_left, reach_right: (M,) how far their weighting discs and neighbours' reach went, px.
+        left, right: the tracked points in each camera (CameraTrack, the same M points in the same order).
         noise_left, noise_right: the images' noise at the last full-frame search, gray levels.
         since_full: frames since the last full-frame search (0: this state comes from one).
         configs: the (BlobConfig, StereoConfig, WindowConfig) it was made with (a change forces a full search).
     """
 
-    uv_left: np.ndarray
-    uv_right: np.ndarray
-    velocity_left: np.ndarray
-    velocity_right: np.ndarray
-    reach_left: np.ndarray
-    reach_right: np.ndarray
+    left: CameraTrack
+    right: CameraTrack
     noise_left: float
     noise_right: float
     since_full: int
     configs: tuple = ()
 
     def __len__(self) -> int:
-        return len(self.uv_left)
+        return len(self.left.uv_px)
+
+    @property
+    def uv_left(self) -> np.ndarray:
+        return self.left.uv_px
+
+    @property
+    def uv_right(self) -> np.ndarray:
+        return self.right.uv_px
 
 
 @dataclass(frozen=True)
@@ -462,11 +490,23 @@ class TrackedFrame:
     match_ms: float
 
 
-def _reach(blobs: Blobs, index: np.ndarray) -> np.ndarray:
+def _camera_track(blobs: Blobs, index: np.ndarray, velocity: np.ndarray) -> CameraTrack:
+    """A CameraTrack of blobs[index] as just measured in full."""
     rw = blobs.weight_radius_px[index]
     r_half = np.sqrt(np.maximum(blobs.area_px[index], 1.0) / math.pi)
     reach = 2.0 * rw - r_half
-    return np.where(np.isfinite(reach), reach, 8.0)
+    return CameraTrack(
+        uv_px=blobs.centroids_px[index],
+        velocity_px=velocity,
+        reach_px=np.where(np.isfinite(reach), reach, 8.0),
+        weight_radius_px=np.where(np.isfinite(rw), rw, r_half + 2.0),
+        ref_weight=blobs.weight_sum[index],
+        ref_area_px=blobs.area_px[index],
+        background=np.column_stack(
+            [blobs.background[index], blobs.centroids_px[index], blobs.background_slope[index]]
+        ).reshape(-1, 5),
+        quick=~blobs.touching[index] & np.isfinite(blobs.weight_sum[index]),
+    )
 
 
 def _state_from(
@@ -475,30 +515,26 @@ def _state_from(
     right: Blobs,
     previous: StereoTrackState | None,
     configs: tuple,
-    since_full: int,
     noise: tuple[float, float],
 ) -> StereoTrackState:
+    """The state after a full-frame search."""
     uv_l, uv_r = points.uv_left, points.uv_right
     vel_l = np.zeros_like(uv_l)
     vel_r = np.zeros_like(uv_r)
     if previous is not None and len(previous) and len(uv_l):
         # Keep the velocity of a point that was tracked before (nearest prediction within a few px).
-        pred = previous.uv_left + previous.velocity_left
+        pred = previous.left.uv_px + previous.left.velocity_px
         d = np.linalg.norm(uv_l[:, None] - pred[None], axis=2)
         j = d.argmin(axis=1)
         near = d[np.arange(len(uv_l)), j] < 6.0
-        vel_l[near] = uv_l[near] - previous.uv_left[j[near]]
-        vel_r[near] = uv_r[near] - previous.uv_right[j[near]]
+        vel_l[near] = uv_l[near] - previous.left.uv_px[j[near]]
+        vel_r[near] = uv_r[near] - previous.right.uv_px[j[near]]
     return StereoTrackState(
-        uv_left=uv_l,
-        uv_right=uv_r,
-        velocity_left=vel_l,
-        velocity_right=vel_r,
-        reach_left=_reach(left, points.left_index),
-        reach_right=_reach(right, points.right_index),
+        left=_camera_track(left, points.left_index, vel_l),
+        right=_camera_track(right, points.right_index, vel_r),
         noise_left=float(noise[0]),
         noise_right=float(noise[1]),
-        since_full=since_full,
+        since_full=0,
         configs=configs,
     )
 
@@ -555,8 +591,8 @@ def track_stereo(
             reason = "missing" if missing else "schedule"
         elif (
             max(
-                float(np.abs(state.velocity_left).max(initial=0.0)),
-                float(np.abs(state.velocity_right).max(initial=0.0)),
+                float(np.abs(state.left.velocity_px).max(initial=0.0)),
+                float(np.abs(state.right.velocity_px).max(initial=0.0)),
             )
             > windows.max_speed_px
         ):
@@ -571,9 +607,16 @@ def track_stereo(
     bl, br = detect_blobs(left, blobs), detect_blobs(right, blobs)
     t1 = time.perf_counter()
     points = match_and_triangulate(rig, bl, br, stereo)
-    new = _state_from(points, bl, br, state, configs, 0, (bl.noise_sigma, br.noise_sigma))
+    new = _state_from(points, bl, br, state, configs, (bl.noise_sigma, br.noise_sigma))
     t2 = time.perf_counter()
     return TrackedFrame(bl, br, points, new, True, reason, (t1 - t0) * 1e3, (t2 - t1) * 1e3)
+
+
+# A marker re-measured quickly is accepted when its light and area are this close to its last full measurement
+# (a needle creeping in front of it, a neighbour moving close or a change of brightness makes them differ, and the
+# marker is measured in full again).
+_QUICK_WEIGHT = 0.05
+_QUICK_AREA = 0.08
 
 
 def _window_frame(
@@ -588,70 +631,165 @@ def _window_frame(
     hints_mm: np.ndarray | None,
     t0: float,
 ) -> TrackedFrame | None:
-    """The window frame of `track_stereo`, or None when a tracked point is lost (a full-frame search follows)."""
+    """The window frame of `track_stereo`, or None when a tracked point is lost (a full-frame search follows).
+
+    Each tracked point is first re-measured quickly in both images (`check_windows`); those whose light or area
+    moved from their last full measurement, that were touching something, fail a test, and the hinted markers
+    are measured in full (`detect_in_windows`), all in one batch."""
     m = len(state)
-    pred_l = state.uv_left + state.velocity_left
-    pred_r = state.uv_right + state.velocity_right
-    speed_l = np.linalg.norm(state.velocity_left, axis=1)
-    speed_r = np.linalg.norm(state.velocity_right, axis=1)
-    reach_l, reach_r = state.reach_left, state.reach_right
-    search_l = windows.search_px + 0.5 * speed_l
-    search_r = windows.search_px + 0.5 * speed_r
+    cams = (state.left, state.right)
+    pred = [c.uv_px + c.velocity_px for c in cams]
+    search = [windows.search_px + 0.5 * np.linalg.norm(c.velocity_px, axis=1) for c in cams]
+    reach = [c.reach_px for c in cams]
+    noise = (state.noise_left, state.noise_right)
     n_hint = 0
     if hints_mm is not None and len(hints_mm):
         # Hinted markers: windows at their projections, clear of the tracked ones, inside both images.
-        hl = rig.project(np.asarray(hints_mm, dtype=np.float64).reshape(-1, 3), camera="left")
-        hr = rig.project(np.asarray(hints_mm, dtype=np.float64).reshape(-1, 3), camera="right")
+        hp = [
+            rig.project(np.asarray(hints_mm, dtype=np.float64).reshape(-1, 3), camera=c)
+            for c in ("left", "right")
+        ]
         w, h = (float(v) for v in rig.calib.image_size)
-        inside = np.all((hl >= 0) & (hl < (w, h)) & (hr >= 0) & (hr < (w, h)), axis=1)
-        typical = float(np.median(np.concatenate([reach_l, reach_r]))) if m else 12.0
+        inside = np.all((hp[0] >= 0) & (hp[0] < (w, h)) & (hp[1] >= 0) & (hp[1] < (w, h)), axis=1)
+        typical = float(np.median(np.concatenate(reach))) if m else 12.0
         if m:
-            clear_l = np.linalg.norm(hl[:, None] - pred_l[None], axis=2).min(axis=1) > typical
-            clear_r = np.linalg.norm(hr[:, None] - pred_r[None], axis=2).min(axis=1) > typical
-            inside &= clear_l & clear_r
-        hl, hr = hl[inside], hr[inside]
-        n_hint = len(hl)
+            for k in (0, 1):
+                inside &= np.linalg.norm(hp[k][:, None] - pred[k][None], axis=2).min(axis=1) > typical
+        n_hint = int(inside.sum())
         if n_hint:
-            pred_l, pred_r = np.vstack([pred_l, hl]), np.vstack([pred_r, hr])
-            reach_l = np.concatenate([reach_l, np.full(n_hint, typical)])
-            reach_r = np.concatenate([reach_r, np.full(n_hint, typical)])
-            search_l = np.concatenate([search_l, np.full(n_hint, 2.0 * windows.search_px)])
-            search_r = np.concatenate([search_r, np.full(n_hint, 2.0 * windows.search_px)])
+            for k in (0, 1):
+                pred[k] = np.vstack([pred[k], hp[k][inside]])
+                reach[k] = np.concatenate([reach[k], np.full(n_hint, typical)])
+                search[k] = np.concatenate([search[k], np.full(n_hint, 2.0 * windows.search_px)])
     n = m + n_hint
-    (bl, il), (br, ir) = detect_in_windows(
-        (left, right),
-        np.repeat([0, 1], n),
-        np.vstack([pred_l, pred_r]),
-        np.concatenate([reach_l, reach_r]),
-        blobs,
-        search_px=np.concatenate([search_l, search_r]),
-        noise_sigmas=(state.noise_left, state.noise_right),
+    images = (left, right)
+
+    # Quick re-measurement of the tracked points (both images in one batch).
+    fields_ = (
+        "centroid",
+        "area",
+        "circularity",
+        "fill",
+        "radius",
+        "peak",
+        "background",
+        "inertia",
+        "rw",
+        "asym",
+        "ws",
     )
+    table = {f: np.full((2, n) if f != "centroid" else (2, n, 2), np.nan) for f in fields_}
+    table["slope"] = np.zeros((2, n, 2))
+    have = np.zeros((2, n), bool)
+    touching = np.zeros((2, n), bool)
+    fresh = np.zeros((2, n), bool)  # measured in full this frame (new references)
+    if m:
+        q = check_windows(
+            images,
+            np.repeat([0, 1], m),
+            np.vstack([pred[0][:m], pred[1][:m]]),
+            np.concatenate([cams[0].weight_radius_px, cams[1].weight_radius_px]),
+            np.vstack([cams[0].background, cams[1].background]),
+            blobs,
+            search_px=np.concatenate([search[0][:m], search[1][:m]]),
+            noise_sigmas=noise,
+        )
+        for k in (0, 1):
+            sl = slice(k * m, (k + 1) * m)
+            c = cams[k]
+            same = (
+                q.ok[sl]
+                & c.quick
+                & (np.abs(q.weight_sum[sl] / c.ref_weight - 1.0) <= _QUICK_WEIGHT)
+                & (np.abs(q.area_px[sl] / c.ref_area_px - 1.0) <= _QUICK_AREA)
+            )
+            idx = np.flatnonzero(same)
+            have[k, idx] = True
+            table["centroid"][k, idx] = q.centroids_px[sl][idx]
+            for f, src in (
+                ("area", q.area_px),
+                ("circularity", q.circularity),
+                ("fill", q.fill),
+                ("radius", q.radius_px),
+                ("peak", q.peak),
+                ("background", q.background),
+                ("inertia", q.inertia_ratio),
+                ("ws", q.weight_sum),
+            ):
+                table[f][k, idx] = src[sl][idx]
+            table["rw"][k, idx] = c.weight_radius_px[idx]
+    # Full measurement of the rest and of the hinted markers.
+    todo = [np.flatnonzero(~have[k]) for k in (0, 1)]
+    if len(todo[0]) or len(todo[1]):
+        (b0, i0), (b1, i1) = detect_in_windows(
+            images,
+            np.concatenate([np.zeros(len(todo[0]), np.int64), np.ones(len(todo[1]), np.int64)]),
+            np.vstack([pred[0][todo[0]], pred[1][todo[1]]]),
+            np.concatenate([reach[0][todo[0]], reach[1][todo[1]]]),
+            blobs,
+            search_px=np.concatenate([search[0][todo[0]], search[1][todo[1]]]),
+            noise_sigmas=noise,
+        )
+        for k, (b, ix) in enumerate(((b0, i0), (b1, i1 - len(todo[0])))):
+            win = todo[k][ix]
+            have[k, win] = True
+            fresh[k, win] = True
+            touching[k, win] = b.touching
+            table["centroid"][k, win] = b.centroids_px
+            table["slope"][k, win] = b.background_slope
+            for f, src in (
+                ("area", b.area_px),
+                ("circularity", b.circularity),
+                ("fill", b.fill),
+                ("radius", b.radius_px),
+                ("peak", b.peak),
+                ("background", b.background),
+                ("inertia", b.inertia_ratio),
+                ("rw", b.weight_radius_px),
+                ("asym", b.asymmetry),
+                ("ws", b.weight_sum),
+            ):
+                table[f][k, win] = src
     t1 = time.perf_counter()
-    ir = ir - n
-    # window -> blob (-1: nothing that passed); each region near its prediction and no other window's
-    at_l = np.full(n, -1)
-    at_l[il] = np.arange(len(il))
-    at_r = np.full(n, -1)
-    at_r[ir] = np.arange(len(ir))
-    if np.any(at_l[:m] < 0) or np.any(at_r[:m] < 0):
+    if not have[:, :m].all():
         return None
-    found = (at_l >= 0) & (at_r >= 0)
-    win = np.flatnonzero(found)
-    li, ri = at_l[win], at_r[win]
-    near_l = np.linalg.norm(bl.centroids_px[li] - pred_l[win], axis=1) <= search_l[win] + 2.0
-    near_r = np.linalg.norm(br.centroids_px[ri] - pred_r[win], axis=1) <= search_r[win] + 2.0
-    if not (np.all(near_l[:m]) and np.all(near_r[:m])):
+    # each region near its prediction (tracked points must be; hinted ones are dropped otherwise)
+    near = np.ones((2, n), bool)
+    for k in (0, 1):
+        d = np.linalg.norm(table["centroid"][k] - pred[k], axis=1)
+        near[k] = have[k] & (d <= search[k] + 2.0)
+    if not near[:, :m].all():
         return None
-    keep = near_l & near_r
-    win, li, ri = win[keep], li[keep], ri[keep]
-    if not (_distinct(bl.centroids_px[li]) and _distinct(br.centroids_px[ri])):
+    win = np.flatnonzero(near[0] & near[1])
+    blobs_lr = []
+    for k in (0, 1):
+        blobs_lr.append(
+            Blobs(
+                centroids_px=table["centroid"][k, win],
+                area_px=table["area"][k, win],
+                circularity=table["circularity"][k, win],
+                fill=table["fill"][k, win],
+                radius_px=table["radius"][k, win],
+                touching=touching[k, win],
+                peak=table["peak"][k, win],
+                background=table["background"][k, win],
+                inertia_ratio=table["inertia"][k, win],
+                weight_radius_px=table["rw"][k, win],
+                asymmetry=table["asym"][k, win],
+                weight_sum=table["ws"][k, win],
+                background_slope=table["slope"][k, win],
+                noise_sigma=noise[k],
+            )
+        )
+    bl, br = blobs_lr
+    if not (_distinct(bl.centroids_px) and _distinct(br.centroids_px)):
         return None
+    li = ri = np.arange(len(win))
     rl = rig.rectify(bl.centroids_px, camera="left")
     rr = rig.rectify(br.centroids_px, camera="right")
-    dy = rl[li, 1] - rr[ri, 1]
-    disp = rl[li, 0] - rr[ri, 0]
-    ratio = np.abs(np.log(bl.area_px[li] / br.area_px[ri]))
+    dy = rl[:, 1] - rr[:, 1]
+    disp = rl[:, 0] - rr[:, 0]
+    ratio = np.abs(np.log(bl.area_px / br.area_px))
     gates = (
         (np.abs(dy) <= stereo.max_epipolar_px)
         & (disp >= stereo.min_disparity_px)
@@ -660,25 +798,31 @@ def _window_frame(
     )
     if not np.all(gates[win < m]):
         return None
-    win, li, ri = win[gates], li[gates], ri[gates]
-    points = _triangulate_assigned(rig, bl, br, li, ri, rl, rr, stereo)
-    tracked_kept = np.isin(np.arange(m), win[np.isin(li, points.left_index)])
-    if not tracked_kept.all():
+    points = _triangulate_assigned(rig, bl, br, li[gates], ri[gates], rl, rr, stereo)
+    kept = win[points.left_index]  # window of each point
+    if not np.isin(np.arange(m), kept).all():
         return None
-    # Velocities: the tracked points' moves; hinted newcomers start at rest.
-    prev_l = np.vstack([state.uv_left, pred_l[m:]])
-    prev_r = np.vstack([state.uv_right, pred_r[m:]])
-    source = win[np.searchsorted(li, points.left_index)] if len(points) else np.zeros(0, np.int64)
-    is_old = source < m
-    vel_l = np.where(is_old[:, None], points.uv_left - prev_l[source], 0.0)
-    vel_r = np.where(is_old[:, None], points.uv_right - prev_r[source], 0.0)
+    # New state: velocities of the tracked points (hinted newcomers start at rest); references from the last
+    # full measurement, renewed where this frame measured in full.
+    tracks = []
+    for k, b, bidx in ((0, bl, points.left_index), (1, br, points.right_index)):
+        c = cams[k]
+        old = kept < m
+        prev_uv = np.where(old[:, None], c.uv_px[np.minimum(kept, m - 1)] if m else 0.0, b.centroids_px[bidx])
+        new_track = _camera_track(b, bidx, b.centroids_px[bidx] - prev_uv)
+        keep_ref = old & ~fresh[k, kept]
+        if m and keep_ref.any():
+            src = np.minimum(kept, m - 1)
+            changes = {}
+            for f in ("ref_weight", "ref_area_px", "weight_radius_px", "reach_px", "quick", "background"):
+                cur = getattr(new_track, f)
+                sel = keep_ref if cur.ndim == 1 else keep_ref[:, None]
+                changes[f] = np.where(sel, getattr(c, f)[src], cur)
+            new_track = replace(new_track, **changes)
+        tracks.append(new_track)
     new = StereoTrackState(
-        uv_left=points.uv_left,
-        uv_right=points.uv_right,
-        velocity_left=vel_l,
-        velocity_right=vel_r,
-        reach_left=_reach(bl, points.left_index),
-        reach_right=_reach(br, points.right_index),
+        left=tracks[0],
+        right=tracks[1],
         noise_left=state.noise_left,
         noise_right=state.noise_right,
         since_full=state.since_full + 1,

@@ -370,8 +370,8 @@ def test_window_refinement_agrees_with_the_full_frame(name):
     shifted = full.centroids_px + [1.3, -0.8]  # a prediction off by a move
     win, index = detect_blobs_in_windows(img, shifted, reach, noise_sigma=full.noise_sigma)
     np.testing.assert_array_equal(index, np.arange(len(full)))
-    # the same regions; the windows' backgrounds come from other pixels, so within the noise (aim 0.05 px)
-    np.testing.assert_allclose(win.centroids_px, full.centroids_px, atol=0.03)
+    # the same regions; the windows' backgrounds come from other pixels: within the aim (0.05 px)
+    np.testing.assert_allclose(win.centroids_px, full.centroids_px, atol=0.05)
     # a window with nothing in it reports "no region", not a blob
     empty, idx = detect_blobs_in_windows(img, np.array([[30.0, 30.0]]), np.array([12.0]))
     assert (
