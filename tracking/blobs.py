@@ -341,12 +341,28 @@ class FrameStats:
         noise_sigma: sensor noise, gray levels (from neighbouring-pixel differences on the grid).
         seed_level: candidates are pixels >= background map + seed_level.
         background_span: max - min of the coarse background map (0 for a flat background).
+        surface: (6,) coefficients of the fitted quadratic background a + b x + c y + d x^2 + e y^2 + f x y on
+            grid coordinates x, y scaled to -1..1 (see `slope_at`); scale: (du/dx, dv/dy) of that scaling, px.
     """
 
     background: float
     noise_sigma: float
     seed_level: float
     background_span: float
+    surface: tuple = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    origin: tuple = (0.0, 0.0)
+    scale: tuple = (1.0, 1.0)
+
+    def slope_at(self, uv_px: np.ndarray) -> np.ndarray:
+        """(N, 2) the fitted background's gradient (d/du, d/dv) at image points (N, 2), gray levels per px: a
+        precise tilt for a local background (from thousands of grid points, not one window's noisy sides)."""
+        uv = np.asarray(uv_px, dtype=np.float64).reshape(-1, 2)
+        _, b, c, d, e, f = self.surface
+        x = (uv[:, 0] - self.origin[0]) / self.scale[0]
+        y = (uv[:, 1] - self.origin[1]) / self.scale[1]
+        return np.stack(
+            [(b + 2 * d * x + f * y) / self.scale[0], (c + 2 * e * y + f * x) / self.scale[1]], axis=1
+        )
 
 
 def _check_image(image: np.ndarray) -> None:
@@ -406,12 +422,20 @@ def frame_stats(image: np.ndarray, config: BlobConfig = BlobConfig()) -> tuple[F
         span = float(coarse.max() - coarse.min())
     else:
         coarse, background, span = None, float(np.median(g)), 0.0
-    stats = FrameStats(background=background, noise_sigma=sigma, seed_level=seed, background_span=span)
+    shape_info = {}
+    if coarse is not None:
+        # grid index i <-> pixel step/2 + step*i; x = 2 i / (gw - 1) - 1
+        shape_info = {
+            "surface": tuple(float(v) for v in coef),
+            "origin": (step // 2 + 0.5 * step * (gw - 1), step // 2 + 0.5 * step * (gh - 1)),
+            "scale": (0.5 * step * max(gw - 1, 1), 0.5 * step * max(gh - 1, 1)),
+        }
+    stats = FrameStats(
+        background=background, noise_sigma=sigma, seed_level=seed, background_span=span, **shape_info
+    )
     if coarse is None or span <= 0.25 * seed:
         if coarse is not None:
-            stats = FrameStats(
-                background=float(coarse.min()), noise_sigma=sigma, seed_level=seed, background_span=span
-            )
+            stats = replace(stats, background=float(coarse.min()))
         return stats, None
     small = np.clip(np.rint(coarse), 0, 255).astype(np.uint8)
     return stats, cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
@@ -507,6 +531,7 @@ def _refine(
     config: BlobConfig,
     sigma: np.ndarray,
     spawn: list | None = None,
+    slope: np.ndarray | None = None,
 ) -> _Refined:
     """Measure the region nearest each expected centre in its window (vectorised over windows of one size).
 
@@ -516,6 +541,8 @@ def _refine(
         search_px: (K,) how far from the expected centre the region's peak may be (a soft preference), px.
         config: detector settings.
         sigma: (K,) the image noise, gray levels.
+        slope: (K, 2) the background's gradient at each window (from the frame's fitted surface), gray levels per
+            px; None: from the window's sides (noisier).
         spawn: if a list, the other regions in the windows (at their own window's cut, at least min_area_px)
             are appended to it as (u, v, half-extent) rows in image px: candidates of their own (two markers whose
             soft edges merged into one candidate region).
@@ -541,13 +568,28 @@ def _refine(
 
     # Local background: a plane through the lower quartiles of the four sides (spots only add light, so a
     # neighbour covering up to three quarters of a side does not lift it), raised by the quartile's offset for
-    # Gaussian noise (0.674 sigma).
-    sides = np.sort(np.stack([win[:, 0, :], win[:, -1, :], win[:, :, 0], win[:, :, -1]], axis=1), axis=2)
+    # Gaussian noise (0.674 sigma). Its tilt is the frame's fitted surface's where given (thousands of grid
+    # points, not one window's noisy sides), and the sides are levelled by it before their quartiles are taken.
+    sides = np.stack([win[:, 0, :], win[:, -1, :], win[:, :, 0], win[:, :, -1]], axis=1)  # (K, 4, S)
+    if slope is not None:
+        gx, gy = np.asarray(slope[:, 0], np.float32), np.asarray(slope[:, 1], np.float32)
+        along = coord - mid
+        sides = sides - np.stack(
+            [
+                gx[:, None] * along[None, :],
+                gx[:, None] * along[None, :],
+                gy[:, None] * along[None, :],
+                gy[:, None] * along[None, :],
+            ],
+            axis=1,
+        )
+    sides = np.sort(sides, axis=2)
     q = sides[:, :, size // 4].astype(np.float32) + (np.float32(0.674) * sigma)[:, None]
     top, bottom, left, right = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
     b0 = 0.25 * (top + bottom + left + right)
-    gx = (right - left) / np.float32(size - 1)
-    gy = (bottom - top) / np.float32(size - 1)
+    if slope is None:
+        gx = (right - left) / np.float32(size - 1)
+        gy = (bottom - top) / np.float32(size - 1)
     plane = (
         (b0 - gx * mid - gy * mid)[:, None, None]
         + (gx[:, None] * coord[None, :])[:, None, :]
@@ -937,11 +979,13 @@ def _refine_all(
     sigmas: tuple[float, ...],
     spawn: list | None = None,
     coarse: bool = False,
+    slopes: np.ndarray | None = None,
 ) -> list[tuple[np.ndarray, _Refined]]:
     """Refine every centre (in image `which`, all images the same size) in the smallest window class that holds
     `extent` (full window side, px), all windows of a class in one batch whatever their image; regions that turn
     out larger than their window are refined again in a larger class. Returns [(candidate indices, _Refined)].
-    With `spawn` (one image only), other regions seen in the windows are appended to it (see `_refine`)."""
+    With `spawn` (one image only), other regions seen in the windows are appended to it (see `_refine`).
+    slopes: (N, 2) the background's gradient at each centre (None: from the windows)."""
     parts: list[tuple[np.ndarray, _Refined]] = []
     hw = images[0].shape
     largest = int(min(hw)) if min(hw) % 2 else int(min(hw)) - 1
@@ -971,7 +1015,18 @@ def _refine_all(
             raw = np.concatenate(raws) if len(raws) > 1 else raws[0]
             x0 = np.concatenate(xs) if len(xs) > 1 else xs[0]
             y0 = np.concatenate(ys) if len(ys) > 1 else ys[0]
-            r = _refine(raw, x0, y0, hw, centres[sel], search[sel], config, sig[which[ids[sel]]], spawn)
+            r = _refine(
+                raw,
+                x0,
+                y0,
+                hw,
+                centres[sel],
+                search[sel],
+                config,
+                sig[which[ids[sel]]],
+                spawn,
+                None if slopes is None else slopes[ids[sel]],
+            )
             again = r.too_small & (c + 1 < len(_SIZES)) & (size < largest)
             if again.any():
                 # the next class that holds the weighting disc and its neighbours' reach about the centroid found
@@ -1029,6 +1084,7 @@ def detect_blobs(image: np.ndarray, config: BlobConfig = BlobConfig()) -> Blobs:
         (stats.noise_sigma,),
         spawn,
         coarse=True,
+        slopes=stats.slope_at(centres[keep]),
     )
     # Regions a candidate's window showed beside its own (e.g. two markers merged at the candidate cut) that no
     # candidate has found: candidates of their own, refined once more.
@@ -1060,6 +1116,7 @@ def detect_blobs(image: np.ndarray, config: BlobConfig = BlobConfig()) -> Blobs:
                 extra[:, 2],
                 config,
                 (stats.noise_sigma,),
+                slopes=stats.slope_at(extra[:, :2]),
             )
             parts += [(sel + n0, r) for sel, r in more]
     return replace(_assemble(parts, config, rejected)[0], noise_sigma=stats.noise_sigma)
@@ -1310,6 +1367,7 @@ def detect_in_windows(
     *,
     search_px: np.ndarray | float = 4.0,
     noise_sigmas: tuple[float, ...] | None = None,
+    slopes: np.ndarray | None = None,
 ) -> tuple[tuple[Blobs, np.ndarray], ...]:
     """Refine the regions expected at `centres_px` only (no full-frame search), all images' windows in one
     batch: the window tracker's detector (`tracking.stereo.track_stereo`).
@@ -1323,6 +1381,8 @@ def detect_in_windows(
         config: detector settings (the same tests as `detect_blobs`).
         search_px: how far from the prediction the region may be, px (scalar or (K,)).
         noise_sigmas: each image's noise, gray levels (None: measured on a sparse grid of each image).
+        slopes: (K, 2) the background's gradient at each window, gray levels per px (e.g. from the last full
+            measurement); None: from each image's fitted background surface.
     Returns:
         Per image: (Blobs of its windows whose region passed every test, in window order; (K_i,) int index into
         the K windows of each blob). Regions rejected (or not found) are in each `Blobs.rejected`.
@@ -1336,12 +1396,19 @@ def detect_in_windows(
     which = np.broadcast_to(np.asarray(which, dtype=np.int64), (n,))
     reach = np.broadcast_to(np.asarray(reach_px, dtype=np.float64), (n,))
     search = np.broadcast_to(np.asarray(search_px, dtype=np.float64), (n,))
-    if noise_sigmas is None:
-        noise_sigmas = tuple(frame_stats(img, config)[0].noise_sigma for img in images)
     if n == 0:
         return tuple(_assemble([], config, []) for _ in images)
+    if noise_sigmas is None or slopes is None:
+        stats = [frame_stats(img, config)[0] for img in images]
+        noise_sigmas = tuple(st.noise_sigma for st in stats) if noise_sigmas is None else noise_sigmas
+        if slopes is None:
+            slopes = np.zeros((n, 2))
+            for i, st in enumerate(stats):
+                slopes[which == i] = st.slope_at(c[which == i])
     extent = 2.0 * (reach + search + 1.0 + config.margin_px) + 1.0
-    parts = _refine_all(tuple(images), which, c, extent, search + 1.0, config, tuple(noise_sigmas))
+    parts = _refine_all(
+        tuple(images), which, c, extent, search + 1.0, config, tuple(noise_sigmas), slopes=np.asarray(slopes)
+    )
     out = []
     for i in range(len(images)):
         mine = [(sel[which[sel] == i], r.take(which[sel] == i)) for sel, r in parts]

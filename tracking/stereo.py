@@ -641,6 +641,7 @@ def _window_frame(
     pred = [c.uv_px + c.velocity_px for c in cams]
     search = [windows.search_px + 0.5 * np.linalg.norm(c.velocity_px, axis=1) for c in cams]
     reach = [c.reach_px for c in cams]
+    slope = [c.background[:, 3:5] for c in cams]  # the background's tilt from the last full measurement
     noise = (state.noise_left, state.noise_right)
     n_hint = 0
     if hints_mm is not None and len(hints_mm):
@@ -661,6 +662,8 @@ def _window_frame(
                 pred[k] = np.vstack([pred[k], hp[k][inside]])
                 reach[k] = np.concatenate([reach[k], np.full(n_hint, typical)])
                 search[k] = np.concatenate([search[k], np.full(n_hint, 2.0 * windows.search_px)])
+                typical_slope = np.median(slope[k], axis=0) if m else np.zeros(2)
+                slope[k] = np.vstack([slope[k], np.tile(typical_slope, (n_hint, 1))])
     n = m + n_hint
     images = (left, right)
 
@@ -729,6 +732,7 @@ def _window_frame(
             blobs,
             search_px=np.concatenate([search[0][todo[0]], search[1][todo[1]]]),
             noise_sigmas=noise,
+            slopes=np.vstack([slope[0][todo[0]], slope[1][todo[1]]]),
         )
         for k, (b, ix) in enumerate(((b0, i0), (b1, i1 - len(todo[0])))):
             win = todo[k][ix]
