@@ -226,7 +226,7 @@ def test_centroids_on_a_sloping_background():
     assert len(b) == 8
     # the brightest (x > 500, background > 100) clip at 255 more on their bright side: ~0.05 px in the image
     assert _match(b.centroids_px, centres).max() < 0.07
-    assert _match(b.centroids_px[b.centroids_px[:, 0] < 500], centres).max() < 0.03
+    assert _match(b.centroids_px, centres[centres[:, 0] < 500]).max() < 0.03
 
 
 # ----------------------------------------------------------------------------------------------------------------
