@@ -59,7 +59,7 @@ THRESHOLD_MODES = ("auto", "fixed")
 # Window sizes (px) the refinement is batched in; a candidate goes into the smallest that holds it.
 _SIZES = (15, 19, 23, 27, 31, 35, 39, 43, 47, 55, 63, 79, 95, 127)
 # Full-frame candidates are batched in fewer, coarser classes (fewer batches; most candidates are markers).
-_FULL_SIZES = (23, 31, 47, 63, 95, 127)
+_FULL_SIZES = (23, 31, 39, 47, 63, 95, 127)
 _LARGEST = _SIZES[-1]
 _RING = np.array([[1, 1, 1], [1, 0, 1], [1, 1, 1]], np.uint8)
 _SQUARE2 = np.ones((2, 2), np.uint8)
@@ -684,13 +684,15 @@ def _refine(
         # Other regions in the windows of regions that pass (two markers merged into one candidate; glare's
         # lobes are not candidates of their own): their sizes and centroids.
         pw = np.flatnonzero(passing)
+        others = labels[pw] * ~own[pw]
+        busy = others.reshape(len(pw), -1).any(axis=1)
+        pw, others = pw[busy], others[busy]
         lab = labels[pw]
-        others = lab * ~own[pw]
         flat_lab = others.ravel()
         size_of = np.bincount(flat_lab, minlength=n_labels).astype(np.float64)
         size_of[0] = 0
         big = np.flatnonzero(size_of >= config.min_area_px)
-        if len(big):
+        if len(big) and len(pw):
             xs = np.broadcast_to(
                 coord[None, None, :] + x0[pw, None, None].astype(np.float32), lab.shape
             ).ravel()
@@ -1062,7 +1064,7 @@ def detect_blobs(image: np.ndarray, config: BlobConfig = BlobConfig()) -> Blobs:
         return replace(_assemble([], config, rejected)[0], noise_sigma=stats.noise_sigma)
     # Hot pixels and noise specks (far below the smallest area) and huge glare are dropped unrefined.
     small = count < 0.5 * config.min_area_px
-    extent = 2.0 * (1.4 * half + 3.0 + config.margin_px) + 1.0
+    extent = 2.0 * (1.3 * half + 2.0 + config.margin_px) + 1.0
     large = (count > 4.0 * config.max_area_px) | (extent > _LARGEST)
     for mask, name in ((small, "small"), (large & ~small, "large")):
         if mask.any():
