@@ -23,12 +23,21 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "phantom": ("app.commands.phantom", "write a synthetic breast-phantom MRI (NIfTI) and its ground truth"),
     "segment": ("app.commands.segment", "segment an MRI (NIfTI file or DICOM folder) into MODEL.json"),
     "calibrate": ("app.commands.calibrate", "stereo-calibrate from chessboard image pairs into CALIB.json"),
-    "capture-calib": ("app.commands.capture_calib", "capture chessboard pairs from a stereo camera for calibrate"),
+    "capture-calib": (
+        "app.commands.capture_calib",
+        "capture chessboard pairs from a stereo camera for calibrate",
+    ),
     "locate": ("app.commands.locate", "find 3-D markers (and tool, lesion) in one stereo image pair"),
     "track": ("app.commands.track", "run the per-frame pipeline over a recorded folder of stereo pairs"),
     "pivot": ("app.commands.pivot", "pivot-calibrate a tool tip from tracked 4x4 poses"),
-    "tool-define": ("app.commands.tool_define", "build a tool file from a recording of the tool in several poses"),
-    "device-sim": ("app.commands.device_sim", "run the needle-guide firmware on a simulated device behind a pty"),
+    "tool-define": (
+        "app.commands.tool_define",
+        "build a tool file from a recording of the tool in several poses",
+    ),
+    "device-sim": (
+        "app.commands.device_sim",
+        "run the needle-guide firmware on a simulated device behind a pty",
+    ),
     "demo": ("app.commands.demo", "run the whole system on the built-in simulated phantom"),
     "run": ("app.commands.run", "run the navigation system on real hardware from CONFIG.toml"),
     "replay": ("app.commands.replay", "replay a recorded session through the pipeline"),
@@ -43,7 +52,14 @@ class UserError(Exception):
 
 # Exceptions that mean "the input was wrong", not "breastnav is broken". Pure modules raise ValueError with a
 # message naming the file/field and the value (see STYLE.md); file-system errors carry the path themselves.
-_INPUT_ERRORS = (UserError, ValueError, FileNotFoundError, IsADirectoryError, NotADirectoryError, PermissionError)
+_INPUT_ERRORS = (
+    UserError,
+    ValueError,
+    FileNotFoundError,
+    IsADirectoryError,
+    NotADirectoryError,
+    PermissionError,
+)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -73,7 +89,9 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     # The same two flags are accepted after the subcommand too; SUPPRESS keeps the top-level value otherwise.
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
-    common.add_argument("-v", "--verbose", action="store_true", default=argparse.SUPPRESS, help="more detail on stderr")
+    common.add_argument(
+        "-v", "--verbose", action="store_true", default=argparse.SUPPRESS, help="more detail on stderr"
+    )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     for name, (module_name, help_text) in COMMANDS.items():
         p = sub.add_parser(

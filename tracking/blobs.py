@@ -521,6 +521,90 @@ def _asymmetry(ww: np.ndarray, ux: np.ndarray, uy: np.ndarray, sigma: np.ndarray
     return diff2 / np.maximum(allowance, 1e-6)
 
 
+def _despeckle(raw: np.ndarray, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(windows with hot pixels removed, their 3x3 means), both (K, S, S) uint8.
+
+    A hot pixel is one brighter than all eight neighbours by more than 6 noise sigmas (and 30 gray levels); it
+    takes the brightest neighbour's value (a hot pixel on a dim spot would otherwise pull its centroid)."""
+    k, size, _ = raw.shape
+    mosaic = _wide(raw)
+    ring = cv2.dilate(mosaic, _RING)
+    spike_level = np.minimum(np.maximum(6.0 * sigma, 30.0), 255.0).astype(np.uint8)
+    spike = cv2.subtract(mosaic, ring).reshape(size, k, size) > spike_level[None, :, None]
+    cv2.copyTo(ring, spike.reshape(size, -1).view(np.uint8), mosaic)
+    smooth = cv2.blur(mosaic, (3, 3), borderType=cv2.BORDER_REPLICATE)  # 3x3 means (rounded to gray levels)
+    return _unwide(mosaic, k), _unwide(smooth, k)
+
+
+@dataclass
+class _Shape:
+    """Area-based shape of regions given as (K, S, S) float masks (see `_shape`)."""
+
+    area: np.ndarray
+    cx: np.ndarray
+    cy: np.ndarray
+    col: np.ndarray  # (K, S) per-column sums
+    row: np.ndarray  # (K, S) per-row sums
+    ex: np.ndarray  # (K, S) column offsets from the centroid
+    ey: np.ndarray  # (K, S) row offsets
+    d2: np.ndarray  # (K, S, S) squared distances from the centroid
+    inertia: np.ndarray
+    circularity: np.ndarray
+    radius: np.ndarray
+    fill: np.ndarray
+
+
+def _shape(mask: np.ndarray, coord: np.ndarray, ones: np.ndarray) -> _Shape:
+    """Area, centroid, second moments (+1/12 per pixel: pixels are squares), inertia ratio, polar-moment
+    circularity, enclosing radius about the centroid (to pixel edges) and fill of (K, S, S) float masks."""
+    k = len(mask)
+    col = ones @ mask
+    row = mask @ ones
+    area = row.sum(axis=1)
+    safe = np.maximum(area, 1.0)
+    cx = col @ coord / safe
+    cy = row @ coord / safe
+    sxx = col @ (coord * coord) / safe - cx * cx + np.float32(1.0 / 12.0)
+    syy = row @ (coord * coord) / safe - cy * cy + np.float32(1.0 / 12.0)
+    sxy = np.einsum("ki,i->k", mask @ coord, coord) / safe - cx * cy
+    tr = sxx + syy
+    disc = np.sqrt(np.maximum((sxx - syy) ** 2 + 4.0 * sxy * sxy, 0.0))
+    inertia = np.where(tr > 0, (tr - disc) / np.maximum(tr + disc, 1e-9), 0.0)
+    circularity = area / np.maximum(np.float32(2.0 * math.pi) * tr, 1e-9)
+    ex = coord[None, :] - cx[:, None]
+    ey = coord[None, :] - cy[:, None]
+    d2 = (ex * ex)[:, None, :] + (ey * ey)[:, :, None]
+    radius = np.sqrt((d2 * mask).reshape(k, -1).max(axis=1)) + 0.5
+    fill = np.minimum(area / (np.float32(math.pi) * radius * radius), 1.0)
+    return _Shape(area, cx, cy, col, row, ex, ey, d2, inertia, circularity, radius, fill)
+
+
+def _coma(mask: np.ndarray, sh: _Shape) -> np.ndarray:
+    """(K,) |sum |z|^2 z| / (A r^3) of masks about their centroids (0 for a point-symmetric region): with
+    z = ex + i ey, sum |z|^2 z = sum_j col_j ex_j^3 + sum_i ey_i^2 (sum_j m_ij ex_j), and alike for y."""
+    own_ex = np.einsum("kij,kj->ki", mask, sh.ex)
+    own_ey = np.einsum("kij,ki->kj", mask, sh.ey)
+    mx = np.einsum("kj,kj->k", sh.col, sh.ex**3) + np.einsum("ki,ki->k", sh.ey * sh.ey, own_ex)
+    my = np.einsum("ki,ki->k", sh.row, sh.ey**3) + np.einsum("kj,kj->k", sh.ex * sh.ex, own_ey)
+    r_half = np.sqrt(sh.area / np.float32(math.pi))
+    return np.hypot(mx, my) / (np.maximum(sh.area, 1.0) * np.maximum(r_half, 1.0) ** 3)
+
+
+def _weighted_mean(
+    ww: np.ndarray, coord: np.ndarray, ones: np.ndarray, ux: np.ndarray, uy: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Weighted centroids of (K, S, S) weights: (u, v, total weight, any weight); (ux, uy) where there is none."""
+    m0 = ww.reshape(len(ww), -1).sum(axis=1)
+    ok = m0 > 0
+    m0 = np.where(ok, m0, 1.0)
+    return (
+        np.where(ok, (ones @ ww) @ coord / m0, ux),
+        np.where(ok, (ww @ ones) @ coord / m0, uy),
+        np.where(ok, m0, 0.0),
+        ok,
+    )
+
+
 def _refine(
     raw: np.ndarray,
     x0: np.ndarray,
@@ -555,16 +639,7 @@ def _refine(
     sigma = np.asarray(sigma, np.float32)
     idx = np.arange(k)
 
-    # Hot pixels: a pixel brighter than all eight neighbours by more than 6 noise sigmas (and 30 gray levels)
-    # takes the brightest neighbour's value (a hot pixel on a dim spot would otherwise pull its centroid).
-    mosaic = _wide(raw)
-    ring = cv2.dilate(mosaic, _RING)
-    spike_level = np.minimum(np.maximum(6.0 * sigma, 30.0), 255.0).astype(np.uint8)
-    spike = cv2.subtract(mosaic, ring).reshape(size, k, size) > spike_level[None, :, None]
-    cv2.copyTo(ring, spike.reshape(size, -1).view(np.uint8), mosaic)
-    smooth = cv2.blur(mosaic, (3, 3), borderType=cv2.BORDER_REPLICATE)  # 3x3 means (rounded to gray levels)
-    win = _unwide(mosaic, k)
-    s3 = _unwide(smooth, k)
+    win, s3 = _despeckle(raw, sigma)
 
     # Local background: a plane through the lower quartiles of the four sides (spots only add light, so a
     # neighbour covering up to three quarters of a side does not lift it), raised by the quartile's offset for
@@ -627,25 +702,11 @@ def _refine(
     own &= found[:, None, None]
     ownf = own.astype(np.float32)
 
-    # Shape of the region: area, second moments (+1/12 per pixel: pixels are squares), enclosing radius.
-    col = ones @ ownf  # (K, S): sum over rows, per column
-    row = ownf @ ones  # (K, S): sum over columns, per row
-    area = row.sum(axis=1)
-    safe = np.maximum(area, 1.0)
-    cx = col @ coord / safe
-    cy = row @ coord / safe
-    sxx = col @ (coord * coord) / safe - cx * cx + np.float32(1.0 / 12.0)
-    syy = row @ (coord * coord) / safe - cy * cy + np.float32(1.0 / 12.0)
-    sxy = np.einsum("ki,i->k", ownf @ coord, coord) / safe - cx * cy
-    tr = sxx + syy
-    disc = np.sqrt(np.maximum((sxx - syy) ** 2 + 4.0 * sxy * sxy, 0.0))
-    inertia = np.where(tr > 0, (tr - disc) / np.maximum(tr + disc, 1e-9), 0.0)
-    circularity = area / np.maximum(np.float32(2.0 * math.pi) * tr, 1e-9)
-    ex = coord[None, :] - cx[:, None]  # (K, S) column offsets from the centroid
-    ey = coord[None, :] - cy[:, None]
-    d2 = (ex * ex)[:, None, :] + (ey * ey)[:, :, None]
-    radius = np.sqrt((d2 * ownf).reshape(k, -1).max(axis=1)) + 0.5
-    fill = np.minimum(area / (np.float32(math.pi) * radius * radius), 1.0)
+    # Shape of the region: area, second moments, enclosing radius.
+    sh = _shape(ownf, coord, ones)
+    area, cx, cy, col, row = sh.area, sh.cx, sh.cy, sh.col, sh.row
+    inertia, circularity, radius, fill = sh.inertia, sh.circularity, sh.radius, sh.fill
+    ex, ey, d2 = sh.ex, sh.ey, sh.d2
     img_left, img_right = x0 == 0, x0 + size == w
     img_top, img_bottom = y0 == 0, y0 + size == h
     e_left, e_right = col[:, 0] > 0, col[:, -1] > 0
@@ -713,12 +774,12 @@ def _refine(
     if len(go) == 0:
         return out
     if len(go) < k:
+        sh = _Shape(**{f: v[go] for f, v in vars(sh).items()})
         sub, own, ownf, labels, d2 = sub[go], own[go], ownf[go], labels[go], d2[go]
         ex, ey, cx, cy, col, row = ex[go], ey[go], cx[go], cy[go], col[go], row[go]
         contrast, area, sigma = contrast[go], area[go], sigma[go]
         b0, gx, gy = b0[go], gx[go], gy[go]
     kk = len(go)
-    safe = np.maximum(area, 1.0)
     r_half = np.sqrt(area / np.float32(math.pi))
     # Edge width between the 50 % and 80 % cuts: how far the soft edge reaches beyond the region.
     core = (sub >= (np.float32(0.8) * contrast)[:, None, None]) & own
@@ -794,11 +855,7 @@ def _refine(
     np.subtract((rw + np.float32(0.5))[:, None, None], rho, out=rho)
     np.clip(rho, 0.0, 1.0, out=rho)
     ww = weight * rho
-    m0 = ww.reshape(kk, -1).sum(axis=1)
-    ok = m0 > 0
-    m0 = np.where(ok, m0, 1.0)
-    lux = np.where(ok, (ones_c @ ww) @ cc / m0, lx)
-    luy = np.where(ok, (ww @ ones_c) @ cc / m0, ly)
+    lux, luy, m0, ok = _weighted_mean(ww, cc, ones_c, lx, ly)
     ux, uy = lux + ox, luy + oy
 
     # A dark occluder (the needle) cutting the spot makes it lopsided, which no model of an unhidden marker is.
@@ -808,12 +865,7 @@ def _refine(
     # - asymmetry: the weights against their point reflection about the centroid (bilinear), squared
     #   differences over the noise (2 sigma^2 per pixel) plus an allowance for interpolating across steep edges
     #   (0.2 |grad w|^2): a cut through the soft edge only, where the core stays whole.
-    # sum own (ex^2 + ey^2) ex = sum_j col_j ex_j^3 + sum_i ey_i^2 (sum_j own_ij ex_j), and alike for y
-    own_ex = np.einsum("kij,kj->ki", ownf, ex)  # (K, S): per row, sum of ex over the region
-    own_ey = np.einsum("kij,ki->kj", ownf, ey)  # (K, S): per column, sum of ey over the region
-    mx = np.einsum("kj,kj->k", col, ex**3) + np.einsum("ki,ki->k", ey * ey, own_ex)
-    my = np.einsum("ki,ki->k", row, ey**3) + np.einsum("kj,kj->k", ex * ex, own_ey)
-    coma = np.hypot(mx, my) / (safe * np.maximum(r_half, 1.0) ** 3)
+    coma = _coma(ownf, sh)
     asymmetry = _asymmetry(ww, lux, luy, sigma)
     touching |= (coma > config.max_coma) | (asymmetry > config.max_asymmetry)
 
@@ -835,7 +887,7 @@ def _refine(
     out.too_small[go] = too_small
     out.coma[go] = coma
     out.asymmetry[go] = asymmetry
-    out.weight_sum[go] = np.where(ok, m0, 0.0)
+    out.weight_sum[go] = m0
     return out
 
 
@@ -1172,14 +1224,7 @@ def _fast_refine(
     mid = np.float32(0.5 * (size - 1))
     sigma = np.asarray(sigma, np.float32)
     rw = np.asarray(rw, np.float32)
-    mosaic = _wide(raw)
-    ring = cv2.dilate(mosaic, _RING)
-    spike_level = np.minimum(np.maximum(6.0 * sigma, 30.0), 255.0).astype(np.uint8)
-    spike = cv2.subtract(mosaic, ring).reshape(size, k, size) > spike_level[None, :, None]
-    cv2.copyTo(ring, spike.reshape(size, -1).view(np.uint8), mosaic)
-    smooth = cv2.blur(mosaic, (3, 3), borderType=cv2.BORDER_REPLICATE)
-    win = _unwide(mosaic, k)
-    s3 = _unwide(smooth, k)
+    win, s3 = _despeckle(raw, sigma)
     bgl = np.asarray(background, np.float32)
     gx, gy = bgl[:, 3], bgl[:, 4]
     b0 = (
@@ -1206,12 +1251,7 @@ def _fast_refine(
         disc *= -inv2rw
         disc += top
         np.clip(disc, 0.0, 1.0, out=disc)
-        ww = weight * disc
-        m0 = ww.reshape(k, -1).sum(axis=1)
-        good = m0 > 0
-        m0 = np.where(good, m0, 1.0)
-        ux = np.where(good, (ones @ ww) @ coord / m0, ux)
-        uy = np.where(good, (ww @ ones) @ coord / m0, uy)
+        ux, uy, m0, good = _weighted_mean(weight * disc, coord, ones, ux, uy)
     inside = disc > 0.5
     contrast = ((s3 - plane) * inside).reshape(k, -1).max(axis=1)
     if config.threshold_mode == "fixed":
@@ -1220,30 +1260,9 @@ def _fast_refine(
         bright = sub >= (np.float32(config.cut_fraction) * np.maximum(contrast, 1.0))[:, None, None]
     bright &= inside
     bf = bright.astype(np.float32)
-    col = ones @ bf
-    row = bf @ ones
-    area = row.sum(axis=1)
-    safe = np.maximum(area, 1.0)
-    cx = col @ coord / safe
-    cy = row @ coord / safe
-    sxx = col @ (coord * coord) / safe - cx * cx + np.float32(1.0 / 12.0)
-    syy = row @ (coord * coord) / safe - cy * cy + np.float32(1.0 / 12.0)
-    sxy = np.einsum("ki,i->k", bf @ coord, coord) / safe - cx * cy
-    tr = sxx + syy
-    dd = np.sqrt(np.maximum((sxx - syy) ** 2 + 4.0 * sxy * sxy, 0.0))
-    inertia = np.where(tr > 0, (tr - dd) / np.maximum(tr + dd, 1e-9), 0.0)
-    circularity = area / np.maximum(np.float32(2.0 * math.pi) * tr, 1e-9)
-    ex = coord[None, :] - cx[:, None]
-    ey = coord[None, :] - cy[:, None]
-    d2 = (ex * ex)[:, None, :] + (ey * ey)[:, :, None]
-    radius = np.sqrt((d2 * bf).reshape(k, -1).max(axis=1)) + 0.5
-    fill = np.minimum(area / (np.float32(math.pi) * radius * radius), 1.0)
-    r_half = np.sqrt(area / np.float32(math.pi))
-    own_ex = np.einsum("kij,kj->ki", bf, ex)
-    own_ey = np.einsum("kij,ki->kj", bf, ey)
-    mx = np.einsum("kj,kj->k", col, ex**3) + np.einsum("ki,ki->k", ey * ey, own_ex)
-    my = np.einsum("ki,ki->k", row, ey**3) + np.einsum("kj,kj->k", ex * ex, own_ey)
-    coma = np.hypot(mx, my) / (safe * np.maximum(r_half, 1.0) ** 3)
+    sh = _shape(bf, coord, ones)
+    col, row, area = sh.col, sh.row, sh.area
+    coma = _coma(bf, sh)
     # the disc whole in the window, or the window's edge is the image's
     whole = ~(
         ((np.floor(ux - rw) < 0) & (x0 > 0))
@@ -1264,11 +1283,11 @@ def _fast_refine(
         "peak": (bg + contrast).astype(np.float64),
         "contrast": contrast.astype(np.float64),
         "background": bg.astype(np.float64),
-        "inertia": inertia.astype(np.float64),
-        "circularity": circularity.astype(np.float64),
-        "fill": fill.astype(np.float64),
-        "radius": radius.astype(np.float64),
-        "weight_sum": np.where(good, m0, 0.0).astype(np.float64),
+        "inertia": sh.inertia.astype(np.float64),
+        "circularity": sh.circularity.astype(np.float64),
+        "fill": sh.fill.astype(np.float64),
+        "radius": sh.radius.astype(np.float64),
+        "weight_sum": m0.astype(np.float64),
         "coma": coma.astype(np.float64),
         "whole": whole & good & ~(at_border & bool(config.reject_border)),
     }

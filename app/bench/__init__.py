@@ -14,7 +14,16 @@ from typing import Any
 import numpy as np
 
 # Section modules in report order; a section whose module is not built yet is skipped and reported.
-SECTIONS: list[str] = ["segment", "optics", "labelling", "registration", "steering", "pipeline", "e2e", "observers"]
+SECTIONS: list[str] = [
+    "segment",
+    "optics",
+    "labelling",
+    "registration",
+    "steering",
+    "pipeline",
+    "e2e",
+    "observers",
+]
 
 
 def time_ms(fn: Callable[[], Any], *, repeats: int, warmup: int = 3) -> np.ndarray:

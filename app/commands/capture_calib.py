@@ -20,17 +20,9 @@ import cv2
 import numpy as np
 
 from app.commands._args import existing_dir, info, positive_float, positive_int, print_json
+from app.commands.calibrate import _board
 
 GRID = (8, 6)  # coverage cells across and down each image
-
-
-def _board(text: str) -> tuple[int, int]:
-    from tracking.calibration import parse_board
-
-    try:
-        return parse_board(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
