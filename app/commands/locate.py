@@ -42,7 +42,10 @@ def add_pipeline_arguments(parser: argparse.ArgumentParser) -> None:
         help="marker localisation error for the expected error (mm)",
     )
     parser.add_argument(
-        "--threshold", type=int, default=None, help="blob threshold 0..255 (default: BlobConfig's)"
+        "--threshold",
+        type=int,
+        default=None,
+        help="a fixed blob threshold 0..255 (default: each region cut at half its own height, automatically)",
     )
 
 
@@ -79,7 +82,11 @@ def build_pipeline(args: argparse.Namespace):
     calib = load_calibration(args.calib)
     model = load_model(args.model) if args.model is not None else None
     tool = load_tool(args.tool if args.tool is not None else DEFAULT_TOOL_PATH)
-    blobs = BlobConfig() if args.threshold is None else BlobConfig(threshold=args.threshold)
+    blobs = (
+        BlobConfig()
+        if args.threshold is None
+        else BlobConfig(threshold_mode="fixed", threshold=args.threshold)
+    )
     config = PipelineConfig(
         blobs=blobs,
         labelling_method=args.labelling,

@@ -106,7 +106,7 @@ def pipeline_config(args: argparse.Namespace, metadata: dict[str, Any]) -> Any:
         if not 0 <= args.threshold <= 255:
             raise ValueError(f"--threshold: expected 0..255, got {args.threshold}")
         changes["blobs"] = dataclasses.replace(
-            changes.get("blobs", config.blobs), threshold=int(args.threshold)
+            changes.get("blobs", config.blobs), threshold_mode="fixed", threshold=int(args.threshold)
         )
     return dataclasses.replace(config, **changes)
 
