@@ -752,7 +752,7 @@ def _refine(
         flat_lab = others.ravel()
         size_of = np.bincount(flat_lab, minlength=n_labels).astype(np.float64)
         size_of[0] = 0
-        big = np.flatnonzero(size_of >= config.min_area_px)
+        big = np.flatnonzero(size_of >= max(config.min_area_px, 1.0))
         if len(big) and len(pw):
             xs = np.broadcast_to(
                 coord[None, None, :] + x0[pw, None, None].astype(np.float32), lab.shape
