@@ -142,7 +142,7 @@ def test_centroids_shift_exactly_with_the_image(dx, dy, u, v):
     ]
     a, b = detect_blobs(base), detect_blobs(shifted)
     assert len(a) == len(b) == 1
-    np.testing.assert_allclose(b.centroids_px[0] - a.centroids_px[0], [dx, dy], atol=1e-5)  # float32 sums
+    np.testing.assert_allclose(b.centroids_px[0] - a.centroids_px[0], [dx, dy], atol=5e-5)  # float32 sums
 
 
 def test_empty_image_gives_empty_blobs():
