@@ -1118,13 +1118,17 @@ def detect_blobs(image: np.ndarray, config: BlobConfig = BlobConfig()) -> Blobs:
     small = count < 0.5 * config.min_area_px
     extent = 2.0 * (1.3 * half + 2.0 + config.margin_px) + 1.0
     large = (count > 4.0 * config.max_area_px) | (extent > _LARGEST)
-    for mask, name in ((small, "small"), (large & ~small, "large")):
+    # A seed region filling less than a quarter of the disc its size spans (a streak, a spray of glare) cannot
+    # hold a marker's 50 % region filling min_fill of its circle: dropped before refinement.
+    sparse = (count < 0.25 * math.pi * half * half) & (min(config.min_fill, config.min_inertia_ratio) > 0.3)
+    sparse &= ~small & ~large
+    for mask, name in ((small, "small"), (large & ~small, "large"), (sparse, "fill")):
         if mask.any():
             nan = np.full(int(mask.sum()), np.nan)
             rejected.append(
                 (centres[mask], (name,) * int(mask.sum()), count[mask], nan, half[mask], nan, nan, nan)
             )
-    keep = np.flatnonzero(~small & ~large)[: config.max_blobs]
+    keep = np.flatnonzero(~small & ~large & ~sparse)[: config.max_blobs]
     if len(keep) == 0:
         return replace(_assemble([], config, rejected)[0], noise_sigma=stats.noise_sigma)
     spawn: list = []
