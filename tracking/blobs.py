@@ -1,29 +1,81 @@
-"""Bright-marker blob detection in one IR image: the paper's threshold + shape filters + weighted centroids.
+"""Bright-marker blob detection in one IR image: candidates, a cut at a fraction of each region's own height,
+shape tests that do not depend on how ragged the cut is, and intensity-weighted centroids above a local background.
 
-Per image: one global intensity threshold, `cv2.findContours` on the binary image, and per region
-- a size range (pixel area, `min_area_px`..`max_area_px`), which drops hot pixels and glare discs;
-- a circularity range, `4 * pi * A / P^2` of the region's contour (1 for a disc, ~0.3 for a specular streak);
-- a black-white ratio ("fill"): the fraction of the region's minimum enclosing circle that is bright (~1 for a
-  retro-reflective disc, small for streaks and irregular glare);
-and for the survivors a sub-pixel centroid from the intensity-weighted moments of the region's bounding box
-(grown by `margin_px` so the soft edge below the threshold counts too), weighted by the intensity above the
-background plus `weight_floor`: the frame's level (median of a sparse pixel grid), or the window's darkest
-pixel where that is brighter (a non-uniform background). When another bright region
-reaches into that window, only the region itself (dilated by `margin_px`) is weighted.
+Per image (`detect_blobs`):
+1. Frame statistics from a sparse pixel grid: the background level and the sensor noise (from differences of
+   neighbouring pixels, so a background gradient does not count as noise); a coarse background map (median of
+   the grid) where the background is not flat (vignetting, a glowing skin gradient).
+2. Candidates: pixels at least `seed_contrast` (or `seed_sigmas` noise sigmas, whichever is larger) above the
+   background map, grouped by `cv2.findContours`; single hot pixels and huge glare are dropped here.
+3. Every candidate is refined in a window around it (`_refine`, vectorised over all windows of one size):
+   local background = a plane through the medians of the window's four sides; peak = the largest 3x3 mean; the
+   region = the connected pixels above background + `cut_fraction` * (peak - background) (threshold mode
+   "auto": a dim far marker and a saturated near one are cut at the same fraction of their height) or above the
+   fixed `threshold` (mode "fixed").
+4. Shape tests on that region, all area-based (integrals over the region, not its outline, so edge noise barely
+   moves them): area; inertia ratio (smallest / largest eigenvalue of the second moments, 1 for a disc);
+   circularity A / (2 pi (mu20 + mu02)) (the polar moment of a disc of the same area over the region's, 1 for a
+   disc and less for anything else); fill (the region's share of its enclosing circle about the centroid).
+5. Centroid: intensity-weighted over a disc sized from the region (its radius plus three times its edge width,
+   measured between the 50 % and 80 % cuts, plus 1.5 px: the whole soft edge), weights = intensity above the
+   local background minus a floor of `weight_sigmas` noise sigmas; re-centred twice. Pixels of other bright
+   regions are left out; a region with another bright region that close is `touching` (flagged, its centroid
+   may be biased); so is a region whose spot is cut by something dark in front of it (its bright core's centroid
+   and the weighted centroid of its whole spot disagree, or the spot's halo is lopsided).
 
-The work is dominated by one threshold and one contour pass over the frame (~0.5 ms at 1280x720); the
-per-region cost is a handful of small OpenCV calls.
+Rejected regions are kept with a reason (`Blobs.rejected`) for the GUI and `locate -v`.
+
+`detect_blobs_in_windows` runs steps 3-5 only, in windows around predicted positions: the window tracker of
+`tracking.stereo.track_stereo` (markers already known are searched where they are expected, not in the frame).
+
+Default shape limits, measured on every appearance of `tracking.sim.camera.MARKER_APPEARANCES` with the standard
+scene's hot pixels, streaks and glare (`python -m app.bench.optics shapes`: 4 scenes of 20 markers per appearance,
+sphere radii 3-5 mm at 400-440 mm, i.e. 7-11 px; both images):
+
+| measure | markers, all appearances | nuisances (area 6..4000 px, contrast >= 40) | default |
+|---|---|---|---|
+| inertia ratio | 0.80 (defocus) .. 1.00 | 0.002 .. 0.88 | min_inertia_ratio 0.5 |
+| circularity | 0.968 (defocus) .. 0.998 | 0.07 .. 0.69 | min_circularity 0.92, max 1.1 |
+| fill | 0.68 (soft-noisy) .. 0.95 | 0.05 .. 0.42 | min_fill 0.6 |
+| asymmetry (flag) | 0.005 .. 0.59 (soft-noisy) | - | max_asymmetry 0.8 |
+| coma (flag) | 0 .. 0.005 (defocus) | - | max_coma 0.006 |
+
+Every nuisance fails circularity and fill by a margin; inertia (0.5) rejects streaks and two merged markers whose
+centres are more than a radius apart. A dark bar cutting a marker (appearance "occluded", and occlusions=4 on
+every appearance): ~94 % of the cut regions flagged or rejected; the rest lie within 0.38 px of the truth.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
+from functools import lru_cache
+from typing import Literal
 
 import cv2
 import numpy as np
 
-_KERNELS = {m: cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * m + 1, 2 * m + 1)) for m in range(1, 51)}
+THRESHOLD_MODES = ("auto", "fixed")
+# Window sizes (px) the refinement is batched in; a candidate goes into the smallest that holds it.
+_SIZES = (15, 19, 23, 27, 31, 35, 39, 43, 47, 55, 63, 79, 95, 127)
+# Full-frame candidates are batched in fewer, coarser classes (fewer batches; most candidates are markers).
+_FULL_SIZES = (23, 31, 39, 47, 63, 95, 127)
+_LARGEST = _SIZES[-1]
+_RING = np.array([[1, 1, 1], [1, 0, 1], [1, 1, 1]], np.uint8)
+_SQUARE2 = np.ones((2, 2), np.uint8)
+_NB = np.array([(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1)], np.int64)
+
+# Rejection reasons (RejectedRegions.reason).
+REASONS = (
+    "small",  # fewer bright pixels than min_area_px (hot pixels, noise)
+    "large",  # more than max_area_px, or too big for any window (glare)
+    "faint",  # peak less than min_peak_contrast above the local background
+    "inertia",  # elongated: inertia ratio below min_inertia_ratio (streaks, merged or motion-smeared pairs)
+    "circularity",  # polar-moment circularity outside [min_circularity, max_circularity]
+    "fill",  # the region fills too little of its enclosing circle (irregular glare, crescents)
+    "border",  # touches the image border (cut-off spot)
+    "no region",  # nothing above the cut at the expected place (window search)
+)
 
 
 @dataclass(frozen=True)
@@ -31,32 +83,49 @@ class BlobConfig:
     """Detector parameters; every field can be changed live (construct a new config, it validates itself).
 
     Attributes:
-        threshold: intensity threshold 0..255; pixels >= threshold are bright.
-        min_area_px: smallest region area (bright pixels) kept, px^2.
+        threshold_mode: "auto" (each region cut at `cut_fraction` of its own height above its local background)
+            or "fixed" (cut at the gray level `threshold`).
+        threshold: the fixed cut, gray level 0..255 (mode "fixed"; pixels >= threshold are bright).
+        cut_fraction: mode "auto": the region is the pixels above background + cut_fraction * (peak - background).
+        seed_contrast: candidates are pixels at least this many gray levels above the background map ...
+        seed_sigmas: ... and at least this many noise sigmas above it.
+        min_peak_contrast: smallest peak above the local background (3x3 mean), gray levels.
+        min_area_px: smallest region area (pixels above the cut), px^2.
         max_area_px: largest region area kept, px^2 (glare discs are larger).
-        min_circularity: smallest 4*pi*A/P^2 kept (A, P of the region contour through its boundary pixels).
-        max_circularity: largest circularity kept (digital discs reach ~1.0-1.1).
-        min_fill: smallest fraction of the region's minimum enclosing circle that is bright, 0..1 (single
-            simulated marker discs measured >= 0.82, two overlapping markers <= 0.78, so merged pairs are dropped
-            rather than triangulated at a point between the two).
-        margin_px: the centroid window is the region's bounding box grown by this many pixels.
-        weight_floor: gray levels subtracted from every pixel above the local background before weighting, so
-            background noise carries (almost) no weight.
+        min_inertia_ratio: smallest ratio of the second moments' eigenvalues (1 = disc; streaks ~0.01).
+        min_circularity, max_circularity: range of the polar-moment circularity (1 = disc).
+        min_fill: smallest fraction of the region's enclosing circle (about its centroid) that is bright.
+        max_coma: a region whose third-moment lopsidedness |sum |z|^2 z| / (A r^3) exceeds this is flagged
+            `touching` (a dark occluder cuts its core; 0 for point-symmetric spots).
+        max_asymmetry: a spot whose weights differ from their point reflection by more than this (squared, over
+            the noise and an edge allowance) is flagged `touching` (an occluder cuts its soft edge).
+        weight_sigmas: centroid weights are the intensity above the local background minus this many noise
+            sigmas (so background noise carries no weight) ...
+        weight_floor: ... and minus at least this many gray levels.
         reject_border: drop regions touching the image border (cut-off blobs have biased centroids and shapes).
-        max_blobs: at most this many regions are examined (largest contours first); guards against a frame full
-            of noise.
+        max_blobs: at most this many candidates are refined (largest first); guards against a frame full of noise.
+        margin_px: extra pixels around every refinement window.
     """
 
+    threshold_mode: Literal["auto", "fixed"] = "auto"
     threshold: int = 200
+    cut_fraction: float = 0.5
+    seed_contrast: float = 20.0
+    seed_sigmas: float = 6.0
+    min_peak_contrast: float = 40.0
     min_area_px: float = 6.0
     max_area_px: float = 4000.0
-    min_circularity: float = 0.75
-    max_circularity: float = 1.3
-    min_fill: float = 0.78
-    margin_px: int = 2
-    weight_floor: float = 6.0
+    min_inertia_ratio: float = 0.5
+    min_circularity: float = 0.92
+    max_circularity: float = 1.1
+    min_fill: float = 0.6
+    max_coma: float = 0.006
+    max_asymmetry: float = 0.8
+    weight_sigmas: float = 3.0
+    weight_floor: float = 4.0
     reject_border: bool = True
     max_blobs: int = 500
+    margin_px: int = 2
 
     def __post_init__(self) -> None:
         # Integer fields accept integral floats (GUI sliders deliver 200.0) and are stored as int.
@@ -68,23 +137,38 @@ class BlobConfig:
                 raise ValueError(f"BlobConfig.{name}: expected an integer, got {value!r}")
             else:
                 object.__setattr__(self, name, int(value))
+        if self.threshold_mode not in THRESHOLD_MODES:
+            raise ValueError(
+                f"BlobConfig.threshold_mode: expected one of {THRESHOLD_MODES}, got {self.threshold_mode!r}"
+            )
         if not 0 <= int(self.threshold) <= 255:
             raise ValueError(f"BlobConfig.threshold: expected 0..255, got {self.threshold!r}")
         for name in (
+            "cut_fraction",
+            "seed_contrast",
+            "seed_sigmas",
+            "min_peak_contrast",
             "min_area_px",
             "max_area_px",
+            "min_inertia_ratio",
             "min_circularity",
             "max_circularity",
             "min_fill",
+            "max_coma",
+            "max_asymmetry",
+            "weight_sigmas",
             "weight_floor",
         ):
             value = getattr(self, name)
             if (
-                not isinstance(value, (int, float, np.floating, np.integer))
+                isinstance(value, bool)
+                or not isinstance(value, (int, float, np.floating, np.integer))
                 or not math.isfinite(value)
                 or value < 0
             ):
                 raise ValueError(f"BlobConfig.{name}: expected a finite number >= 0, got {value!r}")
+        if not 0.05 <= self.cut_fraction <= 0.95:
+            raise ValueError(f"BlobConfig.cut_fraction: expected 0.05..0.95, got {self.cut_fraction!r}")
         if self.max_area_px < self.min_area_px:
             raise ValueError(
                 f"BlobConfig.max_area_px: expected >= min_area_px ({self.min_area_px}), got {self.max_area_px!r}"
@@ -94,8 +178,9 @@ class BlobConfig:
                 f"BlobConfig.max_circularity: expected >= min_circularity ({self.min_circularity}), "
                 f"got {self.max_circularity!r}"
             )
-        if self.min_fill > 1:
-            raise ValueError(f"BlobConfig.min_fill: expected 0..1, got {self.min_fill!r}")
+        for name in ("min_fill", "min_inertia_ratio"):
+            if getattr(self, name) > 1:
+                raise ValueError(f"BlobConfig.{name}: expected 0..1, got {getattr(self, name)!r}")
         if not 0 <= self.margin_px <= 50:
             raise ValueError(f"BlobConfig.margin_px: expected an integer 0..50, got {self.margin_px!r}")
         if self.max_blobs < 1:
@@ -113,18 +198,79 @@ class BlobConfig:
         return cls(**values)
 
 
+def _column(value, n: int, name: str, owner: str) -> np.ndarray:
+    arr = np.full(n, np.nan) if value is None else np.asarray(value, dtype=np.float64).reshape(-1)
+    if len(arr) != n:
+        raise ValueError(f"{owner}.{name}: expected {n} values (one per centroid), got {len(arr)}")
+    return arr
+
+
+@dataclass(frozen=True)
+class RejectedRegions:
+    """Regions the detector looked at and dropped, with the reason (for the GUI and `locate -v`).
+
+    Attributes:
+        centroids_px: (R, 2) where the region is (its centroid, or the candidate's centre), px.
+        reason: (R,) one of REASONS each.
+        area_px, peak, radius_px, inertia_ratio, circularity, fill: (R,) the measures (NaN where not measured,
+            e.g. for a hot pixel dropped before refinement).
+    """
+
+    centroids_px: np.ndarray
+    reason: tuple[str, ...]
+    area_px: np.ndarray | None = None
+    peak: np.ndarray | None = None
+    radius_px: np.ndarray | None = None
+    inertia_ratio: np.ndarray | None = None
+    circularity: np.ndarray | None = None
+    fill: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        c = np.asarray(self.centroids_px, dtype=np.float64).reshape(-1, 2)
+        object.__setattr__(self, "centroids_px", c)
+        reason = tuple(str(r) for r in self.reason)
+        if len(reason) != len(c):
+            raise ValueError(f"RejectedRegions.reason: expected {len(c)} reasons, got {len(reason)}")
+        object.__setattr__(self, "reason", reason)
+        for name in ("area_px", "peak", "radius_px", "inertia_ratio", "circularity", "fill"):
+            object.__setattr__(self, name, _column(getattr(self, name), len(c), name, "RejectedRegions"))
+
+    def __len__(self) -> int:
+        return len(self.centroids_px)
+
+    def counts(self) -> dict[str, int]:
+        """{reason: how many regions were rejected for it}."""
+        out: dict[str, int] = {}
+        for r in self.reason:
+            out[r] = out.get(r, 0) + 1
+        return out
+
+    @classmethod
+    def empty(cls) -> RejectedRegions:
+        return cls(np.zeros((0, 2)), ())
+
+
 @dataclass(frozen=True)
 class Blobs:
-    """The blobs found in one image, in contour order (top of the image first, roughly).
+    """The blobs found in one image.
 
     Attributes:
         centroids_px: (K, 2) float64 (u, v) px, sub-pixel, image coordinates (pixel centres are integers).
-        area_px: (K,) float64 bright-pixel area of each region, px^2.
-        circularity: (K,) float64 4*pi*A/P^2 of each region contour.
-        fill: (K,) float64 bright fraction of each region's minimum enclosing circle.
-        radius_px: (K,) float64 radius of the minimum enclosing circle, px (to pixel edges).
+        area_px: (K,) float64 area of each region (pixels above its cut), px^2.
+        circularity: (K,) float64 polar-moment circularity A / (2 pi (mu20 + mu02)) of each region (1 = disc).
+        fill: (K,) float64 bright fraction of each region's enclosing circle.
+        radius_px: (K,) float64 radius of the region's enclosing circle about its centroid, px (to pixel edges).
         touching: (K,) bool: the region touches or overlaps another bright region, or is cut by something in
             front of it, so its centroid may be biased (downstream fits must not trust it at full weight).
+        peak: (K,) peak gray level (3x3 mean) of each region.
+        background: (K,) local background gray level under each region.
+        inertia_ratio: (K,) smallest / largest eigenvalue of the region's second moments (1 = disc).
+        weight_radius_px: (K,) radius of the disc the centroid was weighted over, px.
+        asymmetry: (K,) point-reflection asymmetry of the spot's weights (large: cut by an occluder).
+        weight_sum: (K,) sum of the centroid weights: the spot's light above the weight floor, gray levels x px.
+        background_slope: (K, 2) gradient of the local background plane, gray levels per px (u, v).
+        rejected: the regions looked at and dropped (None: not recorded).
+        noise_sigma: the image's noise estimate, gray levels (NaN: not measured).
     """
 
     centroids_px: np.ndarray
@@ -133,22 +279,43 @@ class Blobs:
     fill: np.ndarray
     radius_px: np.ndarray | None = None
     touching: np.ndarray | None = None
+    peak: np.ndarray | None = None
+    background: np.ndarray | None = None
+    inertia_ratio: np.ndarray | None = None
+    weight_radius_px: np.ndarray | None = None
+    asymmetry: np.ndarray | None = None
+    weight_sum: np.ndarray | None = None
+    background_slope: np.ndarray | None = None
+    rejected: RejectedRegions | None = None
+    noise_sigma: float = math.nan
 
     def __post_init__(self) -> None:
         c = np.asarray(self.centroids_px, dtype=np.float64).reshape(-1, 2)
         object.__setattr__(self, "centroids_px", c)
-        for name in ("area_px", "circularity", "fill", "radius_px"):
-            value = getattr(self, name)
-            if value is None:
-                value = np.full(len(c), np.nan)
-            arr = np.asarray(value, dtype=np.float64).reshape(-1)
-            if len(arr) != len(c):
-                raise ValueError(f"Blobs.{name}: expected {len(c)} values (one per centroid), got {len(arr)}")
-            object.__setattr__(self, name, arr)
+        object.__setattr__(self, "noise_sigma", float(self.noise_sigma))
+        for name in (
+            "area_px",
+            "circularity",
+            "fill",
+            "radius_px",
+            "peak",
+            "background",
+            "inertia_ratio",
+            "weight_radius_px",
+            "asymmetry",
+            "weight_sum",
+        ):
+            object.__setattr__(self, name, _column(getattr(self, name), len(c), name, "Blobs"))
         t = np.zeros(len(c), dtype=bool) if self.touching is None else np.asarray(self.touching, dtype=bool)
         if t.shape != (len(c),):
             raise ValueError(f"Blobs.touching: expected {len(c)} flags (one per centroid), got {t.shape}")
         object.__setattr__(self, "touching", t)
+        g = (
+            np.zeros((len(c), 2))
+            if self.background_slope is None
+            else np.asarray(self.background_slope, float)
+        )
+        object.__setattr__(self, "background_slope", g.reshape(len(c), 2))
 
     def __len__(self) -> int:
         return len(self.centroids_px)
@@ -165,92 +332,1133 @@ class Blobs:
         return cls(c, nan, nan, nan, nan)
 
 
+@dataclass(frozen=True)
+class FrameStats:
+    """What `detect_blobs` measures of a whole frame first.
+
+    Attributes:
+        background: median gray level of a sparse pixel grid.
+        noise_sigma: sensor noise, gray levels (from neighbouring-pixel differences on the grid).
+        seed_level: candidates are pixels >= background map + seed_level.
+        background_span: max - min of the coarse background map (0 for a flat background).
+        surface: (6,) coefficients of the fitted quadratic background a + b x + c y + d x^2 + e y^2 + f x y on
+            grid coordinates x, y scaled to -1..1 (see `slope_at`); scale: (du/dx, dv/dy) of that scaling, px.
+    """
+
+    background: float
+    noise_sigma: float
+    seed_level: float
+    background_span: float
+    surface: tuple = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    origin: tuple = (0.0, 0.0)
+    scale: tuple = (1.0, 1.0)
+
+    def slope_at(self, uv_px: np.ndarray) -> np.ndarray:
+        """(N, 2) the fitted background's gradient (d/du, d/dv) at image points (N, 2), gray levels per px: a
+        precise tilt for a local background (from thousands of grid points, not one window's noisy sides)."""
+        uv = np.asarray(uv_px, dtype=np.float64).reshape(-1, 2)
+        _, b, c, d, e, f = self.surface
+        x = (uv[:, 0] - self.origin[0]) / self.scale[0]
+        y = (uv[:, 1] - self.origin[1]) / self.scale[1]
+        return np.stack(
+            [(b + 2 * d * x + f * y) / self.scale[0], (c + 2 * e * y + f * x) / self.scale[1]], axis=1
+        )
+
+
+def _check_image(image: np.ndarray) -> None:
+    if not isinstance(image, np.ndarray) or image.ndim != 2 or image.dtype != np.uint8:
+        shape = getattr(image, "shape", None)
+        dtype = getattr(image, "dtype", type(image).__name__)
+        raise ValueError(f"image: expected a (H, W) uint8 array, got shape {shape} dtype {dtype}")
+
+
+@lru_cache(maxsize=8)
+def _grid_design(gh: int, gw: int) -> np.ndarray:
+    # Quadratic surface a + b x + c y + d x^2 + e y^2 + f x y on the grid (x, y scaled to -1..1): a linear
+    # gradient and a radial vignetting are both exactly of this form.
+    y, x = np.mgrid[0:gh, 0:gw].astype(np.float64)
+    x = 2.0 * x / max(gw - 1, 1) - 1.0
+    y = 2.0 * y / max(gh - 1, 1) - 1.0
+    x, y = x.ravel(), y.ravel()
+    out = np.stack([np.ones_like(x), x, y, x * x, y * y, x * y], axis=1)
+    out.setflags(write=False)
+    return out
+
+
+def frame_stats(image: np.ndarray, config: BlobConfig = BlobConfig()) -> tuple[FrameStats, np.ndarray | None]:
+    """Background level, noise and candidate cut of a frame, and its coarse background map.
+
+    The background is a quadratic surface fitted to a sparse pixel grid, twice, the second time without the grid
+    points well above the first fit (markers, glare): so gradients and vignetting are followed and bright things
+    are not taken for background.
+
+    Returns:
+        (FrameStats, the background map as a full-size uint8 image, or None where the background is flat enough
+        for one level: its span is below a quarter of the seed level).
+    """
+    _check_image(image)
+    h, w = image.shape
+    step = 16 if min(h, w) >= 64 else max(1, min(h, w) // 8)
+    grid = image[step // 2 :: step, step // 2 :: step]
+    nxt = image[step // 2 :: step, step // 2 + 1 :: step]
+    k = min(grid.shape[1], nxt.shape[1])
+    diff = grid[:, :k].astype(np.int16) - nxt[:, :k]
+    # Neighbouring-pixel differences: sigma * sqrt(2) for noise, ~0 for a smooth background, large only on the
+    # few grid points that fall on a marker's edge (the median ignores them).
+    sigma = max(float(np.median(np.abs(diff))) * 1.4826 / math.sqrt(2.0), 0.5) if diff.size else 0.5
+    seed = max(float(config.seed_contrast), float(config.seed_sigmas) * sigma)
+    g = grid.astype(np.float64).ravel()
+    gh, gw = grid.shape
+    if gh >= 4 and gw >= 4:
+        design = _grid_design(gh, gw)
+        keep = g <= np.median(g) + 3.0 * sigma + 0.5 * seed
+        for _ in range(2):
+            sub_design = design[keep]
+            coef = np.linalg.solve(sub_design.T @ sub_design + 1e-9 * np.eye(6), sub_design.T @ g[keep])
+            fit = design @ coef
+            keep = g <= fit + 3.0 * sigma + 0.25 * seed
+        coarse = fit.reshape(gh, gw)
+        background = float(np.median(fit))
+        span = float(coarse.max() - coarse.min())
+    else:
+        coarse, background, span = None, float(np.median(g)), 0.0
+    shape_info = {}
+    if coarse is not None:
+        # grid index i <-> pixel step/2 + step*i; x = 2 i / (gw - 1) - 1
+        shape_info = {
+            "surface": tuple(float(v) for v in coef),
+            "origin": (step // 2 + 0.5 * step * (gw - 1), step // 2 + 0.5 * step * (gh - 1)),
+            "scale": (0.5 * step * max(gw - 1, 1), 0.5 * step * max(gh - 1, 1)),
+        }
+    stats = FrameStats(
+        background=background, noise_sigma=sigma, seed_level=seed, background_span=span, **shape_info
+    )
+    if coarse is None or span <= 0.25 * seed:
+        if coarse is not None:
+            stats = replace(stats, background=float(coarse.min()))
+        return stats, None
+    small = np.clip(np.rint(coarse), 0, 255).astype(np.uint8)
+    return stats, cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
+
+
+@dataclass
+class _Refined:
+    """Per-window results of `_refine` (arrays of length K, window order)."""
+
+    centroid: np.ndarray  # (K, 2) absolute px (the weighted centroid; the region's centroid where rejected)
+    area: np.ndarray
+    peak: np.ndarray  # absolute gray level
+    contrast: np.ndarray  # peak above the local background
+    background: np.ndarray
+    radius: np.ndarray  # enclosing radius about the centroid (to pixel edges)
+    inertia: np.ndarray
+    circularity: np.ndarray
+    fill: np.ndarray
+    window_radius: np.ndarray  # radius of the centroid weighting disc
+    touching: np.ndarray  # bool
+    border: np.ndarray  # bool: the region touches the image border
+    too_small: np.ndarray  # bool: the region or its weighting disc reaches the window's edge (retry larger)
+    found: np.ndarray  # bool: a region at the expected place
+    coma: np.ndarray  # third-moment lopsidedness of the region
+    asymmetry: np.ndarray  # point-reflection asymmetry of the weights
+    weight_sum: np.ndarray  # sum of the centroid weights (the spot's light above the floor)
+    slope: np.ndarray  # (K, 2) the local background's gradient, gray levels per px
+
+    def take(self, keep: np.ndarray) -> _Refined:
+        return _Refined(**{name: v[keep] for name, v in vars(self).items()})
+
+
+def _gather(image: np.ndarray, centres: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(K, S, S) uint8 windows of `image` centred (as near as the image allows) on `centres`, and their origins."""
+    h, w = image.shape
+    half = size // 2
+    x0 = np.clip(np.rint(centres[:, 0]).astype(np.int64) - half, 0, w - size)
+    y0 = np.clip(np.rint(centres[:, 1]).astype(np.int64) - half, 0, h - size)
+    view = np.lib.stride_tricks.sliding_window_view(image, (size, size))
+    return view[y0, x0], x0, y0
+
+
+def _wide(stack: np.ndarray, pad: int = 0) -> np.ndarray:
+    """(K, S, S) -> (S, K * (S + pad)) mosaic, the windows side by side (pad zero columns after each): OpenCV's
+    filters run several times faster on one wide image than on K small or one tall one."""
+    k, s, _ = stack.shape
+    if pad == 0:
+        return np.ascontiguousarray(stack.transpose(1, 0, 2)).reshape(s, k * s)
+    out = np.zeros((s, k, s + pad), stack.dtype)
+    out[:, :, :s] = stack.transpose(1, 0, 2)
+    return out.reshape(s, k * (s + pad))
+
+
+def _unwide(mosaic: np.ndarray, k: int, pad: int = 0) -> np.ndarray:
+    s = mosaic.shape[0]
+    return np.ascontiguousarray(mosaic.reshape(s, k, s + pad)[:, :, :s].transpose(1, 0, 2))
+
+
+def _asymmetry(ww: np.ndarray, ux: np.ndarray, uy: np.ndarray, sigma: np.ndarray) -> np.ndarray:
+    """(K,) point-reflection asymmetry of weights ww (K, S, S) about (ux, uy) (window px), see `_refine`."""
+    k, size, _ = ww.shape
+    # ww reflected about c: w(2c - p). With 2c = n + f (n integer), that is the flipped window shifted by n,
+    # interpolated by f; a padded flipped copy and one gather of (S+1)^2 per window do it for all windows.
+    nx, ny = np.floor(2.0 * ux).astype(np.int64), np.floor(2.0 * uy).astype(np.int64)
+    fx, fy = (2.0 * ux - nx).astype(np.float32), (2.0 * uy - ny).astype(np.float32)
+    pad = int(np.max(np.abs(np.concatenate([nx, ny]) - (size - 1)), initial=0)) + 2
+    padded = np.zeros((k, size + 2 * pad, size + 2 * pad), np.float32)
+    padded[:, pad : pad + size, pad : pad + size] = ww[:, ::-1, ::-1]
+    views = np.lib.stride_tricks.sliding_window_view(padded, (size + 1, size + 1), axis=(1, 2))
+    g = views[np.arange(k), size + pad - 2 - ny, size + pad - 2 - nx]  # g[i + 1, j + 1] = w(n - (i, j))
+    fx, fy = fx[:, None, None], fy[:, None, None]
+    top = g[:, 1:, 1:] + fx * (g[:, 1:, :-1] - g[:, 1:, 1:])
+    bottom = g[:, :-1, 1:] + fx * (g[:, :-1, :-1] - g[:, :-1, 1:])
+    ref = top + fy * (bottom - top)
+    ref -= ww
+    diff2 = np.einsum("kij,kij->k", ref, ref)
+    ref += ww
+    gx = ww[:, :, 2:] - ww[:, :, :-2]
+    gy = ww[:, 2:, :] - ww[:, :-2, :]
+    grad2 = np.einsum("kij,kij->k", gx, gx) + np.einsum("kij,kij->k", gy, gy)
+    active = np.count_nonzero((ww + ref).reshape(k, -1), axis=1)
+    allowance = (2.0 * sigma * sigma) * active + np.float32(0.05) * grad2
+    return diff2 / np.maximum(allowance, 1e-6)
+
+
+def _despeckle(raw: np.ndarray, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(windows with hot pixels removed, their 3x3 means), both (K, S, S) uint8.
+
+    A hot pixel is one brighter than all eight neighbours by more than 6 noise sigmas (and 30 gray levels); it
+    takes the brightest neighbour's value (a hot pixel on a dim spot would otherwise pull its centroid)."""
+    k, size, _ = raw.shape
+    mosaic = _wide(raw)
+    ring = cv2.dilate(mosaic, _RING)
+    spike_level = np.minimum(np.maximum(6.0 * sigma, 30.0), 255.0).astype(np.uint8)
+    spike = cv2.subtract(mosaic, ring).reshape(size, k, size) > spike_level[None, :, None]
+    cv2.copyTo(ring, spike.reshape(size, -1).view(np.uint8), mosaic)
+    smooth = cv2.blur(mosaic, (3, 3), borderType=cv2.BORDER_REPLICATE)  # 3x3 means (rounded to gray levels)
+    return _unwide(mosaic, k), _unwide(smooth, k)
+
+
+@dataclass
+class _Shape:
+    """Area-based shape of regions given as (K, S, S) float masks (see `_shape`)."""
+
+    area: np.ndarray
+    cx: np.ndarray
+    cy: np.ndarray
+    col: np.ndarray  # (K, S) per-column sums
+    row: np.ndarray  # (K, S) per-row sums
+    ex: np.ndarray  # (K, S) column offsets from the centroid
+    ey: np.ndarray  # (K, S) row offsets
+    d2: np.ndarray  # (K, S, S) squared distances from the centroid
+    inertia: np.ndarray
+    circularity: np.ndarray
+    radius: np.ndarray
+    fill: np.ndarray
+
+
+def _shape(mask: np.ndarray, coord: np.ndarray, ones: np.ndarray) -> _Shape:
+    """Area, centroid, second moments (+1/12 per pixel: pixels are squares), inertia ratio, polar-moment
+    circularity, enclosing radius about the centroid (to pixel edges) and fill of (K, S, S) float masks."""
+    k = len(mask)
+    col = ones @ mask
+    row = mask @ ones
+    area = row.sum(axis=1)
+    safe = np.maximum(area, 1.0)
+    cx = col @ coord / safe
+    cy = row @ coord / safe
+    sxx = col @ (coord * coord) / safe - cx * cx + np.float32(1.0 / 12.0)
+    syy = row @ (coord * coord) / safe - cy * cy + np.float32(1.0 / 12.0)
+    sxy = np.einsum("ki,i->k", mask @ coord, coord) / safe - cx * cy
+    tr = sxx + syy
+    disc = np.sqrt(np.maximum((sxx - syy) ** 2 + 4.0 * sxy * sxy, 0.0))
+    inertia = np.where(tr > 0, (tr - disc) / np.maximum(tr + disc, 1e-9), 0.0)
+    circularity = area / np.maximum(np.float32(2.0 * math.pi) * tr, 1e-9)
+    ex = coord[None, :] - cx[:, None]
+    ey = coord[None, :] - cy[:, None]
+    d2 = (ex * ex)[:, None, :] + (ey * ey)[:, :, None]
+    radius = np.sqrt((d2 * mask).reshape(k, -1).max(axis=1)) + 0.5
+    fill = np.minimum(area / (np.float32(math.pi) * radius * radius), 1.0)
+    return _Shape(area, cx, cy, col, row, ex, ey, d2, inertia, circularity, radius, fill)
+
+
+def _coma(mask: np.ndarray, sh: _Shape) -> np.ndarray:
+    """(K,) |sum |z|^2 z| / (A r^3) of masks about their centroids (0 for a point-symmetric region): with
+    z = ex + i ey, sum |z|^2 z = sum_j col_j ex_j^3 + sum_i ey_i^2 (sum_j m_ij ex_j), and alike for y."""
+    own_ex = np.einsum("kij,kj->ki", mask, sh.ex)
+    own_ey = np.einsum("kij,ki->kj", mask, sh.ey)
+    mx = np.einsum("kj,kj->k", sh.col, sh.ex**3) + np.einsum("ki,ki->k", sh.ey * sh.ey, own_ex)
+    my = np.einsum("ki,ki->k", sh.row, sh.ey**3) + np.einsum("kj,kj->k", sh.ex * sh.ex, own_ey)
+    r_half = np.sqrt(sh.area / np.float32(math.pi))
+    return np.hypot(mx, my) / (np.maximum(sh.area, 1.0) * np.maximum(r_half, 1.0) ** 3)
+
+
+def _weighted_mean(
+    ww: np.ndarray, coord: np.ndarray, ones: np.ndarray, ux: np.ndarray, uy: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Weighted centroids of (K, S, S) weights: (u, v, total weight, any weight); (ux, uy) where there is none."""
+    m0 = ww.reshape(len(ww), -1).sum(axis=1)
+    ok = m0 > 0
+    m0 = np.where(ok, m0, 1.0)
+    return (
+        np.where(ok, (ones @ ww) @ coord / m0, ux),
+        np.where(ok, (ww @ ones) @ coord / m0, uy),
+        np.where(ok, m0, 0.0),
+        ok,
+    )
+
+
+def _refine(
+    raw: np.ndarray,
+    x0: np.ndarray,
+    y0: np.ndarray,
+    image_hw: tuple[int, int],
+    guess: np.ndarray,
+    search_px: np.ndarray,
+    config: BlobConfig,
+    sigma: np.ndarray,
+    spawn: list | None = None,
+    slope: np.ndarray | None = None,
+) -> _Refined:
+    """Measure the region nearest each expected centre in its window (vectorised over windows of one size).
+
+    Args:
+        raw: (K, S, S) uint8 windows; x0, y0: (K,) their origins in the image; image_hw: the image's (H, W).
+        guess: (K, 2) expected centres (u, v), image px.
+        search_px: (K,) how far from the expected centre the region's peak may be (a soft preference), px.
+        config: detector settings.
+        sigma: (K,) the image noise, gray levels.
+        slope: (K, 2) the background's gradient at each window (from the frame's fitted surface), gray levels per
+            px; None: from the window's sides (noisier).
+        spawn: if a list, the other regions in the windows (at their own window's cut, at least min_area_px)
+            are appended to it as (u, v, half-extent) rows in image px: candidates of their own (two markers whose
+            soft edges merged into one candidate region).
+    """
+    k, size, _ = raw.shape
+    h, w = image_hw
+    coord = np.arange(size, dtype=np.float32)
+    ones = np.ones(size, np.float32)
+    mid = np.float32(0.5 * (size - 1))
+    sigma = np.asarray(sigma, np.float32)
+    idx = np.arange(k)
+
+    win, s3 = _despeckle(raw, sigma)
+
+    # Local background: a plane through the lower quartiles of the four sides (spots only add light, so a
+    # neighbour covering up to three quarters of a side does not lift it), raised by the quartile's offset for
+    # Gaussian noise (0.674 sigma). Its tilt is the frame's fitted surface's where given (thousands of grid
+    # points, not one window's noisy sides), and the sides are levelled by it before their quartiles are taken.
+    sides = np.stack([win[:, 0, :], win[:, -1, :], win[:, :, 0], win[:, :, -1]], axis=1)  # (K, 4, S)
+    if slope is not None:
+        gx, gy = np.asarray(slope[:, 0], np.float32), np.asarray(slope[:, 1], np.float32)
+        along = coord - mid
+        sides = sides - np.stack(
+            [
+                gx[:, None] * along[None, :],
+                gx[:, None] * along[None, :],
+                gy[:, None] * along[None, :],
+                gy[:, None] * along[None, :],
+            ],
+            axis=1,
+        )
+    sides = np.sort(sides, axis=2)
+    q = sides[:, :, size // 4].astype(np.float32) + (np.float32(0.674) * sigma)[:, None]
+    top, bottom, left, right = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    b0 = 0.25 * (top + bottom + left + right)
+    if slope is None:
+        gx = (right - left) / np.float32(size - 1)
+        gy = (bottom - top) / np.float32(size - 1)
+    plane = (
+        (b0 - gx * mid - gy * mid)[:, None, None]
+        + (gx[:, None] * coord[None, :])[:, None, :]
+        + (gy[:, None] * coord[None, :])[:, :, None]
+    )
+    sub = win - plane  # float32: intensity above the local background
+
+    # Peak: the largest 3x3 mean, preferring the expected place (a brighter neighbour further off loses).
+    gu = (guess[:, 0] - x0).astype(np.float32)
+    gv = (guess[:, 1] - y0).astype(np.float32)
+    inv = np.float32(-0.5) / np.asarray(search_px, np.float32) ** 2
+    pref_x = np.exp(inv[:, None] * (coord[None, :] - gu[:, None]) ** 2)
+    pref_y = np.exp(inv[:, None] * (coord[None, :] - gv[:, None]) ** 2)
+    s3 = s3 - plane
+    score = np.maximum(s3, 0.0)
+    score *= pref_y[:, :, None] * pref_x[:, None, :]
+    flat = score.reshape(k, -1).argmax(axis=1)
+    py, px = np.divmod(flat, size)
+    contrast = s3.reshape(k, -1)[idx, flat]
+
+    if config.threshold_mode == "fixed":
+        bright = win >= np.float32(config.threshold)
+    else:
+        bright = sub >= (np.float32(config.cut_fraction) * np.maximum(contrast, 1.0))[:, None, None]
+    # Connected regions of all windows at once, side by side with an empty column between windows
+    # (4-connected, so a thin dark bar across a spot splits it).
+    n_labels, labels = cv2.connectedComponents(_wide(bright.view(np.uint8), pad=1), connectivity=4)
+    labels = _unwide(labels, k, pad=1)
+    # The region is the one at the peak (any labelled pixel of its 3x3 neighbourhood).
+    nby = np.clip(py[:, None] + _NB[None, :, 0], 0, size - 1)
+    nbx = np.clip(px[:, None] + _NB[None, :, 1], 0, size - 1)
+    own_label = labels[idx[:, None], nby, nbx].max(axis=1)
+    found = own_label > 0
+    own = labels == own_label[:, None, None]
+    own &= found[:, None, None]
+    ownf = own.astype(np.float32)
+
+    # Shape of the region: area, second moments, enclosing radius.
+    sh = _shape(ownf, coord, ones)
+    area, cx, cy, col, row = sh.area, sh.cx, sh.cy, sh.col, sh.row
+    inertia, circularity, radius, fill = sh.inertia, sh.circularity, sh.radius, sh.fill
+    ex, ey, d2 = sh.ex, sh.ey, sh.d2
+    img_left, img_right = x0 == 0, x0 + size == w
+    img_top, img_bottom = y0 == 0, y0 + size == h
+    e_left, e_right = col[:, 0] > 0, col[:, -1] > 0
+    e_top, e_bottom = row[:, 0] > 0, row[:, -1] > 0
+    border = found & (
+        (e_left & img_left) | (e_right & img_right) | (e_top & img_top) | (e_bottom & img_bottom)
+    )
+    cut_by_window = found & (
+        (e_left & ~img_left) | (e_right & ~img_right) | (e_top & ~img_top) | (e_bottom & ~img_bottom)
+    )
+    bg_c = b0 + gx * (cx - mid) + gy * (cy - mid)
+    nan = np.full(k, np.nan)
+    out = _Refined(
+        centroid=np.stack([x0 + cx.astype(np.float64), y0 + cy.astype(np.float64)], axis=1),
+        area=area.astype(np.float64),
+        peak=(bg_c + contrast).astype(np.float64),
+        contrast=contrast.astype(np.float64),
+        background=bg_c.astype(np.float64),
+        radius=radius.astype(np.float64),
+        inertia=inertia.astype(np.float64),
+        circularity=circularity.astype(np.float64),
+        fill=fill.astype(np.float64),
+        window_radius=np.sqrt(area / math.pi).astype(np.float64) + 2.0,
+        touching=np.zeros(k, bool),
+        border=border,
+        too_small=cut_by_window,
+        found=found,
+        coma=nan.copy(),
+        asymmetry=nan.copy(),
+        weight_sum=nan,
+        slope=np.stack([gx, gy], axis=1).astype(np.float64),
+    )
+    # The centroid stage only for regions that pass the shape tests (and are whole in their window).
+    passing = (_reasons(out, config) == "") & ~cut_by_window
+    if spawn is not None and n_labels > k + 1 and passing.any():
+        # Other regions in the windows of regions that pass (two markers merged into one candidate; glare's
+        # lobes are not candidates of their own): their sizes and centroids.
+        pw = np.flatnonzero(passing)
+        others = labels[pw] * ~own[pw]
+        busy = others.reshape(len(pw), -1).any(axis=1)
+        pw, others = pw[busy], others[busy]
+        lab = labels[pw]
+        flat_lab = others.ravel()
+        size_of = np.bincount(flat_lab, minlength=n_labels).astype(np.float64)
+        size_of[0] = 0
+        big = np.flatnonzero(size_of >= max(config.min_area_px, 1.0))
+        if len(big) and len(pw):
+            xs = np.broadcast_to(
+                coord[None, None, :] + x0[pw, None, None].astype(np.float32), lab.shape
+            ).ravel()
+            ys = np.broadcast_to(
+                coord[None, :, None] + y0[pw, None, None].astype(np.float32), lab.shape
+            ).ravel()
+            sx = np.bincount(flat_lab, weights=xs, minlength=n_labels)
+            sy = np.bincount(flat_lab, weights=ys, minlength=n_labels)
+            win_of = np.repeat(pw, size * size)
+            first = np.full(n_labels, -1)
+            first[flat_lab[::-1]] = win_of[::-1]
+            for lb in big:
+                u, v, r = sx[lb] / size_of[lb], sy[lb] / size_of[lb], math.sqrt(size_of[lb] / math.pi)
+                wx, wy = u - x0[first[lb]], v - y0[first[lb]]
+                if r + 1.0 <= min(wx, wy, size - 1 - wx, size - 1 - wy):  # whole in its window, not a slice
+                    spawn.append((u, v, r + 2.0))
+    go = np.flatnonzero(passing)
+    if len(go) == 0:
+        return out
+    if len(go) < k:
+        sh = _Shape(**{f: v[go] for f, v in vars(sh).items()})
+        sub, own, ownf, labels, d2 = sub[go], own[go], ownf[go], labels[go], d2[go]
+        ex, ey, cx, cy, col, row = ex[go], ey[go], cx[go], cy[go], col[go], row[go]
+        contrast, area, sigma = contrast[go], area[go], sigma[go]
+        b0, gx, gy = b0[go], gx[go], gy[go]
+    kk = len(go)
+    r_half = np.sqrt(area / np.float32(math.pi))
+    # Edge width between the 50 % and 80 % cuts: how far the soft edge reaches beyond the region.
+    core = (sub >= (np.float32(0.8) * contrast)[:, None, None]) & own
+    r_core = np.sqrt(np.count_nonzero(core.reshape(kk, -1), axis=1) / np.float32(math.pi))
+    edge = np.maximum(r_half - r_core, 0.3)
+    rw = r_half + 3.0 * edge + 1.5
+    halo = rw - r_half
+    reach = rw + halo
+    floor = np.maximum(np.float32(config.weight_floor), np.float32(config.weight_sigmas) * sigma)
+
+    # Other bright regions, specks of noise aside (a 2x2 opening removes them), and how near the nearest is
+    # (only windows that hold another region at all pay for this).
+    other = labels > 0
+    other ^= own
+    near_other = np.full(kk, np.inf, np.float32)
+    other_big = np.zeros_like(own)
+    crowded = np.flatnonzero(other.reshape(kk, -1).any(axis=1))
+    if len(crowded):
+        ob = _unwide(
+            cv2.morphologyEx(_wide(other[crowded].view(np.uint8)), cv2.MORPH_OPEN, _SQUARE2), len(crowded)
+        )
+        other_big[crowded] = ob.view(bool)
+        near_other[crowded] = np.sqrt(
+            (d2[crowded] + (~other_big[crowded]) * np.float32(1e9)).reshape(len(crowded), -1).min(axis=1)
+        )
+
+    # The rest works on a crop around the region that holds its weighting disc.
+    crop = int(min(size, 2 * math.ceil(float(rw.max()) + 1.0) + 1))
+    if crop < size:
+        ox = np.clip(np.rint(cx).astype(np.int64) - crop // 2, 0, size - crop)
+        oy = np.clip(np.rint(cy).astype(np.int64) - crop // 2, 0, size - crop)
+        ii = np.arange(kk)
+
+        def cut(a: np.ndarray) -> np.ndarray:
+            return np.lib.stride_tricks.sliding_window_view(a, (crop, crop), axis=(1, 2))[ii, oy, ox]
+
+        sub_c, other_c, other_big_c = cut(sub), cut(other), cut(other_big)
+    else:
+        ox = oy = np.zeros(kk, np.int64)
+        sub_c, other_c, other_big_c = sub, other, other_big
+    cc = np.arange(crop, dtype=np.float32)
+    ones_c = np.ones(crop, np.float32)
+    lx, ly = cx - ox, cy - oy  # the region's centroid in crop coordinates
+    d2c = ((cc[None, :] - lx[:, None]) ** 2)[:, None, :] + ((cc[None, :] - ly[:, None]) ** 2)[:, :, None]
+
+    # The weighting disc stops where a neighbour's light above the weight floor (assumed to reach as far beyond
+    # its region as this spot's does) would begin, so the neighbour adds no weight. The region is `touching`
+    # when the two spots' 20 % contours would overlap.
+    touching = np.zeros(kk, bool)
+    near = np.flatnonzero(near_other < reach + 1.0)
+    if len(near):
+        within = (d2c[near] < (rw[near] * rw[near])[:, None, None]) & ~other_c[near]
+        s_n = sub_c[near]
+        r_floor = np.sqrt(
+            np.count_nonzero((within & (s_n >= floor[near][:, None, None])).reshape(len(near), -1), axis=1)
+            / np.float32(math.pi)
+        )
+        lvl20 = (np.float32(0.2) * contrast[near])[:, None, None]
+        r_20 = np.sqrt(
+            np.count_nonzero((within & (s_n >= lvl20)).reshape(len(near), -1), axis=1) / np.float32(math.pi)
+        )
+        rw[near] = np.minimum(rw[near], near_other[near] - np.maximum(r_floor - r_half[near], 0.5))
+        touching[near] = near_other[near] < 2.0 * np.maximum(r_20, r_half[near]) - r_half[near] + 0.5
+    rw = np.maximum(rw, r_half + 0.5).astype(np.float32)
+
+    # Weighted centroid: intensity above the background minus the floor (other regions' pixels left out), over
+    # a soft-edged disc about the region's centroid.
+    weight = sub_c - floor[:, None, None]
+    np.maximum(weight, 0.0, out=weight)
+    if len(crowded):
+        weight *= ~other_big_c
+    rho = np.sqrt(d2c)
+    np.subtract((rw + np.float32(0.5))[:, None, None], rho, out=rho)
+    np.clip(rho, 0.0, 1.0, out=rho)
+    ww = weight * rho
+    lux, luy, m0, ok = _weighted_mean(ww, cc, ones_c, lx, ly)
+    ux, uy = lux + ox, luy + oy
+
+    # A dark occluder (the needle) cutting the spot makes it lopsided, which no model of an unhidden marker is.
+    # Two measures, both zero for any point-symmetric spot (disc, Gaussian, motion streak):
+    # - coma: the region's third moments, |sum |z|^2 z| / (A r^3) (z = offset from its centroid as a complex
+    #   number): a cut through the bright core;
+    # - asymmetry: the weights against their point reflection about the centroid (bilinear), squared
+    #   differences over the noise (2 sigma^2 per pixel) plus an allowance for interpolating across steep edges
+    #   (0.2 |grad w|^2): a cut through the soft edge only, where the core stays whole.
+    coma = _coma(ownf, sh)
+    asymmetry = _asymmetry(ww, lux, luy, sigma)
+    touching |= (coma > config.max_coma) | (asymmetry > config.max_asymmetry)
+
+    # The weighting disc, and any neighbour whose soft edge could reach into it (out to rw + halo), must lie in
+    # the window (unless the window's edge is the image's): else refine again in a larger window.
+    xg, yg = x0[go], y0[go]
+    too_small = (
+        ((np.floor(ux - reach) < 0) & (xg > 0))
+        | ((np.ceil(ux + reach) > size - 1) & (xg + size < w))
+        | ((np.floor(uy - reach) < 0) & (yg > 0))
+        | ((np.ceil(uy + reach) > size - 1) & (yg + size < h))
+    )
+    bg_u = b0 + gx * (ux - mid) + gy * (uy - mid)
+    out.centroid[go] = np.stack([xg + ux.astype(np.float64), yg + uy.astype(np.float64)], axis=1)
+    out.background[go] = bg_u
+    out.peak[go] = bg_u + contrast
+    out.window_radius[go] = rw
+    out.touching[go] = touching
+    out.too_small[go] = too_small
+    out.coma[go] = coma
+    out.asymmetry[go] = asymmetry
+    out.weight_sum[go] = m0
+    return out
+
+
+def _size_class(extent: np.ndarray) -> np.ndarray:
+    """Index into _SIZES of the smallest window side >= extent (len(_SIZES) where none is large enough)."""
+    return np.searchsorted(np.asarray(_SIZES), np.ceil(extent), side="left")
+
+
+def _candidates(image: np.ndarray, config: BlobConfig, stats: FrameStats, bg_map: np.ndarray | None):
+    """Bright regions of the frame: (centres (N, 2), half extents (N,), pixel counts (N,)), largest first."""
+    if config.threshold_mode == "fixed":
+        _, binary = cv2.threshold(image, int(config.threshold) - 1, 255, cv2.THRESH_BINARY)
+    elif bg_map is None:
+        level = min(stats.background + stats.background_span + stats.seed_level, 255.0)
+        _, binary = cv2.threshold(image, int(math.ceil(level)) - 1, 255, cv2.THRESH_BINARY)
+    else:
+        seed = cv2.add(bg_map, int(math.ceil(stats.seed_level)))
+        binary = cv2.compare(image, seed, cv2.CMP_GE)
+    contours, _ = cv2.findContours(binary, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    if not contours:
+        return np.zeros((0, 2)), np.zeros(0), np.zeros(0), binary
+    lengths = np.fromiter((len(c) for c in contours), dtype=np.int64, count=len(contours))
+    pts = np.concatenate(contours).reshape(-1, 2).astype(np.float64)
+    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+    lo = np.minimum.reduceat(pts, starts, axis=0)
+    hi = np.maximum.reduceat(pts, starts, axis=0)
+    # Shoelace area of each contour polygon (through boundary-pixel centres) ...
+    nxt = np.roll(pts, -1, axis=0)
+    last = starts + lengths - 1
+    nxt[last] = pts[starts]
+    cross = pts[:, 0] * nxt[:, 1] - nxt[:, 0] * pts[:, 1]
+    poly = 0.5 * np.abs(np.add.reduceat(cross, starts))
+    # ... plus about half a pixel all round (the pixel-edge outline): the region's pixel count, roughly.
+    perim = np.add.reduceat(np.hypot(*(nxt - pts).T), starts)
+    count = poly + 0.5 * perim + 1.0
+    centres = 0.5 * (lo + hi)
+    half = 0.5 * (hi - lo).max(axis=1) + 0.5
+    order = np.argsort(-count, kind="stable")
+    return centres[order], half[order], count[order], binary
+
+
+def _reasons(r: _Refined, config: BlobConfig) -> np.ndarray:
+    """(K,) object array: why each refined region fails ("" = it passes every test); the first failed test."""
+    reason = np.full(len(r.found), "", dtype=object)
+    reason[~r.found] = "no region"
+    tests = (
+        (r.border & bool(config.reject_border), "border"),
+        (r.area < config.min_area_px, "small"),
+        (r.area > config.max_area_px, "large"),
+        (r.contrast < config.min_peak_contrast, "faint"),
+        (r.inertia < config.min_inertia_ratio, "inertia"),
+        ((r.circularity < config.min_circularity) | (r.circularity > config.max_circularity), "circularity"),
+        (r.fill < config.min_fill, "fill"),
+    )
+    for failed, name in tests:
+        reason[(reason == "") & failed] = name
+    return reason
+
+
+def _assemble(
+    parts: list[tuple[np.ndarray, _Refined]], config: BlobConfig, rejected: list
+) -> tuple[Blobs, np.ndarray]:
+    """(Blobs of the regions passing every test, in candidate order; (K,) their candidate indices)."""
+    kept: list[tuple[np.ndarray, _Refined, np.ndarray]] = []
+    for sel, r in parts:
+        reason = _reasons(r, config)
+        bad = reason != ""
+        if bad.any():
+            rejected.append(
+                (
+                    r.centroid[bad],
+                    tuple(reason[bad]),
+                    r.area[bad],
+                    r.peak[bad],
+                    r.radius[bad],
+                    r.inertia[bad],
+                    r.circularity[bad],
+                    r.fill[bad],
+                )
+            )
+        if (~bad).any():
+            kept.append((sel[~bad], r, ~bad))
+    rej = _rejected_from(rejected)
+    if not kept:
+        e = Blobs.empty()
+        return Blobs(e.centroids_px, e.area_px, e.circularity, e.fill, e.radius_px, rejected=rej), np.zeros(
+            0, np.int64
+        )
+    index = np.concatenate([s for s, _, _ in kept])
+    perm = np.argsort(index, kind="stable")
+    # One region reached from two candidates (a noisy spot's seed split in two) is one blob: keep the first.
+    cents = np.concatenate([r.centroid[m] for _, r, m in kept])[perm]
+    if len(cents) > 1:
+        d = np.linalg.norm(cents[:, None] - cents[None], axis=2)
+        dup = np.any(np.triu(d < 1.0, 1), axis=0)
+        perm = perm[~dup]
+
+    def cat(name: str) -> np.ndarray:
+        return np.concatenate([getattr(r, name)[m] for _, r, m in kept])[perm]
+
+    blobs = Blobs(
+        centroids_px=cat("centroid"),
+        area_px=cat("area"),
+        circularity=cat("circularity"),
+        fill=cat("fill"),
+        radius_px=cat("radius"),
+        touching=cat("touching"),
+        peak=cat("peak"),
+        background=cat("background"),
+        inertia_ratio=cat("inertia"),
+        weight_radius_px=cat("window_radius"),
+        weight_sum=cat("weight_sum"),
+        background_slope=cat("slope"),
+        asymmetry=cat("asymmetry"),
+        rejected=rej,
+    )
+    return blobs, index[perm]
+
+
+def _rejected_from(rows: list) -> RejectedRegions:
+    if not rows:
+        return RejectedRegions.empty()
+    cols = list(zip(*rows, strict=True))
+    return RejectedRegions(
+        centroids_px=np.concatenate(cols[0]),
+        reason=tuple(r for part in cols[1] for r in part),
+        area_px=np.concatenate(cols[2]),
+        peak=np.concatenate(cols[3]),
+        radius_px=np.concatenate(cols[4]),
+        inertia_ratio=np.concatenate(cols[5]),
+        circularity=np.concatenate(cols[6]),
+        fill=np.concatenate(cols[7]),
+    )
+
+
+def _refine_all(
+    images: tuple[np.ndarray, ...],
+    which: np.ndarray,
+    centres: np.ndarray,
+    extent: np.ndarray,
+    search: np.ndarray,
+    config: BlobConfig,
+    sigmas: tuple[float, ...],
+    spawn: list | None = None,
+    coarse: bool = False,
+    slopes: np.ndarray | None = None,
+) -> list[tuple[np.ndarray, _Refined]]:
+    """Refine every centre (in image `which`, all images the same size) in the smallest window class that holds
+    `extent` (full window side, px), all windows of a class in one batch whatever their image; regions that turn
+    out larger than their window are refined again in a larger class. Returns [(candidate indices, _Refined)].
+    With `spawn` (one image only), other regions seen in the windows are appended to it (see `_refine`).
+    slopes: (N, 2) the background's gradient at each centre (None: from the windows)."""
+    parts: list[tuple[np.ndarray, _Refined]] = []
+    hw = images[0].shape
+    largest = int(min(hw)) if min(hw) % 2 else int(min(hw)) - 1
+    ids = np.arange(len(centres))
+    if coarse:
+        full = np.asarray(_FULL_SIZES)
+        pick = full[np.minimum(np.searchsorted(full, np.ceil(extent), side="left"), len(full) - 1)]
+        cls = np.searchsorted(np.asarray(_SIZES), pick)
+    else:
+        cls = np.minimum(_size_class(extent), len(_SIZES) - 1)
+    sig = np.asarray(sigmas, np.float32)
+    for _attempt in range(3):
+        retry: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        for c in np.unique(cls):
+            sel = np.flatnonzero(cls == c)
+            size = min(_SIZES[int(c)], largest)
+            order, raws, xs, ys = [], [], [], []
+            for i, img in enumerate(images):
+                mine = sel[which[ids[sel]] == i]
+                if len(mine):
+                    raw, x0, y0 = _gather(img, centres[mine], size)
+                    order.append(mine)
+                    raws.append(raw)
+                    xs.append(x0)
+                    ys.append(y0)
+            sel = np.concatenate(order)
+            raw = np.concatenate(raws) if len(raws) > 1 else raws[0]
+            x0 = np.concatenate(xs) if len(xs) > 1 else xs[0]
+            y0 = np.concatenate(ys) if len(ys) > 1 else ys[0]
+            r = _refine(
+                raw,
+                x0,
+                y0,
+                hw,
+                centres[sel],
+                search[sel],
+                config,
+                sig[which[ids[sel]]],
+                spawn,
+                None if slopes is None else slopes[ids[sel]],
+            )
+            again = r.too_small & (c + 1 < len(_SIZES)) & (size < largest)
+            if again.any():
+                # the next class that holds the weighting disc and its neighbours' reach about the centroid found
+                need = 2.0 * (2.0 * r.window_radius[again] + 2.0) + 1.0
+                retry.append((ids[sel][again], r.centroid[again], np.maximum(_size_class(need), c + 1)))
+                r = r.take(~again)
+                sel = sel[~again]
+            parts.append((ids[sel], r))
+        if not retry:
+            break
+        ids = np.concatenate([t[0] for t in retry])
+        centres = np.concatenate([t[1] for t in retry])
+        search = np.full(len(ids), 2.0)
+        cls = np.minimum(np.concatenate([t[2] for t in retry]), len(_SIZES) - 1)
+    return parts
+
+
 def detect_blobs(image: np.ndarray, config: BlobConfig = BlobConfig()) -> Blobs:
-    """Find bright, round, filled blobs and their intensity-weighted sub-pixel centroids.
+    """Find bright, round, filled blobs and their intensity-weighted sub-pixel centroids (the whole frame).
 
     Args:
         image: (H, W) uint8 grayscale IR image.
         config: thresholds and filters.
     Returns:
-        Blobs (K entries) that passed every filter.
+        Blobs (K entries, largest region first) that passed every filter, with `rejected` filled.
     Raises:
         ValueError: image is not a 2-D uint8 array.
     """
-    if not isinstance(image, np.ndarray) or image.ndim != 2 or image.dtype != np.uint8:
-        shape = getattr(image, "shape", None)
-        dtype = getattr(image, "dtype", type(image).__name__)
-        raise ValueError(f"image: expected a (H, W) uint8 array, got shape {shape} dtype {dtype}")
-    h, w = image.shape
-    _, binary = cv2.threshold(image, int(config.threshold) - 1, 255, cv2.THRESH_BINARY)
-    contours, _ = cv2.findContours(binary, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-    if len(contours) > config.max_blobs:
-        contours = sorted(contours, key=len, reverse=True)[: config.max_blobs]
-
-    min_area, max_area = config.min_area_px, config.max_area_px
-    min_circ, max_circ, min_fill = config.min_circularity, config.max_circularity, config.min_fill
-    margin, floor = int(config.margin_px), float(config.weight_floor)
-    reject_border = bool(config.reject_border)
-    top = float(config.threshold) - 1.0
-    out_c: list[tuple[float, float]] = []
-    out_a: list[float] = []
-    out_circ: list[float] = []
-    out_fill: list[float] = []
-    out_r: list[float] = []
-    base: float | None = None
-    for contour in contours:
-        n_boundary = len(contour)
-        # Cheap pre-gate before any arithmetic: a region of n boundary pixels has at most ~n^2/(4 pi) + n px.
-        if n_boundary * n_boundary / 12.0 + n_boundary < min_area:
-            continue
-        poly_area = cv2.contourArea(contour)
-        # Pick's theorem: pixel count = polygon area (through pixel centres) + boundary / 2 + 1.
-        area = poly_area + 0.5 * n_boundary + 1.0
-        if area < min_area or area > max_area:
-            continue
-        perimeter = cv2.arcLength(contour, True)
-        # The contour runs through boundary-pixel centres; its pixel-edge outline is ~pi longer and larger, so
-        # measure circularity on that outline (a digital disc then scores ~1 at every size).
-        circ = 4.0 * math.pi * area / (perimeter + math.pi) ** 2
-        if circ < min_circ or circ > max_circ:
-            continue
-        (_, _), radius = cv2.minEnclosingCircle(contour)
-        radius += 0.5
-        fill = area / (math.pi * radius * radius)
-        if fill < min_fill:
-            continue
-        x, y, bw, bh = cv2.boundingRect(contour)
-        if reject_border and (x == 0 or y == 0 or x + bw == w or y + bh == h):
-            continue
-        x0, y0 = max(x - margin, 0), max(y - margin, 0)
-        x1, y1 = min(x + bw + margin, w), min(y + bh + margin, h)
-        if base is None:
-            # The frame's background level (median of a sparse grid, ~10 us once per frame) ...
-            base = float(np.median(image[::32, ::32])) + floor
-        roi = image[y0:y1, x0:x1]
-        # ... raised locally where the window's darkest pixel says the background is brighter (glowing skin).
-        level = min(max(base, cv2.minMaxLoc(roi)[0] + floor), top)
-        weights = cv2.subtract(roi, level)  # saturating: intensity above background, >= 0
-        if cv2.countNonZero(binary[y0:y1, x0:x1]) > area + 0.5:
-            # Another bright region reaches into this window: weight only this region (grown by the margin).
-            mask = np.zeros(weights.shape, np.uint8)
-            cv2.drawContours(mask, [contour], -1, 255, thickness=-1, offset=(-x0, -y0))
-            if margin:
-                mask = cv2.dilate(mask, _KERNELS[margin])
-            weights = cv2.bitwise_and(weights, mask)
-        m = cv2.moments(weights)
-        if m["m00"] <= 0:
-            continue
-        out_c.append((x0 + m["m10"] / m["m00"], y0 + m["m01"] / m["m00"]))
-        out_a.append(area)
-        out_circ.append(circ)
-        out_fill.append(min(fill, 1.0))
-        out_r.append(radius)
-    if not out_c:
-        return Blobs.empty()
-    return Blobs(
-        centroids_px=np.array(out_c, dtype=np.float64),
-        area_px=np.array(out_a),
-        circularity=np.array(out_circ),
-        fill=np.array(out_fill),
-        radius_px=np.array(out_r),
+    stats, bg_map = frame_stats(image, config)
+    centres, half, count, _ = _candidates(image, config, stats, bg_map)
+    rejected: list = []
+    if len(centres) == 0:
+        return replace(_assemble([], config, rejected)[0], noise_sigma=stats.noise_sigma)
+    # Hot pixels and noise specks (far below the smallest area) and huge glare are dropped unrefined.
+    small = count < 0.5 * config.min_area_px
+    extent = 2.0 * (1.3 * half + 2.0 + config.margin_px) + 1.0
+    large = (count > 4.0 * config.max_area_px) | (extent > _LARGEST)
+    # A seed region filling less than a quarter of the disc its size spans (a streak, a spray of glare) cannot
+    # hold a marker's 50 % region filling min_fill of its circle: dropped before refinement.
+    sparse = (count < 0.25 * math.pi * half * half) & (min(config.min_fill, config.min_inertia_ratio) > 0.3)
+    sparse &= ~small & ~large
+    for mask, name in ((small, "small"), (large & ~small, "large"), (sparse, "fill")):
+        if mask.any():
+            nan = np.full(int(mask.sum()), np.nan)
+            rejected.append(
+                (centres[mask], (name,) * int(mask.sum()), count[mask], nan, half[mask], nan, nan, nan)
+            )
+    keep = np.flatnonzero(~small & ~large & ~sparse)[: config.max_blobs]
+    if len(keep) == 0:
+        return replace(_assemble([], config, rejected)[0], noise_sigma=stats.noise_sigma)
+    spawn: list = []
+    parts = _refine_all(
+        (image,),
+        np.zeros(len(keep), np.int64),
+        centres[keep],
+        extent[keep],
+        half[keep] + 2.0,
+        config,
+        (stats.noise_sigma,),
+        spawn,
+        coarse=True,
+        slopes=stats.slope_at(centres[keep]),
     )
+    # Regions a candidate's window showed beside its own (e.g. two markers merged at the candidate cut) that no
+    # candidate has found: candidates of their own, refined once more.
+    if spawn:
+        found = np.concatenate([r.centroid[r.found] for _, r in parts]) if parts else np.zeros((0, 2))
+        found_r = (
+            np.concatenate([np.sqrt(r.area[r.found] / math.pi) for _, r in parts]) if parts else np.zeros(0)
+        )
+        extra = np.array(spawn, dtype=np.float64)
+        if len(found):
+            d = np.linalg.norm(extra[:, None, :2] - found[None], axis=2) - found_r[None]
+            extra = extra[d.min(axis=1) > 0.0]  # not inside a region already found
+        if len(extra):
+            # one candidate per region seen from several windows
+            order = np.lexsort((extra[:, 1], extra[:, 0]))
+            extra = extra[order]
+            keep_e = np.ones(len(extra), bool)
+            for i in range(len(extra)):
+                if keep_e[i]:
+                    close = np.linalg.norm(extra[i + 1 :, :2] - extra[i, :2], axis=1) < 2.0
+                    keep_e[i + 1 :][close] = False
+            extra = extra[keep_e]
+            n0 = len(keep)
+            more = _refine_all(
+                (image,),
+                np.zeros(len(extra), np.int64),
+                extra[:, :2],
+                2.0 * (1.4 * extra[:, 2] + 3.0 + config.margin_px) + 1.0,
+                extra[:, 2],
+                config,
+                (stats.noise_sigma,),
+                slopes=stats.slope_at(extra[:, :2]),
+            )
+            parts += [(sel + n0, r) for sel, r in more]
+    return replace(_assemble(parts, config, rejected)[0], noise_sigma=stats.noise_sigma)
+
+
+@dataclass(frozen=True)
+class WindowCheck:
+    """A quick re-measurement of known markers in windows (`check_windows`), for the window tracker.
+
+    Attributes:
+        centroids_px: (K, 2) weighted centroids, px.
+        area_px, peak, background, inertia_ratio, circularity, fill, radius_px: (K,) as in Blobs, the region
+            being the pixels above half the peak inside the weighting disc.
+        weight_sum: (K,) sum of the centroid weights.
+        coma: (K,) the region's third-moment lopsidedness (see BlobConfig.max_coma).
+        ok: (K,) bool: a region whose peak, shape and coma pass the detector's tests, whole in its window.
+    """
+
+    centroids_px: np.ndarray
+    area_px: np.ndarray
+    peak: np.ndarray
+    background: np.ndarray
+    inertia_ratio: np.ndarray
+    circularity: np.ndarray
+    fill: np.ndarray
+    radius_px: np.ndarray
+    weight_sum: np.ndarray
+    coma: np.ndarray
+    ok: np.ndarray
+
+
+def _fast_refine(
+    raw: np.ndarray,
+    x0: np.ndarray,
+    y0: np.ndarray,
+    image_hw: tuple[int, int],
+    guess: np.ndarray,
+    rw: np.ndarray,
+    background: np.ndarray,
+    config: BlobConfig,
+    sigma: np.ndarray,
+) -> dict[str, np.ndarray]:
+    """The cheap half of `_refine` for a region known from the last frame: weighted centroid over its last
+    weighting disc (about the prediction, then about the result) above its last background plane (background:
+    (K, 5) level at (u, v) and slope (gu, gv) as (level, u, v, gu, gv)), and the region at half its peak inside
+    that disc (no connected components, no neighbour search, no asymmetry)."""
+    k, size, _ = raw.shape
+    h, w = image_hw
+    coord = np.arange(size, dtype=np.float32)
+    ones = np.ones(size, np.float32)
+    mid = np.float32(0.5 * (size - 1))
+    sigma = np.asarray(sigma, np.float32)
+    rw = np.asarray(rw, np.float32)
+    win, s3 = _despeckle(raw, sigma)
+    bgl = np.asarray(background, np.float32)
+    gx, gy = bgl[:, 3], bgl[:, 4]
+    b0 = (
+        bgl[:, 0] + gx * (mid + x0 - bgl[:, 1]) + gy * (mid + y0 - bgl[:, 2])
+    )  # the plane at the window's middle
+    plane = (
+        (b0 - gx * mid - gy * mid)[:, None, None]
+        + (gx[:, None] * coord[None, :])[:, None, :]
+        + (gy[:, None] * coord[None, :])[:, :, None]
+    )
+    sub = win - plane
+    floor = np.maximum(np.float32(config.weight_floor), np.float32(config.weight_sigmas) * sigma)
+    weight = sub - floor[:, None, None]
+    np.maximum(weight, 0.0, out=weight)
+    ux = (guess[:, 0] - x0).astype(np.float32)
+    uy = (guess[:, 1] - y0).astype(np.float32)
+    # soft-edged disc without a square root: (rw^2 - d^2) / (2 rw) is rw - d to first order at the edge
+    inv2rw = (np.float32(0.5) / rw)[:, None, None]
+    top = (rw * rw * np.float32(0.5) / rw + np.float32(0.5))[:, None, None]
+    for _ in range(2):
+        ex = coord[None, :] - ux[:, None]
+        ey = coord[None, :] - uy[:, None]
+        disc = (ex * ex)[:, None, :] + (ey * ey)[:, :, None]
+        disc *= -inv2rw
+        disc += top
+        np.clip(disc, 0.0, 1.0, out=disc)
+        ux, uy, m0, good = _weighted_mean(weight * disc, coord, ones, ux, uy)
+    inside = disc > 0.5
+    contrast = ((s3 - plane) * inside).reshape(k, -1).max(axis=1)
+    if config.threshold_mode == "fixed":
+        bright = win >= np.float32(config.threshold)
+    else:
+        bright = sub >= (np.float32(config.cut_fraction) * np.maximum(contrast, 1.0))[:, None, None]
+    bright &= inside
+    bf = bright.astype(np.float32)
+    sh = _shape(bf, coord, ones)
+    col, row, area = sh.col, sh.row, sh.area
+    coma = _coma(bf, sh)
+    # the disc whole in the window, or the window's edge is the image's
+    whole = ~(
+        ((np.floor(ux - rw) < 0) & (x0 > 0))
+        | ((np.ceil(ux + rw) > size - 1) & (x0 + size < w))
+        | ((np.floor(uy - rw) < 0) & (y0 > 0))
+        | ((np.ceil(uy + rw) > size - 1) & (y0 + size < h))
+    )
+    at_border = (
+        ((col[:, 0] > 0) & (x0 == 0))
+        | ((col[:, -1] > 0) & (x0 + size == w))
+        | ((row[:, 0] > 0) & (y0 == 0))
+        | ((row[:, -1] > 0) & (y0 + size == h))
+    )
+    bg = b0 + gx * (ux - mid) + gy * (uy - mid)
+    return {
+        "centroid": np.stack([x0 + ux.astype(np.float64), y0 + uy.astype(np.float64)], axis=1),
+        "area": area.astype(np.float64),
+        "peak": (bg + contrast).astype(np.float64),
+        "contrast": contrast.astype(np.float64),
+        "background": bg.astype(np.float64),
+        "inertia": sh.inertia.astype(np.float64),
+        "circularity": sh.circularity.astype(np.float64),
+        "fill": sh.fill.astype(np.float64),
+        "radius": sh.radius.astype(np.float64),
+        "weight_sum": m0.astype(np.float64),
+        "coma": coma.astype(np.float64),
+        "whole": whole & good & ~(at_border & bool(config.reject_border)),
+    }
+
+
+def check_windows(
+    images: tuple[np.ndarray, ...],
+    which: np.ndarray,
+    centres_px: np.ndarray,
+    weight_radius_px: np.ndarray,
+    background: np.ndarray,
+    config: BlobConfig,
+    *,
+    search_px: np.ndarray | float,
+    noise_sigmas: tuple[float, ...],
+) -> WindowCheck:
+    """Re-measure known markers quickly, all images' windows in one batch (see `_fast_refine`): the window
+    tracker accepts a marker from this when its light and area also match its last full measurement, and
+    refines it in full (`detect_in_windows`) otherwise.
+
+    Args:
+        images: (H, W) uint8 images of one size; which: (K,) the image of each window.
+        centres_px: (K, 2) predicted centres; weight_radius_px: (K,) the markers' last weighting-disc radii.
+        background: (K, 5) their last local background: level at (u, v), slope (gu, gv) gray levels per px.
+        config: detector settings; search_px: how far the marker may be from its prediction, px.
+        noise_sigmas: each image's noise, gray levels.
+    """
+    c = np.asarray(centres_px, dtype=np.float64).reshape(-1, 2)
+    n = len(c)
+    which = np.broadcast_to(np.asarray(which, dtype=np.int64), (n,))
+    rw = np.broadcast_to(np.asarray(weight_radius_px, dtype=np.float64), (n,))
+    search = np.broadcast_to(np.asarray(search_px, dtype=np.float64), (n,))
+    hw = images[0].shape
+    largest = int(min(hw)) if min(hw) % 2 else int(min(hw)) - 1
+    size = int(min(2 * math.ceil(float(np.max(rw + search, initial=1.0))) + 3, largest))
+    raws, xs, ys, order = [], [], [], []
+    for i, img in enumerate(images):
+        mine = np.flatnonzero(which == i)
+        if len(mine):
+            raw, x0, y0 = _gather(img, c[mine], size)
+            raws.append(raw)
+            xs.append(x0)
+            ys.append(y0)
+            order.append(mine)
+    if n == 0:
+        z = np.zeros(0)
+        return WindowCheck(np.zeros((0, 2)), z, z, z, z, z, z, z, z, z, np.zeros(0, bool))
+    order_i = np.concatenate(order)
+    sig = np.asarray(noise_sigmas, np.float32)[which[order_i]]
+    bg = np.asarray(background, dtype=np.float64).reshape(n, 5)
+    m = _fast_refine(
+        np.concatenate(raws),
+        np.concatenate(xs),
+        np.concatenate(ys),
+        hw,
+        c[order_i],
+        rw[order_i],
+        bg[order_i],
+        config,
+        sig,
+    )
+    back = np.empty(n, np.int64)
+    back[order_i] = np.arange(n)
+    m = {key: v[back] for key, v in m.items()}
+    ok = (
+        m["whole"]
+        & (m["contrast"] >= config.min_peak_contrast)
+        & (m["area"] >= config.min_area_px)
+        & (m["area"] <= config.max_area_px)
+        & (m["inertia"] >= config.min_inertia_ratio)
+        & (m["circularity"] >= config.min_circularity)
+        & (m["circularity"] <= config.max_circularity)
+        & (m["fill"] >= config.min_fill)
+        & (m["coma"] <= config.max_coma)
+        & (np.linalg.norm(m["centroid"] - c, axis=1) <= search + 1.0)
+    )
+    return WindowCheck(
+        centroids_px=m["centroid"],
+        area_px=m["area"],
+        peak=m["peak"],
+        background=m["background"],
+        inertia_ratio=m["inertia"],
+        circularity=m["circularity"],
+        fill=m["fill"],
+        radius_px=m["radius"],
+        weight_sum=m["weight_sum"],
+        coma=m["coma"],
+        ok=ok,
+    )
+
+
+def detect_in_windows(
+    images: tuple[np.ndarray, ...],
+    which: np.ndarray,
+    centres_px: np.ndarray,
+    reach_px: np.ndarray,
+    config: BlobConfig = BlobConfig(),
+    *,
+    search_px: np.ndarray | float = 4.0,
+    noise_sigmas: tuple[float, ...] | None = None,
+    slopes: np.ndarray | None = None,
+) -> tuple[tuple[Blobs, np.ndarray], ...]:
+    """Refine the regions expected at `centres_px` only (no full-frame search), all images' windows in one
+    batch: the window tracker's detector (`tracking.stereo.track_stereo`).
+
+    Args:
+        images: (H, W) uint8 images, all the same size (e.g. the left and right image of a pair).
+        which: (K,) int: the image each window is in.
+        centres_px: (K, 2) predicted centres, px.
+        reach_px: (K,) how far from its centre a region's weighting disc and its neighbours' reach went last
+            time, px (the window is sized from it).
+        config: detector settings (the same tests as `detect_blobs`).
+        search_px: how far from the prediction the region may be, px (scalar or (K,)).
+        noise_sigmas: each image's noise, gray levels (None: measured on a sparse grid of each image).
+        slopes: (K, 2) the background's gradient at each window, gray levels per px (e.g. from the last full
+            measurement); None: from each image's fitted background surface.
+    Returns:
+        Per image: (Blobs of its windows whose region passed every test, in window order; (K_i,) int index into
+        the K windows of each blob). Regions rejected (or not found) are in each `Blobs.rejected`.
+    """
+    for img in images:
+        _check_image(img)
+    if len({img.shape for img in images}) > 1:
+        raise ValueError(f"images: expected the same size, got {[img.shape for img in images]}")
+    c = np.asarray(centres_px, dtype=np.float64).reshape(-1, 2)
+    n = len(c)
+    which = np.broadcast_to(np.asarray(which, dtype=np.int64), (n,))
+    reach = np.broadcast_to(np.asarray(reach_px, dtype=np.float64), (n,))
+    search = np.broadcast_to(np.asarray(search_px, dtype=np.float64), (n,))
+    if n == 0:
+        return tuple(_assemble([], config, []) for _ in images)
+    if noise_sigmas is None or slopes is None:
+        stats = [frame_stats(img, config)[0] for img in images]
+        noise_sigmas = tuple(st.noise_sigma for st in stats) if noise_sigmas is None else noise_sigmas
+        if slopes is None:
+            slopes = np.zeros((n, 2))
+            for i, st in enumerate(stats):
+                slopes[which == i] = st.slope_at(c[which == i])
+    extent = 2.0 * (reach + search + 1.0 + config.margin_px) + 1.0
+    parts = _refine_all(
+        tuple(images), which, c, extent, search + 1.0, config, tuple(noise_sigmas), slopes=np.asarray(slopes)
+    )
+    out = []
+    for i in range(len(images)):
+        mine = [(sel[which[sel] == i], r.take(which[sel] == i)) for sel, r in parts]
+        blobs, index = _assemble([(sel, r) for sel, r in mine if len(sel)], config, [])
+        out.append((replace(blobs, noise_sigma=float(noise_sigmas[i])), index))
+    return tuple(out)
+
+
+def detect_blobs_in_windows(
+    image: np.ndarray,
+    centres_px: np.ndarray,
+    reach_px: np.ndarray,
+    config: BlobConfig = BlobConfig(),
+    *,
+    search_px: np.ndarray | float = 4.0,
+    noise_sigma: float | None = None,
+) -> tuple[Blobs, np.ndarray]:
+    """`detect_in_windows` on one image: (Blobs in window order, (K',) window index of each blob)."""
+    c = np.asarray(centres_px, dtype=np.float64).reshape(-1, 2)
+    return detect_in_windows(
+        (image,),
+        np.zeros(len(c), np.int64),
+        c,
+        reach_px,
+        config,
+        search_px=search_px,
+        noise_sigmas=None if noise_sigma is None else (float(noise_sigma),),
+    )[0]

@@ -18,10 +18,17 @@ import numpy as np
 from scipy.spatial.distance import cdist
 
 from mri.model import PatientModel
-from tracking.blobs import BlobConfig, Blobs, detect_blobs
+from tracking.blobs import BlobConfig, Blobs
 from tracking.labelling import LabelConfig, LabelState, find_tool, label_markers
 from tracking.registration import BreastRegistration, fit_breast, fit_rigid
-from tracking.stereo import StereoConfig, StereoPoints, StereoRig, match_and_triangulate
+from tracking.stereo import (
+    StereoConfig,
+    StereoPoints,
+    StereoRig,
+    StereoTrackState,
+    WindowConfig,
+    track_stereo,
+)
 from tracking.tool import ToolDefinition
 
 LABELLING_METHODS = ("production", "paper-distance", "paper-permutation")
@@ -34,6 +41,7 @@ class PipelineConfig:
 
     Attributes:
         blobs, stereo, labelling: the stage configurations.
+        windows: window tracking of known markers in the blob stage (`tracking.stereo.track_stereo`).
         labelling_method: "production" | "paper-distance" | "paper-permutation".
         registration: "tps" | "rigid".
         tps_smoothing: TPS lambda >= 0.
@@ -43,6 +51,7 @@ class PipelineConfig:
 
     blobs: BlobConfig = field(default_factory=BlobConfig)
     stereo: StereoConfig = field(default_factory=StereoConfig)
+    windows: WindowConfig = field(default_factory=WindowConfig)
     labelling: LabelConfig = field(default_factory=LabelConfig)
     labelling_method: Literal["production", "paper-distance", "paper-permutation"] = "production"
     registration: Literal["tps", "rigid"] = "tps"
@@ -154,9 +163,12 @@ class FrameResult:
 
 @dataclass(frozen=True)
 class PipelineState:
-    """Carried from frame to frame: the labelling state and the number of frames processed."""
+    """Carried from frame to frame: the labelling state, the blob stage's window-tracking state and the number of
+    frames processed."""
 
     label_state: LabelState | None = None
+    optics: StereoTrackState | None = None  # blob/stereo stage: the markers tracked in windows
+    optics_hints: np.ndarray | None = None  # (H, 3) camera mm: where markers missing last frame are expected
     frames: int = 0
     method: str = ""
     last_tool: ToolPose | None = None  # the last tool pose and when it was seen (for 3-marker tracking)
@@ -193,14 +205,24 @@ def process_frame(
     if state is None or state.method != config.labelling_method:
         state = PipelineState(method=config.labelling_method)
 
-    t0 = time.perf_counter()
-    blobs_left = detect_blobs(left, config.blobs)
-    blobs_right = detect_blobs(right, config.blobs)
-    stage["blobs"] = _ms(t0)
-
-    t0 = time.perf_counter()
-    points = match_and_triangulate(context.rig, blobs_left, blobs_right, config.stereo)
-    stage["stereo"] = _ms(t0)
+    # Blob and stereo stages: windows around the markers already known, a full-frame search when due.
+    expected = None
+    if context.model is not None:
+        expected = len(context.model.markers_mm) + (4 if context.tool is not None else 0)
+    tracked = track_stereo(
+        context.rig,
+        left,
+        right,
+        state.optics,
+        blobs=config.blobs,
+        stereo=config.stereo,
+        windows=config.windows,
+        expected_points=expected,
+        hints_mm=state.optics_hints,
+    )
+    blobs_left, blobs_right, points = tracked.blobs_left, tracked.blobs_right, tracked.points
+    stage["blobs"] = tracked.detect_ms
+    stage["stereo"] = tracked.match_ms
     pts = points.points_mm
     m = len(pts)
 
@@ -320,11 +342,30 @@ def process_frame(
     seen = tool_pose is not None
     return result, PipelineState(
         label_state=label_state,
+        optics=tracked.state,
+        optics_hints=_missing_marker_hints(result, context),
         frames=state.frames + 1,
         method=config.labelling_method,
         last_tool=tool_pose if seen else state.last_tool,
         last_tool_t=float(t_capture) if seen else state.last_tool_t,
     )
+
+
+def _missing_marker_hints(result: FrameResult, context: PipelineContext) -> np.ndarray | None:
+    """Where this frame's missing markers should be (camera mm), for the next frame's window search: missing
+    breast markers mapped by the registration, tool markers not seen placed by the tool pose. None: no model, or
+    missing markers with nothing to place them by (the blob stage then searches whole frames more often)."""
+    if context.model is None or (result.missing and result.registration is None):
+        return None
+    hints = []
+    if result.missing:
+        hints.append(result.registration.apply(context.model.markers_mm[list(result.missing)]))
+    if result.tool is not None and context.tool is not None:
+        unseen = np.asarray(result.tool.point_indices) < 0
+        if unseen.any():
+            T = result.tool.T_camera_tool  # noqa: N806
+            hints.append(context.tool.markers_mm[unseen] @ T[:3, :3].T + T[:3, 3])
+    return np.vstack(hints).reshape(-1, 3) if hints else np.zeros((0, 3))
 
 
 def _track_tool_three(

@@ -33,7 +33,7 @@ def recording(tmp_path_factory) -> tuple[Path, list[np.ndarray]]:
 
     env = setup(StudyConfig(trials=1, seed=3, phantom_truth=str(TRUTH)))
     world = SimWorld(env.patient, env.tool, env.calib, config=STILL)
-    tracker = Tracker(env.context, env.pipeline_tps)
+    tracker = Tracker(env.context, env.pipelines["tps"])
     path = tmp_path_factory.mktemp("rec") / "session.mcap"
     rng = np.random.default_rng(0)
     lesions = []

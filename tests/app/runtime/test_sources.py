@@ -1,4 +1,4 @@
-"""app/sources.py: folder pairs on written images, simulated camera determinism / pacing / drops, and
+"""app/runtime/sources.py: folder pairs on written images, simulated camera determinism / pacing / drops, and
 cv2.VideoCapture on real video files (side-by-side and two streams) written with cv2.VideoWriter."""
 
 from __future__ import annotations
