@@ -41,6 +41,19 @@ class HAL:
         """Battery terminal voltage, volts."""
         return 4.2
 
+    def motor_current(self, index):
+        """Current drawn by motor `index`, amperes, or None when the board cannot measure it."""
+        return None
+
+    def home_sensors(self):
+        """(az_above, el_above): the home flags' levels (True = the angle is above its home edge), or None when
+        the board has no home sensors (then the power-up position counts as az = el = 0)."""
+        return None
+
+    def link_connected(self):
+        """The Bluetooth module's connection-state pin (True = a host is connected), or None if not wired."""
+        return None
+
     def display(self, lines) -> None:
         """Show `lines` (tuple of str, <= 16 characters each) on the small display."""
 

@@ -9,13 +9,9 @@ MicroPython-compatible on purpose (this file runs on the microcontroller): no `_
 no typing imports, `%` formatting only. Annotations are plain names MicroPython ignores.
 """
 
-PROTOCOL_VERSION = "1"
+from .wire import ALL_TAGS, DEVICE_TAGS, HOST_TAGS, PROTOCOL_VERSION  # noqa: F401  (re-exported)
 
 MAX_SENTENCE = 96  # bytes; a sentence of this length or longer is overlong
-
-HOST_TAGS = ("SET", "DST", "HBT", "MOD", "HLD")  # host -> device
-DEVICE_TAGS = ("STA", "ACK", "ERR", "HEL")  # device -> host
-ALL_TAGS = HOST_TAGS + DEVICE_TAGS
 
 _DOLLAR = 0x24
 _STAR = 0x2A
@@ -68,6 +64,16 @@ def _check_text(text, what) -> None:
         o = ord(ch)
         if o < 0x20 or o > 0x7E or ch in "$*,":
             raise ValueError("%s: expected printable ASCII without '$', '*' or ',', got %r" % (what, text))
+
+
+def safe_text(text, limit=48) -> str:
+    """`text` made fit for a field: forbidden characters ('$', '*', ',', control, non-ASCII) become '?', and it
+    is cut to `limit` characters (so a reply that quotes what the host sent can always be encoded)."""
+    out = []
+    for ch in str(text)[:limit]:
+        o = ord(ch)
+        out.append("?" if (o < 0x20 or o > 0x7E or ch in "$*,") else ch)
+    return "".join(out)
 
 
 def encode(tag, fields=()) -> bytes:
@@ -221,7 +227,7 @@ class Parser:
         # '$' + payload + '*' + 2 hex
         if n < 5 or buf[n - 3] != _STAR:
             self.malformed += 1
-            self.last_error = "malformed: no *HH"
+            self.last_error = "malformed: no checksum"
             return None
         hi = _hex_value(buf[n - 2])
         lo = _hex_value(buf[n - 1])
