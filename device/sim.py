@@ -30,13 +30,27 @@ from pathlib import Path
 
 from device.firmware.controller import Config, Firmware
 from device.firmware.hal import HAL
-from device.firmware.kinematics import angles_from_motors
+from device.firmware.kinematics import angles_from_motors, motors_from_angles
 
 log = logging.getLogger(__name__)
 
 # Bytes the host may leave unread before the simulator discards them: a real SPP link with nobody listening
 # loses the device's output, it does not replay seconds of stale status when the host connects.
 _MAX_BACKLOG = 1024
+# The firmware's UART receive buffer: at most this many bytes wait in it; the rest stays with the sender (SPP
+# has flow control: a host that writes faster than the UART carries them simply blocks).
+_RX_BUFFER = 256
+
+
+# Motor models (THE RULE: one of several). The firmware's defaults must hold on each of them; the tests run the
+# motion checks on more than one. name -> (no-load speed deg/s at the output shaft, time constant s,
+# static-friction duty, stall current A at full duty)
+MOTOR_MODELS: dict[str, tuple[float, float, float, float]] = {
+    "n20": (600.0, 0.02, 0.01, 1.0),  # small metal gear motor, light load (the default)
+    "n20-loaded": (450.0, 0.05, 0.05, 1.2),  # slower, more inertia and friction (a stiff gear train)
+    "fast": (900.0, 0.01, 0.0, 0.8),  # a quick motor with little inertia
+}
+FAULTS = ("encoder-stuck", "encoder-reversed", "stall")
 
 
 class DCMotor:
@@ -47,21 +61,37 @@ class DCMotor:
         tau_s: mechanical time constant (inertia), seconds.
         counts_per_deg: encoder counts per output degree.
         friction_duty: |duty| below this does not move the motor (static friction).
+        stall_amps: current at full duty with the shaft held, amperes (the current falls with speed: back-EMF).
+    Faults (set the attributes): `stalled` (the shaft is blocked), `encoder_stuck` (the encoder stops counting,
+    the motor still turns), `encoder_reversed` (the encoder counts the wrong way).
     """
 
     def __init__(
-        self, *, no_load_dps: float, tau_s: float, counts_per_deg: float, friction_duty: float
+        self,
+        *,
+        no_load_dps: float,
+        tau_s: float,
+        counts_per_deg: float,
+        friction_duty: float,
+        stall_amps: float = 1.0,
     ) -> None:
         self.no_load_dps = no_load_dps
         self.tau_s = tau_s
         self.counts_per_deg = counts_per_deg
         self.friction_duty = friction_duty
+        self.stall_amps = stall_amps
         self.duty = 0.0
         self.speed_dps = 0.0
         self.angle_deg = 0.0
+        self.stalled = False
+        self.encoder_stuck: int | None = None
+        self.encoder_reversed = False
 
     def step(self, dt: float) -> None:
         """Advance by `dt` seconds (exact exponential step of the lag, stable for any dt)."""
+        if self.stalled:
+            self.speed_dps = 0.0
+            return
         duty = self.duty
         if abs(duty) < self.friction_duty:
             duty = 0.0
@@ -72,22 +102,52 @@ class DCMotor:
         self.speed_dps = v0 + (target - v0) * k
         self.angle_deg += 0.5 * (v0 + self.speed_dps) * dt
 
+    def current(self) -> float:
+        """Armature current, amperes: (duty - speed / no-load speed) x stall current, never negative."""
+        back_emf = self.speed_dps / self.no_load_dps
+        return abs(self.duty - back_emf) * self.stall_amps + (0.02 if self.duty else 0.0)
+
     def encoder(self) -> int:
-        return int(self.angle_deg * self.counts_per_deg // 1)
+        if self.encoder_stuck is not None:
+            return self.encoder_stuck
+        count = int(self.angle_deg * self.counts_per_deg // 1)
+        return -count if self.encoder_reversed else count
 
 
 class SimHAL(HAL):
     """The simulated board. Thread-safety: only the simulator thread calls it, under the simulator's lock."""
 
     def __init__(
-        self, *, config: Config, seed: int = 0, battery_volts: float = 4.12, drain_v_per_s: float = 2e-4
+        self,
+        *,
+        config: Config,
+        seed: int = 0,
+        battery_volts: float = 4.12,
+        drain_v_per_s: float = 2e-4,
+        motor: str = "n20",
+        home_sensors: bool = False,
+        start_angles: tuple[float, float] = (0.0, 0.0),
     ):
+        if motor not in MOTOR_MODELS:
+            raise ValueError(f"motor: expected one of {', '.join(MOTOR_MODELS)}, got {motor!r}")
+        no_load, tau, friction, stall = MOTOR_MODELS[motor]
+        self.config = config
         self.rng = random.Random(seed)
         self.now_ms = 0
         self.motors = [
-            DCMotor(no_load_dps=600.0, tau_s=0.02, counts_per_deg=config.counts_per_deg, friction_duty=0.01)
+            DCMotor(
+                no_load_dps=no_load,
+                tau_s=tau,
+                counts_per_deg=config.counts_per_deg,
+                friction_duty=friction,
+                stall_amps=stall,
+            )
             for _ in range(2)
         ]
+        # where the mechanism really is at power-up: the encoders read zero there
+        c = config
+        self.start_motor_deg = motors_from_angles(*start_angles, c.ratio_el, c.ratio_az, c.gear)
+        self.has_home_sensors = home_sensors
         self.button_level = False
         self._bounce_until_ms = -1
         self.volts_open = battery_volts
@@ -104,6 +164,21 @@ class SimHAL(HAL):
 
     def encoder(self, index: int) -> int:
         return self.motors[index].encoder()
+
+    def motor_current(self, index: int) -> float:
+        return self.motors[index].current()
+
+    def true_angles(self) -> tuple[float, float]:
+        """(az, el) of the mechanism itself (motor shaft angles, not encoder counts)."""
+        c = self.config
+        m = [self.motors[i].angle_deg + self.start_motor_deg[i] for i in range(2)]
+        return angles_from_motors(m[0], m[1], c.ratio_el, c.ratio_az, c.gear)
+
+    def home_sensors(self):
+        if not self.has_home_sensors:
+            return None
+        az, el = self.true_angles()
+        return (az > self.config.home_az_deg, el > self.config.home_el_deg)
 
     def set_button(self, pressed: bool) -> None:
         if pressed != self.button_level:
@@ -144,6 +219,12 @@ class DeviceSimulator:
         config: firmware Config (defaults when None).
         battery_volts: initial open-circuit battery voltage, volts.
         drain_v_per_s: battery drain, volts per second (demo-visible default ~0.7 % per minute).
+        motor: motor model, a key of MOTOR_MODELS.
+        home_sensors: give the mechanism home flags (the firmware then homes at power-up).
+        start_angles: (az, el) where the mechanism really is at power-up (the encoders read zero there).
+        fault: inject one of FAULTS into motor `fault_motor` (after `fault_after_s` of simulated time).
+        baud: UART rate between the Bluetooth module and the microcontroller: host bytes reach the firmware at
+            most at baud / 10 bytes per second (the rest waits in the pty, so a fast writer blocks).
     """
 
     def __init__(
@@ -157,11 +238,26 @@ class DeviceSimulator:
         config: Config | None = None,
         battery_volts: float = 4.12,
         drain_v_per_s: float = 2e-4,
+        motor: str = "n20",
+        home_sensors: bool = False,
+        start_angles: tuple[float, float] = (0.0, 0.0),
+        fault: str | None = None,
+        fault_motor: int = 0,
+        fault_after_s: float = 0.0,
+        baud: int = 115200,
     ) -> None:
         if button not in ("held", "released"):
             raise ValueError(f"button: expected 'held' or 'released', got {button!r}")
         if not tick_hz > 0:
             raise ValueError(f"tick_hz: expected > 0, got {tick_hz!r}")
+        if fault is not None and fault not in FAULTS:
+            raise ValueError(f"fault: expected one of {', '.join(FAULTS)}, got {fault!r}")
+        if fault_motor not in (0, 1):
+            raise ValueError(f"fault_motor: expected 0 or 1, got {fault_motor!r}")
+        if not fault_after_s >= 0:
+            raise ValueError(f"fault_after_s: expected >= 0, got {fault_after_s!r}")
+        if not (isinstance(baud, int) and baud > 0):
+            raise ValueError(f"baud: expected a positive integer, got {baud!r}")
         self.link_path = Path(link_path) if link_path is not None else None
         if self.link_path is not None and self.link_path.exists() and not self.link_path.is_symlink():
             # never replace a real file or folder with the pty symlink
@@ -172,8 +268,17 @@ class DeviceSimulator:
         self.tick_ms = max(1, int(round(1000.0 / tick_hz)))
         self.config = config if config is not None else Config()
         self.hal = SimHAL(
-            config=self.config, seed=seed, battery_volts=battery_volts, drain_v_per_s=drain_v_per_s
+            config=self.config,
+            seed=seed,
+            battery_volts=battery_volts,
+            drain_v_per_s=drain_v_per_s,
+            motor=motor,
+            home_sensors=home_sensors,
+            start_angles=start_angles,
         )
+        self._fault = (fault, fault_motor, int(fault_after_s * 1000.0)) if fault is not None else None
+        self._rx_bytes_per_ms = baud / 10.0 / 1000.0
+        self._rx_budget = 0.0
         self.hal.button_level = button == "held"
         self.firmware = Firmware(self.hal, self.config)
         self._lock = threading.RLock()
@@ -253,10 +358,23 @@ class DeviceSimulator:
     def true_angles(self) -> tuple[float, float]:
         """(az, el) degrees of the simulated mechanism (exact motor angles, not the encoder counts)."""
         with self._lock:
-            c = self.config
-            return angles_from_motors(
-                self.hal.motors[0].angle_deg, self.hal.motors[1].angle_deg, c.ratio_el, c.ratio_az
-            )
+            return self.hal.true_angles()
+
+    def inject_fault(self, kind: str, motor: int = 0) -> None:
+        """Break motor `motor` now: "encoder-stuck" (its encoder stops counting, the motor still turns),
+        "encoder-reversed" (the encoder counts backwards) or "stall" (the shaft is blocked)."""
+        if kind not in FAULTS:
+            raise ValueError(f"fault: expected one of {', '.join(FAULTS)}, got {kind!r}")
+        if motor not in (0, 1):
+            raise ValueError(f"motor: expected 0 or 1, got {motor!r}")
+        with self._lock:
+            m = self.hal.motors[motor]
+            if kind == "encoder-stuck":
+                m.encoder_stuck = m.encoder()
+            elif kind == "encoder-reversed":
+                m.encoder_reversed = True
+            else:
+                m.stalled = True
 
     def reported_angles(self) -> tuple[float, float]:
         """(az, el) degrees as the firmware measures them (encoders)."""
@@ -334,22 +452,29 @@ class DeviceSimulator:
             except OSError:
                 pass
 
-    def _read_host(self) -> None:
+    def _read_host(self, dt_ms: int) -> None:
+        # the UART delivers baud / 10 bytes per second; what it could have carried while nothing came does not
+        # pile up beyond its receive buffer. So a burst from the host is read at line rate, tick by tick, and
+        # never stalls the control loop (a 1 MB burst once froze the status stream for 400 ms).
+        self._rx_budget = min(self._rx_budget + dt_ms * self._rx_bytes_per_ms, float(_RX_BUFFER))
         if self._master is None:
             return
-        while True:
-            try:
-                data = os.read(self._master, 4096)
-            except BlockingIOError:
+        n = int(self._rx_budget)
+        if n <= 0:
+            return
+        try:
+            data = os.read(self._master, n)
+        except BlockingIOError:
+            return
+        except OSError as exc:
+            if exc.errno == errno.EIO:
                 return
-            except OSError as exc:
-                if exc.errno == errno.EIO:
-                    return
-                raise
-            if not data:
-                return
-            self.bytes_in += len(data)
-            self.firmware.feed(data)
+            raise
+        if not data:
+            return
+        self._rx_budget -= len(data)
+        self.bytes_in += len(data)
+        self.firmware.feed(data)
 
     def _flush_out(self) -> None:
         out = self.hal.out
@@ -385,7 +510,11 @@ class DeviceSimulator:
         if self._reopen_at_ms is not None and hal.now_ms >= self._reopen_at_ms:
             self._reopen_at_ms = None
             self._open_pty()
-        self._read_host()
+        if self._fault is not None and hal.now_ms >= self._fault[2]:
+            kind, motor, _ = self._fault
+            self._fault = None
+            self.inject_fault(kind, motor)
+        self._read_host(dt_ms)
         # physics in <= 2 ms substeps so a late thread does not destabilise the motors
         remaining = dt_ms
         while remaining > 0:

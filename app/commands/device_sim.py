@@ -1,7 +1,8 @@
 """`breastnav device-sim`: the needle-guide firmware on a simulated device behind a pseudo-terminal.
 
 Prints one JSON line on stdout as soon as the port is open, e.g.
-`{"port": "/tmp/breastnav-device", "pty": "/dev/pts/3", "button": "held", "firmware": "0.1.0", "protocol": "1"}`,
+`{"port": "/tmp/breastnav-device", "pty": "/dev/pts/3", "button": "held", "firmware": "0.2.0", "protocol": "2",
+"fault": null}`,
 then runs until Ctrl-C / SIGTERM (exit 0) or `--duration` seconds. Connect with pyserial, `HostLink(port)`,
 or a serial monitor (`picocom -b 115200 PORT`) and type sentences by hand (see docs/protocol.md).
 """
@@ -46,7 +47,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--battery-volts",
         type=positive_float,
         default=4.12,
-        help="initial battery voltage of the simulated 1S LiPo, volts (3.3 V = empty, 4.2 V = full)",
+        help="initial battery voltage of the simulated 1S LiPo, volts (3.3 V = empty and the firmware's "
+        "cut-off, 4.2 V = full)",
+    )
+    parser.add_argument(
+        "--fault",
+        choices=("encoder-stuck", "encoder-reversed", "stall"),
+        default=None,
+        help="break motor 1: its encoder stops counting, counts backwards, or its shaft is blocked "
+        "(the firmware must turn the motors off and report ERR code 6)",
+    )
+    parser.add_argument(
+        "--fault-after",
+        type=non_negative_float,
+        default=0.0,
+        metavar="S",
+        help="inject --fault after this many seconds of simulated time (default 0: from the start)",
+    )
+    parser.add_argument(
+        "--motor",
+        choices=("n20", "n20-loaded", "fast"),
+        default="n20",
+        help="simulated gear-motor model (speed, inertia, friction)",
     )
 
 
@@ -62,6 +84,9 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed,
         tick_hz=args.tick_hz,
         battery_volts=args.battery_volts,
+        fault=args.fault,
+        fault_after_s=args.fault_after,
+        motor=args.motor,
     )
     previous = signal.signal(signal.SIGTERM, lambda signum, frame: stop.set())
     try:
@@ -72,6 +97,7 @@ def run(args: argparse.Namespace) -> int:
             "button": args.button,
             "firmware": FIRMWARE_VERSION,
             "protocol": nmea.PROTOCOL_VERSION,
+            "fault": args.fault,
         }
         sys.stdout.write(json.dumps(line) + "\n")
         sys.stdout.flush()
@@ -91,6 +117,7 @@ def run(args: argparse.Namespace) -> int:
     fw = sim.firmware
     info(
         f"device simulator stopped: received {sum(fw.received.values())} sentences, "
-        f"sent {sum(fw.sent.values())}, dropped {fw.parser.errors()} malformed"
+        f"sent {sum(fw.sent.values())}, dropped {fw.parser.errors()} malformed, faults {fw.faults}"
+        + (f" (last: {fw.fault})" if fw.fault else "")
     )
     return 0

@@ -116,11 +116,15 @@ class Config:
         ("kp", 0.08),  # duty per motor degree of following error
         ("kd", 0.003),  # duty per motor deg/s of speed error (damping: no overshoot past the target)
         ("kff", 1.0 / 600.0),  # duty per motor deg/s of profile speed (1 / no-load speed)
-        ("kaf", 0.03 / 600.0),  # duty per motor deg/s^2 of profile acceleration (~ time constant / no-load speed)
+        (
+            "kaf",
+            0.03 / 600.0,
+        ),  # duty per motor deg/s^2 of profile acceleration (~ time constant / no-load speed)
         ("guard_deg", 1.0),  # a target this close to a range limit is approached slowly ...
         ("guard_speed_dps", 3.0),  # ... at this needle speed, so no motor's lag carries the needle past it
         ("ki", 0.5),  # duty per motor degree-second of error (friction and load: no steady-state error)
         ("ki_limit", 0.15),  # largest duty the integral term may add
+        ("ki_deadband_deg", 0.2),  # motor degrees of error the integral term leaves alone
         ("speed_filter_ms", 4.0),  # time constant of the measured-speed filter
         ("moving_tolerance_deg", 1.0),  # motor deg: following error above this counts as moving
         ("az_min", -90.0),
@@ -143,7 +147,7 @@ class Config:
         ("display_period_ms", 200),
         ("error_report_period_ms", 200),  # at most one framing ERR per period
         ("fault_duty", 0.3),  # |duty| at or above this counts as driving the motor
-        ("stuck_ms", 150),  # driven this long with less than stuck_deg of motion: stall or stuck encoder
+        ("stuck_ms", 60),  # driven this long with less than stuck_deg of motion: stall or stuck encoder
         ("stuck_deg", 0.5),  # motor degrees
         ("reversed_dps", 30.0),  # moving at least this fast against the drive ...
         ("reversed_samples", 4),  # ... without slowing down, in this many 10 ms samples: encoder reversed
@@ -601,7 +605,9 @@ class Firmware:
                 self._reset_detectors()
             return
         if abs(ax.pos - self._home_start) > c.homing_span_deg:
-            self._trip(FAULT_HOMING, "no %s home edge within %d deg" % ("az" if k == 0 else "el", c.homing_span_deg))
+            self._trip(
+                FAULT_HOMING, "no %s home edge within %d deg" % ("az" if k == 0 else "el", c.homing_span_deg)
+            )
             return
         ax.target = ax.pos + self._home_dir * 1000.0
         ax.stopping = False
@@ -879,9 +885,13 @@ class Firmware:
             else:
                 err = refs[i] - m
                 duty = c.kp * err + c.kd * (speeds[i] - self.speed[i]) + c.kff * speeds[i] + c.kaf * accs[i]
-                # integrate only at rest: during a move the lag would wind it up into an overshoot
+                # integrate only at rest (during a move the lag would wind it up), outside a small dead band, and
+                # drop it once the needle is past the reference: against static friction an integral otherwise
+                # builds up, breaks the motor loose and throws it past the target (stick-slip)
+                if err * self.integral[i] < 0.0:
+                    self.integral[i] = 0.0
                 integral = _clamp(self.integral[i] + c.ki * err * dt, -c.ki_limit, c.ki_limit)
-                if at_rest and -1.0 < duty + integral < 1.0:  # and no wind-up while saturated
+                if at_rest and abs(err) > c.ki_deadband_deg and -1.0 < duty + integral < 1.0:
                     self.integral[i] = integral
                 duty = _clamp(duty + self.integral[i], -1.0, 1.0)
             self.duty[i] = duty

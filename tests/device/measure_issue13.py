@@ -303,7 +303,9 @@ def item6() -> dict:
     port = sim.start()
     link = HostLink(port).start()
     try:
-        link.wait_for(lambda lk: lk.link_state == "up" and lk.status() is not None and lk.status().button, 5.0)
+        link.wait_for(
+            lambda lk: lk.link_state == "up" and lk.status() is not None and lk.status().button, 5.0
+        )
         t_end = time.monotonic() + 1.0
         while time.monotonic() < t_end:  # a 30 Hz steering loop
             link.send_target(80.0, 0.0)

@@ -8,6 +8,7 @@ and a queue with timeouts (never sleep-and-hope).
 from __future__ import annotations
 
 import json
+import math
 import os
 import queue
 import signal
@@ -58,7 +59,7 @@ class SteppedHost:
     def advance(self, seconds: float, *, hbt_every: float | None = 0.1) -> list[tuple[str, list[str]]]:
         """Advance the device `seconds`, sending a heartbeat every `hbt_every` s; returns the new sentences."""
         new = []
-        step = hbt_every if hbt_every else seconds
+        step = hbt_every if hbt_every else 0.1  # read at least every 0.1 s: unread output beyond 1 kB is lost
         t = 0.0
         while t < seconds - 1e-9:
             if hbt_every:
@@ -107,7 +108,7 @@ def test_hello_when_host_speaks_after_silence(stepped):
         host.discard()
     host.send("HBT")
     got = host.advance(0.05, hbt_every=None)
-    assert ("HEL", [FIRMWARE_VERSION, nmea.PROTOCOL_VERSION]) in got
+    assert ("HEL", [FIRMWARE_VERSION, nmea.PROTOCOL_VERSION, "el-carrier"]) in got
 
 
 def test_status_rate_is_25_hz_of_device_time(stepped):
@@ -160,9 +161,11 @@ def test_heartbeat_loss_holds_within_500_ms_of_device_time(stepped):
     host.advance(0.1)
     az_moving = sim.true_angles()[0]
     host.send("HBT")  # the last heartbeat
-    got = host.advance(0.49, hbt_every=None)  # silent for 490 ms: still moving, no hold flag
+    got = host.advance(0.1, hbt_every=None)  # silent for 100 ms: still moving
+    assert sim.true_angles()[0] > az_moving + 2.0
+    got += host.advance(0.39, hbt_every=None)  # 490 ms: paused since 150 ms, no hold flag yet
     assert not any(int(f[5], 16) & FLAG_HEARTBEAT_HOLD for tag, f in got if tag == "STA")
-    assert sim.true_angles()[0] > az_moving + 5.0
+    assert sim.firmware.paused and sim.true_angles()[0] < az_moving + 12.0
     got = host.advance(0.06, hbt_every=None)  # 550 ms: held and reported
     assert any(int(f[5], 16) & FLAG_HEARTBEAT_HOLD for tag, f in got if tag == "STA")
     host.advance(0.2, hbt_every=None)  # the safety stop brakes and settles
@@ -410,3 +413,183 @@ def test_device_sim_command_rejects_bad_button():
     )
     assert out.returncode == 2
     assert out.stderr.startswith("breastnav: error: device-sim: argument --button")
+
+
+# ------------------------------------------------------------------------------------------- issue 13
+def _sta_flags(got):
+    return [int(f[5], 16) for tag, f in got if tag == "STA"]
+
+
+@pytest.mark.parametrize("motor", ["n20", "n20-loaded", "fast"])
+def test_measured_angles_never_overshoot_the_range_on_any_motor_model(motor):
+    """Item 5: full-speed moves into the corners; before the fix the measured angles ran 0.5 deg past the range
+    (undamped position loop). Three motor models: the firmware's tuning must hold on each."""
+    kw = {} if motor == "n20" else {"motor": motor}  # the default model needs no new argument
+    sim = DeviceSimulator(realtime=False, seed=1, button="held", **kw)
+    sim.start()
+    host = SteppedHost(sim)
+    c = sim.config
+    worst_sta = worst_true = -math.inf
+    try:
+        host.advance(0.2)
+        for start, target in (((-85.0, 0.0), (90.0, 0.0)), ((85.0, 0.0), (-90.0, 0.0)),
+                              ((0.0, -35.0), (0.0, 45.0)), ((-80.0, -35.0), (90.0, 45.0))):  # fmt: skip
+            host.send("SET", *start)
+            host.advance(4.0)
+            host.send("SET", *target)
+            for _ in range(80):  # 4 s in 50 ms steps
+                for tag, f in host.advance(0.05, hbt_every=0.05):
+                    if tag == "STA":
+                        az, el = float(f[3]), float(f[4])
+                        worst_sta = max(worst_sta, az - c.az_max, c.az_min - az, el - c.el_max, c.el_min - el)
+                az, el = sim.true_angles()
+                worst_true = max(worst_true, az - c.az_max, c.az_min - az, el - c.el_max, c.el_min - el)
+            assert getattr(sim.firmware, "fault", "") == ""
+    finally:
+        host.close()
+        sim.stop()
+    print(f"\n{motor}: measured beyond the range by at most {worst_sta:.3f} deg, true {worst_true:.3f} deg")
+    assert worst_sta <= 0.05, worst_sta  # STA has 2 decimals; the encoder resolves 0.017 deg of azimuth
+    assert worst_true <= 0.1, worst_true
+
+
+@pytest.mark.parametrize("fault", ["encoder-stuck", "encoder-reversed", "stall"])
+def test_injected_faults_stop_the_motors_and_are_reported(fault):
+    """Item 3: before the fix a stuck or reversed encoder drove a motor at full duty for 3 s."""
+    sim = DeviceSimulator(realtime=False, seed=1, button="held", fault=fault, fault_after_s=0.3)
+    sim.start()
+    host = SteppedHost(sim)
+    try:
+        host.advance(0.4)
+        true0 = sim.true_angles()
+        host.send("SET", 30.0, 10.0)
+        full_ms = 0
+        got = []
+        for _ in range(100):  # 1 s
+            got += host.advance(0.01, hbt_every=0.01 if len(got) % 5 == 0 else None)
+            if max(abs(m.duty) for m in sim.hal.motors) >= 0.99:
+                full_ms += 10
+        errs = [f for tag, f in got if tag == "ERR" and f[0] == "0" and f[1] == "6"]
+        assert errs and errs[0][2].startswith(fault + ":"), errs  # the simulator measures motor current
+        assert full_ms <= 200, full_ms
+        assert all(m.duty == 0.0 for m in sim.hal.motors)
+        sta = [f for tag, f in got if tag == "STA"][-1]
+        assert int(sta[5], 16) & 0x20 and sta[7] == fault, sta
+        moved = max(abs(a - b) for a, b in zip(sim.true_angles(), true0, strict=True))
+        assert moved < 15.0, moved  # before the fix: hundreds of degrees
+        seq = host.send("SET", 0.0, 0.0)
+        got = host.advance(0.1)
+        assert ("ERR", [str(seq), "6", f"{fault}: motors off until RST"]) in got
+        seq = host.send("RST")
+        got = host.advance(0.1)
+        assert ("ACK", [str(seq)]) in got and sim.firmware.fault == ""
+    finally:
+        host.close()
+        sim.stop()
+
+
+def test_host_bytes_reach_the_firmware_at_line_rate():
+    """Item 8: the simulator read every pending byte before a tick (a 1 MB burst stalled the status stream
+    for 400 ms). Now the UART model delivers baud / 10 bytes per second: 10 ms of device time takes ~115 bytes
+    plus what its 256-byte receive buffer had room for."""
+    sim = DeviceSimulator(realtime=False, seed=1)
+    sim.start()
+    port = serial.Serial(sim.port, 115200, timeout=0.05, write_timeout=30.0)
+    done = threading.Event()
+    written = [0]
+
+    def writer() -> None:
+        try:
+            while not done.is_set():
+                written[0] += port.write(b"\x00" * 4096)
+        except (serial.SerialException, OSError):
+            pass
+
+    t = threading.Thread(target=writer, daemon=True)
+    try:
+        t.start()
+        # precondition: the pty is full (the writer blocks), as behind a host that dumped a buffer
+        deadline, last = time.monotonic() + 10.0, -1
+        while time.monotonic() < deadline and written[0] != last:
+            last = written[0]
+            done.wait(0.2)
+        assert written[0] > 1000, written
+        per_10ms = []
+        for _ in range(20):
+            n0 = sim.bytes_in
+            sim.advance(0.01)
+            per_10ms.append(sim.bytes_in - n0)
+    finally:
+        done.set()
+        sim.stop()  # closes the pty: the blocked writer returns with an error
+        t.join(2.0)
+        port.close()
+    assert max(per_10ms) <= 0.01 * 11520 + 256 + 1, per_10ms
+    assert sum(per_10ms[5:]) >= 0.9 * 15 * 0.01 * 11520, per_10ms  # and the line is used at its full rate
+
+
+def test_homing_over_the_wire_finds_the_true_angles():
+    sim = DeviceSimulator(realtime=False, seed=1, button="held", home_sensors=True, start_angles=(17.0, -9.0))
+    sim.start()
+    host = SteppedHost(sim)
+    try:
+        got = host.advance(0.2)
+        assert all(f & 0x80 for f in _sta_flags(got))  # not homed
+        for _ in range(60):
+            got = host.advance(0.5)
+            if sim.firmware.homed:
+                break
+        assert sim.firmware.homed
+        az, el = sim.reported_angles()
+        taz, tel = sim.true_angles()
+        assert az == pytest.approx(taz, abs=0.1) and el == pytest.approx(tel, abs=0.1)
+        host.advance(0.2)
+        host.send("SET", 0.0, 0.0)
+        host.advance(3.0)
+        assert sim.true_angles() == pytest.approx((0.0, 0.0), abs=0.15)
+    finally:
+        host.close()
+        sim.stop()
+
+
+def test_device_sim_command_injects_a_fault(tmp_path):
+    link = tmp_path / "guide"
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "app",
+            "device-sim",
+            "--link",
+            str(link),
+            "--button",
+            "held",
+            "--fault",
+            "stall",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=Path(__file__).resolve().parents[2],
+    )
+    try:
+        line = json.loads(proc.stdout.readline())
+        assert line["fault"] == "stall" and line["protocol"] == "2"
+        host = ThreadedHost(line["port"])
+        try:
+            host.heartbeat.set()
+            host.expect(lambda tag, f: tag == "STA" and f[1] == "1", 5.0)
+            host.send("SET", 40.0, 0.0)
+            _, _, f = host.expect(lambda tag, f: tag == "ERR" and f[1] == "6", 5.0)
+            assert f[2].startswith("stall:")
+            host.expect(lambda tag, f: tag == "STA" and int(f[5], 16) & 0x20 and f[7] == "stall", 5.0)
+        finally:
+            host.close()
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, err
+    assert "faults 1 (last: stall)" in err
