@@ -7,17 +7,21 @@ into `device.protocol.HostParser`, which frames and decodes them and counts what
 Threads:
 - reader: opens the port (reconnecting with exponential back-off when it fails or disappears), reads, parses,
   keeps the latest `DeviceStatus`/`Hello` snapshots, matches ACKs to sent sequence numbers (RTT).
-- heartbeat: sends ``$HBT`` at `heartbeat_hz` (>= 5 Hz; the device holds after 500 ms of silence), works out
-  the link state and calls `on_event` on changes (so callbacks always come from one thread, never under a lock).
+- heartbeat: sends ``$HBT`` at `heartbeat_hz` (the device pauses after 150 ms and holds after 500 ms of silence)
+  ONLY while the caller's steering loop keeps feeding the link (`feed()`, or `apply()`/`send_target()`, within
+  `feed_timeout_s`): the heartbeat proves that the loop is alive, not merely the process. It also works out the
+  link state and calls `on_event` on changes (callbacks always come from one thread, never under a lock).
 
 Writes from any thread (heartbeat, the app's steering loop, `stop`) go through one lock. The final safety gate is
-in `send_target`: no SET unless the link is up and the latest STA is fresh (< 200 ms) and says the button is held.
-The link knows nothing of tracking.
+in `send_target`: no SET unless the link is up, the latest STA is fresh (< 200 ms) and says the button is held,
+the device speaks protocol 2 (a version-1 device is shown read-only), and it reports no fault and is homed
+(`refusal` then says why, in words for the GUI and speech). The link knows nothing of tracking.
 """
 
 from __future__ import annotations
 
 import collections
+import dataclasses
 import math
 import os
 import queue
@@ -29,7 +33,7 @@ from typing import TYPE_CHECKING, Literal
 
 import serial
 
-from device.firmware import nmea
+from device.firmware import wire
 from device.protocol import (
     MODES,
     Ack,
@@ -41,6 +45,8 @@ from device.protocol import (
     encode_heartbeat,
     encode_hold,
     encode_mode,
+    encode_release_cone,
+    encode_reset,
     encode_set,
 )
 
@@ -50,7 +56,7 @@ if TYPE_CHECKING:
 __all__ = ["DeviceStatus", "Hello", "DeviceError", "HostLink", "LinkEvent", "LinkStats", "LinkState"]
 
 LinkState = Literal["connecting", "up", "down"]
-_SEQ_MOD = 65536
+_SEQ_MOD = wire.SEQ_MODULO
 
 
 @dataclass(frozen=True)
@@ -69,6 +75,7 @@ class LinkStats:
         device_errors: ERR sentences received.
         write_errors: writes that failed (the port is then reopened).
         refused: send_target calls refused by the safety gate.
+        heartbeats_withheld: heartbeat slots skipped because the steering loop had not fed the link.
         last_error: text of the last port error or device ERR ("" if none).
     """
 
@@ -87,6 +94,7 @@ class LinkStats:
     device_errors: int = 0
     write_errors: int = 0
     refused: int = 0
+    heartbeats_withheld: int = 0
     last_error: str = ""
 
 
@@ -95,13 +103,16 @@ class LinkEvent:
     """Something the user should hear about.
 
     Attributes:
-        kind: "up", "down", "hello" or "device-error".
+        kind: "up", "down", "hello", "device-error", "fault" (the device reports a fault: motors off until reset),
+            "read-only" (a version-1 device: status only, no steering) or "loop-stalled" (the steering loop
+            stopped feeding the link: heartbeats withheld, the device holds).
         t: time.monotonic() when it happened.
         message: one line for the GUI / speech.
-        code: the device's ERR code for "device-error" (e.g. "2" clamped, "3" button released), else "".
+        code: the device's ERR code for "device-error" (e.g. "2" clamped, "3" button released, "6" fault), the
+            fault name for "fault", else "".
     """
 
-    kind: Literal["up", "down", "hello", "device-error"]
+    kind: Literal["up", "down", "hello", "device-error", "fault", "read-only", "loop-stalled"]
     t: float
     message: str
     code: str = ""
@@ -117,7 +128,11 @@ class HostLink:
     Args:
         port: serial device path, pty path or symlink, or a pyserial URL (``loop://``, ``socket://...``).
         baud: baud rate (ignored by ptys and Bluetooth SPP, kept for real UARTs).
-        heartbeat_hz: heartbeat rate, >= 5 Hz.
+        heartbeat_hz: heartbeat rate, >= 10 Hz (the device pauses motion after 150 ms of silence).
+        feed_timeout_s: heartbeats go out only while `feed()` (or `apply`/`send_target`) was called within this
+            time; a frozen steering loop thus lets the device hold.
+        accept_v1: a protocol-1 device: "read-only" (status decoded and shown, nothing commanded) or "refuse"
+            (its statuses are ignored: the link never comes up); either way `refusal` says so.
         on_event: called with a `LinkEvent` on link up/down, HEL and ERR (from the heartbeat thread).
         up_timeout_s: the link is "up" while an STA arrived within this time.
         status_max_age_s: send_target needs an STA younger than this.
@@ -133,7 +148,9 @@ class HostLink:
         port: str,
         *,
         baud: int = 115200,
-        heartbeat_hz: float = 10.0,
+        heartbeat_hz: float = 20.0,
+        feed_timeout_s: float = 0.2,
+        accept_v1: Literal["read-only", "refuse"] = "read-only",
         on_event: Callable[[LinkEvent], None] | None = None,
         up_timeout_s: float = 0.3,
         status_max_age_s: float = 0.2,
@@ -145,12 +162,15 @@ class HostLink:
         if not isinstance(port, str) or not port:
             raise ValueError(f"port: expected a device path or pyserial URL, got {port!r}")
         if not (
-            isinstance(heartbeat_hz, int | float) and math.isfinite(heartbeat_hz) and heartbeat_hz >= 5.0
+            isinstance(heartbeat_hz, int | float) and math.isfinite(heartbeat_hz) and heartbeat_hz >= 10.0
         ):
             raise ValueError(
-                f"heartbeat_hz: expected >= 5 Hz (the device holds after 500 ms), got {heartbeat_hz!r}"
+                f"heartbeat_hz: expected >= 10 Hz (the device pauses after 150 ms), got {heartbeat_hz!r}"
             )
+        if accept_v1 not in ("read-only", "refuse"):
+            raise ValueError(f"accept_v1: expected 'read-only' or 'refuse', got {accept_v1!r}")
         for name, value in (
+            ("feed_timeout_s", feed_timeout_s),
             ("up_timeout_s", up_timeout_s),
             ("status_max_age_s", status_max_age_s),
             ("read_timeout_s", read_timeout_s),
@@ -163,6 +183,8 @@ class HostLink:
         self.port = port
         self.baud = int(baud)
         self.heartbeat_hz = float(heartbeat_hz)
+        self.feed_timeout_s = float(feed_timeout_s)
+        self.accept_v1 = accept_v1
         self.on_event = on_event
         self.up_timeout_s = float(up_timeout_s)
         self.status_max_age_s = float(status_max_age_s)
@@ -194,7 +216,13 @@ class HostLink:
         self._mode_sent: str | None = None
         self._last_dst_t = -math.inf
         self._n = {k: 0 for k in ("sent", "received", "reconnects", "heartbeats", "acks", "device_errors")}
-        self._n.update(write_errors=0, refused=0)
+        self._n.update(write_errors=0, refused=0, heartbeats_withheld=0)
+        self._fed_t = -math.inf  # time.monotonic() of the last feed()
+        self._stall_reported = False
+        self._protocol: int | None = None  # the device's protocol version (HEL, or the shape of its STA)
+        self._fault_seen = ""
+        self._mode_sent_t = -math.inf
+        self._cen_t = -math.inf
         self._last_error = ""
         self._drop_reason = ""
         self._last_set_write_t: float | None = None
@@ -265,6 +293,68 @@ class HostLink:
         with self._lock:
             return self._status
 
+    # ------------------------------------------------------------------------------------------ the loop's watchdog
+    def feed(self) -> None:
+        """Call once per iteration of the steering loop: heartbeats go out only while this happens (within
+        `feed_timeout_s`), so the device holds when the loop freezes even though this process still runs.
+        `apply()` and `send_target()` feed too."""
+        with self._lock:
+            self._fed_t = time.monotonic()
+            self._stall_reported = False
+
+    @property
+    def loop_alive(self) -> bool:
+        """The steering loop fed the link within `feed_timeout_s` (heartbeats are being sent)."""
+        with self._lock:
+            return time.monotonic() - self._fed_t <= self.feed_timeout_s
+
+    # ------------------------------------------------------------------------------------------ the device's state
+    @property
+    def protocol(self) -> int | None:
+        """The device's protocol version (from its HEL, or the shape of its STA); None before either."""
+        with self._lock:
+            return self._protocol
+
+    @property
+    def read_only(self) -> bool:
+        """The device speaks an older protocol: its status is shown, nothing is commanded."""
+        with self._lock:
+            return self._read_only_locked()
+
+    def _read_only_locked(self) -> bool:
+        return self._protocol is not None and self._protocol != int(wire.PROTOCOL_VERSION)
+
+    @property
+    def fault(self) -> str:
+        """The fault the device reports in its latest STA (wire.FAULTS), "" when none."""
+        with self._lock:
+            st = self._status
+            return st.fault or ("fault" if st.faulted else "") if st is not None else ""
+
+    @property
+    def refusal(self) -> str:
+        """Why the device itself must not be steered now, in words for the GUI and speech; "" when it may.
+
+        Covers the device's own state only (protocol, fault, homing); the button, link and freshness gates are
+        separate (see `send_target`)."""
+        with self._lock:
+            return self._refusal_locked()
+
+    def _refusal_locked(self) -> str:
+        if self._read_only_locked():
+            verb = "read-only" if self.accept_v1 == "read-only" else "refused"
+            return (
+                f"device speaks protocol {self._protocol}, the host needs {wire.PROTOCOL_VERSION}: {verb}, "
+                "no steering (update the firmware)"
+            )
+        st = self._status
+        if st is not None and st.faulted:
+            name = (st.fault or "unknown").replace("-", " ")
+            return f"device fault: {name}; motors off until the device is reset"
+        if st is not None and not st.homed:
+            return "device not homed yet: hold the button until homing ends"
+        return ""
+
     def status_at(self, t: float) -> DeviceStatus | None:
         """The device status at time `t` (monotonic s), angles interpolated between the two STA around it.
 
@@ -282,14 +372,11 @@ class HostLink:
             if a.t_rx <= t:
                 span = b.t_rx - a.t_rx
                 w = (t - a.t_rx) / span if span > 0 else 1.0
-                return DeviceStatus(
+                return dataclasses.replace(
+                    a,
                     t_rx=t,
-                    seq=a.seq,
-                    button=a.button,
-                    battery_pct=a.battery_pct,
                     az_deg=a.az_deg + w * (b.az_deg - a.az_deg),
                     el_deg=a.el_deg + w * (b.el_deg - a.el_deg),
-                    flags=a.flags,
                 )
         return history[0]
 
@@ -381,7 +468,8 @@ class HostLink:
             return True
 
     def send_target(self, az_deg: float, el_deg: float) -> bool:
-        """Send SET if the safety gate allows: link up, STA < status_max_age_s old, button held.
+        """Send SET if the safety gate allows: link up, STA < status_max_age_s old, button held, and the device
+        itself steerable (`refusal` empty: protocol 2, no fault, homed). Feeds the loop watchdog.
 
         Args:
             az_deg, el_deg: target angles, degrees (the device clamps them to its ranges and flags it).
@@ -395,12 +483,15 @@ class HostLink:
                 raise ValueError(f"{name}: expected a finite angle in degrees, got {value!r}")
         now = time.monotonic()
         with self._lock:
+            self._fed_t = now
+            self._stall_reported = False
             st = self._status
             ok = (
                 self._state_locked(now) == "up"
                 and st is not None
                 and now - st.t_rx < self.status_max_age_s
                 and st.button
+                and not self._refusal_locked()
             )
             if not ok:
                 self._n["refused"] += 1
@@ -412,31 +503,64 @@ class HostLink:
         return self._write(lambda seq: encode_distance(seq, distance_mm))
 
     def send_mode(self, mode: str) -> bool:
-        """Send MOD (positioning | insertion | idle). True if written."""
+        """Send MOD (idle | positioning | insertion); a read-only device only ever gets idle. True if written."""
         if mode not in MODES:
             raise ValueError(f"mode: expected one of {MODES}, got {mode!r}")
+        if mode != "idle" and self.read_only:
+            return False
         ok = self._write(lambda seq: encode_mode(seq, mode))
         if ok:
             with self._lock:
                 self._mode_sent = mode
+                self._mode_sent_t = time.monotonic()
         return ok
 
     def hold(self) -> bool:
         """Send HLD (hold position now). True if written."""
         return self._write(encode_hold)
 
+    def release_cone(self) -> bool:
+        """Send CEN: the needle is out of tissue, the device may release its insertion cone (it refuses in
+        insertion mode). `apply` sends it by itself when a positioning decision meets an armed cone."""
+        if self.read_only:
+            return False
+        ok = self._write(encode_release_cone)
+        if ok:
+            with self._lock:
+                self._cen_t = time.monotonic()
+        return ok
+
+    def reset_fault(self) -> bool:
+        """Send RST: clear the device's fault (it trips again at once if the cause is still there)."""
+        if self.read_only:
+            return False
+        return self._write(encode_reset)
+
     def apply(self, decision: SteeringDecision, *, distance_hz: float = 5.0) -> bool:
         """Forward one steering decision: MOD when the phase changed (or after a reconnect), DST at most at
         `distance_hz`, SET when `decision.send` (still through the safety gate).
 
+        Also: re-sends MOD when the device's STA reports another mode than the one sent (a device reset), and
+        sends CEN when the decision says the needle is out of tissue ("positioning") while the device still has
+        its insertion cone armed. Feeds the loop watchdog.
+
         Returns:
             True if a SET was written.
         """
-        with self._lock:
-            mode_sent = self._mode_sent
-        if decision.phase != mode_sent:
-            self.send_mode(decision.phase)
         now = time.monotonic()
+        with self._lock:
+            self._fed_t = now
+            self._stall_reported = False
+            mode_sent, mode_t = self._mode_sent, self._mode_sent_t
+            st = self._status
+            cen_t = self._cen_t
+        device_mode_differs = (
+            st is not None and st.mode is not None and st.t_rx > mode_t + 0.15 and st.mode != mode_sent
+        )
+        if decision.phase != mode_sent or device_mode_differs:
+            self.send_mode(decision.phase)
+        if decision.phase == "positioning" and st is not None and st.cone_armed and now - cen_t > 0.2:
+            self.release_cone()
         if now - self._last_dst_t >= 1.0 / distance_hz:  # NaN (no lesion/tool) shows as unknown
             if self.send_distance(decision.distance_mm):
                 self._last_dst_t = now
@@ -553,8 +677,17 @@ class HostLink:
             for msg in messages:
                 self._n["received"] += 1
                 if isinstance(msg, DeviceStatus):
+                    if self._protocol != msg.protocol:
+                        self._protocol = msg.protocol
+                        if self._read_only_locked():
+                            self._emit("read-only", self._refusal_locked())
+                    if msg.protocol != int(wire.PROTOCOL_VERSION) and self.accept_v1 == "refuse":
+                        continue  # refused: its statuses never make the link "up"
                     self._status = msg
                     self._history.append(msg)
+                    if msg.faulted and msg.fault != self._fault_seen:
+                        self._emit("fault", self._refusal_locked(), msg.fault)
+                    self._fault_seen = msg.fault if msg.faulted else ""
                 elif isinstance(msg, Ack):
                     t_sent = self._pending.pop(msg.seq, None)
                     if t_sent is not None:
@@ -564,8 +697,18 @@ class HostLink:
                     self._hello = msg
                     self._mode_sent = None  # the device (re)started: tell it the mode again
                     text = f"device firmware {msg.firmware}, protocol {msg.protocol}"
-                    if msg.protocol != nmea.PROTOCOL_VERSION:
-                        text += f" (host speaks protocol {nmea.PROTOCOL_VERSION}: mismatch)"
+                    if msg.gear is not None:
+                        text += f", gear {msg.gear}"
+                    try:
+                        proto = int(msg.protocol)
+                    except ValueError:
+                        proto = 0
+                    if msg.protocol != wire.PROTOCOL_VERSION:
+                        text += f" (host speaks protocol {wire.PROTOCOL_VERSION}: mismatch, read-only)"
+                    if self._protocol != proto:
+                        self._protocol = proto
+                        if self._read_only_locked():
+                            self._emit("read-only", self._refusal_locked())
                     self._emit("hello", text)
                 elif isinstance(msg, DeviceError):
                     self._last_device_error = msg
@@ -581,7 +724,19 @@ class HostLink:
         next_t = time.monotonic()
         while True:
             if self._serial is not None:
-                self._write(encode_heartbeat, is_heartbeat=True)
+                with self._lock:
+                    fed = time.monotonic() - self._fed_t <= self.feed_timeout_s
+                    stalled_now = not fed and not self._stall_reported and self._fed_t > -math.inf
+                    if not fed:
+                        self._n["heartbeats_withheld"] += 1
+                        self._stall_reported = True
+                if fed:
+                    self._write(encode_heartbeat, is_heartbeat=True)
+                elif stalled_now:
+                    self._emit(
+                        "loop-stalled",
+                        "steering loop stalled: heartbeats withheld, the device holds",
+                    )
             self._report_state()
             next_t += period
             now = time.monotonic()

@@ -1,7 +1,9 @@
 """Host side of the needle-guide serial protocol: sentence encoding, byte framing and typed device messages.
 
 Sentences are NMEA-style ASCII: ``$TAG,f1,f2*HH\\r\\n`` with HH the XOR of the bytes between ``$`` and ``*`` in
-uppercase hex (docs/protocol.md). Host -> device: SET, DST, HBT, MOD, HLD. Device -> host: STA, ACK, ERR, HEL.
+uppercase hex (docs/protocol.md). Host -> device: SET, DST, HBT, MOD, HLD, CEN, RST. Device -> host: STA, ACK, ERR,
+HEL. Protocol version 2; a version-1 device's STA (six fields) and HEL (two) still decode, with `protocol` = 1.
+Every constant (flags, modes, ERR codes, fault names) comes from `device.firmware.wire`.
 
 Framing is apart from transport (like ``serial.threaded.Packetizer``): `HostParser.feed` takes whatever bytes the
 port returned, keeps the partial line, and returns the messages completed so far. Every malformed input is counted
@@ -15,25 +17,32 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
-from device.firmware import nmea
+from device.firmware import nmea, wire
+from device.firmware.wire import (
+    FLAG_BUTTON,
+    FLAG_CLAMPED,
+    FLAG_CONE,
+    FLAG_FAULT,
+    FLAG_HEARTBEAT_HOLD,
+    FLAG_LOW_BATTERY,
+    FLAG_MOVING,
+    FLAG_NOT_HOMED,
+    MODES,
+)
 
-MODES = ("positioning", "insertion", "idle")
-Mode = Literal["positioning", "insertion", "idle"]
+__all__ = ["FLAG_BUTTON", "FLAG_CLAMPED", "FLAG_CONE", "FLAG_FAULT", "FLAG_HEARTBEAT_HOLD", "FLAG_LOW_BATTERY",
+           "FLAG_MOVING", "FLAG_NOT_HOMED", "MODES", "Mode", "DeviceStatus", "Ack", "DeviceError", "Hello",
+           "HostParser", "ParserCounters", "decode_fields"]  # fmt: skip
 
-# STA flags bits (BRIEF "device/").
-FLAG_CLAMPED = 1
-FLAG_HEARTBEAT_HOLD = 2
-FLAG_MOVING = 4
-FLAG_LOW_BATTERY = 8
-FLAG_BUTTON = 16
+Mode = Literal["idle", "positioning", "insertion"]  # wire.MODES, in that order
 
 checksum = nmea.checksum
 encode = nmea.encode
 
 
 def _seq(seq: int) -> int:
-    if isinstance(seq, bool) or not isinstance(seq, int) or seq < 0:
-        raise ValueError(f"seq: expected a non-negative int, got {seq!r}")
+    if isinstance(seq, bool) or not isinstance(seq, int) or not 0 <= seq < wire.SEQ_MODULO:
+        raise ValueError(f"seq: expected a non-negative int below {wire.SEQ_MODULO}, got {seq!r}")
     return seq
 
 
@@ -76,6 +85,16 @@ def encode_hold(seq: int) -> bytes:
     return encode("HLD", (_seq(seq),))
 
 
+def encode_release_cone(seq: int) -> bytes:
+    """``$CEN,<seq>``: the needle is out of tissue, release the insertion cone (refused in insertion mode)."""
+    return encode("CEN", (_seq(seq),))
+
+
+def encode_reset(seq: int) -> bytes:
+    """``$RST,<seq>``: clear a fault (it trips again if its cause is still there)."""
+    return encode("RST", (_seq(seq),))
+
+
 @dataclass(frozen=True)
 class DeviceStatus:
     """One STA sentence as received.
@@ -86,7 +105,11 @@ class DeviceStatus:
         button: True while the steering button is held.
         battery_pct: battery level, percent.
         az_deg, el_deg: the angles the device reports (degrees).
-        flags: STA flag bits (FLAG_*).
+        flags: STA flag bits (wire.FLAG_*).
+        mode: the mode the device is in ("idle", "positioning", "insertion"); None from a version-1 device.
+        fault: the device's fault name (wire.FAULTS), "" when none.
+        cone: (az, el) centre of the armed insertion cone, degrees, or None.
+        protocol: 2, or 1 for a version-1 device (six fields; it has no mode, fault or cone).
     """
 
     t_rx: float
@@ -96,6 +119,26 @@ class DeviceStatus:
     az_deg: float
     el_deg: float
     flags: int
+    mode: str | None = None
+    fault: str = ""
+    cone: tuple[float, float] | None = None
+    protocol: int = 2
+
+    @property
+    def faulted(self) -> bool:
+        return bool(self.flags & FLAG_FAULT) or bool(self.fault)
+
+    @property
+    def cone_armed(self) -> bool:
+        return bool(self.flags & FLAG_CONE)
+
+    @property
+    def homed(self) -> bool:
+        return not self.flags & FLAG_NOT_HOMED
+
+    @property
+    def flag_names(self) -> tuple[str, ...]:
+        return wire.flag_names(self.flags)
 
     @property
     def clamped(self) -> bool:
@@ -134,11 +177,14 @@ class DeviceError:
 
 @dataclass(frozen=True)
 class Hello:
-    """``$HEL,<firmware version>,<protocol version>``: sent at device start and after > 1 s of host silence."""
+    """``$HEL,<firmware version>,<protocol version>[,<gear>]``: sent at device start and after > 1 s of host
+    silence. `gear` (wire.GEARS: which needle angle the differential's carrier turns) is None from a version-1
+    device."""
 
     t_rx: float
     firmware: str
     protocol: str
+    gear: str | None = None
 
 
 Message = DeviceStatus | Ack | DeviceError | Hello
@@ -175,12 +221,14 @@ def decode_fields(tag: str, fields: list[str], t_rx: float) -> Message:
         ValueError: wrong number or format of fields.
     """
     if tag == "STA":
-        if len(fields) != 6:
-            raise ValueError(f"STA: expected 6 fields, got {len(fields)}")
+        if len(fields) not in (len(wire.STA_FIELDS_V1), len(wire.STA_FIELDS)):
+            raise ValueError(
+                f"STA: expected {len(wire.STA_FIELDS)} (or version 1: 6) fields, got {len(fields)}"
+            )
         button = _parse_int(fields[1])
         if button not in (0, 1):
             raise ValueError(f"STA button: expected 0 or 1, got {fields[1]!r}")
-        return DeviceStatus(
+        common = dict(
             t_rx=t_rx,
             seq=_parse_int(fields[0]),
             button=bool(button),
@@ -188,6 +236,17 @@ def decode_fields(tag: str, fields: list[str], t_rx: float) -> Message:
             az_deg=_parse_finite(fields[3]),
             el_deg=_parse_finite(fields[4]),
             flags=int(fields[5], 16),
+        )
+        if len(fields) == len(wire.STA_FIELDS_V1):
+            return DeviceStatus(**common, protocol=1)
+        mode, fault, caz, cel = fields[6:10]
+        if mode not in MODES:
+            raise ValueError(f"STA mode: expected one of {MODES}, got {mode!r}")
+        if not fault:
+            raise ValueError("STA fault: expected a name or '-', got ''")
+        cone = None if caz == wire.NONE_FIELD else (_parse_finite(caz), _parse_finite(cel))
+        return DeviceStatus(
+            **common, mode=mode, fault="" if fault == wire.NONE_FIELD else fault, cone=cone, protocol=2
         )
     if tag == "ACK":
         if len(fields) != 1:
@@ -198,9 +257,10 @@ def decode_fields(tag: str, fields: list[str], t_rx: float) -> Message:
             raise ValueError(f"ERR: expected >= 2 fields, got {len(fields)}")
         return DeviceError(t_rx=t_rx, seq=_parse_int(fields[0]), code=fields[1], text=",".join(fields[2:]))
     if tag == "HEL":
-        if len(fields) != 2:
-            raise ValueError(f"HEL: expected 2 fields, got {len(fields)}")
-        return Hello(t_rx=t_rx, firmware=fields[0], protocol=fields[1])
+        if len(fields) not in (2, 3):
+            raise ValueError(f"HEL: expected 3 (or version 1: 2) fields, got {len(fields)}")
+        gear = fields[2] if len(fields) == 3 else None
+        return Hello(t_rx=t_rx, firmware=fields[0], protocol=fields[1], gear=gear)
     raise KeyError(tag)
 
 
@@ -212,7 +272,7 @@ class HostParser:
     """
 
     def __init__(self) -> None:
-        self._framer = nmea.Parser(tags=nmea.DEVICE_TAGS)
+        self._framer = nmea.Parser(tags=wire.DEVICE_TAGS)
         self._decoded = 0
         self._field_errors = 0
 

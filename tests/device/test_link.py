@@ -7,6 +7,7 @@ timeouts, never a bare sleep.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import math
 import os
@@ -75,7 +76,39 @@ def test_encode_rejects(call, match):
 
 
 # ------------------------------------------------------------------------------------------- parser
-STA = _sentence("STA,41,1,87,12.50,-3.25,15")
+STA = _sentence("STA,41,1,87,12.50,-3.25,15,positioning,-,-,-")
+STA_V1 = _sentence("STA,41,1,87,12.50,-3.25,15")
+
+
+def fed(link: HostLink, period: float = 0.02) -> HostLink:
+    """`link`, fed every `period` s by a thread standing in for the app's steering loop, until it stops."""
+
+    def loop() -> None:
+        while link.alive:
+            link.feed()
+            time.sleep(period)  # pacing a stand-in loop, not waiting for a result
+
+    threading.Thread(target=loop, daemon=True).start()
+    return link
+
+
+@contextlib.contextmanager
+def feeding(link: HostLink, period: float = 0.02):
+    """A stand-in for the app's steering loop: feeds the link every `period` s (heartbeats need it)."""
+    stop = threading.Event()
+
+    def loop() -> None:
+        while not stop.is_set():
+            link.feed()
+            stop.wait(period)
+
+    t = threading.Thread(target=loop, daemon=True)
+    t.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        t.join(1.0)
 
 
 def test_parser_decodes_every_device_sentence():
@@ -84,18 +117,30 @@ def test_parser_decodes_every_device_sentence():
         STA
         + _sentence("ACK,5")
         + _sentence("ERR,6,2,clamped to 90.00 0.00 (range)")
+        + _sentence("HEL,0.2.0,2,el-carrier")
+        + _sentence("STA,42,1,87,12.50,-3.25,65,insertion,stall,10.00,-2.00")
+        + STA_V1
         + _sentence("HEL,0.1.0,1")
     )
     msgs = p.feed(data, t_rx=3.5)
     assert msgs == [
-        DeviceStatus(t_rx=3.5, seq=41, button=True, battery_pct=87.0, az_deg=12.5, el_deg=-3.25, flags=0x15),
+        DeviceStatus(t_rx=3.5, seq=41, button=True, battery_pct=87.0, az_deg=12.5, el_deg=-3.25, flags=0x15,
+                     mode="positioning"),
         Ack(t_rx=3.5, seq=5),
         DeviceError(t_rx=3.5, seq=6, code="2", text="clamped to 90.00 0.00 (range)"),
+        Hello(t_rx=3.5, firmware="0.2.0", protocol="2", gear="el-carrier"),
+        DeviceStatus(t_rx=3.5, seq=42, button=True, battery_pct=87.0, az_deg=12.5, el_deg=-3.25, flags=0x65,
+                     mode="insertion", fault="stall", cone=(10.0, -2.0)),
+        DeviceStatus(t_rx=3.5, seq=41, button=True, battery_pct=87.0, az_deg=12.5, el_deg=-3.25, flags=0x15,
+                     protocol=1),
         Hello(t_rx=3.5, firmware="0.1.0", protocol="1"),
-    ]
+    ]  # fmt: skip
     s = msgs[0]
-    assert s.clamped and not s.heartbeat_hold and s.moving and not s.low_battery
-    assert p.counters().sentences == 4
+    assert s.clamped and not s.heartbeat_hold and s.moving and not s.low_battery and not s.faulted
+    assert s.homed and not s.cone_armed
+    f = msgs[4]
+    assert f.faulted and f.cone_armed and f.flag_names == ("clamped", "moving", "fault", "cone")
+    assert p.counters().sentences == 7
 
 
 def test_parser_any_split_gives_same_messages():
@@ -152,9 +197,16 @@ class ScriptedDevice:
     """A minimal device on a real pty: streams STA at `sta_hz`, ACKs every host sentence with a seq, records
     what arrives (tag, fields, raw bytes, time) on a queue. Its path is a symlink that `drop`/`restore` move."""
 
-    def __init__(self, tmp: Path, *, button: bool = True, sta_hz: float = 50.0, ack: bool = True) -> None:
+    def __init__(
+        self, tmp: Path, *, button: bool = True, sta_hz: float = 50.0, ack: bool = True, protocol: int = 2
+    ) -> None:
         self.link = tmp / "scripted-device"
         self.button = button
+        self.protocol = protocol
+        self.mode = "idle"
+        self.fault = "-"
+        self.cone = ("-", "-")
+        self.extra_flags = 0
         self.sta_hz = sta_hz
         self.ack = ack
         self.streaming = threading.Event()
@@ -223,6 +275,8 @@ class ScriptedDevice:
                         line, raw[:] = bytes(raw), b""
                         for tag, fields in parser.feed(line):
                             self.received.put((t, tag, fields, line))
+                            if tag == "MOD" and len(fields) == 2:
+                                self.mode = fields[1]
                             if self.ack and fields:
                                 self._write(nmea.encode("ACK", (fields[0],)))
             while not self.extra.empty():
@@ -230,11 +284,11 @@ class ScriptedDevice:
             now = time.monotonic()
             if self.streaming.is_set() and now >= next_sta:
                 k += 1
-                self._write(
-                    nmea.encode(
-                        "STA", (k, 1 if self.button else 0, 80, 0.0, 0.0, "10" if self.button else "00")
-                    )
-                )
+                flags = (0x10 if self.button else 0) | self.extra_flags
+                fields = [k, 1 if self.button else 0, 80, 0.0, 0.0, f"{flags:02X}"]
+                if self.protocol >= 2:
+                    fields += [self.mode, self.fault, *self.cone]
+                self._write(nmea.encode("STA", fields))
                 next_sta = max(next_sta + 1.0 / self.sta_hz, now - 0.1)
 
     def next(self, tag: str | None = None, timeout: float = WAIT) -> tuple[float, str, list[str], bytes]:
@@ -289,8 +343,12 @@ def _up(link: HostLink) -> bool:
 
 
 def test_link_rejects_bad_arguments():
-    with pytest.raises(ValueError, match="heartbeat_hz: expected >= 5 Hz"):
-        HostLink("loop://", heartbeat_hz=4.0)
+    with pytest.raises(ValueError, match="heartbeat_hz: expected >= 10 Hz"):
+        HostLink("loop://", heartbeat_hz=8.0)
+    with pytest.raises(ValueError, match="feed_timeout_s: expected a number > 0"):
+        HostLink("loop://", feed_timeout_s=0.0)
+    with pytest.raises(ValueError, match="accept_v1: expected 'read-only' or 'refuse'"):
+        HostLink("loop://", accept_v1="maybe")
     with pytest.raises(ValueError, match="port: expected"):
         HostLink("")
     with pytest.raises(ValueError, match="up_timeout_s: expected a number > 0"):
@@ -298,7 +356,7 @@ def test_link_rejects_bad_arguments():
 
 
 def test_exact_bytes_heartbeat_and_set(scripted, events):
-    link = HostLink(str(scripted.link), on_event=events.put).start()
+    link = fed(HostLink(str(scripted.link), on_event=events.put).start())
     try:
         t, tag, fields, raw = scripted.next("HBT")
         assert raw == encode_heartbeat(int(fields[0]))
@@ -327,7 +385,7 @@ def test_exact_bytes_heartbeat_and_set(scripted, events):
 
 
 def test_heartbeat_sequence_and_rate(scripted):
-    link = HostLink(str(scripted.link), heartbeat_hz=20.0).start()
+    link = fed(HostLink(str(scripted.link), heartbeat_hz=20.0).start())
     try:
         beats = [scripted.next("HBT") for _ in range(12)]
     finally:
@@ -341,7 +399,7 @@ def test_heartbeat_sequence_and_rate(scripted):
 
 def test_gate_no_set_while_button_released(tmp_path):
     dev = ScriptedDevice(tmp_path, button=False)
-    link = HostLink(str(dev.link)).start()
+    link = fed(HostLink(str(dev.link)).start())
     try:
         assert _up(link)
         assert link.wait_for(lambda lk: lk.status() is not None and not lk.status().button, WAIT)
@@ -358,7 +416,7 @@ def test_gate_no_set_while_button_released(tmp_path):
 
 
 def test_gate_no_set_when_status_stale(scripted):
-    link = HostLink(str(scripted.link)).start()
+    link = fed(HostLink(str(scripted.link)).start())
     try:
         assert _up(link)
         scripted.streaming.clear()  # device goes quiet (but the port stays)
@@ -383,7 +441,7 @@ def test_set_rejects_non_finite(scripted):
 
 
 def test_events_down_and_up_again(scripted, events):
-    link = HostLink(str(scripted.link), on_event=events.put).start()
+    link = fed(HostLink(str(scripted.link), on_event=events.put).start())
     try:
         _next_event(events, "up")
         scripted.streaming.clear()
@@ -396,15 +454,18 @@ def test_events_down_and_up_again(scripted, events):
 
 
 def test_err_and_hel_reach_snapshots_and_events(scripted, events):
-    link = HostLink(str(scripted.link), on_event=events.put).start()
+    link = fed(HostLink(str(scripted.link), on_event=events.put).start())
     try:
         assert _up(link)
-        scripted.extra.put(_sentence("HEL,9.9.9,1") + _sentence("ERR,3,2,clamped to 90.00 0.00 (range)"))
+        scripted.extra.put(
+            _sentence("HEL,9.9.9,2,el-carrier") + _sentence("ERR,3,2,clamped to 90.00 0.00 (range)")
+        )
         hello = _next_event(events, "hello")
-        assert "9.9.9" in hello.message and "mismatch" not in hello.message
+        assert "9.9.9" in hello.message and "mismatch" not in hello.message and "el-carrier" in hello.message
         err = _next_event(events, "device-error")
         assert err.code == "2" and "clamped" in err.message
-        scripted.extra.put(_sentence("HEL,9.9.9,2"))
+        assert not link.read_only
+        scripted.extra.put(_sentence("HEL,9.9.9,1"))
         assert "mismatch" in _next_event(events, "hello").message
         assert link.wait_for(lambda lk: lk.hello is not None, WAIT)
         assert link.hello.firmware == "9.9.9"
@@ -415,7 +476,7 @@ def test_err_and_hel_reach_snapshots_and_events(scripted, events):
 
 
 def test_garbage_on_the_line_is_counted_and_survived(scripted):
-    link = HostLink(str(scripted.link)).start()
+    link = fed(HostLink(str(scripted.link)).start())
     try:
         assert _up(link)
         bad = b"\x00\xff noise " + STA[:-4] + b"00\r\n" + b"$" + b"B" * 150 + b"\r\n" + _sentence("ZZZ,1")
@@ -431,7 +492,7 @@ def test_garbage_on_the_line_is_counted_and_survived(scripted):
 
 
 def test_reconnect_after_port_vanishes(scripted, events):
-    link = HostLink(str(scripted.link), on_event=events.put).start()
+    link = fed(HostLink(str(scripted.link), on_event=events.put).start())
     try:
         _next_event(events, "up")
         scripted.drop()
@@ -466,7 +527,7 @@ def test_port_absent_at_start_then_appears(tmp_path):
 
 
 def test_stop_sends_hold_then_idle_and_joins(scripted):
-    link = HostLink(str(scripted.link)).start()
+    link = fed(HostLink(str(scripted.link)).start())
     assert _up(link)
     scripted.drain()
     threads = list(link._threads)
@@ -483,7 +544,7 @@ def test_stop_sends_hold_then_idle_and_joins(scripted):
 
 
 def test_loop_url_is_a_port_but_never_a_device():
-    link = HostLink("loop://").start()
+    link = fed(HostLink("loop://").start())
     try:
         # our own heartbeats come back: framed fine, but host tags are not device sentences
         assert link.wait_for(lambda lk: lk.stats().unknown >= 3, WAIT)
@@ -497,7 +558,7 @@ def test_broken_event_callback_does_not_stop_the_link(scripted):
     def boom(event):
         raise RuntimeError("callback broke")
 
-    link = HostLink(str(scripted.link), on_event=boom).start()
+    link = fed(HostLink(str(scripted.link), on_event=boom).start())
     try:
         assert _up(link)
         assert link.wait_for(lambda lk: "callback broke" in lk.stats().last_error, WAIT)
@@ -521,7 +582,7 @@ def _near(status: DeviceStatus | None, az: float, el: float, tol: float = 0.3) -
 
 
 def test_sim_gating_button_then_motion(sim):
-    link = HostLink(sim.port).start()
+    link = fed(HostLink(sim.port).start())
     try:
         assert _up(link)
         assert link.send_target(20.0, 10.0) is False  # released
@@ -540,7 +601,7 @@ def test_sim_gating_button_then_motion(sim):
 
 def test_sim_heartbeat_keeps_device_alive_and_stop_holds(sim):
     sim.press()
-    link = HostLink(sim.port, heartbeat_hz=10.0).start()
+    link = fed(HostLink(sim.port, heartbeat_hz=10.0).start())
     try:
         assert link.wait_for(lambda lk: lk.status() is not None and lk.status().button, WAIT)
         # 1 s with heartbeats only: never a heartbeat-timeout hold
@@ -559,7 +620,7 @@ def test_sim_heartbeat_keeps_device_alive_and_stop_holds(sim):
 
 def test_sim_reconnect_after_drop(sim):
     got: queue.Queue[LinkEvent] = queue.Queue()
-    link = HostLink(sim.port, on_event=got.put).start()
+    link = fed(HostLink(sim.port, on_event=got.put).start())
     try:
         _next_event(got, "up")
         t0 = time.monotonic()
@@ -635,7 +696,7 @@ def test_status_at_interpolates_between_statuses():
 
 
 def test_reader_survives_an_internal_error(scripted):
-    link = HostLink(str(scripted.link)).start()
+    link = fed(HostLink(str(scripted.link)).start())
     try:
         assert _up(link)
         real_feed = link._parser.feed
@@ -656,7 +717,7 @@ def test_reader_survives_an_internal_error(scripted):
 
 def test_status_from_before_a_reconnect_does_not_count(scripted):
     # long timeouts: only the reconnect, not the clock, can make the old status invalid
-    link = HostLink(str(scripted.link), up_timeout_s=10.0, status_max_age_s=10.0).start()
+    link = fed(HostLink(str(scripted.link), up_timeout_s=10.0, status_max_age_s=10.0).start())
     try:
         assert _up(link)
         scripted.streaming.clear()
@@ -682,7 +743,7 @@ def test_apply_sends_mode_on_change_distance_and_gated_set(scripted):
             reason="" if send else "button-released", clamped=False,
         )  # fmt: skip
 
-    link = HostLink(str(scripted.link)).start()
+    link = fed(HostLink(str(scripted.link)).start())
     try:
         assert _up(link)
         scripted.drain()
@@ -712,7 +773,7 @@ def test_apply_sends_mode_on_change_distance_and_gated_set(scripted):
 @given(st.lists(st.binary(min_size=1, max_size=300), min_size=1, max_size=5))
 def test_fuzz_random_bytes_over_the_pty(tmp_path_factory, chunks):
     dev = ScriptedDevice(tmp_path_factory.mktemp("fuzz"))
-    link = HostLink(str(dev.link)).start()
+    link = fed(HostLink(str(dev.link)).start())
     try:
         assert _up(link)
         for c in chunks:
@@ -723,3 +784,114 @@ def test_fuzz_random_bytes_over_the_pty(tmp_path_factory, chunks):
     finally:
         link.stop()
         dev.close()
+
+
+# ------------------------------------------------------------------------------------------- issue 13
+def test_frozen_steering_loop_lets_the_device_hold(tmp_path):
+    """Item 6: the heartbeat thread ran on its own, so a tracking loop frozen for 3 s kept the device enabled.
+    Now heartbeats go out only while the loop feeds the link; frozen, the device holds."""
+    sim = DeviceSimulator(link_path=tmp_path / "dev", button="held", seed=1)
+    sim.start()
+    events_q: queue.Queue[LinkEvent] = queue.Queue()
+    link = HostLink(sim.port, on_event=events_q.put).start()
+    try:
+        assert link.wait_for(lambda lk: lk.status() is not None and lk.status().button, WAIT)
+        deadline = time.monotonic() + 1.0
+        while time.monotonic() < deadline:  # a 30 Hz steering loop (send_target feeds the link)
+            link.send_target(80.0, 0.0)
+            link.wait_for(lambda lk: False, 1 / 30)
+            assert not sim.firmware.heartbeat_hold
+        t_freeze = time.monotonic()  # the loop freezes; the process (and the link's threads) live on
+        assert link.wait_for(lambda lk: sim.firmware.heartbeat_hold, 3.0), "device still enabled"
+        held_after = time.monotonic() - t_freeze
+        assert link.stats().heartbeats_withheld > 0 and not link.loop_alive
+        assert "stalled" in _next_event(events_q, "loop-stalled").message
+        link.feed()  # the loop is back: heartbeats again, the hold flag clears (motion needs a new SET)
+        assert link.wait_for(lambda lk: not sim.firmware.heartbeat_hold, WAIT)
+    finally:
+        link.stop()
+        sim.stop()
+    print(f"\nfrozen loop: device hold {held_after * 1000:.0f} ms after the last feed")
+
+
+def test_version_1_device_is_read_only_with_a_reason(tmp_path):
+    dev = ScriptedDevice(tmp_path, protocol=1)
+    q: queue.Queue[LinkEvent] = queue.Queue()
+    link = fed(HostLink(str(dev.link), on_event=q.put).start())
+    try:
+        assert _up(link)  # its status is shown ...
+        assert link.status().protocol == 1 and link.status().mode is None
+        assert link.read_only and link.protocol == 1
+        assert "protocol 1" in link.refusal and "read-only" in link.refusal
+        assert "read-only" in _next_event(q, "read-only").message
+        assert link.send_target(10.0, 5.0) is False  # ... and nothing is commanded
+        assert link.send_mode("positioning") is False and link.release_cone() is False
+        assert all(item[1] not in ("SET", "MOD", "CEN") for item in dev.drain())
+    finally:
+        link.stop()
+        dev.close()
+
+
+def test_version_1_device_can_be_refused(tmp_path):
+    dev = ScriptedDevice(tmp_path, protocol=1)
+    link = fed(HostLink(str(dev.link), accept_v1="refuse").start())
+    try:
+        assert link.wait_for(lambda lk: lk.protocol == 1, WAIT)
+        assert not link.wait_for(lambda lk: lk.link_state == "up", 0.5)
+        assert link.status() is None and "refused" in link.refusal
+    finally:
+        link.stop()
+        dev.close()
+
+
+def test_faulted_device_is_not_steered_and_says_why(tmp_path):
+    dev = ScriptedDevice(tmp_path)
+    dev.fault, dev.extra_flags = "encoder-stuck", 0x20
+    q: queue.Queue[LinkEvent] = queue.Queue()
+    link = fed(HostLink(str(dev.link), on_event=q.put).start())
+    try:
+        assert _up(link)
+        ev = _next_event(q, "fault")
+        assert ev.code == "encoder-stuck" and "encoder stuck" in ev.message
+        assert link.fault == "encoder-stuck"
+        assert link.refusal == "device fault: encoder stuck; motors off until the device is reset"
+        assert link.send_target(1.0, 1.0) is False
+        assert link.reset_fault()
+        assert dev.next("RST")[1] == "RST"
+        dev.fault, dev.extra_flags = "-", 0
+        assert link.wait_for(lambda lk: lk.refusal == "" and lk.send_target(1.0, 1.0), WAIT)
+        assert dev.next("SET")[2][1:] == ["1.00", "1.00"]
+    finally:
+        link.stop()
+        dev.close()
+
+
+def test_apply_releases_the_cone_out_of_tissue_and_confirms_the_mode(scripted):
+    from device.steering import SteeringDecision
+
+    def decision(phase):
+        return SteeringDecision(
+            send=False, az_deg=0.0, el_deg=0.0, distance_mm=5.0, phase=phase, aligned=False, reason="stale",
+            clamped=False,
+        )  # fmt: skip
+
+    scripted.cone, scripted.extra_flags = ("10.00", "0.00"), 0x40
+    link = fed(HostLink(str(scripted.link)).start())
+    try:
+        assert _up(link)
+        link.apply(decision("insertion"), distance_hz=1e-3)  # in tissue: the cone stays
+        assert scripted.next("MOD")[2][1] == "insertion"
+        assert link.wait_for(lambda lk: lk.status().mode == "insertion", WAIT)
+        link.apply(decision("insertion"), distance_hz=1e-3)
+        link.apply(decision("positioning"), distance_hz=1e-3)  # out of tissue: MOD, then CEN
+        got = [scripted.next("MOD")[2][1], scripted.next("CEN")[1]]
+        assert got == ["positioning", "CEN"]
+        # the device restarted and reports idle: apply tells it the mode again
+        scripted.mode, scripted.cone, scripted.extra_flags = "idle", ("-", "-"), 0
+        assert link.wait_for(lambda lk: lk.status().mode == "idle", WAIT)
+        link.wait_for(lambda lk: False, 0.2)
+        link.apply(decision("positioning"), distance_hz=1e-3)
+        assert scripted.next("MOD")[2][1] == "positioning"
+        assert not [i for i in scripted.drain() if i[1] == "CEN"]  # no cone armed: no CEN
+    finally:
+        link.stop()

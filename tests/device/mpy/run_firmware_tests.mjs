@@ -108,13 +108,17 @@ hal = RecordingHAL()
 hal.button_raw = True
 fw = Firmware(hal, Config())
 T = [0]
+SEQ = [0]
+def send(tag, *fields):
+    SEQ[0] += 1
+    fw.feed(nmea.encode(tag, [SEQ[0]] + list(fields)))
 def run(n):
     t = T[0]
     for _ in range(n):
-        if t % 100 == 0:
-            fw.feed(nmea.encode("HBT", [t]))
+        if t % 50 == 0:
+            send("HBT")
         if t == 200:
-            fw.feed(nmea.encode("SET", [1, 30.0, 10.0]))
+            send("SET", 30.0, 10.0)
         fw.tick(t)
         hal.step(0.001)
         hal.output = bytearray()
