@@ -3,14 +3,20 @@
 Pure: no threads, no I/O. One call of `step` per tracking result (or per heartbeat: repeated results are
 recognised by their capture time and do not update the filter).
 
-Angles (BRIEF "device angles"): `direction(az, el) = (cos el sin az, -sin el, cos el cos az)` in the device base
-frame, `R(az, el) = Ry(az) @ Rx(el)` so `R @ z = direction`. The tracked tool frame moves with the needle, so the
-base frame is `T_camera_device = T_camera_tool @ T_tool_needle0(tool) @ inv(R4(az, el))` with the angles the
-device reports. The aim is the direction from the gear centre (device origin) to the lesion in that frame.
+Angles: the rotation the differential bevel gear really produces (device/firmware/kinematics.py, docs/protocol.md
+"Angles and the differential gear"): in the reference build ("el-carrier") the carrier tilts the needle about the
+base x axis and the output gear turns it about its own, carried axis, so `R(az, el) = Rx(el) @ Ry(az)` and
+`direction(az, el) = R @ z = (sin az, -sin el cos az, cos el cos az)`; an "az-carrier" build has
+`R = Ry(az) @ Rx(el)`. `SteeringConfig.gear` picks the layout, the device's own HEL overrides it
+(`SteeringInput.device_gear`). The tracked tool frame moves with the needle, so the base frame is
+`T_camera_device = T_camera_tool @ T_tool_needle0(tool) @ inv(R4(az, el))` with the angles the device reports. The
+aim is the direction from the gear centre (device origin) to the lesion in that frame.
 
 Per step: aim -> noise-adaptive exponential smoothing (on the unit direction) -> clamp to the ranges -> in
-insertion, projection into the cone around the insertion direction (captured when insertion starts; that step
-holds on it) -> rate limit -> cone and ranges again -> gates (each gate refuses with its own reason). The smoothing follows the tracking noise: the angular noise of the
+insertion, projection into the cone around the insertion direction (the device's measured angles when insertion
+starts, or the cone the device itself reports; that step holds on it) -> rate limit -> cone and ranges again ->
+gates (each gate refuses with its own reason; a faulted or read-only device is one of them).
+Skin depth comes from `tracking.skin` with a per-mesh index kept in the state. The smoothing follows the tracking noise: the angular noise of the
 aim is the position noise over the lever arm (gear centre -> lesion) combined with the tool's rotation noise, and
 the smoothing factor is the largest one that brings the residual jitter down to `jitter_target_deg`.
 """
@@ -18,24 +24,34 @@ the smoothing factor is the largest one that brings the residual jitter down to 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Literal
 
 import numpy as np
-from scipy.spatial import cKDTree
 
+from device.firmware import kinematics, wire
+from tracking.skin import (  # noqa: F401  (tip_depth_mm, vertex_normals: re-exported for old importers)
+    SkinIndex,
+    build_skin_index,
+    tip_depth_indexed,
+    tip_depth_mm,
+    vertex_normals,
+)
 from tracking.tool import T_tool_needle0
 
 if TYPE_CHECKING:
     from tracking.tool import ToolDefinition
 
-Phase = Literal["idle", "positioning", "insertion"]
+Phase = Literal["idle", "positioning", "insertion"]  # wire.MODES, in that order
+Gear = Literal["el-carrier", "az-carrier"]  # wire.GEARS
 
 # Gate reasons (SteeringDecision.reason); "" when the command is sent. REASON_TEXT is for the GUI and speech.
 REASON_TEXT: dict[str, str] = {
     "": "",
     "disabled": "steering disabled",
     "link-down": "device link down",
+    "device-fault": "device fault",
+    "device-refused": "device cannot be steered",
     "no-device-status": "no status from the device",
     "no-tool": "needle tool not tracked",
     "no-lesion": "no lesion estimate",
@@ -48,24 +64,23 @@ _CONE_MARGIN_DEG = 0.01  # stay this far inside the cone so the 2-decimal SET is
 
 
 # --------------------------------------------------------------------------------------------------- geometry
-def direction(az_deg: float, el_deg: float) -> np.ndarray:
-    """(3,) unit needle direction in the device base frame for azimuth/elevation in degrees."""
-    az, el = math.radians(az_deg), math.radians(el_deg)
-    return np.array([math.cos(el) * math.sin(az), -math.sin(el), math.cos(el) * math.cos(az)])
+def direction(az_deg: float, el_deg: float, gear: str = wire.GEAR_EL_CARRIER) -> np.ndarray:
+    """(3,) unit needle direction in the device base frame for azimuth/elevation in degrees (`rotation` @ z)."""
+    return np.array(kinematics.direction(az_deg, el_deg, gear))
 
 
-def angles_of(d: np.ndarray) -> tuple[float, float]:
-    """(az_deg, el_deg) of a direction (any length > 0) in the device base frame; inverse of `direction`."""
+def angles_of(d: np.ndarray, gear: str = wire.GEAR_EL_CARRIER) -> tuple[float, float]:
+    """(az_deg, el_deg) of a direction (any length > 0) in the device base frame; inverse of `direction`.
+
+    "el-carrier": az in [-90, 90], el in (-180, 180]; "az-carrier": az in (-180, 180], el in [-90, 90]."""
     x, y, z = (float(v) for v in d)
-    return math.degrees(math.atan2(x, z)), math.degrees(math.atan2(-y, math.hypot(x, z)))
+    return kinematics.angles_of(x, y, z, gear)
 
 
-def rotation(az_deg: float, el_deg: float) -> np.ndarray:
-    """(3, 3) R(az, el) = Ry(az) @ Rx(el): needle frame -> device base frame."""
-    a, e = math.radians(az_deg), math.radians(el_deg)
-    ry = np.array([[math.cos(a), 0.0, math.sin(a)], [0.0, 1.0, 0.0], [-math.sin(a), 0.0, math.cos(a)]])
-    rx = np.array([[1.0, 0.0, 0.0], [0.0, math.cos(e), -math.sin(e)], [0.0, math.sin(e), math.cos(e)]])
-    return ry @ rx
+def rotation(az_deg: float, el_deg: float, gear: str = wire.GEAR_EL_CARRIER) -> np.ndarray:
+    """(3, 3) needle frame -> device base frame: Rx(el) @ Ry(az) ("el-carrier", the reference build) or
+    Ry(az) @ Rx(el) ("az-carrier"); see device/firmware/kinematics.py."""
+    return np.array(kinematics.rotation(az_deg, el_deg, gear))
 
 
 def angle_between_deg(a: np.ndarray, b: np.ndarray) -> float:
@@ -76,16 +91,25 @@ def angle_between_deg(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def T_camera_device(
-    T_camera_tool: np.ndarray, tool: ToolDefinition, az_deg: float, el_deg: float
+    T_camera_tool: np.ndarray,
+    tool: ToolDefinition,
+    az_deg: float,
+    el_deg: float,
+    gear: str = wire.GEAR_EL_CARRIER,
 ) -> np.ndarray:  # noqa: N802
     """(4, 4) device base frame in the camera frame, from the tracked needle pose and the reported angles."""
     T_device_needle = np.eye(4)
-    T_device_needle[:3, :3] = rotation(az_deg, el_deg)
+    T_device_needle[:3, :3] = rotation(az_deg, el_deg, gear)
     return np.asarray(T_camera_tool, dtype=float) @ T_tool_needle0(tool) @ np.linalg.inv(T_device_needle)
 
 
 def aim_angles(
-    T_camera_tool: np.ndarray, tool: ToolDefinition, lesion_mm: np.ndarray, az_deg: float, el_deg: float
+    T_camera_tool: np.ndarray,
+    tool: ToolDefinition,
+    lesion_mm: np.ndarray,
+    az_deg: float,
+    el_deg: float,
+    gear: str = wire.GEAR_EL_CARRIER,
 ) -> tuple[float, float, float]:
     """Angles that point the needle from the gear centre at the lesion, and the tip-to-lesion distance.
 
@@ -94,135 +118,17 @@ def aim_angles(
         tool: tool definition (pivot, tip, axis in the tool frame).
         lesion_mm: (3,) lesion estimate, camera frame, mm.
         az_deg, el_deg: the angles the device currently reports (define the base frame).
+        gear: the device's gear layout (wire.GEARS).
     Returns:
-        (az_deg, el_deg, distance_mm): aim angles in the device base frame, unclamped (az in (-180, 180],
-        el in [-90, 90]); Euclidean distance from the needle tip to the lesion, mm.
+        (az_deg, el_deg, distance_mm): aim angles in the device base frame, unclamped (see `angles_of` for
+        their domains); Euclidean distance from the needle tip to the lesion, mm.
     """
-    T = T_camera_device(T_camera_tool, tool, az_deg, el_deg)
+    T = T_camera_device(T_camera_tool, tool, az_deg, el_deg, gear)
     lesion = np.asarray(lesion_mm, dtype=float)
     p = np.linalg.solve(T, np.append(lesion, 1.0))[:3]
-    az, el = angles_of(p)
+    az, el = angles_of(p, gear)
     tip = (np.asarray(T_camera_tool, dtype=float) @ np.append(tool.tip_mm, 1.0))[:3]
     return az, el, float(np.linalg.norm(lesion - tip))
-
-
-def _face_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
-    """(F, 3) face normals with length = 2 x face area (right-hand winding)."""
-    a = v[f[:, 1]] - v[f[:, 0]]
-    b = v[f[:, 2]] - v[f[:, 0]]
-    # explicit components: several times faster than np.cross on (F, 3)
-    return np.column_stack(
-        [
-            a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1],
-            a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
-            a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0],
-        ]
-    )
-
-
-_ORIENTATION_FACES = (
-    4000  # faces sampled to decide the orientation (an average: a subsample decides it as well)
-)
-
-
-def _outward_sign(v: np.ndarray, f: np.ndarray, fn: np.ndarray, viewpoint_mm: np.ndarray) -> float:
-    """+1 if the winding's normals point outwards, else -1 (see `vertex_normals`)."""
-    centres = (v[f[:, 0]] + v[f[:, 1]] + v[f[:, 2]]) / 3.0
-    area = np.linalg.norm(fn, axis=1)
-    total = float(area.sum())
-    if total == 0.0:
-        return 1.0
-
-    def mean_cos(towards: np.ndarray) -> float:
-        d = np.linalg.norm(towards, axis=1)
-        ok = d > 0
-        return float(np.sum(np.einsum("ij,ij->i", fn[ok], towards[ok]) / d[ok]) / total)
-
-    score = mean_cos(centres - v.mean(axis=0))
-    if abs(score) < 0.2:  # nearly flat patch: away from the centroid is undecided
-        score = mean_cos(np.asarray(viewpoint_mm, dtype=float) - centres)
-    return -1.0 if score < 0 else 1.0
-
-
-def vertex_normals(
-    vertices_mm: np.ndarray, faces: np.ndarray, *, viewpoint_mm: np.ndarray | tuple = (0.0, 0.0, 0.0)
-) -> np.ndarray:
-    """(V, 3) unit area-weighted vertex normals, oriented outwards whatever the face winding.
-
-    Outwards = pointing away from the vertex centroid on average (closed meshes, the dome of a breast); for a
-    nearly flat patch, where that is undecided, towards `viewpoint_mm` (the camera, which is outside the body:
-    the camera-frame origin by default).
-    """
-    v = np.asarray(vertices_mm, dtype=float)
-    f = np.asarray(faces, dtype=np.int64)
-    fn = _face_normals(v, f)
-    n = np.empty_like(v)
-    for c in range(3):
-        n[:, c] = sum(np.bincount(f[:, k], weights=fn[:, c], minlength=len(v)) for k in range(3))
-    length = np.linalg.norm(n, axis=1, keepdims=True)
-    n = np.divide(n, length, out=np.zeros_like(n), where=length > 0)
-    return n * _outward_sign(v, f, fn, np.asarray(viewpoint_mm, dtype=float))
-
-
-def tip_depth_mm(
-    tip_mm: np.ndarray,
-    vertices_mm: np.ndarray,
-    faces_or_normals: np.ndarray,
-    *,
-    tree: cKDTree | None = None,
-    viewpoint_mm: np.ndarray | tuple = (0.0, 0.0, 0.0),
-) -> float:
-    """Signed depth of the needle tip below the skin: > 0 inside the body, < 0 outside, mm.
-
-    Nearest surface vertex and its outward normal: depth = (vertex - tip) . normal. Good to about the mesh
-    spacing times the local curvature; exact on a plane. The nearest vertex comes from `tree` (a cKDTree of the
-    vertices) when given; without one a brute-force search is used, because the warped mesh changes every frame
-    and one query does not pay for building a tree (10k vertices: ~0.1 ms against ~3 ms). With faces, only the
-    faces around that vertex are used for its normal; the orientation comes from the whole mesh.
-
-    Args:
-        tip_mm: (3,) tip, same frame as the vertices.
-        vertices_mm: (V, 3) skin surface (the warped mesh, camera frame).
-        faces_or_normals: (F, 3) int faces (normal oriented outwards, see `vertex_normals`) or (V, 3) float
-            outward unit normals.
-        tree: optional prebuilt cKDTree of `vertices_mm`.
-        viewpoint_mm: a point outside the body (the camera), used to orient a nearly flat mesh.
-    Raises:
-        ValueError: on wrong shapes.
-    """
-    v = np.asarray(vertices_mm, dtype=float)
-    if v.ndim != 2 or v.shape[1] != 3 or len(v) == 0:
-        raise ValueError(f"vertices_mm: expected (V, 3) with V >= 1, got {v.shape}")
-    fon = np.asarray(faces_or_normals)
-    if fon.ndim != 2 or fon.shape[1] != 3:
-        raise ValueError(f"faces_or_normals: expected (F, 3) int faces or (V, 3) normals, got {fon.shape}")
-    is_faces = np.issubdtype(fon.dtype, np.integer)
-    if not is_faces and fon.shape != v.shape:
-        raise ValueError(f"faces_or_normals: float normals must be {v.shape}, got {fon.shape}")
-    tip = np.asarray(tip_mm, dtype=float).reshape(3)
-    if tree is not None:
-        _, i = tree.query(tip)
-    else:
-        i = int(np.argmin(np.einsum("ij,ij->i", v - tip, v - tip)))
-    if is_faces:
-        f = fon.astype(np.int64, copy=False)
-        if f.size and (f.min() < 0 or f.max() >= len(v)):
-            raise ValueError(
-                f"faces_or_normals: face indices must be in [0, {len(v)}), got {f.min()}..{f.max()}"
-            )
-        n = _face_normals(v, f[(f[:, 0] == i) | (f[:, 1] == i) | (f[:, 2] == i)]).sum(axis=0)
-        norm = float(np.linalg.norm(n))
-        if norm == 0.0:
-            return math.nan
-        sample = f[:: max(1, len(f) // _ORIENTATION_FACES)]
-        n = (
-            n
-            / norm
-            * _outward_sign(v, sample, _face_normals(v, sample), np.asarray(viewpoint_mm, dtype=float))
-        )
-    else:
-        n = fon[i].astype(float)
-    return float((v[i] - tip) @ n)
 
 
 def position_noise_from_camera(
@@ -282,6 +188,7 @@ class SteeringConfig:
         entry_depth_mm: tip depth below the skin at which the skin entry point is recorded.
         insertion_travel_mm: travel along the needle past the entry point that switches to insertion.
         exit_margin_mm: insertion ends when the tip is this far outside the skin (hysteresis).
+        gear: the guide's gear layout (wire.GEARS) when the device does not report its own.
     """
 
     max_age_ms: float = 200.0
@@ -301,8 +208,11 @@ class SteeringConfig:
     entry_depth_mm: float = 0.0
     insertion_travel_mm: float = 3.0
     exit_margin_mm: float = 1.0
+    gear: Gear = "el-carrier"
 
     def __post_init__(self) -> None:
+        if self.gear not in wire.GEARS:
+            raise ValueError(f"SteeringConfig.gear: expected one of {wire.GEARS}, got {self.gear!r}")
         positive = ("max_age_ms", "jitter_target_deg", "max_smoothing_tau_s", "smoothing_tau_s")
         positive += ("rate_limit_deg_s", "cone_deg", "aligned_deg", "target_reached_mm")
         for name in positive:
@@ -356,6 +266,12 @@ class SteeringInput:
         skin_depth_mm: signed tip depth below the skin if already known; else computed from the surface.
         surface_vertices_mm: (V, 3) warped skin mesh, camera frame (or None: phase detection off).
         surface_faces_or_normals: (F, 3) int faces or (V, 3) outward unit normals of that mesh.
+        device_fault: the fault the device reports (`DeviceStatus.fault`), "" when none: never steer then.
+        device_refusal: why the device must not be steered (`HostLink.refusal`: old protocol, fault, not
+            homed), "" when it may; shown and spoken as the decision's `message`.
+        device_cone_deg: (az, el) centre of the insertion cone the device reports (`DeviceStatus.cone`); in
+            insertion the steering uses the device's own cone.
+        device_gear: the gear layout the device reports (`Hello.gear`); None: `SteeringConfig.gear`.
     """
 
     t_now: float
@@ -374,6 +290,10 @@ class SteeringInput:
     skin_depth_mm: float | None = None
     surface_vertices_mm: np.ndarray | None = None
     surface_faces_or_normals: np.ndarray | None = None
+    device_fault: str = ""
+    device_refusal: str = ""
+    device_cone_deg: tuple[float, float] | None = None
+    device_gear: str | None = None
 
 
 @dataclass(frozen=True)
@@ -396,6 +316,8 @@ class SteeringDecision:
         noise_deg: angular noise of the aim used by the smoothing.
         alpha: smoothing factor applied this step (1 = none, NaN if no new measurement).
         cone_center: (az, el) of the insertion direction in insertion, else None.
+        detail: what the device said when it refused (`SteeringInput.device_refusal`), else "".
+        fault: the device's fault name when the reason is "device-fault", else "".
     """
 
     send: bool
@@ -414,6 +336,18 @@ class SteeringDecision:
     noise_deg: float = math.nan
     alpha: float = math.nan
     cone_center: tuple[float, float] | None = None
+    detail: str = ""
+    fault: str = ""
+
+    @property
+    def message(self) -> str:
+        """One line for the GUI and speech: why no command was sent ("" when one was)."""
+        text = REASON_TEXT.get(self.reason, self.reason)
+        if self.detail:
+            return (
+                self.detail if self.reason in ("device-fault", "device-refused") else f"{text}: {self.detail}"
+            )
+        return text
 
 
 @dataclass(frozen=True)
@@ -431,6 +365,7 @@ class SteeringState:
     entry_point: tuple[float, float, float] | None = None  # tip where it crossed the skin, camera frame
     entry_axis: tuple[float, float, float] | None = None
     cone_center: tuple[float, float] | None = None  # (az, el) captured on entering insertion
+    skin_index: SkinIndex | None = field(default=None, compare=False, repr=False)  # of the current mesh
 
 
 # --------------------------------------------------------------------------------------------------- helpers
@@ -441,7 +376,7 @@ def _clamp_angles(az: float, el: float, config: SteeringConfig) -> tuple[float, 
 
 
 def project_into_cone(
-    az: float, el: float, center: tuple[float, float], cone_deg: float
+    az: float, el: float, center: tuple[float, float], cone_deg: float, gear: str = wire.GEAR_EL_CARRIER
 ) -> tuple[float, float, bool]:
     """(az, el) limited to the insertion cone around `center`; flag if it had to move.
 
@@ -449,8 +384,8 @@ def project_into_cone(
     towards the centre) AND within +-cone_deg of the centre per axis (the firmware's own box check, so the device
     never has to re-clamp a host command). Falls back to the centre if both cannot be met at once.
     """
-    c = direction(*center)
-    t = direction(az, el)
+    c = direction(*center, gear)
+    t = direction(az, el, gear)
     moved = False
     if angle_between_deg(c, t) > cone_deg:
         u = t - (c @ t) * c
@@ -460,21 +395,23 @@ def project_into_cone(
             norm = float(np.linalg.norm(u))
         u /= norm
         r = math.radians(cone_deg)
-        az, el = angles_of(math.cos(r) * c + math.sin(r) * u)
+        az, el = angles_of(math.cos(r) * c + math.sin(r) * u, gear)
         moved = True
     b_az = min(max(az, center[0] - cone_deg), center[0] + cone_deg)
     b_el = min(max(el, center[1] - cone_deg), center[1] + cone_deg)
     if (b_az, b_el) != (az, el):
         az, el, moved = b_az, b_el, True
-        if angle_between_deg(c, direction(az, el)) > cone_deg:
+        if angle_between_deg(c, direction(az, el, gear)) > cone_deg:
             az, el = center
     return az, el, moved
 
 
-def in_cone(az: float, el: float, center: tuple[float, float], cone_deg: float) -> bool:
+def in_cone(
+    az: float, el: float, center: tuple[float, float], cone_deg: float, gear: str = wire.GEAR_EL_CARRIER
+) -> bool:
     """(az, el) lies in the insertion cone of `project_into_cone` (angle and per-axis box)."""
     return (
-        angle_between_deg(direction(*center), direction(az, el)) <= cone_deg
+        angle_between_deg(direction(*center, gear), direction(az, el, gear)) <= cone_deg
         and abs(az - center[0]) <= cone_deg
         and abs(el - center[1]) <= cone_deg
     )
@@ -529,6 +466,10 @@ def _gate(inp: SteeringInput, config: SteeringConfig, *, have_tool: bool, have_l
         return "disabled"
     if not inp.link_up:
         return "link-down"
+    if inp.device_fault:
+        return "device-fault"
+    if inp.device_refusal:
+        return "device-refused"
     if inp.device_az_deg is None or inp.device_el_deg is None:
         return "no-device-status"
     if not have_tool:
@@ -563,18 +504,23 @@ def step(
     tool = inp.tool
     have_tool = T is not None and tool is not None
     reason = _gate(inp, config, have_tool=have_tool, have_lesion=lesion is not None)
+    refused = reason in ("device-fault", "device-refused")
+    detail = inp.device_refusal or (f"device fault: {inp.device_fault}" if inp.device_fault else "")
+    detail = detail if refused else ""
+    fault = inp.device_fault if reason == "device-fault" else ""
     if not have_tool or lesion is None or not inp.enabled:
         # the phase (needle in tissue or not) is physical and survives a tracking gap; the filter restarts
         state = replace(state, smoothed=None, last_raw=None, last_cmd=None, last_cmd_t=None, last_t=inp.t_now)
         return state, SteeringDecision(
             send=False, az_deg=nan, el_deg=nan, distance_mm=nan, phase="idle", aligned=False, reason=reason,
-            clamped=False,
+            clamped=False, detail=detail, fault=fault,
         )  # fmt: skip
+    gear = inp.device_gear if inp.device_gear in wire.GEARS else config.gear
 
     dev_az = inp.device_az_deg if inp.device_az_deg is not None else 0.0
     dev_el = inp.device_el_deg if inp.device_el_deg is not None else 0.0
-    raw_az, raw_el, distance = aim_angles(T, tool, lesion, dev_az, dev_el)
-    raw = direction(raw_az, raw_el)
+    raw_az, raw_el, distance = aim_angles(T, tool, lesion, dev_az, dev_el, gear)
+    raw = direction(raw_az, raw_el, gear)
 
     # needle geometry in the camera frame
     tip = _finite_array(inp.tip_mm, (3,))
@@ -615,12 +561,22 @@ def step(
             smoothed = smoothed + alpha * (raw - smoothed)
             smoothed /= np.linalg.norm(smoothed)
         last_raw = tuple(raw)
-    s_az, s_el = angles_of(smoothed)
+    s_az, s_el = angles_of(smoothed, gear)
 
     # phase from the tip depth below the skin and the travel along the needle since the skin entry
     depth = inp.skin_depth_mm
-    if depth is None and inp.surface_vertices_mm is not None and inp.surface_faces_or_normals is not None:
-        depth = tip_depth_mm(tip, inp.surface_vertices_mm, inp.surface_faces_or_normals)
+    skin_index = state.skin_index
+    surf, fon = inp.surface_vertices_mm, inp.surface_faces_or_normals
+    if depth is None and surf is not None and fon is not None:
+        fon = np.asarray(fon)
+        if np.issubdtype(fon.dtype, np.integer):
+            # the mesh's faces stay while its vertices warp: index them once, not every frame
+            surf = np.asarray(surf, dtype=float)
+            if skin_index is None or not skin_index.matches(surf, fon):
+                skin_index = build_skin_index(surf, fon)
+            depth = tip_depth_indexed(tip, surf, skin_index)
+        else:
+            depth = tip_depth_mm(tip, surf, fon)
     phase: Phase = state.phase
     entry_point, entry_axis, cone_center = state.entry_point, state.entry_axis, state.cone_center
     entering = False
@@ -634,23 +590,23 @@ def step(
             travel = float((tip - np.asarray(entry_point)) @ np.asarray(entry_axis))
             if travel >= config.insertion_travel_mm:
                 phase, entering = "insertion", True
-                # the firmware centres its cone on its motion target when MOD insertion arrives, i.e. on the
-                # last SET; without one, on where the device is
-                centre = state.last_cmd if state.last_cmd is not None else (dev_az, dev_el)
-                c_az, c_el, _ = _clamp_angles(centre[0], centre[1], config)
+                # the firmware centres its cone on the angles it MEASURES when MOD insertion arrives (and holds
+                # there): the angles of its latest status, rounded as it rounds them
+                c_az, c_el, _ = _clamp_angles(round(dev_az, 2), round(dev_el, 2), config)
                 cone_center = (c_az, c_el)
         else:
             entry_point, entry_axis = None, None
+    if phase == "insertion" and inp.device_cone_deg is not None:
+        cone_center = (float(inp.device_cone_deg[0]), float(inp.device_cone_deg[1]))  # the device's own cone
 
     # command: clamp -> cone -> rate limit -> cone + ranges again
     t_az, t_el, clamped = _clamp_angles(s_az, s_el, config)
     cone = config.cone_deg - _CONE_MARGIN_DEG
     if phase == "insertion" and cone_center is not None:
-        t_az, t_el, coned = project_into_cone(t_az, t_el, cone_center, cone)
+        t_az, t_el, coned = project_into_cone(t_az, t_el, cone_center, cone, gear)
         clamped = clamped or coned
     if entering:
-        # hold on the step that enters insertion: whether the app sends this SET before or after MOD insertion,
-        # the firmware's cone (centred on its motion target) is then centred where ours is
+        # hold on the step that enters insertion (the firmware holds there too when MOD insertion arrives)
         t_az, t_el = cone_center
     target = (t_az, t_el)
 
@@ -664,9 +620,13 @@ def step(
             dt = inp.t_now - state.last_t if state.last_t is not None else 0.0
         c_az, c_el = _rate_limit(target, prev, config.rate_limit_deg_s * max(dt, 0.0))
         if phase == "insertion" and cone_center is not None:
-            c_az, c_el, _ = project_into_cone(c_az, c_el, cone_center, cone)
+            c_az, c_el, _ = project_into_cone(c_az, c_el, cone_center, cone, gear)
         c_az, c_el, _ = _clamp_angles(c_az, c_el, config)
-        if phase == "insertion" and cone_center is not None and not in_cone(c_az, c_el, cone_center, cone):
+        if (
+            phase == "insertion"
+            and cone_center is not None
+            and not in_cone(c_az, c_el, cone_center, cone, gear)
+        ):
             c_az, c_el = cone_center
         cmd = (c_az, c_el)
         last_cmd, last_cmd_t = cmd, inp.t_now
@@ -686,6 +646,7 @@ def step(
         entry_point=entry_point,
         entry_axis=entry_axis,
         cone_center=cone_center if phase == "insertion" else None,
+        skin_index=skin_index,
     )
     decision = SteeringDecision(
         send=send,
@@ -704,5 +665,7 @@ def step(
         noise_deg=math.degrees(noise),
         alpha=alpha,
         cone_center=cone_center if phase == "insertion" else None,
+        detail=detail,
+        fault=fault,
     )
     return new_state, decision

@@ -1,8 +1,9 @@
 """Steering bench: time of the steering law per call, and the host link over a real pty to the simulator.
 
 Stages (ms): `steering_aim_angles` (geometry only), `steering_step` (full step, skin depth given),
-`steering_step_surface` (full step computing the tip depth from a 10k-vertex warped skin mesh: normals + cKDTree),
-`steering_tip_depth` (that depth alone), `link_set_rtt` (SET written -> its ACK read, host <-> the firmware
+`steering_step_surface` (full step computing the tip depth from a 10k-vertex warped skin mesh, through the per-mesh
+`tracking.skin.SkinIndex` the steering state keeps), `steering_tip_depth` (that depth alone, brute force: the whole
+mesh every call), `steering_tip_depth_indexed` (the same depth on a prebuilt index), `link_set_rtt` (SET written -> its ACK read, host <-> the firmware
 simulator over a pty), `link_step_to_port` (steering step start -> SET bytes written, `stats().last_set_write_t`).
 Other keys: `link_heartbeat_hz` (HBT sentences the firmware received per second), `link_reconnect_s` (from the
 simulator's port coming back after a `drop` to the host's link being up again).
@@ -28,8 +29,8 @@ from device.steering import (
     direction,
     rotation,
     step,
-    tip_depth_mm,
 )
+from tracking.skin import build_skin_index, tip_depth_indexed, tip_depth_mm
 from tracking.tool import T_tool_needle0, load_tool
 
 
@@ -164,11 +165,15 @@ def run(*, repeats: int, seed: int) -> dict:
         aim_angles(inp.T_camera_tool, tool, inp.lesion_mm, inp.device_az_deg, inp.device_el_deg)
 
     tip = np.array([0.0, 0.0, 345.0])
+    index = build_skin_index(*surface)
     stages = {
         "steering_aim_angles": summary(time_ms(one_aim, repeats=repeats)),
         "steering_step": summary(_time_steps(plain, config)),
         "steering_step_surface": summary(_time_steps(with_surface, config)),
         "steering_tip_depth": summary(time_ms(lambda: tip_depth_mm(tip, *surface), repeats=repeats)),
+        "steering_tip_depth_indexed": summary(
+            time_ms(lambda: tip_depth_indexed(tip, surface[0], index), repeats=repeats)
+        ),
     }
     link_stages, extra = _link_numbers(tool, repeats, seed)
     stages.update(link_stages)

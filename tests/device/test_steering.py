@@ -38,8 +38,10 @@ TOOL_OFF = dataclasses.replace(
     TOOL, axis=_axis, pivot_mm=np.array([5.0, -8.0, 12.0]), tip_mm=np.array([5.0, -8.0, 12.0]) + 90 * _axis
 )
 
-angles_az = st.floats(-170.0, 170.0)
-angles_el = st.floats(-85.0, 85.0)
+# the domains of angles_of: "el-carrier" (the default) az in [-90, 90], el in (-180, 180]; "az-carrier" swapped
+angles_az = st.floats(-89.0, 89.0)
+angles_el = st.floats(-170.0, 170.0)
+GEARS = ("el-carrier", "az-carrier")
 
 
 def _T(R: np.ndarray | None = None, t=(0.0, 0.0, 0.0)) -> np.ndarray:
@@ -59,10 +61,11 @@ def _random_rotation(rng: np.random.Generator) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------------------- geometry
-@given(angles_az, angles_el)
-def test_rotation_maps_z_to_direction(az, el):
-    np.testing.assert_allclose(rotation(az, el) @ [0.0, 0.0, 1.0], direction(az, el), atol=1e-12)
-    assert np.linalg.det(rotation(az, el)) == pytest.approx(1.0)
+@given(angles_az, angles_el, st.sampled_from(GEARS))
+def test_rotation_maps_z_to_direction(az, el, gear):
+    np.testing.assert_allclose(rotation(az, el, gear) @ [0.0, 0.0, 1.0], direction(az, el, gear), atol=1e-12)
+    assert np.linalg.det(rotation(az, el, gear)) == pytest.approx(1.0)
+    np.testing.assert_allclose(rotation(az, el, gear) @ rotation(az, el, gear).T, np.eye(3), atol=1e-12)
 
 
 @given(angles_az, angles_el)
@@ -70,6 +73,43 @@ def test_angles_of_inverts_direction(az, el):
     a, e = angles_of(direction(az, el) * 37.0)
     assert a == pytest.approx(az, abs=1e-9)
     assert e == pytest.approx(el, abs=1e-9)
+    # the pan-tilt layout has the domains swapped
+    a, e = angles_of(direction(el, az, "az-carrier") * 3.0, "az-carrier")
+    assert (a, e) == pytest.approx((el, az), abs=1e-9)
+
+
+def _rx(deg):
+    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def _ry(deg):
+    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+@given(angles_az, angles_el)
+def test_gear_rotation_is_the_carrier_then_the_output_gear(az, el):
+    """The differential: the carrier turns about the side gears' fixed axis (base x: elevation) and carries the
+    output gear, which turns about its own axis (the carrier's y: azimuth). Composing the two joints as parent
+    and child gives Rx(el) @ Ry(az); the old Ry(az) @ Rx(el) is a pan-tilt head ("az-carrier")."""
+    # build it joint by joint: the output gear's axis is the carrier's y axis, expressed in the base
+    carrier = _rx(el)
+    output_axis_in_base = carrier @ [0.0, 1.0, 0.0]
+    k = output_axis_in_base
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    a = math.radians(az)
+    about_output_axis = np.eye(3) + math.sin(a) * K + (1 - math.cos(a)) * K @ K  # Rodrigues, in the base
+    np.testing.assert_allclose(about_output_axis @ carrier, rotation(az, el), atol=1e-12)
+    np.testing.assert_allclose(rotation(az, el), _rx(el) @ _ry(az), atol=1e-12)
+    np.testing.assert_allclose(rotation(az, el, "az-carrier"), _ry(az) @ _rx(el), atol=1e-12)
+
+
+def test_the_two_gear_layouts_differ_as_the_issue_says():
+    assert angle_between_deg(direction(30, 20), direction(30, 20, "az-carrier")) == pytest.approx(
+        3.14, abs=0.01
+    )
+    assert angle_between_deg(direction(90, 45), direction(90, 45, "az-carrier")) == pytest.approx(45.0)
 
 
 def test_direction_convention_signs():
@@ -92,8 +132,9 @@ def test_aim_known_offset():
     # device at zero, needle frame = camera frame: aim is the lesion's direction from the gear centre
     lesion = np.array([50.0, -50.0, 200.0])
     az, el, dist = aim_angles(np.eye(4), TOOL, lesion, 0.0, 0.0)
-    assert az == pytest.approx(math.degrees(math.atan2(50, 200)))
-    assert el == pytest.approx(math.degrees(math.atan2(50, math.hypot(50, 200))))
+    # el-carrier: el turns the needle about x first (atan2(-y, z)), az then tilts it out of that plane
+    assert el == pytest.approx(math.degrees(math.atan2(50, 200)))
+    assert az == pytest.approx(math.degrees(math.atan2(50, math.hypot(50, 200))))
     assert dist == pytest.approx(np.linalg.norm(lesion - [0, 0, 100]))
 
 
@@ -309,17 +350,18 @@ def test_gated_decision_still_shows_the_aim():
 
 # ------------------------------------------------------------------------------------------- clamp
 @pytest.mark.parametrize(
-    ("aim", "expected"),
+    ("aim", "expected", "az_range"),
     [
-        ((120.0, 0.0), (90.0, 0.0)),
-        ((-100.0, 10.0), (-90.0, 10.0)),
-        ((0.0, -60.0), (0.0, -40.0)),
-        ((30.0, 70.0), (30.0, 45.0)),
+        ((80.0, 0.0), (60.0, 0.0), (-60.0, 60.0)),
+        ((-75.0, 10.0), (-60.0, 10.0), (-60.0, 60.0)),
+        ((0.0, -60.0), (0.0, -40.0), (-90.0, 90.0)),
+        ((30.0, 70.0), (30.0, 45.0), (-90.0, 90.0)),
+        ((-20.0, 120.0), (-20.0, 45.0), (-90.0, 90.0)),
     ],
 )
-def test_clamp_to_device_ranges_and_flag(aim, expected):
+def test_clamp_to_device_ranges_and_flag(aim, expected, az_range):
     lesion = _lesion_at(*aim)
-    _, d = step(S0, _inp(lesion_mm=lesion), FAST)
+    _, d = step(S0, _inp(lesion_mm=lesion), dataclasses.replace(FAST, az_range_deg=az_range))
     assert d.send and d.clamped
     assert (d.az_deg, d.el_deg) == pytest.approx(expected, abs=1e-9)
     assert (d.aim_az_deg, d.aim_el_deg) == pytest.approx(aim, abs=1e-9)
@@ -583,13 +625,70 @@ def test_tip_depth_rejects_face_index_out_of_range():
 
 
 def test_entering_insertion_holds_on_the_cone_centre():
-    """The step that enters insertion commands the cone centre itself (so the firmware's cone, centred on its
-    target when MOD insertion arrives, matches ours whatever the SET/MOD order)."""
+    """The step that enters insertion centres the cone on the angles the device reports (the firmware centres
+    its own on what it measures when MOD insertion arrives, not on its motion target) and holds there."""
     cfg = dataclasses.replace(FAST, cone_deg=5.0)
     lesion = _lesion_at(3.0, 2.0, pose=_T(t=(0.0, 0.0, 151.0)))
     state, d0 = _advance(SteeringState(last_t=9.9), 1.0, cfg, lesion=lesion)
     assert d0.phase == "positioning" and d0.send
-    state, d = _advance(state, 5.0, cfg, t=10.1, lesion=lesion)
+    state, d = _advance(state, 5.0, cfg, t=10.1, lesion=lesion, dev=(1.234, -0.567))
     assert d.phase == "insertion"
-    assert d.cone_center == pytest.approx((d0.az_deg, d0.el_deg))
+    assert d.cone_center == (1.23, -0.57)
     assert (d.az_deg, d.el_deg) == pytest.approx(d.cone_center)
+
+
+def test_insertion_uses_the_cone_the_device_reports():
+    cfg = dataclasses.replace(FAST, cone_deg=5.0)
+    state, _ = _advance(SteeringState(), 1.0, cfg)
+    state, d = _advance(state, 5.0, cfg, t=10.1)
+    assert d.phase == "insertion"
+    lesion = _lesion_at(20.0, 0.0, pose=_T(t=(0.0, 0.0, 156.0)))
+    inp = _inp(t_now=10.25, result_t_capture=10.2, T_camera_tool=_T(t=(0.0, 0.0, 156.0)), lesion_mm=lesion,
+               skin_depth_mm=6.0, device_cone_deg=(2.0, 1.0))  # fmt: skip
+    state, d = step(state, inp, cfg)
+    assert d.cone_center == (2.0, 1.0)
+    assert d.send and in_cone(d.az_deg, d.el_deg, (2.0, 1.0), 5.0)
+
+
+def test_a_faulted_device_is_not_steered_and_the_decision_says_why():
+    text = "device fault: encoder stuck; motors off until the device is reset"
+    _, d = step(S0, _inp(device_fault="encoder-stuck", device_refusal=text), FAST)
+    assert not d.send and d.reason == "device-fault" and d.fault == "encoder-stuck"
+    assert d.message == text
+    _, d = step(S0, _inp(device_fault="stall", T_camera_tool=None), FAST)  # also without a tool in view
+    assert d.reason == "device-fault" and d.message == "device fault: stall"
+
+
+def test_a_read_only_device_is_not_steered():
+    text = "device speaks protocol 1, the host needs 2: read-only, no steering (update the firmware)"
+    _, d = step(S0, _inp(device_refusal=text), FAST)
+    assert not d.send and d.reason == "device-refused" and d.message == text and d.fault == ""
+    _, d = step(S0, _inp(), FAST)
+    assert d.send and d.message == ""
+
+
+def test_the_device_gear_layout_decides_the_aim():
+    lesion = (
+        T_camera_device(POSE, TOOL, 0.0, 0.0) @ np.append(direction(30.0, 20.0, "az-carrier") * 200, 1)
+    )[:3]
+    _, d = step(S0, _inp(lesion_mm=lesion, device_gear="az-carrier"), FAST)
+    assert (d.aim_az_deg, d.aim_el_deg) == pytest.approx((30.0, 20.0))
+    _, d = step(S0, _inp(lesion_mm=lesion), FAST)  # read as the reference build, the same lesion is elsewhere
+    assert abs(d.aim_az_deg - 30.0) > 1.0
+
+
+def test_step_indexes_the_skin_once_and_matches_the_brute_force():
+    v, f = _plane(250.0, n=41, spacing=5.0)
+    state = SteeringState()
+    depths = []
+    for k, z in enumerate((240.0, 249.0, 251.5, 254.0)):
+        pose = _T(t=(0.0, 0.0, z - 100.0))
+        warped = v + np.array([0.0, 0.0, 0.3 * k])  # the mesh moves, its faces stay
+        inp = _inp(t_now=10.05 + k, result_t_capture=10.0 + k, T_camera_tool=pose, surface_vertices_mm=warped,
+                   surface_faces_or_normals=f)  # fmt: skip
+        state, d = step(state, inp, FAST)
+        depths.append((d.depth_mm, tip_depth_mm(np.array([0.0, 0.0, z]), warped, f)))
+        if k == 0:
+            index = state.skin_index
+        assert state.skin_index is index  # built once for this mesh
+    assert [a for a, _ in depths] == [b for _, b in depths]
