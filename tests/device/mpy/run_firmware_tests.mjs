@@ -45,17 +45,26 @@ const mp = await loadMicroPython({
   stderr: (line) => console.error(line),
 });
 
-// the sources, unchanged, under /bn
-mp.FS.mkdir("/bn");
-mp.FS.mkdir("/bn/device");
-mp.FS.mkdir("/bn/device/firmware");
-mp.FS.writeFile("/bn/device/__init__.py", fs.readFileSync(path.join(repo, "device", "__init__.py")));
-for (const name of fs.readdirSync(path.join(repo, "device", "firmware")).sort()) {
-  if (name.endsWith(".py")) {
-    mp.FS.writeFile(`/bn/device/firmware/${name}`, fs.readFileSync(path.join(repo, "device", "firmware", name)));
+// the sources, unchanged, under /bn (as `breastnav device flash` lays them out on the board), plus the checks
+function install(m) {
+  m.FS.mkdir("/bn");
+  m.FS.mkdir("/bn/device");
+  m.FS.mkdir("/bn/device/firmware");
+  m.FS.mkdir("/bn/device/firmware/boards");
+  m.FS.writeFile("/bn/device/__init__.py", fs.readFileSync(path.join(repo, "device", "__init__.py")));
+  for (const sub of ["", "boards"]) {
+    const dir = path.join(repo, "device", "firmware", sub);
+    for (const name of fs.readdirSync(dir).sort()) {
+      if (name.endsWith(".py")) {
+        m.FS.writeFile(`/bn/device/firmware/${sub ? sub + "/" : ""}${name}`, fs.readFileSync(path.join(dir, name)));
+      }
+    }
+  }
+  for (const name of ["firmware_checks.py", "fake_machine.py", "board_rig.py"]) {
+    m.FS.writeFile(`/bn/${name}`, fs.readFileSync(path.join(here, name)));
   }
 }
-mp.FS.writeFile("/bn/firmware_checks.py", fs.readFileSync(path.join(here, "firmware_checks.py")));
+install(mp);
 
 const driver = `
 import sys
@@ -75,6 +84,22 @@ for name, check in firmware_checks.all_checks():
         print("PASS %s" % name)
 impl = "%s %s" % (sys.implementation.name, ".".join(str(v) for v in sys.implementation.version[:3]))
 print("RESULT " + json.dumps({"implementation": impl, "passed": len(passed), "failed": len(failed), "names": passed + failed}))
+# the same conformance suite on the board HAL + fake machine, then the board-only checks
+import board_rig
+board_rig.use(firmware_checks)
+for label, items in (("BOARD", firmware_checks.all_checks()), ("BOARDONLY", board_rig.board_checks())):
+    passed = []
+    failed = []
+    for name, check in items:
+        try:
+            check()
+        except Exception as exc:
+            failed.append(name)
+            print("FAIL %s %s: %s %s" % (label, name, type(exc).__name__, exc))
+        else:
+            passed.append(name)
+            print("PASS %s %s" % (label, name))
+    print("RESULT_%s " % label + json.dumps({"passed": len(passed), "failed": len(failed), "names": passed + failed}))
 `;
 
 try {
@@ -85,20 +110,16 @@ try {
 }
 const result = lines.filter((l) => l.startsWith("RESULT ")).pop();
 if (!result) process.exit(1);
+const failedAny = ["RESULT ", "RESULT_BOARD ", "RESULT_BOARDONLY "].some((p) => {
+  const r = lines.filter((l) => l.startsWith(p)).pop();
+  return !r || JSON.parse(r.slice(p.length)).failed !== 0;
+});
 
 // Heap use of the firmware on a fresh interpreter: after import, and live after 1000 and 3000 control ticks
 // (this port only frees garbage between runPython calls, so the loop runs in chunks of 100 ticks).
 async function heapUse() {
   const m = await loadMicroPython({ heapsize: 256 * 1024, stdout: (l) => lines.push(l), stderr: (l) => console.error(l) });
-  m.FS.mkdir("/bn");
-  m.FS.mkdir("/bn/device");
-  m.FS.mkdir("/bn/device/firmware");
-  m.FS.writeFile("/bn/device/__init__.py", fs.readFileSync(path.join(repo, "device", "__init__.py")));
-  for (const name of fs.readdirSync(path.join(repo, "device", "firmware")).sort()) {
-    if (name.endsWith(".py")) {
-      m.FS.writeFile(`/bn/device/firmware/${name}`, fs.readFileSync(path.join(repo, "device", "firmware", name)));
-    }
-  }
+  install(m);
   m.runPython('import sys, gc\nsys.path.insert(0, "/bn")\ngc.collect()\nBASE = gc.mem_alloc()');
   m.runPython("from device.firmware.controller import Config, Firmware\nfrom device.firmware.hal import RecordingHAL\nfrom device.firmware import nmea");
   m.runPython(`
@@ -134,4 +155,21 @@ def run(n):
 await heapUse();
 const heap = lines.filter((l) => l.startsWith("HEAP ")).pop();
 if (heap) console.log(heap);
-process.exit(JSON.parse(result.slice(7)).failed === 0 ? 0 : 1);
+
+// The board: loop rate of pico_w.loop_once (the fake physics excluded) and the live heap, on a fresh interpreter
+// with a board-sized heap (the RP2040 port leaves ~190 kB to Python).
+async function boardUse() {
+  const m = await loadMicroPython({ heapsize: 192 * 1024, stdout: (l) => lines.push(l), stderr: (l) => console.error(l) });
+  install(m);
+  m.runPython('import sys, gc, time\nsys.path.insert(0, "/bn")\ngc.collect()\nBASE = gc.mem_alloc()');
+  m.runPython("import board_rig\nMETER = board_rig.Meter(time)\ngc.collect()\nB = {'after_setup': gc.mem_alloc() - BASE}");
+  for (let k = 1; k <= 30; k++) {
+    m.runPython("METER.run(100)");
+    if (k === 10 || k === 30) m.runPython(`gc.collect()\nB["live_after_%d" % METER.t] = gc.mem_alloc() - BASE`);
+  }
+  m.runPython('import json\nr = METER.result()\nr.update(B)\nr["heap_total"] = gc.mem_alloc() + gc.mem_free()\nprint("BOARD " + json.dumps(r))');
+}
+await boardUse();
+const board = lines.filter((l) => l.startsWith("BOARD ")).pop();
+if (board) console.log(board);
+process.exit(!failedAny && board ? 0 : 1);

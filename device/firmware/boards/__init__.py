@@ -1,0 +1,1 @@
+"""Board HALs: one module per supported microcontroller board (pico_w.py is the reference build)."""
