@@ -27,6 +27,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "track": ("app.commands.track", "run the per-frame pipeline over a recorded folder of stereo pairs"),
     "pivot": ("app.commands.pivot", "pivot-calibrate a tool tip from tracked 4x4 poses"),
     "device-sim": ("app.commands.device_sim", "run the needle-guide firmware on a simulated device behind a pty"),
+    "device": ("app.commands.device", "deploy the needle-guide firmware to its board (flash, with mpremote)"),
     "demo": ("app.commands.demo", "run the whole system on the built-in simulated phantom"),
     "run": ("app.commands.run", "run the navigation system on real hardware from CONFIG.toml"),
     "replay": ("app.commands.replay", "replay a recorded session through the pipeline"),
