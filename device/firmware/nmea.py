@@ -66,9 +66,9 @@ def _check_text(text, what) -> None:
             raise ValueError("%s: expected printable ASCII without '$', '*' or ',', got %r" % (what, text))
 
 
-def safe_text(text, limit=48) -> str:
+def safe_text(text, limit=76) -> str:
     """`text` made fit for a field: forbidden characters ('$', '*', ',', control, non-ASCII) become '?', and it
-    is cut to `limit` characters (so a reply that quotes what the host sent can always be encoded)."""
+    is cut to `limit` characters (76: an ERR with a 5-digit seq then stays under 96 bytes)."""
     out = []
     for ch in str(text)[:limit]:
         o = ord(ch)
