@@ -533,12 +533,12 @@ class Firmware:
                 if abs(m - self._drive_m0[i]) < c.stuck_deg:
                     amps = self.hal.motor_current(i)
                     if amps is None:
-                        name, how = FAULT_STALL, "stalled, or its encoder is stuck"
+                        name, how = FAULT_STALL, "stalled or encoder stuck"
                     elif amps >= c.stall_current_a:
                         name, how = FAULT_STALL, "stalled at %.2f A" % amps
                     else:
-                        name, how = FAULT_ENCODER_STUCK, "encoder stuck (motor draws %.2f A)" % amps
-                    self._trip(name, "motor %d: no motion at duty %.2f; %s" % (i + 1, d, how))
+                        name, how = FAULT_ENCODER_STUCK, "turning at %.2f A" % amps
+                    self._trip(name, "motor %d no motion at duty %.2f; %s" % (i + 1, d, how))
                     return
                 self._drive_since[i] = now
                 self._drive_m0[i] = m
@@ -636,6 +636,10 @@ class Firmware:
         seq = self._seq(fields)
         if seq is None:
             self._error(0, ERR_FIELDS, "%s needs a seq of digits below %d" % (tag, SEQ_MODULO))
+            return
+        if self.last_seq is None and tag == "SET" and self.started and self.last_host_ms is not None:
+            # a motion command never opens the window: after a silence a replayed old SET would pass
+            self._error(seq, ERR_SEQ, "SET cannot open the seq window: send HBT first")
             return
         if not self._seq_is_new(seq):
             self._error(seq, ERR_SEQ, "seq %d is not after %d" % (seq, self.last_seq))

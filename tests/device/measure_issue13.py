@@ -195,10 +195,13 @@ def item7() -> dict:
         acked = any(g == "ACK" and f and f[0] == text for t, g, f in h.got if t >= t0)
         executed[text] = acked or h.sim.firmware.received.get("SET", 0) > before and not h.errs(t0)
     out["seq_accepted"] = executed
-    # a duplicated and an older seq after seq 50
-    for seq, az in ((50, 5.0), (50, 20.0), (40, -20.0)):
+    h.seq = 100  # the heartbeats go on after the hand-made seqs
+    h.advance(0.2)
+    # a duplicated and an older seq after seq 150
+    for seq, az in ((150, 5.0), (150, 20.0), (140, -20.0)):
         body = f"SET,{seq},{az:.2f},0.00"
         h.raw(b"$" + body.encode() + b"*" + (f"{nmea.checksum(body):02X}").encode() + b"\r\n")
+        h.seq = max(h.seq, seq)
         h.advance(1.0)
     out["after_dup_and_old_seq_az_deg"] = round(h.sim.true_angles()[0], 2)  # 5 if both were refused
     h.close()

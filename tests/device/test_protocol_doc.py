@@ -31,7 +31,9 @@ def test_version_in_the_title_and_hello_example():
 
 def test_flag_table_is_wire_flags():
     rows = _table("| bit | value | meaning |")
-    assert [(int(r[0]), int(r[1], 16)) for r in rows] == [(k, bit) for k, (bit, _) in enumerate(wire.FLAG_NAMES)]
+    assert [(int(r[0]), int(r[1], 16)) for r in rows] == [
+        (k, bit) for k, (bit, _) in enumerate(wire.FLAG_NAMES)
+    ]
 
 
 def test_err_table_is_wire_codes():

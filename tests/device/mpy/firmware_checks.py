@@ -1016,6 +1016,21 @@ def check_duplicate_and_older_seq_not_executed():
     assert b2.errors() == []
 
 
+def check_replayed_set_after_silence_is_not_executed():
+    """After > 1 s of silence any seq opens the window again (a restarted host), but never a SET: a replayed
+    old motion command would pass otherwise."""
+    b = Bench(button=True)
+    b.run(100)
+    b.send_raw(nmea.encode("HBT", [500]))
+    b.run(1200)  # silence: the window will reopen
+    b.send_raw(nmea.encode("SET", [400, 30.0, 0.0]))  # an old SET, replayed
+    assert [e[0] for e in b.errors(400)] == [ERR_SEQ] and b.fw.target_angles() == (0.0, 0.0)
+    b.send_raw(nmea.encode("HBT", [1]))  # the (restarted) host's heartbeat opens it
+    seq = 2
+    b.send_raw(nmea.encode("SET", [seq, 30.0, 0.0]))
+    assert seq in b.acks() and b.fw.target_angles() == (30.0, 0.0)
+
+
 def check_older_seq_does_not_count_as_heartbeat():
     b = Bench(button=True)
     b.run(100)
