@@ -27,7 +27,6 @@ from device.steering import (
     step,
     tip_depth_mm,
     tool_rotation_noise_rad,
-    vertex_normals,
 )
 from tracking.tool import T_tool_needle0, ToolDefinition, load_tool
 
@@ -171,34 +170,6 @@ def _plane(z: float = 250.0, n: int = 11, spacing: float = 10.0):
     return v, np.array(faces)
 
 
-def _sphere(radius: float = 50.0, n_lat: int = 24, n_lon: int = 48):
-    lat = np.linspace(0, math.pi, n_lat)[1:-1]
-    lon = np.linspace(0, 2 * math.pi, n_lon, endpoint=False)
-    v = (
-        [(0, 0, radius)]
-        + [
-            (radius * math.sin(a) * math.cos(b), radius * math.sin(a) * math.sin(b), radius * math.cos(a))
-            for a in lat
-            for b in lon
-        ]
-        + [(0, 0, -radius)]
-    )
-    v = np.array(v)
-    faces = []
-    for j in range(n_lon):
-        faces.append((0, 1 + j, 1 + (j + 1) % n_lon))
-    for i in range(len(lat) - 1):
-        for j in range(n_lon):
-            a = 1 + i * n_lon + j
-            b = 1 + i * n_lon + (j + 1) % n_lon
-            faces += [(a, a + n_lon, b), (b, a + n_lon, b + n_lon - (0 if (j + 1) % n_lon else n_lon))]
-    last = len(v) - 1
-    base = 1 + (len(lat) - 1) * n_lon
-    for j in range(n_lon):
-        faces.append((base + j, last, base + (j + 1) % n_lon))
-    return v, np.array(faces)
-
-
 def test_tip_depth_plane_signed():
     v, f = _plane(250.0)
     normals = np.tile([0.0, 0.0, -1.0], (len(v), 1))
@@ -207,31 +178,6 @@ def test_tip_depth_plane_signed():
     # faces: the normal orientation is worked out, whatever the winding
     assert tip_depth_mm(np.array([3.0, 2.0, 253.0]), v, f) == pytest.approx(3.0)
     assert tip_depth_mm(np.array([3.0, 2.0, 253.0]), v, f[:, ::-1]) == pytest.approx(3.0)
-
-
-def test_tip_depth_sphere_inside_positive_either_winding():
-    v, f = _sphere(50.0)
-    for faces in (f, f[:, ::-1]):
-        n = vertex_normals(v, faces)
-        assert np.mean(np.einsum("ij,ij->i", n, v)) > 0.99 * 50.0  # outward
-        inside = tip_depth_mm(np.array([0.0, 0.0, 40.0]), v, faces)
-        outside = tip_depth_mm(np.array([30.0, 0.0, 52.0]), v, faces)
-        assert inside == pytest.approx(10.0, abs=0.5)
-        assert outside == pytest.approx(50.0 - math.hypot(30, 52), abs=0.5)
-
-
-@pytest.mark.parametrize(
-    ("vertices", "fon", "match"),
-    [
-        (np.zeros((4, 2)), np.zeros((4, 3)), "vertices_mm: expected"),
-        (np.zeros((0, 3)), np.zeros((0, 3)), "vertices_mm: expected"),
-        (np.zeros((4, 3)), np.zeros((4, 2)), "faces_or_normals: expected"),
-        (np.zeros((4, 3)), np.zeros((5, 3)), "faces_or_normals: float normals must be"),
-    ],
-)
-def test_tip_depth_rejects_bad_shapes(vertices, fon, match):
-    with pytest.raises(ValueError, match=match):
-        tip_depth_mm(np.zeros(3), vertices, fon)
 
 
 # ------------------------------------------------------------------------------------------- noise model
@@ -606,22 +552,6 @@ def test_off_pivot_tool_geometry_in_step():
     )
     assert (d.az_deg, d.el_deg) == pytest.approx((25.0, 15.0), abs=1e-7)
     assert isinstance(tool, ToolDefinition)
-
-
-def test_tip_depth_tree_and_brute_force_agree():
-    from scipy.spatial import cKDTree
-
-    v, f = _sphere(50.0)
-    rng = np.random.default_rng(0)
-    tree = cKDTree(v)
-    for tip in rng.uniform(-60, 60, (20, 3)):
-        assert tip_depth_mm(tip, v, f, tree=tree) == pytest.approx(tip_depth_mm(tip, v, f))
-
-
-def test_tip_depth_rejects_face_index_out_of_range():
-    v, f = _plane(250.0, n=3)
-    with pytest.raises(ValueError, match=r"faces_or_normals: face indices must be in \[0, 9\)"):
-        tip_depth_mm(np.zeros(3), v, f + 5)
 
 
 def test_entering_insertion_holds_on_the_cone_centre():

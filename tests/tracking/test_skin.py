@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from tracking.skin import build_skin_index, tip_depth_indexed, tip_depth_mm, vertex_normals
+from tracking.skin import build_skin_index, tip_depth_indexed, tip_depth_mm, vertex_normals  # noqa: I001
 
 
 def _grid(n: int, spacing: float, z, rng: np.random.Generator | None = None):
@@ -102,3 +102,44 @@ def test_index_matches_only_its_mesh():
 def test_build_rejects_bad_meshes(vertices, faces, match):
     with pytest.raises(ValueError, match=match):
         build_skin_index(vertices, faces)
+
+
+def test_tip_depth_sphere_inside_positive_either_winding():
+    v, f = _sphere()
+    for faces in (f, f[:, ::-1]):
+        n = vertex_normals(v, faces)
+        assert np.mean(np.einsum("ij,ij->i", n, v)) > 0.99 * 50.0  # outward
+        inside = tip_depth_mm(np.array([0.0, 0.0, 40.0]), v, faces)
+        outside = tip_depth_mm(np.array([30.0, 0.0, 52.0]), v, faces)
+        assert inside == pytest.approx(10.0, abs=0.5)
+        assert outside == pytest.approx(50.0 - math.hypot(30, 52), abs=0.5)
+
+
+@pytest.mark.parametrize(
+    ("vertices", "fon", "match"),
+    [
+        (np.zeros((4, 2)), np.zeros((4, 3)), "vertices_mm: expected"),
+        (np.zeros((0, 3)), np.zeros((0, 3)), "vertices_mm: expected"),
+        (np.zeros((4, 3)), np.zeros((4, 2)), "faces_or_normals: expected"),
+        (np.zeros((4, 3)), np.zeros((5, 3)), "faces_or_normals: float normals must be"),
+    ],
+)
+def test_tip_depth_rejects_bad_shapes(vertices, fon, match):
+    with pytest.raises(ValueError, match=match):
+        tip_depth_mm(np.zeros(3), vertices, fon)
+
+
+def test_tip_depth_tree_and_brute_force_agree():
+    from scipy.spatial import cKDTree
+
+    v, f = _sphere()
+    rng = np.random.default_rng(0)
+    tree = cKDTree(v)
+    for tip in rng.uniform(-60, 60, (20, 3)):
+        assert tip_depth_mm(tip, v, f, tree=tree) == pytest.approx(tip_depth_mm(tip, v, f))
+
+
+def test_tip_depth_rejects_face_index_out_of_range():
+    v, f = _grid(3, 10.0, lambda X, Y: 250.0 + 0 * X)
+    with pytest.raises(ValueError, match=r"faces_or_normals: face indices must be in \[0, 9\)"):
+        tip_depth_mm(np.zeros(3), v, f + 5)
