@@ -112,8 +112,10 @@ class World:
             handler = self.irqs.get(pin)
             if handler is not None:
                 handler(pin)
+        if changed:
             for sm in self.machines:
-                sm.on_edge()
+                if sm.in_base == a:  # the state machine reading these two pins
+                    sm.on_edge()
 
     def _update_encoder(self, i):
         if self.enc_stuck[i]:
@@ -403,7 +405,7 @@ class _StateMachine:
 
     def on_edge(self):
         if self.running:
-            self.run(24)  # a real SM samples every few cycles: several loops per edge
+            self.run(16)  # a real SM samples every few cycles: at least one full loop (<= 13 instructions) per edge
 
     def _pins(self):
         lv = WORLD.levels

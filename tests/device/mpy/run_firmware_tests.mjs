@@ -19,9 +19,17 @@ const here = path.dirname(fileURLToPath(import.meta.url));
 const repo = path.resolve(here, "..", "..", "..");
 const PKG = path.join("@micropython", "micropython-webassembly-pyscript", "micropython.mjs");
 
+// `--part=recording` (the checks on RecordingHAL + its heap) or `--part=board` (the checks on the board HAL + the
+// board-only checks + the board's loop rate and heap); default both
+const flags = process.argv.slice(2).filter((a) => a.startsWith("--"));
+const positional = process.argv.slice(2).filter((a) => !a.startsWith("--"));
+const part = (flags.find((f) => f.startsWith("--part=")) || "--part=all").slice(7);
+const runRecording = part === "all" || part === "recording";
+const runBoard = part === "all" || part === "board";
+
 function findMicroPython() {
   const candidates = [];
-  if (process.argv[2]) candidates.push(path.resolve(process.argv[2]));
+  if (positional[0]) candidates.push(path.resolve(positional[0]));
   if (process.env.BREASTNAV_MICROPYTHON_MJS) candidates.push(path.resolve(process.env.BREASTNAV_MICROPYTHON_MJS));
   candidates.push(path.join(here, "node_modules", PKG));
   candidates.push(path.join(repo, "node_modules", PKG));
@@ -73,7 +81,7 @@ import json
 import firmware_checks
 passed = []
 failed = []
-for name, check in firmware_checks.all_checks():
+for name, check in (firmware_checks.all_checks() if ${runRecording ? "True" : "False"} else []):
     try:
         check()
     except Exception as exc:
@@ -87,7 +95,8 @@ print("RESULT " + json.dumps({"implementation": impl, "passed": len(passed), "fa
 # the same conformance suite on the board HAL + fake machine, then the board-only checks
 import board_rig
 board_rig.use(firmware_checks)
-for label, items in (("BOARD", firmware_checks.all_checks()), ("BOARDONLY", board_rig.board_checks())):
+BOARD_PARTS = (("BOARD", firmware_checks.all_checks()), ("BOARDONLY", board_rig.board_checks()))
+for label, items in (BOARD_PARTS if ${runBoard ? "True" : "False"} else ()):
     passed = []
     failed = []
     for name, check in items:
@@ -110,7 +119,8 @@ try {
 }
 const result = lines.filter((l) => l.startsWith("RESULT ")).pop();
 if (!result) process.exit(1);
-const failedAny = ["RESULT ", "RESULT_BOARD ", "RESULT_BOARDONLY "].some((p) => {
+const wanted = runBoard ? ["RESULT ", "RESULT_BOARD ", "RESULT_BOARDONLY "] : ["RESULT "];
+const failedAny = wanted.some((p) => {
   const r = lines.filter((l) => l.startsWith(p)).pop();
   return !r || JSON.parse(r.slice(p.length)).failed !== 0;
 });
@@ -152,7 +162,7 @@ def run(n):
   }
   m.runPython('import json\naz, el = fw.measured_angles()\nHEAP["az"] = az\nHEAP["el"] = el\nprint("HEAP " + json.dumps(HEAP))');
 }
-await heapUse();
+if (runRecording) await heapUse();
 const heap = lines.filter((l) => l.startsWith("HEAP ")).pop();
 if (heap) console.log(heap);
 
@@ -169,7 +179,7 @@ async function boardUse() {
   }
   m.runPython('import json\nr = METER.result()\nr.update(B)\nr["heap_total"] = gc.mem_alloc() + gc.mem_free()\nprint("BOARD " + json.dumps(r))');
 }
-await boardUse();
+if (runBoard) await boardUse();
 const board = lines.filter((l) => l.startsWith("BOARD ")).pop();
 if (board) console.log(board);
-process.exit(!failedAny && board ? 0 : 1);
+process.exit(!failedAny && (board || !runBoard) ? 0 : 1);
