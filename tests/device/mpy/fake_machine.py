@@ -405,7 +405,9 @@ class _StateMachine:
 
     def on_edge(self):
         if self.running:
-            self.run(16)  # a real SM samples every few cycles: at least one full loop (<= 13 instructions) per edge
+            self.run(
+                16
+            )  # a real SM samples every few cycles: at least one full loop (<= 13 instructions) per edge
 
     def _pins(self):
         lv = WORLD.levels
