@@ -173,9 +173,9 @@ def check_board_irq_encoder_matches_the_pio_table():
 
 
 def check_board_display_frame_shows_the_lines():
+    rig = _rig()  # first: on CPython it installs the stand-in framebuf
     import framebuf
 
-    rig = _rig()
     for t in range(300):
         rig.tick(t)
     lines = rig.hal.lines
