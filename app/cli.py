@@ -38,6 +38,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "app.commands.device_sim",
         "run the needle-guide firmware on a simulated device behind a pty",
     ),
+    "device": ("app.commands.device", "deploy the needle-guide firmware to its board (flash, with mpremote)"),
     "demo": ("app.commands.demo", "run the whole system on the built-in simulated phantom"),
     "run": ("app.commands.run", "run the navigation system on real hardware from CONFIG.toml"),
     "replay": ("app.commands.replay", "replay a recorded session through the pipeline"),
