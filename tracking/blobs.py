@@ -325,11 +325,39 @@ class Blobs:
         return cls(np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0))
 
     @classmethod
+    def trusted(cls, **values) -> Blobs:
+        """Blobs from arrays already of the right types and shapes (every field given except rejected), without
+        the checks of the constructor: the window tracker's per-frame assembly (~0.5 us instead of ~20 us)."""
+        out = object.__new__(cls)
+        for name in _BLOB_FIELDS:
+            object.__setattr__(out, name, values[name])
+        object.__setattr__(out, "rejected", values.get("rejected"))
+        return out
+
+    @classmethod
     def from_points(cls, centroids_px: np.ndarray) -> Blobs:
         """Blobs with only centroids (area/circularity/fill NaN), e.g. for geometry tests."""
         c = np.asarray(centroids_px, dtype=np.float64).reshape(-1, 2)
         nan = np.full(len(c), np.nan)
         return cls(c, nan, nan, nan, nan)
+
+
+_BLOB_FIELDS = (
+    "centroids_px",
+    "area_px",
+    "circularity",
+    "fill",
+    "radius_px",
+    "touching",
+    "peak",
+    "background",
+    "inertia_ratio",
+    "weight_radius_px",
+    "asymmetry",
+    "weight_sum",
+    "background_slope",
+    "noise_sigma",
+)
 
 
 @dataclass(frozen=True)
@@ -468,14 +496,28 @@ class _Refined:
         return _Refined(**{name: v[keep] for name, v in vars(self).items()})
 
 
+def _windows_of(image: np.ndarray, size: int) -> np.ndarray:
+    """(H - S + 1, W - S + 1, S, S) view of every S x S window of `image` (no copy)."""
+    h, w = image.shape
+    s0, s1 = image.strides
+    shape = (h - size + 1, w - size + 1, size, size)
+    if image.flags.c_contiguous:
+        return np.ndarray(shape, image.dtype, image, 0, (s0, s1, s0, s1))  # 0.5 us, sliding_window_view 9 us
+    return np.lib.stride_tricks.as_strided(image, shape, (s0, s1, s0, s1), writeable=False)
+
+
+def _origins(centres: np.ndarray, size: int, h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
+    """Origins (x0, y0) of the S x S windows centred (as near as the image allows) on `centres`."""
+    half = size // 2
+    x0 = np.minimum(np.maximum(np.rint(centres[:, 0]).astype(np.int64) - half, 0), w - size)
+    y0 = np.minimum(np.maximum(np.rint(centres[:, 1]).astype(np.int64) - half, 0), h - size)
+    return x0, y0
+
+
 def _gather(image: np.ndarray, centres: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(K, S, S) uint8 windows of `image` centred (as near as the image allows) on `centres`, and their origins."""
-    h, w = image.shape
-    half = size // 2
-    x0 = np.clip(np.rint(centres[:, 0]).astype(np.int64) - half, 0, w - size)
-    y0 = np.clip(np.rint(centres[:, 1]).astype(np.int64) - half, 0, h - size)
-    view = np.lib.stride_tricks.sliding_window_view(image, (size, size))
-    return view[y0, x0], x0, y0
+    x0, y0 = _origins(centres, size, *image.shape)
+    return _windows_of(image, size)[y0, x0], x0, y0
 
 
 def _wide(stack: np.ndarray, pad: int = 0) -> np.ndarray:
@@ -616,6 +658,7 @@ def _refine(
     sigma: np.ndarray,
     spawn: list | None = None,
     slope: np.ndarray | None = None,
+    tags: np.ndarray | None = None,
 ) -> _Refined:
     """Measure the region nearest each expected centre in its window (vectorised over windows of one size).
 
@@ -628,8 +671,8 @@ def _refine(
         slope: (K, 2) the background's gradient at each window (from the frame's fitted surface), gray levels per
             px; None: from the window's sides (noisier).
         spawn: if a list, the other regions in the windows (at their own window's cut, at least min_area_px)
-            are appended to it as (u, v, half-extent) rows in image px: candidates of their own (two markers whose
-            soft edges merged into one candidate region).
+            are appended to it as (u, v, half-extent, tag) rows in image px: candidates of their own (two markers
+            whose soft edges merged into one candidate region); tag: tags[window] (e.g. its image), 0 if None.
     """
     k, size, _ = raw.shape
     h, w = image_hw
@@ -769,7 +812,7 @@ def _refine(
                 u, v, r = sx[lb] / size_of[lb], sy[lb] / size_of[lb], math.sqrt(size_of[lb] / math.pi)
                 wx, wy = u - x0[first[lb]], v - y0[first[lb]]
                 if r + 1.0 <= min(wx, wy, size - 1 - wx, size - 1 - wy):  # whole in its window, not a slice
-                    spawn.append((u, v, r + 2.0))
+                    spawn.append((u, v, r + 2.0, 0 if tags is None else int(tags[first[lb]])))
     go = np.flatnonzero(passing)
     if len(go) == 0:
         return out
@@ -1038,7 +1081,7 @@ def _refine_all(
     """Refine every centre (in image `which`, all images the same size) in the smallest window class that holds
     `extent` (full window side, px), all windows of a class in one batch whatever their image; regions that turn
     out larger than their window are refined again in a larger class. Returns [(candidate indices, _Refined)].
-    With `spawn` (one image only), other regions seen in the windows are appended to it (see `_refine`).
+    With `spawn`, other regions seen in the windows are appended to it, tagged with their image (see `_refine`).
     slopes: (N, 2) the background's gradient at each centre (None: from the windows)."""
     parts: list[tuple[np.ndarray, _Refined]] = []
     hw = images[0].shape
@@ -1080,6 +1123,7 @@ def _refine_all(
                 sig[which[ids[sel]]],
                 spawn,
                 None if slopes is None else slopes[ids[sel]],
+                which[ids[sel]],
             )
             again = r.too_small & (c + 1 < len(_SIZES)) & (size < largest)
             if again.any():
@@ -1109,192 +1153,239 @@ def detect_blobs(image: np.ndarray, config: BlobConfig = BlobConfig()) -> Blobs:
     Raises:
         ValueError: image is not a 2-D uint8 array.
     """
-    stats, bg_map = frame_stats(image, config)
-    centres, half, count, _ = _candidates(image, config, stats, bg_map)
-    rejected: list = []
-    if len(centres) == 0:
-        return replace(_assemble([], config, rejected)[0], noise_sigma=stats.noise_sigma)
-    # Hot pixels and noise specks (far below the smallest area) and huge glare are dropped unrefined.
-    small = count < 0.5 * config.min_area_px
-    extent = 2.0 * (1.3 * half + 2.0 + config.margin_px) + 1.0
-    large = (count > 4.0 * config.max_area_px) | (extent > _LARGEST)
-    # A seed region filling less than a quarter of the disc its size spans (a streak, a spray of glare) cannot
-    # hold a marker's 50 % region filling min_fill of its circle: dropped before refinement.
-    sparse = (count < 0.25 * math.pi * half * half) & (min(config.min_fill, config.min_inertia_ratio) > 0.3)
-    sparse &= ~small & ~large
-    for mask, name in ((small, "small"), (large & ~small, "large"), (sparse, "fill")):
-        if mask.any():
-            nan = np.full(int(mask.sum()), np.nan)
-            rejected.append(
-                (centres[mask], (name,) * int(mask.sum()), count[mask], nan, half[mask], nan, nan, nan)
-            )
-    keep = np.flatnonzero(~small & ~large & ~sparse)[: config.max_blobs]
-    if len(keep) == 0:
-        return replace(_assemble([], config, rejected)[0], noise_sigma=stats.noise_sigma)
+    return detect_frames((image,), config)[0]
+
+
+def detect_frames(
+    images: tuple[np.ndarray, ...],
+    config: BlobConfig = BlobConfig(),
+    *,
+    known: tuple[np.ndarray, ...] | None = None,
+) -> tuple[Blobs, ...]:
+    """`detect_blobs` on several images (e.g. a stereo pair) at once: each image's candidates are found on its
+    own, and all images' candidates refined together (one batch per window class instead of one per image).
+
+    Args:
+        images: (H, W) uint8 images of one size.
+        config: thresholds and filters.
+        known: per image, (N_i, 3) spots measured elsewhere as (u, v, reach px) rows (e.g. markers the window
+            tracker has just re-measured): a candidate region centred on one and no larger than its reach is that
+            spot, and is not refined (nor returned); None: none known.
+    Returns:
+        Per image, Blobs (largest region first) that passed every filter, with `rejected` filled.
+    Raises:
+        ValueError: an image is not a 2-D uint8 array, or the images differ in size.
+    """
+    if len({getattr(img, "shape", None) for img in images}) > 1:
+        raise ValueError(f"images: expected the same size, got {[getattr(i, 'shape', None) for i in images]}")
+    n_img = len(images)
+    sigmas, slopes, rejected, all_stats = [], [], [[] for _ in images], []
+    cand_c, cand_e, cand_s, cand_w = [], [], [], []
+    for i, image in enumerate(images):
+        stats, bg_map = frame_stats(image, config)
+        all_stats.append(stats)
+        sigmas.append(stats.noise_sigma)
+        centres, half, count, _ = _candidates(image, config, stats, bg_map)
+        if len(centres) == 0:
+            continue
+        # Hot pixels and noise specks (far below the smallest area) and huge glare are dropped unrefined.
+        small = count < 0.5 * config.min_area_px
+        extent = 2.0 * (1.3 * half + 2.0 + config.margin_px) + 1.0
+        large = (count > 4.0 * config.max_area_px) | (extent > _LARGEST)
+        # A seed region filling less than a quarter of the disc its size spans (a streak, a spray of glare) cannot
+        # hold a marker's 50 % region filling min_fill of its circle: dropped before refinement.
+        sparse = (count < 0.25 * math.pi * half * half) & (
+            min(config.min_fill, config.min_inertia_ratio) > 0.3
+        )
+        sparse &= ~small & ~large
+        for mask, name in ((small, "small"), (large & ~small, "large"), (sparse, "fill")):
+            if mask.any():
+                nan = np.full(int(mask.sum()), np.nan)
+                rejected[i].append(
+                    (centres[mask], (name,) * int(mask.sum()), count[mask], nan, half[mask], nan, nan, nan)
+                )
+        go = ~small & ~large & ~sparse
+        if known is not None and len(known[i]) and go.any():
+            go &= ~_explained(centres, half, np.asarray(known[i], dtype=np.float64).reshape(-1, 3))
+        keep = np.flatnonzero(go)[: config.max_blobs]
+        cand_c.append(centres[keep])
+        cand_e.append(extent[keep])
+        cand_s.append(half[keep] + 2.0)
+        cand_w.append(np.full(len(keep), i, np.int64))
+        slopes.append(stats.slope_at(centres[keep]))
+    if not cand_c or sum(len(c) for c in cand_c) == 0:
+        return tuple(
+            replace(_assemble([], config, rejected[i])[0], noise_sigma=sigmas[i]) for i in range(n_img)
+        )
+    centres = np.concatenate(cand_c)
+    which = np.concatenate(cand_w)
     spawn: list = []
     parts = _refine_all(
-        (image,),
-        np.zeros(len(keep), np.int64),
-        centres[keep],
-        extent[keep],
-        half[keep] + 2.0,
+        tuple(images),
+        which,
+        centres,
+        np.concatenate(cand_e),
+        np.concatenate(cand_s),
         config,
-        (stats.noise_sigma,),
+        tuple(sigmas),
         spawn,
         coarse=True,
-        slopes=stats.slope_at(centres[keep]),
+        slopes=np.concatenate(slopes),
     )
     # Regions a candidate's window showed beside its own (e.g. two markers merged at the candidate cut) that no
     # candidate has found: candidates of their own, refined once more.
     if spawn:
-        found = np.concatenate([r.centroid[r.found] for _, r in parts]) if parts else np.zeros((0, 2))
-        found_r = (
-            np.concatenate([np.sqrt(r.area[r.found] / math.pi) for _, r in parts]) if parts else np.zeros(0)
-        )
         extra = np.array(spawn, dtype=np.float64)
-        if len(found):
-            d = np.linalg.norm(extra[:, None, :2] - found[None], axis=2) - found_r[None]
-            extra = extra[d.min(axis=1) > 0.0]  # not inside a region already found
-        if len(extra):
+        keep_e = np.ones(len(extra), bool)
+        for i in range(n_img):
+            mine = extra[:, 3] == i
+            if not mine.any():
+                continue
+            found = [r.centroid[r.found & (which[sel] == i)] for sel, r in parts]
+            found_r = [np.sqrt(r.area[r.found & (which[sel] == i)] / math.pi) for sel, r in parts]
+            spots = [np.concatenate(found)] if found else []
+            radii = [np.concatenate(found_r)] if found_r else []
+            if known is not None and len(known[i]):
+                kn = np.asarray(known[i], dtype=np.float64).reshape(-1, 3)
+                spots.append(kn[:, :2])
+                radii.append(kn[:, 2])
+            idx = np.flatnonzero(mine)
+            if spots and sum(len(a) for a in spots):
+                f, fr = np.concatenate(spots), np.concatenate(radii)
+                d = np.linalg.norm(extra[idx, None, :2] - f[None], axis=2) - fr[None]
+                keep_e[idx[d.min(axis=1) <= 0.0]] = False  # inside a region already found or known
             # one candidate per region seen from several windows
-            order = np.lexsort((extra[:, 1], extra[:, 0]))
-            extra = extra[order]
-            keep_e = np.ones(len(extra), bool)
-            for i in range(len(extra)):
-                if keep_e[i]:
-                    close = np.linalg.norm(extra[i + 1 :, :2] - extra[i, :2], axis=1) < 2.0
-                    keep_e[i + 1 :][close] = False
-            extra = extra[keep_e]
-            n0 = len(keep)
+            idx = idx[keep_e[idx]]
+            idx = idx[np.lexsort((extra[idx, 1], extra[idx, 0]))]
+            for a, j in enumerate(idx):
+                if keep_e[j]:
+                    close = np.linalg.norm(extra[idx[a + 1 :], :2] - extra[j, :2], axis=1) < 2.0
+                    keep_e[idx[a + 1 :][close]] = False
+        extra = extra[keep_e]
+        if len(extra):
+            n0 = len(centres)
+            ew = extra[:, 3].astype(np.int64)
+            slope_e = np.zeros((len(extra), 2))
+            for i in range(n_img):
+                mine = ew == i
+                if mine.any():
+                    slope_e[mine] = all_stats[i].slope_at(extra[mine, :2])
             more = _refine_all(
-                (image,),
-                np.zeros(len(extra), np.int64),
+                tuple(images),
+                ew,
                 extra[:, :2],
                 2.0 * (1.4 * extra[:, 2] + 3.0 + config.margin_px) + 1.0,
                 extra[:, 2],
                 config,
-                (stats.noise_sigma,),
-                slopes=stats.slope_at(extra[:, :2]),
+                tuple(sigmas),
+                slopes=slope_e,
             )
             parts += [(sel + n0, r) for sel, r in more]
-    return replace(_assemble(parts, config, rejected)[0], noise_sigma=stats.noise_sigma)
+            which = np.concatenate([which, ew])
+    out = []
+    for i in range(n_img):
+        mine = [(sel[which[sel] == i], r.take(which[sel] == i)) for sel, r in parts]
+        blobs, _ = _assemble([(sel, r) for sel, r in mine if len(sel)], config, rejected[i])
+        out.append(replace(blobs, noise_sigma=sigmas[i]))
+    return tuple(out)
+
+
+def _explained(centres: np.ndarray, half: np.ndarray, known: np.ndarray) -> np.ndarray:
+    """(N,) bool: candidate regions (centres, half extents) that are one of the known spots (u, v, reach): centred
+    on it (within a quarter of its reach plus 1.5 px) and no larger than its reach plus 2 px (a known marker merged
+    with a new neighbour is larger, or centred between them, and is refined)."""
+    d = np.linalg.norm(centres[:, None, :] - known[None, :, :2], axis=2)
+    reach = known[None, :, 2]
+    return np.any((d <= 0.25 * reach + 1.5) & (half[:, None] <= reach + 2.0), axis=1)
 
 
 @dataclass(frozen=True)
 class WindowCheck:
-    """A quick re-measurement of known markers in windows (`check_windows`), for the window tracker.
+    """A quick re-measurement of known spots in windows (`check_windows`), for the window tracker.
+
+    Everything comes from the moments (orders 0-3) of one weight image per window: the intensity above the spot's
+    last background plane minus the weight floor, over its last weighting disc about the centroid.
 
     Attributes:
         centroids_px: (K, 2) weighted centroids, px.
-        area_px, peak, background, inertia_ratio, circularity, fill, radius_px: (K,) as in Blobs, the region
-            being the pixels above half the peak inside the weighting disc.
-        weight_sum: (K,) sum of the centroid weights.
-        coma: (K,) the region's third-moment lopsidedness (see BlobConfig.max_coma).
-        ok: (K,) bool: a region whose peak, shape and coma pass the detector's tests, whole in its window.
+        weight_sum: (K,) sum of the weights (the spot's light above the floor).
+        spread_px2: (K,) weighted mean squared distance from the centroid, px^2 (the spot's size).
+        anisotropy: (K, 2) ((mu20 - mu02), 2 mu11) / spread of the weighted second moments (0 for a round spot;
+            its length is 1 - 2 / (1 + 1 / elongation) ... i.e. grows as the spot gets longer).
+        coma: (K,) |sum w |z|^2 z| / (sum w * spread^1.5): third-moment lopsidedness of the weights (0 for any
+            point-symmetric spot).
+        peak, background: (K,) the brightest 3x3 mean within 2 px of the centroid, and the background plane there.
+        whole: (K,) bool: light in the disc, and the disc inside its window and the image.
     """
 
     centroids_px: np.ndarray
-    area_px: np.ndarray
+    weight_sum: np.ndarray
+    spread_px2: np.ndarray
+    anisotropy: np.ndarray
+    coma: np.ndarray
     peak: np.ndarray
     background: np.ndarray
-    inertia_ratio: np.ndarray
-    circularity: np.ndarray
-    fill: np.ndarray
-    radius_px: np.ndarray
-    weight_sum: np.ndarray
-    coma: np.ndarray
-    ok: np.ndarray
+    whole: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.centroids_px)
 
 
-def _fast_refine(
-    raw: np.ndarray,
-    x0: np.ndarray,
-    y0: np.ndarray,
-    image_hw: tuple[int, int],
-    guess: np.ndarray,
-    rw: np.ndarray,
-    background: np.ndarray,
-    config: BlobConfig,
-    sigma: np.ndarray,
-) -> dict[str, np.ndarray]:
-    """The cheap half of `_refine` for a region known from the last frame: weighted centroid over its last
-    weighting disc (about the prediction, then about the result) above its last background plane (background:
-    (K, 5) level at (u, v) and slope (gu, gv) as (level, u, v, gu, gv)), and the region at half its peak inside
-    that disc (no connected components, no neighbour search, no asymmetry)."""
-    k, size, _ = raw.shape
-    h, w = image_hw
-    coord = np.arange(size, dtype=np.float32)
-    ones = np.ones(size, np.float32)
-    mid = np.float32(0.5 * (size - 1))
-    sigma = np.asarray(sigma, np.float32)
-    rw = np.asarray(rw, np.float32)
-    win, s3 = _despeckle(raw, sigma)
-    bgl = np.asarray(background, np.float32)
-    gx, gy = bgl[:, 3], bgl[:, 4]
-    b0 = (
-        bgl[:, 0] + gx * (mid + x0 - bgl[:, 1]) + gy * (mid + y0 - bgl[:, 2])
-    )  # the plane at the window's middle
-    plane = (
-        (b0 - gx * mid - gy * mid)[:, None, None]
-        + (gx[:, None] * coord[None, :])[:, None, :]
-        + (gy[:, None] * coord[None, :])[:, :, None]
+@lru_cache(maxsize=32)
+def _powers(size: int) -> np.ndarray:
+    """(S, 4) float32 [1, t, t^2, t^3] of the window's pixel coordinates t, centred on the window's middle."""
+    t = np.arange(size, dtype=np.float64) - 0.5 * (size - 1)
+    out = np.stack([np.ones_like(t), t, t * t, t * t * t], axis=1).astype(np.float32)
+    out.setflags(write=False)
+    return out
+
+
+def _gather_wide(
+    images: tuple[np.ndarray, ...], which: np.ndarray, centres: np.ndarray, size: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The S x S windows of images[which[k]] about centres[k] (clamped inside the image) side by side in one wide
+    (S, K, S) uint8 array (window k in [:, k, :]), and their origins x0, y0 (K,)."""
+    n = len(centres)
+    h, w = images[0].shape
+    x0, y0 = _origins(centres, size, h, w)
+    if len(images) == 1:
+        return np.ascontiguousarray(_windows_of(images[0], size)[y0, x0].transpose(1, 0, 2)), x0, y0
+    if (which[1:] >= which[:-1]).all():  # in image order (the tracker's): one slice per image
+        bounds = np.searchsorted(which, np.arange(len(images) + 1)).tolist()
+        parts = [
+            _windows_of(img, size)[y0[a:b], x0[a:b]].transpose(1, 0, 2)
+            for img, a, b in zip(images, bounds[:-1], bounds[1:], strict=True)
+            if b > a
+        ]
+        return np.concatenate(parts, axis=1), x0, y0
+    wide = np.empty((size, n, size), np.uint8)
+    for i, img in enumerate(images):
+        mine = np.flatnonzero(which == i)
+        wide[:, mine, :] = _windows_of(img, size)[y0[mine], x0[mine]].transpose(1, 0, 2)
+    return wide, x0, y0
+
+
+def window_contrast(
+    images: tuple[np.ndarray, ...], which: np.ndarray, centres_px: np.ndarray, size: int
+) -> np.ndarray:
+    """(K,) how far the brightest 3x3 mean of each S x S window rises above its darkest, gray levels: a cheap test
+    whether there is anything to refine in a window at all."""
+    c = np.asarray(centres_px, dtype=np.float64).reshape(-1, 2)
+    n = len(c)
+    if n == 0:
+        return np.zeros(0)
+    h, w = images[0].shape
+    size = int(min(size, min(h, w) - 1 + min(h, w) % 2))
+    wide, _, _ = _gather_wide(images, np.asarray(which, np.int64).reshape(n), c, size)
+    s3 = cv2.blur(wide.reshape(size, n * size), (3, 3), borderType=cv2.BORDER_REPLICATE).reshape(
+        size, n, size
     )
-    sub = win - plane
-    floor = np.maximum(np.float32(config.weight_floor), np.float32(config.weight_sigmas) * sigma)
-    weight = sub - floor[:, None, None]
-    np.maximum(weight, 0.0, out=weight)
-    ux = (guess[:, 0] - x0).astype(np.float32)
-    uy = (guess[:, 1] - y0).astype(np.float32)
-    # soft-edged disc without a square root: (rw^2 - d^2) / (2 rw) is rw - d to first order at the edge
-    inv2rw = (np.float32(0.5) / rw)[:, None, None]
-    top = (rw * rw * np.float32(0.5) / rw + np.float32(0.5))[:, None, None]
-    for _ in range(2):
-        ex = coord[None, :] - ux[:, None]
-        ey = coord[None, :] - uy[:, None]
-        disc = (ex * ex)[:, None, :] + (ey * ey)[:, :, None]
-        disc *= -inv2rw
-        disc += top
-        np.clip(disc, 0.0, 1.0, out=disc)
-        ux, uy, m0, good = _weighted_mean(weight * disc, coord, ones, ux, uy)
-    inside = disc > 0.5
-    contrast = ((s3 - plane) * inside).reshape(k, -1).max(axis=1)
-    if config.threshold_mode == "fixed":
-        bright = win >= np.float32(config.threshold)
-    else:
-        bright = sub >= (np.float32(config.cut_fraction) * np.maximum(contrast, 1.0))[:, None, None]
-    bright &= inside
-    bf = bright.astype(np.float32)
-    sh = _shape(bf, coord, ones)
-    col, row, area = sh.col, sh.row, sh.area
-    coma = _coma(bf, sh)
-    # the disc whole in the window, or the window's edge is the image's
-    whole = ~(
-        ((np.floor(ux - rw) < 0) & (x0 > 0))
-        | ((np.ceil(ux + rw) > size - 1) & (x0 + size < w))
-        | ((np.floor(uy - rw) < 0) & (y0 > 0))
-        | ((np.ceil(uy + rw) > size - 1) & (y0 + size < h))
-    )
-    at_border = (
-        ((col[:, 0] > 0) & (x0 == 0))
-        | ((col[:, -1] > 0) & (x0 + size == w))
-        | ((row[:, 0] > 0) & (y0 == 0))
-        | ((row[:, -1] > 0) & (y0 + size == h))
-    )
-    bg = b0 + gx * (ux - mid) + gy * (uy - mid)
-    return {
-        "centroid": np.stack([x0 + ux.astype(np.float64), y0 + uy.astype(np.float64)], axis=1),
-        "area": area.astype(np.float64),
-        "peak": (bg + contrast).astype(np.float64),
-        "contrast": contrast.astype(np.float64),
-        "background": bg.astype(np.float64),
-        "inertia": sh.inertia.astype(np.float64),
-        "circularity": sh.circularity.astype(np.float64),
-        "fill": sh.fill.astype(np.float64),
-        "radius": sh.radius.astype(np.float64),
-        "weight_sum": m0.astype(np.float64),
-        "coma": coma.astype(np.float64),
-        "whole": whole & good & ~(at_border & bool(config.reject_border)),
-    }
+    return s3.max(axis=(0, 2)).astype(np.float64) - s3.min(axis=(0, 2))
+
+
+# How far (px) a spot may be from its prediction for the quick re-measurement (its window holds the weighting
+# disc anywhere within this); farther, it is measured in full.
+QUICK_MARGIN_PX = 1.5
 
 
 def check_windows(
@@ -1305,81 +1396,146 @@ def check_windows(
     background: np.ndarray,
     config: BlobConfig,
     *,
-    search_px: np.ndarray | float,
     noise_sigmas: tuple[float, ...],
+    margin_px: float = QUICK_MARGIN_PX,
 ) -> WindowCheck:
-    """Re-measure known markers quickly, all images' windows in one batch (see `_fast_refine`): the window
-    tracker accepts a marker from this when its light and area also match its last full measurement, and
-    refines it in full (`detect_in_windows`) otherwise.
+    """Re-measure known spots quickly, all images' windows in one batch: the window tracker accepts a marker from
+    this when its light, size and shape also match its last full measurement, and refines it in full
+    (`detect_in_windows`) otherwise.
+
+    A few whole-window passes (gather, hot pixels, the weights, the disc, one product with the coordinate powers)
+    instead of the full refinement's hundred: no connected components, no region, no neighbour search. The disc is
+    centred on the prediction, and once more on the centroid when that is more than 0.2 px away (the disc's edge
+    lies where the spot's light is below the floor, so a small offset moves nothing).
 
     Args:
         images: (H, W) uint8 images of one size; which: (K,) the image of each window.
-        centres_px: (K, 2) predicted centres; weight_radius_px: (K,) the markers' last weighting-disc radii.
+        centres_px: (K, 2) where the spots are expected (their predictions), px.
+        weight_radius_px: (K,) their weighting-disc radii (from the last full measurement), px.
         background: (K, 5) their last local background: level at (u, v), slope (gu, gv) gray levels per px.
-        config: detector settings; search_px: how far the marker may be from its prediction, px.
+        config: detector settings (weight floor, hot-pixel rule).
         noise_sigmas: each image's noise, gray levels.
+        margin_px: how far the spot may be from its prediction with its disc still inside the window, px.
     """
     c = np.asarray(centres_px, dtype=np.float64).reshape(-1, 2)
     n = len(c)
-    which = np.broadcast_to(np.asarray(which, dtype=np.int64), (n,))
-    rw = np.broadcast_to(np.asarray(weight_radius_px, dtype=np.float64), (n,))
-    search = np.broadcast_to(np.asarray(search_px, dtype=np.float64), (n,))
-    hw = images[0].shape
-    largest = int(min(hw)) if min(hw) % 2 else int(min(hw)) - 1
-    size = int(min(2 * math.ceil(float(np.max(rw + search, initial=1.0))) + 3, largest))
-    raws, xs, ys, order = [], [], [], []
-    for i, img in enumerate(images):
-        mine = np.flatnonzero(which == i)
-        if len(mine):
-            raw, x0, y0 = _gather(img, c[mine], size)
-            raws.append(raw)
-            xs.append(x0)
-            ys.append(y0)
-            order.append(mine)
     if n == 0:
         z = np.zeros(0)
-        return WindowCheck(np.zeros((0, 2)), z, z, z, z, z, z, z, z, z, np.zeros(0, bool))
-    order_i = np.concatenate(order)
-    sig = np.asarray(noise_sigmas, np.float32)[which[order_i]]
+        return WindowCheck(np.zeros((0, 2)), z, z, np.zeros((0, 2)), z, z, z, np.zeros(0, bool))
+    which = np.asarray(which, dtype=np.int64).reshape(-1)
+    which = which if len(which) == n else np.broadcast_to(which, (n,))
+    rw = np.asarray(weight_radius_px, dtype=np.float64).reshape(-1)
+    rw = rw if len(rw) == n else np.broadcast_to(rw, (n,))
+    h, w = images[0].shape
+    size = int(min(2 * math.ceil(float(rw.max()) + margin_px) + 1, min(h, w) - 1 + min(h, w) % 2))
+    wide, x0, y0 = _gather_wide(images, which, c, size)
+    flat = wide.reshape(size, n * size)  # OpenCV's filters are fast on one wide image; a 3x3 filter mixes
+    # neighbouring windows only in their first and last columns, outside every disc
+    sigma = np.asarray(noise_sigmas, np.float64)[which]
+
+    # Hot pixels (brighter than all eight neighbours by 6 sigma and 30 gray levels) take their brightest
+    # neighbour's value.
+    ring = cv2.dilate(flat, _RING)
+    spike = cv2.subtract(flat, ring)
+    level = np.minimum(np.maximum(6.0 * sigma, 30.0), 255.0).astype(np.uint8)
+    if (level == level[0]).all():
+        hot = cv2.compare(spike, int(level[0]), cv2.CMP_GT)
+        if cv2.countNonZero(hot):
+            cv2.copyTo(ring, hot, flat)
+    else:
+        hot = spike.reshape(size, n, size) > level[None, :, None]
+        if hot.any():
+            np.copyto(wide, ring.reshape(size, n, size), where=hot)
+
+    # Weights: intensity above the last background plane minus the floor (window coordinates t about the middle).
+    pw = _powers(size)
+    t = pw[:, 1].astype(np.float64)
+    mid = 0.5 * (size - 1)
     bg = np.asarray(background, dtype=np.float64).reshape(n, 5)
-    m = _fast_refine(
-        np.concatenate(raws),
-        np.concatenate(xs),
-        np.concatenate(ys),
-        hw,
-        c[order_i],
-        rw[order_i],
-        bg[order_i],
-        config,
-        sig,
+    gx, gy = bg[:, 3], bg[:, 4]
+    at_mid = bg[:, 0] + gx * (x0 + mid - bg[:, 1]) + gy * (y0 + mid - bg[:, 2])  # the plane at the middle
+    floor = np.maximum(config.weight_floor, config.weight_sigmas * sigma)
+    along_x = ((at_mid + floor)[:, None] + gx[:, None] * t[None, :]).astype(np.float32).reshape(1, n * size)
+    weight = np.subtract(flat, along_x, dtype=np.float32)
+    if float(np.abs(gy).max()) * mid > 0.05:  # the plane's tilt along y (a twentieth of a gray level: none)
+        weight -= np.repeat((gy[None, :] * t[:, None]).astype(np.float32), size, axis=1)
+    cv2.threshold(weight, 0.0, 0.0, cv2.THRESH_TOZERO, dst=weight)
+
+    # The soft-edged disc (rw^2 - d^2) / (2 rw) + 1/2, clipped to 0..1 (1/2 at d = rw, a ramp about a px wide).
+    ux = c[:, 0] - x0 - mid
+    uy = c[:, 1] - y0 - mid
+    inv = 0.5 / rw
+    top = 0.5 * rw + 0.5
+    for _pass in range(2):
+        ex = t[None, :] - ux[:, None]
+        ey = t[:, None] - uy[None, :]
+        disc = np.subtract(
+            (top[:, None] - inv[:, None] * ex * ex).astype(np.float32).reshape(1, n * size),
+            np.repeat((inv[None, :] * ey * ey).astype(np.float32), size, axis=1),
+        )
+        cv2.threshold(disc, 0.0, 0.0, cv2.THRESH_TOZERO, dst=disc)
+        cv2.min(disc, 1.0, dst=disc)
+        disc *= weight
+        # sum over x of w x^a for every row and window, then over y with y^b: (K, 4, 4) = sum w x^a y^b
+        per_row = (disc.reshape(size * n, size) @ pw).reshape(size, n * 4)
+        m = (per_row.T @ pw).reshape(n, 4, 4).astype(np.float64)
+        m00 = m[:, 0, 0].copy()
+        lit = m00 > 0
+        safe = np.where(lit, m00, 1.0)
+        cx = np.where(lit, m[:, 1, 0] / safe, ux)
+        cy = np.where(lit, m[:, 0, 1] / safe, uy)
+        moved = float(np.max(np.abs(cx - ux) + np.abs(cy - uy)))
+        ux, uy = cx, cy
+        if moved <= 0.2:
+            break
+    # Central moments about the centroid (of the last pass's weights).
+    m /= safe[:, None, None]
+    mu20 = m[:, 2, 0] - cx * cx
+    mu02 = m[:, 0, 2] - cy * cy
+    mu11 = m[:, 1, 1] - cx * cy
+    m21, m12 = m[:, 2, 1], m[:, 1, 2]
+    coma_x = (
+        m[:, 3, 0]
+        + m12
+        - cx * (3.0 * m[:, 2, 0] + m[:, 0, 2])
+        - 2.0 * cy * m[:, 1, 1]
+        + 2.0 * cx * (cx * cx + cy * cy)
     )
-    back = np.empty(n, np.int64)
-    back[order_i] = np.arange(n)
-    m = {key: v[back] for key, v in m.items()}
-    ok = (
-        m["whole"]
-        & (m["contrast"] >= config.min_peak_contrast)
-        & (m["area"] >= config.min_area_px)
-        & (m["area"] <= config.max_area_px)
-        & (m["inertia"] >= config.min_inertia_ratio)
-        & (m["circularity"] >= config.min_circularity)
-        & (m["circularity"] <= config.max_circularity)
-        & (m["fill"] >= config.min_fill)
-        & (m["coma"] <= config.max_coma)
-        & (np.linalg.norm(m["centroid"] - c, axis=1) <= search + 1.0)
+    coma_y = (
+        m[:, 0, 3]
+        + m21
+        - cy * (3.0 * m[:, 0, 2] + m[:, 2, 0])
+        - 2.0 * cx * m[:, 1, 1]
+        + 2.0 * cy * (cx * cx + cy * cy)
+    )
+    spread = np.maximum(mu20 + mu02, 1e-9)
+
+    # Peak: the 3x3 mean at the centroid's pixel (from the despeckled windows).
+    px = np.minimum(np.maximum(np.rint(mid + cx).astype(np.int64), 1), size - 2)
+    py = np.minimum(np.maximum(np.rint(mid + cy).astype(np.int64), 1), size - 2)
+    three = np.arange(-1, 2)
+    peak = wide[
+        (py[:, None] + three)[:, :, None], np.arange(n)[:, None, None], (px[:, None] + three)[:, None, :]
+    ]
+    u, v = x0 + mid + cx, y0 + mid + cy
+    whole = (
+        lit
+        & (np.abs(cx) + rw <= mid)
+        & (np.abs(cy) + rw <= mid)
+        & (u >= rw + 1.0)
+        & (v >= rw + 1.0)
+        & (u + rw + 1.0 <= w - 1.0)
+        & (v + rw + 1.0 <= h - 1.0)
     )
     return WindowCheck(
-        centroids_px=m["centroid"],
-        area_px=m["area"],
-        peak=m["peak"],
-        background=m["background"],
-        inertia_ratio=m["inertia"],
-        circularity=m["circularity"],
-        fill=m["fill"],
-        radius_px=m["radius"],
-        weight_sum=m["weight_sum"],
-        coma=m["coma"],
-        ok=ok,
+        centroids_px=np.stack([u, v], axis=1),
+        weight_sum=m00,
+        spread_px2=spread,
+        anisotropy=np.stack([mu20 - mu02, 2.0 * mu11], axis=1) / spread[:, None],
+        coma=np.hypot(coma_x, coma_y) / spread**1.5,
+        peak=peak.reshape(n, 9).mean(axis=1),
+        background=at_mid + gx * cx + gy * cy,
+        whole=whole,
     )
 
 

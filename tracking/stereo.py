@@ -23,8 +23,17 @@ from dataclasses import dataclass, fields, replace
 import cv2
 import numpy as np
 from scipy.optimize import linear_sum_assignment
+from scipy.spatial.distance import pdist
 
-from tracking.blobs import BlobConfig, Blobs, check_windows, detect_blobs, detect_in_windows
+from tracking.blobs import (
+    BlobConfig,
+    Blobs,
+    WindowCheck,
+    check_windows,
+    detect_frames,
+    detect_in_windows,
+    window_contrast,
+)
 from tracking.calibration import StereoCalibration
 
 _UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-8)
@@ -234,6 +243,15 @@ class StereoPoints:
         return len(self.points_mm)
 
     @classmethod
+    def trusted(cls, **values) -> StereoPoints:
+        """StereoPoints from arrays already of the right types and shapes (every field given), without the
+        constructor's checks (the per-frame triangulation)."""
+        out = object.__new__(cls)
+        for f in fields(cls):
+            object.__setattr__(out, f.name, values[f.name])
+        return out
+
+    @classmethod
     def empty(cls) -> StereoPoints:
         z = np.zeros(0)
         return cls(
@@ -324,28 +342,43 @@ def _triangulate_assigned(
 ) -> StereoPoints:
     """Triangulate the assigned pairs (left blob li[m] with right blob ri[m]; rl, rr: all rectified centroids)
     in the rectified frame and keep those that reproject within max_reprojection_px."""
-    uv_l, uv_r = left.centroids_px, right.centroids_px
-    d = rl[li, 0] - rr[ri, 0]
-    dy = rl[li, 1] - rr[ri, 1]
-    z = -rig.P2[0, 3] / (d - (rig.P1[0, 2] - rig.P2[0, 2]))
-    f, cx, cy = rig.P1[0, 0], rig.P1[0, 2], rig.P1[1, 2]
-    y_mean = 0.5 * (rl[li, 1] + rr[ri, 1])
-    p_rect = np.stack([(rl[li, 0] - cx) * z / f, (y_mean - cy) * z / rig.P1[1, 1], z], axis=1)
+    uv_l, uv_r = left.centroids_px[li], right.centroids_px[ri]
+    xl, yl = rl[li, 0], rl[li, 1]
+    xr, yr = rr[ri, 0], rr[ri, 1]
+    d = xl - xr
+    dy = yl - yr
+    P1, P2 = rig.P1, rig.P2  # noqa: N806
+    z = -P2[0, 3] / (d - (P1[0, 2] - P2[0, 2]))
+    p_rect = np.empty((len(li), 3))
+    p_rect[:, 0] = (xl - P1[0, 2]) * z / P1[0, 0]
+    p_rect[:, 1] = (0.5 * (yl + yr) - P1[1, 2]) * z / P1[1, 1]
+    p_rect[:, 2] = z
     points = p_rect @ rig.R1  # R1 maps original -> rectified; its transpose maps back (row vectors: @ R1)
-    e_l = np.linalg.norm(rig.project(points, camera="left") - uv_l[li], axis=1)
-    e_r = np.linalg.norm(rig.project(points, camera="right") - uv_r[ri], axis=1)
-    reproj = np.sqrt(0.5 * (e_l**2 + e_r**2))
+    e_l = rig.project(points, camera="left") - uv_l
+    e_r = rig.project(points, camera="right") - uv_r
+    reproj = np.sqrt(0.5 * (np.einsum("ij,ij->i", e_l, e_l) + np.einsum("ij,ij->i", e_r, e_r)))
     keep = reproj <= config.max_reprojection_px
-    return StereoPoints(
-        points_mm=points[keep],
-        reprojection_px=reproj[keep],
-        uv_left=uv_l[li[keep]],
-        uv_right=uv_r[ri[keep]],
-        left_index=li[keep],
-        right_index=ri[keep],
-        disparity_px=d[keep],
-        epipolar_px=dy[keep],
-        flagged=(left.touching[li] | right.touching[ri])[keep],
+    flagged = left.touching[li] | right.touching[ri]
+    if not keep.all():
+        points, reproj, uv_l, uv_r, li, ri = (
+            points[keep],
+            reproj[keep],
+            uv_l[keep],
+            uv_r[keep],
+            li[keep],
+            ri[keep],
+        )
+        d, dy, flagged = d[keep], dy[keep], flagged[keep]
+    return StereoPoints.trusted(
+        points_mm=points,
+        reprojection_px=reproj,
+        uv_left=uv_l,
+        uv_right=uv_r,
+        left_index=np.asarray(li, np.int64),
+        right_index=np.asarray(ri, np.int64),
+        disparity_px=d,
+        epipolar_px=dy,
+        flagged=flagged,
     )
 
 
@@ -418,23 +451,29 @@ class CameraTrack:
     Attributes:
         uv_px: (M, 2) centroids in the last frame, px.
         velocity_px: (M, 2) image velocities, px/frame.
-        reach_px: (M,) how far their weighting discs and their neighbours' reach went, px (window size).
+        reach_px: (M,) how far their weighting discs and their neighbours' reach went, px (full-window size).
         weight_radius_px: (M,) their weighting-disc radii at the last full measurement, px.
-        ref_weight: (M,) their light (sum of centroid weights) at the last full measurement.
-        ref_area_px: (M,) their region's area at the last full measurement, px^2.
         background: (M, 5) their local background at the last full measurement: level at (u, v), slope (gu, gv).
-        quick: (M,) bool: may be accepted from a quick re-measurement (not touching anything when last measured
-            in full).
+        quick: (M,) bool: may be accepted from a quick re-measurement (`tracking.blobs.check_windows`): not
+            touching anything when last measured in full, and the quick measurement of that frame agreed with
+            the full one.
+        reference: (M, 4) the quick measurement on the frame of the last full one: light (weight sum), spread
+            (px^2), |anisotropy| and coma; a later quick measurement is accepted when it matches these.
+        measured: (M, 7) the last full measurement's area, circularity, fill, enclosing radius, inertia ratio,
+            asymmetry and peak (reported for markers accepted from a quick re-measurement).
     """
 
     uv_px: np.ndarray
     velocity_px: np.ndarray
     reach_px: np.ndarray
     weight_radius_px: np.ndarray
-    ref_weight: np.ndarray
-    ref_area_px: np.ndarray
     background: np.ndarray
     quick: np.ndarray
+    reference: np.ndarray
+    measured: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.uv_px)
 
 
 @dataclass(frozen=True)
@@ -478,6 +517,7 @@ class TrackedFrame:
         full_frame: this frame was a full-frame search.
         reason: why it was ("" for a window frame): "start", "config", "schedule", "missing", "lost", ...
         detect_ms, match_ms: wall time of detection and of matching + triangulation.
+        quick: markers (both images counted) accepted from the quick re-measurement this frame.
     """
 
     blobs_left: Blobs
@@ -488,50 +528,172 @@ class TrackedFrame:
     reason: str
     detect_ms: float
     match_ms: float
+    quick: int = 0
 
 
-def _camera_track(blobs: Blobs, index: np.ndarray, velocity: np.ndarray) -> CameraTrack:
-    """A CameraTrack of blobs[index] as just measured in full."""
-    rw = blobs.weight_radius_px[index]
-    r_half = np.sqrt(np.maximum(blobs.area_px[index], 1.0) / math.pi)
-    reach = 2.0 * rw - r_half
-    return CameraTrack(
-        uv_px=blobs.centroids_px[index],
-        velocity_px=velocity,
-        reach_px=np.where(np.isfinite(reach), reach, 8.0),
-        weight_radius_px=np.where(np.isfinite(rw), rw, r_half + 2.0),
-        ref_weight=blobs.weight_sum[index],
-        ref_area_px=blobs.area_px[index],
-        background=np.column_stack(
-            [blobs.background[index], blobs.centroids_px[index], blobs.background_slope[index]]
-        ).reshape(-1, 5),
-        quick=~blobs.touching[index] & np.isfinite(blobs.weight_sum[index]),
+# A marker re-measured quickly (`check_windows`) is accepted when its light, spread, anisotropy and coma are this
+# close to their values on the frame of its last full measurement; otherwise (a needle creeping in front of it, a
+# neighbour moving close, a change of brightness or of shape) it is measured in full again. Measured over every
+# appearance (`python -m app.bench.optics quick`): intact markers moving by up to 1 mm between frames vary by at
+# most 4 % light, 5 % spread, 0.04 anisotropy and 0.03 coma (soft-noisy; 2 %, 2 %, 0.02, 0.02 for the others), and
+# of markers cut by a bar 2-5 px wide no more pass these limits than the full detector leaves unflagged.
+_QUICK_WEIGHT = 0.04
+_QUICK_SPREAD = 0.05
+_QUICK_ANISOTROPY = 0.02
+_QUICK_COMA = 0.025
+# A marker may be accepted quickly only if the quick measurement on the frame of its full measurement agrees with
+# the full one this closely, px (isolated spots agree to ~0.001 px).
+_QUICK_AGREE_PX = 0.02
+
+
+def _measured(blobs: Blobs, index: np.ndarray) -> np.ndarray:
+    return np.column_stack(
+        [
+            blobs.area_px[index],
+            blobs.circularity[index],
+            blobs.fill[index],
+            blobs.radius_px[index],
+            blobs.inertia_ratio[index],
+            blobs.asymmetry[index],
+            blobs.peak[index],
+        ]
+    ).reshape(-1, 7)
+
+
+def _references(
+    images: tuple[np.ndarray, np.ndarray],
+    uv: tuple[np.ndarray, np.ndarray],
+    rw: tuple[np.ndarray, np.ndarray],
+    background: tuple[np.ndarray, np.ndarray],
+    touching: tuple[np.ndarray, np.ndarray],
+    config: BlobConfig,
+    noise: tuple[float, float],
+) -> tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]:
+    """Quick measurements of just-measured markers at their centroids, both images in one batch: per image the
+    (n, 4) references (light, spread, |anisotropy|, coma) and (n,) whether they may be accepted quickly later."""
+    n0, n1 = len(uv[0]), len(uv[1])
+    if n0 + n1 == 0:
+        return (np.zeros((0, 4)), np.zeros((0, 4))), (np.zeros(0, bool), np.zeros(0, bool))
+    q = check_windows(
+        images,
+        np.repeat(np.array([0, 1]), (n0, n1)),
+        np.vstack([uv[0], uv[1]]),
+        np.concatenate([rw[0], rw[1]]),
+        np.vstack([background[0], background[1]]),
+        config,
+        noise_sigmas=noise,
+    )
+    ref = np.column_stack([q.weight_sum, q.spread_px2, np.hypot(*q.anisotropy.T), q.coma])
+    agree = np.hypot(*(q.centroids_px - np.vstack([uv[0], uv[1]])).T) <= _QUICK_AGREE_PX
+    ok = q.whole & agree & ~np.concatenate([touching[0], touching[1]]) & (q.weight_sum > 0)
+    return (ref[:n0], ref[n0:]), (ok[:n0], ok[n0:])
+
+
+def _camera_tracks(
+    images: tuple[np.ndarray, np.ndarray],
+    blobs: tuple[Blobs, Blobs],
+    index: tuple[np.ndarray, np.ndarray],
+    velocity: tuple[np.ndarray, np.ndarray],
+    config: BlobConfig,
+    noise: tuple[float, float],
+) -> tuple[CameraTrack, CameraTrack]:
+    """CameraTracks of blobs[k][index[k]] as just measured in full (with their quick references)."""
+    uv, rws, bgs, touch, reach = [], [], [], [], []
+    for b, ix in zip(blobs, index, strict=True):
+        rw = b.weight_radius_px[ix]
+        r_half = np.sqrt(np.maximum(b.area_px[ix], 1.0) / math.pi)
+        rw = np.where(np.isfinite(rw), rw, r_half + 2.0)
+        reach.append(np.maximum(2.0 * rw - r_half, rw))
+        uv.append(b.centroids_px[ix])
+        rws.append(rw)
+        bgs.append(
+            np.column_stack([b.background[ix], b.centroids_px[ix], b.background_slope[ix]]).reshape(-1, 5)
+        )
+        touch.append(b.touching[ix] | ~np.isfinite(b.weight_sum[ix]))
+    refs, quick = _references(
+        images, (uv[0], uv[1]), (rws[0], rws[1]), (bgs[0], bgs[1]), (touch[0], touch[1]), config, noise
+    )
+    return tuple(  # type: ignore[return-value]
+        CameraTrack(
+            uv_px=uv[k],
+            velocity_px=velocity[k],
+            reach_px=reach[k],
+            weight_radius_px=rws[k],
+            background=bgs[k],
+            quick=quick[k],
+            reference=refs[k],
+            measured=_measured(blobs[k], index[k]),
+        )
+        for k in (0, 1)
     )
 
 
 def _state_from(
+    images: tuple[np.ndarray, np.ndarray],
     points: StereoPoints,
     left: Blobs,
     right: Blobs,
     previous: StereoTrackState | None,
     configs: tuple,
     noise: tuple[float, float],
+    src: list[np.ndarray] | None = None,
 ) -> StereoTrackState:
-    """The state after a full-frame search."""
-    uv_l, uv_r = points.uv_left, points.uv_right
-    vel_l = np.zeros_like(uv_l)
-    vel_r = np.zeros_like(uv_r)
-    if previous is not None and len(previous) and len(uv_l):
+    """The state after a full-frame search. src: per image, the tracked point (row of `previous`) each blob was
+    carried over from, -1 for one measured in full this frame; a carried blob keeps its row's references."""
+    uv = (points.uv_left, points.uv_right)
+    index = (points.left_index, points.right_index)
+    vel = [np.zeros_like(uv[0]), np.zeros_like(uv[1])]
+    if previous is not None and len(previous) and len(uv[0]):
         # Keep the velocity of a point that was tracked before (nearest prediction within a few px).
         pred = previous.left.uv_px + previous.left.velocity_px
-        d = np.linalg.norm(uv_l[:, None] - pred[None], axis=2)
+        d = np.linalg.norm(uv[0][:, None] - pred[None], axis=2)
         j = d.argmin(axis=1)
-        near = d[np.arange(len(uv_l)), j] < 6.0
-        vel_l[near] = uv_l[near] - previous.left.uv_px[j[near]]
-        vel_r[near] = uv_r[near] - previous.right.uv_px[j[near]]
+        near = d[np.arange(len(uv[0])), j] < 6.0
+        vel[0][near] = uv[0][near] - previous.left.uv_px[j[near]]
+        vel[1][near] = uv[1][near] - previous.right.uv_px[j[near]]
+    if src is None or previous is None:
+        src = [np.full(len(left), -1, np.int64), np.full(len(right), -1, np.int64)]
+    rows = [src[k][index[k]] for k in (0, 1)]  # per point: its tracked row in each image, -1 if new
+    fresh = [np.flatnonzero(rows[k] < 0) for k in (0, 1)]
+    tracks = list(
+        _camera_tracks(
+            images,
+            (left, right),
+            (index[0][fresh[0]], index[1][fresh[1]]),
+            (vel[0][fresh[0]], vel[1][fresh[1]]),
+            configs[0],
+            noise,
+        )
+    )
+    if previous is not None:
+        cams = (previous.left, previous.right)
+        for k in (0, 1):
+            old = np.flatnonzero(rows[k] >= 0)
+            if len(old) == 0:
+                continue
+            r = rows[k][old]
+            c, t = cams[k], tracks[k]
+            n = len(uv[k])
+
+            def place(new_rows, old_values, dtype=None, _old=old, _n=n, _fresh=fresh[k]):
+                out = np.zeros((_n,) + old_values.shape[1:], dtype or old_values.dtype)
+                out[_old] = old_values
+                out[_fresh] = new_rows
+                return out
+
+            tracks[k] = CameraTrack(
+                uv_px=uv[k],
+                velocity_px=place(t.velocity_px, uv[k][old] - c.uv_px[r]),
+                reach_px=place(t.reach_px, c.reach_px[r]),
+                weight_radius_px=place(t.weight_radius_px, c.weight_radius_px[r]),
+                background=place(t.background, c.background[r]),
+                quick=place(t.quick, c.quick[r]),
+                reference=place(t.reference, c.reference[r]),
+                measured=place(t.measured, c.measured[r]),
+            )
     return StereoTrackState(
-        left=_camera_track(left, points.left_index, vel_l),
-        right=_camera_track(right, points.right_index, vel_r),
+        left=tracks[0],
+        right=tracks[1],
         noise_left=float(noise[0]),
         noise_right=float(noise[1]),
         since_full=0,
@@ -553,12 +715,14 @@ def track_stereo(
 ) -> TrackedFrame:
     """Blobs and 3-D points of one stereo pair, searching only windows around the known markers where possible.
 
-    A window frame predicts each tracked point (last centroid plus velocity, in both images), refines the region
-    found in a window around each prediction (`detect_in_windows`: the same tests as the full detector) and
-    triangulates the pairs it already knows (epipolar, disparity, area and reprojection gates). Any point not
-    found, rejected, found twice, too fast or failing a gate makes it a full-frame frame (`detect_blobs` +
-    `match_and_triangulate`) instead, as do the schedule (`windows.full_every`, or `full_every_missing` while
-    fewer than `expected_points` are tracked), a new config and the first frame.
+    A window frame predicts each tracked point (last centroid plus velocity, in both images) and re-measures it
+    quickly there (`check_windows`: the weighted centroid over its last weighting disc, accepted when its light,
+    size and shape match its last full measurement); the others, and markers expected where hints put them, are
+    refined in full in windows (`detect_in_windows`: the same tests as the full detector). The pairs it already
+    knows are triangulated (epipolar, disparity, area and reprojection gates). Any point not found, rejected, found
+    twice, too fast or failing a gate makes it a full-frame frame (`detect_blobs` + `match_and_triangulate`)
+    instead, as do the schedule (`windows.full_every`, or `full_every_missing` while fewer than `expected_points`
+    are tracked), a new config and the first frame.
 
     Args:
         rig: the stereo rig.
@@ -598,25 +762,196 @@ def track_stereo(
         ):
             reason = "fast"
     t0 = time.perf_counter()
+    images = (left, right)
+    quick = None
+    if not reason or reason in ("schedule", "missing"):
+        quick = _quick(images, state, blobs, windows)
     if not reason:
-        frame = _window_frame(rig, left, right, state, blobs, stereo, windows, configs, hints_mm, t0)
+        frame = _window_frame(rig, left, right, state, blobs, stereo, windows, configs, hints_mm, t0, quick)
         if frame is not None:
             return frame
     reason = reason or "lost"
-    t0 = time.perf_counter()
-    bl, br = detect_blobs(left, blobs), detect_blobs(right, blobs)
+    return _full_frame(rig, images, state, quick, blobs, stereo, configs, reason, t0)
+
+
+def _full_frame(
+    rig: StereoRig,
+    images: tuple[np.ndarray, np.ndarray],
+    state: StereoTrackState | None,
+    quick: _Quick | None,
+    blobs: BlobConfig,
+    stereo: StereoConfig,
+    configs: tuple,
+    reason: str,
+    t0: float,
+) -> TrackedFrame:
+    """The full-frame search of `track_stereo`: every candidate region of both images refined, matched and
+    triangulated. Tracked points re-measured quickly this frame (`quick`) are not measured again: the candidates
+    they explain are skipped (`detect_frames(known=...)`), they join the matching with their quick centroids and
+    keep their references; everything else (new and returning markers, the lost ones, nuisances) is refined in
+    full."""
+    carried: list[np.ndarray] = [np.zeros(0, np.int64), np.zeros(0, np.int64)]
+    known = None
+    if quick is not None and state is not None and quick.accept.any():
+        cams = (state.left, state.right)
+        for k in (0, 1):
+            rows = np.flatnonzero(quick.accept[k])
+            uv = quick.check.centroids_px[rows + k * len(state)]
+            if len(rows) > 1:  # two windows that converged onto one spot carry neither
+                d = np.linalg.norm(uv[:, None] - uv[None], axis=2)
+                np.fill_diagonal(d, np.inf)
+                clear = d.min(axis=1) > 1.0
+                rows, uv = rows[clear], uv[clear]
+            carried[k] = rows
+        known = tuple(
+            np.column_stack(
+                [quick.check.centroids_px[carried[k] + k * len(state)], cams[k].weight_radius_px[carried[k]]]
+            )
+            for k in (0, 1)
+        )
+    found = detect_frames(images, blobs, known=known)
+    noise = (found[0].noise_sigma, found[1].noise_sigma)
+    if known is not None:
+        cams = (state.left, state.right)
+        merged, src = [], []
+        for k in (0, 1):
+            new = found[k]
+            if len(new) and len(
+                carried[k]
+            ):  # a region already measured, reached again from a candidate nearby
+                d = np.linalg.norm(new.centroids_px[:, None] - known[k][None, :, :2], axis=2).min(axis=1)
+                new = _take(new, np.flatnonzero(d > 1.0))
+            old = _quick_blobs(quick, cams, k, carried[k], noise[k])
+            merged.append(_concat(old, new))
+            src.append(np.concatenate([carried[k], np.full(len(new), -1, np.int64)]))
+        bl, br = merged
+    else:
+        bl, br = found
+        src = [np.full(len(bl), -1, np.int64), np.full(len(br), -1, np.int64)]
     t1 = time.perf_counter()
     points = match_and_triangulate(rig, bl, br, stereo)
-    new = _state_from(points, bl, br, state, configs, (bl.noise_sigma, br.noise_sigma))
+    new_state = _state_from(images, points, bl, br, state, configs, noise, src)
     t2 = time.perf_counter()
-    return TrackedFrame(bl, br, points, new, True, reason, (t1 - t0) * 1e3, (t2 - t1) * 1e3)
+    return TrackedFrame(
+        bl,
+        br,
+        points,
+        new_state,
+        True,
+        reason,
+        (t1 - t0) * 1e3,
+        (t2 - t1) * 1e3,
+        quick=sum(len(c) for c in carried),
+    )
 
 
-# A marker re-measured quickly is accepted when its light and area are this close to its last full measurement
-# (a needle creeping in front of it, a neighbour moving close or a change of brightness makes them differ, and the
-# marker is measured in full again).
-_QUICK_WEIGHT = 0.05
-_QUICK_AREA = 0.08
+def _take(b: Blobs, rows: np.ndarray) -> Blobs:
+    """Blobs rows of b (its rejected regions kept)."""
+    return Blobs.trusted(
+        **{f: getattr(b, f)[rows] if f != "noise_sigma" else b.noise_sigma for f in _FIELDS},
+        rejected=b.rejected,
+    )
+
+
+def _concat(a: Blobs, b: Blobs) -> Blobs:
+    """a's blobs then b's (b's rejected regions and noise)."""
+    return Blobs.trusted(
+        **{
+            f: np.concatenate([getattr(a, f), getattr(b, f)]) if f != "noise_sigma" else b.noise_sigma
+            for f in _FIELDS
+        },
+        rejected=b.rejected,
+    )
+
+
+_FIELDS = (
+    "centroids_px",
+    "area_px",
+    "circularity",
+    "fill",
+    "radius_px",
+    "touching",
+    "peak",
+    "background",
+    "inertia_ratio",
+    "weight_radius_px",
+    "asymmetry",
+    "weight_sum",
+    "background_slope",
+    "noise_sigma",
+)
+
+
+# Columns of a window frame's per-marker table (see _window_frame).
+_C_U, _C_V, _C_AREA, _C_CIRC, _C_FILL, _C_RAD, _C_INERTIA, _C_ASYM, _C_PEAK, _C_BG, _C_RW, _C_WS = range(12)
+
+
+@dataclass(frozen=True)
+class _Quick:
+    """The quick re-measurement of every tracked point in both images (`_quick`)."""
+
+    check: WindowCheck  # 2M windows: the left image's M, then the right's
+    accept: np.ndarray  # (2, M) bool: matches its last full measurement
+    pred: list  # per image (M, 2) predictions
+    search: list  # per image (M,) search radii, px
+
+
+def _quick(
+    images: tuple[np.ndarray, np.ndarray], state: StereoTrackState, blobs: BlobConfig, windows: WindowConfig
+) -> _Quick:
+    """Re-measure every tracked point quickly at its prediction (both images in one batch) and accept those whose
+    light, spread, anisotropy and coma match their last full measurement."""
+    m = len(state)
+    cams = (state.left, state.right)
+    pred = [c.uv_px + c.velocity_px for c in cams]
+    search = [windows.search_px + 0.5 * np.hypot(*c.velocity_px.T) for c in cams]
+    q = check_windows(
+        images,
+        np.repeat(np.array([0, 1]), m),
+        np.vstack(pred),
+        np.concatenate([cams[0].weight_radius_px, cams[1].weight_radius_px]),
+        np.vstack([cams[0].background, cams[1].background]),
+        blobs,
+        noise_sigmas=(state.noise_left, state.noise_right),
+    )
+    ref = np.vstack([cams[0].reference, cams[1].reference])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        accept = (
+            q.whole
+            & np.concatenate([cams[0].quick, cams[1].quick])
+            & (np.abs(q.weight_sum / ref[:, 0] - 1.0) <= _QUICK_WEIGHT)
+            & (np.abs(q.spread_px2 / ref[:, 1] - 1.0) <= _QUICK_SPREAD)
+            & (np.abs(np.hypot(*q.anisotropy.T) - ref[:, 2]) <= _QUICK_ANISOTROPY)
+            & (np.abs(q.coma - ref[:, 3]) <= _QUICK_COMA)
+            & (q.peak - q.background >= blobs.min_peak_contrast)
+        )
+    return _Quick(q, accept.reshape(2, m), pred, search)
+
+
+def _quick_blobs(
+    quick: _Quick, cams: tuple[CameraTrack, CameraTrack], k: int, rows: np.ndarray, noise: float
+) -> Blobs:
+    """Blobs of tracked points `rows` of image k as re-measured quickly (shape fields from their last full
+    measurement)."""
+    m = len(cams[0])
+    q, c = quick.check, cams[k]
+    sel = rows + k * m
+    return Blobs.trusted(
+        centroids_px=q.centroids_px[sel],
+        area_px=c.measured[rows, 0],
+        circularity=c.measured[rows, 1],
+        fill=c.measured[rows, 2],
+        radius_px=c.measured[rows, 3],
+        touching=np.zeros(len(rows), bool),
+        peak=q.peak[sel],
+        background=q.background[sel],
+        inertia_ratio=c.measured[rows, 4],
+        weight_radius_px=c.weight_radius_px[rows],
+        asymmetry=c.measured[rows, 5],
+        weight_sum=q.weight_sum[sel],
+        background_slope=c.background[rows, 3:5],
+        noise_sigma=noise,
+    )
 
 
 def _window_frame(
@@ -630,170 +965,66 @@ def _window_frame(
     configs: tuple,
     hints_mm: np.ndarray | None,
     t0: float,
+    quick: _Quick,
 ) -> TrackedFrame | None:
     """The window frame of `track_stereo`, or None when a tracked point is lost (a full-frame search follows).
 
-    Each tracked point is first re-measured quickly in both images (`check_windows`); those whose light or area
-    moved from their last full measurement, that were touching something, fail a test, and the hinted markers
-    are measured in full (`detect_in_windows`), all in one batch."""
+    The tracked points were re-measured quickly (`quick`); those that do not match their last full measurement,
+    and the hinted markers, are measured in full (`detect_in_windows`, one batch), and get new quick
+    references."""
     m = len(state)
     cams = (state.left, state.right)
-    pred = [c.uv_px + c.velocity_px for c in cams]
-    search = [windows.search_px + 0.5 * np.linalg.norm(c.velocity_px, axis=1) for c in cams]
-    reach = [c.reach_px for c in cams]
-    slope = [c.background[:, 3:5] for c in cams]  # the background's tilt from the last full measurement
+    images = (left, right)
     noise = (state.noise_left, state.noise_right)
+    q, accept, pred, search = quick.check, quick.accept, quick.pred, quick.search
+
+    # Hinted markers: windows at their projections, clear of the tracked ones, inside both images.
     n_hint = 0
+    hint_uv = [np.zeros((0, 2)), np.zeros((0, 2))]
+    typical = 0.0
     if hints_mm is not None and len(hints_mm):
-        # Hinted markers: windows at their projections, clear of the tracked ones, inside both images.
+        typical = float(np.median(np.concatenate([cams[0].reach_px, cams[1].reach_px])))
         hp = [
             rig.project(np.asarray(hints_mm, dtype=np.float64).reshape(-1, 3), camera=c)
             for c in ("left", "right")
         ]
         w, h = (float(v) for v in rig.calib.image_size)
         inside = np.all((hp[0] >= 0) & (hp[0] < (w, h)) & (hp[1] >= 0) & (hp[1] < (w, h)), axis=1)
-        typical = float(np.median(np.concatenate(reach))) if m else 12.0
-        if m:
-            for k in (0, 1):
-                inside &= np.linalg.norm(hp[k][:, None] - pred[k][None], axis=2).min(axis=1) > typical
-        n_hint = int(inside.sum())
-        if n_hint:
-            for k in (0, 1):
-                pred[k] = np.vstack([pred[k], hp[k][inside]])
-                reach[k] = np.concatenate([reach[k], np.full(n_hint, typical)])
-                search[k] = np.concatenate([search[k], np.full(n_hint, 2.0 * windows.search_px)])
-                typical_slope = np.median(slope[k], axis=0) if m else np.zeros(2)
-                slope[k] = np.vstack([slope[k], np.tile(typical_slope, (n_hint, 1))])
-    n = m + n_hint
-    images = (left, right)
-
-    # Quick re-measurement of the tracked points (both images in one batch).
-    fields_ = (
-        "centroid",
-        "area",
-        "circularity",
-        "fill",
-        "radius",
-        "peak",
-        "background",
-        "inertia",
-        "rw",
-        "asym",
-        "ws",
-    )
-    table = {f: np.full((2, n) if f != "centroid" else (2, n, 2), np.nan) for f in fields_}
-    table["slope"] = np.zeros((2, n, 2))
-    have = np.zeros((2, n), bool)
-    touching = np.zeros((2, n), bool)
-    fresh = np.zeros((2, n), bool)  # measured in full this frame (new references)
-    if m:
-        q = check_windows(
-            images,
-            np.repeat([0, 1], m),
-            np.vstack([pred[0][:m], pred[1][:m]]),
-            np.concatenate([cams[0].weight_radius_px, cams[1].weight_radius_px]),
-            np.vstack([cams[0].background, cams[1].background]),
-            blobs,
-            search_px=np.concatenate([search[0][:m], search[1][:m]]),
-            noise_sigmas=noise,
-        )
         for k in (0, 1):
-            sl = slice(k * m, (k + 1) * m)
-            c = cams[k]
-            same = (
-                q.ok[sl]
-                & c.quick
-                & (np.abs(q.weight_sum[sl] / c.ref_weight - 1.0) <= _QUICK_WEIGHT)
-                & (np.abs(q.area_px[sl] / c.ref_area_px - 1.0) <= _QUICK_AREA)
-            )
-            idx = np.flatnonzero(same)
-            have[k, idx] = True
-            table["centroid"][k, idx] = q.centroids_px[sl][idx]
-            for f, src in (
-                ("area", q.area_px),
-                ("circularity", q.circularity),
-                ("fill", q.fill),
-                ("radius", q.radius_px),
-                ("peak", q.peak),
-                ("background", q.background),
-                ("inertia", q.inertia_ratio),
-                ("ws", q.weight_sum),
-            ):
-                table[f][k, idx] = src[sl][idx]
-            table["rw"][k, idx] = c.weight_radius_px[idx]
-    # Full measurement of the rest and of the hinted markers.
-    todo = [np.flatnonzero(~have[k]) for k in (0, 1)]
-    if len(todo[0]) or len(todo[1]):
-        (b0, i0), (b1, i1) = detect_in_windows(
-            images,
-            np.concatenate([np.zeros(len(todo[0]), np.int64), np.ones(len(todo[1]), np.int64)]),
-            np.vstack([pred[0][todo[0]], pred[1][todo[1]]]),
-            np.concatenate([reach[0][todo[0]], reach[1][todo[1]]]),
-            blobs,
-            search_px=np.concatenate([search[0][todo[0]], search[1][todo[1]]]),
-            noise_sigmas=noise,
-            slopes=np.vstack([slope[0][todo[0]], slope[1][todo[1]]]),
+            inside &= np.linalg.norm(hp[k][:, None] - pred[k][None], axis=2).min(axis=1) > typical
+        if inside.any():
+            # only where something bright is (a hidden marker's empty window needs no refinement)
+            lit = window_contrast(
+                images,
+                np.repeat(np.array([0, 1]), int(inside.sum())),
+                np.vstack([hp[0][inside], hp[1][inside]]),
+                2 * int(math.ceil(typical + 2.0 * windows.search_px)) + 1,
+            ).reshape(2, -1)
+            keep = np.flatnonzero(inside)[(lit >= blobs.min_peak_contrast).all(axis=0)]
+            n_hint = len(keep)
+            hint_uv = [hp[0][keep], hp[1][keep]]
+
+    fresh: list[tuple[Blobs, np.ndarray]] = []
+    if n_hint == 0 and accept.all():
+        # Every tracked point accepted from its quick re-measurement (the common case): no table.
+        t1 = time.perf_counter()
+        win = np.arange(m)
+        bl, br = (_quick_blobs(quick, cams, k, win, noise[k]) for k in (0, 1))
+    else:
+        bl, br, win, fresh = _measure_rest(
+            images, rig, q, accept, cams, pred, search, hint_uv, typical, blobs, windows, noise
         )
-        for k, (b, ix) in enumerate(((b0, i0), (b1, i1 - len(todo[0])))):
-            win = todo[k][ix]
-            have[k, win] = True
-            fresh[k, win] = True
-            touching[k, win] = b.touching
-            table["centroid"][k, win] = b.centroids_px
-            table["slope"][k, win] = b.background_slope
-            for f, src in (
-                ("area", b.area_px),
-                ("circularity", b.circularity),
-                ("fill", b.fill),
-                ("radius", b.radius_px),
-                ("peak", b.peak),
-                ("background", b.background),
-                ("inertia", b.inertia_ratio),
-                ("rw", b.weight_radius_px),
-                ("asym", b.asymmetry),
-                ("ws", b.weight_sum),
-            ):
-                table[f][k, win] = src
-    t1 = time.perf_counter()
-    if not have[:, :m].all():
-        return None
-    # each region near its prediction (tracked points must be; hinted ones are dropped otherwise)
-    near = np.ones((2, n), bool)
-    for k in (0, 1):
-        d = np.linalg.norm(table["centroid"][k] - pred[k], axis=1)
-        near[k] = have[k] & (d <= search[k] + 2.0)
-    if not near[:, :m].all():
-        return None
-    win = np.flatnonzero(near[0] & near[1])
-    blobs_lr = []
-    for k in (0, 1):
-        blobs_lr.append(
-            Blobs(
-                centroids_px=table["centroid"][k, win],
-                area_px=table["area"][k, win],
-                circularity=table["circularity"][k, win],
-                fill=table["fill"][k, win],
-                radius_px=table["radius"][k, win],
-                touching=touching[k, win],
-                peak=table["peak"][k, win],
-                background=table["background"][k, win],
-                inertia_ratio=table["inertia"][k, win],
-                weight_radius_px=table["rw"][k, win],
-                asymmetry=table["asym"][k, win],
-                weight_sum=table["ws"][k, win],
-                background_slope=table["slope"][k, win],
-                noise_sigma=noise[k],
-            )
-        )
-    bl, br = blobs_lr
+        t1 = time.perf_counter()
+        if win is None:
+            return None
     if not (_distinct(bl.centroids_px) and _distinct(br.centroids_px)):
         return None
-    li = ri = np.arange(len(win))
     rl = rig.rectify(bl.centroids_px, camera="left")
     rr = rig.rectify(br.centroids_px, camera="right")
     dy = rl[:, 1] - rr[:, 1]
     disp = rl[:, 0] - rr[:, 0]
-    ratio = np.abs(np.log(bl.area_px / br.area_px))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.abs(np.log(bl.area_px / br.area_px))
     gates = (
         (np.abs(dy) <= stereo.max_epipolar_px)
         & (disp >= stereo.min_disparity_px)
@@ -802,28 +1033,55 @@ def _window_frame(
     )
     if not np.all(gates[win < m]):
         return None
-    points = _triangulate_assigned(rig, bl, br, li[gates], ri[gates], rl, rr, stereo)
+    idx = np.flatnonzero(gates)
+    points = _triangulate_assigned(rig, bl, br, idx, idx, rl, rr, stereo)
     kept = win[points.left_index]  # window of each point
-    if not np.isin(np.arange(m), kept).all():
+    if len(kept) < m or not (kept[:m] == np.arange(m)).all():
         return None
-    # New state: velocities of the tracked points (hinted newcomers start at rest); references from the last
-    # full measurement, renewed where this frame measured in full.
+    # New state: tracked points keep their references from the last full measurement unless measured in full
+    # now; hinted newcomers start at rest, with references from this frame.
     tracks = []
-    for k, b, bidx in ((0, bl, points.left_index), (1, br, points.right_index)):
+    # points measured in full this frame
+    redo = [np.flatnonzero(np.isin(kept, fresh[k][1])) if fresh else np.zeros(0, np.int64) for k in (0, 1)]
+    for k, b in ((0, bl), (1, br)):
         c = cams[k]
-        old = kept < m
-        prev_uv = np.where(old[:, None], c.uv_px[np.minimum(kept, m - 1)] if m else 0.0, b.centroids_px[bidx])
-        new_track = _camera_track(b, bidx, b.centroids_px[bidx] - prev_uv)
-        keep_ref = old & ~fresh[k, kept]
-        if m and keep_ref.any():
-            src = np.minimum(kept, m - 1)
-            changes = {}
-            for f in ("ref_weight", "ref_area_px", "weight_radius_px", "reach_px", "quick", "background"):
-                cur = getattr(new_track, f)
-                sel = keep_ref if cur.ndim == 1 else keep_ref[:, None]
-                changes[f] = np.where(sel, getattr(c, f)[src], cur)
-            new_track = replace(new_track, **changes)
-        tracks.append(new_track)
+        bidx = points.left_index if k == 0 else points.right_index
+        uv = b.centroids_px[bidx]
+        prev = np.vstack([c.uv_px, uv[m:]])
+        tracks.append(
+            CameraTrack(
+                uv_px=uv,
+                velocity_px=uv - prev,
+                reach_px=np.concatenate([c.reach_px, np.zeros(len(kept) - m)]),
+                weight_radius_px=np.concatenate([c.weight_radius_px, np.zeros(len(kept) - m)]),
+                background=np.vstack([c.background, np.zeros((len(kept) - m, 5))]),
+                quick=np.concatenate([c.quick, np.zeros(len(kept) - m, bool)]),
+                reference=np.vstack([c.reference, np.zeros((len(kept) - m, 4))]),
+                measured=np.vstack([c.measured, np.zeros((len(kept) - m, 7))]),
+            )
+        )
+    if len(redo[0]) or len(redo[1]):
+        sub = _camera_tracks(
+            images,
+            (bl, br),
+            (points.left_index[redo[0]], points.right_index[redo[1]]),
+            (np.zeros((len(redo[0]), 2)), np.zeros((len(redo[1]), 2))),
+            blobs,
+            noise,
+        )
+        for k in (0, 1):
+            r = redo[k]
+            if len(r):
+                t, s = tracks[k], sub[k]
+                tracks[k] = replace(
+                    t,
+                    reach_px=_put(t.reach_px, r, s.reach_px),
+                    weight_radius_px=_put(t.weight_radius_px, r, s.weight_radius_px),
+                    background=_put(t.background, r, s.background),
+                    quick=_put(t.quick, r, s.quick),
+                    reference=_put(t.reference, r, s.reference),
+                    measured=_put(t.measured, r, s.measured),
+                )
     new = StereoTrackState(
         left=tracks[0],
         right=tracks[1],
@@ -833,12 +1091,119 @@ def _window_frame(
         configs=configs,
     )
     t2 = time.perf_counter()
-    return TrackedFrame(bl, br, points, new, False, "", (t1 - t0) * 1e3, (t2 - t1) * 1e3)
+    return TrackedFrame(
+        bl, br, points, new, False, "", (t1 - t0) * 1e3, (t2 - t1) * 1e3, quick=int(accept.sum())
+    )
+
+
+def _measure_rest(
+    images: tuple[np.ndarray, np.ndarray],
+    rig: StereoRig,
+    q,
+    accept: np.ndarray,
+    cams: tuple[CameraTrack, CameraTrack],
+    pred: list[np.ndarray],
+    search: list[np.ndarray],
+    hint_uv: list[np.ndarray],
+    typical: float,
+    blobs: BlobConfig,
+    windows: WindowConfig,
+    noise: tuple[float, float],
+):
+    """The window frame's full measurements: the tracked points not accepted quickly and the hinted markers, in
+    one batch (`detect_in_windows`). Returns (left Blobs, right Blobs, (n',) window of each blob, per image the
+    (Blobs, windows) measured in full), or (.., None, ..) when a tracked point is lost."""
+    m = len(cams[0])
+    n_hint = len(hint_uv[0])
+    n = m + n_hint
+    # The table of this frame's measurements: (2 images, n markers, columns).
+    table = np.full((2, n, 12), np.nan)
+    slope = np.zeros((2, n, 2))
+    touching = np.zeros((2, n), bool)
+    have = np.zeros((2, n), bool)
+    qc = q.centroids_px.reshape(2, m, 2)
+    for k in (0, 1):
+        a = np.flatnonzero(accept[k])
+        sl = slice(k * m, (k + 1) * m)
+        table[k, a, _C_U : _C_V + 1] = qc[k, a]
+        table[k, a, _C_AREA : _C_PEAK + 1] = cams[k].measured[a]
+        table[k, a, _C_PEAK] = q.peak[sl][a]
+        table[k, a, _C_BG] = q.background[sl][a]
+        table[k, a, _C_RW] = cams[k].weight_radius_px[a]
+        table[k, a, _C_WS] = q.weight_sum[sl][a]
+        slope[k, a] = cams[k].background[a, 3:5]
+        have[k, a] = True
+
+    todo = [np.concatenate([np.flatnonzero(~accept[k]), m + np.arange(n_hint)]) for k in (0, 1)]
+    centre = [np.vstack([pred[k], hint_uv[k]])[todo[k]] for k in (0, 1)]
+    reach = [np.concatenate([cams[k].reach_px, np.full(n_hint, typical)])[todo[k]] for k in (0, 1)]
+    srch = [np.concatenate([search[k], np.full(n_hint, 2.0 * windows.search_px)])[todo[k]] for k in (0, 1)]
+    typical_slope = [np.median(cams[k].background[:, 3:5], axis=0) for k in (0, 1)]
+    slp = [
+        np.vstack([cams[k].background[:, 3:5], np.tile(typical_slope[k], (n_hint, 1))])[todo[k]]
+        for k in (0, 1)
+    ]
+    (b0, i0), (b1, i1) = detect_in_windows(
+        images,
+        np.repeat(np.array([0, 1]), (len(todo[0]), len(todo[1]))),
+        np.vstack(centre),
+        np.concatenate(reach),
+        blobs,
+        search_px=np.concatenate(srch),
+        noise_sigmas=noise,
+        slopes=np.vstack(slp),
+    )
+    fresh = [(b0, todo[0][i0]), (b1, todo[1][i1 - len(todo[0])])]
+    for k, (b, win) in enumerate(fresh):
+        have[k, win] = True
+        touching[k, win] = b.touching
+        table[k, win, _C_U] = b.centroids_px[:, 0]
+        table[k, win, _C_V] = b.centroids_px[:, 1]
+        table[k, win, _C_AREA : _C_PEAK + 1] = _measured(b, np.arange(len(b)))
+        table[k, win, _C_BG] = b.background
+        table[k, win, _C_RW] = b.weight_radius_px
+        table[k, win, _C_WS] = b.weight_sum
+        slope[k, win] = b.background_slope
+    none = (Blobs.empty(), Blobs.empty(), None, fresh)
+    if not have[:, :m].all():
+        return none
+    # each region near its prediction (tracked points must be; hinted ones are dropped otherwise)
+    near = have.copy()
+    for k in (0, 1):
+        p = np.vstack([pred[k], hint_uv[k]])
+        lim = np.concatenate([search[k], np.full(n_hint, 2.0 * windows.search_px)]) + 2.0
+        near[k] &= np.hypot(*(table[k, :, _C_U : _C_V + 1] - p).T) <= lim
+    if not near[:, :m].all():
+        return none
+    win = np.flatnonzero(near[0] & near[1])
+    bl, br = (
+        Blobs.trusted(
+            centroids_px=table[k, win, _C_U : _C_V + 1],
+            area_px=table[k, win, _C_AREA],
+            circularity=table[k, win, _C_CIRC],
+            fill=table[k, win, _C_FILL],
+            radius_px=table[k, win, _C_RAD],
+            touching=touching[k, win],
+            peak=table[k, win, _C_PEAK],
+            background=table[k, win, _C_BG],
+            inertia_ratio=table[k, win, _C_INERTIA],
+            weight_radius_px=table[k, win, _C_RW],
+            asymmetry=table[k, win, _C_ASYM],
+            weight_sum=table[k, win, _C_WS],
+            background_slope=slope[k, win],
+            noise_sigma=noise[k],
+        )
+        for k in (0, 1)
+    )
+    return bl, br, win, fresh
+
+
+def _put(a: np.ndarray, rows: np.ndarray, values: np.ndarray) -> np.ndarray:
+    out = a.copy()
+    out[rows] = values
+    return out
 
 
 def _distinct(uv: np.ndarray, min_px: float = 1.0) -> bool:
-    if len(uv) < 2:
-        return True
-    d = np.linalg.norm(uv[:, None] - uv[None], axis=2)
-    d[np.diag_indices(len(uv))] = np.inf
-    return bool(d.min() > min_px)
+    """No two of the points (N, 2) closer than min_px."""
+    return len(uv) < 2 or bool(pdist(uv).min() > min_px)
