@@ -401,16 +401,27 @@ def _check_image(image: np.ndarray) -> None:
 
 
 @lru_cache(maxsize=8)
-def _grid_design(gh: int, gw: int) -> np.ndarray:
+def _grid_design(gh: int, gw: int) -> tuple[np.ndarray, np.ndarray]:
     # Quadratic surface a + b x + c y + d x^2 + e y^2 + f x y on the grid (x, y scaled to -1..1): a linear
-    # gradient and a radial vignetting are both exactly of this form.
+    # gradient and a radial vignetting are both exactly of this form. Returned with its transpose (contiguous).
     y, x = np.mgrid[0:gh, 0:gw].astype(np.float64)
     x = 2.0 * x / max(gw - 1, 1) - 1.0
     y = 2.0 * y / max(gh - 1, 1) - 1.0
     x, y = x.ravel(), y.ravel()
     out = np.stack([np.ones_like(x), x, y, x * x, y * y, x * y], axis=1)
+    out_t = np.ascontiguousarray(out.T)
     out.setflags(write=False)
-    return out
+    out_t.setflags(write=False)
+    return out, out_t
+
+
+def _int_median(values: np.ndarray) -> float:
+    """np.median of non-negative integers below 65536 (gray levels, their differences), from their histogram."""
+    v = values.ravel()
+    counts = np.cumsum(np.bincount(v))
+    n = len(v)
+    lo, hi = np.searchsorted(counts, [(n - 1) // 2 + 1, n // 2 + 1])
+    return 0.5 * float(lo + hi)
 
 
 def frame_stats(image: np.ndarray, config: BlobConfig = BlobConfig()) -> tuple[FrameStats, np.ndarray | None]:
@@ -433,23 +444,24 @@ def frame_stats(image: np.ndarray, config: BlobConfig = BlobConfig()) -> tuple[F
     diff = grid[:, :k].astype(np.int16) - nxt[:, :k]
     # Neighbouring-pixel differences: sigma * sqrt(2) for noise, ~0 for a smooth background, large only on the
     # few grid points that fall on a marker's edge (the median ignores them).
-    sigma = max(float(np.median(np.abs(diff))) * 1.4826 / math.sqrt(2.0), 0.5) if diff.size else 0.5
+    sigma = max(_int_median(np.abs(diff)) * 1.4826 / math.sqrt(2.0), 0.5) if diff.size else 0.5
     seed = max(float(config.seed_contrast), float(config.seed_sigmas) * sigma)
-    g = grid.astype(np.float64).ravel()
     gh, gw = grid.shape
     if gh >= 4 and gw >= 4:
-        design = _grid_design(gh, gw)
-        keep = g <= np.median(g) + 3.0 * sigma + 0.5 * seed
+        design, design_t = _grid_design(gh, gw)
+        g = grid.astype(np.float64).ravel()
+        keep = g <= _int_median(grid) + 3.0 * sigma + 0.5 * seed
         for _ in range(2):
-            sub_design = design[keep]
-            coef = np.linalg.solve(sub_design.T @ sub_design + 1e-9 * np.eye(6), sub_design.T @ g[keep])
+            wt = design_t * keep  # the normal equations of the points kept (no copy of the design)
+            coef = np.linalg.solve(wt @ design + 1e-9 * np.eye(6), wt @ g)
             fit = design @ coef
             keep = g <= fit + 3.0 * sigma + 0.25 * seed
         coarse = fit.reshape(gh, gw)
-        background = float(np.median(fit))
+        mid = np.partition(fit, ((len(fit) - 1) // 2, len(fit) // 2))
+        background = float(0.5 * (mid[(len(fit) - 1) // 2] + mid[len(fit) // 2]))  # the median
         span = float(coarse.max() - coarse.min())
     else:
-        coarse, background, span = None, float(np.median(g)), 0.0
+        coarse, background, span = None, _int_median(grid), 0.0
     shape_info = {}
     if coarse is not None:
         # grid index i <-> pixel step/2 + step*i; x = 2 i / (gw - 1) - 1
@@ -544,21 +556,29 @@ def _asymmetry(ww: np.ndarray, ux: np.ndarray, uy: np.ndarray, sigma: np.ndarray
     nx, ny = np.floor(2.0 * ux).astype(np.int64), np.floor(2.0 * uy).astype(np.int64)
     fx, fy = (2.0 * ux - nx).astype(np.float32), (2.0 * uy - ny).astype(np.float32)
     pad = int(np.max(np.abs(np.concatenate([nx, ny]) - (size - 1)), initial=0)) + 2
-    padded = np.zeros((k, size + 2 * pad, size + 2 * pad), np.float32)
+    side = size + 2 * pad
+    padded = np.zeros((k, side, side), np.float32)
     padded[:, pad : pad + size, pad : pad + size] = ww[:, ::-1, ::-1]
-    views = np.lib.stride_tricks.sliding_window_view(padded, (size + 1, size + 1), axis=(1, 2))
+    s0, s1, s2 = padded.strides
+    views = np.ndarray(
+        (k, side - size, side - size, size + 1, size + 1), np.float32, padded, 0, (s0, s1, s2, s1, s2)
+    )
     g = views[np.arange(k), size + pad - 2 - ny, size + pad - 2 - nx]  # g[i + 1, j + 1] = w(n - (i, j))
-    fx, fy = fx[:, None, None], fy[:, None, None]
-    top = g[:, 1:, 1:] + fx * (g[:, 1:, :-1] - g[:, 1:, 1:])
-    bottom = g[:, :-1, 1:] + fx * (g[:, :-1, :-1] - g[:, :-1, 1:])
-    ref = top + fy * (bottom - top)
+    # bilinear, along x then along y: ref = top + fy (bottom - top), top/bottom = a + fx (b - a)
+    hx = g[:, :, :-1] - g[:, :, 1:]
+    hx *= fx[:, None, None]
+    hx += g[:, :, 1:]
+    ref = hx[:, :-1, :] - hx[:, 1:, :]
+    ref *= fy[:, None, None]
+    ref += hx[:, 1:, :]
     ref -= ww
     diff2 = np.einsum("kij,kij->k", ref, ref)
     ref += ww
     gx = ww[:, :, 2:] - ww[:, :, :-2]
     gy = ww[:, 2:, :] - ww[:, :-2, :]
     grad2 = np.einsum("kij,kij->k", gx, gx) + np.einsum("kij,kij->k", gy, gy)
-    active = np.count_nonzero((ww + ref).reshape(k, -1), axis=1)
+    ref += ww
+    active = np.count_nonzero(ref.reshape(k, -1), axis=1)
     allowance = (2.0 * sigma * sigma) * active + np.float32(0.05) * grad2
     return diff2 / np.maximum(allowance, 1e-6)
 
@@ -585,8 +605,7 @@ class _Shape:
     area: np.ndarray
     cx: np.ndarray
     cy: np.ndarray
-    col: np.ndarray  # (K, S) per-column sums
-    row: np.ndarray  # (K, S) per-row sums
+    edges: np.ndarray  # (K, 4) bool: the region reaches the window's left, right, top, bottom edge
     ex: np.ndarray  # (K, S) column offsets from the centroid
     ey: np.ndarray  # (K, S) row offsets
     d2: np.ndarray  # (K, S, S) squared distances from the centroid
@@ -594,42 +613,72 @@ class _Shape:
     circularity: np.ndarray
     radius: np.ndarray
     fill: np.ndarray
+    coma: np.ndarray  # |sum |z|^2 z| / (A r^3), r = sqrt(A / pi): third-moment lopsidedness (0 if symmetric)
 
 
 def _shape(mask: np.ndarray, coord: np.ndarray, ones: np.ndarray) -> _Shape:
     """Area, centroid, second moments (+1/12 per pixel: pixels are squares), inertia ratio, polar-moment
-    circularity, enclosing radius about the centroid (to pixel edges) and fill of (K, S, S) float masks."""
-    k = len(mask)
-    col = ones @ mask
-    row = mask @ ones
-    area = row.sum(axis=1)
+    circularity, enclosing radius about the centroid (to pixel edges), fill and coma of (K, S, S) float masks.
+
+    The moments up to third order come from two matrix products with the powers of the (centred) pixel
+    coordinates: sum_x m x^a for every row, then sum_y of those times y^b."""
+    k, size, _ = mask.shape
+    mid = 0.5 * (size - 1)
+    pw = _powers(size)
+    m = np.matmul((mask.reshape(k * size, size) @ pw).reshape(k, size, 4).transpose(0, 2, 1), pw).astype(
+        np.float64
+    )
+    area = m[:, 0, 0].copy()
     safe = np.maximum(area, 1.0)
-    cx = col @ coord / safe
-    cy = row @ coord / safe
-    sxx = col @ (coord * coord) / safe - cx * cx + np.float32(1.0 / 12.0)
-    syy = row @ (coord * coord) / safe - cy * cy + np.float32(1.0 / 12.0)
-    sxy = np.einsum("ki,i->k", mask @ coord, coord) / safe - cx * cy
+    m /= safe[:, None, None]
+    ux, uy = m[:, 1, 0], m[:, 0, 1]  # about the window's middle
+    sxx = m[:, 2, 0] - ux * ux + 1.0 / 12.0
+    syy = m[:, 0, 2] - uy * uy + 1.0 / 12.0
+    sxy = m[:, 1, 1] - ux * uy
     tr = sxx + syy
     disc = np.sqrt(np.maximum((sxx - syy) ** 2 + 4.0 * sxy * sxy, 0.0))
     inertia = np.where(tr > 0, (tr - disc) / np.maximum(tr + disc, 1e-9), 0.0)
-    circularity = area / np.maximum(np.float32(2.0 * math.pi) * tr, 1e-9)
+    circularity = area / np.maximum(2.0 * math.pi * tr, 1e-9)
+    # sum |z|^2 z about the centroid, per unit area: (mu30 + mu12, mu21 + mu03)
+    r2 = ux * ux + uy * uy
+    mx = (
+        m[:, 3, 0] + m[:, 1, 2] - ux * (3.0 * m[:, 2, 0] + m[:, 0, 2]) - 2.0 * uy * m[:, 1, 1] + 2.0 * ux * r2
+    )
+    my = (
+        m[:, 0, 3] + m[:, 2, 1] - uy * (3.0 * m[:, 0, 2] + m[:, 2, 0]) - 2.0 * ux * m[:, 1, 1] + 2.0 * uy * r2
+    )
+    r_half = np.sqrt(area / math.pi)
+    coma = np.hypot(mx, my) / np.maximum(r_half, 1.0) ** 3
+    cx = (ux + mid).astype(np.float32)
+    cy = (uy + mid).astype(np.float32)
     ex = coord[None, :] - cx[:, None]
     ey = coord[None, :] - cy[:, None]
     d2 = (ex * ex)[:, None, :] + (ey * ey)[:, :, None]
     radius = np.sqrt((d2 * mask).reshape(k, -1).max(axis=1)) + 0.5
-    fill = np.minimum(area / (np.float32(math.pi) * radius * radius), 1.0)
-    return _Shape(area, cx, cy, col, row, ex, ey, d2, inertia, circularity, radius, fill)
-
-
-def _coma(mask: np.ndarray, sh: _Shape) -> np.ndarray:
-    """(K,) |sum |z|^2 z| / (A r^3) of masks about their centroids (0 for a point-symmetric region): with
-    z = ex + i ey, sum |z|^2 z = sum_j col_j ex_j^3 + sum_i ey_i^2 (sum_j m_ij ex_j), and alike for y."""
-    own_ex = np.einsum("kij,kj->ki", mask, sh.ex)
-    own_ey = np.einsum("kij,ki->kj", mask, sh.ey)
-    mx = np.einsum("kj,kj->k", sh.col, sh.ex**3) + np.einsum("ki,ki->k", sh.ey * sh.ey, own_ex)
-    my = np.einsum("ki,ki->k", sh.row, sh.ey**3) + np.einsum("kj,kj->k", sh.ex * sh.ex, own_ey)
-    r_half = np.sqrt(sh.area / np.float32(math.pi))
-    return np.hypot(mx, my) / (np.maximum(sh.area, 1.0) * np.maximum(r_half, 1.0) ** 3)
+    fill = np.minimum(area / (math.pi * radius * radius), 1.0)
+    edges = np.stack(
+        [
+            mask[:, :, 0].any(axis=1),
+            mask[:, :, -1].any(axis=1),
+            mask[:, 0, :].any(axis=1),
+            mask[:, -1, :].any(axis=1),
+        ],
+        axis=1,
+    )
+    return _Shape(
+        area.astype(np.float32),
+        cx,
+        cy,
+        edges,
+        ex,
+        ey,
+        d2,
+        inertia.astype(np.float32),
+        circularity.astype(np.float32),
+        radius.astype(np.float32),
+        fill.astype(np.float32),
+        coma,
+    )
 
 
 def _weighted_mean(
@@ -734,7 +783,10 @@ def _refine(
         bright = sub >= (np.float32(config.cut_fraction) * np.maximum(contrast, 1.0))[:, None, None]
     # Connected regions of all windows at once, side by side with an empty column between windows
     # (4-connected, so a thin dark bar across a spot splits it).
-    n_labels, labels = cv2.connectedComponents(_wide(bright.view(np.uint8), pad=1), connectivity=4)
+    n_labels, labels, cc_stats, cc_centres = cv2.connectedComponentsWithStats(
+        _wide(bright.view(np.uint8), pad=1), connectivity=4
+    )
+    label_window = cc_stats[:, cv2.CC_STAT_LEFT] // (size + 1)  # the window each region is in
     labels = _unwide(labels, k, pad=1)
     # The region is the one at the peak (any labelled pixel of its 3x3 neighbourhood).
     nby = np.clip(py[:, None] + _NB[None, :, 0], 0, size - 1)
@@ -747,13 +799,12 @@ def _refine(
 
     # Shape of the region: area, second moments, enclosing radius.
     sh = _shape(ownf, coord, ones)
-    area, cx, cy, col, row = sh.area, sh.cx, sh.cy, sh.col, sh.row
+    area, cx, cy = sh.area, sh.cx, sh.cy
     inertia, circularity, radius, fill = sh.inertia, sh.circularity, sh.radius, sh.fill
     ex, ey, d2 = sh.ex, sh.ey, sh.d2
     img_left, img_right = x0 == 0, x0 + size == w
     img_top, img_bottom = y0 == 0, y0 + size == h
-    e_left, e_right = col[:, 0] > 0, col[:, -1] > 0
-    e_top, e_bottom = row[:, 0] > 0, row[:, -1] > 0
+    e_left, e_right, e_top, e_bottom = sh.edges.T
     border = found & (
         (e_left & img_left) | (e_right & img_right) | (e_top & img_top) | (e_bottom & img_bottom)
     )
@@ -784,42 +835,27 @@ def _refine(
     )
     # The centroid stage only for regions that pass the shape tests (and are whole in their window).
     passing = (_reasons(out, config) == "") & ~cut_by_window
+    is_own = np.zeros(n_labels, bool)
+    is_own[own_label[found]] = True
+    is_own[0] = True  # the dark pixels and the columns between windows
+    has_other = np.bincount(label_window[~is_own], minlength=k) > 0  # windows holding another region
     if spawn is not None and n_labels > k + 1 and passing.any():
         # Other regions in the windows of regions that pass (two markers merged into one candidate; glare's
-        # lobes are not candidates of their own): their sizes and centroids.
-        pw = np.flatnonzero(passing)
-        others = labels[pw] * ~own[pw]
-        busy = others.reshape(len(pw), -1).any(axis=1)
-        pw, others = pw[busy], others[busy]
-        lab = labels[pw]
-        flat_lab = others.ravel()
-        size_of = np.bincount(flat_lab, minlength=n_labels).astype(np.float64)
-        size_of[0] = 0
-        big = np.flatnonzero(size_of >= max(config.min_area_px, 1.0))
-        if len(big) and len(pw):
-            xs = np.broadcast_to(
-                coord[None, None, :] + x0[pw, None, None].astype(np.float32), lab.shape
-            ).ravel()
-            ys = np.broadcast_to(
-                coord[None, :, None] + y0[pw, None, None].astype(np.float32), lab.shape
-            ).ravel()
-            sx = np.bincount(flat_lab, weights=xs, minlength=n_labels)
-            sy = np.bincount(flat_lab, weights=ys, minlength=n_labels)
-            win_of = np.repeat(pw, size * size)
-            first = np.full(n_labels, -1)
-            first[flat_lab[::-1]] = win_of[::-1]
-            for lb in big:
-                u, v, r = sx[lb] / size_of[lb], sy[lb] / size_of[lb], math.sqrt(size_of[lb] / math.pi)
-                wx, wy = u - x0[first[lb]], v - y0[first[lb]]
-                if r + 1.0 <= min(wx, wy, size - 1 - wx, size - 1 - wy):  # whole in its window, not a slice
-                    spawn.append((u, v, r + 2.0, 0 if tags is None else int(tags[first[lb]])))
+        # lobes are not candidates of their own): their sizes and centroids, from the components' statistics.
+        area_of = cc_stats[:, cv2.CC_STAT_AREA]
+        for lb in np.flatnonzero(~is_own & passing[label_window] & (area_of >= max(config.min_area_px, 1.0))):
+            win = int(label_window[lb])
+            wx, wy = cc_centres[lb, 0] - win * (size + 1), cc_centres[lb, 1]
+            r = math.sqrt(area_of[lb] / math.pi)
+            if r + 1.0 <= min(wx, wy, size - 1 - wx, size - 1 - wy):  # whole in its window, not a slice
+                spawn.append((x0[win] + wx, y0[win] + wy, r + 2.0, 0 if tags is None else int(tags[win])))
     go = np.flatnonzero(passing)
     if len(go) == 0:
         return out
     if len(go) < k:
         sh = _Shape(**{f: v[go] for f, v in vars(sh).items()})
         sub, own, ownf, labels, d2 = sub[go], own[go], ownf[go], labels[go], d2[go]
-        ex, ey, cx, cy, col, row = ex[go], ey[go], cx[go], cy[go], col[go], row[go]
+        ex, ey, cx, cy = ex[go], ey[go], cx[go], cy[go]
         contrast, area, sigma = contrast[go], area[go], sigma[go]
         b0, gx, gy = b0[go], gx[go], gy[go]
     kk = len(go)
@@ -835,12 +871,12 @@ def _refine(
 
     # Other bright regions, specks of noise aside (a 2x2 opening removes them), and how near the nearest is
     # (only windows that hold another region at all pay for this).
-    other = labels > 0
-    other ^= own
+    crowded = np.flatnonzero(has_other[go])
+    other = np.zeros_like(own)
     near_other = np.full(kk, np.inf, np.float32)
     other_big = np.zeros_like(own)
-    crowded = np.flatnonzero(other.reshape(kk, -1).any(axis=1))
     if len(crowded):
+        other[crowded] = (labels[crowded] > 0) ^ own[crowded]
         ob = _unwide(
             cv2.morphologyEx(_wide(other[crowded].view(np.uint8)), cv2.MORPH_OPEN, _SQUARE2), len(crowded)
         )
@@ -908,7 +944,7 @@ def _refine(
     # - asymmetry: the weights against their point reflection about the centroid (bilinear), squared
     #   differences over the noise (2 sigma^2 per pixel) plus an allowance for interpolating across steep edges
     #   (0.2 |grad w|^2): a cut through the soft edge only, where the core stays whole.
-    coma = _coma(ownf, sh)
+    coma = sh.coma
     asymmetry = _asymmetry(ww, lux, luy, sigma)
     touching |= (coma > config.max_coma) | (asymmetry > config.max_asymmetry)
 

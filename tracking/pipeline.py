@@ -15,12 +15,11 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
-from scipy.spatial.distance import cdist
 
 from mri.model import PatientModel
 from tracking.blobs import BlobConfig, Blobs
 from tracking.labelling import LabelConfig, LabelState, find_tool, label_markers
-from tracking.registration import BreastRegistration, fit_breast, fit_rigid
+from tracking.registration import BreastRegistration, fit_breast, fit_rigid, point_design
 from tracking.stereo import (
     StereoConfig,
     StereoPoints,
@@ -77,17 +76,25 @@ class PipelineConfig:
 @dataclass(frozen=True)
 class PipelineContext:
     """What stays fixed during a session: the stereo rig, the patient model (None: points and tool only) and
-    the tool. Distances from the surface vertices to the model markers are precomputed here."""
+    the tool. The surface vertices' part of the registration (`tracking.registration.point_design`: their
+    distances to the model markers and their coordinates) is precomputed here, so the warp is one matrix product."""
 
     rig: StereoRig
     model: PatientModel | None
     tool: ToolDefinition | None
-    surface_distances_mm: np.ndarray | None = field(default=None, init=False, repr=False)
+    surface_design: np.ndarray | None = field(default=None, init=False, repr=False)
 
     def __post_init__(self) -> None:
         if self.model is not None and self.model.surface is not None:
-            d = cdist(self.model.surface.vertices_mm, self.model.markers_mm)
-            object.__setattr__(self, "surface_distances_mm", d)
+            design = point_design(self.model.surface.vertices_mm, self.model.markers_mm)
+            object.__setattr__(self, "surface_design", design)
+
+    @property
+    def surface_distances_mm(self) -> np.ndarray | None:
+        """(V, N) distances from the surface vertices to the model markers, mm (a view of `surface_design`)."""
+        if self.surface_design is None:
+            return None
+        return self.surface_design[:, : self.surface_design.shape[1] - 4]
 
 
 @dataclass(frozen=True)
@@ -313,7 +320,7 @@ def process_frame(
 
         t0 = time.perf_counter()
         if registration is not None and config.warp_surface and model.surface is not None:
-            surface = registration.apply(model.surface.vertices_mm, distances_mm=context.surface_distances_mm)
+            surface = registration.apply_design(context.surface_design)
         stage["surface"] = _ms(t0)
 
     claimed = exclude.copy()

@@ -23,7 +23,6 @@ from dataclasses import dataclass, fields, replace
 import cv2
 import numpy as np
 from scipy.optimize import linear_sum_assignment
-from scipy.spatial.distance import pdist
 
 from tracking.blobs import (
     BlobConfig,
@@ -1206,4 +1205,10 @@ def _put(a: np.ndarray, rows: np.ndarray, values: np.ndarray) -> np.ndarray:
 
 def _distinct(uv: np.ndarray, min_px: float = 1.0) -> bool:
     """No two of the points (N, 2) closer than min_px."""
-    return len(uv) < 2 or bool(pdist(uv).min() > min_px)
+    if len(uv) < 2:
+        return True
+    du = uv[:, 0:1] - uv[:, 0]
+    dv = uv[:, 1:2] - uv[:, 1]
+    d2 = du * du + dv * dv
+    d2.flat[:: len(uv) + 1] = np.inf
+    return bool(d2.min() > min_px * min_px)

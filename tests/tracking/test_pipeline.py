@@ -46,7 +46,9 @@ def test_full_frame(frame, context):
     assert np.linalg.norm(result.tool.tip_mm - frame.truth.tip_mm) < 0.5
     assert (
         np.degrees(
-            np.arccos(np.clip(result.tool.axis @ (frame.truth.T_camera_tool[:3, :3] @ frame.tool.axis), -1, 1))
+            np.arccos(
+                np.clip(result.tool.axis @ (frame.truth.T_camera_tool[:3, :3] @ frame.tool.axis), -1, 1)
+            )
         )
         < 0.5
     )
@@ -156,6 +158,14 @@ def test_surface_precomputation_matches_direct_warp():
     assert np.allclose(reg.apply(v, distances_mm=ctx.surface_distances_mm), reg.apply(v), atol=1e-9)
     with pytest.raises(ValueError, match="distances_mm: expected shape"):
         reg.apply(v, distances_mm=ctx.surface_distances_mm[:, :5])
+    # the per-frame warp (one product with the precomputed design) gives the same surface, TPS and rigid, with a
+    # marker missing
+    for mode in ("tps", "rigid"):
+        r = fit_breast(model.markers_mm, cam, mode=mode)
+        assert r.mode == mode and not r.used[4]
+        assert np.abs(r.apply_design(ctx.surface_design) - r.apply(v)).max() < 1e-6
+    with pytest.raises(ValueError, match="design: expected shape"):
+        reg.apply_design(ctx.surface_design[:, :5])
 
 
 def test_bench_sections_report_their_figures():
