@@ -1402,10 +1402,14 @@ def _gather_wide(
 
 
 def window_contrast(
-    images: tuple[np.ndarray, ...], which: np.ndarray, centres_px: np.ndarray, size: int
+    images: tuple[np.ndarray, ...],
+    which: np.ndarray,
+    centres_px: np.ndarray,
+    size: int,
+    background: np.ndarray | None = None,
 ) -> np.ndarray:
-    """(K,) how far the brightest 3x3 mean of each S x S window rises above its darkest, gray levels: a cheap test
-    whether there is anything to refine in a window at all."""
+    """(K,) how far the brightest 3x3 mean of each S x S window rises above `background` (K,) gray levels (None:
+    above the window's darkest 3x3 mean): a cheap test whether there is anything to refine in a window at all."""
     c = np.asarray(centres_px, dtype=np.float64).reshape(-1, 2)
     n = len(c)
     if n == 0:
@@ -1413,10 +1417,9 @@ def window_contrast(
     h, w = images[0].shape
     size = int(min(size, min(h, w) - 1 + min(h, w) % 2))
     wide, _, _ = _gather_wide(images, np.asarray(which, np.int64).reshape(n), c, size)
-    s3 = cv2.blur(wide.reshape(size, n * size), (3, 3), borderType=cv2.BORDER_REPLICATE).reshape(
-        size, n, size
-    )
-    return s3.max(axis=(0, 2)).astype(np.float64) - s3.min(axis=(0, 2))
+    s3 = cv2.blur(wide.reshape(size, n * size), (3, 3), borderType=cv2.BORDER_REPLICATE).reshape(size, n, size)
+    peak = s3.max(axis=(0, 2)).astype(np.float64)
+    return peak - (s3.min(axis=(0, 2)) if background is None else np.asarray(background, np.float64))
 
 
 # How far (px) a spot may be from its prediction for the quick re-measurement (its window holds the weighting

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, field, fields, replace
 
 import cv2
 import numpy as np
@@ -484,6 +484,9 @@ class StereoTrackState:
         noise_left, noise_right: the images' noise at the last full-frame search, gray levels.
         since_full: frames since the last full-frame search (0: this state comes from one).
         configs: the (BlobConfig, StereoConfig, WindowConfig) it was made with (a change forces a full search).
+        hint_misses: (H, 3) hinted windows refined in vain: (u, v) in the left image and how many more window
+            frames a hint there is not refined again (markers merged into one region, say, stay so for a while;
+            the full-frame searches still look everywhere).
     """
 
     left: CameraTrack
@@ -492,6 +495,7 @@ class StereoTrackState:
     noise_right: float
     since_full: int
     configs: tuple = ()
+    hint_misses: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
 
     def __len__(self) -> int:
         return len(self.left.uv_px)
@@ -543,6 +547,8 @@ _QUICK_COMA = 0.025
 # A marker may be accepted quickly only if the quick measurement on the frame of its full measurement agrees with
 # the full one this closely, px (isolated spots agree to ~0.001 px).
 _QUICK_AGREE_PX = 0.02
+# A hinted window refined in vain is not refined again for this many window frames.
+_HINT_WAIT = 5.0
 
 
 def _measured(blobs: Blobs, index: np.ndarray) -> np.ndarray:
@@ -991,13 +997,20 @@ def _window_frame(
         inside = np.all((hp[0] >= 0) & (hp[0] < (w, h)) & (hp[1] >= 0) & (hp[1] < (w, h)), axis=1)
         for k in (0, 1):
             inside &= np.linalg.norm(hp[k][:, None] - pred[k][None], axis=2).min(axis=1) > typical
+        misses = state.hint_misses
+        if len(misses):  # a hint where one was refined in vain a few frames ago waits
+            d = np.linalg.norm(hp[0][:, None] - misses[None, :, :2], axis=2)
+            inside &= ~np.any(d <= 3.0, axis=1)
         if inside.any():
-            # only where something bright is (a hidden marker's empty window needs no refinement)
+            # only where something bright rises above the tracked markers' background within the hint's search
+            # radius (a hidden marker's empty window needs no refinement)
+            k_in = int(inside.sum())
             lit = window_contrast(
                 images,
-                np.repeat(np.array([0, 1]), int(inside.sum())),
+                np.repeat(np.array([0, 1]), k_in),
                 np.vstack([hp[0][inside], hp[1][inside]]),
-                2 * int(math.ceil(typical + 2.0 * windows.search_px)) + 1,
+                2 * int(math.ceil(2.0 * windows.search_px)) + 1,
+                np.repeat([float(np.median(cams[0].background[:, 0])), float(np.median(cams[1].background[:, 0]))], k_in),
             ).reshape(2, -1)
             keep = np.flatnonzero(inside)[(lit >= blobs.min_peak_contrast).all(axis=0)]
             n_hint = len(keep)
@@ -1037,6 +1050,11 @@ def _window_frame(
     kept = win[points.left_index]  # window of each point
     if len(kept) < m or not (kept[:m] == np.arange(m)).all():
         return None
+    misses = state.hint_misses
+    misses = misses[misses[:, 2] > 1] - [0.0, 0.0, 1.0] if len(misses) else misses
+    lost_hints = np.setdiff1d(m + np.arange(len(hint_uv[0])), kept) - m
+    if len(lost_hints):
+        misses = np.vstack([misses, np.column_stack([hint_uv[0][lost_hints], np.full(len(lost_hints), _HINT_WAIT)])])
     # New state: tracked points keep their references from the last full measurement unless measured in full
     # now; hinted newcomers start at rest, with references from this frame.
     tracks = []
@@ -1088,6 +1106,7 @@ def _window_frame(
         noise_right=state.noise_right,
         since_full=state.since_full + 1,
         configs=configs,
+        hint_misses=misses,
     )
     t2 = time.perf_counter()
     return TrackedFrame(

@@ -16,7 +16,17 @@ import numpy as np
 from app.report import summary_stats
 
 # Section modules in report order.
-SECTIONS: list[str] = ["segment", "optics", "labelling", "registration", "steering", "pipeline", "e2e", "observers"]
+SECTIONS: list[str] = [
+    "segment",
+    "optics",
+    "labelling",
+    "registration",
+    "steering",
+    "pipeline",
+    "e2e",
+    "latency",
+    "observers",
+]
 
 
 def time_ms(fn: Callable[[], Any], *, repeats: int, warmup: int = 3) -> np.ndarray:

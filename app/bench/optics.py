@@ -1,11 +1,17 @@
 """Bench section `optics`: blob detection and stereo matching + triangulation on a simulated 1280x720 pair
 (14 markers and 5 distractors: 2 specular streaks, 1 glare disc, 2 one-camera reflections, plus hot pixels),
-next to OpenCV's SimpleBlobDetector (default parameters) on the same images in the same run; full-frame search
-and window tracking (`tracking.stereo.track_stereo`) on a short moving sequence.
+next to OpenCV's SimpleBlobDetector (default parameters) on the same images in the same run.
 
-Also home of the appearance evaluation (`appearance_table`, `shape_ranges`): the detector's defaults on every
-marker appearance of `tracking.sim.camera.MARKER_APPEARANCES`, with the standard scene's nuisances. Print them with
-`python -m app.bench.optics table` and `python -m app.bench.optics shapes`.
+Two figures against the reference:
+- `optics_ratio_tracked_mean` / `_median`: what the system spends per frame, `tracking.stereo.track_stereo` over a
+  moving sequence of such pairs (window frames, and the full-frame search every 10th frame, included), over the
+  reference on the same frames (the aim: at most 1/20);
+- `optics_ratio`: a full-frame search of one pair with nothing tracked yet (`detect_frames` + matching), over the
+  reference on that pair.
+
+Also home of the appearance evaluation (`appearance_table`, `shape_ranges`, `quick_ranges`): the detector's
+defaults on every marker appearance of `tracking.sim.camera.MARKER_APPEARANCES`, with the standard scene's
+nuisances. Print them with `python -m app.bench.optics table`, `... shapes` and `... quick`.
 """
 
 from __future__ import annotations
@@ -21,7 +27,7 @@ import cv2
 import numpy as np
 
 from app.bench import summary, time_ms
-from tracking.blobs import BlobConfig, Blobs, detect_blobs
+from tracking.blobs import BlobConfig, Blobs, check_windows, detect_blobs, detect_frames
 from tracking.calibration import StereoCalibration, simulated_calibration
 from tracking.sim.camera import (
     MARKER_APPEARANCES,
@@ -59,11 +65,9 @@ def run(*, repeats: int, seed: int) -> dict:
     centres, radii = marker_scene(14, rng=rng, radius_mm=5.0)
     left, right = render_stereo(calib, centres, radii, rng=rng, config=SCENE)
     blob_cfg, stereo_cfg = BlobConfig(), StereoConfig()
-    bl, br = detect_blobs(left, blob_cfg), detect_blobs(right, blob_cfg)
+    bl, br = detect_frames((left, right), blob_cfg)
 
-    detection = time_ms(
-        lambda: (detect_blobs(left, blob_cfg), detect_blobs(right, blob_cfg)), repeats=repeats
-    )
+    detection = time_ms(lambda: detect_frames((left, right), blob_cfg), repeats=repeats)
     matching = time_ms(lambda: match_and_triangulate(rig, bl, br, stereo_cfg), repeats=repeats)
     detector = cv2.SimpleBlobDetector_create()
     ref_repeats = max(5, repeats // 4)  # the reference is ~10-50x slower; fewer repeats keep the bench short
@@ -74,32 +78,34 @@ def run(*, repeats: int, seed: int) -> dict:
     points = match_and_triangulate(rig, bl, br, stereo_cfg)
 
     # Window tracking over a moving sequence: every frame's detection + matching + triangulation, the full-frame
-    # searches (start, then every 10th frame) included; the reference on the same frames.
+    # searches (start, then every 10th frame) included; the reference on the same frames, interleaved.
     n_frames = max(30, min(repeats, 200))
     _, _, frames = _sequence(calib, seed, n_frames, SCENE)
-    tracked_ms, full_ms, window_ms, ref_seq = [], [], [], []
+    tracked_ms, full_ms, window_ms, ref_seq, quick = [], [], [], [], []
     state = None
-    for _ in range(2):  # the second pass is timed (caches warm)
-        tracked_ms, full_ms, window_ms = [], [], []
+    for rep in range(2):  # the second pass is timed (caches warm)
+        tracked_ms, full_ms, window_ms, ref_seq, quick = [], [], [], [], []
         state = None
-        for fl, fr in frames:
+        for k, (fl, fr) in enumerate(frames):
             t0 = time.perf_counter()
             tf = track_stereo(rig, fl, fr, state, blobs=blob_cfg, stereo=stereo_cfg)
             dt = (time.perf_counter() - t0) * 1e3
             state = tf.state
             tracked_ms.append(dt)
             (full_ms if tf.full_frame else window_ms).append(dt)
-    for fl, fr in frames[: max(5, n_frames // 4)]:
-        t0 = time.perf_counter()
-        detector.detect(fl)
-        detector.detect(fr)
-        ref_seq.append((time.perf_counter() - t0) * 1e3)
+            if not tf.full_frame:
+                quick.append(tf.quick / max(2 * len(tf.points), 1))
+            if rep == 1 and k % 4 == 0:
+                t0 = time.perf_counter()
+                detector.detect(fl)
+                detector.detect(fr)
+                ref_seq.append((time.perf_counter() - t0) * 1e3)
     ref_med = float(np.median(ref_seq))
 
     ours = detection + matching
     return {
         "stages_ms": {
-            "detection": summary(detection),
+            "detection_pair": summary(detection),
             "matching_triangulation": summary(matching),
             "reference_simpleblobdetector": summary(reference),
             "sim_render_pair": summary(render),
@@ -120,6 +126,7 @@ def run(*, repeats: int, seed: int) -> dict:
             "points": int(len(points)),
             "sequence_frames": len(frames),
             "full_frame_searches": len(full_ms),
+            "window_frames_quick_fraction": float(np.mean(quick)) if quick else float("nan"),
         },
     }
 
@@ -364,9 +371,123 @@ def format_shapes(ranges: dict[str, dict[str, tuple[float, float]]]) -> str:
     return "\n".join(lines)
 
 
+def quick_ranges(names: list[str] | None = None, *, seeds: int = 4) -> list[dict[str, Any]]:
+    """How the quick re-measurement of the window tracker (`tracking.blobs.check_windows`) behaves on every
+    appearance, next to the acceptance limits of `tracking.stereo` (_QUICK_*): per appearance, over markers moved by
+    up to 1 mm from the frame of their full measurement, the largest change of light, spread, |anisotropy| and
+    coma, and how many intact markers the limits would send to a full measurement; over markers a bar 2-5 px wide
+    cuts, how many the limits would accept (their centroid error) next to how many the full detector leaves
+    unflagged."""
+    from tracking import stereo as st
+
+    calib = simulated_calibration()
+    cfg = BlobConfig()
+    rows = []
+    for name in names or list(MARKER_APPEARANCES):
+        base = with_nuisances(replace(MARKER_APPEARANCES[name], occlusions=0))
+        change = {"light": 0.0, "spread": 0.0, "anisotropy": 0.0, "coma": 0.0}
+        intact = intact_rejected = cut = cut_accepted = full_unflagged = 0
+        cut_err: list[float] = []
+        full_err: list[float] = []
+        for seed in range(seeds):
+            rng = np.random.default_rng(seed)
+            centres, radii = marker_scene(16, rng=rng, radius_mm=EVAL_RADII_MM[seed % len(EVAL_RADII_MM)])
+            first = render_stereo_info(
+                calib, centres, radii, rng=np.random.default_rng([seed, 0]), config=base
+            )
+            b = detect_blobs(first.left, cfg)
+            bgd = np.column_stack([b.background, b.centroids_px, b.background_slope])
+
+            def measure(img, blobs=b, bg=bgd):
+                return check_windows(
+                    (img,), np.zeros(len(blobs), int), blobs.centroids_px, blobs.weight_radius_px, bg, cfg,
+                    noise_sigmas=(blobs.noise_sigma,),
+                )  # fmt: skip
+
+            q0 = measure(first.left)
+            for k in range(1, 7):
+                occ = 6 if k % 2 else 0
+                shift = (
+                    [0.8 * np.sin(k), 0.5 * np.cos(k), 0.5 * np.sin(k / 2)] if not occ else [0.0, 0.0, 0.0]
+                )
+                pair = render_stereo_info(
+                    calib, centres + shift, radii, rng=np.random.default_rng([seed, k]),
+                    config=replace(base, occlusions=occ),
+                )  # fmt: skip
+                q = measure(pair.left)
+                d_truth, j = _nearest(b.centroids_px, pair.truth_left.uv_px)
+                dl = np.abs(q.weight_sum / q0.weight_sum - 1.0)
+                ds = np.abs(q.spread_px2 / q0.spread_px2 - 1.0)
+                da = np.abs(np.hypot(*q.anisotropy.T) - np.hypot(*q0.anisotropy.T))
+                dc = np.abs(q.coma - q0.coma)
+                ok = (
+                    q.whole & (dl <= st._QUICK_WEIGHT) & (ds <= st._QUICK_SPREAD) & (da <= st._QUICK_ANISOTROPY)
+                    & (dc <= st._QUICK_COMA)
+                )  # fmt: skip
+                use = ~b.touching & (j >= 0)
+                is_cut = pair.truth_left.cut[np.maximum(j, 0)]
+                err = np.linalg.norm(q.centroids_px - pair.truth_left.uv_px[np.maximum(j, 0)], axis=1)
+                for i in np.flatnonzero(use & ~is_cut):
+                    intact += 1
+                    intact_rejected += int(not ok[i])
+                    for key, v in (("light", dl), ("spread", ds), ("anisotropy", da), ("coma", dc)):
+                        change[key] = max(change[key], float(v[i]))
+                for i in np.flatnonzero(use & is_cut):
+                    cut += 1
+                    if ok[i]:
+                        cut_accepted += 1
+                        cut_err.append(float(err[i]))
+                if occ:
+                    fb = detect_blobs(pair.left, cfg)
+                    for i in np.flatnonzero(pair.truth_left.cut & pair.truth_left.drawn):
+                        dd = np.linalg.norm(fb.centroids_px - pair.truth_left.uv_px[i], axis=1)
+                        if len(dd) and dd.min() < 3.0 and not fb.touching[dd.argmin()]:
+                            full_unflagged += 1
+                            full_err.append(float(dd.min()))
+        rows.append(
+            {
+                "name": name,
+                "max_change": change,
+                "intact": intact,
+                "intact_rejected": intact_rejected,
+                "cut": cut,
+                "cut_accepted": cut_accepted,
+                "cut_accepted_max_error_px": max(cut_err, default=0.0),
+                "full_unflagged": full_unflagged,
+                "full_unflagged_max_error_px": max(full_err, default=0.0),
+            }
+        )
+    return rows
+
+
+def format_quick(rows: list[dict[str, Any]]) -> str:
+    from tracking import stereo as st
+
+    lines = [
+        f"limits: light {st._QUICK_WEIGHT:g}, spread {st._QUICK_SPREAD:g}, |anisotropy| {st._QUICK_ANISOTROPY:g}, "
+        f"coma {st._QUICK_COMA:g}",
+        "| appearance | max change of light / spread / anisotropy / coma (intact, moved) | intact measured in full "
+        "| cut markers accepted quickly (max error px) | cut markers the full detector leaves unflagged (max error px) |",
+        "|---|---|---|---|---|",
+    ]
+    for r in rows:
+        c = r["max_change"]
+        lines.append(
+            f"| {r['name']} | {c['light']:.3f} / {c['spread']:.3f} / {c['anisotropy']:.3f} / {c['coma']:.3f} "
+            f"| {r['intact_rejected']}/{r['intact']} | {r['cut_accepted']}/{r['cut']} "
+            f"({r['cut_accepted_max_error_px']:.2f}) | {r['full_unflagged']}/{r['cut']} "
+            f"({r['full_unflagged_max_error_px']:.2f}) |"
+        )
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m app.bench.optics", description=__doc__.splitlines()[0])
-    parser.add_argument("what", choices=["table", "shapes"], help="appearance table, or shape-measure ranges")
+    parser.add_argument(
+        "what",
+        choices=["table", "shapes", "quick"],
+        help="appearance table, shape-measure ranges, or the window tracker's quick re-measurement",
+    )
     parser.add_argument("--seeds", type=int, default=4, help="scenes per appearance")
     parser.add_argument("--only", nargs="+", default=None, help="appearances (default: all)")
     args = parser.parse_args(argv)
@@ -379,6 +500,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if args.what == "table":
         print(format_table(appearance_table(args.only, seeds=args.seeds)))
+    elif args.what == "quick":
+        print(format_quick(quick_ranges(args.only, seeds=args.seeds)))
     else:
         print(format_shapes(shape_ranges(args.only, seeds=args.seeds)))
     return 0

@@ -73,7 +73,9 @@ def run(*, repeats: int, seed: int) -> dict[str, Any]:
     stages: dict[str, list[float]] = {}
 
     def once() -> None:
-        result, state[0] = process_frame(frame.left, frame.right, context=context, config=config, state=state[0])
+        result, state[0] = process_frame(
+            frame.left, frame.right, context=context, config=config, state=state[0]
+        )
         for k, v in result.stage_ms.items():
             stages.setdefault(k, []).append(v)
 
@@ -93,7 +95,9 @@ def run(*, repeats: int, seed: int) -> dict[str, Any]:
             "points": int(len(result.points.points_mm)),
             "markers_found": int(np.sum(result.labels >= 0)),
             "tool_found": result.tool is not None,
-            "lesion_error_mm": None if les is None else float(np.linalg.norm(les.estimate_mm - frame.truth.lesion_mm)),
+            "lesion_error_mm": None
+            if les is None
+            else float(np.linalg.norm(les.estimate_mm - frame.truth.lesion_mm)),
             "total_ms_median": float(np.median(stages["total"])),
             "accuracy": image_accuracy_trials(30, seed=seed),
         },

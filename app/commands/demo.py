@@ -15,6 +15,8 @@ from app.commands._serve import serve
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from tracking.sim.camera import MARKER_APPEARANCES
+
     parser.add_argument("--headless", action="store_true", help="no browser UI (scripted runs, tests, CI)")
     parser.add_argument(
         "--duration",
@@ -40,11 +42,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--observe-port", type=port_number, default=None, help="serve a view-only observer UI here"
     )
     parser.add_argument("--observe-host", default="127.0.0.1", help="observer UI bind address (e.g. 0.0.0.0)")
-    parser.add_argument("--fps", type=positive_float, default=30.0, help="simulated camera frame rate (Hz)")
+    parser.add_argument(
+        "--fps", type=positive_float, default=30.0, help="simulated camera frame rate, Hz (e.g. 30, 60 or 90)"
+    )
     parser.add_argument("--width", type=positive_int, default=1280, help="simulated camera width (px)")
     parser.add_argument("--height", type=positive_int, default=720, help="simulated camera height (px)")
     parser.add_argument(
         "--no-operator", action="store_true", help="no scripted operator: press the button yourself"
+    )
+    parser.add_argument(
+        "--marker-appearance",
+        choices=sorted(MARKER_APPEARANCES),
+        default="default",
+        metavar="NAME",
+        help=f"how the simulated camera draws the markers: {', '.join(MARKER_APPEARANCES)}",
     )
     parser.add_argument(
         "--record", type=Path, default=None, metavar="FILE.mcap", help="record the session (MCAP)"
@@ -61,6 +72,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from app.runtime.build import build_demo
     from app.runtime.session import SessionOptions
+    from app.sim.world import WorldConfig
 
     if args.host not in ("127.0.0.1", "localhost", "::1") and not args.allow_remote_control:
         raise ValueError(
@@ -88,6 +100,7 @@ def run(args: argparse.Namespace) -> int:
         height=args.height,
         operator=not args.no_operator,
         link_path=args.link,
+        world_config=WorldConfig(seed=args.seed, appearance=args.marker_appearance),
     )
     duration = args.duration if args.duration is not None else (40.0 if args.headless else None)
     code, summary = serve(

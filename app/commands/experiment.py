@@ -22,6 +22,7 @@ from app.commands._args import (
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from app.sim.world import TISSUE_MODELS, WorldConfig
     from tracking.pipeline import REGISTRATION_MODES
+    from tracking.sim.camera import MARKER_APPEARANCES
 
     parser.add_argument("--trials", type=positive_int, default=15, help="number of simulated biopsies")
     parser.add_argument("--out", required=True, help="output folder (created; files in it are replaced)")
@@ -92,6 +93,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="one study per value of one setting (noise-px, width, baseline-mm, markers, deformation-scale, "
         "camera-distance-mm): DIR/sweep.md compares them",
     )
+    parser.add_argument(
+        "--marker-appearance",
+        choices=sorted(MARKER_APPEARANCES),
+        default="default",
+        metavar="NAME",
+        help=f"how the simulated camera draws the markers: {', '.join(MARKER_APPEARANCES)}",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
 
 
@@ -106,7 +114,12 @@ def run(args: argparse.Namespace) -> int:
             results = run_sessions(list(args.sessions), registrations=registrations, progress=cb)
         return _finish(args, results, write_outputs)
 
+    import dataclasses
+
+    from app.study.trial import STUDY_WORLD
+
     config = StudyConfig(
+        world=dataclasses.replace(STUDY_WORLD, appearance=args.marker_appearance),
         trials=args.trials,
         seed=args.seed,
         noise_px=args.noise_px,

@@ -6,9 +6,10 @@ the stream or when no frame arrives within `timeout`.
 
 - `SimulatedSource`: renders a scene function's spheres through a `StereoCalibration` (tracking.sim.camera).
   Frame k is rendered from `scene_fn(k / fps, k)` with a generator seeded by (seed, k), so a frame's content
-  depends only on the seed and its index. In real time it paces itself to `fps` and, like a camera whose
-  consumer is slow, skips the frames it is late for (counted in `dropped`); `frame_drop_probability` simulates
-  frames the camera itself loses.
+  depends only on the seed and its index. In real time it paces itself to `fps` (30, 60 and 90 Hz are the rates of
+  common IR stereo cameras; any rate works) with the camera's exposure-to-delivery time `readout_s`, and, like a
+  camera whose consumer is slow, skips the frames it is late for (counted in `dropped`); `frame_drop_probability`
+  simulates frames the camera itself loses.
 - `FolderSource`: `left*`/`right*` image pairs matched by suffix, in name order (or a left/right video pair).
 - `VideoCaptureSource`: `cv2.VideoCapture` (a device index or a video file): one side-by-side stream (the
   StereoPi layout, left half = left camera) or two streams.
@@ -81,10 +82,19 @@ def _gray(image: np.ndarray) -> np.ndarray:
 class SimulatedSource:
     """Simulated IR stereo camera (see module docstring).
 
+    The camera model (real time): frame k is exposed at t_k = t_start + k / fps (its `t_capture`) and delivered at
+    t_k + readout_s, the camera's readout (default 1 ms: a global-shutter sensor on a fast interface). So that it
+    can be delivered then, the source renders it shortly before: the render starts when it is expected to end at
+    t_k + readout_s (a running estimate of the render time), shows the scene at world time t_k, and takes the
+    device's motor angles as they are at that moment (a render time, ~1-2 ms, before t_k). A frame is never
+    delivered before it is rendered: a render slower than expected delivers it late, and the delay counts in every
+    latency measured from `t_capture`.
+
     Args:
         calib: the simulated rig.
         scene_fn: (t seconds since start, frame index) -> SimScene.
-        fps: frame rate, Hz.
+        fps: frame rate, Hz (e.g. 30, 60 or 90).
+        readout_s: exposure-to-delivery time of a frame, s (real time only).
         seed: seed of the per-frame noise and nuisances.
         render: appearance and nuisances (ignored when `renderer` is given).
         renderer: (scene, rng) -> (left, right): who takes the pictures, e.g. `SimWorld.render_scene` (the
@@ -100,6 +110,7 @@ class SimulatedSource:
         scene_fn: Callable[[float, int], SimScene],
         *,
         fps: float = 30.0,
+        readout_s: float = 0.001,
         seed: int = 0,
         render: RenderConfig = _DEFAULT_RENDER,
         renderer: Callable[[SimScene, np.random.Generator], tuple[np.ndarray, np.ndarray]] | None = None,
@@ -109,6 +120,9 @@ class SimulatedSource:
     ) -> None:
         if not (isinstance(fps, (int, float)) and math.isfinite(fps) and fps > 0):
             raise ValueError(f"fps: expected a number > 0, got {fps!r}")
+        period = 1.0 / fps
+        if not (isinstance(readout_s, (int, float)) and math.isfinite(readout_s) and 0 <= readout_s < period):
+            raise ValueError(f"readout_s: expected 0 <= s < one frame period ({period:g} s), got {readout_s!r}")
         if not 0.0 <= frame_drop_probability < 1.0:
             raise ValueError(f"frame_drop_probability: expected 0 <= p < 1, got {frame_drop_probability!r}")
         if max_frames is not None and max_frames < 0:
@@ -116,6 +130,7 @@ class SimulatedSource:
         self.calib = calib
         self.scene_fn = scene_fn
         self.fps = float(fps)
+        self.readout_s = float(readout_s)
         self.seed = int(seed)
         self.render = render
         self.renderer = renderer
@@ -128,6 +143,7 @@ class SimulatedSource:
         self.frames_delivered = 0
         self._next = 0
         self._t0: float | None = None
+        self._render_s = 0.002  # running estimate of a render's duration (fast attack, slow decay)
         self._closed = threading.Event()
 
     def _camera_drops_frame(self, index: int) -> bool:
@@ -188,11 +204,22 @@ class SimulatedSource:
             if wait > timeout:
                 self._closed.wait(max(timeout, 0.0))
                 return None
-            if wait > 0 and self._closed.wait(wait):
+            # start the render so that it ends at t_frame + readout_s
+            start = t_frame + self.readout_s - self._render_s - time.monotonic()
+            if start > 0 and self._closed.wait(start):
                 return None
         self._next = index + 1
         self.frames_delivered += 1
-        return self.render_frame(index, t_capture=t_frame if self.realtime else time.monotonic())
+        if not self.realtime:
+            return self.render_frame(index, t_capture=time.monotonic())
+        t_render = time.monotonic()
+        frame = self.render_frame(index, t_capture=t_frame)
+        took = time.monotonic() - t_render
+        self._render_s = min(max(took, 0.95 * self._render_s), 0.5 / self.fps)
+        rest = t_frame + self.readout_s - time.monotonic()
+        if rest > 0 and self._closed.wait(rest):
+            return None
+        return frame
 
     def close(self) -> None:
         self._closed.set()

@@ -11,7 +11,7 @@ Everything the navigation system computes comes from the rendered camera images,
 
 Pluggable models (each one of several; no default of ours may be tuned to one of them): the tissue
 (`tracking.sim.tissue.TissueModel`, by name in `TISSUE_MODELS`), the marker appearance and image nuisances
-(`tracking.sim.camera.RenderConfig`), the camera (any `StereoCalibration`), the operator (the demo's scripted
+(`tracking.sim.camera.RenderConfig`, by name in `MARKER_APPEARANCES`: `WorldConfig.appearance`), the camera (any `StereoCalibration`), the operator (the demo's scripted
 operator in `app.sim.operator`, the study's stepped protocol in `app.study.trial`), the device (the firmware
 simulator behind a pty, or angles set directly when stepped).
 
@@ -39,7 +39,7 @@ from device.steering import rotation
 from tracking.calibration import StereoCalibration
 from tracking.geometry import apply_transform, homogeneous, tilt, unit
 from tracking.sim import tissue
-from tracking.sim.camera import RenderConfig, SimScene, render_stereo
+from tracking.sim.camera import MARKER_APPEARANCES, RenderConfig, SimScene, appearance_config, render_stereo
 from tracking.tool import T_tool_needle0, ToolDefinition
 
 
@@ -79,6 +79,9 @@ class WorldConfig:
         centroid_jitter_px: extra blob-centroid noise, 1 sigma per image axis, independent per camera (each
             camera sees the sphere centres jittered perpendicular to its line of sight), on top of the
             renderer's sensor noise.
+        appearance: the marker appearance and image nuisances of the camera's images, a name in
+            `tracking.sim.camera.MARKER_APPEARANCES` ("default", "saturated", "soft", "defocus", "blur", ...; a
+            RenderConfig passed to SimWorld overrides it).
     """
 
     seed: int = 0
@@ -103,6 +106,7 @@ class WorldConfig:
     self_occlusion_deg: float = 95.0
     camera_placement: str = "random"
     centroid_jitter_px: float = 0.0
+    appearance: str = "default"
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -115,6 +119,10 @@ class WorldConfig:
             raise ValueError(f"world.camera_placement: expected 'random' or 'separated', got {self.camera_placement!r}")
         if self.tissue not in TISSUE_MODELS:
             raise ValueError(f"world.tissue: expected one of {sorted(TISSUE_MODELS)}, got {self.tissue!r}")
+        if self.appearance not in MARKER_APPEARANCES:
+            raise ValueError(
+                f"world.appearance: expected one of {sorted(MARKER_APPEARANCES)}, got {self.appearance!r}"
+            )
         if isinstance(self.n_distractors, bool) or not isinstance(self.n_distractors, int) or self.n_distractors < 0:
             raise ValueError(f"world.n_distractors: expected an integer >= 0, got {self.n_distractors!r}")
 
@@ -135,7 +143,8 @@ class SimWorld:
             None: the angles are set by `set_angles` (stepped use: the motors reach commanded angles exactly).
         lesion: name of the target lesion (the model's first when empty).
         tissue_model: a TissueModel to use instead of `config.tissue`'s (its loads are then its own).
-        render: the marker appearance and image nuisances of the camera's images.
+        render: the marker appearance and image nuisances of the camera's images (None: the named appearance
+            `config.appearance`).
     """
 
     def __init__(
@@ -152,7 +161,7 @@ class SimWorld:
     ) -> None:
         model, truth = patient.model, patient.truth
         self.calib = calib
-        self.render_config = render if render is not None else RenderConfig()
+        self.render_config = render if render is not None else appearance_config(config.appearance)
         self._angles = (0.0, 0.0)
         self._angles_from_device = angles_fn is not None
         self.angles_fn = angles_fn if angles_fn is not None else (lambda: self._angles)

@@ -123,6 +123,23 @@ def test_simulated_source_paces_and_times_out():
     assert src.read() is None
 
 
+def test_simulated_frames_are_delivered_a_readout_after_their_exposure():
+    """The camera model: frame k is exposed at t_0 + k / fps (its t_capture) and never delivered before
+    t_capture + readout_s (nor before it is rendered)."""
+    src = SimulatedSource(CALIB, scene_fn, fps=20.0, readout_s=0.004, realtime=True)
+    frames = []
+    for _ in range(6):
+        f = src.read(timeout=1.0)
+        frames.append((f, time.monotonic()))
+    t0 = frames[0][0].t_capture
+    for f, delivered in frames:
+        assert f.t_capture == pytest.approx(t0 + f.index / 20.0, abs=1e-9)
+        assert delivered >= f.t_capture + 0.004
+    src.close()
+    with pytest.raises(ValueError, match="readout_s: expected 0 <= s < one frame period"):
+        SimulatedSource(CALIB, scene_fn, fps=100.0, readout_s=0.02)
+
+
 def test_simulated_source_drops_frames_when_the_consumer_is_late():
     src = SimulatedSource(CALIB, scene_fn, fps=100.0, realtime=True)
     f0 = src.read()

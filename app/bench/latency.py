@@ -1,0 +1,277 @@
+"""Bench section `latency`: where every millisecond goes, from a frame's capture timestamp to its SET written to
+the serial port, in the headless demo at 30 and 60 fps (the whole system: the simulated camera, the pipeline, the
+steering law with its skin-depth check, the host link writing to the device firmware behind a real pty).
+
+The session loop is timed from outside: its frame source, tracker, steering step, skin-depth check and device link
+are wrapped by recorders (nothing in the session changes), so that for every frame whose SET went out
+
+    late      the frame was exposed (t_capture) before the loop asked for it: it waited for the loop
+    readout   asked for (or exposed, whichever is later) -> delivered: the camera's readout and the render
+    to_pipe   delivered -> pipeline start (the loop's bookkeeping)
+    pipeline  `process_frame` through the Tracker (its stages listed under `pipeline_stages_ms`)
+    to_steer  pipeline end -> steering start (lesion lookup, the device's status at the capture instant)
+    steering  the steering law (`skin_check` of it: the tip's depth below the warped skin)
+    to_link   steering end -> link.apply
+    link      link.apply -> SET written (MOD and DST when due, then SET)
+
+add up exactly to total = t(SET written) - t_capture (the demo summary's `latency_ms`, measured by the session
+itself, is reported next to it). Per loop iteration also `after_set` (SET written -> the next read: cues, the shared
+state, recording) and the loop's work per frame against the frame period.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+
+from app.bench import summary
+
+COMPONENTS = ("late", "readout", "to_pipe", "pipeline", "to_steer", "steering", "to_link", "link")
+
+
+class _Source:
+    """A frame source that records when each frame was asked for and delivered."""
+
+    def __init__(self, source: Any, log: dict) -> None:
+        self._source, self._log = source, log
+
+    def read(self, timeout: float = 1.0):
+        t_call = time.monotonic()
+        frame = self._source.read(timeout)
+        if frame is not None:
+            self._log["frame"] = {"t_capture": frame.t_capture, "t_call": t_call, "t_read": time.monotonic()}
+        return frame
+
+    def close(self) -> None:
+        self._source.close()
+
+    def __getattr__(self, name: str) -> Any:  # dropped, finished, fps, ... of the wrapped source
+        return getattr(self._source, name)
+
+
+def _instrument(session: Any, log: dict) -> list:
+    """Wrap the session's source, tracker, steering step, skin check and link.apply; returns the undo list."""
+    import device.steering as steering
+
+    frames: list[dict] = log["frames"]
+    undo: list = []
+    session.source = _Source(session.source, log)
+
+    process = session.tracker.process_frame
+
+    def process_frame(frame, **kw):
+        rec = log.get("frame") or {"t_capture": frame.t_capture, "t_call": np.nan, "t_read": np.nan}
+        log["frame"] = None
+        rec["t_pipe0"] = time.monotonic()
+        result = process(frame, **kw)
+        rec["t_pipe1"] = time.monotonic()
+        rec["stages"] = dict(result.stage_ms)
+        rec["skin_ms"] = 0.0
+        frames.append(rec)
+        return result
+
+    session.tracker.process_frame = process_frame
+
+    step, depth = steering.step, steering.tip_depth_indexed
+
+    def timed_step(*a, **kw):
+        rec = frames[-1] if frames else {}
+        rec["t_steer0"] = time.monotonic()
+        out = step(*a, **kw)
+        rec["t_steer1"] = time.monotonic()
+        return out
+
+    def timed_depth(*a, **kw):
+        t0 = time.perf_counter()
+        out = depth(*a, **kw)
+        if frames:
+            frames[-1]["skin_ms"] = frames[-1].get("skin_ms", 0.0) + (time.perf_counter() - t0) * 1e3
+        return out
+
+    steering.step, steering.tip_depth_indexed = timed_step, timed_depth
+    undo.append(lambda: setattr(steering, "step", step))
+    undo.append(lambda: setattr(steering, "tip_depth_indexed", depth))
+
+    link = session.link
+    apply, send_target = link.apply, link.send_target
+
+    def timed_apply(*a, **kw):
+        rec = frames[-1] if frames else {}
+        rec["t_link0"] = time.monotonic()
+        out = apply(*a, **kw)
+        rec["t_link1"] = time.monotonic()
+        return out
+
+    def timed_send_target(*a, **kw):
+        out = send_target(*a, **kw)
+        if out and frames:
+            frames[-1]["t_set"] = time.monotonic()
+        return out
+
+    link.apply, link.send_target = timed_apply, timed_send_target
+    return undo
+
+
+def _budget(frames: list[dict], fps: float) -> dict[str, Any]:
+    """Per-component summaries (ms) over the frames whose SET was written, and the loop's work per frame."""
+    sent = [f for f in frames if "t_set" in f and "t_steer1" in f and np.isfinite(f["t_call"])]
+    parts: dict[str, list[float]] = {c: [] for c in (*COMPONENTS, "total", "skin_check")}
+    for f in sent:
+        asked = max(f["t_call"], f["t_capture"])
+        values = {
+            "late": asked - f["t_capture"],
+            "readout": f["t_read"] - asked,
+            "to_pipe": f["t_pipe0"] - f["t_read"],
+            "pipeline": f["t_pipe1"] - f["t_pipe0"],
+            "to_steer": f["t_steer0"] - f["t_pipe1"],
+            "steering": f["t_steer1"] - f["t_steer0"],
+            "to_link": f["t_link0"] - f["t_steer1"],
+            "link": f["t_set"] - f["t_link0"],
+            "total": f["t_set"] - f["t_capture"],
+        }
+        for k, v in values.items():
+            parts[k].append(v * 1e3)
+        parts["skin_check"].append(f.get("skin_ms", 0.0))
+    stages: dict[str, list[float]] = {}
+    for f in sent:
+        for k, v in f["stages"].items():
+            stages.setdefault(k, []).append(v)
+        stages.setdefault("tracker_overhead", []).append(
+            (f["t_pipe1"] - f["t_pipe0"]) * 1e3 - f["stages"]["total"]
+        )
+    # the loop's own time per frame: from asking for a frame to asking for the next, less the wait in read()
+    work, after = [], []
+    for f, g in zip(frames, frames[1:], strict=False):
+        if "t_link1" in f and np.isfinite(g["t_call"]) and np.isfinite(f["t_call"]):
+            busy = (g["t_call"] - f["t_call"]) - max(0.0, f["t_capture"] - f["t_call"])
+            work.append(busy * 1e3)
+            after.append((g["t_call"] - f.get("t_set", f["t_link1"])) * 1e3)
+    out: dict[str, Any] = {
+        "frames": len(frames),
+        "frames_with_set": len(sent),
+        "components_ms": {k: summary(np.array(v)) for k, v in parts.items() if v},
+        "pipeline_stages_ms": {k: summary(np.array(v)) for k, v in stages.items() if v},
+        "frame_period_ms": 1e3 / fps,
+    }
+    if work:
+        out["loop_work_per_frame_ms"] = summary(np.array(work))
+        out["after_set_ms"] = summary(np.array(after))
+    if sent:
+        total = np.array(parts["total"])
+        summed = sum(np.array(parts[c]) for c in COMPONENTS)
+        out["unaccounted_ms_max"] = float(np.max(np.abs(total - summed)))
+    return out
+
+
+def measure(
+    fps: float, *, seconds: float, seed: int = 0, marker_appearance: str = "default"
+) -> dict[str, Any]:
+    """Run the headless demo at `fps` for `seconds` with the recorders in place: the latency budget and the
+    demo summary's own figures."""
+    from app.runtime.build import build_demo
+    from app.runtime.session import SessionOptions
+    from app.sim.world import WorldConfig
+
+    session = build_demo(
+        seed=seed,
+        options=SessionOptions(headless=True),
+        fps=fps,
+        world_config=WorldConfig(seed=seed, appearance=marker_appearance),
+    )
+    log: dict = {"frames": [], "frame": None}
+    undo = _instrument(session, log)
+    try:
+        session.start()
+        try:
+            session.run_for(seconds)
+        finally:
+            session.stop()
+    finally:
+        for u in undo:
+            u()
+    s = session.summary()
+    out = _budget(log["frames"], fps)
+    out["demo"] = {
+        "latency_ms": s["latency_ms"],
+        "tracking_rate_hz": s["tracking_rate_hz"],
+        "camera_fps": fps,
+        "dropped_frames": s["dropped_frames"],
+        "frames": s["frames"],
+        "duration_s": s["duration_s"],
+        "labelling_correct_fraction": s["labelling_correct_fraction"],
+        "procedure_done": bool(session.done.is_set()),
+        "readout_s": float(getattr(session.source, "readout_s", float("nan"))),
+    }
+    return out
+
+
+def run(*, repeats: int, seed: int, seconds: float = 15.0, rates: tuple[float, ...] = (30.0, 60.0)) -> dict:
+    report: dict[str, Any] = {"stages_ms": {}, "latency": {}}
+    for fps in rates:
+        m = measure(fps, seconds=seconds, seed=seed)
+        key = f"{fps:g}fps"
+        report["latency"][key] = m
+        for comp, stats in m["components_ms"].items():
+            report["stages_ms"][f"latency_{key}_{comp}"] = stats
+        lat = m["demo"]["latency_ms"]
+        if lat:
+            report["stages_ms"][f"latency_{key}_demo_summary"] = lat
+    return report
+
+
+def format_budget(report: dict[str, Any]) -> str:
+    """The budget as a table: one column per camera rate, median / p99 ms per component."""
+    rates = list(report["latency"])
+    lines = ["| ms (median / p99) | " + " | ".join(rates) + " |", "|---|" + "---|" * len(rates)]
+    for comp in (*COMPONENTS, "total", "skin_check"):
+        cells = []
+        for r in rates:
+            s = report["latency"][r]["components_ms"].get(comp)
+            cells.append(f"{s['median']:.2f} / {s['p99']:.2f}" if s else "-")
+        lines.append(f"| {comp} | " + " | ".join(cells) + " |")
+    for stage in (
+        "blobs",
+        "stereo",
+        "tool",
+        "labelling",
+        "registration",
+        "lesions",
+        "surface",
+        "tracker_overhead",
+    ):
+        cells = []
+        for r in rates:
+            s = report["latency"][r]["pipeline_stages_ms"].get(stage)
+            cells.append(f"{s['median']:.2f} / {s['p99']:.2f}" if s else "-")
+        lines.append(f"| pipeline: {stage} | " + " | ".join(cells) + " |")
+    for key in ("loop_work_per_frame_ms", "after_set_ms"):
+        cells = []
+        for r in rates:
+            s = report["latency"][r].get(key)
+            cells.append(f"{s['median']:.2f} / {s['p99']:.2f}" if s else "-")
+        lines.append(f"| loop: {key.removesuffix('_ms')} | " + " | ".join(cells) + " |")
+    for key in ("tracking_rate_hz", "camera_fps", "dropped_frames", "frames"):
+        lines.append(
+            f"| demo: {key} | " + " | ".join(f"{report['latency'][r]['demo'][key]:.4g}" for r in rates) + " |"
+        )
+    lines.append(
+        "| demo summary latency_ms | "
+        + " | ".join(
+            f"{report['latency'][r]['demo']['latency_ms']['median']:.2f} / {report['latency'][r]['demo']['latency_ms']['p99']:.2f}"
+            if report["latency"][r]["demo"]["latency_ms"]
+            else "-"
+            for r in rates
+        )
+        + " |"
+    )
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":  # python -m app.bench.latency [SECONDS [FPS ...]]: the budget as a table
+    import sys
+
+    secs = float(sys.argv[1]) if len(sys.argv) > 1 else 15.0
+    fps_list = tuple(float(a) for a in sys.argv[2:]) or (30.0, 60.0)
+    print(format_budget(run(repeats=1, seed=0, seconds=secs, rates=fps_list)))
