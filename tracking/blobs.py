@@ -1129,6 +1129,7 @@ def _refine_all(
         cls = np.searchsorted(np.asarray(_SIZES), pick)
     else:
         cls = np.minimum(_size_class(extent), len(_SIZES) - 1)
+    cls = _merge_classes(cls)
     sig = np.asarray(sigmas, np.float32)
     for _attempt in range(3):
         retry: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
@@ -1176,6 +1177,23 @@ def _refine_all(
         search = np.full(len(ids), 2.0)
         cls = np.minimum(np.concatenate([t[2] for t in retry]), len(_SIZES) - 1)
     return parts
+
+
+# A refinement batch costs about as much in fixed overhead (a few hundred numpy calls) as this many window pixels
+# do in passes over them (measured: ~0.4 ms per batch, ~70 ns per window pixel).
+_BATCH_PIXELS = 5000
+
+
+def _merge_classes(cls: np.ndarray) -> np.ndarray:
+    """Window classes with few windows moved up into the next class used, when refining them in larger windows
+    costs less than a batch of their own (see _BATCH_PIXELS)."""
+    cls = np.asarray(cls).copy()
+    used = np.unique(cls)
+    for a, b in zip(used[:-1], used[1:], strict=True):
+        mine = cls == a
+        if int(mine.sum()) * (_SIZES[int(b)] ** 2 - _SIZES[int(a)] ** 2) < _BATCH_PIXELS:
+            cls[mine] = b
+    return cls
 
 
 def detect_blobs(image: np.ndarray, config: BlobConfig = BlobConfig()) -> Blobs:
@@ -1465,6 +1483,23 @@ def check_windows(
     which = which if len(which) == n else np.broadcast_to(which, (n,))
     rw = np.asarray(weight_radius_px, dtype=np.float64).reshape(-1)
     rw = rw if len(rw) == n else np.broadcast_to(rw, (n,))
+    bg = np.asarray(background, dtype=np.float64).reshape(n, 5)
+    return _check_batch(images, which, c, rw, bg, config, noise_sigmas, margin_px)
+
+
+def _check_batch(
+    images: tuple[np.ndarray, ...],
+    which: np.ndarray,
+    c: np.ndarray,
+    rw: np.ndarray,
+    bg: np.ndarray,
+    config: BlobConfig,
+    noise_sigmas: tuple[float, ...],
+    margin_px: float,
+) -> WindowCheck:
+    """`check_windows` on windows of one size (the largest disc's), all images in one batch (two batches for
+    windows of different sizes cost more than the pixels they save)."""
+    n = len(c)
     h, w = images[0].shape
     size = int(min(2 * math.ceil(float(rw.max()) + margin_px) + 1, min(h, w) - 1 + min(h, w) % 2))
     wide, x0, y0 = _gather_wide(images, which, c, size)
@@ -1490,7 +1525,6 @@ def check_windows(
     pw = _powers(size)
     t = pw[:, 1].astype(np.float64)
     mid = 0.5 * (size - 1)
-    bg = np.asarray(background, dtype=np.float64).reshape(n, 5)
     gx, gy = bg[:, 3], bg[:, 4]
     at_mid = bg[:, 0] + gx * (x0 + mid - bg[:, 1]) + gy * (y0 + mid - bg[:, 2])  # the plane at the middle
     floor = np.maximum(config.weight_floor, config.weight_sigmas * sigma)

@@ -934,25 +934,32 @@ def _quick(
 
 
 def _quick_blobs(
-    quick: _Quick, cams: tuple[CameraTrack, CameraTrack], k: int, rows: np.ndarray, noise: float
+    quick: _Quick, cams: tuple[CameraTrack, CameraTrack], k: int, rows: np.ndarray | None, noise: float
 ) -> Blobs:
-    """Blobs of tracked points `rows` of image k as re-measured quickly (shape fields from their last full
-    measurement)."""
+    """Blobs of tracked points `rows` (None: all) of image k as re-measured quickly (shape fields from their last
+    full measurement)."""
     m = len(cams[0])
     q, c = quick.check, cams[k]
-    sel = rows + k * m
+    if rows is None:  # all of them: views, no copies
+        sel: slice | np.ndarray = slice(k * m, (k + 1) * m)
+        rows = slice(None)  # type: ignore[assignment]
+        n = m
+    else:
+        sel = rows + k * m
+        n = len(rows)
+    meas = c.measured[rows]
     return Blobs.trusted(
         centroids_px=q.centroids_px[sel],
-        area_px=c.measured[rows, 0],
-        circularity=c.measured[rows, 1],
-        fill=c.measured[rows, 2],
-        radius_px=c.measured[rows, 3],
-        touching=np.zeros(len(rows), bool),
+        area_px=meas[:, 0],
+        circularity=meas[:, 1],
+        fill=meas[:, 2],
+        radius_px=meas[:, 3],
+        touching=np.zeros(n, bool),
         peak=q.peak[sel],
         background=q.background[sel],
-        inertia_ratio=c.measured[rows, 4],
+        inertia_ratio=meas[:, 4],
         weight_radius_px=c.weight_radius_px[rows],
-        asymmetry=c.measured[rows, 5],
+        asymmetry=meas[:, 5],
         weight_sum=q.weight_sum[sel],
         background_slope=c.background[rows, 3:5],
         noise_sigma=noise,
@@ -1021,7 +1028,7 @@ def _window_frame(
         # Every tracked point accepted from its quick re-measurement (the common case): no table.
         t1 = time.perf_counter()
         win = np.arange(m)
-        bl, br = (_quick_blobs(quick, cams, k, win, noise[k]) for k in (0, 1))
+        bl, br = (_quick_blobs(quick, cams, k, None, noise[k]) for k in (0, 1))
     else:
         bl, br, win, fresh = _measure_rest(
             images, rig, q, accept, cams, pred, search, hint_uv, typical, blobs, windows, noise
@@ -1057,6 +1064,42 @@ def _window_frame(
         misses = np.vstack([misses, np.column_stack([hint_uv[0][lost_hints], np.full(len(lost_hints), _HINT_WAIT)])])
     # New state: tracked points keep their references from the last full measurement unless measured in full
     # now; hinted newcomers start at rest, with references from this frame.
+    if not fresh and len(kept) == m:  # every point accepted quickly: the references stay
+        tracks = []
+        for c, b, bidx in ((cams[0], bl, points.left_index), (cams[1], br, points.right_index)):
+            uv = b.centroids_px[bidx]
+            tracks.append(replace(c, uv_px=uv, velocity_px=uv - c.uv_px))
+    else:
+        tracks = _window_tracks(images, cams, bl, br, points, kept, fresh, blobs, noise)
+    new = StereoTrackState(
+        left=tracks[0],
+        right=tracks[1],
+        noise_left=state.noise_left,
+        noise_right=state.noise_right,
+        since_full=state.since_full + 1,
+        configs=configs,
+        hint_misses=misses,
+    )
+    t2 = time.perf_counter()
+    return TrackedFrame(
+        bl, br, points, new, False, "", (t1 - t0) * 1e3, (t2 - t1) * 1e3, quick=int(accept.sum())
+    )
+
+
+def _window_tracks(
+    images: tuple[np.ndarray, np.ndarray],
+    cams: tuple[CameraTrack, CameraTrack],
+    bl: Blobs,
+    br: Blobs,
+    points: StereoPoints,
+    kept: np.ndarray,
+    fresh: list,
+    blobs: BlobConfig,
+    noise: tuple[float, float],
+) -> list[CameraTrack]:
+    """The CameraTracks after a window frame in which some points were measured in full (new references) or
+    hinted markers joined (at rest, references from this frame)."""
+    m = len(cams[0])
     tracks = []
     # points measured in full this frame
     redo = [np.flatnonzero(np.isin(kept, fresh[k][1])) if fresh else np.zeros(0, np.int64) for k in (0, 1)]
@@ -1065,16 +1108,17 @@ def _window_frame(
         bidx = points.left_index if k == 0 else points.right_index
         uv = b.centroids_px[bidx]
         prev = np.vstack([c.uv_px, uv[m:]])
+        extra = len(kept) - m
         tracks.append(
             CameraTrack(
                 uv_px=uv,
                 velocity_px=uv - prev,
-                reach_px=np.concatenate([c.reach_px, np.zeros(len(kept) - m)]),
-                weight_radius_px=np.concatenate([c.weight_radius_px, np.zeros(len(kept) - m)]),
-                background=np.vstack([c.background, np.zeros((len(kept) - m, 5))]),
-                quick=np.concatenate([c.quick, np.zeros(len(kept) - m, bool)]),
-                reference=np.vstack([c.reference, np.zeros((len(kept) - m, 4))]),
-                measured=np.vstack([c.measured, np.zeros((len(kept) - m, 7))]),
+                reach_px=np.concatenate([c.reach_px, np.zeros(extra)]),
+                weight_radius_px=np.concatenate([c.weight_radius_px, np.zeros(extra)]),
+                background=np.vstack([c.background, np.zeros((extra, 5))]),
+                quick=np.concatenate([c.quick, np.zeros(extra, bool)]),
+                reference=np.vstack([c.reference, np.zeros((extra, 4))]),
+                measured=np.vstack([c.measured, np.zeros((extra, 7))]),
             )
         )
     if len(redo[0]) or len(redo[1]):
@@ -1099,19 +1143,7 @@ def _window_frame(
                     reference=_put(t.reference, r, s.reference),
                     measured=_put(t.measured, r, s.measured),
                 )
-    new = StereoTrackState(
-        left=tracks[0],
-        right=tracks[1],
-        noise_left=state.noise_left,
-        noise_right=state.noise_right,
-        since_full=state.since_full + 1,
-        configs=configs,
-        hint_misses=misses,
-    )
-    t2 = time.perf_counter()
-    return TrackedFrame(
-        bl, br, points, new, False, "", (t1 - t0) * 1e3, (t2 - t1) * 1e3, quick=int(accept.sum())
-    )
+    return tracks
 
 
 def _measure_rest(
