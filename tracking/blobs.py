@@ -25,8 +25,17 @@ Per image (`detect_blobs`):
 
 Rejected regions are kept with a reason (`Blobs.rejected`) for the GUI and `locate -v`.
 
-`detect_blobs_in_windows` runs steps 3-5 only, in windows around predicted positions: the window tracker of
-`tracking.stereo.track_stereo` (markers already known are searched where they are expected, not in the frame).
+`detect_frames` runs this on several images at once (a stereo pair: each image's candidates found on its own, all
+of them refined together, one batch per window class), and can skip candidates that spots measured elsewhere
+explain (`known`: the window tracker's markers in its full-frame searches).
+
+`detect_blobs_in_windows` / `detect_in_windows` run steps 3-5 only, in windows around predicted positions: the
+window tracker of `tracking.stereo.track_stereo` (markers already known are searched where they are expected, not
+in the frame). `check_windows` is the tracker's quick re-measurement of a known marker: the weighted centroid over
+its last weighting disc above its last background plane, with the light, spread, anisotropy and coma of that
+weight image, all from its moments up to third order (two matrix products per batch, about a dozen whole-window
+passes instead of the refinement's hundred); the tracker accepts it when those match the marker's last full
+measurement, and refines the marker in full otherwise.
 
 Default shape limits, measured on every appearance of `tracking.sim.camera.MARKER_APPEARANCES` with the standard
 scene's hot pixels, streaks and glare (`python -m app.bench.optics shapes`: 4 scenes of 20 markers per appearance,
@@ -1435,7 +1444,9 @@ def window_contrast(
     h, w = images[0].shape
     size = int(min(size, min(h, w) - 1 + min(h, w) % 2))
     wide, _, _ = _gather_wide(images, np.asarray(which, np.int64).reshape(n), c, size)
-    s3 = cv2.blur(wide.reshape(size, n * size), (3, 3), borderType=cv2.BORDER_REPLICATE).reshape(size, n, size)
+    s3 = cv2.blur(wide.reshape(size, n * size), (3, 3), borderType=cv2.BORDER_REPLICATE).reshape(
+        size, n, size
+    )
     peak = s3.max(axis=(0, 2)).astype(np.float64)
     return peak - (s3.min(axis=(0, 2)) if background is None else np.asarray(background, np.float64))
 

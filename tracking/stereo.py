@@ -12,6 +12,13 @@
 4. Triangulation in the rectified frame (Z = -P2[0,3] / d, rows averaged), rotated back into the left-camera
    frame; each point is reprojected into both original (distorted) images and dropped if its RMS reprojection
    error exceeds max_reprojection_px.
+
+Window tracking (`track_stereo`): once markers are known they are re-measured where they are expected, quickly
+(`tracking.blobs.check_windows`, accepted when the spot's light, spread, anisotropy and coma match its last full
+measurement) or in full in a window (`detect_in_windows`); the known pairs are triangulated without a new
+assignment. A full-frame search comes every `WindowConfig.full_every` frames (and when a marker is lost or missing):
+it re-uses the quick measurements of the tracked markers and refines only the candidates they do not explain (new
+and returning markers, nuisances), then matches everything found.
 """
 
 from __future__ import annotations
@@ -1017,7 +1024,10 @@ def _window_frame(
                 np.repeat(np.array([0, 1]), k_in),
                 np.vstack([hp[0][inside], hp[1][inside]]),
                 2 * int(math.ceil(2.0 * windows.search_px)) + 1,
-                np.repeat([float(np.median(cams[0].background[:, 0])), float(np.median(cams[1].background[:, 0]))], k_in),
+                np.repeat(
+                    [float(np.median(cams[0].background[:, 0])), float(np.median(cams[1].background[:, 0]))],
+                    k_in,
+                ),
             ).reshape(2, -1)
             keep = np.flatnonzero(inside)[(lit >= blobs.min_peak_contrast).all(axis=0)]
             n_hint = len(keep)
@@ -1061,7 +1071,9 @@ def _window_frame(
     misses = misses[misses[:, 2] > 1] - [0.0, 0.0, 1.0] if len(misses) else misses
     lost_hints = np.setdiff1d(m + np.arange(len(hint_uv[0])), kept) - m
     if len(lost_hints):
-        misses = np.vstack([misses, np.column_stack([hint_uv[0][lost_hints], np.full(len(lost_hints), _HINT_WAIT)])])
+        misses = np.vstack(
+            [misses, np.column_stack([hint_uv[0][lost_hints], np.full(len(lost_hints), _HINT_WAIT)])]
+        )
     # New state: tracked points keep their references from the last full measurement unless measured in full
     # now; hinted newcomers start at rest, with references from this frame.
     if not fresh and len(kept) == m:  # every point accepted quickly: the references stay
