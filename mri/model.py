@@ -8,6 +8,7 @@ MODEL.json layout (all coordinates scanner RAS mm):
   "marker_radii_mm": [r, ...],                          # optional, N equivalent-sphere radii
   "lesions": [{"name": "L1", "centroid_mm": [x, y, z], "volume_mm3": v}, ...],
   "surface": "MODEL.surface.ply",                       # mesh file path, relative to MODEL.json
+  "tetmesh": "MODEL.tetmesh.npz",                       # optional: tetrahedral mesh of the breast volume (FE)
   "provenance": {...}                                   # where it came from: scan, parameters, versions, time
 }
 ```
@@ -22,6 +23,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from mri.tetmesh import TetMesh, load_tetmesh, save_tetmesh
 
 FORMAT = "breastnav-model"
 VERSION = 1
@@ -68,13 +71,14 @@ class Lesion:
 
 @dataclass(frozen=True)
 class PatientModel:
-    """Skin markers, lesions and breast surface in scanner RAS mm."""
+    """Skin markers, lesions, breast surface and (optionally) the tetrahedral mesh of the breast, RAS mm."""
 
     markers_mm: np.ndarray  # (N, 3)
     lesions: tuple[Lesion, ...]
     surface: Mesh | None
     marker_radii_mm: np.ndarray | None = None  # (N,)
     provenance: dict[str, Any] = field(default_factory=dict)
+    tetmesh: TetMesh | None = None  # the FE registration's mesh (mri.tetmesh); None in models made before it
 
     def __post_init__(self) -> None:
         m = np.asarray(self.markers_mm, dtype=np.float64)
@@ -188,7 +192,8 @@ def read_ply(path: str | Path) -> Mesh:
 
 
 def save_model(model: PatientModel, path: str | Path) -> Path:
-    """Write MODEL.json and its mesh (`<stem>.surface.ply`) beside it. Returns the JSON path."""
+    """Write MODEL.json and its meshes (`<stem>.surface.ply`, `<stem>.tetmesh.npz`) beside it. Returns the JSON
+    path."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     doc: dict[str, Any] = {
@@ -208,6 +213,10 @@ def save_model(model: PatientModel, path: str | Path) -> Path:
         mesh_path = path.with_name(path.stem + ".surface.ply")
         write_ply(model.surface, mesh_path)
         doc["surface"] = mesh_path.name
+    if model.tetmesh is not None:
+        tet_path = path.with_name(path.stem + ".tetmesh.npz")
+        save_tetmesh(model.tetmesh, tet_path)
+        doc["tetmesh"] = tet_path.name
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(doc, indent=2) + "\n")
     tmp.replace(path)
@@ -215,7 +224,8 @@ def save_model(model: PatientModel, path: str | Path) -> Path:
 
 
 def load_model(path: str | Path, *, load_surface: bool = True) -> PatientModel:
-    """Read MODEL.json (and its mesh). Errors name the file and the bad field."""
+    """Read MODEL.json (and its meshes; a model written before the tetrahedral mesh existed has none). Errors
+    name the file and the bad field."""
     path = Path(path)
     try:
         doc = json.loads(path.read_text())
@@ -245,6 +255,12 @@ def load_model(path: str | Path, *, load_surface: bool = True) -> PatientModel:
         if not mesh_path.is_file():
             raise ValueError(f"{path}: surface mesh {doc['surface']!r} not found beside it")
         surface = read_ply(mesh_path)
+    tetmesh = None
+    if load_surface and doc.get("tetmesh"):
+        tet_path = path.parent / str(doc["tetmesh"])
+        if not tet_path.is_file():
+            raise ValueError(f"{path}: tetmesh {doc['tetmesh']!r} not found beside it")
+        tetmesh = load_tetmesh(tet_path)
     radii = doc.get("marker_radii_mm")
     try:
         return PatientModel(
@@ -253,6 +269,7 @@ def load_model(path: str | Path, *, load_surface: bool = True) -> PatientModel:
             surface=surface,
             marker_radii_mm=None if radii is None else np.asarray(radii, dtype=np.float64),
             provenance=doc.get("provenance", {}),
+            tetmesh=tetmesh,
         )
     except ValueError as exc:
         raise ValueError(f"{path}: {exc}") from None

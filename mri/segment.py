@@ -54,6 +54,8 @@ class SegmentationConfig:
         surface_voxel_mm: coarse grid for the body mask and marching cubes, mm.
         surface_smoothing_iterations: Taubin smoothing passes.
         max_faces: skin mesh face budget.
+        tetmesh: build the tetrahedral mesh of the breast volume (FE registration; `mri.tetmesh`).
+        tetmesh_cell_mm: its grid size, mm.
     """
 
     body_threshold: float | None = None
@@ -71,6 +73,8 @@ class SegmentationConfig:
     surface_voxel_mm: float = 2.0
     surface_smoothing_iterations: int = 10
     max_faces: int = 50_000
+    tetmesh: bool = True
+    tetmesh_cell_mm: float = 6.0
 
     def __post_init__(self) -> None:
         for name in ("body_threshold", "marker_threshold", "lesion_threshold"):
@@ -109,6 +113,8 @@ class SegmentationConfig:
             )
         if self.max_faces < 100:
             raise ValueError(f"max_faces: expected >= 100, got {self.max_faces!r}")
+        if not self.tetmesh_cell_mm > 0:
+            raise ValueError(f"tetmesh_cell_mm: expected > 0 mm, got {self.tetmesh_cell_mm!r}")
 
 
 @dataclass(frozen=True)
@@ -438,6 +444,17 @@ def segment_volume(
         except ValueError as exc:  # e.g. a single slice: markers and lesions still count
             surface_error = str(exc)
     lap("surface")
+    tetmesh = None
+    if config.tetmesh:
+        from mri.tetmesh import tetmesh_from_volume
+
+        try:
+            tetmesh = tetmesh_from_volume(
+                volume, th["body"], cell_mm=config.tetmesh_cell_mm, voxel_mm=config.surface_voxel_mm
+            )
+        except ValueError as exc:  # e.g. no chest wall in the field of view: no FE model, the rest still counts
+            surface_error = (surface_error + "; " if surface_error else "") + f"tetmesh: {exc}"
+    lap("tetmesh")
     stage_ms["total"] = (time.perf_counter() - t_start) * 1e3
 
     marker_arr = np.array([m.centroid_mm for m in markers]).reshape(-1, 3)
@@ -445,6 +462,7 @@ def segment_volume(
         markers_mm=marker_arr,
         lesions=tuple(Lesion(f"lesion-{i + 1}", c.centroid_mm, c.volume_mm3) for i, c in enumerate(lesions)),
         surface=surface,
+        tetmesh=tetmesh,
         marker_radii_mm=np.array([m.radius_mm for m in markers]),
         provenance={
             "source": volume.source,
