@@ -19,13 +19,19 @@ from scipy.spatial.distance import cdist
 
 from mri.model import PatientModel
 from tracking.blobs import BlobConfig, Blobs, detect_blobs
+from tracking.fem import FemModel
 from tracking.labelling import LabelConfig, LabelState, find_tool, label_markers
-from tracking.registration import BreastRegistration, fit_breast, fit_rigid
+from tracking.registration import (
+    REGISTRATION_MODES,
+    BreastRegistration,
+    RegistrationMode,
+    fit_breast,
+    fit_rigid,
+)
 from tracking.stereo import StereoConfig, StereoPoints, StereoRig, match_and_triangulate
 from tracking.tool import ToolDefinition
 
 LABELLING_METHODS = ("production", "paper-distance", "paper-permutation")
-REGISTRATION_MODES = ("tps", "rigid")
 
 
 @dataclass(frozen=True)
@@ -35,8 +41,9 @@ class PipelineConfig:
     Attributes:
         blobs, stereo, labelling: the stage configurations.
         labelling_method: "production" | "paper-distance" | "paper-permutation".
-        registration: "tps" | "rigid".
-        tps_smoothing: TPS lambda >= 0.
+        registration: "tps" | "rigid" | "ebs" | "fem" (FE needs `PipelineContext.fem`; TPS is used without it).
+        tps_smoothing: TPS / EBS / FE lambda >= 0.
+        poisson_ratio: the EBS tissue Poisson ratio (the FE model carries its own).
         fle_mm: RMS 3-D marker localisation error used for the expected lesion error, mm.
         warp_surface: map the model's surface mesh into the camera frame every frame.
     """
@@ -45,8 +52,9 @@ class PipelineConfig:
     stereo: StereoConfig = field(default_factory=StereoConfig)
     labelling: LabelConfig = field(default_factory=LabelConfig)
     labelling_method: Literal["production", "paper-distance", "paper-permutation"] = "production"
-    registration: Literal["tps", "rigid"] = "tps"
+    registration: RegistrationMode = "tps"
     tps_smoothing: float = 0.0
+    poisson_ratio: float = 0.45
     fle_mm: float = 0.3
     warp_surface: bool = True
     tool_track_s: float = 0.5  # follow the tool from 3 markers for this long after it was last seen with 4
@@ -63,16 +71,20 @@ class PipelineConfig:
             raise ValueError(f"tps_smoothing: expected a number >= 0, got {self.tps_smoothing!r}")
         if not np.isfinite(self.fle_mm) or self.fle_mm < 0:
             raise ValueError(f"fle_mm: expected a number >= 0, got {self.fle_mm!r}")
+        if not 0.0 <= self.poisson_ratio < 0.5:
+            raise ValueError(f"poisson_ratio: expected 0 <= nu < 0.5, got {self.poisson_ratio!r}")
 
 
 @dataclass(frozen=True)
 class PipelineContext:
-    """What stays fixed during a session: the stereo rig, the patient model (None: points and tool only) and
-    the tool. Distances from the surface vertices to the model markers are precomputed here."""
+    """What stays fixed during a session: the stereo rig, the patient model (None: points and tool only), the
+    tool and the FE registration model (`tracking.fem.fem_model_for(model)`, built once per patient model; None:
+    "fem" falls back to TPS). Distances from the surface vertices to the model markers are precomputed here."""
 
     rig: StereoRig
     model: PatientModel | None
     tool: ToolDefinition | None
+    fem: FemModel | None = None
     surface_distances_mm: np.ndarray | None = field(default=None, init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -97,11 +109,18 @@ class ToolPose:
 
 @dataclass(frozen=True)
 class LesionEstimate:
-    """name; estimate_mm (3,) camera frame; expected_error_mm: RMS error expected from marker noise (FLE)."""
+    """name; estimate_mm (3,) camera frame; expected_error_mm: RMS error expected from marker noise (FLE);
+    model_error_mm: RMS error expected from the deformation model itself (leave-one-marker-out, see
+    `BreastRegistration.model_error`); total_error_mm combines both."""
 
     name: str
     estimate_mm: np.ndarray
     expected_error_mm: float
+    model_error_mm: float = 0.0
+
+    @property
+    def total_error_mm(self) -> float:
+        return float(math.hypot(self.expected_error_mm, self.model_error_mm))
 
 
 @dataclass(frozen=True)
@@ -261,7 +280,12 @@ def process_frame(
         if int(found.sum()) >= 3:
             try:
                 registration = fit_breast(
-                    model.markers_mm, markers_cam, mode=config.registration, smoothing=config.tps_smoothing
+                    model.markers_mm,
+                    markers_cam,
+                    mode=config.registration,
+                    smoothing=config.tps_smoothing,
+                    fem=context.fem,
+                    poisson_ratio=config.poisson_ratio,
                 )
             except ValueError:  # degenerate layout (e.g. collinear markers found): no registration this frame
                 registration = None
@@ -277,13 +301,17 @@ def process_frame(
                         expected_error_mm=registration.lesion_error(
                             model.markers_mm, les.centroid_mm, fle_mm=config.fle_mm
                         ),
+                        model_error_mm=registration.model_error(model.markers_mm, les.centroid_mm),
                     )
                 )
         stage["lesions"] = _ms(t0)
 
         t0 = time.perf_counter()
         if registration is not None and config.warp_surface and model.surface is not None:
-            surface = registration.apply(model.surface.vertices_mm, distances_mm=context.surface_distances_mm)
+            location = context.fem.surface_location if context.fem is not None else None
+            surface = registration.apply(
+                model.surface.vertices_mm, distances_mm=context.surface_distances_mm, location=location
+            )
         stage["surface"] = _ms(t0)
 
     claimed = exclude.copy()
@@ -420,6 +448,7 @@ def result_to_json(result: FrameResult, *, decimals: int = 3) -> dict[str, Any]:
                 "name": les.name,
                 "estimate_mm": _arr(les.estimate_mm, decimals),
                 "expected_error_mm": _num(les.expected_error_mm, decimals),
+                "model_error_mm": _num(les.model_error_mm, decimals),
             }
             for les in result.lesions
         ],

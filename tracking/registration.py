@@ -14,15 +14,23 @@ isotropic marker localisation noise of RMS magnitude FLE, the lesion estimate er
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 from scipy.spatial.distance import cdist
 
-from tracking.geometry import homogeneous, kabsch
+from tracking.ebs import DEFAULT_POISSON, ebs_displacement, ebs_kernel
+from tracking.geometry import apply_transform, homogeneous, invert_transform, kabsch
+from tracking.kernel import KernelSolution, affine_basis, solve_kernel
+
+if TYPE_CHECKING:
+    from mri.tetmesh import PointLocation
+    from tracking.fem import FemFit, FemModel
 
 MIN_TPS_MARKERS = 5
 MIN_RIGID_MARKERS = 3
+REGISTRATION_MODES = ("tps", "rigid", "ebs", "fem")
+RegistrationMode = Literal["tps", "rigid", "ebs", "fem"]
 
 
 def _points(value: np.ndarray, name: str, *, min_rows: int = 1, allow_nan: bool = False) -> np.ndarray:
@@ -120,20 +128,27 @@ class BreastRegistration:
     """MRI -> camera map of the breast, fitted to the tracked skin markers.
 
     Attributes:
-        mode: what was actually used, "tps" or "rigid".
-        fell_back: True when "tps" was asked but rigid was used (too few markers or degenerate layout).
+        mode: what was actually used: "tps", "rigid", "ebs" (elastic body spline) or "fem" (finite elements).
+        fell_back: True when the mode asked for could not be used (too few markers, a degenerate layout, no FE
+            model) and `mode` says what was used instead.
         message: why it fell back ("" otherwise).
         fre_mm: RMS residual at the markers used (0 for an interpolating TPS: not an accuracy measure).
         n_markers: markers used.
         used: (N,) bool, which model markers were used.
-        T_camera_mri: (4, 4) the rigid fit (always computed; the rigid map in "rigid" mode).
+        T_camera_mri: (4, 4) the rigid fit (always computed; the rigid map in "rigid" mode, the pre-alignment of
+            "ebs" and "fem").
         rigid_fre_mm: RMS residual of the rigid fit (how much the breast deformed, plus noise).
-        smoothing: the TPS lambda.
-        centres_mm: (n, 3) MRI marker positions used as TPS centres (TPS mode).
-        coeffs: (n + 4, 3) TPS kernel weights then affine part [1, x, y, z] (TPS mode).
+        smoothing: the TPS / EBS / FE lambda.
+        centres_mm: (n, 3) MRI marker positions used as TPS / EBS centres.
+        coeffs: (n + 4, 3) kernel weights then affine part [1, x, y, z] (TPS: of positions; EBS: of the residual
+            displacements after the pre-alignment).
+        poisson_ratio: the EBS / FE tissue Poisson ratio.
+        kernel: the EBS / FE kernel-system solution (leave-one-out residuals, prediction variance).
+        fem: the FE fit ("fem" mode).
+        rigid_loo_mm: RMS leave-one-out residual of the rigid fit ("rigid" mode; NaN with 3 markers).
     """
 
-    mode: Literal["tps", "rigid"]
+    mode: RegistrationMode
     fell_back: bool
     message: str
     fre_mm: float
@@ -144,14 +159,27 @@ class BreastRegistration:
     smoothing: float = 0.0
     centres_mm: np.ndarray | None = None
     coeffs: np.ndarray | None = None
+    poisson_ratio: float = DEFAULT_POISSON
+    kernel: KernelSolution | None = field(default=None, repr=False)
+    fem: FemFit | None = field(default=None, repr=False)
+    rigid_loo_mm: float = float("nan")
 
-    def apply(self, points_mri: np.ndarray, *, distances_mm: np.ndarray | None = None) -> np.ndarray:
+    def apply(
+        self,
+        points_mri: np.ndarray,
+        *,
+        distances_mm: np.ndarray | None = None,
+        location: PointLocation | None = None,
+    ) -> np.ndarray:
         """Map points from the MRI frame to the camera frame.
 
         Args:
             points_mri: (K, 3) or (3,) mm, MRI (RAS) frame.
             distances_mm: optional (K, N) precomputed distances from the points to ALL N model markers (e.g.
-                for a surface mesh that is warped every frame); the columns of the markers used are taken.
+                for a surface mesh that is warped every frame); the columns of the markers used are taken (TPS,
+                EBS).
+            location: optional precomputed location of the points in the FE mesh (FE; e.g.
+                `FemModel.surface_location`).
         Returns:
             (K, 3) (or (3,)) mm, camera frame.
         """
@@ -160,27 +188,56 @@ class BreastRegistration:
         p2 = p.reshape(1, 3) if single else p
         if p2.ndim != 2 or p2.shape[1] != 3:
             raise ValueError(f"points_mri: expected shape (K, 3) or (3,), got {p.shape}")
-        if self.mode == "rigid" or self.coeffs is None or self.centres_mm is None:
-            out = p2 @ self.T_camera_mri[:3, :3].T + self.T_camera_mri[:3, 3]
-        else:
+        d = None
+        if distances_mm is not None:
+            d = np.asarray(distances_mm)
+            if d.shape != (len(p2), len(self.used)):
+                raise ValueError(f"distances_mm: expected shape {(len(p2), len(self.used))}, got {d.shape}")
+            d = d[:, self.used]
+        if self.mode == "tps" and self.coeffs is not None and self.centres_mm is not None:
             n = len(self.centres_mm)
             c = self.coeffs
             out = p2 @ c[n + 1 :] + c[n]
-            if distances_mm is not None:
-                d = np.asarray(distances_mm)
-                if d.shape != (len(p2), len(self.used)):
-                    raise ValueError(
-                        f"distances_mm: expected shape {(len(p2), len(self.used))}, got {d.shape}"
-                    )
-                out -= d[:, self.used] @ c[:n]
-            else:
-                out -= cdist(p2, self.centres_mm) @ c[:n]
+            out -= (cdist(p2, self.centres_mm) if d is None else d) @ c[:n]
+        elif self.mode == "ebs" and self.coeffs is not None and self.centres_mm is not None:
+            n = len(self.centres_mm)
+            u = ebs_displacement(
+                p2,
+                self.centres_mm,
+                self.coeffs[:n],
+                self.coeffs[n:],
+                poisson_ratio=self.poisson_ratio,
+                distances_mm=d,
+            )
+            out = apply_transform(self.T_camera_mri, p2 + u)
+        elif self.mode == "fem" and self.fem is not None:
+            out = apply_transform(self.T_camera_mri, p2 + self.fem.displacement(p2, location=location))
+        else:
+            out = p2 @ self.T_camera_mri[:3, :3].T + self.T_camera_mri[:3, 3]
         return out[0] if single else out
+
+    def _terms(
+        self, model_markers_mri: np.ndarray, lesion: np.ndarray
+    ) -> tuple[KernelSolution, np.ndarray, np.ndarray, np.ndarray]:
+        """The kernel solution and (kx, px, kxx) at the lesion, for the elastic modes."""
+        if self.mode == "fem" and self.fem is not None:
+            kx, px, kxx = self.fem.point_terms(lesion)
+            return self.fem.solution, kx, px, kxx
+        src = np.asarray(model_markers_mri, dtype=np.float64)[self.used]
+        if self.mode == "ebs" and self.kernel is not None:
+            kx = ebs_kernel(lesion.reshape(1, 3), src, poisson_ratio=self.poisson_ratio)
+            return self.kernel, kx, affine_basis(lesion), np.zeros((3, 3))
+        # TPS as a kernel system: K = -|c_i - c_j| (x) I3, affine part
+        sol = _tps_kernel_solution(src, self, model_markers_mri)
+        kx = np.kron(-cdist(lesion.reshape(1, 3), src), np.eye(3))
+        return sol, kx, affine_basis(lesion), np.zeros((3, 3))
 
     def lesion_error(self, model_markers_mri: np.ndarray, lesion_mri: np.ndarray, *, fle_mm: float) -> float:
         """Expected RMS error (mm) of `apply(lesion_mri)` from isotropic marker noise of RMS `fle_mm`.
 
-        Exact for the TPS (linear in the markers), Fitzpatrick's formula for rigid; see expected_lesion_error.
+        Exact for the TPS (linear in the markers), to first order for EBS and FE (linear in the residuals, whose
+        affine / rigid part absorbs the pre-alignment's own noise), Fitzpatrick's formula for rigid; see
+        expected_lesion_error. The tissue model's own error is `model_error`.
 
         Args:
             model_markers_mri: (N, 3) the model markers this registration was fitted with.
@@ -191,24 +248,67 @@ class BreastRegistration:
         if self.mode == "tps":
             b = tps_weights(src, lesion.reshape(1, 3), smoothing=self.smoothing)[0]
             return float(np.linalg.norm(b) * fle_mm)
+        if self.mode in ("ebs", "fem"):
+            sol, kx, px, _kxx = self._terms(model_markers_mri, lesion)
+            w = sol.weights(kx, px)
+            return float(np.linalg.norm(w) * fle_mm / np.sqrt(3.0))
         return rigid_tre_rms(src, lesion, fle_mm=fle_mm)
+
+    def model_error(self, model_markers_mri: np.ndarray, lesion_mri: np.ndarray) -> float:
+        """Expected RMS error (mm) of the lesion estimate from the deformation model itself (not marker noise).
+
+        Estimated from the markers: each used marker is predicted from the others (leave-one-out); how far
+        off those predictions are, relative to what the model's covariance expects, scales the kriging variance
+        at the lesion (see `tracking.kernel`). Rigid: the RMS leave-one-out residual of the rigid fit.
+        """
+        lesion = np.asarray(lesion_mri, dtype=np.float64).reshape(3)
+        if self.mode == "rigid":
+            return self.rigid_loo_mm if np.isfinite(self.rigid_loo_mm) else self.rigid_fre_mm
+        sol, kx, px, kxx = self._terms(model_markers_mri, lesion)
+        return float(np.sqrt(sol.amplitude() * sol.variance(kx, px, kxx)))
+
+    def total_error(self, model_markers_mri: np.ndarray, lesion_mri: np.ndarray, *, fle_mm: float) -> float:
+        """sqrt(lesion_error^2 + model_error^2), mm."""
+        return float(
+            np.hypot(
+                self.lesion_error(model_markers_mri, lesion_mri, fle_mm=fle_mm),
+                self.model_error(model_markers_mri, lesion_mri),
+            )
+        )
+
+
+def _tps_kernel_solution(
+    src: np.ndarray, reg: BreastRegistration, model_markers_mri: np.ndarray
+) -> KernelSolution:
+    """The TPS as a block kernel system on the displacements (same fit as `fit_breast`'s TPS)."""
+    if reg.kernel is not None:
+        return reg.kernel
+    dst = reg.apply(src)  # the fitted positions (interpolating: the markers' own)
+    K = np.kron(-cdist(src, src), np.eye(3))  # noqa: N806
+    return solve_kernel(K, affine_basis(src), (dst - src).reshape(-1), smoothing=reg.smoothing)
 
 
 def fit_breast(
     model_markers_mri: np.ndarray,
     markers_camera: np.ndarray,
     *,
-    mode: Literal["tps", "rigid"] = "tps",
+    mode: RegistrationMode = "tps",
     smoothing: float = 0.0,
+    fem: FemModel | None = None,
+    poisson_ratio: float = DEFAULT_POISSON,
 ) -> BreastRegistration:
     """Fit the MRI -> camera map of the breast from the tracked markers.
 
     Args:
         model_markers_mri: (N, 3) marker centroids from MODEL.json, mm, MRI frame.
         markers_camera: (N, 3) the same markers tracked in the camera frame, mm; NaN rows = not found.
-        mode: "tps" (thin-plate spline with affine part; needs >= 5 markers, else rigid with a message) or
-            "rigid".
-        smoothing: TPS lambda >= 0 (0 interpolates the markers exactly; > 0 approximates noisy markers).
+        mode: "tps" (thin-plate spline with affine part; needs >= 5 markers, else rigid with a message),
+            "rigid", "ebs" (elastic body spline on the residual after a rigid pre-alignment; >= 5 markers) or
+            "fem" (finite-element model `fem`, built for these model markers; TPS when no FE model is given).
+        smoothing: lambda >= 0 (0 interpolates the markers exactly; > 0 approximates noisy markers). TPS: mm;
+            EBS: in the kernel's units; FE: relative to the (unit) mean marker variance.
+        fem: the precomputed FE model (`tracking.fem.build_fem_model`), for mode "fem".
+        poisson_ratio: EBS tissue Poisson ratio (the FE model carries its own).
     Returns:
         BreastRegistration.
     Raises:
@@ -220,8 +320,8 @@ def fit_breast(
         raise ValueError(
             f"markers_camera: expected shape {src.shape} like model_markers_mri, got {dst.shape}"
         )
-    if mode not in ("tps", "rigid"):
-        raise ValueError(f"mode: expected 'tps' or 'rigid', got {mode!r}")
+    if mode not in REGISTRATION_MODES:
+        raise ValueError(f"mode: expected one of {REGISTRATION_MODES}, got {mode!r}")
     if not np.isfinite(smoothing) or smoothing < 0:
         raise ValueError(f"smoothing: expected a number >= 0, got {smoothing!r}")
     used = np.all(np.isfinite(dst), axis=1)
@@ -231,40 +331,109 @@ def fit_breast(
     s, d = src[used], dst[used]
     rigid = fit_rigid(d, s)
     message = ""
-    if mode == "tps":
-        sv = np.linalg.svd(s - s.mean(axis=0), compute_uv=False)
-        if n < MIN_TPS_MARKERS:
-            message = f"TPS needs >= {MIN_TPS_MARKERS} markers, {n} found: rigid registration used"
-        elif sv[2] < 1e-3 * sv[0]:
-            message = "the markers found are coplanar: TPS undetermined, rigid registration used"
+    common = dict(n_markers=n, used=used, T_camera_mri=rigid.T_fixed_moving, rigid_fre_mm=rigid.fre_mm)
+    if mode == "fem":
+        if fem is None:
+            message = "no FE model for this patient model: TPS used"
+            mode = "tps"
+        elif fem.n_markers != len(src) or not np.allclose(fem.markers_mm, src, atol=1e-6):
+            message = "the FE model was built for other markers: TPS used"
+            mode = "tps"
         else:
+            residual = apply_transform(invert_transform(rigid.T_fixed_moving), d) - s
+            try:
+                fit = _fit_fem(fem, residual, used, smoothing=float(smoothing))
+            except ValueError as exc:
+                message = f"FE system unsolvable ({exc}): rigid registration used"
+            else:
+                fre = _fre(fit.solution, residual, float(smoothing))
+                return BreastRegistration(
+                    mode="fem",
+                    fell_back=False,
+                    message="",
+                    fre_mm=fre,
+                    smoothing=float(smoothing),
+                    kernel=fit.solution,
+                    fem=fit,
+                    poisson_ratio=fem.poisson_ratio,
+                    **common,
+                )
+    if mode in ("tps", "ebs"):
+        sv = np.linalg.svd(s - s.mean(axis=0), compute_uv=False)
+        name = mode.upper()
+        if n < MIN_TPS_MARKERS:
+            message = f"{name} needs >= {MIN_TPS_MARKERS} markers, {n} found: rigid registration used"
+        elif sv[2] < 1e-3 * sv[0]:
+            message = f"the markers found are coplanar: {name} undetermined, rigid registration used"
+        elif mode == "tps":
             coeffs = _tps_system(s, float(smoothing))[:, :n] @ d
             fitted = (_design(s, s) @ coeffs) - d
             fre = float(np.sqrt(np.mean(np.sum(fitted**2, axis=1))))
             return BreastRegistration(
                 mode="tps",
-                fell_back=False,
-                message="",
+                fell_back=bool(message),
+                message=message,
                 fre_mm=fre,
-                n_markers=n,
-                used=used,
-                T_camera_mri=rigid.T_fixed_moving,
-                rigid_fre_mm=rigid.fre_mm,
                 smoothing=float(smoothing),
                 centres_mm=s,
                 coeffs=coeffs,
+                **common,
+            )
+        else:
+            residual = apply_transform(invert_transform(rigid.T_fixed_moving), d) - s
+            sol = solve_kernel(
+                ebs_kernel(s, s, poisson_ratio=poisson_ratio),
+                affine_basis(s),
+                residual,
+                smoothing=float(smoothing),
+            )
+            coeffs = np.vstack([sol.alpha.reshape(n, 3), sol.beta.reshape(4, 3)])
+            return BreastRegistration(
+                mode="ebs",
+                fell_back=False,
+                message="",
+                fre_mm=_fre(sol, residual, float(smoothing)),
+                smoothing=float(smoothing),
+                centres_mm=s,
+                coeffs=coeffs,
+                poisson_ratio=float(poisson_ratio),
+                kernel=sol,
+                **common,
             )
     return BreastRegistration(
         mode="rigid",
-        fell_back=bool(mode == "tps"),
+        fell_back=bool(message),
         message=message,
         fre_mm=rigid.fre_mm,
-        n_markers=n,
-        used=used,
-        T_camera_mri=rigid.T_fixed_moving,
-        rigid_fre_mm=rigid.fre_mm,
         smoothing=float(smoothing),
+        rigid_loo_mm=_rigid_loo(d, s),
+        **common,
     )
+
+
+def _fit_fem(fem: FemModel, residual: np.ndarray, used: np.ndarray, *, smoothing: float) -> FemFit:
+    from tracking.fem import fit_fem
+
+    return fit_fem(fem, residual, used, smoothing=smoothing)
+
+
+def _fre(sol: KernelSolution, residual: np.ndarray, smoothing: float) -> float:
+    """RMS misfit at the markers of a kernel fit: (K + lambda I) alpha + P beta = d, so d - fit = lambda alpha."""
+    a = sol.alpha.reshape(-1, 3)
+    return float(smoothing * np.sqrt(np.mean(np.sum(a**2, axis=1))))
+
+
+def _rigid_loo(fixed: np.ndarray, moving: np.ndarray) -> float:
+    """RMS leave-one-out residual of the rigid fit: each marker predicted by the fit to the others."""
+    n = len(moving)
+    if n <= MIN_RIGID_MARKERS:
+        return float("nan")
+    res = []
+    for i in range(n):
+        keep = np.arange(n) != i
+        R, t, _ = kabsch(fixed[keep], moving[keep])  # noqa: N806
+        res.append(float(np.sum((R @ moving[i] + t - fixed[i]) ** 2)))
+    return float(np.sqrt(np.mean(res)))
 
 
 # ----------------------------------------------------------------------------------------- expected error
