@@ -140,12 +140,18 @@ class TetMesh:
         return PointLocation(tet=tet.astype(np.int64), bary=b, distance_mm=dist)
 
     def skin_attachment(
-        self, points_mm: np.ndarray, *, candidates: int = 16
+        self, points_mm: np.ndarray, *, candidates: int = 16, extrapolate: bool = False
     ) -> tuple[PointLocation, np.ndarray]:
         """Nearest point on the mesh's skin for each point (e.g. a skin marker sitting outside the body).
 
+        Args:
+            points_mm: (K, 3) mm.
+            candidates: skin triangles (by centroid distance) tried per point.
+            extrapolate: give the barycentric coordinates of the point itself in the tetrahedron under its skin
+                point (a linear field extrapolated out to it: exact for affine motions), not of the skin point.
         Returns:
-            (PointLocation of the skin points in their boundary tetrahedra (bary in [0, 1]), skin points (K, 3)).
+            (PointLocation in the boundary tetrahedra (bary in [0, 1] unless extrapolated; distance_mm to the
+            skin), skin points (K, 3)).
         """
         p = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3)
         faces, owner = self.skin_faces()
@@ -161,9 +167,12 @@ class TetMesh:
         skin = q[rows, best]
         tet = owner[idx[rows, best]]
         p0 = self.nodes_mm[self.tets[tet, 0]]
-        b123 = np.einsum("kij,kj->ki", self._inv[tet], skin - p0)
-        bary = np.clip(np.concatenate([1.0 - b123.sum(axis=1, keepdims=True), b123], axis=1), 0.0, None)
-        bary /= bary.sum(axis=1, keepdims=True)
+        target = p if extrapolate else skin
+        b123 = np.einsum("kij,kj->ki", self._inv[tet], target - p0)
+        bary = np.concatenate([1.0 - b123.sum(axis=1, keepdims=True), b123], axis=1)
+        if not extrapolate:
+            bary = np.clip(bary, 0.0, None)
+            bary /= bary.sum(axis=1, keepdims=True)
         return PointLocation(tet=tet, bary=bary, distance_mm=d[rows, best]), skin
 
 
@@ -403,22 +412,22 @@ def load_tetmesh(path: str | Path) -> TetMesh:
     """Read a mesh written by `save_tetmesh`. Errors name the file and the bad field."""
     path = Path(path)
     try:
-        with np.load(path, allow_pickle=False) as z:
-            if str(z["format"]) != FORMAT:
-                raise ValueError(f"{path}: format must be {FORMAT!r}, got {str(z['format'])!r}")
-            return TetMesh(
-                z["nodes_mm"],
-                z["tets"].astype(np.int64),
-                z["fixed"],
-                cell_mm=float(z["cell_mm"]),
-                chest_point_mm=z["chest_point_mm"],
-                anterior=z["anterior"],
-            )
+        z = dict(np.load(path, allow_pickle=False))
+    except (OSError, EOFError, ValueError) as exc:
+        raise ValueError(f"{path}: not a readable .npz tet mesh ({str(exc).split('.')[0]})") from None
+    fmt = str(z.get("format", ""))
+    if fmt != FORMAT:
+        raise ValueError(f"{path}: format must be {FORMAT!r}, got {fmt!r}")
+    try:
+        return TetMesh(
+            z["nodes_mm"],
+            z["tets"].astype(np.int64),
+            z["fixed"],
+            cell_mm=float(z["cell_mm"]),
+            chest_point_mm=z["chest_point_mm"],
+            anterior=z["anterior"],
+        )
     except KeyError as exc:
         raise ValueError(f"{path}: missing field {exc}") from None
-    except (OSError, EOFError) as exc:
-        raise ValueError(f"{path}: not a readable .npz tet mesh ({exc})") from None
     except ValueError as exc:
-        if str(exc).startswith(str(path)):
-            raise
         raise ValueError(f"{path}: {exc}") from None

@@ -1,0 +1,150 @@
+"""tracking/fem.py and the "fem" registration mode: FE stiffness, FE kriging, fall-backs, the pipeline."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from mri.tetmesh import breast_tetmesh
+from tracking.fem import build_fem_model, fem_basis, fem_model_for, fit_fem, linear_stiffness
+from tracking.geometry import apply_transform, homogeneous
+from tracking.kernel import rigid_basis
+from tracking.registration import fit_breast
+from tracking.sim.tissue import DEFAULT_BODY, BreastBody
+
+
+def ellipsoid_mask(body: BreastBody, voxel_mm: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
+    """The body as the phantom draws it: the breast hemi-ellipsoid on a chest slab spanning the field of view."""
+    c, a = body.centre_mm, body.semi_axes_mm
+    xs = np.arange(c[0] - a[0] - 20, c[0] + a[0] + 20, voxel_mm)
+    ys = np.arange(c[1] - 30, c[1] + a[1] + 20, voxel_mm)
+    zs = np.arange(c[2] - a[2] - 20, c[2] + a[2] + 20, voxel_mm)
+    X, Y, Z = np.meshgrid(xs, ys, zs, indexing="ij")  # noqa: N806
+    q = ((X - c[0]) / a[0]) ** 2 + ((Y - c[1]) / a[1]) ** 2 + ((Z - c[2]) / a[2]) ** 2
+    mask = ((q <= 1.0) & (Y >= c[1])) | ((Y < c[1]) & (Y >= c[1] - 25))
+    T = np.diag([voxel_mm, voxel_mm, voxel_mm, 1.0])  # noqa: N806
+    T[:3, 3] = [xs[0], ys[0], zs[0]]
+    return mask, T
+
+
+@pytest.fixture(scope="module")
+def mesh():
+    return breast_tetmesh(*ellipsoid_mask(DEFAULT_BODY), cell_mm=8.0)
+
+
+@pytest.fixture(scope="module")
+def basis(mesh):
+    return fem_basis(mesh, n_patches=24)
+
+
+def markers_on(body: BreastBody, rng: np.random.Generator, n: int = 10) -> np.ndarray:
+    from tracking.registration_eval import sample_skin_markers
+
+    return sample_skin_markers(rng, body, n)
+
+
+def test_stiffness_passes_the_patch_test(mesh):
+    K = linear_stiffness(mesh, poisson_ratio=0.45)  # noqa: N806
+    assert abs(K - K.T).max() < 1e-12
+    # linearised rigid motions cost nothing; an affine field is in equilibrium at every interior node
+    rig = rigid_basis(mesh.nodes_mm, mesh.nodes_mm.mean(axis=0))
+    assert np.abs(K @ rig).max() < 1e-9 * abs(K).max() * np.abs(mesh.nodes_mm).max()
+    A = np.array([[0.01, 0.002, 0.0], [0.0, -0.02, 0.003], [0.001, 0.0, 0.015]])  # noqa: N806
+    f = (K @ (mesh.nodes_mm @ A.T).reshape(-1)).reshape(-1, 3)
+    skin = np.zeros(len(mesh.nodes_mm), dtype=bool)
+    skin[np.unique(mesh.skin_faces()[0])] = True
+    interior = ~skin & ~mesh.fixed
+    assert interior.sum() > 50
+    assert np.abs(f[interior]).max() < 1e-9 * np.abs(f).max()
+
+
+def test_fem_reproduces_affine_motions_and_interpolates_the_markers(basis):
+    rng = np.random.default_rng(0)
+    markers = markers_on(DEFAULT_BODY, rng)
+    lesion = DEFAULT_BODY.centre_mm + [5.0, 25.0, -4.0]
+    fem = build_fem_model(basis, markers, lesions_mm=lesion[None])
+    A = np.eye(3) + 0.04 * rng.normal(size=(3, 3))  # noqa: N806
+    T = homogeneous(Rotation.from_rotvec([0.1, 0.25, -0.2]).as_matrix(), np.array([10.0, -5.0, 420.0]))  # noqa: N806
+
+    def world(p):
+        return apply_transform(T, (p - lesion) @ A.T + lesion + [2.0, -1.0, 0.5])
+
+    reg = fit_breast(markers, world(markers), mode="fem", fem=fem)
+    assert reg.mode == "fem" and not reg.fell_back and reg.n_markers == 10
+    assert np.allclose(reg.apply(lesion), world(lesion), atol=1e-6)
+    # a non-affine deformation: the markers are still met exactly (lambda = 0), smoothing relaxes that
+    bent = world(markers) + rng.normal(0, 2.0, markers.shape)
+    reg = fit_breast(markers, bent, mode="fem", fem=fem)
+    assert np.allclose(reg.apply(markers), bent, atol=1e-6)
+    smooth = fit_breast(markers, bent, mode="fem", fem=fem, smoothing=1.0)
+    assert np.abs(smooth.apply(markers) - bent).max() > 0.1 and smooth.fre_mm > 0
+
+
+def test_lesion_displacement_is_linear_in_the_marker_displacements(basis):
+    rng = np.random.default_rng(1)
+    markers = markers_on(DEFAULT_BODY, rng)
+    fem = build_fem_model(basis, markers)
+    used = np.ones(10, dtype=bool)
+    used[[2, 7]] = False
+    d1, d2 = rng.normal(size=(8, 3)), rng.normal(size=(8, 3))
+    p = DEFAULT_BODY.centre_mm + rng.uniform(-20, 20, (5, 3)) + [0, 30, 0]
+    u1, u2 = (fit_fem(fem, d, used).displacement(p) for d in (d1, d2))
+    u12 = fit_fem(fem, 2.0 * d1 - d2, used).displacement(p)
+    assert np.allclose(u12, 2.0 * u1 - u2, atol=1e-9)
+
+
+def test_missing_markers_and_fallbacks(basis):
+    rng = np.random.default_rng(2)
+    markers = markers_on(DEFAULT_BODY, rng)
+    fem = build_fem_model(basis, markers)
+    cam = markers + rng.normal(0, 1.0, markers.shape)
+    cam[[1, 4]] = np.nan
+    reg = fit_breast(markers, cam, mode="fem", fem=fem)
+    assert reg.mode == "fem" and reg.n_markers == 8 and not reg.used[1]
+    assert np.allclose(reg.apply(markers[reg.used]), cam[reg.used], atol=1e-6)
+    no_model = fit_breast(markers, cam, mode="fem")
+    assert no_model.mode == "tps" and no_model.fell_back and "no FE model" in no_model.message
+    other = fit_breast(markers + 1.0, cam, mode="fem", fem=fem)
+    assert other.mode == "tps" and "built for other markers" in other.message
+
+
+def test_expected_errors_noise_part_matches_monte_carlo_and_model_part_grows_with_bending(basis):
+    rng = np.random.default_rng(3)
+    markers = markers_on(DEFAULT_BODY, rng)
+    lesion = DEFAULT_BODY.centre_mm + [0.0, 30.0, 5.0]
+    fem = build_fem_model(basis, markers, lesions_mm=lesion[None])
+    dst = markers + rng.normal(0, 1.0, markers.shape)
+    reg = fit_breast(markers, dst, mode="fem", fem=fem)
+    analytic = reg.lesion_error(markers, lesion, fle_mm=0.5)
+    base = reg.apply(lesion)
+    sigma = 0.5 / np.sqrt(3)
+    sq = [
+        np.sum(
+            (
+                fit_breast(markers, dst + rng.normal(0, sigma, dst.shape), mode="fem", fem=fem).apply(lesion)
+                - base
+            )
+            ** 2
+        )
+        for _ in range(200)
+    ]
+    assert analytic == pytest.approx(np.sqrt(np.mean(sq)), rel=0.15)
+    # the model's own error: zero for a motion the model explains, larger the more the markers disagree with it
+    affine = fit_breast(markers, markers @ np.diag([1.02, 0.98, 1.0]) + 3.0, mode="fem", fem=fem)
+    assert affine.model_error(markers, lesion) < 1e-6
+    small = fit_breast(markers, markers + rng.normal(0, 0.5, markers.shape), mode="fem", fem=fem)
+    large = fit_breast(markers, markers + rng.normal(0, 3.0, markers.shape), mode="fem", fem=fem)
+    assert 0 < small.model_error(markers, lesion) < large.model_error(markers, lesion)
+    # not a precomputed lesion: computed from the mesh, the same for a precomputed one
+    other = lesion + [0.0, 0.0, 1e-3]
+    assert large.model_error(markers, other) == pytest.approx(large.model_error(markers, lesion), rel=1e-2)
+
+
+def test_fem_model_for_needs_a_tetmesh():
+    from mri.model import PatientModel
+
+    with pytest.raises(ValueError, match="no tetrahedral mesh"):
+        fem_model_for(PatientModel(markers_mm=np.zeros((3, 3)), lesions=(), surface=None))
+    with pytest.raises(ValueError, match="body_share: expected 0 < share < 1"):
+        fem_basis(breast_tetmesh(*ellipsoid_mask(DEFAULT_BODY, 4.0), cell_mm=12.0), body_share=1.0)
