@@ -26,6 +26,7 @@ under its nearest skin point, whose linear field is extrapolated out to the mark
 
 from __future__ import annotations
 
+import itertools
 import time
 from dataclasses import dataclass, field
 
@@ -83,8 +84,9 @@ def interpolation_matrix(mesh: TetMesh, location: PointLocation) -> sparse.csr_m
     )
 
 
-def _skin_patch_loads(mesh: TetMesh, n_patches: int, radius_mm: float) -> np.ndarray:
-    """(3N, 3 P) Gaussian traction patches over the skin (unit total force each, in x, y, z)."""
+def _skin_patch_loads(mesh: TetMesh, spacing_mm: float, radius_mm: float) -> np.ndarray:
+    """(3N, 3 P) Gaussian traction patches over the skin (unit total force each, in x, y, z), their centres
+    spread by farthest-point sampling until every skin node is within `spacing_mm` of one."""
     faces, _owner = mesh.skin_faces()
     tri = mesh.nodes_mm[faces]
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
@@ -95,7 +97,7 @@ def _skin_patch_loads(mesh: TetMesh, n_patches: int, radius_mm: float) -> np.nda
     h = (pts - mesh.chest_point_mm) @ mesh.anterior
     chosen = [int(np.argmax(h))]
     d = np.linalg.norm(pts - pts[chosen[0]], axis=1)
-    while len(chosen) < min(n_patches, len(skin)):
+    while d.max() > spacing_mm and len(chosen) < len(skin):
         j = int(np.argmax(d))
         chosen.append(j)
         d = np.minimum(d, np.linalg.norm(pts - pts[j], axis=1))
@@ -130,6 +132,82 @@ def _body_loads(mesh: TetMesh, order: int = 1) -> np.ndarray:
 
 
 @dataclass(frozen=True)
+class FemBasis:
+    """The marker-independent part of the FE model: the mesh's responses to the prior's load families.
+
+    Attributes:
+        mesh: the tetrahedral mesh. poisson_ratio: of the tissue.
+        families: names of the load families ("body" forces, skin "patches-<radius>mm").
+        responses: per family (3N, q_f) nodal displacements of its load patterns, scaled so the family's
+            displacement covariance U U^T has unit mean variance over the skin nodes.
+        polynomial: "affine" (12 modes), "rigid" (6 linearised rigid motions) or "none": the unpenalised part.
+        build_s: seconds the assembly, factorisation and solves took.
+    """
+
+    mesh: TetMesh
+    poisson_ratio: float
+    families: tuple[str, ...]
+    responses: tuple[np.ndarray, ...] = field(repr=False)
+    polynomial: str = "affine"
+    build_s: float = 0.0
+
+
+def fem_basis(
+    mesh: TetMesh,
+    *,
+    poisson_ratio: float = DEFAULT_POISSON,
+    patch_radii_mm: tuple[float, ...] = (12.0, 30.0),
+    patch_spacing_mm: float = 18.0,
+    body_order: int = 1,
+    polynomial: str = "affine",
+) -> FemBasis:
+    """Assemble and factorise the stiffness, solve for the prior's load patterns (the seconds-long part).
+
+    Args:
+        mesh: tetrahedral mesh (chest wall fixed).
+        poisson_ratio: of the tissue (the Young modulus cancels: only the shape of the responses matters).
+        patch_radii_mm: one family of Gaussian skin-traction patches per radius (hands, plates, the needle).
+        patch_spacing_mm: spacing of the patch centres over the skin.
+        body_order: body forces up to this polynomial order in position (0: uniform, 1: + linear, 2: + quadratic).
+        polynomial: the unpenalised part: "affine" (the chest wall's pose and a global linear deformation are
+            free), "rigid" (only its pose) or "none" (the chest wall fixed where the rigid pre-alignment put it).
+    """
+    if polynomial not in ("affine", "rigid", "none"):
+        raise ValueError(f"polynomial: expected 'affine', 'rigid' or 'none', got {polynomial!r}")
+    if not patch_spacing_mm > 0 or any(not r > 0 for r in patch_radii_mm):
+        raise ValueError(
+            f"patch_radii_mm, patch_spacing_mm: expected positive sizes, got {patch_radii_mm!r}, {patch_spacing_mm!r}"
+        )
+    t0 = time.perf_counter()
+    K = linear_stiffness(mesh, poisson_ratio=poisson_ratio)  # noqa: N806
+    free = np.repeat(~mesh.fixed, 3)
+    lu = splu(K[free][:, free].tocsc(), permc_spec="MMD_AT_PLUS_A")
+    faces, _owner = mesh.skin_faces()
+    skin_dof = (3 * np.unique(faces)[:, None] + np.arange(3)).ravel()
+    names = ["body"]
+    loads = [_body_loads(mesh, body_order)]
+    for r in patch_radii_mm:
+        names.append(f"patches-{r:g}mm")
+        loads.append(_skin_patch_loads(mesh, patch_spacing_mm, r))
+    responses = []
+    for F in loads:  # noqa: N806
+        U = np.zeros((K.shape[0], F.shape[1]))  # noqa: N806
+        U[free] = lu.solve(np.asarray(F[free]))
+        mv = 3.0 * float(np.mean(np.sum(U[skin_dof] ** 2, axis=1)))  # mean 3-D variance over the skin
+        responses.append(U / np.sqrt(max(mv, 1e-300)))
+    return FemBasis(
+        mesh, float(poisson_ratio), tuple(names), tuple(responses), polynomial, time.perf_counter() - t0
+    )
+
+
+def weight_grid(n_families: int, steps: int = 4) -> np.ndarray:
+    """(W, F) family weights on a simplex grid (rows sum to 1; every family keeps at least 0.1 / F)."""
+    pts = [c for c in itertools.product(range(steps + 1), repeat=n_families) if sum(c) == steps]
+    w = np.array(pts, dtype=np.float64) / steps
+    return 0.9 * w + 0.1 / n_families
+
+
+@dataclass(frozen=True)
 class FemModel:
     """Everything precomputed for FE registration of one patient model (MRI frame, mm).
 
@@ -137,32 +215,37 @@ class FemModel:
         mesh: the tetrahedral mesh.
         markers_mm: (n, 3) the model's markers (MODEL.json order).
         poisson_ratio: of the homogeneous linear-elastic tissue.
-        centre_mm: (3,) the centre of the linearised rigid motions (the markers' centroid).
-        node_cov: (3N, 3n) covariance between nodal displacements and marker displacements (unit amplitude).
-        marker_cov: (3n, 3n) covariance between the markers' displacements.
-        node_rigid: (3N, p) nodal displacements of the unpenalised part (affine: 12, rigid: 6, none: 0).
-        marker_rigid: (3n, p) the same at the markers.
-        lesions_mm: (L, 3) lesions precomputed for the expected error; lesion_cov (3L, 3n), lesion_rigid (3L, p),
-            lesion_var (L, 3, 3) their covariance with the markers and their own.
+        families: the prior's load families.
+        centre_mm: (3,) the centre of the polynomial part (the markers' centroid).
+        node_cov: (F, 3N, 3n) per family, the covariance between nodal and marker displacements.
+        marker_cov: (F, 3n, 3n) per family, between the markers (scaled: unit mean marker variance).
+        node_poly: (3N, p) nodal displacements of the unpenalised part (affine: 12, rigid: 6, none: 0).
+        marker_poly: (3n, p) the same at the markers.
+        lesions_mm: (L, 3) lesions precomputed for the expected error; lesion_cov (F, 3L, 3n), lesion_poly
+            (3L, p), lesion_var (F, L, 3, 3) their covariance with the markers and their own.
         lesion_location, surface_location: where the lesions and the surface vertices sit in the mesh (or None).
+        responses: per family (3N, q) scaled load responses (cov = U U^T), for points not precomputed.
+        weight_grid: (W, F) the family weights tried per frame (the data choose by restricted likelihood).
         build_s: seconds this model took to build (with its basis when built together).
     """
 
     mesh: TetMesh
     markers_mm: np.ndarray
     poisson_ratio: float
+    families: tuple[str, ...]
     centre_mm: np.ndarray
     node_cov: np.ndarray
     marker_cov: np.ndarray
-    node_rigid: np.ndarray
-    marker_rigid: np.ndarray
+    node_poly: np.ndarray
+    marker_poly: np.ndarray
     lesions_mm: np.ndarray
     lesion_cov: np.ndarray
-    lesion_rigid: np.ndarray
+    lesion_poly: np.ndarray
     lesion_var: np.ndarray
     lesion_location: PointLocation | None
     surface_location: PointLocation | None
-    node_basis: np.ndarray = field(repr=False)  # (3N, q) the load responses U (scaled): cov = U U^T
+    responses: tuple[np.ndarray, ...] = field(repr=False)
+    weight_grid: np.ndarray = field(repr=False, default_factory=lambda: np.ones((1, 1)))
     build_s: float = 0.0
 
     @property
@@ -179,6 +262,18 @@ class FemModel:
         attached like the markers: to the tetrahedron under their nearest skin point, its linear field
         extrapolated out to them (so an interpolating fit maps the markers exactly, and affine motions exactly)."""
         p = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3)
+        if (
+            self.lesion_location is not None
+            and p.shape == self.lesions_mm.shape
+            and np.array_equal(p, self.lesions_mm)
+        ):
+            return self.lesion_location  # the per-frame lesion map: located once
+        if self.lesion_location is not None and len(p) == 1:
+            hit = np.nonzero(np.all(self.lesions_mm == p[0], axis=1))[0]
+            if len(hit):
+                i = int(hit[0])
+                loc = self.lesion_location
+                return PointLocation(loc.tet[i : i + 1], loc.bary[i : i + 1], loc.distance_mm[i : i + 1])
         loc = self.mesh.locate(p)
         out = loc.distance_mm > 0.5
         if out.any():
@@ -188,76 +283,16 @@ class FemModel:
             loc = PointLocation(tet=tet, bary=bary, distance_mm=loc.distance_mm)
         return loc
 
-    def point_covariance(
-        self, points_mm: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, PointLocation]:
-        """For K points: (3K, 3n) covariance with the markers, (3K, p) polynomial part, (K, 3, 3) own covariance."""
+    def point_terms(self, points_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, PointLocation]:
+        """For K points: (F, 3K, 3n) covariance with the markers, (3K, p) polynomial part, (F, K, 3, 3) own."""
         loc = self.locate(points_mm)
         S = interpolation_matrix(self.mesh, loc)  # noqa: N806
-        ub = S @ self.node_basis  # (3K, q)
-        cov = S @ self.node_cov
-        own = np.einsum("kiq,kjq->kij", ub.reshape(-1, 3, ub.shape[1]), ub.reshape(-1, 3, ub.shape[1]))
-        return cov, S @ self.node_rigid, own, loc
-
-
-@dataclass(frozen=True)
-class FemBasis:
-    """The marker-independent part of the FE model: load responses of the mesh (one factorisation).
-
-    Attributes:
-        mesh: the tetrahedral mesh. poisson_ratio: of the tissue.
-        node_basis: (3N, q) nodal displacements of the prior's load patterns, scaled so the displacement
-            covariance is node_basis @ node_basis.T (unit mean variance over the skin nodes).
-        polynomial: "affine" (12 modes), "rigid" (6 linearised rigid motions) or "none": the unpenalised part.
-        build_s: seconds the assembly, factorisation and solves took.
-    """
-
-    mesh: TetMesh
-    poisson_ratio: float
-    node_basis: np.ndarray = field(repr=False)
-    polynomial: str = "affine"
-    build_s: float = 0.0
-
-
-def fem_basis(
-    mesh: TetMesh,
-    *,
-    poisson_ratio: float = DEFAULT_POISSON,
-    n_patches: int = 48,
-    patch_radius_mm: float = 15.0,
-    body_share: float = 0.5,
-    body_order: int = 1,
-    polynomial: str = "affine",
-) -> FemBasis:
-    """Assemble and factorise the stiffness, solve for the prior's load patterns (the seconds-long part).
-
-    Args:
-        mesh: tetrahedral mesh (chest wall fixed).
-        poisson_ratio: of the tissue (the Young modulus cancels: only the shape of the responses matters).
-        n_patches, patch_radius_mm: skin traction patches of the load prior.
-        body_share: fraction of the prior variance (mean over the skin) given to body forces (rest: patches).
-        body_order: body forces up to this polynomial order in position (0: uniform, 1: + linear, 2: + quadratic).
-        polynomial: the unpenalised part: "affine" (the chest wall's pose and a global linear deformation are
-            free), "rigid" (only its pose) or "none" (the chest wall fixed where the rigid pre-alignment put it).
-    """
-    if not 0.0 < body_share < 1.0:
-        raise ValueError(f"body_share: expected 0 < share < 1, got {body_share!r}")
-    if polynomial not in ("affine", "rigid", "none"):
-        raise ValueError(f"polynomial: expected 'affine', 'rigid' or 'none', got {polynomial!r}")
-    t0 = time.perf_counter()
-    K = linear_stiffness(mesh, poisson_ratio=poisson_ratio)  # noqa: N806
-    free = np.repeat(~mesh.fixed, 3)
-    lu = splu(K[free][:, free].tocsc(), permc_spec="COLAMD")
-    faces, _owner = mesh.skin_faces()
-    skin_dof = (3 * np.unique(faces)[:, None] + np.arange(3)).ravel()
-    bases = []
-    for F in (_body_loads(mesh, body_order), _skin_patch_loads(mesh, n_patches, patch_radius_mm)):  # noqa: N806
-        U = np.zeros((K.shape[0], F.shape[1]))  # noqa: N806
-        U[free] = lu.solve(np.asarray(F[free]))
-        mv = 3.0 * float(np.mean(np.sum(U[skin_dof] ** 2, axis=1)))  # mean 3-D variance over the skin
-        bases.append(U / np.sqrt(max(mv, 1e-300)))
-    basis = np.hstack([np.sqrt(body_share) * bases[0], np.sqrt(1.0 - body_share) * bases[1]])
-    return FemBasis(mesh, float(poisson_ratio), basis, polynomial, time.perf_counter() - t0)
+        cov = np.stack([S @ c for c in self.node_cov])
+        own = []
+        for U in self.responses:  # noqa: N806
+            ub = (S @ U).reshape(len(loc.tet), 3, -1)
+            own.append(np.einsum("kiq,kjq->kij", ub, ub))
+        return cov, S @ self.node_poly, np.stack(own), loc
 
 
 def build_fem_model(
@@ -266,6 +301,7 @@ def build_fem_model(
     *,
     lesions_mm: np.ndarray | None = None,
     surface_mm: np.ndarray | None = None,
+    grid_steps: int = 4,
     **basis_kwargs,
 ) -> FemModel:
     """The FE registration model for one patient model: the basis (built here from a mesh when given one)
@@ -273,9 +309,10 @@ def build_fem_model(
 
     Args:
         basis: `fem_basis(mesh)` (or a TetMesh: the basis is built with `basis_kwargs`).
-        markers_mm: (n, 3) model markers, MRI frame (attached to their nearest skin points).
+        markers_mm: (n, 3) model markers, MRI frame (attached under their nearest skin points).
         lesions_mm: (L, 3) lesion centroids to precompute the expected error for (optional).
         surface_mm: (V, 3) surface vertices to precompute the warp for (optional).
+        grid_steps: resolution of the family-weight grid searched per frame (0: equal weights only).
     Returns:
         FemModel (build_s includes the basis when it was built here).
     """
@@ -289,17 +326,23 @@ def build_fem_model(
     if len(markers) < 3:
         raise ValueError(f"markers_mm: expected at least 3 markers, got {len(markers)}")
     Sm = interpolation_matrix(mesh, mesh.skin_attachment(markers, extrapolate=True)[0])  # noqa: N806
-    sb = Sm @ basis.node_basis
     centre = markers.mean(axis=0)
     if basis.polynomial == "rigid":
-        node_rigid = rigid_basis(mesh.nodes_mm, centre)
+        node_poly = rigid_basis(mesh.nodes_mm, centre)
     elif basis.polynomial == "affine":
-        node_rigid = affine_basis(mesh.nodes_mm - centre)
+        node_poly = affine_basis(mesh.nodes_mm - centre)
     else:
-        node_rigid = np.zeros((3 * len(mesh.nodes_mm), 0))
-    scale = float(np.mean(np.einsum("ij,ij->i", sb, sb)))  # unit mean marker variance: lambda is relative
-    nb = basis.node_basis / np.sqrt(scale)
-    sb = sb / np.sqrt(scale)
+        node_poly = np.zeros((3 * len(mesh.nodes_mm), 0))
+    responses, node_cov, marker_cov = [], [], []
+    for U in basis.responses:  # noqa: N806
+        sb = Sm @ U
+        scale = float(np.mean(np.einsum("ij,ij->i", sb, sb)))  # unit mean marker variance: lambda is relative
+        U = U / np.sqrt(scale)  # noqa: N806
+        sb = sb / np.sqrt(scale)
+        responses.append(U)
+        node_cov.append(U @ sb.T)
+        marker_cov.append(sb @ sb.T)
+    nf = len(responses)
     lesions = (
         np.zeros((0, 3)) if lesions_mm is None else np.asarray(lesions_mm, dtype=np.float64).reshape(-1, 3)
     )
@@ -307,25 +350,27 @@ def build_fem_model(
         mesh=mesh,
         markers_mm=markers,
         poisson_ratio=basis.poisson_ratio,
+        families=basis.families,
         centre_mm=centre,
-        node_cov=nb @ sb.T,
-        marker_cov=sb @ sb.T,
-        node_rigid=node_rigid,
-        marker_rigid=Sm @ node_rigid,
+        node_cov=np.stack(node_cov),
+        marker_cov=np.stack(marker_cov),
+        node_poly=node_poly,
+        marker_poly=Sm @ node_poly,
         lesions_mm=lesions,
-        lesion_cov=np.zeros((0, 3 * len(markers))),
-        lesion_rigid=np.zeros((0, node_rigid.shape[1])),
-        lesion_var=np.zeros((0, 3, 3)),
+        lesion_cov=np.zeros((nf, 0, 3 * len(markers))),
+        lesion_poly=np.zeros((0, node_poly.shape[1])),
+        lesion_var=np.zeros((nf, 0, 3, 3)),
         lesion_location=None,
         surface_location=None,
-        node_basis=nb,
+        responses=tuple(responses),
+        weight_grid=weight_grid(nf, grid_steps) if grid_steps > 0 else np.full((1, nf), 1.0 / nf),
     )
     if surface_mm is not None:
         object.__setattr__(model, "surface_location", model.locate(surface_mm))
     if len(lesions):
-        cov, rig, own, loc = model.point_covariance(lesions)
+        cov, poly, own, loc = model.point_terms(lesions)
         object.__setattr__(model, "lesion_cov", cov)
-        object.__setattr__(model, "lesion_rigid", rig)
+        object.__setattr__(model, "lesion_poly", poly)
         object.__setattr__(model, "lesion_var", own)
         object.__setattr__(model, "lesion_location", loc)
     object.__setattr__(model, "build_s", time.perf_counter() - t0)
@@ -339,17 +384,26 @@ class FemFit:
     Attributes:
         model: the FemModel.
         used: (n,) bool markers used.
+        weights: (F,) the load families' prior weights chosen for this frame.
         solution: the kernel system's solution (alpha: 3 per used marker, beta: the polynomial part).
     """
 
     model: FemModel
     used: np.ndarray
+    weights: np.ndarray
     solution: KernelSolution
+
+    def _cols(self) -> np.ndarray:
+        return np.nonzero(np.repeat(self.used, 3))[0]
 
     def nodal(self) -> np.ndarray:
         """(3N,) nodal displacements."""
-        cols = np.nonzero(np.repeat(self.used, 3))[0]
-        return self.model.node_cov[:, cols] @ self.solution.alpha + self.model.node_rigid @ self.solution.beta
+        cols = self._cols()
+        a = self.solution.alpha
+        u = self.model.node_poly @ self.solution.beta
+        for w, c in zip(self.weights, self.model.node_cov, strict=True):
+            u = u + w * (c[:, cols] @ a)
+        return u
 
     def displacement(self, points_mm: np.ndarray, *, location: PointLocation | None = None) -> np.ndarray:
         """(K, 3) displacement at points (MRI frame) or at a precomputed location."""
@@ -358,20 +412,41 @@ class FemFit:
 
     def point_terms(self, point_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(kx (3, 3n_used), px (3, p), kxx (3, 3)) at one point (precomputed lesions are looked up)."""
-        cols = np.nonzero(np.repeat(self.used, 3))[0]
+        cols = self._cols()
         p = np.asarray(point_mm, dtype=np.float64).reshape(3)
         m = self.model
+        w = self.weights
         if len(m.lesions_mm):
             d = np.linalg.norm(m.lesions_mm - p, axis=1)
             i = int(np.argmin(d))
             if d[i] < 1e-6:
                 s = slice(3 * i, 3 * i + 3)
-                return m.lesion_cov[s][:, cols], m.lesion_rigid[s], m.lesion_var[i]
-        cov, rig, own, _loc = m.point_covariance(p.reshape(1, 3))
-        return cov[:, cols], rig, own[0]
+                kx = np.einsum("f,fij->ij", w, m.lesion_cov[:, s][:, :, cols])
+                return kx, m.lesion_poly[s], np.einsum("f,fij->ij", w, m.lesion_var[:, i])
+        cov, poly, own, _loc = m.point_terms(p.reshape(1, 3))
+        return np.einsum("f,fij->ij", w, cov[:, :, cols]), poly, np.einsum("f,fij->ij", w, own[:, 0])
 
 
-def fit_fem(model: FemModel, residuals_mm: np.ndarray, used: np.ndarray, *, smoothing: float = 0.0) -> FemFit:
+def _restricted_loglik(C: np.ndarray, d: np.ndarray, Wp: np.ndarray) -> float:  # noqa: N803
+    """Restricted (REML) log-likelihood of d under N(P beta, s^2 C), s^2 profiled out; Wp (m, m - p) an
+    orthonormal basis of the complement of P's columns."""
+    z = Wp.T @ d
+    try:
+        L = np.linalg.cholesky(Wp.T @ C @ Wp)  # noqa: N806
+    except np.linalg.LinAlgError:
+        return -np.inf
+    y = np.linalg.solve(L, z)
+    return float(-0.5 * len(z) * np.log(max(float(y @ y), 1e-300)) - np.sum(np.log(np.diag(L))))
+
+
+def fit_fem(
+    model: FemModel,
+    residuals_mm: np.ndarray,
+    used: np.ndarray,
+    *,
+    smoothing: float = 0.0,
+    weights: np.ndarray | None = None,
+) -> FemFit:
     """Fit the FE field to the used markers' residual displacements.
 
     Args:
@@ -379,6 +454,8 @@ def fit_fem(model: FemModel, residuals_mm: np.ndarray, used: np.ndarray, *, smoo
         residuals_mm: (n_used, 3) marker displacements after the rigid pre-alignment, MRI frame.
         used: (n,) bool which model markers these are.
         smoothing: lambda >= 0 added to the (unit mean) marker covariance (0 interpolates the markers).
+        weights: (F,) the load families' prior weights; None: the point of `model.weight_grid` with the largest
+            restricted likelihood of these residuals (the kind of load that explains the markers best).
     """
     u = np.asarray(used, dtype=bool)
     if u.shape != (model.n_markers,):
@@ -386,10 +463,24 @@ def fit_fem(model: FemModel, residuals_mm: np.ndarray, used: np.ndarray, *, smoo
             f"used: expected {model.n_markers} flags like the FE model's markers, got shape {u.shape}"
         )
     cols = np.nonzero(np.repeat(u, 3))[0]
-    sol = solve_kernel(
-        model.marker_cov[np.ix_(cols, cols)], model.marker_rigid[cols], residuals_mm, smoothing=smoothing
-    )
-    return FemFit(model=model, used=u, solution=sol)
+    d = np.asarray(residuals_mm, dtype=np.float64).reshape(-1)
+    covs = model.marker_cov[:, cols][:, :, cols]
+    P = model.marker_poly[cols]  # noqa: N806
+    if weights is None:
+        grid = model.weight_grid
+        w = grid[0]
+        if len(grid) > 1 and len(d) > P.shape[1] + 1:
+            q, _r = np.linalg.qr(np.hstack([P, np.eye(len(d))]))
+            Wp = q[:, P.shape[1] : len(d)]  # noqa: N806
+            eye = smoothing * np.eye(len(d))
+            ll = [_restricted_loglik(np.einsum("f,fij->ij", g, covs) + eye, d, Wp) for g in grid]
+            w = grid[int(np.argmax(ll))]
+    else:
+        w = np.asarray(weights, dtype=np.float64)
+        if w.shape != (len(model.families),) or np.any(w < 0) or not w.sum() > 0:
+            raise ValueError(f"weights: expected {len(model.families)} non-negative weights, got {weights!r}")
+    sol = solve_kernel(np.einsum("f,fij->ij", w, covs), P, d, smoothing=smoothing)
+    return FemFit(model=model, used=u, weights=w, solution=sol)
 
 
 def fem_model_for(model, **basis_kwargs) -> FemModel:

@@ -35,7 +35,7 @@ def mesh():
 
 @pytest.fixture(scope="module")
 def basis(mesh):
-    return fem_basis(mesh, n_patches=24)
+    return fem_basis(mesh, patch_spacing_mm=25.0)
 
 
 def markers_on(body: BreastBody, rng: np.random.Generator, n: int = 10) -> np.ndarray:
@@ -89,9 +89,27 @@ def test_lesion_displacement_is_linear_in_the_marker_displacements(basis):
     used[[2, 7]] = False
     d1, d2 = rng.normal(size=(8, 3)), rng.normal(size=(8, 3))
     p = DEFAULT_BODY.centre_mm + rng.uniform(-20, 20, (5, 3)) + [0, 30, 0]
-    u1, u2 = (fit_fem(fem, d, used).displacement(p) for d in (d1, d2))
-    u12 = fit_fem(fem, 2.0 * d1 - d2, used).displacement(p)
+    w = np.full(len(fem.families), 1.0 / len(fem.families))
+    u1, u2 = (fit_fem(fem, d, used, weights=w).displacement(p) for d in (d1, d2))
+    u12 = fit_fem(fem, 2.0 * d1 - d2, used, weights=w).displacement(p)
     assert np.allclose(u12, 2.0 * u1 - u2, atol=1e-9)
+
+
+def test_the_markers_choose_the_kind_of_load(basis):
+    """Residuals made by body forces, or by broad skin patches, get that family's prior weight (restricted
+    likelihood). (Patches much narrower than the marker spacing are not identifiable from 12 markers.)"""
+    rng = np.random.default_rng(5)
+    markers = markers_on(DEFAULT_BODY, rng, 12)
+    fem = build_fem_model(basis, markers)
+    used = np.ones(12, dtype=bool)
+    for f in (0, len(fem.families) - 1):
+        picks = []
+        for _ in range(3):
+            c = rng.normal(size=fem.responses[f].shape[1])
+            nodal = fem.responses[f] @ c
+            d = fem.interpolate(nodal, fem.locate(markers))
+            picks.append(int(np.argmax(fit_fem(fem, d, used).weights)))
+        assert np.bincount(picks, minlength=len(fem.families)).argmax() == f, (fem.families[f], picks)
 
 
 def test_missing_markers_and_fallbacks(basis):
@@ -146,5 +164,5 @@ def test_fem_model_for_needs_a_tetmesh():
 
     with pytest.raises(ValueError, match="no tetrahedral mesh"):
         fem_model_for(PatientModel(markers_mm=np.zeros((3, 3)), lesions=(), surface=None))
-    with pytest.raises(ValueError, match="body_share: expected 0 < share < 1"):
-        fem_basis(breast_tetmesh(*ellipsoid_mask(DEFAULT_BODY, 4.0), cell_mm=12.0), body_share=1.0)
+    with pytest.raises(ValueError, match="polynomial: expected .affine., .rigid. or .none., got .quadratic."):
+        fem_basis(breast_tetmesh(*ellipsoid_mask(DEFAULT_BODY, 4.0), cell_mm=12.0), polynomial="quadratic")

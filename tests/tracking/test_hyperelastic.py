@@ -1,0 +1,133 @@
+"""tracking/sim/hyperelastic.py: the neo-Hookean tissue simulator (a TissueModel that is not the estimator's)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tracking.sim.hyperelastic import (
+    HyperelasticTissue,
+    RoomSetup,
+    _Solid,
+    hemi_ellipsoid_mesh,
+    random_room,
+)
+from tracking.sim.tissue import DEFAULT_BODY, TissueModel
+
+BODY = DEFAULT_BODY
+CELL = 14.0  # coarse: the tests check the mechanics, not the resolution
+
+
+def still_room(**kw) -> RoomSetup:
+    base = dict(gravity_room=BODY.anterior, gravity_scale=0.0, fat_kpa=1.0, material_seed=1)
+    base.update(kw)
+    return RoomSetup(**base)
+
+
+@pytest.fixture(scope="module")
+def entry():
+    return BODY.skin_point(np.array([0.2, 1.0, 0.1]))
+
+
+@pytest.fixture(scope="module")
+def supine(entry):
+    p, n = entry
+    room = still_room(gravity_room=-BODY.anterior, gravity_scale=0.5)
+    return HyperelasticTissue.simulate(BODY, room, entry_mm=p, push_mm=-10.0 * n, cell_mm=CELL, push_levels=2)
+
+
+def test_mesh_covers_the_hemi_ellipsoid():
+    mesh = hemi_ellipsoid_mesh(BODY, cell_mm=7.0)
+    true = 2.0 / 3.0 * np.pi * np.prod(BODY.semi_axes_mm)
+    assert abs(mesh.volumes_mm3.sum() - true) / true < 0.05
+    h = (mesh.nodes_mm - BODY.centre_mm) @ BODY.anterior
+    assert np.allclose(h[mesh.fixed], 0.0) and np.all(h[~mesh.fixed] > 0)
+
+
+def test_forces_are_the_energy_gradient_and_the_tangent_their_derivative():
+    mesh = hemi_ellipsoid_mesh(BODY, cell_mm=20.0)
+    rng = np.random.default_rng(0)
+    mu = rng.uniform(0.3, 3.0, len(mesh.tets))
+    solid = _Solid(mesh, mu, 0.45)
+    A = 0.15 * rng.normal(size=(3, 3))  # noqa: N806  a finite deformation (det F stays > 0)
+    u = ((mesh.nodes_mm - BODY.centre_mm) @ A.T).ravel() + rng.normal(0, 0.2, 3 * len(mesh.nodes_mm))
+    assert solid.min_det(u) > 0.3
+    f, K = solid.forces(u)  # noqa: N806
+    v = rng.normal(size=u.shape)
+    h = 1e-5
+    de = (solid.energy(u + h * v) - solid.energy(u - h * v)) / (2 * h)
+    assert de == pytest.approx(float(f @ v), rel=1e-5)
+    df = (solid.forces(u + h * v, tangent=False)[0] - solid.forces(u - h * v, tangent=False)[0]) / (2 * h)
+    assert np.allclose(K @ v, df, rtol=1e-4, atol=1e-6 * np.abs(df).max())
+
+
+def test_no_load_no_motion(entry):
+    p, n = entry
+    tissue = HyperelasticTissue.simulate(
+        BODY, still_room(), entry_mm=p, push_mm=np.zeros(3), cell_mm=CELL, push_levels=1
+    )
+    pts = np.vstack([BODY.centre_mm + [5.0, 20.0, 0.0], p + 7.0 * n])  # inside, and a marker outside the skin
+    assert np.allclose(tissue.deform(pts), pts, atol=1e-9)
+    assert isinstance(tissue, TissueModel) and tissue.name == "hyperelastic"
+
+
+def test_supine_gravity_pushes_the_breast_towards_the_chest_and_stiffer_tissue_moves_less(entry, supine):
+    p, _n = entry
+    lesion = BODY.centre_mm + [0.0, 35.0, 0.0]
+    d_soft = supine.deform(lesion) - lesion
+    assert d_soft @ -BODY.anterior > 1.0  # towards the chest wall (gravity change is 2 g * 0.5 posterior)
+    stiff = HyperelasticTissue.simulate(
+        BODY,
+        replace_room(supine.room, fat_kpa=3.0),
+        entry_mm=p,
+        push_mm=np.zeros(3),
+        cell_mm=CELL,
+        push_levels=1,
+    )
+    d_stiff = stiff.deform(lesion) - lesion
+    assert 0 < np.linalg.norm(d_stiff) < 0.6 * np.linalg.norm(d_soft)
+
+
+def replace_room(room: RoomSetup, **kw) -> RoomSetup:
+    from dataclasses import replace
+
+    return replace(room, **kw)
+
+
+def test_the_push_moves_the_entry_and_decays_inside(entry, supine):
+    p, n = entry
+    push = -10.0 * n
+    static = supine.deform(p)
+    pushed = supine.deform(p, contact_mm=p, push_mm=push)
+    assert np.linalg.norm(pushed - static - push) < 3.0  # the skin disc follows the needle (coarse mesh)
+    deep = p - 40.0 * n
+    moved_deep = np.linalg.norm(supine.deform(deep, contact_mm=p, push_mm=push) - supine.deform(deep))
+    assert 0.3 < moved_deep < 0.8 * np.linalg.norm(push)
+    half = supine.deform(deep, contact_mm=p, push_mm=0.5 * push) - supine.deform(deep)
+    assert 0.2 * moved_deep < np.linalg.norm(half) < 0.8 * moved_deep
+    with pytest.raises(ValueError, match="precomputed for the entry"):
+        supine.deform(deep, contact_mm=p + 30.0 * np.array([1.0, 0.0, 0.0]), push_mm=push)
+
+
+def test_cache_file_round_trip(entry, supine, tmp_path):
+    p, n = entry
+    path = supine.save(tmp_path / "tissue.npz")
+    back = HyperelasticTissue.load(path)
+    pts = np.array([BODY.centre_mm + [10.0, 30.0, -5.0], p + 7.0 * n])
+    assert np.allclose(
+        back.deform(pts, contact_mm=p, push_mm=-6.0 * n), supine.deform(pts, contact_mm=p, push_mm=-6.0 * n)
+    )
+    (tmp_path / "bad.npz").write_bytes(b"junk")
+    with pytest.raises(ValueError, match=r"bad\.npz: not a readable hyperelastic tissue file"):
+        HyperelasticTissue.load(tmp_path / "bad.npz")
+
+
+def test_random_rooms_are_valid_and_varied():
+    rng = np.random.default_rng(0)
+    rooms = [random_room(rng, BODY) for _ in range(20)]
+    tilt = [np.degrees(np.arccos(np.clip(-r.gravity_room @ BODY.anterior, -1, 1))) for r in rooms]
+    assert max(tilt) > 30 and min(tilt) < 30 and max(tilt) <= 60.0 + 1e-9
+    assert any(r.plate_mm > 0 for r in rooms) and any(r.plate_mm == 0 for r in rooms)
+    assert all(np.linalg.norm(r.rotation_deg) <= 20.0 for r in rooms)
+    with pytest.raises(ValueError, match="fat_kpa: expected a positive number"):
+        still_room(fat_kpa=0.0)

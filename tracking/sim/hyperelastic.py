@@ -1,0 +1,714 @@
+"""A large-deformation tissue simulator: heterogeneous neo-Hookean breast under gravity, plate compression and the
+needle's push (a `TissueModel` for the simulated world).
+
+Deliberately not the estimator's model (`tracking.fem`): its own mesh (built from the body's true geometry, not
+from the segmentation: a grid in the hemi-ellipsoid's normalised coordinates, each cube split into five
+tetrahedra with alternating parity, boundary nodes projected radially onto the skin), its own material
+(compressible neo-Hookean, W = mu/2 (I1 - 3 - 2 ln J) + lambda/2 (ln J)^2, with stiffer fibroglandular regions
+drawn per seed, stiff lesions and a stiff skin layer: the outer element layer), its own solver (Newton's method
+with load stepping and a backtracking line search that keeps det F > 0, penalty contact for the plate), and
+finite kinematics for the markers (a marker rides on its skin point and turns with the skin's rotation).
+
+Loads (one room set-up per seed, `random_room`):
+- gravity: the MRI is taken prone (gravity towards the nipple, the MRI shape is taken as the reference), the
+  procedure is supine or tilted: the change of gravity (up to 2 g) acts as a body force on the tissue;
+- a compression plate pressed into the breast from one side (penalty contact, 0-15 mm);
+- the chest wall is fixed; the whole patient is then moved rigidly (repositioning, up to 20 deg);
+- the needle's push: skin nodes within `contact_radius_mm` of the entry point are displaced by the push.
+Precomputed per room set-up (`HyperelasticTissue.simulate`, tens of seconds): the static room state, then the push
+along the planned needle direction at a few magnitudes (the load steps), plus two sideways pushes; `deform`
+interpolates between them, so the demo stays real-time (only the push changes during a procedure).
+
+What it leaves out: viscoelasticity and preconditioning, the pectoral muscle's own deformation and sliding
+(the chest wall is fixed), the stress in the prone MRI shape (taken as stress-free), friction and tissue cutting
+by the needle (the push is a displacement of a skin disc), anisotropy (Cooper's ligaments), breathing.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+from scipy import sparse
+from scipy.sparse.linalg import splu
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from mri.tetmesh import TetMesh, _closest_on_triangles
+from tracking.geometry import unit
+from tracking.sim.tissue import BreastBody
+
+RHO_KG_MM3 = 1.0e-6  # soft tissue ~ 1000 kg/m^3
+G_MM_S2 = 9810.0
+
+
+@dataclass(frozen=True)
+class RoomSetup:
+    """The static loads between the prone MRI and the procedure (MRI frame).
+
+    Attributes:
+        gravity_room: (3,) unit direction of gravity in the room, MRI frame (the MRI's is `body.anterior`).
+        gravity_scale: multiplies the gravity change (0 = same as in the MRI).
+        plate_normal: (3,) unit direction the compression plate pushes along (into the breast).
+        plate_mm: how far the plate is pressed in beyond first contact, mm (0 = no plate).
+        rotation_deg: (3,) rigid rotation vector of the patient about the breast centre, degrees.
+        translation_mm: (3,) rigid translation.
+        fat_kpa: Young modulus of fat, kPa; gland_ratio, skin_ratio, lesion_ratio: other tissues relative to fat.
+        material_seed: seed of the fibroglandular pattern.
+    """
+
+    gravity_room: np.ndarray
+    gravity_scale: float = 1.0
+    plate_normal: np.ndarray = field(default_factory=lambda: np.array([1.0, 0.0, 0.0]))
+    plate_mm: float = 0.0
+    rotation_deg: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    translation_mm: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    fat_kpa: float = 3.0
+    gland_ratio: float = 5.0
+    skin_ratio: float = 12.0
+    lesion_ratio: float = 10.0
+    material_seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("gravity_room", "plate_normal", "rotation_deg", "translation_mm"):
+            v = np.asarray(getattr(self, name), dtype=np.float64)
+            if v.shape != (3,) or not np.all(np.isfinite(v)):
+                raise ValueError(f"{name}: expected 3 finite numbers, got {getattr(self, name)!r}")
+            object.__setattr__(self, name, v)
+        object.__setattr__(self, "gravity_room", unit(self.gravity_room))
+        object.__setattr__(self, "plate_normal", unit(self.plate_normal))
+        for name in ("gravity_scale", "plate_mm"):
+            if not np.isfinite(getattr(self, name)) or getattr(self, name) < 0:
+                raise ValueError(f"{name}: expected a number >= 0, got {getattr(self, name)!r}")
+        for name in ("fat_kpa", "gland_ratio", "skin_ratio", "lesion_ratio"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name}: expected a positive number, got {getattr(self, name)!r}")
+
+
+def random_room(rng: np.random.Generator, body: BreastBody, *, scale: float = 1.0) -> RoomSetup:
+    """A plausible room set-up: supine to 60 deg tilted (gravity change 1-2 g), a plate pressed in on half the
+    set-ups, a rigid repositioning up to 20 deg, fat 0.5-1.5 kPa, glands 2-6x, skin layer 4-12x, lesions 5-15x stiffer.
+
+    Args:
+        rng: random generator. body: the breast. scale: multiplies gravity change, plate depth and rigid motion.
+    """
+    a = body.anterior
+    side = unit(np.cross(a, rng.normal(size=3)))
+    tilt = np.radians(rng.uniform(0.0, 60.0))
+    g_room = unit(-np.cos(tilt) * a + np.sin(tilt) * side)  # supine: gravity towards the chest (-anterior)
+    pn = unit(np.cross(a, rng.normal(size=3)))  # plates press from the side (medio-lateral-ish)
+    plate = float(rng.uniform(5.0, 15.0)) if rng.uniform() < 0.5 else 0.0
+    rot = rng.uniform(0.0, 20.0) * unit(rng.normal(size=3))
+    trans = rng.uniform(0.0, 10.0) * unit(rng.normal(size=3))
+    return RoomSetup(
+        gravity_room=g_room,
+        gravity_scale=float(scale * rng.uniform(0.5, 1.0)),
+        plate_normal=pn,
+        plate_mm=scale * plate,
+        rotation_deg=scale * rot,
+        translation_mm=scale * trans,
+        fat_kpa=float(rng.uniform(0.5, 1.5)),
+        gland_ratio=float(rng.uniform(2.0, 6.0)),
+        skin_ratio=float(rng.uniform(4.0, 12.0)),
+        lesion_ratio=float(rng.uniform(5.0, 15.0)),
+        material_seed=int(rng.integers(2**31)),
+    )
+
+
+# ------------------------------------------------------------------------------------------------------ mesh
+
+
+def _frame(body: BreastBody) -> np.ndarray:
+    a = body.anterior
+    helper = np.array([1.0, 0.0, 0.0]) if abs(a[0]) < 0.9 else np.array([0.0, 0.0, 1.0])
+    ex = unit(helper - (helper @ a) * a)
+    return np.stack([ex, a, np.cross(ex, a)], axis=1)  # local (x, anterior, z) -> MRI
+
+
+def hemi_ellipsoid_mesh(body: BreastBody, *, cell_mm: float = 5.0) -> TetMesh:
+    """The simulator's own mesh of the body: a grid in normalised coordinates q = local / semi-axes over the unit
+    half-ball, five tetrahedra per cube (alternating parity), boundary nodes projected radially onto the skin.
+
+    The semi-axes are read in the body's local frame (x, anterior, z) from `body.semi_axes_mm` projected on it.
+    """
+    R = _frame(body)  # noqa: N806
+    axes = np.abs(R.T @ body.semi_axes_mm)  # semi-axes along local x, anterior, z
+    n = np.maximum(2, np.round(axes / cell_mm)).astype(int)  # cells per unit of q along each axis
+    gi = np.arange(-n[0], n[0])
+    gj = np.arange(0, n[1])
+    gk = np.arange(-n[2], n[2])
+    cells = np.stack(np.meshgrid(gi, gj, gk, indexing="ij"), axis=-1).reshape(-1, 3)
+    centre_q = (cells + 0.5) / n
+    cells = cells[np.sum(centre_q**2, axis=1) < 1.0]
+    corners = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)])
+    # five-tet split of a cube; the mirrored split on odd cubes keeps the faces conforming
+    even = [[0, 3, 5, 6], [0, 1, 3, 5], [0, 2, 3, 6], [0, 4, 5, 6], [3, 5, 6, 7]]
+    odd = [[1, 2, 4, 7], [1, 0, 2, 4], [1, 3, 2, 7], [1, 5, 4, 7], [2, 4, 7, 6]]
+    cell_nodes = cells[:, None, :] + corners[None]
+    keys, inverse = np.unique(cell_nodes.reshape(-1, 3), axis=0, return_inverse=True)
+    inverse = inverse.reshape(len(cells), 8)
+    parity = (cells.sum(axis=1) % 2).astype(bool)
+    tets = np.concatenate([inverse[~parity][:, even].reshape(-1, 4), inverse[parity][:, odd].reshape(-1, 4)])
+    q = keys / n
+    # boundary nodes (on a face used once) not on the chest wall: radially onto the unit sphere
+    local = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])
+    faces = np.sort(tets[:, local].reshape(-1, 3), axis=1)
+    uniq, counts = np.unique(faces, axis=0, return_counts=True)
+    bnd = np.zeros(len(q), dtype=bool)
+    bnd[uniq[counts == 1].ravel()] = True
+    on_wall = keys[:, 1] == 0
+    snap = bnd & (np.linalg.norm(q, axis=1) > 0.5)
+    q_new = q.copy()
+    q_new[snap] /= np.linalg.norm(q[snap], axis=1, keepdims=True)
+    q_new[on_wall, 1] = 0.0
+    x0 = body.centre_mm + (q * axes) @ R.T
+    x = body.centre_mm + (q_new * axes) @ R.T
+    tets = _orient(x0, tets)
+    for _ in range(20):  # undo snaps that flatten tetrahedra
+        e = x[tets[:, 1:]] - x[tets[:, :1]]
+        bad = np.linalg.det(e) < 0.1 * cell_mm**3
+        if not bad.any():
+            break
+        nb = np.unique(tets[bad])
+        x[nb] = 0.5 * (x[nb] + x0[nb])
+    return TetMesh(
+        x, tets, on_wall, cell_mm=float(cell_mm), chest_point_mm=body.centre_mm, anterior=body.anterior
+    )
+
+
+def _orient(nodes: np.ndarray, tets: np.ndarray) -> np.ndarray:
+    e = nodes[tets[:, 1:]] - nodes[tets[:, :1]]
+    neg = np.linalg.det(e) < 0
+    tets = tets.copy()
+    tets[neg, 1], tets[neg, 2] = tets[neg, 2].copy(), tets[neg, 1].copy()
+    return tets
+
+
+# -------------------------------------------------------------------------------------------- the mechanics
+
+
+class _Solid:
+    """Neo-Hookean P1 tetrahedra: residual and tangent (vectorised over elements)."""
+
+    def __init__(self, mesh: TetMesh, mu: np.ndarray, nu: float) -> None:
+        self.mesh = mesh
+        x = mesh.nodes_mm[mesh.tets]
+        e = x[:, 1:] - x[:, :1]
+        inv = np.linalg.inv(e)
+        g123 = np.transpose(inv, (0, 2, 1))
+        self.g = np.concatenate([-g123.sum(axis=1, keepdims=True), g123], axis=1)  # (T, 4, 3)
+        self.vol = np.linalg.det(e) / 6.0
+        self.mu = mu
+        self.lam = 2.0 * mu * nu / (1.0 - 2.0 * nu)
+        self.dof = (3 * mesh.tets[:, :, None] + np.arange(3)).reshape(len(mesh.tets), 12)
+        rows = np.repeat(self.dof, 12, axis=1).ravel()
+        cols = np.tile(self.dof, (1, 12)).ravel()
+        self.n = 3 * len(mesh.nodes_mm)
+        # the sparsity pattern once; each assembly is then one bincount into its data array
+        pattern = sparse.csr_matrix(
+            (np.arange(1, len(rows) + 1, dtype=np.float64), (rows, cols)), shape=(self.n, self.n)
+        )
+        pattern.sum_duplicates()
+        pattern.sort_indices()
+        self._indptr, self._indices = pattern.indptr, pattern.indices
+        key = rows.astype(np.int64) * self.n + cols
+        pkey = (
+            np.repeat(np.arange(self.n), np.diff(pattern.indptr)).astype(np.int64) * self.n + pattern.indices
+        )
+        self._slot = np.searchsorted(pkey, key)
+        self._gg = np.einsum("taJ,tbL->tabJL", self.g, self.g).reshape(len(mesh.tets), 16, 9)
+        self._lap = np.einsum("taJ,tbJ->tab", self.g, self.g)
+
+    def deformation_gradient(self, u: np.ndarray) -> np.ndarray:
+        ue = u.reshape(-1, 3)[self.mesh.tets]  # (T, 4, 3)
+        return np.eye(3) + np.einsum("tai,taj->tij", ue, self.g)
+
+    def min_det(self, u: np.ndarray) -> float:
+        return float(np.linalg.det(self.deformation_gradient(u)).min())
+
+    def energy(self, u: np.ndarray) -> float:
+        F = self.deformation_gradient(u)  # noqa: N806
+        J = np.linalg.det(F)  # noqa: N806
+        if np.any(J <= 0):
+            return np.inf
+        lnj = np.log(J)
+        i1 = np.einsum("tij,tij->t", F, F)
+        w = 0.5 * self.mu * (i1 - 3.0 - 2.0 * lnj) + 0.5 * self.lam * lnj**2
+        return float(np.sum(w * self.vol))
+
+    def forces(self, u: np.ndarray, *, tangent: bool = True) -> tuple[np.ndarray, sparse.csr_matrix | None]:
+        F = self.deformation_gradient(u)  # noqa: N806
+        J = np.linalg.det(F)  # noqa: N806
+        Fi = np.linalg.inv(F)  # noqa: N806
+        FiT = np.transpose(Fi, (0, 2, 1))  # noqa: N806
+        lnj = np.log(J)
+        mu = self.mu[:, None, None]
+        lam = self.lam[:, None, None]
+        P = mu * (F - FiT) + (lam * lnj[:, None, None]) * FiT  # noqa: N806
+        fe = np.einsum("tiJ,taJ->tai", P, self.g) * self.vol[:, None, None]
+        f = np.bincount(self.dof.ravel(), weights=fe.reshape(-1), minlength=self.n)
+        if not tangent:
+            return f, None
+        # A_iJkL = mu d_ik d_JL + (mu - lam lnJ) Fi_Li Fi_Jk + lam Fi_Ji Fi_Lk
+        # A[t, (i, k), (J, L)] without the mu d_ik d_JL term (added as mu (g_a . g_b) d_ik below)
+        t = len(Fi)
+        FT = Fi.transpose(0, 2, 1)  # noqa: N806  FT[i, L] = Fi[L, i]
+        c = (self.mu - self.lam * lnj)[:, None, None, None, None]
+        A = c * (FT[:, :, None, None, :] * FT[:, None, :, :, None])  # noqa: N806  Fi_Li Fi_Jk
+        A += self.lam[:, None, None, None, None] * (
+            FT[:, :, None, :, None] * FT[:, None, :, None, :]
+        )  # Fi_Ji Fi_Lk
+        ke = np.matmul(self._gg, A.reshape(t, 9, 9).transpose(0, 2, 1)).reshape(
+            t, 4, 4, 3, 3
+        )  # [t, a, b, i, k]
+        ke += (self.mu[:, None, None] * self._lap)[:, :, :, None, None] * np.eye(3)
+        ke *= self.vol[:, None, None, None, None]
+        data = np.bincount(
+            self._slot, weights=ke.transpose(0, 1, 3, 2, 4).reshape(-1), minlength=len(self._indices)
+        )
+        K = sparse.csr_matrix((data, self._indices, self._indptr), shape=(self.n, self.n))  # noqa: N806
+        return f, K
+
+
+@dataclass(frozen=True)
+class _Loads:
+    body_force: np.ndarray  # (3N,) nodal gravity-change forces
+    plate_point: np.ndarray  # (3,) plate plane point (moved in)
+    plate_normal: np.ndarray  # (3,) pointing into the breast
+    plate_on: bool
+    dirichlet: np.ndarray  # (3N,) bool prescribed dofs (chest wall + push disc)
+    prescribed: np.ndarray  # (3N,) prescribed values
+
+
+def _newton_step(
+    solid: _Solid,
+    skin: np.ndarray,
+    penalty: float,
+    loads_fn,
+    u0: np.ndarray,
+    steps: int,
+    *,
+    tol: float = 1e-6,
+    max_iter: int = 30,
+) -> np.ndarray:
+    """Load stepping from u0 (load parameter t = 1/steps .. 1), Newton's method at each step (raises
+    RuntimeError when a step does not converge; `_newton` then splits it).
+
+    Prescribed displacements enter through the linear system (K_ff du_f = r_f - K_fd du_d), and a backtracking line
+    search on the whole step keeps det F > 0; the prescribed dofs reach their targets over the iterations.
+    """
+    u = u0.copy()
+    res = np.inf
+    for s in range(1, steps + 1):
+        lo: _Loads = loads_fn(s / steps)
+        fixed = lo.dirichlet
+        free = ~fixed
+        ref = max(
+            float(np.linalg.norm(lo.body_force)), float(np.max(np.abs(lo.prescribed))) * penalty * 1e-2, 1e-9
+        )
+        for _it in range(max_iter):
+            f_int, K = solid.forces(u)  # noqa: N806
+            r = lo.body_force - f_int
+            if lo.plate_on:
+                xs = solid.mesh.nodes_mm[skin] + u.reshape(-1, 3)[skin]
+                gap = (xs - lo.plate_point) @ lo.plate_normal  # < 0: behind the plate
+                act = gap < 0
+                if act.any():
+                    idx = skin[act]
+                    fc = -penalty * gap[act, None] * lo.plate_normal
+                    for c in range(3):
+                        r[3 * idx + c] += fc[:, c]
+                    nn = np.outer(lo.plate_normal, lo.plate_normal) * penalty
+                    rows = np.repeat((3 * idx[:, None] + np.arange(3))[:, :, None], 3, axis=2)
+                    cols = np.repeat((3 * idx[:, None] + np.arange(3))[:, None, :], 3, axis=1)
+                    K = K + sparse.csr_matrix(  # noqa: N806
+                        (np.broadcast_to(nn, (len(idx), 3, 3)).ravel(), (rows.ravel(), cols.ravel())),
+                        shape=K.shape,
+                    )
+            du = np.zeros_like(u)
+            du[fixed] = lo.prescribed[fixed] - u[fixed]
+            res = float(np.linalg.norm(r[free]))
+            if res <= tol * ref and np.max(np.abs(du[fixed]), initial=0.0) < 1e-9:
+                break
+            Kff = K[free][:, free].tocsc()  # noqa: N806
+            rhs = r[free] - K[free][:, fixed] @ du[fixed]
+            du[free] = splu(Kff, permc_spec="MMD_AT_PLUS_A").solve(rhs)
+            step = 1.0
+            for _ls in range(30):
+                if solid.min_det(u + step * du) > 0.02:
+                    break
+                step *= 0.5
+            u = u + step * du
+        else:
+            raise RuntimeError(
+                f"hyperelastic: Newton did not converge at load step {s}/{steps} (residual {res:.3g})"
+            )
+    return u
+
+
+def _newton(solid, skin, penalty, loads_fn, u0, steps, *, t0: float = 0.0, t1: float = 1.0, depth: int = 0):
+    """Load stepping from load parameter t0 to t1 in `steps` steps; a step that does not converge is split in
+    two (down to 1/16 of it)."""
+    u = u0
+    for s in range(1, steps + 1):
+        a = t0 + (t1 - t0) * (s - 1) / steps
+        b = t0 + (t1 - t0) * s / steps
+        try:
+            u = _newton_step(solid, skin, penalty, lambda t, a=a, b=b: loads_fn(a + t * (b - a)), u, 1)
+        except RuntimeError:
+            if depth >= 4:
+                raise
+            u = _newton(solid, skin, penalty, loads_fn, u, 2, t0=a, t1=b, depth=depth + 1)
+    return u
+
+
+# --------------------------------------------------------------------------------------------- the tissue
+
+
+@dataclass(frozen=True)
+class HyperelasticTissue:
+    """The precomputed large-deformation model of one room set-up (implements `tracking.sim.tissue.TissueModel`).
+
+    Build with `HyperelasticTissue.simulate(...)`; `save` / `load` cache it on disk (npz).
+
+    Attributes:
+        body: the breast.
+        room: the static loads.
+        mesh: the simulator's own mesh.
+        entry_mm: (3,) the planned needle entry (skin) the push cases were computed for.
+        push_dir: (3,) unit planned push direction; push_max_mm its largest magnitude.
+        push_levels: (K,) push magnitudes precomputed along push_dir (0 = the static room state).
+        u_levels: (K, N, 3) nodal displacements at those levels (chest wall fixed, before the rigid motion).
+        side_dirs: (2, 3) unit sideways directions; u_side: (2, N, 3) extra displacement per mm of sideways push
+            at full push.
+        solve_s: seconds the precomputation took.
+    """
+
+    body: BreastBody
+    room: RoomSetup
+    mesh: TetMesh
+    entry_mm: np.ndarray
+    push_dir: np.ndarray
+    push_max_mm: float
+    push_levels: np.ndarray
+    u_levels: np.ndarray
+    side_dirs: np.ndarray
+    u_side: np.ndarray
+    solve_s: float = 0.0
+    name: str = "hyperelastic"
+    _skin: tuple = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        faces, owner = self.mesh.skin_faces()
+        tri = self.mesh.nodes_mm[faces]
+        object.__setattr__(self, "_skin", (faces, owner, cKDTree(tri.mean(axis=1))))
+
+    # ---- the TissueModel protocol
+    def deform(
+        self,
+        points_mri: np.ndarray,
+        *,
+        contact_mm: np.ndarray | None = None,
+        push_mm: np.ndarray | None = None,
+    ) -> np.ndarray:
+        p = np.asarray(points_mri, dtype=np.float64)
+        single = p.ndim == 1
+        p2 = p.reshape(1, 3) if single else p
+        if p2.ndim != 2 or p2.shape[1] != 3:
+            raise ValueError(f"points_mri: expected shape (K, 3) or (3,), got {p.shape}")
+        u = self.nodal_displacement(contact_mm=contact_mm, push_mm=push_mm)
+        out = self._move(p2, u)
+        if np.any(self.room.rotation_deg) or np.any(self.room.translation_mm):
+            Rr = Rotation.from_rotvec(np.radians(self.room.rotation_deg)).as_matrix()  # noqa: N806
+            out = (out - self.body.centre_mm) @ Rr.T + self.body.centre_mm + self.room.translation_mm
+        return out[0] if single else out
+
+    def nodal_displacement(
+        self, *, contact_mm: np.ndarray | None = None, push_mm: np.ndarray | None = None
+    ) -> np.ndarray:
+        """(N, 3) nodal displacement for a push (interpolated between the precomputed load cases)."""
+        if contact_mm is None or push_mm is None:
+            return self.u_levels[0]
+        c = np.asarray(contact_mm, dtype=np.float64)
+        if np.linalg.norm(c - self.entry_mm) > 10.0:
+            raise ValueError(
+                f"contact_mm: the hyperelastic push cases were precomputed for the entry {np.round(self.entry_mm, 1).tolist()}, "
+                f"got {np.round(c, 1).tolist()} (> 10 mm away): simulate again for this entry"
+            )
+        push = np.asarray(push_mm, dtype=np.float64)
+        along = float(push @ self.push_dir)
+        s = float(np.clip(along, 0.0, self.push_levels[-1]))
+        k = int(np.clip(np.searchsorted(self.push_levels, s) - 1, 0, len(self.push_levels) - 2))
+        w = (s - self.push_levels[k]) / max(self.push_levels[k + 1] - self.push_levels[k], 1e-12)
+        u = (1.0 - w) * self.u_levels[k] + w * self.u_levels[k + 1]
+        side = push - along * self.push_dir
+        frac = s / max(self.push_levels[-1], 1e-9)
+        for k in range(2):
+            u = u + frac * float(side @ self.side_dirs[k]) * self.u_side[k]
+        return u
+
+    def _move(self, pts: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Interior points by interpolation; points outside the body (markers) ride on their nearest skin point
+        and turn with the skin (rotation from the polar decomposition of the skin element's F)."""
+        loc = self.mesh.locate(pts)
+        out = pts + np.einsum("kj,kjd->kd", loc.bary, u[self.mesh.tets[loc.tet]])
+        outside = loc.distance_mm > 0.25
+        if outside.any():
+            faces, owner, tree = self._skin
+            q = pts[outside]
+            k = int(min(16, len(faces)))
+            _, idx = tree.query(q, k=k)
+            tri = self.mesh.nodes_mm[faces[idx]]
+            cp, w = _closest_on_triangles(q[:, None, :], tri)
+            d = np.linalg.norm(cp - q[:, None, :], axis=2)
+            best = np.argmin(d, axis=1)
+            rows = np.arange(len(q))
+            f = faces[idx[rows, best]]  # (k, 3)
+            sp = cp[rows, best]
+            su = np.einsum("kj,kjd->kd", w[rows, best], u[f])
+            tet = owner[idx[rows, best]]
+            x = self.mesh.nodes_mm[self.mesh.tets[tet]]
+            e = x[:, 1:] - x[:, :1]
+            g123 = np.transpose(np.linalg.inv(e), (0, 2, 1))
+            g = np.concatenate([-g123.sum(axis=1, keepdims=True), g123], axis=1)
+            F = np.eye(3) + np.einsum("tai,taj->tij", u[self.mesh.tets[tet]], g)  # noqa: N806
+            U_, _s, Vt = np.linalg.svd(F)  # noqa: N806
+            Rm = U_ @ Vt  # noqa: N806
+            out[outside] = sp + su + np.einsum("kij,kj->ki", Rm, q - sp)
+        return out
+
+    # ---- building
+    @classmethod
+    def simulate(
+        cls,
+        body: BreastBody,
+        room: RoomSetup,
+        *,
+        entry_mm: np.ndarray,
+        push_mm: np.ndarray,
+        lesions_mm: np.ndarray | None = None,
+        lesion_radius_mm: float = 6.0,
+        cell_mm: float = 5.0,
+        push_levels: int = 4,
+        gravity_steps: int = 4,
+        contact_radius_mm: float = 8.0,
+        poisson_ratio: float = 0.45,
+    ) -> HyperelasticTissue:
+        """Solve the room state and the push cases (tens of seconds; cache the result with `save`).
+
+        Args:
+            body: the breast geometry (e.g. `BreastBody.from_phantom(truth["body"])`).
+            room: the static loads (`random_room`).
+            entry_mm: (3,) needle entry point on the skin; push_mm: (3,) the largest push (direction x magnitude).
+            lesions_mm: (L, 3) stiff inclusions (the phantom's lesions), radius `lesion_radius_mm`.
+            cell_mm: simulator grid size. push_levels: push magnitudes solved along the push (load steps).
+            gravity_steps: load steps of the static room state. contact_radius_mm: the needle's skin disc.
+            poisson_ratio: tissue compressibility (0.45: P1 tetrahedra lock closer to 0.5).
+        """
+        t0 = time.perf_counter()
+        mesh = hemi_ellipsoid_mesh(body, cell_mm=cell_mm)
+        mu = _materials(mesh, body, room, lesions_mm, lesion_radius_mm)
+        solid = _Solid(mesh, mu, poisson_ratio)
+        n = len(mesh.nodes_mm)
+        faces, _owner = mesh.skin_faces()
+        skin = np.unique(faces)
+        node_vol = np.bincount(mesh.tets.ravel(), weights=np.repeat(solid.vol / 4.0, 4), minlength=n)
+        g_change = room.gravity_scale * G_MM_S2 * (room.gravity_room - body.anterior)  # mm/s^2
+        # kg/mm^3 * mm/s^2 * mm^3 = kg mm / s^2 = 1e-3 N; moduli in kPa = 1e-3 N/mm^2: forces in mN, moduli in kPa
+        f_body = (RHO_KG_MM3 * node_vol[:, None] * g_change[None, :]).reshape(-1)
+        wall = np.repeat(mesh.fixed, 3)
+        pn = room.plate_normal
+        first = mesh.nodes_mm[skin][np.argmin(mesh.nodes_mm[skin] @ pn)]  # first skin point the plate touches
+        penalty = 50.0 * float(np.median(mu)) * cell_mm
+        push = np.asarray(push_mm, dtype=np.float64)
+        pmax = float(np.linalg.norm(push))
+        pdir = push / pmax if pmax > 0 else -body.outward_normal(entry_mm)
+        entry = np.asarray(entry_mm, dtype=np.float64)
+        disc = skin[np.linalg.norm(mesh.nodes_mm[skin] - entry, axis=1) <= contact_radius_mm]
+        if len(disc) == 0:
+            disc = skin[[int(np.argmin(np.linalg.norm(mesh.nodes_mm[skin] - entry, axis=1)))]]
+        disc_dof = np.zeros(3 * n, dtype=bool)
+        disc_dof[(3 * disc[:, None] + np.arange(3)).ravel()] = True
+
+        def loads(
+            t_body: float, plate_t: float, push_vec: np.ndarray | None, base: np.ndarray | None
+        ) -> _Loads:
+            dirichlet = wall.copy()
+            prescribed = np.zeros(3 * n)
+            if push_vec is not None and base is not None:
+                dirichlet |= disc_dof
+                pres = base.reshape(-1, 3).copy()
+                pres[disc] += push_vec
+                prescribed = np.where(disc_dof, pres.reshape(-1), 0.0)
+            return _Loads(
+                body_force=t_body * f_body,
+                plate_point=first + plate_t * room.plate_mm * pn,
+                plate_normal=pn,
+                plate_on=room.plate_mm > 0,
+                dirichlet=dirichlet,
+                prescribed=prescribed,
+            )
+
+        u0 = _newton(solid, skin, penalty, lambda t: loads(t, t, None, None), np.zeros(3 * n), gravity_steps)
+        levels = np.linspace(0.0, pmax, push_levels + 1)
+        us = [u0]
+        u = u0
+        for k in range(1, push_levels + 1):
+            lo, hi = levels[k - 1], levels[k]
+
+            def step_loads(t: float, lo=lo, hi=hi) -> _Loads:
+                return loads(1.0, 1.0, (lo + t * (hi - lo)) * pdir, u0)
+
+            u = _newton(solid, skin, penalty, step_loads, u, 1)
+            us.append(u)
+        helper = np.array([1.0, 0.0, 0.0]) if abs(pdir[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+        e1 = unit(np.cross(pdir, helper))
+        e2 = np.cross(pdir, e1)
+        side_mm = max(0.25 * pmax, 1.0)
+        u_side = []
+        for e in (e1, e2):
+            us_e = _newton(
+                solid, skin, penalty, lambda t, e=e: loads(1.0, 1.0, pmax * pdir + t * side_mm * e, u0), u, 1
+            )
+            u_side.append(((us_e - u) / side_mm).reshape(n, 3))
+        return cls(
+            body=body,
+            room=room,
+            mesh=mesh,
+            entry_mm=entry,
+            push_dir=pdir,
+            push_max_mm=pmax,
+            push_levels=levels,
+            u_levels=np.stack([x.reshape(n, 3) for x in us]),
+            side_dirs=np.stack([e1, e2]),
+            u_side=np.stack(u_side),
+            solve_s=time.perf_counter() - t0,
+        )
+
+    # ---- cache
+    def save(self, path: str | Path) -> Path:
+        """Write the precomputed model as .npz (load with `HyperelasticTissue.load`)."""
+        path = Path(path)
+        r = self.room
+        tmp = path.with_name(path.name + ".tmp.npz")
+        np.savez_compressed(
+            tmp,
+            format=np.array("breastnav-hyperelastic"),
+            body=np.concatenate([self.body.centre_mm, self.body.semi_axes_mm, self.body.anterior]),
+            body_nu=np.array([self.body.poisson_ratio, self.body.contact_radius_mm]),
+            room_vec=np.stack([r.gravity_room, r.plate_normal, r.rotation_deg, r.translation_mm]),
+            room_num=np.array(
+                [
+                    r.gravity_scale,
+                    r.plate_mm,
+                    r.fat_kpa,
+                    r.gland_ratio,
+                    r.skin_ratio,
+                    r.lesion_ratio,
+                    r.material_seed,
+                ]
+            ),
+            nodes=self.mesh.nodes_mm,
+            tets=self.mesh.tets.astype(np.int32),
+            fixed=self.mesh.fixed,
+            entry=self.entry_mm,
+            push=np.concatenate([self.push_dir, [self.push_max_mm, self.solve_s]]),
+            push_levels=self.push_levels,
+            u_levels=self.u_levels,
+            side_dirs=self.side_dirs,
+            u_side=self.u_side,
+        )
+        tmp.replace(path)
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> HyperelasticTissue:
+        path = Path(path)
+        try:
+            z = dict(np.load(path, allow_pickle=False))
+        except (OSError, EOFError, ValueError) as exc:
+            raise ValueError(
+                f"{path}: not a readable hyperelastic tissue file ({str(exc).split('.')[0]})"
+            ) from None
+        if str(z.get("format", "")) != "breastnav-hyperelastic":
+            raise ValueError(f"{path}: not a breastnav hyperelastic tissue file")
+        try:
+            b = z["body"]
+            body = BreastBody(
+                centre_mm=b[:3],
+                semi_axes_mm=b[3:6],
+                anterior=b[6:9],
+                poisson_ratio=float(z["body_nu"][0]),
+                contact_radius_mm=float(z["body_nu"][1]),
+            )
+            rv, rn = z["room_vec"], z["room_num"]
+            room = RoomSetup(
+                gravity_room=rv[0],
+                plate_normal=rv[1],
+                rotation_deg=rv[2],
+                translation_mm=rv[3],
+                gravity_scale=float(rn[0]),
+                plate_mm=float(rn[1]),
+                fat_kpa=float(rn[2]),
+                gland_ratio=float(rn[3]),
+                skin_ratio=float(rn[4]),
+                lesion_ratio=float(rn[5]),
+                material_seed=int(rn[6]),
+            )
+            mesh = TetMesh(
+                z["nodes"],
+                z["tets"].astype(np.int64),
+                z["fixed"],
+                chest_point_mm=body.centre_mm,
+                anterior=body.anterior,
+            )
+            push = z["push"]
+            return cls(
+                body=body,
+                room=room,
+                mesh=mesh,
+                entry_mm=z["entry"],
+                push_dir=push[:3],
+                push_max_mm=float(push[3]),
+                push_levels=z["push_levels"],
+                u_levels=z["u_levels"],
+                side_dirs=z["side_dirs"],
+                u_side=z["u_side"],
+                solve_s=float(push[4]),
+            )
+        except KeyError as exc:
+            raise ValueError(f"{path}: missing field {exc}") from None
+
+    def without_rigid(self) -> HyperelasticTissue:
+        """The same tissue without the rigid repositioning (to measure how far tissue moved in the breast)."""
+        return replace(self, room=replace(self.room, rotation_deg=np.zeros(3), translation_mm=np.zeros(3)))
+
+
+def _materials(
+    mesh: TetMesh, body: BreastBody, room: RoomSetup, lesions_mm: np.ndarray | None, lesion_radius_mm: float
+) -> np.ndarray:
+    """(T,) shear modulus per element, kPa: fat, fibroglandular blobs, the lesions, the outer (skin) layer."""
+    nu = 0.45
+    mu_fat = room.fat_kpa / (2.0 * (1.0 + nu))
+    cent = mesh.nodes_mm[mesh.tets].mean(axis=1)
+    rng = np.random.default_rng(room.material_seed)
+    q = (cent - body.centre_mm) / body.semi_axes_mm
+    field_ = np.zeros(len(cent))
+    for _ in range(8):  # glandular tissue: smooth blobs in the central breast
+        c = rng.normal(size=3) * 0.35
+        c = c - 2.0 * min(0.0, float(c @ body.anterior)) * body.anterior  # anterior half
+        w = rng.uniform(0.15, 0.3)
+        field_ += np.exp(-0.5 * np.sum((q - c) ** 2, axis=1) / w**2)
+    gland = field_ > np.quantile(field_, 0.7)  # ~30 % glandular
+    mu = np.full(len(cent), mu_fat)
+    mu[gland] *= room.gland_ratio
+    if lesions_mm is not None:
+        for les in np.asarray(lesions_mm, dtype=np.float64).reshape(-1, 3):
+            mu[np.linalg.norm(cent - les, axis=1) < lesion_radius_mm] = mu_fat * room.lesion_ratio
+    # skin: elements with a face on the skin (one element layer, its stiffness scaled for a ~1.5 mm skin)
+    faces, owner = mesh.skin_faces()
+    skin_el = np.unique(owner)
+    mu[skin_el] = mu_fat * room.skin_ratio
+    return mu
