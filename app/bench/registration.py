@@ -1,5 +1,7 @@
 """Bench section `registration`: Kabsch, TPS fit, TPS lesion map, TPS surface warp (~20k vertices), expected
-lesion error; plus the lesion-accuracy figures of TPS vs rigid on simulated tissue deformation.
+lesion error; the elastic body spline and the FE registration per frame (fit, lesion, surface warp, model
+error) and the FE model's one-off costs on the phantom (tetrahedral mesh from the MRI, FE basis, per-marker
+attachment); plus the lesion-accuracy figures of TPS vs rigid on simulated tissue deformation.
 
 Accuracy trials (`lesion_accuracy_trials`): per trial a breast model (10 skin markers, one inner lesion) is
 deformed by `tracking.sim.tissue` (Boussinesq/Cerruti needle push + gravity sag + small rigid motion, not a
@@ -16,6 +18,7 @@ from scipy.spatial.distance import cdist
 
 from app.bench import summary, time_ms
 from app.bench.pipeline import inner_lesion, simulated_model, skin_markers
+from tracking.fem import build_fem_model, fem_basis
 from tracking.registration import expected_lesion_error, fit_breast, fit_rigid
 from tracking.sim.tissue import deform, nonrigid_part, random_loads
 
@@ -107,10 +110,80 @@ def run(*, repeats: int, seed: int) -> dict[str, Any]:
             lambda: reg.lesion_error(model.markers_mm, lesion, fle_mm=0.3), repeats=repeats
         ),
     }
+    fem_stages, fem_info = fem_timings(model, cam, distances, repeats=repeats, seed=seed)
+    stages.update(fem_stages)
     return {
         "stages_ms": {k: summary(v) for k, v in stages.items()},
         "registration": {
+            "fem": fem_info,
             "mesh_vertices": int(len(vertices)),
             "accuracy": lesion_accuracy_trials(30, noise_mm=0.3, seed=seed),
         },
     }
+
+
+def fem_timings(
+    model, cam: np.ndarray, distances: np.ndarray, *, repeats: int, seed: int
+) -> tuple[dict, dict]:
+    """Per-frame EBS / FE timings on the bench model (10 markers, 2 missing), and the FE one-off costs: the
+    tetrahedral mesh from the phantom MRI's body mask, the FE basis (assembly, factorisation, load responses)
+    and the per-patient attachment (markers, lesion, surface)."""
+    import time
+
+    from mri.phantom import make_phantom
+    from mri.segment import SegmentationConfig, auto_thresholds
+    from mri.tetmesh import tetmesh_from_volume
+    from tracking.sim.tissue import BreastBody
+
+    volume, truth = make_phantom(seed)
+    th = auto_thresholds(volume, SegmentationConfig())
+    t0 = time.perf_counter()
+    mesh = tetmesh_from_volume(volume, th["body"], cell_mm=SegmentationConfig().tetmesh_cell_mm)
+    mesh_s = time.perf_counter() - t0
+    basis = fem_basis(mesh)
+    # the bench model's markers and surface sit on DEFAULT_BODY: move them onto this phantom's breast
+    body = BreastBody.from_phantom(truth["body"])
+    from tracking.sim.tissue import DEFAULT_BODY
+
+    def onto(p: np.ndarray) -> np.ndarray:
+        return (
+            body.centre_mm
+            + (np.asarray(p) - DEFAULT_BODY.centre_mm) * body.semi_axes_mm / DEFAULT_BODY.semi_axes_mm
+        )
+
+    markers = onto(model.markers_mm)
+    lesion = onto(model.lesions[0].centroid_mm)
+    vertices = onto(model.surface.vertices_mm)
+    cam_p = onto(cam)
+    fem = build_fem_model(basis, markers, lesions_mm=lesion[None], surface_mm=vertices)
+    reg_fem = fit_breast(markers, cam_p, mode="fem", fem=fem)
+    reg_ebs = fit_breast(model.markers_mm, cam, mode="ebs")
+    stages = {
+        "registration_ebs_fit": time_ms(
+            lambda: fit_breast(model.markers_mm, cam, mode="ebs"), repeats=repeats
+        ),
+        "registration_ebs_mesh": time_ms(
+            lambda: reg_ebs.apply(model.surface.vertices_mm, distances_mm=distances), repeats=repeats
+        ),
+        "registration_fem_fit": time_ms(
+            lambda: fit_breast(markers, cam_p, mode="fem", fem=fem), repeats=repeats
+        ),
+        "registration_fem_lesion": time_ms(lambda: reg_fem.apply(lesion, location=None), repeats=repeats),
+        "registration_fem_mesh": time_ms(
+            lambda: reg_fem.apply(vertices, location=fem.surface_location), repeats=repeats
+        ),
+        "registration_fem_model_error": time_ms(
+            lambda: reg_fem.model_error(markers, lesion), repeats=repeats
+        ),
+    }
+    info = {
+        "tetmesh_s": mesh_s,
+        "tetmesh_nodes": int(len(mesh.nodes_mm)),
+        "tetmesh_tets": int(len(mesh.tets)),
+        "tetmesh_cell_mm": float(mesh.cell_mm),
+        "basis_s": basis.build_s,
+        "families": list(basis.families),
+        "attach_s": fem.build_s,
+        "surface_vertices": int(len(vertices)),
+    }
+    return stages, info
