@@ -166,3 +166,41 @@ def test_fem_model_for_needs_a_tetmesh():
         fem_model_for(PatientModel(markers_mm=np.zeros((3, 3)), lesions=(), surface=None))
     with pytest.raises(ValueError, match="polynomial: expected .affine., .rigid. or .none., got .quadratic."):
         fem_basis(breast_tetmesh(*ellipsoid_mask(DEFAULT_BODY, 4.0), cell_mm=12.0), polynomial="quadratic")
+
+
+def test_process_frame_runs_fem_and_ebs_from_rendered_images():
+    """Through the whole pipeline: blobs -> stereo -> labels -> registration="fem" | "ebs" on a rendered pair."""
+    import dataclasses
+
+    from app.bench.pipeline import simulated_frame
+    from tracking.fem import fem_model_for
+    from tracking.pipeline import PipelineConfig, PipelineContext, process_frame, result_to_json
+    from tracking.stereo import StereoRig
+
+    frame = simulated_frame(5)
+    model = dataclasses.replace(
+        frame.model, tetmesh=breast_tetmesh(*ellipsoid_mask(DEFAULT_BODY), cell_mm=8.0)
+    )
+    fem = fem_model_for(model, patch_spacing_mm=25.0)
+    rig = StereoRig.from_calibration(frame.calib)
+    context = PipelineContext(rig=rig, model=model, tool=frame.tool, fem=fem)
+    rigid_err = np.linalg.norm(frame.lesion_rigid_cam - frame.lesion_cam)
+    for mode in ("fem", "ebs"):
+        result, _state = process_frame(
+            frame.left, frame.right, context=context, config=PipelineConfig(registration=mode), state=None
+        )
+        reg = result.registration
+        assert reg is not None and reg.mode == mode and not reg.fell_back and reg.n_markers == 10
+        est = result.lesions[0]
+        assert np.linalg.norm(est.estimate_mm - frame.lesion_cam) < min(2.0, rigid_err)
+        assert 0 < est.model_error_mm < 5.0 and est.total_error_mm >= est.expected_error_mm
+        assert result.surface_camera_mm.shape == model.surface.vertices_mm.shape
+        d = np.linalg.norm(result.surface_camera_mm[:, None] - frame.markers_cam[None], axis=-1).min(axis=0)
+        assert np.all(d < 15.0)
+        assert result_to_json(result)["registration"]["mode"] == mode
+    # without the FE model in the context, "fem" says so and uses TPS
+    plain = PipelineContext(rig=rig, model=model, tool=frame.tool)
+    result, _ = process_frame(
+        frame.left, frame.right, context=plain, config=PipelineConfig(registration="fem"), state=None
+    )
+    assert result.registration.mode == "tps" and "no FE model" in result.registration.message
