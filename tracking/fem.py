@@ -148,7 +148,7 @@ class FemBasis:
     poisson_ratio: float
     families: tuple[str, ...]
     responses: tuple[np.ndarray, ...] = field(repr=False)
-    polynomial: str = "affine"
+    polynomial: str = "rigid"
     build_s: float = 0.0
 
 
@@ -159,7 +159,8 @@ def fem_basis(
     patch_radii_mm: tuple[float, ...] = (12.0, 30.0),
     patch_spacing_mm: float = 18.0,
     body_order: int = 1,
-    polynomial: str = "affine",
+    polynomial: str = "rigid",
+    strain_family: bool = True,
 ) -> FemBasis:
     """Assemble and factorise the stiffness, solve for the prior's load patterns (the seconds-long part).
 
@@ -169,8 +170,10 @@ def fem_basis(
         patch_radii_mm: one family of Gaussian skin-traction patches per radius (hands, plates, the needle).
         patch_spacing_mm: spacing of the patch centres over the skin.
         body_order: body forces up to this polynomial order in position (0: uniform, 1: + linear, 2: + quadratic).
-        polynomial: the unpenalised part: "affine" (the chest wall's pose and a global linear deformation are
-            free), "rigid" (only its pose) or "none" (the chest wall fixed where the rigid pre-alignment put it).
+        polynomial: the unpenalised part: "rigid" (the chest wall's pose, linearised), "affine" (also a global
+            linear deformation) or "none" (the chest wall fixed where the rigid pre-alignment put it).
+        strain_family: add a global linear strain (the chest wall not held) as a penalised family, so the
+            markers decide how much of it they need.
     """
     if polynomial not in ("affine", "rigid", "none"):
         raise ValueError(f"polynomial: expected 'affine', 'rigid' or 'none', got {polynomial!r}")
@@ -189,10 +192,24 @@ def fem_basis(
     for r in patch_radii_mm:
         names.append(f"patches-{r:g}mm")
         loads.append(_skin_patch_loads(mesh, patch_spacing_mm, r))
-    responses = []
+    fields = []
     for F in loads:  # noqa: N806
         U = np.zeros((K.shape[0], F.shape[1]))  # noqa: N806
         U[free] = lu.solve(np.asarray(F[free]))
+        fields.append(U)
+    if strain_family:  # a global linear strain u = E (x - c), E symmetric: the chest wall not held
+        names.append("strain")
+        x = mesh.nodes_mm - mesh.nodes_mm.mean(axis=0)
+        cols = []
+        for i, j in ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2)):
+            u = np.zeros_like(x)
+            u[:, i] += x[:, j]
+            if i != j:
+                u[:, j] += x[:, i]
+            cols.append(u.reshape(-1))
+        fields.append(np.stack(cols, axis=1))
+    responses = []
+    for U in fields:  # noqa: N806
         mv = 3.0 * float(np.mean(np.sum(U[skin_dof] ** 2, axis=1)))  # mean 3-D variance over the skin
         responses.append(U / np.sqrt(max(mv, 1e-300)))
     return FemBasis(
@@ -226,6 +243,7 @@ class FemModel:
         lesion_location, surface_location: where the lesions and the surface vertices sit in the mesh (or None).
         responses: per family (3N, q) scaled load responses (cov = U U^T), for points not precomputed.
         weight_grid: (W, F) the family weights tried per frame (the data choose by restricted likelihood).
+        attach: how the markers (and other points outside the mesh) follow the skin ("skin" / "extrapolate").
         build_s: seconds this model took to build (with its basis when built together).
     """
 
@@ -246,6 +264,7 @@ class FemModel:
     surface_location: PointLocation | None
     responses: tuple[np.ndarray, ...] = field(repr=False)
     weight_grid: np.ndarray = field(repr=False, default_factory=lambda: np.ones((1, 1)))
+    attach: str = "skin"
     build_s: float = 0.0
 
     @property
@@ -259,8 +278,7 @@ class FemModel:
 
     def locate(self, points_mm: np.ndarray) -> PointLocation:
         """Where points sit in the mesh; points more than 0.5 mm outside it (markers, things on the skin) are
-        attached like the markers: to the tetrahedron under their nearest skin point, its linear field
-        extrapolated out to them (so an interpolating fit maps the markers exactly, and affine motions exactly)."""
+        attached like the markers (`attach`), so an interpolating fit maps the markers exactly."""
         p = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3)
         if (
             self.lesion_location is not None
@@ -277,7 +295,7 @@ class FemModel:
         loc = self.mesh.locate(p)
         out = loc.distance_mm > 0.5
         if out.any():
-            skin, _pts = self.mesh.skin_attachment(p[out], extrapolate=True)
+            skin, _pts = self.mesh.skin_attachment(p[out], extrapolate=self.attach == "extrapolate")
             tet, bary = loc.tet.copy(), loc.bary.copy()
             tet[out], bary[out] = skin.tet, skin.bary
             loc = PointLocation(tet=tet, bary=bary, distance_mm=loc.distance_mm)
@@ -301,7 +319,8 @@ def build_fem_model(
     *,
     lesions_mm: np.ndarray | None = None,
     surface_mm: np.ndarray | None = None,
-    grid_steps: int = 4,
+    grid_steps: int = 3,
+    attach: str = "skin",
     **basis_kwargs,
 ) -> FemModel:
     """The FE registration model for one patient model: the basis (built here from a mesh when given one)
@@ -313,6 +332,9 @@ def build_fem_model(
         lesions_mm: (L, 3) lesion centroids to precompute the expected error for (optional).
         surface_mm: (V, 3) surface vertices to precompute the warp for (optional).
         grid_steps: resolution of the family-weight grid searched per frame (0: equal weights only).
+        attach: "skin" (a marker moves with its nearest skin point) or "extrapolate" (with the linear field of
+            the tetrahedron under that point, extrapolated to its centre: exact for affine motions, but it
+            amplifies the field's gradient in one thin boundary element).
     Returns:
         FemModel (build_s includes the basis when it was built here).
     """
@@ -325,7 +347,10 @@ def build_fem_model(
     markers = np.asarray(markers_mm, dtype=np.float64).reshape(-1, 3)
     if len(markers) < 3:
         raise ValueError(f"markers_mm: expected at least 3 markers, got {len(markers)}")
-    Sm = interpolation_matrix(mesh, mesh.skin_attachment(markers, extrapolate=True)[0])  # noqa: N806
+    if attach not in ("extrapolate", "skin"):
+        raise ValueError(f"attach: expected 'extrapolate' or 'skin', got {attach!r}")
+    loc = mesh.skin_attachment(markers, extrapolate=attach == "extrapolate")[0]
+    Sm = interpolation_matrix(mesh, loc)  # noqa: N806
     centre = markers.mean(axis=0)
     if basis.polynomial == "rigid":
         node_poly = rigid_basis(mesh.nodes_mm, centre)
@@ -364,6 +389,7 @@ def build_fem_model(
         surface_location=None,
         responses=tuple(responses),
         weight_grid=weight_grid(nf, grid_steps) if grid_steps > 0 else np.full((1, nf), 1.0 / nf),
+        attach=attach,
     )
     if surface_mm is not None:
         object.__setattr__(model, "surface_location", model.locate(surface_mm))
@@ -386,12 +412,14 @@ class FemFit:
         used: (n,) bool markers used.
         weights: (F,) the load families' prior weights chosen for this frame.
         solution: the kernel system's solution (alpha: 3 per used marker, beta: the polynomial part).
+        smoothing: the lambda used (the requested one plus the markers' noise relative to the prior amplitude).
     """
 
     model: FemModel
     used: np.ndarray
     weights: np.ndarray
     solution: KernelSolution
+    smoothing: float = 0.0
 
     def _cols(self) -> np.ndarray:
         return np.nonzero(np.repeat(self.used, 3))[0]
@@ -446,6 +474,7 @@ def fit_fem(
     *,
     smoothing: float = 0.0,
     weights: np.ndarray | None = None,
+    noise_mm: float = 0.0,
 ) -> FemFit:
     """Fit the FE field to the used markers' residual displacements.
 
@@ -456,6 +485,9 @@ def fit_fem(
         smoothing: lambda >= 0 added to the (unit mean) marker covariance (0 interpolates the markers).
         weights: (F,) the load families' prior weights; None: the point of `model.weight_grid` with the largest
             restricted likelihood of these residuals (the kind of load that explains the markers best).
+        noise_mm: per-axis standard deviation of the markers' localisation noise, mm: added to the marker
+            covariance relative to the prior amplitude that the residuals show (so noisy markers are smoothed,
+            not interpolated); 0 = exact markers.
     """
     u = np.asarray(used, dtype=bool)
     if u.shape != (model.n_markers,):
@@ -466,21 +498,34 @@ def fit_fem(
     d = np.asarray(residuals_mm, dtype=np.float64).reshape(-1)
     covs = model.marker_cov[:, cols][:, :, cols]
     P = model.marker_poly[cols]  # noqa: N806
+    if not np.isfinite(noise_mm) or noise_mm < 0:
+        raise ValueError(f"noise_mm: expected a number >= 0, got {noise_mm!r}")
+    m = len(d)
+    Wp = None  # noqa: N806
+    if m > P.shape[1] + 1:
+        q, _r = np.linalg.qr(np.hstack([P, np.eye(m)]))
+        Wp = q[:, P.shape[1] : m]  # noqa: N806
+    lam = float(smoothing)
     if weights is None:
         grid = model.weight_grid
         w = grid[0]
-        if len(grid) > 1 and len(d) > P.shape[1] + 1:
-            q, _r = np.linalg.qr(np.hstack([P, np.eye(len(d))]))
-            Wp = q[:, P.shape[1] : len(d)]  # noqa: N806
-            eye = smoothing * np.eye(len(d))
+        if len(grid) > 1 and Wp is not None:
+            eye = (lam + 1e-9) * np.eye(m)
             ll = [_restricted_loglik(np.einsum("f,fij->ij", g, covs) + eye, d, Wp) for g in grid]
             w = grid[int(np.argmax(ll))]
     else:
         w = np.asarray(weights, dtype=np.float64)
         if w.shape != (len(model.families),) or np.any(w < 0) or not w.sum() > 0:
             raise ValueError(f"weights: expected {len(model.families)} non-negative weights, got {weights!r}")
-    sol = solve_kernel(np.einsum("f,fij->ij", w, covs), P, d, smoothing=smoothing)
-    return FemFit(model=model, used=u, weights=w, solution=sol)
+    C = np.einsum("f,fij->ij", w, covs)  # noqa: N806
+    if noise_mm > 0 and Wp is not None:
+        # the prior amplitude the residuals show (profiled REML estimate), then noise relative to it
+        z = Wp.T @ d
+        cw = Wp.T @ (C + (lam + 1e-9) * np.eye(m)) @ Wp
+        s2 = float(z @ np.linalg.solve(cw, z)) / len(z)
+        lam += noise_mm**2 / max(s2, 1e-12)
+    sol = solve_kernel(C, P, d, smoothing=lam)
+    return FemFit(model=model, used=u, weights=w, solution=sol, smoothing=lam)
 
 
 def fem_model_for(model, **basis_kwargs) -> FemModel:

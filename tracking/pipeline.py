@@ -286,6 +286,7 @@ def process_frame(
                     smoothing=config.tps_smoothing,
                     fem=context.fem,
                     poisson_ratio=config.poisson_ratio,
+                    noise_mm=config.fle_mm / math.sqrt(3.0),
                 )
             except ValueError:  # degenerate layout (e.g. collinear markers found): no registration this frame
                 registration = None

@@ -296,6 +296,7 @@ def fit_breast(
     smoothing: float = 0.0,
     fem: FemModel | None = None,
     poisson_ratio: float = DEFAULT_POISSON,
+    noise_mm: float = 0.0,
 ) -> BreastRegistration:
     """Fit the MRI -> camera map of the breast from the tracked markers.
 
@@ -309,6 +310,8 @@ def fit_breast(
             EBS: in the kernel's units; FE: relative to the (unit) mean marker variance.
         fem: the precomputed FE model (`tracking.fem.build_fem_model`), for mode "fem".
         poisson_ratio: EBS tissue Poisson ratio (the FE model carries its own).
+        noise_mm: per-axis standard deviation of the tracked markers' noise, mm: the FE fit smooths by it
+            (relative to how much the markers moved) instead of interpolating noisy markers.
     Returns:
         BreastRegistration.
     Raises:
@@ -342,17 +345,17 @@ def fit_breast(
         else:
             residual = apply_transform(invert_transform(rigid.T_fixed_moving), d) - s
             try:
-                fit = _fit_fem(fem, residual, used, smoothing=float(smoothing))
+                fit = _fit_fem(fem, residual, used, smoothing=float(smoothing), noise_mm=float(noise_mm))
             except ValueError as exc:
                 message = f"FE system unsolvable ({exc}): rigid registration used"
             else:
-                fre = _fre(fit.solution, residual, float(smoothing))
+                fre = _fre(fit.solution, residual, fit.smoothing)
                 return BreastRegistration(
                     mode="fem",
                     fell_back=False,
                     message="",
                     fre_mm=fre,
-                    smoothing=float(smoothing),
+                    smoothing=fit.smoothing,
                     kernel=fit.solution,
                     fem=fit,
                     poisson_ratio=fem.poisson_ratio,
@@ -411,10 +414,12 @@ def fit_breast(
     )
 
 
-def _fit_fem(fem: FemModel, residual: np.ndarray, used: np.ndarray, *, smoothing: float) -> FemFit:
+def _fit_fem(
+    fem: FemModel, residual: np.ndarray, used: np.ndarray, *, smoothing: float, noise_mm: float
+) -> FemFit:
     from tracking.fem import fit_fem
 
-    return fit_fem(fem, residual, used, smoothing=smoothing)
+    return fit_fem(fem, residual, used, smoothing=smoothing, noise_mm=noise_mm)
 
 
 def _fre(sol: KernelSolution, residual: np.ndarray, smoothing: float) -> float:

@@ -198,7 +198,7 @@ def evaluate(
                 fem = build_fem_model(basis, markers, lesions_mm=lesion[None])
                 builds.append(time.perf_counter() - t1)
             for m in modes:
-                reg = fit_breast(markers, noisy, mode=m, fem=fem, smoothing=smoothing)
+                reg = fit_breast(markers, noisy, mode=m, fem=fem, smoothing=smoothing, noise_mm=noise_mm)
                 if reg.mode != m:
                     raise RuntimeError(f"{m} registration fell back to {reg.mode}: {reg.message}")
                 errors[m].append(float(np.linalg.norm(reg.apply(lesion) - l_def)))

@@ -59,11 +59,29 @@ def test_stiffness_passes_the_patch_test(mesh):
     assert np.abs(f[interior]).max() < 1e-9 * np.abs(f).max()
 
 
-def test_fem_reproduces_affine_motions_and_interpolates_the_markers(basis):
+def test_fem_is_exact_for_rigid_motions_and_interpolates_the_markers(basis):
     rng = np.random.default_rng(0)
     markers = markers_on(DEFAULT_BODY, rng)
     lesion = DEFAULT_BODY.centre_mm + [5.0, 25.0, -4.0]
     fem = build_fem_model(basis, markers, lesions_mm=lesion[None])
+    T = homogeneous(Rotation.from_rotvec([0.1, 0.25, -0.2]).as_matrix(), np.array([10.0, -5.0, 420.0]))  # noqa: N806
+    reg = fit_breast(markers, apply_transform(T, markers), mode="fem", fem=fem)
+    assert reg.mode == "fem" and not reg.fell_back and reg.n_markers == 10
+    assert np.allclose(reg.apply(lesion), apply_transform(T, lesion), atol=1e-6)
+    # a deformation: the markers are met exactly (no noise given), the noise level smooths them
+    bent = apply_transform(T, markers + rng.normal(0, 2.0, markers.shape))
+    reg = fit_breast(markers, bent, mode="fem", fem=fem)
+    assert np.allclose(reg.apply(markers), bent, atol=1e-6) and reg.fre_mm < 1e-6
+    smooth = fit_breast(markers, bent, mode="fem", fem=fem, noise_mm=1.0)
+    assert smooth.smoothing > 0 and 0.05 < smooth.fre_mm < 2.0
+
+
+def test_affine_part_with_extrapolated_markers_reproduces_affine_maps(mesh):
+    rng = np.random.default_rng(6)
+    markers = markers_on(DEFAULT_BODY, rng)
+    lesion = DEFAULT_BODY.centre_mm + [5.0, 25.0, -4.0]
+    affine = fem_basis(mesh, polynomial="affine", strain_family=False, patch_spacing_mm=30.0)
+    fem = build_fem_model(affine, markers, lesions_mm=lesion[None], attach="extrapolate")
     A = np.eye(3) + 0.04 * rng.normal(size=(3, 3))  # noqa: N806
     T = homogeneous(Rotation.from_rotvec([0.1, 0.25, -0.2]).as_matrix(), np.array([10.0, -5.0, 420.0]))  # noqa: N806
 
@@ -71,14 +89,13 @@ def test_fem_reproduces_affine_motions_and_interpolates_the_markers(basis):
         return apply_transform(T, (p - lesion) @ A.T + lesion + [2.0, -1.0, 0.5])
 
     reg = fit_breast(markers, world(markers), mode="fem", fem=fem)
-    assert reg.mode == "fem" and not reg.fell_back and reg.n_markers == 10
     assert np.allclose(reg.apply(lesion), world(lesion), atol=1e-6)
-    # a non-affine deformation: the markers are still met exactly (lambda = 0), smoothing relaxes that
-    bent = world(markers) + rng.normal(0, 2.0, markers.shape)
-    reg = fit_breast(markers, bent, mode="fem", fem=fem)
-    assert np.allclose(reg.apply(markers), bent, atol=1e-6)
-    smooth = fit_breast(markers, bent, mode="fem", fem=fem, smoothing=1.0)
-    assert np.abs(smooth.apply(markers) - bent).max() > 0.1 and smooth.fre_mm > 0
+    # the default model (markers move with their skin points, strain penalised) is close but not exact
+    default = build_fem_model(fem_basis(mesh, patch_spacing_mm=30.0), markers, lesions_mm=lesion[None])
+    err = np.linalg.norm(
+        fit_breast(markers, world(markers), mode="fem", fem=default).apply(lesion) - world(lesion)
+    )
+    assert 1e-6 < err < 1.0
 
 
 def test_lesion_displacement_is_linear_in_the_marker_displacements(basis):
@@ -149,8 +166,9 @@ def test_expected_errors_noise_part_matches_monte_carlo_and_model_part_grows_wit
     ]
     assert analytic == pytest.approx(np.sqrt(np.mean(sq)), rel=0.15)
     # the model's own error: zero for a motion the model explains, larger the more the markers disagree with it
-    affine = fit_breast(markers, markers @ np.diag([1.02, 0.98, 1.0]) + 3.0, mode="fem", fem=fem)
-    assert affine.model_error(markers, lesion) < 1e-6
+    T = homogeneous(Rotation.from_rotvec([0.3, 0.0, -0.2]).as_matrix(), np.array([3.0, 1.0, 2.0]))  # noqa: N806
+    rigid = fit_breast(markers, apply_transform(T, markers), mode="fem", fem=fem)
+    assert rigid.model_error(markers, lesion) < 1e-6
     small = fit_breast(markers, markers + rng.normal(0, 0.5, markers.shape), mode="fem", fem=fem)
     large = fit_breast(markers, markers + rng.normal(0, 3.0, markers.shape), mode="fem", fem=fem)
     assert 0 < small.model_error(markers, lesion) < large.model_error(markers, lesion)
