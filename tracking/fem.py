@@ -26,8 +26,10 @@ under its nearest skin point, whose linear field is extrapolated out to the mark
 
 from __future__ import annotations
 
+import functools
 import itertools
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -133,22 +135,26 @@ def _body_loads(mesh: TetMesh, order: int = 1) -> np.ndarray:
 
 @dataclass(frozen=True)
 class FemBasis:
-    """The marker-independent part of the FE model: the mesh's responses to the prior's load families.
+    """The marker-independent part of the FE model: the factorised stiffness and the prior's load families.
 
     Attributes:
         mesh: the tetrahedral mesh. poisson_ratio: of the tissue.
-        families: names of the load families ("body" forces, skin "patches-<radius>mm").
-        responses: per family (3N, q_f) nodal displacements of its load patterns, scaled so the family's
-            displacement covariance U U^T has unit mean variance over the skin nodes.
-        polynomial: "affine" (12 modes), "rigid" (6 linearised rigid motions) or "none": the unpenalised part.
-        build_s: seconds the assembly, factorisation and solves took.
+        families: names of the load families ("body" forces, skin "patches-<radius>mm", global "strain").
+        loads: per family (3N, q_f): nodal load patterns (FE families: the displacement is K^-1 F) or, for
+            "strain", the displacement fields themselves.
+        direct: per family, True when `loads` are displacements (not loads).
+        polynomial: "rigid" (6 linearised rigid motions), "affine" (12 modes) or "none": the unpenalised part.
+        solve: K^-1 on (3N, k) arrays (zero at the fixed chest-wall nodes); the factorisation lives in it.
+        build_s: seconds the assembly and factorisation took.
     """
 
     mesh: TetMesh
     poisson_ratio: float
     families: tuple[str, ...]
-    responses: tuple[np.ndarray, ...] = field(repr=False)
+    loads: tuple[np.ndarray, ...] = field(repr=False)
+    direct: tuple[bool, ...] = ()
     polynomial: str = "rigid"
+    solve: Callable[[np.ndarray], np.ndarray] | None = field(default=None, repr=False, compare=False)
     build_s: float = 0.0
 
 
@@ -162,7 +168,7 @@ def fem_basis(
     polynomial: str = "rigid",
     strain_family: bool = True,
 ) -> FemBasis:
-    """Assemble and factorise the stiffness, solve for the prior's load patterns (the seconds-long part).
+    """Assemble and factorise the stiffness and lay out the prior's load patterns.
 
     Args:
         mesh: tetrahedral mesh (chest wall fixed).
@@ -185,18 +191,20 @@ def fem_basis(
     K = linear_stiffness(mesh, poisson_ratio=poisson_ratio)  # noqa: N806
     free = np.repeat(~mesh.fixed, 3)
     lu = splu(K[free][:, free].tocsc(), permc_spec="MMD_AT_PLUS_A")
-    faces, _owner = mesh.skin_faces()
-    skin_dof = (3 * np.unique(faces)[:, None] + np.arange(3)).ravel()
+
+    def solve(rhs: np.ndarray) -> np.ndarray:
+        r = np.asarray(rhs, dtype=np.float64)
+        out = np.zeros_like(r)
+        out[free] = lu.solve(np.ascontiguousarray(r[free]))
+        return out
+
     names = ["body"]
     loads = [_body_loads(mesh, body_order)]
+    direct = [False]
     for r in patch_radii_mm:
         names.append(f"patches-{r:g}mm")
         loads.append(_skin_patch_loads(mesh, patch_spacing_mm, r))
-    fields = []
-    for F in loads:  # noqa: N806
-        U = np.zeros((K.shape[0], F.shape[1]))  # noqa: N806
-        U[free] = lu.solve(np.asarray(F[free]))
-        fields.append(U)
+        direct.append(False)
     if strain_family:  # a global linear strain u = E (x - c), E symmetric: the chest wall not held
         names.append("strain")
         x = mesh.nodes_mm - mesh.nodes_mm.mean(axis=0)
@@ -207,13 +215,17 @@ def fem_basis(
             if i != j:
                 u[:, j] += x[:, i]
             cols.append(u.reshape(-1))
-        fields.append(np.stack(cols, axis=1))
-    responses = []
-    for U in fields:  # noqa: N806
-        mv = 3.0 * float(np.mean(np.sum(U[skin_dof] ** 2, axis=1)))  # mean 3-D variance over the skin
-        responses.append(U / np.sqrt(max(mv, 1e-300)))
+        loads.append(np.stack(cols, axis=1))
+        direct.append(True)
     return FemBasis(
-        mesh, float(poisson_ratio), tuple(names), tuple(responses), polynomial, time.perf_counter() - t0
+        mesh,
+        float(poisson_ratio),
+        tuple(names),
+        tuple(loads),
+        tuple(direct),
+        polynomial,
+        solve,
+        time.perf_counter() - t0,
     )
 
 
@@ -240,8 +252,9 @@ class FemModel:
         marker_poly: (3n, p) the same at the markers.
         lesions_mm: (L, 3) lesions precomputed for the expected error; lesion_cov (F, 3L, 3n), lesion_poly
             (3L, p), lesion_var (F, L, 3, 3) their covariance with the markers and their own.
-        lesion_location, surface_location: where the lesions and the surface vertices sit in the mesh (or None).
-        responses: per family (3N, q) scaled load responses (cov = U U^T), for points not precomputed.
+        lesion_location, surface_location: where the lesions and the surface vertices sit in the mesh (or None);
+            surface_interp (3V, 3N) the surface's sparse interpolation from the nodes.
+        basis: the FemBasis (for points not precomputed). family_scale: (F,) each family's normalisation.
         weight_grid: (W, F) the family weights tried per frame (the data choose by restricted likelihood).
         attach: how the markers (and other points outside the mesh) follow the skin ("skin" / "extrapolate").
         build_s: seconds this model took to build (with its basis when built together).
@@ -262,9 +275,11 @@ class FemModel:
     lesion_var: np.ndarray
     lesion_location: PointLocation | None
     surface_location: PointLocation | None
-    responses: tuple[np.ndarray, ...] = field(repr=False)
+    basis: FemBasis = field(repr=False)
+    family_scale: np.ndarray = field(repr=False, default_factory=lambda: np.ones(1))
     weight_grid: np.ndarray = field(repr=False, default_factory=lambda: np.ones((1, 1)))
     attach: str = "skin"
+    surface_interp: sparse.csr_matrix | None = field(default=None, repr=False)
     build_s: float = 0.0
 
     @property
@@ -306,11 +321,19 @@ class FemModel:
         loc = self.locate(points_mm)
         S = interpolation_matrix(self.mesh, loc)  # noqa: N806
         cov = np.stack([S @ c for c in self.node_cov])
-        own = []
-        for U in self.responses:  # noqa: N806
-            ub = (S @ U).reshape(len(loc.tet), 3, -1)
-            own.append(np.einsum("kiq,kjq->kij", ub, ub))
-        return cov, S @ self.node_poly, np.stack(own), loc
+        return cov, S @ self.node_poly, _own_covariance(self.basis, S, self.family_scale), loc
+
+
+def _own_covariance(basis: FemBasis, S: sparse.csr_matrix, scale: np.ndarray) -> np.ndarray:  # noqa: N803
+    """(F, K, 3, 3) prior covariance of the displacement at K located points (S (3K, 3N)), per family."""
+    k = S.shape[0] // 3
+    g = basis.solve(S.T.toarray())  # K^-1 S^T (3N, 3K)
+    out = []
+    for F, direct, sc in zip(basis.loads, basis.direct, scale, strict=True):  # noqa: N806
+        b = (S @ F).T if direct else F.T @ g  # (q, 3K): S U^T
+        full = b.T @ b / sc
+        out.append(np.stack([full[3 * i : 3 * i + 3, 3 * i : 3 * i + 3] for i in range(k)]))
+    return np.stack(out)
 
 
 def build_fem_model(
@@ -325,6 +348,9 @@ def build_fem_model(
 ) -> FemModel:
     """The FE registration model for one patient model: the basis (built here from a mesh when given one)
     attached to its markers, lesions and surface.
+
+    The covariance between nodes and markers is U (S U)^T = K^-1 F F^T K^-1 S^T per family: two block solves
+    with 3n right-hand sides (n markers), whatever the number of load patterns.
 
     Args:
         basis: `fem_basis(mesh)` (or a TetMesh: the basis is built with `basis_kwargs`).
@@ -358,16 +384,21 @@ def build_fem_model(
         node_poly = affine_basis(mesh.nodes_mm - centre)
     else:
         node_poly = np.zeros((3 * len(mesh.nodes_mm), 0))
-    responses, node_cov, marker_cov = [], [], []
-    for U in basis.responses:  # noqa: N806
-        sb = Sm @ U
-        scale = float(np.mean(np.einsum("ij,ij->i", sb, sb)))  # unit mean marker variance: lambda is relative
-        U = U / np.sqrt(scale)  # noqa: N806
-        sb = sb / np.sqrt(scale)
-        responses.append(U)
-        node_cov.append(U @ sb.T)
-        marker_cov.append(sb @ sb.T)
-    nf = len(responses)
+    gm = basis.solve(Sm.T.toarray())  # K^-1 S^T (3N, 3n)
+    node_cov, marker_cov, scales = [], [], []
+    for F, direct in zip(basis.loads, basis.direct, strict=True):  # noqa: N806
+        if direct:
+            su = Sm @ F  # (3n, q)
+            nc = F @ su.T
+        else:
+            su = (F.T @ gm).T  # S K^-1 F (3n, q)
+            nc = basis.solve(F @ su.T)  # K^-1 F F^T K^-1 S^T (3N, 3n)
+        mc = su @ su.T
+        sc = float(np.mean(np.diag(mc)))  # unit mean marker variance: lambda is relative
+        node_cov.append(nc / sc)
+        marker_cov.append(mc / sc)
+        scales.append(sc)
+    nf = len(node_cov)
     lesions = (
         np.zeros((0, 3)) if lesions_mm is None else np.asarray(lesions_mm, dtype=np.float64).reshape(-1, 3)
     )
@@ -387,18 +418,21 @@ def build_fem_model(
         lesion_var=np.zeros((nf, 0, 3, 3)),
         lesion_location=None,
         surface_location=None,
-        responses=tuple(responses),
+        basis=basis,
+        family_scale=np.array(scales),
         weight_grid=weight_grid(nf, grid_steps) if grid_steps > 0 else np.full((1, nf), 1.0 / nf),
         attach=attach,
     )
     if surface_mm is not None:
-        object.__setattr__(model, "surface_location", model.locate(surface_mm))
+        sloc = model.locate(surface_mm)
+        object.__setattr__(model, "surface_location", sloc)
+        object.__setattr__(model, "surface_interp", interpolation_matrix(mesh, sloc))
     if len(lesions):
-        cov, poly, own, loc = model.point_terms(lesions)
+        cov, poly, own, lloc = model.point_terms(lesions)
         object.__setattr__(model, "lesion_cov", cov)
         object.__setattr__(model, "lesion_poly", poly)
         object.__setattr__(model, "lesion_var", own)
-        object.__setattr__(model, "lesion_location", loc)
+        object.__setattr__(model, "lesion_location", lloc)
     object.__setattr__(model, "build_s", time.perf_counter() - t0)
     return model
 
@@ -424,19 +458,43 @@ class FemFit:
     def _cols(self) -> np.ndarray:
         return np.nonzero(np.repeat(self.used, 3))[0]
 
-    def nodal(self) -> np.ndarray:
-        """(3N,) nodal displacements."""
-        cols = self._cols()
-        a = self.solution.alpha
+    @functools.cached_property
+    def _alpha_full(self) -> np.ndarray:
+        a = np.zeros(3 * self.model.n_markers)
+        a[self._cols()] = self.solution.alpha
+        return a
+
+    @functools.cached_property
+    def _nodal(self) -> np.ndarray:
         u = self.model.node_poly @ self.solution.beta
         for w, c in zip(self.weights, self.model.node_cov, strict=True):
-            u = u + w * (c[:, cols] @ a)
+            u += w * (c @ self._alpha_full)
         return u
+
+    def nodal(self) -> np.ndarray:
+        """(3N,) nodal displacements (computed once per fit)."""
+        return self._nodal
+
+    def lesion_displacements(self) -> np.ndarray:
+        """(L, 3) displacement of the model's precomputed lesions (no nodal field needed)."""
+        m = self.model
+        u = m.lesion_poly @ self.solution.beta
+        for w, c in zip(self.weights, m.lesion_cov, strict=True):
+            u = u + w * (c @ self._alpha_full)
+        return u.reshape(-1, 3)
 
     def displacement(self, points_mm: np.ndarray, *, location: PointLocation | None = None) -> np.ndarray:
         """(K, 3) displacement at points (MRI frame) or at a precomputed location."""
-        loc = self.model.locate(points_mm) if location is None else location
-        return self.model.interpolate(self.nodal(), loc)
+        m = self.model
+        p = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3)
+        if location is None and len(m.lesions_mm):
+            hit = [np.nonzero(np.all(m.lesions_mm == q, axis=1))[0] for q in p]
+            if all(len(h) for h in hit):  # the model's lesions: from their precomputed covariances
+                return self.lesion_displacements()[[int(h[0]) for h in hit]]
+        if location is not None and location is m.surface_location and m.surface_interp is not None:
+            return (m.surface_interp @ self._nodal).reshape(-1, 3)
+        loc = m.locate(p) if location is None else location
+        return m.interpolate(self._nodal, loc)
 
     def point_terms(self, point_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(kx (3, 3n_used), px (3, p), kxx (3, 3)) at one point (precomputed lesions are looked up)."""
@@ -455,12 +513,11 @@ class FemFit:
         return np.einsum("f,fij->ij", w, cov[:, :, cols]), poly, np.einsum("f,fij->ij", w, own[:, 0])
 
 
-def _restricted_loglik(C: np.ndarray, d: np.ndarray, Wp: np.ndarray) -> float:  # noqa: N803
-    """Restricted (REML) log-likelihood of d under N(P beta, s^2 C), s^2 profiled out; Wp (m, m - p) an
-    orthonormal basis of the complement of P's columns."""
-    z = Wp.T @ d
+def _restricted_loglik(Cw: np.ndarray, z: np.ndarray) -> float:  # noqa: N803
+    """Restricted (REML) log-likelihood of residuals whose projection z = Wp^T d (Wp an orthonormal basis of the
+    complement of the polynomial part) has covariance s^2 Cw, s^2 profiled out."""
     try:
-        L = np.linalg.cholesky(Wp.T @ C @ Wp)  # noqa: N806
+        L = np.linalg.cholesky(Cw)  # noqa: N806
     except np.linalg.LinAlgError:
         return -np.inf
     y = np.linalg.solve(L, z)
@@ -510,8 +567,10 @@ def fit_fem(
         grid = model.weight_grid
         w = grid[0]
         if len(grid) > 1 and Wp is not None:
-            eye = (lam + 1e-9) * np.eye(m)
-            ll = [_restricted_loglik(np.einsum("f,fij->ij", g, covs) + eye, d, Wp) for g in grid]
+            z = Wp.T @ d
+            cw = Wp.T @ covs @ Wp  # (F, m - p, m - p): per family, projected once
+            eye = (lam + 1e-9) * np.eye(len(z))
+            ll = [_restricted_loglik(np.einsum("f,fij->ij", g, cw) + eye, z) for g in grid]
             w = grid[int(np.argmax(ll))]
     else:
         w = np.asarray(weights, dtype=np.float64)

@@ -122,8 +122,9 @@ def test_the_markers_choose_the_kind_of_load(basis):
     for f in (0, len(fem.families) - 1):
         picks = []
         for _ in range(3):
-            c = rng.normal(size=fem.responses[f].shape[1])
-            nodal = fem.responses[f] @ c
+            F = fem.basis.loads[f]  # noqa: N806
+            c = rng.normal(size=F.shape[1])
+            nodal = F @ c if fem.basis.direct[f] else fem.basis.solve(F @ c)
             d = fem.interpolate(nodal, fem.locate(markers))
             picks.append(int(np.argmax(fit_fem(fem, d, used).weights)))
         assert np.bincount(picks, minlength=len(fem.families)).argmax() == f, (fem.families[f], picks)
