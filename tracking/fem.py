@@ -4,24 +4,33 @@ Why not impose the markers' displacements as point constraints: in 3-D the elast
 displacement vanishes as the mesh is refined (a point load's field is ~1/r), so the minimum-energy field that
 meets a few point constraints is a set of spikes at the markers that leaves the lesion almost unmoved. What moves a
 breast between the MRI and the room are distributed loads: gravity (a body force), plates or hands and the needle
-on patches of skin. So the model's prior is: unknown smooth loads f = F c on the mesh (a uniform and a linearly
-varying body force in every direction, and Gaussian traction patches over the skin), the chest wall fixed, and the
-resulting displacement u = K^-1 F c (K the stiffness of homogeneous linear-elastic tissue with Poisson ratio nu).
-With c ~ N(0, s^2 I) the displacements are a Gaussian process whose covariance is the FE response,
-cov(u) = s^2 U U^T, U = K^-1 F. Registration is then kriging with that covariance:
+on patches of skin. So the model's prior is: unknown smooth loads f = F c on the mesh, the chest wall fixed, and
+the resulting displacement u = K^-1 F c (K the stiffness of homogeneous linear-elastic tissue with Poisson ratio
+nu). With c ~ N(0, s^2 I) the displacements are a Gaussian process whose covariance is the FE response,
+cov(u) = s^2 K^-1 F F^T K^-1. The loads come in families, each with its own prior weight:
+- "body": uniform and linearly varying body forces in every direction (gravity, inertia);
+- "patches-12mm", "patches-30mm": Gaussian skin tractions (the needle, fingers, a hand or a plate);
+- "strain": a global linear strain (the chest wall not quite held), a penalised field, not an FE response.
+Registration is kriging with that covariance:
 1. rigid pre-alignment on the markers (Kabsch: global rotations of any size are exact, the linear model only sees
-   the residual), residual marker displacements d in the MRI frame;
-2. the bordered kernel system (`tracking.kernel`) with the FE covariance between the markers and an unpenalised
-   affine part (the chest wall's pose, left free by the pre-alignment's errors, and a global linear strain: on
-   12 analytic-tissue trials its mean lesion error was 1.4 mm against 2.6 mm with a linearised-rigid part);
-3. nodal displacements u = G[:, visible] alpha + Phi beta, G = U (S U)^T the precomputed node-marker covariance;
-   lesions, surface vertices and any point are moved by barycentric interpolation.
-Everything that depends on the mesh is precomputed once (`build_fem_model`, seconds); per frame the work is one
-(3n + 6) dense solve and a (3N, 3n) product, well under a millisecond. The lesion estimate is linear in the
-marker displacements for a fixed visible set.
+   the residual, so no co-rotational correction is needed for the patient's rotation), residual marker
+   displacements d in the MRI frame;
+2. the family weights with the largest restricted likelihood of d on a simplex grid (which kind of load the
+   markers show), the markers' noise relative to the residuals' amplitude as the smoothing;
+3. the bordered kernel system (`tracking.kernel`) with that covariance between the markers and an unpenalised
+   linearised rigid motion (the chest wall's pose, left free by the pre-alignment's errors);
+4. nodal displacements u = sum_f w_f G_f alpha + Phi beta, G_f = K^-1 F_f F_f^T K^-1 S^T the precomputed
+   node-marker covariances; lesions (from their own precomputed covariances), the surface (one sparse product)
+   and any point are moved by barycentric interpolation.
+Everything that depends on the mesh is precomputed once (`fem_basis`: assembly and factorisation, seconds;
+`build_fem_model`: two block solves with 3n right-hand sides per family). Per frame: the weight search on
+(3n, 3n) matrices, one (3n + 6) dense solve, a (3N, 3n) product for the surface; under a millisecond for the
+lesion. For fixed family weights the estimate is linear in the marker displacements.
 
-The markers sit on the skin (their centres a few mm outside it): each is attached to the boundary tetrahedron
-under its nearest skin point, whose linear field is extrapolated out to the marker's centre.
+The markers sit on the skin (their centres a few mm outside it): each moves with its nearest skin point.
+Choices measured on both tissue models (`tracking.registration_eval`), not on one: attaching the markers to their
+skin points beat extrapolating the field out to their centres, and a free rigid part with the strain family beat
+a free affine part (which let the chest wall shear) and no free part.
 """
 
 from __future__ import annotations

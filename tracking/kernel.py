@@ -72,14 +72,15 @@ def solve_kernel(K: np.ndarray, P: np.ndarray, d: np.ndarray, *, smoothing: floa
     m = K.shape[0]
     p = P.shape[1]
     M = np.zeros((m + p, m + p))
-    M[:m, :m] = K + smoothing * np.eye(m)
+    # a jitter far below any smoothing keeps a nearly rank-deficient kernel (a low-rank FE prior) solvable
+    M[:m, :m] = K + (smoothing + 1e-10 * float(np.max(np.abs(K)))) * np.eye(m)
     M[:m, m:] = P
     M[m:, :m] = P.T
     try:
         minv = np.linalg.inv(M)
     except np.linalg.LinAlgError:
         raise ValueError("kernel system is singular (degenerate marker layout)") from None
-    if not np.all(np.isfinite(minv)) or np.max(np.abs(M @ minv - np.eye(m + p))) > 1e-6:
+    if not np.all(np.isfinite(minv)) or np.max(np.abs(M @ minv - np.eye(m + p))) > 1e-4:
         raise ValueError("kernel system is singular (degenerate marker layout)")
     rhs = np.asarray(d, dtype=np.float64).reshape(-1)
     sol = minv[:, :m] @ rhs

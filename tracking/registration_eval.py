@@ -95,6 +95,7 @@ class EvalResult:
         total_displacement_mm: (T,) lesion displacement including the rigid motion.
         expected_mm: {mode: (T,)} the registration's expected error (marker noise + model error).
         noise_mm: per-axis marker noise sigma. n_markers: markers per trial.
+        rotation_deg: (T,) the tissue's local rotation at the lesion (hyperelastic; NaN for the analytic model).
         fem_build_s: (T,) seconds per FE model build (the basis is shared, see basis_s).
         basis_s: seconds for the FE basis (mesh assembly, factorisation, load responses).
         tissue_s: seconds spent simulating tissue.
@@ -108,9 +109,41 @@ class EvalResult:
     expected_mm: dict[str, np.ndarray]
     noise_mm: float
     n_markers: int
+    rotation_deg: np.ndarray = field(default_factory=lambda: np.zeros(0))
     fem_build_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
     basis_s: float = 0.0
     tissue_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class LargeCase:
+    """One hyperelastic scenario: the simulated tissue, its lesion, the needle entry and the (full) push."""
+
+    tissue: HyperelasticTissue
+    lesion_mm: np.ndarray
+    contact_mm: np.ndarray
+    push_mm: np.ndarray
+
+
+def large_cases(body: BreastBody, n: int, *, seed: int = 0, sim_cell_mm: float = 7.0) -> list[LargeCase]:
+    """n hyperelastic scenarios (tens of seconds each; cache them with `HyperelasticTissue.save`): a lesion in
+    the breast, a room set-up (`random_room`), a needle entry on the skin in front of the lesion (within ~20 deg)
+    and a push of 8-17 mm into the skin plus up to 5 mm sideways."""
+    out = []
+    for k in range(n):
+        rng = np.random.default_rng(seed + k)
+        lesion = sample_lesion(rng, body)
+        room = random_room(rng, body)
+        direction = lesion - body.centre_mm + 0.3 * body.depth_mm * body.anterior
+        direction = direction / np.linalg.norm(direction)
+        direction = direction + rng.uniform(0.0, 0.35) * unit_perp(direction)
+        contact, outward = body.skin_point(direction)
+        push = -rng.uniform(8.0, 17.0) * outward + rng.uniform(0.0, 5.0) * unit_perp(outward)
+        tissue = HyperelasticTissue.simulate(
+            body, room, entry_mm=contact, push_mm=push, lesions_mm=lesion[None], cell_mm=sim_cell_mm
+        )
+        out.append(LargeCase(tissue, lesion, contact, push))
+    return out
 
 
 def _trial_tissue_small(rng, body, lesion, markers_hint):
@@ -132,6 +165,7 @@ def evaluate(
     basis: FemBasis | None = None,
     sim_cell_mm: float = 7.0,
     smoothing: float = 0.0,
+    cases: Sequence[LargeCase] | None = None,
 ) -> EvalResult:
     """Lesion error of each registration mode over simulated trials.
 
@@ -145,6 +179,8 @@ def evaluate(
         seed: base seed. modes: registration modes to compare. basis: a prebuilt FE basis for `mesh`.
         sim_cell_mm: the hyperelastic simulator's grid (finer = slower).
         smoothing: the registrations' lambda.
+        cases: precomputed hyperelastic scenarios ("large"; e.g. from `large_cases`, loaded from a cache): used
+            instead of simulating `n_scenarios` new ones.
     Returns:
         EvalResult.
     """
@@ -159,7 +195,7 @@ def evaluate(
         basis = fem_basis(mesh)
     errors: dict[str, list[float]] = {m: [] for m in modes}
     expected: dict[str, list[float]] = {m: [] for m in modes}
-    disp, total, builds = [], [], []
+    disp, total, builds, rot = [], [], [], []
     tissue_s = 0.0
     name = ""
     for sc in range(n_scenarios):
@@ -186,11 +222,17 @@ def evaluate(
         name = tissue.name
         l_def = tissue.deform(lesion, contact_mm=contact, push_mm=push)
         l_nr = nonrigid.deform(lesion, contact_mm=contact, push_mm=push)
+        r_les = (
+            float(tissue.local_rotation_deg(lesion, contact_mm=contact, push_mm=push)[0])
+            if isinstance(tissue, HyperelasticTissue)
+            else math.nan
+        )
         for _lay in range(layouts_per_scenario):
             markers = sample_skin_markers(rng, body, n_markers, avoid_mm=contact)
             m_def = tissue.deform(markers, contact_mm=contact, push_mm=push)
             noisy = m_def + rng.normal(0.0, noise_mm, m_def.shape)
             disp.append(float(np.linalg.norm(l_nr - lesion)))
+            rot.append(r_les)
             total.append(float(np.linalg.norm(l_def - lesion)))
             fem = None
             if "fem" in modes:
@@ -212,6 +254,7 @@ def evaluate(
         expected_mm={m: np.asarray(v) for m, v in expected.items()},
         noise_mm=noise_mm,
         n_markers=n_markers,
+        rotation_deg=np.asarray(rot),
         fem_build_s=np.asarray(builds),
         basis_s=basis.build_s,
         tissue_s=tissue_s,
@@ -227,12 +270,20 @@ def compare(result: EvalResult) -> dict[str, Any]:
         e = result.errors_mm[m]
         x = result.expected_mm[m]
         rho, p = stats.spearmanr(result.displacement_mm, e) if len(e) > 2 else (math.nan, math.nan)
+        rot = result.rotation_deg
+        rho_r, p_r = (
+            stats.spearmanr(rot, e)
+            if len(rot) == len(e) and len(e) > 2 and np.all(np.isfinite(rot))
+            else (math.nan, math.nan)
+        )
         summary[m] = {
             "mean_mm": float(e.mean()),
             "median_mm": float(np.median(e)),
             "max_mm": float(e.max()),
             "spearman_rho": float(rho),
             "spearman_p": float(p),
+            "spearman_rotation_rho": float(rho_r),
+            "spearman_rotation_p": float(p_r),
             "expected_mean_mm": float(x.mean()),
             "ratio_median": float(np.median(e / np.maximum(x, 1e-9))),
             "within_2x": float(np.mean(e <= 2.0 * x)),
@@ -256,6 +307,10 @@ def compare(result: EvalResult) -> dict[str, Any]:
             "mean": float(result.total_displacement_mm.mean()),
             "max": float(result.total_displacement_mm.max()),
         },
+        "rotation_deg": {
+            "mean": float(np.mean(result.rotation_deg)) if len(result.rotation_deg) else math.nan,
+            "max": float(np.max(result.rotation_deg)) if len(result.rotation_deg) else math.nan,
+        },
         "modes": summary,
         "wilcoxon": tests,
     }
@@ -278,6 +333,15 @@ def format_tables(comparisons: Sequence[dict[str, Any]]) -> str:
             lines.append(
                 f"  {m:<6} {s['mean_mm']:6.2f} {s['median_mm']:7.2f} {s['max_mm']:6.2f}  {s['spearman_rho']:9.2f} "
                 f"{s['spearman_p']:8.2g}  {s['expected_mean_mm']:8.2f} {s['ratio_median']:7.2f} {s['within_2x']:5.2f}"
+            )
+        if np.isfinite(c["rotation_deg"]["mean"]):
+            rr = ", ".join(
+                f"{m} rho {s['spearman_rotation_rho']:.2f} (p {s['spearman_rotation_p']:.2g})"
+                for m, s in c["modes"].items()
+            )
+            lines.append(
+                f"  local tissue rotation at the lesion {c['rotation_deg']['mean']:.1f} deg mean, "
+                f"{c['rotation_deg']['max']:.1f} max; error vs rotation (Spearman): {rr}"
             )
         lines.append("  Wilcoxon signed-rank (paired, two-sided): median difference a - b, p")
         for k, t in c["wilcoxon"].items():

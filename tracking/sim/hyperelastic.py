@@ -36,7 +36,7 @@ from scipy.sparse.linalg import splu
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from mri.tetmesh import TetMesh, _closest_on_triangles
+from mri.tetmesh import TetMesh, _closest_on_triangles, _orient
 from tracking.geometry import unit
 from tracking.sim.tissue import BreastBody
 
@@ -176,14 +176,6 @@ def hemi_ellipsoid_mesh(body: BreastBody, *, cell_mm: float = 5.0) -> TetMesh:
     return TetMesh(
         x, tets, on_wall, cell_mm=float(cell_mm), chest_point_mm=body.centre_mm, anterior=body.anterior
     )
-
-
-def _orient(nodes: np.ndarray, tets: np.ndarray) -> np.ndarray:
-    e = nodes[tets[:, 1:]] - nodes[tets[:, :1]]
-    neg = np.linalg.det(e) < 0
-    tets = tets.copy()
-    tets[neg, 1], tets[neg, 2] = tets[neg, 2].copy(), tets[neg, 1].copy()
-    return tets
 
 
 # -------------------------------------------------------------------------------------------- the mechanics
@@ -448,6 +440,26 @@ class HyperelasticTissue:
         for k in range(2):
             u = u + frac * float(side @ self.side_dirs[k]) * self.u_side[k]
         return u
+
+    def local_rotation_deg(
+        self,
+        points_mri: np.ndarray,
+        *,
+        contact_mm: np.ndarray | None = None,
+        push_mm: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """(K,) angle of the tissue's local rotation at points (polar decomposition of F in their element),
+        relative to the chest wall (the rigid repositioning excluded), degrees."""
+        u = self.nodal_displacement(contact_mm=contact_mm, push_mm=push_mm)
+        loc = self.mesh.locate(np.asarray(points_mri, dtype=np.float64).reshape(-1, 3))
+        x = self.mesh.nodes_mm[self.mesh.tets[loc.tet]]
+        e = x[:, 1:] - x[:, :1]
+        g123 = np.transpose(np.linalg.inv(e), (0, 2, 1))
+        g = np.concatenate([-g123.sum(axis=1, keepdims=True), g123], axis=1)
+        F = np.eye(3) + np.einsum("tai,taj->tij", u[self.mesh.tets[loc.tet]], g)  # noqa: N806
+        U_, _s, Vt = np.linalg.svd(F)  # noqa: N806
+        R = U_ @ Vt  # noqa: N806
+        return np.degrees(np.arccos(np.clip((np.trace(R, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)))
 
     def _move(self, pts: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Interior points by interpolation; points outside the body (markers) ride on their nearest skin point
