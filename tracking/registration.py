@@ -9,6 +9,12 @@ The TPS estimate at any point x is linear in the tracked marker positions Y (n, 
 b(x) (n,) the interpolation weights of x (they depend only on the MRI marker positions and lambda). With
 isotropic marker localisation noise of RMS magnitude FLE, the lesion estimate error therefore has RMS
 |b(lesion)| * FLE exactly; `expected_lesion_error` uses that (and Fitzpatrick's TRE formula for rigid).
+
+Two physics-based modes sit beside TPS (`REGISTRATION_MODES`): "ebs", the elastic body spline
+(`tracking.ebs`), and "fem", kriging with the finite-element response of the breast to unknown smooth loads
+(`tracking.fem`; needs the patient's `FemModel`). Both fit the markers' residuals after the rigid pre-alignment.
+`BreastRegistration.model_error` adds what marker noise does not cover: the deformation model's own error,
+from leave-one-marker-out prediction (`tracking.kernel`).
 """
 
 from __future__ import annotations
@@ -228,7 +234,7 @@ class BreastRegistration:
             kx = ebs_kernel(lesion.reshape(1, 3), src, poisson_ratio=self.poisson_ratio)
             return self.kernel, kx, affine_basis(lesion), np.zeros((3, 3))
         # TPS as a kernel system: K = -|c_i - c_j| (x) I3, affine part
-        sol = _tps_kernel_solution(src, self, model_markers_mri)
+        sol = _tps_kernel_solution(src, self)
         kx = np.kron(-cdist(lesion.reshape(1, 3), src), np.eye(3))
         return sol, kx, affine_basis(lesion), np.zeros((3, 3))
 
@@ -277,10 +283,9 @@ class BreastRegistration:
         )
 
 
-def _tps_kernel_solution(
-    src: np.ndarray, reg: BreastRegistration, model_markers_mri: np.ndarray
-) -> KernelSolution:
-    """The TPS as a block kernel system on the displacements (same fit as `fit_breast`'s TPS)."""
+def _tps_kernel_solution(src: np.ndarray, reg: BreastRegistration) -> KernelSolution:
+    """The TPS as a block kernel system on the displacements (same fit as `fit_breast`'s TPS). Built from the
+    fitted marker positions: the data themselves when interpolating (lambda = 0)."""
     if reg.kernel is not None:
         return reg.kernel
     dst = reg.apply(src)  # the fitted positions (interpolating: the markers' own)
