@@ -126,24 +126,25 @@ class LargeCase:
 
 
 def large_cases(body: BreastBody, n: int, *, seed: int = 0, sim_cell_mm: float = 7.0) -> list[LargeCase]:
-    """n hyperelastic scenarios (tens of seconds each; cache them with `HyperelasticTissue.save`): a lesion in
-    the breast, a room set-up (`random_room`), a needle entry on the skin in front of the lesion (within ~20 deg)
-    and a push of 8-17 mm into the skin plus up to 5 mm sideways."""
-    out = []
-    for k in range(n):
-        rng = np.random.default_rng(seed + k)
-        lesion = sample_lesion(rng, body)
-        room = random_room(rng, body)
-        direction = lesion - body.centre_mm + 0.3 * body.depth_mm * body.anterior
-        direction = direction / np.linalg.norm(direction)
-        direction = direction + rng.uniform(0.0, 0.35) * unit_perp(direction)
-        contact, outward = body.skin_point(direction)
-        push = -rng.uniform(8.0, 17.0) * outward + rng.uniform(0.0, 5.0) * unit_perp(outward)
-        tissue = HyperelasticTissue.simulate(
-            body, room, entry_mm=contact, push_mm=push, lesions_mm=lesion[None], cell_mm=sim_cell_mm
-        )
-        out.append(LargeCase(tissue, lesion, contact, push))
-    return out
+    """n hyperelastic scenarios, drawn as `evaluate("large", seed=seed)` draws them (tens of seconds each;
+    cache them with `HyperelasticTissue.save`): a lesion in the breast, a room set-up (`random_room`), a needle
+    entry on the skin in front of the lesion (within ~20 deg) and a push of 8-17 mm into the skin plus up to 5 mm
+    sideways."""
+    return [_large_case(np.random.default_rng(seed * 100_003 + k), body, sim_cell_mm) for k in range(n)]
+
+
+def _large_case(rng: np.random.Generator, body: BreastBody, sim_cell_mm: float) -> LargeCase:
+    lesion = sample_lesion(rng, body)
+    room = random_room(rng, body)
+    direction = lesion - body.centre_mm + 0.3 * body.depth_mm * body.anterior
+    direction = direction / np.linalg.norm(direction)
+    direction = direction + rng.uniform(0.0, 0.35) * unit_perp(direction)
+    contact, outward = body.skin_point(direction)
+    push = -rng.uniform(8.0, 17.0) * outward + rng.uniform(0.0, 5.0) * unit_perp(outward)
+    tissue = HyperelasticTissue.simulate(
+        body, room, entry_mm=contact, push_mm=push, lesions_mm=lesion[None], cell_mm=sim_cell_mm
+    )
+    return LargeCase(tissue, lesion, contact, push)
 
 
 def _trial_tissue_small(rng, body, lesion, markers_hint):
@@ -198,25 +199,19 @@ def evaluate(
     disp, total, builds, rot = [], [], [], []
     tissue_s = 0.0
     name = ""
-    for sc in range(n_scenarios):
+    if cases is not None and regime != "large":
+        raise ValueError("cases: only for the 'large' (hyperelastic) regime")
+    n_sc = len(cases) if cases is not None else n_scenarios
+    for sc in range(n_sc):
         rng = np.random.default_rng(seed * 100_003 + sc)
-        lesion = sample_lesion(rng, body)
         t0 = time.perf_counter()
         if regime == "small":
+            lesion = sample_lesion(rng, body)
             hint = sample_skin_markers(rng, body, n_markers)
             tissue, contact, push, nonrigid = _trial_tissue_small(rng, body, lesion, hint)
         else:
-            room = random_room(rng, body)
-            direction = lesion - body.centre_mm + 0.3 * body.depth_mm * body.anterior
-            tilt = rng.uniform(0.0, 0.35)
-            direction = direction / np.linalg.norm(direction) + tilt * unit_perp(
-                direction / np.linalg.norm(direction)
-            )
-            contact, outward = body.skin_point(direction)
-            push = -rng.uniform(8.0, 17.0) * outward + rng.uniform(0.0, 5.0) * unit_perp(outward)
-            tissue = HyperelasticTissue.simulate(
-                body, room, entry_mm=contact, push_mm=push, lesions_mm=lesion[None], cell_mm=sim_cell_mm
-            )
+            case = cases[sc] if cases is not None else _large_case(rng, body, sim_cell_mm)
+            tissue, lesion, contact, push = case.tissue, case.lesion_mm, case.contact_mm, case.push_mm
             nonrigid = tissue.without_rigid()
         tissue_s += time.perf_counter() - t0
         name = tissue.name
