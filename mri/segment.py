@@ -452,7 +452,7 @@ def segment_volume(
             tetmesh = tetmesh_from_volume(
                 volume, th["body"], cell_mm=config.tetmesh_cell_mm, voxel_mm=config.surface_voxel_mm
             )
-        except ValueError as exc:  # e.g. no chest wall in the field of view: no FE model, the rest still counts
+        except ValueError as exc:  # e.g. no chest wall in view: no FE model, the rest still counts
             surface_error = (surface_error + "; " if surface_error else "") + f"tetmesh: {exc}"
     lap("tetmesh")
     stage_ms["total"] = (time.perf_counter() - t_start) * 1e3
