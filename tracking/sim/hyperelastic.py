@@ -502,7 +502,7 @@ class HyperelasticTissue:
         push_mm: np.ndarray,
         lesions_mm: np.ndarray | None = None,
         lesion_radius_mm: float = 6.0,
-        cell_mm: float = 5.0,
+        cell_mm: float = 7.0,
         push_levels: int = 4,
         gravity_steps: int = 4,
         contact_radius_mm: float = 8.0,
