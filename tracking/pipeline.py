@@ -19,8 +19,15 @@ from scipy.spatial.distance import cdist
 
 from mri.model import PatientModel
 from tracking.blobs import BlobConfig, Blobs
+from tracking.fem import FemModel
 from tracking.labelling import LabelConfig, LabelState, find_tool, label_markers
-from tracking.registration import BreastRegistration, fit_breast, fit_rigid
+from tracking.registration import (
+    REGISTRATION_MODES,
+    BreastRegistration,
+    RegistrationMode,
+    fit_breast,
+    fit_rigid,
+)
 from tracking.stereo import (
     StereoConfig,
     StereoPoints,
@@ -32,7 +39,6 @@ from tracking.stereo import (
 from tracking.tool import ToolDefinition
 
 LABELLING_METHODS = ("production", "paper-distance", "paper-permutation")
-REGISTRATION_MODES = ("tps", "rigid")
 
 
 @dataclass(frozen=True)
@@ -43,8 +49,9 @@ class PipelineConfig:
         blobs, stereo, labelling: the stage configurations.
         windows: window tracking of known markers in the blob stage (`tracking.stereo.track_stereo`).
         labelling_method: "production" | "paper-distance" | "paper-permutation".
-        registration: "tps" | "rigid".
-        tps_smoothing: TPS lambda >= 0.
+        registration: "tps" | "rigid" | "ebs" | "fem" (FE needs `PipelineContext.fem`; TPS is used without it).
+        tps_smoothing: TPS / EBS / FE lambda >= 0.
+        poisson_ratio: the EBS tissue Poisson ratio (the FE model carries its own).
         fle_mm: RMS 3-D marker localisation error used for the expected lesion error, mm.
         warp_surface: map the model's surface mesh into the camera frame every frame.
     """
@@ -54,8 +61,9 @@ class PipelineConfig:
     windows: WindowConfig = field(default_factory=WindowConfig)
     labelling: LabelConfig = field(default_factory=LabelConfig)
     labelling_method: Literal["production", "paper-distance", "paper-permutation"] = "production"
-    registration: Literal["tps", "rigid"] = "tps"
+    registration: RegistrationMode = "tps"
     tps_smoothing: float = 0.0
+    poisson_ratio: float = 0.45
     fle_mm: float = 0.3
     warp_surface: bool = True
     tool_track_s: float = 0.5  # follow the tool from 3 markers for this long after it was last seen with 4
@@ -72,16 +80,20 @@ class PipelineConfig:
             raise ValueError(f"tps_smoothing: expected a number >= 0, got {self.tps_smoothing!r}")
         if not np.isfinite(self.fle_mm) or self.fle_mm < 0:
             raise ValueError(f"fle_mm: expected a number >= 0, got {self.fle_mm!r}")
+        if not 0.0 <= self.poisson_ratio < 0.5:
+            raise ValueError(f"poisson_ratio: expected 0 <= nu < 0.5, got {self.poisson_ratio!r}")
 
 
 @dataclass(frozen=True)
 class PipelineContext:
-    """What stays fixed during a session: the stereo rig, the patient model (None: points and tool only) and
-    the tool. Distances from the surface vertices to the model markers are precomputed here."""
+    """What stays fixed during a session: the stereo rig, the patient model (None: points and tool only), the
+    tool and the FE registration model (`tracking.fem.fem_model_for(model)`, built once per patient model; None:
+    "fem" falls back to TPS). Distances from the surface vertices to the model markers are precomputed here."""
 
     rig: StereoRig
     model: PatientModel | None
     tool: ToolDefinition | None
+    fem: FemModel | None = None
     surface_distances_mm: np.ndarray | None = field(default=None, init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -106,11 +118,18 @@ class ToolPose:
 
 @dataclass(frozen=True)
 class LesionEstimate:
-    """name; estimate_mm (3,) camera frame; expected_error_mm: RMS error expected from marker noise (FLE)."""
+    """name; estimate_mm (3,) camera frame; expected_error_mm: RMS error expected from marker noise (FLE);
+    model_error_mm: RMS error expected from the deformation model itself (leave-one-marker-out, see
+    `BreastRegistration.model_error`); total_error_mm combines both."""
 
     name: str
     estimate_mm: np.ndarray
     expected_error_mm: float
+    model_error_mm: float = 0.0
+
+    @property
+    def total_error_mm(self) -> float:
+        return float(math.hypot(self.expected_error_mm, self.model_error_mm))
 
 
 @dataclass(frozen=True)
@@ -291,7 +310,13 @@ def process_frame(
         if int(found.sum()) >= 3:
             try:
                 registration = fit_breast(
-                    model.markers_mm, markers_cam, mode=config.registration, smoothing=config.tps_smoothing
+                    model.markers_mm,
+                    markers_cam,
+                    mode=config.registration,
+                    smoothing=config.tps_smoothing,
+                    fem=context.fem,
+                    poisson_ratio=config.poisson_ratio,
+                    noise_mm=config.fle_mm / math.sqrt(3.0),
                 )
             except ValueError:  # degenerate layout (e.g. collinear markers found): no registration this frame
                 registration = None
@@ -307,13 +332,17 @@ def process_frame(
                         expected_error_mm=registration.lesion_error(
                             model.markers_mm, les.centroid_mm, fle_mm=config.fle_mm
                         ),
+                        model_error_mm=registration.model_error(model.markers_mm, les.centroid_mm),
                     )
                 )
         stage["lesions"] = _ms(t0)
 
         t0 = time.perf_counter()
         if registration is not None and config.warp_surface and model.surface is not None:
-            surface = registration.apply(model.surface.vertices_mm, distances_mm=context.surface_distances_mm)
+            location = context.fem.surface_location if context.fem is not None else None
+            surface = registration.apply(
+                model.surface.vertices_mm, distances_mm=context.surface_distances_mm, location=location
+            )
         stage["surface"] = _ms(t0)
 
     claimed = exclude.copy()

@@ -76,6 +76,7 @@ def frame_result_payload(
                 "name": les.name,
                 "estimate_mm": np.asarray(les.estimate_mm),
                 "expected_error_mm": float(les.expected_error_mm),
+                "model_error_mm": float(les.model_error_mm),
             }
             for les in result.lesions
         ],

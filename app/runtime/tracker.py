@@ -16,6 +16,21 @@ import numpy as np
 from tracking.pipeline import FrameResult, PipelineConfig, PipelineContext, PipelineState, process_frame
 
 
+def pipeline_context(calib: Any, model: Any, tool: Any, *, registrations: tuple[str, ...] = ()) -> PipelineContext:
+    """The pipeline's fixed context for a calibration, patient model and tool; with the FE registration model
+    built (`tracking.fem.fem_model_for`: a one-off cost of seconds to a minute) when "fem" is among
+    `registrations` and the patient model has its tetrahedral mesh. Without it, "fem" frames use TPS and say so.
+    """
+    from tracking.stereo import StereoRig
+
+    fem = None
+    if "fem" in registrations and model is not None and getattr(model, "tetmesh", None) is not None:
+        from tracking.fem import fem_model_for
+
+        fem = fem_model_for(model)
+    return PipelineContext(rig=StereoRig.from_calibration(calib), model=model, tool=tool, fem=fem)
+
+
 class Tracker:
     """Feeds stereo pairs through the pipeline, carrying its state from frame to frame.
 

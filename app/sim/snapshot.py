@@ -40,10 +40,9 @@ class Snapshot:
 
     def context(self) -> Any:
         """The pipeline context (rig, model, tool) for processing this frame."""
-        from tracking.pipeline import PipelineContext
-        from tracking.stereo import StereoRig
+        from app.runtime.tracker import pipeline_context
 
-        return PipelineContext(rig=StereoRig.from_calibration(self.calib), model=self.model, tool=self.tool)
+        return pipeline_context(self.calib, self.model, self.tool)
 
 
 def snapshot(

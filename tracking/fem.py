@@ -1,0 +1,613 @@
+"""Finite-element registration: the breast as a linear-elastic body on its tetrahedral mesh, driven by the markers.
+
+Why not impose the markers' displacements as point constraints: in 3-D the elastic energy of a point
+displacement vanishes as the mesh is refined (a point load's field is ~1/r), so the minimum-energy field that
+meets a few point constraints is a set of spikes at the markers that leaves the lesion almost unmoved. What moves a
+breast between the MRI and the room are distributed loads: gravity (a body force), plates or hands and the needle
+on patches of skin. So the model's prior is: unknown smooth loads f = F c on the mesh, the chest wall fixed, and
+the resulting displacement u = K^-1 F c (K the stiffness of homogeneous linear-elastic tissue with Poisson ratio
+nu). With c ~ N(0, s^2 I) the displacements are a Gaussian process whose covariance is the FE response,
+cov(u) = s^2 K^-1 F F^T K^-1. The loads come in families, each with its own prior weight:
+- "body": uniform and linearly varying body forces in every direction (gravity, inertia);
+- "patches-12mm", "patches-30mm": Gaussian skin tractions (the needle, fingers, a hand or a plate);
+- "strain": a global linear strain (the chest wall not quite held), a penalised field, not an FE response.
+Registration is kriging with that covariance:
+1. rigid pre-alignment on the markers (Kabsch: global rotations of any size are exact, the linear model only sees
+   the residual, so no co-rotational correction is needed for the patient's rotation), residual marker
+   displacements d in the MRI frame;
+2. the family weights with the largest restricted likelihood of d on a simplex grid (which kind of load the
+   markers show), the markers' noise relative to the residuals' amplitude as the smoothing;
+3. the bordered kernel system (`tracking.kernel`) with that covariance between the markers and an unpenalised
+   linearised rigid motion (the chest wall's pose, left free by the pre-alignment's errors);
+4. nodal displacements u = sum_f w_f G_f alpha + Phi beta, G_f = K^-1 F_f F_f^T K^-1 S^T the precomputed
+   node-marker covariances; lesions (from their own precomputed covariances), the surface (one sparse product)
+   and any point are moved by barycentric interpolation.
+Everything that depends on the mesh is precomputed once (`fem_basis`: assembly and factorisation, seconds;
+`build_fem_model`: two block solves with 3n right-hand sides per family). Per frame: the weight search on
+(3n, 3n) matrices, one (3n + 6) dense solve, a (3N, 3n) product for the surface; under a millisecond for the
+lesion. For fixed family weights the estimate is linear in the marker displacements.
+
+The markers sit on the skin (their centres a few mm outside it): each moves with its nearest skin point.
+Choices measured on both tissue models (`tracking.registration_eval`), not on one: attaching the markers to their
+skin points beat extrapolating the field out to their centres, and a free rigid part with the strain family beat
+a free affine part (which let the chest wall shear) and no free part.
+"""
+
+from __future__ import annotations
+
+import functools
+import itertools
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import sparse
+from scipy.sparse.linalg import splu
+
+from mri.tetmesh import PointLocation, TetMesh
+from tracking.kernel import KernelSolution, affine_basis, rigid_basis, solve_kernel
+
+DEFAULT_POISSON = 0.45
+
+
+def shape_gradients(mesh: TetMesh) -> tuple[np.ndarray, np.ndarray]:
+    """(T, 4, 3) gradients of the four linear shape functions per tetrahedron, and (T,) volumes (mm^3)."""
+    x = mesh.nodes_mm[mesh.tets]  # (T, 4, 3)
+    e = x[:, 1:] - x[:, :1]
+    inv = np.linalg.inv(e)  # rows of inv(E)^T are the gradients of bary 1..3: grad = inv(E) columns
+    g123 = np.transpose(inv, (0, 2, 1))
+    g = np.concatenate([-g123.sum(axis=1, keepdims=True), g123], axis=1)
+    return g, np.linalg.det(e) / 6.0
+
+
+def linear_stiffness(
+    mesh: TetMesh, *, young: float = 1.0, poisson_ratio: float = DEFAULT_POISSON
+) -> sparse.csr_matrix:
+    """(3N, 3N) stiffness of isotropic linear elasticity on linear tetrahedra (dof 3 * node + component)."""
+    if not 0.0 <= poisson_ratio < 0.5:
+        raise ValueError(f"poisson_ratio: expected 0 <= nu < 0.5, got {poisson_ratio!r}")
+    lam = young * poisson_ratio / ((1 + poisson_ratio) * (1 - 2 * poisson_ratio))
+    mu = young / (2 * (1 + poisson_ratio))
+    g, vol = shape_gradients(mesh)
+    eye = np.eye(3)
+    # K[a i, b k] = V (lam g_ai g_bk + mu (g_ak g_bi + delta_ik g_a . g_b))
+    ke = lam * np.einsum("tai,tbk->taibk", g, g)
+    ke += mu * np.einsum("tak,tbi->taibk", g, g)
+    ke += mu * np.einsum("tab,ik->taibk", np.einsum("taj,tbj->tab", g, g), eye)
+    ke *= vol[:, None, None, None, None]
+    dof = (3 * mesh.tets[:, :, None] + np.arange(3)).reshape(len(mesh.tets), 12)
+    rows = np.repeat(dof, 12, axis=1).ravel()
+    cols = np.tile(dof, (1, 12)).ravel()
+    n = 3 * len(mesh.nodes_mm)
+    return sparse.csr_matrix((ke.reshape(-1), (rows, cols)), shape=(n, n))
+
+
+def interpolation_matrix(mesh: TetMesh, location: PointLocation) -> sparse.csr_matrix:
+    """(3K, 3N) sparse: displacement at K located points from nodal displacements."""
+    k = len(location.tet)
+    nodes = mesh.tets[location.tet]  # (K, 4)
+    rows = (3 * np.arange(k)[:, None, None] + np.arange(3)[None, None, :]).repeat(4, axis=1)  # (K, 4, 3)
+    cols = 3 * nodes[:, :, None] + np.arange(3)[None, None, :]
+    vals = np.repeat(location.bary[:, :, None], 3, axis=2)
+    return sparse.csr_matrix(
+        (vals.ravel(), (rows.ravel(), cols.ravel())), shape=(3 * k, 3 * len(mesh.nodes_mm))
+    )
+
+
+def _skin_patch_loads(mesh: TetMesh, spacing_mm: float, radius_mm: float) -> np.ndarray:
+    """(3N, 3 P) Gaussian traction patches over the skin (unit total force each, in x, y, z), their centres
+    spread by farthest-point sampling until every skin node is within `spacing_mm` of one."""
+    faces, _owner = mesh.skin_faces()
+    tri = mesh.nodes_mm[faces]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    node_area = np.bincount(faces.ravel(), weights=np.repeat(area / 3.0, 3), minlength=len(mesh.nodes_mm))
+    skin = np.nonzero(node_area > 0)[0]
+    pts = mesh.nodes_mm[skin]
+    # farthest-point sampling of the patch centres (deterministic: start at the most anterior skin node)
+    h = (pts - mesh.chest_point_mm) @ mesh.anterior
+    chosen = [int(np.argmax(h))]
+    d = np.linalg.norm(pts - pts[chosen[0]], axis=1)
+    while d.max() > spacing_mm and len(chosen) < len(skin):
+        j = int(np.argmax(d))
+        chosen.append(j)
+        d = np.minimum(d, np.linalg.norm(pts - pts[j], axis=1))
+    centres = pts[chosen]
+    w = np.exp(-0.5 * (np.linalg.norm(pts[:, None, :] - centres[None, :, :], axis=2) / radius_mm) ** 2)
+    w *= node_area[skin, None]
+    w /= np.maximum(w.sum(axis=0, keepdims=True), 1e-12)
+    out = np.zeros((3 * len(mesh.nodes_mm), 3 * len(centres)))
+    for c in range(3):
+        out[3 * skin + c, c::3] = w
+    return out
+
+
+def _body_loads(mesh: TetMesh, order: int = 1) -> np.ndarray:
+    """(3N, 3 m) body forces: uniform in x, y, z, and varying with position up to `order` (lumped)."""
+    _g, vol = shape_gradients(mesh)
+    node_vol = np.bincount(mesh.tets.ravel(), weights=np.repeat(vol / 4.0, 4), minlength=len(mesh.nodes_mm))
+    x = mesh.nodes_mm - np.average(mesh.nodes_mm, axis=0, weights=node_vol)
+    x /= np.sqrt(np.average(np.sum(x * x, axis=1), weights=node_vol))
+    monomials = [np.ones(len(x))]
+    if order >= 1:
+        monomials += [x[:, j] for j in range(3)]
+    if order >= 2:
+        monomials += [x[:, i] * x[:, j] for i in range(3) for j in range(i, 3)]
+    cols = []
+    for s in monomials:
+        for c in range(3):
+            f = np.zeros(3 * len(mesh.nodes_mm))
+            f[c::3] = node_vol * s / node_vol.sum()
+            cols.append(f)
+    return np.stack(cols, axis=1)
+
+
+@dataclass(frozen=True)
+class FemBasis:
+    """The marker-independent part of the FE model: the factorised stiffness and the prior's load families.
+
+    Attributes:
+        mesh: the tetrahedral mesh. poisson_ratio: of the tissue.
+        families: names of the load families ("body" forces, skin "patches-<radius>mm", global "strain").
+        loads: per family (3N, q_f): nodal load patterns (FE families: the displacement is K^-1 F) or, for
+            "strain", the displacement fields themselves.
+        direct: per family, True when `loads` are displacements (not loads).
+        polynomial: "rigid" (6 linearised rigid motions), "affine" (12 modes) or "none": the unpenalised part.
+        solve: K^-1 on (3N, k) arrays (zero at the fixed chest-wall nodes); the factorisation lives in it.
+        build_s: seconds the assembly and factorisation took.
+    """
+
+    mesh: TetMesh
+    poisson_ratio: float
+    families: tuple[str, ...]
+    loads: tuple[np.ndarray, ...] = field(repr=False)
+    direct: tuple[bool, ...] = ()
+    polynomial: str = "rigid"
+    solve: Callable[[np.ndarray], np.ndarray] | None = field(default=None, repr=False, compare=False)
+    build_s: float = 0.0
+
+
+def fem_basis(
+    mesh: TetMesh,
+    *,
+    poisson_ratio: float = DEFAULT_POISSON,
+    patch_radii_mm: tuple[float, ...] = (12.0, 30.0),
+    patch_spacing_mm: float = 18.0,
+    body_order: int = 1,
+    polynomial: str = "rigid",
+    strain_family: bool = True,
+) -> FemBasis:
+    """Assemble and factorise the stiffness and lay out the prior's load patterns.
+
+    Args:
+        mesh: tetrahedral mesh (chest wall fixed).
+        poisson_ratio: of the tissue (the Young modulus cancels: only the shape of the responses matters).
+        patch_radii_mm: one family of Gaussian skin-traction patches per radius (hands, plates, the needle).
+        patch_spacing_mm: spacing of the patch centres over the skin.
+        body_order: body forces up to this polynomial order in position (0: uniform, 1: + linear, 2: + quadratic).
+        polynomial: the unpenalised part: "rigid" (the chest wall's pose, linearised), "affine" (also a global
+            linear deformation) or "none" (the chest wall fixed where the rigid pre-alignment put it).
+        strain_family: add a global linear strain (the chest wall not held) as a penalised family, so the
+            markers decide how much of it they need.
+    """
+    if polynomial not in ("affine", "rigid", "none"):
+        raise ValueError(f"polynomial: expected 'affine', 'rigid' or 'none', got {polynomial!r}")
+    if not patch_spacing_mm > 0 or any(not r > 0 for r in patch_radii_mm):
+        raise ValueError(
+            f"patch_radii_mm, patch_spacing_mm: expected positive sizes, got {patch_radii_mm!r}, {patch_spacing_mm!r}"
+        )
+    t0 = time.perf_counter()
+    K = linear_stiffness(mesh, poisson_ratio=poisson_ratio)  # noqa: N806
+    free = np.repeat(~mesh.fixed, 3)
+    lu = splu(K[free][:, free].tocsc(), permc_spec="MMD_AT_PLUS_A")
+
+    def solve(rhs: np.ndarray) -> np.ndarray:
+        r = np.asarray(rhs, dtype=np.float64)
+        out = np.zeros_like(r)
+        out[free] = lu.solve(np.ascontiguousarray(r[free]))
+        return out
+
+    names = ["body"]
+    loads = [_body_loads(mesh, body_order)]
+    direct = [False]
+    for r in patch_radii_mm:
+        names.append(f"patches-{r:g}mm")
+        loads.append(_skin_patch_loads(mesh, patch_spacing_mm, r))
+        direct.append(False)
+    if strain_family:  # a global linear strain u = E (x - c), E symmetric: the chest wall not held
+        names.append("strain")
+        x = mesh.nodes_mm - mesh.nodes_mm.mean(axis=0)
+        cols = []
+        for i, j in ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2)):
+            u = np.zeros_like(x)
+            u[:, i] += x[:, j]
+            if i != j:
+                u[:, j] += x[:, i]
+            cols.append(u.reshape(-1))
+        loads.append(np.stack(cols, axis=1))
+        direct.append(True)
+    return FemBasis(
+        mesh,
+        float(poisson_ratio),
+        tuple(names),
+        tuple(loads),
+        tuple(direct),
+        polynomial,
+        solve,
+        time.perf_counter() - t0,
+    )
+
+
+def weight_grid(n_families: int, steps: int = 4) -> np.ndarray:
+    """(W, F) family weights on a simplex grid (rows sum to 1; every family keeps at least 0.1 / F)."""
+    pts = [c for c in itertools.product(range(steps + 1), repeat=n_families) if sum(c) == steps]
+    w = np.array(pts, dtype=np.float64) / steps
+    return 0.9 * w + 0.1 / n_families
+
+
+@dataclass(frozen=True)
+class FemModel:
+    """Everything precomputed for FE registration of one patient model (MRI frame, mm).
+
+    Attributes:
+        mesh: the tetrahedral mesh.
+        markers_mm: (n, 3) the model's markers (MODEL.json order).
+        poisson_ratio: of the homogeneous linear-elastic tissue.
+        families: the prior's load families.
+        centre_mm: (3,) the centre of the polynomial part (the markers' centroid).
+        node_cov: (F, 3N, 3n) per family, the covariance between nodal and marker displacements.
+        marker_cov: (F, 3n, 3n) per family, between the markers (scaled: unit mean marker variance).
+        node_poly: (3N, p) nodal displacements of the unpenalised part (affine: 12, rigid: 6, none: 0).
+        marker_poly: (3n, p) the same at the markers.
+        lesions_mm: (L, 3) lesions precomputed for the expected error; lesion_cov (F, 3L, 3n), lesion_poly
+            (3L, p), lesion_var (F, L, 3, 3) their covariance with the markers and their own.
+        lesion_location, surface_location: where the lesions and the surface vertices sit in the mesh (or None);
+            surface_interp (3V, 3N) the surface's sparse interpolation from the nodes.
+        basis: the FemBasis (for points not precomputed). family_scale: (F,) each family's normalisation.
+        weight_grid: (W, F) the family weights tried per frame (the data choose by restricted likelihood).
+        attach: how the markers (and other points outside the mesh) follow the skin ("skin" / "extrapolate").
+        build_s: seconds this model took to build (with its basis when built together).
+    """
+
+    mesh: TetMesh
+    markers_mm: np.ndarray
+    poisson_ratio: float
+    families: tuple[str, ...]
+    centre_mm: np.ndarray
+    node_cov: np.ndarray
+    marker_cov: np.ndarray
+    node_poly: np.ndarray
+    marker_poly: np.ndarray
+    lesions_mm: np.ndarray
+    lesion_cov: np.ndarray
+    lesion_poly: np.ndarray
+    lesion_var: np.ndarray
+    lesion_location: PointLocation | None
+    surface_location: PointLocation | None
+    basis: FemBasis = field(repr=False)
+    family_scale: np.ndarray = field(repr=False, default_factory=lambda: np.ones(1))
+    weight_grid: np.ndarray = field(repr=False, default_factory=lambda: np.ones((1, 1)))
+    attach: str = "skin"
+    surface_interp: sparse.csr_matrix | None = field(default=None, repr=False)
+    build_s: float = 0.0
+
+    @property
+    def n_markers(self) -> int:
+        return len(self.markers_mm)
+
+    def interpolate(self, nodal_u: np.ndarray, location: PointLocation) -> np.ndarray:
+        """(K, 3) displacement at located points from nodal displacements (3N,)."""
+        u = nodal_u.reshape(-1, 3)[self.mesh.tets[location.tet]]  # (K, 4, 3)
+        return np.einsum("kj,kjd->kd", location.bary, u)
+
+    def locate(self, points_mm: np.ndarray) -> PointLocation:
+        """Where points sit in the mesh; points more than 0.5 mm outside it (markers, things on the skin) are
+        attached like the markers (`attach`), so an interpolating fit maps the markers exactly."""
+        p = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3)
+        if (
+            self.lesion_location is not None
+            and p.shape == self.lesions_mm.shape
+            and np.array_equal(p, self.lesions_mm)
+        ):
+            return self.lesion_location  # the per-frame lesion map: located once
+        if self.lesion_location is not None and len(p) == 1:
+            hit = np.nonzero(np.all(self.lesions_mm == p[0], axis=1))[0]
+            if len(hit):
+                i = int(hit[0])
+                loc = self.lesion_location
+                return PointLocation(loc.tet[i : i + 1], loc.bary[i : i + 1], loc.distance_mm[i : i + 1])
+        loc = self.mesh.locate(p)
+        out = loc.distance_mm > 0.5
+        if out.any():
+            skin, _pts = self.mesh.skin_attachment(p[out], extrapolate=self.attach == "extrapolate")
+            tet, bary = loc.tet.copy(), loc.bary.copy()
+            tet[out], bary[out] = skin.tet, skin.bary
+            loc = PointLocation(tet=tet, bary=bary, distance_mm=loc.distance_mm)
+        return loc
+
+    def point_terms(self, points_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, PointLocation]:
+        """For K points: (F, 3K, 3n) covariance with the markers, (3K, p) polynomial part, (F, K, 3, 3) own."""
+        loc = self.locate(points_mm)
+        S = interpolation_matrix(self.mesh, loc)  # noqa: N806
+        cov = np.stack([S @ c for c in self.node_cov])
+        return cov, S @ self.node_poly, _own_covariance(self.basis, S, self.family_scale), loc
+
+
+def _own_covariance(basis: FemBasis, S: sparse.csr_matrix, scale: np.ndarray) -> np.ndarray:  # noqa: N803
+    """(F, K, 3, 3) prior covariance of the displacement at K located points (S (3K, 3N)), per family."""
+    k = S.shape[0] // 3
+    g = basis.solve(S.T.toarray())  # K^-1 S^T (3N, 3K)
+    out = []
+    for F, direct, sc in zip(basis.loads, basis.direct, scale, strict=True):  # noqa: N806
+        b = (S @ F).T if direct else F.T @ g  # (q, 3K): S U^T
+        full = b.T @ b / sc
+        out.append(np.stack([full[3 * i : 3 * i + 3, 3 * i : 3 * i + 3] for i in range(k)]))
+    return np.stack(out)
+
+
+def build_fem_model(
+    basis: FemBasis | TetMesh,
+    markers_mm: np.ndarray,
+    *,
+    lesions_mm: np.ndarray | None = None,
+    surface_mm: np.ndarray | None = None,
+    grid_steps: int = 3,
+    attach: str = "skin",
+    **basis_kwargs,
+) -> FemModel:
+    """The FE registration model for one patient model: the basis (built here from a mesh when given one)
+    attached to its markers, lesions and surface.
+
+    The covariance between nodes and markers is U (S U)^T = K^-1 F F^T K^-1 S^T per family: two block solves
+    with 3n right-hand sides (n markers), whatever the number of load patterns.
+
+    Args:
+        basis: `fem_basis(mesh)` (or a TetMesh: the basis is built with `basis_kwargs`).
+        markers_mm: (n, 3) model markers, MRI frame (attached under their nearest skin points).
+        lesions_mm: (L, 3) lesion centroids to precompute the expected error for (optional).
+        surface_mm: (V, 3) surface vertices to precompute the warp for (optional).
+        grid_steps: resolution of the family-weight grid searched per frame (0: equal weights only).
+        attach: "skin" (a marker moves with its nearest skin point) or "extrapolate" (with the linear field of
+            the tetrahedron under that point, extrapolated to its centre: exact for affine motions, but it
+            amplifies the field's gradient in one thin boundary element).
+    Returns:
+        FemModel (build_s includes the basis when it was built here).
+    """
+    t0 = time.perf_counter()
+    if isinstance(basis, TetMesh):
+        basis = fem_basis(basis, **basis_kwargs)
+    elif basis_kwargs:
+        raise ValueError(f"basis options {sorted(basis_kwargs)} only apply when a TetMesh is given")
+    mesh = basis.mesh
+    markers = np.asarray(markers_mm, dtype=np.float64).reshape(-1, 3)
+    if len(markers) < 3:
+        raise ValueError(f"markers_mm: expected at least 3 markers, got {len(markers)}")
+    if attach not in ("extrapolate", "skin"):
+        raise ValueError(f"attach: expected 'extrapolate' or 'skin', got {attach!r}")
+    loc = mesh.skin_attachment(markers, extrapolate=attach == "extrapolate")[0]
+    Sm = interpolation_matrix(mesh, loc)  # noqa: N806
+    centre = markers.mean(axis=0)
+    if basis.polynomial == "rigid":
+        node_poly = rigid_basis(mesh.nodes_mm, centre)
+    elif basis.polynomial == "affine":
+        node_poly = affine_basis(mesh.nodes_mm - centre)
+    else:
+        node_poly = np.zeros((3 * len(mesh.nodes_mm), 0))
+    gm = basis.solve(Sm.T.toarray())  # K^-1 S^T (3N, 3n)
+    node_cov, marker_cov, scales = [], [], []
+    for F, direct in zip(basis.loads, basis.direct, strict=True):  # noqa: N806
+        if direct:
+            su = Sm @ F  # (3n, q)
+            nc = F @ su.T
+        else:
+            su = (F.T @ gm).T  # S K^-1 F (3n, q)
+            nc = basis.solve(F @ su.T)  # K^-1 F F^T K^-1 S^T (3N, 3n)
+        mc = su @ su.T
+        sc = float(np.mean(np.diag(mc)))  # unit mean marker variance: lambda is relative
+        node_cov.append(nc / sc)
+        marker_cov.append(mc / sc)
+        scales.append(sc)
+    nf = len(node_cov)
+    lesions = (
+        np.zeros((0, 3)) if lesions_mm is None else np.asarray(lesions_mm, dtype=np.float64).reshape(-1, 3)
+    )
+    model = FemModel(
+        mesh=mesh,
+        markers_mm=markers,
+        poisson_ratio=basis.poisson_ratio,
+        families=basis.families,
+        centre_mm=centre,
+        node_cov=np.stack(node_cov),
+        marker_cov=np.stack(marker_cov),
+        node_poly=node_poly,
+        marker_poly=Sm @ node_poly,
+        lesions_mm=lesions,
+        lesion_cov=np.zeros((nf, 0, 3 * len(markers))),
+        lesion_poly=np.zeros((0, node_poly.shape[1])),
+        lesion_var=np.zeros((nf, 0, 3, 3)),
+        lesion_location=None,
+        surface_location=None,
+        basis=basis,
+        family_scale=np.array(scales),
+        weight_grid=weight_grid(nf, grid_steps) if grid_steps > 0 else np.full((1, nf), 1.0 / nf),
+        attach=attach,
+    )
+    if surface_mm is not None:
+        sloc = model.locate(surface_mm)
+        object.__setattr__(model, "surface_location", sloc)
+        object.__setattr__(model, "surface_interp", interpolation_matrix(mesh, sloc))
+    if len(lesions):
+        cov, poly, own, lloc = model.point_terms(lesions)
+        object.__setattr__(model, "lesion_cov", cov)
+        object.__setattr__(model, "lesion_poly", poly)
+        object.__setattr__(model, "lesion_var", own)
+        object.__setattr__(model, "lesion_location", lloc)
+    object.__setattr__(model, "build_s", time.perf_counter() - t0)
+    return model
+
+
+@dataclass(frozen=True)
+class FemFit:
+    """One frame's FE registration (MRI frame residual field after the rigid pre-alignment).
+
+    Attributes:
+        model: the FemModel.
+        used: (n,) bool markers used.
+        weights: (F,) the load families' prior weights chosen for this frame.
+        solution: the kernel system's solution (alpha: 3 per used marker, beta: the polynomial part).
+        smoothing: the lambda used (the requested one plus the markers' noise relative to the prior amplitude).
+    """
+
+    model: FemModel
+    used: np.ndarray
+    weights: np.ndarray
+    solution: KernelSolution
+    smoothing: float = 0.0
+
+    def _cols(self) -> np.ndarray:
+        return np.nonzero(np.repeat(self.used, 3))[0]
+
+    @functools.cached_property
+    def _alpha_full(self) -> np.ndarray:
+        a = np.zeros(3 * self.model.n_markers)
+        a[self._cols()] = self.solution.alpha
+        return a
+
+    @functools.cached_property
+    def _nodal(self) -> np.ndarray:
+        u = self.model.node_poly @ self.solution.beta
+        for w, c in zip(self.weights, self.model.node_cov, strict=True):
+            u += w * (c @ self._alpha_full)
+        return u
+
+    def nodal(self) -> np.ndarray:
+        """(3N,) nodal displacements (computed once per fit)."""
+        return self._nodal
+
+    def lesion_displacements(self) -> np.ndarray:
+        """(L, 3) displacement of the model's precomputed lesions (no nodal field needed)."""
+        m = self.model
+        u = m.lesion_poly @ self.solution.beta
+        for w, c in zip(self.weights, m.lesion_cov, strict=True):
+            u = u + w * (c @ self._alpha_full)
+        return u.reshape(-1, 3)
+
+    def displacement(self, points_mm: np.ndarray, *, location: PointLocation | None = None) -> np.ndarray:
+        """(K, 3) displacement at points (MRI frame) or at a precomputed location."""
+        m = self.model
+        p = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3)
+        if location is None and len(m.lesions_mm):
+            hit = [np.nonzero(np.all(m.lesions_mm == q, axis=1))[0] for q in p]
+            if all(len(h) for h in hit):  # the model's lesions: from their precomputed covariances
+                return self.lesion_displacements()[[int(h[0]) for h in hit]]
+        if location is not None and location is m.surface_location and m.surface_interp is not None:
+            return (m.surface_interp @ self._nodal).reshape(-1, 3)
+        loc = m.locate(p) if location is None else location
+        return m.interpolate(self._nodal, loc)
+
+    def point_terms(self, point_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(kx (3, 3n_used), px (3, p), kxx (3, 3)) at one point (precomputed lesions are looked up)."""
+        cols = self._cols()
+        p = np.asarray(point_mm, dtype=np.float64).reshape(3)
+        m = self.model
+        w = self.weights
+        if len(m.lesions_mm):
+            d = np.linalg.norm(m.lesions_mm - p, axis=1)
+            i = int(np.argmin(d))
+            if d[i] < 1e-6:
+                s = slice(3 * i, 3 * i + 3)
+                kx = np.einsum("f,fij->ij", w, m.lesion_cov[:, s][:, :, cols])
+                return kx, m.lesion_poly[s], np.einsum("f,fij->ij", w, m.lesion_var[:, i])
+        cov, poly, own, _loc = m.point_terms(p.reshape(1, 3))
+        return np.einsum("f,fij->ij", w, cov[:, :, cols]), poly, np.einsum("f,fij->ij", w, own[:, 0])
+
+
+def _restricted_loglik(Cw: np.ndarray, z: np.ndarray) -> float:  # noqa: N803
+    """Restricted (REML) log-likelihood of residuals whose projection z = Wp^T d (Wp an orthonormal basis of the
+    complement of the polynomial part) has covariance s^2 Cw, s^2 profiled out."""
+    try:
+        L = np.linalg.cholesky(Cw)  # noqa: N806
+    except np.linalg.LinAlgError:
+        return -np.inf
+    y = np.linalg.solve(L, z)
+    return float(-0.5 * len(z) * np.log(max(float(y @ y), 1e-300)) - np.sum(np.log(np.diag(L))))
+
+
+def fit_fem(
+    model: FemModel,
+    residuals_mm: np.ndarray,
+    used: np.ndarray,
+    *,
+    smoothing: float = 0.0,
+    weights: np.ndarray | None = None,
+    noise_mm: float = 0.0,
+) -> FemFit:
+    """Fit the FE field to the used markers' residual displacements.
+
+    Args:
+        model: FemModel for this patient.
+        residuals_mm: (n_used, 3) marker displacements after the rigid pre-alignment, MRI frame.
+        used: (n,) bool which model markers these are.
+        smoothing: lambda >= 0 added to the (unit mean) marker covariance (0 interpolates the markers).
+        weights: (F,) the load families' prior weights; None: the point of `model.weight_grid` with the largest
+            restricted likelihood of these residuals (the kind of load that explains the markers best).
+        noise_mm: per-axis standard deviation of the markers' localisation noise, mm: added to the marker
+            covariance relative to the prior amplitude that the residuals show (so noisy markers are smoothed,
+            not interpolated); 0 = exact markers.
+    """
+    u = np.asarray(used, dtype=bool)
+    if u.shape != (model.n_markers,):
+        raise ValueError(
+            f"used: expected {model.n_markers} flags like the FE model's markers, got shape {u.shape}"
+        )
+    cols = np.nonzero(np.repeat(u, 3))[0]
+    d = np.asarray(residuals_mm, dtype=np.float64).reshape(-1)
+    covs = model.marker_cov[:, cols][:, :, cols]
+    P = model.marker_poly[cols]  # noqa: N806
+    if not np.isfinite(noise_mm) or noise_mm < 0:
+        raise ValueError(f"noise_mm: expected a number >= 0, got {noise_mm!r}")
+    m = len(d)
+    Wp = None  # noqa: N806
+    if m > P.shape[1] + 1:
+        q, _r = np.linalg.qr(np.hstack([P, np.eye(m)]))
+        Wp = q[:, P.shape[1] : m]  # noqa: N806
+    lam = float(smoothing)
+    if weights is None:
+        grid = model.weight_grid
+        w = grid[0]
+        if len(grid) > 1 and Wp is not None:
+            z = Wp.T @ d
+            cw = Wp.T @ covs @ Wp  # (F, m - p, m - p): per family, projected once
+            eye = (lam + 1e-9) * np.eye(len(z))
+            ll = [_restricted_loglik(np.einsum("f,fij->ij", g, cw) + eye, z) for g in grid]
+            w = grid[int(np.argmax(ll))]
+    else:
+        w = np.asarray(weights, dtype=np.float64)
+        if w.shape != (len(model.families),) or np.any(w < 0) or not w.sum() > 0:
+            raise ValueError(f"weights: expected {len(model.families)} non-negative weights, got {weights!r}")
+    C = np.einsum("f,fij->ij", w, covs)  # noqa: N806
+    if noise_mm > 0 and Wp is not None:
+        # the prior amplitude the residuals show (profiled REML estimate), then noise relative to it
+        z = Wp.T @ d
+        cw = Wp.T @ (C + (lam + 1e-9) * np.eye(m)) @ Wp
+        s2 = float(z @ np.linalg.solve(cw, z)) / len(z)
+        lam += noise_mm**2 / max(s2, 1e-12)
+    sol = solve_kernel(C, P, d, smoothing=lam)
+    return FemFit(model=model, used=u, weights=w, solution=sol, smoothing=lam)
+
+
+def fem_model_for(model, **basis_kwargs) -> FemModel:
+    """The FE registration model of a `mri.model.PatientModel` (its tetmesh, markers, lesions and surface).
+
+    Raises:
+        ValueError when the patient model has no tetrahedral mesh (a MODEL.json made before it: segment again).
+    """
+    if getattr(model, "tetmesh", None) is None:
+        raise ValueError("patient model has no tetrahedral mesh (segment the scan again to add one)")
+    return build_fem_model(
+        model.tetmesh,
+        model.markers_mm,
+        lesions_mm=np.array([les.centroid_mm for les in model.lesions]).reshape(-1, 3),
+        surface_mm=None if model.surface is None else model.surface.vertices_mm,
+        **basis_kwargs,
+    )
