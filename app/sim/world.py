@@ -27,9 +27,11 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -43,13 +45,82 @@ from tracking.sim.camera import RenderConfig, SimScene, render_stereo
 from tracking.tool import T_tool_needle0, ToolDefinition
 
 
-def analytic_tissue(body: tissue.BreastBody, rng: np.random.Generator, *, scale: float, target_mm: np.ndarray):
-    """The analytic tissue model with random room loads (gravity sag, rigid motion, the needle's push)."""
-    return tissue.AnalyticTissue(tissue.random_loads(rng, scale=scale, body=body, target_mm=target_mm))
+@dataclass(frozen=True)
+class TissueSite:
+    """What a tissue model needs to know of the procedure it is built for (MRI frame, mm)."""
+
+    target_mm: np.ndarray  # the lesion the needle aims at
+    entry_mm: np.ndarray  # the planned skin entry point
+    approach: np.ndarray  # unit needle direction, skin -> lesion
+    lesions_mm: np.ndarray  # (K, 3) every lesion (stiff inclusions for a heterogeneous model)
 
 
-TISSUE_MODELS: dict[str, Callable[..., tissue.TissueModel]] = {"analytic": analytic_tissue}
-"""Tissue models by name: factory(body, rng, *, scale, target_mm) -> TissueModel."""
+def analytic_tissue(
+    body: tissue.BreastBody, rng: np.random.Generator, *, scale: float, site: TissueSite, config: WorldConfig
+) -> tissue.TissueModel:
+    """The analytic model (elastic half-space push, gravity sag, rigid motion) with random room loads: lesion
+    displacements of a few mm, the paper's regime."""
+    return tissue.AnalyticTissue(tissue.random_loads(rng, scale=scale, body=body, target_mm=site.target_mm))
+
+
+HYPERELASTIC_PUSH_MM = 12.0  # the needle's largest push on the skin at full depth, scale 1
+
+
+def hyperelastic_tissue(
+    body: tissue.BreastBody, rng: np.random.Generator, *, scale: float, site: TissueSite, config: WorldConfig
+) -> tissue.TissueModel:
+    """The large-deformation model (`tracking.sim.hyperelastic`: neo-Hookean tissue, glands, skin, stiff
+    lesions; gravity change, plate compression, the needle's push): lesion displacements up to ~15 mm.
+
+    Its load cases take seconds to a minute to solve, so they are cached on disk (`cache_dir()`), keyed by
+    everything they depend on: the next world of the same seed and patient starts at once.
+    """
+    import hashlib
+
+    from tracking.sim.hyperelastic import HyperelasticTissue, random_room
+
+    room = random_room(rng, body, scale=scale)
+    push = site.approach * HYPERELASTIC_PUSH_MM * scale
+    key = hashlib.sha256(
+        repr(
+            (
+                "hyperelastic-v1",
+                body.centre_mm.round(6).tolist(),
+                body.semi_axes_mm.round(6).tolist(),
+                body.anterior.round(6).tolist(),
+                repr(room),
+                np.round(site.entry_mm, 6).tolist(),
+                np.round(push, 6).tolist(),
+                np.round(site.lesions_mm, 6).tolist(),
+                config.tissue_cell_mm,
+            )
+        ).encode()
+    ).hexdigest()[:20]
+    path = cache_dir() / f"tissue-{key}.npz"
+    if path.is_file():
+        try:
+            return HyperelasticTissue.load(path)
+        except (OSError, ValueError, KeyError):  # a damaged cache file: solve again
+            path.unlink(missing_ok=True)
+    model = HyperelasticTissue.simulate(
+        body, room, entry_mm=site.entry_mm, push_mm=push, lesions_mm=site.lesions_mm, cell_mm=config.tissue_cell_mm
+    )
+    path.parent.mkdir(parents=True, exist_ok=True)
+    model.save(path)
+    return model
+
+
+def cache_dir() -> Path:
+    """Where precomputed simulator data lives: $BREASTNAV_CACHE, else ~/.cache/breastnav."""
+    env = os.environ.get("BREASTNAV_CACHE")
+    return Path(env) if env else Path.home() / ".cache" / "breastnav"
+
+
+TISSUE_MODELS: dict[str, Callable[..., tissue.TissueModel]] = {
+    "analytic": analytic_tissue,
+    "hyperelastic": hyperelastic_tissue,
+}
+"""Tissue models by name: factory(body, rng, *, scale, site, config) -> TissueModel."""
 
 
 @dataclass(frozen=True)
@@ -67,7 +138,9 @@ class WorldConfig:
         tremor_mm, tremor_hz, drift_mm: the hand's tremor (three sines per axis) and slow drift.
         breathing_mm, breathing_hz: a small rigid motion of the whole breast.
         deformation_scale: scales the tissue loads (0 = a rigid breast).
-        tissue: the tissue model's name in `TISSUE_MODELS` (a TissueModel passed to SimWorld overrides it).
+        tissue: the tissue model's name in `TISSUE_MODELS` (a TissueModel passed to SimWorld overrides it):
+            "analytic" (small deformations, the paper's regime) or "hyperelastic" (large ones).
+        tissue_cell_mm: the hyperelastic simulator's grid (finer: slower to precompute, once per set-up).
         n_distractors: stray reflections (drape clips, a bed rail) beside the breast.
         occlusions_per_s, occlusion_s: random episodes of a marker hidden (the operator's other hand).
         hand_occlusion_mm: the guide and hand hide markers within this distance of the line of sight.
@@ -100,6 +173,7 @@ class WorldConfig:
     occlusions_per_s: float = 0.15
     occlusion_s: float = 1.2
     hand_occlusion_mm: float = 22.0
+    tissue_cell_mm: float = 7.0
     self_occlusion_deg: float = 95.0
     camera_placement: str = "random"
     centroid_jitter_px: float = 0.0
@@ -286,11 +360,15 @@ class SimWorld:
 
         # Static deformation between the MRI and the room (gravity sag, positioning), then the needle's push.
         if tissue_model is None:
+            site = TissueSite(
+                target_mm=lesion, entry_mm=self.entry_mri, approach=self.approach_mri, lesions_mm=self.lesions_mri
+            )
             tissue_model = TISSUE_MODELS[config.tissue](
                 self.body,
                 np.random.default_rng(self._rng_seed + 1),
                 scale=config.deformation_scale,
-                target_mm=lesion,
+                site=site,
+                config=config,
             )
         self.tissue = tissue_model
 

@@ -10,7 +10,7 @@ import pytest
 
 from app.sim.evaluation import final_error
 from app.sim.patient import Patient, model_from_truth
-from app.sim.world import TISSUE_MODELS, SimWorld, WorldConfig
+from app.sim.world import TISSUE_MODELS, SimWorld, TissueSite, WorldConfig
 from device.steering import rotation
 from mri.phantom import phantom_truth
 from tracking.calibration import simulated_calibration
@@ -130,7 +130,8 @@ def test_the_world_takes_any_tissue_model(patient, model_name):
     """The lesion and markers move by the tissue model given, not by a built-in one."""
     body = patient.body
     if model_name == "analytic":
-        tissue = TISSUE_MODELS["analytic"](body, np.random.default_rng(1), scale=1.0, target_mm=np.zeros(3))
+        site = TissueSite(np.zeros(3), np.zeros(3), np.array([0.0, -1.0, 0.0]), np.zeros((1, 3)))
+        tissue = TISSUE_MODELS["analytic"](body, np.random.default_rng(1), scale=1.0, site=site, config=WorldConfig())
         assert isinstance(tissue, AnalyticTissue)
     else:
         tissue = ShiftTissue(body, np.array([3.0, -2.0, 1.0]))
@@ -224,3 +225,23 @@ def test_config_is_validated():
         WorldConfig(tissue="jelly")
     with pytest.raises(ValueError, match="world.camera_placement"):
         WorldConfig(camera_placement="anywhere")
+
+
+def test_hyperelastic_tissue_plugs_in_and_is_cached(patient, tmp_path, monkeypatch):
+    """The large-deformation model by name: solved once per set-up (cached on disk), the same world after."""
+    import time
+
+    monkeypatch.setenv("BREASTNAV_CACHE", str(tmp_path))
+    cfg = {"tissue": "hyperelastic", "tissue_cell_mm": 12.0, "tremor_mm": 0.0, "drift_mm": 0.0, "breathing_mm": 0.0}
+    a, _ = _world(patient, **cfg)
+    assert a.tissue.name == "hyperelastic" and isinstance(a.tissue, TissueModel)
+    assert len(list(tmp_path.glob("tissue-*.npz"))) == 1
+    t0 = time.perf_counter()
+    b, _ = _world(patient, **cfg)
+    cached_s = time.perf_counter() - t0
+    np.testing.assert_allclose(a.truth(3.0).lesion_mm, b.truth(3.0).lesion_mm, atol=1e-9)
+    assert cached_s < a.tissue.solve_s + 5.0  # loaded, not solved again (a bound that holds on a busy machine)
+    before = a.truth(3.0)
+    a.advance(a.lesion_depth_mm + a.config.standoff_mm)  # the tip at the lesion: the push at its largest
+    after = a.truth(3.0)
+    assert after.lesion_displacement_mm > before.lesion_displacement_mm > 0.5
