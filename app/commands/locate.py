@@ -13,6 +13,8 @@ from app.commands._args import existing_file, info, non_negative_float, print_js
 
 def add_pipeline_arguments(parser: argparse.ArgumentParser) -> None:
     """Options shared by `locate` and `track`."""
+    from tracking.registration import REGISTRATION_MODES
+
     parser.add_argument(
         "--calib", type=existing_file, required=True, help="stereo calibration CALIB.json (mm)"
     )
@@ -24,7 +26,10 @@ def add_pipeline_arguments(parser: argparse.ArgumentParser) -> None:
         help="needle tool file (JSON, mm); default: the shipped one",
     )
     parser.add_argument(
-        "--registration", choices=["tps", "rigid"], default="tps", help="breast registration MRI -> camera"
+        "--registration",
+        choices=REGISTRATION_MODES,
+        default="tps",
+        help="breast registration MRI -> camera (fem needs the model's tetrahedral mesh; TPS is used without it)"
     )
     parser.add_argument(
         "--labelling",
@@ -72,11 +77,11 @@ def read_gray(path: Path) -> np.ndarray:
 
 def build_pipeline(args: argparse.Namespace):
     """(PipelineContext, PipelineConfig) from the shared options."""
+    from app.runtime.tracker import pipeline_context
     from mri.model import load_model
     from tracking.blobs import BlobConfig
     from tracking.calibration import load_calibration
-    from tracking.pipeline import PipelineConfig, PipelineContext
-    from tracking.stereo import StereoRig
+    from tracking.pipeline import PipelineConfig
     from tracking.tool import DEFAULT_TOOL_PATH, load_tool
 
     calib = load_calibration(args.calib)
@@ -95,7 +100,7 @@ def build_pipeline(args: argparse.Namespace):
         fle_mm=args.fle_mm,
         warp_surface=False,
     )
-    return PipelineContext(rig=StereoRig.from_calibration(calib), model=model, tool=tool), config
+    return pipeline_context(calib, model, tool, registrations=(args.registration,)), config
 
 
 def check_size(img: np.ndarray, context, path: Path) -> None:

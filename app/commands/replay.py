@@ -35,6 +35,8 @@ from app.report import summary_stats
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from tracking.registration import REGISTRATION_MODES
+
     parser.add_argument("session", type=existing_file, help="recorded session (.mcap) with raw frames")
     parser.add_argument(
         "--as-fast-as-possible", action="store_true", help="do not pace frames at their recorded intervals"
@@ -54,7 +56,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--tool", type=existing_file, default=None, help="tool file (default: the recording's)"
     )
-    parser.add_argument("--registration", choices=("tps", "rigid"), default=None, help="registration to use")
+    parser.add_argument(
+        "--registration",
+        choices=REGISTRATION_MODES,
+        default=None,
+        help="breast registration (fem needs the model's tetrahedral mesh; TPS is used without it)",
+    )
     parser.add_argument("--tps-smoothing", type=non_negative_float, default=None, help="TPS smoothing, mm^2")
     parser.add_argument("--threshold", type=int, default=None, help="blob intensity threshold 0..255")
     parser.add_argument(
@@ -136,9 +143,7 @@ def replay_headless(args: argparse.Namespace) -> dict[str, Any]:
         read_session_info,
         session_metadata,
     )
-    from app.runtime.tracker import Tracker
-    from tracking.pipeline import PipelineContext
-    from tracking.stereo import StereoRig
+    from app.runtime.tracker import Tracker, pipeline_context
 
     info_ = read_session_info(args.session)
     if info_.message_counts.get("/frames/left", 0) == 0 or info_.message_counts.get("/frames/right", 0) == 0:
@@ -147,7 +152,7 @@ def replay_headless(args: argparse.Namespace) -> dict[str, Any]:
         )
     calib, model, tool = _context_parts(args, info_.metadata)
     config = pipeline_config(args, info_.metadata)
-    context = PipelineContext(rig=StereoRig.from_calibration(calib), model=model, tool=tool)
+    context = pipeline_context(calib, model, tool, registrations=(config.registration,))
     recorded = _recorded_lesions(args.session)
     recorder = None
     if args.record is not None:

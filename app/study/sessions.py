@@ -27,17 +27,16 @@ def session_trial(
     from collections import deque
 
     from app.recording import RecordingSource, read_session, read_session_info, session_context
-    from app.runtime.tracker import Tracker
+    from app.runtime.tracker import Tracker, pipeline_context
     from app.sim.evaluation import needle_frame_error
     from app.sim.truth import WorldTruth
     from tracking import pipeline
-    from tracking.stereo import StereoRig
     from tracking.tool import T_tool_needle0
 
     path = Path(path)
     info = read_session_info(path)
     calib, model, tool = session_context(info.metadata, source=str(path))
-    context = pipeline.PipelineContext(rig=StereoRig.from_calibration(calib), model=model, tool=tool)
+    context = pipeline_context(calib, model, tool, registrations=registrations)
     truths = [
         (t, WorldTruth.from_json(p, source=f"{path}: /truth")) for _, t, p in read_session(path, topics={"/truth"})
     ]

@@ -159,10 +159,10 @@ class StudySetup:
 def setup(config: StudyConfig) -> StudySetup:
     """The study's patient (ten markers, as on the paper's phantom, unless `markers` asks for fewer), camera
     and tool."""
+    from app.runtime.tracker import pipeline_context
     from app.sim.patient import patient_from_files, phantom_patient, with_markers
     from tracking import pipeline
     from tracking.calibration import simulated_calibration
-    from tracking.stereo import StereoRig
     from tracking.tool import load_tool
 
     if config.phantom_truth:
@@ -174,7 +174,7 @@ def setup(config: StudyConfig) -> StudySetup:
         width=config.width, height=config.height, baseline_mm=config.baseline_mm, seed=config.seed
     )
     tool = load_tool()
-    context = pipeline.PipelineContext(rig=StereoRig.from_calibration(calib), model=patient.model, tool=tool)
+    context = pipeline_context(calib, patient.model, tool, registrations=config.registrations)
     base = pipeline.PipelineConfig()
     return StudySetup(
         config=config,
