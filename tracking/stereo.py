@@ -543,10 +543,12 @@ class TrackedFrame:
 
 # A marker re-measured quickly (`check_windows`) is accepted when its light, spread, anisotropy and coma are this
 # close to their values on the frame of its last full measurement; otherwise (a needle creeping in front of it, a
-# neighbour moving close, a change of brightness or of shape) it is measured in full again. Measured over every
-# appearance (`python -m app.bench.optics quick`): intact markers moving by up to 1 mm between frames vary by at
-# most 4 % light, 5 % spread, 0.04 anisotropy and 0.03 coma (soft-noisy; 2 %, 2 %, 0.02, 0.02 for the others), and
-# of markers cut by a bar 2-5 px wide no more pass these limits than the full detector leaves unflagged.
+# neighbour moving close, a change of brightness or of shape) it is measured in full again. Measured on every
+# appearance (`python -m app.bench.optics quick --seeds 3`, 234 intact markers moved by up to 1 mm and 54 cut by a
+# bar 2-5 px wide per appearance): the intact ones change by at most 0.037 light, 0.038 spread, 0.039 anisotropy
+# and 0.018 coma (soft-noisy; at most 0.023, 0.021, 0.026 and 0.016 on the others) and 0-4 % of them are measured
+# in full; of the 648 cut markers 1 passes these limits (0.30 px off), where the full detector leaves 29 unflagged
+# (up to 0.44 px off).
 _QUICK_WEIGHT = 0.04
 _QUICK_SPREAD = 0.05
 _QUICK_ANISOTROPY = 0.02
