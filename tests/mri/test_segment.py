@@ -155,11 +155,11 @@ def test_surface_mesh_is_the_skin(phantoms):
     away = np.min(np.linalg.norm(breast[:, None] - markers[None], axis=2), axis=1) > 12.0
     assert np.median(np.abs(sd[away])) < 0.7
     assert np.percentile(np.abs(sd[away]), 95) < 2.0
-    # the enclosed volume is the body's: breast (half ellipsoid) + slab (whole field of view in x, z)
+    # the mesh is the breast: the chest-wall slab behind it is cut off (a flat base at the chest wall), and
+    # the enclosed volume is the breast's half ellipsoid
+    assert v[:, 1].min() > body["chest_wall_y_mm"] - 2.0
     a, b, c = body["semi_axes_mm"]
-    fov = np.asarray(vol.shape) * vol.spacing_mm
-    slab = (body["chest_wall_y_mm"] - body["chest_back_y_mm"]) * fov[0] * fov[2]
-    assert signed_volume_mm3(mesh) == pytest.approx(2 / 3 * np.pi * a * b * c + slab, rel=0.05)
+    assert signed_volume_mm3(mesh) == pytest.approx(2 / 3 * np.pi * a * b * c, rel=0.05)
 
 
 def test_decimation_respects_max_faces(phantoms):
