@@ -37,6 +37,8 @@ log = logging.getLogger(__name__)
 CueKind = Literal["aligned", "beep", "target_reached", "warning", "info"]
 CUE_KINDS: tuple[str, ...] = ("aligned", "beep", "target_reached", "warning", "info")
 RegistrationMode = Literal["tps", "rigid"]
+# The registration modes the pipeline offers (the GUI's choices, the validation below); new modes add here.
+REGISTRATION_MODES: tuple[str, ...] = ("tps", "rigid")
 
 
 @dataclass(frozen=True)
@@ -54,8 +56,8 @@ class Params:
     marker_threshold: float | None = None
 
     def __post_init__(self) -> None:
-        if self.registration not in ("tps", "rigid"):
-            raise ValueError(f"registration: expected 'tps' or 'rigid', got {self.registration!r}")
+        if self.registration not in REGISTRATION_MODES:
+            raise ValueError(f"registration: expected one of {REGISTRATION_MODES}, got {self.registration!r}")
         if not (np.isfinite(self.tps_smoothing) and self.tps_smoothing >= 0):
             raise ValueError(f"tps_smoothing: expected a finite value >= 0, got {self.tps_smoothing!r}")
         if not (0.0 <= float(self.volume) <= 1.0):
@@ -118,6 +120,9 @@ class Snapshot:
     images: tuple[np.ndarray, np.ndarray] | None = None
     t: float = 0.0
     extra: dict = field(default_factory=dict)
+    procedure: Any = (
+        None  # app.ui.workflow.ProcedureState: the step of the case (None before the first frame)
+    )
 
 
 class SharedState:
