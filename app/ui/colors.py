@@ -15,7 +15,8 @@ TOOL_MARKER: RGB = (40, 120, 255)  # reconstructed point matched to the needle t
 LESION: RGB = (170, 60, 220)  # estimated lesion (camera space)
 LESION_OTHER: RGB = (120, 100, 140)  # a lesion that is not the selected target
 NEEDLE: RGB = (45, 45, 50)  # needle shaft, hub to tip
-TIP_TO_LESION: RGB = (0, 200, 220)  # line from the needle tip to the target lesion
+TIP_TO_LESION: RGB = (0, 200, 220)  # line from the needle tip to the target lesion; the needle's path ahead
+NEEDLE_ON_MRI: RGB = (255, 150, 30)  # the needle drawn on the MRI slices (bright on grey)
 CAMERA: RGB = (60, 60, 60)  # camera frusta
 UNMATCHED_BLOB: RGB = (255, 80, 80)  # blob found in one image but not matched in stereo
 
@@ -27,7 +28,7 @@ LEGEND: tuple[tuple[RGB, str], ...] = (
     (TOOL_MARKER, "needle-tool marker"),
     (LESION, "target lesion + expected-error sphere"),
     (NEEDLE, "needle (hub to tip)"),
-    (TIP_TO_LESION, "tip to lesion"),
+    (TIP_TO_LESION, "tip to lesion; dashed: the needle's path ahead"),
     (MRI_SURFACE, "MRI model (pre-op)"),
     (MRI_MARKER, "MRI marker"),
     (MRI_LESION, "MRI lesion"),

@@ -1,15 +1,23 @@
-"""The GUI panel: controls (control server only), status, legend, camera images with the detected blobs.
+"""The GUI panel: the clinical controls first, engineering controls behind a toggle, status, legend, images.
 
 Built once into `GuiElements`. Callbacks run on viser's thread pool, concurrently and possibly out of order,
 so each one reads the current `.value` of every handle it needs, validates, and calls
-`SharedState.set_params` (which validates again and logs the change as an Event); a ValueError is shown in
-the panel instead of being raised. Callbacks never touch the scene or the pipeline.
+`SharedState.set_params` or `SharedState.request` (which validate again and log an Event); a ValueError is
+shown in the panel instead of being raised. Callbacks never touch the scene or the pipeline.
+
+Clinical mode (the default) shows what a radiologist uses during a case: in the demo Start / Pause / Replay
+(or, without the scripted operator, "Hold the guide's button" and the needle speed), Mute and the volume,
+the target lesion, the views and the MRI slices. Engineering mode (a toggle, refused while a case is in
+progress and switched off when one starts) shows the detector, matcher and registration settings and the
+MRI re-segmentation; their edits are held in a form and take effect only on "Apply changes" (the form's dirty
+marker shows what is pending), and Re-segment asks for a second click. Every control names its unit.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -18,11 +26,13 @@ import cv2
 import numpy as np
 import viser
 
-from app.ui import colors
+from app.ui import colors, slices
 
 IMAGE_WIDTH_PX = 320  # camera images are downscaled to this width for the panel
 AREA_SLIDER_MAX_PX = 5000.0
 CIRCULARITY_SLIDER_MAX = 1.5  # digital discs reach ~1.1
+NEEDLE_SPEED_MAX_MM_S = 10.0
+CONFIRM_S = 5.0  # a second click within this confirms Re-segment
 
 
 @dataclass
@@ -32,37 +42,78 @@ class GuiElements:
     status: viser.GuiMarkdownHandle
     legend: viser.GuiHtmlHandle
     message: viser.GuiMarkdownHandle | None = None
-    mri_slice: viser.GuiImageHandle | None = None
+    mri_views: viser.GuiImageHandle | None = None
     image_left: viser.GuiImageHandle | None = None
     image_right: viser.GuiImageHandle | None = None
+    images_folder: Any = None
+    engineering_form: Any = None
+    # clinical
+    start: viser.GuiButtonHandle | None = None
+    pause: viser.GuiButtonHandle | None = None
+    replay: viser.GuiButtonHandle | None = None
+    hold_button: viser.GuiCheckboxHandle | None = None
+    needle_speed: viser.GuiSliderHandle | None = None
+    muted: viser.GuiCheckboxHandle | None = None
+    volume: viser.GuiSliderHandle | None = None
+    lesion: viser.GuiDropdownHandle | None = None
+    view_overview: viser.GuiButtonHandle | None = None
+    view_needle: viser.GuiButtonHandle | None = None
+    view_camera: viser.GuiButtonHandle | None = None
+    view_side: viser.GuiButtonHandle | None = None
+    mri_placement: viser.GuiDropdownHandle | None = None
+    show_slices: viser.GuiCheckboxHandle | None = None
+    engineering: viser.GuiCheckboxHandle | None = None
+    # engineering (in the form)
     threshold: viser.GuiSliderHandle | None = None
     area: viser.GuiMultiSliderHandle | None = None
     circularity: viser.GuiMultiSliderHandle | None = None
     fill: viser.GuiSliderHandle | None = None
-    mri_auto: viser.GuiCheckboxHandle | None = None
-    mri_threshold: viser.GuiNumberHandle | None = None
-    resegment: viser.GuiButtonHandle | None = None
-    lesion: viser.GuiDropdownHandle | None = None
     registration: viser.GuiDropdownHandle | None = None
     tps_smoothing: viser.GuiSliderHandle | None = None
     steering: viser.GuiCheckboxHandle | None = None
-    volume: viser.GuiSliderHandle | None = None
-    muted: viser.GuiCheckboxHandle | None = None
-    mri_placement: viser.GuiDropdownHandle | None = None
-    view_overview: viser.GuiButtonHandle | None = None
-    view_camera: viser.GuiButtonHandle | None = None
-    view_needle: viser.GuiButtonHandle | None = None
-    view_side: viser.GuiButtonHandle | None = None
+    show_images: viser.GuiCheckboxHandle | None = None
+    mri_auto: viser.GuiCheckboxHandle | None = None
+    mri_threshold: viser.GuiNumberHandle | None = None
+    apply: viser.GuiButtonHandle | None = None
+    discard: viser.GuiButtonHandle | None = None
+    resegment: viser.GuiButtonHandle | None = None
     syncing: bool = False  # True while sync_from_params assigns values: callbacks then store nothing
+    resegment_armed_until: float = 0.0
+
+    _NOT_INPUTS = (
+        "status",
+        "legend",
+        "message",
+        "mri_views",
+        "image_left",
+        "image_right",
+        "images_folder",
+        "engineering_form",
+        "syncing",
+        "resegment_armed_until",
+    )
 
     def inputs(self) -> list[Any]:
         """Every input handle (empty on an observer)."""
-        skip = {"status", "legend", "message", "mri_slice", "image_left", "image_right", "syncing"}
         return [
             getattr(self, f.name)
             for f in dataclasses.fields(self)
-            if f.name not in skip and getattr(self, f.name) is not None
+            if f.name not in self._NOT_INPUTS and getattr(self, f.name) is not None
         ]
+
+    def engineering_inputs(self) -> list[Any]:
+        names = (
+            "threshold",
+            "area",
+            "circularity",
+            "fill",
+            "registration",
+            "tps_smoothing",
+            "steering",
+            "mri_auto",
+            "mri_threshold",
+        )
+        return [getattr(self, n) for n in names if getattr(self, n) is not None]
 
 
 def _source(event: Any) -> str:
@@ -75,21 +126,30 @@ def _lesion_options(model: Any) -> tuple[str, ...]:
     return names if names else ("(none)",)
 
 
-def build_status(gui: viser.GuiApi, *, mri_slice: bool = False) -> GuiElements:
-    """The read-only part shared by control and observer panels: status markdown, the colour legend and
-    (when the session has the MRI volume) the MRI slice at the needle tip."""
-    with gui.add_folder("Status"):
+def case_in_progress(state: Any) -> bool:
+    """A case has started and is not complete: the engineering controls and the target are locked."""
+    proc = state.snapshot().procedure
+    return proc is not None and proc.t_start is not None and not proc.done
+
+
+def build_status(gui: viser.GuiApi, *, mri_views: bool = False) -> GuiElements:
+    """The read-only part shared by control and observer panels: the MRI slices (when the session has the
+    MRI), the status details and the colour legend."""
+    els_mri = None
+    if mri_views:
+        with gui.add_folder("MRI slices", order=300):
+            blank = np.zeros((2 * slices.PANEL_PX, 2 * slices.PANEL_PX, 3), np.uint8)
+            els_mri = gui.add_image(
+                blank,
+                label="through the lesion: axial, coronal, sagittal; and along the needle",
+                format="jpeg",
+                jpeg_quality=80,
+            )
+    with gui.add_folder("Status details", order=400, expand_by_default=False):
         status = gui.add_markdown("waiting for the first frame ...")
     with gui.add_folder("Legend", expand_by_default=False, order=1e6):  # always last
         legend = gui.add_html(colors.legend_html())
-    els = GuiElements(status=status, legend=legend)
-    if mri_slice:
-        with gui.add_folder("MRI at the needle tip", order=5e5):
-            blank = np.zeros((SLICE_SIZE_PX, SLICE_SIZE_PX, 3), np.uint8)
-            els.mri_slice = gui.add_image(
-                blank, label="axial slice through the tip", format="jpeg", jpeg_quality=80
-            )
-    return els
+    return GuiElements(status=status, legend=legend, mri_views=els_mri)
 
 
 def build_controls(
@@ -98,7 +158,8 @@ def build_controls(
     *,
     on_view: Callable[[str, Any], None],
     on_mri_placement: Callable[[str], None],
-    mri_slice: bool = False,
+    mri_views: bool = False,
+    demo: str | None = None,
 ) -> GuiElements:
     """Build the full control panel wired to `state` (app.runtime.state.SharedState).
 
@@ -107,59 +168,103 @@ def build_controls(
         state: SharedState; callbacks call `state.set_params(source, ...)` and `state.request(...)`.
         on_view: called with (preset name, clicking ClientHandle or None) by the view buttons.
         on_mri_placement: called with "beside" | "overlay".
-        mri_slice: add the MRI-slice-at-the-tip image (the session has the volume).
+        mri_views: add the MRI slices (the session has the volume).
+        demo: "operator" (Start / Pause / Replay for the scripted operator), "manual" (the button toggle and
+            the needle speed stand in for the device's button and the hand; Replay), or None (hardware).
     """
+    from app.runtime.state import REGISTRATION_MODES
+
     p = state.params()
     b = p.blobs
-    els = build_status(gui, mri_slice=mri_slice)
-    els.message = gui.add_markdown("")
-    with gui.add_folder("Views"):
-        els.view_overview = gui.add_button("Overview", hint="the live breast and the MRI model side by side")
-        els.view_camera = gui.add_button("Camera view", hint="look from the left camera")
-        els.view_needle = gui.add_button("Needle's-eye view", hint="look down the needle to its tip")
-        els.view_side = gui.add_button("Side view")
-        els.mri_placement = gui.add_dropdown("MRI model", ("beside", "overlay"), initial_value="beside")
-    with gui.add_folder("Guidance"):
+    els = build_status(gui, mri_views=mri_views)
+    with gui.add_folder("Procedure", order=0):
+        if demo == "operator":
+            els.start = gui.add_button(
+                "Start", hint="start the scripted operator (after the end: a new case)"
+            )
+            els.pause = gui.add_button(
+                "Pause", hint="hold the scripted operator where it is; again to resume"
+            )
+        if demo is not None:
+            els.replay = gui.add_button(
+                "Replay", hint="withdraw the needle to where it started and begin again"
+            )
+        if demo == "manual":
+            els.hold_button = gui.add_checkbox(
+                "Hold the guide's button", False, hint="stands in for the button on the device"
+            )
+            els.needle_speed = gui.add_slider(
+                "Needle speed (mm/s)",
+                -NEEDLE_SPEED_MAX_MM_S,
+                NEEDLE_SPEED_MAX_MM_S,
+                0.5,
+                0.0,
+                hint="the operator's hand: > 0 pushes the needle in, < 0 pulls it back",
+            )
+        els.muted = gui.add_checkbox("Mute", bool(p.muted), hint="no beeps or speech (captions stay)")
+        els.volume = gui.add_slider("Volume (%)", 0.0, 100.0, 5.0, round(float(p.volume) * 100.0))
+        options = _lesion_options(state.model)
         els.lesion = gui.add_dropdown(
             "Target lesion",
-            _lesion_options(state.model),
-            initial_value=p.lesion
-            if p.lesion in _lesion_options(state.model)
-            else _lesion_options(state.model)[0],
+            options,
+            initial_value=p.lesion if p.lesion in options else options[0],
             disabled=not state.model.lesions,
         )
-        els.registration = gui.add_dropdown("Registration", ("tps", "rigid"), initial_value=p.registration)
-        els.tps_smoothing = gui.add_slider(
-            "TPS smoothing", 0.0, 10.0, 0.1, float(min(10.0, max(0.0, p.tps_smoothing)))
+    els.message = gui.add_markdown("", order=1)
+    with gui.add_folder("Views", order=100):
+        els.view_overview = gui.add_button("Overview", hint="the live breast and the needle")
+        els.view_needle = gui.add_button("Needle's-eye view", hint="from the needle's axis, looking down it")
+        els.view_camera = gui.add_button("Camera view", hint="look from the left camera")
+        els.view_side = gui.add_button("Side view")
+        els.mri_placement = gui.add_dropdown(
+            "MRI model", ("beside", "overlay"), initial_value="beside", hint="beside: above the live breast"
         )
-        els.steering = gui.add_checkbox("Steering enabled", bool(p.steering_enabled))
-        els.volume = gui.add_slider("Volume", 0.0, 1.0, 0.05, float(p.volume))
-        els.muted = gui.add_checkbox("Mute", bool(p.muted))
-    with gui.add_folder("Blob detection"):
-        els.threshold = gui.add_slider("Threshold", 0, 255, 1, int(b.threshold))
+        if mri_views:
+            els.show_slices = gui.add_checkbox("Show MRI slices", True, hint="updated when the needle moves")
+    els.engineering = gui.add_checkbox(
+        "Engineering mode",
+        False,
+        order=500,
+        hint="detector, matcher and registration settings (not during a case)",
+    )
+    els.engineering_form = gui.add_form("Engineering (applied on Apply)", order=501, visible=False)
+    with els.engineering_form:
+        els.threshold = gui.add_slider("Blob threshold (grey level)", 0, 255, 1, int(b.threshold))
         amax = max(AREA_SLIDER_MAX_PX, float(b.max_area_px))
         els.area = gui.add_multi_slider(
-            "Area (px)", 0.0, amax, 1.0, (float(b.min_area_px), float(min(b.max_area_px, amax)))
+            "Blob area (px²)", 0.0, amax, 1.0, (float(b.min_area_px), float(min(b.max_area_px, amax)))
         )
         cmax = max(CIRCULARITY_SLIDER_MAX, float(b.max_circularity))
         els.circularity = gui.add_multi_slider(
-            "Circularity", 0.0, cmax, 0.01, (float(b.min_circularity), float(b.max_circularity))
+            "Circularity (1 = disc)", 0.0, cmax, 0.01, (float(b.min_circularity), float(b.max_circularity))
         )
-        els.fill = gui.add_slider("Fill (bright fraction)", 0.0, 1.0, 0.01, float(b.min_fill))
-    with gui.add_folder("Camera images"):
-        blank = np.zeros((180, IMAGE_WIDTH_PX, 3), np.uint8)
-        els.image_left = gui.add_image(blank, label="left", format="jpeg", jpeg_quality=70)
-        els.image_right = gui.add_image(blank, label="right", format="jpeg", jpeg_quality=70)
-    with gui.add_folder("MRI segmentation", expand_by_default=False):
-        els.mri_auto = gui.add_checkbox("Automatic threshold (Otsu)", p.marker_threshold is None)
+        els.fill = gui.add_slider("Fill (fraction of the disc)", 0.0, 1.0, 0.01, float(b.min_fill))
+        els.registration = gui.add_dropdown(
+            "Registration (model)", tuple(REGISTRATION_MODES), initial_value=p.registration
+        )
+        els.tps_smoothing = gui.add_slider(
+            "TPS smoothing λ (mm)", 0.0, 10.0, 0.1, float(min(10.0, max(0.0, p.tps_smoothing)))
+        )
+        els.steering = gui.add_checkbox("Steering enabled (on/off)", bool(p.steering_enabled))
+        els.mri_auto = gui.add_checkbox("MRI marker threshold: automatic (Otsu)", p.marker_threshold is None)
         els.mri_threshold = gui.add_number(
-            "Marker threshold",
+            "MRI marker threshold (scan intensity)",
             float(p.marker_threshold) if p.marker_threshold is not None else 0.0,
             min=0.0,
             step=0.01,
             disabled=p.marker_threshold is None,
         )
-        els.resegment = gui.add_button("Re-segment")
+        els.apply = gui.add_button("Apply changes")
+        els.discard = gui.add_button("Discard changes")
+        els.resegment = gui.add_button("Re-segment MRI", hint="asks for a second click")
+    els.show_images = gui.add_checkbox(
+        "Show camera images (on/off)", False, order=501.5, visible=False, hint="sent only while shown"
+    )
+    els.images_folder = gui.add_folder("Camera images", order=502, visible=False)
+    with els.images_folder:
+        blank = np.zeros((180, IMAGE_WIDTH_PX, 3), np.uint8)
+        els.image_left = gui.add_image(blank, label="left", format="jpeg", jpeg_quality=70)
+        els.image_right = gui.add_image(blank, label="right", format="jpeg", jpeg_quality=70)
     _wire(els, state, on_view=on_view, on_mri_placement=on_mri_placement)
     return els
 
@@ -175,85 +280,67 @@ def _wire(
         if els.message is not None:
             els.message.content = text
 
-    def apply(event: Any, **changes: Any) -> None:
+    def apply(event: Any, **changes: Any) -> bool:
         if els.syncing:
-            return
+            return False
         try:
             state.set_params(_source(event), **changes)
         except ValueError as exc:
             report(f"**Not applied:** {exc}")
-        else:
-            report("")
+            return False
+        report("")
+        return True
 
-    def on_blobs(event: Any) -> None:
-        if els.syncing:
-            return
-        lo_a, hi_a = els.area.value
-        lo_c, hi_c = els.circularity.value
-        try:
-            if not (lo_a <= hi_a and lo_c <= hi_c):
-                raise ValueError(f"blob ranges must be min <= max, got area {els.area.value}")
-            blobs = dataclasses.replace(
-                state.params().blobs,
-                threshold=int(round(els.threshold.value)),
-                min_area_px=float(lo_a),
-                max_area_px=float(hi_a),
-                min_circularity=float(lo_c),
-                max_circularity=float(hi_c),
-                min_fill=float(els.fill.value),
-            )
-        except (ValueError, TypeError) as exc:
-            report(f"**Not applied:** {exc}")
-            return
-        apply(event, blobs=blobs)
+    def request(event: Any, action: str, **kw: Any) -> None:
+        state.request(action, source=_source(event), **kw)
 
-    for h in (els.threshold, els.area, els.circularity, els.fill):
-        h.on_update(on_blobs)
+    # -- the procedure
+    if els.start is not None:
+        els.start.on_click(lambda event: request(event, "start"))
+    if els.pause is not None:
 
-    @els.lesion.on_update
-    def _(event: Any) -> None:
-        name = els.lesion.value
-        if name in tuple(les.name for les in state.model.lesions):
-            apply(event, lesion=name)
+        @els.pause.on_click
+        def _(event: Any) -> None:
+            proc = state.snapshot().procedure
+            request(event, "resume" if proc is not None and proc.run == "paused" else "pause")
 
-    @els.registration.on_update
-    def _(event: Any) -> None:
-        apply(event, registration=els.registration.value)
+    if els.replay is not None:
+        els.replay.on_click(lambda event: request(event, "replay"))
+    if els.hold_button is not None:
 
-    @els.tps_smoothing.on_update
-    def _(event: Any) -> None:
-        apply(event, tps_smoothing=float(els.tps_smoothing.value))
+        @els.hold_button.on_update
+        def _(event: Any) -> None:
+            if not els.syncing:
+                request(event, "button", held=bool(els.hold_button.value))
 
-    @els.steering.on_update
-    def _(event: Any) -> None:
-        apply(event, steering_enabled=bool(els.steering.value))
+    if els.needle_speed is not None:
 
-    @els.volume.on_update
-    def _(event: Any) -> None:
-        apply(event, volume=float(els.volume.value))
+        @els.needle_speed.on_update
+        def _(event: Any) -> None:
+            speed = float(els.needle_speed.value)
+            if math.isfinite(speed) and abs(speed) <= NEEDLE_SPEED_MAX_MM_S:
+                request(event, "needle_speed", mm_s=speed)
 
     @els.muted.on_update
     def _(event: Any) -> None:
         apply(event, muted=bool(els.muted.value))
 
-    @els.mri_auto.on_update
+    @els.volume.on_update
     def _(event: Any) -> None:
-        els.mri_threshold.disabled = bool(els.mri_auto.value)
+        apply(event, volume=float(els.volume.value) / 100.0)
 
-    @els.resegment.on_click
+    @els.lesion.on_update
     def _(event: Any) -> None:
-        threshold = None if els.mri_auto.value else float(els.mri_threshold.value)
-        if threshold is not None and not (math.isfinite(threshold) and threshold >= 0):
-            report(f"**Not applied:** marker threshold must be a finite number >= 0, got {threshold!r}")
+        if els.syncing:
             return
-        try:
-            state.set_params(_source(event), marker_threshold=threshold)
-            state.request("resegment", source=_source(event), threshold=threshold)
-        except ValueError as exc:
-            report(f"**Not applied:** {exc}")
-        else:
-            report("Re-segmentation requested ...")
+        name = els.lesion.value
+        if case_in_progress(state):
+            report("**Not applied:** the target cannot change during a case")
+            sync_from_params(els, state.params())
+        elif name in tuple(les.name for les in state.model.lesions):
+            apply(event, lesion=name)
 
+    # -- views
     @els.mri_placement.on_update
     def _(event: Any) -> None:
         if els.syncing:
@@ -277,12 +364,141 @@ def _wire(
 
         handle.on_click(click)
 
+    # -- engineering mode
+    @els.engineering.on_update
+    def _(event: Any) -> None:
+        if els.syncing:
+            return
+        on = bool(els.engineering.value)
+        if on and case_in_progress(state):
+            report("**Engineering mode is locked during a case**")
+            set_engineering(els, False)
+            return
+        set_engineering(els, on)
+        if on:
+            sync_from_params(els, state.params())  # start from the settings in use
+        state.log_event(_source(event), "engineering", on=on)
+
+    @els.show_images.on_update
+    def _(event: Any) -> None:
+        els.images_folder.visible = bool(els.show_images.value) and bool(els.engineering.value)
+
+    @els.mri_auto.on_update
+    def _(event: Any) -> None:
+        els.mri_threshold.disabled = bool(els.mri_auto.value)
+
+    def allowed(event: Any) -> bool:
+        if not els.engineering.value:
+            report("**Not applied:** engineering mode is off")
+            return False
+        if case_in_progress(state):
+            report("**Not applied:** engineering changes are locked during a case")
+            return False
+        return True
+
+    def commit(event: Any) -> None:
+        if not allowed(event):
+            sync_from_params(els, state.params())
+            return
+        try:
+            changes = staged_params(els, state.params())
+        except (ValueError, TypeError) as exc:
+            report(f"**Not applied:** {exc}")
+            return
+        old = state.params()
+        if apply(event, **changes):
+            new = state.params()
+            diff = [k for k in changes if getattr(old, k) != getattr(new, k)]
+            report("Applied: " + (", ".join(diff) if diff else "no change"))
+
+    applying: list[Any] = []
+
+    @els.engineering_form.on_submit
+    def _(event: Any) -> None:
+        # Submitted by the Apply button (its click names the client) or directly by a client (Enter in the
+        # form): the same checks either way.
+        commit(applying[-1] if applying else event)
+
+    @els.apply.on_click
+    def _(event: Any) -> None:
+        applying.append(event)
+        try:
+            els.engineering_form.submit()  # fires on_submit above and clears the pages' "changed" marks
+        finally:
+            applying.pop()
+
+    @els.discard.on_click
+    def _(event: Any) -> None:
+        sync_from_params(els, state.params())
+        report("Changes discarded")
+
+    @els.resegment.on_click
+    def _(event: Any) -> None:
+        if not allowed(event):
+            return
+        now = time.monotonic()
+        if now > els.resegment_armed_until:
+            els.resegment_armed_until = now + CONFIRM_S
+            els.resegment.label = "Confirm re-segment"
+            report(f"Click **Confirm re-segment** within {CONFIRM_S:.0f} s to re-run the MRI segmentation")
+            return
+        els.resegment_armed_until = 0.0
+        els.resegment.label = "Re-segment MRI"
+        threshold = None if els.mri_auto.value else float(els.mri_threshold.value)
+        if threshold is not None and not (math.isfinite(threshold) and threshold >= 0):
+            report(f"**Not applied:** marker threshold must be a finite number >= 0, got {threshold!r}")
+            return
+        try:
+            state.set_params(_source(event), marker_threshold=threshold)
+            state.request("resegment", source=_source(event), threshold=threshold)
+        except ValueError as exc:
+            report(f"**Not applied:** {exc}")
+        else:
+            report("Re-segmentation requested ...")
+
+
+def set_engineering(els: GuiElements, on: bool) -> None:
+    """Show (or hide) the engineering controls."""
+    els.syncing = True
+    try:
+        if els.engineering.value != on:
+            els.engineering.value = on
+    finally:
+        els.syncing = False
+    els.engineering_form.visible = on
+    els.show_images.visible = on
+    els.images_folder.visible = on and bool(els.show_images.value)
+
+
+def staged_params(els: GuiElements, params: Any) -> dict[str, Any]:
+    """The parameters the engineering form holds (what Apply would store). Raises ValueError."""
+    lo_a, hi_a = els.area.value
+    lo_c, hi_c = els.circularity.value
+    if not (lo_a <= hi_a and lo_c <= hi_c):
+        raise ValueError(
+            f"blob ranges must be min <= max, got area {els.area.value}, circularity {els.circularity.value}"
+        )
+    blobs = dataclasses.replace(
+        params.blobs,
+        threshold=int(round(els.threshold.value)),
+        min_area_px=float(lo_a),
+        max_area_px=float(hi_a),
+        min_circularity=float(lo_c),
+        max_circularity=float(hi_c),
+        min_fill=float(els.fill.value),
+    )
+    return {
+        "blobs": blobs,
+        "registration": els.registration.value,
+        "tps_smoothing": float(els.tps_smoothing.value),
+        "steering_enabled": bool(els.steering.value),
+    }
+
 
 def sync_from_params(els: GuiElements, params: Any) -> None:
-    """Show parameters changed elsewhere (the session, a script) in the controls.
+    """Show the parameters in use in the controls (after a change elsewhere, or Discard).
 
-    Assigning `.value` fires the callbacks; `els.syncing` makes them store nothing (the blob callback would
-    otherwise store a half-updated config between two assignments).
+    Assigning `.value` fires the callbacks; `els.syncing` makes them store nothing.
     """
     if els.threshold is None:
         return
@@ -303,7 +519,7 @@ def _sync(els: GuiElements, params: Any) -> None:
         (els.registration, params.registration),
         (els.tps_smoothing, float(params.tps_smoothing)),
         (els.steering, bool(params.steering_enabled)),
-        (els.volume, float(params.volume)),
+        (els.volume, round(float(params.volume) * 100.0)),
         (els.muted, bool(params.muted)),
         (els.mri_auto, params.marker_threshold is None),
     )
@@ -315,8 +531,9 @@ def _sync(els: GuiElements, params: Any) -> None:
                 pass
     if params.marker_threshold is not None and els.mri_threshold.value != float(params.marker_threshold):
         els.mri_threshold.value = float(params.marker_threshold)
-    if params.lesion and params.lesion in els.lesion.options and els.lesion.value != params.lesion:
-        els.lesion.value = params.lesion
+    shown = params.lesion or els.lesion.options[0]  # "" = the model's first lesion
+    if shown in els.lesion.options and els.lesion.value != shown:
+        els.lesion.value = shown
 
 
 def refresh_model(els: GuiElements, model: Any) -> None:
@@ -327,6 +544,34 @@ def refresh_model(els: GuiElements, model: Any) -> None:
     if tuple(els.lesion.options) != options:
         els.lesion.options = options
     els.lesion.disabled = not model.lesions
+
+
+def sync_procedure(els: GuiElements, state: Any) -> None:
+    """Follow the case: lock the engineering toggle and the target while it runs (switching engineering mode
+    off if a case started with it on), and label Pause / Resume."""
+    if els.engineering is None:
+        return
+    locked = case_in_progress(state)
+    if locked and els.engineering.value:
+        set_engineering(els, False)
+        if els.message is not None:
+            els.message.content = "Engineering mode switched off: a case has started"
+    if els.engineering.disabled != locked:
+        els.engineering.disabled = locked
+    if els.lesion.disabled != (locked or not state.model.lesions):
+        els.lesion.disabled = locked or not state.model.lesions
+    proc = state.snapshot().procedure
+    if els.pause is not None:
+        label = "Resume" if proc is not None and proc.run == "paused" else "Pause"
+        if els.pause.label != label:
+            els.pause.label = label
+    if els.start is not None:
+        label = "New case" if proc is not None and proc.done else "Start"
+        if els.start.label != label:
+            els.start.label = label
+        waiting = proc is None or proc.run == "waiting" or proc.done
+        if els.start.disabled == waiting:
+            els.start.disabled = not waiting
 
 
 # ------------------------------------------------------------------------------------------------- status
@@ -352,10 +597,16 @@ def status_markdown(snapshot: Any, params: Any, *, n_model_markers: int) -> str:
         params: app.runtime.state.Params (selected lesion).
         n_model_markers: markers in the patient model (for "seen / total").
     """
+    from device.steering import REASON_TEXT
+
     r = snapshot.result
     lines = []
     dec, dev = snapshot.decision, snapshot.device
-    if dec is not None and dev is not None and dev.button and dec.phase != "idle":
+    proc = snapshot.procedure
+    held = dev is not None and bool(dev.button)
+    if proc is not None and proc.done:
+        lines.append("### Procedure complete")
+    elif dec is not None and held and dec.phase != "idle":
         # The button is held: the target angles and distance are what the operator needs, so they go first, big.
         lines.append(
             f"### {dec.phase}: az {_fmt(dec.az_deg)}° · el {_fmt(dec.el_deg)}° · {_fmt(dec.distance_mm, '.1f', ' mm')}"
@@ -413,101 +664,20 @@ def status_markdown(snapshot: Any, params: Any, *, n_model_markers: int) -> str:
             f"az/el {_fmt(dev.az_deg)}° / {_fmt(dev.el_deg)}°"
         )
     if dec is not None:
+        # The device runs "idle" while its button is released, whatever the steering law's phase.
+        phase = dec.phase if held else "idle"
         lines.append(
-            f"**Phase** {dec.phase} · target az/el {_fmt(dec.az_deg)}° / {_fmt(dec.el_deg)}° · "
-            f"distance {_fmt(dec.distance_mm, '.1f', ' mm')}" + (" · **aligned**" if dec.aligned else "")
+            f"**Steering** {phase} · target az/el {_fmt(dec.az_deg)}° / {_fmt(dec.el_deg)}° · "
+            f"distance {_fmt(dec.distance_mm, '.1f', ' mm')}"
+            + (" · **aligned**" if dec.aligned and held else "")
         )
         if dec.reason:
-            lines.append(f"_{dec.reason}_")
+            lines.append(f"_{REASON_TEXT.get(dec.reason, dec.reason)}_")
     # Markdown hard line breaks: two trailing spaces.
     return "  \n".join(lines)
 
 
 # ------------------------------------------------------------------------------------------------- images
-
-SLICE_SIZE_PX = 240
-
-
-def intensity_window(volume: Any) -> tuple[float, float]:
-    """(low, high) display window of a volume: its 1st and 99.5th intensity percentiles (subsampled)."""
-    d = np.asarray(volume.data)
-    step = max(1, int(round((d.size / 200_000) ** (1 / 3))))
-    lo, hi = np.percentile(d[::step, ::step, ::step], [1.0, 99.5])
-    return float(lo), float(hi) if hi > lo else float(lo) + 1.0
-
-
-def mri_slice_image(
-    volume: Any,
-    tip_mri: np.ndarray | None,
-    lesions_mri: list[tuple[np.ndarray, float]],
-    *,
-    window: tuple[float, float],
-    size: int = SLICE_SIZE_PX,
-) -> np.ndarray:
-    """The axial MRI slice through the needle tip, with the tip (cross) and lesions (circles) drawn.
-
-    Args:
-        volume: mri.volume.Volume (data (I, J, K), affine voxel -> RAS mm).
-        tip_mri: (3,) tip in MRI mm, or None (no tool): the middle slice is shown.
-        lesions_mri: (centroid (3,) mm, radius mm) of lesions; drawn where they cut the slice.
-        window: (low, high) intensities mapped to black..white.
-        size: output width and height, px.
-    Returns:
-        (size, size, 3) uint8 RGB.
-    """
-    a = np.asarray(volume.affine, dtype=float)[:3, :3]
-    axis = int(np.argmax(np.abs(a[2])))  # the voxel axis closest to RAS superior: axial slices across it
-    n = volume.data.shape[axis]
-    ijk = None if tip_mri is None else volume.mm_to_voxel(np.asarray(tip_mri, dtype=float))
-    k = n // 2 if ijk is None else int(round(float(ijk[axis])))
-    inside = 0 <= k < n
-    k = min(max(k, 0), n - 1)
-    rest = [i for i in range(3) if i != axis]
-    # Radiological display: columns along the in-plane axis closest to RAS x with the patient's right on the
-    # left, rows along the other with anterior up.
-    col_axis = max(rest, key=lambda i: abs(a[0, i]))
-    row_axis = rest[0] if col_axis == rest[1] else rest[1]
-    flip_c, flip_r = a[0, col_axis] > 0, a[1, row_axis] > 0
-    sl = np.take(volume.data, k, axis=axis)  # axes: rest[0], rest[1]
-    if rest.index(col_axis) == 0:
-        sl = sl.T  # -> (row_axis, col_axis)
-    if flip_r:
-        sl = sl[::-1]
-    if flip_c:
-        sl = sl[:, ::-1]
-    lo, hi = window
-    g = np.clip((sl - lo) / (hi - lo) * 255.0, 0, 255).astype(np.uint8)
-    h0, w0 = g.shape
-    scale = size / float(max(h0, w0))
-    g = cv2.resize(g, (max(1, round(w0 * scale)), max(1, round(h0 * scale))), interpolation=cv2.INTER_LINEAR)
-    canvas = np.zeros((size, size), np.uint8)
-    oy, ox = (size - g.shape[0]) // 2, (size - g.shape[1]) // 2
-    canvas[oy : oy + g.shape[0], ox : ox + g.shape[1]] = g
-    rgb = cv2.cvtColor(canvas, cv2.COLOR_GRAY2RGB)
-    n_r, n_c = h0, w0
-
-    def px(v: np.ndarray) -> tuple[int, int]:
-        c, r = float(v[col_axis]), float(v[row_axis])
-        c = n_c - 1 - c if flip_c else c
-        r = n_r - 1 - r if flip_r else r
-        return int(round(ox + (c + 0.5) * scale - 0.5)), int(round(oy + (r + 0.5) * scale - 0.5))
-
-    spacing = float(np.linalg.norm(a[:, axis]))
-    for c, radius in lesions_mri:
-        v = volume.mm_to_voxel(np.asarray(c, dtype=float))
-        dz = abs(float(v[axis]) - k) * spacing
-        if dz < radius:
-            r_px = max(2, int(round(math.sqrt(radius**2 - dz**2) / spacing * scale)))
-            cv2.circle(rgb, px(v), r_px, colors.LESION, 1, cv2.LINE_8)
-    if ijk is not None:
-        x, y = px(ijk)
-        col = colors.MISSING if inside else colors.SPURIOUS
-        cv2.drawMarker(rgb, (x, y), col, cv2.MARKER_CROSS, 14, 1, cv2.LINE_8)
-        if not inside:
-            cv2.putText(
-                rgb, "tip outside the scan", (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, col, 1, cv2.LINE_AA
-            )
-    return rgb
 
 
 def blob_image(

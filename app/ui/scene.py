@@ -3,7 +3,12 @@
 The scene world is the left-camera frame (OpenCV: x right, y down, z forward) in metres (viser's camera,
 grid and line defaults are metre-sized); `-y` is up. Everything arrives in mm and is scaled by `MM`. The
 MRI model (scanner RAS) hangs under its own node `/mri` whose pose is a rigid fit of the model markers onto
-the labelled camera markers, shifted sideways ("beside") or not ("overlay").
+the labelled camera markers, lifted above the live breast ("beside": above, so that no preset view, the side
+view included, puts it where the live breast is) or not ("overlay").
+
+The live skin is drawn from a decimated copy of the model's mesh (`DISPLAY_FACES`): each drawn vertex is
+the mean of the warped vertices it stands for, so the browser gets a few thousand triangles instead of the
+full mesh, and only when the surface moved by more than `MESH_MOVE_MM`.
 
 `SceneView` owns every scene handle and only ever updates existing handles (the publisher calls it inside
 `server.atomic()`); nodes are re-created only when the model itself is replaced (re-segmentation).
@@ -20,6 +25,7 @@ import viser
 import viser.transforms as vtf
 
 from app.ui import colors
+from app.ui.targeting import lesion_radius_mm, needle_axes
 from tracking.geometry import homogeneous, kabsch
 
 MM = 1e-3  # scene units per millimetre
@@ -29,6 +35,10 @@ DEFAULT_CENTRE_MM = np.array([0.0, 0.0, 400.0])
 # patient's right -> camera left (-x). Proper rotation (det +1).
 R_CAMERA_RAS_DEFAULT = np.array([[-1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, -1.0, 0.0]])
 
+DISPLAY_FACES = 6000  # triangles of the drawn skin (live and MRI copy)
+MESH_MOVE_MM = 0.3  # the live skin is re-sent when a drawn vertex moved more than this
+PATH_AHEAD_MM = 15.0
+OVERVIEW_FOV_RAD = math.radians(50.0)  # the needle's path is drawn this far past the lesion
 _NO_POINT = np.zeros((1, 3), dtype=np.float32)
 _NO_COLOR = np.zeros((1, 3), dtype=np.uint8)
 
@@ -90,16 +100,33 @@ def vertical_fov_rad(calib: Any) -> float:
     return 2.0 * math.atan(0.5 * h / float(np.asarray(calib.K_left)[1, 1]))
 
 
+def breast_bounds_mm(result: Any) -> tuple[np.ndarray, np.ndarray] | None:
+    """(low, high) corners of the live breast in camera mm: its warped surface, else its markers."""
+    if result is None:
+        return None
+    s = result.surface_camera_mm
+    if s is not None and len(s):
+        pts = np.asarray(s, dtype=float)
+    else:
+        m = np.asarray(result.markers_camera_mm, dtype=float).reshape(-1, 3)
+        pts = m[np.all(np.isfinite(m), axis=1)] if m.size else np.zeros((0, 3))
+    if len(pts) == 0:
+        return None
+    return pts.min(axis=0), pts.max(axis=0)
+
+
 def preset_view(
     name: PresetName, result: Any, calib: Any, tool: Any, *, mri_centre_mm: np.ndarray | None = None
 ) -> View:
     """Viewport for a named preset, from the latest FrameResult (None -> around the default centre).
 
     Args:
-        name: "overview" (from above and behind the cameras, onto the midpoint of the live breast and the
-            MRI model shown at `mri_centre_mm`), "camera" (from the left camera's optical centre, its fov),
-            "needle" (over the shoulder: behind the needle hub and above the shaft, looking at the tip) or "side" (from the
-            camera's +x side, 350 mm off the breast).
+        name: "overview" (from above and behind the cameras, framing the live breast and the needle),
+            "camera" (from the left camera's optical centre, its fov), "needle" (the needle's-eye view: the eye
+            on the needle's axis just behind the tip, looking down the needle; the lesion is straight ahead
+            when the needle is on target) or "side" (from the camera's +x side, 350 mm off the breast).
+        mri_centre_mm: where the MRI model is shown (unused by the presets since the overview frames the live
+            breast; kept for callers).
     Raises:
         ValueError: unknown name, or "needle" when the tool is not visible.
     """
@@ -107,49 +134,39 @@ def preset_view(
     centre = DEFAULT_CENTRE_MM if centre is None else centre
     up = np.array(UP)
     if name == "overview":
-        # Frame the live breast, the MRI model beside it and the needle (hub and tip).
-        pts = [centre]
-        if mri_centre_mm is not None:
-            pts.append(np.asarray(mri_centre_mm, dtype=float))
+        # Frame the live breast (its surface) and the needle: what the radiologist works on.
+        bounds = breast_bounds_mm(result)
+        pts = [centre] if bounds is None else [bounds[0], bounds[1]]
         seg = needle_segment_mm(result, tool)
         if seg is not None:
             pts.extend(seg)
         lo, hi = np.min(pts, axis=0), np.max(pts, axis=0)
-        # A little right of the middle: the GUI panel covers the right of the canvas.
-        mid = 0.5 * (lo + hi) + np.array([0.2 * (hi[0] - lo[0]), 0.0, 0.0])
-        span = float(np.max(hi - lo))
+        mid = 0.5 * (lo + hi)
+        span = max(float(np.max(hi - lo)), 80.0)
         back = np.array([0.0, -110.0, -240.0])
-        back *= max(1.0, 1.25 * span / float(np.linalg.norm(back)))  # at least ~265 mm away
-        return View((mid + back) * MM, mid * MM, up)
+        # ~50 deg vertical fov: 1.4 x the span away shows it with a margin.
+        back *= 1.4 * span / float(np.linalg.norm(back))
+        return View((mid + back) * MM, mid * MM, up, OVERVIEW_FOV_RAD)
     if name == "camera":
         return View(np.zeros(3), centre * MM, up, vertical_fov_rad(calib))
     if name == "side":
-        return View((centre + np.array([350.0, 0.0, 0.0])) * MM, centre * MM, up)
+        return View((centre + np.array([350.0, 0.0, 0.0])) * MM, centre * MM, up, OVERVIEW_FOV_RAD)
     if name == "needle":
         seg = needle_segment_mm(result, tool)
         if seg is None:
             raise ValueError("needle view: the needle tool is not visible")
-        hub, tip = seg
-        axis = (tip - hub) / (np.linalg.norm(tip - hub) or 1.0)
-        # Up: camera -y made orthogonal to the needle (fall back to -z when the needle points along y).
-        u = up - axis * float(up @ axis)
-        if np.linalg.norm(u) < 1e-6:
-            u = np.array([0.0, 0.0, -1.0]) - axis * float(-axis[2])
-        u = u / np.linalg.norm(u)
-        # Over the shoulder: behind the hub and 40 mm above the shaft, so the tool's frame and markers (at the
-        # hub) do not block the view of the tip and the lesion.
-        eye = hub - axis * 40.0 + u * 40.0
-        return View(eye * MM, tip * MM, u)
+        _hub, tip = seg
+        forward, u, _right = needle_axes(tip - _hub)
+        # On the axis, 25 mm behind the tip: ahead of the tool's markers (at the hub end), so nothing but the
+        # shaft (a point from here) is between the eye and the tissue ahead.
+        eye = tip - forward * 25.0
+        return View(eye * MM, (tip + forward * 60.0) * MM, u, math.radians(40.0))
     raise ValueError(f"view: expected 'overview', 'camera', 'needle' or 'side', got {name!r}")
 
 
 def _pose(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(wxyz, position in m) of a 4x4 transform in mm."""
     return vtf.SO3.from_matrix(t[:3, :3]).wxyz, t[:3, 3] * MM
-
-
-def lesion_radius_mm(volume_mm3: float) -> float:
-    return max(1.0, (3.0 * volume_mm3 / (4.0 * math.pi)) ** (1.0 / 3.0))
 
 
 class SceneView:
@@ -192,9 +209,16 @@ class SceneView:
             thickness_units="screen",
             visible=False,
         )
-        self.distance_label = scene.add_label(
-            "/live/distance", "", anchor="bottom-center", font_screen_scale=1.2, visible=False
+        self.path = scene.add_line_segments(
+            "/live/tool/path",
+            np.zeros((1, 2, 3), np.float32),
+            colors.TIP_TO_LESION,
+            thickness=1.5,
+            thickness_units="screen",
+            visible=False,
         )
+        self._display_mean: Any = None  # (display vertices, model vertices) averaging matrix
+        self._sent_surface: np.ndarray | None = None
         self.lesions: dict[str, tuple[viser.IcosphereHandle, viser.IcosphereHandle]] = {}
         self.mri_root = scene.add_frame("/mri", show_axes=False)
         self.mri_nodes: list[Any] = []
@@ -253,9 +277,22 @@ class SceneView:
             self.surface = None
         self.model = model
         self.T_camera_mri_display = None
+        self._display_mean = None
+        self._sent_surface = None
         if model.surface is not None and len(model.surface.faces):
-            v = model.surface.vertices_mm * MM
-            f = model.surface.faces.astype(np.uint32)
+            from scipy import sparse
+
+            from mri.surface import decimate
+
+            shown, labels = decimate(model.surface, DISPLAY_FACES)
+            keep = np.flatnonzero(labels >= 0)
+            counts = np.bincount(labels[keep], minlength=len(shown.vertices_mm)).astype(float)
+            self._display_mean = sparse.csr_matrix(
+                (1.0 / counts[labels[keep]], (labels[keep], keep)),
+                shape=(len(shown.vertices_mm), len(model.surface.vertices_mm)),
+            )
+            v = shown.vertices_mm * MM
+            f = shown.faces.astype(np.uint32)
             self.mri_nodes.append(
                 self.scene.add_mesh_simple(
                     "/mri/surface", v, f, color=colors.MRI_SURFACE, opacity=0.45, side="double"
@@ -335,7 +372,7 @@ class SceneView:
         if result is None:
             for h in (self.labelled, self.missing, self.spurious, self.tool_points, self.tool_frame):
                 h.visible = False
-            self.needle.visible = self.tip_to_lesion.visible = self.distance_label.visible = False
+            self.needle.visible = self.tip_to_lesion.visible = self.path.visible = False
             return
         pts = np.asarray(result.points.points_mm, dtype=float).reshape(-1, 3)
         labels = np.asarray(result.labels, dtype=int)
@@ -381,22 +418,35 @@ class SceneView:
             tip = seg[1]
             les_mm = np.asarray(target.estimate_mm, dtype=float)
             self.tip_to_lesion.points = (np.stack([tip, les_mm])[None] * MM).astype(np.float32)
-            self.distance_label.position = 0.5 * (tip + les_mm) * MM
-            self.distance_label.text = f"{np.linalg.norm(les_mm - tip):.1f} mm"
-            self.tip_to_lesion.visible = self.distance_label.visible = True
+            self.tip_to_lesion.visible = True
+            # The needle's path ahead, dashed, to just past the lesion: where the needle goes if pushed on.
+            axis = needle_axes(seg[1] - seg[0])[0]
+            length = max(10.0, float((les_mm - tip) @ axis) + PATH_AHEAD_MM)
+            n = max(2, int(length / 4.0))
+            ends = tip + axis * np.linspace(0.0, length, 2 * n)[:, None]
+            self.path.points = (ends.reshape(-1, 2, 3) * MM).astype(np.float32)
+            self.path.visible = True
         else:
-            self.tip_to_lesion.visible = self.distance_label.visible = False
+            self.tip_to_lesion.visible = self.path.visible = False
 
-    def update_heavy(self, result: Any) -> None:
-        """Low-rate updates (~5 Hz): the warped surface vertices, the /mri node pose, the grid height."""
+    def update_heavy(self, result: Any) -> bool:
+        """Low-rate updates (~2 Hz): the warped skin (decimated; only when it moved more than MESH_MOVE_MM),
+        the /mri node pose, the grid height. Returns True when the skin's vertices were sent."""
+        sent = False
         if self.surface is not None:
             s = None if result is None else result.surface_camera_mm
             if s is not None and len(s) == len(self.model.surface.vertices_mm):
-                self.surface.vertices = (np.asarray(s, dtype=float) * MM).astype(np.float32)
+                shown = self._display_mean @ np.asarray(s, dtype=float)
+                last = self._sent_surface
+                if last is None or float(np.max(np.abs(shown - last))) > MESH_MOVE_MM:
+                    self.surface.vertices = (shown * MM).astype(np.float32)
+                    self._sent_surface = shown
+                    sent = True
                 self.surface.visible = True
             else:
                 self.surface.visible = False
         self._place_mri(result)
+        return sent
 
     def mri_centre_mm(self) -> np.ndarray | None:
         """Where the MRI model's centre is shown (camera-frame mm), or None before a model is set."""
@@ -432,9 +482,10 @@ class SceneView:
         self.T_camera_mri_display = t
         shown = t.copy()
         if self.mri_mode == "beside":
+            # Above the live breast (camera -y): clear of it in the overview, the camera and the side views.
             pts = self.model.surface.vertices_mm if self.model.surface is not None else markers
-            extent = float(np.ptp((t[:3, :3] @ pts.T)[0])) if len(pts) else 100.0
-            shown[0, 3] += -(extent + 30.0)  # camera-left of the live breast
+            extent = float(np.ptp((t[:3, :3] @ pts.T)[1])) if len(pts) else 100.0
+            shown[1, 3] += -(extent + 40.0)
         self.shown_T = shown
         wxyz, pos = _pose(shown)
         self.mri_root.wxyz, self.mri_root.position = wxyz, pos

@@ -1,24 +1,36 @@
 """The browser view of a session: one publisher thread pushes the shared state into a viser server.
 
 `Viewer(server, state, controls=True)` is the bedside control UI; `controls=False` is an observer: the same
-scene and a read-only status, and no GUI inputs at all, so nothing an observer does can change a parameter or
-trigger an action. The publisher does the same work whatever the number of clients (viser fans the messages
-out), so observers do not slow tracking. Scene handles are created once and updated inside
-`server.atomic()`; heavy data (the warped surface mesh, camera images, status text) go at `heavy_hz`.
-Guidance cues are sent as per-client JavaScript (see app/audio.py).
+scene, overlay and a read-only status, and no GUI inputs at all, so nothing an observer does can change a
+parameter or trigger an action.
+
+What goes to the browsers, and how often (a page rendering WebGL in software, or a modest bedside PC, spends
+its main thread on every message; the tracking thread never sends anything):
+- poses and points (tool, needle, path, markers, lesions): at `rate_hz` (<= 30), only when the result changed;
+- the live skin: a decimated copy (`app.ui.scene.DISPLAY_FACES`), at `mesh_hz`, only when it moved;
+- the overlay state (stepper, targeting, alerts, beep plan; `app.ui.page.payload`): at `status_hz`, only when
+  it changed (and at least once a second, which keeps the page's beep plan alive);
+- the status details text: once a second, when changed;
+- the MRI slices: at `image_hz` while shown, only when the needle moved >= 1 mm in the MRI; the camera images:
+  at `image_hz`, only while "Show camera images" is on (engineering mode);
+- spoken cues: as they come (beeps are scheduled in the page from the beep plan: `app.ui.audio`).
+Scene handles are created once and updated inside `server.atomic()`; viser drops unchanged values itself.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 import viser
 
-from app.ui import audio, gui, scene
+from app.ui import audio, gui, page, scene, slices
+from app.ui.guidance import GuidanceConfig
 
 log = logging.getLogger(__name__)
 _UNSET = object()
@@ -32,9 +44,15 @@ class Viewer:
         state: app.runtime.state.SharedState.
         controls: True for the control UI, False for a view-only observer.
         title: panel label.
-        rate_hz: scene update rate (<= 30 Hz).
-        heavy_hz: rate of mesh, image and status updates.
-        volume: the pre-op MRI (mri.volume.Volume) to show the slice through the needle tip; None = no slice.
+        rate_hz: pose/point update rate (<= 30 Hz).
+        status_hz: overlay update rate (<= rate_hz).
+        mesh_hz: live-skin update rate (<= rate_hz).
+        image_hz: MRI slice and camera image rate (<= rate_hz).
+        volume: the pre-op MRI (mri.volume.Volume) for the slices; None = no slices.
+        guidance: the cue mapping (beep plan, reach distance).
+        min_confidence: the steering's labelling-confidence threshold (alerts).
+        demo: "operator" | "manual" | None: which demo controls the panel has (see `gui.build_controls`).
+        on_first_client: called once, when the first page is live (its first camera message arrived).
     """
 
     def __init__(
@@ -44,32 +62,49 @@ class Viewer:
         *,
         controls: bool,
         title: str = "breastnav",
-        rate_hz: float = 30.0,
-        heavy_hz: float = 5.0,
+        rate_hz: float = 20.0,
+        status_hz: float = 5.0,
+        mesh_hz: float = 2.0,
+        image_hz: float = 2.0,
         volume: Any = None,
+        guidance: GuidanceConfig | None = None,
+        min_confidence: float = 0.8,
+        demo: str | None = None,
+        on_first_client: Callable[[], None] | None = None,
     ) -> None:
         if not (0 < rate_hz <= 30.0):
             raise ValueError(f"rate_hz: expected 0 < rate_hz <= 30, got {rate_hz!r}")
-        if not (0 < heavy_hz <= rate_hz):
-            raise ValueError(f"heavy_hz: expected 0 < heavy_hz <= rate_hz ({rate_hz}), got {heavy_hz!r}")
+        for name, value in (("status_hz", status_hz), ("mesh_hz", mesh_hz), ("image_hz", image_hz)):
+            if not (0 < value <= rate_hz):
+                raise ValueError(f"{name}: expected 0 < {name} <= rate_hz ({rate_hz}), got {value!r}")
         self.server = server
         self.state = state
         self.controls = controls
         self.rate_hz = rate_hz
-        self.heavy_hz = heavy_hz
+        self.status_hz = status_hz
+        self.mesh_hz = mesh_hz
+        self.image_hz = image_hz
         self.volume = volume
-        self._window = gui.intensity_window(volume) if volume is not None else None
+        self.guidance = guidance or GuidanceConfig()
+        self.min_confidence = float(min_confidence)
+        self.on_first_client = on_first_client
+        self._window = slices.intensity_window(volume) if volume is not None else None
         self._slice_key: Any = _UNSET
         self.failed = threading.Event()
         self.error: BaseException | None = None
         self.publishes = 0
+        self.sent = {"light": 0, "mesh": 0, "overlay": 0, "status": 0, "slices": 0, "images": 0, "cues": 0}
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._clients: dict[int, viser.ClientHandle] = {}
         self._clients_lock = threading.Lock()
-        self._last_heavy = -np.inf
+        self._first_client_seen = False
+        self._due = {"mesh": -np.inf, "overlay": -np.inf, "status": -np.inf, "images": -np.inf}
         self._last_images: Any = None
         self._last_status = ""
+        self._last_overlay = ""
+        self._last_overlay_t = -np.inf
+        self._overlay_js: str | None = None
         self._publish_lock = threading.RLock()
         self._last_result: Any = None
         self._last_lesion: str | None = None
@@ -90,26 +125,39 @@ class Viewer:
                     state,
                     on_view=self.set_view,
                     on_mri_placement=self._on_mri_placement,
-                    mri_slice=volume is not None,
+                    mri_views=volume is not None,
+                    demo=demo,
                 )
             else:
-                self.gui = gui.build_status(server.gui, mri_slice=volume is not None)
+                self.gui = gui.build_status(server.gui, mri_views=volume is not None)
         server.on_client_connect(self._on_connect)
         server.on_client_disconnect(self._on_disconnect)
 
     # ------------------------------------------------------------------------------------------- clients
 
     def _on_connect(self, client: viser.ClientHandle) -> None:
-        audio.install(client)
+        page.install(client)
+        js = self._overlay_js
+        if js is not None:
+            audio.run_js(client, js)  # the latest state at once, not at the next change
         with self._clients_lock:
             self._clients[client.client_id] = client
+            first = not self._first_client_seen
+            self._first_client_seen = True
+        if self._initial_camera_set:
+            self._move_client(client, "overview")
+        if first and self.on_first_client is not None:
+            try:
+                self.on_first_client()
+            except Exception:  # noqa: BLE001 - a failing hook must not refuse the page
+                log.exception("on_first_client failed")
 
     def _on_disconnect(self, client: viser.ClientHandle) -> None:
         with self._clients_lock:
             self._clients.pop(client.client_id, None)
 
     def clients(self) -> list[viser.ClientHandle]:
-        """Clients whose connect callback has run (audio bootstrap sent)."""
+        """Clients whose connect callback has run (page code sent)."""
         with self._clients_lock:
             return list(self._clients.values())
 
@@ -131,8 +179,15 @@ class Viewer:
             if view.fov_rad is not None:
                 client.camera.fov = view.fov_rad
 
+    def _move_client(self, client: viser.ClientHandle, name: str) -> None:
+        try:
+            self.set_view(name, client)
+        except Exception:  # noqa: BLE001 - a page that went away (or no tool yet) keeps its view
+            log.debug("could not move client %s to %s", client.client_id, name, exc_info=True)
+
     def _set_initial_camera(self, result: Any) -> None:
-        """New clients (and "Reset View") start from the overview of the live breast and the MRI model."""
+        """New clients (and "Reset View") start from the overview framing the live breast; clients already
+        there are moved to it once."""
         view = scene.preset_view(
             "overview", result, self.state.calib, self.state.tool, mri_centre_mm=self.scene.mri_centre_mm()
         )
@@ -141,6 +196,8 @@ class Viewer:
         ic.position = view.position
         ic.look_at = view.look_at
         self._initial_camera_set = True
+        for client in self.clients():
+            self._move_client(client, "overview")
 
     def _on_mri_placement(self, mode: str) -> None:
         with self._publish_lock, self.server.atomic():
@@ -148,12 +205,17 @@ class Viewer:
 
     # ------------------------------------------------------------------------------------------- publishing
 
+    def _due_now(self, name: str, hz: float, now: float, force: bool) -> bool:
+        if force or now - self._due[name] >= 1.0 / hz:
+            self._due[name] = now
+            return True
+        return False
+
     def publish_once(self, *, heavy: bool | None = None) -> None:
-        """Push the latest snapshot into the scene (and, when heavy is due, meshes, images, status) and send
-        new cues. Called by the publisher thread; tests call it directly."""
+        """Push what changed of the latest snapshot into the scene, the overlay and the panel (each at its own
+        rate; `heavy=True` forces everything now, as the tests do) and send new spoken cues."""
         now = time.monotonic()
-        if heavy is None:
-            heavy = now - self._last_heavy >= 1.0 / self.heavy_hz
+        force = bool(heavy)
         snap = self.state.snapshot()
         params = self.state.params()
         model = self.state.model
@@ -161,50 +223,101 @@ class Viewer:
             if model is not self.scene.model:
                 self.scene.set_model(model)
                 gui.refresh_model(self.gui, model)
-                heavy = True
-            if snap.result is not self._last_result or params.lesion != self._last_lesion or heavy:
+                force = True
+            if snap.result is not self._last_result or params.lesion != self._last_lesion or force:
                 self.scene.update_light(snap.result, params.lesion)
                 self._last_result, self._last_lesion = snap.result, params.lesion
-            if heavy:
-                self._last_heavy = now
-                self.scene.update_heavy(snap.result)
+                self.sent["light"] += 1
+            if self._due_now("mesh", self.mesh_hz, now, force):
+                if self.scene.update_heavy(snap.result):
+                    self.sent["mesh"] += 1
                 if not self._initial_camera_set and snap.result is not None:
                     self._set_initial_camera(snap.result)
+            if self._due_now("status", 1.0, now, force):
                 text = gui.status_markdown(snap, params, n_model_markers=len(model.markers_mm))
                 if text != self._last_status:
                     self.gui.status.content = text
                     self._last_status = text
-                if (
-                    self.gui.image_left is not None
-                    and snap.images is not None
-                    and snap.images is not self._last_images
-                ):
-                    self._last_images = snap.images
-                    r = snap.result
-                    left, right = snap.images
-                    bl = None if r is None else r.blobs_left
-                    br = None if r is None else r.blobs_right
-                    ml = None if r is None else r.points.left_index
-                    mr = None if r is None else r.points.right_index
-                    self.gui.image_left.image = gui.blob_image(left, bl, ml)
-                    self.gui.image_right.image = gui.blob_image(right, br, mr)
-            if heavy and self.gui.mri_slice is not None:
-                self._update_slice(snap.result, model)
+                    self.sent["status"] += 1
+            if self._due_now("images", self.image_hz, now, force):
+                self._update_images(snap)
+                if self.gui.mri_views is not None and self._slices_shown():
+                    self._update_slices(snap.result, model, params)
+        if self._due_now("overlay", self.status_hz, now, force):
+            self._send_overlay(snap, params, model, now)
+            if self.controls:
+                gui.sync_procedure(self.gui, self.state)
+                self._sync_controls()
         self._send_cues(params)
-        if self.controls and heavy:
-            self._sync_controls()
         self.publishes += 1
 
-    def _update_slice(self, result: Any, model: Any) -> None:
-        tip_mri = None
+    def _slices_shown(self) -> bool:
+        return self.gui.show_slices is None or bool(self.gui.show_slices.value)
+
+    def _update_images(self, snap: Any) -> None:
+        shown = self.gui.show_images is not None and bool(self.gui.show_images.value)
+        if (
+            not shown
+            or self.gui.image_left is None
+            or snap.images is None
+            or snap.images is self._last_images
+        ):
+            return
+        self._last_images = snap.images
+        r = snap.result
+        left, right = snap.images
+        bl = None if r is None else r.blobs_left
+        br = None if r is None else r.blobs_right
+        ml = None if r is None else r.points.left_index
+        mr = None if r is None else r.points.right_index
+        self.gui.image_left.image = gui.blob_image(left, bl, ml)
+        self.gui.image_right.image = gui.blob_image(right, br, mr)
+        self.sent["images"] += 1
+
+    def _update_slices(self, result: Any, model: Any, params: Any) -> None:
+        if not model.lesions:
+            return
+        target = model.lesion(params.lesion) if params.lesion else model.lesions[0]
+        needle = None
         if result is not None and result.tool is not None and result.registration is not None:
-            tip_mri = scene.camera_to_mri(result.registration, result.tool.tip_mm)[0]
-        key = None if tip_mri is None else tuple(np.round(tip_mri, 0))  # redraw when the tip moved >= ~1 mm
+            seg = scene.needle_segment_mm(result, self.state.tool)
+            if seg is not None:
+                hub, tip = scene.camera_to_mri(result.registration, np.stack(seg))
+                needle = (hub, tip)
+        # Redraw when the needle moved >= ~1 mm in the MRI (or the target changed).
+        key = (target.name, None if needle is None else tuple(np.round(np.concatenate(needle), 0)))
         if key == self._slice_key:
             return
         self._slice_key = key
         lesions = [(les.centroid_mm, scene.lesion_radius_mm(les.volume_mm3)) for les in model.lesions]
-        self.gui.mri_slice.image = gui.mri_slice_image(self.volume, tip_mri, lesions, window=self._window)
+        self.gui.mri_views.image = slices.mri_views(
+            self.volume, target.centroid_mm, needle, lesions, window=self._window
+        )
+        self.sent["slices"] += 1
+
+    def _send_overlay(self, snap: Any, params: Any, model: Any, now: float) -> None:
+        state = page.payload(
+            snap,
+            params,
+            model,
+            guidance=self.guidance,
+            min_confidence=self.min_confidence,
+            observer=not self.controls,
+            now=now,
+        )
+        key = json.dumps({k: v for k, v in state.items() if k != "sent_ms"})
+        # Unchanged: resend once a second only (keeps the page's beep plan alive).
+        if key == self._last_overlay and now - self._last_overlay_t < 1.0:
+            return
+        self._last_overlay, self._last_overlay_t = key, now
+        js = page.update_js(state)
+        self._overlay_js = js
+        for client in self.clients():
+            try:
+                audio.run_js(client, js)
+            except Exception:  # a client that just went away must not stop the others
+                log.debug("overlay to client %s failed", client.client_id, exc_info=True)
+        self.sent["overlay"] += 1
 
     def _sync_controls(self) -> None:
         """Reflect parameter changes made by anything but this panel (session, scripts) in its controls."""
@@ -221,14 +334,18 @@ class Viewer:
         if not cues:
             return
         self._last_cue_seq = cues[-1].seq
+        spoken = [c for c in cues if c.kind != "beep"]  # beeps are scheduled by the page from the beep plan
+        if not spoken:
+            return
         clients = self.clients()
-        for cue in cues:
+        for cue in spoken:
             js = audio.cue_js(cue, volume=float(params.volume), muted=bool(params.muted))
             for client in clients:
                 try:
                     audio.run_js(client, js)
                 except Exception:  # a client that just went away must not stop the others
                     log.debug("cue to client %s failed", client.client_id, exc_info=True)
+            self.sent["cues"] += 1
 
     def _run(self) -> None:
         period = 1.0 / self.rate_hz

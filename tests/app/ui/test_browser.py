@@ -1,26 +1,39 @@
 """The viewer in headless Chromium (Playwright driving Debian's chromium): the page loads and draws the mesh,
-the threshold slider reaches the detector's parameters, the observer page has no controls, cues reach the
-page's log after a click. One browser and one control + one observer server for the module."""
+the targeting view shows the session's numbers, engineering changes need the toggle and Apply, the observer
+page has no controls, cues and sound: a click before the audio set-up does not lock sound, and beeps keep
+their spacing while the page's main thread is blocked for a second; a foreign page cannot open the control
+websocket. One browser and one control + one observer server for the module; every wait is on a condition.
+"""
 
 from __future__ import annotations
 
+import http.server
+import math
+import threading
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-pytestmark = [pytest.mark.browser, pytest.mark.timeout(120)]
+pytestmark = [pytest.mark.browser, pytest.mark.timeout(180)]
 
 SCREENSHOT = Path("/tmp/breastnav_viewer.png")
-# What the page exposes as controls: the viser chrome's own ones are compared against a bare server.
-CONTROLS_JS = """() => ({
-  inputs: Array.from(document.querySelectorAll('input,textarea,select')).filter(e => e.type !== 'hidden')
-            .map(e => e.type + ':' + (e.getAttribute('aria-label') || '')),
-  buttons: Array.from(document.querySelectorAll('button,[role=button]'))
-            .map(e => e.tagName + ':' + e.innerText.trim() + '|' + (e.getAttribute('aria-label') || '')),
-  sliders: document.querySelectorAll('[role=slider], input[type=range]').length,
-})"""
+# What the page exposes as controls outside our overlay: the viser chrome's own ones are compared against a
+# bare server.
+CONTROLS_JS = """() => {
+  const outside = e => !e.closest('#bn-root');
+  return {
+    inputs: Array.from(document.querySelectorAll('input,textarea,select')).filter(e => e.type !== 'hidden')
+              .filter(outside).map(e => e.type + ':' + (e.getAttribute('aria-label') || '')),
+    buttons: Array.from(document.querySelectorAll('button,[role=button]')).filter(outside)
+              .map(e => e.tagName + ':' + e.innerText.trim() + '|' + (e.getAttribute('aria-label') || '')),
+    sliders: document.querySelectorAll('[role=slider], input[type=range]').length,
+    overlay: Array.from(document.querySelectorAll('#bn-root button, #bn-root input, #bn-root select'))
+              .map(e => e.id),
+  };
+}"""
+WAIT_MS = 60_000  # generous: software WebGL on a busy 2-core machine
 
 
 def _wait(predicate, timeout: float, what: str) -> None:
@@ -47,6 +60,7 @@ def servers(app_parts, app_volume):
     import viser
 
     from app.runtime.state import SharedState, default_params
+    from app.ui.security import Guard, new_token, open_server, url_with_token
     from app.ui.viewer import Viewer
 
     state = SharedState(
@@ -55,8 +69,12 @@ def servers(app_parts, app_volume):
     state.update(
         result=app_parts.result, images=app_parts.images, tracking_rate_hz=30.0, latency_ms=14.0, frames=8
     )
-    control = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
-    observer = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    token = new_token()
+    guard = Guard(host="127.0.0.1", token=token)
+    control = open_server(host="127.0.0.1", port=0, label="breastnav", guard=guard)
+    observer = open_server(
+        host="127.0.0.1", port=0, label="breastnav observer", guard=Guard(host="127.0.0.1", token=None)
+    )
     bare = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     # The bare page gets the observer's theme and one passive element, so its chrome matches exactly.
     bare.gui.set_panel_label("breastnav (observer)")
@@ -64,34 +82,49 @@ def servers(app_parts, app_volume):
     bare.gui.add_markdown("bare viser page")
     cv = Viewer(control, state, controls=True, volume=app_volume).start()
     ov = Viewer(observer, state, controls=False).start()
-    yield {"state": state, "control": control, "observer": observer, "bare": bare, "cv": cv, "ov": ov}
+    url = url_with_token(f"http://127.0.0.1:{control.get_port()}", token)
+    yield {
+        "state": state,
+        "control": control,
+        "observer": observer,
+        "bare": bare,
+        "cv": cv,
+        "ov": ov,
+        "url": url,
+        "token": token,
+        "guard": guard,
+    }
     for v in (cv, ov):
         v.stop()
     for s in (control, observer, bare):
         s.stop()
 
 
-def _open(browser, server, viewer=None, *, size=(960, 640)):
+def _open(browser, url, viewer=None, *, size=(1100, 760)):
     page = browser.new_page(viewport={"width": size[0], "height": size[1]})
-    page.goto(f"http://127.0.0.1:{server.get_port()}/")
-    page.wait_for_selector("canvas", timeout=20_000)
+    n = 0 if viewer is None else len(viewer.clients())
+    page.goto(url)
+    page.wait_for_selector("canvas", state="attached", timeout=WAIT_MS)
     if viewer is not None:
-        _wait(lambda: len(viewer.clients()) >= 1, 20.0, "the page's viser client to connect")
-        page.wait_for_function("window.breastnav !== undefined", timeout=20_000)
+        _wait(lambda: len(viewer.clients()) > n, 60.0, "the page's viser client to connect")
+        page.wait_for_function("window.breastnav && window.breastnav.updates > 0", timeout=WAIT_MS)
     return page
 
 
 def test_observer_page_has_no_controls(browser, servers):
     # Runs first and closes its pages: every open page renders WebGL in software and slows the others.
-    page = _open(browser, servers["observer"], servers["ov"], size=(640, 480))
+    page = _open(
+        browser, f"http://127.0.0.1:{servers['observer'].get_port()}/", servers["ov"], size=(640, 480)
+    )
     try:
-        page.wait_for_function("document.body.innerText.includes('Tracking')", timeout=20_000)
+        page.wait_for_function("document.body.innerText.includes('VIEW ONLY')", timeout=WAIT_MS)
         seen = page.evaluate(CONTROLS_JS)
-        body = page.inner_text("body")
     finally:
         page.close()
-    bare = _open(browser, servers["bare"], size=(640, 480))
+    bare = browser.new_page(viewport={"width": 640, "height": 480})
     try:
+        bare.goto(f"http://127.0.0.1:{servers['bare'].get_port()}/")
+        bare.wait_for_selector("canvas", state="attached", timeout=WAIT_MS)
         chrome = bare.evaluate(CONTROLS_JS)
     finally:
         bare.close()
@@ -107,12 +140,13 @@ def test_observer_page_has_no_controls(browser, servers):
     chrome_labels = {b.split("|", 1)[1] for b in chrome["buttons"]} | {"Minimize panel", "Expand panel"}
     extra = [b for b in seen["buttons"] if b.split("|", 1)[1] not in chrome_labels]
     assert extra == [], f"observer shows buttons beyond viser's chrome: {extra}"
-    assert "Tool" in body  # the observer still sees the live status
+    # The overlay's one button turns this page's own sound on; it reaches nothing on the server.
+    assert seen["overlay"] == ["bn-sound"]
 
 
 @pytest.fixture(scope="module")
 def control_page(browser, servers):
-    page = _open(browser, servers["control"], servers["cv"])
+    page = _open(browser, servers["url"], servers["cv"])
     yield page
     page.close()
 
@@ -120,50 +154,155 @@ def control_page(browser, servers):
 def test_page_loads_and_draws_the_scene(control_page, servers):
     page = control_page
     assert page.title() != ""
-    # Overview of the live breast and the MRI model; let swiftshader render, then look at the pixels.
     servers["cv"].set_view("overview", servers["cv"].clients()[0])
-    page.wait_for_timeout(1500)
+    page.wait_for_timeout(1500)  # let swiftshader render the moved view before looking at the pixels
     png = page.screenshot(path=str(SCREENSHOT))
     import cv2
 
     img = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
-    scene_part = img[:, : img.shape[1] - 340]  # the panel (~320 px) sits on the right
+    scene_part = img[:, 330 : img.shape[1] - 340]  # the overlay is on the left, the panel on the right
     assert scene_part.std() > 10.0, "the 3-D view is blank"
-    # The live skin colour (TPS-warped surface) is on screen: count pixels near its shaded hue.
     b, g, r = (scene_part[..., i].astype(int) for i in range(3))
     skin = (r > g + 15) & (g > b) & (r > 120)
     assert skin.sum() > 2000, f"only {int(skin.sum())} skin-coloured pixels"
-    assert page.get_by_text("Tool", exact=False).count() > 0
 
 
-def test_threshold_slider_moves_the_detector(control_page, servers):
-    page = control_page
-    state = servers["state"]
-    before = state.params().blobs.threshold
+def _decision(**kw):
+    from device.steering import SteeringDecision
+
+    base = dict(
+        send=True,
+        az_deg=1.0,
+        el_deg=2.0,
+        distance_mm=20.0,
+        phase="insertion",
+        aligned=True,
+        reason="",
+        clamped=False,
+    )
+    base.update(kw)
+    return SteeringDecision(**base)
+
+
+class _Status:
+    def __init__(self, button: bool) -> None:
+        self.button, self.battery_pct, self.az_deg, self.el_deg = button, 90.0, 1.0, 2.0
+
+
+def test_targeting_view_shows_the_session_numbers(control_page, servers, app_parts):
+    from app.ui import targeting, workflow
+    from device.link import LinkStats
+
+    state, page = servers["state"], control_page
+    proc = workflow.ProcedureState(
+        step="align", passed=("check", "register"), note="Aligning: test", t_start=0.0
+    )
+    state.update(
+        decision=_decision(aligned=False, error_deg=4.2, depth_mm=-7.0, phase="positioning"),
+        device=_Status(True),
+        procedure=proc,
+        link_state="down",
+        link_stats=LinkStats(),
+    )
+    page.wait_for_function("window.breastnav.last.note === 'Aligning: test'", timeout=WAIT_MS)
+    t = targeting.targeting(state.snapshot(), "", app_parts.model)
+    shown = page.evaluate(
+        """() => ({
+          distance: document.getElementById('bn-distance').textContent,
+          state: document.getElementById('bn-distance').dataset.state,
+          aligned: document.getElementById('bn-aligned').dataset.aligned,
+          alignedText: document.getElementById('bn-aligned').textContent,
+          miss: document.getElementById('bn-miss').textContent,
+          togo: document.getElementById('bn-togo').textContent,
+          current: document.querySelector('.bn-step.current').dataset.step,
+          passed: Array.from(document.querySelectorAll('.bn-step.passed')).map(e => e.dataset.step),
+          alerts: Array.from(document.querySelectorAll('.bn-alert')).map(e => e.dataset.code),
+        })"""
+    )
+    assert shown["distance"] == f"{t.distance_mm:.1f}" and shown["state"] == t.state
+    assert shown["aligned"] == "no" and "4.2" in shown["alignedText"]
+    assert f"{t.normal_mm:.1f} mm" in shown["miss"]
+    assert shown["togo"] == f"{t.along_mm:.1f} mm to go"
+    assert shown["current"] == "align" and shown["passed"] == ["check", "register"]
+    assert shown["alerts"][0] == "link-down"
+    # The bullseye plots the tip's miss where the numbers say: the crosshair's centre has the state's colour.
+    colour = targeting.STATE_COLOURS[t.state]
+    expected = tuple(int(colour[i : i + 2], 16) for i in (1, 3, 5))
+    pixel = page.evaluate(
+        """([mx, my, radius]) => {
+          const c = document.getElementById('bn-bullseye'), g = c.getContext('2d');
+          const R = c.width / 2 - 14, m = Math.hypot(mx, my);
+          const span = Math.max(10, Math.min(40, Math.ceil(Math.max(m * 1.25, radius * 2) / 5) * 5));
+          const x = Math.round(c.width / 2 + mx * R / span), y = Math.round(c.height / 2 - my * R / span);
+          return Array.from(g.getImageData(x, y, 1, 1).data).slice(0, 3);
+        }""",
+        [t.miss_mm[0], t.miss_mm[1], t.target_radius_mm],
+    )
+    assert np.max(np.abs(np.array(pixel) - expected)) <= 30, (pixel, expected)
+    # The case is over: the completion card stays, with its numbers.
+    done = workflow.ProcedureState(
+        step="done",
+        passed=workflow.STEPS,
+        note="Procedure complete",
+        completion=workflow.Completion(
+            75.0, 1.83, 1.2, 1.38, True, "lesion-1", {"norm": 2.1, "normal": 0.9, "along": 1.9}
+        ),
+    )
+    state.update(procedure=done, link_state="up")
+    page.wait_for_selector("#bn-final", timeout=WAIT_MS)
+    card = page.inner_text("#bn-complete")
+    for part in (
+        "Procedure complete",
+        "1.8 mm",
+        "normal to the needle: 1.2 mm",
+        "along the needle: 1.4 mm",
+        "time: 1:15",
+        "simulator truth: 2.1 mm",
+    ):
+        assert part in card, part
+    assert page.is_hidden("#bn-card")
+    state.update(procedure=None, decision=None, device=None, link_stats=None)
+
+
+def test_engineering_changes_need_the_toggle_and_apply(control_page, servers):
+    page, state = control_page, servers["state"]
     thumb = page.locator('[role=slider][aria-valuemax="255"]')
-    assert thumb.count() == 1
+    assert thumb.count() == 0 or not thumb.is_visible()  # clinical mode: no detector controls
+    page.get_by_text("Engineering mode", exact=True).click()
+    thumb.wait_for(state="visible", timeout=WAIT_MS)
+    before = state.params().blobs.threshold
     thumb.focus()
     for _ in range(5):
         page.keyboard.press("ArrowLeft")
-    _wait(lambda: state.params().blobs.threshold == before - 5, 10.0, "the threshold to reach the state")
+    page.wait_for_function(
+        f"document.querySelector('[role=slider][aria-valuemax=\"255\"]').getAttribute('aria-valuenow') == '{before - 5}'",
+        timeout=WAIT_MS,
+    )
+    time.sleep(0.5)  # a staged edit must not reach the detector: give it the chance to (wrongly) arrive
+    assert state.params().blobs.threshold == before
+    page.get_by_role("button", name="Apply changes").click()
+    _wait(lambda: state.params().blobs.threshold == before - 5, 30.0, "Apply to reach the detector")
     ev = [e for e in state.events_since(0) if e.kind == "params" and "blobs" in e.detail]
     assert ev and ev[-1].source.startswith("client")
+    page.get_by_text("Engineering mode", exact=True).click()
+    thumb.wait_for(state="hidden", timeout=WAIT_MS)
 
 
-def test_cue_reaches_the_page_log_after_a_click(control_page, servers):
+def test_spoken_cue_reaches_the_page_log_after_a_click(control_page, servers):
     page = control_page
-    page.mouse.click(400, 400)  # the user gesture browsers require before audio
+    page.mouse.click(600, 600)  # the user gesture browsers require before audio
     cue = servers["state"].add_cue("aligned", "Needle aligned")
-    page.wait_for_function(f"window.breastnav.log.some(c => c.seq === {cue.seq})", timeout=10_000)
+    page.wait_for_function(f"window.breastnav.log.some(c => c.seq === {cue.seq})", timeout=WAIT_MS)
     entry = page.evaluate(f"window.breastnav.log.find(c => c.seq === {cue.seq})")
     assert entry["kind"] == "aligned" and entry["text"] == "Needle aligned" and entry["unlocked"] is True
     assert page.locator("#breastnav-cue").inner_text() == "Needle aligned"
-    # Muted: still logged and shown, no sound.
+    page.wait_for_function("document.getElementById('bn-sound').dataset.state === 'on'", timeout=WAIT_MS)
     servers["state"].set_params("test", muted=True)
-    beep = servers["state"].add_cue("beep", "12.0 mm", pitch_hz=900.0)
-    page.wait_for_function(f"window.breastnav.log.some(c => c.seq === {beep.seq})", timeout=10_000)
-    entry = page.evaluate(f"window.breastnav.log.find(c => c.seq === {beep.seq})")
-    assert entry["muted"] is True and entry["played"] is False and entry["pitch_hz"] == 900.0
+    page.wait_for_function("document.getElementById('bn-sound').dataset.state === 'muted'", timeout=WAIT_MS)
+    warn = servers["state"].add_cue("warning", "Tool lost")
+    page.wait_for_function(f"window.breastnav.log.some(c => c.seq === {warn.seq})", timeout=WAIT_MS)
+    entry = page.evaluate(f"window.breastnav.log.find(c => c.seq === {warn.seq})")
+    assert entry["muted"] is True and entry["played"] is False
     servers["state"].set_params("test", muted=False)
 
 
@@ -171,7 +310,143 @@ def test_camera_view_button_moves_the_clicking_client(control_page, servers):
     page = control_page
     client = servers["cv"].clients()[0]
     servers["cv"].set_view("side", client)
-    _wait(lambda: np.linalg.norm(client.camera.position) > 0.1, 10.0, "the side view to reach the client")
+    _wait(lambda: np.linalg.norm(client.camera.position) > 0.1, 30.0, "the side view to reach the client")
     page.get_by_role("button", name="Camera view").click()
     # The browser reports its camera back: it now sits at the left camera's optical centre.
-    _wait(lambda: np.linalg.norm(client.camera.position) < 1e-3, 10.0, "the camera view to reach the client")
+    _wait(lambda: np.linalg.norm(client.camera.position) < 1e-3, 30.0, "the camera view to reach the client")
+
+
+class _Plain:
+    """Evaluates JavaScript in a page through CDP without a user gesture. (Playwright's own `evaluate` runs with
+    one, which would itself count as the click that lets audio start.)"""
+
+    def __init__(self, page) -> None:
+        self.page = page
+        self.cdp = page.context.new_cdp_session(page)
+
+    def __call__(self, expression: str):
+        r = self.cdp.send("Runtime.evaluate", {"expression": expression, "returnByValue": True})
+        return r["result"].get("value")
+
+    def wait(self, expression: str, timeout: float, what: str) -> None:
+        _wait(lambda: bool(self(expression)), timeout, what)
+
+
+def test_a_click_before_the_audio_setup_does_not_lock_sound(browser, servers):
+    """The user clicks while the page is still loading (before the sound code has arrived): sound is on as soon
+    as it arrives, without a second tap. A page nobody touched says "Tap to enable sound" until tapped."""
+    for _attempt in range(5):
+        page = browser.new_page(viewport={"width": 900, "height": 640})
+        plain = _Plain(page)
+        page.goto(servers["url"], wait_until="domcontentloaded")
+        page.mouse.click(450, 320)
+        if plain("window.breastnav === undefined"):
+            break  # the click came before the set-up: the case this test is about
+        page.close()
+    else:
+        pytest.fail("the sound set-up arrived before every early click; cannot test the early click")
+    try:
+        plain.wait("!!(window.breastnav && window.breastnav.audio)", 60.0, "the sound code")
+        plain.wait("window.breastnav.audio.state === 'on'", 60.0, "sound to start after the early click")
+        plain.wait("document.getElementById('bn-sound').dataset.state === 'on'", 60.0, "'Sound on' shown")
+    finally:
+        page.close()
+    untouched = browser.new_page(viewport={"width": 900, "height": 640})
+    plain = _Plain(untouched)
+    try:
+        untouched.goto(servers["url"], wait_until="domcontentloaded")
+        plain.wait("!!document.getElementById('bn-sound')", 60.0, "the overlay")
+        assert plain("navigator.userActivation.hasBeenActive") is False
+        assert plain("window.breastnav.audio.state") == "locked"
+        plain.wait(
+            "document.getElementById('bn-sound').textContent.includes('Tap to enable sound')",
+            30.0,
+            "the hint",
+        )
+        box = plain(
+            "(() => { const r = document.getElementById('bn-sound').getBoundingClientRect();"
+            " return [r.x + r.width / 2, r.y + r.height / 2]; })()"
+        )
+        untouched.mouse.click(*box)
+        plain.wait("window.breastnav.audio.state === 'on'", 60.0, "sound to start on the tap")
+    finally:
+        untouched.close()
+
+
+def test_beeps_keep_their_spacing_while_the_page_is_blocked(control_page, servers):
+    """Beeps are scheduled on the page's audio clock from the beep plan: blocking the page's main thread for a
+    second delays none of them. Onsets are detected on the audio thread in what was actually rendered."""
+    from app.ui.guidance import GuidanceConfig, beep_interval_s
+
+    page, state = control_page, servers["state"]
+    cfg = GuidanceConfig()
+    distance = 12.0
+    interval = beep_interval_s(distance, cfg)
+    assert 0.15 < interval < 0.4  # several beeps inside the blocked second
+    page.mouse.click(600, 600)
+    page.wait_for_function(
+        "window.breastnav.audio.state === 'on' && window.breastnav.audio.worklet", timeout=WAIT_MS
+    )
+    state.update(decision=_decision(distance_mm=distance), device=_Status(True))
+    page.wait_for_function("window.breastnav.audio.onsets.length >= 4", timeout=WAIT_MS)
+    blocked = page.evaluate(
+        """() => {
+          const ctx = window.breastnav.audio.ctx, t0 = ctx.currentTime, w0 = performance.now();
+          while (performance.now() - w0 < 1000) { /* the main thread is busy: no timers, no messages */ }
+          return [t0, ctx.currentTime];
+        }"""
+    )
+    t0, t1 = blocked
+    page.wait_for_function(
+        f"window.breastnav.audio.onsets.some(t => t > {t1 + 2 * interval})", timeout=WAIT_MS
+    )
+    onsets = np.array(page.evaluate("window.breastnav.audio.onsets"))
+    state.update(decision=None, device=None)
+    assert t1 - t0 >= 0.9, "the audio clock did not run while the page was blocked"
+    window = onsets[(onsets > t0 - 2 * interval) & (onsets < t1 + 2 * interval)]
+    inside = onsets[(onsets > t0) & (onsets < t1)]
+    assert len(inside) >= math.floor((t1 - t0) / interval) - 1, (inside, interval)
+    gaps = np.diff(window)
+    # Within 20 ms of the schedule, during and after the block: no delayed beep, no burst of held-back beeps.
+    assert np.all(np.abs(gaps - interval) < 0.020), (gaps, interval)
+
+
+def test_a_foreign_page_cannot_open_the_control_websocket(browser, servers):
+    """A page from another origin in the same browser (the bedside browser's other tab) tries the control
+    websocket, even with the token in the URL: refused in the handshake."""
+    html = b"<html><body>another site</body></html>"
+
+    class Handler(http.server.BaseHTTPRequestHandler):
+        def do_GET(self):  # noqa: N802 - the stdlib's name
+            self.send_response(200)
+            self.send_header("Content-Type", "text/html")
+            self.send_header("Content-Length", str(len(html)))
+            self.end_headers()
+            self.wfile.write(html)
+
+        def log_message(self, *args):
+            pass
+
+    evil = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+    threading.Thread(target=evil.serve_forever, daemon=True).start()
+    page = browser.new_page()
+    try:
+        page.goto(f"http://127.0.0.1:{evil.server_address[1]}/")
+        ws_url = servers["url"].replace("http://", "ws://")
+        import viser
+
+        result = page.evaluate(
+            """([url, protocol]) => new Promise(resolve => {
+              const ws = new WebSocket(url, protocol);
+              let opened = false;
+              ws.onopen = () => { opened = true; };
+              ws.onclose = (e) => resolve({opened, code: e.code});
+            })""",
+            [ws_url, f"viser-v{viser.__version__}"],
+        )
+    finally:
+        page.close()
+        evil.shutdown()
+    assert result["opened"] is False
+    origin = f"http://127.0.0.1:{evil.server_address[1]}"
+    assert any(r.reason == f"foreign Origin {origin}" for r in servers["guard"].refusals)

@@ -1,10 +1,12 @@
-"""app.ui.viewer / app.ui.gui / app.ui.scene / app.ui.audio without a browser: a real viser server, a real SharedState
-holding a real FrameResult; handle values set from Python fire the same callbacks as the browser does."""
+"""app.ui.viewer / gui / scene / slices without a browser: a real viser server, a real SharedState holding a
+real FrameResult; handle values set from Python fire the same callbacks as the browser does."""
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import math
+import re
 import threading
 import time
 
@@ -13,7 +15,8 @@ import pytest
 from viser import _messages
 
 from app.sim.snapshot import STILL
-from app.ui import audio, gui, scene
+from app.ui import audio, colors, gui, page, scene, slices, targeting, workflow
+from app.ui.guidance import GuidanceConfig, beep_interval_s
 from app.ui.viewer import Viewer
 
 MM = scene.MM
@@ -44,17 +47,26 @@ class FakeClient:
         ]
 
 
-def _cue_payloads(client: FakeClient) -> list[dict]:
+def _calls(client: FakeClient, fn: str) -> list[dict]:
     out = []
     for src in client.js():
-        if "breastnav.cue(" in src:
-            out.append(json.loads(src.split("breastnav.cue(", 1)[1].rsplit(");", 1)[0]))
+        marker = f"window.breastnav.{fn}("
+        if marker in src:
+            out.append(json.loads(src.split(marker, 1)[1].rsplit(");", 1)[0]))
     return out
 
 
 @pytest.fixture()
 def control(viser_server, app_state):
     return Viewer(viser_server, app_state, controls=True)
+
+
+def _in_case(state, *, done: bool = False) -> None:
+    """Put the state in the middle of a case (or at its end)."""
+    comp = workflow.Completion(10.0, 1.0, 0.5, 0.8, True, "lesion-1") if done else None
+    state.update(
+        procedure=workflow.ProcedureState(step="done" if done else "insert", t_start=1.0, completion=comp)
+    )
 
 
 # ------------------------------------------------------------------------------------------------ the scene
@@ -69,27 +81,64 @@ def test_scene_shows_the_frame_result(control, app_state, app_parts):
     labelled = r.points.points_mm[r.labels[r.labels >= 0]]
     assert s.labelled.visible
     np.testing.assert_allclose(s.labelled.points, labelled * MM, atol=1e-6)
-    assert (s.labelled.colors == np.array(gui.colors.LABELLED, np.uint8)).all()
+    assert (s.labelled.colors == np.array(colors.LABELLED, np.uint8)).all()
     assert len(r.spurious) == STILL.n_distractors, "fixture precondition: the stray reflections are spurious"
     np.testing.assert_allclose(s.spurious.points, r.points.points_mm[list(r.spurious)] * MM, atol=1e-6)
     assert s.spurious.visible and not s.missing.visible
     np.testing.assert_allclose(s.tool_frame.position, r.tool.T_camera_tool[:3, 3] * MM, atol=1e-9)
     np.testing.assert_allclose(s.needle.points[0, 1], r.tool.tip_mm * MM, atol=1e-6)
-    hub = r.tool.tip_mm - r.tool.axis / np.linalg.norm(r.tool.axis) * app_parts.tool.needle_length_mm
+    axis = r.tool.axis / np.linalg.norm(r.tool.axis)
+    hub = r.tool.tip_mm - axis * app_parts.tool.needle_length_mm
     np.testing.assert_allclose(s.needle.points[0, 0], hub * MM, atol=1e-6)
     target = r.lesions[0]
     core, err = s.lesions[target.name]
     np.testing.assert_allclose(core.position, target.estimate_mm * MM, atol=1e-9)
     assert err.visible and err.opacity < 1.0
     assert err.radius == pytest.approx(max(0.5, target.expected_error_mm) * MM)
-    d = np.linalg.norm(target.estimate_mm - r.tool.tip_mm)
-    assert s.distance_label.visible and s.distance_label.text == f"{d:.1f} mm"
+    # The needle's path ahead: dashes from the tip along the axis to 15 mm past the lesion's depth.
+    path = np.asarray(s.path.points, float).reshape(-1, 3) / MM
+    assert s.path.visible
+    np.testing.assert_allclose(path[0], r.tool.tip_mm, atol=1e-3)
+    rel = path - r.tool.tip_mm
+    assert np.max(np.linalg.norm(rel - np.outer(rel @ axis, axis), axis=1)) < 1e-3  # on the axis
+    along = float((target.estimate_mm - r.tool.tip_mm) @ axis)
+    assert float((rel @ axis).max()) == pytest.approx(along + scene.PATH_AHEAD_MM, abs=0.01)
     assert s.surface is not None and s.surface.visible
-    np.testing.assert_allclose(s.surface.vertices, r.surface_camera_mm * MM, atol=1e-5)
+    np.testing.assert_allclose(s.surface.vertices, r.surface_camera_mm * MM, atol=1e-5)  # small mesh: as is
     assert "Tool** visible" in control.gui.status.content
-    assert f"{len(app_parts.model.markers_mm) - len(r.missing)}/{len(app_parts.model.markers_mm)} seen" in (
-        control.gui.status.content
-    )
+
+
+def test_live_skin_is_decimated_and_sent_only_when_it_moves(viser_server, app_parts):
+    from app.runtime.state import SharedState, default_params
+    from app.sim.patient import breast_surface
+
+    body = app_parts.truth  # noqa: F841 - the fixture's frame; its model's body rebuilds a finer skin below
+    from app.sim.patient import phantom_patient
+
+    fine = breast_surface(phantom_patient(0, n_markers=9, n_lesions=2, segment=False).body, n_vertices=20000)
+    assert len(fine.faces) > scene.DISPLAY_FACES
+    model = dataclasses.replace(app_parts.model, surface=fine)
+    r = app_parts.result
+    warped = r.registration.apply(fine.vertices_mm)
+    state = SharedState(model=model, calib=app_parts.calib, tool=app_parts.tool, params=default_params())
+    state.update(result=dataclasses.replace(r, surface_camera_mm=warped))
+    v = Viewer(viser_server, state, controls=False)
+    v.publish_once(heavy=True)
+    shown = np.asarray(v.scene.surface.vertices, float) / MM
+    assert len(shown) < len(fine.vertices_mm) / 2 and v.sent["mesh"] == 1
+    # Each drawn vertex is the mean of the warped vertices it stands for (within float32 rounding).
+    from mri.surface import decimate
+
+    _, labels = decimate(fine, scene.DISPLAY_FACES)
+    k = int(labels[0])
+    np.testing.assert_allclose(shown[k], warped[labels == k].mean(axis=0), atol=1e-3)
+    v.publish_once(heavy=True)  # the same result: nothing re-sent
+    state.update(result=dataclasses.replace(r, surface_camera_mm=warped + [0.1, 0.0, 0.0]))
+    v.publish_once(heavy=True)  # moved 0.1 mm (< MESH_MOVE_MM): not re-sent
+    assert v.sent["mesh"] == 1
+    state.update(result=dataclasses.replace(r, surface_camera_mm=warped + [1.0, 0.0, 0.0]))
+    v.publish_once(heavy=True)
+    assert v.sent["mesh"] == 2
 
 
 def test_tip_line_follows_the_selected_lesion(control, app_state, app_parts):
@@ -103,6 +152,14 @@ def test_tip_line_follows_the_selected_lesion(control, app_state, app_parts):
     les = r.lesions[1]
     np.testing.assert_allclose(control.scene.tip_to_lesion.points[0, 1], les.estimate_mm * MM, atol=1e-6)
     assert control.scene.lesions[names[1]][1].visible and not control.scene.lesions[names[0]][1].visible
+
+
+def test_the_target_is_locked_during_a_case(control, app_state, app_parts):
+    names = [les.name for les in app_parts.model.lesions]
+    _in_case(app_state)
+    control.gui.lesion.value = names[1]
+    assert app_state.params().lesion == "" and "cannot change during a case" in control.gui.message.content
+    assert control.gui.lesion.value == names[0]  # shown back as it is
 
 
 def test_missing_marker_drawn_at_its_predicted_position(viser_server, make_app_parts):
@@ -130,7 +187,7 @@ def test_no_result_hides_the_live_view(viser_server, app_parts):
     v = Viewer(viser_server, state, controls=True)
     v.publish_once(heavy=True)
     s = v.scene
-    assert not (s.labelled.visible or s.tool_frame.visible or s.needle.visible or s.distance_label.visible)
+    assert not (s.labelled.visible or s.tool_frame.visible or s.needle.visible or s.path.visible)
     assert s.surface is not None and not s.surface.visible
     assert "no tracking result yet" in v.gui.status.content
 
@@ -143,8 +200,42 @@ def test_camera_frusta_from_the_calibration(control, app_parts):
     assert control.scene.frustum_left.aspect == pytest.approx(c.image_size[0] / c.image_size[1])
 
 
+def _shown_points_mm(control) -> np.ndarray:
+    t = control.scene.shown_T
+    v = control.scene.model.surface.vertices_mm
+    return v @ t[:3, :3].T + t[:3, 3]
+
+
+def _overlap_in_view(a: np.ndarray, b: np.ndarray, view) -> bool:
+    """Do the screen-space bounding boxes of two point sets overlap as seen from `view`?"""
+    eye, look, up = (np.asarray(x, float) / MM for x in (view.position, view.look_at, view.up))
+    f = (look - eye) / np.linalg.norm(look - eye)
+    u = up - f * (up @ f)
+    u /= np.linalg.norm(u)
+    r = np.cross(f, u)
+
+    def box(p):
+        d = p - eye
+        z = d @ f
+        x, y = (d @ r) / z, (d @ u) / z
+        return x.min(), x.max(), y.min(), y.max()
+
+    ax0, ax1, ay0, ay1 = box(a)
+    bx0, bx1, by0, by1 = box(b)
+    return ax0 < bx1 and bx0 < ax1 and ay0 < by1 and by0 < ay1
+
+
 def test_mri_model_beside_then_overlaid(control, app_state, app_parts):
     control.publish_once(heavy=True)
+    r = app_parts.result
+    live = r.surface_camera_mm
+    shown = _shown_points_mm(control)
+    # Beside: above the live breast, clear of it in every preset view (the side view included).
+    for name in ("overview", "camera", "side"):
+        view = scene.preset_view(name, r, app_parts.calib, app_parts.tool)
+        assert not _overlap_in_view(shown, live, view), (
+            f"the MRI copy covers the live breast in the {name} view"
+        )
     beside = np.array(control.scene.mri_root.position)
     control.gui.mri_placement.value = "overlay"
     over = np.array(control.scene.mri_root.position)
@@ -153,7 +244,7 @@ def test_mri_model_beside_then_overlaid(control, app_state, app_parts):
     from tracking.registration import fit_rigid
 
     t = control.scene.T_camera_mri_display
-    m = app_parts.result.markers_camera_mm
+    m = r.markers_camera_mm
     ok = np.all(np.isfinite(m), axis=1)
     fitted = app_parts.model.markers_mm[ok] @ t[:3, :3].T + t[:3, 3]
     best = fit_rigid(app_parts.truth.markers_mm[ok], app_parts.model.markers_mm[ok]).residuals_mm.max()
@@ -161,7 +252,7 @@ def test_mri_model_beside_then_overlaid(control, app_state, app_parts):
     np.testing.assert_allclose(over, t[:3, 3] * MM, atol=1e-9)
     ev = [e for e in app_state.events_since(0) if e.kind == "mri_placement"]
     assert [e.detail for e in ev] == [{"mode": "overlay"}]
-    assert beside[0] < over[0] - 0.05  # beside = at least 5 cm to the camera's left
+    assert beside[1] < over[1] - 0.05  # beside = at least 5 cm up (camera -y)
 
 
 def test_model_replaced_rebuilds_nodes(control, app_state, app_parts):
@@ -179,47 +270,29 @@ def test_camera_to_mri_inverts_the_registration(app_parts):
     np.testing.assert_allclose(back, p_mri, atol=1e-3)
 
 
-def test_mri_slice_at_the_tip(viser_server, app_state, app_parts, app_volume):
-    vol = app_volume
-    v = Viewer(viser_server, app_state, controls=False, volume=vol)
-    assert v.gui.inputs() == [] and v.gui.mri_slice is not None
-    v.publish_once(heavy=True)
-    img = v.gui.mri_slice.image
-    assert img.shape == (gui.SLICE_SIZE_PX, gui.SLICE_SIZE_PX, 3)
-    assert np.any(np.all(img == np.array(gui.colors.MISSING, np.uint8), axis=-1)), (
-        "tip cross (inside the scan)"
-    )
-    # The tip is outside the skin, aimed at the first lesion: slicing at the lesion itself shows its outline.
-    les = app_parts.model.lesions[0]
-    at_lesion = gui.mri_slice_image(vol, les.centroid_mm, [(les.centroid_mm, 4.0)], window=(0.0, 300.0))
-    assert np.any(np.all(at_lesion == np.array(gui.colors.LESION, np.uint8), axis=-1))
-    # Radiological orientation: anterior (+y RAS: the air in front of the breast) at the top, the chest-wall
-    # slab (tissue; the phantom's y -97..-61 mm of -128..128) bright near the bottom.
-    mid = gui.SLICE_SIZE_PX // 2
-    assert at_lesion[8, mid].mean() < 20 and at_lesion[int(0.8 * gui.SLICE_SIZE_PX), mid].mean() > 50
-    outside = gui.mri_slice_image(vol, np.array([0.0, 0.0, 500.0]), [], window=(0.0, 300.0))
-    assert np.any(np.all(outside == np.array(gui.colors.SPURIOUS, np.uint8), axis=-1)), (
-        "tip outside: red cross"
-    )
-
-
 def test_preset_views(app_parts):
     r, c, tool = app_parts.result, app_parts.calib, app_parts.tool
     cam = scene.preset_view("camera", r, c, tool)
     np.testing.assert_allclose(cam.position, 0.0)
     assert cam.fov_rad == pytest.approx(scene.vertical_fov_rad(c))
+    # The needle's-eye view looks down the needle from a point on its axis, ahead of the tool's markers.
     needle = scene.preset_view("needle", r, c, tool)
-    look = needle.look_at - needle.position
     axis = r.tool.axis / np.linalg.norm(r.tool.axis)
-    assert np.degrees(np.arccos(np.dot(look / np.linalg.norm(look), axis))) < 20.0  # down the needle
-    np.testing.assert_allclose(needle.look_at, r.tool.tip_mm * MM)
+    eye, look = needle.position / MM, needle.look_at / MM
+    d = (look - eye) / np.linalg.norm(look - eye)
+    assert np.degrees(np.arccos(np.clip(d @ axis, -1, 1))) < 0.01
+    off = eye - r.tool.tip_mm
+    assert np.linalg.norm(off - (off @ axis) * axis) < 1e-6 and off @ axis == pytest.approx(-25.0)
+    markers = r.tool.T_camera_tool[:3, :3] @ tool.markers_mm.T + r.tool.T_camera_tool[:3, 3:4]
+    assert np.all((markers.T - eye) @ axis < -tool.marker_radius_mm), "a tool marker is in front of the eye"
     assert abs(np.dot(needle.up, axis)) < 1e-9 and needle.up[1] < 0  # screen-up is camera -y
-    mri_c = np.array([-150.0, 0.0, 400.0])
-    over = scene.preset_view("overview", r, c, tool, mri_centre_mm=mri_c)
-    hub, tip = scene.needle_segment_mm(r, tool)
-    pts = np.array([scene.live_centre_mm(r), mri_c, hub, tip])
-    lo, hi = pts.min(axis=0), pts.max(axis=0)
-    np.testing.assert_allclose(over.look_at, (0.5 * (lo + hi) + [0.2 * (hi[0] - lo[0]), 0, 0]) * MM)
+    # The overview frames the live breast: every warped skin vertex is inside its 50-degree view.
+    over = scene.preset_view("overview", r, c, tool)
+    eye = over.position / MM
+    f = (over.look_at / MM - eye) / np.linalg.norm(over.look_at / MM - eye)
+    rel = r.surface_camera_mm - eye
+    ang = np.degrees(np.arccos(np.clip((rel @ f) / np.linalg.norm(rel, axis=1), -1, 1)))
+    assert ang.max() < 25.0 and over.fov_rad == pytest.approx(math.radians(50.0))
     assert over.position[1] < over.look_at[1] and over.position[2] < over.look_at[2]  # above, camera side
     side = scene.preset_view("side", r, c, tool)
     assert side.position[0] - side.look_at[0] == pytest.approx(0.35)
@@ -230,68 +303,196 @@ def test_preset_views(app_parts):
         scene.preset_view("top", r, c, tool)
 
 
+# ------------------------------------------------------------------------------------------------ the slices
+
+
+def _colour_mask(img: np.ndarray, rgb) -> np.ndarray:
+    return np.all(np.abs(img.astype(int) - np.array(rgb)) <= 40, axis=-1)
+
+
+def test_sample_plane_reads_the_scan_in_ras(app_volume):
+    vol = app_volume
+    ijk = np.array([120.0, 130.0, 70.0])
+    centre = vol.voxel_to_mm(ijk[None])[0]
+    plane = slices.sample_plane(vol, centre, np.array([1.0, 0, 0]), np.array([0, 0, 1.0]), field_mm=4.0, px=4)
+    # Pixel (row 1, col 2) is 0.5 mm right (+x) and 0.5 mm up (+z) of the centre: between voxels; compare the
+    # trilinear value there with scipy's interpolation of the same point.
+    from scipy import ndimage
+
+    p = centre + np.array([0.5, 0.0, 0.5])
+    expected = ndimage.map_coordinates(vol.data, vol.mm_to_voxel(p[None]).T, order=1)[0]
+    assert plane[1, 2] == pytest.approx(expected, rel=1e-5)
+
+
+def test_mri_views_show_the_needle_in_every_plane(app_parts, app_volume):
+    vol, model = app_volume, app_parts.model
+    les = model.lesions[0]
+    r = app_parts.result
+    hub, tip = scene.camera_to_mri(r.registration, np.stack(scene.needle_segment_mm(r, app_parts.tool)))
+    lesions = [(x.centroid_mm, scene.lesion_radius_mm(x.volume_mm3)) for x in model.lesions]
+    window = slices.intensity_window(vol)
+    img = slices.mri_views(vol, les.centroid_mm, (hub, tip), lesions, window=window)
+    n = slices.PANEL_PX
+    assert img.shape == (2 * n, 2 * n, 3)
+    tiles = [img[:n, :n], img[:n, n:], img[n:, :n], img[n:, n:]]
+    for k, tile in enumerate(tiles):
+        assert _colour_mask(tile, colors.LESION).sum() > 5, f"tile {k}: no lesion outline"
+        assert (
+            _colour_mask(tile, colors.NEEDLE_ON_MRI).sum() + _colour_mask(tile, colors.MISSING).sum() > 5
+        ), f"tile {k}: no needle"
+    # Along the needle: the shaft comes down the middle column of the image, above the lesion.
+    along = tiles[3]
+    ys, xs = np.nonzero(_colour_mask(along, colors.NEEDLE_ON_MRI))
+    assert len(xs) > 10 and np.ptp(xs) <= 4 and abs(np.median(xs) - n / 2) <= 3
+    les_ys, _ = np.nonzero(_colour_mask(along, colors.LESION))
+    assert ys.max() < les_ys.min()
+    # Axial, radiological: anterior (the air in front of the breast) at the top, tissue below.
+    axial = slices.plane_image(
+        vol,
+        "axial",
+        les.centroid_mm,
+        np.array([-1.0, 0, 0]),
+        np.array([0, 1.0, 0]),
+        window=window,
+        needle_mri=None,
+        lesions_mri=[],
+        field_mm=200.0,
+    )
+    col = n // 2 + 25  # beside the "A" label
+    assert axial[3:10, col].mean() < 20 and axial[int(0.55 * n), col].mean() > 50
+    no_needle = slices.mri_views(vol, les.centroid_mm, None, lesions, window=window)
+    assert _colour_mask(no_needle, colors.NEEDLE_ON_MRI).sum() == 0
+
+
+def test_mri_slices_follow_the_needle_and_can_be_hidden(viser_server, app_state, app_volume):
+    v = Viewer(viser_server, app_state, controls=True, volume=app_volume)
+    v.publish_once(heavy=True)
+    assert v.sent["slices"] == 1
+    v.publish_once(heavy=True)
+    assert v.sent["slices"] == 1  # the needle did not move: not redrawn
+    r = app_state.snapshot().result
+    moved = dataclasses.replace(r.tool, tip_mm=r.tool.tip_mm + [0.0, 0.0, 3.0])
+    app_state.update(result=dataclasses.replace(r, tool=moved))
+    v.gui.show_slices.value = False
+    v.publish_once(heavy=True)
+    assert v.sent["slices"] == 1  # hidden: nothing sent
+    v.gui.show_slices.value = True
+    v.publish_once(heavy=True)
+    assert v.sent["slices"] == 2
+
+
 # --------------------------------------------------------------------------------------------- the controls
 
 
-def test_threshold_slider_sets_the_detector(control, app_state):
-    control.gui.threshold.value = 150
+def _labels(handles) -> list[str]:
+    return [h.label for h in handles]
+
+
+def test_every_control_names_its_unit(viser_server, app_state):
+    v = Viewer(viser_server, app_state, controls=True, demo="manual")
+    numeric = [
+        h
+        for h in v.gui.inputs()
+        if type(h).__name__ in ("GuiSliderHandle", "GuiMultiSliderHandle", "GuiNumberHandle")
+    ]
+    assert len(numeric) >= 7
+    for label in _labels(numeric):
+        assert re.search(r"\([^)]+\)", label), f"no unit in {label!r}"
+    # Mute is on the first screen: in the first folder, before the views.
+    assert v.gui.muted.order < v.gui.view_overview.order or v.gui.muted.label == "Mute"
+
+
+def test_engineering_controls_are_hidden_and_need_apply(control, app_state):
+    g = control.gui
+    assert g.engineering.value is False and g.engineering_form.visible is False
+    before = app_state.params()
+    g.threshold.value = 150  # not in engineering mode: nothing stored, even via the form
+    g.apply.value = True
+    assert app_state.params() == before and "engineering mode is off" in g.message.content
+    g.engineering.value = True
+    assert g.engineering_form.visible is True
+    g.threshold.value = 150
+    g.area.value = (12.0, 900.0)
+    g.circularity.value = (0.7, 1.2)
+    g.fill.value = 0.6
+    g.tps_smoothing.value = 2.5
+    g.registration.value = "rigid"
+    assert app_state.params() == before  # staged, not applied
+    g.apply.value = True  # a click
     p = app_state.params()
-    assert p.blobs.threshold == 150 and isinstance(p.blobs.threshold, int)
-    ev = [e for e in app_state.events_since(0) if e.kind == "params"]
-    assert ev and ev[-1].source == "gui" and ev[-1].detail["blobs"]["threshold"] == 150
-
-
-def test_blob_ranges_and_fill(control, app_state):
-    control.gui.area.value = (12.0, 900.0)
-    control.gui.circularity.value = (0.7, 1.2)
-    control.gui.fill.value = 0.6
-    b = app_state.params().blobs
-    assert (b.min_area_px, b.max_area_px, b.min_circularity, b.max_circularity, b.min_fill) == (
+    b = p.blobs
+    assert (b.threshold, b.min_area_px, b.max_area_px, b.min_circularity, b.max_circularity, b.min_fill) == (
+        150,
         12.0,
         900.0,
         0.7,
         1.2,
         0.6,
     )
-    assert b.threshold == 200  # untouched fields keep their value
+    assert isinstance(b.threshold, int) and (p.tps_smoothing, p.registration) == (2.5, "rigid")
+    assert "Applied" in g.message.content
+    ev = [e for e in app_state.events_since(0) if e.kind == "params"]
+    assert ev[-1].source == "gui" and ev[-1].detail["blobs"]["threshold"] == 150
+    g.threshold.value = 99
+    g.discard.value = True
+    assert g.threshold.value == 150 and app_state.params().blobs.threshold == 150
 
 
 def test_rejected_value_is_shown_not_raised(control, app_state):
+    g = control.gui
+    g.engineering.value = True
     before = app_state.params()
-    control.gui.area.value = (900.0, 12.0)  # min > max
+    g.area.value = (900.0, 12.0)  # min > max
+    g.apply.value = True
     assert app_state.params() == before
-    assert "Not applied" in control.gui.message.content
-    control.gui.area.value = (10.0, 800.0)
-    assert control.gui.message.content == ""
+    assert "Not applied" in g.message.content
+    g.area.value = (10.0, 800.0)
+    g.apply.value = True
     assert app_state.params().blobs.max_area_px == 800.0
 
 
-def test_guidance_controls(control, app_state):
-    control.gui.registration.value = "rigid"
-    control.gui.tps_smoothing.value = 2.5
-    control.gui.steering.value = False
-    control.gui.volume.value = 0.3
+def test_engineering_mode_is_locked_during_a_case(control, app_state):
+    g = control.gui
+    g.engineering.value = True
+    g.threshold.value = 120
+    _in_case(app_state)
+    g.apply.value = True  # a case started meanwhile: the staged change is refused
+    assert app_state.params().blobs.threshold == 200 and "locked during a case" in g.message.content
+    control.publish_once(heavy=True)  # the viewer follows the case: engineering off and disabled
+    assert (
+        g.engineering.value is False
+        and g.engineering.disabled is True
+        and g.engineering_form.visible is False
+    )
+    g.engineering.value = True
+    assert g.engineering.value is False and g.engineering_form.visible is False
+    _in_case(app_state, done=True)
+    control.publish_once(heavy=True)
+    assert g.engineering.disabled is False
+
+
+def test_clinical_controls_apply_at_once(control, app_state):
+    control.gui.volume.value = 30.0
     control.gui.muted.value = True
     p = app_state.params()
-    assert (p.registration, p.tps_smoothing, p.steering_enabled, p.volume, p.muted) == (
-        "rigid",
-        2.5,
-        False,
-        0.3,
-        True,
-    )
+    assert (p.volume, p.muted) == (pytest.approx(0.3), True)
 
 
-def test_resegment_button_requests_with_threshold(control, app_state):
-    control.gui.mri_auto.value = False
-    assert control.gui.mri_threshold.disabled is False
-    control.gui.mri_threshold.value = 0.42
-    control.gui.resegment.value = True  # a click
+def test_resegment_asks_for_a_second_click(control, app_state):
+    g = control.gui
+    g.engineering.value = True
+    g.mri_auto.value = False
+    assert g.mri_threshold.disabled is False
+    g.mri_threshold.value = 0.42
+    g.resegment.value = True  # first click: asks to confirm
+    assert app_state.pop_requests() == [] and g.resegment.label == "Confirm re-segment"
+    g.resegment.value = True  # confirmed
     assert app_state.params().marker_threshold == pytest.approx(0.42)
     assert app_state.pop_requests() == [("resegment", {"threshold": pytest.approx(0.42)})]
     assert [e.source for e in app_state.events_since(0) if e.kind == "request"] == ["gui"]
-    control.gui.mri_auto.value = True
-    control.gui.resegment.value = True
+    g.mri_auto.value = True
+    g.resegment.value = True
+    g.resegment.value = True
     assert app_state.pop_requests() == [("resegment", {"threshold": None})]
     assert app_state.params().marker_threshold is None
 
@@ -313,18 +514,48 @@ def test_controls_follow_changes_made_elsewhere(control, app_state, app_parts):
     assert [e.source for e in app_state.events_since(0) if e.kind == "params"] == ["session"]
 
 
-def test_camera_images_show_blobs(control, app_parts):
+def test_camera_images_only_while_shown(control, app_parts):
+    g = control.gui
     control.publish_once(heavy=True)
-    img = control.gui.image_left.image
+    assert control.sent["images"] == 0 and g.images_folder.visible is False
+    g.engineering.value = True
+    g.show_images.value = True
+    assert g.images_folder.visible is True
+    control.publish_once(heavy=True)
+    assert control.sent["images"] == 1
+    img = g.image_left.image
     h, w = app_parts.images[0].shape
     assert img.shape == (round(h * gui.IMAGE_WIDTH_PX / w), gui.IMAGE_WIDTH_PX, 3)
-    # Matched blobs are circled in the labelled colour.
-    assert np.any(np.all(img == np.array(gui.colors.LABELLED, np.uint8), axis=-1))
+    assert np.any(np.all(img == np.array(colors.LABELLED, np.uint8), axis=-1))  # matched blobs circled
 
 
 def test_blob_image_rejects_colour_input():
     with pytest.raises(ValueError, match=r"camera image must be \(H, W\) grey"):
         gui.blob_image(np.zeros((10, 10, 3), np.uint8), None, None)
+
+
+def test_demo_buttons_send_requests(viser_server, app_state):
+    v = Viewer(viser_server, app_state, controls=True, demo="operator")
+    v.gui.start.value = True
+    v.gui.pause.value = True
+    app_state.update(procedure=workflow.ProcedureState(step="align", run="paused"))
+    v.gui.pause.value = True
+    v.gui.replay.value = True
+    assert [a for a, _ in app_state.pop_requests()] == ["start", "pause", "resume", "replay"]
+    assert v.gui.hold_button is None and v.gui.needle_speed is None
+
+
+def test_manual_demo_has_the_button_toggle_and_the_hand(viser_server, app_state):
+    v = Viewer(viser_server, app_state, controls=True, demo="manual")
+    assert v.gui.start is None and v.gui.replay is not None
+    v.gui.hold_button.value = True
+    v.gui.needle_speed.value = 2.5
+    v.gui.hold_button.value = False
+    assert app_state.pop_requests() == [
+        ("button", {"held": True}),
+        ("needle_speed", {"mm_s": 2.5}),
+        ("button", {"held": False}),
+    ]
 
 
 # ---------------------------------------------------------------------------------------------- observers
@@ -345,34 +576,51 @@ def test_control_panel_has_inputs(control, viser_server):
     assert {"GuiSliderHandle", "GuiMultiSliderHandle", "GuiButtonHandle", "GuiDropdownHandle"} <= names
 
 
-# ------------------------------------------------------------------------------------------------- audio
+# ------------------------------------------------------------------------------------ the overlay and sound
 
 
-def test_cues_go_to_each_client_with_volume_and_mute(control, app_state):
+def test_overlay_state_goes_to_each_client_when_it_changes(control, app_state, app_parts):
+    a, b = FakeClient(1), FakeClient(2)
+    control._on_connect(a)
+    assert any("bn-root" in src for src in a.js()) and any("AudioContext" in src for src in a.js())
+    control.publish_once(heavy=True)
+    control._on_connect(b)  # a late client gets the latest state at once
+    control.publish_once()  # unchanged, < 1 s later: not re-sent
+    ua, ub = _calls(a, "update"), _calls(b, "update")
+    assert len(ua) == 1 and len(ub) == 1 and ua[0]["note"] == ub[0]["note"]
+    t = targeting.targeting(app_state.snapshot(), "", app_parts.model)
+    assert ua[0]["target"]["distance_mm"] == pytest.approx(t.distance_mm)
+    assert ua[0]["observer"] is False
+    control.gui.muted.value = True
+    control.publish_once(heavy=True)
+    assert _calls(a, "update")[-1]["sound"]["muted"] is True
+
+
+def test_spoken_cues_go_to_each_client_beeps_do_not(control, app_state):
     app_state.add_cue("info", "before the viewer's clients")
     a, b = FakeClient(1), FakeClient(2)
     control._on_connect(a)
     control._on_connect(b)
-    assert audio.BOOTSTRAP_JS in a.js() and audio.BOOTSTRAP_JS in b.js()
     control._last_cue_seq = app_state.cues_since(0)[-1].seq
     app_state.add_cue("aligned", "Needle aligned")
     control.publish_once()
     app_state.set_params("test", muted=True, volume=0.4)
-    app_state.add_cue("beep", "", pitch_hz=1200.0)
+    app_state.add_cue("beep", "12.0 mm", pitch_hz=1200.0)  # the page schedules beeps itself
+    app_state.add_cue("warning", "Tool lost")
     control.publish_once()
     control.publish_once()  # nothing new: nothing re-sent
     for c in (a, b):
-        p = _cue_payloads(c)
+        p = _calls(c, "cue")
         assert [(x["kind"], x["text"], x["muted"]) for x in p] == [
             ("aligned", "Needle aligned", False),
-            ("beep", "", True),
+            ("warning", "Tool lost", True),
         ]
         assert p[0]["volume"] == pytest.approx(0.7) and p[1]["volume"] == pytest.approx(0.4)
-        assert p[1]["pitch_hz"] == 1200.0
+        assert p[0]["sent_ms"] > 0
     control._on_disconnect(b)
-    app_state.add_cue("warning", "Tool lost")
+    app_state.add_cue("info", "Tool back")
     control.publish_once()
-    assert len(_cue_payloads(a)) == 3 and len(_cue_payloads(b)) == 2
+    assert len(_calls(a, "cue")) == 3 and len(_calls(b, "cue")) == 2
 
 
 def test_cue_payload_validates_volume():
@@ -389,33 +637,79 @@ def test_new_viewer_does_not_replay_old_cues(viser_server, app_state):
     c = FakeClient(5)
     v._on_connect(c)
     v.publish_once()
-    assert _cue_payloads(c) == []
+    assert _calls(c, "cue") == []
+
+
+def _decision(**kw):
+    from device.steering import SteeringDecision
+
+    base = dict(
+        send=True,
+        az_deg=1.0,
+        el_deg=2.0,
+        distance_mm=20.0,
+        phase="insertion",
+        aligned=True,
+        reason="",
+        clamped=False,
+    )
+    base.update(kw)
+    return SteeringDecision(**base)
+
+
+class _Status:
+    def __init__(self, button: bool) -> None:
+        self.button, self.battery_pct, self.az_deg, self.el_deg = button, 90.0, 1.0, 2.0
+
+
+def test_beep_plan_follows_the_insertion(app_state):
+    cfg = GuidanceConfig()
+    params = app_state.params()
+    app_state.update(decision=_decision(distance_mm=20.0), device=_Status(True))
+    plan = audio.beep_plan(app_state.snapshot(), params, cfg)
+    assert plan["on"] and plan["interval_s"] == pytest.approx(beep_interval_s(20.0, cfg))
+    closer = audio.beep_plan(app_state.update(decision=_decision(distance_mm=5.0)), params, cfg)
+    assert closer["interval_s"] < plan["interval_s"] and closer["pitch_hz"] > plan["pitch_hz"]
+    for snap, why in (
+        (app_state.update(device=_Status(False)), "button released"),
+        (app_state.update(device=_Status(True), decision=_decision(phase="positioning")), "positioning"),
+        (app_state.update(decision=_decision(distance_mm=cfg.reach_mm / 2)), "target reached"),
+        (app_state.update(decision=_decision(distance_mm=math.nan)), "no distance"),
+    ):
+        assert audio.beep_plan(snap, params, cfg)["on"] is False, why
+    assert audio.beep_plan(app_state.update(decision=_decision()), params, cfg, done=True)["on"] is False
+
+
+def test_page_payload_matches_the_snapshot(app_state, app_parts):
+    app_state.update(decision=_decision(aligned=False, error_deg=3.5, depth_mm=-6.0), device=_Status(True))
+    snap = app_state.snapshot()
+    p = page.payload(
+        snap,
+        app_state.params(),
+        app_parts.model,
+        guidance=GuidanceConfig(),
+        min_confidence=0.8,
+        observer=True,
+    )
+    t = targeting.targeting(snap, "", app_parts.model)
+    assert p["target"]["distance_mm"] == pytest.approx(t.distance_mm)
+    assert p["target"]["miss_mm"] == pytest.approx(list(t.miss_mm))
+    assert p["target"]["aligned"] is False and p["target"]["error_deg"] == 3.5
+    assert p["target"]["lesion_depth_mm"] == pytest.approx(-6.0 + t.along_mm)
+    assert [s["key"] for s in p["steps"]] == list(workflow.STEPS) and p["observer"] is True
+    json.dumps(p)  # JSON-ready
 
 
 # -------------------------------------------------------------------------------------------- status, thread
 
 
 def test_status_reports_device_and_decision(app_state, app_parts):
-    from device.steering import SteeringDecision
-
-    fields = {f.name for f in dataclasses.fields(SteeringDecision)}
-    values = dict(
-        send=True,
-        az_deg=12.34,
-        el_deg=-5.0,
-        distance_mm=23.4,
-        phase="positioning",
-        aligned=True,
-        reason="",
-        clamped=False,
-    )
-    dec = SteeringDecision(**{k: v for k, v in values.items() if k in fields})
-    status = type("S", (), dict(button=True, battery_pct=87.0, az_deg=11.0, el_deg=-4.5))()
     from device.link import LinkStats
 
+    dec = _decision(az_deg=12.34, el_deg=-5.0, distance_mm=23.4, phase="positioning", aligned=True)
     app_state.update(
         decision=dec,
-        device=status,
+        device=_Status(True),
         link_state="up",
         link_stats=LinkStats(sent=10, received=20, reconnects=1, rtt_ms=4.0),
     )
@@ -425,20 +719,22 @@ def test_status_reports_device_and_decision(app_state, app_parts):
     for part in (
         "link up",
         "button held",
-        "battery 87 %",
-        "az/el 11.0° / -4.5°",
+        "battery 90 %",
         "positioning",
         "12.3°",
         "23.4 mm",
         "aligned",
         "30.0 Hz",
-        "14 ms",
     ):
         assert part in text, part
     assert text.startswith("### positioning: az 12.3° · el -5.0° · 23.4 mm ✔")  # button held: big, first
-    app_state.update(device=type("S", (), dict(button=False, battery_pct=87.0, az_deg=11.0, el_deg=-4.5))())
+    # Released after the case: nothing says "insertion ... aligned", no raw reason code.
+    app_state.update(device=_Status(False), decision=_decision(phase="insertion", reason="button-released"))
+    _in_case(app_state, done=True)
     text = gui.status_markdown(app_state.snapshot(), app_state.params(), n_model_markers=9)
-    assert not text.startswith("###") and "button released" in text
+    assert text.startswith("### Procedure complete") and "button released" in text
+    assert "insertion" not in text and "aligned" not in text and "button-released" not in text
+    assert "steering button not held" in text
 
 
 def test_publisher_thread_runs_and_stops(control, app_state):
@@ -457,12 +753,12 @@ def test_publisher_thread_runs_and_stops(control, app_state):
 def test_rate_validation(viser_server, app_state):
     with pytest.raises(ValueError, match="rate_hz: expected 0 < rate_hz <= 30"):
         Viewer(viser_server, app_state, controls=False, rate_hz=60.0)
+    with pytest.raises(ValueError, match="mesh_hz: expected 0 < mesh_hz <= rate_hz"):
+        Viewer(viser_server, app_state, controls=False, rate_hz=10.0, mesh_hz=20.0)
 
 
 def test_tool_tracked_from_three_markers_draws_three(viser_server, app_parts):
     """point_indices holds -1 for a tool marker not seen: it must not draw the last point in its place."""
-    import dataclasses
-
     from app.runtime.state import SharedState, default_params
 
     r = app_parts.result
