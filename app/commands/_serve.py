@@ -34,7 +34,8 @@ def serve(
     try:
         session.start()
         if session.url:
-            info(f"{name}: open {session.url} in a browser (click the page once to enable sound)")
+            # The URL carries the session token: the control page and its websocket need it.
+            info(f"{name}: open {session.url} in a browser (tap the page once to enable sound)")
             print(json.dumps({"url": session.url, "observer_url": session.observer_url}), flush=True)
         if session.observer_url:
             info(f"{name}: observers: {session.observer_url}")

@@ -44,7 +44,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--width", type=positive_int, default=1280, help="simulated camera width (px)")
     parser.add_argument("--height", type=positive_int, default=720, help="simulated camera height (px)")
     parser.add_argument(
-        "--no-operator", action="store_true", help="no scripted operator: press the button yourself"
+        "--no-operator",
+        action="store_true",
+        help="no scripted operator: the GUI's 'Hold the guide's button' toggle and needle speed stand in for "
+        "the device's button and your hand",
+    )
+    start = parser.add_mutually_exclusive_group()
+    start.add_argument(
+        "--autostart",
+        action="store_true",
+        help="start the scripted operator with the server (headless runs always do); default: when the first "
+        "bedside page is live",
+    )
+    start.add_argument(
+        "--wait-for-start",
+        action="store_true",
+        help="start the scripted operator only on the page's Start button",
     )
     parser.add_argument(
         "--record", type=Path, default=None, metavar="FILE.mcap", help="record the session (MCAP)"
@@ -78,6 +93,9 @@ def run(args: argparse.Namespace) -> int:
         record=args.record,
         record_frames=args.record_frames,
         igtl_port=args.igtl_port,
+        operator_start="now"
+        if (args.autostart or args.headless)
+        else ("button" if args.wait_for_start else "page"),
     )
     info(f"demo: building the phantom (seed {args.seed}) and segmenting it ...")
     session = build_demo(

@@ -12,8 +12,18 @@ Threads (see docs/architecture.md):
   steering law and the cue logic, writes the device commands, and publishes an immutable snapshot;
 - device I/O: inside `device.link.HostLink` (reader + heartbeat);
 - viser: the bedside viewer and optional observer viewer, each with one publisher thread (`app.ui.viewer`);
+  the tracking thread never sends anything to a browser;
 - demo only: the device simulator (behind a real pty) and the scripted operator.
 One stop event ends them all; `stop()` tells the device to hold, closes the port and joins within ~1 s.
+
+The procedure (`app.ui.workflow`: check -> register -> align -> insert -> done) is stepped by the tracking
+thread and published in the snapshot, so every page shows the same step. In the demo the scripted operator
+starts at once (`operator_start="now"`, always when headless), when the first bedside page is live
+(`"page"`) or on the Start button (`"button"`); Pause holds it, Replay withdraws the needle to where it
+started and runs the case again. Without an operator (`build_demo(operator=False)`), the GUI's "Hold the
+button" toggle and needle-speed slider stand in for the device's button and the operator's hand.
+
+The control server admits only its own pages holding the session token (`app.ui.security`); `url` carries it.
 """
 
 from __future__ import annotations
@@ -34,6 +44,7 @@ import numpy as np
 
 from app.report import summary_stats
 from app.runtime.state import Params, SharedState
+from app.ui import workflow
 from app.ui.guidance import GuidanceConfig, GuidanceInput, GuidanceState
 from app.ui.guidance import step as guidance_step
 
@@ -54,6 +65,13 @@ class SessionOptions:
     record_frames: bool = False
     igtl_port: int | None = None
     igtl_host: str = "127.0.0.1"
+    operator_start: str = "page"  # demo: "now" | "page" (first bedside page live) | "button" (Start)
+
+    def __post_init__(self) -> None:
+        if self.operator_start not in ("now", "page", "button"):
+            raise ValueError(
+                f"operator_start: expected 'now', 'page' or 'button', got {self.operator_start!r}"
+            )
 
 
 class Session:
@@ -121,6 +139,16 @@ class Session:
         self.servers: list[Any] = []
         self.recorder = None
         self.igtl = None
+        self.token: str | None = None  # the control server's session token (set when the viewers start)
+        self.guards: list[Any] = []
+        # Who runs the case (app.ui.workflow.RunState); written by the tracking thread's request handler.
+        self._run: str = "manual" if operator is None else "waiting"
+        self._operator_thread_started = False
+        self._operator_finished = False
+        self._reset_requested = threading.Event()
+        self._truth: Any = None  # the latest frame's ground truth (demo): Replay withdraws the needle by it
+        self._start_depth_mm: float | None = None
+        self._withdraw_deadline = 0.0
         # Metrics (tracking thread writes; summary reads under the lock).
         self._mlock = threading.Lock()
         self._frame_times: deque[float] = deque(maxlen=90)
@@ -134,10 +162,19 @@ class Session:
 
     # -- lifecycle ----------------------------------------------------------------------------------------
     @property
-    def url(self) -> str | None:
+    def base_url(self) -> str | None:
+        """The control server's address without the token."""
         if not self.servers:
             return None
         return f"http://{_display_host(self.options.host)}:{self.servers[0].get_port()}"
+
+    @property
+    def url(self) -> str | None:
+        """The control page's address, with the session token (the only way in)."""
+        from app.ui.security import url_with_token
+
+        base = self.base_url
+        return None if base is None else url_with_token(base, self.token)
 
     @property
     def observer_url(self) -> str | None:
@@ -175,19 +212,37 @@ class Session:
             self._start_viewers()
         self._spawn(self._tracking_loop, "tracking")
         if self.operator is not None:
-            self._spawn(self._operator_loop, "operator")
+            # Headless, nobody can open a page: "page" means at once (an explicit "button" still waits for
+            # start_operator() or a "start" request, for scripted tests).
+            if self.options.operator_start == "now" or (
+                self.options.headless and self.options.operator_start == "page"
+            ):
+                self._run = "running"
+            self._spawn_operator()
         return self
+
+    def _spawn_operator(self) -> None:
+        if not self._operator_thread_started:
+            self._operator_thread_started = True
+            self._spawn(self._operator_loop, "operator")
 
     def start_operator(self, operator: Any = None) -> None:
         """Start the scripted operator now (e.g. once a browser is watching); demo sessions only."""
         if self.world is None or self.device_sim is None:
             raise ValueError("start_operator: the scripted operator needs the simulated room (build_demo)")
-        if self.operator is not None and any(th.name == "breastnav-operator" for th in self._threads):
+        if self._run in ("running", "paused", "withdrawing"):
             raise ValueError("start_operator: the operator is already running")
         from app.sim.operator import ScriptedOperator
 
-        self.operator = operator or ScriptedOperator()
-        self._spawn(self._operator_loop, "operator")
+        if operator is not None or self.operator is None:
+            self.operator = operator or ScriptedOperator()
+        self._run = "running"
+        self._spawn_operator()
+
+    @property
+    def run_state(self) -> str:
+        """Who runs the case now (app.ui.workflow.RunState)."""
+        return self._run
 
     def _spawn(self, fn, name: str) -> None:
         def guarded() -> None:
@@ -204,31 +259,52 @@ class Session:
         self._threads.append(th)
 
     def _start_viewers(self) -> None:
-        import viser
-
+        from app.ui.security import Guard, new_token, open_server
         from app.ui.viewer import Viewer
 
         if self.options.host not in ("127.0.0.1", "localhost", "::1"):
             log.warning("the control UI binds to %s: anyone who can reach it can steer", self.options.host)
-        # viser prints its banner to stdout whatever `verbose` says; stdout is for JSON results: send it to stderr.
-        with contextlib.redirect_stdout(sys.stderr):
-            server = viser.ViserServer(
-                host=self.options.host, port=self.options.port, label="breastnav", verbose=False
-            )
+        self.token = new_token()
+        demo = self.device_sim is not None
+        guard = Guard(host=self.options.host, token=self.token)
+        guard.on_refusal = lambda r: self.state.log_event(
+            "security", "refused", reason=r.reason, origin=r.origin
+        )
+        server = open_server(host=self.options.host, port=self.options.port, label="breastnav", guard=guard)
+        self.guards.append(guard)
         self.servers.append(server)
-        viewer = Viewer(server, self.state, controls=True, volume=self.volume)
+        viewer = Viewer(
+            server,
+            self.state,
+            controls=True,
+            volume=self.volume,
+            guidance=self.guidance_config,
+            min_confidence=self.steering_config.min_confidence,
+            demo="operator" if self.operator is not None else ("manual" if demo else None),
+            on_first_client=lambda: self.state.request("page-live", source="viewer"),
+        )
         viewer.start()
         self.viewers.append(viewer)
         if self.options.observe_port is not None:
-            with contextlib.redirect_stdout(sys.stderr):
-                obs = viser.ViserServer(
-                    host=self.options.observe_host,
-                    port=self.options.observe_port,
-                    label="breastnav observer",
-                    verbose=False,
-                )
+            oguard = Guard(host=self.options.observe_host, token=None)
+            oguard.on_refusal = guard.on_refusal
+            obs = open_server(
+                host=self.options.observe_host,
+                port=self.options.observe_port,
+                label="breastnav observer",
+                guard=oguard,
+            )
+            self.guards.append(oguard)
             self.servers.append(obs)
-            oview = Viewer(obs, self.state, controls=False, title="breastnav (observer)", volume=self.volume)
+            oview = Viewer(
+                obs,
+                self.state,
+                controls=False,
+                title="breastnav (observer)",
+                volume=self.volume,
+                guidance=self.guidance_config,
+                min_confidence=self.steering_config.min_confidence,
+            )
             oview.start()
             self.viewers.append(oview)
 
@@ -309,10 +385,15 @@ class Session:
         stop = self.state.stop_event
         sstate = SteeringState()
         gstate = GuidanceState()
+        pstate = workflow.ProcedureState(run=self._run)  # type: ignore[arg-type]
         last_params: Params | None = None
         while not stop.is_set():
             for action, kw in self.state.pop_requests():
                 self._handle_request(action, kw)
+            if self._reset_requested.is_set():  # Replay: a new case from the first step
+                self._reset_requested.clear()
+                sstate, gstate = SteeringState(), GuidanceState()
+                pstate = workflow.ProcedureState(run=self._run)  # type: ignore[arg-type]
             frame = self.source.read(timeout=0.5)
             if frame is None:
                 if getattr(self.source, "finished", False):
@@ -388,6 +469,10 @@ class Session:
             gstate, cues = guidance_step(gstate, ginp, self.guidance_config)
             for cue in cues:
                 self.state.add_cue(cue.kind, cue.text, cue.pitch_hz)
+            truth = (frame.truth or {}).get("world")
+            if truth is not None:
+                self._truth = truth
+            pstate = self._step_procedure(pstate, now, result, decision, inp, breast_ok, lesion, lesion_name)
             self._account(frame, result, decision, latency_ms, lesion)
             with self._mlock:
                 times = list(self._frame_times)
@@ -406,6 +491,7 @@ class Session:
                 dropped=int(getattr(self.source, "dropped", 0)),
                 images=(frame.left, frame.right),
                 extra={"lesion": lesion_name, "operator": self.operator.phase if self.operator else None},
+                procedure=pstate,
             )
             self._record_frame(frame, result, decision, status)
             if self.igtl is not None:
@@ -425,11 +511,152 @@ class Session:
         if truth is not None and self.evaluation is not None:
             self.evaluation.observe(result, truth, lesion)
 
+    def _step_procedure(
+        self, pstate, now, result, decision, inp, breast_ok, lesion, lesion_name
+    ) -> workflow.ProcedureState:
+        normal = along = None
+        if lesion is not None and result.tool is not None:
+            from app.ui.targeting import needle_axes
+
+            v = np.asarray(lesion.estimate_mm, float) - np.asarray(result.tool.tip_mm, float)
+            f = needle_axes(result.tool.axis)[0]
+            along = float(v @ f)
+            normal = float(np.linalg.norm(v - along * f))
+        distance = decision.distance_mm if math.isfinite(decision.distance_mm) else None
+        was_done = pstate.done
+        pstate = workflow.step(
+            pstate,
+            workflow.ProcedureInput(
+                t=now,
+                run=self._run,  # type: ignore[arg-type]
+                has_target=bool(self.state.model.lesions),
+                tool_visible=result.tool is not None,
+                breast_tracked=breast_ok,
+                link_up=inp.link_up or self.link is None,
+                button=inp.button,
+                phase=decision.phase,
+                aligned=decision.aligned,
+                distance_mm=distance,
+                normal_mm=normal,
+                along_mm=along,
+                lesion=lesion_name,
+                operator_done=self._operator_finished,
+                reach_mm=self.guidance_config.reach_mm,
+            ),
+        )
+        if pstate.t_start is not None and self._start_depth_mm is None and self._truth is not None:
+            self._start_depth_mm = float(self._truth.depth_mm)  # where Replay brings the needle back to
+        comp = pstate.completion
+        if comp is not None and not was_done:
+            self.state.log_event(
+                "procedure",
+                "complete",
+                distance_mm=comp.distance_mm,
+                normal_mm=comp.normal_mm,
+                along_mm=comp.along_mm,
+                duration_s=comp.duration_s,
+            )
+            if self.evaluation is not None:
+                self.evaluation.mark_final()  # the next frame's ground truth is the final one (no-op if set)
+            self.done.set()
+        if comp is not None and comp.truth_mm is None and self.evaluation is not None:
+            ev = self.evaluation.summary()
+            if ev.get("final_error_at") == "operator stopped" and ev.get("final_error_mm") is not None:
+                truth = {k: float(v) for k, v in ev["final_error_mm"].items()}
+                pstate = dataclasses.replace(pstate, completion=dataclasses.replace(comp, truth_mm=truth))
+        return pstate
+
     def _handle_request(self, action: str, kw: dict) -> None:
+        demo = self.world is not None and self.device_sim is not None
         if action == "resegment":
             self._spawn(lambda: self._resegment(kw.get("threshold")), "resegment")
+        elif action in ("start", "pause", "resume", "replay", "page-live") and self.operator is None:
+            if action == "replay" and demo:
+                self._begin_withdraw()
+            elif action != "page-live":
+                self.state.add_cue(
+                    "info", "No scripted operator in this session: hold the guide's button yourself"
+                )
+        elif action == "start":
+            proc = self.state.snapshot().procedure
+            if self._operator_finished or (proc is not None and proc.done):
+                self._begin_withdraw()  # Start after the end of a case: the same as Replay
+            elif self._run in ("waiting", "paused"):
+                self._run = "running"
+        elif action == "page-live":
+            if (
+                self.options.operator_start == "page"
+                and self._run == "waiting"
+                and not self._operator_finished
+            ):
+                self._run = "running"
+        elif action == "pause":
+            if self._run == "running":
+                self._run = "paused"
+        elif action == "resume":
+            if self._run == "paused":
+                self._run = "running"
+        elif action == "replay":
+            if demo:
+                self._begin_withdraw()
+        elif action == "button":
+            if not demo:
+                log.warning("button request ignored: no simulated device (the real button is on the device)")
+            elif self.operator is not None:
+                self.state.add_cue(
+                    "info", "The scripted operator holds the button in this demo (--no-operator)"
+                )
+            else:
+                (self.device_sim.press if kw.get("held") else self.device_sim.release)()
+        elif action == "needle_speed":
+            speed = float(kw.get("mm_s", 0.0))
+            if demo and self.operator is None and math.isfinite(speed):
+                self.world.set_insertion_speed(speed)
         else:
             log.warning("unknown request %r ignored", action)
+
+    def _begin_withdraw(self) -> None:
+        """Replay: release the button and pull the needle back to where the case started, then start again."""
+        if self.world is None or self.device_sim is None:
+            return
+        self.device_sim.release()
+        self._withdraw_deadline = time.monotonic() + 30.0
+        self._run = "withdrawing"
+        if self.operator is None:
+            self._spawn(self._withdraw_loop, "withdraw")
+
+    def _withdraw_step(self) -> bool:
+        """One step of Replay's withdrawal (speed set on the world); True once the needle is back."""
+        truth = self._truth
+        back = (
+            truth is None
+            or self._start_depth_mm is None
+            or float(truth.depth_mm) <= self._start_depth_mm + 0.5
+            or time.monotonic() > self._withdraw_deadline
+        )
+        self.world.set_insertion_speed(0.0 if back else -20.0)
+        return back
+
+    def _restart_case(self) -> None:
+        from app.sim.operator import OperatorConfig, ScriptedOperator
+
+        if self.operator is not None:
+            self.operator = ScriptedOperator(getattr(self.operator, "config", OperatorConfig()))
+        if self.evaluation is not None:
+            self.evaluation = type(self.evaluation)()
+        self._operator_finished = False
+        self.done.clear()
+        self._run = "running" if self.operator is not None else "manual"
+        self._reset_requested.set()
+        self.state.log_event("procedure", "replay")
+
+    def _withdraw_loop(self) -> None:
+        """Replay without a scripted operator: withdraw, then a new case (the user holds the button again)."""
+        stop = self.state.stop_event
+        while not stop.wait(1 / 30):
+            if self._withdraw_step():
+                self._restart_case()
+                return
 
     def _resegment(self, threshold: float | None) -> None:
         if self.volume is None:
@@ -465,11 +692,30 @@ class Session:
 
     # -- the scripted operator (demo) ---------------------------------------------------------------------
     def _operator_loop(self) -> None:
+        """The scripted operator on its own clock: it waits (Start / first page), pauses, and after Replay's
+        withdrawal runs a new case."""
         stop = self.state.stop_event
         pressed = False
+        clock = 0.0
+        last = time.monotonic()
         while not stop.wait(1 / 30):
-            t = self.elapsed()
-            action = self.operator.act(t, self.state.snapshot(), time.monotonic())
+            now = time.monotonic()
+            dt, last = now - last, now
+            run = self._run
+            if run == "withdrawing":
+                if pressed:
+                    self.device_sim.release()
+                    pressed = False
+                if self._withdraw_step():
+                    clock = 0.0
+                    self._restart_case()
+                continue
+            if run != "running" or self._operator_finished:
+                if run == "paused":
+                    self.world.set_insertion_speed(0.0)
+                continue
+            clock += dt
+            action = self.operator.act(clock, self.state.snapshot(), now)
             if action.button != pressed:
                 (self.device_sim.press if action.button else self.device_sim.release)()
                 pressed = action.button
@@ -482,8 +728,8 @@ class Session:
                 if self.evaluation is not None:
                     self.evaluation.mark_final()  # the next frame's ground truth gives the final error
             if action.phase == "done":
+                self._operator_finished = True
                 self.done.set()
-                break
 
     # -- recording --------------------------------------------------------------------------------------
     def _record(self, topic: str, t: float, payload: dict) -> None:
@@ -549,7 +795,11 @@ class Session:
         out.update(
             self.evaluation.summary()
             if self.evaluation is not None
-            else {"labelling_correct_fraction": None, "lesion_estimate_error_mm": None, "final_error_mm": None}
+            else {
+                "labelling_correct_fraction": None,
+                "lesion_estimate_error_mm": None,
+                "final_error_mm": None,
+            }
         )
         return out
 

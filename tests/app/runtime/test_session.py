@@ -223,3 +223,86 @@ def test_resegment_from_the_ui_replaces_the_model_and_keeps_marker_numbers():
         assert session.state.snapshot().frames > frames and session.error is None
     finally:
         session.stop()
+
+
+def _wait_for(predicate, timeout: float, what: str) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+def test_the_operator_waits_for_start_pauses_and_replays():
+    """Start / Pause / Replay as the bedside page's buttons send them (state requests)."""
+    session = build_demo(seed=1, options=SessionOptions(headless=True, operator_start="button"))
+    session.start()
+    state = session.state
+    try:
+        _wait_for(
+            lambda: (state.snapshot().procedure or type("P", (), {"step": ""})).step == "align", 30, "align"
+        )
+        session.run_for(1.0)
+        assert session.run_state == "waiting" and session._operator_phases == []
+        assert session._sent_set == 0  # nobody pressed the button
+        assert state.snapshot().procedure.note == "Ready: press Start to begin"
+        state.request("start", source="test")
+        _wait_for(lambda: "inserting" in session._operator_phases, 60, "the operator to insert")
+        state.request("pause", source="test")
+        _wait_for(lambda: session.run_state == "paused", 10, "pause")
+        session.run_for(0.3)
+        depth = session._truth.depth_mm
+        session.run_for(1.0)
+        assert abs(session._truth.depth_mm - depth) < 0.5  # held where it was (tremor aside)
+        assert state.snapshot().procedure.note.startswith("Paused")
+        state.request("resume", source="test")
+        assert session.done.wait(60), session._operator_phases
+        _wait_for(lambda: state.snapshot().procedure.completion is not None, 10, "the completion")
+        comp = state.snapshot().procedure.completion
+        assert comp.duration_s > 3.0 and state.snapshot().procedure.step == "done"
+        _wait_for(
+            lambda: state.snapshot().procedure.completion.truth_mm is not None, 10, "the truth on the card"
+        )
+        first = session.summary()["final_error_mm"]
+        assert state.snapshot().procedure.completion.truth_mm["norm"] == pytest.approx(first["norm"])
+        start_depth = session._start_depth_mm
+        state.request("replay", source="test")
+        _wait_for(lambda: session.run_state == "withdrawing", 10, "the withdrawal")
+        _wait_for(lambda: session.run_state == "running", 30, "the needle back at the start")
+        assert session._truth.depth_mm < start_depth + 1.5
+        _wait_for(lambda: state.snapshot().procedure.completion is None, 10, "a new case")
+        assert not session.done.is_set()
+        assert session.done.wait(90), "the replayed case did not finish"
+        _wait_for(lambda: state.snapshot().procedure.completion is not None, 10, "the second completion")
+        assert [e.kind for e in state.events_since(0) if e.source == "procedure"] == [
+            "complete",
+            "replay",
+            "complete",
+        ]
+    finally:
+        session.stop()
+    assert session.error is None
+
+
+def test_without_the_operator_the_gui_holds_the_button_and_pushes_the_needle():
+    session = build_demo(seed=2, options=SessionOptions(headless=True), operator=False)
+    session.start()
+    state = session.state
+    try:
+        _wait_for(lambda: session._truth is not None, 30, "the first frame")
+        assert session.run_state == "manual"
+        state.request("button", source="test", held=True)
+        _wait_for(
+            lambda: session.link.status() is not None and session.link.status().button, 10, "the button"
+        )
+        depth = session._truth.depth_mm
+        state.request("needle_speed", source="test", mm_s=4.0)
+        _wait_for(lambda: session._truth.depth_mm > depth + 2.0, 10, "the needle to advance")
+        state.request("needle_speed", source="test", mm_s=0.0)
+        state.request("button", source="test", held=False)
+        _wait_for(lambda: not session.link.status().button, 10, "the release")
+        assert state.snapshot().procedure.t_start is not None  # the case started with the first press
+    finally:
+        session.stop()
+    assert session.error is None
