@@ -10,8 +10,9 @@ behind a pty, the scripted operator doing a procedure):
   and each page's longest main-thread stall (the gap between two animation frames, measured in the page).
   Pages rendering WebGL in software share this machine's cores with tracking, so on a small machine this is
   a pessimistic number; a bedside PC renders on its GPU.
-- `websocket`: 0 and 4 websocket clients that speak viser's protocol and discard what they receive: the
-  server-side cost of observers alone, without the browsers' rendering.
+- `websocket`: one websocket client on the control port and 0 or 4 on the observer port, speaking viser's
+  protocol and counting what they receive (messages and kB per second: what a page has to parse), without
+  the browsers' rendering.
 """
 
 from __future__ import annotations
@@ -56,6 +57,59 @@ STALL_PROBE_JS = """() => {
 }"""
 
 
+def _thread_cpu_s() -> dict[str, float]:
+    """CPU seconds used so far by each thread of this process, by thread name (Linux /proc; {} elsewhere).
+    The viser server threads (unnamed) are "viser", the callback pools "callbacks"."""
+    names = {t.native_id: t.name for t in threading.enumerate()}
+    out: dict[str, float] = {}
+    try:
+        tick = os.sysconf("SC_CLK_TCK")
+        tids = os.listdir("/proc/self/task")
+    except (OSError, ValueError, AttributeError):
+        return out
+    for tid in tids:
+        try:
+            with open(f"/proc/self/task/{tid}/stat", encoding="ascii") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        name = names.get(int(tid), "other")
+        if name.startswith("ThreadPoolExecutor"):
+            name = "callbacks"
+        elif name.startswith("Thread-"):
+            name = "viser"
+        out[name] = out.get(name, 0.0) + (int(fields[11]) + int(fields[12])) / tick
+    return out
+
+
+def _renice_children(niceness: int) -> int:
+    """Lower the CPU priority of every process this one started (the browser and its renderers) to
+    `niceness`; returns how many were changed. Linux /proc only (0 elsewhere)."""
+    try:
+        pids = [int(p) for p in os.listdir("/proc") if p.isdigit()]
+    except OSError:
+        return 0
+    parent: dict[int, int] = {}
+    for pid in pids:
+        try:
+            with open(f"/proc/{pid}/stat", encoding="ascii", errors="replace") as f:
+                parent[pid] = int(f.read().rsplit(")", 1)[1].split()[1])
+        except (OSError, IndexError, ValueError):
+            continue
+    mine, frontier = set(), {os.getpid()}
+    while frontier:
+        frontier = {p for p, pp in parent.items() if pp in frontier and p not in mine}
+        mine |= frontier
+    changed = 0
+    for pid in mine:
+        try:
+            os.setpriority(os.PRIO_PROCESS, pid, niceness)
+            changed += 1
+        except OSError:
+            continue
+    return changed
+
+
 def _load() -> str:
     try:
         return " ".join(f"{x:.2f}" for x in os.getloadavg())
@@ -63,8 +117,9 @@ def _load() -> str:
         return "unknown"
 
 
-def _with_pages(n_pages: int, seconds: float, seed: int) -> dict:
-    """The demo with `n_pages` Chromium pages attached; the scripted operator starts once they are live."""
+def _with_pages(n_pages: int, seconds: float, seed: int, *, browser_nice: int = 0) -> dict:
+    """The demo with `n_pages` Chromium pages attached; the scripted operator starts once they are live.
+    `browser_nice` > 0 runs the browser at that lower CPU priority (the display yields to the navigation)."""
     session = build_demo(seed=seed, options=SessionOptions(port=0, observe_port=0), operator=False)
     session.start()
     pages: list = []
@@ -88,9 +143,12 @@ def _with_pages(n_pages: int, seconds: float, seed: int) -> dict:
                 pages.append(page)
             for page in pages:
                 page.evaluate(STALL_PROBE_JS)
+            if browser_nice:
+                _renice_children(browser_nice)
         session.run_for(2.0)  # settle: the pages have drawn their first frames
         stats0 = session.link.stats()
         snap0 = session.state.snapshot()
+        cpu0 = _thread_cpu_s()
         dropped0, t0 = int(session.source.dropped), time.monotonic()
         if hasattr(session, "start_operator"):
             session.start_operator()
@@ -103,12 +161,18 @@ def _with_pages(n_pages: int, seconds: float, seed: int) -> dict:
         elapsed = time.monotonic() - t0
         snap1 = session.state.snapshot()
         stats1 = session.link.stats()
+        cpu1 = _thread_cpu_s()
         stalls = []
         for page in pages:
-            probe = page.evaluate("() => window.__bnStall")
+            # The gap still open at the end counts too (a page blocked until now has drawn no frame since).
+            probe = page.evaluate(
+                "() => { const s = window.__bnStall;"
+                " return {max: Math.max(s.max, performance.now() - s.last), n: s.n, over250: s.over250}; }"
+            )
             stalls.append({"max_ms": probe["max"], "over_250ms": probe["over250"], "frames": probe["n"]})
         out = {
             "pages": n_pages,
+            "browser_nice": browser_nice,
             "tracking_rate_hz": (snap1.frames - snap0.frames) / elapsed,
             "frames_dropped": int(session.source.dropped) - dropped0,
             "frames_processed": snap1.frames - snap0.frames,
@@ -116,6 +180,12 @@ def _with_pages(n_pages: int, seconds: float, seed: int) -> dict:
             "link_write_errors": stats1.write_errors - stats0.write_errors,
             "link_last_error": stats1.last_error,
             "page_stalls": stalls,
+            # Where this process spent its CPU in the window (s): tracking vs publishing vs viser's sending.
+            "server_cpu_s": {
+                k: round(v - cpu0.get(k, 0.0), 2)
+                for k, v in sorted(cpu1.items())
+                if v - cpu0.get(k, 0.0) >= 0.05
+            },
             "seconds": elapsed,
             "error": session.error,
         }
@@ -133,46 +203,87 @@ def _with_pages(n_pages: int, seconds: float, seed: int) -> dict:
     return out
 
 
-def _observer(url: str, stop: threading.Event, counts: list[int], k: int) -> None:
+def _client(url: str, origin: str | None, stop: threading.Event, window: threading.Event, out: dict) -> None:
+    """A websocket client speaking viser's protocol that counts what it receives while `window` is set."""
     from websockets.sync.client import connect
 
-    with connect(url, subprotocols=[f"viser-v{viser.__version__}"], max_size=None, open_timeout=20) as ws:
+    headers = {} if origin is None else {"Origin": origin}
+    with connect(
+        url,
+        subprotocols=[f"viser-v{viser.__version__}"],
+        max_size=None,
+        open_timeout=20,
+        additional_headers=headers,
+    ) as ws:
         while not stop.is_set():
             try:
-                ws.recv(timeout=0.5)
-                counts[k] += 1
+                data = ws.recv(timeout=0.5)
             except TimeoutError:
                 continue
+            if window.is_set():
+                out["messages"] += 1
+                out["bytes"] += len(data)
 
 
 def _with_websockets(n_observers: int, seconds: float, seed: int) -> dict:
+    """The demo (scripted operator running) with one websocket client on the control port and `n_observers`
+    on the observer port: what each receives per second is what a page must parse."""
     session = build_demo(seed=seed, options=SessionOptions(port=0, observe_port=0), operator=False)
     session.start()
-    stop = threading.Event()
-    counts = [0] * n_observers
+    stop, window = threading.Event(), threading.Event()
+    token = getattr(session, "token", None)
+    base = getattr(session, "base_url", None) or session.url
+    clients = [
+        (
+            f"{base.replace('http://', 'ws://')}/?token={token}"
+            if token
+            else base.replace("http://", "ws://"),
+            base,
+        )
+    ]
+    clients += [(session.observer_url.replace("http://", "ws://"), None)] * n_observers
+    counts = [{"messages": 0, "bytes": 0} for _ in clients]
     threads = []
     try:
-        ws_url = session.observer_url.replace("http://", "ws://")
-        for k in range(n_observers):
-            th = threading.Thread(target=_observer, args=(ws_url, stop, counts, k), daemon=True)
+        for (url, origin), out in zip(clients, counts, strict=True):
+            th = threading.Thread(target=_client, args=(url, origin, stop, window, out), daemon=True)
             th.start()
             threads.append(th)
         session.run_for(2.0)  # connect and settle
+        session.start_operator()
+        window.set()
         f0, t0 = session.state.snapshot().frames, time.monotonic()
         session.run_for(seconds)
-        frames = session.state.snapshot().frames - f0
-        rate = frames / (time.monotonic() - t0)
+        window.clear()
+        elapsed = time.monotonic() - t0
+        rate = (session.state.snapshot().frames - f0) / elapsed
     finally:
         stop.set()
         for th in threads:
             th.join(2.0)
         session.stop()
-    return {"observers": n_observers, "tracking_rate_hz": rate, "messages_per_observer": counts}
+    per_s = [
+        {"messages_per_s": c["messages"] / elapsed, "kbytes_per_s": c["bytes"] / elapsed / 1e3}
+        for c in counts
+    ]
+    return {
+        "observers": n_observers,
+        "tracking_rate_hz": rate,
+        "control_client": per_s[0],
+        "observer_clients": per_s[1:],
+    }
 
 
 def run(*, repeats: int, seed: int, seconds: float = 15.0, page_counts: tuple[int, ...] = (0, 1, 4)) -> dict:
     load_before = _load()
-    pages = [_with_pages(n, seconds, seed) for n in page_counts]
+    if shutil.which("chromium") or shutil.which("chromium-browser"):
+        pages = [_with_pages(n, seconds, seed) for n in page_counts]
+        # The same with the browser at a lower CPU priority than breastnav: how a bedside PC that renders in
+        # software keeps tracking at the camera's rate (the display lags instead of the navigation).
+        niced = [_with_pages(n, seconds, seed, browser_nice=10) for n in page_counts if n > 0]
+    else:  # the websocket part still runs; say why the pages are missing
+        pages, niced = [_with_pages(0, seconds, seed)], []
+        pages[0]["note"] = "chromium not installed: only 0 pages measured (apt-get install chromium)"
     base = _with_websockets(0, 8.0, seed)
     loaded = _with_websockets(4, 8.0, seed)
     return {
@@ -180,13 +291,14 @@ def run(*, repeats: int, seed: int, seconds: float = 15.0, page_counts: tuple[in
             "load_average_before": load_before,
             "load_average_after": _load(),
             "chromium_pages": {
-                str(p["pages"]): {
+                (str(p["pages"]) + (f"_browser_nice_{p['browser_nice']}" if p["browser_nice"] else "")): {
                     k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in p.items()
                 }
-                for p in pages
+                for p in pages + niced
             },
             "tracking_rate_hz_no_observers": base["tracking_rate_hz"],
             "tracking_rate_hz_4_websocket_observers": loaded["tracking_rate_hz"],
-            "messages_received_per_observer": loaded["messages_per_observer"],
+            "received_by_the_control_client": loaded["control_client"],
+            "received_by_each_websocket_observer": loaded["observer_clients"],
         }
     }

@@ -617,7 +617,7 @@ class Session:
 
     def _begin_withdraw(self) -> None:
         """Replay: release the button and pull the needle back to where the case started, then start again."""
-        if self.world is None or self.device_sim is None:
+        if self.world is None or self.device_sim is None or self._run == "withdrawing":
             return
         self.device_sim.release()
         self._withdraw_deadline = time.monotonic() + 30.0

@@ -54,16 +54,24 @@ def needle_plane(axis_mri: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def sample_plane(
-    volume: Any, centre_mm: np.ndarray, right: np.ndarray, up: np.ndarray, *, field_mm: float, px: int
+    volume: Any,
+    centre_mm: np.ndarray,
+    right: np.ndarray,
+    up: np.ndarray,
+    *,
+    field_mm: float,
+    px: int,
+    outside: float | None = None,
 ) -> np.ndarray:
     """(px, px) float intensities of the plane through `centre_mm` spanned by unit `right` and `up` (RAS),
-    row 0 at the top (+up); outside the scan: the volume's minimum."""
+    row 0 at the top (+up); outside the scan: `outside` (default the volume's minimum)."""
     s = (np.arange(px) + 0.5) / px * field_mm - field_mm / 2
     uu, vv = np.meshgrid(s, -s)  # columns: right, rows: up (top row = +field/2)
     pts = np.asarray(centre_mm, float) + uu[..., None] * np.asarray(right) + vv[..., None] * np.asarray(up)
     ijk = volume.mm_to_voxel(pts.reshape(-1, 3))
     data = np.asarray(volume.data)
-    out = ndimage.map_coordinates(data, ijk.T, order=1, mode="constant", cval=float(data.min()))
+    cval = float(data.min()) if outside is None else float(outside)
+    out = ndimage.map_coordinates(data, ijk.T, order=1, mode="constant", cval=cval)
     return out.reshape(px, px)
 
 
@@ -99,12 +107,36 @@ def plane_image(
     path_mm: float = 60.0,
     px: int = PANEL_PX,
     field_mm: float = FIELD_MM,
+    cache: dict | None = None,
 ) -> np.ndarray:
     """One plane as (px, px, 3) uint8 RGB with the lesions (circles where the plane cuts them) and the needle
-    (its projection onto the plane: shaft solid, `path_mm` ahead of the tip dashed, tip a dot) drawn in."""
-    sl = sample_plane(volume, centre_mm, right, up, field_mm=field_mm, px=px)
-    lo, hi = window
-    g = np.clip((sl - lo) / (hi - lo) * 255.0, 0, 255).astype(np.uint8)
+    (its projection onto the plane: shaft solid, `path_mm` ahead of the tip dashed, tip a dot) drawn in.
+    `cache` (a dict the caller keeps) holds the grey planes already sampled: a plane through the lesion is
+    sampled once, and only the drawing is redone when the needle moves."""
+    key = (
+        name,
+        tuple(np.round(np.asarray(centre_mm, float), 3)),
+        tuple(np.round(right, 6)),
+        tuple(np.round(up, 6)),
+        float(field_mm),
+        int(px),
+        tuple(window),
+    )
+    g = None if cache is None else cache.get(key)
+    if g is None:
+        outside = None
+        if cache is not None:
+            if "outside" not in cache:
+                cache["outside"] = float(np.asarray(volume.data).min())
+            outside = cache["outside"]
+        sl = sample_plane(volume, centre_mm, right, up, field_mm=field_mm, px=px, outside=outside)
+        lo, hi = window
+        g = np.clip((sl - lo) / (hi - lo) * 255.0, 0, 255).astype(np.uint8)
+        if cache is not None:
+            if len(cache) > 16:  # the needle reslice changes as the needle moves: keep the cache small
+                cache.clear()
+                cache["outside"] = outside
+            cache[key] = g
     rgb = cv2.cvtColor(g, cv2.COLOR_GRAY2RGB)
     centre = np.asarray(centre_mm, float)
     scale = px / field_mm
@@ -142,6 +174,7 @@ def mri_views(
     window: tuple[float, float],
     px: int = PANEL_PX,
     field_mm: float = FIELD_MM,
+    cache: dict | None = None,
 ) -> np.ndarray:
     """The four planes as one (2 px, 2 px, 3) uint8 image: axial | coronal / sagittal | along the needle.
 
@@ -151,6 +184,7 @@ def mri_views(
         needle_mri: (hub, tip) of the needle in MRI mm, or None (no tool, or no registration).
         lesions_mri: (centre (3,), radius mm) of every lesion.
         window: display intensity window (`intensity_window`).
+        cache: a dict kept by the caller across calls (see `plane_image`).
     """
     lesion = np.asarray(lesion_mri, float)
     tiles = []
@@ -167,6 +201,7 @@ def mri_views(
                 lesions_mri=lesions_mri,
                 px=px,
                 field_mm=field_mm,
+                cache=cache,
             )
         )
     if needle_mri is not None:
@@ -190,6 +225,7 @@ def mri_views(
                 lesions_mri=lesions_mri,
                 px=px,
                 field_mm=span,
+                cache=cache,
             )
         )
     else:

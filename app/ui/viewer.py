@@ -90,6 +90,7 @@ class Viewer:
         self.on_first_client = on_first_client
         self._window = slices.intensity_window(volume) if volume is not None else None
         self._slice_key: Any = _UNSET
+        self._slice_cache: dict = {}
         self.failed = threading.Event()
         self.error: BaseException | None = None
         self.publishes = 0
@@ -291,7 +292,7 @@ class Viewer:
         self._slice_key = key
         lesions = [(les.centroid_mm, scene.lesion_radius_mm(les.volume_mm3)) for les in model.lesions]
         self.gui.mri_views.image = slices.mri_views(
-            self.volume, target.centroid_mm, needle, lesions, window=self._window
+            self.volume, target.centroid_mm, needle, lesions, window=self._window, cache=self._slice_cache
         )
         self.sent["slices"] += 1
 
