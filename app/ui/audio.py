@@ -2,12 +2,17 @@
 
 Why in the page: a beep played when its message arrives keeps the rhythm only while the page's main thread
 is free; a page busy drawing (software WebGL, a slow PC) got its messages late and played them in bursts, and
-the quickening rhythm, the point of the proximity cue, was lost. So the server sends the beep *plan* (on or
-off, interval, pitch, volume; `beep_plan`) a few times a second, and the page schedules beeps on its
-AudioContext timeline up to `LOOKAHEAD_S` ahead. The audio thread plays them on time whatever the main
-thread does; a new plan cancels the beeps not yet started and continues the rhythm from the last one played.
-Beeps are scheduled no further than `HOLD_S` past the newest plan: a page that hears nothing new falls silent
-instead of beeping stale news. Nothing is ever replayed: the plan has no history.
+the quickening rhythm, the point of the proximity cue, was lost. So the server sends the beep *plan*
+(`beep_plan`: on or off, the latest tip-to-lesion distance and how fast it is closing, the distance -> rate and
+pitch mapping, volume) a few times a second, and the page schedules beeps on its AudioContext timeline up to
+`LOOKAHEAD_S` ahead, each beep's interval from the distance extrapolated to its time (no nearer than the
+mapping's nearest distance), so the rhythm keeps quickening while the page is blocked. The audio thread plays
+them on time whatever the main thread does; a new plan cancels the beeps not yet started and continues the
+rhythm from the last one played. The page's mapping is the same closed form as `app.ui.guidance`
+(`beep_interval_s`, `beep_pitch_hz`); the browser tests compare the two.
+Beeps are scheduled no further than `HOLD_S` past the newest plan (the viewer repeats an unchanged plan every
+`KEEPALIVE_S`, so a page blocked at any moment still has `LOOKAHEAD_S` of beeps queued): a page that hears
+nothing new for `HOLD_S` falls silent instead of beeping stale news. Nothing is ever replayed: the plan has no history.
 
 Spoken cues (aligned, target reached, warnings) are still messages (`cue_js`); a cue that arrives late (the
 page was blocked) is shown but not spoken, and a newer one cuts an older one off.
@@ -37,8 +42,10 @@ from viser import _messages
 from app.ui.guidance import GuidanceConfig, beep_interval_s, beep_pitch_hz
 
 BEEP_MS = 90.0  # beep duration
-LOOKAHEAD_S = 1.5  # how far ahead the page schedules beeps
-HOLD_S = 1.6  # beeps stop this long after the newest plan (the server sends plans at >= 2 Hz)
+LOOKAHEAD_S = 3.0  # how far ahead the page schedules beeps (the issue saw pages blocked for 2-2.7 s)
+HOLD_S = 3.0  # beeps stop this long after the newest plan (the viewer sends one at least every KEEPALIVE_S)
+CLOSING_WINDOW_S = 0.6  # the closing speed is fitted over this much distance history
+KEEPALIVE_S = 0.5  # an unchanged plan is sent again this often: a blocked page stays covered for LOOKAHEAD_S
 STALE_CUE_S = 2.0  # a spoken cue that arrives later than this is shown, not spoken
 
 AUDIO_JS = r"""
@@ -95,7 +102,21 @@ AUDIO_JS = r"""
   // A click that came before this code did still counts (sticky activation): no second tap needed.
   if (navigator.userActivation && navigator.userActivation.hasBeenActive) { A.enable(); }
 
-  function audible(p) { return p && p.on && !p.muted && p.volume > 0 && p.interval_s > 0; }
+  function audible(p) { return p && p.on && !p.muted && p.volume > 0 && p.distance_mm !== null; }
+  // The distance -> interval and pitch mapping of app.ui.guidance (same closed form; the tests compare them).
+  function closeness(d, m) {
+    d = Math.min(Math.max(d, m.near_mm), m.far_mm);
+    return Math.log(m.far_mm / d) / Math.log(m.far_mm / m.near_mm);
+  }
+  A.intervalAt = function (d, m) {
+    return m.slowest_interval_s * Math.pow(m.fastest_interval_s / m.slowest_interval_s, closeness(d, m));
+  };
+  A.pitchAt = function (d, m) { return m.low_pitch_hz * Math.pow(m.high_pitch_hz / m.low_pitch_hz, closeness(d, m)); };
+  // The distance at audio time t, extrapolated from the newest plan at its closing speed (never past near_mm).
+  A.distanceAt = function (t) {
+    var p = A.plan;
+    return Math.max(p.mapping.near_mm, p.distance_mm - Math.max(0, p.closing_mm_s) * Math.max(0, t - A.planD0t));
+  };
   function cancelFuture() {
     var now = A.ctx ? A.ctx.currentTime : 0, keep = [];
     A.queue.forEach(function (b) {
@@ -106,18 +127,18 @@ AUDIO_JS = r"""
     });
     A.queue = keep;
   }
-  function schedule(t) {
+  function schedule(t, interval, pitch) {
     var p = A.plan, ctx = A.ctx, osc = ctx.createOscillator(), g = ctx.createGain();
-    osc.type = "sine"; osc.frequency.value = p.pitch_hz;
+    osc.type = "sine"; osc.frequency.value = pitch;
     g.gain.setValueAtTime(0.0001, t);
     g.gain.exponentialRampToValueAtTime(Math.max(0.0002, p.volume), t + 0.01);
     g.gain.exponentialRampToValueAtTime(0.0001, t + BEEP_S);
     osc.connect(g); g.connect(A.master);
     osc.start(t); osc.stop(t + BEEP_S + 0.02);
-    var entry = {t: t, interval_s: p.interval_s, pitch_hz: p.pitch_hz, cancelled: false};
+    var entry = {t: t, interval_s: interval, pitch_hz: pitch, cancelled: false};
     A.scheduled.push(entry); if (A.scheduled.length > 5000) { A.scheduled.shift(); }
     A.queue.push({t: t, osc: osc, entry: entry});
-    bn.log.push({kind: "beep", t_audio: t, pitch_hz: p.pitch_hz, interval_s: p.interval_s, played: true,
+    bn.log.push({kind: "beep", t_audio: t, pitch_hz: pitch, interval_s: interval, played: true,
                  unlocked: true, muted: false, t_browser: Date.now()});
     if (bn.log.length > 500) { bn.log.shift(); }
   }
@@ -128,16 +149,21 @@ AUDIO_JS = r"""
     var p = A.plan;
     if (!audible(p)) { return; }
     var horizon = Math.min(now + LOOKAHEAD, A.planAt + HOLD);
-    var last = A.queue.length ? A.queue[A.queue.length - 1].t : null;  // the rhythm goes on from the last beep
-    var next = last === null ? now + LEAD : Math.max(last + p.interval_s, now + LEAD);
-    while (next <= horizon) { schedule(next); next += p.interval_s; }
+    var last = A.queue.length ? A.queue[A.queue.length - 1] : null;  // the rhythm goes on from the last beep
+    var next = last === null ? now + LEAD : Math.max(last.t + A.intervalAt(A.distanceAt(last.t), p.mapping), now + LEAD);
+    while (next <= horizon) {
+      var d = A.distanceAt(next), interval = A.intervalAt(d, p.mapping);
+      schedule(next, interval, A.pitchAt(d, p.mapping));
+      next += interval;
+    }
   }
-  A.setPlan = function (p) {
-    var prev = A.plan;
+  A.setPlan = function (p, lateS) {
+    var prev = A.plan, now = A.ctx ? A.ctx.currentTime : 0;
     A.plan = p;
-    A.planAt = A.ctx ? A.ctx.currentTime : 0;
-    var same = prev && audible(prev) === audible(p) && Math.abs(prev.interval_s - p.interval_s) < 0.005 &&
-      Math.abs(prev.pitch_hz - p.pitch_hz) < 1 && prev.volume === p.volume;
+    A.planAt = now;
+    A.planD0t = now - Math.max(0, lateS || 0);  // the audio time the plan's distance was measured at
+    var same = prev && audible(prev) === audible(p) && prev.distance_mm === p.distance_mm &&
+      prev.closing_mm_s === p.closing_mm_s && prev.volume === p.volume;
     if (!same && A.ctx) { cancelFuture(); }
     pump();
   };
@@ -182,17 +208,51 @@ def audio_js() -> str:
     )
 
 
-def beep_plan(snapshot: Any, params: Any, config: GuidanceConfig, *, done: bool = False) -> dict[str, Any]:
+class ClosingSpeed:
+    """How fast the tip-to-lesion distance is shrinking (mm/s, >= 0): a least-squares line through the
+    distances of the last `window_s` seconds. A receding or stalled needle gives 0."""
+
+    def __init__(self, window_s: float = CLOSING_WINDOW_S) -> None:
+        if not (math.isfinite(window_s) and window_s > 0):
+            raise ValueError(f"window_s: expected > 0 s, got {window_s!r}")
+        self.window_s = float(window_s)
+        self._samples: list[tuple[float, float]] = []
+
+    def update(self, t: float, distance_mm: float | None) -> float:
+        """Add the distance at time `t` (s; None or NaN: no tool or lesion, history cleared); returns mm/s."""
+        if distance_mm is None or not math.isfinite(distance_mm):
+            self._samples.clear()
+            return 0.0
+        if not self._samples or t > self._samples[-1][0]:
+            self._samples.append((float(t), float(distance_mm)))
+        self._samples = [s for s in self._samples if s[0] >= t - self.window_s]
+        if len(self._samples) < 3:
+            return 0.0
+        ts = [s[0] for s in self._samples]
+        ds = [s[1] for s in self._samples]
+        tm, dm = sum(ts) / len(ts), sum(ds) / len(ds)
+        var = sum((x - tm) ** 2 for x in ts)
+        if var <= 0:
+            return 0.0
+        slope = sum((x - tm) * (y - dm) for x, y in zip(ts, ds, strict=True)) / var
+        return max(0.0, min(50.0, -slope))
+
+
+def beep_plan(
+    snapshot: Any, params: Any, config: GuidanceConfig, *, done: bool = False, closing_mm_s: float = 0.0
+) -> dict[str, Any]:
     """The beep plan for this snapshot: beeping while the button is held in the insertion phase, until the
-    target is reached; interval and pitch from the tip-to-lesion distance (`app.ui.guidance`).
+    target is reached. The page turns the distance (extrapolated at `closing_mm_s`) into interval and pitch
+    with `mapping` (the guidance's; `interval_s` and `pitch_hz` are the values at the distance as sent).
 
     Args:
         snapshot: app.runtime.state.Snapshot (decision, device).
         params: app.runtime.state.Params (volume, muted).
         config: the cue mapping.
         done: the procedure is complete (no beeps).
+        closing_mm_s: how fast the distance shrinks (`ClosingSpeed`), mm/s.
     Returns:
-        {"on", "interval_s", "pitch_hz", "volume", "muted", "distance_mm"}.
+        {"on", "distance_mm", "closing_mm_s", "interval_s", "pitch_hz", "mapping", "volume", "muted"}.
     """
     dec, dev = snapshot.decision, snapshot.device
     d = None if dec is None else float(dec.distance_mm)
@@ -208,11 +268,20 @@ def beep_plan(snapshot: Any, params: Any, config: GuidanceConfig, *, done: bool 
     )
     return {
         "on": on,
+        "distance_mm": round(d, 2) if (on and d is not None) else None,
+        "closing_mm_s": round(float(closing_mm_s), 2) if on else 0.0,
         "interval_s": beep_interval_s(d, config) if on else 0.0,
         "pitch_hz": beep_pitch_hz(d, config) if on else 0.0,
+        "mapping": {
+            "far_mm": config.far_mm,
+            "near_mm": config.near_mm,
+            "slowest_interval_s": config.slowest_interval_s,
+            "fastest_interval_s": config.fastest_interval_s,
+            "low_pitch_hz": config.low_pitch_hz,
+            "high_pitch_hz": config.high_pitch_hz,
+        },
         "volume": float(params.volume),
         "muted": bool(params.muted),
-        "distance_mm": d if (d is not None and math.isfinite(d)) else None,
     }
 
 

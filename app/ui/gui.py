@@ -565,6 +565,9 @@ def sync_procedure(els: GuiElements, state: Any) -> None:
         label = "Resume" if proc is not None and proc.run == "paused" else "Pause"
         if els.pause.label != label:
             els.pause.label = label
+        idle = proc is None or proc.done or proc.run not in ("running", "paused")
+        if els.pause.disabled != idle:
+            els.pause.disabled = idle
     if els.start is not None:
         label = "New case" if proc is not None and proc.done else "Start"
         if els.start.label != label:

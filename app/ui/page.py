@@ -214,7 +214,7 @@ OVERLAY_JS = r"""
   bn.update = function (p) {
     p.late_ms = p.sent_ms ? (bn.lateMs ? bn.lateMs(p.sent_ms) : 0) : 0;
     bn.last = p; bn.updates = (bn.updates || 0) + 1;
-    if (bn.audio && p.beep) { bn.audio.setPlan(p.beep); }
+    if (bn.audio && p.beep) { bn.audio.setPlan(p.beep, p.late_ms / 1000); }
     bn.render(p);
   };
   if (document.body) { build(); } else { document.addEventListener("DOMContentLoaded", build); }
@@ -258,6 +258,7 @@ def payload(
     min_confidence: float,
     observer: bool,
     now: float | None = None,
+    closing_mm_s: float = 0.0,
 ) -> dict[str, Any]:
     """The overlay's state for one snapshot (pure apart from the clock; JSON-ready).
 
@@ -269,6 +270,7 @@ def payload(
         min_confidence: the steering's labelling-confidence threshold (for the alerts).
         observer: the page is an observer's (shows VIEW ONLY).
         now: time.monotonic() (default: now).
+        closing_mm_s: how fast the tip-to-lesion distance shrinks (`app.ui.audio.ClosingSpeed`), mm/s.
     """
     now = time.monotonic() if now is None else now
     proc = snapshot.procedure if snapshot.procedure is not None else workflow.ProcedureState()
@@ -287,7 +289,9 @@ def payload(
         "step": proc.step,
         "note": proc.note,
         "run": proc.run,
-        "run_text": RUN_TEXT.get(proc.run, ""),
+        "run_text": "Case complete: Replay (or New case) runs it again"
+        if proc.done and proc.run != "manual"
+        else RUN_TEXT.get(proc.run, ""),
         "target": {
             "distance_mm": _num(t.distance_mm),
             "along_mm": _num(t.along_mm),
@@ -318,6 +322,6 @@ def payload(
             "lesion": comp.lesion,
             "truth_mm": comp.truth_mm,
         },
-        "beep": audio.beep_plan(snapshot, params, guidance, done=comp is not None),
+        "beep": audio.beep_plan(snapshot, params, guidance, done=comp is not None, closing_mm_s=closing_mm_s),
         "sound": {"muted": bool(params.muted), "volume": float(params.volume)},
     }

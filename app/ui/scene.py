@@ -181,6 +181,9 @@ class SceneView:
         self.T_camera_mri_display: np.ndarray | None = None  # rigid fit of the model onto the camera (mm)
         self.shown_T: np.ndarray | None = None  # pose of the /mri node as shown (fit + sideways offset), mm
         scene.set_up_direction(UP)
+        # No shadows: they cost a shadow-map pass per light per frame (a page rendering in software drew
+        # 2-3 times fewer frames with them) and say nothing about where the needle is.
+        scene.configure_default_lights(enabled=True, cast_shadow=False)
         self._add_cameras(calib)
         self.grid = scene.add_grid(
             "/grid", 0.6, 0.6, plane="xz", cell_size=0.02, section_size=0.1, position=(0.0, 0.15, 0.4)

@@ -9,7 +9,7 @@ its main thread on every message; the tracking thread never sends anything):
 - poses and points (tool, needle, path, markers, lesions): at `rate_hz` (<= 30), only when the result changed;
 - the live skin: a decimated copy (`app.ui.scene.DISPLAY_FACES`), at `mesh_hz`, only when it moved;
 - the overlay state (stepper, targeting, alerts, beep plan; `app.ui.page.payload`): at `status_hz`, only when
-  it changed (and at least once a second, which keeps the page's beep plan alive);
+  it changed (and every `app.ui.audio.KEEPALIVE_S`, which keeps the page's beep plan alive);
 - the status details text: once a second, when changed;
 - the MRI slices: at `image_hz` while shown, only when the needle moved >= 1 mm in the MRI; the camera images:
   at `image_hz`, only while "Show camera images" is on (engineering mode);
@@ -106,6 +106,7 @@ class Viewer:
         self._last_overlay = ""
         self._last_overlay_t = -np.inf
         self._overlay_js: str | None = None
+        self._closing = audio.ClosingSpeed()
         self._publish_lock = threading.RLock()
         self._last_result: Any = None
         self._last_lesion: str | None = None
@@ -297,6 +298,10 @@ class Viewer:
         self.sent["slices"] += 1
 
     def _send_overlay(self, snap: Any, params: Any, model: Any, now: float) -> None:
+        dec, r = snap.decision, snap.result
+        closing = self._closing.update(
+            r.t_capture if r is not None else now, None if dec is None else float(dec.distance_mm)
+        )
         state = page.payload(
             snap,
             params,
@@ -305,10 +310,11 @@ class Viewer:
             min_confidence=self.min_confidence,
             observer=not self.controls,
             now=now,
+            closing_mm_s=closing,
         )
         key = json.dumps({k: v for k, v in state.items() if k != "sent_ms"})
-        # Unchanged: resend once a second only (keeps the page's beep plan alive).
-        if key == self._last_overlay and now - self._last_overlay_t < 1.0:
+        # Unchanged: resent every KEEPALIVE_S only (keeps the page's beep plan, and its beeps, alive).
+        if key == self._last_overlay and now - self._last_overlay_t < audio.KEEPALIVE_S:
             return
         self._last_overlay, self._last_overlay_t = key, now
         js = page.update_js(state)

@@ -411,6 +411,31 @@ def test_beeps_keep_their_spacing_while_the_page_is_blocked(control_page, server
     assert np.all(np.abs(gaps - interval) < 0.020), (gaps, interval)
 
 
+def test_the_page_maps_distance_to_beeps_as_the_guidance_does(control_page):
+    from app.ui.guidance import GuidanceConfig, beep_interval_s, beep_pitch_hz
+
+    cfg = GuidanceConfig()
+    mapping = {
+        k: getattr(cfg, k)
+        for k in (
+            "far_mm",
+            "near_mm",
+            "slowest_interval_s",
+            "fastest_interval_s",
+            "low_pitch_hz",
+            "high_pitch_hz",
+        )
+    }
+    distances = [0.5, 2.0, 5.0, 12.0, 30.0, 60.0, 100.0]
+    page = control_page.evaluate(
+        "([ds, m]) => ds.map(d => [window.breastnav.audio.intervalAt(d, m), window.breastnav.audio.pitchAt(d, m)])",
+        [distances, mapping],
+    )
+    for d, (interval, pitch) in zip(distances, page, strict=True):
+        assert interval == pytest.approx(beep_interval_s(d, cfg), rel=1e-9)
+        assert pitch == pytest.approx(beep_pitch_hz(d, cfg), rel=1e-9)
+
+
 def test_a_foreign_page_cannot_open_the_control_websocket(browser, servers):
     """A page from another origin in the same browser (the bedside browser's other tab) tries the control
     websocket, even with the token in the URL: refused in the handshake."""
@@ -450,3 +475,49 @@ def test_a_foreign_page_cannot_open_the_control_websocket(browser, servers):
     assert result["opened"] is False
     origin = f"http://127.0.0.1:{evil.server_address[1]}"
     assert any(r.reason == f"foreign Origin {origin}" for r in servers["guard"].refusals)
+
+
+def test_the_rhythm_keeps_quickening_while_the_page_is_blocked(control_page):
+    """Right before a 1.5 s block the page gets a plan: 16 mm away, closing at 10 mm/s. The beeps it schedules
+    follow the distance extrapolated to each beep (no nearer than the mapping's nearest distance), so the gaps
+    shrink during the block as they would have with fresh news."""
+    from app.ui.guidance import GuidanceConfig, beep_interval_s
+
+    cfg = GuidanceConfig()
+    mapping = {
+        k: getattr(cfg, k)
+        for k in (
+            "far_mm",
+            "near_mm",
+            "slowest_interval_s",
+            "fastest_interval_s",
+            "low_pitch_hz",
+            "high_pitch_hz",
+        )
+    }
+    page = control_page
+    page.mouse.click(600, 600)
+    page.wait_for_function(
+        "window.breastnav.audio.state === 'on' && window.breastnav.audio.worklet", timeout=WAIT_MS
+    )
+    page.wait_for_function("!window.breastnav.last.beep.on", timeout=WAIT_MS)  # the session's own plan is off
+    t0, t1, d0t = page.evaluate(
+        """(mapping) => {
+          const a = window.breastnav.audio, ctx = a.ctx;
+          a.setPlan({on: true, distance_mm: 16.0, closing_mm_s: 10.0, mapping, volume: 0.7, muted: false}, 0);
+          const t0 = ctx.currentTime, w0 = performance.now();
+          while (performance.now() - w0 < 1500) { /* blocked */ }
+          return [t0, ctx.currentTime, a.planD0t];
+        }""",
+        mapping,
+    )
+    page.wait_for_function(f"window.breastnav.audio.onsets.some(t => t > {t1})", timeout=WAIT_MS)
+    onsets = np.array(page.evaluate("window.breastnav.audio.onsets"))
+    inside = onsets[(onsets > t0) & (onsets < t1)]
+    assert len(inside) >= 6, inside
+    gaps = np.diff(inside)
+    assert gaps[0] > 2 * gaps[-1] and np.all(np.diff(gaps) < 0.005), gaps  # quickening
+    # Each gap is the interval at the distance extrapolated to the beep that starts it (the detector sees
+    # each onset the same few ms after its scheduled time, so the offset cancels in the gaps).
+    expected = [beep_interval_s(max(cfg.near_mm, 16.0 - 10.0 * (t - d0t)), cfg) for t in inside[:-1]]
+    assert np.all(np.abs(gaps - np.array(expected)) < 0.020), (gaps, expected)

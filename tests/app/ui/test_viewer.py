@@ -536,6 +536,12 @@ def test_blob_image_rejects_colour_input():
 
 def test_demo_buttons_send_requests(viser_server, app_state):
     v = Viewer(viser_server, app_state, controls=True, demo="operator")
+    app_state.update(procedure=workflow.ProcedureState(step="align", run="waiting"))
+    v.publish_once(heavy=True)
+    assert v.gui.start.disabled is False and v.gui.pause.disabled is True  # nothing to pause yet
+    app_state.update(procedure=workflow.ProcedureState(step="align", run="running", t_start=0.0))
+    v.publish_once(heavy=True)
+    assert v.gui.start.disabled is True and v.gui.pause.disabled is False
     v.gui.start.value = True
     v.gui.pause.value = True
     app_state.update(procedure=workflow.ProcedureState(step="align", run="paused"))
@@ -585,7 +591,7 @@ def test_overlay_state_goes_to_each_client_when_it_changes(control, app_state, a
     assert any("bn-root" in src for src in a.js()) and any("AudioContext" in src for src in a.js())
     control.publish_once(heavy=True)
     control._on_connect(b)  # a late client gets the latest state at once
-    control.publish_once()  # unchanged, < 1 s later: not re-sent
+    control.publish_once()  # unchanged, < KEEPALIVE_S later: not re-sent
     ua, ub = _calls(a, "update"), _calls(b, "update")
     assert len(ua) == 1 and len(ub) == 1 and ua[0]["note"] == ub[0]["note"]
     t = targeting.targeting(app_state.snapshot(), "", app_parts.model)
@@ -678,6 +684,25 @@ def test_beep_plan_follows_the_insertion(app_state):
     ):
         assert audio.beep_plan(snap, params, cfg)["on"] is False, why
     assert audio.beep_plan(app_state.update(decision=_decision()), params, cfg, done=True)["on"] is False
+    plan = audio.beep_plan(
+        app_state.update(decision=_decision(distance_mm=20.0)), params, cfg, closing_mm_s=3.0
+    )
+    assert plan["distance_mm"] == 20.0 and plan["closing_mm_s"] == 3.0
+    assert plan["mapping"] == {
+        k: getattr(cfg, k) for k in plan["mapping"]
+    }  # the page maps with the same numbers
+
+
+def test_closing_speed_fits_the_recent_distances():
+    c = audio.ClosingSpeed(window_s=0.6)
+    assert c.update(0.0, 30.0) == 0.0  # too few samples yet
+    for k in range(1, 8):
+        speed = c.update(0.1 * k, 30.0 - 0.4 * k)  # 4 mm/s closer
+    assert speed == pytest.approx(4.0)
+    assert c.update(0.9, 35.0) == 0.0  # withdrawn: receding gives 0, never a negative speed
+    assert c.update(1.0, None) == 0.0 and c.update(1.1, 20.0) == 0.0  # lost: the history starts again
+    with pytest.raises(ValueError, match="window_s: expected > 0 s"):
+        audio.ClosingSpeed(window_s=0.0)
 
 
 def test_page_payload_matches_the_snapshot(app_state, app_parts):
@@ -772,3 +797,10 @@ def test_tool_tracked_from_three_markers_draws_three(viser_server, app_parts):
     v = Viewer(viser_server, state, controls=False)
     v.publish_once(heavy=True)
     np.testing.assert_allclose(v.scene.tool_points.points, r.points.points_mm[idx[idx >= 0]] * MM, atol=1e-6)
+
+
+def test_the_scene_casts_no_shadows(control, viser_server):
+    """Shadow maps cost a render pass per light per frame in a page rendering in software; none are used."""
+    buffered = list(viser_server._websock_server._broadcast_buffer.message_from_id.values())
+    lights = [m for m in buffered if isinstance(m, _messages.EnableLightsMessage)]
+    assert lights and lights[-1].cast_shadow is False and lights[-1].enabled is True
