@@ -138,8 +138,8 @@ def _with_pages(n_pages: int, seconds: float, seed: int, *, browser_nice: int = 
             urls = [session.url] + [session.observer_url] * (n_pages - 1)
             for url in urls:
                 page = browser.new_page(viewport={"width": 1280, "height": 800})
-                page.goto(url)
-                page.wait_for_selector("canvas", state="attached", timeout=120_000)
+                page.goto(url, timeout=240_000)
+                page.wait_for_selector("canvas", state="attached", timeout=240_000)
                 pages.append(page)
             for page in pages:
                 page.evaluate(STALL_PROBE_JS)
@@ -274,13 +274,25 @@ def _with_websockets(n_observers: int, seconds: float, seed: int) -> dict:
     }
 
 
+def _measured(n_pages: int, seconds: float, seed: int, *, browser_nice: int = 0) -> dict:
+    """`_with_pages`, or what went wrong (a page that does not load on an overloaded machine is a result too)."""
+    try:
+        return _with_pages(n_pages, seconds, seed, browser_nice=browser_nice)
+    except Exception as exc:  # noqa: BLE001 - the other configurations still run
+        return {
+            "pages": n_pages,
+            "browser_nice": browser_nice,
+            "failed": f"{type(exc).__name__}: {exc}"[:300],
+        }
+
+
 def run(*, repeats: int, seed: int, seconds: float = 15.0, page_counts: tuple[int, ...] = (0, 1, 4)) -> dict:
     load_before = _load()
     if shutil.which("chromium") or shutil.which("chromium-browser"):
-        pages = [_with_pages(n, seconds, seed) for n in page_counts]
+        pages = [_measured(n, seconds, seed) for n in page_counts]
         # The same with the browser at a lower CPU priority than breastnav: how a bedside PC that renders in
         # software keeps tracking at the camera's rate (the display lags instead of the navigation).
-        niced = [_with_pages(n, seconds, seed, browser_nice=10) for n in page_counts if n > 0]
+        niced = [_measured(n, seconds, seed, browser_nice=10) for n in page_counts if n > 0]
     else:  # the websocket part still runs; say why the pages are missing
         pages, niced = [_with_pages(0, seconds, seed)], []
         pages[0]["note"] = "chromium not installed: only 0 pages measured (apt-get install chromium)"

@@ -208,6 +208,18 @@ def audio_js() -> str:
     )
 
 
+def mapping(config: GuidanceConfig) -> dict[str, float]:
+    """The distance -> beep interval and pitch mapping as the page receives it (`GuidanceConfig` fields)."""
+    return {
+        "far_mm": config.far_mm,
+        "near_mm": config.near_mm,
+        "slowest_interval_s": config.slowest_interval_s,
+        "fastest_interval_s": config.fastest_interval_s,
+        "low_pitch_hz": config.low_pitch_hz,
+        "high_pitch_hz": config.high_pitch_hz,
+    }
+
+
 class ClosingSpeed:
     """How fast the tip-to-lesion distance is shrinking (mm/s, >= 0): a least-squares line through the
     distances of the last `window_s` seconds. A receding or stalled needle gives 0."""
@@ -272,14 +284,7 @@ def beep_plan(
         "closing_mm_s": round(float(closing_mm_s), 2) if on else 0.0,
         "interval_s": beep_interval_s(d, config) if on else 0.0,
         "pitch_hz": beep_pitch_hz(d, config) if on else 0.0,
-        "mapping": {
-            "far_mm": config.far_mm,
-            "near_mm": config.near_mm,
-            "slowest_interval_s": config.slowest_interval_s,
-            "fastest_interval_s": config.fastest_interval_s,
-            "low_pitch_hz": config.low_pitch_hz,
-            "high_pitch_hz": config.high_pitch_hz,
-        },
+        "mapping": mapping(config),
         "volume": float(params.volume),
         "muted": bool(params.muted),
     }

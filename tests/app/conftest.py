@@ -83,18 +83,9 @@ def viser_server():
     server.stop()
 
 
-# Headless Chromium for browser tests: Debian's chromium driven by Playwright (never `playwright install`).
-CHROMIUM_ARGS = [
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--use-angle=swiftshader",
-    "--enable-unsafe-swiftshader",
-]
+# Headless Chromium for browser tests: Debian's chromium driven by Playwright (never `playwright install`),
+# with the flags the bench's browser pages use.
+from app.bench.observers import CHROMIUM_ARGS  # noqa: E402
 
 
 @pytest.fixture(scope="session")

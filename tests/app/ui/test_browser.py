@@ -16,6 +16,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from app.ui import audio
+
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(180)]
 
 SCREENSHOT = Path("/tmp/breastnav_viewer.png")
@@ -34,6 +36,14 @@ CONTROLS_JS = """() => {
   };
 }"""
 WAIT_MS = 60_000  # generous: software WebGL on a busy 2-core machine
+
+
+def _new_page(browser, **kwargs):
+    """A page whose every Playwright call (navigation, clicks, screenshots) waits up to WAIT_MS."""
+    page = browser.new_page(**kwargs)
+    page.set_default_timeout(WAIT_MS)
+    page.set_default_navigation_timeout(WAIT_MS)
+    return page
 
 
 def _wait(predicate, timeout: float, what: str) -> None:
@@ -101,7 +111,7 @@ def servers(app_parts, app_volume):
 
 
 def _open(browser, url, viewer=None, *, size=(1100, 760)):
-    page = browser.new_page(viewport={"width": size[0], "height": size[1]})
+    page = _new_page(browser, viewport={"width": size[0], "height": size[1]})
     n = 0 if viewer is None else len(viewer.clients())
     page.goto(url)
     page.wait_for_selector("canvas", state="attached", timeout=WAIT_MS)
@@ -121,7 +131,7 @@ def test_observer_page_has_no_controls(browser, servers):
         seen = page.evaluate(CONTROLS_JS)
     finally:
         page.close()
-    bare = browser.new_page(viewport={"width": 640, "height": 480})
+    bare = _new_page(browser, viewport={"width": 640, "height": 480})
     try:
         bare.goto(f"http://127.0.0.1:{servers['bare'].get_port()}/")
         bare.wait_for_selector("canvas", state="attached", timeout=WAIT_MS)
@@ -156,7 +166,7 @@ def test_page_loads_and_draws_the_scene(control_page, servers):
     assert page.title() != ""
     servers["cv"].set_view("overview", servers["cv"].clients()[0])
     page.wait_for_timeout(1500)  # let swiftshader render the moved view before looking at the pixels
-    png = page.screenshot(path=str(SCREENSHOT))
+    png = page.screenshot(path=str(SCREENSHOT), timeout=WAIT_MS)
     import cv2
 
     img = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
@@ -167,29 +177,9 @@ def test_page_loads_and_draws_the_scene(control_page, servers):
     assert skin.sum() > 2000, f"only {int(skin.sum())} skin-coloured pixels"
 
 
-def _decision(**kw):
-    from device.steering import SteeringDecision
-
-    base = dict(
-        send=True,
-        az_deg=1.0,
-        el_deg=2.0,
-        distance_mm=20.0,
-        phase="insertion",
-        aligned=True,
-        reason="",
-        clamped=False,
-    )
-    base.update(kw)
-    return SteeringDecision(**base)
-
-
-class _Status:
-    def __init__(self, button: bool) -> None:
-        self.button, self.battery_pct, self.az_deg, self.el_deg = button, 90.0, 1.0, 2.0
-
-
-def test_targeting_view_shows_the_session_numbers(control_page, servers, app_parts):
+def test_targeting_view_shows_the_session_numbers(
+    control_page, servers, app_parts, make_decision, device_status
+):
     from app.ui import targeting, workflow
     from device.link import LinkStats
 
@@ -198,8 +188,8 @@ def test_targeting_view_shows_the_session_numbers(control_page, servers, app_par
         step="align", passed=("check", "register"), note="Aligning: test", t_start=0.0
     )
     state.update(
-        decision=_decision(aligned=False, error_deg=4.2, depth_mm=-7.0, phase="positioning"),
-        device=_Status(True),
+        decision=make_decision(aligned=False, error_deg=4.2, depth_mm=-7.0, phase="positioning"),
+        device=device_status(True),
         procedure=proc,
         link_state="down",
         link_stats=LinkStats(),
@@ -336,7 +326,7 @@ def test_a_click_before_the_audio_setup_does_not_lock_sound(browser, servers):
     """The user clicks while the page is still loading (before the sound code has arrived): sound is on as soon
     as it arrives, without a second tap. A page nobody touched says "Tap to enable sound" until tapped."""
     for _attempt in range(5):
-        page = browser.new_page(viewport={"width": 900, "height": 640})
+        page = _new_page(browser, viewport={"width": 900, "height": 640})
         plain = _Plain(page)
         page.goto(servers["url"], wait_until="domcontentloaded")
         page.mouse.click(450, 320)
@@ -351,7 +341,7 @@ def test_a_click_before_the_audio_setup_does_not_lock_sound(browser, servers):
         plain.wait("document.getElementById('bn-sound').dataset.state === 'on'", 60.0, "'Sound on' shown")
     finally:
         page.close()
-    untouched = browser.new_page(viewport={"width": 900, "height": 640})
+    untouched = _new_page(browser, viewport={"width": 900, "height": 640})
     plain = _Plain(untouched)
     try:
         untouched.goto(servers["url"], wait_until="domcontentloaded")
@@ -373,7 +363,9 @@ def test_a_click_before_the_audio_setup_does_not_lock_sound(browser, servers):
         untouched.close()
 
 
-def test_beeps_keep_their_spacing_while_the_page_is_blocked(control_page, servers):
+def test_beeps_keep_their_spacing_while_the_page_is_blocked(
+    control_page, servers, make_decision, device_status
+):
     """Beeps are scheduled on the page's audio clock from the beep plan: blocking the page's main thread for a
     second delays none of them. Onsets are detected on the audio thread in what was actually rendered."""
     from app.ui.guidance import GuidanceConfig, beep_interval_s
@@ -387,7 +379,7 @@ def test_beeps_keep_their_spacing_while_the_page_is_blocked(control_page, server
     page.wait_for_function(
         "window.breastnav.audio.state === 'on' && window.breastnav.audio.worklet", timeout=WAIT_MS
     )
-    state.update(decision=_decision(distance_mm=distance), device=_Status(True))
+    state.update(decision=make_decision(distance_mm=distance), device=device_status(True))
     page.wait_for_function("window.breastnav.audio.onsets.length >= 4", timeout=WAIT_MS)
     blocked = page.evaluate(
         """() => {
@@ -415,17 +407,7 @@ def test_the_page_maps_distance_to_beeps_as_the_guidance_does(control_page):
     from app.ui.guidance import GuidanceConfig, beep_interval_s, beep_pitch_hz
 
     cfg = GuidanceConfig()
-    mapping = {
-        k: getattr(cfg, k)
-        for k in (
-            "far_mm",
-            "near_mm",
-            "slowest_interval_s",
-            "fastest_interval_s",
-            "low_pitch_hz",
-            "high_pitch_hz",
-        )
-    }
+    mapping = audio.mapping(cfg)
     distances = [0.5, 2.0, 5.0, 12.0, 30.0, 60.0, 100.0]
     page = control_page.evaluate(
         "([ds, m]) => ds.map(d => [window.breastnav.audio.intervalAt(d, m), window.breastnav.audio.pitchAt(d, m)])",
@@ -454,7 +436,7 @@ def test_a_foreign_page_cannot_open_the_control_websocket(browser, servers):
 
     evil = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Handler)
     threading.Thread(target=evil.serve_forever, daemon=True).start()
-    page = browser.new_page()
+    page = _new_page(browser)
     try:
         page.goto(f"http://127.0.0.1:{evil.server_address[1]}/")
         ws_url = servers["url"].replace("http://", "ws://")
@@ -484,17 +466,7 @@ def test_the_rhythm_keeps_quickening_while_the_page_is_blocked(control_page):
     from app.ui.guidance import GuidanceConfig, beep_interval_s
 
     cfg = GuidanceConfig()
-    mapping = {
-        k: getattr(cfg, k)
-        for k in (
-            "far_mm",
-            "near_mm",
-            "slowest_interval_s",
-            "fastest_interval_s",
-            "low_pitch_hz",
-            "high_pitch_hz",
-        )
-    }
+    mapping = audio.mapping(cfg)
     page = control_page
     page.mouse.click(600, 600)
     page.wait_for_function(

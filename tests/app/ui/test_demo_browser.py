@@ -44,11 +44,15 @@ def test_a_whole_procedure_started_from_the_bedside_page(tmp_path, chromium_laun
         with sync_playwright() as p:
             browser = p.chromium.launch(**chromium_launch)
             bedside = browser.new_page(viewport={"width": 1280, "height": 800})
+            bedside.set_default_timeout(WAIT_MS)
+            bedside.set_default_navigation_timeout(WAIT_MS)
             bedside.goto(session.url)
             bedside.wait_for_function("window.breastnav && window.breastnav.updates > 0", timeout=WAIT_MS)
             bedside.mouse.click(640, 600)  # the user's first click: sound on
             bedside.evaluate(RECORD_STEPS_JS)
             observer = browser.new_page(viewport={"width": 640, "height": 480})
+            observer.set_default_timeout(WAIT_MS)
+            observer.set_default_navigation_timeout(WAIT_MS)
             observer.goto(session.observer_url)
             observer.wait_for_function("window.breastnav && window.breastnav.updates > 0", timeout=WAIT_MS)
             # Nothing runs before Start: the case waits at the alignment step (tracking and registration are in).
@@ -57,7 +61,7 @@ def test_a_whole_procedure_started_from_the_bedside_page(tmp_path, chromium_laun
             assert "press Start" in bedside.inner_text("#bn-note")
             bedside.get_by_role("button", name="Start").click()
             bedside.wait_for_function("window.breastnav.last.step === 'insert'", timeout=WAIT_MS)
-            (tmp_path / "inserting.png").write_bytes(bedside.screenshot(type="png"))
+            (tmp_path / "inserting.png").write_bytes(bedside.screenshot(type="png", timeout=WAIT_MS))
             assert session.done.wait(180), (
                 "timed out after 180 s waiting for the scripted procedure to finish"
             )
@@ -71,7 +75,7 @@ def test_a_whole_procedure_started_from_the_bedside_page(tmp_path, chromium_laun
             final = bedside.inner_text("#bn-final")
             log = bedside.evaluate("() => window.breastnav.log.map(c => c.kind)")
             obs_card = observer.inner_text("#bn-complete")
-            (tmp_path / "bedside_done.png").write_bytes(bedside.screenshot(type="png"))
+            (tmp_path / "bedside_done.png").write_bytes(bedside.screenshot(type="png", timeout=WAIT_MS))
             obs_controls = observer.evaluate(CONTROLS_JS)
             bed_controls = bedside.evaluate(CONTROLS_JS)
             browser.close()

@@ -646,46 +646,27 @@ def test_new_viewer_does_not_replay_old_cues(viser_server, app_state):
     assert _calls(c, "cue") == []
 
 
-def _decision(**kw):
-    from device.steering import SteeringDecision
-
-    base = dict(
-        send=True,
-        az_deg=1.0,
-        el_deg=2.0,
-        distance_mm=20.0,
-        phase="insertion",
-        aligned=True,
-        reason="",
-        clamped=False,
-    )
-    base.update(kw)
-    return SteeringDecision(**base)
-
-
-class _Status:
-    def __init__(self, button: bool) -> None:
-        self.button, self.battery_pct, self.az_deg, self.el_deg = button, 90.0, 1.0, 2.0
-
-
-def test_beep_plan_follows_the_insertion(app_state):
+def test_beep_plan_follows_the_insertion(app_state, make_decision, device_status):
     cfg = GuidanceConfig()
     params = app_state.params()
-    app_state.update(decision=_decision(distance_mm=20.0), device=_Status(True))
+    app_state.update(decision=make_decision(distance_mm=20.0), device=device_status(True))
     plan = audio.beep_plan(app_state.snapshot(), params, cfg)
     assert plan["on"] and plan["interval_s"] == pytest.approx(beep_interval_s(20.0, cfg))
-    closer = audio.beep_plan(app_state.update(decision=_decision(distance_mm=5.0)), params, cfg)
+    closer = audio.beep_plan(app_state.update(decision=make_decision(distance_mm=5.0)), params, cfg)
     assert closer["interval_s"] < plan["interval_s"] and closer["pitch_hz"] > plan["pitch_hz"]
     for snap, why in (
-        (app_state.update(device=_Status(False)), "button released"),
-        (app_state.update(device=_Status(True), decision=_decision(phase="positioning")), "positioning"),
-        (app_state.update(decision=_decision(distance_mm=cfg.reach_mm / 2)), "target reached"),
-        (app_state.update(decision=_decision(distance_mm=math.nan)), "no distance"),
+        (app_state.update(device=device_status(False)), "button released"),
+        (
+            app_state.update(device=device_status(True), decision=make_decision(phase="positioning")),
+            "positioning",
+        ),
+        (app_state.update(decision=make_decision(distance_mm=cfg.reach_mm / 2)), "target reached"),
+        (app_state.update(decision=make_decision(distance_mm=math.nan)), "no distance"),
     ):
         assert audio.beep_plan(snap, params, cfg)["on"] is False, why
-    assert audio.beep_plan(app_state.update(decision=_decision()), params, cfg, done=True)["on"] is False
+    assert audio.beep_plan(app_state.update(decision=make_decision()), params, cfg, done=True)["on"] is False
     plan = audio.beep_plan(
-        app_state.update(decision=_decision(distance_mm=20.0)), params, cfg, closing_mm_s=3.0
+        app_state.update(decision=make_decision(distance_mm=20.0)), params, cfg, closing_mm_s=3.0
     )
     assert plan["distance_mm"] == 20.0 and plan["closing_mm_s"] == 3.0
     assert plan["mapping"] == {
@@ -705,8 +686,10 @@ def test_closing_speed_fits_the_recent_distances():
         audio.ClosingSpeed(window_s=0.0)
 
 
-def test_page_payload_matches_the_snapshot(app_state, app_parts):
-    app_state.update(decision=_decision(aligned=False, error_deg=3.5, depth_mm=-6.0), device=_Status(True))
+def test_page_payload_matches_the_snapshot(app_state, app_parts, make_decision, device_status):
+    app_state.update(
+        decision=make_decision(aligned=False, error_deg=3.5, depth_mm=-6.0), device=device_status(True)
+    )
     snap = app_state.snapshot()
     p = page.payload(
         snap,
@@ -728,13 +711,13 @@ def test_page_payload_matches_the_snapshot(app_state, app_parts):
 # -------------------------------------------------------------------------------------------- status, thread
 
 
-def test_status_reports_device_and_decision(app_state, app_parts):
+def test_status_reports_device_and_decision(app_state, app_parts, make_decision, device_status):
     from device.link import LinkStats
 
-    dec = _decision(az_deg=12.34, el_deg=-5.0, distance_mm=23.4, phase="positioning", aligned=True)
+    dec = make_decision(az_deg=12.34, el_deg=-5.0, distance_mm=23.4, phase="positioning", aligned=True)
     app_state.update(
         decision=dec,
-        device=_Status(True),
+        device=device_status(True),
         link_state="up",
         link_stats=LinkStats(sent=10, received=20, reconnects=1, rtt_ms=4.0),
     )
@@ -754,7 +737,9 @@ def test_status_reports_device_and_decision(app_state, app_parts):
         assert part in text, part
     assert text.startswith("### positioning: az 12.3° · el -5.0° · 23.4 mm ✔")  # button held: big, first
     # Released after the case: nothing says "insertion ... aligned", no raw reason code.
-    app_state.update(device=_Status(False), decision=_decision(phase="insertion", reason="button-released"))
+    app_state.update(
+        device=device_status(False), decision=make_decision(phase="insertion", reason="button-released")
+    )
     _in_case(app_state, done=True)
     text = gui.status_markdown(app_state.snapshot(), app_state.params(), n_model_markers=9)
     assert text.startswith("### Procedure complete") and "button released" in text
