@@ -1,31 +1,24 @@
-"""Which reconstructed 3-D point is which marker: tool identification and breast-marker labelling.
+"""Which reconstructed 3-D point is which breast (model) marker: `label_markers`.
 
-Two problems, both solved on pairwise distances (rotation- and translation-free):
+The tool's markers are found first by `tracking.toolfind.find_tool` (re-exported here) and excluded by the
+caller (`exclude`). Three methods label the N model markers among the remaining points, all on pairwise
+distances (rotation- and translation-free):
 
-* `find_tool`: the 4 tool markers among M points, by their table of 6 distinct segment lengths, verified by a
-  proper (reflection-free) rigid fit.
-* `label_markers`: the N breast (model) markers among the remaining points. Three methods:
-
-  - ``"production"``: frame-to-frame tracking (the tool's points are removed first by the caller, `exclude`).
-    Stage 1: the markers seen in the previous frame are predicted (last position, optional constant velocity)
-    and assigned by gated assignment (`scipy.optimize.linear_sum_assignment`, a "missing" dummy column per
-    marker at the gate cost); the assigned set is checked against the *previous frame's* distances (strain
-    tolerance, so slow deformation is absorbed) and against the rigid motion of the others. Stage 2: missing
-    markers are carried along with that rigid motion and re-found in a tight gate (growing while unseen);
-    markers never measured are predicted by an affine fit of the model. (Re-)found markers are on probation
-    for a while: a stand-in (flicker, static reflection) that vanishes or drifts from where it was found is
-    undone. Start-up, loss of track or too few markers trigger re-acquisition from scratch: an interpretation
-    tree (maximum consistent set) against the *model* distance matrix under a strain tolerance (absolute +
-    relative: the breast deforms by ~10 mm), with bitset forward checking and branch-and-bound, a proper rigid
-    fit that rejects mirror-image interpretations and an affine leave-one-out check. After re-acquisition the
-    reference distances are the measured (deformed) configuration and follow it frame by frame.
-    Tolerances widen with the point noise, estimated on line from the rigid-fit residuals.
-  - ``"paper-distance"``: the paper's first method: per model marker, the reconstructed point whose distances to
-    the other points best match that marker's row of the model distance matrix (row matching); points claimed
-    by several markers (discordant results) go to the claimant closest to it in the previous frame.
-  - ``"paper-permutation"``: the paper's second method: the labelling minimising the mean squared
-    distance-matrix error, with "missing" labels at a penalty, found by exact branch-and-bound (not enumeration);
-    markers where it disagrees with the first method are resolved by the previous frame's closest point.
+- ``"production"`` (this module): frame-to-frame tracking. Stage 1: the markers seen in the previous frame are
+  predicted (last position, optional constant velocity) and assigned by gated assignment
+  (`scipy.optimize.linear_sum_assignment`, a "missing" dummy column per marker at the gate cost); the assigned
+  set is checked against the *previous frame's* distances (strain tolerance, so slow deformation is absorbed)
+  and against the rigid motion of the others. Stage 2: missing markers are carried along with that rigid motion
+  and re-found in a tight gate (growing while unseen); markers never measured are predicted by an affine fit of
+  the model. (Re-)found markers are on probation for a while: a stand-in (flicker, static reflection) that
+  vanishes or drifts from where it was found is undone. Start-up, loss of track or too few markers trigger
+  re-acquisition from scratch: an interpretation tree (maximum consistent set) against the *model* distance
+  matrix under a strain tolerance (absolute + relative: the breast deforms by ~10 mm), with bitset forward
+  checking and branch-and-bound, a proper rigid fit that rejects mirror-image interpretations and an affine
+  leave-one-out check. After re-acquisition the reference distances are the measured (deformed) configuration
+  and follow it frame by frame. Tolerances widen with the point noise, estimated on line from the rigid-fit
+  residuals.
+- ``"paper-distance"`` and ``"paper-permutation"``: the paper's two methods, in `tracking.labelling_baselines`.
 
 Units mm throughout. Pure: no I/O, no threads.
 """
@@ -41,6 +34,19 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from tracking.geometry import kabsch, pairwise_distances
+from tracking.labelling_baselines import paper_distance, paper_permutation, resolve_by_previous
+from tracking.toolfind import ToolMatch, check_points, find_tool, rigid_rms
+
+__all__ = [
+    "METHODS",
+    "LabelConfig",
+    "LabelResult",
+    "LabelState",
+    "Method",
+    "ToolMatch",
+    "find_tool",
+    "label_markers",
+]
 
 Method = Literal["production", "paper-distance", "paper-permutation"]
 METHODS: tuple[str, ...] = ("production", "paper-distance", "paper-permutation")
@@ -70,129 +76,6 @@ def _affine_loo_residuals(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     e = np.linalg.norm(dst - h @ dst, axis=1)
     lev = 1.0 - np.diag(h)
     return np.where(lev > 1e-6, e / np.maximum(lev, 1e-6), np.inf)
-
-
-def _as_points(name: str, value: np.ndarray, *, min_rows: int = 0) -> np.ndarray:
-    arr = np.asarray(value, dtype=np.float64)
-    if arr.ndim != 2 or arr.shape[1] != 3 or arr.shape[0] < min_rows:
-        raise ValueError(f"{name}: expected an (N, 3) array with N >= {min_rows}, got shape {arr.shape}")
-    return arr
-
-
-# ------------------------------------------------------------------------------------------------ the tool
-
-
-@dataclass(frozen=True)
-class ToolMatch:
-    """The tool's markers among the reconstructed points.
-
-    indices: (4,) int into the points passed to `find_tool`, in tool-marker order.
-    rms_mm: RMS residual of the proper rigid fit tool -> points (mm).
-    distance_rms_mm: RMS of the 6 segment-length residuals (mm).
-    """
-
-    indices: np.ndarray
-    rms_mm: float
-    distance_rms_mm: float = 0.0
-
-
-_IU4 = np.triu_indices(4, 1)
-
-
-_SEG = np.zeros((4, 4), dtype=np.int64)
-_SEG[_IU4] = np.arange(6)
-_SEG[(_IU4[1], _IU4[0])] = np.arange(6)
-
-
-@functools.lru_cache(maxsize=16)
-def _tool_table(tool_bytes: bytes) -> tuple[np.ndarray, tuple[int, int, int, int], float, np.ndarray, float]:
-    """Per tool geometry: the 6 segment lengths (in _IU4 order), marker order (root pair = the longest
-    segment), handedness (sign of the signed volume of markers 1-3 about marker 0), centred markers and their
-    sum of squares."""
-    tool = np.frombuffer(tool_bytes, dtype=np.float64).reshape(4, 3)
-    lengths = pairwise_distances(tool)[_IU4]
-    k = int(np.argmax(lengths))
-    a, b = int(_IU4[0][k]), int(_IU4[1][k])
-    c, d = (m for m in range(4) if m not in (a, b))
-    tc = tool - tool.mean(axis=0)
-    return lengths, (a, b, c, d), float(np.sign(np.linalg.det(tool[1:] - tool[0]))), tc, float((tc**2).sum())
-
-
-def find_tool(points_mm: np.ndarray, tool_markers_mm: np.ndarray, *, tolerance_mm: float) -> ToolMatch | None:
-    """Find the 4 tool markers among M points by the tool's table of 6 segment lengths.
-
-    Candidate point pairs for the longest segment come from the points' distance matrix; each candidate is
-    extended to the other two markers through the four remaining segment lengths (vectorised masks), every
-    complete hypothesis is verified on all 6 lengths and by a proper rigid fit (a mirror image is rejected), and
-    the one with the smallest RMS wins.
-
-    Args:
-        points_mm: (M, 3) reconstructed points, mm; NaN rows are ignored.
-        tool_markers_mm: (4, 3) tool markers in the tool frame, mm.
-        tolerance_mm: > 0, maximum |measured - nominal| segment length and maximum rigid-fit RMS, mm.
-    Returns:
-        ToolMatch, or None when no 4 points match (e.g. a tool marker is occluded).
-    """
-    pts = _as_points("points_mm", points_mm)
-    tool = np.asarray(tool_markers_mm, dtype=np.float64)
-    if tool.shape != (4, 3) or not np.all(np.isfinite(tool)):
-        raise ValueError(f"tool_markers_mm: expected 4 finite rows (4, 3), got shape {tool.shape}")
-    if not (isinstance(tolerance_mm, int | float) and math.isfinite(tolerance_mm) and tolerance_mm > 0):
-        raise ValueError(f"tolerance_mm: expected a finite number > 0, got {tolerance_mm!r}")
-    ok = np.isfinite(pts).all(axis=1)
-    if ok.all():
-        idx = None
-        p = pts
-    else:
-        idx = np.flatnonzero(ok)
-        p = pts[idx]
-    if len(p) < 4:
-        return None
-    dp = pairwise_distances(p)
-    np.fill_diagonal(dp, -1e6)
-    tol = float(tolerance_mm)
-    lengths, (a, b, c, d), sign_tool, tool_c, tool_ss = _tool_table(tool.tobytes())
-    # near[s] = points pairs whose distance matches segment s (pairs in _IU4 order), all six at once
-    near = np.abs(dp[None] - lengths[:, None, None]) <= tol  # (6, M, M)
-    s = _SEG
-    ja, jb = np.nonzero(near[s[a, b]])  # root = the longest segment, the rarest among scene distances
-    if ja.size == 0:
-        return None
-    # extend every root to markers c and d through the other segment lengths, all hypotheses at once
-    mc = near[s[a, c]][ja] & near[s[b, c]][jb]  # (P, M)
-    md = near[s[a, d]][ja] & near[s[b, d]][jb]
-    hyp = mc[:, :, None] & md[:, None, :] & near[s[c, d]][None]
-    hp, jc, jd = np.nonzero(hyp)
-    if hp.size == 0:
-        return None
-    order = np.empty((hp.size, 4), dtype=np.int64)
-    order[:, a], order[:, b], order[:, c], order[:, d] = ja[hp], jb[hp], jc, jd
-    # the four indices are distinct: every pair matched a segment length, never the (masked) diagonal
-    res = dp[order[:, _IU4[0]], order[:, _IU4[1]]] - lengths
-    drms = np.sqrt(np.einsum("ij,ij->i", res, res) / 6.0)
-    # a mirror image has the same lengths: require the tool's handedness (sign of the tetrahedron volume)
-    q = p[order]
-    vol = np.linalg.det(q[:, 1:] - q[:, :1])
-    for h in np.argsort(drms).tolist() if len(order) > 1 else [0]:
-        if np.sign(vol[h]) != sign_tool:
-            continue
-        rms = _rigid_rms(q[h], tool_c, tool_ss)
-        if rms <= tol:
-            found = order[h] if idx is None else idx[order[h]]
-            return ToolMatch(indices=found, rms_mm=rms, distance_rms_mm=float(drms[h]))
-    return None
-
-
-def _rigid_rms(x: np.ndarray, y_centred: np.ndarray, y_ss: float) -> float:
-    """RMS residual of the best proper rigid fit of y onto x (Kabsch via singular values, no rotation built)."""
-    n = len(x)
-    xc = x - x.sum(axis=0) / n
-    h = y_centred.T @ xc
-    sv = np.linalg.svd(h, compute_uv=False)
-    if np.linalg.det(h) < 0:  # the best proper rotation gives up the smallest singular value
-        sv[2] = -sv[2]
-    ss = float(np.einsum("ij,ij->", xc, xc)) + y_ss - 2.0 * float(sv.sum())
-    return math.sqrt(max(ss, 0.0) / n)
 
 
 # ------------------------------------------------------------------------------------------------ config
@@ -431,7 +314,7 @@ def _reacquire(
         sel = lab >= 0
         ms = model[sel]
         mc = ms - ms.sum(axis=0) / len(ms)
-        rms = _rigid_rms(p[lab[sel]], mc, float(np.einsum("ij,ij->", mc, mc)))
+        rms = rigid_rms(p[lab[sel]], mc, float(np.einsum("ij,ij->", mc, mc)))
         if rms <= config.max_rigid_rms_mm:
             best.update(count=count, cost=cost, labels=lab, rms=rms)
         elif count > fallback["count"] or (count == fallback["count"] and cost < fallback["cost"]):
@@ -801,165 +684,6 @@ def _track(
     return lab, confidence, new_state
 
 
-# ------------------------------------------------------------------------------------------------ paper methods
-
-
-def _row_match_cost(dp: np.ndarray, dm: np.ndarray, cap: float) -> np.ndarray:
-    """(N, K) mean over the other model markers of the best-matching distance from point j (row matching)."""
-    n = len(dm)
-    k = len(dp)
-    dpo = dp.copy()
-    np.fill_diagonal(dpo, np.inf)
-    # for each point j, its distances to the other points sorted: a nearest-value lookup per model distance
-    srt = np.sort(dpo, axis=1)[:, : max(k - 1, 0)]  # (K, K-1)
-    if k < 2:
-        return np.full((n, k), cap)
-    cost = np.empty((n, k))
-    for j in range(k):
-        row = srt[j]
-        pos = np.searchsorted(row, dm)  # (N, N)
-        lo = np.clip(pos - 1, 0, k - 2)
-        hi = np.clip(pos, 0, k - 2)
-        e = np.minimum(np.abs(row[lo] - dm), np.abs(row[hi] - dm))
-        e = np.minimum(e, cap)
-        np.fill_diagonal(e, 0.0)
-        cost[:, j] = e.sum(axis=1) / max(n - 1, 1)
-    return cost
-
-
-def _resolve_by_previous(
-    candidates: dict[int, list[int]], p: np.ndarray, prev: np.ndarray | None, gate: float
-) -> dict[int, int]:
-    """For discordant markers (several candidate points), the candidate nearest the marker's previous position."""
-    out: dict[int, int] = {}
-    for a, cands in candidates.items():
-        cands = [c for c in cands if c >= 0]
-        if prev is None or not np.all(np.isfinite(prev[a])) or not cands:
-            continue
-        d = np.linalg.norm(p[cands] - prev[a], axis=1)
-        i = int(np.argmin(d))
-        if d[i] <= gate:
-            out[a] = cands[i]
-    return out
-
-
-def _paper_distance(
-    p: np.ndarray, dm: np.ndarray, prev: np.ndarray | None, config: LabelConfig
-) -> tuple[np.ndarray, np.ndarray]:
-    """Method (1): per model marker the best row-matching point (mean residual <= distance_accept_mm, else
-    missing). Discordant results, a point claimed by several markers, go to the claimant whose previous-frame
-    position is closest to it (lowest cost without a previous frame); the others take their next best point.
-    Returns (labels into p or -1, per-marker cost mm)."""
-    n = len(dm)
-    lab = -np.ones(n, dtype=np.int64)
-    if len(p) == 0:
-        return lab, np.full(n, np.inf)
-    cost = _row_match_cost(pairwise_distances(p), dm, cap=2.0 * config.distance_accept_mm)
-    cost[cost > config.distance_accept_mm] = np.inf
-    prev_d = None
-    if prev is not None:
-        prev_d = _dist(np.where(np.isfinite(prev), prev, 1e9), p)  # (N, K); unknown previous = far away
-    for _ in range(n):
-        best = np.argmin(cost, axis=1)
-        bcost = cost[np.arange(n), best]
-        lab = np.where(np.isfinite(bcost), best, -1)
-        clash = False
-        for j in np.unique(lab[lab >= 0]):
-            claim = np.flatnonzero(lab == j)
-            if len(claim) < 2:
-                continue
-            clash = True
-            if prev_d is not None and np.min(prev_d[claim, j]) <= config.gate_mm:
-                winner = claim[np.argmin(prev_d[claim, j])]
-            else:
-                winner = claim[np.argmin(bcost[claim])]
-            cost[claim[claim != winner], j] = np.inf
-        if not clash:
-            break
-    out_cost = np.where(lab >= 0, cost[np.arange(n), np.maximum(lab, 0)], np.inf)
-    return lab, out_cost
-
-
-def _paper_permutation(
-    p: np.ndarray, dm: np.ndarray, init: np.ndarray | list[np.ndarray], config: LabelConfig
-) -> tuple[np.ndarray, float, int]:
-    """Method (2): labelling (each marker a distinct point or missing) minimising the mean squared EDM error.
-
-    Exact depth-first branch-and-bound: cost of a pair = (d_points - d_model)^2, or missing_penalty^2 when
-    either marker is missing; lower bound = cost so far + per unassigned marker its cheapest option against the
-    markers assigned so far. The incumbent starts from the best of `init` (labellings: method 1's, the previous
-    frame's); it only speeds up the search, the optimum is the same. Returns (labels,
-    mean squared error mm^2, nodes).
-    """
-    n = len(dm)
-    k = len(p)
-    lam2 = config.missing_penalty_mm**2
-    npairs = n * (n - 1) // 2
-    dp = pairwise_distances(p)
-    # C[a, u, ja, j] over point indices 0..K (K = missing)
-    c = np.full((n, n, k + 1, k + 1), lam2)
-    c[:, :, :k, :k] = (dp[None, None] - dm[:, :, None, None]) ** 2
-    c[:, :, np.arange(k), np.arange(k)] = np.inf  # one point cannot be two markers
-
-    def total(lab: np.ndarray) -> float:
-        idx = np.where(lab >= 0, lab, k)
-        m = c[np.arange(n)[:, None], np.arange(n)[None, :], idx[:, None], idx[None, :]]
-        return float(np.triu(m, 1).sum())
-
-    inits = [init] if isinstance(init, np.ndarray) else list(init)
-    best = {"cost": total(-np.ones(n, dtype=np.int64)), "labels": -np.ones(n, dtype=np.int64)}
-    for lab0 in inits:
-        lab0 = np.asarray(lab0, dtype=np.int64).copy()
-        c0 = total(lab0)
-        if c0 < best["cost"]:
-            best = {"cost": c0, "labels": lab0}
-    nodes = 0
-    assign = -np.ones(n, dtype=np.int64)
-
-    def dfs(depth: int, cost: float, acc: np.ndarray, rem: list[int], used: np.ndarray) -> None:
-        # acc: (len(rem), K+1) cost of each option of each unassigned marker against the assigned ones
-        nonlocal nodes
-        nodes += 1
-        if nodes > config.max_search_nodes:
-            return
-        if not rem:
-            if cost < best["cost"]:
-                best["cost"] = cost
-                best["labels"] = assign.copy()
-            return
-        masked = np.where(used[None, :], np.inf, acc)
-        mins = masked.min(axis=1)
-        if cost + mins.sum() >= best["cost"]:
-            return
-        # branch on the marker with the largest minimum (most constrained), cheapest options first
-        i = int(np.argmax(mins))
-        u = rem[i]
-        rest = rem[:i] + rem[i + 1 :]
-        base = cost + mins.sum() - mins[i]
-        row = masked[i]
-        opts = np.argsort(row)
-        acc_rest = np.delete(acc, i, axis=0)
-        rest_arr = np.asarray(rest, dtype=np.int64)
-        cu = ct[u]  # (K+1, N, K+1): option j of u -> cost of every option of every marker
-        for j in opts.tolist():
-            if base + row[j] >= best["cost"] or not np.isfinite(row[j]):
-                break
-            assign[u] = j if j < k else -1
-            if j < k:
-                used[j] = True
-            dfs(depth + 1, cost + row[j], acc_rest + cu[j][rest_arr], rest, used)
-            if j < k:
-                used[j] = False
-            assign[u] = -1
-            if nodes > config.max_search_nodes:
-                return
-
-    ct = np.ascontiguousarray(c.transpose(0, 2, 1, 3))  # (N, K+1, N, K+1)
-    used = np.zeros(k + 1, dtype=bool)
-    dfs(0, 0.0, np.zeros((n, k + 1)), list(range(n)), used)
-    return best["labels"], best["cost"] / max(npairs, 1), nodes
-
-
 # ------------------------------------------------------------------------------------------------ entry point
 
 
@@ -1011,8 +735,8 @@ def label_markers(
         raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
     if not isinstance(config, LabelConfig):
         raise ValueError(f"config: expected a LabelConfig, got {type(config).__name__}")
-    pts = _as_points("points_mm", points_mm)
-    model = _as_points("model_markers_mm", model_markers_mm, min_rows=3)
+    pts = check_points("points_mm", points_mm)
+    model = check_points("model_markers_mm", model_markers_mm, min_rows=3)
     if not np.all(np.isfinite(model)):
         raise ValueError("model_markers_mm: expected finite values, got NaN or inf")
     m, n = len(pts), len(model)
@@ -1073,7 +797,7 @@ def label_markers(
     prev = None
     if state is not None and state.method == method and np.isfinite(state.positions_mm).any():
         prev = state.positions_mm
-    lab1, cost1 = _paper_distance(p, dm, prev, config)
+    lab1, cost1 = paper_distance(p, dm, prev, accept_mm=config.distance_accept_mm, gate_mm=config.gate_mm)
     nodes = 0
     if method == "paper-distance":
         lab = lab1
@@ -1093,10 +817,12 @@ def label_markers(
             inits.append(guess)
         else:  # no previous frame: the interpretation tree's labelling (only the search's starting bound)
             inits.append(_reacquire(p, model, dm, config)[0])
-        lab2, mse, nodes = _paper_permutation(p, dm, inits, config)
+        lab2, mse, nodes = paper_permutation(
+            p, dm, inits, missing_penalty_mm=config.missing_penalty_mm, max_nodes=config.max_search_nodes
+        )
         lab = lab2.copy()
         disc = {int(a): [int(lab1[a]), int(lab2[a])] for a in np.flatnonzero(lab1 != lab2)}
-        for a, j in _resolve_by_previous(disc, p, prev, config.gate_mm).items():
+        for a, j in resolve_by_previous(disc, p, prev, config.gate_mm).items():
             if j == lab[a]:
                 continue
             if j in lab:

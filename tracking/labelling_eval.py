@@ -14,7 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tracking.labelling import LabelConfig, LabelState, find_tool, label_markers
+from tracking.labelling import LabelConfig, LabelState, label_markers
+from tracking.toolfind import find_tool
 
 # A 4-marker tool with six clearly distinct segment lengths (45.0, 48.5, 55.0, 60.4, 75.7, 82.8 mm).
 EVAL_TOOL_MM = np.array([[0.0, 0.0, 0.0], [45.0, 0.0, 0.0], [10.0, 75.0, 0.0], [30.0, 30.0, 35.0]])
@@ -75,6 +76,31 @@ def _field(x: np.ndarray, centres: np.ndarray, vecs: np.ndarray, width: float) -
     """Smooth displacement: a sum of Gaussian bumps (not a TPS, not affine)."""
     d2 = ((x[:, None, :] - centres[None]) ** 2).sum(-1)
     return np.exp(-d2 / (2 * width**2)) @ vecs
+
+
+def static_scene(
+    seed: int, *, n_distractors: int = 6, occluded: int = 2, noise: float = 0.3
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One static frame: 10 model markers, their camera points (rigidly moved, noisy) with `occluded` of them
+    hidden, and `n_distractors` random points; shuffled.
+
+    Returns:
+        (model (10, 3) MRI mm, points (M, 3) camera mm, truth (10,) index into points or -1).
+    """
+    rng = np.random.default_rng(seed)
+    model = hemi_ellipsoid_markers(10, rng)
+    r = _rot(rng.normal(size=3) * 0.5)
+    cam = model @ r.T + np.array([10.0, -20.0, 400.0])
+    vis = np.ones(10, dtype=bool)
+    vis[rng.choice(10, size=occluded, replace=False)] = False
+    distract = rng.uniform([-110, -100, 330], [110, 100, 480], size=(n_distractors, 3))
+    pts = np.vstack([cam[vis], distract])
+    pts = pts + rng.normal(scale=noise, size=pts.shape)
+    perm = rng.permutation(len(pts))
+    inv = np.argsort(perm)
+    truth = -np.ones(10, dtype=np.int64)
+    truth[np.flatnonzero(vis)] = inv[: vis.sum()]
+    return model, pts[perm], truth
 
 
 def simulate_sequence(scenario: Scenario, *, seed: int = 0) -> tuple[np.ndarray, list[Frame]]:

@@ -19,10 +19,11 @@ from scipy.spatial.distance import cdist
 
 from mri.model import PatientModel
 from tracking.blobs import BlobConfig, Blobs, detect_blobs
-from tracking.labelling import LabelConfig, LabelState, find_tool, label_markers
+from tracking.labelling import LabelConfig, LabelState, label_markers
 from tracking.registration import BreastRegistration, fit_breast, fit_rigid
 from tracking.stereo import StereoConfig, StereoPoints, StereoRig, match_and_triangulate
 from tracking.tool import ToolDefinition
+from tracking.toolfind import find_tool
 
 LABELLING_METHODS = ("production", "paper-distance", "paper-permutation")
 REGISTRATION_MODES = ("tps", "rigid")

@@ -1,8 +1,7 @@
-"""tracking/labelling.py: tool identification, production labelling (tracking + re-acquisition), paper baselines."""
+"""tracking/labelling.py: production breast-marker labelling (tracking + re-acquisition), inputs, bench section."""
 
 from __future__ import annotations
 
-import itertools
 from dataclasses import replace
 
 import numpy as np
@@ -10,111 +9,18 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from tracking.labelling import (
-    LabelConfig,
-    LabelResult,
-    LabelState,
-    ToolMatch,
-    _paper_permutation,
-    find_tool,
-    label_markers,
-)
+from tracking.labelling import LabelConfig, LabelResult, LabelState, label_markers
 from tracking.labelling_eval import (
-    EVAL_TOOL_MM,
     Scenario,
     _rot,
     evaluate,
     hemi_ellipsoid_markers,
     simulate_sequence,
+    static_scene,
 )
 
 CFG = LabelConfig()
-
-
-def _scene(seed: int, *, n_distractors: int = 6, occluded: int = 2, noise: float = 0.3):
-    """A static frame: model markers, their camera points (rigidly moved, noisy), distractors; shuffled."""
-    rng = np.random.default_rng(seed)
-    model = hemi_ellipsoid_markers(10, rng)
-    r = _rot(rng.normal(size=3) * 0.5)
-    cam = model @ r.T + np.array([10.0, -20.0, 400.0])
-    vis = np.ones(10, dtype=bool)
-    vis[rng.choice(10, size=occluded, replace=False)] = False
-    distract = rng.uniform([-110, -100, 330], [110, 100, 480], size=(n_distractors, 3))
-    pts = np.vstack([cam[vis], distract])
-    pts = pts + rng.normal(scale=noise, size=pts.shape)
-    perm = rng.permutation(len(pts))
-    inv = np.argsort(perm)
-    truth = -np.ones(10, dtype=np.int64)
-    truth[np.flatnonzero(vis)] = inv[: vis.sum()]
-    return model, pts[perm], truth
-
-
-# ---------------------------------------------------------------------------------------------- find_tool
-
-
-def _tool_scene(seed: int, n_distractors: int = 16):
-    rng = np.random.default_rng(seed)
-    r = _rot(rng.normal(size=3))
-    tool = EVAL_TOOL_MM @ r.T + rng.uniform(-50, 50, size=3) + [0, 0, 400]
-    distract = rng.uniform([-150, -150, 300], [150, 150, 500], size=(n_distractors, 3))
-    pts = np.vstack([distract, tool]) + rng.normal(scale=0.3, size=(n_distractors + 4, 3))
-    perm = rng.permutation(len(pts))
-    inv = np.argsort(perm)
-    return pts[perm], inv[n_distractors:]
-
-
-@pytest.mark.parametrize("seed", range(5))
-def test_find_tool_among_distractors_returns_indices_in_tool_order(seed: int) -> None:
-    pts, truth = _tool_scene(seed)
-    match = find_tool(pts, EVAL_TOOL_MM, tolerance_mm=2.0)
-    assert isinstance(match, ToolMatch)
-    np.testing.assert_array_equal(match.indices, truth)
-    assert match.rms_mm < 1.0
-
-
-def test_find_tool_finds_the_shipped_tool_beside_breast_markers() -> None:
-    from tracking.tool import load_tool
-
-    tool = load_tool()
-    model, pts, truth = _scene(13)
-    rng = np.random.default_rng(13)
-    placed = tool.markers_mm @ _rot(rng.normal(size=3)).T + np.array([30.0, -60.0, 380.0])
-    allp = np.vstack([pts, placed + rng.normal(scale=0.3, size=(4, 3))])
-    match = find_tool(allp, tool.markers_mm, tolerance_mm=tool.match_tolerance_mm)
-    np.testing.assert_array_equal(match.indices, len(pts) + np.arange(4))
-    assert match.rms_mm < 1.0
-    ex = np.zeros(len(allp), dtype=bool)
-    ex[match.indices] = True
-    res, _ = label_markers(allp, model, None, CFG, exclude=ex)
-    np.testing.assert_array_equal(res.labels, truth)
-
-
-def test_find_tool_with_a_tool_marker_missing_returns_none() -> None:
-    pts, truth = _tool_scene(1)
-    assert find_tool(np.delete(pts, truth[2], axis=0), EVAL_TOOL_MM, tolerance_mm=2.0) is None
-
-
-def test_find_tool_ignores_nan_rows_and_indexes_the_original_points() -> None:
-    pts, truth = _tool_scene(2)
-    pts = np.vstack([np.full((2, 3), np.nan), pts])
-    match = find_tool(pts, EVAL_TOOL_MM, tolerance_mm=2.0)
-    np.testing.assert_array_equal(match.indices, truth + 2)
-
-
-def test_find_tool_rejects_the_mirror_image() -> None:
-    pts, truth = _tool_scene(3, n_distractors=0)
-    mirrored = pts * np.array([-1.0, 1.0, 1.0])  # same segment lengths, opposite handedness
-    assert find_tool(mirrored, EVAL_TOOL_MM, tolerance_mm=2.0) is None
-    assert find_tool(pts, EVAL_TOOL_MM, tolerance_mm=2.0) is not None
-
-
-def test_find_tool_validates_inputs() -> None:
-    with pytest.raises(ValueError, match=r"points_mm: expected an \(N, 3\) array"):
-        find_tool(np.zeros((5, 2)), EVAL_TOOL_MM, tolerance_mm=2.0)
-    with pytest.raises(ValueError, match=r"tool_markers_mm: expected 4 finite rows"):
-        find_tool(np.zeros((5, 3)), EVAL_TOOL_MM[:3], tolerance_mm=2.0)
-    with pytest.raises(ValueError, match=r"tolerance_mm: expected a finite number > 0, got -1"):
-        find_tool(np.zeros((5, 3)), EVAL_TOOL_MM, tolerance_mm=-1.0)
+_scene = static_scene
 
 
 # ---------------------------------------------------------------------------------------------- production
@@ -281,59 +187,6 @@ def test_too_few_points_gives_all_missing_and_zero_confidence() -> None:
 
 
 # ---------------------------------------------------------------------------------------------- paper baselines
-
-
-def test_paper_distance_labels_a_rigid_scene() -> None:
-    model, pts, truth = _scene(8, n_distractors=2, occluded=0, noise=0.2)
-    res, _ = label_markers(pts, model, None, CFG, method="paper-distance")
-    np.testing.assert_array_equal(res.labels, truth)
-    assert res.method == "paper-distance"
-
-
-def test_paper_permutation_labels_an_occluded_scene_with_distractors() -> None:
-    for seed in range(3):
-        model, pts, truth = _scene(seed)
-        res, _ = label_markers(pts, model, None, CFG, method="paper-permutation")
-        np.testing.assert_array_equal(res.labels, truth)
-        assert res.search_nodes > 0
-
-
-def test_paper_baselines_on_a_short_deforming_sequence() -> None:
-    model, frames = simulate_sequence(Scenario(n_frames=25, n_markers=8), seed=11)
-    perm = evaluate(model, frames, method="paper-permutation")
-    dist = evaluate(model, frames, method="paper-distance")
-    assert perm.correct_fraction >= 0.8
-    assert 0.0 <= dist.correct_fraction <= 1.0 and dist.times_ms.size == 25
-
-
-@pytest.mark.parametrize("seed", range(6))
-def test_permutation_branch_and_bound_equals_exhaustive_search(seed: int) -> None:
-    rng = np.random.default_rng(seed)
-    n, k = 4, 5
-    model = rng.uniform(-50, 50, size=(n, 3))
-    pts = np.vstack([model[:3] + rng.normal(scale=3.0, size=(3, 3)), rng.uniform(-50, 50, size=(2, 3))])
-    dm = np.linalg.norm(model[:, None] - model[None], axis=-1)
-    dp = np.linalg.norm(pts[:, None] - pts[None], axis=-1)
-    lam2 = CFG.missing_penalty_mm**2
-
-    def cost(lab) -> float:
-        s = 0.0
-        for a, b in itertools.combinations(range(n), 2):
-            s += lam2 if lab[a] < 0 or lab[b] < 0 else (dp[lab[a], lab[b]] - dm[a, b]) ** 2
-        return s
-
-    best = min(
-        cost(lab)
-        for lab in itertools.product(range(-1, k), repeat=n)
-        if len([j for j in lab if j >= 0]) == len({j for j in lab if j >= 0})
-    )
-    lab, mse, nodes = _paper_permutation(pts, dm, -np.ones(n, dtype=np.int64), CFG)
-    assert mse * (n * (n - 1) // 2) == pytest.approx(best)
-    assert cost(lab) == pytest.approx(best)
-    # the starting labellings only bound the search: the optimum does not depend on them
-    starts = [np.array([4, 3, 2, 1]), np.array([0, -1, 1, -1])]
-    _, mse2, _ = _paper_permutation(pts, dm, starts, CFG)
-    assert mse2 == pytest.approx(mse)
 
 
 def test_bench_section_reports_accuracy_and_stage_times_for_all_methods() -> None:
