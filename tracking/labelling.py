@@ -1,23 +1,42 @@
-"""Which reconstructed 3-D point is which breast (model) marker: `label_markers`.
+"""Which reconstructed 3-D point is which breast (model) marker, and how sure that is: `label_markers`.
 
 The tool's markers are found first by `tracking.toolfind.find_tool` (re-exported here) and excluded by the
-caller (`exclude`). Three methods label the N model markers among the remaining points, all on pairwise
-distances (rotation- and translation-free):
+caller (`exclude`). Three methods label the N model markers among the remaining points:
 
-- ``"production"`` (this module): frame-to-frame tracking. Stage 1: the markers seen in the previous frame are
-  predicted (last position, optional constant velocity) and assigned by gated assignment
-  (`scipy.optimize.linear_sum_assignment`, a "missing" dummy column per marker at the gate cost); the assigned
-  set is checked against the *previous frame's* distances (strain tolerance, so slow deformation is absorbed)
-  and against the rigid motion of the others. Stage 2: missing markers are carried along with that rigid motion
-  and re-found in a tight gate (growing while unseen); markers never measured are predicted by an affine fit of
-  the model. (Re-)found markers are on probation for a while: a stand-in (flicker, static reflection) that
-  vanishes or drifts from where it was found is undone. Start-up, loss of track or too few markers trigger
-  re-acquisition from scratch: an interpretation tree (maximum consistent set) against the *model* distance
-  matrix under a strain tolerance (absolute + relative: the breast deforms by ~10 mm), with bitset forward
-  checking and branch-and-bound, a proper rigid fit that rejects mirror-image interpretations and an affine
-  leave-one-out check. After re-acquisition the reference distances are the measured (deformed) configuration
-  and follow it frame by frame. Tolerances widen with the point noise, estimated on line from the rigid-fit
-  residuals.
+- ``"production"`` (this module): frame-to-frame tracking that is never knowingly sure of a guess.
+
+  * Stage 1, the markers seen in the previous frame: gated assignment around their predicted positions
+    (`scipy.optimize.linear_sum_assignment`, a "missing" dummy column per marker), checked against the previous
+    frame's distances (strain tolerance), against the rigid motion of the others (a marker that jumps relative
+    to them by more than the point noise allows was replaced by a nearby stray point) and against the marker's
+    image signature (size, and whatever else the caller measures per point, relative to that marker's history).
+  * Drift check: every tracked marker is compared with where the others put it, mapped from their configuration
+    `drift_window` frames ago (affine or rigid fit, leave-one-out): a stand-in that stays near the marker's place
+    but does not move with the breast drifts out; the deformation meanwhile is measured by the others.
+  * Stage 2, the missing markers: each is predicted from the *current* positions of the others, not from its last
+    position: its configuration when last measured is mapped onto the present by the markers seen both then and
+    now (so deformation since is absorbed), or, for a marker not measured since start-up, the model is mapped by
+    the markers found. The prediction's uncertainty is the fit's residual scale inflated by its leverage (it grows
+    with the deformation since the marker was last seen), and a candidate point is scored by a heavy-tailed
+    likelihood against it, against the alternatives (another point, or the marker still hidden and the point a
+    stray one of density `clutter_per_mm3`) and by its image signature. A marker takes a point only when that
+    posterior probability reaches `accept_probability`; otherwise its candidates are reported as ambiguous and
+    the marker as missing. Markers found are predicted again from the enlarged set (a second pass), so a group
+    returning together after the deformation changed is found in one frame.
+  * Re-checks against the model: a young track (found less than `confirm_frames` ago) whose leave-one-out
+    position under the model map of the others becomes improbable is dropped, and a free point that fits a
+    marker's model prediction far better than the point holding it, for `swap_frames` frames in a row, takes
+    the label (a glint adopted while the marker was hidden is revised when the marker appears). A point dropped
+    by a check is banned for that marker for `ban_frames` frames.
+  * Start-up, loss of track or too few markers: re-acquisition from scratch by an interpretation tree (maximum
+    consistent set) against the *model* distance matrix under a strain tolerance, with bitset forward checking
+    and branch-and-bound, a proper rigid fit that rejects mirror-image interpretations and an affine
+    leave-one-out check; then every marker found is scored by its leave-one-out model posterior against the free
+    points and "missing", and kept only above `accept_probability`.
+
+  Confidence: each labelled marker's probability that its point is that marker (the posterior above, through a
+  calibration map fitted on simulated sequences so that reported values match the measured fraction of right
+  labels, see `tracking.labelling_suite`), and the frame's: the probability that every label is right.
 - ``"paper-distance"`` and ``"paper-permutation"``: the paper's two methods, in `tracking.labelling_baselines`.
 
 Units mm throughout. Pure: no I/O, no threads.
@@ -32,9 +51,11 @@ from typing import Literal
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
+from scipy.special import gammaln
 
 from tracking.geometry import kabsch, pairwise_distances
 from tracking.labelling_baselines import paper_distance, paper_permutation, resolve_by_previous
+from tracking.labelling_calibration import calibrate
 from tracking.toolfind import ToolMatch, check_points, find_tool, rigid_rms
 
 __all__ = [
@@ -51,6 +72,7 @@ __all__ = [
 Method = Literal["production", "paper-distance", "paper-permutation"]
 METHODS: tuple[str, ...] = ("production", "paper-distance", "paper-permutation")
 _BIG = 1e9
+_LOG_CLIP = 60.0
 
 
 # ------------------------------------------------------------------------------------------------ helpers
@@ -78,6 +100,171 @@ def _affine_loo_residuals(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     return np.where(lev > 1e-6, e / np.maximum(lev, 1e-6), np.inf)
 
 
+@dataclass(frozen=True)
+class _Map:
+    """A least-squares map src -> dst: affine (enough points, well conditioned) or proper rigid.
+
+    coef: (4, 3), dst ~ [src - centre, 1] @ coef; s: per-axis residual scale (dof-corrected), mm; e, loo:
+    (n, 3) in-sample and leave-one-out residual vectors; kind: "affine" | "rigid"; gram_inv: (4, 4) [affine] or
+    (6, 6) [rigid, linearised in rotation and translation] inverse normal matrix, for a query's leverage (None:
+    undetermined); centre, spread: of src."""
+
+    coef: np.ndarray
+    s: float
+    e: np.ndarray
+    loo: np.ndarray
+    kind: str
+    gram_inv: np.ndarray | None
+    centre: np.ndarray
+    spread: float
+    n: int
+
+    def predict(self, query: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(Q, 3) predictions and (Q,) leverages (>= 0) of query points (Q, 3) in src's frame."""
+        qc = query - self.centre
+        q1 = np.hstack([qc, np.ones((len(query), 1))])
+        mu = q1 @ self.coef
+        if self.kind == "affine":
+            h = np.einsum("ij,jk,ik->i", q1, self.gram_inv, q1)
+        elif self.gram_inv is not None:  # rigid: the linearised parameter covariance at the query (lever arm)
+            jq = _rigid_jacobian(qc @ self.coef[:3])
+            h = np.einsum("nai,ij,naj->n", jq, self.gram_inv, jq) / 3.0
+        else:
+            h = np.full(len(query), np.inf)
+        return mu, np.maximum(h, 0.0)
+
+    def studentized(self) -> np.ndarray:
+        """(n,) residual norms divided by sqrt(1 - leverage) (= sqrt(|e| |loo|)): noise-only values of all
+        points are alike, while a leave-one-out residual overstates the lever-arm points'."""
+        return np.sqrt(np.linalg.norm(self.e, axis=1) * np.linalg.norm(self.loo, axis=1))
+
+
+def _fit_map(src: np.ndarray, dst: np.ndarray, *, min_affine: int = 7) -> _Map:
+    """Least-squares map src (n, 3) -> dst (n, 3), n >= 3: affine with >= min_affine well-conditioned points,
+    else proper rigid (Kabsch), with its residual scale and leave-one-out residuals (hat matrix for the
+    affine, linearised for the rigid)."""
+    n = len(src)
+    c = src.mean(axis=0)
+    sc = src - c
+    spread = float((sc**2).sum())
+    if n >= min_affine:
+        a = np.hstack([sc, np.ones((n, 1))])
+        gram = a.T @ a
+        gi = np.linalg.inv(gram) if np.linalg.cond(gram) < 1e6 else None
+        coef = gi @ (a.T @ dst) if gi is not None else None
+        # an affine map that mirrors (det < 0) is no motion of a breast: a mirror-image interpretation must not
+        # find its support here
+        if coef is not None and np.linalg.det(coef[:3]) > 0:
+            e = dst - a @ coef
+            lev = np.einsum("ij,jk,ik->i", a, gi, a)
+            loo = e / np.maximum(1.0 - lev, 1e-3)[:, None]
+            s = math.sqrt(float(np.einsum("ij,ij->", e, e)) / max(3 * n - 12, 1))
+            return _Map(coef, s, e, loo, "affine", gi, c, spread, n)
+    r, t, _ = kabsch(dst, sc)
+    coef = np.vstack([r.T, t])
+    y = sc @ r.T
+    e = dst - (y + t)
+    s = math.sqrt(float(np.einsum("ij,ij->", e, e)) / max(3 * n - 6, 1))
+    # leave-one-out residuals from the linearised hat matrix of the 6 rigid parameters (rotation, translation):
+    # J_i = [-[y_i]x, I], H_ii = J_i (J^T J)^-1 J_i^T, loo_i = (I - H_ii)^-1 e_i
+    jac = _rigid_jacobian(y)
+    info = np.einsum("nki,nkj->ij", jac, jac)
+    loo = np.full_like(e, np.inf)  # a point the fit cannot do without has no leave-one-out prediction
+    info_inv = None
+    if np.linalg.cond(info) < 1e12:
+        info_inv = np.linalg.inv(info)
+        if n >= 4:
+            hii = np.einsum("nai,ij,nbj->nab", jac, info_inv, jac)
+            m = np.eye(3) - hii
+            ok = np.linalg.det(m) > 1e-6
+            loo[ok] = np.linalg.solve(m[ok], e[ok][..., None])[..., 0]
+    return _Map(coef, s, e, loo, "rigid", info_inv, c, spread, n)
+
+
+def _rigid_jacobian(y: np.ndarray) -> np.ndarray:
+    """(n, 3, 6) derivative of rotated points y (n, 3) by a small rotation and translation: [-[y]x, I]."""
+    jac = np.zeros((len(y), 3, 6))
+    jac[:, 0, 1], jac[:, 0, 2] = y[:, 2], -y[:, 1]
+    jac[:, 1, 0], jac[:, 1, 2] = -y[:, 2], y[:, 0]
+    jac[:, 2, 0], jac[:, 2, 1] = y[:, 1], -y[:, 0]
+    jac[:, :, 3:] = np.eye(3)
+    return jac
+
+
+def _maps(src: np.ndarray, dst: np.ndarray) -> list[_Map]:
+    """The rigid map src -> dst, and the affine one when there are enough points for it."""
+    rigid = _fit_map(src, dst, min_affine=len(src) + 1)
+    if len(src) < 7:
+        return [rigid]
+    affine = _fit_map(src, dst)
+    return [rigid, affine] if affine.kind == "affine" else [rigid]
+
+
+def _tps_loo(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """(n, 3) leave-one-out residual vectors of the 3-D thin-plate spline (kernel -r, affine part) src -> dst,
+    n >= 6: the interpolant's coefficients over the diagonal of the inverse system (Rippa's rule), so that one
+    small inverse gives all n refits. A smooth deformation of the others is absorbed; a point that does not move
+    with them stands out."""
+    n = len(src)
+    m = np.zeros((n + 4, n + 4))
+    m[:n, :n] = -pairwise_distances(src)
+    m[:n, n] = 1.0
+    m[:n, n + 1 :] = src
+    m[n, :n] = 1.0
+    m[n + 1 :, :n] = src.T
+    mi = np.linalg.inv(m)
+    coef = mi[:n, :n] @ dst
+    return coef / np.diag(mi)[:n, None]
+
+
+def _log_t3(r2: np.ndarray, s: np.ndarray, nu: np.ndarray | float) -> np.ndarray:
+    """log density (1/mm^3) of an isotropic 3-D Student t with per-axis scale s (mm) and nu dof at squared
+    distance r2 (mm^2) (broadcast together)."""
+    nu = np.asarray(nu, dtype=np.float64)
+    const = gammaln(0.5 * (nu + 3.0)) - gammaln(0.5 * nu) - 1.5 * np.log(nu * math.pi)
+    s2 = np.square(s)
+    return const - 1.5 * np.log(s2) - 0.5 * (nu + 3.0) * np.log1p(r2 / (nu * s2))
+
+
+def _posteriors(log_l: np.ndarray) -> np.ndarray:
+    """(A, J) probability that point j is marker a, from log likelihood ratios (A, J) of "j is a" against "a is
+    hidden and j a stray point": exp(l_aj) / (1 + sum_k exp(l_ak) + sum_{b != a} exp(l_bj)), the alternatives
+    for the marker (another point, or none) and for the point (another marker)."""
+    if log_l.size == 0:
+        return np.zeros(log_l.shape)
+    ll = np.clip(log_l, -_LOG_CLIP, _LOG_CLIP)
+    top = max(float(ll.max()), 0.0)
+    e = np.exp(ll - top)
+    den = math.exp(-top) + e.sum(axis=1, keepdims=True) + e.sum(axis=0, keepdims=True) - e
+    return e / den
+
+
+def _best_assignment(log_l: np.ndarray) -> np.ndarray:
+    """Rows -> columns maximising the summed log likelihood ratio over pairs with a positive one (a row may stay
+    unassigned at 0). Returns (A,) column index or -1."""
+    a, j = log_l.shape
+    if a == 0 or j == 0:
+        return -np.ones(a, dtype=np.int64)
+    full = np.full((a, j + a), _BIG)
+    full[:, :j] = np.where(log_l > 0, -np.minimum(log_l, _LOG_CLIP), _BIG)
+    full[np.arange(a), j + np.arange(a)] = 0.0
+    rows, cols = linear_sum_assignment(full)
+    out = -np.ones(a, dtype=np.int64)
+    ok = (cols < j) & (full[rows, cols] < _BIG)
+    out[rows[ok]] = cols[ok]
+    return out
+
+
+def _signature_z(sig: np.ndarray | None, mean: np.ndarray, sd: np.ndarray) -> np.ndarray | None:
+    """(A, J) largest |z| over signature columns of points (J, S) against markers' mean/sd (A, S); NaN
+    columns (unmeasured) count as agreeing. None without signatures."""
+    if sig is None:
+        return None
+    z = np.abs(sig[None, :, :] - mean[:, None, :]) / sd[:, None, :]
+    z = np.where(np.isfinite(z), z, 0.0)
+    return z.max(axis=2)
+
+
 # ------------------------------------------------------------------------------------------------ config
 
 
@@ -85,47 +272,112 @@ def _affine_loo_residuals(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
 class LabelConfig:
     """Tuning of breast-marker labelling. Distances mm; per-frame quantities per call of `label_markers`.
 
-    gate_mm: tracking gate around a marker seen in the previous frame.
-    gate_max_mm: largest re-find gate (the re-find gate grows while a marker is unseen).
-    strain_abs_mm, strain_rel: frame-to-frame distance check, |d - d_prev| <= abs + rel * d_prev.
-    drift_mm_per_frame: growth per unseen frame of a missing marker's re-find gate (deformation meanwhile), and
-        per frame of the probation tolerance.
-    predicted_tol_mm: initial gate growth of markers predicted from the model at re-acquisition.
-    gate_model_mm: gate around a missing marker's prediction from the model (affine fit to the markers seen).
-    gate_reappear_mm: gate around a missing marker's last position carried along with the others' motion.
-    noise_mm: initial point-noise estimate (per axis); tracking re-estimates it from the rigid-fit residuals
-        and widens strain_abs_mm (to 8 sigma) and gate_reappear_mm (to 7 sigma) when it is larger.
-    model_abs_mm, model_rel: re-acquisition against the model distance matrix, |d - d_model| <= abs + rel * d_model
-        (covers the breast's deformation since the MRI).
-    max_rigid_rms_mm: a re-acquired set whose proper rigid fit to the model is worse than this is rejected
-        (mirror images, wrong interpretations).
-    max_affine_loo_mm: re-acquisition drops a marker farther than this from its prediction by an affine fit of
-        the model to the other markers (leave-one-out).
-    outlier_factor, outlier_floor_mm: re-acquisition also drops a marker whose rms distance residual against
-        the model exceeds outlier_factor x the median of the others' and outlier_floor_mm (0 = off): with
-        little deformation present, a stand-in for a hidden marker fits visibly worse than the real ones.
-    min_markers: fewest markers that make a labelling (>= 3).
-    min_confidence: below it the track is declared lost and the next frame re-acquires.
-    max_model_violation: fraction of the found markers' pairs allowed outside the model tolerance before the
-        track is declared wrong and re-acquired.
-    constant_velocity: predict with the last frame-to-frame velocity.
-    missing_penalty_mm: paper-permutation: a pair involving a missing marker costs this, squared.
-    distance_accept_mm: paper-distance: a marker whose best mean row residual exceeds this is missing.
-    max_search_nodes: cap on search-tree nodes per frame (re-acquisition, permutation search).
-    confirm_frames: frames a (re-)found marker stays on probation (must keep its place relative to the others).
-    extend_every: every this many frames, markers never measured since re-acquisition are also searched by
-        their model distances to the markers found (0 = never).
+    Tracking (stage 1):
+        gate_mm: assignment gate around a marker seen in the previous frame.
+        strain_abs_mm, strain_rel: frame-to-frame distance check, |d - d_prev| <= abs + rel * d_prev (widened to
+            8 sigma of the point noise when that is larger).
+        jump_mm: a tracked marker whose point moved more than max(jump_mm, 6.5 sigma) relative to the others'
+            rigid motion has been replaced by a nearby stray point.
+        noise_mm: initial point-noise estimate (per axis); tracking re-estimates it from the rigid-fit residuals.
+        constant_velocity: predict with the last frame-to-frame velocity.
+    Drift check:
+        drift_window, drift_block: a tracked marker is checked against where the others put it, from the mean of
+            drift_block frames drift_window frames ago to the mean of the last drift_block frames.
+        drift_mm, drift_factor: it is dropped when its point stayed put in the camera frame while the breast
+            carried the marker on (a reflection fixed in the room), or when its studentized residual exceeds
+            max(2 drift_mm, drift_factor x the others' median).
+    Finding missing markers (stage 2) and the probability model:
+        clutter_near_per_mm3, clutter_per_mm3: density of stray points, the alternative to "this point is the
+            marker": near a marker's recent place (tracking, re-finding a marker from its last configuration;
+            reflections and glints gather at the markers, and such a prediction is tight) and around a
+            prediction from the model (a marker not measured since start-up: a wide region).
+        tail_dof, track_dof, noise_dof: degrees of freedom of the Student-t prediction error (small = heavy
+            tails) of a prediction from the model (deformation since the MRI makes some markers' much worse than
+            the typical one), of one from the marker's configuration when last seen, and of a tracked marker's
+            from the previous frame (Gaussian point noise).
+        motion_mm: non-rigid motion of a marker between two frames allowed for besides the noise (per axis).
+        deform_rate_mm: deformation rate assumed at start-up, mm per frame (then measured by the drift check):
+            the uncertainty of a hidden marker predicted from its configuration when last seen grows by it per
+            frame since (times its distance to the nearest marker seen both then and now over 30 mm).
+        track_prior_odds: prior odds that a marker tracked last frame is still visible (not granted to a point
+            that moved more than restart_sigma noise sigmas: its track starts again, as a young one).
+        accept_probability, accept_frames: a missing marker takes a point only when the posterior of the point's
+            mean evidence over the frames it has been a candidate (at most candidate_memory, matched within
+            candidate_mm) reaches accept_probability over >= accept_frames frames, or persist_probability over
+            >= persist_frames frames with no rival candidate (a marker the model predicts poorly, seen steadily),
+            or at once when it reaches accept_now_probability; weaker candidates are reported ambiguous. accept_probability is also the re-acquisition's per-marker test.
+        signature_floor: smallest relative spread of an image-signature component (e.g. 0.05 = 5 %).
+        signature_veto: a point whose signature is more than this many spreads from the marker's is not it.
+        confirm_frames: a track younger than this is "young": its confidence is bounded by the posterior it
+            was found with and by its leave-one-out model posterior, and calibrated as such.
+        swap_frames, swap_log_ratio: a free point whose model likelihood for a marker exceeds the holder's by
+            this log ratio for swap_frames frames in a row takes the label.
+        rival_log_ratio: a missing marker takes a point only if no other point comes within this log
+            likelihood ratio of it (two stand-ins either side of a hidden marker: too close to choose).
+        ban_frames, ban_mm: a point dropped by a check is not taken for that marker again within ban_mm of
+            where it was for ban_frames frames.
+        search_every: when a point appears that no marker takes, and every this many frames (0 = only then),
+            the missing markers are searched by the model distances with the labelled ones fixed.
+    Re-acquisition (start-up, lost track):
+        model_abs_mm, model_rel: |d - d_model| <= abs + rel * d_model against the model distance matrix (covers
+            the breast's deformation since the MRI).
+        max_rigid_rms_mm: a re-acquired set whose proper rigid fit to the model is worse than this is rejected
+            (mirror images, wrong interpretations).
+        max_affine_loo_mm: drops a marker farther than this from its prediction by an affine fit of the model to
+            the other markers (leave-one-out).
+        outlier_factor, outlier_floor_mm: also drops a marker whose rms distance residual against the model
+            exceeds outlier_factor x the median of the others' and outlier_floor_mm (0 = off).
+        min_markers: fewest markers that keep a track (>= 3); re-acquisition from scratch needs at least 5 (and
+            min_markers), so that each can be checked against the others.
+        min_confidence: when the established markers' joint confidence falls below this the track is lost (the
+            next frame re-acquires).
+        max_model_violation: fraction of the found markers' pairs allowed outside the model tolerance before the
+            track is declared wrong and re-acquired.
+        max_search_nodes: cap on search-tree nodes per frame (re-acquisition, permutation search).
+        marker_log_odds: log odds one more marker explained is worth: an interpretation no proper motion
+            reproduces (a mirror image) explaining k more markers than the one found leaves a confidence of
+            1 / (1 + exp(k marker_log_odds)).
+    Paper baselines: missing_penalty_mm (paper-permutation, a pair with a missing marker costs this squared),
+        distance_accept_mm (paper-distance: a marker whose best mean row residual exceeds this is missing).
+    calibrated: report calibrated confidences (False: the raw posteriors, e.g. to fit the calibration).
     """
 
     gate_mm: float = 6.0
-    gate_max_mm: float = 8.0
     strain_abs_mm: float = 2.0
     strain_rel: float = 0.02
-    drift_mm_per_frame: float = 0.03
-    predicted_tol_mm: float = 0.0
-    gate_model_mm: float = 8.0
-    gate_reappear_mm: float = 3.0
+    jump_mm: float = 2.0
     noise_mm: float = 0.3
+    constant_velocity: bool = False
+    drift_window: int = 20
+    drift_block: int = 5
+    drift_mm: float = 1.2
+    drift_factor: float = 3.5
+    clutter_per_mm3: float = 1e-5
+    clutter_near_per_mm3: float = 2e-4
+    tail_dof: float = 4.0
+    track_dof: float = 10.0
+    noise_dof: float = 50.0
+    motion_mm: float = 0.2
+    deform_rate_mm: float = 0.02
+    restart_sigma: float = 3.0
+    track_prior_odds: float = 100.0
+    accept_probability: float = 0.9
+    accept_frames: int = 2
+    accept_now_probability: float = 0.99
+    persist_probability: float = 0.6
+    persist_frames: int = 3
+    candidate_mm: float = 1.5
+    candidate_memory: int = 10
+    signature_floor: float = 0.05
+    signature_veto: float = 5.0
+    confirm_frames: int = 15
+    swap_frames: int = 3
+    swap_log_ratio: float = 6.9
+    rival_log_ratio: float = 3.5
+    ban_frames: int = 30
+    marker_log_odds: float = 3.0
+    search_every: int = 15
+    ban_mm: float = 1.5
     model_abs_mm: float = 4.0
     model_rel: float = 0.12
     max_rigid_rms_mm: float = 8.0
@@ -135,21 +387,35 @@ class LabelConfig:
     min_markers: int = 4
     min_confidence: float = 0.3
     max_model_violation: float = 0.5
-    constant_velocity: bool = False
+    max_search_nodes: int = 200_000
     missing_penalty_mm: float = 10.0
     distance_accept_mm: float = 6.0
-    max_search_nodes: int = 200_000
-    confirm_frames: int = 60
-    extend_every: int = 10
+    calibrated: bool = True
 
     def __post_init__(self) -> None:
         positive = (
             "gate_mm",
-            "gate_max_mm",
             "strain_abs_mm",
-            "gate_model_mm",
-            "gate_reappear_mm",
+            "jump_mm",
             "noise_mm",
+            "drift_mm",
+            "drift_factor",
+            "clutter_per_mm3",
+            "clutter_near_per_mm3",
+            "tail_dof",
+            "track_dof",
+            "noise_dof",
+            "motion_mm",
+            "deform_rate_mm",
+            "restart_sigma",
+            "track_prior_odds",
+            "signature_floor",
+            "signature_veto",
+            "swap_log_ratio",
+            "rival_log_ratio",
+            "ban_mm",
+            "candidate_mm",
+            "marker_log_odds",
             "model_abs_mm",
             "max_rigid_rms_mm",
             "max_affine_loo_mm",
@@ -159,38 +425,39 @@ class LabelConfig:
         )
         for name in positive:
             v = getattr(self, name)
-            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+            if isinstance(v, bool) or not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise ValueError(f"LabelConfig.{name}: expected a finite number > 0, got {v!r}")
-        for name in ("strain_rel", "drift_mm_per_frame", "model_rel", "predicted_tol_mm", "outlier_factor"):
+        for name in ("strain_rel", "model_rel", "outlier_factor"):
             v = getattr(self, name)
-            if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
+            if isinstance(v, bool) or not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"LabelConfig.{name}: expected a finite number >= 0, got {v!r}")
-        if self.gate_max_mm < self.gate_reappear_mm:
-            raise ValueError(
-                f"LabelConfig.gate_max_mm: expected >= gate_reappear_mm ({self.gate_reappear_mm}), got {self.gate_max_mm!r}"
-            )
-        for name in ("min_confidence", "max_model_violation"):
+        probabilities = ("min_confidence", "max_model_violation", "accept_probability", "persist_probability")
+        probabilities += ("accept_now_probability",)
+        for name in probabilities:
             v = getattr(self, name)
-            if not (isinstance(v, int | float) and 0 <= v <= 1):
+            if isinstance(v, bool) or not (isinstance(v, int | float) and 0 <= v <= 1):
                 raise ValueError(f"LabelConfig.{name}: expected a number in [0, 1], got {v!r}")
-        if (
-            not isinstance(self.min_markers, int)
-            or isinstance(self.min_markers, bool)
-            or self.min_markers < 3
-        ):
-            raise ValueError(f"LabelConfig.min_markers: expected an int >= 3, got {self.min_markers!r}")
-        if not isinstance(self.confirm_frames, int) or self.confirm_frames < 0:
-            raise ValueError(f"LabelConfig.confirm_frames: expected an int >= 0, got {self.confirm_frames!r}")
-        if not isinstance(self.extend_every, int) or self.extend_every < 0:
-            raise ValueError(f"LabelConfig.extend_every: expected an int >= 0, got {self.extend_every!r}")
-        if not isinstance(self.max_search_nodes, int) or self.max_search_nodes < 1:
-            raise ValueError(
-                f"LabelConfig.max_search_nodes: expected an int >= 1, got {self.max_search_nodes!r}"
-            )
-        if not isinstance(self.constant_velocity, bool):
-            raise ValueError(
-                f"LabelConfig.constant_velocity: expected a bool, got {self.constant_velocity!r}"
-            )
+        ints = {
+            "min_markers": 3,
+            "max_search_nodes": 1,
+            "drift_window": 2,
+            "drift_block": 1,
+            "confirm_frames": 0,
+        }
+        ints |= {
+            "swap_frames": 1,
+            "ban_frames": 0,
+            "accept_frames": 1,
+            "persist_frames": 1,
+            "candidate_memory": 1,
+        }
+        for name, low in ints.items():
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < low:
+                raise ValueError(f"LabelConfig.{name}: expected an int >= {low}, got {v!r}")
+        for name in ("constant_velocity", "calibrated"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"LabelConfig.{name}: expected a bool, got {getattr(self, name)!r}")
 
 
 # ------------------------------------------------------------------------------------------------ results
@@ -201,12 +468,20 @@ class LabelResult:
     """Labels of the N model markers for one frame.
 
     labels: (N,) int, per MODEL marker: index into the points passed in, or -1 = missing.
-    confidence: 0..1 (fraction of markers found x consistency of their distances).
+    confidence: 0..1, the probability that every label is right (production: calibrated; the paper methods
+        report their own heuristic score).
+    marker_confidence: (N,) per labelled marker the probability that its point is that marker (NaN where
+        missing).
     reacquired: labelling started from scratch this frame (production: re-acquisition ran; the paper methods
         label every frame from scratch and report True when no previous frame resolved discordant results).
     method: the method used.
     missing: model-marker indices labelled -1.
     search_nodes: nodes visited by a tree search this frame (0 when none ran).
+    ambiguous: point indices that could be a missing marker but were not taken (not sure enough).
+    uncertain_reason: why the labelling is not sure ("" when it is): ambiguous candidates, markers on
+        probation, a re-acquisition, a low confidence.
+    marker_age: (N,) frames each labelled marker has been followed (0 = found this frame; -1 missing); a track
+        younger than LabelConfig.confirm_frames is "young".
     """
 
     labels: np.ndarray
@@ -215,23 +490,35 @@ class LabelResult:
     method: str
     missing: tuple[int, ...] = ()
     search_nodes: int = 0
+    marker_confidence: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    ambiguous: tuple[int, ...] = ()
+    uncertain_reason: str = ""
+    marker_age: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
 
 
 @dataclass(frozen=True)
 class LabelState:
-    """Carried from frame to frame (treat as opaque). Arrays are per model marker.
+    """Carried from frame to frame (treat as opaque). Arrays are per model marker (N) unless said otherwise.
 
-    positions_mm: (N, 3) last measured positions, or for missing markers their last position carried along
-        with the rigid motion of the markers seen (camera frame); velocity_mm: (N, 3) per frame;
-    uncertainty_mm: (N,) gate growth since last measured; ref_distances_mm: (N, N) reference distances (the
-        last measured configuration: they follow the deformation); labels: (N,) last labels (into that frame's
-        points); seen: (N,) measured last frame; measured: (N,) measured since the last re-acquisition;
-    anchor_mm: (N, 3) for markers (re-)found within the last `confirm_frames` frames, where they were found,
-        carried along with the others (NaN otherwise); backup_mm, backup_unc_mm: the position (and gate
-        growth) they had before, restored if the found point does not persist or drifts from its anchor;
-    anchor_frames: (N,) frames since (re-)found; noise_mm: running estimate of the point noise per axis;
-    model_mm: (N, 3) the model markers the state belongs to (another model restarts the labelling);
-    lost: the next frame must re-acquire; method: the method that made the state; frames: frames processed.
+    positions_mm: (N, 3) measured positions, or for missing markers their prediction (camera frame);
+    velocity_mm: (N, 3) per frame; ref_distances_mm: (N, N) distances of the last measured configuration (they
+    follow the deformation); labels: (N,) last labels (into that frame's points); seen: measured last frame;
+    measured: measured since the last re-acquisition; model_distances_mm, model_mm: the model the state belongs
+    to (another model restarts the labelling); lost: the next frame must re-acquire; method: the method that made
+    the state; frames: frames processed; noise_mm: running estimate of the point noise per axis.
+    Production only:
+    snap_mm: (N, N, 3) per marker, every marker's position in the frame it was last measured (NaN: not measured
+        then), to predict it from the others when it is missing (snap_trusted: (N,) recorded while its track was
+        established, not by a young track; snap_frame: (N,) the frame it was recorded in); acq_snap_mm: (N, N,
+        3) the configuration in which each marker's current track started (a young track is checked against it); history_mm: (W, N, 3) the measured configuration
+        of the last W frames, oldest first (NaN: not measured), for the drift check; age: (N,) frames since the
+        marker's track started (-1: not tracked); sig_mean, sig_var: (N, S) running mean and variance of each
+        marker's image signature (NaN: none yet); ban_mm, ban_cam_mm: (N, 3) a point dropped for this marker,
+        carried with the breast and fixed in the camera frame, ban_frames: (N,) frames the ban still holds; challenger_mm: (N, 3) a free point that fits the marker's model
+        prediction better than its holder, challenger_frames: (N,) in how many frames in a row; acq_p: (N,) the
+        posterior each track was started with (it bounds a young track's confidence); pending: the missing
+        markers' candidate points and their evidence so far; n_free: points left unlabelled last frame;
+        deform_rate: the deformation the tracked markers show beyond the noise, mm per frame (running mean).
     """
 
     positions_mm: np.ndarray
@@ -245,12 +532,25 @@ class LabelState:
     frames: int = 0
     model_distances_mm: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
     measured: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
-    anchor_mm: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
-    backup_mm: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
-    backup_unc_mm: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    anchor_frames: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     noise_mm: float = 0.3
     model_mm: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    snap_mm: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 3)))
+    snap_trusted: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    snap_frame: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    acq_snap_mm: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 3)))
+    history_mm: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 3)))
+    age: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    sig_mean: np.ndarray | None = None
+    sig_var: np.ndarray | None = None
+    ban_mm: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    ban_frames: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    ban_cam_mm: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    challenger_mm: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    challenger_frames: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    acq_p: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    pending: _Pending | None = None
+    n_free: int = 0
+    deform_rate: float = 0.02
 
 
 # ------------------------------------------------------------------------------------------------ re-acquisition
@@ -264,22 +564,26 @@ def _bits_of(mask: int):
 
 
 def _reacquire(
-    p: np.ndarray, model: np.ndarray, dm: np.ndarray, config: LabelConfig
-) -> tuple[np.ndarray, float, float, int]:
+    p: np.ndarray, model: np.ndarray, dm: np.ndarray, config: LabelConfig, *, fixed: np.ndarray | None = None
+) -> tuple[np.ndarray, float, float, int, int]:
     """Maximum consistent set of model markers among candidate points p (K, 3) under the model strain tolerance.
 
     Interpretation tree over the markers (each either a point or missing) with pairwise-constraint forward
     checking on bitsets; maximises the number of markers found, then minimises the normalised squared distance
-    residual; leaves must pass a proper rigid fit (<= max_rigid_rms_mm). Returns (labels (N,) into p or -1,
-    consistency 0..1, rigid rms mm, nodes).
+    residual; leaves must pass a proper rigid fit (<= max_rigid_rms_mm). `fixed` (N,) point per marker or -1:
+    markers already labelled keep their point (a seeded search for the others). Returns (labels (N,) into p or
+    -1, consistency 0..1, rigid rms mm, nodes, the most markers an interpretation explained that no proper rigid
+    motion reproduces: a mirror image, when it is more than the answer's).
     """
     n = len(model)
     k = len(p)
     labels = -np.ones(n, dtype=np.int64)
     if k < config.min_markers:
-        return labels, 0.0, math.inf, 0
+        return labels, 0.0, math.inf, 0, 0
     dp = pairwise_distances(p)
-    tm = config.model_abs_mm + config.model_rel * dm
+    # seeded: the fixed markers constrain the others so much that a wider tolerance (more deformation) is safe
+    widen = 1.5 if fixed is not None else 1.0
+    tm = widen * (config.model_abs_mm + config.model_rel * dm)
     resid = dp[None, None, :, :] - dm[:, :, None, None]  # (N, N, K, K)
     comp = np.abs(resid) <= tm[:, :, None, None]
     comp[:, :, np.arange(k), np.arange(k)] = False
@@ -299,6 +603,11 @@ def _reacquire(
             for a in range(n)
         ]
         unary_bits = [int(np.dot(unary[a].astype(object), wobj)) for a in range(n)]
+    is_fixed = [False] * n
+    if fixed is not None:
+        for a in np.flatnonzero(fixed >= 0).tolist():
+            unary_bits[a] = 1 << int(fixed[a])
+            is_fixed[a] = True
     # most constrained first: markers with the fewest candidate points
     order = sorted(range(n), key=lambda a: bin(unary_bits[a]).count("1"))
     best = {"count": config.min_markers - 1, "cost": math.inf, "labels": None, "rms": math.inf}
@@ -352,13 +661,13 @@ def _reacquire(
             if nodes > config.max_search_nodes:
                 return
         nonempty = sum(1 for v in rest if doms[v] & ~used)
-        if count + nonempty >= best["count"]:
+        if count + nonempty >= best["count"] and not is_fixed[u]:
             dfs(depth + 1, count, cost, doms, used)
 
     dfs(0, 0, 0.0, {a: unary_bits[a] for a in range(n)}, 0)
     chosen = best if best["labels"] is not None else fallback
     if chosen["labels"] is None:
-        return labels, 0.0, math.inf, nodes
+        return labels, 0.0, math.inf, nodes, max(fallback["count"], 0)
     lab = chosen["labels"].copy()
     # distances alone can accept a spurious point near a hidden marker's place; the 3-D arrangement rejects
     # the grossest: a marker far from where an affine fit of the model to the others puts it is dropped
@@ -389,45 +698,7 @@ def _reacquire(
     consistency = math.exp(-0.5 * chosen["cost"] / npairs)
     if chosen["rms"] > config.max_rigid_rms_mm:
         consistency *= (config.max_rigid_rms_mm / chosen["rms"]) ** 2
-    return lab, consistency, chosen["rms"], nodes
-
-
-# ------------------------------------------------------------------------------------------------ production
-
-
-def _state_after_reacquire(
-    p: np.ndarray, lab: np.ndarray, model: np.ndarray, dm: np.ndarray, config: LabelConfig, frames: int
-) -> LabelState:
-    n = len(model)
-    found = lab >= 0
-    pos = np.empty((n, 3))
-    pos[found] = p[lab[found]]
-    unc = np.zeros(n)
-    if (~found).any():
-        pos[~found] = _affine_predict(model[found], pos[found], model[~found])
-        unc[~found] = config.predicted_tol_mm
-    # every marker found is tentative: should its point not persist, it falls back to the model's prediction
-    backup = np.full((n, 3), np.nan)
-    backup[found] = _affine_predict(model[found], pos[found], model[found])
-    return LabelState(
-        positions_mm=pos,
-        velocity_mm=np.zeros((n, 3)),
-        uncertainty_mm=unc,
-        ref_distances_mm=pairwise_distances(pos),
-        labels=lab.copy(),
-        seen=found.copy(),
-        lost=False,
-        method="production",
-        frames=frames,
-        model_distances_mm=dm,
-        model_mm=model,
-        measured=np.zeros(n, dtype=bool),  # confirmed by the next frame's tracking
-        anchor_mm=np.where(found[:, None], pos, np.nan),
-        backup_mm=backup,
-        backup_unc_mm=np.zeros(n),
-        anchor_frames=np.zeros(n, dtype=np.int64),
-        noise_mm=config.noise_mm,
-    )
+    return lab, consistency, chosen["rms"], nodes, max(fallback["count"], 0)
 
 
 @functools.lru_cache(maxsize=64)
@@ -454,69 +725,423 @@ def _dist(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.sqrt(np.einsum("ijk,ijk->ij", d, d))
 
 
-def _extend(
-    p: np.ndarray,
+# ------------------------------------------------------------------------------------------------ production
+
+
+@dataclass(frozen=True)
+class _Points:
+    """The candidate points of one call (tool points and NaN rows removed): p (K, 3) mm; sig (K, S) image
+    signatures or None; flagged (K,) bool, blobs that touch another (their signature is not trusted)."""
+
+    p: np.ndarray
+    sig: np.ndarray | None
+    flagged: np.ndarray
+
+
+@dataclass(frozen=True)
+class _SigModel:
+    """Per-marker signature expectation: mean, sd (N, S); a marker without history gets the population's."""
+
+    mean: np.ndarray
+    sd: np.ndarray
+
+
+def _signature_model(
+    sig_mean: np.ndarray | None, sig_var: np.ndarray | None, config: LabelConfig
+) -> _SigModel | None:
+    if sig_mean is None or sig_var is None or not np.isfinite(sig_mean).any():
+        return None
+    mean = sig_mean.copy()
+    floor = config.signature_floor * np.abs(mean)
+    sd = np.sqrt(np.maximum(sig_var, 0.0))
+    sd = np.maximum(sd, floor)
+    known = np.isfinite(mean).all(axis=1)
+    if (~known).any():
+        # all breast markers are the same kind of sphere: an unmeasured marker should look like the others
+        pop = np.nanmedian(mean[known], axis=0)
+        spread = np.nanmedian(np.abs(mean[known] - pop), axis=0) * 1.4826 if known.sum() > 2 else 0.0
+        mean[~known] = pop
+        sd[~known] = np.maximum(2.0 * np.maximum(spread, config.signature_floor * np.abs(pop)), 1e-9)
+    return _SigModel(mean, sd)
+
+
+def _signature_terms(
+    pts: _Points, model: _SigModel | None, markers: np.ndarray, config: LabelConfig
+) -> np.ndarray:
+    """(A, K) log-likelihood terms of the points' signatures for the given markers: -z^2/2 (no bonus for
+    agreeing: stray reflections can look like markers), -inf beyond the veto; 0 for flagged points (a merged
+    blob's size says nothing) and without signatures."""
+    k = len(pts.p)
+    if model is None or pts.sig is None:
+        return np.zeros((len(markers), k))
+    z = _signature_z(pts.sig, model.mean[markers], model.sd[markers])
+    z[:, pts.flagged] = 0.0
+    return np.where(z > config.signature_veto, -np.inf, -0.5 * np.square(z))
+
+
+def _update_signatures(
+    sig_mean: np.ndarray | None,
+    sig_var: np.ndarray | None,
+    pts: _Points,
     lab: np.ndarray,
-    markers: np.ndarray,
-    model: np.ndarray,
-    dm: np.ndarray,
     config: LabelConfig,
-) -> dict[int, int]:
-    """Free points uniquely consistent (model distance tolerance, affine leave-one-out) with the found markers,
-    for the given missing markers. Returns {marker: point index}."""
+) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """Running mean/variance (exponential, 10 % per frame) of each labelled marker's signature."""
+    if pts.sig is None:
+        return sig_mean, sig_var
+    n, s = len(lab), pts.sig.shape[1]
+    mean = np.full((n, s), np.nan) if sig_mean is None or sig_mean.shape != (n, s) else sig_mean.copy()
+    var = np.full((n, s), np.nan) if sig_var is None or sig_var.shape != (n, s) else sig_var.copy()
     sel = np.flatnonzero(lab >= 0)
-    if len(sel) < 5:
-        return {}
-    taken = np.zeros(len(p), dtype=bool)
-    taken[lab[sel]] = True
-    free = np.flatnonzero(~taken)
-    if free.size == 0:
-        return {}
-    q = p[lab[sel]]
-    d = _dist(p[free], q)  # (F, nf)
-    out: dict[int, int] = {}
-    used: set[int] = set()
-    for a in markers.tolist():
-        ref = dm[a, sel]
-        ok = np.all(np.abs(d - ref) <= config.model_abs_mm + config.model_rel * ref, axis=1)
-        if ok.sum() != 1:
-            continue  # none, or ambiguous: wait for a later frame
-        f = int(np.flatnonzero(ok)[0])
-        j = int(free[f])
-        r = (d[f] - ref) / (config.model_abs_mm + config.model_rel * ref)
-        if j in used or float(np.sqrt(np.mean(r**2))) > 0.5:  # only well inside the tolerance on average
-            continue
-        src = np.vstack([model[sel], model[a]])
-        dst = np.vstack([q, p[j]])
-        if _affine_loo_residuals(src, dst)[-1] > config.max_affine_loo_mm:
-            continue
-        out[a] = j
-        used.add(j)
+    sel = sel[~pts.flagged[lab[sel]]]
+    if sel.size == 0:
+        return mean, var
+    x = pts.sig[lab[sel]]
+    m0, v0 = mean[sel], var[sel]
+    fresh = ~np.isfinite(m0)
+    d = x - m0
+    alpha = 0.1
+    m1 = np.where(fresh, x, m0 + alpha * d)
+    v1 = np.where(fresh, (config.signature_floor * x) ** 2, (1 - alpha) * (v0 + alpha * d * d))
+    ok = np.isfinite(x)
+    mean[sel] = np.where(ok, m1, m0)
+    var[sel] = np.where(ok, v1, v0)
+    return mean, var
+
+
+def _current(lab: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """(N, 3) positions of the labelled markers, NaN elsewhere."""
+    cur = np.full((len(lab), 3), np.nan)
+    ok = lab >= 0
+    cur[ok] = p[lab[ok]]
+    return cur
+
+
+def _model_scale(m: _Map, noise: float) -> float:
+    """Per-axis scale of a model map's leave-one-out error: robust (median norm / 1.54, a 3-D Gaussian's
+    ratio), not below the fit's own residual scale or the noise."""
+    rn = np.linalg.norm(m.loo, axis=1)
+    return max(float(np.median(rn)) / 1.54, m.s, noise)
+
+
+def _predict_missing(
+    missing: np.ndarray,
+    cur: np.ndarray,
+    snap: np.ndarray,
+    model: np.ndarray | None,
+    noise: float,
+    config: LabelConfig,
+    snap_age: np.ndarray | None = None,
+    rate: float = 0.0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Predictions (A, 3), per-axis scales (A,), tail degrees of freedom (A,) and whether each is near a recent
+    place (A,) of missing markers from the markers labelled now (cur, NaN elsewhere): a marker's configuration
+    when last measured (snap, snap_age frames ago) mapped onto the present by the markers in both (track_dof,
+    near), or the model mapped by all markers labelled now (tail_dof), whichever predicts it more tightly. The
+    first's uncertainty grows with the frames since and with how far the marker is from the markers that map it
+    (the deformation meanwhile there is not seen): `rate` mm per frame (the deformation rate measured by the drift
+    check), times the distance to the nearest of them over 30 mm when farther."""
+    sel = np.isfinite(cur[:, 0])
+    mu = np.full((len(missing), 3), np.nan)
+    sc = np.full(len(missing), np.inf)
+    dof = np.full(len(missing), config.tail_dof)
+    near = np.zeros(len(missing), dtype=bool)
+    model_maps = None
+    if model is not None and sel.sum() >= 3:
+        model_maps = [(m, _model_scale(m, noise)) for m in _maps(model[sel], cur[sel])]
+    for i, a in enumerate(missing.tolist()):
+        best = math.inf
+        s_a = snap[a] if len(snap) else None
+        if s_a is not None and np.isfinite(s_a[a, 0]):
+            common = sel & np.isfinite(s_a[:, 0])
+            common[a] = False
+            if common.sum() >= 3:
+                age = 0.0 if snap_age is None else float(snap_age[a])
+                reach = float(np.min(np.linalg.norm(s_a[common] - s_a[a], axis=1)))
+                drift = rate * age * max(1.0, reach / _REACH_MM)
+                for m in _maps(s_a[common], cur[common]):
+                    q, h = m.predict(s_a[a][None])
+                    var = max(m.s, math.sqrt(2.0) * noise) ** 2 * (1.0 + h[0]) + noise**2 + drift**2
+                    if var < best:  # the map that predicts it best (an affine extrapolates noise far out)
+                        best, mu[i] = var, q[0]
+                        dof[i], near[i] = config.track_dof, True
+        # the model mapped by all markers seen now, when that predicts it better (the marker's own past
+        # configuration may share only a few markers with the present one), or when the two disagree by more
+        # than both their uncertainties allow (3 sigma): the past configuration is stale (the deformation
+        # changed meanwhile by more than measured, e.g. while too few markers were seen to measure it)
+        m_best, m_mu = math.inf, None
+        for m, ms in model_maps or ():
+            q, h = m.predict(model[a][None])
+            var = ms**2 * (1.0 + h[0]) + noise**2
+            if var < m_best:
+                m_best, m_mu = var, q[0]
+        if m_mu is not None:
+            stale = near[i] and float(np.sum((mu[i] - m_mu) ** 2)) > 9.0 * 3.0 * (best + m_best)
+            if m_best < best or stale:
+                best, mu[i] = m_best, m_mu
+                dof[i], near[i] = config.tail_dof, False
+        sc[i] = math.sqrt(best)
+    return mu, sc, dof, near
+
+
+def _log_ratio(
+    mu: np.ndarray,
+    s: np.ndarray,
+    dof: np.ndarray | float,
+    near: np.ndarray | bool,
+    p: np.ndarray,
+    prior_odds: float,
+    config: LabelConfig,
+) -> np.ndarray:
+    """(A, K) log likelihood ratio "point k is marker a" against "a hidden and k a stray point", positions only:
+    Student-t (dof) around the predictions mu (A, 3) with scales s (A,), stray points uniform at
+    clutter_near_per_mm3 (near) or clutter_per_mm3."""
+    a = len(mu)
+    r2 = np.square(_dist(mu, p)) if len(p) else np.zeros((a, 0))
+    nu = np.broadcast_to(np.asarray(dof, dtype=np.float64), (a,))[:, None]
+    ll = _log_t3(r2, np.asarray(s, dtype=np.float64)[:, None], nu)
+    lam = np.where(np.broadcast_to(near, (a,)), config.clutter_near_per_mm3, config.clutter_per_mm3)
+    return ll - np.log(lam)[:, None] + math.log(prior_odds)
+
+
+def _banned(
+    state_ban_mm: np.ndarray, state_ban_frames: np.ndarray, markers: np.ndarray, p: np.ndarray, config
+) -> np.ndarray:
+    """(A, K) True where point k sits where a point dropped for marker a was (ban still holding)."""
+    if len(state_ban_mm) == 0 or len(p) == 0:
+        return np.zeros((len(markers), len(p)), dtype=bool)
+    live = state_ban_frames[markers] > 0
+    d = _dist(np.where(live[:, None], state_ban_mm[markers], 1e9), p)
+    return d <= config.ban_mm
+
+
+_CANDIDATES = 4  # candidate points remembered per missing marker
+_REACH_MM = 30.0  # typical distance between neighbouring markers: deformation is measured at this scale
+
+
+@dataclass(frozen=True)
+class _Pending:
+    """Candidate points of the missing markers, remembered over frames so that evidence is judged on its mean,
+    not on one frame's noise: mm (N, C, 3) where each was (carried with the breast), ll_sum (N, C) summed log
+    likelihood ratios, n (N, C) frames seen (0 = empty slot)."""
+
+    mm: np.ndarray
+    ll_sum: np.ndarray
+    n: np.ndarray
+
+    @classmethod
+    def empty(cls, n: int) -> _Pending:
+        return cls(
+            np.full((n, _CANDIDATES, 3), np.nan),
+            np.zeros((n, _CANDIDATES)),
+            np.zeros((n, _CANDIDATES), np.int64),
+        )
+
+
+def _acquire(
+    pts: _Points,
+    lab: np.ndarray,
+    missing: np.ndarray,
+    snap: np.ndarray,
+    model: np.ndarray,
+    noise: float,
+    sig_model: _SigModel | None,
+    ban: np.ndarray | None,
+    pending: _Pending,
+    config: LabelConfig,
+    snap_age: np.ndarray | None = None,
+    rate: float = 0.0,
+) -> tuple[np.ndarray, dict[int, float], set[int], _Pending]:
+    """Stage 2: the missing markers among the free points, predicted from the markers labelled now.
+
+    A point's evidence for a marker is the mean of its log likelihood ratios over the frames it has been a
+    candidate (pending); a marker takes its best point when the posterior of that mean reaches
+    accept_probability over >= accept_frames frames, or persist_probability over >= persist_frames. Two passes
+    (markers found in the first improve the second's predictions). Returns (labels, {marker: posterior} of the
+    markers taken, candidate points not taken = ambiguous, the new pending candidates)."""
+    lab = lab.copy()
+    taken: dict[int, float] = {}
+    ambiguous: set[int] = set()
+    k = len(pts.p)
+    n = len(lab)
+    new_pend = _Pending.empty(n)
+    todo = missing.copy()
+    for _ in range(2):
+        if todo.size == 0:
+            break
+        used = np.zeros(k, dtype=bool)
+        used[lab[lab >= 0]] = True
+        free = np.flatnonzero(~used)
+        if free.size == 0 or int((lab >= 0).sum()) < 3:
+            break
+        cur = _current(lab, pts.p)
+        mu, s, dof, near = _predict_missing(todo, cur, snap, model, noise, config, snap_age, rate)
+        ok = np.isfinite(mu[:, 0])
+        if not ok.any():
+            break
+        rows = todo[ok]
+        pf = pts.p[free]
+        ll = _log_ratio(mu[ok], s[ok], dof[ok], near[ok], pf, 1.0, config)
+        sub = replace(pts, p=pf, sig=None if pts.sig is None else pts.sig[free], flagged=pts.flagged[free])
+        ll += _signature_terms(sub, sig_model, rows, config)
+        blocked = ban[rows][:, free] if ban is not None else np.zeros(ll.shape, dtype=bool)
+        # the same point's evidence in earlier frames (nearest remembered candidate within candidate_mm)
+        frames = np.ones(ll.shape, dtype=np.int64)
+        ll_mean = ll.copy()
+        prev_sum = np.zeros(ll.shape)
+        for i, a in enumerate(rows.tolist()):
+            slots = np.flatnonzero(pending.n[a] > 0)
+            if slots.size == 0:
+                continue
+            d = _dist(pending.mm[a, slots], pf)  # (C, F)
+            c = np.argmin(d, axis=0)
+            hit = d[c, np.arange(len(free))] <= config.candidate_mm
+            js = np.flatnonzero(hit)
+            cs = slots[c[js]]
+            nn = np.minimum(pending.n[a, cs], config.candidate_memory)
+            prev = pending.ll_sum[a, cs] * nn / np.maximum(pending.n[a, cs], 1)
+            prev_sum[i, js] = prev
+            frames[i, js] = nn + 1
+            ll_mean[i, js] = (prev + ll[i, js]) / (nn + 1)
+        # a banned point still counts as an alternative (it was a stand-in once), it just cannot be taken
+        post = _posteriors(ll_mean)
+        asg = _best_assignment(np.where(blocked, -np.inf, ll_mean))
+        found_any = False
+        for i, a in enumerate(rows.tolist()):
+            j = int(asg[i])
+            if j < 0:
+                continue
+            # a rival point nearly as likely: the marker is ambiguous, however likely the pair is together
+            rival = np.delete(ll_mean[i], j).max(initial=-np.inf)
+            clear = rival < ll_mean[i, j] - config.rival_log_ratio
+            sure = post[i, j] >= config.accept_probability and frames[i, j] >= config.accept_frames
+            sure = sure and clear or (post[i, j] >= config.accept_now_probability and clear)
+            # steady: a candidate placed only roughly (by the model, or by a configuration older than the drift
+            # window: not tightly by a recent one of its own), seen for a while, and no other in sight
+            tight = near[ok][i] and (snap_age is None or snap_age[a] <= config.drift_window)
+            steady = (
+                not tight
+                and post[i, j] >= config.persist_probability
+                and frames[i, j] >= config.persist_frames
+                and clear
+            )
+            if sure or steady:
+                lab[a] = free[j]
+                taken[a] = float(post[i, j])
+                found_any = True
+        # remember the best candidates of the markers still missing
+        for i, a in enumerate(rows.tolist()):
+            if lab[a] >= 0:
+                new_pend.n[a] = 0
+                continue
+            order = np.argsort(-ll_mean[i])[:_CANDIDATES]
+            order = order[ll_mean[i, order] > -3.0]
+            new_pend.mm[a] = np.nan
+            new_pend.n[a] = 0
+            new_pend.ll_sum[a] = 0.0
+            new_pend.mm[a, : len(order)] = pf[order]
+            new_pend.ll_sum[a, : len(order)] = prev_sum[i, order] + ll[i, order]
+            new_pend.n[a, : len(order)] = frames[i, order]
+        cand = np.flatnonzero((ll_mean > 0).any(axis=0))
+        ambiguous.update(int(free[j]) for j in cand.tolist())
+        todo = np.flatnonzero(lab < 0)
+        todo = todo[np.isin(todo, missing)]
+        if not found_any:
+            break
+    ambiguous -= set(int(x) for x in lab[lab >= 0])
+    return lab, taken, ambiguous, new_pend
+
+
+def _snapshot_agrees(
+    pts: _Points,
+    lab: np.ndarray,
+    trial: np.ndarray,
+    added: np.ndarray,
+    snap: np.ndarray,
+    trusted: np.ndarray,
+    noise: float,
+    config: LabelConfig,
+    snap_age: np.ndarray | None = None,
+    rate: float = 0.0,
+) -> np.ndarray:
+    """(N,) bool: for markers with a trusted configuration of their own, whether the point a search gave them
+    (trial) is also the likeliest free point under the prediction from that configuration, with a posterior of
+    at least persist_probability; True for the others. The model alone places a marker only roughly: it must
+    not overrule the marker's own past (whose uncertainty grows with the time since and the distance to the
+    markers that map it)."""
+    out = np.ones(len(lab), dtype=bool)
+    check = added[trusted[added]]
+    if check.size == 0:
+        return out
+    used = np.zeros(len(pts.p), dtype=bool)
+    used[lab[lab >= 0]] = True
+    free = np.flatnonzero(~used)
+    mu, s, dof, near = _predict_missing(
+        check, _current(lab, pts.p), snap, None, noise, config, snap_age, rate
+    )
+    ll = _log_ratio(mu, np.where(near, s, 1.0), dof, True, pts.p[free], 1.0, config)
+    post = _posteriors(ll)
+    for i, a in enumerate(check.tolist()):
+        if near[i]:
+            j = int(np.argmax(ll[i]))
+            out[a] = bool(free[j] == trial[a] and post[i, j] >= config.persist_probability)
     return out
 
 
-def _track(
-    p: np.ndarray, state: LabelState, model: np.ndarray, dm: np.ndarray, config: LabelConfig
-) -> tuple[np.ndarray, float, LabelState] | None:
-    """One tracking step on candidate points p (K, 3). None when the track is lost.
-
-    Stage 1, the markers seen in the previous frame: gated assignment around their predicted positions, then
-    (a) their distances checked against the previous frame's (strain tolerance: slow deformation passes) and
-    (b) their positions checked against the rigid motion of the others this frame (a marker that jumps by more
-    than `gate_reappear_mm` relative to the rest has been replaced by a nearby spurious point).
-    Stage 2, the missing markers: gated around their last position carried along with that rigid motion
-    (gate growing while unseen) or, for markers never measured since re-acquisition, around their prediction
-    by an affine fit of the model to the stage-1 markers. Markers (re-)found are on probation for
-    `confirm_frames` frames: a marker whose point vanishes the next frame or drifts from where it was found
-    (relative to the others) more than the re-find gate reverts to its previous position: this undoes a
-    flicker or a static reflection that stood in for a hidden marker.
-    """
-    n = len(state.positions_mm)
-    k = len(p)
-    if k == 0:
+def _model_posteriors(
+    pts: _Points,
+    lab: np.ndarray,
+    model: np.ndarray,
+    noise: float,
+    sig_model: _SigModel | None,
+    config: LabelConfig,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """Leave-one-out model check of the labelled markers: for each, the posterior that its point is it given
+    the model mapped by the others, against the free points and "hidden". Returns (markers (L,), posteriors
+    (L,), best log ratio of a free point over the holder (L,), that free point (L,), -1 none) or None with fewer
+    than 5 labelled markers."""
+    sel = np.flatnonzero(lab >= 0)
+    if len(sel) < 5:
         return None
-    strain_abs = max(config.strain_abs_mm, 8.0 * state.noise_mm)
-    reappear = max(config.gate_reappear_mm, 7.0 * state.noise_mm)
+    cur = pts.p[lab[sel]]
+    m = _fit_map(model[sel], cur)
+    s = _model_scale(m, noise)
+    mu = cur - m.loo
+    k = len(pts.p)
+    used = np.zeros(k, dtype=bool)
+    used[lab[sel]] = True
+    free = np.flatnonzero(~used)
+    cols = np.concatenate([lab[sel][:, None], np.broadcast_to(free, (len(sel), len(free)))], axis=1)
+    diff = pts.p[cols] - mu[:, None, :]
+    r2 = np.einsum("ijk,ijk->ij", diff, diff)
+    ll = _log_t3(r2, np.full((len(sel), 1), s), config.tail_dof) - math.log(config.clutter_per_mm3)
+    if sig_model is not None and pts.sig is not None:
+        st = _signature_terms(pts, sig_model, sel, config)
+        ll += np.take_along_axis(st, cols, axis=1)
+    e = np.exp(np.clip(ll, -_LOG_CLIP, _LOG_CLIP))
+    post = e[:, 0] / (1.0 + e.sum(axis=1))
+    best_free = -np.ones(len(sel), dtype=np.int64)
+    gain = np.full(len(sel), -np.inf)
+    if len(free):
+        jf = np.argmax(ll[:, 1:], axis=1)
+        top = ll[np.arange(len(sel)), 1 + jf]
+        with np.errstate(invalid="ignore"):  # -inf - -inf: neither point can be the marker
+            gain = np.where(np.isfinite(top), top - ll[:, 0], -np.inf)
+        best_free = free[jf]
+    return sel, post, gain, best_free
+
+
+def _stage1(
+    pts: _Points, state: LabelState, sig_model: _SigModel | None, config: LabelConfig
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """The markers seen last frame, followed. Returns (labels, R, t of the others' rigid motion from the state's
+    positions, residuals of the markers kept, (N,) bool markers whose point jumped) or None (< 3 kept)."""
+    n = len(state.positions_mm)
+    p = pts.p
+    noise = state.noise_mm
+    strain_abs = max(config.strain_abs_mm, 8.0 * noise)
+    jump = max(config.jump_mm, 6.5 * noise)
+    sig_all = _signature_terms(pts, sig_model, np.arange(n), config)
     # attempt 1: the markers seen last frame; attempt 2 (fewer than 3 of them left, e.g. the occluded set
     # changed): every marker at its carried position, checked by the rigid motion alone
     for attempt in (1, 2):
@@ -525,8 +1150,9 @@ def _track(
         pred = state.positions_mm[tracked]
         if config.constant_velocity:
             pred = pred + state.velocity_mm[tracked]
-        lab[tracked] = _gated_assignment(_dist(pred, p) / config.gate_mm)
-        resid2 = None
+        cost = _dist(pred, p) / config.gate_mm
+        cost[~np.isfinite(sig_all[tracked])] = _BIG  # does not look like that marker
+        lab[tracked] = _gated_assignment(cost)
         while attempt == 1:  # (a) distances against the previous frame
             sel = np.flatnonzero(lab >= 0)
             if len(sel) < 2:
@@ -535,11 +1161,10 @@ def _track(
             r = np.abs(pairwise_distances(p[lab[sel]]) - dref) / (strain_abs + config.strain_rel * dref)
             nv = (r > 1.0).sum(axis=1)
             if not nv.any():
-                resid2 = r[_triu(len(sel))]
                 break
-            # most violations, then worst residual
-            worst = max(range(len(sel)), key=lambda i: (nv[i], r[i].sum()))
+            worst = max(range(len(sel)), key=lambda i: (nv[i], r[i].sum()))  # most violations, worst residual
             lab[sel[worst]] = -1
+        jumped = np.zeros(n, dtype=bool)
         while True:  # (b) positions against the others' rigid motion
             sel = np.flatnonzero(lab >= 0)
             if len(sel) < 3:
@@ -548,37 +1173,186 @@ def _track(
             r_, t_, _ = kabsch(q, state.positions_mm[sel])
             res = np.linalg.norm(q - (state.positions_mm[sel] @ r_.T + t_), axis=1)
             w = int(np.argmax(res))
-            if res[w] <= reappear or len(sel) <= 3:
+            if res[w] <= jump or len(sel) <= 3:
                 break
+            jumped[sel[w]] = True
             lab[sel[w]] = -1
         if len(sel) >= 3:
+            return lab, r_, t_, res, jumped
+    return None
+
+
+def _static_or_off(
+    new: np.ndarray, old: np.ndarray, pred: np.ndarray, sd: float, off: float, off_max: float
+) -> bool:
+    """Is a point that the others put at pred (from old) a stand-in? Either it stayed where it was in the camera
+    frame while the breast carried the marker away (the breast moved more than 6 sd, and the point is more than
+    3 sd off pred and nearer old than pred: a reflection fixed in the room), or its misfit `off` exceeds
+    off_max. sd: per-axis noise of the difference between the point and pred."""
+    to_pred = float(np.linalg.norm(new - pred))
+    moved = float(np.linalg.norm(pred - old))
+    static = moved > 6.0 * sd and to_pred > 3.0 * sd and float(np.linalg.norm(new - old)) < to_pred
+    return static or off > off_max
+
+
+def _drift_check(
+    pts: _Points, lab: np.ndarray, history: np.ndarray, noise: float, config: LabelConfig
+) -> tuple[list[int], float | None]:
+    """Tracked markers that do not move with the breast: the mean configuration of `drift_block` frames
+    `drift_window` frames ago mapped onto the mean of the last `drift_block` (this one included) by the others
+    (affine or rigid, leave-one-out). A marker is dropped when its point stayed put in the camera frame while the
+    breast carried it on (`_static_or_off`), or when its studentized residual exceeds
+    max(2 drift_mm, drift_factor x the others' median) (deformation alone moves a marker off the map of the
+    others, but towards neither its old place nor far). Block means quiet the point noise. Needs 6 markers
+    measured in every frame of both blocks."""
+    nb = config.drift_block
+    if history.shape[0] < config.drift_window + nb - 1:
+        return [], None
+    old = history[:nb].mean(axis=0)
+    new = np.concatenate([history[len(history) - nb + 1 :], _current(lab, pts.p)[None]], axis=0).mean(axis=0)
+    common = np.flatnonzero(np.isfinite(old[:, 0]) & np.isfinite(new[:, 0]))
+    sd = math.sqrt(2.0 / nb) * noise  # two block means of nb frames
+    out: list[int] = []
+    rate = None
+    while len(common) >= 6:
+        m = _fit_map(old[common], new[common])
+        st = m.studentized()
+        if rate is None:  # the deformation the others show beyond the noise, per frame
+            med = float(np.median(st))
+            rate = math.sqrt(max(med**2 - 3.0 * sd**2, 0.0)) / config.drift_window
+        pred = new[common] - m.loo
+        bad = [
+            i
+            for i in range(len(common))
+            if _static_or_off(
+                new[common[i]],
+                old[common[i]],
+                pred[i],
+                max(sd, m.s),
+                float(st[i]),
+                max(2.0 * config.drift_mm, config.drift_factor * float(np.median(np.delete(st, i)))),
+            )
+        ]
+        if not bad:
             break
-    else:
+        w = max(bad, key=lambda i: st[i])
+        out.append(int(common[w]))
+        common = np.delete(common, w)
+    return out, rate
+
+
+def _seeded_search(
+    pts: _Points,
+    lab: np.ndarray,
+    model: np.ndarray,
+    dm: np.ndarray,
+    noise: float,
+    sig_model: _SigModel | None,
+    ban: np.ndarray,
+    snap: np.ndarray,
+    trusted: np.ndarray,
+    snap_age: np.ndarray,
+    rate: float,
+    config: LabelConfig,
+) -> dict[int, tuple[int, float]]:
+    """The missing markers searched by the model distances with the labelled ones fixed (an interpretation
+    tree): finds a group returning together after the deformation changed, which their predictions one by one
+    may miss. A marker it adds is taken only when its point is clearly the best explanation under the model
+    mapped by the others (posterior >= accept_probability, no free point within rival_log_ratio) and the
+    marker's own past configuration does not disagree (`_snapshot_agrees`; unless most of a group of three or
+    more disagree: then it is their pasts that are stale). Returns {marker: (point, posterior)}
+    for those taken and {marker: (-1 - point, 0)} for points it proposed that were not."""
+    lab2 = _reacquire(pts.p, model, dm, config, fixed=lab)[0]
+    added = np.flatnonzero((lab2 >= 0) & (lab < 0))
+    added = added[~ban[added, lab2[added]]]
+    out: dict[int, tuple[int, float]] = {}
+    if added.size == 0:
+        return out
+    trial = lab.copy()
+    trial[added] = lab2[added]
+    mp = _model_posteriors(pts, trial, model, noise, sig_model, config)
+    if mp is None:
+        return out
+    post_by = dict(zip(mp[0].tolist(), mp[1].tolist(), strict=True))
+    gain_by = dict(zip(mp[0].tolist(), mp[2].tolist(), strict=True))
+    snap_ok = _snapshot_agrees(pts, lab, trial, added, snap, trusted, noise, config, snap_age, rate)
+    if len(added) >= 3 and (~snap_ok[added]).sum() * 2 >= len(added):
+        # a group that agrees among itself and with the model, most of it off its old configurations: those are
+        # stale (the deformation changed while they were hidden), not a group of stand-ins
+        snap_ok[added] = True
+    for a in added.tolist():
+        clear = gain_by.get(a, 0.0) < -config.rival_log_ratio
+        if post_by.get(a, 0.0) >= config.accept_probability and snap_ok[a] and clear:
+            out[a] = (int(trial[a]), float(post_by[a]))
+        else:
+            out[a] = (-1 - int(trial[a]), 0.0)
+    return out
+
+
+def _young_drift_check(
+    pts: _Points,
+    lab: np.ndarray,
+    acq_snap: np.ndarray,
+    age: np.ndarray,
+    noise: float,
+    config: LabelConfig,
+    snap: np.ndarray | None = None,
+    trusted: np.ndarray | None = None,
+    snap_age: np.ndarray | None = None,
+    rate: float = 0.0,
+) -> list[int]:
+    """Young tracks (up to when the drift check covers them) that are not where the others put them: mapped
+    from the configuration in which the track started (from 3 frames old: a stand-in that stayed put in the
+    camera frame while the breast carried the marker on, or more than max(drift_mm, 4.5 sigma) off), and, from
+    the first frame, from the marker's own trusted configuration of the last drift_window frames (a point that
+    took over a hidden marker's track sits off where the marker was: more than max(drift_mm, 4.5 sigma)).
+    Single frames at both ends; sigma that of the prediction."""
+    out: list[int] = []
+    cur = _current(lab, pts.p)
+    sel = np.isfinite(cur[:, 0])
+    horizon = config.drift_window + config.drift_block
+    young = np.flatnonzero(sel & (age + 1 >= 1) & (age + 1 < horizon))
+    for a in young.tolist():
+        refs = []
+        if age[a] + 1 >= 3:
+            refs.append((acq_snap[a], 0.0, True))
+        if trusted is not None and trusted[a] and snap_age is not None and snap_age[a] <= config.drift_window:
+            refs.append((snap[a], float(snap_age[a]), False))
+        for ref, elapsed, static_test in refs:
+            if not np.isfinite(ref[a, 0]):
+                continue
+            common = sel & np.isfinite(ref[:, 0])
+            common[a] = False
+            if common.sum() < 4:
+                continue
+            m = _fit_map(ref[common], cur[common], min_affine=int(common.sum()) + 1)  # rigid: frames apart
+            q, h = m.predict(ref[a][None])
+            reach = float(np.min(np.linalg.norm(ref[common] - ref[a], axis=1)))
+            drift = rate * elapsed * max(1.0, reach / _REACH_MM)
+            sd = math.sqrt(max(m.s, math.sqrt(2.0) * noise) ** 2 * (1.0 + h[0]) + noise**2 + drift**2)
+            off = float(np.linalg.norm(cur[a] - q[0]))
+            off_max = max(config.drift_mm, 4.5 * sd)
+            if _static_or_off(cur[a], ref[a], q[0], sd, off, off_max) if static_test else off > off_max:
+                out.append(a)
+                break
+    return out
+
+
+def _track(
+    pts: _Points, state: LabelState, model: np.ndarray, dm: np.ndarray, config: LabelConfig
+) -> tuple[np.ndarray, np.ndarray, LabelState, set[int], str] | None:
+    """One tracking step. Returns (labels (N,) into pts.p, per-marker calibrated confidence (N,), new state,
+    ambiguous point indices, reason) or None when the track is lost."""
+    n = len(state.positions_mm)
+    k = len(pts.p)
+    if k == 0:
         return None
-    # (c) markers (re-)found within the last confirm_frames: still where they were found, relative to the
-    # others? A spurious point (e.g. a static reflection) that stood in for a hidden marker drifts away from it
-    anchor = np.where(np.isfinite(state.anchor_mm), state.anchor_mm @ r_.T + t_, np.nan)
-    backup = np.where(np.isfinite(state.backup_mm), state.backup_mm @ r_.T + t_, np.nan)
-    age = state.anchor_frames + 1
-    has_anchor = np.isfinite(anchor[:, 0])
-    revert = np.zeros(n, dtype=bool)
-    banned = None
-    chk = sel[has_anchor[sel]]
-    if chk.size:
-        dev = np.linalg.norm(p[lab[chk]] - anchor[chk], axis=1)
-        bad = chk[dev > reappear + config.drift_mm_per_frame * age[chk]]
-        if bad.size and len(sel) - bad.size >= 3:
-            banned = (bad, lab[bad].copy())
-            lab[bad] = -1
-            revert[bad] = True
-            sel = np.flatnonzero(lab >= 0)
-            q = p[lab[sel]]
-            r_, t_, _ = kabsch(q, state.positions_mm[sel])
-            res = np.linalg.norm(q - (state.positions_mm[sel] @ r_.T + t_), axis=1)
-    # an anchored marker lost right after being (re-)found was probably a flicker: back to its old position
-    revert |= has_anchor & (lab < 0) & (age <= 1)
-    sel1 = sel
-    q1 = q
+    p = pts.p
+    sig_model = _signature_model(state.sig_mean, state.sig_var, config)
+    out1 = _stage1(pts, state, sig_model, config)
+    if out1 is None:
+        return None
+    lab, r_, t_, res, jumped = out1
     # point noise per axis from the residuals (median of a chi-3 norm of a two-frame difference ~ 2.18 sigma)
     noise = float(
         np.clip(
@@ -587,47 +1361,126 @@ def _track(
             3.0,
         )
     )
-    stage1 = lab >= 0  # confirmed: tracked from the previous frame and consistent
+    tracked = lab >= 0
+    carried = state.positions_mm @ r_.T + t_
+    ban_mm = state.ban_mm @ r_.T + t_ if len(state.ban_mm) else np.full((n, 3), np.nan)
+    ban_cam = state.ban_cam_mm.copy() if len(state.ban_cam_mm) else np.full((n, 3), np.nan)
+    ban_frames = np.maximum(state.ban_frames - 1, 0) if len(state.ban_frames) else np.zeros(n, dtype=np.int64)
+    snap = state.snap_mm.copy()
+    trusted = state.snap_trusted.copy() if len(state.snap_trusted) else np.zeros(n, dtype=bool)
+    frame = state.frames + 1
+    snap_frame = state.snap_frame.copy() if len(state.snap_frame) else np.full(n, frame)
+    snap_age = frame - snap_frame
+    age = state.age.copy()
+
+    def drop(a: int, *, established: bool = False) -> None:
+        ban_mm[a] = ban_cam[a] = p[lab[a]]
+        ban_frames[a] = config.ban_frames
+        if established and np.isfinite(state.history_mm[0, a, 0]):
+            # an established track that drifted off: its configuration before the drift window is the best left
+            snap[a] = state.history_mm[0]
+            snap_frame[a] = frame - len(state.history_mm)
+            snap_age[a] = len(state.history_mm)
+        elif not trusted[a]:
+            snap[a] = np.nan  # its only configuration may be the stand-in's: predict it from the model
+        lab[a] = -1
+
+    for a in np.flatnonzero(jumped):  # the point that took a marker's place is not taken for it again soon
+        ban_mm[a] = ban_cam[a] = carried[a]
+        ban_frames[a] = min(config.ban_frames, 5)
+    drifted, rate_seen = _drift_check(pts, lab, state.history_mm, noise, config)
+    for a in drifted:
+        drop(a, established=True)
+    rate = state.deform_rate if rate_seen is None else 0.9 * state.deform_rate + 0.1 * rate_seen
+    acq_snap = state.acq_snap_mm.copy() if len(state.acq_snap_mm) else np.full((n, n, 3), np.nan)
+    for a in _young_drift_check(pts, lab, acq_snap, age, noise, config, snap, trusted, snap_age, rate):
+        drop(a)
+    tracked &= lab >= 0
+    # per-marker posterior of the tracked markers: the point against the other points near the prediction
+    raw = np.full(n, np.nan)
+    sel_t = np.flatnonzero(tracked)
+    pred = carried[sel_t]
+    s_track = math.sqrt(2.0 * noise**2 + config.motion_mm**2)
+    ll = _log_ratio(pred, np.full(len(sel_t), s_track), config.noise_dof, True, p, 1.0, config)
+    ll += _signature_terms(pts, sig_model, sel_t, config)
+    # a point that moved more than restart_sigma noise sigmas may be another one that took the marker's place:
+    # its track starts again (young), without the prior that a tracked marker stays visible
+    z = np.linalg.norm(p[lab[sel_t]] - pred, axis=1) / s_track
+    restart = z > config.restart_sigma
+    ll[~restart] += math.log(config.track_prior_odds)
+    post = _posteriors(ll)
+    raw[sel_t] = post[np.arange(len(sel_t)), lab[sel_t]]
+    age[sel_t[restart]] = -1
+    # a tracked marker whose point is not clearly it (moved too far for the noise, or another point as close)
+    # is left to stage 2, which weighs the candidates over frames; a restarted one needs less (it is young now
+    # and its confidence is bounded by this posterior)
+    need = np.where(restart, config.persist_probability, config.accept_probability)
+    for a in sel_t[raw[sel_t] < need]:
+        lab[a] = -1
+        raw[a] = np.nan
+    # stage 2: the missing markers, predicted from the others now
     missing = np.flatnonzero(lab < 0)
-    # last positions carried along with this frame's rigid motion; reverted markers take their backup
-    carried = state.positions_mm.copy()
-    unc0 = state.uncertainty_mm.copy()
-    refound = np.zeros(n, dtype=bool)
-    if missing.size:
-        carried[missing] = state.positions_mm[missing] @ r_.T + t_
-        rv = revert & np.isfinite(backup[:, 0])
-        carried[rv] = backup[rv]
-        unc0[rv] = state.backup_unc_mm[rv] + config.drift_mm_per_frame * age[rv]
-        taken = np.zeros(k, dtype=bool)
-        taken[lab[sel1]] = True
-        free = np.flatnonzero(~taken)
-        if free.size:
-            pf = p[free]
-            gate = np.minimum(reappear + unc0[missing], max(config.gate_max_mm, reappear))
-            cost = _dist(carried[missing], pf) / gate[:, None]
-            if banned is not None:  # a point that just failed its anchor check is not re-found as that marker
-                row = np.searchsorted(missing, banned[0])
-                col = np.searchsorted(free, banned[1])
-                ok = (col < len(free)) & (free[np.minimum(col, len(free) - 1)] == banned[1])
-                cost[row[ok], col[ok]] = _BIG
-            never = ~state.measured[missing]
-            if never.any() and len(sel1) >= 5:
-                mp = _affine_predict(model[sel1], q1, model[missing[never]])
-                cost[never] = np.minimum(cost[never], _dist(mp, pf) / config.gate_model_mm)
-            got = _gated_assignment(cost)
-            lab[missing[got >= 0]] = free[got[got >= 0]]
-            refound[missing[got >= 0]] = True
-        # markers never measured since re-acquisition whose model prediction is poor (strong deformation):
-        # every extend_every frames, look for a free point that is the only one matching their model
-        # distances to the markers found (the re-acquisition's criteria, with the found markers fixed)
-        never = (lab < 0) & ~state.measured
-        if never.any() and config.extend_every > 0 and state.frames % config.extend_every == 0:
-            for a, j in _extend(p, lab, np.flatnonzero(never), model, dm, config).items():
-                lab[a] = j
-                refound[a] = True
+    ban = _banned(ban_mm, ban_frames, np.arange(n), p, config) | _banned(
+        ban_cam, ban_frames, np.arange(n), p, config
+    )
+    pend = state.pending if state.pending is not None else _Pending.empty(n)
+    pend = replace(pend, mm=pend.mm @ r_.T + t_)
+    lab, taken, ambiguous, pend = _acquire(
+        pts, lab, missing, snap, model, noise, sig_model, ban, pend, config, snap_age, rate
+    )
+    for a, pa in taken.items():
+        raw[a] = pa
+        age[a] = -1  # a new track
+    # more evidence (a point appeared and is not taken, or now and then): a search by the model distances for
+    # the missing markers with the labelled ones fixed, which finds a group returning together after the
+    # deformation changed; each marker it adds must be clearly its point under the model map of the others
+    n_free = k - int((lab >= 0).sum())
+    due = config.search_every > 0 and state.frames % config.search_every == 0
+    if (lab < 0).any() and n_free and (n_free > state.n_free or due):
+        found_by_search = _seeded_search(
+            pts, lab, model, dm, noise, sig_model, ban, snap, trusted, snap_age, rate, config
+        )
+        for a, (j, pa) in found_by_search.items():
+            if j >= 0:
+                lab[a], raw[a], age[a] = j, pa, -1
+            else:
+                ambiguous.add(-j - 1)
+        n_free = k - int((lab >= 0).sum())
+    # re-checks against the model: young tracks that became improbable; better points for a label (revision)
+    chal_mm = state.challenger_mm @ r_.T + t_ if len(state.challenger_mm) else np.full((n, 3), np.nan)
+    chal_frames = (
+        state.challenger_frames.copy() if len(state.challenger_frames) else np.zeros(n, dtype=np.int64)
+    )
+    mp = _model_posteriors(pts, lab, model, noise, sig_model, config)
+    seen_chal = np.zeros(n, dtype=bool)
+    if mp is not None:
+        sel_m, post_m, gain, best = mp
+        young = (age[sel_m] + 1) < config.confirm_frames
+        for i, a in enumerate(sel_m.tolist()):
+            if young[i] and not trusted[a]:
+                # a young track with no earlier configuration of its own to vouch for it (start-up, or found by
+                # the model) is only as sure as the model makes it (no proof of a stand-in, though)
+                raw[a] = min(raw[a], post_m[i]) if np.isfinite(raw[a]) else post_m[i]
+            if best[i] >= 0 and gain[i] > config.swap_log_ratio and not ban[a, best[i]]:
+                j = int(best[i])
+                near = np.isfinite(chal_mm[a, 0]) and np.linalg.norm(p[j] - chal_mm[a]) <= max(
+                    config.ban_mm, 3 * s_track
+                )
+                chal_frames[a] = chal_frames[a] + 1 if near else 1
+                chal_mm[a] = p[j]
+                seen_chal[a] = True
+                if chal_frames[a] >= config.swap_frames:
+                    drop(a)
+                    lab[a] = j
+                    raw[a] = float(1.0 / (1.0 + math.exp(-min(gain[i], _LOG_CLIP))))
+                    age[a] = -1
+                    chal_frames[a] = 0
+                    seen_chal[a] = False
+    chal_frames[~seen_chal] = 0
+    chal_mm[~seen_chal] = np.nan
     found = lab >= 0
     nf = int(found.sum())
-    if nf < config.min_markers or nf < 0.5 * int(state.seen.sum()):
+    if nf < config.min_markers:
         return None
     sel = np.flatnonzero(found)
     q = p[lab[sel]]
@@ -638,50 +1491,243 @@ def _track(
     mviol = np.mean(np.abs(dobs - dmod)[iu] > (config.model_abs_mm + config.model_rel * dmod)[iu])
     if mviol > config.max_model_violation:
         return None
-    consistency = math.exp(-0.5 * float(np.mean(resid2**2))) if resid2 is not None and resid2.size else 1.0
-    confidence = nf / n * consistency
+    # ages, young tracks' confidence (the posterior they were found with bounds it) and calibration
+    new_age = np.where(found, age + 1, -1)
+    acq = state.acq_p.copy() if len(state.acq_p) else np.ones(n)
+    fresh = found & (age < 0)
+    acq[fresh] = raw[fresh]
+    acq[~found] = np.nan
+    young = found & (new_age < config.confirm_frames)
+    raw[young] = np.minimum(raw[young], acq[young])
+    conf_m = _calibrated(raw, young, config)
+    ambiguous -= set(int(x) for x in lab[found])
+    confidence = _frame_confidence(conf_m, config)
+    # the new state
+    cur = _current(lab, p)
+    sig_mean, sig_var = _update_signatures(state.sig_mean, state.sig_var, pts, lab, config)
     vel = np.zeros((n, 3))
     prev_seen = found & state.seen
     vel[prev_seen] = p[lab[prev_seen]] - state.positions_mm[prev_seen]
-    # anchors: kept while found and young; new ones for re-found markers (their backup: where they had been)
-    keep = has_anchor & found & ~revert & (age <= config.confirm_frames)
-    new_anchor = np.full((n, 3), np.nan)
-    new_backup = np.full((n, 3), np.nan)
-    new_bunc = np.zeros(n)
-    new_age = np.zeros(n, dtype=np.int64)
-    new_anchor[keep] = anchor[keep]
-    new_backup[keep] = backup[keep]
-    new_bunc[keep] = state.backup_unc_mm[keep]
-    new_age[keep] = age[keep]
-    new_anchor[refound] = p[lab[refound]]
-    new_backup[refound] = carried[refound]
-    new_bunc[refound] = unc0[refound]
-    pos = carried
+    pos = carried.copy()
+    miss = np.flatnonzero(~found)
+    if miss.size:
+        mu = _predict_missing(miss, cur, snap, model, noise, config, snap_age, rate)[0]
+        ok = np.isfinite(mu[:, 0])
+        pos[miss[ok]] = mu[ok]
     pos[sel] = q
-    unc = unc0 + config.drift_mm_per_frame
-    unc[sel] = 0.0
+    # a marker's configuration is remembered once its track is established (or while it has no other): a young
+    # track that turns out to be a stand-in falls back to where the marker was before
+    keep = sel[(new_age[sel] >= config.confirm_frames) | ~trusted[sel]]
+    snap[keep] = cur
+    snap_frame[keep] = frame
+    started = found & (new_age == 0)
+    acq_snap[started] = cur
+    acq_snap[~found] = np.nan
+    trusted[sel[new_age[sel] >= config.confirm_frames]] = True
+    history = np.concatenate([state.history_mm, cur[None]], axis=0)[
+        -(config.drift_window + config.drift_block - 1) :
+    ]
     ref = state.ref_distances_mm.copy()
     ref[(sel[:, None], sel[None, :])] = dobs
-    new_state = LabelState(
+    new_state = replace(
+        state,
         positions_mm=pos,
         velocity_mm=vel,
-        uncertainty_mm=unc,
         ref_distances_mm=ref,
         labels=lab.copy(),
         seen=found.copy(),
-        lost=confidence < config.min_confidence,
-        method="production",
+        lost=_lost(conf_m, young, config),
         frames=state.frames + 1,
+        measured=state.measured | found,
+        noise_mm=noise,
+        snap_mm=snap,
+        snap_trusted=trusted,
+        snap_frame=snap_frame,
+        acq_snap_mm=acq_snap,
+        history_mm=history,
+        age=new_age,
+        sig_mean=sig_mean,
+        sig_var=sig_var,
+        ban_mm=np.where((ban_frames > 0)[:, None], ban_mm, np.nan),
+        ban_cam_mm=np.where((ban_frames > 0)[:, None], ban_cam, np.nan),
+        ban_frames=ban_frames,
+        challenger_mm=chal_mm,
+        challenger_frames=chal_frames,
+        acq_p=acq,
+        pending=pend,
+        n_free=n_free,
+        deform_rate=rate,
+    )
+    reason = _reason(ambiguous, lab, conf_m, confidence, young, config)
+    return lab, conf_m, new_state, ambiguous, reason
+
+
+def _lost(conf_m: np.ndarray, young: np.ndarray, config: LabelConfig) -> bool:
+    """The track is lost when its established markers are not sure any more (young ones may just be left
+    out): their product of confidences below min_confidence."""
+    est = np.isfinite(conf_m) & ~young
+    return bool(est.any() and float(np.prod(conf_m[est])) < config.min_confidence)
+
+
+def _calibrated(raw: np.ndarray, young: np.ndarray, config: LabelConfig) -> np.ndarray:
+    """Per-marker reported confidence (N,), NaN where raw is NaN (missing)."""
+    if not config.calibrated:
+        return raw.copy()
+    out = np.where(young, calibrate("young", raw), calibrate("tracked", raw))
+    return np.where(np.isfinite(raw), out, np.nan)
+
+
+def _frame_confidence(conf_m: np.ndarray, config: LabelConfig) -> float:
+    """Probability that every label of the frame is right: the product of the markers' (then calibrated)."""
+    ok = np.isfinite(conf_m)
+    prod = float(np.prod(conf_m[ok])) if ok.any() else 0.0
+    return float(calibrate("frame", prod)) if config.calibrated else prod
+
+
+def _reason(
+    ambiguous: set[int], lab: np.ndarray, conf_m: np.ndarray, confidence: float, young: np.ndarray, config
+) -> str:
+    parts = []
+    if ambiguous:
+        parts.append(f"{len(ambiguous)} ambiguous candidate point(s) for missing markers")
+    low = np.flatnonzero((lab >= 0) & (np.nan_to_num(conf_m, nan=1.0) < config.accept_probability))
+    if low.size:
+        parts.append(f"marker(s) {low.tolist()} uncertain")
+    if confidence < config.accept_probability:
+        parts.append(f"labelling confidence {confidence:.2f}")
+    return "; ".join(parts)
+
+
+def _startup_check(
+    pts: _Points, lab: np.ndarray, model: np.ndarray, noise: float, sig_model: _SigModel | None, config
+) -> tuple[np.ndarray, np.ndarray]:
+    """The re-acquired markers one by one against the model mapped by the others (leave-one-out) and against the
+    free points: a marker whose point is not clearly the best explanation (posterior < accept_probability) is
+    dropped, the least probable first. Returns (labels, raw posterior (N,), NaN where missing)."""
+    lab = lab.copy()
+    raw = np.full(len(lab), np.nan)
+    while True:
+        mp = _model_posteriors(pts, lab, model, noise, sig_model, config)
+        if mp is None:
+            sel = np.flatnonzero(lab >= 0)
+            raw[sel] = 0.5  # too few markers to check one against the others: a coin toss, honestly
+            return lab, raw
+        sel, post, _, _ = mp
+        raw[:] = np.nan
+        raw[sel] = post
+        w = int(np.argmin(post))
+        if post[w] >= config.accept_probability or len(sel) <= max(config.min_markers, 5):
+            return lab, raw
+        lab[sel[w]] = -1
+
+
+def _startup(
+    pts: _Points, model: np.ndarray, dm: np.ndarray, config: LabelConfig, frames: int
+) -> tuple[np.ndarray, np.ndarray, LabelState, set[int], str, int, float]:
+    """Re-acquisition from scratch. Returns (labels, per-marker confidence, state, ambiguous, reason, nodes,
+    frame confidence)."""
+    n = len(model)
+    lab, _, _, nodes, alt_count = _reacquire(pts.p, model, dm, config)
+    # from scratch, each marker must be checkable against the others (leave-one-out needs 5): fewer is a guess
+    if int((lab >= 0).sum()) < max(config.min_markers, 5):
+        return (
+            -np.ones(n, dtype=np.int64),
+            np.full(n, np.nan),
+            _empty_state(n, "production", dm, model),
+            set(),
+            "too few markers found",
+            nodes,
+            0.0,
+        )
+    sig_mean, sig_var = _update_signatures(None, None, pts, lab, config)
+    sig_model = _signature_model(sig_mean, sig_var, config)
+    # a stand-in whose size differs from the other markers' is not one
+    if sig_model is not None and pts.sig is not None:
+        sel = np.flatnonzero(lab >= 0)
+        pop = _SigModel(
+            np.broadcast_to(np.nanmedian(sig_model.mean[sel], axis=0), sig_model.mean.shape).copy(),
+            sig_model.sd,
+        )
+        st = _signature_terms(pts, pop, sel, config)
+        bad = sel[~np.isfinite(st[np.arange(len(sel)), lab[sel]])]
+        if len(sel) - len(bad) >= config.min_markers:
+            lab[bad] = -1
+        sig_mean, sig_var = _update_signatures(None, None, pts, lab, config)
+        sig_model = _signature_model(sig_mean, sig_var, config)
+    lab, raw = _startup_check(pts, lab, model, config.noise_mm, sig_model, config)
+    if int((lab >= 0).sum()) < max(config.min_markers, 5):
+        return (
+            -np.ones(n, dtype=np.int64),
+            np.full(n, np.nan),
+            _empty_state(n, "production", dm, model),
+            set(),
+            "too few markers are sure",
+            nodes,
+            0.0,
+        )
+    missing = np.flatnonzero(lab < 0)
+    empty_snap = np.full((n, n, 3), np.nan)
+    lab, taken, ambiguous, pend = _acquire(
+        pts, lab, missing, empty_snap, model, config.noise_mm, sig_model, None, _Pending.empty(n), config
+    )
+    for a, pa in taken.items():
+        raw[a] = pa
+    found = lab >= 0
+    young = found.copy()
+    conf_m = _calibrated(raw, young, config)
+    confidence = _frame_confidence(conf_m, config)
+    nf = int(found.sum())
+    mirror = alt_count > nf
+    if mirror:
+        # an interpretation no proper motion reproduces (a mirror image) explains more markers than this one:
+        # the scene is not what it seems; say so and start again next frame
+        confidence *= 1.0 / (1.0 + math.exp(min(config.marker_log_odds * (alt_count - nf), _LOG_CLIP)))
+    cur = _current(lab, pts.p)
+    pos = cur.copy()
+    if (~found).any():
+        mu = _predict_missing(np.flatnonzero(~found), cur, empty_snap, model, config.noise_mm, config)[0]
+        pos[~found] = mu
+    pos = np.where(np.isfinite(pos), pos, 0.0)
+    snap = empty_snap.copy()
+    snap[found] = cur
+    sig_mean, sig_var = _update_signatures(None, None, pts, lab, config)
+    state = LabelState(
+        positions_mm=pos,
+        velocity_mm=np.zeros((n, 3)),
+        uncertainty_mm=np.zeros(n),
+        ref_distances_mm=pairwise_distances(pos),
+        labels=lab.copy(),
+        seen=found.copy(),
+        lost=mirror or confidence < config.min_confidence,
+        method="production",
+        frames=frames,
         model_distances_mm=dm,
         model_mm=model,
-        measured=state.measured | stage1,
-        anchor_mm=new_anchor,
-        backup_mm=new_backup,
-        backup_unc_mm=new_bunc,
-        anchor_frames=new_age,
-        noise_mm=noise,
+        measured=found.copy(),
+        noise_mm=config.noise_mm,
+        snap_mm=snap,
+        snap_trusted=np.zeros(n, dtype=bool),
+        snap_frame=np.full(n, frames, dtype=np.int64),
+        acq_snap_mm=snap.copy(),
+        history_mm=cur[None].copy(),
+        age=np.where(found, 0, -1),
+        sig_mean=sig_mean,
+        sig_var=sig_var,
+        ban_mm=np.full((n, 3), np.nan),
+        ban_cam_mm=np.full((n, 3), np.nan),
+        ban_frames=np.zeros(n, dtype=np.int64),
+        challenger_mm=np.full((n, 3), np.nan),
+        challenger_frames=np.zeros(n, dtype=np.int64),
+        acq_p=np.where(found, raw, np.nan),
+        pending=pend,
+        deform_rate=config.deform_rate_mm,
     )
-    return lab, confidence, new_state
+    ambiguous -= set(int(x) for x in lab[found])
+    reason = _reason(ambiguous, lab, conf_m, confidence, young, config)
+    reason = "re-acquired" + (f"; {reason}" if reason else "")
+    if mirror:
+        reason += f"; a mirror-image interpretation explains {alt_count} markers, this one {nf}"
+    return lab, conf_m, state, ambiguous, reason, nodes, confidence
 
 
 # ------------------------------------------------------------------------------------------------ entry point
@@ -701,11 +1747,22 @@ def _empty_state(n: int, method: str, dm: np.ndarray, model: np.ndarray) -> Labe
         model_distances_mm=dm,
         model_mm=model,
         measured=np.zeros(n, dtype=bool),
-        anchor_mm=np.full((n, 3), np.nan),
-        backup_mm=np.full((n, 3), np.nan),
-        backup_unc_mm=np.zeros(n),
-        anchor_frames=np.zeros(n, dtype=np.int64),
     )
+
+
+def _per_point(name: str, value: np.ndarray | None, m: int, *, dtype: type, ndim: int) -> np.ndarray | None:
+    if value is None:
+        return None
+    arr = np.asarray(value)
+    if ndim == 2 and arr.ndim == 1:
+        arr = arr[:, None]
+    ok = arr.ndim == ndim and len(arr) == m and (dtype is not bool or arr.dtype == bool)
+    if not ok:
+        shape = f"({m},)" if ndim == 1 else f"({m}, S)"
+        raise ValueError(
+            f"{name}: expected a {shape} {dtype.__name__} array, got shape {arr.shape} dtype {arr.dtype}"
+        )
+    return arr.astype(dtype)
 
 
 def label_markers(
@@ -716,6 +1773,8 @@ def label_markers(
     *,
     method: Method = "production",
     exclude: np.ndarray | None = None,
+    signatures: np.ndarray | None = None,
+    flagged: np.ndarray | None = None,
 ) -> tuple[LabelResult, LabelState]:
     """Label the N model (breast) markers among M reconstructed points.
 
@@ -726,8 +1785,13 @@ def label_markers(
         config: LabelConfig.
         method: "production" | "paper-distance" | "paper-permutation".
         exclude: (M,) bool, points already claimed (e.g. the tool's); never labelled as breast markers.
+        signatures: (M,) or (M, S) float, per point an image signature (e.g. the apparent sphere radius in mm,
+            `tracking.pipeline.point_signatures`; NaN = not measured): a point takes a marker's label only if it
+            looks like that marker did. None: positions only.
+        flagged: (M,) bool, points whose blob touches another (`StereoPoints.flagged`): their signature is not
+            trusted (the position may be biased too; the caller weighs that in the registration).
     Returns:
-        (LabelResult with labels (N,) into points_mm or -1, the new LabelState).
+        (LabelResult with labels (N,) into points_mm or -1 and confidences, the new LabelState).
     Raises:
         ValueError: on malformed inputs or a state from a different model.
     """
@@ -746,6 +1810,8 @@ def label_markers(
         if ex.shape != (m,) or ex.dtype != bool:
             raise ValueError(f"exclude: expected a ({m},) bool array, got shape {ex.shape} dtype {ex.dtype}")
         usable &= ~ex
+    sig = _per_point("signatures", signatures, m, dtype=float, ndim=2)
+    flg = _per_point("flagged", flagged, m, dtype=bool, ndim=1)
     if state is not None:
         if not isinstance(state, LabelState):
             raise ValueError(f"state: expected a LabelState or None, got {type(state).__name__}")
@@ -760,35 +1826,41 @@ def label_markers(
     p = pts[cand]
 
     if method == "production":
-        reacq = state is None or state.lost or state.method != "production"
-        out = None if reacq else _track(p, state, model, dm, config)
+        cp = _Points(
+            p=p,
+            sig=None if sig is None else sig[cand],
+            flagged=np.zeros(len(cand), dtype=bool) if flg is None else flg[cand],
+        )
+        reacq = state is None or state.lost or state.method != "production" or len(state.snap_mm) != n
+        out = None if reacq else _track(cp, state, model, dm, config)
         nodes = 0
         if out is None:
             reacq = True
-            lab, consistency, _, nodes = _reacquire(p, model, dm, config)
-            nf = int((lab >= 0).sum())
             frames = 0 if state is None else state.frames + 1
-            if nf < config.min_markers:
-                lab = -np.ones(n, dtype=np.int64)
-                conf = 0.0
-                new_state = _empty_state(n, "production", dm, model)
-            else:
-                conf = nf / n * consistency
-                new_state = _state_after_reacquire(p, lab, model, dm, config, frames)
-                if conf < config.min_confidence:
-                    new_state = _replace_lost(new_state)
+            lab, conf_m, new_state, ambiguous, reason, nodes, confidence = _startup(
+                cp, model, dm, config, frames
+            )
         else:
-            lab, conf, new_state = out
+            lab, conf_m, new_state, ambiguous, reason = out
+            confidence = _frame_confidence(conf_m, config)
         labels = _to_point_indices(lab, cand)
+        found = lab >= 0
+        confidence = confidence if found.any() else 0.0
         missing = tuple(int(i) for i in np.flatnonzero(labels < 0))
         return (
             LabelResult(
                 labels=labels,
-                confidence=float(conf),
+                confidence=float(confidence),
                 reacquired=reacq,
                 method=method,
                 missing=missing,
                 search_nodes=nodes,
+                marker_confidence=np.where(found, conf_m, np.nan),
+                ambiguous=tuple(sorted(int(cand[j]) for j in ambiguous)),
+                uncertain_reason=reason,
+                marker_age=np.where(found, new_state.age, -1)
+                if len(new_state.age)
+                else -np.ones(n, np.int64),
             ),
             new_state,
         )
@@ -858,6 +1930,9 @@ def label_markers(
             method=method,
             missing=missing,
             search_nodes=nodes,
+            marker_confidence=np.where(
+                labels >= 0, float(conf), np.nan
+            ),  # the paper gives no per-marker score
         ),
         new_state,
     )
@@ -869,7 +1944,3 @@ def _to_point_indices(lab: np.ndarray, cand: np.ndarray) -> np.ndarray:
     ok = lab >= 0
     out[ok] = cand[lab[ok]]
     return out
-
-
-def _replace_lost(state: LabelState) -> LabelState:
-    return replace(state, lost=True)

@@ -1,16 +1,24 @@
-"""Simulated labelling sequences and their scoring (pure; used by tests and `breastnav bench`).
+"""Simulated labelling sequences and their scoring (pure; used by tests, the scenario suite and `breastnav bench`).
 
 A scenario: N breast markers on a hemi-ellipsoid (radii ~70 x 60 x 50 mm), some occluded (the occluded set
 changes over time), distractors (some static reflections, some flickering), a 4-marker tool moving near the
 breast, isotropic Gaussian point noise, a smooth non-rigid deformation that changes pairwise marker distances
-by `deform_start_mm` at the first frame rising to `deform_end_mm` at the last (relative to the MRI model), and
-a small rigid motion. Each frame's points are shuffled; the truth says which index is which marker.
+by `deform_start_mm` at the first frame rising to `deform_end_mm` at the last (relative to the MRI model; or any
+schedule given by `deform_knots`), and a small rigid motion. Scripted events add what the issue-12 failures
+need: markers hidden over a frame range (`Hide`) and stand-ins, points near a marker that are not the marker
+(`StandIn`: a reflection fixed in the camera frame, or a glint moving with the skin).
+
+Every point carries an image signature (`Frame.signatures`, (M, 1): the apparent sphere radius in mm, what
+`tracking.pipeline.point_signatures` measures from the blobs): markers 5 mm with 0.15 mm noise, tool markers
+6.5 mm, distractors 2-8 mm, stand-ins as scripted. Each frame's points are shuffled; the truth says which
+index is which marker.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 
@@ -19,6 +27,32 @@ from tracking.toolfind import find_tool
 
 # A 4-marker tool with six clearly distinct segment lengths (45.0, 48.5, 55.0, 60.4, 75.7, 82.8 mm).
 EVAL_TOOL_MM = np.array([[0.0, 0.0, 0.0], [45.0, 0.0, 0.0], [10.0, 75.0, 0.0], [30.0, 30.0, 35.0]])
+
+
+@dataclass(frozen=True)
+class Hide:
+    """Markers hidden (not seen by the cameras) in frames start <= f < stop."""
+
+    markers: tuple[int, ...]
+    start: int
+    stop: int
+
+
+@dataclass(frozen=True)
+class StandIn:
+    """A point that is not a marker, near `marker`, present in frames start <= f < stop.
+
+    offset_mm: (3,) from the marker's true position. moves_with: "skin" (a glint on the skin: the offset is
+    fixed in the model frame and deforms and moves with the breast) or "camera" (a reflection fixed in the camera
+    frame where the marker + offset was at frame `start`). size_mm: its apparent radius (None: a marker's).
+    """
+
+    marker: int
+    start: int
+    stop: int
+    offset_mm: tuple[float, float, float]
+    moves_with: Literal["skin", "camera"] = "camera"
+    size_mm: float | None = None
 
 
 @dataclass(frozen=True)
@@ -34,6 +68,12 @@ class Scenario:
     rigid_mm: float = 10.0
     tool: bool = True
     n_frames: int = 300
+    events: tuple[Hide | StandIn, ...] = ()
+    deform_knots: tuple[tuple[float, float], ...] = ()  # (u in [0, 1] of the sequence, mm); () = smoothstep
+    marker_size_mm: float = 5.0
+    tool_size_mm: float = 6.5
+    size_noise_mm: float = 0.15
+    distractor_size_mm: tuple[float, float] = (2.0, 8.0)
 
 
 @dataclass(frozen=True)
@@ -42,7 +82,11 @@ class Frame:
     truth: np.ndarray  # (N,) index into points_mm per model marker, -1 occluded
     tool_truth: np.ndarray | None  # (4,) indices of the tool markers, or None
     markers_mm: np.ndarray | None = None  # (N, 3) true marker positions (occluded ones too), camera frame
-    kinds: np.ndarray | None = None  # (M,) per point: marker index, 100 + tool marker, -1 static, -2 flicker
+    kinds: np.ndarray | None = None  # (M,) per point: marker index, 100 + tool, -1 static, -2 flicker, -3 stand-in
+    signatures: np.ndarray | None = None  # (M, 1) apparent radius, mm
+    tool_mm: np.ndarray | None = None  # (4, 3) true tool marker positions, camera frame
+    distractors_mm: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # true, incl. stand-ins
+    distractor_sizes_mm: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
 def hemi_ellipsoid_markers(
@@ -103,9 +147,21 @@ def static_scene(
     return model, pts[perm], truth
 
 
+def _deform_amplitude(s: Scenario, u: float) -> float:
+    """Max pairwise-distance change (mm, vs the model) at fraction u of the sequence."""
+    if s.deform_knots:
+        knots = np.asarray(s.deform_knots, dtype=np.float64)
+        return float(np.interp(u, knots[:, 0], knots[:, 1]))
+    return s.deform_start_mm + (s.deform_end_mm - s.deform_start_mm) * (3 * u**2 - 2 * u**3)
+
+
 def simulate_sequence(scenario: Scenario, *, seed: int = 0) -> tuple[np.ndarray, list[Frame]]:
-    """(model markers (N, 3) MRI mm, frames) for a scenario."""
+    """(model markers (N, 3) MRI mm, frames) for a scenario.
+
+    The point positions of a scenario without events are those of the issue-4 scenario for the same seed
+    (the signatures come from a second generator, the events are drawn after everything else)."""
     rng = np.random.default_rng(seed)
+    srng = np.random.default_rng([seed, 12])  # signatures: leaves the point stream of `rng` unchanged
     s = scenario
     model = hemi_ellipsoid_markers(s.n_markers, rng)
     centres = rng.uniform([-70, -60, 0], [70, 60, 50], size=(3, 3))
@@ -120,10 +176,19 @@ def simulate_sequence(scenario: Scenario, *, seed: int = 0) -> tuple[np.ndarray,
     phase = rng.uniform(0, 2 * np.pi, size=6)
     occluded = rng.choice(s.n_markers, size=s.n_occluded, replace=False)
     static_distractors = rng.uniform([-110, -100, 330], [110, 120, 480], size=(s.n_distractors // 2, 3))
+    static_sizes = srng.uniform(*s.distractor_size_mm, size=len(static_distractors))
+    marker_sizes = s.marker_size_mm + srng.normal(scale=0.05, size=s.n_markers)  # small per-marker spread
+    hides = [e for e in s.events if isinstance(e, Hide)]
+    stand_ins = [e for e in s.events if isinstance(e, StandIn)]
+    for e in s.events:
+        markers = e.markers if isinstance(e, Hide) else (e.marker,)
+        if any(not 0 <= m < s.n_markers for m in markers):
+            raise ValueError(f"events: marker index out of range 0..{s.n_markers - 1} in {e!r}")
+    camera_fixed: dict[int, np.ndarray] = {}
     frames: list[Frame] = []
     for f in range(s.n_frames):
         u = f / max(s.n_frames - 1, 1)
-        amp = (s.deform_start_mm + (s.deform_end_mm - s.deform_start_mm) * (3 * u**2 - 2 * u**3)) * unit
+        amp = _deform_amplitude(s, u) * unit
         x = model + amp * disp
         w = 2 * np.pi * u
         aa = np.deg2rad(s.rigid_deg) * np.sin(w + phase[:3])
@@ -134,23 +199,51 @@ def simulate_sequence(scenario: Scenario, *, seed: int = 0) -> tuple[np.ndarray,
             occluded = rng.choice(s.n_markers, size=s.n_occluded, replace=False)
         vis = np.ones(s.n_markers, dtype=bool)
         vis[occluded] = False
+        for h in hides:
+            if h.start <= f < h.stop:
+                vis[list(h.markers)] = False
         pts = [cam[vis]]
         kinds = [np.flatnonzero(vis)]
+        sizes = [marker_sizes[vis]]
+        tool_cam = None
         if s.tool:
             ta = np.array([0.3 * np.sin(w), 0.2 * np.cos(w), np.pi / 2 + 0.3 * np.sin(0.5 * w)])
             tool_cam = EVAL_TOOL_MM @ _rot(ta).T + np.array([40 * np.sin(w), -90.0, 330.0 + 20 * np.cos(w)])
             pts.append(tool_cam)
             kinds.append(np.arange(100, 104))
+            sizes.append(np.full(4, s.tool_size_mm))
         n_flicker = s.n_distractors - len(static_distractors)
         flicker = rng.uniform([-110, -100, 330], [110, 120, 480], size=(n_flicker, 3))
         pts += [static_distractors, flicker]
         kinds.append(-np.ones(len(static_distractors), dtype=np.int64))
         kinds.append(-2 * np.ones(n_flicker, dtype=np.int64))
+        sizes += [static_sizes, srng.uniform(*s.distractor_size_mm, size=n_flicker)]
+        extra, extra_sizes = [], []
+        for k, e in enumerate(stand_ins):
+            if not e.start <= f < e.stop:
+                continue
+            if e.moves_with == "skin":
+                q = model[e.marker] + np.asarray(e.offset_mm)
+                qd = q + amp * _field(q[None], centres, vecs, 45.0)[0]
+                extra.append(qd @ rc.T + t0 + tr)
+            else:
+                if k not in camera_fixed:
+                    camera_fixed[k] = cam[e.marker] + np.asarray(e.offset_mm)
+                extra.append(camera_fixed[k])
+            extra_sizes.append(s.marker_size_mm if e.size_mm is None else e.size_mm)
+        if extra:
+            pts.append(np.array(extra))
+            kinds.append(-3 * np.ones(len(extra), dtype=np.int64))
+            sizes.append(np.array(extra_sizes))
         allp = np.vstack(pts)
         allk = np.concatenate(kinds)
+        alls = np.concatenate(sizes)
+        true_distractors = allp[allk < 0].copy()
+        true_sizes = alls[allk < 0].copy()
         allp = allp + rng.normal(scale=s.noise_mm, size=allp.shape)
+        alls = alls + srng.normal(scale=s.size_noise_mm, size=alls.shape)
         perm = rng.permutation(len(allp))
-        allp, allk = allp[perm], allk[perm]
+        allp, allk, alls = allp[perm], allk[perm], alls[perm]
         truth = -np.ones(s.n_markers, dtype=np.int64)
         for i, kk in enumerate(allk):
             if 0 <= kk < 100:
@@ -158,18 +251,52 @@ def simulate_sequence(scenario: Scenario, *, seed: int = 0) -> tuple[np.ndarray,
         tool_truth = None
         if s.tool:
             tool_truth = np.array([int(np.flatnonzero(allk == 100 + t)[0]) for t in range(4)])
-        frames.append(Frame(points_mm=allp, truth=truth, tool_truth=tool_truth, markers_mm=cam, kinds=allk))
+        frames.append(
+            Frame(
+                points_mm=allp,
+                truth=truth,
+                tool_truth=tool_truth,
+                markers_mm=cam,
+                kinds=allk,
+                signatures=alls[:, None],
+                tool_mm=tool_cam,
+                distractors_mm=true_distractors,
+                distractor_sizes_mm=true_sizes,
+            )
+        )
     return model, frames
 
 
 @dataclass(frozen=True)
 class EvalResult:
+    """Scores of one labelled sequence. Per-frame arrays have one row per frame; per-marker ones (F, N).
+
+    A label is *wrong* when it names a point that is not that marker (a missing label is never wrong, only not
+    right when the marker was visible). marker_confidence is NaN where a marker is missing.
+    """
+
     correct_fraction: float  # frames whose labels equal the truth exactly (occluded = -1)
-    marker_error_fraction: float  # fraction of (frame, marker) labels that are wrong
+    marker_error_fraction: float  # fraction of (frame, marker) labels that are not the truth
     times_ms: np.ndarray  # per-frame labelling time (tool search excluded)
     tool_times_ms: np.ndarray
     reacquisitions: int
     mean_confidence: float
+    frame_right: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))  # (F,)
+    frame_wrong: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))  # (F,) a wrong label
+    frame_confidence: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (F,)
+    marker_confidence: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))  # (F, N)
+    labelled: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), dtype=bool))  # (F, N)
+    marker_right: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), dtype=bool))  # (F, N) label == truth
+    labels: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), dtype=np.int64))  # (F, N)
+    marker_age: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), dtype=np.int64))  # (F, N), -1 missing
+
+
+def score_labels(labels: np.ndarray, truth: np.ndarray) -> tuple[bool, bool, np.ndarray]:
+    """(fully right, some label wrong, (N,) label == truth) for one frame's labels against the truth."""
+    labels = np.asarray(labels)
+    same = labels == truth
+    wrong = (labels >= 0) & ~same
+    return bool(same.all()), bool(wrong.any()), same
 
 
 def evaluate(
@@ -179,16 +306,24 @@ def evaluate(
     method: str = "production",
     config: LabelConfig | None = None,
     tool_tolerance_mm: float = 2.0,
+    signatures: bool = True,
 ) -> EvalResult:
-    """Run `label_markers` over the frames (the tool found first and excluded, as the pipeline does)."""
+    """Run `label_markers` over the frames (the tool found first and excluded, as the pipeline does), with the
+    points' image signatures unless `signatures` is False."""
     config = config or LabelConfig()
     state: LabelState | None = None
-    correct = 0
-    wrong = 0
-    times = np.empty(len(frames))
-    ttimes = np.empty(len(frames))
+    nf, n = len(frames), len(model)
+    times = np.empty(nf)
+    ttimes = np.empty(nf)
     reacq = 0
-    confs = []
+    right = np.zeros(nf, dtype=bool)
+    wrong = np.zeros(nf, dtype=bool)
+    conf = np.zeros(nf)
+    mconf = np.full((nf, n), np.nan)
+    labelled = np.zeros((nf, n), dtype=bool)
+    mright = np.zeros((nf, n), dtype=bool)
+    labels = -np.ones((nf, n), dtype=np.int64)
+    ages = -np.ones((nf, n), dtype=np.int64)
     for i, fr in enumerate(frames):
         t0 = time.perf_counter()
         tm = find_tool(fr.points_mm, EVAL_TOOL_MM, tolerance_mm=tool_tolerance_mm)
@@ -196,20 +331,32 @@ def evaluate(
         ex = np.zeros(len(fr.points_mm), dtype=bool)
         if tm is not None:
             ex[tm.indices] = True
-        res, state = label_markers(fr.points_mm, model, state, config, method=method, exclude=ex)
+        sig = fr.signatures if signatures else None
+        res, state = label_markers(fr.points_mm, model, state, config, method=method, exclude=ex, signatures=sig)
         t2 = time.perf_counter()
         ttimes[i] = (t1 - t0) * 1e3
         times[i] = (t2 - t1) * 1e3
-        bad = int((res.labels != fr.truth).sum())
-        wrong += bad
-        correct += bad == 0
+        right[i], wrong[i], mright[i] = score_labels(res.labels, fr.truth)
+        labels[i] = res.labels
+        labelled[i] = res.labels >= 0
+        conf[i] = res.confidence
+        mconf[i] = res.marker_confidence
+        if len(res.marker_age):
+            ages[i] = res.marker_age
         reacq += res.reacquired
-        confs.append(res.confidence)
     return EvalResult(
-        correct_fraction=correct / max(len(frames), 1),
-        marker_error_fraction=wrong / max(len(frames) * len(model), 1),
+        correct_fraction=float(right.mean()) if nf else 0.0,
+        marker_error_fraction=float((~mright).mean()) if nf else 0.0,
         times_ms=times,
         tool_times_ms=ttimes,
         reacquisitions=reacq,
-        mean_confidence=float(np.mean(confs)) if confs else 0.0,
+        mean_confidence=float(conf.mean()) if nf else 0.0,
+        frame_right=right,
+        frame_wrong=wrong,
+        frame_confidence=conf,
+        marker_confidence=mconf,
+        labelled=labelled,
+        marker_right=mright,
+        labels=labels,
+        marker_age=ages,
     )

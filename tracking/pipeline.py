@@ -2,9 +2,15 @@
 lesion estimate(s) and warped surface, as one immutable FrameResult.
 
 Order inside a frame: the tool is found first (by its segment-length table) and its points are excluded, then
-the breast markers are labelled (frame-to-frame tracking with re-acquisition), then Kabsch gives the tool pose
-and the TPS (or rigid) registration maps the lesions and the surface from MRI to camera. Each stage's wall
-time goes into `FrameResult.stage_ms`.
+the breast markers are labelled (frame-to-frame tracking with re-acquisition, each point's image signature from
+`point_signatures`), then Kabsch gives the tool pose and the TPS (or rigid) registration maps the lesions and the
+surface from MRI to camera. Each stage's wall time goes into `FrameResult.stage_ms`.
+
+Doubt is reported, not hidden: points whose blob touches another (`StereoPoints.flagged`) are left out of the
+tool fit and the breast registration when enough others remain; a tool marker that disagrees with the other
+three (leave-one-out) is left out too; every labelled marker carries its confidence (`marker_confidence`) and each
+lesion the error a wrong label would cause (`LesionEstimate.labelling_error_mm`); `FrameResult.uncertain` with
+`uncertain_reason` says when the lesion estimate should not be steered on.
 """
 
 from __future__ import annotations
@@ -19,6 +25,7 @@ from scipy.spatial.distance import cdist
 
 from mri.model import PatientModel
 from tracking.blobs import BlobConfig, Blobs, detect_blobs
+from tracking.geometry import kabsch
 from tracking.labelling import LabelConfig, LabelState, label_markers
 from tracking.registration import BreastRegistration, fit_breast, fit_rigid
 from tracking.stereo import StereoConfig, StereoPoints, StereoRig, match_and_triangulate
@@ -40,6 +47,12 @@ class PipelineConfig:
         tps_smoothing: TPS lambda >= 0.
         fle_mm: RMS 3-D marker localisation error used for the expected lesion error, mm.
         warp_surface: map the model's surface mesh into the camera frame every frame.
+        tool_track_s, tool_gate_mm: follow the tool from 3 markers this long after its last 4-marker pose, each
+            marker's point within this distance of where that pose puts it.
+        tool_loo_mm: a tool marker farther than this from where the other three put it (a blob biased by a
+            neighbour) is left out of the fit; flagged (touching) tool points are left out when three remain.
+        certain_confidence, max_labelling_error_mm: below this labelling confidence, or with a larger expected
+            lesion shift from a possibly wrong label, the frame is `uncertain`.
     """
 
     blobs: BlobConfig = field(default_factory=BlobConfig)
@@ -52,6 +65,11 @@ class PipelineConfig:
     warp_surface: bool = True
     tool_track_s: float = 0.5  # follow the tool from 3 markers for this long after it was last seen with 4
     tool_gate_mm: float = 8.0  # a marker's point must lie this close to where the last pose puts it
+    tool_loo_mm: float = (
+        0.4  # a tool marker this far from where the other three put it is left out of the fit
+    )
+    certain_confidence: float = 0.9  # a frame whose labelling confidence is lower is uncertain
+    max_labelling_error_mm: float = 1.0  # ... or whose lesion would move more than this by a wrong label
 
     def __post_init__(self) -> None:
         if self.labelling_method not in LABELLING_METHODS:
@@ -64,6 +82,16 @@ class PipelineConfig:
             raise ValueError(f"tps_smoothing: expected a number >= 0, got {self.tps_smoothing!r}")
         if not np.isfinite(self.fle_mm) or self.fle_mm < 0:
             raise ValueError(f"fle_mm: expected a number >= 0, got {self.fle_mm!r}")
+        if not (np.isfinite(self.tool_loo_mm) and self.tool_loo_mm > 0):
+            raise ValueError(f"tool_loo_mm: expected a number > 0, got {self.tool_loo_mm!r}")
+        if not 0 <= self.certain_confidence <= 1:
+            raise ValueError(
+                f"certain_confidence: expected a number in [0, 1], got {self.certain_confidence!r}"
+            )
+        if not (np.isfinite(self.max_labelling_error_mm) and self.max_labelling_error_mm > 0):
+            raise ValueError(
+                f"max_labelling_error_mm: expected a number > 0, got {self.max_labelling_error_mm!r}"
+            )
 
 
 @dataclass(frozen=True)
@@ -86,23 +114,31 @@ class PipelineContext:
 class ToolPose:
     """The tracked needle tool. T_camera_tool (4, 4); tip_mm (3,) and axis (3,) unit in the camera frame;
     fre_mm: RMS residual of the marker fit; point_indices (4,) into FrameResult.points, tool-marker order, -1 for
-    a marker not seen (n_markers = 3: the pose was tracked from three markers near the last pose)."""
+    a marker not seen (the pose was tracked from three markers near the last pose); n_markers: markers fitted;
+    left_out: tool markers seen but not fitted (their blob touched another, or the other three disagreed)."""
 
     T_camera_tool: np.ndarray
     tip_mm: np.ndarray
     axis: np.ndarray
     fre_mm: float
     point_indices: np.ndarray
-    n_markers: int = 4  # 3 when one marker was hidden and the pose was tracked from the other three
+    n_markers: int = 4  # markers the pose was fitted to: 3 when one was hidden, flagged or inconsistent
+    left_out: tuple[
+        int, ...
+    ] = ()  # tool markers seen but not fitted (blob touching another, or inconsistent)
 
 
 @dataclass(frozen=True)
 class LesionEstimate:
-    """name; estimate_mm (3,) camera frame; expected_error_mm: RMS error expected from marker noise (FLE)."""
+    """name; estimate_mm (3,) camera frame; expected_error_mm: RMS error expected from marker noise (FLE);
+    labelling_error_mm: RMS shift expected from labels that may be wrong, sqrt(sum_a (1 - c_a) |d_a|^2) over the
+    markers used, c_a a marker's confidence and d_a how far the estimate moves without that marker (0 when
+    every label is sure)."""
 
     name: str
     estimate_mm: np.ndarray
     expected_error_mm: float
+    labelling_error_mm: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -124,6 +160,10 @@ class FrameResult:
         surface_camera_mm: (V, 3) warped surface or None.
         stage_ms: wall time per stage (blobs, stereo, tool, labelling, registration, lesions, surface, total).
         tool_message: why no tool pose (empty when there is one).
+        marker_confidence: (N,) per model marker the probability that its label is right (NaN where missing).
+        ambiguous: point indices that could be a missing marker but were not taken (a subset of spurious).
+        uncertain: the lesion estimate should not be steered on (see uncertain_reason); uncertain_reason: why
+            ("" when certain): labelling confidence, labels a lesion depends on, flagged points, too few markers.
     """
 
     index: int
@@ -143,6 +183,10 @@ class FrameResult:
     surface_camera_mm: np.ndarray | None
     stage_ms: dict[str, float]
     tool_message: str = ""
+    marker_confidence: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    ambiguous: tuple[int, ...] = ()
+    uncertain: bool = False
+    uncertain_reason: str = ""
 
 
 @dataclass(frozen=True)
@@ -214,9 +258,9 @@ def process_frame(
         if idx is None:
             tool_message = "tool not found"
         else:
-            seen = idx >= 0  # all four, or three when tracked with one marker missing
-            fit = fit_rigid(pts[idx[seen]], tool.markers_mm[seen])
-            exclude[idx[seen]] = True  # claimed even when rejected: never breast markers
+            exclude[idx[idx >= 0]] = True  # claimed even when rejected: never breast markers
+            fitted, left_out = _tool_markers_to_fit(pts, points.flagged, idx, tool, loo_mm=config.tool_loo_mm)
+            fit = fit_rigid(pts[idx[fitted]], tool.markers_mm[fitted])
             if fit.fre_mm > tool.max_fre_mm:
                 tool_message = f"tool fit FRE {fit.fre_mm:.2f} mm > max_fre_mm {tool.max_fre_mm:g}"
             else:
@@ -227,7 +271,8 @@ def process_frame(
                     axis=T[:3, :3] @ tool.axis,
                     fre_mm=fit.fre_mm,
                     point_indices=idx,
-                    n_markers=int(seen.sum()),
+                    n_markers=int(fitted.sum()),
+                    left_out=left_out,
                 )
     stage["tool"] = _ms(t0)
 
@@ -235,6 +280,12 @@ def process_frame(
     registration: BreastRegistration | None = None
     lesions: list[LesionEstimate] = []
     surface = None
+    doubts: list[str] = []  # reasons the lesion estimate is not to be steered on
+    doubts_soft: list[str] = []  # worth saying, not a reason by themselves
+    if tool_pose is not None and tool_pose.left_out:
+        doubts_soft.append(f"tool marker(s) {list(tool_pose.left_out)} not fitted")
+    marker_conf = np.zeros(0)
+    ambiguous: tuple[int, ...] = ()
     if model is None:
         labels = np.zeros(0, dtype=np.int64)
         markers_cam = np.zeros((0, 3))
@@ -250,19 +301,43 @@ def process_frame(
             config.labelling,
             method=config.labelling_method,
             exclude=exclude,
+            signatures=point_signatures(points, blobs_left, blobs_right, context.rig),
+            flagged=points.flagged,
         )
         stage["labelling"] = _ms(t0)
         labels = np.asarray(lab.labels, dtype=np.int64)
         confidence, reacquired = float(lab.confidence), bool(lab.reacquired)
+        marker_conf = np.asarray(lab.marker_confidence, dtype=np.float64)
+        ambiguous = tuple(lab.ambiguous)
+        if lab.uncertain_reason and confidence < config.certain_confidence:
+            doubts.append(lab.uncertain_reason)
+        elif confidence < config.certain_confidence:
+            doubts.append(f"labelling confidence {confidence:.2f}")
         markers_cam = np.full((len(labels), 3), np.nan)
         found = labels >= 0
         markers_cam[found] = pts[labels[found]]
 
         t0 = time.perf_counter()
-        if int(found.sum()) >= 3:
+        # a marker whose blob touches another may sit off its centre: left out of the fit while enough remain
+        fit_cam = markers_cam
+        touching = np.zeros(len(labels), dtype=bool)
+        touching[found] = points.flagged[labels[found]]
+        if touching.any():
+            need = 5 if config.registration == "tps" else 3
+            if int((found & ~touching).sum()) >= need:
+                fit_cam = markers_cam.copy()
+                fit_cam[touching] = np.nan
+                doubts_soft.append(
+                    f"marker(s) {np.flatnonzero(touching).tolist()} touch another blob: not fitted"
+                )
+            else:
+                doubts.append(
+                    f"marker(s) {np.flatnonzero(touching).tolist()} touch another blob and are fitted"
+                )
+        if int(np.isfinite(fit_cam[:, 0]).sum()) >= 3:
             try:
                 registration = fit_breast(
-                    model.markers_mm, markers_cam, mode=config.registration, smoothing=config.tps_smoothing
+                    model.markers_mm, fit_cam, mode=config.registration, smoothing=config.tps_smoothing
                 )
             except ValueError:  # degenerate layout (e.g. collinear markers found): no registration this frame
                 registration = None
@@ -270,16 +345,27 @@ def process_frame(
 
         t0 = time.perf_counter()
         if registration is not None:
+            if registration.fell_back:
+                doubts.append(registration.message)
             for les in model.lesions:
+                est = registration.apply(les.centroid_mm)
+                lab_err = _labelling_error(
+                    model.markers_mm, fit_cam, marker_conf, les.centroid_mm, est, registration, config
+                )
+                if lab_err > config.max_labelling_error_mm:
+                    doubts.append(f"{les.name} may move {lab_err:.1f} mm by a wrong label")
                 lesions.append(
                     LesionEstimate(
                         name=les.name,
-                        estimate_mm=registration.apply(les.centroid_mm),
+                        estimate_mm=est,
                         expected_error_mm=registration.lesion_error(
                             model.markers_mm, les.centroid_mm, fle_mm=config.fle_mm
                         ),
+                        labelling_error_mm=lab_err,
                     )
                 )
+        elif model.lesions:
+            doubts.append("no registration")
         stage["lesions"] = _ms(t0)
 
         t0 = time.perf_counter()
@@ -309,6 +395,10 @@ def process_frame(
         surface_camera_mm=surface,
         stage_ms=stage,
         tool_message=tool_message,
+        marker_confidence=marker_conf,
+        ambiguous=ambiguous,
+        uncertain=bool(doubts),
+        uncertain_reason="; ".join(doubts + doubts_soft) if doubts else "",
     )
     seen = tool_pose is not None
     return result, PipelineState(
@@ -318,6 +408,81 @@ def process_frame(
         last_tool=tool_pose if seen else state.last_tool,
         last_tool_t=float(t_capture) if seen else state.last_tool_t,
     )
+
+
+def point_signatures(points: StereoPoints, left: Blobs, right: Blobs, rig: StereoRig) -> np.ndarray:
+    """(M, 1) image signature of each triangulated point: the apparent sphere radius, mm, i.e. its blobs'
+    enclosing-circle radius (px) scaled by depth over focal length, averaged over the two images (NaN where a
+    blob has no radius). A marker's is steady over frames (~0.02 mm spread on the simulated renders), a stray
+    reflection's need not be: the labeller compares each point with the marker's own history."""
+    m = len(points)
+    if m == 0:
+        return np.zeros((0, 1))
+    z = points.points_mm[:, 2]
+    rl = np.asarray(left.radius_px)[points.left_index]
+    rr = np.asarray(right.radius_px)[points.right_index]
+    return (0.5 * (rl + rr) * z / rig.focal_px)[:, None]
+
+
+def _tool_markers_to_fit(
+    pts: np.ndarray, flagged: np.ndarray, idx: np.ndarray, tool: ToolDefinition, *, loo_mm: float
+) -> tuple[np.ndarray, tuple[int, ...]]:
+    """Which of the tool's seen markers (idx (4,), -1 unseen) the pose is fitted to, and which are left out.
+
+    With four seen, a marker whose blob touches another (flagged) is left out, and so is one farther than loo_mm
+    from where the other three put it (a merged or partly hidden blob biases its centroid; the needle tip,
+    far from the markers, magnifies that, while the four-marker FRE hardly shows it). Three always remain."""
+    seen = idx >= 0
+    fitted = seen.copy()
+    if int(seen.sum()) < 4:
+        return fitted, ()
+    out: list[int] = []
+    flag = flagged[idx]
+    if flag.sum() == 1:
+        out.append(int(np.flatnonzero(flag)[0]))
+    else:
+        p = pts[idx]
+        res = np.empty(4)
+        for i in range(4):
+            k = np.arange(4) != i
+            r, t, _ = kabsch(p[k], tool.markers_mm[k])
+            res[i] = np.linalg.norm(p[i] - (tool.markers_mm[i] @ r.T + t))
+        w = int(np.argmax(res))
+        if res[w] > loo_mm:
+            out.append(w)
+    fitted[out] = False
+    return fitted, tuple(out)
+
+
+def _labelling_error(
+    model_mm: np.ndarray,
+    fit_cam: np.ndarray,
+    marker_conf: np.ndarray,
+    lesion_mri: np.ndarray,
+    estimate: np.ndarray,
+    registration: BreastRegistration,
+    config: PipelineConfig,
+) -> float:
+    """RMS lesion shift expected from possibly wrong labels: sqrt(sum_a (1 - c_a) |d_a|^2) over the markers
+    fitted, d_a the estimate's shift when marker a is left out (where the others put the lesion if a's point is
+    not a). Refits only for markers not sure to 1e-3."""
+    used = np.isfinite(fit_cam[:, 0])
+    doubt = used & (1.0 - np.nan_to_num(marker_conf[: len(used)], nan=1.0) > 1e-3)
+    if not doubt.any():
+        return 0.0
+    total = 0.0
+    for a in np.flatnonzero(doubt).tolist():
+        cam = fit_cam.copy()
+        cam[a] = np.nan
+        if int(np.isfinite(cam[:, 0]).sum()) < 3:
+            return math.inf  # without it nothing places the lesion: a wrong label there is unbounded
+        try:
+            other = fit_breast(model_mm, cam, mode=registration.mode, smoothing=config.tps_smoothing)
+        except ValueError:
+            continue
+        shift = np.linalg.norm(other.apply(lesion_mri) - estimate)
+        total += (1.0 - float(marker_conf[a])) * float(shift) ** 2
+    return math.sqrt(total)
 
 
 def _track_tool_three(
@@ -378,9 +543,10 @@ def result_to_json(result: FrameResult, *, decimals: int = 3) -> dict[str, Any]:
     """The `breastnav locate` JSON fields of a frame (mm, camera frame; null where not found).
 
     Keys: points_mm, n_blobs [left, right], markers (per model marker [x, y, z] or null), missing, spurious,
-    confidence, reacquired, tool ({T_camera_tool, tip_mm, axis, fre_mm, point_indices} or null), registration
+    confidence, marker_confidence (per model marker or null), ambiguous, uncertain, uncertain_reason, reacquired,
+    tool ({T_camera_tool, tip_mm, axis, fre_mm, point_indices, n_markers, left_out} or null), registration
     ({mode, fell_back, message, fre_mm, rigid_fre_mm, n_markers} or null), lesions ([{name, estimate_mm,
-    expected_error_mm}]), stage_ms.
+    expected_error_mm, labelling_error_mm}]), stage_ms.
     """
     tool = None
     if result.tool is not None:
@@ -390,6 +556,8 @@ def result_to_json(result: FrameResult, *, decimals: int = 3) -> dict[str, Any]:
             "axis": _arr(result.tool.axis, 6),
             "fre_mm": _num(result.tool.fre_mm, decimals),
             "point_indices": [int(i) for i in result.tool.point_indices],
+            "n_markers": int(result.tool.n_markers),
+            "left_out": list(result.tool.left_out),
         }
     reg = None
     if result.registration is not None:
@@ -412,6 +580,10 @@ def result_to_json(result: FrameResult, *, decimals: int = 3) -> dict[str, Any]:
         "missing": list(result.missing),
         "spurious": list(result.spurious),
         "confidence": _num(result.confidence, 4),
+        "marker_confidence": [_num(c, 4) for c in np.asarray(result.marker_confidence, dtype=np.float64)],
+        "ambiguous": list(result.ambiguous),
+        "uncertain": bool(result.uncertain),
+        "uncertain_reason": result.uncertain_reason,
         "reacquired": bool(result.reacquired),
         "tool": tool,
         "tool_message": result.tool_message,
@@ -421,6 +593,7 @@ def result_to_json(result: FrameResult, *, decimals: int = 3) -> dict[str, Any]:
                 "name": les.name,
                 "estimate_mm": _arr(les.estimate_mm, decimals),
                 "expected_error_mm": _num(les.expected_error_mm, decimals),
+                "labelling_error_mm": _num(les.labelling_error_mm, decimals),
             }
             for les in result.lesions
         ],
