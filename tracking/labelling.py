@@ -364,7 +364,7 @@ class LabelConfig:
     accept_probability: float = 0.9
     accept_frames: int = 2
     accept_now_probability: float = 0.99
-    persist_probability: float = 0.6
+    persist_probability: float = 0.8
     persist_frames: int = 3
     candidate_mm: float = 1.5
     candidate_memory: int = 10
@@ -373,7 +373,7 @@ class LabelConfig:
     confirm_frames: int = 15
     swap_frames: int = 3
     swap_log_ratio: float = 6.9
-    rival_log_ratio: float = 3.5
+    rival_log_ratio: float = 4.5
     ban_frames: int = 30
     marker_log_odds: float = 3.0
     search_every: int = 15
@@ -518,7 +518,9 @@ class LabelState:
         prediction better than its holder, challenger_frames: (N,) in how many frames in a row; acq_p: (N,) the
         posterior each track was started with (it bounds a young track's confidence); pending: the missing
         markers' candidate points and their evidence so far; n_free: points left unlabelled last frame;
-        deform_rate: the deformation the tracked markers show beyond the noise, mm per frame (running mean).
+        deform_rate: the deformation the tracked markers show beyond the noise, mm per frame (running mean);
+        seed_mm, seed_frames: a point the seeded search proposed for a marker but did not take, and in how many
+        searches in a row.
     """
 
     positions_mm: np.ndarray
@@ -551,6 +553,8 @@ class LabelState:
     pending: _Pending | None = None
     n_free: int = 0
     deform_rate: float = 0.02
+    seed_mm: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    seed_frames: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
 
 
 # ------------------------------------------------------------------------------------------------ re-acquisition
@@ -1261,7 +1265,8 @@ def _seeded_search(
     mapped by the others (posterior >= accept_probability, no free point within rival_log_ratio) and the
     marker's own past configuration does not disagree (`_snapshot_agrees`; unless most of a group of three or
     more disagree: then it is their pasts that are stale). Returns {marker: (point, posterior)}
-    for those taken and {marker: (-1 - point, 0)} for points it proposed that were not."""
+    for those taken and {marker: (-1 - point, p)} for points it proposed that were not, p the posterior when it
+    reached persist_probability with no rival (a candidate to take if proposed again), else 0."""
     lab2 = _reacquire(pts.p, model, dm, config, fixed=lab)[0]
     added = np.flatnonzero((lab2 >= 0) & (lab < 0))
     added = added[~ban[added, lab2[added]]]
@@ -1282,10 +1287,13 @@ def _seeded_search(
         snap_ok[added] = True
     for a in added.tolist():
         clear = gain_by.get(a, 0.0) < -config.rival_log_ratio
-        if post_by.get(a, 0.0) >= config.accept_probability and snap_ok[a] and clear:
-            out[a] = (int(trial[a]), float(post_by[a]))
+        pa = float(post_by.get(a, 0.0))
+        if pa >= config.accept_probability and snap_ok[a] and clear:
+            out[a] = (int(trial[a]), pa)
         else:
-            out[a] = (-1 - int(trial[a]), 0.0)
+            # not sure enough now; "steady" (the marker's own past may be stale): may be taken when proposed again
+            steady = pa >= config.persist_probability and clear and snap_ok[a]
+            out[a] = (-1 - int(trial[a]), pa if steady else 0.0)
     return out
 
 
@@ -1412,10 +1420,8 @@ def _track(
     raw[sel_t] = post[np.arange(len(sel_t)), lab[sel_t]]
     age[sel_t[restart]] = -1
     # a tracked marker whose point is not clearly it (moved too far for the noise, or another point as close)
-    # is left to stage 2, which weighs the candidates over frames; a restarted one needs less (it is young now
-    # and its confidence is bounded by this posterior)
-    need = np.where(restart, config.persist_probability, config.accept_probability)
-    for a in sel_t[raw[sel_t] < need]:
+    # is left to stage 2, which weighs the candidates over frames
+    for a in sel_t[raw[sel_t] < config.accept_probability]:
         lab[a] = -1
         raw[a] = np.nan
     # stage 2: the missing markers, predicted from the others now
@@ -1436,16 +1442,33 @@ def _track(
     # deformation changed; each marker it adds must be clearly its point under the model map of the others
     n_free = k - int((lab >= 0).sum())
     due = config.search_every > 0 and state.frames % config.search_every == 0
-    if (lab < 0).any() and n_free and (n_free > state.n_free or due):
+    seed_mm = state.seed_mm @ r_.T + t_ if len(state.seed_mm) else np.full((n, 3), np.nan)
+    seed_n = state.seed_frames.copy() if len(state.seed_frames) else np.zeros(n, dtype=np.int64)
+    again = bool((seed_n > 0).any())  # proposals not taken last frame: search again to see if they stay
+    seen_seed = np.zeros(n, dtype=bool)
+    if (lab < 0).any() and n_free and (n_free > state.n_free or due or again):
         found_by_search = _seeded_search(
             pts, lab, model, dm, noise, sig_model, ban, snap, trusted, snap_age, rate, config
         )
         for a, (j, pa) in found_by_search.items():
             if j >= 0:
                 lab[a], raw[a], age[a] = j, pa, -1
-            else:
-                ambiguous.add(-j - 1)
+                continue
+            j = -j - 1
+            ambiguous.add(j)
+            if pa <= 0.0:
+                continue
+            # the same point proposed in persist_frames searches in a row, steadily probable: taken
+            same = np.isfinite(seed_mm[a, 0]) and np.linalg.norm(p[j] - seed_mm[a]) <= config.candidate_mm
+            seed_n[a] = seed_n[a] + 1 if same else 1
+            seed_mm[a] = p[j]
+            seen_seed[a] = True
+            if seed_n[a] >= config.persist_frames:
+                lab[a], raw[a], age[a] = j, pa, -1
+                seen_seed[a] = False
         n_free = k - int((lab >= 0).sum())
+    seed_n[~seen_seed] = 0
+    seed_mm[~seen_seed] = np.nan
     # re-checks against the model: young tracks that became improbable; better points for a label (revision)
     chal_mm = state.challenger_mm @ r_.T + t_ if len(state.challenger_mm) else np.full((n, 3), np.nan)
     chal_frames = (
@@ -1557,6 +1580,8 @@ def _track(
         pending=pend,
         n_free=n_free,
         deform_rate=rate,
+        seed_mm=seed_mm,
+        seed_frames=seed_n,
     )
     reason = _reason(ambiguous, lab, conf_m, confidence, young, config)
     return lab, conf_m, new_state, ambiguous, reason
