@@ -285,7 +285,7 @@ class LabelConfig:
             drift_block frames drift_window frames ago to the mean of the last drift_block frames.
         drift_mm, drift_factor: it is dropped when its point stayed put in the camera frame while the breast
             carried the marker on (a reflection fixed in the room), or when its studentized residual exceeds
-            max(2 drift_mm, drift_factor x the others' median).
+            max(1.5 drift_mm, drift_factor x the others' median).
     Finding missing markers (stage 2) and the probability model:
         clutter_near_per_mm3, clutter_per_mm3: density of stray points, the alternative to "this point is the
             marker": near a marker's recent place (tracking, re-finding a marker from its last configuration;
@@ -312,8 +312,9 @@ class LabelConfig:
             was found with and by its leave-one-out model posterior, and calibrated as such.
         swap_frames, swap_log_ratio: a free point whose model likelihood for a marker exceeds the holder's by
             this log ratio for swap_frames frames in a row takes the label.
-        rival_log_ratio: a missing marker takes a point only if no other point comes within this log
-            likelihood ratio of it (two stand-ins either side of a hidden marker: too close to choose).
+        rival_log_ratio, rival_scale_mm: a missing marker takes a point only if no other point comes within this
+            log likelihood ratio of it, judged at a prediction scale of at least rival_scale_mm (two stand-ins
+            either side of a hidden marker: too close to choose).
         ban_frames, ban_mm: a point dropped by a check is not taken for that marker again within ban_mm of
             where it was for ban_frames frames.
         search_every: when a point appears that no marker takes, and every this many frames (0 = only then),
@@ -359,14 +360,14 @@ class LabelConfig:
     noise_dof: float = 50.0
     motion_mm: float = 0.2
     deform_rate_mm: float = 0.02
-    restart_sigma: float = 3.0
+    restart_sigma: float = 3.5
     track_prior_odds: float = 100.0
     accept_probability: float = 0.9
     accept_frames: int = 2
     accept_now_probability: float = 0.99
     persist_probability: float = 0.8
     persist_frames: int = 3
-    candidate_mm: float = 1.5
+    candidate_mm: float = 2.5
     candidate_memory: int = 10
     signature_floor: float = 0.05
     signature_veto: float = 5.0
@@ -374,6 +375,7 @@ class LabelConfig:
     swap_frames: int = 3
     swap_log_ratio: float = 6.9
     rival_log_ratio: float = 4.5
+    rival_scale_mm: float = 2.0
     ban_frames: int = 30
     marker_log_odds: float = 3.0
     search_every: int = 15
@@ -413,6 +415,7 @@ class LabelConfig:
             "signature_veto",
             "swap_log_ratio",
             "rival_log_ratio",
+            "rival_scale_mm",
             "ban_mm",
             "candidate_mm",
             "marker_log_odds",
@@ -870,19 +873,12 @@ def _predict_missing(
                         best, mu[i] = var, q[0]
                         dof[i], near[i] = config.track_dof, True
         # the model mapped by all markers seen now, when that predicts it better (the marker's own past
-        # configuration may share only a few markers with the present one), or when the two disagree by more
-        # than both their uncertainties allow (3 sigma): the past configuration is stale (the deformation
-        # changed meanwhile by more than measured, e.g. while too few markers were seen to measure it)
-        m_best, m_mu = math.inf, None
+        # configuration may share only a few markers with the present one)
         for m, ms in model_maps or ():
             q, h = m.predict(model[a][None])
             var = ms**2 * (1.0 + h[0]) + noise**2
-            if var < m_best:
-                m_best, m_mu = var, q[0]
-        if m_mu is not None:
-            stale = near[i] and float(np.sum((mu[i] - m_mu) ** 2)) > 9.0 * 3.0 * (best + m_best)
-            if m_best < best or stale:
-                best, mu[i] = m_best, m_mu
+            if var < best:
+                best, mu[i] = var, q[0]
                 dof[i], near[i] = config.tail_dof, False
         sc[i] = math.sqrt(best)
     return mu, sc, dof, near
@@ -987,7 +983,12 @@ def _acquire(
         pf = pts.p[free]
         ll = _log_ratio(mu[ok], s[ok], dof[ok], near[ok], pf, 1.0, config)
         sub = replace(pts, p=pf, sig=None if pts.sig is None else pts.sig[free], flagged=pts.flagged[free])
-        ll += _signature_terms(sub, sig_model, rows, config)
+        sig_terms = _signature_terms(sub, sig_model, rows, config)
+        ll += sig_terms
+        # rivals judged at a scale of at least rival_scale_mm: a prediction is off by about a typical marker's
+        # error at best, so two points a few mm apart around it cannot be told apart by it
+        s_r = np.maximum(s[ok], config.rival_scale_mm)
+        ll_r = _log_ratio(mu[ok], s_r, dof[ok], near[ok], pf, 1.0, config) + sig_terms
         blocked = ban[rows][:, free] if ban is not None else np.zeros(ll.shape, dtype=bool)
         # the same point's evidence in earlier frames (nearest remembered candidate within candidate_mm)
         frames = np.ones(ll.shape, dtype=np.int64)
@@ -1016,8 +1017,8 @@ def _acquire(
             if j < 0:
                 continue
             # a rival point nearly as likely: the marker is ambiguous, however likely the pair is together
-            rival = np.delete(ll_mean[i], j).max(initial=-np.inf)
-            clear = rival < ll_mean[i, j] - config.rival_log_ratio
+            rival = np.delete(ll_r[i], j).max(initial=-np.inf)
+            clear = rival < ll_r[i, j] - config.rival_log_ratio
             sure = post[i, j] >= config.accept_probability and frames[i, j] >= config.accept_frames
             sure = sure and clear or (post[i, j] >= config.accept_now_probability and clear)
             # steady: a candidate placed only roughly (by the model, or by a configuration older than the drift
@@ -1099,11 +1100,11 @@ def _model_posteriors(
     noise: float,
     sig_model: _SigModel | None,
     config: LabelConfig,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
     """Leave-one-out model check of the labelled markers: for each, the posterior that its point is it given
     the model mapped by the others, against the free points and "hidden". Returns (markers (L,), posteriors
-    (L,), best log ratio of a free point over the holder (L,), that free point (L,), -1 none) or None with fewer
-    than 5 labelled markers."""
+    (L,), best log ratio of a free point over the holder (L,), that free point (L,), -1 none, the same log ratio
+    at a scale of at least rival_scale_mm (L,)) or None with fewer than 5 labelled markers."""
     sel = np.flatnonzero(lab >= 0)
     if len(sel) < 5:
         return None
@@ -1126,13 +1127,22 @@ def _model_posteriors(
     post = e[:, 0] / (1.0 + e.sum(axis=1))
     best_free = -np.ones(len(sel), dtype=np.int64)
     gain = np.full(len(sel), -np.inf)
+    rival = np.full(len(sel), -np.inf)
     if len(free):
         jf = np.argmax(ll[:, 1:], axis=1)
         top = ll[np.arange(len(sel)), 1 + jf]
         with np.errstate(invalid="ignore"):  # -inf - -inf: neither point can be the marker
             gain = np.where(np.isfinite(top), top - ll[:, 0], -np.inf)
         best_free = free[jf]
-    return sel, post, gain, best_free
+        # the same comparison at a scale of at least rival_scale_mm: the model's scale is a typical marker's,
+        # and two points a few mm apart around a rough prediction cannot be told apart by it
+        llr = _log_t3(r2, np.full((len(sel), 1), max(s, config.rival_scale_mm)), config.tail_dof)
+        if sig_model is not None and pts.sig is not None:
+            llr += np.take_along_axis(st, cols, axis=1)
+        topr = llr[:, 1:].max(axis=1)
+        with np.errstate(invalid="ignore"):
+            rival = np.where(np.isfinite(topr), topr - llr[:, 0], -np.inf)
+    return sel, post, gain, best_free, rival
 
 
 def _stage1(
@@ -1206,7 +1216,7 @@ def _drift_check(
     `drift_window` frames ago mapped onto the mean of the last `drift_block` (this one included) by the others
     (affine or rigid, leave-one-out). A marker is dropped when its point stayed put in the camera frame while the
     breast carried it on (`_static_or_off`), or when its studentized residual exceeds
-    max(2 drift_mm, drift_factor x the others' median) (deformation alone moves a marker off the map of the
+    max(1.5 drift_mm, drift_factor x the others' median) (deformation alone moves a marker off the map of the
     others, but towards neither its old place nor far). Block means quiet the point noise. Needs 6 markers
     measured in every frame of both blocks."""
     nb = config.drift_block
@@ -1234,7 +1244,7 @@ def _drift_check(
                 pred[i],
                 max(sd, m.s),
                 float(st[i]),
-                max(2.0 * config.drift_mm, config.drift_factor * float(np.median(np.delete(st, i)))),
+                max(1.5 * config.drift_mm, config.drift_factor * float(np.median(np.delete(st, i)))),
             )
         ]
         if not bad:
@@ -1279,7 +1289,7 @@ def _seeded_search(
     if mp is None:
         return out
     post_by = dict(zip(mp[0].tolist(), mp[1].tolist(), strict=True))
-    gain_by = dict(zip(mp[0].tolist(), mp[2].tolist(), strict=True))
+    gain_by = dict(zip(mp[0].tolist(), mp[4].tolist(), strict=True))
     snap_ok = _snapshot_agrees(pts, lab, trial, added, snap, trusted, noise, config, snap_age, rate)
     if len(added) >= 3 and (~snap_ok[added]).sum() * 2 >= len(added):
         # a group that agrees among itself and with the model, most of it off its old configurations: those are
@@ -1323,7 +1333,7 @@ def _young_drift_check(
     for a in young.tolist():
         refs = []
         if age[a] + 1 >= 3:
-            refs.append((acq_snap[a], 0.0, True))
+            refs.append((acq_snap[a], float(age[a] + 1), True))
         if trusted is not None and trusted[a] and snap_age is not None and snap_age[a] <= config.drift_window:
             refs.append((snap[a], float(snap_age[a]), False))
         for ref, elapsed, static_test in refs:
@@ -1477,7 +1487,7 @@ def _track(
     mp = _model_posteriors(pts, lab, model, noise, sig_model, config)
     seen_chal = np.zeros(n, dtype=bool)
     if mp is not None:
-        sel_m, post_m, gain, best = mp
+        sel_m, post_m, gain, best, _ = mp
         young = (age[sel_m] + 1) < config.confirm_frames
         for i, a in enumerate(sel_m.tolist()):
             if young[i] and not trusted[a]:
@@ -1627,8 +1637,9 @@ def _startup_check(
     pts: _Points, lab: np.ndarray, model: np.ndarray, noise: float, sig_model: _SigModel | None, config
 ) -> tuple[np.ndarray, np.ndarray]:
     """The re-acquired markers one by one against the model mapped by the others (leave-one-out) and against the
-    free points: a marker whose point is not clearly the best explanation (posterior < accept_probability) is
-    dropped, the least probable first. Returns (labels, raw posterior (N,), NaN where missing)."""
+    free points: a marker whose point is not clearly the best explanation (posterior < accept_probability, or a
+    free point within rival_log_ratio of it) is dropped, the least probable first. Returns (labels, raw
+    posterior (N,), NaN where missing)."""
     lab = lab.copy()
     raw = np.full(len(lab), np.nan)
     while True:
@@ -1637,11 +1648,15 @@ def _startup_check(
             sel = np.flatnonzero(lab >= 0)
             raw[sel] = 0.5  # too few markers to check one against the others: a coin toss, honestly
             return lab, raw
-        sel, post, _, _ = mp
+        sel, post, _, _, gain = mp
         raw[:] = np.nan
         raw[sel] = post
-        w = int(np.argmin(post))
-        if post[w] >= config.accept_probability or len(sel) <= max(config.min_markers, 5):
+        # a free point nearly as good as the holder makes the marker ambiguous, however likely it is
+        score = np.where(gain > -config.rival_log_ratio, -1.0, post)
+        w = int(np.argmin(score))
+        if score[w] >= config.accept_probability or len(sel) <= max(config.min_markers, 5):
+            if score[w] < 0:
+                raw[sel[w]] = min(raw[sel[w]], 0.5)  # kept (too few to drop), but as ambiguous as it is
             return lab, raw
         lab[sel[w]] = -1
 

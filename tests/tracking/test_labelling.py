@@ -34,14 +34,25 @@ def test_startup_labels_noisy_occluded_scene_with_distractors(seed: int) -> None
     np.testing.assert_array_equal(res.labels, truth)
     assert res.reacquired and res.method == "production"
     assert res.missing == tuple(np.flatnonzero(truth < 0))
-    assert 0.5 < res.confidence <= 0.8 + 1e-9  # 8 of 10 found
+    # every label checked against the others and the free points: sure of each, and of the frame
+    found = res.labels >= 0
+    assert np.all(res.marker_confidence[found] > 0.9) and np.all(np.isnan(res.marker_confidence[~found]))
+    assert 0.9 < res.confidence <= 1.0
+    assert np.array_equal(res.marker_age, np.where(found, 0, -1))
 
 
-def test_production_sequence_with_deformation_is_at_least_99_percent_correct() -> None:
-    model, frames = simulate_sequence(Scenario(n_frames=200), seed=7)
-    res = evaluate(model, frames, method="production")
-    assert res.correct_fraction >= 0.99
-    assert res.reacquisitions <= 3  # start-up, then tracking
+def test_production_sequences_with_deformation_are_at_least_99_percent_correct() -> None:
+    # a marker reappearing (the occluded set changes every 40 frames) may take a few frames to be sure of:
+    # missing then, never wrong
+    fractions = []
+    for seed in range(7, 12):
+        model, frames = simulate_sequence(Scenario(n_frames=200), seed=seed)
+        res = evaluate(model, frames, method="production")
+        assert not res.frame_wrong.any(), f"seed {seed}"
+        assert res.correct_fraction >= 0.97, f"seed {seed}"
+        assert res.reacquisitions <= 3  # start-up, then tracking
+        fractions.append(res.correct_fraction)
+    assert np.mean(fractions) >= 0.99
 
 
 def test_tracking_absorbs_deformation_beyond_the_model_tolerance_after_startup() -> None:
@@ -99,12 +110,11 @@ def test_a_static_reflection_standing_in_for_a_hidden_marker_is_dropped_as_the_b
 
 def test_marker_hidden_at_startup_is_found_although_its_model_prediction_is_poor() -> None:
     # 4 of 10 markers hidden at start-up: markers never measured are predicted from the model only, poorly
-    # where the deformation is strong; the periodic search by model distances finds them when they appear
+    # where the deformation is strong; they are found when they appear, and no label is wrong meanwhile
     model, frames = simulate_sequence(Scenario(n_frames=100, n_occluded=4), seed=38)
     res = evaluate(model, frames, method="production")
     assert res.correct_fraction >= 0.97
-    late = evaluate(model, frames, method="production", config=replace(CFG, extend_every=0))
-    assert late.correct_fraction < res.correct_fraction
+    assert not res.frame_wrong.any()
 
 
 def test_constant_velocity_prediction_tracks_a_steadily_moving_breast() -> None:
@@ -239,7 +249,10 @@ def test_label_markers_validates_inputs() -> None:
     [
         ("gate_mm", 0.0, r"LabelConfig.gate_mm: expected a finite number > 0"),
         ("strain_rel", -0.1, r"LabelConfig.strain_rel: expected a finite number >= 0"),
-        ("gate_max_mm", 1.0, r"LabelConfig.gate_max_mm: expected >= gate_reappear_mm"),
+        ("accept_probability", 1.2, r"LabelConfig.accept_probability: expected a number in \[0, 1\]"),
+        ("clutter_per_mm3", 0.0, r"LabelConfig.clutter_per_mm3: expected a finite number > 0"),
+        ("drift_window", 1, r"LabelConfig.drift_window: expected an int >= 2"),
+        ("calibrated", 1, r"LabelConfig.calibrated: expected a bool"),
         ("min_markers", 2, r"LabelConfig.min_markers: expected an int >= 3"),
         ("min_confidence", 1.5, r"LabelConfig.min_confidence: expected a number in \[0, 1\]"),
         ("max_search_nodes", 0, r"LabelConfig.max_search_nodes: expected an int >= 1"),
