@@ -139,10 +139,10 @@ class _Map:
         return np.sqrt(np.linalg.norm(self.e, axis=1) * np.linalg.norm(self.loo, axis=1))
 
 
-def _fit_map(src: np.ndarray, dst: np.ndarray, *, min_affine: int = 7) -> _Map:
+def _fit_map(src: np.ndarray, dst: np.ndarray, *, min_affine: int = 7, loo: bool = True) -> _Map:
     """Least-squares map src (n, 3) -> dst (n, 3), n >= 3: affine with >= min_affine well-conditioned points,
     else proper rigid (Kabsch), with its residual scale and leave-one-out residuals (hat matrix for the
-    affine, linearised for the rigid)."""
+    affine, linearised for the rigid; loo=False leaves a rigid map's at inf, for prediction only)."""
     n = len(src)
     c = src.mean(axis=0)
     sc = src - c
@@ -150,7 +150,9 @@ def _fit_map(src: np.ndarray, dst: np.ndarray, *, min_affine: int = 7) -> _Map:
     if n >= min_affine:
         a = np.hstack([sc, np.ones((n, 1))])
         gram = a.T @ a
-        gi = np.linalg.inv(gram) if np.linalg.cond(gram) < 1e6 else None
+        # well conditioned: the smallest spread of the (centred) points not tiny against the largest
+        ev = np.linalg.eigvalsh(gram[:3, :3])
+        gi = np.linalg.inv(gram) if ev[0] > 1e-6 * ev[-1] else None
         coef = gi @ (a.T @ dst) if gi is not None else None
         # an affine map that mirrors (det < 0) is no motion of a breast: a mirror-image interpretation must not
         # find its support here
@@ -169,11 +171,13 @@ def _fit_map(src: np.ndarray, dst: np.ndarray, *, min_affine: int = 7) -> _Map:
     # J_i = [-[y_i]x, I], H_ii = J_i (J^T J)^-1 J_i^T, loo_i = (I - H_ii)^-1 e_i
     jac = _rigid_jacobian(y)
     info = np.einsum("nki,nkj->ij", jac, jac)
+    need_loo = loo
     loo = np.full_like(e, np.inf)  # a point the fit cannot do without has no leave-one-out prediction
     info_inv = None
-    if np.linalg.cond(info) < 1e12:
+    ev = np.linalg.eigvalsh(info)
+    if ev[0] > 1e-12 * ev[-1]:
         info_inv = np.linalg.inv(info)
-        if n >= 4:
+        if n >= 4 and need_loo:
             hii = np.einsum("nai,ij,nbj->nab", jac, info_inv, jac)
             m = np.eye(3) - hii
             ok = np.linalg.det(m) > 1e-6
@@ -283,6 +287,7 @@ class LabelConfig:
     Drift check:
         drift_window, drift_block: a tracked marker is checked against where the others put it, from the mean of
             drift_block frames drift_window frames ago to the mean of the last drift_block frames.
+        drift_every: the drift check (and the model re-check of established tracks) runs every this many frames.
         drift_mm, drift_factor: it is dropped when its point stayed put in the camera frame while the breast
             carried the marker on (a reflection fixed in the room), or when its studentized residual exceeds
             max(1.5 drift_mm, drift_factor x the others' median).
@@ -317,6 +322,8 @@ class LabelConfig:
             either side of a hidden marker: too close to choose).
         ban_frames, ban_mm: a point dropped by a check is not taken for that marker again within ban_mm of
             where it was for ban_frames frames.
+        search_gate_mm: stage 2 runs only when a free point lies this close to where a missing marker was last
+            put (or a candidate is pending).
         search_every: when a point appears that no marker takes, and every this many frames (0 = only then),
             the missing markers are searched by the model distances with the labelled ones fixed.
     Re-acquisition (start-up, lost track):
@@ -350,6 +357,7 @@ class LabelConfig:
     noise_mm: float = 0.3
     constant_velocity: bool = False
     drift_window: int = 20
+    drift_every: int = 4
     drift_block: int = 5
     drift_mm: float = 1.2
     drift_factor: float = 3.5
@@ -377,6 +385,7 @@ class LabelConfig:
     rival_log_ratio: float = 4.5
     rival_scale_mm: float = 2.0
     ban_frames: int = 30
+    search_gate_mm: float = 15.0
     marker_log_odds: float = 3.0
     search_every: int = 15
     ban_mm: float = 1.5
@@ -418,6 +427,7 @@ class LabelConfig:
             "rival_scale_mm",
             "ban_mm",
             "candidate_mm",
+            "search_gate_mm",
             "marker_log_odds",
             "model_abs_mm",
             "max_rigid_rms_mm",
@@ -840,6 +850,7 @@ def _predict_missing(
     config: LabelConfig,
     snap_age: np.ndarray | None = None,
     rate: float = 0.0,
+    cache: dict | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Predictions (A, 3), per-axis scales (A,), tail degrees of freedom (A,) and whether each is near a recent
     place (A,) of missing markers from the markers labelled now (cur, NaN elsewhere): a marker's configuration
@@ -847,40 +858,56 @@ def _predict_missing(
     near), or the model mapped by all markers labelled now (tail_dof), whichever predicts it more tightly. The
     first's uncertainty grows with the frames since and with how far the marker is from the markers that map it
     (the deformation meanwhile there is not seen): `rate` mm per frame (the deformation rate measured by the drift
-    check), times the distance to the nearest of them over 30 mm when farther."""
+    check), times the distance to the nearest of them over 30 mm when farther. `cache` (a dict kept for one frame)
+    saves refitting the model maps for the same markers."""
     sel = np.isfinite(cur[:, 0])
+    rkey = None
+    if cache is not None:
+        rkey = ("predict", missing.tobytes(), cur.tobytes(), snap is None or len(snap) == 0, model is None)
+        if rkey in cache:
+            return cache[rkey]
     mu = np.full((len(missing), 3), np.nan)
     sc = np.full(len(missing), np.inf)
     dof = np.full(len(missing), config.tail_dof)
     near = np.zeros(len(missing), dtype=bool)
-    model_maps = None
-    if model is not None and sel.sum() >= 3:
-        model_maps = [(m, _model_scale(m, noise)) for m in _maps(model[sel], cur[sel])]
     for i, a in enumerate(missing.tolist()):
-        best = math.inf
-        s_a = snap[a] if len(snap) else None
-        if s_a is not None and np.isfinite(s_a[a, 0]):
-            common = sel & np.isfinite(s_a[:, 0])
-            common[a] = False
-            if common.sum() >= 3:
-                age = 0.0 if snap_age is None else float(snap_age[a])
-                reach = float(np.min(np.linalg.norm(s_a[common] - s_a[a], axis=1)))
-                drift = rate * age * max(1.0, reach / _REACH_MM)
-                for m in _maps(s_a[common], cur[common]):
-                    q, h = m.predict(s_a[a][None])
-                    var = max(m.s, math.sqrt(2.0) * noise) ** 2 * (1.0 + h[0]) + noise**2 + drift**2
-                    if var < best:  # the map that predicts it best (an affine extrapolates noise far out)
-                        best, mu[i] = var, q[0]
-                        dof[i], near[i] = config.track_dof, True
-        # the model mapped by all markers seen now, when that predicts it better (the marker's own past
-        # configuration may share only a few markers with the present one)
-        for m, ms in model_maps or ():
-            q, h = m.predict(model[a][None])
-            var = ms**2 * (1.0 + h[0]) + noise**2
-            if var < best:
-                best, mu[i] = var, q[0]
-                dof[i], near[i] = config.tail_dof, False
-        sc[i] = math.sqrt(best)
+        s_a = snap[a] if snap is not None and len(snap) else None
+        if s_a is None or not np.isfinite(s_a[a, 0]):
+            continue
+        common = sel & np.isfinite(s_a[:, 0])
+        common[a] = False
+        if common.sum() < 3:
+            continue
+        age = 0.0 if snap_age is None else float(snap_age[a])
+        reach = float(np.min(np.linalg.norm(s_a[common] - s_a[a], axis=1)))
+        drift = rate * age * max(1.0, reach / _REACH_MM)
+        # rigid: an affine of the few markers seen both then and now extrapolates their noise far out
+        m = _fit_map(s_a[common], cur[common], min_affine=int(common.sum()) + 1, loo=False)
+        q, h = m.predict(s_a[a][None])
+        var = max(m.s, math.sqrt(2.0) * noise) ** 2 * (1.0 + h[0]) + noise**2 + drift**2
+        mu[i], sc[i], dof[i], near[i] = q[0], var, config.track_dof, True
+    # the model mapped by all markers seen now, where that predicts better (a marker never measured, or whose
+    # past configuration shares only a few markers with the present one): only fitted when some prediction is
+    # looser than a typical model one could be
+    if model is not None and sel.sum() >= 3 and np.any(sc > _MODEL_VAR_MIN_MM2):
+        key = ("model", sel.tobytes(), cur[sel].tobytes())
+        model_maps = None if cache is None else cache.get(key)
+        if model_maps is None:
+            model_maps = [(m, _model_scale(m, noise)) for m in _maps(model[sel], cur[sel])]
+            if cache is not None:
+                cache[key] = model_maps
+        for i, a in enumerate(missing.tolist()):
+            for m, ms in model_maps:
+                q, h = m.predict(model[a][None])
+                var = ms**2 * (1.0 + h[0]) + noise**2
+                if var < sc[i]:
+                    mu[i], sc[i], dof[i], near[i] = q[0], var, config.tail_dof, False
+    sc = np.sqrt(sc)
+    # "near": tight enough that a stray point at the marker's place is the alternative (reflections gather at
+    # markers); a looser prediction spreads over a region where stray points are sparser
+    near &= sc <= _NEAR_SD_MM
+    if rkey is not None:
+        cache[rkey] = (mu, sc, dof, near)
     return mu, sc, dof, near
 
 
@@ -917,6 +944,8 @@ def _banned(
 
 _CANDIDATES = 4  # candidate points remembered per missing marker
 _REACH_MM = 30.0  # typical distance between neighbouring markers: deformation is measured at this scale
+_MODEL_VAR_MIN_MM2 = 0.5
+_NEAR_SD_MM = 1.2  # a prediction from a marker's own configuration tighter than this (per axis) is "near"  # a prediction variance (per axis) below this a model prediction will not beat
 
 
 @dataclass(frozen=True)
@@ -951,6 +980,7 @@ def _acquire(
     config: LabelConfig,
     snap_age: np.ndarray | None = None,
     rate: float = 0.0,
+    cache: dict | None = None,
 ) -> tuple[np.ndarray, dict[int, float], set[int], _Pending]:
     """Stage 2: the missing markers among the free points, predicted from the markers labelled now.
 
@@ -975,7 +1005,7 @@ def _acquire(
         if free.size == 0 or int((lab >= 0).sum()) < 3:
             break
         cur = _current(lab, pts.p)
-        mu, s, dof, near = _predict_missing(todo, cur, snap, model, noise, config, snap_age, rate)
+        mu, s, dof, near = _predict_missing(todo, cur, snap, model, noise, config, snap_age, rate, cache)
         ok = np.isfinite(mu[:, 0])
         if not ok.any():
             break
@@ -1084,10 +1114,14 @@ def _snapshot_agrees(
     mu, s, dof, near = _predict_missing(
         check, _current(lab, pts.p), snap, None, noise, config, snap_age, rate
     )
-    ll = _log_ratio(mu, np.where(near, s, 1.0), dof, True, pts.p[free], 1.0, config)
+    own = np.isfinite(mu[:, 0])  # predicted from its own configuration (no model here)
+    # a stand-in at the marker's place is the alternative here, however loose the prediction: the near density
+    ll = _log_ratio(
+        np.where(own[:, None], mu, 0.0), np.where(own, s, 1.0), dof, True, pts.p[free], 1.0, config
+    )
     post = _posteriors(ll)
     for i, a in enumerate(check.tolist()):
-        if near[i]:
+        if own[i]:
             j = int(np.argmax(ll[i]))
             out[a] = bool(free[j] == trial[a] and post[i, j] >= config.persist_probability)
     return out
@@ -1329,7 +1363,8 @@ def _young_drift_check(
     cur = _current(lab, pts.p)
     sel = np.isfinite(cur[:, 0])
     horizon = config.drift_window + config.drift_block
-    young = np.flatnonzero(sel & (age + 1 >= 1) & (age + 1 < horizon))
+    # every other frame is enough (a stand-in is dropped a frame later), and halves the cost
+    young = np.flatnonzero(sel & (age + 1 >= 1) & (age + 1 < horizon) & ((age + 1) % 2 == 1))
     for a in young.tolist():
         refs = []
         if age[a] + 1 >= 3:
@@ -1343,7 +1378,7 @@ def _young_drift_check(
             common[a] = False
             if common.sum() < 4:
                 continue
-            m = _fit_map(ref[common], cur[common], min_affine=int(common.sum()) + 1)  # rigid: frames apart
+            m = _fit_map(ref[common], cur[common], min_affine=int(common.sum()) + 1, loo=False)  # rigid
             q, h = m.predict(ref[a][None])
             reach = float(np.min(np.linalg.norm(ref[common] - ref[a], axis=1)))
             drift = rate * elapsed * max(1.0, reach / _REACH_MM)
@@ -1406,7 +1441,9 @@ def _track(
     for a in np.flatnonzero(jumped):  # the point that took a marker's place is not taken for it again soon
         ban_mm[a] = ban_cam[a] = carried[a]
         ban_frames[a] = min(config.ban_frames, 5)
-    drifted, rate_seen = _drift_check(pts, lab, state.history_mm, noise, config)
+    drifted, rate_seen = [], None
+    if state.frames % config.drift_every == 0:
+        drifted, rate_seen = _drift_check(pts, lab, state.history_mm, noise, config)
     for a in drifted:
         drop(a, established=True)
     rate = state.deform_rate if rate_seen is None else 0.9 * state.deform_rate + 0.1 * rate_seen
@@ -1441,9 +1478,21 @@ def _track(
     )
     pend = state.pending if state.pending is not None else _Pending.empty(n)
     pend = replace(pend, mm=pend.mm @ r_.T + t_)
-    lab, taken, ambiguous, pend = _acquire(
-        pts, lab, missing, snap, model, noise, sig_model, ban, pend, config, snap_age, rate
-    )
+    cache: dict = {}
+    # stage 2 only when some free point is anywhere near where a missing marker was last put (the search by
+    # model distances below looks farther)
+    used = np.zeros(k, dtype=bool)
+    used[lab[lab >= 0]] = True
+    near_any = missing.size and (~used).any()
+    if near_any:
+        where = np.where(np.isfinite(carried[missing]), carried[missing], 1e9)
+        near_any = bool((_dist(where, p[~used]) <= config.search_gate_mm).any())
+    if near_any or (pend.n[missing] > 0).any():
+        lab, taken, ambiguous, pend = _acquire(
+            pts, lab, missing, snap, model, noise, sig_model, ban, pend, config, snap_age, rate, cache
+        )
+    else:
+        taken, ambiguous, pend = {}, set(), _Pending.empty(n)
     for a, pa in taken.items():
         raw[a] = pa
         age[a] = -1  # a new track
@@ -1484,8 +1533,10 @@ def _track(
     chal_frames = (
         state.challenger_frames.copy() if len(state.challenger_frames) else np.zeros(n, dtype=np.int64)
     )
-    mp = _model_posteriors(pts, lab, model, noise, sig_model, config)
-    seen_chal = np.zeros(n, dtype=bool)
+    young_own = (lab >= 0) & (age + 1 < config.confirm_frames) & ~trusted
+    recheck = young_own.any() or (chal_frames > 0).any() or state.frames % config.drift_every == 0
+    mp = _model_posteriors(pts, lab, model, noise, sig_model, config) if recheck else None
+    seen_chal = chal_frames > 0 if not recheck else np.zeros(n, dtype=bool)
     if mp is not None:
         sel_m, post_m, gain, best, _ = mp
         young = (age[sel_m] + 1) < config.confirm_frames
@@ -1541,12 +1592,16 @@ def _track(
     vel = np.zeros((n, 3))
     prev_seen = found & state.seen
     vel[prev_seen] = p[lab[prev_seen]] - state.positions_mm[prev_seen]
+    # missing markers: carried along with the others' rigid motion (their prediction, when stage 2 made one for
+    # this configuration, is better; it is made afresh whenever a point comes near anyway)
     pos = carried.copy()
     miss = np.flatnonzero(~found)
     if miss.size:
-        mu = _predict_missing(miss, cur, snap, model, noise, config, snap_age, rate)[0]
-        ok = np.isfinite(mu[:, 0])
-        pos[miss[ok]] = mu[ok]
+        for key, val in cache.items():
+            if key[0] == "predict" and key[2] == cur.tobytes():
+                ms = np.frombuffer(key[1], dtype=miss.dtype)
+                ok = np.isfinite(val[0][:, 0]) & ~found[ms]
+                pos[ms[ok]] = val[0][ok]
     pos[sel] = q
     # a marker's configuration is remembered once its track is established (or while it has no other): a young
     # track that turns out to be a stand-in falls back to where the marker was before
