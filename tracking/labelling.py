@@ -311,7 +311,8 @@ class LabelConfig:
             candidate_mm) reaches accept_probability over >= accept_frames frames, or persist_probability over
             >= persist_frames frames with no rival candidate (a marker the model predicts poorly, seen steadily),
             or at once when it reaches accept_now_probability; weaker candidates are reported ambiguous. accept_probability is also the re-acquisition's per-marker test.
-        signature_floor: smallest relative spread of an image-signature component (e.g. 0.05 = 5 %).
+        signature_floor: smallest relative spread of an image-signature component (e.g. 0.05 = 5 %; a marker
+            not measured yet is compared with the others' at 1.5 times that).
         signature_veto: a point whose signature is more than this many spreads from the marker's is not it.
         confirm_frames: a track younger than this is "young": its confidence is bounded by the posterior it
             was found with and by its leave-one-out model posterior, and calibrated as such.
@@ -336,7 +337,7 @@ class LabelConfig:
         outlier_factor, outlier_floor_mm: also drops a marker whose rms distance residual against the model
             exceeds outlier_factor x the median of the others' and outlier_floor_mm (0 = off).
         min_markers: fewest markers that keep a track (>= 3); re-acquisition from scratch needs at least 5 (and
-            min_markers), so that each can be checked against the others.
+            min_markers, and 60 % of the model): each checkable against the others, and not a chance match.
         min_confidence: when the established markers' joint confidence falls below this the track is lost (the
             next frame re-acquires).
         max_model_violation: fraction of the found markers' pairs allowed outside the model tolerance before the
@@ -778,22 +779,23 @@ def _signature_model(
         pop = np.nanmedian(mean[known], axis=0)
         spread = np.nanmedian(np.abs(mean[known] - pop), axis=0) * 1.4826 if known.sum() > 2 else 0.0
         mean[~known] = pop
-        sd[~known] = np.maximum(2.0 * np.maximum(spread, config.signature_floor * np.abs(pop)), 1e-9)
+        sd[~known] = np.maximum(1.5 * np.maximum(spread, config.signature_floor * np.abs(pop)), 1e-9)
     return _SigModel(mean, sd)
 
 
 def _signature_terms(
     pts: _Points, model: _SigModel | None, markers: np.ndarray, config: LabelConfig
 ) -> np.ndarray:
-    """(A, K) log-likelihood terms of the points' signatures for the given markers: -z^2/2 (no bonus for
-    agreeing: stray reflections can look like markers), -inf beyond the veto; 0 for flagged points (a merged
+    """(A, K) log-likelihood terms of the points' signatures for the given markers: -(z - 2.5)^2/2 beyond 2.5
+    spreads, 0 within (no bonus for agreeing: stray reflections can look like markers), -inf beyond the veto; 0 for flagged points (a merged
     blob's size says nothing) and without signatures."""
     k = len(pts.p)
     if model is None or pts.sig is None:
         return np.zeros((len(markers), k))
     z = _signature_z(pts.sig, model.mean[markers], model.sd[markers])
     z[:, pts.flagged] = 0.0
-    return np.where(z > config.signature_veto, -np.inf, -0.5 * np.square(z))
+    # no penalty within 2.5 spreads: the noise of a size estimate must not choose between two likely points
+    return np.where(z > config.signature_veto, -np.inf, -0.5 * np.square(np.maximum(z - 2.5, 0.0)))
 
 
 def _update_signatures(
@@ -1688,6 +1690,12 @@ def _reason(
     return "; ".join(parts)
 
 
+def _startup_min(n: int, config: LabelConfig) -> int:
+    """Fewest markers a re-acquisition from scratch may report: 5 (each checkable against the others), and 60 %
+    of the model (a handful of points among clutter can match a few model distances by chance)."""
+    return max(config.min_markers, 5, math.ceil(0.6 * n))
+
+
 def _startup_check(
     pts: _Points, lab: np.ndarray, model: np.ndarray, noise: float, sig_model: _SigModel | None, config
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -1709,7 +1717,7 @@ def _startup_check(
         # a free point nearly as good as the holder makes the marker ambiguous, however likely it is
         score = np.where(gain > -config.rival_log_ratio, -1.0, post)
         w = int(np.argmin(score))
-        if score[w] >= config.accept_probability or len(sel) <= max(config.min_markers, 5):
+        if score[w] >= config.accept_probability or len(sel) <= _startup_min(len(lab), config):
             if score[w] < 0:
                 raw[sel[w]] = min(raw[sel[w]], 0.5)  # kept (too few to drop), but as ambiguous as it is
             return lab, raw
@@ -1724,7 +1732,7 @@ def _startup(
     n = len(model)
     lab, _, _, nodes, alt_count = _reacquire(pts.p, model, dm, config)
     # from scratch, each marker must be checkable against the others (leave-one-out needs 5): fewer is a guess
-    if int((lab >= 0).sum()) < max(config.min_markers, 5):
+    if int((lab >= 0).sum()) < _startup_min(n, config):
         return (
             -np.ones(n, dtype=np.int64),
             np.full(n, np.nan),
@@ -1750,7 +1758,7 @@ def _startup(
         sig_mean, sig_var = _update_signatures(None, None, pts, lab, config)
         sig_model = _signature_model(sig_mean, sig_var, config)
     lab, raw = _startup_check(pts, lab, model, config.noise_mm, sig_model, config)
-    if int((lab >= 0).sum()) < max(config.min_markers, 5):
+    if int((lab >= 0).sum()) < _startup_min(n, config):
         return (
             -np.ones(n, dtype=np.int64),
             np.full(n, np.nan),

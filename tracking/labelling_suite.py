@@ -460,40 +460,64 @@ def aims(runs: list[Run], *, threshold: float = STEERING_THRESHOLD, min_bin: int
 # ------------------------------------------------------------------------------------------------ calibration
 
 
-def fit_calibration(runs: list[Run], *, confirm_frames: int | None = None, knots: int = 24) -> dict:
-    """Calibration tables (`tracking.labelling_calibration.CALIBRATION` format) from runs made with
-    LabelConfig(calibrated=False): isotonic regression of "label right" on the raw log-odds, per kind (young:
-    track age < confirm_frames), then of "no wrong label" on the frame's product of calibrated markers. Only
-    point-level runs carry track ages; rendered ones are skipped."""
-    from scipy.optimize import isotonic_regression
+# bin edges of the calibration fit, raw log-odds (0 = probability 0.5, 4.6 = 0.99, 6.9 = 0.999)
+CAL_EDGES: tuple[float, ...] = (-30.0, -2.0, 0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 10.0, 13.0, 30.0)
 
-    from tracking.labelling_calibration import calibrate, log_odds
+
+def _shrunk_table(raw: np.ndarray, right: np.ndarray, *, prior: float) -> tuple[tuple[float, float], ...]:
+    """Calibration knots from raw probabilities and outcomes: bins of raw log-odds (CAL_EDGES), each bin's value
+    the fraction right with `prior` pseudo-counts at the bin's mean raw probability (a sparse bin stays near
+    what the model said; an empty one is left out), made non-decreasing by pooling adjacent violators
+    (weighted by count)."""
+    from tracking.labelling_calibration import log_odds
+
+    raw = np.asarray(raw, dtype=np.float64)
+    ok = np.isfinite(raw)
+    lo, y, p = log_odds(raw[ok]), np.asarray(right, dtype=np.float64)[ok], raw[ok]
+    xs, vals, weights = [], [], []
+    for a, b in zip(CAL_EDGES[:-1], CAL_EDGES[1:], strict=True):
+        m = (lo >= a) & (lo < b) if b < CAL_EDGES[-1] else (lo >= a)
+        if not m.any():
+            continue
+        xs.append(float(np.mean(lo[m])))
+        vals.append((float(y[m].sum()) + prior * float(np.mean(p[m]))) / (int(m.sum()) + prior))
+        weights.append(float(m.sum()))
+    if len(xs) < 2:
+        return ()
+    # pool adjacent violators: the map must not lower a higher raw value
+    blocks: list[list[float]] = []  # [value, weight, first index, last index]
+    for i, (v, w) in enumerate(zip(vals, weights, strict=True)):
+        blocks.append([v, w, i, i])
+        while len(blocks) > 1 and blocks[-2][0] > blocks[-1][0]:
+            v2, w2, i2, _ = blocks.pop(-2)
+            v1, w1, _, j1 = blocks.pop()
+            blocks.append([(v1 * w1 + v2 * w2) / (w1 + w2), w1 + w2, i2, j1])
+    fitted = np.empty(len(vals))
+    for v, _, i, j in blocks:
+        fitted[int(i) : int(j) + 1] = v
+    return tuple((float(a), float(b)) for a, b in zip(xs, fitted, strict=True))
+
+
+def fit_calibration(
+    runs: list[Run], *, confirm_frames: int | None = None, prior: float = 20.0
+) -> dict[str, tuple[tuple[float, float], ...]]:
+    """Calibration tables (`tracking.labelling_calibration.CALIBRATION` format) from point-level runs made with
+    LabelConfig(calibrated=False): per kind of marker (young: track age < confirm_frames) "label right" against
+    the raw posterior, then per frame "no label wrong" against the product of the calibrated markers; each by
+    `_shrunk_table` (bins of raw log-odds, `prior` pseudo-counts at the raw value, monotone). Rendered runs carry no
+    track ages and are skipped."""
+    from tracking.labelling_calibration import calibrate
 
     confirm = LabelConfig().confirm_frames if confirm_frames is None else confirm_frames
     runs = [r for r in runs if r.where == "points"]
     raw = np.concatenate([r.result.marker_confidence[r.result.labelled] for r in runs])
     ok = np.concatenate([r.result.marker_right[r.result.labelled] for r in runs])
-    age = np.concatenate([r.result.marker_age[r.result.labelled] for r in runs])
-
-    def table_of(x: np.ndarray, y: np.ndarray) -> tuple[tuple[float, float], ...]:
-        if x.size < 2:
-            return ()
-        order = np.argsort(x, kind="stable")
-        xs, ys = x[order], y[order].astype(np.float64)
-        fit = isotonic_regression(ys).x
-        # knots at quantiles of x (and at its ends), values of the fit there; keep both columns non-decreasing
-        qs = np.unique(np.quantile(xs, np.linspace(0, 1, knots)))
-        vals = np.interp(qs, xs, fit)
-        return tuple((float(a), float(b)) for a, b in zip(qs, np.maximum.accumulate(vals), strict=True))
-
-    lo = log_odds(raw)
-    young = age < confirm
-    tables = {
-        "tracked": table_of(lo[~young], ok[~young]),
-        "young": table_of(lo[young], ok[young]),
+    young = np.concatenate([r.result.marker_age[r.result.labelled] for r in runs]) < confirm
+    tables: dict[str, tuple[tuple[float, float], ...]] = {
+        "tracked": _shrunk_table(raw[~young], ok[~young], prior=prior),
+        "young": _shrunk_table(raw[young], ok[young], prior=prior),
         "frame": (),
     }
-    # the frame: product of calibrated marker confidences, against "no wrong label"
     prods, nowrong = [], []
     for r in runs:
         res = r.result
@@ -506,7 +530,7 @@ def fit_calibration(runs: list[Run], *, confirm_frames: int | None = None, knots
             c = np.where(y_i, calibrate("young", raw_i, tables), calibrate("tracked", raw_i, tables))
             prods.append(float(np.prod(c)))
             nowrong.append(not res.frame_wrong[i])
-    tables["frame"] = table_of(log_odds(np.asarray(prods)), np.asarray(nowrong))
+    tables["frame"] = _shrunk_table(np.asarray(prods), np.asarray(nowrong), prior=prior)
     return tables
 
 
