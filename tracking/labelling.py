@@ -1310,7 +1310,7 @@ def _seeded_search(
     may miss. A marker it adds is taken only when its point is clearly the best explanation under the model
     mapped by the others (posterior >= accept_probability, no free point within rival_log_ratio) and the
     marker's own past configuration does not disagree (`_snapshot_agrees`; unless most of a group of three or
-    more disagree: then it is their pasts that are stale). Returns {marker: (point, posterior)}
+    more disagree: then the pasts older than the drift window are stale). Returns {marker: (point, posterior)}
     for those taken and {marker: (-1 - point, p)} for points it proposed that were not, p the posterior when it
     reached persist_probability with no rival (a candidate to take if proposed again), else 0."""
     lab2 = _reacquire(pts.p, model, dm, config, fixed=lab)[0]
@@ -1329,8 +1329,10 @@ def _seeded_search(
     snap_ok = _snapshot_agrees(pts, lab, trial, added, snap, trusted, noise, config, snap_age, rate)
     if len(added) >= 3 and (~snap_ok[added]).sum() * 2 >= len(added):
         # a group that agrees among itself and with the model, most of it off its old configurations: those are
-        # stale (the deformation changed while they were hidden), not a group of stand-ins
-        snap_ok[added] = True
+        # stale (the deformation changed while they were hidden), not a group of stand-ins; a recent one
+        # (within the drift window) still vetoes its own
+        old = added[snap_age[added] > config.drift_window]
+        snap_ok[old] = True
     for a in added.tolist():
         clear = gain_by.get(a, 0.0) < -config.rival_log_ratio
         pa = float(post_by.get(a, 0.0))

@@ -13,8 +13,9 @@ measured on). The tables are per kind of evidence:
   every label in the frame is right.
 
 Each table is a tuple of (raw log-odds, calibrated probability) knots, both columns non-decreasing (log-odds,
-because most raw values crowd near 1 - 1e-9); values between knots are interpolated linearly, outside the
-first/last knot held; an empty table leaves the raw value as it is. The simulated sequences set what these
+because most raw values crowd near 1 - 1e-9); values between knots are interpolated linearly, above the last
+knot held, below the first (where the fit saw no samples) the raw value scaled as at the first knot; an empty
+table leaves the raw value as it is. The simulated sequences set what these
 tables can know: they are fitted on the scenario suite's cases, whose stand-ins are rarer than the suite's
 ambiguous cases make them, and whose wrong labels are few; a model of the world the suite does not cover may
 need its own fit.
@@ -32,41 +33,37 @@ LOG_ODDS_CLIP = 30.0
 # held out from the seeds the reliability table is measured on): (raw log-odds, calibrated probability) knots.
 CALIBRATION: dict[str, tuple[tuple[float, float], ...]] = {
     "tracked": (
-        (4.538, 0.9896),
-        (5.698, 0.9983),
-        (6.640, 0.9998),
-        (7.616, 1.0000),
-        (9.343, 1.0000),
-        (11.736, 1.0000),
-        (13.122, 1.0000),
+        (5.736, 0.9981),
+        (6.587, 0.9997),
+        (7.607, 1.0000),
+        (9.341, 1.0000),
+        (11.869, 1.0000),
+        (13.123, 1.0000),
     ),
     "young": (
-        (-2.290, 0.1352),
-        (-0.618, 0.8288),
-        (0.523, 0.9065),
-        (1.568, 0.9770),
-        (2.536, 0.9979),
-        (3.501, 0.9995),
-        (4.596, 0.9995),
-        (5.515, 1.0000),
-        (6.491, 1.0000),
-        (7.446, 1.0000),
-        (8.851, 1.0000),
-        (10.382, 1.0000),
+        (-0.574, 0.7926),
+        (0.482, 0.9087),
+        (1.566, 0.9738),
+        (2.545, 0.9981),
+        (3.544, 0.9994),
+        (4.616, 0.9995),
+        (5.536, 1.0000),
+        (6.482, 1.0000),
+        (7.445, 1.0000),
+        (8.877, 1.0000),
+        (10.424, 1.0000),
     ),
     "frame": (
-        (-0.460, 0.5555),
-        (0.409, 0.6919),
-        (1.651, 0.9519),
-        (2.547, 0.9862),
-        (3.633, 0.9933),
-        (4.615, 0.9991),
-        (5.566, 0.9996),
-        (6.555, 0.9996),
-        (7.575, 0.9996),
-        (8.777, 1.0000),
-        (11.338, 1.0000),
-        (15.236, 1.0000),
+        (1.574, 0.9536),
+        (2.515, 0.9825),
+        (3.545, 0.9943),
+        (4.636, 0.9991),
+        (5.561, 0.9996),
+        (6.535, 0.9996),
+        (7.541, 0.9996),
+        (8.757, 1.0000),
+        (11.269, 1.0000),
+        (15.205, 1.0000),
     ),
 }
 
@@ -94,4 +91,9 @@ def calibrate(
     knots = np.asarray(table[kind], dtype=np.float64)
     if knots.ndim != 2 or knots.shape[1] != 2 or len(knots) < 2 or np.any(np.diff(knots, axis=0) < 0):
         raise ValueError(f"calibration table {kind!r}: expected >= 2 non-decreasing (raw, calibrated) knots")
-    return np.interp(log_odds(raw), knots[:, 0], knots[:, 1])
+    x = log_odds(raw)
+    out = np.interp(x, knots[:, 0], knots[:, 1])
+    # below the first knot there were no samples: scale the raw value as the first knot did, never raise it more
+    p0 = 1.0 / (1.0 + np.exp(-knots[0, 0]))
+    below = x < knots[0, 0]
+    return np.where(below, np.minimum(raw * knots[0, 1] / p0, knots[0, 1]), out)

@@ -1,18 +1,30 @@
-"""Labelling bench: accuracy and per-frame time of the production labelling and the paper's two baselines.
+"""Labelling bench: accuracy and per-frame time of the production labelling and the paper's two baselines, and
+the issue-12 scenario suite with its reliability tables.
 
 Scenario (issue 4): 10 breast markers on a hemi-ellipsoid, 2 occluded (the set changes every 40 frames),
 6 distractors, a 4-marker tool, 0.3 mm noise, a smooth deformation changing pairwise marker distances by 5 mm
 (first frame) to 10 mm (last frame) against the MRI model, small rigid motion. The tool is found first and
 its points excluded, as the pipeline does; its search is timed separately (`find_tool`).
+
+Suite (`tracking.labelling_suite`): every case on point-level sequences and a subset rendered through the whole
+pipeline with two marker appearances, scored per frame (fully right, wrong-label frames and the confidence they
+carried), with reliability tables (reported confidence against measured correctness, frames and markers).
+
+`python -m app.bench.labelling --fit-calibration` refits the calibration tables on held-out seeds and prints
+them for `tracking/labelling_calibration.py`.
 """
 
 from __future__ import annotations
 
+import argparse
+import json
+import sys
 import time
 
 import numpy as np
 
 from app.bench import summary
+from tracking import labelling_suite as suite
 from tracking.labelling import LabelConfig, label_markers
 from tracking.labelling_eval import Scenario, evaluate, simulate_sequence
 
@@ -21,12 +33,13 @@ N_PERMUTATION_SEQUENCES = 5  # a tree search per frame: the first 60 frames of 5
 
 
 def run(*, repeats: int, seed: int) -> dict:
-    """Per method: fraction of frames labelled fully correct and ms per frame over simulated sequences.
+    """Per method: fraction of frames labelled fully correct and ms per frame over simulated sequences, and the
+    full scenario suite (see `suite_report`).
 
     `repeats` sets the frames per sequence for production and paper-distance (at least 300); the
     paper-permutation baseline (a tree search per frame) runs on the first 60 frames of 5 of them.
     """
-    return measure(
+    out = measure(
         n_sequences=N_SEQUENCES,
         n_frames=max(int(repeats), 300),
         n_permutation_sequences=N_PERMUTATION_SEQUENCES,
@@ -34,6 +47,83 @@ def run(*, repeats: int, seed: int) -> dict:
         stress_sequences=3,
         seed=seed,
     )
+    out.update(suite_report("full", seed=seed))
+    return out
+
+
+def suite_report(
+    size: suite.Size,
+    *,
+    seed: int = 0,
+    config: LabelConfig | None = None,
+    cases: tuple[suite.Case, ...] = suite.CASES,
+) -> dict:
+    """The scenario suite (`tracking.labelling_suite.run_suite`) as a bench fragment: "labelling_suite" (per case
+    and where: frames, fully right, wrong-label frames, those at >= the steering threshold and the highest
+    confidence one carried), "labelling_reliability" (frames and markers, per bin: n, mean confidence, fraction
+    right), "labelling_aims", and "tables" (the same as text, printed by `breastnav bench`)."""
+    runs = suite.run_suite(size, config=config, seed0=seed, cases=cases)
+    rows = suite.table(runs)
+    rel = {"frames": suite.frame_reliability(runs), "markers": suite.marker_reliability(runs)}
+    aims = suite.aims(runs)
+    times = np.concatenate([r.result.times_ms for r in runs if r.where == "points"])
+    return {
+        "stages_ms": {"labelling_suite_points": summary(times)},
+        "labelling_suite": [r.__dict__ for r in rows],
+        "labelling_reliability": {k: [b.__dict__ for b in v] for k, v in rel.items()},
+        "labelling_aims": aims.__dict__,
+        "tables": {
+            "labelling suite": suite_lines(rows),
+            "labelling reliability": reliability_lines(rel, aims),
+        },
+    }
+
+
+def suite_lines(rows: list[suite.Row]) -> list[str]:
+    """The suite's table as text lines."""
+    head = f"{'case':<34} {'where':<15} {'frames':>6} {'right':>6} {'wrong':>5} {'>=thr':>5} {'max conf':>8}"
+    lines = [head]
+    for r in rows:
+        amb = " (ambiguous)" if r.ambiguous else ""
+        mx = "-" if not np.isfinite(r.max_wrong_confidence) else f"{r.max_wrong_confidence:.3f}"
+        lines.append(
+            f"{r.case[:34]:<34} {r.where:<15} {r.frames:>6} {r.fully_right:>6.3f} {r.wrong_frames:>5} "
+            f"{r.wrong_confident:>5} {mx:>8}{amb}"
+        )
+    return lines
+
+
+def reliability_lines(rel: dict[str, list[suite.Bin]], aims: suite.Aims) -> list[str]:
+    """Reliability tables (confidence bin, n, mean reported confidence, measured fraction right) as text."""
+    lines = []
+    for name, bins in rel.items():
+        lines.append(f"{name}: {'bin':<15} {'n':>7} {'confidence':>10} {'right':>7}")
+        for b in bins:
+            conf = "-" if not b.n else f"{b.confidence:.4f}"
+            right = "-" if not b.n else f"{b.right:.4f}"
+            lines.append(f"{'':<{len(name) + 2}}[{b.lo:.3f}, {b.hi:.3f}) {b.n:>7} {conf:>10} {right:>7}")
+    lines.append(
+        f"aims: wrong labels at >= {suite.STEERING_THRESHOLD}: {aims.wrong_confident} (aim 0); fully right where "
+        f"unambiguous: {aims.fully_right_unambiguous:.4f} (aim 0.99); largest calibration gap: frames "
+        f"{aims.frame_calibration_gap:.3f}, markers {aims.marker_calibration_gap:.3f} (aim 0.05, bins >= 30)"
+    )
+    return lines
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`python -m app.bench.labelling --fit-calibration [--seed S]`: refit and print the calibration tables."""
+    parser = argparse.ArgumentParser(prog="python -m app.bench.labelling", description=main.__doc__)
+    parser.add_argument("--fit-calibration", action="store_true", required=True)
+    parser.add_argument("--seed", type=int, default=1000, help="first seed of the fit (held out: 1000)")
+    args = parser.parse_args(argv)
+    runs = suite.run_suite("full", config=LabelConfig(calibrated=False), rendered=False, seed0=args.seed)
+    json.dump(suite.fit_calibration(runs), sys.stdout)
+    print()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
 
 
 def measure(

@@ -40,8 +40,8 @@ def run(args: argparse.Namespace) -> int:
         info(f"bench: {name} ...")
         fragment = module.run(repeats=args.repeats, seed=args.seed)
         for key, value in fragment.items():
-            if key == "stages_ms":
-                report["stages_ms"].update(value)
+            if key in ("stages_ms", "tables"):
+                report.setdefault(key, {}).update(value)
             else:
                 report[key] = value
     if args.json:
@@ -56,10 +56,14 @@ def _print_table(report: dict) -> None:
     for stage, s in report["stages_ms"].items():
         print(f"{stage:<32} {s['median']:>10.3f} {s['p99']:>10.3f}")
     for key, value in report.items():
-        if key in ("stages_ms", "machine"):
+        if key in ("stages_ms", "machine", "tables"):
             continue
         if isinstance(value, dict) and "median" in value:
             p99 = f"{value['p99']:>10.3f}" if "p99" in value else ""
             print(f"{key:<32} {value['median']:>10.3f} {p99}")
         else:
             print(f"{key:<32} {value}")
+    for name, lines in report.get("tables", {}).items():  # sections' own tables, as they wrote them
+        print(f"\n{name}")
+        for line in lines:
+            print(f"  {line}")

@@ -224,6 +224,44 @@ def test_bench_section_reports_accuracy_and_stage_times_for_all_methods() -> Non
     assert set(out["labelling_production_stress_correct_fraction"]) >= {"occluded_4", "distractors_12"}
 
 
+def test_the_scenario_suite_scores_frames_and_reports_reliability() -> None:
+    """A small version of the bench's suite: a clean case, a stand-in case and an ambiguous one, point-level and
+    (the first) rendered with both appearances; the table, reliability bins and aims are what the bench prints."""
+    from app.bench import labelling as bench
+    from tracking import labelling_suite as suite
+
+    cases = tuple(c for c in suite.CASES if c.name in ("standard (issue 4)", "reflection near hidden marker"))
+    cases += tuple(c for c in suite.CASES if c.name == "two stand-ins 2.5 mm")
+    out = bench.suite_report("small", cases=cases)
+    rows = {(r["case"], r["where"]): r for r in out["labelling_suite"]}
+    assert ("standard (issue 4)", "rendered:soft") in rows and ("two stand-ins 2.5 mm", "points") in rows
+    assert rows[("standard (issue 4)", "points")]["fully_right"] >= 0.97
+    assert all(r["wrong_confident"] == 0 for r in rows.values())
+    bins = out["labelling_reliability"]["frames"]
+    assert sum(b["n"] for b in bins) > 0 and all(0.0 <= b["lo"] < b["hi"] <= 1.0 for b in bins)
+    assert out["labelling_aims"]["wrong_confident"] == 0
+    text = out["tables"]["labelling suite"]
+    assert text[0].startswith("case") and any("rendered:sharp" in line for line in text)
+    assert any(line.startswith("aims:") for line in out["tables"]["labelling reliability"])
+
+
+def test_calibration_fit_is_monotone_and_shrinks_sparse_bins_towards_the_raw_value() -> None:
+    from tracking import labelling_suite as suite
+    from tracking.labelling_calibration import calibrate
+
+    rng = np.random.default_rng(0)
+    raw = np.concatenate([rng.uniform(0.5, 0.7, 400), rng.uniform(0.999, 1.0, 4000), [0.05]])
+    right = np.concatenate([rng.random(400) < 0.9, np.ones(4000, dtype=bool), [True]])
+    table = suite._shrunk_table(raw, right, prior=20.0)
+    values = [v for _, v in table]
+    assert values == sorted(values)
+    assert calibrate("x", np.array([0.6]), {"x": table})[0] == pytest.approx(0.88, abs=0.03)
+    # a single sample at 0.05 that was right moves the bin only part of the way (20 pseudo-counts at 0.05)
+    assert calibrate("x", np.array([0.05]), {"x": table})[0] < 0.2
+    with pytest.raises(ValueError, match="kind: expected one of"):
+        calibrate("nope", 0.5)
+
+
 # ---------------------------------------------------------------------------------------------- validation
 
 
