@@ -1726,6 +1726,19 @@ def _startup_check(
         lab[sel[w]] = -1
 
 
+def _nothing(n: int, dm: np.ndarray, model: np.ndarray, reason: str, nodes: int):
+    """A re-acquisition that labels nothing (see `_startup`'s return)."""
+    return (
+        -np.ones(n, dtype=np.int64),
+        np.full(n, np.nan),
+        _empty_state(n, "production", dm, model),
+        set(),
+        reason,
+        nodes,
+        0.0,
+    )
+
+
 def _startup(
     pts: _Points, model: np.ndarray, dm: np.ndarray, config: LabelConfig, frames: int
 ) -> tuple[np.ndarray, np.ndarray, LabelState, set[int], str, int, float]:
@@ -1735,15 +1748,7 @@ def _startup(
     lab, _, _, nodes, alt_count = _reacquire(pts.p, model, dm, config)
     # from scratch, each marker must be checkable against the others (leave-one-out needs 5): fewer is a guess
     if int((lab >= 0).sum()) < _startup_min(n, config):
-        return (
-            -np.ones(n, dtype=np.int64),
-            np.full(n, np.nan),
-            _empty_state(n, "production", dm, model),
-            set(),
-            "too few markers found",
-            nodes,
-            0.0,
-        )
+        return _nothing(n, dm, model, "too few markers found", nodes)
     sig_mean, sig_var = _update_signatures(None, None, pts, lab, config)
     sig_model = _signature_model(sig_mean, sig_var, config)
     # a stand-in whose size differs from the other markers' is not one
@@ -1761,15 +1766,7 @@ def _startup(
         sig_model = _signature_model(sig_mean, sig_var, config)
     lab, raw = _startup_check(pts, lab, model, config.noise_mm, sig_model, config)
     if int((lab >= 0).sum()) < _startup_min(n, config):
-        return (
-            -np.ones(n, dtype=np.int64),
-            np.full(n, np.nan),
-            _empty_state(n, "production", dm, model),
-            set(),
-            "too few markers are sure",
-            nodes,
-            0.0,
-        )
+        return _nothing(n, dm, model, "too few markers are sure", nodes)
     missing = np.flatnonzero(lab < 0)
     empty_snap = np.full((n, n, 3), np.nan)
     lab, taken, ambiguous, pend = _acquire(

@@ -82,7 +82,9 @@ class Frame:
     truth: np.ndarray  # (N,) index into points_mm per model marker, -1 occluded
     tool_truth: np.ndarray | None  # (4,) indices of the tool markers, or None
     markers_mm: np.ndarray | None = None  # (N, 3) true marker positions (occluded ones too), camera frame
-    kinds: np.ndarray | None = None  # (M,) per point: marker index, 100 + tool, -1 static, -2 flicker, -3 stand-in
+    kinds: np.ndarray | None = (
+        None  # (M,) per point: marker index, 100 + tool, -1 static, -2 flicker, -3 stand-in
+    )
     signatures: np.ndarray | None = None  # (M, 1) apparent radius, mm
     tool_mm: np.ndarray | None = None  # (4, 3) true tool marker positions, camera frame
     distractors_mm: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # true, incl. stand-ins
@@ -286,9 +288,13 @@ class EvalResult:
     frame_confidence: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (F,)
     marker_confidence: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))  # (F, N)
     labelled: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), dtype=bool))  # (F, N)
-    marker_right: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), dtype=bool))  # (F, N) label == truth
+    marker_right: np.ndarray = field(
+        default_factory=lambda: np.zeros((0, 0), dtype=bool)
+    )  # (F, N) label == truth
     labels: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), dtype=np.int64))  # (F, N)
-    marker_age: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), dtype=np.int64))  # (F, N), -1 missing
+    marker_age: np.ndarray = field(
+        default_factory=lambda: np.zeros((0, 0), dtype=np.int64)
+    )  # (F, N), -1 missing
 
 
 def score_labels(labels: np.ndarray, truth: np.ndarray) -> tuple[bool, bool, np.ndarray]:
@@ -332,7 +338,9 @@ def evaluate(
         if tm is not None:
             ex[tm.indices] = True
         sig = fr.signatures if signatures else None
-        res, state = label_markers(fr.points_mm, model, state, config, method=method, exclude=ex, signatures=sig)
+        res, state = label_markers(
+            fr.points_mm, model, state, config, method=method, exclude=ex, signatures=sig
+        )
         t2 = time.perf_counter()
         ttimes[i] = (t1 - t0) * 1e3
         times[i] = (t2 - t1) * 1e3

@@ -80,9 +80,12 @@ def test_hidden_markers_are_missing_and_rigid_mode(frame, context):
 
 
 def test_too_few_markers_fall_back_to_rigid_with_message(frame, context):
+    # four markers are tracked on from a frame with all ten (from scratch, four would be a guess: see
+    # test_labelling_pipeline.py)
     hidden = simulated_frame(SEED, hidden=(0, 2, 4, 6, 8, 9))
     config = PipelineConfig(labelling=PipelineConfig().labelling)
-    result, _ = process_frame(hidden.left, hidden.right, context=context, config=config, state=None)
+    _, state = process_frame(frame.left, frame.right, context=context, config=config, state=None)
+    result, _ = process_frame(hidden.left, hidden.right, context=context, config=config, state=state)
     assert int(np.sum(result.labels >= 0)) == 4
     assert result.registration.mode == "rigid" and result.registration.fell_back
     assert "TPS needs >= 5 markers, 4 found" in result.registration.message
