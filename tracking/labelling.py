@@ -337,7 +337,9 @@ class LabelConfig:
         outlier_factor, outlier_floor_mm: also drops a marker whose rms distance residual against the model
             exceeds outlier_factor x the median of the others' and outlier_floor_mm (0 = off).
         min_markers: fewest markers that keep a track (>= 3); re-acquisition from scratch needs at least 5 (and
-            min_markers, and 60 % of the model): each checkable against the others, and not a chance match.
+            min_markers), each checkable against the others and no more than 3 spreads from the others' size.
+        few_cap: a re-acquisition that found fewer than 60 % of the model reports at most this confidence per
+            marker until its tracks are confirm_frames old (chance matches among clutter).
         min_confidence: when the established markers' joint confidence falls below this the track is lost (the
             next frame re-acquires).
         max_model_violation: fraction of the found markers' pairs allowed outside the model tolerance before the
@@ -388,6 +390,7 @@ class LabelConfig:
     ban_frames: int = 30
     search_gate_mm: float = 15.0
     marker_log_odds: float = 3.0
+    few_cap: float = 0.4
     search_every: int = 15
     ban_mm: float = 1.5
     model_abs_mm: float = 4.0
@@ -446,7 +449,7 @@ class LabelConfig:
             if isinstance(v, bool) or not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"LabelConfig.{name}: expected a finite number >= 0, got {v!r}")
         probabilities = ("min_confidence", "max_model_violation", "accept_probability", "persist_probability")
-        probabilities += ("accept_now_probability",)
+        probabilities += ("accept_now_probability", "few_cap")
         for name in probabilities:
             v = getattr(self, name)
             if isinstance(v, bool) or not (isinstance(v, int | float) and 0 <= v <= 1):
@@ -530,7 +533,8 @@ class LabelState:
         marker's image signature (NaN: none yet); ban_mm, ban_cam_mm: (N, 3) a point dropped for this marker,
         carried with the breast and fixed in the camera frame, ban_frames: (N,) frames the ban still holds; challenger_mm: (N, 3) a free point that fits the marker's model
         prediction better than its holder, challenger_frames: (N,) in how many frames in a row; acq_p: (N,) the
-        posterior each track was started with (it bounds a young track's confidence); pending: the missing
+        posterior each track was started with (it bounds a young track's confidence); cap: (N,) the reported
+        confidence a young track may not exceed (a start-up with few markers); pending: the missing
         markers' candidate points and their evidence so far; n_free: points left unlabelled last frame;
         deform_rate: the deformation the tracked markers show beyond the noise, mm per frame (running mean);
         seed_mm, seed_frames: a point the seeded search proposed for a marker but did not take, and in how many
@@ -564,6 +568,7 @@ class LabelState:
     challenger_mm: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     challenger_frames: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     acq_p: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    cap: np.ndarray = field(default_factory=lambda: np.zeros(0))
     pending: _Pending | None = None
     n_free: int = 0
     deform_rate: float = 0.02
@@ -1233,15 +1238,20 @@ def _stage1(
 
 
 def _static_or_off(
-    new: np.ndarray, old: np.ndarray, pred: np.ndarray, sd: float, off: float, off_max: float
+    new: np.ndarray, old: np.ndarray, pred: np.ndarray, sd: float, off: float, off_max: float, floor_mm: float
 ) -> bool:
     """Is a point that the others put at pred (from old) a stand-in? Either it stayed where it was in the camera
-    frame while the breast carried the marker away (the breast moved more than 6 sd, and the point is more than
-    3 sd off pred and nearer old than pred: a reflection fixed in the room), or its misfit `off` exceeds
-    off_max. sd: per-axis noise of the difference between the point and pred."""
+    frame while the breast carried the marker away (the breast moved more than max(6 sd, 2 floor_mm), and the
+    point is more than max(3 sd, floor_mm) off pred and nearer old than pred: a reflection fixed in the room), or
+    its misfit `off` exceeds off_max. sd: per-axis noise of the difference between the point and pred; floor_mm
+    keeps the test to what a deformation the others do not show cannot explain when the noise is tiny."""
     to_pred = float(np.linalg.norm(new - pred))
     moved = float(np.linalg.norm(pred - old))
-    static = moved > 6.0 * sd and to_pred > 3.0 * sd and float(np.linalg.norm(new - old)) < to_pred
+    static = (
+        moved > max(6.0 * sd, 2.0 * floor_mm)
+        and to_pred > max(3.0 * sd, floor_mm)
+        and float(np.linalg.norm(new - old)) < to_pred
+    )
     return static or off > off_max
 
 
@@ -1281,6 +1291,7 @@ def _drift_check(
                 max(sd, m.s),
                 float(st[i]),
                 max(1.5 * config.drift_mm, config.drift_factor * float(np.median(np.delete(st, i)))),
+                config.drift_mm,
             )
         ]
         if not bad:
@@ -1389,7 +1400,11 @@ def _young_drift_check(
             sd = math.sqrt(max(m.s, math.sqrt(2.0) * noise) ** 2 * (1.0 + h[0]) + noise**2 + drift**2)
             off = float(np.linalg.norm(cur[a] - q[0]))
             off_max = max(config.drift_mm, 4.5 * sd)
-            if _static_or_off(cur[a], ref[a], q[0], sd, off, off_max) if static_test else off > off_max:
+            if (
+                _static_or_off(cur[a], ref[a], q[0], sd, off, off_max, config.drift_mm)
+                if static_test
+                else off > off_max
+            ):
                 out.append(a)
                 break
     return out
@@ -1397,9 +1412,9 @@ def _young_drift_check(
 
 def _track(
     pts: _Points, state: LabelState, model: np.ndarray, dm: np.ndarray, config: LabelConfig
-) -> tuple[np.ndarray, np.ndarray, LabelState, set[int], str] | None:
+) -> tuple[np.ndarray, np.ndarray, LabelState, set[int], str, float] | None:
     """One tracking step. Returns (labels (N,) into pts.p, per-marker calibrated confidence (N,), new state,
-    ambiguous point indices, reason) or None when the track is lost."""
+    ambiguous point indices, reason, frame confidence) or None when the track is lost."""
     n = len(state.positions_mm)
     k = len(pts.p)
     if k == 0:
@@ -1588,8 +1603,13 @@ def _track(
     young = found & (new_age < config.confirm_frames)
     raw[young] = np.minimum(raw[young], acq[young])
     conf_m = _calibrated(raw, young, config)
+    cap = state.cap.copy() if len(state.cap) else np.ones(n)
+    cap[fresh] = 1.0  # a new track is not under a start-up's cap
+    cap[~young] = 1.0
     ambiguous -= set(int(x) for x in lab[found])
-    confidence = _frame_confidence(conf_m, config)
+    evidence = _frame_confidence(conf_m, config)
+    conf_m = np.minimum(conf_m, cap)
+    confidence = min(evidence, float(cap[found].min())) if found.any() else evidence
     # the new state
     cur = _current(lab, p)
     sig_mean, sig_var = _update_signatures(state.sig_mean, state.sig_var, pts, lab, config)
@@ -1646,6 +1666,7 @@ def _track(
         challenger_mm=chal_mm,
         challenger_frames=chal_frames,
         acq_p=acq,
+        cap=cap,
         pending=pend,
         n_free=n_free,
         deform_rate=rate,
@@ -1653,7 +1674,9 @@ def _track(
         seed_frames=seed_n,
     )
     reason = _reason(ambiguous, lab, conf_m, confidence, young, config)
-    return lab, conf_m, new_state, ambiguous, reason
+    if (cap[found] < 1.0).any():
+        reason += ("; " if reason else "") + "start-up with few markers not yet confirmed"
+    return lab, conf_m, new_state, ambiguous, reason, confidence
 
 
 def _lost(conf_m: np.ndarray, young: np.ndarray, config: LabelConfig) -> bool:
@@ -1693,9 +1716,9 @@ def _reason(
 
 
 def _startup_min(n: int, config: LabelConfig) -> int:
-    """Fewest markers a re-acquisition from scratch may report: 5 (each checkable against the others), and 60 %
-    of the model (a handful of points among clutter can match a few model distances by chance)."""
-    return max(config.min_markers, 5, math.ceil(0.6 * n))
+    """Fewest markers a re-acquisition from scratch may report: 5 (each checkable against the others) and
+    min_markers."""
+    return max(config.min_markers, 5)
 
 
 def _startup_check(
@@ -1758,7 +1781,9 @@ def _startup(
             np.broadcast_to(np.nanmedian(sig_model.mean[sel], axis=0), sig_model.mean.shape).copy(),
             sig_model.sd,
         )
-        st = _signature_terms(pts, pop, sel, config)
+        # stricter than when tracking (3 spreads, not signature_veto): from scratch the others' sizes are all
+        # there is to tell a marker from, e.g., the tool's bigger spheres when the tool was not found
+        st = _signature_terms(pts, pop, sel, replace(config, signature_veto=3.0))
         bad = sel[~np.isfinite(st[np.arange(len(sel)), lab[sel]])]
         if len(sel) - len(bad) >= config.min_markers:
             lab[bad] = -1
@@ -1777,8 +1802,16 @@ def _startup(
     found = lab >= 0
     young = found.copy()
     conf_m = _calibrated(raw, young, config)
-    confidence = _frame_confidence(conf_m, config)
     nf = int(found.sum())
+    # fewer than 60 % of the model from scratch: a handful of points among clutter can match a few model
+    # distances by chance, however well they fit each other; not sure until the track has held for
+    # confirm_frames frames (as the breast moves, stand-ins among them drift off and are dropped)
+    cap = np.ones(n)
+    if nf < math.ceil(0.6 * n):
+        cap[found] = config.few_cap
+    confidence = _frame_confidence(conf_m, config)  # the evidence itself (decides whether the track holds)
+    conf_m = np.minimum(conf_m, cap)
+    reported = min(confidence, float(np.min(cap)))
     mirror = alt_count > nf
     if mirror:
         # an interpretation no proper motion reproduces (a mirror image) explains more markers than this one:
@@ -1821,6 +1854,7 @@ def _startup(
         challenger_mm=np.full((n, 3), np.nan),
         challenger_frames=np.zeros(n, dtype=np.int64),
         acq_p=np.where(found, raw, np.nan),
+        cap=cap,
         pending=pend,
         deform_rate=config.deform_rate_mm,
     )
@@ -1829,7 +1863,11 @@ def _startup(
     reason = "re-acquired" + (f"; {reason}" if reason else "")
     if mirror:
         reason += f"; a mirror-image interpretation explains {alt_count} markers, this one {nf}"
-    return lab, conf_m, state, ambiguous, reason, nodes, confidence
+    if cap.min() < 1.0:
+        reason += (
+            f"; {nf} of {n} markers from scratch: not sure until tracked for {config.confirm_frames} frames"
+        )
+    return lab, conf_m, state, ambiguous, reason, nodes, (reported if not mirror else confidence)
 
 
 # ------------------------------------------------------------------------------------------------ entry point
@@ -1943,8 +1981,7 @@ def label_markers(
                 cp, model, dm, config, frames
             )
         else:
-            lab, conf_m, new_state, ambiguous, reason = out
-            confidence = _frame_confidence(conf_m, config)
+            lab, conf_m, new_state, ambiguous, reason, confidence = out
         labels = _to_point_indices(lab, cand)
         found = lab >= 0
         confidence = confidence if found.any() else 0.0
