@@ -338,8 +338,9 @@ class LabelConfig:
             exceeds outlier_factor x the median of the others' and outlier_floor_mm (0 = off).
         min_markers: fewest markers that keep a track (>= 3); re-acquisition from scratch needs at least 5 (and
             min_markers), each checkable against the others and no more than 3 spreads from the others' size.
-        few_cap: a re-acquisition that found fewer than 60 % of the model reports at most this confidence per
-            marker until its tracks are confirm_frames old (chance matches among clutter).
+        few_cap, few_frames: a re-acquisition that found fewer than 60 % of the model reports at most few_cap
+            per marker (and for the frame) until its tracks are few_frames old or it has grown to 60 % of the
+            model (a handful of points among clutter can match a few model distances by chance).
         min_confidence: when the established markers' joint confidence falls below this the track is lost (the
             next frame re-acquires).
         max_model_violation: fraction of the found markers' pairs allowed outside the model tolerance before the
@@ -390,7 +391,8 @@ class LabelConfig:
     ban_frames: int = 30
     search_gate_mm: float = 15.0
     marker_log_odds: float = 3.0
-    few_cap: float = 0.4
+    few_cap: float = 0.1
+    few_frames: int = 60
     search_every: int = 15
     ban_mm: float = 1.5
     model_abs_mm: float = 4.0
@@ -1605,9 +1607,14 @@ def _track(
     conf_m = _calibrated(raw, young, config)
     cap = state.cap.copy() if len(state.cap) else np.ones(n)
     cap[fresh] = 1.0  # a new track is not under a start-up's cap
-    cap[~young] = 1.0
+    # a start-up with few markers stays unsure until it has held for few_frames, or has grown to 60 % of the
+    # model (more markers consistent with it: a chance match does not grow)
+    cap[new_age >= config.few_frames] = 1.0
+    if nf >= math.ceil(0.6 * n):
+        cap[:] = 1.0
     ambiguous -= set(int(x) for x in lab[found])
     evidence = _frame_confidence(conf_m, config)
+    lost = _lost(conf_m, young, config)  # on the evidence, not on a start-up's cap
     conf_m = np.minimum(conf_m, cap)
     confidence = min(evidence, float(cap[found].min())) if found.any() else evidence
     # the new state
@@ -1648,7 +1655,7 @@ def _track(
         ref_distances_mm=ref,
         labels=lab.copy(),
         seen=found.copy(),
-        lost=_lost(conf_m, young, config),
+        lost=lost,
         frames=state.frames + 1,
         measured=state.measured | found,
         noise_mm=noise,
@@ -1804,8 +1811,8 @@ def _startup(
     conf_m = _calibrated(raw, young, config)
     nf = int(found.sum())
     # fewer than 60 % of the model from scratch: a handful of points among clutter can match a few model
-    # distances by chance, however well they fit each other; not sure until the track has held for
-    # confirm_frames frames (as the breast moves, stand-ins among them drift off and are dropped)
+    # distances by chance, however well they fit each other; not sure until the track has held for few_frames
+    # frames or grown
     cap = np.ones(n)
     if nf < math.ceil(0.6 * n):
         cap[found] = config.few_cap
