@@ -49,6 +49,10 @@ def frame_result_payload(
         "missing": list(result.missing),
         "spurious": list(result.spurious),
         "confidence": float(result.confidence),
+        "marker_confidence": [float(c) for c in np.asarray(result.marker_confidence, dtype=np.float64)],
+        "ambiguous": list(result.ambiguous),
+        "uncertain": bool(result.uncertain),
+        "uncertain_reason": result.uncertain_reason,
         "reacquired": bool(result.reacquired),
         "tool": None
         if tool is None
@@ -59,6 +63,7 @@ def frame_result_payload(
             "fre_mm": float(tool.fre_mm),
             "point_indices": np.asarray(tool.point_indices),
             "n_markers": int(tool.n_markers),
+            "left_out": [int(i) for i in tool.left_out],
         },
         "tool_message": result.tool_message,
         "registration": None
@@ -77,6 +82,8 @@ def frame_result_payload(
                 "estimate_mm": np.asarray(les.estimate_mm),
                 "expected_error_mm": float(les.expected_error_mm),
                 "model_error_mm": float(les.model_error_mm),
+                "labelling_error_mm": float(les.labelling_error_mm),
+                "total_error_mm": float(les.total_error_mm),
             }
             for les in result.lesions
         ],

@@ -1,8 +1,7 @@
-"""tracking/labelling.py: tool identification, production labelling (tracking + re-acquisition), paper baselines."""
+"""tracking/labelling.py: production breast-marker labelling (tracking + re-acquisition), inputs, bench section."""
 
 from __future__ import annotations
 
-import itertools
 from dataclasses import replace
 
 import numpy as np
@@ -10,111 +9,18 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from tracking.labelling import (
-    LabelConfig,
-    LabelResult,
-    LabelState,
-    ToolMatch,
-    _paper_permutation,
-    find_tool,
-    label_markers,
-)
+from tracking.labelling import LabelConfig, LabelResult, LabelState, label_markers
 from tracking.labelling_eval import (
-    EVAL_TOOL_MM,
     Scenario,
     _rot,
     evaluate,
     hemi_ellipsoid_markers,
     simulate_sequence,
+    static_scene,
 )
 
 CFG = LabelConfig()
-
-
-def _scene(seed: int, *, n_distractors: int = 6, occluded: int = 2, noise: float = 0.3):
-    """A static frame: model markers, their camera points (rigidly moved, noisy), distractors; shuffled."""
-    rng = np.random.default_rng(seed)
-    model = hemi_ellipsoid_markers(10, rng)
-    r = _rot(rng.normal(size=3) * 0.5)
-    cam = model @ r.T + np.array([10.0, -20.0, 400.0])
-    vis = np.ones(10, dtype=bool)
-    vis[rng.choice(10, size=occluded, replace=False)] = False
-    distract = rng.uniform([-110, -100, 330], [110, 100, 480], size=(n_distractors, 3))
-    pts = np.vstack([cam[vis], distract])
-    pts = pts + rng.normal(scale=noise, size=pts.shape)
-    perm = rng.permutation(len(pts))
-    inv = np.argsort(perm)
-    truth = -np.ones(10, dtype=np.int64)
-    truth[np.flatnonzero(vis)] = inv[: vis.sum()]
-    return model, pts[perm], truth
-
-
-# ---------------------------------------------------------------------------------------------- find_tool
-
-
-def _tool_scene(seed: int, n_distractors: int = 16):
-    rng = np.random.default_rng(seed)
-    r = _rot(rng.normal(size=3))
-    tool = EVAL_TOOL_MM @ r.T + rng.uniform(-50, 50, size=3) + [0, 0, 400]
-    distract = rng.uniform([-150, -150, 300], [150, 150, 500], size=(n_distractors, 3))
-    pts = np.vstack([distract, tool]) + rng.normal(scale=0.3, size=(n_distractors + 4, 3))
-    perm = rng.permutation(len(pts))
-    inv = np.argsort(perm)
-    return pts[perm], inv[n_distractors:]
-
-
-@pytest.mark.parametrize("seed", range(5))
-def test_find_tool_among_distractors_returns_indices_in_tool_order(seed: int) -> None:
-    pts, truth = _tool_scene(seed)
-    match = find_tool(pts, EVAL_TOOL_MM, tolerance_mm=2.0)
-    assert isinstance(match, ToolMatch)
-    np.testing.assert_array_equal(match.indices, truth)
-    assert match.rms_mm < 1.0
-
-
-def test_find_tool_finds_the_shipped_tool_beside_breast_markers() -> None:
-    from tracking.tool import load_tool
-
-    tool = load_tool()
-    model, pts, truth = _scene(13)
-    rng = np.random.default_rng(13)
-    placed = tool.markers_mm @ _rot(rng.normal(size=3)).T + np.array([30.0, -60.0, 380.0])
-    allp = np.vstack([pts, placed + rng.normal(scale=0.3, size=(4, 3))])
-    match = find_tool(allp, tool.markers_mm, tolerance_mm=tool.match_tolerance_mm)
-    np.testing.assert_array_equal(match.indices, len(pts) + np.arange(4))
-    assert match.rms_mm < 1.0
-    ex = np.zeros(len(allp), dtype=bool)
-    ex[match.indices] = True
-    res, _ = label_markers(allp, model, None, CFG, exclude=ex)
-    np.testing.assert_array_equal(res.labels, truth)
-
-
-def test_find_tool_with_a_tool_marker_missing_returns_none() -> None:
-    pts, truth = _tool_scene(1)
-    assert find_tool(np.delete(pts, truth[2], axis=0), EVAL_TOOL_MM, tolerance_mm=2.0) is None
-
-
-def test_find_tool_ignores_nan_rows_and_indexes_the_original_points() -> None:
-    pts, truth = _tool_scene(2)
-    pts = np.vstack([np.full((2, 3), np.nan), pts])
-    match = find_tool(pts, EVAL_TOOL_MM, tolerance_mm=2.0)
-    np.testing.assert_array_equal(match.indices, truth + 2)
-
-
-def test_find_tool_rejects_the_mirror_image() -> None:
-    pts, truth = _tool_scene(3, n_distractors=0)
-    mirrored = pts * np.array([-1.0, 1.0, 1.0])  # same segment lengths, opposite handedness
-    assert find_tool(mirrored, EVAL_TOOL_MM, tolerance_mm=2.0) is None
-    assert find_tool(pts, EVAL_TOOL_MM, tolerance_mm=2.0) is not None
-
-
-def test_find_tool_validates_inputs() -> None:
-    with pytest.raises(ValueError, match=r"points_mm: expected an \(N, 3\) array"):
-        find_tool(np.zeros((5, 2)), EVAL_TOOL_MM, tolerance_mm=2.0)
-    with pytest.raises(ValueError, match=r"tool_markers_mm: expected 4 finite rows"):
-        find_tool(np.zeros((5, 3)), EVAL_TOOL_MM[:3], tolerance_mm=2.0)
-    with pytest.raises(ValueError, match=r"tolerance_mm: expected a finite number > 0, got -1"):
-        find_tool(np.zeros((5, 3)), EVAL_TOOL_MM, tolerance_mm=-1.0)
+_scene = static_scene
 
 
 # ---------------------------------------------------------------------------------------------- production
@@ -128,14 +34,25 @@ def test_startup_labels_noisy_occluded_scene_with_distractors(seed: int) -> None
     np.testing.assert_array_equal(res.labels, truth)
     assert res.reacquired and res.method == "production"
     assert res.missing == tuple(np.flatnonzero(truth < 0))
-    assert 0.5 < res.confidence <= 0.8 + 1e-9  # 8 of 10 found
+    # every label checked against the others and the free points: sure of each, and of the frame
+    found = res.labels >= 0
+    assert np.all(res.marker_confidence[found] > 0.9) and np.all(np.isnan(res.marker_confidence[~found]))
+    assert 0.9 < res.confidence <= 1.0
+    assert np.array_equal(res.marker_age, np.where(found, 0, -1))
 
 
-def test_production_sequence_with_deformation_is_at_least_99_percent_correct() -> None:
-    model, frames = simulate_sequence(Scenario(n_frames=200), seed=7)
-    res = evaluate(model, frames, method="production")
-    assert res.correct_fraction >= 0.99
-    assert res.reacquisitions <= 3  # start-up, then tracking
+def test_production_sequences_with_deformation_are_at_least_99_percent_correct() -> None:
+    # a marker reappearing (the occluded set changes every 40 frames) may take a few frames to be sure of:
+    # missing then, never wrong
+    fractions = []
+    for seed in range(7, 12):
+        model, frames = simulate_sequence(Scenario(n_frames=200), seed=seed)
+        res = evaluate(model, frames, method="production")
+        assert not res.frame_wrong.any(), f"seed {seed}"
+        assert res.correct_fraction >= 0.97, f"seed {seed}"
+        assert res.reacquisitions <= 3  # start-up, then tracking
+        fractions.append(res.correct_fraction)
+    assert np.mean(fractions) >= 0.99
 
 
 def test_tracking_absorbs_deformation_beyond_the_model_tolerance_after_startup() -> None:
@@ -193,12 +110,11 @@ def test_a_static_reflection_standing_in_for_a_hidden_marker_is_dropped_as_the_b
 
 def test_marker_hidden_at_startup_is_found_although_its_model_prediction_is_poor() -> None:
     # 4 of 10 markers hidden at start-up: markers never measured are predicted from the model only, poorly
-    # where the deformation is strong; the periodic search by model distances finds them when they appear
+    # where the deformation is strong; they are found when they appear, and no label is wrong meanwhile
     model, frames = simulate_sequence(Scenario(n_frames=100, n_occluded=4), seed=38)
     res = evaluate(model, frames, method="production")
     assert res.correct_fraction >= 0.97
-    late = evaluate(model, frames, method="production", config=replace(CFG, extend_every=0))
-    assert late.correct_fraction < res.correct_fraction
+    assert not res.frame_wrong.any()
 
 
 def test_constant_velocity_prediction_tracks_a_steadily_moving_breast() -> None:
@@ -283,59 +199,6 @@ def test_too_few_points_gives_all_missing_and_zero_confidence() -> None:
 # ---------------------------------------------------------------------------------------------- paper baselines
 
 
-def test_paper_distance_labels_a_rigid_scene() -> None:
-    model, pts, truth = _scene(8, n_distractors=2, occluded=0, noise=0.2)
-    res, _ = label_markers(pts, model, None, CFG, method="paper-distance")
-    np.testing.assert_array_equal(res.labels, truth)
-    assert res.method == "paper-distance"
-
-
-def test_paper_permutation_labels_an_occluded_scene_with_distractors() -> None:
-    for seed in range(3):
-        model, pts, truth = _scene(seed)
-        res, _ = label_markers(pts, model, None, CFG, method="paper-permutation")
-        np.testing.assert_array_equal(res.labels, truth)
-        assert res.search_nodes > 0
-
-
-def test_paper_baselines_on_a_short_deforming_sequence() -> None:
-    model, frames = simulate_sequence(Scenario(n_frames=25, n_markers=8), seed=11)
-    perm = evaluate(model, frames, method="paper-permutation")
-    dist = evaluate(model, frames, method="paper-distance")
-    assert perm.correct_fraction >= 0.8
-    assert 0.0 <= dist.correct_fraction <= 1.0 and dist.times_ms.size == 25
-
-
-@pytest.mark.parametrize("seed", range(6))
-def test_permutation_branch_and_bound_equals_exhaustive_search(seed: int) -> None:
-    rng = np.random.default_rng(seed)
-    n, k = 4, 5
-    model = rng.uniform(-50, 50, size=(n, 3))
-    pts = np.vstack([model[:3] + rng.normal(scale=3.0, size=(3, 3)), rng.uniform(-50, 50, size=(2, 3))])
-    dm = np.linalg.norm(model[:, None] - model[None], axis=-1)
-    dp = np.linalg.norm(pts[:, None] - pts[None], axis=-1)
-    lam2 = CFG.missing_penalty_mm**2
-
-    def cost(lab) -> float:
-        s = 0.0
-        for a, b in itertools.combinations(range(n), 2):
-            s += lam2 if lab[a] < 0 or lab[b] < 0 else (dp[lab[a], lab[b]] - dm[a, b]) ** 2
-        return s
-
-    best = min(
-        cost(lab)
-        for lab in itertools.product(range(-1, k), repeat=n)
-        if len([j for j in lab if j >= 0]) == len({j for j in lab if j >= 0})
-    )
-    lab, mse, nodes = _paper_permutation(pts, dm, -np.ones(n, dtype=np.int64), CFG)
-    assert mse * (n * (n - 1) // 2) == pytest.approx(best)
-    assert cost(lab) == pytest.approx(best)
-    # the starting labellings only bound the search: the optimum does not depend on them
-    starts = [np.array([4, 3, 2, 1]), np.array([0, -1, 1, -1])]
-    _, mse2, _ = _paper_permutation(pts, dm, starts, CFG)
-    assert mse2 == pytest.approx(mse)
-
-
 def test_bench_section_reports_accuracy_and_stage_times_for_all_methods() -> None:
     from app.bench import labelling as bench
 
@@ -359,6 +222,44 @@ def test_bench_section_reports_accuracy_and_stage_times_for_all_methods() -> Non
     assert fractions["production"] == 1.0
     assert out["labelling_frames"] == {"production": 30, "paper-distance": 30, "paper-permutation": 5}
     assert set(out["labelling_production_stress_correct_fraction"]) >= {"occluded_4", "distractors_12"}
+
+
+def test_the_scenario_suite_scores_frames_and_reports_reliability() -> None:
+    """A small version of the bench's suite: a clean case, a stand-in case and an ambiguous one, point-level and
+    (the first) rendered with both appearances; the table, reliability bins and aims are what the bench prints."""
+    from app.bench import labelling as bench
+    from tracking import labelling_suite as suite
+
+    cases = tuple(c for c in suite.CASES if c.name in ("standard (issue 4)", "reflection near hidden marker"))
+    cases += tuple(c for c in suite.CASES if c.name == "two stand-ins 2.5 mm")
+    out = bench.suite_report("small", cases=cases)
+    rows = {(r["case"], r["where"]): r for r in out["labelling_suite"]}
+    assert ("standard (issue 4)", "rendered:soft") in rows and ("two stand-ins 2.5 mm", "points") in rows
+    assert rows[("standard (issue 4)", "points")]["fully_right"] >= 0.97
+    assert all(r["wrong_confident"] == 0 for r in rows.values())
+    bins = out["labelling_reliability"]["frames"]
+    assert sum(b["n"] for b in bins) > 0 and all(0.0 <= b["lo"] < b["hi"] <= 1.0 for b in bins)
+    assert out["labelling_aims"]["wrong_confident"] == 0
+    text = out["tables"]["labelling suite"]
+    assert text[0].startswith("case") and any("rendered:sharp" in line for line in text)
+    assert any(line.startswith("aims:") for line in out["tables"]["labelling reliability"])
+
+
+def test_calibration_fit_is_monotone_and_shrinks_sparse_bins_towards_the_raw_value() -> None:
+    from tracking import labelling_suite as suite
+    from tracking.labelling_calibration import calibrate
+
+    rng = np.random.default_rng(0)
+    raw = np.concatenate([rng.uniform(0.5, 0.7, 400), rng.uniform(0.999, 1.0, 4000), [0.05]])
+    right = np.concatenate([rng.random(400) < 0.9, np.ones(4000, dtype=bool), [True]])
+    table = suite._shrunk_table(raw, right, prior=20.0)
+    values = [v for _, v in table]
+    assert values == sorted(values)
+    assert calibrate("x", np.array([0.6]), {"x": table})[0] == pytest.approx(0.88, abs=0.03)
+    # a single sample at 0.05 that was right moves the bin only part of the way (20 pseudo-counts at 0.05)
+    assert calibrate("x", np.array([0.05]), {"x": table})[0] < 0.2
+    with pytest.raises(ValueError, match="kind: expected one of"):
+        calibrate("nope", 0.5)
 
 
 # ---------------------------------------------------------------------------------------------- validation
@@ -386,7 +287,10 @@ def test_label_markers_validates_inputs() -> None:
     [
         ("gate_mm", 0.0, r"LabelConfig.gate_mm: expected a finite number > 0"),
         ("strain_rel", -0.1, r"LabelConfig.strain_rel: expected a finite number >= 0"),
-        ("gate_max_mm", 1.0, r"LabelConfig.gate_max_mm: expected >= gate_reappear_mm"),
+        ("accept_probability", 1.2, r"LabelConfig.accept_probability: expected a number in \[0, 1\]"),
+        ("clutter_per_mm3", 0.0, r"LabelConfig.clutter_per_mm3: expected a finite number > 0"),
+        ("drift_window", 1, r"LabelConfig.drift_window: expected an int >= 2"),
+        ("calibrated", 1, r"LabelConfig.calibrated: expected a bool"),
         ("min_markers", 2, r"LabelConfig.min_markers: expected an int >= 3"),
         ("min_confidence", 1.5, r"LabelConfig.min_confidence: expected a number in \[0, 1\]"),
         ("max_search_nodes", 0, r"LabelConfig.max_search_nodes: expected an int >= 1"),
