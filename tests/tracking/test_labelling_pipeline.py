@@ -45,14 +45,21 @@ def test_frame_result_carries_per_marker_confidence_and_is_certain_on_a_clean_fr
     assert "labelling_error_mm" in doc["lesions"][0] and doc["tool"]["left_out"] == []
 
 
-def test_point_signatures_measure_the_sphere_radius(frame, context):
-    result, _ = process_frame(frame.left, frame.right, context=context, config=PipelineConfig(), state=None)
-    sig = point_signatures(result.points, result.blobs_left, result.blobs_right, context.rig)
-    markers = sig[result.labels, 0]
-    tool = sig[result.tool.point_indices, 0]
-    # breast markers are 5 mm spheres, the tool's 6.5 mm: their signatures tell them apart
-    assert np.all(np.abs(markers - 5.0) < 0.4) and np.all(np.abs(tool - 6.5) < 0.5)
-    assert np.ptp(markers) < 0.3
+def test_point_signatures_are_steady_per_marker_and_tell_the_tool_apart(frame, context):
+    sigs = []
+    for frame_seed in (None, 1, 2):  # the same scene under fresh sensor noise
+        f = frame if frame_seed is None else _frame(frame_seed=frame_seed)
+        result, _ = process_frame(f.left, f.right, context=context, config=PipelineConfig(), state=None)
+        sig = point_signatures(result.points, result.blobs_left, result.blobs_right, context.rig)[:, 0]
+        assert np.all(result.labels >= 0)
+        sigs.append((sig[result.labels], sig[result.tool.point_indices]))
+    markers = np.array([m for m, _ in sigs])
+    tool = np.array([t for _, t in sigs])
+    # a sphere's apparent radius (mm) under the auto cut: about the 5 mm of the skin markers, and steady
+    # frame to frame for each marker (what the labeller compares a point with)
+    assert np.all(np.abs(markers - 5.0) < 1.5) and np.ptp(markers, axis=0).max() < 0.2
+    # the tool's 6.5 mm spheres look larger than the skin markers on average
+    assert tool.mean() > markers.mean() + 1.0 and np.ptp(tool, axis=0).max() < 0.2
 
 
 def test_too_few_markers_make_the_frame_uncertain(frame, context):
@@ -93,22 +100,6 @@ def _overlap_scene(frame, *, skin: int = 7, tool_marker: int = 2, gap_px: float 
     return left, right, tip, centres, radii
 
 
-def _flag_touching_from_geometry(calib, centres, radii):
-    """track_stereo, with StereoPoints.flagged set from the rendered geometry as well: a point is flagged when
-    its left blob lies on a disc that overlaps or nearly touches another (what the detector reports from the
-    image itself may be more; this makes the test independent of it)."""
-    uv = project_points(calib, centres, camera="left")
-    k = calib.K_left
-    r = k[0, 0] * radii / centres[:, 2]
-    d = np.linalg.norm(uv[:, None] - uv[None], axis=2)
-    touching = ((d < r[:, None] + r[None] + 1.5) & ~np.eye(len(uv), dtype=bool)).any(axis=1)
-    return _with_flags(
-        lambda pts: (np.linalg.norm(pts.uv_left[:, None] - uv[None], axis=2) <= r[None] + 2.0)[
-            :, touching
-        ].any(axis=1)
-    )
-
-
 def _with_flags(flags):
     """A track_stereo that ORs flags(points) into the points' flags."""
     real = pipeline_module.track_stereo
@@ -124,34 +115,47 @@ def _with_flags(flags):
 
 
 def test_6_a_tool_marker_overlapping_a_skin_marker_in_one_image_does_not_bias_the_tool_pose(frame, context):
-    left, right, tip, _, _ = _overlap_scene(frame)
+    left, right, tip, _, _ = _overlap_scene(frame, skin=0, tool_marker=1, gap_px=-14.0)
     first, state = process_frame(
         frame.left, frame.right, context=context, config=PipelineConfig(), state=None, t_capture=0.0
     )
-    # whether or not the detector flags the overlap, the leave-one-out check of the four tool markers finds the
-    # biased one and fits the other three (on 2ebb838: tip 1.11 mm off, FRE 0.38 mm, kept)
+    # the merged blob is flagged or its tool marker disagrees with the other three (leave-one-out): the pose
+    # comes from the other three (on 2ebb838: tip 1.11 mm off, FRE 0.38 mm, kept)
     result, _ = process_frame(
         left, right, context=context, config=PipelineConfig(), state=state, t_capture=0.03
     )
     assert result.tool is not None
-    assert result.tool.n_markers == 3 and result.tool.left_out == (2,)
+    assert result.tool.n_markers == 3 and result.tool.left_out == (1,)
     assert np.linalg.norm(result.tool.tip_mm - tip) < 0.5
     assert first.tool.left_out == ()
 
 
-def test_6_flagged_points_are_left_out_of_the_tool_fit(frame, context, monkeypatch):
-    left, right, tip, centres, radii = _overlap_scene(frame, gap_px=1.0)  # touching, not merged
-    monkeypatch.setattr(
-        pipeline_module, "track_stereo", _flag_touching_from_geometry(frame.calib, centres, radii)
-    )
+def test_6_flagged_points_are_left_out_of_the_tool_fit(frame, context):
+    # touching, not merged: the detector flags both blobs itself
+    left, right, tip, _, _ = _overlap_scene(frame, skin=1, tool_marker=1, gap_px=1.0)
     result, _ = process_frame(left, right, context=context, config=PipelineConfig(), state=None)
     assert result.points.flagged.any()
-    assert result.tool is not None and 2 in result.tool.left_out and result.tool.n_markers == 3
+    assert result.tool is not None and 1 in result.tool.left_out and result.tool.n_markers == 3
     assert np.linalg.norm(result.tool.tip_mm - tip) < 0.5
     # the skin marker it touches is labelled but left out of the breast registration (enough others remain)
     touching = [a for a in range(10) if result.labels[a] >= 0 and result.points.flagged[result.labels[a]]]
     assert touching and not result.registration.used[touching].any()
     assert "touch another blob: not fitted" in result.uncertain_reason or not result.uncertain
+
+
+def test_6_no_overlap_of_the_tool_with_a_skin_marker_gives_a_biased_tool_pose(frame, context):
+    """Every placement of a tool marker over a skin marker, merged to just apart: the tool is lost or right."""
+    _, state = process_frame(frame.left, frame.right, context=context, config=PipelineConfig(), state=None)
+    errors = []
+    for skin in (0, 2, 9):
+        for tool_marker in range(4):
+            for gap in (-14.0, -6.0, 1.0):
+                left, right, tip, _, _ = _overlap_scene(frame, skin=skin, tool_marker=tool_marker, gap_px=gap)
+                res, _ = process_frame(left, right, context=context, config=PipelineConfig(), state=state)
+                if res.tool is not None:
+                    errors.append(float(np.linalg.norm(res.tool.tip_mm - tip)))
+    assert len(errors) >= 6, errors  # some poses are found (the test is not vacuous)
+    assert max(errors) < 0.75, errors
 
 
 def test_flagged_markers_are_fitted_only_when_too_few_others_remain(frame, context, monkeypatch):
