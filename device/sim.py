@@ -376,6 +376,15 @@ class DeviceSimulator:
             else:
                 m.stalled = True
 
+    def repair(self, motor: int = 0) -> None:
+        """Fix motor `motor` (what a technician does before pressing Reset): the shaft turns freely and the
+        encoder counts the right way again, from where the shaft is now."""
+        if motor not in (0, 1):
+            raise ValueError(f"motor: expected 0 or 1, got {motor!r}")
+        with self._lock:
+            m = self.hal.motors[motor]
+            m.stalled, m.encoder_reversed, m.encoder_stuck = False, False, None
+
     def reported_angles(self) -> tuple[float, float]:
         """(az, el) degrees as the firmware measures them (encoders)."""
         with self._lock:

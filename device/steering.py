@@ -57,6 +57,7 @@ REASON_TEXT: dict[str, str] = {
     "no-lesion": "no lesion estimate",
     "stale": "tracking is stale",
     "low-confidence": "marker labelling confidence low",
+    "tracking-uncertain": "tracking uncertain",
     "button-released": "steering button not held",
 }
 
@@ -272,6 +273,8 @@ class SteeringInput:
         device_cone_deg: (az, el) centre of the insertion cone the device reports (`DeviceStatus.cone`); in
             insertion the steering uses the device's own cone.
         device_gear: the gear layout the device reports (`Hello.gear`); None: `SteeringConfig.gear`.
+        uncertain: why the tracking doubts this frame (`FrameResult.uncertain_reason`: a label that may be wrong,
+            a marker fitted from a touching blob, too few markers), "" when it does not: never steer then.
     """
 
     t_now: float
@@ -294,6 +297,7 @@ class SteeringInput:
     device_refusal: str = ""
     device_cone_deg: tuple[float, float] | None = None
     device_gear: str | None = None
+    uncertain: str = ""
 
 
 @dataclass(frozen=True)
@@ -480,6 +484,8 @@ def _gate(inp: SteeringInput, config: SteeringConfig, *, have_tool: bool, have_l
         return "stale"
     if not (inp.confidence >= config.min_confidence):
         return "low-confidence"
+    if inp.uncertain:
+        return "tracking-uncertain"
     if not inp.button:
         return "button-released"
     return ""
@@ -506,7 +512,7 @@ def step(
     reason = _gate(inp, config, have_tool=have_tool, have_lesion=lesion is not None)
     refused = reason in ("device-fault", "device-refused")
     detail = inp.device_refusal or (f"device fault: {inp.device_fault}" if inp.device_fault else "")
-    detail = detail if refused else ""
+    detail = detail if refused else (inp.uncertain if reason == "tracking-uncertain" else "")
     fault = inp.device_fault if reason == "device-fault" else ""
     if not have_tool or lesion is None or not inp.enabled:
         # the phase (needle in tissue or not) is physical and survives a tracking gap; the filter restarts

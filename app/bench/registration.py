@@ -86,7 +86,9 @@ def run(*, repeats: int, seed: int) -> dict[str, Any]:
     patient = phantom_patient(seed, n_markers=10, segment=False, surface_vertices=20000)
     model = patient.model
     rng = np.random.default_rng(seed)
-    loads = random_loads(rng, body=patient.body, target_mm=model.lesions[0].centroid_mm, avoid_mm=model.markers_mm)
+    loads = random_loads(
+        rng, body=patient.body, target_mm=model.lesions[0].centroid_mm, avoid_mm=model.markers_mm
+    )
     cam = deform(model.markers_mm, loads) + rng.normal(0, 0.3, model.markers_mm.shape)
     cam[[2, 6]] = np.nan
     lesion = model.lesions[0].centroid_mm
@@ -132,6 +134,7 @@ def fem_timings(
     from mri.phantom import make_phantom
     from mri.segment import SegmentationConfig, auto_thresholds
     from mri.tetmesh import tetmesh_from_volume
+
     volume, _truth = make_phantom(seed, n_markers=len(model.markers_mm))
     th = auto_thresholds(volume, SegmentationConfig())
     t0 = time.perf_counter()

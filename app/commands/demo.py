@@ -15,6 +15,8 @@ from app.commands._serve import serve
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from app.sim.world import TISSUE_MODELS
+    from tracking.registration import REGISTRATION_MODES
     from tracking.sim.camera import MARKER_APPEARANCES
 
     parser.add_argument("--headless", action="store_true", help="no browser UI (scripted runs, tests, CI)")
@@ -73,6 +75,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help=f"how the simulated camera draws the markers: {', '.join(MARKER_APPEARANCES)}",
     )
     parser.add_argument(
+        "--tissue",
+        choices=sorted(TISSUE_MODELS),
+        default="analytic",
+        help="the simulated breast tissue: analytic (small smooth deformation) or hyperelastic (large, "
+        "heterogeneous; built once per set-up and cached, a minute or two the first time)",
+    )
+    parser.add_argument(
+        "--registration",
+        choices=REGISTRATION_MODES,
+        default="tps",
+        help="breast registration to start with (fem: its model is built in the background, TPS until then)",
+    )
+    parser.add_argument(
         "--record", type=Path, default=None, metavar="FILE.mcap", help="record the session (MCAP)"
     )
     parser.add_argument("--record-frames", action="store_true", help="also record the raw stereo images")
@@ -118,7 +133,8 @@ def run(args: argparse.Namespace) -> int:
         height=args.height,
         operator=not args.no_operator,
         link_path=args.link,
-        world_config=WorldConfig(seed=args.seed, appearance=args.marker_appearance),
+        world_config=WorldConfig(seed=args.seed, appearance=args.marker_appearance, tissue=args.tissue),
+        registration=args.registration,
     )
     duration = args.duration if args.duration is not None else (40.0 if args.headless else None)
     code, summary = serve(

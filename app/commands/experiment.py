@@ -159,7 +159,8 @@ def _finish(args: argparse.Namespace, results: dict, write_outputs) -> int:
     s = results["statistics"]
     t1, t2 = s["table1"], s["table2"]
     errors = ", ".join(
-        f"{LABELS.get(m, m)} {t1[m]['norm']['mean']:.2f} (max {t1[m]['norm']['max']:.2f})" for m in s["registrations"]
+        f"{LABELS.get(m, m)} {t1[m]['norm']['mean']:.2f} (max {t1[m]['norm']['max']:.2f})"
+        for m in s["registrations"]
     )
     info(
         f"{s['n_ok']}/{s['n_trials']} trials: lesion error {errors} mm; tip-to-lesion "

@@ -29,7 +29,7 @@ def add_pipeline_arguments(parser: argparse.ArgumentParser) -> None:
         "--registration",
         choices=REGISTRATION_MODES,
         default="tps",
-        help="breast registration MRI -> camera (fem needs the model's tetrahedral mesh; TPS is used without it)"
+        help="breast registration MRI -> camera (fem needs the model's tetrahedral mesh; TPS is used without it)",
     )
     parser.add_argument(
         "--labelling",
@@ -120,7 +120,16 @@ def run(args: argparse.Namespace) -> int:
     result, _ = process_frame(left, right, context=context, config=config, state=None)
     doc = frame_result_payload(result, decimals=4)
     if context.model is None:
-        for key in ("labels", "markers", "missing", "spurious", "confidence", "reacquired", "registration", "lesions"):
+        for key in (
+            "labels",
+            "markers",
+            "missing",
+            "spurious",
+            "confidence",
+            "reacquired",
+            "registration",
+            "lesions",
+        ):
             doc.pop(key, None)
     info(
         f"locate: {len(result.points.points_mm)} points, tool {'found' if result.tool else 'not found'}"

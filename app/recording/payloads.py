@@ -45,7 +45,9 @@ def frame_result_payload(
         "left_index": np.asarray(points.left_index),
         "right_index": np.asarray(points.right_index),
         "labels": np.asarray(result.labels),
-        "markers": [None if not np.all(np.isfinite(row)) else row for row in np.asarray(result.markers_camera_mm)],
+        "markers": [
+            None if not np.all(np.isfinite(row)) else row for row in np.asarray(result.markers_camera_mm)
+        ],
         "missing": list(result.missing),
         "spurious": list(result.spurious),
         "confidence": float(result.confidence),

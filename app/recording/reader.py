@@ -272,7 +272,9 @@ class RecordingSource:
             for m in iter_records(self.path, topics={"/truth"}):
                 truths[round(m.t, 6)] = WorldTruth.from_json(m.payload, source=f"{self.path}: /truth")
         elif info.message_counts.get("/truth"):
-            log.warning("%s: format %d recording: its /truth stream is not read (format 2 is)", self.path, fmt)
+            log.warning(
+                "%s: format %d recording: its /truth stream is not read (format 2 is)", self.path, fmt
+            )
         pending: dict[float, dict[str, np.ndarray]] = {}
         for msg in iter_records(self.path, topics={"/frames/left", "/frames/right"}):
             key = round(msg.t, 6)

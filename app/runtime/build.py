@@ -36,6 +36,7 @@ def build_demo(
     link_path: str | None = None,
     patient: Any = None,
     render: Any = None,
+    registration: str = "tps",
 ) -> Session:
     """The whole system on the built-in phantom: the simulated world (camera, tissue, operator) and the
     device's firmware on a simulated device behind a real pty.
@@ -49,6 +50,8 @@ def build_demo(
         link_path: a stable symlink to the device's pty (default: a fresh temporary folder).
         patient: an `app.sim.patient.Patient` (default: the phantom of `seed`, segmented for real).
         render: `tracking.sim.camera.RenderConfig`, the marker appearance (default: the renderer's).
+        registration: the breast registration the session starts with (`tracking.registration.REGISTRATION_MODES`;
+            "fem" builds its model in the background, TPS until then).
     """
     from app.runtime.sources import SimulatedSource
     from app.sim.evaluation import TruthScore
@@ -75,7 +78,9 @@ def build_demo(
             calib, world.scene, fps=fps, seed=seed, realtime=True, renderer=world.render_scene
         )
         link = HostLink(port)
-        state = SharedState(model=patient.model, calib=calib, tool=tool, params=default_params())
+        state = SharedState(
+            model=patient.model, calib=calib, tool=tool, params=default_params(registration=registration)
+        )
     except BaseException:
         sim.stop()
         raise

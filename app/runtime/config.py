@@ -30,7 +30,9 @@ class CameraConfig:
     height: int | None = None
     fps: float | None = None  # folder playback rate (None: as fast as processed)
     folder: Path | None = None
-    working_distance_mm: float = 450.0  # camera to breast: sets the steering smoothing when [steering] omits it
+    working_distance_mm: float = (
+        450.0  # camera to breast: sets the steering smoothing when [steering] omits it
+    )
 
     def __post_init__(self) -> None:
         if self.source == "folder" and self.folder is None:
@@ -44,7 +46,9 @@ class CameraConfig:
         if self.fps is not None and not (0 < self.fps <= 1000):
             raise ValueError(f"camera.fps: expected 0 < fps <= 1000, got {self.fps!r}")
         if not (100.0 <= self.working_distance_mm <= 3000.0):
-            raise ValueError(f"camera.working_distance_mm: expected 100..3000 mm, got {self.working_distance_mm!r}")
+            raise ValueError(
+                f"camera.working_distance_mm: expected 100..3000 mm, got {self.working_distance_mm!r}"
+            )
 
 
 @dataclass(frozen=True)

@@ -132,6 +132,7 @@ class Session:
         self.failed = threading.Event()
         self.done = threading.Event()
         self.error: str | None = None
+        self._fem_for: Any = None  # the patient model whose FE model is built or being built
         self._threads: list[threading.Thread] = []
         self._t0: float | None = None
         self._stopped = False
@@ -388,6 +389,8 @@ class Session:
         pstate = workflow.ProcedureState(run=self._run)  # type: ignore[arg-type]
         last_params: Params | None = None
         while not stop.is_set():
+            if self.link is not None:
+                self.link.feed()  # heartbeats go out only while this loop runs (a frozen loop holds the device)
             for action, kw in self.state.pop_requests():
                 self._handle_request(action, kw)
             if self._reset_requested.is_set():  # Replay: a new case from the first step
@@ -404,6 +407,8 @@ class Session:
             if params is not last_params:
                 self.tracker.config = self._pipeline_config(params)
                 last_params = params
+                if params.registration == "fem":
+                    self._ensure_fem()
             context = self.tracker.context  # one model for the whole frame, even if a re-segmentation lands
             result = self.tracker.process_frame(frame)
             lesion_name = self.state.selected_lesion()
@@ -413,6 +418,7 @@ class Session:
             at_capture = self.link.status_at(frame.t_capture) if self.link is not None else None
             angles = at_capture if at_capture is not None else status
             link_state = self.link.link_state if self.link is not None else "down"
+            hello = self.link.hello if self.link is not None else None
             now = time.monotonic()
             surf = result.surface_camera_mm
             # Faces of the model this frame was warped with (a re-segmentation replaces the mesh).
@@ -432,6 +438,11 @@ class Session:
                 enabled=params.steering_enabled,
                 surface_vertices_mm=surf if (surf is not None and faces is not None) else None,
                 surface_faces_or_normals=faces if surf is not None else None,
+                device_fault=self.link.fault if self.link is not None else "",
+                device_refusal=self.link.refusal if self.link is not None else "",
+                device_cone_deg=status.cone if status is not None else None,
+                device_gear=hello.gear if hello is not None else None,
+                uncertain=result.uncertain_reason or ("tracking uncertain" if result.uncertain else ""),
             )
             sstate, decision = steering_step(sstate, inp, self.steering_config)
             latency_ms = None
@@ -465,6 +476,8 @@ class Session:
                 tool_visible=result.tool is not None,
                 breast_tracked=breast_ok,
                 link_up=inp.link_up or self.link is None,
+                device_ok=not inp.device_fault,
+                tracking_certain=not result.uncertain or not breast_ok,  # one warning when both
             )
             gstate, cues = guidance_step(gstate, ginp, self.guidance_config)
             for cue in cues:
@@ -608,6 +621,14 @@ class Session:
                 )
             else:
                 (self.device_sim.press if kw.get("held") else self.device_sim.release)()
+        elif action == "reset_device":
+            if self.link is None:
+                self.state.add_cue("info", "No device link in this session")
+            elif self.link.reset_fault():
+                self.state.log_event("device", "reset requested", fault=self.link.fault)
+                self.state.add_cue("info", "Device reset sent: it faults again at once if the cause remains")
+            else:
+                self.state.add_cue("warning", "Device reset not sent (link down or read-only device)")
         elif action == "needle_speed":
             speed = float(kw.get("mm_s", 0.0))
             if demo and self.operator is None and math.isfinite(speed):
@@ -687,8 +708,49 @@ class Session:
         else:
             reset = True  # different markers: labelling starts from scratch
         self.state.replace_model(model)
-        self.tracker.replace_context(dataclasses.replace(self.tracker.context, model=model), reset=reset)
+        # the FE model belongs to the old mesh: TPS until the new one is built
+        self.tracker.replace_context(
+            dataclasses.replace(self.tracker.context, model=model, fem=None), reset=reset
+        )
         self.state.log_event("session", "resegmented", markers=len(model.markers_mm), threshold=threshold)
+        if self.state.params().registration == "fem":
+            self._ensure_fem()
+
+    def _ensure_fem(self) -> None:
+        """Build the FE registration model of the current patient model in the background (a one-off cost of
+        seconds to a minute); frames use TPS, and say so, until it is in. Once per model."""
+        model = self.tracker.context.model
+        if self.tracker.context.fem is not None or self._fem_for is model:
+            return
+        self._fem_for = model
+        if getattr(model, "tetmesh", None) is None:
+            self.state.add_cue(
+                "warning",
+                "The patient model has no tetrahedral mesh: FE registration uses TPS (segment again)",
+            )
+            return
+        self.state.add_cue(
+            "info", "Building the finite-element model (about a minute); TPS until it is ready"
+        )
+
+        def build() -> None:
+            from tracking.fem import fem_model_for
+
+            t0 = time.monotonic()
+            try:
+                fem = fem_model_for(model)
+            except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:  # the case goes on with TPS
+                log.warning("FE model not built: %s", exc)
+                self.state.add_cue("warning", f"FE model could not be built ({exc}): TPS is used")
+                return
+            context = self.tracker.context
+            if context.model is not model:  # re-segmented meanwhile: that model gets its own
+                return
+            self.tracker.replace_context(dataclasses.replace(context, fem=fem))
+            self.state.add_cue("info", "Finite-element model ready: FE registration is live")
+            self.state.log_event("session", "fem-ready", seconds=round(time.monotonic() - t0, 1))
+
+        self._spawn(build, "fem")
 
     # -- the scripted operator (demo) ---------------------------------------------------------------------
     def _operator_loop(self) -> None:

@@ -122,7 +122,9 @@ class SimulatedSource:
             raise ValueError(f"fps: expected a number > 0, got {fps!r}")
         period = 1.0 / fps
         if not (isinstance(readout_s, (int, float)) and math.isfinite(readout_s) and 0 <= readout_s < period):
-            raise ValueError(f"readout_s: expected 0 <= s < one frame period ({period:g} s), got {readout_s!r}")
+            raise ValueError(
+                f"readout_s: expected 0 <= s < one frame period ({period:g} s), got {readout_s!r}"
+            )
         if not 0.0 <= frame_drop_probability < 1.0:
             raise ValueError(f"frame_drop_probability: expected 0 <= p < 1, got {frame_drop_probability!r}")
         if max_frames is not None and max_frames < 0:
@@ -163,7 +165,12 @@ class SimulatedSource:
             left, right = self.renderer(scene, rng)
         else:
             left, right = render_stereo(
-                self.calib, scene.centres_mm, scene.radii_mm, rng=rng, config=self.render, visible=scene.visible
+                self.calib,
+                scene.centres_mm,
+                scene.radii_mm,
+                rng=rng,
+                config=self.render,
+                visible=scene.visible,
             )
         truth = {
             "t_s": t_s,

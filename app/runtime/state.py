@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING, Any, Literal
 import numpy as np
 
 from app.report import jsonable
+from tracking.registration import REGISTRATION_MODES, RegistrationMode  # the GUI's choices, validated below
 
 if TYPE_CHECKING:
     from device.link import DeviceStatus, LinkStats
@@ -36,9 +37,6 @@ log = logging.getLogger(__name__)
 
 CueKind = Literal["aligned", "beep", "target_reached", "warning", "info"]
 CUE_KINDS: tuple[str, ...] = ("aligned", "beep", "target_reached", "warning", "info")
-RegistrationMode = Literal["tps", "rigid"]
-# The registration modes the pipeline offers (the GUI's choices, the validation below); new modes add here.
-REGISTRATION_MODES: tuple[str, ...] = ("tps", "rigid")
 
 
 @dataclass(frozen=True)

@@ -16,7 +16,9 @@ import numpy as np
 from tracking.pipeline import FrameResult, PipelineConfig, PipelineContext, PipelineState, process_frame
 
 
-def pipeline_context(calib: Any, model: Any, tool: Any, *, registrations: tuple[str, ...] = ()) -> PipelineContext:
+def pipeline_context(
+    calib: Any, model: Any, tool: Any, *, registrations: tuple[str, ...] = ()
+) -> PipelineContext:
     """The pipeline's fixed context for a calibration, patient model and tool; with the FE registration model
     built (`tracking.fem.fem_model_for`: a one-off cost of seconds to a minute) when "fem" is among
     `registrations` and the patient model has its tetrahedral mesh. Without it, "fem" frames use TPS and say so.
@@ -101,7 +103,9 @@ class Tracker:
                     self.state = new_state
         return result
 
-    def process_frame(self, frame: Any, *, config: PipelineConfig | None = None, keep: bool = True) -> FrameResult:
+    def process_frame(
+        self, frame: Any, *, config: PipelineConfig | None = None, keep: bool = True
+    ) -> FrameResult:
         """`process` for a `app.runtime.sources.StereoFrame` (left, right, index, t_capture)."""
         return self.process(
             frame.left, frame.right, index=frame.index, t_capture=frame.t_capture, config=config, keep=keep

@@ -41,7 +41,9 @@ def labelling_correct(result: Any, truth: WorldTruth, *, tolerance_mm: float = 3
 
 def needle_frame_error(lesion_mm: np.ndarray, tip_mm: np.ndarray, T_camera_needle: np.ndarray) -> np.ndarray:  # noqa: N803
     """(3,) lesion - tip in the needle frame: x, y normal to the needle, z along it (paper Table II)."""
-    return np.asarray(T_camera_needle, float)[:3, :3].T @ (np.asarray(lesion_mm, float) - np.asarray(tip_mm, float))
+    return np.asarray(T_camera_needle, float)[:3, :3].T @ (
+        np.asarray(lesion_mm, float) - np.asarray(tip_mm, float)
+    )
 
 
 def final_error(truth: WorldTruth) -> dict[str, float]:

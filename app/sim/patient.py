@@ -89,7 +89,9 @@ def model_from_truth(truth: dict[str, Any], *, surface_vertices: int | None = 20
             for k, les in enumerate(truth["lesions"])
         ),
         surface=None if surface_vertices is None else breast_surface(body, n_vertices=surface_vertices),
-        marker_radii_mm=np.broadcast_to(np.asarray(truth.get("marker_radii_mm", 4.0), float), (len(markers),)).copy(),
+        marker_radii_mm=np.broadcast_to(
+            np.asarray(truth.get("marker_radii_mm", 4.0), float), (len(markers),)
+        ).copy(),
         provenance={"source": "phantom ground truth (perfect segmentation)", "seed": truth.get("seed")},
     )
 

@@ -73,7 +73,9 @@ class WorldTruth:
             "markers_mm": (-1, 3),
         }
         try:
-            kw: dict[str, Any] = {k: np.asarray(doc[k], dtype=np.float64).reshape(s) for k, s in arrays.items()}
+            kw: dict[str, Any] = {
+                k: np.asarray(doc[k], dtype=np.float64).reshape(s) for k, s in arrays.items()
+            }
             kw["visible"] = np.asarray(doc["visible"], dtype=bool)
             kw.update(
                 t=float(doc["t"]),

@@ -104,7 +104,12 @@ def hyperelastic_tissue(
         except (OSError, ValueError, KeyError):  # a damaged cache file: solve again
             path.unlink(missing_ok=True)
     model = HyperelasticTissue.simulate(
-        body, room, entry_mm=site.entry_mm, push_mm=push, lesions_mm=site.lesions_mm, cell_mm=config.tissue_cell_mm
+        body,
+        room,
+        entry_mm=site.entry_mm,
+        push_mm=push,
+        lesions_mm=site.lesions_mm,
+        cell_mm=config.tissue_cell_mm,
     )
     path.parent.mkdir(parents=True, exist_ok=True)
     model.save(path)
@@ -191,14 +196,20 @@ class WorldConfig:
         if self.camera_distance_mm < 150:
             raise ValueError(f"world.camera_distance_mm: expected >= 150 mm, got {self.camera_distance_mm}")
         if self.camera_placement not in ("random", "separated"):
-            raise ValueError(f"world.camera_placement: expected 'random' or 'separated', got {self.camera_placement!r}")
+            raise ValueError(
+                f"world.camera_placement: expected 'random' or 'separated', got {self.camera_placement!r}"
+            )
         if self.tissue not in TISSUE_MODELS:
             raise ValueError(f"world.tissue: expected one of {sorted(TISSUE_MODELS)}, got {self.tissue!r}")
         if self.appearance not in MARKER_APPEARANCES:
             raise ValueError(
                 f"world.appearance: expected one of {sorted(MARKER_APPEARANCES)}, got {self.appearance!r}"
             )
-        if isinstance(self.n_distractors, bool) or not isinstance(self.n_distractors, int) or self.n_distractors < 0:
+        if (
+            isinstance(self.n_distractors, bool)
+            or not isinstance(self.n_distractors, int)
+            or self.n_distractors < 0
+        ):
             raise ValueError(f"world.n_distractors: expected an integer >= 0, got {self.n_distractors!r}")
 
 
@@ -284,7 +295,10 @@ class SimWorld:
                 for tl in np.linspace(camera_tilt, 0.0, 4)
                 for a in side + np.linspace(0.0, 2 * math.pi, 24, endpoint=False)
             ]
-            scores = [self._separation_score(self._placement(lesion, outward, a, pivot_to_tip, tl)) for a, tl in views]
+            scores = [
+                self._separation_score(self._placement(lesion, outward, a, pivot_to_tip, tl))
+                for a, tl in views
+            ]
             side, camera_tilt = views[int(np.argmax(scores))]
         self.T_camera_mri0 = self._placement(lesion, outward, side, pivot_to_tip, camera_tilt)
         # How far the camera is from the target: what sets the tracking noise the steering smooths.
@@ -353,9 +367,7 @@ class SimWorld:
 
         plans = []
         for offset in np.concatenate([[0.0], rng.uniform(-1.0, 1.0, size=11)]):
-            entry = self._skin_point(
-                lesion, tilt(outward, config.approach_tilt_deg, side + offset)
-            )
+            entry = self._skin_point(lesion, tilt(outward, config.approach_tilt_deg, side + offset))
             entry_clearance = float(np.min(np.linalg.norm(self.markers_mri - entry, axis=1)))
             approach = unit(lesion - entry)
             depth = float(np.linalg.norm(lesion - entry))
@@ -371,7 +383,10 @@ class SimWorld:
         # Static deformation between the MRI and the room (gravity sag, positioning), then the needle's push.
         if tissue_model is None:
             site = TissueSite(
-                target_mm=lesion, entry_mm=self.entry_mri, approach=self.approach_mri, lesions_mm=self.lesions_mri
+                target_mm=lesion,
+                entry_mm=self.entry_mri,
+                approach=self.approach_mri,
+                lesions_mm=self.lesions_mri,
             )
             tissue_model = TISSUE_MODELS[config.tissue](
                 self.body,
@@ -412,7 +427,12 @@ class SimWorld:
         self._last_t: float | None = None
 
     def _placement(
-        self, lesion: np.ndarray, outward: np.ndarray, side: float, pivot_to_tip: float, camera_tilt_deg: float
+        self,
+        lesion: np.ndarray,
+        outward: np.ndarray,
+        side: float,
+        pivot_to_tip: float,
+        camera_tilt_deg: float,
     ) -> np.ndarray:
         """T_camera_mri of the camera looking from `side` (the needle comes from the opposite side), aimed
         between the skin markers and the guide so both are in view."""
@@ -436,7 +456,9 @@ class SimWorld:
         dist = np.linalg.norm(cam, axis=1)
         u = cam / dist[:, None]
         to_camera = np.linalg.inv(T_camera_mri)[:3, 3] - self.markers_mri
-        facing = np.einsum("ij,ij->i", self._marker_normals_mri, to_camera) / np.linalg.norm(to_camera, axis=1)
+        facing = np.einsum("ij,ij->i", self._marker_normals_mri, to_camera) / np.linalg.norm(
+            to_camera, axis=1
+        )
         seen = facing > math.cos(math.radians(self.config.self_occlusion_deg))
         gap = np.arccos(np.clip(u @ u.T, -1.0, 1.0)) * f
         half = f * np.arcsin(np.clip(self.marker_radii / dist, 0.0, 1.0))
@@ -555,7 +577,9 @@ class SimWorld:
                 visible[i] = False
         # The breast hides markers on its far side (their skin normal turned away from the camera).
         to_camera = T_mri_camera[:3, 3] - self.markers_mri
-        cosang = np.einsum("ij,ij->i", self._marker_normals_mri, to_camera) / np.linalg.norm(to_camera, axis=1)
+        cosang = np.einsum("ij,ij->i", self._marker_normals_mri, to_camera) / np.linalg.norm(
+            to_camera, axis=1
+        )
         visible &= cosang > math.cos(math.radians(c.self_occlusion_deg))
         truth = WorldTruth(
             t=t,

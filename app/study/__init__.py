@@ -15,7 +15,16 @@ from typing import Any
 from app.study.tables import report_markdown, statistics, write_outputs
 from app.study.trial import ProgressFn, StudyConfig, TrialFailed, run_trial, setup
 
-__all__ = ["StudyConfig", "TrialFailed", "report_markdown", "run_study", "run_trial", "setup", "statistics", "write_outputs"]
+__all__ = [
+    "StudyConfig",
+    "TrialFailed",
+    "report_markdown",
+    "run_study",
+    "run_trial",
+    "setup",
+    "statistics",
+    "write_outputs",
+]
 
 
 def run_study(config: StudyConfig, *, progress: ProgressFn | None = None) -> dict[str, Any]:

@@ -38,7 +38,8 @@ def session_trial(
     calib, model, tool = session_context(info.metadata, source=str(path))
     context = pipeline_context(calib, model, tool, registrations=registrations)
     truths = [
-        (t, WorldTruth.from_json(p, source=f"{path}: /truth")) for _, t, p in read_session(path, topics={"/truth"})
+        (t, WorldTruth.from_json(p, source=f"{path}: /truth"))
+        for _, t, p in read_session(path, topics={"/truth"})
     ]
     if not truths:
         raise ValueError(f"{path}: no /truth messages: nothing to compare against")
@@ -59,7 +60,12 @@ def session_trial(
     name = model.lesions[0].name if model.lesions else ""
     lesions = {r: res.lesion(name) for r, res in results.items()}
     if any(les is None for les in lesions.values()):
-        return {"trial": k, "session": str(path), "ok": False, "reason": "no lesion estimate in the last frame"}
+        return {
+            "trial": k,
+            "session": str(path),
+            "ok": False,
+            "reason": "no lesion estimate in the last frame",
+        }
     # The truth nearest the final frame (same time when recorded together).
     t_truth, truth = min(truths, key=lambda tp: abs(tp[0] - final.t_capture))
     lesion = truth.lesion_mm
@@ -114,5 +120,3 @@ def run_sessions(
         "trials": trials,
         "runtime_s": time.perf_counter() - t0,
     }
-
-

@@ -32,7 +32,6 @@ def _abs_mean_max(rows: np.ndarray) -> dict[str, dict[str, float]]:
     return out
 
 
-
 LABELS = {"tps": "TPS", "rigid": "Rigid", "ebs": "EBS", "fem": "FE"}
 
 
@@ -163,7 +162,9 @@ def report_markdown(results: dict[str, Any]) -> str:
                 f"{sp['rho']:.3f} (p = {sp['p']:.3g}, n = {sp['n']})."
             )
         else:
-            lines.append(f"Spearman rank correlation, {LABELS.get(m, m)}: not computed (too few trials or no spread).")
+            lines.append(
+                f"Spearman rank correlation, {LABELS.get(m, m)}: not computed (too few trials or no spread)."
+            )
     n2, c2 = t2["needle"], t2["camera"]
     lines += [
         "",
@@ -236,8 +237,12 @@ def write_figures(results: dict[str, Any], out: Path) -> list[Path]:
         marker = "osD^v"[k % 5]
         face = f"C{k}" if k == 0 else "none"
         ax.scatter(
-            disp, [tr[m]["error_norm_mm"] for tr in ok], label=LABELS.get(m, m), marker=marker,
-            facecolors=face, edgecolors=f"C{k}",
+            disp,
+            [tr[m]["error_norm_mm"] for tr in ok],
+            label=LABELS.get(m, m),
+            marker=marker,
+            facecolors=face,
+            edgecolors=f"C{k}",
         )
     ax.set_xlabel("lesion displacement [mm]")
     ax.set_ylabel("lesion estimate error [mm]")
@@ -262,5 +267,3 @@ def write_outputs(results: dict[str, Any], out: str | Path) -> dict[str, Path]:
     paths["report"].write_text(report_markdown(results))
     paths.update({p.stem: p for p in figs})
     return paths
-
-

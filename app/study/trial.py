@@ -253,7 +253,9 @@ def run_trial(env: StudySetup, k: int) -> dict[str, Any]:
         aimed = True
         frames.append({"phase": "positioning", "az_deg": az, "el_deg": el})
     if not aimed:
-        raise TrialFailed(f"no frame of {config.positioning_steps} positioning frames tracked tool and lesion")
+        raise TrialFailed(
+            f"no frame of {config.positioning_steps} positioning frames tracked tool and lesion"
+        )
     centre = (az, el)
 
     # 2. insertion: push by equal shares of the remaining estimated along-needle distance, re-aim in the cone.
@@ -262,7 +264,9 @@ def run_trial(env: StudySetup, k: int) -> dict[str, Any]:
         result, _, _ = frame()
         est = _estimate(result, lesion_name)
         if result.tool is not None and est is not None:
-            remaining = float((est - np.asarray(result.tool.tip_mm, float)) @ np.asarray(result.tool.axis, float))
+            remaining = float(
+                (est - np.asarray(result.tool.tip_mm, float)) @ np.asarray(result.tool.axis, float)
+            )
             aim(result, est, centre)
         else:
             lost["insertion"] += 1

@@ -51,6 +51,7 @@ class GuiElements:
     start: viser.GuiButtonHandle | None = None
     pause: viser.GuiButtonHandle | None = None
     replay: viser.GuiButtonHandle | None = None
+    reset_device: viser.GuiButtonHandle | None = None
     hold_button: viser.GuiCheckboxHandle | None = None
     needle_speed: viser.GuiSliderHandle | None = None
     muted: viser.GuiCheckboxHandle | None = None
@@ -201,6 +202,12 @@ def build_controls(
                 0.0,
                 hint="the operator's hand: > 0 pushes the needle in, < 0 pulls it back",
             )
+        els.reset_device = gui.add_button(
+            "Reset device fault",
+            disabled=True,
+            hint="after a fault (motors off) is fixed: clear it on the device (it faults again if the cause "
+            "remains)",
+        )
         els.muted = gui.add_checkbox("Mute", bool(p.muted), hint="no beeps or speech (captions stay)")
         els.volume = gui.add_slider("Volume (%)", 0.0, 100.0, 5.0, round(float(p.volume) * 100.0))
         options = _lesion_options(state.model)
@@ -240,7 +247,11 @@ def build_controls(
         )
         els.fill = gui.add_slider("Fill (fraction of the disc)", 0.0, 1.0, 0.01, float(b.min_fill))
         els.registration = gui.add_dropdown(
-            "Registration (model)", tuple(REGISTRATION_MODES), initial_value=p.registration
+            "Registration (model)",
+            tuple(REGISTRATION_MODES),
+            initial_value=p.registration,
+            hint="tps: thin-plate spline; rigid; ebs: elastic body spline; fem: finite elements of this "
+            "breast (built in the background when chosen)",
         )
         els.tps_smoothing = gui.add_slider(
             "TPS smoothing λ (mm)", 0.0, 10.0, 0.1, float(min(10.0, max(0.0, p.tps_smoothing)))
@@ -306,6 +317,8 @@ def _wire(
 
     if els.replay is not None:
         els.replay.on_click(lambda event: request(event, "replay"))
+    if els.reset_device is not None:
+        els.reset_device.on_click(lambda event: request(event, "reset_device"))
     if els.hold_button is not None:
 
         @els.hold_button.on_update
@@ -560,7 +573,12 @@ def sync_procedure(els: GuiElements, state: Any) -> None:
         els.engineering.disabled = locked
     if els.lesion.disabled != (locked or not state.model.lesions):
         els.lesion.disabled = locked or not state.model.lesions
-    proc = state.snapshot().procedure
+    snap = state.snapshot()
+    proc = snap.procedure
+    if els.reset_device is not None:
+        fault = bool(getattr(snap.device, "fault", "")) if snap.device is not None else False
+        if els.reset_device.disabled == fault:
+            els.reset_device.disabled = not fault
     if els.pause is not None:
         label = "Resume" if proc is not None and proc.run == "paused" else "Pause"
         if els.pause.label != label:
@@ -675,7 +693,7 @@ def status_markdown(snapshot: Any, params: Any, *, n_model_markers: int) -> str:
             + (" · **aligned**" if dec.aligned and held else "")
         )
         if dec.reason:
-            lines.append(f"_{REASON_TEXT.get(dec.reason, dec.reason)}_")
+            lines.append(f"_{dec.message or REASON_TEXT.get(dec.reason, dec.reason)}_")
     # Markdown hard line breaks: two trailing spaces.
     return "  \n".join(lines)
 

@@ -89,6 +89,8 @@ class GuidanceInput:
     tool_visible: bool
     breast_tracked: bool
     link_up: bool
+    device_ok: bool = True  # no fault on the device (a fault turns its motors off until reset)
+    tracking_certain: bool = True  # the frame is not `uncertain` (a label may be wrong: steering withheld)
 
 
 @dataclass(frozen=True)
@@ -102,6 +104,8 @@ WARNINGS = {
     "tool": ("Needle tool lost", "Needle tool tracked again"),
     "breast": ("Breast markers lost", "Breast markers tracked again"),
     "link": ("Device link down", "Device link restored"),
+    "device": ("Device fault: motors off until reset", "Device fault cleared"),
+    "certain": ("Tracking uncertain: steering withheld", "Tracking certain again"),
 }
 
 
@@ -124,7 +128,14 @@ def step(
     # Warnings: debounce so a single dropped frame is not announced.
     lost_since = dict(state.lost_since)
     warned = set(state.warned)
-    for name, ok in (("tool", inp.tool_visible), ("breast", inp.breast_tracked), ("link", inp.link_up)):
+    checks = (
+        ("tool", inp.tool_visible),
+        ("breast", inp.breast_tracked),
+        ("link", inp.link_up),
+        ("device", inp.device_ok),
+        ("certain", inp.tracking_certain),
+    )
+    for name, ok in checks:
         if ok:
             lost_since.pop(name, None)
             if name in warned:

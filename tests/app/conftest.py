@@ -33,10 +33,22 @@ def make_parts(*, hide_marker: int | None = None, seed: int = SEED) -> AppParts:
 
     frame = snapshot(seed, n_markers=9, n_lesions=2, hidden=() if hide_marker is None else (hide_marker,))
     result, _ = process_frame(
-        frame.left, frame.right, context=frame.context(), config=PipelineConfig(), state=None, index=7, t_capture=1.0
+        frame.left,
+        frame.right,
+        context=frame.context(),
+        config=PipelineConfig(),
+        state=None,
+        index=7,
+        t_capture=1.0,
     )
     return AppParts(
-        frame.model, frame.calib, frame.tool, result, (frame.left, frame.right), frame.truth.T_camera_tool, frame.truth
+        frame.model,
+        frame.calib,
+        frame.tool,
+        result,
+        (frame.left, frame.right),
+        frame.truth.T_camera_tool,
+        frame.truth,
     )
 
 

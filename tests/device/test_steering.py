@@ -270,6 +270,7 @@ def test_all_gates_open_sends():
         ({"t_now": 9.7}, "stale"),  # result from the future: clocks mixed up
         ({"confidence": 0.49}, "low-confidence"),
         ({"confidence": math.nan}, "low-confidence"),
+        ({"uncertain": "marker 3 may be a stray reflection"}, "tracking-uncertain"),
         ({"button": False}, "button-released"),
     ],
 )
@@ -622,3 +623,12 @@ def test_step_indexes_the_skin_once_and_matches_the_brute_force():
             index = state.skin_index
         assert state.skin_index is index  # built once for this mesh
     assert [a for a, _ in depths] == [b for _, b in depths]
+
+
+def test_uncertain_tracking_is_never_steered_on_and_the_decision_says_why():
+    reason = "marker 4 has two stand-ins 2.5 mm apart"
+    _, d = step(S0, _inp(uncertain=reason, confidence=0.99), FAST)
+    assert not d.send and d.reason == "tracking-uncertain"
+    assert d.message == f"tracking uncertain: {reason}"
+    _, d = step(S0, _inp(uncertain="", confidence=0.99), FAST)
+    assert d.send

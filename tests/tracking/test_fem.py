@@ -215,7 +215,9 @@ def test_process_frame_runs_fem_and_ebs_from_rendered_images():
         assert np.linalg.norm(est.estimate_mm - frame.truth.lesion_mm) < min(2.0, rigid_err)
         assert 0 < est.model_error_mm < 5.0 and est.total_error_mm >= est.expected_error_mm
         assert result.surface_camera_mm.shape == model.surface.vertices_mm.shape
-        d = np.linalg.norm(result.surface_camera_mm[:, None] - frame.truth.markers_mm[None], axis=-1).min(axis=0)
+        d = np.linalg.norm(result.surface_camera_mm[:, None] - frame.truth.markers_mm[None], axis=-1).min(
+            axis=0
+        )
         assert np.all(d < 15.0)
         assert frame_result_payload(result)["registration"]["mode"] == mode
     # without the FE model in the context, "fem" says so and uses TPS

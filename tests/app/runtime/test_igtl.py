@@ -121,7 +121,12 @@ def test_real_pipeline_result_streams_its_pose_and_estimates(pair):
 
     frame = snapshot(3)
     result, _ = process_frame(
-        frame.left, frame.right, context=frame.context(), config=PipelineConfig(), state=None, t_capture=time.monotonic()
+        frame.left,
+        frame.right,
+        context=frame.context(),
+        config=PipelineConfig(),
+        state=None,
+        t_capture=time.monotonic(),
     )
     assert result.tool is not None and result.lesions
     streamer, client = pair

@@ -328,3 +328,63 @@ def test_without_the_operator_the_gui_holds_the_button_and_pushes_the_needle():
     finally:
         session.stop()
     assert session.error is None
+
+
+def test_a_device_fault_stops_steering_is_announced_and_cleared_by_reset():
+    """A blocked motor: the device faults, the host sends no SET and says why (status line and speech); after
+    the repair the GUI's Reset clears the fault and steering resumes."""
+    session = build_demo(seed=2, options=SessionOptions(headless=True), operator=False)
+    session.device_sim.inject_fault("stall", motor=0)  # before the first move: the first SET drives into it
+    session.start()
+    state = session.state
+    try:
+        _wait_for(lambda: session._truth is not None, 30, "the first frame")
+        state.request("button", source="test", held=True)
+        _wait_for(lambda: session.link.fault != "", 60, "the device to report the fault")
+        _wait_for(
+            lambda: (d := state.snapshot().decision) is not None and d.reason == "device-fault",
+            10,
+            "steering to refuse",
+        )
+        decision = state.snapshot().decision
+        assert not decision.send and "fault" in decision.message, decision.message
+        sent = session._sent_set
+        time.sleep(1.0)
+        assert session._sent_set == sent, "SET sent to a faulted device"
+        _wait_for(
+            lambda: any(c.text.startswith("Device fault") for c in state.all_cues()), 10, "the spoken warning"
+        )
+        session.device_sim.repair(0)
+        state.request("reset_device", source="test")
+        _wait_for(lambda: session.link.fault == "", 10, "the fault to clear")
+        _wait_for(lambda: session._sent_set > sent, 60, "steering to resume")
+        assert any(e.kind == "reset requested" for e in state.events_since(0))
+        assert any(c.text == "Device fault cleared" for c in state.all_cues())
+    finally:
+        session.stop()
+    assert session.error is None
+
+
+def test_fem_registration_is_built_in_the_background_and_goes_live():
+    session = build_demo(seed=3, options=SessionOptions(headless=True), operator=False, registration="fem")
+    assert session.tracker.context.fem is None
+    session.start()
+    try:
+        _wait_for(lambda: session.tracker.context.fem is not None, 240, "the FE model")
+        _wait_for(
+            lambda: (
+                (r := session.state.snapshot().result) is not None
+                and r.registration is not None
+                and r.registration.mode == "fem"
+                and not r.registration.fell_back
+            ),
+            30,
+            "an FE-registered frame",
+        )
+        texts = [c.text for c in session.state.all_cues()]
+        assert any("finite-element model" in t for t in texts) and any(
+            "FE model ready" in t or "Finite-element model ready" in t for t in texts
+        ), texts
+    finally:
+        session.stop()
+    assert session.error is None

@@ -22,7 +22,9 @@ def test_tracker_carries_the_state_like_process_frame(frame):
     tracker = Tracker(ctx)
     r1 = tracker.process(frame.left, frame.right, index=0, t_capture=1.0)
     r2 = tracker.process(frame.left, frame.right, index=1, t_capture=1.1)
-    ref1, s1 = process_frame(frame.left, frame.right, context=ctx, config=PipelineConfig(), state=None, t_capture=1.0)
+    ref1, s1 = process_frame(
+        frame.left, frame.right, context=ctx, config=PipelineConfig(), state=None, t_capture=1.0
+    )
     ref2, _ = process_frame(
         frame.left, frame.right, context=ctx, config=PipelineConfig(), state=s1, index=1, t_capture=1.1
     )

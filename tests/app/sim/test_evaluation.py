@@ -13,7 +13,9 @@ from tracking.pipeline import PipelineConfig, process_frame
 @pytest.fixture(scope="module")
 def scored():
     frame = snapshot(5)
-    result, _ = process_frame(frame.left, frame.right, context=frame.context(), config=PipelineConfig(), state=None)
+    result, _ = process_frame(
+        frame.left, frame.right, context=frame.context(), config=PipelineConfig(), state=None
+    )
     return frame, result
 
 
@@ -35,7 +37,9 @@ def test_final_error_is_the_needle_frame_error(scored):
 
     frame, _ = scored
     fe = final_error(frame.truth)
-    d = needle_frame_error(frame.truth.lesion_mm, frame.truth.tip_mm, frame.truth.T_camera_tool @ T_tool_needle0(frame.tool))
+    d = needle_frame_error(
+        frame.truth.lesion_mm, frame.truth.tip_mm, frame.truth.T_camera_tool @ T_tool_needle0(frame.tool)
+    )
     assert fe["along"] == pytest.approx(d[2]) and fe["normal"] == pytest.approx(np.hypot(d[0], d[1]))
 
 

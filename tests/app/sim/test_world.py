@@ -42,7 +42,12 @@ class Angles:
 def _world(patient, *, tissue_model=None, **kw):
     angles = Angles()
     world = SimWorld(
-        patient, load_tool(), CALIB, config=WorldConfig(seed=3, **kw), angles_fn=angles, tissue_model=tissue_model
+        patient,
+        load_tool(),
+        CALIB,
+        config=WorldConfig(seed=3, **kw),
+        angles_fn=angles,
+        tissue_model=tissue_model,
     )
     return world, angles
 
@@ -131,15 +136,27 @@ def test_the_world_takes_any_tissue_model(patient, model_name):
     body = patient.body
     if model_name == "analytic":
         site = TissueSite(np.zeros(3), np.zeros(3), np.array([0.0, -1.0, 0.0]), np.zeros((1, 3)))
-        tissue = TISSUE_MODELS["analytic"](body, np.random.default_rng(1), scale=1.0, site=site, config=WorldConfig())
+        tissue = TISSUE_MODELS["analytic"](
+            body, np.random.default_rng(1), scale=1.0, site=site, config=WorldConfig()
+        )
         assert isinstance(tissue, AnalyticTissue)
     else:
         tissue = ShiftTissue(body, np.array([3.0, -2.0, 1.0]))
     assert isinstance(tissue, TissueModel)
-    rigid = dataclasses.replace(
-        tissue.loads, push_mm=np.zeros(3), sag_mm=0.0, rotation_deg=np.zeros(3), translation_mm=np.zeros(3)
-    ) if model_name == "analytic" else None
-    still = AnalyticTissue(rigid) if rigid is not None else ShiftTissue(body, np.zeros(3), push_magnitude_mm=0.0)
+    rigid = (
+        dataclasses.replace(
+            tissue.loads,
+            push_mm=np.zeros(3),
+            sag_mm=0.0,
+            rotation_deg=np.zeros(3),
+            translation_mm=np.zeros(3),
+        )
+        if model_name == "analytic"
+        else None
+    )
+    still = (
+        AnalyticTissue(rigid) if rigid is not None else ShiftTissue(body, np.zeros(3), push_magnitude_mm=0.0)
+    )
     kw = {"tremor_mm": 0.0, "drift_mm": 0.0, "breathing_mm": 0.0}
     moved, _ = _world(patient, tissue_model=tissue, **kw)
     fixed, _ = _world(patient, tissue_model=still, **kw)
@@ -148,7 +165,9 @@ def test_the_world_takes_any_tissue_model(patient, model_name):
     assert b.lesion_displacement_mm == pytest.approx(0.0, abs=1e-9)
     assert a.lesion_displacement_mm > 0.5
     if model_name == "shift":  # exactly the model's offset, seen through the room's rigid placement
-        np.testing.assert_allclose(a.lesion_mm - b.lesion_mm, a.T_camera_mri[:3, :3] @ tissue.shift_mm, atol=1e-9)
+        np.testing.assert_allclose(
+            a.lesion_mm - b.lesion_mm, a.T_camera_mri[:3, :3] @ tissue.shift_mm, atol=1e-9
+        )
 
 
 def test_markers_on_the_far_side_of_the_breast_are_hidden(patient):
@@ -168,7 +187,9 @@ def test_separated_placement_sees_the_markers_apart(patient):
     for seed in range(4):
         cfg = WorldConfig(seed=seed, camera_tilt_deg=30.0)
         rnd = SimWorld(patient, load_tool(), CALIB, config=cfg)
-        sep = SimWorld(patient, load_tool(), CALIB, config=dataclasses.replace(cfg, camera_placement="separated"))
+        sep = SimWorld(
+            patient, load_tool(), CALIB, config=dataclasses.replace(cfg, camera_placement="separated")
+        )
         assert sep._separation_score(sep.T_camera_mri0) >= rnd._separation_score(rnd.T_camera_mri0)
 
 
@@ -232,7 +253,13 @@ def test_hyperelastic_tissue_plugs_in_and_is_cached(patient, tmp_path, monkeypat
     import time
 
     monkeypatch.setenv("BREASTNAV_CACHE", str(tmp_path))
-    cfg = {"tissue": "hyperelastic", "tissue_cell_mm": 12.0, "tremor_mm": 0.0, "drift_mm": 0.0, "breathing_mm": 0.0}
+    cfg = {
+        "tissue": "hyperelastic",
+        "tissue_cell_mm": 12.0,
+        "tremor_mm": 0.0,
+        "drift_mm": 0.0,
+        "breathing_mm": 0.0,
+    }
     a, _ = _world(patient, **cfg)
     assert a.tissue.name == "hyperelastic" and isinstance(a.tissue, TissueModel)
     assert len(list(tmp_path.glob("tissue-*.npz"))) == 1
@@ -240,7 +267,9 @@ def test_hyperelastic_tissue_plugs_in_and_is_cached(patient, tmp_path, monkeypat
     b, _ = _world(patient, **cfg)
     cached_s = time.perf_counter() - t0
     np.testing.assert_allclose(a.truth(3.0).lesion_mm, b.truth(3.0).lesion_mm, atol=1e-9)
-    assert cached_s < a.tissue.solve_s + 5.0  # loaded, not solved again (a bound that holds on a busy machine)
+    assert (
+        cached_s < a.tissue.solve_s + 5.0
+    )  # loaded, not solved again (a bound that holds on a busy machine)
     before = a.truth(3.0)
     a.advance(a.lesion_depth_mm + a.config.standoff_mm)  # the tip at the lesion: the push at its largest
     after = a.truth(3.0)

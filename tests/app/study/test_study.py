@@ -252,7 +252,9 @@ def test_every_pair_of_registrations_is_tested_and_each_against_displacement():
     assert s["registrations"] == modes
     assert list(s["wilcoxon"]) == ["rigid_vs_tps", "rigid_vs_tps2", "tps_vs_tps2"]
     assert set(s["spearman_error_vs_displacement"]) == set(modes)
-    text = report_markdown({"statistics": s, "config": {"sessions": []}, "setup": {"ground_truth": "x"}, "runtime_s": 0})
+    text = report_markdown(
+        {"statistics": s, "config": {"sessions": []}, "setup": {"ground_truth": "x"}, "runtime_s": 0}
+    )
     assert "Rigid vs TPS error norm" in text and "TPS vs tps2" in text and "| tps2 |" in text
 
 

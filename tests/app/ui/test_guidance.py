@@ -124,3 +124,16 @@ def test_link_and_breast_warnings():
     s, _ = step(s, _inp(0.0, link_up=False, breast_tracked=False))
     s, cues = step(s, _inp(1.0, link_up=False, breast_tracked=False))
     assert sorted(c.text for c in cues) == ["Breast markers lost", "Device link down"]
+
+
+def test_device_fault_and_uncertain_tracking_are_announced_and_their_end_too():
+    s = GuidanceState()
+    s, _ = step(s, _inp(0.0, device_ok=False, tracking_certain=False))
+    s, cues = step(s, _inp(1.0, device_ok=False, tracking_certain=False))
+    assert sorted(c.text for c in cues) == [
+        "Device fault: motors off until reset",
+        "Tracking uncertain: steering withheld",
+    ]
+    assert all(c.kind == "warning" for c in cues)
+    s, cues = step(s, _inp(1.1))
+    assert sorted(c.text for c in cues) == ["Device fault cleared", "Tracking certain again"]

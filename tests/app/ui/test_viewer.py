@@ -789,3 +789,30 @@ def test_the_scene_casts_no_shadows(control, viser_server):
     buffered = list(viser_server._websock_server._broadcast_buffer.message_from_id.values())
     lights = [m for m in buffered if isinstance(m, _messages.EnableLightsMessage)]
     assert lights and lights[-1].cast_shadow is False and lights[-1].enabled is True
+
+
+def test_registration_choice_lists_every_model(control):
+    from tracking.registration import REGISTRATION_MODES
+
+    assert tuple(control.gui.registration.options) == tuple(REGISTRATION_MODES)
+    assert {"tps", "rigid", "ebs", "fem"} <= set(control.gui.registration.options)
+
+
+def test_reset_device_is_offered_only_on_a_fault_and_sends_a_request(control, app_state, device_status):
+    control.publish_once(heavy=True)
+    assert control.gui.reset_device.disabled is True
+    app_state.update(device=device_status(False, fault="stall"))
+    control.publish_once(heavy=True)
+    assert control.gui.reset_device.disabled is False
+    control.gui.reset_device.value = True
+    assert [a for a, _ in app_state.pop_requests()] == ["reset_device"]
+    app_state.update(device=device_status(False))
+    control.publish_once(heavy=True)
+    assert control.gui.reset_device.disabled is True
+
+
+def test_status_line_says_why_steering_is_withheld(app_state, make_decision):
+    dec = make_decision(send=False, reason="tracking-uncertain", detail="marker 3 may be a stray reflection")
+    app_state.update(decision=dec)
+    text = gui.status_markdown(app_state.snapshot(), app_state.params(), n_model_markers=10)
+    assert "tracking uncertain: marker 3 may be a stray reflection" in text
