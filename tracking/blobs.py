@@ -338,7 +338,7 @@ class Blobs:
         """Blobs from arrays already of the right types and shapes (every field given except rejected), without
         the checks of the constructor: the window tracker's per-frame assembly (~0.5 us instead of ~20 us)."""
         out = object.__new__(cls)
-        for name in _BLOB_FIELDS:
+        for name in BLOB_FIELDS:
             object.__setattr__(out, name, values[name])
         object.__setattr__(out, "rejected", values.get("rejected"))
         return out
@@ -351,7 +351,8 @@ class Blobs:
         return cls(c, nan, nan, nan, nan)
 
 
-_BLOB_FIELDS = (
+# Every per-blob column of Blobs (and noise_sigma), in order: what subsets and copies carry over.
+BLOB_FIELDS = (
     "centroids_px",
     "area_px",
     "circularity",

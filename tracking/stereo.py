@@ -32,6 +32,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from tracking.blobs import (
+    BLOB_FIELDS,
     BlobConfig,
     Blobs,
     WindowCheck,
@@ -878,22 +879,7 @@ def _concat(a: Blobs, b: Blobs) -> Blobs:
     )
 
 
-_FIELDS = (
-    "centroids_px",
-    "area_px",
-    "circularity",
-    "fill",
-    "radius_px",
-    "touching",
-    "peak",
-    "background",
-    "inertia_ratio",
-    "weight_radius_px",
-    "asymmetry",
-    "weight_sum",
-    "background_slope",
-    "noise_sigma",
-)
+_FIELDS = BLOB_FIELDS
 
 
 # Columns of a window frame's per-marker table (see _window_frame).

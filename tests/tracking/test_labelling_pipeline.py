@@ -11,26 +11,8 @@ import pytest
 
 import tracking.pipeline as pipeline_module
 from app.recording.payloads import frame_result_payload as result_to_json
-from app.sim.snapshot import STILL, snapshot
 from tracking.pipeline import PipelineConfig, point_signatures, process_frame
 from tracking.sim.camera import RenderConfig, project_points, render_stereo
-
-SEED = 5
-WORLD = dataclasses.replace(STILL, n_distractors=0)
-
-
-def _frame(**kw):
-    return snapshot(SEED, config=WORLD, inserted_mm=20.0, **kw)
-
-
-@pytest.fixture(scope="module")
-def frame():
-    return _frame()
-
-
-@pytest.fixture(scope="module")
-def context(frame):
-    return frame.context()
 
 
 def test_frame_result_carries_per_marker_confidence_and_is_certain_on_a_clean_frame(frame, context):
@@ -45,10 +27,10 @@ def test_frame_result_carries_per_marker_confidence_and_is_certain_on_a_clean_fr
     assert "labelling_error_mm" in doc["lesions"][0] and doc["tool"]["left_out"] == []
 
 
-def test_point_signatures_are_steady_per_marker_and_tell_the_tool_apart(frame, context):
+def test_point_signatures_are_steady_per_marker_and_tell_the_tool_apart(pipeline_frame, frame, context):
     sigs = []
     for frame_seed in (None, 1, 2):  # the same scene under fresh sensor noise
-        f = frame if frame_seed is None else _frame(frame_seed=frame_seed)
+        f = frame if frame_seed is None else pipeline_frame(frame_seed=frame_seed)
         result, _ = process_frame(f.left, f.right, context=context, config=PipelineConfig(), state=None)
         sig = point_signatures(result.points, result.blobs_left, result.blobs_right, context.rig)[:, 0]
         assert np.all(result.labels >= 0)
@@ -62,8 +44,8 @@ def test_point_signatures_are_steady_per_marker_and_tell_the_tool_apart(frame, c
     assert tool.mean() > markers.mean() + 1.0 and np.ptp(tool, axis=0).max() < 0.2
 
 
-def test_too_few_markers_make_the_frame_uncertain(frame, context):
-    hidden = _frame(hidden=(0, 2, 4, 6, 8, 9))
+def test_too_few_markers_make_the_frame_uncertain(pipeline_frame, frame, context):
+    hidden = pipeline_frame(hidden=(0, 2, 4, 6, 8, 9))
     result, _ = process_frame(hidden.left, hidden.right, context=context, config=PipelineConfig(), state=None)
     # four markers from scratch: not enough to check each against the others; nothing is guessed
     assert np.all(result.labels == -1) and result.uncertain and "no registration" in result.uncertain_reason

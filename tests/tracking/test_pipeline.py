@@ -2,34 +2,15 @@
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 import pytest
 
 from app.recording.payloads import frame_result_payload as result_to_json
-from app.sim.snapshot import STILL, snapshot
+from app.sim.snapshot import snapshot
 from tracking.pipeline import PipelineConfig, PipelineContext, PipelineState, process_frame
 from tracking.stereo import StereoRig
 
-# A frame of the world in which every marker and the tool are seen (checked by test_full_frame), the needle 20 mm
-# in (its push deforms the tissue), no stray reflections.
-SEED = 5
-WORLD = dataclasses.replace(STILL, n_distractors=0)
-
-
-def _frame(**kw):
-    return snapshot(SEED, config=WORLD, inserted_mm=20.0, **kw)
-
-
-@pytest.fixture(scope="module")
-def frame():
-    return _frame()
-
-
-@pytest.fixture(scope="module")
-def context(frame):
-    return frame.context()
+# `frame`, `context` and `pipeline_frame` (the standard scene of the one world) are in conftest.py.
 
 
 def test_full_frame(frame, context):
@@ -78,8 +59,8 @@ def test_second_frame_tracks_without_reacquiring(frame, context):
     assert np.array_equal(r1.labels, r2.labels)
 
 
-def test_hidden_markers_are_missing_and_rigid_mode(frame, context):
-    hidden = _frame(hidden=(2, 5))
+def test_hidden_markers_are_missing_and_rigid_mode(pipeline_frame, frame, context):
+    hidden = pipeline_frame(hidden=(2, 5))
     config = PipelineConfig(registration="rigid")
     result, _ = process_frame(hidden.left, hidden.right, context=context, config=config, state=None)
     assert result.missing == (2, 5)
@@ -90,10 +71,10 @@ def test_hidden_markers_are_missing_and_rigid_mode(frame, context):
     assert doc["registration"]["mode"] == "rigid"
 
 
-def test_too_few_markers_fall_back_to_rigid_with_message(frame, context):
+def test_too_few_markers_fall_back_to_rigid_with_message(pipeline_frame, frame, context):
     # four markers are tracked on from a frame with all ten (from scratch, four would be a guess: see
     # test_labelling_pipeline.py)
-    hidden = _frame(hidden=(0, 2, 4, 6, 8, 9))
+    hidden = pipeline_frame(hidden=(0, 2, 4, 6, 8, 9))
     config = PipelineConfig(labelling=PipelineConfig().labelling)
     _, state = process_frame(frame.left, frame.right, context=context, config=config, state=None)
     result, _ = process_frame(hidden.left, hidden.right, context=context, config=config, state=state)
@@ -102,8 +83,8 @@ def test_too_few_markers_fall_back_to_rigid_with_message(frame, context):
     assert "TPS needs >= 5 markers, 4 found" in result.registration.message
 
 
-def test_no_tool_in_view(frame, context):
-    notool = _frame(with_tool=False)
+def test_no_tool_in_view(pipeline_frame, frame, context):
+    notool = pipeline_frame(with_tool=False)
     result, _ = process_frame(notool.left, notool.right, context=context, config=PipelineConfig(), state=None)
     assert result.tool is None and result.tool_message == "tool not found"
     assert result.missing == () and result_to_json(result)["tool"] is None
@@ -147,11 +128,11 @@ def test_config_validation():
         PipelineConfig(fle_mm=-1.0)
 
 
-def test_surface_precomputation_matches_direct_warp():
+def test_surface_precomputation_matches_direct_warp(pipeline_frame):
     from tracking.registration import fit_breast
 
     model = snapshot(3, surface_vertices=500).model
-    frame = _frame()
+    frame = pipeline_frame()
     ctx = PipelineContext(rig=StereoRig.from_calibration(frame.calib), model=model, tool=None)
     assert ctx.surface_distances_mm.shape == (len(model.surface.vertices_mm), len(model.markers_mm))
     cam = frame.truth.markers_mm.copy()
