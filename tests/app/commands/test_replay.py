@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -32,7 +33,12 @@ def recording(tmp_path_factory) -> tuple[Path, list[np.ndarray]]:
     from app.runtime.tracker import Tracker
 
     env = setup(StudyConfig(trials=1, seed=3, phantom_truth=str(TRUTH)))
-    world = SimWorld(env.patient, env.tool, env.calib, config=STILL)
+    # A room where the labeller is sure from the first frame (no stray reflections, a placement that shows most
+    # markers): the JPEG test is about the image format. In the seed-3 room only 6 of 10 markers triangulate
+    # and the start-up stays unsure, so a 0.05 px centroid change from JPEG picks 5 or 6 markers (1.9 mm).
+    world = SimWorld(
+        env.patient, env.tool, env.calib, config=dataclasses.replace(STILL, n_distractors=0, seed=4)
+    )
     tracker = Tracker(env.context, env.pipelines["tps"])
     path = tmp_path_factory.mktemp("rec") / "session.mcap"
     rng = np.random.default_rng(0)
