@@ -53,6 +53,13 @@ AUDIO_JS = r"""
   var bn = window.breastnav = window.breastnav || {};
   if (bn.audio && bn.audio.version === 2) { return; }
   bn.log = bn.log || [];
+  // at most 500 entries; the oldest beep goes first, so the few spoken cues of a case all stay
+  bn.trimLog = function () {
+    while (bn.log.length > 500) {
+      var i = bn.log.findIndex(function (e) { return e.kind === "beep"; });
+      bn.log.splice(i >= 0 ? i : 0, 1);
+    }
+  };
   var LOOKAHEAD = __LOOKAHEAD__, HOLD = __HOLD__, LEAD = 0.04, STALE_MS = __STALE_MS__, BEEP_S = __BEEP_S__;
   var A = bn.audio = {version: 2, ctx: null, state: "locked", onsets: [], scheduled: [], queue: [], plan: null,
                       planAt: null, worklet: false, error: null};
@@ -140,7 +147,7 @@ AUDIO_JS = r"""
     A.queue.push({t: t, osc: osc, entry: entry});
     bn.log.push({kind: "beep", t_audio: t, pitch_hz: pitch, interval_s: interval, played: true,
                  unlocked: true, muted: false, t_browser: Date.now()});
-    if (bn.log.length > 500) { bn.log.shift(); }
+    bn.trimLog();
   }
   function pump() {
     if (!A.ctx || A.ctx.state !== "running") { return; }
@@ -191,7 +198,7 @@ AUDIO_JS = r"""
     if (bn.show) { bn.show(c.text, c.kind); }
     c.played = played; c.late_ms = late; c.unlocked = A.state === "on"; c.t_browser = Date.now();
     bn.log.push(c);
-    if (bn.log.length > 500) { bn.log.shift(); }
+    bn.trimLog();
     return played;
   };
 })();
