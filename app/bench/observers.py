@@ -22,6 +22,7 @@ import os
 import shutil
 import threading
 import time
+from typing import Any
 
 import viser
 
@@ -55,6 +56,59 @@ STALL_PROBE_JS = """() => {
   }
   requestAnimationFrame(tick);
 }"""
+
+
+# Give the page a beep plan (distance, closing speed) and block its main thread right away: the beeps the page
+# schedules on its own audio clock must keep their quickening spacing through the block.
+RHYTHM_JS = """([mapping, distance, closing, blockMs]) => {
+  const a = window.breastnav.audio, ctx = a.ctx;
+  a.setPlan({on: true, distance_mm: distance, closing_mm_s: closing, mapping, volume: 0.7, muted: false}, 0);
+  const t0 = ctx.currentTime, w0 = performance.now();
+  while (performance.now() - w0 < blockMs) { /* blocked */ }
+  return [t0, ctx.currentTime, a.planD0t];
+}"""
+
+
+def measure_rhythm(
+    page: Any,
+    *,
+    block_s: float = 1.0,
+    distance_mm: float = 16.0,
+    closing_mm_s: float = 10.0,
+    timeout_ms: int = 120_000,
+) -> dict[str, Any]:
+    """Beep onsets rendered by a page (recorded by its AudioWorklet) while its main thread is blocked for
+    `block_s`, right after it got a plan: `distance_mm` away, closing at `closing_mm_s`.
+
+    Returns {"onsets_s", "gaps_s", "expected_s" (the interval at the distance extrapolated to each beep,
+    `app.ui.guidance.beep_interval_s`), "max_deviation_ms", "block_s"}. Clicks the page once first (sound needs a
+    user gesture)."""
+    import numpy as np
+
+    from app.ui import audio
+    from app.ui.guidance import GuidanceConfig, beep_interval_s
+
+    cfg = GuidanceConfig()
+    page.mouse.click(640, 600)
+    page.wait_for_function(
+        "window.breastnav.audio.state === 'on' && window.breastnav.audio.worklet", timeout=timeout_ms
+    )
+    t0, t1, d0t = page.evaluate(RHYTHM_JS, [audio.mapping(cfg), distance_mm, closing_mm_s, block_s * 1e3])
+    page.wait_for_function(f"window.breastnav.audio.onsets.some(t => t > {t1})", timeout=timeout_ms)
+    onsets = np.array(page.evaluate("window.breastnav.audio.onsets"), dtype=float)
+    inside = onsets[(onsets > t0) & (onsets < t1)]
+    gaps = np.diff(inside)
+    expected = np.array(
+        [beep_interval_s(max(cfg.near_mm, distance_mm - closing_mm_s * (t - d0t)), cfg) for t in inside[:-1]]
+    )
+    dev = float(np.max(np.abs(gaps - expected)) * 1e3) if len(gaps) else math.nan
+    return {
+        "onsets_s": inside,
+        "gaps_s": gaps,
+        "expected_s": expected,
+        "max_deviation_ms": dev,
+        "block_s": block_s,
+    }
 
 
 def _thread_cpu_s() -> dict[str, float]:
@@ -162,6 +216,15 @@ def _with_pages(n_pages: int, seconds: float, seed: int, *, browser_nice: int = 
         snap1 = session.state.snapshot()
         stats1 = session.link.stats()
         cpu1 = _thread_cpu_s()
+        rhythm = None
+        if pages:  # the bedside page's beeps through a 1 s block of its main thread
+            r = measure_rhythm(pages[0], block_s=1.0)
+            rhythm = {
+                "beeps_in_block": len(r["onsets_s"]),
+                "gaps_ms": [round(g * 1e3, 1) for g in r["gaps_s"]],
+                "scheduled_ms": [round(g * 1e3, 1) for g in r["expected_s"]],
+                "max_deviation_ms": r["max_deviation_ms"],
+            }
         stalls = []
         for page in pages:
             # The gap still open at the end counts too (a page blocked until now has drawn no frame since).
@@ -180,6 +243,7 @@ def _with_pages(n_pages: int, seconds: float, seed: int, *, browser_nice: int = 
             "link_write_errors": stats1.write_errors - stats0.write_errors,
             "link_last_error": stats1.last_error,
             "page_stalls": stalls,
+            "beep_rhythm_in_a_1s_block": rhythm,
             # Where this process spent its CPU in the window (s): tracking vs publishing vs viser's sending.
             "server_cpu_s": {
                 k: round(v - cpu0.get(k, 0.0), 2)

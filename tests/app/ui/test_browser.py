@@ -463,33 +463,14 @@ def test_the_rhythm_keeps_quickening_while_the_page_is_blocked(control_page):
     """Right before a 1.5 s block the page gets a plan: 16 mm away, closing at 10 mm/s. The beeps it schedules
     follow the distance extrapolated to each beep (no nearer than the mapping's nearest distance), so the gaps
     shrink during the block as they would have with fresh news."""
-    from app.ui.guidance import GuidanceConfig, beep_interval_s
+    from app.bench.observers import measure_rhythm
 
-    cfg = GuidanceConfig()
-    mapping = audio.mapping(cfg)
     page = control_page
-    page.mouse.click(600, 600)
-    page.wait_for_function(
-        "window.breastnav.audio.state === 'on' && window.breastnav.audio.worklet", timeout=WAIT_MS
-    )
     page.wait_for_function("!window.breastnav.last.beep.on", timeout=WAIT_MS)  # the session's own plan is off
-    t0, t1, d0t = page.evaluate(
-        """(mapping) => {
-          const a = window.breastnav.audio, ctx = a.ctx;
-          a.setPlan({on: true, distance_mm: 16.0, closing_mm_s: 10.0, mapping, volume: 0.7, muted: false}, 0);
-          const t0 = ctx.currentTime, w0 = performance.now();
-          while (performance.now() - w0 < 1500) { /* blocked */ }
-          return [t0, ctx.currentTime, a.planD0t];
-        }""",
-        mapping,
-    )
-    page.wait_for_function(f"window.breastnav.audio.onsets.some(t => t > {t1})", timeout=WAIT_MS)
-    onsets = np.array(page.evaluate("window.breastnav.audio.onsets"))
-    inside = onsets[(onsets > t0) & (onsets < t1)]
+    r = measure_rhythm(page, block_s=1.5, distance_mm=16.0, closing_mm_s=10.0, timeout_ms=WAIT_MS)
+    inside, gaps, expected = r["onsets_s"], r["gaps_s"], r["expected_s"]
     assert len(inside) >= 6, inside
-    gaps = np.diff(inside)
     assert gaps[0] > 2 * gaps[-1] and np.all(np.diff(gaps) < 0.005), gaps  # quickening
     # Each gap is the interval at the distance extrapolated to the beep that starts it (the detector sees
     # each onset the same few ms after its scheduled time, so the offset cancels in the gaps).
-    expected = [beep_interval_s(max(cfg.near_mm, 16.0 - 10.0 * (t - d0t)), cfg) for t in inside[:-1]]
     assert np.all(np.abs(gaps - np.array(expected)) < 0.020), (gaps, expected)
