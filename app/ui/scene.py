@@ -196,30 +196,9 @@ class SceneView:
         self.tool_frame = scene.add_frame(
             "/live/tool/frame", axes_length=0.025, axes_radius=0.0012, visible=False
         )
-        self.needle = scene.add_line_segments(
-            "/live/tool/needle",
-            np.zeros((1, 2, 3), np.float32),
-            colors.NEEDLE,
-            thickness=2.0,
-            thickness_units="screen",
-            visible=False,
-        )
-        self.tip_to_lesion = scene.add_line_segments(
-            "/live/tip_to_lesion",
-            np.zeros((1, 2, 3), np.float32),
-            colors.TIP_TO_LESION,
-            thickness=2.0,
-            thickness_units="screen",
-            visible=False,
-        )
-        self.path = scene.add_line_segments(
-            "/live/tool/path",
-            np.zeros((1, 2, 3), np.float32),
-            colors.TIP_TO_LESION,
-            thickness=1.5,
-            thickness_units="screen",
-            visible=False,
-        )
+        self.needle = self._segments("/live/tool/needle", colors.NEEDLE, 2.0)
+        self.tip_to_lesion = self._segments("/live/tip_to_lesion", colors.TIP_TO_LESION, 2.0)
+        self.path = self._segments("/live/tool/path", colors.TIP_TO_LESION, 1.5)
         self._display_mean: Any = None  # (display vertices, model vertices) averaging matrix
         self._sent_surface: np.ndarray | None = None
         self.lesions: dict[str, tuple[viser.IcosphereHandle, viser.IcosphereHandle]] = {}
@@ -236,6 +215,16 @@ class SceneView:
             point_size=size_mm * MM,
             point_shape=shape,  # type: ignore[arg-type]
             precision="float32",
+            visible=False,
+        )
+
+    def _segments(self, name: str, rgb: colors.RGB, thickness_px: float) -> viser.LineSegmentsHandle:
+        return self.scene.add_line_segments(
+            name,
+            np.zeros((1, 2, 3), np.float32),
+            rgb,
+            thickness=thickness_px,
+            thickness_units="screen",
             visible=False,
         )
 
