@@ -57,12 +57,14 @@ every appearance): ~94 % of the cut regions flagged or rejected; the rest lie wi
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, replace
 from functools import lru_cache
 from typing import Literal
 
 import cv2
 import numpy as np
+
+from tracking.config import config_from_dict
 
 THRESHOLD_MODES = ("auto", "fixed")
 # Window sizes (px) the refinement is batched in; a candidate goes into the smallest that holds it.
@@ -200,11 +202,7 @@ class BlobConfig:
     @classmethod
     def from_dict(cls, values: dict) -> BlobConfig:
         """A config from a plain dict (e.g. a TOML table); unknown keys are rejected by name."""
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise ValueError(f"BlobConfig: unknown key(s) {unknown}; expected some of {sorted(known)}")
-        return cls(**values)
+        return config_from_dict(cls, values)
 
 
 def _column(value, n: int, name: str, owner: str) -> np.ndarray:

@@ -42,6 +42,7 @@ from tracking.blobs import (
     window_contrast,
 )
 from tracking.calibration import StereoCalibration
+from tracking.config import config_from_dict
 
 _UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-8)
 _INFEASIBLE = 1e9
@@ -199,11 +200,7 @@ class StereoConfig:
 
     @classmethod
     def from_dict(cls, values: dict) -> StereoConfig:
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise ValueError(f"StereoConfig: unknown key(s) {unknown}; expected some of {sorted(known)}")
-        return cls(**values)
+        return config_from_dict(cls, values)
 
 
 @dataclass(frozen=True)
@@ -444,11 +441,7 @@ class WindowConfig:
 
     @classmethod
     def from_dict(cls, values: dict) -> WindowConfig:
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise ValueError(f"WindowConfig: unknown key(s) {unknown}; expected some of {sorted(known)}")
-        return cls(**values)
+        return config_from_dict(cls, values)
 
 
 @dataclass(frozen=True)

@@ -31,13 +31,15 @@ once per (size, background, sigma), so a 1280x720 pair renders in about a millis
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, replace
 from functools import lru_cache
 from typing import Any, Literal
 
 import cv2
 import numpy as np
 from scipy import special
+
+from tracking.config import config_from_dict
 
 APPEARANCES = ("flat", "saturated", "soft", "defocus")
 # The ring light's reference distance for the brightness model (min_intensity set): peaks fall as (400 / Z)^2.
@@ -134,11 +136,7 @@ class RenderConfig:
 
     @classmethod
     def from_dict(cls, values: dict) -> RenderConfig:
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise ValueError(f"RenderConfig: unknown key(s) {unknown}; expected some of {sorted(known)}")
-        return cls(**values)
+        return config_from_dict(cls, values)
 
 
 def _is_number(value: Any) -> bool:
