@@ -100,3 +100,24 @@ def print_json(obj: Any, *, decimals: int | None = 4) -> None:
 def info(message: str) -> None:
     """Human-readable progress/summary text: stderr, never mixed into JSON on stdout."""
     print(message, file=sys.stderr, flush=True)
+
+
+def add_world_model_arguments(parser: argparse.ArgumentParser) -> None:
+    """--marker-appearance and --tissue: which models of the outside world the simulated room uses."""
+    from app.sim.world import TISSUE_MODELS
+    from tracking.sim.camera import MARKER_APPEARANCES
+
+    parser.add_argument(
+        "--marker-appearance",
+        choices=sorted(MARKER_APPEARANCES),
+        default="default",
+        metavar="NAME",
+        help=f"how the simulated camera draws the markers: {', '.join(MARKER_APPEARANCES)}",
+    )
+    parser.add_argument(
+        "--tissue",
+        choices=sorted(TISSUE_MODELS),
+        default="analytic",
+        help="the simulated breast tissue: analytic (small smooth deformation) or hyperelastic (large, "
+        "heterogeneous; built once per set-up and cached, a minute or two the first time)",
+    )

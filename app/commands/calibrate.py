@@ -18,13 +18,8 @@ def _board(text: str) -> tuple[int, int]:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
-        "image_dir",
-        type=existing_dir,
-        metavar="IMAGE_DIR",
-        help="folder of chessboard image pairs left<S>.<ext> / right<S>.<ext> (matched by suffix S)",
-    )
+def add_board_arguments(parser: argparse.ArgumentParser) -> None:
+    """--board and --square-mm: the chessboard, for `calibrate` and `capture-calib`."""
     parser.add_argument(
         "--board",
         type=_board,
@@ -33,6 +28,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="inner corners of the chessboard (squares minus one per side), e.g. 9x6",
     )
     parser.add_argument("--square-mm", type=positive_float, default=25.0, help="chessboard square size, mm")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "image_dir",
+        type=existing_dir,
+        metavar="IMAGE_DIR",
+        help="folder of chessboard image pairs left<S>.<ext> / right<S>.<ext> (matched by suffix S)",
+    )
+    add_board_arguments(parser)
     parser.add_argument(
         "--out", type=Path, default=Path("CALIB.json"), help="output file (.json, or .yml/.xml for OpenCV)"
     )

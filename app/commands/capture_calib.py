@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 
 from app.commands._args import existing_dir, info, positive_float, positive_int, print_json
-from app.commands.calibrate import _board
+from app.commands.calibrate import add_board_arguments
 
 GRID = (8, 6)  # coverage cells across and down each image
 
@@ -46,14 +46,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="DEVICE",
         help="the right camera (two streams; default: side by side)",
     )
-    parser.add_argument(
-        "--board",
-        type=_board,
-        default="9x6",
-        metavar="COLSxROWS",
-        help="inner corners of the chessboard, e.g. 9x6",
-    )
-    parser.add_argument("--square-mm", type=positive_float, default=25.0, help="chessboard square size, mm")
+    add_board_arguments(parser)
     parser.add_argument("--pairs", type=positive_int, default=15, help="stop after this many pairs kept")
     parser.add_argument(
         "--min-move-px",

@@ -10,14 +10,19 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from app.commands._args import info, non_negative_int, port_number, positive_float, positive_int
+from app.commands._args import (
+    add_world_model_arguments,
+    info,
+    non_negative_int,
+    port_number,
+    positive_float,
+    positive_int,
+)
 from app.commands._serve import serve
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from app.sim.world import TISSUE_MODELS
     from tracking.registration import REGISTRATION_MODES
-    from tracking.sim.camera import MARKER_APPEARANCES
 
     parser.add_argument("--headless", action="store_true", help="no browser UI (scripted runs, tests, CI)")
     parser.add_argument(
@@ -67,20 +72,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="start the scripted operator only on the page's Start button",
     )
-    parser.add_argument(
-        "--marker-appearance",
-        choices=sorted(MARKER_APPEARANCES),
-        default="default",
-        metavar="NAME",
-        help=f"how the simulated camera draws the markers: {', '.join(MARKER_APPEARANCES)}",
-    )
-    parser.add_argument(
-        "--tissue",
-        choices=sorted(TISSUE_MODELS),
-        default="analytic",
-        help="the simulated breast tissue: analytic (small smooth deformation) or hyperelastic (large, "
-        "heterogeneous; built once per set-up and cached, a minute or two the first time)",
-    )
+    add_world_model_arguments(parser)
     parser.add_argument(
         "--registration",
         choices=REGISTRATION_MODES,

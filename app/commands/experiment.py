@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 
 from app.commands._args import (
+    add_world_model_arguments,
     existing_file,
     info,
     non_negative_float,
@@ -20,9 +21,8 @@ from app.commands._args import (
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from app.sim.world import TISSUE_MODELS, WorldConfig
+    from app.sim.world import WorldConfig
     from tracking.pipeline import REGISTRATION_MODES
-    from tracking.sim.camera import MARKER_APPEARANCES
 
     parser.add_argument("--trials", type=positive_int, default=15, help="number of simulated biopsies")
     parser.add_argument("--out", required=True, help="output folder (created; files in it are replaced)")
@@ -60,12 +60,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="R1,R2,...",
         help=f"breast registrations scored in Table I, the first one navigates; of {', '.join(REGISTRATION_MODES)}",
     )
-    parser.add_argument(
-        "--tissue",
-        choices=sorted(TISSUE_MODELS),
-        default="analytic",
-        help="the simulated tissue model (the deformation regime)",
-    )
+    add_world_model_arguments(parser)
     parser.add_argument(
         "--phantom-truth",
         type=existing_file,
@@ -92,13 +87,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="NAME=V1,V2,...",
         help="one study per value of one setting (noise-px, width, baseline-mm, markers, deformation-scale, "
         "camera-distance-mm): DIR/sweep.md compares them",
-    )
-    parser.add_argument(
-        "--marker-appearance",
-        choices=sorted(MARKER_APPEARANCES),
-        default="default",
-        metavar="NAME",
-        help=f"how the simulated camera draws the markers: {', '.join(MARKER_APPEARANCES)}",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
 
