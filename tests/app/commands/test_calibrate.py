@@ -7,23 +7,13 @@ import json
 import numpy as np
 import pytest
 
-from app.cli import main
 from tracking.calibration import load_calibration
 
 
-def _run(capsys, *args):
-    try:
-        code = main(["calibrate", *map(str, args)])
-    except SystemExit as exc:  # argparse rejects bad option values this way
-        code = exc.code
-    out = capsys.readouterr()
-    return code, out.out, out.err
-
-
-def test_calibrates_the_fixture_pairs(capsys, test_data, tmp_path):
+def test_calibrates_the_fixture_pairs(cli, test_data, tmp_path):
     out_path = tmp_path / "rig" / "CALIB.json"
-    code, stdout, stderr = _run(
-        capsys,
+    code, stdout, stderr = cli(
+        "calibrate",
         test_data / "optics" / "chessboard-pairs",
         "--board",
         "9x6",
@@ -45,22 +35,22 @@ def test_calibrates_the_fixture_pairs(capsys, test_data, tmp_path):
     assert calib.board == {"cols": 9, "rows": 6, "square_mm": 25.0}
 
 
-def test_square_size_scales_the_baseline(capsys, test_data, tmp_path):
+def test_square_size_scales_the_baseline(cli, test_data, tmp_path):
     folder = test_data / "optics" / "chessboard-pairs"
-    _, a, _ = _run(capsys, folder, "--square-mm", "25", "--out", tmp_path / "a.json")
-    _, b, _ = _run(capsys, folder, "--square-mm", "50", "--out", tmp_path / "b.json")
+    _, a, _ = cli("calibrate", folder, "--square-mm", "25", "--out", tmp_path / "a.json")
+    _, b, _ = cli("calibrate", folder, "--square-mm", "50", "--out", tmp_path / "b.json")
     assert json.loads(b)["baseline_mm"] == pytest.approx(2 * json.loads(a)["baseline_mm"], rel=1e-4)
 
 
-def test_drop_views_on_the_full_sample_set(capsys, shared_data, tmp_path):
+def test_drop_views_on_the_full_sample_set(cli, shared_data, tmp_path):
     folder = shared_data / "opencv-stereo"
-    code, stdout, _ = _run(capsys, folder, "--out", tmp_path / "all.json")
+    code, stdout, _ = cli("calibrate", folder, "--out", tmp_path / "all.json")
     assert code == 0
     full = json.loads(stdout)
     worst = max(full["per_view"], key=lambda v: max(v["left_px"], v["right_px"]))
     assert worst["view"] == "02"
-    code, stdout, stderr = _run(
-        capsys, folder, "--out", tmp_path / "less.json", "--drop-views", "02", "right05.jpg"
+    code, stdout, stderr = cli(
+        "calibrate", folder, "--out", tmp_path / "less.json", "--drop-views", "02", "right05.jpg"
     )
     assert code == 0
     less = json.loads(stdout)
@@ -70,8 +60,8 @@ def test_drop_views_on_the_full_sample_set(capsys, shared_data, tmp_path):
     assert "view 02 not used: dropped" in stderr
 
 
-def test_opencv_yaml_output(capsys, test_data, tmp_path):
-    code, _, _ = _run(capsys, test_data / "optics" / "chessboard-pairs", "--out", tmp_path / "stereo.yml")
+def test_opencv_yaml_output(cli, test_data, tmp_path):
+    code, _, _ = cli("calibrate", test_data / "optics" / "chessboard-pairs", "--out", tmp_path / "stereo.yml")
     assert code == 0
     calib = load_calibration(tmp_path / "stereo.yml")
     assert calib.image_size == (640, 480) and np.linalg.norm(calib.T) > 50
@@ -89,15 +79,15 @@ def test_opencv_yaml_output(capsys, test_data, tmp_path):
         (["--board", "7x5"], "at least 3 pairs with the 7x5 board found, got 0"),
     ],
 )
-def test_bad_input_is_one_line_exit_2(capsys, test_data, tmp_path, args, message):
+def test_bad_input_is_one_line_exit_2(cli, test_data, tmp_path, args, message):
     folder = test_data / "optics" / "chessboard-pairs"
-    code, stdout, stderr = _run(capsys, folder, "--out", tmp_path / "c.json", *args)
+    code, stdout, stderr = cli("calibrate", folder, "--out", tmp_path / "c.json", *args)
     assert code == 2 and stdout == ""
     lines = [ln for ln in stderr.strip().splitlines() if ln.startswith("breastnav: error:")]
     assert len(lines) == 1 and message in lines[0], stderr
     assert not (tmp_path / "c.json").exists()
 
 
-def test_missing_folder(capsys, tmp_path):
-    code, _, stderr = _run(capsys, tmp_path / "nope")
+def test_missing_folder(cli, tmp_path):
+    code, _, stderr = cli("calibrate", tmp_path / "nope")
     assert code == 2 and "no such directory" in stderr

@@ -9,22 +9,11 @@ import cv2
 import numpy as np
 import pytest
 
-from app.cli import main
 
-
-def _run(capsys, *args):
-    try:
-        code = main([*map(str, args)])
-    except SystemExit as exc:
-        code = exc.code
-    out = capsys.readouterr()
-    return code, out.out, out.err
-
-
-def test_pairs_from_a_recorded_folder_calibrate_like_the_recording(capsys, test_data, tmp_path):
+def test_pairs_from_a_recorded_folder_calibrate_like_the_recording(cli, test_data, tmp_path):
     src = test_data / "optics" / "chessboard-pairs"
     out = tmp_path / "captured"
-    code, stdout, stderr = _run(capsys, "capture-calib", out, "--frames", src, "--min-move-px", "5")
+    code, stdout, stderr = cli("capture-calib", out, "--frames", src, "--min-move-px", "5")
     assert code == 0, stderr
     summary = json.loads(stdout)
     assert summary["pairs"] == 5 and summary["frames_without_board"] == 0
@@ -33,16 +22,16 @@ def test_pairs_from_a_recorded_folder_calibrate_like_the_recording(capsys, test_
     assert sorted(p.name for p in out.glob("left*.png")) == [f"left{k:02d}.png" for k in range(1, 6)]
     assert (out / "coverage.png").is_file()
     # the folder is what `calibrate` reads: the same calibration as calibrating the recording itself
-    code, cal_out, err = _run(capsys, "calibrate", out, "--out", tmp_path / "a.json")
+    code, cal_out, err = cli("calibrate", out, "--out", tmp_path / "a.json")
     assert code == 0, err
-    code, ref_out, err = _run(capsys, "calibrate", src, "--out", tmp_path / "b.json")
+    code, ref_out, err = cli("calibrate", src, "--out", tmp_path / "b.json")
     a, b = json.loads(cal_out), json.loads(ref_out)
     assert a["n_views"] == 5 and a["rms_px"] == pytest.approx(b["rms_px"], abs=1e-3)
     assert a["rms_px"] == pytest.approx(summary["rms_px"], abs=1e-3)  # the running RMS after the last pair
     assert a["baseline_mm"] == pytest.approx(b["baseline_mm"], abs=0.05)
 
 
-def test_pairs_from_a_video_pair_skip_repeats_and_frames_without_the_board(capsys, test_data, tmp_path):
+def test_pairs_from_a_video_pair_skip_repeats_and_frames_without_the_board(cli, test_data, tmp_path):
     src = test_data / "optics" / "chessboard-pairs"
     rec = tmp_path / "rec"
     rec.mkdir()
@@ -59,9 +48,7 @@ def test_pairs_from_a_video_pair_skip_repeats_and_frames_without_the_board(capsy
             vw.write(blank)  # the board out of view
         vw.release()
     out = tmp_path / "captured"
-    code, stdout, stderr = _run(
-        capsys, "capture-calib", out, "--frames", rec, "--min-move-px", "5", "--pairs", "4"
-    )
+    code, stdout, stderr = cli("capture-calib", out, "--frames", rec, "--min-move-px", "5", "--pairs", "4")
     assert code == 0, stderr
     summary = json.loads(stdout)
     assert summary["pairs"] == 4  # stopped at --pairs
@@ -69,13 +56,13 @@ def test_pairs_from_a_video_pair_skip_repeats_and_frames_without_the_board(capsy
     assert len(list(out.glob("right*.png"))) == 4
 
 
-def test_too_few_pairs_and_a_used_folder(capsys, test_data, tmp_path):
+def test_too_few_pairs_and_a_used_folder(cli, test_data, tmp_path):
     src = test_data / "optics" / "chessboard-pairs"
-    code, stdout, stderr = _run(capsys, "capture-calib", tmp_path / "a", "--frames", src, "--board", "7x5")
+    code, stdout, stderr = cli("capture-calib", tmp_path / "a", "--frames", src, "--board", "7x5")
     assert code == 1 and json.loads(stdout)["pairs"] == 0 and "needs at least 3" in stderr
-    code, _, stderr = _run(capsys, "capture-calib", tmp_path / "b", "--frames", src, "--pairs", "3")
+    code, _, stderr = cli("capture-calib", tmp_path / "b", "--frames", src, "--pairs", "3")
     assert code == 0
-    code, _, stderr = _run(capsys, "capture-calib", tmp_path / "b", "--frames", src)
+    code, _, stderr = cli("capture-calib", tmp_path / "b", "--frames", src)
     assert code == 2 and "already holds image pairs" in stderr and stderr.count("\n") == 1
-    code, _, stderr = _run(capsys, "capture-calib", tmp_path / "c", "--frames", tmp_path / "nowhere")
+    code, _, stderr = cli("capture-calib", tmp_path / "c", "--frames", tmp_path / "nowhere")
     assert code == 2 and "no such directory" in stderr

@@ -11,7 +11,6 @@ import cv2
 import numpy as np
 import pytest
 
-from app.cli import main
 from tracking.calibration import save_calibration, simulated_calibration
 from tracking.geometry import kabsch
 from tracking.sim.camera import MARKER_APPEARANCES, render_stereo, with_nuisances
@@ -74,13 +73,9 @@ def _pivot_poses(n: int = 12, seed: int = 2) -> list[np.ndarray]:
     return out
 
 
-def _run(capsys, *args):
-    try:
-        code = main([*map(str, args)])
-    except SystemExit as exc:
-        code = exc.code
-    out = capsys.readouterr()
-    return code, out.out, out.err
+def _define(cli, frames, calib, out, *more):
+    """`breastnav tool-define FRAMES --calib CALIB --out OUT MORE...`: (exit code, stdout, stderr)."""
+    return cli("tool-define", frames, "--calib", calib, "--out", out, *more)
 
 
 def _best_fit(a: np.ndarray, b: np.ndarray):
@@ -103,21 +98,11 @@ def rig_file(tmp_path_factory):
 
 
 @pytest.mark.parametrize("appearance", ["default", "soft"])
-def test_geometry_and_pivot_tip_of_the_shipped_tool(capsys, tmp_path, rig_file, appearance):
+def test_geometry_and_pivot_tip_of_the_shipped_tool(cli, tmp_path, rig_file, appearance):
     _write(tmp_path / "still", _still_poses(), appearance)
     _write(tmp_path / "pivot", _pivot_poses(), appearance, repeats=1, seed=9)
     out = tmp_path / "TOOL.json"
-    code, stdout, stderr = _run(
-        capsys,
-        "tool-define",
-        tmp_path / "still",
-        "--calib",
-        rig_file,
-        "--out",
-        out,
-        "--pivot",
-        tmp_path / "pivot",
-    )
+    code, stdout, stderr = _define(cli, tmp_path / "still", rig_file, out, "--pivot", tmp_path / "pivot")
     assert code == 0, stderr
     summary = json.loads(stdout)
     assert summary["frames"] == 10 and summary["frames_used"] == 10
@@ -134,28 +119,16 @@ def test_geometry_and_pivot_tip_of_the_shipped_tool(capsys, tmp_path, rig_file, 
     )  # origin at the markers' centroid
 
 
-def test_tip_given_or_left_unknown(capsys, tmp_path, rig_file):
+def test_tip_given_or_left_unknown(cli, tmp_path, rig_file):
     _write(tmp_path / "still", _still_poses(3), "default", repeats=1)
     out = tmp_path / "TOOL.json"
-    code, stdout, stderr = _run(
-        capsys,
-        "tool-define",
-        tmp_path / "still",
-        "--calib",
-        rig_file,
-        "--out",
-        out,
-        "--tip-mm",
-        "0",
-        "0",
-        "90",
-    )
+    code, stdout, stderr = _define(cli, tmp_path / "still", rig_file, out, "--tip-mm", "0", "0", "90")
     assert code == 0, stderr
     tool = load_tool(out)
     np.testing.assert_allclose(tool.tip_mm, [0, 0, 90])
     assert "axis taken from the markers' centroid to the tip" in stderr
     np.testing.assert_allclose(tool.axis, [0, 0, 1], atol=1e-9)
-    code, stdout, stderr = _run(capsys, "tool-define", tmp_path / "still", "--calib", rig_file, "--out", out)
+    code, stdout, stderr = _define(cli, tmp_path / "still", rig_file, out)
     assert code == 0 and "tip unknown" in stderr
     doc = json.loads(out.read_text())
     assert "tip_mm" not in doc and len(doc["markers_mm"]) == 4
@@ -163,13 +136,13 @@ def test_tip_given_or_left_unknown(capsys, tmp_path, rig_file):
         load_tool(out)
 
 
-def test_frames_without_the_tool_are_a_one_line_error(capsys, tmp_path, rig_file):
+def test_frames_without_the_tool_are_a_one_line_error(cli, tmp_path, rig_file):
     empty = tmp_path / "empty"
     empty.mkdir()
     blank = np.full((720, 1280), 12, np.uint8)
     for k in range(3):
         cv2.imwrite(str(empty / f"left{k}.png"), blank)
         cv2.imwrite(str(empty / f"right{k}.png"), blank)
-    code, _, stderr = _run(capsys, "tool-define", empty, "--calib", rig_file, "--out", tmp_path / "t.json")
+    code, _, stderr = _define(cli, empty, rig_file, tmp_path / "t.json")
     assert code == 2 and "expected at least 2 frames with exactly 4 markers seen, got 0 of 3" in stderr
     assert stderr.count("\n") == 1
