@@ -44,6 +44,22 @@ class Snapshot:
 
         return pipeline_context(self.calib, self.model, self.tool)
 
+    def process(self, config: Any = None, *, index: int = 0, t_capture: float = 0.0) -> Any:
+        """This frame through the real per-frame pipeline from a cold start (no tracking state carried in):
+        the FrameResult. `config`: a `tracking.pipeline.PipelineConfig` (default: the defaults)."""
+        from tracking.pipeline import PipelineConfig, process_frame
+
+        result, _ = process_frame(
+            self.left,
+            self.right,
+            context=self.context(),
+            config=PipelineConfig() if config is None else config,
+            state=None,
+            index=index,
+            t_capture=t_capture,
+        )
+        return result
+
 
 def snapshot(
     seed: int = 0,

@@ -29,18 +29,9 @@ def make_parts(*, hide_marker: int | None = None, seed: int = SEED) -> AppParts:
     """A frame of the simulated world (two lesions, the needle aimed at the first, 15 mm outside the skin)
     through the real pipeline."""
     from app.sim.snapshot import snapshot
-    from tracking.pipeline import PipelineConfig, process_frame
 
     frame = snapshot(seed, n_markers=9, n_lesions=2, hidden=() if hide_marker is None else (hide_marker,))
-    result, _ = process_frame(
-        frame.left,
-        frame.right,
-        context=frame.context(),
-        config=PipelineConfig(),
-        state=None,
-        index=7,
-        t_capture=1.0,
-    )
+    result = frame.process(index=7, t_capture=1.0)
     return AppParts(
         frame.model,
         frame.calib,

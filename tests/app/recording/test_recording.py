@@ -242,12 +242,9 @@ def test_frame_result_payload_of_a_real_result():
     """The /tracking/result payload of a real pipeline result (also what locate/track print): JSON-safe, full
     precision unless rounded."""
     from app.sim.snapshot import snapshot
-    from tracking.pipeline import PipelineConfig, process_frame
 
     frame = snapshot(3)
-    result, _ = process_frame(
-        frame.left, frame.right, context=frame.context(), config=PipelineConfig(), state=None, index=7
-    )
+    result = frame.process(index=7)
     payload = frame_result_payload(result)
     text = json.dumps(payload, allow_nan=False)  # NaN-free
     back = json.loads(text)

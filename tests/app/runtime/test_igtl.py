@@ -117,17 +117,9 @@ def test_works_from_a_worker_thread_and_rejects_bad_port():
 def test_real_pipeline_result_streams_its_pose_and_estimates(pair):
     """A FrameResult from the real pipeline on a rendered phantom frame, received by a real client."""
     from app.sim.snapshot import snapshot
-    from tracking.pipeline import PipelineConfig, process_frame
 
     frame = snapshot(3)
-    result, _ = process_frame(
-        frame.left,
-        frame.right,
-        context=frame.context(),
-        config=PipelineConfig(),
-        state=None,
-        t_capture=time.monotonic(),
-    )
+    result = frame.process(t_capture=time.monotonic())
     assert result.tool is not None and result.lesions
     streamer, client = pair
     got = _receive(streamer, client, result, ["NeedleToCamera", "NeedleTipToCamera", "Lesion", "Markers"])

@@ -7,16 +7,12 @@ import pytest
 
 from app.sim.evaluation import TruthScore, final_error, labelling_correct, needle_frame_error
 from app.sim.snapshot import snapshot
-from tracking.pipeline import PipelineConfig, process_frame
 
 
 @pytest.fixture(scope="module")
 def scored():
     frame = snapshot(5)
-    result, _ = process_frame(
-        frame.left, frame.right, context=frame.context(), config=PipelineConfig(), state=None
-    )
-    return frame, result
+    return frame, frame.process()
 
 
 def test_labelling_correct_catches_a_swapped_label(scored):
