@@ -260,8 +260,7 @@ class Session:
         self._threads.append(th)
 
     def _start_viewers(self) -> None:
-        from app.ui.security import Guard, new_token, open_server
-        from app.ui.viewer import Viewer
+        from app.ui.security import Guard, new_token
 
         if self.options.host not in ("127.0.0.1", "localhost", "::1"):
             log.warning("the control UI binds to %s: anyone who can reach it can steer", self.options.host)
@@ -271,43 +270,45 @@ class Session:
         guard.on_refusal = lambda r: self.state.log_event(
             "security", "refused", reason=r.reason, origin=r.origin
         )
-        server = open_server(host=self.options.host, port=self.options.port, label="breastnav", guard=guard)
+        self._start_viewer(
+            guard,
+            self.options.host,
+            self.options.port,
+            "breastnav",
+            controls=True,
+            demo="operator" if self.operator is not None else ("manual" if demo else None),
+            on_first_client=lambda: self.state.request("page-live", source="viewer"),
+        )
+        if self.options.observe_port is not None:
+            oguard = Guard(host=self.options.observe_host, token=None)
+            oguard.on_refusal = guard.on_refusal
+            self._start_viewer(
+                oguard,
+                self.options.observe_host,
+                self.options.observe_port,
+                "breastnav observer",
+                controls=False,
+                title="breastnav (observer)",
+            )
+
+    def _start_viewer(self, guard: Any, host: str, port: int, label: str, **kwargs: Any) -> None:
+        """One guarded viser server on host:port and the viewer publishing this session's state to it."""
+        from app.ui.security import open_server
+        from app.ui.viewer import Viewer
+
+        server = open_server(host=host, port=port, label=label, guard=guard)
         self.guards.append(guard)
         self.servers.append(server)
         viewer = Viewer(
             server,
             self.state,
-            controls=True,
             volume=self.volume,
             guidance=self.guidance_config,
             min_confidence=self.steering_config.min_confidence,
-            demo="operator" if self.operator is not None else ("manual" if demo else None),
-            on_first_client=lambda: self.state.request("page-live", source="viewer"),
+            **kwargs,
         )
         viewer.start()
         self.viewers.append(viewer)
-        if self.options.observe_port is not None:
-            oguard = Guard(host=self.options.observe_host, token=None)
-            oguard.on_refusal = guard.on_refusal
-            obs = open_server(
-                host=self.options.observe_host,
-                port=self.options.observe_port,
-                label="breastnav observer",
-                guard=oguard,
-            )
-            self.guards.append(oguard)
-            self.servers.append(obs)
-            oview = Viewer(
-                obs,
-                self.state,
-                controls=False,
-                title="breastnav (observer)",
-                volume=self.volume,
-                guidance=self.guidance_config,
-                min_confidence=self.steering_config.min_confidence,
-            )
-            oview.start()
-            self.viewers.append(oview)
 
     def check_viewers(self) -> None:
         """A viewer whose publisher died makes the session fail visibly (the UI would silently freeze)."""
