@@ -231,28 +231,23 @@ class SceneView:
     def _add_cameras(self, calib: Any) -> None:
         w, h = calib.image_size
         fov = vertical_fov_rad(calib)
-        self.frustum_left = self.scene.add_camera_frustum(
-            "/cameras/left",
-            fov,
-            w / h,
-            scale=0.04,
-            thickness=1.5,
-            thickness_units="screen",
-            color=colors.CAMERA,
-        )
-        r = np.asarray(calib.R, dtype=float)
-        t = np.asarray(calib.T, dtype=float).reshape(3)
         # p_right = R p_left + T  =>  T_left_right = [R^T, -R^T T]
-        self.frustum_right = self.scene.add_camera_frustum(
-            "/cameras/right",
+        T_left_right = homogeneous(np.asarray(calib.R, dtype=float).T, calib.right_centre_mm)
+        self.frustum_left = self._frustum("/cameras/left", fov, w / h, np.eye(4))
+        self.frustum_right = self._frustum("/cameras/right", fov, w / h, T_left_right)
+
+    def _frustum(self, name: str, fov: float, aspect: float, T_left_camera: np.ndarray) -> Any:
+        wxyz, position = _pose(T_left_camera)
+        return self.scene.add_camera_frustum(
+            name,
             fov,
-            w / h,
+            aspect,
             scale=0.04,
             thickness=1.5,
             thickness_units="screen",
             color=colors.CAMERA,
-            wxyz=vtf.SO3.from_matrix(r.T).wxyz,
-            position=(-r.T @ t) * MM,
+            wxyz=wxyz,
+            position=position,
         )
 
     def set_model(self, model: Any) -> None:
