@@ -190,6 +190,17 @@ def test_fuzz_random_bytes_never_raise_and_are_accounted(chunks):
         assert all(isinstance(f, str) for f in fields)
 
 
+def _feed_in_pieces(parser: nmea.Parser, stream: bytes, rng: random.Random, most: int) -> list:
+    """`stream` fed to `parser` in random pieces of 1..most bytes (as a serial port returns them): the messages."""
+    got = []
+    i = 0
+    while i < len(stream):
+        n = rng.randint(1, most)
+        got += parser.feed(stream[i : i + n])
+        i += n
+    return got
+
+
 @settings(max_examples=200, deadline=None)
 @given(
     st.lists(
@@ -212,12 +223,7 @@ def test_fuzz_valid_sentences_survive_interleaved_noise(items, seed):
         stream += noise + b"\r\n" + nmea.encode(tag, ints)
         expected.append((tag, [str(i) for i in ints]))
     p = nmea.Parser()
-    got = []
-    i = 0
-    while i < len(stream):
-        n = rng.randint(1, 40)
-        got += p.feed(stream[i : i + n])
-        i += n
+    got = _feed_in_pieces(p, stream, rng, 40)
     assert got == expected
     assert p.bad_checksum == 0 and p.overlong == 0 and p.unknown == 0
 
@@ -261,12 +267,7 @@ def test_fuzz_counts_report():
 
     stream, untouched = _mutated_stream(rng, 20_000)
     p = nmea.Parser()
-    got = []
-    i = 0
-    while i < len(stream):
-        n = rng.randint(1, 64)
-        got += p.feed(stream[i : i + n])
-        i += n
+    got = _feed_in_pieces(p, stream, rng, 64)
     c = p.counters()
     assert len(got) == c["valid"]
     for key in ("garbage", "partial", "bad_checksum", "malformed", "overlong", "unknown"):
