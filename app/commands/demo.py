@@ -93,10 +93,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from app.runtime.build import build_demo
+    from app.runtime.config import LOOPBACK_HOSTS
     from app.runtime.session import SessionOptions
     from app.sim.world import WorldConfig
 
-    if args.host not in ("127.0.0.1", "localhost", "::1") and not args.allow_remote_control:
+    if args.host not in LOOPBACK_HOSTS and not args.allow_remote_control:
         raise ValueError(
             f"--host {args.host}: the control UI would be reachable from other computers; add "
             "--allow-remote-control to do so on purpose (observers: --observe-host)"

@@ -69,6 +69,10 @@ class SerialConfig:
             raise ValueError(f"serial.baud: expected a standard rate such as 115200, got {self.baud!r}")
 
 
+LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")
+"""Bind addresses that keep the control UI on this computer (any other needs allow_remote_control)."""
+
+
 @dataclass(frozen=True)
 class ServerConfig:
     host: str = "127.0.0.1"
@@ -82,7 +86,7 @@ class ServerConfig:
             v = getattr(self, name)
             if v is not None and not (1 <= v <= 65535):
                 raise ValueError(f"server.{name}: expected 1..65535, got {v!r}")
-        if self.host not in ("127.0.0.1", "localhost", "::1") and not self.allow_remote_control:
+        if self.host not in LOOPBACK_HOSTS and not self.allow_remote_control:
             raise ValueError(
                 f"server.host: {self.host!r} exposes the control UI beyond this computer; set "
                 "server.allow_remote_control = true to do so on purpose (observers: use observe_host)"

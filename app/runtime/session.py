@@ -43,6 +43,7 @@ from typing import Any
 import numpy as np
 
 from app.report import summary_stats
+from app.runtime.config import LOOPBACK_HOSTS
 from app.runtime.state import Params, SharedState
 from app.ui import workflow
 from app.ui.guidance import GuidanceConfig, GuidanceInput, GuidanceState
@@ -262,7 +263,7 @@ class Session:
     def _start_viewers(self) -> None:
         from app.ui.security import Guard, new_token
 
-        if self.options.host not in ("127.0.0.1", "localhost", "::1"):
+        if self.options.host not in LOOPBACK_HOSTS:
             log.warning("the control UI binds to %s: anyone who can reach it can steer", self.options.host)
         self.token = new_token()
         demo = self.device_sim is not None
