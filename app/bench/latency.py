@@ -74,14 +74,20 @@ def _instrument(session: Any, log: dict) -> list:
 
     session.tracker.process_frame = process_frame
 
-    step, depth = steering.step, steering.tip_depth_indexed
+    def stamped(fn, start: str, end: str):
+        """`fn`, writing the monotonic times of its call and of its return into the latest frame's record."""
 
-    def timed_step(*a, **kw):
-        rec = frames[-1] if frames else {}
-        rec["t_steer0"] = time.monotonic()
-        out = step(*a, **kw)
-        rec["t_steer1"] = time.monotonic()
-        return out
+        def timed(*a, **kw):
+            rec = frames[-1] if frames else {}
+            rec[start] = time.monotonic()
+            out = fn(*a, **kw)
+            rec[end] = time.monotonic()
+            return out
+
+        return timed
+
+    step, depth = steering.step, steering.tip_depth_indexed
+    timed_step = stamped(step, "t_steer0", "t_steer1")
 
     def timed_depth(*a, **kw):
         t0 = time.perf_counter()
@@ -96,13 +102,7 @@ def _instrument(session: Any, log: dict) -> list:
 
     link = session.link
     apply, send_target = link.apply, link.send_target
-
-    def timed_apply(*a, **kw):
-        rec = frames[-1] if frames else {}
-        rec["t_link0"] = time.monotonic()
-        out = apply(*a, **kw)
-        rec["t_link1"] = time.monotonic()
-        return out
+    timed_apply = stamped(apply, "t_link0", "t_link1")
 
     def timed_send_target(*a, **kw):
         out = send_target(*a, **kw)
