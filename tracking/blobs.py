@@ -391,6 +391,14 @@ class FrameStats:
     origin: tuple = (0.0, 0.0)
     scale: tuple = (1.0, 1.0)
 
+    @property
+    def candidate_level(self) -> float:
+        """The gray level candidates start at (mode "auto"): background + seed_level, raised by the background's
+        span where that is flat enough for one level (as `_candidates` does); where the background map is used,
+        this is the level at the median background (the map moves it up and down with the background)."""
+        flat = self.background_span <= 0.25 * self.seed_level
+        return float(min(self.background + self.seed_level + (self.background_span if flat else 0.0), 255.0))
+
     def slope_at(self, uv_px: np.ndarray) -> np.ndarray:
         """(N, 2) the fitted background's gradient (d/du, d/dv) at image points (N, 2), gray levels per px: a
         precise tilt for a local background (from thousands of grid points, not one window's noisy sides)."""
@@ -1703,3 +1711,185 @@ def detect_blobs_in_windows(
         search_px=search_px,
         noise_sigmas=None if noise_sigma is None else (float(noise_sigma),),
     )[0]
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# The camera check: the cut each blob was taken at, and a detector proposed from one frame
+
+
+def cut_levels(blobs: Blobs, config: BlobConfig) -> np.ndarray:
+    """(K,) the gray level each blob's region was cut at: the fixed `threshold` (mode "fixed"), or its local
+    background + cut_fraction * (peak - background) (mode "auto": one level per blob)."""
+    if config.threshold_mode == "fixed":
+        return np.full(len(blobs), float(config.threshold))
+    bg, peak = np.asarray(blobs.background, float), np.asarray(blobs.peak, float)
+    return bg + float(config.cut_fraction) * (peak - bg)
+
+
+# Margins of `tune_from_frame`: areas may be this factor smaller or larger than the frame's blobs (a marker
+# 1.6x farther or nearer), and shape limits stay this far outside the frame's blobs' measures.
+TUNE_AREA_FACTOR = 2.5
+TUNE_SHAPE_MARGIN = 0.05
+# In mode "fixed", the proposed threshold: this fraction of the dimmest blob's height above its background (but
+# never below the frame's candidate level over its brightest background).
+TUNE_FIXED_FRACTION = 0.4
+TUNE_MATCH_PX = 1.5  # a blob found again within this of where it was is the same blob
+
+
+@dataclass(frozen=True)
+class TuneReport:
+    """What `tune_from_frame` did.
+
+    Attributes:
+        changes: (field, old value, new value) of every BlobConfig field it changed.
+        blobs: per image, how many blobs of the frame the proposal was fitted to.
+        notes: anything the user should know (a blob the proposal still misses, a threshold held up by the noise).
+    """
+
+    changes: tuple[tuple[str, object, object], ...]
+    blobs: tuple[int, ...]
+    notes: tuple[str, ...] = ()
+
+    def text(self) -> str:
+        """One line: what changed (or that nothing did), then the notes."""
+        if self.changes:
+            parts = [f"{name} {_short(old)} -> {_short(new)}" for name, old, new in self.changes]
+            head = "changed " + ", ".join(parts)
+        else:
+            head = "no change"
+        out = f"from {'/'.join(str(n) for n in self.blobs)} blobs: {head}"
+        return out + "".join(f"; {n}" for n in self.notes)
+
+
+def _short(value: object) -> str:
+    return f"{value:.3g}" if isinstance(value, float) else str(value)
+
+
+def _near(a: np.ndarray, b: np.ndarray, tol: float) -> np.ndarray:
+    """(len(a),) bool: each point of a has a point of b within tol px."""
+    if len(a) == 0:
+        return np.zeros(0, bool)
+    if len(b) == 0:
+        return np.zeros(len(a), bool)
+    return np.linalg.norm(a[:, None, :] - b[None, :, :], axis=2).min(axis=1) <= tol
+
+
+def tune_from_frame(
+    images: tuple[np.ndarray, ...], config: BlobConfig = BlobConfig()
+) -> tuple[BlobConfig, TuneReport]:
+    """A detector configuration fitted to one frame (the camera check's "Auto-tune"), and what changed.
+
+    The frame's blobs are those the detector finds with `config` in mode "auto" (each region cut at its own
+    height, so the shape tests see every spot as it is; in mode "fixed", blobs only the fixed cut accepts are
+    named in a note, not kept). From them:
+    - mode "fixed" only: `threshold` = TUNE_FIXED_FRACTION of the dimmest blob's height above its background,
+      but never below the frame's candidate level (background, its span and seed_level: the noise margin);
+    - area limits: the blobs' areas at the proposed cut, divided and multiplied by TUNE_AREA_FACTOR;
+    - shape limits (inertia, circularity, fill): loosened only where a blob lies within TUNE_SHAPE_MARGIN of
+      them (never tightened: the shape tests are set for every marker appearance, not this frame's).
+    The proposal is then checked on the frame: every blob is found again (else the limits are widened, at most
+    twice, and a note says what is still missed) and no new blob appears (else the shape margins shrink).
+
+    Args:
+        images: (H, W) uint8 images of one size (a stereo pair, or one image).
+        config: the detector settings to start from (its threshold mode is kept).
+    Returns:
+        (the proposed BlobConfig, TuneReport). With no blob in the frame, `config` unchanged and a note.
+    """
+    images = tuple(images)
+    auto = replace(config, threshold_mode="auto")
+    ref = detect_frames(images, auto)
+    spots = [b.centroids_px for b in ref]
+    counts = tuple(len(s) for s in spots)
+    notes: list[str] = []
+    if config.threshold_mode == "fixed":
+        cur = detect_frames(images, config)
+        only = sum(
+            int((~_near(c.centroids_px, s, TUNE_MATCH_PX)).sum()) for c, s in zip(cur, spots, strict=True)
+        )
+        if only:
+            notes.append(
+                f"{only} blob(s) the fixed cut accepts fail the shape tests at their own half height (glare?): "
+                "not kept"
+            )
+    if sum(counts) == 0:
+        return config, TuneReport((), counts, (*notes, "no blob in the frame: nothing to tune from"))
+    proposal = config
+    if config.threshold_mode == "fixed":
+        stats = [frame_stats(img, config)[0] for img in images]
+        floor = max(st.background + st.background_span + st.seed_level for st in stats)
+        bg = np.concatenate([b.background for b in ref])
+        peak = np.concatenate([b.peak for b in ref])
+        level = float(np.min(bg + TUNE_FIXED_FRACTION * (peak - bg)))
+        threshold = int(min(max(math.ceil(level), math.ceil(floor)), 255))
+        if level < floor:
+            notes.append(
+                f"the dimmest blob's {TUNE_FIXED_FRACTION:.0%} level ({level:.0f}) is below the noise margin "
+                f"({floor:.0f}): threshold held at {threshold}; mode auto cuts every blob at its own height"
+            )
+        proposal = replace(proposal, threshold=threshold)
+    # The blobs' measures at the proposed cut, every limit open.
+    probe = replace(
+        proposal,
+        min_area_px=1.0,
+        max_area_px=max(config.max_area_px, 1e6),
+        min_inertia_ratio=0.0,
+        min_circularity=0.0,
+        max_circularity=1e3,
+        min_fill=0.0,
+    )
+    measured = detect_frames(images, probe)
+    rows = []
+    for s, b in zip(spots, measured, strict=True):
+        if len(s) and len(b):
+            d = np.linalg.norm(s[:, None, :] - b.centroids_px[None, :, :], axis=2)
+            j = d.argmin(axis=1)
+            ok = d[np.arange(len(s)), j] <= TUNE_MATCH_PX
+            rows.append(
+                np.stack([b.area_px[j[ok]], b.inertia_ratio[j[ok]], b.circularity[j[ok]], b.fill[j[ok]]], 1)
+            )
+    m = np.concatenate(rows) if rows else np.zeros((0, 4))
+    if len(m) < sum(counts):
+        notes.append(f"{sum(counts) - len(m)} blob(s) have no region at the proposed cut")
+    if len(m) == 0:
+        return config, TuneReport((), counts, tuple(notes))
+    area, inertia, circ, fill = m.T
+    best = None
+    for widen in (1.0, 2.0, 4.0):
+        for margin in (TUNE_SHAPE_MARGIN, 0.02, 0.0):
+            cand = replace(
+                proposal,
+                min_area_px=float(max(1.0, math.floor(area.min() / (TUNE_AREA_FACTOR * widen)))),
+                max_area_px=float(math.ceil(area.max() * TUNE_AREA_FACTOR * widen)),
+                min_inertia_ratio=float(
+                    min(config.min_inertia_ratio, max(inertia.min() - margin * widen, 0.0))
+                ),
+                min_circularity=float(min(config.min_circularity, max(circ.min() - margin * widen, 0.0))),
+                max_circularity=float(max(config.max_circularity, circ.max() + margin * widen)),
+                min_fill=float(min(config.min_fill, max(fill.min() - margin * widen, 0.0))),
+            )
+            got = detect_frames(images, cand)
+            missed = sum(
+                int((~_near(s, b.centroids_px, TUNE_MATCH_PX)).sum()) for s, b in zip(spots, got, strict=True)
+            )
+            extra = sum(
+                int((~_near(b.centroids_px, s, TUNE_MATCH_PX)).sum()) for s, b in zip(spots, got, strict=True)
+            )
+            key = (missed, extra)
+            if best is None or key < best[0]:
+                best = (key, cand)
+            if extra == 0:
+                break  # a smaller shape margin only matters when something new came in
+        if best[0] == (0, 0):
+            break
+    (missed, extra), proposal = best
+    if missed:
+        notes.append(f"{missed} blob(s) of this frame are still not found with the proposal")
+    if extra:
+        notes.append(f"{extra} blob(s) not in this frame's set are found with the proposal")
+    changes = tuple(
+        (f.name, getattr(config, f.name), getattr(proposal, f.name))
+        for f in fields(BlobConfig)
+        if getattr(config, f.name) != getattr(proposal, f.name)
+    )
+    return proposal, TuneReport(changes, counts, tuple(notes))

@@ -10,7 +10,16 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from app.bench.optics import evaluate_appearance
-from tracking.blobs import REASONS, BlobConfig, Blobs, detect_blobs, detect_blobs_in_windows, frame_stats
+from tracking.blobs import (
+    REASONS,
+    BlobConfig,
+    Blobs,
+    cut_levels,
+    detect_blobs,
+    detect_blobs_in_windows,
+    frame_stats,
+    tune_from_frame,
+)
 from tracking.calibration import simulated_calibration
 from tracking.sim.camera import (
     MARKER_APPEARANCES,
@@ -411,3 +420,87 @@ def test_noise_and_background_measured_from_the_frame():
 def test_new_config_rules(kwargs, match):
     with pytest.raises(ValueError, match=match):
         BlobConfig(**kwargs)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# the camera check's auto-tune (tune_from_frame) and the cut levels it shows
+
+
+def _pair_with_truth(name, seed):
+    rng = np.random.default_rng(seed)
+    centres, radii = marker_scene(20, rng=rng, radius_mm=(3.0, 4.0, 5.0)[seed % 3])
+    return render_stereo_info(
+        simulated_calibration(), centres, radii, rng=rng, config=with_nuisances(MARKER_APPEARANCES[name])
+    )
+
+
+def _found_and_spurious(pair, config):
+    found = total = spurious = 0
+    for img, truth in ((pair.left, pair.truth_left), (pair.right, pair.truth_right)):
+        b = detect_blobs(img, config)
+        ok = truth.drawn & ~truth.cut
+        total += int(ok.sum())
+        found += int(np.sum(_match(b.centroids_px, truth.uv_px[ok]) < 0.5))
+        if len(b):
+            spurious += int(np.sum(_match(truth.uv_px[truth.drawn], b.centroids_px) > 3.0))
+    return found, total, spurious
+
+
+@pytest.mark.parametrize("name", ["saturated", "soft", "defocus"])
+@pytest.mark.parametrize("mode", ["auto", "fixed"])
+def test_auto_tune_keeps_every_marker_and_admits_nothing_else(name, mode):
+    pair = _pair_with_truth(name, 1)
+    start = BlobConfig(threshold_mode=mode)
+    tuned, report = tune_from_frame((pair.left, pair.right), start)
+    found, total, spurious = _found_and_spurious(pair, tuned)
+    assert (found, spurious) == (total, 0), (name, mode, report.text())
+    assert tuned.threshold_mode == mode
+    # area limits now follow this frame's markers (with margin), and the report names every change
+    assert tuned.min_area_px > start.min_area_px and tuned.max_area_px < start.max_area_px
+    changed = {f for f, _, _ in report.changes}
+    assert {"min_area_px", "max_area_px"} <= changed
+    assert all(getattr(start, f) == old and getattr(tuned, f) == new for f, old, new in report.changes)
+    assert ("threshold" in changed) == (mode == "fixed")  # a fixed threshold only in fixed mode
+    # shape limits are never tightened
+    assert tuned.min_circularity <= start.min_circularity and tuned.min_fill <= start.min_fill
+    assert tuned.min_inertia_ratio <= start.min_inertia_ratio
+    # tuned from one frame, its area limits hold on another frame of the same appearance (markers 1 mm larger);
+    # in mode auto everything holds (a fixed cut set at this frame's dimmest marker may miss a dimmer one)
+    other = _pair_with_truth(name, 2)
+    found, total, spurious = _found_and_spurious(other, tuned)
+    if mode == "auto":
+        assert (found, spurious) == (total, 0), (name, found, total, spurious)
+    else:
+        assert spurious == 0
+
+
+def test_auto_tune_repairs_a_fixed_threshold_tuned_to_another_camera():
+    # the new user: soft markers peaking 100-250 with the fixed cut at 200 finds a few; auto-tune finds all
+    pair = _pair_with_truth("soft", 0)
+    start = BlobConfig(threshold_mode="fixed", threshold=200)
+    before, total, _ = _found_and_spurious(pair, start)
+    assert before < total / 2, "precondition: the fixed cut misses most soft markers"
+    tuned, report = tune_from_frame((pair.left, pair.right), start)
+    assert tuned.threshold < 100 and any(f == "threshold" for f, _, _ in report.changes)
+    found, total, spurious = _found_and_spurious(pair, tuned)
+    assert (found, spurious) == (total, 0), report.text()
+    assert "threshold 200 -> " in report.text()
+
+
+def test_auto_tune_of_an_empty_frame_changes_nothing():
+    img = np.full((240, 320), 12, np.uint8)
+    tuned, report = tune_from_frame((img, img))
+    assert tuned == BlobConfig() and report.changes == () and "no blob" in report.text()
+
+
+def test_cut_levels_and_candidate_level():
+    img = np.full((200, 400), 12, np.uint8)
+    _draw_disc_like(img, RenderConfig(appearance="soft", rim_falloff=0.0), 100.3, 100.6, 10.0, 95.0)
+    _draw_disc_like(img, MARKER_APPEARANCES["saturated"], 300.7, 100.2, 10.0, 255.0)
+    b = detect_blobs(img)
+    cuts = cut_levels(b, BlobConfig())
+    np.testing.assert_allclose(cuts, b.background + 0.5 * (b.peak - b.background))
+    assert sorted(np.round(cuts, -1)) == [50.0, 130.0]  # half of 12..95 and of 12..255: one cut per blob
+    assert (cut_levels(b, BlobConfig(threshold_mode="fixed", threshold=77)) == 77.0).all()
+    stats, _ = frame_stats(img)
+    assert stats.candidate_level == pytest.approx(stats.background + stats.seed_level, abs=1.0)
