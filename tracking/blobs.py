@@ -1730,9 +1730,9 @@ def cut_levels(blobs: Blobs, config: BlobConfig) -> np.ndarray:
 # 1.6x farther or nearer), and shape limits stay this far outside the frame's blobs' measures.
 TUNE_AREA_FACTOR = 2.5
 TUNE_SHAPE_MARGIN = 0.05
-# In mode "fixed", the proposed threshold: this fraction of the dimmest blob's height above its background (but
-# never below the frame's candidate level over its brightest background).
-TUNE_FIXED_FRACTION = 0.4
+# In mode "fixed", how many threshold levels `tune_from_frame` tries (see `_fixed_threshold`).
+TUNE_THRESHOLD_STEPS = 16
+TUNE_THRESHOLD_CHECKS = 8  # ... and checks with the full refinement, at most
 TUNE_MATCH_PX = 1.5  # a blob found again within this of where it was is the same blob
 
 
@@ -1774,6 +1774,83 @@ def _near(a: np.ndarray, b: np.ndarray, tol: float) -> np.ndarray:
     return np.linalg.norm(a[:, None, :] - b[None, :, :], axis=2).min(axis=1) <= tol
 
 
+def _open_limits(config: BlobConfig) -> BlobConfig:
+    """`config` with every area and shape limit open (to measure regions, not to judge them)."""
+    return replace(
+        config,
+        min_area_px=1.0,
+        max_area_px=max(config.max_area_px, 1e6),
+        min_inertia_ratio=0.0,
+        min_circularity=0.0,
+        max_circularity=1e3,
+        min_fill=0.0,
+    )
+
+
+def _own_regions(image: np.ndarray, spots: np.ndarray, level: int) -> int:
+    """How many of `spots` (N, 2) lie in a region of pixels >= level of their own (8-connected, no other spot in
+    it) centred within TUNE_MATCH_PX of them: the cheap test of a fixed cut (no refinement)."""
+    if len(spots) == 0:
+        return 0
+    n, labels, _, centres = cv2.connectedComponentsWithStats(
+        cv2.compare(image, level, cv2.CMP_GE), connectivity=8
+    )
+    h, w = image.shape
+    uv = np.rint(spots).astype(np.int64)
+    lab = labels[np.clip(uv[:, 1], 0, h - 1), np.clip(uv[:, 0], 0, w - 1)]
+    alone = np.bincount(lab, minlength=n)[lab] == 1
+    close = np.linalg.norm(centres[lab] - spots, axis=1) <= TUNE_MATCH_PX
+    return int(np.sum((lab > 0) & alone & close))
+
+
+def _fixed_threshold(
+    images: tuple[np.ndarray, ...], config: BlobConfig, ref: tuple[Blobs, ...], spots: list, notes: list
+) -> int:
+    """The fixed threshold of `tune_from_frame`: of TUNE_THRESHOLD_STEPS levels from the frame's candidate level
+    (its brightest background + span + seed level: the noise margin) up to 90 % of the dimmest blob's height,
+    those that give the most blobs a region of their own (a low cut merges the soft shoulders of neighbours, a
+    high one misses dim blobs), the middle of the longest run of them first (the most head room either way);
+    the first of those (at most TUNE_THRESHOLD_CHECKS) with which the refinement finds every blob again."""
+    stats = [frame_stats(img, config)[0] for img in images]
+    floor = int(min(math.ceil(max(st.background + st.background_span + st.seed_level for st in stats)), 255))
+    bg = np.concatenate([b.background for b in ref])
+    peak = np.concatenate([b.peak for b in ref])
+    top = int(math.floor(float(np.min(bg + 0.9 * (peak - bg)))))
+    if top <= floor:
+        notes.append(
+            f"the dimmest blob's 90% level ({top}) is not above the noise margin ({floor}): threshold held at "
+            f"{floor}; mode auto cuts every blob at its own height"
+        )
+        return floor
+    levels = np.unique(np.rint(np.linspace(floor, top, TUNE_THRESHOLD_STEPS)).astype(int))
+    score = [
+        sum(_own_regions(img, s, int(lv)) for img, s in zip(images, spots, strict=True)) for lv in levels
+    ]
+    best = max(score)
+    runs: list[list[int]] = []
+    for k, sc in enumerate(score):
+        if sc == best:
+            if runs and runs[-1][-1] == k - 1:
+                runs[-1].append(k)
+            else:
+                runs.append([k])
+    run = max(runs, key=len)
+    mid = run[len(run) // 2]
+    # The region test is a cheap stand-in for the refinement (which also weighs neighbours' light): the best
+    # levels, the run's middle first, are checked with it, and the first that keeps every blob is taken.
+    order = sorted(range(len(levels)), key=lambda k: (-score[k], abs(k - mid)))[:TUNE_THRESHOLD_CHECKS]
+    open_cfg = _open_limits(config)
+    kept = []
+    for k in order:
+        got = detect_frames(images, replace(open_cfg, threshold=int(levels[k])))
+        kept.append(
+            sum(int(_near(s, b.centroids_px, TUNE_MATCH_PX).sum()) for s, b in zip(spots, got, strict=True))
+        )
+        if kept[-1] == sum(len(s) for s in spots):
+            break
+    return int(levels[order[int(np.argmax(kept))]])
+
+
 def tune_from_frame(
     images: tuple[np.ndarray, ...], config: BlobConfig = BlobConfig()
 ) -> tuple[BlobConfig, TuneReport]:
@@ -1782,8 +1859,8 @@ def tune_from_frame(
     The frame's blobs are those the detector finds with `config` in mode "auto" (each region cut at its own
     height, so the shape tests see every spot as it is; in mode "fixed", blobs only the fixed cut accepts are
     named in a note, not kept). From them:
-    - mode "fixed" only: `threshold` = TUNE_FIXED_FRACTION of the dimmest blob's height above its background,
-      but never below the frame's candidate level (background, its span and seed_level: the noise margin);
+    - mode "fixed" only: `threshold`: of the levels between the frame's noise margin and 90 % of the dimmest
+      blob's height, one in the middle of those that give the most blobs a region of their own (`_fixed_threshold`);
     - area limits: the blobs' areas at the proposed cut, divided and multiplied by TUNE_AREA_FACTOR;
     - shape limits (inertia, circularity, fill): loosened only where a blob lies within TUNE_SHAPE_MARGIN of
       them (never tightened: the shape tests are set for every marker appearance, not this frame's).
@@ -1816,28 +1893,8 @@ def tune_from_frame(
         return config, TuneReport((), counts, (*notes, "no blob in the frame: nothing to tune from"))
     proposal = config
     if config.threshold_mode == "fixed":
-        stats = [frame_stats(img, config)[0] for img in images]
-        floor = max(st.background + st.background_span + st.seed_level for st in stats)
-        bg = np.concatenate([b.background for b in ref])
-        peak = np.concatenate([b.peak for b in ref])
-        level = float(np.min(bg + TUNE_FIXED_FRACTION * (peak - bg)))
-        threshold = int(min(max(math.ceil(level), math.ceil(floor)), 255))
-        if level < floor:
-            notes.append(
-                f"the dimmest blob's {TUNE_FIXED_FRACTION:.0%} level ({level:.0f}) is below the noise margin "
-                f"({floor:.0f}): threshold held at {threshold}; mode auto cuts every blob at its own height"
-            )
-        proposal = replace(proposal, threshold=threshold)
-    # The blobs' measures at the proposed cut, every limit open.
-    probe = replace(
-        proposal,
-        min_area_px=1.0,
-        max_area_px=max(config.max_area_px, 1e6),
-        min_inertia_ratio=0.0,
-        min_circularity=0.0,
-        max_circularity=1e3,
-        min_fill=0.0,
-    )
+        proposal = replace(proposal, threshold=_fixed_threshold(images, config, ref, spots, notes))
+    probe = _open_limits(proposal)  # the blobs' measures at the proposed cut
     measured = detect_frames(images, probe)
     rows = []
     for s, b in zip(spots, measured, strict=True):

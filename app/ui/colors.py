@@ -20,6 +20,24 @@ NEEDLE_ON_MRI: RGB = (255, 150, 30)  # the needle drawn on the MRI slices (brigh
 CAMERA: RGB = (60, 60, 60)  # camera frusta
 UNMATCHED_BLOB: RGB = (255, 80, 80)  # blob found in one image but not matched in stereo
 
+# The camera check: regions the blob detector rejected, one colour per reason (tracking.blobs.REASONS) ...
+REJECTED: dict[str, RGB] = {
+    "small": (90, 160, 255),  # hot pixels, noise specks
+    "large": (255, 0, 255),  # glare
+    "faint": (0, 255, 255),
+    "inertia": (255, 150, 0),  # streaks, merged pairs
+    "circularity": (255, 235, 0),
+    "fill": (170, 100, 255),
+    "border": (0, 110, 255),
+    "no region": (200, 200, 200),
+}
+# ... and the grey-level histogram beside the images.
+HIST_LEFT: RGB = (120, 200, 255)  # the left image's histogram
+HIST_RIGHT: RGB = (255, 170, 90)  # the right image's
+HIST_BACKGROUND: RGB = (230, 230, 230)  # the background level (and the noise band about it, shaded)
+HIST_SEED: RGB = (0, 220, 200)  # where candidates start (background + seed level)
+HIST_THRESHOLD: RGB = (255, 60, 60)  # the cut: the fixed threshold, or each blob's own cut (mode auto)
+
 LEGEND: tuple[tuple[RGB, str], ...] = (
     (SURFACE, "live skin surface (TPS-warped)"),
     (LABELLED, "marker, labelled"),

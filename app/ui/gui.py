@@ -45,6 +45,7 @@ class GuiElements:
     mri_views: viser.GuiImageHandle | None = None
     image_left: viser.GuiImageHandle | None = None
     image_right: viser.GuiImageHandle | None = None
+    histogram: viser.GuiImageHandle | None = None
     images_folder: Any = None
     engineering_form: Any = None
     # clinical
@@ -65,10 +66,13 @@ class GuiElements:
     show_slices: viser.GuiCheckboxHandle | None = None
     engineering: viser.GuiCheckboxHandle | None = None
     # engineering (in the form)
+    threshold_mode: viser.GuiDropdownHandle | None = None
     threshold: viser.GuiSliderHandle | None = None
     area: viser.GuiMultiSliderHandle | None = None
     circularity: viser.GuiMultiSliderHandle | None = None
     fill: viser.GuiSliderHandle | None = None
+    inertia: viser.GuiSliderHandle | None = None
+    autotune: viser.GuiButtonHandle | None = None
     registration: viser.GuiDropdownHandle | None = None
     tps_smoothing: viser.GuiSliderHandle | None = None
     steering: viser.GuiCheckboxHandle | None = None
@@ -88,6 +92,7 @@ class GuiElements:
         "mri_views",
         "image_left",
         "image_right",
+        "histogram",
         "images_folder",
         "engineering_form",
         "syncing",
@@ -104,10 +109,12 @@ class GuiElements:
 
     def engineering_inputs(self) -> list[Any]:
         names = (
+            "threshold_mode",
             "threshold",
             "area",
             "circularity",
             "fill",
+            "inertia",
             "registration",
             "tps_smoothing",
             "steering",
@@ -174,6 +181,7 @@ def build_controls(
             the needle speed stand in for the device's button and the hand; Replay), or None (hardware).
     """
     from app.runtime.state import REGISTRATION_MODES
+    from tracking.blobs import THRESHOLD_MODES
 
     p = state.params()
     b = p.blobs
@@ -236,7 +244,13 @@ def build_controls(
     )
     els.engineering_form = gui.add_form("Engineering (applied on Apply)", order=501, visible=False)
     with els.engineering_form:
-        els.threshold = gui.add_slider("Blob threshold (grey level)", 0, 255, 1, int(b.threshold))
+        els.threshold_mode = gui.add_dropdown(
+            "Blob threshold mode",
+            THRESHOLD_MODES,
+            initial_value=b.threshold_mode,
+            hint="auto: each blob cut at its own height above the local background; fixed: at the grey level below",
+        )
+        els.threshold = gui.add_slider("Blob threshold (grey level, mode fixed)", 0, 255, 1, int(b.threshold))
         amax = max(AREA_SLIDER_MAX_PX, float(b.max_area_px))
         els.area = gui.add_multi_slider(
             "Blob area (px²)", 0.0, amax, 1.0, (float(b.min_area_px), float(min(b.max_area_px, amax)))
@@ -246,6 +260,13 @@ def build_controls(
             "Circularity (1 = disc)", 0.0, cmax, 0.01, (float(b.min_circularity), float(b.max_circularity))
         )
         els.fill = gui.add_slider("Fill (fraction of the disc)", 0.0, 1.0, 0.01, float(b.min_fill))
+        els.inertia = gui.add_slider(
+            "Inertia ratio (min; 1 = disc)", 0.0, 1.0, 0.01, float(b.min_inertia_ratio)
+        )
+        els.autotune = gui.add_button(
+            "Auto-tune detector (from this frame)",
+            hint="proposes the blob settings from the current camera images (staged: Apply to use)",
+        )
         els.registration = gui.add_dropdown(
             "Registration (model)",
             tuple(REGISTRATION_MODES),
@@ -269,13 +290,22 @@ def build_controls(
         els.discard = gui.add_button("Discard changes")
         els.resegment = gui.add_button("Re-segment MRI", hint="asks for a second click")
     els.show_images = gui.add_checkbox(
-        "Show camera images (on/off)", False, order=501.5, visible=False, hint="sent only while shown"
+        "Show camera check (on/off)",
+        False,
+        order=501.5,
+        visible=False,
+        hint="both camera images with the detected and rejected blobs, and the histogram; sent only while shown",
     )
-    els.images_folder = gui.add_folder("Camera images", order=502, visible=False)
+    els.images_folder = gui.add_folder("Camera check", order=502, visible=False)
     with els.images_folder:
         blank = np.zeros((180, IMAGE_WIDTH_PX, 3), np.uint8)
-        els.image_left = gui.add_image(blank, label="left", format="jpeg", jpeg_quality=70)
-        els.image_right = gui.add_image(blank, label="right", format="jpeg", jpeg_quality=70)
+        els.image_left = gui.add_image(blank, label="left", format="jpeg", jpeg_quality=80)
+        els.image_right = gui.add_image(blank, label="right", format="jpeg", jpeg_quality=80)
+        els.histogram = gui.add_image(
+            np.zeros((HIST_HEIGHT_PX, IMAGE_WIDTH_PX, 3), np.uint8),
+            label="grey levels (log count)",
+            format="png",
+        )
     _wire(els, state, on_view=on_view, on_mri_placement=on_mri_placement)
     return els
 
@@ -445,6 +475,28 @@ def _wire(
         sync_from_params(els, state.params())
         report("Changes discarded")
 
+    @els.autotune.on_click
+    def _(event: Any) -> None:
+        # Runs on viser's thread pool (a full detection of the pair, tens of ms), never in the tracking thread.
+        if not allowed(event):
+            return
+        images = state.snapshot().images
+        if images is None:
+            report("**Auto-tune:** no camera images yet")
+            return
+        try:
+            base = staged_params(els, state.params())["blobs"]
+        except (ValueError, TypeError) as exc:
+            report(f"**Auto-tune:** {exc}")
+            return
+        from tracking.blobs import tune_from_frame
+
+        proposal, tuned = tune_from_frame(tuple(images), base)
+        clipped = stage_blobs(els, proposal)
+        state.log_event(_source(event), "autotune", changes=[c[0] for c in tuned.changes])
+        extra = f" (outside the controls' range, clipped: {', '.join(clipped)})" if clipped else ""
+        report(f"**Auto-tune** (staged, press Apply to use): {tuned.text()}{extra}")
+
     @els.resegment.on_click
     def _(event: Any) -> None:
         if not allowed(event):
@@ -493,12 +545,14 @@ def staged_params(els: GuiElements, params: Any) -> dict[str, Any]:
         )
     blobs = dataclasses.replace(
         params.blobs,
+        threshold_mode=els.threshold_mode.value,
         threshold=int(round(els.threshold.value)),
         min_area_px=float(lo_a),
         max_area_px=float(hi_a),
         min_circularity=float(lo_c),
         max_circularity=float(hi_c),
         min_fill=float(els.fill.value),
+        min_inertia_ratio=float(els.inertia.value),
     )
     return {
         "blobs": blobs,
@@ -525,10 +579,12 @@ def sync_from_params(els: GuiElements, params: Any) -> None:
 def _sync(els: GuiElements, params: Any) -> None:
     b = params.blobs
     pairs = (
+        (els.threshold_mode, b.threshold_mode),
         (els.threshold, int(b.threshold)),
         (els.area, (float(b.min_area_px), float(b.max_area_px))),
         (els.circularity, (float(b.min_circularity), float(b.max_circularity))),
         (els.fill, float(b.min_fill)),
+        (els.inertia, float(b.min_inertia_ratio)),
         (els.registration, params.registration),
         (els.tps_smoothing, float(params.tps_smoothing)),
         (els.steering, bool(params.steering_enabled)),
@@ -547,6 +603,40 @@ def _sync(els: GuiElements, params: Any) -> None:
     shown = params.lesion or els.lesion.options[0]  # "" = the model's first lesion
     if shown in els.lesion.options and els.lesion.value != shown:
         els.lesion.value = shown
+
+
+def stage_blobs(els: GuiElements, blobs: Any) -> list[str]:
+    """Put a BlobConfig's settings into the engineering form (staged until Apply), lower limits rounded down and
+    upper ones up to the controls' steps (never tighter than proposed). Returns the names of the settings that
+    lay outside a control's range (clipped to it)."""
+    clipped: list[str] = []
+
+    def fit(handle: Any, value: float, name: str, *, up: bool) -> float:
+        step = float(handle.step)
+        q = (math.ceil if up else math.floor)(round(value / step, 9)) * step
+        q = round(q, 6)
+        lo, hi = float(handle.min), float(handle.max)
+        if not lo <= q <= hi:
+            clipped.append(name)
+        return min(max(q, lo), hi)
+
+    els.syncing = True
+    try:
+        els.threshold_mode.value = blobs.threshold_mode
+        els.threshold.value = int(fit(els.threshold, float(blobs.threshold), "threshold", up=False))
+        els.area.value = (
+            fit(els.area, float(blobs.min_area_px), "min_area_px", up=False),
+            fit(els.area, float(blobs.max_area_px), "max_area_px", up=True),
+        )
+        els.circularity.value = (
+            fit(els.circularity, float(blobs.min_circularity), "min_circularity", up=False),
+            fit(els.circularity, float(blobs.max_circularity), "max_circularity", up=True),
+        )
+        els.fill.value = fit(els.fill, float(blobs.min_fill), "min_fill", up=False)
+        els.inertia.value = fit(els.inertia, float(blobs.min_inertia_ratio), "min_inertia_ratio", up=False)
+    finally:
+        els.syncing = False
+    return clipped
 
 
 def refresh_model(els: GuiElements, model: Any) -> None:
@@ -701,18 +791,83 @@ def status_markdown(snapshot: Any, params: Any, *, n_model_markers: int) -> str:
 # ------------------------------------------------------------------------------------------------- images
 
 
+_FONT = cv2.FONT_HERSHEY_SIMPLEX
+_FONT_SCALE = 0.35
+_LINE_PX = 12  # text line height at _FONT_SCALE
+_TEXT: colors.RGB = (235, 235, 235)
+
+
+def ring_radius(radius_px: float, area_px: float, scale: float) -> int:
+    """The radius (output px) a region is circled at in `blob_image`: its enclosing radius (or the disc of its
+    area) scaled, plus 3 px so the ring sits outside the spot."""
+    r = radius_px if math.isfinite(radius_px) and radius_px > 0 else math.sqrt(max(area_px, 1.0) / math.pi)
+    if not math.isfinite(r):
+        r = 1.0
+    return int(round(r * scale)) + 3
+
+
+def _cuts(blobs: Any, config: Any) -> np.ndarray:
+    """Every blob's cut level (tracking.blobs.cut_levels) of one Blobs or a sequence of them (None skipped)."""
+    from tracking.blobs import cut_levels
+
+    many = blobs if isinstance(blobs, (tuple, list)) else (blobs,)
+    levels = [cut_levels(b, config) for b in many if b is not None and len(b)]
+    out = np.concatenate(levels) if levels else np.zeros(0)
+    return out[np.isfinite(out)]
+
+
+def cut_text(blobs: Any, config: Any, *, short: bool = False) -> str:
+    """The cut the detector used, in words: "cut: fixed 200" or "cut: auto 50% of each peak: 56-130" (the range
+    of the blobs' own cuts; `blobs`: a Blobs or a sequence of them); short: "cut 200", "cuts 56-130 (50%)"."""
+    if config.threshold_mode == "fixed":
+        return f"cut {int(config.threshold)}" if short else f"cut: fixed {int(config.threshold)}"
+    levels = _cuts(blobs, config)
+    span = f"{levels.min():.0f}-{levels.max():.0f}" if len(levels) else "none"
+    if short:
+        return f"cuts {span} ({config.cut_fraction:.0%})"
+    return f"cut: auto {config.cut_fraction:.0%} of each peak: {span}"
+
+
+def _legend_band(items: list[tuple[str, colors.RGB]], width: int) -> np.ndarray:
+    """Coloured text items laid out in rows (wrapping at `width`) on a dark band: (h, width, 3) uint8 RGB."""
+    rows: list[list[tuple[str, colors.RGB, int]]] = [[]]
+    x = 4
+    for text, col in items:
+        (tw, _), _ = cv2.getTextSize(text, _FONT, _FONT_SCALE, 1)
+        if rows[-1] and x + tw > width - 4:
+            rows.append([])
+            x = 4
+        rows[-1].append((text, col, x))
+        x += tw + 10
+    band = np.full((len(rows) * _LINE_PX + 4, width, 3), 25, np.uint8)
+    for r, row in enumerate(rows):
+        for text, col, x0 in row:
+            cv2.putText(band, text, (x0, (r + 1) * _LINE_PX), _FONT, _FONT_SCALE, col, 1, cv2.LINE_AA)
+    return band
+
+
 def blob_image(
-    image: np.ndarray, blobs: Any, matched: np.ndarray | None, *, width: int = IMAGE_WIDTH_PX
+    image: np.ndarray,
+    blobs: Any,
+    matched: np.ndarray | None,
+    *,
+    width: int = IMAGE_WIDTH_PX,
+    config: Any = None,
 ) -> np.ndarray:
-    """A downscaled RGB copy of a camera image with its detected blobs circled.
+    """A downscaled RGB copy of a camera image with its detected blobs circled and, for the camera check, the
+    regions the detector rejected circled in a colour per reason, with a legend band below (detected and
+    matched counts, each reason's count in its colour, the cut).
 
     Args:
         image: (H, W) uint8 grey camera image.
-        blobs: tracking.blobs.Blobs detected in it (centroids_px (K, 2), area_px (K,)), or None.
+        blobs: tracking.blobs.Blobs detected in it (centroids_px (K, 2), area_px (K,), radius_px, and
+            `rejected` (drawn when not None)), or None.
         matched: (M,) indices of blobs used by a stereo match (drawn in the labelled colour; others red).
         width: output width in px (height keeps the aspect).
+        config: the tracking.blobs.BlobConfig the blobs were detected with: with it, the legend band is added
+            (its last item is the cut: the fixed threshold, or the range of each blob's own cut in mode auto).
     Returns:
-        (h, width, 3) uint8 RGB.
+        (h, width, 3) uint8 RGB; h = the scaled image's height, plus the legend band's with `config`.
     """
     img = np.asarray(image)
     if img.ndim != 2:
@@ -722,12 +877,119 @@ def blob_image(
     small = cv2.resize(img, (width, max(1, int(round(h * scale)))), interpolation=cv2.INTER_AREA)
     rgb = cv2.cvtColor(small, cv2.COLOR_GRAY2RGB)
     if blobs is None:
-        return rgb
+        return rgb if config is None else np.concatenate([rgb, _legend_band([("no blobs", _TEXT)], width)])
+    rej = getattr(blobs, "rejected", None)
+    items: list[tuple[str, colors.RGB]] = []
     used = set() if matched is None else {int(i) for i in np.asarray(matched).ravel()}
+    if rej is not None and len(rej):
+        rad = rej.radius_px
+        for c, reason, r, a in zip(rej.centroids_px, rej.reason, rad, rej.area_px, strict=True):
+            col = colors.REJECTED.get(reason, colors.REJECTED["no region"])
+            centre = (int(round(c[0] * scale)), int(round(c[1] * scale)))
+            cv2.circle(rgb, centre, ring_radius(float(r), float(a), scale), col, 1, cv2.LINE_8)
     cents = np.asarray(blobs.centroids_px, dtype=float).reshape(-1, 2)
     areas = np.asarray(blobs.area_px, dtype=float).reshape(-1)
-    for k, (c, a) in enumerate(zip(cents, areas, strict=False)):
-        rad = int(round(math.sqrt(max(a, 1.0) / math.pi) * scale)) + 3
+    radii = getattr(blobs, "radius_px", None)
+    radii = np.full(len(cents), np.nan) if radii is None else np.asarray(radii, float).reshape(-1)
+    for k, (c, a, r) in enumerate(zip(cents, areas, radii, strict=False)):
         col = colors.LABELLED if k in used else colors.UNMATCHED_BLOB
+        rad = ring_radius(float(r), float(a), scale)
         cv2.circle(rgb, (int(round(c[0] * scale)), int(round(c[1] * scale))), rad, col, 1, cv2.LINE_8)
-    return rgb
+    if config is None:
+        return rgb
+    n_used = len(used & set(range(len(cents))))
+    items.append((f"detected {len(cents)} ({n_used} matched)", colors.LABELLED))
+    if rej is not None:
+        counts = rej.counts()
+        for reason, col in colors.REJECTED.items():
+            if counts.get(reason):
+                items.append((f"{reason} {counts[reason]}", col))
+    else:
+        items.append(("rejected: not recorded", _TEXT))
+    items.append((cut_text(blobs, config), colors.HIST_THRESHOLD))
+    return np.concatenate([rgb, _legend_band(items, width)])
+
+
+HIST_HEIGHT_PX = 170
+_HIST_MARGIN = (28, 8, 22, 18)  # left, right, top, bottom: the plot area inside the image
+
+
+def histogram_x(level: float, width: int = IMAGE_WIDTH_PX) -> int:
+    """The column of `histogram_image` at which gray level `level` (0..255) is drawn."""
+    left, right = _HIST_MARGIN[0], width - 1 - _HIST_MARGIN[1]
+    return int(round(left + (right - left) * min(max(float(level), 0.0), 255.0) / 255.0))
+
+
+def histogram_image(
+    images: tuple[np.ndarray, ...],
+    stats: tuple[Any, ...],
+    blobs: tuple[Any, ...],
+    config: Any,
+    *,
+    width: int = IMAGE_WIDTH_PX,
+    height: int = HIST_HEIGHT_PX,
+) -> np.ndarray:
+    """The gray-level histograms of the camera images (log counts, one curve per image), with the background
+    level and the noise band about it (+-3 sigma, shaded), where candidates start (background + seed level),
+    and the cut: the fixed threshold as a line, or in mode auto each blob's own cut as a tick at the top.
+
+    Args:
+        images: (H, W) uint8 images (left, right).
+        stats: their tracking.blobs.FrameStats (background, noise_sigma, candidate_level).
+        blobs: their Blobs (for the auto cuts; None allowed).
+        config: the tracking.blobs.BlobConfig in use.
+    Returns:
+        (height, width, 3) uint8 RGB.
+    """
+    left, right = _HIST_MARGIN[0], width - 1 - _HIST_MARGIN[1]
+    top, bottom = _HIST_MARGIN[2], height - 1 - _HIST_MARGIN[3]
+    out = np.full((height, width, 3), 20, np.uint8)
+    cv2.rectangle(out, (left, top), (right, bottom), (70, 70, 70), 1)
+    for level in (0, 64, 128, 192, 255):
+        x = histogram_x(level, width)
+        cv2.line(out, (x, bottom), (x, bottom + 3), (150, 150, 150), 1)
+        cv2.putText(out, str(level), (x - 8, height - 4), _FONT, 0.3, (170, 170, 170), 1, cv2.LINE_AA)
+    cv2.putText(out, "log n", (1, top + 8), _FONT, 0.3, (170, 170, 170), 1, cv2.LINE_AA)
+    hists = [np.bincount(np.asarray(img).ravel(), minlength=256)[:256] for img in images]
+    peak = max((float(np.log10(1.0 + h.max())) for h in hists), default=1.0) or 1.0
+    xs = np.array([histogram_x(v, width) for v in range(256)], np.int32)
+    # background and noise bands (under the curves)
+    shade = out.copy()
+    for st in stats:
+        lo = histogram_x(st.background - 3.0 * st.noise_sigma, width)
+        hi = histogram_x(st.background + 3.0 * st.noise_sigma, width)
+        cv2.rectangle(shade, (lo, top + 1), (max(hi, lo + 1), bottom - 1), (70, 70, 70), -1)
+    out = cv2.addWeighted(shade, 0.6, out, 0.4, 0.0)
+    for hist, col in zip(hists, (colors.HIST_LEFT, colors.HIST_RIGHT), strict=False):
+        y = bottom - np.log10(1.0 + hist.astype(float)) / peak * (bottom - top - 2)
+        pts = np.stack([xs, np.round(y).astype(np.int32)], axis=1).reshape(-1, 1, 2)
+        cv2.polylines(out, [pts], False, col, 1, cv2.LINE_8)
+    for st in stats:
+        x = histogram_x(st.background, width)
+        cv2.line(out, (x, top + 1), (x, bottom - 1), colors.HIST_BACKGROUND, 1)
+        x = histogram_x(st.candidate_level, width)
+        if config.threshold_mode == "auto":
+            for y in range(top + 1, bottom, 4):  # dotted: where candidates start
+                cv2.line(out, (x, y), (x, min(y + 1, bottom - 1)), colors.HIST_SEED, 1)
+    if config.threshold_mode == "fixed":
+        x = histogram_x(config.threshold, width)
+        cv2.line(out, (x, top + 1), (x, bottom - 1), colors.HIST_THRESHOLD, 2)
+    else:
+        for level in _cuts(tuple(blobs), config):
+            x = histogram_x(level, width)
+            cv2.line(out, (x, top + 1), (x, top + 12), colors.HIST_THRESHOLD, 1)
+    # the numbers, on top
+    bg = "/".join(f"{st.background:.0f}" for st in stats)
+    sig = "/".join(f"{st.noise_sigma:.1f}" for st in stats)
+    head = [(f"bg {bg}", colors.HIST_BACKGROUND), (f"sigma {sig}", colors.HIST_BACKGROUND)]
+    if config.threshold_mode == "auto":
+        seed = "/".join(f"{st.candidate_level:.0f}" for st in stats)
+        head.append((f"seed {seed}", colors.HIST_SEED))
+    head.append((cut_text(tuple(blobs), config, short=True), colors.HIST_THRESHOLD))
+    x = 4
+    for text, col in head:
+        cv2.putText(out, text, (x, 12), _FONT, 0.32, col, 1, cv2.LINE_AA)
+        x += cv2.getTextSize(text, _FONT, 0.32, 1)[0][0] + 8
+    cv2.putText(out, "left", (right - 52, top + 12), _FONT, 0.3, colors.HIST_LEFT, 1, cv2.LINE_AA)
+    cv2.putText(out, "right", (right - 26, top + 12), _FONT, 0.3, colors.HIST_RIGHT, 1, cv2.LINE_AA)
+    return out

@@ -11,8 +11,11 @@ its main thread on every message; the tracking thread never sends anything):
 - the overlay state (stepper, targeting, alerts, beep plan; `app.ui.page.payload`): at `status_hz`, only when
   it changed (and every `app.ui.audio.KEEPALIVE_S`, which keeps the page's beep plan alive);
 - the status details text: once a second, when changed;
-- the MRI slices: at `image_hz` while shown, only when the needle moved >= 1 mm in the MRI; the camera images:
-  at `image_hz`, only while "Show camera images" is on (engineering mode);
+- the MRI slices: at `image_hz` while shown, only when the needle moved >= 1 mm in the MRI; the camera check
+  (both images with every detected and rejected blob, and the histogram): at `image_hz` but at most `CHECK_HZ`,
+  only while "Show camera check" is on (engineering mode). It runs a full `tracking.blobs.detect_frames` on the
+  shown pair (the tracker's window frames do not record rejected regions) in this publisher thread, outside
+  `server.atomic()`, never in the tracking thread;
 - spoken cues: as they come (beeps are scheduled in the page from the beep plan: `app.ui.audio`).
 Scene handles are created once and updated inside `server.atomic()`; viser drops unchanged values itself.
 """
@@ -34,6 +37,8 @@ from app.ui.guidance import GuidanceConfig
 
 log = logging.getLogger(__name__)
 _UNSET = object()
+CHECK_HZ = 2.0  # the camera check's full detection runs at most this often
+MATCH_PX = 1.0  # a check blob within this of a blob the tracker matched in stereo is drawn as matched
 
 
 class Viewer:
@@ -100,8 +105,15 @@ class Viewer:
         self._clients: dict[int, viser.ClientHandle] = {}
         self._clients_lock = threading.Lock()
         self._first_client_seen = False
-        self._due = {"mesh": -np.inf, "overlay": -np.inf, "status": -np.inf, "images": -np.inf}
+        self._due = {
+            "mesh": -np.inf,
+            "overlay": -np.inf,
+            "status": -np.inf,
+            "images": -np.inf,
+            "camera": -np.inf,
+        }
         self._last_images: Any = None
+        self._last_check_config: Any = None
         self._last_status = ""
         self._last_overlay = ""
         self._last_overlay_t = -np.inf
@@ -221,6 +233,9 @@ class Viewer:
         snap = self.state.snapshot()
         params = self.state.params()
         model = self.state.model
+        camera = None
+        if self._due_now("camera", min(self.image_hz, CHECK_HZ), now, force):
+            camera = self._camera_check(snap, params)  # the detection, before the atomic block
         with self._publish_lock, self.server.atomic():
             if model is not self.scene.model:
                 self.scene.set_model(model)
@@ -241,8 +256,10 @@ class Viewer:
                     self.gui.status.content = text
                     self._last_status = text
                     self.sent["status"] += 1
+            if camera is not None:
+                self.gui.image_left.image, self.gui.image_right.image, self.gui.histogram.image = camera
+                self.sent["images"] += 1
             if self._due_now("images", self.image_hz, now, force):
-                self._update_images(snap)
                 if self.gui.mri_views is not None and self._slices_shown():
                     self._update_slices(snap.result, model, params)
         if self._due_now("overlay", self.status_hz, now, force):
@@ -256,25 +273,38 @@ class Viewer:
     def _slices_shown(self) -> bool:
         return self.gui.show_slices is None or bool(self.gui.show_slices.value)
 
-    def _update_images(self, snap: Any) -> None:
+    def _camera_check(self, snap: Any, params: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """The camera check's images (left, right, histogram) for a new camera pair (or new detector settings)
+        while the check is shown, else None: a full detection of the pair with the detector settings in use (every blob and every rejected
+        region, with its reason), the blobs the tracker matched in stereo drawn as matched."""
+        from tracking.blobs import detect_frames, frame_stats
+
         shown = self.gui.show_images is not None and bool(self.gui.show_images.value)
         if (
             not shown
             or self.gui.image_left is None
             or snap.images is None
-            or snap.images is self._last_images
+            or (snap.images is self._last_images and params.blobs == self._last_check_config)
         ):
-            return
-        self._last_images = snap.images
-        r = snap.result
+            return None
+        self._last_images, self._last_check_config = snap.images, params.blobs
         left, right = snap.images
-        bl = None if r is None else r.blobs_left
-        br = None if r is None else r.blobs_right
-        ml = None if r is None else r.points.left_index
-        mr = None if r is None else r.points.right_index
-        self.gui.image_left.image = gui.blob_image(left, bl, ml)
-        self.gui.image_right.image = gui.blob_image(right, br, mr)
-        self.sent["images"] += 1
+        config = params.blobs
+        found = detect_frames((left, right), config)
+        stats = tuple(frame_stats(img, config)[0] for img in (left, right))
+        r = snap.result
+        out = []
+        for img, blobs, side in zip((left, right), found, ("left", "right"), strict=True):
+            matched = None
+            if r is not None:
+                tracked, index = getattr(r, f"blobs_{side}"), getattr(r.points, f"{side}_index")
+                used = np.asarray(tracked.centroids_px, float).reshape(-1, 2)[np.asarray(index, int).ravel()]
+                if len(used) and len(blobs):
+                    d = np.linalg.norm(blobs.centroids_px[:, None, :] - used[None, :, :], axis=2)
+                    matched = np.flatnonzero(d.min(axis=1) <= MATCH_PX)
+            out.append(gui.blob_image(img, blobs, matched, config=config))
+        out.append(gui.histogram_image((left, right), stats, found, config))
+        return out[0], out[1], out[2]
 
     def _update_slices(self, result: Any, model: Any, params: Any) -> None:
         if not model.lesions:

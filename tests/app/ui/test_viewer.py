@@ -525,8 +525,153 @@ def test_camera_images_only_while_shown(control, app_parts):
     assert control.sent["images"] == 1
     img = g.image_left.image
     h, w = app_parts.images[0].shape
-    assert img.shape == (round(h * gui.IMAGE_WIDTH_PX / w), gui.IMAGE_WIDTH_PX, 3)
+    # the scaled image, then the legend band below it
+    assert img.shape[1:] == (gui.IMAGE_WIDTH_PX, 3) and img.shape[0] > round(h * gui.IMAGE_WIDTH_PX / w)
     assert np.any(np.all(img == np.array(colors.LABELLED, np.uint8), axis=-1))  # matched blobs circled
+    assert g.histogram.image.shape == (gui.HIST_HEIGHT_PX, gui.IMAGE_WIDTH_PX, 3)
+    control.publish_once(heavy=True)  # the same pair: not detected or sent again
+    assert control.sent["images"] == 1
+    g.show_images.value = False
+
+
+# ------------------------------------------------------------------------------------------ the camera check
+
+
+@pytest.fixture(scope="module")
+def soft_pair():
+    """The fixtures' world (seed 0, 9 markers, 2 lesions) rendered with soft markers (peaks 100-250) and the
+    standard nuisances (hot pixels, streaks, glare): regions rejected for several reasons."""
+    from app.sim.snapshot import snapshot
+    from tracking.sim.camera import MARKER_APPEARANCES, with_nuisances
+
+    f = snapshot(0, n_markers=9, n_lesions=2, render=with_nuisances(MARKER_APPEARANCES["soft"]))
+    return f.left, f.right
+
+
+def _show_check(control, state, images):
+    state.update(images=images)
+    g = control.gui
+    g.engineering.value = True
+    g.show_images.value = True
+    control.publish_once(heavy=True)
+    return g
+
+
+def test_camera_check_circles_rejected_regions_in_their_reasons_colour(control, app_state, soft_pair):
+    from tracking.blobs import detect_frames
+
+    g = _show_check(control, app_state, soft_pair)
+    img = g.image_left.image
+    blobs = detect_frames(soft_pair, app_state.params().blobs)[0]  # what the check detected (deterministic)
+    rej = blobs.rejected
+    assert len(rej) and len(blobs), "precondition: rejected regions and blobs in the frame"
+    scale = gui.IMAGE_WIDTH_PX / soft_pair[0].shape[1]
+    rings = [
+        (c * scale, gui.ring_radius(float(r), float(a), scale))
+        for c, r, a in zip(rej.centroids_px, rej.radius_px, rej.area_px, strict=True)
+    ]
+    rings += [
+        (c * scale, gui.ring_radius(float(r), float(a), scale))
+        for c, r, a in zip(blobs.centroids_px, blobs.radius_px, blobs.area_px, strict=True)
+    ]
+    h_img = round(soft_pair[0].shape[0] * scale)
+    checked = set()
+    for k, reason in enumerate(rej.reason):
+        (u, v), rad = rings[k]
+        # a ring clear of every other ring and of the image's edge
+        if any(np.hypot(*(c - (u, v))) < rad + r + 3 for j, (c, r) in enumerate(rings) if j != k):
+            continue
+        if not (rad + 1 < u < gui.IMAGE_WIDTH_PX - rad - 1 and rad + 1 < v < h_img - rad - 1):
+            continue
+        cu, cv_ = int(round(u)), int(round(v))
+        box = img[cv_ - rad - 1 : cv_ + rad + 2, cu - rad - 1 : cu + rad + 2]
+        own = np.all(box == np.array(colors.REJECTED[reason], np.uint8), axis=-1)
+        assert own.sum() >= 4 * rad, (reason, int(own.sum()), rad)  # the ring (~5.7 rad px) in its colour
+        assert not own[rad - 1 : rad + 4, rad - 1 : rad + 4].all()  # a ring, not a filled disc
+        for detected in (colors.LABELLED, colors.UNMATCHED_BLOB):
+            assert not np.all(box == np.array(detected, np.uint8), axis=-1).any()
+        checked.add(reason)
+    assert len(checked) >= 2, checked  # e.g. hot pixels (small) and streaks (fill)
+    # the detected blobs are still circled in the detected colours, and the legend names the reasons
+    detected = np.all(img == np.array(colors.UNMATCHED_BLOB, np.uint8), axis=-1) | np.all(
+        img == np.array(colors.LABELLED, np.uint8), axis=-1
+    )
+    assert detected[:h_img].any()
+    band = img[h_img:]
+    for reason in checked:  # each reason's count is written in its colour (anti-aliased text: near it)
+        col = np.array(colors.REJECTED[reason], int)
+        assert (np.abs(band.astype(int) - col).sum(axis=-1) < 60).sum() >= 5, reason
+
+
+def test_camera_check_histogram_marks_background_and_threshold(control, app_state, soft_pair):
+    from tracking.blobs import BlobConfig, cut_levels, detect_frames, frame_stats
+
+    g = _show_check(control, app_state, soft_pair)
+    hist = g.histogram.image
+
+    def column_has(level, rgb, rows=slice(None)):
+        x = gui.histogram_x(level)
+        return int(np.all(hist[rows, x] == np.array(rgb, np.uint8), axis=-1).sum())
+
+    cfg = app_state.params().blobs
+    assert cfg.threshold_mode == "auto"
+    st = frame_stats(soft_pair[0], cfg)[0]
+    assert column_has(st.background, colors.HIST_BACKGROUND) > 0.5 * gui.HIST_HEIGHT_PX
+    for rgb in (colors.HIST_LEFT, colors.HIST_RIGHT):  # both images' curves
+        assert np.all(hist == np.array(rgb, np.uint8), axis=-1).sum() > 100
+    # mode auto: a tick at the top for each blob's own cut, none at the fixed threshold (200)
+    blobs = detect_frames(soft_pair, cfg)
+    levels = np.concatenate([cut_levels(b, cfg) for b in blobs])
+    assert len(levels) >= 9
+    for level in levels:
+        assert column_has(level, colors.HIST_THRESHOLD, slice(0, 40)) >= 8
+    assert not any(abs(lv - 200) < 3 for lv in levels) and column_has(200, colors.HIST_THRESHOLD) == 0
+    # mode fixed: one line at the threshold, the height of the plot
+    app_state.set_params("session", blobs=BlobConfig(threshold_mode="fixed", threshold=150))
+    control.publish_once(heavy=True)  # no new pair, but the settings changed: the check is drawn again
+    hist = g.histogram.image
+    assert column_has(150, colors.HIST_THRESHOLD) > 0.5 * gui.HIST_HEIGHT_PX
+
+
+def test_auto_tune_stages_a_detector_that_apply_applies(control, app_state, soft_pair):
+    from tracking.blobs import detect_frames, tune_from_frame
+
+    g = control.gui
+    g.autotune.value = True  # engineering mode off: refused
+    assert "engineering mode is off" in g.message.content
+    g = _show_check(control, app_state, soft_pair)
+    before = app_state.params()
+    g.threshold_mode.value = "fixed"  # the form: fixed at 200, staged (not applied)
+    g.threshold.value = 200
+    g.autotune.value = True
+    assert app_state.params() == before, "auto-tune only stages"
+    assert "Auto-tune" in g.message.content and "threshold 200 -> " in g.message.content
+    staged = gui.staged_params(g, app_state.params())["blobs"]
+    expected, _ = tune_from_frame(
+        soft_pair, replace_blobs(before.blobs, threshold_mode="fixed", threshold=200)
+    )
+    assert staged.threshold_mode == "fixed" and staged.threshold == expected.threshold < 100
+    assert (staged.min_area_px, staged.max_area_px) == (expected.min_area_px, expected.max_area_px)
+    assert staged.min_circularity <= expected.min_circularity and staged.min_fill <= expected.min_fill
+    g.apply.value = True
+    applied = app_state.params().blobs
+    assert applied == staged and "Applied: blobs" in g.message.content
+    # the applied detector finds every soft marker the default auto cut finds, the fixed 200 cut only a few
+    auto = detect_frames(soft_pair)
+    fixed200 = detect_frames(soft_pair, replace_blobs(before.blobs, threshold_mode="fixed", threshold=200))
+    tuned = detect_frames(soft_pair, applied)
+    for a, f, t in zip(auto, fixed200, tuned, strict=True):
+        assert len(f) < len(a) and len(t) == len(a)
+        d = np.linalg.norm(a.centroids_px[:, None] - t.centroids_px[None], axis=2)
+        assert d.min(axis=1).max() < 0.5
+    # with no camera images, nothing is staged
+    app_state.update(images=None)
+    g.autotune.value = True
+    assert "no camera images" in g.message.content
+
+
+def replace_blobs(blobs, **changes):
+    return dataclasses.replace(blobs, **changes)
 
 
 def test_blob_image_rejects_colour_input():
