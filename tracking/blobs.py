@@ -1762,7 +1762,7 @@ class TuneReport:
 
 
 def _short(value: object) -> str:
-    return f"{value:.3g}" if isinstance(value, float) else str(value)
+    return f"{value:.4g}" if isinstance(value, float) else str(value)
 
 
 def _near(a: np.ndarray, b: np.ndarray, tol: float) -> np.ndarray:

@@ -491,7 +491,11 @@ def _wire(
             return
         from tracking.blobs import tune_from_frame
 
-        proposal, tuned = tune_from_frame(tuple(images), base)
+        try:
+            proposal, tuned = tune_from_frame(tuple(images), base)
+        except ValueError as exc:  # e.g. images of different sizes
+            report(f"**Auto-tune:** {exc}")
+            return
         clipped = stage_blobs(els, proposal)
         state.log_event(_source(event), "autotune", changes=[c[0] for c in tuned.changes])
         extra = f" (outside the controls' range, clipped: {', '.join(clipped)})" if clipped else ""
