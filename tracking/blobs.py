@@ -37,6 +37,11 @@ weight image, all from its moments up to third order (two matrix products per ba
 passes instead of the refinement's hundred); the tracker accepts it when those match the marker's last full
 measurement, and refines the marker in full otherwise.
 
+The camera check (the app's engineering view) shows each blob's cut (`cut_levels`) and where candidates start
+(`FrameStats.candidate_level`), and its "Auto-tune" proposes a config from one frame (`tune_from_frame`: area
+limits from the frame's blobs with margin, a fixed threshold only in mode "fixed", shape limits only loosened,
+checked on the frame so that every blob is kept and nothing new comes in).
+
 Default shape limits, measured on every appearance of `tracking.sim.camera.MARKER_APPEARANCES` with the standard
 scene's hot pixels, streaks and glare (`python -m app.bench.optics shapes`: 4 scenes of 20 markers per appearance,
 sphere radii 3-5 mm at 400-440 mm, i.e. 7-11 px; both images):

@@ -446,8 +446,12 @@ def _found_and_spurious(pair, config):
     return found, total, spurious
 
 
-@pytest.mark.parametrize("name", ["saturated", "soft", "defocus"])
-@pytest.mark.parametrize("mode", ["auto", "fixed"])
+TUNE_CASES = [(n, "auto") for n in AIMED] + [
+    (n, "fixed") for n in ("saturated", "soft", "defocus", "gradient")
+]
+
+
+@pytest.mark.parametrize(("name", "mode"), TUNE_CASES)
 def test_auto_tune_keeps_every_marker_and_admits_nothing_else(name, mode):
     pair = _pair_with_truth(name, 1)
     start = BlobConfig(threshold_mode=mode)
