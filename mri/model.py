@@ -62,7 +62,9 @@ class Lesion:
     def __post_init__(self) -> None:
         c = np.asarray(self.centroid_mm, dtype=np.float64)
         if c.shape != (3,) or not np.all(np.isfinite(c)):
-            raise ValueError(f"lesion {self.name!r}: centroid_mm must be 3 finite numbers, got {self.centroid_mm!r}")
+            raise ValueError(
+                f"lesion {self.name!r}: centroid_mm must be 3 finite numbers, got {self.centroid_mm!r}"
+            )
         if not np.isfinite(self.volume_mm3) or self.volume_mm3 < 0:
             raise ValueError(f"lesion {self.name!r}: volume_mm3 must be >= 0, got {self.volume_mm3!r}")
         object.__setattr__(self, "centroid_mm", c)
@@ -162,9 +164,24 @@ def read_ply(path: str | Path) -> Mesh:
         return Mesh(verts, np.array(faces, dtype=np.int64).reshape(-1, 3))
     if fmt != "binary_little_endian":
         raise ValueError(f"{path}: unsupported PLY format {fmt!r}")
-    type_map = {"float": "<f4", "float32": "<f4", "double": "<f8", "float64": "<f8", "uchar": "u1", "uint8": "u1",
-                "int": "<i4", "int32": "<i4", "uint": "<u4", "uint32": "<u4", "short": "<i2", "ushort": "<u2",
-                "char": "i1", "int8": "i1", "int16": "<i2", "uint16": "<u2"}
+    type_map = {
+        "float": "<f4",
+        "float32": "<f4",
+        "double": "<f8",
+        "float64": "<f8",
+        "uchar": "u1",
+        "uint8": "u1",
+        "int": "<i4",
+        "int32": "<i4",
+        "uint": "<u4",
+        "uint32": "<u4",
+        "short": "<i2",
+        "ushort": "<u2",
+        "char": "i1",
+        "int8": "i1",
+        "int16": "<i2",
+        "uint16": "<u2",
+    }
     offset = 0
     verts = faces_arr = None
     for name, n, props in elements:
@@ -191,7 +208,9 @@ def read_ply(path: str | Path) -> Mesh:
 # ---------------------------------------------------------------------------------------------- MODEL.json I/O
 
 
-def model_to_dict(model: PatientModel, *, surface: str | None = "inline", decimals: int | None = None) -> dict[str, Any]:
+def model_to_dict(
+    model: PatientModel, *, surface: str | None = "inline", decimals: int | None = None
+) -> dict[str, Any]:
     """The patient model as one JSON object: MODEL.json's fields.
 
     Args:
@@ -248,7 +267,9 @@ def model_from_dict(
     lesions = []
     for i, les in enumerate(doc.get("lesions") or []):
         try:
-            lesions.append(Lesion(str(les["name"]), np.asarray(les["centroid_mm"], float), float(les["volume_mm3"])))
+            lesions.append(
+                Lesion(str(les["name"]), np.asarray(les["centroid_mm"], float), float(les["volume_mm3"]))
+            )
         except (KeyError, TypeError, ValueError) as exc:
             raise ValueError(f"{source}: lesions[{i}] is invalid ({exc})") from None
     inline = doc.get("surface")

@@ -320,7 +320,9 @@ def make_phantom(
     return volume, _truth(seed, shape, sp, affine, markers, radii, gap, distance_gap, lesions, placed, body)
 
 
-def _truth(seed, shape, sp, affine, markers, radii, gap, distance_gap, lesions, placed, body) -> dict[str, Any]:
+def _truth(
+    seed, shape, sp, affine, markers, radii, gap, distance_gap, lesions, placed, body
+) -> dict[str, Any]:
     return {
         "format": "breastnav-phantom-truth",
         "seed": int(seed),
