@@ -62,7 +62,7 @@ every appearance): ~94 % of the cut regions flagged or rejected; the rest lie wi
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 from functools import lru_cache
 from typing import Literal
 
