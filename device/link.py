@@ -138,7 +138,12 @@ class HostLink:
         status_max_age_s: send_target needs an STA younger than this.
         read_timeout_s: reader poll interval (bounds the stop and drop-detection latency).
         backoff_initial_s, backoff_max_s: reconnect back-off, doubled after each failed open.
-        write_timeout_s: a write blocked this long (stalled Bluetooth link) counts as a port failure: reopen.
+        write_timeout_s: a write blocked this long is dropped (counted in `write_errors`; the sentence is lost,
+            the device's parser skips a cut one).
+        write_stall_reopen_s: writes that keep timing out for this long (a stalled Bluetooth link) count as a
+            port failure: reopen. One timed-out write alone does not: on a busy computer a thread can be
+            descheduled for longer than `write_timeout_s` (a browser rendering in software on 2 cores made the
+            link reconnect 3-23 times a run that way).
     Raises:
         ValueError: on a bad rate or timeout.
     """
@@ -158,6 +163,7 @@ class HostLink:
         backoff_initial_s: float = 0.05,
         backoff_max_s: float = 0.5,
         write_timeout_s: float = 0.2,
+        write_stall_reopen_s: float = 2.0,
     ) -> None:
         if not isinstance(port, str) or not port:
             raise ValueError(f"port: expected a device path or pyserial URL, got {port!r}")
@@ -177,6 +183,7 @@ class HostLink:
             ("backoff_initial_s", backoff_initial_s),
             ("backoff_max_s", backoff_max_s),
             ("write_timeout_s", write_timeout_s),
+            ("write_stall_reopen_s", write_stall_reopen_s),
         ):
             if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
                 raise ValueError(f"{name}: expected a number > 0 s, got {value!r}")
@@ -192,6 +199,8 @@ class HostLink:
         self.backoff_initial_s = float(backoff_initial_s)
         self.backoff_max_s = float(backoff_max_s)
         self.write_timeout_s = float(write_timeout_s)
+        self.write_stall_reopen_s = float(write_stall_reopen_s)
+        self._stall_since: float | None = None  # first of the current run of timed-out writes
 
         self._lock = threading.Lock()  # shared state below
         self._changed = threading.Condition(self._lock)  # notified on every received message / port change
@@ -449,12 +458,24 @@ class HostLink:
             data = make(seq)
             try:
                 ser.write(data)
+            except serial.SerialTimeoutException as exc:
+                now = time.monotonic()
+                if self._stall_since is None:
+                    self._stall_since = now
+                stalled_s = now - self._stall_since
+                if stalled_s >= self.write_stall_reopen_s:
+                    self._port_failed = exc
+                with self._lock:
+                    self._n["write_errors"] += 1
+                    self._last_error = f"write timed out ({stalled_s:.1f} s of timed-out writes): {exc}"
+                return False
             except (serial.SerialException, OSError) as exc:
                 self._port_failed = exc
                 with self._lock:
                     self._n["write_errors"] += 1
                     self._last_error = f"write failed: {exc}"
                 return False
+            self._stall_since = None
             t = time.monotonic()
             with self._lock:
                 self._n["sent"] += 1
@@ -615,6 +636,7 @@ class HostLink:
             self._serial = ser
             self._opened_path = path
             self._port_failed = None
+            self._stall_since = None
         with self._changed:
             self._changed.notify_all()
         return True

@@ -218,13 +218,16 @@ def _with_pages(n_pages: int, seconds: float, seed: int, *, browser_nice: int = 
         cpu1 = _thread_cpu_s()
         rhythm = None
         if pages:  # the bedside page's beeps through a 1 s block of its main thread
-            r = measure_rhythm(pages[0], block_s=1.0)
-            rhythm = {
-                "beeps_in_block": len(r["onsets_s"]),
-                "gaps_ms": [round(g * 1e3, 1) for g in r["gaps_s"]],
-                "scheduled_ms": [round(g * 1e3, 1) for g in r["expected_s"]],
-                "max_deviation_ms": r["max_deviation_ms"],
-            }
+            try:
+                r = measure_rhythm(pages[0], block_s=1.0, timeout_ms=60_000)
+                rhythm = {
+                    "beeps_in_block": len(r["onsets_s"]),
+                    "gaps_ms": [round(g * 1e3, 1) for g in r["gaps_s"]],
+                    "scheduled_ms": [round(g * 1e3, 1) for g in r["expected_s"]],
+                    "max_deviation_ms": r["max_deviation_ms"],
+                }
+            except Exception as exc:  # noqa: BLE001 - the rates above are measured already: keep them
+                rhythm = {"failed": f"{type(exc).__name__}: {exc}"[:200]}
         stalls = []
         for page in pages:
             # The gap still open at the end counts too (a page blocked until now has drawn no frame since).

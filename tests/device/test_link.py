@@ -509,6 +509,39 @@ def test_reconnect_after_port_vanishes(scripted, events):
         link.stop()
 
 
+def test_a_timed_out_write_alone_keeps_the_port_a_lasting_stall_reopens_it(scripted, events):
+    """The link's writes time out (a stalled Bluetooth link, or this process descheduled on a busy computer):
+    a short run of timeouts drops those sentences but keeps the port; writes that keep timing out for
+    write_stall_reopen_s reopen it."""
+    import serial
+
+    link = fed(HostLink(str(scripted.link), on_event=events.put, write_stall_reopen_s=1.0).start())
+    try:
+        _next_event(events, "up")
+        port = link._serial
+        real, stalled = port.write, threading.Event()
+
+        def write(data):
+            if stalled.is_set():
+                raise serial.SerialTimeoutException("Write timeout")
+            return real(data)
+
+        port.write = write
+        stalled.set()
+        time.sleep(0.4)  # heartbeats keep trying: each times out
+        stalled.clear()
+        assert link.wait_for(lambda lk: lk.send_target(1.0, 1.0), WAIT)
+        st = link.stats()
+        assert st.write_errors > 0 and st.reconnects == 0, st
+        _, _, fields, _ = scripted.next("SET")
+        assert fields[1:] == ["1.00", "1.00"]
+        stalled.set()  # now for good (on this port object: a reopened port writes again)
+        assert link.wait_for(lambda lk: lk.stats().reconnects == 1, WAIT + 2.0), link.stats()
+        assert link.wait_for(lambda lk: lk.send_target(2.0, 2.0), WAIT)
+    finally:
+        link.stop()
+
+
 def test_port_absent_at_start_then_appears(tmp_path):
     path = tmp_path / "late-device"
     link = HostLink(str(path)).start()
