@@ -40,7 +40,7 @@ def run_study(config: StudyConfig, *, progress: ProgressFn | None = None) -> dic
             "image_size": list(env.calib.image_size),
             "baseline_mm": env.calib.baseline_mm,
             "tool": env.tool.name,
-            "tissue": config.world.tissue,
+            "tissue": config.tissue,  # the trials' worlds use this one (StudyConfig.world_config)
             "model_source": str(model.provenance.get("source", "mri.segment of the phantom scan")),
             "ground_truth": "the simulated world's true lesion and tip (app.sim.world): stand-in for the EM sensors",
         },

@@ -33,7 +33,7 @@ def _abs_mean_max(rows: np.ndarray) -> dict[str, dict[str, float]]:
 
 
 
-LABELS = {"tps": "TPS", "rigid": "Rigid", "ebs": "EBS", "fem": "FE"}
+LABELS = {"tps": "TPS", "rigid": "Rigid", "ebs": "EBS", "fem": "FE", "hybrid": "FE+TPS"}
 
 
 def registrations_of(trials: list[dict[str, Any]]) -> list[str]:
@@ -120,7 +120,7 @@ def report_markdown(results: dict[str, Any]) -> str:
             f"{s['n_ok']} of {s['n_trials']} trials completed; seed {c['seed']}; "
             f"{results['setup']['n_markers']} markers; image {c['width']}x{c['height']} px "
             f"(f = {results['setup']['focal_px']:.0f} px); baseline {c['baseline_mm']:g} mm; "
-            f"centroid noise {c['noise_px']:g} px; tissue model {c['world']['tissue']}, deformation scale "
+            f"centroid noise {c['noise_px']:g} px; tissue model {c.get('tissue', c['world']['tissue'])}, deformation scale "
             f"{c['deformation_scale']:g}; navigation with {LABELS.get(s['registrations'][0], s['registrations'][0])}. "
             f"Ground truth: {results['setup']['ground_truth']}.",
         ]

@@ -263,3 +263,35 @@ def test_registrations_and_tissue_are_checked():
         StudyConfig(registrations=("tps", "tps"))
     with pytest.raises(ValueError, match="tissue: expected one of"):
         StudyConfig(tissue="jelly")
+
+
+def test_report_header_names_the_tissue_the_trials_used():
+    """The trials' worlds take `StudyConfig.tissue` (`world_config`), so the header must name it, not the
+    default of the world configuration it overrides (a hyperelastic study was reported as "analytic")."""
+    import dataclasses
+
+    from app.study.tables import report_markdown
+
+    config = StudyConfig(trials=8, tissue="hyperelastic")
+    assert config.world.tissue == "analytic" and config.world_config(0).tissue == "hyperelastic"
+    rng = np.random.default_rng(2)
+    trials = [
+        {
+            "trial": k,
+            "ok": True,
+            "registrations": ["tps", "rigid"],
+            **{m: {"error_mm": rng.normal(0, 1.0, 3), "error_norm_mm": 0.0} for m in ("tps", "rigid")},
+            "displacement_mm": rng.normal(0, 3.0, 3),
+            "d_needle_mm": rng.normal(0, 1, 3),
+            "d_camera_mm": rng.normal(0, 1, 3),
+        }
+        for k in range(8)
+    ]
+    results = {
+        "config": dataclasses.asdict(config),
+        "setup": {"n_markers": 10, "focal_px": 900.0, "ground_truth": "x"},
+        "statistics": statistics(trials),
+        "runtime_s": 0,
+    }
+    text = report_markdown(results)
+    assert "tissue model hyperelastic" in text and "tissue model analytic" not in text
