@@ -44,11 +44,20 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import sparse
 from scipy.sparse.linalg import splu
+from scipy.spatial.distance import cdist
 
 from mri.tetmesh import PointLocation, TetMesh
 from tracking.kernel import KernelSolution, affine_basis, rigid_basis, solve_kernel
 
 DEFAULT_POISSON = 0.45
+# The nuggets searched per frame with the family weights (restricted likelihood), relative to the unit mean marker
+# variance: the part of the markers' residuals that no smooth load on this mesh explains (the markers' own motion
+# on the skin, a mesh that is not the breast, a boundary that is not held). Without one the fit interpolates that
+# misfit and the lesion pays for it (`tracking.registration_eval`, both tissue models).
+NUGGET_GRID = (0.0, 0.03, 0.1, 0.3, 1.0)
+# The thin-plate kernel's weights searched per frame by the "hybrid" registration (FE prior plus a TPS on what the
+# FE prior leaves), relative to the FE prior's amplitude at the markers; 0 = the FE prior alone.
+TPS_WEIGHT_GRID = (0.0, 0.1, 0.3, 1.0, 3.0)
 
 
 def shape_gradients(mesh: TetMesh) -> tuple[np.ndarray, np.ndarray]:
@@ -290,6 +299,7 @@ class FemModel:
     attach: str = "skin"
     surface_interp: sparse.csr_matrix | None = field(default=None, repr=False)
     build_s: float = 0.0
+    nugget_grid: tuple[float, ...] = NUGGET_GRID
 
     @property
     def n_markers(self) -> int:
@@ -455,7 +465,12 @@ class FemFit:
         used: (n,) bool markers used.
         weights: (F,) the load families' prior weights chosen for this frame.
         solution: the kernel system's solution (alpha: 3 per used marker, beta: the polynomial part).
-        smoothing: the lambda used (the requested one plus the markers' noise relative to the prior amplitude).
+        smoothing: the lambda used (the requested one, the nugget, and the markers' noise relative to the prior
+            amplitude).
+        nugget: the model-misfit nugget chosen by restricted likelihood (part of `smoothing`).
+        tps_weight: the thin-plate kernel's weight in the prior ("hybrid"; 0 = the FE prior alone), in units of
+            `tps_scale`: the kernel is -|x - m_j| tps_weight / tps_scale between a point x and the marker m_j.
+        tps_scale: the thin-plate kernel's normalisation for the markers used (mm).
     """
 
     model: FemModel
@@ -463,6 +478,9 @@ class FemFit:
     weights: np.ndarray
     solution: KernelSolution
     smoothing: float = 0.0
+    nugget: float = 0.0
+    tps_weight: float = 0.0
+    tps_scale: float = 1.0
 
     def _cols(self) -> np.ndarray:
         return np.nonzero(np.repeat(self.used, 3))[0]
@@ -474,11 +492,23 @@ class FemFit:
         return a
 
     @functools.cached_property
-    def _nodal(self) -> np.ndarray:
+    def _fe_nodal(self) -> np.ndarray:
         u = self.model.node_poly @ self.solution.beta
         for w, c in zip(self.weights, self.model.node_cov, strict=True):
             u += w * (c @ self._alpha_full)
         return u
+
+    def _tps(self, points_mm: np.ndarray) -> np.ndarray:
+        """(K, 3) the thin-plate part of the displacement at points (zero unless "hybrid")."""
+        p = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3)
+        if self.tps_weight == 0.0:
+            return np.zeros_like(p)
+        a = self.solution.alpha.reshape(-1, 3)
+        return -(self.tps_weight / self.tps_scale) * (cdist(p, self.model.markers_mm[self.used]) @ a)
+
+    @functools.cached_property
+    def _nodal(self) -> np.ndarray:
+        return self._fe_nodal + self._tps(self.model.mesh.nodes_mm).reshape(-1)
 
     def nodal(self) -> np.ndarray:
         """(3N,) nodal displacements (computed once per fit)."""
@@ -490,10 +520,10 @@ class FemFit:
         u = m.lesion_poly @ self.solution.beta
         for w, c in zip(self.weights, m.lesion_cov, strict=True):
             u = u + w * (c @ self._alpha_full)
-        return u.reshape(-1, 3)
+        return u.reshape(-1, 3) + self._tps(m.lesions_mm)
 
     def displacement(self, points_mm: np.ndarray, *, location: PointLocation | None = None) -> np.ndarray:
-        """(K, 3) displacement at points (MRI frame) or at a precomputed location."""
+        """(K, 3) displacement at points (MRI frame) or at a precomputed location of those points."""
         m = self.model
         p = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3)
         if location is None and len(m.lesions_mm):
@@ -501,9 +531,11 @@ class FemFit:
             if all(len(h) for h in hit):  # the model's lesions: from their precomputed covariances
                 return self.lesion_displacements()[[int(h[0]) for h in hit]]
         if location is not None and location is m.surface_location and m.surface_interp is not None:
-            return (m.surface_interp @ self._nodal).reshape(-1, 3)
-        loc = m.locate(p) if location is None else location
-        return m.interpolate(self._nodal, loc)
+            fe = (m.surface_interp @ self._fe_nodal).reshape(-1, 3)
+        else:
+            loc = m.locate(p) if location is None else location
+            fe = m.interpolate(self._fe_nodal, loc)
+        return fe + self._tps(p)
 
     def point_terms(self, point_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(kx (3, 3n_used), px (3, p), kxx (3, 3)) at one point (precomputed lesions are looked up)."""
@@ -511,26 +543,38 @@ class FemFit:
         p = np.asarray(point_mm, dtype=np.float64).reshape(3)
         m = self.model
         w = self.weights
+        tps = 0.0
+        if self.tps_weight:
+            r = cdist(p.reshape(1, 3), m.markers_mm[self.used])
+            tps = np.kron(
+                -(self.tps_weight / self.tps_scale) * r, np.eye(3)
+            )  # the kernel at zero distance: 0
         if len(m.lesions_mm):
             d = np.linalg.norm(m.lesions_mm - p, axis=1)
             i = int(np.argmin(d))
             if d[i] < 1e-6:
                 s = slice(3 * i, 3 * i + 3)
-                kx = np.einsum("f,fij->ij", w, m.lesion_cov[:, s][:, :, cols])
+                kx = np.einsum("f,fij->ij", w, m.lesion_cov[:, s][:, :, cols]) + tps
                 return kx, m.lesion_poly[s], np.einsum("f,fij->ij", w, m.lesion_var[:, i])
         cov, poly, own, _loc = m.point_terms(p.reshape(1, 3))
-        return np.einsum("f,fij->ij", w, cov[:, :, cols]), poly, np.einsum("f,fij->ij", w, own[:, 0])
+        kx = np.einsum("f,fij->ij", w, cov[:, :, cols]) + tps
+        return kx, poly, np.einsum("f,fij->ij", w, own[:, 0])
 
 
-def _restricted_loglik(Cw: np.ndarray, z: np.ndarray) -> float:  # noqa: N803
+def _restricted_loglik(Cw: np.ndarray, z: np.ndarray, nuggets: np.ndarray) -> np.ndarray:  # noqa: N803
     """Restricted (REML) log-likelihood of residuals whose projection z = Wp^T d (Wp an orthonormal basis of the
-    complement of the polynomial part) has covariance s^2 Cw, s^2 profiled out."""
-    try:
-        L = np.linalg.cholesky(Cw)  # noqa: N806
-    except np.linalg.LinAlgError:
-        return -np.inf
-    y = np.linalg.solve(L, z)
-    return float(-0.5 * len(z) * np.log(max(float(y @ y), 1e-300)) - np.sum(np.log(np.diag(L))))
+    complement of the polynomial part) has covariance s^2 (Cw + nu I), s^2 profiled out.
+
+    Cw (G, k, k) symmetric, nuggets (U,): returns (G, U), -inf where Cw + nu I is not positive definite. One
+    eigendecomposition per matrix serves every nugget."""
+    lam, vec = np.linalg.eigh(np.asarray(Cw, dtype=np.float64))  # (G, k), (G, k, k)
+    proj2 = np.einsum("gki,k->gi", vec, z) ** 2  # (G, k)
+    ev = lam[:, None, :] + np.asarray(nuggets, dtype=np.float64)[None, :, None]  # (G, U, k)
+    ok = np.all(ev > 1e-12 * np.maximum(np.max(np.abs(ev), axis=2, keepdims=True), 1e-300), axis=2)
+    ev = np.where(ok[..., None], ev, 1.0)
+    q = np.sum(proj2[:, None, :] / ev, axis=2)
+    ll = -0.5 * len(z) * np.log(np.maximum(q, 1e-300)) - 0.5 * np.sum(np.log(ev), axis=2)
+    return np.where(ok & (q > 0), ll, -np.inf)
 
 
 def fit_fem(
@@ -541,6 +585,8 @@ def fit_fem(
     smoothing: float = 0.0,
     weights: np.ndarray | None = None,
     noise_mm: float = 0.0,
+    nugget: float | None = None,
+    tps_weight: float | None = 0.0,
 ) -> FemFit:
     """Fit the FE field to the used markers' residual displacements.
 
@@ -548,12 +594,18 @@ def fit_fem(
         model: FemModel for this patient.
         residuals_mm: (n_used, 3) marker displacements after the rigid pre-alignment, MRI frame.
         used: (n,) bool which model markers these are.
-        smoothing: lambda >= 0 added to the (unit mean) marker covariance (0 interpolates the markers).
+        smoothing: lambda >= 0 added to the (unit mean) marker covariance (0 with nugget 0 interpolates the
+            markers).
         weights: (F,) the load families' prior weights; None: the point of `model.weight_grid` with the largest
             restricted likelihood of these residuals (the kind of load that explains the markers best).
         noise_mm: per-axis standard deviation of the markers' localisation noise, mm: added to the marker
             covariance relative to the prior amplitude that the residuals show (so noisy markers are smoothed,
             not interpolated); 0 = exact markers.
+        nugget: the model-misfit nugget (relative to the unit mean marker variance); None: the value of
+            `NUGGET_GRID` with the largest restricted likelihood, searched with the weights.
+        tps_weight: weight of a thin-plate kernel added to the FE prior (the "hybrid" registration: a TPS on what
+            the FE prior leaves at the markers); None: the value of `TPS_WEIGHT_GRID` with the largest restricted
+            likelihood; 0: the FE prior alone ("fem").
     """
     u = np.asarray(used, dtype=bool)
     if u.shape != (model.n_markers,):
@@ -566,26 +618,53 @@ def fit_fem(
     P = model.marker_poly[cols]  # noqa: N806
     if not np.isfinite(noise_mm) or noise_mm < 0:
         raise ValueError(f"noise_mm: expected a number >= 0, got {noise_mm!r}")
+    for name, v in (("nugget", nugget), ("tps_weight", tps_weight)):
+        if v is not None and not (np.isfinite(v) and v >= 0):
+            raise ValueError(f"{name}: expected a number >= 0 or None, got {v!r}")
     m = len(d)
     Wp = None  # noqa: N806
     if m > P.shape[1] + 1:
         q, _r = np.linalg.qr(np.hstack([P, np.eye(m)]))
         Wp = q[:, P.shape[1] : m]  # noqa: N806
+    src = model.markers_mm[u]
+    kt = np.kron(-cdist(src, src), np.eye(3))  # the thin-plate kernel between the used markers
+    tps_scale = 1.0
+    if Wp is not None:
+        cw = Wp.T @ covs @ Wp  # (F, k, k): per family, projected once
+        kw = (
+            Wp.T @ kt @ Wp
+        )  # positive definite: -r is conditionally positive definite, P holds the translations
+        # the thin-plate kernel normalised like the FE families: the same mean variance of the projected residuals
+        tps_scale = max(
+            float(np.trace(kw)) / max(float(np.mean(np.trace(cw, axis1=1, axis2=2))), 1e-12), 1e-12
+        )
+        kw = kw / tps_scale
+    kt = kt / tps_scale
     lam = float(smoothing)
     if weights is None:
         grid = model.weight_grid
-        w = grid[0]
-        if len(grid) > 1 and Wp is not None:
-            z = Wp.T @ d
-            cw = Wp.T @ covs @ Wp  # (F, m - p, m - p): per family, projected once
-            eye = (lam + 1e-9) * np.eye(len(z))
-            ll = [_restricted_loglik(np.einsum("f,fij->ij", g, cw) + eye, z) for g in grid]
-            w = grid[int(np.argmax(ll))]
     else:
         w = np.asarray(weights, dtype=np.float64)
         if w.shape != (len(model.families),) or np.any(w < 0) or not w.sum() > 0:
             raise ValueError(f"weights: expected {len(model.families)} non-negative weights, got {weights!r}")
-    C = np.einsum("f,fij->ij", w, covs)  # noqa: N806
+        grid = w[None]
+    nuggets = np.asarray(model.nugget_grid if nugget is None else (nugget,), dtype=np.float64)
+    taus = np.asarray(TPS_WEIGHT_GRID if tps_weight is None else (tps_weight,), dtype=np.float64)
+    w, nug, tau = grid[0], float(nuggets[0]), float(taus[0])
+    if Wp is not None and len(grid) * len(nuggets) * len(taus) > 1:
+        z = Wp.T @ d
+        fam = np.einsum("gf,fij->gij", grid, cw)  # (G, k, k)
+        stack = (fam[None] + taus[:, None, None, None] * kw[None]).reshape(-1, *fam.shape[1:])  # (T G, k, k)
+        ll = _restricted_loglik(stack, z, lam + nuggets + 1e-9)  # (T G, U)
+        i, j = np.unravel_index(int(np.argmax(ll)), ll.shape)
+        tau, w, nug = float(taus[i // len(grid)]), grid[i % len(grid)], float(nuggets[j])
+    elif Wp is None:  # too few markers to tell the misfit from the field: the FE prior alone, no nugget
+        nug, tau = (
+            (0.0 if nugget is None else float(nugget)),
+            (0.0 if tps_weight is None else float(tps_weight)),
+        )
+    lam += nug
+    C = np.einsum("f,fij->ij", w, covs) + tau * kt  # noqa: N806
     if noise_mm > 0 and Wp is not None:
         # the prior amplitude the residuals show (profiled REML estimate), then noise relative to it
         z = Wp.T @ d
@@ -593,7 +672,16 @@ def fit_fem(
         s2 = float(z @ np.linalg.solve(cw, z)) / len(z)
         lam += noise_mm**2 / max(s2, 1e-12)
     sol = solve_kernel(C, P, d, smoothing=lam)
-    return FemFit(model=model, used=u, weights=w, solution=sol, smoothing=lam)
+    return FemFit(
+        model=model,
+        used=u,
+        weights=w,
+        solution=sol,
+        smoothing=lam,
+        nugget=nug,
+        tps_weight=tau,
+        tps_scale=tps_scale,
+    )
 
 
 def fem_model_for(model, **basis_kwargs) -> FemModel:

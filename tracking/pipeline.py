@@ -49,7 +49,8 @@ class PipelineConfig:
         blobs, stereo, labelling: the stage configurations.
         windows: window tracking of known markers in the blob stage (`tracking.stereo.track_stereo`).
         labelling_method: "production" | "paper-distance" | "paper-permutation".
-        registration: "tps" | "rigid" | "ebs" | "fem" (FE needs `PipelineContext.fem`; TPS is used without it).
+        registration: "tps" | "rigid" | "ebs" | "fem" | "hybrid" (FE and hybrid need `PipelineContext.fem`; TPS is
+            used without it).
         tps_smoothing: TPS / EBS / FE lambda >= 0.
         poisson_ratio: the EBS tissue Poisson ratio (the FE model carries its own).
         fle_mm: RMS 3-D marker localisation error used for the expected lesion error, mm.

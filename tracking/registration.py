@@ -12,7 +12,9 @@ isotropic marker localisation noise of RMS magnitude FLE, the lesion estimate er
 
 Two physics-based modes sit beside TPS (`REGISTRATION_MODES`): "ebs", the elastic body spline
 (`tracking.ebs`), and "fem", kriging with the finite-element response of the breast to unknown smooth loads
-(`tracking.fem`; needs the patient's `FemModel`). Both fit the markers' residuals after the rigid pre-alignment.
+(`tracking.fem`; needs the patient's `FemModel`), and "hybrid": the FE prior plus a thin-plate kernel for what
+the FE prior leaves at the markers (one kriging system; the data weigh the two by restricted likelihood). All
+three fit the markers' residuals after the rigid pre-alignment.
 `BreastRegistration.model_error` adds what marker noise does not cover: the deformation model's own error,
 from leave-one-marker-out prediction (`tracking.kernel`).
 """
@@ -35,8 +37,9 @@ if TYPE_CHECKING:
 
 MIN_TPS_MARKERS = 5
 MIN_RIGID_MARKERS = 3
-REGISTRATION_MODES = ("tps", "rigid", "ebs", "fem")
-RegistrationMode = Literal["tps", "rigid", "ebs", "fem"]
+REGISTRATION_MODES = ("tps", "rigid", "ebs", "fem", "hybrid")
+RegistrationMode = Literal["tps", "rigid", "ebs", "fem", "hybrid"]
+FE_MODES = ("fem", "hybrid")  # the modes that need the patient's FemModel
 
 
 def _points(value: np.ndarray, name: str, *, min_rows: int = 1, allow_nan: bool = False) -> np.ndarray:
@@ -134,7 +137,8 @@ class BreastRegistration:
     """MRI -> camera map of the breast, fitted to the tracked skin markers.
 
     Attributes:
-        mode: what was actually used: "tps", "rigid", "ebs" (elastic body spline) or "fem" (finite elements).
+        mode: what was actually used: "tps", "rigid", "ebs" (elastic body spline), "fem" (finite elements) or
+            "hybrid" (finite elements plus a thin-plate spline on their residual).
         fell_back: True when the mode asked for could not be used (too few markers, a degenerate layout, no FE
             model) and `mode` says what was used instead.
         message: why it fell back ("" otherwise).
@@ -150,7 +154,7 @@ class BreastRegistration:
             displacements after the pre-alignment).
         poisson_ratio: the EBS / FE tissue Poisson ratio.
         kernel: the EBS / FE kernel-system solution (leave-one-out residuals, prediction variance).
-        fem: the FE fit ("fem" mode).
+        fem: the FE fit ("fem" and "hybrid" modes).
         rigid_loo_mm: RMS leave-one-out residual of the rigid fit ("rigid" mode; NaN with 3 markers).
     """
 
@@ -216,7 +220,7 @@ class BreastRegistration:
                 distances_mm=d,
             )
             out = apply_transform(self.T_camera_mri, p2 + u)
-        elif self.mode == "fem" and self.fem is not None:
+        elif self.mode in FE_MODES and self.fem is not None:
             out = apply_transform(self.T_camera_mri, p2 + self.fem.displacement(p2, location=location))
         else:
             out = p2 @ self.T_camera_mri[:3, :3].T + self.T_camera_mri[:3, 3]
@@ -226,7 +230,7 @@ class BreastRegistration:
         self, model_markers_mri: np.ndarray, lesion: np.ndarray
     ) -> tuple[KernelSolution, np.ndarray, np.ndarray, np.ndarray]:
         """The kernel solution and (kx, px, kxx) at the lesion, for the elastic modes."""
-        if self.mode == "fem" and self.fem is not None:
+        if self.mode in FE_MODES and self.fem is not None:
             kx, px, kxx = self.fem.point_terms(lesion)
             return self.fem.solution, kx, px, kxx
         src = np.asarray(model_markers_mri, dtype=np.float64)[self.used]
@@ -254,7 +258,7 @@ class BreastRegistration:
         if self.mode == "tps":
             b = tps_weights(src, lesion.reshape(1, 3), smoothing=self.smoothing)[0]
             return float(np.linalg.norm(b) * fle_mm)
-        if self.mode in ("ebs", "fem"):
+        if self.mode in ("ebs", *FE_MODES):
             sol, kx, px, _kxx = self._terms(model_markers_mri, lesion)
             w = sol.weights(kx, px)
             return float(np.linalg.norm(w) * fle_mm / np.sqrt(3.0))
@@ -310,10 +314,11 @@ def fit_breast(
         markers_camera: (N, 3) the same markers tracked in the camera frame, mm; NaN rows = not found.
         mode: "tps" (thin-plate spline with affine part; needs >= 5 markers, else rigid with a message),
             "rigid", "ebs" (elastic body spline on the residual after a rigid pre-alignment; >= 5 markers) or
-            "fem" (finite-element model `fem`, built for these model markers; TPS when no FE model is given).
+            "fem" (finite-element model `fem`, built for these model markers; TPS when no FE model is given) or
+            "hybrid" (the same FE model plus a thin-plate kernel on its residual; TPS without an FE model).
         smoothing: lambda >= 0 (0 interpolates the markers exactly; > 0 approximates noisy markers). TPS: mm;
             EBS: in the kernel's units; FE: relative to the (unit) mean marker variance.
-        fem: the precomputed FE model (`tracking.fem.build_fem_model`), for mode "fem".
+        fem: the precomputed FE model (`tracking.fem.build_fem_model`), for modes "fem" and "hybrid".
         poisson_ratio: EBS tissue Poisson ratio (the FE model carries its own).
         noise_mm: per-axis standard deviation of the tracked markers' noise, mm: the FE fit smooths by it
             (relative to how much the markers moved) instead of interpolating noisy markers.
@@ -340,7 +345,7 @@ def fit_breast(
     rigid = fit_rigid(d, s)
     message = ""
     common = dict(n_markers=n, used=used, T_camera_mri=rigid.T_fixed_moving, rigid_fre_mm=rigid.fre_mm)
-    if mode == "fem":
+    if mode in FE_MODES:
         if fem is None:
             message = "no FE model for this patient model: TPS used"
             mode = "tps"
@@ -350,13 +355,20 @@ def fit_breast(
         else:
             residual = apply_transform(invert_transform(rigid.T_fixed_moving), d) - s
             try:
-                fit = _fit_fem(fem, residual, used, smoothing=float(smoothing), noise_mm=float(noise_mm))
+                fit = _fit_fem(
+                    fem,
+                    residual,
+                    used,
+                    smoothing=float(smoothing),
+                    noise_mm=float(noise_mm),
+                    hybrid=mode == "hybrid",
+                )
             except ValueError as exc:
                 message = f"FE system unsolvable ({exc}): rigid registration used"
             else:
                 fre = _fre(fit.solution, residual, fit.smoothing)
                 return BreastRegistration(
-                    mode="fem",
+                    mode=mode,
                     fell_back=False,
                     message="",
                     fre_mm=fre,
@@ -420,11 +432,13 @@ def fit_breast(
 
 
 def _fit_fem(
-    fem: FemModel, residual: np.ndarray, used: np.ndarray, *, smoothing: float, noise_mm: float
+    fem: FemModel, residual: np.ndarray, used: np.ndarray, *, smoothing: float, noise_mm: float, hybrid: bool
 ) -> FemFit:
     from tracking.fem import fit_fem
 
-    return fit_fem(fem, residual, used, smoothing=smoothing, noise_mm=noise_mm)
+    return fit_fem(
+        fem, residual, used, smoothing=smoothing, noise_mm=noise_mm, tps_weight=None if hybrid else 0.0
+    )
 
 
 def _fre(sol: KernelSolution, residual: np.ndarray, smoothing: float) -> float:

@@ -25,11 +25,11 @@ from scipy import stats
 
 from mri.tetmesh import TetMesh
 from tracking.fem import FemBasis, build_fem_model, fem_basis
-from tracking.registration import REGISTRATION_MODES, fit_breast
+from tracking.registration import FE_MODES, REGISTRATION_MODES, fit_breast
 from tracking.sim.hyperelastic import HyperelasticTissue, random_room
 from tracking.sim.tissue import AnalyticTissue, BreastBody, nonrigid_part, random_loads
 
-EVAL_MODES = ("rigid", "tps", "ebs", "fem")
+EVAL_MODES = ("rigid", "tps", "ebs", "fem", "hybrid")
 
 
 def sample_skin_markers(
@@ -230,7 +230,7 @@ def evaluate(
             rot.append(r_les)
             total.append(float(np.linalg.norm(l_def - lesion)))
             fem = None
-            if "fem" in modes:
+            if any(m in FE_MODES for m in modes):
                 t1 = time.perf_counter()
                 fem = build_fem_model(basis, markers, lesions_mm=lesion[None])
                 builds.append(time.perf_counter() - t1)

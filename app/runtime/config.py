@@ -99,7 +99,7 @@ class IgtlConfig:
 
 @dataclass(frozen=True)
 class TrackingConfig:
-    registration: Literal["tps", "rigid", "ebs", "fem"] = "tps"  # tracking.registration.REGISTRATION_MODES
+    registration: Literal["tps", "rigid", "ebs", "fem", "hybrid"] = "tps"  # tracking.registration.REGISTRATION_MODES
     tps_smoothing: float = 0.0  # approximating TPS lambda, >= 0
     labelling_method: Literal["production", "paper-distance", "paper-permutation"] = "production"
 

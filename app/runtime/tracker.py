@@ -18,13 +18,14 @@ from tracking.pipeline import FrameResult, PipelineConfig, PipelineContext, Pipe
 
 def pipeline_context(calib: Any, model: Any, tool: Any, *, registrations: tuple[str, ...] = ()) -> PipelineContext:
     """The pipeline's fixed context for a calibration, patient model and tool; with the FE registration model
-    built (`tracking.fem.fem_model_for`: a one-off cost of seconds to a minute) when "fem" is among
-    `registrations` and the patient model has its tetrahedral mesh. Without it, "fem" frames use TPS and say so.
+    built (`tracking.fem.fem_model_for`: a one-off cost of seconds to a minute) when "fem" or "hybrid" is among
+    `registrations` and the patient model has its tetrahedral mesh. Without it, those frames use TPS and say so.
     """
+    from tracking.registration import FE_MODES
     from tracking.stereo import StereoRig
 
     fem = None
-    if "fem" in registrations and model is not None and getattr(model, "tetmesh", None) is not None:
+    if any(r in FE_MODES for r in registrations) and model is not None and getattr(model, "tetmesh", None) is not None:
         from tracking.fem import fem_model_for
 
         fem = fem_model_for(model)

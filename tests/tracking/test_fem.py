@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -68,12 +70,17 @@ def test_fem_is_exact_for_rigid_motions_and_interpolates_the_markers(basis):
     reg = fit_breast(markers, apply_transform(T, markers), mode="fem", fem=fem)
     assert reg.mode == "fem" and not reg.fell_back and reg.n_markers == 10
     assert np.allclose(reg.apply(lesion), apply_transform(T, lesion), atol=1e-6)
-    # a deformation: the markers are met exactly (no noise given), the noise level smooths them
+    # a deformation no load explains (each marker jittered on its own): without a nugget the markers are met
+    # exactly (no noise given) and the noise level smooths them; by default the restricted likelihood puts the
+    # jitter into the nugget (model misfit) rather than into the field
     bent = apply_transform(T, markers + rng.normal(0, 2.0, markers.shape))
-    reg = fit_breast(markers, bent, mode="fem", fem=fem)
-    assert np.allclose(reg.apply(markers), bent, atol=1e-6) and reg.fre_mm < 1e-6
-    smooth = fit_breast(markers, bent, mode="fem", fem=fem, noise_mm=1.0)
+    exact = dataclasses.replace(fem, nugget_grid=(0.0,))
+    reg = fit_breast(markers, bent, mode="fem", fem=exact)
+    assert np.allclose(reg.apply(markers), bent, atol=1e-6) and reg.fre_mm < 1e-6 and reg.fem.nugget == 0.0
+    smooth = fit_breast(markers, bent, mode="fem", fem=exact, noise_mm=1.0)
     assert smooth.smoothing > 0 and 0.05 < smooth.fre_mm < 2.0
+    misfit = fit_breast(markers, bent, mode="fem", fem=fem)
+    assert misfit.fem.nugget == max(fem.nugget_grid) and misfit.fre_mm > 0.5
 
 
 def test_affine_part_with_extrapolated_markers_reproduces_affine_maps(mesh):
@@ -130,19 +137,68 @@ def test_the_markers_choose_the_kind_of_load(basis):
         assert np.bincount(picks, minlength=len(fem.families)).argmax() == f, (fem.families[f], picks)
 
 
+def test_what_the_fe_prior_explains_gets_no_nugget_and_no_tps_and_is_reproduced(basis):
+    """Residuals made by a load on this mesh: the restricted likelihood puts nothing into the nugget or the
+    thin-plate kernel, so "fem" and "hybrid" both meet the markers exactly and agree."""
+    rng = np.random.default_rng(7)
+    markers = markers_on(DEFAULT_BODY, rng)
+    lesion = DEFAULT_BODY.centre_mm + [5.0, 25.0, -4.0]
+    fem = build_fem_model(basis, markers, lesions_mm=lesion[None])
+    F = basis.loads[0]  # noqa: N806  (body forces)
+    nodal = basis.solve(F @ rng.normal(size=F.shape[1]))
+    nodal *= 4.0 / np.abs(fem.interpolate(nodal, fem.locate(markers))).max()
+    d = fem.interpolate(nodal, fem.locate(markers))
+    T = homogeneous(Rotation.from_rotvec([0.1, 0.25, -0.2]).as_matrix(), np.array([10.0, -5.0, 420.0]))  # noqa: N806
+    cam = apply_transform(T, markers + d)
+    fits = {m: fit_breast(markers, cam, mode=m, fem=fem) for m in ("fem", "hybrid")}
+    for mode, reg in fits.items():
+        assert reg.mode == mode and reg.fem.nugget == 0.0 and reg.fem.tps_weight == 0.0
+        assert reg.fre_mm < 1e-6 and np.allclose(reg.apply(markers), cam, atol=1e-6)
+    assert np.allclose(fits["fem"].apply(lesion), fits["hybrid"].apply(lesion), atol=1e-9)
+
+
+def test_hybrid_tps_part_reproduces_the_markers_and_is_linear(basis):
+    """With a thin-plate weight the hybrid field still interpolates the markers (nugget 0), the thin-plate part
+    moves the lesion, the surface location path agrees with the point path, and the field is linear in the
+    residuals for fixed weights."""
+    rng = np.random.default_rng(8)
+    markers = markers_on(DEFAULT_BODY, rng)
+    lesion = DEFAULT_BODY.centre_mm + [0.0, 30.0, 5.0]
+    fem = build_fem_model(basis, markers, lesions_mm=lesion[None])
+    used = np.ones(10, dtype=bool)
+    used[3] = False
+    d1, d2 = rng.normal(0, 1.5, (9, 3)), rng.normal(0, 1.5, (9, 3))
+    w = np.full(len(fem.families), 1.0 / len(fem.families))
+    f1 = fit_fem(fem, d1, used, weights=w, nugget=0.0, tps_weight=1.0)
+    f0 = fit_fem(fem, d1, used, weights=w, nugget=0.0, tps_weight=0.0)
+    assert f1.tps_weight == 1.0 and f1.nugget == 0.0
+    at_markers = f1.displacement(markers[used])  # the markers sit outside the mesh: attached to the skin
+    assert np.allclose(at_markers, d1, atol=1e-6)
+    assert np.linalg.norm(f1.lesion_displacements() - f0.lesion_displacements()) > 1e-3
+    p = lesion + rng.uniform(-10, 10, (4, 3))
+    assert np.allclose(f1.displacement(p, location=fem.locate(p)), f1.displacement(p), atol=1e-9)
+    f2 = fit_fem(fem, d2, used, weights=w, nugget=0.0, tps_weight=1.0)
+    f12 = fit_fem(fem, 2.0 * d1 - d2, used, weights=w, nugget=0.0, tps_weight=1.0)
+    assert np.allclose(f12.displacement(p), 2.0 * f1.displacement(p) - f2.displacement(p), atol=1e-9)
+    with pytest.raises(ValueError, match="tps_weight: expected a number >= 0 or None, got -1"):
+        fit_fem(fem, d1, used, tps_weight=-1.0)
+
+
 def test_missing_markers_and_fallbacks(basis):
     rng = np.random.default_rng(2)
     markers = markers_on(DEFAULT_BODY, rng)
     fem = build_fem_model(basis, markers)
     cam = markers + rng.normal(0, 1.0, markers.shape)
     cam[[1, 4]] = np.nan
-    reg = fit_breast(markers, cam, mode="fem", fem=fem)
-    assert reg.mode == "fem" and reg.n_markers == 8 and not reg.used[1]
-    assert np.allclose(reg.apply(markers[reg.used]), cam[reg.used], atol=1e-6)
-    no_model = fit_breast(markers, cam, mode="fem")
-    assert no_model.mode == "tps" and no_model.fell_back and "no FE model" in no_model.message
-    other = fit_breast(markers + 1.0, cam, mode="fem", fem=fem)
-    assert other.mode == "tps" and "built for other markers" in other.message
+    exact = dataclasses.replace(fem, nugget_grid=(0.0,))
+    for mode in ("fem", "hybrid"):
+        reg = fit_breast(markers, cam, mode=mode, fem=exact)
+        assert reg.mode == mode and reg.n_markers == 8 and not reg.used[1]
+        assert np.allclose(reg.apply(markers[reg.used]), cam[reg.used], atol=1e-6)
+        no_model = fit_breast(markers, cam, mode=mode)
+        assert no_model.mode == "tps" and no_model.fell_back and "no FE model" in no_model.message
+        other = fit_breast(markers + 1.0, cam, mode=mode, fem=fem)
+        assert other.mode == "tps" and "built for other markers" in other.message
 
 
 def test_expected_errors_noise_part_matches_monte_carlo_and_model_part_grows_with_bending(basis):
@@ -188,8 +244,8 @@ def test_fem_model_for_needs_a_tetmesh():
 
 
 def test_process_frame_runs_fem_and_ebs_from_rendered_images():
-    """Through the whole pipeline: blobs -> stereo -> labels -> registration="fem" | "ebs" on a rendered pair."""
-    import dataclasses
+    """Through the whole pipeline: blobs -> stereo -> labels -> registration="fem" | "hybrid" | "ebs" on a rendered
+    pair."""
 
     from app.recording.payloads import frame_result_payload
     from app.sim.snapshot import STILL, snapshot
@@ -205,7 +261,7 @@ def test_process_frame_runs_fem_and_ebs_from_rendered_images():
     rig = StereoRig.from_calibration(frame.calib)
     context = PipelineContext(rig=rig, model=model, tool=frame.tool, fem=fem)
     rigid_err = np.linalg.norm(frame.truth.lesion_undeformed_mm - frame.truth.lesion_mm)
-    for mode in ("fem", "ebs"):
+    for mode in ("fem", "hybrid", "ebs"):
         result, _state = process_frame(
             frame.left, frame.right, context=context, config=PipelineConfig(registration=mode), state=None
         )
@@ -215,7 +271,9 @@ def test_process_frame_runs_fem_and_ebs_from_rendered_images():
         assert np.linalg.norm(est.estimate_mm - frame.truth.lesion_mm) < min(2.0, rigid_err)
         assert 0 < est.model_error_mm < 5.0 and est.total_error_mm >= est.expected_error_mm
         assert result.surface_camera_mm.shape == model.surface.vertices_mm.shape
-        d = np.linalg.norm(result.surface_camera_mm[:, None] - frame.truth.markers_mm[None], axis=-1).min(axis=0)
+        d = np.linalg.norm(result.surface_camera_mm[:, None] - frame.truth.markers_mm[None], axis=-1).min(
+            axis=0
+        )
         assert np.all(d < 15.0)
         assert frame_result_payload(result)["registration"]["mode"] == mode
     # without the FE model in the context, "fem" says so and uses TPS

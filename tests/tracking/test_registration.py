@@ -145,7 +145,9 @@ def test_fit_breast_validation():
     dst[:4] = np.nan
     with pytest.raises(ValueError, match="need at least 3 markers found, got 2"):
         fit_breast(src, dst)
-    with pytest.raises(ValueError, match=r"mode: expected one of \('tps', 'rigid', 'ebs', 'fem'\), got 'affine'"):
+    with pytest.raises(
+        ValueError, match=r"mode: expected one of \('tps', 'rigid', 'ebs', 'fem', 'hybrid'\), got 'affine'"
+    ):
         fit_breast(src, src, mode="affine")
     with pytest.raises(ValueError, match="smoothing: expected a number >= 0, got -1"):
         fit_breast(src, src, smoothing=-1)

@@ -44,18 +44,16 @@ def test_samplers_respect_their_constraints(phantom):
 def test_evaluation_reports_every_mode_with_tests_and_tables(phantom):
     body, mesh, basis = phantom
     res = evaluate("small", body=body, mesh=mesh, basis=basis, n_scenarios=3, layouts_per_scenario=2, seed=1)
-    assert set(res.errors_mm) == {"rigid", "tps", "ebs", "fem"} and len(res.displacement_mm) == 6
+    modes = ("rigid", "tps", "ebs", "fem", "hybrid")
+    assert set(res.errors_mm) == set(modes) and len(res.displacement_mm) == 6
     assert all(len(v) == 6 and np.all(v >= 0) for v in res.errors_mm.values())
-    assert np.all(res.expected_mm["fem"] > 0) and res.tissue == "analytic"
+    assert (
+        np.all(res.expected_mm["fem"] > 0)
+        and np.all(res.expected_mm["hybrid"] > 0)
+        and res.tissue == "analytic"
+    )
     c = compare(res)
-    assert set(c["wilcoxon"]) == {
-        "rigid vs tps",
-        "rigid vs ebs",
-        "rigid vs fem",
-        "tps vs ebs",
-        "tps vs fem",
-        "ebs vs fem",
-    }
+    assert set(c["wilcoxon"]) == {f"{a} vs {b}" for i, a in enumerate(modes) for b in modes[i + 1 :]}
     assert all(0.0 <= t["p"] <= 1.0 for t in c["wilcoxon"].values())
     text = format_tables([c])
     assert "small deformations (analytic tissue, 6 trials)" in text and "tps vs fem" in text
