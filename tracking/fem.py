@@ -16,12 +16,19 @@ Registration is kriging with that covariance:
    the residual, so no co-rotational correction is needed for the patient's rotation), residual marker
    displacements d in the MRI frame;
 2. the family weights with the largest restricted likelihood of d on a simplex grid (which kind of load the
-   markers show), the markers' noise relative to the residuals' amplitude as the smoothing;
+   markers show), searched with a nugget (`NUGGET_GRID`: the part of d no smooth load on this mesh explains,
+   the model's misfit), plus the markers' noise relative to the residuals' amplitude, as the smoothing;
 3. the bordered kernel system (`tracking.kernel`) with that covariance between the markers and an unpenalised
    linearised rigid motion (the chest wall's pose, left free by the pre-alignment's errors);
 4. nodal displacements u = sum_f w_f G_f alpha + Phi beta, G_f = K^-1 F_f F_f^T K^-1 S^T the precomputed
    node-marker covariances; lesions (from their own precomputed covariances), the surface (one sparse product)
    and any point are moved by barycentric interpolation.
+The "hybrid" registration adds a thin-plate kernel -|x - m_j| to that covariance, its weight chosen with the
+others (`TPS_WEIGHT_GRID`, 0 = the FE prior alone): a TPS on what the FE prior leaves at the markers, in one
+kriging system (the rigid part holds the translations, on whose complement -r is positive definite).
+Why the nugget: replaying the study's final frames with the true marker positions, the interpolating FE fit lost
+to the TPS (small regime 1.33 vs 0.96 mm): not marker noise but misfit it interpolated (a marker's own motion on
+the skin, a mesh and a boundary that are not the breast's).
 Everything that depends on the mesh is precomputed once (`fem_basis`: assembly and factorisation, seconds;
 `build_fem_model`: two block solves with 3n right-hand sides per family). Per frame: the weight search on
 (3n, 3n) matrices, one (3n + 6) dense solve, a (3N, 3n) product for the surface; under a millisecond for the

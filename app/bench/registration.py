@@ -147,6 +147,7 @@ def fem_timings(
     fem = build_fem_model(basis, markers, lesions_mm=lesion[None], surface_mm=vertices)
     reg_fem = fit_breast(markers, cam_p, mode="fem", fem=fem)
     reg_ebs = fit_breast(model.markers_mm, cam, mode="ebs")
+    reg_hybrid = fit_breast(markers, cam_p, mode="hybrid", fem=fem)
     stages = {
         "registration_ebs_fit": time_ms(
             lambda: fit_breast(model.markers_mm, cam, mode="ebs"), repeats=repeats
@@ -163,6 +164,12 @@ def fem_timings(
         ),
         "registration_fem_model_error": time_ms(
             lambda: reg_fem.model_error(markers, lesion), repeats=repeats
+        ),
+        "registration_hybrid_fit": time_ms(
+            lambda: fit_breast(markers, cam_p, mode="hybrid", fem=fem), repeats=repeats
+        ),
+        "registration_hybrid_mesh": time_ms(
+            lambda: reg_hybrid.apply(vertices, location=fem.surface_location), repeats=repeats
         ),
     }
     info = {

@@ -63,7 +63,7 @@ def test_evaluation_reports_every_mode_with_tests_and_tables(phantom):
 
 @pytest.mark.slow
 @pytest.mark.timeout(1200)  # a few hyperelastic solves: minutes on a machine shared with other CPU-bound work
-def test_fem_beats_tps_and_rigid_on_both_tissue_models(phantom):
+def test_fem_and_hybrid_beat_tps_and_rigid_on_both_tissue_models(phantom):
     body, mesh, basis = phantom
     small = evaluate(
         "small", body=body, mesh=mesh, basis=basis, n_scenarios=6, layouts_per_scenario=2, seed=0
@@ -74,3 +74,7 @@ def test_fem_beats_tps_and_rigid_on_both_tissue_models(phantom):
     for res in (small, large):
         e = {m: float(np.mean(v)) for m, v in res.errors_mm.items()}
         assert e["fem"] < e["tps"] and e["fem"] < e["rigid"], (res.regime, e)
+        assert e["hybrid"] < e["tps"] and e["hybrid"] < e["rigid"], (res.regime, e)
+    # the aim on large deformations is 0.6x TPS; measured here 0.60x (fem 0.61x): the bound keeps a margin
+    e = {m: float(np.mean(v)) for m, v in large.errors_mm.items()}
+    assert e["hybrid"] < 0.75 * e["tps"] and e["fem"] < 0.75 * e["tps"], e
