@@ -77,7 +77,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--registration",
         choices=REGISTRATION_MODES,
         default="tps",
-        help="breast registration to start with (fem: its model is built in the background, TPS until then)",
+        help="breast registration to start with (fem, hybrid: the FE model is built in the background, TPS until then)",
     )
     parser.add_argument(
         "--record", type=Path, default=None, metavar="FILE.mcap", help="record the session (MCAP)"

@@ -48,6 +48,7 @@ from app.runtime.state import Params, SharedState
 from app.ui import workflow
 from app.ui.guidance import GuidanceConfig, GuidanceInput, GuidanceState
 from app.ui.guidance import step as guidance_step
+from tracking.registration import FE_MODES  # registrations that need the FE model (built in the background)
 
 log = logging.getLogger(__name__)
 
@@ -409,7 +410,7 @@ class Session:
             if params is not last_params:
                 self.tracker.config = self._pipeline_config(params)
                 last_params = params
-                if params.registration == "fem":
+                if params.registration in FE_MODES:
                     self._ensure_fem()
             context = self.tracker.context  # one model for the whole frame, even if a re-segmentation lands
             result = self.tracker.process_frame(frame)
@@ -715,7 +716,7 @@ class Session:
             dataclasses.replace(self.tracker.context, model=model, fem=None), reset=reset
         )
         self.state.log_event("session", "resegmented", markers=len(model.markers_mm), threshold=threshold)
-        if self.state.params().registration == "fem":
+        if self.state.params().registration in FE_MODES:
             self._ensure_fem()
 
     def _ensure_fem(self) -> None:

@@ -272,7 +272,7 @@ def build_controls(
             tuple(REGISTRATION_MODES),
             initial_value=p.registration,
             hint="tps: thin-plate spline; rigid; ebs: elastic body spline; fem: finite elements of this "
-            "breast (built in the background when chosen)",
+            "breast; hybrid: FE + TPS on its residual (the FE model is built in the background when chosen)",
         )
         els.tps_smoothing = gui.add_slider(
             "TPS smoothing λ (mm)", 0.0, 10.0, 0.1, float(min(10.0, max(0.0, p.tps_smoothing)))
