@@ -148,7 +148,8 @@ def _print_summary(s: dict) -> None:
     info(
         f"demo: {s['frames']} frames at {s['tracking_rate_hz']:.1f} Hz, latency median "
         f"{lat.get('median', float('nan')):.1f} ms p99 {lat.get('p99', float('nan')):.1f} ms, labelling correct "
-        f"{(s.get('labelling_correct_fraction') or 0) * 100:.1f}%, final error {fe.get('norm', float('nan')):.2f} mm "
+        f"{(s.get('labelling_correct_fraction') or 0) * 100:.1f}% (wrong "
+        f"{(s.get('labelling_wrong_fraction') or 0) * 100:.1f}%, left out {(s.get('labelling_missed_fraction') or 0) * 100:.1f}%), final error {fe.get('norm', float('nan')):.2f} mm "
         f"(normal {fe.get('normal', float('nan')):.2f}, along {fe.get('along', float('nan')):.2f}), "
         f"{len(s.get('cues', []))} cues"
     )

@@ -5,7 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from app.sim.evaluation import TruthScore, final_error, labelling_correct, needle_frame_error
+from app.sim.evaluation import (
+    TruthScore,
+    final_error,
+    labelling_correct,
+    labelling_errors,
+    needle_frame_error,
+)
 from app.sim.snapshot import snapshot
 
 
@@ -26,6 +32,28 @@ def test_labelling_correct_catches_a_swapped_label(scored):
     missing = result.labels.copy()
     missing[2] = -1  # a visible marker whose point was there: labelling's miss
     assert not labelling_correct(dataclasses.replace(result, labels=missing), frame.truth)
+
+
+def test_a_wrong_label_and_a_left_out_marker_are_told_apart_and_a_flagged_point_keeps_its_marker(scored):
+    import dataclasses
+
+    frame, result = scored
+    assert labelling_errors(result, frame.truth) == (0, 0)
+    labels = result.labels.copy()
+    labels[[0, 1]] = labels[[1, 0]]
+    labels[2] = -1
+    assert labelling_errors(dataclasses.replace(result, labels=labels), frame.truth) == (2, 1)
+    # marker 3's point 4 mm off (a blob biased by a neighbour): wrong unless the optics flagged it
+    pts = result.points
+    moved = np.asarray(pts.points_mm, float).copy()
+    k = int(result.labels[3])
+    moved[k, 2] += 4.0
+    biased = dataclasses.replace(result, points=dataclasses.replace(pts, points_mm=moved))
+    assert labelling_errors(biased, frame.truth) == (1, 0)
+    flags = np.zeros(len(moved), bool)
+    flags[k] = True
+    flagged = dataclasses.replace(biased, points=dataclasses.replace(pts, points_mm=moved, flagged=flags))
+    assert labelling_errors(flagged, frame.truth) == (0, 0)
 
 
 def test_final_error_is_the_needle_frame_error(scored):
