@@ -58,7 +58,8 @@ class Targeting:
         aligned: the steering's "aligned" (None without a decision); error_deg: needle to aim, degrees.
         depth_mm: tip depth below the skin (NaN -> None: unknown).
         lesion_depth_mm: depth of the lesion along the needle below the skin (depth + along).
-        target_radius_mm: the lesion's radius (from its volume); expected_error_mm: from the marker noise.
+        target_radius_mm: the lesion's radius (from its volume); expected_error_mm: the estimate's expected error (marker noise, the model's leave-one-out error and
+            doubtful labels combined: `LesionEstimate.total_error_mm`).
         state: "none" | "far" | "approach" | "close" | "reached" | "overshoot" (the number's colour).
         lesion: the target's name.
     """
@@ -137,7 +138,7 @@ def targeting(snapshot: Any, lesion_name: str, model: Any, *, reach_mm: float = 
         depth_mm=depth,
         lesion_depth_mm=None if depth is None else depth + along,
         target_radius_mm=radius,
-        expected_error_mm=_finite(target.expected_error_mm),
+        expected_error_mm=_finite(getattr(target, "total_error_mm", target.expected_error_mm)),
         state=state,
         lesion=target.name,
     )
