@@ -976,6 +976,32 @@ class _Pending:
         )
 
 
+def _vanished_rivals(
+    pend: _Pending, missing: np.ndarray, p: np.ndarray, config: LabelConfig
+) -> dict[int, np.ndarray]:
+    """{marker: point (3,)} for missing markers whose likeliest remembered candidate (seen >= accept_frames
+    frames) has no point within candidate_mm now while another such candidate with positive evidence still has
+    one: that point, the rival that stood beside the vanished one (the likelier of them, when several)."""
+    out: dict[int, np.ndarray] = {}
+    if len(p) == 0:
+        return out
+    for a in missing.tolist():
+        ok = pend.n[a] >= config.accept_frames
+        if int(ok.sum()) < 2:
+            continue
+        mean = np.where(ok, pend.ll_sum[a] / np.maximum(pend.n[a], 1), -np.inf)
+        d = _dist(np.where(ok[:, None], pend.mm[a], 1e9), p)  # (C, K)
+        near = d.min(axis=1) <= config.candidate_mm
+        best = int(np.argmax(mean))
+        if near[best]:
+            continue
+        rivals = np.flatnonzero(ok & near & (mean > 0.0))
+        if rivals.size:
+            c = int(rivals[np.argmax(mean[rivals])])
+            out[a] = p[int(np.argmin(d[c]))].copy()
+    return out
+
+
 def _acquire(
     pts: _Points,
     lab: np.ndarray,
@@ -1132,7 +1158,12 @@ def _snapshot_agrees(
     for i, a in enumerate(check.tolist()):
         if own[i]:
             j = int(np.argmax(ll[i]))
-            out[a] = bool(free[j] == trial[a] and post[i, j] >= config.persist_probability)
+            # a tight prediction from a recent configuration needs what stage 2 needs of it (accept_probability,
+            # no "steady" persist_probability): a marker-like stand-in a few sigma from a marker just hidden
+            # reached 0.84 there, was refused by stage 2 and then taken by the search at 1.0
+            recent = near[i] and (snap_age is None or snap_age[a] <= config.drift_window)
+            need = config.accept_probability if recent else config.persist_probability
+            out[a] = bool(free[j] == trial[a] and post[i, j] >= need)
     return out
 
 
@@ -1494,11 +1525,17 @@ def _track(
         raw[a] = np.nan
     # stage 2: the missing markers, predicted from the others now
     missing = np.flatnonzero(lab < 0)
+    pend = state.pending if state.pending is not None else _Pending.empty(n)
+    pend = replace(pend, mm=pend.mm @ r_.T + t_)
+    # a missing marker's likeliest candidate vanished while a rival it stood beside stayed: the rival was not the
+    # marker, and is not taken for it now that it is alone (a static reflection beside a marker that was in view
+    # but ambiguous, taken at 0.9987 when the marker was hidden)
+    for a, q in _vanished_rivals(pend, missing, p, config).items():
+        ban_mm[a] = ban_cam[a] = q
+        ban_frames[a] = config.ban_frames
     ban = _banned(ban_mm, ban_frames, np.arange(n), p, config) | _banned(
         ban_cam, ban_frames, np.arange(n), p, config
     )
-    pend = state.pending if state.pending is not None else _Pending.empty(n)
-    pend = replace(pend, mm=pend.mm @ r_.T + t_)
     cache: dict = {}
     # stage 2 only when some free point is anywhere near where a missing marker was last put (the search by
     # model distances below looks farther)
