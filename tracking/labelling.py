@@ -1914,6 +1914,24 @@ def _startup(
     return lab, conf_m, state, ambiguous, reason, nodes, (reported if not mirror else confidence)
 
 
+def _revise_few(pts: _Points, lab: np.ndarray, state: LabelState, model: np.ndarray, dm: np.ndarray, config):
+    """A start-up with few markers still under its cap, revised when the frame has the evidence for a better
+    one: a re-acquisition from scratch that labels at least 60 % of the model and more markers than the track
+    replaces it (`_startup`'s return), else None. (A chance match of five points, four of them markers in the
+    wrong places, was kept at the cap for 24 frames after the other six markers came back into view.)"""
+    n = len(lab)
+    found = lab >= 0
+    if not found.any() or len(state.cap) != n or float(state.cap[found].min()) >= 1.0:
+        return None
+    need = max(math.ceil(0.6 * n), int(found.sum()) + 1)
+    if len(pts.p) < need:
+        return None
+    redo = _startup(pts, model, dm, config, state.frames)
+    if int((redo[0] >= 0).sum()) < need or float(redo[2].cap[redo[0] >= 0].min()) < 1.0:
+        return None
+    return redo
+
+
 # ------------------------------------------------------------------------------------------------ entry point
 
 
@@ -2026,6 +2044,10 @@ def label_markers(
             )
         else:
             lab, conf_m, new_state, ambiguous, reason, confidence = out
+            redo = _revise_few(cp, lab, new_state, model, dm, config)
+            if redo is not None:
+                reacq = True
+                lab, conf_m, new_state, ambiguous, reason, nodes, confidence = redo
         labels = _to_point_indices(lab, cand)
         found = lab >= 0
         confidence = confidence if found.any() else 0.0

@@ -1,8 +1,9 @@
-"""The suite's confidently wrong frames (issue 12, measured with `tracking.labelling_suite`), each as the sequence
-of the suite case that showed it: the labeller of db34786 labelled a stand-in at >= the steering threshold there.
+"""Failures the issue-12 scenario suite (`tracking.labelling_suite`) measured on db34786, each as the sequence of
+the suite case that showed it: a stand-in labelled at >= the steering threshold (two cases), and a wrong
+few-marker start-up kept (under its 0.1 cap) after the evidence to revise it came into view.
 
-Point-level sequences of the suite's own cases (`tracking.labelling_suite.CASES`), cut after the frames that went
-wrong (the rest of the sequence does not change them).
+Sequences of the suite's own cases (`tracking.labelling_suite.CASES`), cut after the frames that went wrong (the
+rest of the sequence does not change them).
 """
 
 from __future__ import annotations
@@ -10,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from tracking.labelling_eval import evaluate, simulate_sequence
-from tracking.labelling_suite import CASES, STEERING_THRESHOLD
+from tracking.labelling_suite import CASES, STEERING_THRESHOLD, evaluate_rendered
 
 
 def _case(name: str):
@@ -46,3 +47,16 @@ def test_a_static_reflection_that_stood_beside_a_returned_marker_is_not_taken_wh
     res = evaluate(model, frames[:175])
     assert _confidently_wrong(res).size == 0, f"frames {_confidently_wrong(res).tolist()}"
     assert not res.frame_wrong.any()
+
+
+def test_a_few_marker_start_up_that_is_wrong_is_revised_when_the_other_markers_come_back() -> None:
+    # rendered (sharp), seed 1: four markers in view (six hidden from frame 32 to 80), the track lost when a tool
+    # blob hid one of them; at frame 78 a re-acquisition from scratch matched five points (the four markers in
+    # the wrong places) and, held under the start-up cap (0.1), kept them wrong for 24 frames after the six came
+    # back at frame 80, when a re-acquisition finds all ten
+    scenario = _case("6 return after deformation").make(1, 120)
+    model, frames = simulate_sequence(scenario, seed=1)
+    res = evaluate_rendered(model, frames[:86], scenario, appearance="sharp", seed=1)
+    assert _confidently_wrong(res).size == 0
+    assert not res.frame_wrong[80:].any(), f"wrong in frames {80 + np.flatnonzero(res.frame_wrong[80:])}"
+    assert res.labelled[81:].sum(axis=1).min() >= 8
