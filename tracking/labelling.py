@@ -976,6 +976,32 @@ class _Pending:
         )
 
 
+def _vanished_rivals(
+    pend: _Pending, missing: np.ndarray, p: np.ndarray, config: LabelConfig
+) -> dict[int, np.ndarray]:
+    """{marker: point (3,)} for missing markers whose likeliest remembered candidate (seen >= accept_frames
+    frames) has no point within candidate_mm now while another such candidate with positive evidence still has
+    one: that point, the rival that stood beside the vanished one (the likelier of them, when several)."""
+    out: dict[int, np.ndarray] = {}
+    if len(p) == 0:
+        return out
+    for a in missing.tolist():
+        ok = pend.n[a] >= config.accept_frames
+        if int(ok.sum()) < 2:
+            continue
+        mean = np.where(ok, pend.ll_sum[a] / np.maximum(pend.n[a], 1), -np.inf)
+        d = _dist(np.where(ok[:, None], pend.mm[a], 1e9), p)  # (C, K)
+        near = d.min(axis=1) <= config.candidate_mm
+        best = int(np.argmax(mean))
+        if near[best]:
+            continue
+        rivals = np.flatnonzero(ok & near & (mean > 0.0))
+        if rivals.size:
+            c = int(rivals[np.argmax(mean[rivals])])
+            out[a] = p[int(np.argmin(d[c]))].copy()
+    return out
+
+
 def _acquire(
     pts: _Points,
     lab: np.ndarray,
@@ -1132,7 +1158,12 @@ def _snapshot_agrees(
     for i, a in enumerate(check.tolist()):
         if own[i]:
             j = int(np.argmax(ll[i]))
-            out[a] = bool(free[j] == trial[a] and post[i, j] >= config.persist_probability)
+            # a tight prediction from a recent configuration needs what stage 2 needs of it (accept_probability,
+            # no "steady" persist_probability): a marker-like stand-in a few sigma from a marker just hidden
+            # reached 0.84 there, was refused by stage 2 and then taken by the search at 1.0
+            recent = near[i] and (snap_age is None or snap_age[a] <= config.drift_window)
+            need = config.accept_probability if recent else config.persist_probability
+            out[a] = bool(free[j] == trial[a] and post[i, j] >= need)
     return out
 
 
@@ -1494,11 +1525,17 @@ def _track(
         raw[a] = np.nan
     # stage 2: the missing markers, predicted from the others now
     missing = np.flatnonzero(lab < 0)
+    pend = state.pending if state.pending is not None else _Pending.empty(n)
+    pend = replace(pend, mm=pend.mm @ r_.T + t_)
+    # a missing marker's likeliest candidate vanished while a rival it stood beside stayed: the rival was not the
+    # marker, and is not taken for it now that it is alone (a static reflection beside a marker that was in view
+    # but ambiguous, taken at 0.9987 when the marker was hidden)
+    for a, q in _vanished_rivals(pend, missing, p, config).items():
+        ban_mm[a] = ban_cam[a] = q
+        ban_frames[a] = config.ban_frames
     ban = _banned(ban_mm, ban_frames, np.arange(n), p, config) | _banned(
         ban_cam, ban_frames, np.arange(n), p, config
     )
-    pend = state.pending if state.pending is not None else _Pending.empty(n)
-    pend = replace(pend, mm=pend.mm @ r_.T + t_)
     cache: dict = {}
     # stage 2 only when some free point is anywhere near where a missing marker was last put (the search by
     # model distances below looks farther)
@@ -1879,6 +1916,24 @@ def _startup(
     return lab, conf_m, state, ambiguous, reason, nodes, (reported if not mirror else confidence)
 
 
+def _revise_few(pts: _Points, lab: np.ndarray, state: LabelState, model: np.ndarray, dm: np.ndarray, config):
+    """A start-up with few markers still under its cap, revised when the frame has the evidence for a better
+    one: a re-acquisition from scratch that labels at least 60 % of the model and more markers than the track
+    replaces it (`_startup`'s return), else None. (A chance match of five points, four of them markers in the
+    wrong places, was kept at the cap for 24 frames after the other six markers came back into view.)"""
+    n = len(lab)
+    found = lab >= 0
+    if not found.any() or len(state.cap) != n or float(state.cap[found].min()) >= 1.0:
+        return None
+    need = max(math.ceil(0.6 * n), int(found.sum()) + 1)
+    if len(pts.p) < need:
+        return None
+    redo = _startup(pts, model, dm, config, state.frames)
+    if int((redo[0] >= 0).sum()) < need or float(redo[2].cap[redo[0] >= 0].min()) < 1.0:
+        return None
+    return redo
+
+
 # ------------------------------------------------------------------------------------------------ entry point
 
 
@@ -1991,6 +2046,10 @@ def label_markers(
             )
         else:
             lab, conf_m, new_state, ambiguous, reason, confidence = out
+            redo = _revise_few(cp, lab, new_state, model, dm, config)
+            if redo is not None:
+                reacq = True
+                lab, conf_m, new_state, ambiguous, reason, nodes, confidence = redo
         labels = _to_point_indices(lab, cand)
         found = lab >= 0
         confidence = confidence if found.any() else 0.0

@@ -1,0 +1,62 @@
+"""Failures the issue-12 scenario suite (`tracking.labelling_suite`) measured on db34786, each as the sequence of
+the suite case that showed it: a stand-in labelled at >= the steering threshold (two cases), and a wrong
+few-marker start-up kept (under its 0.1 cap) after the evidence to revise it came into view.
+
+Sequences of the suite's own cases (`tracking.labelling_suite.CASES`), cut after the frames that went wrong (the
+rest of the sequence does not change them).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tracking.labelling_eval import evaluate, simulate_sequence
+from tracking.labelling_suite import CASES, STEERING_THRESHOLD, evaluate_rendered
+
+
+def _case(name: str):
+    return next(c for c in CASES if c.name == name)
+
+
+def _confidently_wrong(res) -> np.ndarray:
+    """Frames with a wrong label, the frame or that marker reported at >= the steering threshold."""
+    wrong = (res.labels >= 0) & ~res.marker_right
+    mc = np.nan_to_num(res.marker_confidence, nan=0.0)
+    per_marker = (wrong & (mc >= STEERING_THRESHOLD)).any(axis=1)
+    return np.flatnonzero(per_marker | (res.frame_wrong & (res.frame_confidence >= STEERING_THRESHOLD)))
+
+
+def test_a_marker_like_point_beside_a_marker_just_hidden_is_not_taken_by_the_model_search() -> None:
+    # seed 3: a reflection of a marker's size 2.3 mm from marker 0 when it is hidden (frame 30); stage 2 refused
+    # it (0.84 under the marker's own recent configuration), the search by model distances then took it at 1.0 in
+    # frames 31-33 because its own-configuration check asked only persist_probability (0.8) of it
+    scenario = _case("marker-like point 1.5-3 mm").make(3, 200)
+    model, frames = simulate_sequence(scenario, seed=3)
+    res = evaluate(model, frames[:45])
+    assert _confidently_wrong(res).size == 0, f"frames {_confidently_wrong(res).tolist()}"
+    # the other markers are kept meanwhile
+    assert res.marker_right[:, 1:].all()
+
+
+def test_a_static_reflection_that_stood_beside_a_returned_marker_is_not_taken_when_the_marker_hides() -> None:
+    # seed 0: marker 1 came back into view at frame 120 with a static reflection 8 -> 4.5 mm beside it (both
+    # candidates, the marker the likelier, left ambiguous); hidden again at frame 160, the reflection alone was
+    # taken for it (by the search by model distances) at 0.9987 for 7 frames
+    scenario = _case("4 occluded").make(0, 200)
+    model, frames = simulate_sequence(scenario, seed=0)
+    res = evaluate(model, frames[:175])
+    assert _confidently_wrong(res).size == 0, f"frames {_confidently_wrong(res).tolist()}"
+    assert not res.frame_wrong.any()
+
+
+def test_a_few_marker_start_up_that_is_wrong_is_revised_when_the_other_markers_come_back() -> None:
+    # rendered (sharp), seed 1: four markers in view (six hidden from frame 32 to 80), the track lost when a tool
+    # blob hid one of them; at frame 78 a re-acquisition from scratch matched five points (the four markers in
+    # the wrong places) and, held under the start-up cap (0.1), kept them wrong for 24 frames after the six came
+    # back at frame 80, when a re-acquisition finds all ten
+    scenario = _case("6 return after deformation").make(1, 120)
+    model, frames = simulate_sequence(scenario, seed=1)
+    res = evaluate_rendered(model, frames[:86], scenario, appearance="sharp", seed=1)
+    assert _confidently_wrong(res).size == 0
+    assert not res.frame_wrong[80:].any(), f"wrong in frames {80 + np.flatnonzero(res.frame_wrong[80:])}"
+    assert res.labelled[81:].sum(axis=1).min() >= 8
