@@ -94,7 +94,9 @@ def measure_rhythm(
         "window.breastnav.audio.state === 'on' && window.breastnav.audio.worklet", timeout=timeout_ms
     )
     t0, t1, d0t = page.evaluate(RHYTHM_JS, [audio.mapping(cfg), distance_mm, closing_mm_s, block_s * 1e3])
-    page.wait_for_function(f"window.breastnav.audio.onsets.some(t => t > {t1})", timeout=timeout_ms)
+    # the block's beeps are rendered (and their onsets recorded) once the audio clock is past its end; a plan
+    # the session sends after the block may cancel later beeps, so wait on the clock, not on a later onset
+    page.wait_for_function(f"window.breastnav.audio.ctx.currentTime > {t1} + 0.3", timeout=timeout_ms)
     onsets = np.array(page.evaluate("window.breastnav.audio.onsets"), dtype=float)
     inside = onsets[(onsets > t0) & (onsets < t1)]
     gaps = np.diff(inside)
