@@ -1829,9 +1829,7 @@ def _startup(
         # there is to tell a marker from, e.g., the tool's bigger spheres when the tool was not found
         st = _signature_terms(pts, pop, sel, replace(config, signature_veto=3.0))
         bad = sel[~np.isfinite(st[np.arange(len(sel)), lab[sel]])]
-        # only while enough remain to start: a veto that leaves too few would stop the start-up for good (the
-        # same markers, the same sizes, every frame); the leave-one-out check below still tests each of them
-        if len(sel) - len(bad) >= _startup_min(n, config):
+        if len(sel) - len(bad) >= config.min_markers:
             lab[bad] = -1
         sig_mean, sig_var = _update_signatures(None, None, pts, lab, config)
         sig_model = _signature_model(sig_mean, sig_var, config)

@@ -98,9 +98,12 @@ def _link_numbers(tool, repeats: int, seed: int) -> tuple[dict, dict]:
         try:
             if not link.wait_for(lambda lk: lk.link_state == "up" and lk.status().button, 5.0):
                 return stages, {"link_error": "simulator link did not come up"}
-            # heartbeat rate as the firmware sees it
+            # heartbeat rate as the firmware sees it, with a steering loop feeding the link's watchdog at 30 Hz
+            # (heartbeats go out only while the loop runs)
             n0, t0 = sim.firmware.received.get("HBT", 0), time.monotonic()
-            link.wait_for(lambda lk: False, 2.0)
+            while time.monotonic() - t0 < 2.0:
+                link.feed()
+                time.sleep(1 / 30)
             n1, t1 = sim.firmware.received.get("HBT", 0), time.monotonic()
             extra["link_heartbeat_hz"] = round((n1 - n0) / (t1 - t0), 2)
             # SET -> ACK round trip and step -> bytes-on-the-port latency
