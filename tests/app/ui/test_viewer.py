@@ -94,7 +94,9 @@ def test_scene_shows_the_frame_result(control, app_state, app_parts):
     core, err = s.lesions[target.name]
     np.testing.assert_allclose(core.position, target.estimate_mm * MM, atol=1e-9)
     assert err.visible and err.opacity < 1.0
-    assert err.radius == pytest.approx(max(0.5, target.expected_error_mm) * MM)
+    # the sphere is the total expected error: marker noise, the model's own error and doubtful labels
+    assert err.radius == pytest.approx(max(0.5, target.total_error_mm) * MM)
+    assert target.total_error_mm >= target.expected_error_mm
     # The needle's path ahead: dashes from the tip along the axis to 15 mm past the lesion's depth.
     path = np.asarray(s.path.points, float).reshape(-1, 3) / MM
     assert s.path.visible
