@@ -532,12 +532,10 @@ class Session:
     ) -> workflow.ProcedureState:
         normal = along = None
         if lesion is not None and result.tool is not None:
-            from app.ui.targeting import needle_axes
+            from app.ui.targeting import needle_miss
 
-            v = np.asarray(lesion.estimate_mm, float) - np.asarray(result.tool.tip_mm, float)
-            f = needle_axes(result.tool.axis)[0]
-            along = float(v @ f)
-            normal = float(np.linalg.norm(v - along * f))
+            along, miss = needle_miss(lesion.estimate_mm, result.tool.tip_mm, result.tool.axis)
+            normal = float(np.linalg.norm(miss))
         distance = decision.distance_mm if math.isfinite(decision.distance_mm) else None
         was_done = pstate.done
         pstate = workflow.step(

@@ -86,6 +86,15 @@ def _finite(x: Any) -> float | None:
     return v if math.isfinite(v) else None
 
 
+def needle_miss(lesion_mm: np.ndarray, tip_mm: np.ndarray, axis: np.ndarray) -> tuple[float, np.ndarray]:
+    """(along, miss): lesion minus tip along the needle (> 0: still to go), and the tip relative to the lesion
+    in the plane normal to the needle, (3,) camera mm (its norm is the miss normal to the needle)."""
+    f = needle_axes(axis)[0]
+    v = np.asarray(lesion_mm, dtype=float) - np.asarray(tip_mm, dtype=float)
+    along = float(v @ f)
+    return along, -(v - along * f)
+
+
 def targeting(snapshot: Any, lesion_name: str, model: Any, *, reach_mm: float = 2.5) -> Targeting:
     """The targeting numbers of a snapshot for the named lesion (the model's first when empty or unknown).
 
@@ -114,10 +123,8 @@ def targeting(snapshot: Any, lesion_name: str, model: Any, *, reach_mm: float = 
     lesion = np.asarray(target.estimate_mm, dtype=float)
     tip = np.asarray(r.tool.tip_mm, dtype=float)
     f, up, right = needle_axes(r.tool.axis)
-    v = lesion - tip
-    along = float(v @ f)
-    miss = -(v - along * f)  # the tip relative to the lesion, normal to the needle
-    distance = float(np.linalg.norm(v))
+    along, miss = needle_miss(lesion, tip, r.tool.axis)
+    distance = float(np.linalg.norm(lesion - tip))
     if distance <= reach_mm:
         state: State = "reached"
     elif along < -reach_mm:
@@ -138,7 +145,7 @@ def targeting(snapshot: Any, lesion_name: str, model: Any, *, reach_mm: float = 
         depth_mm=depth,
         lesion_depth_mm=None if depth is None else depth + along,
         target_radius_mm=radius,
-        expected_error_mm=_finite(getattr(target, "total_error_mm", target.expected_error_mm)),
+        expected_error_mm=_finite(target.total_error_mm),
         state=state,
         lesion=target.name,
     )
