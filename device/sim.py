@@ -28,6 +28,7 @@ import time
 import tty
 from pathlib import Path
 
+from device.firmware import wire
 from device.firmware.controller import Config, Firmware
 from device.firmware.hal import HAL
 from device.firmware.kinematics import angles_from_motors, motors_from_angles
@@ -50,7 +51,7 @@ MOTOR_MODELS: dict[str, tuple[float, float, float, float]] = {
     "n20-loaded": (450.0, 0.05, 0.05, 1.2),  # slower, more inertia and friction (a stiff gear train)
     "fast": (900.0, 0.01, 0.0, 0.8),  # a quick motor with little inertia
 }
-FAULTS = ("encoder-stuck", "encoder-reversed", "stall")
+FAULTS = (wire.FAULT_ENCODER_STUCK, wire.FAULT_ENCODER_REVERSED, wire.FAULT_STALL)  # the ones it can inject
 
 
 class DCMotor:
@@ -369,9 +370,9 @@ class DeviceSimulator:
             raise ValueError(f"motor: expected 0 or 1, got {motor!r}")
         with self._lock:
             m = self.hal.motors[motor]
-            if kind == "encoder-stuck":
+            if kind == wire.FAULT_ENCODER_STUCK:
                 m.encoder_stuck = m.encoder()
-            elif kind == "encoder-reversed":
+            elif kind == wire.FAULT_ENCODER_REVERSED:
                 m.encoder_reversed = True
             else:
                 m.stalled = True

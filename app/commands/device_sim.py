@@ -20,6 +20,8 @@ from app.commands._args import info, non_negative_float, positive_float
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from device.sim import FAULTS, MOTOR_MODELS
+
     parser.add_argument(
         "--link",
         metavar="PATH",
@@ -52,7 +54,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--fault",
-        choices=("encoder-stuck", "encoder-reversed", "stall"),
+        choices=FAULTS,
         default=None,
         help="break motor 1: its encoder stops counting, counts backwards, or its shaft is blocked "
         "(the firmware must turn the motors off and report ERR code 6)",
@@ -66,7 +68,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--motor",
-        choices=("n20", "n20-loaded", "fast"),
+        choices=tuple(MOTOR_MODELS),
         default="n20",
         help="simulated gear-motor model (speed, inertia, friction)",
     )
