@@ -57,6 +57,7 @@ __all__ = ["DeviceStatus", "Hello", "DeviceError", "HostLink", "LinkEvent", "Lin
 
 LinkState = Literal["connecting", "up", "down"]
 _SEQ_MOD = wire.SEQ_MODULO
+_PROTOCOL = int(wire.PROTOCOL_VERSION)  # the version the host speaks, as DeviceStatus.protocol holds it
 
 
 @dataclass(frozen=True)
@@ -308,14 +309,20 @@ class HostLink:
         `feed_timeout_s`), so the device holds when the loop freezes even though this process still runs.
         `apply()` and `send_target()` feed too."""
         with self._lock:
-            self._fed_t = time.monotonic()
-            self._stall_reported = False
+            self._feed_locked(time.monotonic())
+
+    def _feed_locked(self, now: float) -> None:
+        self._fed_t = now
+        self._stall_reported = False
+
+    def _fed_locked(self, now: float) -> bool:
+        return now - self._fed_t <= self.feed_timeout_s
 
     @property
     def loop_alive(self) -> bool:
         """The steering loop fed the link within `feed_timeout_s` (heartbeats are being sent)."""
         with self._lock:
-            return time.monotonic() - self._fed_t <= self.feed_timeout_s
+            return self._fed_locked(time.monotonic())
 
     # ------------------------------------------------------------------------------------------ the device's state
     @property
@@ -331,7 +338,14 @@ class HostLink:
             return self._read_only_locked()
 
     def _read_only_locked(self) -> bool:
-        return self._protocol is not None and self._protocol != int(wire.PROTOCOL_VERSION)
+        return self._protocol is not None and self._protocol != _PROTOCOL
+
+    def _note_protocol_locked(self, protocol: int) -> None:
+        """The device's protocol, from its HEL or the shape of its STA; a change to an old one is announced."""
+        if self._protocol != protocol:
+            self._protocol = protocol
+            if self._read_only_locked():
+                self._emit("read-only", self._refusal_locked())
 
     @property
     def fault(self) -> str:
@@ -504,8 +518,7 @@ class HostLink:
                 raise ValueError(f"{name}: expected a finite angle in degrees, got {value!r}")
         now = time.monotonic()
         with self._lock:
-            self._fed_t = now
-            self._stall_reported = False
+            self._feed_locked(now)
             st = self._status
             ok = (
                 self._state_locked(now) == "up"
@@ -570,8 +583,7 @@ class HostLink:
         """
         now = time.monotonic()
         with self._lock:
-            self._fed_t = now
-            self._stall_reported = False
+            self._feed_locked(now)
             mode_sent, mode_t = self._mode_sent, self._mode_sent_t
             st = self._status
             cen_t = self._cen_t
@@ -699,11 +711,8 @@ class HostLink:
             for msg in messages:
                 self._n["received"] += 1
                 if isinstance(msg, DeviceStatus):
-                    if self._protocol != msg.protocol:
-                        self._protocol = msg.protocol
-                        if self._read_only_locked():
-                            self._emit("read-only", self._refusal_locked())
-                    if msg.protocol != int(wire.PROTOCOL_VERSION) and self.accept_v1 == "refuse":
+                    self._note_protocol_locked(msg.protocol)
+                    if msg.protocol != _PROTOCOL and self.accept_v1 == "refuse":
                         continue  # refused: its statuses never make the link "up"
                     self._status = msg
                     self._history.append(msg)
@@ -727,10 +736,7 @@ class HostLink:
                         proto = 0
                     if msg.protocol != wire.PROTOCOL_VERSION:
                         text += f" (host speaks protocol {wire.PROTOCOL_VERSION}: mismatch, read-only)"
-                    if self._protocol != proto:
-                        self._protocol = proto
-                        if self._read_only_locked():
-                            self._emit("read-only", self._refusal_locked())
+                    self._note_protocol_locked(proto)
                     self._emit("hello", text)
                 elif isinstance(msg, DeviceError):
                     self._last_device_error = msg
@@ -747,7 +753,7 @@ class HostLink:
         while True:
             if self._serial is not None:
                 with self._lock:
-                    fed = time.monotonic() - self._fed_t <= self.feed_timeout_s
+                    fed = self._fed_locked(time.monotonic())
                     stalled_now = not fed and not self._stall_reported and self._fed_t > -math.inf
                     if not fed:
                         self._n["heartbeats_withheld"] += 1
