@@ -55,6 +55,12 @@ def _outward_sign(v: np.ndarray, f: np.ndarray, fn: np.ndarray, viewpoint_mm: np
     return -1.0 if score < 0 else 1.0
 
 
+def _sampled_outward_sign(v: np.ndarray, f: np.ndarray, viewpoint_mm: np.ndarray | tuple) -> float:
+    """`_outward_sign` decided on every k-th face, k = len(f) // _ORIENTATION_FACES (at least 1)."""
+    sample = f[:: max(1, len(f) // _ORIENTATION_FACES)]
+    return _outward_sign(v, sample, _face_normals(v, sample), np.asarray(viewpoint_mm, dtype=float))
+
+
 def vertex_normals(
     vertices_mm: np.ndarray, faces: np.ndarray, *, viewpoint_mm: np.ndarray | tuple = (0.0, 0.0, 0.0)
 ) -> np.ndarray:
@@ -125,12 +131,7 @@ def tip_depth_mm(
         norm = float(np.linalg.norm(n))
         if norm == 0.0:
             return math.nan
-        sample = f[:: max(1, len(f) // _ORIENTATION_FACES)]
-        n = (
-            n
-            / norm
-            * _outward_sign(v, sample, _face_normals(v, sample), np.asarray(viewpoint_mm, dtype=float))
-        )
+        n = n / norm * _sampled_outward_sign(v, f, viewpoint_mm)
     else:
         n = fon[i].astype(float)
     return float((v[i] - tip) @ n)
@@ -205,8 +206,7 @@ def build_skin_index(
         counts = np.bincount(corner_vertex[order][keep], minlength=len(v))
         np.cumsum(counts, out=indptr[1:])
         face_ids = face_ids[keep]
-    sample = f[:: max(1, len(f) // _ORIENTATION_FACES)]
-    sign = _outward_sign(v, sample, _face_normals(v, sample), np.asarray(viewpoint_mm, dtype=float))
+    sign = _sampled_outward_sign(v, f, viewpoint_mm)
     return SkinIndex(faces=f, n_vertices=len(v), indptr=indptr, face_ids=face_ids, sign=sign)
 
 
