@@ -510,9 +510,14 @@ def step(
     tool = inp.tool
     have_tool = T is not None and tool is not None
     reason = _gate(inp, config, have_tool=have_tool, have_lesion=lesion is not None)
-    refused = reason in ("device-fault", "device-refused")
-    detail = inp.device_refusal or (f"device fault: {inp.device_fault}" if inp.device_fault else "")
-    detail = detail if refused else (inp.uncertain if reason == "tracking-uncertain" else "")
+    if reason == "device-fault":
+        detail = inp.device_refusal or f"device fault: {inp.device_fault}"
+    elif reason == "device-refused":
+        detail = inp.device_refusal
+    elif reason == "tracking-uncertain":
+        detail = inp.uncertain
+    else:
+        detail = ""
     fault = inp.device_fault if reason == "device-fault" else ""
     if not have_tool or lesion is None or not inp.enabled:
         # the phase (needle in tissue or not) is physical and survives a tracking gap; the filter restarts
