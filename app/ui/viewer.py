@@ -349,12 +349,16 @@ class Viewer:
         self._last_overlay, self._last_overlay_t = key, now
         js = page.update_js(state)
         self._overlay_js = js
-        for client in self.clients():
+        self._to_clients(self.clients(), js, "overlay")
+        self.sent["overlay"] += 1
+
+    @staticmethod
+    def _to_clients(clients: list[viser.ClientHandle], js: str, what: str) -> None:
+        for client in clients:
             try:
                 audio.run_js(client, js)
             except Exception:  # a client that just went away must not stop the others
-                log.debug("overlay to client %s failed", client.client_id, exc_info=True)
-        self.sent["overlay"] += 1
+                log.debug("%s to client %s failed", what, client.client_id, exc_info=True)
 
     def _sync_controls(self) -> None:
         """Reflect parameter changes made by anything but this panel (session, scripts) in its controls."""
@@ -377,11 +381,7 @@ class Viewer:
         clients = self.clients()
         for cue in spoken:
             js = audio.cue_js(cue, volume=float(params.volume), muted=bool(params.muted))
-            for client in clients:
-                try:
-                    audio.run_js(client, js)
-                except Exception:  # a client that just went away must not stop the others
-                    log.debug("cue to client %s failed", client.client_id, exc_info=True)
+            self._to_clients(clients, js, "cue")
             self.sent["cues"] += 1
 
     def _run(self) -> None:
