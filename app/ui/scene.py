@@ -115,9 +115,7 @@ def breast_bounds_mm(result: Any) -> tuple[np.ndarray, np.ndarray] | None:
     return pts.min(axis=0), pts.max(axis=0)
 
 
-def preset_view(
-    name: PresetName, result: Any, calib: Any, tool: Any, *, mri_centre_mm: np.ndarray | None = None
-) -> View:
+def preset_view(name: PresetName, result: Any, calib: Any, tool: Any) -> View:
     """Viewport for a named preset, from the latest FrameResult (None -> around the default centre).
 
     Args:
@@ -125,8 +123,6 @@ def preset_view(
             "camera" (from the left camera's optical centre, its fov), "needle" (the needle's-eye view: the eye
             on the needle's axis just behind the tip, looking down the needle; the lesion is straight ahead
             when the needle is on target) or "side" (from the camera's +x side, 350 mm off the breast).
-        mri_centre_mm: where the MRI model is shown (unused by the presets since the overview frames the live
-            breast; kept for callers).
     Raises:
         ValueError: unknown name, or "needle" when the tool is not visible.
     """
@@ -434,14 +430,6 @@ class SceneView:
                 self.surface.visible = False
         self._place_mri(result)
         return sent
-
-    def mri_centre_mm(self) -> np.ndarray | None:
-        """Where the MRI model's centre is shown (camera-frame mm), or None before a model is set."""
-        if self.model is None or self.shown_T is None:
-            return None
-        pts = self.model.surface.vertices_mm if self.model.surface is not None else self.model.markers_mm
-        c = pts.mean(axis=0) if len(pts) else np.zeros(3)
-        return self.shown_T[:3, :3] @ c + self.shown_T[:3, 3]
 
     def set_mri_mode(self, mode: Literal["beside", "overlay"], result: Any = None) -> None:
         if mode not in ("beside", "overlay"):

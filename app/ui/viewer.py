@@ -182,7 +182,6 @@ class Viewer:
             self.state.snapshot().result,
             self.state.calib,
             self.state.tool,
-            mri_centre_mm=self.scene.mri_centre_mm(),
         )
         if client is None:
             return
@@ -202,9 +201,7 @@ class Viewer:
     def _set_initial_camera(self, result: Any) -> None:
         """New clients (and "Reset View") start from the overview framing the live breast; clients already
         there are moved to it once."""
-        view = scene.preset_view(
-            "overview", result, self.state.calib, self.state.tool, mri_centre_mm=self.scene.mri_centre_mm()
-        )
+        view = scene.preset_view("overview", result, self.state.calib, self.state.tool)
         ic = self.server.initial_camera
         ic.up = view.up
         ic.position = view.position
