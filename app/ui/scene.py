@@ -37,8 +37,8 @@ R_CAMERA_RAS_DEFAULT = np.array([[-1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, -1.0,
 
 DISPLAY_FACES = 6000  # triangles of the drawn skin (live and MRI copy)
 MESH_MOVE_MM = 0.3  # the live skin is re-sent when a drawn vertex moved more than this
-PATH_AHEAD_MM = 15.0
-OVERVIEW_FOV_RAD = math.radians(50.0)  # the needle's path is drawn this far past the lesion
+PATH_AHEAD_MM = 15.0  # the needle's path is drawn this far past the lesion
+OVERVIEW_FOV_RAD = math.radians(50.0)  # the overview's and the side view's vertical field of view
 _NO_POINT = np.zeros((1, 3), dtype=np.float32)
 _NO_COLOR = np.zeros((1, 3), dtype=np.uint8)
 
@@ -151,8 +151,8 @@ def preset_view(name: PresetName, result: Any, calib: Any, tool: Any) -> View:
         seg = needle_segment_mm(result, tool)
         if seg is None:
             raise ValueError("needle view: the needle tool is not visible")
-        _hub, tip = seg
-        forward, u, _right = needle_axes(tip - _hub)
+        hub, tip = seg
+        forward, u, _right = needle_axes(tip - hub)
         # On the axis, 25 mm behind the tip: ahead of the tool's markers (at the hub end), so nothing but the
         # shaft (a point from here) is between the eye and the tissue ahead.
         eye = tip - forward * 25.0
