@@ -758,12 +758,11 @@ def status_markdown(snapshot: Any, params: Any, *, n_model_markers: int) -> str:
         target = None
         if r.lesions:
             target = r.lesion(params.lesion) or r.lesion()
-            total = getattr(target, "total_error_mm", target.expected_error_mm)
             lines.append(
-                f"**Lesion** {target.name} · expected error {_fmt(total, '.1f', ' mm')} (marker noise "
-                f"{_fmt(target.expected_error_mm, '.1f', ' mm')}, model "
-                f"{_fmt(getattr(target, 'model_error_mm', None), '.1f', ' mm')}, labels "
-                f"{_fmt(getattr(target, 'labelling_error_mm', None), '.1f', ' mm')})"
+                f"**Lesion** {target.name} · expected error {_fmt(target.total_error_mm, '.1f', ' mm')} "
+                f"(marker noise {_fmt(target.expected_error_mm, '.1f', ' mm')}, model "
+                f"{_fmt(target.model_error_mm, '.1f', ' mm')}, labels "
+                f"{_fmt(target.labelling_error_mm, '.1f', ' mm')})"
             )
         if r.tool is not None and target is not None:
             d = float(np.linalg.norm(np.asarray(target.estimate_mm) - np.asarray(r.tool.tip_mm)))

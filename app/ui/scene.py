@@ -390,7 +390,7 @@ class SceneView:
             is_target = target is not None and les.name == target.name
             core.position = err.position = pos
             core.color = colors.LESION if is_target else colors.LESION_OTHER
-            e = float(getattr(les, "total_error_mm", les.expected_error_mm))
+            e = float(les.total_error_mm)
             err.radius = max(0.5, e if math.isfinite(e) else 0.5) * MM
             err.visible = is_target
             core.visible = True

@@ -138,7 +138,7 @@ def targeting(snapshot: Any, lesion_name: str, model: Any, *, reach_mm: float = 
         depth_mm=depth,
         lesion_depth_mm=None if depth is None else depth + along,
         target_radius_mm=radius,
-        expected_error_mm=_finite(getattr(target, "total_error_mm", target.expected_error_mm)),
+        expected_error_mm=_finite(target.total_error_mm),
         state=state,
         lesion=target.name,
     )
