@@ -107,22 +107,6 @@ class GuiElements:
             if f.name not in self._NOT_INPUTS and getattr(self, f.name) is not None
         ]
 
-    def engineering_inputs(self) -> list[Any]:
-        names = (
-            "threshold_mode",
-            "threshold",
-            "area",
-            "circularity",
-            "fill",
-            "inertia",
-            "registration",
-            "tps_smoothing",
-            "steering",
-            "mri_auto",
-            "mri_threshold",
-        )
-        return [getattr(self, n) for n in names if getattr(self, n) is not None]
-
 
 def _source(event: Any) -> str:
     cid = getattr(event, "client_id", None)
