@@ -118,10 +118,13 @@ def _lesion_options(model: Any) -> tuple[str, ...]:
     return names if names else ("(none)",)
 
 
+def _in_progress(proc: Any) -> bool:
+    return proc is not None and proc.t_start is not None and not proc.done
+
+
 def case_in_progress(state: Any) -> bool:
     """A case has started and is not complete: the engineering controls and the target are locked."""
-    proc = state.snapshot().procedure
-    return proc is not None and proc.t_start is not None and not proc.done
+    return _in_progress(state.snapshot().procedure)
 
 
 def build_status(gui: viser.GuiApi, *, mri_views: bool = False) -> GuiElements:
@@ -637,22 +640,21 @@ def refresh_model(els: GuiElements, model: Any) -> None:
     els.lesion.disabled = not model.lesions
 
 
-def sync_procedure(els: GuiElements, state: Any) -> None:
-    """Follow the case: lock the engineering toggle and the target while it runs (switching engineering mode
-    off if a case started with it on), and label Pause / Resume."""
+def sync_procedure(els: GuiElements, snap: Any, model: Any) -> None:
+    """Follow the case in one snapshot (the publisher's): lock the engineering toggle and the target while it
+    runs (switching engineering mode off if a case started with it on), and label Pause / Resume."""
     if els.engineering is None:
         return
-    locked = case_in_progress(state)
+    proc = snap.procedure
+    locked = _in_progress(proc)
     if locked and els.engineering.value:
         set_engineering(els, False)
         if els.message is not None:
             els.message.content = "Engineering mode switched off: a case has started"
     if els.engineering.disabled != locked:
         els.engineering.disabled = locked
-    if els.lesion.disabled != (locked or not state.model.lesions):
-        els.lesion.disabled = locked or not state.model.lesions
-    snap = state.snapshot()
-    proc = snap.procedure
+    if els.lesion.disabled != (locked or not model.lesions):
+        els.lesion.disabled = locked or not model.lesions
     if els.reset_device is not None:
         fault = bool(getattr(snap.device, "fault", "")) if snap.device is not None else False
         if els.reset_device.disabled == fault:

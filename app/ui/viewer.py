@@ -262,7 +262,7 @@ class Viewer:
         if self._due_now("overlay", self.status_hz, now, force):
             self._send_overlay(snap, params, model, now)
             if self.controls:
-                gui.sync_procedure(self.gui, self.state)
+                gui.sync_procedure(self.gui, snap, model)
                 self._sync_controls()
         self._send_cues(params)
         self.publishes += 1
