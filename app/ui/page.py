@@ -17,10 +17,10 @@ observers' pages show it too.
 from __future__ import annotations
 
 import json
-import math
 import time
 from typing import Any
 
+from app.report import jsonable
 from app.ui import audio, targeting, workflow
 from app.ui.guidance import GuidanceConfig
 
@@ -233,13 +233,6 @@ def update_js(payload: dict[str, Any]) -> str:
     return f"if (window.breastnav && window.breastnav.update) {{ window.breastnav.update({json.dumps(payload)}); }}"
 
 
-def _num(x: Any) -> float | None:
-    if x is None:
-        return None
-    v = float(x)
-    return v if math.isfinite(v) else None
-
-
 RUN_TEXT = {
     "manual": "",
     "waiting": "Scripted operator: waiting for Start",
@@ -293,16 +286,16 @@ def payload(
         if proc.done and proc.run != "manual"
         else RUN_TEXT.get(proc.run, ""),
         "target": {
-            "distance_mm": _num(t.distance_mm),
-            "along_mm": _num(t.along_mm),
-            "normal_mm": _num(t.normal_mm),
+            "distance_mm": jsonable(t.distance_mm),
+            "along_mm": jsonable(t.along_mm),
+            "normal_mm": jsonable(t.normal_mm),
             "miss_mm": None if t.miss_mm is None else [float(t.miss_mm[0]), float(t.miss_mm[1])],
             "aligned": t.aligned,
-            "error_deg": _num(t.error_deg),
-            "depth_mm": _num(t.depth_mm),
-            "lesion_depth_mm": _num(t.lesion_depth_mm),
+            "error_deg": jsonable(t.error_deg),
+            "depth_mm": jsonable(t.depth_mm),
+            "lesion_depth_mm": jsonable(t.lesion_depth_mm),
             "radius_mm": float(t.target_radius_mm),
-            "expected_error_mm": _num(t.expected_error_mm),
+            "expected_error_mm": jsonable(t.expected_error_mm),
             "state": t.state,
             "colour": targeting.STATE_COLOURS[t.state],
             "lesion": t.lesion,
