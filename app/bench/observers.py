@@ -300,16 +300,8 @@ def _with_websockets(n_observers: int, seconds: float, seed: int) -> dict:
     session = build_demo(seed=seed, options=SessionOptions(port=0, observe_port=0), operator=False)
     session.start()
     stop, window = threading.Event(), threading.Event()
-    token = getattr(session, "token", None)
-    base = getattr(session, "base_url", None) or session.url
-    clients = [
-        (
-            f"{base.replace('http://', 'ws://')}/?token={token}"
-            if token
-            else base.replace("http://", "ws://"),
-            base,
-        )
-    ]
+    # the control page's address (with the session token) from its own origin: what the guard admits
+    clients = [(session.url.replace("http://", "ws://"), session.base_url)]
     clients += [(session.observer_url.replace("http://", "ws://"), None)] * n_observers
     counts = [{"messages": 0, "bytes": 0} for _ in clients]
     threads = []
