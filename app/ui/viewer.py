@@ -222,11 +222,11 @@ class Viewer:
             return True
         return False
 
-    def publish_once(self, *, heavy: bool | None = None) -> None:
+    def publish_once(self, *, heavy: bool = False) -> None:
         """Push what changed of the latest snapshot into the scene, the overlay and the panel (each at its own
         rate; `heavy=True` forces everything now, as the tests do) and send new spoken cues."""
         now = time.monotonic()
-        force = bool(heavy)
+        force = heavy
         snap = self.state.snapshot()
         params = self.state.params()
         model = self.state.model

@@ -112,10 +112,7 @@ def test_scene_shows_the_frame_result(control, app_state, app_parts):
 
 def test_live_skin_is_decimated_and_sent_only_when_it_moves(viser_server, app_parts):
     from app.runtime.state import SharedState, default_params
-    from app.sim.patient import breast_surface
-
-    body = app_parts.truth  # noqa: F841 - the fixture's frame; its model's body rebuilds a finer skin below
-    from app.sim.patient import phantom_patient
+    from app.sim.patient import breast_surface, phantom_patient
 
     fine = breast_surface(phantom_patient(0, n_markers=9, n_lesions=2, segment=False).body, n_vertices=20000)
     assert len(fine.faces) > scene.DISPLAY_FACES
@@ -649,9 +646,8 @@ def test_auto_tune_stages_a_detector_that_apply_applies(control, app_state, soft
     assert app_state.params() == before, "auto-tune only stages"
     assert "Auto-tune" in g.message.content and "threshold 200 -> " in g.message.content
     staged = gui.staged_params(g, app_state.params())["blobs"]
-    expected, _ = tune_from_frame(
-        soft_pair, replace_blobs(before.blobs, threshold_mode="fixed", threshold=200)
-    )
+    fixed_200 = dataclasses.replace(before.blobs, threshold_mode="fixed", threshold=200)
+    expected, _ = tune_from_frame(soft_pair, fixed_200)
     assert staged.threshold_mode == "fixed" and staged.threshold == expected.threshold < 100
     assert (staged.min_area_px, staged.max_area_px) == (expected.min_area_px, expected.max_area_px)
     assert staged.min_circularity <= expected.min_circularity and staged.min_fill <= expected.min_fill
@@ -660,7 +656,7 @@ def test_auto_tune_stages_a_detector_that_apply_applies(control, app_state, soft
     assert applied == staged and "Applied: blobs" in g.message.content
     # the applied detector finds every soft marker the default auto cut finds, the fixed 200 cut only a few
     auto = detect_frames(soft_pair)
-    fixed200 = detect_frames(soft_pair, replace_blobs(before.blobs, threshold_mode="fixed", threshold=200))
+    fixed200 = detect_frames(soft_pair, fixed_200)
     tuned = detect_frames(soft_pair, applied)
     for a, f, t in zip(auto, fixed200, tuned, strict=True):
         assert len(f) < len(a) and len(t) == len(a)
@@ -670,10 +666,6 @@ def test_auto_tune_stages_a_detector_that_apply_applies(control, app_state, soft
     app_state.update(images=None)
     g.autotune.value = True
     assert "no camera images" in g.message.content
-
-
-def replace_blobs(blobs, **changes):
-    return dataclasses.replace(blobs, **changes)
 
 
 def test_blob_image_rejects_colour_input():
