@@ -29,7 +29,6 @@ OVERLAY_JS = r"""
   var bn = window.breastnav = window.breastnav || {};
   if (bn.overlayVersion === 2) { return; }
   bn.overlayVersion = 2;
-  bn.version = 2;
   var css = "" +
     "#bn-root{position:fixed;left:0;top:0;z-index:100000;pointer-events:none;font-family:system-ui,sans-serif;" +
     " color:#f2f4f8;max-width:calc(100vw - 430px);padding:10px;box-sizing:border-box}" +
