@@ -656,7 +656,7 @@ def sync_procedure(els: GuiElements, snap: Any, model: Any) -> None:
     if els.lesion.disabled != (locked or not model.lesions):
         els.lesion.disabled = locked or not model.lesions
     if els.reset_device is not None:
-        fault = bool(getattr(snap.device, "fault", "")) if snap.device is not None else False
+        fault = snap.device is not None and bool(snap.device.fault)
         if els.reset_device.disabled == fault:
             els.reset_device.disabled = not fault
     if els.pause is not None:
