@@ -107,22 +107,6 @@ class GuiElements:
             if f.name not in self._NOT_INPUTS and getattr(self, f.name) is not None
         ]
 
-    def engineering_inputs(self) -> list[Any]:
-        names = (
-            "threshold_mode",
-            "threshold",
-            "area",
-            "circularity",
-            "fill",
-            "inertia",
-            "registration",
-            "tps_smoothing",
-            "steering",
-            "mri_auto",
-            "mri_threshold",
-        )
-        return [getattr(self, n) for n in names if getattr(self, n) is not None]
-
 
 def _source(event: Any) -> str:
     cid = getattr(event, "client_id", None)
@@ -134,10 +118,13 @@ def _lesion_options(model: Any) -> tuple[str, ...]:
     return names if names else ("(none)",)
 
 
+def _in_progress(proc: Any) -> bool:
+    return proc is not None and proc.t_start is not None and not proc.done
+
+
 def case_in_progress(state: Any) -> bool:
     """A case has started and is not complete: the engineering controls and the target are locked."""
-    proc = state.snapshot().procedure
-    return proc is not None and proc.t_start is not None and not proc.done
+    return _in_progress(state.snapshot().procedure)
 
 
 def build_status(gui: viser.GuiApi, *, mri_views: bool = False) -> GuiElements:
@@ -653,24 +640,23 @@ def refresh_model(els: GuiElements, model: Any) -> None:
     els.lesion.disabled = not model.lesions
 
 
-def sync_procedure(els: GuiElements, state: Any) -> None:
-    """Follow the case: lock the engineering toggle and the target while it runs (switching engineering mode
-    off if a case started with it on), and label Pause / Resume."""
+def sync_procedure(els: GuiElements, snap: Any, model: Any) -> None:
+    """Follow the case in one snapshot (the publisher's): lock the engineering toggle and the target while it
+    runs (switching engineering mode off if a case started with it on), and label Pause / Resume."""
     if els.engineering is None:
         return
-    locked = case_in_progress(state)
+    proc = snap.procedure
+    locked = _in_progress(proc)
     if locked and els.engineering.value:
         set_engineering(els, False)
         if els.message is not None:
             els.message.content = "Engineering mode switched off: a case has started"
     if els.engineering.disabled != locked:
         els.engineering.disabled = locked
-    if els.lesion.disabled != (locked or not state.model.lesions):
-        els.lesion.disabled = locked or not state.model.lesions
-    snap = state.snapshot()
-    proc = snap.procedure
+    if els.lesion.disabled != (locked or not model.lesions):
+        els.lesion.disabled = locked or not model.lesions
     if els.reset_device is not None:
-        fault = bool(getattr(snap.device, "fault", "")) if snap.device is not None else False
+        fault = snap.device is not None and bool(snap.device.fault)
         if els.reset_device.disabled == fault:
             els.reset_device.disabled = not fault
     if els.pause is not None:
@@ -759,8 +745,8 @@ def status_markdown(snapshot: Any, params: Any, *, n_model_markers: int) -> str:
         if r.lesions:
             target = r.lesion(params.lesion) or r.lesion()
             lines.append(
-                f"**Lesion** {target.name} · expected error {_fmt(target.total_error_mm, '.1f', ' mm')} (marker "
-                f"noise {_fmt(target.expected_error_mm, '.1f', ' mm')}, model "
+                f"**Lesion** {target.name} · expected error {_fmt(target.total_error_mm, '.1f', ' mm')} "
+                f"(marker noise {_fmt(target.expected_error_mm, '.1f', ' mm')}, model "
                 f"{_fmt(target.model_error_mm, '.1f', ' mm')}, labels "
                 f"{_fmt(target.labelling_error_mm, '.1f', ' mm')})"
             )

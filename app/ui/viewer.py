@@ -182,7 +182,6 @@ class Viewer:
             self.state.snapshot().result,
             self.state.calib,
             self.state.tool,
-            mri_centre_mm=self.scene.mri_centre_mm(),
         )
         if client is None:
             return
@@ -202,9 +201,7 @@ class Viewer:
     def _set_initial_camera(self, result: Any) -> None:
         """New clients (and "Reset View") start from the overview framing the live breast; clients already
         there are moved to it once."""
-        view = scene.preset_view(
-            "overview", result, self.state.calib, self.state.tool, mri_centre_mm=self.scene.mri_centre_mm()
-        )
+        view = scene.preset_view("overview", result, self.state.calib, self.state.tool)
         ic = self.server.initial_camera
         ic.up = view.up
         ic.position = view.position
@@ -225,11 +222,11 @@ class Viewer:
             return True
         return False
 
-    def publish_once(self, *, heavy: bool | None = None) -> None:
+    def publish_once(self, *, heavy: bool = False) -> None:
         """Push what changed of the latest snapshot into the scene, the overlay and the panel (each at its own
         rate; `heavy=True` forces everything now, as the tests do) and send new spoken cues."""
         now = time.monotonic()
-        force = bool(heavy)
+        force = heavy
         snap = self.state.snapshot()
         params = self.state.params()
         model = self.state.model
@@ -265,7 +262,7 @@ class Viewer:
         if self._due_now("overlay", self.status_hz, now, force):
             self._send_overlay(snap, params, model, now)
             if self.controls:
-                gui.sync_procedure(self.gui, self.state)
+                gui.sync_procedure(self.gui, snap, model)
                 self._sync_controls()
         self._send_cues(params)
         self.publishes += 1
@@ -349,12 +346,16 @@ class Viewer:
         self._last_overlay, self._last_overlay_t = key, now
         js = page.update_js(state)
         self._overlay_js = js
-        for client in self.clients():
+        self._to_clients(self.clients(), js, "overlay")
+        self.sent["overlay"] += 1
+
+    @staticmethod
+    def _to_clients(clients: list[viser.ClientHandle], js: str, what: str) -> None:
+        for client in clients:
             try:
                 audio.run_js(client, js)
             except Exception:  # a client that just went away must not stop the others
-                log.debug("overlay to client %s failed", client.client_id, exc_info=True)
-        self.sent["overlay"] += 1
+                log.debug("%s to client %s failed", what, client.client_id, exc_info=True)
 
     def _sync_controls(self) -> None:
         """Reflect parameter changes made by anything but this panel (session, scripts) in its controls."""
@@ -377,11 +378,7 @@ class Viewer:
         clients = self.clients()
         for cue in spoken:
             js = audio.cue_js(cue, volume=float(params.volume), muted=bool(params.muted))
-            for client in clients:
-                try:
-                    audio.run_js(client, js)
-                except Exception:  # a client that just went away must not stop the others
-                    log.debug("cue to client %s failed", client.client_id, exc_info=True)
+            self._to_clients(clients, js, "cue")
             self.sent["cues"] += 1
 
     def _run(self) -> None:
