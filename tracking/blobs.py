@@ -1048,9 +1048,13 @@ def _reasons(r: _Refined, config: BlobConfig) -> np.ndarray:
 
 
 def _assemble(
-    parts: list[tuple[np.ndarray, _Refined]], config: BlobConfig, rejected: list
+    parts: list[tuple[np.ndarray, _Refined]],
+    config: BlobConfig,
+    rejected: list,
+    noise_sigma: float = math.nan,
 ) -> tuple[Blobs, np.ndarray]:
-    """(Blobs of the regions passing every test, in candidate order; (K,) their candidate indices)."""
+    """(Blobs of the regions passing every test, in candidate order, with the image's noise_sigma; (K,) their
+    candidate indices)."""
     kept: list[tuple[np.ndarray, _Refined, np.ndarray]] = []
     for sel, r in parts:
         reason = _reasons(r, config)
@@ -1072,10 +1076,7 @@ def _assemble(
             kept.append((sel[~bad], r, ~bad))
     rej = _rejected_from(rejected)
     if not kept:
-        e = Blobs.empty()
-        return Blobs(e.centroids_px, e.area_px, e.circularity, e.fill, e.radius_px, rejected=rej), np.zeros(
-            0, np.int64
-        )
+        return replace(Blobs.empty(), rejected=rej, noise_sigma=noise_sigma), np.zeros(0, np.int64)
     index = np.concatenate([s for s, _, _ in kept])
     perm = np.argsort(index, kind="stable")
     # One region reached from two candidates (a noisy spot's seed split in two) is one blob: keep the first.
@@ -1103,8 +1104,19 @@ def _assemble(
         background_slope=cat("slope"),
         asymmetry=cat("asymmetry"),
         rejected=rej,
+        noise_sigma=noise_sigma,
     )
     return blobs, index[perm]
+
+
+def _of_image(parts: list[tuple[np.ndarray, _Refined]], which: np.ndarray, i: int) -> list:
+    """The (candidate indices, refined regions) of `parts` that are in image i (parts without any left out)."""
+    out = []
+    for sel, r in parts:
+        mine = which[sel] == i
+        if mine.any():
+            out.append((sel[mine], r.take(mine)))
+    return out
 
 
 def _rejected_from(rows: list) -> RejectedRegions:
@@ -1289,9 +1301,7 @@ def detect_frames(
         cand_w.append(np.full(len(keep), i, np.int64))
         slopes.append(stats.slope_at(centres[keep]))
     if not cand_c or sum(len(c) for c in cand_c) == 0:
-        return tuple(
-            replace(_assemble([], config, rejected[i])[0], noise_sigma=sigmas[i]) for i in range(n_img)
-        )
+        return tuple(_assemble([], config, rejected[i], sigmas[i])[0] for i in range(n_img))
     centres = np.concatenate(cand_c)
     which = np.concatenate(cand_w)
     spawn: list = []
@@ -1357,12 +1367,9 @@ def detect_frames(
             )
             parts += [(sel + n0, r) for sel, r in more]
             which = np.concatenate([which, ew])
-    out = []
-    for i in range(n_img):
-        mine = [(sel[which[sel] == i], r.take(which[sel] == i)) for sel, r in parts]
-        blobs, _ = _assemble([(sel, r) for sel, r in mine if len(sel)], config, rejected[i])
-        out.append(replace(blobs, noise_sigma=sigmas[i]))
-    return tuple(out)
+    return tuple(
+        _assemble(_of_image(parts, which, i), config, rejected[i], sigmas[i])[0] for i in range(n_img)
+    )
 
 
 def _explained(centres: np.ndarray, half: np.ndarray, known: np.ndarray) -> np.ndarray:
@@ -1686,12 +1693,9 @@ def detect_in_windows(
     parts = _refine_all(
         tuple(images), which, c, extent, search + 1.0, config, tuple(noise_sigmas), slopes=np.asarray(slopes)
     )
-    out = []
-    for i in range(len(images)):
-        mine = [(sel[which[sel] == i], r.take(which[sel] == i)) for sel, r in parts]
-        blobs, index = _assemble([(sel, r) for sel, r in mine if len(sel)], config, [])
-        out.append((replace(blobs, noise_sigma=float(noise_sigmas[i])), index))
-    return tuple(out)
+    return tuple(
+        _assemble(_of_image(parts, which, i), config, [], float(noise_sigmas[i])) for i in range(len(images))
+    )
 
 
 def detect_blobs_in_windows(
