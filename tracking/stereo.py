@@ -856,7 +856,7 @@ def _full_frame(
 def _take(b: Blobs, rows: np.ndarray) -> Blobs:
     """Blobs rows of b (its rejected regions kept)."""
     return Blobs.trusted(
-        **{f: getattr(b, f)[rows] if f != "noise_sigma" else b.noise_sigma for f in _FIELDS},
+        **{f: getattr(b, f)[rows] if f != "noise_sigma" else b.noise_sigma for f in BLOB_FIELDS},
         rejected=b.rejected,
     )
 
@@ -866,13 +866,10 @@ def _concat(a: Blobs, b: Blobs) -> Blobs:
     return Blobs.trusted(
         **{
             f: np.concatenate([getattr(a, f), getattr(b, f)]) if f != "noise_sigma" else b.noise_sigma
-            for f in _FIELDS
+            for f in BLOB_FIELDS
         },
         rejected=b.rejected,
     )
-
-
-_FIELDS = BLOB_FIELDS
 
 
 # Columns of a window frame's per-marker table (see _window_frame).
