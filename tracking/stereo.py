@@ -1174,10 +1174,13 @@ def _measure_rest(
         slope[k, a] = cams[k].background[a, 3:5]
         have[k, a] = True
 
+    # Per image, every marker's window: its prediction (tracked) or projection (hinted), and search radius.
+    at = [np.vstack([pred[k], hint_uv[k]]) for k in (0, 1)]
+    radius = [np.concatenate([search[k], np.full(n_hint, 2.0 * windows.search_px)]) for k in (0, 1)]
     todo = [np.concatenate([np.flatnonzero(~accept[k]), m + np.arange(n_hint)]) for k in (0, 1)]
-    centre = [np.vstack([pred[k], hint_uv[k]])[todo[k]] for k in (0, 1)]
+    centre = [at[k][todo[k]] for k in (0, 1)]
     reach = [np.concatenate([cams[k].reach_px, np.full(n_hint, typical)])[todo[k]] for k in (0, 1)]
-    srch = [np.concatenate([search[k], np.full(n_hint, 2.0 * windows.search_px)])[todo[k]] for k in (0, 1)]
+    srch = [radius[k][todo[k]] for k in (0, 1)]
     typical_slope = [np.median(cams[k].background[:, 3:5], axis=0) for k in (0, 1)]
     slp = [
         np.vstack([cams[k].background[:, 3:5], np.tile(typical_slope[k], (n_hint, 1))])[todo[k]]
@@ -1210,9 +1213,7 @@ def _measure_rest(
     # each region near its prediction (tracked points must be; hinted ones are dropped otherwise)
     near = have.copy()
     for k in (0, 1):
-        p = np.vstack([pred[k], hint_uv[k]])
-        lim = np.concatenate([search[k], np.full(n_hint, 2.0 * windows.search_px)]) + 2.0
-        near[k] &= np.hypot(*(table[k, :, _C_U : _C_V + 1] - p).T) <= lim
+        near[k] &= np.hypot(*(table[k, :, _C_U : _C_V + 1] - at[k]).T) <= radius[k] + 2.0
     if not near[:, :m].all():
         return none
     win = np.flatnonzero(near[0] & near[1])
