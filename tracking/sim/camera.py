@@ -639,6 +639,7 @@ def render_stereo_info(
         cut = np.zeros(n, dtype=bool)
         peaks = np.zeros(n)
         r_all = np.zeros(n)
+        spot_reach = np.zeros(n)  # how far each spot carries signal, its motion blur included, px
         discs = np.zeros((0, 3))
         ok_idx = np.zeros(0, dtype=np.int64)
         if n:
@@ -657,14 +658,13 @@ def render_stereo_info(
             for i, (u, v, r) in zip(ok_idx, discs, strict=True):
                 peaks[i] = marker_peak(config, float(z[i]), int(i))
                 r_all[i] = r
-                reach = _extent(r, config) + 0.5 * config.motion_blur_px
-                drawn[i] = -reach < u < w - 1 + reach and -reach < v < h - 1 + reach
+                spot_reach[i] = e = _extent(r, config) + 0.5 * config.motion_blur_px
+                drawn[i] = -e < u < w - 1 + e and -e < v < h - 1 + e
                 truth_uv[i] = (u, v)
         keep_out = discs
         if len(discs) and (config.appearance != "flat" or config.motion_blur_px > 0):
             # Nuisances stay clear of the whole spot (a soft or defocused spot reaches beyond the sphere's radius).
-            reach = [_extent(r_px, config) + 0.5 * config.motion_blur_px for r_px in discs[:, 2]]
-            keep_out = np.column_stack([discs[:, :2], reach])
+            keep_out = np.column_stack([discs[:, :2], spot_reach[ok_idx]])
         _draw_nuisances(img, rng, config, keep_out)
         bars: dict[int, tuple[float, float, float]] = {}
         candidates = ok_idx[drawn[ok_idx]] if len(ok_idx) else ok_idx
@@ -681,7 +681,7 @@ def render_stereo_info(
             if bar is None:
                 _draw_marker(img, u, v, r_px, peaks[i], config, blur_dir=direction)
                 continue
-            box = _patch(img, u, v, _extent(r_px, config) + 0.5 * config.motion_blur_px + 1.0)
+            box = _patch(img, u, v, spot_reach[i] + 1.0)
             before = img[box[2] : box[3], box[0] : box[1]].astype(np.float32) if box is not None else None
             _draw_marker(img, u, v, r_px, peaks[i], config, blur_dir=direction)
             if box is not None:
