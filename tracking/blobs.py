@@ -1179,6 +1179,7 @@ def _refine_all(
                     xs.append(x0)
                     ys.append(y0)
             sel = np.concatenate(order)
+            image_of = which[ids[sel]]
             raw = np.concatenate(raws) if len(raws) > 1 else raws[0]
             x0 = np.concatenate(xs) if len(xs) > 1 else xs[0]
             y0 = np.concatenate(ys) if len(ys) > 1 else ys[0]
@@ -1190,10 +1191,10 @@ def _refine_all(
                 centres[sel],
                 search[sel],
                 config,
-                sig[which[ids[sel]]],
+                sig[image_of],
                 spawn,
                 None if slopes is None else slopes[ids[sel]],
-                which[ids[sel]],
+                image_of,
             )
             again = r.too_small & (c + 1 < len(_SIZES)) & (size < largest)
             if again.any():
@@ -1326,8 +1327,9 @@ def detect_frames(
             mine = extra[:, 3] == i
             if not mine.any():
                 continue
-            found = [r.centroid[r.found & (which[sel] == i)] for sel, r in parts]
-            found_r = [np.sqrt(r.area[r.found & (which[sel] == i)] / math.pi) for sel, r in parts]
+            hit = [(r, r.found & (which[sel] == i)) for sel, r in parts]  # regions found in image i
+            found = [r.centroid[h] for r, h in hit]
+            found_r = [np.sqrt(r.area[h] / math.pi) for r, h in hit]
             spots = [np.concatenate(found)] if found else []
             radii = [np.concatenate(found_r)] if found_r else []
             if known is not None and len(known[i]):
