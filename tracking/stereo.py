@@ -1207,15 +1207,14 @@ def _measure_rest(
         table[k, win, _C_RW] = b.weight_radius_px
         table[k, win, _C_WS] = b.weight_sum
         slope[k, win] = b.background_slope
-    none = (Blobs.empty(), Blobs.empty(), None, fresh)
     if not have[:, :m].all():
-        return none
+        return Blobs.empty(), Blobs.empty(), None, fresh
     # each region near its prediction (tracked points must be; hinted ones are dropped otherwise)
     near = have.copy()
     for k in (0, 1):
         near[k] &= np.hypot(*(table[k, :, _C_U : _C_V + 1] - at[k]).T) <= radius[k] + 2.0
     if not near[:, :m].all():
-        return none
+        return Blobs.empty(), Blobs.empty(), None, fresh
     win = np.flatnonzero(near[0] & near[1])
     bl, br = (
         Blobs.trusted(
