@@ -236,7 +236,7 @@ class BreastRegistration:
         elif self.mode in FE_MODES and self.fem is not None:
             out = apply_transform(self.T_camera_mri, p2 + self.fem.displacement(p2, location=location))
         else:
-            out = p2 @ self.T_camera_mri[:3, :3].T + self.T_camera_mri[:3, 3]
+            out = apply_transform(self.T_camera_mri, p2)
         return out[0] if single else out
 
     def apply_design(self, design: np.ndarray, *, location: PointLocation | None = None) -> np.ndarray:
@@ -260,7 +260,7 @@ class BreastRegistration:
             return d @ full
         if self.mode in ("ebs", "fem"):
             return self.apply(d[:, n_all + 1 :], distances_mm=d[:, :n_all], location=location)
-        return d[:, n_all + 1 :] @ self.T_camera_mri[:3, :3].T + self.T_camera_mri[:3, 3]
+        return apply_transform(self.T_camera_mri, d[:, n_all + 1 :])
 
     def _terms(
         self, model_markers_mri: np.ndarray, lesion: np.ndarray
