@@ -243,7 +243,7 @@ class BreastRegistration:
         """`apply` for the points of a `point_design` (K, N+4) over all N model markers: (K, 3) camera mm. TPS: one
         matrix product with the TPS weights of the markers used (zero for the others) and the affine part (20k
         points: ~0.1 ms instead of ~0.5 ms through `apply(distances_mm=...)`; the same values to ~1e-12 mm); rigid:
-        the transform of the design's coordinates; EBS and FE: `apply` with the design's distances (and the FE
+        the transform of the design's coordinates; EBS, FE and hybrid: `apply` with the design's distances (and the FE
         `location` of the points).
         """
         d = np.asarray(design)
@@ -258,7 +258,7 @@ class BreastRegistration:
             full[:n_all][self.used] = -self.coeffs[:n]  # the kernel is -r
             full[n_all:] = self.coeffs[n:]
             return d @ full
-        if self.mode in ("ebs", "fem"):
+        if self.mode in ("ebs", *FE_MODES):
             return self.apply(d[:, n_all + 1 :], distances_mm=d[:, :n_all], location=location)
         return apply_transform(self.T_camera_mri, d[:, n_all + 1 :])
 

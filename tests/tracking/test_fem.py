@@ -184,6 +184,27 @@ def test_hybrid_tps_part_reproduces_the_markers_and_is_linear(basis):
         fit_fem(fem, d1, used, tps_weight=-1.0)
 
 
+def test_surface_design_warp_matches_apply_in_every_elastic_mode(basis):
+    """The per-frame surface warp (`apply_design` on a precomputed `point_design`) is the registration's own map in
+    "ebs", "fem" and "hybrid", not the rigid pre-alignment."""
+    from tracking.registration import point_design
+
+    rng = np.random.default_rng(12)
+    markers = markers_on(DEFAULT_BODY, rng)
+    surface = markers.mean(axis=0) + rng.uniform(-25, 25, (50, 3))
+    fem = build_fem_model(basis, markers, surface_mm=surface)
+    T = homogeneous(Rotation.from_rotvec([0.05, -0.1, 0.08]).as_matrix(), [3.0, -2.0, 5.0])  # noqa: N806
+    cam = apply_transform(T, markers + rng.normal(0, 2.0, markers.shape))
+    cam[3] = np.nan
+    design = point_design(surface, markers)
+    for mode in ("ebs", "fem", "hybrid"):
+        reg = fit_breast(markers, cam, mode=mode, fem=fem)
+        assert reg.mode == mode and not reg.fell_back
+        direct = reg.apply(surface, location=fem.surface_location)
+        assert np.abs(reg.apply_design(design, location=fem.surface_location) - direct).max() < 1e-9
+        assert np.abs(direct - apply_transform(reg.T_camera_mri, surface)).max() > 0.1  # not the rigid map
+
+
 def test_missing_markers_and_fallbacks(basis):
     rng = np.random.default_rng(2)
     markers = markers_on(DEFAULT_BODY, rng)
