@@ -93,6 +93,15 @@ class TetMesh:
         object.__setattr__(self, "_inv", np.linalg.inv(np.transpose(e, (0, 2, 1))))
         object.__setattr__(self, "_tree", cKDTree(v[t].mean(axis=1)))
 
+    def shape_gradients(self, tet: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(K, 4, 3) gradients of the four linear shape functions of the tetrahedra `tet` (all when None), and
+        their (K,) volumes, mm^3."""
+        t = self.tets if tet is None else self.tets[tet]
+        x = self.nodes_mm[t]  # (K, 4, 3)
+        e = x[:, 1:] - x[:, :1]
+        g123 = np.transpose(np.linalg.inv(e), (0, 2, 1))  # rows: the gradients of bary 1..3
+        return np.concatenate([-g123.sum(axis=1, keepdims=True), g123], axis=1), np.linalg.det(e) / 6.0
+
     @property
     def volumes_mm3(self) -> np.ndarray:
         e = self.nodes_mm[self.tets[:, 1:]] - self.nodes_mm[self.tets[:, :1]]

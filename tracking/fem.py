@@ -67,16 +67,6 @@ NUGGET_GRID = (0.0, 0.03, 0.1, 0.3, 1.0)
 TPS_WEIGHT_GRID = (0.0, 0.1, 0.3, 1.0, 3.0)
 
 
-def shape_gradients(mesh: TetMesh) -> tuple[np.ndarray, np.ndarray]:
-    """(T, 4, 3) gradients of the four linear shape functions per tetrahedron, and (T,) volumes (mm^3)."""
-    x = mesh.nodes_mm[mesh.tets]  # (T, 4, 3)
-    e = x[:, 1:] - x[:, :1]
-    inv = np.linalg.inv(e)  # rows of inv(E)^T are the gradients of bary 1..3: grad = inv(E) columns
-    g123 = np.transpose(inv, (0, 2, 1))
-    g = np.concatenate([-g123.sum(axis=1, keepdims=True), g123], axis=1)
-    return g, np.linalg.det(e) / 6.0
-
-
 def linear_stiffness(
     mesh: TetMesh, *, young: float = 1.0, poisson_ratio: float = DEFAULT_POISSON
 ) -> sparse.csr_matrix:
@@ -85,7 +75,7 @@ def linear_stiffness(
         raise ValueError(f"poisson_ratio: expected 0 <= nu < 0.5, got {poisson_ratio!r}")
     lam = young * poisson_ratio / ((1 + poisson_ratio) * (1 - 2 * poisson_ratio))
     mu = young / (2 * (1 + poisson_ratio))
-    g, vol = shape_gradients(mesh)
+    g, vol = mesh.shape_gradients()
     eye = np.eye(3)
     # K[a i, b k] = V (lam g_ai g_bk + mu (g_ak g_bi + delta_ik g_a . g_b))
     ke = lam * np.einsum("tai,tbk->taibk", g, g)
@@ -140,7 +130,7 @@ def _skin_patch_loads(mesh: TetMesh, spacing_mm: float, radius_mm: float) -> np.
 
 def _body_loads(mesh: TetMesh, order: int = 1) -> np.ndarray:
     """(3N, 3 m) body forces: uniform in x, y, z, and varying with position up to `order` (lumped)."""
-    _g, vol = shape_gradients(mesh)
+    _g, vol = mesh.shape_gradients()
     node_vol = np.bincount(mesh.tets.ravel(), weights=np.repeat(vol / 4.0, 4), minlength=len(mesh.nodes_mm))
     x = mesh.nodes_mm - np.average(mesh.nodes_mm, axis=0, weights=node_vol)
     x /= np.sqrt(np.average(np.sum(x * x, axis=1), weights=node_vol))

@@ -186,12 +186,7 @@ class _Solid:
 
     def __init__(self, mesh: TetMesh, mu: np.ndarray, nu: float) -> None:
         self.mesh = mesh
-        x = mesh.nodes_mm[mesh.tets]
-        e = x[:, 1:] - x[:, :1]
-        inv = np.linalg.inv(e)
-        g123 = np.transpose(inv, (0, 2, 1))
-        self.g = np.concatenate([-g123.sum(axis=1, keepdims=True), g123], axis=1)  # (T, 4, 3)
-        self.vol = np.linalg.det(e) / 6.0
+        self.g, self.vol = mesh.shape_gradients()  # (T, 4, 3), (T,)
         self.mu = mu
         self.lam = 2.0 * mu * nu / (1.0 - 2.0 * nu)
         self.dof = (3 * mesh.tets[:, :, None] + np.arange(3)).reshape(len(mesh.tets), 12)
@@ -457,13 +452,7 @@ class HyperelasticTissue:
         relative to the chest wall (the rigid repositioning excluded), degrees."""
         u = self.nodal_displacement(contact_mm=contact_mm, push_mm=push_mm)
         loc = self.mesh.locate(np.asarray(points_mri, dtype=np.float64).reshape(-1, 3))
-        x = self.mesh.nodes_mm[self.mesh.tets[loc.tet]]
-        e = x[:, 1:] - x[:, :1]
-        g123 = np.transpose(np.linalg.inv(e), (0, 2, 1))
-        g = np.concatenate([-g123.sum(axis=1, keepdims=True), g123], axis=1)
-        F = np.eye(3) + np.einsum("tai,taj->tij", u[self.mesh.tets[loc.tet]], g)  # noqa: N806
-        U_, _s, Vt = np.linalg.svd(F)  # noqa: N806
-        R = U_ @ Vt  # noqa: N806
+        R = _rotations(self.mesh, loc.tet, u)  # noqa: N806
         return np.degrees(np.arccos(np.clip((np.trace(R, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)))
 
     def _move(self, pts: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -485,14 +474,7 @@ class HyperelasticTissue:
             f = faces[idx[rows, best]]  # (k, 3)
             sp = cp[rows, best]
             su = np.einsum("kj,kjd->kd", w[rows, best], u[f])
-            tet = owner[idx[rows, best]]
-            x = self.mesh.nodes_mm[self.mesh.tets[tet]]
-            e = x[:, 1:] - x[:, :1]
-            g123 = np.transpose(np.linalg.inv(e), (0, 2, 1))
-            g = np.concatenate([-g123.sum(axis=1, keepdims=True), g123], axis=1)
-            F = np.eye(3) + np.einsum("tai,taj->tij", u[self.mesh.tets[tet]], g)  # noqa: N806
-            U_, _s, Vt = np.linalg.svd(F)  # noqa: N806
-            Rm = U_ @ Vt  # noqa: N806
+            Rm = _rotations(self.mesh, owner[idx[rows, best]], u)  # noqa: N806
             out[outside] = sp + su + np.einsum("kij,kj->ki", Rm, q - sp)
         return out
 
@@ -701,6 +683,15 @@ class HyperelasticTissue:
     def without_rigid(self) -> HyperelasticTissue:
         """The same tissue without the rigid repositioning (to measure how far tissue moved in the breast)."""
         return replace(self, room=replace(self.room, rotation_deg=np.zeros(3), translation_mm=np.zeros(3)))
+
+
+def _rotations(mesh: TetMesh, tet: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """(K, 3, 3) the rotation (polar decomposition) of the deformation gradient in tetrahedra `tet` under nodal
+    displacements u (N, 3)."""
+    g, _vol = mesh.shape_gradients(tet)
+    F = np.eye(3) + np.einsum("tai,taj->tij", u[mesh.tets[tet]], g)  # noqa: N806
+    U_, _s, Vt = np.linalg.svd(F)  # noqa: N806
+    return U_ @ Vt
 
 
 def _materials(
