@@ -16,6 +16,7 @@ The mesh is saved as an `.npz` beside MODEL.json (`save_tetmesh` / `load_tetmesh
 
 from __future__ import annotations
 
+import functools
 import itertools
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -148,6 +149,34 @@ class TetMesh:
         dist = np.where(inside, 0.0, np.linalg.norm(mapped - nearest, axis=1))
         return PointLocation(tet=tet.astype(np.int64), bary=b, distance_mm=dist)
 
+    @functools.cached_property
+    def _skin_index(self) -> tuple[np.ndarray, np.ndarray, cKDTree]:
+        """The skin faces, their owner tetrahedra and a tree of their centroids (built once per mesh)."""
+        faces, owner = self.skin_faces()
+        return faces, owner, cKDTree(self.nodes_mm[faces].mean(axis=1))
+
+    def nearest_skin(
+        self, points_mm: np.ndarray, *, candidates: int = 16
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Nearest point on the mesh's skin for each point (the closest of the `candidates` skin triangles nearest
+        by centroid).
+
+        Returns:
+            (face (K, 3) node indices of its triangle, owner (K,) that triangle's tetrahedron, skin points (K, 3),
+            weights (K, 3) of the skin points on the triangle's nodes, distance_mm (K,)).
+        """
+        p = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3)
+        faces, owner, tree = self._skin_index
+        k = int(min(candidates, len(faces)))
+        _, idx = tree.query(p, k=k)
+        idx = np.asarray(idx).reshape(len(p), k)
+        q, w = _closest_on_triangles(p[:, None, :], self.nodes_mm[faces[idx]])  # (K, k, 3)
+        d = np.linalg.norm(q - p[:, None, :], axis=2)
+        best = np.argmin(d, axis=1)
+        rows = np.arange(len(p))
+        face = idx[rows, best]
+        return faces[face], owner[face], q[rows, best], w[rows, best], d[rows, best]
+
     def skin_attachment(
         self, points_mm: np.ndarray, *, candidates: int = 16, extrapolate: bool = False
     ) -> tuple[PointLocation, np.ndarray]:
@@ -163,18 +192,7 @@ class TetMesh:
             skin), skin points (K, 3)).
         """
         p = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3)
-        faces, owner = self.skin_faces()
-        tri = self.nodes_mm[faces]  # (F, 3, 3)
-        tree = cKDTree(tri.mean(axis=1))
-        k = int(min(candidates, len(faces)))
-        _, idx = tree.query(p, k=k)
-        idx = np.asarray(idx).reshape(len(p), k)
-        q, _w = _closest_on_triangles(p[:, None, :], tri[idx])  # (K, k, 3)
-        d = np.linalg.norm(q - p[:, None, :], axis=2)
-        best = np.argmin(d, axis=1)
-        rows = np.arange(len(p))
-        skin = q[rows, best]
-        tet = owner[idx[rows, best]]
+        _face, tet, skin, _w, dist = self.nearest_skin(p, candidates=candidates)
         p0 = self.nodes_mm[self.tets[tet, 0]]
         target = p if extrapolate else skin
         b123 = np.einsum("kij,kj->ki", self._inv[tet], target - p0)
@@ -182,7 +200,7 @@ class TetMesh:
         if not extrapolate:
             bary = np.clip(bary, 0.0, None)
             bary /= bary.sum(axis=1, keepdims=True)
-        return PointLocation(tet=tet, bary=bary, distance_mm=d[rows, best]), skin
+        return PointLocation(tet=tet, bary=bary, distance_mm=dist), skin
 
 
 def _closest_on_triangles(p: np.ndarray, tri: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

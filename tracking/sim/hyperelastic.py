@@ -33,10 +33,9 @@ from pathlib import Path
 import numpy as np
 from scipy import sparse
 from scipy.sparse.linalg import splu
-from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from mri.tetmesh import TetMesh, _closest_on_triangles, _orient
+from mri.tetmesh import TetMesh, _orient
 from tracking.geometry import unit
 from tracking.sim.tissue import BreastBody
 
@@ -385,12 +384,6 @@ class HyperelasticTissue:
     u_side: np.ndarray
     solve_s: float = 0.0
     name: str = "hyperelastic"
-    _skin: tuple = field(init=False, repr=False, compare=False)
-
-    def __post_init__(self) -> None:
-        faces, owner = self.mesh.skin_faces()
-        tri = self.mesh.nodes_mm[faces]
-        object.__setattr__(self, "_skin", (faces, owner, cKDTree(tri.mean(axis=1))))
 
     # ---- the TissueModel protocol
     @property
@@ -462,19 +455,10 @@ class HyperelasticTissue:
         out = pts + np.einsum("kj,kjd->kd", loc.bary, u[self.mesh.tets[loc.tet]])
         outside = loc.distance_mm > 0.25
         if outside.any():
-            faces, owner, tree = self._skin
             q = pts[outside]
-            k = int(min(16, len(faces)))
-            _, idx = tree.query(q, k=k)
-            tri = self.mesh.nodes_mm[faces[idx]]
-            cp, w = _closest_on_triangles(q[:, None, :], tri)
-            d = np.linalg.norm(cp - q[:, None, :], axis=2)
-            best = np.argmin(d, axis=1)
-            rows = np.arange(len(q))
-            f = faces[idx[rows, best]]  # (k, 3)
-            sp = cp[rows, best]
-            su = np.einsum("kj,kjd->kd", w[rows, best], u[f])
-            Rm = _rotations(self.mesh, owner[idx[rows, best]], u)  # noqa: N806
+            f, tet, sp, w, _d = self.mesh.nearest_skin(q)
+            su = np.einsum("kj,kjd->kd", w, u[f])
+            Rm = _rotations(self.mesh, tet, u)  # noqa: N806
             out[outside] = sp + su + np.einsum("kij,kj->ki", Rm, q - sp)
         return out
 
