@@ -250,6 +250,15 @@ _CUBE_TETS = [
 ]
 
 
+def chest_frame(anterior: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation whose columns are a local x, `anterior` (a unit vector: local y) and z = x cross y: the
+    frame of a chest-wall plane, local -> RAS."""
+    a = np.asarray(anterior, dtype=np.float64)
+    helper = np.array([1.0, 0.0, 0.0]) if abs(a[0]) < 0.9 else np.array([0.0, 0.0, 1.0])
+    ex = _unit(helper - (helper @ a) * a)
+    return np.stack([ex, a, np.cross(ex, a)], axis=1)
+
+
 def chest_wall_plane(
     mask: np.ndarray, T_mm_index: np.ndarray, *, anterior: np.ndarray = (0.0, 1.0, 0.0), fill: float = 0.7
 ) -> np.ndarray:
@@ -312,10 +321,7 @@ def breast_tetmesh(
     origin = (
         chest_wall_plane(m, T, anterior=a) if chest_point_mm is None else np.asarray(chest_point_mm, float)
     )
-    helper = np.array([1.0, 0.0, 0.0]) if abs(a[0]) < 0.9 else np.array([0.0, 0.0, 1.0])
-    ex = _unit(helper - (helper @ a) * a)
-    ez = np.cross(ex, a)
-    R = np.stack([ex, a, ez], axis=1)  # columns: local x, y (anterior), z -> RAS
+    R = chest_frame(a)  # noqa: N806
     field_ = ndimage.gaussian_filter(m.astype(np.float32), sigma=1.0, mode="constant")
     T_index_mm = np.linalg.inv(T)
 

@@ -35,7 +35,7 @@ from scipy import sparse
 from scipy.sparse.linalg import splu
 from scipy.spatial.transform import Rotation
 
-from mri.tetmesh import TetMesh, _orient
+from mri.tetmesh import TetMesh, _orient, chest_frame
 from tracking.geometry import unit
 from tracking.sim.tissue import BreastBody
 
@@ -119,20 +119,13 @@ def random_room(rng: np.random.Generator, body: BreastBody, *, scale: float = 1.
 # ------------------------------------------------------------------------------------------------------ mesh
 
 
-def _frame(body: BreastBody) -> np.ndarray:
-    a = body.anterior
-    helper = np.array([1.0, 0.0, 0.0]) if abs(a[0]) < 0.9 else np.array([0.0, 0.0, 1.0])
-    ex = unit(helper - (helper @ a) * a)
-    return np.stack([ex, a, np.cross(ex, a)], axis=1)  # local (x, anterior, z) -> MRI
-
-
 def hemi_ellipsoid_mesh(body: BreastBody, *, cell_mm: float = 5.0) -> TetMesh:
     """The simulator's own mesh of the body: a grid in normalised coordinates q = local / semi-axes over the unit
     half-ball, five tetrahedra per cube (alternating parity), boundary nodes projected radially onto the skin.
 
     The semi-axes are read in the body's local frame (x, anterior, z) from `body.semi_axes_mm` projected on it.
     """
-    R = _frame(body)  # noqa: N806
+    R = chest_frame(body.anterior)  # noqa: N806  local (x, anterior, z) -> MRI
     axes = np.abs(R.T @ body.semi_axes_mm)  # semi-axes along local x, anterior, z
     n = np.maximum(2, np.round(axes / cell_mm)).astype(int)  # cells per unit of q along each axis
     gi = np.arange(-n[0], n[0])
