@@ -27,6 +27,8 @@ from scipy.spatial import cKDTree
 
 FORMAT = "breastnav-tetmesh"
 VERSION = 1
+# a tetrahedron's four faces as node positions 0..3 (outward-facing for positively oriented tetrahedra)
+_TET_FACES = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -110,8 +112,7 @@ class TetMesh:
 
     def skin_faces(self) -> tuple[np.ndarray, np.ndarray]:
         """Boundary triangles not on the chest wall: (faces (F, 3) node indices, owner (F,) tetrahedron)."""
-        local = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])  # outward-facing for positive tets
-        faces = self.tets[:, local].reshape(-1, 3)
+        faces = self.tets[:, _TET_FACES].reshape(-1, 3)
         owner = np.repeat(np.arange(len(self.tets)), 4)
         key = np.sort(faces, axis=1)
         _, inv, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
@@ -357,6 +358,15 @@ def breast_tetmesh(
     return TetMesh(mesh_nodes, tets, fixed, cell_mm=float(cell_mm), chest_point_mm=origin, anterior=a)
 
 
+def boundary_nodes(tets: np.ndarray, n_nodes: int) -> np.ndarray:
+    """(n_nodes,) bool: the nodes on a face that only one of the tetrahedra `tets` (T, 4) has (either orientation)."""
+    faces = np.sort(tets[:, _TET_FACES].reshape(-1, 3), axis=1)
+    uniq, counts = np.unique(faces, axis=0, return_counts=True)
+    out = np.zeros(n_nodes, dtype=bool)
+    out[uniq[counts == 1].ravel()] = True
+    return out
+
+
 def _orient(nodes: np.ndarray, tets: np.ndarray) -> np.ndarray:
     e = nodes[tets[:, 1:]] - nodes[tets[:, :1]]
     neg = np.linalg.det(e) < 0
@@ -369,11 +379,7 @@ def _snap_skin(nodes, tets, fixed, sample, anterior, cell_mm, iterations) -> np.
     """Move the skin nodes onto the mask's 0.5 level set; undo moves that would flatten a tetrahedron."""
     if iterations <= 0:
         return nodes
-    local = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])
-    faces = np.sort(tets[:, local].reshape(-1, 3), axis=1)
-    uniq, counts = np.unique(faces, axis=0, return_counts=True)
-    skin = np.zeros(len(nodes), dtype=bool)
-    skin[uniq[counts == 1].ravel()] = True
+    skin = boundary_nodes(tets, len(nodes))
     idx = np.nonzero(skin)[0]
     x = nodes[idx].copy()
     on_wall = fixed[idx]

@@ -35,7 +35,7 @@ from scipy import sparse
 from scipy.sparse.linalg import splu
 from scipy.spatial.transform import Rotation
 
-from mri.tetmesh import TetMesh, _orient, chest_frame
+from mri.tetmesh import TetMesh, _orient, boundary_nodes, chest_frame
 from tracking.geometry import unit
 from tracking.sim.tissue import BreastBody
 
@@ -145,11 +145,7 @@ def hemi_ellipsoid_mesh(body: BreastBody, *, cell_mm: float = 5.0) -> TetMesh:
     tets = np.concatenate([inverse[~parity][:, even].reshape(-1, 4), inverse[parity][:, odd].reshape(-1, 4)])
     q = keys / n
     # boundary nodes (on a face used once) not on the chest wall: radially onto the unit sphere
-    local = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])
-    faces = np.sort(tets[:, local].reshape(-1, 3), axis=1)
-    uniq, counts = np.unique(faces, axis=0, return_counts=True)
-    bnd = np.zeros(len(q), dtype=bool)
-    bnd[uniq[counts == 1].ravel()] = True
+    bnd = boundary_nodes(tets, len(q))
     on_wall = keys[:, 1] == 0
     snap = bnd & (np.linalg.norm(q, axis=1) > 0.5)
     q_new = q.copy()
