@@ -36,7 +36,7 @@ from scipy.sparse.linalg import splu
 from scipy.spatial.transform import Rotation
 
 from mri.tetmesh import TetMesh, _orient, boundary_nodes, chest_frame
-from tracking.geometry import unit
+from tracking.geometry import perpendicular_basis, unit
 from tracking.sim.tissue import BreastBody
 
 RHO_KG_MM3 = 1.0e-6  # soft tissue ~ 1000 kg/m^3
@@ -535,9 +535,7 @@ class HyperelasticTissue:
 
             u = _newton(solid, skin, penalty, step_loads, u, 1)
             us.append(u)
-        helper = np.array([1.0, 0.0, 0.0]) if abs(pdir[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-        e1 = unit(np.cross(pdir, helper))
-        e2 = np.cross(pdir, e1)
+        e1, e2 = perpendicular_basis(pdir)
         side_mm = max(0.25 * pmax, 1.0)
         u_side = []
         for e in (e1, e2):
