@@ -627,6 +627,7 @@ def fit_fem(
     kt = np.kron(-cdist(src, src), np.eye(3))  # the thin-plate kernel between the used markers
     tps_scale = 1.0
     if Wp is not None:
+        z = Wp.T @ d  # the residuals on the complement of the polynomial part
         cw = Wp.T @ covs @ Wp  # (F, k, k): per family, projected once
         kw = (
             Wp.T @ kt @ Wp
@@ -649,7 +650,6 @@ def fit_fem(
     taus = np.asarray(TPS_WEIGHT_GRID if tps_weight is None else (tps_weight,), dtype=np.float64)
     w, nug, tau = grid[0], float(nuggets[0]), float(taus[0])
     if Wp is not None and len(grid) * len(nuggets) * len(taus) > 1:
-        z = Wp.T @ d
         fam = np.einsum("gf,fij->gij", grid, cw)  # (G, k, k)
         stack = (fam[None] + taus[:, None, None, None] * kw[None]).reshape(-1, *fam.shape[1:])  # (T G, k, k)
         ll = _restricted_loglik(stack, z, lam + nuggets + 1e-9)  # (T G, U)
@@ -664,7 +664,6 @@ def fit_fem(
     C = np.einsum("f,fij->ij", w, covs) + tau * kt  # noqa: N806
     if noise_mm > 0 and Wp is not None:
         # the prior amplitude the residuals show (profiled REML estimate), then noise relative to it
-        z = Wp.T @ d
         cw = Wp.T @ (C + (lam + 1e-9) * np.eye(m)) @ Wp
         s2 = float(z @ np.linalg.solve(cw, z)) / len(z)
         lam += noise_mm**2 / max(s2, 1e-12)
