@@ -16,6 +16,7 @@ The mesh is saved as an `.npz` beside MODEL.json (`save_tetmesh` / `load_tetmesh
 
 from __future__ import annotations
 
+import functools
 import itertools
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,6 +27,8 @@ from scipy.spatial import cKDTree
 
 FORMAT = "breastnav-tetmesh"
 VERSION = 1
+# a tetrahedron's four faces as node positions 0..3 (outward-facing for positively oriented tetrahedra)
+_TET_FACES = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -93,6 +96,15 @@ class TetMesh:
         object.__setattr__(self, "_inv", np.linalg.inv(np.transpose(e, (0, 2, 1))))
         object.__setattr__(self, "_tree", cKDTree(v[t].mean(axis=1)))
 
+    def shape_gradients(self, tet: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(K, 4, 3) gradients of the four linear shape functions of the tetrahedra `tet` (all when None), and
+        their (K,) volumes, mm^3."""
+        t = self.tets if tet is None else self.tets[tet]
+        x = self.nodes_mm[t]  # (K, 4, 3)
+        e = x[:, 1:] - x[:, :1]
+        g123 = np.transpose(np.linalg.inv(e), (0, 2, 1))  # rows: the gradients of bary 1..3
+        return np.concatenate([-g123.sum(axis=1, keepdims=True), g123], axis=1), np.linalg.det(e) / 6.0
+
     @property
     def volumes_mm3(self) -> np.ndarray:
         e = self.nodes_mm[self.tets[:, 1:]] - self.nodes_mm[self.tets[:, :1]]
@@ -100,8 +112,7 @@ class TetMesh:
 
     def skin_faces(self) -> tuple[np.ndarray, np.ndarray]:
         """Boundary triangles not on the chest wall: (faces (F, 3) node indices, owner (F,) tetrahedron)."""
-        local = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])  # outward-facing for positive tets
-        faces = self.tets[:, local].reshape(-1, 3)
+        faces = self.tets[:, _TET_FACES].reshape(-1, 3)
         owner = np.repeat(np.arange(len(self.tets)), 4)
         key = np.sort(faces, axis=1)
         _, inv, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
@@ -139,6 +150,34 @@ class TetMesh:
         dist = np.where(inside, 0.0, np.linalg.norm(mapped - nearest, axis=1))
         return PointLocation(tet=tet.astype(np.int64), bary=b, distance_mm=dist)
 
+    @functools.cached_property
+    def _skin_index(self) -> tuple[np.ndarray, np.ndarray, cKDTree]:
+        """The skin faces, their owner tetrahedra and a tree of their centroids (built once per mesh)."""
+        faces, owner = self.skin_faces()
+        return faces, owner, cKDTree(self.nodes_mm[faces].mean(axis=1))
+
+    def nearest_skin(
+        self, points_mm: np.ndarray, *, candidates: int = 16
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Nearest point on the mesh's skin for each point (the closest of the `candidates` skin triangles nearest
+        by centroid).
+
+        Returns:
+            (face (K, 3) node indices of its triangle, owner (K,) that triangle's tetrahedron, skin points (K, 3),
+            weights (K, 3) of the skin points on the triangle's nodes, distance_mm (K,)).
+        """
+        p = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3)
+        faces, owner, tree = self._skin_index
+        k = int(min(candidates, len(faces)))
+        _, idx = tree.query(p, k=k)
+        idx = np.asarray(idx).reshape(len(p), k)
+        q, w = _closest_on_triangles(p[:, None, :], self.nodes_mm[faces[idx]])  # (K, k, 3)
+        d = np.linalg.norm(q - p[:, None, :], axis=2)
+        best = np.argmin(d, axis=1)
+        rows = np.arange(len(p))
+        face = idx[rows, best]
+        return faces[face], owner[face], q[rows, best], w[rows, best], d[rows, best]
+
     def skin_attachment(
         self, points_mm: np.ndarray, *, candidates: int = 16, extrapolate: bool = False
     ) -> tuple[PointLocation, np.ndarray]:
@@ -154,18 +193,7 @@ class TetMesh:
             skin), skin points (K, 3)).
         """
         p = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3)
-        faces, owner = self.skin_faces()
-        tri = self.nodes_mm[faces]  # (F, 3, 3)
-        tree = cKDTree(tri.mean(axis=1))
-        k = int(min(candidates, len(faces)))
-        _, idx = tree.query(p, k=k)
-        idx = np.asarray(idx).reshape(len(p), k)
-        q, _w = _closest_on_triangles(p[:, None, :], tri[idx])  # (K, k, 3)
-        d = np.linalg.norm(q - p[:, None, :], axis=2)
-        best = np.argmin(d, axis=1)
-        rows = np.arange(len(p))
-        skin = q[rows, best]
-        tet = owner[idx[rows, best]]
+        _face, tet, skin, _w, dist = self.nearest_skin(p, candidates=candidates)
         p0 = self.nodes_mm[self.tets[tet, 0]]
         target = p if extrapolate else skin
         b123 = np.einsum("kij,kj->ki", self._inv[tet], target - p0)
@@ -173,7 +201,7 @@ class TetMesh:
         if not extrapolate:
             bary = np.clip(bary, 0.0, None)
             bary /= bary.sum(axis=1, keepdims=True)
-        return PointLocation(tet=tet, bary=bary, distance_mm=d[rows, best]), skin
+        return PointLocation(tet=tet, bary=bary, distance_mm=dist), skin
 
 
 def _closest_on_triangles(p: np.ndarray, tri: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -221,6 +249,15 @@ _CUBE_TETS = [
     ]
     for perm in itertools.permutations(range(3))
 ]
+
+
+def chest_frame(anterior: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation whose columns are a local x, `anterior` (a unit vector: local y) and z = x cross y: the
+    frame of a chest-wall plane, local -> RAS."""
+    a = np.asarray(anterior, dtype=np.float64)
+    helper = np.array([1.0, 0.0, 0.0]) if abs(a[0]) < 0.9 else np.array([0.0, 0.0, 1.0])
+    ex = _unit(helper - (helper @ a) * a)
+    return np.stack([ex, a, np.cross(ex, a)], axis=1)
 
 
 def chest_wall_plane(
@@ -285,10 +322,7 @@ def breast_tetmesh(
     origin = (
         chest_wall_plane(m, T, anterior=a) if chest_point_mm is None else np.asarray(chest_point_mm, float)
     )
-    helper = np.array([1.0, 0.0, 0.0]) if abs(a[0]) < 0.9 else np.array([0.0, 0.0, 1.0])
-    ex = _unit(helper - (helper @ a) * a)
-    ez = np.cross(ex, a)
-    R = np.stack([ex, a, ez], axis=1)  # columns: local x, y (anterior), z -> RAS
+    R = chest_frame(a)  # noqa: N806
     field_ = ndimage.gaussian_filter(m.astype(np.float32), sigma=1.0, mode="constant")
     T_index_mm = np.linalg.inv(T)
 
@@ -324,6 +358,15 @@ def breast_tetmesh(
     return TetMesh(mesh_nodes, tets, fixed, cell_mm=float(cell_mm), chest_point_mm=origin, anterior=a)
 
 
+def boundary_nodes(tets: np.ndarray, n_nodes: int) -> np.ndarray:
+    """(n_nodes,) bool: the nodes on a face that only one of the tetrahedra `tets` (T, 4) has (either orientation)."""
+    faces = np.sort(tets[:, _TET_FACES].reshape(-1, 3), axis=1)
+    uniq, counts = np.unique(faces, axis=0, return_counts=True)
+    out = np.zeros(n_nodes, dtype=bool)
+    out[uniq[counts == 1].ravel()] = True
+    return out
+
+
 def _orient(nodes: np.ndarray, tets: np.ndarray) -> np.ndarray:
     e = nodes[tets[:, 1:]] - nodes[tets[:, :1]]
     neg = np.linalg.det(e) < 0
@@ -336,11 +379,7 @@ def _snap_skin(nodes, tets, fixed, sample, anterior, cell_mm, iterations) -> np.
     """Move the skin nodes onto the mask's 0.5 level set; undo moves that would flatten a tetrahedron."""
     if iterations <= 0:
         return nodes
-    local = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])
-    faces = np.sort(tets[:, local].reshape(-1, 3), axis=1)
-    uniq, counts = np.unique(faces, axis=0, return_counts=True)
-    skin = np.zeros(len(nodes), dtype=bool)
-    skin[uniq[counts == 1].ravel()] = True
+    skin = boundary_nodes(tets, len(nodes))
     idx = np.nonzero(skin)[0]
     x = nodes[idx].copy()
     on_wall = fixed[idx]

@@ -67,16 +67,6 @@ NUGGET_GRID = (0.0, 0.03, 0.1, 0.3, 1.0)
 TPS_WEIGHT_GRID = (0.0, 0.1, 0.3, 1.0, 3.0)
 
 
-def shape_gradients(mesh: TetMesh) -> tuple[np.ndarray, np.ndarray]:
-    """(T, 4, 3) gradients of the four linear shape functions per tetrahedron, and (T,) volumes (mm^3)."""
-    x = mesh.nodes_mm[mesh.tets]  # (T, 4, 3)
-    e = x[:, 1:] - x[:, :1]
-    inv = np.linalg.inv(e)  # rows of inv(E)^T are the gradients of bary 1..3: grad = inv(E) columns
-    g123 = np.transpose(inv, (0, 2, 1))
-    g = np.concatenate([-g123.sum(axis=1, keepdims=True), g123], axis=1)
-    return g, np.linalg.det(e) / 6.0
-
-
 def linear_stiffness(
     mesh: TetMesh, *, young: float = 1.0, poisson_ratio: float = DEFAULT_POISSON
 ) -> sparse.csr_matrix:
@@ -85,7 +75,7 @@ def linear_stiffness(
         raise ValueError(f"poisson_ratio: expected 0 <= nu < 0.5, got {poisson_ratio!r}")
     lam = young * poisson_ratio / ((1 + poisson_ratio) * (1 - 2 * poisson_ratio))
     mu = young / (2 * (1 + poisson_ratio))
-    g, vol = shape_gradients(mesh)
+    g, vol = mesh.shape_gradients()
     eye = np.eye(3)
     # K[a i, b k] = V (lam g_ai g_bk + mu (g_ak g_bi + delta_ik g_a . g_b))
     ke = lam * np.einsum("tai,tbk->taibk", g, g)
@@ -140,7 +130,7 @@ def _skin_patch_loads(mesh: TetMesh, spacing_mm: float, radius_mm: float) -> np.
 
 def _body_loads(mesh: TetMesh, order: int = 1) -> np.ndarray:
     """(3N, 3 m) body forces: uniform in x, y, z, and varying with position up to `order` (lumped)."""
-    _g, vol = shape_gradients(mesh)
+    _g, vol = mesh.shape_gradients()
     node_vol = np.bincount(mesh.tets.ravel(), weights=np.repeat(vol / 4.0, 4), minlength=len(mesh.nodes_mm))
     x = mesh.nodes_mm - np.average(mesh.nodes_mm, axis=0, weights=node_vol)
     x /= np.sqrt(np.average(np.sum(x * x, axis=1), weights=node_vol))
@@ -637,6 +627,7 @@ def fit_fem(
     kt = np.kron(-cdist(src, src), np.eye(3))  # the thin-plate kernel between the used markers
     tps_scale = 1.0
     if Wp is not None:
+        z = Wp.T @ d  # the residuals on the complement of the polynomial part
         cw = Wp.T @ covs @ Wp  # (F, k, k): per family, projected once
         kw = (
             Wp.T @ kt @ Wp
@@ -659,7 +650,6 @@ def fit_fem(
     taus = np.asarray(TPS_WEIGHT_GRID if tps_weight is None else (tps_weight,), dtype=np.float64)
     w, nug, tau = grid[0], float(nuggets[0]), float(taus[0])
     if Wp is not None and len(grid) * len(nuggets) * len(taus) > 1:
-        z = Wp.T @ d
         fam = np.einsum("gf,fij->gij", grid, cw)  # (G, k, k)
         stack = (fam[None] + taus[:, None, None, None] * kw[None]).reshape(-1, *fam.shape[1:])  # (T G, k, k)
         ll = _restricted_loglik(stack, z, lam + nuggets + 1e-9)  # (T G, U)
@@ -674,7 +664,6 @@ def fit_fem(
     C = np.einsum("f,fij->ij", w, covs) + tau * kt  # noqa: N806
     if noise_mm > 0 and Wp is not None:
         # the prior amplitude the residuals show (profiled REML estimate), then noise relative to it
-        z = Wp.T @ d
         cw = Wp.T @ (C + (lam + 1e-9) * np.eye(m)) @ Wp
         s2 = float(z @ np.linalg.solve(cw, z)) / len(z)
         lam += noise_mm**2 / max(s2, 1e-12)

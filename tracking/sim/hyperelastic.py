@@ -33,11 +33,10 @@ from pathlib import Path
 import numpy as np
 from scipy import sparse
 from scipy.sparse.linalg import splu
-from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from mri.tetmesh import TetMesh, _closest_on_triangles, _orient
-from tracking.geometry import unit
+from mri.tetmesh import TetMesh, _orient, boundary_nodes, chest_frame
+from tracking.geometry import perpendicular_basis, unit
 from tracking.sim.tissue import BreastBody
 
 RHO_KG_MM3 = 1.0e-6  # soft tissue ~ 1000 kg/m^3
@@ -120,20 +119,13 @@ def random_room(rng: np.random.Generator, body: BreastBody, *, scale: float = 1.
 # ------------------------------------------------------------------------------------------------------ mesh
 
 
-def _frame(body: BreastBody) -> np.ndarray:
-    a = body.anterior
-    helper = np.array([1.0, 0.0, 0.0]) if abs(a[0]) < 0.9 else np.array([0.0, 0.0, 1.0])
-    ex = unit(helper - (helper @ a) * a)
-    return np.stack([ex, a, np.cross(ex, a)], axis=1)  # local (x, anterior, z) -> MRI
-
-
 def hemi_ellipsoid_mesh(body: BreastBody, *, cell_mm: float = 5.0) -> TetMesh:
     """The simulator's own mesh of the body: a grid in normalised coordinates q = local / semi-axes over the unit
     half-ball, five tetrahedra per cube (alternating parity), boundary nodes projected radially onto the skin.
 
     The semi-axes are read in the body's local frame (x, anterior, z) from `body.semi_axes_mm` projected on it.
     """
-    R = _frame(body)  # noqa: N806
+    R = chest_frame(body.anterior)  # noqa: N806  local (x, anterior, z) -> MRI
     axes = np.abs(R.T @ body.semi_axes_mm)  # semi-axes along local x, anterior, z
     n = np.maximum(2, np.round(axes / cell_mm)).astype(int)  # cells per unit of q along each axis
     gi = np.arange(-n[0], n[0])
@@ -153,11 +145,7 @@ def hemi_ellipsoid_mesh(body: BreastBody, *, cell_mm: float = 5.0) -> TetMesh:
     tets = np.concatenate([inverse[~parity][:, even].reshape(-1, 4), inverse[parity][:, odd].reshape(-1, 4)])
     q = keys / n
     # boundary nodes (on a face used once) not on the chest wall: radially onto the unit sphere
-    local = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])
-    faces = np.sort(tets[:, local].reshape(-1, 3), axis=1)
-    uniq, counts = np.unique(faces, axis=0, return_counts=True)
-    bnd = np.zeros(len(q), dtype=bool)
-    bnd[uniq[counts == 1].ravel()] = True
+    bnd = boundary_nodes(tets, len(q))
     on_wall = keys[:, 1] == 0
     snap = bnd & (np.linalg.norm(q, axis=1) > 0.5)
     q_new = q.copy()
@@ -186,12 +174,7 @@ class _Solid:
 
     def __init__(self, mesh: TetMesh, mu: np.ndarray, nu: float) -> None:
         self.mesh = mesh
-        x = mesh.nodes_mm[mesh.tets]
-        e = x[:, 1:] - x[:, :1]
-        inv = np.linalg.inv(e)
-        g123 = np.transpose(inv, (0, 2, 1))
-        self.g = np.concatenate([-g123.sum(axis=1, keepdims=True), g123], axis=1)  # (T, 4, 3)
-        self.vol = np.linalg.det(e) / 6.0
+        self.g, self.vol = mesh.shape_gradients()  # (T, 4, 3), (T,)
         self.mu = mu
         self.lam = 2.0 * mu * nu / (1.0 - 2.0 * nu)
         self.dof = (3 * mesh.tets[:, :, None] + np.arange(3)).reshape(len(mesh.tets), 12)
@@ -390,12 +373,6 @@ class HyperelasticTissue:
     u_side: np.ndarray
     solve_s: float = 0.0
     name: str = "hyperelastic"
-    _skin: tuple = field(init=False, repr=False, compare=False)
-
-    def __post_init__(self) -> None:
-        faces, owner = self.mesh.skin_faces()
-        tri = self.mesh.nodes_mm[faces]
-        object.__setattr__(self, "_skin", (faces, owner, cKDTree(tri.mean(axis=1))))
 
     # ---- the TissueModel protocol
     @property
@@ -457,13 +434,7 @@ class HyperelasticTissue:
         relative to the chest wall (the rigid repositioning excluded), degrees."""
         u = self.nodal_displacement(contact_mm=contact_mm, push_mm=push_mm)
         loc = self.mesh.locate(np.asarray(points_mri, dtype=np.float64).reshape(-1, 3))
-        x = self.mesh.nodes_mm[self.mesh.tets[loc.tet]]
-        e = x[:, 1:] - x[:, :1]
-        g123 = np.transpose(np.linalg.inv(e), (0, 2, 1))
-        g = np.concatenate([-g123.sum(axis=1, keepdims=True), g123], axis=1)
-        F = np.eye(3) + np.einsum("tai,taj->tij", u[self.mesh.tets[loc.tet]], g)  # noqa: N806
-        U_, _s, Vt = np.linalg.svd(F)  # noqa: N806
-        R = U_ @ Vt  # noqa: N806
+        R = _rotations(self.mesh, loc.tet, u)  # noqa: N806
         return np.degrees(np.arccos(np.clip((np.trace(R, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)))
 
     def _move(self, pts: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -473,26 +444,10 @@ class HyperelasticTissue:
         out = pts + np.einsum("kj,kjd->kd", loc.bary, u[self.mesh.tets[loc.tet]])
         outside = loc.distance_mm > 0.25
         if outside.any():
-            faces, owner, tree = self._skin
             q = pts[outside]
-            k = int(min(16, len(faces)))
-            _, idx = tree.query(q, k=k)
-            tri = self.mesh.nodes_mm[faces[idx]]
-            cp, w = _closest_on_triangles(q[:, None, :], tri)
-            d = np.linalg.norm(cp - q[:, None, :], axis=2)
-            best = np.argmin(d, axis=1)
-            rows = np.arange(len(q))
-            f = faces[idx[rows, best]]  # (k, 3)
-            sp = cp[rows, best]
-            su = np.einsum("kj,kjd->kd", w[rows, best], u[f])
-            tet = owner[idx[rows, best]]
-            x = self.mesh.nodes_mm[self.mesh.tets[tet]]
-            e = x[:, 1:] - x[:, :1]
-            g123 = np.transpose(np.linalg.inv(e), (0, 2, 1))
-            g = np.concatenate([-g123.sum(axis=1, keepdims=True), g123], axis=1)
-            F = np.eye(3) + np.einsum("tai,taj->tij", u[self.mesh.tets[tet]], g)  # noqa: N806
-            U_, _s, Vt = np.linalg.svd(F)  # noqa: N806
-            Rm = U_ @ Vt  # noqa: N806
+            f, tet, sp, w, _d = self.mesh.nearest_skin(q)
+            su = np.einsum("kj,kjd->kd", w, u[f])
+            Rm = _rotations(self.mesh, tet, u)  # noqa: N806
             out[outside] = sp + su + np.einsum("kij,kj->ki", Rm, q - sp)
         return out
 
@@ -580,9 +535,7 @@ class HyperelasticTissue:
 
             u = _newton(solid, skin, penalty, step_loads, u, 1)
             us.append(u)
-        helper = np.array([1.0, 0.0, 0.0]) if abs(pdir[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-        e1 = unit(np.cross(pdir, helper))
-        e2 = np.cross(pdir, e1)
+        e1, e2 = perpendicular_basis(pdir)
         side_mm = max(0.25 * pmax, 1.0)
         u_side = []
         for e in (e1, e2):
@@ -701,6 +654,15 @@ class HyperelasticTissue:
     def without_rigid(self) -> HyperelasticTissue:
         """The same tissue without the rigid repositioning (to measure how far tissue moved in the breast)."""
         return replace(self, room=replace(self.room, rotation_deg=np.zeros(3), translation_mm=np.zeros(3)))
+
+
+def _rotations(mesh: TetMesh, tet: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """(K, 3, 3) the rotation (polar decomposition) of the deformation gradient in tetrahedra `tet` under nodal
+    displacements u (N, 3)."""
+    g, _vol = mesh.shape_gradients(tet)
+    F = np.eye(3) + np.einsum("tai,taj->tij", u[mesh.tets[tet]], g)  # noqa: N806
+    U_, _s, Vt = np.linalg.svd(F)  # noqa: N806
+    return U_ @ Vt
 
 
 def _materials(
