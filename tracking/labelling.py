@@ -78,18 +78,6 @@ _LOG_CLIP = 60.0
 # ------------------------------------------------------------------------------------------------ helpers
 
 
-def _affine_predict(src: np.ndarray, dst: np.ndarray, query: np.ndarray) -> np.ndarray:
-    """Map query (Q, 3) by the least-squares affine src -> dst (>= 5 points), else by the rigid fit."""
-    if len(src) >= 5:
-        a = np.hstack([src, np.ones((len(src), 1))])
-        coef, *_ = np.linalg.lstsq(a, dst, rcond=None)
-        # a badly conditioned affine (near-coplanar markers) extrapolates wildly: check its fit first
-        if np.linalg.cond(a) < 1e4:
-            return np.hstack([query, np.ones((len(query), 1))]) @ coef
-    r, t, _ = kabsch(dst, src)
-    return query @ r.T + t
-
-
 def _affine_loo_residuals(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     """(n,) leave-one-out residual norms (mm) of the least-squares affine map src -> dst (n >= 5), from the hat
     matrix (e_i / (1 - h_ii)); inf where a point is needed to determine the map (h_ii ~ 1)."""
@@ -202,23 +190,6 @@ def _maps(src: np.ndarray, dst: np.ndarray) -> list[_Map]:
         return [rigid]
     affine = _fit_map(src, dst)
     return [rigid, affine] if affine.kind == "affine" else [rigid]
-
-
-def _tps_loo(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
-    """(n, 3) leave-one-out residual vectors of the 3-D thin-plate spline (kernel -r, affine part) src -> dst,
-    n >= 6: the interpolant's coefficients over the diagonal of the inverse system (Rippa's rule), so that one
-    small inverse gives all n refits. A smooth deformation of the others is absorbed; a point that does not move
-    with them stands out."""
-    n = len(src)
-    m = np.zeros((n + 4, n + 4))
-    m[:n, :n] = -pairwise_distances(src)
-    m[:n, n] = 1.0
-    m[:n, n + 1 :] = src
-    m[n, :n] = 1.0
-    m[n + 1 :, :n] = src.T
-    mi = np.linalg.inv(m)
-    coef = mi[:n, :n] @ dst
-    return coef / np.diag(mi)[:n, None]
 
 
 def _log_t3(r2: np.ndarray, s: np.ndarray, nu: np.ndarray | float) -> np.ndarray:

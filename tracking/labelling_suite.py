@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
@@ -532,8 +532,3 @@ def fit_calibration(
             nowrong.append(not res.frame_wrong[i])
     tables["frame"] = _shrunk_table(np.asarray(prods), np.asarray(nowrong), prior=prior)
     return tables
-
-
-def with_calibration(config: LabelConfig | None, calibrated: bool) -> LabelConfig:
-    """`config` (default LabelConfig()) reporting calibrated or raw confidences."""
-    return replace(config or LabelConfig(), calibrated=calibrated)
