@@ -418,9 +418,11 @@ def process_frame(
         if registration is not None:
             if registration.fell_back:
                 doubts.append(registration.message)
+            # the fits without each doubtful marker: one set per frame, shared by every lesion
+            without = _fits_without_doubtful(fit_cam, marker_conf, refit) if model.lesions else []
             for les in model.lesions:
                 est = registration.apply(les.centroid_mm)
-                lab_err = _labelling_error(fit_cam, marker_conf, les.centroid_mm, est, refit)
+                lab_err = _labelling_error(without, les.centroid_mm, est)
                 if lab_err > config.max_labelling_error_mm:
                     doubts.append(f"{les.name} may move {lab_err:.1f} mm by a wrong label")
                 lesions.append(
@@ -544,32 +546,43 @@ def _tool_markers_to_fit(
     return fitted, tuple(out)
 
 
-def _labelling_error(
+def _fits_without_doubtful(
     fit_cam: np.ndarray,
     marker_conf: np.ndarray,
-    lesion_mri: np.ndarray,
-    estimate: np.ndarray,
     refit: Callable[[np.ndarray], BreastRegistration],
-) -> float:
-    """RMS lesion shift expected from possibly wrong labels: sqrt(sum_a (1 - c_a) |d_a|^2) over the markers
-    fitted, d_a the estimate's shift when marker a is left out (where the others put the lesion if a's point is
-    not a; `refit` fits the frame's registration to other markers). Refits only for markers not sure to 1e-3."""
+) -> list[tuple[float, BreastRegistration]] | None:
+    """For each marker fitted whose label is not sure to 1e-3: (1 - c_a, the registration refitted without it),
+    `refit` fitting the frame's registration to other markers (a degenerate refit is skipped). None when leaving
+    one out leaves fewer than three markers: then nothing places the lesion without it."""
     used = np.isfinite(fit_cam[:, 0])
     doubt = used & (1.0 - np.nan_to_num(marker_conf[: len(used)], nan=1.0) > 1e-3)
-    if not doubt.any():
-        return 0.0
-    total = 0.0
+    out: list[tuple[float, BreastRegistration]] = []
     for a in np.flatnonzero(doubt).tolist():
         cam = fit_cam.copy()
         cam[a] = np.nan
         if int(np.isfinite(cam[:, 0]).sum()) < 3:
-            return math.inf  # without it nothing places the lesion: a wrong label there is unbounded
+            return None
         try:
             other = refit(cam)
         except ValueError:
             continue
+        out.append((1.0 - float(marker_conf[a]), other))
+    return out
+
+
+def _labelling_error(
+    without: list[tuple[float, BreastRegistration]] | None, lesion_mri: np.ndarray, estimate: np.ndarray
+) -> float:
+    """RMS lesion shift expected from possibly wrong labels: sqrt(sum_a (1 - c_a) |d_a|^2) over the doubtful
+    markers' refits `without` (`_fits_without_doubtful`), d_a the estimate's shift when marker a is left out
+    (where the others put the lesion if a's point is not a); inf when `without` is None (a wrong label there is
+    unbounded), 0 when every label is sure."""
+    if without is None:
+        return math.inf
+    total = 0.0
+    for weight, other in without:
         shift = np.linalg.norm(other.apply(lesion_mri) - estimate)
-        total += (1.0 - float(marker_conf[a])) * float(shift) ** 2
+        total += weight * float(shift) ** 2
     return math.sqrt(total)
 
 
