@@ -305,6 +305,68 @@ def score_labels(labels: np.ndarray, truth: np.ndarray) -> tuple[bool, bool, np.
     return bool(same.all()), bool(wrong.any()), same
 
 
+class Scores:
+    """The scores of one sequence as it is labelled frame by frame, then its EvalResult (used by `evaluate` and by
+    the rendered runs of `tracking.labelling_suite`)."""
+
+    def __init__(self, nf: int, n: int) -> None:
+        self.nf = nf
+        self.right = np.zeros(nf, dtype=bool)
+        self.wrong = np.zeros(nf, dtype=bool)
+        self.conf = np.zeros(nf)
+        self.mconf = np.full((nf, n), np.nan)
+        self.mright = np.zeros((nf, n), dtype=bool)
+        self.labels = -np.ones((nf, n), dtype=np.int64)
+        self.ages = -np.ones((nf, n), dtype=np.int64)
+        self.times = np.zeros(nf)
+        self.tool_times = np.zeros(nf)
+        self.reacq = 0
+
+    def add(
+        self,
+        i: int,
+        labels: np.ndarray,
+        truth: np.ndarray,
+        *,
+        confidence: float,
+        marker_confidence: np.ndarray,
+        reacquired: bool,
+        ms: float,
+        tool_ms: float = 0.0,
+        marker_age: np.ndarray | None = None,
+    ) -> None:
+        """Frame i: its labels (N,) against the truth (N,), the confidences reported, whether the labeller
+        re-acquired, the labelling (and tool search) time in ms, the markers' track ages (None or empty: not known)."""
+        self.right[i], self.wrong[i], self.mright[i] = score_labels(labels, truth)
+        self.labels[i] = labels
+        self.conf[i] = confidence
+        if len(marker_confidence):
+            self.mconf[i] = marker_confidence
+        if marker_age is not None and len(marker_age):
+            self.ages[i] = marker_age
+        self.reacq += bool(reacquired)
+        self.times[i] = ms
+        self.tool_times[i] = tool_ms
+
+    def result(self) -> EvalResult:
+        return EvalResult(
+            correct_fraction=float(self.right.mean()) if self.nf else 0.0,
+            marker_error_fraction=float((~self.mright).mean()) if self.nf else 0.0,
+            times_ms=self.times,
+            tool_times_ms=self.tool_times,
+            reacquisitions=self.reacq,
+            mean_confidence=float(self.conf.mean()) if self.nf else 0.0,
+            frame_right=self.right,
+            frame_wrong=self.wrong,
+            frame_confidence=self.conf,
+            marker_confidence=self.mconf,
+            labelled=self.labels >= 0,
+            marker_right=self.mright,
+            labels=self.labels,
+            marker_age=self.ages,
+        )
+
+
 def evaluate(
     model: np.ndarray,
     frames: list[Frame],
@@ -318,18 +380,7 @@ def evaluate(
     points' image signatures unless `signatures` is False."""
     config = config or LabelConfig()
     state: LabelState | None = None
-    nf, n = len(frames), len(model)
-    times = np.empty(nf)
-    ttimes = np.empty(nf)
-    reacq = 0
-    right = np.zeros(nf, dtype=bool)
-    wrong = np.zeros(nf, dtype=bool)
-    conf = np.zeros(nf)
-    mconf = np.full((nf, n), np.nan)
-    labelled = np.zeros((nf, n), dtype=bool)
-    mright = np.zeros((nf, n), dtype=bool)
-    labels = -np.ones((nf, n), dtype=np.int64)
-    ages = -np.ones((nf, n), dtype=np.int64)
+    scores = Scores(len(frames), len(model))
     for i, fr in enumerate(frames):
         t0 = time.perf_counter()
         tm = find_tool(fr.points_mm, EVAL_TOOL_MM, tolerance_mm=tool_tolerance_mm)
@@ -342,29 +393,15 @@ def evaluate(
             fr.points_mm, model, state, config, method=method, exclude=ex, signatures=sig
         )
         t2 = time.perf_counter()
-        ttimes[i] = (t1 - t0) * 1e3
-        times[i] = (t2 - t1) * 1e3
-        right[i], wrong[i], mright[i] = score_labels(res.labels, fr.truth)
-        labels[i] = res.labels
-        labelled[i] = res.labels >= 0
-        conf[i] = res.confidence
-        mconf[i] = res.marker_confidence
-        if len(res.marker_age):
-            ages[i] = res.marker_age
-        reacq += res.reacquired
-    return EvalResult(
-        correct_fraction=float(right.mean()) if nf else 0.0,
-        marker_error_fraction=float((~mright).mean()) if nf else 0.0,
-        times_ms=times,
-        tool_times_ms=ttimes,
-        reacquisitions=reacq,
-        mean_confidence=float(conf.mean()) if nf else 0.0,
-        frame_right=right,
-        frame_wrong=wrong,
-        frame_confidence=conf,
-        marker_confidence=mconf,
-        labelled=labelled,
-        marker_right=mright,
-        labels=labels,
-        marker_age=ages,
-    )
+        scores.add(
+            i,
+            res.labels,
+            fr.truth,
+            confidence=res.confidence,
+            marker_confidence=res.marker_confidence,
+            reacquired=res.reacquired,
+            ms=(t2 - t1) * 1e3,
+            tool_ms=(t1 - t0) * 1e3,
+            marker_age=res.marker_age,
+        )
+    return scores.result()

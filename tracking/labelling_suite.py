@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
@@ -35,9 +35,9 @@ from tracking.labelling_eval import (
     Frame,
     Hide,
     Scenario,
+    Scores,
     StandIn,
     evaluate,
-    score_labels,
     simulate_sequence,
 )
 from tracking.pipeline import PipelineConfig, PipelineContext, process_frame
@@ -205,7 +205,7 @@ def evaluate_rendered(
     pipe = PipelineConfig(blobs=blobs, labelling=config or LabelConfig(), warp_surface=False)
     rng = np.random.default_rng([seed, 77])
     nf, n = len(frames), len(model)
-    out = _Collector(nf, n)
+    out = Scores(nf, n)
     state = None
     for i, fr in enumerate(frames):
         vis = fr.truth >= 0
@@ -230,61 +230,12 @@ def evaluate_rendered(
             i,
             res.labels,
             truth,
-            res.confidence,
-            res.marker_confidence,
-            None,
-            res.reacquired,
-            res.stage_ms["labelling"],
+            confidence=res.confidence,
+            marker_confidence=res.marker_confidence,
+            reacquired=res.reacquired,
+            ms=res.stage_ms["labelling"],
         )
     return out.result()
-
-
-@dataclass
-class _Collector:
-    nf: int
-    n: int
-    right: np.ndarray = field(init=False)
-
-    def __post_init__(self) -> None:
-        nf, n = self.nf, self.n
-        self.right = np.zeros(nf, dtype=bool)
-        self.wrong = np.zeros(nf, dtype=bool)
-        self.conf = np.zeros(nf)
-        self.mconf = np.full((nf, n), np.nan)
-        self.mright = np.zeros((nf, n), dtype=bool)
-        self.labels = -np.ones((nf, n), dtype=np.int64)
-        self.ages = -np.ones((nf, n), dtype=np.int64)
-        self.times = np.zeros(nf)
-        self.reacq = 0
-
-    def add(self, i, labels, truth, conf, mconf, ages, reacq, ms) -> None:
-        self.right[i], self.wrong[i], self.mright[i] = score_labels(labels, truth)
-        self.labels[i] = labels
-        self.conf[i] = conf
-        if len(mconf):
-            self.mconf[i] = mconf
-        if ages is not None:
-            self.ages[i] = ages
-        self.reacq += bool(reacq)
-        self.times[i] = ms
-
-    def result(self) -> EvalResult:
-        return EvalResult(
-            correct_fraction=float(self.right.mean()) if self.nf else 0.0,
-            marker_error_fraction=float((~self.mright).mean()) if self.nf else 0.0,
-            times_ms=self.times,
-            tool_times_ms=np.zeros(self.nf),
-            reacquisitions=self.reacq,
-            mean_confidence=float(self.conf.mean()) if self.nf else 0.0,
-            frame_right=self.right,
-            frame_wrong=self.wrong,
-            frame_confidence=self.conf,
-            marker_confidence=self.mconf,
-            labelled=self.labels >= 0,
-            marker_right=self.mright,
-            labels=self.labels,
-            marker_age=self.ages,
-        )
 
 
 # ------------------------------------------------------------------------------------------------ running
