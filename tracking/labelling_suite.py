@@ -28,6 +28,7 @@ import numpy as np
 from mri.model import Lesion, PatientModel
 from tracking.blobs import BlobConfig
 from tracking.calibration import simulated_calibration
+from tracking.geometry import unit
 from tracking.labelling import LabelConfig
 from tracking.labelling_eval import (
     EVAL_TOOL_MM,
@@ -55,11 +56,6 @@ STEERING_THRESHOLD = 0.5  # device.steering.SteeringConfig.min_confidence today
 BINS: tuple[float, ...] = (0.0, 0.3, 0.5, 0.7, 0.8, 0.9, 0.95, 0.99, 0.999, 1.0)
 
 
-def _direction(rng: np.random.Generator) -> np.ndarray:
-    v = rng.normal(size=3)
-    return v / np.linalg.norm(v)
-
-
 # ------------------------------------------------------------------------------------------------ the cases
 
 
@@ -71,7 +67,7 @@ def _reflection_near_hidden(seed: int, n_frames: int) -> Scenario:
     start = int(0.15 * n_frames)
     appears = start + int(rng.choice([0, 30]))
     stop = int(0.75 * n_frames)
-    off = tuple(_direction(rng) * rng.uniform(1.0, 3.0))
+    off = tuple(unit(rng.normal(size=3)) * rng.uniform(1.0, 3.0))
     events = (Hide((m,), start, stop), StandIn(m, appears, stop, off, "camera", float(rng.uniform(2.5, 3.5))))
     return Scenario(n_frames=n_frames, n_occluded=0, n_distractors=4, events=events)
 
@@ -80,7 +76,7 @@ def _glint_near_startup_hidden(seed: int, n_frames: int) -> Scenario:
     """A marker-like glint on the skin 11-13 mm from a marker hidden at start-up (which appears later)."""
     rng = np.random.default_rng([seed, 3])
     m = int(rng.integers(10))
-    off = tuple(_direction(rng) * rng.uniform(11.0, 13.0))
+    off = tuple(unit(rng.normal(size=3)) * rng.uniform(11.0, 13.0))
     events = (Hide((m,), 0, int(0.4 * n_frames)), StandIn(m, 0, n_frames, off, "skin"))
     return Scenario(n_frames=n_frames, n_occluded=0, n_distractors=4, events=events)
 
@@ -89,7 +85,7 @@ def _two_stand_ins(seed: int, n_frames: int) -> Scenario:
     """One hidden marker, two marker-like glints 2.5 mm either side of it."""
     rng = np.random.default_rng([seed, 2])
     m = int(rng.integers(10))
-    o = _direction(rng) * 2.5
+    o = unit(rng.normal(size=3)) * 2.5
     start = int(rng.choice([0, int(0.2 * n_frames)]))
     stop = int(0.8 * n_frames)
     events = (
@@ -105,7 +101,7 @@ def _same_look_near(seed: int, n_frames: int) -> Scenario:
     rng = np.random.default_rng([seed, 4])
     m = int(rng.integers(10))
     start, stop = int(0.15 * n_frames), int(0.75 * n_frames)
-    off = tuple(_direction(rng) * rng.uniform(1.5, 3.0))
+    off = tuple(unit(rng.normal(size=3)) * rng.uniform(1.5, 3.0))
     return Scenario(
         n_frames=n_frames,
         n_occluded=0,

@@ -13,14 +13,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from tracking.geometry import unit
 from tracking.labelling_eval import Hide, Scenario, StandIn, evaluate, simulate_sequence
 
 STEER = 0.5
-
-
-def _direction(rng: np.random.Generator) -> np.ndarray:
-    v = rng.normal(size=3)
-    return v / np.linalg.norm(v)
 
 
 def _stand_in_frames(res, frames, marker: int) -> np.ndarray:
@@ -54,7 +50,7 @@ def test_1_a_stray_reflection_beside_a_long_hidden_marker_is_not_taken_for_it(
 ):
     rng = np.random.default_rng(100 + seed)
     m = int(rng.integers(10))
-    offset = tuple(_direction(rng) * rng.uniform(*offset_mm))
+    offset = tuple(unit(rng.normal(size=3)) * rng.uniform(*offset_mm))
     events = (Hide((m,), 20, 90), StandIn(m, 20 + appears, 90, offset, "camera", size_mm))
     model, frames = simulate_sequence(
         Scenario(n_frames=120, n_occluded=0, n_distractors=4, events=events), seed=seed
@@ -73,7 +69,7 @@ def test_1_a_stray_reflection_beside_a_long_hidden_marker_is_not_taken_for_it(
 def test_2_two_equally_good_stand_ins_make_the_marker_ambiguous_not_guessed(seed, hidden_from) -> None:
     rng = np.random.default_rng(200 + seed)
     m = int(rng.integers(10))
-    o = _direction(rng) * 2.5
+    o = unit(rng.normal(size=3)) * 2.5
     events = (
         Hide((m,), hidden_from, 80),
         StandIn(m, hidden_from, 80, tuple(o), "skin"),
@@ -99,7 +95,7 @@ def test_3_a_skin_glint_near_a_marker_hidden_at_startup_is_not_adopted_for_good(
     for seed in range(12):
         rng = np.random.default_rng(300 + seed)
         m = int(rng.integers(10))
-        offset = tuple(_direction(rng) * rng.uniform(11.0, 13.0))
+        offset = tuple(unit(rng.normal(size=3)) * rng.uniform(11.0, 13.0))
         events = (Hide((m,), 0, 60), StandIn(m, 0, 150, offset, "skin"))
         scenario = Scenario(n_frames=150, n_occluded=0, n_distractors=4, events=events)
         model, frames = simulate_sequence(scenario, seed=seed)
