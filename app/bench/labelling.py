@@ -122,10 +122,6 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-if __name__ == "__main__":
-    raise SystemExit(main())
-
-
 def measure(
     *,
     n_sequences: int,
@@ -207,3 +203,7 @@ def _stress(config: LabelConfig, seed: int, *, n_sequences: int, n_frames: int) 
             fractions.append(evaluate(model, frames, method="production", config=config).correct_fraction)
         out[name] = round(float(np.mean(fractions)), 4)
     return out
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
