@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
@@ -28,6 +28,7 @@ import numpy as np
 from mri.model import Lesion, PatientModel
 from tracking.blobs import BlobConfig
 from tracking.calibration import simulated_calibration
+from tracking.geometry import unit
 from tracking.labelling import LabelConfig
 from tracking.labelling_eval import (
     EVAL_TOOL_MM,
@@ -35,9 +36,9 @@ from tracking.labelling_eval import (
     Frame,
     Hide,
     Scenario,
+    Scores,
     StandIn,
     evaluate,
-    score_labels,
     simulate_sequence,
 )
 from tracking.pipeline import PipelineConfig, PipelineContext, process_frame
@@ -55,11 +56,6 @@ STEERING_THRESHOLD = 0.5  # device.steering.SteeringConfig.min_confidence today
 BINS: tuple[float, ...] = (0.0, 0.3, 0.5, 0.7, 0.8, 0.9, 0.95, 0.99, 0.999, 1.0)
 
 
-def _direction(rng: np.random.Generator) -> np.ndarray:
-    v = rng.normal(size=3)
-    return v / np.linalg.norm(v)
-
-
 # ------------------------------------------------------------------------------------------------ the cases
 
 
@@ -71,7 +67,7 @@ def _reflection_near_hidden(seed: int, n_frames: int) -> Scenario:
     start = int(0.15 * n_frames)
     appears = start + int(rng.choice([0, 30]))
     stop = int(0.75 * n_frames)
-    off = tuple(_direction(rng) * rng.uniform(1.0, 3.0))
+    off = tuple(unit(rng.normal(size=3)) * rng.uniform(1.0, 3.0))
     events = (Hide((m,), start, stop), StandIn(m, appears, stop, off, "camera", float(rng.uniform(2.5, 3.5))))
     return Scenario(n_frames=n_frames, n_occluded=0, n_distractors=4, events=events)
 
@@ -80,7 +76,7 @@ def _glint_near_startup_hidden(seed: int, n_frames: int) -> Scenario:
     """A marker-like glint on the skin 11-13 mm from a marker hidden at start-up (which appears later)."""
     rng = np.random.default_rng([seed, 3])
     m = int(rng.integers(10))
-    off = tuple(_direction(rng) * rng.uniform(11.0, 13.0))
+    off = tuple(unit(rng.normal(size=3)) * rng.uniform(11.0, 13.0))
     events = (Hide((m,), 0, int(0.4 * n_frames)), StandIn(m, 0, n_frames, off, "skin"))
     return Scenario(n_frames=n_frames, n_occluded=0, n_distractors=4, events=events)
 
@@ -89,7 +85,7 @@ def _two_stand_ins(seed: int, n_frames: int) -> Scenario:
     """One hidden marker, two marker-like glints 2.5 mm either side of it."""
     rng = np.random.default_rng([seed, 2])
     m = int(rng.integers(10))
-    o = _direction(rng) * 2.5
+    o = unit(rng.normal(size=3)) * 2.5
     start = int(rng.choice([0, int(0.2 * n_frames)]))
     stop = int(0.8 * n_frames)
     events = (
@@ -105,7 +101,7 @@ def _same_look_near(seed: int, n_frames: int) -> Scenario:
     rng = np.random.default_rng([seed, 4])
     m = int(rng.integers(10))
     start, stop = int(0.15 * n_frames), int(0.75 * n_frames)
-    off = tuple(_direction(rng) * rng.uniform(1.5, 3.0))
+    off = tuple(unit(rng.normal(size=3)) * rng.uniform(1.5, 3.0))
     return Scenario(
         n_frames=n_frames,
         n_occluded=0,
@@ -205,7 +201,7 @@ def evaluate_rendered(
     pipe = PipelineConfig(blobs=blobs, labelling=config or LabelConfig(), warp_surface=False)
     rng = np.random.default_rng([seed, 77])
     nf, n = len(frames), len(model)
-    out = _Collector(nf, n)
+    out = Scores(nf, n)
     state = None
     for i, fr in enumerate(frames):
         vis = fr.truth >= 0
@@ -230,61 +226,12 @@ def evaluate_rendered(
             i,
             res.labels,
             truth,
-            res.confidence,
-            res.marker_confidence,
-            None,
-            res.reacquired,
-            res.stage_ms["labelling"],
+            confidence=res.confidence,
+            marker_confidence=res.marker_confidence,
+            reacquired=res.reacquired,
+            ms=res.stage_ms["labelling"],
         )
     return out.result()
-
-
-@dataclass
-class _Collector:
-    nf: int
-    n: int
-    right: np.ndarray = field(init=False)
-
-    def __post_init__(self) -> None:
-        nf, n = self.nf, self.n
-        self.right = np.zeros(nf, dtype=bool)
-        self.wrong = np.zeros(nf, dtype=bool)
-        self.conf = np.zeros(nf)
-        self.mconf = np.full((nf, n), np.nan)
-        self.mright = np.zeros((nf, n), dtype=bool)
-        self.labels = -np.ones((nf, n), dtype=np.int64)
-        self.ages = -np.ones((nf, n), dtype=np.int64)
-        self.times = np.zeros(nf)
-        self.reacq = 0
-
-    def add(self, i, labels, truth, conf, mconf, ages, reacq, ms) -> None:
-        self.right[i], self.wrong[i], self.mright[i] = score_labels(labels, truth)
-        self.labels[i] = labels
-        self.conf[i] = conf
-        if len(mconf):
-            self.mconf[i] = mconf
-        if ages is not None:
-            self.ages[i] = ages
-        self.reacq += bool(reacq)
-        self.times[i] = ms
-
-    def result(self) -> EvalResult:
-        return EvalResult(
-            correct_fraction=float(self.right.mean()) if self.nf else 0.0,
-            marker_error_fraction=float((~self.mright).mean()) if self.nf else 0.0,
-            times_ms=self.times,
-            tool_times_ms=np.zeros(self.nf),
-            reacquisitions=self.reacq,
-            mean_confidence=float(self.conf.mean()) if self.nf else 0.0,
-            frame_right=self.right,
-            frame_wrong=self.wrong,
-            frame_confidence=self.conf,
-            marker_confidence=self.mconf,
-            labelled=self.labels >= 0,
-            marker_right=self.mright,
-            labels=self.labels,
-            marker_age=self.ages,
-        )
 
 
 # ------------------------------------------------------------------------------------------------ running
@@ -532,8 +479,3 @@ def fit_calibration(
             nowrong.append(not res.frame_wrong[i])
     tables["frame"] = _shrunk_table(np.asarray(prods), np.asarray(nowrong), prior=prior)
     return tables
-
-
-def with_calibration(config: LabelConfig | None, calibrated: bool) -> LabelConfig:
-    """`config` (default LabelConfig()) reporting calibrated or raw confidences."""
-    return replace(config or LabelConfig(), calibrated=calibrated)
