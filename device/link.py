@@ -35,7 +35,6 @@ import serial
 
 from device.firmware import wire
 from device.protocol import (
-    MODES,
     Ack,
     DeviceError,
     DeviceStatus,
@@ -538,8 +537,8 @@ class HostLink:
 
     def send_mode(self, mode: str) -> bool:
         """Send MOD (idle | positioning | insertion); a read-only device only ever gets idle. True if written."""
-        if mode not in MODES:
-            raise ValueError(f"mode: expected one of {MODES}, got {mode!r}")
+        if mode not in wire.MODES:
+            raise ValueError(f"mode: expected one of {wire.MODES}, got {mode!r}")
         if mode != "idle" and self.read_only:
             return False
         ok = self._write(lambda seq: encode_mode(seq, mode))

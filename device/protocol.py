@@ -18,20 +18,8 @@ from dataclasses import dataclass
 from typing import Literal
 
 from device.firmware import nmea, wire
-from device.firmware.wire import (
-    FLAG_BUTTON,
-    FLAG_CLAMPED,
-    FLAG_CONE,
-    FLAG_FAULT,
-    FLAG_HEARTBEAT_HOLD,
-    FLAG_LOW_BATTERY,
-    FLAG_MOVING,
-    FLAG_NOT_HOMED,
-    MODES,
-)
 
-__all__ = ["FLAG_BUTTON", "FLAG_CLAMPED", "FLAG_CONE", "FLAG_FAULT", "FLAG_HEARTBEAT_HOLD", "FLAG_LOW_BATTERY",
-           "FLAG_MOVING", "FLAG_NOT_HOMED", "MODES", "Mode", "DeviceStatus", "Ack", "DeviceError", "Hello",
+__all__ = ["Mode", "DeviceStatus", "Ack", "DeviceError", "Hello",
            "HostParser", "ParserCounters", "decode_fields"]  # fmt: skip
 
 Mode = Literal["idle", "positioning", "insertion"]  # wire.MODES, in that order
@@ -75,8 +63,8 @@ def encode_heartbeat(seq: int) -> bytes:
 
 def encode_mode(seq: int, mode: str) -> bytes:
     """``$MOD,<seq>,<positioning|insertion|idle>``."""
-    if mode not in MODES:
-        raise ValueError(f"mode: expected one of {MODES}, got {mode!r}")
+    if mode not in wire.MODES:
+        raise ValueError(f"mode: expected one of {wire.MODES}, got {mode!r}")
     return encode("MOD", (_seq(seq), mode))
 
 
@@ -126,15 +114,15 @@ class DeviceStatus:
 
     @property
     def faulted(self) -> bool:
-        return bool(self.flags & FLAG_FAULT) or bool(self.fault)
+        return bool(self.flags & wire.FLAG_FAULT) or bool(self.fault)
 
     @property
     def cone_armed(self) -> bool:
-        return bool(self.flags & FLAG_CONE)
+        return bool(self.flags & wire.FLAG_CONE)
 
     @property
     def homed(self) -> bool:
-        return not self.flags & FLAG_NOT_HOMED
+        return not self.flags & wire.FLAG_NOT_HOMED
 
     @property
     def flag_names(self) -> tuple[str, ...]:
@@ -142,19 +130,19 @@ class DeviceStatus:
 
     @property
     def clamped(self) -> bool:
-        return bool(self.flags & FLAG_CLAMPED)
+        return bool(self.flags & wire.FLAG_CLAMPED)
 
     @property
     def heartbeat_hold(self) -> bool:
-        return bool(self.flags & FLAG_HEARTBEAT_HOLD)
+        return bool(self.flags & wire.FLAG_HEARTBEAT_HOLD)
 
     @property
     def moving(self) -> bool:
-        return bool(self.flags & FLAG_MOVING)
+        return bool(self.flags & wire.FLAG_MOVING)
 
     @property
     def low_battery(self) -> bool:
-        return bool(self.flags & FLAG_LOW_BATTERY)
+        return bool(self.flags & wire.FLAG_LOW_BATTERY)
 
 
 @dataclass(frozen=True)
@@ -240,8 +228,8 @@ def decode_fields(tag: str, fields: list[str], t_rx: float) -> Message:
         if len(fields) == len(wire.STA_FIELDS_V1):
             return DeviceStatus(**common, protocol=1)
         mode, fault, caz, cel = fields[6:10]
-        if mode not in MODES:
-            raise ValueError(f"STA mode: expected one of {MODES}, got {mode!r}")
+        if mode not in wire.MODES:
+            raise ValueError(f"STA mode: expected one of {wire.MODES}, got {mode!r}")
         if not fault:
             raise ValueError("STA fault: expected a name or '-', got ''")
         cone = None if caz == wire.NONE_FIELD else (_parse_finite(caz), _parse_finite(cel))

@@ -22,20 +22,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from device import protocol
 from device.firmware import nmea
 from device.link import HostLink, LinkEvent
-from device.protocol import (
-    Ack,
-    DeviceError,
-    DeviceStatus,
-    Hello,
-    HostParser,
-    encode_distance,
-    encode_heartbeat,
-    encode_hold,
-    encode_mode,
-    encode_set,
-)
 from device.sim import DeviceSimulator
 
 WAIT = 5.0  # generous: the machine is shared
@@ -51,23 +40,23 @@ def _sentence(body: str) -> bytes:
 
 # ------------------------------------------------------------------------------------------- encoding
 def test_encode_exact_bytes():
-    assert encode_set(7, 12.345, -3.0) == _sentence("SET,7,12.35,-3.00")
-    assert encode_set(8, -0.001, 0.0) == _sentence("SET,8,0.00,0.00")  # never "-0.00"
-    assert encode_distance(9, 42.26) == _sentence("DST,9,42.3")
-    assert encode_distance(9, math.nan) == encode_distance(9, None) == _sentence("DST,9,-")
-    assert encode_heartbeat(10) == _sentence("HBT,10")
-    assert encode_mode(11, "insertion") == _sentence("MOD,11,insertion")
-    assert encode_hold(12) == _sentence("HLD,12")
+    assert protocol.encode_set(7, 12.345, -3.0) == _sentence("SET,7,12.35,-3.00")
+    assert protocol.encode_set(8, -0.001, 0.0) == _sentence("SET,8,0.00,0.00")  # never "-0.00"
+    assert protocol.encode_distance(9, 42.26) == _sentence("DST,9,42.3")
+    assert protocol.encode_distance(9, math.nan) == protocol.encode_distance(9, None) == _sentence("DST,9,-")
+    assert protocol.encode_heartbeat(10) == _sentence("HBT,10")
+    assert protocol.encode_mode(11, "insertion") == _sentence("MOD,11,insertion")
+    assert protocol.encode_hold(12) == _sentence("HLD,12")
 
 
 @pytest.mark.parametrize(
     ("call", "match"),
     [
-        (lambda: encode_set(1, math.nan, 0.0), "az_deg: expected a finite number"),
-        (lambda: encode_set(1, 0.0, math.inf), "el_deg: expected a finite number"),
-        (lambda: encode_set(-1, 0.0, 0.0), "seq: expected a non-negative int"),
-        (lambda: encode_mode(1, "fast"), "mode: expected one of"),
-        (lambda: encode_distance(1, math.inf), "distance_mm: expected a finite number"),
+        (lambda: protocol.encode_set(1, math.nan, 0.0), "az_deg: expected a finite number"),
+        (lambda: protocol.encode_set(1, 0.0, math.inf), "el_deg: expected a finite number"),
+        (lambda: protocol.encode_set(-1, 0.0, 0.0), "seq: expected a non-negative int"),
+        (lambda: protocol.encode_mode(1, "fast"), "mode: expected one of"),
+        (lambda: protocol.encode_distance(1, math.inf), "distance_mm: expected a finite number"),
     ],
 )
 def test_encode_rejects(call, match):
@@ -112,7 +101,7 @@ def feeding(link: HostLink, period: float = 0.02):
 
 
 def test_parser_decodes_every_device_sentence():
-    p = HostParser()
+    p = protocol.HostParser()
     data = (
         STA
         + _sentence("ACK,5")
@@ -124,16 +113,16 @@ def test_parser_decodes_every_device_sentence():
     )
     msgs = p.feed(data, t_rx=3.5)
     assert msgs == [
-        DeviceStatus(t_rx=3.5, seq=41, button=True, battery_pct=87.0, az_deg=12.5, el_deg=-3.25, flags=0x15,
+        protocol.DeviceStatus(t_rx=3.5, seq=41, button=True, battery_pct=87.0, az_deg=12.5, el_deg=-3.25, flags=0x15,
                      mode="positioning"),
-        Ack(t_rx=3.5, seq=5),
-        DeviceError(t_rx=3.5, seq=6, code="2", text="clamped to 90.00 0.00 (range)"),
-        Hello(t_rx=3.5, firmware="0.2.0", protocol="2", gear="el-carrier"),
-        DeviceStatus(t_rx=3.5, seq=42, button=True, battery_pct=87.0, az_deg=12.5, el_deg=-3.25, flags=0x65,
+        protocol.Ack(t_rx=3.5, seq=5),
+        protocol.DeviceError(t_rx=3.5, seq=6, code="2", text="clamped to 90.00 0.00 (range)"),
+        protocol.Hello(t_rx=3.5, firmware="0.2.0", protocol="2", gear="el-carrier"),
+        protocol.DeviceStatus(t_rx=3.5, seq=42, button=True, battery_pct=87.0, az_deg=12.5, el_deg=-3.25, flags=0x65,
                      mode="insertion", fault="stall", cone=(10.0, -2.0)),
-        DeviceStatus(t_rx=3.5, seq=41, button=True, battery_pct=87.0, az_deg=12.5, el_deg=-3.25, flags=0x15,
+        protocol.DeviceStatus(t_rx=3.5, seq=41, button=True, battery_pct=87.0, az_deg=12.5, el_deg=-3.25, flags=0x15,
                      protocol=1),
-        Hello(t_rx=3.5, firmware="0.1.0", protocol="1"),
+        protocol.Hello(t_rx=3.5, firmware="0.1.0", protocol="1"),
     ]  # fmt: skip
     s = msgs[0]
     assert s.clamped and not s.heartbeat_hold and s.moving and not s.low_battery and not s.faulted
@@ -145,11 +134,11 @@ def test_parser_decodes_every_device_sentence():
 
 def test_parser_any_split_gives_same_messages():
     data = STA + b"\r\n" + _sentence("ACK,5") + STA
-    whole = HostParser().feed(data, 0.0)
+    whole = protocol.HostParser().feed(data, 0.0)
     for cut in range(1, len(data)):
-        p = HostParser()
+        p = protocol.HostParser()
         assert p.feed(data[:cut], 0.0) + p.feed(data[cut:], 0.0) == whole
-    p = HostParser()
+    p = protocol.HostParser()
     assert [m for b in data for m in p.feed(bytes([b]), 0.0)] == whole
 
 
@@ -169,16 +158,16 @@ def test_parser_any_split_gives_same_messages():
     ],
 )
 def test_parser_counts_each_kind_of_bad_input(data, counter):
-    p = HostParser()
+    p = protocol.HostParser()
     msgs = p.feed(data + STA, 0.0)
     assert getattr(p.counters(), counter) >= 1
-    assert isinstance(msgs[-1], DeviceStatus)  # and the next good sentence still comes through
+    assert isinstance(msgs[-1], protocol.DeviceStatus)  # and the next good sentence still comes through
 
 
 @settings(max_examples=300, deadline=None)
 @given(st.binary(max_size=600))
 def test_fuzz_random_bytes_never_raise(data):
-    p = HostParser()
+    p = protocol.HostParser()
     p.feed(data, 0.0)
     assert isinstance(p.feed(STA, 1.0), list)
 
@@ -186,7 +175,7 @@ def test_fuzz_random_bytes_never_raise(data):
 @settings(max_examples=150, deadline=None)
 @given(st.lists(st.binary(max_size=40).filter(lambda b: b"$" not in b), min_size=1, max_size=8))
 def test_fuzz_garbage_between_sentences_loses_nothing(garbage):
-    p = HostParser()
+    p = protocol.HostParser()
     data = b"".join(g + STA for g in garbage)
     msgs = p.feed(data, 0.0)
     assert len(msgs) == len(garbage)
@@ -359,20 +348,24 @@ def test_exact_bytes_heartbeat_and_set(scripted, events):
     link = fed(HostLink(str(scripted.link), on_event=events.put).start())
     try:
         t, tag, fields, raw = scripted.next("HBT")
-        assert raw == encode_heartbeat(int(fields[0]))
+        assert raw == protocol.encode_heartbeat(int(fields[0]))
         assert _up(link)
         assert _next_event(events, "up").kind == "up"
         assert link.send_target(12.345, -3.0)
         t_written = link.stats().last_set_write_t
         _, tag, fields, raw = scripted.next("SET")
-        assert raw == encode_set(int(fields[0]), 12.345, -3.0) == _sentence(f"SET,{fields[0]},12.35,-3.00")
+        assert (
+            raw
+            == protocol.encode_set(int(fields[0]), 12.345, -3.0)
+            == _sentence(f"SET,{fields[0]},12.35,-3.00")
+        )
         assert t_written is not None and t_written <= time.monotonic()
         assert link.send_distance(87.25) and link.send_mode("positioning") and link.hold()
         got = [scripted.next(tag) for tag in ("DST", "MOD", "HLD")]
         assert [g[3] for g in got] == [
-            encode_distance(int(got[0][2][0]), 87.25),
-            encode_mode(int(got[1][2][0]), "positioning"),
-            encode_hold(int(got[2][2][0])),
+            protocol.encode_distance(int(got[0][2][0]), 87.25),
+            protocol.encode_mode(int(got[1][2][0]), "positioning"),
+            protocol.encode_hold(int(got[2][2][0])),
         ]
         # one sequence counter for all host sentences: SET < DST < MOD < HLD
         seqs = [int(fields[0])] + [int(g[2][0]) for g in got]
@@ -610,7 +603,7 @@ def sim(tmp_path):
     s.stop()
 
 
-def _near(status: DeviceStatus | None, az: float, el: float, tol: float = 0.3) -> bool:
+def _near(status: protocol.DeviceStatus | None, az: float, el: float, tol: float = 0.3) -> bool:
     return status is not None and abs(status.az_deg - az) < tol and abs(status.el_deg - el) < tol
 
 

@@ -16,23 +16,6 @@ from device.firmware import nmea, wire
 from device.firmware.controller import FIRMWARE_VERSION, Config, Firmware, battery_percent
 from device.firmware.hal import RecordingHAL
 from device.firmware.kinematics import angles_from_motors, motors_from_angles
-from device.firmware.wire import (
-    ERR_CLAMPED,
-    ERR_FAULT,
-    ERR_FIELDS,
-    ERR_FRAMING,
-    ERR_MODE,
-    ERR_NOT_ENABLED,
-    ERR_SEQ,
-    FLAG_BUTTON,
-    FLAG_CLAMPED,
-    FLAG_CONE,
-    FLAG_FAULT,
-    FLAG_HEARTBEAT_HOLD,
-    FLAG_LOW_BATTERY,
-    FLAG_MOVING,
-    FLAG_NOT_HOMED,
-)
 
 _TICKS_PERIOD = 1 << 30  # MicroPython's time.ticks_ms wraps here
 _TICKS_HALF = _TICKS_PERIOD // 2
@@ -308,7 +291,7 @@ def check_button_mirrored_in_status():
     b.run(200)
     f = b.last_sta()
     assert f[1] == "1"
-    assert int(f[5], 16) & FLAG_BUTTON
+    assert int(f[5], 16) & wire.FLAG_BUTTON
 
 
 def check_set_ignored_without_button():
@@ -317,7 +300,7 @@ def check_set_ignored_without_button():
     seq = b.send("SET", 20.0, 10.0)
     b.run(500, hbt_every=100)
     assert seq in b.acks()
-    assert (ERR_NOT_ENABLED, "button released") in b.errors(seq)
+    assert (wire.ERR_NOT_ENABLED, "button released") in b.errors(seq)
     az, el = b.angles()
     assert az == 0.0 and el == 0.0
 
@@ -349,10 +332,10 @@ def check_moving_flag_during_move():
     b.run(50, hbt_every=100)
     b.send("SET", 60.0, 0.0)
     b.run(100, hbt_every=100)
-    assert b.flags() & FLAG_MOVING
+    assert b.flags() & wire.FLAG_MOVING
     b.run_until(lambda: not b.fw.moving(), 3000, hbt_every=100)
     b.run(100, hbt_every=100)
-    assert not b.flags() & FLAG_MOVING
+    assert not b.flags() & wire.FLAG_MOVING
 
 
 def check_release_mid_move_holds_and_does_not_resume():
@@ -388,7 +371,7 @@ def check_heartbeat_timeout_holds_at_500ms():
     hold_latency = b.t - last
     assert 500 < hold_latency <= 502, hold_latency
     az_stop = b.angles()[0]
-    assert b.run_until(lambda: b.flags() & FLAG_HEARTBEAT_HOLD, 45)  # reported in the next STA
+    assert b.run_until(lambda: b.flags() & wire.FLAG_HEARTBEAT_HOLD, 45)  # reported in the next STA
     b.run(500)  # the safety stop brakes at stop_accel_dps2, the position loop settles
     az_held, el_held = b.angles()
     assert abs(az_held - az_stop) < 2.0 and az_held < 79.0, (az_stop, az_held)  # stopped mid-move
@@ -397,7 +380,7 @@ def check_heartbeat_timeout_holds_at_500ms():
     # host comes back: flag clears, still no motion until a new SET
     b.run(1, hbt_every=100)
     b.run(100, hbt_every=100)
-    assert not b.flags() & FLAG_HEARTBEAT_HOLD
+    assert not b.flags() & wire.FLAG_HEARTBEAT_HOLD
     assert _close(b.angles()[0], az_held, 0.1)
     return hold_latency
 
@@ -407,7 +390,7 @@ def check_out_of_range_set_clamped_and_flagged():
     b.run(50, hbt_every=100)
     seq = b.send("SET", 120.0, -60.0)
     errs = b.errors(seq)
-    assert len(errs) == 1 and errs[0][0] == ERR_CLAMPED, errs
+    assert len(errs) == 1 and errs[0][0] == wire.ERR_CLAMPED, errs
     assert "90.00" in errs[0][1] and "-40.00" in errs[0][1]
     assert seq in b.acks()
     assert b.run_until(lambda: not b.fw.moving(), 3000, hbt_every=100)
@@ -415,11 +398,11 @@ def check_out_of_range_set_clamped_and_flagged():
     assert _close(az, 90.0, 0.1) and _close(el, -40.0, 0.1), (az, el)
     assert b.fw.config.az_min <= az <= b.fw.config.az_max + 0.1
     b.run(50, hbt_every=100)
-    assert b.flags() & FLAG_CLAMPED
+    assert b.flags() & wire.FLAG_CLAMPED
     seq = b.send("SET", 10.0, 45.0)  # in range (el at its limit): flag clears
     assert b.errors(seq) == []
     b.run(50, hbt_every=100)
-    assert not b.flags() & FLAG_CLAMPED
+    assert not b.flags() & wire.FLAG_CLAMPED
 
 
 def check_insertion_cone():
@@ -430,14 +413,14 @@ def check_insertion_cone():
     b.send("MOD", "insertion")
     seq = b.send("SET", 30.0, 5.0)
     errs = b.errors(seq)
-    assert errs and errs[0][0] == ERR_CLAMPED and "cone" in errs[0][1], errs
+    assert errs and errs[0][0] == wire.ERR_CLAMPED and "cone" in errs[0][1], errs
     _settle(b)
     assert _close(b.fw.cone[0], 10.0, 0.1), b.fw.cone
     assert _close(b.angles()[0], b.fw.cone[0] + 5.0, 0.1), b.angles()
     # positioning alone does not release the cone: only CEN does
     b.send("MOD", "positioning")
     seq = b.send("SET", 30.0, 5.0)
-    assert b.errors(seq) and b.errors(seq)[0][0] == ERR_CLAMPED
+    assert b.errors(seq) and b.errors(seq)[0][0] == wire.ERR_CLAMPED
     b.send("CEN")
     seq = b.send("SET", 30.0, 5.0)
     assert b.errors(seq) == []
@@ -470,15 +453,15 @@ def check_bad_fields_and_modes_reported():
     b = Bench(button=True)
     b.run(50, hbt_every=100)
     b.send_raw(nmea.encode("SET", [7, "abc", 1]))
-    assert b.errors(7) and b.errors(7)[0][0] == ERR_FIELDS
+    assert b.errors(7) and b.errors(7)[0][0] == wire.ERR_FIELDS
     b.send_raw(nmea.encode("SET", [8, 1.0]))
-    assert b.errors(8)[0][0] == ERR_FIELDS
+    assert b.errors(8)[0][0] == wire.ERR_FIELDS
     b.send_raw(nmea.encode("SET", [9, "nan", 1.0]))
-    assert b.errors(9)[0][0] == ERR_FIELDS
+    assert b.errors(9)[0][0] == wire.ERR_FIELDS
     b.send_raw(nmea.encode("MOD", [10, "turbo"]))
-    assert b.errors(10)[0][0] == ERR_MODE
+    assert b.errors(10)[0][0] == wire.ERR_MODE
     b.send_raw(nmea.encode("HBT", ["x"]))
-    assert b.errors(0)[-1][0] == ERR_FIELDS
+    assert b.errors(0)[-1][0] == wire.ERR_FIELDS
     assert 7 not in b.acks() and 10 not in b.acks()
     b.run(100, hbt_every=100)
     assert b.angles() == (0.0, 0.0)
@@ -489,11 +472,11 @@ def check_framing_errors_reported_rate_limited():
     b.run(300)
     for _ in range(50):
         b.send_raw(b"$HBT,1*00\r\n")  # bad checksum
-    framing = [e for e in b.errors(0) if e[0] == ERR_FRAMING]
+    framing = [e for e in b.errors(0) if e[0] == wire.ERR_FRAMING]
     assert len(framing) == 1 and framing[0][1] == "bad checksum", framing
     b.run(300)
     b.send_raw(b"$ZZZ,1*" + ("%02X" % nmea.checksum("ZZZ,1")).encode() + b"\r\n")
-    framing = [e for e in b.errors(0) if e[0] == ERR_FRAMING]
+    framing = [e for e in b.errors(0) if e[0] == wire.ERR_FRAMING]
     assert len(framing) == 2 and framing[1][1] == "unknown tag ZZZ", framing
     assert b.fw.parser.bad_checksum == 50 and b.fw.parser.unknown == 1
 
@@ -595,7 +578,7 @@ def check_battery_estimate_and_low_flag():
     b.run(3000)
     f = b.last_sta()
     assert int(f[2]) == 8, f  # 3.56 V -> 8 %
-    assert int(f[5], 16) & FLAG_LOW_BATTERY
+    assert int(f[5], 16) & wire.FLAG_LOW_BATTERY
     assert b.fw.display_text()[0] == "BAT   8% LOW"
 
 
@@ -702,9 +685,9 @@ def check_cone_centred_on_measured_angles_not_the_target():
     assert _close(cone[0], az_start, 0.011) and _close(cone[1], el_start, 0.011), (cone, az_start)
     assert _close(az, cone[0] - k, 0.2), (az, cone)  # went to the cone's edge, not to 0
     errs = b.errors(seq)
-    assert errs and errs[0][0] == ERR_CLAMPED and "(cone)" in errs[0][1], errs
+    assert errs and errs[0][0] == wire.ERR_CLAMPED and "(cone)" in errs[0][1], errs
     f = b.last_sta()
-    assert int(f[5], 16) & FLAG_CONE and f[6] == "insertion"
+    assert int(f[5], 16) & wire.FLAG_CONE and f[6] == "insertion"
     assert float(f[8]) == cone[0] and float(f[9]) == cone[1]
 
 
@@ -734,7 +717,7 @@ def check_cen_releases_the_cone_only_outside_insertion():
     b.run(100, hbt_every=50)
     b.send("MOD", "insertion")
     seq = b.send("CEN")
-    assert b.errors(seq) and b.errors(seq)[0][0] == ERR_MODE, b.errors(seq)
+    assert b.errors(seq) and b.errors(seq)[0][0] == wire.ERR_MODE, b.errors(seq)
     assert b.fw.cone == (0.0, 0.0)
     b.send("MOD", "positioning")
     seq = b.send("CEN")
@@ -743,7 +726,7 @@ def check_cen_releases_the_cone_only_outside_insertion():
     assert b.errors(seq) == []
     assert b.run_until(lambda: _close(b.angles()[0], 20.0, 0.15), 3000, hbt_every=50)
     b.run(200, hbt_every=50)
-    assert not b.flags() & FLAG_CONE
+    assert not b.flags() & wire.FLAG_CONE
     # the next insertion centres a new cone where the needle now is
     b.send("MOD", "insertion")
     assert _close(b.fw.cone[0], b.angles()[0], 0.011)
@@ -787,7 +770,7 @@ def _silence_after_full_speed(b, insertion):
     travel = abs(b.angles()[0] - az0)
     clear = None
     for t, f in b.tagged("STA", t_last):
-        if clear is None and not int(f[5], 16) & FLAG_MOVING:
+        if clear is None and not int(f[5], 16) & wire.FLAG_MOVING:
             clear = t - t_last
     return travel, clear
 
@@ -839,7 +822,7 @@ def _fault_bench(kind, current=False, motor=0):
 
 
 def _assert_faulted(b, t0, names, within_ms, full_ms):
-    errs = [(t, f) for t, f in b.tagged("ERR", t0) if f[1] == str(ERR_FAULT) and f[0] == "0"]
+    errs = [(t, f) for t, f in b.tagged("ERR", t0) if f[1] == str(wire.ERR_FAULT) and f[0] == "0"]
     assert errs, b.errors(since=t0)
     t_fault, f = errs[0]
     name = f[2].split(":")[0]
@@ -851,11 +834,11 @@ def _assert_faulted(b, t0, names, within_ms, full_ms):
     b.run(250, hbt_every=50)  # the next STA and display update
     assert b.rig.duties() == (0.0, 0.0)
     f = b.last_sta()
-    assert int(f[5], 16) & FLAG_FAULT and f[7] == name, f
+    assert int(f[5], 16) & wire.FLAG_FAULT and f[7] == name, f
     assert b.rig.display()[1].startswith("FAULT"), b.rig.display()
     # refuses SETs while faulted
     seq = b.send("SET", 0.0, 0.0)
-    assert (ERR_FAULT, name + ": motors off until RST") in b.errors(seq), b.errors(seq)
+    assert (wire.ERR_FAULT, name + ": motors off until RST") in b.errors(seq), b.errors(seq)
     return name
 
 
@@ -909,7 +892,7 @@ def check_fault_cleared_only_by_rst_and_retrips():
     seq = b.send("RST")
     assert seq in b.acks() and b.fw.fault == ""
     b.run(100, hbt_every=50)
-    assert not b.flags() & FLAG_FAULT
+    assert not b.flags() & wire.FLAG_FAULT
     t1 = b.t
     b.send("SET", -20.0, 0.0)  # the encoder is still stuck: it trips again
     b.run(500, hbt_every=50)
@@ -939,12 +922,12 @@ def check_battery_below_cutoff_is_a_fault_and_refuses_sets():
     seq = b.send("SET", 30.0, 0.0)
     assert seq in b.acks()
     errs = b.errors(seq)
-    assert errs and errs[0][0] == ERR_FAULT and errs[0][1].startswith("battery"), errs
+    assert errs and errs[0][0] == wire.ERR_FAULT and errs[0][1].startswith("battery"), errs
     b.run(1000, hbt_every=50)
     assert b.fw.fault == "battery"
     assert b.angles() == (0.0, 0.0) and b.rig.duties() == (0.0, 0.0)
     seq = b.send("SET", 30.0, 0.0)
-    assert b.errors(seq)[0][0] == ERR_FAULT
+    assert b.errors(seq)[0][0] == wire.ERR_FAULT
     b.rig.set_volts(4.0)  # charged
     b.run(1000, hbt_every=50)
     assert b.fw.fault == "battery"  # still needs RST
@@ -980,7 +963,7 @@ def check_missing_checksum_is_a_framing_error():
     b = Bench(button=True)
     b.run(300)
     b.send_raw(b"$SET,1,30,10\r\n")
-    assert (ERR_FRAMING, "malformed: no checksum") in b.errors(0), b.errors(0)
+    assert (wire.ERR_FRAMING, "malformed: no checksum") in b.errors(0), b.errors(0)
 
 
 def check_seq_must_be_plain_digits():
@@ -992,7 +975,7 @@ def check_seq_must_be_plain_digits():
         b.send_raw(("$%s*%02X\r\n" % (payload, nmea.checksum(payload))).encode())
         assert b.fw.received.get("SET", 0) == n + 1
         assert b.fw.target_angles() == (0.0, 0.0), text
-        assert b.errors(0)[-1][0] == ERR_FIELDS, (text, b.errors(0))
+        assert b.errors(0)[-1][0] == wire.ERR_FIELDS, (text, b.errors(0))
     b2 = Bench(button=True)
     b2.run(100)
     b2.send_raw(nmea.encode("SET", ["65535", 1.0, 1.0]))  # the first sentence opens the window anywhere
@@ -1006,7 +989,7 @@ def check_duplicate_and_older_seq_not_executed():
     b.send_raw(nmea.encode("SET", [50, 20.0, 0.0]))  # duplicate
     b.send_raw(nmea.encode("SET", [40, -20.0, 0.0]))  # older
     assert b.fw.target_angles() == (5.0, 0.0)
-    assert [e[0] for e in b.errors(50)] == [ERR_SEQ] and [e[0] for e in b.errors(40)] == [ERR_SEQ]
+    assert [e[0] for e in b.errors(50)] == [wire.ERR_SEQ] and [e[0] for e in b.errors(40)] == [wire.ERR_SEQ]
     assert b.acks().count(50) == 1
     # the window wraps: 65535 -> 0 -> 1 are each newer
     b2 = Bench(button=True)
@@ -1024,7 +1007,7 @@ def check_replayed_set_after_silence_is_not_executed():
     b.send_raw(nmea.encode("HBT", [500]))
     b.run(1200)  # silence: the window will reopen
     b.send_raw(nmea.encode("SET", [400, 30.0, 0.0]))  # an old SET, replayed
-    assert [e[0] for e in b.errors(400)] == [ERR_SEQ] and b.fw.target_angles() == (0.0, 0.0)
+    assert [e[0] for e in b.errors(400)] == [wire.ERR_SEQ] and b.fw.target_angles() == (0.0, 0.0)
     b.send_raw(nmea.encode("HBT", [1]))  # the (restarted) host's heartbeat opens it
     seq = 2
     b.send_raw(nmea.encode("SET", [seq, 30.0, 0.0]))
@@ -1058,15 +1041,15 @@ def check_homing_at_power_up_finds_the_true_zero():
     """The mechanism is at (23, -12) at power-up (the encoders read 0 there): homing finds the real angles."""
     b = Bench(button=True, start=(23.0, -12.0))
     b.run(50, hbt_every=50)
-    assert b.flags() & FLAG_NOT_HOMED
+    assert b.flags() & wire.FLAG_NOT_HOMED
     seq = b.send("SET", 10.0, 0.0)
-    assert (ERR_NOT_ENABLED, "not homed") in b.errors(seq)
+    assert (wire.ERR_NOT_ENABLED, "not homed") in b.errors(seq)
     assert b.run_until(lambda: b.fw.homed, 15000, hbt_every=50), b.fw.measured_angles()
     true = b.rig.true_angles()
     az, el = b.angles()
     assert _close(az, true[0], 0.1) and _close(el, true[1], 0.1), (az, el, true)
     b.run(100, hbt_every=50)
-    assert not b.flags() & FLAG_NOT_HOMED
+    assert not b.flags() & wire.FLAG_NOT_HOMED
     b.send("SET", 10.0, 5.0)
     assert b.run_until(lambda: _close(b.angles()[0], 10.0, 0.15) and _close(b.angles()[1], 5.0, 0.15), 3000,
                        hbt_every=50)  # fmt: skip
