@@ -10,6 +10,7 @@ import argparse
 import json
 import math
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -49,20 +50,6 @@ def finite_float(text: str) -> float:
     return value
 
 
-def positive_float(text: str) -> float:
-    value = finite_float(text)
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
-    return value
-
-
-def non_negative_float(text: str) -> float:
-    value = finite_float(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}")
-    return value
-
-
 def _integer(text: str) -> int:
     try:
         return int(text)
@@ -70,25 +57,24 @@ def _integer(text: str) -> int:
         raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
 
 
-def positive_int(text: str) -> int:
-    value = _integer(text)
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"expected an integer > 0, got {text!r}")
-    return value
+def _bounded(parse: Callable[[str], Any], accept: Callable[[Any], bool], expected: str, name: str):
+    """An argument type: `parse`, then refuse a value `accept` rejects ("expected <expected>, got ...")."""
+
+    def check(text: str):
+        value = parse(text)
+        if not accept(value):
+            raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}")
+        return value
+
+    check.__name__ = check.__qualname__ = name
+    return check
 
 
-def non_negative_int(text: str) -> int:
-    value = _integer(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}")
-    return value
-
-
-def port_number(text: str) -> int:
-    value = non_negative_int(text)
-    if value > 65535:
-        raise argparse.ArgumentTypeError(f"expected a TCP port 0-65535, got {text!r}")
-    return value
+positive_float = _bounded(finite_float, lambda v: v > 0, "a positive number", "positive_float")
+non_negative_float = _bounded(finite_float, lambda v: v >= 0, "a number >= 0", "non_negative_float")
+positive_int = _bounded(_integer, lambda v: v > 0, "an integer > 0", "positive_int")
+non_negative_int = _bounded(_integer, lambda v: v >= 0, "an integer >= 0", "non_negative_int")
+port_number = _bounded(_integer, lambda v: 0 <= v <= 65535, "a TCP port 0-65535", "port_number")
 
 
 def print_json(obj: Any, *, decimals: int | None = 4) -> None:

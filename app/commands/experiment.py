@@ -8,49 +8,42 @@ from __future__ import annotations
 
 import argparse
 
-from app.commands._args import (
-    add_world_model_arguments,
-    existing_file,
-    info,
-    non_negative_float,
-    non_negative_int,
-    positive_float,
-    positive_int,
-    print_json,
-)
+from app.commands import _args
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from app.sim.world import WorldConfig
     from tracking.pipeline import REGISTRATION_MODES
 
-    parser.add_argument("--trials", type=positive_int, default=15, help="number of simulated biopsies")
+    parser.add_argument("--trials", type=_args.positive_int, default=15, help="number of simulated biopsies")
     parser.add_argument("--out", required=True, help="output folder (created; files in it are replaced)")
-    parser.add_argument("--seed", type=non_negative_int, default=0, help="phantom, camera and trial seed")
+    parser.add_argument(
+        "--seed", type=_args.non_negative_int, default=0, help="phantom, camera and trial seed"
+    )
     parser.add_argument(
         "--noise-px",
-        type=non_negative_float,
+        type=_args.non_negative_float,
         default=0.1,
         help="blob-centroid noise per camera image, px (1 sigma)",
     )
-    parser.add_argument("--width", type=positive_int, default=1280, help="image width, px (>= 160)")
-    parser.add_argument("--height", type=positive_int, default=720, help="image height, px (>= 120)")
-    parser.add_argument("--baseline-mm", type=positive_float, default=65.0, help="stereo baseline, mm")
+    parser.add_argument("--width", type=_args.positive_int, default=1280, help="image width, px (>= 160)")
+    parser.add_argument("--height", type=_args.positive_int, default=720, help="image height, px (>= 120)")
+    parser.add_argument("--baseline-mm", type=_args.positive_float, default=65.0, help="stereo baseline, mm")
     parser.add_argument(
         "--markers",
-        type=positive_int,
+        type=_args.positive_int,
         default=None,
         help="skin markers used, >= 3 (a well-spread subset); none = all of the phantom's",
     )
     parser.add_argument(
         "--deformation-scale",
-        type=non_negative_float,
+        type=_args.non_negative_float,
         default=1.0,
         help="scale of the tissue loads (gravity sag, needle push); 0 = rigid phantom",
     )
     parser.add_argument(
         "--camera-distance-mm",
-        type=positive_float,
+        type=_args.positive_float,
         default=WorldConfig.camera_distance_mm,
         help="camera to the scene centre (between the skin markers and the guide), mm",
     )
@@ -60,23 +53,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="R1,R2,...",
         help=f"breast registrations scored in Table I, the first one navigates; of {', '.join(REGISTRATION_MODES)}",
     )
-    add_world_model_arguments(parser)
+    _args.add_world_model_arguments(parser)
     parser.add_argument(
         "--phantom-truth",
-        type=existing_file,
+        type=_args.existing_file,
         default=None,
         help="a `breastnav phantom` truth.json to use; none = generate the phantom from --seed",
     )
     parser.add_argument(
         "--model",
-        type=existing_file,
+        type=_args.existing_file,
         default=None,
         help="segmented MODEL.json of that phantom (with --phantom-truth)",
     )
     parser.add_argument(
         "--sessions",
         nargs="+",
-        type=existing_file,
+        type=_args.existing_file,
         default=None,
         metavar="MCAP",
         help="instead of simulating: one trial per recorded session (.mcap with raw frames and a /truth stream)",
@@ -132,8 +125,8 @@ def run(args: argparse.Namespace) -> int:
         name, values = parse_sweep(args.sweep)
         with progress_bar(f"sweep {name}", enabled=not args.no_progress) as cb:
             sweep = run_sweep(config, name, values, args.out, progress=cb)
-        info(f"sweep of {name} over {values}: {args.out}/sweep.md")
-        print_json(sweep)
+        _args.info(f"sweep of {name} over {values}: {args.out}/sweep.md")
+        _args.print_json(sweep)
         return 0
     with progress_bar("trials", enabled=not args.no_progress) as cb:
         results = run_study(config, progress=cb)
@@ -150,9 +143,9 @@ def _finish(args: argparse.Namespace, results: dict, write_outputs) -> int:
         f"{LABELS.get(m, m)} {t1[m]['norm']['mean']:.2f} (max {t1[m]['norm']['max']:.2f})"
         for m in s["registrations"]
     )
-    info(
+    _args.info(
         f"{s['n_ok']}/{s['n_trials']} trials: lesion error {errors} mm; tip-to-lesion "
         f"{t2['needle']['norm']['mean']:.2f} (max {t2['needle']['norm']['max']:.2f}) mm; report {paths['report']}"
     )
-    print_json({"out": str(args.out), "files": {k: str(v) for k, v in paths.items()}, "statistics": s})
+    _args.print_json({"out": str(args.out), "files": {k: str(v) for k, v in paths.items()}, "statistics": s})
     return 0 if s["n_ok"] > 0 else 1

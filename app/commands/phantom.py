@@ -8,14 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from app.commands._args import (
-    info,
-    non_negative_float,
-    non_negative_int,
-    positive_float,
-    positive_int,
-    print_json,
-)
+from app.commands import _args
 from app.commands.progress import progress_bar
 
 
@@ -24,24 +17,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "out_dir", type=Path, metavar="OUT_DIR", help="folder to write scan.nii.gz and truth.json"
     )
     parser.add_argument(
-        "--seed", type=non_negative_int, default=0, help="random seed (same seed, same phantom)"
+        "--seed", type=_args.non_negative_int, default=0, help="random seed (same seed, same phantom)"
     )
-    parser.add_argument("--markers", type=positive_int, default=9, help="number of skin markers (3-12)")
+    parser.add_argument("--markers", type=_args.positive_int, default=9, help="number of skin markers (3-12)")
     parser.add_argument(
-        "--lesions", type=non_negative_int, default=1, help="number of internal lesions (0-4)"
+        "--lesions", type=_args.non_negative_int, default=1, help="number of internal lesions (0-4)"
     )
     parser.add_argument(
         "--shape",
-        type=positive_int,
+        type=_args.positive_int,
         nargs=3,
         default=(256, 256, 160),
         metavar=("I", "J", "K"),
         help="volume size in voxels along x (R), y (A), z (S)",
     )
-    parser.add_argument("--spacing-mm", type=positive_float, default=1.0, help="isotropic voxel size, mm")
+    parser.add_argument(
+        "--spacing-mm", type=_args.positive_float, default=1.0, help="isotropic voxel size, mm"
+    )
     parser.add_argument(
         "--marker-gap-mm",
-        type=non_negative_float,
+        type=_args.non_negative_float,
         default=2.0,
         help="MRI-invisible capsule wall between each marker's bright core and the skin, mm",
     )
@@ -79,10 +74,10 @@ def run(args: argparse.Namespace) -> int:
         img.set_sform(volume.affine, code=1)
         nib.save(img, str(out / "scan.nii.gz"))
     (out / "truth.json").write_text(json.dumps(truth, indent=2) + "\n")
-    info(
+    _args.info(
         f"phantom: seed {args.seed}, {len(truth['markers_mm'])} markers, {len(truth['lesions'])} lesion(s), "
         f"shape {tuple(volume.shape)} -> {out / 'scan.nii.gz'}, {out / 'truth.json'}"
     )
     if args.json:
-        print_json(truth)
+        _args.print_json(truth)
     return 0

@@ -33,43 +33,32 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="MODEL.json",
         help="model file to write (the surface mesh goes beside it as <stem>.surface.ply)%(default).0s",
     )
-    parser.add_argument(
-        "--marker-threshold",
-        type=finite_float,
-        default=None,
-        metavar="X",
-        help="marker intensity threshold, scan units (default: upper 3-class Otsu threshold)%(default).0s",
+    thresholds = (
+        ("marker", "marker intensity", "upper 3-class Otsu threshold"),
+        ("body", "air/tissue intensity", "lower 3-class Otsu threshold"),
+        ("lesion", "lesion intensity", "halfway tissue -> marker threshold"),
     )
-    parser.add_argument(
-        "--body-threshold",
-        type=finite_float,
-        default=None,
-        metavar="X",
-        help="air/tissue intensity threshold, scan units (default: lower 3-class Otsu threshold)%(default).0s",
+    for name, what, default in thresholds:
+        parser.add_argument(
+            f"--{name}-threshold",
+            type=finite_float,
+            default=None,
+            metavar="X",
+            help=f"{what} threshold, scan units (default: {default})%(default).0s",
+        )
+    diameters = (
+        ("marker", (3.0, 15.0), "accepted marker diameters, mm"),
+        ("lesion", (4.0, 40.0), "diameters of automatically found lesions, mm"),
     )
-    parser.add_argument(
-        "--marker-diameter-mm",
-        type=positive_float,
-        nargs=2,
-        default=(3.0, 15.0),
-        metavar=("MIN", "MAX"),
-        help="accepted marker diameters, mm",
-    )
-    parser.add_argument(
-        "--lesion-threshold",
-        type=finite_float,
-        default=None,
-        metavar="X",
-        help="lesion intensity threshold, scan units (default: halfway tissue -> marker threshold)%(default).0s",
-    )
-    parser.add_argument(
-        "--lesion-diameter-mm",
-        type=positive_float,
-        nargs=2,
-        default=(4.0, 40.0),
-        metavar=("MIN", "MAX"),
-        help="diameters of automatically found lesions, mm",
-    )
+    for name, default, text in diameters:
+        parser.add_argument(
+            f"--{name}-diameter-mm",
+            type=positive_float,
+            nargs=2,
+            default=default,
+            metavar=("MIN", "MAX"),
+            help=text,
+        )
     parser.add_argument(
         "--lesion-seed-mm",
         type=finite_float,
