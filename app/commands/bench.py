@@ -11,14 +11,11 @@ from app.commands._args import info, non_negative_int, positive_int, print_json
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
-        "--json", action="store_true", help="print one JSON object on stdout instead of a table"
-    )
-    parser.add_argument("--repeats", type=positive_int, default=200, help="timed repetitions per stage")
-    parser.add_argument("--seed", type=non_negative_int, default=0, help="seed of the simulated scene")
-    parser.add_argument(
-        "--only", nargs="+", metavar="SECTION", default=None, help="run only these sections (default: all)"
-    )
+    arg = parser.add_argument
+    arg("--json", action="store_true", help="print one JSON object on stdout instead of a table")
+    arg("--repeats", type=positive_int, default=200, help="timed repetitions per stage")
+    arg("--seed", type=non_negative_int, default=0, help="seed of the simulated scene")
+    arg("--only", nargs="+", metavar="SECTION", default=None, help="run only these sections (default: all)")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -26,9 +26,8 @@ GRID = (8, 6)  # coverage cells across and down each image
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
-        "out_dir", metavar="OUT_DIR", type=Path, help="folder to write the chessboard pairs to"
-    )
+    arg = parser.add_argument
+    arg("out_dir", metavar="OUT_DIR", type=Path, help="folder to write the chessboard pairs to")
     src = parser.add_mutually_exclusive_group(required=True)
     src.add_argument(
         "--camera", default=None, metavar="DEVICE", help="camera index or URL (cv2.VideoCapture)"
@@ -40,23 +39,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="DIR",
         help="a recording: image pairs or a video pair",
     )
-    parser.add_argument(
+    arg(
         "--camera-right",
         default=None,
         metavar="DEVICE",
         help="the right camera (two streams; default: side by side)",
     )
     add_board_arguments(parser)
-    parser.add_argument("--pairs", type=positive_int, default=15, help="stop after this many pairs kept")
-    parser.add_argument(
+    arg("--pairs", type=positive_int, default=15, help="stop after this many pairs kept")
+    arg(
         "--min-move-px",
         type=positive_float,
         default=20.0,
         help="the board must move this far from every kept view",
     )
-    parser.add_argument(
-        "--max-frames", type=positive_int, default=100000, help="stop after reading this many frames"
-    )
+    arg("--max-frames", type=positive_int, default=100000, help="stop after reading this many frames")
 
 
 def _coverage(grid: np.ndarray) -> float:

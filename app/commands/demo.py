@@ -24,37 +24,32 @@ from app.commands._serve import serve
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from tracking.registration import REGISTRATION_MODES
 
-    parser.add_argument("--headless", action="store_true", help="no browser UI (scripted runs, tests, CI)")
-    parser.add_argument(
+    arg = parser.add_argument
+    arg("--headless", action="store_true", help="no browser UI (scripted runs, tests, CI)")
+    arg(
         "--duration",
         type=positive_float,
         default=None,
         metavar="S",
         help="stop after S seconds (default: headless 40 s or when the scripted procedure ends; UI: until Ctrl-C)",
     )
-    parser.add_argument(
-        "--summary", type=Path, default=None, metavar="FILE.json", help="write the run summary here"
-    )
-    parser.add_argument("--seed", type=non_negative_int, default=0, help="phantom and scenario seed")
-    parser.add_argument("--host", default="127.0.0.1", help="control UI bind address (default loopback only)")
-    parser.add_argument(
+    arg("--summary", type=Path, default=None, metavar="FILE.json", help="write the run summary here")
+    arg("--seed", type=non_negative_int, default=0, help="phantom and scenario seed")
+    arg("--host", default="127.0.0.1", help="control UI bind address (default loopback only)")
+    arg(
         "--allow-remote-control",
         action="store_true",
         help="needed to bind the control UI to a non-loopback --host (anyone reaching it can steer)",
     )
-    parser.add_argument(
-        "--port", type=port_number, default=8080, help="control UI port (next free one if taken)"
-    )
-    parser.add_argument(
-        "--observe-port", type=port_number, default=None, help="serve a view-only observer UI here"
-    )
-    parser.add_argument("--observe-host", default="127.0.0.1", help="observer UI bind address (e.g. 0.0.0.0)")
-    parser.add_argument(
+    arg("--port", type=port_number, default=8080, help="control UI port (next free one if taken)")
+    arg("--observe-port", type=port_number, default=None, help="serve a view-only observer UI here")
+    arg("--observe-host", default="127.0.0.1", help="observer UI bind address (e.g. 0.0.0.0)")
+    arg(
         "--fps", type=positive_float, default=30.0, help="simulated camera frame rate, Hz (e.g. 30, 60 or 90)"
     )
-    parser.add_argument("--width", type=positive_int, default=1280, help="simulated camera width (px)")
-    parser.add_argument("--height", type=positive_int, default=720, help="simulated camera height (px)")
-    parser.add_argument(
+    arg("--width", type=positive_int, default=1280, help="simulated camera width (px)")
+    arg("--height", type=positive_int, default=720, help="simulated camera height (px)")
+    arg(
         "--no-operator",
         action="store_true",
         help="no scripted operator: the GUI's 'Hold the guide's button' toggle and needle speed stand in for "
@@ -73,22 +68,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="start the scripted operator only on the page's Start button",
     )
     add_world_model_arguments(parser)
-    parser.add_argument(
+    arg(
         "--registration",
         choices=REGISTRATION_MODES,
         default="tps",
         help="breast registration to start with (fem, hybrid: the FE model is built in the background, TPS until then)",
     )
-    parser.add_argument(
-        "--record", type=Path, default=None, metavar="FILE.mcap", help="record the session (MCAP)"
-    )
-    parser.add_argument("--record-frames", action="store_true", help="also record the raw stereo images")
-    parser.add_argument(
-        "--igtl-port", type=port_number, default=None, help="stream to 3D Slicer over OpenIGTLink"
-    )
-    parser.add_argument(
-        "--link", default=None, metavar="PATH", help="stable symlink to the simulated device's pty"
-    )
+    arg("--record", type=Path, default=None, metavar="FILE.mcap", help="record the session (MCAP)")
+    arg("--record-frames", action="store_true", help="also record the raw stereo images")
+    arg("--igtl-port", type=port_number, default=None, help="stream to 3D Slicer over OpenIGTLink")
+    arg("--link", default=None, metavar="PATH", help="stable symlink to the simulated device's pty")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -15,17 +15,12 @@ from app.commands._args import info
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from device.deploy import BOARDS
 
-    parser.add_argument(
-        "action", choices=("flash",), help="flash: copy the firmware to the board and reset it"
-    )
-    parser.add_argument(
-        "--port", required=True, help="the board's USB serial port (e.g. /dev/ttyACM0), as mpremote names it"
-    )
-    parser.add_argument("--board", choices=BOARDS, default="pico_w", help="board HAL to install")
-    parser.add_argument(
-        "--dry-run", action="store_true", help="list the files (paths on the board); copy nothing"
-    )
-    parser.add_argument("--no-reset", action="store_true", help="do not reset the board after copying")
+    arg = parser.add_argument
+    arg("action", choices=("flash",), help="flash: copy the firmware to the board and reset it")
+    arg("--port", required=True, help="the board's USB serial port (e.g. /dev/ttyACM0), as mpremote names it")
+    arg("--board", choices=BOARDS, default="pico_w", help="board HAL to install")
+    arg("--dry-run", action="store_true", help="list the files (paths on the board); copy nothing")
+    arg("--no-reset", action="store_true", help="do not reset the board after copying")
 
 
 def run(args: argparse.Namespace) -> int:

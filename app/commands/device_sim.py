@@ -22,51 +22,50 @@ from app.commands._args import info, non_negative_float, positive_float
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from device.sim import FAULTS, MOTOR_MODELS
 
-    parser.add_argument(
+    arg = parser.add_argument
+    arg(
         "--link",
         metavar="PATH",
         default=None,
         help="make PATH a stable symlink to the pty (re-pointed after simulated Bluetooth drops); "
         "default: no symlink, print the /dev/pts path",
     )
-    parser.add_argument(
+    arg(
         "--button",
         choices=("held", "released"),
         default="released",
         help="state of the simulated steering-enable button (motors move only while held)",
     )
-    parser.add_argument("--seed", type=int, default=0, help="seed for button bounce and battery noise")
-    parser.add_argument(
+    arg("--seed", type=int, default=0, help="seed for button bounce and battery noise")
+    arg(
         "--duration",
         type=non_negative_float,
         default=0.0,
         help="stop after this many seconds (0 = run until Ctrl-C / SIGTERM)",
     )
-    parser.add_argument(
-        "--tick-hz", type=positive_float, default=500.0, help="firmware control-loop rate, Hz"
-    )
-    parser.add_argument(
+    arg("--tick-hz", type=positive_float, default=500.0, help="firmware control-loop rate, Hz")
+    arg(
         "--battery-volts",
         type=positive_float,
         default=4.12,
         help="initial battery voltage of the simulated 1S LiPo, volts (3.3 V = empty and the firmware's "
         "cut-off, 4.2 V = full)",
     )
-    parser.add_argument(
+    arg(
         "--fault",
         choices=FAULTS,
         default=None,
         help="break motor 1: its encoder stops counting, counts backwards, or its shaft is blocked "
         "(the firmware must turn the motors off and report ERR code 6)",
     )
-    parser.add_argument(
+    arg(
         "--fault-after",
         type=non_negative_float,
         default=0.0,
         metavar="S",
         help="inject --fault after this many seconds of simulated time (default 0: from the start)",
     )
-    parser.add_argument(
+    arg(
         "--motor",
         choices=tuple(MOTOR_MODELS),
         default="n20",

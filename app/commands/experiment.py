@@ -15,58 +15,57 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from app.sim.world import WorldConfig
     from tracking.pipeline import REGISTRATION_MODES
 
-    parser.add_argument("--trials", type=_args.positive_int, default=15, help="number of simulated biopsies")
-    parser.add_argument("--out", required=True, help="output folder (created; files in it are replaced)")
-    parser.add_argument(
-        "--seed", type=_args.non_negative_int, default=0, help="phantom, camera and trial seed"
-    )
-    parser.add_argument(
+    arg = parser.add_argument
+    arg("--trials", type=_args.positive_int, default=15, help="number of simulated biopsies")
+    arg("--out", required=True, help="output folder (created; files in it are replaced)")
+    arg("--seed", type=_args.non_negative_int, default=0, help="phantom, camera and trial seed")
+    arg(
         "--noise-px",
         type=_args.non_negative_float,
         default=0.1,
         help="blob-centroid noise per camera image, px (1 sigma)",
     )
-    parser.add_argument("--width", type=_args.positive_int, default=1280, help="image width, px (>= 160)")
-    parser.add_argument("--height", type=_args.positive_int, default=720, help="image height, px (>= 120)")
-    parser.add_argument("--baseline-mm", type=_args.positive_float, default=65.0, help="stereo baseline, mm")
-    parser.add_argument(
+    arg("--width", type=_args.positive_int, default=1280, help="image width, px (>= 160)")
+    arg("--height", type=_args.positive_int, default=720, help="image height, px (>= 120)")
+    arg("--baseline-mm", type=_args.positive_float, default=65.0, help="stereo baseline, mm")
+    arg(
         "--markers",
         type=_args.positive_int,
         default=None,
         help="skin markers used, >= 3 (a well-spread subset); none = all of the phantom's",
     )
-    parser.add_argument(
+    arg(
         "--deformation-scale",
         type=_args.non_negative_float,
         default=1.0,
         help="scale of the tissue loads (gravity sag, needle push); 0 = rigid phantom",
     )
-    parser.add_argument(
+    arg(
         "--camera-distance-mm",
         type=_args.positive_float,
         default=WorldConfig.camera_distance_mm,
         help="camera to the scene centre (between the skin markers and the guide), mm",
     )
-    parser.add_argument(
+    arg(
         "--registrations",
         default="tps,rigid",
         metavar="R1,R2,...",
         help=f"breast registrations scored in Table I, the first one navigates; of {', '.join(REGISTRATION_MODES)}",
     )
     _args.add_world_model_arguments(parser)
-    parser.add_argument(
+    arg(
         "--phantom-truth",
         type=_args.existing_file,
         default=None,
         help="a `breastnav phantom` truth.json to use; none = generate the phantom from --seed",
     )
-    parser.add_argument(
+    arg(
         "--model",
         type=_args.existing_file,
         default=None,
         help="segmented MODEL.json of that phantom (with --phantom-truth)",
     )
-    parser.add_argument(
+    arg(
         "--sessions",
         nargs="+",
         type=_args.existing_file,
@@ -74,14 +73,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="MCAP",
         help="instead of simulating: one trial per recorded session (.mcap with raw frames and a /truth stream)",
     )
-    parser.add_argument(
+    arg(
         "--sweep",
         default=None,
         metavar="NAME=V1,V2,...",
         help="one study per value of one setting (noise-px, width, baseline-mm, markers, deformation-scale, "
         "camera-distance-mm): DIR/sweep.md compares them",
     )
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    arg("--no-progress", action="store_true", help="no progress bar on stderr")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -13,17 +13,12 @@ from app.commands.progress import progress_bar
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
-        "out_dir", type=Path, metavar="OUT_DIR", help="folder to write scan.nii.gz and truth.json"
-    )
-    parser.add_argument(
-        "--seed", type=_args.non_negative_int, default=0, help="random seed (same seed, same phantom)"
-    )
-    parser.add_argument("--markers", type=_args.positive_int, default=9, help="number of skin markers (3-12)")
-    parser.add_argument(
-        "--lesions", type=_args.non_negative_int, default=1, help="number of internal lesions (0-4)"
-    )
-    parser.add_argument(
+    arg = parser.add_argument
+    arg("out_dir", type=Path, metavar="OUT_DIR", help="folder to write scan.nii.gz and truth.json")
+    arg("--seed", type=_args.non_negative_int, default=0, help="random seed (same seed, same phantom)")
+    arg("--markers", type=_args.positive_int, default=9, help="number of skin markers (3-12)")
+    arg("--lesions", type=_args.non_negative_int, default=1, help="number of internal lesions (0-4)")
+    arg(
         "--shape",
         type=_args.positive_int,
         nargs=3,
@@ -31,21 +26,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar=("I", "J", "K"),
         help="volume size in voxels along x (R), y (A), z (S)",
     )
-    parser.add_argument(
-        "--spacing-mm", type=_args.positive_float, default=1.0, help="isotropic voxel size, mm"
-    )
-    parser.add_argument(
+    arg("--spacing-mm", type=_args.positive_float, default=1.0, help="isotropic voxel size, mm")
+    arg(
         "--marker-gap-mm",
         type=_args.non_negative_float,
         default=2.0,
         help="MRI-invisible capsule wall between each marker's bright core and the skin, mm",
     )
-    parser.add_argument(
+    arg(
         "--no-distractors",
         action="store_true",
         help="leave out the bright non-marker objects (bead, tube, pad) that segmentation must reject%(default).0s",
     )
-    parser.add_argument("--json", action="store_true", help="print the truth as JSON on stdout%(default).0s")
+    arg("--json", action="store_true", help="print the truth as JSON on stdout%(default).0s")
 
 
 def run(args: argparse.Namespace) -> int:

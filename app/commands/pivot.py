@@ -9,24 +9,23 @@ from tracking.pivot import load_poses, pivot_calibration
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
+    arg = parser.add_argument
+    arg(
         "poses",
         metavar="POSES",
         type=existing_path,
         help="a folder of text files with one 4x4 pose matrix each (name order), or one file of stacked 4x4 "
         "matrices; row-major, translation in mm",
     )
-    parser.add_argument(
-        "--method", choices=["lstsq", "ransac"], default="lstsq", help="algebraic least squares, or RANSAC"
-    )
-    parser.add_argument(
+    arg("--method", choices=["lstsq", "ransac"], default="lstsq", help="algebraic least squares, or RANSAC")
+    arg(
         "--threshold-mm",
         type=positive_float,
         default=4.0,
         help="RANSAC inlier threshold on the 3-D residual (mm)",
     )
-    parser.add_argument("--iterations", type=positive_int, default=200, help="RANSAC minimal samples tried")
-    parser.add_argument("--seed", type=int, default=0, help="RANSAC random seed")
+    arg("--iterations", type=positive_int, default=200, help="RANSAC minimal samples tried")
+    arg("--seed", type=int, default=0, help="RANSAC random seed")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -37,44 +37,33 @@ from app.report import summary_stats
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from tracking.registration import REGISTRATION_MODES
 
-    parser.add_argument("session", type=existing_file, help="recorded session (.mcap) with raw frames")
-    parser.add_argument(
-        "--as-fast-as-possible", action="store_true", help="do not pace frames at their recorded intervals"
-    )
-    parser.add_argument("--speed", type=positive_float, default=1.0, help="playback speed factor when paced")
-    parser.add_argument("--headless", action="store_true", help="no browser UI: reprocess and summarise")
-    parser.add_argument("--summary", type=Path, default=None, help="write the summary JSON here too")
-    parser.add_argument(
-        "--record", type=Path, default=None, help="write the reprocessed results to this .mcap"
-    )
-    parser.add_argument(
-        "--model", type=existing_file, default=None, help="MODEL.json (default: the recording's)"
-    )
-    parser.add_argument(
-        "--calib", type=existing_file, default=None, help="CALIB.json (default: the recording's)"
-    )
-    parser.add_argument(
-        "--tool", type=existing_file, default=None, help="tool file (default: the recording's)"
-    )
-    parser.add_argument(
+    arg = parser.add_argument
+    arg("session", type=existing_file, help="recorded session (.mcap) with raw frames")
+    arg("--as-fast-as-possible", action="store_true", help="do not pace frames at their recorded intervals")
+    arg("--speed", type=positive_float, default=1.0, help="playback speed factor when paced")
+    arg("--headless", action="store_true", help="no browser UI: reprocess and summarise")
+    arg("--summary", type=Path, default=None, help="write the summary JSON here too")
+    arg("--record", type=Path, default=None, help="write the reprocessed results to this .mcap")
+    arg("--model", type=existing_file, default=None, help="MODEL.json (default: the recording's)")
+    arg("--calib", type=existing_file, default=None, help="CALIB.json (default: the recording's)")
+    arg("--tool", type=existing_file, default=None, help="tool file (default: the recording's)")
+    arg(
         "--registration",
         choices=REGISTRATION_MODES,
         default=None,
         help="breast registration (fem needs the model's tetrahedral mesh; TPS is used without it)",
     )
-    parser.add_argument("--tps-smoothing", type=non_negative_float, default=None, help="TPS smoothing, mm^2")
-    parser.add_argument("--threshold", type=int, default=None, help="blob intensity threshold 0..255")
-    parser.add_argument(
+    arg("--tps-smoothing", type=non_negative_float, default=None, help="TPS smoothing, mm^2")
+    arg("--threshold", type=int, default=None, help="blob intensity threshold 0..255")
+    arg(
         "--labelling-method",
         choices=("production", "paper-distance", "paper-permutation"),
         default=None,
         help="marker labelling method",
     )
-    parser.add_argument("--max-frames", type=positive_int, default=None, help="stop after this many frames")
-    parser.add_argument("--host", default="127.0.0.1", help="viewer bind address (without --headless)")
-    parser.add_argument(
-        "--port", type=port_number, default=8080, help="viewer port (without --headless), 0 = any"
-    )
+    arg("--max-frames", type=positive_int, default=None, help="stop after this many frames")
+    arg("--host", default="127.0.0.1", help="viewer bind address (without --headless)")
+    arg("--port", type=port_number, default=8080, help="viewer port (without --headless), 0 = any")
 
 
 def _context_parts(args: argparse.Namespace, metadata: dict[str, Any]) -> tuple[Any, Any, Any]:

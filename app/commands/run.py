@@ -14,18 +14,13 @@ from app.commands._serve import serve
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("config", type=existing_file, metavar="CONFIG.toml", help="the session configuration")
-    parser.add_argument(
-        "--duration", type=positive_float, default=None, metavar="S", help="stop after S seconds"
-    )
-    parser.add_argument("--headless", action="store_true", help="no browser UI")
-    parser.add_argument(
-        "--summary", type=Path, default=None, metavar="FILE.json", help="write the run summary here"
-    )
-    parser.add_argument(
-        "--igtl-port", type=port_number, default=None, help="stream to 3D Slicer over OpenIGTLink"
-    )
-    parser.add_argument("--check", action="store_true", help="validate the config and its files, then exit")
+    arg = parser.add_argument
+    arg("config", type=existing_file, metavar="CONFIG.toml", help="the session configuration")
+    arg("--duration", type=positive_float, default=None, metavar="S", help="stop after S seconds")
+    arg("--headless", action="store_true", help="no browser UI")
+    arg("--summary", type=Path, default=None, metavar="FILE.json", help="write the run summary here")
+    arg("--igtl-port", type=port_number, default=None, help="stream to 3D Slicer over OpenIGTLink")
+    arg("--check", action="store_true", help="validate the config and its files, then exit")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -23,10 +23,9 @@ from app.commands.progress import progress_bar
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
-        "scan", type=existing_path, metavar="SCAN", help="NIfTI file, DICOM series folder or DICOM file"
-    )
-    parser.add_argument(
+    arg = parser.add_argument
+    arg("scan", type=existing_path, metavar="SCAN", help="NIfTI file, DICOM series folder or DICOM file")
+    arg(
         "--out",
         type=Path,
         required=True,
@@ -39,7 +38,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         ("lesion", "lesion intensity", "halfway tissue -> marker threshold"),
     )
     for name, what, default in thresholds:
-        parser.add_argument(
+        arg(
             f"--{name}-threshold",
             type=finite_float,
             default=None,
@@ -51,7 +50,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         ("lesion", (4.0, 40.0), "diameters of automatically found lesions, mm"),
     )
     for name, default, text in diameters:
-        parser.add_argument(
+        arg(
             f"--{name}-diameter-mm",
             type=positive_float,
             nargs=2,
@@ -59,7 +58,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
             metavar=("MIN", "MAX"),
             help=text,
         )
-    parser.add_argument(
+    arg(
         "--lesion-seed-mm",
         type=finite_float,
         nargs=3,
@@ -68,15 +67,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar=("X", "Y", "Z"),
         help="seed point of a lesion, scanner RAS mm (repeatable; replaces automatic detection)%(default).0s",
     )
-    parser.add_argument("--max-faces", type=positive_int, default=50_000, help="face budget of the skin mesh")
-    parser.add_argument(
-        "--surface-voxel-mm", type=positive_float, default=2.0, help="grid size used to mesh the skin, mm"
-    )
-    parser.add_argument("--no-surface", action="store_true", help="skip the skin mesh%(default).0s")
-    parser.add_argument(
-        "--frame", type=non_negative_int, default=0, help="volume index of a 4-D NIfTI (0-based)"
-    )
-    parser.add_argument("--json", action="store_true", help="print a JSON summary on stdout%(default).0s")
+    arg("--max-faces", type=positive_int, default=50_000, help="face budget of the skin mesh")
+    arg("--surface-voxel-mm", type=positive_float, default=2.0, help="grid size used to mesh the skin, mm")
+    arg("--no-surface", action="store_true", help="skip the skin mesh%(default).0s")
+    arg("--frame", type=non_negative_int, default=0, help="volume index of a 4-D NIfTI (0-based)")
+    arg("--json", action="store_true", help="print a JSON summary on stdout%(default).0s")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -37,17 +37,16 @@ _PERMS = np.array(list(itertools.permutations(range(4))))
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
+    arg = parser.add_argument
+    arg(
         "frames",
         metavar="FRAMES_DIR",
         type=existing_dir,
         help="left*/right* image pairs of the tool held still",
     )
-    parser.add_argument(
-        "--calib", type=existing_file, required=True, help="stereo calibration CALIB.json (mm)"
-    )
-    parser.add_argument("--out", type=Path, required=True, help="tool file to write (JSON, mm)")
-    parser.add_argument("--name", default="tool", help="the tool's name in the file")
+    arg("--calib", type=existing_file, required=True, help="stereo calibration CALIB.json (mm)")
+    arg("--out", type=Path, required=True, help="tool file to write (JSON, mm)")
+    arg("--name", default="tool", help="the tool's name in the file")
     tip = parser.add_mutually_exclusive_group()
     tip.add_argument(
         "--pivot",
@@ -64,7 +63,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar=("X", "Y", "Z"),
         help="tip in the tool frame, mm",
     )
-    parser.add_argument(
+    arg(
         "--axis",
         type=finite_float,
         nargs=3,
@@ -72,14 +71,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar=("X", "Y", "Z"),
         help="needle direction hub -> tip in the tool frame (default: from the markers' centroid to the tip)",
     )
-    parser.add_argument("--needle-length-mm", type=positive_float, default=100.0, help="needle length, mm")
-    parser.add_argument(
+    arg("--needle-length-mm", type=positive_float, default=100.0, help="needle length, mm")
+    arg(
         "--marker-radius-mm",
         type=positive_float,
         default=None,
         help="marker sphere radius, mm (default: 6.5)",
     )
-    parser.add_argument(
+    arg(
         "--max-residual-mm",
         type=positive_float,
         default=0.5,
