@@ -38,13 +38,18 @@ def _pose(rng: np.random.Generator) -> np.ndarray:
 
 @settings(max_examples=40, deadline=None)
 @given(seeds)
-def test_kabsch_recovers_a_known_pose(seed):
+def test_fit_rigid_recovers_a_known_pose_and_reports_its_residuals(seed):
+    """The geometry's Kabsch is tested in test_geometry; here what fit_rigid adds: FRE and per-point residuals."""
     rng = np.random.default_rng(seed)
     moving = rng.uniform(-50, 50, (6, 3))
     T = _pose(rng)
-    fit = fit_rigid(apply_transform(T, moving), moving)
-    assert np.allclose(fit.T_fixed_moving, T, atol=1e-8)
-    assert fit.fre_mm < 1e-8
+    assert np.allclose(fit_rigid(apply_transform(T, moving), moving).T_fixed_moving, T, atol=1e-8)
+    fixed = apply_transform(T, moving) + rng.normal(0.0, 0.2, moving.shape)
+    fit = fit_rigid(fixed, moving)
+    residuals = np.linalg.norm(fixed - apply_transform(fit.T_fixed_moving, moving), axis=1)
+    assert np.allclose(fit.residuals_mm, residuals, atol=1e-9)
+    assert fit.fre_mm == pytest.approx(np.sqrt(np.mean(residuals**2)), abs=1e-9)
+    assert np.allclose(fit.T_fixed_moving[:3, :3], T[:3, :3], atol=0.05)
 
 
 @settings(max_examples=40, deadline=None)

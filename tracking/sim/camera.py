@@ -573,28 +573,9 @@ class RenderedPair:
     truth_right: MarkerTruth
 
 
-def render_stereo(
-    calib: Any,
-    centres_camera_mm: np.ndarray,
-    radii_mm: np.ndarray,
-    *,
-    rng: np.random.Generator,
-    config: RenderConfig = RenderConfig(),
-    visible: np.ndarray | None = None,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Render the marker spheres through both cameras of `calib`.
-
-    Args:
-        calib: StereoCalibration (image_size, intrinsics, distortion, R, T).
-        centres_camera_mm: (N, 3) sphere centres in the left-camera frame, mm.
-        radii_mm: (N,) or scalar sphere radii, mm.
-        rng: the frame's random generator (noise offset, nuisances); same rng state -> same images.
-        config: appearance and nuisances.
-        visible: (N,) bool for both cameras or (N, 2) bool (left, right); None = all visible.
-    Returns:
-        (left, right): (H, W) uint8 images.
-    """
-    pair = render_stereo_info(calib, centres_camera_mm, radii_mm, rng=rng, config=config, visible=visible)
+def render_stereo(calib: Any, centres_camera_mm: np.ndarray, radii_mm: np.ndarray, **kwargs: Any):
+    """The (left, right) (H, W) uint8 images of `render_stereo_info` (same arguments), without the truth."""
+    pair = render_stereo_info(calib, centres_camera_mm, radii_mm, **kwargs)
     return pair.left, pair.right
 
 
@@ -607,7 +588,18 @@ def render_stereo_info(
     config: RenderConfig = RenderConfig(),
     visible: np.ndarray | None = None,
 ) -> RenderedPair:
-    """`render_stereo` plus the truth per marker and camera (see MarkerTruth); the same images for the same rng."""
+    """Render the marker spheres through both cameras of `calib`, with the truth per marker and camera.
+
+    Args:
+        calib: StereoCalibration (image_size, intrinsics, distortion, R, T).
+        centres_camera_mm: (N, 3) sphere centres in the left-camera frame, mm.
+        radii_mm: (N,) or scalar sphere radii, mm.
+        rng: the frame's random generator (noise offset, nuisances); same rng state -> same images.
+        config: appearance and nuisances.
+        visible: (N,) bool for both cameras or (N, 2) bool (left, right); None = all visible.
+    Returns:
+        RenderedPair: left and right (H, W) uint8 images and their MarkerTruth.
+    """
     centres = np.asarray(centres_camera_mm, dtype=np.float64).reshape(-1, 3)
     n = len(centres)
     radii = np.broadcast_to(np.asarray(radii_mm, dtype=np.float64), (n,))
