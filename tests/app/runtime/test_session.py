@@ -19,6 +19,7 @@ import pytest
 
 from app.runtime.build import build_demo
 from app.runtime.session import SessionOptions
+from tests.support import wait_until
 
 pytestmark = pytest.mark.slow
 
@@ -247,22 +248,13 @@ def test_resegment_from_the_ui_replaces_the_model_and_keeps_marker_numbers():
         session.stop()
 
 
-def _wait_for(predicate, timeout: float, what: str) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return
-        time.sleep(0.05)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-
-
 def test_the_operator_waits_for_start_pauses_and_replays():
     """Start / Pause / Replay as the bedside page's buttons send them (state requests)."""
     session = build_demo(seed=1, options=SessionOptions(headless=True, operator_start="button"))
     session.start()
     state = session.state
     try:
-        _wait_for(
+        wait_until(
             lambda: (state.snapshot().procedure or type("P", (), {"step": ""})).step == "align", 30, "align"
         )
         session.run_for(1.0)
@@ -270,9 +262,9 @@ def test_the_operator_waits_for_start_pauses_and_replays():
         assert session._sent_set == 0  # nobody pressed the button
         assert state.snapshot().procedure.note == "Ready: press Start to begin"
         state.request("start", source="test")
-        _wait_for(lambda: "inserting" in session._operator_phases, 60, "the operator to insert")
+        wait_until(lambda: "inserting" in session._operator_phases, 60, "the operator to insert")
         state.request("pause", source="test")
-        _wait_for(lambda: session.run_state == "paused", 10, "pause")
+        wait_until(lambda: session.run_state == "paused", 10, "pause")
         session.run_for(0.3)
         depth = session._truth.depth_mm
         session.run_for(1.0)
@@ -280,23 +272,23 @@ def test_the_operator_waits_for_start_pauses_and_replays():
         assert state.snapshot().procedure.note.startswith("Paused")
         state.request("resume", source="test")
         assert session.done.wait(60), session._operator_phases
-        _wait_for(lambda: state.snapshot().procedure.completion is not None, 10, "the completion")
+        wait_until(lambda: state.snapshot().procedure.completion is not None, 10, "the completion")
         comp = state.snapshot().procedure.completion
         assert comp.duration_s > 3.0 and state.snapshot().procedure.step == "done"
-        _wait_for(
+        wait_until(
             lambda: state.snapshot().procedure.completion.truth_mm is not None, 10, "the truth on the card"
         )
         first = session.summary()["final_error_mm"]
         assert state.snapshot().procedure.completion.truth_mm["norm"] == pytest.approx(first["norm"])
         start_depth = session._start_depth_mm
         state.request("replay", source="test")
-        _wait_for(lambda: session.run_state == "withdrawing", 10, "the withdrawal")
-        _wait_for(lambda: session.run_state == "running", 30, "the needle back at the start")
+        wait_until(lambda: session.run_state == "withdrawing", 10, "the withdrawal")
+        wait_until(lambda: session.run_state == "running", 30, "the needle back at the start")
         assert session._truth.depth_mm < start_depth + 1.5
-        _wait_for(lambda: state.snapshot().procedure.completion is None, 10, "a new case")
+        wait_until(lambda: state.snapshot().procedure.completion is None, 10, "a new case")
         assert not session.done.is_set()
         assert session.done.wait(90), "the replayed case did not finish"
-        _wait_for(lambda: state.snapshot().procedure.completion is not None, 10, "the second completion")
+        wait_until(lambda: state.snapshot().procedure.completion is not None, 10, "the second completion")
         assert [e.kind for e in state.events_since(0) if e.source == "procedure"] == [
             "complete",
             "replay",
@@ -312,18 +304,18 @@ def test_without_the_operator_the_gui_holds_the_button_and_pushes_the_needle():
     session.start()
     state = session.state
     try:
-        _wait_for(lambda: session._truth is not None, 30, "the first frame")
+        wait_until(lambda: session._truth is not None, 30, "the first frame")
         assert session.run_state == "manual"
         state.request("button", source="test", held=True)
-        _wait_for(
+        wait_until(
             lambda: session.link.status() is not None and session.link.status().button, 10, "the button"
         )
         depth = session._truth.depth_mm
         state.request("needle_speed", source="test", mm_s=4.0)
-        _wait_for(lambda: session._truth.depth_mm > depth + 2.0, 10, "the needle to advance")
+        wait_until(lambda: session._truth.depth_mm > depth + 2.0, 10, "the needle to advance")
         state.request("needle_speed", source="test", mm_s=0.0)
         state.request("button", source="test", held=False)
-        _wait_for(lambda: not session.link.status().button, 10, "the release")
+        wait_until(lambda: not session.link.status().button, 10, "the release")
         assert state.snapshot().procedure.t_start is not None  # the case started with the first press
     finally:
         session.stop()
@@ -338,10 +330,10 @@ def test_a_device_fault_stops_steering_is_announced_and_cleared_by_reset():
     session.start()
     state = session.state
     try:
-        _wait_for(lambda: session._truth is not None, 30, "the first frame")
+        wait_until(lambda: session._truth is not None, 30, "the first frame")
         state.request("button", source="test", held=True)
-        _wait_for(lambda: session.link.fault != "", 60, "the device to report the fault")
-        _wait_for(
+        wait_until(lambda: session.link.fault != "", 60, "the device to report the fault")
+        wait_until(
             lambda: (d := state.snapshot().decision) is not None and d.reason == "device-fault",
             10,
             "steering to refuse",
@@ -351,13 +343,13 @@ def test_a_device_fault_stops_steering_is_announced_and_cleared_by_reset():
         sent = session._sent_set
         time.sleep(1.0)
         assert session._sent_set == sent, "SET sent to a faulted device"
-        _wait_for(
+        wait_until(
             lambda: any(c.text.startswith("Device fault") for c in state.all_cues()), 10, "the spoken warning"
         )
         session.device_sim.repair(0)
         state.request("reset_device", source="test")
-        _wait_for(lambda: session.link.fault == "", 10, "the fault to clear")
-        _wait_for(lambda: session._sent_set > sent, 60, "steering to resume")
+        wait_until(lambda: session.link.fault == "", 10, "the fault to clear")
+        wait_until(lambda: session._sent_set > sent, 60, "steering to resume")
         assert any(e.kind == "reset requested" for e in state.events_since(0))
         assert any(c.text == "Device fault cleared" for c in state.all_cues())
     finally:
@@ -370,8 +362,8 @@ def test_fem_registration_is_built_in_the_background_and_goes_live():
     assert session.tracker.context.fem is None
     session.start()
     try:
-        _wait_for(lambda: session.tracker.context.fem is not None, 240, "the FE model")
-        _wait_for(
+        wait_until(lambda: session.tracker.context.fem is not None, 240, "the FE model")
+        wait_until(
             lambda: (
                 (r := session.state.snapshot().result) is not None
                 and r.registration is not None

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from app.ui import audio
+from tests.support import wait_until
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(180)]
 
@@ -44,15 +45,6 @@ def _new_page(browser, **kwargs):
     page.set_default_timeout(WAIT_MS)
     page.set_default_navigation_timeout(WAIT_MS)
     return page
-
-
-def _wait(predicate, timeout: float, what: str) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return
-        time.sleep(0.05)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
 @pytest.fixture(scope="module")
@@ -116,7 +108,7 @@ def _open(browser, url, viewer=None, *, size=(1100, 760)):
     page.goto(url)
     page.wait_for_selector("canvas", state="attached", timeout=WAIT_MS)
     if viewer is not None:
-        _wait(lambda: len(viewer.clients()) > n, 60.0, "the page's viser client to connect")
+        wait_until(lambda: len(viewer.clients()) > n, 60.0, "the page's viser client to connect")
         page.wait_for_function("window.breastnav && window.breastnav.updates > 0", timeout=WAIT_MS)
     return page
 
@@ -271,7 +263,7 @@ def test_engineering_changes_need_the_toggle_and_apply(control_page, servers):
     time.sleep(0.5)  # a staged edit must not reach the detector: give it the chance to (wrongly) arrive
     assert state.params().blobs.threshold == before
     page.get_by_role("button", name="Apply changes").click()
-    _wait(lambda: state.params().blobs.threshold == before - 5, 30.0, "Apply to reach the detector")
+    wait_until(lambda: state.params().blobs.threshold == before - 5, 30.0, "Apply to reach the detector")
     ev = [e for e in state.events_since(0) if e.kind == "params" and "blobs" in e.detail]
     assert ev and ev[-1].source.startswith("client")
     page.get_by_text("Engineering mode", exact=True).click()
@@ -300,10 +292,14 @@ def test_camera_view_button_moves_the_clicking_client(control_page, servers):
     page = control_page
     client = servers["cv"].clients()[0]
     servers["cv"].set_view("side", client)
-    _wait(lambda: np.linalg.norm(client.camera.position) > 0.1, 30.0, "the side view to reach the client")
+    wait_until(
+        lambda: np.linalg.norm(client.camera.position) > 0.1, 30.0, "the side view to reach the client"
+    )
     page.get_by_role("button", name="Camera view").click()
     # The browser reports its camera back: it now sits at the left camera's optical centre.
-    _wait(lambda: np.linalg.norm(client.camera.position) < 1e-3, 30.0, "the camera view to reach the client")
+    wait_until(
+        lambda: np.linalg.norm(client.camera.position) < 1e-3, 30.0, "the camera view to reach the client"
+    )
 
 
 class _Plain:
@@ -319,7 +315,7 @@ class _Plain:
         return r["result"].get("value")
 
     def wait(self, expression: str, timeout: float, what: str) -> None:
-        _wait(lambda: bool(self(expression)), timeout, what)
+        wait_until(lambda: bool(self(expression)), timeout, what)
 
 
 def test_a_click_before_the_audio_setup_does_not_lock_sound(browser, servers):
