@@ -754,8 +754,9 @@ def _signature_model(
     known = np.isfinite(mean).all(axis=1)
     if (~known).any():
         # all breast markers are the same kind of sphere: an unmeasured marker should look like the others
-        pop = np.nanmedian(mean[known], axis=0)
-        spread = np.nanmedian(np.abs(mean[known] - pop), axis=0) * 1.4826 if known.sum() > 2 else 0.0
+        # the known rows are finite: np.median (np.nanmedian goes through masked arrays on small inputs, ~1 ms)
+        pop = np.median(mean[known], axis=0)
+        spread = np.median(np.abs(mean[known] - pop), axis=0) * 1.4826 if known.sum() > 2 else 0.0
         mean[~known] = pop
         sd[~known] = np.maximum(1.5 * np.maximum(spread, config.signature_floor * np.abs(pop)), 1e-9)
     return _SigModel(mean, sd)
