@@ -22,6 +22,7 @@ from leave-one-marker-out prediction (`tracking.kernel`).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import TYPE_CHECKING, Literal
 
 import numpy as np
@@ -110,6 +111,39 @@ def _tps_system(centres: np.ndarray, smoothing: float) -> np.ndarray:
     return np.linalg.inv(L)
 
 
+@lru_cache(maxsize=128)
+def _tps_inverse_of(key: bytes, smoothing: float, jitter: bool) -> np.ndarray:
+    centres = np.frombuffer(key, dtype=np.float64).reshape(-1, 3)
+    if not jitter:
+        out = _tps_system(centres, smoothing)
+    else:
+        # the TPS as `tracking.kernel.solve_kernel` solves it (K = -|c_i - c_j| (x) I3 with its jitter, affine
+        # part [1, x] (x) I3): that system is the scalar one (x) I3, so its inverse is the scalar inverse (x) I3
+        n = len(centres)
+        d = cdist(centres, centres)
+        L = np.zeros((n + 4, n + 4))  # noqa: N806
+        L[:n, :n] = -d + (smoothing + 1e-10 * float(np.max(d))) * np.eye(n)
+        L[:n, n] = 1.0
+        L[:n, n + 1 :] = centres
+        L[n, :n] = 1.0
+        L[n + 1 :, :n] = centres.T
+        try:
+            out = np.linalg.inv(L)
+        except np.linalg.LinAlgError:
+            raise ValueError("kernel system is singular (degenerate marker layout)") from None
+        if not np.all(np.isfinite(out)) or np.max(np.abs(L @ out - np.eye(n + 4))) > 1e-4:
+            raise ValueError("kernel system is singular (degenerate marker layout)")
+    out.setflags(write=False)
+    return out
+
+
+def _tps_inverse(centres: np.ndarray, smoothing: float, *, jitter: bool = False) -> np.ndarray:
+    """`_tps_system` (jitter: the kernel-system form of `_tps_kernel_solution`), cached per marker set and lambda:
+    the markers found change seldom between frames, so the per-frame fit is a matrix product (read-only)."""
+    c = np.ascontiguousarray(centres, dtype=np.float64)
+    return _tps_inverse_of(c.tobytes(), float(smoothing), bool(jitter))
+
+
 def _design(points: np.ndarray, centres: np.ndarray) -> np.ndarray:
     """(K, n+4) rows [phi(|x - c_j|) ..., 1, x, y, z] for evaluating a TPS at `points`."""
     out = np.empty((len(points), len(centres) + 4))
@@ -141,7 +175,7 @@ def tps_weights(centres: np.ndarray, points: np.ndarray, *, smoothing: float = 0
         smoothing: lambda >= 0 (0 = interpolating).
     """
     n = len(centres)
-    Linv = _tps_system(centres, smoothing)
+    Linv = _tps_inverse(centres, smoothing)  # noqa: N806
     return _design(np.asarray(points, dtype=np.float64), centres) @ Linv[:, :n]
 
 
@@ -310,6 +344,8 @@ class BreastRegistration:
         lesion = np.asarray(lesion_mri, dtype=np.float64).reshape(3)
         if self.mode == "rigid":
             return self.rigid_loo_mm if np.isfinite(self.rigid_loo_mm) else self.rigid_fre_mm
+        if self.mode == "tps" and self.kernel is None and self.centres_mm is not None:
+            return _tps_model_error(self, np.asarray(model_markers_mri, dtype=np.float64)[self.used], lesion)
         sol, kx, px, kxx = self._terms(model_markers_mri, lesion)
         return float(np.sqrt(sol.amplitude() * sol.variance(kx, px, kxx)))
 
@@ -321,6 +357,22 @@ class BreastRegistration:
                 self.model_error(model_markers_mri, lesion_mri),
             )
         )
+
+
+def _tps_model_error(reg: BreastRegistration, src: np.ndarray, lesion: np.ndarray) -> float:
+    """`model_error` of a TPS from the scalar system: `_tps_kernel_solution`'s block system is the scalar TPS
+    system (x) I3, so its leave-one-out amplitude is mean_i |alpha_i|^2 / Linv_ii / 3 and the variance at x is
+    -3 b Linv b^T, b = [-|x - c_j|, 1, x] (the same numbers as `KernelSolution.amplitude` and `.variance`)."""
+    n = len(src)
+    linv = _tps_inverse(src, reg.smoothing, jitter=True)
+    alpha = linv[:n, :n] @ (reg.apply(src) - src)
+    amplitude = float(np.sum(np.einsum("ij,ij->i", alpha, alpha) / np.diag(linv)[:n])) / (3 * n)
+    b = np.empty(n + 4)
+    b[:n] = -np.sqrt(np.einsum("ij,ij->i", src - lesion, src - lesion))
+    b[n] = 1.0
+    b[n + 1 :] = lesion
+    variance = max(-3.0 * float(b @ linv @ b), 0.0)
+    return float(np.sqrt(amplitude * variance))
 
 
 def _tps_kernel_solution(src: np.ndarray, reg: BreastRegistration) -> KernelSolution:
@@ -422,7 +474,7 @@ def fit_breast(
         elif sv[2] < 1e-3 * sv[0]:
             message = f"the markers found are coplanar: {name} undetermined, rigid registration used"
         elif mode == "tps":
-            coeffs = _tps_system(s, float(smoothing))[:, :n] @ d
+            coeffs = _tps_inverse(s, float(smoothing))[:, :n] @ d
             fitted = (_design(s, s) @ coeffs) - d
             fre = float(np.sqrt(np.mean(np.sum(fitted**2, axis=1))))
             return BreastRegistration(
