@@ -750,7 +750,7 @@ def track_stereo(
     reason = ""
     if state is None:
         reason = "start"
-    elif state.configs != configs:
+    elif not _same_configs(state.configs, configs):
         reason = "config"
     elif not windows.enabled:
         reason = "disabled"
@@ -780,6 +780,11 @@ def track_stereo(
             return frame
     reason = reason or "lost"
     return _full_frame(rig, images, state, quick, blobs, stereo, configs, reason, t0)
+
+
+def _same_configs(a: tuple, b: tuple) -> bool:
+    """a == b; the common case (the same config objects every frame) without comparing them field by field."""
+    return (len(a) == len(b) and all(x is y for x, y in zip(a, b, strict=True))) or a == b
 
 
 def _full_frame(
@@ -1047,7 +1052,7 @@ def _window_frame(
         return None
     misses = state.hint_misses
     misses = misses[misses[:, 2] > 1] - [0.0, 0.0, 1.0] if len(misses) else misses
-    lost_hints = np.setdiff1d(m + np.arange(len(hint_uv[0])), kept) - m
+    lost_hints = np.setdiff1d(m + np.arange(len(hint_uv[0])), kept) - m if len(hint_uv[0]) else ()
     if len(lost_hints):
         misses = np.vstack(
             [misses, np.column_stack([hint_uv[0][lost_hints], np.full(len(lost_hints), _HINT_WAIT)])]
