@@ -63,8 +63,22 @@ def kabsch(
         moving: (N, 3) mm, same order.
         mirrored: fit the best *reflection* (det R = -1) instead of a rotation: how well a mirror image fits.
     Returns:
-        (R (3, 3), t (3,), rms_mm).
+        (R (3, 3), t (3,), rms_mm). Stacked inputs (B, N, 3) fit B sets at once (one batched SVD):
+        (R (B, 3, 3), t (B, 3), rms_mm (B,)).
     """
+    if fixed.ndim == 3:
+        n = fixed.shape[1]
+        cf = fixed.sum(axis=1) / n
+        cm = moving.sum(axis=1) / n
+        h = np.swapaxes(moving - cm[:, None], 1, 2) @ (fixed - cf[:, None])
+        u, _, vt = np.linalg.svd(h)
+        v, ut = np.swapaxes(vt, 1, 2), np.swapaxes(u, 1, 2)
+        d = np.ones((len(h), 3))
+        d[(np.linalg.det(v @ ut) < 0) != mirrored, 2] = -1.0
+        r = (v * d[:, None, :]) @ ut
+        t = cf - np.einsum("bij,bj->bi", r, cm)
+        res = fixed - (moving @ np.swapaxes(r, 1, 2) + t[:, None])
+        return r, t, np.sqrt(np.einsum("bij,bij->b", res, res) / n)
     n = len(fixed)
     cf = fixed.sum(axis=0) / n
     cm = moving.sum(axis=0) / n

@@ -23,6 +23,8 @@ need its own fit.
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 
 KINDS: tuple[str, ...] = ("tracked", "young", "frame")
@@ -76,6 +78,21 @@ def log_odds(p: np.ndarray | float) -> np.ndarray:
     return np.clip(np.log(q) - np.log1p(-q), -LOG_ODDS_CLIP, LOG_ODDS_CLIP)
 
 
+def _checked_knots(rows) -> np.ndarray | None:
+    """The (K, 2) knots of a table row list, None unless >= 2 non-decreasing (raw, calibrated) pairs."""
+    knots = np.asarray(rows, dtype=np.float64)
+    if knots.ndim != 2 or knots.shape[1] != 2 or len(knots) < 2 or np.any(np.diff(knots, axis=0) < 0):
+        return None
+    knots.setflags(write=False)
+    return knots
+
+
+@lru_cache(maxsize=32)
+def _knots(rows: tuple) -> np.ndarray | None:
+    """`_checked_knots` of a table's (hashable) rows, once per table (calibrate runs several times a frame)."""
+    return _checked_knots(rows)
+
+
 def calibrate(
     kind: str, raw: np.ndarray | float, table: dict[str, tuple[tuple[float, float], ...]] | None = None
 ) -> np.ndarray:
@@ -90,8 +107,9 @@ def calibrate(
     raw = np.asarray(raw, dtype=np.float64)
     if len(table[kind]) == 0:
         return raw.copy()
-    knots = np.asarray(table[kind], dtype=np.float64)
-    if knots.ndim != 2 or knots.shape[1] != 2 or len(knots) < 2 or np.any(np.diff(knots, axis=0) < 0):
+    rows = table[kind]
+    knots = _knots(rows) if isinstance(rows, tuple) else _checked_knots(rows)
+    if knots is None:
         raise ValueError(f"calibration table {kind!r}: expected >= 2 non-decreasing (raw, calibrated) knots")
     x = log_odds(raw)
     out = np.interp(x, knots[:, 0], knots[:, 1])

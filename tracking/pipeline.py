@@ -26,7 +26,7 @@ import numpy as np
 from mri.model import PatientModel
 from tracking.blobs import BlobConfig, Blobs
 from tracking.fem import FemModel
-from tracking.geometry import kabsch
+from tracking.geometry import homogeneous, kabsch
 from tracking.labelling import LabelConfig, LabelState, label_markers
 from tracking.registration import (
     REGISTRATION_MODES,
@@ -321,16 +321,18 @@ def process_frame(
         else:
             exclude[idx[idx >= 0]] = True  # claimed even when rejected: never breast markers
             fitted, left_out = _tool_markers_to_fit(pts, points.flagged, idx, tool, loo_mm=config.tool_loo_mm)
-            fit = fit_rigid(pts[idx[fitted]], tool.markers_mm[fitted])
-            if fit.fre_mm > tool.max_fre_mm:
-                tool_message = f"tool fit FRE {fit.fre_mm:.2f} mm > max_fre_mm {tool.max_fre_mm:g}"
+            # Kabsch without fit_rigid's checks: a tool definition's markers are not coplanar, so no three of
+            # them are collinear
+            r_tool, t_tool, fre_tool = kabsch(pts[idx[fitted]], tool.markers_mm[fitted])
+            if fre_tool > tool.max_fre_mm:
+                tool_message = f"tool fit FRE {fre_tool:.2f} mm > max_fre_mm {tool.max_fre_mm:g}"
             else:
-                T = fit.T_fixed_moving
+                T = homogeneous(r_tool, t_tool)
                 tool_pose = ToolPose(
                     T_camera_tool=T,
                     tip_mm=T[:3, :3] @ tool.tip_mm + T[:3, 3],
                     axis=T[:3, :3] @ tool.axis,
-                    fre_mm=fit.fre_mm,
+                    fre_mm=fre_tool,
                     point_indices=idx,
                     n_markers=int(fitted.sum()),
                     left_out=left_out,
@@ -516,6 +518,10 @@ def point_signatures(points: StereoPoints, left: Blobs, right: Blobs, rig: Stere
     return (0.5 * (rl + rr) * z / rig.focal_px)[:, None]
 
 
+# Row i: the tool markers other than i.
+_LEAVE_ONE_OUT = np.array([[k for k in range(4) if k != i] for i in range(4)])
+
+
 def _tool_markers_to_fit(
     pts: np.ndarray, flagged: np.ndarray, idx: np.ndarray, tool: ToolDefinition, *, loo_mm: float
 ) -> tuple[np.ndarray, tuple[int, ...]]:
@@ -534,11 +540,8 @@ def _tool_markers_to_fit(
         out.append(int(np.flatnonzero(flag)[0]))
     else:
         p = pts[idx]
-        res = np.empty(4)
-        for i in range(4):
-            k = np.arange(4) != i
-            r, t, _ = kabsch(p[k], tool.markers_mm[k])
-            res[i] = np.linalg.norm(p[i] - (tool.markers_mm[i] @ r.T + t))
+        r, t, _ = kabsch(p[_LEAVE_ONE_OUT], tool.markers_mm[_LEAVE_ONE_OUT])  # the four fits to three at once
+        res = np.linalg.norm(p - (np.einsum("bij,bj->bi", r, tool.markers_mm) + t), axis=1)
         w = int(np.argmax(res))
         if res[w] > loo_mm:
             out.append(w)
