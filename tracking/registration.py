@@ -86,11 +86,20 @@ def fit_rigid(fixed: np.ndarray, moving: np.ndarray) -> RigidFit:
     m = _points(moving, "moving", min_rows=MIN_RIGID_MARKERS)
     if f.shape != m.shape:
         raise ValueError(f"fixed and moving must have the same shape, got {f.shape} and {m.shape}")
-    s = np.linalg.svd(m - m.mean(axis=0), compute_uv=False)
+    _check_spread(np.linalg.svd(m - m.mean(axis=0), compute_uv=False))
+    return _rigid_fit(f, m)
+
+
+def _check_spread(s: np.ndarray) -> None:
+    """fit_rigid's check of the moving points' singular values (about their mean)."""
     if s[1] < 1e-6 * max(s[0], 1e-12) or s[0] == 0:
         raise ValueError(
             f"moving: points are collinear or coincident (singular values {s.round(6).tolist()})"
         )
+
+
+def _rigid_fit(f: np.ndarray, m: np.ndarray) -> RigidFit:
+    """fit_rigid on checked points."""
     T = homogeneous(*kabsch(f, m)[:2])
     res = np.linalg.norm(m @ T[:3, :3].T + T[:3, 3] - f, axis=1)
     return RigidFit(T_fixed_moving=T, fre_mm=float(np.sqrt(np.mean(res**2))), residuals_mm=res)
@@ -135,6 +144,23 @@ def _tps_inverse_of(key: bytes, smoothing: float, jitter: bool) -> np.ndarray:
             raise ValueError("kernel system is singular (degenerate marker layout)")
     out.setflags(write=False)
     return out
+
+
+@lru_cache(maxsize=128)
+def _marker_set_of(key: bytes) -> tuple[np.ndarray, np.ndarray]:
+    centres = np.frombuffer(key, dtype=np.float64).reshape(-1, 3)
+    sv = np.linalg.svd(centres - centres.mean(axis=0), compute_uv=False)
+    design = _design(centres, centres)
+    sv.setflags(write=False)
+    design.setflags(write=False)
+    return sv, design
+
+
+def _marker_set(centres: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """What `fit_breast` needs of the MRI markers used that does not depend on the frame, cached per set: the
+    singular values of the markers about their mean (fit_rigid's collinearity and the TPS coplanarity checks)
+    and the TPS design at the markers themselves (read-only)."""
+    return _marker_set_of(np.ascontiguousarray(centres, dtype=np.float64).tobytes())
 
 
 def _tps_inverse(centres: np.ndarray, smoothing: float, *, jitter: bool = False) -> np.ndarray:
@@ -430,7 +456,9 @@ def fit_breast(
     if n < MIN_RIGID_MARKERS:
         raise ValueError(f"markers_camera: need at least {MIN_RIGID_MARKERS} markers found, got {n}")
     s, d = src[used], dst[used]
-    rigid = fit_rigid(d, s)
+    sv, design_ss = _marker_set(s)
+    _check_spread(sv)  # fit_rigid(d, s)'s check, on the cached singular values
+    rigid = _rigid_fit(d, s)
     message = ""
     common = dict(n_markers=n, used=used, T_camera_mri=rigid.T_fixed_moving, rigid_fre_mm=rigid.fre_mm)
     if mode in FE_MODES:
@@ -467,7 +495,6 @@ def fit_breast(
                     **common,
                 )
     if mode in ("tps", "ebs"):
-        sv = np.linalg.svd(s - s.mean(axis=0), compute_uv=False)
         name = mode.upper()
         if n < MIN_TPS_MARKERS:
             message = f"{name} needs >= {MIN_TPS_MARKERS} markers, {n} found: rigid registration used"
@@ -475,7 +502,7 @@ def fit_breast(
             message = f"the markers found are coplanar: {name} undetermined, rigid registration used"
         elif mode == "tps":
             coeffs = _tps_inverse(s, float(smoothing))[:, :n] @ d
-            fitted = (_design(s, s) @ coeffs) - d
+            fitted = (design_ss @ coeffs) - d
             fre = float(np.sqrt(np.mean(np.sum(fitted**2, axis=1))))
             return BreastRegistration(
                 mode="tps",
