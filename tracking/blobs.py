@@ -1563,7 +1563,7 @@ def _check_batch(
     along_x = ((at_mid + floor)[:, None] + gx[:, None] * t[None, :]).astype(np.float32).reshape(1, n * size)
     weight = np.subtract(flat, along_x, dtype=np.float32)
     if float(np.abs(gy).max()) * mid > 0.05:  # the plane's tilt along y (a twentieth of a gray level: none)
-        weight -= np.repeat((gy[None, :] * t[:, None]).astype(np.float32), size, axis=1)
+        weight.reshape(size, n, size)[...] -= (gy[None, :] * t[:, None]).astype(np.float32)[:, :, None]
     cv2.threshold(weight, 0.0, 0.0, cv2.THRESH_TOZERO, dst=weight)
 
     # The soft-edged disc (rw^2 - d^2) / (2 rw) + 1/2, clipped to 0..1 (1/2 at d = rw, a ramp about a px wide).
@@ -1574,10 +1574,10 @@ def _check_batch(
     for _pass in range(2):
         ex = t[None, :] - ux[:, None]
         ey = t[:, None] - uy[None, :]
-        disc = np.subtract(
-            (top[:, None] - inv[:, None] * ex * ex).astype(np.float32).reshape(1, n * size),
-            np.repeat((inv[None, :] * ey * ey).astype(np.float32), size, axis=1),
-        )
+        disc = np.subtract(  # (S, K, S): along x per window minus along y per row (broadcast, not repeated)
+            (top[:, None] - inv[:, None] * ex * ex).astype(np.float32)[None, :, :],
+            (inv[None, :] * ey * ey).astype(np.float32)[:, :, None],
+        ).reshape(size, n * size)
         cv2.threshold(disc, 0.0, 0.0, cv2.THRESH_TOZERO, dst=disc)
         cv2.min(disc, 1.0, dst=disc)
         disc *= weight
