@@ -101,7 +101,7 @@ def T_camera_device(
     """(4, 4) device base frame in the camera frame, from the tracked needle pose and the reported angles."""
     T_device_needle = np.eye(4)
     T_device_needle[:3, :3] = rotation(az_deg, el_deg, gear)
-    return np.asarray(T_camera_tool, dtype=float) @ T_tool_needle0(tool) @ np.linalg.inv(T_device_needle)
+    return np.asarray(T_camera_tool, dtype=float) @ _tool_terms(tool)[0] @ np.linalg.inv(T_device_needle)
 
 
 def aim_angles(
@@ -155,6 +155,18 @@ def tool_rotation_noise_rad(tool: ToolDefinition, position_noise_mm: float) -> f
     sigma_rot^2 ~ sigma^2 / sum(|r_perp|^2), the markers' squared distances from the rotation axis through their
     centroid; the worse of the needle frame's x and y axes.
     """
+    return position_noise_mm / math.sqrt(max(_tool_terms(tool)[1], 1e-9))
+
+
+_TOOL_TERMS: dict[int, tuple] = {}
+
+
+def _tool_terms(tool: ToolDefinition) -> tuple[np.ndarray, float]:
+    """(T_tool_needle0(tool), the smaller of the markers' summed squared distances from the needle frame's x and
+    y axes through their centroid): constant per tool, kept per tool object (every step needs them twice)."""
+    hit = _TOOL_TERMS.get(id(tool))
+    if hit is not None and hit[0] is tool:
+        return hit[1], hit[2]
     T = T_tool_needle0(tool)
     r = tool.markers_mm - tool.markers_mm.mean(axis=0)
     worst = math.inf
@@ -162,7 +174,11 @@ def tool_rotation_noise_rad(tool: ToolDefinition, position_noise_mm: float) -> f
         a = T[:3, k]
         perp2 = float(np.sum(r**2) - np.sum((r @ a) ** 2))
         worst = min(worst, perp2)
-    return position_noise_mm / math.sqrt(max(worst, 1e-9))
+    T.setflags(write=False)
+    if len(_TOOL_TERMS) > 8:
+        _TOOL_TERMS.clear()
+    _TOOL_TERMS[id(tool)] = (tool, T, worst)  # the tool itself is kept: its id is not reused while cached
+    return T, worst
 
 
 # --------------------------------------------------------------------------------------------------- config

@@ -1086,27 +1086,29 @@ def _assemble(
         dup = np.any(np.triu(d < 1.0, 1), axis=0)
         perm = perm[~dup]
 
-    def cat(name: str) -> np.ndarray:
-        return np.concatenate([getattr(r, name)[m] for _, r, m in kept])[perm]
+    columns = {
+        field: np.concatenate([getattr(r, name)[m] for _, r, m in kept])[perm]
+        for field, name in _BLOB_OF_REFINED
+    }
+    return Blobs(**columns, rejected=rej, noise_sigma=noise_sigma), index[perm]
 
-    blobs = Blobs(
-        centroids_px=cat("centroid"),
-        area_px=cat("area"),
-        circularity=cat("circularity"),
-        fill=cat("fill"),
-        radius_px=cat("radius"),
-        touching=cat("touching"),
-        peak=cat("peak"),
-        background=cat("background"),
-        inertia_ratio=cat("inertia"),
-        weight_radius_px=cat("window_radius"),
-        weight_sum=cat("weight_sum"),
-        background_slope=cat("slope"),
-        asymmetry=cat("asymmetry"),
-        rejected=rej,
-        noise_sigma=noise_sigma,
-    )
-    return blobs, index[perm]
+
+# Blobs field <- _Refined field, for every per-blob column of Blobs.
+_BLOB_OF_REFINED = (
+    ("centroids_px", "centroid"),
+    ("area_px", "area"),
+    ("circularity", "circularity"),
+    ("fill", "fill"),
+    ("radius_px", "radius"),
+    ("touching", "touching"),
+    ("peak", "peak"),
+    ("background", "background"),
+    ("inertia_ratio", "inertia"),
+    ("weight_radius_px", "window_radius"),
+    ("weight_sum", "weight_sum"),
+    ("background_slope", "slope"),
+    ("asymmetry", "asymmetry"),
+)
 
 
 def _of_image(parts: list[tuple[np.ndarray, _Refined]], which: np.ndarray, i: int) -> list:
