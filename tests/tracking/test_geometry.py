@@ -88,3 +88,19 @@ def test_pairwise_distances_are_symmetric_with_zero_diagonal():
     assert np.allclose(d, d.T)
     assert np.allclose(np.diag(d), 0)
     assert d[0, 1] == pytest.approx(5.0)
+
+
+@pytest.mark.parametrize("mirrored", [False, True])
+def test_kabsch_of_stacked_sets_equals_one_fit_per_set(mirrored):
+    rng = np.random.default_rng(5)
+    moving = rng.uniform(-40, 40, (6, 4, 3))
+    fixed = np.stack([apply_transform(_pose(rng), m) for m in moving]) + rng.normal(0, 0.3, (6, 4, 3))
+    fixed[2, :, 0] *= -1.0  # one set is best fitted by a reflection
+    r, t, rms = kabsch(fixed, moving, mirrored=mirrored)
+    assert r.shape == (6, 3, 3) and t.shape == (6, 3) and rms.shape == (6,)
+    for b in range(6):
+        rb, tb, eb = kabsch(fixed[b], moving[b], mirrored=mirrored)
+        np.testing.assert_allclose(r[b], rb, atol=1e-12)
+        np.testing.assert_allclose(t[b], tb, atol=1e-9)
+        assert rms[b] == pytest.approx(eb, abs=1e-9)
+        assert np.linalg.det(r[b]) == pytest.approx(-1.0 if mirrored else 1.0)

@@ -203,3 +203,28 @@ def test_expected_error_validation():
         expected_lesion_error(src, src, np.zeros(3), fle_mm=-0.1)
     with pytest.raises(ValueError, match="lesion_mri: expected 3 finite numbers"):
         expected_lesion_error(src, src, np.zeros(2), fle_mm=0.3)
+
+
+@pytest.mark.parametrize("smoothing", [0.0, 0.7])
+def test_tps_model_error_equals_the_block_kernel_system(smoothing):
+    # model_error's TPS shortcut (the scalar system, cached per marker set) against the 3n-block kernel system
+    # that tracking.kernel solves for every elastic mode: the same number
+    from tracking.registration import _tps_kernel_solution
+
+    rng = np.random.default_rng(11)
+    for _ in range(5):
+        src = rng.uniform(-50, 50, (9, 3))
+        dst = src @ Rotation.from_rotvec(rng.normal(0, 0.2, 3)).as_matrix().T + rng.normal(0, 1.5, (9, 3))
+        dst[rng.integers(0, 9)] = np.nan
+        reg = fit_breast(src, dst, mode="tps", smoothing=smoothing)
+        lesion = rng.uniform(-30, 30, 3)
+        sol = _tps_kernel_solution(src[reg.used], reg)
+        kx = np.kron(-np.linalg.norm(src[reg.used] - lesion, axis=1)[None], np.eye(3))
+        px = np.kron(np.r_[1.0, lesion][None], np.eye(3))
+        block = float(np.sqrt(sol.amplitude() * sol.variance(kx, px, np.zeros((3, 3)))))
+        assert block > 0
+        assert reg.model_error(src, lesion) == pytest.approx(block, rel=1e-9)
+        # the cached factorisation is shared, not changed, by a second fit to the same markers
+        again = fit_breast(src, dst + rng.normal(0, 1.0, dst.shape), mode="tps", smoothing=smoothing)
+        assert again.model_error(src, lesion) != reg.model_error(src, lesion)
+        assert reg.model_error(src, lesion) == pytest.approx(block, rel=1e-9)
