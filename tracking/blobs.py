@@ -305,18 +305,7 @@ class Blobs:
         c = np.asarray(self.centroids_px, dtype=np.float64).reshape(-1, 2)
         object.__setattr__(self, "centroids_px", c)
         object.__setattr__(self, "noise_sigma", float(self.noise_sigma))
-        for name in (
-            "area_px",
-            "circularity",
-            "fill",
-            "radius_px",
-            "peak",
-            "background",
-            "inertia_ratio",
-            "weight_radius_px",
-            "asymmetry",
-            "weight_sum",
-        ):
+        for name in _FLOAT_COLUMNS:
             object.__setattr__(self, name, _column(getattr(self, name), len(c), name, "Blobs"))
         t = np.zeros(len(c), dtype=bool) if self.touching is None else np.asarray(self.touching, dtype=bool)
         if t.shape != (len(c),):
@@ -370,6 +359,10 @@ BLOB_FIELDS = (
     "weight_sum",
     "background_slope",
     "noise_sigma",
+)
+# ... of which the (K,) float64 columns (the constructor checks their lengths)
+_FLOAT_COLUMNS = tuple(
+    f for f in BLOB_FIELDS if f not in ("centroids_px", "touching", "background_slope", "noise_sigma")
 )
 
 
