@@ -305,18 +305,7 @@ class Blobs:
         c = np.asarray(self.centroids_px, dtype=np.float64).reshape(-1, 2)
         object.__setattr__(self, "centroids_px", c)
         object.__setattr__(self, "noise_sigma", float(self.noise_sigma))
-        for name in (
-            "area_px",
-            "circularity",
-            "fill",
-            "radius_px",
-            "peak",
-            "background",
-            "inertia_ratio",
-            "weight_radius_px",
-            "asymmetry",
-            "weight_sum",
-        ):
+        for name in _FLOAT_COLUMNS:
             object.__setattr__(self, name, _column(getattr(self, name), len(c), name, "Blobs"))
         t = np.zeros(len(c), dtype=bool) if self.touching is None else np.asarray(self.touching, dtype=bool)
         if t.shape != (len(c),):
@@ -370,6 +359,10 @@ BLOB_FIELDS = (
     "weight_sum",
     "background_slope",
     "noise_sigma",
+)
+# ... of which the (K,) float64 columns (the constructor checks their lengths)
+_FLOAT_COLUMNS = tuple(
+    f for f in BLOB_FIELDS if f not in ("centroids_px", "touching", "background_slope", "noise_sigma")
 )
 
 
@@ -1086,27 +1079,29 @@ def _assemble(
         dup = np.any(np.triu(d < 1.0, 1), axis=0)
         perm = perm[~dup]
 
-    def cat(name: str) -> np.ndarray:
-        return np.concatenate([getattr(r, name)[m] for _, r, m in kept])[perm]
+    columns = {
+        field: np.concatenate([getattr(r, name)[m] for _, r, m in kept])[perm]
+        for field, name in _BLOB_OF_REFINED
+    }
+    return Blobs(**columns, rejected=rej, noise_sigma=noise_sigma), index[perm]
 
-    blobs = Blobs(
-        centroids_px=cat("centroid"),
-        area_px=cat("area"),
-        circularity=cat("circularity"),
-        fill=cat("fill"),
-        radius_px=cat("radius"),
-        touching=cat("touching"),
-        peak=cat("peak"),
-        background=cat("background"),
-        inertia_ratio=cat("inertia"),
-        weight_radius_px=cat("window_radius"),
-        weight_sum=cat("weight_sum"),
-        background_slope=cat("slope"),
-        asymmetry=cat("asymmetry"),
-        rejected=rej,
-        noise_sigma=noise_sigma,
-    )
-    return blobs, index[perm]
+
+# Blobs field <- _Refined field, for every per-blob column of Blobs.
+_BLOB_OF_REFINED = (
+    ("centroids_px", "centroid"),
+    ("area_px", "area"),
+    ("circularity", "circularity"),
+    ("fill", "fill"),
+    ("radius_px", "radius"),
+    ("touching", "touching"),
+    ("peak", "peak"),
+    ("background", "background"),
+    ("inertia_ratio", "inertia"),
+    ("weight_radius_px", "window_radius"),
+    ("weight_sum", "weight_sum"),
+    ("background_slope", "slope"),
+    ("asymmetry", "asymmetry"),
+)
 
 
 def _of_image(parts: list[tuple[np.ndarray, _Refined]], which: np.ndarray, i: int) -> list:
@@ -1563,7 +1558,7 @@ def _check_batch(
     along_x = ((at_mid + floor)[:, None] + gx[:, None] * t[None, :]).astype(np.float32).reshape(1, n * size)
     weight = np.subtract(flat, along_x, dtype=np.float32)
     if float(np.abs(gy).max()) * mid > 0.05:  # the plane's tilt along y (a twentieth of a gray level: none)
-        weight -= np.repeat((gy[None, :] * t[:, None]).astype(np.float32), size, axis=1)
+        weight.reshape(size, n, size)[...] -= (gy[None, :] * t[:, None]).astype(np.float32)[:, :, None]
     cv2.threshold(weight, 0.0, 0.0, cv2.THRESH_TOZERO, dst=weight)
 
     # The soft-edged disc (rw^2 - d^2) / (2 rw) + 1/2, clipped to 0..1 (1/2 at d = rw, a ramp about a px wide).
@@ -1574,10 +1569,10 @@ def _check_batch(
     for _pass in range(2):
         ex = t[None, :] - ux[:, None]
         ey = t[:, None] - uy[None, :]
-        disc = np.subtract(
-            (top[:, None] - inv[:, None] * ex * ex).astype(np.float32).reshape(1, n * size),
-            np.repeat((inv[None, :] * ey * ey).astype(np.float32), size, axis=1),
-        )
+        disc = np.subtract(  # (S, K, S): along x per window minus along y per row (broadcast, not repeated)
+            (top[:, None] - inv[:, None] * ex * ex).astype(np.float32)[None, :, :],
+            (inv[None, :] * ey * ey).astype(np.float32)[:, :, None],
+        ).reshape(size, n * size)
         cv2.threshold(disc, 0.0, 0.0, cv2.THRESH_TOZERO, dst=disc)
         cv2.min(disc, 1.0, dst=disc)
         disc *= weight
