@@ -307,8 +307,13 @@ class LabelConfig:
             the other markers (leave-one-out).
         outlier_factor, outlier_floor_mm: also drops a marker whose rms distance residual against the model
             exceeds outlier_factor x the median of the others' and outlier_floor_mm (0 = off).
-        min_markers: fewest markers that keep a track (>= 3); re-acquisition from scratch needs at least 5 (and
-            min_markers), each checkable against the others and no more than 3 spreads from the others' size.
+        min_markers: fewest markers of a search by model distances (>= 3); re-acquisition from scratch needs at
+            least 5 (and min_markers), each checkable against the others and no more than 3 spreads from the
+            others' size.
+        hold_markers: fewest markers that keep an established track (>= 2; at most min_markers): with fewer than
+            3 the markers are followed by their frame-to-frame continuity alone (translation), which a
+            re-acquisition from scratch cannot replace (4 markers cannot be labelled from scratch; a track
+            followed through the few frames where only 2-3 are seen is right when they return).
         few_cap, few_frames: a re-acquisition that found fewer than 60 % of the model reports at most few_cap
             per marker (and for the frame) until its tracks are few_frames old or it has grown to 60 % of the
             model (a handful of points among clutter can match a few model distances by chance).
@@ -373,6 +378,7 @@ class LabelConfig:
     outlier_factor: float = 3.0
     outlier_floor_mm: float = 1.5
     min_markers: int = 4
+    hold_markers: int = 2
     min_confidence: float = 0.3
     max_model_violation: float = 0.5
     max_search_nodes: int = 200_000
@@ -429,6 +435,7 @@ class LabelConfig:
                 raise ValueError(f"LabelConfig.{name}: expected a number in [0, 1], got {v!r}")
         ints = {
             "min_markers": 3,
+            "hold_markers": 2,
             "max_search_nodes": 1,
             "drift_window": 2,
             "drift_block": 1,
@@ -445,6 +452,10 @@ class LabelConfig:
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < low:
                 raise ValueError(f"LabelConfig.{name}: expected an int >= {low}, got {v!r}")
+        if self.hold_markers > self.min_markers:
+            raise ValueError(
+                f"LabelConfig.hold_markers: expected at most min_markers ({self.min_markers}), got {self.hold_markers!r}"
+            )
         for name in ("constant_velocity", "calibrated"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"LabelConfig.{name}: expected a bool, got {getattr(self, name)!r}")
@@ -1203,6 +1214,7 @@ def _stage1(
     sig_all = _signature_terms(pts, sig_model, np.arange(n), config)
     # attempt 1: the markers seen last frame; attempt 2 (fewer than 3 of them left, e.g. the occluded set
     # changed): every marker at its carried position, checked by the rigid motion alone
+    hold = None
     for attempt in (1, 2):
         lab = -np.ones(n, dtype=np.int64)
         tracked = np.flatnonzero(state.seen) if attempt == 1 else np.arange(n)
@@ -1236,9 +1248,34 @@ def _stage1(
                 break
             jumped[sel[w]] = True
             lab[sel[w]] = -1
-        if len(sel) >= 3:
+        if len(sel) >= 3 and (hold is None or len(sel) > 3 or _extends_hold(hold, lab, p, state, jump)):
             return lab, r_, t_, res, jumped
-    return None
+        if hold is None and len(sel) >= config.hold_markers:
+            hold = lab.copy()
+    if hold is None:
+        return None
+    # fewer than 3 (an established track through a few frames where most markers are hidden): the markers seen
+    # last frame followed by continuity (their distance kept), the others carried by their mean displacement
+    sel = np.flatnonzero(hold >= 0)
+    dref = state.ref_distances_mm[(sel[:, None], sel[None, :])]
+    r = np.abs(pairwise_distances(p[hold[sel]]) - dref) / (strain_abs + config.strain_rel * dref)
+    if (r > 1.0).any():  # too few to tell which one moved
+        return None
+    t_ = (p[hold[sel]] - state.positions_mm[sel]).mean(axis=0)
+    res = np.linalg.norm(p[hold[sel]] - (state.positions_mm[sel] + t_), axis=1)
+    return hold, np.eye(3), t_, res, np.zeros(n, dtype=bool)
+
+
+def _extends_hold(hold: np.ndarray, lab: np.ndarray, p: np.ndarray, state: LabelState, jump: float) -> bool:
+    """Three markers at their carried positions (stage 1's second attempt), two of them the markers followed
+    from the last frame (hold): too few for the rigid check to find a wrong one, so the others must keep the
+    followed ones' points and lie within `jump` of where the followed ones' displacement carries them."""
+    keep = hold >= 0
+    if not np.array_equal(lab[keep], hold[keep]):
+        return False
+    t = (p[hold[keep]] - state.positions_mm[keep]).mean(axis=0)
+    extra = np.flatnonzero((lab >= 0) & ~keep)
+    return bool(np.all(np.linalg.norm(p[lab[extra]] - (state.positions_mm[extra] + t), axis=1) <= jump))
 
 
 def _static_or_off(
@@ -1246,15 +1283,18 @@ def _static_or_off(
 ) -> bool:
     """Is a point that the others put at pred (from old) a stand-in? Either it stayed where it was in the camera
     frame while the breast carried the marker away (the breast moved more than max(6 sd, 2 floor_mm), and the
-    point is more than max(3 sd, floor_mm) off pred and nearer old than pred: a reflection fixed in the room), or
-    its misfit `off` exceeds off_max. sd: per-axis noise of the difference between the point and pred; floor_mm
-    keeps the test to what a deformation the others do not show cannot explain when the noise is tiny."""
+    point is more than max(3 sd, floor_mm) off pred, nearer old than pred and within that of old: a reflection
+    fixed in the room), or its misfit `off` exceeds off_max. sd: per-axis noise of the difference between the
+    point and pred; floor_mm keeps the test to what a deformation the others do not show cannot explain when the
+    noise is tiny. (A point half-way between old and pred has not stayed put: a true marker under 0.6 mm noise
+    was dropped 2.02 mm off pred and 1.98 mm from old, then kept out by its ban for 8 frames.)"""
     to_pred = float(np.linalg.norm(new - pred))
     moved = float(np.linalg.norm(pred - old))
+    tol = max(3.0 * sd, floor_mm)
     static = (
         moved > max(6.0 * sd, 2.0 * floor_mm)
-        and to_pred > max(3.0 * sd, floor_mm)
-        and float(np.linalg.norm(new - old)) < to_pred
+        and to_pred > tol
+        and float(np.linalg.norm(new - old)) < min(to_pred, tol)
     )
     return static or off > off_max
 
@@ -1494,6 +1534,10 @@ def _track(
     for a in sel_t[raw[sel_t] < config.accept_probability]:
         lab[a] = -1
         raw[a] = np.nan
+    # followed: clearly the point at its carried place, within the noise (may hold a track with few markers)
+    followed = np.zeros(n, dtype=bool)
+    followed[sel_t[~restart]] = True
+    followed &= lab >= 0
     # stage 2: the missing markers, predicted from the others now
     missing = np.flatnonzero(lab < 0)
     pend = state.pending if state.pending is not None else _Pending.empty(n)
@@ -1584,6 +1628,7 @@ def _track(
                 seen_chal[a] = True
                 if chal_frames[a] >= config.swap_frames:
                     drop(a)
+                    followed[a] = False
                     lab[a] = j
                     raw[a] = float(1.0 / (1.0 + math.exp(-min(gain[i], _LOG_CLIP))))
                     age[a] = -1
@@ -1593,7 +1638,12 @@ def _track(
     chal_mm[~seen_chal] = np.nan
     found = lab >= 0
     nf = int(found.sum())
-    if nf < config.min_markers:
+    # fewer than min_markers: held only by markers whose tracks were established or that were followed from where
+    # they were just measured (hold_markers; one found afresh may be a stand-in that the others cannot check)
+    capped = len(state.cap) == n and bool((state.cap[found] < 1.0).any())
+    if nf < config.min_markers and (
+        nf < config.hold_markers or capped or not (trusted | followed)[found].all()
+    ):
         return None
     sel = np.flatnonzero(found)
     q = p[lab[sel]]
