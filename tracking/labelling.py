@@ -214,20 +214,27 @@ def _posteriors(log_l: np.ndarray) -> np.ndarray:
     return e / den
 
 
+def _assign(cost: np.ndarray, unassigned: float) -> np.ndarray:
+    """Rows -> columns of a cost matrix (R, K) minimising the total (_BIG = not allowed), each row free to stay
+    unassigned at cost `unassigned` (a dummy column per row). Returns (R,) column index or -1."""
+    r, k = cost.shape
+    full = np.full((r, k + r), _BIG)
+    full[:, :k] = cost
+    full[np.arange(r), k + np.arange(r)] = unassigned
+    rows, cols = linear_sum_assignment(full)
+    out = -np.ones(r, dtype=np.int64)
+    ok = (cols < k) & (full[rows, cols] < _BIG)
+    out[rows[ok]] = cols[ok]
+    return out
+
+
 def _best_assignment(log_l: np.ndarray) -> np.ndarray:
     """Rows -> columns maximising the summed log likelihood ratio over pairs with a positive one (a row may stay
     unassigned at 0). Returns (A,) column index or -1."""
     a, j = log_l.shape
     if a == 0 or j == 0:
         return -np.ones(a, dtype=np.int64)
-    full = np.full((a, j + a), _BIG)
-    full[:, :j] = np.where(log_l > 0, -np.minimum(log_l, _LOG_CLIP), _BIG)
-    full[np.arange(a), j + np.arange(a)] = 0.0
-    rows, cols = linear_sum_assignment(full)
-    out = -np.ones(a, dtype=np.int64)
-    ok = (cols < j) & (full[rows, cols] < _BIG)
-    out[rows[ok]] = cols[ok]
-    return out
+    return _assign(np.where(log_l > 0, -np.minimum(log_l, _LOG_CLIP), _BIG), 0.0)
 
 
 def _signature_z(sig: np.ndarray | None, mean: np.ndarray, sd: np.ndarray) -> np.ndarray | None:
@@ -716,15 +723,7 @@ def _triu(n: int) -> tuple[np.ndarray, np.ndarray]:
 def _gated_assignment(cost: np.ndarray) -> np.ndarray:
     """Rows -> columns of a cost matrix in units of the gate (> 1 = outside); each row may stay unassigned
     at cost 1 (a dummy "missing" column per row). Returns (R,) column index or -1."""
-    r, k = cost.shape
-    full = np.full((r, k + r), _BIG)
-    full[:, :k] = np.where(cost > 1.0, _BIG, cost)
-    full[np.arange(r), k + np.arange(r)] = 1.0
-    rows, cols = linear_sum_assignment(full)
-    out = -np.ones(r, dtype=np.int64)
-    ok = (cols < k) & (full[rows, cols] < _BIG)
-    out[rows[ok]] = cols[ok]
-    return out
+    return _assign(np.where(cost > 1.0, _BIG, cost), 1.0)
 
 
 def _dist(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -943,11 +942,15 @@ _NEAR_SD_MM = 1.2  # a prediction from a marker's own configuration tighter than
 class _Pending:
     """Candidate points of the missing markers, remembered over frames so that evidence is judged on its mean,
     not on one frame's noise: mm (N, C, 3) where each was (carried with the breast), ll_sum (N, C) summed log
-    likelihood ratios, n (N, C) frames seen (0 = empty slot)."""
+    likelihood ratios, n (N, C) frames seen (0 = empty slot); cam0_mm, anchor_mm (N, C, 3): where each was when
+    first seen, fixed in the camera frame and carried with the breast (a point that stays at the first while the
+    breast carries the second away is fixed in the room)."""
 
     mm: np.ndarray
     ll_sum: np.ndarray
     n: np.ndarray
+    cam0_mm: np.ndarray
+    anchor_mm: np.ndarray
 
     @classmethod
     def empty(cls, n: int) -> _Pending:
@@ -955,7 +958,24 @@ class _Pending:
             np.full((n, _CANDIDATES, 3), np.nan),
             np.zeros((n, _CANDIDATES)),
             np.zeros((n, _CANDIDATES), np.int64),
+            np.full((n, _CANDIDATES, 3), np.nan),
+            np.full((n, _CANDIDATES, 3), np.nan),
         )
+
+    def carried(self, r: np.ndarray, t: np.ndarray) -> _Pending:
+        """The candidates carried with the breast's rigid motion (r, t) to the next frame."""
+        return replace(self, mm=self.mm @ r.T + t, anchor_mm=self.anchor_mm @ r.T + t)
+
+
+def _fixed_in_room(p: np.ndarray, cam0: np.ndarray, anchor: np.ndarray, noise: float, config) -> np.ndarray:
+    """(...,) bool: points p (..., 3) that stayed where they were first seen in the camera frame (cam0) while the
+    breast carried that place (anchor) clearly away: more than max(6 sd, 3 drift_mm), the point within max(3 sd,
+    drift_mm) of cam0 (sd = sqrt(2) noise per axis, two single frames). NaN (no history) is False."""
+    sd = math.sqrt(2.0) * noise
+    tol = max(3.0 * sd, config.drift_mm)
+    moved = np.linalg.norm(anchor - cam0, axis=-1)
+    with np.errstate(invalid="ignore"):
+        return (moved > max(6.0 * sd, 3.0 * config.drift_mm)) & (np.linalg.norm(p - cam0, axis=-1) < tol)
 
 
 def _vanished_rivals(
@@ -1011,7 +1031,10 @@ def _acquire(
     ambiguous: set[int] = set()
     k = len(pts.p)
     n = len(lab)
+    # a missing marker not predicted this frame keeps its candidates (and their history) for the next
     new_pend = _Pending.empty(n)
+    for name in ("mm", "ll_sum", "n", "cam0_mm", "anchor_mm"):
+        getattr(new_pend, name)[missing] = getattr(pending, name)[missing]
     todo = missing.copy()
     for _ in range(2):
         if todo.size == 0:
@@ -1041,6 +1064,8 @@ def _acquire(
         frames = np.ones(ll.shape, dtype=np.int64)
         ll_mean = ll.copy()
         prev_sum = np.zeros(ll.shape)
+        cam0 = np.broadcast_to(pf, ll.shape + (3,)).copy()
+        anchor = cam0.copy()
         for i, a in enumerate(rows.tolist()):
             slots = np.flatnonzero(pending.n[a] > 0)
             if slots.size == 0:
@@ -1055,16 +1080,21 @@ def _acquire(
             prev_sum[i, js] = prev
             frames[i, js] = nn + 1
             ll_mean[i, js] = (prev + ll[i, js]) / (nn + 1)
+            cam0[i, js] = pending.cam0_mm[a, cs]
+            anchor[i, js] = pending.anchor_mm[a, cs]
+        # a candidate fixed in the room while the breast moved is no rival of a marker (a static reflection beside
+        # a returning marker left it ambiguous for 40 frames)
+        room = _fixed_in_room(pf[None], cam0, anchor, noise, config)
         # a banned point still counts as an alternative (it was a stand-in once), it just cannot be taken
         post = _posteriors(ll_mean)
-        asg = _best_assignment(np.where(blocked, -np.inf, ll_mean))
+        asg = _best_assignment(np.where(blocked | room, -np.inf, ll_mean))
         found_any = False
         for i, a in enumerate(rows.tolist()):
             j = int(asg[i])
             if j < 0:
                 continue
             # a rival point nearly as likely: the marker is ambiguous, however likely the pair is together
-            rival = np.delete(ll_r[i], j).max(initial=-np.inf)
+            rival = np.delete(np.where(room[i], -np.inf, ll_r[i]), j).max(initial=-np.inf)
             clear = rival < ll_r[i, j] - config.rival_log_ratio
             sure = post[i, j] >= config.accept_probability and frames[i, j] >= config.accept_frames
             sure = sure and clear or (post[i, j] >= config.accept_now_probability and clear)
@@ -1094,6 +1124,10 @@ def _acquire(
             new_pend.mm[a, : len(order)] = pf[order]
             new_pend.ll_sum[a, : len(order)] = prev_sum[i, order] + ll[i, order]
             new_pend.n[a, : len(order)] = frames[i, order]
+            new_pend.cam0_mm[a] = np.nan
+            new_pend.anchor_mm[a] = np.nan
+            new_pend.cam0_mm[a, : len(order)] = cam0[i, order]
+            new_pend.anchor_mm[a, : len(order)] = anchor[i, order]
         cand = np.flatnonzero((ll_mean > 0).any(axis=0))
         ambiguous.update(int(free[j]) for j in cand.tolist())
         todo = np.flatnonzero(lab < 0)
@@ -1454,6 +1488,33 @@ def _young_drift_check(
     return out
 
 
+def _recent_place(
+    history: np.ndarray, cur: np.ndarray, markers: np.ndarray, noise: float, config: LabelConfig
+) -> tuple[np.ndarray, np.ndarray]:
+    """Predictions (A, 3) and per-axis scales (A,) (inf: none) of markers from their mean configuration over the
+    last drift_block frames of history (markers measured in all of them), mapped rigidly onto their current
+    positions (cur, NaN where not labelled) by the others (at least 3): a tracked marker's place with the noise
+    of one frame averaged out."""
+    nb = config.drift_block
+    mu = np.full((len(markers), 3), np.nan)
+    sc = np.full(len(markers), np.inf)
+    if len(history) < nb:
+        return mu, sc
+    block = history[-nb:]
+    full = np.isfinite(block[:, :, 0]).all(axis=0)
+    mean = block.mean(axis=0)
+    for i, a in enumerate(markers.tolist()):
+        common = full & np.isfinite(cur[:, 0])
+        common[a] = False
+        if not full[a] or common.sum() < 3:
+            continue
+        m = _fit_map(mean[common], cur[common], min_affine=int(common.sum()) + 1, loo=False)  # rigid
+        q, h = m.predict(mean[a][None])
+        var = max(m.s, noise * math.sqrt(1.0 + 1.0 / nb)) ** 2 * (1.0 + h[0]) + config.motion_mm**2
+        mu[i], sc[i] = q[0], math.sqrt(var)
+    return mu, sc
+
+
 def _track(
     pts: _Points, state: LabelState, model: np.ndarray, dm: np.ndarray, config: LabelConfig
 ) -> tuple[np.ndarray, np.ndarray, LabelState, set[int], str, float] | None:
@@ -1525,6 +1586,30 @@ def _track(
     # its track starts again (young), without the prior that a tracked marker stays visible
     z = np.linalg.norm(p[lab[sel_t]] - pred, axis=1) / s_track
     restart = z > config.restart_sigma
+    if restart.any():
+        # unless the jump was last frame's noise: where the others put the marker's mean place over the last
+        # drift_block frames agrees with the point (one 3-sigma measurement under 0.6 mm noise, stored as the
+        # marker's place, dropped it and biased its re-finding for 8 frames)
+        i_r = np.flatnonzero(restart)
+        mu_s, s_s = _recent_place(state.history_mm, _current(lab, p), sel_t[i_r], noise, config)
+        ok = np.isfinite(s_s) & (
+            np.linalg.norm(p[lab[sel_t[i_r]]] - mu_s, axis=1) <= config.restart_sigma * s_s
+        )
+        if ok.any():
+            # ... and no other point nearly as likely there, judged at a scale of at least rival_scale_mm (two
+            # glints 2.5 mm either side of a marker just hidden: one of them 3.6 sigma off, the other 4.2)
+            ll_r = _log_ratio(
+                mu_s[ok], np.maximum(s_s[ok], config.rival_scale_mm), config.noise_dof, True, p, 1.0, config
+            )
+            own = lab[sel_t[i_r[ok]]]
+            mine = ll_r[np.arange(len(own)), own]
+            ll_r[np.arange(len(own)), own] = -np.inf
+            ok[ok] = ll_r.max(axis=1, initial=-np.inf) < mine - config.rival_log_ratio
+        if ok.any():
+            i_ok = i_r[ok]
+            ll[i_ok] = _log_ratio(mu_s[ok], s_s[ok], config.noise_dof, True, p, 1.0, config)
+            ll[i_ok] += _signature_terms(pts, sig_model, sel_t[i_ok], config)
+            restart[i_ok] = False
     ll[~restart] += math.log(config.track_prior_odds)
     post = _posteriors(ll)
     raw[sel_t] = post[np.arange(len(sel_t)), lab[sel_t]]
@@ -1541,7 +1626,7 @@ def _track(
     # stage 2: the missing markers, predicted from the others now
     missing = np.flatnonzero(lab < 0)
     pend = state.pending if state.pending is not None else _Pending.empty(n)
-    pend = replace(pend, mm=pend.mm @ r_.T + t_)
+    pend = pend.carried(r_, t_)
     # a missing marker's likeliest candidate vanished while a rival it stood beside stayed: the rival was not the
     # marker, and is not taken for it now that it is alone (a static reflection beside a marker that was in view
     # but ambiguous, taken at 0.9987 when the marker was hidden)

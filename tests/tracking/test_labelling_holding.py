@@ -51,3 +51,27 @@ def test_a_true_marker_half_way_between_its_old_place_and_its_prediction_is_not_
     res = evaluate(model, frames[:110])
     assert res.frame_right[95:110].all(), f"lost in frames {95 + np.flatnonzero(~res.frame_right[95:110])}"
     assert not res.frame_wrong.any()
+
+
+def test_a_reflection_fixed_in_the_room_is_no_rival_of_a_marker_that_returns_beside_it() -> None:
+    # "4 occluded", seed 0: marker 1 returned at frame 120 with a static reflection of a marker's size 7.5 mm
+    # from it (the prediction from 80 frames before, 2.5-4 mm per axis, could not tell them apart): left
+    # ambiguous for all 40 frames it was in view, while the breast carried its place away from the reflection
+    scenario = _case("4 occluded").make(0, 200)
+    model, frames = simulate_sequence(scenario, seed=0)
+    res = evaluate(model, frames[:160])
+    assert res.frame_right[120:160].mean() >= 0.9, f"lost {120 + np.flatnonzero(~res.frame_right[120:160])}"
+    assert not res.frame_wrong.any()
+
+
+def test_a_tracked_marker_after_one_noisy_measurement_is_followed_from_its_recent_mean_place() -> None:
+    # "noise 0.6 mm", seed 1: marker 5 measured 2.24 mm off at frame 82 and 1.74 mm off the other way at 83: the
+    # 3.9 mm jump restarted its track, it was dropped, and its re-finding predicted from the frame-82 outlier
+    # (2.6 mm off) left it missing for 8 frames (and marker 9 for 5 frames at 74)
+    scenario = _case("noise 0.6 mm").make(1, 200)
+    model, frames = simulate_sequence(scenario, seed=1)
+    res = evaluate(model, frames[:100])
+    assert res.frame_right[70:80].sum() >= 9 and res.frame_right[81:100].all(), (
+        f"lost {np.flatnonzero(~res.frame_right[70:100]) + 70}"
+    )
+    assert not res.frame_wrong.any()
