@@ -28,6 +28,8 @@ caller (`exclude`). Three methods label the N model markers among the remaining 
     marker's model prediction far better than the point holding it, for `swap_frames` frames in a row, takes
     the label (a glint adopted while the marker was hidden is revised when the marker appears). A point dropped
     by a check is banned for that marker for `ban_frames` frames.
+  * Few markers in view: an established track is held by 2-3 markers followed frame to frame (`hold_markers`;
+    a start-up from scratch needs 5), so that the markers that return are found from it.
   * Start-up, loss of track or too few markers: re-acquisition from scratch by an interpretation tree (maximum
     consistent set) against the *model* distance matrix under a strain tolerance, with bitset forward checking
     and branch-and-bound, a proper rigid fit that rejects mirror-image interpretations and an affine
@@ -283,7 +285,9 @@ class LabelConfig:
             the uncertainty of a hidden marker predicted from its configuration when last seen grows by it per
             frame since (times its distance to the nearest marker seen both then and now over 30 mm).
         track_prior_odds: prior odds that a marker tracked last frame is still visible (not granted to a point
-            that moved more than restart_sigma noise sigmas: its track starts again, as a young one).
+            that moved more than restart_sigma noise sigmas, unless it agrees as well with the marker's mean place
+            over the last drift_block frames and no other point is nearly as likely there: its track starts
+            again, as a young one).
         accept_probability, accept_frames: a missing marker takes a point only when the posterior of the point's
             mean evidence over the frames it has been a candidate (at most candidate_memory, matched within
             candidate_mm) reaches accept_probability over >= accept_frames frames, or persist_probability over
@@ -1826,6 +1830,8 @@ def _track(
     reason = _reason(ambiguous, lab, conf_m, confidence, young, config)
     if (cap[found] < 1.0).any():
         reason += ("; " if reason else "") + "start-up with few markers not yet confirmed"
+    if nf < config.min_markers:
+        reason += ("; " if reason else "") + f"track held by {nf} markers followed frame to frame"
     return lab, conf_m, new_state, ambiguous, reason, confidence
 
 

@@ -1,7 +1,8 @@
 """Frames the issue-12 suite lost where the scene was unambiguous (session 3), each as a sequence that the labeller
 of 364cb37 gets wrong: a track ended when only 2-3 markers were in view (4 cannot be labelled from scratch), a
 true marker dropped as "static" half-way between where it was and where the others put it under 0.6 mm noise,
-and a returning marker left ambiguous beside a reflection fixed in the room.
+a returning marker left ambiguous beside a reflection fixed in the room, and a tracked marker dropped after one
+noisy measurement and re-found from it.
 """
 
 from __future__ import annotations
