@@ -389,13 +389,13 @@ class LabelConfig:
     outlier_factor: float = 3.0
     outlier_floor_mm: float = 1.5
     min_markers: int = 4
-    hold_markers: int = 2
     min_confidence: float = 0.3
     max_model_violation: float = 0.5
     max_search_nodes: int = 200_000
     missing_penalty_mm: float = 10.0
     distance_accept_mm: float = 6.0
     calibrated: bool = True
+    hold_markers: int = 2
 
     def __post_init__(self) -> None:
         positive = (
