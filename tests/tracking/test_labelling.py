@@ -292,6 +292,8 @@ def test_label_markers_validates_inputs() -> None:
         ("drift_window", 1, r"LabelConfig.drift_window: expected an int >= 2"),
         ("calibrated", 1, r"LabelConfig.calibrated: expected a bool"),
         ("min_markers", 2, r"LabelConfig.min_markers: expected an int >= 3"),
+        ("hold_markers", 1, r"LabelConfig.hold_markers: expected an int >= 2"),
+        ("hold_markers", 5, r"LabelConfig.hold_markers: expected at most min_markers \(4\), got 5"),
         ("min_confidence", 1.5, r"LabelConfig.min_confidence: expected a number in \[0, 1\]"),
         ("max_search_nodes", 0, r"LabelConfig.max_search_nodes: expected an int >= 1"),
     ],
