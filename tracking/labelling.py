@@ -28,6 +28,8 @@ caller (`exclude`). Three methods label the N model markers among the remaining 
     marker's model prediction far better than the point holding it, for `swap_frames` frames in a row, takes
     the label (a glint adopted while the marker was hidden is revised when the marker appears). A point dropped
     by a check is banned for that marker for `ban_frames` frames.
+  * Few markers in view: an established track is held by 2-3 markers followed frame to frame (`hold_markers`;
+    a start-up from scratch needs 5), so that the markers that return are found from it.
   * Start-up, loss of track or too few markers: re-acquisition from scratch by an interpretation tree (maximum
     consistent set) against the *model* distance matrix under a strain tolerance, with bitset forward checking
     and branch-and-bound, a proper rigid fit that rejects mirror-image interpretations and an affine
@@ -214,20 +216,27 @@ def _posteriors(log_l: np.ndarray) -> np.ndarray:
     return e / den
 
 
+def _assign(cost: np.ndarray, unassigned: float) -> np.ndarray:
+    """Rows -> columns of a cost matrix (R, K) minimising the total (_BIG = not allowed), each row free to stay
+    unassigned at cost `unassigned` (a dummy column per row). Returns (R,) column index or -1."""
+    r, k = cost.shape
+    full = np.full((r, k + r), _BIG)
+    full[:, :k] = cost
+    full[np.arange(r), k + np.arange(r)] = unassigned
+    rows, cols = linear_sum_assignment(full)
+    out = -np.ones(r, dtype=np.int64)
+    ok = (cols < k) & (full[rows, cols] < _BIG)
+    out[rows[ok]] = cols[ok]
+    return out
+
+
 def _best_assignment(log_l: np.ndarray) -> np.ndarray:
     """Rows -> columns maximising the summed log likelihood ratio over pairs with a positive one (a row may stay
     unassigned at 0). Returns (A,) column index or -1."""
     a, j = log_l.shape
     if a == 0 or j == 0:
         return -np.ones(a, dtype=np.int64)
-    full = np.full((a, j + a), _BIG)
-    full[:, :j] = np.where(log_l > 0, -np.minimum(log_l, _LOG_CLIP), _BIG)
-    full[np.arange(a), j + np.arange(a)] = 0.0
-    rows, cols = linear_sum_assignment(full)
-    out = -np.ones(a, dtype=np.int64)
-    ok = (cols < j) & (full[rows, cols] < _BIG)
-    out[rows[ok]] = cols[ok]
-    return out
+    return _assign(np.where(log_l > 0, -np.minimum(log_l, _LOG_CLIP), _BIG), 0.0)
 
 
 def _signature_z(sig: np.ndarray | None, mean: np.ndarray, sd: np.ndarray) -> np.ndarray | None:
@@ -276,7 +285,9 @@ class LabelConfig:
             the uncertainty of a hidden marker predicted from its configuration when last seen grows by it per
             frame since (times its distance to the nearest marker seen both then and now over 30 mm).
         track_prior_odds: prior odds that a marker tracked last frame is still visible (not granted to a point
-            that moved more than restart_sigma noise sigmas: its track starts again, as a young one).
+            that moved more than restart_sigma noise sigmas, unless it agrees as well with the marker's mean place
+            over the last drift_block frames and no other point is nearly as likely there: its track starts
+            again, as a young one).
         accept_probability, accept_frames: a missing marker takes a point only when the posterior of the point's
             mean evidence over the frames it has been a candidate (at most candidate_memory, matched within
             candidate_mm) reaches accept_probability over >= accept_frames frames, or persist_probability over
@@ -307,8 +318,13 @@ class LabelConfig:
             the other markers (leave-one-out).
         outlier_factor, outlier_floor_mm: also drops a marker whose rms distance residual against the model
             exceeds outlier_factor x the median of the others' and outlier_floor_mm (0 = off).
-        min_markers: fewest markers that keep a track (>= 3); re-acquisition from scratch needs at least 5 (and
-            min_markers), each checkable against the others and no more than 3 spreads from the others' size.
+        min_markers: fewest markers of a search by model distances (>= 3); re-acquisition from scratch needs at
+            least 5 (and min_markers), each checkable against the others and no more than 3 spreads from the
+            others' size.
+        hold_markers: fewest markers that keep an established track (>= 2; at most min_markers): with fewer than
+            3 the markers are followed by their frame-to-frame continuity alone (translation), which a
+            re-acquisition from scratch cannot replace (4 markers cannot be labelled from scratch; a track
+            followed through the few frames where only 2-3 are seen is right when they return).
         few_cap, few_frames: a re-acquisition that found fewer than 60 % of the model reports at most few_cap
             per marker (and for the frame) until its tracks are few_frames old or it has grown to 60 % of the
             model (a handful of points among clutter can match a few model distances by chance).
@@ -379,6 +395,7 @@ class LabelConfig:
     missing_penalty_mm: float = 10.0
     distance_accept_mm: float = 6.0
     calibrated: bool = True
+    hold_markers: int = 2
 
     def __post_init__(self) -> None:
         positive = (
@@ -429,6 +446,7 @@ class LabelConfig:
                 raise ValueError(f"LabelConfig.{name}: expected a number in [0, 1], got {v!r}")
         ints = {
             "min_markers": 3,
+            "hold_markers": 2,
             "max_search_nodes": 1,
             "drift_window": 2,
             "drift_block": 1,
@@ -445,6 +463,10 @@ class LabelConfig:
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < low:
                 raise ValueError(f"LabelConfig.{name}: expected an int >= {low}, got {v!r}")
+        if self.hold_markers > self.min_markers:
+            raise ValueError(
+                f"LabelConfig.hold_markers: expected at most min_markers ({self.min_markers}), got {self.hold_markers!r}"
+            )
         for name in ("constant_velocity", "calibrated"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"LabelConfig.{name}: expected a bool, got {getattr(self, name)!r}")
@@ -705,15 +727,7 @@ def _triu(n: int) -> tuple[np.ndarray, np.ndarray]:
 def _gated_assignment(cost: np.ndarray) -> np.ndarray:
     """Rows -> columns of a cost matrix in units of the gate (> 1 = outside); each row may stay unassigned
     at cost 1 (a dummy "missing" column per row). Returns (R,) column index or -1."""
-    r, k = cost.shape
-    full = np.full((r, k + r), _BIG)
-    full[:, :k] = np.where(cost > 1.0, _BIG, cost)
-    full[np.arange(r), k + np.arange(r)] = 1.0
-    rows, cols = linear_sum_assignment(full)
-    out = -np.ones(r, dtype=np.int64)
-    ok = (cols < k) & (full[rows, cols] < _BIG)
-    out[rows[ok]] = cols[ok]
-    return out
+    return _assign(np.where(cost > 1.0, _BIG, cost), 1.0)
 
 
 def _dist(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -933,11 +947,15 @@ _NEAR_SD_MM = 1.2  # a prediction from a marker's own configuration tighter than
 class _Pending:
     """Candidate points of the missing markers, remembered over frames so that evidence is judged on its mean,
     not on one frame's noise: mm (N, C, 3) where each was (carried with the breast), ll_sum (N, C) summed log
-    likelihood ratios, n (N, C) frames seen (0 = empty slot)."""
+    likelihood ratios, n (N, C) frames seen (0 = empty slot); cam0_mm, anchor_mm (N, C, 3): where each was when
+    first seen, fixed in the camera frame and carried with the breast (a point that stays at the first while the
+    breast carries the second away is fixed in the room)."""
 
     mm: np.ndarray
     ll_sum: np.ndarray
     n: np.ndarray
+    cam0_mm: np.ndarray
+    anchor_mm: np.ndarray
 
     @classmethod
     def empty(cls, n: int) -> _Pending:
@@ -945,7 +963,24 @@ class _Pending:
             np.full((n, _CANDIDATES, 3), np.nan),
             np.zeros((n, _CANDIDATES)),
             np.zeros((n, _CANDIDATES), np.int64),
+            np.full((n, _CANDIDATES, 3), np.nan),
+            np.full((n, _CANDIDATES, 3), np.nan),
         )
+
+    def carried(self, r: np.ndarray, t: np.ndarray) -> _Pending:
+        """The candidates carried with the breast's rigid motion (r, t) to the next frame."""
+        return replace(self, mm=self.mm @ r.T + t, anchor_mm=self.anchor_mm @ r.T + t)
+
+
+def _fixed_in_room(p: np.ndarray, cam0: np.ndarray, anchor: np.ndarray, noise: float, config) -> np.ndarray:
+    """(...,) bool: points p (..., 3) that stayed where they were first seen in the camera frame (cam0) while the
+    breast carried that place (anchor) clearly away: more than max(6 sd, 3 drift_mm), the point within max(3 sd,
+    drift_mm) of cam0 (sd = sqrt(2) noise per axis, two single frames). NaN (no history) is False."""
+    sd = math.sqrt(2.0) * noise
+    tol = max(3.0 * sd, config.drift_mm)
+    moved = np.linalg.norm(anchor - cam0, axis=-1)
+    with np.errstate(invalid="ignore"):
+        return (moved > max(6.0 * sd, 3.0 * config.drift_mm)) & (np.linalg.norm(p - cam0, axis=-1) < tol)
 
 
 def _vanished_rivals(
@@ -1001,7 +1036,10 @@ def _acquire(
     ambiguous: set[int] = set()
     k = len(pts.p)
     n = len(lab)
+    # a missing marker not predicted this frame keeps its candidates (and their history) for the next
     new_pend = _Pending.empty(n)
+    for name in ("mm", "ll_sum", "n", "cam0_mm", "anchor_mm"):
+        getattr(new_pend, name)[missing] = getattr(pending, name)[missing]
     todo = missing.copy()
     for _ in range(2):
         if todo.size == 0:
@@ -1031,6 +1069,8 @@ def _acquire(
         frames = np.ones(ll.shape, dtype=np.int64)
         ll_mean = ll.copy()
         prev_sum = np.zeros(ll.shape)
+        cam0 = np.broadcast_to(pf, ll.shape + (3,)).copy()
+        anchor = cam0.copy()
         for i, a in enumerate(rows.tolist()):
             slots = np.flatnonzero(pending.n[a] > 0)
             if slots.size == 0:
@@ -1045,16 +1085,21 @@ def _acquire(
             prev_sum[i, js] = prev
             frames[i, js] = nn + 1
             ll_mean[i, js] = (prev + ll[i, js]) / (nn + 1)
+            cam0[i, js] = pending.cam0_mm[a, cs]
+            anchor[i, js] = pending.anchor_mm[a, cs]
+        # a candidate fixed in the room while the breast moved is no rival of a marker (a static reflection beside
+        # a returning marker left it ambiguous for 40 frames)
+        room = _fixed_in_room(pf[None], cam0, anchor, noise, config)
         # a banned point still counts as an alternative (it was a stand-in once), it just cannot be taken
         post = _posteriors(ll_mean)
-        asg = _best_assignment(np.where(blocked, -np.inf, ll_mean))
+        asg = _best_assignment(np.where(blocked | room, -np.inf, ll_mean))
         found_any = False
         for i, a in enumerate(rows.tolist()):
             j = int(asg[i])
             if j < 0:
                 continue
             # a rival point nearly as likely: the marker is ambiguous, however likely the pair is together
-            rival = np.delete(ll_r[i], j).max(initial=-np.inf)
+            rival = np.delete(np.where(room[i], -np.inf, ll_r[i]), j).max(initial=-np.inf)
             clear = rival < ll_r[i, j] - config.rival_log_ratio
             sure = post[i, j] >= config.accept_probability and frames[i, j] >= config.accept_frames
             sure = sure and clear or (post[i, j] >= config.accept_now_probability and clear)
@@ -1084,6 +1129,10 @@ def _acquire(
             new_pend.mm[a, : len(order)] = pf[order]
             new_pend.ll_sum[a, : len(order)] = prev_sum[i, order] + ll[i, order]
             new_pend.n[a, : len(order)] = frames[i, order]
+            new_pend.cam0_mm[a] = np.nan
+            new_pend.anchor_mm[a] = np.nan
+            new_pend.cam0_mm[a, : len(order)] = cam0[i, order]
+            new_pend.anchor_mm[a, : len(order)] = anchor[i, order]
         cand = np.flatnonzero((ll_mean > 0).any(axis=0))
         ambiguous.update(int(free[j]) for j in cand.tolist())
         todo = np.flatnonzero(lab < 0)
@@ -1204,6 +1253,7 @@ def _stage1(
     sig_all = _signature_terms(pts, sig_model, np.arange(n), config)
     # attempt 1: the markers seen last frame; attempt 2 (fewer than 3 of them left, e.g. the occluded set
     # changed): every marker at its carried position, checked by the rigid motion alone
+    hold = None
     for attempt in (1, 2):
         lab = -np.ones(n, dtype=np.int64)
         tracked = np.flatnonzero(state.seen) if attempt == 1 else np.arange(n)
@@ -1237,9 +1287,34 @@ def _stage1(
                 break
             jumped[sel[w]] = True
             lab[sel[w]] = -1
-        if len(sel) >= 3:
+        if len(sel) >= 3 and (hold is None or len(sel) > 3 or _extends_hold(hold, lab, p, state, jump)):
             return lab, r_, t_, res, jumped
-    return None
+        if hold is None and len(sel) >= config.hold_markers:
+            hold = lab.copy()
+    if hold is None:
+        return None
+    # fewer than 3 (an established track through a few frames where most markers are hidden): the markers seen
+    # last frame followed by continuity (their distance kept), the others carried by their mean displacement
+    sel = np.flatnonzero(hold >= 0)
+    dref = state.ref_distances_mm[(sel[:, None], sel[None, :])]
+    r = np.abs(pairwise_distances(p[hold[sel]]) - dref) / (strain_abs + config.strain_rel * dref)
+    if (r > 1.0).any():  # too few to tell which one moved
+        return None
+    t_ = (p[hold[sel]] - state.positions_mm[sel]).mean(axis=0)
+    res = np.linalg.norm(p[hold[sel]] - (state.positions_mm[sel] + t_), axis=1)
+    return hold, np.eye(3), t_, res, np.zeros(n, dtype=bool)
+
+
+def _extends_hold(hold: np.ndarray, lab: np.ndarray, p: np.ndarray, state: LabelState, jump: float) -> bool:
+    """Three markers at their carried positions (stage 1's second attempt), two of them the markers followed
+    from the last frame (hold): too few for the rigid check to find a wrong one, so the others must keep the
+    followed ones' points and lie within `jump` of where the followed ones' displacement carries them."""
+    keep = hold >= 0
+    if not np.array_equal(lab[keep], hold[keep]):
+        return False
+    t = (p[hold[keep]] - state.positions_mm[keep]).mean(axis=0)
+    extra = np.flatnonzero((lab >= 0) & ~keep)
+    return bool(np.all(np.linalg.norm(p[lab[extra]] - (state.positions_mm[extra] + t), axis=1) <= jump))
 
 
 def _static_or_off(
@@ -1247,15 +1322,18 @@ def _static_or_off(
 ) -> bool:
     """Is a point that the others put at pred (from old) a stand-in? Either it stayed where it was in the camera
     frame while the breast carried the marker away (the breast moved more than max(6 sd, 2 floor_mm), and the
-    point is more than max(3 sd, floor_mm) off pred and nearer old than pred: a reflection fixed in the room), or
-    its misfit `off` exceeds off_max. sd: per-axis noise of the difference between the point and pred; floor_mm
-    keeps the test to what a deformation the others do not show cannot explain when the noise is tiny."""
+    point is more than max(3 sd, floor_mm) off pred, nearer old than pred and within that of old: a reflection
+    fixed in the room), or its misfit `off` exceeds off_max. sd: per-axis noise of the difference between the
+    point and pred; floor_mm keeps the test to what a deformation the others do not show cannot explain when the
+    noise is tiny. (A point half-way between old and pred has not stayed put: a true marker under 0.6 mm noise
+    was dropped 2.02 mm off pred and 1.98 mm from old, then kept out by its ban for 8 frames.)"""
     to_pred = float(np.linalg.norm(new - pred))
     moved = float(np.linalg.norm(pred - old))
+    tol = max(3.0 * sd, floor_mm)
     static = (
         moved > max(6.0 * sd, 2.0 * floor_mm)
-        and to_pred > max(3.0 * sd, floor_mm)
-        and float(np.linalg.norm(new - old)) < to_pred
+        and to_pred > tol
+        and float(np.linalg.norm(new - old)) < min(to_pred, tol)
     )
     return static or off > off_max
 
@@ -1415,6 +1493,33 @@ def _young_drift_check(
     return out
 
 
+def _recent_place(
+    history: np.ndarray, cur: np.ndarray, markers: np.ndarray, noise: float, config: LabelConfig
+) -> tuple[np.ndarray, np.ndarray]:
+    """Predictions (A, 3) and per-axis scales (A,) (inf: none) of markers from their mean configuration over the
+    last drift_block frames of history (markers measured in all of them), mapped rigidly onto their current
+    positions (cur, NaN where not labelled) by the others (at least 3): a tracked marker's place with the noise
+    of one frame averaged out."""
+    nb = config.drift_block
+    mu = np.full((len(markers), 3), np.nan)
+    sc = np.full(len(markers), np.inf)
+    if len(history) < nb:
+        return mu, sc
+    block = history[-nb:]
+    full = np.isfinite(block[:, :, 0]).all(axis=0)
+    mean = block.mean(axis=0)
+    for i, a in enumerate(markers.tolist()):
+        common = full & np.isfinite(cur[:, 0])
+        common[a] = False
+        if not full[a] or common.sum() < 3:
+            continue
+        m = _fit_map(mean[common], cur[common], min_affine=int(common.sum()) + 1, loo=False)  # rigid
+        q, h = m.predict(mean[a][None])
+        var = max(m.s, noise * math.sqrt(1.0 + 1.0 / nb)) ** 2 * (1.0 + h[0]) + config.motion_mm**2
+        mu[i], sc[i] = q[0], math.sqrt(var)
+    return mu, sc
+
+
 def _track(
     pts: _Points, state: LabelState, model: np.ndarray, dm: np.ndarray, config: LabelConfig
 ) -> tuple[np.ndarray, np.ndarray, LabelState, set[int], str, float] | None:
@@ -1486,6 +1591,30 @@ def _track(
     # its track starts again (young), without the prior that a tracked marker stays visible
     z = np.linalg.norm(p[lab[sel_t]] - pred, axis=1) / s_track
     restart = z > config.restart_sigma
+    if restart.any():
+        # unless the jump was last frame's noise: where the others put the marker's mean place over the last
+        # drift_block frames agrees with the point (one 3-sigma measurement under 0.6 mm noise, stored as the
+        # marker's place, dropped it and biased its re-finding for 8 frames)
+        i_r = np.flatnonzero(restart)
+        mu_s, s_s = _recent_place(state.history_mm, _current(lab, p), sel_t[i_r], noise, config)
+        ok = np.isfinite(s_s) & (
+            np.linalg.norm(p[lab[sel_t[i_r]]] - mu_s, axis=1) <= config.restart_sigma * s_s
+        )
+        if ok.any():
+            # ... and no other point nearly as likely there, judged at a scale of at least rival_scale_mm (two
+            # glints 2.5 mm either side of a marker just hidden: one of them 3.6 sigma off, the other 4.2)
+            ll_r = _log_ratio(
+                mu_s[ok], np.maximum(s_s[ok], config.rival_scale_mm), config.noise_dof, True, p, 1.0, config
+            )
+            own = lab[sel_t[i_r[ok]]]
+            mine = ll_r[np.arange(len(own)), own]
+            ll_r[np.arange(len(own)), own] = -np.inf
+            ok[ok] = ll_r.max(axis=1, initial=-np.inf) < mine - config.rival_log_ratio
+        if ok.any():
+            i_ok = i_r[ok]
+            ll[i_ok] = _log_ratio(mu_s[ok], s_s[ok], config.noise_dof, True, p, 1.0, config)
+            ll[i_ok] += _signature_terms(pts, sig_model, sel_t[i_ok], config)
+            restart[i_ok] = False
     ll[~restart] += math.log(config.track_prior_odds)
     post = _posteriors(ll)
     raw[sel_t] = post[np.arange(len(sel_t)), lab[sel_t]]
@@ -1495,10 +1624,14 @@ def _track(
     for a in sel_t[raw[sel_t] < config.accept_probability]:
         lab[a] = -1
         raw[a] = np.nan
+    # followed: clearly the point at its carried place, within the noise (may hold a track with few markers)
+    followed = np.zeros(n, dtype=bool)
+    followed[sel_t[~restart]] = True
+    followed &= lab >= 0
     # stage 2: the missing markers, predicted from the others now
     missing = np.flatnonzero(lab < 0)
     pend = state.pending if state.pending is not None else _Pending.empty(n)
-    pend = replace(pend, mm=pend.mm @ r_.T + t_)
+    pend = pend.carried(r_, t_)
     # a missing marker's likeliest candidate vanished while a rival it stood beside stayed: the rival was not the
     # marker, and is not taken for it now that it is alone (a static reflection beside a marker that was in view
     # but ambiguous, taken at 0.9987 when the marker was hidden)
@@ -1585,6 +1718,7 @@ def _track(
                 seen_chal[a] = True
                 if chal_frames[a] >= config.swap_frames:
                     drop(a)
+                    followed[a] = False
                     lab[a] = j
                     raw[a] = float(1.0 / (1.0 + math.exp(-min(gain[i], _LOG_CLIP))))
                     age[a] = -1
@@ -1594,7 +1728,12 @@ def _track(
     chal_mm[~seen_chal] = np.nan
     found = lab >= 0
     nf = int(found.sum())
-    if nf < config.min_markers:
+    # fewer than min_markers: held only by markers whose tracks were established or that were followed from where
+    # they were just measured (hold_markers; one found afresh may be a stand-in that the others cannot check)
+    capped = len(state.cap) == n and bool((state.cap[found] < 1.0).any())
+    if nf < config.min_markers and (
+        nf < config.hold_markers or capped or not (trusted | followed)[found].all()
+    ):
         return None
     sel = np.flatnonzero(found)
     q = p[lab[sel]]
@@ -1692,6 +1831,8 @@ def _track(
     reason = _reason(ambiguous, lab, conf_m, confidence, young, config)
     if (cap[found] < 1.0).any():
         reason += ("; " if reason else "") + "start-up with few markers not yet confirmed"
+    if nf < config.min_markers:
+        reason += ("; " if reason else "") + f"track held by {nf} markers followed frame to frame"
     return lab, conf_m, new_state, ambiguous, reason, confidence
 
 
