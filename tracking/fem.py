@@ -680,16 +680,20 @@ def fit_fem(
     )
 
 
-def fem_model_for(model, **basis_kwargs) -> FemModel:
+def fem_model_for(model, *, basis: FemBasis | None = None, **basis_kwargs) -> FemModel:
     """The FE registration model of a `mri.model.PatientModel` (its tetmesh, markers, lesions and surface).
+
+    `basis`: a prebuilt `fem_basis` of the model's tetmesh (several marker layouts on one mesh share it).
 
     Raises:
         ValueError when the patient model has no tetrahedral mesh (a MODEL.json made before it: segment again).
     """
     if getattr(model, "tetmesh", None) is None:
         raise ValueError("patient model has no tetrahedral mesh (segment the scan again to add one)")
+    if basis is not None and basis.mesh is not model.tetmesh:
+        raise ValueError("basis: built for another mesh than the patient model's tetmesh")
     return build_fem_model(
-        model.tetmesh,
+        model.tetmesh if basis is None else basis,
         model.markers_mm,
         lesions_mm=np.array([les.centroid_mm for les in model.lesions]).reshape(-1, 3),
         surface_mm=None if model.surface is None else model.surface.vertices_mm,

@@ -88,6 +88,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="one study per value of one setting (noise-px, width, baseline-mm, markers, deformation-scale, "
         "camera-distance-mm): DIR/sweep.md compares them",
     )
+    parser.add_argument(
+        "--layout",
+        choices=("fixed", "varied"),
+        default="fixed",
+        help="fixed: the phantom's lesion and markers in every trial (the paper's set-up); varied: a lesion "
+        "(half of them deep, near the chest wall) and a marker layout drawn per trial",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
 
 
@@ -121,6 +128,7 @@ def run(args: argparse.Namespace) -> int:
         tissue=args.tissue,
         phantom_truth=str(args.phantom_truth) if args.phantom_truth else None,
         model=str(args.model) if args.model else None,
+        layout=args.layout,
     )
     if args.model and not args.phantom_truth:
         raise ValueError(

@@ -20,6 +20,13 @@ A trial:
    and Table II (true lesion - true tip in the true needle frame: x, y normal to the needle, z along it). The
    navigation itself (aiming, insertion depth) uses the first of them.
 
+Layouts: "fixed" (the paper's set-up: one phantom, its one lesion and marker layout in every trial; only the room
+loads, the camera's jitter and the operator vary) or "varied": per trial a lesion drawn anywhere in the breast (half
+of them deep, 10-20 mm above the chest wall, far from the markers) and a new marker layout (the phantom's own
+placement rule, `mri.phantom`), on the same segmented breast, so the study tests the interior that the markers do
+not see. Each trial also records the lesion's non-rigid displacement: what is left of its motion after the best
+rigid fit of the true (noise-free) markers, i.e. what no rigid registration can follow.
+
 Knobs ("what if"): centroid noise (px, independent per camera), image size (the focal length scales with it),
 stereo baseline, marker count (a well-spread subset of the phantom's markers), deformation scale, camera
 distance, and any other field of the world's configuration.
@@ -45,6 +52,8 @@ FRAME_S = 1.0 / 30.0  # the stepped camera's frame interval
 # paper's phantom set-up) rather than on a random side.
 STUDY_WORLD = WorldConfig(camera_placement="separated", camera_tilt_deg=30.0)
 
+LAYOUTS = ("fixed", "varied")
+
 
 @dataclass(frozen=True)
 class StudyConfig:
@@ -69,6 +78,8 @@ class StudyConfig:
             deformation scale, camera distance and centroid jitter are set from the fields above.
         phantom_truth: a `breastnav phantom` truth.json to use instead of generating the phantom.
         model: a segmented MODEL.json of that phantom (default: the truth itself, a perfect segmentation).
+        layout: "fixed" (the phantom's lesion and markers in every trial) or "varied" (a lesion and a marker
+            layout drawn per trial, see the module docstring).
     """
 
     trials: int = 15
@@ -88,6 +99,7 @@ class StudyConfig:
     world: WorldConfig = STUDY_WORLD
     phantom_truth: str | None = None
     model: str | None = None
+    layout: str = "fixed"
 
     def __post_init__(self) -> None:
         def _int(name: str, lo: int) -> None:
@@ -131,6 +143,8 @@ class StudyConfig:
         object.__setattr__(self, "registrations", regs)
         if self.tissue not in TISSUE_MODELS:
             raise ValueError(f"tissue: expected one of {sorted(TISSUE_MODELS)}, got {self.tissue!r}")
+        if self.layout not in LAYOUTS:
+            raise ValueError(f"layout: expected one of {list(LAYOUTS)}, got {self.layout!r}")
 
     def world_config(self, k: int) -> WorldConfig:
         """The world of trial `k`."""
@@ -154,6 +168,7 @@ class StudySetup:
     tool: Any
     context: Any
     pipelines: dict[str, Any]  # registration name -> its PipelineConfig, the navigating one first
+    fem_basis: Any = None  # the FE registration's factorised mesh ("varied": shared by every trial's FE model)
 
 
 def setup(config: StudyConfig) -> StudySetup:
@@ -174,16 +189,101 @@ def setup(config: StudyConfig) -> StudySetup:
         width=config.width, height=config.height, baseline_mm=config.baseline_mm, seed=config.seed
     )
     tool = load_tool()
-    context = pipeline_context(calib, patient.model, tool, registrations=config.registrations)
     base = pipeline.PipelineConfig()
-    return StudySetup(
-        config=config,
-        patient=patient,
-        calib=calib,
-        tool=tool,
-        context=context,
-        pipelines={r: dataclasses.replace(base, registration=r) for r in config.registrations},
+    pipelines = {r: dataclasses.replace(base, registration=r) for r in config.registrations}
+    if config.layout == "varied":  # every trial has its own markers and lesion: one FE basis, per-trial models
+        from tracking.fem import fem_basis
+        from tracking.registration import FE_MODES
+
+        basis = None
+        if any(r in FE_MODES for r in config.registrations) and patient.model.tetmesh is not None:
+            basis = fem_basis(patient.model.tetmesh)
+        return StudySetup(config, patient, calib, tool, None, pipelines, basis)
+    context = pipeline_context(calib, patient.model, tool, registrations=config.registrations)
+    return StudySetup(config, patient, calib, tool, context, pipelines)
+
+
+def varied_patient(patient: Any, seed: int) -> tuple[Any, dict[str, Any]]:
+    """The same breast (its segmented surface and FE mesh) with a new lesion and a new marker layout, in the truth
+    and, as a perfect segmentation of them, in the model. Half the lesions are deep (10-20 mm above the chest
+    wall); the rest anywhere at least 12 mm inside the skin. The markers follow the phantom's own placement rule
+    (`mri.phantom`: spread over the skin, distinct pairwise distances) with the phantom's marker sizes.
+
+    Returns:
+        (patient, facts: lesion height above the chest wall, distance to the nearest marker, deep or not).
+    """
+    from mri.model import Lesion
+    from mri.phantom import _pick_markers
+    from mri.tetmesh import chest_frame
+
+    rng = np.random.default_rng(seed)
+    truth = patient.truth
+    body = patient.body
+    R = chest_frame(body.anterior)  # noqa: N806  local (x, anterior, z) -> MRI
+    axes = np.abs(R.T @ body.semi_axes_mm)
+    deep = bool(rng.uniform() < 0.5)
+    for _ in range(10_000):
+        h = rng.uniform(10.0, 20.0) if deep else rng.uniform(20.0, axes[1] - 12.0)
+        xz = rng.uniform(-1.0, 1.0, 2) * axes[[0, 2]]
+        local = np.array([xz[0], h, xz[1]])
+        # at least 12 mm inside the skin (the ellipsoid shrunk by 12 mm along each semi-axis)
+        if np.sum((local / (axes - 12.0)) ** 2) < 1.0:
+            break
+    else:  # pragma: no cover - the breast is far larger than the margins
+        raise ValueError("could not place a lesion inside this breast")
+    lesion = body.centre_mm + R @ local
+    radii = np.resize(np.asarray(truth.get("marker_radii_mm", 5.0), float), len(truth["markers_mm"]))
+    gap = float(truth.get("marker_gap_mm", 2.0))
+    markers, _gap = _pick_markers(rng, len(radii), tuple(body.semi_axes_mm), body.centre_mm, radii, gap)
+    old = truth["lesions"][0]
+    new_truth = {
+        **truth,
+        "markers_mm": markers.tolist(),
+        "marker_radii_mm": radii.tolist(),
+        "lesions": [{**old, "centroid_mm": lesion.tolist()}],
+    }
+    les0 = patient.model.lesions[0]
+    model = dataclasses.replace(
+        patient.model,
+        markers_mm=markers,
+        marker_radii_mm=radii,
+        lesions=(dataclasses.replace(les0, centroid_mm=lesion),),
     )
+    facts = {
+        "lesion_deep": deep,
+        "lesion_height_mm": float(h),
+        "lesion_marker_distance_mm": float(np.min(np.linalg.norm(markers - lesion, axis=1))),
+    }
+    return dataclasses.replace(patient, model=model, truth=new_truth), facts
+
+
+def trial_setup(env: StudySetup, k: int) -> tuple[StudySetup, dict[str, Any]]:
+    """The set-up of trial k: the study's own ("fixed"), or one with this trial's lesion and markers ("varied",
+    its FE model built on the shared basis: the per-patient precompute of a live session)."""
+    if env.config.layout != "varied":
+        return env, {}
+    from tracking.fem import fem_model_for
+    from tracking.pipeline import PipelineContext
+    from tracking.stereo import StereoRig
+
+    patient, facts = varied_patient(env.patient, env.config.world_config(k).seed + 101)
+    fem = None
+    if env.fem_basis is not None:
+        fem = fem_model_for(patient.model, basis=env.fem_basis)
+    context = PipelineContext(
+        rig=StereoRig.from_calibration(env.calib), model=patient.model, tool=env.tool, fem=fem
+    )
+    return dataclasses.replace(env, patient=patient, context=context), facts
+
+
+def nonrigid_displacement_mm(markers_mri: np.ndarray, markers_camera: np.ndarray, lesion_mri: np.ndarray,
+                             lesion_camera: np.ndarray) -> float:
+    """How far the lesion is from where the best rigid fit of the true markers puts it: the part of its motion
+    that no rigid registration follows (mm)."""
+    from tracking.geometry import kabsch
+
+    R, t, _rms = kabsch(np.asarray(markers_camera, float), np.asarray(markers_mri, float))  # noqa: N806
+    return float(np.linalg.norm(R @ np.asarray(lesion_mri, float) + t - lesion_camera))
 
 
 class TrialFailed(Exception):
@@ -206,6 +306,7 @@ def run_trial(env: StudySetup, k: int) -> dict[str, Any]:
     from tracking.tool import T_tool_needle0
 
     config = env.config
+    env, layout_facts = trial_setup(env, k)
     world_config = config.world_config(k)
     world = SimWorld(env.patient, env.tool, env.calib, config=world_config)
     rng = np.random.default_rng(world_config.seed + 7)
@@ -316,6 +417,10 @@ def run_trial(env: StudySetup, k: int) -> dict[str, Any]:
         "lesion_mri_undeformed_camera_mm": truth.lesion_undeformed_mm,
         "displacement_mm": lesion - truth.lesion_undeformed_mm,
         "displacement_norm_mm": truth.lesion_displacement_mm,
+        "nonrigid_displacement_mm": nonrigid_displacement_mm(
+            world.markers_mri, truth.markers_mm, world.lesions_mri[world.lesion_index], lesion
+        ),
+        **layout_facts,
         "lesion_depth_mm": world.lesion_depth_mm,
         "markers_visible": int(np.sum(truth.visible)),
         "registrations": list(config.registrations),
