@@ -131,3 +131,42 @@ def test_random_rooms_are_valid_and_varied():
     assert all(np.linalg.norm(r.rotation_deg) <= 20.0 for r in rooms)
     with pytest.raises(ValueError, match="fat_kpa: expected a positive number"):
         still_room(fat_kpa=0.0)
+
+
+def test_a_hand_indents_locally_and_a_plate_holds_the_whole_side():
+    pn = np.array([1.0, 0.0, 0.0])  # pressed in from the -x side
+    entry_p, entry_n = BODY.skin_point(BODY.anterior)
+    cases = {}
+    for indenter in ("plate", "hand"):
+        room = still_room(plate_normal=pn, plate_mm=10.0, indenter=indenter)
+        cases[indenter] = HyperelasticTissue.simulate(
+            BODY, room, entry_mm=entry_p, push_mm=-1.0 * entry_n, cell_mm=CELL, push_levels=1
+        )
+    mesh = cases["hand"].mesh
+    skin = np.unique(mesh.skin_faces()[0])
+    x0 = mesh.nodes_mm[skin]
+    # the palm: the skin under it goes in, the far side of the breast hardly moves, no skin inside the sphere
+    aim, out = BODY.skin_point(-pn + BODY.anterior)
+    u = cases["hand"].u_levels[0][skin]
+    under = np.argmin(np.linalg.norm(x0 - aim, axis=1))
+    assert -u[under] @ out > 5.0
+    far = np.linalg.norm(x0 - aim, axis=1) > 100.0
+    assert far.any() and np.max(np.linalg.norm(u[far], axis=1)) < 2.0
+    centre = aim + (40.0 - 10.0) * out
+    assert np.min(np.linalg.norm(x0 + u - centre, axis=1)) > 40.0 - 1.5  # penalty contact: within ~1 mm
+    # the plate: every free skin point ends at or beyond its plane (first contact + 10 mm)
+    free = ~mesh.fixed[skin]
+    plane = np.min(x0 @ pn) + 10.0
+    xp = x0 + cases["plate"].u_levels[0][skin]
+    assert np.min(xp[free] @ pn) > plane - 1.5
+    assert np.sum(x0[free] @ pn < plane) > 5  # and it did press some of them in
+
+
+def test_the_indenter_survives_the_cache(tmp_path):
+    room = still_room(plate_normal=[1.0, 0.0, 0.0], plate_mm=5.0, indenter="hand", hand_radius_mm=35.0)
+    p, n = BODY.skin_point(BODY.anterior)
+    t = HyperelasticTissue.simulate(BODY, room, entry_mm=p, push_mm=-1.0 * n, cell_mm=20.0, push_levels=1)
+    back = HyperelasticTissue.load(t.save(tmp_path / "hand.npz"))
+    assert back.room.indenter == "hand" and back.room.hand_radius_mm == 35.0
+    with pytest.raises(ValueError, match="indenter"):
+        still_room(indenter="fist")

@@ -12,7 +12,8 @@ finite kinematics for the markers (a marker rides on its skin point and turns wi
 Loads (one room set-up per seed, `random_room`):
 - gravity: the MRI is taken prone (gravity towards the nipple, the MRI shape is taken as the reference), the
   procedure is supine or tilted: the change of gravity (up to 2 g) acts as a body force on the tissue;
-- a compression plate pressed into the breast from one side (penalty contact, 0-15 mm);
+- a compression plate pressed into the breast from one side, or a hand (a 40 mm sphere: the palm) pressed into it
+  (penalty contact, 5-20 mm beyond first contact);
 - the chest wall is fixed; the whole patient is then moved rigidly (repositioning, up to 20 deg);
 - the needle's push: skin nodes within `contact_radius_mm` of the entry point are displaced by the push.
 Precomputed per room set-up (`HyperelasticTissue.simulate`, tens of seconds): the static room state, then the push
@@ -51,7 +52,8 @@ class RoomSetup:
         gravity_room: (3,) unit direction of gravity in the room, MRI frame (the MRI's is `body.anterior`).
         gravity_scale: multiplies the gravity change (0 = same as in the MRI).
         plate_normal: (3,) unit direction the compression plate pushes along (into the breast).
-        plate_mm: how far the plate is pressed in beyond first contact, mm (0 = no plate).
+        plate_mm: how far the plate (or hand) is pressed in beyond first contact, mm (0 = no compression).
+        indenter: "plate" (a plane) or "hand" (a sphere of `hand_radius_mm`, the palm) along `plate_normal`.
         rotation_deg: (3,) rigid rotation vector of the patient about the breast centre, degrees.
         translation_mm: (3,) rigid translation.
         fat_kpa: Young modulus of fat, kPa; gland_ratio, skin_ratio, lesion_ratio: other tissues relative to fat.
@@ -69,8 +71,12 @@ class RoomSetup:
     skin_ratio: float = 12.0
     lesion_ratio: float = 10.0
     material_seed: int = 0
+    indenter: str = "plate"
+    hand_radius_mm: float = 40.0
 
     def __post_init__(self) -> None:
+        if self.indenter not in ("plate", "hand"):
+            raise ValueError(f"indenter: expected 'plate' or 'hand', got {self.indenter!r}")
         for name in ("gravity_room", "plate_normal", "rotation_deg", "translation_mm"):
             v = np.asarray(getattr(self, name), dtype=np.float64)
             if v.shape != (3,) or not np.all(np.isfinite(v)):
@@ -87,8 +93,9 @@ class RoomSetup:
 
 
 def random_room(rng: np.random.Generator, body: BreastBody, *, scale: float = 1.0) -> RoomSetup:
-    """A plausible room set-up: supine to 60 deg tilted (gravity change 1-2 g), a plate pressed in on half the
-    set-ups, a rigid repositioning up to 20 deg, fat 0.5-1.5 kPa, glands 2-6x, skin layer 4-12x, lesions 5-15x stiffer.
+    """A plausible room set-up: supine to 60 deg tilted (gravity change 1-2 g), a plate or a hand pressed in 5-20 mm
+    on two thirds of the set-ups (a 20 % compression of this breast is ~15-20 mm), a rigid repositioning up to
+    20 deg, fat 0.5-1.5 kPa, glands 2-6x, skin layer 4-12x, lesions 5-15x stiffer.
 
     Args:
         rng: random generator. body: the breast. scale: multiplies gravity change, plate depth and rigid motion.
@@ -98,7 +105,8 @@ def random_room(rng: np.random.Generator, body: BreastBody, *, scale: float = 1.
     tilt = np.radians(rng.uniform(0.0, 60.0))
     g_room = unit(-np.cos(tilt) * a + np.sin(tilt) * side)  # supine: gravity towards the chest (-anterior)
     pn = unit(np.cross(a, rng.normal(size=3)))  # plates press from the side (medio-lateral-ish)
-    plate = float(rng.uniform(5.0, 15.0)) if rng.uniform() < 0.5 else 0.0
+    kind = int(rng.integers(3))  # 0: no compression, 1: a plate, 2: a hand
+    plate = float(rng.uniform(5.0, 20.0)) if kind else 0.0
     rot = rng.uniform(0.0, 20.0) * unit(rng.normal(size=3))
     trans = rng.uniform(0.0, 10.0) * unit(rng.normal(size=3))
     return RoomSetup(
@@ -113,6 +121,7 @@ def random_room(rng: np.random.Generator, body: BreastBody, *, scale: float = 1.
         skin_ratio=float(rng.uniform(4.0, 12.0)),
         lesion_ratio=float(rng.uniform(5.0, 15.0)),
         material_seed=int(rng.integers(2**31)),
+        indenter="hand" if kind == 2 else "plate",
     )
 
 
@@ -253,6 +262,7 @@ class _Loads:
     plate_point: np.ndarray  # (3,) plate plane point (moved in)
     plate_normal: np.ndarray  # (3,) pointing into the breast
     plate_on: bool
+    hand_radius_mm: float  # 0: a plate (a plane through plate_point); > 0: a sphere, its centre plate_point
     dirichlet: np.ndarray  # (3N,) bool prescribed dofs (chest wall + push disc)
     prescribed: np.ndarray  # (3N,) prescribed values
 
@@ -288,18 +298,26 @@ def _newton_step(
             r = lo.body_force - f_int
             if lo.plate_on:
                 xs = solid.mesh.nodes_mm[skin] + u.reshape(-1, 3)[skin]
-                gap = (xs - lo.plate_point) @ lo.plate_normal  # < 0: behind the plate
+                if lo.hand_radius_mm > 0:  # a sphere: the normal from its centre through each node
+                    rel = xs - lo.plate_point
+                    dist = np.maximum(np.linalg.norm(rel, axis=1), 1e-9)
+                    normal = rel / dist[:, None]
+                    gap = dist - lo.hand_radius_mm  # < 0: inside the hand
+                else:
+                    normal = np.broadcast_to(lo.plate_normal, xs.shape)
+                    gap = (xs - lo.plate_point) @ lo.plate_normal  # < 0: behind the plate
                 act = gap < 0
                 if act.any():
                     idx = skin[act]
-                    fc = -penalty * gap[act, None] * lo.plate_normal
+                    fc = -penalty * gap[act, None] * normal[act]
+                    ref = max(ref, float(np.linalg.norm(fc)))  # the contact's own force scale (no gravity)
                     for c in range(3):
                         r[3 * idx + c] += fc[:, c]
-                    nn = np.outer(lo.plate_normal, lo.plate_normal) * penalty
+                    nn = penalty * np.einsum("ki,kj->kij", normal[act], normal[act])
                     rows = np.repeat((3 * idx[:, None] + np.arange(3))[:, :, None], 3, axis=2)
                     cols = np.repeat((3 * idx[:, None] + np.arange(3))[:, None, :], 3, axis=1)
                     K = K + sparse.csr_matrix(  # noqa: N806
-                        (np.broadcast_to(nn, (len(idx), 3, 3)).ravel(), (rows.ravel(), cols.ravel())),
+                        (nn.ravel(), (rows.ravel(), cols.ravel())),
                         shape=K.shape,
                     )
             du = np.zeros_like(u)
@@ -493,6 +511,9 @@ class HyperelasticTissue:
         wall = np.repeat(mesh.fixed, 3)
         pn = room.plate_normal
         first = mesh.nodes_mm[skin][np.argmin(mesh.nodes_mm[skin] @ pn)]  # first skin point the plate touches
+        # the hand presses on the side the plate would, halfway up the breast, along the skin's normal there
+        hand = room.indenter == "hand"
+        hand_point, hand_out = body.skin_point(unit(-pn + body.anterior))
         penalty = 50.0 * float(np.median(mu)) * cell_mm
         push = np.asarray(push_mm, dtype=np.float64)
         pmax = float(np.linalg.norm(push))
@@ -514,11 +535,15 @@ class HyperelasticTissue:
                 pres = base.reshape(-1, 3).copy()
                 pres[disc] += push_vec
                 prescribed = np.where(disc_dof, pres.reshape(-1), 0.0)
+            point = first + plate_t * room.plate_mm * pn
+            if hand:  # the palm's centre, moving in along the skin normal at the hand's point
+                point = hand_point + (room.hand_radius_mm - plate_t * room.plate_mm) * hand_out
             return _Loads(
                 body_force=t_body * f_body,
-                plate_point=first + plate_t * room.plate_mm * pn,
-                plate_normal=pn,
+                plate_point=point,
+                plate_normal=pn if not hand else -hand_out,
                 plate_on=room.plate_mm > 0,
+                hand_radius_mm=room.hand_radius_mm if hand else 0.0,
                 dirichlet=dirichlet,
                 prescribed=prescribed,
             )
@@ -578,6 +603,7 @@ class HyperelasticTissue:
                     r.skin_ratio,
                     r.lesion_ratio,
                     r.material_seed,
+                    r.hand_radius_mm if r.indenter == "hand" else 0.0,
                 ]
             ),
             nodes=self.mesh.nodes_mm,
@@ -626,6 +652,7 @@ class HyperelasticTissue:
                 skin_ratio=float(rn[4]),
                 lesion_ratio=float(rn[5]),
                 material_seed=int(rn[6]),
+                **({"indenter": "hand", "hand_radius_mm": float(rn[7])} if len(rn) > 7 and rn[7] > 0 else {}),
             )
             mesh = TetMesh(
                 z["nodes"],
