@@ -168,7 +168,9 @@ class StudySetup:
     tool: Any
     context: Any
     pipelines: dict[str, Any]  # registration name -> its PipelineConfig, the navigating one first
-    fem_basis: Any = None  # the FE registration's factorised mesh ("varied": shared by every trial's FE model)
+    fem_basis: Any = (
+        None  # the FE registration's factorised mesh ("varied": shared by every trial's FE model)
+    )
 
 
 def setup(config: StudyConfig) -> StudySetup:
@@ -191,7 +193,9 @@ def setup(config: StudyConfig) -> StudySetup:
     tool = load_tool()
     base = pipeline.PipelineConfig()
     pipelines = {r: dataclasses.replace(base, registration=r) for r in config.registrations}
-    if config.layout == "varied":  # every trial has its own markers and lesion: one FE basis, per-trial models
+    if (
+        config.layout == "varied"
+    ):  # every trial has its own markers and lesion: one FE basis, per-trial models
         from tracking.fem import fem_basis
         from tracking.registration import FE_MODES
 
@@ -212,7 +216,6 @@ def varied_patient(patient: Any, seed: int) -> tuple[Any, dict[str, Any]]:
     Returns:
         (patient, facts: lesion height above the chest wall, distance to the nearest marker, deep or not).
     """
-    from mri.model import Lesion
     from mri.phantom import _pick_markers
     from mri.tetmesh import chest_frame
 
@@ -276,8 +279,9 @@ def trial_setup(env: StudySetup, k: int) -> tuple[StudySetup, dict[str, Any]]:
     return dataclasses.replace(env, patient=patient, context=context), facts
 
 
-def nonrigid_displacement_mm(markers_mri: np.ndarray, markers_camera: np.ndarray, lesion_mri: np.ndarray,
-                             lesion_camera: np.ndarray) -> float:
+def nonrigid_displacement_mm(
+    markers_mri: np.ndarray, markers_camera: np.ndarray, lesion_mri: np.ndarray, lesion_camera: np.ndarray
+) -> float:
     """How far the lesion is from where the best rigid fit of the true markers puts it: the part of its motion
     that no rigid registration follows (mm)."""
     from tracking.geometry import kabsch

@@ -34,11 +34,10 @@ from pathlib import Path
 import numpy as np
 from scipy import sparse
 from scipy.sparse.linalg import splu
-from scipy.spatial.transform import Rotation
 
 from mri.tetmesh import TetMesh, _orient, boundary_nodes, chest_frame
 from tracking.geometry import perpendicular_basis, unit
-from tracking.sim.tissue import BreastBody
+from tracking.sim.tissue import BreastBody, reposition, tissue_points
 
 RHO_KG_MM3 = 1.0e-6  # soft tissue ~ 1000 kg/m^3
 G_MM_S2 = 9810.0
@@ -405,16 +404,9 @@ class HyperelasticTissue:
         contact_mm: np.ndarray | None = None,
         push_mm: np.ndarray | None = None,
     ) -> np.ndarray:
-        p = np.asarray(points_mri, dtype=np.float64)
-        single = p.ndim == 1
-        p2 = p.reshape(1, 3) if single else p
-        if p2.ndim != 2 or p2.shape[1] != 3:
-            raise ValueError(f"points_mri: expected shape (K, 3) or (3,), got {p.shape}")
+        p2, single = tissue_points(points_mri)
         u = self.nodal_displacement(contact_mm=contact_mm, push_mm=push_mm)
-        out = self._move(p2, u)
-        if np.any(self.room.rotation_deg) or np.any(self.room.translation_mm):
-            Rr = Rotation.from_rotvec(np.radians(self.room.rotation_deg)).as_matrix()  # noqa: N806
-            out = (out - self.body.centre_mm) @ Rr.T + self.body.centre_mm + self.room.translation_mm
+        out = reposition(self._move(p2, u), self.body, self.room.rotation_deg, self.room.translation_mm)
         return out[0] if single else out
 
     def nodal_displacement(

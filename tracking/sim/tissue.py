@@ -173,11 +173,7 @@ def deform(points_mri: np.ndarray, loads: TissueLoads, *, body: BreastBody | Non
     Returns:
         (K, 3) (or (3,)) deformed positions, mm, MRI frame (the world applies T_camera_mri afterwards).
     """
-    p = np.asarray(points_mri, dtype=np.float64)
-    single = p.ndim == 1
-    p2 = p.reshape(1, 3) if single else p
-    if p2.ndim != 2 or p2.shape[1] != 3:
-        raise ValueError(f"points_mri: expected shape (K, 3) or (3,), got {p.shape}")
+    p2, single = tissue_points(points_mri)
     b = body if body is not None else loads.body
     h = (p2 - b.centre_mm) @ b.anterior  # height above the chest wall
     depth = b.depth_mm
@@ -190,11 +186,29 @@ def deform(points_mri: np.ndarray, loads: TissueLoads, *, body: BreastBody | Non
         u += _half_space(p2 - loads.contact_mm, normal_in, loads.push_mm, b)
     if loads.sag_mm:
         u += loads.sag_mm * np.clip(h / depth, 0.0, 1.2)[:, None] ** 2 * loads.gravity
-    out = p2 + anchor[:, None] * u
-    if np.any(loads.rotation_deg) or np.any(loads.translation_mm):
-        R = Rotation.from_rotvec(np.radians(loads.rotation_deg)).as_matrix()
-        out = (out - b.centre_mm) @ R.T + b.centre_mm + loads.translation_mm
+    out = reposition(p2 + anchor[:, None] * u, b, loads.rotation_deg, loads.translation_mm)
     return out[0] if single else out
+
+
+def tissue_points(points_mri: np.ndarray) -> tuple[np.ndarray, bool]:
+    """(K, 3) float points from (K, 3) or (3,), and whether a single point was given (ValueError otherwise)."""
+    p = np.asarray(points_mri, dtype=np.float64)
+    single = p.ndim == 1
+    p2 = p.reshape(1, 3) if single else p
+    if p2.ndim != 2 or p2.shape[1] != 3:
+        raise ValueError(f"points_mri: expected shape (K, 3) or (3,), got {p.shape}")
+    return p2, single
+
+
+def reposition(
+    points_mm: np.ndarray, body: BreastBody, rotation_deg: np.ndarray, translation_mm: np.ndarray
+) -> np.ndarray:
+    """The patient's rigid repositioning: a rotation (vector, degrees) about the breast centre, then a
+    translation (MRI frame, mm)."""
+    if not (np.any(rotation_deg) or np.any(translation_mm)):
+        return points_mm
+    R = Rotation.from_rotvec(np.radians(rotation_deg)).as_matrix()  # noqa: N806
+    return (points_mm - body.centre_mm) @ R.T + body.centre_mm + translation_mm
 
 
 def random_loads(
