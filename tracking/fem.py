@@ -30,9 +30,10 @@ Why the nugget: replaying the study's final frames with the true marker position
 to the TPS (small regime 1.33 vs 0.96 mm): not marker noise but misfit it interpolated (a marker's own motion on
 the skin, a mesh and a boundary that are not the breast's).
 Everything that depends on the mesh is precomputed once (`fem_basis`: assembly and factorisation, seconds;
-`build_fem_model`: two block solves with 3n right-hand sides per family). Per frame: the weight search on
-(3n, 3n) matrices, one (3n + 6) dense solve, a (3N, 3n) product for the surface; under a millisecond for the
-lesion. For fixed family weights the estimate is linear in the marker displacements.
+`build_fem_model`: two block solves with 3n right-hand sides per family), and per set of visible markers, on
+its first frame, the projections and eigendecompositions of every candidate of the weight search (cached on the
+model, `FemModel.visible_cache`). Per frame: the search's likelihoods (one (C, k, k) product with the
+residuals), one (3n + 6) dense solve, a (3N, 3n) product for the surface. For fixed family weights the estimate is linear in the marker displacements.
 
 The markers sit on the skin (their centres a few mm outside it): each moves with its nearest skin point.
 Choices measured on both tissue models (`tracking.registration_eval`), not on one: attaching the markers to their
@@ -272,6 +273,7 @@ class FemModel:
         basis: the FemBasis (for points not precomputed). family_scale: (F,) each family's normalisation.
         weight_grid: (W, F) the family weights tried per frame (the data choose by restricted likelihood).
         attach: how the markers (and other points outside the mesh) follow the skin ("skin" / "extrapolate").
+        visible_cache: `fit_fem`'s per-visible-set precomputation (a memo: filled on first use of a set).
         build_s: seconds this model took to build (with its basis when built together).
     """
 
@@ -297,6 +299,7 @@ class FemModel:
     surface_interp: sparse.csr_matrix | None = field(default=None, repr=False)
     build_s: float = 0.0
     nugget_grid: tuple[float, ...] = NUGGET_GRID
+    visible_cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     @property
     def n_markers(self) -> int:
@@ -558,20 +561,101 @@ class FemFit:
         return kx, poly, np.einsum("f,fij->ij", w, own[:, 0])
 
 
-def _restricted_loglik(Cw: np.ndarray, z: np.ndarray, nuggets: np.ndarray) -> np.ndarray:  # noqa: N803
-    """Restricted (REML) log-likelihood of residuals whose projection z = Wp^T d (Wp an orthonormal basis of the
-    complement of the polynomial part) has covariance s^2 (Cw + nu I), s^2 profiled out.
+@dataclass(frozen=True)
+class _VisibleSet:
+    """What `fit_fem` precomputes for one set of visible markers and one search (grid of family weights, nuggets
+    and thin-plate weights): everything but the markers' displacements, so a frame costs a few small products.
 
-    Cw (G, k, k) symmetric, nuggets (U,): returns (G, U), -inf where Cw + nu I is not positive definite. One
-    eigendecomposition per matrix serves every nugget."""
-    lam, vec = np.linalg.eigh(np.asarray(Cw, dtype=np.float64))  # (G, k), (G, k, k)
+    cols: the used markers' dofs. covs (F, m, m), P (m, p): their prior covariances and polynomial part.
+    Wp (m, k) or None: orthonormal basis of the complement of P (None: too few markers for the search).
+    kt (m, m): the thin-plate kernel between them (scaled by tps_scale). candidates: (C, 3) rows (weight index,
+    tau index) of the (weights x taus) search, with eig (C, k), vec (C, k, k) the eigendecompositions of the
+    projected covariances. grid (W, F), taus (T,), nuggets (U,): the search."""
+
+    cols: np.ndarray
+    covs: np.ndarray
+    P: np.ndarray  # noqa: N815
+    Wp: np.ndarray | None  # noqa: N815
+    kt: np.ndarray
+    tps_scale: float
+    grid: np.ndarray
+    taus: np.ndarray
+    nuggets: np.ndarray
+    eig: np.ndarray
+    vec: np.ndarray
+
+
+_VISIBLE_CACHE_SIZE = 64  # visible sets kept per FE model (a session sees a handful)
+
+
+def _visible_set(
+    model: FemModel,
+    used: np.ndarray,
+    weights: np.ndarray | None,
+    nugget: float | None,
+    tps_weight: float | None,
+) -> _VisibleSet:
+    """The cached `_VisibleSet` of these visible markers and this search (built on first use)."""
+    key = (
+        used.tobytes(),
+        None if weights is None else weights.tobytes(),
+        nugget,
+        tps_weight,
+    )
+    cache = model.visible_cache
+    hit = cache.get(key)
+    if hit is not None:
+        return hit
+    cols = np.nonzero(np.repeat(used, 3))[0]
+    covs = model.marker_cov[:, cols][:, :, cols]
+    P = model.marker_poly[cols]  # noqa: N806
+    m = len(cols)
+    src = model.markers_mm[used]
+    kt = np.kron(-cdist(src, src), np.eye(3))  # the thin-plate kernel between the used markers
+    grid = model.weight_grid if weights is None else weights[None]
+    nuggets = np.asarray(model.nugget_grid if nugget is None else (nugget,), dtype=np.float64)
+    taus = np.asarray(TPS_WEIGHT_GRID if tps_weight is None else (tps_weight,), dtype=np.float64)
+    Wp = None  # noqa: N806
+    tps_scale = 1.0
+    eig = vec = np.zeros((0, 0))
+    if m > P.shape[1] + 1:
+        q, _r = np.linalg.qr(np.hstack([P, np.eye(m)]))
+        Wp = q[:, P.shape[1] : m]  # noqa: N806
+        cw = Wp.T @ covs @ Wp  # (F, k, k): per family, projected once
+        kw = (
+            Wp.T @ kt @ Wp
+        )  # positive definite: -r is conditionally positive definite, P holds the translations
+        # the thin-plate kernel normalised like the FE families: the same mean variance of the projected residuals
+        tps_scale = max(
+            float(np.trace(kw)) / max(float(np.mean(np.trace(cw, axis1=1, axis2=2))), 1e-12), 1e-12
+        )
+        kw = kw / tps_scale
+        fam = np.einsum("gf,fij->gij", grid, cw)  # (W, k, k)
+        stack = (fam[None] + taus[:, None, None, None] * kw[None]).reshape(-1, *fam.shape[1:])  # (T W, k, k)
+        eig, vec = np.linalg.eigh(stack)
+    vs = _VisibleSet(cols, covs, P, Wp, kt / tps_scale, tps_scale, grid, taus, nuggets, eig, vec)
+    if len(cache) >= _VISIBLE_CACHE_SIZE:
+        cache.pop(next(iter(cache)))
+    cache[key] = vs
+    return vs
+
+
+def _restricted_loglik_eig(
+    eig: np.ndarray, vec: np.ndarray, z: np.ndarray, nuggets: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Restricted (REML) log-likelihood of residuals whose projection z = Wp^T d (Wp an orthonormal basis of the
+    complement of the polynomial part) has covariance s^2 (Cw + nu I), s^2 profiled out, from the
+    eigendecompositions (eig (G, k), vec (G, k, k)) of the candidate Cw.
+
+    Returns ((G, U) log-likelihoods, -inf where Cw + nu I is not positive definite; (G, k) the squared
+    projections of z on the eigenvectors)."""
     proj2 = np.einsum("gki,k->gi", vec, z) ** 2  # (G, k)
-    ev = lam[:, None, :] + np.asarray(nuggets, dtype=np.float64)[None, :, None]  # (G, U, k)
+    ev = eig[:, None, :] + np.asarray(nuggets, dtype=np.float64)[None, :, None]  # (G, U, k)
     ok = np.all(ev > 1e-12 * np.maximum(np.max(np.abs(ev), axis=2, keepdims=True), 1e-300), axis=2)
     ev = np.where(ok[..., None], ev, 1.0)
     q = np.sum(proj2[:, None, :] / ev, axis=2)
     ll = -0.5 * len(z) * np.log(np.maximum(q, 1e-300)) - 0.5 * np.sum(np.log(ev), axis=2)
-    return np.where(ok & (q > 0), ll, -np.inf)
+    return np.where(ok & (q > 0), ll, -np.inf), proj2
 
 
 def fit_fem(
@@ -586,6 +670,11 @@ def fit_fem(
     tps_weight: float | None = 0.0,
 ) -> FemFit:
     """Fit the FE field to the used markers' residual displacements.
+
+    Everything that does not depend on the displacements (the used markers' covariances, the projection on the
+    complement of the polynomial part, the eigendecompositions of every candidate of the weight search) is
+    cached per visible set on the model (`FemModel.visible_cache`): a frame with a visible set seen before costs
+    a few small products, the likelihoods of the search and one bordered solve.
 
     Args:
         model: FemModel for this patient.
@@ -609,65 +698,51 @@ def fit_fem(
         raise ValueError(
             f"used: expected {model.n_markers} flags like the FE model's markers, got shape {u.shape}"
         )
-    cols = np.nonzero(np.repeat(u, 3))[0]
     d = np.asarray(residuals_mm, dtype=np.float64).reshape(-1)
-    covs = model.marker_cov[:, cols][:, :, cols]
-    P = model.marker_poly[cols]  # noqa: N806
     if not np.isfinite(noise_mm) or noise_mm < 0:
         raise ValueError(f"noise_mm: expected a number >= 0, got {noise_mm!r}")
     for name, v in (("nugget", nugget), ("tps_weight", tps_weight)):
         if v is not None and not (np.isfinite(v) and v >= 0):
             raise ValueError(f"{name}: expected a number >= 0 or None, got {v!r}")
-    m = len(d)
-    Wp = None  # noqa: N806
-    if m > P.shape[1] + 1:
-        q, _r = np.linalg.qr(np.hstack([P, np.eye(m)]))
-        Wp = q[:, P.shape[1] : m]  # noqa: N806
-    src = model.markers_mm[u]
-    kt = np.kron(-cdist(src, src), np.eye(3))  # the thin-plate kernel between the used markers
-    tps_scale = 1.0
-    if Wp is not None:
-        z = Wp.T @ d  # the residuals on the complement of the polynomial part
-        cw = Wp.T @ covs @ Wp  # (F, k, k): per family, projected once
-        kw = (
-            Wp.T @ kt @ Wp
-        )  # positive definite: -r is conditionally positive definite, P holds the translations
-        # the thin-plate kernel normalised like the FE families: the same mean variance of the projected residuals
-        tps_scale = max(
-            float(np.trace(kw)) / max(float(np.mean(np.trace(cw, axis1=1, axis2=2))), 1e-12), 1e-12
-        )
-        kw = kw / tps_scale
-    kt = kt / tps_scale
-    lam = float(smoothing)
-    if weights is None:
-        grid = model.weight_grid
-    else:
-        w = np.asarray(weights, dtype=np.float64)
-        if w.shape != (len(model.families),) or np.any(w < 0) or not w.sum() > 0:
+    w_given = None
+    if weights is not None:
+        w_given = np.asarray(weights, dtype=np.float64)
+        if w_given.shape != (len(model.families),) or np.any(w_given < 0) or not w_given.sum() > 0:
             raise ValueError(f"weights: expected {len(model.families)} non-negative weights, got {weights!r}")
-        grid = w[None]
-    nuggets = np.asarray(model.nugget_grid if nugget is None else (nugget,), dtype=np.float64)
-    taus = np.asarray(TPS_WEIGHT_GRID if tps_weight is None else (tps_weight,), dtype=np.float64)
+    vs = _visible_set(
+        model,
+        u,
+        w_given,
+        None if nugget is None else float(nugget),
+        None if tps_weight is None else float(tps_weight),
+    )
+    if len(d) != len(vs.cols):
+        raise ValueError(
+            f"residuals_mm: expected {len(vs.cols) // 3} rows (the used markers), got {len(d) // 3}"
+        )
+    lam = float(smoothing)
+    grid, nuggets, taus = vs.grid, vs.nuggets, vs.taus
     w, nug, tau = grid[0], float(nuggets[0]), float(taus[0])
-    if Wp is not None and len(grid) * len(nuggets) * len(taus) > 1:
-        fam = np.einsum("gf,fij->gij", grid, cw)  # (G, k, k)
-        stack = (fam[None] + taus[:, None, None, None] * kw[None]).reshape(-1, *fam.shape[1:])  # (T G, k, k)
-        ll = _restricted_loglik(stack, z, lam + nuggets + 1e-9)  # (T G, U)
-        i, j = np.unravel_index(int(np.argmax(ll)), ll.shape)
-        tau, w, nug = float(taus[i // len(grid)]), grid[i % len(grid)], float(nuggets[j])
-    elif Wp is None:  # too few markers to tell the misfit from the field: the FE prior alone, no nugget
+    g_best = 0
+    proj2 = None
+    if vs.Wp is not None:
+        z = vs.Wp.T @ d  # the residuals on the complement of the polynomial part
+        ll, proj2 = _restricted_loglik_eig(vs.eig, vs.vec, z, lam + nuggets + 1e-9)  # (T W, U)
+        if ll.size > 1:
+            g_best, j = np.unravel_index(int(np.argmax(ll)), ll.shape)
+            tau, w, nug = float(taus[g_best // len(grid)]), grid[g_best % len(grid)], float(nuggets[j])
+    else:  # too few markers to tell the misfit from the field: the FE prior alone, no nugget
         nug, tau = (
             (0.0 if nugget is None else float(nugget)),
             (0.0 if tps_weight is None else float(tps_weight)),
         )
     lam += nug
-    C = np.einsum("f,fij->ij", w, covs) + tau * kt  # noqa: N806
-    if noise_mm > 0 and Wp is not None:
+    C = np.einsum("f,fij->ij", w, vs.covs) + tau * vs.kt  # noqa: N806
+    if noise_mm > 0 and proj2 is not None:
         # the prior amplitude the residuals show (profiled REML estimate), then noise relative to it
-        cw = Wp.T @ (C + (lam + 1e-9) * np.eye(m)) @ Wp
-        s2 = float(z @ np.linalg.solve(cw, z)) / len(z)
+        s2 = float(np.sum(proj2[g_best] / (vs.eig[g_best] + lam + 1e-9))) / len(proj2[g_best])
         lam += noise_mm**2 / max(s2, 1e-12)
-    sol = solve_kernel(C, P, d, smoothing=lam)
+    sol = solve_kernel(C, vs.P, d, smoothing=lam)
     return FemFit(
         model=model,
         used=u,
@@ -676,7 +751,7 @@ def fit_fem(
         smoothing=lam,
         nugget=nug,
         tps_weight=tau,
-        tps_scale=tps_scale,
+        tps_scale=vs.tps_scale,
     )
 
 

@@ -303,3 +303,25 @@ def test_process_frame_runs_fem_and_ebs_from_rendered_images():
         frame.left, frame.right, context=plain, config=PipelineConfig(registration="fem"), state=None
     )
     assert result.registration.mode == "tps" and "no FE model" in result.registration.message
+
+
+def test_the_per_visible_set_cache_gives_the_uncached_fit(basis):
+    rng = np.random.default_rng(3)
+    markers = markers_on(DEFAULT_BODY, rng)
+    lesion = DEFAULT_BODY.centre_mm + [5.0, 25.0, -4.0]
+    fem = build_fem_model(basis, markers, lesions_mm=lesion[None])
+    fits = []
+    for k in range(4):  # two visible sets, each seen twice, with other displacements each time
+        cam = markers + rng.normal(0, 1.5, markers.shape)
+        if k % 2:
+            cam[[2, 7]] = np.nan
+        cached = fit_breast(markers, cam, mode="hybrid", fem=fem, noise_mm=0.3)
+        fresh = fit_breast(
+            markers, cam, mode="hybrid", fem=dataclasses.replace(fem), noise_mm=0.3
+        )  # replace: an empty cache
+        assert np.allclose(cached.apply(lesion), fresh.apply(lesion), atol=1e-9)
+        assert cached.fem.tps_weight == fresh.fem.tps_weight and cached.fem.nugget == fresh.fem.nugget
+        fits.append(cached)
+    assert len(fem.visible_cache) == 2  # one entry per visible set (hybrid search)
+    fit_breast(markers, cam, mode="fem", fem=fem, noise_mm=0.3)
+    assert len(fem.visible_cache) == 3  # the FE-only search is another entry
