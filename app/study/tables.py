@@ -55,6 +55,8 @@ def statistics(trials: list[dict[str, Any]]) -> dict[str, Any]:
     d_needle = np.array([tr["d_needle_mm"] for tr in ok], float).reshape(-1, 3)
     d_camera = np.array([tr["d_camera_mm"] for tr in ok], float).reshape(-1, 3)
     disp_n = np.linalg.norm(disp, axis=1)
+    # the part of the lesion's motion no rigid registration follows (trials made before it was recorded: NaN)
+    nonrigid = np.array([tr.get("nonrigid_displacement_mm", math.nan) for tr in ok], float)
     out: dict[str, Any] = {
         "n_trials": len(trials),
         "n_ok": len(ok),
@@ -64,6 +66,23 @@ def statistics(trials: list[dict[str, Any]]) -> dict[str, Any]:
         ],
         "table1": {**{m: _abs_mean_max(e) for m, e in errors.items()}, "displacement": _abs_mean_max(disp)},
         "table2": {"needle": _abs_mean_max(d_needle), "camera": _abs_mean_max(d_camera)},
+        "nonrigid_displacement": (
+            {
+                "mean": float(nonrigid.mean()),
+                "max": float(nonrigid.max()),
+                "min": float(nonrigid.min()),
+            }
+            if len(ok) and np.all(np.isfinite(nonrigid))
+            else None
+        ),
+        "ratios_to_tps": {
+            m: {
+                "mean": float(norms[m].mean() / norms["tps"].mean()),
+                "max": float(norms[m].max() / norms["tps"].max()),
+            }
+            for m in modes
+            if m != "tps" and "tps" in modes and len(ok) and norms["tps"].mean() > 0
+        },
     }
     wilcoxon: dict[str, Any] = {}
     for i, a in enumerate(modes):
@@ -90,6 +109,14 @@ def statistics(trials: list[dict[str, Any]]) -> dict[str, Any]:
             sp.update(rho=float(res.statistic), p=float(res.pvalue))
         spearman[m] = sp
     out["spearman_error_vs_displacement"] = spearman
+    spearman_nr: dict[str, Any] = {}
+    for m in modes:
+        sp = {"n": len(ok), "rho": None, "p": None}
+        if len(ok) >= 3 and np.all(np.isfinite(nonrigid)) and np.ptp(norms[m]) > 0 and np.ptp(nonrigid) > 0:
+            res = stats.spearmanr(norms[m], nonrigid)
+            sp.update(rho=float(res.statistic), p=float(res.pvalue))
+        spearman_nr[m] = sp
+    out["spearman_error_vs_nonrigid"] = spearman_nr
     return out
 
 
@@ -144,7 +171,25 @@ def report_markdown(results: dict[str, Any]) -> str:
     lines.append(
         f"| Target displacement | | {_mm(d['x'])} | {_mm(d['y'])} | {_mm(d['z'])} | {_mm(d['norm'])} |"
     )
+    nr = s.get("nonrigid_displacement")
+    if nr is not None:
+        lines.append(f"| Non-rigid displacement | | | | | {nr['mean']:.2f} ({nr['max']:.2f}) |")
     lines += [""]
+    if nr is not None:
+        lines += [
+            f"Non-rigid displacement: the lesion's distance from where the best rigid fit of the true markers puts "
+            f"it (what no rigid registration follows), {nr['min']:.2f}-{nr['max']:.2f} mm. Lesion and marker "
+            f"layout: {c.get('layout', 'fixed')}.",
+            "",
+        ]
+    ratios = s.get("ratios_to_tps") or {}
+    if ratios:
+        lines.append(
+            "Error relative to TPS (mean, max): "
+            + "; ".join(f"{LABELS.get(m, m)} {r['mean']:.2f}x, {r['max']:.2f}x" for m, r in ratios.items())
+            + "."
+        )
+        lines.append("")
     for w in s["wilcoxon"].values():
         a, b = LABELS.get(w["a"], w["a"]), LABELS.get(w["b"], w["b"])
         if w.get("p") is not None:
@@ -164,6 +209,12 @@ def report_markdown(results: dict[str, Any]) -> str:
         else:
             lines.append(
                 f"Spearman rank correlation, {LABELS.get(m, m)}: not computed (too few trials or no spread)."
+            )
+    for m, sp in (s.get("spearman_error_vs_nonrigid") or {}).items():
+        if sp.get("rho") is not None:
+            lines.append(
+                f"Spearman rank correlation, {LABELS.get(m, m)} error vs non-rigid displacement: r_s = "
+                f"{sp['rho']:.3f} (p = {sp['p']:.3g}, n = {sp['n']})."
             )
     n2, c2 = t2["needle"], t2["camera"]
     lines += [
