@@ -269,7 +269,8 @@ class FemModel:
         lesions_mm: (L, 3) lesions precomputed for the expected error; lesion_cov (F, 3L, 3n), lesion_poly
             (3L, p), lesion_var (F, L, 3, 3) their covariance with the markers and their own.
         lesion_location, surface_location: where the lesions and the surface vertices sit in the mesh (or None);
-            surface_interp (3V, 3N) the surface's sparse interpolation from the nodes.
+            surface_interp (3V, 3N) the surface's sparse interpolation from the nodes; surface_distances_mm
+            (V, n) its distances to the markers (the hybrid's thin-plate part).
         basis: the FemBasis (for points not precomputed). family_scale: (F,) each family's normalisation.
         weight_grid: (W, F) the family weights tried per frame (the data choose by restricted likelihood).
         attach: how the markers (and other points outside the mesh) follow the skin ("skin" / "extrapolate").
@@ -297,6 +298,7 @@ class FemModel:
     weight_grid: np.ndarray = field(repr=False, default_factory=lambda: np.ones((1, 1)))
     attach: str = "skin"
     surface_interp: sparse.csr_matrix | None = field(default=None, repr=False)
+    surface_distances_mm: np.ndarray | None = field(default=None, repr=False)
     build_s: float = 0.0
     nugget_grid: tuple[float, ...] = NUGGET_GRID
     visible_cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
@@ -446,6 +448,9 @@ def build_fem_model(
         sloc = model.locate(surface_mm)
         object.__setattr__(model, "surface_location", sloc)
         object.__setattr__(model, "surface_interp", interpolation_matrix(mesh, sloc))
+        # the surface's distances to the markers: the hybrid's thin-plate part per frame is one product
+        surface = np.asarray(surface_mm, dtype=np.float64).reshape(-1, 3)
+        object.__setattr__(model, "surface_distances_mm", cdist(surface, markers))
     if len(lesions):
         cov, poly, own, lloc = model.point_terms(lesions)
         object.__setattr__(model, "lesion_cov", cov)
@@ -498,13 +503,15 @@ class FemFit:
             u += w * (c @ self._alpha_full)
         return u
 
-    def _tps(self, points_mm: np.ndarray) -> np.ndarray:
-        """(K, 3) the thin-plate part of the displacement at points (zero unless "hybrid")."""
+    def _tps(self, points_mm: np.ndarray, distances_mm: np.ndarray | None = None) -> np.ndarray:
+        """(K, 3) the thin-plate part of the displacement at points (zero unless "hybrid"); `distances_mm`
+        (K, n): the points' precomputed distances to every model marker."""
         p = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3)
         if self.tps_weight == 0.0:
             return np.zeros_like(p)
         a = self.solution.alpha.reshape(-1, 3)
-        return -(self.tps_weight / self.tps_scale) * (cdist(p, self.model.markers_mm[self.used]) @ a)
+        r = cdist(p, self.model.markers_mm[self.used]) if distances_mm is None else distances_mm[:, self.used]
+        return -(self.tps_weight / self.tps_scale) * (r @ a)
 
     @functools.cached_property
     def _nodal(self) -> np.ndarray:
@@ -532,6 +539,8 @@ class FemFit:
                 return self.lesion_displacements()[[int(h[0]) for h in hit]]
         if location is not None and location is m.surface_location and m.surface_interp is not None:
             fe = (m.surface_interp @ self._fe_nodal).reshape(-1, 3)
+            if m.surface_distances_mm is not None and len(p) == len(m.surface_distances_mm):
+                return fe + self._tps(p, m.surface_distances_mm)
         else:
             loc = m.locate(p) if location is None else location
             fe = m.interpolate(self._fe_nodal, loc)
