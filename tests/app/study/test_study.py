@@ -297,3 +297,52 @@ def test_report_header_names_the_tissue_the_trials_used():
     }
     text = report_markdown(results)
     assert "tissue model hyperelastic" in text and "tissue model analytic" not in text
+
+
+def test_varied_layout_draws_a_new_lesion_and_markers_per_trial_on_the_same_breast():
+    from app.sim.patient import patient_from_files
+    from app.study.trial import varied_patient
+
+    base = patient_from_files(TRUTH)
+    body = base.body
+    seen, deep = [], 0
+    for seed in range(12):
+        p, facts = varied_patient(base, seed)
+        les = p.model.lesions[0].centroid_mm
+        assert np.allclose(p.truth["lesions"][0]["centroid_mm"], les)  # truth and model agree
+        assert np.allclose(p.truth["markers_mm"], p.model.markers_mm)
+        h = (les - body.centre_mm) @ body.anterior
+        assert h == pytest.approx(facts["lesion_height_mm"])
+        q = (les - body.centre_mm) / body.semi_axes_mm
+        assert h >= 10.0 and np.sum(q**2) < 1.0  # inside the breast, above the chest wall
+        if facts["lesion_deep"]:
+            deep += 1
+            assert h <= 20.0
+        m = p.model.markers_mm
+        d = np.linalg.norm(m[:, None] - m[None], axis=2)[np.triu_indices(len(m), 1)]
+        assert d.min() >= 15.0  # the phantom's own marker spacing
+        assert p.model.surface is base.model.surface  # the same breast
+        seen.append(np.concatenate([les, m.ravel()]))
+    assert 2 <= deep <= 10
+    assert len({tuple(np.round(s, 3)) for s in seen}) == len(seen)  # every trial its own layout
+
+
+def test_nonrigid_displacement_is_what_a_rigid_fit_of_the_true_markers_leaves():
+    from scipy.spatial.transform import Rotation
+
+    from app.study.trial import nonrigid_displacement_mm
+
+    rng = np.random.default_rng(0)
+    markers = rng.uniform(-60, 60, (8, 3))
+    lesion = np.array([5.0, 10.0, -3.0])
+    R = Rotation.from_rotvec([0.2, -0.3, 0.1]).as_matrix()  # noqa: N806
+    t = np.array([10.0, -40.0, 400.0])
+    assert nonrigid_displacement_mm(markers, markers @ R.T + t, lesion, R @ lesion + t) < 1e-9
+    moved = R @ (lesion + [0.0, 4.0, 0.0]) + t  # the lesion moved 4 mm inside a rigidly moved breast
+    assert nonrigid_displacement_mm(markers, markers @ R.T + t, lesion, moved) == pytest.approx(4.0)
+
+
+def test_layout_is_checked():
+    with pytest.raises(ValueError, match="layout"):
+        StudyConfig(layout="random")
+    assert StudyConfig(layout="varied").layout == "varied"
