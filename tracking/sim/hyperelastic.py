@@ -20,7 +20,8 @@ Precomputed per room set-up (`HyperelasticTissue.simulate`, tens of seconds): th
 along the planned needle direction at a few magnitudes (the load steps), plus two sideways pushes; `deform`
 interpolates between them, so the demo stays real-time (only the push changes during a procedure).
 
-What it leaves out: viscoelasticity and preconditioning, the pectoral muscle's own deformation and sliding
+What it leaves out: viscoelasticity and preconditioning, friction and the hand's own softness (plate and palm are
+rigid and frictionless), the pectoral muscle's own deformation and sliding
 (the chest wall is fixed), the stress in the prone MRI shape (taken as stress-free), friction and tissue cutting
 by the needle (the push is a displacement of a skin disc), anisotropy (Cooper's ligaments), breathing.
 """
