@@ -10,6 +10,7 @@ Pure: functions on numpy arrays, no state.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 
@@ -98,6 +99,24 @@ def pairwise_distances(points: np.ndarray) -> np.ndarray:
     p = np.asarray(points, dtype=np.float64)
     d = p[:, None, :] - p[None, :, :]
     return np.sqrt(np.einsum("ijk,ijk->ij", d, d))
+
+
+def spaced_points(
+    draw: Callable[[], np.ndarray | None], n: int, min_gap_mm: float, *, tries: int
+) -> np.ndarray | None:
+    """`n` points from `draw()` (None = a rejected candidate), each kept only if it is >= `min_gap_mm` from
+    every point kept before; (n, 3), or None when `tries` candidates were not enough. Random sampling with
+    rejection: the result depends only on the order of the draws."""
+    kept: list[np.ndarray] = []
+    for _ in range(tries):
+        p = draw()
+        if p is None:
+            continue
+        if all(np.linalg.norm(p - q) >= min_gap_mm for q in kept):
+            kept.append(p)
+            if len(kept) == n:
+                return np.array(kept)
+    return None
 
 
 def perpendicular_basis(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -22,6 +22,7 @@ from typing import Literal
 
 import numpy as np
 
+from tracking.geometry import spaced_points
 from tracking.labelling import LabelConfig, LabelState, label_markers
 from tracking.toolfind import find_tool
 
@@ -95,17 +96,15 @@ def hemi_ellipsoid_markers(
     n: int, rng: np.random.Generator, *, radii=(70.0, 60.0, 50.0), min_gap_mm=18.0
 ) -> np.ndarray:
     """n marker positions on the upper half (z > 10 % of height) of an ellipsoid, at least min_gap_mm apart."""
-    out: list[np.ndarray] = []
-    for _ in range(100_000):
+
+    def draw() -> np.ndarray | None:
         v = rng.normal(size=3)
         v /= np.linalg.norm(v)
-        if v[2] < 0.1:
-            continue
-        x = v * np.asarray(radii)
-        if all(np.linalg.norm(x - y) >= min_gap_mm for y in out):
-            out.append(x)
-            if len(out) == n:
-                return np.array(out)
+        return None if v[2] < 0.1 else v * np.asarray(radii)
+
+    points = spaced_points(draw, n, min_gap_mm, tries=100_000)
+    if points is not None:
+        return points
     raise ValueError(f"n: cannot place {n} markers {min_gap_mm} mm apart on the hemi-ellipsoid")
 
 

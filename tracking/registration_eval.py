@@ -25,6 +25,7 @@ from scipy import stats
 
 from mri.tetmesh import TetMesh
 from tracking.fem import FemBasis, build_fem_model, fem_basis
+from tracking.geometry import spaced_points
 from tracking.registration import FE_MODES, REGISTRATION_MODES, fit_breast
 from tracking.sim.hyperelastic import HyperelasticTissue, random_room
 from tracking.sim.tissue import AnalyticTissue, BreastBody, nonrigid_part, random_loads
@@ -45,25 +46,26 @@ def sample_skin_markers(
 ) -> np.ndarray:
     """n marker centres `offset_mm` off the skin (capsule radius + wall), polar angle <= max_polar_deg from
     the apex, >= min_separation_mm apart and >= clearance_mm from `avoid_mm` (the needle entry). MRI mm."""
+    e1 = unit_perp(body.anterior)
+    e3 = np.cross(body.anterior, e1)
+
+    def draw() -> np.ndarray | None:
+        polar = math.acos(rng.uniform(math.cos(math.radians(max_polar_deg)), 1.0))
+        az = rng.uniform(0.0, 2.0 * math.pi)
+        d = math.cos(polar) * body.anterior + math.sin(polar) * (math.cos(az) * e1 + math.sin(az) * e3)
+        p, nrm = body.skin_point(d * body.semi_axes_mm)
+        p = p + offset_mm * nrm
+        if (
+            avoid_mm is not None
+            and np.min(np.linalg.norm(np.reshape(avoid_mm, (-1, 3)) - p, axis=1)) < clearance_mm
+        ):
+            return None
+        return p
+
     for _restart in range(50):
-        pts: list[np.ndarray] = []
-        for _ in range(4000):
-            polar = math.acos(rng.uniform(math.cos(math.radians(max_polar_deg)), 1.0))
-            az = rng.uniform(0.0, 2.0 * math.pi)
-            e1 = unit_perp(body.anterior)
-            e3 = np.cross(body.anterior, e1)
-            d = math.cos(polar) * body.anterior + math.sin(polar) * (math.cos(az) * e1 + math.sin(az) * e3)
-            p, nrm = body.skin_point(d * body.semi_axes_mm)
-            p = p + offset_mm * nrm
-            if (
-                avoid_mm is not None
-                and np.min(np.linalg.norm(np.reshape(avoid_mm, (-1, 3)) - p, axis=1)) < clearance_mm
-            ):
-                continue
-            if all(np.linalg.norm(p - q) >= min_separation_mm for q in pts):
-                pts.append(p)
-                if len(pts) == n:
-                    return np.array(pts)
+        points = spaced_points(draw, n, min_separation_mm, tries=4000)
+        if points is not None:
+            return points
     raise ValueError(f"n: cannot place {n} markers {min_separation_mm:g} mm apart on this breast")
 
 
