@@ -104,3 +104,19 @@ def test_kabsch_of_stacked_sets_equals_one_fit_per_set(mirrored):
         np.testing.assert_allclose(t[b], tb, atol=1e-9)
         assert rms[b] == pytest.approx(eb, abs=1e-9)
         assert np.linalg.det(r[b]) == pytest.approx(-1.0 if mirrored else 1.0)
+
+
+def test_spaced_points_keeps_the_gap_and_says_when_it_cannot():
+    from tracking.geometry import pairwise_distances, spaced_points
+
+    rng = np.random.default_rng(3)
+    pts = spaced_points(lambda: rng.uniform(-50, 50, 3), 12, 15.0, tries=10_000)
+    d = pairwise_distances(pts)
+    assert pts.shape == (12, 3) and d[np.triu_indices(12, 1)].min() >= 15.0
+    rejected = iter(
+        [None, np.zeros(3), np.zeros(3), np.ones(3) * 20]
+    )  # None and a too-close point are skipped
+    assert np.array_equal(
+        spaced_points(lambda: next(rejected), 2, 5.0, tries=4), [np.zeros(3), np.ones(3) * 20]
+    )
+    assert spaced_points(lambda: rng.uniform(-1, 1, 3), 5, 10.0, tries=200) is None  # a 2 mm cube holds one
