@@ -166,6 +166,55 @@ def _renice_children(niceness: int) -> int:
     return changed
 
 
+def _children_cpu_s() -> dict[str, float]:
+    """CPU seconds used so far by the processes this one started (the browser: its main process, GPU
+    process, renderers, utilities), by kind ("browser", "gpu-process", "renderer", "utility", ...). Linux /proc
+    only ({} elsewhere)."""
+    try:
+        tick = os.sysconf("SC_CLK_TCK")
+        pids = [int(p) for p in os.listdir("/proc") if p.isdigit()]
+    except (OSError, ValueError, AttributeError):
+        return {}
+    parent: dict[int, int] = {}
+    used: dict[int, tuple[str, float]] = {}
+    for pid in pids:
+        try:
+            with open(f"/proc/{pid}/stat", encoding="ascii", errors="replace") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+            with open(f"/proc/{pid}/cmdline", "rb") as f:
+                cmd = f.read().replace(b"\0", b" ").decode(errors="replace")
+        except (OSError, IndexError, ValueError):
+            continue
+        parent[pid] = int(fields[1])
+        kind = "browser" if "chrom" in cmd else "other"
+        for arg in cmd.split():
+            if arg.startswith("--type="):
+                kind = arg[len("--type=") :]
+        used[pid] = (kind, (int(fields[11]) + int(fields[12])) / tick)
+    mine, frontier = set(), {os.getpid()}
+    while frontier:
+        frontier = {p for p, pp in parent.items() if pp in frontier and p not in mine}
+        mine |= frontier
+    out: dict[str, float] = {}
+    for pid in mine:
+        if pid in used:
+            kind, cpu = used[pid]
+            out[kind] = out.get(kind, 0.0) + cpu
+    return out
+
+
+def _page_metrics(cdp: Any) -> dict[str, float]:
+    """The page's main-thread time so far (s): all tasks, script, layout, style (CDP Performance.getMetrics)."""
+    metrics = {m["name"]: m["value"] for m in cdp.send("Performance.getMetrics")["metrics"]}
+    names = {
+        "TaskDuration": "task",
+        "ScriptDuration": "script",
+        "LayoutDuration": "layout",
+        "RecalcStyleDuration": "style",
+    }
+    return {short: float(metrics.get(name, 0.0)) for name, short in names.items()}
+
+
 def _load() -> str:
     try:
         return " ".join(f"{x:.2f}" for x in os.getloadavg())
@@ -173,12 +222,18 @@ def _load() -> str:
         return "unknown"
 
 
-def _with_pages(n_pages: int, seconds: float, seed: int, *, browser_nice: int = 0) -> dict:
+def _with_pages(
+    n_pages: int, seconds: float, seed: int, *, browser_nice: int = 0, options: dict | None = None
+) -> dict:
     """The demo with `n_pages` Chromium pages attached; the scripted operator starts once they are live.
-    `browser_nice` > 0 runs the browser at that lower CPU priority (the display yields to the navigation)."""
-    session = build_demo(seed=seed, options=SessionOptions(port=0, observe_port=0), operator=False)
+    `browser_nice` > 0 runs the browser at that lower CPU priority (the display yields to the navigation);
+    `options`: more `SessionOptions` fields (e.g. the pages' frame-rate caps)."""
+    session = build_demo(
+        seed=seed, options=SessionOptions(port=0, observe_port=0, **(options or {})), operator=False
+    )
     session.start()
     pages: list = []
+    cdps: list = []
     playwright = browser = None
     try:
         if n_pages:
@@ -199,12 +254,17 @@ def _with_pages(n_pages: int, seconds: float, seed: int, *, browser_nice: int = 
                 pages.append(page)
             for page in pages:
                 page.evaluate(STALL_PROBE_JS)
+                cdp = page.context.new_cdp_session(page)
+                cdp.send("Performance.enable")
+                cdps.append(cdp)
             if browser_nice:
                 _renice_children(browser_nice)
         session.run_for(2.0)  # settle: the pages have drawn their first frames
+        # The slow probes first (a busy page answers CDP late), then the counters, so the window is exact.
+        main0 = [_page_metrics(c) for c in cdps]
+        cpu0, browser0 = _thread_cpu_s(), _children_cpu_s()
         stats0 = session.link.stats()
         snap0 = session.state.snapshot()
-        cpu0 = _thread_cpu_s()
         dropped0, t0 = int(session.source.dropped), time.monotonic()
         if hasattr(session, "start_operator"):
             session.start_operator()
@@ -214,10 +274,12 @@ def _with_pages(n_pages: int, seconds: float, seed: int, *, browser_nice: int = 
                 pages[0].wait_for_timeout(200)  # let Playwright service the pages' events
             else:
                 time.sleep(0.2)
-        elapsed = time.monotonic() - t0
         snap1 = session.state.snapshot()
+        elapsed = time.monotonic() - t0
+        dropped1 = int(session.source.dropped)  # in the window (the rhythm check below drops its own)
         stats1 = session.link.stats()
-        cpu1 = _thread_cpu_s()
+        cpu1, browser1 = _thread_cpu_s(), _children_cpu_s()
+        main1 = [_page_metrics(c) for c in cdps]
         rhythm = None
         if pages:  # the bedside page's beeps through a 1 s block of its main thread
             try:
@@ -242,7 +304,7 @@ def _with_pages(n_pages: int, seconds: float, seed: int, *, browser_nice: int = 
             "pages": n_pages,
             "browser_nice": browser_nice,
             "tracking_rate_hz": (snap1.frames - snap0.frames) / elapsed,
-            "frames_dropped": int(session.source.dropped) - dropped0,
+            "frames_dropped": dropped1 - dropped0,
             "frames_processed": snap1.frames - snap0.frames,
             "link_reconnects": stats1.reconnects - stats0.reconnects,
             "link_write_errors": stats1.write_errors - stats0.write_errors,
@@ -255,6 +317,17 @@ def _with_pages(n_pages: int, seconds: float, seed: int, *, browser_nice: int = 
                 for k, v in sorted(cpu1.items())
                 if v - cpu0.get(k, 0.0) >= 0.05
             },
+            # The browser's CPU in the window (s), by process kind: the renderers (the pages' main threads)
+            # and the GPU process (where software WebGL draws).
+            "browser_cpu_s": {
+                k: round(v - browser0.get(k, 0.0), 2)
+                for k, v in sorted(browser1.items())
+                if v - browser0.get(k, 0.0) >= 0.05
+            },
+            # Each page's main thread in the window (s): all tasks and, of them, script, layout and style.
+            "page_main_thread_s": [
+                {k: round(m1[k] - m0[k], 2) for k in m1} for m0, m1 in zip(main0, main1, strict=True)
+            ],
             "seconds": elapsed,
             "error": session.error,
         }

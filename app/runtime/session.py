@@ -68,12 +68,20 @@ class SessionOptions:
     igtl_port: int | None = None
     igtl_host: str = "127.0.0.1"
     operator_start: str = "page"  # demo: "now" | "page" (first bedside page live) | "button" (Start)
+    # The most frames a second a page's 3-D view draws (0: no cap; `app.ui.page.render_cap_js`): a browser
+    # without a GPU renders WebGL on the CPU, beside tracking. The overlay's numbers and the sound do not wait.
+    page_fps: float = 20.0
+    observer_page_fps: float = 10.0
 
     def __post_init__(self) -> None:
         if self.operator_start not in ("now", "page", "button"):
             raise ValueError(
                 f"operator_start: expected 'now', 'page' or 'button', got {self.operator_start!r}"
             )
+        for name in ("page_fps", "observer_page_fps"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and 0 <= value <= 240):
+                raise ValueError(f"{name}: expected 0 (no cap) or a rate up to 240 Hz, got {value!r}")
 
 
 class Session:
@@ -280,6 +288,7 @@ class Session:
             controls=True,
             demo="operator" if self.operator is not None else ("manual" if demo else None),
             on_first_client=lambda: self.state.request("page-live", source="viewer"),
+            max_fps=self.options.page_fps,
         )
         if self.options.observe_port is not None:
             oguard = Guard(host=self.options.observe_host, token=None)
@@ -291,6 +300,7 @@ class Session:
                 "breastnav observer",
                 controls=False,
                 title="breastnav (observer)",
+                max_fps=self.options.observer_page_fps,
             )
 
     def _start_viewer(self, guard: Any, host: str, port: int, label: str, **kwargs: Any) -> None:

@@ -221,8 +221,67 @@ OVERLAY_JS = r"""
 """
 
 
-def install(client: Any) -> None:
-    """Define the sound engine and the overlay in this client's page (idempotent in the browser)."""
+# The page's 3-D canvas draws at most `max_fps` frames a second. viser's canvas draws on demand, but every pose
+# update (`Viewer.rate_hz`) asks for a frame and a quarter-second of frames after it, so while the needle moves
+# it draws as often as the browser lets it. Rendering WebGL in software (no GPU: swiftshader), each frame costs a
+# CPU core tens to hundreds of milliseconds, taken from tracking on the same machine. The cap wraps the page's
+# requestAnimationFrame: callbacks wait for the first animation frame at least 1/max_fps after the last one they
+# ran in, and all that are waiting run in it together (three.js, viser's message handling, camera moves all
+# step in it); so the scene still shows the newest state, at most 1/max_fps late. The overlay (DOM and 2-D
+# canvases) and the sound (its own audio clock) do not wait for it. `bn.renderCap` counts the frames let through.
+RENDER_CAP_JS = r"""
+(function (fps) {
+  var bn = window.breastnav = window.breastnav || {};
+  bn.maxFps = fps;
+  if (bn.renderCap) { return; }
+  var nativeRaf = window.requestAnimationFrame.bind(window);
+  var nativeCancel = window.cancelAnimationFrame.bind(window);
+  var cap = bn.renderCap = {frames: 0, last: -Infinity, waiting: new Map(), nextId: 1, raf: 0, timer: 0};
+  function period() { return bn.maxFps > 0 ? 1000 / bn.maxFps : 0; }
+  function frame(t) {
+    cap.raf = 0;
+    // frame times are vsync-aligned: 3 ms of slack lets a 30 fps cap take every second frame of 60 Hz
+    if (t - cap.last < period() - 3) { schedule(); return; }
+    cap.last = t; cap.frames += 1;
+    var run = cap.waiting; cap.waiting = new Map();
+    run.forEach(function (cb) {
+      try { cb(t); } catch (e) { setTimeout(function () { throw e; }, 0); }
+    });
+  }
+  function schedule() {
+    if (cap.raf || cap.timer || cap.waiting.size === 0) { return; }
+    var wait = cap.last + period() - performance.now() - 20;  // sleep until about one frame before it is due
+    if (wait > 0) {
+      cap.timer = setTimeout(function () { cap.timer = 0; schedule(); }, wait);
+    } else {
+      cap.raf = nativeRaf(frame);
+    }
+  }
+  window.requestAnimationFrame = function (cb) {
+    var id = cap.nextId++;
+    cap.waiting.set(id, cb);
+    schedule();
+    return id;
+  };
+  window.cancelAnimationFrame = function (id) {
+    cap.waiting.delete(id);
+    if (cap.waiting.size === 0 && cap.raf) { nativeCancel(cap.raf); cap.raf = 0; }
+  };
+})(__FPS__);
+"""
+
+
+def render_cap_js(max_fps: float) -> str:
+    """JavaScript that caps the page's animation frames (its 3-D canvas) at `max_fps` (0 = no cap)."""
+    if not (isinstance(max_fps, (int, float)) and 0 <= max_fps <= 240):
+        raise ValueError(f"max_fps: expected 0 (no cap) or a rate up to 240 Hz, got {max_fps!r}")
+    return RENDER_CAP_JS.replace("__FPS__", repr(float(max_fps)))
+
+
+def install(client: Any, *, max_fps: float = 0.0) -> None:
+    """Define the sound engine and the overlay in this client's page, and cap its 3-D canvas at `max_fps`
+    frames a second (0 = no cap; idempotent in the browser)."""
+    audio.run_js(client, render_cap_js(max_fps))
     audio.run_js(client, audio.audio_js())
     audio.run_js(client, OVERLAY_JS)
 

@@ -160,6 +160,10 @@ def preset_view(name: PresetName, result: Any, calib: Any, tool: Any) -> View:
     raise ValueError(f"view: expected 'overview', 'camera', 'needle' or 'side', got {name!r}")
 
 
+ENVIRONMENT_MAP = None  # viser's image-based lighting (an HDRI name such as "warehouse"), None = none
+FILL_LIGHT = 1.5  # intensity of the hemisphere light that stands in for it
+
+
 def _pose(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(wxyz, position in m) of a 4x4 transform in mm."""
     return vtf.SO3.from_matrix(t[:3, :3]).wxyz, t[:3, 3] * MM
@@ -180,6 +184,14 @@ class SceneView:
         # No shadows: they cost a shadow-map pass per light per frame (a page rendering in software drew
         # 2-3 times fewer frames with them) and say nothing about where the needle is.
         scene.configure_default_lights(enabled=True, cast_shadow=False)
+        # No environment map (viser's default image-based lighting): in software WebGL it made each frame of
+        # the page about 3.5 times as costly for the browser's GPU process (0.38 against 0.11 CPU-seconds
+        # a frame). A hemisphere light (a constant per pixel) gives the shapes the fill it gave.
+        scene.configure_environment_map(hdri=ENVIRONMENT_MAP)
+        if ENVIRONMENT_MAP is None:
+            scene.add_light_hemisphere(
+                "/fill_light", sky_color=(255, 255, 255), ground_color=(150, 140, 130), intensity=FILL_LIGHT
+            )
         self._add_cameras(calib)
         self.grid = scene.add_grid(
             "/grid", 0.6, 0.6, plane="xz", cell_size=0.02, section_size=0.1, position=(0.0, 0.15, 0.4)

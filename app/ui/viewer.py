@@ -53,6 +53,8 @@ class Viewer:
         status_hz: overlay update rate (<= rate_hz).
         mesh_hz: live-skin update rate (<= rate_hz).
         image_hz: MRI slice and camera image rate (<= rate_hz).
+        max_fps: the most frames a second each page's 3-D canvas draws (`app.ui.page.render_cap_js`; 0 = as
+            many as the browser can).
         volume: the pre-op MRI (mri.volume.Volume) for the slices; None = no slices.
         guidance: the cue mapping (beep plan, reach distance).
         min_confidence: the steering's labelling-confidence threshold (alerts).
@@ -71,6 +73,7 @@ class Viewer:
         status_hz: float = 5.0,
         mesh_hz: float = 2.0,
         image_hz: float = 2.0,
+        max_fps: float = 20.0,
         volume: Any = None,
         guidance: GuidanceConfig | None = None,
         min_confidence: float = 0.8,
@@ -89,6 +92,8 @@ class Viewer:
         self.status_hz = status_hz
         self.mesh_hz = mesh_hz
         self.image_hz = image_hz
+        page.render_cap_js(max_fps)  # validates
+        self.max_fps = float(max_fps)
         self.volume = volume
         self.guidance = guidance or GuidanceConfig()
         self.min_confidence = float(min_confidence)
@@ -150,7 +155,7 @@ class Viewer:
     # ------------------------------------------------------------------------------------------- clients
 
     def _on_connect(self, client: viser.ClientHandle) -> None:
-        page.install(client)
+        page.install(client, max_fps=self.max_fps)
         js = self._overlay_js
         if js is not None:
             audio.run_js(client, js)  # the latest state at once, not at the next change

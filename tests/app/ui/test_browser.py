@@ -474,3 +474,65 @@ def test_the_rhythm_keeps_quickening_while_the_page_is_blocked(control_page):
     # Each gap is the interval at the distance extrapolated to the beep that starts it (the detector sees
     # each onset the same few ms after its scheduled time, so the offset cancels in the gaps).
     assert np.all(np.abs(gaps - np.array(expected)) < 0.020), (gaps, expected)
+
+
+# Records the gaps between the page's animation frames and counts its WebGL clears (one per three.js render).
+FRAME_RECORDER_JS = """(seconds) => new Promise((resolve) => {
+  const gl = window.__bnGl = window.__bnGl || {clears: 0};
+  if (!gl.patched) {
+    gl.patched = true;
+    for (const P of [WebGL2RenderingContext.prototype, WebGLRenderingContext.prototype]) {
+      const clear = P.clear;
+      P.clear = function (...args) { gl.clears += 1; return clear.apply(this, args); };
+    }
+  }
+  const times = [], clears0 = gl.clears, t0 = performance.now();
+  function tick(t) {
+    times.push(t);
+    if (performance.now() - t0 < seconds * 1000) { requestAnimationFrame(tick); }
+    else { resolve({times, clears: gl.clears - clears0, capped: window.breastnav.renderCap.frames}); }
+  }
+  requestAnimationFrame(tick);
+})"""
+
+
+def test_the_3d_view_is_drawn_at_most_at_its_cap_and_still_follows_the_scene(control_page, servers):
+    """The viewer caps the page's animation frames (its 3-D canvas) at `max_fps`; at a 4 fps cap no two
+    frames come closer than 1/4 s, and a scene node moved by the server still reaches the page's scene and is
+    drawn."""
+    page, cv = control_page, servers["cv"]
+    assert page.evaluate("window.breastnav.maxFps") == cv.max_fps == 20.0
+    page.evaluate("window.breastnav.maxFps = 4")
+    node = servers["control"].scene.add_icosphere("/test/render_cap", radius=0.01, position=(0.0, 0.0, 0.4))
+    stop = threading.Event()
+
+    def move() -> None:  # the scene changes 10 times a second, as poses do while the needle moves
+        k = 0
+        while not stop.wait(0.1):
+            k += 1
+            node.position = (0.001 * k, 0.0, 0.4)
+
+    mover = threading.Thread(target=move, daemon=True)
+    mover.start()
+    try:
+        rec = page.evaluate(FRAME_RECORDER_JS, 3.0)
+        stop.set()
+        mover.join(2.0)
+        last_x = node.position[0]
+        # the three.js object itself (its pose is applied in an animation frame, so through the cap)
+        page.wait_for_function(
+            "(x) => { const o = window.__viserMutable.nodeRefFromName['/test/render_cap'];"
+            " return !!o && Math.abs(o.position.x - x) < 1e-6; }",
+            arg=last_x,
+            timeout=WAIT_MS,
+        )
+    finally:
+        stop.set()
+        page.evaluate("(fps) => { window.breastnav.maxFps = fps; }", cv.max_fps)
+        node.remove()
+    gaps = np.diff(rec["times"])
+    assert len(gaps) >= 2, rec
+    # frame times are vsync-aligned: the cap lets a frame through 3 ms early at most
+    assert gaps.min() >= 250.0 - 3.5, gaps
+    assert len(rec["times"]) <= 3.0 * 4 + 2, len(rec["times"])
+    assert rec["clears"] >= 1, "the page drew no frame while the scene changed"
