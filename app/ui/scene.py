@@ -162,6 +162,9 @@ def preset_view(name: PresetName, result: Any, calib: Any, tool: Any) -> View:
 
 ENVIRONMENT_MAP = None  # viser's image-based lighting (an HDRI name such as "warehouse"), None = none
 FILL_LIGHT = 1.5  # intensity of the hemisphere light that stands in for it
+# The skin meshes are drawn from outside only (their faces point out of the breast): translucent and double-sided,
+# three.js draws each twice, and in software WebGL the live skin cost 0.041 CPU-s a frame against 0.025.
+SURFACE_SIDE = "front"
 
 
 def _pose(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -290,7 +293,7 @@ class SceneView:
             f = shown.faces.astype(np.uint32)
             self.mri_nodes.append(
                 self.scene.add_mesh_simple(
-                    "/mri/surface", v, f, color=colors.MRI_SURFACE, opacity=0.45, side="double"
+                    "/mri/surface", v, f, color=colors.MRI_SURFACE, opacity=0.45, side=SURFACE_SIDE
                 )
             )
             self.surface = self.scene.add_mesh_simple(
@@ -299,7 +302,7 @@ class SceneView:
                 f,
                 color=colors.SURFACE,
                 opacity=0.6,
-                side="double",
+                side=SURFACE_SIDE,
                 visible=False,
             )
         if len(model.markers_mm):
