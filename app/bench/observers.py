@@ -223,13 +223,22 @@ def _load() -> str:
 
 
 def _with_pages(
-    n_pages: int, seconds: float, seed: int, *, browser_nice: int = 0, options: dict | None = None
+    n_pages: int,
+    seconds: float,
+    seed: int,
+    *,
+    browser_nice: int = 0,
+    options: dict | None = None,
+    fps: float = 30.0,
 ) -> dict:
-    """The demo with `n_pages` Chromium pages attached; the scripted operator starts once they are live.
-    `browser_nice` > 0 runs the browser at that lower CPU priority (the display yields to the navigation);
-    `options`: more `SessionOptions` fields (e.g. the pages' frame-rate caps)."""
+    """The demo (camera at `fps`) with `n_pages` Chromium pages attached; the scripted operator starts once
+    they are live. `browser_nice` > 0 runs the browser at that lower CPU priority (the display yields to the
+    navigation); `options`: more `SessionOptions` fields (e.g. the pages' frame-rate caps)."""
     session = build_demo(
-        seed=seed, options=SessionOptions(port=0, observe_port=0, **(options or {})), operator=False
+        seed=seed,
+        options=SessionOptions(port=0, observe_port=0, **(options or {})),
+        operator=False,
+        fps=fps,
     )
     session.start()
     pages: list = []

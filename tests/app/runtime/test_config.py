@@ -33,6 +33,7 @@ def test_example_config_loads_with_paths_relative_to_it(cfg_dir: Path):
     assert cfg.camera.layout == "side-by-side" and cfg.camera.width == 1280
     assert cfg.serial.port == "/dev/rfcomm0" and cfg.serial.baud == 115200
     assert cfg.server.host == "127.0.0.1"
+    assert cfg.server.page_fps == 20.0 and cfg.server.observer_page_fps == 10.0
     assert cfg.blobs.threshold == 200
     assert cfg.steering.max_age_ms == 200.0 and cfg.steering.cone_deg == 5.0
     assert cfg.tracking.registration == "tps"
@@ -52,6 +53,7 @@ def test_example_config_loads_with_paths_relative_to_it(cfg_dir: Path):
         ('calib = "CALIB.json"', 'calib = "missing.json"', r"files\.calib: .*missing\.json does not exist"),
         ("[igtl]", "[igtlx]", r"unknown section\(s\) \['igtlx'\]"),
         ("cone_deg = 5.0", "cone_deg = -1.0", r"steering"),
+        ("# page_fps = 20.0 ", "page_fps = -3.0 #", r"server\.page_fps: expected 0 \(no cap\)"),
     ],
 )
 def test_bad_values_are_named(cfg_dir: Path, old: str, new: str, message: str):
