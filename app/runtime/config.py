@@ -82,13 +82,15 @@ class ServerConfig:
     allow_remote_control: bool = False  # must be true to bind the control UI to a non-loopback address
     page_fps: float = 20.0  # the most frames a second the bedside page's 3-D view draws (0: no cap)
     observer_page_fps: float = 10.0  # the same for observer pages
+    software_page_fps: float = 5.0  # the same two in a browser drawing WebGL in software (no GPU)
+    software_observer_page_fps: float = 2.0
 
     def __post_init__(self) -> None:
         for name in ("port", "observe_port"):
             v = getattr(self, name)
             if v is not None and not (1 <= v <= 65535):
                 raise ValueError(f"server.{name}: expected 1..65535, got {v!r}")
-        for name in ("page_fps", "observer_page_fps"):
+        for name in ("page_fps", "observer_page_fps", "software_page_fps", "software_observer_page_fps"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and 0 <= v <= 240):
                 raise ValueError(f"server.{name}: expected 0 (no cap) or a rate up to 240 Hz, got {v!r}")

@@ -72,13 +72,16 @@ class SessionOptions:
     # without a GPU renders WebGL on the CPU, beside tracking. The overlay's numbers and the sound do not wait.
     page_fps: float = 20.0
     observer_page_fps: float = 10.0
+    # The same in a browser that draws WebGL in software (no GPU: ~0.08 CPU-s a frame of our scene).
+    software_page_fps: float = 5.0
+    software_observer_page_fps: float = 2.0
 
     def __post_init__(self) -> None:
         if self.operator_start not in ("now", "page", "button"):
             raise ValueError(
                 f"operator_start: expected 'now', 'page' or 'button', got {self.operator_start!r}"
             )
-        for name in ("page_fps", "observer_page_fps"):
+        for name in ("page_fps", "observer_page_fps", "software_page_fps", "software_observer_page_fps"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and 0 <= value <= 240):
                 raise ValueError(f"{name}: expected 0 (no cap) or a rate up to 240 Hz, got {value!r}")
@@ -289,6 +292,7 @@ class Session:
             demo="operator" if self.operator is not None else ("manual" if demo else None),
             on_first_client=lambda: self.state.request("page-live", source="viewer"),
             max_fps=self.options.page_fps,
+            software_fps=self.options.software_page_fps,
         )
         if self.options.observe_port is not None:
             oguard = Guard(host=self.options.observe_host, token=None)
@@ -301,6 +305,7 @@ class Session:
                 controls=False,
                 title="breastnav (observer)",
                 max_fps=self.options.observer_page_fps,
+                software_fps=self.options.software_observer_page_fps,
             )
 
     def _start_viewer(self, guard: Any, host: str, port: int, label: str, **kwargs: Any) -> None:

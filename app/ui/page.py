@@ -229,15 +229,34 @@ OVERLAY_JS = r"""
 # ran in, and all that are waiting run in it together (three.js, viser's message handling, camera moves all
 # step in it); so the scene still shows the newest state, at most 1/max_fps late. The overlay (DOM and 2-D
 # canvases) and the sound (its own audio clock) do not wait for it. `bn.renderCap` counts the frames let through.
+# A browser without a GPU (its WebGL renderer is SwiftShader or llvmpipe) gets the lower `software_fps`: there a
+# frame of our scene costs ~0.08 CPU-s at 1280x800, so 20 frames a second would take 1.6 cores.
 RENDER_CAP_JS = r"""
-(function (fps) {
+(function (fps, softwareFps) {
   var bn = window.breastnav = window.breastnav || {};
-  bn.maxFps = fps;
+  bn.maxFps = fps; bn.softwareFps = softwareFps;
   if (bn.renderCap) { return; }
   var nativeRaf = window.requestAnimationFrame.bind(window);
   var nativeCancel = window.cancelAnimationFrame.bind(window);
-  var cap = bn.renderCap = {frames: 0, last: -Infinity, waiting: new Map(), nextId: 1, raf: 0, timer: 0};
-  function period() { return bn.maxFps > 0 ? 1000 / bn.maxFps : 0; }
+  var cap = bn.renderCap = {frames: 0, last: -Infinity, waiting: new Map(), nextId: 1, raf: 0, timer: 0,
+                            software: null, renderer: ""};
+  // Is the 3-D canvas drawn by a software rasteriser? (known once viser's canvas has its WebGL context)
+  function software() {
+    if (cap.software !== null) { return cap.software; }
+    var m = window.__viserMutable, c = m && m.canvas;
+    var gl = c ? (c.getContext("webgl2") || c.getContext("webgl")) : null;
+    if (!gl) { return false; }
+    var info = gl.getExtension("WEBGL_debug_renderer_info");
+    cap.renderer = String(gl.getParameter(info ? info.UNMASKED_RENDERER_WEBGL : gl.RENDERER));
+    cap.software = /swiftshader|llvmpipe|softpipe|software|basic render/i.test(cap.renderer);
+    return cap.software;
+  }
+  cap.fps = function () {
+    var f = bn.maxFps > 0 ? bn.maxFps : Infinity;
+    if (bn.softwareFps > 0 && software()) { f = Math.min(f, bn.softwareFps); }
+    return isFinite(f) ? f : 0;
+  };
+  function period() { var f = cap.fps(); return f > 0 ? 1000 / f : 0; }
   function frame(t) {
     cap.raf = 0;
     // frame times are vsync-aligned: 3 ms of slack lets a 30 fps cap take every second frame of 60 Hz
@@ -267,21 +286,25 @@ RENDER_CAP_JS = r"""
     cap.waiting.delete(id);
     if (cap.waiting.size === 0 && cap.raf) { nativeCancel(cap.raf); cap.raf = 0; }
   };
-})(__FPS__);
+})(__FPS__, __SOFTWARE_FPS__);
 """
 
 
-def render_cap_js(max_fps: float) -> str:
-    """JavaScript that caps the page's animation frames (its 3-D canvas) at `max_fps` (0 = no cap)."""
-    if not (isinstance(max_fps, (int, float)) and 0 <= max_fps <= 240):
-        raise ValueError(f"max_fps: expected 0 (no cap) or a rate up to 240 Hz, got {max_fps!r}")
-    return RENDER_CAP_JS.replace("__FPS__", repr(float(max_fps)))
+def render_cap_js(max_fps: float, software_fps: float = 0.0) -> str:
+    """JavaScript that caps the page's animation frames (its 3-D canvas) at `max_fps`, and at `software_fps`
+    where the browser draws WebGL in software (SwiftShader, llvmpipe: no GPU); 0 = no cap."""
+    for name, value in (("max_fps", max_fps), ("software_fps", software_fps)):
+        if not (isinstance(value, (int, float)) and 0 <= value <= 240):
+            raise ValueError(f"{name}: expected 0 (no cap) or a rate up to 240 Hz, got {value!r}")
+    return RENDER_CAP_JS.replace("__FPS__", repr(float(max_fps))).replace(
+        "__SOFTWARE_FPS__", repr(float(software_fps))
+    )
 
 
-def install(client: Any, *, max_fps: float = 0.0) -> None:
+def install(client: Any, *, max_fps: float = 0.0, software_fps: float = 0.0) -> None:
     """Define the sound engine and the overlay in this client's page, and cap its 3-D canvas at `max_fps`
-    frames a second (0 = no cap; idempotent in the browser)."""
-    audio.run_js(client, render_cap_js(max_fps))
+    frames a second, `software_fps` in a browser without a GPU (0 = no cap; idempotent in the browser)."""
+    audio.run_js(client, render_cap_js(max_fps, software_fps))
     audio.run_js(client, audio.audio_js())
     audio.run_js(client, OVERLAY_JS)
 

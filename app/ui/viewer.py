@@ -54,7 +54,7 @@ class Viewer:
         mesh_hz: live-skin update rate (<= rate_hz).
         image_hz: MRI slice and camera image rate (<= rate_hz).
         max_fps: the most frames a second each page's 3-D canvas draws (`app.ui.page.render_cap_js`; 0 = as
-            many as the browser can).
+            many as the browser can); software_fps: the same in a browser that draws WebGL in software.
         volume: the pre-op MRI (mri.volume.Volume) for the slices; None = no slices.
         guidance: the cue mapping (beep plan, reach distance).
         min_confidence: the steering's labelling-confidence threshold (alerts).
@@ -74,6 +74,7 @@ class Viewer:
         mesh_hz: float = 2.0,
         image_hz: float = 2.0,
         max_fps: float = 20.0,
+        software_fps: float = 5.0,
         volume: Any = None,
         guidance: GuidanceConfig | None = None,
         min_confidence: float = 0.8,
@@ -92,8 +93,8 @@ class Viewer:
         self.status_hz = status_hz
         self.mesh_hz = mesh_hz
         self.image_hz = image_hz
-        page.render_cap_js(max_fps)  # validates
-        self.max_fps = float(max_fps)
+        page.render_cap_js(max_fps, software_fps)  # validates
+        self.max_fps, self.software_fps = float(max_fps), float(software_fps)
         self.volume = volume
         self.guidance = guidance or GuidanceConfig()
         self.min_confidence = float(min_confidence)
@@ -155,7 +156,7 @@ class Viewer:
     # ------------------------------------------------------------------------------------------- clients
 
     def _on_connect(self, client: viser.ClientHandle) -> None:
-        page.install(client, max_fps=self.max_fps)
+        page.install(client, max_fps=self.max_fps, software_fps=self.software_fps)
         js = self._overlay_js
         if js is not None:
             audio.run_js(client, js)  # the latest state at once, not at the next change

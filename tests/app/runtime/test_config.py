@@ -34,6 +34,7 @@ def test_example_config_loads_with_paths_relative_to_it(cfg_dir: Path):
     assert cfg.serial.port == "/dev/rfcomm0" and cfg.serial.baud == 115200
     assert cfg.server.host == "127.0.0.1"
     assert cfg.server.page_fps == 20.0 and cfg.server.observer_page_fps == 10.0
+    assert cfg.server.software_page_fps == 5.0 and cfg.server.software_observer_page_fps == 2.0
     assert cfg.blobs.threshold == 200
     assert cfg.steering.max_age_ms == 200.0 and cfg.steering.cone_deg == 5.0
     assert cfg.tracking.registration == "tps"

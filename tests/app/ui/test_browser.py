@@ -497,12 +497,19 @@ FRAME_RECORDER_JS = """(seconds) => new Promise((resolve) => {
 
 
 def test_the_3d_view_is_drawn_at_most_at_its_cap_and_still_follows_the_scene(control_page, servers):
-    """The viewer caps the page's animation frames (its 3-D canvas) at `max_fps`; at a 4 fps cap no two
-    frames come closer than 1/4 s, and a scene node moved by the server still reaches the page's scene and is
-    drawn."""
+    """The viewer caps the page's animation frames (its 3-D canvas) at `max_fps`, lower (`software_fps`) in
+    a browser drawing WebGL in software, as this one (SwiftShader) does; at a 4 fps cap no two frames come
+    closer than 1/4 s, and a scene node moved by the server still reaches the page's scene and is drawn."""
     page, cv = control_page, servers["cv"]
-    assert page.evaluate("window.breastnav.maxFps") == cv.max_fps == 20.0
+    page.wait_for_function("window.breastnav.renderCap.fps() > 0", timeout=WAIT_MS)
+    cap = page.evaluate(
+        "({max: window.breastnav.maxFps, software: window.breastnav.renderCap.software,"
+        "  renderer: window.breastnav.renderCap.renderer, fps: window.breastnav.renderCap.fps()})"
+    )
+    assert cap["max"] == cv.max_fps == 20.0 and cap["software"] is True, cap
+    assert "swiftshader" in cap["renderer"].lower() and cap["fps"] == cv.software_fps == 5.0, cap
     page.evaluate("window.breastnav.maxFps = 4")
+    assert page.evaluate("window.breastnav.renderCap.fps()") == 4.0
     node = servers["control"].scene.add_icosphere("/test/render_cap", radius=0.01, position=(0.0, 0.0, 0.4))
     stop = threading.Event()
 

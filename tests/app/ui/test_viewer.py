@@ -960,20 +960,24 @@ def test_status_line_says_why_steering_is_withheld(app_state, make_decision):
 def test_each_page_gets_its_viewers_render_cap(viser_server, app_state):
     from app.ui import page
 
-    bedside = Viewer(viser_server, app_state, controls=True, max_fps=25)
+    bedside = Viewer(viser_server, app_state, controls=True, max_fps=25, software_fps=3)
     client = FakeClient(9)
     bedside._on_connect(client)
     caps = [s for s in client.js() if "bn.renderCap" in s]
-    assert len(caps) == 1 and caps[0].rstrip().endswith("(25.0);")
-    assert page.render_cap_js(0).rstrip().endswith("(0.0);")  # 0: no cap
+    assert len(caps) == 1 and caps[0].rstrip().endswith("(25.0, 3.0);")
+    assert page.render_cap_js(0).rstrip().endswith("(0.0, 0.0);")  # 0: no cap
     for bad in (-1, 500, float("nan"), "20"):
         with pytest.raises(ValueError, match="max_fps: expected 0 .no cap. or a rate up to 240 Hz"):
             Viewer(viser_server, app_state, controls=False, max_fps=bad)
+        with pytest.raises(ValueError, match="software_fps: expected 0 .no cap. or a rate up to 240 Hz"):
+            Viewer(viser_server, app_state, controls=False, software_fps=bad)
 
 
 def test_session_options_check_the_page_frame_rates():
     from app.runtime.session import SessionOptions
 
-    assert SessionOptions().page_fps == 20.0 and SessionOptions().observer_page_fps == 10.0
+    options = SessionOptions()
+    assert (options.page_fps, options.observer_page_fps) == (20.0, 10.0)
+    assert (options.software_page_fps, options.software_observer_page_fps) == (5.0, 2.0)
     with pytest.raises(ValueError, match="observer_page_fps: expected 0 .no cap. or a rate up to 240 Hz"):
         SessionOptions(observer_page_fps=-5)
