@@ -53,13 +53,13 @@ class Viewer:
         status_hz: overlay update rate (<= rate_hz).
         mesh_hz: live-skin update rate (<= rate_hz).
         image_hz: MRI slice and camera image rate (<= rate_hz).
-        max_fps: the most frames a second each page's 3-D canvas draws (`app.ui.page.render_cap_js`; 0 = as
-            many as the browser can); software_fps: the same in a browser that draws WebGL in software.
         volume: the pre-op MRI (mri.volume.Volume) for the slices; None = no slices.
         guidance: the cue mapping (beep plan, reach distance).
         min_confidence: the steering's labelling-confidence threshold (alerts).
         demo: "operator" | "manual" | None: which demo controls the panel has (see `gui.build_controls`).
         on_first_client: called once, when the first page is live (its first camera message arrived).
+        max_fps: the most frames a second each page's 3-D canvas draws (`app.ui.page.render_cap_js`; 0 = as
+            many as the browser can); software_fps: the same in a browser that draws WebGL in software.
     """
 
     def __init__(
@@ -73,13 +73,13 @@ class Viewer:
         status_hz: float = 5.0,
         mesh_hz: float = 2.0,
         image_hz: float = 2.0,
-        max_fps: float = 20.0,
-        software_fps: float = 5.0,
         volume: Any = None,
         guidance: GuidanceConfig | None = None,
         min_confidence: float = 0.8,
         demo: str | None = None,
         on_first_client: Callable[[], None] | None = None,
+        max_fps: float = 20.0,
+        software_fps: float = 5.0,
     ) -> None:
         if not (0 < rate_hz <= 30.0):
             raise ValueError(f"rate_hz: expected 0 < rate_hz <= 30, got {rate_hz!r}")

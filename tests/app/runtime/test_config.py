@@ -54,7 +54,6 @@ def test_example_config_loads_with_paths_relative_to_it(cfg_dir: Path):
         ('calib = "CALIB.json"', 'calib = "missing.json"', r"files\.calib: .*missing\.json does not exist"),
         ("[igtl]", "[igtlx]", r"unknown section\(s\) \['igtlx'\]"),
         ("cone_deg = 5.0", "cone_deg = -1.0", r"steering"),
-        ("# page_fps = 20.0 ", "page_fps = -3.0 #", r"server\.page_fps: expected 0 \(no cap\)"),
     ],
 )
 def test_bad_values_are_named(cfg_dir: Path, old: str, new: str, message: str):
@@ -79,3 +78,12 @@ def test_run_cli_reports_bad_config_with_exit_2(cfg_dir: Path, capsys):
     assert main(["run", str(path)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("breastnav: error:") and "serial.baud" in err[0]
+
+
+def test_page_frame_caps_are_checked():
+    from app.runtime.config import ServerConfig
+
+    with pytest.raises(
+        ValueError, match=r"server\.software_page_fps: expected 0 \(no cap\) or a rate up to 240"
+    ):
+        ServerConfig(software_page_fps=-3.0)
