@@ -58,6 +58,8 @@ class Viewer:
         min_confidence: the steering's labelling-confidence threshold (alerts).
         demo: "operator" | "manual" | None: which demo controls the panel has (see `gui.build_controls`).
         on_first_client: called once, when the first page is live (its first camera message arrived).
+        max_fps: the most frames a second each page's 3-D canvas draws (`app.ui.page.render_cap_js`; 0 = as
+            many as the browser can); software_fps: the same in a browser that draws WebGL in software.
     """
 
     def __init__(
@@ -76,6 +78,8 @@ class Viewer:
         min_confidence: float = 0.8,
         demo: str | None = None,
         on_first_client: Callable[[], None] | None = None,
+        max_fps: float = 20.0,
+        software_fps: float = 5.0,
     ) -> None:
         if not (0 < rate_hz <= 30.0):
             raise ValueError(f"rate_hz: expected 0 < rate_hz <= 30, got {rate_hz!r}")
@@ -89,6 +93,8 @@ class Viewer:
         self.status_hz = status_hz
         self.mesh_hz = mesh_hz
         self.image_hz = image_hz
+        page.render_cap_js(max_fps, software_fps)  # validates
+        self.max_fps, self.software_fps = float(max_fps), float(software_fps)
         self.volume = volume
         self.guidance = guidance or GuidanceConfig()
         self.min_confidence = float(min_confidence)
@@ -150,7 +156,7 @@ class Viewer:
     # ------------------------------------------------------------------------------------------- clients
 
     def _on_connect(self, client: viser.ClientHandle) -> None:
-        page.install(client)
+        page.install(client, max_fps=self.max_fps, software_fps=self.software_fps)
         js = self._overlay_js
         if js is not None:
             audio.run_js(client, js)  # the latest state at once, not at the next change

@@ -33,6 +33,8 @@ def test_example_config_loads_with_paths_relative_to_it(cfg_dir: Path):
     assert cfg.camera.layout == "side-by-side" and cfg.camera.width == 1280
     assert cfg.serial.port == "/dev/rfcomm0" and cfg.serial.baud == 115200
     assert cfg.server.host == "127.0.0.1"
+    assert cfg.server.page_fps == 20.0 and cfg.server.observer_page_fps == 10.0
+    assert cfg.server.software_page_fps == 5.0 and cfg.server.software_observer_page_fps == 2.0
     assert cfg.blobs.threshold == 200
     assert cfg.steering.max_age_ms == 200.0 and cfg.steering.cone_deg == 5.0
     assert cfg.tracking.registration == "tps"
@@ -76,3 +78,12 @@ def test_run_cli_reports_bad_config_with_exit_2(cfg_dir: Path, capsys):
     assert main(["run", str(path)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("breastnav: error:") and "serial.baud" in err[0]
+
+
+def test_page_frame_caps_are_checked():
+    from app.runtime.config import ServerConfig
+
+    with pytest.raises(
+        ValueError, match=r"server\.software_page_fps: expected 0 \(no cap\) or a rate up to 240"
+    ):
+        ServerConfig(software_page_fps=-3.0)
