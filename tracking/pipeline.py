@@ -518,6 +518,9 @@ def point_signatures(points: StereoPoints, left: Blobs, right: Blobs, rig: Stere
     return (0.5 * (rl + rr) * z / rig.focal_px)[:, None]
 
 
+# A tool marker is left out only when the other three fit at least this much better (RMS) than all four.
+TOOL_OUTLIER_FRE_RATIO = 0.5
+
 # Row i: the tool markers other than i.
 _LEAVE_ONE_OUT = np.array([[k for k in range(4) if k != i] for i in range(4)])
 
@@ -527,9 +530,10 @@ def _tool_markers_to_fit(
 ) -> tuple[np.ndarray, tuple[int, ...]]:
     """Which of the tool's seen markers (idx (4,), -1 unseen) the pose is fitted to, and which are left out.
 
-    With four seen, a marker whose blob touches another (flagged) is left out, and so is one farther than loo_mm
-    from where the other three put it (a merged or partly hidden blob biases its centroid; the needle tip,
-    far from the markers, magnifies that, while the four-marker FRE hardly shows it). Three always remain."""
+    With four seen, a marker whose blob touches another (flagged) is left out, and so is an outlier: farther than
+    loo_mm from where the other three put it, those three fitting at least 1/TOOL_OUTLIER_FRE_RATIO times better
+    than the four (a merged or partly hidden blob biases its centroid; the needle tip, far from the markers,
+    magnifies that, while the four-marker FRE hardly shows it). Three always remain."""
     seen = idx >= 0
     fitted = seen.copy()
     if int(seen.sum()) < 4:
@@ -540,10 +544,18 @@ def _tool_markers_to_fit(
         out.append(int(np.flatnonzero(flag)[0]))
     else:
         p = pts[idx]
-        r, t, _ = kabsch(p[_LEAVE_ONE_OUT], tool.markers_mm[_LEAVE_ONE_OUT])  # the four fits to three at once
+        r, t, fre3 = kabsch(
+            p[_LEAVE_ONE_OUT], tool.markers_mm[_LEAVE_ONE_OUT]
+        )  # the four fits to three at once
         res = np.linalg.norm(p - (np.einsum("bij,bj->bi", r, tool.markers_mm) + t), axis=1)
-        w = int(np.argmax(res))
-        if res[w] > loo_mm:
+        fre4 = kabsch(p, tool.markers_mm)[2]
+        # The candidate is the marker whose other three agree best (not the largest leave-one-out distance: one
+        # biased marker pulls every fit it is in, so another marker can sit farther from its three's prediction).
+        # It is left out only if it is far from where those three put it AND they agree much better than all four
+        # do: when all four are about as noisy, a three-marker pose is worse, not better (the tip, far from the
+        # markers, magnifies its rotation error).
+        w = int(np.argmin(fre3))
+        if res[w] > loo_mm and fre3[w] < TOOL_OUTLIER_FRE_RATIO * fre4:
             out.append(w)
     fitted[out] = False
     return fitted, tuple(out)

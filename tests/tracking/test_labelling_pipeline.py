@@ -185,3 +185,27 @@ def test_appearances_render_differently():
 
     (a, _), (b, _) = APPEARANCES["sharp"], APPEARANCES["soft"]
     assert isinstance(a, RenderConfig) and a != b
+
+
+def test_four_equally_noisy_tool_markers_are_all_fitted_and_a_lone_outlier_is_not(frame):
+    from tracking.pipeline import _tool_markers_to_fit
+
+    tool = frame.tool
+    markers = np.asarray(tool.markers_mm, dtype=float)
+    centre = markers.mean(axis=0)
+    idx = np.arange(4)
+    flagged = np.zeros(4, dtype=bool)
+    # a 2 % scale error: every marker is about as far from where the other three put it (> tool_loo_mm), and no
+    # three agree better than the four. Leaving one out would only make the pose (and the tip) worse.
+    scaled = centre + 1.02 * (markers - centre)
+    fitted, out = _tool_markers_to_fit(scaled, flagged, idx, tool, loo_mm=0.4)
+    assert out == () and fitted.all()
+    # one marker displaced 1.5 mm (a blob merged with a neighbour): the other three agree, and it is the one left
+    # out, whichever marker and direction (it pulls every fit it is in, so another marker can lie farther from
+    # its three's prediction than it does)
+    for k in range(4):
+        for axis in range(3):
+            biased = markers.copy()
+            biased[k, axis] += 1.5
+            fitted, out = _tool_markers_to_fit(biased, flagged, idx, tool, loo_mm=0.4)
+            assert out == (k,) and not fitted[k], (k, axis, out)
