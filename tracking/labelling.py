@@ -344,15 +344,16 @@ class LabelConfig:
         distance_accept_mm (paper-distance: a marker whose best mean row residual exceeds this is missing).
     calibrated: report calibrated confidences (False: the raw posteriors, e.g. to fit the calibration).
     jump_sigma, step_sigma: jump probation. A tracked marker whose point jumped more than restart_sigma and that
-        its recent place does not vouch for, or a new track of a marker measured fewer than drift_block frames
-        ago (a stand-in taken right after the marker hid looks so), is followed but reported missing (its point
-        ambiguous) until the mean of its frames since is compared with its mean place over the drift_block
-        frames before, mapped by the others, from 2 frames: at most jump_sigma sigma (of that difference of
-        means) off ends the probation (a noisy jump is back at its place), more than step_sigma, or more than
-        jump_sigma after drift_block frames, drops it (a stand-in stays off).
-        A tracked marker whose mean place over the last 2..drift_block-1 frames is more than step_sigma sigma
-        off its mean place over the drift_block frames before them goes on the same probation (a stand-in that
-        took over within stage 1's gate, too near for the jump test).
+        its recent place does not vouch for, or a new track of such a marker let go within drift_block frames
+        (a stand-in taken right after the marker hid looks so), is followed but reported missing (its point
+        ambiguous; not in the frame of the jump itself, which one noisy frame matches) until the mean of its
+        frames since is compared with its mean place over the drift_block frames before, mapped by the others,
+        from 2 frames: at most jump_sigma sigma (of that difference of means) off ends the probation (a noisy
+        jump is back at its place), more than step_sigma, or more than jump_sigma after drift_block frames,
+        drops it (a stand-in stays off). A tracked marker whose mean place over the last j frames is more than
+        step_sigma sigma off its mean place over the drift_block frames before them, for two of
+        j = 2..drift_block-1, goes on the same probation (a stand-in that took over within stage 1's gate, too
+        near for the jump test). No probation without 3 other markers and the marker's own place to check by.
     """
 
     gate_mm: float = 6.0
@@ -411,7 +412,7 @@ class LabelConfig:
     calibrated: bool = True
     hold_markers: int = 2
     jump_sigma: float = 4.0
-    step_sigma: float = 5.0
+    step_sigma: float = 4.5
 
     def __post_init__(self) -> None:
         positive = (
@@ -1574,10 +1575,11 @@ def _step_check(
     within stage 1's gate): for j = 2..drift_block-1, the mean configuration of the last j frames (this one
     included) against that of the drift_block frames before them, mapped rigidly (leave-one-out); a marker more
     than step_sigma sigma off (sigma: the difference of the two means, the others' robust residual scale, the
-    deformation meanwhile). Markers in `skip` (on probation) take no part. Returns {marker: (j, the mean
-    configuration before the step)}, the likeliest step per block length, shortest first."""
+    deformation meanwhile), in at least two of the block lengths. Markers in `skip` (on probation) take no part.
+    Returns {marker: (j, the mean configuration before the step)}, j the shortest block that showed it."""
     nb = config.drift_block
     out: dict[int, tuple[int, np.ndarray]] = {}
+    hits: dict[int, int] = {}
     h = len(history)
     for j in range(2, nb):
         if h < nb + j - 1:
@@ -1596,9 +1598,13 @@ def _step_check(
         ss = float(np.einsum("ij,ij->", m.e, m.e)) - float(m.e[w] @ m.e[w])
         s_ex = math.sqrt(max(ss, 0.0) / max(3 * (len(common) - 1) - 6, 1))
         sd = math.sqrt(max(s_ex, noise * math.sqrt(1.0 / nb + 1.0 / j)) ** 2 + (rate * (nb + j)) ** 2)
-        if st[w] > config.step_sigma * sd and int(common[w]) not in out:
-            out[int(common[w])] = (j, pre)
-    return out
+        if st[w] > config.step_sigma * sd:
+            a = int(common[w])
+            hits[a] = hits.get(a, 0) + 1
+            if a not in out:
+                out[a] = (j, pre)
+    # a step shows in more than one block length (one off block mean is noise)
+    return {a: v for a, v in out.items() if hits[a] >= 2}
 
 
 def _recent_place(
@@ -1898,9 +1904,15 @@ def _track(
     again = found & (new_age == 0) & (jump_n > 0) & ~restarted
     jump_n[again] = 1
     jump_n[found & (new_age == 0) & ~again & ~restarted] = 0
+    # nothing to check it by (a track held by a few markers, or one not followed for drift_block frames before
+    # the jump): no probation, as before
+    others = np.isfinite(jump_ref[:, :, 0]) & found[None, :] & ~np.eye(n, dtype=bool)
+    own = np.isfinite(jump_ref[np.arange(n), np.arange(n), 0])
+    jump_n[found & ((others.sum(axis=1) < 3) | ~own)] = 0
     jump_ref[jump_n == 0] = np.nan
     # a marker on jump probation is followed but left out of what is reported (missing, its point ambiguous)
-    on_jump = found & (jump_n > 0)
+    # (not in the frame of a jump itself: one noisy frame looks the same, and is common)
+    on_jump = found & (jump_n > 0) & ~restarted
     shown = found & ~on_jump
     if on_jump.any():
         evidence = _frame_confidence(np.where(shown, conf_m, np.nan), config) if shown.any() else 0.0
