@@ -28,10 +28,6 @@ caller (`exclude`). Three methods label the N model markers among the remaining 
     marker's model prediction far better than the point holding it, for `swap_frames` frames in a row, takes
     the label (a glint adopted while the marker was hidden is revised when the marker appears). A point dropped
     by a check is banned for that marker for `ban_frames` frames.
-  * Jump probation: a tracked marker whose point jumped (more than the noise allows, and off its recent mean
-    place), or stepped off its place over a few frames, and a new track of a marker measured a few frames ago,
-    are followed but reported missing until the mean of their frames since is compared with the marker's mean
-    place before (a stand-in taken right after the marker hid stays off it; a noisy jump comes back).
   * Few markers in view: an established track is held by 2-3 markers followed frame to frame (`hold_markers`;
     a start-up from scratch needs 5), so that the markers that return are found from it.
   * Start-up, loss of track or too few markers: re-acquisition from scratch by an interpretation tree (maximum
@@ -343,17 +339,6 @@ class LabelConfig:
     Paper baselines: missing_penalty_mm (paper-permutation, a pair with a missing marker costs this squared),
         distance_accept_mm (paper-distance: a marker whose best mean row residual exceeds this is missing).
     calibrated: report calibrated confidences (False: the raw posteriors, e.g. to fit the calibration).
-    jump_sigma, step_sigma: jump probation. A tracked marker whose point jumped more than restart_sigma and that
-        its recent place does not vouch for, or a new track of such a marker let go within drift_block frames
-        (a stand-in taken right after the marker hid looks so), is followed but reported missing (its point
-        ambiguous; not in the frame of the jump itself, which one noisy frame matches) until the mean of its
-        frames since is compared with its mean place over the drift_block frames before, mapped by the others,
-        from 2 frames: at most jump_sigma sigma (of that difference of means) off ends the probation (a noisy
-        jump is back at its place), more than step_sigma, or more than jump_sigma after drift_block frames,
-        drops it (a stand-in stays off). A tracked marker whose mean place over the last j frames is more than
-        step_sigma sigma off its mean place over the drift_block frames before them, for two of
-        j = 2..drift_block-1, goes on the same probation (a stand-in that took over within stage 1's gate, too
-        near for the jump test). No probation without 3 other markers and the marker's own place to check by.
     """
 
     gate_mm: float = 6.0
@@ -411,8 +396,6 @@ class LabelConfig:
     distance_accept_mm: float = 6.0
     calibrated: bool = True
     hold_markers: int = 2
-    jump_sigma: float = 4.0
-    step_sigma: float = 4.5
 
     def __post_init__(self) -> None:
         positive = (
@@ -444,8 +427,6 @@ class LabelConfig:
             "max_rigid_rms_mm",
             "max_affine_loo_mm",
             "outlier_floor_mm",
-            "jump_sigma",
-            "step_sigma",
             "missing_penalty_mm",
             "distance_accept_mm",
         )
@@ -552,9 +533,7 @@ class LabelState:
         markers' candidate points and their evidence so far; n_free: points left unlabelled last frame;
         deform_rate: the deformation the tracked markers show beyond the noise, mm per frame (running mean);
         seed_mm, seed_frames: a point the seeded search proposed for a marker but did not take, and in how many
-        searches in a row; jump_ref_mm: (N, N, 3) per marker on jump probation (LabelConfig.jump_sigma) the mean
-        configuration of the drift_block frames before its point jumped, jump_frames: (N,) frames since the jump
-        (0: not on probation).
+        searches in a row.
     """
 
     positions_mm: np.ndarray
@@ -590,8 +569,6 @@ class LabelState:
     deform_rate: float = 0.02
     seed_mm: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     seed_frames: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
-    jump_ref_mm: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 3)))
-    jump_frames: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
 
 
 # ------------------------------------------------------------------------------------------------ re-acquisition
@@ -1516,97 +1493,6 @@ def _young_drift_check(
     return out
 
 
-def _block_mean(block: np.ndarray) -> np.ndarray:
-    """(N, 3) mean configuration of frames (F, N, 3), NaN for markers not measured in all of them."""
-    full = np.isfinite(block[:, :, 0]).all(axis=0)
-    out = np.full(block.shape[1:], np.nan)
-    out[full] = block[:, full].mean(axis=0)
-    return out
-
-
-def _jump_check(
-    history: np.ndarray,
-    cur: np.ndarray,
-    jump_ref: np.ndarray,
-    jump_n: np.ndarray,
-    noise: float,
-    rate: float,
-    config: LabelConfig,
-) -> tuple[list[int], list[int]]:
-    """Markers on jump probation (jump_n > 0: frames since the jump, this one included, at least 2): the mean of
-    those frames against the mean of the drift_block frames before the jump (jump_ref), mapped rigidly by the
-    others measured in both (not on probation themselves). Returns (dropped, confirmed): see
-    LabelConfig.jump_sigma. A stand-in stays where it is, off the marker's place; a true marker's jump was noise,
-    which the means average out. Confirmed when there is nothing to check it by (fewer than 3 common markers)."""
-    nb = config.drift_block
-    dropped: list[int] = []
-    confirmed: list[int] = []
-    probation = jump_n > 0
-    for a in np.flatnonzero(probation & np.isfinite(cur[:, 0])).tolist():
-        k = int(jump_n[a])  # frames since the jump, this one included
-        if k < 2:
-            continue
-        k = min(k, len(history) + 1)
-        post = _block_mean(np.concatenate([history[len(history) - k + 1 :], cur[None]], axis=0))
-        ref = jump_ref[a]
-        common = np.isfinite(ref[:, 0]) & np.isfinite(post[:, 0]) & ~probation
-        common[a] = False
-        if common.sum() < 3 or not np.isfinite(ref[a, 0]) or not np.isfinite(post[a, 0]):
-            confirmed.append(a)  # nothing to check it by (a track held by a few markers): as before
-            continue
-        m = _fit_map(ref[common], post[common], min_affine=int(common.sum()) + 1, loo=False)  # rigid
-        q, h = m.predict(ref[a][None])
-        reach = float(np.min(np.linalg.norm(ref[common] - ref[a], axis=1)))
-        drift = rate * (k + nb) * max(1.0, reach / _REACH_MM)
-        s_mean = noise * math.sqrt(1.0 / nb + 1.0 / k)  # per axis, the difference of the two means
-        sd = math.sqrt(max(m.s, s_mean) ** 2 * (1.0 + h[0]) + drift**2)
-        z = float(np.linalg.norm(post[a] - q[0])) / sd
-        if z > config.step_sigma or (k >= nb and z > config.jump_sigma):
-            dropped.append(a)
-        elif z <= config.jump_sigma:  # a noisy jump is back at its place
-            confirmed.append(a)
-    return dropped, confirmed
-
-
-def _step_check(
-    history: np.ndarray, cur: np.ndarray, skip: np.ndarray, noise: float, rate: float, config: LabelConfig
-) -> dict[int, tuple[int, np.ndarray]]:
-    """Tracked markers whose point stepped off the marker's place a few frames ago (a stand-in that took over
-    within stage 1's gate): for j = 2..drift_block-1, the mean configuration of the last j frames (this one
-    included) against that of the drift_block frames before them, mapped rigidly (leave-one-out); a marker more
-    than step_sigma sigma off (sigma: the difference of the two means, the others' robust residual scale, the
-    deformation meanwhile), in at least two of the block lengths. Markers in `skip` (on probation) take no part.
-    Returns {marker: (j, the mean configuration before the step)}, j the shortest block that showed it."""
-    nb = config.drift_block
-    out: dict[int, tuple[int, np.ndarray]] = {}
-    hits: dict[int, int] = {}
-    h = len(history)
-    for j in range(2, nb):
-        if h < nb + j - 1:
-            break
-        post = _block_mean(np.concatenate([history[h - j + 1 :], cur[None]], axis=0))
-        pre = _block_mean(history[h - j + 1 - nb : h - j + 1])
-        common = np.flatnonzero(np.isfinite(pre[:, 0]) & np.isfinite(post[:, 0]) & ~skip)
-        if len(common) < 5:
-            continue
-        m = _fit_map(pre[common], post[common], min_affine=len(common) + 1)  # rigid, leave-one-out
-        st = m.studentized()
-        if not np.isfinite(st).all():
-            continue
-        w = int(np.argmax(st))
-        # the residual scale of the others (the one off excluded), not below the noise of the two means
-        ss = float(np.einsum("ij,ij->", m.e, m.e)) - float(m.e[w] @ m.e[w])
-        s_ex = math.sqrt(max(ss, 0.0) / max(3 * (len(common) - 1) - 6, 1))
-        sd = math.sqrt(max(s_ex, noise * math.sqrt(1.0 / nb + 1.0 / j)) ** 2 + (rate * (nb + j)) ** 2)
-        if st[w] > config.step_sigma * sd:
-            a = int(common[w])
-            hits[a] = hits.get(a, 0) + 1
-            if a not in out:
-                out[a] = (j, pre)
-    # a step shows in more than one block length (one off block mean is noise)
-    return {a: v for a, v in out.items() if hits[a] >= 2}
-
-
 def _recent_place(
     history: np.ndarray, cur: np.ndarray, markers: np.ndarray, noise: float, config: LabelConfig
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -1693,19 +1579,6 @@ def _track(
     acq_snap = state.acq_snap_mm.copy() if len(state.acq_snap_mm) else np.full((n, n, 3), np.nan)
     for a in _young_drift_check(pts, lab, acq_snap, age, noise, config, snap, trusted, snap_age, rate):
         drop(a)
-    # jump probation (LabelConfig.jump_sigma): decided once drift_block frames since the jump are averaged
-    jump_ref = state.jump_ref_mm.copy() if len(state.jump_ref_mm) else np.full((n, n, 3), np.nan)
-    jump_n = state.jump_frames.copy() if len(state.jump_frames) else np.zeros(n, dtype=np.int64)
-    jump_n[jump_n > 0] += 1  # frames since the jump (or, while let go, since it was let go)
-    cur1 = _current(lab, p)
-    jump_off, jump_ok = _jump_check(state.history_mm, cur1, jump_ref, jump_n, noise, rate, config)
-    for a in jump_off:
-        drop(a)
-    jump_ref[jump_off + jump_ok] = np.nan
-    jump_n[jump_off + jump_ok] = 0
-    for a, (j, ref) in _step_check(state.history_mm, cur1, jump_n > 0, noise, rate, config).items():
-        if lab[a] >= 0:
-            jump_ref[a], jump_n[a] = ref, j
     tracked &= lab >= 0
     # per-marker posterior of the tracked markers: the point against the other points near the prediction
     raw = np.full(n, np.nan)
@@ -1746,10 +1619,6 @@ def _track(
     post = _posteriors(ll)
     raw[sel_t] = post[np.arange(len(sel_t)), lab[sel_t]]
     age[sel_t[restart]] = -1
-    # a jump the recent place does not vouch for: on probation (see LabelConfig.jump_sigma) from the mean of the
-    # frames before it
-    jump_ref[sel_t[restart]] = _block_mean(state.history_mm[-config.drift_block :])
-    jump_n[sel_t[restart]] = 1
     # a tracked marker whose point is not clearly it (moved too far for the noise, or another point as close)
     # is left to stage 2, which weighs the candidates over frames
     for a in sel_t[raw[sel_t] < config.accept_probability]:
@@ -1894,30 +1763,8 @@ def _track(
     ambiguous -= set(int(x) for x in lab[found])
     evidence = _frame_confidence(conf_m, config)
     lost = _lost(conf_m, young, config)  # on the evidence, not on a start-up's cap
-    # a marker let go while on probation (stage 1 did not keep a jumped point) is remembered for drift_block
-    # frames: a new track in that time (stage 2 or the search took the point a frame or three later) starts on
-    # the same probation, from the mean place before the jump
-    restarted = np.isin(np.arange(n), sel_t[restart])
-    off_j = ~found & (jump_n > config.drift_block)
-    jump_ref[off_j] = np.nan
-    jump_n[off_j] = 0
-    again = found & (new_age == 0) & (jump_n > 0) & ~restarted
-    jump_n[again] = 1
-    jump_n[found & (new_age == 0) & ~again & ~restarted] = 0
-    # nothing to check it by (a track held by a few markers, or one not followed for drift_block frames before
-    # the jump): no probation, as before
-    others = np.isfinite(jump_ref[:, :, 0]) & found[None, :] & ~np.eye(n, dtype=bool)
-    own = np.isfinite(jump_ref[np.arange(n), np.arange(n), 0])
-    jump_n[found & ((others.sum(axis=1) < 3) | ~own)] = 0
-    jump_ref[jump_n == 0] = np.nan
-    # a marker on jump probation is followed but left out of what is reported (missing, its point ambiguous)
-    # (not in the frame of a jump itself: one noisy frame looks the same, and is common)
-    on_jump = found & (jump_n > 0) & ~restarted
-    shown = found & ~on_jump
-    if on_jump.any():
-        evidence = _frame_confidence(np.where(shown, conf_m, np.nan), config) if shown.any() else 0.0
     conf_m = np.minimum(conf_m, cap)
-    confidence = min(evidence, float(cap[shown].min())) if shown.any() else evidence
+    confidence = min(evidence, float(cap[found].min())) if found.any() else evidence
     # the new state
     cur = _current(lab, p)
     sig_mean, sig_var = _update_signatures(state.sig_mean, state.sig_var, pts, lab, config)
@@ -1980,15 +1827,8 @@ def _track(
         deform_rate=rate,
         seed_mm=seed_mm,
         seed_frames=seed_n,
-        jump_ref_mm=jump_ref,
-        jump_frames=jump_n,
     )
     reason = _reason(ambiguous, lab, conf_m, confidence, young, config)
-    if on_jump.any():
-        reason += ("; " if reason else "") + f"{int(on_jump.sum())} marker(s) whose point jumped left out"
-        ambiguous |= set(int(x) for x in lab[on_jump])
-        lab = np.where(on_jump, -1, lab)
-        conf_m = np.where(on_jump, np.nan, conf_m)
     if (cap[found] < 1.0).any():
         reason += ("; " if reason else "") + "start-up with few markers not yet confirmed"
     if nf < config.min_markers:

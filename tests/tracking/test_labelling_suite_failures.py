@@ -60,23 +60,3 @@ def test_a_few_marker_start_up_that_is_wrong_is_revised_when_the_other_markers_c
     assert _confidently_wrong(res).size == 0
     assert not res.frame_wrong[80:].any(), f"wrong in frames {80 + np.flatnonzero(res.frame_wrong[80:])}"
     assert res.labelled[81:].sum(axis=1).min() >= 8
-
-
-def test_a_marker_like_point_taken_right_after_the_marker_hides_is_left_out() -> None:
-    # seeds the suite does not use (100-103): a reflection of a marker's size 1.5-3 mm from a marker when it hides
-    # (frame 30) was taken for it at 0.999-1.0 for 1-15 frames (28 frames over the four seeds on 14a3754): by stage 1
-    # as a restarted track (a 3.6-sigma jump, posterior 0.904 >= accept_probability; seed 101), by stage 2 a frame
-    # or three after stage 1 let the marker go (seeds 100, 102), and within stage 1's gate without a restart
-    # (seed 103). Jump probation follows such a point but reports the marker missing until the mean of its frames
-    # since is compared with the marker's mean place before. Not in the frame of the jump itself (one noisy frame
-    # of a true marker looks the same), and a stand-in 1.7 mm off (seed 103, under 4 sigma of one frame's noise)
-    # is seen as a step from its third frame: those frames are still wrong
-    scenario_of = _case("marker-like point 1.5-3 mm").make
-    for seed, first_right in ((100, 30), (101, 31), (102, 30), (103, 33)):
-        model, frames = simulate_sequence(scenario_of(seed, 200), seed=seed)
-        res = evaluate(model, frames[:60])
-        bad = _confidently_wrong(res)
-        bad = bad[bad >= first_right]
-        assert bad.size == 0, f"seed {seed}: frames {bad.tolist()}"
-        # the stand-in is not kept: the marker is missing (or right) from frame 36 to the end of the cut
-        assert not res.frame_wrong[36:].any(), f"seed {seed}: {np.flatnonzero(res.frame_wrong[36:]) + 36}"
