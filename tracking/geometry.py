@@ -67,31 +67,21 @@ def kabsch(
         (R (3, 3), t (3,), rms_mm). Stacked inputs (B, N, 3) fit B sets at once (one batched SVD):
         (R (B, 3, 3), t (B, 3), rms_mm (B,)).
     """
-    if fixed.ndim == 3:
-        n = fixed.shape[1]
-        cf = fixed.sum(axis=1) / n
-        cm = moving.sum(axis=1) / n
-        h = np.swapaxes(moving - cm[:, None], 1, 2) @ (fixed - cf[:, None])
-        u, _, vt = np.linalg.svd(h)
-        v, ut = np.swapaxes(vt, 1, 2), np.swapaxes(u, 1, 2)
-        d = np.ones((len(h), 3))
-        d[(np.linalg.det(v @ ut) < 0) != mirrored, 2] = -1.0
-        r = (v * d[:, None, :]) @ ut
-        t = cf - np.einsum("bij,bj->bi", r, cm)
-        res = fixed - (moving @ np.swapaxes(r, 1, 2) + t[:, None])
-        return r, t, np.sqrt(np.einsum("bij,bij->b", res, res) / n)
-    n = len(fixed)
-    cf = fixed.sum(axis=0) / n
-    cm = moving.sum(axis=0) / n
-    h = (moving - cm).T @ (fixed - cf)
+    if fixed.ndim == 2:  # one set: the batched fit of a batch of one (same floats)
+        r, t, rms = kabsch(fixed[None], moving[None], mirrored=mirrored)
+        return r[0], t[0], float(rms[0])
+    n = fixed.shape[1]
+    cf = fixed.sum(axis=1) / n
+    cm = moving.sum(axis=1) / n
+    h = np.swapaxes(moving - cm[:, None], 1, 2) @ (fixed - cf[:, None])
     u, _, vt = np.linalg.svd(h)
-    d = np.ones(3)
-    if (np.linalg.det(vt.T @ u.T) < 0) != mirrored:
-        d[2] = -1.0
-    r = (vt.T * d) @ u.T
-    t = cf - r @ cm
-    res = fixed - (moving @ r.T + t)
-    return r, t, math.sqrt(float(np.einsum("ij,ij->", res, res)) / n)
+    v, ut = np.swapaxes(vt, 1, 2), np.swapaxes(u, 1, 2)
+    d = np.ones((len(h), 3))
+    d[(np.linalg.det(v @ ut) < 0) != mirrored, 2] = -1.0
+    r = (v * d[:, None, :]) @ ut
+    t = cf - np.einsum("bij,bj->bi", r, cm)
+    res = fixed - (moving @ np.swapaxes(r, 1, 2) + t[:, None])
+    return r, t, np.sqrt(np.einsum("bij,bij->b", res, res) / n)
 
 
 def pairwise_distances(points: np.ndarray) -> np.ndarray:

@@ -544,18 +544,16 @@ def _tool_markers_to_fit(
         out.append(int(np.flatnonzero(flag)[0]))
     else:
         p = pts[idx]
-        r, t, fre3 = kabsch(
-            p[_LEAVE_ONE_OUT], tool.markers_mm[_LEAVE_ONE_OUT]
-        )  # the four fits to three at once
+        # the four fits to three at once
+        r, t, fre3 = kabsch(p[_LEAVE_ONE_OUT], tool.markers_mm[_LEAVE_ONE_OUT])
         res = np.linalg.norm(p - (np.einsum("bij,bj->bi", r, tool.markers_mm) + t), axis=1)
-        fre4 = kabsch(p, tool.markers_mm)[2]
         # The candidate is the marker whose other three agree best (not the largest leave-one-out distance: one
         # biased marker pulls every fit it is in, so another marker can sit farther from its three's prediction).
         # It is left out only if it is far from where those three put it AND they agree much better than all four
         # do: when all four are about as noisy, a three-marker pose is worse, not better (the tip, far from the
-        # markers, magnifies its rotation error).
+        # markers, magnifies its rotation error). The four-marker fit is only needed for a candidate that is far.
         w = int(np.argmin(fre3))
-        if res[w] > loo_mm and fre3[w] < TOOL_OUTLIER_FRE_RATIO * fre4:
+        if res[w] > loo_mm and fre3[w] < TOOL_OUTLIER_FRE_RATIO * kabsch(p, tool.markers_mm)[2]:
             out.append(w)
     fitted[out] = False
     return fitted, tuple(out)
