@@ -108,16 +108,23 @@ def _rigid_fit(f: np.ndarray, m: np.ndarray) -> RigidFit:
 # ------------------------------------------------------------------------------------------------------- TPS
 
 
-def _tps_system(centres: np.ndarray, smoothing: float) -> np.ndarray:
-    """Inverse of the TPS system matrix [[K + lambda I, P], [P^T, 0]] (n+4, n+4); K_ij = -|c_i - c_j|."""
+def _tps_matrix(centres: np.ndarray, smoothing: float, *, jitter: bool = False) -> np.ndarray:
+    """The TPS system matrix [[K + lambda I, P], [P^T, 0]] (n+4, n+4); K_ij = -|c_i - c_j|. jitter: also the
+    1e-10 * max|c_i - c_j| on the diagonal that `tracking.kernel.solve_kernel` adds."""
     n = len(centres)
-    L = np.zeros((n + 4, n + 4))
-    L[:n, :n] = -cdist(centres, centres) + smoothing * np.eye(n)
+    d = cdist(centres, centres)
+    L = np.zeros((n + 4, n + 4))  # noqa: N806
+    L[:n, :n] = -d + (smoothing + (1e-10 * float(np.max(d)) if jitter else 0.0)) * np.eye(n)
     L[:n, n] = 1.0
     L[:n, n + 1 :] = centres
     L[n, :n] = 1.0
     L[n + 1 :, :n] = centres.T
-    return np.linalg.inv(L)
+    return L
+
+
+def _tps_system(centres: np.ndarray, smoothing: float) -> np.ndarray:
+    """Inverse of the TPS system matrix (`_tps_matrix`)."""
+    return np.linalg.inv(_tps_matrix(centres, smoothing))
 
 
 @lru_cache(maxsize=128)
@@ -129,13 +136,7 @@ def _tps_inverse_of(key: bytes, smoothing: float, jitter: bool) -> np.ndarray:
         # the TPS as `tracking.kernel.solve_kernel` solves it (K = -|c_i - c_j| (x) I3 with its jitter, affine
         # part [1, x] (x) I3): that system is the scalar one (x) I3, so its inverse is the scalar inverse (x) I3
         n = len(centres)
-        d = cdist(centres, centres)
-        L = np.zeros((n + 4, n + 4))  # noqa: N806
-        L[:n, :n] = -d + (smoothing + 1e-10 * float(np.max(d))) * np.eye(n)
-        L[:n, n] = 1.0
-        L[:n, n + 1 :] = centres
-        L[n, :n] = 1.0
-        L[n + 1 :, :n] = centres.T
+        L = _tps_matrix(centres, smoothing, jitter=True)  # noqa: N806
         try:
             out = np.linalg.inv(L)
         except np.linalg.LinAlgError:
