@@ -129,15 +129,17 @@ class _Map:
         return np.sqrt(np.linalg.norm(self.e, axis=1) * np.linalg.norm(self.loo, axis=1))
 
 
-def _fit_map(src: np.ndarray, dst: np.ndarray, *, min_affine: int = 7, loo: bool = True) -> _Map:
-    """Least-squares map src (n, 3) -> dst (n, 3), n >= 3: affine with >= min_affine well-conditioned points,
-    else proper rigid (Kabsch), with its residual scale and leave-one-out residuals (hat matrix for the
-    affine, linearised for the rigid; loo=False leaves a rigid map's at inf, for prediction only)."""
+def _fit_map(
+    src: np.ndarray, dst: np.ndarray, *, min_affine: int = 7, rigid: bool = False, loo: bool = True
+) -> _Map:
+    """Least-squares map src (n, 3) -> dst (n, 3), n >= 3: affine with >= min_affine well-conditioned points
+    (unless `rigid`), else proper rigid (Kabsch), with its residual scale and leave-one-out residuals (hat matrix
+    for the affine, linearised for the rigid; loo=False leaves a rigid map's at inf, for prediction only)."""
     n = len(src)
     c = src.mean(axis=0)
     sc = src - c
     spread = float((sc**2).sum())
-    if n >= min_affine:
+    if not rigid and n >= min_affine:
         a = np.hstack([sc, np.ones((n, 1))])
         gram = a.T @ a
         # well conditioned: the smallest spread of the (centred) points not tiny against the largest
@@ -187,7 +189,7 @@ def _rigid_jacobian(y: np.ndarray) -> np.ndarray:
 
 def _maps(src: np.ndarray, dst: np.ndarray) -> list[_Map]:
     """The rigid map src -> dst, and the affine one when there are enough points for it."""
-    rigid = _fit_map(src, dst, min_affine=len(src) + 1)
+    rigid = _fit_map(src, dst, rigid=True)
     if len(src) < 7:
         return [rigid]
     affine = _fit_map(src, dst)
@@ -877,7 +879,7 @@ def _predict_missing(
         reach = float(np.min(np.linalg.norm(s_a[common] - s_a[a], axis=1)))
         drift = rate * age * max(1.0, reach / _REACH_MM)
         # rigid: an affine of the few markers seen both then and now extrapolates their noise far out
-        m = _fit_map(s_a[common], cur[common], min_affine=int(common.sum()) + 1, loo=False)
+        m = _fit_map(s_a[common], cur[common], rigid=True, loo=False)
         q, h = m.predict(s_a[a][None])
         var = max(m.s, math.sqrt(2.0) * noise) ** 2 * (1.0 + h[0]) + noise**2 + drift**2
         mu[i], sc[i], dof[i], near[i] = q[0], var, config.track_dof, True
@@ -1476,7 +1478,7 @@ def _young_drift_check(
             common[a] = False
             if common.sum() < 4:
                 continue
-            m = _fit_map(ref[common], cur[common], min_affine=int(common.sum()) + 1, loo=False)  # rigid
+            m = _fit_map(ref[common], cur[common], rigid=True, loo=False)
             q, h = m.predict(ref[a][None])
             reach = float(np.min(np.linalg.norm(ref[common] - ref[a], axis=1)))
             drift = rate * elapsed * max(1.0, reach / _REACH_MM)
@@ -1513,7 +1515,7 @@ def _recent_place(
         common[a] = False
         if not full[a] or common.sum() < 3:
             continue
-        m = _fit_map(mean[common], cur[common], min_affine=int(common.sum()) + 1, loo=False)  # rigid
+        m = _fit_map(mean[common], cur[common], rigid=True, loo=False)
         q, h = m.predict(mean[a][None])
         var = max(m.s, noise * math.sqrt(1.0 + 1.0 / nb)) ** 2 * (1.0 + h[0]) + config.motion_mm**2
         mu[i], sc[i] = q[0], math.sqrt(var)
