@@ -69,6 +69,16 @@ class SerialConfig:
             raise ValueError(f"serial.baud: expected a standard rate such as 115200, got {self.baud!r}")
 
 
+PAGE_FPS_FIELDS = ("page_fps", "observer_page_fps", "software_page_fps", "software_observer_page_fps")
+"""The page frame caps (`app.ui.page.render_cap_js`), in ServerConfig and SessionOptions."""
+
+
+def check_frame_cap(name: str, value: Any) -> None:
+    """A page frame cap is 0 (no cap) or a rate up to 240 Hz; ValueError naming `name` otherwise."""
+    if not (isinstance(value, (int, float)) and 0 <= value <= 240):
+        raise ValueError(f"{name}: expected 0 (no cap) or a rate up to 240 Hz, got {value!r}")
+
+
 LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")
 """Bind addresses that keep the control UI on this computer (any other needs allow_remote_control)."""
 
@@ -90,10 +100,8 @@ class ServerConfig:
             v = getattr(self, name)
             if v is not None and not (1 <= v <= 65535):
                 raise ValueError(f"server.{name}: expected 1..65535, got {v!r}")
-        for name in ("page_fps", "observer_page_fps", "software_page_fps", "software_observer_page_fps"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and 0 <= v <= 240):
-                raise ValueError(f"server.{name}: expected 0 (no cap) or a rate up to 240 Hz, got {v!r}")
+        for name in PAGE_FPS_FIELDS:
+            check_frame_cap(f"server.{name}", getattr(self, name))
         if self.host not in LOOPBACK_HOSTS and not self.allow_remote_control:
             raise ValueError(
                 f"server.host: {self.host!r} exposes the control UI beyond this computer; set "

@@ -43,7 +43,7 @@ from typing import Any
 import numpy as np
 
 from app.report import summary_stats
-from app.runtime.config import LOOPBACK_HOSTS
+from app.runtime.config import LOOPBACK_HOSTS, PAGE_FPS_FIELDS, check_frame_cap
 from app.runtime.state import Params, SharedState
 from app.ui import workflow
 from app.ui.guidance import GuidanceConfig, GuidanceInput, GuidanceState
@@ -81,10 +81,8 @@ class SessionOptions:
             raise ValueError(
                 f"operator_start: expected 'now', 'page' or 'button', got {self.operator_start!r}"
             )
-        for name in ("page_fps", "observer_page_fps", "software_page_fps", "software_observer_page_fps"):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and 0 <= value <= 240):
-                raise ValueError(f"{name}: expected 0 (no cap) or a rate up to 240 Hz, got {value!r}")
+        for name in PAGE_FPS_FIELDS:
+            check_frame_cap(name, getattr(self, name))
 
 
 class Session:

@@ -21,6 +21,7 @@ import time
 from typing import Any
 
 from app.report import jsonable
+from app.runtime.config import check_frame_cap
 from app.ui import audio, targeting, workflow
 from app.ui.guidance import GuidanceConfig
 
@@ -293,9 +294,8 @@ RENDER_CAP_JS = r"""
 def render_cap_js(max_fps: float, software_fps: float = 0.0) -> str:
     """JavaScript that caps the page's animation frames (its 3-D canvas) at `max_fps`, and at `software_fps`
     where the browser draws WebGL in software (SwiftShader, llvmpipe: no GPU); 0 = no cap."""
-    for name, value in (("max_fps", max_fps), ("software_fps", software_fps)):
-        if not (isinstance(value, (int, float)) and 0 <= value <= 240):
-            raise ValueError(f"{name}: expected 0 (no cap) or a rate up to 240 Hz, got {value!r}")
+    check_frame_cap("max_fps", max_fps)
+    check_frame_cap("software_fps", software_fps)
     return RENDER_CAP_JS.replace("__FPS__", repr(float(max_fps))).replace(
         "__SOFTWARE_FPS__", repr(float(software_fps))
     )
