@@ -27,6 +27,7 @@ from typing import Any
 import viser
 
 from app.runtime.build import build_demo
+from app.runtime.config import ServerConfig
 from app.runtime.session import SessionOptions
 
 # Chromium flags for a headless page on a machine without a GPU (the same as the browser tests').
@@ -233,10 +234,10 @@ def _with_pages(
 ) -> dict:
     """The demo (camera at `fps`) with `n_pages` Chromium pages attached; the scripted operator starts once
     they are live. `browser_nice` > 0 runs the browser at that lower CPU priority (the display yields to the
-    navigation); `options`: more `SessionOptions` fields (e.g. the pages' frame-rate caps)."""
+    navigation); `options`: more `ServerConfig` fields (e.g. the pages' frame-rate caps)."""
     session = build_demo(
         seed=seed,
-        options=SessionOptions(port=0, observe_port=0, **(options or {})),
+        options=SessionOptions(server=ServerConfig(port=0, observe_port=0, **(options or {}))),
         operator=False,
         fps=fps,
     )
@@ -379,7 +380,9 @@ def _client(url: str, origin: str | None, stop: threading.Event, window: threadi
 def _with_websockets(n_observers: int, seconds: float, seed: int) -> dict:
     """The demo (scripted operator running) with one websocket client on the control port and `n_observers`
     on the observer port: what each receives per second is what a page must parse."""
-    session = build_demo(seed=seed, options=SessionOptions(port=0, observe_port=0), operator=False)
+    session = build_demo(
+        seed=seed, options=SessionOptions(server=ServerConfig(port=0, observe_port=0)), operator=False
+    )
     session.start()
     stop, window = threading.Event(), threading.Event()
     # the control page's address (with the session token) from its own origin: what the guard admits

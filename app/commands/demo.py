@@ -82,7 +82,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from app.runtime.build import build_demo
-    from app.runtime.config import LOOPBACK_HOSTS
+    from app.runtime.config import LOOPBACK_HOSTS, IgtlConfig, RecordingConfig, ServerConfig
     from app.runtime.session import SessionOptions
     from app.sim.world import WorldConfig
 
@@ -94,14 +94,16 @@ def run(args: argparse.Namespace) -> int:
     if args.summary is not None and not args.summary.parent.exists():
         raise FileNotFoundError(f"--summary: folder {args.summary.parent} does not exist")
     options = SessionOptions(
-        host=args.host,
-        port=args.port,
-        observe_port=args.observe_port,
-        observe_host=args.observe_host,
+        server=ServerConfig(
+            host=args.host,
+            port=args.port,
+            observe_port=args.observe_port,
+            observe_host=args.observe_host,
+            allow_remote_control=args.allow_remote_control,
+        ),
+        recording=RecordingConfig(path=args.record, frames=args.record_frames),
+        igtl=IgtlConfig(port=args.igtl_port),
         headless=args.headless,
-        record=args.record,
-        record_frames=args.record_frames,
-        igtl_port=args.igtl_port,
         operator_start="now"
         if (args.autostart or args.headless)
         else ("button" if args.wait_for_start else "page"),

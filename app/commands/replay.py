@@ -221,6 +221,7 @@ def replay_headless(args: argparse.Namespace) -> dict[str, Any]:
 def _replay_in_app(args: argparse.Namespace) -> int:
     """The replayed frames through the live app (viewer + guidance, no device) until the recording ends."""
     from app.recording import RecordingSource, read_session_info
+    from app.runtime.config import RecordingConfig, ServerConfig
     from app.runtime.session import Session, SessionOptions
     from app.runtime.state import SharedState, default_params
 
@@ -239,7 +240,11 @@ def _replay_in_app(args: argparse.Namespace) -> int:
         state=state,
         source=source,
         link=None,
-        options=SessionOptions(host=args.host, port=args.port, headless=False, record=args.record),
+        options=SessionOptions(
+            # A replay has no device link: it steers nothing, so any bind address is allowed (with a warning).
+            server=ServerConfig(host=args.host, port=args.port, allow_remote_control=True),
+            recording=RecordingConfig(path=args.record),
+        ),
     )
     session.start()
     try:

@@ -142,19 +142,10 @@ def build_session(config: Any, *, headless: bool = False, igtl_port: int | None 
     pipeline = PipelineConfig(blobs=params.blobs, stereo=params.stereo)
     pipeline = dataclasses.replace(pipeline, labelling_method=config.tracking.labelling_method)
     options = SessionOptions(
-        host=config.server.host,
-        port=config.server.port,
-        observe_port=config.server.observe_port,
-        observe_host=config.server.observe_host,
-        page_fps=config.server.page_fps,
-        observer_page_fps=config.server.observer_page_fps,
-        software_page_fps=config.server.software_page_fps,
-        software_observer_page_fps=config.server.software_observer_page_fps,
+        server=config.server,
+        recording=config.recording,
+        igtl=config.igtl if igtl_port is None else dataclasses.replace(config.igtl, port=igtl_port),
         headless=headless,
-        record=config.recording.path,
-        record_frames=config.recording.frames,
-        igtl_port=igtl_port if igtl_port is not None else config.igtl.port,
-        igtl_host=config.igtl.host,
     )
     state = SharedState(model=model, calib=calib, tool=tool, params=params)
     steering = config.steering or steering_for_camera(calib, working_distance_mm=cam.working_distance_mm)

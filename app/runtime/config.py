@@ -70,7 +70,7 @@ class SerialConfig:
 
 
 PAGE_FPS_FIELDS = ("page_fps", "observer_page_fps", "software_page_fps", "software_observer_page_fps")
-"""The page frame caps (`app.ui.page.render_cap_js`), in ServerConfig and SessionOptions."""
+"""The page frame caps of ServerConfig (`app.ui.page.render_cap_js`)."""
 
 
 def check_frame_cap(name: str, value: Any) -> None:
@@ -86,8 +86,8 @@ LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")
 @dataclass(frozen=True)
 class ServerConfig:
     host: str = "127.0.0.1"
-    port: int = 8080
-    observe_port: int | None = None
+    port: int = 8080  # 0: any free port (the printed URL names it)
+    observe_port: int | None = None  # observers' view-only server; None: none
     observe_host: str = "127.0.0.1"
     allow_remote_control: bool = False  # must be true to bind the control UI to a non-loopback address
     page_fps: float = 20.0  # the most frames a second the bedside page's 3-D view draws (0: no cap)
@@ -98,8 +98,8 @@ class ServerConfig:
     def __post_init__(self) -> None:
         for name in ("port", "observe_port"):
             v = getattr(self, name)
-            if v is not None and not (1 <= v <= 65535):
-                raise ValueError(f"server.{name}: expected 1..65535, got {v!r}")
+            if v is not None and not (0 <= v <= 65535):
+                raise ValueError(f"server.{name}: expected 0..65535 (0: any free port), got {v!r}")
         for name in PAGE_FPS_FIELDS:
             check_frame_cap(f"server.{name}", getattr(self, name))
         if self.host not in LOOPBACK_HOSTS and not self.allow_remote_control:

@@ -37,13 +37,12 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from app.report import summary_stats
-from app.runtime.config import LOOPBACK_HOSTS, PAGE_FPS_FIELDS, check_frame_cap
+from app.runtime.config import LOOPBACK_HOSTS, IgtlConfig, RecordingConfig, ServerConfig
 from app.runtime.state import Params, SharedState
 from app.ui import workflow
 from app.ui.guidance import GuidanceConfig, GuidanceInput, GuidanceState
@@ -55,34 +54,22 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class SessionOptions:
-    """Everything about a session that is not hardware: rates, guidance, server, recording."""
+    """Everything about a session that is not hardware: the servers (and their pages' frame caps), recording,
+    OpenIGTLink, the guidance rate and when the demo's operator starts. The first three are the CONFIG.toml
+    sections themselves (`app.runtime.config`), so a setting and its check live in one place."""
 
-    host: str = "127.0.0.1"
-    port: int = 8080
-    observe_port: int | None = None
-    observe_host: str = "127.0.0.1"
+    server: ServerConfig = ServerConfig()
+    recording: RecordingConfig = RecordingConfig()
+    igtl: IgtlConfig = IgtlConfig()
     headless: bool = False
     distance_rate_hz: float = 5.0
-    record: Path | None = None
-    record_frames: bool = False
-    igtl_port: int | None = None
-    igtl_host: str = "127.0.0.1"
     operator_start: str = "page"  # demo: "now" | "page" (first bedside page live) | "button" (Start)
-    # The most frames a second a page's 3-D view draws (0: no cap; `app.ui.page.render_cap_js`): a browser
-    # without a GPU renders WebGL on the CPU, beside tracking. The overlay's numbers and the sound do not wait.
-    page_fps: float = 20.0
-    observer_page_fps: float = 10.0
-    # The same in a browser that draws WebGL in software (no GPU: ~0.08 CPU-s a frame of our scene).
-    software_page_fps: float = 5.0
-    software_observer_page_fps: float = 2.0
 
     def __post_init__(self) -> None:
         if self.operator_start not in ("now", "page", "button"):
             raise ValueError(
                 f"operator_start: expected 'now', 'page' or 'button', got {self.operator_start!r}"
             )
-        for name in PAGE_FPS_FIELDS:
-            check_frame_cap(name, getattr(self, name))
 
 
 class Session:
@@ -93,7 +80,7 @@ class Session:
         state: the shared state (model, calibration, tool, params).
         source: the camera frame source (`app.runtime.sources`).
         link: the device link (`device.link.HostLink`), or None to run without a device.
-        options: server/recording options.
+        options: `SessionOptions` (servers, recording, OpenIGTLink, guidance rate, operator start).
         steering_config: `device.steering.SteeringConfig` (`app.runtime.build.steering_for_camera` matches its
             smoothing to the camera's noise).
         guidance_config: cue mapping.
@@ -178,7 +165,7 @@ class Session:
         """The control server's address without the token."""
         if not self.servers:
             return None
-        return f"http://{_display_host(self.options.host)}:{self.servers[0].get_port()}"
+        return f"http://{_display_host(self.options.server.host)}:{self.servers[0].get_port()}"
 
     @property
     def url(self) -> str | None:
@@ -192,19 +179,19 @@ class Session:
     def observer_url(self) -> str | None:
         if len(self.servers) < 2:
             return None
-        return f"http://{_display_host(self.options.observe_host)}:{self.servers[1].get_port()}"
+        return f"http://{_display_host(self.options.server.observe_host)}:{self.servers[1].get_port()}"
 
     def elapsed(self) -> float:
         return 0.0 if self._t0 is None else time.monotonic() - self._t0
 
     def start(self) -> Session:
         self._t0 = time.monotonic()
-        if self.options.record is not None:
+        if self.options.recording.path is not None:
             from app.recording import Recorder, session_metadata
 
             # Self-contained: calibration, model and tool go into the file, so `breastnav replay` needs nothing else.
             self.recorder = Recorder(
-                self.options.record,
+                self.options.recording.path,
                 metadata=session_metadata(
                     calib=self.state.calib,
                     model=self.state.model,
@@ -214,10 +201,10 @@ class Session:
                 ),
             )
             self.state.sinks.append(self._record_sink)
-        if self.options.igtl_port is not None:
+        if self.options.igtl.port is not None:
             from app.runtime.igtl import IgtlStreamer
 
-            self.igtl = IgtlStreamer(self.options.igtl_port, host=self.options.igtl_host)
+            self.igtl = IgtlStreamer(self.options.igtl.port, host=self.options.igtl.host)
         if self.link is not None:
             self.link.start()
         if not self.options.headless:
@@ -273,37 +260,39 @@ class Session:
     def _start_viewers(self) -> None:
         from app.ui.security import Guard, new_token
 
-        if self.options.host not in LOOPBACK_HOSTS:
-            log.warning("the control UI binds to %s: anyone who can reach it can steer", self.options.host)
+        if self.options.server.host not in LOOPBACK_HOSTS:
+            log.warning(
+                "the control UI binds to %s: anyone who can reach it can steer", self.options.server.host
+            )
         self.token = new_token()
         demo = self.device_sim is not None
-        guard = Guard(host=self.options.host, token=self.token)
+        guard = Guard(host=self.options.server.host, token=self.token)
         guard.on_refusal = lambda r: self.state.log_event(
             "security", "refused", reason=r.reason, origin=r.origin
         )
         self._start_viewer(
             guard,
-            self.options.host,
-            self.options.port,
+            self.options.server.host,
+            self.options.server.port,
             "breastnav",
             controls=True,
             demo="operator" if self.operator is not None else ("manual" if demo else None),
             on_first_client=lambda: self.state.request("page-live", source="viewer"),
-            max_fps=self.options.page_fps,
-            software_fps=self.options.software_page_fps,
+            max_fps=self.options.server.page_fps,
+            software_fps=self.options.server.software_page_fps,
         )
-        if self.options.observe_port is not None:
-            oguard = Guard(host=self.options.observe_host, token=None)
+        if self.options.server.observe_port is not None:
+            oguard = Guard(host=self.options.server.observe_host, token=None)
             oguard.on_refusal = guard.on_refusal
             self._start_viewer(
                 oguard,
-                self.options.observe_host,
-                self.options.observe_port,
+                self.options.server.observe_host,
+                self.options.server.observe_port,
                 "breastnav observer",
                 controls=False,
                 title="breastnav (observer)",
-                max_fps=self.options.observer_page_fps,
-                software_fps=self.options.software_observer_page_fps,
+                max_fps=self.options.server.observer_page_fps,
+                software_fps=self.options.server.software_observer_page_fps,
             )
 
     def _start_viewer(self, guard: Any, host: str, port: int, label: str, **kwargs: Any) -> None:
@@ -822,7 +811,7 @@ class Session:
             return
         from app.recording.payloads import dataclass_payload, frame_result_payload
 
-        if self.options.record_frames:
+        if self.options.recording.frames:
             self.recorder.write_image("/frames/left", frame.t_capture, frame.left)
             self.recorder.write_image("/frames/right", frame.t_capture, frame.right)
         self.recorder.write("/tracking/result", frame.t_capture, frame_result_payload(result))

@@ -45,7 +45,7 @@ def test_example_config_loads_with_paths_relative_to_it(cfg_dir: Path):
     [
         ('layout = "side-by-side"', 'layout = "stacked"', r"camera\.layout: expected one of"),
         ("baud = 115200", "baud = 1234", r"serial\.baud: expected a standard rate"),
-        ("port = 8080", "port = 70000", r"server\.port: expected 1\.\.65535"),
+        ("port = 8080", "port = 70000", r"server\.port: expected 0\.\.65535"),
         ('host = "127.0.0.1"          # control', 'host = "0.0.0.0" # control', r"allow_remote_control"),
         ("threshold = 200", "threshold = 999", r"blobs"),
         ("threshold = 200", 'threshold = "high"', r"blobs\.threshold: expected an integer"),

@@ -12,6 +12,7 @@ import time
 import pytest
 
 from app.runtime.build import build_demo
+from app.runtime.config import ServerConfig
 from app.runtime.session import SessionOptions
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow, pytest.mark.timeout(300)]
@@ -39,7 +40,9 @@ def _subsequence(seq: list, wanted: list) -> bool:
 def test_a_whole_procedure_started_from_the_bedside_page(tmp_path, chromium_launch):
     from playwright.sync_api import sync_playwright
 
-    session = build_demo(seed=0, options=SessionOptions(port=0, observe_port=0, operator_start="button"))
+    session = build_demo(
+        seed=0, options=SessionOptions(server=ServerConfig(port=0, observe_port=0), operator_start="button")
+    )
     session.start()
     try:
         assert "?token=" in session.url

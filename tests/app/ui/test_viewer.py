@@ -974,10 +974,11 @@ def test_each_page_gets_its_viewers_render_cap(viser_server, app_state):
 
 
 def test_session_options_check_the_page_frame_rates():
+    from app.runtime.config import ServerConfig
     from app.runtime.session import SessionOptions
 
-    options = SessionOptions()
-    assert (options.page_fps, options.observer_page_fps) == (20.0, 10.0)
-    assert (options.software_page_fps, options.software_observer_page_fps) == (5.0, 2.0)
+    server = SessionOptions().server
+    assert (server.page_fps, server.observer_page_fps) == (20.0, 10.0)
+    assert (server.software_page_fps, server.software_observer_page_fps) == (5.0, 2.0)
     with pytest.raises(ValueError, match="observer_page_fps: expected 0 .no cap. or a rate up to 240 Hz"):
-        SessionOptions(observer_page_fps=-5)
+        SessionOptions(server=ServerConfig(observer_page_fps=-5))
