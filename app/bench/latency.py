@@ -17,6 +17,13 @@ are wrapped by recorders (nothing in the session changes), so that for every fra
 add up exactly to total = t(SET written) - t_capture (the demo summary's `latency_ms`, measured by the session
 itself, is reported next to it). Per loop iteration also `after_set` (SET written -> the next read: cues, the shared
 state, recording) and the loop's work per frame against the frame period.
+
+The pipeline's own budget (`pipeline_stages_ms`), per frame: its named stages (blobs ... surface), `other` (its code
+between them) and `tracker_overhead` (the Tracker around `process_frame`) add up to `pipeline` exactly; of that wall
+time, `cpu` is the loop thread's own CPU time and `not_running` the rest (another thread of the process held the
+GIL, or the OS ran another process: on a quiet machine, contention inside the process). Medians of parts do not add
+up to the median of a sum (a frame with a full-frame search is slow in several stages at once); means do, and the
+table shows both.
 """
 
 from __future__ import annotations
@@ -64,9 +71,9 @@ def _instrument(session: Any, log: dict) -> list:
     def process_frame(frame, **kw):
         rec = log.get("frame") or {"t_capture": frame.t_capture, "t_call": np.nan, "t_read": np.nan}
         log["frame"] = None
-        rec["t_pipe0"] = time.monotonic()
+        rec["t_pipe0"], cpu0 = time.monotonic(), time.thread_time()
         result = process(frame, **kw)
-        rec["t_pipe1"] = time.monotonic()
+        rec["t_pipe1"], rec["cpu_pipe"] = time.monotonic(), time.thread_time() - cpu0
         rec["stages"] = dict(result.stage_ms)
         rec["skin_ms"] = 0.0
         frames.append(rec)
@@ -138,9 +145,16 @@ def _budget(frames: list[dict], fps: float) -> dict[str, Any]:
     for f in sent:
         for k, v in f["stages"].items():
             stages.setdefault(k, []).append(v)
-        stages.setdefault("tracker_overhead", []).append(
-            (f["t_pipe1"] - f["t_pipe0"]) * 1e3 - f["stages"]["total"]
+        wall = (f["t_pipe1"] - f["t_pipe0"]) * 1e3
+        # per frame, the named stages + other + tracker_overhead add up to the pipeline's wall time exactly
+        stages.setdefault("other", []).append(
+            f["stages"]["total"] - sum(v for k, v in f["stages"].items() if k != "total")
         )
+        stages.setdefault("tracker_overhead", []).append(wall - f["stages"]["total"])
+        # the loop thread's own CPU time in the pipeline, and the rest of its wall time, when it was not running
+        # (another thread held the GIL, or the OS ran another process)
+        stages.setdefault("cpu", []).append(f["cpu_pipe"] * 1e3)
+        stages.setdefault("not_running", []).append(wall - f["cpu_pipe"] * 1e3)
     # the loop's own time per frame: from asking for a frame to asking for the next, less the wait in read()
     work, after = [], []
     for f, g in zip(frames, frames[1:], strict=False):
@@ -224,12 +238,12 @@ def run(*, repeats: int, seed: int, seconds: float = 15.0, rates: tuple[float, .
 def format_budget(report: dict[str, Any]) -> str:
     """The budget as a table: one column per camera rate, median / p99 ms per component."""
     rates = list(report["latency"])
-    lines = ["| ms (median / p99) | " + " | ".join(rates) + " |", "|---|" + "---|" * len(rates)]
+    lines = ["| ms (median / p99 / mean) | " + " | ".join(rates) + " |", "|---|" + "---|" * len(rates)]
     for comp in (*COMPONENTS, "total", "skin_check"):
         cells = []
         for r in rates:
             s = report["latency"][r]["components_ms"].get(comp)
-            cells.append(f"{s['median']:.2f} / {s['p99']:.2f}" if s else "-")
+            cells.append(f"{s['median']:.2f} / {s['p99']:.2f} / {s['mean']:.2f}" if s else "-")
         lines.append(f"| {comp} | " + " | ".join(cells) + " |")
     for stage in (
         "blobs",
@@ -239,12 +253,15 @@ def format_budget(report: dict[str, Any]) -> str:
         "registration",
         "lesions",
         "surface",
+        "other",
         "tracker_overhead",
+        "cpu",
+        "not_running",
     ):
         cells = []
         for r in rates:
             s = report["latency"][r]["pipeline_stages_ms"].get(stage)
-            cells.append(f"{s['median']:.2f} / {s['p99']:.2f}" if s else "-")
+            cells.append(f"{s['median']:.2f} / {s['p99']:.2f} / {s['mean']:.2f}" if s else "-")
         lines.append(f"| pipeline: {stage} | " + " | ".join(cells) + " |")
     for key in ("loop_work_per_frame_ms", "after_set_ms"):
         cells = []
