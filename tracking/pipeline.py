@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
@@ -41,7 +41,9 @@ from tracking.stereo import (
     StereoPoints,
     StereoRig,
     StereoTrackState,
+    TrackedFrame,
     WindowConfig,
+    finish_deferred,
     track_stereo,
 )
 from tracking.tool import ToolDefinition
@@ -249,6 +251,8 @@ class PipelineState:
     method: str = ""
     last_tool: ToolPose | None = None  # the last tool pose and when it was seen (for 3-marker tracking)
     last_tool_t: float = -math.inf
+    # a window frame whose due full-frame search was put off (process_frame(defer_search=True)): finish_search
+    optics_deferred: TrackedFrame | None = None
 
 
 def _ms(t0: float) -> float:
@@ -264,6 +268,7 @@ def process_frame(
     state: PipelineState | None,
     index: int = 0,
     t_capture: float = 0.0,
+    defer_search: bool = False,
 ) -> tuple[FrameResult, PipelineState]:
     """Run the whole per-frame pipeline on one stereo pair.
 
@@ -273,6 +278,10 @@ def process_frame(
         config: pipeline settings.
         state: the previous frame's PipelineState, or None at start-up.
         index, t_capture: frame index and capture time (s), copied into the result.
+        defer_search: a full-frame search due only by the blob stage's schedule is put off when the window
+            search succeeds (`track_stereo(defer=True)`): the caller runs it with `finish_search` on the same
+            images once this frame's results are out (off the latency path); new and returning markers are then
+            seen one frame later.
     Returns:
         (FrameResult, new PipelineState).
     """
@@ -295,6 +304,7 @@ def process_frame(
         windows=config.windows,
         expected_points=expected,
         hints_mm=state.optics_hints,
+        defer=defer_search,
     )
     blobs_left, blobs_right, points = tracked.blobs_left, tracked.blobs_right, tracked.points
     stage["blobs"] = tracked.detect_ms
@@ -484,7 +494,20 @@ def process_frame(
         method=config.labelling_method,
         last_tool=tool_pose if seen else state.last_tool,
         last_tool_t=float(t_capture) if seen else state.last_tool_t,
+        optics_deferred=tracked if tracked.deferred else None,
     )
+
+
+def finish_search(
+    left: np.ndarray, right: np.ndarray, state: PipelineState, *, context: PipelineContext
+) -> PipelineState:
+    """Run the full-frame search that `process_frame(defer_search=True)` put off on the frame of `left`, `right`
+    (`state` is that call's new state): the state for the next frame, as the search would have left it. A state
+    with nothing put off is returned as it is."""
+    if state.optics_deferred is None:
+        return state
+    full = finish_deferred(context.rig, left, right, state.optics_deferred)
+    return replace(state, optics=full.state, optics_deferred=None)
 
 
 def _missing_marker_hints(result: FrameResult, context: PipelineContext) -> np.ndarray | None:

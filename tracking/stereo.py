@@ -522,6 +522,8 @@ class TrackedFrame:
         reason: why it was ("" for a window frame): "start", "config", "schedule", "missing", "lost", ...
         detect_ms, match_ms: wall time of detection and of matching + triangulation.
         quick: markers (both images counted) accepted from the quick re-measurement this frame.
+        deferred: a window frame whose due full-frame search was put off (`track_stereo(defer=True)`): why it was
+            due ("schedule" or "missing"); run it with `finish_deferred` on the same images ("": none put off).
     """
 
     blobs_left: Blobs
@@ -533,6 +535,9 @@ class TrackedFrame:
     detect_ms: float
     match_ms: float
     quick: int = 0
+    deferred: str = ""
+    # what finish_deferred needs: the state this frame started from and its quick re-measurement
+    _pending: tuple | None = field(default=None, repr=False, compare=False)
 
 
 # A marker re-measured quickly (`check_windows`) is accepted when its light, spread, anisotropy and coma are this
@@ -720,6 +725,7 @@ def track_stereo(
     windows: WindowConfig = WindowConfig(),
     expected_points: int | None = None,
     hints_mm: np.ndarray | None = None,
+    defer: bool = False,
 ) -> TrackedFrame:
     """Blobs and 3-D points of one stereo pair, searching only windows around the known markers where possible.
 
@@ -742,12 +748,18 @@ def track_stereo(
         hints_mm: (H, 3) where markers not tracked now are expected (left-camera frame, mm; e.g. missing breast
             markers mapped by the last registration): window frames also search windows at their projections
             and add those found in both images; a hint not found does not force a full-frame search.
+        defer: a full-frame search due only by the schedule ("schedule", "missing") on its first due frame is put
+            off when the window frame succeeds: the window frame is returned (`deferred` says why the search was
+            due) and `finish_deferred` runs the search on the same images later (e.g. once the frame's results
+            are out), giving the state the search would have given. New and returning markers then join one
+            frame later. A search not finished is due again on the next frame, and then not put off.
     Returns:
         TrackedFrame.
     """
     blobs = BlobConfig() if blobs is None else blobs
     configs = (blobs, stereo, windows)
     reason = ""
+    may_defer = False
     if state is None:
         reason = "start"
     elif not _same_configs(state.configs, configs):
@@ -761,6 +773,7 @@ def track_stereo(
         every = windows.full_every_missing if missing else windows.full_every
         if state.since_full + 1 >= every:
             reason = "missing" if missing else "schedule"
+            may_defer = defer and state.since_full + 1 == every
         elif (
             max(
                 float(np.abs(state.left.velocity_px).max(initial=0.0)),
@@ -774,12 +787,26 @@ def track_stereo(
     quick = None
     if not reason or reason in ("schedule", "missing"):
         quick = _quick(images, state, blobs, windows)
-    if not reason:
+    if not reason or may_defer:
         frame = _window_frame(rig, left, right, state, blobs, stereo, windows, configs, hints_mm, t0, quick)
         if frame is not None:
+            if may_defer:
+                return replace(frame, deferred=reason, _pending=(state, quick, configs))
             return frame
     reason = reason or "lost"
     return _full_frame(rig, images, state, quick, blobs, stereo, configs, reason, t0)
+
+
+def finish_deferred(rig: StereoRig, left: np.ndarray, right: np.ndarray, frame: TrackedFrame) -> TrackedFrame:
+    """The full-frame search `track_stereo(defer=True)` put off on this frame (`frame.deferred`), run on the
+    frame's own images: the TrackedFrame the search would have returned then; its `state` is the one to pass with
+    the next frame. A frame with nothing put off is returned as it is."""
+    if frame._pending is None:
+        return frame
+    state, quick, configs = frame._pending
+    blobs, stereo, _ = configs
+    t0 = time.perf_counter()
+    return _full_frame(rig, (left, right), state, quick, blobs, stereo, configs, frame.deferred, t0)
 
 
 def _same_configs(a: tuple, b: tuple) -> bool:

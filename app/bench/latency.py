@@ -15,8 +15,9 @@ are wrapped by recorders (nothing in the session changes), so that for every fra
     link      link.apply -> SET written (MOD and DST when due, then SET)
 
 add up exactly to total = t(SET written) - t_capture (the demo summary's `latency_ms`, measured by the session
-itself, is reported next to it). Per loop iteration also `after_set` (SET written -> the next read: cues, the shared
-state, recording) and the loop's work per frame against the frame period.
+itself, is reported next to it). Per loop iteration also `after_set` (SET written -> the next read: the full-frame
+search the schedule put off (`Tracker.finish_search`), cues, the shared state, recording) and the loop's work per
+frame against the frame period.
 
 The pipeline's own budget (`pipeline_stages_ms`), per frame: its named stages (blobs ... surface), `other` (its code
 between them) and `tracker_overhead` (the Tracker around `process_frame`) add up to `pipeline` exactly; of that wall

@@ -426,7 +426,9 @@ class Session:
                 if params.registration in FE_MODES:
                     self._ensure_fem()
             context = self.tracker.context  # one model for the whole frame, even if a re-segmentation lands
-            result = self.tracker.process_frame(frame)
+            # a full-frame search due only by the schedule waits until this frame's SET is out (finish_search
+            # below): new and returning markers join one frame later, off the capture -> SET path
+            result = self.tracker.process_frame(frame, defer_search=True)
             lesion_name = self.state.selected_lesion()
             lesion = result.lesion(lesion_name)
             status = self.link.status() if self.link is not None else None
@@ -479,6 +481,7 @@ class Session:
                     self._decisions_refused[decision.reason] = (
                         self._decisions_refused.get(decision.reason, 0) + 1
                     )
+            self.tracker.finish_search()
             # Cues.
             breast_ok = (
                 result.registration is not None and result.confidence >= self.steering_config.min_confidence

@@ -13,7 +13,14 @@ from typing import Any
 
 import numpy as np
 
-from tracking.pipeline import FrameResult, PipelineConfig, PipelineContext, PipelineState, process_frame
+from tracking.pipeline import (
+    FrameResult,
+    PipelineConfig,
+    PipelineContext,
+    PipelineState,
+    finish_search,
+    process_frame,
+)
 
 
 def pipeline_context(
@@ -54,6 +61,7 @@ class Tracker:
         self._context = context
         self.config = config if config is not None else PipelineConfig()
         self.state: PipelineState | None = None
+        self._pending: tuple | None = None  # (left, right) of a frame whose full-frame search was put off
 
     @property
     def context(self) -> PipelineContext:
@@ -81,6 +89,7 @@ class Tracker:
         t_capture: float = 0.0,
         config: PipelineConfig | None = None,
         keep: bool = True,
+        defer_search: bool = False,
     ) -> FrameResult:
         """One stereo pair through the pipeline.
 
@@ -90,6 +99,8 @@ class Tracker:
             config: settings for this frame (default: `self.config`).
             keep: carry the new state to the next frame; False evaluates this frame under another config
                 (e.g. rigid vs TPS on the same images) without disturbing the stream.
+            defer_search: put off a full-frame search due only by the schedule (`process_frame`): call
+                `finish_search` once this frame's results are out (else it is done on the next frame).
         """
         with self._lock:
             context, state = self._context, self.state
@@ -101,17 +112,43 @@ class Tracker:
             state=state,
             index=index,
             t_capture=t_capture,
+            defer_search=defer_search and keep,
         )
         if keep:
             with self._lock:
                 if self._context is context:  # a context swapped in meanwhile starts from its own state
                     self.state = new_state
+                    self._pending = (left, right) if new_state.optics_deferred is not None else None
         return result
 
+    def finish_search(self) -> None:
+        """Run the full-frame search the last frame put off (`process(defer_search=True)`), if any, on that
+        frame's images: the next frame starts from the state it leaves."""
+        with self._lock:
+            context, state, pending = self._context, self.state, self._pending
+            self._pending = None
+        if pending is None or state is None or state.optics_deferred is None:
+            return
+        new_state = finish_search(pending[0], pending[1], state, context=context)
+        with self._lock:
+            if self._context is context and self.state is state:  # no reset or new context meanwhile
+                self.state = new_state
+
     def process_frame(
-        self, frame: Any, *, config: PipelineConfig | None = None, keep: bool = True
+        self,
+        frame: Any,
+        *,
+        config: PipelineConfig | None = None,
+        keep: bool = True,
+        defer_search: bool = False,
     ) -> FrameResult:
         """`process` for a `app.runtime.sources.StereoFrame` (left, right, index, t_capture)."""
         return self.process(
-            frame.left, frame.right, index=frame.index, t_capture=frame.t_capture, config=config, keep=keep
+            frame.left,
+            frame.right,
+            index=frame.index,
+            t_capture=frame.t_capture,
+            config=config,
+            keep=keep,
+            defer_search=defer_search,
         )
