@@ -737,6 +737,29 @@ def _dist(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.sqrt(np.einsum("ijk,ijk->ij", d, d))
 
 
+def _median0(a: np.ndarray) -> np.ndarray:
+    """np.median(a, axis=0) of finite rows, the same floats, from one sort (np.median costs ~10 us a call)."""
+    s = np.sort(a, axis=0)
+    h = len(s) // 2
+    return s[h] if len(s) % 2 else (s[h - 1] + s[h]) / 2.0
+
+
+def _loo_medians(x: np.ndarray) -> np.ndarray:
+    """(n,) np.median(np.delete(x, i)) for every i (n >= 2), the same floats, from one sort."""
+    n = len(x)
+    if not np.isfinite(x).all():  # NaN propagates in np.median: keep its rules
+        return np.array([np.median(np.delete(x, i)) for i in range(n)])
+    s = np.sort(x)
+    rank = np.empty(n, np.int64)
+    rank[np.argsort(x, kind="stable")] = np.arange(n)
+
+    def kth(k: int) -> np.ndarray:  # the k-th smallest of x without x[i], for every i
+        return np.where(k < rank, s[k], s[k + 1])
+
+    m = n - 1
+    return kth(m // 2) if m % 2 else (kth(m // 2 - 1) + kth(m // 2)) / 2.0
+
+
 # ------------------------------------------------------------------------------------------------ production
 
 
@@ -771,8 +794,8 @@ def _signature_model(
     if (~known).any():
         # all breast markers are the same kind of sphere: an unmeasured marker should look like the others
         # the known rows are finite: np.median (np.nanmedian goes through masked arrays on small inputs, ~1 ms)
-        pop = np.median(mean[known], axis=0)
-        spread = np.median(np.abs(mean[known] - pop), axis=0) * 1.4826 if known.sum() > 2 else 0.0
+        pop = _median0(mean[known])
+        spread = _median0(np.abs(mean[known] - pop)) * 1.4826 if known.sum() > 2 else 0.0
         mean[~known] = pop
         sd[~known] = np.maximum(1.5 * np.maximum(spread, config.signature_floor * np.abs(pop)), 1e-9)
     return _SigModel(mean, sd)
@@ -1366,6 +1389,7 @@ def _drift_check(
             med = float(np.median(st))
             rate = math.sqrt(max(med**2 - 3.0 * sd**2, 0.0)) / config.drift_window
         pred = new[common] - m.loo
+        others = _loo_medians(st).tolist()  # the others' median residual, for each marker
         bad = [
             i
             for i in range(len(common))
@@ -1375,7 +1399,7 @@ def _drift_check(
                 pred[i],
                 max(sd, m.s),
                 float(st[i]),
-                max(1.5 * config.drift_mm, config.drift_factor * float(np.median(np.delete(st, i)))),
+                max(1.5 * config.drift_mm, config.drift_factor * others[i]),
                 config.drift_mm,
             )
         ]
