@@ -24,7 +24,9 @@ between them) and `tracker_overhead` (the Tracker around `process_frame`) add up
 time, `cpu` is the loop thread's own CPU time and `not_running` the rest (another thread of the process held the
 GIL, or the OS ran another process: on a quiet machine, contention inside the process). Medians of parts do not add
 up to the median of a sum (a frame with a full-frame search is slow in several stages at once); means do, and the
-table shows both.
+table shows both. The frames whose full-frame search ran before their SET ("on path": the start, a lost marker,
+a put-off search not finished) are counted and timed apart from the others, and the searches put off after the SET
+are counted.
 """
 
 from __future__ import annotations
@@ -77,6 +79,7 @@ def _instrument(session: Any, log: dict) -> list:
         rec["t_pipe1"], rec["cpu_pipe"] = time.monotonic(), time.thread_time() - cpu0
         rec["stages"] = dict(result.stage_ms)
         rec["skin_ms"] = 0.0
+        rec["search"] = _search_kind(session.tracker.state)
         frames.append(rec)
         return result
 
@@ -122,6 +125,16 @@ def _instrument(session: Any, log: dict) -> list:
     return undo
 
 
+def _search_kind(state: Any) -> str:
+    """How the frame's full-frame search went: "on path" (done before the SET), "put off" (after it,
+    `Tracker.finish_search`) or "" (a window frame)."""
+    if state is None or state.optics is None:
+        return ""
+    if getattr(state, "optics_deferred", None) is not None:
+        return "put off"
+    return "on path" if state.optics.since_full == 0 else ""
+
+
 def _budget(frames: list[dict], fps: float) -> dict[str, Any]:
     """Per-component summaries (ms) over the frames whose SET was written, and the loop's work per frame."""
     sent = [f for f in frames if "t_set" in f and "t_steer1" in f and np.isfinite(f["t_call"])]
@@ -163,9 +176,18 @@ def _budget(frames: list[dict], fps: float) -> dict[str, Any]:
             busy = (g["t_call"] - f["t_call"]) - max(0.0, f["t_capture"] - f["t_call"])
             work.append(busy * 1e3)
             after.append((g["t_call"] - f.get("t_set", f["t_link1"])) * 1e3)
+    # the pipeline on the frames with a full-frame search before their SET, and on the others
+    by_kind: dict[str, list[float]] = {"search on path": [], "no search on path": []}
+    for f in sent:
+        by_kind["search on path" if f.get("search") == "on path" else "no search on path"].append(
+            (f["t_pipe1"] - f["t_pipe0"]) * 1e3
+        )
     out: dict[str, Any] = {
         "frames": len(frames),
         "frames_with_set": len(sent),
+        "full_searches_on_path": sum(f.get("search") == "on path" for f in frames),
+        "full_searches_put_off": sum(f.get("search") == "put off" for f in frames),
+        "pipeline_ms_by_search": {k: summary(np.array(v)) for k, v in by_kind.items() if v},
         "components_ms": {k: summary(np.array(v)) for k, v in parts.items() if v},
         "pipeline_stages_ms": {k: summary(np.array(v)) for k, v in stages.items() if v},
         "frame_period_ms": 1e3 / fps,
@@ -270,6 +292,14 @@ def format_budget(report: dict[str, Any]) -> str:
             s = report["latency"][r].get(key)
             cells.append(f"{s['median']:.2f} / {s['p99']:.2f}" if s else "-")
         lines.append(f"| loop: {key.removesuffix('_ms')} | " + " | ".join(cells) + " |")
+    for kind in ("search on path", "no search on path"):
+        cells = []
+        for r in rates:
+            s = report["latency"][r].get("pipeline_ms_by_search", {}).get(kind)
+            cells.append(f"{s['median']:.2f} / {s['p99']:.2f} / {s['mean']:.2f} (n {s['n']})" if s else "-")
+        lines.append(f"| pipeline, frames with {kind} | " + " | ".join(cells) + " |")
+    for key in ("full_searches_on_path", "full_searches_put_off"):
+        lines.append(f"| {key} | " + " | ".join(str(report["latency"][r].get(key, 0)) for r in rates) + " |")
     for key in ("tracking_rate_hz", "camera_fps", "dropped_frames", "frames"):
         lines.append(
             f"| demo: {key} | " + " | ".join(f"{report['latency'][r]['demo'][key]:.4g}" for r in rates) + " |"

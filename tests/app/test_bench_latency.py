@@ -23,6 +23,7 @@ def _frames(n: int, rng: np.random.Generator) -> list[dict]:
         f["t_link0"] = f["t_steer1"] + 1e-6
         f["t_link1"] = f["t_link0"] + 1e-4
         f["t_set"] = f["t_link0"] + 9e-5
+        f["search"] = ("on path", "put off", "", "", "")[len(frames) % 5]
         frames.append(f)
         t += 1.0 / 60.0
     return frames
@@ -41,3 +42,7 @@ def test_budget_parts_add_up_per_frame():
     assert abs(sum(st[k]["mean"] for k in named) - comp["pipeline"]["mean"]) < 1e-9
     assert abs(st["cpu"]["mean"] + st["not_running"]["mean"] - comp["pipeline"]["mean"]) < 1e-9
     assert st["other"]["median"] > 0.0  # the code between the stages is counted, not lost
+    # frames with a full-frame search before their SET are counted and timed apart
+    assert out["full_searches_on_path"] == 8 and out["full_searches_put_off"] == 8
+    by = out["pipeline_ms_by_search"]
+    assert by["search on path"]["n"] == 8 and by["no search on path"]["n"] == 32
