@@ -15,8 +15,18 @@ are wrapped by recorders (nothing in the session changes), so that for every fra
     link      link.apply -> SET written (MOD and DST when due, then SET)
 
 add up exactly to total = t(SET written) - t_capture (the demo summary's `latency_ms`, measured by the session
-itself, is reported next to it). Per loop iteration also `after_set` (SET written -> the next read: cues, the shared
-state, recording) and the loop's work per frame against the frame period.
+itself, is reported next to it). Per loop iteration also `after_set` (SET written -> the next read: the full-frame
+search the schedule put off (`Tracker.finish_search`), cues, the shared state, recording) and the loop's work per
+frame against the frame period.
+
+The pipeline's own budget (`pipeline_stages_ms`), per frame: its named stages (blobs ... surface), `other` (its code
+between them) and `tracker_overhead` (the Tracker around `process_frame`) add up to `pipeline` exactly; of that wall
+time, `cpu` is the loop thread's own CPU time and `not_running` the rest (another thread of the process held the
+GIL, or the OS ran another process: on a quiet machine, contention inside the process). Medians of parts do not add
+up to the median of a sum (a frame with a full-frame search is slow in several stages at once); means do, and the
+table shows both. The frames whose full-frame search ran before their SET ("on path": the start, a lost marker,
+a put-off search not finished) are counted and timed apart from the others, and the searches put off after the SET
+are counted.
 """
 
 from __future__ import annotations
@@ -64,11 +74,12 @@ def _instrument(session: Any, log: dict) -> list:
     def process_frame(frame, **kw):
         rec = log.get("frame") or {"t_capture": frame.t_capture, "t_call": np.nan, "t_read": np.nan}
         log["frame"] = None
-        rec["t_pipe0"] = time.monotonic()
+        rec["t_pipe0"], cpu0 = time.monotonic(), time.thread_time()
         result = process(frame, **kw)
-        rec["t_pipe1"] = time.monotonic()
+        rec["t_pipe1"], rec["cpu_pipe"] = time.monotonic(), time.thread_time() - cpu0
         rec["stages"] = dict(result.stage_ms)
         rec["skin_ms"] = 0.0
+        rec["search"] = _search_kind(session.tracker.state)
         frames.append(rec)
         return result
 
@@ -114,6 +125,16 @@ def _instrument(session: Any, log: dict) -> list:
     return undo
 
 
+def _search_kind(state: Any) -> str:
+    """How the frame's full-frame search went: "on path" (done before the SET), "put off" (after it,
+    `Tracker.finish_search`) or "" (a window frame)."""
+    if state is None or state.optics is None:
+        return ""
+    if getattr(state, "optics_deferred", None) is not None:
+        return "put off"
+    return "on path" if state.optics.since_full == 0 else ""
+
+
 def _budget(frames: list[dict], fps: float) -> dict[str, Any]:
     """Per-component summaries (ms) over the frames whose SET was written, and the loop's work per frame."""
     sent = [f for f in frames if "t_set" in f and "t_steer1" in f and np.isfinite(f["t_call"])]
@@ -138,9 +159,16 @@ def _budget(frames: list[dict], fps: float) -> dict[str, Any]:
     for f in sent:
         for k, v in f["stages"].items():
             stages.setdefault(k, []).append(v)
-        stages.setdefault("tracker_overhead", []).append(
-            (f["t_pipe1"] - f["t_pipe0"]) * 1e3 - f["stages"]["total"]
+        wall = (f["t_pipe1"] - f["t_pipe0"]) * 1e3
+        # per frame, the named stages + other + tracker_overhead add up to the pipeline's wall time exactly
+        stages.setdefault("other", []).append(
+            f["stages"]["total"] - sum(v for k, v in f["stages"].items() if k != "total")
         )
+        stages.setdefault("tracker_overhead", []).append(wall - f["stages"]["total"])
+        # the loop thread's own CPU time in the pipeline, and the rest of its wall time, when it was not running
+        # (another thread held the GIL, or the OS ran another process)
+        stages.setdefault("cpu", []).append(f["cpu_pipe"] * 1e3)
+        stages.setdefault("not_running", []).append(wall - f["cpu_pipe"] * 1e3)
     # the loop's own time per frame: from asking for a frame to asking for the next, less the wait in read()
     work, after = [], []
     for f, g in zip(frames, frames[1:], strict=False):
@@ -148,9 +176,18 @@ def _budget(frames: list[dict], fps: float) -> dict[str, Any]:
             busy = (g["t_call"] - f["t_call"]) - max(0.0, f["t_capture"] - f["t_call"])
             work.append(busy * 1e3)
             after.append((g["t_call"] - f.get("t_set", f["t_link1"])) * 1e3)
+    # the pipeline on the frames with a full-frame search before their SET, and on the others
+    by_kind: dict[str, list[float]] = {"search on path": [], "no search on path": []}
+    for f in sent:
+        by_kind["search on path" if f.get("search") == "on path" else "no search on path"].append(
+            (f["t_pipe1"] - f["t_pipe0"]) * 1e3
+        )
     out: dict[str, Any] = {
         "frames": len(frames),
         "frames_with_set": len(sent),
+        "full_searches_on_path": sum(f.get("search") == "on path" for f in frames),
+        "full_searches_put_off": sum(f.get("search") == "put off" for f in frames),
+        "pipeline_ms_by_search": {k: summary(np.array(v)) for k, v in by_kind.items() if v},
         "components_ms": {k: summary(np.array(v)) for k, v in parts.items() if v},
         "pipeline_stages_ms": {k: summary(np.array(v)) for k, v in stages.items() if v},
         "frame_period_ms": 1e3 / fps,
@@ -224,12 +261,12 @@ def run(*, repeats: int, seed: int, seconds: float = 15.0, rates: tuple[float, .
 def format_budget(report: dict[str, Any]) -> str:
     """The budget as a table: one column per camera rate, median / p99 ms per component."""
     rates = list(report["latency"])
-    lines = ["| ms (median / p99) | " + " | ".join(rates) + " |", "|---|" + "---|" * len(rates)]
+    lines = ["| ms (median / p99 / mean) | " + " | ".join(rates) + " |", "|---|" + "---|" * len(rates)]
     for comp in (*COMPONENTS, "total", "skin_check"):
         cells = []
         for r in rates:
             s = report["latency"][r]["components_ms"].get(comp)
-            cells.append(f"{s['median']:.2f} / {s['p99']:.2f}" if s else "-")
+            cells.append(f"{s['median']:.2f} / {s['p99']:.2f} / {s['mean']:.2f}" if s else "-")
         lines.append(f"| {comp} | " + " | ".join(cells) + " |")
     for stage in (
         "blobs",
@@ -239,12 +276,15 @@ def format_budget(report: dict[str, Any]) -> str:
         "registration",
         "lesions",
         "surface",
+        "other",
         "tracker_overhead",
+        "cpu",
+        "not_running",
     ):
         cells = []
         for r in rates:
             s = report["latency"][r]["pipeline_stages_ms"].get(stage)
-            cells.append(f"{s['median']:.2f} / {s['p99']:.2f}" if s else "-")
+            cells.append(f"{s['median']:.2f} / {s['p99']:.2f} / {s['mean']:.2f}" if s else "-")
         lines.append(f"| pipeline: {stage} | " + " | ".join(cells) + " |")
     for key in ("loop_work_per_frame_ms", "after_set_ms"):
         cells = []
@@ -252,6 +292,14 @@ def format_budget(report: dict[str, Any]) -> str:
             s = report["latency"][r].get(key)
             cells.append(f"{s['median']:.2f} / {s['p99']:.2f}" if s else "-")
         lines.append(f"| loop: {key.removesuffix('_ms')} | " + " | ".join(cells) + " |")
+    for kind in ("search on path", "no search on path"):
+        cells = []
+        for r in rates:
+            s = report["latency"][r].get("pipeline_ms_by_search", {}).get(kind)
+            cells.append(f"{s['median']:.2f} / {s['p99']:.2f} / {s['mean']:.2f} (n {s['n']})" if s else "-")
+        lines.append(f"| pipeline, frames with {kind} | " + " | ".join(cells) + " |")
+    for key in ("full_searches_on_path", "full_searches_put_off"):
+        lines.append(f"| {key} | " + " | ".join(str(report["latency"][r].get(key, 0)) for r in rates) + " |")
     for key in ("tracking_rate_hz", "camera_fps", "dropped_frames", "frames"):
         lines.append(
             f"| demo: {key} | " + " | ".join(f"{report['latency'][r]['demo'][key]:.4g}" for r in rates) + " |"
