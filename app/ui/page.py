@@ -232,15 +232,31 @@ OVERLAY_JS = r"""
 # canvases) and the sound (its own audio clock) do not wait for it. `bn.renderCap` counts the frames let through.
 # A browser without a GPU (its WebGL renderer is SwiftShader or llvmpipe) gets the lower `software_fps`: there a
 # frame of our scene costs ~0.08 CPU-s at 1280x800, so 20 frames a second would take 1.6 cores.
+# It also draws its 3-D canvas at `software_pixel_ratio` canvas pixels per CSS pixel (never more than the
+# screen's devicePixelRatio): a software rasteriser's cost is mostly per pixel (measured in the GPU process with
+# one page of our scene at 1280x800: ~110 ms a frame at 1024k pixels, ~70 at 576k, ~32 at 144k, ~13 at 10k),
+# and viser's own adaptive resolution never lowers a page that draws 2 frames a second (it takes gaps of
+# 500 ms for idleness). The overlay (the numbers a radiologist reads) is DOM and stays sharp. It is set through
+# viser's dev settings (`fixedDpr`, what its `?fixedDpr=` URL parameter sets); a page opened with that
+# parameter keeps its own value.
 RENDER_CAP_JS = r"""
-(function (fps, softwareFps) {
+(function (fps, softwareFps, softwarePixelRatio) {
   var bn = window.breastnav = window.breastnav || {};
-  bn.maxFps = fps; bn.softwareFps = softwareFps;
+  bn.maxFps = fps; bn.softwareFps = softwareFps; bn.softwarePixelRatio = softwarePixelRatio;
   if (bn.renderCap) { return; }
   var nativeRaf = window.requestAnimationFrame.bind(window);
   var nativeCancel = window.cancelAnimationFrame.bind(window);
   var cap = bn.renderCap = {frames: 0, last: -Infinity, waiting: new Map(), nextId: 1, raf: 0, timer: 0,
-                            software: null, renderer: ""};
+                            software: null, renderer: "", pixelRatio: null};
+  // A software-drawn canvas at `bn.softwarePixelRatio` canvas pixels per CSS pixel (viser's `fixedDpr`).
+  function lowerResolution() {
+    var tp = window.__viserTestpoints, ds = tp && tp.devSettings;
+    if (!(bn.softwarePixelRatio > 0) || !ds || typeof ds.get !== "function") { return; }
+    var own = new URLSearchParams(window.location.search).get("fixedDpr");
+    if (own) { cap.pixelRatio = parseFloat(own); return; }
+    cap.pixelRatio = Math.min(window.devicePixelRatio || 1, bn.softwarePixelRatio);
+    if (ds.get().fixedDpr !== cap.pixelRatio) { ds.set({fixedDpr: cap.pixelRatio}); }
+  }
   // Is the 3-D canvas drawn by a software rasteriser? (known once viser's canvas has its WebGL context)
   function software() {
     if (cap.software !== null) { return cap.software; }
@@ -250,6 +266,7 @@ RENDER_CAP_JS = r"""
     var info = gl.getExtension("WEBGL_debug_renderer_info");
     cap.renderer = String(gl.getParameter(info ? info.UNMASKED_RENDERER_WEBGL : gl.RENDERER));
     cap.software = /swiftshader|llvmpipe|softpipe|software|basic render/i.test(cap.renderer);
+    if (cap.software) { lowerResolution(); }
     return cap.software;
   }
   cap.fps = function () {
@@ -287,24 +304,37 @@ RENDER_CAP_JS = r"""
     cap.waiting.delete(id);
     if (cap.waiting.size === 0 && cap.raf) { nativeCancel(cap.raf); cap.raf = 0; }
   };
-})(__FPS__, __SOFTWARE_FPS__);
+})(__FPS__, __SOFTWARE_FPS__, __SOFTWARE_PIXEL_RATIO__);
 """
 
 
-def render_cap_js(max_fps: float, software_fps: float = 0.0) -> str:
+def check_pixel_ratio(name: str, value: Any) -> None:
+    """A canvas pixel ratio is 0 (the browser's own) or in (0, 4]; ValueError naming `name` otherwise."""
+    if not (isinstance(value, (int, float)) and not isinstance(value, bool) and 0 <= value <= 4):
+        raise ValueError(f"{name}: expected 0 (the browser's own) or a pixel ratio up to 4, got {value!r}")
+
+
+def render_cap_js(max_fps: float, software_fps: float = 0.0, software_pixel_ratio: float = 0.0) -> str:
     """JavaScript that caps the page's animation frames (its 3-D canvas) at `max_fps`, and at `software_fps`
-    where the browser draws WebGL in software (SwiftShader, llvmpipe: no GPU); 0 = no cap."""
+    where the browser draws WebGL in software (SwiftShader, llvmpipe: no GPU); 0 = no cap. There the canvas
+    is drawn at `software_pixel_ratio` canvas pixels per CSS pixel (0 = viser's own choice)."""
     check_frame_cap("max_fps", max_fps)
     check_frame_cap("software_fps", software_fps)
-    return RENDER_CAP_JS.replace("__FPS__", repr(float(max_fps))).replace(
-        "__SOFTWARE_FPS__", repr(float(software_fps))
+    check_pixel_ratio("software_pixel_ratio", software_pixel_ratio)
+    return (
+        RENDER_CAP_JS.replace("__FPS__", repr(float(max_fps)))
+        .replace("__SOFTWARE_FPS__", repr(float(software_fps)))
+        .replace("__SOFTWARE_PIXEL_RATIO__", repr(float(software_pixel_ratio)))
     )
 
 
-def install(client: Any, *, max_fps: float = 0.0, software_fps: float = 0.0) -> None:
+def install(
+    client: Any, *, max_fps: float = 0.0, software_fps: float = 0.0, software_pixel_ratio: float = 0.0
+) -> None:
     """Define the sound engine and the overlay in this client's page, and cap its 3-D canvas at `max_fps`
-    frames a second, `software_fps` in a browser without a GPU (0 = no cap; idempotent in the browser)."""
-    audio.run_js(client, render_cap_js(max_fps, software_fps))
+    frames a second, `software_fps` and `software_pixel_ratio` in a browser without a GPU (0 = no cap, the
+    browser's own resolution; idempotent in the browser)."""
+    audio.run_js(client, render_cap_js(max_fps, software_fps, software_pixel_ratio))
     audio.run_js(client, audio.audio_js())
     audio.run_js(client, OVERLAY_JS)
 

@@ -60,6 +60,8 @@ class Viewer:
         on_first_client: called once, when the first page is live (its first camera message arrived).
         max_fps: the most frames a second each page's 3-D canvas draws (`app.ui.page.render_cap_js`; 0 = as
             many as the browser can); software_fps: the same in a browser that draws WebGL in software.
+        software_pixel_ratio: canvas pixels per CSS pixel of the 3-D view in a browser that draws WebGL in
+            software (its cost is per pixel; 0 = viser's own choice).
     """
 
     def __init__(
@@ -80,6 +82,7 @@ class Viewer:
         on_first_client: Callable[[], None] | None = None,
         max_fps: float = 20.0,
         software_fps: float = 5.0,
+        software_pixel_ratio: float = 0.5,
     ) -> None:
         if not (0 < rate_hz <= 30.0):
             raise ValueError(f"rate_hz: expected 0 < rate_hz <= 30, got {rate_hz!r}")
@@ -93,8 +96,9 @@ class Viewer:
         self.status_hz = status_hz
         self.mesh_hz = mesh_hz
         self.image_hz = image_hz
-        page.render_cap_js(max_fps, software_fps)  # validates
+        page.render_cap_js(max_fps, software_fps, software_pixel_ratio)  # validates
         self.max_fps, self.software_fps = float(max_fps), float(software_fps)
+        self.software_pixel_ratio = float(software_pixel_ratio)
         self.volume = volume
         self.guidance = guidance or GuidanceConfig()
         self.min_confidence = float(min_confidence)
@@ -156,7 +160,12 @@ class Viewer:
     # ------------------------------------------------------------------------------------------- clients
 
     def _on_connect(self, client: viser.ClientHandle) -> None:
-        page.install(client, max_fps=self.max_fps, software_fps=self.software_fps)
+        page.install(
+            client,
+            max_fps=self.max_fps,
+            software_fps=self.software_fps,
+            software_pixel_ratio=self.software_pixel_ratio,
+        )
         js = self._overlay_js
         if js is not None:
             audio.run_js(client, js)  # the latest state at once, not at the next change

@@ -539,3 +539,35 @@ def test_the_3d_view_is_drawn_at_most_at_its_cap_and_still_follows_the_scene(con
     assert gaps.min() >= 250.0 - 3.5, gaps
     assert len(rec["times"]) <= 3.0 * 4 + 2, len(rec["times"])
     assert rec["clears"] >= 1, "the page drew no frame while the scene changed"
+
+
+def test_a_software_drawn_3d_view_has_fewer_pixels(control_page, servers):
+    """Where WebGL is drawn in software (SwiftShader here) a frame costs the CPU per pixel: the page draws its
+    3-D canvas at the viewer's `software_pixel_ratio` canvas pixels per CSS pixel (viser's own adaptive
+    resolution keeps a page drawing 5 frames a second at 0.75 and one drawing 2 at 1), and still draws."""
+    page, cv = control_page, servers["cv"]
+    assert cv.software_pixel_ratio == 0.5
+    page.wait_for_function("window.breastnav.renderCap.software === true", timeout=WAIT_MS)
+    size_js = (
+        "() => { const c = window.__viserMutable.canvas;"
+        " return {w: c.width, h: c.height, cw: c.clientWidth, ch: c.clientHeight, dpr: window.devicePixelRatio,"
+        " ratio: window.breastnav.renderCap.pixelRatio}; }"
+    )
+    page.wait_for_function(
+        "() => { const c = window.__viserMutable.canvas; return c.width > 0 && c.width < 0.6 * c.clientWidth; }",
+        timeout=WAIT_MS,
+    )
+    size = page.evaluate(size_js)
+    assert size["ratio"] == 0.5, size
+    assert abs(size["w"] - 0.5 * size["cw"]) <= 1 and abs(size["h"] - 0.5 * size["ch"]) <= 1, size
+    frames = "window.__viserTestpoints.rendererInfo.render.frame"
+    before = page.evaluate(frames)
+    node = servers["control"].scene.add_icosphere("/test/pixel_ratio", radius=0.01, position=(0.0, 0.0, 0.4))
+    try:
+        page.wait_for_function(
+            "() => !!window.__viserMutable.nodeRefFromName['/test/pixel_ratio']", timeout=WAIT_MS
+        )
+        page.wait_for_function(f"{frames} > {before}", timeout=WAIT_MS)  # and drawn
+    finally:
+        node.remove()
+    assert page.evaluate(size_js)["w"] == size["w"]  # a new frame keeps the lower resolution

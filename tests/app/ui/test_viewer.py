@@ -964,8 +964,17 @@ def test_each_page_gets_its_viewers_render_cap(viser_server, app_state):
     client = FakeClient(9)
     bedside._on_connect(client)
     caps = [s for s in client.js() if "bn.renderCap" in s]
-    assert len(caps) == 1 and caps[0].rstrip().endswith("(25.0, 3.0);")
-    assert page.render_cap_js(0).rstrip().endswith("(0.0, 0.0);")  # 0: no cap
+    assert len(caps) == 1 and caps[0].rstrip().endswith("(25.0, 3.0, 0.5);")
+    assert page.render_cap_js(0).rstrip().endswith("(0.0, 0.0, 0.0);")  # 0: no cap, the browser's resolution
+    sharp = Viewer(viser_server, app_state, controls=False, software_pixel_ratio=1)
+    client = FakeClient(10)
+    sharp._on_connect(client)
+    assert [s for s in client.js() if "bn.renderCap" in s][0].rstrip().endswith("(20.0, 5.0, 1.0);")
+    for bad in (-0.5, 5, float("nan"), "0.5", True):
+        with pytest.raises(
+            ValueError, match="software_pixel_ratio: expected 0 .the browser's own. or a pixel"
+        ):
+            Viewer(viser_server, app_state, controls=False, software_pixel_ratio=bad)
     for bad in (-1, 500, float("nan"), "20"):
         with pytest.raises(ValueError, match="max_fps: expected 0 .no cap. or a rate up to 240 Hz"):
             Viewer(viser_server, app_state, controls=False, max_fps=bad)
