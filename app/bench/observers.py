@@ -7,7 +7,9 @@ behind a pty, the scripted operator doing a procedure):
 - `pages`: 0, 1 and 4 REAL headless Chromium pages attached (Debian's chromium driven by Playwright, software
   WebGL): the first is the bedside page on the control URL, the others watch on the observer URL. For each,
   the tracking rate, frames dropped by the camera source, device-link reconnects (and the link's last error),
-  and each page's longest main-thread stall (the gap between two animation frames, measured in the page).
+  each page's longest main-thread stall (the gap between two animation frames, measured in the page), what
+  each page's 3-D view drew (frames a second, canvas pixels), and the CPU of this process's threads and of
+  the browser's processes (the GPU process is where software WebGL draws).
   Pages rendering WebGL in software share this machine's cores with tracking, so on a small machine this is
   a pessimistic number; a bedside PC renders on its GPU.
 - `websocket`: one websocket client on the control port and 0 or 4 on the observer port, speaking viser's
@@ -203,6 +205,15 @@ def _children_cpu_s() -> dict[str, float]:
     return out
 
 
+# What the page's 3-D view draws: three.js renders so far, and its canvas in device pixels against CSS pixels.
+DRAWN_JS = """() => {
+  const t = window.__viserTestpoints, c = window.__viserMutable && window.__viserMutable.canvas;
+  return {renders: t ? t.rendererInfo.render.frame : null, canvas: c ? [c.width, c.height] : null,
+          css: c ? [c.clientWidth, c.clientHeight] : null,
+          software: window.breastnav && window.breastnav.renderCap ? window.breastnav.renderCap.software : null};
+}"""
+
+
 def _page_metrics(cdp: Any) -> dict[str, float]:
     """The page's main-thread time so far (s): all tasks, script, layout, style (CDP Performance.getMetrics)."""
     metrics = {m["name"]: m["value"] for m in cdp.send("Performance.getMetrics")["metrics"]}
@@ -271,6 +282,7 @@ def _with_pages(
         session.run_for(2.0)  # settle: the pages have drawn their first frames
         # The slow probes first (a busy page answers CDP late), then the counters, so the window is exact.
         main0 = [_page_metrics(c) for c in cdps]
+        drawn0 = [page.evaluate(DRAWN_JS) for page in pages]
         cpu0, browser0 = _thread_cpu_s(), _children_cpu_s()
         stats0 = session.link.stats()
         snap0 = session.state.snapshot()
@@ -288,6 +300,7 @@ def _with_pages(
         dropped1 = int(session.source.dropped)  # in the window (the rhythm check below drops its own)
         stats1 = session.link.stats()
         cpu1, browser1 = _thread_cpu_s(), _children_cpu_s()
+        drawn1 = [page.evaluate(DRAWN_JS) for page in pages]
         main1 = [_page_metrics(c) for c in cdps]
         rhythm = None
         if pages:  # the bedside page's beeps through a 1 s block of its main thread
@@ -333,6 +346,19 @@ def _with_pages(
                 for k, v in sorted(browser1.items())
                 if v - browser0.get(k, 0.0) >= 0.05
             },
+            # What each page's 3-D view drew in the window: frames a second (three.js renders; the frame caps
+            # bound it), its canvas in device pixels against CSS pixels, drawn in software or not.
+            "page_3d_view": [
+                {
+                    "frames_per_s": None
+                    if d0["renders"] is None or d1["renders"] is None
+                    else round((d1["renders"] - d0["renders"]) / elapsed, 2),
+                    "canvas_px": d1["canvas"],
+                    "css_px": d1["css"],
+                    "software": d1["software"],
+                }
+                for d0, d1 in zip(drawn0, drawn1, strict=True)
+            ],
             # Each page's main thread in the window (s): all tasks and, of them, script, layout and style.
             "page_main_thread_s": [
                 {k: round(m1[k] - m0[k], 2) for k in m1} for m0, m1 in zip(main0, main1, strict=True)
