@@ -7,6 +7,8 @@ parameter or trigger an action.
 What goes to the browsers, and how often (a page rendering WebGL in software, or a modest bedside PC, spends
 its main thread on every message; the tracking thread never sends anything):
 - poses and points (tool, needle, path, markers, lesions): at `rate_hz` (<= 30), only when the result changed;
+  by default no faster than the pages draw (`max_fps`: 20 Hz to the bedside, 10 Hz to observers): a pose a
+  page never draws still costs it a message to decode and apply;
 - the live skin: a decimated copy (`app.ui.scene.DISPLAY_FACES`), at `mesh_hz`, only when it moved;
 - the overlay state (stepper, targeting, alerts, beep plan; `app.ui.page.payload`): at `status_hz`, only when
   it changed (and every `app.ui.audio.KEEPALIVE_S`, which keeps the page's beep plan alive);
@@ -49,7 +51,8 @@ class Viewer:
         state: app.runtime.state.SharedState.
         controls: True for the control UI, False for a view-only observer.
         title: panel label.
-        rate_hz: pose/point update rate (<= 30 Hz).
+        rate_hz: pose/point update rate (<= 30 Hz); None: 20 Hz, or `max_fps` if lower (never below the
+            other rates).
         status_hz: overlay update rate (<= rate_hz).
         mesh_hz: live-skin update rate (<= rate_hz).
         image_hz: MRI slice and camera image rate (<= rate_hz).
@@ -71,7 +74,7 @@ class Viewer:
         *,
         controls: bool,
         title: str = "breastnav",
-        rate_hz: float = 20.0,
+        rate_hz: float | None = None,
         status_hz: float = 5.0,
         mesh_hz: float = 2.0,
         image_hz: float = 2.0,
@@ -84,6 +87,9 @@ class Viewer:
         software_fps: float = 5.0,
         software_pixel_ratio: float = 0.5,
     ) -> None:
+        if rate_hz is None:
+            fastest = 20.0 if not (isinstance(max_fps, (int, float)) and max_fps > 0) else min(20.0, max_fps)
+            rate_hz = max(fastest, status_hz, mesh_hz, image_hz)
         if not (0 < rate_hz <= 30.0):
             raise ValueError(f"rate_hz: expected 0 < rate_hz <= 30, got {rate_hz!r}")
         for name, value in (("status_hz", status_hz), ("mesh_hz", mesh_hz), ("image_hz", image_hz)):

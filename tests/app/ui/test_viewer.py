@@ -902,6 +902,12 @@ def test_publisher_thread_runs_and_stops(control, app_state):
 def test_rate_validation(viser_server, app_state):
     with pytest.raises(ValueError, match="rate_hz: expected 0 < rate_hz <= 30"):
         Viewer(viser_server, app_state, controls=False, rate_hz=60.0)
+    # by default poses go no faster than the pages draw (but never below the overlay's rate)
+    assert Viewer(viser_server, app_state, controls=True).rate_hz == 20.0
+    assert Viewer(viser_server, app_state, controls=False, max_fps=10.0).rate_hz == 10.0
+    assert Viewer(viser_server, app_state, controls=False, max_fps=2.0).rate_hz == 5.0
+    assert Viewer(viser_server, app_state, controls=False, max_fps=0).rate_hz == 20.0
+    assert Viewer(viser_server, app_state, controls=False, max_fps=10.0, rate_hz=25.0).rate_hz == 25.0
     with pytest.raises(ValueError, match="mesh_hz: expected 0 < mesh_hz <= rate_hz"):
         Viewer(viser_server, app_state, controls=False, rate_hz=10.0, mesh_hz=20.0)
 
