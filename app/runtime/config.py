@@ -73,6 +73,12 @@ PAGE_FPS_FIELDS = ("page_fps", "observer_page_fps", "software_page_fps", "softwa
 """The page frame caps of ServerConfig (`app.ui.page.render_cap_js`)."""
 
 
+def check_pixel_ratio(name: str, value: Any) -> None:
+    """A canvas pixel ratio is 0 (the browser's own) or in (0, 4]; ValueError naming `name` otherwise."""
+    if not (isinstance(value, (int, float)) and not isinstance(value, bool) and 0 <= value <= 4):
+        raise ValueError(f"{name}: expected 0 (the browser's own) or a pixel ratio up to 4, got {value!r}")
+
+
 def check_frame_cap(name: str, value: Any) -> None:
     """A page frame cap is 0 (no cap) or a rate up to 240 Hz; ValueError naming `name` otherwise."""
     if not (isinstance(value, (int, float)) and 0 <= value <= 240):
@@ -94,6 +100,9 @@ class ServerConfig:
     observer_page_fps: float = 10.0  # the same for observer pages
     software_page_fps: float = 5.0  # the same two in a browser drawing WebGL in software (no GPU)
     software_observer_page_fps: float = 2.0
+    # canvas pixels per CSS pixel of the 3-D view in a browser drawing WebGL in software (its cost is per pixel;
+    # the overlay's numbers stay sharp); 0: viser's own choice
+    software_pixel_ratio: float = 0.5
 
     def __post_init__(self) -> None:
         for name in ("port", "observe_port"):
@@ -102,6 +111,7 @@ class ServerConfig:
                 raise ValueError(f"server.{name}: expected 0..65535 (0: any free port), got {v!r}")
         for name in PAGE_FPS_FIELDS:
             check_frame_cap(f"server.{name}", getattr(self, name))
+        check_pixel_ratio("server.software_pixel_ratio", self.software_pixel_ratio)
         if self.host not in LOOPBACK_HOSTS and not self.allow_remote_control:
             raise ValueError(
                 f"server.host: {self.host!r} exposes the control UI beyond this computer; set "

@@ -280,6 +280,7 @@ class Session:
             on_first_client=lambda: self.state.request("page-live", source="viewer"),
             max_fps=self.options.server.page_fps,
             software_fps=self.options.server.software_page_fps,
+            software_pixel_ratio=self.options.server.software_pixel_ratio,
         )
         if self.options.server.observe_port is not None:
             oguard = Guard(host=self.options.server.observe_host, token=None)
@@ -293,6 +294,7 @@ class Session:
                 title="breastnav (observer)",
                 max_fps=self.options.server.observer_page_fps,
                 software_fps=self.options.server.software_observer_page_fps,
+                software_pixel_ratio=self.options.server.software_pixel_ratio,
             )
 
     def _start_viewer(self, guard: Any, host: str, port: int, label: str, **kwargs: Any) -> None:

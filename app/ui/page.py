@@ -21,7 +21,7 @@ import time
 from typing import Any
 
 from app.report import jsonable
-from app.runtime.config import check_frame_cap
+from app.runtime.config import check_frame_cap, check_pixel_ratio
 from app.ui import audio, targeting, workflow
 from app.ui.guidance import GuidanceConfig
 
@@ -306,12 +306,6 @@ RENDER_CAP_JS = r"""
   };
 })(__FPS__, __SOFTWARE_FPS__, __SOFTWARE_PIXEL_RATIO__);
 """
-
-
-def check_pixel_ratio(name: str, value: Any) -> None:
-    """A canvas pixel ratio is 0 (the browser's own) or in (0, 4]; ValueError naming `name` otherwise."""
-    if not (isinstance(value, (int, float)) and not isinstance(value, bool) and 0 <= value <= 4):
-        raise ValueError(f"{name}: expected 0 (the browser's own) or a pixel ratio up to 4, got {value!r}")
 
 
 def render_cap_js(max_fps: float, software_fps: float = 0.0, software_pixel_ratio: float = 0.0) -> str:

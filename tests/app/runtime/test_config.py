@@ -35,6 +35,7 @@ def test_example_config_loads_with_paths_relative_to_it(cfg_dir: Path):
     assert cfg.server.host == "127.0.0.1"
     assert cfg.server.page_fps == 20.0 and cfg.server.observer_page_fps == 10.0
     assert cfg.server.software_page_fps == 5.0 and cfg.server.software_observer_page_fps == 2.0
+    assert cfg.server.software_pixel_ratio == 0.5
     assert cfg.blobs.threshold == 200
     assert cfg.steering.max_age_ms == 200.0 and cfg.steering.cone_deg == 5.0
     assert cfg.tracking.registration == "tps"
@@ -54,6 +55,11 @@ def test_example_config_loads_with_paths_relative_to_it(cfg_dir: Path):
         ('calib = "CALIB.json"', 'calib = "missing.json"', r"files\.calib: .*missing\.json does not exist"),
         ("[igtl]", "[igtlx]", r"unknown section\(s\) \['igtlx'\]"),
         ("cone_deg = 5.0", "cone_deg = -1.0", r"steering"),
+        (
+            "# software_pixel_ratio = 0.5",
+            "software_pixel_ratio = 9",
+            r"server\.software_pixel_ratio: expected 0 .the browser's own. or a pixel ratio up to 4, got 9",
+        ),
     ],
 )
 def test_bad_values_are_named(cfg_dir: Path, old: str, new: str, message: str):
