@@ -178,6 +178,53 @@ class TetMesh:
         face = idx[rows, best]
         return faces[face], owner[face], q[rows, best], w[rows, best], d[rows, best]
 
+    def skin_crossing(
+        self, point_mm: np.ndarray, direction: np.ndarray, *, max_back_mm: float = 250.0
+    ) -> tuple[np.ndarray, float] | None:
+        """Where the line through `point_mm` along unit `direction` last crosses the skin behind the point: the
+        crossing farthest back (up to `max_back_mm`), i.e. where a needle coming from outside along `direction`
+        enters the body.
+
+        Returns:
+            (crossing (3,), s) with crossing = point - s * direction (s > 0: the point is past the skin), or None
+            when the line misses the skin.
+        """
+        o = np.asarray(point_mm, dtype=np.float64).reshape(3)
+        d = np.asarray(direction, dtype=np.float64).reshape(3)
+        faces, _owner, _tree = self._skin_index
+        cen, reach = self._skin_reach
+        rel = cen - o
+        off = rel - np.outer(rel @ d, d)  # the face centroids' offsets from the line
+        cand = np.nonzero(np.einsum("ij,ij->i", off, off) <= reach**2)[0]
+        if not len(cand):
+            return None
+        tri = self.nodes_mm[faces[cand]]
+        a, e1, e2 = tri[:, 0], tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+        back = -d  # Moller-Trumbore along the ray o - s d
+        pv = np.cross(back, e2)
+        det = np.einsum("ij,ij->i", e1, pv)
+        ok = np.abs(det) > 1e-12
+        inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+        tv = o - a
+        u = np.einsum("ij,ij->i", tv, pv) * inv
+        qv = np.cross(tv, e1)
+        v = (qv @ back) * inv
+        t = np.einsum("ij,ij->i", e2, qv) * inv
+        hit = ok & (u >= -1e-9) & (v >= -1e-9) & (u + v <= 1 + 1e-9) & (t <= max_back_mm)
+        if not hit.any():
+            return None
+        s = float(t[hit].max())
+        return o - s * d, s
+
+    @functools.cached_property
+    def _skin_reach(self) -> tuple[np.ndarray, float]:
+        """The skin faces' centroids and the largest centroid-to-vertex distance (a line within it of a centroid
+        may cross that face)."""
+        faces = self._skin_index[0]
+        tri = self.nodes_mm[faces]
+        cen = tri.mean(axis=1)
+        return cen, float(np.max(np.linalg.norm(tri - cen[:, None, :], axis=2))) + 1e-6
+
     def skin_attachment(
         self, points_mm: np.ndarray, *, candidates: int = 16, extrapolate: bool = False
     ) -> tuple[PointLocation, np.ndarray]:

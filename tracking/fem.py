@@ -66,6 +66,11 @@ NUGGET_GRID = (0.0, 0.03, 0.1, 0.3, 1.0)
 # The thin-plate kernel's weights searched per frame by the "hybrid" registration (FE prior plus a TPS on what the
 # FE prior leaves), relative to the FE prior's amplitude at the markers; 0 = the FE prior alone.
 TPS_WEIGHT_GRID = (0.0, 0.1, 0.3, 1.0, 3.0)
+# The needle's load (`NeedleLoad`: a skin traction at the tracked needle's entry point, along the needle): its prior
+# weights searched per frame with the others, relative to the families' (whose weights sum to 1); 0 = no needle
+# term. The tracking says where and in which direction the needle presses, not how hard: the markers decide.
+NEEDLE_WEIGHT_GRID = (0.0, 1.0, 3.0, 10.0, 30.0)
+NEEDLE_RADIUS_MM = 10.0  # the needle load's Gaussian skin patch (the skin around the puncture carries it)
 
 
 def linear_stiffness(
@@ -102,14 +107,20 @@ def interpolation_matrix(mesh: TetMesh, location: PointLocation) -> sparse.csr_m
     )
 
 
-def _skin_patch_loads(mesh: TetMesh, spacing_mm: float, radius_mm: float) -> np.ndarray:
-    """(3N, 3 P) Gaussian traction patches over the skin (unit total force each, in x, y, z), their centres
-    spread by farthest-point sampling until every skin node is within `spacing_mm` of one."""
+def _skin_node_areas(mesh: TetMesh) -> tuple[np.ndarray, np.ndarray]:
+    """(skin node indices (S,), their lumped skin areas (S,) mm^2)."""
     faces, _owner = mesh.skin_faces()
     tri = mesh.nodes_mm[faces]
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
     node_area = np.bincount(faces.ravel(), weights=np.repeat(area / 3.0, 3), minlength=len(mesh.nodes_mm))
     skin = np.nonzero(node_area > 0)[0]
+    return skin, node_area[skin]
+
+
+def _skin_patch_loads(mesh: TetMesh, spacing_mm: float, radius_mm: float) -> np.ndarray:
+    """(3N, 3 P) Gaussian traction patches over the skin (unit total force each, in x, y, z), their centres
+    spread by farthest-point sampling until every skin node is within `spacing_mm` of one."""
+    skin, skin_area = _skin_node_areas(mesh)
     pts = mesh.nodes_mm[skin]
     # farthest-point sampling of the patch centres (deterministic: start at the most anterior skin node)
     h = (pts - mesh.chest_point_mm) @ mesh.anterior
@@ -121,7 +132,7 @@ def _skin_patch_loads(mesh: TetMesh, spacing_mm: float, radius_mm: float) -> np.
         d = np.minimum(d, np.linalg.norm(pts - pts[j], axis=1))
     centres = pts[chosen]
     w = np.exp(-0.5 * (np.linalg.norm(pts[:, None, :] - centres[None, :, :], axis=2) / radius_mm) ** 2)
-    w *= node_area[skin, None]
+    w *= skin_area[:, None]
     w /= np.maximum(w.sum(axis=0, keepdims=True), 1e-12)
     out = np.zeros((3 * len(mesh.nodes_mm), 3 * len(centres)))
     for c in range(3):
@@ -253,6 +264,33 @@ def weight_grid(n_families: int, steps: int = 4) -> np.ndarray:
 
 
 @dataclass(frozen=True)
+class NeedleLoad:
+    """The tracked needle's load on the breast, up to its magnitude: a Gaussian skin traction (`NEEDLE_RADIUS_MM`)
+    at the needle's entry point, along the needle (MRI frame, after the rigid pre-alignment).
+
+    Attributes:
+        entry_mm: (3,) where the needle line crosses the skin; direction: (3,) unit, along the needle (into the
+            breast); depth_mm: the tip's distance past the entry along the needle.
+        markers: (3n,) the displacement of every model marker under the load (scaled: unit mean marker variance).
+        lesions: (3L,) of the model's precomputed lesions (same scale).
+        load: (3N,) the nodal load pattern (same scale): `FemModel.needle_nodal` solves for its field.
+    """
+
+    entry_mm: np.ndarray
+    direction: np.ndarray
+    depth_mm: float
+    markers: np.ndarray = field(repr=False)
+    lesions: np.ndarray = field(repr=False)
+    load: np.ndarray = field(repr=False)
+
+
+_NEEDLE_CACHE_SIZE = 32  # needle loads (and their nodal fields) kept per FE model
+NEEDLE_QUANTUM_MM = (
+    0.5  # the entry point and the direction (x 100 mm) are rounded to this: a hand's tremor reuses a load
+)
+
+
+@dataclass(frozen=True)
 class FemModel:
     """Everything precomputed for FE registration of one patient model (MRI frame, mm).
 
@@ -301,7 +339,73 @@ class FemModel:
     surface_distances_mm: np.ndarray | None = field(default=None, repr=False)
     build_s: float = 0.0
     nugget_grid: tuple[float, ...] = NUGGET_GRID
+    marker_green: np.ndarray | None = field(default=None, repr=False)
+    lesion_green: np.ndarray | None = field(default=None, repr=False)
     visible_cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
+    needle_cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
+
+    def needle_load(self, tip_mm: np.ndarray, axis: np.ndarray) -> NeedleLoad | None:
+        """The load of a needle whose tip is at `tip_mm` pointing along unit `axis` (MRI frame), or None when its
+        line misses the skin or its tip is not past the skin (no push). The entry and direction are rounded to
+        `NEEDLE_QUANTUM_MM` (so a tremor reuses the cached load); a miss costs two products with the precomputed
+        Green's functions of the markers and lesions (no solve)."""
+        tip = np.asarray(tip_mm, dtype=np.float64).reshape(3)
+        ax = np.asarray(axis, dtype=np.float64).reshape(3)
+        n = float(np.linalg.norm(ax))
+        if not (np.all(np.isfinite(tip)) and np.isfinite(n) and n > 0):
+            raise ValueError(f"needle: expected a finite tip and a non-zero axis, got {tip!r}, {axis!r}")
+        if self.marker_green is None:
+            raise ValueError("FE model built without the markers' Green's functions: build it again")
+        ax = ax / n
+        hit = self.mesh.skin_crossing(tip, ax)
+        if hit is None or hit[1] <= 0.0:
+            return None
+        q = NEEDLE_QUANTUM_MM
+        entry = np.round(hit[0] / q) * q
+        dq = np.round(ax * 100.0 / q) * q / 100.0
+        direction = dq / np.linalg.norm(dq)
+        key = (entry.tobytes(), direction.tobytes())
+        cached = self.needle_cache.get(key)
+        if cached is None:
+            skin, area = self._skin_nodes
+            w = np.exp(
+                -0.5 * (np.linalg.norm(self.mesh.nodes_mm[skin] - entry, axis=1) / NEEDLE_RADIUS_MM) ** 2
+            )
+            w *= area
+            near = w > 1e-6 * w.max()
+            w, nodes = w[near] / w[near].sum(), skin[near]
+            dofs = (3 * nodes[:, None] + np.arange(3)).ravel()
+            vals = (w[:, None] * direction[None, :]).ravel()
+            gm = vals @ self.marker_green[dofs]  # (3n,) K^-1 is symmetric: S K^-1 f from K^-1 S^T
+            sc = max(float(np.mean(gm * gm)), 1e-300)
+            load = np.zeros(3 * len(self.mesh.nodes_mm))
+            load[dofs] = vals / np.sqrt(sc)
+            gl = (
+                vals @ self.lesion_green[dofs] / np.sqrt(sc)
+                if self.lesion_green is not None and self.lesion_green.shape[1]
+                else np.zeros(3 * len(self.lesions_mm))
+            )
+            cached = (gm / np.sqrt(sc), gl, load)
+            if len(self.needle_cache) >= _NEEDLE_CACHE_SIZE:
+                self.needle_cache.pop(next(iter(self.needle_cache)))
+            self.needle_cache[key] = cached
+        gm, gl, load = cached[:3]
+        return NeedleLoad(entry, direction, float(hit[1]), gm, gl, load)
+
+    @functools.cached_property
+    def _skin_nodes(self) -> tuple[np.ndarray, np.ndarray]:
+        return _skin_node_areas(self.mesh)
+
+    def needle_nodal(self, needle: NeedleLoad) -> np.ndarray:
+        """(3N,) the nodal field of the needle's (scaled) load: one solve, cached with the load."""
+        key = (needle.entry_mm.tobytes(), needle.direction.tobytes())
+        cached = self.needle_cache.get(key)
+        if cached is not None and len(cached) == 4:
+            return cached[3]
+        u = self.basis.solve(needle.load[:, None])[:, 0]
+        if cached is not None:
+            self.needle_cache[key] = (*cached[:3], u)
+        return u
 
     @property
     def n_markers(self) -> int:
@@ -405,7 +509,9 @@ def build_fem_model(
         node_poly = affine_basis(mesh.nodes_mm - centre)
     else:
         node_poly = np.zeros((3 * len(mesh.nodes_mm), 0))
-    gm = basis.solve(Sm.T.toarray())  # K^-1 S^T (3N, 3n)
+    gm = basis.solve(
+        Sm.T.toarray()
+    )  # K^-1 S^T (3N, 3n): also the markers' response to any load (the needle's)
     node_cov, marker_cov, scales = [], [], []
     for F, direct in zip(basis.loads, basis.direct, strict=True):  # noqa: N806
         if direct:
@@ -443,6 +549,7 @@ def build_fem_model(
         family_scale=np.array(scales),
         weight_grid=weight_grid(nf, grid_steps) if grid_steps > 0 else np.full((1, nf), 1.0 / nf),
         attach=attach,
+        marker_green=gm,
     )
     if surface_mm is not None:
         sloc = model.locate(surface_mm)
@@ -457,6 +564,7 @@ def build_fem_model(
         object.__setattr__(model, "lesion_poly", poly)
         object.__setattr__(model, "lesion_var", own)
         object.__setattr__(model, "lesion_location", lloc)
+        object.__setattr__(model, "lesion_green", basis.solve(interpolation_matrix(mesh, lloc).T.toarray()))
     object.__setattr__(model, "build_s", time.perf_counter() - t0)
     return model
 
@@ -476,6 +584,8 @@ class FemFit:
         tps_weight: the thin-plate kernel's weight in the prior ("hybrid"; 0 = the FE prior alone), in units of
             `tps_scale`: the kernel is -|x - m_j| tps_weight / tps_scale between a point x and the marker m_j.
         tps_scale: the thin-plate kernel's normalisation for the markers used (mm).
+        needle: the tracked needle's load (None: no needle past the skin); needle_weight: its prior weight chosen
+            by restricted likelihood (0: the needle term left out).
     """
 
     model: FemModel
@@ -486,6 +596,8 @@ class FemFit:
     nugget: float = 0.0
     tps_weight: float = 0.0
     tps_scale: float = 1.0
+    needle: NeedleLoad | None = None
+    needle_weight: float = 0.0
 
     def _cols(self) -> np.ndarray:
         return np.nonzero(np.repeat(self.used, 3))[0]
@@ -497,10 +609,19 @@ class FemFit:
         return a
 
     @functools.cached_property
+    def _needle_amount(self) -> float:
+        """The needle load's fitted amount (scaled units): weight x its covariance with the markers x alpha."""
+        if self.needle is None or self.needle_weight == 0.0:
+            return 0.0
+        return self.needle_weight * float(self.needle.markers @ self._alpha_full)
+
+    @functools.cached_property
     def _fe_nodal(self) -> np.ndarray:
         u = self.model.node_poly @ self.solution.beta
         for w, c in zip(self.weights, self.model.node_cov, strict=True):
             u += w * (c @ self._alpha_full)
+        if self._needle_amount:
+            u = u + self._needle_amount * self.model.needle_nodal(self.needle)
         return u
 
     def _tps(self, points_mm: np.ndarray, distances_mm: np.ndarray | None = None) -> np.ndarray:
@@ -527,6 +648,8 @@ class FemFit:
         u = m.lesion_poly @ self.solution.beta
         for w, c in zip(self.weights, m.lesion_cov, strict=True):
             u = u + w * (c @ self._alpha_full)
+        if self._needle_amount:
+            u = u + self._needle_amount * self.needle.lesions
         return u.reshape(-1, 3) + self._tps(m.lesions_mm)
 
     def displacement(self, points_mm: np.ndarray, *, location: PointLocation | None = None) -> np.ndarray:
@@ -564,10 +687,20 @@ class FemFit:
             if d[i] < 1e-6:
                 s = slice(3 * i, 3 * i + 3)
                 kx = np.einsum("f,fij->ij", w, m.lesion_cov[:, s][:, :, cols]) + tps
-                return kx, m.lesion_poly[s], np.einsum("f,fij->ij", w, m.lesion_var[:, i])
-        cov, poly, own, _loc = m.point_terms(p.reshape(1, 3))
+                kxx = np.einsum("f,fij->ij", w, m.lesion_var[:, i])
+                if self.needle is not None and self.needle_weight:
+                    g = self.needle.lesions[s]
+                    kx = kx + self.needle_weight * np.outer(g, self.needle.markers[cols])
+                    kxx = kxx + self.needle_weight * np.outer(g, g)
+                return kx, m.lesion_poly[s], kxx
+        cov, poly, own, loc = m.point_terms(p.reshape(1, 3))
         kx = np.einsum("f,fij->ij", w, cov[:, :, cols]) + tps
-        return kx, poly, np.einsum("f,fij->ij", w, own[:, 0])
+        kxx = np.einsum("f,fij->ij", w, own[:, 0])
+        if self.needle is not None and self.needle_weight:
+            g = m.interpolate(m.needle_nodal(self.needle), loc)[0]
+            kx = kx + self.needle_weight * np.outer(g, self.needle.markers[cols])
+            kxx = kxx + self.needle_weight * np.outer(g, g)
+        return kx, poly, kxx
 
 
 @dataclass(frozen=True)
@@ -650,21 +783,36 @@ def _visible_set(
 
 
 def _restricted_loglik_eig(
-    eig: np.ndarray, vec: np.ndarray, z: np.ndarray, nuggets: np.ndarray
+    eig: np.ndarray,
+    vec: np.ndarray,
+    z: np.ndarray,
+    nuggets: np.ndarray,
+    b: np.ndarray | None = None,
+    b_weights: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Restricted (REML) log-likelihood of residuals whose projection z = Wp^T d (Wp an orthonormal basis of the
-    complement of the polynomial part) has covariance s^2 (Cw + nu I), s^2 profiled out, from the
-    eigendecompositions (eig (G, k), vec (G, k, k)) of the candidate Cw.
+    complement of the polynomial part) has covariance s^2 (Cw + nu I + v b b^T), s^2 profiled out, from the
+    eigendecompositions (eig (G, k), vec (G, k, k)) of the candidate Cw; b (k,) a rank-one term (the needle's load,
+    projected) with the weights v in `b_weights` (V,), by the matrix determinant lemma and Sherman-Morrison (no
+    decomposition per weight). Without b: one weight, 0.
 
-    Returns ((G, U) log-likelihoods, -inf where Cw + nu I is not positive definite; (G, k) the squared
-    projections of z on the eigenvectors)."""
-    proj2 = np.einsum("gki,k->gi", vec, z) ** 2  # (G, k)
+    Returns ((G, U, V) log-likelihoods, -inf where the covariance is not positive definite; (G, U, V) the
+    quadratic forms z^T (Cw + nu I + v b b^T)^-1 z)."""
+    zt = np.einsum("gki,k->gi", vec, z)  # (G, k)
     ev = eig[:, None, :] + np.asarray(nuggets, dtype=np.float64)[None, :, None]  # (G, U, k)
     ok = np.all(ev > 1e-12 * np.maximum(np.max(np.abs(ev), axis=2, keepdims=True), 1e-300), axis=2)
     ev = np.where(ok[..., None], ev, 1.0)
-    q = np.sum(proj2[:, None, :] / ev, axis=2)
-    ll = -0.5 * len(z) * np.log(np.maximum(q, 1e-300)) - 0.5 * np.sum(np.log(ev), axis=2)
-    return np.where(ok & (q > 0), ll, -np.inf), proj2
+    q = np.sum(zt[:, None, :] ** 2 / ev, axis=2)[..., None]  # (G, U, 1)
+    logdet = np.sum(np.log(ev), axis=2)[..., None]
+    if b is not None and b_weights is not None:
+        v = np.asarray(b_weights, dtype=np.float64)[None, None, :]
+        bt = np.einsum("gki,k->gi", vec, b)[:, None, :]  # (G, 1, k)
+        azb = np.sum(zt[:, None, :] * bt / ev, axis=2)[..., None]
+        abb = np.sum(bt * bt / ev, axis=2)[..., None]
+        q = q - v * azb**2 / (1.0 + v * abb)
+        logdet = logdet + np.log1p(v * abb)
+    ll = -0.5 * len(z) * np.log(np.maximum(q, 1e-300)) - 0.5 * logdet
+    return np.where(ok[..., None] & (q > 0), ll, -np.inf), q
 
 
 def fit_fem(
@@ -677,6 +825,8 @@ def fit_fem(
     noise_mm: float = 0.0,
     nugget: float | None = None,
     tps_weight: float | None = 0.0,
+    needle: NeedleLoad | None = None,
+    needle_weight: float | None = None,
 ) -> FemFit:
     """Fit the FE field to the used markers' residual displacements.
 
@@ -701,6 +851,10 @@ def fit_fem(
         tps_weight: weight of a thin-plate kernel added to the FE prior (the "hybrid" registration: a TPS on what
             the FE prior leaves at the markers); None: the value of `TPS_WEIGHT_GRID` with the largest restricted
             likelihood; 0: the FE prior alone ("fem").
+        needle: the tracked needle's load (`FemModel.needle_load`), its magnitude unknown: a rank-one term
+            added to the prior with the weight `needle_weight`; None: no needle term.
+        needle_weight: the needle term's prior weight (relative to the families'); None: the value of
+            `NEEDLE_WEIGHT_GRID` with the largest restricted likelihood, searched with the others.
     """
     u = np.asarray(used, dtype=bool)
     if u.shape != (model.n_markers,):
@@ -710,7 +864,7 @@ def fit_fem(
     d = np.asarray(residuals_mm, dtype=np.float64).reshape(-1)
     if not np.isfinite(noise_mm) or noise_mm < 0:
         raise ValueError(f"noise_mm: expected a number >= 0, got {noise_mm!r}")
-    for name, v in (("nugget", nugget), ("tps_weight", tps_weight)):
+    for name, v in (("nugget", nugget), ("tps_weight", tps_weight), ("needle_weight", needle_weight)):
         if v is not None and not (np.isfinite(v) and v >= 0):
             raise ValueError(f"{name}: expected a number >= 0 or None, got {v!r}")
     w_given = None
@@ -729,28 +883,46 @@ def fit_fem(
         raise ValueError(
             f"residuals_mm: expected {len(vs.cols) // 3} rows (the used markers), got {len(d) // 3}"
         )
+    if needle is not None and (needle.markers.shape != (3 * model.n_markers,)):
+        raise ValueError(f"needle: expected a load of this FE model's {model.n_markers} markers")
     lam = float(smoothing)
     grid, nuggets, taus = vs.grid, vs.nuggets, vs.taus
-    w, nug, tau = grid[0], float(nuggets[0]), float(taus[0])
-    g_best = 0
-    proj2 = None
+    b_used = None if needle is None else needle.markers[vs.cols]
+    if b_used is None:
+        needles = np.zeros(1)
+    else:
+        needles = np.asarray(
+            NEEDLE_WEIGHT_GRID if needle_weight is None else (needle_weight,), dtype=np.float64
+        )
+    w, nug, tau, wn = grid[0], float(nuggets[0]), float(taus[0]), float(needles[0])
+    qform = None
     if vs.Wp is not None:
         z = vs.Wp.T @ d  # the residuals on the complement of the polynomial part
-        ll, proj2 = _restricted_loglik_eig(vs.eig, vs.vec, z, lam + nuggets + 1e-9)  # (T W, U)
-        if ll.size > 1:
-            g_best, j = np.unravel_index(int(np.argmax(ll)), ll.shape)
-            tau, w, nug = float(taus[g_best // len(grid)]), grid[g_best % len(grid)], float(nuggets[j])
+        ll, qform = _restricted_loglik_eig(
+            vs.eig,
+            vs.vec,
+            z,
+            lam + nuggets + 1e-9,
+            None if b_used is None else vs.Wp.T @ b_used,
+            needles,
+        )  # (T W, U, V)
+        g_best, j, v = np.unravel_index(int(np.argmax(ll)), ll.shape)
+        qform = float(qform[g_best, j, v]) / len(z)
+        tau, w = float(taus[g_best // len(grid)]), grid[g_best % len(grid)]
+        nug, wn = float(nuggets[j]), float(needles[v])
     else:  # too few markers to tell the misfit from the field: the FE prior alone, no nugget
-        nug, tau = (
+        nug, tau, wn = (
             (0.0 if nugget is None else float(nugget)),
             (0.0 if tps_weight is None else float(tps_weight)),
+            (0.0 if needle_weight is None else float(needle_weight)),
         )
     lam += nug
     C = np.einsum("f,fij->ij", w, vs.covs) + tau * vs.kt  # noqa: N806
-    if noise_mm > 0 and proj2 is not None:
+    if wn and b_used is not None:
+        C = C + wn * np.outer(b_used, b_used)  # noqa: N806
+    if noise_mm > 0 and qform is not None:
         # the prior amplitude the residuals show (profiled REML estimate), then noise relative to it
-        s2 = float(np.sum(proj2[g_best] / (vs.eig[g_best] + lam + 1e-9))) / len(proj2[g_best])
-        lam += noise_mm**2 / max(s2, 1e-12)
+        lam += noise_mm**2 / max(qform, 1e-12)
     sol = solve_kernel(C, vs.P, d, smoothing=lam)
     return FemFit(
         model=model,
@@ -761,6 +933,8 @@ def fit_fem(
         nugget=nug,
         tps_weight=tau,
         tps_scale=vs.tps_scale,
+        needle=needle if wn else None,
+        needle_weight=wn if needle is not None else 0.0,
     )
 
 

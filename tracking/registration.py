@@ -34,7 +34,7 @@ from tracking.kernel import KernelSolution, affine_basis, solve_kernel
 
 if TYPE_CHECKING:
     from mri.tetmesh import PointLocation
-    from tracking.fem import FemFit, FemModel
+    from tracking.fem import FemFit, FemModel, NeedleLoad
 
 MIN_TPS_MARKERS = 5
 MIN_RIGID_MARKERS = 3
@@ -421,6 +421,7 @@ def fit_breast(
     fem: FemModel | None = None,
     poisson_ratio: float = DEFAULT_POISSON,
     noise_mm: float = 0.0,
+    needle_camera: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> BreastRegistration:
     """Fit the MRI -> camera map of the breast from the tracked markers.
 
@@ -437,6 +438,10 @@ def fit_breast(
         poisson_ratio: EBS tissue Poisson ratio (the FE model carries its own).
         noise_mm: per-axis standard deviation of the tracked markers' noise, mm: the FE fit smooths by it
             (relative to how much the markers moved) instead of interpolating noisy markers.
+        needle_camera: (tip (3,), unit axis (3,)) of the tracked needle, camera frame, or None: "fem" adds its
+            load at the skin entry (where its line, mapped by the rigid pre-alignment, crosses the
+            model's skin), along the needle, its magnitude fitted (`tracking.fem.NeedleLoad`); no term while the
+            tip is outside the skin.
     Returns:
         BreastRegistration.
     Raises:
@@ -470,8 +475,17 @@ def fit_breast(
             message = "the FE model was built for other markers: TPS used"
             mode = "tps"
         else:
-            residual = apply_transform(invert_transform(rigid.T_fixed_moving), d) - s
+            T_mri_camera = invert_transform(rigid.T_fixed_moving)  # noqa: N806
+            residual = apply_transform(T_mri_camera, d) - s
             try:
+                needle = None
+                # "fem" only: with the hybrid's thin-plate part the needle's weight was chosen where it hurt (study,
+                # large regime, seed 0: its max error 6.85 -> 9.77 mm, against FE's 6.79 -> 6.79)
+                if needle_camera is not None and mode == "fem":
+                    tip_c, axis_c = (np.asarray(v, dtype=np.float64).reshape(3) for v in needle_camera)
+                    needle = fem.needle_load(
+                        apply_transform(T_mri_camera, tip_c), T_mri_camera[:3, :3] @ axis_c
+                    )
                 fit = _fit_fem(
                     fem,
                     residual,
@@ -479,6 +493,7 @@ def fit_breast(
                     smoothing=float(smoothing),
                     noise_mm=float(noise_mm),
                     hybrid=mode == "hybrid",
+                    needle=needle,
                 )
             except ValueError as exc:
                 message = f"FE system unsolvable ({exc}): rigid registration used"
@@ -548,12 +563,25 @@ def fit_breast(
 
 
 def _fit_fem(
-    fem: FemModel, residual: np.ndarray, used: np.ndarray, *, smoothing: float, noise_mm: float, hybrid: bool
+    fem: FemModel,
+    residual: np.ndarray,
+    used: np.ndarray,
+    *,
+    smoothing: float,
+    noise_mm: float,
+    hybrid: bool,
+    needle: NeedleLoad | None = None,
 ) -> FemFit:
     from tracking.fem import fit_fem
 
     return fit_fem(
-        fem, residual, used, smoothing=smoothing, noise_mm=noise_mm, tps_weight=None if hybrid else 0.0
+        fem,
+        residual,
+        used,
+        smoothing=smoothing,
+        noise_mm=noise_mm,
+        tps_weight=None if hybrid else 0.0,
+        needle=needle,
     )
 
 

@@ -141,3 +141,20 @@ def test_model_json_carries_the_tetmesh_and_old_models_still_load(mesh, tmp_path
     old.write_text(json.dumps(doc))
     with pytest.raises(ValueError, match=r"OLD\.json: tetmesh 'missing\.npz' not found beside it"):
         load_model(old)
+
+
+def test_skin_crossing_finds_where_a_needle_enters(mesh):
+    """A line from outside through the breast: the crossing farthest back from the tip is on the skin, on that line,
+    at the tip's depth; a line that misses the breast has none."""
+    tip = np.array([5.0, WALL_Y + 15.0, -3.0])
+    axis = np.array([0.2, -1.0, 0.1]) / np.linalg.norm([0.2, -1.0, 0.1])  # into the breast, towards the chest
+    entry, s = mesh.skin_crossing(tip, axis)
+    assert s > 10.0
+    assert np.allclose(entry, tip - s * axis)
+    assert mesh.nearest_skin(entry[None])[4][0] < 1e-6  # on the mesh's skin
+    assert mesh.locate((tip - (s - 1.0) * axis)[None]).distance_mm[0] == 0.0  # inside just past it
+    assert mesh.locate((tip - (s + 1.0) * axis)[None]).distance_mm[0] > 0.0  # outside just before it
+    # a tip still outside the skin: the crossing lies ahead of it (s < 0)
+    out = entry - 10.0 * axis
+    assert mesh.skin_crossing(out, axis)[1] == pytest.approx(-10.0, abs=1e-6)
+    assert mesh.skin_crossing(np.array([300.0, 0.0, 0.0]), np.array([0.0, 0.0, 1.0])) is None

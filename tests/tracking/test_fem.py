@@ -325,3 +325,84 @@ def test_the_per_visible_set_cache_gives_the_uncached_fit(basis):
     assert len(fem.visible_cache) == 2  # one entry per visible set (hybrid search)
     fit_breast(markers, cam, mode="fem", fem=fem, noise_mm=0.3)
     assert len(fem.visible_cache) == 3  # the FE-only search is another entry
+
+
+def _needle_case(basis, seed: int):
+    """A model with a lesion under a needle entry, and the needle's tip past the skin (MRI frame)."""
+    rng = np.random.default_rng(seed)
+    body = DEFAULT_BODY
+    tip = body.centre_mm + np.array([4.0, 14.0, -3.0])  # deep, near the chest wall
+    axis = np.array([0.15, -1.0, 0.1]) / np.linalg.norm([0.15, -1.0, 0.1])
+    entry = basis.mesh.skin_crossing(tip, axis)[0]
+    markers = markers_on(body, rng, 10)
+    markers = markers[np.linalg.norm(markers - entry, axis=1) > 20.0]  # the markers keep clear of the needle
+    lesion = entry + 12.0 * axis  # under the entry, where the push moves the tissue most
+    return build_fem_model(basis, markers, lesions_mm=lesion[None]), markers, lesion, tip, axis
+
+
+def test_needle_load_is_located_on_the_skin_and_absent_outside(basis):
+    fem, _markers, _lesion, tip, axis = _needle_case(basis, 11)
+    load = fem.needle_load(tip, axis)
+    assert load is not None and load.depth_mm > 10.0
+    assert basis.mesh.nearest_skin(load.entry_mm[None])[4][0] < 1.0  # rounded to NEEDLE_QUANTUM_MM
+    assert np.allclose(load.direction, axis, atol=0.01)
+    assert np.mean(load.markers**2) == pytest.approx(1.0)
+    # the lesion's response is the same field as the nodal solve interpolated there
+    u = fem.interpolate(fem.needle_nodal(load), fem.lesion_location)
+    assert np.allclose(u.reshape(-1), load.lesions, atol=1e-9 * np.abs(load.lesions).max())
+    assert fem.needle_load(load.entry_mm - 5.0 * axis, axis) is None  # tip outside the skin: no push yet
+    with pytest.raises(ValueError, match="needle"):
+        fem.needle_load(tip, np.zeros(3))
+
+
+def test_restricted_likelihood_rank_one_update_matches_the_direct_one():
+    from tracking.fem import _restricted_loglik_eig
+
+    rng = np.random.default_rng(3)
+    k = 9
+    A = rng.normal(size=(2, k, k))  # noqa: N806
+    covs = np.einsum("gij,gkj->gik", A, A)
+    eig, vec = np.linalg.eigh(covs)
+    z, b = rng.normal(size=k), rng.normal(size=k)
+    nug, vs = np.array([0.0, 0.3]), np.array([0.0, 2.0, 7.0])
+    ll, q = _restricted_loglik_eig(eig, vec, z, nug, b, vs)
+    for g in range(2):
+        for j, nu in enumerate(nug):
+            for i, v in enumerate(vs):
+                c = covs[g] + nu * np.eye(k) + v * np.outer(b, b)
+                qq = z @ np.linalg.solve(c, z)
+                direct = -0.5 * k * np.log(qq) - 0.5 * np.linalg.slogdet(c)[1]
+                assert q[g, j, i] == pytest.approx(qq, rel=1e-9)
+                assert ll[g, j, i] == pytest.approx(direct, rel=1e-9, abs=1e-9)
+
+
+def test_fem_with_the_needle_load_follows_a_push_the_markers_barely_see(basis):
+    """Markers moved by a push at the needle's entry (plus a little body-force sag): the FE fit told where the
+    needle is puts that load into its prior, and moves the lesion under the needle with it; without it, the
+    smooth families spread the push and the lesion lags. "hybrid" keeps no needle term."""
+    fem, markers, lesion, tip, axis = _needle_case(basis, 11)
+    rng = np.random.default_rng(12)
+    load = fem.needle_load(tip, axis)
+    u_push = fem.needle_nodal(load)
+    F = basis.loads[0]  # noqa: N806
+    sag = basis.solve(F @ rng.normal(size=F.shape[1]))
+    at = fem.locate(markers)
+    push = u_push * (3.0 / np.abs(fem.interpolate(u_push, at)).max())  # 3 mm at the nearest marker
+    sag = sag * (1.0 / np.abs(fem.interpolate(sag, at)).max())
+    nodal = push + sag
+    d = fem.interpolate(nodal, at)
+    truth = lesion + fem.interpolate(nodal, fem.lesion_location)[0]
+    T = homogeneous(Rotation.from_rotvec([0.05, -0.1, 0.2]).as_matrix(), np.array([3.0, 8.0, 400.0]))  # noqa: N806
+    cam = apply_transform(T, markers + d)
+    needle_cam = (apply_transform(T, tip), T[:3, :3] @ axis)
+    with_needle = fit_breast(markers, cam, mode="fem", fem=fem, needle_camera=needle_cam)
+    without = fit_breast(markers, cam, mode="fem", fem=fem)
+    assert with_needle.fem.needle_weight > 0 and without.fem.needle is None
+    err_with = np.linalg.norm(with_needle.apply(lesion) - apply_transform(T, truth))
+    err_without = np.linalg.norm(without.apply(lesion) - apply_transform(T, truth))
+    lesion_push = np.linalg.norm(fem.interpolate(push, fem.lesion_location)[0])
+    assert lesion_push > 5.0  # the lesion moved far more than any marker
+    assert err_with < 0.5 * err_without and err_with < 0.2 * lesion_push, (err_with, err_without, lesion_push)
+    # the expected error covers the needle term too (point terms with its covariance)
+    assert np.isfinite(with_needle.model_error(markers, lesion))
+    assert fit_breast(markers, cam, mode="hybrid", fem=fem, needle_camera=needle_cam).fem.needle is None
