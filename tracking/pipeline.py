@@ -407,7 +407,6 @@ def process_frame(
                 fem=context.fem,
                 poisson_ratio=config.poisson_ratio,
                 noise_mm=config.fle_mm / math.sqrt(3.0),
-                needle_camera=None if tool_pose is None else (tool_pose.tip_mm, tool_pose.axis),
             )
 
         if int(np.isfinite(fit_cam[:, 0]).sum()) >= 3:

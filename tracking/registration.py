@@ -441,7 +441,9 @@ def fit_breast(
         needle_camera: (tip (3,), unit axis (3,)) of the tracked needle, camera frame, or None: "fem" adds its
             load at the skin entry (where its line, mapped by the rigid pre-alignment, crosses the
             model's skin), along the needle, its magnitude fitted (`tracking.fem.NeedleLoad`); no term while the
-            tip is outside the skin.
+            tip is outside the skin. Not passed by the pipeline (off by default): on the study's seed-1 large
+            trials the simulated push sits up to 20 mm from where the simulated needle crosses the skin, and a
+            load at the tracked crossing then moved one lesion 33 mm off (FE without it: 5.3 mm).
     Returns:
         BreastRegistration.
     Raises:
