@@ -351,7 +351,10 @@ def test_a_device_fault_stops_steering_is_announced_and_cleared_by_reset():
         wait_until(lambda: session.link.fault == "", 10, "the fault to clear")
         wait_until(lambda: session._sent_set > sent, 60, "steering to resume")
         assert any(e.kind == "reset requested" for e in state.events_since(0))
-        assert any(c.text == "Device fault cleared" for c in state.all_cues())
+        # The frame's cues are announced after its SET is written (and after a deferred full-frame search).
+        wait_until(
+            lambda: any(c.text == "Device fault cleared" for c in state.all_cues()), 10, "the all-clear cue"
+        )
     finally:
         session.stop()
     assert session.error is None
