@@ -303,9 +303,11 @@ def _newton_step(
                     dist = np.maximum(np.linalg.norm(rel, axis=1), 1e-9)
                     normal = rel / dist[:, None]
                     gap = dist - lo.hand_radius_mm  # < 0: inside the hand
+                    curvature = 1.0 / dist  # the normal turns as a node slides over the sphere
                 else:
                     normal = np.broadcast_to(lo.plate_normal, xs.shape)
                     gap = (xs - lo.plate_point) @ lo.plate_normal  # < 0: behind the plate
+                    curvature = np.zeros(len(xs))
                 act = gap < 0
                 if act.any():
                     idx = skin[act]
@@ -313,7 +315,12 @@ def _newton_step(
                     ref = max(ref, float(np.linalg.norm(fc)))  # the contact's own force scale (no gravity)
                     for c in range(3):
                         r[3 * idx + c] += fc[:, c]
-                    nn = penalty * np.einsum("ki,kj->kij", normal[act], normal[act])
+                    # the consistent tangent of f = -penalty gap n: penalty (n n^T + gap/dist (I - n n^T)); without
+                    # the sphere's second term Newton converges only linearly (ratio ~0.8 with a deep palm)
+                    na = normal[act]
+                    nn = np.einsum("ki,kj->kij", na, na)
+                    kc = (gap[act] * curvature[act])[:, None, None]
+                    nn = penalty * (nn + kc * (np.eye(3) - nn))
                     rows = np.repeat((3 * idx[:, None] + np.arange(3))[:, :, None], 3, axis=2)
                     cols = np.repeat((3 * idx[:, None] + np.arange(3))[:, None, :], 3, axis=1)
                     K = K + sparse.csr_matrix(  # noqa: N806
