@@ -267,6 +267,33 @@ class _Loads:
     prescribed: np.ndarray  # (3N,) prescribed values
 
 
+def _contact(lo: _Loads, xs: np.ndarray, penalty: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Penalty contact of the plate (a plane) or the hand (a sphere) with skin nodes at positions xs (K, 3).
+
+    Returns:
+        (active (K,) bool: nodes inside the indenter, forces (A, 3) on the active nodes: -penalty gap n, their
+        tangent (A, 3, 3) = -d force / d x = penalty (n n^T + gap/dist (I - n n^T)); the second term, the normal
+        turning as a node slides over the sphere, is 0 for the plate; without it Newton converged only linearly
+        (ratio ~0.8 per iteration with a palm pressed 17 mm in) and ran out of iterations.)
+    """
+    if lo.hand_radius_mm > 0:  # a sphere: the normal from its centre through each node
+        rel = xs - lo.plate_point
+        dist = np.maximum(np.linalg.norm(rel, axis=1), 1e-9)
+        normal = rel / dist[:, None]
+        gap = dist - lo.hand_radius_mm  # < 0: inside the hand
+        curvature = 1.0 / dist
+    else:
+        normal = np.broadcast_to(lo.plate_normal, xs.shape)
+        gap = (xs - lo.plate_point) @ lo.plate_normal  # < 0: behind the plate
+        curvature = np.zeros(len(xs))
+    act = gap < 0
+    na = normal[act]
+    fc = -penalty * gap[act, None] * na
+    nn = np.einsum("ki,kj->kij", na, na)
+    kc = penalty * (nn + (gap[act] * curvature[act])[:, None, None] * (np.eye(3) - nn))
+    return act, fc, kc
+
+
 def _newton_step(
     solid: _Solid,
     skin: np.ndarray,
@@ -298,33 +325,16 @@ def _newton_step(
             r = lo.body_force - f_int
             if lo.plate_on:
                 xs = solid.mesh.nodes_mm[skin] + u.reshape(-1, 3)[skin]
-                if lo.hand_radius_mm > 0:  # a sphere: the normal from its centre through each node
-                    rel = xs - lo.plate_point
-                    dist = np.maximum(np.linalg.norm(rel, axis=1), 1e-9)
-                    normal = rel / dist[:, None]
-                    gap = dist - lo.hand_radius_mm  # < 0: inside the hand
-                    curvature = 1.0 / dist  # the normal turns as a node slides over the sphere
-                else:
-                    normal = np.broadcast_to(lo.plate_normal, xs.shape)
-                    gap = (xs - lo.plate_point) @ lo.plate_normal  # < 0: behind the plate
-                    curvature = np.zeros(len(xs))
-                act = gap < 0
+                act, fc, kc = _contact(lo, xs, penalty)
                 if act.any():
                     idx = skin[act]
-                    fc = -penalty * gap[act, None] * normal[act]
                     ref = max(ref, float(np.linalg.norm(fc)))  # the contact's own force scale (no gravity)
                     for c in range(3):
                         r[3 * idx + c] += fc[:, c]
-                    # the consistent tangent of f = -penalty gap n: penalty (n n^T + gap/dist (I - n n^T)); without
-                    # the sphere's second term Newton converges only linearly (ratio ~0.8 with a deep palm)
-                    na = normal[act]
-                    nn = np.einsum("ki,kj->kij", na, na)
-                    kc = (gap[act] * curvature[act])[:, None, None]
-                    nn = penalty * (nn + kc * (np.eye(3) - nn))
                     rows = np.repeat((3 * idx[:, None] + np.arange(3))[:, :, None], 3, axis=2)
                     cols = np.repeat((3 * idx[:, None] + np.arange(3))[:, None, :], 3, axis=1)
                     K = K + sparse.csr_matrix(  # noqa: N806
-                        (nn.ravel(), (rows.ravel(), cols.ravel())),
+                        (kc.ravel(), (rows.ravel(), cols.ravel())),
                         shape=K.shape,
                     )
             du = np.zeros_like(u)
