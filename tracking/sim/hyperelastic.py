@@ -44,6 +44,10 @@ RHO_KG_MM3 = 1.0e-6  # soft tissue ~ 1000 kg/m^3
 G_MM_S2 = 9810.0
 
 
+class NotConverged(RuntimeError):
+    """Newton's method did not reach the tolerance at some load step, even after splitting it."""
+
+
 @dataclass(frozen=True)
 class RoomSetup:
     """The static loads between the prone MRI and the procedure (MRI frame).
@@ -306,7 +310,7 @@ def _newton_step(
     max_iter: int = 30,
 ) -> np.ndarray:
     """Load stepping from u0 (load parameter t = 1/steps .. 1), Newton's method at each step (raises
-    RuntimeError when a step does not converge; `_newton` then splits it).
+    NotConverged when a step does not converge; `_newton` then splits it).
 
     Prescribed displacements enter through the linear system (K_ff du_f = r_f - K_fd du_d), and a backtracking line
     search on the whole step keeps det F > 0; the prescribed dofs reach their targets over the iterations.
@@ -352,7 +356,7 @@ def _newton_step(
                 step *= 0.5
             u = u + step * du
         else:
-            raise RuntimeError(
+            raise NotConverged(
                 f"hyperelastic: Newton did not converge at load step {s}/{steps} (residual {res:.3g})"
             )
     return u
@@ -367,7 +371,7 @@ def _newton(solid, skin, penalty, loads_fn, u0, steps, *, t0: float = 0.0, t1: f
         b = t0 + (t1 - t0) * s / steps
         try:
             u = _newton_step(solid, skin, penalty, lambda t, a=a, b=b: loads_fn(a + t * (b - a)), u, 1)
-        except RuntimeError:
+        except NotConverged:
             if depth >= 4:
                 raise
             u = _newton(solid, skin, penalty, loads_fn, u, 2, t0=a, t1=b, depth=depth + 1)
