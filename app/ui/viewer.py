@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 import viser
 
+from app.runtime.config import ServerConfig, check_frame_cap, check_pixel_ratio
 from app.ui import audio, gui, page, scene, slices
 from app.ui.guidance import GuidanceConfig
 
@@ -83,13 +84,15 @@ class Viewer:
         min_confidence: float = 0.8,
         demo: str | None = None,
         on_first_client: Callable[[], None] | None = None,
-        max_fps: float = 20.0,
-        software_fps: float = 5.0,
-        software_pixel_ratio: float = 0.5,
+        max_fps: float = ServerConfig.page_fps,
+        software_fps: float = ServerConfig.software_page_fps,
+        software_pixel_ratio: float = ServerConfig.software_pixel_ratio,
     ) -> None:
+        check_frame_cap("max_fps", max_fps)
+        check_frame_cap("software_fps", software_fps)
+        check_pixel_ratio("software_pixel_ratio", software_pixel_ratio)
         if rate_hz is None:
-            fastest = 20.0 if not (isinstance(max_fps, (int, float)) and max_fps > 0) else min(20.0, max_fps)
-            rate_hz = max(fastest, status_hz, mesh_hz, image_hz)
+            rate_hz = max(min(20.0, max_fps) if max_fps > 0 else 20.0, status_hz, mesh_hz, image_hz)
         if not (0 < rate_hz <= 30.0):
             raise ValueError(f"rate_hz: expected 0 < rate_hz <= 30, got {rate_hz!r}")
         for name, value in (("status_hz", status_hz), ("mesh_hz", mesh_hz), ("image_hz", image_hz)):
@@ -102,7 +105,6 @@ class Viewer:
         self.status_hz = status_hz
         self.mesh_hz = mesh_hz
         self.image_hz = image_hz
-        page.render_cap_js(max_fps, software_fps, software_pixel_ratio)  # validates
         self.max_fps, self.software_fps = float(max_fps), float(software_fps)
         self.software_pixel_ratio = float(software_pixel_ratio)
         self.volume = volume
