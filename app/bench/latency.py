@@ -130,7 +130,7 @@ def _search_kind(state: Any) -> str:
     `Tracker.finish_search`) or "" (a window frame)."""
     if state is None or state.optics is None:
         return ""
-    if getattr(state, "optics_deferred", None) is not None:
+    if state.optics_deferred is not None:
         return "put off"
     return "on path" if state.optics.since_full == 0 else ""
 
@@ -156,6 +156,7 @@ def _budget(frames: list[dict], fps: float) -> dict[str, Any]:
             parts[k].append(v * 1e3)
         parts["skin_check"].append(f.get("skin_ms", 0.0))
     stages: dict[str, list[float]] = {}
+    by_kind: dict[str, list[float]] = {"search on path": [], "no search on path": []}
     for f in sent:
         for k, v in f["stages"].items():
             stages.setdefault(k, []).append(v)
@@ -169,6 +170,8 @@ def _budget(frames: list[dict], fps: float) -> dict[str, Any]:
         # (another thread held the GIL, or the OS ran another process)
         stages.setdefault("cpu", []).append(f["cpu_pipe"] * 1e3)
         stages.setdefault("not_running", []).append(wall - f["cpu_pipe"] * 1e3)
+        # the pipeline on the frames with a full-frame search before their SET, and on the others
+        by_kind["search on path" if f.get("search") == "on path" else "no search on path"].append(wall)
     # the loop's own time per frame: from asking for a frame to asking for the next, less the wait in read()
     work, after = [], []
     for f, g in zip(frames, frames[1:], strict=False):
@@ -176,12 +179,6 @@ def _budget(frames: list[dict], fps: float) -> dict[str, Any]:
             busy = (g["t_call"] - f["t_call"]) - max(0.0, f["t_capture"] - f["t_call"])
             work.append(busy * 1e3)
             after.append((g["t_call"] - f.get("t_set", f["t_link1"])) * 1e3)
-    # the pipeline on the frames with a full-frame search before their SET, and on the others
-    by_kind: dict[str, list[float]] = {"search on path": [], "no search on path": []}
-    for f in sent:
-        by_kind["search on path" if f.get("search") == "on path" else "no search on path"].append(
-            (f["t_pipe1"] - f["t_pipe0"]) * 1e3
-        )
     out: dict[str, Any] = {
         "frames": len(frames),
         "frames_with_set": len(sent),
