@@ -227,6 +227,15 @@ def _page_metrics(cdp: Any) -> dict[str, float]:
     return {short: float(metrics.get(name, 0.0)) for name, short in names.items()}
 
 
+def _cpu_used(before: dict[str, float], after: dict[str, float]) -> dict[str, float]:
+    """CPU seconds used in a window, by name (thread or process kind), those of at least 0.05 s."""
+    return {
+        k: round(v - before.get(k, 0.0), 2)
+        for k, v in sorted(after.items())
+        if v - before.get(k, 0.0) >= 0.05
+    }
+
+
 def _load() -> str:
     try:
         return " ".join(f"{x:.2f}" for x in os.getloadavg())
@@ -335,18 +344,10 @@ def _with_pages(
             "page_stalls": stalls,
             "beep_rhythm_in_a_1s_block": rhythm,
             # Where this process spent its CPU in the window (s): tracking vs publishing vs viser's sending.
-            "server_cpu_s": {
-                k: round(v - cpu0.get(k, 0.0), 2)
-                for k, v in sorted(cpu1.items())
-                if v - cpu0.get(k, 0.0) >= 0.05
-            },
+            "server_cpu_s": _cpu_used(cpu0, cpu1),
             # The browser's CPU in the window (s), by process kind: the renderers (the pages' main threads)
             # and the GPU process (where software WebGL draws).
-            "browser_cpu_s": {
-                k: round(v - browser0.get(k, 0.0), 2)
-                for k, v in sorted(browser1.items())
-                if v - browser0.get(k, 0.0) >= 0.05
-            },
+            "browser_cpu_s": _cpu_used(browser0, browser1),
             # What each page's 3-D view drew in the window: frames a second (three.js renders; the frame caps
             # bound it), its canvas in device pixels against CSS pixels, drawn in software or not.
             "page_3d_view": [
