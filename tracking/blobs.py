@@ -484,12 +484,13 @@ def frame_stats(image: np.ndarray, config: BlobConfig = BlobConfig()) -> tuple[F
             "origin": (step // 2 + 0.5 * step * (gw - 1), step // 2 + 0.5 * step * (gh - 1)),
             "scale": (0.5 * step * max(gw - 1, 1), 0.5 * step * max(gh - 1, 1)),
         }
+    flat = coarse is None or span <= 0.25 * seed
+    if flat and coarse is not None:
+        background = float(coarse.min())
     stats = FrameStats(
         background=background, noise_sigma=sigma, seed_level=seed, background_span=span, **shape_info
     )
-    if coarse is None or span <= 0.25 * seed:
-        if coarse is not None:
-            stats = replace(stats, background=float(coarse.min()))
+    if flat:
         return stats, None
     small = np.clip(np.rint(coarse), 0, 255).astype(np.uint8)
     return stats, cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
@@ -622,7 +623,6 @@ class _Shape:
     edges: np.ndarray  # (K, 4) bool: the region reaches the window's left, right, top, bottom edge
     ex: np.ndarray  # (K, S) column offsets from the centroid
     ey: np.ndarray  # (K, S) row offsets
-    d2: np.ndarray  # (K, S, S) squared distances from the centroid
     inertia: np.ndarray
     circularity: np.ndarray
     radius: np.ndarray
@@ -630,7 +630,7 @@ class _Shape:
     coma: np.ndarray  # |sum |z|^2 z| / (A r^3), r = sqrt(A / pi): third-moment lopsidedness (0 if symmetric)
 
 
-def _shape(mask: np.ndarray, coord: np.ndarray, ones: np.ndarray) -> _Shape:
+def _shape(mask: np.ndarray, coord: np.ndarray, ones: np.ndarray, bool_mask: np.ndarray) -> _Shape:
     """Area, centroid, second moments (+1/12 per pixel: pixels are squares), inertia ratio, polar-moment
     circularity, enclosing radius about the centroid (to pixel edges), fill and coma of (K, S, S) float masks.
 
@@ -639,9 +639,8 @@ def _shape(mask: np.ndarray, coord: np.ndarray, ones: np.ndarray) -> _Shape:
     k, size, _ = mask.shape
     mid = 0.5 * (size - 1)
     pw = _powers(size)
-    m = np.matmul((mask.reshape(k * size, size) @ pw).reshape(k, size, 4).transpose(0, 2, 1), pw).astype(
-        np.float64
-    )
+    per_row = (mask.reshape(k * size, size) @ pw).reshape(k, size, 4)
+    m = np.matmul(per_row.transpose(0, 2, 1), pw).astype(np.float64)
     area = m[:, 0, 0].copy()
     safe = np.maximum(area, 1.0)
     m /= safe[:, None, None]
@@ -667,15 +666,22 @@ def _shape(mask: np.ndarray, coord: np.ndarray, ones: np.ndarray) -> _Shape:
     cy = (uy + mid).astype(np.float32)
     ex = coord[None, :] - cx[:, None]
     ey = coord[None, :] - cy[:, None]
-    d2 = (ex * ex)[:, None, :] + (ey * ey)[:, :, None]
-    radius = np.sqrt((d2 * mask).reshape(k, -1).max(axis=1)) + 0.5
+    # Enclosing radius: the farthest pixel of each row is its first or last one (x^2 grows with |x|), so the
+    # largest squared distance needs only those two per row, not a distance image (the same float32 values).
+    rows = per_row[:, :, 0] > 0  # (K, S) rows holding region pixels
+    first = bool_mask.argmax(axis=2)
+    last = (size - 1) - bool_mask[:, :, ::-1].argmax(axis=2)
+    x_first = np.take_along_axis(ex, first, axis=1)
+    x_last = np.take_along_axis(ex, last, axis=1)
+    d2_row = np.maximum(x_first * x_first, x_last * x_last) + ey * ey
+    radius = np.sqrt(np.where(rows, d2_row, np.float32(0.0)).max(axis=1)) + 0.5
     fill = np.minimum(area / (math.pi * radius * radius), 1.0)
     edges = np.stack(
         [
-            mask[:, :, 0].any(axis=1),
-            mask[:, :, -1].any(axis=1),
-            mask[:, 0, :].any(axis=1),
-            mask[:, -1, :].any(axis=1),
+            (rows & (first == 0)).any(axis=1),
+            (rows & (last == size - 1)).any(axis=1),
+            rows[:, 0],
+            rows[:, -1],
         ],
         axis=1,
     )
@@ -686,7 +692,6 @@ def _shape(mask: np.ndarray, coord: np.ndarray, ones: np.ndarray) -> _Shape:
         edges,
         ex,
         ey,
-        d2,
         inertia.astype(np.float32),
         circularity.astype(np.float32),
         radius.astype(np.float32),
@@ -797,14 +802,13 @@ def _refine(
         bright = sub >= (np.float32(config.cut_fraction) * np.maximum(contrast, 1.0))[:, None, None]
     # Connected regions of all windows at once, side by side with an empty column between windows
     # (4-connected, so a thin dark bar across a spot splits it).
-    n_labels, labels, cc_stats, cc_centres = cv2.connectedComponentsWithStats(
-        _wide(bright.view(np.uint8), pad=1), connectivity=4
-    )
-    label_window = cc_stats[:, cv2.CC_STAT_LEFT] // (size + 1)  # the window each region is in
+    # (Labels only: OpenCV's per-component statistics cost several times the labelling; the few windows that
+    # need other regions' sizes label those again with statistics, below.)
+    n_labels, labels = cv2.connectedComponents(_wide(bright.view(np.uint8), pad=1), connectivity=4)
     labels = _unwide(labels, k, pad=1)
     # The region is the one at the peak (any labelled pixel of its 3x3 neighbourhood).
-    nby = np.clip(py[:, None] + _NB[None, :, 0], 0, size - 1)
-    nbx = np.clip(px[:, None] + _NB[None, :, 1], 0, size - 1)
+    nby = np.minimum(np.maximum(py[:, None] + _NB[None, :, 0], 0), size - 1)
+    nbx = np.minimum(np.maximum(px[:, None] + _NB[None, :, 1], 0), size - 1)
     own_label = labels[idx[:, None], nby, nbx].max(axis=1)
     found = own_label > 0
     own = labels == own_label[:, None, None]
@@ -812,10 +816,10 @@ def _refine(
     ownf = own.astype(np.float32)
 
     # Shape of the region: area, second moments, enclosing radius.
-    sh = _shape(ownf, coord, ones)
+    sh = _shape(ownf, coord, ones, own)
     area, cx, cy = sh.area, sh.cx, sh.cy
     inertia, circularity, radius, fill = sh.inertia, sh.circularity, sh.radius, sh.fill
-    ex, ey, d2 = sh.ex, sh.ey, sh.d2
+    ex, ey = sh.ex, sh.ey
     img_left, img_right = x0 == 0, x0 + size == w
     img_top, img_bottom = y0 == 0, y0 + size == h
     e_left, e_right, e_top, e_bottom = sh.edges.T
@@ -849,17 +853,29 @@ def _refine(
     )
     # The centroid stage only for regions that pass the shape tests (and are whole in their window).
     passing = (_reasons(out, config) == "") & ~cut_by_window
-    is_own = np.zeros(n_labels, bool)
-    is_own[own_label[found]] = True
-    is_own[0] = True  # the dark pixels and the columns between windows
-    has_other = np.bincount(label_window[~is_own], minlength=k) > 0  # windows holding another region
-    if spawn is not None and n_labels > k + 1 and passing.any():
+    # Windows holding another region: bright pixels that are not their own region's (every bright pixel is
+    # labelled, and no region spans two windows).
+    n_own = np.count_nonzero(own.reshape(k, -1), axis=1)
+    has_other = np.count_nonzero(bright.reshape(k, -1), axis=1) > n_own
+    if spawn is not None and n_labels > k + 1 and passing.any() and (has_other & passing).any():
         # Other regions in the windows of regions that pass (two markers merged into one candidate; glare's
-        # lobes are not candidates of their own): their sizes and centroids, from the components' statistics.
+        # lobes are not candidates of their own): their sizes and centroids, from the components' statistics
+        # (those windows labelled again, side by side in the same order, so the regions come in the same order).
+        sel = np.flatnonzero(has_other & passing)
+        _, lab_s, cc_stats, cc_centres = cv2.connectedComponentsWithStats(
+            _wide(bright[sel].view(np.uint8), pad=1), connectivity=4
+        )
+        label_window = sel[cc_stats[:, cv2.CC_STAT_LEFT] // (size + 1)]  # the window each region is in
         area_of = cc_stats[:, cv2.CC_STAT_AREA]
-        for lb in np.flatnonzero(~is_own & passing[label_window] & (area_of >= max(config.min_area_px, 1.0))):
+        # the label of each window's own region in the new labelling (0 where it has none)
+        own_s = np.zeros(len(cc_stats), bool)
+        lab_s = _unwide(lab_s, len(sel), pad=1)
+        own_s[lab_s[own[sel]]] = True
+        own_s[0] = True  # the dark pixels and the columns between windows
+        for lb in np.flatnonzero(~own_s & (area_of >= max(config.min_area_px, 1.0))):
             win = int(label_window[lb])
-            wx, wy = cc_centres[lb, 0] - win * (size + 1), cc_centres[lb, 1]
+            wx = cc_centres[lb, 0] - int(np.searchsorted(sel, win)) * (size + 1)
+            wy = cc_centres[lb, 1]
             r = math.sqrt(area_of[lb] / math.pi)
             if r + 1.0 <= min(wx, wy, size - 1 - wx, size - 1 - wy):  # whole in its window, not a slice
                 spawn.append((x0[win] + wx, y0[win] + wy, r + 2.0, 0 if tags is None else int(tags[win])))
@@ -868,7 +884,7 @@ def _refine(
         return out
     if len(go) < k:
         sh = _Shape(**{f: v[go] for f, v in vars(sh).items()})
-        sub, own, ownf, labels, d2 = sub[go], own[go], ownf[go], labels[go], d2[go]
+        sub, own, ownf, labels = sub[go], own[go], ownf[go], labels[go]
         ex, ey, cx, cy = ex[go], ey[go], cx[go], cy[go]
         contrast, area, sigma = contrast[go], area[go], sigma[go]
         b0, gx, gy = b0[go], gx[go], gy[go]
@@ -896,7 +912,13 @@ def _refine(
         )
         other_big[crowded] = ob.view(bool)
         near_other[crowded] = np.sqrt(
-            (d2[crowded] + (~other_big[crowded]) * np.float32(1e9)).reshape(len(crowded), -1).min(axis=1)
+            (
+                (ex[crowded] * ex[crowded])[:, None, :]
+                + (ey[crowded] * ey[crowded])[:, :, None]
+                + (~other_big[crowded]) * np.float32(1e9)
+            )
+            .reshape(len(crowded), -1)
+            .min(axis=1)
         )
 
     # The rest works on a crop around the region that holds its weighting disc.
@@ -907,7 +929,11 @@ def _refine(
         ii = np.arange(kk)
 
         def cut(a: np.ndarray) -> np.ndarray:
-            return np.lib.stride_tricks.sliding_window_view(a, (crop, crop), axis=(1, 2))[ii, oy, ox]
+            # (K, S - C + 1, S - C + 1, C, C) view of every C x C crop of every window (no copy), then one gather
+            a = np.ascontiguousarray(a)
+            s0, s1, s2 = a.strides
+            n = size - crop + 1
+            return np.ndarray((kk, n, n, crop, crop), a.dtype, a, 0, (s0, s1, s2, s1, s2))[ii, oy, ox]
 
         sub_c, other_c, other_big_c = cut(sub), cut(other), cut(other_big)
     else:
@@ -1008,9 +1034,9 @@ def _candidates(image: np.ndarray, config: BlobConfig, stats: FrameStats, bg_map
     lo = np.minimum.reduceat(pts, starts, axis=0)
     hi = np.maximum.reduceat(pts, starts, axis=0)
     # Shoelace area of each contour polygon (through boundary-pixel centres) ...
-    nxt = np.roll(pts, -1, axis=0)
-    last = starts + lengths - 1
-    nxt[last] = pts[starts]
+    nxt = np.empty_like(pts)
+    nxt[:-1] = pts[1:]
+    nxt[starts + lengths - 1] = pts[starts]
     cross = pts[:, 0] * nxt[:, 1] - nxt[:, 0] * pts[:, 1]
     poly = 0.5 * np.abs(np.add.reduceat(cross, starts))
     # ... plus about half a pixel all round (the pixel-edge outline): the region's pixel count, roughly.
