@@ -671,8 +671,9 @@ def _shape(mask: np.ndarray, coord: np.ndarray, ones: np.ndarray, bool_mask: np.
     rows = per_row[:, :, 0] > 0  # (K, S) rows holding region pixels
     first = bool_mask.argmax(axis=2)
     last = (size - 1) - bool_mask[:, :, ::-1].argmax(axis=2)
-    x_first = np.take_along_axis(ex, first, axis=1)
-    x_last = np.take_along_axis(ex, last, axis=1)
+    at = np.arange(k)[:, None]
+    x_first = ex[at, first]
+    x_last = ex[at, last]
     d2_row = np.maximum(x_first * x_first, x_last * x_last) + ey * ey
     radius = np.sqrt(np.where(rows, d2_row, np.float32(0.0)).max(axis=1)) + 0.5
     fill = np.minimum(area / (math.pi * radius * radius), 1.0)
@@ -924,8 +925,8 @@ def _refine(
     # The rest works on a crop around the region that holds its weighting disc.
     crop = int(min(size, 2 * math.ceil(float(rw.max()) + 1.0) + 1))
     if crop < size:
-        ox = np.clip(np.rint(cx).astype(np.int64) - crop // 2, 0, size - crop)
-        oy = np.clip(np.rint(cy).astype(np.int64) - crop // 2, 0, size - crop)
+        ox = np.minimum(np.maximum(np.rint(cx).astype(np.int64) - crop // 2, 0), size - crop)
+        oy = np.minimum(np.maximum(np.rint(cy).astype(np.int64) - crop // 2, 0), size - crop)
         ii = np.arange(kk)
 
         def cut(a: np.ndarray) -> np.ndarray:
@@ -972,7 +973,8 @@ def _refine(
         weight *= ~other_big_c
     rho = np.sqrt(d2c)
     np.subtract((rw + np.float32(0.5))[:, None, None], rho, out=rho)
-    np.clip(rho, 0.0, 1.0, out=rho)
+    np.maximum(rho, 0.0, out=rho)
+    np.minimum(rho, 1.0, out=rho)
     ww = weight * rho
     lux, luy, m0, ok = _weighted_mean(ww, cc, ones_c, lx, ly)
     ux, uy = lux + ox, luy + oy
@@ -1109,7 +1111,8 @@ def _assemble(
         field: np.concatenate([getattr(r, name)[m] for _, r, m in kept])[perm]
         for field, name in _BLOB_OF_REFINED
     }
-    return Blobs(**columns, rejected=rej, noise_sigma=noise_sigma), index[perm]
+    # every column is already a float64 (bool for touching) array of its final shape: no checks needed
+    return Blobs.trusted(**columns, noise_sigma=float(noise_sigma), rejected=rej), index[perm]
 
 
 # Blobs field <- _Refined field, for every per-blob column of Blobs.
