@@ -853,7 +853,7 @@ def _refine(
         slope=np.stack([gx, gy], axis=1).astype(np.float64),
     )
     # The centroid stage only for regions that pass the shape tests (and are whole in their window).
-    passing = (_reasons(out, config) == "") & ~cut_by_window
+    passing = _passes(out, config) & ~cut_by_window
     # Windows holding another region: bright pixels that are not their own region's (every bright pixel is
     # labelled, and no region spans two windows).
     n_own = np.count_nonzero(own.reshape(k, -1), axis=1)
@@ -1066,6 +1066,21 @@ def _reasons(r: _Refined, config: BlobConfig) -> np.ndarray:
     for failed, name in tests:
         reason[(reason == "") & failed] = name
     return reason
+
+
+def _passes(r: _Refined, config: BlobConfig) -> np.ndarray:
+    """(K,) bool: the refined region passes every test of `_reasons` (the same tests, without the reasons)."""
+    return (
+        r.found
+        & ~(r.border & bool(config.reject_border))
+        & ~(r.area < config.min_area_px)
+        & ~(r.area > config.max_area_px)
+        & ~(r.contrast < config.min_peak_contrast)
+        & ~(r.inertia < config.min_inertia_ratio)
+        & ~(r.circularity < config.min_circularity)
+        & ~(r.circularity > config.max_circularity)
+        & ~(r.fill < config.min_fill)
+    )
 
 
 def _assemble(

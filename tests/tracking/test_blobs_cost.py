@@ -9,7 +9,16 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from tracking.blobs import BlobConfig, _candidates, _shape, detect_blobs, frame_stats
+from tracking.blobs import (
+    BlobConfig,
+    _candidates,
+    _passes,
+    _reasons,
+    _Refined,
+    _shape,
+    detect_blobs,
+    frame_stats,
+)
 from tracking.sim.camera import RenderConfig, _draw_disc
 
 
@@ -72,3 +81,39 @@ def test_a_lone_marker_spawns_nothing_and_is_not_flagged():
     b = detect_blobs(_image(truth, 8.0), BlobConfig())
     assert len(b) == 1 and not b.touching[0]
     assert np.linalg.norm(b.centroids_px[0] - truth[0]) < 0.05
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), reject_border=st.booleans())
+def test_passes_agrees_with_the_reasons(seed, reject_border):
+    rng = np.random.default_rng(seed)
+    k = 50
+
+    def col(lo, hi):
+        v = rng.uniform(lo, hi, k)
+        v[rng.random(k) < 0.05] = np.nan  # unmeasured values fail no test, in both
+        return v
+
+    nan = np.full(k, np.nan)
+    r = _Refined(
+        centroid=np.zeros((k, 2)),
+        area=col(0, 6000),
+        peak=nan,
+        contrast=col(0, 100),
+        background=nan,
+        radius=nan,
+        inertia=col(0, 1),
+        circularity=col(0.8, 1.2),
+        fill=col(0.3, 1),
+        window_radius=nan,
+        touching=np.zeros(k, bool),
+        border=rng.random(k) < 0.2,
+        too_small=np.zeros(k, bool),
+        found=rng.random(k) < 0.9,
+        coma=nan,
+        asymmetry=nan,
+        weight_sum=nan,
+        slope=np.zeros((k, 2)),
+    )
+    config = BlobConfig(reject_border=reject_border)
+    np.testing.assert_array_equal(_passes(r, config), _reasons(r, config) == "")
