@@ -429,6 +429,9 @@ def _grid_design(gh: int, gw: int) -> tuple[np.ndarray, np.ndarray]:
     return out, out_t
 
 
+_RIDGE = 1e-9 * np.eye(6)  # keeps the normal equations of frame_stats' surface fit regular
+
+
 def _int_median(values: np.ndarray) -> float:
     """np.median of non-negative integers below 65536 (gray levels, their differences), from their histogram."""
     v = values.ravel()
@@ -467,7 +470,7 @@ def frame_stats(image: np.ndarray, config: BlobConfig = BlobConfig()) -> tuple[F
         keep = g <= _int_median(grid) + 3.0 * sigma + 0.5 * seed
         for _ in range(2):
             wt = design_t * keep  # the normal equations of the points kept (no copy of the design)
-            coef = np.linalg.solve(wt @ design + 1e-9 * np.eye(6), wt @ g)
+            coef = np.linalg.solve(wt @ design + _RIDGE, wt @ g)
             fit = design @ coef
             keep = g <= fit + 3.0 * sigma + 0.25 * seed
         coarse = fit.reshape(gh, gw)
@@ -812,8 +815,7 @@ def _refine(
     nbx = np.minimum(np.maximum(px[:, None] + _NB[None, :, 1], 0), size - 1)
     own_label = labels[idx[:, None], nby, nbx].max(axis=1)
     found = own_label > 0
-    own = labels == own_label[:, None, None]
-    own &= found[:, None, None]
+    own = labels == np.where(found, own_label, -1)[:, None, None]  # no region: no label matches
     ownf = own.astype(np.float32)
 
     # Shape of the region: area, second moments, enclosing radius.
@@ -856,8 +858,7 @@ def _refine(
     passing = _passes(out, config) & ~cut_by_window
     # Windows holding another region: bright pixels that are not their own region's (every bright pixel is
     # labelled, and no region spans two windows).
-    n_own = np.count_nonzero(own.reshape(k, -1), axis=1)
-    has_other = np.count_nonzero(bright.reshape(k, -1), axis=1) > n_own
+    has_other = np.count_nonzero(bright.reshape(k, -1), axis=1) > area  # area: the own region's pixel count
     if spawn is not None and n_labels > k + 1 and passing.any() and (has_other & passing).any():
         # Other regions in the windows of regions that pass (two markers merged into one candidate; glare's
         # lobes are not candidates of their own): their sizes and centroids, from the components' statistics
