@@ -526,6 +526,14 @@ class _Refined:
         return _Refined(**{name: v[keep] for name, v in vars(self).items()})
 
 
+def _pair(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(K, 2) float64 [a, b] columns (np.stack's result, without its per-call cost on small arrays)."""
+    out = np.empty((len(a), 2))
+    out[:, 0] = a
+    out[:, 1] = b
+    return out
+
+
 def _windows_of(image: np.ndarray, size: int) -> np.ndarray:
     """(H - S + 1, W - S + 1, S, S) view of every S x S window of `image` (no copy)."""
     h, w = image.shape
@@ -573,7 +581,7 @@ def _asymmetry(ww: np.ndarray, ux: np.ndarray, uy: np.ndarray, sigma: np.ndarray
     # interpolated by f; a padded flipped copy and one gather of (S+1)^2 per window do it for all windows.
     nx, ny = np.floor(2.0 * ux).astype(np.int64), np.floor(2.0 * uy).astype(np.int64)
     fx, fy = (2.0 * ux - nx).astype(np.float32), (2.0 * uy - ny).astype(np.float32)
-    pad = int(np.max(np.abs(np.concatenate([nx, ny]) - (size - 1)), initial=0)) + 2
+    pad = int(max(np.abs(nx - (size - 1)).max(initial=0), np.abs(ny - (size - 1)).max(initial=0))) + 2
     side = size + 2 * pad
     padded = np.zeros((k, side, side), np.float32)
     padded[:, pad : pad + size, pad : pad + size] = ww[:, ::-1, ::-1]
@@ -680,15 +688,11 @@ def _shape(mask: np.ndarray, coord: np.ndarray, ones: np.ndarray, bool_mask: np.
     d2_row = np.maximum(x_first * x_first, x_last * x_last) + ey * ey
     radius = np.sqrt(np.where(rows, d2_row, np.float32(0.0)).max(axis=1)) + 0.5
     fill = np.minimum(area / (math.pi * radius * radius), 1.0)
-    edges = np.stack(
-        [
-            (rows & (first == 0)).any(axis=1),
-            (rows & (last == size - 1)).any(axis=1),
-            rows[:, 0],
-            rows[:, -1],
-        ],
-        axis=1,
-    )
+    edges = np.empty((k, 4), bool)
+    edges[:, 0] = (rows & (first == 0)).any(axis=1)
+    edges[:, 1] = (rows & (last == size - 1)).any(axis=1)
+    edges[:, 2] = rows[:, 0]
+    edges[:, 3] = rows[:, -1]
     return _Shape(
         area.astype(np.float32),
         cx,
@@ -760,19 +764,18 @@ def _refine(
     # neighbour covering up to three quarters of a side does not lift it), raised by the quartile's offset for
     # Gaussian noise (0.674 sigma). Its tilt is the frame's fitted surface's where given (thousands of grid
     # points, not one window's noisy sides), and the sides are levelled by it before their quartiles are taken.
-    sides = np.stack([win[:, 0, :], win[:, -1, :], win[:, :, 0], win[:, :, -1]], axis=1)  # (K, 4, S)
     if slope is not None:
         gx, gy = np.asarray(slope[:, 0], np.float32), np.asarray(slope[:, 1], np.float32)
         along = coord - mid
-        sides = sides - np.stack(
-            [
-                gx[:, None] * along[None, :],
-                gx[:, None] * along[None, :],
-                gy[:, None] * along[None, :],
-                gy[:, None] * along[None, :],
-            ],
-            axis=1,
-        )
+        # (K, 4, S) top, bottom, left, right sides levelled by the tilt along them
+        sides = np.empty((k, 4, size), np.float32)
+        tilt_x, tilt_y = gx[:, None] * along[None, :], gy[:, None] * along[None, :]
+        np.subtract(win[:, 0, :], tilt_x, out=sides[:, 0])
+        np.subtract(win[:, -1, :], tilt_x, out=sides[:, 1])
+        np.subtract(win[:, :, 0], tilt_y, out=sides[:, 2])
+        np.subtract(win[:, :, -1], tilt_y, out=sides[:, 3])
+    else:
+        sides = np.stack([win[:, 0, :], win[:, -1, :], win[:, :, 0], win[:, :, -1]], axis=1)  # (K, 4, S)
     sides = np.sort(sides, axis=2)
     q = sides[:, :, size // 4].astype(np.float32) + (np.float32(0.674) * sigma)[:, None]
     top, bottom, left, right = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
@@ -835,7 +838,7 @@ def _refine(
     bg_c = b0 + gx * (cx - mid) + gy * (cy - mid)
     nan = np.full(k, np.nan)
     out = _Refined(
-        centroid=np.stack([x0 + cx.astype(np.float64), y0 + cy.astype(np.float64)], axis=1),
+        centroid=_pair(x0 + cx.astype(np.float64), y0 + cy.astype(np.float64)),
         area=area.astype(np.float64),
         peak=(bg_c + contrast).astype(np.float64),
         contrast=contrast.astype(np.float64),
@@ -852,7 +855,7 @@ def _refine(
         coma=nan.copy(),
         asymmetry=nan.copy(),
         weight_sum=nan,
-        slope=np.stack([gx, gy], axis=1).astype(np.float64),
+        slope=_pair(gx, gy),
     )
     # The centroid stage only for regions that pass the shape tests (and are whole in their window).
     passing = _passes(out, config) & ~cut_by_window
@@ -1001,7 +1004,8 @@ def _refine(
         | ((np.ceil(uy + reach) > size - 1) & (yg + size < h))
     )
     bg_u = b0 + gx * (ux - mid) + gy * (uy - mid)
-    out.centroid[go] = np.stack([xg + ux.astype(np.float64), yg + uy.astype(np.float64)], axis=1)
+    out.centroid[go, 0] = xg + ux.astype(np.float64)
+    out.centroid[go, 1] = yg + uy.astype(np.float64)
     out.background[go] = bg_u
     out.peak[go] = bg_u + contrast
     out.window_radius[go] = rw
@@ -1673,10 +1677,10 @@ def _check_batch(
         & (v + rw + 1.0 <= h - 1.0)
     )
     return WindowCheck(
-        centroids_px=np.stack([u, v], axis=1),
+        centroids_px=_pair(u, v),
         weight_sum=m00,
         spread_px2=spread,
-        anisotropy=np.stack([mu20 - mu02, 2.0 * mu11], axis=1) / spread[:, None],
+        anisotropy=_pair(mu20 - mu02, 2.0 * mu11) / spread[:, None],
         coma=np.hypot(coma_x, coma_y) / spread**1.5,
         peak=peak.reshape(n, 9).mean(axis=1),
         background=at_mid + gx * cx + gy * cy,
