@@ -429,6 +429,9 @@ def _grid_design(gh: int, gw: int) -> tuple[np.ndarray, np.ndarray]:
     return out, out_t
 
 
+_RIDGE = 1e-9 * np.eye(6)  # keeps the normal equations of frame_stats' surface fit regular
+
+
 def _int_median(values: np.ndarray) -> float:
     """np.median of non-negative integers below 65536 (gray levels, their differences), from their histogram."""
     v = values.ravel()
@@ -467,7 +470,7 @@ def frame_stats(image: np.ndarray, config: BlobConfig = BlobConfig()) -> tuple[F
         keep = g <= _int_median(grid) + 3.0 * sigma + 0.5 * seed
         for _ in range(2):
             wt = design_t * keep  # the normal equations of the points kept (no copy of the design)
-            coef = np.linalg.solve(wt @ design + 1e-9 * np.eye(6), wt @ g)
+            coef = np.linalg.solve(wt @ design + _RIDGE, wt @ g)
             fit = design @ coef
             keep = g <= fit + 3.0 * sigma + 0.25 * seed
         coarse = fit.reshape(gh, gw)
@@ -484,12 +487,13 @@ def frame_stats(image: np.ndarray, config: BlobConfig = BlobConfig()) -> tuple[F
             "origin": (step // 2 + 0.5 * step * (gw - 1), step // 2 + 0.5 * step * (gh - 1)),
             "scale": (0.5 * step * max(gw - 1, 1), 0.5 * step * max(gh - 1, 1)),
         }
+    flat = coarse is None or span <= 0.25 * seed
+    if flat and coarse is not None:
+        background = float(coarse.min())
     stats = FrameStats(
         background=background, noise_sigma=sigma, seed_level=seed, background_span=span, **shape_info
     )
-    if coarse is None or span <= 0.25 * seed:
-        if coarse is not None:
-            stats = replace(stats, background=float(coarse.min()))
+    if flat:
         return stats, None
     small = np.clip(np.rint(coarse), 0, 255).astype(np.uint8)
     return stats, cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
@@ -520,6 +524,14 @@ class _Refined:
 
     def take(self, keep: np.ndarray) -> _Refined:
         return _Refined(**{name: v[keep] for name, v in vars(self).items()})
+
+
+def _pair(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(K, 2) float64 [a, b] columns (np.stack's result, without its per-call cost on small arrays)."""
+    out = np.empty((len(a), 2))
+    out[:, 0] = a
+    out[:, 1] = b
+    return out
 
 
 def _windows_of(image: np.ndarray, size: int) -> np.ndarray:
@@ -569,7 +581,7 @@ def _asymmetry(ww: np.ndarray, ux: np.ndarray, uy: np.ndarray, sigma: np.ndarray
     # interpolated by f; a padded flipped copy and one gather of (S+1)^2 per window do it for all windows.
     nx, ny = np.floor(2.0 * ux).astype(np.int64), np.floor(2.0 * uy).astype(np.int64)
     fx, fy = (2.0 * ux - nx).astype(np.float32), (2.0 * uy - ny).astype(np.float32)
-    pad = int(np.max(np.abs(np.concatenate([nx, ny]) - (size - 1)), initial=0)) + 2
+    pad = int(max(np.abs(nx - (size - 1)).max(initial=0), np.abs(ny - (size - 1)).max(initial=0))) + 2
     side = size + 2 * pad
     padded = np.zeros((k, side, side), np.float32)
     padded[:, pad : pad + size, pad : pad + size] = ww[:, ::-1, ::-1]
@@ -622,7 +634,6 @@ class _Shape:
     edges: np.ndarray  # (K, 4) bool: the region reaches the window's left, right, top, bottom edge
     ex: np.ndarray  # (K, S) column offsets from the centroid
     ey: np.ndarray  # (K, S) row offsets
-    d2: np.ndarray  # (K, S, S) squared distances from the centroid
     inertia: np.ndarray
     circularity: np.ndarray
     radius: np.ndarray
@@ -630,7 +641,7 @@ class _Shape:
     coma: np.ndarray  # |sum |z|^2 z| / (A r^3), r = sqrt(A / pi): third-moment lopsidedness (0 if symmetric)
 
 
-def _shape(mask: np.ndarray, coord: np.ndarray, ones: np.ndarray) -> _Shape:
+def _shape(mask: np.ndarray, coord: np.ndarray, ones: np.ndarray, bool_mask: np.ndarray) -> _Shape:
     """Area, centroid, second moments (+1/12 per pixel: pixels are squares), inertia ratio, polar-moment
     circularity, enclosing radius about the centroid (to pixel edges), fill and coma of (K, S, S) float masks.
 
@@ -639,9 +650,8 @@ def _shape(mask: np.ndarray, coord: np.ndarray, ones: np.ndarray) -> _Shape:
     k, size, _ = mask.shape
     mid = 0.5 * (size - 1)
     pw = _powers(size)
-    m = np.matmul((mask.reshape(k * size, size) @ pw).reshape(k, size, 4).transpose(0, 2, 1), pw).astype(
-        np.float64
-    )
+    per_row = (mask.reshape(k * size, size) @ pw).reshape(k, size, 4)
+    m = np.matmul(per_row.transpose(0, 2, 1), pw).astype(np.float64)
     area = m[:, 0, 0].copy()
     safe = np.maximum(area, 1.0)
     m /= safe[:, None, None]
@@ -667,18 +677,22 @@ def _shape(mask: np.ndarray, coord: np.ndarray, ones: np.ndarray) -> _Shape:
     cy = (uy + mid).astype(np.float32)
     ex = coord[None, :] - cx[:, None]
     ey = coord[None, :] - cy[:, None]
-    d2 = (ex * ex)[:, None, :] + (ey * ey)[:, :, None]
-    radius = np.sqrt((d2 * mask).reshape(k, -1).max(axis=1)) + 0.5
+    # Enclosing radius: the farthest pixel of each row is its first or last one (x^2 grows with |x|), so the
+    # largest squared distance needs only those two per row, not a distance image (the same float32 values).
+    rows = per_row[:, :, 0] > 0  # (K, S) rows holding region pixels
+    first = bool_mask.argmax(axis=2)
+    last = (size - 1) - bool_mask[:, :, ::-1].argmax(axis=2)
+    at = np.arange(k)[:, None]
+    x_first = ex[at, first]
+    x_last = ex[at, last]
+    d2_row = np.maximum(x_first * x_first, x_last * x_last) + ey * ey
+    radius = np.sqrt(np.where(rows, d2_row, np.float32(0.0)).max(axis=1)) + 0.5
     fill = np.minimum(area / (math.pi * radius * radius), 1.0)
-    edges = np.stack(
-        [
-            mask[:, :, 0].any(axis=1),
-            mask[:, :, -1].any(axis=1),
-            mask[:, 0, :].any(axis=1),
-            mask[:, -1, :].any(axis=1),
-        ],
-        axis=1,
-    )
+    edges = np.empty((k, 4), bool)
+    edges[:, 0] = (rows & (first == 0)).any(axis=1)
+    edges[:, 1] = (rows & (last == size - 1)).any(axis=1)
+    edges[:, 2] = rows[:, 0]
+    edges[:, 3] = rows[:, -1]
     return _Shape(
         area.astype(np.float32),
         cx,
@@ -686,7 +700,6 @@ def _shape(mask: np.ndarray, coord: np.ndarray, ones: np.ndarray) -> _Shape:
         edges,
         ex,
         ey,
-        d2,
         inertia.astype(np.float32),
         circularity.astype(np.float32),
         radius.astype(np.float32),
@@ -751,19 +764,18 @@ def _refine(
     # neighbour covering up to three quarters of a side does not lift it), raised by the quartile's offset for
     # Gaussian noise (0.674 sigma). Its tilt is the frame's fitted surface's where given (thousands of grid
     # points, not one window's noisy sides), and the sides are levelled by it before their quartiles are taken.
-    sides = np.stack([win[:, 0, :], win[:, -1, :], win[:, :, 0], win[:, :, -1]], axis=1)  # (K, 4, S)
     if slope is not None:
         gx, gy = np.asarray(slope[:, 0], np.float32), np.asarray(slope[:, 1], np.float32)
         along = coord - mid
-        sides = sides - np.stack(
-            [
-                gx[:, None] * along[None, :],
-                gx[:, None] * along[None, :],
-                gy[:, None] * along[None, :],
-                gy[:, None] * along[None, :],
-            ],
-            axis=1,
-        )
+        # (K, 4, S) top, bottom, left, right sides levelled by the tilt along them
+        sides = np.empty((k, 4, size), np.float32)
+        tilt_x, tilt_y = gx[:, None] * along[None, :], gy[:, None] * along[None, :]
+        np.subtract(win[:, 0, :], tilt_x, out=sides[:, 0])
+        np.subtract(win[:, -1, :], tilt_x, out=sides[:, 1])
+        np.subtract(win[:, :, 0], tilt_y, out=sides[:, 2])
+        np.subtract(win[:, :, -1], tilt_y, out=sides[:, 3])
+    else:
+        sides = np.stack([win[:, 0, :], win[:, -1, :], win[:, :, 0], win[:, :, -1]], axis=1)  # (K, 4, S)
     sides = np.sort(sides, axis=2)
     q = sides[:, :, size // 4].astype(np.float32) + (np.float32(0.674) * sigma)[:, None]
     top, bottom, left, right = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
@@ -797,25 +809,23 @@ def _refine(
         bright = sub >= (np.float32(config.cut_fraction) * np.maximum(contrast, 1.0))[:, None, None]
     # Connected regions of all windows at once, side by side with an empty column between windows
     # (4-connected, so a thin dark bar across a spot splits it).
-    n_labels, labels, cc_stats, cc_centres = cv2.connectedComponentsWithStats(
-        _wide(bright.view(np.uint8), pad=1), connectivity=4
-    )
-    label_window = cc_stats[:, cv2.CC_STAT_LEFT] // (size + 1)  # the window each region is in
+    # (Labels only: OpenCV's per-component statistics cost several times the labelling; the few windows that
+    # need other regions' sizes label those again with statistics, below.)
+    n_labels, labels = cv2.connectedComponents(_wide(bright.view(np.uint8), pad=1), connectivity=4)
     labels = _unwide(labels, k, pad=1)
     # The region is the one at the peak (any labelled pixel of its 3x3 neighbourhood).
-    nby = np.clip(py[:, None] + _NB[None, :, 0], 0, size - 1)
-    nbx = np.clip(px[:, None] + _NB[None, :, 1], 0, size - 1)
+    nby = np.minimum(np.maximum(py[:, None] + _NB[None, :, 0], 0), size - 1)
+    nbx = np.minimum(np.maximum(px[:, None] + _NB[None, :, 1], 0), size - 1)
     own_label = labels[idx[:, None], nby, nbx].max(axis=1)
     found = own_label > 0
-    own = labels == own_label[:, None, None]
-    own &= found[:, None, None]
+    own = labels == np.where(found, own_label, -1)[:, None, None]  # no region: no label matches
     ownf = own.astype(np.float32)
 
     # Shape of the region: area, second moments, enclosing radius.
-    sh = _shape(ownf, coord, ones)
+    sh = _shape(ownf, coord, ones, own)
     area, cx, cy = sh.area, sh.cx, sh.cy
     inertia, circularity, radius, fill = sh.inertia, sh.circularity, sh.radius, sh.fill
-    ex, ey, d2 = sh.ex, sh.ey, sh.d2
+    ex, ey = sh.ex, sh.ey
     img_left, img_right = x0 == 0, x0 + size == w
     img_top, img_bottom = y0 == 0, y0 + size == h
     e_left, e_right, e_top, e_bottom = sh.edges.T
@@ -828,7 +838,7 @@ def _refine(
     bg_c = b0 + gx * (cx - mid) + gy * (cy - mid)
     nan = np.full(k, np.nan)
     out = _Refined(
-        centroid=np.stack([x0 + cx.astype(np.float64), y0 + cy.astype(np.float64)], axis=1),
+        centroid=_pair(x0 + cx.astype(np.float64), y0 + cy.astype(np.float64)),
         area=area.astype(np.float64),
         peak=(bg_c + contrast).astype(np.float64),
         contrast=contrast.astype(np.float64),
@@ -845,21 +855,32 @@ def _refine(
         coma=nan.copy(),
         asymmetry=nan.copy(),
         weight_sum=nan,
-        slope=np.stack([gx, gy], axis=1).astype(np.float64),
+        slope=_pair(gx, gy),
     )
     # The centroid stage only for regions that pass the shape tests (and are whole in their window).
-    passing = (_reasons(out, config) == "") & ~cut_by_window
-    is_own = np.zeros(n_labels, bool)
-    is_own[own_label[found]] = True
-    is_own[0] = True  # the dark pixels and the columns between windows
-    has_other = np.bincount(label_window[~is_own], minlength=k) > 0  # windows holding another region
-    if spawn is not None and n_labels > k + 1 and passing.any():
+    passing = _passes(out, config) & ~cut_by_window
+    # Windows holding another region: bright pixels that are not their own region's (every bright pixel is
+    # labelled, and no region spans two windows).
+    has_other = np.count_nonzero(bright.reshape(k, -1), axis=1) > area  # area: the own region's pixel count
+    if spawn is not None and n_labels > k + 1 and passing.any() and (has_other & passing).any():
         # Other regions in the windows of regions that pass (two markers merged into one candidate; glare's
-        # lobes are not candidates of their own): their sizes and centroids, from the components' statistics.
+        # lobes are not candidates of their own): their sizes and centroids, from the components' statistics
+        # (those windows labelled again, side by side in the same order, so the regions come in the same order).
+        sel = np.flatnonzero(has_other & passing)
+        _, lab_s, cc_stats, cc_centres = cv2.connectedComponentsWithStats(
+            _wide(bright[sel].view(np.uint8), pad=1), connectivity=4
+        )
+        label_window = sel[cc_stats[:, cv2.CC_STAT_LEFT] // (size + 1)]  # the window each region is in
         area_of = cc_stats[:, cv2.CC_STAT_AREA]
-        for lb in np.flatnonzero(~is_own & passing[label_window] & (area_of >= max(config.min_area_px, 1.0))):
+        # the label of each window's own region in the new labelling (0 where it has none)
+        own_s = np.zeros(len(cc_stats), bool)
+        lab_s = _unwide(lab_s, len(sel), pad=1)
+        own_s[lab_s[own[sel]]] = True
+        own_s[0] = True  # the dark pixels and the columns between windows
+        for lb in np.flatnonzero(~own_s & (area_of >= max(config.min_area_px, 1.0))):
             win = int(label_window[lb])
-            wx, wy = cc_centres[lb, 0] - win * (size + 1), cc_centres[lb, 1]
+            wx = cc_centres[lb, 0] - int(np.searchsorted(sel, win)) * (size + 1)
+            wy = cc_centres[lb, 1]
             r = math.sqrt(area_of[lb] / math.pi)
             if r + 1.0 <= min(wx, wy, size - 1 - wx, size - 1 - wy):  # whole in its window, not a slice
                 spawn.append((x0[win] + wx, y0[win] + wy, r + 2.0, 0 if tags is None else int(tags[win])))
@@ -868,7 +889,7 @@ def _refine(
         return out
     if len(go) < k:
         sh = _Shape(**{f: v[go] for f, v in vars(sh).items()})
-        sub, own, ownf, labels, d2 = sub[go], own[go], ownf[go], labels[go], d2[go]
+        sub, own, ownf, labels = sub[go], own[go], ownf[go], labels[go]
         ex, ey, cx, cy = ex[go], ey[go], cx[go], cy[go]
         contrast, area, sigma = contrast[go], area[go], sigma[go]
         b0, gx, gy = b0[go], gx[go], gy[go]
@@ -896,18 +917,28 @@ def _refine(
         )
         other_big[crowded] = ob.view(bool)
         near_other[crowded] = np.sqrt(
-            (d2[crowded] + (~other_big[crowded]) * np.float32(1e9)).reshape(len(crowded), -1).min(axis=1)
+            (
+                (ex[crowded] * ex[crowded])[:, None, :]
+                + (ey[crowded] * ey[crowded])[:, :, None]
+                + (~other_big[crowded]) * np.float32(1e9)
+            )
+            .reshape(len(crowded), -1)
+            .min(axis=1)
         )
 
     # The rest works on a crop around the region that holds its weighting disc.
     crop = int(min(size, 2 * math.ceil(float(rw.max()) + 1.0) + 1))
     if crop < size:
-        ox = np.clip(np.rint(cx).astype(np.int64) - crop // 2, 0, size - crop)
-        oy = np.clip(np.rint(cy).astype(np.int64) - crop // 2, 0, size - crop)
+        ox = np.minimum(np.maximum(np.rint(cx).astype(np.int64) - crop // 2, 0), size - crop)
+        oy = np.minimum(np.maximum(np.rint(cy).astype(np.int64) - crop // 2, 0), size - crop)
         ii = np.arange(kk)
 
         def cut(a: np.ndarray) -> np.ndarray:
-            return np.lib.stride_tricks.sliding_window_view(a, (crop, crop), axis=(1, 2))[ii, oy, ox]
+            # (K, S - C + 1, S - C + 1, C, C) view of every C x C crop of every window (no copy), then one gather
+            a = np.ascontiguousarray(a)
+            s0, s1, s2 = a.strides
+            n = size - crop + 1
+            return np.ndarray((kk, n, n, crop, crop), a.dtype, a, 0, (s0, s1, s2, s1, s2))[ii, oy, ox]
 
         sub_c, other_c, other_big_c = cut(sub), cut(other), cut(other_big)
     else:
@@ -946,7 +977,8 @@ def _refine(
         weight *= ~other_big_c
     rho = np.sqrt(d2c)
     np.subtract((rw + np.float32(0.5))[:, None, None], rho, out=rho)
-    np.clip(rho, 0.0, 1.0, out=rho)
+    np.maximum(rho, 0.0, out=rho)
+    np.minimum(rho, 1.0, out=rho)
     ww = weight * rho
     lux, luy, m0, ok = _weighted_mean(ww, cc, ones_c, lx, ly)
     ux, uy = lux + ox, luy + oy
@@ -972,7 +1004,8 @@ def _refine(
         | ((np.ceil(uy + reach) > size - 1) & (yg + size < h))
     )
     bg_u = b0 + gx * (ux - mid) + gy * (uy - mid)
-    out.centroid[go] = np.stack([xg + ux.astype(np.float64), yg + uy.astype(np.float64)], axis=1)
+    out.centroid[go, 0] = xg + ux.astype(np.float64)
+    out.centroid[go, 1] = yg + uy.astype(np.float64)
     out.background[go] = bg_u
     out.peak[go] = bg_u + contrast
     out.window_radius[go] = rw
@@ -1008,9 +1041,9 @@ def _candidates(image: np.ndarray, config: BlobConfig, stats: FrameStats, bg_map
     lo = np.minimum.reduceat(pts, starts, axis=0)
     hi = np.maximum.reduceat(pts, starts, axis=0)
     # Shoelace area of each contour polygon (through boundary-pixel centres) ...
-    nxt = np.roll(pts, -1, axis=0)
-    last = starts + lengths - 1
-    nxt[last] = pts[starts]
+    nxt = np.empty_like(pts)
+    nxt[:-1] = pts[1:]
+    nxt[starts + lengths - 1] = pts[starts]
     cross = pts[:, 0] * nxt[:, 1] - nxt[:, 0] * pts[:, 1]
     poly = 0.5 * np.abs(np.add.reduceat(cross, starts))
     # ... plus about half a pixel all round (the pixel-edge outline): the region's pixel count, roughly.
@@ -1038,6 +1071,21 @@ def _reasons(r: _Refined, config: BlobConfig) -> np.ndarray:
     for failed, name in tests:
         reason[(reason == "") & failed] = name
     return reason
+
+
+def _passes(r: _Refined, config: BlobConfig) -> np.ndarray:
+    """(K,) bool: the refined region passes every test of `_reasons` (the same tests, without the reasons)."""
+    return (
+        r.found
+        & ~(r.border & bool(config.reject_border))
+        & ~(r.area < config.min_area_px)
+        & ~(r.area > config.max_area_px)
+        & ~(r.contrast < config.min_peak_contrast)
+        & ~(r.inertia < config.min_inertia_ratio)
+        & ~(r.circularity < config.min_circularity)
+        & ~(r.circularity > config.max_circularity)
+        & ~(r.fill < config.min_fill)
+    )
 
 
 def _assemble(
@@ -1083,7 +1131,8 @@ def _assemble(
         field: np.concatenate([getattr(r, name)[m] for _, r, m in kept])[perm]
         for field, name in _BLOB_OF_REFINED
     }
-    return Blobs(**columns, rejected=rej, noise_sigma=noise_sigma), index[perm]
+    # every column is already a float64 (bool for touching) array of its final shape: no checks needed
+    return Blobs.trusted(**columns, noise_sigma=float(noise_sigma), rejected=rej), index[perm]
 
 
 # Blobs field <- _Refined field, for every per-blob column of Blobs.
@@ -1628,10 +1677,10 @@ def _check_batch(
         & (v + rw + 1.0 <= h - 1.0)
     )
     return WindowCheck(
-        centroids_px=np.stack([u, v], axis=1),
+        centroids_px=_pair(u, v),
         weight_sum=m00,
         spread_px2=spread,
-        anisotropy=np.stack([mu20 - mu02, 2.0 * mu11], axis=1) / spread[:, None],
+        anisotropy=_pair(mu20 - mu02, 2.0 * mu11) / spread[:, None],
         coma=np.hypot(coma_x, coma_y) / spread**1.5,
         peak=peak.reshape(n, 9).mean(axis=1),
         background=at_mid + gx * cx + gy * cy,
