@@ -24,6 +24,44 @@ def steering_for_camera(calib: Any, *, working_distance_mm: float) -> Any:
     return SteeringConfig(position_noise_mm=noise)
 
 
+WORLD_PROCESS = True
+"""Whether the demo's simulated world (camera rendering, tissue, the device firmware's simulator) runs in a child
+process by default (`build_demo(world_process=...)`, `demo --world-in-process`): outside the computer, a camera
+delivers frames from its own hardware and the guide is its own microcontroller, so neither competes with the
+tracking loop for the interpreter."""
+
+
+def _demo_room(
+    patient: Any,
+    tool: Any,
+    calib: Any,
+    config: Any,
+    render: Any,
+    link_path: str,
+    seed: int,
+    fps: float,
+) -> tuple[Any, dict[str, Any], dict[str, Any]]:
+    """The room outside the computer: the device's firmware on a simulated device behind a pty at `link_path`,
+    the world whose needle angles come from its motors, and the realtime simulated camera filming it. Returns
+    (source, {"world", "device"}, info); run in this process or in a `ProcessSource`'s child."""
+    from app.runtime.sources import SimulatedSource
+    from app.sim.world import SimWorld
+    from device.sim import DeviceSimulator
+
+    sim = DeviceSimulator(link_path=link_path, button="released", seed=seed)
+    port = sim.start()
+    try:
+        world = SimWorld(patient, tool, calib, config=config, angles_fn=sim.true_angles, render=render)
+        source = SimulatedSource(
+            calib, world.scene, fps=fps, seed=seed, realtime=True, renderer=world.render_scene
+        )
+    except BaseException:
+        sim.stop()
+        raise
+    info = {"port": port, "fps": source.fps, "readout_s": source.readout_s}
+    return source, {"world": world, "device": sim}, info
+
+
 def build_demo(
     *,
     seed: int = 0,
@@ -37,6 +75,7 @@ def build_demo(
     patient: Any = None,
     render: Any = None,
     registration: str = "tps",
+    world_process: bool | None = None,
 ) -> Session:
     """The whole system on the built-in phantom: the simulated world (camera, tissue, operator) and the
     device's firmware on a simulated device behind a real pty.
@@ -52,14 +91,16 @@ def build_demo(
         render: `tracking.sim.camera.RenderConfig`, the marker appearance (default: the renderer's).
         registration: the breast registration the session starts with (`tracking.registration.REGISTRATION_MODES`;
             "fem" builds its model in the background, TPS until then).
+        world_process: run the world, its camera and the device simulator in a child process
+            (`app.runtime.sources.ProcessSource`; `session.world` and `session.device_sim` are then proxies of
+            them) or in this one (False); default `WORLD_PROCESS`.
     """
-    from app.runtime.sources import SimulatedSource
+    from app.runtime.sources import ProcessSource
     from app.sim.evaluation import TruthScore
     from app.sim.operator import ScriptedOperator
     from app.sim.patient import phantom_patient
-    from app.sim.world import SimWorld, WorldConfig
+    from app.sim.world import WorldConfig
     from device.link import HostLink
-    from device.sim import DeviceSimulator
     from tracking.calibration import simulated_calibration
     from tracking.tool import load_tool
 
@@ -69,27 +110,32 @@ def build_demo(
     if link_path is None:
         # A stable symlink to the pty, so the host link finds the device again after a (simulated) drop.
         link_path = str(Path(tempfile.mkdtemp(prefix="breastnav-")) / "device")
-    sim = DeviceSimulator(link_path=link_path, button="released", seed=seed)
-    port = sim.start()
+    config = world_config or WorldConfig(seed=seed)
+    in_child = WORLD_PROCESS if world_process is None else bool(world_process)
+    if in_child:
+        # The world never reads the MRI volume: the child gets the patient without it (45 MB less to pickle).
+        room = (dataclasses.replace(patient, volume=None), tool, calib, config, render, link_path, seed, fps)
+        source: Any = ProcessSource(_demo_room, room, width=width, height=height)
+        world, sim, port = source.remote("world"), source.remote("device"), source.info["port"]
+    else:
+        source, objects, info = _demo_room(patient, tool, calib, config, render, link_path, seed, fps)
+        world, sim, port = objects["world"], objects["device"], info["port"]
     try:
-        config = world_config or WorldConfig(seed=seed)
-        world = SimWorld(patient, tool, calib, config=config, angles_fn=sim.true_angles, render=render)
-        source = SimulatedSource(
-            calib, world.scene, fps=fps, seed=seed, realtime=True, renderer=world.render_scene
-        )
+        working_distance_mm = world.working_distance_mm
         link = HostLink(port)
         state = SharedState(
             model=patient.model, calib=calib, tool=tool, params=default_params(registration=registration)
         )
     except BaseException:
         sim.stop()
+        source.close()
         raise
     return Session(
         state=state,
         source=source,
         link=link,
         options=options if options is not None else SessionOptions(),
-        steering_config=steering_for_camera(calib, working_distance_mm=world.working_distance_mm),
+        steering_config=steering_for_camera(calib, working_distance_mm=working_distance_mm),
         world=world,
         device_sim=sim,
         operator=ScriptedOperator() if operator else None,

@@ -355,7 +355,10 @@ class Session:
             with contextlib.redirect_stdout(sys.stderr):  # viser's "Server stopped" is not a result
                 s.stop()
         if self.device_sim is not None:
-            self.device_sim.stop()
+            try:
+                self.device_sim.stop()
+            except RuntimeError as exc:  # its process has died: the session's error says so already
+                log.warning("device simulator not stopped: %s", exc)
         try:
             self.source.close()
         except Exception:

@@ -13,13 +13,25 @@ the stream or when no frame arrives within `timeout`.
 - `FolderSource`: `left*`/`right*` image pairs matched by suffix, in name order (or a left/right video pair).
 - `VideoCaptureSource`: `cv2.VideoCapture` (a device index or a video file): one side-by-side stream (the
   StereoPi layout, left half = left camera) or two streams.
+- `ProcessSource`: a realtime source (the simulated camera and the world it films) run in a child process, its
+  frames delivered through a shared-memory ring: the camera stands outside the navigation process, as a real
+  one does, instead of competing with the tracking loop for the interpreter.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
+import multiprocessing.connection
+import os
+import pickle
+import signal
+import socket
+import subprocess
+import sys
 import threading
 import time
+import traceback
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,6 +48,7 @@ _DEFAULT_RENDER = RenderConfig()
 __all__ = [
     "FolderSource",
     "FrameSource",
+    "ProcessSource",
     "SimScene",
     "SimulatedSource",
     "StereoFrame",
@@ -147,6 +160,15 @@ class SimulatedSource:
         self._t0: float | None = None
         self._render_s = 0.002  # running estimate of a render's duration (fast attack, slow decay)
         self._closed = threading.Event()
+
+    @property
+    def finished(self) -> bool:
+        """True once `max_frames` frame indices have gone by (read returns None from then on)."""
+        return self.max_frames is not None and self._next >= self.max_frames
+
+    def start_at(self, t0: float) -> None:
+        """Real time: frame 0 is exposed at monotonic time `t0` (default: the first `read`)."""
+        self._t0 = float(t0)
 
     def _camera_drops_frame(self, index: int) -> bool:
         if self.frame_drop_probability <= 0:
@@ -474,3 +496,492 @@ class LatestFrameSource:
         self._alive = False
         self._thread.join(1.0)
         self.source.close()
+
+
+# -- a camera in a child process ---------------------------------------------------------------------------------
+# Shared memory: a control block, then `slots` frame slots. Control (float64): latest published sequence number,
+# the child's drop counters, its state, the length of its error text (the text follows). A slot: a header
+# (float64: sequence at the start of the write, sequence at its end, frame index, t_capture, truth length), both
+# images, the frame's truth (pickled). The child writes a slot's start mark, the data, then its end mark; a reader
+# that finds both marks equal to the sequence it wanted after copying has an untorn frame (a seqlock).
+_CONTROL = 16
+_ERROR_BYTES = 4096
+_HEADER = 8
+_TRUTH_BYTES = 1 << 16
+_LATEST, _DROPPED, _CAMERA_DROPS, _LATE_DROPS, _DELIVERED, _STATE, _ERROR_LEN = range(7)
+_BUILDING, _READY, _RUNNING, _FINISHED, _FAILED = range(5)
+
+
+class _Ring:
+    """The shared-memory layout of a ProcessSource (both sides build the same views)."""
+
+    def __init__(self, buf: memoryview, width: int, height: int, slots: int) -> None:
+        self.width, self.height, self.slots = width, height, slots
+        self.control = np.ndarray((_CONTROL,), np.float64, buf, 0)
+        self.error = np.ndarray((_ERROR_BYTES,), np.uint8, buf, _CONTROL * 8)
+        image = width * height
+        self.slot_bytes = _HEADER * 8 + 2 * image + _TRUTH_BYTES
+        self.slot_bytes += -self.slot_bytes % 64
+        base = _CONTROL * 8 + _ERROR_BYTES
+        self.headers, self.left, self.right, self.truth = [], [], [], []
+        for k in range(slots):
+            off = base + k * self.slot_bytes
+            self.headers.append(np.ndarray((_HEADER,), np.float64, buf, off))
+            off += _HEADER * 8
+            self.left.append(np.ndarray((height, width), np.uint8, buf, off))
+            self.right.append(np.ndarray((height, width), np.uint8, buf, off + image))
+            self.truth.append(np.ndarray((_TRUTH_BYTES,), np.uint8, buf, off + 2 * image))
+
+    @staticmethod
+    def size(width: int, height: int, slots: int) -> int:
+        slot = _HEADER * 8 + 2 * width * height + _TRUTH_BYTES
+        return _CONTROL * 8 + _ERROR_BYTES + slots * (slot + (-slot % 64))
+
+    def set_error(self, text: str) -> None:
+        data = text.encode("utf-8", "replace")[:_ERROR_BYTES]
+        self.error[: len(data)] = np.frombuffer(data, np.uint8)
+        self.control[_ERROR_LEN] = len(data)
+
+    def error_text(self) -> str:
+        n = int(self.control[_ERROR_LEN])
+        return bytes(self.error[:n]).decode("utf-8", "replace")
+
+
+def _process_source_main(rpc_fd: int, wake_fd: int) -> None:
+    """The child process (`python -m app.runtime.sources RPC_FD WAKE_FD`): receive the factory and the ring's
+    layout, build the source, serve calls on its objects, publish its frames."""
+    from multiprocessing import resource_tracker, shared_memory
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle: it stops this process
+    rpc = multiprocessing.connection.Connection(rpc_fd)
+    os.set_blocking(wake_fd, False)  # a wake-up is never worth waiting for: the reader drains them all
+    factory, args, shm_name, width, height, slots = rpc.recv()
+    shm = shared_memory.SharedMemory(name=shm_name)
+    # The parent owns the segment; without this the tracker would also unlink it when this process ends.
+    resource_tracker.unregister(shm._name, "shared_memory")  # type: ignore[attr-defined]
+    ring = _Ring(shm.buf, width, height, slots)
+    stop = threading.Event()
+    source = None
+    objects: dict[str, Any] = {}
+    try:
+        try:
+            source, objects, info = factory(*args)
+        except BaseException as exc:  # the parent shows why the world could not be built
+            ring.set_error(f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}")
+            ring.control[_STATE] = _FAILED
+            raise
+        objects = {**objects, "source": source}
+        ring.control[_STATE] = _READY
+        rpc.send(("ready", info))
+        started = threading.Event()
+        server = threading.Thread(
+            target=_serve_calls, args=(rpc, objects, source, started, stop), name="world-rpc", daemon=True
+        )
+        server.start()
+        while not started.is_set():
+            if stop.wait(0.05):
+                return
+        ring.control[_STATE] = _RUNNING
+        seq = int(ring.control[_LATEST])
+        while not stop.is_set():
+            frame = source.read(timeout=0.5)
+            if frame is None:
+                if stop.is_set():
+                    break
+                if source.finished:
+                    ring.control[_STATE] = _FINISHED
+                    _wake(wake_fd)
+                    break
+                continue
+            truth = pickle.dumps(frame.truth, protocol=pickle.HIGHEST_PROTOCOL)
+            if len(truth) > _TRUTH_BYTES:
+                raise ValueError(
+                    f"frame truth: expected at most {_TRUTH_BYTES} bytes pickled, got {len(truth)}"
+                )
+            if frame.left.shape != (height, width) or frame.right.shape != (height, width):
+                raise ValueError(f"frame size: expected {width}x{height}, got {frame.left.shape[::-1]}")
+            seq += 1
+            k = seq % slots
+            head = ring.headers[k]
+            head[0] = seq  # writing: a reader of the old frame in this slot sees the mark change
+            ring.left[k][...] = frame.left
+            ring.right[k][...] = frame.right
+            ring.truth[k][: len(truth)] = np.frombuffer(truth, np.uint8)
+            head[2], head[3], head[4] = frame.index, frame.t_capture, len(truth)
+            head[1] = seq
+            c = ring.control
+            c[_DROPPED], c[_CAMERA_DROPS], c[_LATE_DROPS] = (
+                source.dropped,
+                source.camera_drops,
+                source.late_drops,
+            )
+            c[_DELIVERED] = source.frames_delivered
+            c[_LATEST] = seq
+            _wake(wake_fd)
+    except BaseException as exc:
+        if int(ring.control[_STATE]) != _FAILED:
+            ring.set_error(f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}")
+            ring.control[_STATE] = _FAILED
+        traceback.print_exc()
+        _wake(wake_fd)
+        raise SystemExit(1) from None
+    finally:
+        stop.set()
+        if source is not None:
+            with contextlib.suppress(Exception):
+                source.close()
+        _close_objects(objects)
+
+
+def _close_objects(objects: dict[str, Any]) -> None:
+    """Stop what the factory started (e.g. the device simulator), each once, errors ignored."""
+    for name, obj in objects.items():
+        if name == "source":
+            continue
+        stop = getattr(obj, "stop", None)
+        if callable(stop):
+            with contextlib.suppress(Exception):
+                stop()
+
+
+def _wake(fd: int) -> None:
+    try:
+        os.write(fd, b"\x01")
+    except (BlockingIOError, OSError):  # full: the reader has wake-ups pending already; gone: it stops us
+        pass
+
+
+def _serve_calls(
+    rpc, objects: dict[str, Any], source: Any, started: threading.Event, stop: threading.Event
+) -> None:
+    """The child's call server: ("start", t0), ("getattr", name, attr), ("call", name, method, args, kwargs),
+    ("stop",). Ends (and stops the child) when the parent goes away."""
+    while not stop.is_set():
+        try:
+            msg = rpc.recv()
+        except (EOFError, OSError):  # the parent is gone: never outlive it
+            stop.set()
+            return
+        op = msg[0]
+        try:
+            if op == "start":
+                source.start_at(msg[1])
+                started.set()
+                reply: tuple = ("ok", None)
+            elif op == "stop":
+                stop.set()
+                reply = ("ok", None)
+            elif op == "getattr":
+                value = getattr(objects[msg[1]], msg[2])
+                reply = ("callable", None) if callable(value) else ("ok", value)
+            elif op == "call":
+                reply = ("ok", getattr(objects[msg[1]], msg[2])(*msg[3], **msg[4]))
+            else:
+                raise ValueError(f"unknown request {op!r}")
+        except Exception as exc:
+            reply = ("error", exc)
+        try:
+            rpc.send(reply)
+        except (EOFError, OSError):
+            stop.set()
+            return
+        except Exception as exc:  # an answer that cannot be pickled
+            rpc.send(("error", ValueError(f"{msg[:3]!r}: the answer cannot be sent ({exc})")))
+
+
+class RemoteObject:
+    """An object living in a ProcessSource's child (the simulated world, the device simulator): attribute reads
+    and method calls go to the child and back (arguments and results are pickled; exceptions are raised here)."""
+
+    def __init__(self, owner: ProcessSource, name: str) -> None:
+        self._owner, self._name = owner, name
+        self._callables: set[str] = set()
+
+    def __getattr__(self, attr: str) -> Any:
+        if attr.startswith("__"):
+            raise AttributeError(attr)
+        if attr in self._callables:
+            return self._method(attr)
+        kind, value = self._owner._call(("getattr", self._name, attr))
+        if kind == "callable":
+            self._callables.add(attr)
+            return self._method(attr)
+        return value
+
+    def _method(self, attr: str) -> Callable[..., Any]:
+        def call(*args: Any, **kwargs: Any) -> Any:
+            return self._owner._call(("call", self._name, attr, args, kwargs))[1]
+
+        call.__name__ = attr
+        return call
+
+    def __repr__(self) -> str:
+        return f"<RemoteObject {self._name!r} in pid {self._owner.pid}>"
+
+
+class ProcessSource:
+    """A realtime frame source run in a child process (multiprocessing "spawn"), with its frames delivered
+    through a shared-memory ring of `slots` frames.
+
+    The child calls `factory(*args)`, which returns `(source, objects, info)`: a realtime `SimulatedSource` (its
+    timing model is kept whole: frame k exposed at t_k, delivered at t_k + readout_s, later if the render is
+    late, and `t_capture` = t_k), the objects the parent may reach (`remote(name)`: e.g. the world and the
+    device simulator, whose threads then run in the child too) and a picklable `info` dict (`self.info`). The
+    child publishes every frame as it is delivered; `read` returns the newest one not yet returned (a consumer
+    that is late skips the older ones, counted in `late_drops`), copied out of shared memory, with its truth.
+
+    Failure stays visible: a child that fails to build, raises, or dies makes `read` (and every remote call)
+    raise RuntimeError naming the cause, so the session fails with that message. The child ignores Ctrl-C (the
+    parent stops it), and ends when the parent goes away; `close` stops and joins it (terminate, then kill, if
+    it does not stop within `stop_timeout_s`) and frees the shared memory.
+
+    Args:
+        factory: an importable function (pickled by name) run in the child.
+        args: its arguments (picklable).
+        width, height: the images' size, px.
+        slots: frames in the ring (>= 2; 3 leaves a reader two frame periods to copy one).
+        start_timeout_s: how long the child may take to import and build (a hyperelastic tissue model may be
+            solved on the first run).
+        stop_timeout_s: how long `close` waits for the child.
+    """
+
+    def __init__(
+        self,
+        factory: Callable[..., tuple[Any, dict[str, Any], dict[str, Any]]],
+        args: tuple = (),
+        *,
+        width: int,
+        height: int,
+        slots: int = 3,
+        start_timeout_s: float = 600.0,
+        stop_timeout_s: float = 2.0,
+    ) -> None:
+        from multiprocessing import shared_memory
+
+        if slots < 2:
+            raise ValueError(f"slots: expected >= 2, got {slots!r}")
+        self.width, self.height, self.slots = int(width), int(height), int(slots)
+        self.stop_timeout_s = float(stop_timeout_s)
+        self._shm = shared_memory.SharedMemory(
+            create=True, size=_Ring.size(self.width, self.height, self.slots)
+        )
+        self._ring = _Ring(self._shm.buf, self.width, self.height, self.slots)
+        self._ring.control[:] = 0.0
+        self._ring.control[_LATEST] = -1
+        for head in self._ring.headers:
+            head[:2] = -1
+        self._lock = threading.Lock()
+        self._closed = False
+        self._started = False
+        self._last_seq = -1
+        self._parent_late = 0
+        self._torn = 0
+        self.finished = False
+        self.frames_delivered = 0
+        self._final: dict[int, int] = {}
+        self._process: subprocess.Popen | None = None
+        self._rpc: multiprocessing.connection.Connection | None = None
+        self._wake: int | None = None
+        try:
+            self._launch(factory, args)
+            self.info: dict[str, Any] = self._await_ready(start_timeout_s)
+        except BaseException:
+            self.close()
+            raise
+        self.fps = float(self.info.get("fps", math.nan))
+        self.readout_s = float(self.info.get("readout_s", math.nan))
+
+    def _launch(self, factory: Callable[..., Any], args: tuple) -> None:
+        """Start the child (a fresh interpreter running this module: nothing of the caller's `__main__` is
+        imported again) with a socket for calls and a pipe for wake-ups, and send it the factory and the layout."""
+        import app
+
+        parent_rpc, child_rpc = socket.socketpair()
+        wake_r, wake_w = os.pipe()
+        env = dict(os.environ)
+        root = str(Path(app.__file__).resolve().parents[1])  # where `app` is importable from
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH", "")) if p)
+        try:
+            self._process = subprocess.Popen(
+                [sys.executable, "-m", "app.runtime.sources", str(child_rpc.fileno()), str(wake_w)],
+                pass_fds=(child_rpc.fileno(), wake_w),
+                stdin=subprocess.DEVNULL,
+                stdout=sys.stderr.fileno()
+                if hasattr(sys.stderr, "fileno")
+                else None,  # stdout is for results
+                env=env,
+                close_fds=True,
+            )
+        finally:
+            child_rpc.close()
+            os.close(wake_w)
+        self._rpc = multiprocessing.connection.Connection(parent_rpc.detach())
+        self._wake = wake_r
+        os.set_blocking(wake_r, False)
+        self._rpc.send((factory, args, self._shm.name, self.width, self.height, self.slots))
+
+    @property
+    def pid(self) -> int | None:
+        return self._process.pid if self._process is not None else None
+
+    def _await_ready(self, timeout: float) -> dict[str, Any]:
+        if not multiprocessing.connection.wait([self._rpc], timeout):
+            raise RuntimeError(f"the simulated world's process did not start within {timeout:g} s")
+        try:
+            kind, info = self._rpc.recv()
+        except (EOFError, OSError):
+            raise RuntimeError(self._death("while building")) from None
+        return dict(info)
+
+    def _death(self, when: str) -> str:
+        """Why the child is gone, in one line (its error text, else its exit code)."""
+        err = self._ring.error_text().strip().splitlines() if self._ring is not None else []
+        code = None
+        if self._process is not None:
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                code = self._process.wait(1.0)
+        why = err[0] if err else f"exit code {code}"
+        return f"the simulated world's process failed {when}: {why}"
+
+    def _alive(self) -> bool:
+        return self._process is not None and self._process.poll() is None
+
+    def _call(self, msg: tuple) -> tuple[str, Any]:
+        if self._closed:
+            raise RuntimeError("the simulated world's process is closed")
+        with self._lock:
+            try:
+                self._rpc.send(msg)
+                while True:
+                    if multiprocessing.connection.wait([self._rpc], 10.0):
+                        kind, value = self._rpc.recv()
+                        break
+                    if not self._alive():
+                        raise RuntimeError(self._death("during a call"))
+            except (EOFError, OSError, BrokenPipeError):
+                raise RuntimeError(self._death("during a call")) from None
+        if kind == "error":
+            raise value
+        return kind, value
+
+    def remote(self, name: str) -> RemoteObject:
+        """A proxy of the child's object `name` (the factory's `objects`, or "source")."""
+        return RemoteObject(self, name)
+
+    def _counter(self, slot: int) -> int:
+        return int(self._ring.control[slot]) if self._ring is not None else self._final.get(slot, 0)
+
+    @property
+    def dropped(self) -> int:
+        """Frames never returned: lost by the camera, rendered too late in the child, or skipped here."""
+        return self._counter(_DROPPED) + self._parent_late
+
+    @property
+    def late_drops(self) -> int:
+        """Frames skipped because their consumer was late: the child's renderer, or the reader here."""
+        return self._counter(_LATE_DROPS) + self._parent_late
+
+    @property
+    def render_late_drops(self) -> int:
+        """Of `late_drops`, those the child skipped because its render could not keep up."""
+        return self._counter(_LATE_DROPS)
+
+    @property
+    def camera_drops(self) -> int:
+        return self._counter(_CAMERA_DROPS)
+
+    def _take(self, seq: int) -> StereoFrame | None:
+        """Frame `seq` copied out of its slot, or None if the child has overwritten it meanwhile."""
+        k = seq % self.slots
+        ring = self._ring
+        head = ring.headers[k]
+        if int(head[1]) != seq:
+            return None
+        index, t_capture, n = int(head[2]), float(head[3]), int(head[4])
+        left = ring.left[k].copy()
+        right = ring.right[k].copy()
+        truth = bytes(ring.truth[k][:n])
+        if int(head[0]) != seq or int(head[1]) != seq:
+            return None
+        return StereoFrame(
+            left=left, right=right, t_capture=t_capture, index=index, truth=pickle.loads(truth)
+        )
+
+    def read(self, timeout: float = 1.0) -> StereoFrame | None:
+        """The newest frame not yet returned (waits up to `timeout` s for one); None when closed, at the end of
+        the stream or on timeout. Raises RuntimeError if the child has failed."""
+        if self._closed:
+            return None
+        if not self._started:
+            self._started = True
+            self._call(("start", time.monotonic()))
+        deadline = time.monotonic() + timeout
+        control = self._ring.control
+        while not self._closed:
+            latest = int(control[_LATEST])
+            if latest > self._last_seq:
+                frame = self._take(latest)
+                if frame is None:
+                    self._torn += 1
+                    continue
+                self._parent_late += latest - self._last_seq - 1  # published, never returned
+                self._last_seq = latest
+                self.frames_delivered += 1
+                return frame
+            state = int(control[_STATE])
+            if state == _FINISHED:
+                self.finished = True
+                return None
+            if state == _FAILED or not self._alive():
+                raise RuntimeError(self._death("while running"))
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return None
+            # woken by each frame; by end of file when the child dies
+            if multiprocessing.connection.wait([self._wake], left):
+                with contextlib.suppress(BlockingIOError):
+                    if not os.read(self._wake, 4096) and not self._alive():
+                        raise RuntimeError(self._death("while running"))
+        return None
+
+    def close(self) -> None:
+        """Stop the child (it closes its source and objects), join it and free the shared memory. Idempotent."""
+        if self._closed:
+            return
+        proc = self._process
+        if proc is not None and proc.poll() is None:
+            try:
+                with self._lock:
+                    self._rpc.send(("stop",))
+            except (OSError, ValueError, AttributeError):
+                pass
+            for end in (
+                proc.wait,
+                lambda t: (proc.terminate(), proc.wait(t)),
+                lambda t: (proc.kill(), proc.wait(t)),
+            ):
+                try:
+                    end(self.stop_timeout_s)
+                    break
+                except subprocess.TimeoutExpired:
+                    continue
+        self._closed = True
+        if self._ring is not None:
+            self._final = {k: int(self._ring.control[k]) for k in (_DROPPED, _LATE_DROPS, _CAMERA_DROPS)}
+        if self._rpc is not None:
+            self._rpc.close()
+        if self._wake is not None:
+            os.close(self._wake)
+        self._ring = None  # type: ignore[assignment]
+        import gc
+
+        gc.collect()  # the ring's views must go before the segment closes
+        try:
+            self._shm.close()
+        except BufferError:  # a view still alive somewhere: leave the mapping, free the name
+            pass
+        self._shm.unlink()
+
+
+if __name__ == "__main__":  # the child of a ProcessSource
+    _process_source_main(int(sys.argv[1]), int(sys.argv[2]))
