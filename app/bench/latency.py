@@ -31,6 +31,8 @@ are counted.
 
 from __future__ import annotations
 
+import math
+import os
 import time
 from typing import Any
 
@@ -199,11 +201,43 @@ def _budget(frames: list[dict], fps: float) -> dict[str, Any]:
     return out
 
 
+def _process_cpu_s(pid: int | None) -> float:
+    """CPU seconds (user + system) used so far by process `pid`, all its threads (Linux /proc; NaN elsewhere)."""
+    if pid is None:
+        return float("nan")
+    try:
+        with open(f"/proc/{pid}/stat", encoding="ascii") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return float("nan")
+
+
+def _cpu_by_thread(before: dict[str, float], after: dict[str, float], wall_s: float, frames: int) -> dict:
+    """Per thread (and the world's process): CPU as % of one core and ms per frame processed, in a window."""
+    out = {}
+    for name in sorted(after, key=lambda k: -(after[k] - before.get(k, 0.0))):
+        used = after[name] - before.get(name, 0.0)
+        if math.isfinite(used):
+            out[name] = {
+                "percent_of_core": 100.0 * used / wall_s,
+                "ms_per_frame": 1e3 * used / max(frames, 1),
+            }
+    return out
+
+
 def measure(
-    fps: float, *, seconds: float, seed: int = 0, marker_appearance: str = "default"
+    fps: float,
+    *,
+    seconds: float,
+    seed: int = 0,
+    marker_appearance: str = "default",
+    world_process: bool | None = None,
 ) -> dict[str, Any]:
-    """Run the headless demo at `fps` for `seconds` with the recorders in place: the latency budget and the
-    demo summary's own figures."""
+    """Run the headless demo at `fps` for `seconds` with the recorders in place: the latency budget, the demo
+    summary's own figures and the CPU each thread used (`cpu_by_thread`: this process's threads by name, and
+    "world process" for the simulated world when it runs in a child process; `build_demo(world_process=...)`)."""
+    from app.bench.observers import _thread_cpu_s
     from app.runtime.build import build_demo
     from app.runtime.session import SessionOptions
     from app.sim.world import WorldConfig
@@ -213,13 +247,18 @@ def measure(
         options=SessionOptions(headless=True),
         fps=fps,
         world_config=WorldConfig(seed=seed, appearance=marker_appearance),
+        world_process=world_process,
     )
+    child = getattr(session.source, "pid", None)
     log: dict = {"frames": [], "frame": None}
     undo = _instrument(session, log)
     try:
         session.start()
         try:
+            cpu0, t0, n0 = {**_thread_cpu_s(), "world process": _process_cpu_s(child)}, time.monotonic(), 0
             session.run_for(seconds)
+            cpu1 = {**_thread_cpu_s(), "world process": _process_cpu_s(child)}
+            wall, n1 = time.monotonic() - t0, session.summary()["frames"]
         finally:
             session.stop()
     finally:
@@ -227,6 +266,8 @@ def measure(
             u()
     s = session.summary()
     out = _budget(log["frames"], fps)
+    out["cpu_by_thread"] = _cpu_by_thread(cpu0, cpu1, wall, n1 - n0)
+    out["world_process"] = child is not None
     out["demo"] = {
         "latency_ms": s["latency_ms"],
         "tracking_rate_hz": s["tracking_rate_hz"],
@@ -241,10 +282,17 @@ def measure(
     return out
 
 
-def run(*, repeats: int, seed: int, seconds: float = 15.0, rates: tuple[float, ...] = (30.0, 60.0)) -> dict:
+def run(
+    *,
+    repeats: int,
+    seed: int,
+    seconds: float = 15.0,
+    rates: tuple[float, ...] = (30.0, 60.0),
+    world_process: bool | None = None,
+) -> dict:
     report: dict[str, Any] = {"stages_ms": {}, "latency": {}}
     for fps in rates:
-        m = measure(fps, seconds=seconds, seed=seed)
+        m = measure(fps, seconds=seconds, seed=seed, world_process=world_process)
         key = f"{fps:g}fps"
         report["latency"][key] = m
         for comp, stats in m["components_ms"].items():
@@ -301,6 +349,13 @@ def format_budget(report: dict[str, Any]) -> str:
         lines.append(
             f"| demo: {key} | " + " | ".join(f"{report['latency'][r]['demo'][key]:.4g}" for r in rates) + " |"
         )
+    names = sorted({n for r in rates for n in report["latency"][r].get("cpu_by_thread", {})})
+    for name in names:
+        cells = []
+        for r in rates:
+            c = report["latency"][r].get("cpu_by_thread", {}).get(name)
+            cells.append(f"{c['percent_of_core']:.1f} % / {c['ms_per_frame']:.2f} ms" if c else "-")
+        lines.append(f"| CPU (% of a core / ms per frame): {name} | " + " | ".join(cells) + " |")
     lines.append(
         "| demo summary latency_ms | "
         + " | ".join(
@@ -314,9 +369,12 @@ def format_budget(report: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-if __name__ == "__main__":  # python -m app.bench.latency [SECONDS [FPS ...]]: the budget as a table
+if __name__ == "__main__":
+    # python -m app.bench.latency [--world-in-process] [SECONDS [FPS ...]]: the budget as a table
     import sys
 
-    secs = float(sys.argv[1]) if len(sys.argv) > 1 else 15.0
-    fps_list = tuple(float(a) for a in sys.argv[2:]) or (30.0, 60.0)
-    print(format_budget(run(repeats=1, seed=0, seconds=secs, rates=fps_list)))
+    argv = [a for a in sys.argv[1:] if a != "--world-in-process"]
+    in_process = len(argv) < len(sys.argv) - 1
+    secs = float(argv[0]) if argv else 15.0
+    fps_list = tuple(float(a) for a in argv[1:]) or (30.0, 60.0)
+    print(format_budget(run(repeats=1, seed=0, seconds=secs, rates=fps_list, world_process=not in_process)))

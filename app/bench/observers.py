@@ -141,9 +141,10 @@ def _thread_cpu_s() -> dict[str, float]:
     return out
 
 
-def _renice_children(niceness: int) -> int:
+def _renice_children(niceness: int, keep: tuple[int | None, ...] = ()) -> int:
     """Lower the CPU priority of every process this one started (the browser and its renderers) to
-    `niceness`; returns how many were changed. Linux /proc only (0 elsewhere)."""
+    `niceness`, except those in `keep` (the simulated world's process: the camera keeps its priority); returns
+    how many were changed. Linux /proc only (0 elsewhere)."""
     try:
         pids = [int(p) for p in os.listdir("/proc") if p.isdigit()]
     except OSError:
@@ -160,7 +161,7 @@ def _renice_children(niceness: int) -> int:
         frontier = {p for p, pp in parent.items() if pp in frontier and p not in mine}
         mine |= frontier
     changed = 0
-    for pid in mine:
+    for pid in mine - set(keep):
         try:
             os.setpriority(os.PRIO_PROCESS, pid, niceness)
             changed += 1
@@ -193,6 +194,8 @@ def _children_cpu_s() -> dict[str, float]:
         for arg in cmd.split():
             if arg.startswith("--type="):
                 kind = arg[len("--type=") :]
+        if "app.runtime.sources" in cmd:
+            kind = "world process"  # the simulated room (ProcessSource's child), not the browser
         used[pid] = (kind, (int(fields[11]) + int(fields[12])) / tick)
     mine, frontier = set(), {os.getpid()}
     while frontier:
@@ -288,7 +291,7 @@ def _with_pages(
                 cdp.send("Performance.enable")
                 cdps.append(cdp)
             if browser_nice:
-                _renice_children(browser_nice)
+                _renice_children(browser_nice, keep=(getattr(session.source, "pid", None),))
         session.run_for(2.0)  # settle: the pages have drawn their first frames
         # The slow probes first (a busy page answers CDP late), then the counters, so the window is exact.
         main0 = [_page_metrics(c) for c in cdps]

@@ -78,6 +78,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     arg("--record-frames", action="store_true", help="also record the raw stereo images")
     arg("--igtl-port", type=port_number, default=None, help="stream to 3D Slicer over OpenIGTLink")
     arg("--link", default=None, metavar="PATH", help="stable symlink to the simulated device's pty")
+    arg(
+        "--world-in-process",
+        action="store_true",
+        help="run the simulated world (camera rendering, tissue, device simulator) in this process, not in a "
+        "child process of its own",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -119,6 +125,7 @@ def run(args: argparse.Namespace) -> int:
         link_path=args.link,
         world_config=WorldConfig(seed=args.seed, appearance=args.marker_appearance, tissue=args.tissue),
         registration=args.registration,
+        world_process=not args.world_in_process,
     )
     duration = args.duration if args.duration is not None else (40.0 if args.headless else None)
     code, summary = serve(
