@@ -159,6 +159,10 @@ class SimulatedSource:
         self._next = 0
         self._t0: float | None = None
         self._render_s = 0.002  # running estimate of a render's duration (fast attack, slow decay)
+        # Where the frame is handed over before it reaches its consumer (a ProcessSource's child: the shared
+        # ring), the render starts this much earlier, and read returns as soon as the frame is rendered: the
+        # consumer waits for t_capture + readout_s itself (`hand_over`).
+        self.hand_over_s: float | None = None
         self._closed = threading.Event()
 
     @property
@@ -234,7 +238,7 @@ class SimulatedSource:
                 self._closed.wait(max(timeout, 0.0))
                 return None
             # start the render so that it ends at t_frame + readout_s
-            start = t_frame + self.readout_s - self._render_s - time.monotonic()
+            start = t_frame + self.readout_s - self._render_s - (self.hand_over_s or 0.0) - time.monotonic()
             if start > 0 and self._closed.wait(start):
                 return None
         self._next = index + 1
@@ -245,6 +249,8 @@ class SimulatedSource:
         frame = self.render_frame(index, t_capture=t_frame)
         took = time.monotonic() - t_render
         self._render_s = min(max(took, 0.95 * self._render_s), 0.5 / self.fps)
+        if self.hand_over_s is not None:
+            return frame
         rest = t_frame + self.readout_s - time.monotonic()
         if rest > 0 and self._closed.wait(rest):
             return None
@@ -510,6 +516,7 @@ _HEADER = 8
 _TRUTH_BYTES = 1 << 16
 _LATEST, _DROPPED, _CAMERA_DROPS, _LATE_DROPS, _DELIVERED, _STATE, _ERROR_LEN = range(7)
 _BUILDING, _READY, _RUNNING, _FINISHED, _FAILED = range(5)
+_HAND_OVER_S = 0.0007  # the child's publishing (two images into the ring) and the reader's wake-up, copy
 
 
 class _Ring:
@@ -582,6 +589,7 @@ def _process_source_main(rpc_fd: int, wake_fd: int) -> None:
             if stop.wait(0.05):
                 return
         ring.control[_STATE] = _RUNNING
+        source.hand_over_s = _HAND_OVER_S  # the reader waits for each frame's delivery time itself
         seq = int(ring.control[_LATEST])
         while not stop.is_set():
             frame = source.read(timeout=0.5)
@@ -927,6 +935,10 @@ class ProcessSource:
                 self._parent_late += latest - self._last_seq - 1  # published, never returned
                 self._last_seq = latest
                 self.frames_delivered += 1
+                # the camera's timing model: never in the consumer's hands before its readout is over
+                early = frame.t_capture + self.readout_s - time.monotonic()
+                if early > 0:
+                    time.sleep(early)
                 return frame
             state = int(control[_STATE])
             if state == _FINISHED:
