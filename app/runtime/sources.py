@@ -652,6 +652,14 @@ def _close_objects(objects: dict[str, Any]) -> None:
                 stop()
 
 
+def _stderr_fd() -> int:
+    """The file descriptor of sys.stderr (2 when it has none, e.g. replaced by a test's capture)."""
+    try:
+        return sys.stderr.fileno()
+    except (AttributeError, OSError, ValueError):  # io.UnsupportedOperation is OSError and ValueError
+        return 2
+
+
 def _wake(fd: int) -> None:
     try:
         os.write(fd, b"\x01")
@@ -814,9 +822,7 @@ class ProcessSource:
                 [sys.executable, "-m", "app.runtime.sources", str(child_rpc.fileno()), str(wake_w)],
                 pass_fds=(child_rpc.fileno(), wake_w),
                 stdin=subprocess.DEVNULL,
-                stdout=sys.stderr.fileno()
-                if hasattr(sys.stderr, "fileno")
-                else None,  # stdout is for results
+                stdout=_stderr_fd(),  # this process's stdout is for its results (the demo's JSON line)
                 env=env,
                 close_fds=True,
             )
