@@ -370,11 +370,11 @@ def format_budget(report: dict[str, Any]) -> str:
 
 
 if __name__ == "__main__":
-    # python -m app.bench.latency [--world-in-process] [SECONDS [FPS ...]]: the budget as a table
+    # python -m app.bench.latency [--world-process] [SECONDS [FPS ...]]: the budget as a table
     import sys
 
-    argv = [a for a in sys.argv[1:] if a != "--world-in-process"]
-    in_process = len(argv) < len(sys.argv) - 1
+    argv = [a for a in sys.argv[1:] if a != "--world-process"]
+    in_child = len(argv) < len(sys.argv) - 1
     secs = float(argv[0]) if argv else 15.0
     fps_list = tuple(float(a) for a in argv[1:]) or (30.0, 60.0)
-    print(format_budget(run(repeats=1, seed=0, seconds=secs, rates=fps_list, world_process=not in_process)))
+    print(format_budget(run(repeats=1, seed=0, seconds=secs, rates=fps_list, world_process=in_child)))

@@ -79,10 +79,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     arg("--igtl-port", type=port_number, default=None, help="stream to 3D Slicer over OpenIGTLink")
     arg("--link", default=None, metavar="PATH", help="stable symlink to the simulated device's pty")
     arg(
-        "--world-in-process",
+        "--world-process",
         action="store_true",
-        help="run the simulated world (camera rendering, tissue, device simulator) in this process, not in a "
-        "child process of its own",
+        help="run the simulated world (camera rendering, tissue, device simulator) in a child process of its "
+        "own, its frames through shared memory (default: in this process)",
     )
 
 
@@ -125,7 +125,7 @@ def run(args: argparse.Namespace) -> int:
         link_path=args.link,
         world_config=WorldConfig(seed=args.seed, appearance=args.marker_appearance, tissue=args.tissue),
         registration=args.registration,
-        world_process=not args.world_in_process,
+        world_process=args.world_process,
     )
     duration = args.duration if args.duration is not None else (40.0 if args.headless else None)
     code, summary = serve(

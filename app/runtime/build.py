@@ -24,11 +24,13 @@ def steering_for_camera(calib: Any, *, working_distance_mm: float) -> Any:
     return SteeringConfig(position_noise_mm=noise)
 
 
-WORLD_PROCESS = True
+WORLD_PROCESS = False
 """Whether the demo's simulated world (camera rendering, tissue, the device firmware's simulator) runs in a child
-process by default (`build_demo(world_process=...)`, `demo --world-in-process`): outside the computer, a camera
-delivers frames from its own hardware and the guide is its own microcontroller, so neither competes with the
-tracking loop for the interpreter."""
+process by default (`build_demo(world_process=...)`, `demo --world-process`), as a real camera and the guide's
+microcontroller stand outside the computer. Off by default: on the 2-core development machine the child took
+the GIL out of the picture but not the CPU the world needs, and the live rate and latency were no better
+(measured in the latency bench's per-thread CPU: the tracking loop waited for the GIL well under 0.5 ms a
+frame either way)."""
 
 
 def _demo_room(
