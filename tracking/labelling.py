@@ -340,6 +340,16 @@ class LabelConfig:
             1 / (1 + exp(k marker_log_odds)).
     Paper baselines: missing_penalty_mm (paper-permutation, a pair with a missing marker costs this squared),
         distance_accept_mm (paper-distance: a marker whose best mean row residual exceeds this is missing).
+    Place probation (a stand-in that takes a marker's place as it hides):
+        place_sigma, place_drop, place_frames: a tracked marker whose point is more than place_sigma scales off
+            its recent place (the mean of its last drift_block frames, mapped rigidly by the others, leave-one-out),
+            or a marker taken afresh whose last drift_block frames are in the history, is on probation for
+            place_frames frames: the mean of its offsets since from that frozen place is tested against the
+            place's own error shared by every frame (the block's noise, the map's error at the marker, the
+            deformation since) plus the frame noise averaged over the frames (a random effect: a true marker's
+            offsets do not average below its place's error, a stand-in's do not shrink at all). More than
+            place_drop scales off: it is not the marker (dropped and banned); on its first frame more than
+            place_drop_now scales off: left out for that frame.
     calibrated: report calibrated confidences (False: the raw posteriors, e.g. to fit the calibration).
     """
 
@@ -398,6 +408,10 @@ class LabelConfig:
     distance_accept_mm: float = 6.0
     calibrated: bool = True
     hold_markers: int = 2
+    place_sigma: float = 3.5
+    place_drop: float = 4.5
+    place_drop_now: float = 5.0
+    place_frames: int = 5
 
     def __post_init__(self) -> None:
         positive = (
@@ -431,6 +445,9 @@ class LabelConfig:
             "outlier_floor_mm",
             "missing_penalty_mm",
             "distance_accept_mm",
+            "place_sigma",
+            "place_drop",
+            "place_drop_now",
         )
         for name in positive:
             v = getattr(self, name)
@@ -460,6 +477,7 @@ class LabelConfig:
             "accept_frames": 1,
             "persist_frames": 1,
             "candidate_memory": 1,
+            "place_frames": 1,
         }
         for name, low in ints.items():
             v = getattr(self, name)
@@ -535,7 +553,10 @@ class LabelState:
         markers' candidate points and their evidence so far; n_free: points left unlabelled last frame;
         deform_rate: the deformation the tracked markers show beyond the noise, mm per frame (running mean);
         seed_mm, seed_frames: a point the seeded search proposed for a marker but did not take, and in how many
-        searches in a row.
+        searches in a row; probe_ref_mm: (N, N, 3) per marker on place probation the configuration its place is
+        mapped from (the mean of its last drift_block frames before it), probe_sum_mm: (N, 3) its offsets from that
+        place summed, probe_n: (N,) over how many frames (0: not on probation), probe_frame: (N,) the frame of the
+        block's last row.
     """
 
     positions_mm: np.ndarray
@@ -571,6 +592,10 @@ class LabelState:
     deform_rate: float = 0.02
     seed_mm: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     seed_frames: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    probe_ref_mm: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 3)))
+    probe_sum_mm: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    probe_n: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    probe_frame: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
 
 
 # ------------------------------------------------------------------------------------------------ re-acquisition
@@ -1546,6 +1571,137 @@ def _recent_place(
     return mu, sc
 
 
+@dataclass(frozen=True)
+class _Probation:
+    """Place probation (see LabelConfig.place_sigma): ref (N, N, 3), sum (N, 3), n (N,), frame (N,) as in
+    LabelState.probe_*."""
+
+    ref: np.ndarray
+    sum: np.ndarray
+    n: np.ndarray
+    frame: np.ndarray
+
+    @classmethod
+    def of(cls, state: LabelState, n: int) -> _Probation:
+        if len(state.probe_n) != n:
+            return cls(
+                np.full((n, n, 3), np.nan), np.zeros((n, 3)), np.zeros(n, np.int64), np.zeros(n, np.int64)
+            )
+        return cls(
+            state.probe_ref_mm.copy(),
+            state.probe_sum_mm.copy(),
+            state.probe_n.copy(),
+            state.probe_frame.copy(),
+        )
+
+
+def _place_offset(
+    ref: np.ndarray,
+    cur: np.ndarray,
+    steady: np.ndarray,
+    a: int,
+    noise: float,
+    elapsed: int,
+    rate: float,
+    config: LabelConfig,
+) -> tuple[np.ndarray, float] | None:
+    """Marker a's offset (3,) from its place: configuration ref (N, 3) mapped rigidly onto the current one (cur,
+    NaN where not labelled) by the others that are steady (N,) (not found afresh or on probation themselves: one
+    stand-in among four others moved three true markers' places by 1-2 mm), and the variance (per axis) of that
+    place's error, which every frame measured against it shares: the block's noise, the map's error at the
+    marker, the deformation since. None with fewer than 5 others (a rigid map of 3-4 markers moved by the noise
+    and the deformation puts a true marker 3-4 mm off)."""
+    common = np.isfinite(ref[:, 0]) & steady
+    common[a] = False
+    if common.sum() < 5 or not np.isfinite(ref[a, 0]):
+        return None
+    nb = config.drift_block
+    m = _fit_map(ref[common], cur[common], rigid=True, loo=False)
+    q, h = m.predict(ref[a][None])
+    tau2 = noise**2 / nb + max(m.s, noise * math.sqrt(1.0 + 1.0 / nb)) ** 2 * h[0] + (rate * elapsed) ** 2
+    return cur[a] - q[0], tau2
+
+
+def _place_probation(
+    pts: _Points,
+    lab: np.ndarray,
+    fresh: np.ndarray,
+    history: np.ndarray,
+    probe: _Probation,
+    frame: int,
+    noise: float,
+    rate: float,
+    config: LabelConfig,
+) -> tuple[list[tuple[int, np.ndarray, int, int]], _Probation]:
+    """Markers whose point is not where their recent place puts them, judged on the mean of their offsets since
+    (LabelConfig.place_sigma): a tracked marker whose point is more than place_sigma scales off the place of its
+    last drift_block frames, or a marker taken afresh (fresh (N,)) whose last drift_block frames before are in
+    the history (W, N, 3) (the state's: this frame not included), starts probation; a marker on it is dropped
+    when its mean offset is more than place_drop scales off (the place's shared error plus the frame noise over
+    the frames; place_drop_now for the first frame), and ends it after place_frames frames. Returns (markers
+    to drop, each with the configuration and frame of its place and the frames judged, the new probation)."""
+    n = len(lab)
+    nb = config.drift_block
+    cur = _current(lab, pts.p)
+    labelled = np.isfinite(cur[:, 0])
+    ref, tot, cnt, fr0 = probe.ref, probe.sum, probe.n, probe.frame
+    gone = ~labelled | fresh
+    ref[gone], tot[gone], cnt[gone] = np.nan, 0.0, 0
+    steady = labelled & ~fresh & ~np.isfinite(ref[np.arange(n), np.arange(n), 0])
+    start: list[tuple[int, np.ndarray, int]] = []
+    triggered: set[int] = set()
+    # taken afresh: its place is where its last frames put it (a stand-in taking the place of a marker as it hides)
+    for a in np.flatnonzero(fresh & labelled).tolist():
+        rows = np.flatnonzero(np.isfinite(history[:, a, 0]))[-nb:]
+        if len(rows) == nb:
+            # the mean configuration of the markers seen in all of those frames (a marker averaged over other
+            # frames than the rest lags their motion)
+            mean = history[rows].mean(axis=0)
+            start.append((a, mean, frame - (len(history) - rows[-1])))
+    # tracked: its point off the place of its last drift_block frames (one rigid fit, leave-one-out residuals)
+    if len(history) >= nb:
+        block = history[-nb:]
+        full = np.isfinite(block[:, :, 0]).all(axis=0) & labelled & ~fresh
+        common = np.flatnonzero(full)
+        if len(common) >= 6 and (full & steady).sum() >= 6:
+            mean = block.mean(axis=0)
+            m = _fit_map(mean[common], cur[common], rigid=True)
+            _, h = m.predict(mean[common])
+            scale2 = noise**2 * (1.0 + 1.0 / nb) + max(m.s, noise * math.sqrt(1.0 + 1.0 / nb)) ** 2 * h
+            z = np.linalg.norm(m.loo, axis=1) / np.sqrt(scale2)
+            for i in np.flatnonzero(z > config.place_sigma).tolist():
+                start.append((int(common[i]), mean, frame - 1))
+                triggered.add(int(common[i]))
+    for a, r, f0 in start:
+        # already on probation: its place and evidence stay (the last frames may be a stand-in's)
+        if not np.isfinite(ref[a, a, 0]):
+            ref[a], fr0[a], tot[a], cnt[a] = r, f0, 0.0, 0
+        else:
+            triggered.discard(a)
+    out: list[tuple[int, np.ndarray, int, int]] = []
+    for a in np.flatnonzero(np.isfinite(ref[np.arange(n), np.arange(n), 0])).tolist():
+        res = _place_offset(ref[a], cur, steady, a, noise, frame - int(fr0[a]), rate, config)
+        if res is None:  # too few others to judge it by this frame (for long: probation ends unjudged)
+            if frame - int(fr0[a]) > config.drift_window:
+                ref[a], tot[a], cnt[a] = np.nan, 0.0, 0
+            continue
+        x, tau2 = res
+        tot[a] += x
+        cnt[a] += 1
+        k = int(cnt[a])
+        z = float(np.linalg.norm(tot[a] / k)) / math.sqrt(tau2 + noise**2 / k)
+        # one frame is judged less sharply than a mean (a true marker's single frame has heavier tails)
+        limit = config.place_drop if k > 1 else config.place_drop_now
+        if z > limit:
+            out.append((a, ref[a].copy(), int(fr0[a]), k))
+        if z > limit or k >= config.place_frames:
+            ref[a], tot[a], cnt[a] = np.nan, 0.0, 0
+        elif a in triggered:
+            # the frame that started it was chosen for its offset: the mean is judged on the frames after it
+            tot[a], cnt[a] = 0.0, 0
+    return out, _Probation(ref, tot, cnt, fr0)
+
+
 def _track(
     pts: _Points, state: LabelState, model: np.ndarray, dm: np.ndarray, config: LabelConfig
 ) -> tuple[np.ndarray, np.ndarray, LabelState, set[int], str, float] | None:
@@ -1752,6 +1908,24 @@ def _track(
                     seen_chal[a] = False
     chal_frames[~seen_chal] = 0
     chal_mm[~seen_chal] = np.nan
+    # place probation: a point that took a marker's place (as it hid, or when it was found again) is judged on
+    # the mean of its offsets from where the marker's own last frames put it
+    probe = _Probation.of(state, n)
+    off_place, probe = _place_probation(
+        pts, lab, (lab >= 0) & (age < 0), state.history_mm, probe, frame, noise, rate, config
+    )
+    history_before = state.history_mm.copy()
+    for a, ref_a, frame_a, judged in off_place:
+        if judged > 1:  # off over frames: not the marker (banned)
+            drop(a)
+        else:  # one frame: left out for this frame only (a true marker's rare big error costs one frame)
+            lab[a] = -1
+        # its frames since its place may not be its own: a place found for it again is not made of them
+        history_before[max(len(history_before) - (frame - 1 - frame_a), 0) :, a] = np.nan
+        followed[a] = False
+        raw[a] = np.nan
+        # the marker is predicted from where it was before the point took its place
+        snap[a], snap_frame[a], snap_age[a] = ref_a, frame_a, frame - frame_a
     found = lab >= 0
     nf = int(found.sum())
     # fewer than min_markers: held only by markers whose tracks were established or that were followed from where
@@ -1817,7 +1991,7 @@ def _track(
     acq_snap[started] = cur
     acq_snap[~found] = np.nan
     trusted[sel[new_age[sel] >= config.confirm_frames]] = True
-    history = np.concatenate([state.history_mm, cur[None]], axis=0)[
+    history = np.concatenate([history_before, cur[None]], axis=0)[
         -(config.drift_window + config.drift_block - 1) :
     ]
     ref = state.ref_distances_mm.copy()
@@ -1853,6 +2027,10 @@ def _track(
         deform_rate=rate,
         seed_mm=seed_mm,
         seed_frames=seed_n,
+        probe_ref_mm=probe.ref,
+        probe_sum_mm=probe.sum,
+        probe_n=probe.n,
+        probe_frame=probe.frame,
     )
     reason = _reason(ambiguous, lab, conf_m, confidence, young, config)
     if (cap[found] < 1.0).any():

@@ -9,8 +9,9 @@ rest of the sequence does not change them).
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
-from tracking.labelling_eval import evaluate, simulate_sequence
+from tracking.labelling_eval import Scenario, evaluate, simulate_sequence
 from tracking.labelling_suite import CASES, STEERING_THRESHOLD, evaluate_rendered
 
 
@@ -60,3 +61,32 @@ def test_a_few_marker_start_up_that_is_wrong_is_revised_when_the_other_markers_c
     assert _confidently_wrong(res).size == 0
     assert not res.frame_wrong[80:].any(), f"wrong in frames {80 + np.flatnonzero(res.frame_wrong[80:])}"
     assert res.labelled[81:].sum(axis=1).min() >= 8
+
+
+def test_a_marker_like_point_that_takes_a_tracked_markers_place_as_it_hides_is_dropped_on_its_mean_offset() -> (
+    None
+):
+    # seed 104 (unseen seeds of the suite's case): marker 2 hides at frame 30 and a reflection of a marker's size
+    # 1.7 mm off its place takes its track in the same frame (one frame's offset within a true marker's tails);
+    # on 3f4af17 it kept the label at 1.0 for 19 frames until the drift check dropped it. Place probation judges
+    # the mean of its offsets from the place of the marker's last frames, with the place's own error modelled
+    scenario = _case("marker-like point 1.5-3 mm").make(104, 200)
+    model, frames = simulate_sequence(scenario, seed=104)
+    res = evaluate(model, frames[:60])
+    wrong = _confidently_wrong(res)
+    assert wrong.size <= 2 and (wrong <= 31).all(), f"frames {wrong.tolist()}"
+    assert not res.frame_wrong[32:].any()
+    # the other markers are kept meanwhile
+    assert res.marker_right[:, [0, 1, 3, 4, 5, 6, 7, 8, 9]].all()
+
+
+@pytest.mark.parametrize("noise_mm", [0.3, 0.6])
+def test_place_probation_leaves_true_markers_in_place_under_either_noise(noise_mm) -> None:
+    # every marker in view, nothing else: the frames a true marker's point is far off its place by chance (one
+    # in a few hundred) must not cost it its label for more than a frame now and then
+    for seed in (0, 1):
+        scenario = Scenario(n_frames=200, n_occluded=0, n_distractors=0, noise_mm=noise_mm)
+        model, frames = simulate_sequence(scenario, seed=seed)
+        res = evaluate(model, frames)
+        assert not res.frame_wrong.any()
+        assert res.frame_right.mean() >= 0.97, f"seed {seed}: {res.frame_right.mean():.3f}"
