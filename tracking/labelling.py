@@ -28,6 +28,12 @@ caller (`exclude`). Three methods label the N model markers among the remaining 
     marker's model prediction far better than the point holding it, for `swap_frames` frames in a row, takes
     the label (a glint adopted while the marker was hidden is revised when the marker appears). A point dropped
     by a check is banned for that marker for `ban_frames` frames.
+  * Place probation: a tracked marker whose point is far off its recent place (the mean of its last
+    `drift_block` frames, mapped rigidly by the others), or a marker taken afresh whose last frames are at hand,
+    is judged over the next frames on the mean of its offsets from that frozen place. Its variance is a random
+    effect: the place's own error (the block's noise, the map's error at the marker, the deformation since) is
+    shared by every frame and does not average out, the frame noise does. A stand-in that took the marker's place
+    as it hid stays off by its offset and is dropped in 2-3 frames, where the drift check needed 10-20.
   * Few markers in view: an established track is held by 2-3 markers followed frame to frame (`hold_markers`;
     a start-up from scratch needs 5), so that the markers that return are found from it.
   * Start-up, loss of track or too few markers: re-acquisition from scratch by an interpretation tree (maximum
