@@ -1648,6 +1648,10 @@ def _place_probation(
     to drop, each with the configuration and frame of its place and the frames judged, the new probation)."""
     n = len(lab)
     nb = config.drift_block
+    # one frame's error per axis: the noise, not below the non-rigid motion allowed besides it (the noise is
+    # estimated from norms, and a stereo point scatters most along the line of sight: 0.06 mm estimated for the
+    # demo's defocused markers, which scatter more in depth, dropped true markers 29 times in 413 frames)
+    frame_var = max(noise, config.motion_mm) ** 2
     cur = _current(lab, pts.p)
     labelled = np.isfinite(cur[:, 0])
     ref, tot, cnt, fr0 = probe.ref, probe.sum, probe.n, probe.frame
@@ -1673,7 +1677,7 @@ def _place_probation(
             mean = block.mean(axis=0)
             m = _fit_map(mean[common], cur[common], rigid=True)
             _, h = m.predict(mean[common])
-            scale2 = noise**2 * (1.0 + 1.0 / nb) + max(m.s, noise * math.sqrt(1.0 + 1.0 / nb)) ** 2 * h
+            scale2 = noise**2 / nb + frame_var + max(m.s, noise * math.sqrt(1.0 + 1.0 / nb)) ** 2 * h
             z = np.linalg.norm(m.loo, axis=1) / np.sqrt(scale2)
             for i in np.flatnonzero(z > config.place_sigma).tolist():
                 start.append((int(common[i]), mean, frame - 1))
@@ -1695,7 +1699,7 @@ def _place_probation(
         tot[a] += x
         cnt[a] += 1
         k = int(cnt[a])
-        z = float(np.linalg.norm(tot[a] / k)) / math.sqrt(tau2 + noise**2 / k)
+        z = float(np.linalg.norm(tot[a] / k)) / math.sqrt(tau2 + frame_var / k)
         # one frame is judged less sharply than a mean (a true marker's single frame has heavier tails)
         limit = config.place_drop if k > 1 else config.place_drop_now
         if z > limit:
