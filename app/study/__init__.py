@@ -14,6 +14,7 @@ from typing import Any
 
 from app.study.tables import report_markdown, statistics, write_outputs
 from app.study.trial import ProgressFn, StudyConfig, TrialFailed, run_trial, setup
+from tracking.sim.hyperelastic import NotConverged
 
 __all__ = [
     "StudyConfig",
@@ -37,6 +38,13 @@ def run_study(config: StudyConfig, *, progress: ProgressFn | None = None) -> dic
             trials.append(run_trial(env, k))
         except TrialFailed as exc:
             trials.append({"trial": k, "seed": config.world_config(k).seed, "ok": False, "reason": str(exc)})
+        except (
+            NotConverged
+        ) as exc:  # the simulated tissue of this room set-up could not be solved: not scored
+            seed = config.world_config(k).seed
+            trials.append(
+                {"trial": k, "seed": seed, "ok": False, "reason": f"not simulated (world seed {seed}): {exc}"}
+            )
         if progress is not None:
             progress((k + 1) / config.trials)
     model = env.patient.model

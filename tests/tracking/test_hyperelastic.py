@@ -8,6 +8,8 @@ import pytest
 from tracking.sim.hyperelastic import (
     HyperelasticTissue,
     RoomSetup,
+    _contact,
+    _Loads,
     _Solid,
     hemi_ellipsoid_mesh,
     random_room,
@@ -59,6 +61,36 @@ def test_forces_are_the_energy_gradient_and_the_tangent_their_derivative():
     assert de == pytest.approx(float(f @ v), rel=1e-5)
     df = (solid.forces(u + h * v, tangent=False)[0] - solid.forces(u - h * v, tangent=False)[0]) / (2 * h)
     assert np.allclose(K @ v, df, rtol=1e-4, atol=1e-6 * np.abs(df).max())
+
+
+@pytest.mark.parametrize("radius", [0.0, 40.0])  # the plate, the hand (a sphere)
+def test_the_contact_tangent_is_the_derivative_of_the_contact_force(radius):
+    """Newton converges quadratically only with the consistent tangent: for the hand it includes the normal's
+    turning over the sphere (the old n n^T alone converged linearly and stalled at residual ~5e-4, seed 1)."""
+    rng = np.random.default_rng(3)
+    centre = np.array([0.0, 0.0, 0.0])
+    n = np.array([0.0, 0.0, 1.0])
+    lo = _Loads(np.zeros(3), centre, n, True, radius, np.zeros(3, bool), np.zeros(3))
+    # nodes 1-8 mm inside the indenter (sphere: radially; plate: behind the plane), at varied positions
+    d = rng.uniform(1.0, 8.0, 20)
+    dirs = rng.normal(size=(20, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    xs = (
+        centre + dirs * (radius - d)[:, None]
+        if radius > 0
+        else rng.uniform(-30, 30, (20, 3)) * [1, 1, 0] - d[:, None] * n
+    )
+    penalty = 50.0
+    act, f, k = _contact(lo, xs, penalty)
+    assert act.all() and np.all(
+        np.einsum("ki,ki->k", f, dirs if radius > 0 else np.broadcast_to(n, xs.shape)) > 0
+    )
+    h = 1e-6
+    for c in range(3):
+        e = np.zeros(3)
+        e[c] = h
+        df = (_contact(lo, xs + e, penalty)[1] - _contact(lo, xs - e, penalty)[1]) / (2 * h)
+        assert np.allclose(-df, k[:, :, c], rtol=1e-6, atol=1e-6 * penalty)
 
 
 def test_no_load_no_motion(entry):

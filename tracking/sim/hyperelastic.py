@@ -44,6 +44,10 @@ RHO_KG_MM3 = 1.0e-6  # soft tissue ~ 1000 kg/m^3
 G_MM_S2 = 9810.0
 
 
+class NotConverged(RuntimeError):
+    """Newton's method did not reach the tolerance at some load step, even after splitting it."""
+
+
 @dataclass(frozen=True)
 class RoomSetup:
     """The static loads between the prone MRI and the procedure (MRI frame).
@@ -267,6 +271,33 @@ class _Loads:
     prescribed: np.ndarray  # (3N,) prescribed values
 
 
+def _contact(lo: _Loads, xs: np.ndarray, penalty: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Penalty contact of the plate (a plane) or the hand (a sphere) with skin nodes at positions xs (K, 3).
+
+    Returns:
+        (active (K,) bool: nodes inside the indenter, forces (A, 3) on the active nodes: -penalty gap n, their
+        tangent (A, 3, 3) = -d force / d x = penalty (n n^T + gap/dist (I - n n^T)); the second term, the normal
+        turning as a node slides over the sphere, is 0 for the plate; without it Newton converged only linearly
+        (ratio ~0.8 per iteration with a palm pressed 17 mm in) and ran out of iterations.)
+    """
+    if lo.hand_radius_mm > 0:  # a sphere: the normal from its centre through each node
+        rel = xs - lo.plate_point
+        dist = np.maximum(np.linalg.norm(rel, axis=1), 1e-9)
+        normal = rel / dist[:, None]
+        gap = dist - lo.hand_radius_mm  # < 0: inside the hand
+        curvature = 1.0 / dist
+    else:
+        normal = np.broadcast_to(lo.plate_normal, xs.shape)
+        gap = (xs - lo.plate_point) @ lo.plate_normal  # < 0: behind the plate
+        curvature = np.zeros(len(xs))
+    act = gap < 0
+    na = normal[act]
+    fc = -penalty * gap[act, None] * na
+    nn = np.einsum("ki,kj->kij", na, na)
+    kc = penalty * (nn + (gap[act] * curvature[act])[:, None, None] * (np.eye(3) - nn))
+    return act, fc, kc
+
+
 def _newton_step(
     solid: _Solid,
     skin: np.ndarray,
@@ -279,7 +310,7 @@ def _newton_step(
     max_iter: int = 30,
 ) -> np.ndarray:
     """Load stepping from u0 (load parameter t = 1/steps .. 1), Newton's method at each step (raises
-    RuntimeError when a step does not converge; `_newton` then splits it).
+    NotConverged when a step does not converge; `_newton` then splits it).
 
     Prescribed displacements enter through the linear system (K_ff du_f = r_f - K_fd du_d), and a backtracking line
     search on the whole step keeps det F > 0; the prescribed dofs reach their targets over the iterations.
@@ -298,26 +329,16 @@ def _newton_step(
             r = lo.body_force - f_int
             if lo.plate_on:
                 xs = solid.mesh.nodes_mm[skin] + u.reshape(-1, 3)[skin]
-                if lo.hand_radius_mm > 0:  # a sphere: the normal from its centre through each node
-                    rel = xs - lo.plate_point
-                    dist = np.maximum(np.linalg.norm(rel, axis=1), 1e-9)
-                    normal = rel / dist[:, None]
-                    gap = dist - lo.hand_radius_mm  # < 0: inside the hand
-                else:
-                    normal = np.broadcast_to(lo.plate_normal, xs.shape)
-                    gap = (xs - lo.plate_point) @ lo.plate_normal  # < 0: behind the plate
-                act = gap < 0
+                act, fc, kc = _contact(lo, xs, penalty)
                 if act.any():
                     idx = skin[act]
-                    fc = -penalty * gap[act, None] * normal[act]
                     ref = max(ref, float(np.linalg.norm(fc)))  # the contact's own force scale (no gravity)
                     for c in range(3):
                         r[3 * idx + c] += fc[:, c]
-                    nn = penalty * np.einsum("ki,kj->kij", normal[act], normal[act])
                     rows = np.repeat((3 * idx[:, None] + np.arange(3))[:, :, None], 3, axis=2)
                     cols = np.repeat((3 * idx[:, None] + np.arange(3))[:, None, :], 3, axis=1)
                     K = K + sparse.csr_matrix(  # noqa: N806
-                        (nn.ravel(), (rows.ravel(), cols.ravel())),
+                        (kc.ravel(), (rows.ravel(), cols.ravel())),
                         shape=K.shape,
                     )
             du = np.zeros_like(u)
@@ -335,7 +356,7 @@ def _newton_step(
                 step *= 0.5
             u = u + step * du
         else:
-            raise RuntimeError(
+            raise NotConverged(
                 f"hyperelastic: Newton did not converge at load step {s}/{steps} (residual {res:.3g})"
             )
     return u
@@ -350,7 +371,7 @@ def _newton(solid, skin, penalty, loads_fn, u0, steps, *, t0: float = 0.0, t1: f
         b = t0 + (t1 - t0) * s / steps
         try:
             u = _newton_step(solid, skin, penalty, lambda t, a=a, b=b: loads_fn(a + t * (b - a)), u, 1)
-        except RuntimeError:
+        except NotConverged:
             if depth >= 4:
                 raise
             u = _newton(solid, skin, penalty, loads_fn, u, 2, t0=a, t1=b, depth=depth + 1)

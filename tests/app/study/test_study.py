@@ -346,3 +346,27 @@ def test_layout_is_checked():
     with pytest.raises(ValueError, match="layout"):
         StudyConfig(layout="random")
     assert StudyConfig(layout="varied").layout == "varied"
+
+
+def test_a_trial_whose_tissue_cannot_be_solved_is_reported_not_simulated_and_the_study_goes_on(monkeypatch):
+    """A room set-up whose hyperelastic tissue does not converge costs that trial, not the whole run."""
+    import app.study as study
+    from tracking.sim.hyperelastic import NotConverged
+
+    real = study.run_trial
+
+    def run_trial(env, k):
+        if k == 0:  # what `HyperelasticTissue.simulate` raises after its step splitting gives up
+            raise NotConverged("hyperelastic: Newton did not converge at load step 1/1 (residual 0.000522)")
+        return real(env, k)
+
+    monkeypatch.setattr(study, "run_trial", run_trial)
+    res = run_study(StudyConfig(trials=2, seed=2, phantom_truth=str(TRUTH)))
+    s = res["statistics"]
+    assert s["n_trials"] == 2 and s["n_ok"] == 1
+    (failed,) = s["failures"]
+    assert (
+        failed["trial"] == 0
+        and "not simulated (world seed 2000)" in failed["reason"]
+        and "0.000522" in failed["reason"]
+    )
