@@ -194,6 +194,27 @@ def test_a_hand_indents_locally_and_a_plate_holds_the_whole_side():
     assert np.sum(x0[free] @ pn < plane) > 5  # and it did press some of them in
 
 
+def test_a_palm_pressed_deep_in_one_load_step_is_solved():
+    """A hand 20 mm in at once: skin nodes start deep inside the sphere, where the exact contact tangent is
+    indefinite; the full Newton steps diverged (NotConverged, residual 7.6e4, even split to 1/16 of the step). The
+    safeguarded step converges, and the result is the palm's indentation (no skin left inside it)."""
+    pn = np.array([1.0, 0.0, 0.0])
+    p, n = BODY.skin_point(BODY.anterior)
+    room = still_room(
+        gravity_room=-BODY.anterior, gravity_scale=1.0, plate_normal=pn, plate_mm=20.0, indenter="hand"
+    )
+    t = HyperelasticTissue.simulate(
+        BODY, room, entry_mm=p, push_mm=-1.0 * n, cell_mm=CELL, push_levels=1, gravity_steps=1
+    )
+    skin = np.unique(t.mesh.skin_faces()[0])
+    aim, out = BODY.skin_point(-pn + BODY.anterior)
+    centre = aim + (40.0 - 20.0) * out
+    x = t.mesh.nodes_mm[skin] + t.u_levels[0][skin]
+    assert np.min(np.linalg.norm(x - centre, axis=1)) > 40.0 - 1.5
+    under = np.argmin(np.linalg.norm(t.mesh.nodes_mm[skin] - aim, axis=1))
+    assert -t.u_levels[0][skin][under] @ out > 10.0
+
+
 def test_the_indenter_survives_the_cache(tmp_path):
     room = still_room(plate_normal=[1.0, 0.0, 0.0], plate_mm=5.0, indenter="hand", hand_radius_mm=35.0)
     p, n = BODY.skin_point(BODY.anterior)

@@ -276,9 +276,12 @@ def _contact(lo: _Loads, xs: np.ndarray, penalty: float) -> tuple[np.ndarray, np
 
     Returns:
         (active (K,) bool: nodes inside the indenter, forces (A, 3) on the active nodes: -penalty gap n, their
-        tangent (A, 3, 3) = -d force / d x = penalty (n n^T + gap/dist (I - n n^T)); the second term, the normal
+        tangent (A, 3, 3) = -d force / d x = penalty (n n^T + gap/dist (I - n n^T))). The second term, the normal
         turning as a node slides over the sphere, is 0 for the plate; without it Newton converged only linearly
-        (ratio ~0.8 per iteration with a palm pressed 17 mm in) and ran out of iterations.)
+        (ratio ~0.8 per iteration with a palm pressed 17 mm in) and ran out of iterations. It is negative (inside
+        the hand gap < 0: the penalty energy penalty/2 gap^2 is not convex across the sphere's normals), so while
+        nodes are deep inside the hand it can make the whole tangent indefinite (a full Newton step then diverged):
+        `_newton_step` then falls back to n n^T alone.
     """
     if lo.hand_radius_mm > 0:  # a sphere: the normal from its centre through each node
         rel = xs - lo.plate_point
@@ -298,6 +301,103 @@ def _contact(lo: _Loads, xs: np.ndarray, penalty: float) -> tuple[np.ndarray, np
     return act, fc, kc
 
 
+@dataclass(frozen=True)
+class _System:
+    """The discrete problem at one load: residual r = -grad(potential), tangents, potential (for the line
+    search), with the prescribed dofs."""
+
+    solid: _Solid
+    skin: np.ndarray
+    penalty: float
+    lo: _Loads
+
+    def _contact_at(self, u: np.ndarray):
+        xs = self.solid.mesh.nodes_mm[self.skin] + u.reshape(-1, 3)[self.skin]
+        return _contact(self.lo, xs, self.penalty)
+
+    def potential(self, u: np.ndarray) -> float:
+        """Strain energy - gravity's work + the contact's penalty energy (inf when an element inverts); the
+        prescribed dofs enter only through u."""
+        e = self.solid.energy(u)
+        if not np.isfinite(e):
+            return np.inf
+        e -= float(self.lo.body_force @ u)
+        if self.lo.plate_on:
+            fc = self._contact_at(u)[1]  # |force| = penalty |gap|
+            e += 0.5 * float(np.sum(fc * fc)) / self.penalty
+        return e
+
+    def residual(self, u: np.ndarray, *, tangent: bool = True):
+        """(r (3N,), K_exact, K_convex, contact force scale); K_convex drops the contact's negative normal-turning
+        term (positive semi-definite contact part). The tangents are None with tangent=False."""
+        f_int, K = self.solid.forces(u, tangent=tangent)  # noqa: N806
+        r = self.lo.body_force - f_int
+        K_exact = K_convex = K  # noqa: N806
+        scale = 0.0
+        if self.lo.plate_on:
+            act, fc, kc = self._contact_at(u)
+            if act.any():
+                idx = self.skin[act]
+                scale = float(np.linalg.norm(fc))
+                dof = 3 * idx[:, None] + np.arange(3)
+                for c in range(3):
+                    r[dof[:, c]] += fc[:, c]
+                if tangent:
+                    rows = np.repeat(dof[:, :, None], 3, axis=2).ravel()
+                    cols = np.repeat(dof[:, None, :], 3, axis=1).ravel()
+                    na = fc / np.maximum(np.linalg.norm(fc, axis=1, keepdims=True), 1e-300)
+                    kn = self.penalty * np.einsum("ki,kj->kij", na, na)
+                    K_exact = K + sparse.csr_matrix((kc.ravel(), (rows, cols)), shape=K.shape)  # noqa: N806
+                    K_convex = K + sparse.csr_matrix((kn.ravel(), (rows, cols)), shape=K.shape)  # noqa: N806
+        return r, K_exact, K_convex, scale
+
+
+def _solve(K, free: np.ndarray, fixed: np.ndarray, r: np.ndarray, du_fixed: np.ndarray) -> np.ndarray | None:  # noqa: N803
+    """The Newton step on the free dofs (K_ff du_f = r_f - K_fd du_d); None when K_ff is singular."""
+    du = np.zeros(len(r))
+    du[fixed] = du_fixed
+    Kff = K[free][:, free].tocsc()  # noqa: N806
+    rhs = r[free] - K[free][:, fixed] @ du_fixed
+    try:
+        du[free] = splu(Kff, permc_spec="MMD_AT_PLUS_A").solve(rhs)
+    except RuntimeError:  # exactly singular
+        return None
+    return du if np.all(np.isfinite(du)) else None
+
+
+def _safeguarded_step(
+    system: _System, u: np.ndarray, r: np.ndarray, tangents, free: np.ndarray, fixed: np.ndarray
+) -> np.ndarray | None:
+    """u after one safeguarded Newton step (the prescribed dofs already at their targets), or None.
+
+    For each tangent in turn (the exact one, then the convex one), backtracking from the full step (halving, down
+    to 1/1024) keeps det F > 0 and accepts the first step that decreases the residual's norm or, along a descent
+    direction, the potential (Armijo). The exact Newton direction always decreases the residual for a small
+    enough step, so the quadratic convergence near a solution is kept and a step that would diverge (an
+    indefinite tangent far from equilibrium) is cut back.
+    """
+    res0 = float(np.linalg.norm(r[free]))
+    p0 = None
+    for K in tangents:  # noqa: N806
+        du = _solve(K, free, fixed, r, np.zeros(int(fixed.sum())))
+        if du is None:
+            continue
+        slope = float(r[free] @ du[free])  # = -d potential / d step at 0
+        step = 1.0
+        for _ in range(11):
+            trial = u + step * du
+            if system.solid.min_det(trial) > 0.02:
+                r1 = system.residual(trial, tangent=False)[0]
+                if float(np.linalg.norm(r1[free])) < (1.0 - 1e-4 * step) * res0:
+                    return trial
+                if slope > 0:
+                    p0 = system.potential(u) if p0 is None else p0
+                    if system.potential(trial) <= p0 - 1e-4 * step * slope:
+                        return trial
+            step *= 0.5
+    return None
+
+
 def _newton_step(
     solid: _Solid,
     skin: np.ndarray,
@@ -312,50 +412,46 @@ def _newton_step(
     """Load stepping from u0 (load parameter t = 1/steps .. 1), Newton's method at each step (raises
     NotConverged when a step does not converge; `_newton` then splits it).
 
-    Prescribed displacements enter through the linear system (K_ff du_f = r_f - K_fd du_d), and a backtracking line
-    search on the whole step keeps det F > 0; the prescribed dofs reach their targets over the iterations.
+    Prescribed displacements enter through the linear system (K_ff du_f = r_f - K_fd du_d) in the first
+    iteration(s) (with the convex tangent, backing off only to keep det F > 0). Then every step is safeguarded
+    (`_safeguarded_step`): the exact tangent (quadratic convergence), cut back when a full step would increase
+    both the residual and the potential (it can be indefinite while nodes are deep inside the hand: the full
+    step then diverged to a residual of 8.8e3), the convex tangent as a fallback.
     """
     u = u0.copy()
     res = np.inf
     for s in range(1, steps + 1):
         lo: _Loads = loads_fn(s / steps)
+        system = _System(solid, skin, penalty, lo)
         fixed = lo.dirichlet
         free = ~fixed
         ref = max(
             float(np.linalg.norm(lo.body_force)), float(np.max(np.abs(lo.prescribed))) * penalty * 1e-2, 1e-9
         )
         for _it in range(max_iter):
-            f_int, K = solid.forces(u)  # noqa: N806
-            r = lo.body_force - f_int
-            if lo.plate_on:
-                xs = solid.mesh.nodes_mm[skin] + u.reshape(-1, 3)[skin]
-                act, fc, kc = _contact(lo, xs, penalty)
-                if act.any():
-                    idx = skin[act]
-                    ref = max(ref, float(np.linalg.norm(fc)))  # the contact's own force scale (no gravity)
-                    for c in range(3):
-                        r[3 * idx + c] += fc[:, c]
-                    rows = np.repeat((3 * idx[:, None] + np.arange(3))[:, :, None], 3, axis=2)
-                    cols = np.repeat((3 * idx[:, None] + np.arange(3))[:, None, :], 3, axis=1)
-                    K = K + sparse.csr_matrix(  # noqa: N806
-                        (kc.ravel(), (rows.ravel(), cols.ravel())),
-                        shape=K.shape,
-                    )
-            du = np.zeros_like(u)
-            du[fixed] = lo.prescribed[fixed] - u[fixed]
+            r, K_exact, K_convex, contact_scale = system.residual(u)  # noqa: N806
+            ref = max(ref, contact_scale)  # the contact's own force scale (no gravity)
+            du_fixed = lo.prescribed[fixed] - u[fixed]
             res = float(np.linalg.norm(r[free]))
-            if res <= tol * ref and np.max(np.abs(du[fixed]), initial=0.0) < 1e-9:
+            moving = np.max(np.abs(du_fixed), initial=0.0) >= 1e-9
+            if res <= tol * ref and not moving:
                 break
-            Kff = K[free][:, free].tocsc()  # noqa: N806
-            rhs = r[free] - K[free][:, fixed] @ du[fixed]
-            du[free] = splu(Kff, permc_spec="MMD_AT_PLUS_A").solve(rhs)
-            step = 1.0
-            for _ls in range(30):
-                if solid.min_det(u + step * du) > 0.02:
+            if moving:  # reach the prescribed displacements (backing off only to keep det F > 0)
+                du = _solve(K_convex, free, fixed, r, du_fixed)
+                if du is None:
                     break
-                step *= 0.5
-            u = u + step * du
-        else:
+                step = 1.0
+                for _ls in range(30):
+                    if solid.min_det(u + step * du) > 0.02:
+                        break
+                    step *= 0.5
+                u = u + step * du
+                continue
+            nxt = _safeguarded_step(system, u, r, (K_exact, K_convex), free, fixed)
+            if nxt is None:
+                break  # no step decreases the residual or the potential: `_newton` splits this load step
+            u = nxt
+        if not (res <= tol * ref and np.max(np.abs(lo.prescribed[fixed] - u[fixed]), initial=0.0) < 1e-9):
             raise NotConverged(
                 f"hyperelastic: Newton did not converge at load step {s}/{steps} (residual {res:.3g})"
             )
