@@ -64,6 +64,9 @@ class PipelineConfig:
             used without it).
         tps_smoothing: TPS / EBS / FE lambda >= 0.
         poisson_ratio: the EBS tissue Poisson ratio (the FE model carries its own).
+        fem_needle: "fem" also models the needle's push on the skin where the tracked needle enters it
+            (`tracking.registration.fit_breast(needle_camera=...)`); off by default (see the study's numbers in
+            `fit_breast`).
         fle_mm: RMS 3-D marker localisation error used for the expected lesion error, mm.
         warp_surface: map the model's surface mesh into the camera frame every frame.
         tool_track_s, tool_gate_mm: follow the tool from 3 markers this long after its last 4-marker pose, each
@@ -82,6 +85,7 @@ class PipelineConfig:
     registration: RegistrationMode = "tps"
     tps_smoothing: float = 0.0
     poisson_ratio: float = 0.45
+    fem_needle: bool = False
     fle_mm: float = 0.3
     warp_surface: bool = True
     tool_track_s: float = 0.5  # follow the tool from 3 markers for this long after it was last seen with 4
@@ -417,6 +421,9 @@ def process_frame(
                 fem=context.fem,
                 poisson_ratio=config.poisson_ratio,
                 noise_mm=config.fle_mm / math.sqrt(3.0),
+                needle_camera=(tool_pose.tip_mm, tool_pose.axis)
+                if config.fem_needle and tool_pose is not None
+                else None,
             )
 
         if int(np.isfinite(fit_cam[:, 0]).sum()) >= 3:

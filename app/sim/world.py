@@ -54,6 +54,9 @@ class TissueSite:
     entry_mm: np.ndarray  # the planned skin entry point
     approach: np.ndarray  # unit needle direction, skin -> lesion
     lesions_mm: np.ndarray  # (K, 3) every lesion (stiff inclusions for a heterogeneous model)
+    # the guide's pivot at rest (the room's MRI-frame coordinates): the needle comes from there towards the target
+    # as the room loads moved it, so it enters the skin where that line crosses it (None: at entry_mm)
+    needle_from_mm: np.ndarray | None = None
 
 
 def analytic_tissue(
@@ -82,10 +85,12 @@ def hyperelastic_tissue(
 
     room = random_room(rng, body, scale=scale)
     push = site.approach * HYPERELASTIC_PUSH_MM * scale
+    needle_from = None if site.needle_from_mm is None else np.round(site.needle_from_mm, 6).tolist()
     key = hashlib.sha256(
         repr(
             (
-                "hyperelastic-v1",
+                # v2: the push where the needle from the guide enters the skin (v1: at the planned entry)
+                "hyperelastic-v2",
                 body.centre_mm.round(6).tolist(),
                 body.semi_axes_mm.round(6).tolist(),
                 body.anterior.round(6).tolist(),
@@ -94,6 +99,8 @@ def hyperelastic_tissue(
                 np.round(push, 6).tolist(),
                 np.round(site.lesions_mm, 6).tolist(),
                 config.tissue_cell_mm,
+                needle_from,
+                np.round(site.target_mm, 6).tolist(),
             )
         ).encode()
     ).hexdigest()[:20]
@@ -110,6 +117,8 @@ def hyperelastic_tissue(
         push_mm=push,
         lesions_mm=site.lesions_mm,
         cell_mm=config.tissue_cell_mm,
+        needle_from_mm=site.needle_from_mm,
+        target_mm=site.target_mm,
     )
     path.parent.mkdir(parents=True, exist_ok=True)
     model.save(path)
@@ -380,23 +389,6 @@ class SimWorld:
         self.approach_mri = unit(lesion - self.entry_mri)  # needle direction (skin -> lesion)
         self.lesion_depth_mm = float(np.linalg.norm(lesion - self.entry_mri))
 
-        # Static deformation between the MRI and the room (gravity sag, positioning), then the needle's push.
-        if tissue_model is None:
-            site = TissueSite(
-                target_mm=lesion,
-                entry_mm=self.entry_mri,
-                approach=self.approach_mri,
-                lesions_mm=self.lesions_mri,
-            )
-            tissue_model = TISSUE_MODELS[config.tissue](
-                self.body,
-                np.random.default_rng(self._rng_seed + 1),
-                scale=config.deformation_scale,
-                site=site,
-                config=config,
-            )
-        self.tissue = tissue_model
-
         # The hand at rest: the needle points at the entry with a small misalignment, the guide rolled as planned.
         d_cam = self.T_camera_mri0[:3, :3] @ self.approach_mri
         entry_cam = apply_transform(self.T_camera_mri0, self.entry_mri)
@@ -407,6 +399,32 @@ class SimWorld:
         pivot_cam = entry_cam - (config.standoff_mm + pivot_to_tip) * d0
         self._T_camera_device_rest = homogeneous(np.stack([xc, yc, zc], axis=1), pivot_cam)
         self._rest_dir = d0
+        # Static deformation between the MRI and the room (gravity sag, positioning), then the needle's push.
+        if tissue_model is None:
+            site = TissueSite(
+                target_mm=lesion,
+                entry_mm=self.entry_mri,
+                approach=self.approach_mri,
+                lesions_mm=self.lesions_mri,
+                needle_from_mm=apply_transform(np.linalg.inv(self.T_camera_mri0), pivot_cam),
+            )
+            tissue_model = TISSUE_MODELS[config.tissue](
+                self.body,
+                np.random.default_rng(self._rng_seed + 1),
+                scale=config.deformation_scale,
+                site=site,
+                config=config,
+            )
+        self.tissue = tissue_model
+
+        # Where the needle really enters: the line from the guide's pivot to the lesion as the room loads moved it
+        # crosses the skin there, not at the planned (MRI) entry; the tissue is pushed at that skin point, and
+        # the tip's depth counts from it (its position in the room).
+        pivot_mri = apply_transform(np.linalg.inv(self.T_camera_mri0), pivot_cam)
+        self.push_entry_mri, _miss = tissue.skin_entry(
+            self.tissue.deform, self.body, pivot_mri, unit(self.tissue.deform(lesion) - pivot_mri)
+        )
+        self._push_entry_room = self.tissue.deform(self.push_entry_mri)
         # Occlusion episodes per marker: (start, end) times.
         orng = np.random.default_rng(self._rng_seed + 3)
         self._occlusions: list[tuple[int, float, float]] = []
@@ -550,13 +568,13 @@ class SimWorld:
         T_camera_mri = self.T_camera_mri0.copy()  # noqa: N806
         T_camera_mri[:3, 3] += breath * np.array([0.0, -0.6, 0.8])
         T_mri_camera = np.linalg.inv(T_camera_mri)  # noqa: N806
-        entry_cam = apply_transform(T_camera_mri, self.entry_mri)
-        depth = float((tip - entry_cam) @ unit(T_camera_mri[:3, :3] @ self.approach_mri))
+        entry_cam = apply_transform(T_camera_mri, self._push_entry_room)
+        depth = float((tip - entry_cam) @ axis)
         # The needle's push grows as it enters, along the needle (in the MRI frame for the tissue model).
         push_frac = min(max(depth, 0.0) / max(self.lesion_depth_mm, 1.0), 1.0)
         push_mri = (T_mri_camera[:3, :3] @ axis) * (self.tissue.push_magnitude_mm * push_frac)
         pts = np.vstack([self.markers_mri, self.lesions_mri])
-        deformed = self.tissue.deform(pts, contact_mm=self.entry_mri, push_mm=push_mri)
+        deformed = self.tissue.deform(pts, contact_mm=self.push_entry_mri, push_mm=push_mri)
         undeformed_lesion = apply_transform(T_camera_mri, self.lesions_mri[self.lesion_index])
         cam = apply_transform(T_camera_mri, deformed)
         n = len(self.markers_mri)

@@ -54,6 +54,8 @@ STUDY_WORLD = WorldConfig(camera_placement="separated", camera_tilt_deg=30.0)
 
 LAYOUTS = ("fixed", "varied")
 
+FEM_NEEDLE = "fem+needle"  # the FE registration with the needle's push (StudyConfig.fem_needle), scored beside "fem"
+
 
 @dataclass(frozen=True)
 class StudyConfig:
@@ -80,6 +82,9 @@ class StudyConfig:
         model: a segmented MODEL.json of that phantom (default: the truth itself, a perfect segmentation).
         layout: "fixed" (the phantom's lesion and markers in every trial) or "varied" (a lesion and a marker
             layout drawn per trial, see the module docstring).
+        fem_needle: also score "fem+needle" in Table I (with "fem" among the registrations): the FE registration
+            with the needle's push modelled where the tracked needle enters the skin
+            (`tracking.pipeline.PipelineConfig.fem_needle`), on the same final images as the others.
     """
 
     trials: int = 15
@@ -100,6 +105,7 @@ class StudyConfig:
     phantom_truth: str | None = None
     model: str | None = None
     layout: str = "fixed"
+    fem_needle: bool = False
 
     def __post_init__(self) -> None:
         def _int(name: str, lo: int) -> None:
@@ -193,6 +199,8 @@ def setup(config: StudyConfig) -> StudySetup:
     tool = load_tool()
     base = pipeline.PipelineConfig()
     pipelines = {r: dataclasses.replace(base, registration=r) for r in config.registrations}
+    if config.fem_needle and "fem" in pipelines:
+        pipelines[FEM_NEEDLE] = dataclasses.replace(pipelines["fem"], fem_needle=True)
     if (
         config.layout == "varied"
     ):  # every trial has its own markers and lesion: one FE basis, per-trial models
@@ -388,7 +396,8 @@ def run_trial(env: StudySetup, k: int) -> dict[str, Any]:
     # (the navigating one last, so that it carries the state on), Table II from the truth.
     for _ in range(3):
         _, images, truth = frame(env.pipelines[navigate], keep=False)
-        results = {r: frame(env.pipelines[r], keep=False, images=images)[0] for r in config.registrations[1:]}
+        scored = [r for r in env.pipelines if r != navigate]
+        results = {r: frame(env.pipelines[r], keep=False, images=images)[0] for r in scored}
         results[navigate] = frame(images=images)[0]
         estimates = {r: _estimate(res, lesion_name) for r, res in results.items()}
         if all(e is not None for e in estimates.values()):
@@ -400,8 +409,9 @@ def run_trial(env: StudySetup, k: int) -> dict[str, Any]:
     d_camera = lesion - truth.tip_mm
     d_needle = needle_frame_error(lesion, truth.tip_mm, truth.T_camera_tool @ T_tool_needle0(env.tool))
     res_nav = results[navigate]
+    scored = [*config.registrations, *(r for r in env.pipelines if r not in config.registrations)]
     per_registration = {}
-    for r in config.registrations:
+    for r in scored:
         est, reg = estimates[r], results[r].registration
         les = results[r].lesion(lesion_name)
         per_registration[r] = {
@@ -426,8 +436,9 @@ def run_trial(env: StudySetup, k: int) -> dict[str, Any]:
         ),
         **layout_facts,
         "lesion_depth_mm": world.lesion_depth_mm,
+        **_entry_offsets(world, truth),
         "markers_visible": int(np.sum(truth.visible)),
-        "registrations": list(config.registrations),
+        "registrations": scored,
         **per_registration,
         "tip_true_mm": truth.tip_mm,
         "tip_estimate_mm": None if res_nav.tool is None else np.asarray(res_nav.tool.tip_mm, float),
@@ -439,4 +450,22 @@ def run_trial(env: StudySetup, k: int) -> dict[str, Any]:
         "final_az_deg": az,
         "final_el_deg": el,
         "frames": frames,
+    }
+
+
+def _entry_offsets(world: Any, truth: Any) -> dict[str, float | None]:
+    """How far from where the needle really enters the skin (its final true line, as a material skin point) the
+    world pushes (`push_entry_offset_mm`), and the planned (MRI) entry (`planned_entry_offset_mm`), mm."""
+    from tracking.sim.tissue import skin_entry
+
+    T_mri_camera = np.linalg.inv(truth.T_camera_mri)  # noqa: N806
+    axis = T_mri_camera[:3, :3] @ np.asarray(truth.axis, float)
+    tip = T_mri_camera[:3, :3] @ np.asarray(truth.tip_mm, float) + T_mri_camera[:3, 3]
+    try:
+        crossing, _miss = skin_entry(world.tissue.deform, world.body, tip - 250.0 * axis, axis)
+    except ValueError:  # the needle's line misses the breast
+        return {"push_entry_offset_mm": None, "planned_entry_offset_mm": None}
+    return {
+        "push_entry_offset_mm": float(np.linalg.norm(crossing - world.push_entry_mri)),
+        "planned_entry_offset_mm": float(np.linalg.norm(crossing - world.entry_mri)),
     }

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from tracking.geometry import unit
 from tracking.sim.hyperelastic import (
     HyperelasticTissue,
     RoomSetup,
@@ -139,6 +140,35 @@ def test_the_push_moves_the_entry_and_decays_inside(entry, supine):
     assert 0.2 * moved_deep < np.linalg.norm(half) < 0.8 * moved_deep
     with pytest.raises(ValueError, match="precomputed for the entry"):
         supine.deform(deep, contact_mm=p + 30.0 * np.array([1.0, 0.0, 0.0]), push_mm=push)
+
+
+def test_the_push_sits_where_the_needle_from_the_guide_enters_the_skin_of_the_static_state():
+    """Given where the needle comes from and the tissue point it aims at, the push cases are solved at the skin
+    point that the room loads moved onto that line (not at the planned entry), along the line."""
+    from tracking.sim.tissue import skin_entry
+
+    p, n = BODY.skin_point(np.array([0.2, 1.0, 0.1]))
+    target = BODY.centre_mm + 25.0 * BODY.anterior
+    origin = p + 90.0 * unit(n + np.array([0.8, 0.0, 0.0]))
+    room = still_room(gravity_room=-BODY.anterior, gravity_scale=1.0)
+    t = HyperelasticTissue.simulate(
+        BODY,
+        room,
+        entry_mm=p,
+        push_mm=-10.0 * n,
+        cell_mm=CELL,
+        push_levels=1,
+        needle_from_mm=origin,
+        target_mm=target,
+    )
+    d = unit(t.deform(target) - origin)
+    np.testing.assert_allclose(t.push_dir, d, atol=1e-9)
+    rel = t.deform(t.entry_mm) - origin
+    assert np.linalg.norm(rel - (rel @ d) * d) < 0.05 and np.linalg.norm(t.entry_mm - p) > 2.0
+    np.testing.assert_allclose(t.entry_mm, skin_entry(t.deform, BODY, origin, d)[0], atol=1e-9)
+    # the push moves the skin there along the line (the contact disc follows the push)
+    moved = t.deform(t.entry_mm, contact_mm=t.entry_mm, push_mm=t.push_max_mm * d) - t.deform(t.entry_mm)
+    assert moved @ d > 0.7 * t.push_max_mm
 
 
 def test_cache_file_round_trip(entry, supine, tmp_path):

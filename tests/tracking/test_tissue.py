@@ -131,3 +131,26 @@ def test_entry_keeps_clear_of_markers():
     for seed in range(20):
         loads = random_loads(np.random.default_rng(seed), target_mm=inner_lesion(rng), avoid_mm=markers)
         assert np.min(np.linalg.norm(markers - loads.contact_mm, axis=1)) >= 20.0
+
+
+def test_skin_entry_is_the_material_skin_point_the_deformed_needle_line_passes_through():
+    """The needle comes along a line in the room; the point to push is the skin point that the room loads moved
+    onto that line (for no deformation: where the line enters the ellipsoid)."""
+    from tracking.sim.tissue import AnalyticTissue, skin_entry
+
+    origin = BODY.centre_mm + np.array([30.0, 160.0, -20.0])
+    target = BODY.centre_mm + np.array([5.0, 25.0, 8.0])
+    d = (target - origin) / np.linalg.norm(target - origin)
+    x0, miss0 = skin_entry(lambda p: p, BODY, origin, d)
+    q = (x0 - BODY.centre_mm) / BODY.semi_axes_mm
+    rel = x0 - origin
+    assert miss0 < 1e-6 and q @ q == pytest.approx(1.0, abs=1e-9) and rel @ d > 0
+    assert np.linalg.norm(rel - (rel @ d) * d) < 1e-6
+    tissue = AnalyticTissue(random_loads(np.random.default_rng(4), body=BODY, target_mm=target))
+    x, miss = skin_entry(tissue.deform, BODY, origin, d)
+    y = tissue.deform(x) - origin
+    q = (x - BODY.centre_mm) / BODY.semi_axes_mm
+    assert miss < 1e-3 and np.linalg.norm(y - (y @ d) * d) < 1e-3 and q @ q == pytest.approx(1.0, abs=1e-9)
+    assert np.linalg.norm(x - x0) > 2.0  # the loads moved the skin under the needle: another material point
+    with pytest.raises(ValueError, match="misses the breast"):
+        skin_entry(lambda p: p, BODY, origin + np.array([500.0, 0.0, 0.0]), np.array([0.0, 0.0, 1.0]))

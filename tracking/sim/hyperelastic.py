@@ -17,8 +17,10 @@ Loads (one room set-up per seed, `random_room`):
 - the chest wall is fixed; the whole patient is then moved rigidly (repositioning, up to 20 deg);
 - the needle's push: skin nodes within `contact_radius_mm` of the entry point are displaced by the push.
 Precomputed per room set-up (`HyperelasticTissue.simulate`, tens of seconds): the static room state, then the push
-along the planned needle direction at a few magnitudes (the load steps), plus two sideways pushes; `deform`
-interpolates between them, so the demo stays real-time (only the push changes during a procedure).
+at a few magnitudes (the load steps), plus two sideways pushes; `deform` interpolates between them, so the demo
+stays real-time (only the push changes during a procedure). The push sits where the needle enters the skin: given
+where the needle comes from (the guide) and what it aims at, the skin point that the static state moved onto that
+line (`tracking.sim.tissue.skin_entry`), not the planned entry of the undeformed MRI (up to 20 mm away).
 
 What it leaves out: viscoelasticity and preconditioning, friction and the hand's own softness (plate and palm are
 rigid and frictionless), the pectoral muscle's own deformation and sliding
@@ -38,7 +40,7 @@ from scipy.sparse.linalg import splu
 
 from mri.tetmesh import TetMesh, _orient, boundary_nodes, chest_frame
 from tracking.geometry import perpendicular_basis, unit
-from tracking.sim.tissue import BreastBody, reposition, tissue_points
+from tracking.sim.tissue import BreastBody, reposition, skin_entry, tissue_points
 
 RHO_KG_MM3 = 1.0e-6  # soft tissue ~ 1000 kg/m^3
 G_MM_S2 = 9810.0
@@ -487,8 +489,8 @@ class HyperelasticTissue:
         body: the breast.
         room: the static loads.
         mesh: the simulator's own mesh.
-        entry_mm: (3,) the planned needle entry (skin) the push cases were computed for.
-        push_dir: (3,) unit planned push direction; push_max_mm its largest magnitude.
+        entry_mm: (3,) the needle's entry (a skin point, MRI frame) the push cases were computed for.
+        push_dir: (3,) unit push direction; push_max_mm its largest magnitude.
         push_levels: (K,) push magnitudes precomputed along push_dir (0 = the static room state).
         u_levels: (K, N, 3) nodal displacements at those levels (chest wall fixed, before the rigid motion).
         side_dirs: (2, 3) unit sideways directions; u_side: (2, N, 3) extra displacement per mm of sideways push
@@ -595,6 +597,8 @@ class HyperelasticTissue:
         gravity_steps: int = 4,
         contact_radius_mm: float = 8.0,
         poisson_ratio: float = 0.45,
+        needle_from_mm: np.ndarray | None = None,
+        target_mm: np.ndarray | None = None,
     ) -> HyperelasticTissue:
         """Solve the room state and the push cases (tens of seconds; cache the result with `save`).
 
@@ -606,6 +610,11 @@ class HyperelasticTissue:
             cell_mm: simulator grid size. push_levels: push magnitudes solved along the push (load steps).
             gravity_steps: load steps of the static room state. contact_radius_mm: the needle's skin disc.
             poisson_ratio: tissue compressibility (0.45: P1 tetrahedra lock closer to 0.5).
+            needle_from_mm, target_mm: (3,) each, or None: the needle comes from `needle_from_mm` (outside the
+                breast, in the frame the tissue is deformed into) towards `target_mm` (a tissue point, MRI frame)
+                as the room loads moved it. The push is then applied where that line enters the skin of the static
+                state (`tracking.sim.tissue.skin_entry`; `entry_mm` is not used) and along it, with push_mm's
+                magnitude: where the world's needle really crosses the skin, not the planned (MRI) entry.
         """
         t0 = time.perf_counter()
         mesh = hemi_ellipsoid_mesh(body, cell_mm=cell_mm)
@@ -625,15 +634,6 @@ class HyperelasticTissue:
         hand = room.indenter == "hand"
         hand_point, hand_out = body.skin_point(unit(-pn + body.anterior))
         penalty = 50.0 * float(np.median(mu)) * cell_mm
-        push = np.asarray(push_mm, dtype=np.float64)
-        pmax = float(np.linalg.norm(push))
-        pdir = push / pmax if pmax > 0 else -body.outward_normal(entry_mm)
-        entry = np.asarray(entry_mm, dtype=np.float64)
-        disc = skin[np.linalg.norm(mesh.nodes_mm[skin] - entry, axis=1) <= contact_radius_mm]
-        if len(disc) == 0:
-            disc = skin[[int(np.argmin(np.linalg.norm(mesh.nodes_mm[skin] - entry, axis=1)))]]
-        disc_dof = np.zeros(3 * n, dtype=bool)
-        disc_dof[(3 * disc[:, None] + np.arange(3)).ravel()] = True
 
         def loads(
             t_body: float, plate_t: float, push_vec: np.ndarray | None, base: np.ndarray | None
@@ -659,6 +659,31 @@ class HyperelasticTissue:
             )
 
         u0 = _newton(solid, skin, penalty, lambda t: loads(t, t, None, None), np.zeros(3 * n), gravity_steps)
+        push = np.asarray(push_mm, dtype=np.float64)
+        pmax = float(np.linalg.norm(push))
+        pdir = push / pmax if pmax > 0 else -body.outward_normal(entry_mm)
+        entry = np.asarray(entry_mm, dtype=np.float64)
+        if needle_from_mm is not None and target_mm is not None:  # the needle's real crossing of the skin
+            static = cls(
+                body,
+                room,
+                mesh,
+                entry,
+                pdir,
+                0.0,
+                np.zeros(1),
+                u0.reshape(1, n, 3),
+                np.eye(3)[:2],
+                np.zeros((2, n, 3)),
+            )
+            origin = np.asarray(needle_from_mm, dtype=np.float64)
+            pdir = unit(static.deform(np.asarray(target_mm, dtype=np.float64)) - origin)
+            entry = skin_entry(static.deform, body, origin, pdir)[0]
+        disc = skin[np.linalg.norm(mesh.nodes_mm[skin] - entry, axis=1) <= contact_radius_mm]
+        if len(disc) == 0:
+            disc = skin[[int(np.argmin(np.linalg.norm(mesh.nodes_mm[skin] - entry, axis=1)))]]
+        disc_dof = np.zeros(3 * n, dtype=bool)
+        disc_dof[(3 * disc[:, None] + np.arange(3)).ravel()] = True
         levels = np.linspace(0.0, pmax, push_levels + 1)
         us = [u0]
         u = u0

@@ -18,13 +18,14 @@ reads it from the phantom truth. The default body matches the default 256 x 256 
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from tracking.geometry import unit
+from tracking.geometry import perpendicular_basis, unit
 
 
 @dataclass(frozen=True)
@@ -279,6 +280,69 @@ def random_loads(
 def nonrigid_part(loads: TissueLoads) -> TissueLoads:
     """The same loads without the rigid motion (for measuring how far tissue moved relative to the breast)."""
     return replace(loads, rotation_deg=np.zeros(3), translation_mm=np.zeros(3))
+
+
+def skin_entry(
+    deform_fn: Callable[[np.ndarray], np.ndarray],
+    body: BreastBody,
+    origin_mm: np.ndarray,
+    direction: np.ndarray,
+    *,
+    iterations: int = 12,
+) -> tuple[np.ndarray, float]:
+    """Where a needle on the line origin + s direction enters the deformed breast, as a material skin point.
+
+    The skin point X of the (undeformed, MRI-frame) body whose deformed position `deform_fn(X)` lies on the line,
+    on the side the needle comes from: the point a tissue model must push for a needle along that line. Gauss-Newton
+    on the skin's two angles (from the body's centre), started where the line enters the undeformed body.
+
+    Args:
+        deform_fn: (K, 3) MRI points -> (K, 3) their deformed positions, in the frame of the line (the tissue's
+            static state: `tissue.deform(points)`, no push).
+        body: the breast (its ellipsoid is the skin).
+        origin_mm: (3,) a point of the line outside the breast (the needle guide); direction: (3,) along the needle.
+        iterations: Gauss-Newton iterations at most.
+    Returns:
+        (X (3,), miss_mm: the distance of deform_fn(X) from the line, ~0 when solved).
+    Raises:
+        ValueError when the line misses the undeformed breast.
+    """
+    o = np.asarray(origin_mm, dtype=np.float64).reshape(3)
+    d = unit(np.asarray(direction, dtype=np.float64).reshape(3))
+    # first crossing of the line with the undeformed ellipsoid |(o + s d - c) / a| = 1
+    q0, qd = (o - body.centre_mm) / body.semi_axes_mm, d / body.semi_axes_mm
+    a, b, c = qd @ qd, 2.0 * (q0 @ qd), q0 @ q0 - 1.0
+    disc = b * b - 4.0 * a * c
+    if disc <= 0:
+        raise ValueError(f"skin_entry: the line from {np.round(o, 1).tolist()} misses the breast")
+    s0 = (-b - np.sqrt(disc)) / (2.0 * a)
+    e1, e2 = perpendicular_basis(d)
+    ang = np.zeros(2)
+    base = unit(o + s0 * d - body.centre_mm)
+    t1, t2 = perpendicular_basis(base)
+
+    def skin(x: np.ndarray) -> np.ndarray:
+        return body.skin_point(base + x[0] * t1 + x[1] * t2)[0]
+
+    def offset(y: np.ndarray) -> np.ndarray:  # (K, 2) perpendicular offsets from the line
+        rel = y - o
+        return np.stack([rel @ e1, rel @ e2], axis=-1)
+
+    h = 1e-3
+    for _ in range(iterations):
+        pts = np.stack([skin(ang), skin(ang + [h, 0.0]), skin(ang + [0.0, h])])
+        r_all = offset(np.asarray(deform_fn(pts), dtype=np.float64))
+        r = r_all[0]
+        if np.linalg.norm(r) < 1e-3:
+            break
+        jac = np.stack([(r_all[1] - r) / h, (r_all[2] - r) / h], axis=1)
+        try:
+            ang = ang - np.linalg.solve(jac, r)
+        except np.linalg.LinAlgError:
+            break
+    x = skin(ang)
+    miss = float(np.linalg.norm(offset(np.asarray(deform_fn(x[None]), dtype=np.float64))[0]))
+    return x, miss
 
 
 # ------------------------------------------------------------------------------------------------ tissue models

@@ -104,8 +104,8 @@ def test_insertion_moves_the_tip_along_the_needle_and_pushes_the_lesion(patient)
     world.set_insertion_speed(5.0)
     world.truth(3.0)  # the speed applies from here
     during = world.truth(9.0)  # 6 s at 5 mm/s
-    approach = world.T_camera_mri0[:3, :3] @ world.approach_mri  # depth counts along the planned line
-    assert during.depth_mm - before.depth_mm == pytest.approx(30.0 * float(before.axis @ approach), abs=1e-6)
+    # depth counts along the needle from where it enters the skin
+    assert during.depth_mm - before.depth_mm == pytest.approx(30.0, abs=1e-6)
     np.testing.assert_allclose(during.tip_mm - before.tip_mm, 30.0 * before.axis, atol=1e-6)
     # The lesion moved (gravity sag + the needle's push), within the paper's phantom range.
     assert 1.0 < during.lesion_displacement_mm < 10.0
@@ -168,6 +168,29 @@ def test_the_world_takes_any_tissue_model(patient, model_name):
         np.testing.assert_allclose(
             a.lesion_mm - b.lesion_mm, a.T_camera_mri[:3, :3] @ tissue.shift_mm, atol=1e-9
         )
+
+
+@pytest.mark.parametrize("model_name", ["analytic", "shift"])
+def test_the_tissue_is_pushed_where_the_needle_enters_the_skin_not_at_the_planned_entry(patient, model_name):
+    """The guide rests off the planned line (its misalignment) and the room loads move the skin: the needle steered
+    from the guide's pivot at the lesion (as the loads moved it) enters the skin elsewhere than the planned MRI
+    entry. The world pushes that skin point, and the tip's depth counts from where it is in the room."""
+    shift = ShiftTissue(patient.body, np.array([6.0, -4.0, 3.0])) if model_name == "shift" else None
+    world, _ = _world(patient, tissue_model=shift, tremor_mm=0.0, drift_mm=0.0, breathing_mm=0.0)
+    T_mri_camera0 = np.linalg.inv(world.T_camera_mri0)  # noqa: N806
+    pivot = T_mri_camera0[:3, :3] @ world._T_camera_device_rest[:3, 3] + T_mri_camera0[:3, 3]
+    d = world.tissue.deform(world.lesions_mri[world.lesion_index]) - pivot
+    d /= np.linalg.norm(d)
+    rel = world.tissue.deform(world.push_entry_mri) - pivot
+    assert np.linalg.norm(rel - (rel @ d) * d) < 0.01  # the deformed entry lies on the needle's line
+    q = (world.push_entry_mri - patient.body.centre_mm) / patient.body.semi_axes_mm
+    assert q @ q == pytest.approx(1.0, abs=1e-6)  # a skin point
+    assert np.linalg.norm(world.push_entry_mri - world.entry_mri) > 2.0
+    before = world.truth(3.0)
+    tip_mri = T_mri_camera0[:3, :3] @ before.tip_mm + T_mri_camera0[:3, 3]
+    skin_room = world.tissue.deform(world.push_entry_mri)
+    axis_mri = T_mri_camera0[:3, :3] @ before.axis
+    assert before.depth_mm == pytest.approx(float((tip_mri - skin_room) @ axis_mri), abs=1e-6)
 
 
 def test_markers_on_the_far_side_of_the_breast_are_hidden(patient):

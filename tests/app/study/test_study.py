@@ -370,3 +370,26 @@ def test_a_trial_whose_tissue_cannot_be_solved_is_reported_not_simulated_and_the
         and "not simulated (world seed 2000)" in failed["reason"]
         and "0.000522" in failed["reason"]
     )
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_the_needle_term_is_scored_beside_fem_and_the_world_pushes_where_the_needle_enters():
+    """fem_needle scores "fem+needle" on the same final images as "fem" (a paired comparison), and the world's
+    push sits where the trial's needle really crossed the skin: within a few mm, against the planned entry's
+    ~7-20 mm (issue 15's finding)."""
+    res = run_study(  # the generated phantom: its model carries the FE mesh
+        StudyConfig(
+            trials=1,
+            seed=3,
+            registrations=("tps", "fem"),
+            fem_needle=True,
+            layout="varied",
+        )
+    )
+    (tr,) = res["trials"]
+    assert tr["ok"] and tr["registrations"] == ["tps", "fem", "fem+needle"]
+    assert tr["fem+needle"]["mode"] == "fem" and tr["fem"]["mode"] == "fem"
+    assert tr["fem+needle"]["error_norm_mm"] != tr["fem"]["error_norm_mm"]  # the term acted
+    assert "fem+needle" in res["statistics"]["table1"]
+    assert tr["push_entry_offset_mm"] < 3.0 < tr["planned_entry_offset_mm"]
