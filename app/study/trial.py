@@ -54,7 +54,9 @@ STUDY_WORLD = WorldConfig(camera_placement="separated", camera_tilt_deg=30.0)
 
 LAYOUTS = ("fixed", "varied")
 
-FEM_NEEDLE = "fem+needle"  # the FE registration with the needle's push (StudyConfig.fem_needle), scored beside "fem"
+FEM_NEEDLE = (
+    "fem+needle"  # the FE registration with the needle's push (StudyConfig.fem_needle), scored beside "fem"
+)
 
 
 @dataclass(frozen=True)
