@@ -441,9 +441,11 @@ def fit_breast(
         needle_camera: (tip (3,), unit axis (3,)) of the tracked needle, camera frame, or None: "fem" adds its
             load at the skin entry (where its line, mapped by the rigid pre-alignment, crosses the
             model's skin), along the needle, its magnitude fitted (`tracking.fem.NeedleLoad`); no term while the
-            tip is outside the skin. Not passed by the pipeline (off by default): on the study's seed-1 large
-            trials the simulated push sits up to 20 mm from where the simulated needle crosses the skin, and a
-            load at the tracked crossing then moved one lesion 33 mm off (FE without it: 5.3 mm).
+            tip is outside the skin. Off by default (`PipelineConfig.fem_needle`): with the simulated world
+            pushing where its needle enters the skin (mean 1.9 / 2.2 mm from the final needle's crossing on the
+            study's seeds 0 / 1, large, varied; it was 7.0 / 7.9 at the planned entry), the term still hurt on
+            seed 0 (trials 0-7: FE 3.94 (max 6.77) mm -> 4.70 (11.88), one lesion 3.0 -> 11.9 mm) and did not
+            change seed 1 (3.50 (9.00) both).
     Returns:
         BreastRegistration.
     Raises:
