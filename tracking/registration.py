@@ -442,10 +442,10 @@ def fit_breast(
             load at the skin entry (where its line, mapped by the rigid pre-alignment, crosses the
             model's skin), along the needle, its magnitude fitted (`tracking.fem.NeedleLoad`); no term while the
             tip is outside the skin. Off by default (`PipelineConfig.fem_needle`): with the simulated world
-            pushing where its needle enters the skin (mean 1.9 / 2.2 mm from the final needle's crossing on the
-            study's seeds 0 / 1, large, varied; it was 7.0 / 7.9 at the planned entry), the term still hurt on
-            seed 0 (trials 0-7: FE 3.94 (max 6.77) mm -> 4.70 (11.88), one lesion 3.0 -> 11.9 mm) and did not
-            change seed 1 (3.50 (9.00) both).
+            pushing where its needle enters the skin (mean 1.7 / 1.9 mm from the final needle's crossing on the
+            study's seeds 0 / 1, large, varied, 15 trials; it was 9.2 / 7.5 at the planned entry), the term still
+            hurt on seed 0 (FE 3.08 (max 6.77) mm -> 3.49 (11.88): one lesion 3.0 -> 11.9 mm) and barely changed
+            seed 1 (2.85 (9.00) -> 2.84 (9.00)).
     Returns:
         BreastRegistration.
     Raises:
