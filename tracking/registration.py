@@ -441,9 +441,11 @@ def fit_breast(
         needle_camera: (tip (3,), unit axis (3,)) of the tracked needle, camera frame, or None: "fem" adds its
             load at the skin entry (where its line, mapped by the rigid pre-alignment, crosses the
             model's skin), along the needle, its magnitude fitted (`tracking.fem.NeedleLoad`); no term while the
-            tip is outside the skin. Not passed by the pipeline (off by default): on the study's seed-1 large
-            trials the simulated push sits up to 20 mm from where the simulated needle crosses the skin, and a
-            load at the tracked crossing then moved one lesion 33 mm off (FE without it: 5.3 mm).
+            tip is outside the skin. Off by default (`PipelineConfig.fem_needle`): with the simulated world
+            pushing where its needle enters the skin (mean 1.7 / 1.9 mm from the final needle's crossing on the
+            study's seeds 0 / 1, large, varied, 15 trials; it was 9.2 / 7.5 at the planned entry), the term still
+            hurt on seed 0 (FE 3.08 (max 6.77) mm -> 3.49 (11.88): one lesion 3.0 -> 11.9 mm) and barely changed
+            seed 1 (2.85 (9.00) -> 2.84 (9.00)).
     Returns:
         BreastRegistration.
     Raises:

@@ -5,9 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from tracking.geometry import unit
 from tracking.sim.hyperelastic import (
     HyperelasticTissue,
     RoomSetup,
+    _contact,
+    _Loads,
     _Solid,
     hemi_ellipsoid_mesh,
     random_room,
@@ -61,6 +64,36 @@ def test_forces_are_the_energy_gradient_and_the_tangent_their_derivative():
     assert np.allclose(K @ v, df, rtol=1e-4, atol=1e-6 * np.abs(df).max())
 
 
+@pytest.mark.parametrize("radius", [0.0, 40.0])  # the plate, the hand (a sphere)
+def test_the_contact_tangent_is_the_derivative_of_the_contact_force(radius):
+    """Newton converges quadratically only with the consistent tangent: for the hand it includes the normal's
+    turning over the sphere (the old n n^T alone converged linearly and stalled at residual ~5e-4, seed 1)."""
+    rng = np.random.default_rng(3)
+    centre = np.array([0.0, 0.0, 0.0])
+    n = np.array([0.0, 0.0, 1.0])
+    lo = _Loads(np.zeros(3), centre, n, True, radius, np.zeros(3, bool), np.zeros(3))
+    # nodes 1-8 mm inside the indenter (sphere: radially; plate: behind the plane), at varied positions
+    d = rng.uniform(1.0, 8.0, 20)
+    dirs = rng.normal(size=(20, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    xs = (
+        centre + dirs * (radius - d)[:, None]
+        if radius > 0
+        else rng.uniform(-30, 30, (20, 3)) * [1, 1, 0] - d[:, None] * n
+    )
+    penalty = 50.0
+    act, f, k = _contact(lo, xs, penalty)
+    assert act.all() and np.all(
+        np.einsum("ki,ki->k", f, dirs if radius > 0 else np.broadcast_to(n, xs.shape)) > 0
+    )
+    h = 1e-6
+    for c in range(3):
+        e = np.zeros(3)
+        e[c] = h
+        df = (_contact(lo, xs + e, penalty)[1] - _contact(lo, xs - e, penalty)[1]) / (2 * h)
+        assert np.allclose(-df, k[:, :, c], rtol=1e-6, atol=1e-6 * penalty)
+
+
 def test_no_load_no_motion(entry):
     p, n = entry
     tissue = HyperelasticTissue.simulate(
@@ -107,6 +140,35 @@ def test_the_push_moves_the_entry_and_decays_inside(entry, supine):
     assert 0.2 * moved_deep < np.linalg.norm(half) < 0.8 * moved_deep
     with pytest.raises(ValueError, match="precomputed for the entry"):
         supine.deform(deep, contact_mm=p + 30.0 * np.array([1.0, 0.0, 0.0]), push_mm=push)
+
+
+def test_the_push_sits_where_the_needle_from_the_guide_enters_the_skin_of_the_static_state():
+    """Given where the needle comes from and the tissue point it aims at, the push cases are solved at the skin
+    point that the room loads moved onto that line (not at the planned entry), along the line."""
+    from tracking.sim.tissue import skin_entry
+
+    p, n = BODY.skin_point(np.array([0.2, 1.0, 0.1]))
+    target = BODY.centre_mm + 25.0 * BODY.anterior
+    origin = p + 90.0 * unit(n + np.array([0.8, 0.0, 0.0]))
+    room = still_room(gravity_room=-BODY.anterior, gravity_scale=1.0)
+    t = HyperelasticTissue.simulate(
+        BODY,
+        room,
+        entry_mm=p,
+        push_mm=-10.0 * n,
+        cell_mm=CELL,
+        push_levels=1,
+        needle_from_mm=origin,
+        target_mm=target,
+    )
+    d = unit(t.deform(target) - origin)
+    np.testing.assert_allclose(t.push_dir, d, atol=1e-9)
+    rel = t.deform(t.entry_mm) - origin
+    assert np.linalg.norm(rel - (rel @ d) * d) < 0.05 and np.linalg.norm(t.entry_mm - p) > 2.0
+    np.testing.assert_allclose(t.entry_mm, skin_entry(t.deform, BODY, origin, d)[0], atol=1e-9)
+    # the push moves the skin there along the line (the contact disc follows the push)
+    moved = t.deform(t.entry_mm, contact_mm=t.entry_mm, push_mm=t.push_max_mm * d) - t.deform(t.entry_mm)
+    assert moved @ d > 0.7 * t.push_max_mm
 
 
 def test_cache_file_round_trip(entry, supine, tmp_path):
@@ -160,6 +222,27 @@ def test_a_hand_indents_locally_and_a_plate_holds_the_whole_side():
     xp = x0 + cases["plate"].u_levels[0][skin]
     assert np.min(xp[free] @ pn) > plane - 1.5
     assert np.sum(x0[free] @ pn < plane) > 5  # and it did press some of them in
+
+
+def test_a_palm_pressed_deep_in_one_load_step_is_solved():
+    """A hand 20 mm in at once: skin nodes start deep inside the sphere, where the exact contact tangent is
+    indefinite; the full Newton steps diverged (NotConverged, residual 7.6e4, even split to 1/16 of the step). The
+    safeguarded step converges, and the result is the palm's indentation (no skin left inside it)."""
+    pn = np.array([1.0, 0.0, 0.0])
+    p, n = BODY.skin_point(BODY.anterior)
+    room = still_room(
+        gravity_room=-BODY.anterior, gravity_scale=1.0, plate_normal=pn, plate_mm=20.0, indenter="hand"
+    )
+    t = HyperelasticTissue.simulate(
+        BODY, room, entry_mm=p, push_mm=-1.0 * n, cell_mm=CELL, push_levels=1, gravity_steps=1
+    )
+    skin = np.unique(t.mesh.skin_faces()[0])
+    aim, out = BODY.skin_point(-pn + BODY.anterior)
+    centre = aim + (40.0 - 20.0) * out
+    x = t.mesh.nodes_mm[skin] + t.u_levels[0][skin]
+    assert np.min(np.linalg.norm(x - centre, axis=1)) > 40.0 - 1.5
+    under = np.argmin(np.linalg.norm(t.mesh.nodes_mm[skin] - aim, axis=1))
+    assert -t.u_levels[0][skin][under] @ out > 10.0
 
 
 def test_the_indenter_survives_the_cache(tmp_path):

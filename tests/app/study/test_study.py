@@ -346,3 +346,50 @@ def test_layout_is_checked():
     with pytest.raises(ValueError, match="layout"):
         StudyConfig(layout="random")
     assert StudyConfig(layout="varied").layout == "varied"
+
+
+def test_a_trial_whose_tissue_cannot_be_solved_is_reported_not_simulated_and_the_study_goes_on(monkeypatch):
+    """A room set-up whose hyperelastic tissue does not converge costs that trial, not the whole run."""
+    import app.study as study
+    from tracking.sim.hyperelastic import NotConverged
+
+    real = study.run_trial
+
+    def run_trial(env, k):
+        if k == 0:  # what `HyperelasticTissue.simulate` raises after its step splitting gives up
+            raise NotConverged("hyperelastic: Newton did not converge at load step 1/1 (residual 0.000522)")
+        return real(env, k)
+
+    monkeypatch.setattr(study, "run_trial", run_trial)
+    res = run_study(StudyConfig(trials=2, seed=2, phantom_truth=str(TRUTH)))
+    s = res["statistics"]
+    assert s["n_trials"] == 2 and s["n_ok"] == 1
+    (failed,) = s["failures"]
+    assert (
+        failed["trial"] == 0
+        and "not simulated (world seed 2000)" in failed["reason"]
+        and "0.000522" in failed["reason"]
+    )
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_the_needle_term_is_scored_beside_fem_and_the_world_pushes_where_the_needle_enters():
+    """fem_needle scores "fem+needle" on the same final images as "fem" (a paired comparison), and the world's
+    push sits where the trial's needle really crossed the skin: within a few mm, against the planned entry's
+    ~7-20 mm (issue 15's finding)."""
+    res = run_study(  # the generated phantom: its model carries the FE mesh
+        StudyConfig(
+            trials=1,
+            seed=3,
+            registrations=("tps", "fem"),
+            fem_needle=True,
+            layout="varied",
+        )
+    )
+    (tr,) = res["trials"]
+    assert tr["ok"] and tr["registrations"] == ["tps", "fem", "fem+needle"]
+    assert tr["fem+needle"]["mode"] == "fem" and tr["fem"]["mode"] == "fem"
+    assert tr["fem+needle"]["error_norm_mm"] != tr["fem"]["error_norm_mm"]  # the term acted
+    assert "fem+needle" in res["statistics"]["table1"]
+    assert tr["push_entry_offset_mm"] < 3.0 < tr["planned_entry_offset_mm"]
