@@ -1055,11 +1055,9 @@ def _candidates(image: np.ndarray, config: BlobConfig, stats: FrameStats, bg_map
     return centres[order], half[order], count[order], binary
 
 
-def _reasons(r: _Refined, config: BlobConfig) -> np.ndarray:
-    """(K,) object array: why each refined region fails ("" = it passes every test); the first failed test."""
-    reason = np.full(len(r.found), "", dtype=object)
-    reason[~r.found] = "no region"
-    tests = (
+def _shape_tests(r: _Refined, config: BlobConfig) -> tuple[tuple[np.ndarray, str], ...]:
+    """The tests a refined region must pass, in order: ((K,) bool failed, name) each."""
+    return (
         (r.border & bool(config.reject_border), "border"),
         (r.area < config.min_area_px, "small"),
         (r.area > config.max_area_px, "large"),
@@ -1068,24 +1066,23 @@ def _reasons(r: _Refined, config: BlobConfig) -> np.ndarray:
         ((r.circularity < config.min_circularity) | (r.circularity > config.max_circularity), "circularity"),
         (r.fill < config.min_fill, "fill"),
     )
-    for failed, name in tests:
+
+
+def _reasons(r: _Refined, config: BlobConfig) -> np.ndarray:
+    """(K,) object array: why each refined region fails ("" = it passes every test); the first failed test."""
+    reason = np.full(len(r.found), "", dtype=object)
+    reason[~r.found] = "no region"
+    for failed, name in _shape_tests(r, config):
         reason[(reason == "") & failed] = name
     return reason
 
 
 def _passes(r: _Refined, config: BlobConfig) -> np.ndarray:
     """(K,) bool: the refined region passes every test of `_reasons` (the same tests, without the reasons)."""
-    return (
-        r.found
-        & ~(r.border & bool(config.reject_border))
-        & ~(r.area < config.min_area_px)
-        & ~(r.area > config.max_area_px)
-        & ~(r.contrast < config.min_peak_contrast)
-        & ~(r.inertia < config.min_inertia_ratio)
-        & ~(r.circularity < config.min_circularity)
-        & ~(r.circularity > config.max_circularity)
-        & ~(r.fill < config.min_fill)
-    )
+    ok = r.found.copy()
+    for failed, _name in _shape_tests(r, config):
+        ok &= ~failed
+    return ok
 
 
 def _assemble(
