@@ -527,8 +527,7 @@ class _Ring:
         self.control = np.ndarray((_CONTROL,), np.float64, buf, 0)
         self.error = np.ndarray((_ERROR_BYTES,), np.uint8, buf, _CONTROL * 8)
         image = width * height
-        self.slot_bytes = _HEADER * 8 + 2 * image + _TRUTH_BYTES
-        self.slot_bytes += -self.slot_bytes % 64
+        self.slot_bytes = self._slot_bytes(width, height)
         base = _CONTROL * 8 + _ERROR_BYTES
         self.headers, self.left, self.right, self.truth = [], [], [], []
         for k in range(slots):
@@ -540,9 +539,14 @@ class _Ring:
             self.truth.append(np.ndarray((_TRUTH_BYTES,), np.uint8, buf, off + 2 * image))
 
     @staticmethod
-    def size(width: int, height: int, slots: int) -> int:
+    def _slot_bytes(width: int, height: int) -> int:
+        """One slot: header, both images, truth, padded to 64 bytes."""
         slot = _HEADER * 8 + 2 * width * height + _TRUTH_BYTES
-        return _CONTROL * 8 + _ERROR_BYTES + slots * (slot + (-slot % 64))
+        return slot + (-slot % 64)
+
+    @staticmethod
+    def size(width: int, height: int, slots: int) -> int:
+        return _CONTROL * 8 + _ERROR_BYTES + slots * _Ring._slot_bytes(width, height)
 
     def set_error(self, text: str) -> None:
         data = text.encode("utf-8", "replace")[:_ERROR_BYTES]
