@@ -399,6 +399,7 @@ class SimWorld:
         pivot_cam = entry_cam - (config.standoff_mm + pivot_to_tip) * d0
         self._T_camera_device_rest = homogeneous(np.stack([xc, yc, zc], axis=1), pivot_cam)
         self._rest_dir = d0
+        pivot_mri = apply_transform(np.linalg.inv(self.T_camera_mri0), pivot_cam)
         # Static deformation between the MRI and the room (gravity sag, positioning), then the needle's push.
         if tissue_model is None:
             site = TissueSite(
@@ -406,7 +407,7 @@ class SimWorld:
                 entry_mm=self.entry_mri,
                 approach=self.approach_mri,
                 lesions_mm=self.lesions_mri,
-                needle_from_mm=apply_transform(np.linalg.inv(self.T_camera_mri0), pivot_cam),
+                needle_from_mm=pivot_mri,
             )
             tissue_model = TISSUE_MODELS[config.tissue](
                 self.body,
@@ -420,7 +421,6 @@ class SimWorld:
         # Where the needle really enters: the line from the guide's pivot to the lesion as the room loads moved it
         # crosses the skin there, not at the planned (MRI) entry; the tissue is pushed at that skin point, and
         # the tip's depth counts from it (its position in the room).
-        pivot_mri = apply_transform(np.linalg.inv(self.T_camera_mri0), pivot_cam)
         self.push_entry_mri, _miss = tissue.skin_entry(
             self.tissue.deform, self.body, pivot_mri, unit(self.tissue.deform(lesion) - pivot_mri)
         )
