@@ -411,7 +411,7 @@ def run_trial(env: StudySetup, k: int) -> dict[str, Any]:
     d_camera = lesion - truth.tip_mm
     d_needle = needle_frame_error(lesion, truth.tip_mm, truth.T_camera_tool @ T_tool_needle0(env.tool))
     res_nav = results[navigate]
-    scored = [*config.registrations, *(r for r in env.pipelines if r not in config.registrations)]
+    scored = list(env.pipelines)  # config.registrations in order, then "fem+needle" if it is scored
     per_registration = {}
     for r in scored:
         est, reg = estimates[r], results[r].registration
@@ -458,11 +458,12 @@ def run_trial(env: StudySetup, k: int) -> dict[str, Any]:
 def _entry_offsets(world: Any, truth: Any) -> dict[str, float | None]:
     """How far from where the needle really enters the skin (its final true line, as a material skin point) the
     world pushes (`push_entry_offset_mm`), and the planned (MRI) entry (`planned_entry_offset_mm`), mm."""
+    from tracking.geometry import apply_transform
     from tracking.sim.tissue import skin_entry
 
     T_mri_camera = np.linalg.inv(truth.T_camera_mri)  # noqa: N806
     axis = T_mri_camera[:3, :3] @ np.asarray(truth.axis, float)
-    tip = T_mri_camera[:3, :3] @ np.asarray(truth.tip_mm, float) + T_mri_camera[:3, 3]
+    tip = apply_transform(T_mri_camera, np.asarray(truth.tip_mm, float))
     try:
         crossing, _miss = skin_entry(world.tissue.deform, world.body, tip - 250.0 * axis, axis)
     except ValueError:  # the needle's line misses the breast
