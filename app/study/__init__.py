@@ -38,9 +38,8 @@ def run_study(config: StudyConfig, *, progress: ProgressFn | None = None) -> dic
             trials.append(run_trial(env, k))
         except TrialFailed as exc:
             trials.append({"trial": k, "seed": config.world_config(k).seed, "ok": False, "reason": str(exc)})
-        except (
-            NotConverged
-        ) as exc:  # the simulated tissue of this room set-up could not be solved: not scored
+        except NotConverged as exc:
+            # the simulated tissue of this room set-up could not be solved: not scored
             seed = config.world_config(k).seed
             trials.append(
                 {"trial": k, "seed": seed, "ok": False, "reason": f"not simulated (world seed {seed}): {exc}"}
