@@ -1924,7 +1924,7 @@ def _track(
     off_place, probe = _place_probation(
         pts, lab, (lab >= 0) & (age < 0), state.history_mm, probe, frame, noise, rate, config
     )
-    history_before = state.history_mm.copy()
+    history_before = state.history_mm.copy() if off_place else state.history_mm  # changed below only if so
     for a, ref_a, frame_a, judged in off_place:
         if judged > 1:  # off over frames: not the marker (banned)
             drop(a)
