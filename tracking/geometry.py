@@ -13,6 +13,7 @@ import math
 from collections.abc import Callable
 
 import numpy as np
+from scipy.linalg.lapack import dgesdd as _dgesdd
 
 
 def unit(v: np.ndarray) -> np.ndarray:
@@ -53,6 +54,20 @@ def invert_transform(T: np.ndarray) -> np.ndarray:  # noqa: N803
     return out
 
 
+def svd3(h: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`np.linalg.svd(h)` of one small float64 matrix, through LAPACK's dgesdd directly (the routine numpy calls:
+    the same floats, without numpy's per-call overhead, a third of the time for 3x3); numpy's own call for other
+    dtypes and when dgesdd does not converge (so its error is numpy's)."""
+    if h.dtype == np.float64 and h.ndim == 2:
+        u, s, vt, info = _dgesdd(h)
+        if info == 0:
+            return u, s, vt
+    return np.linalg.svd(h)
+
+
+_FLIP_LAST = np.array([1.0, 1.0, -1.0])  # kabsch's reflection guard: the last right singular vector negated
+
+
 def kabsch(
     fixed: np.ndarray, moving: np.ndarray, *, mirrored: bool = False
 ) -> tuple[np.ndarray, np.ndarray, float]:
@@ -67,9 +82,19 @@ def kabsch(
         (R (3, 3), t (3,), rms_mm). Stacked inputs (B, N, 3) fit B sets at once (one batched SVD):
         (R (B, 3, 3), t (B, 3), rms_mm (B,)).
     """
-    if fixed.ndim == 2:  # one set: the batched fit of a batch of one (same floats)
-        r, t, rms = kabsch(fixed[None], moving[None], mirrored=mirrored)
-        return r[0], t[0], float(rms[0])
+    if fixed.ndim == 2:
+        # one set: the batched fit's operations on 2-D arrays (the same floats, without its batch overhead)
+        n = fixed.shape[0]
+        cf = fixed.sum(axis=0) / n
+        cm = moving.sum(axis=0) / n
+        u, _, vt = svd3((moving - cm).T @ (fixed - cf))
+        v, ut = vt.T, u.T
+        if (np.linalg.det(v @ ut) < 0) != mirrored:
+            v = v * _FLIP_LAST
+        r = v @ ut
+        t = cf - np.einsum("ij,j->i", r, cm)
+        res = fixed - (moving @ r.T + t)
+        return r, t, math.sqrt(np.einsum("ij,ij->", res, res) / n)
     n = fixed.shape[1]
     cf = fixed.sum(axis=1) / n
     cm = moving.sum(axis=1) / n

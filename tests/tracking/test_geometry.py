@@ -120,3 +120,37 @@ def test_spaced_points_keeps_the_gap_and_says_when_it_cannot():
         spaced_points(lambda: next(rejected), 2, 5.0, tries=4), [np.zeros(3), np.ones(3) * 20]
     )
     assert spaced_points(lambda: rng.uniform(-1, 1, 3), 5, 10.0, tries=200) is None  # a 2 mm cube holds one
+
+
+@pytest.mark.parametrize("mirrored", [False, True])
+def test_one_kabsch_fit_gives_the_floats_of_a_batch_of_one(mirrored):
+    # the one-set path is a cost shortcut of the batched fit: bit for bit the same floats, every layout
+    rng = np.random.default_rng(11)
+    for k in range(300):
+        n = int(rng.integers(3, 40))
+        moving = rng.uniform(-60, 60, (n, 3))
+        if k % 5 == 0:
+            moving[:, 2] = 0.0  # coplanar
+        fixed = apply_transform(_pose(rng), moving) + rng.normal(0, rng.uniform(0, 3), (n, 3))
+        if k % 7 == 0:
+            fixed[:, 0] *= -1.0  # best fitted by a reflection
+        r1, t1, e1 = kabsch(fixed, moving, mirrored=mirrored)
+        rb, tb, eb = kabsch(fixed[None], moving[None], mirrored=mirrored)
+        assert np.array_equal(r1, rb[0]) and np.array_equal(t1, tb[0]) and e1 == float(eb[0])
+        assert isinstance(e1, float)
+
+
+def test_svd3_is_numpys_svd_bit_for_bit_and_numpys_error_on_nan():
+    from tracking.geometry import svd3
+
+    rng = np.random.default_rng(3)
+    for k in range(500):
+        h = rng.normal(size=(3, 3)) * 10.0 ** rng.uniform(-4, 5)
+        if k % 9 == 0:
+            h[:, 2] = h[:, 0]  # rank deficient
+        for got, want in zip(svd3(h), np.linalg.svd(h), strict=True):
+            assert np.array_equal(got, want)
+    with pytest.raises(np.linalg.LinAlgError):
+        svd3(np.full((3, 3), np.nan))
+    h32 = rng.normal(size=(3, 3)).astype(np.float32)  # not float64: numpy's own call (its single precision)
+    assert svd3(h32)[1].dtype == np.float32
