@@ -54,15 +54,15 @@ def invert_transform(T: np.ndarray) -> np.ndarray:  # noqa: N803
     return out
 
 
-def svd3(h: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """`np.linalg.svd(h)` of one small float64 matrix, through LAPACK's dgesdd directly (the routine numpy calls:
-    the same floats, without numpy's per-call overhead, a third of the time for 3x3); numpy's own call for other
-    dtypes and when dgesdd does not converge (so its error is numpy's)."""
+def svd3(h: np.ndarray, *, compute_uv: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray] | np.ndarray:
+    """`np.linalg.svd(h, compute_uv=...)` of one small float64 matrix, through LAPACK's dgesdd directly (the routine
+    numpy calls: the same floats, without numpy's per-call overhead, a third of the time for 3x3); numpy's own call
+    for other dtypes and when dgesdd does not converge (so its error is numpy's)."""
     if h.dtype == np.float64 and h.ndim == 2:
-        u, s, vt, info = _dgesdd(h)
+        u, s, vt, info = _dgesdd(h, compute_uv=int(compute_uv))
         if info == 0:
-            return u, s, vt
-    return np.linalg.svd(h)
+            return (u, s, vt) if compute_uv else s
+    return np.linalg.svd(h, compute_uv=compute_uv)
 
 
 _FLIP_LAST = np.array([1.0, 1.0, -1.0])  # kabsch's reflection guard: the last right singular vector negated

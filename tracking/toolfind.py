@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tracking.geometry import pairwise_distances
+from tracking.geometry import pairwise_distances, svd3
 
 
 def check_points(name: str, value: np.ndarray, *, min_rows: int = 0) -> np.ndarray:
@@ -132,7 +132,7 @@ def rigid_rms(x: np.ndarray, y_centred: np.ndarray, y_ss: float) -> float:
     n = len(x)
     xc = x - x.sum(axis=0) / n
     h = y_centred.T @ xc
-    sv = np.linalg.svd(h, compute_uv=False)
+    sv = svd3(h, compute_uv=False)
     if np.linalg.det(h) < 0:  # the best proper rotation gives up the smallest singular value
         sv[2] = -sv[2]
     ss = float(np.einsum("ij,ij->", xc, xc)) + y_ss - 2.0 * float(sv.sum())
