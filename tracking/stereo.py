@@ -983,6 +983,16 @@ def _quick_blobs(
     )
 
 
+def _median(x: np.ndarray) -> float:
+    """float(np.median(x)) of a 1-D array, the same float, from one sort when x is finite (np.median costs ~10 us
+    a call on a few values; NaN keeps its rules)."""
+    if not np.isfinite(x).all() or len(x) == 0:
+        return float(np.median(x))
+    s = np.sort(x)
+    h = len(s) // 2
+    return float(s[h] if len(s) % 2 else (s[h - 1] + s[h]) / 2.0)
+
+
 def _window_frame(
     rig: StereoRig,
     left: np.ndarray,
@@ -1012,7 +1022,7 @@ def _window_frame(
     hint_uv = [np.zeros((0, 2)), np.zeros((0, 2))]
     typical = 0.0
     if hints_mm is not None and len(hints_mm):
-        typical = float(np.median(np.concatenate([cams[0].reach_px, cams[1].reach_px])))
+        typical = _median(np.concatenate([cams[0].reach_px, cams[1].reach_px]))
         hp = [
             rig.project(np.asarray(hints_mm, dtype=np.float64).reshape(-1, 3), camera=c)
             for c in ("left", "right")
@@ -1035,7 +1045,7 @@ def _window_frame(
                 np.vstack([hp[0][inside], hp[1][inside]]),
                 2 * int(math.ceil(2.0 * windows.search_px)) + 1,
                 np.repeat(
-                    [float(np.median(cams[0].background[:, 0])), float(np.median(cams[1].background[:, 0]))],
+                    [_median(cams[0].background[:, 0]), _median(cams[1].background[:, 0])],
                     k_in,
                 ),
             ).reshape(2, -1)
