@@ -14,6 +14,7 @@ from collections.abc import Callable
 
 import numpy as np
 from scipy.linalg.lapack import dgesdd as _dgesdd
+from scipy.linalg.lapack import dsyevd as _dsyevd
 
 
 def unit(v: np.ndarray) -> np.ndarray:
@@ -63,6 +64,17 @@ def svd3(h: np.ndarray, *, compute_uv: bool = True) -> tuple[np.ndarray, np.ndar
         if info == 0:
             return (u, s, vt) if compute_uv else s
     return np.linalg.svd(h, compute_uv=compute_uv)
+
+
+def eigvalsh(a: np.ndarray) -> np.ndarray:
+    """`np.linalg.eigvalsh(a)` of one small symmetric float64 matrix (its lower triangle), through LAPACK's dsyevd
+    directly (the routine numpy calls: the same floats, less than half the time for 6x6); numpy's own call
+    otherwise."""
+    if a.dtype == np.float64 and a.ndim == 2:
+        w, _, info = _dsyevd(a, compute_v=0, lower=1)
+        if info == 0:
+            return w
+    return np.linalg.eigvalsh(a)
 
 
 _FLIP_LAST = np.array([1.0, 1.0, -1.0])  # kabsch's reflection guard: the last right singular vector negated

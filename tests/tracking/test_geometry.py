@@ -154,3 +154,22 @@ def test_svd3_is_numpys_svd_bit_for_bit_and_numpys_error_on_nan():
         svd3(np.full((3, 3), np.nan))
     h32 = rng.normal(size=(3, 3)).astype(np.float32)  # not float64: numpy's own call (its single precision)
     assert svd3(h32)[1].dtype == np.float32
+
+
+def test_eigvalsh_is_numpys_bit_for_bit_on_views_and_nan():
+    from tracking.geometry import eigvalsh
+
+    rng = np.random.default_rng(4)
+    for k in range(500):
+        j = rng.normal(size=(int(rng.integers(3, 30)), 6)) * 10.0 ** rng.uniform(-3, 3)
+        a = j.T @ j
+        assert np.array_equal(eigvalsh(a), np.linalg.eigvalsh(a))
+        assert np.array_equal(eigvalsh(a[:3, :3]), np.linalg.eigvalsh(a[:3, :3]))  # a strided view
+    bad = np.full((3, 3), np.nan)
+    try:
+        want = np.linalg.eigvalsh(bad)
+    except np.linalg.LinAlgError:
+        with pytest.raises(np.linalg.LinAlgError):
+            eigvalsh(bad)
+    else:
+        np.testing.assert_array_equal(eigvalsh(bad), want)
