@@ -61,7 +61,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 from scipy.special import gammaln
 
-from tracking.geometry import kabsch, pairwise_distances
+from tracking.geometry import eigvalsh, kabsch, pairwise_distances
 from tracking.labelling_baselines import paper_distance, paper_permutation, resolve_by_previous
 from tracking.labelling_calibration import calibrate
 from tracking.toolfind import ToolMatch, check_points, find_tool, rigid_rms
@@ -149,7 +149,7 @@ def _fit_map(
         a = np.hstack([sc, np.ones((n, 1))])
         gram = a.T @ a
         # well conditioned: the smallest spread of the (centred) points not tiny against the largest
-        ev = np.linalg.eigvalsh(gram[:3, :3])
+        ev = eigvalsh(gram[:3, :3])
         gi = np.linalg.inv(gram) if ev[0] > 1e-6 * ev[-1] else None
         coef = gi @ (a.T @ dst) if gi is not None else None
         # an affine map that mirrors (det < 0) is no motion of a breast: a mirror-image interpretation must not
@@ -172,7 +172,7 @@ def _fit_map(
     need_loo = loo
     loo = np.full_like(e, np.inf)  # a point the fit cannot do without has no leave-one-out prediction
     info_inv = None
-    ev = np.linalg.eigvalsh(info)
+    ev = eigvalsh(info)
     if ev[0] > 1e-12 * ev[-1]:
         info_inv = np.linalg.inv(info)
         if n >= 4 and need_loo:
