@@ -160,7 +160,7 @@ def test_eigvalsh_is_numpys_bit_for_bit_on_views_and_nan():
     from tracking.geometry import eigvalsh
 
     rng = np.random.default_rng(4)
-    for k in range(500):
+    for _k in range(500):
         j = rng.normal(size=(int(rng.integers(3, 30)), 6)) * 10.0 ** rng.uniform(-3, 3)
         a = j.T @ j
         assert np.array_equal(eigvalsh(a), np.linalg.eigvalsh(a))
