@@ -355,3 +355,16 @@ def test_window_tracking_can_be_switched_off_and_restarts_on_a_new_config():
         WindowConfig(full_every=0)
     with pytest.raises(ValueError, match="search_px: expected a number > 0"):
         WindowConfig(search_px=0.0)
+
+
+def test_window_frame_median_is_numpys_float():
+    # a cost shortcut of the window frame: np.median's float, odd and even counts, ties, and NaN's rules
+    from tracking.stereo import _median
+
+    rng = np.random.default_rng(8)
+    for k in range(400):
+        x = rng.normal(size=int(rng.integers(1, 50))) * 10.0 ** rng.uniform(-3, 3)
+        if k % 4 == 0:
+            x = np.round(x)
+        assert _median(x) == float(np.median(x))
+    assert np.isnan(_median(np.array([1.0, np.nan, 3.0])))
