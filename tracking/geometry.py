@@ -13,6 +13,8 @@ import math
 from collections.abc import Callable
 
 import numpy as np
+from scipy.linalg.lapack import dgesdd as _dgesdd
+from scipy.linalg.lapack import dsyevd as _dsyevd
 
 
 def unit(v: np.ndarray) -> np.ndarray:
@@ -53,6 +55,31 @@ def invert_transform(T: np.ndarray) -> np.ndarray:  # noqa: N803
     return out
 
 
+def svd3(h: np.ndarray, *, compute_uv: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray] | np.ndarray:
+    """`np.linalg.svd(h, compute_uv=...)` of one small float64 matrix, through LAPACK's dgesdd directly (the routine
+    numpy calls: the same floats, without numpy's per-call overhead, a third of the time for 3x3); numpy's own call
+    for other dtypes and when dgesdd does not converge (so its error is numpy's)."""
+    if h.dtype == np.float64 and h.ndim == 2:
+        u, s, vt, info = _dgesdd(h, compute_uv=int(compute_uv))
+        if info == 0:
+            return (u, s, vt) if compute_uv else s
+    return np.linalg.svd(h, compute_uv=compute_uv)
+
+
+def eigvalsh(a: np.ndarray) -> np.ndarray:
+    """`np.linalg.eigvalsh(a)` of one small symmetric float64 matrix (its lower triangle), through LAPACK's dsyevd
+    directly (the routine numpy calls: the same floats, less than half the time for 6x6); numpy's own call
+    otherwise."""
+    if a.dtype == np.float64 and a.ndim == 2:
+        w, _, info = _dsyevd(a, compute_v=0, lower=1)
+        if info == 0:
+            return w
+    return np.linalg.eigvalsh(a)
+
+
+_FLIP_LAST = np.array([1.0, 1.0, -1.0])  # kabsch's reflection guard: the last right singular vector negated
+
+
 def kabsch(
     fixed: np.ndarray, moving: np.ndarray, *, mirrored: bool = False
 ) -> tuple[np.ndarray, np.ndarray, float]:
@@ -67,9 +94,19 @@ def kabsch(
         (R (3, 3), t (3,), rms_mm). Stacked inputs (B, N, 3) fit B sets at once (one batched SVD):
         (R (B, 3, 3), t (B, 3), rms_mm (B,)).
     """
-    if fixed.ndim == 2:  # one set: the batched fit of a batch of one (same floats)
-        r, t, rms = kabsch(fixed[None], moving[None], mirrored=mirrored)
-        return r[0], t[0], float(rms[0])
+    if fixed.ndim == 2:
+        # one set: the batched fit's operations on 2-D arrays (the same floats, without its batch overhead)
+        n = fixed.shape[0]
+        cf = fixed.sum(axis=0) / n
+        cm = moving.sum(axis=0) / n
+        u, _, vt = svd3((moving - cm).T @ (fixed - cf))
+        v, ut = vt.T, u.T
+        if (np.linalg.det(v @ ut) < 0) != mirrored:
+            v = v * _FLIP_LAST
+        r = v @ ut
+        t = cf - np.einsum("ij,j->i", r, cm)
+        res = fixed - (moving @ r.T + t)
+        return r, t, math.sqrt(np.einsum("ij,ij->", res, res) / n)
     n = fixed.shape[1]
     cf = fixed.sum(axis=1) / n
     cm = moving.sum(axis=1) / n
