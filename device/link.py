@@ -570,8 +570,8 @@ class HostLink:
         return self._write(encode_reset)
 
     def apply(self, decision: SteeringDecision, *, distance_hz: float = 5.0) -> bool:
-        """Forward one steering decision: MOD when the phase changed (or after a reconnect), DST at most at
-        `distance_hz`, SET when `decision.send` (still through the safety gate).
+        """Forward one steering decision: MOD when the phase changed (or after a reconnect), SET when
+        `decision.send` (still through the safety gate), then DST at most at `distance_hz`.
 
         Also: re-sends MOD when the device's STA reports another mode than the one sent (a device reset), and
         sends CEN when the decision says the needle is out of tissue ("positioning") while the device still has
@@ -593,12 +593,13 @@ class HostLink:
             self.send_mode(decision.phase)
         if decision.phase == "positioning" and st is not None and st.cone_armed and now - cen_t > 0.2:
             self.release_cone()
+        # SET before DST: the display's distance is not on the capture -> SET path (MOD is: the device takes a
+        # SET in the mode it was last told)
+        sent = self.send_target(decision.az_deg, decision.el_deg) if decision.send else False
         if now - self._last_dst_t >= 1.0 / distance_hz:  # NaN (no lesion/tool) shows as unknown
             if self.send_distance(decision.distance_mm):
                 self._last_dst_t = now
-        if decision.send:
-            return self.send_target(decision.az_deg, decision.el_deg)
-        return False
+        return sent
 
     # ------------------------------------------------------------------------------------------ threads
     def _emit(self, kind: str, message: str, code: str = "") -> None:

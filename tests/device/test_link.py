@@ -785,8 +785,8 @@ def test_apply_sends_mode_on_change_distance_and_gated_set(scripted):
         tags = [(g[1], g[2][1:]) for g in got]
         assert tags == [
             ("MOD", ["positioning"]),
+            ("SET", ["4.00", "-2.00"]),  # the SET first: the distance display is off the capture -> SET path
             ("DST", ["50.0"]),
-            ("SET", ["4.00", "-2.00"]),
             ("MOD", ["insertion"]),  # no second DST: at most distance_hz
             ("SET", ["4.00", "-2.00"]),
             ("HLD", []),
