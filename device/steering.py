@@ -86,9 +86,11 @@ def rotation(az_deg: float, el_deg: float, gear: str = wire.GEAR_EL_CARRIER) -> 
 
 def angle_between_deg(a: np.ndarray, b: np.ndarray) -> float:
     """Angle between two non-zero vectors, degrees (robust near 0 and 180)."""
-    a = np.asarray(a, dtype=float)
-    b = np.asarray(b, dtype=float)
-    return math.degrees(math.atan2(float(np.linalg.norm(np.cross(a, b))), float(a @ b)))
+    # on floats: np.cross and np.linalg.norm cost ~35 us of call overhead on 3-vectors, this ~2 us
+    a0, a1, a2 = (float(v) for v in np.asarray(a, dtype=float).reshape(3))
+    b0, b1, b2 = (float(v) for v in np.asarray(b, dtype=float).reshape(3))
+    c0, c1, c2 = a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
+    return math.degrees(math.atan2(math.sqrt(c0 * c0 + c1 * c1 + c2 * c2), a0 * b0 + a1 * b1 + a2 * b2))
 
 
 def T_camera_device(
@@ -99,9 +101,9 @@ def T_camera_device(
     gear: str = wire.GEAR_EL_CARRIER,
 ) -> np.ndarray:  # noqa: N802
     """(4, 4) device base frame in the camera frame, from the tracked needle pose and the reported angles."""
-    T_device_needle = np.eye(4)
-    T_device_needle[:3, :3] = rotation(az_deg, el_deg, gear)
-    return np.asarray(T_camera_tool, dtype=float) @ _tool_terms(tool)[0] @ np.linalg.inv(T_device_needle)
+    T_needle_device = np.eye(4)
+    T_needle_device[:3, :3] = rotation(az_deg, el_deg, gear).T  # a rotation's inverse is its transpose
+    return np.asarray(T_camera_tool, dtype=float) @ _tool_terms(tool)[0] @ T_needle_device
 
 
 def aim_angles(

@@ -632,3 +632,18 @@ def test_uncertain_tracking_is_never_steered_on_and_the_decision_says_why():
     assert d.message == f"tracking uncertain: {reason}"
     _, d = step(S0, _inp(uncertain="", confidence=0.99), FAST)
     assert d.send
+
+
+def test_angle_between_is_the_vector_formula_and_robust_near_0_and_180():
+    """`angle_between_deg` (on floats, for cost) against atan2(|a x b|, a . b) with numpy, incl. near-parallel
+    and near-opposite pairs, lists and arrays."""
+    rng = np.random.default_rng(7)
+    for _ in range(300):
+        a = rng.normal(size=3) * rng.uniform(0.01, 100)
+        b = a * rng.choice([1.0, -1.0]) + rng.normal(size=3) * rng.choice([1e-9, 1e-4, 1.0])
+        want = np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b)), a @ b))
+        assert angle_between_deg(a, b) == pytest.approx(want, abs=1e-9)
+        assert angle_between_deg(list(a), tuple(b)) == angle_between_deg(a, b)
+    assert angle_between_deg([1, 0, 0], [1, 0, 0]) == 0.0
+    assert angle_between_deg([1, 0, 0], [-1, 0, 0]) == 180.0
+    assert angle_between_deg([1, 0, 0], [0, 2, 0]) == 90.0
