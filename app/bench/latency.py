@@ -370,11 +370,14 @@ def format_budget(report: dict[str, Any]) -> str:
 
 
 if __name__ == "__main__":
-    # python -m app.bench.latency [--world-process] [SECONDS [FPS ...]]: the budget as a table
+    # python -m app.bench.latency [--world-process | --no-world-process] [SECONDS [FPS ...]]: the budget as a
+    # table (the world where `build_demo` puts it by default, unless told)
     import sys
 
-    argv = [a for a in sys.argv[1:] if a != "--world-process"]
-    in_child = len(argv) < len(sys.argv) - 1
+    flags = {"--world-process": True, "--no-world-process": False}
+    where = [flags[a] for a in sys.argv[1:] if a in flags]
+    argv = [a for a in sys.argv[1:] if a not in flags]
     secs = float(argv[0]) if argv else 15.0
     fps_list = tuple(float(a) for a in argv[1:]) or (30.0, 60.0)
-    print(format_budget(run(repeats=1, seed=0, seconds=secs, rates=fps_list, world_process=in_child)))
+    child = where[-1] if where else None
+    print(format_budget(run(repeats=1, seed=0, seconds=secs, rates=fps_list, world_process=child)))

@@ -80,9 +80,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     arg("--link", default=None, metavar="PATH", help="stable symlink to the simulated device's pty")
     arg(
         "--world-process",
-        action="store_true",
+        action=argparse.BooleanOptionalAction,
+        default=True,  # app.runtime.build.WORLD_PROCESS (not imported here: help stays quick)
         help="run the simulated world (camera rendering, tissue, device simulator) in a child process of its "
-        "own, its frames through shared memory (default: in this process)",
+        "own, its frames through shared memory; --no-world-process: in this process",
     )
 
 

@@ -24,13 +24,14 @@ def steering_for_camera(calib: Any, *, working_distance_mm: float) -> Any:
     return SteeringConfig(position_noise_mm=noise)
 
 
-WORLD_PROCESS = False
+WORLD_PROCESS = True
 """Whether the demo's simulated world (camera rendering, tissue, the device firmware's simulator) runs in a child
-process by default (`build_demo(world_process=...)`, `demo --world-process`), as a real camera and the guide's
-microcontroller stand outside the computer. Off by default: on the 2-core development machine the child took
-the GIL out of the picture but not the CPU the world needs, and the live rate and latency were no better
-(measured in the latency bench's per-thread CPU: the tracking loop waited for the GIL well under 0.5 ms a
-frame either way)."""
+process by default (`build_demo(world_process=...)`, `demo --[no-]world-process`), as a real camera and the
+guide's microcontroller stand outside the computer. On: in this process the world's threads (the renderer
+inside the camera's `read`, the firmware simulator's motor loop) held the GIL the tracking loop needed; the
+latency bench measured the pipeline "not running" 1.8-3.1 ms a frame in-process against 0.1-0.2 ms with the
+world in its child, and the headless demo at 60 fps kept the camera's rate better with lower latency
+(session 6, alternating runs: see the closing note of issue 11)."""
 
 
 def _demo_room(

@@ -248,8 +248,14 @@ class Session:
             try:
                 fn()
             except Exception as exc:  # a dying worker must end the session visibly, not silently
-                log.exception("%s thread failed", name)
-                self.error = f"{name} thread failed: {exc}"
+                from app.runtime.sources import WorldProcessFailed
+
+                if isinstance(exc, WorldProcessFailed):  # its message says why: no traceback of ours
+                    log.error("%s thread stopped: %s", name, exc)
+                else:
+                    log.exception("%s thread failed", name)
+                if self.error is None:  # the first failure is the cause; the others follow from it
+                    self.error = f"{name} thread failed: {exc}"
                 self.failed.set()
                 self.state.stop_event.set()
 
@@ -863,6 +869,9 @@ class Session:
             "phases": phases,
             "operator_phases": list(self._operator_phases),
             "error": self.error,
+            # where the simulated room ran: its own child process (`build_demo(world_process=True)`) or this
+            # one; None without a simulated room
+            "world_process": None if self.world is None else getattr(self.source, "pid", None) is not None,
         }
         # Only a simulated room has ground truth (the paper's EM sensors): these stay None elsewhere.
         out.update(

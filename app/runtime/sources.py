@@ -709,6 +709,10 @@ def _serve_calls(
             rpc.send(("error", ValueError(f"{msg[:3]!r}: the answer cannot be sent ({exc})")))
 
 
+class WorldProcessFailed(RuntimeError):
+    """A ProcessSource's child failed to build, raised or died; the message names why in one line."""
+
+
 class RemoteObject:
     """An object living in a ProcessSource's child (the simulated world, the device simulator): attribute reads
     and method calls go to the child and back (arguments and results are pickled; exceptions are raised here)."""
@@ -848,7 +852,7 @@ class ProcessSource:
         try:
             kind, info = self._rpc.recv()
         except (EOFError, OSError):
-            raise RuntimeError(self._death("while building")) from None
+            raise WorldProcessFailed(self._death("while building")) from None
         return dict(info)
 
     def _death(self, when: str) -> str:
@@ -875,9 +879,9 @@ class ProcessSource:
                         kind, value = self._rpc.recv()
                         break
                     if not self._alive():
-                        raise RuntimeError(self._death("during a call"))
+                        raise WorldProcessFailed(self._death("during a call"))
             except (EOFError, OSError, BrokenPipeError):
-                raise RuntimeError(self._death("during a call")) from None
+                raise WorldProcessFailed(self._death("during a call")) from None
         if kind == "error":
             raise value
         return kind, value
@@ -955,7 +959,7 @@ class ProcessSource:
                 self.finished = True
                 return None
             if state == _FAILED or not self._alive():
-                raise RuntimeError(self._death("while running"))
+                raise WorldProcessFailed(self._death("while running"))
             left = deadline - time.monotonic()
             if left <= 0:
                 return None
@@ -963,7 +967,7 @@ class ProcessSource:
             if multiprocessing.connection.wait([self._wake], left):
                 with contextlib.suppress(BlockingIOError):
                     if not os.read(self._wake, 4096) and not self._alive():
-                        raise RuntimeError(self._death("while running"))
+                        raise WorldProcessFailed(self._death("while running"))
         return None
 
     def close(self) -> None:

@@ -241,3 +241,68 @@ def test_the_session_fails_visibly_when_the_worlds_process_dies():
         session.stop()
     assert not _processes_named(pid)
     assert not any(th.is_alive() for th in session._threads)
+
+
+def _children(pid: int) -> list[int]:
+    """Live processes whose parent is `pid`."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid and fields[0] != "Z":
+            out.append(int(stat.parent.name))
+    return out
+
+
+def test_the_demo_command_runs_the_world_in_its_own_process_by_default():
+    from app.commands import demo
+    from app.runtime import build
+
+    parser = __import__("argparse").ArgumentParser()
+    demo.add_arguments(parser)
+    assert parser.parse_args([]).world_process is build.WORLD_PROCESS is True
+    assert parser.parse_args(["--no-world-process"]).world_process is False
+
+
+@pytest.mark.slow
+def test_the_demo_command_fails_in_one_line_when_the_worlds_process_dies(tmp_path):
+    """`breastnav demo` (the world in its child by default): kill the child mid-run; the command exits 1 with
+    one line naming the cause (no traceback) and leaves no process behind."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "app", "-v", "demo", "--headless", "--duration", "120", "--seed", "1"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    lines: list[str] = []
+    try:
+        child = None
+        deadline = time.monotonic() + 180
+        while proc.poll() is None and time.monotonic() < deadline:
+            line = proc.stderr.readline()
+            lines.append(line)
+            if "phase" in line and "aiming" in line:  # tracking for a while: the world is up
+                (child,) = [p for p in _children(proc.pid) if "app.runtime.sources" in _cmdline(p)]
+                break
+        assert child is not None, "no 'phase aiming' within 180 s:\n" + "".join(lines[-20:])
+        os.kill(child, signal.SIGKILL)
+        _, rest = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    errors = [ln for ln in rest.splitlines() if ln.startswith("breastnav: error:")]
+    assert proc.returncode == 1, rest[-2000:]
+    assert len(errors) == 1 and "simulated world's process failed" in errors[0], rest[-2000:]
+    assert "exit code -9" in errors[0]
+    assert "Traceback" not in rest
+    assert not _processes_named(child) and not _children(proc.pid)
+
+
+def _cmdline(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+    except OSError:
+        return ""
