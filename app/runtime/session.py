@@ -130,6 +130,7 @@ class Session:
         self.failed = threading.Event()
         self.done = threading.Event()
         self.error: str | None = None
+        self._slice_images: Any = None  # app.ui.viewer.SliceImages, shared by the viewers
         self._fem_for: Any = None  # the patient model whose FE model is built or being built
         self._threads: list[threading.Thread] = []
         self._t0: float | None = None
@@ -306,8 +307,10 @@ class Session:
     def _start_viewer(self, guard: Any, host: str, port: int, label: str, **kwargs: Any) -> None:
         """One guarded viser server on host:port and the viewer publishing this session's state to it."""
         from app.ui.security import open_server
-        from app.ui.viewer import Viewer
+        from app.ui.viewer import SliceImages, Viewer
 
+        if self._slice_images is None:  # one rendering of the MRI views for every server's viewer
+            self._slice_images = SliceImages()
         server = open_server(host=host, port=port, label=label, guard=guard)
         self.guards.append(guard)
         self.servers.append(server)
@@ -317,6 +320,7 @@ class Session:
             volume=self.volume,
             guidance=self.guidance_config,
             min_confidence=self.steering_config.min_confidence,
+            slice_images=self._slice_images,
             **kwargs,
         )
         viewer.start()

@@ -44,6 +44,28 @@ CHECK_HZ = 2.0  # the camera check's full detection runs at most this often
 MATCH_PX = 1.0  # a check blob within this of a blob the tracker matched in stereo is drawn as matched
 
 
+class SliceImages:
+    """The MRI views' image for the latest needle/target key, rendered once for every viewer of a session (the
+    control and the observer servers show the same picture; each rendering costs ~20 ms of the publisher's
+    CPU). Thread-safe: a second publisher asking for the same key waits for the first and reuses its image."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._key: Any = _UNSET
+        self._image: np.ndarray | None = None
+        self.cache: dict = {}  # `slices.mri_views`' own cache (sampling grids), shared the same way
+        self.renders = 0
+
+    def image(self, key: Any, render: Callable[[dict], np.ndarray]) -> np.ndarray:
+        """The image for `key`: `render(cache)` when the key changed since the last call, else the last one."""
+        with self._lock:
+            if self._image is None or key != self._key:
+                self._image = render(self.cache)
+                self._key = key
+                self.renders += 1
+            return self._image
+
+
 class Viewer:
     """Publisher of a SharedState into one viser server.
 
@@ -66,6 +88,12 @@ class Viewer:
             many as the browser can); software_fps: the same in a browser that draws WebGL in software.
         software_pixel_ratio: canvas pixels per CSS pixel of the 3-D view in a browser that draws WebGL in
             software (its cost is per pixel; 0 = viser's own choice).
+        slice_images: the MRI views' renderings shared with the session's other viewers (default: this
+            viewer's own).
+
+    With no page connected the publisher sends nothing (a page that connects gets everything at once, on the
+    next publish): the scene, overlay, slices and images are for pages, and an idle publisher's CPU is the
+    tracking thread's (one interpreter). Spoken cues meanwhile are passed over, as for a new viewer.
     """
 
     def __init__(
@@ -87,6 +115,7 @@ class Viewer:
         max_fps: float = ServerConfig.page_fps,
         software_fps: float = ServerConfig.software_page_fps,
         software_pixel_ratio: float = ServerConfig.software_pixel_ratio,
+        slice_images: SliceImages | None = None,
     ) -> None:
         check_frame_cap("max_fps", max_fps)
         check_frame_cap("software_fps", software_fps)
@@ -113,7 +142,9 @@ class Viewer:
         self.on_first_client = on_first_client
         self._window = slices.intensity_window(volume) if volume is not None else None
         self._slice_key: Any = _UNSET
-        self._slice_cache: dict = {}
+        self._slices = slice_images if slice_images is not None else SliceImages()
+        self._idle = False  # the last publish found no page connected (the next one with a page sends all)
+        self.idle_publishes = 0
         self.failed = threading.Event()
         self.error: BaseException | None = None
         self.publishes = 0
@@ -290,6 +321,18 @@ class Viewer:
         self._send_cues(params)
         self.publishes += 1
 
+    def publish_tick(self) -> None:
+        """One tick of the publisher: `publish_once` while a page is connected (everything at once on the
+        first tick with a page after none), else only pass over the cues (see the class docstring)."""
+        if not self.clients():
+            self._idle = True
+            self._skip_cues()
+            self.idle_publishes += 1
+            self.publishes += 1  # ticks, with a page or not (`idle_publishes`: those without)
+            return
+        heavy, self._idle = self._idle, False
+        self.publish_once(heavy=heavy)
+
     def _slices_shown(self) -> bool:
         return self.gui.show_slices is None or bool(self.gui.show_slices.value)
 
@@ -342,8 +385,11 @@ class Viewer:
             return
         self._slice_key = key
         lesions = [(les.centroid_mm, scene.lesion_radius_mm(les.volume_mm3)) for les in model.lesions]
-        self.gui.mri_views.image = slices.mri_views(
-            self.volume, target.centroid_mm, needle, lesions, window=self._window, cache=self._slice_cache
+        self.gui.mri_views.image = self._slices.image(
+            (id(self.volume), id(model), self._window, key),
+            lambda cache: slices.mri_views(
+                self.volume, target.centroid_mm, needle, lesions, window=self._window, cache=cache
+            ),
         )
         self.sent["slices"] += 1
 
@@ -390,6 +436,12 @@ class Viewer:
         ):
             gui.sync_from_params(self.gui, self.state.params())
 
+    def _skip_cues(self) -> None:
+        """Pass over the cues so far: a page that connects later does not hear old ones."""
+        cues = self.state.cues_since(self._last_cue_seq)
+        if cues:
+            self._last_cue_seq = cues[-1].seq
+
     def _send_cues(self, params: Any) -> None:
         cues = self.state.cues_since(self._last_cue_seq)
         if not cues:
@@ -409,7 +461,7 @@ class Viewer:
         next_t = time.monotonic()
         while not (self._stop.is_set() or self.state.stop_event.is_set()):
             try:
-                self.publish_once()
+                self.publish_tick()
             except Exception as exc:
                 log.exception("viewer publisher failed")
                 self.error = exc
