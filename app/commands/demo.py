@@ -81,9 +81,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     arg(
         "--world-process",
         action=argparse.BooleanOptionalAction,
-        default=True,  # app.runtime.build.WORLD_PROCESS (not imported here: help stays quick)
+        default=None,
         help="run the simulated world (camera rendering, tissue, device simulator) in a child process of its "
-        "own, its frames through shared memory; --no-world-process: in this process",
+        "own, its frames through shared memory; --no-world-process: in this process; unset: in a child with "
+        "--headless, in this process when serving pages (app.runtime.build.WORLD_PROCESS)",
     )
 
 
