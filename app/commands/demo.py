@@ -83,8 +83,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action=argparse.BooleanOptionalAction,
         default=None,
         help="run the simulated world (camera rendering, tissue, device simulator) in a child process of its "
-        "own, its frames through shared memory; --no-world-process: in this process; unset: in a child with "
-        "--headless, in this process when serving pages (app.runtime.build.WORLD_PROCESS)",
+        "own, its frames through shared memory; --no-world-process: in this process; unset: "
+        "app.runtime.build.WORLD_PROCESS (in this process)",
     )
 
 

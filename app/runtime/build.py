@@ -24,25 +24,19 @@ def steering_for_camera(calib: Any, *, working_distance_mm: float) -> Any:
     return SteeringConfig(position_noise_mm=noise)
 
 
-WORLD_PROCESS: bool | None = None
-"""Where the demo's simulated world (camera rendering, tissue, the device firmware's simulator) runs by default
-(`build_demo(world_process=...)`, `demo --[no-]world-process`): True in a child process (as a real camera and
-the guide's microcontroller stand outside the computer), False in this one, None (the default) in a child for a
-headless session and in this process for one that serves pages. Measured (session 6, alternating runs, see the
-closing note of issue 11): headless, the world's threads in this process held the GIL the tracking loop needed
-(the pipeline "not running" 1.8-3.1 ms a frame, 0.1-0.2 ms with the child; 60 fps capture -> SET 24.8 -> 13.6
-ms median). With four Chromium pages drawing WebGL in software on the same two cores the CPU, not the GIL, is
-short, and the child, which renders every camera frame whether the loop takes it or not, cost tracking 2-5 Hz
-(15.5 / 18.5 Hz against 20.5 / 22.5 in this process)."""
+WORLD_PROCESS = False
+"""Whether the demo's simulated world (camera rendering, tissue, the device firmware's simulator) runs in a child
+process by default (`build_demo(world_process=...)`, `demo --[no-]world-process`), as a real camera and the
+guide's microcontroller stand outside the computer. Off: in session 6's alternating runs on the 2-core machine
+(see the closing note of issue 11) the child won only at 60 fps on a quieter machine (load 2.5-3.7: the world's
+threads in this process held the GIL the loop needed); at load 4-6, and with Chromium pages drawing in software,
+the CPU is short, and the child, which renders every camera frame whether the loop takes it or not, cost
+tracking rate and latency (60 fps: 43-56 against 54-58 Hz; 4 pages: 15.5 / 18.5 against 20.5 / 22.5 Hz)."""
 
 
-def world_in_child(world_process: bool | None, *, headless: bool) -> bool:
-    """Whether `build_demo` puts the simulated world in a child process (see `WORLD_PROCESS`)."""
-    if world_process is not None:
-        return bool(world_process)
-    if WORLD_PROCESS is not None:
-        return bool(WORLD_PROCESS)
-    return bool(headless)
+def world_in_child(world_process: bool | None) -> bool:
+    """Whether `build_demo` puts the simulated world in a child process (None: `WORLD_PROCESS`)."""
+    return bool(WORLD_PROCESS if world_process is None else world_process)
 
 
 def _demo_room(
@@ -107,7 +101,7 @@ def build_demo(
             "fem" builds its model in the background, TPS until then).
         world_process: run the world, its camera and the device simulator in a child process
             (`app.runtime.sources.ProcessSource`; `session.world` and `session.device_sim` are then proxies of
-            them) or in this one (False); None: `world_in_child` (a child for a headless session).
+            them) or in this one (False); None: `WORLD_PROCESS`.
     """
     from app.runtime.sources import ProcessSource
     from app.sim.evaluation import TruthScore
@@ -126,7 +120,7 @@ def build_demo(
         link_path = str(Path(tempfile.mkdtemp(prefix="breastnav-")) / "device")
     config = world_config or WorldConfig(seed=seed)
     options = options if options is not None else SessionOptions()
-    in_child = world_in_child(world_process, headless=options.headless)
+    in_child = world_in_child(world_process)
     if in_child:
         # The world never reads the MRI volume: the child gets the patient without it (45 MB less to pickle).
         room = (dataclasses.replace(patient, volume=None), tool, calib, config, render, link_path, seed, fps)

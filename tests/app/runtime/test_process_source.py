@@ -256,7 +256,7 @@ def _children(pid: int) -> list[int]:
     return out
 
 
-def test_the_world_runs_in_a_child_when_headless_and_here_when_serving_pages_unless_told():
+def test_the_demo_command_leaves_where_the_world_runs_to_build_demo_unless_told():
     import argparse
 
     from app.commands import demo
@@ -264,22 +264,19 @@ def test_the_world_runs_in_a_child_when_headless_and_here_when_serving_pages_unl
 
     parser = argparse.ArgumentParser()
     demo.add_arguments(parser)
-    assert parser.parse_args([]).world_process is None  # build_demo decides
+    assert parser.parse_args([]).world_process is None  # build_demo decides: WORLD_PROCESS
     assert parser.parse_args(["--world-process"]).world_process is True
     assert parser.parse_args(["--no-world-process"]).world_process is False
-    assert build.WORLD_PROCESS is None
-    assert build.world_in_child(None, headless=True) is True
-    assert build.world_in_child(None, headless=False) is False
-    assert build.world_in_child(False, headless=True) is False
-    assert build.world_in_child(True, headless=False) is True
+    assert build.world_in_child(None) is build.WORLD_PROCESS is False
+    assert build.world_in_child(True) is True and build.world_in_child(False) is False
 
 
 @pytest.mark.slow
 def test_the_demo_command_fails_in_one_line_when_the_worlds_process_dies(tmp_path):
-    """`breastnav demo --headless` (the world in its child by default): kill the child mid-run; the command exits 1 with
+    """`breastnav demo --headless --world-process`: kill the world's child mid-run; the command exits 1 with
     one line naming the cause (no traceback) and leaves no process behind."""
     proc = subprocess.Popen(
-        [sys.executable, "-m", "app", "-v", "demo", "--headless", "--duration", "120", "--seed", "1"],
+        [sys.executable, "-m", "app", "-v", "demo", "--headless", "--world-process", "--duration", "120"],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
         text=True,

@@ -181,7 +181,8 @@ def test_headless_demo_cli_writes_the_summary(tmp_path: Path):
     ):
         assert key in s
     assert s["frames"] > 0  # the loop ran; its rate is the bench's business (`breastnav bench --only e2e`)
-    assert s["world_process"] is True  # headless, by default the simulated room runs in its own process
+    # the default (build.WORLD_PROCESS): the simulated room in this process
+    assert s["world_process"] is False
 
 
 def test_sigterm_shuts_down_cleanly_and_promptly(tmp_path: Path):
