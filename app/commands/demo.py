@@ -80,9 +80,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     arg("--link", default=None, metavar="PATH", help="stable symlink to the simulated device's pty")
     arg(
         "--world-process",
-        action="store_true",
+        action=argparse.BooleanOptionalAction,
+        default=None,
         help="run the simulated world (camera rendering, tissue, device simulator) in a child process of its "
-        "own, its frames through shared memory (default: in this process)",
+        "own, its frames through shared memory; --no-world-process: in this process; unset: "
+        "app.runtime.build.WORLD_PROCESS (in this process)",
     )
 
 

@@ -26,11 +26,17 @@ def steering_for_camera(calib: Any, *, working_distance_mm: float) -> Any:
 
 WORLD_PROCESS = False
 """Whether the demo's simulated world (camera rendering, tissue, the device firmware's simulator) runs in a child
-process by default (`build_demo(world_process=...)`, `demo --world-process`), as a real camera and the guide's
-microcontroller stand outside the computer. Off by default: on the 2-core development machine the child took
-the GIL out of the picture but not the CPU the world needs, and the live rate and latency were no better
-(measured in the latency bench's per-thread CPU: the tracking loop waited for the GIL well under 0.5 ms a
-frame either way)."""
+process by default (`build_demo(world_process=...)`, `demo --[no-]world-process`), as a real camera and the
+guide's microcontroller stand outside the computer. Off: in session 6's alternating runs on the 2-core machine
+(see the closing note of issue 11) the child won only at 60 fps on a quieter machine (load 2.5-3.7: the world's
+threads in this process held the GIL the loop needed); at load 4-6, and with Chromium pages drawing in software,
+the CPU is short, and the child, which renders every camera frame whether the loop takes it or not, cost
+tracking rate and latency (60 fps: 43-56 against 54-58 Hz; 4 pages: 15.5 / 18.5 against 20.5 / 22.5 Hz)."""
+
+
+def world_in_child(world_process: bool | None) -> bool:
+    """Whether `build_demo` puts the simulated world in a child process (None: `WORLD_PROCESS`)."""
+    return bool(WORLD_PROCESS if world_process is None else world_process)
 
 
 def _demo_room(
@@ -95,7 +101,7 @@ def build_demo(
             "fem" builds its model in the background, TPS until then).
         world_process: run the world, its camera and the device simulator in a child process
             (`app.runtime.sources.ProcessSource`; `session.world` and `session.device_sim` are then proxies of
-            them) or in this one (False); default `WORLD_PROCESS`.
+            them) or in this one (False); None: `WORLD_PROCESS`.
     """
     from app.runtime.sources import ProcessSource
     from app.sim.evaluation import TruthScore
@@ -113,7 +119,8 @@ def build_demo(
         # A stable symlink to the pty, so the host link finds the device again after a (simulated) drop.
         link_path = str(Path(tempfile.mkdtemp(prefix="breastnav-")) / "device")
     config = world_config or WorldConfig(seed=seed)
-    in_child = WORLD_PROCESS if world_process is None else bool(world_process)
+    options = options if options is not None else SessionOptions()
+    in_child = world_in_child(world_process)
     if in_child:
         # The world never reads the MRI volume: the child gets the patient without it (45 MB less to pickle).
         room = (dataclasses.replace(patient, volume=None), tool, calib, config, render, link_path, seed, fps)
@@ -136,7 +143,7 @@ def build_demo(
         state=state,
         source=source,
         link=link,
-        options=options if options is not None else SessionOptions(),
+        options=options,
         steering_config=steering_for_camera(calib, working_distance_mm=working_distance_mm),
         world=world,
         device_sim=sim,

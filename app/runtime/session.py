@@ -130,6 +130,7 @@ class Session:
         self.failed = threading.Event()
         self.done = threading.Event()
         self.error: str | None = None
+        self._slice_images: Any = None  # app.ui.viewer.SliceImages, shared by the viewers
         self._fem_for: Any = None  # the patient model whose FE model is built or being built
         self._threads: list[threading.Thread] = []
         self._t0: float | None = None
@@ -248,8 +249,14 @@ class Session:
             try:
                 fn()
             except Exception as exc:  # a dying worker must end the session visibly, not silently
-                log.exception("%s thread failed", name)
-                self.error = f"{name} thread failed: {exc}"
+                from app.runtime.sources import WorldProcessFailed
+
+                if isinstance(exc, WorldProcessFailed):  # its message says why: no traceback of ours
+                    log.error("%s thread stopped: %s", name, exc)
+                else:
+                    log.exception("%s thread failed", name)
+                if self.error is None:  # the first failure is the cause; the others follow from it
+                    self.error = f"{name} thread failed: {exc}"
                 self.failed.set()
                 self.state.stop_event.set()
 
@@ -300,8 +307,10 @@ class Session:
     def _start_viewer(self, guard: Any, host: str, port: int, label: str, **kwargs: Any) -> None:
         """One guarded viser server on host:port and the viewer publishing this session's state to it."""
         from app.ui.security import open_server
-        from app.ui.viewer import Viewer
+        from app.ui.viewer import SliceImages, Viewer
 
+        if self._slice_images is None:  # one rendering of the MRI views for every server's viewer
+            self._slice_images = SliceImages()
         server = open_server(host=host, port=port, label=label, guard=guard)
         self.guards.append(guard)
         self.servers.append(server)
@@ -311,6 +320,7 @@ class Session:
             volume=self.volume,
             guidance=self.guidance_config,
             min_confidence=self.steering_config.min_confidence,
+            slice_images=self._slice_images,
             **kwargs,
         )
         viewer.start()
@@ -863,6 +873,9 @@ class Session:
             "phases": phases,
             "operator_phases": list(self._operator_phases),
             "error": self.error,
+            # where the simulated room ran: its own child process (`build_demo(world_process=True)`) or this
+            # one; None without a simulated room
+            "world_process": None if self.world is None else getattr(self.source, "pid", None) is not None,
         }
         # Only a simulated room has ground truth (the paper's EM sensors): these stay None elsewhere.
         out.update(
