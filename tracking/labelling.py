@@ -60,6 +60,7 @@ from typing import Literal
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 from scipy.special import gammaln
+from scipy.stats import chi2
 
 from tracking.geometry import kabsch, pairwise_distances
 from tracking.labelling_baselines import paper_distance, paper_permutation, resolve_by_previous
@@ -355,7 +356,10 @@ class LabelConfig:
             deformation since) plus the frame noise averaged over the frames (a random effect: a true marker's
             offsets do not average below its place's error, a stand-in's do not shrink at all). More than
             place_drop scales off: it is not the marker (dropped and banned); on its first frame more than
-            place_drop_now scales off: left out for that frame.
+            place_drop_now scales off: left out for that frame. Not when the offset is accounted for otherwise
+            (judged again with the place's shared error enlarged): its point is flagged (its blob touches
+            another; a centre bias of place_flag_mm per axis), or the steady others' residuals about their
+            rigid map exceed the noise (their deformation since the place, a push near the needle's entry).
     calibrated: report calibrated confidences (False: the raw posteriors, e.g. to fit the calibration).
     """
 
@@ -418,6 +422,7 @@ class LabelConfig:
     place_drop: float = 4.5
     place_drop_now: float = 5.0
     place_frames: int = 5
+    place_flag_mm: float = 1.0
 
     def __post_init__(self) -> None:
         positive = (
@@ -454,6 +459,7 @@ class LabelConfig:
             "place_sigma",
             "place_drop",
             "place_drop_now",
+            "place_flag_mm",
         )
         for name in positive:
             v = getattr(self, name)
@@ -1628,6 +1634,48 @@ def _place_offset(
     return cur[a] - q[0], tau2
 
 
+def _place_explained(
+    pts: _Points,
+    lab: np.ndarray,
+    ref: np.ndarray,
+    cur: np.ndarray,
+    steady: np.ndarray,
+    a: int,
+    noise: float,
+    mean_off: np.ndarray,
+    var: float,
+    limit: float,
+    config: LabelConfig,
+) -> bool:
+    """Is marker a's offset from its rigidly mapped place (mean_off (3,), judged against the variance var per
+    axis: the place's shared error and the frame noise over the frames) accounted for without another point
+    having taken its place? Judged again within limit scales with the place's shared error enlarged by
+    - a centre bias of place_flag_mm per axis when its point is flagged (its blob touches another, e.g. the
+      needle's: a centre pulled 1 mm off, and the marker dropped and banned for 43 frames of the demo);
+    - the others' deformation since the place: the steady others' (at least 5) residual scale about their rigid
+      map beyond what the noise explains, once it is beyond it at the 99th percentile (the needle's push moves the
+      markers near its entry 1-2 mm between the study's frames, and the others show it; a stand-in beside a hidden
+      marker among others that moved rigidly gains nothing)."""
+    extra = config.place_flag_mm**2 if pts.flagged[int(lab[a])] else 0.0
+    common = np.isfinite(ref[:, 0]) & steady
+    common[a] = False
+    n = int(common.sum())
+    if n >= 5:
+        m = _fit_map(ref[common], cur[common], rigid=True, loo=False)
+        dof = 3 * n - 6
+        expected = noise**2 * (1.0 + 1.0 / config.drift_block)
+        if m.s**2 > expected * _chi2_99(dof) / dof:
+            extra += m.s**2 - expected
+    if extra <= 0.0:
+        return False
+    return float(np.linalg.norm(mean_off)) <= limit * math.sqrt(var + extra)
+
+
+@functools.lru_cache(maxsize=64)
+def _chi2_99(dof: int) -> float:
+    return float(chi2.ppf(0.99, dof))
+
+
 def _place_probation(
     pts: _Points,
     lab: np.ndarray,
@@ -1702,6 +1750,10 @@ def _place_probation(
         z = float(np.linalg.norm(tot[a] / k)) / math.sqrt(tau2 + frame_var / k)
         # one frame is judged less sharply than a mean (a true marker's single frame has heavier tails)
         limit = config.place_drop if k > 1 else config.place_drop_now
+        if z > limit and _place_explained(
+            pts, lab, ref[a], cur, steady, a, noise, tot[a] / k, tau2 + frame_var / k, limit, config
+        ):
+            z = 0.0  # off its rigid place, but the others' deformation or its touching blob accounts for it
         if z > limit:
             out.append((a, ref[a].copy(), int(fr0[a]), k))
         if z > limit or k >= config.place_frames:
