@@ -1527,6 +1527,8 @@ def _young_drift_check(
     # every other frame is enough (a stand-in is dropped a frame later), and halves the cost
     young = np.flatnonzero(sel & (age + 1 >= 1) & (age + 1 < horizon) & ((age + 1) % 2 == 1))
     for a in young.tolist():
+        # a flagged point (its blob touches another) may sit off its centre (LabelConfig.place_flag_mm)
+        bias2 = config.place_flag_mm**2 if pts.flagged[lab[a]] else 0.0
         refs = []
         if age[a] + 1 >= 3:
             refs.append((acq_snap[a], float(age[a] + 1), True))
@@ -1543,7 +1545,7 @@ def _young_drift_check(
             q, h = m.predict(ref[a][None])
             reach = float(np.min(np.linalg.norm(ref[common] - ref[a], axis=1)))
             drift = rate * elapsed * max(1.0, reach / _REACH_MM)
-            sd = math.sqrt(max(m.s, math.sqrt(2.0) * noise) ** 2 * (1.0 + h[0]) + noise**2 + drift**2)
+            sd = math.sqrt(max(m.s, math.sqrt(2.0) * noise) ** 2 * (1.0 + h[0]) + noise**2 + drift**2 + bias2)
             off = float(np.linalg.norm(cur[a] - q[0]))
             off_max = max(config.drift_mm, 4.5 * sd)
             if (
