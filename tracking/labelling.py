@@ -859,8 +859,12 @@ def _update_signatures(
     pts: _Points,
     lab: np.ndarray,
     config: LabelConfig,
+    established: np.ndarray | None = None,
 ) -> tuple[np.ndarray | None, np.ndarray | None]:
-    """Running mean/variance (exponential, 10 % per frame) of each labelled marker's signature."""
+    """Running mean/variance (exponential, 10 % per frame) of each labelled marker's signature; with
+    established (N,), only of those markers and of markers not measured yet (a young track may be a stand-in: a
+    reflection 30 % smaller than the marker, taken 4.9 spreads off, taught the marker its own size in a few
+    frames and kept the label for 21)."""
     if pts.sig is None:
         return sig_mean, sig_var
     n, s = len(lab), pts.sig.shape[1]
@@ -868,6 +872,8 @@ def _update_signatures(
     var = np.full((n, s), np.nan) if sig_var is None or sig_var.shape != (n, s) else sig_var.copy()
     sel = np.flatnonzero(lab >= 0)
     sel = sel[~pts.flagged[lab[sel]]]
+    if established is not None:
+        sel = sel[established[sel] | ~np.isfinite(mean[sel]).all(axis=1)]
     if sel.size == 0:
         return mean, var
     x = pts.sig[lab[sel]]
@@ -2031,7 +2037,9 @@ def _track(
     confidence = min(evidence, float(cap[found].min())) if found.any() else evidence
     # the new state
     cur = _current(lab, p)
-    sig_mean, sig_var = _update_signatures(state.sig_mean, state.sig_var, pts, lab, config)
+    sig_mean, sig_var = _update_signatures(
+        state.sig_mean, state.sig_var, pts, lab, config, new_age >= config.confirm_frames
+    )
     vel = np.zeros((n, 3))
     prev_seen = found & state.seen
     vel[prev_seen] = p[lab[prev_seen]] - state.positions_mm[prev_seen]

@@ -90,3 +90,16 @@ def test_place_probation_leaves_true_markers_in_place_under_either_noise(noise_m
         res = evaluate(model, frames)
         assert not res.frame_wrong.any()
         assert res.frame_right.mean() >= 0.97, f"seed {seed}: {res.frame_right.mean():.3f}"
+
+
+def test_a_smaller_reflection_taken_for_a_hidden_marker_does_not_teach_it_its_size() -> None:
+    # seed 305 (unseen seeds of the suite's case): marker 1 hidden from frame 30, a reflection 30 % smaller than
+    # it (3.5 mm against 5) appears 1.4 mm from its place at frame 60 and is taken at 4.9 signature spreads (the
+    # veto is 5). On c43573f its sizes then updated the marker's running signature, which soon matched the
+    # reflection: it kept the label at 1.0 for 21 frames. A young track does not update the marker's signature
+    scenario = _case("reflection near hidden marker").make(305, 200)
+    model, frames = simulate_sequence(scenario, seed=305)
+    res = evaluate(model, frames[:90])
+    wrong = _confidently_wrong(res)
+    assert wrong.size <= 1 and (wrong <= 60).all(), f"frames {wrong.tolist()}"
+    assert not res.frame_wrong[61:].any()
