@@ -49,31 +49,14 @@ def _scene(noise_mm: float, seed: int):
     return simulate_sequence(scenario, seed=seed)
 
 
-@pytest.mark.parametrize("noise_mm", [0.05, 0.1])
-@pytest.mark.parametrize("seed", [0, 1])
-def test_a_flagged_point_pulled_off_its_centre_keeps_its_label(noise_mm, seed) -> None:
-    # c43573f: dropped in 2 frames and banned; left out of frames 42-99 (the ban, then its place was a stand-in's)
-    model, frames = _scene(noise_mm, seed)
-    moved = np.zeros((FRAMES, len(model), 3))
-    moved[CHANGE:, 2] = np.array([0.6, -0.5, 0.6])  # 1 mm
-    own, wrong = _run(model, frames, moved, flag_from=CHANGE)
-    assert not wrong.any()
-    assert own[CHANGE:].mean() >= 0.95, (
-        f"left out in frames {(CHANGE + np.flatnonzero(~own[CHANGE:])).tolist()}"
-    )
-
-
-@pytest.mark.parametrize("seed", [0, 1])
-def test_the_same_pull_on_an_unflagged_point_is_still_judged_a_stand_in(seed) -> None:
-    model, frames = _scene(0.05, seed)
+def _pull(model, frames) -> np.ndarray:
+    """(F, N, 3) marker 2's point pulled 1 mm off from CHANGE on (a touching blob's centre in the demo)."""
     moved = np.zeros((FRAMES, len(model), 3))
     moved[CHANGE:, 2] = np.array([0.6, -0.5, 0.6])
-    own, wrong = _run(model, frames, moved)
-    assert not wrong.any()
-    assert own[CHANGE + 3 : CHANGE + 12].mean() <= 0.2
+    return moved
 
 
-def _push(model, frames, amplitude_mm: float, width_mm: float, marker: int = 2) -> np.ndarray:
+def _push(model, frames, amplitude_mm: float = 2.5, width_mm: float = 45.0, marker: int = 2) -> np.ndarray:
     """(F, N, 3) a push centred on `marker` from CHANGE on: amplitude_mm there, falling off as a Gaussian of
     width_mm with the distance between the true markers, along one direction (the needle's)."""
     x = frames[CHANGE].markers_mm
@@ -85,24 +68,45 @@ def _push(model, frames, amplitude_mm: float, width_mm: float, marker: int = 2) 
     return moved
 
 
+def _alone(model, frames) -> np.ndarray:
+    return _push(model, frames, width_mm=1.0)  # only marker 2 moves
+
+
+def _labelled(noise_mm: float, seed: int, move, *, flagged: bool = False) -> np.ndarray:
+    """Per frame whether marker 2 is labelled at its own point (no label wrong anywhere)."""
+    model, frames = _scene(noise_mm, seed)
+    own, wrong = _run(model, frames, move(model, frames), flag_from=CHANGE if flagged else None)
+    assert not wrong.any(), f"wrong in frames {np.flatnonzero(wrong).tolist()}"
+    return own
+
+
+@pytest.mark.parametrize("noise_mm", [0.05, 0.1])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_a_flagged_point_pulled_off_its_centre_keeps_its_label(noise_mm, seed) -> None:
+    # c43573f: dropped in 2 frames and banned; left out of frames 42-99 (the ban, then its place was a stand-in's)
+    own = _labelled(noise_mm, seed, _pull, flagged=True)
+    assert own[CHANGE:].mean() >= 0.95, (
+        f"left out in frames {(CHANGE + np.flatnonzero(~own[CHANGE:])).tolist()}"
+    )
+
+
 @pytest.mark.parametrize("noise_mm", [0.1, 0.3])
 @pytest.mark.parametrize("seed", [0, 1])
 def test_a_push_that_moves_the_markers_near_the_entry_together_keeps_them(noise_mm, seed) -> None:
     # a 2.5 mm push at marker 2, its neighbours moved 1-2 mm with it in the same frame: c43573f dropped marker 2
-    # (and left out its neighbours for a frame) as points that are not their markers
-    model, frames = _scene(noise_mm, seed)
-    moved = _push(model, frames, 2.5, 45.0)
-    own, wrong = _run(model, frames, moved)
-    assert not wrong.any()
+    # (and left out its neighbours for a frame) as points that are not their markers (under 0.1 mm noise)
+    own = _labelled(noise_mm, seed, _push)
     assert own[CHANGE:].mean() >= 0.95, (
         f"left out in frames {(CHANGE + np.flatnonzero(~own[CHANGE:])).tolist()}"
     )
 
 
 @pytest.mark.parametrize("seed", [0, 1])
-def test_a_marker_moved_alone_among_rigid_others_is_still_judged_a_stand_in(seed) -> None:
-    model, frames = _scene(0.1, seed)
-    moved = _push(model, frames, 2.5, 1.0)  # only marker 2 moves
-    own, wrong = _run(model, frames, moved)
-    assert not wrong.any()
+@pytest.mark.parametrize(
+    ("noise_mm", "move"), [(0.05, _pull), (0.1, _alone)], ids=["pull unflagged", "alone"]
+)
+def test_the_same_offsets_unflagged_or_alone_among_rigid_others_are_still_judged_a_stand_in(
+    noise_mm, move, seed
+) -> None:
+    own = _labelled(noise_mm, seed, move)
     assert own[CHANGE + 3 : CHANGE + 12].mean() <= 0.2

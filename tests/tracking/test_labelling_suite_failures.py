@@ -19,6 +19,12 @@ def _case(name: str):
     return next(c for c in CASES if c.name == name)
 
 
+def _run(name: str, seed: int, n_frames: int):
+    """The suite case's sequence of that seed (200 frames), labelled over its first n_frames."""
+    model, frames = simulate_sequence(_case(name).make(seed, 200), seed=seed)
+    return evaluate(model, frames[:n_frames])
+
+
 def _confidently_wrong(res) -> np.ndarray:
     """Frames with a wrong label, the frame or that marker reported at >= the steering threshold."""
     wrong = (res.labels >= 0) & ~res.marker_right
@@ -70,9 +76,7 @@ def test_a_marker_like_point_that_takes_a_tracked_markers_place_as_it_hides_is_d
     # 1.7 mm off its place takes its track in the same frame (one frame's offset within a true marker's tails);
     # on 3f4af17 it kept the label at 1.0 for 19 frames until the drift check dropped it. Place probation judges
     # the mean of its offsets from the place of the marker's last frames, with the place's own error modelled
-    scenario = _case("marker-like point 1.5-3 mm").make(104, 200)
-    model, frames = simulate_sequence(scenario, seed=104)
-    res = evaluate(model, frames[:60])
+    res = _run("marker-like point 1.5-3 mm", 104, 60)
     wrong = _confidently_wrong(res)
     assert wrong.size <= 2 and (wrong <= 31).all(), f"frames {wrong.tolist()}"
     assert not res.frame_wrong[32:].any()
@@ -97,9 +101,7 @@ def test_a_smaller_reflection_taken_for_a_hidden_marker_does_not_teach_it_its_si
     # it (3.5 mm against 5) appears 1.4 mm from its place at frame 60 and is taken at 4.9 signature spreads (the
     # veto is 5). On c43573f its sizes then updated the marker's running signature, which soon matched the
     # reflection: it kept the label at 1.0 for 21 frames. A young track does not update the marker's signature
-    scenario = _case("reflection near hidden marker").make(305, 200)
-    model, frames = simulate_sequence(scenario, seed=305)
-    res = evaluate(model, frames[:90])
+    res = _run("reflection near hidden marker", 305, 90)
     wrong = _confidently_wrong(res)
     assert wrong.size <= 1 and (wrong <= 60).all(), f"frames {wrong.tolist()}"
     assert not res.frame_wrong[61:].any()
