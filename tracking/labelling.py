@@ -33,7 +33,10 @@ caller (`exclude`). Three methods label the N model markers among the remaining 
     is judged over the next frames on the mean of its offsets from that frozen place. Its variance is a random
     effect: the place's own error (the block's noise, the map's error at the marker, the deformation since) is
     shared by every frame and does not average out, the frame noise does. A stand-in that took the marker's place
-    as it hid stays off by its offset and is dropped in 2-3 frames, where the drift check needed 10-20.
+    as it hid stays off by its offset and is dropped in 2-3 frames, where the drift check needed 10-20. An offset
+    accounted for otherwise is not a stand-in's: a flagged point's (its blob touches another, `place_flag_mm`)
+    or one the others' deformation since the place matches (their rigid residuals beyond the noise).
+  * Image signatures are learned from established tracks only (a young track may be a stand-in).
   * Few markers in view: an established track is held by 2-3 markers followed frame to frame (`hold_markers`;
     a start-up from scratch needs 5), so that the markers that return are found from it.
   * Start-up, loss of track or too few markers: re-acquisition from scratch by an interpretation tree (maximum
