@@ -33,7 +33,10 @@ caller (`exclude`). Three methods label the N model markers among the remaining 
     is judged over the next frames on the mean of its offsets from that frozen place. Its variance is a random
     effect: the place's own error (the block's noise, the map's error at the marker, the deformation since) is
     shared by every frame and does not average out, the frame noise does. A stand-in that took the marker's place
-    as it hid stays off by its offset and is dropped in 2-3 frames, where the drift check needed 10-20.
+    as it hid stays off by its offset and is dropped in 2-3 frames, where the drift check needed 10-20. An offset
+    accounted for otherwise is not a stand-in's: a flagged point's (its blob touches another, `place_flag_mm`)
+    or one the others' deformation since the place matches (their rigid residuals beyond the noise).
+  * Image signatures are learned from established tracks only (a young track may be a stand-in).
   * Few markers in view: an established track is held by 2-3 markers followed frame to frame (`hold_markers`;
     a start-up from scratch needs 5), so that the markers that return are found from it.
   * Start-up, loss of track or too few markers: re-acquisition from scratch by an interpretation tree (maximum
@@ -60,6 +63,7 @@ from typing import Literal
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 from scipy.special import gammaln
+from scipy.stats import chi2
 
 from tracking.geometry import eigvalsh, kabsch, pairwise_distances
 from tracking.labelling_baselines import paper_distance, paper_permutation, resolve_by_previous
@@ -355,7 +359,10 @@ class LabelConfig:
             deformation since) plus the frame noise averaged over the frames (a random effect: a true marker's
             offsets do not average below its place's error, a stand-in's do not shrink at all). More than
             place_drop scales off: it is not the marker (dropped and banned); on its first frame more than
-            place_drop_now scales off: left out for that frame.
+            place_drop_now scales off: left out for that frame. Not when the offset is accounted for otherwise
+            (judged again with the place's shared error enlarged): its point is flagged (its blob touches
+            another; a centre bias of place_flag_mm per axis), or the steady others' residuals about their
+            rigid map exceed the noise (their deformation since the place, a push near the needle's entry).
     calibrated: report calibrated confidences (False: the raw posteriors, e.g. to fit the calibration).
     """
 
@@ -418,6 +425,7 @@ class LabelConfig:
     place_drop: float = 4.5
     place_drop_now: float = 5.0
     place_frames: int = 5
+    place_flag_mm: float = 1.0
 
     def __post_init__(self) -> None:
         positive = (
@@ -454,6 +462,7 @@ class LabelConfig:
             "place_sigma",
             "place_drop",
             "place_drop_now",
+            "place_flag_mm",
         )
         for name in positive:
             v = getattr(self, name)
@@ -853,8 +862,12 @@ def _update_signatures(
     pts: _Points,
     lab: np.ndarray,
     config: LabelConfig,
+    established: np.ndarray | None = None,
 ) -> tuple[np.ndarray | None, np.ndarray | None]:
-    """Running mean/variance (exponential, 10 % per frame) of each labelled marker's signature."""
+    """Running mean/variance (exponential, 10 % per frame) of each labelled marker's signature; with
+    established (N,), only of those markers and of markers not measured yet (a young track may be a stand-in: a
+    reflection 30 % smaller than the marker, taken 4.9 spreads off, taught the marker its own size in a few
+    frames and kept the label for 21)."""
     if pts.sig is None:
         return sig_mean, sig_var
     n, s = len(lab), pts.sig.shape[1]
@@ -862,6 +875,8 @@ def _update_signatures(
     var = np.full((n, s), np.nan) if sig_var is None or sig_var.shape != (n, s) else sig_var.copy()
     sel = np.flatnonzero(lab >= 0)
     sel = sel[~pts.flagged[lab[sel]]]
+    if established is not None:
+        sel = sel[established[sel] | ~np.isfinite(mean[sel]).all(axis=1)]
     if sel.size == 0:
         return mean, var
     x = pts.sig[lab[sel]]
@@ -1521,6 +1536,8 @@ def _young_drift_check(
     # every other frame is enough (a stand-in is dropped a frame later), and halves the cost
     young = np.flatnonzero(sel & (age + 1 >= 1) & (age + 1 < horizon) & ((age + 1) % 2 == 1))
     for a in young.tolist():
+        # a flagged point (its blob touches another) may sit off its centre (LabelConfig.place_flag_mm)
+        bias2 = config.place_flag_mm**2 if pts.flagged[lab[a]] else 0.0
         refs = []
         if age[a] + 1 >= 3:
             refs.append((acq_snap[a], float(age[a] + 1), True))
@@ -1537,7 +1554,7 @@ def _young_drift_check(
             q, h = m.predict(ref[a][None])
             reach = float(np.min(np.linalg.norm(ref[common] - ref[a], axis=1)))
             drift = rate * elapsed * max(1.0, reach / _REACH_MM)
-            sd = math.sqrt(max(m.s, math.sqrt(2.0) * noise) ** 2 * (1.0 + h[0]) + noise**2 + drift**2)
+            sd = math.sqrt(max(m.s, math.sqrt(2.0) * noise) ** 2 * (1.0 + h[0]) + noise**2 + drift**2 + bias2)
             off = float(np.linalg.norm(cur[a] - q[0]))
             off_max = max(config.drift_mm, 4.5 * sd)
             if (
@@ -1628,6 +1645,48 @@ def _place_offset(
     return cur[a] - q[0], tau2
 
 
+def _place_explained(
+    pts: _Points,
+    lab: np.ndarray,
+    ref: np.ndarray,
+    cur: np.ndarray,
+    steady: np.ndarray,
+    a: int,
+    noise: float,
+    mean_off: np.ndarray,
+    var: float,
+    limit: float,
+    config: LabelConfig,
+) -> bool:
+    """Is marker a's offset from its rigidly mapped place (mean_off (3,), judged against the variance var per
+    axis: the place's shared error and the frame noise over the frames) accounted for without another point
+    having taken its place? Judged again within limit scales with the place's shared error enlarged by
+    - a centre bias of place_flag_mm per axis when its point is flagged (its blob touches another, e.g. the
+      needle's: a centre pulled 1 mm off, and the marker dropped and banned for 43 frames of the demo);
+    - the others' deformation since the place: the steady others' (at least 5) residual scale about their rigid
+      map beyond what the noise explains, once it is beyond it at the 99th percentile (the needle's push moves the
+      markers near its entry 1-2 mm between the study's frames, and the others show it; a stand-in beside a hidden
+      marker among others that moved rigidly gains nothing)."""
+    extra = config.place_flag_mm**2 if pts.flagged[int(lab[a])] else 0.0
+    common = np.isfinite(ref[:, 0]) & steady
+    common[a] = False
+    n = int(common.sum())
+    if n >= 5:
+        m = _fit_map(ref[common], cur[common], rigid=True, loo=False)
+        dof = 3 * n - 6
+        expected = noise**2 * (1.0 + 1.0 / config.drift_block)
+        if m.s**2 > expected * _chi2_99(dof) / dof:
+            extra += m.s**2 - expected
+    if extra <= 0.0:
+        return False
+    return float(np.linalg.norm(mean_off)) <= limit * math.sqrt(var + extra)
+
+
+@functools.lru_cache(maxsize=64)
+def _chi2_99(dof: int) -> float:
+    return float(chi2.ppf(0.99, dof))
+
+
 def _place_probation(
     pts: _Points,
     lab: np.ndarray,
@@ -1702,6 +1761,10 @@ def _place_probation(
         z = float(np.linalg.norm(tot[a] / k)) / math.sqrt(tau2 + frame_var / k)
         # one frame is judged less sharply than a mean (a true marker's single frame has heavier tails)
         limit = config.place_drop if k > 1 else config.place_drop_now
+        if z > limit and _place_explained(
+            pts, lab, ref[a], cur, steady, a, noise, tot[a] / k, tau2 + frame_var / k, limit, config
+        ):
+            z = 0.0  # off its rigid place, but the others' deformation or its touching blob accounts for it
         if z > limit:
             out.append((a, ref[a].copy(), int(fr0[a]), k))
         if z > limit or k >= config.place_frames:
@@ -1977,7 +2040,9 @@ def _track(
     confidence = min(evidence, float(cap[found].min())) if found.any() else evidence
     # the new state
     cur = _current(lab, p)
-    sig_mean, sig_var = _update_signatures(state.sig_mean, state.sig_var, pts, lab, config)
+    sig_mean, sig_var = _update_signatures(
+        state.sig_mean, state.sig_var, pts, lab, config, new_age >= config.confirm_frames
+    )
     vel = np.zeros((n, 3))
     prev_seen = found & state.seen
     vel[prev_seen] = p[lab[prev_seen]] - state.positions_mm[prev_seen]
