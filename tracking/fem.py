@@ -71,6 +71,16 @@ TPS_WEIGHT_GRID = (0.0, 0.1, 0.3, 1.0, 3.0)
 # term. The tracking says where and in which direction the needle presses, not how hard: the markers decide.
 NEEDLE_WEIGHT_GRID = (0.0, 1.0, 3.0, 10.0, 30.0)
 NEEDLE_RADIUS_MM = 10.0  # the needle load's Gaussian skin patch (the skin around the puncture carries it)
+# The needle's expected push: how far the skin at the entry is carried along the needle once the tip is at the
+# target's depth (growing with the inserted length before: the shaft's drag grows with its length in tissue).
+# Why a prior and not the markers: on the study's large regime (seed 0, 15 trials) the push moved the lesion 3.25
+# (max 6.75) mm, and the markers, 25-66 mm from it, barely see it: their restricted likelihood gave the needle term
+# weight 0 in 9 of 15 trials and 3-4x the true push in others. A real system would take it from insertion
+# studies or calibrate it on phantoms of the breast's stiffness (needle insertion displaces breast tissue
+# several mm to ~15 mm); 10 mm lies inside both simulated tissues' ranges (analytic 8-17 mm, hyperelastic 12 mm).
+NEEDLE_PUSH_MM = 10.0
+NEEDLE_DISC_MM = 8.0  # the skin disc the needle carries with it (the skin tented around the puncture)
+NEEDLE_RAMP_MM = 40.0  # the inserted length over which the push grows when the model has no lesion on the needle
 
 
 def linear_stiffness(
@@ -274,6 +284,8 @@ class NeedleLoad:
         markers: (3n,) the displacement of every model marker under the load (scaled: unit mean marker variance).
         lesions: (3L,) of the model's precomputed lesions (same scale).
         load: (3N,) the nodal load pattern (same scale): `FemModel.needle_nodal` solves for its field.
+        expected: the load's expected amount (same scale): the push `push_mm` (`FemModel.needle_load`) carried
+            to the skin at the entry, along the needle; 0 = no expected push (the markers alone weigh the term).
     """
 
     entry_mm: np.ndarray
@@ -282,6 +294,7 @@ class NeedleLoad:
     markers: np.ndarray = field(repr=False)
     lesions: np.ndarray = field(repr=False)
     load: np.ndarray = field(repr=False)
+    expected: float = 0.0
 
 
 _NEEDLE_CACHE_SIZE = 32  # needle loads (and their nodal fields) kept per FE model
@@ -344,11 +357,18 @@ class FemModel:
     visible_cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
     needle_cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
-    def needle_load(self, tip_mm: np.ndarray, axis: np.ndarray) -> NeedleLoad | None:
+    def needle_load(
+        self, tip_mm: np.ndarray, axis: np.ndarray, *, push_mm: float = 0.0
+    ) -> NeedleLoad | None:
         """The load of a needle whose tip is at `tip_mm` pointing along unit `axis` (MRI frame), or None when its
         line misses the skin or its tip is not past the skin (no push). The entry and direction are rounded to
         `NEEDLE_QUANTUM_MM` (so a tremor reuses the cached load); a miss costs two products with the precomputed
-        Green's functions of the markers and lesions (no solve)."""
+        Green's functions of the markers and lesions (no solve).
+
+        push_mm: the skin's expected displacement at the entry along the needle once the tip reaches the target
+        (the model's lesion nearest the needle's line, or `NEEDLE_RAMP_MM` deep without one), in proportion to
+        the tip's depth before: `NeedleLoad.expected` (one solve per new entry, for the load's field there);
+        0 = no expected push."""
         tip = np.asarray(tip_mm, dtype=np.float64).reshape(3)
         ax = np.asarray(axis, dtype=np.float64).reshape(3)
         n = float(np.linalg.norm(ax))
@@ -390,7 +410,60 @@ class FemModel:
                 self.needle_cache.pop(next(iter(self.needle_cache)))
             self.needle_cache[key] = cached
         gm, gl, load = cached[:3]
-        return NeedleLoad(entry, direction, float(hit[1]), gm, gl, load)
+        depth = float(hit[1])
+        if not push_mm:
+            return NeedleLoad(entry, direction, depth, gm, gl, load)
+        if not (np.isfinite(push_mm) and push_mm > 0):
+            raise ValueError(f"push_mm: expected a number >= 0, got {push_mm!r}")
+        gm, gl, load, unit_push = self._needle_disc(entry, direction)
+        target = NEEDLE_RAMP_MM
+        if len(self.lesions_mm):
+            rel = self.lesions_mm - entry
+            along = rel @ direction
+            off = np.linalg.norm(rel - along[:, None] * direction, axis=1)
+            i = int(np.argmin(np.where(along > 0, off, np.inf)))
+            if along[i] > 0:
+                target = float(along[i])
+        expected = push_mm * min(depth / max(target, 1.0), 1.0) / unit_push
+        return NeedleLoad(entry, direction, depth, gm, gl, load, expected)
+
+    def _needle_disc(self, entry: np.ndarray, direction: np.ndarray) -> tuple[np.ndarray, ...]:
+        """The needle's push as a displacement of the skin disc it carries (`NEEDLE_DISC_MM` around the entry,
+        moved along the needle; the rest of the skin free): (markers (3n,), lesions (3L,), nodal forces (3N,),
+        the disc's displacement per unit of the load) in the `NeedleLoad` scale (unit mean marker variance). One
+        block solve with 3 right-hand sides per disc node, cached per entry and direction with its nodal field.
+        Why a displaced disc rather than a traction patch: the skin at a needle's entry goes where the needle
+        takes it (a prescribed displacement), and a traction of the same amplitude spreads wider (on the study's
+        captured frames, seed 0: small regime 1.15 mm with a 10 mm traction patch, 0.98 with the disc)."""
+        key = ("disc", entry.tobytes(), direction.tobytes())
+        cached = self.needle_cache.get(key)
+        if cached is not None:
+            return cached
+        skin, _area = self._skin_nodes
+        dist = np.linalg.norm(self.mesh.nodes_mm[skin] - entry, axis=1)
+        disc = skin[(dist <= NEEDLE_DISC_MM) & ~self.mesh.fixed[skin]]
+        if not len(disc):
+            disc = skin[[int(np.argmin(np.where(self.mesh.fixed[skin], np.inf, dist)))]]
+        dofs = (3 * disc[:, None] + np.arange(3)).ravel()
+        e = np.zeros((3 * len(self.mesh.nodes_mm), len(dofs)))
+        e[dofs, np.arange(len(dofs))] = 1.0
+        g = self.basis.solve(e)  # K^-1 at the disc's dofs
+        forces = np.linalg.solve(g[dofs], np.tile(direction, len(disc)))  # the disc moved 1 mm along the needle
+        gm = self.marker_green[dofs].T @ forces
+        gl = (
+            self.lesion_green[dofs].T @ forces
+            if self.lesion_green is not None and self.lesion_green.shape[1]
+            else np.zeros(3 * len(self.lesions_mm))
+        )
+        sc = np.sqrt(max(float(np.mean(gm * gm)), 1e-300))
+        load = np.zeros(3 * len(self.mesh.nodes_mm))
+        load[dofs] = forces / sc
+        out = (gm / sc, gl / sc, load, 1.0 / sc)
+        if len(self.needle_cache) >= _NEEDLE_CACHE_SIZE:
+            self.needle_cache.pop(next(iter(self.needle_cache)))
+        self.needle_cache[key] = out
+        self.needle_cache[(entry.tobytes(), direction.tobytes(), "disc-nodal")] = g @ forces / sc
+        return out
 
     @functools.cached_property
     def _skin_nodes(self) -> tuple[np.ndarray, np.ndarray]:
@@ -398,6 +471,11 @@ class FemModel:
 
     def needle_nodal(self, needle: NeedleLoad) -> np.ndarray:
         """(3N,) the nodal field of the needle's (scaled) load: one solve, cached with the load."""
+        if needle.expected:  # the displaced disc's field, solved with it
+            disc = self.needle_cache.get((needle.entry_mm.tobytes(), needle.direction.tobytes(), "disc-nodal"))
+            if disc is not None:
+                return disc
+            return self.basis.solve(needle.load[:, None])[:, 0]
         key = (needle.entry_mm.tobytes(), needle.direction.tobytes())
         cached = self.needle_cache.get(key)
         if cached is not None and len(cached) == 4:
@@ -611,9 +689,9 @@ class FemFit:
     @functools.cached_property
     def _needle_amount(self) -> float:
         """The needle load's fitted amount (scaled units): weight x its covariance with the markers x alpha."""
-        if self.needle is None or self.needle_weight == 0.0:
+        if self.needle is None:
             return 0.0
-        return self.needle_weight * float(self.needle.markers @ self._alpha_full)
+        return self.needle.expected + self.needle_weight * float(self.needle.markers @ self._alpha_full)
 
     @functools.cached_property
     def _fe_nodal(self) -> np.ndarray:
@@ -851,8 +929,9 @@ def fit_fem(
         tps_weight: weight of a thin-plate kernel added to the FE prior (the "hybrid" registration: a TPS on what
             the FE prior leaves at the markers); None: the value of `TPS_WEIGHT_GRID` with the largest restricted
             likelihood; 0: the FE prior alone ("fem").
-        needle: the tracked needle's load (`FemModel.needle_load`), its magnitude unknown: a rank-one term
-            added to the prior with the weight `needle_weight`; None: no needle term.
+        needle: the tracked needle's load (`FemModel.needle_load`): its expected push (`NeedleLoad.expected`)
+            taken off the residuals first and added to the field, and a rank-one term around it added to the
+            prior with the weight `needle_weight`; None: no needle term.
         needle_weight: the needle term's prior weight (relative to the families'); None: the value of
             `NEEDLE_WEIGHT_GRID` with the largest restricted likelihood, searched with the others.
     """
@@ -888,6 +967,8 @@ def fit_fem(
     lam = float(smoothing)
     grid, nuggets, taus = vs.grid, vs.nuggets, vs.taus
     b_used = None if needle is None else needle.markers[vs.cols]
+    if b_used is not None and needle.expected:
+        d = d - needle.expected * b_used  # the expected push explained first; the field fits what is left
     if b_used is None:
         needles = np.zeros(1)
     else:
@@ -933,7 +1014,7 @@ def fit_fem(
         nugget=nug,
         tps_weight=tau,
         tps_scale=vs.tps_scale,
-        needle=needle if wn else None,
+        needle=needle if (wn or (needle is not None and needle.expected)) else None,
         needle_weight=wn if needle is not None else 0.0,
     )
 

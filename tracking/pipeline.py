@@ -85,7 +85,7 @@ class PipelineConfig:
     registration: RegistrationMode = "tps"
     tps_smoothing: float = 0.0
     poisson_ratio: float = 0.45
-    fem_needle: bool = False
+    fem_needle: bool = True
     fle_mm: float = 0.3
     warp_surface: bool = True
     tool_track_s: float = 0.5  # follow the tool from 3 markers for this long after it was last seen with 4

@@ -439,13 +439,12 @@ def fit_breast(
         noise_mm: per-axis standard deviation of the tracked markers' noise, mm: the FE fit smooths by it
             (relative to how much the markers moved) instead of interpolating noisy markers.
         needle_camera: (tip (3,), unit axis (3,)) of the tracked needle, camera frame, or None: "fem" adds its
-            load at the skin entry (where its line, mapped by the rigid pre-alignment, crosses the
-            model's skin), along the needle, its magnitude fitted (`tracking.fem.NeedleLoad`); no term while the
-            tip is outside the skin. Off by default (`PipelineConfig.fem_needle`): with the simulated world
-            pushing where its needle enters the skin (mean 1.7 / 1.9 mm from the final needle's crossing on the
-            study's seeds 0 / 1, large, varied, 15 trials; it was 9.2 / 7.5 at the planned entry), the term still
-            hurt on seed 0 (FE 3.08 (max 6.77) mm -> 3.49 (11.88): one lesion 3.0 -> 11.9 mm) and barely changed
-            seed 1 (2.85 (9.00) -> 2.84 (9.00)).
+            push at the skin entry (where its line, mapped by the rigid pre-alignment, crosses the model's skin),
+            along the needle, with the expected magnitude `tracking.fem.NEEDLE_PUSH_MM` reached at the target's
+            depth (`tracking.fem.NeedleLoad`); no term while the tip is outside the skin. On by default
+            (`PipelineConfig.fem_needle`). Why the magnitude is a prior, not fitted: on the study's large regime
+            (seed 0) the markers gave the fitted term weight 0 in 9 of 15 trials and 3-4x the true push in
+            others, and FE went 3.08 (max 6.77) -> 3.49 (11.88) mm with it.
     Returns:
         BreastRegistration.
     Raises:
@@ -486,9 +485,13 @@ def fit_breast(
                 # "fem" only: with the hybrid's thin-plate part the needle's weight was chosen where it hurt (study,
                 # large regime, seed 0: its max error 6.85 -> 9.77 mm, against FE's 6.79 -> 6.79)
                 if needle_camera is not None and mode == "fem":
+                    from tracking.fem import NEEDLE_PUSH_MM
+
                     tip_c, axis_c = (np.asarray(v, dtype=np.float64).reshape(3) for v in needle_camera)
                     needle = fem.needle_load(
-                        apply_transform(T_mri_camera, tip_c), T_mri_camera[:3, :3] @ axis_c
+                        apply_transform(T_mri_camera, tip_c),
+                        T_mri_camera[:3, :3] @ axis_c,
+                        push_mm=NEEDLE_PUSH_MM,
                     )
                 fit = _fit_fem(
                     fem,
@@ -578,6 +581,7 @@ def _fit_fem(
 ) -> FemFit:
     from tracking.fem import fit_fem
 
+    # the needle's push: its expected amount only (needle_weight 0): the markers cannot weigh it (see NEEDLE_PUSH_MM)
     return fit_fem(
         fem,
         residual,
@@ -586,6 +590,7 @@ def _fit_fem(
         noise_mm=noise_mm,
         tps_weight=None if hybrid else 0.0,
         needle=needle,
+        needle_weight=0.0 if needle is not None else None,
     )
 
 
