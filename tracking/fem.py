@@ -80,7 +80,9 @@ NEEDLE_RADIUS_MM = 10.0  # the needle load's Gaussian skin patch (the skin aroun
 # several mm to ~15 mm); 10 mm lies inside both simulated tissues' ranges (analytic 8-17 mm, hyperelastic 12 mm).
 NEEDLE_PUSH_MM = 10.0
 NEEDLE_DISC_MM = 8.0  # the skin disc the needle carries with it (the skin tented around the puncture)
-NEEDLE_RAMP_MM = 40.0  # the inserted length over which the push grows when the model has no lesion on the needle
+NEEDLE_RAMP_MM = (
+    40.0  # the inserted length over which the push grows when the model has no lesion on the needle
+)
 
 
 def linear_stiffness(
@@ -357,9 +359,7 @@ class FemModel:
     visible_cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
     needle_cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
-    def needle_load(
-        self, tip_mm: np.ndarray, axis: np.ndarray, *, push_mm: float = 0.0
-    ) -> NeedleLoad | None:
+    def needle_load(self, tip_mm: np.ndarray, axis: np.ndarray, *, push_mm: float = 0.0) -> NeedleLoad | None:
         """The load of a needle whose tip is at `tip_mm` pointing along unit `axis` (MRI frame), or None when its
         line misses the skin or its tip is not past the skin (no push). The entry and direction are rounded to
         `NEEDLE_QUANTUM_MM` (so a tremor reuses the cached load); a miss costs two products with the precomputed
@@ -448,7 +448,9 @@ class FemModel:
         e = np.zeros((3 * len(self.mesh.nodes_mm), len(dofs)))
         e[dofs, np.arange(len(dofs))] = 1.0
         g = self.basis.solve(e)  # K^-1 at the disc's dofs
-        forces = np.linalg.solve(g[dofs], np.tile(direction, len(disc)))  # the disc moved 1 mm along the needle
+        forces = np.linalg.solve(
+            g[dofs], np.tile(direction, len(disc))
+        )  # the disc moved 1 mm along the needle
         gm = self.marker_green[dofs].T @ forces
         gl = (
             self.lesion_green[dofs].T @ forces
@@ -472,7 +474,9 @@ class FemModel:
     def needle_nodal(self, needle: NeedleLoad) -> np.ndarray:
         """(3N,) the nodal field of the needle's (scaled) load: one solve, cached with the load."""
         if needle.expected:  # the displaced disc's field, solved with it
-            disc = self.needle_cache.get((needle.entry_mm.tobytes(), needle.direction.tobytes(), "disc-nodal"))
+            disc = self.needle_cache.get(
+                (needle.entry_mm.tobytes(), needle.direction.tobytes(), "disc-nodal")
+            )
             if disc is not None:
                 return disc
             return self.basis.solve(needle.load[:, None])[:, 0]

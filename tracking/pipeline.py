@@ -65,8 +65,8 @@ class PipelineConfig:
         tps_smoothing: TPS / EBS / FE lambda >= 0.
         poisson_ratio: the EBS tissue Poisson ratio (the FE model carries its own).
         fem_needle: "fem" also models the needle's push on the skin where the tracked needle enters it
-            (`tracking.registration.fit_breast(needle_camera=...)`); off by default (see the study's numbers in
-            `fit_breast`).
+            (`tracking.registration.fit_breast(needle_camera=...)`), with its expected magnitude; on by default
+            (see the study's numbers in `fit_breast`).
         fle_mm: RMS 3-D marker localisation error used for the expected lesion error, mm.
         warp_surface: map the model's surface mesh into the camera frame every frame.
         tool_track_s, tool_gate_mm: follow the tool from 3 markers this long after its last 4-marker pose, each

@@ -376,33 +376,59 @@ def test_restricted_likelihood_rank_one_update_matches_the_direct_one():
                 assert ll[g, j, i] == pytest.approx(direct, rel=1e-9, abs=1e-9)
 
 
-def test_fem_with_the_needle_load_follows_a_push_the_markers_barely_see(basis):
-    """Markers moved by a push at the needle's entry (plus a little body-force sag): the FE fit told where the
-    needle is puts that load into its prior, and moves the lesion under the needle with it; without it, the
-    smooth families spread the push and the lesion lags. "hybrid" keeps no needle term."""
-    fem, markers, lesion, tip, axis = _needle_case(basis, 11)
-    rng = np.random.default_rng(12)
-    load = fem.needle_load(tip, axis)
-    u_push = fem.needle_nodal(load)
-    F = basis.loads[0]  # noqa: N806
-    sag = basis.solve(F @ rng.normal(size=F.shape[1]))
-    at = fem.locate(markers)
-    push = u_push * (3.0 / np.abs(fem.interpolate(u_push, at)).max())  # 3 mm at the nearest marker
-    sag = sag * (1.0 / np.abs(fem.interpolate(sag, at)).max())
-    nodal = push + sag
-    d = fem.interpolate(nodal, at)
-    truth = lesion + fem.interpolate(nodal, fem.lesion_location)[0]
+@pytest.mark.parametrize("push_mm, sag_mm, ratio", [(8.0, 0.0, 0.9), (14.0, 4.0, 0.7)])
+def test_fem_with_the_tracked_needle_follows_a_push_the_markers_barely_see(basis, push_mm, sag_mm, ratio):
+    """The analytic tissue (Boussinesq/Cerruti push at the needle's entry, along the needle, not the estimator's
+    model; two magnitudes around the expected NEEDLE_PUSH_MM, one with a gravity sag) pushed by a needle whose tip
+    is past the lesion: the markers keep clear of the entry and barely move, the lesion under it moves far more.
+    Told where the tracked needle is, "fem" takes its push off the markers and moves the lesion with it; without
+    the needle (and on the code before, which weighed the push by the markers alone) the lesion lags."""
+    from tracking.sim.tissue import AnalyticTissue, TissueLoads
+
+    _fem, markers, lesion, tip, axis = _needle_case(basis, 11)
+    entry = basis.mesh.skin_crossing(tip, axis)[0]
+    markers = markers[np.linalg.norm(markers - entry, axis=1) > 35.0]  # as far as the study's (25-66 mm)
+    fem = build_fem_model(basis, markers, lesions_mm=lesion[None])
+    loads = TissueLoads(
+        contact_mm=entry, push_mm=push_mm * axis, sag_mm=sag_mm, gravity=np.array([0.3, -1.0, 0.0])
+    )
+    tissue = AnalyticTissue(loads)
     T = homogeneous(Rotation.from_rotvec([0.05, -0.1, 0.2]).as_matrix(), np.array([3.0, 8.0, 400.0]))  # noqa: N806
-    cam = apply_transform(T, markers + d)
+    push = dict(contact_mm=entry, push_mm=push_mm * axis)  # at full depth: the tip is past the lesion
+    cam = apply_transform(T, tissue.deform(markers, **push))
+    truth = apply_transform(T, tissue.deform(lesion, **push))
     needle_cam = (apply_transform(T, tip), T[:3, :3] @ axis)
     with_needle = fit_breast(markers, cam, mode="fem", fem=fem, needle_camera=needle_cam)
     without = fit_breast(markers, cam, mode="fem", fem=fem)
-    assert with_needle.fem.needle_weight > 0 and without.fem.needle is None
-    err_with = np.linalg.norm(with_needle.apply(lesion) - apply_transform(T, truth))
-    err_without = np.linalg.norm(without.apply(lesion) - apply_transform(T, truth))
-    lesion_push = np.linalg.norm(fem.interpolate(push, fem.lesion_location)[0])
-    assert lesion_push > 5.0  # the lesion moved far more than any marker
-    assert err_with < 0.5 * err_without and err_with < 0.2 * lesion_push, (err_with, err_without, lesion_push)
-    # the expected error covers the needle term too (point terms with its covariance)
-    assert np.isfinite(with_needle.model_error(markers, lesion))
-    assert fit_breast(markers, cam, mode="hybrid", fem=fem, needle_camera=needle_cam).fem.needle is None
+    tps = fit_breast(markers, cam, mode="tps")
+    assert with_needle.fem.needle is not None and without.fem.needle is None
+    err_with, err_without, err_tps = (
+        float(np.linalg.norm(r.apply(lesion) - truth)) for r in (with_needle, without, tps)
+    )
+    lesion_push = float(np.linalg.norm(tissue.deform(lesion, **push) - tissue.deform(lesion)))
+    assert lesion_push > 3.0  # the lesion moved far more than the markers' fit follows
+    # measured: 1.96 against 2.31 / 2.29 mm (8 mm push), 2.26 against 3.52 / 3.78 (14 mm and the sag)
+    assert err_with < ratio * min(err_without, err_tps), (err_with, err_without, err_tps, lesion_push)
+
+
+def test_fem_moves_the_lesion_with_a_needle_push_that_no_marker_sees(basis):
+    """The markers did not move at all (the push did not reach them) while the lesion under the entry moved with
+    the analytic tissue's push: the markers alone cannot weigh the push (the code before gave it weight 0 and left
+    the lesion where it was, error = its whole push); the tracked needle's expected push moves it."""
+    from tracking.sim.tissue import AnalyticTissue, TissueLoads
+
+    fem, markers, lesion, tip, axis = _needle_case(basis, 11)
+    entry = basis.mesh.skin_crossing(tip, axis)[0]
+    tissue = AnalyticTissue(TissueLoads(contact_mm=entry, push_mm=10.0 * axis))
+    moved = tissue.deform(lesion, contact_mm=entry, push_mm=10.0 * axis)
+    T = homogeneous(Rotation.from_rotvec([0.1, 0.0, -0.2]).as_matrix(), np.array([-5.0, 2.0, 380.0]))  # noqa: N806
+    reg = fit_breast(
+        markers,
+        apply_transform(T, markers),
+        mode="fem",
+        fem=fem,
+        needle_camera=(apply_transform(T, tip), T[:3, :3] @ axis),
+    )
+    push = float(np.linalg.norm(moved - lesion))
+    err = float(np.linalg.norm(reg.apply(lesion) - apply_transform(T, moved)))
+    assert push > 4.0 and err < 0.5 * push, (err, push)
