@@ -20,6 +20,7 @@ from app.bench import summary, time_ms
 from app.report import summary_stats
 from app.sim.patient import phantom_patient
 from tracking.fem import build_fem_model, fem_basis
+from tracking.geometry import apply_transform
 from tracking.registration import expected_lesion_error, fit_breast, fit_rigid
 from tracking.sim.tissue import deform, nonrigid_part, random_loads
 
@@ -151,6 +152,17 @@ def fem_timings(
     reg_fem = fit_breast(markers, cam_p, mode="fem", fem=fem)
     reg_ebs = fit_breast(model.markers_mm, cam, mode="ebs")
     reg_hybrid = fit_breast(markers, cam_p, mode="hybrid", fem=fem)
+    # the tracked needle at the lesion, come in from straight above it: "fem" with its push (the default)
+    T_camera_mri = reg_fem.T_camera_mri  # noqa: N806
+    needle = (apply_transform(T_camera_mri, lesion), T_camera_mri[:3, :3] @ -mesh.anterior)
+    reg_needle = fit_breast(markers, cam_p, mode="fem", fem=fem, needle_camera=needle)
+    if reg_needle.fem is None or reg_needle.fem.needle is None:
+        raise RuntimeError("bench: the needle at the lesion does not cross the FE model's skin")
+
+    def new_entry() -> None:  # a needle entry not seen before: the push's disc solve
+        fem.needle_cache.clear()
+        fit_breast(markers, cam_p, mode="fem", fem=fem, needle_camera=needle)
+
     stages = {
         "registration_ebs_fit": time_ms(
             lambda: fit_breast(model.markers_mm, cam, mode="ebs"), repeats=repeats
@@ -167,6 +179,13 @@ def fem_timings(
         ),
         "registration_fem_model_error": time_ms(
             lambda: reg_fem.model_error(markers, lesion), repeats=repeats
+        ),
+        "registration_fem_needle_fit": time_ms(
+            lambda: fit_breast(markers, cam_p, mode="fem", fem=fem, needle_camera=needle), repeats=repeats
+        ),
+        "registration_fem_needle_new_entry": time_ms(new_entry, repeats=max(1, repeats // 10)),
+        "registration_fem_needle_mesh": time_ms(
+            lambda: reg_needle.apply(vertices, location=fem.surface_location), repeats=repeats
         ),
         "registration_hybrid_fit": time_ms(
             lambda: fit_breast(markers, cam_p, mode="hybrid", fem=fem), repeats=repeats
