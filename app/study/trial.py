@@ -86,7 +86,8 @@ class StudyConfig:
             layout drawn per trial, see the module docstring).
         fem_needle: also score "fem+needle" in Table I (with "fem" among the registrations): the FE registration
             with the needle's push modelled where the tracked needle enters the skin
-            (`tracking.pipeline.PipelineConfig.fem_needle`), on the same final images as the others.
+            (`tracking.pipeline.PipelineConfig.fem_needle`), on the same final images as the others. That is now
+            the pipeline's default, so "fem" itself carries the needle's push and the two columns agree.
     """
 
     trials: int = 15
