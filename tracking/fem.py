@@ -35,7 +35,7 @@ its first frame, the projections and eigendecompositions of every candidate of t
 model, `FemModel.visible_cache`). Per frame: the search's likelihoods (one (C, k, k) product with the
 residuals), one (3n + 6) dense solve, a (3N, 3n) product for the surface. For fixed family weights the estimate is linear in the marker displacements.
 
-The tracked needle's push (`FemModel.needle_load(push_mm=NEEDLE_PUSH_MM)`, used by "fem" by default): the skin
+The tracked needle's push (`FemModel.needle_load(push_mm=NEEDLE_PUSH_MM)`, used by "fem" with `PipelineConfig.fem_needle`, off by default): the skin
 disc at the needle's entry moved along the needle by an expected amount that grows with the tip's depth up to the
 target's; its field is taken off the markers' residuals and added to the lesion's and the surface's. What the study's
 large regime showed (seed 0, 15 trials, the simulated world's truth): the push moved the lesion 3.25 (max 6.75) mm

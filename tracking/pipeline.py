@@ -65,8 +65,10 @@ class PipelineConfig:
         tps_smoothing: TPS / EBS / FE lambda >= 0.
         poisson_ratio: the EBS tissue Poisson ratio (the FE model carries its own).
         fem_needle: "fem" also models the needle's push on the skin where the tracked needle enters it
-            (`tracking.registration.fit_breast(needle_camera=...)`), with its expected magnitude; on by default
-            (see the study's numbers in `fit_breast`).
+            (`tracking.registration.fit_breast(needle_camera=...)`), with its expected magnitude
+            (`tracking.fem.NEEDLE_PUSH_MM`, a prior). Off by default: the prior is not measured on tissue (it lies
+            inside our simulated tissues' push range, so the study's gain from it is not independent evidence), and
+            a new entry point costs a ~136 ms disc solve in the tracking loop (see `fit_breast`).
         fle_mm: RMS 3-D marker localisation error used for the expected lesion error, mm.
         warp_surface: map the model's surface mesh into the camera frame every frame.
         tool_track_s, tool_gate_mm: follow the tool from 3 markers this long after its last 4-marker pose, each
@@ -85,7 +87,7 @@ class PipelineConfig:
     registration: RegistrationMode = "tps"
     tps_smoothing: float = 0.0
     poisson_ratio: float = 0.45
-    fem_needle: bool = True
+    fem_needle: bool = False
     fle_mm: float = 0.3
     warp_surface: bool = True
     tool_track_s: float = 0.5  # follow the tool from 3 markers for this long after it was last seen with 4

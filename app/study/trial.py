@@ -86,8 +86,8 @@ class StudyConfig:
             layout drawn per trial, see the module docstring).
         fem_needle: also score "fem+needle" in Table I (with "fem" among the registrations): the FE registration
             with the needle's push modelled where the tracked needle enters the skin
-            (`tracking.pipeline.PipelineConfig.fem_needle`), on the same final images as the others. That is now
-            the pipeline's default, so "fem" itself carries the needle's push and the two columns agree.
+            (`tracking.pipeline.PipelineConfig.fem_needle`), on the same final images as the others ("fem" itself
+            runs without it: `PipelineConfig.fem_needle` is off by default).
     """
 
     trials: int = 15
