@@ -386,10 +386,26 @@ def _with_pages(
 
 
 def _client(url: str, origin: str | None, stop: threading.Event, window: threading.Event, out: dict) -> None:
-    """A websocket client speaking viser's protocol that counts what it receives while `window` is set."""
+    """A websocket client speaking viser's protocol that counts what it receives while `window` is set.
+
+    It sends one camera message first, as a page does on its first frame: viser counts a connection as a client
+    (its connect callbacks, `get_clients`) only from then on, and the viewer publishes only to clients."""
+    import msgspec
+    from viser import _messages
     from websockets.sync.client import connect
 
     headers = {} if origin is None else {"Origin": origin}
+    camera = _messages.ViewerCameraMessage(
+        wxyz=(1.0, 0.0, 0.0, 0.0),
+        position=(0.0, 0.0, -500.0),
+        fov=1.0,
+        near=0.01,
+        far=1000.0,
+        image_height=800,
+        image_width=1280,
+        look_at=(0.0, 0.0, 0.0),
+        up_direction=(0.0, -1.0, 0.0),
+    )
     with connect(
         url,
         subprotocols=[f"viser-v{viser.__version__}"],
@@ -397,6 +413,7 @@ def _client(url: str, origin: str | None, stop: threading.Event, window: threadi
         open_timeout=20,
         additional_headers=headers,
     ) as ws:
+        ws.send(msgspec.msgpack.encode(camera.as_serializable_dict()))
         while not stop.is_set():
             try:
                 data = ws.recv(timeout=0.5)
