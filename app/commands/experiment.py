@@ -87,6 +87,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="fixed: the phantom's lesion and markers in every trial (the paper's set-up); varied: a lesion "
         "(half of them deep, near the chest wall) and a marker layout drawn per trial",
     )
+    arg(
+        "--fem-needle",
+        action="store_true",
+        help='also score "fem+needle": FE with the needle\'s push at the tracked needle\'s skin entry, its size an '
+        "assumed prior (tracking.fem.NEEDLE_PUSH_MM, not measured on tissue); needs fem in --registrations",
+    )
     arg("--no-progress", action="store_true", help="no progress bar on stderr")
 
 
@@ -121,7 +127,10 @@ def run(args: argparse.Namespace) -> int:
         phantom_truth=str(args.phantom_truth) if args.phantom_truth else None,
         model=str(args.model) if args.model else None,
         layout=args.layout,
+        fem_needle=args.fem_needle,
     )
+    if args.fem_needle and "fem" not in config.registrations:
+        raise ValueError(f"--fem-needle: needs fem in --registrations (got {args.registrations!r})")
     if args.model and not args.phantom_truth:
         raise ValueError(
             "--model: needs --phantom-truth (the ground truth of the phantom the model was made from)"

@@ -138,6 +138,7 @@ def test_farthest_point_subset_spreads():
         (["--deformation-scale", "x"], "--deformation-scale"),
         (["--registrations", "tps,affine"], "registrations"),
         (["--tissue", "jelly"], "--tissue"),
+        (["--fem-needle"], "--fem-needle"),  # without fem among the registrations
     ],
 )
 def test_bad_options_exit_2(args, message, tmp_path, capsys):
@@ -390,9 +391,10 @@ def test_the_needle_term_is_scored_beside_fem_and_the_world_pushes_where_the_nee
     (tr,) = res["trials"]
     assert tr["ok"] and tr["registrations"] == ["tps", "fem", "fem+needle"]
     assert tr["fem+needle"]["mode"] == "fem" and tr["fem"]["mode"] == "fem"
-    # paired: the same final frame and markers; the term's weight is the fit's own choice (restricted likelihood),
-    # which may be 0 (it was on this trial once place probation left a marker out), so no "it acted" here
+    # paired: the same final frame and markers; the push is the prior's size (NEEDLE_PUSH_MM) with the tip in the
+    # tissue, so it moves the estimate
     assert tr["fem+needle"]["n_markers"] == tr["fem"]["n_markers"] >= 5
     assert math.isfinite(tr["fem+needle"]["error_norm_mm"])
+    assert abs(tr["fem+needle"]["error_norm_mm"] - tr["fem"]["error_norm_mm"]) > 1e-6
     assert "fem+needle" in res["statistics"]["table1"]
     assert tr["push_entry_offset_mm"] < 3.0 < tr["planned_entry_offset_mm"]
