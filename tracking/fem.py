@@ -468,7 +468,7 @@ class FemModel:
         load = np.zeros(3 * len(self.mesh.nodes_mm))
         load[dofs] = forces / sc
         out = (gm / sc, gl / sc, load, 1.0 / sc)
-        if len(self.needle_cache) >= _NEEDLE_CACHE_SIZE:
+        while len(self.needle_cache) > _NEEDLE_CACHE_SIZE - 2:  # room for the disc and its nodal field
             self.needle_cache.pop(next(iter(self.needle_cache)))
         self.needle_cache[key] = out
         self.needle_cache[(entry.tobytes(), direction.tobytes(), "disc-nodal")] = g @ forces / sc

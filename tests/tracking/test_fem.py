@@ -411,6 +411,22 @@ def test_fem_with_the_tracked_needle_follows_a_push_the_markers_barely_see(basis
     assert err_with < ratio * min(err_without, err_tps), (err_with, err_without, err_tps, lesion_push)
 
 
+def test_the_needle_cache_keeps_its_size_and_each_kept_disc_keeps_its_field(basis, monkeypatch):
+    """A new entry adds two entries (the disc and its nodal field): the cache evicts room for both, so it never
+    grows past its size, and the newest disc's field is the cached one (no solve per frame)."""
+    import tracking.fem as fem_module
+
+    monkeypatch.setattr(fem_module, "_NEEDLE_CACHE_SIZE", 6)
+    fem, _markers, _lesion, tip, axis = _needle_case(basis, 11)
+    fem.needle_cache.clear()
+    for k in range(6):
+        load = fem.needle_load(tip + np.array([2.0 * k, 0.0, 0.0]), axis, push_mm=10.0)
+        assert load is not None and load.expected > 0
+        assert len(fem.needle_cache) <= 6, len(fem.needle_cache)
+    key = (load.entry_mm.tobytes(), load.direction.tobytes(), "disc-nodal")
+    assert fem.needle_nodal(load) is fem.needle_cache[key]
+
+
 def test_fem_moves_the_lesion_with_a_needle_push_that_no_marker_sees(basis):
     """The markers did not move at all (the push did not reach them) while the lesion under the entry moved with
     the analytic tissue's push: the markers alone cannot weigh the push (the code before gave it weight 0 and left
