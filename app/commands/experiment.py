@@ -101,6 +101,10 @@ def run(args: argparse.Namespace) -> int:
     from app.study import StudyConfig, run_study, write_outputs
     from app.study.sessions import run_sessions
 
+    if args.sessions and args.fem_needle:
+        raise ValueError(
+            "--fem-needle: not with --sessions (recorded sessions are scored on their registrations only)"
+        )
     if args.sessions:
         with progress_bar("sessions", enabled=not args.no_progress) as cb:
             registrations = tuple(r.strip() for r in args.registrations.split(",") if r.strip())

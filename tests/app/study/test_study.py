@@ -139,6 +139,7 @@ def test_farthest_point_subset_spreads():
         (["--registrations", "tps,affine"], "registrations"),
         (["--tissue", "jelly"], "--tissue"),
         (["--fem-needle"], "--fem-needle"),  # without fem among the registrations
+        (["--fem-needle", "--registrations", "tps,fem", "--sessions", __file__], "--fem-needle"),
     ],
 )
 def test_bad_options_exit_2(args, message, tmp_path, capsys):
