@@ -1627,13 +1627,14 @@ def _place_offset(
     elapsed: int,
     rate: float,
     config: LabelConfig,
-) -> tuple[np.ndarray, float] | None:
+) -> tuple[np.ndarray, float, float, int] | None:
     """Marker a's offset (3,) from its place: configuration ref (N, 3) mapped rigidly onto the current one (cur,
     NaN where not labelled) by the others that are steady (N,) (not found afresh or on probation themselves: one
     stand-in among four others moved three true markers' places by 1-2 mm), and the variance (per axis) of that
     place's error, which every frame measured against it shares: the block's noise, the map's error at the
-    marker, the deformation since. None with fewer than 5 others (a rigid map of 3-4 markers moved by the noise
-    and the deformation puts a true marker 3-4 mm off)."""
+    marker, the deformation since; then the map's residual scale (mm) and how many others it fitted. None with
+    fewer than 5 others (a rigid map of 3-4 markers moved by the noise and the deformation puts a true marker 3-4
+    mm off)."""
     common = np.isfinite(ref[:, 0]) & steady
     common[a] = False
     if common.sum() < 5 or not np.isfinite(ref[a, 0]):
@@ -1642,17 +1643,16 @@ def _place_offset(
     m = _fit_map(ref[common], cur[common], rigid=True, loo=False)
     q, h = m.predict(ref[a][None])
     tau2 = noise**2 / nb + max(m.s, noise * math.sqrt(1.0 + 1.0 / nb)) ** 2 * h[0] + (rate * elapsed) ** 2
-    return cur[a] - q[0], tau2
+    return cur[a] - q[0], tau2, m.s, int(common.sum())
 
 
 def _place_explained(
     pts: _Points,
     lab: np.ndarray,
-    ref: np.ndarray,
-    cur: np.ndarray,
-    steady: np.ndarray,
     a: int,
     noise: float,
+    others_s: float,
+    n_others: int,
     mean_off: np.ndarray,
     var: float,
     limit: float,
@@ -1663,20 +1663,16 @@ def _place_explained(
     having taken its place? Judged again within limit scales with the place's shared error enlarged by
     - a centre bias of place_flag_mm per axis when its point is flagged (its blob touches another, e.g. the
       needle's: a centre pulled 1 mm off, and the marker dropped and banned for 43 frames of the demo);
-    - the others' deformation since the place: the steady others' (at least 5) residual scale about their rigid
-      map beyond what the noise explains, once it is beyond it at the 99th percentile (the needle's push moves the
-      markers near its entry 1-2 mm between the study's frames, and the others show it; a stand-in beside a hidden
-      marker among others that moved rigidly gains nothing)."""
+    - the others' deformation since the place: the residual scale others_s (mm) of the rigid map of the n_others
+      (>= 5) steady others that placed it (`_place_offset`) beyond what the noise explains, once it is beyond it
+      at the 99th percentile (the needle's push moves the markers near its entry 1-2 mm between the study's
+      frames, and the others show it; a stand-in beside a hidden marker among others that moved rigidly gains
+      nothing)."""
     extra = config.place_flag_mm**2 if pts.flagged[int(lab[a])] else 0.0
-    common = np.isfinite(ref[:, 0]) & steady
-    common[a] = False
-    n = int(common.sum())
-    if n >= 5:
-        m = _fit_map(ref[common], cur[common], rigid=True, loo=False)
-        dof = 3 * n - 6
-        expected = noise**2 * (1.0 + 1.0 / config.drift_block)
-        if m.s**2 > expected * _chi2_99(dof) / dof:
-            extra += m.s**2 - expected
+    dof = 3 * n_others - 6
+    expected = noise**2 * (1.0 + 1.0 / config.drift_block)
+    if others_s**2 > expected * _chi2_99(dof) / dof:
+        extra += others_s**2 - expected
     if extra <= 0.0:
         return False
     return float(np.linalg.norm(mean_off)) <= limit * math.sqrt(var + extra)
@@ -1754,7 +1750,7 @@ def _place_probation(
             if frame - int(fr0[a]) > config.drift_window:
                 ref[a], tot[a], cnt[a] = np.nan, 0.0, 0
             continue
-        x, tau2 = res
+        x, tau2, others_s, n_others = res
         tot[a] += x
         cnt[a] += 1
         k = int(cnt[a])
@@ -1762,7 +1758,7 @@ def _place_probation(
         # one frame is judged less sharply than a mean (a true marker's single frame has heavier tails)
         limit = config.place_drop if k > 1 else config.place_drop_now
         if z > limit and _place_explained(
-            pts, lab, ref[a], cur, steady, a, noise, tot[a] / k, tau2 + frame_var / k, limit, config
+            pts, lab, a, noise, others_s, n_others, tot[a] / k, tau2 + frame_var / k, limit, config
         ):
             z = 0.0  # off its rigid place, but the others' deformation or its touching blob accounts for it
         if z > limit:
