@@ -35,9 +35,9 @@ its first frame, the projections and eigendecompositions of every candidate of t
 model, `FemModel.visible_cache`). Per frame: the search's likelihoods (one (C, k, k) product with the
 residuals), one (3n + 6) dense solve, a (3N, 3n) product for the surface. For fixed family weights the estimate is linear in the marker displacements.
 
-The tracked needle's push (`FemModel.needle_load(push_mm=NEEDLE_PUSH_MM)`, used by "fem" with `PipelineConfig.fem_needle`, off by default): the skin
-disc at the needle's entry moved along the needle by an expected amount that grows with the tip's depth up to the
-target's; its field is taken off the markers' residuals and added to the lesion's and the surface's. What the study's
+The tracked needle's push (`FemModel.needle_load(push_mm=NEEDLE_PUSH_MM)`, used by "fem" with
+`PipelineConfig.fem_needle`, off by default): the skin disc at the needle's entry moved along the needle by an
+expected amount that grows with the tip's depth up to the target's; its field is taken off the markers' residuals and added to the lesion's and the surface's. What the study's
 large regime showed (seed 0, 15 trials, the simulated world's truth): the push moved the lesion 3.25 (max 6.75) mm
 that the markers, 25-66 mm away, barely see; with true markers FE was 2.71 mm with the push and 1.44 without it,
 and the markers' own restricted likelihood could not weigh the push (weight 0 in 9 of 15 trials, 3-4x in others).
@@ -391,6 +391,21 @@ class FemModel:
         entry = np.round(hit[0] / q) * q
         dq = np.round(ax * 100.0 / q) * q / 100.0
         direction = dq / np.linalg.norm(dq)
+        depth = float(hit[1])
+        if push_mm:  # the displaced disc (`_needle_disc`), not the traction patch below
+            if not (np.isfinite(push_mm) and push_mm > 0):
+                raise ValueError(f"push_mm: expected a number >= 0, got {push_mm!r}")
+            gm, gl, load, unit_push = self._needle_disc(entry, direction)
+            target = NEEDLE_RAMP_MM
+            if len(self.lesions_mm):
+                rel = self.lesions_mm - entry
+                along = rel @ direction
+                off = np.linalg.norm(rel - along[:, None] * direction, axis=1)
+                i = int(np.argmin(np.where(along > 0, off, np.inf)))
+                if along[i] > 0:
+                    target = float(along[i])
+            expected = push_mm * min(depth / max(target, 1.0), 1.0) / unit_push
+            return NeedleLoad(entry, direction, depth, gm, gl, load, expected)
         key = (entry.tobytes(), direction.tobytes())
         cached = self.needle_cache.get(key)
         if cached is None:
@@ -417,22 +432,7 @@ class FemModel:
                 self.needle_cache.pop(next(iter(self.needle_cache)))
             self.needle_cache[key] = cached
         gm, gl, load = cached[:3]
-        depth = float(hit[1])
-        if not push_mm:
-            return NeedleLoad(entry, direction, depth, gm, gl, load)
-        if not (np.isfinite(push_mm) and push_mm > 0):
-            raise ValueError(f"push_mm: expected a number >= 0, got {push_mm!r}")
-        gm, gl, load, unit_push = self._needle_disc(entry, direction)
-        target = NEEDLE_RAMP_MM
-        if len(self.lesions_mm):
-            rel = self.lesions_mm - entry
-            along = rel @ direction
-            off = np.linalg.norm(rel - along[:, None] * direction, axis=1)
-            i = int(np.argmin(np.where(along > 0, off, np.inf)))
-            if along[i] > 0:
-                target = float(along[i])
-        expected = push_mm * min(depth / max(target, 1.0), 1.0) / unit_push
-        return NeedleLoad(entry, direction, depth, gm, gl, load, expected)
+        return NeedleLoad(entry, direction, depth, gm, gl, load)
 
     def _needle_disc(self, entry: np.ndarray, direction: np.ndarray) -> tuple[np.ndarray, ...]:
         """The needle's push as a displacement of the skin disc it carries (`NEEDLE_DISC_MM` around the entry,

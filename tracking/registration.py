@@ -443,9 +443,9 @@ def fit_breast(
             along the needle, with the expected magnitude `tracking.fem.NEEDLE_PUSH_MM` reached at the target's
             depth (`tracking.fem.NeedleLoad`); no term while the tip is outside the skin. Off by default
             (`PipelineConfig.fem_needle`): the magnitude is a prior not measured on tissue, and each new entry
-            costs a disc solve (~136 ms) in the tracking loop. Why the magnitude is a prior, not fitted: on the study's large regime
-            (seed 0) the markers gave the fitted term weight 0 in 9 of 15 trials and 3-4x the true push in
-            others, and FE went 3.08 (max 6.77) -> 3.49 (11.88) mm with it.
+            costs a disc solve (~136 ms) in the tracking loop. Why the magnitude is a prior, not fitted: on the
+            study's large regime (seed 0) the markers gave the fitted term weight 0 in 9 of 15 trials and 3-4x
+            the true push in others, and FE went 3.08 (max 6.77) -> 3.49 (11.88) mm with it.
     Returns:
         BreastRegistration.
     Raises:
