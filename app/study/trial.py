@@ -399,8 +399,8 @@ def run_trial(env: StudySetup, k: int) -> dict[str, Any]:
     # (the navigating one last, so that it carries the state on), Table II from the truth.
     for _ in range(3):
         _, images, truth = frame(env.pipelines[navigate], keep=False)
-        scored = [r for r in env.pipelines if r != navigate]
-        results = {r: frame(env.pipelines[r], keep=False, images=images)[0] for r in scored}
+        others = [r for r in env.pipelines if r != navigate]
+        results = {r: frame(env.pipelines[r], keep=False, images=images)[0] for r in others}
         results[navigate] = frame(images=images)[0]
         estimates = {r: _estimate(res, lesion_name) for r, res in results.items()}
         if all(e is not None for e in estimates.values()):
