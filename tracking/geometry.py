@@ -57,8 +57,9 @@ def invert_transform(T: np.ndarray) -> np.ndarray:  # noqa: N803
 
 def svd3(h: np.ndarray, *, compute_uv: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray] | np.ndarray:
     """`np.linalg.svd(h, compute_uv=...)` of one small float64 matrix, through LAPACK's dgesdd directly (the routine
-    numpy calls: the same floats, without numpy's per-call overhead, a third of the time for 3x3); numpy's own call
-    for other dtypes and when dgesdd does not converge (so its error is numpy's)."""
+    numpy calls, without numpy's per-call overhead: a third of the time for 3x3; the same floats where numpy and scipy
+    link the same LAPACK build, to rounding otherwise); numpy's own call for other dtypes and when dgesdd does not
+    converge (so its error is numpy's)."""
     if h.dtype == np.float64 and h.ndim == 2:
         u, s, vt, info = _dgesdd(h, compute_uv=int(compute_uv))
         if info == 0:
@@ -68,8 +69,8 @@ def svd3(h: np.ndarray, *, compute_uv: bool = True) -> tuple[np.ndarray, np.ndar
 
 def eigvalsh(a: np.ndarray) -> np.ndarray:
     """`np.linalg.eigvalsh(a)` of one small symmetric float64 matrix (its lower triangle), through LAPACK's dsyevd
-    directly (the routine numpy calls: the same floats, less than half the time for 6x6); numpy's own call
-    otherwise."""
+    directly (the routine numpy calls: less than half the time for 6x6; the same floats where numpy and scipy link the
+    same LAPACK build, to rounding otherwise); numpy's own call otherwise."""
     if a.dtype == np.float64 and a.ndim == 2:
         w, _, info = _dsyevd(a, compute_v=0, lower=1)
         if info == 0:

@@ -124,7 +124,8 @@ def test_spaced_points_keeps_the_gap_and_says_when_it_cannot():
 
 @pytest.mark.parametrize("mirrored", [False, True])
 def test_one_kabsch_fit_gives_the_floats_of_a_batch_of_one(mirrored):
-    # the one-set path is a cost shortcut of the batched fit: bit for bit the same floats, every layout
+    # the one-set path is a cost shortcut of the batched fit (LAPACK through scipy, the batch through numpy): the same
+    # floats to rounding, every layout (bit for bit where both link the same LAPACK build, as the pinned wheels do)
     rng = np.random.default_rng(11)
     for k in range(300):
         n = int(rng.integers(3, 40))
@@ -136,11 +137,15 @@ def test_one_kabsch_fit_gives_the_floats_of_a_batch_of_one(mirrored):
             fixed[:, 0] *= -1.0  # best fitted by a reflection
         r1, t1, e1 = kabsch(fixed, moving, mirrored=mirrored)
         rb, tb, eb = kabsch(fixed[None], moving[None], mirrored=mirrored)
-        assert np.array_equal(r1, rb[0]) and np.array_equal(t1, tb[0]) and e1 == float(eb[0])
+        np.testing.assert_allclose(r1, rb[0], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(t1, tb[0], rtol=0, atol=1e-10)
+        assert abs(e1 - float(eb[0])) <= 1e-10
         assert isinstance(e1, float)
 
 
-def test_svd3_is_numpys_svd_bit_for_bit_and_numpys_error_on_nan():
+def test_svd3_is_numpys_svd_and_numpys_error_on_nan():
+    # the same LAPACK routine as numpy's; bit for bit only where numpy and scipy link the same LAPACK build, so the
+    # test holds to rounding: the same singular values, an exact factorisation, the same singular subspaces
     from tracking.geometry import svd3
 
     rng = np.random.default_rng(3)
@@ -148,23 +153,34 @@ def test_svd3_is_numpys_svd_bit_for_bit_and_numpys_error_on_nan():
         h = rng.normal(size=(3, 3)) * 10.0 ** rng.uniform(-4, 5)
         if k % 9 == 0:
             h[:, 2] = h[:, 0]  # rank deficient
-        for got, want in zip(svd3(h), np.linalg.svd(h), strict=True):
-            assert np.array_equal(got, want)
+        u, s, vt = svd3(h)
+        u_np, s_np, vt_np = np.linalg.svd(h)
+        scale = s_np[0]
+        np.testing.assert_allclose(s, s_np, rtol=0, atol=1e-12 * scale)
+        np.testing.assert_allclose(u @ np.diag(s) @ vt, h, rtol=0, atol=1e-12 * scale)
+        np.testing.assert_allclose(u.T @ u, np.eye(3), atol=1e-12)
+        np.testing.assert_allclose(vt @ vt.T, np.eye(3), atol=1e-12)
+        for i in range(2 if k % 9 == 0 else 3):  # a distinct singular value: its vectors agree up to sign
+            assert abs(abs(u[:, i] @ u_np[:, i]) - 1.0) < 1e-9 and abs(abs(vt[i] @ vt_np[i]) - 1.0) < 1e-9
+        np.testing.assert_allclose(svd3(h, compute_uv=False), s_np, rtol=0, atol=1e-12 * scale)
     with pytest.raises(np.linalg.LinAlgError):
         svd3(np.full((3, 3), np.nan))
     h32 = rng.normal(size=(3, 3)).astype(np.float32)  # not float64: numpy's own call (its single precision)
     assert svd3(h32)[1].dtype == np.float32
 
 
-def test_eigvalsh_is_numpys_bit_for_bit_on_views_and_nan():
+def test_eigvalsh_is_numpys_on_views_and_nan():  # to rounding: see the svd3 test
     from tracking.geometry import eigvalsh
 
     rng = np.random.default_rng(4)
     for _k in range(500):
         j = rng.normal(size=(int(rng.integers(3, 30)), 6)) * 10.0 ** rng.uniform(-3, 3)
         a = j.T @ j
-        assert np.array_equal(eigvalsh(a), np.linalg.eigvalsh(a))
-        assert np.array_equal(eigvalsh(a[:3, :3]), np.linalg.eigvalsh(a[:3, :3]))  # a strided view
+        tol = 1e-12 * np.abs(np.linalg.eigvalsh(a)).max()
+        np.testing.assert_allclose(eigvalsh(a), np.linalg.eigvalsh(a), rtol=0, atol=tol)
+        np.testing.assert_allclose(
+            eigvalsh(a[:3, :3]), np.linalg.eigvalsh(a[:3, :3]), rtol=0, atol=tol
+        )  # a view
     bad = np.full((3, 3), np.nan)
     try:
         want = np.linalg.eigvalsh(bad)
