@@ -80,6 +80,13 @@ def eigvalsh(a: np.ndarray) -> np.ndarray:
 _FLIP_LAST = np.array([1.0, 1.0, -1.0])  # kabsch's reflection guard: the last right singular vector negated
 
 
+def _det3(r: np.ndarray) -> float:
+    """Determinant of a 3x3 matrix in plain floats (cofactors along the first row): kabsch takes only the sign of
+    an orthogonal matrix's (+-1 to rounding, so the sign is the same as np.linalg.det's), at a fifth of its cost."""
+    (a, b, c), (d, e, f), (g, h, i) = r.tolist()
+    return a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
+
+
 def kabsch(
     fixed: np.ndarray, moving: np.ndarray, *, mirrored: bool = False
 ) -> tuple[np.ndarray, np.ndarray, float]:
@@ -101,9 +108,9 @@ def kabsch(
         cm = moving.sum(axis=0) / n
         u, _, vt = svd3((moving - cm).T @ (fixed - cf))
         v, ut = vt.T, u.T
-        if (np.linalg.det(v @ ut) < 0) != mirrored:
-            v = v * _FLIP_LAST
         r = v @ ut
+        if (_det3(r) < 0) != mirrored:
+            r = (v * _FLIP_LAST) @ ut
         t = cf - np.einsum("ij,j->i", r, cm)
         res = fixed - (moving @ r.T + t)
         return r, t, math.sqrt(np.einsum("ij,ij->", res, res) / n)
@@ -113,9 +120,12 @@ def kabsch(
     h = np.swapaxes(moving - cm[:, None], 1, 2) @ (fixed - cf[:, None])
     u, _, vt = np.linalg.svd(h)
     v, ut = np.swapaxes(vt, 1, 2), np.swapaxes(u, 1, 2)
-    d = np.ones((len(h), 3))
-    d[(np.linalg.det(v @ ut) < 0) != mirrored, 2] = -1.0
-    r = (v * d[:, None, :]) @ ut
+    r = v @ ut
+    flip = (np.linalg.det(r) < 0) != mirrored
+    if flip.any():  # (v * d) @ ut with d = 1 is v @ ut to the bit: only then multiplied again
+        d = np.ones((len(h), 3))
+        d[flip, 2] = -1.0
+        r = (v * d[:, None, :]) @ ut
     t = cf - np.einsum("bij,bj->bi", r, cm)
     res = fixed - (moving @ np.swapaxes(r, 1, 2) + t[:, None])
     return r, t, np.sqrt(np.einsum("bij,bij->b", res, res) / n)

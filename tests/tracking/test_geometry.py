@@ -173,3 +173,21 @@ def test_eigvalsh_is_numpys_bit_for_bit_on_views_and_nan():
             eigvalsh(bad)
     else:
         np.testing.assert_array_equal(eigvalsh(bad), want)
+
+
+def test_kabschs_float_determinant_has_numpys_sign_on_svd_rotations():
+    # kabsch's reflection guard takes the sign of det(V U^T) in plain floats: on the orthogonal products of SVD
+    # factors (degenerate inputs included) it is numpy's sign, and the value is +-1 to rounding
+    from tracking.geometry import _det3
+
+    rng = np.random.default_rng(5)
+    for k in range(2000):
+        h = rng.normal(size=(3, 3)) * 10.0 ** rng.uniform(-6, 6)
+        if k % 4 == 0:
+            h[:, 2] = h[:, 0] * rng.uniform(-2, 2)  # rank deficient: an arbitrary last singular vector
+        if k % 4 == 1:
+            h[2] = 0.0
+        u, _, vt = np.linalg.svd(h)
+        r = vt.T @ u.T
+        got, want = _det3(r), float(np.linalg.det(r))
+        assert (got < 0) == (want < 0) and abs(abs(got) - 1.0) < 1e-12
