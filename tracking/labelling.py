@@ -206,11 +206,22 @@ def _maps(src: np.ndarray, dst: np.ndarray) -> list[_Map]:
     return [rigid, affine] if affine.kind == "affine" else [rigid]
 
 
+@functools.lru_cache(maxsize=8)
+def _t3_const(nu: float) -> np.float64:
+    """`_log_t3`'s normalising constant for one dof nu (the same floats as its array expression)."""
+    v = np.asarray(nu, dtype=np.float64)
+    return gammaln(0.5 * (v + 3.0)) - gammaln(0.5 * v) - 1.5 * np.log(v * math.pi)
+
+
 def _log_t3(r2: np.ndarray, s: np.ndarray, nu: np.ndarray | float) -> np.ndarray:
     """log density (1/mm^3) of an isotropic 3-D Student t with per-axis scale s (mm) and nu dof at squared
     distance r2 (mm^2) (broadcast together)."""
-    nu = np.asarray(nu, dtype=np.float64)
-    const = gammaln(0.5 * (nu + 3.0)) - gammaln(0.5 * nu) - 1.5 * np.log(nu * math.pi)
+    if isinstance(nu, int | float):  # one dof for all (the model checks'): its constant once per value
+        nu = float(nu)
+        const = _t3_const(nu)
+    else:
+        nu = np.asarray(nu, dtype=np.float64)
+        const = gammaln(0.5 * (nu + 3.0)) - gammaln(0.5 * nu) - 1.5 * np.log(nu * math.pi)
     s2 = np.square(s)
     return const - 1.5 * np.log(s2) - 0.5 * (nu + 3.0) * np.log1p(r2 / (nu * s2))
 
@@ -1286,9 +1297,11 @@ def _model_posteriors(
     diff = pts.p[cols] - mu[:, None, :]
     r2 = np.einsum("ijk,ijk->ij", diff, diff)
     ll = _log_t3(r2, np.full((len(sel), 1), s), config.tail_dof) - math.log(config.clutter_per_mm3)
+    stc = None
     if sig_model is not None and pts.sig is not None:
-        st = _signature_terms(pts, sig_model, sel, config)
-        ll += np.take_along_axis(st, cols, axis=1)
+        # the signature terms of the columns, gathered once for both comparisons
+        stc = np.take_along_axis(_signature_terms(pts, sig_model, sel, config), cols, axis=1)
+        ll += stc
     e = np.exp(np.clip(ll, -_LOG_CLIP, _LOG_CLIP))
     post = e[:, 0] / (1.0 + e.sum(axis=1))
     best_free = -np.ones(len(sel), dtype=np.int64)
@@ -1303,8 +1316,8 @@ def _model_posteriors(
         # the same comparison at a scale of at least rival_scale_mm: the model's scale is a typical marker's,
         # and two points a few mm apart around a rough prediction cannot be told apart by it
         llr = _log_t3(r2, np.full((len(sel), 1), max(s, config.rival_scale_mm)), config.tail_dof)
-        if sig_model is not None and pts.sig is not None:
-            llr += np.take_along_axis(st, cols, axis=1)
+        if stc is not None:
+            llr += stc
         topr = llr[:, 1:].max(axis=1)
         with np.errstate(invalid="ignore"):
             rival = np.where(np.isfinite(topr), topr - llr[:, 0], -np.inf)
@@ -2139,7 +2152,7 @@ def _reason(
     parts = []
     if ambiguous:
         parts.append(f"{len(ambiguous)} ambiguous candidate point(s) for missing markers")
-    low = np.flatnonzero((lab >= 0) & (np.nan_to_num(conf_m, nan=1.0) < config.accept_probability))
+    low = np.flatnonzero((lab >= 0) & (np.where(np.isnan(conf_m), 1.0, conf_m) < config.accept_probability))
     if low.size:
         parts.append(f"marker(s) {low.tolist()} uncertain")
     if confidence < config.accept_probability:
