@@ -600,7 +600,8 @@ def _fits_without_doubtful(
     `refit` fitting the frame's registration to other markers (a degenerate refit is skipped). None when leaving
     one out leaves fewer than three markers: then nothing places the lesion without it."""
     used = np.isfinite(fit_cam[:, 0])
-    doubt = used & (1.0 - np.nan_to_num(marker_conf[: len(used)], nan=1.0) > 1e-3)
+    c = marker_conf[: len(used)]  # NaN counts as sure (nan_to_num's rule; its inf rule gives the same test)
+    doubt = used & (1.0 - np.where(np.isnan(c), 1.0, c) > 1e-3)
     out: list[tuple[float, BreastRegistration]] = []
     for a in np.flatnonzero(doubt).tolist():
         cam = fit_cam.copy()
