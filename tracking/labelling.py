@@ -2135,7 +2135,10 @@ def _calibrated(raw: np.ndarray, young: np.ndarray, config: LabelConfig) -> np.n
     """Per-marker reported confidence (N,), NaN where raw is NaN (missing)."""
     if not config.calibrated:
         return raw.copy()
-    out = np.where(young, calibrate("young", raw), calibrate("tracked", raw))
+    if young.any():
+        out = np.where(young, calibrate("young", raw), calibrate("tracked", raw))
+    else:  # no young track (the steady case): np.where would take every value from the tracked table
+        out = calibrate("tracked", raw)
     return np.where(np.isfinite(raw), out, np.nan)
 
 
