@@ -54,6 +54,8 @@ def _tool_table(tool_bytes: bytes) -> tuple[np.ndarray, tuple[int, int, int, int
     segment), handedness (sign of the signed volume of markers 1-3 about marker 0), centred markers and their
     sum of squares."""
     tool = np.frombuffer(tool_bytes, dtype=np.float64).reshape(4, 3)
+    if not np.all(np.isfinite(tool)):  # raised on every call with such a tool (lru_cache keeps no exceptions)
+        raise ValueError(f"tool_markers_mm: expected 4 finite rows (4, 3), got {tool.tolist()}")
     lengths = pairwise_distances(tool)[_IU4]
     k = int(np.argmax(lengths))
     a, b = int(_IU4[0][k]), int(_IU4[1][k])
@@ -79,8 +81,9 @@ def find_tool(points_mm: np.ndarray, tool_markers_mm: np.ndarray, *, tolerance_m
     """
     pts = check_points("points_mm", points_mm)
     tool = np.asarray(tool_markers_mm, dtype=np.float64)
-    if tool.shape != (4, 3) or not np.all(np.isfinite(tool)):
+    if tool.shape != (4, 3):
         raise ValueError(f"tool_markers_mm: expected 4 finite rows (4, 3), got shape {tool.shape}")
+    lengths, (a, b, c, d), sign_tool, tool_c, tool_ss = _tool_table(tool.tobytes())  # and checks it is finite
     if not (isinstance(tolerance_mm, int | float) and math.isfinite(tolerance_mm) and tolerance_mm > 0):
         raise ValueError(f"tolerance_mm: expected a finite number > 0, got {tolerance_mm!r}")
     ok = np.isfinite(pts).all(axis=1)
@@ -93,9 +96,8 @@ def find_tool(points_mm: np.ndarray, tool_markers_mm: np.ndarray, *, tolerance_m
     if len(p) < 4:
         return None
     dp = pairwise_distances(p)
-    np.fill_diagonal(dp, -1e6)
+    dp.flat[:: len(p) + 1] = -1e6  # the diagonal (np.fill_diagonal's own assignment, without its checks)
     tol = float(tolerance_mm)
-    lengths, (a, b, c, d), sign_tool, tool_c, tool_ss = _tool_table(tool.tobytes())
     # near[s] = points pairs whose distance matches segment s (pairs in _IU4 order), all six at once
     near = np.abs(dp[None] - lengths[:, None, None]) <= tol  # (6, M, M)
     s = _SEG

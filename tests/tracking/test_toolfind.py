@@ -73,3 +73,8 @@ def test_find_tool_validates_inputs() -> None:
         find_tool(np.zeros((5, 3)), EVAL_TOOL_MM[:3], tolerance_mm=2.0)
     with pytest.raises(ValueError, match=r"tolerance_mm: expected a finite number > 0, got -1"):
         find_tool(np.zeros((5, 3)), EVAL_TOOL_MM, tolerance_mm=-1.0)
+    bad_tool = np.array(EVAL_TOOL_MM, dtype=np.float64)
+    bad_tool[2, 1] = np.nan
+    for points in (np.zeros((5, 3)), np.zeros((2, 3))):  # every call (the tool table's cache keeps no error)
+        with pytest.raises(ValueError, match=r"tool_markers_mm: expected 4 finite rows .*nan"):
+            find_tool(points, bad_tool, tolerance_mm=2.0)
