@@ -665,8 +665,9 @@ def _reacquire(
     if k <= 62:
         w = (np.int64(1) << np.arange(k, dtype=np.int64)).astype(np.int64)
         packed = (comp.astype(np.int64) * w).sum(axis=3)  # (N, N, K)
-        bits = [[[int(x) for x in packed[a, b]] for b in range(n)] for a in range(n)]
-        unary_bits = [int(x) for x in (unary.astype(np.int64) * w).sum(axis=1)]
+        # nested lists of Python ints in one call (int() of each element: ~20x the time)
+        bits = packed.tolist()
+        unary_bits = (unary.astype(np.int64) * w).sum(axis=1).tolist()
     else:
         wobj = np.array([1 << i for i in range(k)], dtype=object)
         bits = [
