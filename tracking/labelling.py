@@ -2043,7 +2043,7 @@ def _track(
     cap[new_age >= config.few_frames] = 1.0
     if nf >= math.ceil(0.6 * n):
         cap[:] = 1.0
-    ambiguous -= set(int(x) for x in lab[found])
+    ambiguous -= set(lab[found].tolist())
     evidence = _frame_confidence(conf_m, config)
     lost = _lost(conf_m, young, config)  # on the evidence, not on a start-up's cap
     conf_m = np.minimum(conf_m, cap)
