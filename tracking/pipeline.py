@@ -469,7 +469,7 @@ def process_frame(
 
     claimed = exclude.copy()
     claimed[labels[labels >= 0]] = True
-    spurious = tuple(int(i) for i in np.nonzero(~claimed)[0])
+    spurious = tuple(np.nonzero(~claimed)[0].tolist())
     stage["total"] = _ms(t_start)
     result = FrameResult(
         index=int(index),
@@ -479,7 +479,7 @@ def process_frame(
         points=points,
         labels=labels,
         markers_camera_mm=markers_cam,
-        missing=tuple(int(i) for i in np.nonzero(labels < 0)[0]),
+        missing=tuple(np.nonzero(labels < 0)[0].tolist()),
         spurious=spurious,
         confidence=confidence,
         reacquired=reacquired,
