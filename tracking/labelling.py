@@ -206,11 +206,22 @@ def _maps(src: np.ndarray, dst: np.ndarray) -> list[_Map]:
     return [rigid, affine] if affine.kind == "affine" else [rigid]
 
 
+@functools.lru_cache(maxsize=8)
+def _t3_const(nu: float) -> np.float64:
+    """`_log_t3`'s normalising constant for one dof nu (the same floats as its array expression)."""
+    v = np.asarray(nu, dtype=np.float64)
+    return gammaln(0.5 * (v + 3.0)) - gammaln(0.5 * v) - 1.5 * np.log(v * math.pi)
+
+
 def _log_t3(r2: np.ndarray, s: np.ndarray, nu: np.ndarray | float) -> np.ndarray:
     """log density (1/mm^3) of an isotropic 3-D Student t with per-axis scale s (mm) and nu dof at squared
     distance r2 (mm^2) (broadcast together)."""
-    nu = np.asarray(nu, dtype=np.float64)
-    const = gammaln(0.5 * (nu + 3.0)) - gammaln(0.5 * nu) - 1.5 * np.log(nu * math.pi)
+    if isinstance(nu, int | float):  # one dof for all (the model checks'): its constant once per value
+        nu = float(nu)
+        const = _t3_const(nu)
+    else:
+        nu = np.asarray(nu, dtype=np.float64)
+        const = gammaln(0.5 * (nu + 3.0)) - gammaln(0.5 * nu) - 1.5 * np.log(nu * math.pi)
     s2 = np.square(s)
     return const - 1.5 * np.log(s2) - 0.5 * (nu + 3.0) * np.log1p(r2 / (nu * s2))
 
@@ -654,8 +665,9 @@ def _reacquire(
     if k <= 62:
         w = (np.int64(1) << np.arange(k, dtype=np.int64)).astype(np.int64)
         packed = (comp.astype(np.int64) * w).sum(axis=3)  # (N, N, K)
-        bits = [[[int(x) for x in packed[a, b]] for b in range(n)] for a in range(n)]
-        unary_bits = [int(x) for x in (unary.astype(np.int64) * w).sum(axis=1)]
+        # nested lists of Python ints in one call (int() of each element: ~20x the time)
+        bits = packed.tolist()
+        unary_bits = (unary.astype(np.int64) * w).sum(axis=1).tolist()
     else:
         wobj = np.array([1 << i for i in range(k)], dtype=object)
         bits = [
@@ -1286,9 +1298,11 @@ def _model_posteriors(
     diff = pts.p[cols] - mu[:, None, :]
     r2 = np.einsum("ijk,ijk->ij", diff, diff)
     ll = _log_t3(r2, np.full((len(sel), 1), s), config.tail_dof) - math.log(config.clutter_per_mm3)
+    stc = None
     if sig_model is not None and pts.sig is not None:
-        st = _signature_terms(pts, sig_model, sel, config)
-        ll += np.take_along_axis(st, cols, axis=1)
+        # the signature terms of the columns, gathered once for both comparisons
+        stc = np.take_along_axis(_signature_terms(pts, sig_model, sel, config), cols, axis=1)
+        ll += stc
     e = np.exp(np.clip(ll, -_LOG_CLIP, _LOG_CLIP))
     post = e[:, 0] / (1.0 + e.sum(axis=1))
     best_free = -np.ones(len(sel), dtype=np.int64)
@@ -1303,8 +1317,8 @@ def _model_posteriors(
         # the same comparison at a scale of at least rival_scale_mm: the model's scale is a typical marker's,
         # and two points a few mm apart around a rough prediction cannot be told apart by it
         llr = _log_t3(r2, np.full((len(sel), 1), max(s, config.rival_scale_mm)), config.tail_dof)
-        if sig_model is not None and pts.sig is not None:
-            llr += np.take_along_axis(st, cols, axis=1)
+        if stc is not None:
+            llr += stc
         topr = llr[:, 1:].max(axis=1)
         with np.errstate(invalid="ignore"):
             rival = np.where(np.isfinite(topr), topr - llr[:, 0], -np.inf)
@@ -2029,7 +2043,7 @@ def _track(
     cap[new_age >= config.few_frames] = 1.0
     if nf >= math.ceil(0.6 * n):
         cap[:] = 1.0
-    ambiguous -= set(int(x) for x in lab[found])
+    ambiguous -= set(lab[found].tolist())
     evidence = _frame_confidence(conf_m, config)
     lost = _lost(conf_m, young, config)  # on the evidence, not on a start-up's cap
     conf_m = np.minimum(conf_m, cap)
@@ -2122,7 +2136,10 @@ def _calibrated(raw: np.ndarray, young: np.ndarray, config: LabelConfig) -> np.n
     """Per-marker reported confidence (N,), NaN where raw is NaN (missing)."""
     if not config.calibrated:
         return raw.copy()
-    out = np.where(young, calibrate("young", raw), calibrate("tracked", raw))
+    if young.any():
+        out = np.where(young, calibrate("young", raw), calibrate("tracked", raw))
+    else:  # no young track (the steady case): np.where would take every value from the tracked table
+        out = calibrate("tracked", raw)
     return np.where(np.isfinite(raw), out, np.nan)
 
 
@@ -2139,7 +2156,7 @@ def _reason(
     parts = []
     if ambiguous:
         parts.append(f"{len(ambiguous)} ambiguous candidate point(s) for missing markers")
-    low = np.flatnonzero((lab >= 0) & (np.nan_to_num(conf_m, nan=1.0) < config.accept_probability))
+    low = np.flatnonzero((lab >= 0) & (np.where(np.isnan(conf_m), 1.0, conf_m) < config.accept_probability))
     if low.size:
         parts.append(f"marker(s) {low.tolist()} uncertain")
     if confidence < config.accept_probability:

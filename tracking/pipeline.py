@@ -469,7 +469,7 @@ def process_frame(
 
     claimed = exclude.copy()
     claimed[labels[labels >= 0]] = True
-    spurious = tuple(int(i) for i in np.nonzero(~claimed)[0])
+    spurious = tuple(np.nonzero(~claimed)[0].tolist())
     stage["total"] = _ms(t_start)
     result = FrameResult(
         index=int(index),
@@ -479,7 +479,7 @@ def process_frame(
         points=points,
         labels=labels,
         markers_camera_mm=markers_cam,
-        missing=tuple(int(i) for i in np.nonzero(labels < 0)[0]),
+        missing=tuple(np.nonzero(labels < 0)[0].tolist()),
         spurious=spurious,
         confidence=confidence,
         reacquired=reacquired,
@@ -600,7 +600,8 @@ def _fits_without_doubtful(
     `refit` fitting the frame's registration to other markers (a degenerate refit is skipped). None when leaving
     one out leaves fewer than three markers: then nothing places the lesion without it."""
     used = np.isfinite(fit_cam[:, 0])
-    doubt = used & (1.0 - np.nan_to_num(marker_conf[: len(used)], nan=1.0) > 1e-3)
+    c = marker_conf[: len(used)]  # NaN counts as sure (nan_to_num's rule; its inf rule gives the same test)
+    doubt = used & (1.0 - np.where(np.isnan(c), 1.0, c) > 1e-3)
     out: list[tuple[float, BreastRegistration]] = []
     for a in np.flatnonzero(doubt).tolist():
         cam = fit_cam.copy()
