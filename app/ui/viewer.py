@@ -205,7 +205,7 @@ class Viewer:
             software_fps=self.software_fps,
             software_pixel_ratio=self.software_pixel_ratio,
         )
-        js = self._overlay_js
+        js = self._overlay_js  # None while idle: the first tick with a page sends the state of that moment
         if js is not None:
             audio.run_js(client, js)  # the latest state at once, not at the next change
         with self._clients_lock:
@@ -326,6 +326,9 @@ class Viewer:
         first tick with a page after none), else only pass over the cues (see the class docstring)."""
         if not self.clients():
             self._idle = True
+            # The overlay of when the last page left is not for the next page (`_on_connect`): forget it, so the
+            # next one gets only the state of its first tick (sent even if unchanged since).
+            self._overlay_js, self._last_overlay = None, ""
             self._skip_cues()
             self.idle_publishes += 1
             self.publishes += 1  # ticks, with a page or not (`idle_publishes`: those without)

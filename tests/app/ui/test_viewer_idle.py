@@ -62,6 +62,66 @@ def test_an_idle_publisher_sends_nothing_and_a_page_gets_the_current_state_when_
     assert not v.failed.is_set()
 
 
+# Before the page's own code: record every overlay state the page is handed (when it was sent, which lesion).
+SEEN_JS = """(() => {
+  const bn = window.breastnav = window.breastnav || {};
+  const seen = window.__bnSeen = [];
+  let update = null;
+  Object.defineProperty(bn, "update", {
+    configurable: true,
+    get() { return update && ((p) => { seen.push({sent_ms: p.sent_ms, lesion: p.target.lesion}); return update(p); }); },
+    set(f) { update = f; },
+  });
+})();"""
+
+
+@pytest.mark.browser
+@pytest.mark.timeout(240)
+def test_a_page_that_connects_after_an_idle_spell_is_never_shown_the_state_from_when_the_last_page_left(
+    viser_server, app_state, chromium_launch
+):
+    import time
+
+    from playwright.sync_api import sync_playwright
+
+    names = [les.name for les in app_state.model.lesions]
+    assert len(names) >= 2, "fixture precondition: two lesions"
+    app_state.set_params("test", lesion=names[0])
+    v = Viewer(viser_server, app_state, controls=False).start()
+    url = f"http://127.0.0.1:{viser_server.get_port()}/"
+    try:
+        with sync_playwright() as p:
+            browser = p.chromium.launch(**chromium_launch)
+            try:
+                first = browser.new_page(viewport={"width": 640, "height": 480})
+                first.set_default_timeout(WAIT_MS)
+                first.add_init_script(SEEN_JS)
+                first.goto(url)
+                first.wait_for_function("window.__bnSeen && window.__bnSeen.length > 0", timeout=WAIT_MS)
+                assert first.evaluate("window.__bnSeen[0].lesion") == names[0]
+                first.close()
+                wait_until(lambda: not v.clients(), 30.0, "the first page to leave")
+                ticks = v.idle_publishes
+                wait_until(lambda: v.idle_publishes > ticks + 3, 30.0, "idle publisher ticks")
+                app_state.set_params("test", lesion=names[1])  # the target changed while nobody watched
+                t_connect_ms = time.time() * 1e3
+                second = browser.new_page(viewport={"width": 640, "height": 480})
+                second.set_default_timeout(WAIT_MS)
+                second.add_init_script(SEEN_JS)
+                second.goto(url)
+                second.wait_for_function("window.__bnSeen && window.__bnSeen.length > 0", timeout=WAIT_MS)
+                seen = second.evaluate("window.__bnSeen")
+                # the very first state the new page is handed is from after it connected, with the new target
+                assert seen[0]["sent_ms"] >= t_connect_ms, (seen[0], t_connect_ms)
+                assert seen[0]["lesion"] == names[1], seen
+                second.close()
+            finally:
+                browser.close()
+    finally:
+        v.stop()
+    assert not v.failed.is_set()
+
+
 def test_the_mri_views_are_rendered_once_for_every_viewer_of_a_session(app_state, app_volume):
     import viser
 
