@@ -103,6 +103,9 @@ class ServerConfig:
     # canvas pixels per CSS pixel of the 3-D view in a browser drawing WebGL in software (its cost is per pixel;
     # the overlay's numbers stay sharp); 0: viser's own choice
     software_pixel_ratio: float = 0.5
+    # how much lower than tracking the CPU priority of the threads that feed the pages is (the viewers'
+    # publishers, the viser servers' threads): a nice increment, 0..19 (0: the same priority; Linux only)
+    display_nice: int = 10
 
     def __post_init__(self) -> None:
         for name in ("port", "observe_port"):
@@ -112,6 +115,12 @@ class ServerConfig:
         for name in PAGE_FPS_FIELDS:
             check_frame_cap(f"server.{name}", getattr(self, name))
         check_pixel_ratio("server.software_pixel_ratio", self.software_pixel_ratio)
+        if (
+            isinstance(self.display_nice, bool)
+            or not isinstance(self.display_nice, int)
+            or not (0 <= self.display_nice <= 19)
+        ):
+            raise ValueError(f"server.display_nice: expected an integer 0..19, got {self.display_nice!r}")
         if self.host not in LOOPBACK_HOSTS and not self.allow_remote_control:
             raise ValueError(
                 f"server.host: {self.host!r} exposes the control UI beyond this computer; set "

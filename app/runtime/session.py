@@ -32,6 +32,7 @@ import contextlib
 import dataclasses
 import logging
 import math
+import os
 import sys
 import threading
 import time
@@ -311,6 +312,7 @@ class Session:
 
         if self._slice_images is None:  # one rendering of the MRI views for every server's viewer
             self._slice_images = SliceImages()
+        before = {t.ident for t in threading.enumerate()}
         server = open_server(host=host, port=port, label=label, guard=guard)
         self.guards.append(guard)
         self.servers.append(server)
@@ -325,6 +327,10 @@ class Session:
         )
         viewer.start()
         self.viewers.append(viewer)
+        # The server's threads and the publisher yield the CPU to tracking (threads they start inherit it).
+        lower_priority(
+            [t for t in threading.enumerate() if t.ident not in before], self.options.server.display_nice
+        )
 
     def check_viewers(self) -> None:
         """A viewer whose publisher died makes the session fail visibly (the UI would silently freeze)."""
@@ -888,6 +894,30 @@ class Session:
             }
         )
         return out
+
+
+def lower_priority(threads: list[threading.Thread], niceness: int) -> int:
+    """Lower the CPU priority of `threads` (of this process) by the nice increment `niceness`; returns how many
+    were changed. Linux only (elsewhere a thread has no priority of its own: 0). A process may lower its own
+    threads' priority without privilege; raising it back needs privilege, so this is one-way.
+
+    Why: the pages' feeders (publishers, viser's event loop) share the CPU with the tracking thread; when the
+    cores are busy (a browser drawing WebGL in software, other programs), every millisecond the scheduler gives
+    them is one the tracking thread waits in the run queue. At a lower priority they run in its idle time.
+    """
+    if niceness <= 0 or not sys.platform.startswith("linux"):
+        return 0
+    changed = 0
+    for t in threads:
+        tid = t.native_id
+        if tid is None or not t.is_alive():
+            continue
+        try:
+            os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + niceness))
+            changed += 1
+        except OSError as exc:  # a thread that just ended; or a sandbox that forbids it: priority stays
+            log.debug("could not lower the priority of thread %s: %s", t.name, exc)
+    return changed
 
 
 def _display_host(host: str) -> str:

@@ -385,3 +385,35 @@ def test_fem_registration_is_built_in_the_background_and_goes_live():
     finally:
         session.stop()
     assert session.error is None
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread priority is Linux's")
+def test_the_threads_that_feed_the_pages_run_at_a_lower_priority_than_tracking():
+    import os
+
+    from app.runtime.config import ServerConfig
+
+    session = build_demo(
+        seed=2,
+        options=SessionOptions(server=ServerConfig(port=0, observe_port=0, display_nice=7)),
+        operator=False,
+    )
+    base = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+    session.start()
+    try:
+        wait_until(lambda: session.summary()["frames"] >= 3, 60.0, "tracking frames")
+
+        def nice(t: threading.Thread) -> int:
+            return os.getpriority(os.PRIO_PROCESS, t.native_id)
+
+        by_name = {t.name: t for t in threading.enumerate()}
+        publishers = [v._thread for v in session.viewers]
+        assert len(publishers) == 2 and all(nice(t) == min(19, base + 7) for t in publishers)
+        # the navigation's own threads keep the process's priority
+        for name in ("breastnav-tracking", "breastnav-link-reader", "breastnav-link-heartbeat"):
+            assert name in by_name and nice(by_name[name]) == base, name
+        # the servers' own threads (viser's event loop, unnamed) were lowered too
+        lowered = [t for t in threading.enumerate() if t not in publishers and nice(t) == min(19, base + 7)]
+        assert lowered, [t.name for t in threading.enumerate()]
+    finally:
+        session.stop()
