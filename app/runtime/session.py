@@ -12,7 +12,8 @@ Threads (see docs/architecture.md):
   steering law and the cue logic, writes the device commands, and publishes an immutable snapshot;
 - device I/O: inside `device.link.HostLink` (reader + heartbeat);
 - viser: the bedside viewer and optional observer viewer, each with one publisher thread (`app.ui.viewer`);
-  the tracking thread never sends anything to a browser;
+  the tracking thread never sends anything to a browser, and these threads run at a lower CPU priority than it
+  (`ServerConfig.display_nice`, `lower_priority`): on a busy machine the pages lag, not the navigation;
 - demo only: the device simulator (behind a real pty) and the scripted operator.
 One stop event ends them all; `stop()` tells the device to hold, closes the port and joins within ~1 s.
 
