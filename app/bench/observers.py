@@ -26,6 +26,7 @@ import threading
 import time
 from typing import Any
 
+import numpy as np
 import viser
 
 from app.runtime.build import build_demo
@@ -139,6 +140,78 @@ def _thread_cpu_s() -> dict[str, float]:
             name = "viser"
         out[name] = out.get(name, 0.0) + (int(fields[11]) + int(fields[12])) / tick
     return out
+
+
+def _sched_ms() -> tuple[float, float, float] | None:
+    """(monotonic time, CPU time, time runnable but waiting for a CPU) of the calling thread, ms (Linux
+    /proc/thread-self/schedstat; None elsewhere)."""
+    try:
+        with open("/proc/thread-self/schedstat", encoding="ascii") as f:
+            on_cpu, run_queue = f.read().split()[:2]
+    except (OSError, ValueError):
+        return None
+    return time.monotonic() * 1e3, int(on_cpu) / 1e6, int(run_queue) / 1e6
+
+
+class LoopClock:
+    """Wraps the session's frame source to see where the tracking thread's time goes, loop iteration by
+    iteration (from a frame handed over to the next read): on a CPU (`on_cpu`), runnable but waiting for one
+    (`run_queue`: the OS ran something else), or neither (`off_cpu`: waiting for the GIL or a lock; the loop does
+    no other waiting). The frames the source dropped at the next read are put down to that iteration."""
+
+    def __init__(self, source: Any) -> None:
+        self._source = source
+        self._out: tuple[float, float, float] | None = None
+        self.iterations: list[tuple[float, float, float, float, int]] = []  # (t end, wall, cpu, queue, drops)
+
+    def read(self, timeout: float = 1.0):
+        enter = _sched_ms()
+        dropped = int(self._source.dropped)
+        frame = self._source.read(timeout)
+        if enter is not None and self._out is not None:
+            t0, cpu0, queue0 = self._out
+            self.iterations.append(
+                (
+                    enter[0],
+                    enter[0] - t0,
+                    enter[1] - cpu0,
+                    enter[2] - queue0,
+                    int(self._source.dropped) - dropped,
+                )
+            )
+        self._out = _sched_ms() if frame is not None else None
+        return frame
+
+    def close(self) -> None:
+        self._source.close()
+
+    def __getattr__(self, name: str) -> Any:  # dropped, finished, pid, ... of the wrapped source
+        return getattr(self._source, name)
+
+    def report(self, t0: float, t1: float) -> dict[str, Any] | None:
+        """Per-iteration summaries (ms) of those that ended in the window [t0, t1] (monotonic s), and the means
+        over the iterations after which frames were dropped."""
+        from app.bench import summary
+
+        rows = [r for r in self.iterations if t0 * 1e3 <= r[0] <= t1 * 1e3]
+        if not rows:
+            return None
+        a = np.array([r[1:] for r in rows], dtype=float)
+        parts = {
+            "wall": a[:, 0],
+            "on_cpu": a[:, 1],
+            "run_queue": a[:, 2],
+            "off_cpu": a[:, 0] - a[:, 1] - a[:, 2],
+        }
+        late = a[:, 3] > 0
+        return {
+            "iterations": len(rows),
+            "ms": {k: summary(v) for k, v in parts.items()},
+            "before_a_drop": {
+                "iterations": int(late.sum()),
+                "mean_ms": {k: float(np.mean(v[late])) for k, v in parts.items()} if late.any() else None,
+            },
+        }
 
 
 def _renice_children(niceness: int, keep: tuple[int | None, ...] = ()) -> int:
@@ -264,6 +337,7 @@ def _with_pages(
         operator=False,
         fps=fps,
     )
+    clock = session.source = LoopClock(session.source)
     session.start()
     pages: list = []
     cdps: list = []
@@ -310,6 +384,7 @@ def _with_pages(
                 time.sleep(0.2)
         snap1 = session.state.snapshot()
         elapsed = time.monotonic() - t0
+        loop = clock.report(t0, t0 + elapsed)
         dropped1 = int(session.source.dropped)  # in the window (the rhythm check below drops its own)
         stats1 = session.link.stats()
         cpu1, browser1 = _thread_cpu_s(), _children_cpu_s()
@@ -344,6 +419,9 @@ def _with_pages(
             "link_reconnects": stats1.reconnects - stats0.reconnects,
             "link_write_errors": stats1.write_errors - stats0.write_errors,
             "link_last_error": stats1.last_error,
+            # Where the tracking thread's time went, per loop iteration: on a CPU, waiting in the OS's run queue,
+            # or off the CPU (the GIL, a lock); and on average in the iterations after which frames were dropped.
+            "tracking_loop": loop,
             "page_stalls": stalls,
             "beep_rhythm_in_a_1s_block": rhythm,
             # Where this process spent its CPU in the window (s): tracking vs publishing vs viser's sending.

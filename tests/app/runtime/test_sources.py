@@ -3,6 +3,7 @@ cv2.VideoCapture on real video files (side-by-side and two streams) written with
 
 from __future__ import annotations
 
+import os
 import time
 
 import cv2
@@ -305,3 +306,29 @@ def test_folder_source_says_when_it_is_finished(tmp_path):
     assert not src.finished
     assert src.read() is not None and src.read() is not None
     assert src.finished and src.read() is None
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/thread-self/schedstat"), reason="Linux schedstat")
+def test_the_observers_bench_loop_clock_puts_cpu_work_and_waits_where_they_belong():
+    """`app.bench.observers.LoopClock` (the bench's view of the tracking loop): an iteration that computes for
+    three frame periods is on the CPU (not off it) and drops frames; one that waits on a lock is off the CPU."""
+    import threading
+
+    from app.bench.observers import LoopClock
+
+    clock = LoopClock(SimulatedSource(CALIB, scene_fn, fps=20.0, realtime=True))
+    t0 = time.monotonic()
+    assert clock.read() is not None
+    end = time.monotonic() + 0.15  # three periods of work
+    while time.monotonic() < end:
+        sum(range(1000))
+    assert clock.read() is not None
+    threading.Event().wait(0.02)  # waiting, not running: the GIL or a lock in the loop's place
+    assert clock.read() is not None
+    report = clock.report(t0, time.monotonic())
+    busy, waiting = clock.iterations
+    assert busy[1] >= 145.0 and busy[4] >= 2  # wall ms, frames dropped after it
+    assert busy[2] + busy[3] >= 0.9 * busy[1]  # on a CPU, or runnable and waiting for one
+    assert waiting[4] == 0 and waiting[1] - waiting[2] - waiting[3] >= 15.0  # off the CPU
+    assert report["iterations"] == 2 and report["before_a_drop"]["iterations"] == 1
+    assert report["before_a_drop"]["mean_ms"]["wall"] == pytest.approx(busy[1])
