@@ -328,9 +328,15 @@ class Session:
         )
         viewer.start()
         self.viewers.append(viewer)
-        # The server's threads and the publisher yield the CPU to tracking (threads they start inherit it).
+        # The server's threads and the publisher yield the CPU to tracking (threads they start inherit it); a
+        # thread of the navigation's own started meanwhile (all named "breastnav-...") keeps its priority.
         lower_priority(
-            [t for t in threading.enumerate() if t.ident not in before], self.options.server.display_nice
+            [
+                t
+                for t in threading.enumerate()
+                if t.ident not in before and not t.name.startswith("breastnav-")
+            ],
+            self.options.server.display_nice,
         )
 
     def check_viewers(self) -> None:
