@@ -105,7 +105,7 @@ class ServerConfig:
     software_pixel_ratio: float = 0.5
     # how much lower than tracking the CPU priority of the threads that feed the pages is (the viewers'
     # publishers, the viser servers' threads): a nice increment, 0..19 (0: the same priority; Linux only)
-    display_nice: int = 10
+    display_nice: int = 5
 
     def __post_init__(self) -> None:
         for name in ("port", "observe_port"):
