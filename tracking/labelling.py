@@ -571,7 +571,9 @@ class LabelState:
         searches in a row; probe_ref_mm: (N, N, 3) per marker on place probation the configuration its place is
         mapped from (the mean of its last drift_block frames before it), probe_sum_mm: (N, 3) its offsets from that
         place summed, probe_n: (N,) over how many frames (0: not on probation), probe_frame: (N,) the frame of the
-        block's last row.
+        block's last row; rigid_scale_mm: the tracked markers' per-axis residual scale about the rigid map from the
+        mean of their last drift_block frames onto the current one (running mean; NaN before it is measured): what
+        the noise gives such a map, its scatter along the line of sight and the markers' small motions included.
     """
 
     positions_mm: np.ndarray
@@ -611,6 +613,7 @@ class LabelState:
     probe_sum_mm: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     probe_n: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     probe_frame: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    rigid_scale_mm: float = float("nan")
 
 
 # ------------------------------------------------------------------------------------------------ re-acquisition
@@ -1656,6 +1659,7 @@ def _place_explained(
     mean_off: np.ndarray,
     var: float,
     limit: float,
+    rigid_scale: float,
     config: LabelConfig,
 ) -> bool:
     """Is marker a's offset from its rigidly mapped place (mean_off (3,), judged against the variance var per
@@ -1667,10 +1671,15 @@ def _place_explained(
       (>= 5) steady others that placed it (`_place_offset`) beyond what the noise explains, once it is beyond it
       at the 99th percentile (the needle's push moves the markers near its entry 1-2 mm between the study's
       frames, and the others show it; a stand-in beside a hidden marker among others that moved rigidly gains
-      nothing)."""
+      nothing). What the noise explains is the larger of the noise's and the residual scale rigid_scale (mm) that
+      the same kind of map shows from frame to frame (LabelState.rigid_scale_mm): the noise is estimated from
+      norms and a stereo point scatters most in depth, so the others' residuals exceed it without any
+      deformation (others at 0.15 mm under a 0.05 mm estimate counted, and a stand-in past place_drop was kept)."""
     extra = config.place_flag_mm**2 if pts.flagged[int(lab[a])] else 0.0
     dof = 3 * n_others - 6
     expected = noise**2 * (1.0 + 1.0 / config.drift_block)
+    if math.isfinite(rigid_scale):
+        expected = max(expected, rigid_scale**2)
     if others_s**2 > expected * _chi2_99(dof) / dof:
         extra += others_s**2 - expected
     if extra <= 0.0:
@@ -1692,15 +1701,17 @@ def _place_probation(
     frame: int,
     noise: float,
     rate: float,
+    rigid_scale: float,
     config: LabelConfig,
-) -> tuple[list[tuple[int, np.ndarray, int, int]], _Probation]:
+) -> tuple[list[tuple[int, np.ndarray, int, int]], _Probation, float]:
     """Markers whose point is not where their recent place puts them, judged on the mean of their offsets since
     (LabelConfig.place_sigma): a tracked marker whose point is more than place_sigma scales off the place of its
     last drift_block frames, or a marker taken afresh (fresh (N,)) whose last drift_block frames before are in
     the history (W, N, 3) (the state's: this frame not included), starts probation; a marker on it is dropped
     when its mean offset is more than place_drop scales off (the place's shared error plus the frame noise over
     the frames; place_drop_now for the first frame), and ends it after place_frames frames. Returns (markers
-    to drop, each with the configuration and frame of its place and the frames judged, the new probation)."""
+    to drop, each with the configuration and frame of its place and the frames judged, the new probation, the
+    running rigid residual scale rigid_scale (LabelState.rigid_scale_mm) updated by this frame's)."""
     n = len(lab)
     nb = config.drift_block
     # one frame's error per axis: the noise, not below the non-rigid motion allowed besides it (the noise is
@@ -1731,6 +1742,7 @@ def _place_probation(
         if len(common) >= 6 and (full & steady).sum() >= 6:
             mean = block.mean(axis=0)
             m = _fit_map(mean[common], cur[common], rigid=True)
+            rigid_scale = m.s if not math.isfinite(rigid_scale) else 0.9 * rigid_scale + 0.1 * m.s
             _, h = m.predict(mean[common])
             scale2 = noise**2 / nb + frame_var + max(m.s, noise * math.sqrt(1.0 + 1.0 / nb)) ** 2 * h
             z = np.linalg.norm(m.loo, axis=1) / np.sqrt(scale2)
@@ -1758,7 +1770,17 @@ def _place_probation(
         # one frame is judged less sharply than a mean (a true marker's single frame has heavier tails)
         limit = config.place_drop if k > 1 else config.place_drop_now
         if z > limit and _place_explained(
-            pts, lab, a, noise, others_s, n_others, tot[a] / k, tau2 + frame_var / k, limit, config
+            pts,
+            lab,
+            a,
+            noise,
+            others_s,
+            n_others,
+            tot[a] / k,
+            tau2 + frame_var / k,
+            limit,
+            rigid_scale,
+            config,
         ):
             z = 0.0  # off its rigid place, but the others' deformation or its touching blob accounts for it
         if z > limit:
@@ -1768,7 +1790,7 @@ def _place_probation(
         elif a in triggered:
             # the frame that started it was chosen for its offset: the mean is judged on the frames after it
             tot[a], cnt[a] = 0.0, 0
-    return out, _Probation(ref, tot, cnt, fr0)
+    return out, _Probation(ref, tot, cnt, fr0), rigid_scale
 
 
 def _track(
@@ -1980,8 +2002,17 @@ def _track(
     # place probation: a point that took a marker's place (as it hid, or when it was found again) is judged on
     # the mean of its offsets from where the marker's own last frames put it
     probe = _Probation.of(state, n)
-    off_place, probe = _place_probation(
-        pts, lab, (lab >= 0) & (age < 0), state.history_mm, probe, frame, noise, rate, config
+    off_place, probe, rigid_scale = _place_probation(
+        pts,
+        lab,
+        (lab >= 0) & (age < 0),
+        state.history_mm,
+        probe,
+        frame,
+        noise,
+        rate,
+        state.rigid_scale_mm,
+        config,
     )
     history_before = state.history_mm.copy() if off_place else state.history_mm  # changed below only if so
     for a, ref_a, frame_a, judged in off_place:
@@ -2102,6 +2133,7 @@ def _track(
         probe_sum_mm=probe.sum,
         probe_n=probe.n,
         probe_frame=probe.frame,
+        rigid_scale_mm=rigid_scale,
     )
     reason = _reason(ambiguous, lab, conf_m, confidence, young, config)
     if (cap[found] < 1.0).any():
