@@ -295,6 +295,7 @@ class NeedleLoad:
         load: (3N,) the nodal load pattern (same scale): `FemModel.needle_nodal` solves for its field.
         expected: the load's expected amount (same scale): the push `push_mm` (`FemModel.needle_load`) carried
             to the skin at the entry, along the needle; 0 = no expected push (the markers alone weigh the term).
+        push_mm: the push at the entry that `expected` stands for, mm (0 without one).
     """
 
     entry_mm: np.ndarray
@@ -304,6 +305,7 @@ class NeedleLoad:
     lesions: np.ndarray = field(repr=False)
     load: np.ndarray = field(repr=False)
     expected: float = 0.0
+    push_mm: float = 0.0
 
 
 _NEEDLE_CACHE_SIZE = 32  # needle loads (and their nodal fields) kept per FE model
@@ -366,7 +368,9 @@ class FemModel:
     visible_cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
     needle_cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
-    def needle_load(self, tip_mm: np.ndarray, axis: np.ndarray, *, push_mm: float = 0.0) -> NeedleLoad | None:
+    def needle_load(
+        self, tip_mm: np.ndarray, axis: np.ndarray, *, push_mm: float = 0.0, ramp: bool = True
+    ) -> NeedleLoad | None:
         """The load of a needle whose tip is at `tip_mm` pointing along unit `axis` (MRI frame), or None when its
         line misses the skin or its tip is not past the skin (no push). The entry and direction are rounded to
         `NEEDLE_QUANTUM_MM` (so a tremor reuses the cached load); a miss costs two products with the precomputed
@@ -375,7 +379,8 @@ class FemModel:
         push_mm: the skin's expected displacement at the entry along the needle once the tip reaches the target
         (the model's lesion nearest the needle's line, or `NEEDLE_RAMP_MM` deep without one), in proportion to
         the tip's depth before: `NeedleLoad.expected` (one solve per new entry, for the load's field there);
-        0 = no expected push."""
+        0 = no expected push. ramp=False: the push is `push_mm` whatever the depth (a push measured now,
+        `measure_push`)."""
         tip = np.asarray(tip_mm, dtype=np.float64).reshape(3)
         ax = np.asarray(axis, dtype=np.float64).reshape(3)
         n = float(np.linalg.norm(ax))
@@ -404,8 +409,9 @@ class FemModel:
                 i = int(np.argmin(np.where(along > 0, off, np.inf)))
                 if along[i] > 0:
                     target = float(along[i])
-            expected = push_mm * min(depth / max(target, 1.0), 1.0) / unit_push
-            return NeedleLoad(entry, direction, depth, gm, gl, load, expected)
+            frac = min(depth / max(target, 1.0), 1.0) if ramp else 1.0
+            expected = push_mm * frac / unit_push
+            return NeedleLoad(entry, direction, depth, gm, gl, load, expected, push_mm * frac)
         key = (entry.tobytes(), direction.tobytes())
         cached = self.needle_cache.get(key)
         if cached is None:
@@ -433,6 +439,15 @@ class FemModel:
             self.needle_cache[key] = cached
         gm, gl, load = cached[:3]
         return NeedleLoad(entry, direction, depth, gm, gl, load)
+
+    def tip_past_skin(self, tip_mm: np.ndarray, axis: np.ndarray) -> bool:
+        """Whether a needle tip at `tip_mm` pointing along `axis` (MRI frame) is past the skin (the line from
+        outside along the needle crosses the skin behind the tip)."""
+        ax = np.asarray(axis, dtype=np.float64).reshape(3)
+        hit = self.mesh.skin_crossing(
+            np.asarray(tip_mm, dtype=np.float64).reshape(3), ax / np.linalg.norm(ax)
+        )
+        return hit is not None and hit[1] > 0.0
 
     def _needle_disc(self, entry: np.ndarray, direction: np.ndarray) -> tuple[np.ndarray, ...]:
         """The needle's push as a displacement of the skin disc it carries (`NEEDLE_DISC_MM` around the entry,
@@ -1028,6 +1043,99 @@ def fit_fem(
         needle=needle if (wn or (needle is not None and needle.expected)) else None,
         needle_weight=wn if needle is not None else 0.0,
     )
+
+
+PUSH_REFERENCE_FRAMES = (
+    10  # the push reference averages the markers over up to this many frames before the entry
+)
+MIN_PUSH_MARKERS = 4  # markers seen both before the entry and now, below which the push is not measured
+
+
+@dataclass(frozen=True)
+class PushReference:
+    """The markers' residual displacements (after the rigid pre-alignment, MRI frame) while the tracked needle's
+    tip was outside the skin: where they sat before the needle pushed (`update_push_reference`).
+
+    Attributes:
+        residuals_mm: (n, 3) per model marker, the running mean over the last frames it was seen in (up to
+            `PUSH_REFERENCE_FRAMES`); NaN rows: not seen before the entry.
+        frames: (n,) how many frames each row averages.
+    """
+
+    residuals_mm: np.ndarray
+    frames: np.ndarray
+
+
+def update_push_reference(
+    previous: PushReference | None, residuals_mm: np.ndarray, *, tip_outside: bool
+) -> PushReference | None:
+    """The push reference after this frame: this frame's marker residuals `residuals_mm` ((n, 3), NaN rows = not
+    found) averaged in while the needle's tip is outside the skin; unchanged once it is in (the markers then
+    move with the push, which `measure_push` sizes against the reference)."""
+    r = np.asarray(residuals_mm, dtype=np.float64)
+    if not tip_outside:
+        return previous
+    seen = np.all(np.isfinite(r), axis=1)
+    if previous is None or previous.residuals_mm.shape != r.shape:
+        ref, frames = np.full(r.shape, np.nan), np.zeros(len(r), dtype=np.int64)
+    else:
+        ref, frames = previous.residuals_mm.copy(), previous.frames.copy()
+    frames[seen] = np.minimum(frames[seen] + 1, PUSH_REFERENCE_FRAMES)
+    new = seen & ~np.all(np.isfinite(ref), axis=1)
+    ref[new] = r[new]
+    old = seen & ~new
+    ref[old] += (r[old] - ref[old]) / frames[old, None]
+    return PushReference(ref, frames)
+
+
+def measure_push(
+    model: FemModel, needle: NeedleLoad, residuals_mm: np.ndarray, reference: PushReference | None
+) -> float | None:
+    """The needle's push measured now, mm along the needle at its skin entry: how far the markers moved since the
+    tip entered the skin (their residuals now minus the reference's, both after their frame's rigid
+    pre-alignment), fitted by least squares as the push's marker field (`needle`, a `FemModel.needle_load` with
+    push_mm=1 and ramp=False: its disc displaced 1 mm) plus a linearised rigid motion. None when fewer than
+    `MIN_PUSH_MARKERS` markers were seen both before the entry and now, or the push's field does not reach them.
+
+    Why the change since the entry and not the markers themselves: what moved the markers between the MRI and
+    the room (gravity, positioning, compression) does not change while the needle goes in; the change is the
+    push's alone (plus rigid motion and noise), so one number fits it. The markers themselves mix the push with
+    those loads, and their restricted likelihood could not weigh it (see `NEEDLE_PUSH_MM`). No law of how the push
+    grows with depth is assumed: each frame measures the push it sees. Negative fits (the markers moved against
+    the needle) give 0."""
+    r = np.asarray(residuals_mm, dtype=np.float64)
+    if reference is None or reference.residuals_mm.shape != r.shape or not needle.expected:
+        return None
+    both = np.all(np.isfinite(r), axis=1) & np.all(np.isfinite(reference.residuals_mm), axis=1)
+    if int(both.sum()) < MIN_PUSH_MARKERS:
+        return None
+    change = (r[both] - reference.residuals_mm[both]).reshape(-1)
+    field_mm = (needle.expected * needle.markers).reshape(-1, 3)[both].reshape(-1)  # per mm of push
+    rigid = rigid_basis(model.markers_mm[both], model.markers_mm[both].mean(axis=0))
+    A = np.column_stack([field_mm, rigid])  # noqa: N806
+    coef, *_ = np.linalg.lstsq(A, change, rcond=None)
+    if not np.isfinite(coef[0]):
+        return None
+    return max(float(coef[0]), 0.0)
+
+
+def push_reference_step(
+    model: FemModel,
+    previous: PushReference | None,
+    T_camera_mri: np.ndarray,  # noqa: N803
+    markers_camera: np.ndarray,
+    tip_camera: np.ndarray,
+    axis_camera: np.ndarray,
+) -> PushReference | None:
+    """One tracked frame's update of the push reference (`update_push_reference`): the markers `markers_camera`
+    ((n, 3) camera frame, NaN rows = not found) brought into the MRI frame by the frame's rigid pre-alignment
+    `T_camera_mri`, their residuals from the model's markers, averaged in while the tracked tip is outside the
+    skin."""
+    R, t = T_camera_mri[:3, :3], T_camera_mri[:3, 3]  # noqa: N806
+    residuals = (np.asarray(markers_camera, dtype=np.float64) - t) @ R - model.markers_mm
+    tip = (np.asarray(tip_camera, dtype=np.float64).reshape(3) - t) @ R
+    outside = not model.tip_past_skin(tip, R.T @ np.asarray(axis_camera, dtype=np.float64).reshape(3))
+    return update_push_reference(previous, residuals, tip_outside=outside)
 
 
 def fem_model_for(model, *, basis: FemBasis | None = None, **basis_kwargs) -> FemModel:

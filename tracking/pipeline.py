@@ -25,7 +25,7 @@ import numpy as np
 
 from mri.model import PatientModel
 from tracking.blobs import BlobConfig, Blobs
-from tracking.fem import FemModel
+from tracking.fem import FemModel, PushReference, push_reference_step
 from tracking.geometry import homogeneous, kabsch
 from tracking.labelling import LabelConfig, LabelState, label_markers
 from tracking.registration import (
@@ -69,6 +69,9 @@ class PipelineConfig:
             (`tracking.fem.NEEDLE_PUSH_MM`, a prior). Off by default: the prior is not measured on tissue (it lies
             inside our simulated tissues' push range, so the study's gain from it is not independent evidence), and
             a new entry point costs a ~136 ms disc solve in the tracking loop (see `fit_breast`).
+        fem_push: with `fem_needle`, the push's size: "prior" (`NEEDLE_PUSH_MM`, grown with depth) or "measured"
+            (how far the markers moved since the tip entered the skin, `tracking.fem.measure_push`, against the
+            reference kept in `PipelineState.push_reference`).
         fle_mm: RMS 3-D marker localisation error used for the expected lesion error, mm.
         warp_surface: map the model's surface mesh into the camera frame every frame.
         tool_track_s, tool_gate_mm: follow the tool from 3 markers this long after its last 4-marker pose, each
@@ -88,6 +91,7 @@ class PipelineConfig:
     tps_smoothing: float = 0.0
     poisson_ratio: float = 0.45
     fem_needle: bool = False
+    fem_push: Literal["prior", "measured"] = "prior"
     fle_mm: float = 0.3
     warp_surface: bool = True
     tool_track_s: float = 0.5  # follow the tool from 3 markers for this long after it was last seen with 4
@@ -107,6 +111,8 @@ class PipelineConfig:
             raise ValueError(f"registration: expected one of {REGISTRATION_MODES}, got {self.registration!r}")
         if not np.isfinite(self.tps_smoothing) or self.tps_smoothing < 0:
             raise ValueError(f"tps_smoothing: expected a number >= 0, got {self.tps_smoothing!r}")
+        if self.fem_push not in ("prior", "measured"):
+            raise ValueError(f"fem_push: expected 'prior' or 'measured', got {self.fem_push!r}")
         if not np.isfinite(self.fle_mm) or self.fle_mm < 0:
             raise ValueError(f"fle_mm: expected a number >= 0, got {self.fle_mm!r}")
         if not 0.0 <= self.poisson_ratio < 0.5:
@@ -259,6 +265,9 @@ class PipelineState:
     last_tool_t: float = -math.inf
     # a window frame whose due full-frame search was put off (process_frame(defer_search=True)): finish_search
     optics_deferred: TrackedFrame | None = None
+    # the markers before the tracked needle entered the skin (with an FE model): what its measured push is sized
+    # against (`PipelineConfig.fem_push`)
+    push_reference: PushReference | None = None
 
 
 def _ms(t0: float) -> float:
@@ -426,6 +435,9 @@ def process_frame(
                 needle_camera=(tool_pose.tip_mm, tool_pose.axis)
                 if config.fem_needle and tool_pose is not None
                 else None,
+                push_reference=state.push_reference
+                if config.fem_needle and config.fem_push == "measured"
+                else None,
             )
 
         if int(np.isfinite(fit_cam[:, 0]).sum()) >= 3:
@@ -504,6 +516,25 @@ def process_frame(
         last_tool=tool_pose if seen else state.last_tool,
         last_tool_t=float(t_capture) if seen else state.last_tool_t,
         optics_deferred=tracked if tracked.deferred else None,
+        push_reference=_push_reference(state.push_reference, context, registration, fit_cam, tool_pose)
+        if model is not None
+        else None,
+    )
+
+
+def _push_reference(
+    previous: PushReference | None,
+    context: PipelineContext,
+    registration: BreastRegistration | None,
+    markers_cam: np.ndarray,
+    tool_pose: ToolPose | None,
+) -> PushReference | None:
+    """The push reference after this frame (`tracking.fem.push_reference_step`): kept as it was without an FE
+    model, a registration or a tracked tool."""
+    if context.fem is None or registration is None or tool_pose is None:
+        return previous
+    return push_reference_step(
+        context.fem, previous, registration.T_camera_mri, markers_cam, tool_pose.tip_mm, tool_pose.axis
     )
 
 

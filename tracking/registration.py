@@ -21,6 +21,7 @@ from leave-one-marker-out prediction (`tracking.kernel`).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import TYPE_CHECKING, Literal
@@ -34,7 +35,7 @@ from tracking.kernel import KernelSolution, affine_basis, solve_kernel
 
 if TYPE_CHECKING:
     from mri.tetmesh import PointLocation
-    from tracking.fem import FemFit, FemModel, NeedleLoad
+    from tracking.fem import FemFit, FemModel, NeedleLoad, PushReference
 
 MIN_TPS_MARKERS = 5
 MIN_RIGID_MARKERS = 3
@@ -422,6 +423,7 @@ def fit_breast(
     poisson_ratio: float = DEFAULT_POISSON,
     noise_mm: float = 0.0,
     needle_camera: tuple[np.ndarray, np.ndarray] | None = None,
+    push_reference: PushReference | None = None,
 ) -> BreastRegistration:
     """Fit the MRI -> camera map of the breast from the tracked markers.
 
@@ -446,6 +448,9 @@ def fit_breast(
             costs a disc solve (~136 ms) in the tracking loop. Why the magnitude is a prior, not fitted: on the
             study's large regime (seed 0) the markers gave the fitted term weight 0 in 9 of 15 trials and 3-4x
             the true push in others, and FE went 3.08 (max 6.77) -> 3.49 (11.88) mm with it.
+        push_reference: with `needle_camera`, the push is measured instead of assumed: its size is how far the
+            markers moved since the tip entered the skin (`tracking.fem.measure_push` against this reference,
+            `tracking.fem.push_reference_step`); no push term when it cannot be measured.
     Returns:
         BreastRegistration.
     Raises:
@@ -492,8 +497,11 @@ def fit_breast(
                     needle = fem.needle_load(
                         apply_transform(T_mri_camera, tip_c),
                         T_mri_camera[:3, :3] @ axis_c,
-                        push_mm=NEEDLE_PUSH_MM,
+                        push_mm=1.0 if push_reference is not None else NEEDLE_PUSH_MM,
+                        ramp=push_reference is None,
                     )
+                    if needle is not None and push_reference is not None:
+                        needle = _measured_needle(fem, needle, residual, used, push_reference)
                 fit = _fit_fem(
                     fem,
                     residual,
@@ -568,6 +576,21 @@ def fit_breast(
         rigid_loo_mm=_rigid_loo(d, s),
         **common,
     )
+
+
+def _measured_needle(
+    fem: FemModel, needle: NeedleLoad, residual: np.ndarray, used: np.ndarray, reference: PushReference
+) -> NeedleLoad | None:
+    """`needle` (its disc displaced 1 mm) scaled to the push the markers measure against `reference`, or None
+    when it cannot be measured or is 0."""
+    from tracking.fem import measure_push
+
+    full = np.full((len(used), 3), np.nan)
+    full[used] = residual
+    push = measure_push(fem, needle, full, reference)
+    if not push:
+        return None
+    return dataclasses.replace(needle, expected=push * needle.expected, push_mm=push)
 
 
 def _fit_fem(

@@ -540,6 +540,11 @@ class SimWorld:
         with self._lock:
             self._angles = (float(az_deg), float(el_deg))
 
+    def push_size_mm(self, depth_mm: float) -> float:
+        """How far the needle's push moves the skin at the entry with the tip `depth_mm` past it (this world's
+        law: growing with depth up to the lesion's, `TissueModel.push_magnitude_mm` there)."""
+        return self.tissue.push_magnitude_mm * min(max(depth_mm, 0.0) / max(self.lesion_depth_mm, 1.0), 1.0)
+
     # -- the state at time t ------------------------------------------------------------------------------
     def _state(self, t: float) -> tuple[WorldTruth, np.ndarray, np.ndarray]:
         """Truth at t, plus the true tool marker centres (4, 3) and distractors, camera frame."""
@@ -571,8 +576,7 @@ class SimWorld:
         entry_cam = apply_transform(T_camera_mri, self._push_entry_room)
         depth = float((tip - entry_cam) @ axis)
         # The needle's push grows as it enters, along the needle (in the MRI frame for the tissue model).
-        push_frac = min(max(depth, 0.0) / max(self.lesion_depth_mm, 1.0), 1.0)
-        push_mri = (T_mri_camera[:3, :3] @ axis) * (self.tissue.push_magnitude_mm * push_frac)
+        push_mri = (T_mri_camera[:3, :3] @ axis) * self.push_size_mm(depth)
         pts = np.vstack([self.markers_mri, self.lesions_mri])
         deformed = self.tissue.deform(pts, contact_mm=self.push_entry_mri, push_mm=push_mri)
         undeformed_lesion = apply_transform(T_camera_mri, self.lesions_mri[self.lesion_index])

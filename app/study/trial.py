@@ -57,6 +57,8 @@ LAYOUTS = ("fixed", "varied")
 FEM_NEEDLE = (
     "fem+needle"  # the FE registration with the needle's push (StudyConfig.fem_needle), scored beside "fem"
 )
+# ... and with the push's size measured from the markers' motion since the tip entered the skin
+FEM_PUSH = "fem+push"
 
 
 @dataclass(frozen=True)
@@ -87,7 +89,8 @@ class StudyConfig:
         fem_needle: also score "fem+needle" in Table I (with "fem" among the registrations): the FE registration
             with the needle's push modelled where the tracked needle enters the skin
             (`tracking.pipeline.PipelineConfig.fem_needle`), on the same final images as the others ("fem" itself
-            runs without it: `PipelineConfig.fem_needle` is off by default).
+            runs without it: `PipelineConfig.fem_needle` is off by default): its size the prior
+            `tracking.fem.NEEDLE_PUSH_MM`; and "fem+push", its size measured (`PipelineConfig.fem_push`).
     """
 
     trials: int = 15
@@ -204,6 +207,7 @@ def setup(config: StudyConfig) -> StudySetup:
     pipelines = {r: dataclasses.replace(base, registration=r) for r in config.registrations}
     if config.fem_needle and "fem" in pipelines:
         pipelines[FEM_NEEDLE] = dataclasses.replace(pipelines["fem"], fem_needle=True)
+        pipelines[FEM_PUSH] = dataclasses.replace(pipelines["fem"], fem_needle=True, fem_push="measured")
     if (
         config.layout == "varied"
     ):  # every trial has its own markers and lesion: one FE basis, per-trial models
@@ -412,7 +416,7 @@ def run_trial(env: StudySetup, k: int) -> dict[str, Any]:
     d_camera = lesion - truth.tip_mm
     d_needle = needle_frame_error(lesion, truth.tip_mm, truth.T_camera_tool @ T_tool_needle0(env.tool))
     res_nav = results[navigate]
-    scored = list(env.pipelines)  # config.registrations in order, then "fem+needle" if it is scored
+    scored = list(env.pipelines)  # config.registrations in order, then "fem+needle", "fem+push" if scored
     per_registration = {}
     for r in scored:
         est, reg = estimates[r], results[r].registration
@@ -425,6 +429,8 @@ def run_trial(env: StudySetup, k: int) -> dict[str, Any]:
             "mode": reg.mode if reg else None,
             "fre_mm": reg.fre_mm if reg else None,
             "n_markers": reg.n_markers if reg else None,
+            # the needle's push the FE fit used (assumed or measured), mm at the skin entry
+            "push_mm": reg.fem.needle.push_mm if reg and reg.fem and reg.fem.needle else None,
         }
     return {
         "trial": k,
@@ -447,6 +453,8 @@ def run_trial(env: StudySetup, k: int) -> dict[str, Any]:
         "tip_estimate_mm": None if res_nav.tool is None else np.asarray(res_nav.tool.tip_mm, float),
         "frames_lost": lost,
         "tip_depth_mm": truth.depth_mm,
+        # the world's own push at the entry in this frame (scoring only: no registration sees it)
+        "push_true_mm": world.push_size_mm(truth.depth_mm),
         "d_needle_mm": d_needle,
         "d_camera_mm": d_camera,
         "d_norm_mm": float(np.linalg.norm(d_camera)),

@@ -448,3 +448,111 @@ def test_fem_moves_the_lesion_with_a_needle_push_that_no_marker_sees(basis):
     push = float(np.linalg.norm(moved - lesion))
     err = float(np.linalg.norm(reg.apply(lesion) - apply_transform(T, moved)))
     assert push > 4.0 and err < 0.5 * push, (err, push)
+
+
+def _pushed_frames(tissue, markers, lesion, entry, push):
+    """Markers and lesion (MRI frame) before the needle enters and with its push `push` (3,) at `entry`."""
+    before = tissue.deform(np.vstack([markers, lesion[None]]))
+    after = tissue.deform(np.vstack([markers, lesion[None]]), contact_mm=entry, push_mm=push)
+    return before[:-1], after[:-1], after[-1]
+
+
+def _hyperelastic(entry, push_max):
+    from tracking.sim.hyperelastic import HyperelasticTissue, RoomSetup
+
+    room = RoomSetup(gravity_room=-DEFAULT_BODY.anterior, gravity_scale=0.5, fat_kpa=1.0, material_seed=1)
+    return HyperelasticTissue.simulate(
+        DEFAULT_BODY, room, entry_mm=entry, push_mm=push_max, cell_mm=14.0, push_levels=2
+    )
+
+
+@pytest.mark.parametrize("tissue_name", ["analytic", "hyperelastic"])
+def test_the_measured_push_follows_the_tissues_push_at_two_sizes(basis, tissue_name):
+    """Two tissue models that are not the estimator's (the analytic Boussinesq/Cerruti push with a gravity sag; the
+    coarse neo-Hookean breast under supine gravity, its skin disc displaced), each pushed at two sizes by a needle
+    whose tip is past the lesion. The pipeline's push reference is taken with the tip outside the skin (the static
+    loads already there, another rigid pose: the patient breathed), then "fem" measures the push from how far the
+    markers moved since: it grows with the tissue's push, reads 0.45-1.2x of it, and moves the lesion closer to the
+    truth than FE without a push (measured 0.73 / 0.82 against 1.20 / 4.10 mm analytic, 0.95 / 2.19 against
+    1.49 / 3.24 hyperelastic). The code before had no measured push (the prior NEEDLE_PUSH_MM
+    only, the same for every size)."""
+    from tracking.fem import push_reference_step
+    from tracking.sim.tissue import AnalyticTissue, TissueLoads
+
+    _fem, markers, lesion, tip, axis = _needle_case(basis, 11)
+    entry = basis.mesh.skin_crossing(tip, axis)[0]
+    fem = build_fem_model(basis, markers, lesions_mm=lesion[None])
+    T0 = homogeneous(Rotation.from_rotvec([0.05, -0.1, 0.2]).as_matrix(), np.array([3.0, 8.0, 400.0]))  # noqa: N806
+    T1 = T0.copy()  # noqa: N806
+    T1[:3, 3] += [0.0, -1.2, 1.6]  # breathing: a rigid shift between the reference and now
+    outside_tip = entry - 15.0 * axis
+    sizes = (6.0, 16.0) if tissue_name == "analytic" else (5.0, 10.0)
+    if tissue_name == "hyperelastic":
+        hyper = _hyperelastic(entry, sizes[1] * axis)
+        entry = hyper.entry_mm
+    measured, errors = [], []
+    for size in sizes:
+        push = size * axis
+        if tissue_name == "analytic":
+            loads = TissueLoads(
+                contact_mm=entry, push_mm=push, sag_mm=4.0, gravity=np.array([0.3, -1.0, 0.0])
+            )
+            tissue = AnalyticTissue(loads)
+        else:
+            tissue = hyper
+        before, after, truth = _pushed_frames(tissue, markers, lesion, entry, push)
+        cam0, cam1 = apply_transform(T0, before), apply_transform(T1, after)
+        ref_reg = fit_breast(markers, cam0, mode="tps")
+        ref = push_reference_step(
+            fem, None, ref_reg.T_camera_mri, cam0, apply_transform(T0, outside_tip), T0[:3, :3] @ axis
+        )
+        assert ref is not None and np.all(ref.frames == 1)
+        needle = (apply_transform(T1, tip), T1[:3, :3] @ axis)
+        # the tip past the skin: the reference stays as it was
+        assert push_reference_step(fem, ref, ref_reg.T_camera_mri, cam1, *needle) is ref
+        reg = fit_breast(markers, cam1, mode="fem", fem=fem, needle_camera=needle, push_reference=ref)
+        without = fit_breast(markers, cam1, mode="fem", fem=fem)
+        assert reg.fem.needle is not None and without.fem.needle is None
+        true_push = float(
+            np.linalg.norm(tissue.deform(entry, contact_mm=entry, push_mm=push) - tissue.deform(entry))
+        )
+        measured.append(reg.fem.needle.push_mm)
+        # measured 0.75x / 0.58x (analytic 6 / 16 mm), 0.65x / 0.62x (hyperelastic): the estimator's linear disc
+        # reaches the markers farther than these tissues' pushes do, so it reads low
+        assert 0.45 < reg.fem.needle.push_mm / true_push < 1.2, (reg.fem.needle.push_mm, true_push)
+        err = float(np.linalg.norm(reg.apply(lesion) - apply_transform(T1, truth)))
+        err_without = float(np.linalg.norm(without.apply(lesion) - apply_transform(T1, truth)))
+        errors.append((err, err_without))
+        assert err < err_without, errors
+    assert measured[1] > 1.3 * measured[0], measured
+
+
+def test_the_push_reference_averages_before_the_entry_and_no_measure_without_it(basis):
+    """The reference averages a marker over the frames it was seen in before the entry (a marker seen first later
+    starts from its own first frame); with fewer than MIN_PUSH_MARKERS markers seen both before and now, or no
+    reference, the push is not measured and "fem" fits without a push term."""
+    from tracking.fem import MIN_PUSH_MARKERS, PushReference, measure_push, update_push_reference
+
+    r1 = np.array([[1.0, 0.0, 0.0], [np.nan] * 3, [0.0, 2.0, 0.0]])
+    r2 = np.array([[3.0, 0.0, 0.0], [0.0, 0.0, 5.0], [np.nan] * 3])
+    ref = update_push_reference(update_push_reference(None, r1, tip_outside=True), r2, tip_outside=True)
+    assert np.allclose(ref.residuals_mm, [[2.0, 0.0, 0.0], [0.0, 0.0, 5.0], [0.0, 2.0, 0.0]])
+    assert ref.frames.tolist() == [2, 1, 1]
+    assert update_push_reference(ref, r1 + 9.0, tip_outside=False) is ref
+    fem, markers, _lesion, tip, axis = _needle_case(basis, 11)
+    needle = fem.needle_load(tip, axis, push_mm=1.0, ramp=False)
+    n = len(markers)
+    few = np.full((n, 3), np.nan)
+    few[: MIN_PUSH_MARKERS - 1] = 0.0
+    assert measure_push(fem, needle, np.zeros((n, 3)), PushReference(few, np.ones(n, dtype=np.int64))) is None
+    assert measure_push(fem, needle, np.zeros((n, 3)), None) is None
+    cam = markers + np.array([0.0, 0.0, 400.0])
+    reg = fit_breast(
+        markers,
+        cam,
+        mode="fem",
+        fem=fem,
+        needle_camera=(tip + np.array([0.0, 0.0, 400.0]), axis),
+        push_reference=PushReference(few, np.ones(n, dtype=np.int64)),
+    )
+    assert reg.mode == "fem" and reg.fem.needle is None
