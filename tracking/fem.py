@@ -86,6 +86,9 @@ NEEDLE_RADIUS_MM = 10.0  # the needle load's Gaussian skin patch (the skin aroun
 # studies or calibrate it on phantoms of the breast's stiffness (needle insertion displaces breast tissue
 # several mm to ~15 mm); 10 mm lies inside both simulated tissues' ranges (analytic 8-17 mm, hyperelastic 12 mm).
 NEEDLE_PUSH_MM = 10.0
+# K^-1 columns kept per FE basis (`FemBasis.node_columns`): ~0.27 MB per node on the study's 3786-node mesh; a
+# disc is ~30 nodes, so this holds the discs of several entries around the one in use
+NODE_COLUMNS_CACHE = 160
 NEEDLE_DISC_MM = 8.0  # the skin disc the needle carries with it (the skin tented around the puncture)
 NEEDLE_RAMP_MM = (
     40.0  # the inserted length over which the push grows when the model has no lesion on the needle
@@ -192,6 +195,8 @@ class FemBasis:
         polynomial: "rigid" (6 linearised rigid motions), "affine" (12 modes) or "none": the unpenalised part.
         solve: K^-1 on (3N, k) arrays (zero at the fixed chest-wall nodes); the factorisation lives in it.
         build_s: seconds the assembly and factorisation took.
+        columns_cache: `node_columns`' memo (node -> its (3N, 3) columns of K^-1), shared by every model on
+            this basis.
     """
 
     mesh: TetMesh
@@ -202,6 +207,30 @@ class FemBasis:
     polynomial: str = "rigid"
     solve: Callable[[np.ndarray], np.ndarray] | None = field(default=None, repr=False, compare=False)
     build_s: float = 0.0
+    columns_cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
+
+    def node_columns(self, nodes: np.ndarray) -> list[np.ndarray]:
+        """Per node of `nodes` (k,), its (3N, 3) columns of K^-1 (at its dofs), as `solve` gives them; each
+        node's solved once and kept (up to `NODE_COLUMNS_CACHE` nodes, the oldest dropped first): a needle
+        entry that moves by a quantum shares most of its disc's nodes with the last one, so its disc costs the
+        solves of the few new nodes, not of the whole disc (`FemModel._needle_disc`)."""
+        nodes = [int(n) for n in np.asarray(nodes).reshape(-1)]
+        missing = list(dict.fromkeys(n for n in nodes if n not in self.columns_cache))
+        if missing:
+            e = np.zeros((3 * len(self.mesh.nodes_mm), 3 * len(missing)))
+            dofs = (3 * np.asarray(missing)[:, None] + np.arange(3)).ravel()
+            e[dofs, np.arange(len(dofs))] = 1.0
+            g = self.solve(e)
+            for i, n in enumerate(missing):
+                self.columns_cache[n] = np.ascontiguousarray(g[:, 3 * i : 3 * i + 3])
+        cols = [self.columns_cache[n] for n in nodes]
+        keep = set(nodes)
+        for n in list(self.columns_cache):
+            if len(self.columns_cache) <= NODE_COLUMNS_CACHE:
+                break
+            if n not in keep:
+                del self.columns_cache[n]
+        return cols
 
 
 def fem_basis(
@@ -467,11 +496,9 @@ class FemModel:
         if not len(disc):
             disc = skin[[int(np.argmin(np.where(self.mesh.fixed[skin], np.inf, dist)))]]
         dofs = (3 * disc[:, None] + np.arange(3)).ravel()
-        e = np.zeros((3 * len(self.mesh.nodes_mm), len(dofs)))
-        e[dofs, np.arange(len(dofs))] = 1.0
-        g = self.basis.solve(e)  # K^-1 at the disc's dofs
+        cols = self.basis.node_columns(disc)  # K^-1 at the disc's dofs (each node's columns solved once)
         forces = np.linalg.solve(
-            g[dofs], np.tile(direction, len(disc))
+            np.hstack([c[dofs] for c in cols]), np.tile(direction, len(disc))
         )  # the disc moved 1 mm along the needle
         gm = self.marker_green[dofs].T @ forces
         gl = (
@@ -486,7 +513,8 @@ class FemModel:
         while len(self.needle_cache) > _NEEDLE_CACHE_SIZE - 2:  # room for the disc and its nodal field
             self.needle_cache.pop(next(iter(self.needle_cache)))
         self.needle_cache[key] = out
-        self.needle_cache[(entry.tobytes(), direction.tobytes(), "disc-nodal")] = g @ forces / sc
+        nodal = sum(c @ forces[3 * i : 3 * i + 3] for i, c in enumerate(cols))
+        self.needle_cache[(entry.tobytes(), direction.tobytes(), "disc-nodal")] = nodal / sc
         return out
 
     @functools.cached_property

@@ -19,7 +19,7 @@ from scipy.spatial.distance import cdist
 from app.bench import summary, time_ms
 from app.report import summary_stats
 from app.sim.patient import phantom_patient
-from tracking.fem import build_fem_model, fem_basis
+from tracking.fem import NEEDLE_QUANTUM_MM, build_fem_model, fem_basis, push_reference_step
 from tracking.geometry import apply_transform
 from tracking.registration import expected_lesion_error, fit_breast, fit_rigid
 from tracking.sim.tissue import deform, nonrigid_part, random_loads
@@ -159,9 +159,25 @@ def fem_timings(
     if reg_needle.fem is None or reg_needle.fem.needle is None:
         raise RuntimeError("bench: the needle at the lesion does not cross the FE model's skin")
 
-    def new_entry() -> None:  # a needle entry not seen before: the push's disc solve
+    def new_entry() -> None:  # a needle entry not seen before, nothing solved near it: the whole disc's solve
         fem.needle_cache.clear()
+        basis.columns_cache.clear()
         fit_breast(markers, cam_p, mode="fem", fem=fem, needle_camera=needle)
+
+    # the tracking case: the entry moves by a quantum at a time (the hand's drift, re-aiming), so each new entry's
+    # disc shares most nodes with the last one (`FemBasis.node_columns`); over 12 mm, back and forth
+    side = np.cross(needle[1], [1.0, 0.0, 0.0])
+    side /= np.linalg.norm(side)
+    walk = iter(np.tile(np.concatenate([np.arange(24), np.arange(24, 0, -1)]) * NEEDLE_QUANTUM_MM, 1000))
+
+    def moved_entry() -> None:
+        fit_breast(
+            markers, cam_p, mode="fem", fem=fem, needle_camera=(needle[0] + next(walk) * side, needle[1])
+        )
+
+    reference = push_reference_step(
+        fem, None, reg_fem.T_camera_mri, cam_p, needle[0] - 200.0 * needle[1], needle[1]
+    )
 
     stages = {
         "registration_ebs_fit": time_ms(
@@ -184,6 +200,13 @@ def fem_timings(
             lambda: fit_breast(markers, cam_p, mode="fem", fem=fem, needle_camera=needle), repeats=repeats
         ),
         "registration_fem_needle_new_entry": time_ms(new_entry, repeats=max(1, repeats // 10)),
+        "registration_fem_needle_moved_entry": time_ms(moved_entry, repeats=max(1, repeats // 2)),
+        "registration_fem_push_fit": time_ms(
+            lambda: fit_breast(
+                markers, cam_p, mode="fem", fem=fem, needle_camera=needle, push_reference=reference
+            ),
+            repeats=repeats,
+        ),
         "registration_fem_needle_mesh": time_ms(
             lambda: reg_needle.apply(vertices, location=fem.surface_location), repeats=repeats
         ),

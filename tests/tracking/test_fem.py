@@ -556,3 +556,41 @@ def test_the_push_reference_averages_before_the_entry_and_no_measure_without_it(
         push_reference=PushReference(few, np.ones(n, dtype=np.int64)),
     )
     assert reg.mode == "fem" and reg.fem.needle is None
+
+
+def test_a_needle_entry_moved_by_a_quantum_solves_only_its_new_disc_nodes(basis):
+    """The disc's K^-1 columns are kept per node on the basis: an entry moved by NEEDLE_QUANTUM_MM shares
+    most of its disc with the last one and solves only the nodes new to it (the code before solved 3 columns per disc
+    node at every new entry), and its load equals the one solved from nothing."""
+    from tracking.fem import NEEDLE_QUANTUM_MM
+
+    fem, _markers, _lesion, tip, axis = _needle_case(basis, 11)
+    solved = []
+    plain = basis.solve
+
+    def counting(rhs):
+        solved.append(np.asarray(rhs).shape[1])
+        return plain(rhs)
+
+    object.__setattr__(basis, "solve", counting)
+    try:
+        basis.columns_cache.clear()
+        fem.needle_cache.clear()
+        first = fem.needle_load(tip, axis, push_mm=10.0)
+        disc_columns = sum(solved)
+        assert disc_columns >= 6  # a few disc nodes (this coarse mesh), 3 columns each
+        solved.clear()
+        side = np.cross(axis, [1.0, 0.0, 0.0])
+        side /= np.linalg.norm(side)
+        step = NEEDLE_QUANTUM_MM
+        moved = fem.needle_load(tip + step * side, axis, push_mm=10.0)
+        assert not np.array_equal(moved.entry_mm, first.entry_mm)
+        assert sum(solved) < disc_columns and sum(solved) <= 6, (solved, disc_columns)  # the new nodes only
+        warm = (moved.markers, moved.lesions, moved.load, fem.needle_nodal(moved))
+        basis.columns_cache.clear()
+        fem.needle_cache.clear()
+        cold = fem.needle_load(tip + step * side, axis, push_mm=10.0)
+        for a, b in zip(warm, (cold.markers, cold.lesions, cold.load, fem.needle_nodal(cold)), strict=True):
+            assert np.allclose(a, b, rtol=1e-10, atol=1e-12)
+    finally:
+        object.__setattr__(basis, "solve", plain)
