@@ -91,7 +91,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--fem-needle",
         action="store_true",
         help="also score \"fem+needle\": FE with the needle's push at the tracked needle's skin entry, its size an "
-        "assumed prior (tracking.fem.NEEDLE_PUSH_MM, not measured on tissue); needs fem in --registrations",
+        'assumed prior (tracking.fem.NEEDLE_PUSH_MM, not measured on tissue), and "fem+push": its size measured '
+        "from the markers' motion since the tip entered the skin; needs fem in --registrations",
     )
     arg("--no-progress", action="store_true", help="no progress bar on stderr")
 

@@ -377,9 +377,10 @@ def test_a_trial_whose_tissue_cannot_be_solved_is_reported_not_simulated_and_the
 @pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_the_needle_term_is_scored_beside_fem_and_the_world_pushes_where_the_needle_enters():
-    """fem_needle scores "fem+needle" on the same final images as "fem" (a paired comparison), and the world's
-    push sits where the trial's needle really crossed the skin: within a few mm, against the planned entry's
-    ~7-20 mm (issue 15's finding)."""
+    """fem_needle scores "fem+needle" (the prior's push) and "fem+push" (the push measured from the markers'
+    motion since the tip entered the skin) on the same final images as "fem" (a paired comparison), each with the
+    push it used recorded beside the world's own, and the world's push sits where the trial's needle really
+    crossed the skin: within a few mm, against the planned entry's ~7-20 mm (issue 15's finding)."""
     res = run_study(  # the generated phantom: its model carries the FE mesh
         StudyConfig(
             trials=1,
@@ -390,12 +391,18 @@ def test_the_needle_term_is_scored_beside_fem_and_the_world_pushes_where_the_nee
         )
     )
     (tr,) = res["trials"]
-    assert tr["ok"] and tr["registrations"] == ["tps", "fem", "fem+needle"]
+    assert tr["ok"] and tr["registrations"] == ["tps", "fem", "fem+needle", "fem+push"]
     assert tr["fem+needle"]["mode"] == "fem" and tr["fem"]["mode"] == "fem"
     # paired: the same final frame and markers; the push is the prior's size (NEEDLE_PUSH_MM) with the tip in the
     # tissue, so it moves the estimate
     assert tr["fem+needle"]["n_markers"] == tr["fem"]["n_markers"] >= 5
     assert math.isfinite(tr["fem+needle"]["error_norm_mm"])
     assert abs(tr["fem+needle"]["error_norm_mm"] - tr["fem"]["error_norm_mm"]) > 1e-6
-    assert "fem+needle" in res["statistics"]["table1"]
+    assert "fem+needle" in res["statistics"]["table1"] and "fem+push" in res["statistics"]["table1"]
+    assert tr["fem+push"]["mode"] == "fem" and tr["fem+push"]["n_markers"] == tr["fem"]["n_markers"]
+    assert tr["fem"]["push_mm"] is None and 0.0 < tr["fem+needle"]["push_mm"] <= 10.0
+    # the tip is in the tissue: the world pushes the skin (analytic tissue: up to 8-17 mm at the lesion)
+    assert tr["push_true_mm"] > 2.0
+    if tr["fem+push"]["push_mm"] is not None:  # measured (None: the markers did not move with it)
+        assert 0.0 < tr["fem+push"]["push_mm"] < 60.0
     assert tr["push_entry_offset_mm"] < 3.0 < tr["planned_entry_offset_mm"]
