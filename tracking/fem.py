@@ -41,6 +41,13 @@ expected amount that grows with the tip's depth up to the target's; its field is
 large regime showed (seed 0, 15 trials, the simulated world's truth): the push moved the lesion 3.25 (max 6.75) mm
 that the markers, 25-66 mm away, barely see; with true markers FE was 2.71 mm with the push and 1.44 without it,
 and the markers' own restricted likelihood could not weigh the push (weight 0 in 9 of 15 trials, 3-4x in others).
+The push measured instead (`measure_push`, `PipelineConfig.fem_push="measured"`): what moved the markers before
+the needle went in does not change while it goes in, so their motion since the tip entered the skin (against
+`PushReference`, kept by the pipeline while the tip was outside) is the push's alone, plus rigid motion and noise:
+one least-squares number along the disc's field. On the study it did as well as the prior without assuming a size
+(large regime, seeds 0-3: 0.68-0.79x TPS's mean error, against the prior's 0.65-0.78x). Where the markers are
+60-80 mm from the entry (small regime, seed 1) the push moves them 0.1-0.4 mm, at the tracking noise, and nothing
+the tracker sees sizes it there.
 
 The markers sit on the skin (their centres a few mm outside it): each moves with its nearest skin point.
 Choices measured on both tissue models (`tracking.registration_eval`), not on one: attaching the markers to their
@@ -82,7 +89,8 @@ NEEDLE_RADIUS_MM = 10.0  # the needle load's Gaussian skin patch (the skin aroun
 # target's depth (growing with the inserted length before: the shaft's drag grows with its length in tissue).
 # Why a prior and not the markers: on the study's large regime (seed 0, 15 trials) the push moved the lesion 3.25
 # (max 6.75) mm, and the markers, 25-66 mm from it, barely see it: their restricted likelihood gave the needle term
-# weight 0 in 9 of 15 trials and 3-4x the true push in others. A real system would take it from insertion
+# weight 0 in 9 of 15 trials and 3-4x the true push in others (the markers' change since the entry does size it:
+# `measure_push`, `PipelineConfig.fem_push="measured"`). A real system would take it from insertion
 # studies or calibrate it on phantoms of the breast's stiffness (needle insertion displaces breast tissue
 # several mm to ~15 mm); 10 mm lies inside both simulated tissues' ranges (analytic 8-17 mm, hyperelastic 12 mm).
 NEEDLE_PUSH_MM = 10.0
