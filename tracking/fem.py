@@ -41,6 +41,13 @@ expected amount that grows with the tip's depth up to the target's; its field is
 large regime showed (seed 0, 15 trials, the simulated world's truth): the push moved the lesion 3.25 (max 6.75) mm
 that the markers, 25-66 mm away, barely see; with true markers FE was 2.71 mm with the push and 1.44 without it,
 and the markers' own restricted likelihood could not weigh the push (weight 0 in 9 of 15 trials, 3-4x in others).
+The push measured instead (`measure_push`, `PipelineConfig.fem_push="measured"`): what moved the markers before
+the needle went in does not change while it goes in, so their motion since the tip entered the skin (against
+`PushReference`, kept by the pipeline while the tip was outside) is the push's alone, plus rigid motion and noise:
+one least-squares number along the disc's field. On the study it did as well as the prior without assuming a size
+(large regime, seeds 0-3: 0.68-0.79x TPS's mean error, against the prior's 0.65-0.78x). Where the markers are
+60-80 mm from the entry (small regime, seed 1) the push moves them 0.1-0.4 mm, at the tracking noise, and nothing
+the tracker sees sizes it there.
 
 The markers sit on the skin (their centres a few mm outside it): each moves with its nearest skin point.
 Choices measured on both tissue models (`tracking.registration_eval`), not on one: attaching the markers to their
@@ -82,10 +89,14 @@ NEEDLE_RADIUS_MM = 10.0  # the needle load's Gaussian skin patch (the skin aroun
 # target's depth (growing with the inserted length before: the shaft's drag grows with its length in tissue).
 # Why a prior and not the markers: on the study's large regime (seed 0, 15 trials) the push moved the lesion 3.25
 # (max 6.75) mm, and the markers, 25-66 mm from it, barely see it: their restricted likelihood gave the needle term
-# weight 0 in 9 of 15 trials and 3-4x the true push in others. A real system would take it from insertion
+# weight 0 in 9 of 15 trials and 3-4x the true push in others (the markers' change since the entry does size it:
+# `measure_push`, `PipelineConfig.fem_push="measured"`). A real system would take it from insertion
 # studies or calibrate it on phantoms of the breast's stiffness (needle insertion displaces breast tissue
 # several mm to ~15 mm); 10 mm lies inside both simulated tissues' ranges (analytic 8-17 mm, hyperelastic 12 mm).
 NEEDLE_PUSH_MM = 10.0
+# K^-1 columns kept per FE basis (`FemBasis.node_columns`): ~0.27 MB per node on the study's 3786-node mesh; a
+# disc is ~30 nodes, so this holds the discs of several entries around the one in use
+NODE_COLUMNS_CACHE = 160
 NEEDLE_DISC_MM = 8.0  # the skin disc the needle carries with it (the skin tented around the puncture)
 NEEDLE_RAMP_MM = (
     40.0  # the inserted length over which the push grows when the model has no lesion on the needle
@@ -192,6 +203,8 @@ class FemBasis:
         polynomial: "rigid" (6 linearised rigid motions), "affine" (12 modes) or "none": the unpenalised part.
         solve: K^-1 on (3N, k) arrays (zero at the fixed chest-wall nodes); the factorisation lives in it.
         build_s: seconds the assembly and factorisation took.
+        columns_cache: `node_columns`' memo (node -> its (3N, 3) columns of K^-1), shared by every model on
+            this basis.
     """
 
     mesh: TetMesh
@@ -202,6 +215,30 @@ class FemBasis:
     polynomial: str = "rigid"
     solve: Callable[[np.ndarray], np.ndarray] | None = field(default=None, repr=False, compare=False)
     build_s: float = 0.0
+    columns_cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
+
+    def node_columns(self, nodes: np.ndarray) -> list[np.ndarray]:
+        """Per node of `nodes` (k,), its (3N, 3) columns of K^-1 (at its dofs), as `solve` gives them; each
+        node's solved once and kept (up to `NODE_COLUMNS_CACHE` nodes, the oldest dropped first): a needle
+        entry that moves by a quantum shares most of its disc's nodes with the last one, so its disc costs the
+        solves of the few new nodes, not of the whole disc (`FemModel._needle_disc`)."""
+        nodes = [int(n) for n in np.asarray(nodes).reshape(-1)]
+        missing = list(dict.fromkeys(n for n in nodes if n not in self.columns_cache))
+        if missing:
+            e = np.zeros((3 * len(self.mesh.nodes_mm), 3 * len(missing)))
+            dofs = (3 * np.asarray(missing)[:, None] + np.arange(3)).ravel()
+            e[dofs, np.arange(len(dofs))] = 1.0
+            g = self.solve(e)
+            for i, n in enumerate(missing):
+                self.columns_cache[n] = np.ascontiguousarray(g[:, 3 * i : 3 * i + 3])
+        cols = [self.columns_cache[n] for n in nodes]
+        keep = set(nodes)
+        for n in list(self.columns_cache):
+            if len(self.columns_cache) <= NODE_COLUMNS_CACHE:
+                break
+            if n not in keep:
+                del self.columns_cache[n]
+        return cols
 
 
 def fem_basis(
@@ -295,6 +332,7 @@ class NeedleLoad:
         load: (3N,) the nodal load pattern (same scale): `FemModel.needle_nodal` solves for its field.
         expected: the load's expected amount (same scale): the push `push_mm` (`FemModel.needle_load`) carried
             to the skin at the entry, along the needle; 0 = no expected push (the markers alone weigh the term).
+        push_mm: the push at the entry that `expected` stands for, mm (0 without one).
     """
 
     entry_mm: np.ndarray
@@ -304,6 +342,7 @@ class NeedleLoad:
     lesions: np.ndarray = field(repr=False)
     load: np.ndarray = field(repr=False)
     expected: float = 0.0
+    push_mm: float = 0.0
 
 
 _NEEDLE_CACHE_SIZE = 32  # needle loads (and their nodal fields) kept per FE model
@@ -366,7 +405,9 @@ class FemModel:
     visible_cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
     needle_cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
-    def needle_load(self, tip_mm: np.ndarray, axis: np.ndarray, *, push_mm: float = 0.0) -> NeedleLoad | None:
+    def needle_load(
+        self, tip_mm: np.ndarray, axis: np.ndarray, *, push_mm: float = 0.0, ramp: bool = True
+    ) -> NeedleLoad | None:
         """The load of a needle whose tip is at `tip_mm` pointing along unit `axis` (MRI frame), or None when its
         line misses the skin or its tip is not past the skin (no push). The entry and direction are rounded to
         `NEEDLE_QUANTUM_MM` (so a tremor reuses the cached load); a miss costs two products with the precomputed
@@ -375,7 +416,8 @@ class FemModel:
         push_mm: the skin's expected displacement at the entry along the needle once the tip reaches the target
         (the model's lesion nearest the needle's line, or `NEEDLE_RAMP_MM` deep without one), in proportion to
         the tip's depth before: `NeedleLoad.expected` (one solve per new entry, for the load's field there);
-        0 = no expected push."""
+        0 = no expected push. ramp=False: the push is `push_mm` whatever the depth (a push measured now,
+        `measure_push`)."""
         tip = np.asarray(tip_mm, dtype=np.float64).reshape(3)
         ax = np.asarray(axis, dtype=np.float64).reshape(3)
         n = float(np.linalg.norm(ax))
@@ -404,8 +446,9 @@ class FemModel:
                 i = int(np.argmin(np.where(along > 0, off, np.inf)))
                 if along[i] > 0:
                     target = float(along[i])
-            expected = push_mm * min(depth / max(target, 1.0), 1.0) / unit_push
-            return NeedleLoad(entry, direction, depth, gm, gl, load, expected)
+            frac = min(depth / max(target, 1.0), 1.0) if ramp else 1.0
+            expected = push_mm * frac / unit_push
+            return NeedleLoad(entry, direction, depth, gm, gl, load, expected, push_mm * frac)
         key = (entry.tobytes(), direction.tobytes())
         cached = self.needle_cache.get(key)
         if cached is None:
@@ -434,6 +477,15 @@ class FemModel:
         gm, gl, load = cached[:3]
         return NeedleLoad(entry, direction, depth, gm, gl, load)
 
+    def tip_past_skin(self, tip_mm: np.ndarray, axis: np.ndarray) -> bool:
+        """Whether a needle tip at `tip_mm` pointing along `axis` (MRI frame) is past the skin (the line from
+        outside along the needle crosses the skin behind the tip)."""
+        ax = np.asarray(axis, dtype=np.float64).reshape(3)
+        hit = self.mesh.skin_crossing(
+            np.asarray(tip_mm, dtype=np.float64).reshape(3), ax / np.linalg.norm(ax)
+        )
+        return hit is not None and hit[1] > 0.0
+
     def _needle_disc(self, entry: np.ndarray, direction: np.ndarray) -> tuple[np.ndarray, ...]:
         """The needle's push as a displacement of the skin disc it carries (`NEEDLE_DISC_MM` around the entry,
         moved along the needle; the rest of the skin free): (markers (3n,), lesions (3L,), nodal forces (3N,),
@@ -452,11 +504,9 @@ class FemModel:
         if not len(disc):
             disc = skin[[int(np.argmin(np.where(self.mesh.fixed[skin], np.inf, dist)))]]
         dofs = (3 * disc[:, None] + np.arange(3)).ravel()
-        e = np.zeros((3 * len(self.mesh.nodes_mm), len(dofs)))
-        e[dofs, np.arange(len(dofs))] = 1.0
-        g = self.basis.solve(e)  # K^-1 at the disc's dofs
+        cols = self.basis.node_columns(disc)  # K^-1 at the disc's dofs (each node's columns solved once)
         forces = np.linalg.solve(
-            g[dofs], np.tile(direction, len(disc))
+            np.hstack([c[dofs] for c in cols]), np.tile(direction, len(disc))
         )  # the disc moved 1 mm along the needle
         gm = self.marker_green[dofs].T @ forces
         gl = (
@@ -471,7 +521,8 @@ class FemModel:
         while len(self.needle_cache) > _NEEDLE_CACHE_SIZE - 2:  # room for the disc and its nodal field
             self.needle_cache.pop(next(iter(self.needle_cache)))
         self.needle_cache[key] = out
-        self.needle_cache[(entry.tobytes(), direction.tobytes(), "disc-nodal")] = g @ forces / sc
+        nodal = sum(c @ forces[3 * i : 3 * i + 3] for i, c in enumerate(cols))
+        self.needle_cache[(entry.tobytes(), direction.tobytes(), "disc-nodal")] = nodal / sc
         return out
 
     @functools.cached_property
@@ -1028,6 +1079,99 @@ def fit_fem(
         needle=needle if (wn or (needle is not None and needle.expected)) else None,
         needle_weight=wn if needle is not None else 0.0,
     )
+
+
+PUSH_REFERENCE_FRAMES = (
+    10  # the push reference averages the markers over up to this many frames before the entry
+)
+MIN_PUSH_MARKERS = 4  # markers seen both before the entry and now, below which the push is not measured
+
+
+@dataclass(frozen=True)
+class PushReference:
+    """The markers' residual displacements (after the rigid pre-alignment, MRI frame) while the tracked needle's
+    tip was outside the skin: where they sat before the needle pushed (`update_push_reference`).
+
+    Attributes:
+        residuals_mm: (n, 3) per model marker, the running mean over the last frames it was seen in (up to
+            `PUSH_REFERENCE_FRAMES`); NaN rows: not seen before the entry.
+        frames: (n,) how many frames each row averages.
+    """
+
+    residuals_mm: np.ndarray
+    frames: np.ndarray
+
+
+def update_push_reference(
+    previous: PushReference | None, residuals_mm: np.ndarray, *, tip_outside: bool
+) -> PushReference | None:
+    """The push reference after this frame: this frame's marker residuals `residuals_mm` ((n, 3), NaN rows = not
+    found) averaged in while the needle's tip is outside the skin; unchanged once it is in (the markers then
+    move with the push, which `measure_push` sizes against the reference)."""
+    r = np.asarray(residuals_mm, dtype=np.float64)
+    if not tip_outside:
+        return previous
+    seen = np.all(np.isfinite(r), axis=1)
+    if previous is None or previous.residuals_mm.shape != r.shape:
+        ref, frames = np.full(r.shape, np.nan), np.zeros(len(r), dtype=np.int64)
+    else:
+        ref, frames = previous.residuals_mm.copy(), previous.frames.copy()
+    frames[seen] = np.minimum(frames[seen] + 1, PUSH_REFERENCE_FRAMES)
+    new = seen & ~np.all(np.isfinite(ref), axis=1)
+    ref[new] = r[new]
+    old = seen & ~new
+    ref[old] += (r[old] - ref[old]) / frames[old, None]
+    return PushReference(ref, frames)
+
+
+def measure_push(
+    model: FemModel, needle: NeedleLoad, residuals_mm: np.ndarray, reference: PushReference | None
+) -> float | None:
+    """The needle's push measured now, mm along the needle at its skin entry: how far the markers moved since the
+    tip entered the skin (their residuals now minus the reference's, both after their frame's rigid
+    pre-alignment), fitted by least squares as the push's marker field (`needle`, a `FemModel.needle_load` with
+    push_mm=1 and ramp=False: its disc displaced 1 mm) plus a linearised rigid motion. None when fewer than
+    `MIN_PUSH_MARKERS` markers were seen both before the entry and now, or the push's field does not reach them.
+
+    Why the change since the entry and not the markers themselves: what moved the markers between the MRI and
+    the room (gravity, positioning, compression) does not change while the needle goes in; the change is the
+    push's alone (plus rigid motion and noise), so one number fits it. The markers themselves mix the push with
+    those loads, and their restricted likelihood could not weigh it (see `NEEDLE_PUSH_MM`). No law of how the push
+    grows with depth is assumed: each frame measures the push it sees. Negative fits (the markers moved against
+    the needle) give 0."""
+    r = np.asarray(residuals_mm, dtype=np.float64)
+    if reference is None or reference.residuals_mm.shape != r.shape or not needle.expected:
+        return None
+    both = np.all(np.isfinite(r), axis=1) & np.all(np.isfinite(reference.residuals_mm), axis=1)
+    if int(both.sum()) < MIN_PUSH_MARKERS:
+        return None
+    change = (r[both] - reference.residuals_mm[both]).reshape(-1)
+    field_mm = (needle.expected * needle.markers).reshape(-1, 3)[both].reshape(-1)  # per mm of push
+    rigid = rigid_basis(model.markers_mm[both], model.markers_mm[both].mean(axis=0))
+    A = np.column_stack([field_mm, rigid])  # noqa: N806
+    coef, *_ = np.linalg.lstsq(A, change, rcond=None)
+    if not np.isfinite(coef[0]):
+        return None
+    return max(float(coef[0]), 0.0)
+
+
+def push_reference_step(
+    model: FemModel,
+    previous: PushReference | None,
+    T_camera_mri: np.ndarray,  # noqa: N803
+    markers_camera: np.ndarray,
+    tip_camera: np.ndarray,
+    axis_camera: np.ndarray,
+) -> PushReference | None:
+    """One tracked frame's update of the push reference (`update_push_reference`): the markers `markers_camera`
+    ((n, 3) camera frame, NaN rows = not found) brought into the MRI frame by the frame's rigid pre-alignment
+    `T_camera_mri`, their residuals from the model's markers, averaged in while the tracked tip is outside the
+    skin."""
+    R, t = T_camera_mri[:3, :3], T_camera_mri[:3, 3]  # noqa: N806
+    residuals = (np.asarray(markers_camera, dtype=np.float64) - t) @ R - model.markers_mm
+    tip = (np.asarray(tip_camera, dtype=np.float64).reshape(3) - t) @ R
+    outside = not model.tip_past_skin(tip, R.T @ np.asarray(axis_camera, dtype=np.float64).reshape(3))
+    return update_push_reference(previous, residuals, tip_outside=outside)
 
 
 def fem_model_for(model, *, basis: FemBasis | None = None, **basis_kwargs) -> FemModel:
