@@ -65,13 +65,15 @@ class PipelineConfig:
         tps_smoothing: TPS / EBS / FE lambda >= 0.
         poisson_ratio: the EBS tissue Poisson ratio (the FE model carries its own).
         fem_needle: "fem" also models the needle's push on the skin where the tracked needle enters it
-            (`tracking.registration.fit_breast(needle_camera=...)`), with its expected magnitude
-            (`tracking.fem.NEEDLE_PUSH_MM`, a prior). Off by default: the prior is not measured on tissue (it lies
-            inside our simulated tissues' push range, so the study's gain from it is not independent evidence), and
-            a new entry point costs a ~136 ms disc solve in the tracking loop (see `fit_breast`).
-        fem_push: with `fem_needle`, the push's size: "prior" (`NEEDLE_PUSH_MM`, grown with depth) or "measured"
-            (how far the markers moved since the tip entered the skin, `tracking.fem.measure_push`, against the
-            reference kept in `PipelineState.push_reference`).
+            (`tracking.registration.fit_breast(needle_camera=...)`), sized by `fem_push`. Off by default: the
+            study's gain from it is within the spread of our simulated tissues only (see the README), and the first
+            entry point costs a ~120-136 ms disc solve in the tracking loop (see `fit_breast`; an entry that moves
+            reuses its disc's columns).
+        fem_push: with `fem_needle`, the push's size: "measured" (default: how far the markers moved since the tip
+            entered the skin, `tracking.fem.measure_push`, against the reference kept in
+            `PipelineState.push_reference`, kept whenever there is an FE model, so that a pipeline switched to this
+            option mid-way, or scored beside another, has it) or "prior" (`NEEDLE_PUSH_MM`, grown
+            with depth: a size assumed, not seen).
         fle_mm: RMS 3-D marker localisation error used for the expected lesion error, mm.
         warp_surface: map the model's surface mesh into the camera frame every frame.
         tool_track_s, tool_gate_mm: follow the tool from 3 markers this long after its last 4-marker pose, each
@@ -91,7 +93,7 @@ class PipelineConfig:
     tps_smoothing: float = 0.0
     poisson_ratio: float = 0.45
     fem_needle: bool = False
-    fem_push: Literal["prior", "measured"] = "prior"
+    fem_push: Literal["prior", "measured"] = "measured"
     fle_mm: float = 0.3
     warp_surface: bool = True
     tool_track_s: float = 0.5  # follow the tool from 3 markers for this long after it was last seen with 4

@@ -206,7 +206,7 @@ def setup(config: StudyConfig) -> StudySetup:
     base = pipeline.PipelineConfig()
     pipelines = {r: dataclasses.replace(base, registration=r) for r in config.registrations}
     if config.fem_needle and "fem" in pipelines:
-        pipelines[FEM_NEEDLE] = dataclasses.replace(pipelines["fem"], fem_needle=True)
+        pipelines[FEM_NEEDLE] = dataclasses.replace(pipelines["fem"], fem_needle=True, fem_push="prior")
         pipelines[FEM_PUSH] = dataclasses.replace(pipelines["fem"], fem_needle=True, fem_push="measured")
     if (
         config.layout == "varied"
