@@ -584,7 +584,10 @@ class LabelState:
         place summed, probe_n: (N,) over how many frames (0: not on probation), probe_frame: (N,) the frame of the
         block's last row; rigid_scale_mm: the tracked markers' per-axis residual scale about the rigid map from the
         mean of their last drift_block frames onto the current one (running mean; NaN before it is measured): what
-        the noise gives such a map, its scatter along the line of sight and the markers' small motions included.
+        the noise gives such a map, its scatter along the line of sight and the markers' small motions included;
+        model_bound: (N,) the leave-one-out model posterior of a track whose last model re-check found a free
+        point that explains the marker better than its holder (NaN: none): it bounds the track's confidence
+        until the next re-check, however long the track is established.
     """
 
     positions_mm: np.ndarray
@@ -625,6 +628,7 @@ class LabelState:
     probe_n: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     probe_frame: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     rigid_scale_mm: float = float("nan")
+    model_bound: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
 # ------------------------------------------------------------------------------------------------ re-acquisition
@@ -1984,10 +1988,15 @@ def _track(
         state.challenger_frames.copy() if len(state.challenger_frames) else np.zeros(n, dtype=np.int64)
     )
     young_own = (lab >= 0) & (age + 1 < config.confirm_frames) & ~trusted
+    # also when the frame has more evidence: a point appeared that no marker took (the marker a glint stands in
+    # for, coming into view)
     recheck = young_own.any() or (chal_frames > 0).any() or state.frames % config.drift_every == 0
+    recheck = recheck or n_free > state.n_free
     mp = _model_posteriors(pts, lab, model, noise, sig_model, config) if recheck else None
     seen_chal = chal_frames > 0 if not recheck else np.zeros(n, dtype=bool)
+    bound = state.model_bound.copy() if len(state.model_bound) == n else np.full(n, np.nan)
     if mp is not None:
+        bound[:] = np.nan  # judged afresh
         sel_m, post_m, gain, best, _ = mp
         young = (age[sel_m] + 1) < config.confirm_frames
         for i, a in enumerate(sel_m.tolist()):
@@ -1995,6 +2004,12 @@ def _track(
                 # a young track with no earlier configuration of its own to vouch for it (start-up, or found by
                 # the model) is only as sure as the model makes it (no proof of a stand-in, though)
                 raw[a] = min(raw[a], post_m[i]) if np.isfinite(raw[a]) else post_m[i]
+            elif gain[i] > 0.0:
+                # an established track whose holder a free point explains better under the model of the others
+                # (a glint adopted while the marker was hidden, the marker now in view): its track's continuity
+                # says the point is the one followed, not that it is the marker; the model check against the
+                # best alternative is all there is (held until the next re-check)
+                bound[a] = post_m[i]
             if best[i] >= 0 and gain[i] > config.swap_log_ratio and not ban[a, best[i]]:
                 j = int(best[i])
                 near = np.isfinite(chal_mm[a, 0]) and np.linalg.norm(p[j] - chal_mm[a]) <= max(
@@ -2011,6 +2026,9 @@ def _track(
                     age[a] = -1
                     chal_frames[a] = 0
                     seen_chal[a] = False
+                    bound[a] = np.nan
+    bounded = np.isfinite(bound) & (lab >= 0)
+    raw[bounded] = np.fmin(raw[bounded], bound[bounded])
     chal_frames[~seen_chal] = 0
     chal_mm[~seen_chal] = np.nan
     # place probation: a point that took a marker's place (as it hid, or when it was found again) is judged on
@@ -2076,7 +2094,10 @@ def _track(
         cap[:] = 1.0
     ambiguous -= set(lab[found].tolist())
     evidence = _frame_confidence(conf_m, config)
-    lost = _lost(conf_m, young, config)  # on the evidence, not on a start-up's cap
+    bound[~found | fresh] = np.nan
+    # on the evidence, not on a start-up's cap; a track bounded by its model check is one uncertain marker, not a
+    # lost track
+    lost = _lost(conf_m, young | np.isfinite(bound), config)
     conf_m = np.minimum(conf_m, cap)
     confidence = min(evidence, float(cap[found].min())) if found.any() else evidence
     # the new state
@@ -2148,6 +2169,7 @@ def _track(
         probe_n=probe.n,
         probe_frame=probe.frame,
         rigid_scale_mm=rigid_scale,
+        model_bound=bound,
     )
     reason = _reason(ambiguous, lab, conf_m, confidence, young, config)
     if (cap[found] < 1.0).any():
