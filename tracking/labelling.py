@@ -2004,11 +2004,12 @@ def _track(
                 # a young track with no earlier configuration of its own to vouch for it (start-up, or found by
                 # the model) is only as sure as the model makes it (no proof of a stand-in, though)
                 raw[a] = min(raw[a], post_m[i]) if np.isfinite(raw[a]) else post_m[i]
-            elif gain[i] > 0.0:
-                # an established track whose holder a free point explains better under the model of the others
-                # (a glint adopted while the marker was hidden, the marker now in view): its track's continuity
-                # says the point is the one followed, not that it is the marker; the model check against the
-                # best alternative is all there is (held until the next re-check)
+            elif gain[i] > -config.rival_log_ratio:
+                # an established track with a rival: a free point that explains the marker nearly as well as its
+                # holder or better under the model of the others (a glint adopted while the marker was hidden,
+                # the marker now in view). The track's continuity says the point is the one followed, not that it
+                # is the marker: the model posterior against that alternative bounds it (held until the next
+                # re-check). No rival: the holder is the only explanation, however poorly the model predicts it.
                 bound[a] = post_m[i]
             if best[i] >= 0 and gain[i] > config.swap_log_ratio and not ban[a, best[i]]:
                 j = int(best[i])
@@ -2201,7 +2202,11 @@ def _frame_confidence(conf_m: np.ndarray, config: LabelConfig) -> float:
     """Probability that every label of the frame is right: the product of the markers' (then calibrated)."""
     ok = np.isfinite(conf_m)
     prod = float(np.prod(conf_m[ok])) if ok.any() else 0.0
-    return float(calibrate("frame", prod)) if config.calibrated else prod
+    if not config.calibrated:
+        return prod
+    # every label right is no likelier than any one of them (the table, fitted where low products were rare,
+    # may lift a product above its least sure marker)
+    return min(float(calibrate("frame", prod)), float(conf_m[ok].min()) if ok.any() else 0.0)
 
 
 def _reason(
