@@ -587,7 +587,9 @@ class LabelState:
         the noise gives such a map, its scatter along the line of sight and the markers' small motions included;
         model_bound: (N,) the leave-one-out model posterior of a track whose last model re-check found a free
         point that explains the marker better than its holder (NaN: none): it bounds the track's confidence
-        until the next re-check, however long the track is established.
+        until the next re-check, however long the track is established; known_mm, known_cam_mm: (N, Q, 3) the
+        free points near each marker's point when its track started (carried with the breast, and fixed in the
+        camera frame; NaN padded): alternatives its start already weighed.
     """
 
     positions_mm: np.ndarray
@@ -629,6 +631,8 @@ class LabelState:
     probe_frame: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     rigid_scale_mm: float = float("nan")
     model_bound: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    known_mm: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 3)))
+    known_cam_mm: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 3)))
 
 
 # ------------------------------------------------------------------------------------------------ re-acquisition
@@ -1027,6 +1031,7 @@ def _banned(
     return d <= config.ban_mm
 
 
+_KNOWN = 6  # free points remembered per track at its start
 _CANDIDATES = 4  # candidate points remembered per missing marker
 _REACH_MM = 30.0  # typical distance between neighbouring markers: deformation is measured at this scale
 _MODEL_VAR_MIN_MM2 = 0.5
@@ -1330,6 +1335,59 @@ def _model_posteriors(
         with np.errstate(invalid="ignore"):
             rival = np.where(np.isfinite(topr), topr - llr[:, 0], -np.inf)
     return sel, post, gain, best_free, rival
+
+
+def _challenge_posteriors(
+    pts: _Points,
+    lab: np.ndarray,
+    model: np.ndarray,
+    noise: float,
+    sig_model: _SigModel | None,
+    config: LabelConfig,
+    weighed: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The leave-one-out model check of the labelled markers (as `_model_posteriors`) with each point's other
+    explanations weighed: a free point (or the holder) that a missing marker's model prediction explains is that
+    much less likely the marker (the joint assignment, as in `_posteriors`: a returning marker beside another's
+    poor prediction is not a rival of its holder). Returns (markers (L,), posteriors (L,), best log ratio of a
+    free point over the holder (L,)), the posteriors against the other points only (the holder is followed: it is
+    there); empty arrays with fewer than 5 labelled markers."""
+    sel = np.flatnonzero(lab >= 0)
+    if len(sel) < 5:
+        return sel[:0], np.zeros(0), np.zeros(0)
+    cur = pts.p[lab[sel]]
+    m = _fit_map(model[sel], cur)
+    s = _model_scale(m, noise)
+    used = np.zeros(len(pts.p), dtype=bool)
+    used[lab[sel]] = True
+    free = np.flatnonzero(~used)
+    cols = np.concatenate([lab[sel][:, None], np.broadcast_to(free, (len(sel), len(free)))], axis=1)
+    diff = pts.p[cols] - (cur - m.loo)[:, None, :]
+    ll = _log_t3(np.einsum("ijk,ijk->ij", diff, diff), s, config.tail_dof) - math.log(config.clutter_per_mm3)
+    if sig_model is not None and pts.sig is not None:
+        ll += np.take_along_axis(_signature_terms(pts, sig_model, sel, config), cols, axis=1)
+    # every point's explanation as one of the missing markers, predicted by the same map (leverage-inflated)
+    miss = np.flatnonzero(lab < 0)
+    other = np.zeros(cols.shape)
+    if miss.size:
+        q, h = m.predict(model[miss])
+        r2 = np.square(_dist(q, pts.p))
+        llb = _log_t3(r2, (s * np.sqrt(1.0 + h))[:, None], config.tail_dof) - math.log(config.clutter_per_mm3)
+        if sig_model is not None and pts.sig is not None:
+            llb += _signature_terms(pts, sig_model, miss, config)
+        alt = np.log1p(np.exp(np.clip(llb, -_LOG_CLIP, _LOG_CLIP)).sum(axis=0))  # (K,)
+        other = alt[cols]
+    w = np.clip(ll - other, -_LOG_CLIP, _LOG_CLIP)
+    if weighed is not None and len(free):
+        w[:, 1:][weighed[sel][:, free]] = -np.inf  # alternatives the track's start weighed already
+    # against the other points only, not "hidden": the holder is a point followed frame to frame (the margin over
+    # the second-best interpretation)
+    e = np.exp(w - w.max(axis=1, keepdims=True))
+    post = e[:, 0] / e.sum(axis=1)
+    gain = np.full(len(sel), -np.inf)
+    if len(free):
+        gain = w[:, 1:].max(axis=1) - w[:, 0]
+    return sel, post, gain
 
 
 def _stage1(
@@ -1995,6 +2053,7 @@ def _track(
     mp = _model_posteriors(pts, lab, model, noise, sig_model, config) if recheck else None
     seen_chal = chal_frames > 0 if not recheck else np.zeros(n, dtype=bool)
     bound = state.model_bound.copy() if len(state.model_bound) == n else np.full(n, np.nan)
+    challenged: list[int] = []
     if mp is not None:
         bound[:] = np.nan  # judged afresh
         sel_m, post_m, gain, best, _ = mp
@@ -2010,7 +2069,7 @@ def _track(
                 # the marker now in view). The track's continuity says the point is the one followed, not that it
                 # is the marker: the model posterior against that alternative bounds it (held until the next
                 # re-check). No rival: the holder is the only explanation, however poorly the model predicts it.
-                bound[a] = post_m[i]
+                challenged.append(a)
             if best[i] >= 0 and gain[i] > config.swap_log_ratio and not ban[a, best[i]]:
                 j = int(best[i])
                 near = np.isfinite(chal_mm[a, 0]) and np.linalg.norm(p[j] - chal_mm[a]) <= max(
@@ -2028,6 +2087,21 @@ def _track(
                     chal_frames[a] = 0
                     seen_chal[a] = False
                     bound[a] = np.nan
+    known = (
+        state.known_mm @ r_.T + t_ if state.known_mm.shape[:1] == (n,) else np.full((n, _KNOWN, 3), np.nan)
+    )
+    known_cam = state.known_cam_mm.copy() if state.known_cam_mm.shape[:1] == (n,) else known.copy()
+    if challenged:
+        # a challenger present when the track started was weighed then (a static reflection beside a true marker
+        # whose model prediction degrades as the deformation grows): only new points challenge an established track
+        weighed = np.zeros((n, k), dtype=bool)
+        for kn in (known, known_cam):
+            d = np.linalg.norm(p[None, None, :, :] - kn[:, :, None, :], axis=3)  # (n, Q, K)
+            weighed |= np.nan_to_num(d, nan=np.inf).min(axis=1, initial=np.inf) <= config.candidate_mm
+        sel_c, post_c, gain_c = _challenge_posteriors(pts, lab, model, noise, sig_model, config, weighed)
+        for i, a in enumerate(sel_c.tolist()):
+            if a in challenged and lab[a] >= 0 and gain_c[i] > -config.rival_log_ratio:
+                bound[a] = post_c[i]
     bounded = np.isfinite(bound) & (lab >= 0)
     raw[bounded] = np.fmin(raw[bounded], bound[bounded])
     chal_frames[~seen_chal] = 0
@@ -2096,11 +2170,30 @@ def _track(
     ambiguous -= set(lab[found].tolist())
     evidence = _frame_confidence(conf_m, config)
     bound[~found | fresh] = np.nan
+    # the free points near a track's point as it starts (or with no record, the first tracked frame)
+    record = found & (fresh | ~np.isfinite(known[:, 0, 0]) & (state.known_mm.shape[:1] != (n,)))
+    known[~found] = np.nan
+    known_cam[~found] = np.nan
+    if record.any():
+        taken_pts = np.zeros(k, dtype=bool)
+        taken_pts[lab[found]] = True
+        free_p = p[~taken_pts]
+        for a in np.flatnonzero(record):
+            d = np.linalg.norm(free_p - p[lab[a]], axis=1)
+            near = np.argsort(d)[:_KNOWN]
+            near = near[d[near] <= config.search_gate_mm]
+            known[a] = np.nan
+            known[a, : len(near)] = free_p[near]
+            known_cam[a] = known[a]
     # on the evidence, not on a start-up's cap; a track bounded by its model check is one uncertain marker, not a
     # lost track
     lost = _lost(conf_m, young | np.isfinite(bound), config)
     conf_m = np.minimum(conf_m, cap)
     confidence = min(evidence, float(cap[found].min())) if found.any() else evidence
+    if (found & np.isfinite(bound)).any():
+        # every label right is no likelier than a challenged one (the frame table, fitted on tracks that were not
+        # challenged, lifts a low product)
+        confidence = min(confidence, float(conf_m[found & np.isfinite(bound)].min()))
     # the new state
     cur = _current(lab, p)
     sig_mean, sig_var = _update_signatures(
@@ -2171,6 +2264,8 @@ def _track(
         probe_frame=probe.frame,
         rigid_scale_mm=rigid_scale,
         model_bound=bound,
+        known_mm=known,
+        known_cam_mm=known_cam,
     )
     reason = _reason(ambiguous, lab, conf_m, confidence, young, config)
     if (cap[found] < 1.0).any():
@@ -2202,11 +2297,7 @@ def _frame_confidence(conf_m: np.ndarray, config: LabelConfig) -> float:
     """Probability that every label of the frame is right: the product of the markers' (then calibrated)."""
     ok = np.isfinite(conf_m)
     prod = float(np.prod(conf_m[ok])) if ok.any() else 0.0
-    if not config.calibrated:
-        return prod
-    # every label right is no likelier than any one of them (the table, fitted where low products were rare,
-    # may lift a product above its least sure marker)
-    return min(float(calibrate("frame", prod)), float(conf_m[ok].min()) if ok.any() else 0.0)
+    return float(calibrate("frame", prod)) if config.calibrated else prod
 
 
 def _reason(
