@@ -26,8 +26,12 @@ caller (`exclude`). Three methods label the N model markers among the remaining 
   * Re-checks against the model: a young track (found less than `confirm_frames` ago) whose leave-one-out
     position under the model map of the others becomes improbable is dropped, and a free point that fits a
     marker's model prediction far better than the point holding it, for `swap_frames` frames in a row, takes
-    the label (a glint adopted while the marker was hidden is revised when the marker appears). A point dropped
-    by a check is banned for that marker for `ban_frames` frames.
+    the label (a glint adopted while the marker was hidden is revised when the marker appears). An established
+    track is not sure of its marker either when a point that was not near it as its track started explains the
+    marker nearly as well or better (within `rival_log_ratio`, the points a missing marker explains discounted):
+    its confidence is bounded by its holder's posterior against those points until the next re-check (the
+    re-checks run every `drift_every` frames and whenever a point appears that no marker takes), and the frame's
+    by it. A point dropped by a check is banned for that marker for `ban_frames` frames.
   * Place probation: a tracked marker whose point is far off its recent place (the mean of its last
     `drift_block` frames, mapped rigidly by the others), or a marker taken afresh whose last frames are at hand,
     is judged over the next frames on the mean of its offsets from that frozen place. Its variance is a random
@@ -325,7 +329,8 @@ class LabelConfig:
             this log ratio for swap_frames frames in a row takes the label.
         rival_log_ratio, rival_scale_mm: a missing marker takes a point only if no other point comes within this
             log likelihood ratio of it, judged at a prediction scale of at least rival_scale_mm (two stand-ins
-            either side of a hidden marker: too close to choose).
+            either side of a hidden marker: too close to choose); a new point within it of an established
+            track's holder under the model check bounds the track's confidence.
         ban_frames, ban_mm: a point dropped by a check is not taken for that marker again within ban_mm of
             where it was for ban_frames frames.
         search_gate_mm: stage 2 runs only when a free point lies this close to where a missing marker was last
@@ -585,9 +590,9 @@ class LabelState:
         block's last row; rigid_scale_mm: the tracked markers' per-axis residual scale about the rigid map from the
         mean of their last drift_block frames onto the current one (running mean; NaN before it is measured): what
         the noise gives such a map, its scatter along the line of sight and the markers' small motions included;
-        model_bound: (N,) the leave-one-out model posterior of a track whose last model re-check found a free
-        point that explains the marker better than its holder (NaN: none): it bounds the track's confidence
-        until the next re-check, however long the track is established; known_mm, known_cam_mm: (N, Q, 3) the
+        model_bound: (N,) the posterior of an established track's holder against the new points its last model
+        re-check found nearly as likely the marker or likelier (within rival_log_ratio; NaN: none): it bounds the
+        track's confidence until the next re-check, however long the track is established; known_mm, known_cam_mm: (N, Q, 3) the
         free points near each marker's point when its track started (carried with the breast, and fixed in the
         camera frame; NaN padded): alternatives its start already weighed.
     """
