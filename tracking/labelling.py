@@ -1288,18 +1288,13 @@ def _snapshot_agrees(
     return out
 
 
-def _model_posteriors(
-    pts: _Points,
-    lab: np.ndarray,
-    model: np.ndarray,
-    noise: float,
-    sig_model: _SigModel | None,
-    config: LabelConfig,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
-    """Leave-one-out model check of the labelled markers: for each, the posterior that its point is it given
-    the model mapped by the others, against the free points and "hidden". Returns (markers (L,), posteriors
-    (L,), best log ratio of a free point over the holder (L,), that free point (L,), -1 none, the same log ratio
-    at a scale of at least rival_scale_mm (L,)) or None with fewer than 5 labelled markers."""
+def _loo_scores(
+    pts: _Points, lab: np.ndarray, model: np.ndarray, noise: float, sig: _SigModel | None, cfg: LabelConfig
+) -> tuple | None:
+    """The leave-one-out model scores of the labelled markers' holders and the free points: (markers (L,), the map
+    of the model onto them, its scale, free points (F,), columns (L, 1 + F) holder then free points, squared
+    distances to the leave-one-out predictions (L, 1 + F), log likelihood ratios against a stray point (L, 1 + F),
+    their signature terms (L, 1 + F) or None), or None with fewer than 5 labelled markers."""
     sel = np.flatnonzero(lab >= 0)
     if len(sel) < 5:
         return None
@@ -1314,12 +1309,31 @@ def _model_posteriors(
     cols = np.concatenate([lab[sel][:, None], np.broadcast_to(free, (len(sel), len(free)))], axis=1)
     diff = pts.p[cols] - mu[:, None, :]
     r2 = np.einsum("ijk,ijk->ij", diff, diff)
-    ll = _log_t3(r2, np.full((len(sel), 1), s), config.tail_dof) - math.log(config.clutter_per_mm3)
+    ll = _log_t3(r2, np.full((len(sel), 1), s), cfg.tail_dof) - math.log(cfg.clutter_per_mm3)
     stc = None
-    if sig_model is not None and pts.sig is not None:
+    if sig is not None and pts.sig is not None:
         # the signature terms of the columns, gathered once for both comparisons
-        stc = np.take_along_axis(_signature_terms(pts, sig_model, sel, config), cols, axis=1)
+        stc = np.take_along_axis(_signature_terms(pts, sig, sel, cfg), cols, axis=1)
         ll += stc
+    return sel, m, s, free, cols, r2, ll, stc
+
+
+def _model_posteriors(
+    pts: _Points,
+    lab: np.ndarray,
+    model: np.ndarray,
+    noise: float,
+    sig_model: _SigModel | None,
+    config: LabelConfig,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """Leave-one-out model check of the labelled markers: for each, the posterior that its point is it given
+    the model mapped by the others, against the free points and "hidden". Returns (markers (L,), posteriors
+    (L,), best log ratio of a free point over the holder (L,), that free point (L,), -1 none, the same log ratio
+    at a scale of at least rival_scale_mm (L,)) or None with fewer than 5 labelled markers."""
+    loo = _loo_scores(pts, lab, model, noise, sig_model, config)
+    if loo is None:
+        return None
+    sel, _, s, free, _, r2, ll, stc = loo
     e = np.exp(np.clip(ll, -_LOG_CLIP, _LOG_CLIP))
     post = e[:, 0] / (1.0 + e.sum(axis=1))
     best_free = -np.ones(len(sel), dtype=np.int64)
@@ -1343,10 +1357,10 @@ def _model_posteriors(
 
 
 def _challenge_posteriors(
+    loo: tuple | None,
     pts: _Points,
     lab: np.ndarray,
     model: np.ndarray,
-    noise: float,
     sig_model: _SigModel | None,
     config: LabelConfig,
     weighed: np.ndarray | None = None,
@@ -1356,21 +1370,10 @@ def _challenge_posteriors(
     much less likely the marker (the joint assignment, as in `_posteriors`: a returning marker beside another's
     poor prediction is not a rival of its holder). Returns (markers (L,), posteriors (L,), best log ratio of a
     free point over the holder (L,)), the posteriors against the other points only (the holder is followed: it is
-    there); empty arrays with fewer than 5 labelled markers."""
-    sel = np.flatnonzero(lab >= 0)
-    if len(sel) < 5:
-        return sel[:0], np.zeros(0), np.zeros(0)
-    cur = pts.p[lab[sel]]
-    m = _fit_map(model[sel], cur)
-    s = _model_scale(m, noise)
-    used = np.zeros(len(pts.p), dtype=bool)
-    used[lab[sel]] = True
-    free = np.flatnonzero(~used)
-    cols = np.concatenate([lab[sel][:, None], np.broadcast_to(free, (len(sel), len(free)))], axis=1)
-    diff = pts.p[cols] - (cur - m.loo)[:, None, :]
-    ll = _log_t3(np.einsum("ijk,ijk->ij", diff, diff), s, config.tail_dof) - math.log(config.clutter_per_mm3)
-    if sig_model is not None and pts.sig is not None:
-        ll += np.take_along_axis(_signature_terms(pts, sig_model, sel, config), cols, axis=1)
+    there); empty arrays with fewer than 5 labelled markers. `loo`: `_loo_scores` of the labels."""
+    if loo is None:
+        return np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros(0)
+    sel, m, s, free, cols, _, ll, _ = loo
     # every point's explanation as one of the missing markers, predicted by the same map (leverage-inflated)
     miss = np.flatnonzero(lab < 0)
     other = np.zeros(cols.shape)
@@ -2103,7 +2106,8 @@ def _track(
         for kn in (known, known_cam):
             d = np.linalg.norm(p[None, None, :, :] - kn[:, :, None, :], axis=3)  # (n, Q, K)
             weighed |= np.nan_to_num(d, nan=np.inf).min(axis=1, initial=np.inf) <= config.candidate_mm
-        sel_c, post_c, gain_c = _challenge_posteriors(pts, lab, model, noise, sig_model, config, weighed)
+        loo = _loo_scores(pts, lab, model, noise, sig_model, config)
+        sel_c, post_c, gain_c = _challenge_posteriors(loo, pts, lab, model, sig_model, config, weighed)
         for i, a in enumerate(sel_c.tolist()):
             if a in challenged and lab[a] >= 0 and gain_c[i] > -config.rival_log_ratio:
                 bound[a] = post_c[i]
