@@ -2100,12 +2100,15 @@ def _track(
     )
     known_cam = state.known_cam_mm.copy() if state.known_cam_mm.shape[:1] == (n,) else known.copy()
     if challenged:
-        # a challenger present when the track started was weighed then (a static reflection beside a true marker
-        # whose model prediction degrades as the deformation grows): only new points challenge an established track
+        # a challenger present when the track started was weighed then, if the start was sure (a static reflection
+        # beside a true marker whose model prediction degrades as the deformation grows): only new points challenge
+        # such a track; a start that was not sure (a few-marker start-up, held under its cap) settled nothing
         weighed = np.zeros((n, k), dtype=bool)
         for kn in (known, known_cam):
             d = np.linalg.norm(p[None, None, :, :] - kn[:, :, None, :], axis=3)  # (n, Q, K)
             weighed |= np.nan_to_num(d, nan=np.inf).min(axis=1, initial=np.inf) <= config.candidate_mm
+        sure_start = state.acq_p >= config.accept_probability if len(state.acq_p) == n else np.zeros(n, bool)
+        weighed &= sure_start[:, None]
         loo = _loo_scores(pts, lab, model, noise, sig_model, config)
         sel_c, post_c, gain_c = _challenge_posteriors(loo, pts, lab, model, sig_model, config, weighed)
         for i, a in enumerate(sel_c.tolist()):
