@@ -26,8 +26,12 @@ caller (`exclude`). Three methods label the N model markers among the remaining 
   * Re-checks against the model: a young track (found less than `confirm_frames` ago) whose leave-one-out
     position under the model map of the others becomes improbable is dropped, and a free point that fits a
     marker's model prediction far better than the point holding it, for `swap_frames` frames in a row, takes
-    the label (a glint adopted while the marker was hidden is revised when the marker appears). A point dropped
-    by a check is banned for that marker for `ban_frames` frames.
+    the label (a glint adopted while the marker was hidden is revised when the marker appears). An established
+    track is not sure of its marker either when a point that was not near it as its track started explains the
+    marker nearly as well or better (within `rival_log_ratio`, the points a missing marker explains discounted):
+    its confidence is bounded by its holder's posterior against those points until the next re-check (the
+    re-checks run every `drift_every` frames and whenever a point appears that no marker takes), and the frame's
+    by it. A point dropped by a check is banned for that marker for `ban_frames` frames.
   * Place probation: a tracked marker whose point is far off its recent place (the mean of its last
     `drift_block` frames, mapped rigidly by the others), or a marker taken afresh whose last frames are at hand,
     is judged over the next frames on the mean of its offsets from that frozen place. Its variance is a random
@@ -325,7 +329,8 @@ class LabelConfig:
             this log ratio for swap_frames frames in a row takes the label.
         rival_log_ratio, rival_scale_mm: a missing marker takes a point only if no other point comes within this
             log likelihood ratio of it, judged at a prediction scale of at least rival_scale_mm (two stand-ins
-            either side of a hidden marker: too close to choose).
+            either side of a hidden marker: too close to choose); a new point within it of an established
+            track's holder under the model check bounds the track's confidence.
         ban_frames, ban_mm: a point dropped by a check is not taken for that marker again within ban_mm of
             where it was for ban_frames frames.
         search_gate_mm: stage 2 runs only when a free point lies this close to where a missing marker was last
@@ -584,7 +589,12 @@ class LabelState:
         place summed, probe_n: (N,) over how many frames (0: not on probation), probe_frame: (N,) the frame of the
         block's last row; rigid_scale_mm: the tracked markers' per-axis residual scale about the rigid map from the
         mean of their last drift_block frames onto the current one (running mean; NaN before it is measured): what
-        the noise gives such a map, its scatter along the line of sight and the markers' small motions included.
+        the noise gives such a map, its scatter along the line of sight and the markers' small motions included;
+        model_bound: (N,) the posterior of an established track's holder against the new points its last model
+        re-check found nearly as likely the marker or likelier (within rival_log_ratio; NaN: none): it bounds the
+        track's confidence until the next re-check, however long the track is established; known_mm, known_cam_mm: (N, Q, 3) the
+        free points near each marker's point when its track started (carried with the breast, and fixed in the
+        camera frame; NaN padded): alternatives its start already weighed.
     """
 
     positions_mm: np.ndarray
@@ -625,6 +635,9 @@ class LabelState:
     probe_n: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     probe_frame: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     rigid_scale_mm: float = float("nan")
+    model_bound: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    known_mm: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 3)))
+    known_cam_mm: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 3)))
 
 
 # ------------------------------------------------------------------------------------------------ re-acquisition
@@ -1023,6 +1036,7 @@ def _banned(
     return d <= config.ban_mm
 
 
+_KNOWN = 6  # free points remembered per track at its start
 _CANDIDATES = 4  # candidate points remembered per missing marker
 _REACH_MM = 30.0  # typical distance between neighbouring markers: deformation is measured at this scale
 _MODEL_VAR_MIN_MM2 = 0.5
@@ -1274,18 +1288,13 @@ def _snapshot_agrees(
     return out
 
 
-def _model_posteriors(
-    pts: _Points,
-    lab: np.ndarray,
-    model: np.ndarray,
-    noise: float,
-    sig_model: _SigModel | None,
-    config: LabelConfig,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
-    """Leave-one-out model check of the labelled markers: for each, the posterior that its point is it given
-    the model mapped by the others, against the free points and "hidden". Returns (markers (L,), posteriors
-    (L,), best log ratio of a free point over the holder (L,), that free point (L,), -1 none, the same log ratio
-    at a scale of at least rival_scale_mm (L,)) or None with fewer than 5 labelled markers."""
+def _loo_scores(
+    pts: _Points, lab: np.ndarray, model: np.ndarray, noise: float, sig: _SigModel | None, cfg: LabelConfig
+) -> tuple | None:
+    """The leave-one-out model scores of the labelled markers' holders and the free points: (markers (L,), the map
+    of the model onto them, its scale, free points (F,), columns (L, 1 + F) holder then free points, squared
+    distances to the leave-one-out predictions (L, 1 + F), log likelihood ratios against a stray point (L, 1 + F),
+    their signature terms (L, 1 + F) or None), or None with fewer than 5 labelled markers."""
     sel = np.flatnonzero(lab >= 0)
     if len(sel) < 5:
         return None
@@ -1300,12 +1309,31 @@ def _model_posteriors(
     cols = np.concatenate([lab[sel][:, None], np.broadcast_to(free, (len(sel), len(free)))], axis=1)
     diff = pts.p[cols] - mu[:, None, :]
     r2 = np.einsum("ijk,ijk->ij", diff, diff)
-    ll = _log_t3(r2, np.full((len(sel), 1), s), config.tail_dof) - math.log(config.clutter_per_mm3)
+    ll = _log_t3(r2, np.full((len(sel), 1), s), cfg.tail_dof) - math.log(cfg.clutter_per_mm3)
     stc = None
-    if sig_model is not None and pts.sig is not None:
+    if sig is not None and pts.sig is not None:
         # the signature terms of the columns, gathered once for both comparisons
-        stc = np.take_along_axis(_signature_terms(pts, sig_model, sel, config), cols, axis=1)
+        stc = np.take_along_axis(_signature_terms(pts, sig, sel, cfg), cols, axis=1)
         ll += stc
+    return sel, m, s, free, cols, r2, ll, stc
+
+
+def _model_posteriors(
+    pts: _Points,
+    lab: np.ndarray,
+    model: np.ndarray,
+    noise: float,
+    sig_model: _SigModel | None,
+    config: LabelConfig,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """Leave-one-out model check of the labelled markers: for each, the posterior that its point is it given
+    the model mapped by the others, against the free points and "hidden". Returns (markers (L,), posteriors
+    (L,), best log ratio of a free point over the holder (L,), that free point (L,), -1 none, the same log ratio
+    at a scale of at least rival_scale_mm (L,)) or None with fewer than 5 labelled markers."""
+    loo = _loo_scores(pts, lab, model, noise, sig_model, config)
+    if loo is None:
+        return None
+    sel, _, s, free, _, r2, ll, stc = loo
     e = np.exp(np.clip(ll, -_LOG_CLIP, _LOG_CLIP))
     post = e[:, 0] / (1.0 + e.sum(axis=1))
     best_free = -np.ones(len(sel), dtype=np.int64)
@@ -1326,6 +1354,48 @@ def _model_posteriors(
         with np.errstate(invalid="ignore"):
             rival = np.where(np.isfinite(topr), topr - llr[:, 0], -np.inf)
     return sel, post, gain, best_free, rival
+
+
+def _challenge_posteriors(
+    loo: tuple | None,
+    pts: _Points,
+    lab: np.ndarray,
+    model: np.ndarray,
+    sig_model: _SigModel | None,
+    config: LabelConfig,
+    weighed: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The leave-one-out model check of the labelled markers (as `_model_posteriors`) with each point's other
+    explanations weighed: a free point (or the holder) that a missing marker's model prediction explains is that
+    much less likely the marker (the joint assignment, as in `_posteriors`: a returning marker beside another's
+    poor prediction is not a rival of its holder). Returns (markers (L,), posteriors (L,), best log ratio of a
+    free point over the holder (L,)), the posteriors against the other points only (the holder is followed: it is
+    there); empty arrays with fewer than 5 labelled markers. `loo`: `_loo_scores` of the labels."""
+    if loo is None:
+        return np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros(0)
+    sel, m, s, free, cols, _, ll, _ = loo
+    # every point's explanation as one of the missing markers, predicted by the same map (leverage-inflated)
+    miss = np.flatnonzero(lab < 0)
+    other = np.zeros(cols.shape)
+    if miss.size:
+        q, h = m.predict(model[miss])
+        r2 = np.square(_dist(q, pts.p))
+        llb = _log_t3(r2, (s * np.sqrt(1.0 + h))[:, None], config.tail_dof) - math.log(config.clutter_per_mm3)
+        if sig_model is not None and pts.sig is not None:
+            llb += _signature_terms(pts, sig_model, miss, config)
+        alt = np.log1p(np.exp(np.clip(llb, -_LOG_CLIP, _LOG_CLIP)).sum(axis=0))  # (K,)
+        other = alt[cols]
+    w = np.clip(ll - other, -_LOG_CLIP, _LOG_CLIP)
+    if weighed is not None and len(free):
+        w[:, 1:][weighed[sel][:, free]] = -np.inf  # alternatives the track's start weighed already
+    # against the other points only, not "hidden": the holder is a point followed frame to frame (the margin over
+    # the second-best interpretation)
+    e = np.exp(w - w.max(axis=1, keepdims=True))
+    post = e[:, 0] / e.sum(axis=1)
+    gain = np.full(len(sel), -np.inf)
+    if len(free):
+        gain = w[:, 1:].max(axis=1) - w[:, 0]
+    return sel, post, gain
 
 
 def _stage1(
@@ -1984,10 +2054,16 @@ def _track(
         state.challenger_frames.copy() if len(state.challenger_frames) else np.zeros(n, dtype=np.int64)
     )
     young_own = (lab >= 0) & (age + 1 < config.confirm_frames) & ~trusted
+    # also when the frame has more evidence: a point appeared that no marker took (the marker a glint stands in
+    # for, coming into view)
     recheck = young_own.any() or (chal_frames > 0).any() or state.frames % config.drift_every == 0
+    recheck = recheck or n_free > state.n_free
     mp = _model_posteriors(pts, lab, model, noise, sig_model, config) if recheck else None
     seen_chal = chal_frames > 0 if not recheck else np.zeros(n, dtype=bool)
+    bound = state.model_bound.copy() if len(state.model_bound) == n else np.full(n, np.nan)
+    challenged: list[int] = []
     if mp is not None:
+        bound[:] = np.nan  # judged afresh
         sel_m, post_m, gain, best, _ = mp
         young = (age[sel_m] + 1) < config.confirm_frames
         for i, a in enumerate(sel_m.tolist()):
@@ -1995,6 +2071,13 @@ def _track(
                 # a young track with no earlier configuration of its own to vouch for it (start-up, or found by
                 # the model) is only as sure as the model makes it (no proof of a stand-in, though)
                 raw[a] = min(raw[a], post_m[i]) if np.isfinite(raw[a]) else post_m[i]
+            elif gain[i] > -config.rival_log_ratio:
+                # an established track with a rival: a free point that explains the marker nearly as well as its
+                # holder or better under the model of the others (a glint adopted while the marker was hidden,
+                # the marker now in view). The track's continuity says the point is the one followed, not that it
+                # is the marker: the model posterior against that alternative bounds it (held until the next
+                # re-check). No rival: the holder is the only explanation, however poorly the model predicts it.
+                challenged.append(a)
             if best[i] >= 0 and gain[i] > config.swap_log_ratio and not ban[a, best[i]]:
                 j = int(best[i])
                 near = np.isfinite(chal_mm[a, 0]) and np.linalg.norm(p[j] - chal_mm[a]) <= max(
@@ -2011,6 +2094,28 @@ def _track(
                     age[a] = -1
                     chal_frames[a] = 0
                     seen_chal[a] = False
+                    bound[a] = np.nan
+    known = (
+        state.known_mm @ r_.T + t_ if state.known_mm.shape[:1] == (n,) else np.full((n, _KNOWN, 3), np.nan)
+    )
+    known_cam = state.known_cam_mm.copy() if state.known_cam_mm.shape[:1] == (n,) else known.copy()
+    if challenged:
+        # a challenger present when the track started was weighed then, if the start was sure (a static reflection
+        # beside a true marker whose model prediction degrades as the deformation grows): only new points challenge
+        # such a track; a start that was not sure (a few-marker start-up, held under its cap) settled nothing
+        weighed = np.zeros((n, k), dtype=bool)
+        for kn in (known, known_cam):
+            d = np.linalg.norm(p[None, None, :, :] - kn[:, :, None, :], axis=3)  # (n, Q, K)
+            weighed |= np.nan_to_num(d, nan=np.inf).min(axis=1, initial=np.inf) <= config.candidate_mm
+        sure_start = state.acq_p >= config.accept_probability if len(state.acq_p) == n else np.zeros(n, bool)
+        weighed &= sure_start[:, None]
+        loo = _loo_scores(pts, lab, model, noise, sig_model, config)
+        sel_c, post_c, gain_c = _challenge_posteriors(loo, pts, lab, model, sig_model, config, weighed)
+        for i, a in enumerate(sel_c.tolist()):
+            if a in challenged and lab[a] >= 0 and gain_c[i] > -config.rival_log_ratio:
+                bound[a] = post_c[i]
+    bounded = np.isfinite(bound) & (lab >= 0)
+    raw[bounded] = np.fmin(raw[bounded], bound[bounded])
     chal_frames[~seen_chal] = 0
     chal_mm[~seen_chal] = np.nan
     # place probation: a point that took a marker's place (as it hid, or when it was found again) is judged on
@@ -2076,9 +2181,31 @@ def _track(
         cap[:] = 1.0
     ambiguous -= set(lab[found].tolist())
     evidence = _frame_confidence(conf_m, config)
-    lost = _lost(conf_m, young, config)  # on the evidence, not on a start-up's cap
+    bound[~found | fresh] = np.nan
+    # the free points near a track's point as it starts (or with no record, the first tracked frame)
+    record = found & (fresh | ~np.isfinite(known[:, 0, 0]) & (state.known_mm.shape[:1] != (n,)))
+    known[~found] = np.nan
+    known_cam[~found] = np.nan
+    if record.any():
+        taken_pts = np.zeros(k, dtype=bool)
+        taken_pts[lab[found]] = True
+        free_p = p[~taken_pts]
+        for a in np.flatnonzero(record):
+            d = np.linalg.norm(free_p - p[lab[a]], axis=1)
+            near = np.argsort(d)[:_KNOWN]
+            near = near[d[near] <= config.search_gate_mm]
+            known[a] = np.nan
+            known[a, : len(near)] = free_p[near]
+            known_cam[a] = known[a]
+    # on the evidence, not on a start-up's cap; a track bounded by its model check is one uncertain marker, not a
+    # lost track
+    lost = _lost(conf_m, young | np.isfinite(bound), config)
     conf_m = np.minimum(conf_m, cap)
     confidence = min(evidence, float(cap[found].min())) if found.any() else evidence
+    if (found & np.isfinite(bound)).any():
+        # every label right is no likelier than a challenged one (the frame table, fitted on tracks that were not
+        # challenged, lifts a low product)
+        confidence = min(confidence, float(conf_m[found & np.isfinite(bound)].min()))
     # the new state
     cur = _current(lab, p)
     sig_mean, sig_var = _update_signatures(
@@ -2148,6 +2275,9 @@ def _track(
         probe_n=probe.n,
         probe_frame=probe.frame,
         rigid_scale_mm=rigid_scale,
+        model_bound=bound,
+        known_mm=known,
+        known_cam_mm=known_cam,
     )
     reason = _reason(ambiguous, lab, conf_m, confidence, young, config)
     if (cap[found] < 1.0).any():
