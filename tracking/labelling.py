@@ -1325,12 +1325,15 @@ def _model_posteriors(
     noise: float,
     sig_model: _SigModel | None,
     config: LabelConfig,
+    loo: tuple | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
     """Leave-one-out model check of the labelled markers: for each, the posterior that its point is it given
     the model mapped by the others, against the free points and "hidden". Returns (markers (L,), posteriors
     (L,), best log ratio of a free point over the holder (L,), that free point (L,), -1 none, the same log ratio
-    at a scale of at least rival_scale_mm (L,)) or None with fewer than 5 labelled markers."""
-    loo = _loo_scores(pts, lab, model, noise, sig_model, config)
+    at a scale of at least rival_scale_mm (L,)) or None with fewer than 5 labelled markers. `loo`: the labels'
+    `_loo_scores` when the caller has them."""
+    if loo is None:
+        loo = _loo_scores(pts, lab, model, noise, sig_model, config)
     if loo is None:
         return None
     sel, _, s, free, _, r2, ll, stc = loo
@@ -2058,7 +2061,8 @@ def _track(
     # for, coming into view)
     recheck = young_own.any() or (chal_frames > 0).any() or state.frames % config.drift_every == 0
     recheck = recheck or n_free > state.n_free
-    mp = _model_posteriors(pts, lab, model, noise, sig_model, config) if recheck else None
+    loo = _loo_scores(pts, lab, model, noise, sig_model, config) if recheck else None
+    mp = _model_posteriors(pts, lab, model, noise, sig_model, config, loo) if loo is not None else None
     seen_chal = chal_frames > 0 if not recheck else np.zeros(n, dtype=bool)
     bound = state.model_bound.copy() if len(state.model_bound) == n else np.full(n, np.nan)
     challenged: list[int] = []
@@ -2095,6 +2099,7 @@ def _track(
                     chal_frames[a] = 0
                     seen_chal[a] = False
                     bound[a] = np.nan
+                    loo = None  # the labels changed: scored again below if a track is challenged
     known = (
         state.known_mm @ r_.T + t_ if state.known_mm.shape[:1] == (n,) else np.full((n, _KNOWN, 3), np.nan)
     )
@@ -2109,7 +2114,8 @@ def _track(
             weighed |= np.nan_to_num(d, nan=np.inf).min(axis=1, initial=np.inf) <= config.candidate_mm
         sure_start = state.acq_p >= config.accept_probability if len(state.acq_p) == n else np.zeros(n, bool)
         weighed &= sure_start[:, None]
-        loo = _loo_scores(pts, lab, model, noise, sig_model, config)
+        if loo is None:
+            loo = _loo_scores(pts, lab, model, noise, sig_model, config)
         sel_c, post_c, gain_c = _challenge_posteriors(loo, pts, lab, model, sig_model, config, weighed)
         for i, a in enumerate(sel_c.tolist()):
             if a in challenged and lab[a] >= 0 and gain_c[i] > -config.rival_log_ratio:
@@ -2183,7 +2189,7 @@ def _track(
     evidence = _frame_confidence(conf_m, config)
     bound[~found | fresh] = np.nan
     # the free points near a track's point as it starts (or with no record, the first tracked frame)
-    record = found & (fresh | ~np.isfinite(known[:, 0, 0]) & (state.known_mm.shape[:1] != (n,)))
+    record = found & (fresh | (state.known_mm.shape[:1] != (n,)))
     known[~found] = np.nan
     known_cam[~found] = np.nan
     if record.any():
