@@ -69,6 +69,7 @@ from scipy.sparse.linalg import splu
 from scipy.spatial.distance import cdist
 
 from mri.tetmesh import PointLocation, TetMesh
+from tracking.geometry import apply_transform, invert_transform
 from tracking.kernel import KernelSolution, affine_basis, rigid_basis, solve_kernel
 
 DEFAULT_POISSON = 0.45
@@ -1167,10 +1168,11 @@ def push_reference_step(
     ((n, 3) camera frame, NaN rows = not found) brought into the MRI frame by the frame's rigid pre-alignment
     `T_camera_mri`, their residuals from the model's markers, averaged in while the tracked tip is outside the
     skin."""
-    R, t = T_camera_mri[:3, :3], T_camera_mri[:3, 3]  # noqa: N806
-    residuals = (np.asarray(markers_camera, dtype=np.float64) - t) @ R - model.markers_mm
-    tip = (np.asarray(tip_camera, dtype=np.float64).reshape(3) - t) @ R
-    outside = not model.tip_past_skin(tip, R.T @ np.asarray(axis_camera, dtype=np.float64).reshape(3))
+    T_mri_camera = invert_transform(T_camera_mri)  # noqa: N806
+    residuals = apply_transform(T_mri_camera, markers_camera) - model.markers_mm
+    tip = apply_transform(T_mri_camera, np.asarray(tip_camera, dtype=np.float64).reshape(3))
+    axis = T_mri_camera[:3, :3] @ np.asarray(axis_camera, dtype=np.float64).reshape(3)
+    outside = not model.tip_past_skin(tip, axis)
     return update_push_reference(previous, residuals, tip_outside=outside)
 
 
