@@ -239,6 +239,13 @@ def _settle(b, limit_ms=4000):
     return ok
 
 
+def _linked_bench(ms, hbt_every):
+    """A bench with the steering button held after `ms` ms of host heartbeats every `hbt_every` ms (link up)."""
+    b = Bench(button=True)
+    b.run(ms, hbt_every=hbt_every)
+    return b
+
+
 def check_hello_at_startup():
     b = Bench()
     b.run(1)
@@ -306,8 +313,7 @@ def check_set_ignored_without_button():
 
 
 def check_set_moves_with_button_and_link():
-    b = Bench(button=True)
-    b.run(100, hbt_every=100)
+    b = _linked_bench(100, hbt_every=100)
     seq = b.send("SET", 20.0, -10.0)
     assert _settle(b)
     az, el = b.angles()
@@ -328,8 +334,7 @@ def check_no_motion_without_link():
 
 
 def check_moving_flag_during_move():
-    b = Bench(button=True)
-    b.run(50, hbt_every=100)
+    b = _linked_bench(50, hbt_every=100)
     b.send("SET", 60.0, 0.0)
     b.run(100, hbt_every=100)
     assert b.flags() & wire.FLAG_MOVING
@@ -339,8 +344,7 @@ def check_moving_flag_during_move():
 
 
 def check_release_mid_move_holds_and_does_not_resume():
-    b = Bench(button=True)
-    b.run(50, hbt_every=100)
+    b = _linked_bench(50, hbt_every=100)
     b.send("SET", 80.0, 30.0)
     b.run(150, hbt_every=100)
     az_mid, _ = b.angles()
@@ -360,8 +364,7 @@ def check_release_mid_move_holds_and_does_not_resume():
 
 
 def check_heartbeat_timeout_holds_at_500ms():
-    b = Bench(button=True)
-    b.run(50, hbt_every=100)
+    b = _linked_bench(50, hbt_every=100)
     b.send("SET", 80.0, 40.0)
     b.run(100)  # the host goes silent right after the SET
     last = b.last_host
@@ -386,8 +389,7 @@ def check_heartbeat_timeout_holds_at_500ms():
 
 
 def check_out_of_range_set_clamped_and_flagged():
-    b = Bench(button=True)
-    b.run(50, hbt_every=100)
+    b = _linked_bench(50, hbt_every=100)
     seq = b.send("SET", 120.0, -60.0)
     errs = b.errors(seq)
     assert len(errs) == 1 and errs[0][0] == wire.ERR_CLAMPED, errs
@@ -406,8 +408,7 @@ def check_out_of_range_set_clamped_and_flagged():
 
 
 def check_insertion_cone():
-    b = Bench(button=True)
-    b.run(50, hbt_every=100)
+    b = _linked_bench(50, hbt_every=100)
     b.send("SET", 10.0, 5.0)
     _settle(b)
     b.send("MOD", "insertion")
@@ -450,8 +451,7 @@ def check_ack_for_every_command():
 
 
 def check_bad_fields_and_modes_reported():
-    b = Bench(button=True)
-    b.run(50, hbt_every=100)
+    b = _linked_bench(50, hbt_every=100)
     b.send_raw(nmea.encode("SET", [7, "abc", 1]))
     assert b.errors(7) and b.errors(7)[0][0] == wire.ERR_FIELDS
     b.send_raw(nmea.encode("SET", [8, 1.0]))
@@ -482,8 +482,7 @@ def check_framing_errors_reported_rate_limited():
 
 
 def check_hold_command_stops_motion():
-    b = Bench(button=True)
-    b.run(50, hbt_every=100)
+    b = _linked_bench(50, hbt_every=100)
     b.send("SET", 80.0, 0.0)
     b.run(100, hbt_every=100)
     b.send("HLD")
@@ -497,8 +496,7 @@ def check_hold_command_stops_motion():
 
 
 def check_mode_idle_holds():
-    b = Bench(button=True)
-    b.run(50, hbt_every=100)
+    b = _linked_bench(50, hbt_every=100)
     b.send("SET", -80.0, 0.0)
     b.run(100, hbt_every=100)
     b.send("MOD", "idle")
@@ -557,8 +555,7 @@ def check_profile_respects_speed_and_acceleration_limits():
 
 
 def check_reference_never_leaves_the_range_even_when_retargeted():
-    b = Bench(button=True)
-    b.run(50, hbt_every=100)
+    b = _linked_bench(50, hbt_every=100)
     c = b.fw.config
     # corner to corner with abrupt re-targets mid-move: the path in (az, el) stays inside the box
     for az, el, ms in ((85.0, -38.0, 300), (-85.0, 44.0, 200), (90.0, 45.0, 150), (-90.0, -40.0, 400)):
@@ -669,8 +666,7 @@ def check_clock_wrap_keeps_rates_and_timeouts():
 def check_cone_centred_on_measured_angles_not_the_target():
     """Item 1: SET 60 0, insertion starts mid-move at ~10 deg, then SET 0 0: the needle stays within the cone
     around where it WAS when insertion started (it moved 43 deg before the fix)."""
-    b = Bench(button=True)
-    b.run(100, hbt_every=50)
+    b = _linked_bench(100, hbt_every=50)
     b.send("SET", 60.0, 0.0)
     b.run(250, hbt_every=50)
     az_start, el_start = b.angles()
@@ -694,8 +690,7 @@ def check_cone_centred_on_measured_angles_not_the_target():
 def check_cone_cannot_be_walked_by_mode_cycles():
     """Item 2: six (SET 90, MOD idle, MOD insertion) cycles stay within the cone of the first insertion (they
     walked 35 deg before the fix)."""
-    b = Bench(button=True)
-    b.run(100, hbt_every=50)
+    b = _linked_bench(100, hbt_every=50)
     b.send("MOD", "insertion")
     b.run(50, hbt_every=50)
     entry = b.angles()[0]
@@ -713,8 +708,7 @@ def check_cone_cannot_be_walked_by_mode_cycles():
 
 
 def check_cen_releases_the_cone_only_outside_insertion():
-    b = Bench(button=True)
-    b.run(100, hbt_every=50)
+    b = _linked_bench(100, hbt_every=50)
     b.send("MOD", "insertion")
     seq = b.send("CEN")
     assert b.errors(seq) and b.errors(seq)[0][0] == wire.ERR_MODE, b.errors(seq)
@@ -734,8 +728,7 @@ def check_cen_releases_the_cone_only_outside_insertion():
 
 def check_insertion_speed_limit():
     """While the cone is armed the needle moves at insertion_speed_dps at most (60 deg/s otherwise)."""
-    b = Bench(button=True)
-    b.run(100, hbt_every=50)
+    b = _linked_bench(100, hbt_every=50)
     b.send("MOD", "insertion")
     b.send("SET", 5.0, -5.0)
     prev = b.fw.reference_angles()
@@ -793,8 +786,7 @@ def check_host_silence_in_insertion_moves_under_a_degree():
 
 
 def check_short_silence_pauses_then_resumes():
-    b = Bench(button=True)
-    b.run(100, hbt_every=50)
+    b = _linked_bench(100, hbt_every=50)
     b.send("SET", 60.0, 0.0)
     b.run(400, hbt_every=50)
     b.run(300)  # 300 ms gap: paused, not yet held
@@ -870,8 +862,7 @@ def check_fault_following_error():
 
 
 def check_fault_range_plausibility():
-    b = Bench(button=True)
-    b.run(100, hbt_every=50)
+    b = _linked_bench(100, hbt_every=50)
     t0 = b.t
     b.rig.inject("slip", 0)  # the encoder jumps by 300 motor degrees: an impossible angle
     b.run(50, hbt_every=50)
@@ -900,8 +891,7 @@ def check_fault_cleared_only_by_rst_and_retrips():
 
 
 def check_button_release_cuts_the_drive():
-    b = Bench(button=True)
-    b.run(100, hbt_every=50)
+    b = _linked_bench(100, hbt_every=50)
     b.send("SET", 60.0, 20.0)
     b.run(300, hbt_every=50)
     b.release()
@@ -967,8 +957,7 @@ def check_missing_checksum_is_a_framing_error():
 
 
 def check_seq_must_be_plain_digits():
-    b = Bench(button=True)
-    b.run(100, hbt_every=50)
+    b = _linked_bench(100, hbt_every=50)
     for text in ("-5", "+7", " 9", "1_1", "", "123456", "65536", "0x10"):
         payload = "SET,%s,1.00,1.00" % text
         n = b.fw.received.get("SET", 0)
@@ -983,8 +972,7 @@ def check_seq_must_be_plain_digits():
 
 
 def check_duplicate_and_older_seq_not_executed():
-    b = Bench(button=True)
-    b.run(100, hbt_every=50)
+    b = _linked_bench(100, hbt_every=50)
     b.send_raw(nmea.encode("SET", [50, 5.0, 0.0]))
     b.send_raw(nmea.encode("SET", [50, 20.0, 0.0]))  # duplicate
     b.send_raw(nmea.encode("SET", [40, -20.0, 0.0]))  # older
