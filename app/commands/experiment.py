@@ -108,8 +108,7 @@ def run(args: argparse.Namespace) -> int:
         )
     if args.sessions:
         with progress_bar("sessions", enabled=not args.no_progress) as cb:
-            registrations = tuple(r.strip() for r in args.registrations.split(",") if r.strip())
-            results = run_sessions(list(args.sessions), registrations=registrations, progress=cb)
+            results = run_sessions(list(args.sessions), registrations=_registrations(args), progress=cb)
         return _finish(args, results, write_outputs)
 
     import dataclasses
@@ -127,7 +126,7 @@ def run(args: argparse.Namespace) -> int:
         markers=args.markers,
         deformation_scale=args.deformation_scale,
         camera_distance_mm=args.camera_distance_mm,
-        registrations=tuple(r.strip() for r in args.registrations.split(",") if r.strip()),
+        registrations=_registrations(args),
         tissue=args.tissue,
         phantom_truth=str(args.phantom_truth) if args.phantom_truth else None,
         model=str(args.model) if args.model else None,
@@ -152,6 +151,11 @@ def run(args: argparse.Namespace) -> int:
     with progress_bar("trials", enabled=not args.no_progress) as cb:
         results = run_study(config, progress=cb)
     return _finish(args, results, write_outputs)
+
+
+def _registrations(args: argparse.Namespace) -> tuple[str, ...]:
+    """--registrations "tps, rigid" -> ("tps", "rigid"): the names in order, blanks dropped."""
+    return tuple(r.strip() for r in args.registrations.split(",") if r.strip())
 
 
 def _finish(args: argparse.Namespace, results: dict, write_outputs) -> int:
