@@ -12,43 +12,52 @@ from app.commands import _args
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from app.sim.world import WorldConfig
+    # The defaults are the study's own (one home: StudyConfig), the sweepable names the sweep's.
+    from app.study.sweep import SWEEPABLE
+    from app.study.trial import StudyConfig
     from tracking.pipeline import REGISTRATION_MODES
 
     arg = parser.add_argument
-    arg("--trials", type=_args.positive_int, default=15, help="number of simulated biopsies")
+    arg("--trials", type=_args.positive_int, default=StudyConfig.trials, help="number of simulated biopsies")
     arg("--out", required=True, help="output folder (created; files in it are replaced)")
-    arg("--seed", type=_args.non_negative_int, default=0, help="phantom, camera and trial seed")
+    arg(
+        "--seed", type=_args.non_negative_int, default=StudyConfig.seed, help="phantom, camera and trial seed"
+    )
     arg(
         "--noise-px",
         type=_args.non_negative_float,
-        default=0.1,
+        default=StudyConfig.noise_px,
         help="blob-centroid noise per camera image, px (1 sigma)",
     )
-    arg("--width", type=_args.positive_int, default=1280, help="image width, px (>= 160)")
-    arg("--height", type=_args.positive_int, default=720, help="image height, px (>= 120)")
-    arg("--baseline-mm", type=_args.positive_float, default=65.0, help="stereo baseline, mm")
+    arg("--width", type=_args.positive_int, default=StudyConfig.width, help="image width, px (>= 160)")
+    arg("--height", type=_args.positive_int, default=StudyConfig.height, help="image height, px (>= 120)")
+    arg(
+        "--baseline-mm",
+        type=_args.positive_float,
+        default=StudyConfig.baseline_mm,
+        help="stereo baseline, mm",
+    )
     arg(
         "--markers",
         type=_args.positive_int,
-        default=None,
+        default=StudyConfig.markers,
         help="skin markers used, >= 3 (a well-spread subset); none = all of the phantom's",
     )
     arg(
         "--deformation-scale",
         type=_args.non_negative_float,
-        default=1.0,
+        default=StudyConfig.deformation_scale,
         help="scale of the tissue loads (gravity sag, needle push); 0 = rigid phantom",
     )
     arg(
         "--camera-distance-mm",
         type=_args.positive_float,
-        default=WorldConfig.camera_distance_mm,
+        default=StudyConfig.camera_distance_mm,
         help="camera to the scene centre (between the skin markers and the guide), mm",
     )
     arg(
         "--registrations",
-        default="tps,rigid",
+        default=",".join(StudyConfig.registrations),
         metavar="R1,R2,...",
         help=f"breast registrations scored in Table I, the first one navigates; of {', '.join(REGISTRATION_MODES)}",
     )
@@ -77,13 +86,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--sweep",
         default=None,
         metavar="NAME=V1,V2,...",
-        help="one study per value of one setting (noise-px, width, baseline-mm, markers, deformation-scale, "
-        "camera-distance-mm): DIR/sweep.md compares them",
+        help=f"one study per value of one setting ({', '.join(n.replace('_', '-') for n in SWEEPABLE)}): "
+        "DIR/sweep.md compares them",
     )
     arg(
         "--layout",
         choices=("fixed", "varied"),
-        default="fixed",
+        default=StudyConfig.layout,
         help="fixed: the phantom's lesion and markers in every trial (the paper's set-up); varied: a lesion "
         "(half of them deep, near the chest wall) and a marker layout drawn per trial",
     )
