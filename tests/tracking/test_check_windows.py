@@ -136,7 +136,8 @@ def _windows(pair, rng):
 
 
 def _background(images, which, centres, rng, tilt: bool):
-    """(K, 5) plausible last backgrounds: the median gray level near each window, a small slope when tilt."""
+    """(K, 5) plausible last backgrounds: the lower quartile of the gray levels near each window, a small slope
+    when tilt."""
     bg = np.zeros((len(centres), 5))
     for k, (u, v) in enumerate(centres):
         img = images[which[k]]
@@ -155,9 +156,8 @@ def _compare(got, want):
     np.testing.assert_allclose(got.anisotropy[lit], want["anisotropy"][lit], atol=2e-3)
     np.testing.assert_allclose(got.coma[lit], want["coma"][lit], atol=2e-3)
     np.testing.assert_allclose(got.peak, want["peak"], atol=1e-9)
-    np.testing.assert_allclose(
-        got.background, want["background"], atol=2e-3
-    )  # the slope times the centroid's
+    # the background at the centroid: the slope times the centroids' difference
+    np.testing.assert_allclose(got.background, want["background"], atol=2e-3)
 
 
 @pytest.mark.parametrize(
@@ -192,23 +192,26 @@ def test_one_window_alone_measures_as_it_does_in_the_batch():
     which, centres, rw = _windows(pair, rng)
     images = (pair.left, pair.right)
     bg = _background(images, which, centres, rng, True)
-    rw[:] = rw.max()  # the same window size alone as in the batch
-    batch = check_windows(images, which, centres, rw, bg, CONFIG, noise_sigmas=(2.0, 3.0))
-    moved = np.abs(batch.centroids_px - centres).sum(axis=1)
-    for k in np.flatnonzero(moved <= 0.2)[
-        :6
-    ]:  # one pass alone as in the batch (no window moved the batch twice)
+    rw[:] = rw.max()  # one window size, alone as in the batch
+    first = check_windows(images, which, centres, rw, bg, CONFIG, noise_sigmas=(2.0, 3.0))
+    # the whole spots re-measured at their own centroids, no disc moves by 0.2 px: one pass, in the batch as alone
+    keep = first.whole
+    which, at, rw, bg = which[keep], first.centroids_px[keep], rw[keep], bg[keep]
+    assert len(which) >= 10
+    batch = check_windows(images, which, at, rw, bg, CONFIG, noise_sigmas=(2.0, 3.0))
+    assert (np.abs(batch.centroids_px - at).sum(axis=1) <= 0.2).all()
+    for k in range(len(which)):
         one = check_windows(
             images,
             which[k : k + 1],
-            centres[k : k + 1],
+            at[k : k + 1],
             rw[k : k + 1],
             bg[k : k + 1],
             CONFIG,
             noise_sigmas=(2.0, 3.0),
         )
-        for f in ("centroids_px", "weight_sum", "peak", "background", "whole"):
-            np.testing.assert_allclose(getattr(one, f)[0], getattr(batch, f)[k], rtol=1e-5, atol=1e-4)
+        for f in ("centroids_px", "weight_sum", "spread_px2", "coma", "peak", "background", "whole"):
+            np.testing.assert_allclose(getattr(one, f)[0], getattr(batch, f)[k], rtol=1e-5, atol=1e-5)
 
 
 def test_a_hot_pixel_inside_a_window_is_removed_as_in_the_reference():
