@@ -594,7 +594,9 @@ class LabelState:
         re-check found nearly as likely the marker or likelier (within rival_log_ratio; NaN: none): it bounds the
         track's confidence until the next re-check, however long the track is established; known_mm, known_cam_mm: (N, Q, 3) the
         free points near each marker's point when its track started (carried with the breast, and fixed in the
-        camera frame; NaN padded): alternatives its start already weighed.
+        camera frame; NaN padded): alternatives its start already weighed; cap_hold: (N,) frames each track has
+        held with no search from scratch contradicting it (-1: not tracked): a start-up's cap lifts when its
+        tracks reach few_frames.
     """
 
     positions_mm: np.ndarray
@@ -638,6 +640,7 @@ class LabelState:
     model_bound: np.ndarray = field(default_factory=lambda: np.zeros(0))
     known_mm: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 3)))
     known_cam_mm: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 3)))
+    cap_hold: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
 
 
 # ------------------------------------------------------------------------------------------------ re-acquisition
@@ -2181,8 +2184,12 @@ def _track(
     cap = state.cap.copy() if len(state.cap) else np.ones(n)
     cap[fresh] = 1.0  # a new track is not under a start-up's cap
     # a start-up with few markers stays unsure until it has held for few_frames, or has grown to 60 % of the
-    # model (more markers consistent with it: a chance match does not grow)
-    cap[new_age >= config.few_frames] = 1.0
+    # model (more markers consistent with it: a chance match does not grow). Held means with no search from
+    # scratch contradicting it since (`cap_hold`, restarted by `label_markers`): a chance match made of real
+    # markers in the wrong places holds as long as they stay in view
+    prev_hold = state.cap_hold if len(state.cap_hold) == n else state.age
+    hold = np.where(found & ~fresh, prev_hold + 1, np.where(found, 0, -1))
+    cap[hold >= config.few_frames] = 1.0
     if nf >= math.ceil(0.6 * n):
         cap[:] = 1.0
     ambiguous -= set(lab[found].tolist())
@@ -2284,6 +2291,7 @@ def _track(
         model_bound=bound,
         known_mm=known,
         known_cam_mm=known_cam,
+        cap_hold=hold,
     )
     reason = _reason(ambiguous, lab, conf_m, confidence, young, config)
     if (cap[found] < 1.0).any():
@@ -2487,25 +2495,69 @@ def _startup(
     return lab, conf_m, state, ambiguous, reason, nodes, (reported if not mirror else confidence)
 
 
-def _revise_few(pts: _Points, lab: np.ndarray, state: LabelState, model: np.ndarray, dm: np.ndarray, config):
-    """A start-up with few markers still under its cap, revised when the frame has the evidence for a better
-    one: a re-acquisition from scratch that labels at least 60 % of the model and more markers than the track
-    replaces it (`_startup`'s return), else None. (A chance match of five points, four of them markers in the
-    wrong places, was kept at the cap for 24 frames after the other six markers came back into view.)"""
+def _revise_few(
+    pts: _Points,
+    lab: np.ndarray,
+    before: LabelState,
+    state: LabelState,
+    model: np.ndarray,
+    dm: np.ndarray,
+    config,
+):
+    """A start-up with few markers still under its cap (in `before`, the state the frame started from, or in
+    `state`, the one it leaves), checked by a re-acquisition from scratch when the frame has the points for a
+    better one. Returns (the re-acquisition (`_startup`'s return) when it labels at least 60 % of the model and
+    more markers than the track and the track is still capped: it replaces the track, else None; whether it
+    contradicts the track: a marker on another point, or a point as another marker). (A chance match of five
+    points, four of them markers in the wrong places, was kept at the cap for 24 frames after the other six
+    markers came back into view; one of five real markers in the wrong places, under a deformation beyond the
+    model's tolerance, held for the 60 frames that lifted its cap, then reported 1.0.)"""
     n = len(lab)
     found = lab >= 0
-    if not found.any() or len(state.cap) != n or float(state.cap[found].min()) >= 1.0:
-        return None
+
+    def capped(st: LabelState) -> bool:
+        return len(st.cap) == n and float(st.cap[found].min()) < 1.0
+
+    if not found.any() or not (capped(state) or capped(before)):
+        return None, False
     need = max(math.ceil(0.6 * n), int(found.sum()) + 1)
     if len(pts.p) < need:
-        return None
+        return None, False
     redo = _startup(pts, model, dm, config, state.frames)
-    if int((redo[0] >= 0).sum()) < need or float(redo[2].cap[redo[0] >= 0].min()) < 1.0:
-        return None
-    return redo
+    other = redo[0]
+    both = found & (other >= 0)
+    contradicts = bool((lab[both] != other[both]).any())
+    if not contradicts:
+        where = np.full(len(pts.p), -1)
+        where[lab[found]] = np.flatnonzero(found)
+        on = other >= 0
+        contradicts = bool(((where[other[on]] >= 0) & (where[other[on]] != np.flatnonzero(on))).any())
+    if not capped(state) or int((other >= 0).sum()) < need or float(redo[2].cap[other >= 0].min()) < 1.0:
+        return None, contradicts
+    return redo, contradicts
 
 
 # ------------------------------------------------------------------------------------------------ entry point
+
+
+def _recap(
+    lab: np.ndarray, conf_m: np.ndarray, before: LabelState, state: LabelState, confidence: float, reason: str
+):
+    """A capped start-up contradicted by a search from scratch: its tracks' hold restarts and their cap (as it
+    was when the frame started, if this frame lifted it) bounds the reported confidences again."""
+    n = len(lab)
+    found = lab >= 0
+    old_cap = before.cap if len(before.cap) == n else np.ones(n)
+    again = found & (np.minimum(state.cap, old_cap) < 1.0)
+    cap = state.cap.copy()
+    cap[again] = np.minimum(cap[again], old_cap[again])
+    hold = state.cap_hold.copy()
+    hold[again] = 0
+    conf_m = np.minimum(conf_m, cap)
+    confidence = min(confidence, float(cap[found].min()))
+    if "start-up with few markers" not in reason:
+        reason += ("; " if reason else "") + "start-up with few markers not yet confirmed"
+    return lab, conf_m, replace(state, cap=cap, cap_hold=hold), confidence, reason
 
 
 def _empty_state(n: int, method: str, dm: np.ndarray, model: np.ndarray) -> LabelState:
@@ -2617,10 +2669,15 @@ def label_markers(
             )
         else:
             lab, conf_m, new_state, ambiguous, reason, confidence = out
-            redo = _revise_few(cp, lab, new_state, model, dm, config)
+            redo, contradicted = _revise_few(cp, lab, state, new_state, model, dm, config)
             if redo is not None:
                 reacq = True
                 lab, conf_m, new_state, ambiguous, reason, nodes, confidence = redo
+            elif contradicted:
+                # the search from scratch sees the frame another way: the start-up's cap holds again from now
+                lab, conf_m, new_state, confidence, reason = _recap(
+                    lab, conf_m, state, new_state, confidence, reason
+                )
         labels = _to_point_indices(lab, cand)
         found = lab >= 0
         confidence = confidence if found.any() else 0.0
