@@ -354,8 +354,10 @@ class LabelConfig:
             re-acquisition from scratch cannot replace (4 markers cannot be labelled from scratch; a track
             followed through the few frames where only 2-3 are seen is right when they return).
         few_cap, few_frames: a re-acquisition that found fewer than 60 % of the model reports at most few_cap
-            per marker (and for the frame) until its tracks are few_frames old or it has grown to 60 % of the
-            model (a handful of points among clutter can match a few model distances by chance).
+            per marker (and for the frame) until its tracks have held few_frames frames with no search from
+            scratch contradicting them (each contradiction restarts the count) or it has grown to 60 % of the model
+            (a handful of points among clutter can match a few model distances by chance; real markers in the
+            wrong places hold as long as they stay in view).
         min_confidence: when the established markers' joint confidence falls below this the track is lost (the
             next frame re-acquires).
         max_model_violation: fraction of the found markers' pairs allowed outside the model tolerance before the
