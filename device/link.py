@@ -253,6 +253,12 @@ class HostLink:
         return self
 
     @property
+    def threads(self) -> tuple[threading.Thread, ...]:
+        """The reader and heartbeat threads (empty before `start()` and after `stop()`), e.g. for the caller to
+        give them real-time priority: both block (the port's read timeout, the heartbeat's wait)."""
+        return tuple(self._threads)
+
+    @property
     def alive(self) -> bool:
         """The threads are running (start() called, stop() not yet)."""
         return bool(self._threads) and not self._stop.is_set()
@@ -675,9 +681,16 @@ class HostLink:
     def _read_until_stopped(self) -> None:
         backoff = self.backoff_initial_s
         next_path_check = 0.0
+        last_open = -math.inf
         while not self._stop.is_set():
             ser = self._serial
             if ser is None:
+                # at most one open per backoff_initial_s, even when each open succeeds and the port fails at
+                # once: this thread may run in the real-time class, where a loop that never blocks starves a core
+                early = last_open + self.backoff_initial_s - time.monotonic()
+                if early > 0 and self._stop.wait(early):
+                    break
+                last_open = time.monotonic()
                 if self._open():
                     backoff = self.backoff_initial_s
                 else:

@@ -233,18 +233,26 @@ def measure(
     seed: int = 0,
     marker_appearance: str = "default",
     world_process: bool | None = None,
+    realtime_priority: int | None = None,
 ) -> dict[str, Any]:
     """Run the headless demo at `fps` for `seconds` with the recorders in place: the latency budget, the demo
-    summary's own figures and the CPU each thread used (`cpu_by_thread`: this process's threads by name, and
-    "world process" for the simulated world when it runs in a child process; `build_demo(world_process=...)`)."""
+    summary's own figures, the CPU each thread used (`cpu_by_thread`: this process's threads by name, and
+    "world process" for the simulated world when it runs in a child process; `build_demo(world_process=...)`)
+    and the scheduling class each latency-critical thread got (`scheduling`; `realtime_priority`: the
+    `ServerConfig` field, None: its default)."""
     from app.bench.observers import _thread_cpu_s
     from app.runtime.build import build_demo
+    from app.runtime.config import ServerConfig
+    from app.runtime.realtime import scheduling_text
     from app.runtime.session import SessionOptions
     from app.sim.world import WorldConfig
 
+    server = (
+        ServerConfig() if realtime_priority is None else ServerConfig(realtime_priority=realtime_priority)
+    )
     session = build_demo(
         seed=seed,
-        options=SessionOptions(headless=True),
+        options=SessionOptions(headless=True, server=server),
         fps=fps,
         world_config=WorldConfig(seed=seed, appearance=marker_appearance),
         world_process=world_process,
@@ -268,6 +276,7 @@ def measure(
     out = _budget(log["frames"], fps)
     out["cpu_by_thread"] = _cpu_by_thread(cpu0, cpu1, wall, n1 - n0)
     out["world_process"] = child is not None
+    out["scheduling"] = scheduling_text(s)
     out["demo"] = {
         "latency_ms": s["latency_ms"],
         "tracking_rate_hz": s["tracking_rate_hz"],
@@ -289,10 +298,13 @@ def run(
     seconds: float = 15.0,
     rates: tuple[float, ...] = (30.0, 60.0),
     world_process: bool | None = None,
+    realtime_priority: int | None = None,
 ) -> dict:
     report: dict[str, Any] = {"stages_ms": {}, "latency": {}}
     for fps in rates:
-        m = measure(fps, seconds=seconds, seed=seed, world_process=world_process)
+        m = measure(
+            fps, seconds=seconds, seed=seed, world_process=world_process, realtime_priority=realtime_priority
+        )
         key = f"{fps:g}fps"
         report["latency"][key] = m
         for comp, stats in m["components_ms"].items():
@@ -356,6 +368,12 @@ def format_budget(report: dict[str, Any]) -> str:
             c = report["latency"][r].get("cpu_by_thread", {}).get(name)
             cells.append(f"{c['percent_of_core']:.1f} % / {c['ms_per_frame']:.2f} ms" if c else "-")
         lines.append(f"| CPU (% of a core / ms per frame): {name} | " + " | ".join(cells) + " |")
+    threads = sorted({n for r in rates for n in report["latency"][r].get("scheduling", {})})
+    for name in threads:
+        cells = []
+        for r in rates:
+            cells.append(report["latency"][r].get("scheduling", {}).get(name, "-"))
+        lines.append(f"| scheduling: {name} | " + " | ".join(cells) + " |")
     lines.append(
         "| demo summary latency_ms | "
         + " | ".join(
@@ -370,14 +388,21 @@ def format_budget(report: dict[str, Any]) -> str:
 
 
 if __name__ == "__main__":
-    # python -m app.bench.latency [--world-process | --no-world-process] [SECONDS [FPS ...]]: the budget as a
-    # table (the world where `build_demo` puts it by default, unless told)
+    # python -m app.bench.latency [--world-process | --no-world-process] [--realtime-priority=N] [SECONDS [FPS ...]]:
+    # the budget as a table (the world where `build_demo` puts it by default, unless told; N: the threads'
+    # SCHED_FIFO priority, 0 = off, default ServerConfig's)
     import sys
 
     flags = {"--world-process": True, "--no-world-process": False}
     where = [flags[a] for a in sys.argv[1:] if a in flags]
-    argv = [a for a in sys.argv[1:] if a not in flags]
+    prio = [int(a.split("=", 1)[1]) for a in sys.argv[1:] if a.startswith("--realtime-priority=")]
+    argv = [a for a in sys.argv[1:] if a not in flags and not a.startswith("--realtime-priority=")]
     secs = float(argv[0]) if argv else 15.0
     fps_list = tuple(float(a) for a in argv[1:]) or (30.0, 60.0)
     child = where[-1] if where else None
-    print(format_budget(run(repeats=1, seed=0, seconds=secs, rates=fps_list, world_process=child)))
+    rt = prio[-1] if prio else None
+    print(
+        format_budget(
+            run(repeats=1, seed=0, seconds=secs, rates=fps_list, world_process=child, realtime_priority=rt)
+        )
+    )

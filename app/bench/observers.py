@@ -31,6 +31,7 @@ import viser
 
 from app.runtime.build import build_demo
 from app.runtime.config import ServerConfig
+from app.runtime.realtime import scheduling_text
 from app.runtime.session import SessionOptions
 
 # Chromium flags for a headless page on a machine without a GPU (the same as the browser tests').
@@ -419,6 +420,9 @@ def _with_pages(
             "link_reconnects": stats1.reconnects - stats0.reconnects,
             "link_write_errors": stats1.write_errors - stats0.write_errors,
             "link_last_error": stats1.last_error,
+            # the scheduling class the latency-critical threads got (`ServerConfig.realtime_priority`), and the
+            # simulated room's (its device simulator stands in for the guide's own microcontroller)
+            "scheduling": scheduling_text(session.summary()),
             # Where the tracking thread's time went, per loop iteration: on a CPU, waiting in the OS's run queue,
             # or off the CPU (the GIL, a lock); and on average in the iterations after which frames were dropped.
             "tracking_loop": loop,

@@ -45,6 +45,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     arg("--observe-port", type=port_number, default=None, help="serve a view-only observer UI here")
     arg("--observe-host", default="127.0.0.1", help="observer UI bind address (e.g. 0.0.0.0)")
     arg(
+        "--realtime-priority",
+        type=non_negative_int,
+        default=10,
+        metavar="N",
+        help="SCHED_FIFO priority 1..99 of the tracking and device-link threads (0: normal priority; needs root, "
+        "CAP_SYS_NICE or an rtprio limit, else they run at normal priority and the log says so)",
+    )
+    arg(
         "--fps", type=positive_float, default=30.0, help="simulated camera frame rate, Hz (e.g. 30, 60 or 90)"
     )
     arg("--width", type=positive_int, default=1280, help="simulated camera width (px)")
@@ -108,6 +116,7 @@ def run(args: argparse.Namespace) -> int:
             observe_port=args.observe_port,
             observe_host=args.observe_host,
             allow_remote_control=args.allow_remote_control,
+            realtime_priority=args.realtime_priority,
         ),
         recording=RecordingConfig(path=args.record, frames=args.record_frames),
         igtl=IgtlConfig(port=args.igtl_port),

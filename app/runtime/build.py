@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import tempfile
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -48,16 +49,30 @@ def _demo_room(
     link_path: str,
     seed: int,
     fps: float,
+    realtime_priority: int = 0,
+    in_child: bool = False,
 ) -> tuple[Any, dict[str, Any], dict[str, Any]]:
     """The room outside the computer: the device's firmware on a simulated device behind a pty at `link_path`,
     the world whose needle angles come from its motors, and the realtime simulated camera filming it. Returns
-    (source, {"world", "device"}, info); run in this process or in a `ProcessSource`'s child."""
+    (source, {"world", "device"}, info); run in this process or in a `ProcessSource`'s child (`in_child`: this
+    thread is then the child's camera loop).
+
+    The room stands in for hardware that keeps its own clock (a camera's sensor, the guide's microcontroller), so
+    its threads get the navigation's real-time priority (`realtime_priority`, 0: none): the device simulator's
+    thread and, in a child, the camera loop. In this process the camera renders inside the tracking thread's
+    `read`, at that thread's priority. What they got is `info["scheduling"]` (`app.runtime.realtime`)."""
+    from app.runtime import realtime
     from app.runtime.sources import SimulatedSource
     from app.sim.world import SimWorld
     from device.sim import DeviceSimulator
 
     sim = DeviceSimulator(link_path=link_path, button="released", seed=seed)
+    before = set(threading.enumerate())
     port = sim.start()
+    scheduling = realtime.promote([t for t in threading.enumerate() if t not in before], realtime_priority)
+    if in_child:
+        me = threading.current_thread()
+        scheduling.append(realtime.request(0, f"{me.name} (the world's camera loop)", realtime_priority))
     try:
         world = SimWorld(patient, tool, calib, config=config, angles_fn=sim.true_angles, render=render)
         source = SimulatedSource(
@@ -66,7 +81,7 @@ def _demo_room(
     except BaseException:
         sim.stop()
         raise
-    info = {"port": port, "fps": source.fps, "readout_s": source.readout_s}
+    info = {"port": port, "fps": source.fps, "readout_s": source.readout_s, "scheduling": scheduling}
     return source, {"world": world, "device": sim}, info
 
 
@@ -124,11 +139,16 @@ def build_demo(
     if in_child:
         # The world never reads the MRI volume: the child gets the patient without it (45 MB less to pickle).
         room = (dataclasses.replace(patient, volume=None), tool, calib, config, render, link_path, seed, fps)
-        source: Any = ProcessSource(_demo_room, room, width=width, height=height)
-        world, sim, port = source.remote("world"), source.remote("device"), source.info["port"]
+        source: Any = ProcessSource(
+            _demo_room, (*room, options.server.realtime_priority, True), width=width, height=height
+        )
+        world, sim, info = source.remote("world"), source.remote("device"), source.info
     else:
-        source, objects, info = _demo_room(patient, tool, calib, config, render, link_path, seed, fps)
-        world, sim, port = objects["world"], objects["device"], info["port"]
+        source, objects, info = _demo_room(
+            patient, tool, calib, config, render, link_path, seed, fps, options.server.realtime_priority
+        )
+        world, sim = objects["world"], objects["device"]
+    port = info["port"]
     try:
         working_distance_mm = world.working_distance_mm
         link = HostLink(port)
@@ -139,7 +159,7 @@ def build_demo(
         sim.stop()
         source.close()
         raise
-    return Session(
+    session = Session(
         state=state,
         source=source,
         link=link,
@@ -151,6 +171,8 @@ def build_demo(
         volume=patient.volume,
         evaluation=TruthScore(),
     )
+    session.world_scheduling = list(info.get("scheduling", ()))
+    return session
 
 
 def build_session(config: Any, *, headless: bool = False, igtl_port: int | None = None) -> Session:

@@ -85,6 +85,12 @@ def check_frame_cap(name: str, value: Any) -> None:
         raise ValueError(f"{name}: expected 0 (no cap) or a rate up to 240 Hz, got {value!r}")
 
 
+def check_int_range(name: str, value: Any, lo: int, hi: int, note: str = "") -> None:
+    """An integer (not a bool) in lo..hi; ValueError naming `name` otherwise."""
+    if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
+        raise ValueError(f"{name}: expected an integer {lo}..{hi}{note}, got {value!r}")
+
+
 LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")
 """Bind addresses that keep the control UI on this computer (any other needs allow_remote_control)."""
 
@@ -106,6 +112,10 @@ class ServerConfig:
     # how much lower than tracking the CPU priority of the threads that feed the pages is (the viewers'
     # publishers, the viser servers' threads): a nice increment, 0..19 (0: the same priority; Linux only)
     display_nice: int = 5
+    # the SCHED_FIFO real-time priority of the latency-critical threads (tracking, the device link's reader and
+    # heartbeat, the camera's capture thread; `app.runtime.realtime`): 1..99, 0 = off (normal priority). Needs
+    # root, CAP_SYS_NICE or an rtprio limit; refused, they run at normal priority and the log says how to grant it
+    realtime_priority: int = 10
 
     def __post_init__(self) -> None:
         for name in ("port", "observe_port"):
@@ -115,12 +125,8 @@ class ServerConfig:
         for name in PAGE_FPS_FIELDS:
             check_frame_cap(f"server.{name}", getattr(self, name))
         check_pixel_ratio("server.software_pixel_ratio", self.software_pixel_ratio)
-        if (
-            isinstance(self.display_nice, bool)
-            or not isinstance(self.display_nice, int)
-            or not (0 <= self.display_nice <= 19)
-        ):
-            raise ValueError(f"server.display_nice: expected an integer 0..19, got {self.display_nice!r}")
+        check_int_range("server.display_nice", self.display_nice, 0, 19)
+        check_int_range("server.realtime_priority", self.realtime_priority, 0, 99, " (0: off)")
         if self.host not in LOOPBACK_HOSTS and not self.allow_remote_control:
             raise ValueError(
                 f"server.host: {self.host!r} exposes the control UI beyond this computer; set "

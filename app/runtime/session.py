@@ -161,6 +161,10 @@ class Session:
         self._operator_phases: list[str] = []
         self._sent_set = 0
         self._decisions_refused: dict[str, int] = {}
+        # What each latency-critical thread's scheduling request got (`app.runtime.realtime`), and the simulated
+        # room's (set by `build_demo`: its camera and device simulator stand in for hardware with its own clock).
+        self.scheduling: list[Any] = []
+        self.world_scheduling: list[Any] = []
 
     # -- lifecycle ----------------------------------------------------------------------------------------
     @property
@@ -213,6 +217,7 @@ class Session:
         if not self.options.headless:
             self._start_viewers()
         self._spawn(self._tracking_loop, "tracking")
+        self._promote_realtime()
         if self.operator is not None:
             # Headless, nobody can open a page: "page" means at once (an explicit "button" still waits for
             # start_operator() or a "start" request, for scripted tests).
@@ -222,6 +227,24 @@ class Session:
                 self._run = "running"
             self._spawn_operator()
         return self
+
+    def _promote_realtime(self) -> None:
+        """The tracking thread, the device link's reader and heartbeat and a live camera's capture thread in the
+        real-time class (`ServerConfig.realtime_priority`); one warning if the OS refuses (why, how to grant)."""
+        from app.runtime import realtime
+
+        threads = [t for t in self._threads if t.name == "breastnav-tracking"]
+        if self.link is not None:
+            threads += list(getattr(self.link, "threads", ()))
+        threads += list(getattr(self.source, "threads", ()))
+        self.scheduling = realtime.promote(threads, self.options.server.realtime_priority)
+        realtime.log_refusals([*self.scheduling, *self.world_scheduling])
+        log.info(
+            "scheduling: %s",
+            ", ".join(
+                f"{p.thread} {p.policy} {p.priority}" for p in [*self.scheduling, *self.world_scheduling]
+            ),
+        )
 
     def _spawn_operator(self) -> None:
         if not self._operator_thread_started:
@@ -248,6 +271,12 @@ class Session:
 
     def _spawn(self, fn, name: str) -> None:
         def guarded() -> None:
+            if name != "tracking":
+                # a thread inherits its creator's class: work the real-time tracking loop starts (an FE build,
+                # a re-segmentation, Replay's withdrawal) runs at ordinary priority
+                from app.runtime.realtime import ordinary
+
+                ordinary(f"breastnav-{name}")
             try:
                 fn()
             except Exception as exc:  # a dying worker must end the session visibly, not silently
@@ -856,6 +885,8 @@ class Session:
     # -- summary ----------------------------------------------------------------------------------------
     def summary(self) -> dict:
         """The headless-run summary (see the README): rates, latency, labelling, device, cues, phases, errors."""
+        from app.runtime.realtime import table
+
         with self._mlock:
             frames = self._frames
             lat = np.array(self._latencies_ms)
@@ -889,6 +920,10 @@ class Session:
             # where the simulated room ran: its own child process (`build_demo(world_process=True)`) or this
             # one; None without a simulated room
             "world_process": None if self.world is None else getattr(self.source, "pid", None) is not None,
+            # the scheduling class each latency-critical thread got (`ServerConfig.realtime_priority`), and the
+            # simulated room's threads (demo only: they stand in for the camera's and the guide's own clocks)
+            "scheduling": table(self.scheduling),
+            "world_scheduling": table(self.world_scheduling) if self.world is not None else None,
         }
         # Only a simulated room has ground truth (the paper's EM sensors): these stay None elsewhere.
         out.update(

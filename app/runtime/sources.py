@@ -312,6 +312,9 @@ class FolderSource:
         if self.fps is not None and self._t_last is not None:
             wait = self._t_last + 1.0 / self.fps - time.monotonic()
             if wait > timeout:
+                # not due within `timeout`: wait it out (a caller polling read() in a loop, possibly in the
+                # real-time class, must block, not spin)
+                self._closed.wait(max(timeout, 0.0))
                 return False
             if wait > 0 and self._closed.wait(wait):
                 return False
@@ -489,6 +492,11 @@ class LatestFrameSource:
                     self.dropped += 1  # never consumed: a newer frame replaces it
                 self._latest = frame
                 self._cond.notify_all()
+
+    @property
+    def threads(self) -> tuple[threading.Thread, ...]:
+        """The capture thread (it blocks in the driver), e.g. for real-time priority (`app.runtime.realtime`)."""
+        return (self._thread,)
 
     def read(self, timeout: float = 1.0) -> StereoFrame | None:
         """The newest frame not yet returned (waits up to `timeout` s for one); None at the end or on timeout."""

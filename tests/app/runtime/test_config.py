@@ -37,6 +37,7 @@ def test_example_config_loads_with_paths_relative_to_it(cfg_dir: Path):
     assert cfg.server.software_page_fps == 5.0 and cfg.server.software_observer_page_fps == 2.0
     assert cfg.server.software_pixel_ratio == 0.5
     assert cfg.server.display_nice == 5  # the pages' feeders yield the CPU to tracking by default
+    assert cfg.server.realtime_priority == 10  # tracking and the device link ask for SCHED_FIFO by default
     assert cfg.blobs.threshold == 200
     assert cfg.steering.max_age_ms == 200.0 and cfg.steering.cone_deg == 5.0
     assert cfg.tracking.registration == "tps"
@@ -65,6 +66,11 @@ def test_example_config_loads_with_paths_relative_to_it(cfg_dir: Path):
             "# software_pixel_ratio = 0.5",
             "display_nice = 25",
             r"server\.display_nice: expected an integer 0\.\.19, got 25",
+        ),
+        (
+            "# software_pixel_ratio = 0.5",
+            "realtime_priority = 120",
+            r"server\.realtime_priority: expected an integer 0\.\.99 \(0: off\), got 120",
         ),
     ],
 )
