@@ -340,6 +340,11 @@ def _with_pages(
     )
     clock = session.source = LoopClock(session.source)
     session.start()
+    # Playwright drives the pages from this thread, inside the navigation's process (only in this bench; a
+    # bedside browser is a program of its own): it shares Python's GIL with the tracking thread, so it gets the
+    # display threads' class (`app.runtime.session.DISPLAY_PRIORITY`) when they got theirs, and the browser it
+    # starts begins in the ordinary class (reset on fork). Put back at the end.
+    driver = _driver_priority(session)
     pages: list = []
     cdps: list = []
     playwright = browser = None
@@ -464,7 +469,30 @@ def _with_pages(
         if playwright is not None:
             playwright.stop()
         session.stop()
+        if driver is not None:
+            _restore(driver)
     return out
+
+
+def _driver_priority(session: Any) -> tuple[int, Any] | None:
+    """The calling thread in the display threads' real-time class (reset on fork) if the session put them there;
+    returns what to restore (None: nothing changed)."""
+    from app.runtime import realtime
+    from app.runtime.session import DISPLAY_PRIORITY
+
+    if not any(p.priority == DISPLAY_PRIORITY and p.policy == "SCHED_FIFO" for p in session.scheduling):
+        return None
+    before = (os.sched_getscheduler(0), os.sched_getparam(0))
+    got = realtime.request(0, "bench page driver", DISPLAY_PRIORITY, reset_on_fork=True)
+    session.scheduling.append(got)
+    return before if not got.refused else None
+
+
+def _restore(before: tuple[int, Any]) -> None:
+    try:
+        os.sched_setscheduler(0, before[0], before[1])
+    except OSError:
+        pass
 
 
 def _client(url: str, origin: str | None, stop: threading.Event, window: threading.Event, out: dict) -> None:

@@ -81,24 +81,26 @@ def current_policy(tid: int, name: str, *, requested: int = 0, refused: str = ""
     if not supported():
         return ThreadPolicy(name, "unknown", 0, requested, refused)
     try:
-        policy = os.sched_getscheduler(tid)
+        policy = os.sched_getscheduler(tid) & ~getattr(os, "SCHED_RESET_ON_FORK", 0)
         priority = os.sched_getparam(tid).sched_priority
     except OSError:  # the thread has ended
         return ThreadPolicy(name, "unknown", 0, requested, refused)
     return ThreadPolicy(name, _POLICY_NAMES.get(policy, str(policy)), int(priority), requested, refused)
 
 
-def request(tid: int, name: str, priority: int) -> ThreadPolicy:
+def request(tid: int, name: str, priority: int, *, reset_on_fork: bool = False) -> ThreadPolicy:
     """Ask for SCHED_FIFO at `priority` (1..99) for thread `tid` (native id, 0: the caller); never raises on a
     refusal (EPERM: no privilege; EINVAL: a priority this system does not offer): the thread keeps its policy
-    and `refused` says why. `priority` 0 asks for nothing."""
+    and `refused` says why. `priority` 0 asks for nothing. `reset_on_fork`: threads and processes it starts begin
+    in the ordinary class (SCHED_RESET_ON_FORK; e.g. a thread that launches a browser)."""
     check_int_range("priority", priority, 0, MAX_PRIORITY, " (0: none)")
     if priority == 0:
         return current_policy(tid, name)
     if not supported():
         return ThreadPolicy(name, "unknown", 0, priority, "this OS has no per-thread real-time class")
     try:
-        os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+        flags = getattr(os, "SCHED_RESET_ON_FORK", 0) if reset_on_fork else 0
+        os.sched_setscheduler(tid, os.SCHED_FIFO | flags, os.sched_param(priority))
     except OSError as exc:
         why = errno.errorcode.get(exc.errno or 0, "error") + f": {exc.strerror or exc}"
         return current_policy(tid, name, requested=priority, refused=why)

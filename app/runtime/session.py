@@ -53,6 +53,10 @@ from tracking.registration import FE_MODES  # registrations that need the FE mod
 
 log = logging.getLogger(__name__)
 
+DISPLAY_PRIORITY = 1
+"""The SCHED_FIFO priority of the display threads (viewers' publishers, viser's) when the latency-critical
+threads got theirs (`ServerConfig.realtime_priority` > 1): below them, above every ordinary program."""
+
 
 @dataclass(frozen=True)
 class SessionOptions:
@@ -165,6 +169,7 @@ class Session:
         # room's (set by `build_demo`: its camera and device simulator stand in for hardware with its own clock).
         self.scheduling: list[Any] = []
         self.world_scheduling: list[Any] = []
+        self._display_threads: list[threading.Thread] = []  # the viewers' publishers and the viser servers'
 
     # -- lifecycle ----------------------------------------------------------------------------------------
     @property
@@ -237,7 +242,14 @@ class Session:
         if self.link is not None:
             threads += list(getattr(self.link, "threads", ()))
         threads += list(getattr(self.source, "threads", ()))
-        self.scheduling = realtime.promote(threads, self.options.server.realtime_priority)
+        priority = self.options.server.realtime_priority
+        self.scheduling = realtime.promote(threads, priority)
+        if priority > DISPLAY_PRIORITY and all(p.policy == "SCHED_FIFO" for p in self.scheduling):
+            # The display threads share Python's GIL with the tracking thread. At an ordinary priority, one that
+            # holds it is preempted by any other program (a browser drawing in software) and the tracking thread
+            # waits, off the CPU, until the OS runs it again (before a dropped frame: 35-49 ms). In the real-time
+            # class below tracking they are never preempted by ordinary programs, and never run before tracking.
+            self.scheduling += realtime.promote(self._display_threads, DISPLAY_PRIORITY)
         realtime.log_refusals([*self.scheduling, *self.world_scheduling])
         log.info(
             "scheduling: %s",
@@ -359,14 +371,11 @@ class Session:
         self.viewers.append(viewer)
         # The server's threads and the publisher yield the CPU to tracking (threads they start inherit it); a
         # thread of the navigation's own started meanwhile (all named "breastnav-...") keeps its priority.
-        lower_priority(
-            [
-                t
-                for t in threading.enumerate()
-                if t.ident not in before and not t.name.startswith("breastnav-")
-            ],
-            self.options.server.display_nice,
-        )
+        display = [
+            t for t in threading.enumerate() if t.ident not in before and not t.name.startswith("breastnav-")
+        ]
+        lower_priority(display, self.options.server.display_nice)
+        self._display_threads += display
 
     def check_viewers(self) -> None:
         """A viewer whose publisher died makes the session fail visibly (the UI would silently freeze)."""
