@@ -14,6 +14,11 @@ Threads (see docs/architecture.md):
 - viser: the bedside viewer and optional observer viewer, each with one publisher thread (`app.ui.viewer`);
   the tracking thread never sends anything to a browser, and these threads run at a lower CPU priority than it
   (`ServerConfig.display_nice`, `lower_priority`): on a busy machine the pages lag, not the navigation;
+- scheduling (`app.runtime.realtime`, Linux): tracking, the link's reader and heartbeat and a live camera's
+  capture thread ask for SCHED_FIFO at `ServerConfig.realtime_priority` (default 10); when granted, the display
+  threads run at SCHED_FIFO `DISPLAY_PRIORITY` (1), below them and above ordinary programs (they share the GIL
+  with tracking: preempted while holding it, they would stall it); refused, all keep their normal priority and
+  one warning says how to grant it. `summary()["scheduling"]` says what each got;
 - demo only: the device simulator (behind a real pty) and the scripted operator.
 One stop event ends them all; `stop()` tells the device to hold, closes the port and joins within ~1 s.
 

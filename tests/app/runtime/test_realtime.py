@@ -227,3 +227,40 @@ def test_the_tracking_thread_reports_the_class_the_os_gave_it(priority):
     # the simulated room stands in for hardware with its own clock: its device simulator gets the same class
     assert s["world_scheduling"]["device-sim"]["policy"] == want
     assert seen == [os.SCHED_OTHER]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("priority", [10, 0])
+def test_the_display_threads_run_below_tracking_in_the_real_time_class_when_it_is_granted(priority):
+    from app.runtime.build import build_demo
+    from app.runtime.session import DISPLAY_PRIORITY, SessionOptions
+    from tests.support import wait_until
+
+    granted = _permitted() and priority > 0
+    session = build_demo(
+        seed=2,
+        options=SessionOptions(server=ServerConfig(port=0, observe_port=0, realtime_priority=priority)),
+        operator=False,
+    )
+    session.start()
+    try:
+        wait_until(lambda: session.summary()["frames"] >= 3, 60.0, "tracking frames")
+        publishers = [v._thread for v in session.viewers]
+        got = [
+            (os.sched_getscheduler(t.native_id), os.sched_getparam(t.native_id).sched_priority)
+            for t in publishers
+        ]
+        tracking = next(t for t in threading.enumerate() if t.name == "breastnav-tracking")
+        track = (
+            os.sched_getscheduler(tracking.native_id),
+            os.sched_getparam(tracking.native_id).sched_priority,
+        )
+    finally:
+        session.stop()
+    assert len(publishers) == 2
+    if granted:
+        assert got == [(os.SCHED_FIFO, DISPLAY_PRIORITY)] * 2 and track == (os.SCHED_FIFO, priority)
+        assert session.summary()["scheduling"]["viewer-publisher"]["priority"] == DISPLAY_PRIORITY
+    else:  # nothing asked (or refused): the publishers stay ordinary, lowered by display_nice
+        assert got == [(os.SCHED_OTHER, 0)] * 2 and track == (os.SCHED_OTHER, 0)
+        assert "viewer-publisher" not in session.summary()["scheduling"]
