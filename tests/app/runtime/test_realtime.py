@@ -54,12 +54,20 @@ for d in data[:1]:
     d.permitted &= ~(1 << CAP_SYS_NICE)
     d.inheritable &= ~(1 << CAP_SYS_NICE)
 assert libc.capset(ctypes.byref(header), data) == 0, ctypes.get_errno()
+import logging
+records = []  # the warnings logged
+class Keep(logging.Handler):
+    def emit(self, record):
+        if record.levelno >= logging.WARNING:
+            records.append(record.getMessage())
+logging.getLogger().addHandler(Keep())
 """
 
 
-def _run_unprivileged(code: str, timeout: float = 240.0) -> subprocess.CompletedProcess:
+def _run_unprivileged(code: str, timeout: float = 240.0) -> dict:
+    """Run `code` in the child above; returns the JSON object its last line printed."""
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    return subprocess.run(
+    proc = subprocess.run(
         [sys.executable, "-c", _UNPRIVILEGED + code],
         capture_output=True,
         text=True,
@@ -67,6 +75,8 @@ def _run_unprivileged(code: str, timeout: float = 240.0) -> subprocess.Completed
         cwd=ROOT,
         env=env,
     )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
 def test_a_granted_request_puts_the_thread_in_sched_fifo_and_says_so():
@@ -112,15 +122,10 @@ def test_bad_priorities_are_named(bad):
 
 
 def test_a_refused_request_keeps_normal_priority_and_logs_one_line_with_how_to_grant_it():
-    proc = _run_unprivileged(
+    out = _run_unprivileged(
         r"""
-import logging, threading
+import threading
 from app.runtime import realtime
-records = []
-class Keep(logging.Handler):
-    def emit(self, record):
-        records.append(record.getMessage())
-logging.getLogger("app.runtime.realtime").addHandler(Keep())
 stop = threading.Event()
 threads = [threading.Thread(target=stop.wait, name=n) for n in ("loop", "reader")]
 for t in threads:
@@ -132,8 +137,6 @@ stop.set()
 print(json.dumps({"got": [p.as_dict() for p in got], "os": policies, "records": records}))
 """
     )
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    out = json.loads(proc.stdout.strip().splitlines()[-1])
     assert [g["thread"] for g in out["got"]] == ["loop", "reader"]
     for g in out["got"]:
         assert g["policy"] == "SCHED_OTHER" and g["priority"] == 0 and g["requested"] == 10
@@ -147,15 +150,8 @@ print(json.dumps({"got": [p.as_dict() for p in got], "os": policies, "records": 
 
 @pytest.mark.slow
 def test_a_refused_session_runs_at_normal_priority_and_its_summary_says_why():
-    proc = _run_unprivileged(
+    out = _run_unprivileged(
         r"""
-import logging
-records = []
-class Keep(logging.Handler):
-    def emit(self, record):
-        if record.levelno >= logging.WARNING:
-            records.append(record.getMessage())
-logging.getLogger().addHandler(Keep())
 from app.runtime.build import build_demo
 from app.runtime.session import SessionOptions
 from tests.support import wait_until
@@ -170,8 +166,6 @@ print(json.dumps({"scheduling": s["scheduling"], "world": s["world_scheduling"],
                   "frames": s["frames"], "records": [r for r in records if "real-time" in r]}))
 """
     )
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    out = json.loads(proc.stdout.strip().splitlines()[-1])
     assert out["error"] is None and out["frames"] >= 3  # the session runs on at normal priority
     names = {"breastnav-tracking", "breastnav-link-reader", "breastnav-link-heartbeat"}
     assert set(out["scheduling"]) == names
