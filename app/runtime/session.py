@@ -14,6 +14,11 @@ Threads (see docs/architecture.md):
 - viser: the bedside viewer and optional observer viewer, each with one publisher thread (`app.ui.viewer`);
   the tracking thread never sends anything to a browser, and these threads run at a lower CPU priority than it
   (`ServerConfig.display_nice`, `lower_priority`): on a busy machine the pages lag, not the navigation;
+- scheduling (`app.runtime.realtime`, Linux): tracking, the link's reader and heartbeat and a live camera's
+  capture thread ask for SCHED_FIFO at `ServerConfig.realtime_priority` (default 10); when granted, the display
+  threads run at SCHED_FIFO `DISPLAY_PRIORITY` (1), below them and above ordinary programs (they share the GIL
+  with tracking: preempted while holding it, they would stall it); refused, all keep their normal priority and
+  one warning says how to grant it. `summary()["scheduling"]` says what each got;
 - demo only: the device simulator (behind a real pty) and the scripted operator.
 One stop event ends them all; `stop()` tells the device to hold, closes the port and joins within ~1 s.
 
@@ -52,6 +57,10 @@ from app.ui.guidance import step as guidance_step
 from tracking.registration import FE_MODES  # registrations that need the FE model (built in the background)
 
 log = logging.getLogger(__name__)
+
+DISPLAY_PRIORITY = 1
+"""The SCHED_FIFO priority of the display threads (viewers' publishers, viser's) when the latency-critical
+threads got theirs (`ServerConfig.realtime_priority` > 1): below them, above every ordinary program."""
 
 
 @dataclass(frozen=True)
@@ -161,6 +170,11 @@ class Session:
         self._operator_phases: list[str] = []
         self._sent_set = 0
         self._decisions_refused: dict[str, int] = {}
+        # What each latency-critical thread's scheduling request got (`app.runtime.realtime`), and the simulated
+        # room's (set by `build_demo`: its camera and device simulator stand in for hardware with its own clock).
+        self.scheduling: list[Any] = []
+        self.world_scheduling: list[Any] = []
+        self._display_threads: list[threading.Thread] = []  # the viewers' publishers and the viser servers'
 
     # -- lifecycle ----------------------------------------------------------------------------------------
     @property
@@ -213,6 +227,7 @@ class Session:
         if not self.options.headless:
             self._start_viewers()
         self._spawn(self._tracking_loop, "tracking")
+        self._promote_realtime()
         if self.operator is not None:
             # Headless, nobody can open a page: "page" means at once (an explicit "button" still waits for
             # start_operator() or a "start" request, for scripted tests).
@@ -222,6 +237,31 @@ class Session:
                 self._run = "running"
             self._spawn_operator()
         return self
+
+    def _promote_realtime(self) -> None:
+        """The tracking thread, the device link's reader and heartbeat and a live camera's capture thread in the
+        real-time class (`ServerConfig.realtime_priority`); one warning if the OS refuses (why, how to grant)."""
+        from app.runtime import realtime
+
+        threads = [t for t in self._threads if t.name == "breastnav-tracking"]
+        if self.link is not None:
+            threads += list(getattr(self.link, "threads", ()))
+        threads += list(getattr(self.source, "threads", ()))
+        priority = self.options.server.realtime_priority
+        self.scheduling = realtime.promote(threads, priority)
+        if priority > DISPLAY_PRIORITY and all(p.policy == "SCHED_FIFO" for p in self.scheduling):
+            # The display threads share Python's GIL with the tracking thread. At an ordinary priority, one that
+            # holds it is preempted by any other program (a browser drawing in software) and the tracking thread
+            # waits, off the CPU, until the OS runs it again (before a dropped frame: 35-49 ms). In the real-time
+            # class below tracking they are never preempted by ordinary programs, and never run before tracking.
+            self.scheduling += realtime.promote(self._display_threads, DISPLAY_PRIORITY)
+        realtime.log_refusals([*self.scheduling, *self.world_scheduling])
+        log.info(
+            "scheduling: %s",
+            ", ".join(
+                f"{p.thread} {p.policy} {p.priority}" for p in [*self.scheduling, *self.world_scheduling]
+            ),
+        )
 
     def _spawn_operator(self) -> None:
         if not self._operator_thread_started:
@@ -248,6 +288,12 @@ class Session:
 
     def _spawn(self, fn, name: str) -> None:
         def guarded() -> None:
+            if name != "tracking":
+                # a thread inherits its creator's class: work the real-time tracking loop starts (an FE build,
+                # a re-segmentation, Replay's withdrawal) runs at ordinary priority
+                from app.runtime.realtime import ordinary
+
+                ordinary(f"breastnav-{name}")
             try:
                 fn()
             except Exception as exc:  # a dying worker must end the session visibly, not silently
@@ -330,14 +376,11 @@ class Session:
         self.viewers.append(viewer)
         # The server's threads and the publisher yield the CPU to tracking (threads they start inherit it); a
         # thread of the navigation's own started meanwhile (all named "breastnav-...") keeps its priority.
-        lower_priority(
-            [
-                t
-                for t in threading.enumerate()
-                if t.ident not in before and not t.name.startswith("breastnav-")
-            ],
-            self.options.server.display_nice,
-        )
+        display = [
+            t for t in threading.enumerate() if t.ident not in before and not t.name.startswith("breastnav-")
+        ]
+        lower_priority(display, self.options.server.display_nice)
+        self._display_threads += display
 
     def check_viewers(self) -> None:
         """A viewer whose publisher died makes the session fail visibly (the UI would silently freeze)."""
@@ -856,6 +899,8 @@ class Session:
     # -- summary ----------------------------------------------------------------------------------------
     def summary(self) -> dict:
         """The headless-run summary (see the README): rates, latency, labelling, device, cues, phases, errors."""
+        from app.runtime.realtime import table
+
         with self._mlock:
             frames = self._frames
             lat = np.array(self._latencies_ms)
@@ -889,6 +934,10 @@ class Session:
             # where the simulated room ran: its own child process (`build_demo(world_process=True)`) or this
             # one; None without a simulated room
             "world_process": None if self.world is None else getattr(self.source, "pid", None) is not None,
+            # the scheduling class each latency-critical thread got (`ServerConfig.realtime_priority`), and the
+            # simulated room's threads (demo only: they stand in for the camera's and the guide's own clocks)
+            "scheduling": table(self.scheduling),
+            "world_scheduling": table(self.world_scheduling) if self.world is not None else None,
         }
         # Only a simulated room has ground truth (the paper's EM sensors): these stay None elsewhere.
         out.update(
