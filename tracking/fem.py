@@ -727,6 +727,11 @@ class FemFit:
         tps_scale: the thin-plate kernel's normalisation for the markers used (mm).
         needle: the tracked needle's load (None: no needle past the skin); needle_weight: its prior weight chosen
             by restricted likelihood (0: the needle term left out).
+        static: which field fits the markers' static deformation (what is left after the needle's push): "fe"
+            (the FE prior; `solution.beta` the rigid part) or "tps" (a thin-plate spline on the residuals, the FE
+            families' weights 0: `solution.beta` its affine part [1, x, y, z] about `model.centre_mm`).
+        loo_mm: (fe, tps) RMS leave-one-marker-out residuals of the two static fields, mm, when both were tried
+            (`fit_fem(static="loo")`), else None.
     """
 
     model: FemModel
@@ -739,6 +744,12 @@ class FemFit:
     tps_scale: float = 1.0
     needle: NeedleLoad | None = None
     needle_weight: float = 0.0
+    static: str = "fe"
+    loo_mm: tuple[float, float] | None = None
+
+    def _poly(self, points_mm: np.ndarray) -> np.ndarray:
+        """(3K, p) the unpenalised part's basis at K points (the model's rigid part, or the TPS's affine part)."""
+        return affine_basis(np.asarray(points_mm, dtype=np.float64).reshape(-1, 3) - self.model.centre_mm)
 
     def _cols(self) -> np.ndarray:
         return np.nonzero(np.repeat(self.used, 3))[0]
@@ -758,9 +769,12 @@ class FemFit:
 
     @functools.cached_property
     def _fe_nodal(self) -> np.ndarray:
-        u = self.model.node_poly @ self.solution.beta
-        for w, c in zip(self.weights, self.model.node_cov, strict=True):
-            u += w * (c @ self._alpha_full)
+        if self.static == "tps":
+            u = self._poly(self.model.mesh.nodes_mm) @ self.solution.beta
+        else:
+            u = self.model.node_poly @ self.solution.beta
+            for w, c in zip(self.weights, self.model.node_cov, strict=True):
+                u += w * (c @ self._alpha_full)
         if self._needle_amount:
             u = u + self._needle_amount * self.model.needle_nodal(self.needle)
         return u
@@ -786,9 +800,12 @@ class FemFit:
     def lesion_displacements(self) -> np.ndarray:
         """(L, 3) displacement of the model's precomputed lesions (no nodal field needed)."""
         m = self.model
-        u = m.lesion_poly @ self.solution.beta
-        for w, c in zip(self.weights, m.lesion_cov, strict=True):
-            u = u + w * (c @ self._alpha_full)
+        if self.static == "tps":
+            u = self._poly(m.lesions_mm) @ self.solution.beta
+        else:
+            u = m.lesion_poly @ self.solution.beta
+            for w, c in zip(self.weights, m.lesion_cov, strict=True):
+                u = u + w * (c @ self._alpha_full)
         if self._needle_amount:
             u = u + self._needle_amount * self.needle.lesions
         return u.reshape(-1, 3) + self._tps(m.lesions_mm)
@@ -833,8 +850,10 @@ class FemFit:
                     g = self.needle.lesions[s]
                     kx = kx + self.needle_weight * np.outer(g, self.needle.markers[cols])
                     kxx = kxx + self.needle_weight * np.outer(g, g)
-                return kx, m.lesion_poly[s], kxx
+                return kx, self._poly(p) if self.static == "tps" else m.lesion_poly[s], kxx
         cov, poly, own, loc = m.point_terms(p.reshape(1, 3))
+        if self.static == "tps":
+            poly = self._poly(p)
         kx = np.einsum("f,fij->ij", w, cov[:, :, cols]) + tps
         kxx = np.einsum("f,fij->ij", w, own[:, 0])
         if self.needle is not None and self.needle_weight:
@@ -868,6 +887,9 @@ class _VisibleSet:
     vec: np.ndarray
 
 
+# markers below which fit_fem(static="loo" or "tps") keeps the FE prior: leaving one of 5 out leaves 4, which the
+# thin-plate spline's affine part interpolates exactly (no smoothing of what they measure)
+MIN_LOO_MARKERS = 6
 _VISIBLE_CACHE_SIZE = 64  # visible sets kept per FE model (a session sees a handful)
 
 
@@ -968,6 +990,7 @@ def fit_fem(
     tps_weight: float | None = 0.0,
     needle: NeedleLoad | None = None,
     needle_weight: float | None = None,
+    static: str = "fe",
 ) -> FemFit:
     """Fit the FE field to the used markers' residual displacements.
 
@@ -997,7 +1020,13 @@ def fit_fem(
             prior with the weight `needle_weight`; None: no needle term.
         needle_weight: the needle term's prior weight (relative to the families'); None: the value of
             `NEEDLE_WEIGHT_GRID` with the largest restricted likelihood, searched with the others.
+        static: the field for what the needle's push leaves at the markers (`FemFit.static`): "fe" (the FE
+            prior), "tps" (a thin-plate spline with its affine part, lambda `smoothing` in mm; the FE prior when
+            fewer than `MIN_LOO_MARKERS` markers are used) or "loo" (whichever of the two predicts each marker
+            from the others better: the smaller RMS leave-one-out residual; see `STATIC_LOO`).
     """
+    if static not in ("fe", "tps", "loo"):
+        raise ValueError(f"static: expected 'fe', 'tps' or 'loo', got {static!r}")
     u = np.asarray(used, dtype=bool)
     if u.shape != (model.n_markers,):
         raise ValueError(
@@ -1068,6 +1097,30 @@ def fit_fem(
         # the prior amplitude the residuals show (profiled REML estimate), then noise relative to it
         lam += noise_mm**2 / max(qform, 1e-12)
     sol = solve_kernel(C, vs.P, d, smoothing=lam)
+    if static != "fe" and int(u.sum()) >= MIN_LOO_MARKERS:
+        # the thin-plate spline on the same residuals (the push taken off): -|m_i - m_j| (x) I3, affine part
+        tps = solve_kernel(
+            vs.kt * vs.tps_scale,
+            affine_basis(model.markers_mm[u] - model.centre_mm),
+            d,
+            smoothing=float(smoothing),
+        )
+        loo = (_rms_rows(sol.loo_residuals()), _rms_rows(tps.loo_residuals()))
+        if static == "tps" or loo[1] < loo[0]:
+            return FemFit(
+                model=model,
+                used=u,
+                weights=np.zeros_like(w),
+                solution=tps,
+                smoothing=float(smoothing),
+                tps_weight=1.0,
+                tps_scale=1.0,
+                needle=needle if (needle is not None and needle.expected) else None,
+                static="tps",
+                loo_mm=loo,
+            )
+    else:
+        loo = None
     return FemFit(
         model=model,
         used=u,
@@ -1079,7 +1132,13 @@ def fit_fem(
         tps_scale=vs.tps_scale,
         needle=needle if (wn or (needle is not None and needle.expected)) else None,
         needle_weight=wn if needle is not None else 0.0,
+        loo_mm=loo,
     )
+
+
+def _rms_rows(v: np.ndarray) -> float:
+    """RMS length of the rows of v (n, 3)."""
+    return float(np.sqrt(np.mean(np.sum(np.asarray(v) ** 2, axis=1))))
 
 
 PUSH_REFERENCE_FRAMES = (

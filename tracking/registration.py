@@ -39,9 +39,9 @@ if TYPE_CHECKING:
 
 MIN_TPS_MARKERS = 5
 MIN_RIGID_MARKERS = 3
-REGISTRATION_MODES = ("tps", "rigid", "ebs", "fem", "hybrid")
-RegistrationMode = Literal["tps", "rigid", "ebs", "fem", "hybrid"]
-FE_MODES = ("fem", "hybrid")  # the modes that need the patient's FemModel
+REGISTRATION_MODES = ("tps", "rigid", "ebs", "fem", "hybrid", "select")
+RegistrationMode = Literal["tps", "rigid", "ebs", "fem", "hybrid", "select"]
+FE_MODES = ("fem", "hybrid", "select")  # the modes that need the patient's FemModel
 
 
 def _points(value: np.ndarray, name: str, *, min_rows: int = 1, allow_nan: bool = False) -> np.ndarray:
@@ -433,7 +433,10 @@ def fit_breast(
         mode: "tps" (thin-plate spline with affine part; needs >= 5 markers, else rigid with a message),
             "rigid", "ebs" (elastic body spline on the residual after a rigid pre-alignment; >= 5 markers) or
             "fem" (finite-element model `fem`, built for these model markers; TPS when no FE model is given) or
-            "hybrid" (the same FE model plus a thin-plate kernel on its residual; TPS without an FE model).
+            "hybrid" (the same FE model plus a thin-plate kernel on its residual; TPS without an FE model) or
+            "select" (per frame, the FE prior or a TPS for the markers' static deformation, whichever has the smaller
+            leave-one-out residual at the markers, with "fem"'s needle push in both: `tracking.fem.fit_fem(static=
+            "loo")`; TPS without an FE model).
         smoothing: lambda >= 0 (0 interpolates the markers exactly; > 0 approximates noisy markers). TPS: mm;
             EBS: in the kernel's units; FE: relative to the (unit) mean marker variance.
         fem: the precomputed FE model (`tracking.fem.build_fem_model`), for modes "fem" and "hybrid".
@@ -490,7 +493,7 @@ def fit_breast(
                 needle = None
                 # "fem" only: with the hybrid's thin-plate part the needle's weight was chosen where it hurt (study,
                 # large regime, seed 0: its max error 6.85 -> 9.77 mm, against FE's 6.79 -> 6.79)
-                if needle_camera is not None and mode == "fem":
+                if needle_camera is not None and mode in ("fem", "select"):
                     from tracking.fem import NEEDLE_PUSH_MM
 
                     tip_c, axis_c = (np.asarray(v, dtype=np.float64).reshape(3) for v in needle_camera)
@@ -510,6 +513,7 @@ def fit_breast(
                     noise_mm=float(noise_mm),
                     hybrid=mode == "hybrid",
                     needle=needle,
+                    static="loo" if mode == "select" else "fe",
                 )
             except ValueError as exc:
                 message = f"FE system unsolvable ({exc}): rigid registration used"
@@ -602,6 +606,7 @@ def _fit_fem(
     noise_mm: float,
     hybrid: bool,
     needle: NeedleLoad | None = None,
+    static: str = "fe",
 ) -> FemFit:
     from tracking.fem import fit_fem
 
@@ -615,6 +620,7 @@ def _fit_fem(
         tps_weight=None if hybrid else 0.0,
         needle=needle,
         needle_weight=0.0 if needle is not None else None,
+        static=static,
     )
 
 

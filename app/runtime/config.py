@@ -142,7 +142,7 @@ class IgtlConfig:
 
 @dataclass(frozen=True)
 class TrackingConfig:
-    registration: Literal["tps", "rigid", "ebs", "fem", "hybrid"] = (
+    registration: Literal["tps", "rigid", "ebs", "fem", "hybrid", "select"] = (
         "tps"  # tracking.registration.REGISTRATION_MODES
     )
     tps_smoothing: float = 0.0  # approximating TPS lambda, >= 0

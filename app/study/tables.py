@@ -32,7 +32,14 @@ def _abs_mean_max(rows: np.ndarray) -> dict[str, dict[str, float]]:
     return out
 
 
-LABELS = {"tps": "TPS", "rigid": "Rigid", "ebs": "EBS", "fem": "FE", "hybrid": "FE+TPS"}
+LABELS = {
+    "tps": "TPS",
+    "rigid": "Rigid",
+    "ebs": "EBS",
+    "fem": "FE",
+    "hybrid": "FE+TPS",
+    "select": "FE or TPS (LOO)",
+}
 
 
 def registrations_of(trials: list[dict[str, Any]]) -> list[str]:

@@ -59,6 +59,8 @@ FEM_NEEDLE = (
 )
 # ... and with the push's size measured from the markers' motion since the tip entered the skin
 FEM_PUSH = "fem+push"
+# "select" (FE or TPS for the static deformation, per frame by leave-one-out) with the measured push
+SELECT_PUSH = "select+push"
 
 
 @dataclass(frozen=True)
@@ -90,7 +92,8 @@ class StudyConfig:
             with the needle's push modelled where the tracked needle enters the skin
             (`tracking.pipeline.PipelineConfig.fem_needle`), on the same final images as the others ("fem" itself
             runs without it: `PipelineConfig.fem_needle` is off by default): its size the prior
-            `tracking.fem.NEEDLE_PUSH_MM`; and "fem+push", its size measured (`PipelineConfig.fem_push`).
+            `tracking.fem.NEEDLE_PUSH_MM`; and "fem+push", its size measured (`PipelineConfig.fem_push`); with
+            "select" among them, also "select+push" (the same measured push).
     """
 
     trials: int = 15
@@ -208,6 +211,10 @@ def setup(config: StudyConfig) -> StudySetup:
     if config.fem_needle and "fem" in pipelines:
         pipelines[FEM_NEEDLE] = dataclasses.replace(pipelines["fem"], fem_needle=True, fem_push="prior")
         pipelines[FEM_PUSH] = dataclasses.replace(pipelines["fem"], fem_needle=True, fem_push="measured")
+    if config.fem_needle and "select" in pipelines:
+        pipelines[SELECT_PUSH] = dataclasses.replace(
+            pipelines["select"], fem_needle=True, fem_push="measured"
+        )
     if (
         config.layout == "varied"
     ):  # every trial has its own markers and lesion: one FE basis, per-trial models

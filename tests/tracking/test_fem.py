@@ -594,3 +594,73 @@ def test_a_needle_entry_moved_by_a_quantum_solves_only_its_new_disc_nodes(basis)
             assert np.allclose(a, b, rtol=1e-10, atol=1e-12)
     finally:
         object.__setattr__(basis, "solve", plain)
+
+
+def test_select_keeps_the_static_field_with_the_smaller_leave_one_out_error(basis):
+    """The "select" registration: for residuals made by a load on this mesh the FE prior predicts each marker from the others (its
+    leave-one-out residual well below the TPS's), so it is kept and equals "fem"; for a field no load on this
+    fixed-chest-wall mesh makes (a cubic bend of the whole breast, chest wall included) the TPS predicts the left-out
+    markers better and is chosen, and its lesion is then the "tps" registration's own, to rounding (a TPS is affine-equivariant: fitted
+    on the pre-aligned residuals it is the camera-frame TPS)."""
+    rng = np.random.default_rng(21)
+    markers = markers_on(DEFAULT_BODY, rng)
+    lesion = DEFAULT_BODY.centre_mm + [6.0, 20.0, -5.0]
+    fem = build_fem_model(basis, markers, lesions_mm=lesion[None])
+    T = homogeneous(Rotation.from_rotvec([0.1, 0.25, -0.2]).as_matrix(), np.array([10.0, -5.0, 420.0]))  # noqa: N806
+    F = basis.loads[0]  # noqa: N806  (body forces)
+    nodal = basis.solve(F @ rng.normal(size=F.shape[1]))
+    nodal *= 4.0 / np.abs(fem.interpolate(nodal, fem.locate(markers))).max()
+    cam = apply_transform(T, markers + fem.interpolate(nodal, fem.locate(markers)))
+    sel, fe = (fit_breast(markers, cam, mode=m, fem=fem) for m in ("select", "fem"))
+    assert sel.mode == "select" and sel.fem.static == "fe" and sel.fem.loo_mm[0] < 0.5 * sel.fem.loo_mm[1]
+    assert np.allclose(sel.apply(lesion), fe.apply(lesion), atol=1e-9)
+
+    c = DEFAULT_BODY.centre_mm
+    x = markers - c
+    bend = np.column_stack([5e-5 * x[:, 2] ** 3, 0.0 * x[:, 0], 5e-5 * x[:, 0] ** 3])  # mm, up to ~20
+    cam = apply_transform(T, markers + bend)
+    sel, tps = (fit_breast(markers, cam, mode=m, fem=fem) for m in ("select", "tps"))
+    assert sel.fem.static == "tps" and sel.fem.loo_mm[1] < sel.fem.loo_mm[0]
+    assert np.allclose(sel.apply(lesion), tps.apply(lesion), atol=1e-6)
+    # its expected error is the TPS's own (the same leave-one-out amplitude and kriging variance at the lesion)
+    assert np.isclose(sel.model_error(markers, lesion), tps.model_error(markers, lesion), rtol=1e-4)
+    assert np.isclose(
+        sel.lesion_error(markers, lesion, fle_mm=0.3),
+        tps.lesion_error(markers, lesion, fle_mm=0.3),
+        rtol=1e-4,
+    )
+    # with fewer markers than `MIN_LOO_MARKERS` the TPS is not tried
+    few = cam.copy()
+    few[5:] = np.nan
+    reg = fit_breast(markers, few, mode="select", fem=fem)
+    assert reg.fem.static == "fe" and reg.fem.loo_mm is None
+
+
+def test_select_with_the_tracked_needle_adds_the_push_to_the_tps_field(basis):
+    """With the needle's push, the static field is fitted to the markers less the push's field and the push is added
+    to the lesion: the TPS static field = the TPS of the markers less the push, plus the push; "select" passes the
+    tracked needle on as "fem" does."""
+    from tracking.fem import NEEDLE_PUSH_MM
+
+    fem, markers, lesion, tip, axis = _needle_case(basis, 11)
+    x = markers - DEFAULT_BODY.centre_mm
+    residual = np.column_stack([5e-5 * x[:, 2] ** 3, 0.0 * x[:, 0], 5e-5 * x[:, 0] ** 3])
+    needle = fem.needle_load(tip, axis, push_mm=NEEDLE_PUSH_MM)
+    used = np.ones(len(markers), bool)
+    fit = fit_fem(fem, residual, used, needle=needle, needle_weight=0.0, static="tps")
+    assert fit.static == "tps" and fit.needle is needle and needle.push_mm > 0
+    push_markers = (needle.expected * needle.markers).reshape(-1, 3)
+    push_lesion = needle.expected * needle.lesions
+    tps = fit_breast(markers, markers + residual - push_markers, mode="tps")
+    assert np.linalg.norm(push_lesion) > 1.0
+    assert np.allclose(fit.lesion_displacements()[0], tps.apply(lesion) - lesion + push_lesion, atol=1e-6)
+    assert np.allclose(fit.displacement(lesion[None] + 1e-3)[0], fit.lesion_displacements()[0], atol=0.05)
+    T = homogeneous(Rotation.from_rotvec([0.1, 0.0, -0.2]).as_matrix(), np.array([-5.0, 2.0, 380.0]))  # noqa: N806
+    reg = fit_breast(
+        markers,
+        apply_transform(T, markers + residual),
+        mode="select",
+        fem=fem,
+        needle_camera=(apply_transform(T, tip), T[:3, :3] @ axis),
+    )
+    assert reg.fem.needle is not None and reg.fem.needle.push_mm > 0
