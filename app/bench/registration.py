@@ -179,6 +179,9 @@ def fem_timings(
         fem, None, reg_fem.T_camera_mri, cam_p, needle[0] - 200.0 * needle[1], needle[1]
     )
 
+    reg_select = fit_breast(
+        markers, cam_p, mode="select", fem=fem, needle_camera=needle, push_reference=reference
+    )
     stages = {
         "registration_ebs_fit": time_ms(
             lambda: fit_breast(model.markers_mm, cam, mode="ebs"), repeats=repeats
@@ -210,6 +213,16 @@ def fem_timings(
         "registration_fem_needle_mesh": time_ms(
             lambda: reg_needle.apply(vertices, location=fem.surface_location), repeats=repeats
         ),
+        # "select": the FE fit, a TPS on the same residuals and both leave-one-out residuals, with the measured push
+        "registration_select_push_fit": time_ms(
+            lambda: fit_breast(
+                markers, cam_p, mode="select", fem=fem, needle_camera=needle, push_reference=reference
+            ),
+            repeats=repeats,
+        ),
+        "registration_select_mesh": time_ms(
+            lambda: reg_select.apply(vertices, location=fem.surface_location), repeats=repeats
+        ),
         "registration_hybrid_fit": time_ms(
             lambda: fit_breast(markers, cam_p, mode="hybrid", fem=fem), repeats=repeats
         ),
@@ -226,5 +239,6 @@ def fem_timings(
         "families": list(basis.families),
         "attach_s": fem.build_s,
         "surface_vertices": int(len(vertices)),
+        "select_static": reg_select.fem.static if reg_select.fem is not None else None,
     }
     return stages, info

@@ -438,6 +438,10 @@ def run_trial(env: StudySetup, k: int) -> dict[str, Any]:
             "n_markers": reg.n_markers if reg else None,
             # the needle's push the FE fit used (assumed or measured), mm at the skin entry
             "push_mm": reg.fem.needle.push_mm if reg and reg.fem and reg.fem.needle else None,
+            # which field fitted the static deformation ("fe" or "tps": "select" chooses) and the two fields'
+            # RMS leave-one-out residuals at the markers (mm) when both were tried
+            "static": reg.fem.static if reg and reg.fem else None,
+            "loo_mm": list(reg.fem.loo_mm) if reg and reg.fem and reg.fem.loo_mm else None,
         }
     return {
         "trial": k,

@@ -599,8 +599,8 @@ def test_a_needle_entry_moved_by_a_quantum_solves_only_its_new_disc_nodes(basis)
 def test_select_keeps_the_static_field_with_the_smaller_leave_one_out_error(basis):
     """The "select" registration: for residuals made by a load on this mesh the FE prior predicts each marker from the others (its
     leave-one-out residual well below the TPS's), so it is kept and equals "fem"; for a field no load on this
-    fixed-chest-wall mesh makes (a cubic bend of the whole breast, chest wall included) the TPS predicts the left-out
-    markers better and is chosen, and its lesion is then the "tps" registration's own, to rounding (a TPS is affine-equivariant: fitted
+    fixed-chest-wall mesh makes (a linear stretch of the whole breast, chest wall included: the TPS's affine part
+    reproduces it from any 5 markers) the TPS predicts the left-out markers clearly better and is chosen, and its lesion is then the "tps" registration's own, to rounding (a TPS is affine-equivariant: fitted
     on the pre-aligned residuals it is the camera-frame TPS)."""
     rng = np.random.default_rng(21)
     markers = markers_on(DEFAULT_BODY, rng)
@@ -617,8 +617,8 @@ def test_select_keeps_the_static_field_with_the_smaller_leave_one_out_error(basi
 
     c = DEFAULT_BODY.centre_mm
     x = markers - c
-    bend = np.column_stack([5e-5 * x[:, 2] ** 3, 0.0 * x[:, 0], 5e-5 * x[:, 0] ** 3])  # mm, up to ~20
-    cam = apply_transform(T, markers + bend)
+    A = np.array([[0.06, 0.03, -0.02], [0.04, -0.05, 0.03], [-0.03, 0.05, 0.04]])  # noqa: N806
+    cam = apply_transform(T, markers + x @ A.T)  # up to ~5 mm
     sel, tps = (fit_breast(markers, cam, mode=m, fem=fem) for m in ("select", "tps"))
     assert sel.fem.static == "tps" and sel.fem.loo_mm[1] < sel.fem.loo_mm[0]
     assert np.allclose(sel.apply(lesion), tps.apply(lesion), atol=1e-6)

@@ -151,7 +151,8 @@ def test_fit_breast_validation():
     with pytest.raises(ValueError, match="need at least 3 markers found, got 2"):
         fit_breast(src, dst)
     with pytest.raises(
-        ValueError, match=r"mode: expected one of \('tps', 'rigid', 'ebs', 'fem', 'hybrid'\), got 'affine'"
+        ValueError,
+        match=r"mode: expected one of \('tps', 'rigid', 'ebs', 'fem', 'hybrid', 'select'\), got 'affine'",
     ):
         fit_breast(src, src, mode="affine")
     with pytest.raises(ValueError, match="smoothing: expected a number >= 0, got -1"):

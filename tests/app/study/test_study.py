@@ -380,18 +380,28 @@ def test_the_needle_term_is_scored_beside_fem_and_the_world_pushes_where_the_nee
     """fem_needle scores "fem+needle" (the prior's push) and "fem+push" (the push measured from the markers'
     motion since the tip entered the skin) on the same final images as "fem" (a paired comparison), each with the
     push it used recorded beside the world's own, and the world's push sits where the trial's needle really
-    crossed the skin: within a few mm, against the planned entry's ~7-20 mm (issue 15's finding)."""
+    crossed the skin: within a few mm, against the planned entry's ~7-20 mm (issue 15's finding). With "select"
+    among the registrations, "select+push" is scored too, with the same measured push as "fem+push"."""
     res = run_study(  # the generated phantom: its model carries the FE mesh
         StudyConfig(
             trials=1,
             seed=3,
-            registrations=("tps", "fem"),
+            registrations=("tps", "fem", "select"),
             fem_needle=True,
             layout="varied",
         )
     )
     (tr,) = res["trials"]
-    assert tr["ok"] and tr["registrations"] == ["tps", "fem", "fem+needle", "fem+push"]
+    assert tr["ok"] and tr["registrations"] == [
+        "tps",
+        "fem",
+        "select",
+        "fem+needle",
+        "fem+push",
+        "select+push",
+    ]
+    assert tr["select+push"]["mode"] == "select" and tr["select+push"]["push_mm"] == tr["fem+push"]["push_mm"]
+    assert "select+push" in res["statistics"]["table1"]
     assert tr["fem+needle"]["mode"] == "fem" and tr["fem"]["mode"] == "fem"
     # paired: the same final frame and markers; the push is the prior's size (NEEDLE_PUSH_MM) with the tip in the
     # tissue, so it moves the estimate
