@@ -1025,8 +1025,8 @@ def fit_fem(
             `NEEDLE_WEIGHT_GRID` with the largest restricted likelihood, searched with the others.
         static: the field for what the needle's push leaves at the markers (`FemFit.static`): "fe" (the FE
             prior), "tps" (a thin-plate spline with its affine part, lambda `smoothing` in mm; the FE prior when
-            fewer than `MIN_LOO_MARKERS` markers are used) or "loo" (the TPS when it predicts each marker from the
-            others clearly better than the FE prior, `_clearly_smaller`; the FE prior otherwise).
+            fewer than `MIN_LOO_MARKERS` markers are used) or "loo" (whichever of the two predicts each marker from
+            the others better: the smaller RMS leave-one-out residual).
     """
     if static not in ("fe", "tps", "loo"):
         raise ValueError(f"static: expected 'fe', 'tps' or 'loo', got {static!r}")
@@ -1108,9 +1108,11 @@ def fit_fem(
             d,
             smoothing=float(smoothing),
         )
-        e_fe, e_tps = sol.loo_residuals(), tps.loo_residuals()
-        loo = (_rms_rows(e_fe), _rms_rows(e_tps))
-        if static == "tps" or _clearly_smaller(e_tps, e_fe):
+        # plain cross-validation: the smaller RMS leave-one-out residual (a paired test that asked the TPS to win by
+        # 2 standard errors kept the FE prior nearly always: small regime, seed 0, 0.92 (max 2.05) mm against the
+        # plain rule's 0.70 (1.36); TPS 0.98 (1.53))
+        loo = (_rms_rows(sol.loo_residuals()), _rms_rows(tps.loo_residuals()))
+        if static == "tps" or loo[1] < loo[0]:
             return FemFit(
                 model=model,
                 used=u,
@@ -1138,19 +1140,6 @@ def fit_fem(
         needle_weight=wn if needle is not None else 0.0,
         loo_mm=loo,
     )
-
-
-def _clearly_smaller(a: np.ndarray, b: np.ndarray) -> bool:
-    """Whether the leave-one-out residuals a (n, 3) are smaller than b's by more than the comparison's own noise: the
-    paired per-marker differences of squared residuals, |b_i|^2 - |a_i|^2, average more than `LOO_MARGIN_SE` standard
-    errors above 0 (a paired test; with 6-10 markers a plain "smaller RMS" flips on noise). Why: on the study's
-    large regime (seed 2) the plain comparison took the TPS in 6 of 15 trials where the two were within noise, and
-    lost most in two of them (3.41 -> 5.93 mm, 1.02 -> 1.47)."""
-    diff = np.sum(np.asarray(b) ** 2, axis=1) - np.sum(np.asarray(a) ** 2, axis=1)
-    if len(diff) < 2:
-        return False
-    se = float(np.std(diff, ddof=1)) / np.sqrt(len(diff))
-    return float(np.mean(diff)) > LOO_MARGIN_SE * se
 
 
 def _rms_rows(v: np.ndarray) -> float:
