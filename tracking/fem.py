@@ -890,9 +890,6 @@ class _VisibleSet:
 # markers below which fit_fem(static="loo" or "tps") keeps the FE prior: leaving one of 5 out leaves 4, which the
 # thin-plate spline's affine part interpolates exactly (no smoothing of what they measure)
 MIN_LOO_MARKERS = 6
-LOO_MARGIN_SE = (
-    2.0  # standard errors by which the TPS's leave-one-out residuals must beat the FE prior's ("loo")
-)
 _VISIBLE_CACHE_SIZE = 64  # visible sets kept per FE model (a session sees a handful)
 
 
