@@ -49,6 +49,18 @@ one least-squares number along the disc's field. On the study it did as well as 
 60-80 mm from the entry (small regime, seed 1) the push moves them 0.1-0.4 mm, at the tracking noise, and nothing
 the tracker sees sizes it there.
 
+Where the remaining error came from (issue 15, session 8; the study's final frames replayed with the world's true
+markers, with and without the world's push): on the small (analytic) regime the FE prior fits the markers' static
+deformation (the push taken off) 2-10x worse than a TPS (seed 3: lesion 0.02-0.5 mm by the TPS against 0.2-3.6 by
+the FE prior): a field that moves the chest wall region too, which this fixed-chest-wall mesh cannot make and the
+TPS's affine part can; on the large (hyperelastic) regime the FE prior is the better static field in most trials.
+The largest errors of held-out large seeds were not the FE's alone: 5 of 9 visible markers used (seed 2, trial 9:
+a 28 mm displacement, 15 mm of it non-rigid; TPS 17 mm, FE 19 mm), or a static field that the markers seen cannot tell (seed 3, trial 2: rigid on the 8 markers used 11.5 mm, on all 10 3.4 mm). So "select"
+(`fit_fem(static="loo")`): per frame, the FE prior or a TPS with its affine part for the static deformation,
+whichever predicts each marker from the others better (the smaller RMS leave-one-out residual; both fitted to the
+markers less the needle's push), with the push's own field added in both; the estimate, its expected error (the
+chosen field's leave-one-out amplitude times its kriging variance) and the surface follow the chosen field.
+
 The markers sit on the skin (their centres a few mm outside it): each moves with its nearest skin point.
 Choices measured on both tissue models (`tracking.registration_eval`), not on one: attaching the markers to their
 skin points beat extrapolating the field out to their centres, and a free rigid part with the strain family beat
