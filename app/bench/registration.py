@@ -179,9 +179,10 @@ def fem_timings(
         fem, None, reg_fem.T_camera_mri, cam_p, needle[0] - 200.0 * needle[1], needle[1]
     )
 
-    reg_select = fit_breast(
-        markers, cam_p, mode="select", fem=fem, needle_camera=needle, push_reference=reference
-    )
+    def push_fit(mode: str):  # the fit with the tracked needle and its measured push
+        return fit_breast(markers, cam_p, mode=mode, fem=fem, needle_camera=needle, push_reference=reference)
+
+    reg_select = push_fit("select")
     stages = {
         "registration_ebs_fit": time_ms(
             lambda: fit_breast(model.markers_mm, cam, mode="ebs"), repeats=repeats
@@ -204,22 +205,12 @@ def fem_timings(
         ),
         "registration_fem_needle_new_entry": time_ms(new_entry, repeats=max(1, repeats // 10)),
         "registration_fem_needle_moved_entry": time_ms(moved_entry, repeats=max(1, repeats // 2)),
-        "registration_fem_push_fit": time_ms(
-            lambda: fit_breast(
-                markers, cam_p, mode="fem", fem=fem, needle_camera=needle, push_reference=reference
-            ),
-            repeats=repeats,
-        ),
+        "registration_fem_push_fit": time_ms(lambda: push_fit("fem"), repeats=repeats),
         "registration_fem_needle_mesh": time_ms(
             lambda: reg_needle.apply(vertices, location=fem.surface_location), repeats=repeats
         ),
         # "select": the FE fit, a TPS on the same residuals and both leave-one-out residuals, with the measured push
-        "registration_select_push_fit": time_ms(
-            lambda: fit_breast(
-                markers, cam_p, mode="select", fem=fem, needle_camera=needle, push_reference=reference
-            ),
-            repeats=repeats,
-        ),
+        "registration_select_push_fit": time_ms(lambda: push_fit("select"), repeats=repeats),
         "registration_select_mesh": time_ms(
             lambda: reg_select.apply(vertices, location=fem.surface_location), repeats=repeats
         ),
