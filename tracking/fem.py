@@ -1111,12 +1111,7 @@ def fit_fem(
     sol = solve_kernel(C, vs.P, d, smoothing=lam)
     if static != "fe" and int(u.sum()) >= MIN_LOO_MARKERS:
         # the thin-plate spline on the same residuals (the push taken off): -|m_i - m_j| (x) I3, affine part
-        tps = solve_kernel(
-            vs.kt * vs.tps_scale,
-            affine_basis(model.markers_mm[u] - model.centre_mm),
-            d,
-            smoothing=float(smoothing),
-        )
+        tps = _tps_static(model, vs, u, float(smoothing), d)
         # plain cross-validation: the smaller RMS leave-one-out residual (a paired test that asked the TPS to win by
         # 2 standard errors kept the FE prior nearly always: small regime, seed 0, 0.92 (max 2.05) mm against the
         # plain rule's 0.70 (1.36); TPS 0.98 (1.53))
@@ -1149,6 +1144,29 @@ def fit_fem(
         needle_weight=wn if needle is not None else 0.0,
         loo_mm=loo,
     )
+
+
+def _tps_static(
+    model: FemModel, vs: _VisibleSet, used: np.ndarray, smoothing: float, d: np.ndarray
+) -> KernelSolution:
+    """The thin-plate spline (-|m_i - m_j| (x) I3 with its affine part about the model's centre) fitted to the used
+    markers' residuals d: its bordered system's inverse depends only on the visible set and lambda, so it is solved
+    once per set (kept in `FemModel.visible_cache`) and a frame costs one product."""
+    key = ("tps-static", used.tobytes(), smoothing)
+    cache = model.visible_cache
+    empty = cache.get(key)
+    if empty is None:
+        empty = solve_kernel(
+            vs.kt * vs.tps_scale,
+            affine_basis(model.markers_mm[used] - model.centre_mm),
+            np.zeros(len(vs.cols)),
+            smoothing=smoothing,
+        )
+        if len(cache) >= _VISIBLE_CACHE_SIZE:
+            cache.pop(next(iter(cache)))
+        cache[key] = empty
+    sol = empty.minv[:, : len(d)] @ d
+    return KernelSolution(minv=empty.minv, alpha=sol[: len(d)], beta=sol[len(d) :])
 
 
 def _rms_rows(v: np.ndarray) -> float:
