@@ -63,7 +63,7 @@ chosen field's leave-one-out amplitude times its kriging variance) and the surfa
 Measured (`breastnav experiment --trials 15 --registrations tps,fem,select --fem-needle`, "select+push" against
 "fem+push", both with the measured push, mean (max) / TPS's): small regime, seeds 0-4, 0.49-0.88x (0.73-0.96x) against
 0.65-1.00x (0.80-1.42x); large regime, seeds 0-4, 0.72-0.89x (0.70-1.14x) against 0.68-0.80x (0.70-1.14x). The TPS
-is chosen in 5-13 of 15 small trials and 0-5 of 15 large ones; where the two leave-one-out residuals are within a
+is chosen in 5-13 of 15 small trials and 2-5 of 15 large ones (seeds 1-4 and 0, 1, 3, 4: recorded from then on); where the two leave-one-out residuals are within a
 few percent the choice is a coin toss, which costs the large regime (a 2-standard-error paired test instead kept
 the FE prior nearly always and lost the small regime's gain). "fem" itself is unchanged.
 
