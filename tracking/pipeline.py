@@ -60,11 +60,11 @@ class PipelineConfig:
         blobs, stereo, labelling: the stage configurations.
         windows: window tracking of known markers in the blob stage (`tracking.stereo.track_stereo`).
         labelling_method: "production" | "paper-distance" | "paper-permutation".
-        registration: "tps" | "rigid" | "ebs" | "fem" | "hybrid" (FE and hybrid need `PipelineContext.fem`; TPS is
-            used without it).
+        registration: "tps" | "rigid" | "ebs" | "fem" | "hybrid" | "select" (FE, hybrid and select need
+            `PipelineContext.fem`; TPS is used without it).
         tps_smoothing: TPS / EBS / FE lambda >= 0.
         poisson_ratio: the EBS tissue Poisson ratio (the FE model carries its own).
-        fem_needle: "fem" also models the needle's push on the skin where the tracked needle enters it
+        fem_needle: "fem" and "select" also model the needle's push on the skin where the tracked needle enters it
             (`tracking.registration.fit_breast(needle_camera=...)`), sized by `fem_push`. Off by default: the
             study's gain from it is within the spread of our simulated tissues only (see the README), and the first
             entry point costs a ~120-136 ms disc solve in the tracking loop (see `fit_breast`; an entry that moves
