@@ -80,7 +80,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--registration",
         choices=REGISTRATION_MODES,
         default="tps",
-        help="breast registration to start with (fem, hybrid: the FE model is built in the background, TPS until then)",
+        help="breast registration to start with (fem, hybrid, select: the FE model is built in the background, TPS until then)",
     )
     arg("--record", type=Path, default=None, metavar="FILE.mcap", help="record the session (MCAP)")
     arg("--record-frames", action="store_true", help="also record the raw stereo images")
