@@ -1042,6 +1042,7 @@ def _banned(
 
 
 _KNOWN = 6  # free points remembered per track at its start
+_FEW_REASON = "start-up with few markers not yet confirmed"  # the reason while a start-up's cap holds
 _CANDIDATES = 4  # candidate points remembered per missing marker
 _REACH_MM = 30.0  # typical distance between neighbouring markers: deformation is measured at this scale
 _MODEL_VAR_MIN_MM2 = 0.5
@@ -2297,7 +2298,7 @@ def _track(
     )
     reason = _reason(ambiguous, lab, conf_m, confidence, young, config)
     if (cap[found] < 1.0).any():
-        reason += ("; " if reason else "") + "start-up with few markers not yet confirmed"
+        reason += ("; " if reason else "") + _FEW_REASON
     if nf < config.min_markers:
         reason += ("; " if reason else "") + f"track held by {nf} markers followed frame to frame"
     return lab, conf_m, new_state, ambiguous, reason, confidence
@@ -2557,8 +2558,8 @@ def _recap(
     hold[again] = 0
     conf_m = np.minimum(conf_m, cap)
     confidence = min(confidence, float(cap[found].min()))
-    if "start-up with few markers" not in reason:
-        reason += ("; " if reason else "") + "start-up with few markers not yet confirmed"
+    if _FEW_REASON not in reason:
+        reason += ("; " if reason else "") + _FEW_REASON
     return lab, conf_m, replace(state, cap=cap, cap_hold=hold), confidence, reason
 
 
