@@ -365,6 +365,16 @@ class NeedleLoad:
 
 
 _NEEDLE_CACHE_SIZE = 32  # needle loads (and their nodal fields) kept per FE model
+
+
+def _cache_put(cache: dict, key: object, value: object, size: int) -> None:
+    """`cache[key] = value` in a dict kept as a first-in first-out cache: the oldest entries go first so that it
+    holds at most `size` with the new one."""
+    while len(cache) >= size:
+        cache.pop(next(iter(cache)))
+    cache[key] = value
+
+
 NEEDLE_QUANTUM_MM = (
     0.5  # the entry point and the direction (x 100 mm) are rounded to this: a hand's tremor reuses a load
 )
@@ -490,9 +500,7 @@ class FemModel:
                 else np.zeros(3 * len(self.lesions_mm))
             )
             cached = (gm / np.sqrt(sc), gl, load)
-            if len(self.needle_cache) >= _NEEDLE_CACHE_SIZE:
-                self.needle_cache.pop(next(iter(self.needle_cache)))
-            self.needle_cache[key] = cached
+            _cache_put(self.needle_cache, key, cached, _NEEDLE_CACHE_SIZE)
         gm, gl, load = cached[:3]
         return NeedleLoad(entry, direction, depth, gm, gl, load)
 
@@ -537,11 +545,14 @@ class FemModel:
         load = np.zeros(3 * len(self.mesh.nodes_mm))
         load[dofs] = forces / sc
         out = (gm / sc, gl / sc, load, 1.0 / sc)
-        while len(self.needle_cache) > _NEEDLE_CACHE_SIZE - 2:  # room for the disc and its nodal field
-            self.needle_cache.pop(next(iter(self.needle_cache)))
-        self.needle_cache[key] = out
+        _cache_put(self.needle_cache, key, out, _NEEDLE_CACHE_SIZE - 1)  # room left for its nodal field
         nodal = sum(c @ forces[3 * i : 3 * i + 3] for i, c in enumerate(cols))
-        self.needle_cache[(entry.tobytes(), direction.tobytes(), "disc-nodal")] = nodal / sc
+        _cache_put(
+            self.needle_cache,
+            (entry.tobytes(), direction.tobytes(), "disc-nodal"),
+            nodal / sc,
+            _NEEDLE_CACHE_SIZE,
+        )
         return out
 
     @functools.cached_property
@@ -957,9 +968,7 @@ def _visible_set(
         stack = (fam[None] + taus[:, None, None, None] * kw[None]).reshape(-1, *fam.shape[1:])  # (T W, k, k)
         eig, vec = np.linalg.eigh(stack)
     vs = _VisibleSet(cols, covs, P, Wp, kt / tps_scale, tps_scale, grid, taus, nuggets, eig, vec)
-    if len(cache) >= _VISIBLE_CACHE_SIZE:
-        cache.pop(next(iter(cache)))
-    cache[key] = vs
+    _cache_put(cache, key, vs, _VISIBLE_CACHE_SIZE)
     return vs
 
 
@@ -1168,9 +1177,7 @@ def _tps_static(
             np.zeros(len(vs.cols)),
             smoothing=smoothing,
         )
-        if len(cache) >= _VISIBLE_CACHE_SIZE:
-            cache.pop(next(iter(cache)))
-        cache[key] = empty
+        _cache_put(cache, key, empty, _VISIBLE_CACHE_SIZE)
     sol = empty.minv[:, : len(d)] @ d
     return KernelSolution(minv=empty.minv, alpha=sol[: len(d)], beta=sol[len(d) :])
 
